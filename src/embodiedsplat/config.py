@@ -1,0 +1,122 @@
+"""MapConfig: every tunable of the online mapper, validated in one place."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import torch
+
+from .errors import ConfigError
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    """Configuration of :class:`~embodiedsplat.OnlineMapper`.
+
+    Defaults follow the paper and the official implementation where they name a value
+    (supp. A.1-A.2); the rest are documented choices of this implementation.
+    """
+
+    device: str = "cpu"
+    """Torch device of the map ("cpu", "cuda", "cuda:1", ...)."""
+
+    # --- input validation (supp. A.1 "Using Ground-Truth Depth Maps") ---
+    depth_min: float = 1e-3
+    """Depth values <= this (metres) are treated as holes."""
+    depth_max: float = 10.0
+    """Depth values >= this (metres) are treated as holes."""
+    rotation_tolerance: float = 1e-3
+    """Max abs entry of R^T R - I accepted for a pose rotation."""
+
+    # --- keyframes (supp. A.1 "Keyframe Selection", eq. 9) ---
+    keyframe_distance: float = 0.1
+    """A frame becomes a keyframe when dist(T_rel) to the last keyframe exceeds this."""
+    warmup_frames: int = 0
+    """The first N frames are all taken as keyframes (supp. A.2 warm-up; 0 = off)."""
+
+    # --- local Gaussians (Sec. 3) ---
+    stride: int = 2
+    """Pixel stride of the pixel-aligned local Gaussians (official code: half resolution)."""
+    opacity: float = 0.9
+    """Initial opacity of a local Gaussian."""
+    thickness_ratio: float = 0.1
+    """Scale along the surface normal, relative to the in-plane pixel footprint."""
+    confidence_depth: float = 3.0
+    """Depth (m) at which the depth term of the confidence omega drops to 1/2 (see local_gaussians)."""
+    min_confidence: float = 0.05
+    """Lower clamp of omega so that fusion weights never vanish."""
+
+    # --- pairing (supp. A.2 "Gaussians Fusion", broader fusion) ---
+    fuse_delta_ratio: float = 0.05
+    fuse_delta_min: float = 0.1
+    """delta = max(fuse_delta_ratio * d, fuse_delta_min): fuse when d_l - min d_g > -delta."""
+    fuse_occluded_ratio: float = 0.05
+    fuse_occluded_max: float = 15.0
+    """upper = max(fuse_occluded_ratio * d, fuse_occluded_max): fuse when d_l - min d_g < upper."""
+
+    # --- semantics (Sec. 4.1, Algorithm 1, eq. 7-8) ---
+    cache_length: int = 6
+    """L of the paper: L-1 live (index, weight) slots per Gaussian plus one scratch slot."""
+    classify_temperature: float = 100.0
+    """Per-codebook-entry softmax(temperature * cos) before the weighted sum (official code: 100)."""
+    semantic_weight_dtype: str = "float32"
+    """Storage dtype of the weight cache: "float32" or "float16" (halves the field's weight bytes)."""
+    codebook_dtype: str = "float32"
+    """Storage dtype of the codebook: "float32" or "float16"."""
+
+    # --- post refinement (supp. A.2, FreeSplat++ weighted floater removal) ---
+    floater_margin_ratio: float = 0.05
+    floater_margin_min: float = 0.05
+    """A Gaussian is a floater in a view when it sits more than max(ratio * D, min) in front of depth D."""
+    keep_keyframe_depth: bool = True
+    """Keep each keyframe's (strided) depth and pose so floater removal can run after the stream."""
+
+    extra: dict = field(default_factory=dict)
+    """Free-form settings for callers (ignored by the engine, kept in state dicts)."""
+
+    def __post_init__(self) -> None:
+        def positive(name: str) -> None:
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and value > 0):
+                raise ConfigError(name, f"got {value!r}, expected a number > 0")
+
+        for name in (
+            "depth_max", "keyframe_distance", "confidence_depth", "fuse_delta_min",
+            "fuse_occluded_max", "classify_temperature", "rotation_tolerance",
+        ):
+            positive(name)
+        if not 0 <= self.depth_min < self.depth_max:
+            raise ConfigError("depth_min", f"got {self.depth_min!r}, expected 0 <= depth_min < depth_max")
+        if not (isinstance(self.stride, int) and self.stride >= 1):
+            raise ConfigError("stride", f"got {self.stride!r}, expected an integer >= 1")
+        if not (isinstance(self.cache_length, int) and self.cache_length >= 2):
+            raise ConfigError("cache_length", f"got {self.cache_length!r}, expected an integer >= 2")
+        if not (isinstance(self.warmup_frames, int) and self.warmup_frames >= 0):
+            raise ConfigError("warmup_frames", f"got {self.warmup_frames!r}, expected an integer >= 0")
+        if not 0 < self.opacity < 1:
+            raise ConfigError("opacity", f"got {self.opacity!r}, expected 0 < opacity < 1")
+        if not 0 < self.min_confidence <= 1:
+            raise ConfigError("min_confidence", f"got {self.min_confidence!r}, expected in (0, 1]")
+        for name in ("semantic_weight_dtype", "codebook_dtype"):
+            if getattr(self, name) not in ("float32", "float16"):
+                raise ConfigError(name, f"got {getattr(self, name)!r}, expected 'float32' or 'float16'")
+        try:
+            torch.device(self.device)
+        except (RuntimeError, TypeError) as exc:
+            raise ConfigError("device", f"got {self.device!r}, not a torch device ({exc})") from None
+
+    def replace(self, **changes) -> MapConfig:
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> MapConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ConfigError(unknown[0], f"unknown setting (known: {', '.join(sorted(known))})")
+        return cls(**values)

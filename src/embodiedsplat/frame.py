@@ -1,0 +1,230 @@
+"""Frame and camera: the one place that turns caller input into validated tensors.
+
+A :class:`Frame` is validated when it is built; anything wrong raises :class:`FrameError`
+naming the field, the value and what was expected. Checks that depend on map settings
+(valid depth range, codebook dimension and embedding space) run in the mapper before it
+touches any state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .errors import FrameError
+
+ArrayLike = "np.ndarray | torch.Tensor"
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics in pixels (OpenCV convention, pixel centres at integer coordinates)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    def __post_init__(self) -> None:
+        for name in ("fx", "fy", "cx", "cy"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float, np.floating, np.integer)) or not np.isfinite(value):
+                raise FrameError(f"intrinsics.{name}", f"got {value!r}, expected a finite number")
+        for name in ("fx", "fy"):
+            if getattr(self, name) <= 0:
+                raise FrameError(f"intrinsics.{name}", f"got {getattr(self, name)!r}, expected > 0")
+
+    @classmethod
+    def from_matrix(cls, K) -> Intrinsics:
+        """From a 3x3 (or 4x4) camera matrix."""
+        K = np.asarray(K, dtype=np.float64)
+        if K.shape not in ((3, 3), (4, 4)):
+            raise FrameError("intrinsics", f"got a matrix of shape {K.shape}, expected 3x3 or 4x4")
+        return cls(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+
+    def scaled(self, sx: float, sy: float | None = None) -> Intrinsics:
+        """Intrinsics of the image resized by (sx, sy) (pixel-centre aware)."""
+        sy = sx if sy is None else sy
+        return Intrinsics(self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5)
+
+    def matrix(self) -> torch.Tensor:
+        """3x3 float64 camera matrix K."""
+        return torch.tensor(
+            [[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]], dtype=torch.float64
+        )
+
+
+def _as_tensor(field: str, value) -> torch.Tensor:
+    if isinstance(value, torch.Tensor):
+        return value.detach()
+    if isinstance(value, np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(value))
+    raise FrameError(field, f"got {type(value).__name__}, expected a numpy array or torch tensor")
+
+
+def check_pose(pose, tolerance: float = 1e-3, field: str = "pose") -> torch.Tensor:
+    """Validate a 4x4 rigid camera-to-world transform; returns it as float64 [4, 4]."""
+    t = _as_tensor(field, pose)
+    if tuple(t.shape) != (4, 4):
+        raise FrameError(field, f"got shape {tuple(t.shape)}, expected (4, 4)")
+    if not (t.dtype.is_floating_point):
+        raise FrameError(field, f"got dtype {t.dtype}, expected a floating dtype")
+    t = t.to(torch.float64).cpu()
+    if not torch.isfinite(t).all():
+        raise FrameError(field, "contains NaN or inf, expected a finite 4x4 matrix")
+    bottom = t[3]
+    if not torch.allclose(bottom, torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64), atol=1e-6):
+        raise FrameError(field, f"last row is {bottom.tolist()}, expected [0, 0, 0, 1]")
+    R = t[:3, :3]
+    err = (R.T @ R - torch.eye(3, dtype=torch.float64)).abs().max().item()
+    if err > tolerance:
+        raise FrameError(field, f"rotation is not orthonormal (max |R^T R - I| = {err:.3g} > {tolerance:g})")
+    det = torch.linalg.det(R).item()
+    if det < 0:
+        raise FrameError(field, f"rotation has determinant {det:.3g}, expected +1 (a reflection was given)")
+    return t
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """One posed RGB-D observation, with optional 2D perception output.
+
+    Attributes:
+        rgb: [H, W, 3] uint8 colour.
+        depth: [H, W] float32 metres; holes are any value outside the map's valid range (e.g. 0).
+        intrinsics: pinhole intrinsics of ``rgb`` and ``depth`` (registered, same resolution).
+        pose: [4, 4] float64 camera-to-world, OpenCV axes (x right, y down, z forward).
+        timestamp: seconds (informational).
+        instance_ids: optional [H, W] int64 instance id per pixel, -1 = no instance.
+            Ids index rows of ``instance_features``.
+        instance_features: optional [M_t, D] float32 feature per instance (need not be unit norm;
+            the mapper normalises).
+        embedding_space: name of the space of ``instance_features`` (e.g. "conse-effnetlite0-minilm").
+
+    Inputs may be numpy arrays or torch tensors; they are stored as CPU tensors. Construction
+    validates shapes, dtypes and the pose and raises :class:`FrameError` on the first problem.
+    """
+
+    rgb: torch.Tensor
+    depth: torch.Tensor
+    intrinsics: Intrinsics
+    pose: torch.Tensor
+    timestamp: float = 0.0
+    instance_ids: torch.Tensor | None = None
+    instance_features: torch.Tensor | None = None
+    embedding_space: str | None = None
+    rotation_tolerance: float = 1e-3
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        rgb = _as_tensor("rgb", self.rgb)
+        if rgb.ndim != 3 or rgb.shape[2] != 3:
+            raise FrameError("rgb", f"got shape {tuple(rgb.shape)}, expected (H, W, 3)")
+        if rgb.dtype != torch.uint8:
+            raise FrameError("rgb", f"got dtype {rgb.dtype}, expected torch.uint8 / numpy uint8")
+        H, W = rgb.shape[:2]
+        if H < 2 or W < 2:
+            raise FrameError("rgb", f"got size {W}x{H}, expected at least 2x2 pixels")
+        depth = _as_tensor("depth", self.depth)
+        if tuple(depth.shape) != (H, W):
+            raise FrameError("depth", f"got shape {tuple(depth.shape)}, expected ({H}, {W}) to match rgb")
+        if depth.dtype not in (torch.float32, torch.float64, torch.float16):
+            hint = " (use Frame.from_uint16_depth for sensor millimetres)" if not depth.is_floating_point() else ""
+            raise FrameError("depth", f"got dtype {depth.dtype}, expected float32 metres{hint}")
+        depth = depth.to(torch.float32)
+        if not isinstance(self.intrinsics, Intrinsics):
+            raise FrameError("intrinsics", f"got {type(self.intrinsics).__name__}, expected Intrinsics")
+        pose = check_pose(self.pose, self.rotation_tolerance)
+        if not isinstance(self.timestamp, (int, float)) or not np.isfinite(self.timestamp):
+            raise FrameError("timestamp", f"got {self.timestamp!r}, expected a finite number of seconds")
+
+        ids, feats = self.instance_ids, self.instance_features
+        if (ids is None) != (feats is None):
+            raise FrameError(
+                "instance_ids" if ids is None else "instance_features",
+                "missing: instance_ids and instance_features must be given together",
+            )
+        if ids is not None:
+            ids = _as_tensor("instance_ids", ids)
+            if tuple(ids.shape) != (H, W):
+                raise FrameError("instance_ids", f"got shape {tuple(ids.shape)}, expected ({H}, {W})")
+            if ids.is_floating_point() or ids.dtype == torch.bool:
+                raise FrameError("instance_ids", f"got dtype {ids.dtype}, expected an integer dtype")
+            ids = ids.to(torch.int64)
+            feats = _as_tensor("instance_features", feats)
+            if feats.ndim != 2 or feats.shape[1] < 1:
+                raise FrameError(
+                    "instance_features", f"got shape {tuple(feats.shape)}, expected (M_t, D) with D >= 1"
+                )
+            if not feats.is_floating_point():
+                raise FrameError("instance_features", f"got dtype {feats.dtype}, expected a float dtype")
+            feats = feats.to(torch.float32)
+            if not torch.isfinite(feats).all():
+                raise FrameError("instance_features", "contains NaN or inf")
+            norms = feats.norm(dim=1)
+            if feats.shape[0] and (norms <= 1e-12).any():
+                bad = int(torch.nonzero(norms <= 1e-12)[0, 0])
+                raise FrameError("instance_features", f"row {bad} has zero norm, cannot be normalised")
+            m = feats.shape[0]
+            lo, hi = (int(ids.min()), int(ids.max())) if ids.numel() else (-1, -1)
+            if lo < -1 or hi >= m:
+                raise FrameError(
+                    "instance_ids",
+                    f"values span [{lo}, {hi}], expected -1 (no instance) or 0..{m - 1} "
+                    f"for {m} instance features",
+                )
+            if self.embedding_space is not None and not isinstance(self.embedding_space, str):
+                raise FrameError("embedding_space", f"got {self.embedding_space!r}, expected a string")
+        set_(self, "rgb", rgb.contiguous())
+        set_(self, "depth", depth.contiguous())
+        set_(self, "pose", pose)
+        set_(self, "instance_ids", None if ids is None else ids.contiguous())
+        set_(self, "instance_features", None if feats is None else feats.contiguous())
+
+    @property
+    def height(self) -> int:
+        return int(self.rgb.shape[0])
+
+    @property
+    def width(self) -> int:
+        return int(self.rgb.shape[1])
+
+    @property
+    def has_perception(self) -> bool:
+        return self.instance_ids is not None
+
+    def with_perception(
+        self, instance_ids, instance_features, embedding_space: str | None = None
+    ) -> Frame:
+        """A copy of this frame carrying perception output (validated)."""
+        return Frame(
+            self.rgb, self.depth, self.intrinsics, self.pose, self.timestamp,
+            instance_ids, instance_features, embedding_space, self.rotation_tolerance,
+        )
+
+    @staticmethod
+    def depth_from_uint16(depth, scale: float = 1000.0, invalid: tuple[int, ...] = (0, 65535)) -> torch.Tensor:
+        """uint16 sensor depth -> float32 metres; ``invalid`` raw values become 0 (a hole).
+
+        Args:
+            depth: [H, W] uint16 (numpy) or int tensor of raw sensor units.
+            scale: raw units per metre (1000 for millimetres, 5000 for TUM).
+        """
+        if scale <= 0 or not np.isfinite(scale):
+            raise FrameError("depth_scale", f"got {scale!r}, expected a finite number > 0")
+        raw = np.asarray(depth) if not isinstance(depth, torch.Tensor) else depth.cpu().numpy()
+        if raw.ndim != 2:
+            raise FrameError("depth", f"got shape {raw.shape}, expected (H, W)")
+        if raw.dtype.kind not in "ui":
+            raise FrameError("depth", f"got dtype {raw.dtype}, expected an unsigned integer (uint16) depth")
+        raw = raw.astype(np.int64)
+        metres = (raw / float(scale)).astype(np.float32)
+        metres[np.isin(raw, np.asarray(invalid, dtype=np.int64))] = 0.0
+        return torch.from_numpy(metres)
+
+    @classmethod
+    def from_uint16_depth(cls, rgb, depth_u16, intrinsics: Intrinsics, pose, scale: float = 1000.0, **kw) -> Frame:
+        """Build a frame from raw uint16 depth (``scale`` units per metre; 0 and 65535 are holes)."""
+        return cls(rgb, cls.depth_from_uint16(depth_u16, scale), intrinsics, pose, **kw)
