@@ -21,7 +21,7 @@ def default_data_root() -> Path:
     env = os.environ.get("EMBODIEDSPLAT_DATA")
     if env:
         return Path(env)
-    return Path(__file__).resolve().parents[4] / ".." / "shared" / "data"
+    return Path(__file__).resolve().parents[3] / ".." / "shared" / "data"
 
 
 class SevenScenesDataset:
