@@ -60,7 +60,8 @@ def _as_tensor(field: str, value) -> torch.Tensor:
     if isinstance(value, torch.Tensor):
         return value.detach()
     if isinstance(value, np.ndarray):
-        return torch.from_numpy(np.ascontiguousarray(value))
+        arr = np.ascontiguousarray(value)
+        return torch.from_numpy(arr if arr.flags.writeable else arr.copy())
     raise FrameError(field, f"got {type(value).__name__}, expected a numpy array or torch tensor")
 
 
