@@ -58,6 +58,9 @@ class MapConfig:
     # --- semantics (Sec. 4.1, Algorithm 1, eq. 7-8) ---
     cache_length: int = 6
     """L of the paper: L-1 live (index, weight) slots per Gaussian plus one scratch slot."""
+    semantic_mode: str = "sparse"
+    """"sparse": codebook + sparse coefficient field (the paper). "dense": a D-dim confidence-weighted
+    feature per Gaussian (eq. 3, no codebook), the memory-heavy baseline."""
     classify_temperature: float = 100.0
     """Per-codebook-entry softmax(temperature * cos) before the weighted sum (official code: 100)."""
     semantic_weight_dtype: str = "float32"
@@ -98,6 +101,8 @@ class MapConfig:
             raise ConfigError("opacity", f"got {self.opacity!r}, expected 0 < opacity < 1")
         if not 0 < self.min_confidence <= 1:
             raise ConfigError("min_confidence", f"got {self.min_confidence!r}, expected in (0, 1]")
+        if self.semantic_mode not in ("sparse", "dense"):
+            raise ConfigError("semantic_mode", f"got {self.semantic_mode!r}, expected 'sparse' or 'dense'")
         for name in ("semantic_weight_dtype", "codebook_dtype"):
             if getattr(self, name) not in ("float32", "float16"):
                 raise ConfigError(name, f"got {getattr(self, name)!r}, expected 'float32' or 'float16'")

@@ -1,0 +1,224 @@
+"""Gaussian storage (a growable structure of arrays) and per-frame local Gaussians from depth."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .config import MapConfig
+from .frame import Frame
+from .geometry import quaternion_from_matrix
+
+
+class GaussianStore:
+    """Growable structure of arrays on one device.
+
+    Each field is a tensor of ``[capacity, *shape]``; rows ``[0, len)`` are live. Appends grow the
+    capacity geometrically (x1.5) so that a stream of appends costs amortised O(1) per row.
+    """
+
+    def __init__(self, fields: dict[str, tuple[tuple[int, ...], torch.dtype]], device, capacity: int = 0):
+        self.fields = dict(fields)
+        self.device = torch.device(device)
+        self.size = 0
+        self.data = {
+            name: torch.zeros((capacity, *shape), dtype=dtype, device=self.device)
+            for name, (shape, dtype) in self.fields.items()
+        }
+
+    def __len__(self) -> int:
+        return self.size
+
+    @property
+    def capacity(self) -> int:
+        return next(iter(self.data.values())).shape[0] if self.data else 0
+
+    def reserve(self, capacity: int) -> None:
+        if capacity <= self.capacity:
+            return
+        for name, old in self.data.items():
+            new = torch.zeros((capacity, *old.shape[1:]), dtype=old.dtype, device=self.device)
+            new[: self.size] = old[: self.size]
+            self.data[name] = new
+
+    def append(self, **rows: torch.Tensor) -> None:
+        """Append N rows; every field must be given with leading dimension N."""
+        if set(rows) != set(self.fields):
+            raise KeyError(f"append needs exactly the fields {sorted(self.fields)}, got {sorted(rows)}")
+        n = next(iter(rows.values())).shape[0]
+        if n == 0:
+            return
+        need = self.size + n
+        if need > self.capacity:
+            self.reserve(max(need, int(self.capacity * 1.5) + 1024))
+        for name, value in rows.items():
+            self.data[name][self.size : need] = value
+        self.size = need
+
+    def __getitem__(self, name: str) -> torch.Tensor:
+        """The live rows ``[len, *shape]`` of a field (a view: writes go to the store)."""
+        return self.data[name][: self.size]
+
+    def nbytes(self, names=None) -> int:
+        names = self.fields if names is None else names
+        return sum(self[n].element_size() * self[n].numel() for n in names)
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        return {name: self[name].detach().cpu().clone() for name in self.fields}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        sizes = {state[name].shape[0] for name in self.fields}
+        if len(sizes) != 1:
+            raise ValueError(f"inconsistent row counts {sorted(sizes)}")
+        n = sizes.pop()
+        self.data = {}
+        for name, (shape, dtype) in self.fields.items():
+            t = state[name]
+            if tuple(t.shape[1:]) != tuple(shape) or t.dtype != dtype:
+                raise ValueError(f"{name}: got {tuple(t.shape)} {t.dtype}, expected [N, *{shape}] {dtype}")
+            self.data[name] = t.to(self.device).clone()
+        self.size = n
+
+
+@dataclass
+class LocalGaussians:
+    """Pixel-aligned Gaussians of one frame, N = valid pixels of the strided grid.
+
+    Attributes:
+        means: [N, 3] float32 world centres.
+        colors: [N, 3] float32 RGB in [0, 1].
+        scales: [N, 3] float32 std-devs along (tangent, bitangent, normal).
+        quats: [N, 4] float32 wxyz, local-to-world.
+        opacities: [N] float32.
+        confidence: [N] float32 omega in [min_confidence, 1].
+        depth: [N] float32 camera depth d_l.
+        cell: [N] int64 index into the [h, w] strided grid.
+        instance: [N] int64 instance id of the pixel in this frame (-1 = none).
+        grid: (h, w) of the strided grid.
+    """
+
+    means: torch.Tensor
+    colors: torch.Tensor
+    scales: torch.Tensor
+    quats: torch.Tensor
+    opacities: torch.Tensor
+    confidence: torch.Tensor
+    depth: torch.Tensor
+    cell: torch.Tensor
+    instance: torch.Tensor
+    grid: tuple[int, int]
+
+    def __len__(self) -> int:
+        return int(self.means.shape[0])
+
+
+def strided_grid(height: int, width: int, stride: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pixel rows [h] and columns [w] sampled at ``stride`` (block centres, OpenCV pixel coordinates)."""
+    off = stride // 2
+    return torch.arange(off, height, stride), torch.arange(off, width, stride)
+
+
+def _surface_normals(points: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Camera-space normals [h, w, 3] from a point grid [h, w, 3] by central differences.
+
+    Where a neighbour is missing the normal falls back to facing the camera. Normals point towards
+    the camera (n . p < 0).
+    """
+    p = points
+    pad = torch.nn.functional.pad(p.permute(2, 0, 1), (1, 1, 1, 1), mode="replicate").permute(1, 2, 0)
+    vpad = torch.nn.functional.pad(valid[None].float(), (1, 1, 1, 1))[0] > 0
+    dx = pad[1:-1, 2:] - pad[1:-1, :-2]
+    dy = pad[2:, 1:-1] - pad[:-2, 1:-1]
+    ok = valid & vpad[1:-1, 2:] & vpad[1:-1, :-2] & vpad[2:, 1:-1] & vpad[:-2, 1:-1]
+    n = torch.cross(dx, dy, dim=-1)
+    norm = n.norm(dim=-1, keepdim=True)
+    ok = ok & (norm[..., 0] > 1e-12)
+    view = -p / p.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    n = torch.where(ok[..., None], n / norm.clamp_min(1e-12), view)
+    flip = (n * p).sum(-1, keepdim=True) > 0
+    return torch.where(flip, -n, n)
+
+
+def local_gaussians(frame: Frame, config: MapConfig, device: torch.device) -> LocalGaussians:
+    """Pixel-aligned local Gaussians of a frame (Sec. 3, sensor-depth variant).
+
+    - centres: the depth of every ``stride``-th pixel unprojected and moved to world space;
+    - colour: the mean RGB of the pixel's ``stride x stride`` block;
+    - scale: in-plane std-dev = 0.5 * pixel footprint (``stride * depth / focal``), normal
+      std-dev = ``thickness_ratio`` x that: flat disks that tile the surface;
+    - orientation: disk normal = surface normal from depth (central differences);
+    - opacity: ``config.opacity``;
+    - confidence omega = |cos(angle between normal and view ray)| / (1 + (d / confidence_depth)^2),
+      clamped to [min_confidence, 1]: grazing views and far depth (Kinect noise grows ~d^2) count less.
+
+    FreeSplat++ predicts latents, opacity, scale and colour with a CNN and fuses latents with a GRU;
+    neither network is available offline, so these decoded attributes are built from the sensor
+    directly and fused by the same confidence weighting as the centres (eq. 2a).
+    """
+    s = config.stride
+    H, W = frame.height, frame.width
+    rows, cols = strided_grid(H, W, s)
+    h, w = len(rows), len(cols)
+    depth_full = frame.depth.to(device)
+    d = depth_full[rows.to(device)][:, cols.to(device)]  # [h, w]
+    valid = torch.isfinite(d) & (d > config.depth_min) & (d < config.depth_max)
+    d = torch.where(valid, d, torch.zeros_like(d))
+
+    K = frame.intrinsics
+    u = cols.to(device, torch.float32)[None, :].expand(h, w)
+    v = rows.to(device, torch.float32)[:, None].expand(h, w)
+    pts = torch.stack([(u - K.cx) / K.fx * d, (v - K.cy) / K.fy * d, d], -1)  # [h, w, 3] camera
+    normals = _surface_normals(pts, valid)  # [h, w, 3]
+
+    # Mean colour over each stride x stride block (crop to whole blocks, then pad back to the grid).
+    rgb = frame.rgb.to(device).permute(2, 0, 1)[None].float() / 255.0
+    pooled = torch.nn.functional.avg_pool2d(rgb, s, s, ceil_mode=True)[0].permute(1, 2, 0)[:h, :w]
+
+    flat = valid.reshape(-1)
+    cell = torch.nonzero(flat).squeeze(1)
+    p_cam = pts.reshape(-1, 3)[cell]
+    n_cam = normals.reshape(-1, 3)[cell]
+    dl = d.reshape(-1)[cell]
+    colors = pooled.reshape(-1, 3)[cell]
+
+    pose = frame.pose.to(device, torch.float32)
+    R, t = pose[:3, :3], pose[:3, 3]
+    means = p_cam @ R.T + t
+
+    # Local frame (t1, t2, n) with n the normal; t1 orthogonal to n built from the camera x-axis.
+    ref = torch.tensor([1.0, 0.0, 0.0], device=device).expand_as(n_cam)
+    alt = torch.tensor([0.0, 1.0, 0.0], device=device).expand_as(n_cam)
+    ref = torch.where((n_cam[:, :1].abs() > 0.9), alt, ref)
+    t1 = torch.cross(ref, n_cam, dim=-1)
+    t1 = t1 / t1.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    t2 = torch.cross(n_cam, t1, dim=-1)
+    R_local = torch.stack([t1, t2, n_cam], -1)  # columns
+    quats = quaternion_from_matrix(R @ R_local)
+
+    focal = 0.5 * (K.fx + K.fy)
+    footprint = 0.5 * s * dl / focal  # [N]
+    scales = torch.stack([footprint, footprint, footprint * config.thickness_ratio], -1)
+
+    view = -p_cam / p_cam.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    cos = (n_cam * view).sum(-1).abs()
+    omega = cos / (1.0 + (dl / config.confidence_depth) ** 2)
+    omega = omega.clamp(config.min_confidence, 1.0)
+
+    if frame.instance_ids is not None:
+        ids = frame.instance_ids.to(device)[rows.to(device)][:, cols.to(device)].reshape(-1)[cell]
+    else:
+        ids = torch.full_like(cell, -1)
+
+    return LocalGaussians(
+        means=means.contiguous(),
+        colors=colors.contiguous(),
+        scales=scales.contiguous(),
+        quats=quats.contiguous(),
+        opacities=torch.full_like(dl, config.opacity),
+        confidence=omega.contiguous(),
+        depth=dl.contiguous(),
+        cell=cell,
+        instance=ids,
+        grid=(h, w),
+    )

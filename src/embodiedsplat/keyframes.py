@@ -1,0 +1,46 @@
+"""Keyframe selection by pose distance (supp. A.1 "Keyframe Selection", eq. 9)."""
+
+from __future__ import annotations
+
+import torch
+
+
+def pose_distance(pose_a: torch.Tensor, pose_b: torch.Tensor) -> float:
+    """dist(T_rel) = sqrt(|t_rel|^2 + 2/3 tr(I - R_rel)) between two [4, 4] camera-to-world poses."""
+    rel = torch.linalg.inv(pose_a.double()) @ pose_b.double()
+    t = rel[:3, 3]
+    trace_term = (3.0 - torch.trace(rel[:3, :3])).clamp_min(0.0)
+    return float(torch.sqrt((t * t).sum() + 2.0 / 3.0 * trace_term))
+
+
+class KeyframeSelector:
+    """Accepts a frame when its pose distance to the last keyframe exceeds ``threshold``.
+
+    The first frame is always a keyframe; the first ``warmup`` frames are all accepted.
+    """
+
+    def __init__(self, threshold: float = 0.1, warmup: int = 0):
+        self.threshold = float(threshold)
+        self.warmup = int(warmup)
+        self.last_pose: torch.Tensor | None = None
+        self.seen = 0
+
+    def distance(self, pose: torch.Tensor) -> float:
+        """Distance to the last keyframe (inf before the first)."""
+        return float("inf") if self.last_pose is None else pose_distance(self.last_pose, pose)
+
+    def is_keyframe(self, pose: torch.Tensor) -> bool:
+        """Decision only; call :meth:`commit` once the frame has been applied."""
+        return self.seen < self.warmup or self.distance(pose) > self.threshold
+
+    def commit(self, pose: torch.Tensor, keyframe: bool) -> None:
+        self.seen += 1
+        if keyframe:
+            self.last_pose = pose.detach().to(torch.float64).cpu().clone()
+
+    def state_dict(self) -> dict:
+        return {"last_pose": self.last_pose, "seen": self.seen}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.last_pose = state["last_pose"]
+        self.seen = int(state["seen"])

@@ -1,0 +1,221 @@
+"""CLIP global codebook, sparse coefficient field (Sec. 4.1, Algorithm 1) and queries (eq. 4, 7-8).
+
+Conventions: a Gaussian's caches are ``idx [L-1] int32`` / ``w [L-1] float``; a slot is live iff its
+weight is > 0 (Algorithm 1 zeroes both index and weight of pruned slots, so index 0 with weight 0
+is an empty slot). The L-th slot of Algorithm 1 is scratch: :func:`update_sparse_caches` takes and
+returns ``[P, L]`` caches whose last slot is zero on return, and the map stores only ``L-1`` slots.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from . import kernels
+from .errors import EmbeddingSpaceError
+
+_DTYPES = {"float32": torch.float32, "float16": torch.float16}
+
+
+def update_sparse_caches(
+    g_idx: torch.Tensor,
+    g_w: torch.Tensor,
+    g_conf: torch.Tensor,
+    l_idx: torch.Tensor,
+    l_w: torch.Tensor,
+    l_conf: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Algorithm 1 ("Online Fusion of Index/Weight Caches"), vectorised over P Gaussian pairs.
+
+    Args:
+        g_idx: [P, L] int global index caches I_g^{t-1}(m_i).
+        g_w: [P, L] float global weight caches Omega_g^{t-1}(m_i).
+        g_conf: [P] float global confidences omega_g^{t-1}(m_i).
+        l_idx: [P] int first entry of the local index cache I_l^t(i, 0); rows with ``l_idx < 0``
+            (the local Gaussian has no instance) are returned unchanged: there is no new evidence.
+        l_w: [P] float first entry of the local weight cache Omega_l^t(i, 0).
+        l_conf: [P] float local confidences omega_l^t(i).
+
+    Returns:
+        (idx [P, L], w [P, L]): the new global caches, sorted by weight descending (stable), with
+        the tail slot zeroed (index 0, weight 0).
+    """
+    if g_idx.ndim != 2 or g_w.shape != g_idx.shape:
+        raise ValueError(f"g_idx and g_w must be [P, L] of one shape, got {tuple(g_idx.shape)} and {tuple(g_w.shape)}")
+    P = g_idx.shape[0]
+    for name, t in (("g_conf", g_conf), ("l_idx", l_idx), ("l_w", l_w), ("l_conf", l_conf)):
+        if tuple(t.shape) != (P,):
+            raise ValueError(f"{name} must be [P] = [{P}], got {tuple(t.shape)}")
+    wdtype = torch.promote_types(g_w.dtype, torch.float32)
+    gw = g_w.to(wdtype)
+    gc, lc, lw = g_conf.to(wdtype), l_conf.to(wdtype), l_w.to(wdtype)
+    has_local = l_idx >= 0
+    denom = gc + lc
+    safe = denom > 0
+    keep = torch.where(safe, gc / torch.where(safe, denom, torch.ones_like(denom)), torch.ones_like(denom))
+    inject = torch.where(safe, lc / torch.where(safe, denom, torch.ones_like(denom)), torch.zeros_like(denom))
+
+    idx = g_idx.clone()
+    idx[:, -1] = torch.where(has_local, l_idx.to(idx.dtype), idx[:, -1])  # line 1-2
+    w = gw * keep[:, None]  # line 3
+    w[:, -1] = inject * lw  # line 4
+    order = torch.argsort(w, dim=1, descending=True, stable=True)  # line 5
+    w = torch.gather(w, 1, order)
+    idx = torch.gather(idx, 1, order)
+    w[:, -1] = 0  # line 6
+    idx[:, -1] = 0
+    w = torch.where(has_local[:, None], w, gw)
+    idx = torch.where(has_local[:, None], idx, g_idx)
+    return idx, w.to(g_w.dtype)
+
+
+def normalized_weights(w: torch.Tensor) -> torch.Tensor:
+    """[M, S] raw weights -> float32 weights summing to 1 over live slots (rows without any: 0)."""
+    wf = w.float().clamp_min(0)
+    total = wf.sum(1, keepdim=True)
+    return torch.where(total > 0, wf / total.clamp_min(1e-30), torch.zeros_like(wf))
+
+
+def recover_features(sem_idx: torch.Tensor, sem_w: torch.Tensor, codebook: torch.Tensor) -> torch.Tensor:
+    """Eq. 4: per-Gaussian feature as the renormalised sparse combination of codebook rows.
+
+    sem_idx [M, S] int, sem_w [M, S] float, codebook [K, D] -> [M, D] float32. Dense (O(M S D)):
+    the reference path, and what the dense query recovers.
+    """
+    wn = normalized_weights(sem_w)
+    out = torch.zeros(sem_idx.shape[0], codebook.shape[1], dtype=torch.float32, device=codebook.device)
+    if codebook.shape[0] == 0:
+        return out
+    for j in range(sem_idx.shape[1]):  # S <= L-1 slots, not a loop over Gaussians
+        out += wn[:, j : j + 1] * codebook[sem_idx[:, j].long()].float()
+    return out
+
+
+def _as_queries(text: torch.Tensor, dim: int, device) -> tuple[torch.Tensor, bool]:
+    t = torch.as_tensor(text)
+    single = t.ndim == 1
+    t = t[None] if single else t
+    if t.ndim != 2 or t.shape[1] != dim:
+        raise EmbeddingSpaceError(f"query embeddings: got shape {tuple(torch.as_tensor(text).shape)}, expected [Q, {dim}] or [{dim}]")
+    if not torch.isfinite(t).all():
+        raise EmbeddingSpaceError("query embeddings contain NaN or inf")
+    t = t.to(device, torch.float32)
+    return t / t.norm(dim=1, keepdim=True).clamp_min(1e-12), single
+
+
+def codebook_similarity(
+    sem_idx: torch.Tensor, sem_w: torch.Tensor, codebook: torch.Tensor, text: torch.Tensor
+) -> torch.Tensor:
+    """Eq. 7-8: cos(t, C_k) for all K entries (O(KD)), then a sparse weighted sum (O(M(L-1))).
+
+    text [Q, D] or [D] -> [M, Q] (or [M]) float32. Never materialises [M, L, Q] nor [M, D].
+    """
+    t, single = _as_queries(text, codebook.shape[1], codebook.device)
+    entry = codebook.float() @ t.T  # [K, Q]
+    out = kernels.sparse_weighted_sum(sem_idx, sem_w, entry)
+    return out[:, 0] if single else out
+
+
+def dense_similarity(sem_idx: torch.Tensor, sem_w: torch.Tensor, codebook: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
+    """Reference path: recover features (eq. 4), normalise, then cosine. Same shapes as above."""
+    t, single = _as_queries(text, codebook.shape[1], codebook.device)
+    feats = recover_features(sem_idx, sem_w, codebook)
+    feats = feats / feats.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    out = feats @ t.T
+    return out[:, 0] if single else out
+
+
+def entry_class_probabilities(codebook: torch.Tensor, classes: torch.Tensor, temperature: float) -> torch.Tensor:
+    """softmax(temperature * cos(C_k, t_c)) over classes, per codebook entry: [K, C] float32."""
+    t, _ = _as_queries(classes, codebook.shape[1], codebook.device)
+    return torch.softmax(temperature * (codebook.float() @ t.T), dim=1)
+
+
+def classify(
+    sem_idx: torch.Tensor,
+    sem_w: torch.Tensor,
+    codebook: torch.Tensor,
+    classes: torch.Tensor,
+    temperature: float = 100.0,
+    return_probs: bool = False,
+):
+    """Per-Gaussian class probabilities P^2D as in the official code.
+
+    The official implementation applies ``softmax(temperature * cos)`` to each codebook entry's
+    similarities with the class prompts, then takes the sparse weighted sum of those per-entry
+    distributions (a mixture of per-instance posteriors rather than a softmax of the mixed cosine).
+
+    Returns ``probs [M, C]`` when ``return_probs``; else ``(labels [M] int64, confidence [M])`` via a
+    fused argmax that never materialises [M, C]. Gaussians without semantics: label -1, prob 0.
+    """
+    table = entry_class_probabilities(codebook, classes, temperature)
+    if return_probs:
+        return kernels.sparse_weighted_sum(sem_idx, sem_w, table)
+    return kernels.sparse_weighted_argmax(sem_idx, sem_w, table)
+
+
+class Codebook:
+    """The CLIP global codebook C: unit-norm instance features, ids increase monotonically.
+
+    Records the embedding space and dimension of its first features; later features from another
+    space or of another dimension raise :class:`EmbeddingSpaceError`.
+    """
+
+    def __init__(self, device, dtype: str = "float32"):
+        self.device = torch.device(device)
+        self.dtype = _DTYPES[dtype]
+        self.space: str | None = None
+        self.dim: int | None = None
+        self._data = torch.zeros((0, 0), dtype=self.dtype, device=self.device)
+        self.size = 0
+
+    def __len__(self) -> int:
+        return self.size
+
+    @property
+    def features(self) -> torch.Tensor:
+        """[K, D] the live entries."""
+        return self._data[: self.size]
+
+    def check(self, features: torch.Tensor, space: str | None, field: str = "instance_features") -> None:
+        """Raise EmbeddingSpaceError unless ``features [M, D]`` may join this codebook."""
+        if self.dim is not None and features.shape[1] != self.dim:
+            raise EmbeddingSpaceError(
+                f"{field}: dimension {features.shape[1]} does not match the map's codebook dimension {self.dim}"
+            )
+        if self.space is not None and space is not None and space != self.space:
+            raise EmbeddingSpaceError(
+                f"{field}: embedding space {space!r} does not match the map's space {self.space!r}"
+            )
+
+    def append(self, features: torch.Tensor, space: str | None = None) -> torch.Tensor:
+        """Normalise and append [M_t, D] features; returns their ids [M_t] int64."""
+        self.check(features, space)
+        m = features.shape[0]
+        if self.dim is None:
+            self.dim = int(features.shape[1])
+            self._data = torch.zeros((0, self.dim), dtype=self.dtype, device=self.device)
+        if self.space is None and space is not None:
+            self.space = space
+        feats = features.to(self.device, torch.float32)
+        feats = feats / feats.norm(dim=1, keepdim=True).clamp_min(1e-12)
+        need = self.size + m
+        if need > self._data.shape[0]:
+            grown = torch.zeros((max(need, int(self._data.shape[0] * 1.5) + 256), self.dim), dtype=self.dtype, device=self.device)
+            grown[: self.size] = self._data[: self.size]
+            self._data = grown
+        self._data[self.size : need] = feats.to(self.dtype)
+        ids = torch.arange(self.size, need, device=self.device)
+        self.size = need
+        return ids
+
+    def nbytes(self) -> int:
+        return self.features.element_size() * self.features.numel()
+
+    def state_dict(self) -> dict:
+        return {"features": self.features.cpu().clone(), "space": self.space, "dim": self.dim}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.space, self.dim = state["space"], state["dim"]
+        feats = state["features"]
+        self._data = feats.to(self.device, self.dtype).clone()
+        self.size = int(feats.shape[0])
