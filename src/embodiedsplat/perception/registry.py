@@ -1,0 +1,155 @@
+"""Backends by name: ``create_perception("conse-dense")``; other modules add theirs with
+:func:`register_backend`.
+
+The registry is the one piece of module state in the package: a name -> factory table that is
+filled at import time with the built-in backends (their heavy imports happen only when a
+factory runs) and extended by explicit ``register_backend`` calls.
+"""
+
+from __future__ import annotations
+
+import inspect
+import threading
+from collections.abc import Callable
+
+from ..errors import ConfigError
+from .base import Perception, Segmenter
+
+__all__ = ["available_backends", "create_perception", "register_backend", "make_segmenter"]
+
+_FACTORIES: dict[str, Callable[..., Perception]] = {}
+_LOCK = threading.Lock()
+
+
+def register_backend(name: str, factory: Callable[..., Perception], *, replace: bool = False) -> None:
+    """Make ``create_perception(name, device, **options)`` call ``factory(device=device, **options)``.
+
+    Raises:
+        ConfigError: empty name, non-callable factory, or a name already taken (unless ``replace``).
+    """
+    if not isinstance(name, str) or not name.strip():
+        raise ConfigError("perception.backend", f"got name {name!r}, expected a non-empty string")
+    if not callable(factory):
+        raise ConfigError("perception.backend", f"factory for {name!r} is {type(factory).__name__}, not callable")
+    with _LOCK:
+        if name in _FACTORIES and not replace and _FACTORIES[name] is not factory:
+            raise ConfigError("perception.backend", f"{name!r} is already registered (pass replace=True)")
+        _FACTORIES[name] = factory
+
+
+def available_backends() -> list[str]:
+    """Registered backend names, sorted."""
+    with _LOCK:
+        return sorted(_FACTORIES)
+
+
+def create_perception(name: str, device: str = "cpu", **options) -> Perception:
+    """Build the named backend.
+
+    Raises:
+        ConfigError: unknown name (the message lists the available ones), an option the backend
+            does not take, or a backend's own configuration error (e.g. a missing model path,
+            named in the message).
+    """
+    with _LOCK:
+        factory = _FACTORIES.get(name)
+    if factory is None:
+        raise ConfigError(
+            "perception.backend", f"unknown backend {name!r}; available: {', '.join(available_backends())}"
+        )
+    try:
+        inspect.signature(factory).bind(device=device, **options)
+    except TypeError as e:
+        raise ConfigError("perception.options", f"backend {name!r}: {e}") from e
+    except ValueError:  # builtins without a signature: let the call decide
+        pass
+    perception = factory(device=device, **options)
+    if not isinstance(perception, Perception):
+        raise ConfigError(
+            "perception.backend", f"factory of {name!r} returned {type(perception).__name__}, expected Perception"
+        )
+    return perception
+
+
+def make_segmenter(segmenter="geometric", options: dict | None = None) -> Segmenter:
+    """A segmenter from a name (``"geometric"``, ``"color"``) or an object with ``segment``."""
+    options = dict(options or {})
+    if not isinstance(segmenter, str):
+        if not isinstance(segmenter, Segmenter):
+            raise ConfigError("segmenter", f"got {type(segmenter).__name__}, expected a name or a Segmenter")
+        if options:
+            raise ConfigError("segmenter_options", "given together with a segmenter object; configure the object")
+        return segmenter
+    from .segmentation import ColorSegmenter, GeometricSegmenter
+
+    classes = {"geometric": GeometricSegmenter, "color": ColorSegmenter}
+    if segmenter not in classes:
+        raise ConfigError("segmenter", f"got {segmenter!r}, expected one of {sorted(classes)}")
+    try:
+        return classes[segmenter](**options)
+    except TypeError as e:
+        raise ConfigError("segmenter_options", f"{segmenter!r}: {e}") from e
+
+
+# --- built-in backends --------------------------------------------------------------------------
+
+
+def _conse(mode: str):
+    def factory(
+        device: str = "cpu",
+        segmenter="geometric",
+        segmenter_options: dict | None = None,
+        text_model_path=None,
+        prompt_template: str = "{}",
+        space: str | None = None,
+        **extractor_options,
+    ) -> Perception:
+        from .conse import SPACE, ConSEExtractor
+        from .text import MiniLMTextEncoder
+
+        seg = make_segmenter(segmenter, segmenter_options)
+        text = MiniLMTextEncoder(text_model_path, device=device, prompt_template=prompt_template)
+        try:
+            ext = ConSEExtractor(text, mode=mode, device=device, **extractor_options)
+        except TypeError as e:
+            raise ConfigError("perception.options", f"conse-{mode}: {e}") from e
+        default_space = SPACE if text_model_path is None else f"conse-effnetlite0-{text.path.name}"
+        return Perception(seg, ext, text, space=space or default_space)
+
+    factory.__name__ = f"conse_{mode}"
+    return factory
+
+
+def _clip(family: str):
+    def factory(
+        device: str = "cpu",
+        model_path=None,
+        mode: str = "crops",
+        segmenter="geometric",
+        segmenter_options: dict | None = None,
+        prompt_template: str = "a photo of a {}.",
+        space: str | None = None,
+        **options,
+    ) -> Perception:
+        from .clip import load_clip_family
+
+        seg = make_segmenter(segmenter, segmenter_options)
+        ext, text = load_clip_family(family, model_path, device=device, mode=mode, prompt_template=prompt_template,
+                                     **options)
+        return Perception(seg, ext, text, space=space or ext.space)
+
+    factory.__name__ = family
+    return factory
+
+
+def _supplied(device: str = "cpu", dim: int | None = None, space: str = "supplied", require_all_used: bool = False):
+    from .supplied import SuppliedPerception
+
+    return SuppliedPerception(dim, space=space, require_all_used=require_all_used)
+
+
+register_backend("conse-dense", _conse("dense"))
+register_backend("conse-crops", _conse("crops"))
+register_backend("clip", _clip("clip"))
+register_backend("siglip", _clip("siglip"))
+register_backend("supplied", _supplied)
