@@ -1,0 +1,216 @@
+"""OnlineMapper: fusion counts on known geometry, 7-Scenes growth, state round trip, atomic rejects."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from embodiedsplat import Frame, FrameError, Intrinsics, MapConfig, OnlineMapper, StateError
+from embodiedsplat.errors import EmbeddingSpaceError
+
+H, W = 48, 64
+K = Intrinsics(100.0, 100.0, 31.5, 23.5)
+
+
+def plane_frame(z=2.0, tx=0.0, ids=None, feats=None, space="test"):
+    pose = np.eye(4)
+    pose[0, 3] = tx
+    depth = np.full((H, W), z, np.float32)
+    rgb = np.full((H, W, 3), 128, np.uint8)
+    return Frame(rgb, depth, K, pose, instance_ids=ids, instance_features=feats,
+                 embedding_space=space if ids is not None else None)
+
+
+def two_instances(D=8, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    ids = torch.zeros(H, W, dtype=torch.int64)
+    ids[:, W // 2:] = 1
+    ids[:4] = -1  # a strip without any instance
+    return ids, torch.randn(2, D, generator=g)
+
+
+def test_plane_seen_twice_is_fused_not_duplicated():
+    m = OnlineMapper(MapConfig(warmup_frames=10))
+    r1 = m.add_frame(plane_frame(2.0))
+    n = (H // 2) * (W // 2)
+    assert (r1.num_local, r1.num_fused, r1.num_appended) == (n, 0, n)
+    r2 = m.add_frame(plane_frame(2.05))  # within delta = max(0.05 d, 0.1): same surface
+    assert (r2.num_fused, r2.num_appended, r2.num_gaussians) == (n, 0, n)
+    z = m.gaussians().means[:, 2]
+    # equal confidences on a fronto-parallel plane at the same depth ratio: the fused z lies between
+    assert float(z.min()) > 2.0 and float(z.max()) < 2.05
+    c1 = 1.0 / (1 + (2.0 / 3.0) ** 2)
+    c2 = 1.0 / (1 + (2.05 / 3.0) ** 2)
+    # the centre pixel's ray is the optical axis (cos = 1 up to the half-pixel offset)
+    expect = (c1 * 2.0 + c2 * 2.05) / (c1 + c2)
+    assert abs(float(z.median()) - expect) < 2e-3
+    r3 = m.add_frame(plane_frame(1.5))  # 0.5 m in front: a new surface, appended
+    assert (r3.num_fused, r3.num_appended) == (0, n)
+
+
+def test_sideways_motion_fuses_the_overlap_and_appends_the_rest():
+    m = OnlineMapper(MapConfig())
+    m.add_frame(plane_frame(2.0))
+    # 32 px at z = 2 and f = 100 is 0.64 m: the second view sees 16 old grid columns and 16 new ones
+    r = m.add_frame(plane_frame(2.0, tx=0.64))
+    h, w = H // 2, W // 2
+    assert r.keyframe
+    assert (r.num_fused, r.num_appended, r.num_gaussians) == (h * 16, h * 16, h * w + h * 16)
+    xs = m.gaussians().means[:, 0]
+    assert float(xs.max()) > 0.64 + 0.3  # the new half extends the map to the right
+
+
+def test_semantic_caches_follow_algorithm_1_through_the_mapper():
+    ids, feats = two_instances()
+    m = OnlineMapper(MapConfig(warmup_frames=10))
+    m.add_frame(plane_frame(2.0, ids=ids, feats=feats))
+    ids2, feats2 = two_instances(seed=1)
+    m.add_frame(plane_frame(2.0, ids=ids2, feats=feats2))
+    g = m.gaussians()
+    assert g.codebook.shape == (4, 8)
+    live = (g.sem_w > 0).sum(1)
+    # rows 0-3 of the image have no instance: no semantic entry at all; the rest got one entry per view
+    no_inst = live == 0
+    assert int(no_inst.sum()) == 2 * (W // 2)
+    assert set(live[~no_inst].tolist()) == {2}
+    # scores: text equal to instance 1's second-view feature scores highest on the right half
+    t = feats2[1] / feats2[1].norm()
+    s = m.query(t)
+    right = g.means[:, 0] > 0.2
+    assert float(s[right & ~no_inst].mean()) > float(s[~right & ~no_inst].mean())
+    labels, _ = m.classify(torch.stack([feats[0], feats[1]]))
+    assert (labels[no_inst] == -1).all()
+    assert float((labels[right & ~no_inst] == 1).float().mean()) > 0.99
+
+
+def _state_equal(a: dict, b: dict) -> bool:
+    if isinstance(a, torch.Tensor):
+        return isinstance(b, torch.Tensor) and a.dtype == b.dtype and torch.equal(a, b)
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_state_equal(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(_state_equal(x, y) for x, y in zip(a, b))
+    return a == b
+
+
+@pytest.mark.parametrize(
+    "make, field",
+    [
+        (lambda f: f.__class__(f.rgb, torch.zeros_like(f.depth), f.intrinsics, f.pose), "depth"),
+        (lambda f: f.__class__(f.rgb, torch.full_like(f.depth, 50.0), f.intrinsics, f.pose), "depth"),
+        (lambda f: f.with_perception(torch.zeros(H, W, dtype=torch.int64), torch.randn(1, 9), "test"), "instance_features"),
+        (lambda f: f.with_perception(torch.zeros(H, W, dtype=torch.int64), torch.randn(1, 8), "other"), "embedding_space"),
+    ],
+)
+def test_rejected_frames_leave_the_map_unchanged(make, field):
+    ids, feats = two_instances()
+    m = OnlineMapper(MapConfig())
+    m.add_frame(plane_frame(2.0, ids=ids, feats=feats))
+    before = m.state_dict()
+    with pytest.raises(FrameError) as info:
+        m.add_frame(make(plane_frame(2.0, tx=0.5)))
+    assert info.value.field == field
+    assert _state_equal(before, m.state_dict())
+
+
+def test_query_errors_are_typed():
+    m = OnlineMapper()
+    m.add_frame(plane_frame())
+    with pytest.raises(EmbeddingSpaceError, match="no semantic"):
+        m.query(torch.randn(8))
+    ids, feats = two_instances()
+    m.add_frame(plane_frame(2.0, tx=0.5, ids=ids, feats=feats))
+    with pytest.raises(EmbeddingSpaceError, match=r"\[Q, 8\]"):
+        m.query(torch.randn(2, 5))
+
+
+def test_dense_mode_baseline_agrees_with_sparse_on_one_view():
+    ids, feats = two_instances()
+    sparse, dense = OnlineMapper(MapConfig()), OnlineMapper(MapConfig(semantic_mode="dense"))
+    for mp in (sparse, dense):
+        mp.add_frame(plane_frame(2.0, ids=ids, feats=feats))
+    t = torch.randn(3, 8)
+    t = t / t.norm(dim=1, keepdim=True)
+    torch.testing.assert_close(sparse.query(t), dense.query(t), atol=1e-5, rtol=0)
+    assert dense.stats()["memory"]["dense_feature_bytes"] == len(dense) * 8 * 4
+
+
+def synthetic_perception(frame: Frame, index: int, D: int = 16) -> Frame:
+    """Instances = 80x80 blocks of the image, features random per frame (seeded by index)."""
+    g = torch.Generator().manual_seed(index)
+    ids = (torch.arange(frame.height)[:, None] // 80) * 8 + torch.arange(frame.width)[None, :] // 80
+    return frame.with_perception(ids, torch.randn(int(ids.max()) + 1, D, generator=g), "synthetic")
+
+
+@pytest.fixture(scope="module")
+def kitchen_run(redkitchen_dir):
+    from embodiedsplat.datasets import SevenScenesDataset
+
+    ds = SevenScenesDataset(redkitchen_dir)
+    m = OnlineMapper(MapConfig())
+    reports = [m.add_frame(synthetic_perception(ds[i], i)) for i in range(100)]
+    return ds, m, reports
+
+
+def test_kitchen_stream_selects_keyframes_and_grows_sublinearly(kitchen_run):
+    _, m, reports = kitchen_run
+    keys = [r for r in reports if r.keyframe]
+    assert 3 <= len(keys) < 60
+    st = m.stats()
+    assert st["keyframes"] == len(keys) and st["skipped"] == 100 - len(keys) and st["frames_received"] == 100
+    total_local = sum(r.num_local for r in keys)
+    fused = sum(r.num_fused for r in keys)
+    assert len(m) == sum(r.num_appended for r in keys)
+    assert len(m) < 0.6 * total_local and fused > 0.4 * (total_local - keys[0].num_local)
+    assert st["codebook_size"] == 48 * len(keys)
+    g = m.gaussians()
+    assert torch.isfinite(g.means).all() and (g.opacities > 0).all()
+    torch.testing.assert_close(g.quats.norm(dim=1), torch.ones(len(m)), atol=1e-5, rtol=0)
+    assert st["memory"]["compression_ratio"] > 1
+
+
+def test_kitchen_state_round_trip_is_exact(kitchen_run, tmp_path):
+    ds, m, _ = kitchen_run
+    path = tmp_path / "map.pt"
+    torch.save(m.state_dict(), path)
+    restored = OnlineMapper.from_state_dict(torch.load(path, weights_only=False))
+    assert _state_equal(m.state_dict(), restored.state_dict())
+    t = torch.randn(2, 16)
+    assert torch.equal(m.query(t), restored.query(t))
+    # both continue identically
+    import copy
+
+    twin = OnlineMapper.from_state_dict(copy.deepcopy(m.state_dict()))
+    f = synthetic_perception(ds[150], 150)
+    ra, rb = twin.add_frame(f), restored.add_frame(f)
+    assert (ra.num_fused, ra.num_appended) == (rb.num_fused, rb.num_appended)
+    assert _state_equal({k: v for k, v in twin.state_dict().items() if k != "counters"},
+                        {k: v for k, v in restored.state_dict().items() if k != "counters"})
+    with pytest.raises(StateError, match="cache_length"):
+        OnlineMapper(MapConfig(cache_length=4)).load_state_dict(m.state_dict())
+
+
+def test_floater_removal_lowers_opacity_of_gaussians_in_front_of_surfaces():
+    m = OnlineMapper(MapConfig(warmup_frames=10))
+    m.add_frame(plane_frame(2.0))
+    # a floater: a small patch observed once at 1.0 m in front of the wall ...
+    depth = np.full((H, W), 2.0, np.float32)
+    depth[18:30, 26:38] = 1.0
+    n = len(m)
+    r = m.add_frame(Frame(np.full((H, W, 3), 128, np.uint8), depth, K, np.eye(4)))
+    assert r.num_appended == 36
+    # ... and then the wall seen three more times without it. Broader fusion pairs the wall pixels behind the
+    # patch with it (d_l - min d_g = +1 m < 15 m) and pulls it back, but it stays in front of the wall.
+    for z in (2.0, 2.0, 2.0):
+        m.add_frame(plane_frame(z))
+    g = m.gaussians()
+    floater = torch.zeros(len(m), dtype=torch.bool)
+    floater[n:n + 36] = True
+    floater &= g.means[:, 2] < 1.9  # edge cells have grazing normals, low confidence, and were pulled back
+    assert int(floater.sum()) >= 16
+    before = g.opacities.clone()
+    lowered = m.remove_floaters()
+    assert lowered >= int(floater.sum())
+    assert (g.opacities[floater] < 0.5 * before[floater]).all()
+    assert torch.equal(g.opacities[~floater], before[~floater])
