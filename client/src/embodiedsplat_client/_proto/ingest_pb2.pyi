@@ -1,0 +1,188 @@
+from google.protobuf.internal import containers as _containers
+from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
+from google.protobuf import descriptor as _descriptor
+from google.protobuf import message as _message
+from collections.abc import Iterable as _Iterable, Mapping as _Mapping
+from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
+
+DESCRIPTOR: _descriptor.FileDescriptor
+
+class CreateSessionRequest(_message.Message):
+    __slots__ = ("session_id", "name")
+    SESSION_ID_FIELD_NUMBER: _ClassVar[int]
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    session_id: str
+    name: str
+    def __init__(self, session_id: _Optional[str] = ..., name: _Optional[str] = ...) -> None: ...
+
+class GetSessionRequest(_message.Message):
+    __slots__ = ("session_id",)
+    SESSION_ID_FIELD_NUMBER: _ClassVar[int]
+    session_id: str
+    def __init__(self, session_id: _Optional[str] = ...) -> None: ...
+
+class CloseSessionRequest(_message.Message):
+    __slots__ = ("session_id", "snapshot")
+    SESSION_ID_FIELD_NUMBER: _ClassVar[int]
+    SNAPSHOT_FIELD_NUMBER: _ClassVar[int]
+    session_id: str
+    snapshot: bool
+    def __init__(self, session_id: _Optional[str] = ..., snapshot: _Optional[bool] = ...) -> None: ...
+
+class SessionInfo(_message.Message):
+    __slots__ = ("session_id", "name", "state", "frames_received", "frames_processed", "keyframes", "num_gaussians", "codebook_size", "last_seq", "queue_depth", "last_error", "embedding_space")
+    SESSION_ID_FIELD_NUMBER: _ClassVar[int]
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    STATE_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_RECEIVED_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_PROCESSED_FIELD_NUMBER: _ClassVar[int]
+    KEYFRAMES_FIELD_NUMBER: _ClassVar[int]
+    NUM_GAUSSIANS_FIELD_NUMBER: _ClassVar[int]
+    CODEBOOK_SIZE_FIELD_NUMBER: _ClassVar[int]
+    LAST_SEQ_FIELD_NUMBER: _ClassVar[int]
+    QUEUE_DEPTH_FIELD_NUMBER: _ClassVar[int]
+    LAST_ERROR_FIELD_NUMBER: _ClassVar[int]
+    EMBEDDING_SPACE_FIELD_NUMBER: _ClassVar[int]
+    session_id: str
+    name: str
+    state: str
+    frames_received: int
+    frames_processed: int
+    keyframes: int
+    num_gaussians: int
+    codebook_size: int
+    last_seq: int
+    queue_depth: int
+    last_error: str
+    embedding_space: str
+    def __init__(self, session_id: _Optional[str] = ..., name: _Optional[str] = ..., state: _Optional[str] = ..., frames_received: _Optional[int] = ..., frames_processed: _Optional[int] = ..., keyframes: _Optional[int] = ..., num_gaussians: _Optional[int] = ..., codebook_size: _Optional[int] = ..., last_seq: _Optional[int] = ..., queue_depth: _Optional[int] = ..., last_error: _Optional[str] = ..., embedding_space: _Optional[str] = ...) -> None: ...
+
+class ColorImage(_message.Message):
+    __slots__ = ("encoding", "data", "width", "height")
+    class Encoding(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+        __slots__ = ()
+        ENCODING_UNSPECIFIED: _ClassVar[ColorImage.Encoding]
+        JPEG: _ClassVar[ColorImage.Encoding]
+        PNG: _ClassVar[ColorImage.Encoding]
+        RAW_RGB8: _ClassVar[ColorImage.Encoding]
+    ENCODING_UNSPECIFIED: ColorImage.Encoding
+    JPEG: ColorImage.Encoding
+    PNG: ColorImage.Encoding
+    RAW_RGB8: ColorImage.Encoding
+    ENCODING_FIELD_NUMBER: _ClassVar[int]
+    DATA_FIELD_NUMBER: _ClassVar[int]
+    WIDTH_FIELD_NUMBER: _ClassVar[int]
+    HEIGHT_FIELD_NUMBER: _ClassVar[int]
+    encoding: ColorImage.Encoding
+    data: bytes
+    width: int
+    height: int
+    def __init__(self, encoding: _Optional[_Union[ColorImage.Encoding, str]] = ..., data: _Optional[bytes] = ..., width: _Optional[int] = ..., height: _Optional[int] = ...) -> None: ...
+
+class DepthImage(_message.Message):
+    __slots__ = ("encoding", "data", "width", "height", "scale")
+    class Encoding(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+        __slots__ = ()
+        ENCODING_UNSPECIFIED: _ClassVar[DepthImage.Encoding]
+        PNG16: _ClassVar[DepthImage.Encoding]
+        RAW_U16: _ClassVar[DepthImage.Encoding]
+        RAW_F32: _ClassVar[DepthImage.Encoding]
+    ENCODING_UNSPECIFIED: DepthImage.Encoding
+    PNG16: DepthImage.Encoding
+    RAW_U16: DepthImage.Encoding
+    RAW_F32: DepthImage.Encoding
+    ENCODING_FIELD_NUMBER: _ClassVar[int]
+    DATA_FIELD_NUMBER: _ClassVar[int]
+    WIDTH_FIELD_NUMBER: _ClassVar[int]
+    HEIGHT_FIELD_NUMBER: _ClassVar[int]
+    SCALE_FIELD_NUMBER: _ClassVar[int]
+    encoding: DepthImage.Encoding
+    data: bytes
+    width: int
+    height: int
+    scale: float
+    def __init__(self, encoding: _Optional[_Union[DepthImage.Encoding, str]] = ..., data: _Optional[bytes] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., scale: _Optional[float] = ...) -> None: ...
+
+class Intrinsics(_message.Message):
+    __slots__ = ("fx", "fy", "cx", "cy")
+    FX_FIELD_NUMBER: _ClassVar[int]
+    FY_FIELD_NUMBER: _ClassVar[int]
+    CX_FIELD_NUMBER: _ClassVar[int]
+    CY_FIELD_NUMBER: _ClassVar[int]
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    def __init__(self, fx: _Optional[float] = ..., fy: _Optional[float] = ..., cx: _Optional[float] = ..., cy: _Optional[float] = ...) -> None: ...
+
+class SuppliedPerception(_message.Message):
+    __slots__ = ("instance_ids", "features", "num_instances", "dim", "embedding_space")
+    INSTANCE_IDS_FIELD_NUMBER: _ClassVar[int]
+    FEATURES_FIELD_NUMBER: _ClassVar[int]
+    NUM_INSTANCES_FIELD_NUMBER: _ClassVar[int]
+    DIM_FIELD_NUMBER: _ClassVar[int]
+    EMBEDDING_SPACE_FIELD_NUMBER: _ClassVar[int]
+    instance_ids: bytes
+    features: bytes
+    num_instances: int
+    dim: int
+    embedding_space: str
+    def __init__(self, instance_ids: _Optional[bytes] = ..., features: _Optional[bytes] = ..., num_instances: _Optional[int] = ..., dim: _Optional[int] = ..., embedding_space: _Optional[str] = ...) -> None: ...
+
+class Frame(_message.Message):
+    __slots__ = ("session_id", "seq", "timestamp", "intrinsics", "pose", "color", "depth", "perception")
+    SESSION_ID_FIELD_NUMBER: _ClassVar[int]
+    SEQ_FIELD_NUMBER: _ClassVar[int]
+    TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
+    INTRINSICS_FIELD_NUMBER: _ClassVar[int]
+    POSE_FIELD_NUMBER: _ClassVar[int]
+    COLOR_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_FIELD_NUMBER: _ClassVar[int]
+    PERCEPTION_FIELD_NUMBER: _ClassVar[int]
+    session_id: str
+    seq: int
+    timestamp: float
+    intrinsics: Intrinsics
+    pose: _containers.RepeatedScalarFieldContainer[float]
+    color: ColorImage
+    depth: DepthImage
+    perception: SuppliedPerception
+    def __init__(self, session_id: _Optional[str] = ..., seq: _Optional[int] = ..., timestamp: _Optional[float] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., pose: _Optional[_Iterable[float]] = ..., color: _Optional[_Union[ColorImage, _Mapping]] = ..., depth: _Optional[_Union[DepthImage, _Mapping]] = ..., perception: _Optional[_Union[SuppliedPerception, _Mapping]] = ...) -> None: ...
+
+class FrameAck(_message.Message):
+    __slots__ = ("seq", "status", "code", "field", "error", "keyframe", "queue_depth", "num_gaussians", "codebook_size", "frames_processed", "processing_ms", "queue_wait_ms")
+    class Status(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+        __slots__ = ()
+        STATUS_UNSPECIFIED: _ClassVar[FrameAck.Status]
+        APPLIED: _ClassVar[FrameAck.Status]
+        SKIPPED: _ClassVar[FrameAck.Status]
+        REJECTED: _ClassVar[FrameAck.Status]
+    STATUS_UNSPECIFIED: FrameAck.Status
+    APPLIED: FrameAck.Status
+    SKIPPED: FrameAck.Status
+    REJECTED: FrameAck.Status
+    SEQ_FIELD_NUMBER: _ClassVar[int]
+    STATUS_FIELD_NUMBER: _ClassVar[int]
+    CODE_FIELD_NUMBER: _ClassVar[int]
+    FIELD_FIELD_NUMBER: _ClassVar[int]
+    ERROR_FIELD_NUMBER: _ClassVar[int]
+    KEYFRAME_FIELD_NUMBER: _ClassVar[int]
+    QUEUE_DEPTH_FIELD_NUMBER: _ClassVar[int]
+    NUM_GAUSSIANS_FIELD_NUMBER: _ClassVar[int]
+    CODEBOOK_SIZE_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_PROCESSED_FIELD_NUMBER: _ClassVar[int]
+    PROCESSING_MS_FIELD_NUMBER: _ClassVar[int]
+    QUEUE_WAIT_MS_FIELD_NUMBER: _ClassVar[int]
+    seq: int
+    status: FrameAck.Status
+    code: int
+    field: str
+    error: str
+    keyframe: bool
+    queue_depth: int
+    num_gaussians: int
+    codebook_size: int
+    frames_processed: int
+    processing_ms: float
+    queue_wait_ms: float
+    def __init__(self, seq: _Optional[int] = ..., status: _Optional[_Union[FrameAck.Status, str]] = ..., code: _Optional[int] = ..., field: _Optional[str] = ..., error: _Optional[str] = ..., keyframe: _Optional[bool] = ..., queue_depth: _Optional[int] = ..., num_gaussians: _Optional[int] = ..., codebook_size: _Optional[int] = ..., frames_processed: _Optional[int] = ..., processing_ms: _Optional[float] = ..., queue_wait_ms: _Optional[float] = ...) -> None: ...

@@ -1,0 +1,82 @@
+"""``embodiedsplat-client``: stream a dataset folder, query, segment and export over the service."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import grpc
+
+from .client import Client, ServiceError
+from .datasets import dataset_length, iter_dataset
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="embodiedsplat-client", description=__doc__)
+    p.add_argument("--grpc", default=os.environ.get("EMBODIEDSPLAT_GRPC", "localhost:50051"), help="HOST:PORT")
+    p.add_argument("--http", default=os.environ.get("EMBODIEDSPLAT_HTTP", "http://localhost:8080"), help="URL")
+    p.add_argument("--api-key", default=os.environ.get("EMBODIEDSPLAT_API_KEY"))
+    sub = p.add_subparsers(dest="command", required=True)
+    s = sub.add_parser("stream", help="stream a 7-Scenes or ScanNet-export folder; prints the session id")
+    s.add_argument("dataset_dir")
+    s.add_argument("--session", default=None, help="existing session id (default: create one)")
+    s.add_argument("--limit", type=int, default=None)
+    s.add_argument("--start", type=int, default=0)
+    s.add_argument("--no-progress", action="store_true")
+    q = sub.add_parser("query", help="best-matching Gaussians and boxes for a text")
+    q.add_argument("session_id")
+    q.add_argument("text")
+    q.add_argument("--top-k", type=int, default=10)
+    g = sub.add_parser("segment", help="per-class Gaussian counts")
+    g.add_argument("session_id")
+    g.add_argument("classes", nargs="+")
+    e = sub.add_parser("export", help="download the map as a 3DGS PLY (or --format zip)")
+    e.add_argument("session_id")
+    e.add_argument("path")
+    e.add_argument("--format", default="ply", choices=["ply", "zip"])
+    i = sub.add_parser("stats", help="session statistics")
+    i.add_argument("session_id")
+    sub.add_parser("list", help="list sessions")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    client = Client(args.grpc, args.http, api_key=args.api_key)
+    try:
+        if args.command == "stream":
+            session = client.session(args.session) if args.session else client.create_session()
+            print(session.id, flush=True)
+            last = session.info().last_seq if args.session else -1  # resume after what the server has
+            total = dataset_length(args.dataset_dir) - args.start
+            total = min(total, args.limit) if args.limit is not None else total
+            frames = (f for f in iter_dataset(args.dataset_dir, limit=args.limit, start=args.start) if f.seq > last)
+            result = session.stream(frames, progress=not args.no_progress, total=total)
+            for ack in result.rejected:
+                print(f"frame {ack.seq} rejected: {ack.field}: {ack.error}", file=sys.stderr)
+            print(json.dumps(session.stats(), indent=2))
+        elif args.command == "query":
+            print(json.dumps(client.session(args.session_id).query(args.text, top_k=args.top_k), indent=2))
+        elif args.command == "segment":
+            print(json.dumps(client.session(args.session_id).segment(args.classes), indent=2))
+        elif args.command == "export":
+            print(client.session(args.session_id).export(args.path, format=args.format))
+        elif args.command == "stats":
+            print(json.dumps(client.session(args.session_id).stats(), indent=2))
+        elif args.command == "list":
+            print(json.dumps(client.sessions(), indent=2))
+    except ServiceError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except grpc.RpcError as exc:
+        print(f"error: {exc.code().name}: {exc.details()}", file=sys.stderr)
+        return 1
+    finally:
+        client.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

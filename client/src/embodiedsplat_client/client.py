@@ -1,0 +1,256 @@
+"""The thin client: gRPC for frames and session lifecycle, REST (httpx) for queries and exports."""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import grpc
+import httpx
+import msgpack
+import numpy as np
+
+from ._proto import ingest_pb2 as pb
+from ._proto import ingest_pb2_grpc as pb_grpc
+from .wire import channel_options
+
+
+class ServiceError(RuntimeError):
+    """A REST call failed; ``problem`` is the RFC 9457 problem document."""
+
+    def __init__(self, status: int, problem: dict):
+        super().__init__(f"HTTP {status}: {problem.get('title', '')}: {problem.get('detail', '')}")
+        self.status = status
+        self.problem = problem
+
+
+@dataclass
+class StreamResult:
+    """Outcome of :meth:`Session.stream`: every ack received, in order."""
+
+    acks: list = field(default_factory=list)
+    retries: int = 0
+
+    @property
+    def rejected(self) -> list:
+        return [a for a in self.acks if a.status == pb.FrameAck.REJECTED]
+
+    @property
+    def keyframes(self) -> int:
+        return sum(a.keyframe for a in self.acks)
+
+
+class Client:
+    """Connection to one EmbodiedSplat server.
+
+    Args:
+        grpc_target: ``host:port`` of the gRPC ingest endpoint.
+        http_url: base URL of the REST API, e.g. ``http://host:8080``.
+        api_key: sent as ``Authorization: Bearer <key>`` on both (when the server has keys on).
+    """
+
+    def __init__(self, grpc_target: str, http_url: str, api_key: str | None = None, timeout: float = 60.0):
+        self.grpc_target = grpc_target
+        self.http_url = http_url.rstrip("/")
+        self.api_key = api_key
+        self._channel = grpc.insecure_channel(grpc_target, options=channel_options())
+        self.stub = pb_grpc.IngestStub(self._channel)
+        headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+        self.http = httpx.Client(base_url=self.http_url, headers=headers, timeout=timeout)
+        self.metadata = (("authorization", f"Bearer {api_key}"),) if api_key else ()
+
+    # -- lifecycle -------------------------------------------------------------------------------
+    def create_session(self, session_id: str = "", name: str = "") -> Session:
+        info = self.stub.CreateSession(
+            pb.CreateSessionRequest(session_id=session_id, name=name), metadata=self.metadata
+        )
+        return Session(self, info.session_id)
+
+    def session(self, session_id: str) -> Session:
+        """Handle on an existing session (no call is made)."""
+        return Session(self, session_id)
+
+    def sessions(self) -> list[dict]:
+        return self._json("GET", "/v1/sessions")["sessions"]
+
+    def close(self) -> None:
+        self._channel.close()
+        self.http.close()
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- REST helpers ----------------------------------------------------------------------------
+    def _request(self, method: str, path: str, **kw) -> httpx.Response:
+        r = self.http.request(method, path, **kw)
+        if r.status_code >= 400:
+            try:
+                problem = r.json()
+            except ValueError:
+                problem = {"title": r.reason_phrase, "detail": r.text}
+            raise ServiceError(r.status_code, problem)
+        return r
+
+    def _json(self, method: str, path: str, **kw) -> dict:
+        return self._request(method, path, **kw).json()
+
+
+class Session:
+    """One server-side session (scene map)."""
+
+    def __init__(self, client: Client, session_id: str):
+        self.client = client
+        self.id = session_id
+
+    def __repr__(self) -> str:
+        return f"Session({self.id!r})"
+
+    def info(self) -> pb.SessionInfo:
+        """Session state over gRPC (includes ``last_seq``, the resume point)."""
+        return self.client.stub.GetSession(pb.GetSessionRequest(session_id=self.id), metadata=self.client.metadata)
+
+    def stats(self) -> dict:
+        return self.client._json("GET", f"/v1/sessions/{self.id}")
+
+    def close(self, snapshot: bool = False) -> pb.SessionInfo:
+        return self.client.stub.CloseSession(
+            pb.CloseSessionRequest(session_id=self.id, snapshot=snapshot), metadata=self.client.metadata
+        )
+
+    def add_frame(self, frame: pb.Frame) -> pb.FrameAck:
+        """Send one frame (unary); a bad frame raises ``grpc.RpcError`` INVALID_ARGUMENT."""
+        frame.session_id = self.id
+        return self.client.stub.AddFrame(frame, metadata=self.client.metadata)
+
+    def stream(
+        self,
+        frames: Iterable[pb.Frame],
+        *,
+        progress: bool = False,
+        total: int | None = None,
+        max_retries: int = 5,
+        backoff_s: float = 0.5,
+        max_in_flight: int = 64,
+    ) -> StreamResult:
+        """Stream frames (``seq`` strictly increasing) and consume their acks.
+
+        On UNAVAILABLE the stream is re-opened with exponential backoff and resumes after the
+        last sequence number the server accepted (frames it already has are not sent again).
+        Rejected frames come back as acks with status REJECTED (see ``StreamResult.rejected``).
+        """
+        from tqdm import tqdm
+
+        source = iter(frames)
+        lock = threading.Lock()
+        pending: collections.deque[pb.Frame] = collections.deque()  # sent, not acknowledged
+        result = StreamResult()
+        bar = tqdm(total=total, disable=not progress, unit="frame", desc=f"session {self.id}")
+        resend: collections.deque[pb.Frame] = collections.deque()
+        try:
+            while True:
+                stop = threading.Event()
+                window = threading.Semaphore(max_in_flight)
+
+                def requests(stop=stop, window=window):
+                    while True:
+                        while not window.acquire(timeout=0.05):
+                            if stop.is_set():
+                                return
+                        with lock:
+                            if stop.is_set():
+                                return
+                            if resend:
+                                frame = resend.popleft()
+                            else:
+                                frame = next(source, None)
+                                if frame is None:
+                                    return
+                                frame.session_id = self.id
+                            pending.append(frame)
+                        yield frame
+
+                call = self.client.stub.StreamFrames(requests(), metadata=self.client.metadata)
+                try:
+                    for ack in call:
+                        with lock:
+                            while pending and pending[0].seq <= ack.seq:
+                                pending.popleft()
+                                window.release()
+                        result.acks.append(ack)
+                        bar.update(1)
+                    stop.set()
+                    return result
+                except grpc.RpcError as exc:
+                    stop.set()
+                    if exc.code() != grpc.StatusCode.UNAVAILABLE or result.retries >= max_retries:
+                        raise
+                    result.retries += 1
+                    last = self._wait_last_seq(backoff_s, max_retries)
+                    with lock:
+                        keep = [f for f in list(pending) + list(resend) if f.seq > last]
+                        pending.clear()
+                        resend.clear()
+                        resend.extend(keep)
+        finally:
+            bar.close()
+
+    def _wait_last_seq(self, backoff_s: float, max_retries: int) -> int:
+        for attempt in range(max_retries + 1):
+            time.sleep(backoff_s * 2**attempt)
+            try:
+                return self.info().last_seq
+            except grpc.RpcError as exc:
+                if exc.code() != grpc.StatusCode.UNAVAILABLE or attempt == max_retries:
+                    raise
+        raise AssertionError("unreachable")
+
+    # -- REST ------------------------------------------------------------------------------------
+    def query(
+        self, text: str | list[str] | None = None, *, embedding=None, top_k: int = 10, boxes: int = 3
+    ) -> dict:
+        """Best-matching Gaussians (xyz, score) and region boxes for each text (or raw embedding)."""
+        body: dict = {"top_k": top_k, "boxes": boxes}
+        if embedding is not None:
+            body["embedding"] = np.asarray(embedding, dtype=np.float32).tolist()
+        elif isinstance(text, str):
+            body["text"] = text
+        else:
+            body["texts"] = list(text)
+        return self.client._json("POST", f"/v1/sessions/{self.id}/query", json=body)
+
+    def segment(self, classes: list[str], *, labels: bool = False) -> dict:
+        """Per-class Gaussian counts; with ``labels`` also per-Gaussian labels (numpy, via msgpack)."""
+        r = self.client._request(
+            "POST", f"/v1/sessions/{self.id}/segment", json={"classes": list(classes), "labels": labels},
+            headers={"Accept": "application/vnd.msgpack"},
+        )
+        out = msgpack.unpackb(r.content)
+        if labels:
+            out["labels"] = np.frombuffer(out["labels"], dtype="<i4")
+            out["confidence"] = np.frombuffer(out["confidence"], dtype="<f4")
+        return out
+
+    def export(self, path: str | Path, format: str = "ply") -> Path:
+        """Download the map (``ply``: 3DGS PLY with semantic properties; ``zip``: PLY + codebook)."""
+        path = Path(path)
+        with self.client.http.stream("GET", f"/v1/sessions/{self.id}/export", params={"format": format}) as r:
+            if r.status_code >= 400:
+                r.read()
+                raise ServiceError(r.status_code, r.json())
+            with open(path, "wb") as f:
+                for chunk in r.iter_bytes(1 << 20):
+                    f.write(chunk)
+        return path
+
+    def snapshot(self) -> dict:
+        return self.client._json("POST", f"/v1/sessions/{self.id}/snapshot")
+
+    def delete(self) -> None:
+        self.client._request("DELETE", f"/v1/sessions/{self.id}")

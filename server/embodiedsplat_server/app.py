@@ -1,0 +1,154 @@
+"""The process: one asyncio loop running the grpc.aio server and uvicorn side by side.
+
+``embodiedsplat-server --grpc-port 50051 --http-port 8080 --data-dir ./data --device cpu``
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import signal
+import socket
+import sys
+import threading
+
+import uvicorn
+
+from .grpc_service import SERVICE_NAME, build_server
+from .mappers import EngineMapperFactory, NoopMapperFactory, load_perception
+from .metrics import Metrics
+from .rest import create_app
+from .sessions import SessionManager
+from .settings import Settings, parse_args
+
+log = logging.getLogger("embodiedsplat.server")
+
+
+class Service:
+    """Start with ``await service.start()`` inside a running loop; ``await service.stop()`` drains."""
+
+    def __init__(self, settings: Settings, perception=None, mapper_factory=None):
+        self.settings = settings
+        self.perception = perception
+        self.mapper_factory = mapper_factory
+        self.grpc_port = self.http_port = 0
+        self._ready = False
+
+    async def start(self) -> None:
+        s = self.settings
+        if self.mapper_factory is None:
+            if s.mapper == "noop":
+                self.mapper_factory = NoopMapperFactory()
+            else:
+                if self.perception is None:
+                    self.perception = await asyncio.to_thread(load_perception, s.perception, s.device)
+                self.mapper_factory = EngineMapperFactory(s.device, self.perception)
+        self.metrics = Metrics()
+        self.manager = SessionManager(s, self.mapper_factory, self.perception, self.metrics)
+        self.metrics.manager = self.manager
+        s.snapshot_dir.mkdir(parents=True, exist_ok=True)
+        if s.restore:
+            restored = await asyncio.to_thread(self.manager.restore_all)
+            if restored:
+                log.info("restored %d session(s): %s", len(restored), ", ".join(restored))
+        self.grpc, self.grpc_port, self.health = build_server(self.manager, s.grpc_host, s.grpc_port)
+        await self.grpc.start()
+        sock = socket.socket(socket.AF_INET6 if ":" in s.http_host else socket.AF_INET, socket.SOCK_STREAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind((s.http_host, s.http_port))
+        self.http_port = sock.getsockname()[1]
+        app = create_app(self.manager, self.metrics, ready=lambda: self._ready)
+        config = uvicorn.Config(app, log_level=s.log_level.lower(), lifespan="off", access_log=False)
+        self.uvicorn = uvicorn.Server(config)
+        self.uvicorn.install_signal_handlers = lambda: None  # we own SIGTERM
+        self._http_task = asyncio.create_task(self.uvicorn.serve(sockets=[sock]))
+        while not self.uvicorn.started:
+            if self._http_task.done():
+                self._http_task.result()
+            await asyncio.sleep(0.01)
+        from grpc_health.v1 import health_pb2
+
+        for name in ("", SERVICE_NAME):
+            await self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
+        self._ready = True
+        log.info("serving gRPC on %s:%d and HTTP on %s:%d (device %s, perception %s, mapper %s)",
+                 s.grpc_host, self.grpc_port, s.http_host, self.http_port, s.device, s.perception, s.mapper)
+
+    async def stop(self, snapshot: bool | None = None) -> None:
+        """Graceful stop: refuse new frames, drain the queues, snapshot, then close both servers."""
+        from grpc_health.v1 import health_pb2
+
+        snapshot = self.settings.snapshot_on_shutdown if snapshot is None else snapshot
+        self._ready = False
+        for name in ("", SERVICE_NAME):
+            await self.health.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
+        drained = await asyncio.to_thread(self.manager.drain, self.settings.drain_timeout_s)
+        if not drained:
+            log.warning("queues did not drain within %.0f s", self.settings.drain_timeout_s)
+        await self.grpc.stop(grace=1.0)
+        if snapshot:
+            paths = await asyncio.to_thread(self.manager.snapshot_all)
+            log.info("wrote %d snapshot(s)", len(paths))
+        self.uvicorn.should_exit = True
+        await self._http_task
+        self.manager.shutdown()
+
+
+async def serve(settings: Settings) -> None:
+    service = Service(settings)
+    await service.start()
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, stop.set)
+    print(f"embodiedsplat-server: grpc port {service.grpc_port}, http port {service.http_port}", flush=True)
+    await stop.wait()
+    log.info("shutting down: draining")
+    await service.stop()
+    log.info("stopped")
+
+
+class ServiceThread:
+    """A service on its own loop in a background thread (tests, benchmarks, notebooks)."""
+
+    def __init__(self, settings: Settings, perception=None, mapper_factory=None):
+        self.service = Service(settings, perception, mapper_factory)
+        self.loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self.loop.run_forever, name="service-loop", daemon=True)
+
+    def __enter__(self) -> ServiceThread:
+        self._thread.start()
+        asyncio.run_coroutine_threadsafe(self.service.start(), self.loop).result(120)
+        return self
+
+    @property
+    def grpc_target(self) -> str:
+        return f"127.0.0.1:{self.service.grpc_port}"
+
+    @property
+    def http_url(self) -> str:
+        return f"http://127.0.0.1:{self.service.http_port}"
+
+    @property
+    def manager(self) -> SessionManager:
+        return self.service.manager
+
+    def stop(self, snapshot: bool | None = None) -> None:
+        if self.loop.is_running():
+            asyncio.run_coroutine_threadsafe(self.service.stop(snapshot), self.loop).result(300)
+            self.loop.call_soon_threadsafe(self.loop.stop)
+            self._thread.join(30)
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def main(argv: list[str] | None = None) -> int:
+    settings = parse_args(argv)
+    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    asyncio.run(serve(settings))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,110 @@
+"""Wire frame (protobuf) -> validated engine :class:`~embodiedsplat.Frame`. Runs in the decode pool."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+from embodiedsplat_client._proto import ingest_pb2 as pb
+from PIL import Image
+
+from embodiedsplat import Frame, FrameError, Intrinsics
+
+
+class FrameTooLarge(FrameError):
+    """A decoded image exceeds the configured pixel budget (RESOURCE_EXHAUSTED)."""
+
+
+def _check_size(field: str, w: int, h: int, max_pixels: int) -> None:
+    if w * h > max_pixels:
+        raise FrameTooLarge(field, f"{w}x{h} = {w * h} pixels exceeds the limit of {max_pixels}")
+
+
+def _raw(field: str, data: bytes, dtype: str, shape: tuple[int, ...]) -> np.ndarray:
+    need = int(np.prod(shape)) * np.dtype(dtype).itemsize
+    if len(data) != need:
+        raise FrameError(field, f"got {len(data)} bytes, expected {need} for shape {shape} {dtype}")
+    return np.frombuffer(data, dtype=dtype).reshape(shape)
+
+
+def _open(field: str, data: bytes, max_pixels: int) -> Image.Image:
+    try:
+        img = Image.open(io.BytesIO(data))
+        _check_size(field, img.width, img.height, max_pixels)
+        img.load()
+    except FrameError:
+        raise
+    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as exc:
+        raise FrameError(field, f"cannot decode image ({exc})") from None
+    return img
+
+
+def decode_color(msg: pb.ColorImage, max_pixels: int) -> np.ndarray:
+    """[H, W, 3] uint8."""
+    if not msg.data:
+        raise FrameError("color.data", "empty, expected JPEG / PNG bytes or raw RGB")
+    if msg.encoding == pb.ColorImage.RAW_RGB8:
+        if msg.width <= 0 or msg.height <= 0:
+            raise FrameError("color.width", "RAW_RGB8 needs width and height > 0")
+        _check_size("color", msg.width, msg.height, max_pixels)
+        return _raw("color.data", msg.data, "u1", (msg.height, msg.width, 3))
+    img = _open("color.data", msg.data, max_pixels)
+    if img.mode != "RGB":
+        img = img.convert("RGB")
+    rgb = np.asarray(img)
+    if (msg.width and msg.width != rgb.shape[1]) or (msg.height and msg.height != rgb.shape[0]):
+        raise FrameError("color", f"decoded {rgb.shape[1]}x{rgb.shape[0]}, header says {msg.width}x{msg.height}")
+    return rgb
+
+
+def decode_depth(msg: pb.DepthImage, max_pixels: int) -> np.ndarray:
+    """[H, W] float32 metres."""
+    if not msg.data:
+        raise FrameError("depth.data", "empty, expected 16-bit PNG bytes or raw uint16 / float32")
+    if msg.scale < 0 or not np.isfinite(msg.scale):
+        raise FrameError("depth.scale", f"got {msg.scale!r}, expected > 0 (raw units per metre)")
+    if msg.encoding in (pb.DepthImage.RAW_U16, pb.DepthImage.RAW_F32):
+        if msg.width <= 0 or msg.height <= 0:
+            raise FrameError("depth.width", "raw depth needs width and height > 0")
+        _check_size("depth", msg.width, msg.height, max_pixels)
+        if msg.encoding == pb.DepthImage.RAW_F32:
+            d = _raw("depth.data", msg.data, "<f4", (msg.height, msg.width))
+            out = d / np.float32(msg.scale or 1.0)
+            return np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32)
+        raw = _raw("depth.data", msg.data, "<u2", (msg.height, msg.width))
+    else:
+        img = _open("depth.data", msg.data, max_pixels)
+        if img.mode not in ("I;16", "I;16B", "I", "L"):
+            raise FrameError("depth.data", f"PNG mode {img.mode}, expected a 16-bit greyscale PNG")
+        raw = np.asarray(img)
+    return Frame.depth_from_uint16(raw, msg.scale or 1000.0).numpy()
+
+
+def decode_frame(msg: pb.Frame, max_pixels: int = 4096 * 4096) -> Frame:
+    """Decode and validate one wire frame; raises FrameError naming the field."""
+    if not msg.HasField("intrinsics"):
+        raise FrameError("intrinsics", "missing")
+    if len(msg.pose) != 16:
+        raise FrameError("pose", f"got {len(msg.pose)} values, expected 16 (4x4 row-major)")
+    if not msg.HasField("color"):
+        raise FrameError("color", "missing")
+    if not msg.HasField("depth"):
+        raise FrameError("depth", "missing")
+    rgb = decode_color(msg.color, max_pixels)
+    depth = decode_depth(msg.depth, max_pixels)
+    if depth.shape != rgb.shape[:2]:
+        raise FrameError(
+            "depth", f"size {depth.shape[1]}x{depth.shape[0]} does not match colour {rgb.shape[1]}x{rgb.shape[0]}"
+        )
+    k = msg.intrinsics
+    intr = Intrinsics(k.fx, k.fy, k.cx, k.cy)
+    pose = np.asarray(msg.pose, dtype=np.float64).reshape(4, 4)
+    ids = feats = space = None
+    if msg.HasField("perception"):
+        p = msg.perception
+        if p.num_instances < 0 or p.dim <= 0:
+            raise FrameError("perception.dim", f"got num_instances={p.num_instances}, dim={p.dim}, expected dim > 0")
+        ids = _raw("perception.instance_ids", p.instance_ids, "<i4", rgb.shape[:2])
+        feats = _raw("perception.features", p.features, "<f4", (p.num_instances, p.dim))
+        space = p.embedding_space or None
+    return Frame(rgb, depth, intr, pose, float(msg.timestamp), ids, feats, space)

@@ -1,0 +1,259 @@
+"""REST front end (FastAPI, pydantic v2): sessions, query, segment, export, snapshot, health, metrics.
+
+No ``from __future__ import annotations`` here: FastAPI resolves the dependency aliases defined
+inside :func:`create_app` at runtime.
+"""
+
+
+import io
+import json
+import logging
+import secrets
+import time
+import zipfile
+from pathlib import Path
+from typing import Annotated
+
+import msgpack
+import numpy as np
+import torch
+from fastapi import Depends, FastAPI, Header, Query, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import FileResponse, JSONResponse, Response
+from pydantic import BaseModel, Field, model_validator
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from embodiedsplat.errors import EmbeddingSpaceError, EmbodiedSplatError
+
+from .regions import region_boxes, top_k
+from .sessions import ServiceError, Session, SessionManager
+
+log = logging.getLogger("embodiedsplat.server")
+PROBLEM = "application/problem+json"
+MSGPACK = "application/vnd.msgpack"
+
+
+def problem(status: int, title: str, detail: str = "", **extra) -> JSONResponse:
+    """An RFC 9457 problem document."""
+    body = {"type": "about:blank", "title": title, "status": status, "detail": detail, **extra}
+    return JSONResponse(body, status_code=status, media_type=PROBLEM)
+
+
+class CreateSession(BaseModel):
+    session_id: str = Field("", description="optional id ([A-Za-z0-9_-]{1,64}); generated when empty")
+    name: str = ""
+
+
+class QueryRequest(BaseModel):
+    text: str | None = None
+    texts: list[str] | None = None
+    embedding: list[float] | list[list[float]] | None = Field(None, description="[D] or [Q, D] raw query vector(s)")
+    top_k: int = Field(10, ge=0, le=10_000)
+    boxes: int = Field(3, ge=0, le=50, description="boxes of the best-matching regions per query")
+
+    @model_validator(mode="after")
+    def one_source(self):
+        given = [x is not None for x in (self.text, self.texts, self.embedding)]
+        if sum(given) != 1:
+            raise ValueError("give exactly one of text, texts, embedding")
+        return self
+
+
+class SegmentRequest(BaseModel):
+    classes: list[str] | None = Field(None, min_length=1)
+    embeddings: list[list[float]] | None = Field(None, description="[C, D] class vectors instead of names")
+    labels: bool = Field(False, description="also return per-Gaussian labels (-1 = none) and confidence")
+
+    @model_validator(mode="after")
+    def one_source(self):
+        if (self.classes is None) == (self.embeddings is None):
+            raise ValueError("give exactly one of classes, embeddings")
+        return self
+
+
+def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> FastAPI:
+    settings = manager.settings
+    app = FastAPI(
+        title="EmbodiedSplat", version="0.1.0",
+        description="Online open-vocabulary 3D Gaussian semantic maps: sessions, text queries, segmentation, export.",
+    )
+    if settings.cors_origins:
+        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["*"],
+                           allow_headers=["*"])
+
+    @app.exception_handler(ServiceError)
+    async def _service_error(request: Request, exc: ServiceError):
+        return problem(exc.http, exc.code.replace("_", " ").title(), exc.message, code=exc.code,
+                       **({"field": exc.field} if exc.field else {}))
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException):
+        return problem(exc.status_code, "HTTP error", str(exc.detail))
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError):
+        errors = [{"loc": list(e.get("loc", ())), "msg": e.get("msg", "")} for e in exc.errors()]
+        return problem(422, "Invalid request", "; ".join(e["msg"] for e in errors), errors=errors)
+
+    @app.exception_handler(EmbodiedSplatError)
+    async def _engine(request: Request, exc: EmbodiedSplatError):
+        status = 409 if isinstance(exc, EmbeddingSpaceError) else 422
+        return problem(status, type(exc).__name__, str(exc))
+
+    def api_key(authorization: Annotated[str | None, Header()] = None) -> str | None:
+        if not settings.api_keys:
+            return None
+        key = authorization[7:] if authorization and authorization.startswith("Bearer ") else None
+        if key not in settings.api_keys:
+            raise ServiceError("UNAUTHENTICATED", 401, "missing or invalid API key (Authorization: Bearer <key>)")
+        return key
+
+    Key = Annotated[str | None, Depends(api_key)]
+
+    def session_of(sid: str, key: str | None) -> Session:
+        return manager.get(sid, key)
+
+    # -- sessions -----------------------------------------------------------------------------
+    @app.post("/v1/sessions", status_code=201, tags=["sessions"])
+    def create_session(body: CreateSession, key: Key) -> dict:
+        return manager.create(body.session_id, body.name, key).info()
+
+    @app.get("/v1/sessions", tags=["sessions"])
+    def list_sessions(key: Key) -> dict:
+        return {"sessions": [s.info() for s in manager.list(key)]}
+
+    @app.get("/v1/sessions/{sid}", tags=["sessions"])
+    def get_session(sid: str, key: Key) -> dict:
+        return session_of(sid, key).info()
+
+    @app.delete("/v1/sessions/{sid}", status_code=204, tags=["sessions"])
+    def delete_session(sid: str, key: Key) -> Response:
+        manager.close(sid, key, snapshot=False)
+        return Response(status_code=204)
+
+    @app.post("/v1/sessions/{sid}/snapshot", tags=["sessions"])
+    def snapshot(sid: str, key: Key) -> dict:
+        s = session_of(sid, key)
+        path = s.snapshot(settings.snapshot_dir)
+        return {"session_id": sid, "path": str(path), "bytes": path.stat().st_size,
+                "frames_processed": s.counters.frames_processed}
+
+    # -- semantics ----------------------------------------------------------------------------
+    def embed(texts: list[str] | None, vectors, s: Session) -> torch.Tensor:
+        if vectors is not None:
+            t = torch.as_tensor(np.asarray(vectors, dtype=np.float32))
+            if not torch.isfinite(t).all() or (t.norm(dim=-1) <= 1e-12).any():
+                raise ServiceError("INVALID_ARGUMENT", 422, "embedding must be finite and non-zero", "embedding")
+            return torch.nn.functional.normalize(t, dim=-1)
+        p = manager.perception
+        if p is None:
+            raise ServiceError("FAILED_PRECONDITION", 409,
+                               "this server has no text encoder (--perception supplied): send embeddings", "text")
+        if s.embedding_space and getattr(p, "space", None) and p.space != s.embedding_space:
+            raise ServiceError("FAILED_PRECONDITION", 409,
+                               f"the session's map is in space {s.embedding_space!r}; the server's text encoder "
+                               f"is in {p.space!r}: send embeddings", "text")
+        return p.encode_text(texts).float().cpu()
+
+    @app.post("/v1/sessions/{sid}/query", tags=["semantics"])
+    def query(sid: str, body: QueryRequest, key: Key) -> dict:
+        t0 = time.perf_counter()
+        s = session_of(sid, key)
+        texts = [body.text] if body.text is not None else body.texts
+        emb = embed(texts, body.embedding, s)
+        single = emb.ndim == 1
+        emb = emb[None] if single else emb
+        with s.lock:
+            g = s.mapper.gaussians()
+            scores = s.mapper.query(emb.to(g.means.device))          # [M, Q]
+            means = g.means
+            out = []
+            for q in range(emb.shape[0]):
+                col = scores[:, q]
+                out.append({
+                    "text": texts[q] if texts else None,
+                    "top": top_k(means, col, body.top_k),
+                    "boxes": region_boxes(means, col, body.boxes),
+                    "max_score": float(col.max()) if col.numel() else 0.0,
+                })
+        ms = (time.perf_counter() - t0) * 1e3
+        if metrics is not None:
+            metrics.query.labels("query").observe(ms)
+        return {"session_id": sid, "num_gaussians": int(means.shape[0]), "queries": out, "query_ms": ms}
+
+    @app.post("/v1/sessions/{sid}/segment", tags=["semantics"])
+    def segment(sid: str, body: SegmentRequest, key: Key, accept: Annotated[str | None, Header()] = None):
+        t0 = time.perf_counter()
+        s = session_of(sid, key)
+        emb = embed(body.classes, body.embeddings, s)
+        with s.lock:
+            labels, conf = s.mapper.classify(emb.to(s.mapper.gaussians().means.device))
+        labels = labels.cpu().to(torch.int64)
+        C = emb.shape[0]
+        counts = torch.bincount(labels[labels >= 0], minlength=C).tolist()
+        names = body.classes or [str(i) for i in range(C)]
+        ms = (time.perf_counter() - t0) * 1e3
+        if metrics is not None:
+            metrics.query.labels("segment").observe(ms)
+        out = {"session_id": sid, "classes": names, "counts": dict(zip(names, counts, strict=True)),
+               "unlabelled": int((labels < 0).sum()), "num_gaussians": int(labels.shape[0]), "query_ms": ms}
+        want_msgpack = accept is not None and MSGPACK in accept
+        if body.labels:
+            lab = labels.to(torch.int32).numpy().astype("<i4")
+            cf = conf.cpu().float().numpy().astype("<f4")
+            if want_msgpack:
+                out |= {"labels": lab.tobytes(), "confidence": cf.tobytes()}
+            else:
+                out |= {"labels": lab.tolist(), "confidence": cf.round(5).tolist()}
+        if want_msgpack:
+            return Response(msgpack.packb(out), media_type=MSGPACK)
+        return out
+
+    # -- export -------------------------------------------------------------------------------
+    @app.get("/v1/sessions/{sid}/export", tags=["export"], response_class=FileResponse)
+    def export(sid: str, key: Key, format: Annotated[str, Query(pattern="^(ply|zip)$")] = "ply"):
+        from embodiedsplat.io.ply import write_ply
+
+        s = session_of(sid, key)
+        out_dir = Path(settings.export_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        ply = out_dir / f"{sid}.ply"
+        tmp = out_dir / f".{sid}.{secrets.token_hex(4)}.ply"
+        with s.lock:
+            g = s.mapper.gaussians()
+            write_ply(tmp, g)
+            codebook = g.codebook.detach().cpu().float().numpy()
+            meta = {"session_id": sid, "num_gaussians": len(g), "codebook_size": int(codebook.shape[0]),
+                    "embedding_space": s.embedding_space, "sh_degree": 0}
+        tmp.replace(ply)
+        if format == "ply":
+            return FileResponse(ply, media_type="application/octet-stream", filename=f"{sid}.ply",
+                                headers={"X-Codebook-Size": str(meta["codebook_size"])})
+        zpath = out_dir / f"{sid}.zip"
+        buf = io.BytesIO()
+        np.save(buf, codebook)
+        with zipfile.ZipFile(zpath, "w", zipfile.ZIP_STORED) as z:
+            z.write(ply, "point_cloud.ply")
+            z.writestr("codebook.npy", buf.getvalue())
+            z.writestr("meta.json", json.dumps(meta, indent=2))
+        return FileResponse(zpath, media_type="application/zip", filename=f"{sid}.zip")
+
+    # -- operations ---------------------------------------------------------------------------
+    @app.get("/healthz", tags=["operations"])
+    def healthz() -> dict:
+        return {"status": "ok"}
+
+    @app.get("/readyz", tags=["operations"])
+    def readyz():
+        if manager.draining or not ready():
+            return problem(503, "Not ready", "draining" if manager.draining else "starting")
+        return {"status": "ready", "sessions": len(manager.sessions)}
+
+    @app.get("/metrics", tags=["operations"])
+    def metrics_endpoint() -> Response:
+        from prometheus_client import CONTENT_TYPE_LATEST
+
+        return Response(metrics.render() if metrics else b"", media_type=CONTENT_TYPE_LATEST)
+
+    return app

@@ -1,0 +1,349 @@
+"""Sessions: one map, one bounded queue and one worker thread (the map's only writer) per session.
+
+The asyncio side (gRPC handlers) acquires a queue slot *before* reading the next frame from the
+wire, so a full queue stalls the sender through HTTP/2 flow control; the worker releases the slot
+when the frame is done. Readers (REST) take the session lock and see the map between two frames.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import concurrent.futures as cf
+import hashlib
+import logging
+import queue
+import re
+import secrets
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from embodiedsplat_client._proto import ingest_pb2 as pb
+
+from embodiedsplat.errors import EmbeddingSpaceError, FrameError
+from embodiedsplat.io.snapshot import load_snapshot, read_snapshot_meta, save_snapshot
+
+from .codec import FrameTooLarge, decode_frame
+from .settings import Settings
+
+log = logging.getLogger("embodiedsplat.server")
+_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+_STOP = object()
+
+
+class ServiceError(Exception):
+    """An error with a gRPC code name and an HTTP status (mapped by the two front ends)."""
+
+    def __init__(self, code: str, http: int, message: str, field: str = ""):
+        super().__init__(message)
+        self.code, self.http, self.message, self.field = code, http, message, field
+
+
+def not_found(sid: str) -> ServiceError:
+    return ServiceError("NOT_FOUND", 404, f"session {sid!r} does not exist")
+
+
+def key_owner(api_key: str | None) -> str:
+    """A stable, non-reversible id of the key that owns a session ("" when auth is off)."""
+    return hashlib.sha256(api_key.encode()).hexdigest()[:16] if api_key else ""
+
+
+@dataclass
+class Work:
+    seq: int
+    decoded: cf.Future          # -> embodiedsplat.Frame (or raises FrameError)
+    enqueued: float
+    done: object                # callable(pb.FrameAck), thread-safe
+
+
+@dataclass
+class Counters:
+    frames_received: int = 0
+    frames_processed: int = 0
+    frames_rejected: int = 0
+    keyframes: int = 0
+    last_seq: int = -1
+    last_error: str = ""
+
+
+class Session:
+    def __init__(self, sid: str, name: str, owner: str, mapper, manager: SessionManager):
+        self.id, self.name, self.owner = sid, name, owner
+        self.mapper = mapper
+        self.manager = manager
+        self.lock = threading.RLock()          # held by the writer per frame and by readers
+        self.seq_lock = threading.Lock()
+        self.counters = Counters()
+        self.state = "open"
+        self.created = time.time()
+        self.memory_bytes = 0
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._depth = 0
+        self._processed_times: collections.deque[float] = collections.deque(maxlen=64)
+        self.slots = asyncio.Semaphore(manager.settings.queue_size)   # bound to the service loop
+        self._idle = threading.Event()
+        self._idle.set()
+        self._refresh_counts()
+        self.worker = threading.Thread(target=self._run, name=f"session-{sid}", daemon=True)
+        self.worker.start()
+
+    # -- writer side -----------------------------------------------------------------------------
+    @property
+    def queue_depth(self) -> int:
+        return self._depth
+
+    def accept(self, msg: pb.Frame, done) -> None:
+        """Check the sequence number, count the frame, start decoding it and queue it.
+
+        The caller holds a slot (``await session.slots.acquire()``); ``done(ack)`` releases it.
+        """
+        if self.state != "open":
+            raise ServiceError("FAILED_PRECONDITION", 409, f"session {self.id!r} is {self.state}")
+        with self.seq_lock:
+            if msg.seq <= self.counters.last_seq:
+                raise ServiceError(
+                    "FAILED_PRECONDITION", 409,
+                    f"seq {msg.seq} is not after the last accepted seq {self.counters.last_seq} "
+                    "(repeated or out of order)", "seq",
+                )
+            self.counters.last_seq = msg.seq
+            self.counters.frames_received += 1
+            self._depth += 1
+            self._idle.clear()
+            fut = self.manager.decode_pool.submit(decode_frame, msg, self.manager.settings.max_image_pixels)
+            self._queue.put(Work(msg.seq, fut, time.perf_counter(), done))
+
+    def _run(self) -> None:
+        metrics = self.manager.metrics
+        while True:
+            item = self._queue.get()
+            if item is _STOP:
+                return
+            start = time.perf_counter()
+            wait_ms = (start - item.enqueued) * 1e3
+            ack = pb.FrameAck(seq=item.seq, queue_wait_ms=wait_ms)
+            try:
+                frame = item.decoded.result()
+                t_dec = time.perf_counter()
+                with self.lock:
+                    report = self.mapper.add_frame(frame)
+                    self._refresh_counts()
+                ack.keyframe = bool(getattr(report, "keyframe", False))
+                ack.status = pb.FrameAck.APPLIED if ack.keyframe else pb.FrameAck.SKIPPED
+                timings = dict(getattr(report, "timings_ms", {}) or {})
+                timings.setdefault("decode_wait", (t_dec - start) * 1e3)
+                if metrics is not None:
+                    metrics.observe_frame(timings, wait_ms)
+                self.counters.keyframes += ack.keyframe
+            except (FrameError, EmbeddingSpaceError) as exc:
+                too_large = isinstance(exc, FrameTooLarge)
+                ack.status = pb.FrameAck.REJECTED
+                ack.code = (pb_code("RESOURCE_EXHAUSTED") if too_large else pb_code("INVALID_ARGUMENT"))
+                ack.field = getattr(exc, "field", "perception.embedding_space")
+                ack.error = str(exc)
+                self.counters.frames_rejected += 1
+                self.counters.last_error = f"seq {item.seq}: {exc}"
+            except Exception as exc:  # noqa: BLE001 - a bug must not kill the worker
+                log.exception("session %s: frame %d failed", self.id, item.seq)
+                ack.status = pb.FrameAck.REJECTED
+                ack.code = pb_code("INTERNAL")
+                ack.error = f"internal error: {type(exc).__name__}: {exc}"
+                self.counters.frames_rejected += 1
+                self.counters.last_error = f"seq {item.seq}: {ack.error}"
+            now = time.perf_counter()
+            self.counters.frames_processed += 1
+            self._processed_times.append(now)
+            with self.seq_lock:
+                self._depth -= 1
+                ack.queue_depth = self._depth
+                if self._depth == 0:
+                    self._idle.set()
+            ack.processing_ms = (now - start) * 1e3
+            ack.num_gaussians = self.num_gaussians
+            ack.codebook_size = self.codebook_size
+            ack.frames_processed = self.counters.frames_processed
+            if metrics is not None:
+                metrics.frames.labels(pb.FrameAck.Status.Name(ack.status)).inc()
+            try:
+                item.done(ack)
+            except Exception:  # noqa: BLE001
+                log.exception("session %s: ack callback failed", self.id)
+
+    def _refresh_counts(self) -> None:
+        s = self.mapper.stats()
+        self.num_gaussians = int(s.get("num_gaussians", s.get("gaussians", 0)))
+        self.codebook_size = int(s.get("codebook_size", 0))
+        mem = s.get("memory") or {}
+        self.memory_bytes = int(mem.get("geometry_bytes", 0) or 0) + int(mem.get("semantic_bytes", 0) or 0)
+        self.semantic_bytes = int(mem.get("semantic_bytes", 0) or 0)
+        self.embedding_space = str(s.get("embedding_space") or "")
+
+    def wait_idle(self, timeout: float | None = None) -> bool:
+        return self._idle.wait(timeout)
+
+    def stop(self) -> None:
+        self._queue.put(_STOP)
+        self.worker.join(timeout=30)
+
+    # -- reader side -----------------------------------------------------------------------------
+    def fps(self) -> float:
+        t = list(self._processed_times)
+        return (len(t) - 1) / (t[-1] - t[0]) if len(t) >= 2 and t[-1] > t[0] else 0.0
+
+    def info(self) -> dict:
+        c = self.counters
+        with self.lock:
+            stats = self.mapper.stats()
+        return {
+            "session_id": self.id, "name": self.name, "state": self.state,
+            "frames_received": c.frames_received, "frames_processed": c.frames_processed,
+            "frames_rejected": c.frames_rejected, "keyframes": c.keyframes, "last_seq": c.last_seq,
+            "num_gaussians": self.num_gaussians, "codebook_size": self.codebook_size,
+            "semantic_memory_bytes": self.semantic_bytes,
+            "memory_bytes": self.memory_bytes, "embedding_space": self.embedding_space,
+            "frames_per_s": round(self.fps(), 3), "queue_depth": self._depth, "last_error": c.last_error,
+            "created": self.created, "map": _jsonable(stats),
+        }
+
+    def proto_info(self) -> pb.SessionInfo:
+        c = self.counters
+        return pb.SessionInfo(
+            session_id=self.id, name=self.name, state=self.state, frames_received=c.frames_received,
+            frames_processed=c.frames_processed, keyframes=c.keyframes, num_gaussians=self.num_gaussians,
+            codebook_size=self.codebook_size, last_seq=c.last_seq, queue_depth=self._depth,
+            last_error=c.last_error, embedding_space=self.embedding_space,
+        )
+
+    # -- persistence -----------------------------------------------------------------------------
+    def snapshot(self, directory: Path) -> Path:
+        self.wait_idle(self.manager.settings.drain_timeout_s)
+        with self.lock:
+            state = self.mapper.state_dict()
+            c = self.counters
+            meta = {
+                "session_id": self.id, "name": self.name, "owner": self.owner, "created": self.created,
+                "counters": dict(c.__dict__), "saved": time.time(),
+            }
+        return save_snapshot(Path(directory) / f"{self.id}.snap", state, meta)
+
+
+def _jsonable(value):
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, (str, int, float, bool)) or value is None:
+        return value
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return str(value)
+
+
+def pb_code(name: str) -> int:
+    import grpc
+
+    return getattr(grpc.StatusCode, name).value[0]
+
+
+class SessionManager:
+    """All sessions of the process. Create it inside the service's running event loop."""
+
+    def __init__(self, settings: Settings, mapper_factory, perception=None, metrics=None):
+        self.settings = settings
+        self.mapper_factory = mapper_factory        # () -> mapper;  .from_state(state) -> mapper
+        self.perception = perception
+        self.metrics = metrics
+        self.sessions: dict[str, Session] = {}
+        self.lock = threading.Lock()
+        self.draining = False
+        self.decode_pool = cf.ThreadPoolExecutor(settings.decode_threads, thread_name_prefix="decode")
+
+    def create(self, sid: str = "", name: str = "", api_key: str | None = None) -> Session:
+        if self.draining:
+            raise ServiceError("UNAVAILABLE", 503, "server is draining")
+        if sid and not _ID.match(sid):
+            raise ServiceError("INVALID_ARGUMENT", 422, f"session id {sid!r} must match [A-Za-z0-9_-]{{1,64}}",
+                               "session_id")
+        with self.lock:
+            if len(self.sessions) >= self.settings.max_sessions:
+                raise ServiceError("RESOURCE_EXHAUSTED", 429,
+                                   f"too many sessions ({self.settings.max_sessions} open)")
+            sid = sid or secrets.token_hex(6)
+            if sid in self.sessions:
+                raise ServiceError("ALREADY_EXISTS", 409, f"session {sid!r} already exists", "session_id")
+            session = Session(sid, name, key_owner(api_key), self.mapper_factory(), self)
+            self.sessions[sid] = session
+        log.info("session %s created", sid)
+        return session
+
+    def get(self, sid: str, api_key: str | None = None) -> Session:
+        session = self.sessions.get(sid)
+        if session is None or (self.settings.api_keys and session.owner != key_owner(api_key)):
+            raise not_found(sid)
+        return session
+
+    def list(self, api_key: str | None = None) -> list[Session]:
+        owner = key_owner(api_key)
+        return [s for s in list(self.sessions.values()) if not self.settings.api_keys or s.owner == owner]
+
+    def close(self, sid: str, api_key: str | None = None, snapshot: bool = False) -> Session:
+        session = self.get(sid, api_key)
+        session.state = "closed"
+        session.wait_idle(self.settings.drain_timeout_s)
+        if snapshot:
+            session.snapshot(self.settings.snapshot_dir)
+        else:
+            (self.settings.snapshot_dir / f"{sid}.snap").unlink(missing_ok=True)
+        session.stop()
+        with self.lock:
+            self.sessions.pop(sid, None)
+        log.info("session %s closed", sid)
+        return session
+
+    def restore_all(self) -> list[str]:
+        """Load every ``<data_dir>/sessions/*.snap``; corrupt files are logged and skipped."""
+        restored = []
+        for path in sorted(Path(self.settings.snapshot_dir).glob("*.snap")):
+            try:
+                head = read_snapshot_meta(path)
+                meta = head.get("meta", {})
+                sid = meta["session_id"]
+                state, meta = load_snapshot(path, map_location="cpu")
+                mapper = self.mapper_factory.from_state(state)
+                with self.lock:
+                    session = Session(sid, meta.get("name", ""), meta.get("owner", ""), mapper, self)
+                    session.created = meta.get("created", session.created)
+                    for k, v in meta.get("counters", {}).items():
+                        setattr(session.counters, k, v)
+                    self.sessions[sid] = session
+                restored.append(sid)
+                log.info("session %s restored from %s", sid, path)
+            except Exception:  # noqa: BLE001
+                log.exception("cannot restore %s", path)
+        return restored
+
+    def drain(self, timeout: float) -> bool:
+        """Stop accepting, wait for all queues to empty; True when everything drained in time."""
+        self.draining = True
+        deadline = time.monotonic() + timeout
+        ok = True
+        for s in list(self.sessions.values()):
+            ok &= s.wait_idle(max(0.0, deadline - time.monotonic()))
+        return ok
+
+    def snapshot_all(self) -> list[Path]:
+        paths = []
+        for s in list(self.sessions.values()):
+            try:
+                paths.append(s.snapshot(self.settings.snapshot_dir))
+            except Exception:  # noqa: BLE001
+                log.exception("snapshot of session %s failed", s.id)
+        return paths
+
+    def shutdown(self) -> None:
+        for s in list(self.sessions.values()):
+            s.stop()
+        self.decode_pool.shutdown(wait=False, cancel_futures=True)

@@ -1,0 +1,75 @@
+"""One settings object: environment variables ``EMBODIEDSPLAT_*`` and command-line flags (flags win)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """Service configuration. Every field is ``EMBODIEDSPLAT_<NAME>`` in the environment and
+    ``--<name-with-dashes>`` on the command line (lists: comma-separated)."""
+
+    model_config = SettingsConfigDict(env_prefix="EMBODIEDSPLAT_", extra="ignore")
+
+    grpc_host: str = Field("0.0.0.0", description="gRPC bind address")
+    grpc_port: int = Field(50051, description="gRPC port (0 = pick a free one)")
+    http_host: str = Field("0.0.0.0", description="REST bind address")
+    http_port: int = Field(8080, description="REST port (0 = pick a free one)")
+    data_dir: Path = Field(Path("./embodiedsplat-data"), description="snapshots and exports live here")
+    device: str = Field("cpu", description="torch device of the maps (one process per GPU)")
+    perception: str = Field(
+        "conse-dense", description="perception backend for frames without supplied perception "
+        "(conse-dense, conse-crops, clip, supplied; 'supplied' = none, frames must carry perception)"
+    )
+    mapper: Literal["engine", "noop"] = Field("engine", description="'noop' skips mapping (ingest benchmarks)")
+    max_sessions: int = Field(16, ge=1, description="open sessions at most (RESOURCE_EXHAUSTED beyond)")
+    queue_size: int = Field(8, ge=1, description="frames queued per session before the sender is stalled")
+    max_message_mb: float = Field(64.0, gt=0, description="largest gRPC message (a frame) in MiB")
+    max_image_pixels: int = Field(4096 * 4096, ge=4, description="largest decoded image (pixels)")
+    session_memory_mb: float = Field(0.0, ge=0, description="map size cap per session in MiB (0 = none)")
+    decode_threads: int = Field(4, ge=1, description="threads decoding JPEG / PNG frames")
+    api_keys: list[str] = Field(default_factory=list, description="accepted API keys (empty = auth off)")
+    cors_origins: list[str] = Field(default_factory=list, description="allowed CORS origins")
+    restore: bool = Field(True, description="restore the sessions snapshotted in data_dir at start")
+    snapshot_on_shutdown: bool = Field(True, description="snapshot every open session on SIGTERM")
+    drain_timeout_s: float = Field(60.0, ge=0, description="longest wait for queues to drain on shutdown")
+    log_level: str = Field("info", description="logging level")
+
+    @property
+    def snapshot_dir(self) -> Path:
+        return Path(self.data_dir) / "sessions"
+
+    @property
+    def export_dir(self) -> Path:
+        return Path(self.data_dir) / "exports"
+
+    @property
+    def max_message_bytes(self) -> int:
+        return int(self.max_message_mb * 1024 * 1024)
+
+
+def parse_args(argv: list[str] | None = None) -> Settings:
+    """Settings from the environment, overridden by flags given on the command line."""
+    parser = argparse.ArgumentParser(prog="embodiedsplat-server", description="EmbodiedSplat streaming service")
+    for name, info in Settings.model_fields.items():
+        flag = "--" + name.replace("_", "-")
+        ann = info.annotation
+        if ann is bool:
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=info.description)
+        else:
+            parser.add_argument(flag, default=None, help=info.description)
+    args = parser.parse_args(argv)
+    overrides = {}
+    for name, info in Settings.model_fields.items():
+        value = getattr(args, name)
+        if value is None:
+            continue
+        if info.annotation == list[str]:
+            value = [v.strip() for v in value.split(",") if v.strip()]
+        overrides[name] = value
+    return Settings(**overrides)
