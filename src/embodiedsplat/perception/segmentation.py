@@ -114,6 +114,8 @@ class GeometricSegmenter:
         color_refine: split planar segments with a Felzenszwalb colour over-segmentation.
         planarity: a segment is planar when the norm of its mean unit normal exceeds this.
         color_scale, color_sigma: Felzenszwalb parameters (scikit-image).
+        color_min_width: colour pieces thinner than this (half-width, working-resolution pixels)
+            are absorbed (strips along colour boundaries).
     """
 
     max_side: int = 320
@@ -130,6 +132,7 @@ class GeometricSegmenter:
     planarity: float = 0.97
     color_scale: float = 200.0
     color_sigma: float = 0.8
+    color_min_width: float = 3.0
 
     def __post_init__(self) -> None:
         if self.max_side < 16:
@@ -169,7 +172,7 @@ class GeometricSegmenter:
         labels = _absorb_small(labels.astype(np.int64), valid, min_area, self.max_segments)
         if self.color_refine:
             rgb = frame.rgb.cpu().numpy()[::s, ::s]
-            labels = self._refine_color(labels, valid, rgb, n, min_area)
+            labels = self._refine_color(labels, valid, rgb, n, n_ok, min_area)
         ids = labels[rows[:, None], cols[None, :]]
         ids = np.where(valid_full, ids, -1)
         return torch.from_numpy(compact_labels(ids))
@@ -222,24 +225,36 @@ class GeometricSegmenter:
             edge[sl_q] |= crease
         return edge | ~valid
 
-    def _refine_color(self, labels, valid, rgb, n, min_area: int) -> np.ndarray:
+    def _refine_color(self, labels, valid, rgb, n, n_ok, min_area: int) -> np.ndarray:
         from skimage.segmentation import felzenszwalb
 
         m = int(labels.max()) + 1
         if m == 0:
             return labels
         inside = labels >= 0
-        lab = labels[inside]
+        has_n = inside & n_ok
+        lab = labels[has_n]
         count = np.bincount(lab, minlength=m).astype(np.float64)
-        mean_n = np.stack([np.bincount(lab, weights=n[inside][:, c], minlength=m) for c in range(3)], 1)
+        mean_n = np.stack([np.bincount(lab, weights=n[has_n][:, c], minlength=m) for c in range(3)], 1)
         planar = np.linalg.norm(mean_n, axis=1) / np.maximum(count, 1) > self.planarity  # [m]
         colour = felzenszwalb(rgb, scale=self.color_scale, sigma=self.color_sigma, min_size=min_area)
         split = inside & planar[np.maximum(labels, 0)]
         pair = np.where(split, labels.astype(np.int64) * (int(colour.max()) + 1) + colour, -1)
         pair = np.where(inside & ~split, -2 - labels, pair)  # non-planar segments stay whole
         _, inv = np.unique(pair, return_inverse=True)
-        pieces = np.where(inside, inv.reshape(labels.shape) + 1, 0)
-        return _absorb_small(pieces.astype(np.int64), valid, min_area, self.max_segments)
+        pieces = np.where(inside, inv.reshape(labels.shape) + 1, 0).astype(np.int64)
+        # thin pieces (colour strips along a boundary) are absorbed: half-width < color_min_width
+        border = np.zeros(pieces.shape, bool)
+        border[:, 1:] |= pieces[:, 1:] != pieces[:, :-1]
+        border[:, :-1] |= pieces[:, 1:] != pieces[:, :-1]
+        border[1:] |= pieces[1:] != pieces[:-1]
+        border[:-1] |= pieces[1:] != pieces[:-1]
+        dist = ndimage.distance_transform_edt(~border)
+        n_pieces = int(pieces.max())
+        width = np.zeros(n_pieces + 1)
+        width[1:] = ndimage.maximum(dist, pieces, np.arange(1, n_pieces + 1))
+        pieces = np.where(width[pieces] >= self.color_min_width, pieces, 0)
+        return _absorb_small(pieces, valid, min_area, self.max_segments)
 
 
 @dataclass
