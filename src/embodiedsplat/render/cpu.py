@@ -1,0 +1,354 @@
+"""CPU rasterizer: numba kernels for projection, tile binning and front-to-back compositing.
+
+1. ``_project``: the EWA projection of :func:`~embodiedsplat.render.projection.project`, the same
+   formulas in float64, parallel over Gaussians (torch's batched 2x3 matmuls are slow on CPU).
+2. ``_bin``: a counting sort of the (Gaussian, tile) intersections by tile, in Gaussian index order
+   (two linear passes, no global sort).
+3. ``_composite``: in parallel over tiles (handed out one at a time, their costs are uneven): a
+   stable argsort of the tile's list by depth (ties keep index order), then Gaussian by Gaussian
+   front to back, only over the pixels of its footprint box inside the tile, with 3DGS's rules
+   (alpha clamp 0.99, skip alpha < 1/255, a pixel stops before T would drop below 1e-4), keeping the
+   top-k rendering weights ``T_i alpha_i`` per pixel when asked. A tile ends when all its pixels have
+   stopped. Each pixel sees exactly the sequence a per-pixel walk over the sorted list would.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+import torch
+from numba import njit, prange
+
+from ..frame import Intrinsics
+from .projection import ALPHA_MAX, ALPHA_MIN, SIGMA_CUTOFF2, T_MIN, Projected, num_tiles
+
+
+@njit(parallel=True, cache=True, nogil=True)
+def _project(
+    means, quats, scales, opac, V, fx, fy, cx, cy, width, height, near, far, eps2d,
+    xy, conic, depth, r2o, bbox,
+):  # pragma: no cover - compiled
+    m = means.shape[0]
+    tan_x = 0.5 * width / fx
+    tan_y = 0.5 * height / fy
+    lx0 = -(cx / fx + 0.3 * tan_x)
+    lx1 = (width - cx) / fx + 0.3 * tan_x
+    ly0 = -(cy / fy + 0.3 * tan_y)
+    ly1 = (height - cy) / fy + 0.3 * tan_y
+    big = 4.0 * max(width, height) + 16.0
+    for i in prange(m):
+        bbox[i, 0] = 0
+        bbox[i, 1] = 0
+        bbox[i, 2] = -1
+        bbox[i, 3] = -1
+        depth[i] = 0.0
+        r2o[i] = 0.0
+        px, py, pz = np.float64(means[i, 0]), np.float64(means[i, 1]), np.float64(means[i, 2])
+        x = V[0, 0] * px + V[0, 1] * py + V[0, 2] * pz + V[0, 3]
+        y = V[1, 0] * px + V[1, 1] * py + V[1, 2] * pz + V[1, 3]
+        z = V[2, 0] * px + V[2, 1] * py + V[2, 2] * pz + V[2, 3]
+        if not (z > near and z < far):
+            continue
+        o = np.float64(opac[i])
+        if not (255.0 * o > 1.0):
+            continue
+        r2 = min(2.0 * math.log(255.0 * o), SIGMA_CUTOFF2)
+        qw, qx, qy, qz = np.float64(quats[i, 0]), np.float64(quats[i, 1]), np.float64(quats[i, 2]), np.float64(quats[i, 3])
+        qn = max(math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz), 1e-12)
+        qw, qx, qy, qz = qw / qn, qx / qn, qy / qn, qz / qn
+        R00 = 1 - 2 * (qy * qy + qz * qz)
+        R01 = 2 * (qx * qy - qw * qz)
+        R02 = 2 * (qx * qz + qw * qy)
+        R10 = 2 * (qx * qy + qw * qz)
+        R11 = 1 - 2 * (qx * qx + qz * qz)
+        R12 = 2 * (qy * qz - qw * qx)
+        R20 = 2 * (qx * qz - qw * qy)
+        R21 = 2 * (qy * qz + qw * qx)
+        R22 = 1 - 2 * (qx * qx + qy * qy)
+        u = min(max(x / z, lx0), lx1)
+        v = min(max(y / z, ly0), ly1)
+        j00, j02 = fx / z, -fx * u / z
+        j11, j12 = fy / z, -fy * v / z
+        # JW: 2x3
+        a0 = j00 * V[0, 0] + j02 * V[2, 0]
+        a1 = j00 * V[0, 1] + j02 * V[2, 1]
+        a2 = j00 * V[0, 2] + j02 * V[2, 2]
+        b0 = j11 * V[1, 0] + j12 * V[2, 0]
+        b1 = j11 * V[1, 1] + j12 * V[2, 1]
+        b2 = j11 * V[1, 2] + j12 * V[2, 2]
+        s0, s1, s2 = np.float64(scales[i, 0]), np.float64(scales[i, 1]), np.float64(scales[i, 2])
+        # (JW R) S
+        A0 = (a0 * R00 + a1 * R10 + a2 * R20) * s0
+        A1 = (a0 * R01 + a1 * R11 + a2 * R21) * s1
+        A2 = (a0 * R02 + a1 * R12 + a2 * R22) * s2
+        B0 = (b0 * R00 + b1 * R10 + b2 * R20) * s0
+        B1 = (b0 * R01 + b1 * R11 + b2 * R21) * s1
+        B2 = (b0 * R02 + b1 * R12 + b2 * R22) * s2
+        ca = A0 * A0 + A1 * A1 + A2 * A2 + eps2d
+        cb = A0 * B0 + A1 * B1 + A2 * B2
+        cc = B0 * B0 + B1 * B1 + B2 * B2 + eps2d
+        det = ca * cc - cb * cb
+        if not (det > 0 and det < np.inf):
+            continue
+        mx = fx * x / z + cx
+        my = fy * y / z + cy
+        ex = math.sqrt(r2 * ca) * (1 + 1e-4) + 1e-3
+        ey = math.sqrt(r2 * cc) * (1 + 1e-4) + 1e-3
+        px0 = min(max(math.ceil(mx - ex), -big), big)
+        px1 = min(max(math.floor(mx + ex), -big), big)
+        py0 = min(max(math.ceil(my - ey), -big), big)
+        py1 = min(max(math.floor(my + ey), -big), big)
+        if px1 < 0 or px0 > width - 1 or py1 < 0 or py0 > height - 1 or px0 > px1 or py0 > py1:
+            continue
+        xy[i, 0] = mx
+        xy[i, 1] = my
+        conic[i, 0] = cc / det
+        conic[i, 1] = -cb / det
+        conic[i, 2] = ca / det
+        depth[i] = z
+        r2o[i] = r2
+        bbox[i, 0] = int(max(px0, 0))
+        bbox[i, 1] = int(max(py0, 0))
+        bbox[i, 2] = int(min(px1, width - 1))
+        bbox[i, 3] = int(min(py1, height - 1))
+
+
+@njit(parallel=True, cache=True, nogil=True)
+def _scan(means, quats, scales, opac, colors):  # pragma: no cover - compiled
+    """Per-row validity code, 0 = fine; see :data:`SCAN_ERRORS`."""
+    m = means.shape[0]
+    bad = np.zeros(m, np.int8)
+    for i in prange(m):
+        e = 0
+        qn = 0.0
+        for k in range(4):
+            qn += np.float64(quats[i, k]) ** 2
+            if not np.isfinite(quats[i, k]):
+                e = 2
+        for k in range(3):
+            if not np.isfinite(means[i, k]):
+                e = 1
+            if not np.isfinite(colors[i, k]):
+                e = 5
+            if not (scales[i, k] >= 0 and scales[i, k] < np.inf):
+                e = 3
+        if not (opac[i] >= 0 and opac[i] <= 1):
+            e = 4
+        if e == 0 and qn < 1e-16:
+            e = 6
+        bad[i] = e
+    return bad
+
+
+SCAN_ERRORS = {
+    1: ("means", "contains NaN or inf"),
+    2: ("quats", "contains NaN or inf"),
+    3: ("scales", "has entries that are negative, NaN or inf, expected linear std-devs >= 0"),
+    4: ("opacities", "has entries outside [0, 1] (or NaN), expected opacities, not logits"),
+    5: ("colors", "contains NaN or inf"),
+    6: ("quats", "has zero-norm rows, expected unit quaternions (w, x, y, z)"),
+}
+
+
+def scan_cpu(means, quats, scales, opacities, colors) -> tuple[str, str, int] | None:
+    """First problem among CPU Gaussian arrays as (field, message, row), or None."""
+    arrs = [
+        np.ascontiguousarray((x if x.dtype in (torch.float32, torch.float64) else x.float()).detach().numpy())
+        for x in (means, quats, scales, opacities, colors)
+    ]
+    bad = _scan(*arrs)
+    rows = np.flatnonzero(bad)
+    if rows.size == 0:
+        return None
+    field, msg = SCAN_ERRORS[int(bad[rows[0]])]
+    return field, msg, int(rows[0])
+
+
+def project_cpu(
+    means: torch.Tensor,  # [M, 3] float
+    quats: torch.Tensor,  # [M, 4] float w, x, y, z
+    scales: torch.Tensor,  # [M, 3] float
+    opacities: torch.Tensor,  # [M] float
+    viewmat: torch.Tensor,  # [4, 4] world-to-camera
+    intrinsics: Intrinsics,
+    width: int,
+    height: int,
+    near: float = 0.01,
+    far: float = 100.0,
+    eps2d: float = 0.3,
+) -> Projected:
+    """Numba twin of :func:`~embodiedsplat.render.projection.project` (CPU tensors; float64 inside)."""
+    def arr(x):
+        x = x.detach().cpu()
+        if x.dtype not in (torch.float32, torch.float64):
+            x = x.float()
+        return np.ascontiguousarray(x.numpy())
+
+    M = means.shape[0]
+    xy = np.zeros((M, 2), np.float32)
+    conic = np.zeros((M, 3), np.float32)
+    depth = np.zeros(M, np.float32)
+    r2 = np.zeros(M, np.float32)
+    bbox = np.zeros((M, 4), np.int32)
+    _project(
+        arr(means), arr(quats), arr(scales), arr(opacities), np.ascontiguousarray(viewmat.double().numpy()),
+        float(intrinsics.fx), float(intrinsics.fy), float(intrinsics.cx), float(intrinsics.cy),
+        int(width), int(height), float(near), float(far), float(eps2d), xy, conic, depth, r2, bbox,
+    )
+    t = torch.from_numpy
+    return Projected(xy=t(xy), conic=t(conic), depth=t(depth), r2=t(r2), bbox=t(bbox))
+
+
+@njit(cache=True, nogil=True)
+def _bin(bbox, tile, tiles_x, n_tiles):  # pragma: no cover - compiled
+    """bbox [M, 4] int32 pixel boxes -> (tile_start [n_tiles + 1] int64, gids [N] int32 grouped by tile)."""
+    m = bbox.shape[0]
+    start = np.zeros(n_tiles + 1, np.int64)
+    for i in range(m):
+        if bbox[i, 0] > bbox[i, 2]:
+            continue
+        for ty in range(bbox[i, 1] // tile, bbox[i, 3] // tile + 1):
+            for tx in range(bbox[i, 0] // tile, bbox[i, 2] // tile + 1):
+                start[ty * tiles_x + tx + 1] += 1
+    for t in range(n_tiles):
+        start[t + 1] += start[t]
+    fill = start[:-1].copy()
+    gids = np.empty(start[n_tiles], np.int32)
+    for i in range(m):
+        if bbox[i, 0] > bbox[i, 2]:
+            continue
+        for ty in range(bbox[i, 1] // tile, bbox[i, 3] // tile + 1):
+            for tx in range(bbox[i, 0] // tile, bbox[i, 2] // tile + 1):
+                t = ty * tiles_x + tx
+                gids[fill[t]] = i
+                fill[t] += 1
+    return start, gids
+
+
+@njit(parallel=True, cache=True, nogil=True)
+def _composite(
+    start, gids, tiles_x, tile, width, height,
+    xy, conic, opac, r2, bbox, colors, depth, topk,
+    out_rgb, out_depth, out_alpha, out_ids, out_w,
+):  # pragma: no cover - compiled
+    n_tiles = start.shape[0] - 1
+    P = tile * tile
+    kk = max(topk, 1)
+    for t in prange(n_tiles):
+        s = start[t]
+        n = start[t + 1] - s
+        if n == 0:
+            continue  # outputs are pre-filled with "nothing"
+        x0 = (t % tiles_x) * tile
+        y0 = (t // tiles_x) * tile
+        x1 = min(x0 + tile, width) - 1
+        y1 = min(y0 + tile, height) - 1
+        npix = (x1 - x0 + 1) * (y1 - y0 + 1)
+        zt = np.empty(n, np.float32)
+        for j in range(n):
+            zt[j] = depth[gids[s + j]]
+        order = np.argsort(zt, kind="mergesort")
+        T = np.ones(P, np.float32)
+        acc = np.zeros((P, 4), np.float32)
+        done = np.zeros(P, np.bool_)
+        kw = np.zeros((P, kk), np.float32)
+        kid = np.full((P, kk), -1, np.int32)
+        nk = np.zeros(P, np.int32)
+        ndone = 0
+        for j in range(n):
+            g = gids[s + order[j]]
+            gx0 = max(bbox[g, 0], x0)
+            gx1 = min(bbox[g, 2], x1)
+            gy0 = max(bbox[g, 1], y0)
+            gy1 = min(bbox[g, 3], y1)
+            mx, my = xy[g, 0], xy[g, 1]
+            ca, cb, cc = conic[g, 0], conic[g, 1], conic[g, 2]
+            o, rr, zg = opac[g], r2[g], depth[g]
+            c0, c1, c2 = colors[g, 0], colors[g, 1], colors[g, 2]
+            for py in range(gy0, gy1 + 1):
+                dy = np.float32(py) - my
+                for px in range(gx0, gx1 + 1):
+                    p = (py - y0) * tile + (px - x0)
+                    if done[p]:
+                        continue
+                    dx = np.float32(px) - mx
+                    q = ca * dx * dx + np.float32(2.0) * cb * dx * dy + cc * dy * dy
+                    if q > rr:
+                        continue
+                    alpha = min(np.float32(ALPHA_MAX), o * np.exp(np.float32(-0.5) * q))
+                    if alpha < np.float32(ALPHA_MIN):
+                        continue
+                    t_next = T[p] * (np.float32(1.0) - alpha)
+                    if t_next < np.float32(T_MIN):
+                        done[p] = True
+                        ndone += 1
+                        continue
+                    w = alpha * T[p]
+                    acc[p, 0] += w * c0
+                    acc[p, 1] += w * c1
+                    acc[p, 2] += w * c2
+                    acc[p, 3] += w * zg
+                    T[p] = t_next
+                    if topk > 0 and (nk[p] < topk or w > kw[p, topk - 1]):
+                        # insertion into the descending top-k list (ties keep the front-most)
+                        pos = nk[p] if nk[p] < topk else topk - 1
+                        while pos > 0 and kw[p, pos - 1] < w:
+                            kw[p, pos] = kw[p, pos - 1]
+                            kid[p, pos] = kid[p, pos - 1]
+                            pos -= 1
+                        kw[p, pos] = w
+                        kid[p, pos] = g
+                        if nk[p] < topk:
+                            nk[p] += 1
+            if ndone == npix:
+                break
+        for py in range(y0, y1 + 1):
+            for px in range(x0, x1 + 1):
+                p = (py - y0) * tile + (px - x0)
+                out_rgb[py, px, 0] = acc[p, 0]
+                out_rgb[py, px, 1] = acc[p, 1]
+                out_rgb[py, px, 2] = acc[p, 2]
+                out_depth[py, px] = acc[p, 3]
+                out_alpha[py, px] = np.float32(1.0) - T[p]
+                for k in range(nk[p]):
+                    out_ids[py, px, k] = kid[p, k]
+                    out_w[py, px, k] = kw[p, k]
+
+
+def rasterize_cpu(
+    proj: Projected,
+    opacities: torch.Tensor,  # [M] float32
+    colors: torch.Tensor,  # [M, 3] float32
+    width: int,
+    height: int,
+    topk: int = 0,
+    tile: int = 16,
+):
+    """Composite projected Gaussians on the CPU.
+
+    Returns ``(rgb [H, W, 3], depth_sum [H, W], alpha [H, W], ids [H, W, k] int32, w [H, W, k])``
+    as float32 CPU tensors, without background; ``depth_sum`` is sum_i w_i z_i (not normalised),
+    ids are -1 past the available contributors, ``k = topk`` (0-width when ``topk == 0``).
+    """
+    tiles_x, tiles_y = num_tiles(width, height, tile)
+
+    def np32(x):
+        return np.ascontiguousarray(x.detach().to("cpu", torch.float32).numpy())
+
+    bbox = np.ascontiguousarray(proj.bbox.cpu().numpy())
+    start, gids = _bin(bbox, tile, tiles_x, tiles_x * tiles_y)
+    rgb = np.zeros((height, width, 3), np.float32)
+    dsum = np.zeros((height, width), np.float32)
+    alpha = np.zeros((height, width), np.float32)
+    ids = np.full((height, width, topk), -1, np.int32)
+    w = np.zeros((height, width, topk), np.float32)
+    with numba.parallel_chunksize(1):  # tiles are very uneven: hand them out one by one
+        _composite(
+            start, gids, tiles_x, tile, width, height,
+            np32(proj.xy), np32(proj.conic), np32(opacities), np32(proj.r2), bbox, np32(colors),
+            np32(proj.depth), int(topk), rgb, dsum, alpha, ids, w,
+        )
+    t = torch.from_numpy
+    return t(rgb), t(dsum), t(alpha), t(ids), t(w)
