@@ -1,29 +1,453 @@
-"""Sparse weighted-sum kernels over the sparse coefficient field (placeholder torch path)."""
+"""Sparse weighted sums over the sparse coefficient field (eq. 4 and eq. 8 of the paper).
+
+Every Gaussian ``i`` holds ``S = L - 1`` live slots ``(idx[i, j], w[i, j])`` of codebook ids and raw
+(not renormalised) weights; a slot is live iff its weight is > 0. Given any per-codebook-entry table
+``table [K, Q]`` (cosines of the entries to Q texts, or per-entry class probabilities), the
+per-Gaussian value is the renormalised sparse weighted sum (eq. 4 with eq. 8)::
+
+    out[i, q] = sum_j w[i, j] * table[idx[i, j], q] / sum_j w[i, j]      (live slots j only)
+
+and 0 for a Gaussian without any live slot. This is O(M S Q) work on O(M S) memory, so it is
+bound by memory bandwidth; the two functions below never build ``[M, S, Q]`` and
+:func:`sparse_weighted_argmax` never builds ``[M, Q]``.
+
+Two back ends share one contract:
+
+* ``"numba"`` (CPU): a parallel loop over rows (``prange``), float32 accumulation in registers,
+  the renormalisation on the fly, float16 weights read as raw ``uint16`` bits and converted
+  in-register (numba has no CPU float16), zero-copy views of contiguous torch CPU tensors.
+* ``"torch"`` (CUDA, or CPU when numba is unavailable): chunks of rows, one gather + ``addcmul``
+  per slot, so the largest temporary is ``[chunk, Q]``.
+
+``backend=None`` picks ``"numba"`` for CPU tensors and ``"torch"`` otherwise.
+"""
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
+from .errors import EmbodiedSplatError
 
-def sparse_weighted_sum(idx: torch.Tensor, w: torch.Tensor, table: torch.Tensor, out=None) -> torch.Tensor:
-    """idx [M, S] int, w [M, S] float (live iff > 0), table [K, Q] -> [M, Q] float32 renormalised sum."""
-    wf = w.float().clamp_min(0)
-    total = wf.sum(1, keepdim=True)
-    wn = torch.where(total > 0, wf / total.clamp_min(1e-30), torch.zeros_like(wf))
-    res = torch.zeros(idx.shape[0], table.shape[1], dtype=torch.float32, device=table.device)
-    for j in range(idx.shape[1]):
-        res += wn[:, j : j + 1] * table[idx[:, j].long()].float()
+try:  # numba is a declared dependency; the torch path keeps the module usable without it.
+    from numba import njit, prange, types
+    from numba.extending import intrinsic, overload
+
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover - exercised only where numba is missing
+    HAVE_NUMBA = False
+
+__all__ = [
+    "HAVE_NUMBA",
+    "SparseFieldError",
+    "available_backends",
+    "sparse_weighted_argmax",
+    "sparse_weighted_sum",
+]
+
+_TORCH_CHUNK_ELEMENTS = 1 << 23
+"""Upper bound on elements of the per-chunk [rows, Q] temporary of the torch path (32 MB fp32)."""
+
+
+class SparseFieldError(EmbodiedSplatError, ValueError):
+    """Inputs of a sparse-field kernel are malformed (shape, dtype, device or codebook id range).
+
+    Attributes:
+        field: the offending argument (``"idx"``, ``"w"``, ``"table"``, ``"out"`` or ``"backend"``).
+    """
+
+    def __init__(self, field: str, message: str):
+        super().__init__(f"{field}: {message}")
+        self.field = field
+
+
+def available_backends() -> tuple[str, ...]:
+    """Back ends usable in this process (``"numba"`` only when numba imports)."""
+    return ("numba", "torch") if HAVE_NUMBA else ("torch",)
+
+
+# --------------------------------------------------------------------------------------------
+# public API
+# --------------------------------------------------------------------------------------------
+
+
+def sparse_weighted_sum(
+    idx: torch.Tensor,
+    w: torch.Tensor,
+    table: torch.Tensor,
+    out: torch.Tensor | None = None,
+    *,
+    backend: str | None = None,
+) -> torch.Tensor:
+    """Renormalised sparse weighted sum of table rows, per Gaussian (eq. 4 / eq. 8).
+
+    Args:
+        idx: [M, S] int32 (or int64) codebook ids; ids of dead slots are ignored (any value).
+        w: [M, S] float32 or float16 raw weights; slot j of row i is live iff ``w[i, j] > 0``.
+        table: [K, Q] float per-codebook-entry values (used as float32).
+        out: optional [M, Q] float32 tensor on the same device to write into (returned).
+        backend: ``"numba"``, ``"torch"`` or None (numba on CPU, torch elsewhere).
+
+    Returns:
+        [M, Q] float32: ``sum_j w_ij table[idx_ij] / sum_j w_ij`` over live slots; 0 for rows
+        without a live slot.
+
+    Raises:
+        SparseFieldError: bad shapes / dtypes / devices, or a live slot whose id is outside [0, K).
+    """
+    idx, w, table = _check_inputs(idx, w, table)
+    m, q = idx.shape[0], table.shape[1]
     if out is not None:
+        _check_out(out, (m, q), table.device)
+    backend = _pick_backend(backend, table.device)
+    if backend == "torch":
+        res = _torch_sum(idx, w, table)
+        if out is None:
+            return res
         out.copy_(res)
         return out
+    # numba: write straight into `out` when it is contiguous (zero copy), else into a buffer.
+    target = out if out is not None and out.is_contiguous() else torch.empty((m, q), dtype=torch.float32)
+    ii, ww, tt = _numpy_views(idx, w, table)
+    dst = target.numpy()
+    if m and q:
+        if q == 1:
+            bad = _nb_sum_q1(ii, ww, np.ascontiguousarray(tt[:, 0]), dst[:, 0])
+        else:
+            bad = _nb_sum(ii, ww, _padded_table(tt), dst)
+        _raise_on_bad_ids(bad, table.shape[0])
+    if out is not None and target is not out:
+        out.copy_(target)
+        return out
+    return target
+
+
+def sparse_weighted_argmax(
+    idx: torch.Tensor,
+    w: torch.Tensor,
+    table: torch.Tensor,
+    *,
+    backend: str | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Argmax over Q of :func:`sparse_weighted_sum`, fused: never materialises [M, Q].
+
+    Args: as :func:`sparse_weighted_sum` (``table`` [K, Q], Q >= 1).
+
+    Returns:
+        labels: [M] int64, the first q maximising the renormalised sum; -1 for rows without a live slot.
+        values: [M] float32, that maximum; 0 for rows without a live slot.
+    """
+    idx, w, table = _check_inputs(idx, w, table)
+    if table.shape[1] == 0:
+        raise SparseFieldError("table", f"got shape {tuple(table.shape)}, expected [K, Q] with Q >= 1")
+    backend = _pick_backend(backend, table.device)
+    if backend == "torch":
+        return _torch_argmax(idx, w, table)
+    m = idx.shape[0]
+    labels = torch.empty(m, dtype=torch.int64)
+    values = torch.empty(m, dtype=torch.float32)
+    if m:
+        ii, ww, tt = _numpy_views(idx, w, table)
+        bad = _nb_argmax(ii, ww, _padded_table(tt), tt.shape[1], labels.numpy(), values.numpy())
+        _raise_on_bad_ids(bad, table.shape[0])
+    return labels, values
+
+
+# --------------------------------------------------------------------------------------------
+# input checks and conversions
+# --------------------------------------------------------------------------------------------
+
+
+def _check_inputs(idx, w, table) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    for name, t in (("idx", idx), ("w", w), ("table", table)):
+        if not isinstance(t, torch.Tensor):
+            raise SparseFieldError(name, f"got {type(t).__name__}, expected a torch.Tensor")
+        if t.dim() != 2:
+            raise SparseFieldError(name, f"got shape {tuple(t.shape)}, expected 2-D")
+    if idx.dtype not in (torch.int32, torch.int64):
+        raise SparseFieldError("idx", f"got dtype {idx.dtype}, expected torch.int32 or torch.int64")
+    if not w.dtype.is_floating_point:
+        raise SparseFieldError("w", f"got dtype {w.dtype}, expected torch.float32 or torch.float16")
+    if not table.dtype.is_floating_point:
+        raise SparseFieldError("table", f"got dtype {table.dtype}, expected a floating dtype")
+    if tuple(w.shape) != tuple(idx.shape):
+        raise SparseFieldError("w", f"got shape {tuple(w.shape)}, expected idx's shape {tuple(idx.shape)}")
+    if idx.device != table.device or w.device != table.device:
+        raise SparseFieldError(
+            "table", f"devices differ: idx {idx.device}, w {w.device}, table {table.device}; expected one device"
+        )
+    if w.dtype not in (torch.float32, torch.float16):
+        w = w.float()
+    table = table.detach().to(torch.float32).contiguous()  # [K, Q], small
+    return idx.detach(), w.detach(), table
+
+
+def _check_out(out, shape: tuple[int, int], device: torch.device) -> None:
+    if not isinstance(out, torch.Tensor) or out.dtype != torch.float32:
+        got = out.dtype if isinstance(out, torch.Tensor) else type(out).__name__
+        raise SparseFieldError("out", f"got {got}, expected a torch.float32 tensor")
+    if tuple(out.shape) != shape or out.device != device:
+        raise SparseFieldError(
+            "out", f"got shape {tuple(out.shape)} on {out.device}, expected {list(shape)} on {device}"
+        )
+
+
+def _pick_backend(backend: str | None, device: torch.device) -> str:
+    if backend is None:
+        return "numba" if (HAVE_NUMBA and device.type == "cpu") else "torch"
+    if backend not in available_backends():
+        raise SparseFieldError("backend", f"got {backend!r}, expected one of {available_backends()} or None")
+    if backend == "numba" and device.type != "cpu":
+        raise SparseFieldError("backend", f"'numba' runs on CPU tensors only, got tensors on {device}")
+    return backend
+
+
+def _numpy_views(idx, w, table) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Zero-copy numpy views (a copy only for non-contiguous inputs); float16 weights as uint16 bits."""
+    ii = np.ascontiguousarray(idx.numpy())  # [M, S] int32 / int64
+    if w.dtype == torch.float16:
+        ww = np.ascontiguousarray(w.numpy()).view(np.uint16)  # [M, S] raw binary16 bits
+    else:
+        ww = np.ascontiguousarray(w.numpy())  # [M, S] float32
+    return ii, ww, table.numpy()  # table: [K, Q] float32 contiguous
+
+
+def _raise_on_bad_ids(bad: int, k: int) -> None:
+    if bad:
+        raise SparseFieldError("idx", f"{int(bad)} live slot(s) hold codebook ids outside [0, {k})")
+
+
+# --------------------------------------------------------------------------------------------
+# torch back end (CUDA; CPU fallback)
+# --------------------------------------------------------------------------------------------
+
+
+def _torch_chunks(idx, w, table):
+    """Yield (start, stop, acc [rows, Q] float32 un-normalised sums, wsum [rows] float32)."""
+    m, s = idx.shape
+    k, q = table.shape
+    live_all = w > 0
+    ids_all = idx.long()
+    bad = int((live_all & ((ids_all < 0) | (ids_all >= k))).sum())
+    _raise_on_bad_ids(bad, k)
+    if k == 0:  # empty codebook and no live slot: gather from a dummy row with weight 0
+        table = torch.zeros((1, q), dtype=torch.float32, device=table.device)
+    rows = max(1, _TORCH_CHUNK_ELEMENTS // max(q, 1))
+    for start in range(0, m, rows):
+        stop = min(m, start + rows)
+        live = live_all[start:stop]  # [r, S] bool
+        wf = torch.where(live, w[start:stop].float(), 0.0)  # [r, S] float32
+        ids = torch.where(live, ids_all[start:stop], 0)  # [r, S] int64, dead -> entry 0 (weight 0)
+        acc = torch.zeros((stop - start, q), dtype=torch.float32, device=table.device)
+        for j in range(s):  # S = L - 1 is tiny: one gather + fused multiply-add per slot
+            acc.addcmul_(table.index_select(0, ids[:, j]), wf[:, j : j + 1])
+        yield start, stop, acc, wf.sum(1)
+
+
+def _torch_sum(idx, w, table) -> torch.Tensor:
+    res = torch.empty((idx.shape[0], table.shape[1]), dtype=torch.float32, device=table.device)
+    for start, stop, acc, wsum in _torch_chunks(idx, w, table):
+        live = wsum > 0  # rows without live slots -> 0
+        res[start:stop] = torch.where(live[:, None], acc / torch.where(live, wsum, 1.0)[:, None], 0.0)
     return res
 
 
-def sparse_weighted_argmax(idx: torch.Tensor, w: torch.Tensor, table: torch.Tensor):
-    """Same inputs -> (labels [M] int64, values [M] float32); rows with no live slot -> (-1, 0)."""
-    res = sparse_weighted_sum(idx, w, table)
-    values, labels = res.max(1)
-    dead = (w.float() > 0).sum(1) == 0
-    labels = torch.where(dead, torch.full_like(labels, -1), labels)
-    values = torch.where(dead, torch.zeros_like(values), values)
+def _torch_argmax(idx, w, table) -> tuple[torch.Tensor, torch.Tensor]:
+    m = idx.shape[0]
+    labels = torch.empty(m, dtype=torch.int64, device=table.device)
+    values = torch.empty(m, dtype=torch.float32, device=table.device)
+    for start, stop, acc, wsum in _torch_chunks(idx, w, table):
+        best, arg = acc.max(1)  # argmax of the un-normalised sum = argmax of the normalised one
+        live = wsum > 0
+        labels[start:stop] = torch.where(live, arg, -1)
+        values[start:stop] = torch.where(live, best / torch.where(live, wsum, 1.0), 0.0)
     return labels, values
+
+
+# --------------------------------------------------------------------------------------------
+# numba back end (CPU)
+# --------------------------------------------------------------------------------------------
+
+_BLOCK = 1024
+"""Rows per parallel work item of the multi-column numba kernels (amortises the scratch row)."""
+
+_LANES = 8
+"""SIMD width (float32 lanes) of the explicit vector multiply-add; tables are padded to a multiple."""
+
+
+def _padded_table(table: np.ndarray) -> np.ndarray:
+    """[K, Q] float32 -> [K, QP] float32 C-contiguous, QP = Q rounded up to _LANES (zero padding)."""
+    k, q = table.shape
+    qp = -(-q // _LANES) * _LANES
+    if qp == q:
+        return np.ascontiguousarray(table)
+    padded = np.zeros((k, qp), dtype=np.float32)
+    padded[:, :q] = table
+    return padded
+
+
+if HAVE_NUMBA:
+    from llvmlite import binding as _llvm_binding
+    from llvmlite import ir as _ir
+
+    # Hardware half -> float conversion (x86 F16C, or any aarch64); the arithmetic decode otherwise,
+    # so that LLVM never needs a soft-float runtime helper.
+    _HOST = _llvm_binding.get_host_cpu_features()
+    _NATIVE_HALF = bool(_HOST.get("f16c", False)) or "aarch64" in _llvm_binding.get_default_triple()
+
+    # Scale of a binary16 number by exponent field e: value = m * _HALF_SCALE[e] with
+    # m = mantissa (+1024 for normals); e = 0 is subnormal (2^-24), e = 31 inf / nan.
+    _HALF_SCALE = np.array(
+        [2.0**-24] + [2.0 ** (e - 25) for e in range(1, 31)] + [np.inf], dtype=np.float32
+    )
+
+    @intrinsic
+    def _half_bits_native(typingctx, x):
+        """uint16 binary16 bits -> float32 by LLVM ``fpext half`` (one vcvtph2ps)."""
+        sig = types.float32(types.uint16)
+
+        def codegen(context, builder, signature, args):
+            return builder.fpext(builder.bitcast(args[0], _ir.HalfType()), _ir.FloatType())
+
+        return sig, codegen
+
+    @njit(inline="always")
+    def _half_bits_arith(x):
+        """uint16 binary16 bits -> float32, exact, without hardware support."""
+        h = np.int32(x)
+        e = (h >> 10) & 31
+        frac = h & 1023
+        mant = frac + 1024 if e != 0 else frac
+        v = np.float32(mant) * _HALF_SCALE[e]
+        if e == 31 and frac != 0:
+            v = np.float32(np.nan)
+        if h & 0x8000:
+            v = -v
+        return v
+
+    def _weight(x):  # pragma: no cover - replaced by the numba overload below
+        raise NotImplementedError
+
+    @overload(_weight, inline="always")
+    def _weight_impl(x):
+        """Weight as float32: a cast for float arrays, a binary16 decode for raw uint16 bits."""
+        if isinstance(x, types.Float):
+            return lambda x: np.float32(x)
+        if isinstance(x, types.Integer) and x.bitwidth == 16 and not x.signed:
+            if _NATIVE_HALF:
+                return lambda x: _half_bits_native(x)
+            return lambda x: _half_bits_arith(x)
+        return None
+
+    @intrinsic
+    def _axpy_lanes(typingctx, acc, acc_off, tab, tab_off, wj):
+        """acc.flat[acc_off : acc_off + 8] += wj * tab.flat[tab_off : tab_off + 8] as one <8 x float> op.
+
+        Both arrays float32 C-contiguous, offsets in elements; the caller guarantees the bounds.
+        (LLVM's loop vectoriser skips the short runtime-length loops over Q, hence explicit SIMD.)
+        """
+        sig = types.void(acc, acc_off, tab, tab_off, wj)
+
+        def codegen(context, builder, signature, args):
+            acc_v, a_off, tab_v, t_off, weight = args
+            vty = _ir.VectorType(_ir.FloatType(), _LANES)
+            i32 = _ir.IntType(32)
+            a = context.make_array(signature.args[0])(context, builder, acc_v)
+            t = context.make_array(signature.args[2])(context, builder, tab_v)
+            a_ptr = builder.bitcast(builder.gep(a.data, [a_off]), vty.as_pointer())
+            t_ptr = builder.bitcast(builder.gep(t.data, [t_off]), vty.as_pointer())
+            splat = builder.insert_element(_ir.Constant(vty, _ir.Undefined), weight, _ir.Constant(i32, 0))
+            splat = builder.shuffle_vector(splat, splat, _ir.Constant(_ir.VectorType(i32, _LANES), [0] * _LANES))
+            prod = builder.fmul(builder.load(t_ptr, align=4), splat)
+            builder.store(builder.fadd(builder.load(a_ptr, align=4), prod), a_ptr, align=4)
+            return context.get_dummy_value()
+
+        return sig, codegen
+
+    @njit(parallel=True, fastmath=False, cache=True, nogil=True)
+    def _nb_sum_q1(idx, w, col, out):
+        """idx [M, S] int, w [M, S] f32|u16, col [K] f32 -> out [M] f32; returns #live slots with bad ids."""
+        m, s = idx.shape
+        k = col.shape[0]
+        bad = 0
+        for i in prange(m):
+            acc = np.float32(0.0)
+            wsum = np.float32(0.0)
+            for j in range(s):
+                wj = _weight(w[i, j])
+                if wj > 0:
+                    e = idx[i, j]
+                    if np.uint64(e) < np.uint64(k):  # also rejects e < 0
+                        acc += wj * col[e]
+                        wsum += wj
+                    else:
+                        bad += 1
+            out[i] = acc / wsum if wsum > 0 else np.float32(0.0)
+        return bad
+
+    @njit(parallel=True, fastmath=False, cache=True, nogil=True)
+    def _nb_sum(idx, w, table, out):
+        """idx [M, S] int, w [M, S] f32|u16, table [K, QP] f32 padded -> out [M, Q] f32 (Q <= QP); #bad."""
+        m, s = idx.shape
+        k, qp = table.shape
+        q = out.shape[1]
+        nblocks = (m + _BLOCK - 1) // _BLOCK
+        bad = 0
+        for b in prange(nblocks):
+            acc = np.empty(qp, dtype=np.float32)  # [QP] scratch row, one per work item
+            for i in range(b * _BLOCK, min(m, (b + 1) * _BLOCK)):
+                for c in range(qp):
+                    acc[c] = 0.0
+                wsum = np.float32(0.0)
+                for j in range(s):
+                    wj = _weight(w[i, j])
+                    if wj > 0:
+                        e = idx[i, j]
+                        if np.uint64(e) < np.uint64(k):
+                            wsum += wj
+                            for c0 in range(0, qp, _LANES):  # acc += wj * table[e], 8 lanes at a time
+                                _axpy_lanes(acc, c0, table, e * qp + c0, wj)
+                        else:
+                            bad += 1
+                inv = np.float32(1.0) / wsum if wsum > 0 else np.float32(0.0)
+                for c in range(q):
+                    out[i, c] = acc[c] * inv
+        return bad
+
+    @njit(parallel=True, fastmath=False, cache=True, nogil=True)
+    def _nb_argmax(idx, w, table, q, labels, values):
+        """idx [M, S] int, w [M, S] f32|u16, table [K, QP] f32 padded, q <= QP real columns
+        -> labels [M] i64, values [M] f32; returns #live slots with bad ids."""
+        m, s = idx.shape
+        k, qp = table.shape
+        nblocks = (m + _BLOCK - 1) // _BLOCK
+        bad = 0
+        for b in prange(nblocks):
+            acc = np.empty(qp, dtype=np.float32)
+            for i in range(b * _BLOCK, min(m, (b + 1) * _BLOCK)):
+                for c in range(qp):
+                    acc[c] = 0.0
+                wsum = np.float32(0.0)
+                for j in range(s):
+                    wj = _weight(w[i, j])
+                    if wj > 0:
+                        e = idx[i, j]
+                        if np.uint64(e) < np.uint64(k):
+                            wsum += wj
+                            for c0 in range(0, qp, _LANES):  # acc += wj * table[e], 8 lanes at a time
+                                _axpy_lanes(acc, c0, table, e * qp + c0, wj)
+                        else:
+                            bad += 1
+                if wsum > 0:
+                    best = 0
+                    top = acc[0]
+                    for c in range(1, q):
+                        if acc[c] > top:
+                            top = acc[c]
+                            best = c
+                    labels[i] = best
+                    values[i] = top / wsum
+                else:
+                    labels[i] = -1
+                    values[i] = 0.0
+        return bad

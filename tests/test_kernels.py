@@ -1,0 +1,231 @@
+"""Sparse-field kernels (embodiedsplat.kernels) against a float64 per-row reference, both back ends."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from embodiedsplat import kernels
+from embodiedsplat.kernels import SparseFieldError, sparse_weighted_argmax, sparse_weighted_sum
+
+BACKENDS = kernels.available_backends()
+
+
+def reference(idx: np.ndarray, w: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """Plain per-row float64 evaluation of the contract: [M, Q] float64 (rows without live slot: 0)."""
+    m, s = idx.shape
+    out = np.zeros((m, table.shape[1]), dtype=np.float64)
+    t64 = table.astype(np.float64)
+    for i in range(m):
+        total = 0.0
+        for j in range(s):
+            wij = float(w[i, j])
+            if wij > 0:
+                total += wij
+                out[i] += wij * t64[idx[i, j]]
+        if total > 0:
+            out[i] /= total
+    return out
+
+
+def random_field(rng, m, s, k, q, dead=0.3, half=False, int64=False):
+    """Random caches: ids in [0, K) for live slots, garbage ids (-1, K + 7) in some dead slots."""
+    idx = rng.integers(0, k, size=(m, s))
+    w = rng.random((m, s)).astype(np.float32) + 1e-3
+    kill = rng.random((m, s)) < dead
+    w[kill] = 0.0
+    w[kill & (rng.random((m, s)) < 0.5)] = -1.0  # negative weights are dead too
+    garbage = kill & (rng.random((m, s)) < 0.5)
+    idx[garbage] = np.where(rng.random(int(garbage.sum())) < 0.5, -1, k + 7)
+    if m > 3:
+        w[:3] = 0.0  # some all-dead rows
+    table = rng.standard_normal((k, q)).astype(np.float32)
+    w_t = torch.from_numpy(w)
+    if half:
+        w_t = w_t.half()
+    idx_t = torch.from_numpy(idx.astype(np.int64 if int64 else np.int32))
+    return idx_t, w_t, torch.from_numpy(table)
+
+
+def as_ref(idx, w, table):
+    return reference(idx.numpy(), w.float().numpy(), table.double().numpy())
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("q", [1, 3, 20])
+@pytest.mark.parametrize("half", [False, True])
+def test_sum_matches_reference(backend, q, half):
+    rng = np.random.default_rng(q + 10 * half)
+    idx, w, table = random_field(rng, 3000, 5, 97, q, half=half)
+    got = sparse_weighted_sum(idx, w, table, backend=backend)
+    assert got.dtype == torch.float32 and got.shape == (3000, q)
+    ref = as_ref(idx, w, table)
+    np.testing.assert_allclose(got.numpy(), ref, rtol=1e-5, atol=1e-5)
+    assert np.all(got[:3].numpy() == 0.0)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("q", [1, 2, 20, 33])
+@pytest.mark.parametrize("half", [False, True])
+def test_argmax_matches_reference(backend, q, half):
+    rng = np.random.default_rng(100 + q + half)
+    idx, w, table = random_field(rng, 3000, 5, 61, q, half=half)
+    labels, values = sparse_weighted_argmax(idx, w, table, backend=backend)
+    assert labels.dtype == torch.int64 and values.dtype == torch.float32
+    ref = as_ref(idx, w, table)
+    live = (w.float() > 0).any(1).numpy()
+    assert np.all(labels.numpy()[~live] == -1) and np.all(values.numpy()[~live] == 0)
+    np.testing.assert_allclose(values.numpy()[live], ref[live].max(1), rtol=1e-5, atol=1e-5)
+    # the chosen label attains the maximum (ties and float32 rounding may pick another argmax)
+    chosen = ref[live, labels.numpy()[live]]
+    np.testing.assert_allclose(chosen, ref[live].max(1), rtol=1e-5, atol=1e-5)
+    assert (labels.numpy()[live] == ref[live].argmax(1)).mean() > 0.99
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_int64_ids_and_out_argument(backend):
+    rng = np.random.default_rng(7)
+    idx, w, table = random_field(rng, 500, 5, 40, 4, int64=True)
+    ref = as_ref(idx, w, table)
+    out = torch.full((500, 4), float("nan"))
+    res = sparse_weighted_sum(idx, w, table, out=out, backend=backend)
+    assert res is out
+    np.testing.assert_allclose(out.numpy(), ref, rtol=1e-5, atol=1e-5)
+    # a non-contiguous `out` (column slice of a wider buffer) is filled too
+    wide = torch.full((500, 8), -5.0)
+    res = sparse_weighted_sum(idx, w, table, out=wide[:, 2:6], backend=backend)
+    np.testing.assert_allclose(wide[:, 2:6].numpy(), ref, rtol=1e-5, atol=1e-5)
+    assert torch.all(wide[:, :2] == -5.0) and torch.all(wide[:, 6:] == -5.0)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_non_contiguous_inputs(backend):
+    rng = np.random.default_rng(11)
+    idx, w, table = random_field(rng, 800, 10, 50, 6)
+    idx_nc, w_nc = idx[::2, ::2], w[::2, ::2]  # strided views [400, 5]
+    table_nc = torch.from_numpy(np.asfortranarray(table.numpy()))  # column-major [K, Q]
+    assert not idx_nc.is_contiguous() and not table_nc.is_contiguous()
+    ref = as_ref(idx_nc.contiguous(), w_nc.contiguous(), table)
+    got = sparse_weighted_sum(idx_nc, w_nc, table_nc, backend=backend)
+    np.testing.assert_allclose(got.numpy(), ref, rtol=1e-5, atol=1e-5)
+    labels, values = sparse_weighted_argmax(idx_nc, w_nc, table_nc.t().contiguous().t(), backend=backend)
+    live = ref.any(1) | (w_nc > 0).any(1).numpy()
+    np.testing.assert_allclose(values.numpy()[live], ref[live].max(1), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_float16_weights_decode_exactly(backend):
+    # every positive finite binary16 value (normals and subnormals) as a weight, one slot per row:
+    # the renormalised sum must return the table entry exactly, and the dead encodings give 0
+    bits = np.arange(0, 1 << 16, dtype=np.uint16)
+    w16 = torch.from_numpy(bits.view(np.float16).copy()).reshape(-1, 1)  # [65536, 1]
+    idx = torch.zeros((65536, 1), dtype=torch.int32)
+    table = torch.tensor([[0.75]])
+    got = sparse_weighted_sum(idx, w16, table, backend=backend).numpy()[:, 0]
+    wf = w16.float().numpy()[:, 0]
+    live = wf > 0  # +0, negatives and NaNs are dead; +inf is live but inf/inf = nan
+    finite = live & np.isfinite(wf)
+    assert np.all(got[finite] == np.float32(0.75))
+    assert np.all(got[~live] == 0.0)
+    # two slots: ratio of decoded halves must equal the float32 arithmetic on decoded values
+    rng = np.random.default_rng(3)
+    w2 = torch.from_numpy(rng.random((4096, 2)).astype(np.float16))
+    w2[:100, 1] = torch.from_numpy(np.array([2.0**-20], np.float16))  # subnormal weights
+    idx2 = torch.tensor([[0, 1]], dtype=torch.int32).expand(4096, 2).contiguous()
+    table2 = torch.tensor([[1.0], [0.0]])
+    got2 = sparse_weighted_sum(idx2, w2, table2, backend=backend).numpy()[:, 0]
+    w2f = w2.double().numpy()
+    np.testing.assert_allclose(got2, w2f[:, 0] / w2f.sum(1), rtol=2e-7, atol=0)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_all_dead_and_empty(backend):
+    idx = torch.full((5, 5), -1, dtype=torch.int32)
+    w = torch.zeros((5, 5))
+    table = torch.ones((3, 4))
+    assert torch.all(sparse_weighted_sum(idx, w, table, backend=backend) == 0)
+    labels, values = sparse_weighted_argmax(idx, w, table, backend=backend)
+    assert torch.all(labels == -1) and torch.all(values == 0)
+    empty_i, empty_w = torch.zeros((0, 5), dtype=torch.int32), torch.zeros((0, 5))
+    assert sparse_weighted_sum(empty_i, empty_w, table, backend=backend).shape == (0, 4)
+    labels, values = sparse_weighted_argmax(empty_i, empty_w, table, backend=backend)
+    assert labels.shape == (0,) and values.shape == (0,)
+    # an empty codebook is fine while no slot is live
+    assert torch.all(sparse_weighted_sum(idx, w, torch.zeros((0, 2)), backend=backend) == 0)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_errors(backend):
+    idx = torch.zeros((4, 5), dtype=torch.int32)
+    w = torch.ones((4, 5))
+    table = torch.ones((3, 2))
+    bad = idx.clone()
+    bad[2, 1] = 3  # live slot with id == K
+    with pytest.raises(SparseFieldError, match="outside") as err:
+        sparse_weighted_sum(bad, w, table, backend=backend)
+    assert err.value.field == "idx"
+    bad[2, 1] = -2
+    with pytest.raises(SparseFieldError, match="outside"):
+        sparse_weighted_argmax(bad, w, table, backend=backend)
+    with pytest.raises(SparseFieldError, match="idx"):
+        sparse_weighted_sum(idx.float(), w, table, backend=backend)
+    with pytest.raises(SparseFieldError, match="w"):
+        sparse_weighted_sum(idx, w[:, :4], table, backend=backend)
+    with pytest.raises(SparseFieldError, match="table"):
+        sparse_weighted_sum(idx, w, table[0], backend=backend)
+    with pytest.raises(SparseFieldError, match="out"):
+        sparse_weighted_sum(idx, w, table, out=torch.empty((4, 3)), backend=backend)
+    with pytest.raises(SparseFieldError, match="table"):
+        sparse_weighted_argmax(idx, w, torch.ones((3, 0)), backend=backend)
+    with pytest.raises(SparseFieldError, match="backend"):
+        sparse_weighted_sum(idx, w, table, backend="cuda-magic")
+
+
+def test_zero_copy_views_of_torch_tensors():
+    idx = torch.zeros((10, 5), dtype=torch.int32)
+    w = torch.ones((10, 5), dtype=torch.float16)
+    ii, ww, _ = kernels._numpy_views(idx, w, torch.ones((1, 1)))
+    assert ii.ctypes.data == idx.data_ptr() and ww.ctypes.data == w.data_ptr()
+    assert ww.dtype == np.uint16
+
+
+@pytest.mark.skipif(len(BACKENDS) < 2, reason="numba is not installed: only the torch back end exists")
+def test_backends_agree_at_scale():
+    rng = np.random.default_rng(5)
+    idx, w, table = random_field(rng, 200_000, 5, 8700, 20, half=True)
+    a = sparse_weighted_sum(idx, w, table[:, :1], backend="numba")
+    b = sparse_weighted_sum(idx, w, table[:, :1], backend="torch")
+    torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    la, va = sparse_weighted_argmax(idx, w, table, backend="numba")
+    lb, vb = sparse_weighted_argmax(idx, w, table, backend="torch")
+    torch.testing.assert_close(va, vb, rtol=1e-5, atol=1e-6)
+    assert (la == lb).float().mean() > 0.999
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    m=st.integers(0, 40),
+    s=st.integers(1, 6),
+    k=st.integers(1, 30),
+    q=st.sampled_from([1, 2, 7, 8, 9, 20]),
+    dead=st.floats(0.0, 1.0),
+    half=st.booleans(),
+)
+def test_property_against_reference(seed, m, s, k, q, dead, half):
+    rng = np.random.default_rng(seed)
+    idx, w, table = random_field(rng, m, s, k, q, dead=dead, half=half)
+    ref = as_ref(idx, w, table)
+    live = (w.float() > 0).any(1).numpy()
+    for backend in BACKENDS:
+        got = sparse_weighted_sum(idx, w, table, backend=backend)
+        np.testing.assert_allclose(got.numpy(), ref, rtol=1e-5, atol=1e-5)
+        labels, values = sparse_weighted_argmax(idx, w, table, backend=backend)
+        assert np.all(labels.numpy()[~live] == -1)
+        if live.any():
+            np.testing.assert_allclose(values.numpy()[live], ref[live].max(1), rtol=1e-5, atol=1e-5)
+            chosen = ref[live, labels.numpy()[live]]
+            np.testing.assert_allclose(chosen, ref[live].max(1), rtol=1e-5, atol=1e-5)
