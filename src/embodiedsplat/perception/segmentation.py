@@ -112,7 +112,9 @@ class GeometricSegmenter:
         min_area: segments smaller than this fraction of the working image are absorbed.
         max_segments: at most this many segments are kept (the largest).
         color_refine: split planar segments with a Felzenszwalb colour over-segmentation.
-        planarity: a segment is planar when the norm of its mean unit normal exceeds this.
+        planar_deg, planar_fraction: a segment is planar when at least ``planar_fraction`` of its
+            normals lie within ``planar_deg`` of its mean normal; only planar segments are split
+            by colour.
         color_scale, color_sigma: Felzenszwalb parameters (scikit-image).
         color_min_width: colour pieces thinner than this (half-width, working-resolution pixels)
             are absorbed (strips along colour boundaries).
@@ -129,7 +131,8 @@ class GeometricSegmenter:
     min_area: float = 0.0015
     max_segments: int = 255
     color_refine: bool = False
-    planarity: float = 0.97
+    planar_deg: float = 20.0
+    planar_fraction: float = 0.7
     color_scale: float = 200.0
     color_sigma: float = 0.8
     color_min_width: float = 3.0
@@ -233,10 +236,12 @@ class GeometricSegmenter:
             return labels
         inside = labels >= 0
         has_n = inside & n_ok
-        lab = labels[has_n]
-        count = np.bincount(lab, minlength=m).astype(np.float64)
-        mean_n = np.stack([np.bincount(lab, weights=n[has_n][:, c], minlength=m) for c in range(3)], 1)
-        planar = np.linalg.norm(mean_n, axis=1) / np.maximum(count, 1) > self.planarity  # [m]
+        lab, nn = labels[has_n], n[has_n]  # [N], [N, 3]
+        mean_n = np.stack([np.bincount(lab, weights=nn[:, c], minlength=m) for c in range(3)], 1)
+        mean_n /= np.maximum(np.linalg.norm(mean_n, axis=1, keepdims=True), 1e-12)
+        aligned = (nn * mean_n[lab]).sum(1) > math.cos(math.radians(self.planar_deg))
+        frac = np.bincount(lab, weights=aligned, minlength=m) / np.maximum(np.bincount(lab, minlength=m), 1)
+        planar = frac >= self.planar_fraction  # [m]
         colour = felzenszwalb(rgb, scale=self.color_scale, sigma=self.color_sigma, min_size=min_area)
         split = inside & planar[np.maximum(labels, 0)]
         pair = np.where(split, labels.astype(np.int64) * (int(colour.max()) + 1) + colour, -1)
