@@ -214,3 +214,28 @@ def test_floater_removal_lowers_opacity_of_gaussians_in_front_of_surfaces():
     assert lowered >= int(floater.sum())
     assert (g.opacities[floater] < 0.5 * before[floater]).all()
     assert torch.equal(g.opacities[~floater], before[~floater])
+
+
+def test_local_gaussians_are_disks_on_the_surface():
+    """A tilted plane: every disk's thin axis is the plane normal, centres lie on the plane."""
+    from embodiedsplat.gaussians import local_gaussians
+    from embodiedsplat.geometry import matrix_from_quaternion
+
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    # plane n . X = 2 with n = normalise(0.3, -0.2, -1) (facing the camera); depth along each pixel ray
+    n = np.array([0.3, -0.2, -1.0]) / np.linalg.norm([0.3, -0.2, -1.0])
+    rays = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u)], -1)
+    depth = (-2.0 / (rays @ n)).astype(np.float32)
+    pose = np.eye(4)
+    pose[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]  # a camera rotated about z
+    pose[:3, 3] = [1.0, 2.0, 3.0]
+    f = Frame(np.zeros((H, W, 3), np.uint8), depth, K, pose)
+    lg = local_gaussians(f, MapConfig(), torch.device("cpu"))
+    R = torch.tensor(pose[:3, :3], dtype=torch.float32)
+    n_world = R @ torch.tensor(n, dtype=torch.float32)
+    thin = matrix_from_quaternion(lg.quats)[:, :, 2]  # the local z axis (smallest scale)
+    interior = (lg.confidence > 0.5)
+    assert float((thin[interior] @ n_world).abs().min()) > 0.999
+    on_plane = (lg.means - torch.tensor(pose[:3, 3], dtype=torch.float32)) @ R @ torch.tensor(n, dtype=torch.float32)
+    torch.testing.assert_close(on_plane, torch.full_like(on_plane, -2.0), atol=1e-4, rtol=0)
+    assert (lg.scales[:, 2] < lg.scales[:, 0]).all()

@@ -54,13 +54,17 @@ def _reference_algorithm1(g_idx, g_w, g_conf, l_idx, l_w, l_conf):
     P=st.integers(1, 40),
     seed=st.integers(0, 2**31 - 1),
     ties=st.booleans(),
+    presorted=st.booleans(),
 )
-def test_update_matches_per_gaussian_reference(L, P, seed, ties):
+def test_update_matches_per_gaussian_reference(L, P, seed, ties, presorted):
     g = torch.Generator().manual_seed(seed)
     g_w = torch.rand(P, L, generator=g, dtype=torch.float64)
     if ties:  # quantised weights produce ties: the stable order must match the reference
         g_w = (g_w * 4).round() / 4
     g_w[:, -1] = 0
+    if presorted:  # the map's caches are always sorted: exercises the insertion path
+        g_w = g_w.sort(dim=1, descending=True).values
+        g_w[:, -1] = 7.0  # the scratch slot's content must not matter
     g_idx = torch.randint(0, 1000, (P, L), generator=g)
     g_idx[:, -1] = 0
     g_conf = torch.rand(P, generator=g, dtype=torch.float64) * 5 + 0.01

@@ -8,7 +8,7 @@ import torch
 
 from .config import MapConfig
 from .frame import Frame
-from .geometry import quaternion_from_matrix
+from .geometry import quaternion_from_matrix, quaternion_multiply, quaternion_z_to
 
 
 class GaussianStore:
@@ -122,12 +122,12 @@ def strided_grid(height: int, width: int, stride: int) -> tuple[torch.Tensor, to
 def _surface_normals(points: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """Camera-space normals [h, w, 3] from a point grid [h, w, 3] by central differences.
 
-    Where a neighbour is missing the normal falls back to facing the camera. Normals point towards
-    the camera (n . p < 0).
+    At the image border the differences are one-sided (replicate padding); where a neighbour has no
+    depth the normal falls back to facing the camera. Normals point towards the camera (n . p < 0).
     """
     p = points
     pad = torch.nn.functional.pad(p.permute(2, 0, 1), (1, 1, 1, 1), mode="replicate").permute(1, 2, 0)
-    vpad = torch.nn.functional.pad(valid[None].float(), (1, 1, 1, 1))[0] > 0
+    vpad = torch.nn.functional.pad(valid[None].float(), (1, 1, 1, 1), mode="replicate")[0] > 0
     dx = pad[1:-1, 2:] - pad[1:-1, :-2]
     dy = pad[2:, 1:-1] - pad[:-2, 1:-1]
     ok = valid & vpad[1:-1, 2:] & vpad[1:-1, :-2] & vpad[2:, 1:-1] & vpad[:-2, 1:-1]
@@ -186,15 +186,10 @@ def local_gaussians(frame: Frame, config: MapConfig, device: torch.device) -> Lo
     R, t = pose[:3, :3], pose[:3, 3]
     means = p_cam @ R.T + t
 
-    # Local frame (t1, t2, n) with n the normal; t1 orthogonal to n built from the camera x-axis.
-    ref = torch.tensor([1.0, 0.0, 0.0], device=device).expand_as(n_cam)
-    alt = torch.tensor([0.0, 1.0, 0.0], device=device).expand_as(n_cam)
-    ref = torch.where((n_cam[:, :1].abs() > 0.9), alt, ref)
-    t1 = torch.cross(ref, n_cam, dim=-1)
-    t1 = t1 / t1.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    t2 = torch.cross(n_cam, t1, dim=-1)
-    R_local = torch.stack([t1, t2, n_cam], -1)  # columns
-    quats = quaternion_from_matrix(R @ R_local)
+    # Disk orientation: the local z axis along the surface normal (disks are isotropic in-plane, so
+    # the shortest rotation from +z is enough), then the camera-to-world rotation.
+    q_pose = quaternion_from_matrix(R[None])  # [1, 4]
+    quats = quaternion_multiply(q_pose, quaternion_z_to(-n_cam))
 
     focal = 0.5 * (K.fx + K.fy)
     footprint = 0.5 * s * dl / focal  # [N]

@@ -28,6 +28,34 @@ def quaternion_from_matrix(R: torch.Tensor) -> torch.Tensor:
     return torch.where(q[:, :1] < 0, -q, q)
 
 
+def quaternion_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product a * b of wxyz quaternions [..., 4] (broadcasting)."""
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        -1,
+    )
+
+
+def quaternion_z_to(axis: torch.Tensor) -> torch.Tensor:
+    """Unit quaternions [N, 4] (wxyz) of the shortest rotation taking +z onto unit vectors ``axis`` [N, 3].
+
+    q = normalise(1 + z.a, z x a) = normalise(1 + a_z, -a_y, a_x, 0); the antipodal case a = -z
+    (undefined axis) uses a half turn about x.
+    """
+    w = 1.0 + axis[:, 2]
+    q = torch.stack([w, -axis[:, 1], axis[:, 0], torch.zeros_like(w)], -1)
+    n = q.norm(dim=-1, keepdim=True)
+    flip = torch.tensor([0.0, 1.0, 0.0, 0.0], dtype=q.dtype, device=q.device)
+    return torch.where(n > 1e-6, q / n.clamp_min(1e-12), flip)
+
+
 def matrix_from_quaternion(q: torch.Tensor) -> torch.Tensor:
     """Quaternions [N, 4] (w, x, y, z; normalised here) -> rotation matrices [N, 3, 3]."""
     q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)

@@ -244,10 +244,13 @@ class OnlineMapper:
             return
         st = self.store
         wl, wg = local.confidence[li], st["confidence"][gi]
-        st["means"][gi] = weighted_mean(local.means[li], st["means"][gi], wl, wg)
-        st["colors"][gi] = weighted_mean(local.colors[li], st["colors"][gi], wl, wg)
-        st["scales"][gi] = weighted_mean(local.scales[li], st["scales"][gi], wl, wg)
-        st["opacities"][gi] = weighted_mean(local.opacities[li], st["opacities"][gi], wl, wg)
+        # eq. 2a for the centres and the decoded attributes, in one pass over a packed [P, 10] block
+        names = ("means", "colors", "scales", "opacities")
+        lo = torch.cat([local.means[li], local.colors[li], local.scales[li], local.opacities[li, None]], 1)
+        go = torch.cat([st["means"][gi], st["colors"][gi], st["scales"][gi], st["opacities"][gi, None]], 1)
+        fused = weighted_mean(lo, go, wl, wg)
+        for name, part in zip(names, fused.split([3, 3, 3, 1], dim=1)):
+            st[name][gi] = part.squeeze(1) if name == "opacities" else part
         st["quats"][gi] = fuse_quaternions(local.quats[li], st["quats"][gi], wl, wg)
         # Semantics (Algorithm 1) with the confidences before this fusion.
         P, S = gi.numel(), st["sem_idx"].shape[1]

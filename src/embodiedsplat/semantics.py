@@ -54,13 +54,26 @@ def update_sparse_caches(
     keep = torch.where(safe, gc / torch.where(safe, denom, torch.ones_like(denom)), torch.ones_like(denom))
     inject = torch.where(safe, lc / torch.where(safe, denom, torch.ones_like(denom)), torch.zeros_like(denom))
 
-    idx = g_idx.clone()
-    idx[:, -1] = torch.where(has_local, l_idx.to(idx.dtype), idx[:, -1])  # line 1-2
     w = gw * keep[:, None]  # line 3
-    w[:, -1] = inject * lw  # line 4
-    order = torch.argsort(w, dim=1, descending=True, stable=True)  # line 5
-    w = torch.gather(w, 1, order)
-    idx = torch.gather(idx, 1, order)
+    new_w = inject * lw  # line 4
+    new_i = l_idx.to(g_idx.dtype)  # line 1-2
+    head = w[:, :-1]
+    if bool((head[:, :-1] >= head[:, 1:]).all()):
+        # Lines 5-6 when the carried-over cache is already sorted (always true inside the map):
+        # a stable descending sort of [head, new] inserts ``new`` after every weight >= it.
+        pos = (head >= new_w[:, None]).sum(1, keepdim=True)  # [P, 1]
+        slot = torch.arange(w.shape[1], device=w.device)[None]  # [1, L]
+        src = (slot - (slot > pos).long()).clamp_max(w.shape[1] - 2)
+        w = torch.where(slot == pos, new_w[:, None], torch.gather(head, 1, src))
+        idx = torch.where(slot == pos, new_i[:, None], torch.gather(g_idx[:, :-1], 1, src))
+    else:
+        idx = g_idx.clone()
+        idx[:, -1] = new_i
+        w = w.clone()
+        w[:, -1] = new_w
+        order = torch.argsort(w, dim=1, descending=True, stable=True)  # line 5
+        w = torch.gather(w, 1, order)
+        idx = torch.gather(idx, 1, order)
     w[:, -1] = 0  # line 6
     idx[:, -1] = 0
     w = torch.where(has_local[:, None], w, gw)

@@ -1,0 +1,81 @@
+"""Fusion throughput: the 7-Scenes stream through OnlineMapper, perception excluded.
+
+Each frame gets synthetic instance ids (80x80 px blocks) and random unit features, so the codebook
+and Algorithm 1 run as they would with real perception. Only ``add_frame`` is timed (JPEG/PNG
+decoding is excluded). Usage: ``python bench/fusion.py [--frames N] [--json PATH]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import torch
+
+from embodiedsplat import MapConfig, OnlineMapper
+from embodiedsplat.datasets import SevenScenesDataset, default_data_root
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=default_data_root() / "7scenes-redkitchen")
+    ap.add_argument("--frames", type=int, default=1000)
+    ap.add_argument("--dim", type=int, default=512, help="feature dimension D of the synthetic features")
+    ap.add_argument("--stride", type=int, default=2)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args()
+
+    ds = SevenScenesDataset(args.data)
+    mapper = OnlineMapper(MapConfig(device=args.device, stride=args.stride))
+    gen = torch.Generator().manual_seed(0)
+    busy = key_busy = 0.0
+    stages: dict[str, float] = {}
+    n = min(args.frames, len(ds))
+    for i in range(n):
+        frame = ds[i]
+        ids = (torch.arange(frame.height)[:, None] // 80) * 8 + torch.arange(frame.width)[None, :] // 80
+        frame = frame.with_perception(ids, torch.randn(int(ids.max()) + 1, args.dim, generator=gen), "synthetic")
+        t = time.perf_counter()
+        report = mapper.add_frame(frame)
+        if args.device.startswith("cuda"):
+            torch.cuda.synchronize()
+        dt = time.perf_counter() - t
+        busy += dt
+        if report.keyframe:
+            key_busy += dt
+            for k, v in report.timings_ms.items():
+                stages[k] = stages.get(k, 0.0) + v
+    st = mapper.stats()
+    kf = st["keyframes"]
+    result = {
+        "frames": n,
+        "keyframes": kf,
+        "gaussians": st["num_gaussians"],
+        "codebook_size": st["codebook_size"],
+        "keyframes_per_s": kf / key_busy if key_busy else None,
+        "frames_per_s": n / busy,
+        "ms_per_keyframe": {k: v / max(kf, 1) for k, v in stages.items()},
+        "semantic_mb": st["memory"]["semantic_bytes"] / 1e6,
+        "geometry_mb": st["memory"]["geometry_bytes"] / 1e6,
+        "stride": args.stride,
+        "device": args.device,
+        "torch_threads": torch.get_num_threads(),
+        "machine": platform.processor() or platform.machine(),
+    }
+    print(f"{'metric':<28}{'value':>14}")
+    for k in ("frames", "keyframes", "gaussians", "codebook_size", "keyframes_per_s", "frames_per_s", "semantic_mb"):
+        v = result[k]
+        print(f"{k:<28}{v:>14.2f}" if isinstance(v, float) else f"{k:<28}{v:>14}")
+    for k, v in result["ms_per_keyframe"].items():
+        print(f"{'ms/keyframe ' + k:<28}{v:>14.2f}")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
