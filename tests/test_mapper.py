@@ -90,7 +90,7 @@ def _state_equal(a: dict, b: dict) -> bool:
     if isinstance(a, dict):
         return a.keys() == b.keys() and all(_state_equal(a[k], b[k]) for k in a)
     if isinstance(a, (list, tuple)):
-        return len(a) == len(b) and all(_state_equal(x, y) for x, y in zip(a, b))
+        return len(a) == len(b) and all(_state_equal(x, y) for x, y in zip(a, b, strict=True))
     return a == b
 
 

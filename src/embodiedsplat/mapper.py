@@ -249,7 +249,7 @@ class OnlineMapper:
         lo = torch.cat([local.means[li], local.colors[li], local.scales[li], local.opacities[li, None]], 1)
         go = torch.cat([st["means"][gi], st["colors"][gi], st["scales"][gi], st["opacities"][gi, None]], 1)
         fused = weighted_mean(lo, go, wl, wg)
-        for name, part in zip(names, fused.split([3, 3, 3, 1], dim=1)):
+        for name, part in zip(names, fused.split([3, 3, 3, 1], dim=1), strict=True):
             st[name][gi] = part.squeeze(1) if name == "opacities" else part
         st["quats"][gi] = fuse_quaternions(local.quats[li], st["quats"][gi], wl, wg)
         # Semantics (Algorithm 1) with the confidences before this fusion.
