@@ -77,7 +77,15 @@ def decode_depth(msg: pb.DepthImage, max_pixels: int) -> np.ndarray:
         if img.mode not in ("I;16", "I;16B", "I", "L"):
             raise FrameError("depth.data", f"PNG mode {img.mode}, expected a 16-bit greyscale PNG")
         raw = np.asarray(img)
-    return Frame.depth_from_uint16(raw, msg.scale or 1000.0).numpy()
+    return _metres(raw, msg.scale or 1000.0)
+
+
+def _metres(raw: np.ndarray, scale: float) -> np.ndarray:
+    """uint16 sensor units -> float32 metres; 0 and 65535 are holes (as Frame.depth_from_uint16, faster)."""
+    raw = raw.astype(np.uint16, copy=False)
+    out = (raw / float(scale)).astype(np.float32)  # same rounding as the engine
+    out[(raw == 0) | (raw == 65535)] = 0.0
+    return out
 
 
 def decode_frame(msg: pb.Frame, max_pixels: int = 4096 * 4096) -> Frame:

@@ -21,22 +21,23 @@ def top_k(means: torch.Tensor, scores: torch.Tensor, k: int) -> list[dict]:
 
 
 def region_boxes(means: torch.Tensor, scores: torch.Tensor, n_boxes: int = 3, quantile: float = 0.98,
-                 voxel: float = 0.05, min_count: int = 10, max_cells: int = 4_000_000) -> list[dict]:
+                 voxel: float = 0.05, min_count: int = 10, max_cells: int = 4_000_000,
+                 max_points: int = 50_000) -> list[dict]:
     """Axis-aligned boxes of the connected regions of high-scoring Gaussians.
 
-    Gaussians scoring above the ``quantile`` of the positive scores are voxelised at ``voxel``
+    The best ``1 - quantile`` of the positively scoring Gaussians (at most ``max_points``) are voxelised at ``voxel``
     metres; 26-connected components of at least ``min_count`` Gaussians are regions, ranked by
     their summed score. Returns up to ``n_boxes`` dicts (min, max, center, score = mean, count).
     """
     if n_boxes <= 0 or scores.numel() == 0:
         return []
-    pos = scores > 0
-    if int(pos.sum()) < min_count:
+    n_pos = int((scores > 0).sum())
+    if n_pos < min_count:
         return []
-    thr = torch.quantile(scores[pos].float()[:1_000_000], quantile).item()
-    sel = scores >= thr
+    k = min(max(min_count, int(np.ceil((1.0 - quantile) * n_pos))), max_points, n_pos)
+    val_t, sel = torch.topk(scores, k)                   # the best (1 - quantile) of the positive scores
     pts = means[sel].cpu().numpy().astype(np.float64)
-    val = scores[sel].cpu().numpy().astype(np.float64)
+    val = val_t.cpu().numpy().astype(np.float64)
     lo = pts.min(0)
     extent = pts.max(0) - lo
     while np.prod(np.floor(extent / voxel) + 1) > max_cells:

@@ -108,26 +108,29 @@ class Session:
     def __init__(self, client: Client, session_id: str):
         self.client = client
         self.id = session_id
+        # x-session-id lets a gateway pin every call of a session to one server (deploy/envoy.yaml)
+        self.metadata = (*client.metadata, ("x-session-id", session_id))
+        self.headers = {"x-session-id": session_id}
 
     def __repr__(self) -> str:
         return f"Session({self.id!r})"
 
     def info(self) -> pb.SessionInfo:
         """Session state over gRPC (includes ``last_seq``, the resume point)."""
-        return self.client.stub.GetSession(pb.GetSessionRequest(session_id=self.id), metadata=self.client.metadata)
+        return self.client.stub.GetSession(pb.GetSessionRequest(session_id=self.id), metadata=self.metadata)
 
     def stats(self) -> dict:
-        return self.client._json("GET", f"/v1/sessions/{self.id}")
+        return self.client._json("GET", f"/v1/sessions/{self.id}", headers=self.headers)
 
     def close(self, snapshot: bool = False) -> pb.SessionInfo:
         return self.client.stub.CloseSession(
-            pb.CloseSessionRequest(session_id=self.id, snapshot=snapshot), metadata=self.client.metadata
+            pb.CloseSessionRequest(session_id=self.id, snapshot=snapshot), metadata=self.metadata
         )
 
     def add_frame(self, frame: pb.Frame) -> pb.FrameAck:
         """Send one frame (unary); a bad frame raises ``grpc.RpcError`` INVALID_ARGUMENT."""
         frame.session_id = self.id
-        return self.client.stub.AddFrame(frame, metadata=self.client.metadata)
+        return self.client.stub.AddFrame(frame, metadata=self.metadata)
 
     def stream(
         self,
@@ -176,7 +179,7 @@ class Session:
                             pending.append(frame)
                         yield frame
 
-                call = self.client.stub.StreamFrames(requests(), metadata=self.client.metadata)
+                call = self.client.stub.StreamFrames(requests(), metadata=self.metadata)
                 try:
                     for ack in call:
                         with lock:
@@ -223,13 +226,13 @@ class Session:
             body["text"] = text
         else:
             body["texts"] = list(text)
-        return self.client._json("POST", f"/v1/sessions/{self.id}/query", json=body)
+        return self.client._json("POST", f"/v1/sessions/{self.id}/query", json=body, headers=self.headers)
 
     def segment(self, classes: list[str], *, labels: bool = False) -> dict:
         """Per-class Gaussian counts; with ``labels`` also per-Gaussian labels (numpy, via msgpack)."""
         r = self.client._request(
             "POST", f"/v1/sessions/{self.id}/segment", json={"classes": list(classes), "labels": labels},
-            headers={"Accept": "application/vnd.msgpack"},
+            headers={"Accept": "application/vnd.msgpack", **self.headers},
         )
         out = msgpack.unpackb(r.content)
         if labels:
@@ -240,7 +243,8 @@ class Session:
     def export(self, path: str | Path, format: str = "ply") -> Path:
         """Download the map (``ply``: 3DGS PLY with semantic properties; ``zip``: PLY + codebook)."""
         path = Path(path)
-        with self.client.http.stream("GET", f"/v1/sessions/{self.id}/export", params={"format": format}) as r:
+        with self.client.http.stream("GET", f"/v1/sessions/{self.id}/export", params={"format": format},
+                                      headers=self.headers) as r:
             if r.status_code >= 400:
                 r.read()
                 raise ServiceError(r.status_code, r.json())
@@ -250,7 +254,7 @@ class Session:
         return path
 
     def snapshot(self) -> dict:
-        return self.client._json("POST", f"/v1/sessions/{self.id}/snapshot")
+        return self.client._json("POST", f"/v1/sessions/{self.id}/snapshot", headers=self.headers)
 
     def delete(self) -> None:
-        self.client._request("DELETE", f"/v1/sessions/{self.id}")
+        self.client._request("DELETE", f"/v1/sessions/{self.id}", headers=self.headers)

@@ -1,0 +1,24 @@
+# EmbodiedSplat service: CPU image (torch CPU wheel). For CUDA, build FROM a CUDA runtime base with
+# the matching torch wheel and run one container per GPU (--device cuda).
+FROM python:3.11-slim
+
+ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 \
+    EMBODIEDSPLAT_DATA_DIR=/data EMBODIEDSPLAT_GRPC_PORT=50051 EMBODIEDSPLAT_HTTP_PORT=8080
+
+RUN useradd --create-home --uid 10001 splat && mkdir -p /data && chown splat /data
+WORKDIR /app
+COPY pyproject.toml README.md ./
+COPY src ./src
+COPY server ./server
+COPY client ./client
+COPY proto ./proto
+RUN pip install --index-url https://download.pytorch.org/whl/cpu torch==2.13.0 \
+ && pip install ./client ".[server]"
+
+USER splat
+VOLUME ["/data"]
+EXPOSE 50051 8080
+HEALTHCHECK --interval=15s --timeout=3s --start-period=60s --retries=3 \
+  CMD python -c "import urllib.request,sys; sys.exit(urllib.request.urlopen('http://127.0.0.1:8080/healthz', timeout=2).status != 200)"
+STOPSIGNAL SIGTERM
+ENTRYPOINT ["embodiedsplat-server"]

@@ -1,0 +1,157 @@
+"""Service benchmark: gRPC ingest throughput and REST query latency.
+
+    python bench/service.py --json bench-service.json [--frames 300] [--mapped-frames 60] [--clients 16]
+
+- ``ingest_fps_noop``: 640x480 RGB-D frames (7-Scenes JPEG + 16-bit PNG as stored, or synthetic raw
+  frames when the data is absent) through gRPC -> decode -> validate -> session queue -> no-op mapper.
+- ``ingest_fps``: the same with the real OnlineMapper (supplied perception, CPU unless --device).
+- ``query_p50_ms`` / ``query_p99_ms``: POST /v1/sessions/{id}/query (one embedding, top_k=10, 3 region
+  boxes) from ``--clients`` concurrent HTTP clients on a session of ~``--gaussians`` Gaussians, built
+  through the public API by streaming synthetic far-apart keyframes.
+Targets: ingest_fps_noop >= 200, query_p99_ms <= 100 (on the service machine, not a loaded dev box).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+from embodiedsplat_client import Client, encode_frame, iter_dataset, pb
+from embodiedsplat_server.app import ServiceThread
+from embodiedsplat_server.settings import Settings
+
+from embodiedsplat.datasets import default_data_root
+
+
+def _settings(tmp, **kw) -> Settings:
+    return Settings(**{"grpc_host": "127.0.0.1", "grpc_port": 0, "http_host": "127.0.0.1", "http_port": 0,
+                       "data_dir": tmp, "perception": "supplied", "log_level": "warning", "restore": False,
+                       "snapshot_on_shutdown": False, "queue_size": 32} | kw)
+
+
+def _frames(n: int) -> list[pb.Frame]:
+    root = default_data_root() / "7scenes-redkitchen"
+    if (root / "frame-000000.color.jpg").exists():
+        base = list(iter_dataset(root, limit=min(n, 200)))
+    else:  # synthetic raw frames of the same size
+        rng = np.random.default_rng(0)
+        base = [encode_frame(pose=np.eye(4), intrinsics=(585, 585, 320, 240),
+                             color=rng.integers(0, 255, (480, 640, 3), dtype=np.uint8),
+                             depth=np.full((480, 640), 1500, np.uint16)) for _ in range(10)]
+    out = []
+    for i in range(n):
+        f = pb.Frame()
+        f.CopyFrom(base[i % len(base)])
+        f.seq = i
+        out.append(f)
+    return out
+
+
+def _with_perception(frames, dim=16):
+    ids = np.zeros((480, 640), np.int32)
+    ids[:, 320:] = 1
+    ids[240:] += 2
+    for f in frames:
+        feats = np.eye(dim, dtype=np.float32)[[(f.seq // 20 + k) % dim for k in range(4)]]
+        f.perception.CopyFrom(pb.SuppliedPerception(instance_ids=ids.tobytes(), features=feats.tobytes(),
+                                                    num_instances=4, dim=dim, embedding_space="bench"))
+    return frames
+
+
+def ingest_fps(frames, **kw) -> float:
+    with tempfile.TemporaryDirectory() as tmp, ServiceThread(_settings(tmp, **kw)) as svc, \
+            Client(svc.grpc_target, svc.http_url) as c:
+        s = c.create_session()
+        s.stream(frames[:2])                          # warm-up (first keyframe, lazy init)
+        rest = frames[2:]
+        t = time.perf_counter()
+        result = s.stream(rest, max_in_flight=256)
+        dt = time.perf_counter() - t
+        assert len(result.acks) == len(rest) and not result.rejected, result.rejected[:1]
+        return len(rest) / dt
+
+
+def big_map_frames(target: int, dim: int, rng) -> list[pb.Frame]:
+    """Far-apart 640x480 keyframes (no fusion between them): ~76.8k Gaussians each at stride 2."""
+    n = max(1, int(np.ceil(target / (320 * 240))))
+    frames = []
+    yy, xx = np.mgrid[0:480, 0:640]
+    ids = ((yy // 120) * 4 + xx // 160).astype(np.int32)            # 16 instances per frame
+    depth = (1500 + 300 * np.sin(xx / 40.0) * np.cos(yy / 50.0)).astype(np.uint16)
+    for i in range(n):
+        pose = np.eye(4)
+        pose[0, 3] = 50.0 * i
+        feats = rng.standard_normal((16, dim)).astype(np.float32)
+        rgb = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)
+        frames.append(encode_frame(seq=i, pose=pose, intrinsics=(585, 585, 320, 240), color=rgb, depth=depth,
+                                   instance_ids=ids, instance_features=feats, embedding_space="bench"))
+    return frames
+
+
+def query_latency(gaussians: int, clients: int, requests: int, dim: int, device: str) -> dict:
+    rng = np.random.default_rng(0)
+    with tempfile.TemporaryDirectory() as tmp, ServiceThread(_settings(tmp, device=device)) as svc, \
+            Client(svc.grpc_target, svc.http_url) as c:
+        s = c.create_session()
+        s.stream(big_map_frames(gaussians, dim, rng), max_in_flight=4)
+        m = s.stats()["num_gaussians"]
+        lat: list[float] = []
+        lock = threading.Lock()
+        queries = rng.standard_normal((clients * requests, dim)).astype(np.float32)
+
+        def worker(k):
+            with httpx.Client(base_url=svc.http_url, timeout=120) as h:
+                for j in range(requests):
+                    body = {"embedding": queries[k * requests + j].tolist(), "top_k": 10, "boxes": 3}
+                    t = time.perf_counter()
+                    r = h.post(f"/v1/sessions/{s.id}/query", json=body)
+                    ms = (time.perf_counter() - t) * 1e3
+                    r.raise_for_status()
+                    with lock:
+                        lat.append(ms)
+
+        s.query(embedding=queries[0].tolist())      # warm-up
+        threads = [threading.Thread(target=worker, args=(k,)) for k in range(clients)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        lat.sort()
+        return {"query_gaussians": m, "query_clients": clients, "query_requests": len(lat),
+                "query_p50_ms": statistics.median(lat), "query_p99_ms": lat[min(len(lat) - 1, int(0.99 * len(lat)))]}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--frames", type=int, default=300, help="frames for the no-op ingest run")
+    p.add_argument("--mapped-frames", type=int, default=60, help="frames for the real-mapper ingest run")
+    p.add_argument("--gaussians", type=int, default=1_000_000)
+    p.add_argument("--clients", type=int, default=16)
+    p.add_argument("--requests", type=int, default=10, help="queries per client")
+    p.add_argument("--dim", type=int, default=512)
+    p.add_argument("--device", default="cpu")
+    args = p.parse_args(argv)
+    out = {"device": args.device}
+    out["ingest_fps_noop"] = ingest_fps(_frames(args.frames), mapper="noop")
+    print(f"ingest_fps_noop {out['ingest_fps_noop']:.1f}", flush=True)
+    out["ingest_fps"] = ingest_fps(_with_perception(_frames(args.mapped_frames)), device=args.device)
+    print(f"ingest_fps {out['ingest_fps']:.1f}", flush=True)
+    out |= query_latency(args.gaussians, args.clients, args.requests, args.dim, args.device)
+    print(f"query on {out['query_gaussians']} Gaussians: p50 {out['query_p50_ms']:.1f} ms, "
+          f"p99 {out['query_p99_ms']:.1f} ms", flush=True)
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
