@@ -239,3 +239,25 @@ def test_local_gaussians_are_disks_on_the_surface():
     on_plane = (lg.means - torch.tensor(pose[:3, 3], dtype=torch.float32)) @ R @ torch.tensor(n, dtype=torch.float32)
     torch.testing.assert_close(on_plane, torch.full_like(on_plane, -2.0), atol=1e-4, rtol=0)
     assert (lg.scales[:, 2] < lg.scales[:, 0]).all()
+
+
+def test_cpu_kernels_match_the_torch_reference(redkitchen_dir):
+    """The numba pairing/fusion kernels and the torch code (the CUDA path) build the same map."""
+    from embodiedsplat.datasets import SevenScenesDataset
+
+    ds = SevenScenesDataset(redkitchen_dir)
+    fast, ref = OnlineMapper(MapConfig()), OnlineMapper(MapConfig(cpu_kernels=False))
+    for i in range(0, 120, 6):
+        f = synthetic_perception(ds[i], i)
+        ra, rb = fast.add_frame(f), ref.add_frame(f)
+        assert abs(ra.num_fused - rb.num_fused) <= 2 + ra.num_fused // 1000
+    a, b = fast.gaussians(), ref.gaussians()
+    assert abs(len(a) - len(b)) <= len(b) // 500
+    n = min(len(a), len(b))
+    close = (a.means[:n] - b.means[:n]).norm(dim=1) < 1e-4
+    assert float(close.float().mean()) > 0.99
+    both = close
+    torch.testing.assert_close(a.confidence[:n][both], b.confidence[:n][both], atol=1e-4, rtol=1e-4)
+    same_idx = (a.sem_idx[:n][both] == b.sem_idx[:n][both]).all(1)
+    assert float(same_idx.float().mean()) > 0.99
+    torch.testing.assert_close(a.sem_w[:n][both][same_idx], b.sem_w[:n][both][same_idx], atol=1e-5, rtol=1e-4)

@@ -47,6 +47,10 @@ class MapConfig:
     min_confidence: float = 0.05
     """Lower clamp of omega so that fusion weights never vanish."""
 
+    cpu_kernels: bool = True
+    """Use the numba kernels of ``fusion_cpu`` for pairing and fusion on CPU maps (the torch code is
+    the reference and runs on other devices or when this is off)."""
+
     # --- pairing (supp. A.2 "Gaussians Fusion", broader fusion) ---
     fuse_delta_ratio: float = 0.05
     fuse_delta_min: float = 0.1

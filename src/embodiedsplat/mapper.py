@@ -8,7 +8,7 @@ from dataclasses import asdict, dataclass, field
 
 import torch
 
-from . import semantics
+from . import fusion_cpu, semantics
 from .config import MapConfig
 from .errors import EmbeddingSpaceError, FrameError, StateError
 from .frame import Frame, Intrinsics
@@ -104,6 +104,7 @@ class OnlineMapper:
         self.dense: GaussianStore | None = None  # [M, D] features in semantic_mode="dense"
         self.keyframes = KeyframeSelector(self.config.keyframe_distance, self.config.warmup_frames)
         self.views: list[_View] = []
+        self._cpu_kernels = self.config.cpu_kernels and self.device.type == "cpu"
         self.frames_received = 0
         self.num_keyframes = 0
         self.num_skipped = 0
@@ -233,16 +234,24 @@ class OnlineMapper:
         if len(self.store) == 0 or len(local) == 0:
             return empty, empty
         h, w = local.grid
-        gidx, cell, z = project_to_grid(self.store["means"], frame.pose, frame.intrinsics, local.grid, self.config.stride)
-        if gidx.numel() == 0:
-            return empty, empty
-        zmin, owner = nearest_per_cell(gidx, cell, z, h * w)
+        if self._cpu_kernels:
+            zmin, owner = fusion_cpu.nearest_per_cell_cpu(
+                self.store["means"], frame.pose, frame.intrinsics, local.grid, self.config.stride
+            )
+        else:
+            gidx, cell, z = project_to_grid(self.store["means"], frame.pose, frame.intrinsics, local.grid, self.config.stride)
+            if gidx.numel() == 0:
+                return empty, empty
+            zmin, owner = nearest_per_cell(gidx, cell, z, h * w)
         return broader_fusion_pairs(local.depth, local.cell, zmin, owner, self.config)
 
     def _fuse(self, local: LocalGaussians, li: torch.Tensor, gi: torch.Tensor, l_idx: torch.Tensor, feats) -> None:
         if li.numel() == 0:
             return
         st = self.store
+        if self._cpu_kernels and st["sem_w"].dtype == torch.float32 and self.dense is None:
+            fusion_cpu.fuse_pairs_cpu(st, local, li, gi, l_idx)
+            return
         wl, wg = local.confidence[li], st["confidence"][gi]
         # eq. 2a for the centres and the decoded attributes, in one pass over a packed [P, 10] block
         names = ("means", "colors", "scales", "opacities")
