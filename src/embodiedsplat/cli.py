@@ -1,0 +1,130 @@
+"""``embodiedsplat`` console script.
+
+``embodiedsplat eval SCENE_DIR --gt LABELS.ply --classes CLASSES.txt [--perception NAME] [--json PATH]``
+streams a scene through the mapper and prints mIoU, mACC, per-class IoU, map size, semantic memory
+and frames per second. ``embodiedsplat synth OUT_DIR --seed N`` writes a labelled synthetic scene.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from .config import MapConfig
+from .errors import EmbodiedSplatError
+
+
+def build_perception(name: str | None, scene_dir: str | Path, device: str = "cpu", faults: dict | None = None,
+                     seed: int = 0):
+    """``"simulated"`` (label images of ``scene_dir``), any registered backend name, or None."""
+    if name is None or name == "none":
+        return None
+    if name == "simulated":
+        from .synthetic.perception import Faults, SimulatedPerception
+
+        return SimulatedPerception(scene_dir, Faults.from_dict(faults or {}), seed, device=device)
+    from .perception import create_perception
+
+    return create_perception(name, device=device)
+
+
+def stream(mapper, frames, max_frames: int | None = None) -> dict:
+    """Feed frames to ``mapper``; returns frame count, wall seconds and frames per second."""
+    n, t0 = 0, time.perf_counter()
+    for frame in frames:
+        if max_frames is not None and n >= max_frames:
+            break
+        mapper.add_frame(frame)
+        n += 1
+    dt = time.perf_counter() - t0
+    return {"frames": n, "seconds": dt, "fps": n / dt if dt > 0 else 0.0}
+
+
+def run_eval(args) -> dict:
+    from .datasets import open_dataset, read_class_list, read_labelled_ply
+    from .evaluation import class_subset, evaluate_map
+    from .mapper import OnlineMapper
+
+    faults = json.loads(args.faults) if args.faults else None
+    perception = build_perception(args.perception, args.scene, args.device, faults, args.seed)
+    if perception is None:
+        raise EmbodiedSplatError("eval needs --perception (e.g. 'simulated' or a backend name) for semantics")
+    dataset = open_dataset(args.scene, **({"step": args.step} if args.step > 1 else {}))
+    config = MapConfig(device=args.device, cache_length=args.cache_length, semantic_mode=args.semantic_mode)
+    mapper = OnlineMapper(config, perception=perception)
+    run = stream(mapper, dataset, args.max_frames)
+    gt = read_labelled_ply(args.gt)
+    names = read_class_list(args.classes)
+    ids, class_names = class_subset(args.subset, names)
+    res = evaluate_map(mapper, gt, ids, class_names, perception.encode_text, args.template, args.cutoff)
+    stats = mapper.stats()
+    out = {
+        "scene": str(args.scene), "perception": args.perception, "subset": args.subset,
+        "miou": res.scores.miou, "macc": res.scores.macc, "coverage": res.scores.coverage,
+        "per_class": res.scores.per_class, "num_points": res.num_points,
+        "num_gaussians": stats["num_gaussians"], "codebook_size": stats["codebook_size"],
+        "semantic_bytes": stats["memory"]["semantic_bytes"], "memory": stats["memory"],
+        "frames": run["frames"], "fps": run["fps"], "timings_ms": res.timings_ms,
+        "config": {"cache_length": args.cache_length, "semantic_mode": args.semantic_mode},
+    }
+    print(res.scores.table())
+    print(f"mIoU {100 * res.scores.miou:.2f}  mACC {100 * res.scores.macc:.2f}  coverage {res.scores.coverage:.3f}")
+    print(f"Gaussians {out['num_gaussians']}  codebook {out['codebook_size']}  semantic memory "
+          f"{out['semantic_bytes'] / 2**20:.2f} MiB  frames {run['frames']}  {run['fps']:.2f} fps")
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1))
+    return out
+
+
+def run_synth(args) -> None:
+    from .synthetic import SceneSpec, generate_scene
+
+    spec = SceneSpec(seed=args.seed, room_type=args.room_type, n_frames=args.frames, width=args.width,
+                     height=args.height)
+    g = generate_scene(args.out, spec)
+    print(f"wrote {g.root}: {args.frames} frames, {g.num_points} GT points ({g.gt_path.name}, {g.classes_path.name})")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="embodiedsplat", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    ev = sub.add_parser("eval", help="3D semantic segmentation (mIoU / mACC) of a scene")
+    ev.add_argument("scene", help="scene folder (ScanNet export, Replica, TUM or 7-Scenes layout)")
+    ev.add_argument("--gt", required=True, help="labelled PLY (x y z label)")
+    ev.add_argument("--classes", required=True, help="class list (id<TAB>name per line)")
+    ev.add_argument("--perception", default="simulated", help="'simulated' or a perception backend name")
+    ev.add_argument("--faults", default=None, help='simulated faults as JSON, e.g. \'{"confusion": 0.2}\'')
+    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--subset", default="19", help="19, 15, 10 (NYU40 subsets of the paper) or all")
+    ev.add_argument("--template", default="a {} in a photo.", help="prompt template")
+    ev.add_argument("--cache-length", type=int, default=6, help="L of the sparse caches")
+    ev.add_argument("--semantic-mode", default="sparse", choices=["sparse", "dense"])
+    ev.add_argument("--cutoff", type=float, default=3.0, help="annotation support (standard deviations)")
+    ev.add_argument("--step", type=int, default=1, help="use every N-th frame")
+    ev.add_argument("--max-frames", type=int, default=None)
+    ev.add_argument("--device", default="cpu")
+    ev.add_argument("--json", default=None, help="write the results here")
+    sy = sub.add_parser("synth", help="write a labelled synthetic scene (ScanNet export layout)")
+    sy.add_argument("out")
+    sy.add_argument("--seed", type=int, default=0)
+    sy.add_argument("--frames", type=int, default=100)
+    sy.add_argument("--width", type=int, default=320)
+    sy.add_argument("--height", type=int, default=240)
+    sy.add_argument("--room-type", default=None)
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "eval":
+            run_eval(args)
+        else:
+            run_synth(args)
+    except EmbodiedSplatError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
