@@ -136,19 +136,14 @@ class CLIPFamilyExtractor:
         """MaskCLIP per-patch embeddings: [1, 3, h, w] (multiples of the patch) -> [h/p, w/p, D] unit."""
         vm = self.model.vision_model
         gh, gw = x.shape[-2] // self.patch, x.shape[-1] // self.patch
-        h = vm.embeddings(self._normalize(x), interpolate_pos_encoding=True)
-        layers = vm.encoder.layers
+        out = vm(pixel_values=self._normalize(x), interpolate_pos_encoding=True, output_hidden_states=True)
         if self.family == "clip":
-            h = vm.pre_layrnorm(h)
-            for layer in layers[:-1]:
-                h = layer(h, None)
-            last = layers[-1]
+            h = out.hidden_states[-2]  # input of the last encoder block
+            last = vm.encoder.layers[-1]
             v = last.self_attn.out_proj(last.self_attn.v_proj(last.layer_norm1(h)))
             emb = self.model.visual_projection(vm.post_layernorm(v))[:, 1:]  # drop CLS
         else:
-            for layer in layers:
-                h = layer(h, None)
-            h = vm.post_layernorm(h)
+            h = out.last_hidden_state  # already post-layernormed
             head = vm.head
             E = h.shape[-1]
             att = head.attention

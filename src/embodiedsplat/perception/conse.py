@@ -64,9 +64,10 @@ class EfficientNetLite0(nn.Module):
 
     Args:
         weights_path: the ``.pth`` state dict; default: the packaged file.
+        channels_last: run the convolutions in NHWC memory format (faster on CPU with oneDNN).
     """
 
-    def __init__(self, weights_path=None):
+    def __init__(self, weights_path=None, channels_last: bool = True):
         super().__init__()
         try:
             from efficientnet_lite_pytorch import EfficientNet
@@ -110,13 +111,19 @@ class EfficientNetLite0(nn.Module):
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).reshape(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).reshape(1, 3, 1, 1), persistent=False)
         self.requires_grad_(False)
+        self.channels_last = bool(channels_last)
+        if self.channels_last:
+            self.net.to(memory_format=torch.channels_last)
 
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
         """[B, 3, h, w] RGB in [0, 1] -> ImageNet-normalised input."""
         return (x - self.mean) / self.std
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net.extract_features(self.normalize(x))
+        x = self.normalize(x)
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        return self.net.extract_features(x)
 
     def classify(self, f: torch.Tensor) -> torch.Tensor:
         return self.net._fc(f)

@@ -19,7 +19,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from scipy import ndimage
 
 from ..errors import ConfigError
 from ..frame import Frame
@@ -28,23 +27,17 @@ __all__ = ["GeometricSegmenter", "ColorSegmenter", "compact_labels"]
 
 
 def compact_labels(labels: np.ndarray) -> np.ndarray:
-    """Relabel ids >= 0 to 0..M-1 in order of first appearance in raster order; -1 stays -1.
+    """Relabel the ids >= 0 that occur to 0..M-1, keeping their order; negatives become -1.
 
-    Args:
-        labels: [H, W] integer labels, negative = none.
-    Returns:
-        [H, W] int64.
+    O(N) (a bincount, no sort). Args: labels [H, W] integer. Returns [H, W] int64.
     """
-    flat = labels.reshape(-1).astype(np.int64)
-    valid = flat >= 0
-    out = np.full(flat.shape, -1, dtype=np.int64)
-    if valid.any():
-        values = flat[valid]
-        uniq, first, inv = np.unique(values, return_index=True, return_inverse=True)
-        rank = np.empty(len(uniq), dtype=np.int64)
-        rank[np.argsort(first, kind="stable")] = np.arange(len(uniq))
-        out[valid] = rank[inv]
-    return out.reshape(labels.shape)
+    lab = labels.astype(np.int64, copy=False)
+    valid = lab >= 0
+    if not valid.any():
+        return np.full(lab.shape, -1, dtype=np.int64)
+    present = np.bincount(lab[valid]) > 0
+    remap = np.cumsum(present) - 1  # old id -> new id (for present ids)
+    return np.where(valid, remap[np.maximum(lab, 0)], -1).astype(np.int64)
 
 
 def _working_grid(H: int, W: int, max_side: int) -> tuple[int, np.ndarray, np.ndarray]:
@@ -66,6 +59,8 @@ def _absorb_small(labels: np.ndarray, valid: np.ndarray, min_area: int, max_segm
     Returns:
         [h, w] int64, -1 outside ``valid``; compacted 0..M-1 inside.
     """
+    from scipy import ndimage
+
     area = np.bincount(labels.reshape(-1), minlength=1)
     area[0] = 0
     keep = area >= min_area
@@ -81,12 +76,13 @@ def _absorb_small(labels: np.ndarray, valid: np.ndarray, min_area: int, max_segm
     if (hole & valid).any():
         _, (ri, ci) = ndimage.distance_transform_edt(hole, return_indices=True)
         lab = lab[ri, ci]
-    lab = np.where(valid, lab, -1)
-    return compact_labels(np.where(lab > 0, lab, -1))
+    return compact_labels(np.where(valid & (lab > 0), lab, -1))
 
 
 def _box_mean(x: np.ndarray, w: np.ndarray, radius: int) -> np.ndarray:
     """Hole-aware box filter: mean of ``x`` over valid (``w`` > 0) pixels in a (2r+1)^2 window."""
+    from scipy import ndimage
+
     if radius <= 0:
         return x
     size = 2 * radius + 1
@@ -161,6 +157,8 @@ class GeometricSegmenter:
 
     def segment(self, frame: Frame) -> torch.Tensor:
         """Instance ids [H, W] int64 (-1 = no depth / no instance), ids 0..M-1."""
+        from scipy import ndimage
+
         H, W = frame.height, frame.width
         s, rows, cols = _working_grid(H, W, self.max_side)
         depth_full = frame.depth.cpu().numpy()
@@ -229,6 +227,7 @@ class GeometricSegmenter:
         return edge | ~valid
 
     def _refine_color(self, labels, valid, rgb, n, n_ok, min_area: int) -> np.ndarray:
+        from scipy import ndimage
         from skimage.segmentation import felzenszwalb
 
         m = int(labels.max()) + 1

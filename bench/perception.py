@@ -1,0 +1,104 @@
+"""Perception per-frame cost on CPU: segmenters, ConSE dense / crops features, text encoding.
+
+Real 7-Scenes frames at 640x480 and resized to 512x384 (the issue's target resolution).
+Creation (model loading, class-name embeddings) is excluded and reported separately.
+Usage: ``python bench/perception.py [--frames N] [--repeats R] [--threads T] [--json PATH]``.
+Target: default segmenter + dense features <= 150 ms per 512x384 frame on a 2-core CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from _common import add_json_argument, machine_info, print_table, time_ms, write_json
+from PIL import Image
+
+from embodiedsplat.datasets import SevenScenesDataset, default_data_root
+from embodiedsplat.frame import Frame
+from embodiedsplat.perception import ColorSegmenter, GeometricSegmenter, create_perception
+
+PROMPTS = [
+    "chair", "table", "coffee mug", "cup", "book", "magazine", "television", "sink", "cupboard", "wall",
+    "floor", "window", "door", "keyboard", "monitor", "bottle", "plant", "lamp", "shelf", "kettle",
+]
+
+
+def resized(frame: Frame, W: int, H: int) -> Frame:
+    """The frame at W x H (bilinear colour, nearest depth, scaled intrinsics)."""
+    if (frame.width, frame.height) == (W, H):
+        return frame
+    rgb = np.asarray(Image.fromarray(frame.rgb.numpy()).resize((W, H), Image.BILINEAR))
+    depth = np.asarray(Image.fromarray(frame.depth.numpy()).resize((W, H), Image.NEAREST))
+    K = frame.intrinsics.scaled(W / frame.width, H / frame.height)
+    return Frame(rgb, depth.astype(np.float32), K, frame.pose, frame.timestamp)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=default_data_root() / "7scenes-redkitchen")
+    ap.add_argument("--frames", type=int, default=4, help="distinct frames (spread over the sequence)")
+    ap.add_argument("--repeats", type=int, default=3, help="timed runs per frame")
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    ap.add_argument("--device", default="cpu")
+    add_json_argument(ap)
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+
+    ds = SevenScenesDataset(args.data)
+    idx = np.linspace(0, len(ds) - 1, args.frames).round().astype(int)
+    frames = [ds[int(i)] for i in idx]
+
+    with tempfile.TemporaryDirectory() as cache:
+        t0 = time.perf_counter()
+        dense = create_perception("conse-dense", device=args.device, cache_dir=cache)
+        create_dense_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        crops = create_perception("conse-crops", device=args.device, cache_dir=cache)
+        create_crops_s = time.perf_counter() - t0
+
+    geo, geo_colour, colour = GeometricSegmenter(), GeometricSegmenter(color_refine=True), ColorSegmenter()
+    results: dict = {"machine": machine_info(), "frames": [int(i) for i in idx], "repeats": args.repeats,
+                     "create_conse_dense_s": create_dense_s, "create_conse_crops_cached_s": create_crops_s}
+    rows = []
+    for W, H in ((640, 480), (512, 384)):
+        fr = [resized(f, W, H) for f in frames]
+        ids = [geo.segment(f) for f in fr]
+
+        def over_frames(fn, fr=fr, ids=ids):
+            stats = [time_ms(lambda f=f, i=i: fn(f, i), args.repeats) for f, i in zip(fr, ids, strict=True)]
+            wall = float(np.median([s["median_ms"] for s in stats]))
+            return wall, float(np.median([s["cpu_median_ms"] for s in stats]))
+
+        r = {}
+        r["segment_ms"], r["segment_cpu_ms"] = over_frames(lambda f, i: geo.segment(f))
+        r["segment_color_refine_ms"], _ = over_frames(lambda f, i: geo_colour.segment(f))
+        r["segment_color_only_ms"], _ = over_frames(lambda f, i: colour.segment(f))
+        r["features_dense_ms"], r["features_dense_cpu_ms"] = over_frames(lambda f, i: dense.extractor.extract(f, i))
+        r["features_crops_ms"], _ = over_frames(lambda f, i: crops.extractor.extract(f, i))
+        r["process_dense_ms"], _ = over_frames(lambda f, i: dense.process(f))
+        r["text_20_prompts_ms"] = time_ms(lambda: dense.encode_text(PROMPTS), args.repeats)["median_ms"]
+        r["segments_median"] = float(np.median([int(i.max()) + 1 for i in ids]))
+        r["segment_plus_dense_ms"] = r["segment_ms"] + r["features_dense_ms"]
+        results[f"{W}x{H}"] = r
+        rows.append([f"{W}x{H}", r["segment_ms"], r["features_dense_ms"], r["features_crops_ms"],
+                     r["segment_plus_dense_ms"], r["process_dense_ms"], r["text_20_prompts_ms"],
+                     r["segment_color_refine_ms"], r["segment_color_only_ms"], r["segments_median"]])
+    # the issue's headline keys: the 512x384 figures
+    for k in ("segment_ms", "features_dense_ms", "features_crops_ms", "text_20_prompts_ms", "segment_plus_dense_ms"):
+        results[k] = results["512x384"][k]
+    results["target_ms"] = 150.0
+    results["meets_target"] = results["segment_plus_dense_ms"] <= 150.0
+    print_table(rows, ["res", "segment", "dense", "crops", "seg+dense", "process", "text20", "seg+colour",
+                       "colour-only", "segments"])
+    print(f"machine: {results['machine']}  (median ms; a loaded machine inflates wall time)")
+    write_json(args.json, results)
+
+
+if __name__ == "__main__":
+    main()
