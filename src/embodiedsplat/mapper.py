@@ -216,8 +216,9 @@ class OnlineMapper:
 
     def _finish(self, report: FrameReport, timings: dict, t0: float) -> FrameReport:
         timings["total"] = (time.perf_counter() - t0) * 1e3
+        prefix = "keyframe." if report.keyframe else "skipped."
         for k, v in timings.items():
-            self.totals_ms[k] = self.totals_ms.get(k, 0.0) + v
+            self.totals_ms[prefix + k] = self.totals_ms.get(prefix + k, 0.0) + v
         report.timings_ms = timings
         report.num_gaussians = len(self.store)
         report.codebook_size = len(self.codebook)
@@ -409,7 +410,11 @@ class OnlineMapper:
                 "dense_equivalent_bytes": dense_equiv,
                 "compression_ratio": (dense_equiv / semantic) if semantic else None,
             },
-            "mean_ms": {k: v / max(self.frames_received, 1) for k, v in self.totals_ms.items()},
+            # mean milliseconds per stage: "keyframe.<stage>" over keyframes, "skipped.<stage>" over skipped frames
+            "mean_ms": {
+                k: v / max(self.num_keyframes if k.startswith("keyframe.") else self.num_skipped, 1)
+                for k, v in self.totals_ms.items()
+            },
         }
 
     def state_dict(self) -> dict:
