@@ -229,3 +229,17 @@ def test_property_against_reference(seed, m, s, k, q, dead, half):
             np.testing.assert_allclose(values.numpy()[live], ref[live].max(1), rtol=1e-5, atol=1e-5)
             chosen = ref[live, labels.numpy()[live]]
             np.testing.assert_allclose(chosen, ref[live].max(1), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device: the torch path is tested on CPU above")
+def test_cuda_uses_torch_path_and_matches_reference():
+    rng = np.random.default_rng(9)
+    idx, w, table = random_field(rng, 5000, 5, 300, 20, half=True)
+    ref = as_ref(idx, w, table)
+    got = sparse_weighted_sum(idx.cuda(), w.cuda(), table.cuda())
+    assert got.device.type == "cuda"
+    np.testing.assert_allclose(got.cpu().numpy(), ref, rtol=1e-5, atol=1e-5)
+    labels, values = sparse_weighted_argmax(idx.cuda(), w.cuda(), table.cuda())
+    live = (w.float() > 0).any(1).numpy()
+    np.testing.assert_allclose(values.cpu().numpy()[live], ref[live].max(1), rtol=1e-5, atol=1e-5)
+    assert np.all(labels.cpu().numpy()[~live] == -1)
