@@ -243,3 +243,37 @@ def test_cuda_uses_torch_path_and_matches_reference():
     live = (w.float() > 0).any(1).numpy()
     np.testing.assert_allclose(values.cpu().numpy()[live], ref[live].max(1), rtol=1e-5, atol=1e-5)
     assert np.all(labels.cpu().numpy()[~live] == -1)
+
+
+@pytest.mark.skipif(len(BACKENDS) < 2, reason="numba is not installed")
+def test_concurrent_calls_from_threads():
+    # the service calls queries from a thread pool; the kernels release the GIL (nogil=True)
+    from concurrent.futures import ThreadPoolExecutor
+
+    rng = np.random.default_rng(21)
+    fields = [random_field(rng, 20_000, 5, 100, q, half=bool(q % 2)) for q in (1, 3, 20, 1)]
+    refs = [sparse_weighted_sum(*f) for f in fields]
+    with ThreadPoolExecutor(4) as pool:
+        for _ in range(3):
+            got = list(pool.map(lambda f: sparse_weighted_sum(*f), fields))
+            for a, b in zip(got, refs, strict=True):
+                assert torch.equal(a, b)
+
+
+@pytest.mark.skipif(len(BACKENDS) < 2, reason="numba is not installed")
+def test_arithmetic_half_decode_matches_numpy():
+    # the decode used where the CPU has no hardware half conversion, checked on all 65536 encodings
+    from numba import njit
+
+    decode = kernels._half_bits_arith
+
+    @njit
+    def decode_all(bits, out):
+        for i in range(bits.shape[0]):
+            out[i] = decode(bits[i])
+
+    bits = np.arange(1 << 16, dtype=np.uint16)
+    out = np.empty(1 << 16, dtype=np.float32)
+    decode_all(bits, out)
+    expected = bits.view(np.float16).astype(np.float32)
+    np.testing.assert_array_equal(out, expected)  # NaNs compare equal in assert_array_equal
