@@ -27,6 +27,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from embodiedsplat.errors import EmbeddingSpaceError, EmbodiedSplatError
 
 from .regions import region_boxes, top_k
+from .render_api import add_render_route
 from .sessions import ServiceError, Session, SessionManager
 
 log = logging.getLogger("embodiedsplat.server")
@@ -93,8 +94,17 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError):
-        errors = [{"loc": list(e.get("loc", ())), "msg": e.get("msg", "")} for e in exc.errors()]
-        return problem(422, "Invalid request", "; ".join(e["msg"] for e in errors), errors=errors)
+        errors = []
+        for e in exc.errors():
+            loc = [str(x) for x in e.get("loc", ())]
+            field = ".".join(loc[1:] if loc[:1] == ["body"] else loc)
+            value = e.get("input")
+            shown = value if isinstance(value, (int, float, bool)) or value is None else (
+                value[:80] if isinstance(value, str) else type(value).__name__)
+            errors.append({"loc": loc, "field": field, "msg": e.get("msg", ""), "value": shown})
+        detail = "; ".join(f"{e['field']}: {e['msg']} (got {e['value']!r})" for e in errors)
+        return problem(422, "Invalid request", detail, code="INVALID_ARGUMENT",
+                       field=errors[0]["field"] if errors else "", errors=errors)
 
     @app.exception_handler(EmbodiedSplatError)
     async def _engine(request: Request, exc: EmbodiedSplatError):
@@ -209,6 +219,8 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
         if want_msgpack:
             return Response(msgpack.packb(out), media_type=MSGPACK)
         return out
+
+    add_render_route(app, manager, session_of, embed, Key, metrics)
 
     # -- export -------------------------------------------------------------------------------
     @app.get("/v1/sessions/{sid}/export", tags=["export"], response_class=FileResponse)

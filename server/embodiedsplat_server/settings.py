@@ -33,6 +33,11 @@ class Settings(BaseSettings):
     max_image_pixels: int = Field(4096 * 4096, ge=4, description="largest decoded image (pixels)")
     session_memory_mb: float = Field(0.0, ge=0, description="map size cap per session in MiB (0 = none)")
     decode_threads: int = Field(4, ge=1, description="threads decoding JPEG / PNG frames")
+    max_render_pixels: int = Field(
+        4096 * 4096, ge=1, description="largest rendered image (width x height) of POST .../render; "
+        "each side is at most 4096 whatever this says"
+    )
+    render_threads: int = Field(2, ge=1, description="renders running at once (more requests wait)")
     api_keys: list[str] = Field(default_factory=list, description="accepted API keys (empty = auth off)")
     cors_origins: list[str] = Field(default_factory=list, description="allowed CORS origins")
     restore: bool = Field(True, description="restore the sessions snapshotted in data_dir at start")

@@ -36,6 +36,20 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("session_id")
     e.add_argument("path")
     e.add_argument("--format", default="ply", choices=["ply", "zip"])
+    r = sub.add_parser("render", help="render a view of the map to a PNG (or .npy with --raw)")
+    r.add_argument("session_id")
+    r.add_argument("path", help="output file (PNG; .npy with --raw)")
+    r.add_argument("--mode", default="rgb", choices=["rgb", "depth", "heatmap", "labels"])
+    src = r.add_mutually_exclusive_group(required=True)
+    src.add_argument("--pose-file", help="4x4 camera-to-world as text (7-Scenes / ScanNet pose .txt)")
+    src.add_argument("--pose", type=float, nargs=16, metavar="V", help="16 numbers, row-major camera-to-world")
+    r.add_argument("--intrinsics", type=float, nargs=4, metavar=("FX", "FY", "CX", "CY"),
+                   default=[585.0, 585.0, 320.0, 240.0], help="pixels (default: 7-Scenes 640x480)")
+    r.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), default=[640, 480])
+    r.add_argument("--text", help="heatmap: query text")
+    r.add_argument("--classes", nargs="+", help="labels: class names (label i + 1 = class i, 0 = none)")
+    r.add_argument("--score-range", type=float, nargs=2, metavar=("LO", "HI"), help="heatmap colour scale")
+    r.add_argument("--raw", action="store_true", help="save the raw array as .npy instead of a PNG")
     i = sub.add_parser("stats", help="session statistics")
     i.add_argument("session_id")
     sub.add_parser("list", help="list sessions")
@@ -63,6 +77,21 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps(client.session(args.session_id).segment(args.classes), indent=2))
         elif args.command == "export":
             print(client.session(args.session_id).export(args.path, format=args.format))
+        elif args.command == "render":
+            import numpy as np
+
+            pose = np.loadtxt(args.pose_file).reshape(4, 4) if args.pose_file else np.asarray(args.pose).reshape(4, 4)
+            options = {"score_range": args.score_range} if args.score_range else {}
+            out = client.session(args.session_id).render(
+                pose, args.intrinsics, args.size[0], args.size[1], args.mode, text=args.text,
+                classes=args.classes, raw=args.raw, **options,
+            )
+            out.save(args.path)
+            info = {"path": args.path, "media_type": out.media_type, "shape": list(out.image.shape),
+                    "dtype": str(out.image.dtype), "render_ms": float(out.headers.get("x-render-ms", "nan"))}
+            if out.score_range is not None:
+                info["score_range"] = list(out.score_range)
+            print(json.dumps(info, indent=2))
         elif args.command == "stats":
             print(json.dumps(client.session(args.session_id).stats(), indent=2))
         elif args.command == "list":

@@ -44,6 +44,39 @@ class StreamResult:
         return sum(a.keyframe for a in self.acks)
 
 
+@dataclass
+class Rendered:
+    """Answer of :meth:`Session.render`.
+
+    Attributes:
+        image: the decoded array: rgb [H, W, 3] uint8; depth [H, W] uint16 millimetres (0 = none);
+            heatmap [H, W, 3] uint8 Turbo colours; labels [H, W] uint8 / uint16 (0 = none, class i -> i + 1).
+            With ``raw=True``: rgb [H, W, 3] float32 in [0, 1], depth [H, W] float32 metres, heatmap
+            [H, W] float32 scores (NaN = uncovered), labels as above.
+        content: the bytes as received (a PNG, or a .npy file with ``raw=True``).
+        media_type: ``image/png`` or ``application/x-npy``.
+        headers: the response headers (``x-score-min`` / ``x-score-max`` for heatmaps, ``x-render-ms``...).
+    """
+
+    image: np.ndarray
+    content: bytes
+    media_type: str
+    headers: dict = field(default_factory=dict)
+
+    @property
+    def score_range(self) -> tuple[float, float] | None:
+        """(lo, hi) scores at the two ends of a heatmap's colour map; None for other modes."""
+        if "x-score-min" not in self.headers:
+            return None
+        return float(self.headers["x-score-min"]), float(self.headers["x-score-max"])
+
+    def save(self, path: str | Path) -> Path:
+        """Write the bytes as received (PNG or .npy)."""
+        path = Path(path)
+        path.write_bytes(self.content)
+        return path
+
+
 class Client:
     """Connection to one EmbodiedSplat server.
 
@@ -252,6 +285,59 @@ class Session:
                 for chunk in r.iter_bytes(1 << 20):
                     f.write(chunk)
         return path
+
+    def render(
+        self,
+        pose,
+        intrinsics,
+        width: int,
+        height: int,
+        mode: str = "rgb",
+        *,
+        text: str | None = None,
+        embedding=None,
+        classes: list[str] | None = None,
+        embeddings=None,
+        raw: bool = False,
+        **options,
+    ) -> Rendered:
+        """Render the map from a camera (``POST /v1/sessions/{id}/render``).
+
+        Args:
+            pose: [4, 4] camera-to-world (OpenCV axes), any array-like.
+            intrinsics: (fx, fy, cx, cy) in pixels, or a dict with those keys.
+            mode: ``rgb``, ``depth``, ``heatmap`` (with ``text`` or ``embedding``) or ``labels``
+                (with ``classes`` or ``embeddings``).
+            raw: ask for the raw array (``application/x-npy``) instead of a PNG.
+            options: further request fields: ``score_range=(lo, hi)``, ``background``, ``min_alpha``, ``topk``.
+        """
+        import io
+
+        if not isinstance(intrinsics, dict):
+            fx, fy, cx, cy = (float(v) for v in intrinsics)
+            intrinsics = {"fx": fx, "fy": fy, "cx": cx, "cy": cy}
+        body: dict = {"pose": np.asarray(pose, dtype=np.float64).reshape(4, 4).tolist(), "intrinsics": intrinsics,
+                      "width": int(width), "height": int(height), "mode": mode, **options}
+        for name, value in (("text", text), ("classes", classes)):
+            if value is not None:
+                body[name] = value
+        for name, value in (("embedding", embedding), ("embeddings", embeddings)):
+            if value is not None:
+                body[name] = np.asarray(value, dtype=np.float32).tolist()
+        accept = "application/x-npy" if raw else "image/png"
+        r = self.client._request("POST", f"/v1/sessions/{self.id}/render", json=body,
+                                 headers={"Accept": accept, **self.headers})
+        media = r.headers.get("content-type", "").split(";")[0]
+        if media == "application/x-npy":
+            image = np.load(io.BytesIO(r.content), allow_pickle=False)
+        else:
+            from PIL import Image
+
+            with Image.open(io.BytesIO(r.content)) as im:
+                image = np.asarray(im)
+            if mode == "depth":
+                image = image.astype(np.uint16)  # PIL reads 16-bit PNGs as int32 ("I") on some versions
+        return Rendered(image, r.content, media, dict(r.headers))
 
     def snapshot(self) -> dict:
         return self.client._json("POST", f"/v1/sessions/{self.id}/snapshot", headers=self.headers)
