@@ -200,7 +200,7 @@ def render(
         return RenderOutput(rgb + (1.0 - alpha)[..., None] * bg, depth, alpha)
 
     if which == "numba":
-        proj = project_cpu(means, quats, scales, opacities, viewmat, intrinsics, width, height, near, far)
+        proj = project_cpu(means, quats, scales, opacities, colors, viewmat, intrinsics, width, height, near, far)
         rgb, dsum, alpha, ids, w = rasterize_cpu(proj, opacities, colors, width, height, topk=k)
     else:
         cdt = torch.float64 if means.dtype == torch.float64 else torch.float32

@@ -24,11 +24,15 @@ from numba import njit, prange
 from ..frame import Intrinsics
 from .projection import ALPHA_MAX, ALPHA_MIN, SIGMA_CUTOFF2, T_MIN, Projected, num_tiles
 
+REC = 16
+"""Floats per packed screen-space Gaussian (one 64-byte cache line): x, y, conic a, b, c, opacity,
+r2, z, r, g, b, bbox x0, y0, x1, y1, pad. Compositing touches Gaussians in random order; one record
+per Gaussian costs one cache miss instead of seven."""
+
 
 @njit(parallel=True, cache=True, nogil=True)
 def _project(
-    means, quats, scales, opac, V, fx, fy, cx, cy, width, height, near, far, eps2d,
-    xy, conic, depth, r2o, bbox,
+    means, quats, scales, opac, colors, V, fx, fy, cx, cy, width, height, near, far, eps2d, rec, bbox,
 ):  # pragma: no cover - compiled
     m = means.shape[0]
     tan_x = 0.5 * width / fx
@@ -43,8 +47,8 @@ def _project(
         bbox[i, 1] = 0
         bbox[i, 2] = -1
         bbox[i, 3] = -1
-        depth[i] = 0.0
-        r2o[i] = 0.0
+        for k in range(REC):
+            rec[i, k] = 0.0
         px, py, pz = np.float64(means[i, 0]), np.float64(means[i, 1]), np.float64(means[i, 2])
         x = V[0, 0] * px + V[0, 1] * py + V[0, 2] * pz + V[0, 3]
         y = V[1, 0] * px + V[1, 1] * py + V[1, 2] * pz + V[1, 3]
@@ -102,17 +106,22 @@ def _project(
         py1 = min(max(math.floor(my + ey), -big), big)
         if px1 < 0 or px0 > width - 1 or py1 < 0 or py0 > height - 1 or px0 > px1 or py0 > py1:
             continue
-        xy[i, 0] = mx
-        xy[i, 1] = my
-        conic[i, 0] = cc / det
-        conic[i, 1] = -cb / det
-        conic[i, 2] = ca / det
-        depth[i] = z
-        r2o[i] = r2
         bbox[i, 0] = int(max(px0, 0))
         bbox[i, 1] = int(max(py0, 0))
         bbox[i, 2] = int(min(px1, width - 1))
         bbox[i, 3] = int(min(py1, height - 1))
+        rec[i, 0] = mx
+        rec[i, 1] = my
+        rec[i, 2] = cc / det
+        rec[i, 3] = -cb / det
+        rec[i, 4] = ca / det
+        rec[i, 5] = o
+        rec[i, 6] = r2
+        rec[i, 7] = z
+        for k in range(3):
+            rec[i, 8 + k] = colors[i, k]
+        for k in range(4):
+            rec[i, 11 + k] = bbox[i, k]
 
 
 @njit(parallel=True, cache=True, nogil=True)
@@ -171,6 +180,7 @@ def project_cpu(
     quats: torch.Tensor,  # [M, 4] float w, x, y, z
     scales: torch.Tensor,  # [M, 3] float
     opacities: torch.Tensor,  # [M] float
+    colors: torch.Tensor,  # [M, 3] float
     viewmat: torch.Tensor,  # [4, 4] world-to-camera
     intrinsics: Intrinsics,
     width: int,
@@ -179,7 +189,10 @@ def project_cpu(
     far: float = 100.0,
     eps2d: float = 0.3,
 ) -> Projected:
-    """Numba twin of :func:`~embodiedsplat.render.projection.project` (CPU tensors; float64 inside)."""
+    """Numba twin of :func:`~embodiedsplat.render.projection.project` (CPU tensors; float64 inside).
+
+    The result's fields are views of one packed ``[M, REC]`` float32 record (``Projected.packed``).
+    """
     def arr(x):
         x = x.detach().cpu()
         if x.dtype not in (torch.float32, torch.float64):
@@ -187,18 +200,16 @@ def project_cpu(
         return np.ascontiguousarray(x.numpy())
 
     M = means.shape[0]
-    xy = np.zeros((M, 2), np.float32)
-    conic = np.zeros((M, 3), np.float32)
-    depth = np.zeros(M, np.float32)
-    r2 = np.zeros(M, np.float32)
-    bbox = np.zeros((M, 4), np.int32)
+    rec = np.empty((M, REC), np.float32)
+    bbox = np.empty((M, 4), np.int32)
     _project(
-        arr(means), arr(quats), arr(scales), arr(opacities), np.ascontiguousarray(viewmat.double().numpy()),
+        arr(means), arr(quats), arr(scales), arr(opacities), arr(colors),
+        np.ascontiguousarray(viewmat.double().numpy()),
         float(intrinsics.fx), float(intrinsics.fy), float(intrinsics.cx), float(intrinsics.cy),
-        int(width), int(height), float(near), float(far), float(eps2d), xy, conic, depth, r2, bbox,
+        int(width), int(height), float(near), float(far), float(eps2d), rec, bbox,
     )
-    t = torch.from_numpy
-    return Projected(xy=t(xy), conic=t(conic), depth=t(depth), r2=t(r2), bbox=t(bbox))
+    r = torch.from_numpy(rec)
+    return Projected(xy=r[:, 0:2], conic=r[:, 2:5], depth=r[:, 7], r2=r[:, 6], bbox=torch.from_numpy(bbox), packed=r)
 
 
 @njit(cache=True, nogil=True)
@@ -229,9 +240,7 @@ def _bin(bbox, tile, tiles_x, n_tiles):  # pragma: no cover - compiled
 
 @njit(parallel=True, cache=True, nogil=True)
 def _composite(
-    start, gids, tiles_x, tile, width, height,
-    xy, conic, opac, r2, bbox, colors, depth, topk,
-    out_rgb, out_depth, out_alpha, out_ids, out_w,
+    start, gids, tiles_x, tile, width, height, rec, topk, out_rgb, out_depth, out_alpha, out_ids, out_w,
 ):  # pragma: no cover - compiled
     n_tiles = start.shape[0] - 1
     P = tile * tile
@@ -248,7 +257,7 @@ def _composite(
         npix = (x1 - x0 + 1) * (y1 - y0 + 1)
         zt = np.empty(n, np.float32)
         for j in range(n):
-            zt[j] = depth[gids[s + j]]
+            zt[j] = rec[gids[s + j], 7]
         order = np.argsort(zt, kind="mergesort")
         T = np.ones(P, np.float32)
         acc = np.zeros((P, 4), np.float32)
@@ -259,14 +268,12 @@ def _composite(
         ndone = 0
         for j in range(n):
             g = gids[s + order[j]]
-            gx0 = max(bbox[g, 0], x0)
-            gx1 = min(bbox[g, 2], x1)
-            gy0 = max(bbox[g, 1], y0)
-            gy1 = min(bbox[g, 3], y1)
-            mx, my = xy[g, 0], xy[g, 1]
-            ca, cb, cc = conic[g, 0], conic[g, 1], conic[g, 2]
-            o, rr, zg = opac[g], r2[g], depth[g]
-            c0, c1, c2 = colors[g, 0], colors[g, 1], colors[g, 2]
+            r = rec[g]
+            mx, my, ca, cb, cc, o, rr, zg, c0, c1, c2 = r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], r[10]
+            gx0 = max(int(r[11]), x0)
+            gy0 = max(int(r[12]), y0)
+            gx1 = min(int(r[13]), x1)
+            gy1 = min(int(r[14]), y1)
             for py in range(gy0, gy1 + 1):
                 dy = np.float32(py) - my
                 for px in range(gx0, gx1 + 1):
@@ -333,10 +340,14 @@ def rasterize_cpu(
     ids are -1 past the available contributors, ``k = topk`` (0-width when ``topk == 0``).
     """
     tiles_x, tiles_y = num_tiles(width, height, tile)
-
-    def np32(x):
-        return np.ascontiguousarray(x.detach().to("cpu", torch.float32).numpy())
-
+    rec = proj.packed
+    if rec is None:  # a torch projection: pack it
+        b = proj.bbox.cpu().float()
+        rec = torch.cat(
+            [proj.xy.cpu(), proj.conic.cpu(), opacities.cpu()[:, None], proj.r2.cpu()[:, None],
+             proj.depth.cpu()[:, None], colors.cpu(), b, torch.zeros_like(b[:, :1])], dim=1,
+        )
+    rec = np.ascontiguousarray(rec.to(torch.float32).numpy())
     bbox = np.ascontiguousarray(proj.bbox.cpu().numpy())
     start, gids = _bin(bbox, tile, tiles_x, tiles_x * tiles_y)
     rgb = np.zeros((height, width, 3), np.float32)
@@ -345,10 +356,6 @@ def rasterize_cpu(
     ids = np.full((height, width, topk), -1, np.int32)
     w = np.zeros((height, width, topk), np.float32)
     with numba.parallel_chunksize(1):  # tiles are very uneven: hand them out one by one
-        _composite(
-            start, gids, tiles_x, tile, width, height,
-            np32(proj.xy), np32(proj.conic), np32(opacities), np32(proj.r2), bbox, np32(colors),
-            np32(proj.depth), int(topk), rgb, dsum, alpha, ids, w,
-        )
+        _composite(start, gids, tiles_x, tile, width, height, rec, int(topk), rgb, dsum, alpha, ids, w)
     t = torch.from_numpy
     return t(rgb), t(dsum), t(alpha), t(ids), t(w)

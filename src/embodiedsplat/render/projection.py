@@ -44,6 +44,7 @@ class Projected:
     depth: torch.Tensor  # [M] float32 camera z of the mean
     r2: torch.Tensor  # [M] float32 squared Mahalanobis cut-off of the footprint
     bbox: torch.Tensor  # [M, 4] int32 pixel box (x0, y0, x1, y1), inclusive, clipped; empty: x0 > x1
+    packed: torch.Tensor | None = None  # [M, 16] float32 CPU record (numba path, see render.cpu.REC)
 
     @property
     def visible(self) -> torch.Tensor:  # [M] bool
