@@ -37,3 +37,15 @@ class EmbeddingSpaceError(EmbodiedSplatError, ValueError):
 
 class StateError(EmbodiedSplatError, ValueError):
     """A state dict cannot be loaded (wrong version, missing keys, inconsistent shapes)."""
+
+
+class SparseFieldError(EmbodiedSplatError, ValueError):
+    """Inputs of a sparse-field kernel are malformed (shape, dtype, device or codebook id range).
+
+    Attributes:
+        field: the offending argument (``"idx"``, ``"w"``, ``"table"``, ``"out"`` or ``"backend"``).
+    """
+
+    def __init__(self, field: str, message: str):
+        super().__init__(f"{field}: {message}")
+        self.field = field

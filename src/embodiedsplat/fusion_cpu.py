@@ -53,11 +53,11 @@ def nearest_per_cell_cpu(means: torch.Tensor, cam_to_world: torch.Tensor, intrin
     return torch.from_numpy(zmin), torch.from_numpy(owner)
 
 
-@numba.njit(parallel=True, cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True)  # serial: ~1 ms for 60K pairs; avoids a second spinning thread pool
 def _fuse_pairs(li, gi, l_means, l_colors, l_scales, l_opac, l_quats, l_conf, l_idx,
                 g_means, g_colors, g_scales, g_opac, g_quats, g_conf, g_sidx, g_sw):  # pragma: no cover
     S = g_sidx.shape[1]
-    for p in numba.prange(li.shape[0]):
+    for p in range(li.shape[0]):
         i = li[p]
         g = gi[p]
         wl = l_conf[i]

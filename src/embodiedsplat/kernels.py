@@ -27,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .errors import EmbodiedSplatError
+from .errors import SparseFieldError
 
 try:  # numba is a declared dependency; the torch path keeps the module usable without it.
     from numba import njit, prange, types
@@ -49,16 +49,6 @@ _TORCH_CHUNK_ELEMENTS = 1 << 23
 """Upper bound on elements of the per-chunk [rows, Q] temporary of the torch path (32 MB fp32)."""
 
 
-class SparseFieldError(EmbodiedSplatError, ValueError):
-    """Inputs of a sparse-field kernel are malformed (shape, dtype, device or codebook id range).
-
-    Attributes:
-        field: the offending argument (``"idx"``, ``"w"``, ``"table"``, ``"out"`` or ``"backend"``).
-    """
-
-    def __init__(self, field: str, message: str):
-        super().__init__(f"{field}: {message}")
-        self.field = field
 
 
 def available_backends() -> tuple[str, ...]:
