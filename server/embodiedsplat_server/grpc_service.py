@@ -107,10 +107,7 @@ class IngestServicer(pb_grpc.IngestServicer):
         if msg.session_id and msg.session_id != session.id:
             raise ServiceError("INVALID_ARGUMENT", 422,
                                f"frame for session {msg.session_id!r} on a stream of session {session.id!r}")
-        cap = self.manager.settings.session_memory_mb
-        if cap and session.memory_bytes > cap * 1024 * 1024:
-            raise ServiceError("RESOURCE_EXHAUSTED", 507,
-                               f"session {session.id!r} reached its memory cap of {cap:g} MiB")
+        session.check_memory()   # MemoryCapReached -> RESOURCE_EXHAUSTED
 
     async def AddFrame(self, request, context):
         loop = asyncio.get_running_loop()

@@ -41,6 +41,19 @@ class ServiceError(Exception):
         self.code, self.http, self.message, self.field = code, http, message, field
 
 
+class MemoryCapReached(ServiceError):
+    """The session's map is over ``--session-memory-mb``: new frames are refused (RESOURCE_EXHAUSTED)."""
+
+    def __init__(self, session: Session):
+        cap_mb = session.manager.settings.session_memory_mb
+        super().__init__(
+            "RESOURCE_EXHAUSTED", 507,
+            f"session {session.id!r} reached its memory cap: the map holds {session.memory_bytes} bytes "
+            f"({session.memory_bytes / 2**20:.2f} MiB), the cap is {cap_mb:g} MiB (--session-memory-mb); "
+            "frames are refused, queries, render, export and snapshot still work", "session_memory_mb",
+        )
+
+
 def not_found(sid: str) -> ServiceError:
     return ServiceError("NOT_FOUND", 404, f"session {sid!r} does not exist")
 
@@ -125,6 +138,7 @@ class Session:
             wait_ms = (start - item.enqueued) * 1e3
             ack = pb.FrameAck(seq=item.seq, queue_wait_ms=wait_ms)
             try:
+                self.check_memory()
                 frame = item.decoded.result()
                 t_dec = time.perf_counter()
                 with self.lock:
@@ -137,6 +151,12 @@ class Session:
                 if metrics is not None:
                     metrics.observe_frame(timings, wait_ms)
                 self.counters.keyframes += ack.keyframe
+            except MemoryCapReached as exc:   # queued before the cap was reached: acked, not applied
+                item.decoded.cancel()
+                ack.status = pb.FrameAck.REJECTED
+                ack.code, ack.field, ack.error = pb_code("RESOURCE_EXHAUSTED"), exc.field, exc.message
+                self.counters.frames_rejected += 1
+                self.counters.last_error = f"seq {item.seq}: {exc.message}"
             except (FrameError, EmbeddingSpaceError) as exc:
                 too_large = isinstance(exc, FrameTooLarge)
                 ack.status = pb.FrameAck.REJECTED
@@ -180,6 +200,22 @@ class Session:
         self.semantic_bytes = int(mem.get("semantic_bytes", 0) or 0)
         self.embedding_space = str(s.get("embedding_space") or "")
 
+    @property
+    def memory_cap_bytes(self) -> int:
+        """The ``--session-memory-mb`` cap in bytes (0 = none)."""
+        return int(self.manager.settings.session_memory_mb * 1024 * 1024)
+
+    @property
+    def memory_capped(self) -> bool:
+        """True once the map (``stats()["memory"]`` geometry + semantic bytes) is over the cap."""
+        cap = self.memory_cap_bytes
+        return bool(cap) and self.memory_bytes > cap
+
+    def check_memory(self) -> None:
+        """Raise :class:`MemoryCapReached` when the map is over the cap (measured after each frame)."""
+        if self.memory_capped:
+            raise MemoryCapReached(self)
+
     def wait_idle(self, timeout: float | None = None) -> bool:
         return self._idle.wait(timeout)
 
@@ -202,7 +238,8 @@ class Session:
             "frames_rejected": c.frames_rejected, "keyframes": c.keyframes, "last_seq": c.last_seq,
             "num_gaussians": self.num_gaussians, "codebook_size": self.codebook_size,
             "semantic_memory_bytes": self.semantic_bytes,
-            "memory_bytes": self.memory_bytes, "embedding_space": self.embedding_space,
+            "memory_bytes": self.memory_bytes, "memory_cap_bytes": self.memory_cap_bytes,
+            "memory_capped": self.memory_capped, "embedding_space": self.embedding_space,
             "frames_per_s": round(self.fps(), 3), "queue_depth": self._depth, "last_error": c.last_error,
             "created": self.created, "map": _jsonable(stats),
         }
