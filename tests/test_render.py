@@ -265,6 +265,10 @@ def test_topk_heatmap_and_labels_match_reference(backend):
     assert torch.allclose(out.values.sum(-1)[covered], torch.ones(()), atol=1e-5)
     # and the raw weights are the rendering weights: they sum to <= alpha
     assert (out.topk_weights.sum(-1) <= out.alpha + 1e-6).all()
+    # Gaussians without semantics (all-zero probabilities) give no label, not class 0
+    out = render(means, quats, scales, opac, colors, pose, K, 48, 40, gaussian_values=torch.zeros(M, 6),
+                 backend=backend)
+    assert (out.labels == -1).all()
 
 
 def test_backends_agree_on_a_larger_scene():

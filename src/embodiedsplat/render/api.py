@@ -60,11 +60,13 @@ class RenderOutput:
     @property
     def labels(self) -> torch.Tensor | None:
         """[H, W] int64 argmax of ``values`` over C (class probabilities -> label image); -1 where no
-        Gaussian contributes; None without values."""
+        Gaussian contributes or all C values are 0 (the top-k Gaussians carry no semantics); None
+        without values."""
         if self.values is None:
             return None
         lab = self.values.argmax(dim=-1)
-        return torch.where(self.topk_ids[..., 0] >= 0, lab, torch.full_like(lab, -1))
+        known = (self.topk_ids[..., 0] >= 0) & (self.values != 0).any(dim=-1)
+        return torch.where(known, lab, torch.full_like(lab, -1))
 
 
 def _check_gaussians(means, quats, scales, opacities, colors) -> int:
