@@ -41,7 +41,8 @@ class Service:
                 self.mapper_factory = NoopMapperFactory()
             else:
                 if self.perception is None:
-                    self.perception = await asyncio.to_thread(load_perception, s.perception, s.device)
+                    self.perception = await asyncio.to_thread(load_perception, s.perception, s.device,
+                                                             s.data_dir / "cache")
                 self.mapper_factory = EngineMapperFactory(s.device, self.perception)
         self.metrics = Metrics()
         self.manager = SessionManager(s, self.mapper_factory, self.perception, self.metrics)

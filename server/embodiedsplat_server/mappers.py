@@ -10,14 +10,19 @@ import torch
 log = logging.getLogger("embodiedsplat.server")
 
 
-def load_perception(name: str, device: str):
-    """The perception bundle named by ``--perception`` (None for 'supplied' / 'none')."""
+def load_perception(name: str, device: str, cache_dir=None):
+    """The perception bundle named by ``--perception`` (None for 'supplied' / 'none').
+
+    ConSE backends cache their 1000 class-name embeddings in ``cache_dir`` (when given), which
+    saves encoding them again at every start.
+    """
     if name in ("", "none", "supplied"):
         return None
     from embodiedsplat.perception import create_perception
 
     log.info("loading perception backend %s on %s", name, device)
-    return create_perception(name, device=device)
+    options = {"cache_dir": str(cache_dir)} if cache_dir is not None and name.startswith("conse") else {}
+    return create_perception(name, device=device, **options)
 
 
 class EngineMapperFactory:
