@@ -262,6 +262,21 @@ def test_conse_text_and_class_embeddings(conse):
     assert conse.encode_text([]).shape == (0, 384)
 
 
+def test_conse_frame_without_depth_has_no_instances(conse):
+    rgb = np.random.default_rng(0).integers(0, 255, (64, 80, 3), dtype=np.uint8)
+    out = conse.process(_frame(rgb, np.zeros((64, 80), np.float32)))
+    assert (out.instance_ids == -1).all() and out.instance_features.shape == (0, 384)
+
+
+def test_conse_with_the_colour_segmenter(conse):
+    skdata = pytest.importorskip("skimage.data")
+    p = Perception(make_segmenter("color"), conse.extractor, conse.text_encoder, space=conse.space)
+    img = skdata.chelsea()
+    out = p.process(_frame(img, np.zeros(img.shape[:2], np.float32)))  # no depth at all
+    m = int(out.instance_ids.max()) + 1
+    assert (out.instance_ids >= 0).all() and m >= 2 and out.instance_features.shape == (m, 384)
+
+
 def test_conse_bad_paths_fail_at_creation(tmp_path, cache_dir):
     with pytest.raises(ConfigError, match="no-such-weights"):
         create_perception("conse-dense", weights_path=str(tmp_path / "no-such-weights.pth"), cache_dir=str(cache_dir))

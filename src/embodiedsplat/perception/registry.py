@@ -11,6 +11,7 @@ from __future__ import annotations
 import inspect
 import threading
 from collections.abc import Callable
+from pathlib import Path
 
 from ..errors import ConfigError
 from .base import Perception, Segmenter
@@ -108,6 +109,9 @@ def _conse(mode: str):
         from .text import MiniLMTextEncoder
 
         seg = make_segmenter(segmenter, segmenter_options)
+        weights = extractor_options.get("weights_path")
+        if weights is not None and not Path(weights).is_file():  # fail before loading the text model
+            raise ConfigError("weights_path", f"{str(weights)!r} is not a file (expected an EfficientNet-Lite0 .pth)")
         text = MiniLMTextEncoder(text_model_path, device=device, prompt_template=prompt_template)
         try:
             ext = ConSEExtractor(text, mode=mode, device=device, **extractor_options)

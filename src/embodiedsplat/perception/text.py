@@ -15,8 +15,10 @@ __all__ = ["MiniLMTextEncoder", "offline_env", "check_model_dir"]
 
 
 def offline_env() -> None:
-    """Make Hugging Face libraries fail instead of reaching a hub (only sets unset variables)."""
+    """Make Hugging Face libraries fail instead of reaching a hub, and keep them quiet (no
+    progress bars; effective when they are imported after this). Only sets unset variables."""
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
     os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
     os.environ.setdefault("HF_HUB_DISABLE_TELEMETRY", "1")
 
