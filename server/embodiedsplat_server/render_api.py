@@ -175,6 +175,25 @@ def encode(body: RenderRequest, out, n_classes: int = 0) -> tuple[np.ndarray, np
     return lab, lab, headers
 
 
+def semantic_queries(body: RenderRequest, s: Session, embed) -> torch.Tensor:
+    """[Q, D] unit query vectors of a heatmap (Q = 1) or labels (Q = C) request."""
+    heat = body.mode == "heatmap"
+    field = "embedding" if heat else "embeddings"
+    texts = ([body.text] if body.text is not None else None) if heat else body.classes
+    try:
+        emb = embed(texts, body.embedding if heat else body.embeddings, s)
+    except ServiceError as exc:
+        if exc.field == "embedding":
+            exc.field, exc.message = field, exc.message.replace("embedding", field, 1)
+        raise
+    emb = emb.reshape(1, -1) if heat else emb  # [1, D] or [C, D]
+    dim = getattr(s.mapper, "feature_dim", None)
+    if texts is None and dim is not None and emb.shape[-1] != dim:
+        raise _invalid(field, f"got vectors of {emb.shape[-1]} numbers, expected {dim} (the map's feature "
+                       "dimension)")
+    return emb
+
+
 def add_render_route(app: FastAPI, manager, session_of, embed, Key, metrics=None) -> None:
     """Install ``POST /v1/sessions/{sid}/render`` on the REST app (called by ``create_app``)."""
     settings = manager.settings
@@ -194,10 +213,8 @@ def add_render_route(app: FastAPI, manager, session_of, embed, Key, metrics=None
         s: Session = session_of(sid, key)
         pose, K = check_request(body, settings.max_render_pixels)
         emb = None
-        if body.mode == "heatmap":
-            emb = embed(None if body.text is None else [body.text], body.embedding, s).reshape(1, -1)
-        elif body.mode == "labels":
-            emb = embed(body.classes, body.embeddings, s)
+        if body.mode in ("heatmap", "labels"):
+            emb = semantic_queries(body, s, embed)
         with s.lock:  # a consistent copy of the map between two frames; the writer waits only for this
             g = s.mapper.gaussians()
             dev = g.means.device

@@ -138,6 +138,8 @@ def test_labels_follow_the_supplied_semantics(kitchen, client):
     ({"mode": "heatmap"}, 422, "text"),                                        # neither text nor embedding
     ({"mode": "heatmap", "text": "mug", "embedding": [1.0] * D}, 422, "text"),  # both
     ({"mode": "labels"}, 422, "classes"),
+    ({"mode": "heatmap", "embedding": [1.0, 0.0, 0.0]}, 422, "embedding"),    # the map's features have D = 8
+    ({"mode": "labels", "embeddings": [[0.0] * D]}, 422, "embeddings"),        # a zero vector
     ({"mode": "heatmap", "text": "a mug"}, 409, "text"),                       # no text encoder on this server
     ({"intrinsics": {"fx": -5.0, "fy": 290.0, "cx": 160.0, "cy": 120.0}}, 422, "intrinsics.fx"),
     ({"intrinsics": {"fx": 290.0, "fy": 290.0, "cx": 160.0}}, 422, "intrinsics.cy"),
