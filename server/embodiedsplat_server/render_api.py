@@ -212,6 +212,8 @@ def add_render_route(app: FastAPI, manager, session_of, embed, Key, metrics=None
         t0 = time.perf_counter()
         s: Session = session_of(sid, key)
         pose, K = check_request(body, settings.max_render_pixels)
+        if not hasattr(s.mapper, "gaussians"):
+            raise ServiceError("FAILED_PRECONDITION", 409, "this server keeps no map (--mapper noop)", "mode")
         emb = None
         if body.mode in ("heatmap", "labels"):
             emb = semantic_queries(body, s, embed)

@@ -169,6 +169,15 @@ def test_size_cap_and_unknown_session(kitchen, server, client):
     assert r.status_code == 422 and p["field"] == "width" and "10000" in p["detail"] and "76800" in p["detail"]
     r = client.http.post("/v1/sessions/nope/render", json=body(frame))
     assert r.status_code == 404 and r.headers["content-type"] == PROBLEM
+    empty = client.create_session()
+    r = client.http.post(f"/v1/sessions/{empty.id}/render", json=body(frame, mode="heatmap", embedding=[1.0] * D))
+    assert r.status_code == 409 and "no semantic features" in r.json()["detail"]
+    black = empty.render(**camera(frame))  # an empty map renders the background
+    assert black.image.shape == (H, W, 3) and black.image.max() == 0 and black.headers["x-num-gaussians"] == "0"
+    spec = client.http.get("/openapi.json").json()
+    req = spec["components"]["schemas"]["RenderRequest"]["properties"]
+    assert {"pose", "intrinsics", "width", "height", "mode", "text", "classes"} <= set(req)
+    assert "/v1/sessions/{sid}/render" in spec["paths"]
 
 
 def test_cli_render_writes_a_png(kitchen, server, redkitchen_dir, tmp_path, capsys):
