@@ -102,6 +102,8 @@ class GeometricSegmenter:
             4-neighbours (at working resolution) is an edge.
         concave_deg: a concave crease sharper than this (degrees) is an edge.
         convex_deg: a convex crease sharper than this (degrees) is an edge (table rims).
+        crease_ref_depth: beyond this depth (m) both crease angles grow linearly with depth,
+            following the sensor's normal noise (0 = fixed angles).
         normal_step: pixel offset (working resolution) of the central differences for normals
             and of the crease test.
         smooth: radius of the hole-aware box filter applied to depth before normals.
@@ -122,6 +124,7 @@ class GeometricSegmenter:
     depth_jump: float = 0.04
     concave_deg: float = 20.0
     convex_deg: float = 60.0
+    crease_ref_depth: float = 1.5
     normal_step: int = 2
     smooth: int = 1
     min_area: float = 0.0015
@@ -212,7 +215,11 @@ class GeometricSegmenter:
         edge[1:] |= jump_y
         # creases between pixels normal_step apart
         k = self.normal_step
-        cos_cc, cos_cx = math.cos(math.radians(self.concave_deg)), math.cos(math.radians(self.convex_deg))
+        # normal noise grows ~linearly with depth (depth noise ~ z^2 over a footprint ~ z):
+        # beyond crease_ref_depth the angle thresholds grow with z (capped below 90 degrees)
+        grow = np.maximum(1.0, z / self.crease_ref_depth) if self.crease_ref_depth > 0 else np.ones_like(z)
+        cos_cc = np.cos(np.radians(np.minimum(self.concave_deg * grow, 85.0))).astype(np.float32)
+        cos_cx = np.cos(np.radians(np.minimum(self.convex_deg * grow, 85.0))).astype(np.float32)
         for sl_p, sl_q in (
             ((slice(None), slice(None, -k)), (slice(None), slice(k, None))),
             ((slice(None, -k), slice(None)), (slice(k, None), slice(None))),
@@ -221,7 +228,7 @@ class GeometricSegmenter:
             cos = (np_ * nq).sum(-1)
             # convex when the normals diverge along the displacement: (n_p - n_q).(P_p - P_q) > 0
             convex = ((np_ - nq) * (P[sl_p] - P[sl_q])).sum(-1) > 0
-            crease = np.where(convex, cos < cos_cx, cos < cos_cc)
+            crease = np.where(convex, cos < cos_cx[sl_p], cos < cos_cc[sl_p])
             edge[sl_p] |= crease
             edge[sl_q] |= crease
         return edge | ~valid
