@@ -38,6 +38,8 @@ def test_registry_lists_builtins_and_rejects_unknown_names():
     assert "sam-9000" in str(e.value) and "conse-dense" in str(e.value)
     with pytest.raises(ConfigError, match="bogus_option"):
         create_perception("supplied", dim=4, bogus_option=1)
+    with pytest.raises(ConfigError, match="topt"):  # a typo fails before any model is loaded
+        create_perception("conse-dense", topt=3)
 
 
 def test_register_backend_custom_factory():

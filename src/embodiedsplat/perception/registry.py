@@ -92,6 +92,17 @@ def make_segmenter(segmenter="geometric", options: dict | None = None) -> Segmen
         raise ConfigError("segmenter_options", f"{segmenter!r}: {e}") from e
 
 
+def _check_options(backend: str, cls, options: dict, skip: tuple[str, ...]) -> None:
+    """Unknown options fail before any model is loaded (the message lists the accepted ones)."""
+    params = inspect.signature(cls).parameters
+    accepted = [p for p in params if p not in skip and p != "self"]
+    unknown = sorted(set(options) - set(accepted))
+    if unknown:
+        raise ConfigError(
+            "perception.options", f"backend {backend!r} does not take {unknown}; its extractor options are {accepted}"
+        )
+
+
 # --- built-in backends --------------------------------------------------------------------------
 
 
@@ -108,15 +119,13 @@ def _conse(mode: str):
         from .conse import SPACE, ConSEExtractor
         from .text import MiniLMTextEncoder
 
+        _check_options(f"conse-{mode}", ConSEExtractor, extractor_options, skip=("text_encoder", "mode", "device"))
         seg = make_segmenter(segmenter, segmenter_options)
         weights = extractor_options.get("weights_path")
         if weights is not None and not Path(weights).is_file():  # fail before loading the text model
             raise ConfigError("weights_path", f"{str(weights)!r} is not a file (expected an EfficientNet-Lite0 .pth)")
         text = MiniLMTextEncoder(text_model_path, device=device, prompt_template=prompt_template)
-        try:
-            ext = ConSEExtractor(text, mode=mode, device=device, **extractor_options)
-        except TypeError as e:
-            raise ConfigError("perception.options", f"conse-{mode}: {e}") from e
+        ext = ConSEExtractor(text, mode=mode, device=device, **extractor_options)
         default_space = SPACE if text_model_path is None else f"conse-effnetlite0-{text.path.name}"
         return Perception(seg, ext, text, space=space or default_space)
 
@@ -135,8 +144,10 @@ def _clip(family: str):
         space: str | None = None,
         **options,
     ) -> Perception:
-        from .clip import load_clip_family
+        from .clip import CLIPFamilyExtractor, load_clip_family
 
+        _check_options(family, CLIPFamilyExtractor, options, skip=("model", "family", "mean", "std", "mode", "device",
+                                                                    "space"))
         seg = make_segmenter(segmenter, segmenter_options)
         ext, text = load_clip_family(family, model_path, device=device, mode=mode, prompt_template=prompt_template,
                                      **options)
