@@ -395,3 +395,19 @@ def test_gsplat_backend_matches_torch_path():
         assert diff.mean() < 5e-3 and diff.max() < 0.1
     solid = (ref.alpha > 0.5) & (gs.alpha > 0.5)
     assert ((gs.depth - ref.depth).abs()[solid] / ref.depth[solid]).mean() < 1e-2
+
+
+def test_concurrent_renders_from_threads_match_serial():
+    from concurrent.futures import ThreadPoolExecutor
+
+    scenes = [random_scene(30 + i, 400) for i in range(4)]
+    K = Intrinsics(60.0, 60.0, 31.5, 23.5)
+
+    def one(sc):
+        return render(*sc[:5], sc[5], K, 64, 48, gaussian_values=sc[4]).values
+
+    serial = [one(sc) for sc in scenes]
+    with ThreadPoolExecutor(4) as pool:
+        threaded = list(pool.map(one, scenes * 2))
+    for i, v in enumerate(threaded):
+        assert torch.equal(v, serial[i % 4])

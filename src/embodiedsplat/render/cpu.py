@@ -14,7 +14,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
+import threading
 
 import numba
 import numpy as np
@@ -23,6 +25,21 @@ from numba import njit, prange
 
 from ..frame import Intrinsics
 from .projection import ALPHA_MAX, ALPHA_MIN, SIGMA_CUTOFF2, T_MIN, Projected, num_tiles
+
+_WORKQUEUE_LOCK = threading.Lock()
+"""numba's fallback 'workqueue' threading layer is not thread-safe (omp and tbb are): calls are
+serialised only when that layer is the one in use."""
+
+
+def _run(kernel, *args):
+    """Call a parallel kernel, serialised when the threading layer is (or may be) 'workqueue'."""
+    try:
+        layer = numba.threading_layer()
+    except ValueError:  # no parallel kernel ran yet in this process
+        layer = numba.config.THREADING_LAYER
+    with _WORKQUEUE_LOCK if layer in ("workqueue", "default") else contextlib.nullcontext():
+        return kernel(*args)
+
 
 REC = 16
 """Floats per packed screen-space Gaussian (one 64-byte cache line): x, y, conic a, b, c, opacity,
@@ -167,7 +184,7 @@ def scan_cpu(means, quats, scales, opacities, colors) -> tuple[str, str, int] | 
         np.ascontiguousarray((x if x.dtype in (torch.float32, torch.float64) else x.float()).detach().numpy())
         for x in (means, quats, scales, opacities, colors)
     ]
-    bad = _scan(*arrs)
+    bad = _run(_scan, *arrs)
     rows = np.flatnonzero(bad)
     if rows.size == 0:
         return None
@@ -202,7 +219,8 @@ def project_cpu(
     M = means.shape[0]
     rec = np.empty((M, REC), np.float32)
     bbox = np.empty((M, 4), np.int32)
-    _project(
+    _run(
+        _project,
         arr(means), arr(quats), arr(scales), arr(opacities), arr(colors),
         np.ascontiguousarray(viewmat.double().numpy()),
         float(intrinsics.fx), float(intrinsics.fy), float(intrinsics.cx), float(intrinsics.cy),
@@ -356,6 +374,6 @@ def rasterize_cpu(
     ids = np.full((height, width, topk), -1, np.int32)
     w = np.zeros((height, width, topk), np.float32)
     with numba.parallel_chunksize(1):  # tiles are very uneven: hand them out one by one
-        _composite(start, gids, tiles_x, tile, width, height, rec, int(topk), rgb, dsum, alpha, ids, w)
+        _run(_composite, start, gids, tiles_x, tile, width, height, rec, int(topk), rgb, dsum, alpha, ids, w)
     t = torch.from_numpy
     return t(rgb), t(dsum), t(alpha), t(ids), t(w)
