@@ -26,8 +26,12 @@ def main() -> None:
     ap.add_argument("--dim", type=int, default=512, help="feature dimension D of the synthetic features")
     ap.add_argument("--stride", type=int, default=2)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch intra-op threads (default 1: per-frame tensors are ~100K elements, where extra "
+                         "OpenMP threads gain little and spin badly on a loaded machine)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
+    torch.set_num_threads(args.threads)
 
     ds = SevenScenesDataset(args.data)
     mapper = OnlineMapper(MapConfig(device=args.device, stride=args.stride))

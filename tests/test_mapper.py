@@ -261,3 +261,20 @@ def test_cpu_kernels_match_the_torch_reference(redkitchen_dir):
     same_idx = (a.sem_idx[:n][both] == b.sem_idx[:n][both]).all(1)
     assert float(same_idx.float().mean()) > 0.99
     torch.testing.assert_close(a.sem_w[:n][both][same_idx], b.sem_w[:n][both][same_idx], atol=1e-5, rtol=1e-4)
+
+
+def test_cpu_local_gaussians_match_the_torch_reference(redkitchen_dir):
+    from embodiedsplat.cpu_kernels import local_gaussians_cpu
+    from embodiedsplat.datasets import SevenScenesDataset
+    from embodiedsplat.gaussians import local_gaussians
+
+    f = synthetic_perception(SevenScenesDataset(redkitchen_dir)[40], 40)
+    for stride in (1, 2, 3):
+        cfg = MapConfig(stride=stride)
+        a, b = local_gaussians_cpu(f, cfg), local_gaussians(f, cfg, torch.device("cpu"))
+        assert a.grid == b.grid and torch.equal(a.cell, b.cell) and torch.equal(a.instance, b.instance)
+        for name in ("means", "colors", "scales", "opacities", "confidence", "depth"):
+            torch.testing.assert_close(getattr(a, name), getattr(b, name), atol=2e-5, rtol=1e-4, msg=name)
+        # quaternions up to sign (q and -q are one rotation)
+        dot = (a.quats * b.quats).sum(1).abs()
+        assert float(dot.min()) > 1 - 1e-5

@@ -48,7 +48,7 @@ class MapConfig:
     """Lower clamp of omega so that fusion weights never vanish."""
 
     cpu_kernels: bool = True
-    """Use the numba kernels of ``fusion_cpu`` for pairing and fusion on CPU maps (the torch code is
+    """Use the numba kernels of ``cpu_kernels`` for pairing and fusion on CPU maps (the torch code is
     the reference and runs on other devices or when this is off)."""
 
     # --- pairing (supp. A.2 "Gaussians Fusion", broader fusion) ---

@@ -8,7 +8,7 @@ from dataclasses import asdict, dataclass, field
 
 import torch
 
-from . import fusion_cpu, semantics
+from . import cpu_kernels, semantics
 from .config import MapConfig
 from .errors import EmbeddingSpaceError, FrameError, StateError
 from .frame import Frame, Intrinsics
@@ -173,7 +173,10 @@ class OnlineMapper:
                 frame = frame.with_perception(frame.instance_ids, frame.instance_features, self.perception.space)
             self._check_frame(frame)
             t = lap("perception", t)
-        local = local_gaussians(frame, self.config, self.device)
+        if self._cpu_kernels:
+            local = cpu_kernels.local_gaussians_cpu(frame, self.config)
+        else:
+            local = local_gaussians(frame, self.config, self.device)
         t = lap("local", t)
 
         # --- all checks passed: from here on the map changes ---
@@ -236,7 +239,7 @@ class OnlineMapper:
             return empty, empty
         h, w = local.grid
         if self._cpu_kernels:
-            zmin, owner = fusion_cpu.nearest_per_cell_cpu(
+            zmin, owner = cpu_kernels.nearest_per_cell_cpu(
                 self.store["means"], frame.pose, frame.intrinsics, local.grid, self.config.stride
             )
         else:
@@ -251,7 +254,7 @@ class OnlineMapper:
             return
         st = self.store
         if self._cpu_kernels and st["sem_w"].dtype == torch.float32 and self.dense is None:
-            fusion_cpu.fuse_pairs_cpu(st, local, li, gi, l_idx)
+            cpu_kernels.fuse_pairs_cpu(st, local, li, gi, l_idx)
             return
         wl, wg = local.confidence[li], st["confidence"][gi]
         # eq. 2a for the centres and the decoded attributes, in one pass over a packed [P, 10] block
