@@ -146,6 +146,10 @@ class ServiceThread:
 
 def main(argv: list[str] | None = None) -> int:
     settings = parse_args(argv)
+    if settings.torch_threads:
+        import torch
+
+        torch.set_num_threads(settings.torch_threads)  # the process owns this setting, not the engine
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     asyncio.run(serve(settings))
     return 0

@@ -33,6 +33,11 @@ class Settings(BaseSettings):
     max_image_pixels: int = Field(4096 * 4096, ge=4, description="largest decoded image (pixels)")
     session_memory_mb: float = Field(0.0, ge=0, description="map size cap per session in MiB (0 = none)")
     decode_threads: int = Field(4, ge=1, description="threads decoding JPEG / PNG frames")
+    torch_threads: int = Field(
+        1, ge=0,
+        description="torch intra-op threads of the process (0 = torch's default). Per-frame tensors are small and "
+        "each session has its own worker thread, so 1 avoids OpenMP oversubscription; raise it for one busy session",
+    )
     max_render_pixels: int = Field(
         4096 * 4096, ge=1, description="largest rendered image (width x height) of POST .../render; "
         "each side is at most 4096 whatever this says"
