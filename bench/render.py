@@ -9,7 +9,7 @@ Quality: OnlineMapper fuses every ``--feed``-th frame; the evaluation frames sit
 frames, so none of them is a keyframe. PSNR and SSIM against the colour image, depth accuracy
 delta < 1.1 (max(d/d*, d*/d) < 1.1 over valid sensor depth, an empty pixel counts as a miss).
 
-Usage: ``python bench/render.py [--json PATH] [--feed 8] [--eval 12] [--repeats 3]``.
+Usage: ``python bench/render.py [--json PATH] [--feed 10] [--eval 10] [--repeats 3]``.
 """
 
 from __future__ import annotations
@@ -112,8 +112,8 @@ def speed(ds, K, held: list[int], backend: str, repeats: int, res: dict) -> list
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=default_data_root() / "7scenes-redkitchen")
-    ap.add_argument("--feed", type=int, default=8, help="the mapper gets every N-th frame")
-    ap.add_argument("--eval", type=int, default=12, help="number of held-out frames to score")
+    ap.add_argument("--feed", type=int, default=10, help="the mapper gets every N-th frame")
+    ap.add_argument("--eval", type=int, default=10, help="number of held-out frames to score")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--backend", default="auto")
     add_json_argument(ap)
