@@ -411,3 +411,19 @@ def test_concurrent_renders_from_threads_match_serial():
         threaded = list(pool.map(one, scenes * 2))
     for i, v in enumerate(threaded):
         assert torch.equal(v, serial[i % 4])
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_array_order_and_memory_layout_do_not_matter(backend):
+    means, quats, scales, opac, colors, pose = random_scene(40, 300)
+    K = Intrinsics(60.0, 60.0, 31.5, 23.5)
+    a = render(means, quats, scales, opac, colors, pose, K, 64, 48, gaussian_values=colors, backend=backend)
+    perm = torch.randperm(300, generator=torch.Generator().manual_seed(1))
+    # permuted rows, stored as non-contiguous column slices of wider tensors
+    wide = torch.cat([means[perm], quats[perm], scales[perm], opac[perm, None], colors[perm]], dim=1).T.contiguous().T
+    m, q, s, o, c = wide[:, 0:3], wide[:, 3:7], wide[:, 7:10], wide[:, 10], wide[:, 11:14]
+    assert not m.is_contiguous()
+    b = render(m, q, s, o, c, pose, K, 64, 48, gaussian_values=c, backend=backend)
+    for name in ("rgb", "depth", "alpha", "values"):
+        assert torch.allclose(getattr(a, name), getattr(b, name), atol=1e-6)
+    assert torch.equal(perm[b.topk_ids.clamp_min(0)] * (b.topk_ids >= 0) - (b.topk_ids < 0).long(), a.topk_ids)
