@@ -127,7 +127,7 @@ class GeometricSegmenter:
     crease_ref_depth: float = 1.5
     normal_step: int = 2
     smooth: int = 1
-    min_area: float = 0.0015
+    min_area: float = 0.0008
     max_segments: int = 255
     color_refine: bool = False
     planar_deg: float = 20.0
