@@ -15,9 +15,9 @@ from embodiedsplat.evaluation import (
     class_subset,
     confusion_matrix,
     prompts,
-    quat_to_rotmat,
     segmentation_scores,
 )
+from embodiedsplat.geometry import matrix_from_quaternion
 
 
 def _random_gaussians(M, C, seed=0):
@@ -32,7 +32,7 @@ def _random_gaussians(M, C, seed=0):
 
 
 def _brute(points, means, quats, scales, opac, logits, cutoff):
-    R = quat_to_rotmat(quats)
+    R = matrix_from_quaternion(quats)
     d = points[:, None] - means[None]                              # [N, M, 3]
     local = torch.einsum("mji,nmj->nmi", R, d) / scales[None]
     m2 = (local ** 2).sum(-1)

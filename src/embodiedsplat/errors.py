@@ -49,3 +49,15 @@ class SparseFieldError(EmbodiedSplatError, ValueError):
     def __init__(self, field: str, message: str):
         super().__init__(f"{field}: {message}")
         self.field = field
+
+
+class RenderError(EmbodiedSplatError, ValueError):
+    """A render input (Gaussian array, camera or option) is malformed.
+
+    Attributes:
+        field: name of the offending argument, e.g. ``"quats"`` or ``"width"``.
+    """
+
+    def __init__(self, field: str, message: str):
+        super().__init__(f"{field}: {message}")
+        self.field = field

@@ -57,7 +57,7 @@ def quaternion_z_to(axis: torch.Tensor) -> torch.Tensor:
 
 
 def matrix_from_quaternion(q: torch.Tensor) -> torch.Tensor:
-    """Quaternions [N, 4] (w, x, y, z; normalised here) -> rotation matrices [N, 3, 3]."""
+    """Quaternions [..., 4] (w, x, y, z; normalised here) -> rotation matrices [..., 3, 3]."""
     q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     w, x, y, z = q.unbind(-1)
     return torch.stack(
@@ -67,7 +67,7 @@ def matrix_from_quaternion(q: torch.Tensor) -> torch.Tensor:
             2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
         ],
         -1,
-    ).reshape(-1, 3, 3)
+    ).reshape(q.shape[:-1] + (3, 3))
 
 
 def covariances(quats: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:

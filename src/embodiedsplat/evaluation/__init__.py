@@ -1,7 +1,7 @@
 """Evaluation protocol of the paper (supp. A.1): point annotation by Mahalanobis-weighted Gaussian logits,
 mIoU / mACC from one confusion matrix, NYU40 class subsets and prompt templates."""
 
-from .annotate import annotate_labels, annotate_points, quat_to_rotmat
+from .annotate import annotate_labels, annotate_points
 from .classes import DEFAULT_TEMPLATE, NYU40, SUBSETS, class_subset, prompts
 from .metrics import SegmentationScores, confusion_matrix, segmentation_scores
 from .protocol import EvalResult, evaluate_map, gt_indices
@@ -9,5 +9,5 @@ from .protocol import EvalResult, evaluate_map, gt_indices
 __all__ = [
     "DEFAULT_TEMPLATE", "EvalResult", "NYU40", "SUBSETS", "SegmentationScores", "annotate_labels",
     "annotate_points", "class_subset", "confusion_matrix", "evaluate_map", "gt_indices", "prompts",
-    "quat_to_rotmat", "segmentation_scores",
+    "segmentation_scores",
 ]

@@ -12,17 +12,7 @@ from __future__ import annotations
 import torch
 
 from ..errors import FrameError
-
-
-def quat_to_rotmat(quats: torch.Tensor) -> torch.Tensor:
-    """[M, 4] (w, x, y, z) quaternions (normalised here) -> [M, 3, 3] rotation matrices."""
-    q = quats / quats.norm(dim=1, keepdim=True).clamp_min(1e-12)
-    w, x, y, z = q.unbind(1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], 1).reshape(-1, 3, 3)
+from ..geometry import matrix_from_quaternion
 
 
 def _check(name: str, t: torch.Tensor, shape: tuple) -> None:
@@ -70,7 +60,7 @@ def annotate_points(
     if N == 0 or not bool(live.any()):
         return out, weight
     mu = means[live].float()
-    R = quat_to_rotmat(quats[live].float())                       # [G, 3, 3]
+    R = matrix_from_quaternion(quats[live].float())                       # [G, 3, 3]
     inv_s = 1.0 / scales[live].float().clamp_min(1e-6)             # [G, 3]
     opa = opacities[live].float()
     P = logits[live].float()

@@ -9,7 +9,7 @@ installed. See docs/rendering.md.
 
 from .api import BACKENDS, RenderError, RenderOutput, render, render_view
 from .gsplat_backend import gsplat_available
-from .projection import Projected, project, quat_to_rotmat, world_to_camera
+from .projection import Projected, project, world_to_camera
 
 __all__ = [
     "BACKENDS",
@@ -18,7 +18,6 @@ __all__ = [
     "RenderOutput",
     "gsplat_available",
     "project",
-    "quat_to_rotmat",
     "render",
     "render_view",
     "world_to_camera",

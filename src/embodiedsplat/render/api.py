@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..errors import ConfigError, EmbodiedSplatError
+from ..errors import ConfigError, RenderError
 from ..frame import Intrinsics, check_pose
 from .cpu import project_cpu, rasterize_cpu, scan_cpu
 from .gsplat_backend import gsplat_available, rasterize_gsplat
@@ -18,16 +18,6 @@ BACKENDS = ("auto", "numba", "torch", "gsplat")
 MAX_SIZE = 16384
 
 
-class RenderError(EmbodiedSplatError, ValueError):
-    """A render input (Gaussian array, camera or option) is malformed.
-
-    Attributes:
-        field: name of the offending argument, e.g. ``"quats"`` or ``"width"``.
-    """
-
-    def __init__(self, field: str, message: str):
-        super().__init__(f"{field}: {message}")
-        self.field = field
 
 
 @dataclass(frozen=True)

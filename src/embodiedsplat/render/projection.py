@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import torch
 
 from ..frame import Intrinsics
+from ..geometry import matrix_from_quaternion
 
 ALPHA_MIN = 1.0 / 255.0
 """Contributions below this alpha are skipped (3DGS)."""
@@ -53,20 +54,6 @@ class Projected:
     def rect(self, tile: int = 16) -> torch.Tensor:
         """[M, 4] int32 inclusive tile box (empty boxes stay empty: -1 // tile = -1)."""
         return torch.div(self.bbox, tile, rounding_mode="floor")
-
-
-def quat_to_rotmat(quats: torch.Tensor) -> torch.Tensor:
-    """[M, 4] (w, x, y, z) quaternions (normalised here) -> [M, 3, 3] rotation matrices."""
-    q = quats / quats.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        dim=-1,
-    ).reshape(q.shape[:-1] + (3, 3))
 
 
 def world_to_camera(cam_to_world: torch.Tensor) -> torch.Tensor:
@@ -112,7 +99,7 @@ def project(
     ).reshape(-1, 2, 3)  # [M, 2, 3]
 
     # Sigma_2D = (J W R S)(J W R S)^T
-    A = (J @ W) @ quat_to_rotmat(quats.to(dt))  # [M, 2, 3]
+    A = (J @ W) @ matrix_from_quaternion(quats.to(dt))  # [M, 2, 3]
     A = A * scales.to(dt)[:, None, :]
     cov = A @ A.transpose(1, 2)  # [M, 2, 2]
     a = cov[:, 0, 0] + eps2d
