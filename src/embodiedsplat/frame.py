@@ -58,7 +58,7 @@ class Intrinsics:
 
 def _as_tensor(field: str, value) -> torch.Tensor:
     if isinstance(value, torch.Tensor):
-        return value.detach()
+        return value.detach().cpu()  # frames live on the CPU; the mapper moves what it needs
     if isinstance(value, np.ndarray):
         arr = np.ascontiguousarray(value)
         return torch.from_numpy(arr if arr.flags.writeable else arr.copy())

@@ -168,3 +168,13 @@ register_backend("conse-crops", _conse("crops"))
 register_backend("clip", _clip("clip"))
 register_backend("siglip", _clip("siglip"))
 register_backend("supplied", _supplied)
+
+
+def _simulated(device: str = "cpu", **options):
+    """The synthetic benchmark's simulated perception (imported lazily: it needs a scene directory)."""
+    from ..synthetic.perception import _factory
+
+    return _factory(device=device, **options)
+
+
+register_backend("simulated", _simulated)

@@ -343,7 +343,8 @@ def _factory(device: str = "cpu", scene_dir: str | None = None, faults: dict | F
 
 
 def register() -> None:
-    """Register ``"simulated"`` with :func:`embodiedsplat.perception.register_backend` (idempotent)."""
+    """Register ``"simulated"`` with :func:`embodiedsplat.perception.register_backend` (idempotent; the
+    registry already names it lazily, this binds the factory directly)."""
     from ..perception import register_backend
 
     register_backend("simulated", _factory, replace=True)
