@@ -32,7 +32,10 @@ from embodiedsplat.synthetic import SceneSpec, generate_scene  # noqa: E402
 from embodiedsplat.synthetic.perception import Faults, SimulatedPerception  # noqa: E402
 
 CONFIGS = {"L2": dict(cache_length=2), "L4": dict(cache_length=4), "L6": dict(cache_length=6),
-           "L11": dict(cache_length=11), "dense": dict(semantic_mode="dense")}
+           "L11": dict(cache_length=11),
+           # the same sparse field classified like the dense baseline (softmax of the fused score)
+           "L6_feature": dict(cache_length=6, classify_rule="feature-softmax"),
+           "dense": dict(semantic_mode="dense")}
 
 
 def query_ms(mapper: OnlineMapper, text: torch.Tensor, reps: int = 5) -> float:
@@ -117,6 +120,7 @@ def main(argv=None) -> int:
             summary[f"compression_fp32_{key}"] = float(
                 dense / np.mean([r[key]["semantic_bytes_fp32"] for r in per_scene]))
     summary["miou_gap_L6_dense"] = summary["miou_L6"] - summary["miou_dense"]
+    summary["miou_gap_L6_feature_dense"] = summary["miou_L6_feature"] - summary["miou_dense"]
     log("\nconfig    mIoU    mACC   sem MiB (fp32)   x less   query ms")
     for key in CONFIGS:
         comp = summary.get(f"compression_{key}", 1.0)

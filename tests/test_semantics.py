@@ -143,3 +143,18 @@ def test_codebook_rejects_other_space_and_dimension():
     with pytest.raises(EmbeddingSpaceError, match="'b'"):
         cb.append(torch.randn(1, 8), "b")
     assert len(cb) == 5
+
+
+def test_feature_softmax_rule_is_the_posterior_of_the_fused_feature():
+    C, idx, w = _random_field(seed=2)
+    classes = torch.randn(5, C.shape[1])
+    probs = semantics.classify(idx, w, C, classes, temperature=20.0, return_probs=True, rule="feature-softmax")
+    tn = classes.double() / classes.double().norm(dim=1, keepdim=True)
+    wn = w.double() / w.double().sum(1, keepdim=True).clamp_min(1e-300)
+    rec = (wn[..., None] * C.double()[idx.long()]).sum(1)
+    ref = torch.softmax(20.0 * rec @ tn.T, dim=1)
+    live = w.sum(1) > 0
+    torch.testing.assert_close(probs.double()[live], ref[live], atol=1e-5, rtol=0)
+    assert (probs[~live] == 0).all()
+    labels, _ = semantics.classify(idx, w, C, classes, temperature=20.0, rule="feature-softmax")
+    assert torch.equal(labels[live], ref.argmax(1)[live]) and (labels[~live] == -1).all()

@@ -66,7 +66,11 @@ class MapConfig:
     """"sparse": codebook + sparse coefficient field (the paper). "dense": a D-dim confidence-weighted
     feature per Gaussian (eq. 3, no codebook), the memory-heavy baseline."""
     classify_temperature: float = 100.0
-    """Per-codebook-entry softmax(temperature * cos) before the weighted sum (official code: 100)."""
+    """Temperature of the class softmax (official code: 100)."""
+    classify_rule: str = "entry-softmax"
+    """"entry-softmax" (the official code): softmax(temperature * cos) per codebook entry, then the sparse
+    weighted sum of those distributions. "feature-softmax": softmax(temperature * eq. 8 score), i.e. the
+    class posterior of the fused feature, the rule the dense baseline uses."""
     semantic_weight_dtype: str = "float32"
     """Storage dtype of the weight cache: "float32" or "float16" (halves the field's weight bytes)."""
     codebook_dtype: str = "float32"
@@ -105,6 +109,10 @@ class MapConfig:
             raise ConfigError("opacity", f"got {self.opacity!r}, expected 0 < opacity < 1")
         if not 0 < self.min_confidence <= 1:
             raise ConfigError("min_confidence", f"got {self.min_confidence!r}, expected in (0, 1]")
+        if self.classify_rule not in ("entry-softmax", "feature-softmax"):
+            raise ConfigError(
+                "classify_rule", f"got {self.classify_rule!r}, expected 'entry-softmax' or 'feature-softmax'"
+            )
         if self.semantic_mode not in ("sparse", "dense"):
             raise ConfigError("semantic_mode", f"got {self.semantic_mode!r}, expected 'sparse' or 'dense'")
         for name in ("semantic_weight_dtype", "codebook_dtype"):

@@ -353,7 +353,8 @@ class OnlineMapper:
             conf, labels = probs.max(1)
             return torch.where(dead, -1, labels), conf
         return semantics.classify(
-            st["sem_idx"], st["sem_w"], self.codebook.features, class_embeddings, temp, return_probs
+            st["sem_idx"], st["sem_w"], self.codebook.features, class_embeddings, temp, return_probs,
+            self.config.classify_rule,
         )
 
     # ------------------------------------------------------------------ refinement

@@ -150,16 +150,31 @@ def classify(
     classes: torch.Tensor,
     temperature: float = 100.0,
     return_probs: bool = False,
+    rule: str = "entry-softmax",
 ):
-    """Per-Gaussian class probabilities P^2D as in the official code.
+    """Per-Gaussian class probabilities P^2D over C class prompts [C, D].
 
-    The official implementation applies ``softmax(temperature * cos)`` to each codebook entry's
-    similarities with the class prompts, then takes the sparse weighted sum of those per-entry
-    distributions (a mixture of per-instance posteriors rather than a softmax of the mixed cosine).
+    ``rule="entry-softmax"`` (the official implementation): ``softmax(temperature * cos)`` of each
+    codebook entry against the prompts, then the sparse weighted sum of those per-entry
+    distributions (a mixture of per-instance posteriors). ``rule="feature-softmax"``: the softmax of
+    the eq. 8 scores, i.e. the posterior of the fused feature (what a dense per-Gaussian feature
+    gives); it materialises [M, C].
 
-    Returns ``probs [M, C]`` when ``return_probs``; else ``(labels [M] int64, confidence [M])`` via a
-    fused argmax that never materialises [M, C]. Gaussians without semantics: label -1, prob 0.
+    Returns ``probs [M, C]`` when ``return_probs``; else ``(labels [M] int64, confidence [M])``; the
+    entry-softmax labels come from a fused argmax that never materialises [M, C]. Gaussians without
+    semantics: label -1, probabilities 0.
     """
+    if rule == "feature-softmax":
+        t, _ = _as_queries(classes, codebook.shape[1], codebook.device)
+        scores = kernels.sparse_weighted_sum(sem_idx, sem_w, codebook.float() @ t.T)  # [M, C]
+        live = (sem_w > 0).any(1)
+        probs = torch.softmax(temperature * scores, dim=1) * live[:, None]
+        if return_probs:
+            return probs
+        conf, labels = probs.max(1)
+        return torch.where(live, labels, -1), conf
+    if rule != "entry-softmax":
+        raise ValueError(f"rule: got {rule!r}, expected 'entry-softmax' or 'feature-softmax'")
     table = entry_class_probabilities(codebook, classes, temperature)
     if return_probs:
         return kernels.sparse_weighted_sum(sem_idx, sem_w, table)
