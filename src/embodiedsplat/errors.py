@@ -11,11 +11,11 @@ class EmbodiedSplatError(Exception):
     """Base class of all errors the engine raises on purpose."""
 
 
-class FrameError(EmbodiedSplatError, ValueError):
-    """A frame (or its perception output) is malformed; the map was not changed.
+class FieldError(EmbodiedSplatError, ValueError):
+    """An input field is wrong; ``str(error)`` is ``"<field>: <what was seen and expected>"``.
 
     Attributes:
-        field: name of the offending field, e.g. ``"pose"`` or ``"instance_features"``.
+        field: name of the offending field or argument, e.g. ``"pose"`` or ``"quats"``.
     """
 
     def __init__(self, field: str, message: str):
@@ -23,12 +23,20 @@ class FrameError(EmbodiedSplatError, ValueError):
         self.field = field
 
 
-class ConfigError(EmbodiedSplatError, ValueError):
+class FrameError(FieldError):
+    """A frame (or its perception output) is malformed; the map was not changed."""
+
+
+class ConfigError(FieldError):
     """A configuration value is out of its allowed range."""
 
-    def __init__(self, field: str, message: str):
-        super().__init__(f"{field}: {message}")
-        self.field = field
+
+class SparseFieldError(FieldError):
+    """Inputs of a sparse-field kernel are malformed (shape, dtype, device or codebook id range)."""
+
+
+class RenderError(FieldError):
+    """A render input (Gaussian array, camera or option) is malformed."""
 
 
 class EmbeddingSpaceError(EmbodiedSplatError, ValueError):
@@ -37,27 +45,3 @@ class EmbeddingSpaceError(EmbodiedSplatError, ValueError):
 
 class StateError(EmbodiedSplatError, ValueError):
     """A state dict cannot be loaded (wrong version, missing keys, inconsistent shapes)."""
-
-
-class SparseFieldError(EmbodiedSplatError, ValueError):
-    """Inputs of a sparse-field kernel are malformed (shape, dtype, device or codebook id range).
-
-    Attributes:
-        field: the offending argument (``"idx"``, ``"w"``, ``"table"``, ``"out"`` or ``"backend"``).
-    """
-
-    def __init__(self, field: str, message: str):
-        super().__init__(f"{field}: {message}")
-        self.field = field
-
-
-class RenderError(EmbodiedSplatError, ValueError):
-    """A render input (Gaussian array, camera or option) is malformed.
-
-    Attributes:
-        field: name of the offending argument, e.g. ``"quats"`` or ``"width"``.
-    """
-
-    def __init__(self, field: str, message: str):
-        super().__init__(f"{field}: {message}")
-        self.field = field
