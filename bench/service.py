@@ -14,8 +14,12 @@ Targets: ingest_fps_noop >= 200, query_p99_ms <= 100 (on the service machine, no
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
+import socket
 import statistics
+import subprocess
 import sys
 import tempfile
 import threading
@@ -35,6 +39,88 @@ def _settings(tmp, **kw) -> Settings:
     return Settings(**{"grpc_host": "127.0.0.1", "grpc_port": 0, "http_host": "127.0.0.1", "http_port": 0,
                        "data_dir": tmp, "perception": "supplied", "log_level": "warning", "restore": False,
                        "snapshot_on_shutdown": False, "queue_size": 32} | kw)
+
+
+class ServerProcess:
+    """``python -m embodiedsplat_server`` in its own process on free loopback ports (bounded start and stop).
+
+    The benchmark's client threads then do not share the server's GIL. Same attributes as
+    :class:`ServiceThread` (``grpc_target``, ``http_url``); the process is always terminated on exit.
+    """
+
+    def __init__(self, settings: Settings, start_timeout_s: float = 120.0):
+        self.settings = settings
+        self.start_timeout_s = start_timeout_s
+        self.proc: subprocess.Popen | None = None
+
+    @staticmethod
+    def _free_port() -> int:
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+            sock.bind(("127.0.0.1", 0))
+            return sock.getsockname()[1]
+
+    def _argv(self) -> list[str]:
+        s = self.settings
+        argv = [sys.executable, "-m", "embodiedsplat_server"]
+        for name, info in Settings.model_fields.items():
+            value = getattr(s, name)
+            if value == info.get_default(call_default_factory=True) and name not in ("grpc_port", "http_port"):
+                continue
+            flag = "--" + name.replace("_", "-")
+            if isinstance(value, bool):
+                argv.append(flag if value else "--no-" + flag[2:])
+            elif isinstance(value, list):
+                argv += [flag, ",".join(value)]
+            else:
+                argv += [flag, str(value)]
+        return argv
+
+    def __enter__(self) -> ServerProcess:
+        for _ in range(3):  # a port found free can be taken before the server binds it: retry
+            self.settings = self.settings.model_copy(update={"grpc_port": self._free_port(),
+                                                             "http_port": self._free_port()})
+            self.proc = subprocess.Popen(self._argv(), env=os.environ.copy(), stdout=subprocess.DEVNULL)
+            if self._wait_ready():
+                return self
+            self._terminate()
+        raise RuntimeError("the benchmark server did not become ready (see its stderr above)")
+
+    def _wait_ready(self) -> bool:
+        deadline = time.monotonic() + self.start_timeout_s
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                return False
+            with contextlib.suppress(httpx.HTTPError):
+                if httpx.get(self.http_url + "/readyz", timeout=2).status_code == 200:
+                    return True
+            time.sleep(0.2)
+        return False
+
+    def _terminate(self) -> None:
+        if self.proc is None or self.proc.poll() is not None:
+            return
+        self.proc.terminate()  # SIGTERM: graceful drain (no snapshots: the bench disables them)
+        try:
+            self.proc.wait(30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(10)
+
+    def __exit__(self, *exc) -> None:
+        self._terminate()
+
+    @property
+    def grpc_target(self) -> str:
+        return f"127.0.0.1:{self.settings.grpc_port}"
+
+    @property
+    def http_url(self) -> str:
+        return f"http://127.0.0.1:{self.settings.http_port}"
+
+
+def _server(tmp, in_process: bool, **kw):
+    settings = _settings(tmp, **kw)
+    return ServiceThread(settings) if in_process else ServerProcess(settings)
 
 
 def _frames(n: int) -> list[pb.Frame]:
@@ -66,8 +152,8 @@ def _with_perception(frames, dim=16):
     return frames
 
 
-def ingest_fps(frames, **kw) -> float:
-    with tempfile.TemporaryDirectory() as tmp, ServiceThread(_settings(tmp, **kw)) as svc, \
+def ingest_fps(frames, in_process: bool = False, **kw) -> float:
+    with tempfile.TemporaryDirectory() as tmp, _server(tmp, in_process, **kw) as svc, \
             Client(svc.grpc_target, svc.http_url) as c:
         s = c.create_session()
         s.stream(frames[:2])                          # warm-up (first keyframe, lazy init)
@@ -96,14 +182,16 @@ def big_map_frames(target: int, dim: int, rng) -> list[pb.Frame]:
     return frames
 
 
-def query_latency(gaussians: int, clients: int, requests: int, dim: int, device: str) -> dict:
+def query_latency(gaussians: int, clients: int, requests: int, dim: int, device: str,
+                  in_process: bool = False) -> dict:
     rng = np.random.default_rng(0)
-    with tempfile.TemporaryDirectory() as tmp, ServiceThread(_settings(tmp, device=device)) as svc, \
+    with tempfile.TemporaryDirectory() as tmp, _server(tmp, in_process, device=device) as svc, \
             Client(svc.grpc_target, svc.http_url) as c:
         s = c.create_session()
         s.stream(big_map_frames(gaussians, dim, rng), max_in_flight=4)
         m = s.stats()["num_gaussians"]
         lat: list[float] = []
+        server: dict[str, list[float]] = {}
         lock = threading.Lock()
         queries = rng.standard_normal((clients * requests, dim)).astype(np.float32)
 
@@ -115,8 +203,11 @@ def query_latency(gaussians: int, clients: int, requests: int, dim: int, device:
                     r = h.post(f"/v1/sessions/{s.id}/query", json=body)
                     ms = (time.perf_counter() - t) * 1e3
                     r.raise_for_status()
+                    answer = r.json()
                     with lock:
                         lat.append(ms)
+                        for stage, v in ({"total": answer["query_ms"]} | answer.get("timings_ms", {})).items():
+                            server.setdefault(stage, []).append(v)
 
         s.query(embedding=queries[0].tolist())      # warm-up
         threads = [threading.Thread(target=worker, args=(k,)) for k in range(clients)]
@@ -125,8 +216,15 @@ def query_latency(gaussians: int, clients: int, requests: int, dim: int, device:
         for t in threads:
             t.join()
         lat.sort()
-        return {"query_gaussians": m, "query_clients": clients, "query_requests": len(lat),
-                "query_p50_ms": statistics.median(lat), "query_p99_ms": lat[min(len(lat) - 1, int(0.99 * len(lat)))]}
+        out = {"query_gaussians": m, "query_clients": clients, "query_requests": len(lat),
+               "query_p50_ms": statistics.median(lat), "query_p99_ms": _p99(lat)}
+        # server-side view of the same requests: total handler time and its stages (median per request)
+        out["query_server_p50_ms"] = {k: round(statistics.median(v), 2) for k, v in server.items()}
+        return out
+
+
+def _p99(sorted_values: list[float]) -> float:
+    return sorted_values[min(len(sorted_values) - 1, int(0.99 * len(sorted_values)))]
 
 
 def main(argv=None) -> int:
@@ -139,15 +237,20 @@ def main(argv=None) -> int:
     p.add_argument("--requests", type=int, default=10, help="queries per client")
     p.add_argument("--dim", type=int, default=512)
     p.add_argument("--device", default="cpu")
+    p.add_argument("--in-process", action="store_true",
+                   help="run the server in this process (old behaviour; its GIL is shared with the client threads)")
+    p.add_argument("--skip-ingest", action="store_true", help="only the query-latency phase")
     args = p.parse_args(argv)
-    out = {"device": args.device}
-    out["ingest_fps_noop"] = ingest_fps(_frames(args.frames), mapper="noop")
-    print(f"ingest_fps_noop {out['ingest_fps_noop']:.1f}", flush=True)
-    out["ingest_fps"] = ingest_fps(_with_perception(_frames(args.mapped_frames)), device=args.device)
-    print(f"ingest_fps {out['ingest_fps']:.1f}", flush=True)
-    out |= query_latency(args.gaussians, args.clients, args.requests, args.dim, args.device)
+    out = {"device": args.device, "server": "in-process" if args.in_process else "subprocess"}
+    if not args.skip_ingest:
+        out["ingest_fps_noop"] = ingest_fps(_frames(args.frames), args.in_process, mapper="noop")
+        print(f"ingest_fps_noop {out['ingest_fps_noop']:.1f}", flush=True)
+        out["ingest_fps"] = ingest_fps(_with_perception(_frames(args.mapped_frames)), args.in_process,
+                                       device=args.device)
+        print(f"ingest_fps {out['ingest_fps']:.1f}", flush=True)
+    out |= query_latency(args.gaussians, args.clients, args.requests, args.dim, args.device, args.in_process)
     print(f"query on {out['query_gaussians']} Gaussians: p50 {out['query_p50_ms']:.1f} ms, "
-          f"p99 {out['query_p99_ms']:.1f} ms", flush=True)
+          f"p99 {out['query_p99_ms']:.1f} ms; server stages (p50 ms) {out['query_server_p50_ms']}", flush=True)
     if args.json:
         args.json.write_text(json.dumps(out, indent=2))
     return 0
