@@ -20,6 +20,13 @@ def top_k(means: torch.Tensor, scores: torch.Tensor, k: int) -> list[dict]:
     ]
 
 
+def candidate_count(n_pos: int, quantile: float = 0.98, min_count: int = 10, max_points: int = 50_000) -> int:
+    """How many of the best-scoring Gaussians are box candidates, given ``n_pos`` positive scores (0 = none)."""
+    if n_pos < min_count:
+        return 0
+    return min(max(min_count, int(np.ceil((1.0 - quantile) * n_pos))), max_points, n_pos)
+
+
 def region_boxes(means: torch.Tensor, scores: torch.Tensor, n_boxes: int = 3, quantile: float = 0.98,
                  voxel: float = 0.05, min_count: int = 10, max_cells: int = 4_000_000,
                  max_points: int = 50_000) -> list[dict]:
@@ -31,13 +38,20 @@ def region_boxes(means: torch.Tensor, scores: torch.Tensor, n_boxes: int = 3, qu
     """
     if n_boxes <= 0 or scores.numel() == 0:
         return []
-    n_pos = int((scores > 0).sum())
-    if n_pos < min_count:
+    k = candidate_count(int((scores > 0).sum()), quantile, min_count, max_points)
+    if k == 0:
         return []
-    k = min(max(min_count, int(np.ceil((1.0 - quantile) * n_pos))), max_points, n_pos)
     val_t, sel = torch.topk(scores, k)                   # the best (1 - quantile) of the positive scores
-    pts = means[sel].cpu().numpy().astype(np.float64)
-    val = val_t.cpu().numpy().astype(np.float64)
+    return boxes_of_points(means[sel].cpu().numpy(), val_t.cpu().numpy(), n_boxes, voxel, min_count, max_cells)
+
+
+def boxes_of_points(pts: np.ndarray, val: np.ndarray, n_boxes: int = 3, voxel: float = 0.05, min_count: int = 10,
+                    max_cells: int = 4_000_000) -> list[dict]:
+    """Boxes of the 26-connected regions of candidate points ``pts`` [P, 3] with scores ``val`` [P]."""
+    if n_boxes <= 0 or len(pts) < min_count:
+        return []
+    pts = np.asarray(pts, np.float64)
+    val = np.asarray(val, np.float64)
     lo = pts.min(0)
     extent = pts.max(0) - lo
     while np.prod(np.floor(extent / voxel) + 1) > max_cells:

@@ -26,7 +26,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from embodiedsplat.errors import EmbeddingSpaceError, EmbodiedSplatError
 
-from .regions import region_boxes, top_k
+from .regions import boxes_of_points, candidate_count
 from .render_api import add_render_route
 from .sessions import ServiceError, Session, SessionManager
 
@@ -174,23 +174,31 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
         emb = embed(texts, body.embedding, s)
         single = emb.ndim == 1
         emb = emb[None] if single else emb
-        with s.lock:
+        picked = []
+        with s.lock:  # only what needs a consistent map: scores and the few rows the answer uses
             g = s.mapper.gaussians()
             scores = s.mapper.query(emb.to(g.means.device))          # [M, Q]
-            means = g.means
-            out = []
+            m = int(scores.shape[0])
             for q in range(emb.shape[0]):
                 col = scores[:, q]
-                out.append({
-                    "text": texts[q] if texts else None,
-                    "top": top_k(means, col, body.top_k),
-                    "boxes": region_boxes(means, col, body.boxes),
-                    "max_score": float(col.max()) if col.numel() else 0.0,
-                })
+                k_box = candidate_count(int((col > 0).sum())) if body.boxes > 0 else 0
+                k = min(max(body.top_k, k_box, 1), m)
+                val, idx = torch.topk(col, k)                          # sorted, descending
+                picked.append((val.cpu().numpy(), idx.cpu().numpy(), g.means[idx].cpu().numpy(), k_box))
+        out = []
+        for q, (val, idx, xyz, k_box) in enumerate(picked):
+            n = min(body.top_k, len(val))
+            out.append({
+                "text": texts[q] if texts else None,
+                "top": [{"index": int(i), "xyz": [round(float(c), 5) for c in p], "score": float(v)}
+                        for i, p, v in zip(idx[:n].tolist(), xyz[:n], val[:n].tolist(), strict=True)],
+                "boxes": boxes_of_points(xyz[:k_box], val[:k_box], body.boxes),
+                "max_score": float(val[0]) if len(val) else 0.0,
+            })
         ms = (time.perf_counter() - t0) * 1e3
         if metrics is not None:
             metrics.query.labels("query").observe(ms)
-        return {"session_id": sid, "num_gaussians": int(means.shape[0]), "queries": out, "query_ms": ms}
+        return {"session_id": sid, "num_gaussians": m, "queries": out, "query_ms": ms}
 
     @app.post("/v1/sessions/{sid}/segment", tags=["semantics"])
     def segment(sid: str, body: SegmentRequest, key: Key, accept: Annotated[str | None, Header()] = None):
