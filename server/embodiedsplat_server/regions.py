@@ -1,74 +1,162 @@
-"""Top-k Gaussians and 3D boxes of the best-matching regions of a per-Gaussian score."""
+"""Best-scoring Gaussians and 3D boxes of the best-matching regions of per-Gaussian scores.
+
+Ranking is a total order: score descending, then Gaussian index ascending. So the best ``k`` rows
+are the first ``k`` of the best ``K >= k`` rows, and an answer does not depend on how many rows
+were selected nor on which other queries shared the scoring pass (see ``batching.py``).
+
+Boxes: the best ``1 - BOX_QUANTILE`` of the positively scoring Gaussians (at least ``BOX_MIN_COUNT``,
+at most ``BOX_MAX_POINTS``) are voxelised at ``BOX_VOXEL`` metres; the 26-connected components of the
+occupied voxels (found on the occupied voxels only, no dense grid) with at least ``BOX_MIN_COUNT``
+Gaussians are the regions, ranked by summed score.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 import torch
-from scipy import ndimage
+from numba import njit
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+BOX_QUANTILE = 0.98
+BOX_MAX_POINTS = 5_000
+BOX_MIN_COUNT = 10
+BOX_VOXEL = 0.05
+SAMPLE_ROWS = 1 << 14
+"""Rows of the strided sample that sets the per-column candidate thresholds on CPU."""
+
+# 13 of the 26 neighbour offsets; the other 13 are their opposites (the voxel graph is undirected)
+_OFFSETS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
+                     if (i, j, k) > (0, 0, 0)], dtype=np.int64)
 
 
-def top_k(means: torch.Tensor, scores: torch.Tensor, k: int) -> list[dict]:
-    """``means`` [M, 3], ``scores`` [M] -> the k best as dicts (index, xyz, score)."""
-    k = min(int(k), int(scores.shape[0]))
-    if k <= 0:
-        return []
-    val, idx = torch.topk(scores, k)
-    xyz = means[idx].cpu().numpy()
-    return [
-        {"index": int(i), "xyz": [round(float(c), 5) for c in p], "score": float(v)}
-        for i, p, v in zip(idx.tolist(), xyz, val.tolist(), strict=True)
-    ]
-
-
-def candidate_count(n_pos: int, quantile: float = 0.98, min_count: int = 10, max_points: int = 50_000) -> int:
+def candidate_count(n_pos: int, quantile: float = BOX_QUANTILE, min_count: int = BOX_MIN_COUNT,
+                    max_points: int = BOX_MAX_POINTS) -> int:
     """How many of the best-scoring Gaussians are box candidates, given ``n_pos`` positive scores (0 = none)."""
     if n_pos < min_count:
         return 0
     return min(max(min_count, int(np.ceil((1.0 - quantile) * n_pos))), max_points, n_pos)
 
 
-def region_boxes(means: torch.Tensor, scores: torch.Tensor, n_boxes: int = 3, quantile: float = 0.98,
-                 voxel: float = 0.05, min_count: int = 10, max_cells: int = 4_000_000,
-                 max_points: int = 50_000) -> list[dict]:
-    """Axis-aligned boxes of the connected regions of high-scoring Gaussians.
+def select_top(scores: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The best ``k`` rows of every column of ``scores`` [M, Q] float32 (score desc, index asc).
 
-    The best ``1 - quantile`` of the positively scoring Gaussians (at most ``max_points``) are voxelised at ``voxel``
-    metres; 26-connected components of at least ``min_count`` Gaussians are regions, ranked by
-    their summed score. Returns up to ``n_boxes`` dicts (min, max, center, score = mean, count).
+    Returns ``rows`` [Q, k'] int64, ``vals`` [Q, k'] float32 (k' = min(k, M), ranked) and ``n_pos`` [Q]
+    int64 (positive scores per column), on the device of ``scores``. CPU: a numba scan of the rows above a
+    per-column threshold taken from a strided sample, in one pass (exact: a column with too few or too
+    many candidates is ranked over all its rows); other devices: :func:`select_top_reference`.
     """
+    if scores.ndim != 2:
+        raise ValueError(f"scores must be [M, Q], got {tuple(scores.shape)}")
+    k = min(int(k), int(scores.shape[0]))
+    if scores.device.type != "cpu":
+        return select_top_reference(scores, k)
+    s = np.ascontiguousarray(scores.detach().numpy(), dtype=np.float32)
+    m, q = s.shape
+    thr = np.full(q, -np.inf, np.float32)
+    step = m // SAMPLE_ROWS
+    if step >= 2 and k > 0:
+        sample = np.ascontiguousarray(s[::step].T)                   # [Q, ~SAMPLE_ROWS]
+        r = min(sample.shape[1], 2 * -(-k // step) + 16)             # expect ~2k candidates per column
+        thr = np.partition(sample, sample.shape[1] - r, axis=1)[:, sample.shape[1] - r].astype(np.float32)
+    cap = m if np.isinf(thr).all() else min(m, 4 * k + 4096)
+    cand = np.empty((q, cap), np.int64)
+    n_cand = np.zeros(q, np.int64)
+    n_pos = np.zeros(q, np.int64)
+    _scan(s, thr, cand, n_cand, n_pos)                               # one pass over the rows
+    rows = np.empty((q, k), np.int64)
+    vals = np.empty((q, k), np.float32)
+    for c in range(q):                                               # Q columns, not a loop over Gaussians
+        ok = k <= n_cand[c] <= cap                                   # else the sample misled: take every row
+        rows[c], vals[c] = _ranked(cand[c, :n_cand[c]] if ok else np.arange(m), s, c, k)
+    return torch.from_numpy(rows), torch.from_numpy(vals), torch.from_numpy(n_pos)
+
+
+def select_top_reference(scores: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`select_top` with torch only (any device): one ``topk`` over [M, Q] int64 keys built from
+    the order-preserving bits of each score (high 32 bits) and the reversed row index (low 32 bits)."""
+    m = scores.shape[0]
+    k = min(int(k), m)
+    bits = (scores.float() + 0.0).contiguous().view(torch.int32)    # + 0.0: -0.0 ranks as 0.0
+    key = (bits ^ ((bits >> 31) & 0x7FFFFFFF)).to(torch.int64) << 32
+    key |= (m - 1 - torch.arange(m, device=scores.device, dtype=torch.int64))[:, None]
+    top = torch.topk(key, k, dim=0).values                           # [k, Q] ranked
+    rows = (m - 1) - (top & 0xFFFFFFFF)
+    vals = torch.gather(scores.float(), 0, rows)
+    return rows.T.contiguous(), vals.T.contiguous(), (scores > 0).sum(0)
+
+
+def _ranked(cand: np.ndarray, s: np.ndarray, c: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The best ``k`` of candidate rows ``cand`` (ascending) of column ``c``, ranked."""
+    v = s[cand, c]
+    if len(cand) > k:
+        kth = np.partition(v, len(v) - k)[len(v) - k] if k else np.inf   # the k-th largest value
+        above = v > kth
+        ties = np.flatnonzero(v == kth)[: k - int(above.sum())]      # lowest indices among the ties
+        keep = np.sort(np.concatenate([np.flatnonzero(above), ties]))
+        cand, v = cand[keep], v[keep]
+    order = np.argsort(-v, kind="stable")                            # ties stay in index order
+    return cand[order], v[order]
+
+
+@njit(cache=True, nogil=True)
+def _scan(s, thr, cand, n_cand, n_pos):  # pragma: no cover - compiled
+    """Rows (ascending) with ``s[i, c] >= thr[c]`` into ``cand[c]`` while they fit (``n_cand`` counts
+    them all), and the positive scores per column."""
+    cap = cand.shape[1]
+    for i in range(s.shape[0]):
+        for c in range(s.shape[1]):
+            v = s[i, c]
+            n_pos[c] += v > 0
+            if v >= thr[c]:
+                j = n_cand[c]
+                if j < cap:
+                    cand[c, j] = i
+                n_cand[c] = j + 1
+
+
+def region_boxes(means: torch.Tensor, scores: torch.Tensor, n_boxes: int = 3) -> list[dict]:
+    """Boxes of the best-matching regions of one query: ``means`` [M, 3], ``scores`` [M] (see the module doc)."""
     if n_boxes <= 0 or scores.numel() == 0:
         return []
-    k = candidate_count(int((scores > 0).sum()), quantile, min_count, max_points)
-    if k == 0:
-        return []
-    val_t, sel = torch.topk(scores, k)                   # the best (1 - quantile) of the positive scores
-    return boxes_of_points(means[sel].cpu().numpy(), val_t.cpu().numpy(), n_boxes, voxel, min_count, max_cells)
+    rows, vals, n_pos = select_top(scores.reshape(-1, 1), BOX_MAX_POINTS)
+    k = candidate_count(int(n_pos[0]))
+    idx = rows[0, :k].to(means.device)
+    return boxes_of_points(means[idx].cpu().numpy(), vals[0, :k].cpu().numpy(), n_boxes)
 
 
-def boxes_of_points(pts: np.ndarray, val: np.ndarray, n_boxes: int = 3, voxel: float = 0.05, min_count: int = 10,
-                    max_cells: int = 4_000_000) -> list[dict]:
-    """Boxes of the 26-connected regions of candidate points ``pts`` [P, 3] with scores ``val`` [P]."""
+def boxes_of_points(pts: np.ndarray, val: np.ndarray, n_boxes: int = 3, voxel: float = BOX_VOXEL,
+                    min_count: int = BOX_MIN_COUNT) -> list[dict]:
+    """Boxes of the 26-connected regions of candidate points ``pts`` [P, 3] with scores ``val`` [P].
+
+    Returns up to ``n_boxes`` dicts (min, max, center, score = mean, count), best summed score first.
+    """
+    pts = np.asarray(pts, np.float64).reshape(-1, 3)
+    val = np.asarray(val, np.float64).reshape(-1)
     if n_boxes <= 0 or len(pts) < min_count:
         return []
-    pts = np.asarray(pts, np.float64)
-    val = np.asarray(val, np.float64)
     lo = pts.min(0)
-    extent = pts.max(0) - lo
-    while np.prod(np.floor(extent / voxel) + 1) > max_cells:
+    while np.prod(np.floor((pts.max(0) - lo) / voxel) + 3) > 2.0**62:  # linear voxel keys must fit int64
         voxel *= 2
-    cell = np.floor((pts - lo) / voxel).astype(np.int64)
-    shape = tuple(cell.max(0) + 1)
-    grid = np.zeros(shape, dtype=bool)
-    grid[tuple(cell.T)] = True
-    labels, n = ndimage.label(grid, structure=np.ones((3, 3, 3), dtype=bool))
-    if n == 0:
-        return []
-    comp = labels[tuple(cell.T)] - 1                       # [P] component of each Gaussian
+    cell = np.floor((pts - lo) / voxel).astype(np.int64) + 1         # >= 1: neighbours stay >= 0
+    dims = cell.max(0) + 2
+    key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+    ukey, vox = np.unique(key, return_inverse=True)                  # [V] occupied voxels, [P] voxel of each
+    src, dst = [], []
+    for d in (_OFFSETS[:, 0] * dims[1] + _OFFSETS[:, 1]) * dims[2] + _OFFSETS[:, 2]:  # 13 offsets
+        j = np.minimum(np.searchsorted(ukey, ukey + d), len(ukey) - 1)
+        hit = np.flatnonzero(ukey[j] == ukey + d)
+        src.append(hit)
+        dst.append(j[hit])
+    src, dst = np.concatenate(src), np.concatenate(dst)
+    graph = coo_matrix((np.ones(len(src), np.int8), (src, dst)), shape=(len(ukey), len(ukey)))
+    n, vlabel = connected_components(graph, directed=False)
+    comp = vlabel[vox.reshape(-1)]                                   # [P] component of each Gaussian
     count = np.bincount(comp, minlength=n)
     total = np.bincount(comp, weights=val, minlength=n)
-    order = [c for c in np.argsort(-total) if count[c] >= min_count][:n_boxes]
+    order = [c for c in np.argsort(-total, kind="stable") if count[c] >= min_count][:n_boxes]
     boxes = []
-    for c in order:
+    for c in order:  # at most n_boxes regions
         p = pts[comp == c]
         bmin, bmax = p.min(0), p.max(0)
         boxes.append({

@@ -9,7 +9,9 @@ import io
 import json
 import logging
 import secrets
+import threading
 import time
+import weakref
 import zipfile
 from pathlib import Path
 from typing import Annotated
@@ -26,7 +28,8 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from embodiedsplat.errors import EmbeddingSpaceError, EmbodiedSplatError
 
-from .regions import boxes_of_points, candidate_count
+from .batching import QueryBatcher
+from .regions import BOX_MAX_POINTS, boxes_of_points, candidate_count
 from .render_api import add_render_route
 from .sessions import ServiceError, Session, SessionManager
 
@@ -150,6 +153,16 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
                 "frames_processed": s.counters.frames_processed}
 
     # -- semantics ----------------------------------------------------------------------------
+    batchers: weakref.WeakKeyDictionary[Session, QueryBatcher] = weakref.WeakKeyDictionary()
+    batchers_lock = threading.Lock()
+
+    def batcher_of(s: Session) -> QueryBatcher:
+        with batchers_lock:
+            b = batchers.get(s)
+            if b is None:
+                b = batchers[s] = QueryBatcher(s)
+            return b
+
     def embed(texts: list[str] | None, vectors, s: Session) -> torch.Tensor:
         if vectors is not None:
             t = torch.as_tensor(np.asarray(vectors, dtype=np.float32))
@@ -167,27 +180,24 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
         return p.encode_text(texts).float().cpu()
 
     @app.post("/v1/sessions/{sid}/query", tags=["semantics"])
-    def query(sid: str, body: QueryRequest, key: Key) -> dict:
+    def query(sid: str, body: QueryRequest, key: Key) -> JSONResponse:
         t0 = time.perf_counter()
         s = session_of(sid, key)
         texts = [body.text] if body.text is not None else body.texts
         emb = embed(texts, body.embedding, s)
         single = emb.ndim == 1
         emb = emb[None] if single else emb
-        picked = []
-        with s.lock:  # only what needs a consistent map: scores and the few rows the answer uses
-            g = s.mapper.gaussians()
-            scores = s.mapper.query(emb.to(g.means.device))          # [M, Q]
-            m = int(scores.shape[0])
-            for q in range(emb.shape[0]):
-                col = scores[:, q]
-                k_box = candidate_count(int((col > 0).sum())) if body.boxes > 0 else 0
-                k = min(max(body.top_k, k_box, 1), m)
-                val, idx = torch.topk(col, k)                          # sorted, descending
-                picked.append((val.cpu().numpy(), idx.cpu().numpy(), g.means[idx].cpu().numpy(), k_box))
+        # one scoring pass with the session's other pending queries; the rows each needs come back ranked
+        job = batcher_of(s).run(emb, max(body.top_k, BOX_MAX_POINTS if body.boxes > 0 else 0, 1))
+        if job.error is not None:
+            raise job.error
+        t1 = time.perf_counter()
+        m = job.num_gaussians
+        n = min(body.top_k, m)
         out = []
-        for q, (val, idx, xyz, k_box) in enumerate(picked):
-            n = min(body.top_k, len(val))
+        for q in range(emb.shape[0]):  # outside the lock: answers from the gathered rows only
+            val, idx, xyz = job.vals[q], job.rows[q], job.xyz[q]
+            k_box = candidate_count(int(job.n_pos[q])) if body.boxes > 0 else 0
             out.append({
                 "text": texts[q] if texts else None,
                 "top": [{"index": int(i), "xyz": [round(float(c), 5) for c in p], "score": float(v)}
@@ -195,10 +205,13 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
                 "boxes": boxes_of_points(xyz[:k_box], val[:k_box], body.boxes),
                 "max_score": float(val[0]) if len(val) else 0.0,
             })
+        timings = job.timings_ms | {"answer": round((time.perf_counter() - t1) * 1e3, 3)}
         ms = (time.perf_counter() - t0) * 1e3
         if metrics is not None:
             metrics.query.labels("query").observe(ms)
-        return {"session_id": sid, "num_gaussians": m, "queries": out, "query_ms": ms}
+        # a ready response: plain JSON types, no jsonable_encoder walk (GIL time shared by all requests)
+        return JSONResponse({"session_id": sid, "num_gaussians": m, "queries": out, "query_ms": ms,
+                             "timings_ms": timings})
 
     @app.post("/v1/sessions/{sid}/segment", tags=["semantics"])
     def segment(sid: str, body: SegmentRequest, key: Key, accept: Annotated[str | None, Header()] = None):

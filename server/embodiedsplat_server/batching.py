@@ -1,0 +1,133 @@
+"""Micro-batching of the concurrent queries of one session: one scoring pass for all of them.
+
+The codebook score (``mapper.query``) is memory-bound: scoring Q embeddings at once costs little
+more than scoring one. A :class:`QueryBatcher` keeps a queue per session. The first request to
+arrive while no batch runs leads: it takes every queued request (up to ``max_columns`` query
+vectors), scores them in one ``mapper.query([Q, D])`` call, selects the rows each one needs
+(:func:`regions.select_top`) and gathers their centres, all under the session lock, then wakes the
+others. Requests arriving meanwhile queue for the next batch, whose leader is the oldest of them,
+so every request thread scores at most one batch: its own.
+
+Answers do not depend on the batch: the ranking is a total order (score, then index), a single
+query is scored as two identical columns (the engine's one-column kernel rounds differently from
+its multi-column one), and a batch that fails is retried request by request so an error reaches
+only the request that caused it.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .regions import select_top
+
+
+@dataclass
+class QueryJob:
+    """One request: ``emb`` [q, D] float32 unit vectors, ``k`` ranked rows needed per vector."""
+
+    emb: torch.Tensor
+    k: int
+    rows: np.ndarray | None = None      # [q, k'] int64 Gaussian indices, ranked (k' = min(k, M))
+    vals: np.ndarray | None = None      # [q, k'] float32 scores
+    xyz: np.ndarray | None = None       # [q, k', 3] float32 centres
+    n_pos: np.ndarray | None = None     # [q] int64 positively scoring Gaussians
+    num_gaussians: int = 0
+    timings_ms: dict = field(default_factory=dict)
+    error: BaseException | None = None
+    done: bool = False
+    _t_submit: float = field(default_factory=time.perf_counter)
+    _wake: threading.Event = field(default_factory=threading.Event)
+
+
+class QueryBatcher:
+    """Per-session batcher. ``session`` needs ``.lock`` and ``.mapper`` (``gaussians()``, ``query()``)."""
+
+    def __init__(self, session, max_columns: int = 32):
+        self.session = session
+        self.max_columns = max_columns
+        self._mutex = threading.Lock()
+        self._queue: deque[QueryJob] = deque()
+        self._busy = False  # a leader is running (invariant: queued jobs => busy)
+
+    def run(self, emb: torch.Tensor, k: int) -> QueryJob:
+        """Score ``emb`` [q, D] with whatever else is pending; returns the filled job (check ``.error``)."""
+        job = QueryJob(emb, int(k))
+        with self._mutex:
+            self._queue.append(job)
+            lead = not self._busy
+            self._busy = True
+        if not lead:
+            job._wake.wait()
+            if job.done:
+                return job
+        batch: list[QueryJob] = []
+        try:  # this thread leads; its job is at the head of the queue
+            with self._mutex:
+                columns = 0
+                while self._queue and (not batch or columns + len(self._queue[0].emb) <= self.max_columns):
+                    batch.append(self._queue.popleft())
+                    columns += len(batch[-1].emb)
+            self._score(batch)
+        finally:
+            with self._mutex:
+                if self._queue:
+                    self._queue[0]._wake.set()  # the oldest waiting job leads the next batch
+                else:
+                    self._busy = False
+            for j in batch:
+                if not j.done:
+                    j.error = j.error or RuntimeError("query batch aborted")
+                    j.done = True
+                if j is not job:
+                    j._wake.set()
+        return job
+
+    def _score(self, batch: list[QueryJob]) -> None:
+        try:
+            self._score_together(batch)
+        except Exception as exc:
+            if len(batch) == 1:
+                batch[0].error = exc
+                batch[0].done = True
+                return
+            for j in batch:  # find whose request it was
+                try:
+                    self._score_together([j])
+                except Exception as e:
+                    j.error = e
+                    j.done = True
+
+    def _score_together(self, batch: list[QueryJob]) -> None:
+        t0 = time.perf_counter()
+        emb = torch.cat([j.emb for j in batch])                       # [Q, D]
+        if len(emb) == 1:
+            emb = emb.expand(2, -1)                                   # the multi-column kernel, as in batches
+        k = max(j.k for j in batch)
+        with self.session.lock:  # only what needs a consistent map
+            t1 = time.perf_counter()
+            g = self.session.mapper.gaussians()
+            scores = self.session.mapper.query(emb.to(g.means.device))  # [M, Q]
+            t2 = time.perf_counter()
+            rows, vals, n_pos = select_top(scores, k)                  # [Q, k'] each, ranked
+            xyz = g.means[rows.reshape(-1).to(g.means.device)].reshape(*rows.shape, 3)
+            m = int(scores.shape[0])
+        rows, vals, n_pos, xyz = rows.cpu().numpy(), vals.cpu().numpy(), n_pos.cpu().numpy(), xyz.cpu().numpy()
+        t3 = time.perf_counter()
+        timings = {"lock_wait": t1 - t0, "score": t2 - t1, "select": t3 - t2}
+        timings = {name: round(v * 1e3, 3) for name, v in timings.items()}
+        c = 0
+        for j in batch:
+            q = len(j.emb)
+            kk = min(j.k, m)
+            j.rows, j.vals, j.xyz, j.n_pos = rows[c:c + q, :kk], vals[c:c + q, :kk], xyz[c:c + q, :kk], n_pos[c:c + q]
+            j.num_gaussians = m
+            j.timings_ms = {"batch_wait": round((t0 - j._t_submit) * 1e3, 3), **timings,
+                            "batch_queries": sum(len(b.emb) for b in batch)}
+            j.done = True
+            c += q
