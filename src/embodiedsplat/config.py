@@ -41,7 +41,10 @@ class MapConfig:
     opacity: float = 0.9
     """Initial opacity of a local Gaussian."""
     thickness_ratio: float = 0.1
-    """Scale along the surface normal, relative to the in-plane pixel footprint."""
+    """Scale along the surface normal, relative to the in-plane pixel footprint ..."""
+    depth_noise: tuple[float, float] = (0.0012, 0.0019)
+    """... but at least the sensor's axial noise sigma(d) = a + b d^2 metres (Kinect v1 model of Nguyen
+    et al. 2012): a surface is only known to within its depth noise. (0, 0) turns the floor off."""
     confidence_depth: float = 3.0
     """Depth (m) at which the depth term of the confidence omega drops to 1/2 (see local_gaussians)."""
     min_confidence: float = 0.05
@@ -99,6 +102,12 @@ class MapConfig:
             positive(name)
         if not 0 <= self.depth_min < self.depth_max:
             raise ConfigError("depth_min", f"got {self.depth_min!r}, expected 0 <= depth_min < depth_max")
+        if isinstance(self.depth_noise, (list, tuple)) and len(self.depth_noise) == 2:
+            object.__setattr__(self, "depth_noise", tuple(self.depth_noise))  # lists (JSON) compare as tuples
+        else:
+            raise ConfigError("depth_noise", f"got {self.depth_noise!r}, expected two numbers >= 0 (a, b)")
+        if any(not (isinstance(v, (int, float)) and v >= 0) for v in self.depth_noise):
+            raise ConfigError("depth_noise", f"got {self.depth_noise!r}, expected two numbers >= 0 (a, b)")
         if not (isinstance(self.stride, int) and self.stride >= 1):
             raise ConfigError("stride", f"got {self.stride!r}, expected an integer >= 1")
         if not (isinstance(self.cache_length, int) and self.cache_length >= 2):

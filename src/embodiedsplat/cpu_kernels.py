@@ -113,7 +113,7 @@ def fuse_pairs_cpu(store, local, li: torch.Tensor, gi: torch.Tensor, l_idx: torc
 
 @numba.njit(cache=True, nogil=True)
 def _local(depth, rgb, ids, has_ids, stride, fx, fy, cx, cy, R, t, qp, dmin, dmax, focal, thickness,
-           opacity, conf_depth, min_conf, out_means, out_colors, out_scales, out_quats, out_opac, out_conf,
+           noise_a, noise_b, opacity, conf_depth, min_conf, out_means, out_colors, out_scales, out_quats, out_opac, out_conf,
            out_depth, out_cell, out_inst):  # pragma: no cover - jitted
     H, W = depth.shape
     off = stride // 2
@@ -179,7 +179,7 @@ def _local(depth, rgb, ids, has_ids, stride, fx, fy, cx, cy, R, t, qp, dmin, dma
             fp = 0.5 * stride * pz / focal
             out_scales[i, 0] = fp
             out_scales[i, 1] = fp
-            out_scales[i, 2] = fp * thickness
+            out_scales[i, 2] = max(fp * thickness, noise_a + noise_b * pz * pz)
             # shortest rotation +z -> a = -n, then the pose rotation: q = qp * qz
             ax_, ay_, az_ = -nx, -ny, -nz
             zw, zx, zy, zz = 1.0 + az_, -ay_, ax_, 0.0
@@ -226,6 +226,7 @@ def local_gaussians_cpu(frame, config):
         depth, frame.rgb.numpy(), ids, frame.instance_ids is not None, s, f32(K.fx), f32(K.fy), f32(K.cx), f32(K.cy),
         np.ascontiguousarray(R.numpy()), np.ascontiguousarray(pose[:3, 3].numpy()), qp,
         f32(config.depth_min), f32(config.depth_max), f32(0.5 * (K.fx + K.fy)), f32(config.thickness_ratio),
+        f32(config.depth_noise[0]), f32(config.depth_noise[1]),
         f32(config.opacity), f32(config.confidence_depth), f32(config.min_confidence),
         means, colors, scales, quats, opac, conf, dl, cell, inst,
     )

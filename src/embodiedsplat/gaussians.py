@@ -146,7 +146,8 @@ def local_gaussians(frame: Frame, config: MapConfig, device: torch.device) -> Lo
     - centres: the depth of every ``stride``-th pixel unprojected and moved to world space;
     - colour: the mean RGB of the pixel's ``stride x stride`` block;
     - scale: in-plane std-dev = 0.5 * pixel footprint (``stride * depth / focal``), normal
-      std-dev = ``thickness_ratio`` x that: flat disks that tile the surface;
+      std-dev = ``thickness_ratio`` x that, at least the sensor noise ``a + b d^2`` (``depth_noise``):
+      disks that tile the surface, as thick as the depth is uncertain;
     - orientation: disk normal = surface normal from depth (central differences);
     - opacity: ``config.opacity``;
     - confidence omega = |cos(angle between normal and view ray)| / (1 + (d / confidence_depth)^2),
@@ -193,7 +194,9 @@ def local_gaussians(frame: Frame, config: MapConfig, device: torch.device) -> Lo
 
     focal = 0.5 * (K.fx + K.fy)
     footprint = 0.5 * s * dl / focal  # [N]
-    scales = torch.stack([footprint, footprint, footprint * config.thickness_ratio], -1)
+    a, b = config.depth_noise
+    thickness = torch.maximum(footprint * config.thickness_ratio, a + b * dl * dl)
+    scales = torch.stack([footprint, footprint, thickness], -1)
 
     view = -p_cam / p_cam.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     cos = (n_cam * view).sum(-1).abs()
