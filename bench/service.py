@@ -109,6 +109,14 @@ class ServerProcess:
     def __exit__(self, *exc) -> None:
         self._terminate()
 
+    def cpu_seconds(self) -> float:
+        """User + system CPU time of the server process so far (Linux /proc; NaN elsewhere)."""
+        try:
+            fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, ValueError, IndexError):
+            return float("nan")
+
     @property
     def grpc_target(self) -> str:
         return f"127.0.0.1:{self.settings.grpc_port}"
@@ -211,13 +219,21 @@ def query_latency(gaussians: int, clients: int, requests: int, dim: int, device:
 
         s.query(embedding=queries[0].tolist())      # warm-up
         threads = [threading.Thread(target=worker, args=(k,)) for k in range(clients)]
+        server_cpu = getattr(svc, "cpu_seconds", lambda: float("nan"))
+        wall, cpu_client, cpu_server = time.perf_counter(), time.process_time(), server_cpu()
         for t in threads:
             t.start()
         for t in threads:
             t.join()
+        wall = time.perf_counter() - wall
+        cpu_client, cpu_server = time.process_time() - cpu_client, server_cpu() - cpu_server
         lat.sort()
         out = {"query_gaussians": m, "query_clients": clients, "query_requests": len(lat),
                "query_p50_ms": statistics.median(lat), "query_p99_ms": _p99(lat)}
+        n = max(1, len(lat))
+        out |= {"query_throughput_per_s": round(n / wall, 1),
+                "query_cpu_ms_per_request": {"server": round(cpu_server * 1e3 / n, 2),
+                                             "client": round(cpu_client * 1e3 / n, 2)}}
         # server-side view of the same requests: total handler time and its stages (median per request)
         out["query_server_p50_ms"] = {k: round(statistics.median(v), 2) for k, v in server.items()}
         return out
@@ -250,7 +266,8 @@ def main(argv=None) -> int:
         print(f"ingest_fps {out['ingest_fps']:.1f}", flush=True)
     out |= query_latency(args.gaussians, args.clients, args.requests, args.dim, args.device, args.in_process)
     print(f"query on {out['query_gaussians']} Gaussians: p50 {out['query_p50_ms']:.1f} ms, "
-          f"p99 {out['query_p99_ms']:.1f} ms; server stages (p50 ms) {out['query_server_p50_ms']}", flush=True)
+          f"p99 {out['query_p99_ms']:.1f} ms, {out['query_throughput_per_s']} queries/s, CPU ms per query "
+          f"{out['query_cpu_ms_per_request']}; server stages (p50 ms) {out['query_server_p50_ms']}", flush=True)
     if args.json:
         args.json.write_text(json.dumps(out, indent=2))
     return 0

@@ -21,10 +21,20 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 import torch
 
-from .regions import select_top
+from embodiedsplat import kernels, semantics
+
+from .regions import SAMPLE_ROWS, RowSelector, select_top, thresholds
+
+CHUNK_ROWS = 1 << 15
+"""Rows scored per kernel call on CPU: the [CHUNK_ROWS, Q] score block stays in cache for the scan."""
+KERNEL_THREADS = 1
+"""numba threads of the batch's scoring calls (restored afterwards; 0 = leave numba's setting). One
+thread: many short parallel regions stall whenever a core is busy (other requests' HTTP and box work,
+ingest), and the scan is single-threaded anyway; a batch then leaves the other cores to the rest."""
 
 
 @dataclass
@@ -112,14 +122,12 @@ class QueryBatcher:
         with self.session.lock:  # only what needs a consistent map
             t1 = time.perf_counter()
             g = self.session.mapper.gaussians()
-            scores = self.session.mapper.query(emb.to(g.means.device))  # [M, Q]
+            rows, vals, n_pos, m = score_and_select(self.session.mapper, g, emb, k)  # [Q, k'] ranked
             t2 = time.perf_counter()
-            rows, vals, n_pos = select_top(scores, k)                  # [Q, k'] each, ranked
             xyz = g.means[rows.reshape(-1).to(g.means.device)].reshape(*rows.shape, 3)
-            m = int(scores.shape[0])
         rows, vals, n_pos, xyz = rows.cpu().numpy(), vals.cpu().numpy(), n_pos.cpu().numpy(), xyz.cpu().numpy()
         t3 = time.perf_counter()
-        timings = {"lock_wait": t1 - t0, "score": t2 - t1, "select": t3 - t2}
+        timings = {"lock_wait": t1 - t0, "score_select": t2 - t1, "gather": t3 - t2}
         timings = {name: round(v * 1e3, 3) for name, v in timings.items()}
         c = 0
         for j in batch:
@@ -131,3 +139,47 @@ class QueryBatcher:
                             "batch_queries": sum(len(b.emb) for b in batch)}
             j.done = True
             c += q
+
+
+def score_and_select(mapper, g, emb: torch.Tensor, k: int, kernel_threads: int = KERNEL_THREADS):
+    """Scores of ``emb`` [Q, D] for every Gaussian and the best ``k`` rows per query, ranked.
+
+    Returns (rows [Q, k'] int64, vals [Q, k'] float32, n_pos [Q] int64, M). On CPU with a sparse map
+    the [M, Q] scores are never materialised: rows are scored CHUNK_ROWS at a time with the engine's
+    kernel (the one ``mapper.query`` uses, so the scores are the same bits) and each block is scanned
+    while it is in cache. Elsewhere (dense mode, GPU, empty codebook): ``mapper.query`` + ``select_top``.
+    """
+    cpu_sparse = (g.features is None and g.sem_idx.device.type == "cpu" and g.codebook is not None
+                  and g.codebook.ndim == 2 and g.codebook.shape[0] > 0 and len(emb) >= 2)
+    if not cpu_sparse:
+        scores = mapper.query(emb.to(g.means.device))                  # [M, Q]
+        return (*select_top(scores, k), int(scores.shape[0]))
+    prev = numba.get_num_threads()
+    if kernel_threads:
+        numba.set_num_threads(min(kernel_threads, numba.config.NUMBA_NUM_THREADS))  # this thread only
+    try:
+        return _score_and_select_cpu(g, emb, k)
+    finally:
+        numba.set_num_threads(prev)
+
+
+def _score_and_select_cpu(g, emb: torch.Tensor, k: int):
+    K = g.codebook.shape[0]
+    # the per-entry similarities cos(t, C_k) [K, Q], exactly as codebook_similarity computes them: the
+    # public function on a map whose Gaussian k holds entry k alone (weight 1, so no rounding)
+    entry = semantics.codebook_similarity(torch.arange(K, dtype=torch.int32)[:, None], torch.ones(K, 1),
+                                          g.codebook, emb)
+    m, q = int(g.sem_idx.shape[0]), int(emb.shape[0])
+    step = m // SAMPLE_ROWS
+    sample = kernels.sparse_weighted_sum(g.sem_idx[::step], g.sem_w[::step], entry).numpy() if step >= 2 else None
+    sel = RowSelector(m, k, thresholds(sample, step, k, q))
+    buf = torch.empty((min(CHUNK_ROWS, m), q), dtype=torch.float32)
+    for r0 in range(0, m, CHUNK_ROWS):                                  # blocks of rows
+        out = buf[: min(CHUNK_ROWS, m - r0)]
+        kernels.sparse_weighted_sum(g.sem_idx[r0:r0 + len(out)], g.sem_w[r0:r0 + len(out)], entry, out=out)
+        sel.feed(out.numpy(), r0)
+
+    def column(c: int) -> np.ndarray:  # a whole column, rarely needed (see RowSelector)
+        return kernels.sparse_weighted_sum(g.sem_idx, g.sem_w, entry[:, [c, c]]).numpy()[:, 0]
+
+    return (*sel.result(column), m)

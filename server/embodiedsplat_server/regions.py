@@ -42,34 +42,65 @@ def select_top(scores: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor
     """The best ``k`` rows of every column of ``scores`` [M, Q] float32 (score desc, index asc).
 
     Returns ``rows`` [Q, k'] int64, ``vals`` [Q, k'] float32 (k' = min(k, M), ranked) and ``n_pos`` [Q]
-    int64 (positive scores per column), on the device of ``scores``. CPU: a numba scan of the rows above a
-    per-column threshold taken from a strided sample, in one pass (exact: a column with too few or too
-    many candidates is ranked over all its rows); other devices: :func:`select_top_reference`.
+    int64 (positive scores per column), on the device of ``scores``. CPU: a :class:`RowSelector`
+    pass; other devices: :func:`select_top_reference`.
     """
     if scores.ndim != 2:
         raise ValueError(f"scores must be [M, Q], got {tuple(scores.shape)}")
-    k = min(int(k), int(scores.shape[0]))
     if scores.device.type != "cpu":
         return select_top_reference(scores, k)
     s = np.ascontiguousarray(scores.detach().numpy(), dtype=np.float32)
-    m, q = s.shape
-    thr = np.full(q, -np.inf, np.float32)
+    m = s.shape[0]
     step = m // SAMPLE_ROWS
-    if step >= 2 and k > 0:
-        sample = np.ascontiguousarray(s[::step].T)                   # [Q, ~SAMPLE_ROWS]
-        r = min(sample.shape[1], 2 * -(-k // step) + 16)             # expect ~2k candidates per column
-        thr = np.partition(sample, sample.shape[1] - r, axis=1)[:, sample.shape[1] - r].astype(np.float32)
-    cap = m if np.isinf(thr).all() else min(m, 4 * k + 4096)
-    cand = np.empty((q, cap), np.int64)
-    n_cand = np.zeros(q, np.int64)
-    n_pos = np.zeros(q, np.int64)
-    _scan(s, thr, cand, n_cand, n_pos)                               # one pass over the rows
-    rows = np.empty((q, k), np.int64)
-    vals = np.empty((q, k), np.float32)
-    for c in range(q):                                               # Q columns, not a loop over Gaussians
-        ok = k <= n_cand[c] <= cap                                   # else the sample misled: take every row
-        rows[c], vals[c] = _ranked(cand[c, :n_cand[c]] if ok else np.arange(m), s, c, k)
-    return torch.from_numpy(rows), torch.from_numpy(vals), torch.from_numpy(n_pos)
+    sel = RowSelector(m, k, thresholds(s[::step] if step >= 2 else None, step, k, s.shape[1]))
+    sel.feed(s, 0)
+    return sel.result(lambda c: s[:, c])
+
+
+def thresholds(sample: np.ndarray | None, step: int, k: int, q: int) -> np.ndarray:
+    """Per-column thresholds [Q] float32 with ~2k rows above them, from ``sample`` = rows 0, step, 2 step...
+    of the scores (None: -inf, every row is a candidate)."""
+    thr = np.full(q, -np.inf, np.float32)
+    if sample is None or step < 2 or k <= 0 or len(sample) == 0:
+        return thr
+    sample = np.ascontiguousarray(np.asarray(sample, np.float32).T)  # [Q, S]
+    r = min(sample.shape[1], 2 * -(-k // step) + 16)
+    return np.partition(sample, sample.shape[1] - r, axis=1)[:, sample.shape[1] - r].astype(np.float32)
+
+
+class RowSelector:
+    """:func:`select_top` over score rows fed in order, chunk by chunk (CPU, numpy / numba).
+
+    Rows scoring at least the column's threshold are kept (one scan per chunk, which also counts the
+    positive scores); :meth:`result` ranks them. Exact whatever the thresholds: a column with fewer
+    than ``k`` kept rows, or more than the buffer holds, is ranked over all its rows (``column(c)``).
+    """
+
+    def __init__(self, m: int, k: int, thr: np.ndarray):
+        self.m, self.k = int(m), min(int(k), int(m))
+        self.thr = np.asarray(thr, np.float32)
+        q = len(self.thr)
+        self.cap = self.m if np.isinf(self.thr).all() else min(self.m, 4 * self.k + 4096)
+        self.cand = np.empty((q, self.cap), np.int64)          # [Q, cap] kept rows, ascending
+        self.cand_val = np.empty((q, self.cap), np.float32)    # [Q, cap] their scores
+        self.n_cand = np.zeros(q, np.int64)
+        self.n_pos = np.zeros(q, np.int64)
+
+    def feed(self, s: np.ndarray, r0: int) -> None:
+        """Score rows ``r0 .. r0 + len(s)`` ([n, Q] float32 C-contiguous), after all rows before them."""
+        _scan(s, self.thr, r0, self.cand, self.cand_val, self.n_cand, self.n_pos)
+
+    def result(self, column) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        q, k = len(self.thr), self.k
+        rows = np.empty((q, k), np.int64)
+        vals = np.empty((q, k), np.float32)
+        for c in range(q):                                      # Q columns, not a loop over Gaussians
+            n = self.n_cand[c]
+            if k <= n <= self.cap:
+                rows[c], vals[c] = _ranked(self.cand[c, :n], self.cand_val[c, :n], k)
+            else:                                               # the thresholds misled: every row
+                rows[c], vals[c] = _ranked(np.arange(self.m), np.asarray(column(c), np.float32), k)
+        return torch.from_numpy(rows), torch.from_numpy(vals), torch.from_numpy(self.n_pos.copy())
 
 
 def select_top_reference(scores: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -86,9 +117,8 @@ def select_top_reference(scores: torch.Tensor, k: int) -> tuple[torch.Tensor, to
     return rows.T.contiguous(), vals.T.contiguous(), (scores > 0).sum(0)
 
 
-def _ranked(cand: np.ndarray, s: np.ndarray, c: int, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """The best ``k`` of candidate rows ``cand`` (ascending) of column ``c``, ranked."""
-    v = s[cand, c]
+def _ranked(cand: np.ndarray, v: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The best ``k`` of candidate rows ``cand`` (ascending) with scores ``v``, ranked."""
     if len(cand) > k:
         kth = np.partition(v, len(v) - k)[len(v) - k] if k else np.inf   # the k-th largest value
         above = v > kth
@@ -100,9 +130,9 @@ def _ranked(cand: np.ndarray, s: np.ndarray, c: int, k: int) -> tuple[np.ndarray
 
 
 @njit(cache=True, nogil=True)
-def _scan(s, thr, cand, n_cand, n_pos):  # pragma: no cover - compiled
-    """Rows (ascending) with ``s[i, c] >= thr[c]`` into ``cand[c]`` while they fit (``n_cand`` counts
-    them all), and the positive scores per column."""
+def _scan(s, thr, r0, cand, cand_val, n_cand, n_pos):  # pragma: no cover - compiled
+    """Rows ``r0 + i`` with ``s[i, c] >= thr[c]`` into ``cand[c]`` / ``cand_val[c]`` while they fit
+    (``n_cand`` counts them all), and the positive scores per column into ``n_pos``."""
     cap = cand.shape[1]
     for i in range(s.shape[0]):
         for c in range(s.shape[1]):
@@ -111,7 +141,8 @@ def _scan(s, thr, cand, n_cand, n_pos):  # pragma: no cover - compiled
             if v >= thr[c]:
                 j = n_cand[c]
                 if j < cap:
-                    cand[c, j] = i
+                    cand[c, j] = r0 + i
+                    cand_val[c, j] = v
                 n_cand[c] = j + 1
 
 

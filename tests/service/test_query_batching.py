@@ -187,4 +187,4 @@ def test_concurrent_rest_queries_match_sequential(session, server):
         t.join(60)
     assert [strip(a) for a in concurrent] == sequential
     assert all(a["queries"][0]["boxes"] for a in sequential)
-    assert set(concurrent[0]["timings_ms"]) >= {"batch_wait", "score", "select", "answer", "batch_queries"}
+    assert set(concurrent[0]["timings_ms"]) >= {"batch_wait", "score_select", "gather", "answer", "batch_queries"}
