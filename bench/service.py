@@ -203,12 +203,16 @@ def query_latency(gaussians: int, clients: int, requests: int, dim: int, device:
         lock = threading.Lock()
         queries = rng.standard_normal((clients * requests, dim)).astype(np.float32)
 
+        # bodies encoded before the clock starts, as a load generator does: the client threads share
+        # the machine's cores with the server
+        bodies = [json.dumps({"embedding": e.tolist(), "top_k": 10, "boxes": 3}).encode() for e in queries]
+        headers = {"content-type": "application/json"}
+
         def worker(k):
             with httpx.Client(base_url=svc.http_url, timeout=120) as h:
                 for j in range(requests):
-                    body = {"embedding": queries[k * requests + j].tolist(), "top_k": 10, "boxes": 3}
                     t = time.perf_counter()
-                    r = h.post(f"/v1/sessions/{s.id}/query", json=body)
+                    r = h.post(f"/v1/sessions/{s.id}/query", content=bodies[k * requests + j], headers=headers)
                     ms = (time.perf_counter() - t) * 1e3
                     r.raise_for_status()
                     answer = r.json()

@@ -134,16 +134,26 @@ def _scan(s, thr, r0, cand, cand_val, n_cand, n_pos):  # pragma: no cover - comp
     """Rows ``r0 + i`` with ``s[i, c] >= thr[c]`` into ``cand[c]`` / ``cand_val[c]`` while they fit
     (``n_cand`` counts them all), and the positive scores per column into ``n_pos``."""
     cap = cand.shape[1]
+    q = s.shape[1]
+    pos = np.zeros(q, np.int64)
+    nc = n_cand.copy()
     for i in range(s.shape[0]):
-        for c in range(s.shape[1]):
+        hit = False
+        for c in range(q):  # branch-free pass (vectorised); most rows keep nothing
             v = s[i, c]
-            n_pos[c] += v > 0
-            if v >= thr[c]:
-                j = n_cand[c]
-                if j < cap:
-                    cand[c, j] = r0 + i
-                    cand_val[c, j] = v
-                n_cand[c] = j + 1
+            pos[c] += v > 0
+            hit |= v >= thr[c]
+        if hit:
+            for c in range(q):
+                v = s[i, c]
+                if v >= thr[c]:
+                    j = nc[c]
+                    if j < cap:
+                        cand[c, j] = r0 + i
+                        cand_val[c, j] = v
+                    nc[c] = j + 1
+    n_pos += pos
+    n_cand[:] = nc
 
 
 def region_boxes(means: torch.Tensor, scores: torch.Tensor, n_boxes: int = 3) -> list[dict]:
