@@ -99,7 +99,8 @@ class RowSelector:
             if k <= n <= self.cap:
                 rows[c], vals[c] = _ranked(self.cand[c, :n], self.cand_val[c, :n], k)
             else:                                               # the thresholds misled: every row
-                rows[c], vals[c] = _ranked(np.arange(self.m), np.asarray(column(c), np.float32), k)
+                rows[c], vals[c] = _ranked(np.arange(self.m, dtype=np.int64),
+                                           np.ascontiguousarray(column(c), dtype=np.float32), k)
         return torch.from_numpy(rows), torch.from_numpy(vals), torch.from_numpy(self.n_pos.copy())
 
 
@@ -117,15 +118,22 @@ def select_top_reference(scores: torch.Tensor, k: int) -> tuple[torch.Tensor, to
     return rows.T.contiguous(), vals.T.contiguous(), (scores > 0).sum(0)
 
 
-def _ranked(cand: np.ndarray, v: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """The best ``k`` of candidate rows ``cand`` (ascending) with scores ``v``, ranked."""
-    if len(cand) > k:
-        kth = np.partition(v, len(v) - k)[len(v) - k] if k else np.inf   # the k-th largest value
-        above = v > kth
-        ties = np.flatnonzero(v == kth)[: k - int(above.sum())]      # lowest indices among the ties
-        keep = np.sort(np.concatenate([np.flatnonzero(above), ties]))
+@njit(cache=True, nogil=True)
+def _ranked(cand, v, k):  # pragma: no cover - compiled
+    """The best ``k`` of candidate rows ``cand`` [C] (ascending) with scores ``v`` [C], ranked."""
+    n = len(v)
+    if n > k:
+        kth = np.partition(v, n - k)[n - k] if k > 0 else np.float32(np.inf)  # the k-th largest value
+        ties = k - np.sum(v > kth)                                   # how many of the ties are kept
+        keep = np.empty(k, np.int64)
+        t = 0
+        for i in range(n):  # in index order, so the lowest-index ties are kept
+            if v[i] > kth or (v[i] == kth and ties > 0):
+                ties -= v[i] == kth
+                keep[t] = i
+                t += 1
         cand, v = cand[keep], v[keep]
-    order = np.argsort(-v, kind="stable")                            # ties stay in index order
+    order = np.argsort(-v, kind="mergesort")                         # stable: ties stay in index order
     return cand[order], v[order]
 
 
