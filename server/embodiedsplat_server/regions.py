@@ -15,8 +15,6 @@ from __future__ import annotations
 import numpy as np
 import torch
 from numba import njit
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 BOX_QUANTILE = 0.98
 BOX_MAX_POINTS = 5_000
@@ -164,6 +162,42 @@ def _scan(s, thr, r0, cand, cand_val, n_cand, n_pos):  # pragma: no cover - comp
     n_cand[:] = nc
 
 
+@njit(cache=True, nogil=True)
+def _components(ukey, offsets):  # pragma: no cover - compiled
+    """Connected components of the occupied voxels ``ukey`` [V] (sorted linear keys) under the key
+    ``offsets`` [13] of half the 26 neighbours (union-find) -> (count, label [V] in 0..count-1)."""
+    v = len(ukey)
+    parent = np.arange(v)
+    for d in offsets:
+        j = 0
+        for i in range(v):                 # keys ascend, so the neighbour's position only moves on
+            target = ukey[i] + d
+            while j < v and ukey[j] < target:
+                j += 1
+            if j < v and ukey[j] == target:
+                a, b = i, j
+                while parent[a] != a:      # find with path halving
+                    parent[a] = parent[parent[a]]
+                    a = parent[a]
+                while parent[b] != b:
+                    parent[b] = parent[parent[b]]
+                    b = parent[b]
+                if a != b:
+                    parent[max(a, b)] = min(a, b)
+    label = np.empty(v, np.int64)
+    n = 0
+    for i in range(v):                     # roots first appear at their smallest member
+        r = i
+        while parent[r] != r:
+            r = parent[r]
+        if r == i:
+            label[i] = n
+            n += 1
+        else:
+            label[i] = label[r]
+    return n, label
+
+
 def region_boxes(means: torch.Tensor, scores: torch.Tensor, n_boxes: int = 3) -> list[dict]:
     """Boxes of the best-matching regions of one query: ``means`` [M, 3], ``scores`` [M] (see the module doc)."""
     if n_boxes <= 0 or scores.numel() == 0:
@@ -191,15 +225,7 @@ def boxes_of_points(pts: np.ndarray, val: np.ndarray, n_boxes: int = 3, voxel: f
     dims = cell.max(0) + 2
     key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
     ukey, vox = np.unique(key, return_inverse=True)                  # [V] occupied voxels, [P] voxel of each
-    src, dst = [], []
-    for d in (_OFFSETS[:, 0] * dims[1] + _OFFSETS[:, 1]) * dims[2] + _OFFSETS[:, 2]:  # 13 offsets
-        j = np.minimum(np.searchsorted(ukey, ukey + d), len(ukey) - 1)
-        hit = np.flatnonzero(ukey[j] == ukey + d)
-        src.append(hit)
-        dst.append(j[hit])
-    src, dst = np.concatenate(src), np.concatenate(dst)
-    graph = coo_matrix((np.ones(len(src), np.int8), (src, dst)), shape=(len(ukey), len(ukey)))
-    n, vlabel = connected_components(graph, directed=False)
+    n, vlabel = _components(ukey, (_OFFSETS[:, 0] * dims[1] + _OFFSETS[:, 1]) * dims[2] + _OFFSETS[:, 2])
     comp = vlabel[vox.reshape(-1)]                                   # [P] component of each Gaussian
     count = np.bincount(comp, minlength=n)
     total = np.bincount(comp, weights=val, minlength=n)
