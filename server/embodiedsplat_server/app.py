@@ -54,7 +54,10 @@ class Service:
                 log.info("restored %d session(s): %s", len(restored), ", ".join(restored))
         self.grpc, self.grpc_port, self.health = build_server(self.manager, s.grpc_host, s.grpc_port)
         await self.grpc.start()
-        sock = socket.socket(socket.AF_INET6 if ":" in s.http_host else socket.AF_INET, socket.SOCK_STREAM)
+        # IPPROTO_TCP explicitly: asyncio sets TCP_NODELAY on accepted connections only for sockets whose
+        # proto is TCP; without it every keep-alive answer waits for the client's delayed ACK (~40 ms).
+        family = socket.AF_INET6 if ":" in s.http_host else socket.AF_INET
+        sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         sock.bind((s.http_host, s.http_port))
         self.http_port = sock.getsockname()[1]
