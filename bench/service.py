@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import http.client
 import json
 import os
 import socket
@@ -208,18 +209,31 @@ def query_latency(gaussians: int, clients: int, requests: int, dim: int, device:
         bodies = [json.dumps({"embedding": e.tolist(), "top_k": 10, "boxes": 3}).encode() for e in queries]
         headers = {"content-type": "application/json"}
 
+        path = f"/v1/sessions/{s.id}/query"
+        host, port = svc.http_url.rsplit("/", 1)[1].split(":")
+
         def worker(k):
-            with httpx.Client(base_url=svc.http_url, timeout=120) as h:
+            # a light load generator: one keep-alive http.client connection per thread (headers and
+            # the bytes body go out in one send), so the client side costs little of the shared CPU
+            h = http.client.HTTPConnection(host, int(port), timeout=120)
+            h.connect()
+            h.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            try:
                 for j in range(requests):
                     t = time.perf_counter()
-                    r = h.post(f"/v1/sessions/{s.id}/query", content=bodies[k * requests + j], headers=headers)
+                    h.request("POST", path, body=bodies[k * requests + j], headers=headers)
+                    r = h.getresponse()
+                    data = r.read()
                     ms = (time.perf_counter() - t) * 1e3
-                    r.raise_for_status()
-                    answer = r.json()
+                    if r.status != 200:
+                        raise RuntimeError(f"query failed: HTTP {r.status}: {data[:300]!r}")
+                    answer = json.loads(data)
                     with lock:
                         lat.append(ms)
                         for stage, v in ({"total": answer["query_ms"]} | answer.get("timings_ms", {})).items():
                             server.setdefault(stage, []).append(v)
+            finally:
+                h.close()
 
         s.query(embedding=queries[0].tolist())      # warm-up
         threads = [threading.Thread(target=worker, args=(k,)) for k in range(clients)]
@@ -233,6 +247,7 @@ def query_latency(gaussians: int, clients: int, requests: int, dim: int, device:
         cpu_client, cpu_server = time.process_time() - cpu_client, server_cpu() - cpu_server
         lat.sort()
         out = {"query_gaussians": m, "query_clients": clients, "query_requests": len(lat),
+               "query_load_generator": "http.client keep-alive, one connection per client thread",
                "query_p50_ms": statistics.median(lat), "query_p99_ms": _p99(lat)}
         n = max(1, len(lat))
         out |= {"query_throughput_per_s": round(n / wall, 1),
