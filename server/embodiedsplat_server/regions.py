@@ -213,30 +213,71 @@ def boxes_of_points(pts: np.ndarray, val: np.ndarray, n_boxes: int = 3, voxel: f
     """Boxes of the 26-connected regions of candidate points ``pts`` [P, 3] with scores ``val`` [P].
 
     Returns up to ``n_boxes`` dicts (min, max, center, score = mean, count), best summed score first.
+    The work is one compiled call that releases the GIL (:func:`_boxes`), so the answers of one
+    batch are built on all cores at once.
     """
-    pts = np.asarray(pts, np.float64).reshape(-1, 3)
-    val = np.asarray(val, np.float64).reshape(-1)
+    pts = np.ascontiguousarray(pts, np.float64).reshape(-1, 3)
+    val = np.ascontiguousarray(val, np.float64).reshape(-1)
     if n_boxes <= 0 or len(pts) < min_count:
         return []
-    lo = pts.min(0)
-    while np.prod(np.floor((pts.max(0) - lo) / voxel) + 3) > 2.0**62:  # linear voxel keys must fit int64
+    bmin, bmax, score, count = _boxes(pts, val, int(n_boxes), float(voxel), int(min_count), _OFFSETS)
+    center = (bmin + bmax) / 2
+    return [{"min": lo, "max": hi, "center": c, "score": s, "count": n}
+            for lo, hi, c, s, n in zip(bmin.round(4).tolist(), bmax.round(4).tolist(), center.round(4).tolist(),
+                                       score.tolist(), count.tolist(), strict=True)]
+
+
+@njit(cache=True, nogil=True)
+def _boxes(pts, val, n_boxes, voxel, min_count, offsets):  # pragma: no cover - compiled
+    """:func:`boxes_of_points` on ``pts`` [P, 3] float64, ``val`` [P] float64 (P >= 1) -> the best
+    ``n_boxes`` regions' (min [B, 3], max [B, 3], mean score [B], count [B])."""
+    p = pts.shape[0]
+    lo = np.empty(3)
+    hi = np.empty(3)
+    for a in range(3):
+        lo[a] = pts[:, a].min()
+        hi[a] = pts[:, a].max()
+    span = np.floor((hi - lo) / voxel) + 3
+    while span[0] * span[1] * span[2] > 2.0**62:                   # linear voxel keys must fit int64
         voxel *= 2
-    cell = np.floor((pts - lo) / voxel).astype(np.int64) + 1         # >= 1: neighbours stay >= 0
-    dims = cell.max(0) + 2
-    key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
-    ukey, vox = np.unique(key, return_inverse=True)                  # [V] occupied voxels, [P] voxel of each
-    n, vlabel = _components(ukey, (_OFFSETS[:, 0] * dims[1] + _OFFSETS[:, 1]) * dims[2] + _OFFSETS[:, 2])
-    comp = vlabel[vox.reshape(-1)]                                   # [P] component of each Gaussian
-    count = np.bincount(comp, minlength=n)
-    total = np.bincount(comp, weights=val, minlength=n)
-    order = [c for c in np.argsort(-total, kind="stable") if count[c] >= min_count][:n_boxes]
-    boxes = []
-    for c in order:  # at most n_boxes regions
-        p = pts[comp == c]
-        bmin, bmax = p.min(0), p.max(0)
-        boxes.append({
-            "min": bmin.round(4).tolist(), "max": bmax.round(4).tolist(),
-            "center": ((bmin + bmax) / 2).round(4).tolist(),
-            "score": float(total[c] / count[c]), "count": int(count[c]),
-        })
-    return boxes
+        span = np.floor((hi - lo) / voxel) + 3
+    cell = np.empty((p, 3), np.int64)
+    for i in range(p):
+        for a in range(3):
+            cell[i, a] = np.int64(np.floor((pts[i, a] - lo[a]) / voxel)) + 1  # >= 1: neighbours stay >= 0
+    d1 = cell[:, 1].max() + 2
+    d2 = cell[:, 2].max() + 2
+    key = (cell[:, 0] * d1 + cell[:, 1]) * d2 + cell[:, 2]
+    order = np.argsort(key, kind="mergesort")
+    vox = np.empty(p, np.int64)                                      # [P] occupied voxel of each point
+    ukey = np.empty(p, np.int64)                                     # [V] occupied voxels, ascending
+    v = 0
+    for t in range(p):
+        i = order[t]
+        if v == 0 or key[i] != ukey[v - 1]:
+            ukey[v] = key[i]
+            v += 1
+        vox[i] = v - 1
+    n, vlabel = _components(ukey[:v], (offsets[:, 0] * d1 + offsets[:, 1]) * d2 + offsets[:, 2])
+    count = np.zeros(n, np.int64)
+    total = np.zeros(n)
+    cmin = np.full((n, 3), np.inf)
+    cmax = np.full((n, 3), -np.inf)
+    for i in range(p):                                               # in point order, as np.bincount sums
+        c = vlabel[vox[i]]
+        count[c] += 1
+        total[c] += val[i]
+        for a in range(3):
+            cmin[c, a] = min(cmin[c, a], pts[i, a])
+            cmax[c, a] = max(cmax[c, a], pts[i, a])
+    rank = np.argsort(-total, kind="mergesort")                      # stable: ties by component order
+    keep = np.empty(min(n_boxes, n), np.int64)
+    b = 0
+    for c in rank:
+        if b == len(keep):
+            break
+        if count[c] >= min_count:
+            keep[b] = c
+            b += 1
+    keep = keep[:b]
+    return cmin[keep], cmax[keep], total[keep] / count[keep], count[keep]
