@@ -31,10 +31,10 @@ from .regions import SAMPLE_ROWS, RowSelector, select_top, thresholds
 
 CHUNK_ROWS = 1 << 15
 """Rows scored per kernel call on CPU: the [CHUNK_ROWS, Q] score block stays in cache for the scan."""
-KERNEL_THREADS = 1
-"""numba threads of the batch's scoring calls (restored afterwards; 0 = leave numba's setting). One
-thread: many short parallel regions stall whenever a core is busy (other requests' HTTP and box work,
-ingest), and the scan is single-threaded anyway; a batch then leaves the other cores to the rest."""
+SCORE_WORKERS = 2
+"""Threads that score a batch's row blocks (the leader and helpers, each taking the next block as
+it is done, with one numba thread each, so a busy core only slows its own share; 1 = the leader
+alone). In a burst the other requests of the batch wait for it, so the cores are otherwise idle."""
 
 
 @dataclass
@@ -141,29 +141,24 @@ class QueryBatcher:
             c += q
 
 
-def score_and_select(mapper, g, emb: torch.Tensor, k: int, kernel_threads: int = KERNEL_THREADS):
+def score_and_select(mapper, g, emb: torch.Tensor, k: int, workers: int = SCORE_WORKERS):
     """Scores of ``emb`` [Q, D] for every Gaussian and the best ``k`` rows per query, ranked.
 
     Returns (rows [Q, k'] int64, vals [Q, k'] float32, n_pos [Q] int64, M). On CPU with a sparse map
     the [M, Q] scores are never materialised: rows are scored CHUNK_ROWS at a time with the engine's
     kernel (the one ``mapper.query`` uses, so the scores are the same bits) and each block is scanned
-    while it is in cache. Elsewhere (dense mode, GPU, empty codebook): ``mapper.query`` + ``select_top``.
+    while it is in cache, by ``workers`` threads. Elsewhere (dense mode, GPU, empty codebook):
+    ``mapper.query`` + ``select_top``.
     """
     cpu_sparse = (g.features is None and g.sem_idx.device.type == "cpu" and g.codebook is not None
                   and g.codebook.ndim == 2 and g.codebook.shape[0] > 0 and len(emb) >= 2)
     if not cpu_sparse:
         scores = mapper.query(emb.to(g.means.device))                  # [M, Q]
         return (*select_top(scores, k), int(scores.shape[0]))
-    prev = numba.get_num_threads()
-    if kernel_threads:
-        numba.set_num_threads(min(kernel_threads, numba.config.NUMBA_NUM_THREADS))  # this thread only
-    try:
-        return _score_and_select_cpu(g, emb, k)
-    finally:
-        numba.set_num_threads(prev)
+    return _score_and_select_cpu(g, emb, k, max(1, int(workers)))
 
 
-def _score_and_select_cpu(g, emb: torch.Tensor, k: int):
+def _score_and_select_cpu(g, emb: torch.Tensor, k: int, workers: int):
     K = g.codebook.shape[0]
     # the per-entry similarities cos(t, C_k) [K, Q], exactly as codebook_similarity computes them: the
     # public function on a map whose Gaussian k holds entry k alone (weight 1, so no rounding)
@@ -172,14 +167,41 @@ def _score_and_select_cpu(g, emb: torch.Tensor, k: int):
     m, q = int(g.sem_idx.shape[0]), int(emb.shape[0])
     step = m // SAMPLE_ROWS
     sample = kernels.sparse_weighted_sum(g.sem_idx[::step], g.sem_w[::step], entry).numpy() if step >= 2 else None
-    sel = RowSelector(m, k, thresholds(sample, step, k, q))
-    buf = torch.empty((min(CHUNK_ROWS, m), q), dtype=torch.float32)
-    for r0 in range(0, m, CHUNK_ROWS):                                  # blocks of rows
-        out = buf[: min(CHUNK_ROWS, m - r0)]
-        kernels.sparse_weighted_sum(g.sem_idx[r0:r0 + len(out)], g.sem_w[r0:r0 + len(out)], entry, out=out)
-        sel.feed(out.numpy(), r0)
+    thr = thresholds(sample, step, k, q)
+    starts = iter(range(0, m, CHUNK_ROWS))
+    take = threading.Lock()
+    workers = min(workers, -(-m // CHUNK_ROWS))
+    parts = [RowSelector(m, k, thr) for _ in range(workers)]
+    errors: list[BaseException] = []
+
+    def work(sel: RowSelector) -> None:                                 # blocks of rows, next free first
+        prev = numba.get_num_threads()
+        numba.set_num_threads(1)                                        # this thread only
+        try:
+            buf = torch.empty((min(CHUNK_ROWS, m), q), dtype=torch.float32)
+            while not errors:
+                with take:
+                    r0 = next(starts, None)
+                if r0 is None:
+                    return
+                out = buf[: min(CHUNK_ROWS, m - r0)]
+                kernels.sparse_weighted_sum(g.sem_idx[r0:r0 + len(out)], g.sem_w[r0:r0 + len(out)], entry, out=out)
+                sel.feed(out.numpy(), r0)
+        except BaseException as exc:
+            errors.append(exc)
+        finally:
+            numba.set_num_threads(prev)
+
+    helpers = [threading.Thread(target=work, args=(sel,), daemon=True) for sel in parts[1:]]
+    for t in helpers:
+        t.start()
+    work(parts[0])
+    for t in helpers:
+        t.join()
+    if errors:
+        raise errors[0]
 
     def column(c: int) -> np.ndarray:  # a whole column, rarely needed (see RowSelector)
         return kernels.sparse_weighted_sum(g.sem_idx, g.sem_w, entry[:, [c, c]]).numpy()[:, 0]
 
-    return (*sel.result(column), m)
+    return (*RowSelector.merge(parts).result(column), m)

@@ -88,6 +88,26 @@ class RowSelector:
         """Score rows ``r0 .. r0 + len(s)`` ([n, Q] float32 C-contiguous), after all rows before them."""
         _scan(s, self.thr, r0, self.cand, self.cand_val, self.n_cand, self.n_pos)
 
+    @classmethod
+    def merge(cls, parts: list[RowSelector]) -> RowSelector:
+        """One selector from ``parts`` (same ``m``, ``k`` and thresholds) fed disjoint sets of rows in any
+        order: the kept rows of each column in ascending order, as if one selector had been fed all rows."""
+        if len(parts) == 1:
+            return parts[0]
+        first = parts[0]
+        out = cls(first.m, first.k, first.thr)
+        out.n_pos = sum(p.n_pos for p in parts)
+        out.n_cand = sum(p.n_cand for p in parts)
+        for c in range(len(out.thr)):                           # Q columns
+            n = out.n_cand[c]
+            if n > out.cap:                                     # ranked over all rows anyway (result)
+                continue
+            rows = np.concatenate([p.cand[c, :p.n_cand[c]] for p in parts])
+            vals = np.concatenate([p.cand_val[c, :p.n_cand[c]] for p in parts])
+            order = np.argsort(rows, kind="stable")
+            out.cand[c, :n], out.cand_val[c, :n] = rows[order], vals[order]
+        return out
+
     def result(self, column) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         q, k = len(self.thr), self.k
         rows = np.empty((q, k), np.int64)
