@@ -204,4 +204,4 @@ def _score_and_select_cpu(g, emb: torch.Tensor, k: int, workers: int):
     def column(c: int) -> np.ndarray:  # a whole column, rarely needed (see RowSelector)
         return kernels.sparse_weighted_sum(g.sem_idx, g.sem_w, entry[:, [c, c]]).numpy()[:, 0]
 
-    return (*RowSelector.merge(parts).result(column), m)
+    return (*RowSelector.merge(parts).result(column, workers), m)

@@ -12,6 +12,8 @@ Gaussians are the regions, ranked by summed score.
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import torch
 from numba import njit
@@ -108,17 +110,34 @@ class RowSelector:
             out.cand[c, :n], out.cand_val[c, :n] = rows[order], vals[order]
         return out
 
-    def result(self, column) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def result(self, column, threads: int = 1) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Ranked (rows [Q, k], vals [Q, k], n_pos [Q]); ``column(c)`` gives all M scores of column c
+        when its kept rows cannot be used. The columns are ranked by ``threads`` threads (nogil)."""
         q, k = len(self.thr), self.k
         rows = np.empty((q, k), np.int64)
         vals = np.empty((q, k), np.float32)
-        for c in range(q):                                      # Q columns, not a loop over Gaussians
-            n = self.n_cand[c]
-            if k <= n <= self.cap:
+        ok = [c for c in range(q) if k <= self.n_cand[c] <= self.cap]
+        todo = iter(ok)
+        take = threading.Lock()
+
+        def rank() -> None:                                     # Q columns, not a loop over Gaussians
+            while True:
+                with take:
+                    c = next(todo, None)
+                if c is None:
+                    return
+                n = self.n_cand[c]
                 rows[c], vals[c] = _ranked(self.cand[c, :n], self.cand_val[c, :n], k)
-            else:                                               # the thresholds misled: every row
-                rows[c], vals[c] = _ranked(np.arange(self.m, dtype=np.int64),
-                                           np.ascontiguousarray(column(c), dtype=np.float32), k)
+
+        helpers = [threading.Thread(target=rank, daemon=True) for _ in range(min(threads, len(ok)) - 1)]
+        for t in helpers:
+            t.start()
+        rank()
+        for t in helpers:
+            t.join()
+        for c in sorted(set(range(q)) - set(ok)):               # the thresholds misled: every row
+            rows[c], vals[c] = _ranked(np.arange(self.m, dtype=np.int64),
+                                       np.ascontiguousarray(column(c), dtype=np.float32), k)
         return torch.from_numpy(rows), torch.from_numpy(vals), torch.from_numpy(self.n_pos.copy())
 
 
@@ -268,7 +287,7 @@ def _boxes(pts, val, n_boxes, voxel, min_count, offsets):  # pragma: no cover - 
     d1 = cell[:, 1].max() + 2
     d2 = cell[:, 2].max() + 2
     key = (cell[:, 0] * d1 + cell[:, 1]) * d2 + cell[:, 2]
-    order = np.argsort(key, kind="mergesort")
+    order = np.argsort(key)                                          # equal keys in any order: one voxel
     vox = np.empty(p, np.int64)                                      # [P] occupied voxel of each point
     ukey = np.empty(p, np.int64)                                     # [V] occupied voxels, ascending
     v = 0
