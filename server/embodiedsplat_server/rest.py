@@ -114,7 +114,8 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
         status = 409 if isinstance(exc, EmbeddingSpaceError) else 422
         return problem(status, type(exc).__name__, str(exc))
 
-    def api_key(authorization: Annotated[str | None, Header()] = None) -> str | None:
+    async def api_key(authorization: Annotated[str | None, Header()] = None) -> str | None:
+        # async: checked on the event loop, no thread-pool hop per request (it never blocks)
         if not settings.api_keys:
             return None
         key = authorization[7:] if authorization and authorization.startswith("Bearer ") else None
