@@ -188,3 +188,44 @@ def test_concurrent_rest_queries_match_sequential(session, server):
     assert [strip(a) for a in concurrent] == sequential
     assert all(a["queries"][0]["boxes"] for a in sequential)
     assert set(concurrent[0]["timings_ms"]) >= {"batch_wait", "score_select", "gather", "answer", "batch_queries"}
+
+
+@pytest.mark.parametrize("k", [1, 10, 5000])
+def test_threaded_row_blocks_match_full_sort(k):
+    """Row blocks scored by 1-3 threads (blocks taken in any order, selectors merged) == the engine
+    kernel's full [M, Q] scores ranked by select_top (ties in index order)."""
+    import types
+
+    from embodiedsplat_server.batching import CHUNK_ROWS, score_and_select
+
+    from embodiedsplat import kernels, semantics
+
+    rng = np.random.default_rng(k)
+    m, s, n_codes, d = 5 * CHUNK_ROWS + 123, 3, 24, 16
+    idx = torch.from_numpy(rng.integers(0, n_codes, (m, s)).astype(np.int32))
+    w = torch.from_numpy((rng.integers(0, 4, (m, s)) / 4).astype(np.float32))  # dead slots, many ties
+    codebook = torch.nn.functional.normalize(torch.randn(n_codes, d, generator=torch.Generator().manual_seed(k)), dim=-1)
+    g = types.SimpleNamespace(features=None, sem_idx=idx, sem_w=w, codebook=codebook)
+    emb = torch.nn.functional.normalize(torch.from_numpy(rng.standard_normal((5, d)).astype(np.float32)), dim=-1)
+    entry = semantics.codebook_similarity(torch.arange(n_codes, dtype=torch.int32)[:, None], torch.ones(n_codes, 1),
+                                          codebook, emb)
+    ref = regions.select_top(kernels.sparse_weighted_sum(idx, w, entry), k)
+    for workers in (1, 2, 3):
+        rows, vals, n_pos, mm = score_and_select(None, g, emb, k, workers=workers)
+        assert mm == m
+        assert torch.equal(rows, ref[0]) and torch.equal(vals, ref[1]) and torch.equal(n_pos, ref[2]), workers
+
+
+@pytest.mark.parametrize("body,field", [
+    (b"{not json", "1"), (b'{"top_k": -1, "embedding": [1.0]}', "top_k"), (b"{}", ""),
+    (b'{"embedding": [1.0], "boxes": 99}', "boxes"), (b'{"embedding": [0.0, 0.0]}', "embedding"),
+])
+def test_bad_query_is_a_problem_naming_the_field(server, body, field):
+    import httpx
+
+    with httpx.Client(base_url=server.http_url) as h:
+        sid = h.post("/v1/sessions", json={}).json()["session_id"]
+        r = h.post(f"/v1/sessions/{sid}/query", content=body, headers={"content-type": "application/json"})
+    assert r.status_code == 422 and r.headers["content-type"] == "application/problem+json"
+    problem = r.json()
+    assert problem["code"] == "INVALID_ARGUMENT" and problem.get("field", "") == field, problem
