@@ -404,6 +404,8 @@ if HAVE_NUMBA:
                     out[i, c] = acc[c] * inv
         return bad
 
+    # The row accumulation below repeats _nb_sum's on purpose: an inlined helper returning
+    # (wsum, bad) trips numba's parfor pass ("unexpected cycle in lookup") inside prange.
     @njit(parallel=True, fastmath=False, cache=True, nogil=True)
     def _nb_argmax(idx, w, table, q, labels, values):
         """idx [M, S] int, w [M, S] f32|u16, table [K, QP] f32 padded, q <= QP real columns
