@@ -277,3 +277,49 @@ def test_arithmetic_half_decode_matches_numpy():
     decode_all(bits, out)
     expected = bits.view(np.float16).astype(np.float32)
     np.testing.assert_array_equal(out, expected)  # NaNs compare equal in assert_array_equal
+
+
+def _select_reference(full: torch.Tensor, thr: torch.Tensor, start: int, stop: int):
+    """Entries of full[start:stop] >= thr in row-major order, by a dense scan (the contract)."""
+    block = full[start:stop]
+    r, c = (block >= thr).nonzero(as_tuple=True)
+    return r + start, c, block[r, c], (block > 0).sum(0)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("q", [1, 2, 15, 33])
+@pytest.mark.parametrize("half", [False, True])
+def test_select_is_the_sum_thresholded(backend, q, half):
+    rng = np.random.default_rng(40 + q)
+    idx, w, table = random_field(rng, 3000, 4, 37, q, half=half)
+    full = sparse_weighted_sum(idx, w, table, backend=backend)
+    thr = torch.from_numpy(np.quantile(full.numpy(), 0.9, axis=0).astype(np.float32))
+    thr[0] = -np.inf                                                   # a column that keeps every row
+    for start, stop in [(0, 3000), (5, 2049), (100, 100)]:
+        got = kernels.sparse_weighted_sum_select(idx, w, table, thr, rows=(start, stop), backend=backend)
+        want = _select_reference(full, thr, start, stop)
+        for g, e in zip(got, want, strict=True):
+            assert g.dtype == e.dtype and torch.equal(g, e)           # the same bits as the sum
+    assert len(got[0]) == 0
+    r, c, v, n_pos = kernels.sparse_weighted_sum_select(idx, w, table, thr, backend=backend)
+    assert (r[c == 0] == torch.arange(3000)).all()                    # -inf: every row, buffer regrown
+    assert torch.equal(n_pos, (full > 0).sum(0))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_select_errors(backend):
+    rng = np.random.default_rng(5)
+    idx, w, table = random_field(rng, 50, 3, 9, 4)
+    thr = torch.zeros(4)
+    with pytest.raises(SparseFieldError, match="thresholds"):
+        kernels.sparse_weighted_sum_select(idx, w, table, torch.zeros(3), backend=backend)
+    with pytest.raises(SparseFieldError, match="thresholds"):
+        kernels.sparse_weighted_sum_select(idx, w, table, thr.long(), backend=backend)
+    with pytest.raises(SparseFieldError, match="rows"):
+        kernels.sparse_weighted_sum_select(idx, w, table, thr, rows=(10, 51), backend=backend)
+    with pytest.raises(SparseFieldError, match="rows"):
+        kernels.sparse_weighted_sum_select(idx, w, table, thr, rows=(20, 10), backend=backend)
+    idx2 = idx.clone()
+    idx2[10, 0], w[10, 0] = 9, 1.0                                    # a live slot with an id out of range
+    with pytest.raises(SparseFieldError, match="idx"):
+        kernels.sparse_weighted_sum_select(idx2, w, table, thr, backend=backend)

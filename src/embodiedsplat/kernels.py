@@ -20,6 +20,10 @@ Two back ends share one contract:
   per slot, so the largest temporary is ``[chunk, Q]``.
 
 ``backend=None`` picks ``"numba"`` for CPU tensors and ``"torch"`` otherwise.
+
+:func:`sparse_weighted_sum_select` fuses the sum with a per-column threshold test: it returns only
+the entries at or above their column's threshold (and the positive count per column), for the
+callers that need the best rows of each column and not the [M, Q] block.
 """
 
 from __future__ import annotations
@@ -43,6 +47,7 @@ __all__ = [
     "available_backends",
     "sparse_weighted_argmax",
     "sparse_weighted_sum",
+    "sparse_weighted_sum_select",
 ]
 
 _TORCH_CHUNK_ELEMENTS = 1 << 23
@@ -141,6 +146,71 @@ def sparse_weighted_argmax(
         bad = _nb_argmax(ii, ww, _padded_table(tt), tt.shape[1], labels.numpy(), values.numpy())
         _raise_on_bad_ids(bad, table.shape[0])
     return labels, values
+
+
+def sparse_weighted_sum_select(
+    idx: torch.Tensor,
+    w: torch.Tensor,
+    table: torch.Tensor,
+    thresholds: torch.Tensor,
+    *,
+    rows: tuple[int, int] | None = None,
+    backend: str | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The entries of :func:`sparse_weighted_sum` at or above their column's threshold, fused.
+
+    ``out = sparse_weighted_sum(idx, w, table)[start:stop]`` is computed row by row (the same bits)
+    and never stored; the entries with ``out[i, c] >= thresholds[c]`` are returned in row-major order
+    (row ascending, then column ascending), with the positive entries counted per column. The numba
+    path is one serial loop that releases the GIL: parallelise by calling it on disjoint ``rows``
+    from several threads.
+
+    Args:
+        idx, w, table: as :func:`sparse_weighted_sum` (``table`` [K, Q]).
+        thresholds: [Q] float32 per-column thresholds (``-inf`` keeps every entry; NaN keeps none).
+        rows: ``(start, stop)`` with ``0 <= start <= stop <= M``: the rows evaluated (None: all).
+        backend: ``"numba"``, ``"torch"`` or None (numba on CPU, torch elsewhere).
+
+    Returns:
+        row_ids: [N] int64 absolute row indices (in ``[start, stop)``), ascending.
+        col_ids: [N] int64 column of each entry, ascending within a row.
+        values: [N] float32 the renormalised sums ``out[row_ids, col_ids]``.
+        n_pos: [Q] int64 entries > 0 per column over ``rows``.
+
+    Raises:
+        SparseFieldError: as :func:`sparse_weighted_sum`, and bad ``thresholds`` or ``rows``.
+    """
+    idx, w, table = _check_inputs(idx, w, table)
+    m, q = idx.shape[0], table.shape[1]
+    if not isinstance(thresholds, torch.Tensor) or thresholds.dim() != 1 or thresholds.shape[0] != q:
+        got = tuple(thresholds.shape) if isinstance(thresholds, torch.Tensor) else type(thresholds).__name__
+        raise SparseFieldError("thresholds", f"got {got}, expected a [Q] = [{q}] torch.Tensor")
+    if not thresholds.dtype.is_floating_point:
+        raise SparseFieldError("thresholds", f"got dtype {thresholds.dtype}, expected a floating dtype")
+    start, stop = (0, m) if rows is None else (int(rows[0]), int(rows[1]))
+    if not 0 <= start <= stop <= m:
+        raise SparseFieldError("rows", f"got ({start}, {stop}), expected 0 <= start <= stop <= M = {m}")
+    thr = thresholds.detach().to(device=table.device, dtype=torch.float32)
+    backend = _pick_backend(backend, table.device)
+    if backend == "torch":
+        return _torch_select(idx[start:stop], w[start:stop], table, thr, start)
+    empty = torch.empty(0, dtype=torch.int64)
+    n_pos = torch.zeros(q, dtype=torch.int64)
+    if stop == start or q == 0:
+        return empty, empty.clone(), torch.empty(0, dtype=torch.float32), n_pos
+    ii, ww, tt = _numpy_views(idx, w, table)
+    tp, th = _padded_table(tt), np.ascontiguousarray(thr.numpy())
+    cap = max(4 * q, 4096)
+    parts, at, bad = [], start, 0
+    while at < stop:  # a full buffer returns the row it stopped before; go on with a bigger one
+        r_out, c_out, v_out = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap, np.float32)
+        at, n, b = _nb_select(ii, ww, tp, q, th, at, stop, r_out, c_out, v_out, n_pos.numpy())
+        bad += b
+        parts.append((r_out[:n], c_out[:n], v_out[:n]))
+        cap *= 4
+    _raise_on_bad_ids(bad, table.shape[0])
+    r, c, v = (np.concatenate(x) if len(parts) > 1 else x[0] for x in zip(*parts, strict=True))
+    return torch.from_numpy(r), torch.from_numpy(c), torch.from_numpy(v), n_pos
 
 
 # --------------------------------------------------------------------------------------------
@@ -252,6 +322,13 @@ def _torch_argmax(idx, w, table) -> tuple[torch.Tensor, torch.Tensor]:
         labels[start:stop] = torch.where(live, arg, -1)
         values[start:stop] = torch.where(live, best / torch.where(live, wsum, 1.0), 0.0)
     return labels, values
+
+
+def _torch_select(idx, w, table, thr, start):
+    vals = _torch_sum(idx, w, table)                                     # [rows, Q]
+    keep = vals >= thr                                                   # [rows, Q] bool
+    r, c = keep.nonzero(as_tuple=True)                                   # row-major order
+    return r + start, c, vals[r, c], (vals > 0).sum(0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -443,3 +520,50 @@ if HAVE_NUMBA:
                     labels[i] = -1
                     values[i] = 0.0
         return bad
+
+    @njit(fastmath=False, cache=True, nogil=True)
+    def _nb_select(idx, w, table, q, thr, start, stop, rows_out, cols_out, vals_out, n_pos):
+        """Rows start..stop of _nb_sum's output, entries >= thr [Q] into *_out [cap] (row-major), the
+        positives into n_pos [Q] (accumulated). Stops before a row that might not fit. The same bits
+        as _nb_sum (and as _nb_sum_q1 for Q = 1).
+        Returns (the row it stopped before, entries written, #live slots with bad ids)."""
+        s = idx.shape[1]
+        k, qp = table.shape
+        cap = rows_out.shape[0]
+        acc = np.empty(qp, dtype=np.float32)
+        n = 0
+        bad = 0
+        for i in range(start, stop):
+            if cap - n < q:
+                return i, n, bad
+            for c in range(qp):
+                acc[c] = 0.0
+            wsum = np.float32(0.0)
+            for j in range(s):
+                wj = _weight(w[i, j])
+                if wj > 0:
+                    e = idx[i, j]
+                    if np.uint64(e) < np.uint64(k):
+                        wsum += wj
+                        for c0 in range(0, qp, _LANES):  # acc += wj * table[e], 8 lanes at a time
+                            _axpy_lanes(acc, c0, table, e * qp + c0, wj)
+                    else:
+                        bad += 1
+            inv = np.float32(1.0) / wsum if wsum > 0 else np.float32(0.0)
+            if q == 1:  # _nb_sum_q1 divides (sparse_weighted_sum's one-column kernel)
+                acc[0] = acc[0] / wsum if wsum > 0 else np.float32(0.0)
+                inv = np.float32(1.0)
+            hit = False
+            for c in range(q):  # branch-free pass; most rows keep nothing
+                v = acc[c] * inv
+                acc[c] = v
+                n_pos[c] += v > 0
+                hit |= v >= thr[c]
+            if hit:
+                for c in range(q):
+                    if acc[c] >= thr[c]:
+                        rows_out[n] = i
+                        cols_out[n] = c
+                        vals_out[n] = acc[c]
+                        n += 1
+        return stop, n, bad
