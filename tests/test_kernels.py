@@ -295,6 +295,8 @@ def test_select_is_the_sum_thresholded(backend, q, half):
     full = sparse_weighted_sum(idx, w, table, backend=backend)
     thr = torch.from_numpy(np.quantile(full.numpy(), 0.9, axis=0).astype(np.float32))
     thr[0] = -np.inf                                                   # a column that keeps every row
+    if q > 1:
+        thr[1] = np.nan                                                # ... and one that keeps none
     for start, stop in [(0, 3000), (5, 2049), (100, 100)]:
         got = kernels.sparse_weighted_sum_select(idx, w, table, thr, rows=(start, stop), backend=backend)
         want = _select_reference(full, thr, start, stop)

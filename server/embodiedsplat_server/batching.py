@@ -35,6 +35,9 @@ SCORE_WORKERS = 2
 """Threads that score a batch's row blocks (the leader and helpers, each taking the next block as
 it is done, with one numba thread each, so a busy core only slows its own share; 1 = the leader
 alone). In a burst the other requests of the batch wait for it, so the cores are otherwise idle."""
+FUSED_SELECT = True
+"""Score and threshold in one pass (``kernels.sparse_weighted_sum_select``: no [CHUNK_ROWS, Q] block
+is written and scanned again); False = ``sparse_weighted_sum`` into a block, then ``RowSelector.feed``."""
 
 
 @dataclass
@@ -141,24 +144,27 @@ class QueryBatcher:
             c += q
 
 
-def score_and_select(mapper, g, emb: torch.Tensor, k: int, workers: int = SCORE_WORKERS):
+def score_and_select(mapper, g, emb: torch.Tensor, k: int, workers: int = SCORE_WORKERS,
+                     fused: bool | None = None):
     """Scores of ``emb`` [Q, D] for every Gaussian and the best ``k`` rows per query, ranked.
 
     Returns (rows [Q, k'] int64, vals [Q, k'] float32, n_pos [Q] int64, M). On CPU with a sparse map
     the [M, Q] scores are never materialised: rows are scored CHUNK_ROWS at a time with the engine's
     kernel (the one ``mapper.query`` uses, so the scores are the same bits) and each block is scanned
     while it is in cache, by ``workers`` threads. Elsewhere (dense mode, GPU, empty codebook):
-    ``mapper.query`` + ``select_top``.
+    ``mapper.query`` + ``select_top``. ``fused`` (None: FUSED_SELECT) scores and keeps rows in one
+    kernel pass; the answer is the same either way.
     """
     cpu_sparse = (g.features is None and g.sem_idx.device.type == "cpu" and g.codebook is not None
                   and g.codebook.ndim == 2 and g.codebook.shape[0] > 0 and len(emb) >= 2)
     if not cpu_sparse:
         scores = mapper.query(emb.to(g.means.device))                  # [M, Q]
         return (*select_top(scores, k), int(scores.shape[0]))
-    return _score_and_select_cpu(g, emb, k, max(1, int(workers)))
+    fused = FUSED_SELECT if fused is None else bool(fused)
+    return _score_and_select_cpu(g, emb, k, max(1, int(workers)), fused)
 
 
-def _score_and_select_cpu(g, emb: torch.Tensor, k: int, workers: int):
+def _score_and_select_cpu(g, emb: torch.Tensor, k: int, workers: int, fused: bool):
     K = g.codebook.shape[0]
     # the per-entry similarities cos(t, C_k) [K, Q], exactly as codebook_similarity computes them: the
     # public function on a map whose Gaussian k holds entry k alone (weight 1, so no rounding)
@@ -168,6 +174,7 @@ def _score_and_select_cpu(g, emb: torch.Tensor, k: int, workers: int):
     step = m // SAMPLE_ROWS
     sample = kernels.sparse_weighted_sum(g.sem_idx[::step], g.sem_w[::step], entry).numpy() if step >= 2 else None
     thr = thresholds(sample, step, k, q)
+    thr_t = torch.from_numpy(thr)                                       # [Q] float32
     starts = iter(range(0, m, CHUNK_ROWS))
     take = threading.Lock()
     workers = min(workers, -(-m // CHUNK_ROWS))
@@ -178,13 +185,18 @@ def _score_and_select_cpu(g, emb: torch.Tensor, k: int, workers: int):
         prev = numba.get_num_threads()
         numba.set_num_threads(1)                                        # this thread only
         try:
-            buf = torch.empty((min(CHUNK_ROWS, m), q), dtype=torch.float32)
+            buf = None if fused else torch.empty((min(CHUNK_ROWS, m), q), dtype=torch.float32)
             while not errors:
                 with take:
                     r0 = next(starts, None)
                 if r0 is None:
                     return
-                out = buf[: min(CHUNK_ROWS, m - r0)]
+                r1 = min(m, r0 + CHUNK_ROWS)
+                if fused:
+                    sel.feed_selected(*(t.numpy() for t in kernels.sparse_weighted_sum_select(
+                        g.sem_idx, g.sem_w, entry, thr_t, rows=(r0, r1))))
+                    continue
+                out = buf[: r1 - r0]
                 kernels.sparse_weighted_sum(g.sem_idx[r0:r0 + len(out)], g.sem_w[r0:r0 + len(out)], entry, out=out)
                 sel.feed(out.numpy(), r0)
         except BaseException as exc:

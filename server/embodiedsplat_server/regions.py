@@ -90,6 +90,13 @@ class RowSelector:
         """Score rows ``r0 .. r0 + len(s)`` ([n, Q] float32 C-contiguous), after all rows before them."""
         _scan(s, self.thr, r0, self.cand, self.cand_val, self.n_cand, self.n_pos)
 
+    def feed_selected(self, rows: np.ndarray, cols: np.ndarray, vals: np.ndarray, n_pos: np.ndarray) -> None:
+        """The entries at or above the thresholds of some score rows, as
+        ``kernels.sparse_weighted_sum_select`` returns them (row-major, rows after all rows fed before;
+        ``n_pos`` [Q] their positive counts): the same state as :meth:`feed` of those rows."""
+        _feed_coo(rows, cols, vals, self.cand, self.cand_val, self.n_cand)
+        self.n_pos += n_pos
+
     @classmethod
     def merge(cls, parts: list[RowSelector]) -> RowSelector:
         """One selector from ``parts`` (same ``m``, ``k`` and thresholds) fed disjoint sets of rows in any
@@ -320,3 +327,16 @@ def _boxes(pts, val, n_boxes, voxel, min_count, offsets):  # pragma: no cover - 
             b += 1
     keep = keep[:b]
     return cmin[keep], cmax[keep], total[keep] / count[keep], count[keep]
+
+
+@njit(cache=True, nogil=True)
+def _feed_coo(rows, cols, vals, cand, cand_val, n_cand):  # pragma: no cover - compiled
+    """Entries (rows[i], cols[i], vals[i]) into ``cand[c]`` / ``cand_val[c]`` while they fit, as _scan."""
+    cap = cand.shape[1]
+    for i in range(len(rows)):
+        c = cols[i]
+        j = n_cand[c]
+        if j < cap:
+            cand[c, j] = rows[i]
+            cand_val[c, j] = vals[i]
+        n_cand[c] = j + 1

@@ -431,6 +431,36 @@ if HAVE_NUMBA:
 
         return sig, codegen
 
+    @intrinsic
+    def _scale_test_lanes(typingctx, acc, off, th, pos, inv):
+        """For the 8 lanes at ``off``: ``acc *= inv`` (stored), ``pos -= (acc > 0)`` and returns whether
+        any ``acc >= th`` (ordered compares: NaN is never kept nor positive). acc, th float32 and pos
+        int32 C-contiguous, the caller guarantees the bounds. One <8 x float> op each."""
+        sig = types.boolean(acc, off, th, pos, inv)
+
+        def codegen(context, builder, signature, args):
+            acc_v, o, th_v, pos_v, scale = args
+            f8, i8x = _ir.VectorType(_ir.FloatType(), _LANES), _ir.VectorType(_ir.IntType(32), _LANES)
+            i32 = _ir.IntType(32)
+
+            def ptr(arr, ty, vty):
+                a = context.make_array(ty)(context, builder, arr)
+                return builder.bitcast(builder.gep(a.data, [o]), vty.as_pointer())
+
+            a_ptr = ptr(acc_v, signature.args[0], f8)
+            t_ptr = ptr(th_v, signature.args[2], f8)
+            p_ptr = ptr(pos_v, signature.args[3], i8x)
+            splat = builder.insert_element(_ir.Constant(f8, _ir.Undefined), scale, _ir.Constant(i32, 0))
+            splat = builder.shuffle_vector(splat, splat, _ir.Constant(_ir.VectorType(i32, _LANES), [0] * _LANES))
+            v = builder.fmul(builder.load(a_ptr, align=4), splat)
+            builder.store(v, a_ptr, align=4)
+            positive = builder.sext(builder.fcmp_ordered(">", v, _ir.Constant(f8, [0.0] * _LANES)), i8x)
+            builder.store(builder.sub(builder.load(p_ptr, align=4), positive), p_ptr, align=4)
+            keep = builder.bitcast(builder.fcmp_ordered(">=", v, builder.load(t_ptr, align=4)), _ir.IntType(_LANES))
+            return builder.icmp_unsigned("!=", keep, _ir.Constant(_ir.IntType(_LANES), 0))
+
+        return sig, codegen
+
     @njit(parallel=True, fastmath=False, cache=True, nogil=True)
     def _nb_sum_q1(idx, w, col, out):
         """idx [M, S] int, w [M, S] f32|u16, col [K] f32 -> out [M] f32; returns #live slots with bad ids."""
@@ -531,11 +561,17 @@ if HAVE_NUMBA:
         k, qp = table.shape
         cap = rows_out.shape[0]
         acc = np.empty(qp, dtype=np.float32)
+        th = np.empty(qp, dtype=np.float32)  # padded to QP lanes
+        pos = np.zeros(qp, dtype=np.int32)   # per-row test below is explicit SIMD
+        for c in range(qp):
+            th[c] = thr[c] if c < q else np.float32(np.inf)
         n = 0
         bad = 0
+        stopped = stop
         for i in range(start, stop):
             if cap - n < q:
-                return i, n, bad
+                stopped = i
+                break
             for c in range(qp):
                 acc[c] = 0.0
             wsum = np.float32(0.0)
@@ -550,20 +586,19 @@ if HAVE_NUMBA:
                     else:
                         bad += 1
             inv = np.float32(1.0) / wsum if wsum > 0 else np.float32(0.0)
-            if q == 1:  # _nb_sum_q1 divides (sparse_weighted_sum's one-column kernel)
+            if q == 1:  # _nb_sum_q1 divides (sparse_weighted_sum's one-column kernel); x * 1 = x
                 acc[0] = acc[0] / wsum if wsum > 0 else np.float32(0.0)
                 inv = np.float32(1.0)
             hit = False
-            for c in range(q):  # branch-free pass; most rows keep nothing
-                v = acc[c] * inv
-                acc[c] = v
-                n_pos[c] += v > 0
-                hit |= v >= thr[c]
+            for c0 in range(0, qp, _LANES):  # scale, count, test; most rows keep nothing (padding: 0 < inf)
+                hit |= _scale_test_lanes(acc, c0, th, pos, inv)
             if hit:
                 for c in range(q):
-                    if acc[c] >= thr[c]:
+                    if acc[c] >= th[c]:
                         rows_out[n] = i
                         cols_out[n] = c
                         vals_out[n] = acc[c]
                         n += 1
-        return stop, n, bad
+        for c in range(q):
+            n_pos[c] += pos[c]
+        return stopped, n, bad

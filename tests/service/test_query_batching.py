@@ -190,10 +190,12 @@ def test_concurrent_rest_queries_match_sequential(session, server):
     assert set(concurrent[0]["timings_ms"]) >= {"batch_wait", "score_select", "gather", "answer", "batch_queries"}
 
 
+@pytest.mark.parametrize("fused", [True, False])
 @pytest.mark.parametrize("k", [1, 10, 5000])
-def test_threaded_row_blocks_match_full_sort(k):
+def test_threaded_row_blocks_match_full_sort(k, fused):
     """Row blocks scored by 1-3 threads (blocks taken in any order, selectors merged) == the engine
-    kernel's full [M, Q] scores ranked by select_top (ties in index order)."""
+    kernel's full [M, Q] scores ranked by select_top (ties in index order), with the fused
+    score-and-threshold kernel and with score blocks scanned afterwards."""
     import types
 
     from embodiedsplat_server.batching import CHUNK_ROWS, score_and_select
@@ -211,9 +213,34 @@ def test_threaded_row_blocks_match_full_sort(k):
                                           codebook, emb)
     ref = regions.select_top(kernels.sparse_weighted_sum(idx, w, entry), k)
     for workers in (1, 2, 3):
-        rows, vals, n_pos, mm = score_and_select(None, g, emb, k, workers=workers)
+        rows, vals, n_pos, mm = score_and_select(None, g, emb, k, workers=workers, fused=fused)
         assert mm == m
         assert torch.equal(rows, ref[0]) and torch.equal(vals, ref[1]) and torch.equal(n_pos, ref[2]), workers
+
+
+def test_feed_selected_equals_feed():
+    """A RowSelector fed the fused kernel's entries holds what a dense scan of the same rows keeps
+    (kept rows, their scores, counts past the buffer, positives)."""
+    from embodiedsplat import kernels
+
+    rng = np.random.default_rng(3)
+    m, q = 60_000, 4
+    idx = torch.from_numpy(rng.integers(0, 50, (m, 3)).astype(np.int32))
+    w = torch.from_numpy(rng.random((m, 3)).astype(np.float32) - 0.2)
+    table = torch.from_numpy(rng.standard_normal((50, q)).astype(np.float32))
+    full = kernels.sparse_weighted_sum(idx, w, table).numpy()
+    thr = np.quantile(full, [0.9, 0.5, 0.99, 0.0], axis=0).diagonal().astype(np.float32)  # col 1 overflows
+    dense, fused = regions.RowSelector(m, 300, thr), regions.RowSelector(m, 300, thr)
+    for r0 in range(0, m, 25_000):
+        r1 = min(m, r0 + 25_000)
+        dense.feed(np.ascontiguousarray(full[r0:r1]), r0)
+        fused.feed_selected(*(t.numpy() for t in kernels.sparse_weighted_sum_select(
+            idx, w, table, torch.from_numpy(thr), rows=(r0, r1))))
+    assert (dense.n_cand == fused.n_cand).all() and (dense.n_pos == fused.n_pos).all()
+    assert dense.n_cand[1] > dense.cap
+    for c in range(q):
+        n = min(dense.n_cand[c], dense.cap)
+        assert (dense.cand[c, :n] == fused.cand[c, :n]).all() and (dense.cand_val[c, :n] == fused.cand_val[c, :n]).all()
 
 
 @pytest.mark.parametrize("body,field", [
