@@ -325,3 +325,15 @@ def test_select_errors(backend):
     idx2[10, 0], w[10, 0] = 9, 1.0                                    # a live slot with an id out of range
     with pytest.raises(SparseFieldError, match="idx"):
         kernels.sparse_weighted_sum_select(idx2, w, table, thr, backend=backend)
+
+
+@pytest.mark.skipif(len(BACKENDS) < 2, reason="numba is not installed")
+def test_select_in_row_pieces(monkeypatch):
+    """Calls over pieces of the rows (the int32 count guard) give the one-call answer."""
+    rng = np.random.default_rng(9)
+    idx, w, table = random_field(rng, 2500, 3, 20, 9)
+    thr = torch.full((9,), 0.3)
+    want = kernels.sparse_weighted_sum_select(idx, w, table, thr, rows=(7, 2500))
+    monkeypatch.setattr(kernels, "_SELECT_MAX_ROWS", 301)
+    got = kernels.sparse_weighted_sum_select(idx, w, table, thr, rows=(7, 2500))
+    assert len(want[0]) > 0 and all(torch.equal(a, b) for a, b in zip(got, want, strict=True))

@@ -202,12 +202,13 @@ def sparse_weighted_sum_select(
     tp, th = _padded_table(tt), np.ascontiguousarray(thr.numpy())
     cap = max(4 * q, 4096)
     parts, at, bad = [], start, 0
-    while at < stop:  # a full buffer returns the row it stopped before; go on with a bigger one
+    while at < stop:  # a full buffer returns the row it stopped before; go on (with a bigger one)
         r_out, c_out, v_out = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap, np.float32)
-        at, n, b = _nb_select(ii, ww, tp, q, th, at, stop, r_out, c_out, v_out, n_pos.numpy())
+        end = min(stop, at + _SELECT_MAX_ROWS)  # the kernel counts positives in int32 lanes
+        at, n, b = _nb_select(ii, ww, tp, q, th, at, end, r_out, c_out, v_out, n_pos.numpy())
         bad += b
         parts.append((r_out[:n], c_out[:n], v_out[:n]))
-        cap *= 4
+        cap = cap * 4 if at < end else cap
     _raise_on_bad_ids(bad, table.shape[0])
     r, c, v = (np.concatenate(x) if len(parts) > 1 else x[0] for x in zip(*parts, strict=True))
     return torch.from_numpy(r), torch.from_numpy(c), torch.from_numpy(v), n_pos
@@ -337,6 +338,9 @@ def _torch_select(idx, w, table, thr, start):
 
 _BLOCK = 1024
 """Rows per parallel work item of the multi-column numba kernels (amortises the scratch row)."""
+
+_SELECT_MAX_ROWS = 1 << 30
+"""Rows per _nb_select call at most (its per-column positive counts are int32)."""
 
 _LANES = 8
 """SIMD width (float32 lanes) of the explicit vector multiply-add; tables are padded to a multiple."""
