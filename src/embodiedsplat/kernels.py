@@ -486,6 +486,28 @@ if HAVE_NUMBA:
             out[i] = acc / wsum if wsum > 0 else np.float32(0.0)
         return bad
 
+    @njit(inline="always")
+    def _accumulate_row(idx, w, table, i, acc, nbad):
+        """acc [QP] = sum_j w[i, j] * table[idx[i, j]] over the live slots of row i (float32, 8 lanes at a
+        time); returns the sum of live weights and counts live slots with an id outside [0, K) in nbad[0].
+        (A scalar return: a tuple return trips numba's parfor pass inside prange.)"""
+        s = idx.shape[1]
+        k, qp = table.shape
+        for c in range(qp):
+            acc[c] = 0.0
+        wsum = np.float32(0.0)
+        for j in range(s):
+            wj = _weight(w[i, j])
+            if wj > 0:
+                e = idx[i, j]
+                if np.uint64(e) < np.uint64(k):
+                    wsum += wj
+                    for c0 in range(0, qp, _LANES):
+                        _axpy_lanes(acc, c0, table, e * qp + c0, wj)
+                else:
+                    nbad[0] += 1
+        return wsum
+
     @njit(parallel=True, fastmath=False, cache=True, nogil=True)
     def _nb_sum(idx, w, table, out):
         """idx [M, S] int, w [M, S] f32|u16, table [K, QP] f32 padded -> out [M, Q] f32 (Q <= QP); #bad."""
@@ -496,27 +518,15 @@ if HAVE_NUMBA:
         bad = 0
         for b in prange(nblocks):
             acc = np.empty(qp, dtype=np.float32)  # [QP] scratch row, one per work item
+            nbad = np.zeros(1, dtype=np.int64)
             for i in range(b * _BLOCK, min(m, (b + 1) * _BLOCK)):
-                for c in range(qp):
-                    acc[c] = 0.0
-                wsum = np.float32(0.0)
-                for j in range(s):
-                    wj = _weight(w[i, j])
-                    if wj > 0:
-                        e = idx[i, j]
-                        if np.uint64(e) < np.uint64(k):
-                            wsum += wj
-                            for c0 in range(0, qp, _LANES):  # acc += wj * table[e], 8 lanes at a time
-                                _axpy_lanes(acc, c0, table, e * qp + c0, wj)
-                        else:
-                            bad += 1
+                wsum = _accumulate_row(idx, w, table, i, acc, nbad)
                 inv = np.float32(1.0) / wsum if wsum > 0 else np.float32(0.0)
                 for c in range(q):
                     out[i, c] = acc[c] * inv
+            bad += nbad[0]
         return bad
 
-    # The row accumulation below repeats _nb_sum's on purpose: an inlined helper returning
-    # (wsum, bad) trips numba's parfor pass ("unexpected cycle in lookup") inside prange.
     @njit(parallel=True, fastmath=False, cache=True, nogil=True)
     def _nb_argmax(idx, w, table, q, labels, values):
         """idx [M, S] int, w [M, S] f32|u16, table [K, QP] f32 padded, q <= QP real columns
@@ -527,20 +537,9 @@ if HAVE_NUMBA:
         bad = 0
         for b in prange(nblocks):
             acc = np.empty(qp, dtype=np.float32)
+            nbad = np.zeros(1, dtype=np.int64)
             for i in range(b * _BLOCK, min(m, (b + 1) * _BLOCK)):
-                for c in range(qp):
-                    acc[c] = 0.0
-                wsum = np.float32(0.0)
-                for j in range(s):
-                    wj = _weight(w[i, j])
-                    if wj > 0:
-                        e = idx[i, j]
-                        if np.uint64(e) < np.uint64(k):
-                            wsum += wj
-                            for c0 in range(0, qp, _LANES):  # acc += wj * table[e], 8 lanes at a time
-                                _axpy_lanes(acc, c0, table, e * qp + c0, wj)
-                        else:
-                            bad += 1
+                wsum = _accumulate_row(idx, w, table, i, acc, nbad)
                 if wsum > 0:
                     best = 0
                     top = acc[0]
@@ -553,6 +552,7 @@ if HAVE_NUMBA:
                 else:
                     labels[i] = -1
                     values[i] = 0.0
+            bad += nbad[0]
         return bad
 
     @njit(fastmath=False, cache=True, nogil=True)
@@ -561,34 +561,21 @@ if HAVE_NUMBA:
         positives into n_pos [Q] (accumulated). Stops before a row that might not fit. The same bits
         as _nb_sum (and as _nb_sum_q1 for Q = 1).
         Returns (the row it stopped before, entries written, #live slots with bad ids)."""
-        s = idx.shape[1]
         k, qp = table.shape
         cap = rows_out.shape[0]
         acc = np.empty(qp, dtype=np.float32)
+        nbad = np.zeros(1, dtype=np.int64)
         th = np.empty(qp, dtype=np.float32)  # padded to QP lanes
         pos = np.zeros(qp, dtype=np.int32)   # per-row test below is explicit SIMD
         for c in range(qp):
             th[c] = thr[c] if c < q else np.float32(np.inf)
         n = 0
-        bad = 0
         stopped = stop
         for i in range(start, stop):
             if cap - n < q:
                 stopped = i
                 break
-            for c in range(qp):
-                acc[c] = 0.0
-            wsum = np.float32(0.0)
-            for j in range(s):
-                wj = _weight(w[i, j])
-                if wj > 0:
-                    e = idx[i, j]
-                    if np.uint64(e) < np.uint64(k):
-                        wsum += wj
-                        for c0 in range(0, qp, _LANES):  # acc += wj * table[e], 8 lanes at a time
-                            _axpy_lanes(acc, c0, table, e * qp + c0, wj)
-                    else:
-                        bad += 1
+            wsum = _accumulate_row(idx, w, table, i, acc, nbad)
             inv = np.float32(1.0) / wsum if wsum > 0 else np.float32(0.0)
             if q == 1:  # _nb_sum_q1 divides (sparse_weighted_sum's one-column kernel); x * 1 = x
                 acc[0] = acc[0] / wsum if wsum > 0 else np.float32(0.0)
@@ -605,4 +592,4 @@ if HAVE_NUMBA:
                         n += 1
         for c in range(q):
             n_pos[c] += pos[c]
-        return stopped, n, bad
+        return stopped, n, nbad[0]
