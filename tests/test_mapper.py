@@ -278,3 +278,23 @@ def test_cpu_local_gaussians_match_the_torch_reference(redkitchen_dir):
         # quaternions up to sign (q and -q are one rotation)
         dot = (a.quats * b.quats).sum(1).abs()
         assert float(dot.min()) > 1 - 1e-5
+
+
+def test_revision_changes_exactly_when_the_map_may_change():
+    """Caches of derived data (the service's entry index) key on ``revision``: a keyframe and a
+    state load bump it; a skipped frame and a rejected frame do not."""
+    ids, feats = two_instances()
+    m = OnlineMapper(MapConfig(warmup_frames=0))
+    r0 = m.revision
+    m.add_frame(plane_frame(2.0, ids=ids, feats=feats))
+    r1 = m.revision
+    assert r1 > r0
+    assert m.add_frame(plane_frame(2.0, ids=ids, feats=feats)).skipped  # same pose: not a keyframe
+    assert m.revision == r1
+    bad = plane_frame(2.0, tx=0.5)
+    with pytest.raises(FrameError):
+        m.add_frame(bad.__class__(bad.rgb, torch.zeros_like(bad.depth), bad.intrinsics, bad.pose))
+    assert m.revision == r1
+    state = m.state_dict()
+    m.load_state_dict(state)
+    assert m.revision > r1

@@ -27,7 +27,8 @@ import torch
 
 from embodiedsplat import kernels, semantics
 
-from .regions import SAMPLE_ROWS, RowSelector, select_top, thresholds
+from .entry_index import EntryIndex
+from .regions import RowSelector, positive_count, sample_step, select_top, thresholds
 
 CHUNK_ROWS = 1 << 15
 """Rows scored per kernel call on CPU: the [CHUNK_ROWS, Q] score block stays in cache for the scan."""
@@ -38,6 +39,9 @@ alone). In a burst the other requests of the batch wait for it, so the cores are
 FUSED_SELECT = True
 """Score and threshold in one pass (``kernels.sparse_weighted_sum_select``: no [CHUNK_ROWS, Q] block
 is written and scanned again); False = ``sparse_weighted_sum`` into a block, then ``RowSelector.feed``."""
+PRUNE_MAX_FRACTION = 0.5
+"""With an :class:`EntryIndex`, only the rows holding a hot entry are scored, unless they are more
+than this fraction of the map (then a full pass is as cheap)."""
 
 
 @dataclass
@@ -67,6 +71,7 @@ class QueryBatcher:
         self._mutex = threading.Lock()
         self._queue: deque[QueryJob] = deque()
         self._busy = False  # a leader is running (invariant: queued jobs => busy)
+        self._index: EntryIndex | None = None  # of the map revision it was built for (under session.lock)
 
     def run(self, emb: torch.Tensor, k: int) -> QueryJob:
         """Score ``emb`` [q, D] with whatever else is pending; returns the filled job (check ``.error``)."""
@@ -116,6 +121,17 @@ class QueryBatcher:
                     j.error = e
                     j.done = True
 
+    def _entry_index(self, g) -> EntryIndex | None:
+        """The inverted entry index of the current map (rebuilt when its revision changed); None where
+        it does not apply (dense mode, not on CPU, no codebook, a mapper without ``revision``)."""
+        revision = getattr(self.session.mapper, "revision", None)
+        if revision is None or not _cpu_sparse(g):
+            return None
+        key = (revision, int(g.sem_idx.shape[0]), int(g.codebook.shape[0]))
+        if self._index is None or self._index.revision != key:
+            self._index = EntryIndex.build(g.sem_idx, g.sem_w, key[2], revision=key)
+        return self._index
+
     def _score_together(self, batch: list[QueryJob]) -> None:
         t0 = time.perf_counter()
         emb = torch.cat([j.emb for j in batch])                       # [Q, D]
@@ -125,13 +141,16 @@ class QueryBatcher:
         with self.session.lock:  # only what needs a consistent map
             t1 = time.perf_counter()
             g = self.session.mapper.gaussians()
-            rows, vals, n_pos, m = score_and_select(self.session.mapper, g, emb, k)  # [Q, k'] ranked
+            index = self._entry_index(g)
+            t_index = time.perf_counter()
+            rows, vals, n_pos, m, scored = score_and_select(self.session.mapper, g, emb, k, index=index,
+                                                            return_scored=True)  # [Q, k'] ranked
             t2 = time.perf_counter()
             xyz = g.means[rows.reshape(-1).to(g.means.device)].reshape(*rows.shape, 3)
         rows, vals, n_pos, xyz = rows.cpu().numpy(), vals.cpu().numpy(), n_pos.cpu().numpy(), xyz.cpu().numpy()
         t3 = time.perf_counter()
-        timings = {"lock_wait": t1 - t0, "score_select": t2 - t1, "gather": t3 - t2}
-        timings = {name: round(v * 1e3, 3) for name, v in timings.items()}
+        timings = {"lock_wait": t1 - t0, "index": t_index - t1, "score_select": t2 - t_index, "gather": t3 - t2}
+        timings = {name: round(v * 1e3, 3) for name, v in timings.items()} | {"rows_scored": scored}
         c = 0
         for j in batch:
             q = len(j.emb)
@@ -144,41 +163,61 @@ class QueryBatcher:
             c += q
 
 
+def _cpu_sparse(g) -> bool:
+    return (g.features is None and g.sem_idx.device.type == "cpu" and g.codebook is not None
+            and g.codebook.ndim == 2 and g.codebook.shape[0] > 0)
+
+
 def score_and_select(mapper, g, emb: torch.Tensor, k: int, workers: int = SCORE_WORKERS,
-                     fused: bool | None = None):
+                     fused: bool | None = None, index: EntryIndex | None = None, return_scored: bool = False):
     """Scores of ``emb`` [Q, D] for every Gaussian and the best ``k`` rows per query, ranked.
 
-    Returns (rows [Q, k'] int64, vals [Q, k'] float32, n_pos [Q] int64, M). On CPU with a sparse map
-    the [M, Q] scores are never materialised: rows are scored CHUNK_ROWS at a time with the engine's
-    kernel (the one ``mapper.query`` uses, so the scores are the same bits) and each block is scanned
-    while it is in cache, by ``workers`` threads. Elsewhere (dense mode, GPU, empty codebook):
-    ``mapper.query`` + ``select_top``. ``fused`` (None: FUSED_SELECT) scores and keeps rows in one
-    kernel pass; the answer is the same either way.
+    Returns (rows [Q, k'] int64, vals [Q, k'] float32, n_pos [Q] int64, M), and the number of rows
+    scored when ``return_scored``. ``n_pos`` is as :func:`regions.select_top` defines it. On CPU with
+    a sparse map the [M, Q] scores are never materialised: rows are scored CHUNK_ROWS at a time with
+    the engine's kernel (the one ``mapper.query`` uses, so the scores are the same bits) and each
+    block is scanned while it is in cache, by ``workers`` threads; with ``index`` (the map's
+    :class:`EntryIndex`) only the rows that can reach a threshold are scored. Elsewhere (dense mode,
+    GPU, empty codebook): ``mapper.query`` + ``select_top``. ``fused`` (None: FUSED_SELECT) scores
+    and keeps rows in one kernel pass. The answer is the same on every path.
     """
-    cpu_sparse = (g.features is None and g.sem_idx.device.type == "cpu" and g.codebook is not None
-                  and g.codebook.ndim == 2 and g.codebook.shape[0] > 0 and len(emb) >= 2)
-    if not cpu_sparse:
+    if not (_cpu_sparse(g) and len(emb) >= 2):
         scores = mapper.query(emb.to(g.means.device))                  # [M, Q]
-        return (*select_top(scores, k), int(scores.shape[0]))
+        out = (*select_top(scores, k), int(scores.shape[0]))
+        return (*out, out[-1]) if return_scored else out
     fused = FUSED_SELECT if fused is None else bool(fused)
-    return _score_and_select_cpu(g, emb, k, max(1, int(workers)), fused)
+    out = _score_and_select_cpu(g, emb, k, max(1, int(workers)), fused, index)
+    return out if return_scored else out[:4]
 
 
-def _score_and_select_cpu(g, emb: torch.Tensor, k: int, workers: int, fused: bool):
+def _score_and_select_cpu(g, emb: torch.Tensor, k: int, workers: int, fused: bool, index: EntryIndex | None):
     K = g.codebook.shape[0]
     # the per-entry similarities cos(t, C_k) [K, Q], exactly as codebook_similarity computes them: the
     # public function on a map whose Gaussian k holds entry k alone (weight 1, so no rounding)
     entry = semantics.codebook_similarity(torch.arange(K, dtype=torch.int32)[:, None], torch.ones(K, 1),
                                           g.codebook, emb)
     m, q = int(g.sem_idx.shape[0]), int(emb.shape[0])
-    step = m // SAMPLE_ROWS
+    step = sample_step(m)
     sample = kernels.sparse_weighted_sum(g.sem_idx[::step], g.sem_w[::step], entry).numpy() if step >= 2 else None
     thr = thresholds(sample, step, k, q)
     thr_t = torch.from_numpy(thr)                                       # [Q] float32
-    starts = iter(range(0, m, CHUNK_ROWS))
+    idx, w, rowmap = g.sem_idx, g.sem_w, None
+    if (index is not None and index.num_rows == m and sample is not None and fused
+            and bool(np.all(thr > 0))):  # thr > 0: a row without live slots (score 0) is never kept
+        cand = index.candidates(entry.numpy(), thr, limit=int(PRUNE_MAX_FRACTION * m))
+        if cand is not None:  # score only these rows: the others are below every threshold
+            rowmap = cand
+            sel_rows = torch.from_numpy(cand)
+            idx, w = g.sem_idx[sel_rows], g.sem_w[sel_rows]
+    n_rows = int(idx.shape[0])
+    blocks = list(range(0, n_rows, CHUNK_ROWS))
+    starts = iter(enumerate(blocks))
     take = threading.Lock()
-    workers = min(workers, -(-m // CHUNK_ROWS))
-    parts = [RowSelector(m, k, thr) for _ in range(workers)]
+    workers = max(1, min(workers, len(blocks)))
+    # fused: each block's kept entries, fed to one selector in block order afterwards (rows ascending,
+    # so no per-column sort of merged parts); else one selector per worker, merged
+    kept: list = [None] * len(blocks)
+    parts = [RowSelector(m, k, thr) for _ in range(1 if fused else workers)]
     errors: list[BaseException] = []
 
     def work(sel: RowSelector) -> None:                                 # blocks of rows, next free first
@@ -188,23 +227,24 @@ def _score_and_select_cpu(g, emb: torch.Tensor, k: int, workers: int, fused: boo
             buf = None if fused else torch.empty((min(CHUNK_ROWS, m), q), dtype=torch.float32)
             while not errors:
                 with take:
-                    r0 = next(starts, None)
+                    b, r0 = next(starts, (None, None))
                 if r0 is None:
                     return
-                r1 = min(m, r0 + CHUNK_ROWS)
+                r1 = min(n_rows, r0 + CHUNK_ROWS)
                 if fused:
-                    sel.feed_selected(*(t.numpy() for t in kernels.sparse_weighted_sum_select(
-                        g.sem_idx, g.sem_w, entry, thr_t, rows=(r0, r1))))
+                    r, c, v, n_pos = (t.numpy() for t in kernels.sparse_weighted_sum_select(
+                        idx, w, entry, thr_t, rows=(r0, r1)))
+                    kept[b] = (r if rowmap is None else rowmap[r], c, v, n_pos)
                     continue
                 out = buf[: r1 - r0]
-                kernels.sparse_weighted_sum(g.sem_idx[r0:r0 + len(out)], g.sem_w[r0:r0 + len(out)], entry, out=out)
+                kernels.sparse_weighted_sum(idx[r0:r0 + len(out)], w[r0:r0 + len(out)], entry, out=out)
                 sel.feed(out.numpy(), r0)
         except BaseException as exc:
             errors.append(exc)
         finally:
             numba.set_num_threads(prev)
 
-    helpers = [threading.Thread(target=work, args=(sel,), daemon=True) for sel in parts[1:]]
+    helpers = [threading.Thread(target=work, args=(parts[i % len(parts)],), daemon=True) for i in range(1, workers)]
     for t in helpers:
         t.start()
     work(parts[0])
@@ -212,8 +252,14 @@ def _score_and_select_cpu(g, emb: torch.Tensor, k: int, workers: int, fused: boo
         t.join()
     if errors:
         raise errors[0]
+    if fused:
+        for block in kept:
+            parts[0].feed_selected(*block)
 
     def column(c: int) -> np.ndarray:  # a whole column, rarely needed (see RowSelector)
         return kernels.sparse_weighted_sum(g.sem_idx, g.sem_w, entry[:, [c, c]]).numpy()[:, 0]
 
-    return (*RowSelector.merge(parts).result(column, workers), m)
+    rows, vals, n_pos = RowSelector.merge(parts).result(column, workers)
+    if sample is not None:  # as select_top defines it (a pruned pass saw only some rows)
+        n_pos = torch.from_numpy(positive_count((sample > 0).sum(0), len(sample), m))
+    return rows, vals, n_pos, m, n_rows

@@ -5,7 +5,9 @@ are the first ``k`` of the best ``K >= k`` rows, and an answer does not depend o
 were selected nor on which other queries shared the scoring pass (see ``batching.py``).
 
 Boxes: the best ``1 - BOX_QUANTILE`` of the positively scoring Gaussians (at least ``BOX_MIN_COUNT``,
-at most ``BOX_MAX_POINTS``) are voxelised at ``BOX_VOXEL`` metres; the 26-connected components of the
+at most ``BOX_MAX_POINTS``) are voxelised at ``BOX_VOXEL`` metres (on a map of at least
+``2 * SAMPLE_ROWS`` Gaussians the positive count is estimated from the strided sample of rows,
+:func:`positive_count`, so that the best rows can be found without scoring every row); the 26-connected components of the
 occupied voxels (found on the occupied voxels only, no dense grid) with at least ``BOX_MIN_COUNT``
 Gaussians are the regions, ranked by summed score.
 """
@@ -38,12 +40,26 @@ def candidate_count(n_pos: int, quantile: float = BOX_QUANTILE, min_count: int =
     return min(max(min_count, int(np.ceil((1.0 - quantile) * n_pos))), max_points, n_pos)
 
 
+def sample_step(m: int) -> int:
+    """Stride of the row sample (rows 0, step, 2 step, ...) of an ``m``-row map; < 2: no sample."""
+    return int(m) // SAMPLE_ROWS
+
+
+def positive_count(sample_positive: np.ndarray | torch.Tensor, n_sample: int, m: int) -> np.ndarray:
+    """[Q] int64 estimated positive scores per column of an ``m``-row map from the positive count of a
+    sample of ``n_sample`` rows: ``round(count * m / n_sample)`` in integers (the same on every path)."""
+    c = np.asarray(sample_positive.cpu().numpy() if isinstance(sample_positive, torch.Tensor) else sample_positive,
+                   dtype=np.int64)
+    return (c * int(m) + int(n_sample) // 2) // max(int(n_sample), 1)
+
+
 def select_top(scores: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The best ``k`` rows of every column of ``scores`` [M, Q] float32 (score desc, index asc).
 
     Returns ``rows`` [Q, k'] int64, ``vals`` [Q, k'] float32 (k' = min(k, M), ranked) and ``n_pos`` [Q]
-    int64 (positive scores per column), on the device of ``scores``. CPU: a :class:`RowSelector`
-    pass; other devices: :func:`select_top_reference`.
+    int64 (positive scores per column: exact below ``2 * SAMPLE_ROWS`` rows, else estimated from the
+    rows 0, step, 2 step, ... by :func:`positive_count`), on the device of ``scores``. CPU: a
+    :class:`RowSelector` pass; other devices: :func:`select_top_reference`.
     """
     if scores.ndim != 2:
         raise ValueError(f"scores must be [M, Q], got {tuple(scores.shape)}")
@@ -51,10 +67,14 @@ def select_top(scores: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor
         return select_top_reference(scores, k)
     s = np.ascontiguousarray(scores.detach().numpy(), dtype=np.float32)
     m = s.shape[0]
-    step = m // SAMPLE_ROWS
-    sel = RowSelector(m, k, thresholds(s[::step] if step >= 2 else None, step, k, s.shape[1]))
+    step = sample_step(m)
+    sample = s[::step] if step >= 2 else None
+    sel = RowSelector(m, k, thresholds(sample, step, k, s.shape[1]))
     sel.feed(s, 0)
-    return sel.result(lambda c: s[:, c])
+    rows, vals, n_pos = sel.result(lambda c: s[:, c])
+    if sample is not None:
+        n_pos = torch.from_numpy(positive_count((sample > 0).sum(0), len(sample), m))
+    return rows, vals, n_pos
 
 
 def thresholds(sample: np.ndarray | None, step: int, k: int, q: int) -> np.ndarray:
@@ -159,7 +179,13 @@ def select_top_reference(scores: torch.Tensor, k: int) -> tuple[torch.Tensor, to
     top = torch.topk(key, k, dim=0).values                           # [k, Q] ranked
     rows = (m - 1) - (top & 0xFFFFFFFF)
     vals = torch.gather(scores.float(), 0, rows)
-    return rows.T.contiguous(), vals.T.contiguous(), (scores > 0).sum(0)
+    step = sample_step(m)
+    if step >= 2:  # as select_top
+        sample = scores[::step]
+        n_pos = torch.from_numpy(positive_count((sample > 0).sum(0), sample.shape[0], m)).to(scores.device)
+    else:
+        n_pos = (scores > 0).sum(0)
+    return rows.T.contiguous(), vals.T.contiguous(), n_pos
 
 
 @njit(cache=True, nogil=True)

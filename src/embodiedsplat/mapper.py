@@ -109,6 +109,9 @@ class OnlineMapper:
         self.num_keyframes = 0
         self.num_skipped = 0
         self.totals_ms: dict[str, float] = {}
+        self.revision = 0
+        """Bumped whenever the map (Gaussians, caches, codebook) may have changed: a key for caches of
+        derived data (e.g. the service's inverted entry index). Not saved in the state."""
 
     # ------------------------------------------------------------------ ingest
     @property
@@ -180,6 +183,7 @@ class OnlineMapper:
         t = lap("local", t)
 
         # --- all checks passed: from here on the map changes ---
+        self.revision += 1
         l_idx = torch.full((len(local),), -1, dtype=torch.int64, device=self.device)
         feats = None
         if frame.has_perception:
@@ -369,6 +373,7 @@ class OnlineMapper:
         M = len(self.store)
         if M == 0 or not self.views:
             return 0
+        self.revision += 1
         means = self.store["means"]
         seen = torch.zeros(M, dtype=torch.float32, device=self.device)
         front = torch.zeros(M, dtype=torch.float32, device=self.device)
@@ -444,6 +449,7 @@ class OnlineMapper:
 
     def load_state_dict(self, state: dict) -> None:
         """Restore from :meth:`state_dict` (the config in the state must match this mapper's, except device)."""
+        self.revision += 1
         try:
             if state.get("version") != STATE_VERSION:
                 raise StateError(f"state version {state.get('version')!r}, expected {STATE_VERSION}")

@@ -22,6 +22,16 @@ def ranked_reference(col: np.ndarray, k: int) -> np.ndarray:
     return np.lexsort((np.arange(len(col)), -col.astype(np.float64)))[:k]
 
 
+def positive_reference(col: np.ndarray) -> int:
+    """The documented positive count: exact below 2 * SAMPLE_ROWS rows, else from rows 0, step, 2 step..."""
+    m = len(col)
+    step = m // regions.SAMPLE_ROWS
+    if step < 2:
+        return int((col > 0).sum())
+    sample = col[::step]
+    return (int((sample > 0).sum()) * m + len(sample) // 2) // len(sample)  # round half up
+
+
 @pytest.mark.parametrize("m,q,k,levels", [
     (1, 1, 5, 3), (100, 3, 0, 3), (1000, 2, 1000, 2),          # tiny, k = 0, k = M
     (200_000, 3, 5000, 7),                                      # sampled thresholds, massive ties
@@ -39,7 +49,8 @@ def test_select_top_matches_full_sort(m, q, k, levels):
         ref = ranked_reference(s[:, c], kk)
         np.testing.assert_array_equal(rows[c].numpy(), ref)
         np.testing.assert_array_equal(vals[c].numpy(), s[ref, c])
-        assert int(n_pos[c]) == int((s[:, c] > 0).sum())
+        assert int(n_pos[c]) == positive_reference(s[:, c])
+        assert abs(int(n_pos[c]) - int((s[:, c] > 0).sum())) <= 0.03 * m  # the estimate is close
     ref_rows, ref_vals, ref_pos = regions.select_top_reference(torch.from_numpy(s), k)
     assert torch.equal(rows, ref_rows) and torch.equal(vals, ref_vals) and torch.equal(n_pos, ref_pos)
 
