@@ -71,7 +71,7 @@ class QueryBatcher:
         self._mutex = threading.Lock()
         self._queue: deque[QueryJob] = deque()
         self._busy = False  # a leader is running (invariant: queued jobs => busy)
-        self._index: EntryIndex | None = None  # of the map revision it was built for (under session.lock)
+        self._prepared: tuple | None = None  # (map key, EntryIndex, float32 codebook), under session.lock
 
     def run(self, emb: torch.Tensor, k: int) -> QueryJob:
         """Score ``emb`` [q, D] with whatever else is pending; returns the filled job (check ``.error``)."""
@@ -121,16 +121,18 @@ class QueryBatcher:
                     j.error = e
                     j.done = True
 
-    def _entry_index(self, g) -> EntryIndex | None:
-        """The inverted entry index of the current map (rebuilt when its revision changed); None where
-        it does not apply (dense mode, not on CPU, no codebook, a mapper without ``revision``)."""
+    def _prepare(self, g) -> tuple[EntryIndex | None, torch.Tensor | None]:
+        """The inverted entry index and the float32 codebook of the current map, rebuilt when its
+        revision changed; (None, None) where they do not apply (dense mode, not on CPU, no codebook, a
+        mapper without ``revision``)."""
         revision = getattr(self.session.mapper, "revision", None)
         if revision is None or not _cpu_sparse(g):
-            return None
+            return None, None
         key = (revision, int(g.sem_idx.shape[0]), int(g.codebook.shape[0]))
-        if self._index is None or self._index.revision != key:
-            self._index = EntryIndex.build(g.sem_idx, g.sem_w, key[2], revision=key)
-        return self._index
+        if self._prepared is None or self._prepared[0] != key:
+            self._prepared = (key, EntryIndex.build(g.sem_idx, g.sem_w, key[2], revision=key),
+                              g.codebook.float().contiguous())
+        return self._prepared[1], self._prepared[2]
 
     def _score_together(self, batch: list[QueryJob]) -> None:
         t0 = time.perf_counter()
@@ -141,10 +143,10 @@ class QueryBatcher:
         with self.session.lock:  # only what needs a consistent map
             t1 = time.perf_counter()
             g = self.session.mapper.gaussians()
-            index = self._entry_index(g)
+            index, codebook = self._prepare(g)
             t_index = time.perf_counter()
             rows, vals, n_pos, m, scored = score_and_select(self.session.mapper, g, emb, k, index=index,
-                                                            return_scored=True)  # [Q, k'] ranked
+                                                            codebook=codebook, return_scored=True)  # [Q, k'] ranked
             t2 = time.perf_counter()
             xyz = g.means[rows.reshape(-1).to(g.means.device)].reshape(*rows.shape, 3)
         rows, vals, n_pos, xyz = rows.cpu().numpy(), vals.cpu().numpy(), n_pos.cpu().numpy(), xyz.cpu().numpy()
@@ -169,7 +171,8 @@ def _cpu_sparse(g) -> bool:
 
 
 def score_and_select(mapper, g, emb: torch.Tensor, k: int, workers: int = SCORE_WORKERS,
-                     fused: bool | None = None, index: EntryIndex | None = None, return_scored: bool = False):
+                     fused: bool | None = None, index: EntryIndex | None = None,
+                     codebook: torch.Tensor | None = None, return_scored: bool = False):
     """Scores of ``emb`` [Q, D] for every Gaussian and the best ``k`` rows per query, ranked.
 
     Returns (rows [Q, k'] int64, vals [Q, k'] float32, n_pos [Q] int64, M), and the number of rows
@@ -177,7 +180,8 @@ def score_and_select(mapper, g, emb: torch.Tensor, k: int, workers: int = SCORE_
     a sparse map the [M, Q] scores are never materialised: rows are scored CHUNK_ROWS at a time with
     the engine's kernel (the one ``mapper.query`` uses, so the scores are the same bits) and each
     block is scanned while it is in cache, by ``workers`` threads; with ``index`` (the map's
-    :class:`EntryIndex`) only the rows that can reach a threshold are scored. Elsewhere (dense mode,
+    :class:`EntryIndex`) only the rows that can reach a threshold are scored; ``codebook``: the map's
+    codebook already in float32 (else converted per call). Elsewhere (dense mode,
     GPU, empty codebook): ``mapper.query`` + ``select_top``. ``fused`` (None: FUSED_SELECT) scores
     and keeps rows in one kernel pass. The answer is the same on every path.
     """
@@ -186,16 +190,15 @@ def score_and_select(mapper, g, emb: torch.Tensor, k: int, workers: int = SCORE_
         out = (*select_top(scores, k), int(scores.shape[0]))
         return (*out, out[-1]) if return_scored else out
     fused = FUSED_SELECT if fused is None else bool(fused)
-    out = _score_and_select_cpu(g, emb, k, max(1, int(workers)), fused, index)
+    out = _score_and_select_cpu(g, emb, k, max(1, int(workers)), fused, index,
+                                g.codebook if codebook is None else codebook)
     return out if return_scored else out[:4]
 
 
-def _score_and_select_cpu(g, emb: torch.Tensor, k: int, workers: int, fused: bool, index: EntryIndex | None):
-    K = g.codebook.shape[0]
-    # the per-entry similarities cos(t, C_k) [K, Q], exactly as codebook_similarity computes them: the
-    # public function on a map whose Gaussian k holds entry k alone (weight 1, so no rounding)
-    entry = semantics.codebook_similarity(torch.arange(K, dtype=torch.int32)[:, None], torch.ones(K, 1),
-                                          g.codebook, emb)
+def _score_and_select_cpu(g, emb: torch.Tensor, k: int, workers: int, fused: bool, index: EntryIndex | None,
+                          codebook: torch.Tensor):
+    # the per-entry similarities cos(t, C_k) [K, Q], as codebook_similarity computes them (mapper.query)
+    entry = semantics.entry_similarity(codebook, emb)
     m, q = int(g.sem_idx.shape[0]), int(emb.shape[0])
     step = sample_step(m)
     sample = kernels.sparse_weighted_sum(g.sem_idx[::step], g.sem_w[::step], entry).numpy() if step >= 2 else None
@@ -210,7 +213,10 @@ def _score_and_select_cpu(g, emb: torch.Tensor, k: int, workers: int, fused: boo
             sel_rows = torch.from_numpy(cand)
             idx, w = g.sem_idx[sel_rows], g.sem_w[sel_rows]
     n_rows = int(idx.shape[0])
-    blocks = list(range(0, n_rows, CHUNK_ROWS))
+    # fused: 2 ranges per worker (one kernel call each: every call costs GIL round trips, which other
+    # threads' Python work can delay), taken next free first; else CHUNK_ROWS blocks (cache-sized)
+    size = max(CHUNK_ROWS // 4, -(-n_rows // (2 * workers))) if fused else CHUNK_ROWS
+    blocks = list(range(0, n_rows, size))
     starts = iter(enumerate(blocks))
     take = threading.Lock()
     workers = max(1, min(workers, len(blocks)))
@@ -230,7 +236,7 @@ def _score_and_select_cpu(g, emb: torch.Tensor, k: int, workers: int, fused: boo
                     b, r0 = next(starts, (None, None))
                 if r0 is None:
                     return
-                r1 = min(n_rows, r0 + CHUNK_ROWS)
+                r1 = min(n_rows, r0 + size)
                 if fused:
                     r, c, v, n_pos = (t.numpy() for t in kernels.sparse_weighted_sum_select(
                         idx, w, entry, thr_t, rows=(r0, r1)))

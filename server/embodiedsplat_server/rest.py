@@ -23,7 +23,8 @@ from fastapi import Depends, FastAPI, Header, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import FileResponse, JSONResponse, Response
-from pydantic import BaseModel, Field, model_validator
+from pydantic import BaseModel, Field, ValidationError, model_validator
+from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from embodiedsplat.errors import EmbeddingSpaceError, EmbodiedSplatError
@@ -62,6 +63,21 @@ class QueryRequest(BaseModel):
         if sum(given) != 1:
             raise ValueError("give exactly one of text, texts, embedding")
         return self
+
+
+def parse_body(model: type[BaseModel], raw: bytes) -> BaseModel:
+    """``raw`` JSON bytes -> ``model`` in one pydantic-core pass (parse and validate, ~10x faster than
+    ``json.loads`` + validation for a 512-float embedding); errors as FastAPI reports a bad body."""
+    try:
+        return model.model_validate_json(raw)
+    except ValidationError as exc:
+        raise RequestValidationError(
+            [dict(e, loc=("body", *e.get("loc", ()))) for e in exc.errors(include_url=False)]) from None
+
+
+def json_body(model: type[BaseModel]) -> dict:
+    """``openapi_extra`` documenting ``model`` as the JSON body of a route that reads the raw body."""
+    return {"requestBody": {"required": True, "content": {"application/json": {"schema": model.model_json_schema()}}}}
 
 
 class SegmentRequest(BaseModel):
@@ -105,7 +121,7 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
             shown = value if isinstance(value, (int, float, bool)) or value is None else (
                 value[:80] if isinstance(value, str) else type(value).__name__)
             errors.append({"loc": loc, "field": field, "msg": e.get("msg", ""), "value": shown})
-        detail = "; ".join(f"{e['field']}: {e['msg']} (got {e['value']!r})" for e in errors)
+        detail = "; ".join(f"{e['field'] or 'body'}: {e['msg']} (got {e['value']!r})" for e in errors)
         return problem(422, "Invalid request", detail, code="INVALID_ARGUMENT",
                        field=errors[0]["field"] if errors else "", errors=errors)
 
@@ -180,9 +196,16 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
                                f"is in {p.space!r}: send embeddings", "text")
         return p.encode_text(texts).float().cpu()
 
-    @app.post("/v1/sessions/{sid}/query", tags=["semantics"])
-    def query(sid: str, body: QueryRequest, key: Key) -> JSONResponse:
+    @app.post("/v1/sessions/{sid}/query", tags=["semantics"], openapi_extra=json_body(QueryRequest))
+    async def query(sid: str, request: Request, key: Key) -> JSONResponse:
+        """The best-matching Gaussians and region boxes of a text / texts / raw embedding(s)."""
+        # the raw body, parsed off the event loop in one pass (the loop serves every connection)
+        raw = await request.body()
+        return await run_in_threadpool(run_query, sid, raw, key)
+
+    def run_query(sid: str, raw: bytes, key: str | None) -> JSONResponse:
         t0 = time.perf_counter()
+        body = parse_body(QueryRequest, raw)
         s = session_of(sid, key)
         texts = [body.text] if body.text is not None else body.texts
         emb = embed(texts, body.embedding, s)

@@ -115,6 +115,13 @@ def _as_queries(text: torch.Tensor, dim: int, device) -> tuple[torch.Tensor, boo
     return t / t.norm(dim=1, keepdim=True).clamp_min(1e-12), single
 
 
+def entry_similarity(codebook: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
+    """Eq. 7: cos(t, C_k) of every codebook entry ``codebook`` [K, D] (unit rows) with the normalised
+    ``text`` [Q, D] -> [K, Q] float32 (the table eq. 8 sums; ``text`` [D] is one column)."""
+    t, _ = _as_queries(text, codebook.shape[1], codebook.device)
+    return codebook.float() @ t.T
+
+
 def codebook_similarity(
     sem_idx: torch.Tensor, sem_w: torch.Tensor, codebook: torch.Tensor, text: torch.Tensor
 ) -> torch.Tensor:
@@ -122,10 +129,9 @@ def codebook_similarity(
 
     text [Q, D] or [D] -> [M, Q] (or [M]) float32. Never materialises [M, L, Q] nor [M, D].
     """
-    t, single = _as_queries(text, codebook.shape[1], codebook.device)
-    entry = codebook.float() @ t.T  # [K, Q]
+    entry = entry_similarity(codebook, text)  # [K, Q]
     out = kernels.sparse_weighted_sum(sem_idx, sem_w, entry)
-    return out[:, 0] if single else out
+    return out[:, 0] if torch.as_tensor(text).ndim == 1 else out
 
 
 def dense_similarity(sem_idx: torch.Tensor, sem_w: torch.Tensor, codebook: torch.Tensor, text: torch.Tensor) -> torch.Tensor:

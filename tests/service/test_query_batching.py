@@ -255,7 +255,7 @@ def test_feed_selected_equals_feed():
 
 
 @pytest.mark.parametrize("body,field", [
-    (b"{not json", "1"), (b'{"top_k": -1, "embedding": [1.0]}', "top_k"), (b"{}", ""),
+    (b"{not json", ""), (b'{"top_k": -1, "embedding": [1.0]}', "top_k"), (b"{}", ""),
     (b'{"embedding": [1.0], "boxes": 99}', "boxes"), (b'{"embedding": [0.0, 0.0]}', "embedding"),
 ])
 def test_bad_query_is_a_problem_naming_the_field(server, body, field):
