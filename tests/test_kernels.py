@@ -309,6 +309,34 @@ def test_select_is_the_sum_thresholded(backend, q, half):
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("q", [2, 15])
+@pytest.mark.parametrize("half", [False, True])
+def test_select_over_a_row_list_is_the_sum_of_those_rows(backend, q, half):
+    """row_ids: the listed rows only, the same bits as the full sum at those rows, absolute row ids;
+    ``rows`` slices the list; a small capacity hint just regrows the buffer."""
+    rng = np.random.default_rng(70 + q)
+    idx, w, table = random_field(rng, 4000, 4, 37, q, half=half)
+    full = sparse_weighted_sum(idx, w, table, backend=backend)
+    thr = torch.from_numpy(np.quantile(full.numpy(), 0.7, axis=0).astype(np.float32))
+    ids = torch.from_numpy(np.sort(rng.choice(4000, 900, replace=False)).astype(np.int64))
+    for lo, hi in [(0, 900), (13, 400), (50, 50)]:
+        r, c, v, n_pos = kernels.sparse_weighted_sum_select(idx, w, table, thr, rows=(lo, hi), row_ids=ids,
+                                                            capacity=1, backend=backend)
+        sub = full[ids[lo:hi]]
+        rr, cc = (sub >= thr).nonzero(as_tuple=True)
+        assert torch.equal(r, ids[lo:hi][rr]) and torch.equal(c, cc) and torch.equal(v, sub[rr, cc])
+        assert torch.equal(n_pos, (sub > 0).sum(0))
+    with pytest.raises(SparseFieldError, match="row_ids"):
+        kernels.sparse_weighted_sum_select(idx, w, table, thr, row_ids=ids.flip(0), backend=backend)
+    with pytest.raises(SparseFieldError, match="row_ids"):
+        kernels.sparse_weighted_sum_select(idx, w, table, thr, row_ids=torch.tensor([3, 4000]), backend=backend)
+    with pytest.raises(SparseFieldError, match="row_ids"):
+        kernels.sparse_weighted_sum_select(idx, w, table, thr, row_ids=ids.int(), backend=backend)
+    with pytest.raises(SparseFieldError, match="rows"):
+        kernels.sparse_weighted_sum_select(idx, w, table, thr, rows=(0, 901), row_ids=ids, backend=backend)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
 def test_select_errors(backend):
     rng = np.random.default_rng(5)
     idx, w, table = random_field(rng, 50, 3, 9, 4)

@@ -28,7 +28,7 @@ import torch
 from embodiedsplat import kernels, semantics
 
 from .entry_index import EntryIndex
-from .regions import RowSelector, positive_count, sample_step, select_top, thresholds
+from .regions import RowSelector, positive_count, sample_rank, sample_step, select_top, thresholds
 
 CHUNK_ROWS = 1 << 15
 """Rows scored per kernel call on CPU: the [CHUNK_ROWS, Q] score block stays in cache for the scan."""
@@ -204,15 +204,15 @@ def _score_and_select_cpu(g, emb: torch.Tensor, k: int, workers: int, fused: boo
     sample = kernels.sparse_weighted_sum(g.sem_idx[::step], g.sem_w[::step], entry).numpy() if step >= 2 else None
     thr = thresholds(sample, step, k, q)
     thr_t = torch.from_numpy(thr)                                       # [Q] float32
-    idx, w, rowmap = g.sem_idx, g.sem_w, None
+    row_ids = None  # [R] int64: the only rows scored (None: all)
     if (index is not None and index.num_rows == m and sample is not None and fused
             and bool(np.all(thr > 0))):  # thr > 0: a row without live slots (score 0) is never kept
         cand = index.candidates(entry.numpy(), thr, limit=int(PRUNE_MAX_FRACTION * m))
         if cand is not None:  # score only these rows: the others are below every threshold
-            rowmap = cand
-            sel_rows = torch.from_numpy(cand)
-            idx, w = g.sem_idx[sel_rows], g.sem_w[sel_rows]
-    n_rows = int(idx.shape[0])
+            row_ids = torch.from_numpy(cand)
+    n_rows = m if row_ids is None else int(row_ids.shape[0])
+    # entries kept per column ~ sample_rank * step (all rows without a sample): the output buffer hint
+    per_column = m if sample is None else min(m, sample_rank(k, step, len(sample)) * step)
     # fused: 2 ranges per worker (one kernel call each: every call costs GIL round trips, which other
     # threads' Python work can delay), taken next free first; else CHUNK_ROWS blocks (cache-sized)
     size = max(CHUNK_ROWS // 4, -(-n_rows // (2 * workers))) if fused else CHUNK_ROWS
@@ -238,12 +238,12 @@ def _score_and_select_cpu(g, emb: torch.Tensor, k: int, workers: int, fused: boo
                     return
                 r1 = min(n_rows, r0 + size)
                 if fused:
-                    r, c, v, n_pos = (t.numpy() for t in kernels.sparse_weighted_sum_select(
-                        idx, w, entry, thr_t, rows=(r0, r1)))
-                    kept[b] = (r if rowmap is None else rowmap[r], c, v, n_pos)
+                    hint = int(1.25 * q * per_column * (r1 - r0) / max(n_rows, 1)) + 1024
+                    kept[b] = tuple(t.numpy() for t in kernels.sparse_weighted_sum_select(
+                        g.sem_idx, g.sem_w, entry, thr_t, rows=(r0, r1), row_ids=row_ids, capacity=hint))
                     continue
                 out = buf[: r1 - r0]
-                kernels.sparse_weighted_sum(idx[r0:r0 + len(out)], w[r0:r0 + len(out)], entry, out=out)
+                kernels.sparse_weighted_sum(g.sem_idx[r0:r0 + len(out)], g.sem_w[r0:r0 + len(out)], entry, out=out)
                 sel.feed(out.numpy(), r0)
         except BaseException as exc:
             errors.append(exc)

@@ -77,14 +77,25 @@ def select_top(scores: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor
     return rows, vals, n_pos
 
 
+def sample_rank(k: int, step: int, n_sample: int) -> int:
+    """Rank r in the sample (rows 0, step, 2 step, ...) of the threshold for the best ``k`` rows.
+
+    The sample rows among the best k of the map number ~ Binomial(n_sample, k / M), mean k / step: r is
+    that mean plus 4 standard deviations plus 8, so that a threshold too high (fewer than k rows kept,
+    then a full rescan of that column) is rare, while ~r * step rows, not many more, are kept.
+    """
+    mean = k / step
+    return int(min(n_sample, np.ceil(mean + 4.0 * np.sqrt(mean)) + 8))
+
+
 def thresholds(sample: np.ndarray | None, step: int, k: int, q: int) -> np.ndarray:
-    """Per-column thresholds [Q] float32 with ~2k rows above them, from ``sample`` = rows 0, step, 2 step...
-    of the scores (None: -inf, every row is a candidate)."""
+    """Per-column thresholds [Q] float32 with somewhat more than k rows above them (:func:`sample_rank`),
+    from ``sample`` = rows 0, step, 2 step... of the scores (None: -inf, every row is a candidate)."""
     thr = np.full(q, -np.inf, np.float32)
     if sample is None or step < 2 or k <= 0 or len(sample) == 0:
         return thr
     sample = np.ascontiguousarray(np.asarray(sample, np.float32).T)  # [Q, S]
-    r = min(sample.shape[1], 2 * -(-k // step) + 16)
+    r = sample_rank(k, step, sample.shape[1])
     return np.partition(sample, sample.shape[1] - r, axis=1)[:, sample.shape[1] - r].astype(np.float32)
 
 

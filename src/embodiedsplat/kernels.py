@@ -155,6 +155,8 @@ def sparse_weighted_sum_select(
     thresholds: torch.Tensor,
     *,
     rows: tuple[int, int] | None = None,
+    row_ids: torch.Tensor | None = None,
+    capacity: int | None = None,
     backend: str | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The entries of :func:`sparse_weighted_sum` at or above their column's threshold, fused.
@@ -169,10 +171,14 @@ def sparse_weighted_sum_select(
         idx, w, table: as :func:`sparse_weighted_sum` (``table`` [K, Q]).
         thresholds: [Q] float32 per-column thresholds (``-inf`` keeps every entry; NaN keeps none).
         rows: ``(start, stop)`` with ``0 <= start <= stop <= M``: the rows evaluated (None: all).
+        row_ids: [R] int64 ascending rows of ``idx`` to evaluate instead of all M (no gathered copy of
+            the field); ``rows`` then indexes ``row_ids`` (``0 <= start <= stop <= R``).
+        capacity: entries the output buffer holds at first (a hint; it grows as needed).
         backend: ``"numba"``, ``"torch"`` or None (numba on CPU, torch elsewhere).
 
     Returns:
-        row_ids: [N] int64 absolute row indices (in ``[start, stop)``), ascending.
+        row_ids: [N] int64 absolute row indices of ``idx`` (in ``[start, stop)``, or among
+            ``row_ids[start:stop]``), ascending.
         col_ids: [N] int64 column of each entry, ascending within a row.
         values: [N] float32 the renormalised sums ``out[row_ids, col_ids]``.
         n_pos: [Q] int64 entries > 0 per column over ``rows``.
@@ -187,12 +193,27 @@ def sparse_weighted_sum_select(
         raise SparseFieldError("thresholds", f"got {got}, expected a [Q] = [{q}] torch.Tensor")
     if not thresholds.dtype.is_floating_point:
         raise SparseFieldError("thresholds", f"got dtype {thresholds.dtype}, expected a floating dtype")
-    start, stop = (0, m) if rows is None else (int(rows[0]), int(rows[1]))
-    if not 0 <= start <= stop <= m:
-        raise SparseFieldError("rows", f"got ({start}, {stop}), expected 0 <= start <= stop <= M = {m}")
+    n_eval = m
+    if row_ids is not None:
+        if not isinstance(row_ids, torch.Tensor) or row_ids.dim() != 1 or row_ids.dtype != torch.int64:
+            got = (row_ids.dtype, tuple(row_ids.shape)) if isinstance(row_ids, torch.Tensor) else type(row_ids).__name__
+            raise SparseFieldError("row_ids", f"got {got}, expected a [R] torch.int64 tensor")
+        n_eval = int(row_ids.shape[0])
+    start, stop = (0, n_eval) if rows is None else (int(rows[0]), int(rows[1]))
+    if not 0 <= start <= stop <= n_eval:
+        what = "R" if row_ids is not None else "M"
+        raise SparseFieldError("rows", f"got ({start}, {stop}), expected 0 <= start <= stop <= {what} = {n_eval}")
+    if row_ids is not None and stop > start:  # the rows evaluated: ascending, distinct, in range
+        sel = row_ids[start:stop]
+        if int(sel[0]) < 0 or int(sel[-1]) >= m or bool((sel[1:] <= sel[:-1]).any()):
+            raise SparseFieldError("row_ids", f"expected ascending distinct rows in [0, M = {m})")
     thr = thresholds.detach().to(device=table.device, dtype=torch.float32)
     backend = _pick_backend(backend, table.device)
     if backend == "torch":
+        if row_ids is not None:
+            sel = row_ids[start:stop].to(idx.device)
+            r, c, v, n_pos = _torch_select(idx[sel], w[sel], table, thr, 0)
+            return sel[r], c, v, n_pos
         return _torch_select(idx[start:stop], w[start:stop], table, thr, start)
     empty = torch.empty(0, dtype=torch.int64)
     n_pos = torch.zeros(q, dtype=torch.int64)
@@ -200,12 +221,13 @@ def sparse_weighted_sum_select(
         return empty, empty.clone(), torch.empty(0, dtype=torch.float32), n_pos
     ii, ww, tt = _numpy_views(idx, w, table)
     tp, th = _padded_table(tt), np.ascontiguousarray(thr.numpy())
-    cap = max(4 * q, 4096)
+    ids = _NO_IDS if row_ids is None else np.ascontiguousarray(row_ids.numpy())
+    cap = max(4 * q, 4096, int(capacity or 0))
     parts, at, bad = [], start, 0
     while at < stop:  # a full buffer returns the row it stopped before; go on (with a bigger one)
         r_out, c_out, v_out = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap, np.float32)
         end = min(stop, at + _SELECT_MAX_ROWS)  # the kernel counts positives in int32 lanes
-        at, n, b = _nb_select(ii, ww, tp, q, th, at, end, r_out, c_out, v_out, n_pos.numpy())
+        at, n, b = _nb_select(ii, ww, tp, q, th, ids, at, end, r_out, c_out, v_out, n_pos.numpy())
         bad += b
         parts.append((r_out[:n], c_out[:n], v_out[:n]))
         cap = cap * 4 if at < end else cap
@@ -341,6 +363,8 @@ _BLOCK = 1024
 
 _SELECT_MAX_ROWS = 1 << 30
 """Rows per _nb_select call at most (its per-column positive counts are int32)."""
+_NO_IDS = np.empty(0, dtype=np.int64)
+"""_nb_select's ``ids`` when rows are evaluated in order (no row list)."""
 
 _LANES = 8
 """SIMD width (float32 lanes) of the explicit vector multiply-add; tables are padded to a multiple."""
@@ -556,11 +580,11 @@ if HAVE_NUMBA:
         return bad
 
     @njit(fastmath=False, cache=True, nogil=True)
-    def _nb_select(idx, w, table, q, thr, start, stop, rows_out, cols_out, vals_out, n_pos):
-        """Rows start..stop of _nb_sum's output, entries >= thr [Q] into *_out [cap] (row-major), the
-        positives into n_pos [Q] (accumulated). Stops before a row that might not fit. The same bits
-        as _nb_sum (and as _nb_sum_q1 for Q = 1).
-        Returns (the row it stopped before, entries written, #live slots with bad ids)."""
+    def _nb_select(idx, w, table, q, thr, ids, start, stop, rows_out, cols_out, vals_out, n_pos):
+        """Rows start..stop of _nb_sum's output (or rows ids[start..stop] when ids [R] is not empty),
+        entries >= thr [Q] into *_out [cap] (row-major), the positives into n_pos [Q] (accumulated).
+        Stops before a row that might not fit. The same bits as _nb_sum (and as _nb_sum_q1 for Q = 1).
+        Returns (the position it stopped before, entries written, #live slots with bad ids)."""
         k, qp = table.shape
         cap = rows_out.shape[0]
         acc = np.empty(qp, dtype=np.float32)
@@ -571,10 +595,12 @@ if HAVE_NUMBA:
             th[c] = thr[c] if c < q else np.float32(np.inf)
         n = 0
         stopped = stop
-        for i in range(start, stop):
+        listed = ids.shape[0] > 0
+        for t in range(start, stop):
             if cap - n < q:
-                stopped = i
+                stopped = t
                 break
+            i = ids[t] if listed else t
             wsum = _accumulate_row(idx, w, table, i, acc, nbad)
             inv = np.float32(1.0) / wsum if wsum > 0 else np.float32(0.0)
             if q == 1:  # _nb_sum_q1 divides (sparse_weighted_sum's one-column kernel); x * 1 = x
