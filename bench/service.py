@@ -192,9 +192,10 @@ def big_map_frames(target: int, dim: int, rng) -> list[pb.Frame]:
 
 
 def query_latency(gaussians: int, clients: int, requests: int, dim: int, device: str,
-                  in_process: bool = False) -> dict:
+                  in_process: bool = False, query_index: bool = True) -> dict:
     rng = np.random.default_rng(0)
-    with tempfile.TemporaryDirectory() as tmp, _server(tmp, in_process, device=device) as svc, \
+    with tempfile.TemporaryDirectory() as tmp, \
+            _server(tmp, in_process, device=device, query_index=query_index) as svc, \
             Client(svc.grpc_target, svc.http_url) as c:
         s = c.create_session()
         s.stream(big_map_frames(gaussians, dim, rng), max_in_flight=4)
@@ -246,7 +247,9 @@ def query_latency(gaussians: int, clients: int, requests: int, dim: int, device:
         wall = time.perf_counter() - wall
         cpu_client, cpu_server = time.process_time() - cpu_client, server_cpu() - cpu_server
         lat.sort()
-        out = {"query_gaussians": m, "query_clients": clients, "query_requests": len(lat),
+        scored = server.pop("rows_scored", [m])
+        out = {"query_gaussians": m, "query_clients": clients, "query_requests": len(lat), "query_index": query_index,
+               "query_rows_scored_fraction": round(statistics.median(scored) / max(m, 1), 4),
                "query_load_generator": "http.client keep-alive, one connection per client thread",
                "query_p50_ms": statistics.median(lat), "query_p99_ms": _p99(lat)}
         n = max(1, len(lat))
@@ -275,6 +278,8 @@ def main(argv=None) -> int:
     p.add_argument("--in-process", action="store_true",
                    help="run the server in this process (old behaviour; its GIL is shared with the client threads)")
     p.add_argument("--skip-ingest", action="store_true", help="only the query-latency phase")
+    p.add_argument("--no-query-index", action="store_true",
+                   help="server with --no-query-index: every Gaussian scored (the answers are the same)")
     args = p.parse_args(argv)
     out = {"device": args.device, "server": "in-process" if args.in_process else "subprocess"}
     if not args.skip_ingest:
@@ -283,9 +288,11 @@ def main(argv=None) -> int:
         out["ingest_fps"] = ingest_fps(_with_perception(_frames(args.mapped_frames)), args.in_process,
                                        device=args.device)
         print(f"ingest_fps {out['ingest_fps']:.1f}", flush=True)
-    out |= query_latency(args.gaussians, args.clients, args.requests, args.dim, args.device, args.in_process)
+    out |= query_latency(args.gaussians, args.clients, args.requests, args.dim, args.device, args.in_process,
+                         query_index=not args.no_query_index)
     print(f"query on {out['query_gaussians']} Gaussians: p50 {out['query_p50_ms']:.1f} ms, "
-          f"p99 {out['query_p99_ms']:.1f} ms, {out['query_throughput_per_s']} queries/s, CPU ms per query "
+          f"p99 {out['query_p99_ms']:.1f} ms, {out['query_throughput_per_s']} queries/s, rows scored "
+          f"{out['query_rows_scored_fraction']:.1%} (index {'on' if out['query_index'] else 'off'}), CPU ms per query "
           f"{out['query_cpu_ms_per_request']}; server stages (p50 ms) {out['query_server_p50_ms']}", flush=True)
     if args.json:
         args.json.write_text(json.dumps(out, indent=2))

@@ -65,9 +65,10 @@ class QueryJob:
 class QueryBatcher:
     """Per-session batcher. ``session`` needs ``.lock`` and ``.mapper`` (``gaussians()``, ``query()``)."""
 
-    def __init__(self, session, max_columns: int = 32):
+    def __init__(self, session, max_columns: int = 32, use_index: bool = True):
         self.session = session
         self.max_columns = max_columns
+        self.use_index = bool(use_index)
         self._mutex = threading.Lock()
         self._queue: deque[QueryJob] = deque()
         self._busy = False  # a leader is running (invariant: queued jobs => busy)
@@ -122,16 +123,16 @@ class QueryBatcher:
                     j.done = True
 
     def _prepare(self, g) -> tuple[EntryIndex | None, torch.Tensor | None]:
-        """The inverted entry index and the float32 codebook of the current map, rebuilt when its
-        revision changed; (None, None) where they do not apply (dense mode, not on CPU, no codebook, a
-        mapper without ``revision``)."""
+        """The inverted entry index (when ``use_index``) and the float32 codebook of the current map,
+        rebuilt when its revision changed; (None, None) where they do not apply (dense mode, not on CPU,
+        no codebook, a mapper without ``revision``)."""
         revision = getattr(self.session.mapper, "revision", None)
         if revision is None or not _cpu_sparse(g):
             return None, None
         key = (revision, int(g.sem_idx.shape[0]), int(g.codebook.shape[0]))
         if self._prepared is None or self._prepared[0] != key:
-            self._prepared = (key, EntryIndex.build(g.sem_idx, g.sem_w, key[2], revision=key),
-                              g.codebook.float().contiguous())
+            index = EntryIndex.build(g.sem_idx, g.sem_w, key[2], revision=key) if self.use_index else None
+            self._prepared = (key, index, g.codebook.float().contiguous())
         return self._prepared[1], self._prepared[2]
 
     def _score_together(self, batch: list[QueryJob]) -> None:

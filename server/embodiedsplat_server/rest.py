@@ -177,7 +177,7 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
         with batchers_lock:
             b = batchers.get(s)
             if b is None:
-                b = batchers[s] = QueryBatcher(s)
+                b = batchers[s] = QueryBatcher(s, use_index=settings.query_index)
             return b
 
     def embed(texts: list[str] | None, vectors, s: Session) -> torch.Tensor:

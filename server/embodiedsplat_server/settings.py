@@ -42,6 +42,11 @@ class Settings(BaseSettings):
         4096 * 4096, ge=1, description="largest rendered image (width x height) of POST .../render; "
         "each side is at most 4096 whatever this says"
     )
+    query_index: bool = Field(
+        True, description="CPU queries score only the Gaussians that hold a codebook entry close enough to reach "
+        "the query's sampled threshold (an inverted entry -> Gaussians index, rebuilt when the map changed; 4 bytes "
+        "per live cache slot, plus a float32 copy of a float16 codebook); the answers are the same either way"
+    )
     render_threads: int = Field(2, ge=1, description="renders running at once (more requests wait)")
     api_keys: list[str] = Field(default_factory=list, description="accepted API keys (empty = auth off)")
     cors_origins: list[str] = Field(default_factory=list, description="allowed CORS origins")

@@ -150,3 +150,25 @@ def test_batcher_rebuilds_the_index_when_the_map_changes():
     assert job.error is None
     np.testing.assert_array_equal(job.rows, reference()[0].numpy())
     np.testing.assert_array_equal(job.vals, reference()[1].numpy())
+
+
+def test_batcher_answers_are_the_same_with_and_without_the_index():
+    """--no-query-index scores every Gaussian; the answers (rows, scores, positives) do not change."""
+    rng = np.random.default_rng(11)
+    m, n_codes, d, group = 120_000, 1500, 16, 10
+    idx, w = _field(rng, m, 4, n_codes, torch.float16, group=group)
+    centres = rng.standard_normal((n_codes // group, d)).astype(np.float32)
+    views = np.repeat(centres, group, axis=0) + 0.3 * rng.standard_normal((n_codes, d)).astype(np.float32)
+    g = types.SimpleNamespace(features=None, sem_idx=idx, sem_w=w,
+                              codebook=torch.nn.functional.normalize(torch.from_numpy(views), dim=-1).half(),
+                              means=torch.from_numpy(rng.standard_normal((m, 3)).astype(np.float32)))
+    emb = torch.nn.functional.normalize(torch.from_numpy(rng.standard_normal((3, d)).astype(np.float32)), dim=-1)
+    jobs = []
+    for use_index in (True, False):
+        session = types.SimpleNamespace(lock=threading.Lock(), mapper=_Mapper(g))
+        jobs.append(QueryBatcher(session, use_index=use_index).run(emb, 5000))
+    on, off = jobs
+    assert on.error is None and off.error is None
+    assert on.timings_ms["rows_scored"] < m == off.timings_ms["rows_scored"]
+    for name in ("rows", "vals", "xyz", "n_pos"):
+        np.testing.assert_array_equal(getattr(on, name), getattr(off, name))
