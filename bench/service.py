@@ -278,6 +278,7 @@ def main(argv=None) -> int:
     p.add_argument("--in-process", action="store_true",
                    help="run the server in this process (old behaviour; its GIL is shared with the client threads)")
     p.add_argument("--skip-ingest", action="store_true", help="only the query-latency phase")
+    p.add_argument("--skip-query", action="store_true", help="only the ingest phases")
     p.add_argument("--no-query-index", action="store_true",
                    help="server with --no-query-index: every Gaussian scored (the answers are the same)")
     args = p.parse_args(argv)
@@ -288,6 +289,10 @@ def main(argv=None) -> int:
         out["ingest_fps"] = ingest_fps(_with_perception(_frames(args.mapped_frames)), args.in_process,
                                        device=args.device)
         print(f"ingest_fps {out['ingest_fps']:.1f}", flush=True)
+    if args.skip_query:
+        if args.json:
+            args.json.write_text(json.dumps(out, indent=2))
+        return 0
     out |= query_latency(args.gaussians, args.clients, args.requests, args.dim, args.device, args.in_process,
                          query_index=not args.no_query_index)
     print(f"query on {out['query_gaussians']} Gaussians: p50 {out['query_p50_ms']:.1f} ms, "
