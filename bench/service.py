@@ -3,11 +3,13 @@
     python bench/service.py --json bench-service.json [--frames 300] [--mapped-frames 60] [--clients 16]
 
 - ``ingest_fps_noop``: 640x480 RGB-D frames (7-Scenes JPEG + 16-bit PNG as stored, or synthetic raw
-  frames when the data is absent) through gRPC -> decode -> validate -> session queue -> no-op mapper.
+  frames when the data is absent: ``ingest_frames`` says which; raw frames skip decoding and are
+  ~1.5x faster) through gRPC -> decode -> validate -> session queue -> no-op mapper.
 - ``ingest_fps``: the same with the real OnlineMapper (supplied perception, CPU unless --device).
 - ``query_p50_ms`` / ``query_p99_ms``: POST /v1/sessions/{id}/query (one embedding, top_k=10, 3 region
   boxes) from ``--clients`` concurrent HTTP clients on a session of ~``--gaussians`` Gaussians, built
-  through the public API by streaming synthetic far-apart keyframes.
+  through the public API by streaming synthetic far-apart keyframes. ``query_rows_scored_fraction``:
+  the Gaussians a batch scored (the server's entry index skips the rest; ``--no-query-index``: all).
 Targets: ingest_fps_noop >= 200, query_p99_ms <= 100 (on the service machine, not a loaded dev box).
 """
 
@@ -130,6 +132,14 @@ class ServerProcess:
 def _server(tmp, in_process: bool, **kw):
     settings = _settings(tmp, **kw)
     return ServiceThread(settings) if in_process else ServerProcess(settings)
+
+
+def frame_source() -> str:
+    """What ``_frames`` sends: the 7-Scenes sample as stored, else synthetic raw frames (no decoding:
+    a much lighter ingest path, so its figures are not comparable)."""
+    root = default_data_root() / "7scenes-redkitchen"
+    return (f"7-Scenes JPEG + 16-bit PNG as stored ({root})" if (root / "frame-000000.color.jpg").exists()
+            else "synthetic raw RGB8 + uint16 (7-Scenes not found: set EMBODIEDSPLAT_DATA)")
 
 
 def _frames(n: int) -> list[pb.Frame]:
@@ -284,6 +294,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     out = {"device": args.device, "server": "in-process" if args.in_process else "subprocess"}
     if not args.skip_ingest:
+        out["ingest_frames"] = frame_source()
+        print(f"ingest frames: {out['ingest_frames']}", flush=True)
         out["ingest_fps_noop"] = ingest_fps(_frames(args.frames), args.in_process, mapper="noop")
         print(f"ingest_fps_noop {out['ingest_fps_noop']:.1f}", flush=True)
         out["ingest_fps"] = ingest_fps(_with_perception(_frames(args.mapped_frames)), args.in_process,
