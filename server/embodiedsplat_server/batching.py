@@ -72,7 +72,7 @@ class QueryBatcher:
         self._mutex = threading.Lock()
         self._queue: deque[QueryJob] = deque()
         self._busy = False  # a leader is running (invariant: queued jobs => busy)
-        self._prepared: tuple | None = None  # (map key, EntryIndex, float32 codebook), under session.lock
+        self._prepared: tuple | None = None  # (map key, EntryIndex, float32 codebook, copied?), under session.lock
 
     def run(self, emb: torch.Tensor, k: int) -> QueryJob:
         """Score ``emb`` [q, D] with whatever else is pending; returns the filled job (check ``.error``)."""
@@ -122,6 +122,16 @@ class QueryBatcher:
                     j.error = e
                     j.done = True
 
+    def cache_bytes(self) -> int:
+        """Memory of the derived query data held for the map: the entry index and the float32 codebook
+        copy (0 when the codebook is float32 already: no copy is made)."""
+        prepared = self._prepared
+        if prepared is None:
+            return 0
+        _, index, codebook, copied = prepared
+        out = 0 if index is None else int(index.rows.nbytes + index.offsets.nbytes)
+        return out + (codebook.numel() * codebook.element_size() if copied else 0)
+
     def _prepare(self, g) -> tuple[EntryIndex | None, torch.Tensor | None]:
         """The inverted entry index (when ``use_index``) and the float32 codebook of the current map,
         rebuilt when its revision changed; (None, None) where they do not apply (dense mode, not on CPU,
@@ -132,7 +142,8 @@ class QueryBatcher:
         key = (revision, int(g.sem_idx.shape[0]), int(g.codebook.shape[0]))
         if self._prepared is None or self._prepared[0] != key:
             index = EntryIndex.build(g.sem_idx, g.sem_w, key[2], revision=key) if self.use_index else None
-            self._prepared = (key, index, g.codebook.float().contiguous())
+            codebook = g.codebook.float().contiguous()
+            self._prepared = (key, index, codebook, codebook.data_ptr() != g.codebook.data_ptr())
         return self._prepared[1], self._prepared[2]
 
     def _score_together(self, batch: list[QueryJob]) -> None:

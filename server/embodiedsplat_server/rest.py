@@ -149,13 +149,17 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
     def create_session(body: CreateSession, key: Key) -> dict:
         return manager.create(body.session_id, body.name, key).info()
 
+    def session_info(s: Session) -> dict:
+        b = batchers.get(s)
+        return s.info() | {"query_cache_bytes": b.cache_bytes() if b is not None else 0}
+
     @app.get("/v1/sessions", tags=["sessions"])
     def list_sessions(key: Key) -> dict:
-        return {"sessions": [s.info() for s in manager.list(key)]}
+        return {"sessions": [session_info(s) for s in manager.list(key)]}
 
     @app.get("/v1/sessions/{sid}", tags=["sessions"])
     def get_session(sid: str, key: Key) -> dict:
-        return session_of(sid, key).info()
+        return session_info(session_of(sid, key))
 
     @app.delete("/v1/sessions/{sid}", status_code=204, tags=["sessions"])
     def delete_session(sid: str, key: Key) -> Response:

@@ -60,6 +60,10 @@ def test_query_and_segment(streamed, client):
     assert all(lo <= hi for lo, hi in zip(box["min"], box["max"], strict=True))
     two = s.query(embedding=np.eye(D)[:2].tolist(), top_k=1)
     assert len(two["queries"]) == 2
+    # the entry index built for these queries is reported with the session (offsets: 8 bytes per entry,
+    # then 4 bytes per live slot)
+    stats = s.stats()
+    assert stats["query_cache_bytes"] > 8 * (stats["codebook_size"] + 1), stats["query_cache_bytes"]
     r = client.http.post(f"/v1/sessions/{sid}/segment", json={"embeddings": np.eye(D)[:4].tolist(), "labels": True})
     assert r.status_code == 200, r.text
     seg = r.json()
