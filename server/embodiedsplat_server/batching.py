@@ -42,6 +42,11 @@ is written and scanned again); False = ``sparse_weighted_sum`` into a block, the
 PRUNE_MAX_FRACTION = 0.5
 """With an :class:`EntryIndex`, only the rows holding a hot entry are scored, unless they are more
 than this fraction of the map (then a full pass is as cheap)."""
+INDEX_EVIDENCE = 8
+"""Batches the index serves (over one or more map revisions) before its usefulness is judged, at the
+next rebuild: if none of them pruned, no index is built for the next INDEX_PAUSE map revisions (its
+build and candidate check would cost for nothing), then it is tried again."""
+INDEX_PAUSE = 16
 
 
 @dataclass
@@ -73,6 +78,8 @@ class QueryBatcher:
         self._queue: deque[QueryJob] = deque()
         self._busy = False  # a leader is running (invariant: queued jobs => busy)
         self._prepared: tuple | None = None  # (map key, EntryIndex, float32 codebook, copied?), under session.lock
+        self._index_uses = self._index_prunes = 0   # batches the current index served / pruned
+        self._index_pause = 0                       # map revisions left without an index
 
     def run(self, emb: torch.Tensor, k: int) -> QueryJob:
         """Score ``emb`` [q, D] with whatever else is pending; returns the filled job (check ``.error``)."""
@@ -141,7 +148,13 @@ class QueryBatcher:
             return None, None
         key = (revision, int(g.sem_idx.shape[0]), int(g.codebook.shape[0]))
         if self._prepared is None or self._prepared[0] != key:
-            index = EntryIndex.build(g.sem_idx, g.sem_w, key[2], revision=key) if self.use_index else None
+            if self._index_uses >= INDEX_EVIDENCE:  # judged over the batches since the last judgement
+                if self._index_prunes == 0:          # no batch pruned: this map's queries cover it
+                    self._index_pause = INDEX_PAUSE
+                self._index_uses = self._index_prunes = 0
+            build = self.use_index and self._index_pause == 0
+            self._index_pause = max(0, self._index_pause - 1)
+            index = EntryIndex.build(g.sem_idx, g.sem_w, key[2], revision=key) if build else None
             codebook = g.codebook.float().contiguous()
             self._prepared = (key, index, codebook, codebook.data_ptr() != g.codebook.data_ptr())
         return self._prepared[1], self._prepared[2]
@@ -160,6 +173,9 @@ class QueryBatcher:
             rows, vals, n_pos, m, scored = score_and_select(self.session.mapper, g, emb, k, index=index,
                                                             codebook=codebook, return_scored=True)  # [Q, k'] ranked
             t2 = time.perf_counter()
+            if index is not None:
+                self._index_uses += 1
+                self._index_prunes += scored < m
             xyz = g.means[rows.reshape(-1).to(g.means.device)].reshape(*rows.shape, 3)
         rows, vals, n_pos, xyz = rows.cpu().numpy(), vals.cpu().numpy(), n_pos.cpu().numpy(), xyz.cpu().numpy()
         t3 = time.perf_counter()

@@ -172,3 +172,40 @@ def test_batcher_answers_are_the_same_with_and_without_the_index():
     assert on.timings_ms["rows_scored"] < m == off.timings_ms["rows_scored"]
     for name in ("rows", "vals", "xyz", "n_pos"):
         np.testing.assert_array_equal(getattr(on, name), getattr(off, name))
+
+
+def test_an_index_that_never_prunes_is_paused_then_tried_again():
+    """Queries whose hot entries cover most of the map get no help from the index: after
+    INDEX_EVIDENCE batches without pruning it is not rebuilt for INDEX_PAUSE map revisions (answers
+    unchanged), then built again; an index that prunes keeps being rebuilt."""
+    from embodiedsplat_server import batching
+
+    rng = np.random.default_rng(12)
+    m, n_codes, d = 80_000, 600, 16
+    idx, w = _field(rng, m, 5, n_codes)                          # random entries: every query is broad
+    g = types.SimpleNamespace(features=None, sem_idx=idx, sem_w=w,
+                              codebook=torch.nn.functional.normalize(torch.randn(n_codes, d), dim=-1),
+                              means=torch.zeros(m, 3))
+    mapper = _Mapper(g)
+    batcher = QueryBatcher(types.SimpleNamespace(lock=threading.Lock(), mapper=mapper))
+    emb = torch.nn.functional.normalize(torch.from_numpy(rng.standard_normal((6, d)).astype(np.float32)), dim=-1)
+    ref = batcher.run(emb, 5000)
+    for _ in range(batching.INDEX_EVIDENCE - 1):
+        assert batcher.run(emb, 5000).timings_ms["rows_scored"] == m  # the index is there but never prunes
+    assert batcher._prepared[1] is not None
+    for _ in range(batching.INDEX_PAUSE):
+        mapper.revision += 1
+        job = batcher.run(emb, 5000)
+        assert batcher._prepared[1] is None                        # paused: nothing built
+        np.testing.assert_array_equal(job.rows, ref.rows)
+        np.testing.assert_array_equal(job.vals, ref.vals)
+    mapper.revision += 1
+    batcher.run(emb, 5000)
+    assert batcher._prepared[1] is not None                        # tried again
+    # a query that prunes: the index stays
+    narrow = QueryBatcher(types.SimpleNamespace(lock=threading.Lock(), mapper=mapper))
+    for _ in range(batching.INDEX_EVIDENCE + 1):
+        assert narrow.run(emb[:1], 10).timings_ms["rows_scored"] < m
+    mapper.revision += 1
+    narrow.run(emb[:1], 10)
+    assert narrow._prepared[1] is not None
