@@ -16,7 +16,7 @@ spec:
       securityContext: { runAsNonRoot: true, runAsUser: 10001, fsGroup: 10001 }
       containers:
         - name: server
-          image: embodiedsplat-server:0.1.0
+          image: embodiedsplat-server:0.1.0-cuda   # the Dockerfile built with a CUDA TORCH_INDEX (see its header)
           args: ["--device", "cuda", "--perception", "conse-dense", "--data-dir", "/data"]
           env:
             - { name: EMBODIEDSPLAT_DRAIN_TIMEOUT_S, value: "60" }
