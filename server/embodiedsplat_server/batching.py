@@ -3,9 +3,10 @@
 The codebook score (``mapper.query``) is memory-bound: scoring Q embeddings at once costs little
 more than scoring one. A :class:`QueryBatcher` keeps a queue per session. The first request to
 arrive while no batch runs leads: it takes every queued request (up to ``max_columns`` query
-vectors), scores them in one ``mapper.query([Q, D])`` call, selects the rows each one needs
-(:func:`regions.select_top`) and gathers their centres, all under the session lock, then wakes the
-others. Requests arriving meanwhile queue for the next batch, whose leader is the oldest of them,
+vectors), scores them in one pass (:func:`score_and_select`: on CPU the engine's fused
+score-and-threshold kernel over the rows that can reach a threshold, found with the map's
+:class:`EntryIndex`; elsewhere ``mapper.query([Q, D])``), selects the rows each one needs and
+gathers their centres, all under the session lock, then wakes the others. Requests arriving meanwhile queue for the next batch, whose leader is the oldest of them,
 so every request thread scores at most one batch: its own.
 
 Answers do not depend on the batch: the ranking is a total order (score, then index), a single
@@ -205,13 +206,14 @@ def score_and_select(mapper, g, emb: torch.Tensor, k: int, workers: int = SCORE_
 
     Returns (rows [Q, k'] int64, vals [Q, k'] float32, n_pos [Q] int64, M), and the number of rows
     scored when ``return_scored``. ``n_pos`` is as :func:`regions.select_top` defines it. On CPU with
-    a sparse map the [M, Q] scores are never materialised: rows are scored CHUNK_ROWS at a time with
-    the engine's kernel (the one ``mapper.query`` uses, so the scores are the same bits) and each
-    block is scanned while it is in cache, by ``workers`` threads; with ``index`` (the map's
-    :class:`EntryIndex`) only the rows that can reach a threshold are scored; ``codebook``: the map's
-    codebook already in float32 (else converted per call). Elsewhere (dense mode,
-    GPU, empty codebook): ``mapper.query`` + ``select_top``. ``fused`` (None: FUSED_SELECT) scores
-    and keeps rows in one kernel pass. The answer is the same on every path.
+    a sparse map the [M, Q] scores are never materialised: per-query thresholds come from a strided
+    row sample, then the engine's fused kernel (the sum ``mapper.query`` uses, so the same bits)
+    keeps the entries at or above them, 2 row ranges per thread on ``workers`` threads; with
+    ``index`` (the map's :class:`EntryIndex`) only the rows that can reach a threshold are scored;
+    ``codebook``: the map's codebook already in float32 (else converted per call). ``fused=False``
+    (None: FUSED_SELECT) scores CHUNK_ROWS blocks and scans each while it is in cache. Elsewhere
+    (dense mode, GPU, empty codebook): ``mapper.query`` + ``select_top``. The answer is the same on
+    every path.
     """
     if not (_cpu_sparse(g) and len(emb) >= 2):
         scores = mapper.query(emb.to(g.means.device))                  # [M, Q]
