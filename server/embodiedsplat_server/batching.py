@@ -81,6 +81,7 @@ class QueryBatcher:
         self._prepared: tuple | None = None  # (map key, EntryIndex, float32 codebook, copied?), under session.lock
         self._index_uses = self._index_prunes = 0   # batches the current index served / pruned
         self._index_pause = 0                       # map revisions left without an index
+        self._index_wanted = False                  # build one at the next batch on the same revision
 
     def run(self, emb: torch.Tensor, k: int) -> QueryJob:
         """Score ``emb`` [q, D] with whatever else is pending; returns the filled job (check ``.error``)."""
@@ -141,9 +142,10 @@ class QueryBatcher:
         return out + (codebook.numel() * codebook.element_size() if copied else 0)
 
     def _prepare(self, g) -> tuple[EntryIndex | None, torch.Tensor | None]:
-        """The inverted entry index (when ``use_index``) and the float32 codebook of the current map,
-        rebuilt when its revision changed; (None, None) where they do not apply (dense mode, not on CPU,
-        no codebook, a mapper without ``revision``)."""
+        """The inverted entry index (when ``use_index``) and the float32 codebook of the current map;
+        (None, None) where they do not apply (dense mode, not on CPU, no codebook, a mapper without
+        ``revision``). The codebook copy is made at the first batch of a map revision, the index at
+        its second: a map that changes between every batch (fast ingest) never pays for an index."""
         revision = getattr(self.session.mapper, "revision", None)
         if revision is None or not _cpu_sparse(g):
             return None, None
@@ -153,11 +155,14 @@ class QueryBatcher:
                 if self._index_prunes == 0:          # no batch pruned: this map's queries cover it
                     self._index_pause = INDEX_PAUSE
                 self._index_uses = self._index_prunes = 0
-            build = self.use_index and self._index_pause == 0
+            self._index_wanted = self.use_index and self._index_pause == 0
             self._index_pause = max(0, self._index_pause - 1)
-            index = EntryIndex.build(g.sem_idx, g.sem_w, key[2], revision=key) if build else None
             codebook = g.codebook.float().contiguous()
-            self._prepared = (key, index, codebook, codebook.data_ptr() != g.codebook.data_ptr())
+            self._prepared = (key, None, codebook, codebook.data_ptr() != g.codebook.data_ptr())
+        elif self._index_wanted:  # the same map as the last batch: worth an index now
+            self._index_wanted = False
+            index = EntryIndex.build(g.sem_idx, g.sem_w, key[2], revision=key)
+            self._prepared = (key, index, *self._prepared[2:])
         return self._prepared[1], self._prepared[2]
 
     def _score_together(self, batch: list[QueryJob]) -> None:

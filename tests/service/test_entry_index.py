@@ -137,6 +137,8 @@ def test_batcher_rebuilds_the_index_when_the_map_changes():
                                               torch.ones(n_codes, 1), codebook, emb)
         return regions.select_top(kernels.sparse_weighted_sum(idx, w, entry), 50)
 
+    job = batcher.run(emb, 50)   # a new map revision: every row (the index comes at its second batch)
+    assert job.error is None and job.timings_ms["rows_scored"] == m
     job = batcher.run(emb, 50)
     assert job.error is None and job.timings_ms["rows_scored"] < m
     np.testing.assert_array_equal(job.rows, reference()[0].numpy())
@@ -146,10 +148,11 @@ def test_batcher_rebuilds_the_index_when_the_map_changes():
     idx[:100] = int(job.rows[0, 0] % n_codes)
     w[:100, 0] = 1.0
     session.mapper.revision += 1
-    job = batcher.run(emb, 50)
-    assert job.error is None
-    np.testing.assert_array_equal(job.rows, reference()[0].numpy())
-    np.testing.assert_array_equal(job.vals, reference()[1].numpy())
+    for full in (True, False):   # the old index is dropped at once, a new one built at the next batch
+        job = batcher.run(emb, 50)
+        assert job.error is None and (job.timings_ms["rows_scored"] == m) == full
+        np.testing.assert_array_equal(job.rows, reference()[0].numpy())
+        np.testing.assert_array_equal(job.vals, reference()[1].numpy())
 
 
 def test_batcher_answers_are_the_same_with_and_without_the_index():
@@ -166,7 +169,9 @@ def test_batcher_answers_are_the_same_with_and_without_the_index():
     jobs = []
     for use_index in (True, False):
         session = types.SimpleNamespace(lock=threading.Lock(), mapper=_Mapper(g))
-        jobs.append(QueryBatcher(session, use_index=use_index).run(emb, 5000))
+        batcher = QueryBatcher(session, use_index=use_index)
+        batcher.run(emb, 5000)                                     # the index is built at the 2nd batch
+        jobs.append(batcher.run(emb, 5000))
     on, off = jobs
     assert on.error is None and off.error is None
     assert on.timings_ms["rows_scored"] < m == off.timings_ms["rows_scored"]
@@ -189,23 +194,27 @@ def test_an_index_that_never_prunes_is_paused_then_tried_again():
     mapper = _Mapper(g)
     batcher = QueryBatcher(types.SimpleNamespace(lock=threading.Lock(), mapper=mapper))
     emb = torch.nn.functional.normalize(torch.from_numpy(rng.standard_normal((6, d)).astype(np.float32)), dim=-1)
-    ref = batcher.run(emb, 5000)
-    for _ in range(batching.INDEX_EVIDENCE - 1):
+    ref = batcher.run(emb, 5000)                                   # first batch of the revision: no index
+    for _ in range(batching.INDEX_EVIDENCE):
         assert batcher.run(emb, 5000).timings_ms["rows_scored"] == m  # the index is there but never prunes
-    assert batcher._prepared[1] is not None
+        assert batcher._prepared[1] is not None
     for _ in range(batching.INDEX_PAUSE):
         mapper.revision += 1
-        job = batcher.run(emb, 5000)
-        assert batcher._prepared[1] is None                        # paused: nothing built
-        np.testing.assert_array_equal(job.rows, ref.rows)
-        np.testing.assert_array_equal(job.vals, ref.vals)
+        for _ in range(2):
+            job = batcher.run(emb, 5000)
+            assert batcher._prepared[1] is None                    # paused: nothing built
+            np.testing.assert_array_equal(job.rows, ref.rows)
+            np.testing.assert_array_equal(job.vals, ref.vals)
     mapper.revision += 1
+    batcher.run(emb, 5000)
     batcher.run(emb, 5000)
     assert batcher._prepared[1] is not None                        # tried again
     # a query that prunes: the index stays
     narrow = QueryBatcher(types.SimpleNamespace(lock=threading.Lock(), mapper=mapper))
-    for _ in range(batching.INDEX_EVIDENCE + 1):
+    narrow.run(emb[:1], 10)
+    for _ in range(batching.INDEX_EVIDENCE):
         assert narrow.run(emb[:1], 10).timings_ms["rows_scored"] < m
     mapper.revision += 1
+    narrow.run(emb[:1], 10)
     narrow.run(emb[:1], 10)
     assert narrow._prepared[1] is not None
