@@ -309,6 +309,30 @@ def test_select_is_the_sum_thresholded(backend, q, half):
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("q", [1, 3, 16])
+@pytest.mark.parametrize("half", [False, True])
+def test_sum_over_a_row_list_is_those_rows_of_the_sum(backend, q, half):
+    """row_ids: rows in any order (repeats allowed), the same bits as the full sum at those rows."""
+    rng = np.random.default_rng(90 + q)
+    idx, w, table = random_field(rng, 3000, 4, 37, q, half=half)
+    full = sparse_weighted_sum(idx, w, table, backend=backend)
+    ids = torch.from_numpy(rng.integers(0, 3000, 700).astype(np.int64))
+    got = sparse_weighted_sum(idx, w, table, row_ids=ids, backend=backend)
+    assert got.shape == (700, q) and torch.equal(got, full[ids])
+    strided = torch.arange(0, 3000, 7)
+    out = torch.empty(len(strided), q)
+    assert sparse_weighted_sum(idx, w, table, out, row_ids=strided, backend=backend) is out
+    assert torch.equal(out, full[::7])
+    assert sparse_weighted_sum(idx, w, table, row_ids=torch.empty(0, dtype=torch.int64), backend=backend).shape == (0, q)
+    with pytest.raises(SparseFieldError, match="row_ids"):
+        sparse_weighted_sum(idx, w, table, row_ids=torch.tensor([0, 3000]), backend=backend)
+    with pytest.raises(SparseFieldError, match="row_ids"):
+        sparse_weighted_sum(idx, w, table, row_ids=ids.int(), backend=backend)
+    with pytest.raises(SparseFieldError, match="out"):
+        sparse_weighted_sum(idx, w, table, torch.empty(3000, q), row_ids=ids, backend=backend)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("q", [2, 15])
 @pytest.mark.parametrize("half", [False, True])
 def test_select_over_a_row_list_is_the_sum_of_those_rows(backend, q, half):

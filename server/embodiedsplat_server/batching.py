@@ -37,6 +37,9 @@ SCORE_WORKERS = 2
 """Threads that score a batch's row blocks (the leader and helpers, each taking the next block as
 it is done, with one numba thread each, so a busy core only slows its own share; 1 = the leader
 alone). In a burst the other requests of the batch wait for it, so the cores are otherwise idle."""
+MIN_ROWS_PER_WORKER = 1 << 16
+"""A helper thread only for at least this many rows to score each (~1 ms of kernel work): below,
+starting and joining it costs more than it saves (a lone query on a pruned map scores ~10k rows)."""
 FUSED_SELECT = True
 """Score and threshold in one pass (``kernels.sparse_weighted_sum_select``: no [CHUNK_ROWS, Q] block
 is written and scanned again); False = ``sparse_weighted_sum`` into a block, then ``RowSelector.feed``."""
@@ -236,7 +239,9 @@ def _score_and_select_cpu(g, emb: torch.Tensor, k: int, workers: int, fused: boo
     entry = semantics.entry_similarity(codebook, emb)
     m, q = int(g.sem_idx.shape[0]), int(emb.shape[0])
     step = sample_step(m)
-    sample = kernels.sparse_weighted_sum(g.sem_idx[::step], g.sem_w[::step], entry).numpy() if step >= 2 else None
+    sample = None  # the scores of rows 0, step, 2 step, ... [n, Q], evaluated in place (no strided copy)
+    if step >= 2:
+        sample = kernels.sparse_weighted_sum(g.sem_idx, g.sem_w, entry, row_ids=torch.arange(0, m, step)).numpy()
     thr = thresholds(sample, step, k, q)
     thr_t = torch.from_numpy(thr)                                       # [Q] float32
     row_ids = None  # [R] int64: the only rows scored (None: all)
@@ -250,6 +255,7 @@ def _score_and_select_cpu(g, emb: torch.Tensor, k: int, workers: int, fused: boo
     per_column = m if sample is None else min(m, sample_rank(k, step, len(sample)) * step)
     # fused: 2 ranges per worker (one kernel call each: every call costs GIL round trips, which other
     # threads' Python work can delay), taken next free first; else CHUNK_ROWS blocks (cache-sized)
+    workers = max(1, min(workers, n_rows // MIN_ROWS_PER_WORKER))
     size = max(CHUNK_ROWS // 4, -(-n_rows // (2 * workers))) if fused else CHUNK_ROWS
     blocks = list(range(0, n_rows, size))
     starts = iter(enumerate(blocks))
@@ -300,7 +306,8 @@ def _score_and_select_cpu(g, emb: torch.Tensor, k: int, workers: int, fused: boo
     def column(c: int) -> np.ndarray:  # a whole column, rarely needed (see RowSelector)
         return kernels.sparse_weighted_sum(g.sem_idx, g.sem_w, entry[:, [c, c]]).numpy()[:, 0]
 
-    rows, vals, n_pos = RowSelector.merge(parts).result(column, workers)
+    # the columns are ranked on the scoring threads, unless there are too few to share
+    rows, vals, n_pos = RowSelector.merge(parts).result(column, workers if q >= 4 else 1)
     if sample is not None:  # as select_top defines it (a pruned pass saw only some rows)
         n_pos = torch.from_numpy(positive_count((sample > 0).sum(0), len(sample), m))
     return rows, vals, n_pos, m, n_rows

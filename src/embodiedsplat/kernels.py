@@ -72,6 +72,7 @@ def sparse_weighted_sum(
     table: torch.Tensor,
     out: torch.Tensor | None = None,
     *,
+    row_ids: torch.Tensor | None = None,
     backend: str | None = None,
 ) -> torch.Tensor:
     """Renormalised sparse weighted sum of table rows, per Gaussian (eq. 4 / eq. 8).
@@ -80,21 +81,38 @@ def sparse_weighted_sum(
         idx: [M, S] int32 (or int64) codebook ids; ids of dead slots are ignored (any value).
         w: [M, S] float32 or float16 raw weights; slot j of row i is live iff ``w[i, j] > 0``.
         table: [K, Q] float per-codebook-entry values (used as float32).
-        out: optional [M, Q] float32 tensor on the same device to write into (returned).
+        out: optional [M, Q] (or [R, Q]) float32 tensor on the same device to write into (returned).
+        row_ids: optional [R] int64 rows of ``idx`` to evaluate (any order), without copying them;
+            the result is then [R, Q] (row r of it is Gaussian ``row_ids[r]``).
         backend: ``"numba"``, ``"torch"`` or None (numba on CPU, torch elsewhere).
 
     Returns:
-        [M, Q] float32: ``sum_j w_ij table[idx_ij] / sum_j w_ij`` over live slots; 0 for rows
-        without a live slot.
+        [M, Q] (or [R, Q]) float32: ``sum_j w_ij table[idx_ij] / sum_j w_ij`` over live slots; 0 for
+        rows without a live slot.
 
     Raises:
         SparseFieldError: bad shapes / dtypes / devices, or a live slot whose id is outside [0, K).
     """
     idx, w, table = _check_inputs(idx, w, table)
     m, q = idx.shape[0], table.shape[1]
+    ids = _NO_IDS
+    if row_ids is not None:
+        if not isinstance(row_ids, torch.Tensor) or row_ids.dim() != 1 or row_ids.dtype != torch.int64:
+            got = (row_ids.dtype, tuple(row_ids.shape)) if isinstance(row_ids, torch.Tensor) else type(row_ids).__name__
+            raise SparseFieldError("row_ids", f"got {got}, expected a [R] torch.int64 tensor")
+        if row_ids.numel() and (int(row_ids.min()) < 0 or int(row_ids.max()) >= m):
+            raise SparseFieldError("row_ids", f"expected rows in [0, M = {m})")
+        if row_ids.device != table.device:
+            raise SparseFieldError("row_ids", f"on {row_ids.device}, expected {table.device}")
+    n_out = m if row_ids is None else int(row_ids.shape[0])
     if out is not None:
-        _check_out(out, (m, q), table.device)
+        _check_out(out, (n_out, q), table.device)
     backend = _pick_backend(backend, table.device)
+    if backend == "torch" and row_ids is not None:
+        idx, w = idx[row_ids], w[row_ids]
+    elif row_ids is not None:
+        ids = np.ascontiguousarray(row_ids.numpy())
+    m = n_out
     if backend == "torch":
         res = _torch_sum(idx, w, table)
         if out is None:
@@ -107,9 +125,9 @@ def sparse_weighted_sum(
     dst = target.numpy()
     if m and q:
         if q == 1:
-            bad = _nb_sum_q1(ii, ww, np.ascontiguousarray(tt[:, 0]), dst[:, 0])
+            bad = _nb_sum_q1(ii, ww, np.ascontiguousarray(tt[:, 0]), ids, dst[:, 0])
         else:
-            bad = _nb_sum(ii, ww, _padded_table(tt), dst)
+            bad = _nb_sum(ii, ww, _padded_table(tt), ids, dst)
         _raise_on_bad_ids(bad, table.shape[0])
     if out is not None and target is not out:
         out.copy_(target)
@@ -490,12 +508,15 @@ if HAVE_NUMBA:
         return sig, codegen
 
     @njit(parallel=True, fastmath=False, cache=True, nogil=True)
-    def _nb_sum_q1(idx, w, col, out):
-        """idx [M, S] int, w [M, S] f32|u16, col [K] f32 -> out [M] f32; returns #live slots with bad ids."""
-        m, s = idx.shape
+    def _nb_sum_q1(idx, w, col, ids, out):
+        """idx [M, S] int, w [M, S] f32|u16, col [K] f32 -> out [M] f32 (or out [R] for rows ids [R] when
+        ids is not empty); returns #live slots with bad ids."""
+        s = idx.shape[1]
         k = col.shape[0]
+        listed = ids.shape[0] > 0
         bad = 0
-        for i in prange(m):
+        for t in prange(out.shape[0]):
+            i = ids[t] if listed else np.int64(t)  # (int64 both ways: the parfor index may be unsigned)
             acc = np.float32(0.0)
             wsum = np.float32(0.0)
             for j in range(s):
@@ -507,7 +528,7 @@ if HAVE_NUMBA:
                         wsum += wj
                     else:
                         bad += 1
-            out[i] = acc / wsum if wsum > 0 else np.float32(0.0)
+            out[t] = acc / wsum if wsum > 0 else np.float32(0.0)
         return bad
 
     @njit(inline="always")
@@ -533,9 +554,11 @@ if HAVE_NUMBA:
         return wsum
 
     @njit(parallel=True, fastmath=False, cache=True, nogil=True)
-    def _nb_sum(idx, w, table, out):
-        """idx [M, S] int, w [M, S] f32|u16, table [K, QP] f32 padded -> out [M, Q] f32 (Q <= QP); #bad."""
-        m, s = idx.shape
+    def _nb_sum(idx, w, table, ids, out):
+        """idx [M, S] int, w [M, S] f32|u16, table [K, QP] f32 padded -> out [M, Q] f32 (Q <= QP), or
+        out [R, Q] for rows ids [R] when ids is not empty; #bad."""
+        m = out.shape[0]
+        listed = ids.shape[0] > 0
         k, qp = table.shape
         q = out.shape[1]
         nblocks = (m + _BLOCK - 1) // _BLOCK
@@ -543,11 +566,11 @@ if HAVE_NUMBA:
         for b in prange(nblocks):
             acc = np.empty(qp, dtype=np.float32)  # [QP] scratch row, one per work item
             nbad = np.zeros(1, dtype=np.int64)
-            for i in range(b * _BLOCK, min(m, (b + 1) * _BLOCK)):
-                wsum = _accumulate_row(idx, w, table, i, acc, nbad)
+            for t in range(b * _BLOCK, min(m, (b + 1) * _BLOCK)):
+                wsum = _accumulate_row(idx, w, table, ids[t] if listed else np.int64(t), acc, nbad)
                 inv = np.float32(1.0) / wsum if wsum > 0 else np.float32(0.0)
                 for c in range(q):
-                    out[i, c] = acc[c] * inv
+                    out[t, c] = acc[c] * inv
             bad += nbad[0]
         return bad
 
