@@ -246,7 +246,8 @@ def query_latency(gaussians: int, clients: int, requests: int, dim: int, device:
             finally:
                 h.close()
 
-        s.query(embedding=queries[0].tolist())      # warm-up
+        for e in queries[:2]:   # warm-up: the server builds its entry index at the 2nd batch on a map
+            s.query(embedding=e.tolist())
         threads = [threading.Thread(target=worker, args=(k,)) for k in range(clients)]
         server_cpu = getattr(svc, "cpu_seconds", lambda: float("nan"))
         wall, cpu_client, cpu_server = time.perf_counter(), time.process_time(), server_cpu()
