@@ -39,8 +39,8 @@ it is done, with one numba thread each, so a busy core only slows its own share;
 alone). In a burst the other requests of the batch wait for it, so the cores are otherwise idle."""
 MIN_ROWS_PER_WORKER = 1 << 14
 """A helper thread only for at least this many rows to score each: below, starting and joining it
-costs more than it saves (a lone query on a pruned map scores ~10k rows). Not higher: a batch on one
-thread is more exposed to a core taken by other work (measured: p99 +15-30 ms at 1 << 16)."""
+costs more than it saves (a lone query on a pruned map scores ~10k rows). Not much higher: a batch
+on one thread is more exposed to a core taken by other work."""
 FUSED_SELECT = True
 """Score and threshold in one pass (``kernels.sparse_weighted_sum_select``: no [CHUNK_ROWS, Q] block
 is written and scanned again); False = ``sparse_weighted_sum`` into a block, then ``RowSelector.feed``."""
