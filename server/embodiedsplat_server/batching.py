@@ -48,8 +48,8 @@ PRUNE_MAX_FRACTION = 0.5
 """With an :class:`EntryIndex`, only the rows holding a hot entry are scored, unless they are more
 than this fraction of the map (then a full pass is as cheap)."""
 INDEX_EVIDENCE = 8
-"""Batches the index serves (over one or more map revisions) before its usefulness is judged, at the
-next rebuild: if none of them pruned, no index is built for the next INDEX_PAUSE map revisions (its
+"""Batches the index serves (over one or more map revisions) before its usefulness is judged: if none
+of them pruned, it is dropped and none is built for the next INDEX_PAUSE map revisions (its memory,
 build and candidate check would cost for nothing), then it is tried again."""
 INDEX_PAUSE = 16
 
@@ -155,10 +155,6 @@ class QueryBatcher:
             return None, None
         key = (revision, int(g.sem_idx.shape[0]), int(g.codebook.shape[0]))
         if self._prepared is None or self._prepared[0] != key:
-            if self._index_uses >= INDEX_EVIDENCE:  # judged over the batches since the last judgement
-                if self._index_prunes == 0:          # no batch pruned: this map's queries cover it
-                    self._index_pause = INDEX_PAUSE
-                self._index_uses = self._index_prunes = 0
             self._index_wanted = self.use_index and self._index_pause == 0
             self._index_pause = max(0, self._index_pause - 1)
             codebook = g.codebook.float().contiguous()
@@ -168,6 +164,18 @@ class QueryBatcher:
             index = EntryIndex.build(g.sem_idx, g.sem_w, key[2], revision=key)
             self._prepared = (key, index, *self._prepared[2:])
         return self._prepared[1], self._prepared[2]
+
+    def _judge_index(self, pruned: bool) -> None:
+        """Count a batch the index served; after INDEX_EVIDENCE of them (over one or more revisions)
+        with none pruned, drop it (its memory too) and build none for INDEX_PAUSE map revisions."""
+        self._index_uses += 1
+        self._index_prunes += pruned
+        if self._index_uses < INDEX_EVIDENCE:
+            return
+        if self._index_prunes == 0:          # this map's queries cover it: the index costs for nothing
+            self._index_pause = INDEX_PAUSE
+            self._prepared = (*self._prepared[:1], None, *self._prepared[2:])
+        self._index_uses = self._index_prunes = 0
 
     def _score_together(self, batch: list[QueryJob]) -> None:
         t0 = time.perf_counter()
@@ -184,8 +192,7 @@ class QueryBatcher:
                                                             codebook=codebook, return_scored=True)  # [Q, k'] ranked
             t2 = time.perf_counter()
             if index is not None:
-                self._index_uses += 1
-                self._index_prunes += scored < m
+                self._judge_index(scored < m)
             xyz = g.means[rows.reshape(-1).to(g.means.device)].reshape(*rows.shape, 3)
         rows, vals, n_pos, xyz = rows.cpu().numpy(), vals.cpu().numpy(), n_pos.cpu().numpy(), xyz.cpu().numpy()
         t3 = time.perf_counter()

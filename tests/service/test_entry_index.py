@@ -181,8 +181,8 @@ def test_batcher_answers_are_the_same_with_and_without_the_index():
 
 def test_an_index_that_never_prunes_is_paused_then_tried_again():
     """Queries whose hot entries cover most of the map get no help from the index: after
-    INDEX_EVIDENCE batches without pruning it is not rebuilt for INDEX_PAUSE map revisions (answers
-    unchanged), then built again; an index that prunes keeps being rebuilt."""
+    INDEX_EVIDENCE batches without pruning it is dropped and not rebuilt for INDEX_PAUSE map revisions
+    (answers unchanged), then built again; an index that prunes keeps being rebuilt."""
     from embodiedsplat_server import batching
 
     rng = np.random.default_rng(12)
@@ -195,9 +195,11 @@ def test_an_index_that_never_prunes_is_paused_then_tried_again():
     batcher = QueryBatcher(types.SimpleNamespace(lock=threading.Lock(), mapper=mapper))
     emb = torch.nn.functional.normalize(torch.from_numpy(rng.standard_normal((6, d)).astype(np.float32)), dim=-1)
     ref = batcher.run(emb, 5000)                                   # first batch of the revision: no index
-    for _ in range(batching.INDEX_EVIDENCE):
+    for _ in range(batching.INDEX_EVIDENCE - 1):
         assert batcher.run(emb, 5000).timings_ms["rows_scored"] == m  # the index is there but never prunes
-        assert batcher._prepared[1] is not None
+        assert batcher._prepared[1] is not None and batcher.cache_bytes() > 4 * m
+    batcher.run(emb, 5000)
+    assert batcher._prepared[1] is None and batcher.cache_bytes() < 4 * m  # judged useless: dropped at once
     for _ in range(batching.INDEX_PAUSE):
         mapper.revision += 1
         for _ in range(2):
