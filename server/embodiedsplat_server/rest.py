@@ -186,7 +186,11 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
 
     def embed(texts: list[str] | None, vectors, s: Session) -> torch.Tensor:
         if vectors is not None:  # numpy: a few small ops, ~10x less CPU than the same in torch
-            v = np.asarray(vectors, dtype=np.float32)             # [D] or [Q, D]
+            if vectors and isinstance(vectors[0], list) and len({len(r) for r in vectors}) > 1:
+                raise ServiceError("INVALID_ARGUMENT", 422, "embedding rows have different lengths "
+                                   f"({sorted({len(r) for r in vectors})}), expected [Q, D]", "embedding")
+            with np.errstate(over="ignore"):                      # beyond float32: inf, refused below
+                v = np.asarray(vectors, dtype=np.float32)         # [D] or [Q, D]
             norm = np.sqrt(np.einsum("...d,...d->...", v, v, dtype=np.float64))[..., None]
             if not np.isfinite(norm).all() or (norm <= 1e-12).any():
                 raise ServiceError("INVALID_ARGUMENT", 422, "embedding must be finite and non-zero", "embedding")
