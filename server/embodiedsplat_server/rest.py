@@ -52,7 +52,7 @@ class CreateSession(BaseModel):
 
 class QueryRequest(BaseModel):
     text: str | None = None
-    texts: list[str] | None = None
+    texts: list[str] | None = Field(None, min_length=1, max_length=256)
     embedding: list[float] | list[list[float]] | None = Field(None, description="[D] or [Q, D] raw query vector(s)")
     top_k: int = Field(10, ge=0, le=10_000)
     boxes: int = Field(3, ge=0, le=50, description="boxes of the best-matching regions per query")

@@ -258,7 +258,7 @@ def test_feed_selected_equals_feed():
     (b"{not json", ""), (b'{"top_k": -1, "embedding": [1.0]}', "top_k"), (b"{}", ""),
     (b'{"embedding": [1.0], "boxes": 99}', "boxes"), (b'{"embedding": [0.0, 0.0]}', "embedding"),
     (b'{"embedding": [[1.0, 2.0], [3.0]]}', "embedding"), (b'{"embedding": []}', "embedding"),
-    (b'{"embedding": [1e39, 1.0]}', "embedding"),
+    (b'{"embedding": [1e39, 1.0]}', "embedding"), (b'{"texts": []}', "texts"),
 ])
 def test_bad_query_is_a_problem_naming_the_field(server, body, field):
     import httpx
