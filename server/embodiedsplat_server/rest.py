@@ -218,6 +218,10 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
         s = session_of(sid, key)
         texts = [body.text] if body.text is not None else body.texts
         emb = embed(texts, body.embedding, s)
+        dim = getattr(s.mapper, "feature_dim", None)
+        if dim and emb.shape[-1] != dim:  # named here: the batch would report its own [Q, D]
+            raise EmbeddingSpaceError(f"query embeddings: got shape {tuple(emb.shape)}, expected [Q, {dim}] or [{dim}] "
+                                      f"(the map's feature dimension)")
         single = emb.ndim == 1
         emb = emb[None] if single else emb
         # one scoring pass with the session's other pending queries; the rows each needs come back ranked

@@ -77,6 +77,9 @@ def test_query_and_segment(streamed, client):
     import msgpack
 
     assert np.frombuffer(msgpack.unpackb(packed.content)["labels"], "<i4").tolist() == seg["labels"]
+    # a vector of the wrong dimension: a 409 problem with the shape that was sent
+    r = client.http.post(f"/v1/sessions/{sid}/query", json={"embedding": [1.0] * (D + 1)})
+    assert r.status_code == 409 and f"got shape ({D + 1},)" in r.json()["detail"], r.text
     # no text encoder on this server: a text query is a clear 409 problem
     r = client.http.post(f"/v1/sessions/{sid}/query", json={"text": "a mug"})
     assert r.status_code == 409 and r.headers["content-type"] == "application/problem+json"
