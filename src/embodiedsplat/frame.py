@@ -66,26 +66,30 @@ def _as_tensor(field: str, value) -> torch.Tensor:
 
 
 def check_pose(pose, tolerance: float = 1e-3, field: str = "pose") -> torch.Tensor:
-    """Validate a 4x4 rigid camera-to-world transform; returns it as float64 [4, 4]."""
+    """Validate a 4x4 rigid camera-to-world transform; returns it as float64 [4, 4].
+
+    The checks run in numpy: a dozen tiny torch ops each release and retake the GIL, which under a
+    busy thread (a server's event loop) cost up to a switch interval each (0.08 -> 110 ms measured).
+    """
     t = _as_tensor(field, pose)
     if tuple(t.shape) != (4, 4):
         raise FrameError(field, f"got shape {tuple(t.shape)}, expected (4, 4)")
     if not (t.dtype.is_floating_point):
         raise FrameError(field, f"got dtype {t.dtype}, expected a floating dtype")
-    t = t.to(torch.float64).cpu()
-    if not torch.isfinite(t).all():
+    m = np.array(t.numpy() if t.dtype != torch.bfloat16 else t.float().numpy(), dtype=np.float64)  # a copy
+    if not np.isfinite(m).all():
         raise FrameError(field, "contains NaN or inf, expected a finite 4x4 matrix")
-    bottom = t[3]
-    if not torch.allclose(bottom, torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64), atol=1e-6):
+    bottom = m[3]
+    if not np.allclose(bottom, [0.0, 0.0, 0.0, 1.0], rtol=1e-5, atol=1e-6):
         raise FrameError(field, f"last row is {bottom.tolist()}, expected [0, 0, 0, 1]")
-    R = t[:3, :3]
-    err = (R.T @ R - torch.eye(3, dtype=torch.float64)).abs().max().item()
+    R = m[:3, :3]
+    err = float(np.abs(R.T @ R - np.eye(3)).max())
     if err > tolerance:
         raise FrameError(field, f"rotation is not orthonormal (max |R^T R - I| = {err:.3g} > {tolerance:g})")
-    det = torch.linalg.det(R).item()
+    det = float(np.linalg.det(R))
     if det < 0:
         raise FrameError(field, f"rotation has determinant {det:.3g}, expected +1 (a reflection was given)")
-    return t
+    return torch.from_numpy(m)
 
 
 @dataclass(frozen=True, eq=False)
