@@ -21,6 +21,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -72,6 +73,15 @@ class QueryJob:
     _wake: threading.Event = field(default_factory=threading.Event)
 
 
+class PreparedMap(NamedTuple):
+    """What the batcher derives once per map revision (under the session lock)."""
+
+    key: tuple                   # (revision, M, K) of the map it was derived from
+    index: EntryIndex | None     # built at the revision's 2nd batch (None before, or when not wanted)
+    codebook: torch.Tensor       # [K, D] float32 (the map's own tensor when it is float32 already)
+    copied: bool                 # codebook is a converted copy (counts in cache_bytes)
+
+
 class QueryBatcher:
     """Per-session batcher. ``session`` needs ``.lock`` and ``.mapper`` (``gaussians()``, ``query()``)."""
 
@@ -82,7 +92,7 @@ class QueryBatcher:
         self._mutex = threading.Lock()
         self._queue: deque[QueryJob] = deque()
         self._busy = False  # a leader is running (invariant: queued jobs => busy)
-        self._prepared: tuple | None = None  # (map key, EntryIndex, float32 codebook, copied?), under session.lock
+        self._prepared: PreparedMap | None = None
         self._index_uses = self._index_prunes = 0   # batches the current index served / pruned
         self._index_pause = 0                       # map revisions left without an index
         self._index_wanted = False                  # build one at the next batch on the same revision
@@ -138,12 +148,11 @@ class QueryBatcher:
     def cache_bytes(self) -> int:
         """Memory of the derived query data held for the map: the entry index and the float32 codebook
         copy (0 when the codebook is float32 already: no copy is made)."""
-        prepared = self._prepared
-        if prepared is None:
+        p = self._prepared
+        if p is None:
             return 0
-        _, index, codebook, copied = prepared
-        out = 0 if index is None else int(index.rows.nbytes + index.offsets.nbytes)
-        return out + (codebook.numel() * codebook.element_size() if copied else 0)
+        out = 0 if p.index is None else int(p.index.rows.nbytes + p.index.offsets.nbytes)
+        return out + (p.codebook.numel() * p.codebook.element_size() if p.copied else 0)
 
     def _prepare(self, g) -> tuple[EntryIndex | None, torch.Tensor | None]:
         """The inverted entry index (when ``use_index``) and the float32 codebook of the current map;
@@ -154,16 +163,15 @@ class QueryBatcher:
         if revision is None or not _cpu_sparse(g):
             return None, None
         key = (revision, int(g.sem_idx.shape[0]), int(g.codebook.shape[0]))
-        if self._prepared is None or self._prepared[0] != key:
+        if self._prepared is None or self._prepared.key != key:
             self._index_wanted = self.use_index and self._index_pause == 0
             self._index_pause = max(0, self._index_pause - 1)
             codebook = g.codebook.float().contiguous()
-            self._prepared = (key, None, codebook, codebook.data_ptr() != g.codebook.data_ptr())
+            self._prepared = PreparedMap(key, None, codebook, codebook.data_ptr() != g.codebook.data_ptr())
         elif self._index_wanted:  # the same map as the last batch: worth an index now
             self._index_wanted = False
-            index = EntryIndex.build(g.sem_idx, g.sem_w, key[2], revision=key)
-            self._prepared = (key, index, *self._prepared[2:])
-        return self._prepared[1], self._prepared[2]
+            self._prepared = self._prepared._replace(index=EntryIndex.build(g.sem_idx, g.sem_w, key[2]))
+        return self._prepared.index, self._prepared.codebook
 
     def _judge_index(self, pruned: bool) -> None:
         """Count a batch the index served; after INDEX_EVIDENCE of them (over one or more revisions)
@@ -174,7 +182,7 @@ class QueryBatcher:
             return
         if self._index_prunes == 0:          # this map's queries cover it: the index costs for nothing
             self._index_pause = INDEX_PAUSE
-            self._prepared = (*self._prepared[:1], None, *self._prepared[2:])
+            self._prepared = self._prepared._replace(index=None)
         self._index_uses = self._index_prunes = 0
 
     def _score_together(self, batch: list[QueryJob]) -> None:
@@ -317,5 +325,5 @@ def _score_and_select_cpu(g, emb: torch.Tensor, k: int, workers: int, fused: boo
     # the columns are ranked on the scoring threads, unless there are too few to share
     rows, vals, n_pos = RowSelector.merge(parts).result(column, workers if q >= 4 else 1)
     if sample is not None:  # as select_top defines it (a pruned pass saw only some rows)
-        n_pos = torch.from_numpy(positive_count((sample > 0).sum(0), len(sample), m))
+        n_pos = positive_count(sample, m)
     return rows, vals, n_pos, m, n_rows

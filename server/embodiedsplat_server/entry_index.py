@@ -8,7 +8,7 @@ On a map of many instances that is a small part of the map; scoring only those r
 the rows a full pass keeps (see ``batching._score_and_select_cpu``).
 
 The index is built in O(M S) by a counting sort and is valid for one map revision
-(``OnlineMapper.revision``); ``batching.QueryBatcher`` rebuilds it when the map changed.
+(``OnlineMapper.revision``); ``batching.QueryBatcher`` keys it on that and drops it when the map changed.
 """
 
 from __future__ import annotations
@@ -31,10 +31,9 @@ class EntryIndex:
     offsets: np.ndarray   # [K + 1] int64
     rows: np.ndarray      # [N] int32, N = live slots
     num_rows: int         # M
-    revision: object = None
 
     @classmethod
-    def build(cls, sem_idx: torch.Tensor, sem_w: torch.Tensor, num_entries: int, revision=None) -> EntryIndex | None:
+    def build(cls, sem_idx: torch.Tensor, sem_w: torch.Tensor, num_entries: int) -> EntryIndex | None:
         """Index of ``sem_idx`` [M, S] int32 with weights ``sem_w`` [M, S] (live iff > 0), CPU.
 
         Returns None when some live slot names an entry outside ``[0, num_entries)`` (the full
@@ -47,7 +46,7 @@ class EntryIndex:
         offsets, rows, bad = _build(idx, live, int(num_entries))
         if bad:
             return None
-        return cls(offsets, rows, int(sem_idx.shape[0]), revision)
+        return cls(offsets, rows, int(sem_idx.shape[0]))
 
     def candidates(self, entry: np.ndarray, thr: np.ndarray, limit: int) -> np.ndarray | None:
         """Rows [C] int64 (ascending) holding a live entry ``e`` with ``entry[e, q] >= thr[q] - HOT_MARGIN``

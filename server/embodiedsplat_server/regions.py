@@ -45,12 +45,13 @@ def sample_step(m: int) -> int:
     return int(m) // SAMPLE_ROWS
 
 
-def positive_count(sample_positive: np.ndarray | torch.Tensor, n_sample: int, m: int) -> np.ndarray:
-    """[Q] int64 estimated positive scores per column of an ``m``-row map from the positive count of a
-    sample of ``n_sample`` rows: ``round(count * m / n_sample)`` in integers (the same on every path)."""
-    c = np.asarray(sample_positive.cpu().numpy() if isinstance(sample_positive, torch.Tensor) else sample_positive,
-                   dtype=np.int64)
-    return (c * int(m) + int(n_sample) // 2) // max(int(n_sample), 1)
+def positive_count(sample: np.ndarray | torch.Tensor, m: int) -> torch.Tensor:
+    """[Q] int64 estimated positive scores per column of an ``m``-row map from ``sample`` [n, Q], its
+    rows 0, step, 2 step, ...: ``round(positives * m / n)`` in integers (the same on every path), on
+    the device of ``sample``."""
+    t = torch.as_tensor(sample)
+    n = max(int(t.shape[0]), 1)
+    return ((t > 0).sum(0).to(torch.int64) * int(m) + n // 2) // n
 
 
 def select_top(scores: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -73,7 +74,7 @@ def select_top(scores: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor
     sel.feed(s, 0)
     rows, vals, n_pos = sel.result(lambda c: s[:, c])
     if sample is not None:
-        n_pos = torch.from_numpy(positive_count((sample > 0).sum(0), len(sample), m))
+        n_pos = positive_count(sample, m)
     return rows, vals, n_pos
 
 
@@ -191,11 +192,7 @@ def select_top_reference(scores: torch.Tensor, k: int) -> tuple[torch.Tensor, to
     rows = (m - 1) - (top & 0xFFFFFFFF)
     vals = torch.gather(scores.float(), 0, rows)
     step = sample_step(m)
-    if step >= 2:  # as select_top
-        sample = scores[::step]
-        n_pos = torch.from_numpy(positive_count((sample > 0).sum(0), sample.shape[0], m)).to(scores.device)
-    else:
-        n_pos = (scores > 0).sum(0)
+    n_pos = positive_count(scores[::step], m) if step >= 2 else (scores > 0).sum(0)  # as select_top
     return rows.T.contiguous(), vals.T.contiguous(), n_pos
 
 

@@ -186,9 +186,10 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
 
     def embed(texts: list[str] | None, vectors, s: Session) -> torch.Tensor:
         if vectors is not None:  # numpy: a few small ops, ~10x less CPU than the same in torch
-            if vectors and isinstance(vectors[0], list) and len({len(r) for r in vectors}) > 1:
-                raise ServiceError("INVALID_ARGUMENT", 422, "embedding rows have different lengths "
-                                   f"({sorted({len(r) for r in vectors})}), expected [Q, D]", "embedding")
+            lengths = {len(r) for r in vectors} if vectors and isinstance(vectors[0], list) else set()
+            if len(lengths) > 1:
+                raise ServiceError("INVALID_ARGUMENT", 422, f"embedding rows have different lengths "
+                                   f"({sorted(lengths)}), expected [Q, D]", "embedding")
             with np.errstate(over="ignore"):                      # beyond float32: inf, refused below
                 v = np.asarray(vectors, dtype=np.float32)         # [D] or [Q, D]
             norm = np.sqrt(np.einsum("...d,...d->...", v, v, dtype=np.float64))[..., None]

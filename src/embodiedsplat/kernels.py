@@ -97,13 +97,9 @@ def sparse_weighted_sum(
     m, q = idx.shape[0], table.shape[1]
     ids = _NO_IDS
     if row_ids is not None:
-        if not isinstance(row_ids, torch.Tensor) or row_ids.dim() != 1 or row_ids.dtype != torch.int64:
-            got = (row_ids.dtype, tuple(row_ids.shape)) if isinstance(row_ids, torch.Tensor) else type(row_ids).__name__
-            raise SparseFieldError("row_ids", f"got {got}, expected a [R] torch.int64 tensor")
+        _check_row_ids(row_ids, table.device)
         if row_ids.numel() and (int(row_ids.min()) < 0 or int(row_ids.max()) >= m):
             raise SparseFieldError("row_ids", f"expected rows in [0, M = {m})")
-        if row_ids.device != table.device:
-            raise SparseFieldError("row_ids", f"on {row_ids.device}, expected {table.device}")
     n_out = m if row_ids is None else int(row_ids.shape[0])
     if out is not None:
         _check_out(out, (n_out, q), table.device)
@@ -213,9 +209,7 @@ def sparse_weighted_sum_select(
         raise SparseFieldError("thresholds", f"got dtype {thresholds.dtype}, expected a floating dtype")
     n_eval = m
     if row_ids is not None:
-        if not isinstance(row_ids, torch.Tensor) or row_ids.dim() != 1 or row_ids.dtype != torch.int64:
-            got = (row_ids.dtype, tuple(row_ids.shape)) if isinstance(row_ids, torch.Tensor) else type(row_ids).__name__
-            raise SparseFieldError("row_ids", f"got {got}, expected a [R] torch.int64 tensor")
+        _check_row_ids(row_ids)  # any device: the torch path moves the slice it evaluates
         n_eval = int(row_ids.shape[0])
     start, stop = (0, n_eval) if rows is None else (int(rows[0]), int(rows[1]))
     if not 0 <= start <= stop <= n_eval:
@@ -281,6 +275,15 @@ def _check_inputs(idx, w, table) -> tuple[torch.Tensor, torch.Tensor, torch.Tens
         w = w.float()
     table = table.detach().to(torch.float32).contiguous()  # [K, Q], small
     return idx.detach(), w.detach(), table
+
+
+def _check_row_ids(row_ids, device: torch.device | None = None) -> None:
+    """A [R] torch.int64 row list (on ``device`` when given); the value checks depend on the caller."""
+    if not isinstance(row_ids, torch.Tensor) or row_ids.dim() != 1 or row_ids.dtype != torch.int64:
+        got = (row_ids.dtype, tuple(row_ids.shape)) if isinstance(row_ids, torch.Tensor) else type(row_ids).__name__
+        raise SparseFieldError("row_ids", f"got {got}, expected a [R] torch.int64 tensor")
+    if device is not None and row_ids.device != device:
+        raise SparseFieldError("row_ids", f"on {row_ids.device}, expected {device}")
 
 
 def _check_out(out, shape: tuple[int, int], device: torch.device) -> None:
