@@ -140,3 +140,13 @@ def test_bad_fault_levels_are_rejected():
         Faults(confusion=1.5)
     with pytest.raises(ConfigError, match="unknown fault"):
         Faults.from_dict({"nope": 1})
+
+
+def test_simulated_backend_is_registered_by_the_synthetic_package():
+    from embodiedsplat.errors import ConfigError
+    from embodiedsplat.perception import available_backends, create_perception
+
+    assert "simulated" in available_backends()      # this module imported embodiedsplat.synthetic
+    with pytest.raises(ConfigError) as e:            # the registered factory runs (and checks its options)
+        create_perception("simulated")
+    assert e.value.field == "scene_dir"

@@ -22,12 +22,12 @@ def build_perception(name: str | None, scene_dir: str | Path, device: str = "cpu
     """``"simulated"`` (label images of ``scene_dir``), any registered backend name, or None."""
     if name is None or name == "none":
         return None
-    if name == "simulated":
-        from .synthetic.perception import Faults, SimulatedPerception
-
-        return SimulatedPerception(scene_dir, Faults.from_dict(faults or {}), seed, device=device)
     from .perception import create_perception
 
+    if name == "simulated":
+        from . import synthetic  # noqa: F401  (registers "simulated")
+
+        return create_perception(name, device=device, scene_dir=str(scene_dir), faults=faults or {}, seed=seed)
     return create_perception(name, device=device)
 
 

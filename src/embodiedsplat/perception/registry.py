@@ -3,7 +3,9 @@
 
 The registry is the one piece of module state in the package: a name -> factory table that is
 filled at import time with the built-in backends (their heavy imports happen only when a
-factory runs) and extended by explicit ``register_backend`` calls.
+factory runs) and extended by explicit ``register_backend`` calls. The registry imports no
+backend outside this package: ``"simulated"`` is registered by :mod:`embodiedsplat.synthetic`
+when that package is imported.
 """
 
 from __future__ import annotations
@@ -169,12 +171,3 @@ register_backend("clip", _clip("clip"))
 register_backend("siglip", _clip("siglip"))
 register_backend("supplied", _supplied)
 
-
-def _simulated(device: str = "cpu", **options):
-    """The synthetic benchmark's simulated perception (imported lazily: it needs a scene directory)."""
-    from ..synthetic.perception import _factory
-
-    return _factory(device=device, **options)
-
-
-register_backend("simulated", _simulated)

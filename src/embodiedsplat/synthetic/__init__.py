@@ -10,12 +10,9 @@ from .generate import GeneratedScene, SceneSpec, generate_scene
 from .scene import CLASSES, ROOM_TYPES, Scene, make_scene
 from .sensor import SensorNoise
 
-try:  # make create_perception("simulated", scene_dir=...) available once this package is imported
-    from .perception import register as _register
+from .perception import register as _register
 
-    _register()
-except ImportError:  # pragma: no cover - perception package absent
-    pass
+_register()   # create_perception("simulated", scene_dir=...) works once this package is imported
 
 __all__ = [
     "CLASSES", "GeneratedScene", "ROOM_TYPES", "Scene", "SceneSpec", "SensorNoise", "generate_scene", "make_scene",

@@ -31,6 +31,7 @@ from ..datasets.scannet import ScanNetDataset
 from ..errors import ConfigError, FrameError
 from ..frame import Frame
 from ..perception.base import Perception
+from ..perception.registry import register_backend
 
 SPACE = "simulated-minilm"
 
@@ -343,8 +344,7 @@ def _factory(device: str = "cpu", scene_dir: str | None = None, faults: dict | F
 
 
 def register() -> None:
-    """Register ``"simulated"`` with :func:`embodiedsplat.perception.register_backend` (idempotent; the
-    registry already names it lazily, this binds the factory directly)."""
-    from ..perception import register_backend
+    """Register ``"simulated"`` with :func:`embodiedsplat.perception.register_backend` (idempotent).
 
-    register_backend("simulated", _factory, replace=True)
+    Called once by ``embodiedsplat.synthetic`` at import: the only place the name is registered."""
+    register_backend("simulated", _factory)
