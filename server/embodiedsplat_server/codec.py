@@ -5,7 +5,7 @@ from __future__ import annotations
 import io
 
 import numpy as np
-from embodiedsplat_client._proto import ingest_pb2 as pb
+from embodiedsplat_proto import ingest_pb2 as pb
 from numba import njit
 from PIL import Image
 

@@ -6,8 +6,8 @@ import asyncio
 import logging
 
 import grpc
-from embodiedsplat_client._proto import ingest_pb2 as pb
-from embodiedsplat_client._proto import ingest_pb2_grpc as pb_grpc
+from embodiedsplat_proto import ingest_pb2 as pb
+from embodiedsplat_proto import ingest_pb2_grpc as pb_grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 

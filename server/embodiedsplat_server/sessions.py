@@ -20,7 +20,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from embodiedsplat_client._proto import ingest_pb2 as pb
+from embodiedsplat_proto import ingest_pb2 as pb
 
 from embodiedsplat.errors import EmbeddingSpaceError, FrameError
 from embodiedsplat.io.snapshot import load_snapshot, read_snapshot_meta, save_snapshot

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 from embodiedsplat_client import Client, encode_frame, iter_dataset, pb
-from embodiedsplat_client._proto import ingest_pb2_grpc as pb_grpc
+from embodiedsplat_proto import ingest_pb2_grpc as pb_grpc
 from embodiedsplat_server.app import ServiceThread
 from svc_helpers import SPACE, D, quadrant_perception, settings, with_perception
 

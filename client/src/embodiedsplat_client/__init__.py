@@ -7,7 +7,8 @@
     session.query("a red cupboard", top_k=5)
 """
 
-from ._proto import ingest_pb2 as pb
+from embodiedsplat_proto import ingest_pb2 as pb
+
 from .client import Client, Rendered, ServiceError, Session, StreamResult
 from .datasets import dataset_length, iter_dataset, open_dataset
 from .wire import MAX_MESSAGE_BYTES, channel_options, encode_frame, server_options

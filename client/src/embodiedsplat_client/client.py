@@ -13,9 +13,9 @@ import grpc
 import httpx
 import msgpack
 import numpy as np
+from embodiedsplat_proto import ingest_pb2 as pb
+from embodiedsplat_proto import ingest_pb2_grpc as pb_grpc
 
-from ._proto import ingest_pb2 as pb
-from ._proto import ingest_pb2_grpc as pb_grpc
 from .wire import channel_options
 
 

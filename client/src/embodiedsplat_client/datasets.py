@@ -16,8 +16,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
+from embodiedsplat_proto import ingest_pb2 as pb
 
-from ._proto import ingest_pb2 as pb
 from .wire import encode_frame
 
 _SEVEN = re.compile(r"frame-(\d+)\.color\.(jpg|png)$")

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._proto import ingest_pb2 as pb
+from embodiedsplat_proto import ingest_pb2 as pb
 
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 """Largest gRPC message either side accepts (a raw 1296x968 RGB-D frame is ~6 MiB)."""
