@@ -11,9 +11,7 @@ from PIL import Image
 
 from embodiedsplat import Frame, FrameError, Intrinsics
 
-
-class FrameTooLarge(FrameError):
-    """A decoded image exceeds the configured pixel budget (RESOURCE_EXHAUSTED)."""
+from .errors import FrameTooLarge
 
 
 def _check_size(field: str, w: int, h: int, max_pixels: int) -> None:

@@ -1,8 +1,14 @@
-"""gRPC front end: the Ingest service, API-key interceptor, health and reflection."""
+"""gRPC front end: the Ingest service, API-key interceptor, health and reflection.
+
+The protobuf side of the server (with ``codec``, the frame decoder): wire frames go to the session
+domain as a sequence number and a decoder, its plain :class:`~.sessions.FrameResult` and session
+state come back as ``FrameAck`` / ``SessionInfo``.
+"""
 
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 
 import grpc
@@ -11,7 +17,9 @@ from embodiedsplat_proto import ingest_pb2_grpc as pb_grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from .sessions import ServiceError, SessionManager, pb_code
+from .codec import decode_frame
+from .errors import ServiceError
+from .sessions import FrameResult, FrameStatus, Session, SessionManager
 
 log = logging.getLogger("embodiedsplat.server")
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Ingest"].full_name
@@ -51,6 +59,34 @@ class ApiKeyInterceptor(grpc.aio.ServerInterceptor):
             grpc.unary_stream_rpc_method_handler(deny_unary)
 
 
+def pb_code(name: str) -> int:
+    """The numeric gRPC status code of a code name ("INVALID_ARGUMENT" -> 3)."""
+    return getattr(grpc.StatusCode, name).value[0]
+
+
+_ACK_STATUS = {FrameStatus.APPLIED: pb.FrameAck.APPLIED, FrameStatus.SKIPPED: pb.FrameAck.SKIPPED,
+               FrameStatus.REJECTED: pb.FrameAck.REJECTED}
+
+
+def frame_ack(r: FrameResult) -> pb.FrameAck:
+    return pb.FrameAck(
+        seq=r.seq, status=_ACK_STATUS[r.status], code=pb_code(r.code) if r.code else 0, field=r.field,
+        error=r.error, keyframe=r.keyframe, queue_depth=r.queue_depth, num_gaussians=r.num_gaussians,
+        codebook_size=r.codebook_size, frames_processed=r.frames_processed, processing_ms=r.processing_ms,
+        queue_wait_ms=r.queue_wait_ms,
+    )
+
+
+def session_info(s: Session) -> pb.SessionInfo:
+    c = s.counters
+    return pb.SessionInfo(
+        session_id=s.id, name=s.name, state=s.state, frames_received=c.frames_received,
+        frames_processed=c.frames_processed, keyframes=c.keyframes, num_gaussians=s.num_gaussians,
+        codebook_size=s.codebook_size, last_seq=c.last_seq, queue_depth=s.queue_depth,
+        last_error=c.last_error, embedding_space=s.embedding_space,
+    )
+
+
 async def _abort(context, exc: ServiceError):
     await context.abort(getattr(grpc.StatusCode, exc.code), exc.message)
 
@@ -67,11 +103,11 @@ class IngestServicer(pb_grpc.IngestServicer):
             s = self.manager.create(request.session_id, request.name, self._key(context))
         except ServiceError as exc:
             await _abort(context, exc)
-        return s.proto_info()
+        return session_info(s)
 
     async def GetSession(self, request, context):
         try:
-            return self.manager.get(request.session_id, self._key(context)).proto_info()
+            return session_info(self.manager.get(request.session_id, self._key(context)))
         except ServiceError as exc:
             await _abort(context, exc)
 
@@ -80,22 +116,24 @@ class IngestServicer(pb_grpc.IngestServicer):
             s = await asyncio.to_thread(self.manager.close, request.session_id, self._key(context), request.snapshot)
         except ServiceError as exc:
             await _abort(context, exc)
-        return s.proto_info()
+        return session_info(s)
 
     async def _admit(self, session, msg, loop) -> asyncio.Future:
-        """Queue ``msg`` on ``session`` (a slot is held); the future resolves to its ack."""
+        """Queue ``msg`` on ``session`` (a slot is held); the future resolves to its :class:`FrameResult`."""
         fut = loop.create_future()
 
-        def resolve(ack):
-            fut.done() or fut.set_result(ack)
+        def resolve(result):
+            fut.done() or fut.set_result(result)
             session.slots.release()
 
-        def done(ack):  # worker thread
-            loop.call_soon_threadsafe(resolve, ack)
+        def done(result):  # worker thread
+            loop.call_soon_threadsafe(resolve, result)
 
         try:
             self._check_open(session, msg)
-            session.accept(msg, done)
+            # decoded in the session's decode pool, not on the event loop
+            session.accept(msg.seq, functools.partial(decode_frame, msg, self.manager.settings.max_image_pixels),
+                           done)
         except BaseException:
             session.slots.release()
             raise
@@ -114,15 +152,14 @@ class IngestServicer(pb_grpc.IngestServicer):
         try:
             session = self.manager.get(request.session_id, self._key(context))
             await session.slots.acquire()
-            ack = await (await self._admit(session, request, loop))
+            result = await (await self._admit(session, request, loop))
         except ServiceError as exc:
             await _abort(context, exc)
-        if ack.status == pb.FrameAck.REJECTED:
-            code = {pb_code("INVALID_ARGUMENT"): grpc.StatusCode.INVALID_ARGUMENT,
-                    pb_code("RESOURCE_EXHAUSTED"): grpc.StatusCode.RESOURCE_EXHAUSTED}.get(
-                ack.code, grpc.StatusCode.INTERNAL)
-            await context.abort(code, ack.error)
-        return ack
+        if result.status is FrameStatus.REJECTED:
+            code = {"INVALID_ARGUMENT": grpc.StatusCode.INVALID_ARGUMENT,
+                    "RESOURCE_EXHAUSTED": grpc.StatusCode.RESOURCE_EXHAUSTED}.get(result.code, grpc.StatusCode.INTERNAL)
+            await context.abort(code, result.error)
+        return frame_ack(result)
 
     async def StreamFrames(self, request_iterator, context):
         loop = asyncio.get_running_loop()
@@ -167,7 +204,7 @@ class IngestServicer(pb_grpc.IngestServicer):
                     await _abort(context, item)
                 if isinstance(item, Exception):
                     raise item
-                yield await item
+                yield frame_ack(await item)
         finally:
             if not task.done():
                 task.cancel()

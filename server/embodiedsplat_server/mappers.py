@@ -1,13 +1,70 @@
-"""Mapper factories: the engine's OnlineMapper, or a no-op mapper for ingest-path benchmarks."""
+"""What the service needs of a map (:class:`Mapper`), and its factories: the engine's OnlineMapper, or a
+no-op mapper for ingest-path benchmarks."""
 
 from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import torch
 
+from .errors import ServiceError
+
+if TYPE_CHECKING:
+    from embodiedsplat import Frame
+    from embodiedsplat.mapper import GaussianView
+
 log = logging.getLogger("embodiedsplat.server")
+
+
+@runtime_checkable
+class FrameOutcome(Protocol):
+    """What :meth:`Mapper.add_frame` reports (the engine's ``FrameReport`` is one)."""
+
+    keyframe: bool                   # the frame changed the map
+    timings_ms: dict[str, float]     # per-stage times (exported as metrics)
+
+
+@runtime_checkable
+class Mapper(Protocol):
+    """The map of one session, as the service uses it: the session worker writes (``add_frame``), the REST
+    handlers read under the session lock. The engine's :class:`~embodiedsplat.OnlineMapper` and
+    :class:`NoopMapper` satisfy it (checked in tests/service/test_mappers.py)."""
+
+    @property
+    def revision(self) -> int:
+        """Changes whenever the map changes; what is derived from the map is valid for one revision."""
+
+    @property
+    def feature_dim(self) -> int | None:
+        """Dimension D of the map's semantic features (None before any frame carried perception)."""
+
+    def __len__(self) -> int:
+        """Number of Gaussians M."""
+
+    def add_frame(self, frame: Frame) -> FrameOutcome: ...
+
+    def gaussians(self) -> GaussianView:
+        """The map's Gaussians (aliasing the map: read under the session lock)."""
+
+    def query(self, text_embeddings: torch.Tensor) -> torch.Tensor:
+        """[Q, D] (or [D]) unit embeddings -> per-Gaussian similarity [M, Q] (or [M])."""
+
+    def classify(self, class_embeddings: torch.Tensor, return_probs: bool = False):
+        """[C, D] class embeddings -> probs [M, C] if ``return_probs`` else (labels [M] int64, confidence [M])."""
+
+    def stats(self) -> dict: ...
+
+    def state_dict(self) -> dict: ...
+
+
+class MapperFactory(Protocol):
+    """Makes the map of a new session, or of one restored from a snapshot."""
+
+    def __call__(self) -> Mapper: ...
+
+    def from_state(self, state: dict) -> Mapper: ...
 
 
 def load_perception(name: str, device: str, cache_dir=None):
@@ -32,12 +89,12 @@ class EngineMapperFactory:
         self.config = MapConfig.from_dict({**(config or {}), "device": device})
         self.perception = perception
 
-    def __call__(self):
+    def __call__(self) -> Mapper:
         from embodiedsplat import OnlineMapper
 
         return OnlineMapper(self.config, perception=self.perception)
 
-    def from_state(self, state: dict):
+    def from_state(self, state: dict) -> Mapper:
         from embodiedsplat import OnlineMapper
 
         return OnlineMapper.from_state_dict(state, device=self.config.device, perception=self.perception)
@@ -50,14 +107,37 @@ class _Report:
 
 
 class NoopMapper:
-    """Accepts validated frames and keeps nothing (measures decode + validate + queue alone)."""
+    """Accepts validated frames and keeps nothing (measures decode + validate + queue alone).
+
+    Its map never changes (``revision`` 0, no Gaussians, no features); the map reads (``gaussians``,
+    ``query``, ``classify``) refuse with FAILED_PRECONDITION: there is no map to read.
+    """
+
+    revision = 0
+    feature_dim = None
 
     def __init__(self):
         self.frames = 0
 
-    def add_frame(self, frame) -> _Report:
+    def __len__(self) -> int:
+        return 0
+
+    def add_frame(self, frame: Frame) -> _Report:
         self.frames += 1
         return _Report()
+
+    @staticmethod
+    def _no_map() -> ServiceError:
+        return ServiceError("FAILED_PRECONDITION", 409, "this server keeps no map (--mapper noop)", "mapper")
+
+    def gaussians(self) -> GaussianView:
+        raise self._no_map()
+
+    def query(self, text_embeddings: torch.Tensor) -> torch.Tensor:
+        raise self._no_map()
+
+    def classify(self, class_embeddings: torch.Tensor, return_probs: bool = False):
+        raise self._no_map()
 
     def stats(self) -> dict:
         return {"frames_received": self.frames, "num_gaussians": 0, "codebook_size": 0}

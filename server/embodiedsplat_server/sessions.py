@@ -3,6 +3,11 @@
 The asyncio side (gRPC handlers) acquires a queue slot *before* reading the next frame from the
 wire, so a full queue stalls the sender through HTTP/2 flow control; the worker releases the slot
 when the frame is done. Readers (REST) take the session lock and see the map between two frames.
+
+This is the session domain: it speaks engine frames and plain results, no protobuf. The gRPC layer
+(``grpc_service``, with ``codec`` as its wire decoder) hands :meth:`Session.accept` a sequence number
+and a frame (or the decoder that makes it, run in the decode pool) and turns the
+:class:`FrameResult` it gets back into a ``FrameAck``.
 """
 
 from __future__ import annotations
@@ -10,6 +15,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import concurrent.futures as cf
+import enum
 import hashlib
 import logging
 import queue
@@ -17,28 +23,21 @@ import re
 import secrets
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from embodiedsplat_proto import ingest_pb2 as pb
-
 from embodiedsplat.errors import EmbeddingSpaceError, FrameError
+from embodiedsplat.frame import Frame
 from embodiedsplat.io.snapshot import load_snapshot, read_snapshot_meta, save_snapshot
 
-from .codec import FrameTooLarge, decode_frame
+from .errors import FrameTooLarge, ServiceError
+from .mappers import Mapper, MapperFactory
 from .settings import Settings
 
 log = logging.getLogger("embodiedsplat.server")
 _ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 _STOP = object()
-
-
-class ServiceError(Exception):
-    """An error with a gRPC code name and an HTTP status (mapped by the two front ends)."""
-
-    def __init__(self, code: str, http: int, message: str, field: str = ""):
-        super().__init__(message)
-        self.code, self.http, self.message, self.field = code, http, message, field
 
 
 class MemoryCapReached(ServiceError):
@@ -63,12 +62,45 @@ def key_owner(api_key: str | None) -> str:
     return hashlib.sha256(api_key.encode()).hexdigest()[:16] if api_key else ""
 
 
+class FrameStatus(enum.Enum):
+    """What became of one frame (the names are the wire's ``FrameAck.Status`` names)."""
+
+    APPLIED = 1     # a keyframe: fused into the map
+    SKIPPED = 2     # not a keyframe: the map did not change
+    REJECTED = 3    # refused: ``FrameResult.code`` / ``field`` / ``error`` say why
+
+
+@dataclass
+class FrameResult:
+    """The answer to one accepted frame, given to the ``done`` callback of :meth:`Session.accept`."""
+
+    seq: int
+    status: FrameStatus = FrameStatus.SKIPPED
+    code: str = ""              # a gRPC status code name when REJECTED: INVALID_ARGUMENT, RESOURCE_EXHAUSTED, INTERNAL
+    field: str = ""             # the offending field when REJECTED
+    error: str = ""
+    keyframe: bool = False
+    queue_depth: int = 0        # frames of the session still queued after this one
+    num_gaussians: int = 0
+    codebook_size: int = 0
+    frames_processed: int = 0
+    processing_ms: float = 0.0
+    queue_wait_ms: float = 0.0
+
+    def reject(self, code: str, field: str, error: str) -> None:
+        self.status, self.code, self.field, self.error = FrameStatus.REJECTED, code, field, error
+
+
+FrameSource = Frame | Callable[[], Frame]
+"""A frame, or a decoder that makes one (run in the decode pool; raises FrameError for a bad frame)."""
+
+
 @dataclass
 class Work:
     seq: int
-    decoded: cf.Future          # -> embodiedsplat.Frame (or raises FrameError)
+    decoded: cf.Future                      # -> embodiedsplat.Frame (or raises FrameError)
     enqueued: float
-    done: object                # callable(pb.FrameAck), thread-safe
+    done: Callable[[FrameResult], None]     # thread-safe
 
 
 @dataclass
@@ -82,7 +114,7 @@ class Counters:
 
 
 class Session:
-    def __init__(self, sid: str, name: str, owner: str, mapper, manager: SessionManager):
+    def __init__(self, sid: str, name: str, owner: str, mapper: Mapper, manager: SessionManager):
         self.id, self.name, self.owner = sid, name, owner
         self.mapper = mapper
         self.manager = manager
@@ -107,26 +139,32 @@ class Session:
     def queue_depth(self) -> int:
         return self._depth
 
-    def accept(self, msg: pb.Frame, done) -> None:
-        """Check the sequence number, count the frame, start decoding it and queue it.
+    def accept(self, seq: int, frame: FrameSource, done: Callable[[FrameResult], None]) -> None:
+        """Check the sequence number, count the frame, start decoding it (a decoder runs in the decode
+        pool) and queue it; the worker calls ``done(result)`` once the frame is applied or refused.
 
-        The caller holds a slot (``await session.slots.acquire()``); ``done(ack)`` releases it.
+        The caller holds a slot (``await session.slots.acquire()``); ``done`` releases it.
         """
         if self.state != "open":
             raise ServiceError("FAILED_PRECONDITION", 409, f"session {self.id!r} is {self.state}")
+        seq = int(seq)
         with self.seq_lock:
-            if msg.seq <= self.counters.last_seq:
+            if seq <= self.counters.last_seq:
                 raise ServiceError(
                     "FAILED_PRECONDITION", 409,
-                    f"seq {msg.seq} is not after the last accepted seq {self.counters.last_seq} "
+                    f"seq {seq} is not after the last accepted seq {self.counters.last_seq} "
                     "(repeated or out of order)", "seq",
                 )
-            self.counters.last_seq = msg.seq
+            self.counters.last_seq = seq
             self.counters.frames_received += 1
             self._depth += 1
             self._idle.clear()
-            fut = self.manager.decode_pool.submit(decode_frame, msg, self.manager.settings.max_image_pixels)
-            self._queue.put(Work(msg.seq, fut, time.perf_counter(), done))
+            if isinstance(frame, Frame):
+                fut: cf.Future = cf.Future()
+                fut.set_result(frame)
+            else:
+                fut = self.manager.decode_pool.submit(frame)
+            self._queue.put(Work(seq, fut, time.perf_counter(), done))
 
     def _run(self) -> None:
         metrics = self.manager.metrics
@@ -136,7 +174,7 @@ class Session:
                 return
             start = time.perf_counter()
             wait_ms = (start - item.enqueued) * 1e3
-            ack = pb.FrameAck(seq=item.seq, queue_wait_ms=wait_ms)
+            result = FrameResult(item.seq, queue_wait_ms=wait_ms)
             try:
                 self.check_memory()
                 frame = item.decoded.result()
@@ -144,50 +182,43 @@ class Session:
                 with self.lock:
                     report = self.mapper.add_frame(frame)
                     self._refresh_counts()
-                ack.keyframe = bool(getattr(report, "keyframe", False))
-                ack.status = pb.FrameAck.APPLIED if ack.keyframe else pb.FrameAck.SKIPPED
-                timings = dict(getattr(report, "timings_ms", {}) or {})
+                result.keyframe = bool(report.keyframe)
+                result.status = FrameStatus.APPLIED if result.keyframe else FrameStatus.SKIPPED
+                timings = dict(report.timings_ms)
                 timings.setdefault("decode_wait", (t_dec - start) * 1e3)
                 if metrics is not None:
                     metrics.observe_frame(timings, wait_ms)
-                self.counters.keyframes += ack.keyframe
+                self.counters.keyframes += result.keyframe
             except MemoryCapReached as exc:   # queued before the cap was reached: acked, not applied
                 item.decoded.cancel()
-                ack.status = pb.FrameAck.REJECTED
-                ack.code, ack.field, ack.error = pb_code("RESOURCE_EXHAUSTED"), exc.field, exc.message
-                self.counters.frames_rejected += 1
-                self.counters.last_error = f"seq {item.seq}: {exc.message}"
-            except (FrameError, EmbeddingSpaceError) as exc:
-                too_large = isinstance(exc, FrameTooLarge)
-                ack.status = pb.FrameAck.REJECTED
-                ack.code = (pb_code("RESOURCE_EXHAUSTED") if too_large else pb_code("INVALID_ARGUMENT"))
-                ack.field = getattr(exc, "field", "perception.embedding_space")
-                ack.error = str(exc)
-                self.counters.frames_rejected += 1
-                self.counters.last_error = f"seq {item.seq}: {exc}"
+                result.reject("RESOURCE_EXHAUSTED", exc.field, exc.message)
+            except FrameError as exc:
+                result.reject("RESOURCE_EXHAUSTED" if isinstance(exc, FrameTooLarge) else "INVALID_ARGUMENT",
+                              exc.field, str(exc))
+            except EmbeddingSpaceError as exc:
+                result.reject("INVALID_ARGUMENT", "perception.embedding_space", str(exc))
             except Exception as exc:  # noqa: BLE001 - a bug must not kill the worker
                 log.exception("session %s: frame %d failed", self.id, item.seq)
-                ack.status = pb.FrameAck.REJECTED
-                ack.code = pb_code("INTERNAL")
-                ack.error = f"internal error: {type(exc).__name__}: {exc}"
+                result.reject("INTERNAL", "", f"internal error: {type(exc).__name__}: {exc}")
+            if result.status is FrameStatus.REJECTED:
                 self.counters.frames_rejected += 1
-                self.counters.last_error = f"seq {item.seq}: {ack.error}"
+                self.counters.last_error = f"seq {item.seq}: {result.error}"
             now = time.perf_counter()
             self.counters.frames_processed += 1
             self._processed_times.append(now)
             with self.seq_lock:
                 self._depth -= 1
-                ack.queue_depth = self._depth
+                result.queue_depth = self._depth
                 if self._depth == 0:
                     self._idle.set()
-            ack.processing_ms = (now - start) * 1e3
-            ack.num_gaussians = self.num_gaussians
-            ack.codebook_size = self.codebook_size
-            ack.frames_processed = self.counters.frames_processed
+            result.processing_ms = (now - start) * 1e3
+            result.num_gaussians = self.num_gaussians
+            result.codebook_size = self.codebook_size
+            result.frames_processed = self.counters.frames_processed
             if metrics is not None:
-                metrics.frames.labels(pb.FrameAck.Status.Name(ack.status)).inc()
+                metrics.frames.labels(result.status.name).inc()
             try:
-                item.done(ack)
+                item.done(result)
             except Exception:  # noqa: BLE001
                 log.exception("session %s: ack callback failed", self.id)
 
@@ -244,15 +275,6 @@ class Session:
             "created": self.created, "map": _jsonable(stats),
         }
 
-    def proto_info(self) -> pb.SessionInfo:
-        c = self.counters
-        return pb.SessionInfo(
-            session_id=self.id, name=self.name, state=self.state, frames_received=c.frames_received,
-            frames_processed=c.frames_processed, keyframes=c.keyframes, num_gaussians=self.num_gaussians,
-            codebook_size=self.codebook_size, last_seq=c.last_seq, queue_depth=self._depth,
-            last_error=c.last_error, embedding_space=self.embedding_space,
-        )
-
     # -- persistence -----------------------------------------------------------------------------
     def snapshot(self, directory: Path) -> Path:
         self.wait_idle(self.manager.settings.drain_timeout_s)
@@ -279,18 +301,12 @@ def _jsonable(value):
         return str(value)
 
 
-def pb_code(name: str) -> int:
-    import grpc
-
-    return getattr(grpc.StatusCode, name).value[0]
-
-
 class SessionManager:
     """All sessions of the process. Create it inside the service's running event loop."""
 
-    def __init__(self, settings: Settings, mapper_factory, perception=None, metrics=None):
+    def __init__(self, settings: Settings, mapper_factory: MapperFactory, perception=None, metrics=None):
         self.settings = settings
-        self.mapper_factory = mapper_factory        # () -> mapper;  .from_state(state) -> mapper
+        self.mapper_factory = mapper_factory        # () -> Mapper;  .from_state(state) -> Mapper
         self.perception = perception
         self.metrics = metrics
         self.sessions: dict[str, Session] = {}

@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import functools
+
 import grpc
 import numpy as np
 import pytest
 from embodiedsplat_client import Client, iter_dataset, pb
 from embodiedsplat_server.app import ServiceThread
+from embodiedsplat_server.codec import decode_frame
+from embodiedsplat_server.grpc_service import frame_ack
+from embodiedsplat_server.sessions import FrameStatus
 from svc_helpers import D, settings, with_perception
 
 CAP_MB = 1.0   # one 7-Scenes keyframe makes a map of several MiB
@@ -67,13 +72,14 @@ def test_acks_of_queued_frames_carry_resource_exhausted(capped, redkitchen_dir):
     session = svc.manager.get(s.id)
     done = []
     session_frames = list(with_perception(iter_dataset(redkitchen_dir, start=3, limit=2)))
-    for f in session_frames:
-        f.session_id = s.id
-        session.accept(f, done.append)        # bypasses the admission check, as a frame queued earlier
+    for f in session_frames:             # bypasses the admission check, as a frame queued earlier
+        session.accept(f.seq, functools.partial(decode_frame, f), done.append)
     assert session.wait_idle(60)
-    assert [a.status for a in done] == [pb.FrameAck.REJECTED] * 2
-    assert all(a.code == grpc.StatusCode.RESOURCE_EXHAUSTED.value[0] and a.field == "session_memory_mb"
-               for a in done)
+    assert [a.status for a in done] == [FrameStatus.REJECTED] * 2
+    assert all(a.code == "RESOURCE_EXHAUSTED" and a.field == "session_memory_mb" for a in done)
+    # and on the wire
+    ack = frame_ack(done[0])
+    assert ack.status == pb.FrameAck.REJECTED and ack.code == grpc.StatusCode.RESOURCE_EXHAUSTED.value[0]
     assert session.counters.frames_processed == 1 + 2   # the unary frames refused at admission never counted
 
 
