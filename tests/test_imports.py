@@ -135,9 +135,14 @@ def _circle(graph: dict[str, set[str]], comp: set[str]) -> list[str]:
     raise AssertionError(f"{sorted(comp)} is not strongly connected")
 
 
-def _importers(graph: dict[str, set[str]], prefix: str) -> dict[str, list[str]]:
-    return {m: sorted(d for d in deps if d == prefix or d.startswith(prefix + "."))
-            for m, deps in graph.items() if any(d == prefix or d.startswith(prefix + ".") for d in deps)}
+def raw_imports() -> dict[str, set[str]]:
+    """Module -> every name it imports (in the tree or not)."""
+    known = discover()
+    return {name: imported_names(name, path, known) for name, path in known.items()}
+
+
+def _under(name: str, prefix: str) -> bool:
+    return name == prefix or name.startswith(prefix + ".")
 
 
 # --- the checker itself ------------------------------------------------------------------------
@@ -180,22 +185,21 @@ def test_no_import_circle():
 
 
 def test_protobuf_stays_in_the_grpc_layer():
-    graph = build_graph()
-    server = {m: d for m, d in _importers(graph, PROTO).items() if m.startswith("embodiedsplat_server")}
-    assert set(server) <= GRPC_LAYER, f"server modules outside the gRPC layer import {PROTO}: {server}"
+    imports = raw_imports()
+    users = {m for m, names in imports.items() if any(_under(n, PROTO) for n in names)}
+    server = {m for m in users if _under(m, "embodiedsplat_server")}
+    assert server <= GRPC_LAYER, f"server modules outside the gRPC layer import {PROTO}: {sorted(server - GRPC_LAYER)}"
     assert "embodiedsplat_server.grpc_service" in server     # the check looks at the right names
-    engine = [m for m in _importers(graph, PROTO) if m.split(".")[0] == "embodiedsplat"]
+    engine = sorted(m for m in users if _under(m, "embodiedsplat"))
     assert not engine, f"engine modules import the wire code: {engine}"
-    private = {m: d for m, d in _importers(graph, "embodiedsplat_client").items()
-               if not m.startswith("embodiedsplat_client") and any(p.startswith("_") for x in d
-                                                                    for p in x.split(".")[1:])}
+    private = {m: sorted(n for n in names if _under(n, "embodiedsplat_client") and "._" in n)
+               for m, names in imports.items() if not _under(m, "embodiedsplat_client")}
+    private = {m: n for m, n in private.items() if n}
     assert not private, f"modules import the client's private modules: {private}"
 
 
 def test_client_imports_neither_torch_nor_the_engine():
-    known = discover()
-    for name, path in known.items():
-        if name.split(".")[0] not in ("embodiedsplat_client", PROTO):
-            continue
-        roots = {t.split(".")[0] for t in imported_names(name, path, known)}
-        assert not roots & {"torch", "embodiedsplat", "embodiedsplat_server", "numba"}, (name, sorted(roots))
+    for name, names in raw_imports().items():
+        if _under(name, "embodiedsplat_client") or _under(name, PROTO):
+            roots = {n.split(".")[0] for n in names}
+            assert not roots & {"torch", "embodiedsplat", "embodiedsplat_server", "numba"}, (name, sorted(roots))
