@@ -5,14 +5,10 @@ inside :func:`create_app` at runtime.
 """
 
 
-import io
-import json
 import logging
-import secrets
 import threading
 import time
 import weakref
-import zipfile
 from pathlib import Path
 from typing import Annotated
 
@@ -283,32 +279,20 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
 
     # -- export -------------------------------------------------------------------------------
     @app.get("/v1/sessions/{sid}/export", tags=["export"], response_class=FileResponse)
-    def export(sid: str, key: Key, format: Annotated[str, Query(pattern="^(ply|zip)$")] = "ply"):
-        from embodiedsplat.io.ply import write_ply
+    def export(
+        sid: str, key: Key, format: Annotated[str, Query(pattern="^(ply|splat|zip)$")] = "ply",
+        semantics: Annotated[bool, Query(description="PLY: add confidence, sem_idx_*, sem_w_* (zip: always)")] = False,
+        sh_degree: Annotated[int, Query(ge=0, le=3, description="PLY: zero f_rest up to this SH degree")] = 0,
+    ):
+        from starlette.background import BackgroundTask
 
-        s = session_of(sid, key)
-        out_dir = Path(settings.export_dir)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        ply = out_dir / f"{sid}.ply"
-        tmp = out_dir / f".{sid}.{secrets.token_hex(4)}.ply"
-        with s.lock:
-            g = s.mapper.gaussians()
-            write_ply(tmp, g)
-            codebook = g.codebook.detach().cpu().float().numpy()
-            meta = {"session_id": sid, "num_gaussians": len(g), "codebook_size": int(codebook.shape[0]),
-                    "embedding_space": s.embedding_space, "sh_degree": 0}
-        tmp.replace(ply)
-        if format == "ply":
-            return FileResponse(ply, media_type="application/octet-stream", filename=f"{sid}.ply",
-                                headers={"X-Codebook-Size": str(meta["codebook_size"])})
-        zpath = out_dir / f"{sid}.zip"
-        buf = io.BytesIO()
-        np.save(buf, codebook)
-        with zipfile.ZipFile(zpath, "w", zipfile.ZIP_STORED) as z:
-            z.write(ply, "point_cloud.ply")
-            z.writestr("codebook.npy", buf.getvalue())
-            z.writestr("meta.json", json.dumps(meta, indent=2))
-        return FileResponse(zpath, media_type="application/zip", filename=f"{sid}.zip")
+        from .exports import build_export
+
+        out = build_export(session_of(sid, key), sid, Path(settings.export_dir), format, semantics, sh_degree)
+        # each export is its own file, removed once sent (a leftover from a dropped client is swept later)
+        return FileResponse(out.path, media_type=out.media_type, filename=out.filename,
+                            headers={"X-Codebook-Size": str(out.codebook_size)},
+                            background=BackgroundTask(out.path.unlink, missing_ok=True))
 
     # -- operations ---------------------------------------------------------------------------
     @app.get("/healthz", tags=["operations"])

@@ -95,11 +95,19 @@ def test_export_ply_parses_with_plyfile(streamed, server, client, tmp_path):
     names = v.data.dtype.names
     inria = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity",
              "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
-    assert list(names[:17]) == inria and "sem_idx_0" in names and "sem_w_0" in names
+    assert list(names) == inria  # the plain INRIA layout by default; the semantic extras on request
+    extra = plyfile.PlyData.read(str(client.session(sid).export(tmp_path / "sem.ply", semantics=True)))["vertex"]
+    assert list(extra.data.dtype.names[:17]) == inria and "sem_idx_0" in extra.data.dtype.names
     np.testing.assert_allclose(np.stack([v["x"], v["y"], v["z"]], 1), g.means.numpy(), rtol=0, atol=0)
     np.testing.assert_allclose(1 / (1 + np.exp(-v["opacity"])), g.opacities.numpy(), atol=1e-5)
     np.testing.assert_allclose(np.exp(v["scale_0"]), g.scales[:, 0].numpy(), rtol=1e-5)
     np.testing.assert_allclose(v["f_dc_0"] * 0.28209479177387814 + 0.5, g.colors[:, 0].numpy(), atol=1e-5)
+    gsply = pytest.importorskip("gsply")  # an independent 3DGS reader of both variants
+    for ply in (path, tmp_path / "sem.ply"):
+        d = gsply.plyread(str(ply))
+        np.testing.assert_array_equal(d.means, g.means.numpy())
+        np.testing.assert_array_equal(d.quats, g.quats.numpy())
+        np.testing.assert_allclose(1 / (1 + np.exp(-d.opacities)), g.opacities.numpy(), atol=1e-5)
     r = client.http.get(f"/v1/sessions/{sid}/export", headers={"Range": "bytes=0-2"})
     assert r.status_code == 206 and r.content == b"ply"
     z = client.http.get(f"/v1/sessions/{sid}/export", params={"format": "zip"})

@@ -19,12 +19,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--http", default=os.environ.get("EMBODIEDSPLAT_HTTP", "http://localhost:8080"), help="URL")
     p.add_argument("--api-key", default=os.environ.get("EMBODIEDSPLAT_API_KEY"))
     sub = p.add_subparsers(dest="command", required=True)
-    s = sub.add_parser("stream", help="stream a 7-Scenes or ScanNet-export folder; prints the session id")
+    s = sub.add_parser(
+        "stream", help="stream a 7-Scenes or ScanNet-export folder; prints the session id",
+        description="Prints the session id alone on stdout (ID=$(embodiedsplat-client stream DIR) works); the "
+        "progress bar, rejected frames and the final session stats go to stderr. With --json a second stdout "
+        "line holds the stats as one JSON object (the fields of `embodiedsplat-client stats`).",
+    )
     s.add_argument("dataset_dir")
     s.add_argument("--session", default=None, help="existing session id (default: create one)")
     s.add_argument("--limit", type=int, default=None)
     s.add_argument("--start", type=int, default=0)
     s.add_argument("--no-progress", action="store_true")
+    s.add_argument("--json", action="store_true", help="print the session stats as one JSON line on stdout after the id")
     q = sub.add_parser("query", help="best-matching Gaussians and boxes for a text")
     q.add_argument("session_id")
     q.add_argument("text")
@@ -32,10 +38,13 @@ def build_parser() -> argparse.ArgumentParser:
     g = sub.add_parser("segment", help="per-class Gaussian counts")
     g.add_argument("session_id")
     g.add_argument("classes", nargs="+")
-    e = sub.add_parser("export", help="download the map as a 3DGS PLY (or --format zip)")
+    e = sub.add_parser("export", help="download the map as a 3DGS PLY (or --format splat / zip)")
     e.add_argument("session_id")
     e.add_argument("path")
-    e.add_argument("--format", default="ply", choices=["ply", "zip"])
+    e.add_argument("--format", default="ply", choices=["ply", "splat", "zip"],
+                   help="ply: plain INRIA 3DGS PLY; splat: 32-byte records (web viewers); zip: PLY with "
+                   "semantics + codebook.npy + meta.json")
+    e.add_argument("--semantics", action="store_true", help="ply: add confidence, sem_idx_*, sem_w_* properties")
     r = sub.add_parser("render", help="render a view of the map to a PNG (or .npy with --raw)")
     r.add_argument("session_id")
     r.add_argument("path", help="output file (PNG; .npy with --raw)")
@@ -70,13 +79,17 @@ def main(argv: list[str] | None = None) -> int:
             result = session.stream(frames, progress=not args.no_progress, total=total)
             for ack in result.rejected:
                 print(f"frame {ack.seq} rejected: {ack.field}: {ack.error}", file=sys.stderr)
-            print(json.dumps(session.stats(), indent=2))
+            stats = session.stats()
+            if args.json:
+                print(json.dumps(stats, separators=(",", ":")), flush=True)
+            else:
+                print(json.dumps(stats, indent=2), file=sys.stderr)
         elif args.command == "query":
             print(json.dumps(client.session(args.session_id).query(args.text, top_k=args.top_k), indent=2))
         elif args.command == "segment":
             print(json.dumps(client.session(args.session_id).segment(args.classes), indent=2))
         elif args.command == "export":
-            print(client.session(args.session_id).export(args.path, format=args.format))
+            print(client.session(args.session_id).export(args.path, format=args.format, semantics=args.semantics))
         elif args.command == "render":
             import numpy as np
 

@@ -273,10 +273,12 @@ class Session:
             out["confidence"] = np.frombuffer(out["confidence"], dtype="<f4")
         return out
 
-    def export(self, path: str | Path, format: str = "ply") -> Path:
-        """Download the map (``ply``: 3DGS PLY with semantic properties; ``zip``: PLY + codebook)."""
+    def export(self, path: str | Path, format: str = "ply", semantics: bool = False) -> Path:
+        """Download the map: ``ply`` (plain INRIA 3DGS PLY; ``semantics=True`` adds the semantic properties),
+        ``splat`` (32-byte records for web viewers) or ``zip`` (PLY with semantics + codebook + meta)."""
         path = Path(path)
-        with self.client.http.stream("GET", f"/v1/sessions/{self.id}/export", params={"format": format},
+        params = {"format": format} | ({"semantics": "true"} if semantics else {})
+        with self.client.http.stream("GET", f"/v1/sessions/{self.id}/export", params=params,
                                       headers=self.headers) as r:
             if r.status_code >= 400:
                 r.read()
