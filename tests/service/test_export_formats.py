@@ -229,3 +229,18 @@ def test_cli_stream_prints_the_id_alone(server, client, tmp_path, capsys):
     assert len(lines) == 2 and lines[0] != sid
     stats = json.loads(lines[1])
     assert stats["frames_received"] == 3 and set(stats) == set(client.session(lines[0]).stats())
+
+
+def test_sweep_removes_only_stale_export_files(tmp_path):
+    import os
+
+    from embodiedsplat_server.exports import STALE_AFTER_S, sweep_stale
+
+    old, fresh, other = tmp_path / ".export-a-1.ply", tmp_path / ".export-b-2.zip", tmp_path / "keep.ply"
+    for p in (old, fresh, other):
+        p.write_bytes(b"x")
+    now = time.time()
+    os.utime(old, (now - STALE_AFTER_S - 5, now - STALE_AFTER_S - 5))
+    os.utime(other, (now - STALE_AFTER_S - 5, now - STALE_AFTER_S - 5))
+    assert sweep_stale(tmp_path, now=now) == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".export-b-2.zip", "keep.ply"]
