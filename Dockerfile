@@ -9,7 +9,10 @@ ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
 # The perception models ship as pip packages (MODELS.md): nothing is fetched from a hub at run time.
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 \
     HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1 OMP_WAIT_POLICY=PASSIVE \
-    EMBODIEDSPLAT_DATA_DIR=/data EMBODIEDSPLAT_GRPC_PORT=50051 EMBODIEDSPLAT_HTTP_PORT=8080
+    EMBODIEDSPLAT_DATA_DIR=/data EMBODIEDSPLAT_GRPC_PORT=50051 EMBODIEDSPLAT_HTTP_PORT=8080 \
+    EMBODIEDSPLAT_GRPC_HOST=0.0.0.0 EMBODIEDSPLAT_HTTP_HOST=0.0.0.0
+# ^ all interfaces inside the container (the server's own default is loopback): publish the ports with care and
+#   set EMBODIEDSPLAT_API_KEYS, or the server warns at start that it serves without authentication
 
 RUN useradd --create-home --uid 10001 splat && mkdir -p /data && chown splat /data
 WORKDIR /app

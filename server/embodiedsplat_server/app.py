@@ -77,6 +77,10 @@ class Service:
         self._ready = True
         log.info("serving gRPC on %s:%d and HTTP on %s:%d (device %s, perception %s, mapper %s)",
                  s.grpc_host, self.grpc_port, s.http_host, self.http_port, s.device, s.perception, s.mapper)
+        from .exposure import unauthenticated_exposure
+
+        if (warning := unauthenticated_exposure(s)) is not None:
+            log.warning("%s", warning)
 
     async def stop(self, snapshot: bool | None = None) -> None:
         """Graceful stop: refuse new frames, drain the queues, snapshot, then close both servers."""

@@ -16,9 +16,10 @@ class Settings(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix="EMBODIEDSPLAT_", extra="ignore")
 
-    grpc_host: str = Field("0.0.0.0", description="gRPC bind address")
+    # loopback unless told otherwise: with api_keys empty the service has no authentication
+    grpc_host: str = Field("127.0.0.1", description="gRPC bind address (0.0.0.0: all interfaces)")
     grpc_port: int = Field(50051, description="gRPC port (0 = pick a free one)")
-    http_host: str = Field("0.0.0.0", description="REST bind address")
+    http_host: str = Field("127.0.0.1", description="REST bind address (0.0.0.0: all interfaces)")
     http_port: int = Field(8080, description="REST port (0 = pick a free one)")
     data_dir: Path = Field(Path("./embodiedsplat-data"), description="snapshots and exports live here")
     device: str = Field("cpu", description="torch device of the maps (one process per GPU)")
