@@ -192,7 +192,6 @@ def test_zero_copy_views_of_torch_tensors():
     assert ww.dtype == np.uint16
 
 
-@pytest.mark.skipif(len(BACKENDS) < 2, reason="numba is not installed: only the torch back end exists")
 def test_backends_agree_at_scale():
     rng = np.random.default_rng(5)
     idx, w, table = random_field(rng, 200_000, 5, 8700, 20, half=True)
@@ -245,7 +244,6 @@ def test_cuda_uses_torch_path_and_matches_reference():
     assert np.all(labels.cpu().numpy()[~live] == -1)
 
 
-@pytest.mark.skipif(len(BACKENDS) < 2, reason="numba is not installed")
 def test_concurrent_calls_from_threads():
     # the service calls queries from a thread pool; the kernels release the GIL (nogil=True)
     from concurrent.futures import ThreadPoolExecutor
@@ -260,7 +258,6 @@ def test_concurrent_calls_from_threads():
                 assert torch.equal(a, b)
 
 
-@pytest.mark.skipif(len(BACKENDS) < 2, reason="numba is not installed")
 def test_arithmetic_half_decode_matches_numpy():
     # the decode used where the CPU has no hardware half conversion, checked on all 65536 encodings
     from numba import njit
@@ -379,7 +376,6 @@ def test_select_errors(backend):
         kernels.sparse_weighted_sum_select(idx2, w, table, thr, backend=backend)
 
 
-@pytest.mark.skipif(len(BACKENDS) < 2, reason="numba is not installed")
 def test_select_in_row_pieces(monkeypatch):
     """Calls over pieces of the rows (the int32 count guard) give the one-call answer."""
     rng = np.random.default_rng(9)
@@ -389,3 +385,13 @@ def test_select_in_row_pieces(monkeypatch):
     monkeypatch.setattr(kernels, "_SELECT_MAX_ROWS", 301)
     got = kernels.sparse_weighted_sum_select(idx, w, table, thr, rows=(7, 2500))
     assert len(want[0]) > 0 and all(torch.equal(a, b) for a, b in zip(got, want, strict=True))
+
+
+def test_backend_vocabulary_is_the_engines():
+    """"auto" (the default; None means the same) picks numba on CPU; unknown names raise."""
+    idx, w, table = random_field(np.random.default_rng(11), 300, 5, 40, 3)
+    ref = sparse_weighted_sum(idx, w, table, backend="numba")
+    for backend in ("auto", None):
+        assert torch.equal(sparse_weighted_sum(idx, w, table, backend=backend), ref)
+    with pytest.raises(SparseFieldError, match="backend"):
+        sparse_weighted_sum(idx, w, table, backend="gsplat")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -179,7 +181,7 @@ def test_kitchen_state_round_trip_is_exact(kitchen_run, tmp_path):
     t = torch.randn(2, 16)
     assert torch.equal(m.query(t), restored.query(t))
     # both continue identically
-    import copy
+
 
     twin = OnlineMapper.from_state_dict(copy.deepcopy(m.state_dict()))
     f = synthetic_perception(ds[150], 150)
@@ -241,43 +243,27 @@ def test_local_gaussians_are_disks_on_the_surface():
     assert (lg.scales[:, 2] < lg.scales[:, 0]).all()
 
 
-def test_cpu_kernels_match_the_torch_reference(redkitchen_dir):
-    """The numba pairing/fusion kernels and the torch code (the CUDA path) build the same map."""
-    from embodiedsplat.datasets import SevenScenesDataset
-
-    ds = SevenScenesDataset(redkitchen_dir)
-    fast, ref = OnlineMapper(MapConfig()), OnlineMapper(MapConfig(cpu_kernels=False))
-    for i in range(0, 120, 6):
-        f = synthetic_perception(ds[i], i)
-        ra, rb = fast.add_frame(f), ref.add_frame(f)
-        assert abs(ra.num_fused - rb.num_fused) <= 2 + ra.num_fused // 1000
-    a, b = fast.gaussians(), ref.gaussians()
-    assert abs(len(a) - len(b)) <= len(b) // 500
-    n = min(len(a), len(b))
-    close = (a.means[:n] - b.means[:n]).norm(dim=1) < 1e-4
-    assert float(close.float().mean()) > 0.99
-    both = close
-    torch.testing.assert_close(a.confidence[:n][both], b.confidence[:n][both], atol=1e-4, rtol=1e-4)
-    same_idx = (a.sem_idx[:n][both] == b.sem_idx[:n][both]).all(1)
-    assert float(same_idx.float().mean()) > 0.99
-    torch.testing.assert_close(a.sem_w[:n][both][same_idx], b.sem_w[:n][both][same_idx], atol=1e-5, rtol=1e-4)
+# numba vs torch equivalence of every stage and of whole streams: tests/test_fusion.py
 
 
-def test_cpu_local_gaussians_match_the_torch_reference(redkitchen_dir):
-    from embodiedsplat.cpu_kernels import local_gaussians_cpu
-    from embodiedsplat.datasets import SevenScenesDataset
-    from embodiedsplat.gaussians import local_gaussians
-
-    f = synthetic_perception(SevenScenesDataset(redkitchen_dir)[40], 40)
-    for stride in (1, 2, 3):
-        cfg = MapConfig(stride=stride)
-        a, b = local_gaussians_cpu(f, cfg), local_gaussians(f, cfg, torch.device("cpu"))
-        assert a.grid == b.grid and torch.equal(a.cell, b.cell) and torch.equal(a.instance, b.instance)
-        for name in ("means", "colors", "scales", "opacities", "confidence", "depth"):
-            torch.testing.assert_close(getattr(a, name), getattr(b, name), atol=2e-5, rtol=1e-4, msg=name)
-        # quaternions up to sign (q and -q are one rotation)
-        dot = (a.quats * b.quats).sum(1).abs()
-        assert float(dot.min()) > 1 - 1e-5
+def test_state_saved_with_the_retired_cpu_kernels_setting_still_loads():
+    """States of the version that had ``MapConfig.cpu_kernels`` carry it in their config dict; the
+    backend is now a runtime choice, so the key is dropped and the map loads (with any backend)."""
+    ids, feats = two_instances()
+    m = OnlineMapper(MapConfig())
+    m.add_frame(plane_frame(2.0, ids=ids, feats=feats))
+    state = m.state_dict()
+    assert "cpu_kernels" not in state["config"]
+    old = copy.deepcopy(state)
+    old["config"]["cpu_kernels"] = False
+    for backend in ("auto", "torch", "numba"):
+        restored = OnlineMapper.from_state_dict(copy.deepcopy(old), backend=backend)
+        assert restored.backend == backend
+        torch.testing.assert_close(restored.gaussians().sem_w, m.gaussians().sem_w, atol=0, rtol=0)
+    twin = OnlineMapper(MapConfig())
+    twin.load_state_dict(copy.deepcopy(old))
+    assert len(twin) == len(m)
+    assert MapConfig.from_dict({"cpu_kernels": True, "stride": 3}) == MapConfig(stride=3)
 
 
 def test_revision_changes_exactly_when_the_map_may_change():

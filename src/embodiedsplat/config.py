@@ -9,6 +9,10 @@ import torch
 
 from .errors import ConfigError
 
+RETIRED_SETTINGS = frozenset({"cpu_kernels"})
+"""Settings older versions saved that no longer exist; :meth:`MapConfig.from_dict` drops them.
+``cpu_kernels`` (numba on/off) became the runtime ``backend`` argument of ``OnlineMapper``."""
+
 
 @dataclass(frozen=True)
 class MapConfig:
@@ -49,10 +53,6 @@ class MapConfig:
     """Depth (m) at which the depth term of the confidence omega drops to 1/2 (see local_gaussians)."""
     min_confidence: float = 0.05
     """Lower clamp of omega so that fusion weights never vanish."""
-
-    cpu_kernels: bool = True
-    """Use the numba kernels of ``cpu_kernels`` for pairing and fusion on CPU maps (the torch code is
-    the reference and runs on other devices or when this is off)."""
 
     # --- pairing (supp. A.2 "Gaussians Fusion", broader fusion) ---
     fuse_delta_ratio: float = 0.05
@@ -141,6 +141,9 @@ class MapConfig:
 
     @classmethod
     def from_dict(cls, values: dict) -> MapConfig:
+        """Build from :meth:`to_dict` output. Settings that left the config are dropped (see
+        :data:`RETIRED_SETTINGS`), so dicts saved by older versions still load."""
+        values = {k: v for k, v in values.items() if k not in RETIRED_SETTINGS}
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(values) - known)
         if unknown:

@@ -1,12 +1,31 @@
-"""Pairing of local with global Gaussians (broader fusion) and the confidence-weighted fusion rule."""
+"""Pairing of local with global Gaussians (broader fusion) and the confidence-weighted fusion of the
+geometry (eq. 2a / 2b).
+
+Two stages with a backend each (``backend="auto"|"numba"|"torch"``, see :mod:`embodiedsplat.backends`):
+
+* :func:`zbuffer` (used by :func:`pair_with_map`): project the map's centres into the frame's
+  strided grid and keep the nearest per cell. Torch reference: :func:`project_to_grid` +
+  :func:`nearest_per_cell`; numba: ``_fusion_numba.zbuffer_numba``. **Tie rule** (both backends):
+  among Gaussians at exactly the same minimum depth of a cell, the one with the largest id owns it.
+* :func:`fuse_pairs`: eq. 2a for centres, colours, scales, opacities and quaternions, eq. 2b for the
+  confidence, in place. Torch reference: :func:`fuse_pairs_torch`; numba: ``_fusion_numba``.
+
+The two backends agree up to float32 rounding; where two depths are within rounding of each other
+the owner of a cell may differ, so maps are compared order-independently (tests/test_fusion.py).
+"""
 
 from __future__ import annotations
 
 import torch
 
+from . import _fusion_numba
+from .backends import resolve_backend
 from .config import MapConfig
 from .frame import Intrinsics
 from .geometry import world_to_camera
+
+_GEOMETRY = ("means", "colors", "scales", "quats", "opacities", "confidence")
+"""Per-Gaussian geometry fields that :func:`fuse_pairs` updates (all float32)."""
 
 
 def project_to_grid(
@@ -35,8 +54,11 @@ def project_to_grid(
 def nearest_per_cell(gidx: torch.Tensor, cell: torch.Tensor, z: torch.Tensor, num_cells: int):
     """Z-buffer by scatter-reduce: per cell the minimum depth and the id of the Gaussian holding it.
 
+    Args:
+        gidx: [V] int64 Gaussian ids; cell: [V] int64 their cells; z: [V] float their depths.
     Returns (zmin [num_cells] float32, +inf where empty; owner [num_cells] int64, -1 where empty).
-    Ties go to the largest id (deterministic).
+    Tie rule: among the Gaussians at the minimum depth of a cell the largest id wins (deterministic,
+    independent of the order of ``gidx``; the numba z-buffer applies the same rule).
     """
     zmin = torch.full((num_cells,), float("inf"), dtype=z.dtype, device=z.device)
     zmin.scatter_reduce_(0, cell, z, reduce="amin", include_self=True)
@@ -81,3 +103,81 @@ def fuse_quaternions(ql: torch.Tensor, qg: torch.Tensor, wl: torch.Tensor, wg: t
     sign = torch.where((ql * qg).sum(-1, keepdim=True) < 0, -1.0, 1.0)
     q = weighted_mean(ql * sign, qg, wl, wg)
     return q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+
+def zbuffer(
+    means: torch.Tensor,  # [M, 3] float32 world centres
+    cam_to_world: torch.Tensor,  # [4, 4]
+    intrinsics: Intrinsics,
+    grid: tuple[int, int],
+    stride: int,
+    backend: str = "auto",
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Nearest map Gaussian per cell of the strided grid (h, w).
+
+    Returns (zmin [h*w] float32 camera depth, +inf where no Gaussian lands; owner [h*w] int64 id of
+    the Gaussian, -1 where none). Ties: the largest id (see the module doc). ``backend``: "auto"
+    (numba for CPU float32 means), "numba" or "torch".
+    """
+    which = resolve_backend(backend, means.device, means.dtype == torch.float32)
+    if which == "numba":
+        return _fusion_numba.zbuffer_numba(means, cam_to_world, intrinsics, grid, stride)
+    h, w = grid
+    gidx, cell, z = project_to_grid(means, cam_to_world, intrinsics, grid, stride)
+    return nearest_per_cell(gidx, cell, z.to(torch.float32), h * w)
+
+
+def pair_with_map(
+    means: torch.Tensor,  # [M, 3] float32 the map's centres
+    cam_to_world: torch.Tensor,  # [4, 4] the frame's pose
+    intrinsics: Intrinsics,
+    local,  # LocalGaussians of the frame
+    config: MapConfig,
+    backend: str = "auto",
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pairs (local_ids [P] int64, global_ids [P] int64) of broader fusion: :func:`zbuffer` of the map
+    in the frame's grid, then :func:`broader_fusion_pairs`. Every global id occurs at most once."""
+    empty = torch.zeros(0, dtype=torch.int64, device=means.device)
+    if means.shape[0] == 0 or len(local) == 0:
+        return empty, empty
+    zmin, owner = zbuffer(means, cam_to_world, intrinsics, local.grid, config.stride, backend)
+    return broader_fusion_pairs(local.depth, local.cell, zmin.to(means.device), owner.to(means.device), config)
+
+
+def fuse_pairs_torch(glob, local, li: torch.Tensor, gi: torch.Tensor) -> None:
+    """The torch reference of :func:`fuse_pairs` (any device)."""
+    wl, wg = local.confidence[li], glob["confidence"][gi]
+    # eq. 2a for the centres and the decoded attributes, in one pass over a packed [P, 10] block
+    names = ("means", "colors", "scales", "opacities")
+    lo = torch.cat([local.means[li], local.colors[li], local.scales[li], local.opacities[li, None]], 1)
+    go = torch.cat([glob["means"][gi], glob["colors"][gi], glob["scales"][gi], glob["opacities"][gi, None]], 1)
+    fused = weighted_mean(lo, go, wl, wg)
+    for name, part in zip(names, fused.split([3, 3, 3, 1], dim=1), strict=True):
+        glob[name][gi] = part.squeeze(1) if name == "opacities" else part
+    glob["quats"][gi] = fuse_quaternions(local.quats[li], glob["quats"][gi], wl, wg)
+    glob["confidence"][gi] = wl + wg  # eq. 2b
+
+
+def fuse_pairs(glob, local, li: torch.Tensor, gi: torch.Tensor, backend: str = "auto") -> None:
+    """Fuse local Gaussians into their paired map Gaussians, in place (eq. 2a, 2b).
+
+    Args:
+        glob: the map's geometry: ``glob[name]`` is the writable live-row tensor of each of
+            ``means`` [M, 3], ``colors`` [M, 3], ``scales`` [M, 3], ``quats`` [M, 4] (wxyz, unit),
+            ``opacities`` [M] and ``confidence`` [M] (a :class:`~embodiedsplat.gaussians.GaussianStore`).
+        local: the frame's :class:`~embodiedsplat.gaussians.LocalGaussians` (same device).
+        li: [P] int64 local ids; gi: [P] int64 global ids, each at most once (as :func:`pair_with_map`).
+        backend: "auto" (numba for contiguous CPU float32 tensors), "numba" or "torch".
+
+    Semantic caches are not touched: a field that needs the confidences before this fusion (Algorithm 1)
+    reads them first.
+    """
+    if li.numel() == 0:
+        return
+    tensors = [glob[n] for n in _GEOMETRY] + [getattr(local, n) for n in _GEOMETRY]
+    fits = all(t.dtype == torch.float32 and t.is_contiguous() for t in tensors)
+    which = resolve_backend(backend, gi.device, fits)
+    if which == "numba":
+        _fusion_numba.fuse_pairs_numba(glob, local, li.contiguous(), gi.contiguous())
+    else:
+        fuse_pairs_torch(glob, local, li, gi)

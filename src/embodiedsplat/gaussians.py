@@ -1,4 +1,9 @@
-"""Gaussian storage (a growable structure of arrays) and per-frame local Gaussians from depth."""
+"""Gaussian storage (a growable structure of arrays) and per-frame local Gaussians from depth.
+
+:func:`local_gaussians` dispatches on ``backend`` ("auto"|"numba"|"torch", see
+:mod:`embodiedsplat.backends`): :func:`local_gaussians_torch` is the reference (any device), the
+numba kernel (``_gaussians_numba``) computes the same on CPU.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +11,8 @@ from dataclasses import dataclass
 
 import torch
 
+from . import _gaussians_numba
+from .backends import resolve_backend
 from .config import MapConfig
 from .frame import Frame
 from .geometry import quaternion_from_matrix, quaternion_multiply, quaternion_z_to
@@ -140,8 +147,22 @@ def _surface_normals(points: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     return torch.where(flip, -n, n)
 
 
-def local_gaussians(frame: Frame, config: MapConfig, device: torch.device) -> LocalGaussians:
-    """Pixel-aligned local Gaussians of a frame (Sec. 3, sensor-depth variant).
+def local_gaussians(frame: Frame, config: MapConfig, device: torch.device | str = "cpu", backend: str = "auto") -> LocalGaussians:
+    """Pixel-aligned local Gaussians of a frame (Sec. 3, sensor-depth variant), on ``device``.
+
+    ``backend``: "auto" (numba when ``device`` is the CPU), "numba" (CPU only) or "torch" (the
+    reference, any device). Both give the same cells in the same order; the values agree to float32
+    rounding. See :func:`local_gaussians_torch` for the rules.
+    """
+    device = torch.device(device)
+    which = resolve_backend(backend, device, frame.depth.dtype == torch.float32)
+    if which == "numba":
+        return _gaussians_numba.local_gaussians_numba(frame, config)
+    return local_gaussians_torch(frame, config, device)
+
+
+def local_gaussians_torch(frame: Frame, config: MapConfig, device: torch.device) -> LocalGaussians:
+    """Pixel-aligned local Gaussians of a frame (Sec. 3, sensor-depth variant); the torch reference.
 
     - centres: the depth of every ``stride``-th pixel unprojected and moved to world space;
     - colour: the mean RGB of the pixel's ``stride x stride`` block;

@@ -16,10 +16,11 @@ Two back ends share one contract:
 * ``"numba"`` (CPU): a parallel loop over rows (``prange``), float32 accumulation in registers,
   the renormalisation on the fly, float16 weights read as raw ``uint16`` bits and converted
   in-register (numba has no CPU float16), zero-copy views of contiguous torch CPU tensors.
-* ``"torch"`` (CUDA, or CPU when numba is unavailable): chunks of rows, one gather + ``addcmul``
+* ``"torch"`` (the reference; any device, the CUDA path): chunks of rows, one gather + ``addcmul``
   per slot, so the largest temporary is ``[chunk, Q]``.
 
-``backend=None`` picks ``"numba"`` for CPU tensors and ``"torch"`` otherwise.
+``backend`` takes the engine's vocabulary (:mod:`embodiedsplat.backends`): ``"auto"`` (the default)
+picks ``"numba"`` for CPU tensors and ``"torch"`` otherwise; ``None`` is accepted as ``"auto"``.
 
 :func:`sparse_weighted_sum_select` fuses the sum with a per-column threshold test: it returns only
 the entries at or above their column's threshold (and the positive count per column), for the
@@ -33,16 +34,12 @@ import torch
 
 from .errors import SparseFieldError
 
-try:  # numba is a declared dependency; the torch path keeps the module usable without it.
-    from numba import njit, prange, types
-    from numba.extending import intrinsic, overload
+from numba import njit, prange, types
+from numba.extending import intrinsic, overload
 
-    HAVE_NUMBA = True
-except ImportError:  # pragma: no cover - exercised only where numba is missing
-    HAVE_NUMBA = False
+from .backends import BACKENDS
 
 __all__ = [
-    "HAVE_NUMBA",
     "SparseFieldError",
     "available_backends",
     "sparse_weighted_argmax",
@@ -57,8 +54,8 @@ _TORCH_CHUNK_ELEMENTS = 1 << 23
 
 
 def available_backends() -> tuple[str, ...]:
-    """Back ends usable in this process (``"numba"`` only when numba imports)."""
-    return ("numba", "torch") if HAVE_NUMBA else ("torch",)
+    """The concrete back ends (numba is a hard dependency, so both)."""
+    return ("numba", "torch")
 
 
 # --------------------------------------------------------------------------------------------
@@ -73,7 +70,7 @@ def sparse_weighted_sum(
     out: torch.Tensor | None = None,
     *,
     row_ids: torch.Tensor | None = None,
-    backend: str | None = None,
+    backend: str | None = "auto",
 ) -> torch.Tensor:
     """Renormalised sparse weighted sum of table rows, per Gaussian (eq. 4 / eq. 8).
 
@@ -84,7 +81,7 @@ def sparse_weighted_sum(
         out: optional [M, Q] (or [R, Q]) float32 tensor on the same device to write into (returned).
         row_ids: optional [R] int64 rows of ``idx`` to evaluate (any order), without copying them;
             the result is then [R, Q] (row r of it is Gaussian ``row_ids[r]``).
-        backend: ``"numba"``, ``"torch"`` or None (numba on CPU, torch elsewhere).
+        backend: ``"auto"`` (numba on CPU, torch elsewhere; ``None`` means the same), ``"numba"`` or ``"torch"``.
 
     Returns:
         [M, Q] (or [R, Q]) float32: ``sum_j w_ij table[idx_ij] / sum_j w_ij`` over live slots; 0 for
@@ -136,7 +133,7 @@ def sparse_weighted_argmax(
     w: torch.Tensor,
     table: torch.Tensor,
     *,
-    backend: str | None = None,
+    backend: str | None = "auto",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Argmax over Q of :func:`sparse_weighted_sum`, fused: never materialises [M, Q].
 
@@ -171,7 +168,7 @@ def sparse_weighted_sum_select(
     rows: tuple[int, int] | None = None,
     row_ids: torch.Tensor | None = None,
     capacity: int | None = None,
-    backend: str | None = None,
+    backend: str | None = "auto",
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The entries of :func:`sparse_weighted_sum` at or above their column's threshold, fused.
 
@@ -188,7 +185,7 @@ def sparse_weighted_sum_select(
         row_ids: [R] int64 ascending rows of ``idx`` to evaluate instead of all M (no gathered copy of
             the field); ``rows`` then indexes ``row_ids`` (``0 <= start <= stop <= R``).
         capacity: entries the output buffer holds at first (a hint; it grows as needed).
-        backend: ``"numba"``, ``"torch"`` or None (numba on CPU, torch elsewhere).
+        backend: ``"auto"`` (numba on CPU, torch elsewhere; ``None`` means the same), ``"numba"`` or ``"torch"``.
 
     Returns:
         row_ids: [N] int64 absolute row indices of ``idx`` (in ``[start, stop)``, or among
@@ -297,10 +294,10 @@ def _check_out(out, shape: tuple[int, int], device: torch.device) -> None:
 
 
 def _pick_backend(backend: str | None, device: torch.device) -> str:
-    if backend is None:
-        return "numba" if (HAVE_NUMBA and device.type == "cpu") else "torch"
-    if backend not in available_backends():
-        raise SparseFieldError("backend", f"got {backend!r}, expected one of {available_backends()} or None")
+    if backend is None or backend == "auto":
+        return "numba" if device.type == "cpu" else "torch"
+    if backend not in BACKENDS:
+        raise SparseFieldError("backend", f"got {backend!r}, expected one of {BACKENDS}")
     if backend == "numba" and device.type != "cpu":
         raise SparseFieldError("backend", f"'numba' runs on CPU tensors only, got tensors on {device}")
     return backend
@@ -402,246 +399,245 @@ def _padded_table(table: np.ndarray) -> np.ndarray:
     return padded
 
 
-if HAVE_NUMBA:
-    from llvmlite import binding as _llvm_binding
-    from llvmlite import ir as _ir
+from llvmlite import binding as _llvm_binding
+from llvmlite import ir as _ir
 
-    # Hardware half -> float conversion (x86 F16C, or any aarch64); the arithmetic decode otherwise,
-    # so that LLVM never needs a soft-float runtime helper.
-    _HOST = _llvm_binding.get_host_cpu_features()
-    _NATIVE_HALF = bool(_HOST.get("f16c", False)) or "aarch64" in _llvm_binding.get_default_triple()
+# Hardware half -> float conversion (x86 F16C, or any aarch64); the arithmetic decode otherwise,
+# so that LLVM never needs a soft-float runtime helper.
+_HOST = _llvm_binding.get_host_cpu_features()
+_NATIVE_HALF = bool(_HOST.get("f16c", False)) or "aarch64" in _llvm_binding.get_default_triple()
 
-    # Scale of a binary16 number by exponent field e: value = m * _HALF_SCALE[e] with
-    # m = mantissa (+1024 for normals); e = 0 is subnormal (2^-24), e = 31 inf / nan.
-    _HALF_SCALE = np.array(
-        [2.0**-24] + [2.0 ** (e - 25) for e in range(1, 31)] + [np.inf], dtype=np.float32
-    )
+# Scale of a binary16 number by exponent field e: value = m * _HALF_SCALE[e] with
+# m = mantissa (+1024 for normals); e = 0 is subnormal (2^-24), e = 31 inf / nan.
+_HALF_SCALE = np.array(
+    [2.0**-24] + [2.0 ** (e - 25) for e in range(1, 31)] + [np.inf], dtype=np.float32
+)
 
-    @intrinsic
-    def _half_bits_native(typingctx, x):
-        """uint16 binary16 bits -> float32 by LLVM ``fpext half`` (one vcvtph2ps)."""
-        sig = types.float32(types.uint16)
+@intrinsic
+def _half_bits_native(typingctx, x):
+    """uint16 binary16 bits -> float32 by LLVM ``fpext half`` (one vcvtph2ps)."""
+    sig = types.float32(types.uint16)
 
-        def codegen(context, builder, signature, args):
-            return builder.fpext(builder.bitcast(args[0], _ir.HalfType()), _ir.FloatType())
+    def codegen(context, builder, signature, args):
+        return builder.fpext(builder.bitcast(args[0], _ir.HalfType()), _ir.FloatType())
 
-        return sig, codegen
+    return sig, codegen
 
-    @njit(inline="always")
-    def _half_bits_arith(x):
-        """uint16 binary16 bits -> float32, exact, without hardware support."""
-        h = np.int32(x)
-        e = (h >> 10) & 31
-        frac = h & 1023
-        mant = frac + 1024 if e != 0 else frac
-        v = np.float32(mant) * _HALF_SCALE[e]
-        if e == 31 and frac != 0:
-            v = np.float32(np.nan)
-        if h & 0x8000:
-            v = -v
-        return v
+@njit(inline="always")
+def _half_bits_arith(x):
+    """uint16 binary16 bits -> float32, exact, without hardware support."""
+    h = np.int32(x)
+    e = (h >> 10) & 31
+    frac = h & 1023
+    mant = frac + 1024 if e != 0 else frac
+    v = np.float32(mant) * _HALF_SCALE[e]
+    if e == 31 and frac != 0:
+        v = np.float32(np.nan)
+    if h & 0x8000:
+        v = -v
+    return v
 
-    def _weight(x):  # pragma: no cover - replaced by the numba overload below
-        raise NotImplementedError
+def _weight(x):  # pragma: no cover - replaced by the numba overload below
+    raise NotImplementedError
 
-    @overload(_weight, inline="always")
-    def _weight_impl(x):
-        """Weight as float32: a cast for float arrays, a binary16 decode for raw uint16 bits."""
-        if isinstance(x, types.Float):
-            return lambda x: np.float32(x)
-        if isinstance(x, types.Integer) and x.bitwidth == 16 and not x.signed:
-            if _NATIVE_HALF:
-                return lambda x: _half_bits_native(x)
-            return lambda x: _half_bits_arith(x)
-        return None
+@overload(_weight, inline="always")
+def _weight_impl(x):
+    """Weight as float32: a cast for float arrays, a binary16 decode for raw uint16 bits."""
+    if isinstance(x, types.Float):
+        return lambda x: np.float32(x)
+    if isinstance(x, types.Integer) and x.bitwidth == 16 and not x.signed:
+        if _NATIVE_HALF:
+            return lambda x: _half_bits_native(x)
+        return lambda x: _half_bits_arith(x)
+    return None
 
-    @intrinsic
-    def _axpy_lanes(typingctx, acc, acc_off, tab, tab_off, wj):
-        """acc.flat[acc_off : acc_off + 8] += wj * tab.flat[tab_off : tab_off + 8] as one <8 x float> op.
+@intrinsic
+def _axpy_lanes(typingctx, acc, acc_off, tab, tab_off, wj):
+    """acc.flat[acc_off : acc_off + 8] += wj * tab.flat[tab_off : tab_off + 8] as one <8 x float> op.
 
-        Both arrays float32 C-contiguous, offsets in elements; the caller guarantees the bounds.
-        (LLVM's loop vectoriser skips the short runtime-length loops over Q, hence explicit SIMD.)
-        """
-        sig = types.void(acc, acc_off, tab, tab_off, wj)
+    Both arrays float32 C-contiguous, offsets in elements; the caller guarantees the bounds.
+    (LLVM's loop vectoriser skips the short runtime-length loops over Q, hence explicit SIMD.)
+    """
+    sig = types.void(acc, acc_off, tab, tab_off, wj)
 
-        def codegen(context, builder, signature, args):
-            acc_v, a_off, tab_v, t_off, weight = args
-            vty = _ir.VectorType(_ir.FloatType(), _LANES)
-            i32 = _ir.IntType(32)
-            a = context.make_array(signature.args[0])(context, builder, acc_v)
-            t = context.make_array(signature.args[2])(context, builder, tab_v)
-            a_ptr = builder.bitcast(builder.gep(a.data, [a_off]), vty.as_pointer())
-            t_ptr = builder.bitcast(builder.gep(t.data, [t_off]), vty.as_pointer())
-            splat = builder.insert_element(_ir.Constant(vty, _ir.Undefined), weight, _ir.Constant(i32, 0))
-            splat = builder.shuffle_vector(splat, splat, _ir.Constant(_ir.VectorType(i32, _LANES), [0] * _LANES))
-            prod = builder.fmul(builder.load(t_ptr, align=4), splat)
-            builder.store(builder.fadd(builder.load(a_ptr, align=4), prod), a_ptr, align=4)
-            return context.get_dummy_value()
+    def codegen(context, builder, signature, args):
+        acc_v, a_off, tab_v, t_off, weight = args
+        vty = _ir.VectorType(_ir.FloatType(), _LANES)
+        i32 = _ir.IntType(32)
+        a = context.make_array(signature.args[0])(context, builder, acc_v)
+        t = context.make_array(signature.args[2])(context, builder, tab_v)
+        a_ptr = builder.bitcast(builder.gep(a.data, [a_off]), vty.as_pointer())
+        t_ptr = builder.bitcast(builder.gep(t.data, [t_off]), vty.as_pointer())
+        splat = builder.insert_element(_ir.Constant(vty, _ir.Undefined), weight, _ir.Constant(i32, 0))
+        splat = builder.shuffle_vector(splat, splat, _ir.Constant(_ir.VectorType(i32, _LANES), [0] * _LANES))
+        prod = builder.fmul(builder.load(t_ptr, align=4), splat)
+        builder.store(builder.fadd(builder.load(a_ptr, align=4), prod), a_ptr, align=4)
+        return context.get_dummy_value()
 
-        return sig, codegen
+    return sig, codegen
 
-    @intrinsic
-    def _scale_test_lanes(typingctx, acc, off, th, pos, inv):
-        """For the 8 lanes at ``off``: ``acc *= inv`` (stored), ``pos -= (acc > 0)`` and returns whether
-        any ``acc >= th`` (ordered compares: NaN is never kept nor positive). acc, th float32 and pos
-        int32 C-contiguous, the caller guarantees the bounds. One <8 x float> op each."""
-        sig = types.boolean(acc, off, th, pos, inv)
+@intrinsic
+def _scale_test_lanes(typingctx, acc, off, th, pos, inv):
+    """For the 8 lanes at ``off``: ``acc *= inv`` (stored), ``pos -= (acc > 0)`` and returns whether
+    any ``acc >= th`` (ordered compares: NaN is never kept nor positive). acc, th float32 and pos
+    int32 C-contiguous, the caller guarantees the bounds. One <8 x float> op each."""
+    sig = types.boolean(acc, off, th, pos, inv)
 
-        def codegen(context, builder, signature, args):
-            acc_v, o, th_v, pos_v, scale = args
-            f8, i8x = _ir.VectorType(_ir.FloatType(), _LANES), _ir.VectorType(_ir.IntType(32), _LANES)
-            i32 = _ir.IntType(32)
+    def codegen(context, builder, signature, args):
+        acc_v, o, th_v, pos_v, scale = args
+        f8, i8x = _ir.VectorType(_ir.FloatType(), _LANES), _ir.VectorType(_ir.IntType(32), _LANES)
+        i32 = _ir.IntType(32)
 
-            def ptr(arr, ty, vty):
-                a = context.make_array(ty)(context, builder, arr)
-                return builder.bitcast(builder.gep(a.data, [o]), vty.as_pointer())
+        def ptr(arr, ty, vty):
+            a = context.make_array(ty)(context, builder, arr)
+            return builder.bitcast(builder.gep(a.data, [o]), vty.as_pointer())
 
-            a_ptr = ptr(acc_v, signature.args[0], f8)
-            t_ptr = ptr(th_v, signature.args[2], f8)
-            p_ptr = ptr(pos_v, signature.args[3], i8x)
-            splat = builder.insert_element(_ir.Constant(f8, _ir.Undefined), scale, _ir.Constant(i32, 0))
-            splat = builder.shuffle_vector(splat, splat, _ir.Constant(_ir.VectorType(i32, _LANES), [0] * _LANES))
-            v = builder.fmul(builder.load(a_ptr, align=4), splat)
-            builder.store(v, a_ptr, align=4)
-            positive = builder.sext(builder.fcmp_ordered(">", v, _ir.Constant(f8, [0.0] * _LANES)), i8x)
-            builder.store(builder.sub(builder.load(p_ptr, align=4), positive), p_ptr, align=4)
-            keep = builder.bitcast(builder.fcmp_ordered(">=", v, builder.load(t_ptr, align=4)), _ir.IntType(_LANES))
-            return builder.icmp_unsigned("!=", keep, _ir.Constant(_ir.IntType(_LANES), 0))
+        a_ptr = ptr(acc_v, signature.args[0], f8)
+        t_ptr = ptr(th_v, signature.args[2], f8)
+        p_ptr = ptr(pos_v, signature.args[3], i8x)
+        splat = builder.insert_element(_ir.Constant(f8, _ir.Undefined), scale, _ir.Constant(i32, 0))
+        splat = builder.shuffle_vector(splat, splat, _ir.Constant(_ir.VectorType(i32, _LANES), [0] * _LANES))
+        v = builder.fmul(builder.load(a_ptr, align=4), splat)
+        builder.store(v, a_ptr, align=4)
+        positive = builder.sext(builder.fcmp_ordered(">", v, _ir.Constant(f8, [0.0] * _LANES)), i8x)
+        builder.store(builder.sub(builder.load(p_ptr, align=4), positive), p_ptr, align=4)
+        keep = builder.bitcast(builder.fcmp_ordered(">=", v, builder.load(t_ptr, align=4)), _ir.IntType(_LANES))
+        return builder.icmp_unsigned("!=", keep, _ir.Constant(_ir.IntType(_LANES), 0))
 
-        return sig, codegen
+    return sig, codegen
 
-    @njit(parallel=True, fastmath=False, cache=True, nogil=True)
-    def _nb_sum_q1(idx, w, col, ids, out):
-        """idx [M, S] int, w [M, S] f32|u16, col [K] f32 -> out [M] f32 (or out [R] for rows ids [R] when
-        ids is not empty); returns #live slots with bad ids."""
-        s = idx.shape[1]
-        k = col.shape[0]
-        listed = ids.shape[0] > 0
-        bad = 0
-        for t in prange(out.shape[0]):
-            i = ids[t] if listed else np.int64(t)  # (int64 both ways: the parfor index may be unsigned)
-            acc = np.float32(0.0)
-            wsum = np.float32(0.0)
-            for j in range(s):
-                wj = _weight(w[i, j])
-                if wj > 0:
-                    e = idx[i, j]
-                    if np.uint64(e) < np.uint64(k):  # also rejects e < 0
-                        acc += wj * col[e]
-                        wsum += wj
-                    else:
-                        bad += 1
-            out[t] = acc / wsum if wsum > 0 else np.float32(0.0)
-        return bad
-
-    @njit(inline="always")
-    def _accumulate_row(idx, w, table, i, acc, nbad):
-        """acc [QP] = sum_j w[i, j] * table[idx[i, j]] over the live slots of row i (float32, 8 lanes at a
-        time); returns the sum of live weights and counts live slots with an id outside [0, K) in nbad[0].
-        (A scalar return: a tuple return trips numba's parfor pass inside prange.)"""
-        s = idx.shape[1]
-        k, qp = table.shape
-        for c in range(qp):
-            acc[c] = 0.0
+@njit(parallel=True, fastmath=False, cache=True, nogil=True)
+def _nb_sum_q1(idx, w, col, ids, out):
+    """idx [M, S] int, w [M, S] f32|u16, col [K] f32 -> out [M] f32 (or out [R] for rows ids [R] when
+    ids is not empty); returns #live slots with bad ids."""
+    s = idx.shape[1]
+    k = col.shape[0]
+    listed = ids.shape[0] > 0
+    bad = 0
+    for t in prange(out.shape[0]):
+        i = ids[t] if listed else np.int64(t)  # (int64 both ways: the parfor index may be unsigned)
+        acc = np.float32(0.0)
         wsum = np.float32(0.0)
         for j in range(s):
             wj = _weight(w[i, j])
             if wj > 0:
                 e = idx[i, j]
-                if np.uint64(e) < np.uint64(k):
+                if np.uint64(e) < np.uint64(k):  # also rejects e < 0
+                    acc += wj * col[e]
                     wsum += wj
-                    for c0 in range(0, qp, _LANES):
-                        _axpy_lanes(acc, c0, table, e * qp + c0, wj)
                 else:
-                    nbad[0] += 1
-        return wsum
+                    bad += 1
+        out[t] = acc / wsum if wsum > 0 else np.float32(0.0)
+    return bad
 
-    @njit(parallel=True, fastmath=False, cache=True, nogil=True)
-    def _nb_sum(idx, w, table, ids, out):
-        """idx [M, S] int, w [M, S] f32|u16, table [K, QP] f32 padded -> out [M, Q] f32 (Q <= QP), or
-        out [R, Q] for rows ids [R] when ids is not empty; #bad."""
-        m = out.shape[0]
-        listed = ids.shape[0] > 0
-        k, qp = table.shape
-        q = out.shape[1]
-        nblocks = (m + _BLOCK - 1) // _BLOCK
-        bad = 0
-        for b in prange(nblocks):
-            acc = np.empty(qp, dtype=np.float32)  # [QP] scratch row, one per work item
-            nbad = np.zeros(1, dtype=np.int64)
-            for t in range(b * _BLOCK, min(m, (b + 1) * _BLOCK)):
-                wsum = _accumulate_row(idx, w, table, ids[t] if listed else np.int64(t), acc, nbad)
-                inv = np.float32(1.0) / wsum if wsum > 0 else np.float32(0.0)
-                for c in range(q):
-                    out[t, c] = acc[c] * inv
-            bad += nbad[0]
-        return bad
+@njit(inline="always")
+def _accumulate_row(idx, w, table, i, acc, nbad):
+    """acc [QP] = sum_j w[i, j] * table[idx[i, j]] over the live slots of row i (float32, 8 lanes at a
+    time); returns the sum of live weights and counts live slots with an id outside [0, K) in nbad[0].
+    (A scalar return: a tuple return trips numba's parfor pass inside prange.)"""
+    s = idx.shape[1]
+    k, qp = table.shape
+    for c in range(qp):
+        acc[c] = 0.0
+    wsum = np.float32(0.0)
+    for j in range(s):
+        wj = _weight(w[i, j])
+        if wj > 0:
+            e = idx[i, j]
+            if np.uint64(e) < np.uint64(k):
+                wsum += wj
+                for c0 in range(0, qp, _LANES):
+                    _axpy_lanes(acc, c0, table, e * qp + c0, wj)
+            else:
+                nbad[0] += 1
+    return wsum
 
-    @njit(parallel=True, fastmath=False, cache=True, nogil=True)
-    def _nb_argmax(idx, w, table, q, labels, values):
-        """idx [M, S] int, w [M, S] f32|u16, table [K, QP] f32 padded, q <= QP real columns
-        -> labels [M] i64, values [M] f32; returns #live slots with bad ids."""
-        m, s = idx.shape
-        k, qp = table.shape
-        nblocks = (m + _BLOCK - 1) // _BLOCK
-        bad = 0
-        for b in prange(nblocks):
-            acc = np.empty(qp, dtype=np.float32)
-            nbad = np.zeros(1, dtype=np.int64)
-            for i in range(b * _BLOCK, min(m, (b + 1) * _BLOCK)):
-                wsum = _accumulate_row(idx, w, table, i, acc, nbad)
-                if wsum > 0:
-                    best = 0
-                    top = acc[0]
-                    for c in range(1, q):
-                        if acc[c] > top:
-                            top = acc[c]
-                            best = c
-                    labels[i] = best
-                    values[i] = top / wsum
-                else:
-                    labels[i] = -1
-                    values[i] = 0.0
-            bad += nbad[0]
-        return bad
+@njit(parallel=True, fastmath=False, cache=True, nogil=True)
+def _nb_sum(idx, w, table, ids, out):
+    """idx [M, S] int, w [M, S] f32|u16, table [K, QP] f32 padded -> out [M, Q] f32 (Q <= QP), or
+    out [R, Q] for rows ids [R] when ids is not empty; #bad."""
+    m = out.shape[0]
+    listed = ids.shape[0] > 0
+    k, qp = table.shape
+    q = out.shape[1]
+    nblocks = (m + _BLOCK - 1) // _BLOCK
+    bad = 0
+    for b in prange(nblocks):
+        acc = np.empty(qp, dtype=np.float32)  # [QP] scratch row, one per work item
+        nbad = np.zeros(1, dtype=np.int64)
+        for t in range(b * _BLOCK, min(m, (b + 1) * _BLOCK)):
+            wsum = _accumulate_row(idx, w, table, ids[t] if listed else np.int64(t), acc, nbad)
+            inv = np.float32(1.0) / wsum if wsum > 0 else np.float32(0.0)
+            for c in range(q):
+                out[t, c] = acc[c] * inv
+        bad += nbad[0]
+    return bad
 
-    @njit(fastmath=False, cache=True, nogil=True)
-    def _nb_select(idx, w, table, q, thr, ids, start, stop, rows_out, cols_out, vals_out, n_pos):
-        """Rows start..stop of _nb_sum's output (or rows ids[start..stop] when ids [R] is not empty),
-        entries >= thr [Q] into *_out [cap] (row-major), the positives into n_pos [Q] (accumulated).
-        Stops before a row that might not fit. The same bits as _nb_sum (and as _nb_sum_q1 for Q = 1).
-        Returns (the position it stopped before, entries written, #live slots with bad ids)."""
-        k, qp = table.shape
-        cap = rows_out.shape[0]
+@njit(parallel=True, fastmath=False, cache=True, nogil=True)
+def _nb_argmax(idx, w, table, q, labels, values):
+    """idx [M, S] int, w [M, S] f32|u16, table [K, QP] f32 padded, q <= QP real columns
+    -> labels [M] i64, values [M] f32; returns #live slots with bad ids."""
+    m, s = idx.shape
+    k, qp = table.shape
+    nblocks = (m + _BLOCK - 1) // _BLOCK
+    bad = 0
+    for b in prange(nblocks):
         acc = np.empty(qp, dtype=np.float32)
         nbad = np.zeros(1, dtype=np.int64)
-        th = np.empty(qp, dtype=np.float32)  # padded to QP lanes
-        pos = np.zeros(qp, dtype=np.int32)   # per-row test below is explicit SIMD
-        for c in range(qp):
-            th[c] = thr[c] if c < q else np.float32(np.inf)
-        n = 0
-        stopped = stop
-        listed = ids.shape[0] > 0
-        for t in range(start, stop):
-            if cap - n < q:
-                stopped = t
-                break
-            i = ids[t] if listed else t
+        for i in range(b * _BLOCK, min(m, (b + 1) * _BLOCK)):
             wsum = _accumulate_row(idx, w, table, i, acc, nbad)
-            inv = np.float32(1.0) / wsum if wsum > 0 else np.float32(0.0)
-            if q == 1:  # _nb_sum_q1 divides (sparse_weighted_sum's one-column kernel); x * 1 = x
-                acc[0] = acc[0] / wsum if wsum > 0 else np.float32(0.0)
-                inv = np.float32(1.0)
-            hit = False
-            for c0 in range(0, qp, _LANES):  # scale, count, test; most rows keep nothing (padding: 0 < inf)
-                hit |= _scale_test_lanes(acc, c0, th, pos, inv)
-            if hit:
-                for c in range(q):
-                    if acc[c] >= th[c]:
-                        rows_out[n] = i
-                        cols_out[n] = c
-                        vals_out[n] = acc[c]
-                        n += 1
-        for c in range(q):
-            n_pos[c] += pos[c]
-        return stopped, n, nbad[0]
+            if wsum > 0:
+                best = 0
+                top = acc[0]
+                for c in range(1, q):
+                    if acc[c] > top:
+                        top = acc[c]
+                        best = c
+                labels[i] = best
+                values[i] = top / wsum
+            else:
+                labels[i] = -1
+                values[i] = 0.0
+        bad += nbad[0]
+    return bad
+
+@njit(fastmath=False, cache=True, nogil=True)
+def _nb_select(idx, w, table, q, thr, ids, start, stop, rows_out, cols_out, vals_out, n_pos):
+    """Rows start..stop of _nb_sum's output (or rows ids[start..stop] when ids [R] is not empty),
+    entries >= thr [Q] into *_out [cap] (row-major), the positives into n_pos [Q] (accumulated).
+    Stops before a row that might not fit. The same bits as _nb_sum (and as _nb_sum_q1 for Q = 1).
+    Returns (the position it stopped before, entries written, #live slots with bad ids)."""
+    k, qp = table.shape
+    cap = rows_out.shape[0]
+    acc = np.empty(qp, dtype=np.float32)
+    nbad = np.zeros(1, dtype=np.int64)
+    th = np.empty(qp, dtype=np.float32)  # padded to QP lanes
+    pos = np.zeros(qp, dtype=np.int32)   # per-row test below is explicit SIMD
+    for c in range(qp):
+        th[c] = thr[c] if c < q else np.float32(np.inf)
+    n = 0
+    stopped = stop
+    listed = ids.shape[0] > 0
+    for t in range(start, stop):
+        if cap - n < q:
+            stopped = t
+            break
+        i = ids[t] if listed else t
+        wsum = _accumulate_row(idx, w, table, i, acc, nbad)
+        inv = np.float32(1.0) / wsum if wsum > 0 else np.float32(0.0)
+        if q == 1:  # _nb_sum_q1 divides (sparse_weighted_sum's one-column kernel); x * 1 = x
+            acc[0] = acc[0] / wsum if wsum > 0 else np.float32(0.0)
+            inv = np.float32(1.0)
+        hit = False
+        for c0 in range(0, qp, _LANES):  # scale, count, test; most rows keep nothing (padding: 0 < inf)
+            hit |= _scale_test_lanes(acc, c0, th, pos, inv)
+        if hit:
+            for c in range(q):
+                if acc[c] >= th[c]:
+                    rows_out[n] = i
+                    cols_out[n] = c
+                    vals_out[n] = acc[c]
+                    n += 1
+    for c in range(q):
+        n_pos[c] += pos[c]
+    return stopped, n, nbad[0]

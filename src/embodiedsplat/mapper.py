@@ -1,5 +1,10 @@
 """OnlineMapper: runs each posed RGB-D frame through keyframing, perception, local Gaussians,
-pairing, fusion and the sparse coefficient field (Sec. 3-4, supp. A)."""
+pairing, fusion and the semantic fields (Sec. 3-4, supp. A).
+
+The mapper orchestrates; each stage lives in its own module and chooses its own backend
+(``gaussians.local_gaussians``, ``fusion.pair_with_map``, ``fusion.fuse_pairs``, the fields of
+``fields``; floater removal in ``floaters``). See docs/engine.md ("where things are").
+"""
 
 from __future__ import annotations
 
@@ -8,16 +13,19 @@ from dataclasses import asdict, dataclass, field
 
 import torch
 
-from . import cpu_kernels, semantics
-from .config import MapConfig
-from .errors import EmbeddingSpaceError, FrameError, StateError
+from . import floaters, memory, semantics
+from .backends import check_backend
+from .config import RETIRED_SETTINGS, MapConfig
+from .errors import ConfigError, EmbeddingSpaceError, FrameError, StateError
+from .fields import SparseField, make_fields
 from .frame import Frame, Intrinsics
-from .fusion import broader_fusion_pairs, fuse_quaternions, nearest_per_cell, project_to_grid, weighted_mean
-from .gaussians import GaussianStore, LocalGaussians, local_gaussians
+from .fusion import fuse_pairs, pair_with_map
+from .gaussians import GaussianStore, local_gaussians
 from .keyframes import KeyframeSelector
 
 STATE_VERSION = 1
-_GEOMETRY = ("means", "colors", "scales", "quats", "opacities", "confidence")
+"""Layout of :meth:`OnlineMapper.state_dict`. Version 1 states saved before the backend became a
+runtime choice carry a retired setting in their config (``config.RETIRED_SETTINGS``); it is dropped on load."""
 
 
 @dataclass
@@ -62,13 +70,8 @@ class GaussianView:
         return int(self.means.shape[0])
 
 
-@dataclass
-class _View:
-    """A keyframe kept for floater removal: strided depth, pose, grid intrinsics."""
-
-    depth: torch.Tensor  # [h, w] float16 metres
-    pose: torch.Tensor  # [4, 4] float64
-    intrinsics: Intrinsics
+_GEOMETRY = {"means": (3,), "colors": (3,), "scales": (3,), "quats": (4,), "opacities": (), "confidence": ()}
+"""The geometry fields of the map (float32); the semantics live in the fields."""
 
 
 class OnlineMapper:
@@ -79,32 +82,25 @@ class OnlineMapper:
         perception: optional bundle with ``space``, ``dim``, ``process(frame) -> Frame`` and
             ``encode_text(list[str]) -> [Q, D]``; it runs on keyframes that arrive without
             ``instance_ids``.
+        backend: compute backend of every ingest stage: "auto" (numba for CPU float32 data, torch
+            otherwise), "numba" (CPU maps only) or "torch" (the reference). A runtime choice: it is
+            not saved in the state, and a map continues with any backend.
     """
 
-    def __init__(self, config: MapConfig | None = None, perception=None):
+    def __init__(self, config: MapConfig | None = None, perception=None, backend: str = "auto"):
         self.config = config or MapConfig()
         self.perception = perception
         self.device = torch.device(self.config.device)
-        S = self.config.cache_length - 1
-        wdtype = semantics._DTYPES[self.config.semantic_weight_dtype]
-        self.store = GaussianStore(
-            {
-                "means": ((3,), torch.float32),
-                "colors": ((3,), torch.float32),
-                "scales": ((3,), torch.float32),
-                "quats": ((4,), torch.float32),
-                "opacities": ((), torch.float32),
-                "confidence": ((), torch.float32),
-                "sem_idx": ((S,), torch.int32),
-                "sem_w": ((S,), wdtype),
-            },
-            self.device,
-        )
+        self.backend = check_backend(backend)
+        if backend == "numba" and self.device.type != "cpu":
+            raise ConfigError("backend", f"'numba' runs on CPU maps only, the map is on {self.device}")
+        self.store = GaussianStore({name: (shape, torch.float32) for name, shape in _GEOMETRY.items()}, self.device)
+        """The geometry (``means``, ``colors``, ``scales``, ``quats``, ``opacities``, ``confidence``)."""
         self.codebook = semantics.Codebook(self.device, self.config.codebook_dtype)
-        self.dense: GaussianStore | None = None  # [M, D] features in semantic_mode="dense"
+        self.fields = make_fields(self.config, self.codebook, self.device, self.backend)
+        """The semantic fields (``fields.FIELDS_BY_MODE``): the sparse field first, the last answers queries."""
         self.keyframes = KeyframeSelector(self.config.keyframe_distance, self.config.warmup_frames)
-        self.views: list[_View] = []
-        self._cpu_kernels = self.config.cpu_kernels and self.device.type == "cpu"
+        self.views: list[floaters.KeyframeDepth] = []
         self.frames_received = 0
         self.num_keyframes = 0
         self.num_skipped = 0
@@ -112,6 +108,11 @@ class OnlineMapper:
         self.revision = 0
         """Bumped whenever the map (Gaussians, caches, codebook) may have changed: a key for caches of
         derived data (e.g. the service's inverted entry index). Not saved in the state."""
+
+    @property
+    def sparse(self) -> SparseField:
+        """The sparse coefficient field (every map has it)."""
+        return self.fields[0]
 
     # ------------------------------------------------------------------ ingest
     @property
@@ -176,48 +177,38 @@ class OnlineMapper:
                 frame = frame.with_perception(frame.instance_ids, frame.instance_features, self.perception.space)
             self._check_frame(frame)
             t = lap("perception", t)
-        if self._cpu_kernels:
-            local = cpu_kernels.local_gaussians_cpu(frame, self.config)
-        else:
-            local = local_gaussians(frame, self.config, self.device)
+        local = local_gaussians(frame, self.config, self.device, self.backend)
         t = lap("local", t)
 
         # --- all checks passed: from here on the map changes ---
         self.revision += 1
-        l_idx = torch.full((len(local),), -1, dtype=torch.int64, device=self.device)
-        feats = None
+        entry = torch.full((len(local),), -1, dtype=torch.int64, device=self.device)  # codebook id per local
         if frame.has_perception:
             ids = self.codebook.append(frame.instance_features, frame.embedding_space)
             report.num_instances = int(ids.shape[0])
             inst = local.instance
             if ids.numel():
-                l_idx = torch.where(inst >= 0, ids[inst.clamp_min(0)], l_idx)
-            if self.config.semantic_mode == "dense":
-                feats = self.codebook.features.float()[l_idx.clamp_min(0)] * (l_idx >= 0)[:, None]
-                self._ensure_dense()
+                entry = torch.where(inst >= 0, ids[inst.clamp_min(0)], entry)
 
-        pair_local, pair_global = self._pairs(frame, local)
+        li, gi = pair_with_map(self.store["means"], frame.pose, frame.intrinsics, local, self.config, self.backend)
         t = lap("pairing", t)
-        self._fuse(local, pair_local, pair_global, l_idx, feats)
+        if li.numel():
+            # the fields fuse with the confidences before eq. 2b changes them (Algorithm 1)
+            wl, wg, pair_entry = local.confidence[li], self.store["confidence"][gi], entry[li]
+            for f in self.fields:
+                f.fuse_pairs(gi, pair_entry, wl, wg)
+            fuse_pairs(self.store, local, li, gi, self.backend)
         t = lap("fusion", t)
-        appended = self._append(local, pair_local, l_idx, feats)
+        appended = self._append(local, li, entry)
         t = lap("append", t)
 
         if self.config.keep_keyframe_depth:
-            h, w = local.grid
-            grid_depth = torch.zeros(h * w, dtype=torch.float16, device=self.device)
-            grid_depth[local.cell] = local.depth.to(torch.float16)
-            s = self.config.stride
-            K = frame.intrinsics
-            off = s // 2
-            self.views.append(
-                _View(grid_depth.reshape(h, w), frame.pose.clone(), Intrinsics(K.fx / s, K.fy / s, (K.cx - off) / s, (K.cy - off) / s))
-            )
+            self.views.append(floaters.keyframe_depth(frame, local, self.config.stride))
         self.keyframes.commit(frame.pose, True)
         self.frames_received += 1
         self.num_keyframes += 1
         report.num_local = len(local)
-        report.num_fused = int(pair_local.numel())
+        report.num_fused = int(li.numel())
         report.num_appended = appended
         return self._finish(report, timings, t0)
 
@@ -231,89 +222,27 @@ class OnlineMapper:
         report.codebook_size = len(self.codebook)
         return report
 
-    def _ensure_dense(self) -> None:
-        if self.dense is None:
-            D = self.codebook.dim
-            self.dense = GaussianStore({"features": ((D,), torch.float32)}, self.device)
-            self.dense.append(features=torch.zeros((len(self.store), D), device=self.device))
-
-    def _pairs(self, frame: Frame, local: LocalGaussians) -> tuple[torch.Tensor, torch.Tensor]:
-        empty = torch.zeros(0, dtype=torch.int64, device=self.device)
-        if len(self.store) == 0 or len(local) == 0:
-            return empty, empty
-        h, w = local.grid
-        if self._cpu_kernels:
-            zmin, owner = cpu_kernels.nearest_per_cell_cpu(
-                self.store["means"], frame.pose, frame.intrinsics, local.grid, self.config.stride
-            )
-        else:
-            gidx, cell, z = project_to_grid(self.store["means"], frame.pose, frame.intrinsics, local.grid, self.config.stride)
-            if gidx.numel() == 0:
-                return empty, empty
-            zmin, owner = nearest_per_cell(gidx, cell, z, h * w)
-        return broader_fusion_pairs(local.depth, local.cell, zmin, owner, self.config)
-
-    def _fuse(self, local: LocalGaussians, li: torch.Tensor, gi: torch.Tensor, l_idx: torch.Tensor, feats) -> None:
-        if li.numel() == 0:
-            return
-        st = self.store
-        if self._cpu_kernels and st["sem_w"].dtype == torch.float32 and self.dense is None:
-            cpu_kernels.fuse_pairs_cpu(st, local, li, gi, l_idx)
-            return
-        wl, wg = local.confidence[li], st["confidence"][gi]
-        # eq. 2a for the centres and the decoded attributes, in one pass over a packed [P, 10] block
-        names = ("means", "colors", "scales", "opacities")
-        lo = torch.cat([local.means[li], local.colors[li], local.scales[li], local.opacities[li, None]], 1)
-        go = torch.cat([st["means"][gi], st["colors"][gi], st["scales"][gi], st["opacities"][gi, None]], 1)
-        fused = weighted_mean(lo, go, wl, wg)
-        for name, part in zip(names, fused.split([3, 3, 3, 1], dim=1), strict=True):
-            st[name][gi] = part.squeeze(1) if name == "opacities" else part
-        st["quats"][gi] = fuse_quaternions(local.quats[li], st["quats"][gi], wl, wg)
-        # Semantics (Algorithm 1) with the confidences before this fusion.
-        P, S = gi.numel(), st["sem_idx"].shape[1]
-        pad_i = torch.zeros((P, 1), dtype=st["sem_idx"].dtype, device=self.device)
-        pad_w = torch.zeros((P, 1), dtype=torch.float32, device=self.device)
-        g_idx = torch.cat([st["sem_idx"][gi], pad_i], 1)
-        g_w = torch.cat([st["sem_w"][gi].float(), pad_w], 1)
-        new_idx, new_w = semantics.update_sparse_caches(g_idx, g_w, wg, l_idx[li], wl, wl)
-        st["sem_idx"][gi] = new_idx[:, :S]
-        st["sem_w"][gi] = new_w[:, :S].to(st["sem_w"].dtype)
-        if self.dense is not None and feats is not None:
-            has = l_idx[li] >= 0
-            g = gi[has]
-            self.dense["features"][g] = weighted_mean(feats[li[has]], self.dense["features"][g], wl[has], wg[has])
-        st["confidence"][gi] = wl + wg  # eq. 2b
-
-    def _append(self, local: LocalGaussians, li: torch.Tensor, l_idx: torch.Tensor, feats) -> int:
+    def _append(self, local, li: torch.Tensor, entry: torch.Tensor) -> int:
+        """Append the local Gaussians that found no partner; returns how many."""
         keep = torch.ones(len(local), dtype=torch.bool, device=self.device)
         keep[li] = False
         new = torch.nonzero(keep).squeeze(1)
         n = int(new.numel())
         if n == 0:
             return 0
-        S = self.store["sem_idx"].shape[1]
-        sem_idx = torch.zeros((n, S), dtype=torch.int32, device=self.device)
-        sem_w = torch.zeros((n, S), dtype=self.store["sem_w"].dtype, device=self.device)
-        has = l_idx[new] >= 0
-        sem_idx[:, 0] = torch.where(has, l_idx[new], 0).to(torch.int32)
-        sem_w[:, 0] = torch.where(has, local.confidence[new], 0.0).to(sem_w.dtype)  # Omega_l(i, 0) = omega(i)
-        self.store.append(
-            means=local.means[new], colors=local.colors[new], scales=local.scales[new], quats=local.quats[new],
-            opacities=local.opacities[new], confidence=local.confidence[new], sem_idx=sem_idx, sem_w=sem_w,
-        )
-        if self.dense is not None:
-            D = self.dense.fields["features"][0][0]
-            f = feats[new] if feats is not None else torch.zeros((n, D), device=self.device)
-            self.dense.append(features=f)
+        self.store.append(**{name: getattr(local, name)[new] for name in _GEOMETRY})
+        for f in self.fields:
+            f.append(entry[new], local.confidence[new])
         return n
 
     # ------------------------------------------------------------------ queries
     def gaussians(self) -> GaussianView:
         st = self.store
+        extra = {}
+        for f in self.fields:
+            extra.update(f.view())
         return GaussianView(
-            st["means"], st["scales"], st["quats"], st["opacities"], st["colors"], st["confidence"],
-            st["sem_idx"], st["sem_w"], self.codebook.features,
-            None if self.dense is None else self.dense["features"],
+            st["means"], st["scales"], st["quats"], st["opacities"], st["colors"], st["confidence"], **extra
         )
 
     def _require_semantics(self, what: str) -> None:
@@ -323,19 +252,11 @@ class OnlineMapper:
     def query(self, text_embeddings: torch.Tensor) -> torch.Tensor:
         """Per-Gaussian cosine similarity with unit text embeddings [Q, D] (or [D]) -> [M, Q] (or [M]).
 
-        Sparse mode: the codebook-based similarity (eq. 7-8). Gaussians without semantics score 0.
+        Sparse mode: the codebook-based similarity (eq. 7-8); dense mode: the cosine with each
+        Gaussian's fused feature (eq. 3). Gaussians without semantics score 0.
         """
         self._require_semantics("query")
-        st = self.store
-        if self.config.semantic_mode == "dense":
-            return self._dense_scores(text_embeddings)
-        return semantics.codebook_similarity(st["sem_idx"], st["sem_w"], self.codebook.features, text_embeddings)
-
-    def _dense_scores(self, text_embeddings: torch.Tensor) -> torch.Tensor:
-        t, single = semantics._as_queries(text_embeddings, self.codebook.dim, self.device)
-        f = self.dense["features"]
-        out = (f @ t.T) / f.norm(dim=1, keepdim=True).clamp_min(1e-12)
-        return out[:, 0] if single else out
+        return self.fields[-1].query(text_embeddings)
 
     def classify(self, class_embeddings: torch.Tensor, return_probs: bool = False, temperature: float | None = None):
         """Class probabilities over C class prompts [C, D] (see :func:`semantics.classify`).
@@ -344,63 +265,32 @@ class OnlineMapper:
         """
         self._require_semantics("classify")
         temp = self.config.classify_temperature if temperature is None else float(temperature)
-        st = self.store
-        if self.config.semantic_mode == "dense":
-            cos = self._dense_scores(class_embeddings)
-            if cos.ndim == 1:
-                cos = cos[:, None]
-            probs = torch.softmax(temp * cos, dim=1)
-            dead = self.dense["features"].abs().sum(1) == 0
-            probs = torch.where(dead[:, None], torch.zeros_like(probs), probs)
-            if return_probs:
-                return probs
-            conf, labels = probs.max(1)
-            return torch.where(dead, -1, labels), conf
-        return semantics.classify(
-            st["sem_idx"], st["sem_w"], self.codebook.features, class_embeddings, temp, return_probs,
-            self.config.classify_rule,
-        )
+        return self.fields[-1].classify(class_embeddings, temp, return_probs)
 
     # ------------------------------------------------------------------ refinement
     def remove_floaters(self) -> int:
-        """FreeSplat++-style weighted floater removal (supp. A.2 "Post Refinement").
+        """FreeSplat++-style weighted floater removal (supp. A.2 "Post Refinement"; :mod:`floaters`).
 
         For every kept keyframe view, a Gaussian that projects onto a pixel with valid depth D and
         sits more than ``max(floater_margin_ratio * D, floater_margin_min)`` in front of it is a
         floater in that view. Opacity is scaled by ``1 - floaters / views that see it``; semantics
         are kept. Returns the number of Gaussians whose opacity was lowered.
         """
-        M = len(self.store)
-        if M == 0 or not self.views:
+        if len(self.store) == 0 or not self.views:
             return 0
         self.revision += 1
-        means = self.store["means"]
-        seen = torch.zeros(M, dtype=torch.float32, device=self.device)
-        front = torch.zeros(M, dtype=torch.float32, device=self.device)
-        for view in self.views:  # a loop over views, vectorised over Gaussians
-            h, w = view.depth.shape
-            gidx, cell, z = project_to_grid(means, view.pose, view.intrinsics, (h, w), 1)
-            D = view.depth.reshape(-1)[cell].float()
-            ok = D > self.config.depth_min
-            gidx, z, D = gidx[ok], z[ok], D[ok]
-            margin = torch.clamp_min(self.config.floater_margin_ratio * D, self.config.floater_margin_min)
-            seen.index_add_(0, gidx, torch.ones_like(z))
-            front.index_add_(0, gidx, (z < D - margin).float())
-        ratio = torch.where(seen > 0, front / seen.clamp_min(1), torch.zeros_like(seen))
-        self.store["opacities"].mul_(1.0 - ratio)
-        return int((ratio > 0).sum())
+        return floaters.remove_floaters(self.store["means"], self.store["opacities"], self.views, self.config)
 
     # ------------------------------------------------------------------ stats & state
     def stats(self) -> dict:
-        st = self.store
-        M, K = len(st), len(self.codebook)
-        D = self.codebook.dim or 0
-        geometry = st.nbytes(_GEOMETRY)
-        field_bytes = st.nbytes(("sem_idx", "sem_w"))
-        cb = self.codebook.nbytes()
-        dense_bytes = self.dense.nbytes() if self.dense is not None else 0
-        semantic = field_bytes + cb + dense_bytes
-        dense_equiv = M * D * 4
+        """Counters, memory (``memory.memory_report``) and mean stage timings of the map."""
+        M, K = len(self.store), len(self.codebook)
+        sparse = self.sparse
+        mem = memory.memory_report(
+            M, self.config.cache_length, sparse.sem_idx.dtype, sparse.sem_w.dtype, K, self.codebook.dim or 0,
+            self.codebook.dtype, geometry_bytes=self.store.nbytes(),
+            feature_field_bytes=sum(f.nbytes() for f in self.fields[1:]),
+        )
         return {
             "frames_received": self.frames_received,
             "keyframes": self.num_keyframes,
@@ -410,15 +300,7 @@ class OnlineMapper:
             "feature_dim": self.codebook.dim,
             "embedding_space": self.codebook.space,
             "semantic_mode": self.config.semantic_mode,
-            "memory": {
-                "geometry_bytes": geometry,
-                "sparse_field_bytes": field_bytes,
-                "codebook_bytes": cb,
-                "dense_feature_bytes": dense_bytes,
-                "semantic_bytes": semantic,
-                "dense_equivalent_bytes": dense_equiv,
-                "compression_ratio": (dense_equiv / semantic) if semantic else None,
-            },
+            "memory": mem,
             # mean milliseconds per stage: "keyframe.<stage>" over keyframes, "skipped.<stage>" over skipped frames
             "mean_ms": {
                 k: v / max(self.num_keyframes if k.startswith("keyframe.") else self.num_skipped, 1)
@@ -427,12 +309,15 @@ class OnlineMapper:
         }
 
     def state_dict(self) -> dict:
-        """Everything needed to restore the map exactly (CPU tensors + plain Python values)."""
-        return {
+        """Everything needed to restore the map exactly (CPU tensors + plain Python values).
+
+        Layout (STATE_VERSION 1): ``store`` holds the geometry and the sparse caches (``sem_idx``,
+        ``sem_w``), each other field its own key (``dense``: the dense features or None).
+        """
+        state = {
             "version": STATE_VERSION,
             "config": self.config.to_dict(),
             "store": self.store.state_dict(),
-            "dense": None if self.dense is None else self.dense.state_dict(),
             "codebook": self.codebook.state_dict(),
             "keyframes": self.keyframes.state_dict(),
             "views": [
@@ -446,28 +331,36 @@ class OnlineMapper:
                 "totals_ms": dict(self.totals_ms),
             },
         }
+        state.setdefault("dense", None)
+        for f in self.fields:
+            if f.state_key == "store":
+                state["store"].update(f.state_dict())
+            else:
+                state[f.state_key] = f.state_dict()
+        return state
 
     def load_state_dict(self, state: dict) -> None:
-        """Restore from :meth:`state_dict` (the config in the state must match this mapper's, except device)."""
+        """Restore from :meth:`state_dict` (the config in the state must match this mapper's, except
+        device; settings that left the config, ``config.RETIRED_SETTINGS``, are ignored)."""
         self.revision += 1
         try:
             if state.get("version") != STATE_VERSION:
                 raise StateError(f"state version {state.get('version')!r}, expected {STATE_VERSION}")
-            theirs = dict(state["config"], device=self.config.device)
-            if theirs != self.config.to_dict():
-                diff = sorted(k for k in theirs if theirs[k] != self.config.to_dict().get(k))
+            theirs = {k: v for k, v in state["config"].items() if k not in RETIRED_SETTINGS}
+            theirs["device"] = self.config.device
+            ours = self.config.to_dict()
+            if theirs != ours:
+                diff = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
                 raise StateError(f"state was saved with other settings: {', '.join(diff)}")
-            self.store.load_state_dict(state["store"])
-            if state["dense"] is not None:
-                D = state["dense"]["features"].shape[1]
-                self.dense = GaussianStore({"features": ((D,), torch.float32)}, self.device)
-                self.dense.load_state_dict(state["dense"])
-            else:
-                self.dense = None
+            store = state["store"]
+            self.store.load_state_dict({name: store[name] for name in _GEOMETRY})
             self.codebook.load_state_dict(state["codebook"])
+            for f in self.fields:
+                f.load_state_dict(store if f.state_key == "store" else state.get(f.state_key), len(self.store))
             self.keyframes.load_state_dict(state["keyframes"])
             self.views = [
-                _View(v["depth"].to(self.device), v["pose"].clone(), Intrinsics(**v["intrinsics"])) for v in state["views"]
+                floaters.KeyframeDepth(v["depth"].to(self.device), v["pose"].clone(), Intrinsics(**v["intrinsics"]))
+                for v in state["views"]
             ]
             c = state["counters"]
             self.frames_received, self.num_keyframes, self.num_skipped = c["frames_received"], c["keyframes"], c["skipped"]
@@ -478,10 +371,16 @@ class OnlineMapper:
             raise StateError(f"cannot load state: {exc}") from exc
 
     @classmethod
-    def from_state_dict(cls, state: dict, device: str | None = None, perception=None) -> OnlineMapper:
-        config = MapConfig.from_dict(state["config"])
+    def from_state_dict(
+        cls, state: dict, device: str | None = None, perception=None, backend: str = "auto"
+    ) -> OnlineMapper:
+        """A mapper restored from :meth:`state_dict`, optionally on another device / with another backend."""
+        try:
+            config = MapConfig.from_dict(state["config"])
+        except (KeyError, TypeError) as exc:
+            raise StateError(f"cannot load state: {exc}") from exc
         if device is not None:
             config = config.replace(device=device)
-        mapper = cls(config, perception)
+        mapper = cls(config, perception, backend)
         mapper.load_state_dict(state)
         return mapper

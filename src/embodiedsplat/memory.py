@@ -118,18 +118,23 @@ def memory_report(
     dim: int,
     codebook_dtype: str | torch.dtype = "float32",
     geometry_bytes: int = 0,
+    feature_field_bytes: int | None = None,
 ) -> dict:
     """The memory block of ``OnlineMapper.stats()``.
 
     Returns a dict of ints (bytes) and one float: ``geometry_bytes``, ``sparse_field_bytes``,
-    ``codebook_bytes``, ``semantic_bytes`` (field + codebook), ``dense_equivalent_bytes`` (M x D
-    float32) and ``compression_ratio`` (dense / semantic, 0.0 for an empty map).
+    ``codebook_bytes``, ``semantic_bytes`` (field + codebook [+ feature fields]),
+    ``dense_equivalent_bytes`` (M x D float32) and ``compression_ratio`` (dense / semantic, 0.0 for
+    an empty map). With ``feature_field_bytes`` (bytes of per-Gaussian feature fields kept beside the
+    sparse field, e.g. the dense baseline's ``M x D`` features) the dict also has
+    ``dense_feature_bytes`` = that, and ``semantic_bytes`` includes it.
     """
     field = semantic_field_bytes(num_gaussians, cache_length, index_dtype, weight_dtype)
     book = codebook_bytes(num_entries, dim, codebook_dtype)
     dense = dense_feature_bytes(num_gaussians, dim)
-    semantic = field + book
-    return {
+    extra = 0 if feature_field_bytes is None else _count("feature_field_bytes", feature_field_bytes)
+    semantic = field + book + extra
+    report = {
         "geometry_bytes": _count("geometry_bytes", geometry_bytes),
         "sparse_field_bytes": field,
         "codebook_bytes": book,
@@ -137,3 +142,6 @@ def memory_report(
         "dense_equivalent_bytes": dense,
         "compression_ratio": dense / semantic if dense and semantic else 0.0,
     }
+    if feature_field_bytes is not None:
+        report["dense_feature_bytes"] = extra
+    return report

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ..backends import BACKENDS as ENGINE_BACKENDS
 from ..errors import ConfigError, RenderError
 from ..frame import Intrinsics, check_pose
 from .cpu import project_cpu, rasterize_cpu, scan_cpu
@@ -14,7 +15,8 @@ from .gsplat_backend import gsplat_available, rasterize_gsplat
 from .projection import project, world_to_camera
 from .torch_raster import rasterize_torch
 
-BACKENDS = ("auto", "numba", "torch", "gsplat")
+BACKENDS = (*ENGINE_BACKENDS, "gsplat")
+"""The engine's backend vocabulary (:mod:`embodiedsplat.backends`) plus "gsplat" (CUDA rasterizer)."""
 MAX_SIZE = 16384
 
 

@@ -1,0 +1,314 @@
+"""Backend equivalence of the ingest stages (numba vs the torch reference), order-independent.
+
+Per stage on random inputs (ties included): local Gaussians, the pairing z-buffer, the geometry fusion
+(eq. 2a/2b) and the sparse cache update (Algorithm 1). Then whole streams (a synthetic room, needing
+no data, and the 7-Scenes sample when present) through two mappers, one per backend, compared by
+matching Gaussians by position: the two backends round differently, so a near-tie in the z-buffer may
+pair a local Gaussian with another global one; index-by-index comparison would shift after that.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial import cKDTree
+
+from embodiedsplat import ConfigError, Frame, Intrinsics, MapConfig, OnlineMapper
+from embodiedsplat.fields import SparseField
+from embodiedsplat.fusion import _GEOMETRY, fuse_pairs, nearest_per_cell, pair_with_map, zbuffer
+from embodiedsplat.gaussians import GaussianStore, LocalGaussians, local_gaussians
+from embodiedsplat.semantics import Codebook
+
+K = Intrinsics(120.0, 118.0, 79.5, 59.5)
+H, W = 120, 160
+
+
+def random_frame(seed: int, with_ids: bool = True, holes: float = 0.1) -> Frame:
+    """A tilted, bumpy plane with holes, random colours and block instances."""
+    rng = np.random.default_rng(seed)
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    depth = 1.5 + 0.004 * u + 0.003 * v + 0.05 * np.sin(u / 7.0) * np.cos(v / 5.0) + rng.normal(0, 0.002, (H, W))
+    depth[rng.random((H, W)) < holes] = 0.0
+    depth[:10, :20] = 12.0  # beyond depth_max: holes too
+    rgb = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
+    pose = np.eye(4)
+    a = rng.uniform(-0.3, 0.3)
+    pose[:3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
+    pose[:3, 3] = rng.uniform(-0.5, 0.5, 3)
+    if not with_ids:
+        return Frame(rgb, depth.astype(np.float32), K, pose)
+    ids = (np.arange(H)[:, None] // 30) * 6 + np.arange(W)[None, :] // 30
+    ids[rng.random((H, W)) < 0.05] = -1
+    feats = torch.from_numpy(rng.normal(size=(int(ids.max()) + 1, 8)).astype(np.float32))
+    return Frame(rgb, depth.astype(np.float32), K, pose, instance_ids=ids, instance_features=feats,
+                 embedding_space="test")
+
+
+# ---------------------------------------------------------------------------------------- stages
+@pytest.mark.parametrize("stride", [1, 2, 3])
+def test_local_gaussians_backends_agree(stride):
+    f = random_frame(stride)
+    cfg = MapConfig(stride=stride)
+    a = local_gaussians(f, cfg, "cpu", backend="numba")
+    b = local_gaussians(f, cfg, "cpu", backend="torch")
+    # the valid cells are a function of the depth alone: the same cells in the same order
+    assert a.grid == b.grid and torch.equal(a.cell, b.cell) and torch.equal(a.instance, b.instance)
+    assert len(a) > 0.5 * a.grid[0] * a.grid[1]
+    for name in ("means", "colors", "scales", "opacities", "confidence", "depth"):
+        torch.testing.assert_close(getattr(a, name), getattr(b, name), atol=2e-5, rtol=1e-4, msg=name)
+    assert float((a.quats * b.quats).sum(1).abs().min()) > 1 - 1e-5  # q and -q are one rotation
+
+
+def test_backend_names_are_checked():
+    f = random_frame(0)
+    with pytest.raises(ConfigError, match="backend"):
+        local_gaussians(f, MapConfig(), "cpu", backend="cuda-magic")
+    with pytest.raises(ConfigError, match="backend"):
+        OnlineMapper(MapConfig(), backend="fast")
+    means = torch.zeros((3, 3), dtype=torch.float64)
+    with pytest.raises(ConfigError, match="numba"):  # no float64 kernel
+        zbuffer(means, torch.eye(4), K, (4, 4), 1, backend="numba")
+    zmin, owner = zbuffer(means, torch.eye(4), K, (4, 4), 1, backend="auto")  # auto falls back to torch
+    assert owner.shape == (16,)
+
+
+def _zbuffer_inputs(seed: int, n: int = 4000):
+    """Random centres in front of an identity camera, plus exact duplicates (ties) at later ids."""
+    g = torch.Generator().manual_seed(seed)
+    xy = (torch.rand((n, 2), generator=g) - 0.5) * 2.0
+    z = 1.0 + 3.0 * torch.rand((n, 1), generator=g)
+    means = torch.cat([xy * z, z], 1)
+    dup_src = torch.randperm(n, generator=g)[: n // 10]
+    means = torch.cat([means, means[dup_src]], 0).contiguous()  # ids n.. copy earlier ones exactly
+    pose = torch.eye(4, dtype=torch.float64)
+    pose[:3, 3] = torch.tensor([0.01, -0.02, 0.0], dtype=torch.float64)
+    return means, pose, dup_src
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_zbuffer_backends_agree_and_break_ties_to_the_largest_id(seed):
+    means, pose, dup_src = _zbuffer_inputs(seed)
+    grid, stride = (30, 40), 4
+    za, oa = zbuffer(means, pose, K, grid, stride, backend="numba")
+    zb, ob = zbuffer(means, pose, K, grid, stride, backend="torch")
+    filled = ob >= 0
+    assert torch.equal(oa >= 0, filled) and int(filled.sum()) > 0.5 * filled.numel()
+    torch.testing.assert_close(za[filled], zb[filled], atol=1e-5, rtol=1e-6)
+    # an owner may differ only where two depths are within rounding: then both sit at the minimum
+    diff = filled & (oa != ob)
+    if diff.any():
+        za64 = (means[oa[diff]].double() - pose[:3, 3])[:, 2]
+        zb64 = (means[ob[diff]].double() - pose[:3, 3])[:, 2]
+        assert float((za64 - zb64).abs().max()) < 1e-5
+    assert int(diff.sum()) <= max(2, filled.sum() // 200)
+    # the tie rule: an exact duplicate has the same depth; the larger id (the copy) owns the cell
+    n = means.shape[0] - dup_src.numel()
+    for owner in (oa, ob):
+        held = torch.isin(dup_src, owner[filled])  # an original with a copy never owns a cell: its copy does
+        assert not held.any()
+    copies_won = int((oa[filled] >= n).sum())
+    assert copies_won > 0
+
+
+def test_nearest_per_cell_tie_rule_is_order_independent():
+    g = torch.Generator().manual_seed(3)
+    cell = torch.randint(0, 50, (2000,), generator=g)
+    z = torch.randint(1, 4, (2000,), generator=g).float()  # many exact ties
+    gidx = torch.arange(2000)
+    zmin, owner = nearest_per_cell(gidx, cell, z, 50)
+    perm = torch.randperm(2000, generator=g)
+    zmin2, owner2 = nearest_per_cell(gidx[perm], cell[perm], z[perm], 50)
+    assert torch.equal(zmin, zmin2) and torch.equal(owner, owner2)
+    for c in range(50):
+        at = (cell == c) & (z == zmin[c])
+        assert int(owner[c]) == int(gidx[at].max())
+
+
+def _random_geometry(n: int, g: torch.Generator) -> dict[str, torch.Tensor]:
+    q = torch.randn((n, 4), generator=g)
+    return {
+        "means": torch.randn((n, 3), generator=g),
+        "colors": torch.rand((n, 3), generator=g),
+        "scales": torch.rand((n, 3), generator=g) * 0.01,
+        "quats": q / q.norm(dim=1, keepdim=True),
+        "opacities": torch.rand((n,), generator=g),
+        "confidence": 0.05 + torch.rand((n,), generator=g),
+    }
+
+
+def test_fuse_pairs_backends_match_a_float64_reference():
+    g = torch.Generator().manual_seed(0)
+    M, N, P = 3000, 2000, 1500
+    glob0 = _random_geometry(M, g)
+    loc = _random_geometry(N, g)
+    local = LocalGaussians(**loc, depth=torch.rand(N), cell=torch.arange(N), instance=torch.full((N,), -1), grid=(40, 50))
+    li = torch.randperm(N, generator=g)[:P]
+    gi = torch.randperm(M, generator=g)[:P]
+    out = {}
+    for backend in ("numba", "torch"):
+        store = GaussianStore({k: (tuple(v.shape[1:]), torch.float32) for k, v in glob0.items()}, "cpu")
+        store.append(**{k: v.clone() for k, v in glob0.items()})
+        fuse_pairs(store, local, li, gi, backend=backend)
+        out[backend] = {k: store[k].clone() for k in _GEOMETRY}
+    # float64 reference of eq. 2a / 2b
+    wl, wg = loc["confidence"][li].double(), glob0["confidence"][gi].double()
+    ref = {k: v.double().clone() for k, v in glob0.items()}
+    for k in ("means", "colors", "scales", "opacities"):
+        shape = (-1,) + (1,) * (loc[k].ndim - 1)
+        ref[k][gi] = (wl.reshape(shape) * loc[k][li].double() + wg.reshape(shape) * ref[k][gi]) / (wl + wg).reshape(shape)
+    ql, qg = loc["quats"][li].double(), ref["quats"][gi]
+    ql = torch.where((ql * qg).sum(1, keepdim=True) < 0, -ql, ql)
+    q = (wl[:, None] * ql + wg[:, None] * qg) / (wl + wg)[:, None]
+    ref["quats"][gi] = q / q.norm(dim=1, keepdim=True)
+    ref["confidence"][gi] = wl + wg
+    for backend, got in out.items():
+        for k in _GEOMETRY:
+            torch.testing.assert_close(got[k].double(), ref[k], atol=2e-6, rtol=1e-5, msg=f"{backend} {k}")
+        untouched = torch.ones(M, dtype=torch.bool)
+        untouched[gi] = False
+        assert torch.equal(got["means"][untouched], glob0["means"][untouched])
+
+
+def _random_sparse(M: int, S: int, g: torch.Generator):
+    """Sorted caches with dead tails; some rows empty."""
+    w = torch.rand((M, S), generator=g).sort(1, descending=True).values
+    live = torch.randint(0, S + 1, (M,), generator=g)
+    w = torch.where(torch.arange(S)[None] < live[:, None], w, torch.zeros_like(w))
+    idx = torch.where(w > 0, torch.randint(0, 500, (M, S), generator=g, dtype=torch.int32), torch.zeros((M, S), dtype=torch.int32))
+    return idx, w
+
+
+def test_sparse_cache_update_backends_agree_with_ties():
+    g = torch.Generator().manual_seed(1)
+    M, S, P = 4000, 5, 3000
+    idx0, w0 = _random_sparse(M, S, g)
+    gi = torch.randperm(M, generator=g)[:P]
+    entry = torch.randint(-1, 500, (P,), generator=g)  # -1: no instance, the row stays as it is
+    wl = 0.05 + torch.rand(P, generator=g)
+    wg = 0.05 + torch.rand(P, generator=g)
+    # exact ties: wg = wl and an existing weight = wl give scaled weight 0.5 wl = the new weight exactly
+    tie = torch.arange(P) % 4 == 0
+    wg[tie] = wl[tie]
+    slot = torch.randint(0, S, (P,), generator=g)
+    w0[gi[tie], slot[tie]] = wl[tie]
+    w0 = w0.sort(1, descending=True).values  # keep rows sorted (ids shuffle within rows, harmless)
+    idx0 = torch.where(w0 > 0, idx0.clamp_min(1), torch.zeros_like(idx0))
+    cfg = MapConfig()
+    res = {}
+    for backend in ("numba", "torch"):
+        f = SparseField(cfg, Codebook("cpu"), "cpu", backend=backend)
+        f.caches.append(sem_idx=idx0.clone(), sem_w=w0.clone())
+        f.fuse_pairs(gi, entry, wl, wg)
+        res[backend] = (f.sem_idx.clone(), f.sem_w.clone())
+    (ia, wa), (ib, wb) = res["numba"], res["torch"]
+    assert torch.equal(ia, ib)  # same arithmetic in float32; ties inserted after equal weights in both
+    torch.testing.assert_close(wa, wb, atol=0, rtol=1e-6)
+    # the tie rule: at a tie the new entry goes after the existing equal weight
+    rows = gi[tie & (entry >= 0)]
+    new_w = 0.5 * wl[tie & (entry >= 0)]
+    for r, nw, e in zip(rows[:50].tolist(), new_w[:50].tolist(), entry[tie & (entry >= 0)][:50].tolist(), strict=True):
+        pos = [j for j in range(S) if ia[r, j] == e and wa[r, j] == nw]
+        if pos:  # not dropped off the tail
+            assert pos[0] > 0 and float(wa[r, pos[0] - 1]) >= nw
+    # rows without evidence are unchanged
+    none = gi[entry < 0]
+    assert torch.equal(ia[none], idx0[none]) and torch.equal(wa[none], w0[none])
+
+
+# ------------------------------------------------------------------------------------- streams
+def match_by_position(a: torch.Tensor, b: torch.Tensor, tol: float):
+    """Mutual nearest neighbours within ``tol`` between centres a [Na, 3] and b [Nb, 3] -> (ia, ib)."""
+    ta, tb = cKDTree(a.double().numpy()), cKDTree(b.double().numpy())
+    d_ab, j_ab = tb.query(a.double().numpy(), distance_upper_bound=tol)
+    _, j_ba = ta.query(b.double().numpy(), distance_upper_bound=tol)
+    ia = np.nonzero(np.isfinite(d_ab))[0]
+    ib = j_ab[ia]
+    mutual = j_ba[ib] == ia
+    return torch.from_numpy(ia[mutual]), torch.from_numpy(ib[mutual])
+
+
+def assert_maps_agree(fast: OnlineMapper, ref: OnlineMapper, max_unmatched: float = 0.005):
+    a, b = fast.gaussians(), ref.gaussians()
+    assert abs(len(a) - len(b)) <= max(2, len(b) // 500)
+    ia, ib = match_by_position(a.means, b.means, 1e-4)
+    unmatched = 1 - len(ia) / max(len(a), len(b))
+    assert unmatched < max_unmatched, f"{unmatched:.4%} of the Gaussians have no partner"
+    for name in ("colors", "scales", "opacities", "confidence"):
+        torch.testing.assert_close(getattr(a, name)[ia], getattr(b, name)[ib], atol=1e-4, rtol=1e-4, msg=name)
+    assert float((a.quats[ia] * b.quats[ib]).sum(1).abs().min()) > 1 - 1e-4
+    torch.testing.assert_close(a.codebook, b.codebook)
+    same = (a.sem_idx[ia] == b.sem_idx[ib]).all(1)
+    assert float(same.float().mean()) > 0.99
+    torch.testing.assert_close(a.sem_w[ia][same], b.sem_w[ib][same], atol=1e-5, rtol=1e-4)
+
+
+def _run_pair(frames, config: MapConfig):
+    fast, ref = OnlineMapper(config, backend="numba"), OnlineMapper(config, backend="torch")
+    for f in frames:
+        ra, rb = fast.add_frame(f), ref.add_frame(f)
+        assert ra.keyframe == rb.keyframe
+        assert abs(ra.num_fused - rb.num_fused) <= 2 + ra.num_fused // 1000
+    return fast, ref
+
+
+def synthetic_stream(n: int = 24, seed: int = 0):
+    from embodiedsplat.synthetic import make_scene
+    from embodiedsplat.synthetic.render import render_view
+    from embodiedsplat.synthetic.trajectory import exploration_trajectory
+
+    scene = make_scene(seed)
+    poses = exploration_trajectory(scene.size, n, seed)
+    g = torch.Generator().manual_seed(seed)
+    for pose in poses:
+        r = render_view(scene, pose, K, W, H)
+        ids = r.box.numpy()
+        rgb = (r.rgb.numpy() * 255).astype(np.uint8)
+        feats = torch.randn(int(ids.max()) + 1, 8, generator=g)
+        yield Frame(rgb, r.depth.numpy(), K, pose, instance_ids=ids, instance_features=feats, embedding_space="test")
+
+
+def test_synthetic_stream_backends_build_the_same_map():
+    frames = list(synthetic_stream())
+    fast, ref = _run_pair(frames, MapConfig(keyframe_distance=0.05))
+    assert fast.num_keyframes >= 10 and len(fast) > 20_000
+    assert fast.stats()["codebook_size"] > 0
+    assert_maps_agree(fast, ref)
+
+
+def test_a_map_continues_with_another_backend():
+    """The backend is a runtime choice: a map saved from one backend loads into the other."""
+    frames = list(synthetic_stream(12, seed=1))
+    a = OnlineMapper(MapConfig(), backend="numba")
+    for f in frames[:6]:
+        a.add_frame(f)
+    b = OnlineMapper.from_state_dict(a.state_dict(), backend="torch")
+    for f in frames[6:]:
+        a.add_frame(f)
+        b.add_frame(f)
+    assert_maps_agree(a, b)
+
+
+@pytest.mark.data
+def test_kitchen_stream_backends_build_the_same_map(redkitchen_dir):
+    from embodiedsplat.datasets import SevenScenesDataset
+
+    ds = SevenScenesDataset(redkitchen_dir)
+
+    def frames():
+        for i in range(0, 120, 6):
+            f = ds[i]
+            g = torch.Generator().manual_seed(i)
+            ids = (torch.arange(f.height)[:, None] // 80) * 8 + torch.arange(f.width)[None, :] // 80
+            yield f.with_perception(ids, torch.randn(int(ids.max()) + 1, 16, generator=g), "synthetic")
+
+    fast, ref = _run_pair(frames(), MapConfig())
+    assert len(fast) > 100_000
+    assert_maps_agree(fast, ref)
+
+
+def test_pair_with_map_on_an_empty_map_pairs_nothing():
+    f = random_frame(5)
+    local = local_gaussians(f, MapConfig(), "cpu")
+    li, gi = pair_with_map(torch.zeros((0, 3)), f.pose, f.intrinsics, local, MapConfig())
+    assert li.numel() == gi.numel() == 0
