@@ -15,6 +15,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from embodiedsplat import ConfigError, Frame, Intrinsics, MapConfig, OnlineMapper
+from embodiedsplat.backends import resolve_backend
 from embodiedsplat.fields import SparseField
 from embodiedsplat.fusion import _GEOMETRY, fuse_pairs, nearest_per_cell, pair_with_map, zbuffer
 from embodiedsplat.gaussians import GaussianStore, LocalGaussians, local_gaussians
@@ -71,6 +72,11 @@ def test_backend_names_are_checked():
         zbuffer(means, torch.eye(4), K, (4, 4), 1, backend="numba")
     zmin, owner = zbuffer(means, torch.eye(4), K, (4, 4), 1, backend="auto")  # auto falls back to torch
     assert owner.shape == (16,)
+    with pytest.raises(ConfigError, match="CPU"):  # checked before anything is allocated on the device
+        OnlineMapper(MapConfig(device="cuda"), backend="numba")
+    assert resolve_backend("auto", torch.device("cuda")) == "torch"
+    assert resolve_backend("auto", torch.device("cpu")) == "numba"
+    assert resolve_backend("auto", torch.device("cpu"), numba_fits=False) == "torch"
 
 
 def _zbuffer_inputs(seed: int, n: int = 4000):

@@ -44,5 +44,5 @@ def resolve_backend(backend: str, device: torch.device, numba_fits: bool = True,
         if device.type != "cpu":
             raise ConfigError(field, f"'numba' runs on CPU tensors only, got tensors on {device}")
         if not numba_fits:
-            raise ConfigError(field, "'numba' has no kernel for these inputs (dtype); use 'auto' or 'torch'")
+            raise ConfigError(field, "'numba' has no kernel for these inputs (dtype or layout); use 'auto' or 'torch'")
     return backend

@@ -14,9 +14,9 @@ from dataclasses import asdict, dataclass, field
 import torch
 
 from . import floaters, memory, semantics
-from .backends import check_backend
+from .backends import resolve_backend
 from .config import RETIRED_SETTINGS, MapConfig
-from .errors import ConfigError, EmbeddingSpaceError, FrameError, StateError
+from .errors import EmbeddingSpaceError, FrameError, StateError
 from .fields import SparseField, make_fields
 from .frame import Frame, Intrinsics
 from .fusion import fuse_pairs, pair_with_map
@@ -91,9 +91,8 @@ class OnlineMapper:
         self.config = config or MapConfig()
         self.perception = perception
         self.device = torch.device(self.config.device)
-        self.backend = check_backend(backend)
-        if backend == "numba" and self.device.type != "cpu":
-            raise ConfigError("backend", f"'numba' runs on CPU maps only, the map is on {self.device}")
+        resolve_backend(backend, self.device)  # ConfigError: an unknown name, or "numba" for a CUDA map
+        self.backend = backend
         self.store = GaussianStore({name: (shape, torch.float32) for name, shape in _GEOMETRY.items()}, self.device)
         """The geometry (``means``, ``colors``, ``scales``, ``quats``, ``opacities``, ``confidence``)."""
         self.codebook = semantics.Codebook(self.device, self.config.codebook_dtype)
@@ -194,7 +193,9 @@ class OnlineMapper:
         t = lap("pairing", t)
         if li.numel():
             # the fields fuse with the confidences before eq. 2b changes them (Algorithm 1)
-            wl, wg, pair_entry = local.confidence[li], self.store["confidence"][gi], entry[li]
+            # (index_select: the [P] gathers at half the cost of advanced indexing on CPU)
+            wl, wg = local.confidence.index_select(0, li), self.store["confidence"].index_select(0, gi)
+            pair_entry = entry.index_select(0, li)
             for f in self.fields:
                 f.fuse_pairs(gi, pair_entry, wl, wg)
             fuse_pairs(self.store, local, li, gi, self.backend)
