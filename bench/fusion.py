@@ -2,7 +2,7 @@
 
 Each frame gets synthetic instance ids (80x80 px blocks) and random unit features, so the codebook
 and Algorithm 1 run as they would with real perception. Only ``add_frame`` is timed (JPEG/PNG
-decoding is excluded). Usage: ``python bench/fusion.py [--frames N] [--json PATH]``.
+decoding is excluded). Usage: ``python bench/fusion.py [--frames N] [--backend auto|numba|torch] [--json PATH]``.
 """
 
 from __future__ import annotations
@@ -26,6 +26,8 @@ def main() -> None:
     ap.add_argument("--dim", type=int, default=512, help="feature dimension D of the synthetic features")
     ap.add_argument("--stride", type=int, default=2)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--backend", default="auto", choices=("auto", "numba", "torch"),
+                    help="backend of the ingest stages (embodiedsplat.backends; auto = numba on CPU)")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch intra-op threads (default 1: per-frame tensors are ~100K elements, where extra "
                          "OpenMP threads gain little and spin badly on a loaded machine)")
@@ -34,7 +36,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
 
     ds = SevenScenesDataset(args.data)
-    mapper = OnlineMapper(MapConfig(device=args.device, stride=args.stride))
+    mapper = OnlineMapper(MapConfig(device=args.device, stride=args.stride), backend=args.backend)
     gen = torch.Generator().manual_seed(0)
     busy = key_busy = 0.0
     stages: dict[str, float] = {}
@@ -67,6 +69,7 @@ def main() -> None:
         "geometry_mb": st["memory"]["geometry_bytes"] / 1e6,
         "stride": args.stride,
         "device": args.device,
+        "backend": args.backend,
         "torch_threads": torch.get_num_threads(),
         "machine": platform.processor() or platform.machine(),
     }
