@@ -174,11 +174,11 @@ class DenseField:
             self.store = GaussianStore({"features": ((D,), torch.float32)}, self.device)
             self.store.append(features=torch.zeros((self._rows, D), device=self.device))
 
-    def _entry_features(self, entry: torch.Tensor) -> torch.Tensor:  # [n] int64 -> [n, D] float32
-        f = self.codebook.features.float()[entry.clamp_min(0)] if len(self.codebook) else None
-        if f is None:
+    def _entry_features(self, entry: torch.Tensor) -> torch.Tensor:
+        """[n] int64 codebook ids (-1 = none) -> [n, D] float32 features (0 for -1)."""
+        if len(self.codebook) == 0:
             return torch.zeros((entry.shape[0], self.codebook.dim), device=self.device)
-        return f * (entry >= 0)[:, None]
+        return self.codebook.features.float()[entry.clamp_min(0)] * (entry >= 0)[:, None]
 
     def append(self, entry: torch.Tensor, confidence: torch.Tensor) -> None:
         self._ensure()
