@@ -266,6 +266,30 @@ def test_state_saved_with_the_retired_cpu_kernels_setting_still_loads():
     assert MapConfig.from_dict({"cpu_kernels": True, "stride": 3}) == MapConfig(stride=3)
 
 
+@pytest.mark.parametrize("mode", ["sparse", "dense"])
+def test_states_written_by_the_cpu_kernels_version_load(mode):
+    """tests/data/state_v1_cpu_kernels_*.pt were written by the code before this change
+    (tests/data/make_state_v1_cpu_kernels.py, run on that version): they load exactly and continue."""
+    from pathlib import Path
+
+    state = torch.load(Path(__file__).parent / "data" / f"state_v1_cpu_kernels_{mode}.pt", weights_only=False)
+    assert "cpu_kernels" in state["config"]
+    for backend in ("numba", "torch"):
+        m = OnlineMapper.from_state_dict(copy.deepcopy(state), backend=backend)
+        g = m.gaussians()
+        for name in ("means", "confidence", "sem_idx", "sem_w"):
+            assert torch.equal(getattr(g, name), state["store"][name])
+        assert torch.equal(g.codebook, state["codebook"]["features"])
+        if mode == "dense":
+            assert torch.equal(g.features, state["dense"]["features"])
+        saved = m.state_dict()
+        assert "cpu_kernels" not in saved["config"] and set(saved) == set(state)
+        ids, feats = two_instances(D=4)
+        r = m.add_frame(Frame(np.full((H, W, 3), 90, np.uint8), np.full((H, W), 1.52, np.float32), K,
+                              np.eye(4), instance_ids=ids[:H, :W], instance_features=feats, embedding_space="t"))
+        assert r.keyframe and r.num_fused > 0
+
+
 def test_revision_changes_exactly_when_the_map_may_change():
     """Caches of derived data (the service's entry index) key on ``revision``: a keyframe and a
     state load bump it; a skipped frame and a rejected frame do not."""
