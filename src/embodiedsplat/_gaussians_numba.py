@@ -109,8 +109,11 @@ def _local(depth, rgb, ids, has_ids, stride, fx, fy, cx, cy, R, t, qp, dmin, dma
 
 
 def local_gaussians_numba(frame, config):
-    """``gaussians.local_gaussians`` on CPU float32 (see there for the rules): one serial pass."""
-    from .gaussians import LocalGaussians
+    """``gaussians.local_gaussians`` on CPU float32 (see there for the rules): one serial pass.
+
+    Returns the ``LocalGaussians`` fields as a dict of CPU tensors (the caller builds the dataclass,
+    which keeps this module free of an import of ``gaussians``).
+    """
 
     depth = frame.depth.numpy()
     H, W = depth.shape
@@ -136,7 +139,7 @@ def local_gaussians_numba(frame, config):
         means, colors, scales, quats, opac, conf, dl, cell, inst,
     )
     t = torch.from_numpy
-    return LocalGaussians(
+    return dict(
         means=t(means[:n]), colors=t(colors[:n]), scales=t(scales[:n]), quats=t(quats[:n]),
         opacities=t(opac[:n]), confidence=t(conf[:n]), depth=t(dl[:n]), cell=t(cell[:n]), instance=t(inst[:n]),
         grid=(h, w),

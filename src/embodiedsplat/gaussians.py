@@ -157,7 +157,7 @@ def local_gaussians(frame: Frame, config: MapConfig, device: torch.device | str 
     device = torch.device(device)
     which = resolve_backend(backend, device, frame.depth.dtype == torch.float32)
     if which == "numba":
-        return _gaussians_numba.local_gaussians_numba(frame, config)
+        return LocalGaussians(**_gaussians_numba.local_gaussians_numba(frame, config))
     return local_gaussians_torch(frame, config, device)
 
 
