@@ -1,9 +1,9 @@
-"""How much of a map the service's inverted entry index lets a query batch skip, and what it saves.
+"""How much of a map the engine's inverted entry index lets a search skip, and what it saves.
 
     python bench/query_index.py [--frames 40] [--json out.json]
 
-``embodiedsplat_server.batching.score_and_select`` (the CPU query path of POST .../query: best rows
-per query for top-k and region boxes, k = 5000) with and without the :class:`EntryIndex`, on two maps:
+``embodiedsplat.search.score_and_select`` (the CPU pass of ``OnlineMapper.top_k`` and of POST .../query:
+best rows per query for top-k and region boxes, k = 5000) with and without the :class:`EntryIndex`, on two maps:
 
 * ``scene``: a labelled synthetic room (``embodiedsplat.synthetic``, 19 NYU40 classes) mapped by the
   engine from the simulated perception (cache length 6, float16 weights), queried with class prompts;
@@ -12,7 +12,7 @@ per query for top-k and region boxes, k = 5000) with and without the :class:`Ent
   each, so every Gaussian holds one entry; ~1.07M Gaussians), queried with random embeddings.
 
 For batches of 1, 4 and 16 queries it reports the fraction of rows scored and the median time of the
-call on each path (the answers are identical: see tests/service/test_entry_index.py).
+call on each path (the answers are identical: see tests/test_search_index.py).
 """
 
 from __future__ import annotations
@@ -31,13 +31,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from _common import add_json_argument, machine_info, print_table, time_ms, write_json  # noqa: E402
-from embodiedsplat_server.batching import score_and_select  # noqa: E402
-from embodiedsplat_server.entry_index import EntryIndex  # noqa: E402
-from embodiedsplat_server.regions import BOX_MAX_POINTS  # noqa: E402
 
 from embodiedsplat import MapConfig, OnlineMapper  # noqa: E402
 from embodiedsplat.datasets import ScanNetDataset  # noqa: E402
 from embodiedsplat.evaluation import class_subset, prompts  # noqa: E402
+from embodiedsplat.search import BOX_MAX_POINTS, EntryIndex, score_and_select  # noqa: E402
 from embodiedsplat.synthetic import SceneSpec, generate_scene  # noqa: E402
 from embodiedsplat.synthetic.perception import Faults, SimulatedPerception  # noqa: E402
 
@@ -81,9 +79,9 @@ def measure(name: str, g, queries: torch.Tensor, repeats: int) -> list[dict]:
     for q in (1, 4, 16):
         emb = queries[:q] if q <= len(queries) else queries.repeat(-(-q // len(queries)), 1)[:q]
         emb = emb.expand(2, -1) if q == 1 else emb                    # the batcher scores one query twice
-        scored = score_and_select(None, g, emb, BOX_MAX_POINTS, index=index, codebook=codebook, return_scored=True)[4]
-        on = time_ms(lambda e=emb: score_and_select(None, g, e, BOX_MAX_POINTS, index=index, codebook=codebook), repeats)
-        off = time_ms(lambda e=emb: score_and_select(None, g, e, BOX_MAX_POINTS, codebook=codebook), repeats)
+        scored = score_and_select(g, emb, BOX_MAX_POINTS, index=index, codebook=codebook, return_scored=True)[4]
+        on = time_ms(lambda e=emb: score_and_select(g, e, BOX_MAX_POINTS, index=index, codebook=codebook), repeats)
+        off = time_ms(lambda e=emb: score_and_select(g, e, BOX_MAX_POINTS, codebook=codebook), repeats)
         rows.append({"map": name, "gaussians": m, "codebook": int(g.codebook.shape[0]), "queries": q,
                      "rows_scored_fraction": scored / m, "index_ms": on["median_ms"], "full_ms": off["median_ms"],
                      "speedup": off["median_ms"] / on["median_ms"], "index_build_ms": build["median_ms"],

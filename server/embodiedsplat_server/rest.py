@@ -28,9 +28,9 @@ from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from embodiedsplat.errors import EmbeddingSpaceError, EmbodiedSplatError
+from embodiedsplat.search import BOX_MAX_POINTS, boxes_of_points, candidate_count
 
 from .batching import QueryBatcher
-from .regions import BOX_MAX_POINTS, boxes_of_points, candidate_count
 from .render_api import add_render_route
 from .sessions import ServiceError, Session, SessionManager
 

@@ -39,6 +39,10 @@ class RenderError(FieldError):
     """A render input (Gaussian array, camera or option) is malformed."""
 
 
+class SearchError(FieldError):
+    """A search input (scores, query embeddings, ``k``, box options) is malformed."""
+
+
 class EmbeddingSpaceError(EmbodiedSplatError, ValueError):
     """Features or queries come from another embedding space (or dimension) than the map's codebook."""
 

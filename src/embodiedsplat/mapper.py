@@ -361,6 +361,66 @@ class OnlineMapper:
             self.config.classify_rule,
         )
 
+    # -- search (self-contained: reads only gaussians(), query(), revision and the config) --------
+    def top_k(self, embeddings: torch.Tensor, k: int, *, boxes: int = 0, use_index: bool = True):
+        """The ``k`` best-scoring Gaussians per query embedding, exact, with optional region boxes.
+
+        The same answer as ranking every Gaussian's :meth:`query` score (score descending, then
+        Gaussian id ascending: the explicit tie rule), without a full sort: on CPU in sparse mode a
+        sampled threshold, the fused score-and-threshold kernel and, from the second search of an
+        unchanged map on, an inverted entry index prune the pass (see :mod:`embodiedsplat.search`).
+        Derived data (float32 codebook, entry index) is cached per :attr:`revision` and rebuilt only
+        after the map changed. A lone query is scored as a batch of two identical rows, so its scores
+        are those of ``query`` on a batch of >= 2 queries, whatever it is searched with.
+
+        Args:
+            embeddings: [Q, D] (or [D]: one query) float text / query embeddings, finite, D = the
+                map's feature dimension; normalised here. 1 <= Q <= 4096.
+            k: Gaussians per query, >= 0 (more than the map holds gives all of them).
+            boxes: boxes of the best-matching regions per query (0 = none; see
+                :func:`embodiedsplat.search.boxes_of_points`).
+            use_index: allow the entry index (the answer is the same without it).
+
+        Returns:
+            :class:`embodiedsplat.search.TopK` with ``rows`` [Q, k'] int64 Gaussian ids (k' =
+            min(k, M)), ``scores`` [Q, k'] float32, ``xyz`` [Q, k', 3] float32 centres, ``n_pos`` [Q]
+            int64 positive scores (estimated from a row sample on maps of >= 32768 Gaussians),
+            ``boxes`` [Q] lists of dicts (min, max, center, score, count), ``num_gaussians``,
+            ``rows_scored``, ``timings_ms``.
+
+        Raises:
+            SearchError: malformed ``embeddings`` / ``k`` / ``boxes``.
+            EmbeddingSpaceError: the map has no semantics yet, or D is not the map's dimension.
+
+        Not thread-safe: call it where :meth:`add_frame` cannot run at the same time.
+
+        Example:
+            >>> import torch
+            >>> from embodiedsplat import Frame, Intrinsics, OnlineMapper
+            >>> ids = torch.zeros(32, 32, dtype=torch.int64); ids[:, 16:] = 1   # two instances
+            >>> frame = Frame(torch.full((32, 32, 3), 128, dtype=torch.uint8), torch.full((32, 32), 2.0),
+            ...               Intrinsics(30.0, 30.0, 16.0, 16.0), torch.eye(4, dtype=torch.float64),
+            ...               instance_ids=ids, instance_features=torch.eye(2, 8))
+            >>> mapper = OnlineMapper()
+            >>> _ = mapper.add_frame(frame)
+            >>> hit = mapper.top_k(torch.eye(8)[1], k=3)                # the instance on the right
+            >>> hit.rows.shape, bool((hit.xyz[0, :, 0] > 0).all()), hit.scores[0].tolist()
+            (torch.Size([1, 3]), True, [1.0, 1.0, 1.0])
+        """
+        from .search import SearchCache, search
+
+        cache = getattr(self, "_search_cache", None)  # created here so that __init__ need not know
+        if cache is None:
+            cache = self._search_cache = SearchCache()
+        # a map without semantics has no codebook: search falls back to query(), which says so
+        return search(self.gaussians(), embeddings, k, revision=self.revision, cache=cache, query=self.query,
+                      boxes=boxes, use_index=use_index)
+
+    def search_cache_bytes(self) -> int:
+        """Memory of the data :meth:`top_k` derived from the current map (entry index, codebook copy)."""
+        cache = getattr(self, "_search_cache", None)
+        return 0 if cache is None else cache.nbytes
+
     # ------------------------------------------------------------------ refinement
     def remove_floaters(self) -> int:
         """FreeSplat++-style weighted floater removal (supp. A.2 "Post Refinement").

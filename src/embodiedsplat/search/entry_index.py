@@ -5,10 +5,10 @@ A Gaussian's score is the renormalised weighted mean of its live slots' entry si
 a column's threshold only if one of its live entries does: the rows worth scoring for a batch are
 the union of the postings of its "hot" entries (similarity >= threshold, less a rounding margin).
 On a map of many instances that is a small part of the map; scoring only those rows keeps exactly
-the rows a full pass keeps (see ``batching._score_and_select_cpu``).
+the rows a full pass keeps (see :func:`.topk.score_and_select`).
 
 The index is built in O(M S) by a counting sort and is valid for one map revision
-(``OnlineMapper.revision``); ``batching.QueryBatcher`` keys it on that and drops it when the map changed.
+(``OnlineMapper.revision``); :class:`.topk.SearchCache` keys it on that and drops it when the map changed.
 """
 
 from __future__ import annotations
@@ -18,6 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from numba import njit
+
+from ..errors import SearchError
 
 HOT_MARGIN = 1e-5
 """Entries within this of a threshold count as hot: the weighted mean of values <= x can exceed x by
@@ -39,14 +41,24 @@ class EntryIndex:
         Returns None when some live slot names an entry outside ``[0, num_entries)`` (the full
         scoring pass then reports it).
         """
-        if sem_idx.ndim != 2 or sem_w.shape != sem_idx.shape:
-            raise ValueError(f"sem_idx / sem_w must be [M, S] alike, got {tuple(sem_idx.shape)}, {tuple(sem_w.shape)}")
+        for name, t in (("sem_idx", sem_idx), ("sem_w", sem_w)):
+            if not isinstance(t, torch.Tensor) or t.ndim != 2 or t.device.type != "cpu":
+                got = (tuple(t.shape), str(t.device)) if isinstance(t, torch.Tensor) else type(t).__name__
+                raise SearchError(name, f"got {got}, expected a [M, S] CPU torch.Tensor")
+        if sem_w.shape != sem_idx.shape or sem_idx.dtype not in (torch.int32, torch.int64):
+            raise SearchError("sem_w", f"sem_idx {tuple(sem_idx.shape)} {sem_idx.dtype} and sem_w {tuple(sem_w.shape)}: "
+                              f"expected [M, S] integer ids and [M, S] weights alike")
         live = (sem_w > 0).numpy()
         idx = np.ascontiguousarray(sem_idx.numpy(), dtype=np.int32)
         offsets, rows, bad = _build(idx, live, int(num_entries))
         if bad:
             return None
         return cls(offsets, rows, int(sem_idx.shape[0]))
+
+    @property
+    def nbytes(self) -> int:
+        """Memory of the index (postings and offsets)."""
+        return int(self.rows.nbytes + self.offsets.nbytes)
 
     def candidates(self, entry: np.ndarray, thr: np.ndarray, limit: int) -> np.ndarray | None:
         """Rows [C] int64 (ascending) holding a live entry ``e`` with ``entry[e, q] >= thr[q] - HOT_MARGIN``
@@ -56,7 +68,9 @@ class EntryIndex:
         """
         entry = np.ascontiguousarray(entry, np.float32)
         if entry.shape[0] != len(self.offsets) - 1:
-            raise ValueError(f"entry table has {entry.shape[0]} rows, the index {len(self.offsets) - 1} entries")
+            raise SearchError("entry", f"the table has {entry.shape[0]} rows, the index {len(self.offsets) - 1} entries")
+        if entry.ndim != 2 or np.shape(thr) != (entry.shape[1],):
+            raise SearchError("thr", f"got {np.shape(thr)} thresholds for a [K, Q] = {entry.shape} table, expected [Q]")
         hot = np.asarray(thr, np.float32) - np.float32(HOT_MARGIN)
         return _candidates(self.offsets, self.rows, entry, hot, self.num_rows, int(limit))
 

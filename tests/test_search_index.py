@@ -1,18 +1,17 @@
-"""The inverted entry index and the pruned query pass: same answers as scoring every row."""
+"""The inverted entry index, the pruned search pass and the search cache: same answers as scoring every row."""
 
 from __future__ import annotations
 
-import threading
 import types
 
 import numpy as np
 import pytest
 import torch
-from embodiedsplat_server import regions
-from embodiedsplat_server.batching import QueryBatcher, score_and_select
-from embodiedsplat_server.entry_index import EntryIndex
 
 from embodiedsplat import kernels, semantics
+from embodiedsplat.errors import SearchError
+from embodiedsplat.search import EntryIndex, SearchCache, score_and_select, search, select_top
+from embodiedsplat.search import topk as search_topk
 
 
 def _field(rng, m, s, n_codes, dtype=torch.float32, group=1):
@@ -50,6 +49,19 @@ def test_build_refuses_out_of_range_ids():
     assert EntryIndex.build(idx, torch.tensor([[1.0, 0.0]]), 3) is not None  # dead slots are ignored
 
 
+def test_bad_inputs_are_typed_errors():
+    idx = torch.zeros((4, 2), dtype=torch.int32)
+    with pytest.raises(SearchError, match="sem_w"):
+        EntryIndex.build(idx, torch.ones(4, 3), 3)
+    with pytest.raises(SearchError, match="sem_idx"):
+        EntryIndex.build(idx[0], torch.ones(2), 3)
+    index = EntryIndex.build(idx, torch.ones(4, 2), 3)
+    with pytest.raises(SearchError, match="entry"):
+        index.candidates(np.zeros((5, 2), np.float32), np.zeros(2, np.float32), 10)
+    with pytest.raises(SearchError, match="thr"):
+        index.candidates(np.zeros((3, 2), np.float32), np.zeros(3, np.float32), 10)
+
+
 def test_candidates_are_the_rows_with_a_hot_entry():
     rng = np.random.default_rng(1)
     idx, w = _field(rng, 4000, 3, 50)
@@ -78,14 +90,14 @@ def test_pruned_pass_equals_full_pass(wdtype, k):
     emb = torch.nn.functional.normalize(torch.from_numpy(rng.standard_normal((6, d)).astype(np.float32)), dim=-1)
     entry = semantics.codebook_similarity(torch.arange(n_codes, dtype=torch.int32)[:, None], torch.ones(n_codes, 1),
                                           codebook, emb)
-    ref = regions.select_top(kernels.sparse_weighted_sum(idx, w, entry), k)
+    ref = select_top(kernels.sparse_weighted_sum(idx, w, entry), k)
     index = EntryIndex.build(idx, w, n_codes)
     for workers in (1, 2):
-        rows, vals, n_pos, mm, scored = score_and_select(None, g, emb, k, workers=workers, index=index,
+        rows, vals, n_pos, mm, scored = score_and_select(g, emb, k, workers=workers, index=index,
                                                          return_scored=True)
         assert mm == m and scored < m // 2                          # the pruning did happen
         assert torch.equal(rows, ref[0]) and torch.equal(vals, ref[1]) and torch.equal(n_pos, ref[2])
-    full = score_and_select(None, g, emb, k)                        # no index: every row
+    full = score_and_select(g, emb, k)                        # no index: every row
     assert all(torch.equal(a, b) for a, b in zip(full[:3], ref, strict=True))
 
 
@@ -103,60 +115,50 @@ def test_pruning_skipped_when_a_threshold_is_not_positive():
     emb[:, 0] = 1.0
     entry = semantics.codebook_similarity(torch.arange(n_codes, dtype=torch.int32)[:, None], torch.ones(n_codes, 1),
                                           codebook, emb)
-    ref = regions.select_top(kernels.sparse_weighted_sum(idx, w, entry), 5000)
-    rows, vals, n_pos, mm, scored = score_and_select(None, g, emb, 5000, index=EntryIndex.build(idx, w, n_codes),
+    ref = select_top(kernels.sparse_weighted_sum(idx, w, entry), 5000)
+    rows, vals, n_pos, mm, scored = score_and_select(g, emb, 5000, index=EntryIndex.build(idx, w, n_codes),
                                                      return_scored=True)
     assert scored == m
     assert torch.equal(rows, ref[0]) and torch.equal(vals, ref[1])
     assert (rows[0] >= 0).all() and (vals[0] == 0).any()           # Gaussians without semantics made the top
 
 
-class _Mapper:
-    """The part of OnlineMapper the batcher uses, with a map that can change under it."""
-
-    def __init__(self, g):
-        self.g, self.revision = g, 0
-
-    def gaussians(self):
-        return self.g
-
-
-def test_batcher_rebuilds_the_index_when_the_map_changes():
+def test_cache_rebuilds_the_index_when_the_map_changes():
     rng = np.random.default_rng(9)
     m, n_codes, d = 100_000, 2000, 16
     idx, w = _field(rng, m, 3, n_codes)
     codebook = torch.nn.functional.normalize(torch.from_numpy(rng.standard_normal((n_codes, d)).astype(np.float32)), dim=-1)
     g = types.SimpleNamespace(features=None, sem_idx=idx, sem_w=w, codebook=codebook,
                               means=torch.from_numpy(rng.standard_normal((m, 3)).astype(np.float32)))
-    session = types.SimpleNamespace(lock=threading.Lock(), mapper=_Mapper(g))
-    batcher = QueryBatcher(session)
+    cache, revision = SearchCache(), 0
     emb = torch.nn.functional.normalize(torch.from_numpy(rng.standard_normal((2, d)).astype(np.float32)), dim=-1)
 
     def reference():
         entry = semantics.codebook_similarity(torch.arange(n_codes, dtype=torch.int32)[:, None],
                                               torch.ones(n_codes, 1), codebook, emb)
-        return regions.select_top(kernels.sparse_weighted_sum(idx, w, entry), 50)
+        return select_top(kernels.sparse_weighted_sum(idx, w, entry), 50)
 
-    job = batcher.run(emb, 50)   # a new map revision: every row (the index comes at its second batch)
-    assert job.error is None and job.timings_ms["rows_scored"] == m
-    job = batcher.run(emb, 50)
-    assert job.error is None and job.timings_ms["rows_scored"] < m
-    np.testing.assert_array_equal(job.rows, reference()[0].numpy())
+    res = search(g, emb, 50, revision=revision, cache=cache)   # a new revision: every row (index at its 2nd search)
+    assert res.rows_scored == m and cache.index is None
+    res = search(g, emb, 50, revision=revision, cache=cache)
+    assert res.rows_scored < m and cache.index is not None
+    np.testing.assert_array_equal(res.rows.numpy(), reference()[0].numpy())
     # the best rows move elsewhere in place (as fusion rewrites caches); the revision says so
-    best = torch.from_numpy(job.rows.reshape(-1))
+    best = res.rows.reshape(-1)
     w[best] = 0.0
-    idx[:100] = int(job.rows[0, 0] % n_codes)
+    idx[:100] = int(res.rows[0, 0] % n_codes)
     w[:100, 0] = 1.0
-    session.mapper.revision += 1
-    for full in (True, False):   # the old index is dropped at once, a new one built at the next batch
-        job = batcher.run(emb, 50)
-        assert job.error is None and (job.timings_ms["rows_scored"] == m) == full
-        np.testing.assert_array_equal(job.rows, reference()[0].numpy())
-        np.testing.assert_array_equal(job.vals, reference()[1].numpy())
+    revision += 1
+    for full in (True, False):   # the old index is dropped at once, a new one built at the next search
+        res = search(g, emb, 50, revision=revision, cache=cache)
+        assert (res.rows_scored == m) == full and (cache.index is None) == full
+        np.testing.assert_array_equal(res.rows.numpy(), reference()[0].numpy())
+        np.testing.assert_array_equal(res.scores.numpy(), reference()[1].numpy())
+        assert torch.equal(res.xyz, g.means[res.rows])
 
 
-def test_batcher_answers_are_the_same_with_and_without_the_index():
-    """--no-query-index scores every Gaussian; the answers (rows, scores, positives) do not change."""
+def test_answers_are_the_same_with_and_without_the_index():
+    """use_index=False scores every Gaussian; the answers (rows, scores, centres, positives) do not change."""
     rng = np.random.default_rng(11)
     m, n_codes, d, group = 120_000, 1500, 16, 10
     idx, w = _field(rng, m, 4, n_codes, torch.float16, group=group)
@@ -164,59 +166,58 @@ def test_batcher_answers_are_the_same_with_and_without_the_index():
     views = np.repeat(centres, group, axis=0) + 0.3 * rng.standard_normal((n_codes, d)).astype(np.float32)
     g = types.SimpleNamespace(features=None, sem_idx=idx, sem_w=w,
                               codebook=torch.nn.functional.normalize(torch.from_numpy(views), dim=-1).half(),
-                              means=torch.from_numpy(rng.standard_normal((m, 3)).astype(np.float32)))
+                              means=torch.from_numpy(0.2 * rng.standard_normal((m, 3)).astype(np.float32)))
     emb = torch.nn.functional.normalize(torch.from_numpy(rng.standard_normal((3, d)).astype(np.float32)), dim=-1)
-    jobs = []
+    results = []
     for use_index in (True, False):
-        session = types.SimpleNamespace(lock=threading.Lock(), mapper=_Mapper(g))
-        batcher = QueryBatcher(session, use_index=use_index)
-        batcher.run(emb, 5000)                                     # the index is built at the 2nd batch
-        jobs.append(batcher.run(emb, 5000))
-    on, off = jobs
-    assert on.error is None and off.error is None
-    assert on.timings_ms["rows_scored"] < m == off.timings_ms["rows_scored"]
-    for name in ("rows", "vals", "xyz", "n_pos"):
-        np.testing.assert_array_equal(getattr(on, name), getattr(off, name))
+        cache = SearchCache()
+        search(g, emb, 5000, revision=0, cache=cache, use_index=use_index)  # the index is built at the 2nd search
+        results.append(search(g, emb, 5000, revision=0, cache=cache, use_index=use_index, boxes=3))
+        assert (cache.index is not None) == use_index
+    on, off = results
+    assert on.rows_scored < m == off.rows_scored
+    for name in ("rows", "scores", "xyz", "n_pos"):
+        assert torch.equal(getattr(on, name), getattr(off, name)), name
+    assert on.boxes == off.boxes and all(on.boxes)
+    # no cache at all: no index, the same answer
+    bare = search(g, emb, 5000)
+    assert bare.rows_scored == m and torch.equal(bare.rows, on.rows) and torch.equal(bare.scores, on.scores)
 
 
 def test_an_index_that_never_prunes_is_paused_then_tried_again():
     """Queries whose hot entries cover most of the map get no help from the index: after
-    INDEX_EVIDENCE batches without pruning it is dropped and not rebuilt for INDEX_PAUSE map revisions
+    INDEX_EVIDENCE searches without pruning it is dropped and not rebuilt for INDEX_PAUSE map revisions
     (answers unchanged), then built again; an index that prunes keeps being rebuilt."""
-    from embodiedsplat_server import batching
-
     rng = np.random.default_rng(12)
     m, n_codes, d = 80_000, 600, 16
     idx, w = _field(rng, m, 5, n_codes)                          # random entries: every query is broad
     g = types.SimpleNamespace(features=None, sem_idx=idx, sem_w=w,
                               codebook=torch.nn.functional.normalize(torch.randn(n_codes, d), dim=-1),
                               means=torch.zeros(m, 3))
-    mapper = _Mapper(g)
-    batcher = QueryBatcher(types.SimpleNamespace(lock=threading.Lock(), mapper=mapper))
+    cache, revision = SearchCache(), 0
     emb = torch.nn.functional.normalize(torch.from_numpy(rng.standard_normal((6, d)).astype(np.float32)), dim=-1)
-    ref = batcher.run(emb, 5000)                                   # first batch of the revision: no index
-    for _ in range(batching.INDEX_EVIDENCE - 1):
-        assert batcher.run(emb, 5000).timings_ms["rows_scored"] == m  # the index is there but never prunes
-        assert batcher._prepared[1] is not None and batcher.cache_bytes() > 4 * m
-    batcher.run(emb, 5000)
-    assert batcher._prepared[1] is None and batcher.cache_bytes() < 4 * m  # judged useless: dropped at once
-    for _ in range(batching.INDEX_PAUSE):
-        mapper.revision += 1
+    ref = search(g, emb, 5000, revision=revision, cache=cache)     # first search of the revision: no index
+    for _ in range(search_topk.INDEX_EVIDENCE - 1):
+        assert search(g, emb, 5000, revision=revision, cache=cache).rows_scored == m  # there, never prunes
+        assert cache.index is not None and cache.nbytes > 4 * m
+    search(g, emb, 5000, revision=revision, cache=cache)
+    assert cache.index is None and cache.nbytes < 4 * m            # judged useless: dropped at once
+    for _ in range(search_topk.INDEX_PAUSE):
+        revision += 1
         for _ in range(2):
-            job = batcher.run(emb, 5000)
-            assert batcher._prepared[1] is None                    # paused: nothing built
-            np.testing.assert_array_equal(job.rows, ref.rows)
-            np.testing.assert_array_equal(job.vals, ref.vals)
-    mapper.revision += 1
-    batcher.run(emb, 5000)
-    batcher.run(emb, 5000)
-    assert batcher._prepared[1] is not None                        # tried again
+            res = search(g, emb, 5000, revision=revision, cache=cache)
+            assert cache.index is None                             # paused: nothing built
+            assert torch.equal(res.rows, ref.rows) and torch.equal(res.scores, ref.scores)
+    revision += 1
+    search(g, emb, 5000, revision=revision, cache=cache)
+    search(g, emb, 5000, revision=revision, cache=cache)
+    assert cache.index is not None                                 # tried again
     # a query that prunes: the index stays
-    narrow = QueryBatcher(types.SimpleNamespace(lock=threading.Lock(), mapper=mapper))
-    narrow.run(emb[:1], 10)
-    for _ in range(batching.INDEX_EVIDENCE):
-        assert narrow.run(emb[:1], 10).timings_ms["rows_scored"] < m
-    mapper.revision += 1
-    narrow.run(emb[:1], 10)
-    narrow.run(emb[:1], 10)
-    assert narrow._prepared[1] is not None
+    narrow = SearchCache()
+    search(g, emb[:1], 10, revision=revision, cache=narrow)
+    for _ in range(search_topk.INDEX_EVIDENCE):
+        assert search(g, emb[:1], 10, revision=revision, cache=narrow).rows_scored < m
+    revision += 1
+    search(g, emb[:1], 10, revision=revision, cache=narrow)
+    search(g, emb[:1], 10, revision=revision, cache=narrow)
+    assert narrow.index is not None

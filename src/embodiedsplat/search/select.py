@@ -1,15 +1,16 @@
-"""Best-scoring Gaussians and 3D boxes of the best-matching regions of per-Gaussian scores.
+"""Ranked row selection of per-Gaussian scores: the best ``k`` rows of every column, exactly.
 
-Ranking is a total order: score descending, then Gaussian index ascending. So the best ``k`` rows
-are the first ``k`` of the best ``K >= k`` rows, and an answer does not depend on how many rows
-were selected nor on which other queries shared the scoring pass (see ``batching.py``).
+Ranking is a total order: score descending, then Gaussian index ascending (``-0.0`` ranks as
+``0.0``). So the best ``k`` rows are the first ``k`` of the best ``K >= k`` rows, and an answer
+does not depend on how many rows were selected nor on which other queries shared the scoring pass.
 
-Boxes: the best ``1 - BOX_QUANTILE`` of the positively scoring Gaussians (at least ``BOX_MIN_COUNT``,
-at most ``BOX_MAX_POINTS``) are voxelised at ``BOX_VOXEL`` metres (on a map of at least
-``2 * SAMPLE_ROWS`` Gaussians the positive count is estimated from the strided sample of rows,
-:func:`positive_count`, so that the best rows can be found without scoring every row); the 26-connected components of the
-occupied voxels (found on the occupied voxels only, no dense grid) with at least ``BOX_MIN_COUNT``
-Gaussians are the regions, ranked by summed score.
+On CPU the selection never sorts a whole column: per-column thresholds come from a strided sample
+of the rows (rows ``0, step, 2 step, ...``, :func:`sample_step`, :func:`thresholds`), the rows at or
+above them are kept by one scan (:class:`RowSelector`) and only those are ranked; a column whose
+threshold misled (fewer than ``k`` rows kept, or more than the buffer holds) is ranked over all
+its rows, so the answer is exact whatever the sample. ``n_pos`` (positively scoring Gaussians per
+column) is exact below ``2 * SAMPLE_ROWS`` rows and estimated from the sample above
+(:func:`positive_count`: the same integer on every path).
 """
 
 from __future__ import annotations
@@ -20,24 +21,10 @@ import numpy as np
 import torch
 from numba import njit
 
-BOX_QUANTILE = 0.98
-BOX_MAX_POINTS = 5_000
-BOX_MIN_COUNT = 10
-BOX_VOXEL = 0.05
+from ..errors import SearchError
+
 SAMPLE_ROWS = 1 << 14
 """Rows of the strided sample that sets the per-column candidate thresholds on CPU."""
-
-# 13 of the 26 neighbour offsets; the other 13 are their opposites (the voxel graph is undirected)
-_OFFSETS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
-                     if (i, j, k) > (0, 0, 0)], dtype=np.int64)
-
-
-def candidate_count(n_pos: int, quantile: float = BOX_QUANTILE, min_count: int = BOX_MIN_COUNT,
-                    max_points: int = BOX_MAX_POINTS) -> int:
-    """How many of the best-scoring Gaussians are box candidates, given ``n_pos`` positive scores (0 = none)."""
-    if n_pos < min_count:
-        return 0
-    return min(max(min_count, int(np.ceil((1.0 - quantile) * n_pos))), max_points, n_pos)
 
 
 def sample_step(m: int) -> int:
@@ -62,8 +49,8 @@ def select_top(scores: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor
     rows 0, step, 2 step, ... by :func:`positive_count`), on the device of ``scores``. CPU: a
     :class:`RowSelector` pass; other devices: :func:`select_top_reference`.
     """
-    if scores.ndim != 2:
-        raise ValueError(f"scores must be [M, Q], got {tuple(scores.shape)}")
+    _check_scores(scores)
+    k = check_k(k)
     if scores.device.type != "cpu":
         return select_top_reference(scores, k)
     s = np.ascontiguousarray(scores.detach().numpy(), dtype=np.float32)
@@ -76,6 +63,19 @@ def select_top(scores: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor
     if sample is not None:
         n_pos = positive_count(sample, m)
     return rows, vals, n_pos
+
+
+def check_k(k, field: str = "k") -> int:
+    """``k`` as a non-negative Python int (bools and fractions refused), else :class:`SearchError`."""
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or int(k) < 0:
+        raise SearchError(field, f"got {k!r}, expected an integer >= 0")
+    return int(k)
+
+
+def _check_scores(scores) -> None:
+    if not isinstance(scores, torch.Tensor) or scores.ndim != 2 or not scores.dtype.is_floating_point:
+        got = (tuple(scores.shape), scores.dtype) if isinstance(scores, torch.Tensor) else type(scores).__name__
+        raise SearchError("scores", f"got {got}, expected a [M, Q] floating torch.Tensor")
 
 
 def sample_rank(k: int, step: int, n_sample: int) -> int:
@@ -183,7 +183,9 @@ class RowSelector:
 def select_top_reference(scores: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """:func:`select_top` with torch only (any device): one ``topk`` over [M, Q] int64 keys built from
     the order-preserving bits of each score (high 32 bits) and the reversed row index (low 32 bits)."""
+    _check_scores(scores)
     m = scores.shape[0]
+    check_k(k)
     k = min(int(k), m)
     bits = (scores.float() + 0.0).contiguous().view(torch.int32)    # + 0.0: -0.0 ranks as 0.0
     key = (bits ^ ((bits >> 31) & 0x7FFFFFFF)).to(torch.int64) << 32
@@ -240,127 +242,6 @@ def _scan(s, thr, r0, cand, cand_val, n_cand, n_pos):  # pragma: no cover - comp
                     nc[c] = j + 1
     n_pos += pos
     n_cand[:] = nc
-
-
-@njit(cache=True, nogil=True)
-def _components(ukey, offsets):  # pragma: no cover - compiled
-    """Connected components of the occupied voxels ``ukey`` [V] (sorted linear keys) under the key
-    ``offsets`` [13] of half the 26 neighbours (union-find) -> (count, label [V] in 0..count-1)."""
-    v = len(ukey)
-    parent = np.arange(v)
-    for d in offsets:
-        j = 0
-        for i in range(v):                 # keys ascend, so the neighbour's position only moves on
-            target = ukey[i] + d
-            while j < v and ukey[j] < target:
-                j += 1
-            if j < v and ukey[j] == target:
-                a, b = i, j
-                while parent[a] != a:      # find with path halving
-                    parent[a] = parent[parent[a]]
-                    a = parent[a]
-                while parent[b] != b:
-                    parent[b] = parent[parent[b]]
-                    b = parent[b]
-                if a != b:
-                    parent[max(a, b)] = min(a, b)
-    label = np.empty(v, np.int64)
-    n = 0
-    for i in range(v):                     # roots first appear at their smallest member
-        r = i
-        while parent[r] != r:
-            r = parent[r]
-        if r == i:
-            label[i] = n
-            n += 1
-        else:
-            label[i] = label[r]
-    return n, label
-
-
-def region_boxes(means: torch.Tensor, scores: torch.Tensor, n_boxes: int = 3) -> list[dict]:
-    """Boxes of the best-matching regions of one query: ``means`` [M, 3], ``scores`` [M] (see the module doc)."""
-    if n_boxes <= 0 or scores.numel() == 0:
-        return []
-    rows, vals, n_pos = select_top(scores.reshape(-1, 1), BOX_MAX_POINTS)
-    k = candidate_count(int(n_pos[0]))
-    idx = rows[0, :k].to(means.device)
-    return boxes_of_points(means[idx].cpu().numpy(), vals[0, :k].cpu().numpy(), n_boxes)
-
-
-def boxes_of_points(pts: np.ndarray, val: np.ndarray, n_boxes: int = 3, voxel: float = BOX_VOXEL,
-                    min_count: int = BOX_MIN_COUNT) -> list[dict]:
-    """Boxes of the 26-connected regions of candidate points ``pts`` [P, 3] with scores ``val`` [P].
-
-    Returns up to ``n_boxes`` dicts (min, max, center, score = mean, count), best summed score first.
-    The work is one compiled call that releases the GIL (:func:`_boxes`), so the answers of one
-    batch are built on all cores at once.
-    """
-    pts = np.ascontiguousarray(pts, np.float64).reshape(-1, 3)
-    val = np.ascontiguousarray(val, np.float64).reshape(-1)
-    if n_boxes <= 0 or len(pts) < min_count:
-        return []
-    bmin, bmax, score, count = _boxes(pts, val, int(n_boxes), float(voxel), int(min_count), _OFFSETS)
-    center = (bmin + bmax) / 2
-    return [{"min": lo, "max": hi, "center": c, "score": s, "count": n}
-            for lo, hi, c, s, n in zip(bmin.round(4).tolist(), bmax.round(4).tolist(), center.round(4).tolist(),
-                                       score.tolist(), count.tolist(), strict=True)]
-
-
-@njit(cache=True, nogil=True)
-def _boxes(pts, val, n_boxes, voxel, min_count, offsets):  # pragma: no cover - compiled
-    """:func:`boxes_of_points` on ``pts`` [P, 3] float64, ``val`` [P] float64 (P >= 1) -> the best
-    ``n_boxes`` regions' (min [B, 3], max [B, 3], mean score [B], count [B])."""
-    p = pts.shape[0]
-    lo = np.empty(3)
-    hi = np.empty(3)
-    for a in range(3):
-        lo[a] = pts[:, a].min()
-        hi[a] = pts[:, a].max()
-    span = np.floor((hi - lo) / voxel) + 3
-    while span[0] * span[1] * span[2] > 2.0**62:                   # linear voxel keys must fit int64
-        voxel *= 2
-        span = np.floor((hi - lo) / voxel) + 3
-    cell = np.empty((p, 3), np.int64)
-    for i in range(p):
-        for a in range(3):
-            cell[i, a] = np.int64(np.floor((pts[i, a] - lo[a]) / voxel)) + 1  # >= 1: neighbours stay >= 0
-    d1 = cell[:, 1].max() + 2
-    d2 = cell[:, 2].max() + 2
-    key = (cell[:, 0] * d1 + cell[:, 1]) * d2 + cell[:, 2]
-    order = np.argsort(key)                                          # equal keys in any order: one voxel
-    vox = np.empty(p, np.int64)                                      # [P] occupied voxel of each point
-    ukey = np.empty(p, np.int64)                                     # [V] occupied voxels, ascending
-    v = 0
-    for t in range(p):
-        i = order[t]
-        if v == 0 or key[i] != ukey[v - 1]:
-            ukey[v] = key[i]
-            v += 1
-        vox[i] = v - 1
-    n, vlabel = _components(ukey[:v], (offsets[:, 0] * d1 + offsets[:, 1]) * d2 + offsets[:, 2])
-    count = np.zeros(n, np.int64)
-    total = np.zeros(n)
-    cmin = np.full((n, 3), np.inf)
-    cmax = np.full((n, 3), -np.inf)
-    for i in range(p):                                               # in point order, as np.bincount sums
-        c = vlabel[vox[i]]
-        count[c] += 1
-        total[c] += val[i]
-        for a in range(3):
-            cmin[c, a] = min(cmin[c, a], pts[i, a])
-            cmax[c, a] = max(cmax[c, a], pts[i, a])
-    rank = np.argsort(-total, kind="mergesort")                      # stable: ties by component order
-    keep = np.empty(min(n_boxes, n), np.int64)
-    b = 0
-    for c in rank:
-        if b == len(keep):
-            break
-        if count[c] >= min_count:
-            keep[b] = c
-            b += 1
-    keep = keep[:b]
-    return cmin[keep], cmax[keep], total[keep] / count[keep], count[keep]
 
 
 @njit(cache=True, nogil=True)
