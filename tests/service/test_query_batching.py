@@ -123,6 +123,31 @@ def test_concurrent_rest_queries_match_sequential(session, server):
     assert set(concurrent[0]["timings_ms"]) >= {"batch_wait", "score_select", "gather", "answer", "batch_queries"}
 
 
+def test_a_deleted_session_is_freed_after_queries(server, redkitchen_dir):
+    """Issue 12 row 11: the REST layer's batcher (a WeakKeyDictionary value) must not keep its session
+    alive: query, then DELETE, and neither the session nor its map outlives it."""
+    import gc
+    import weakref
+
+    import httpx
+
+    refs = []
+    with Client(server.grpc_target, server.http_url) as c, httpx.Client(base_url=server.http_url, timeout=60) as h:
+        for i in range(3):
+            s = c.create_session(name=f"freed-{i}")
+            s.stream(with_perception(iter_dataset(redkitchen_dir, limit=4)), total=4)
+            session = server.manager.get(s.id)
+            refs += [weakref.ref(session), weakref.ref(session.mapper)]
+            del session
+            for _ in range(2):  # the second query on the same map builds the search cache's index too
+                r = h.post(f"/v1/sessions/{s.id}/query", json={"embedding": np.eye(D)[i].tolist(), "top_k": 3})
+                assert r.status_code == 200, r.text
+            assert h.get(f"/v1/sessions/{s.id}").json()["query_cache_bytes"] > 0
+            assert h.delete(f"/v1/sessions/{s.id}").status_code == 204
+    gc.collect()
+    assert [r() for r in refs] == [None] * len(refs)
+
+
 @pytest.mark.parametrize("body,field", [
     (b"{not json", ""), (b'{"top_k": -1, "embedding": [1.0]}', "top_k"), (b"{}", ""),
     (b'{"embedding": [1.0], "boxes": 99}', "boxes"), (b'{"embedding": [0.0, 0.0]}', "embedding"),
