@@ -236,7 +236,13 @@ def test_bad_k_and_dimension(small_map):
         small_map.top_k(torch.ones(2, 15), 3)
 
 
-def test_top_k_is_documented():
+def test_top_k_is_documented_and_its_example_runs():
+    import doctest
+
     doc = OnlineMapper.top_k.__doc__
     for word in ("Args:", "Returns:", "[Q, k']", "tie", ">>>"):
         assert word in doc
+    test = doctest.DocTestParser().get_doctest(doc, {}, "OnlineMapper.top_k", None, 0)
+    runner = doctest.DocTestRunner(optionflags=doctest.ELLIPSIS)
+    runner.run(test)
+    assert runner.summarize(verbose=False) == (0, len(test.examples)) and len(test.examples) >= 5

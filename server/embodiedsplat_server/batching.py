@@ -129,7 +129,7 @@ class QueryBatcher:
             t1 = time.perf_counter()
             res = session.mapper.top_k(emb, k, use_index=self.use_index)  # ranked [Q, k'] rows and centres
         t2 = time.perf_counter()
-        rows, vals, n_pos, xyz = res.rows.cpu().numpy(), res.scores.cpu().numpy(), res.n_pos.cpu().numpy(), res.xyz.cpu().numpy()
+        rows, vals, n_pos, xyz = (t.cpu().numpy() for t in (res.rows, res.scores, res.n_pos, res.xyz))
         t3 = time.perf_counter()
         engine = res.timings_ms
         timings = {"lock_wait": round((t1 - t0) * 1e3, 3), "index": engine["index"],

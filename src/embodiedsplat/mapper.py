@@ -361,7 +361,7 @@ class OnlineMapper:
             self.config.classify_rule,
         )
 
-    # -- search (self-contained: reads only gaussians(), query(), revision and the config) --------
+    # -- search (self-contained: reads only gaussians(), query(), revision, config.semantic_mode) --
     def top_k(self, embeddings: torch.Tensor, k: int, *, boxes: int = 0, use_index: bool = True):
         """The ``k`` best-scoring Gaussians per query embedding, exact, with optional region boxes.
 
@@ -414,7 +414,7 @@ class OnlineMapper:
             cache = self._search_cache = SearchCache()
         # a map without semantics has no codebook: search falls back to query(), which says so
         return search(self.gaussians(), embeddings, k, revision=self.revision, cache=cache, query=self.query,
-                      boxes=boxes, use_index=use_index)
+                      boxes=boxes, use_index=use_index, dense=self.config.semantic_mode == "dense")
 
     def search_cache_bytes(self) -> int:
         """Memory of the data :meth:`top_k` derived from the current map (entry index, codebook copy)."""

@@ -96,10 +96,11 @@ class SearchCache:
             out += self.codebook.numel() * self.codebook.element_size()
         return out
 
-    def prepare(self, g, revision: int, use_index: bool = True) -> tuple[EntryIndex | None, torch.Tensor | None]:
+    def prepare(self, g, revision: int, use_index: bool = True,
+                dense: bool | None = None) -> tuple[EntryIndex | None, torch.Tensor | None]:
         """(index or None, float32 codebook) of the map ``g`` (a ``GaussianView``) at ``revision``;
         (None, None) where they do not apply (dense mode, not on CPU, no codebook)."""
-        if not _cpu_sparse(g):
+        if not _cpu_sparse(g, dense):
             return None, None
         key = (int(revision), int(g.sem_idx.shape[0]), int(g.codebook.shape[0]))
         if self.key != key:
@@ -128,7 +129,7 @@ class SearchCache:
 
 def search(g, embeddings: torch.Tensor, k: int, *, revision: int | None = None, cache: SearchCache | None = None,
            query: Callable[[torch.Tensor], torch.Tensor] | None = None, boxes: int = 0, use_index: bool = True,
-           workers: int = SCORE_WORKERS) -> TopK:
+           workers: int = SCORE_WORKERS, dense: bool | None = None) -> TopK:
     """The best ``k`` Gaussians of map ``g`` for each query embedding (exact), see the module doc.
 
     Args:
@@ -142,6 +143,8 @@ def search(g, embeddings: torch.Tensor, k: int, *, revision: int | None = None, 
         boxes: region boxes per query (0 = none; they need the best ``BOX_MAX_POINTS`` rows).
         use_index: allow the entry index (answers are the same without it).
         workers: scoring threads on CPU.
+        dense: the map scores from per-Gaussian features (``semantic_mode="dense"``: ``query`` is
+            used); None: dense iff ``g.features`` is not None.
 
     Returns:
         :class:`TopK`. Ranking: score descending, then Gaussian id ascending. A lone query is scored
@@ -156,10 +159,12 @@ def search(g, embeddings: torch.Tensor, k: int, *, revision: int | None = None, 
         emb = emb.expand(2, -1)                                       # the multi-column kernel, as in batches
     k_sel = max(k, BOX_MAX_POINTS if n_boxes else 0)
     t0 = time.perf_counter()
-    index, codebook = (None, None) if cache is None or revision is None else cache.prepare(g, revision, use_index)
+    index, codebook = None, None
+    if cache is not None and revision is not None:
+        index, codebook = cache.prepare(g, revision, use_index, dense)
     t1 = time.perf_counter()
     rows, vals, n_pos, m, scored = score_and_select(g, emb, k_sel, query=query, workers=workers, index=index,
-                                                    codebook=codebook, return_scored=True)
+                                                    codebook=codebook, return_scored=True, dense=dense)
     t2 = time.perf_counter()
     if index is not None:
         cache.judge(scored < m)
@@ -194,14 +199,18 @@ def _check_embeddings(embeddings) -> torch.Tensor:
     return e.float()
 
 
-def _cpu_sparse(g) -> bool:
-    return (g.features is None and g.sem_idx.device.type == "cpu" and g.codebook is not None
+def _is_dense(g, dense: bool | None) -> bool:
+    return getattr(g, "features", None) is not None if dense is None else bool(dense)
+
+
+def _cpu_sparse(g, dense: bool | None = None) -> bool:
+    return (not _is_dense(g, dense) and g.sem_idx.device.type == "cpu" and g.codebook is not None
             and g.codebook.ndim == 2 and g.codebook.shape[0] > 0)
 
 
 def score_and_select(g, emb: torch.Tensor, k: int, *, query: Callable[[torch.Tensor], torch.Tensor] | None = None,
                      workers: int = SCORE_WORKERS, fused: bool | None = None, index: EntryIndex | None = None,
-                     codebook: torch.Tensor | None = None, return_scored: bool = False):
+                     codebook: torch.Tensor | None = None, return_scored: bool = False, dense: bool | None = None):
     """Scores of ``emb`` [Q, D] for every Gaussian of ``g`` and the best ``k`` rows per query, ranked.
 
     Returns (rows [Q, k'] int64, vals [Q, k'] float32, n_pos [Q] int64, M), and the number of rows
@@ -210,12 +219,12 @@ def score_and_select(g, emb: torch.Tensor, k: int, *, query: Callable[[torch.Ten
     :class:`EntryIndex`; ``codebook``: the map's codebook already in float32, else converted per
     call; ``fused=False`` (None: FUSED_SELECT) scores CHUNK_ROWS blocks and scans each while it is
     in cache). Elsewhere: ``query(emb)`` (or the sparse codebook similarity) + ``select_top``. The
-    answer is the same on every path.
+    answer is the same on every path. ``dense``: as :func:`search`.
     """
     k = check_k(k)
-    if not (_cpu_sparse(g) and len(emb) >= 2):
+    if not (_cpu_sparse(g, dense) and len(emb) >= 2):
         if query is None:
-            if g.features is not None:
+            if _is_dense(g, dense):
                 raise SearchError("query", "a dense map's scores need the mapper's query function")
             scores = semantics.codebook_similarity(g.sem_idx, g.sem_w, g.codebook, emb.to(g.sem_idx.device))
             scores = scores if scores.ndim == 2 else scores[:, None]
