@@ -115,10 +115,9 @@ class QueryBatcher:
 
     def cache_bytes(self) -> int:
         """Memory of the search data the session's map holds (the engine's entry index and
-        float32 codebook copy; 0 for a session that is gone or a mapper without a search cache)."""
+        float32 codebook copy; 0 for a session that is gone)."""
         s = self._session()
-        measure = getattr(s.mapper, "search_cache_bytes", None) if s is not None else None
-        return int(measure()) if measure is not None else 0
+        return int(s.mapper.search_cache_bytes()) if s is not None else 0
 
     def _score_together(self, batch: list[QueryJob]) -> None:
         t0 = time.perf_counter()

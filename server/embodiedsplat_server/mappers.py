@@ -54,6 +54,12 @@ class Mapper(Protocol):
     def classify(self, class_embeddings: torch.Tensor, return_probs: bool = False):
         """[C, D] class embeddings -> probs [M, C] if ``return_probs`` else (labels [M] int64, confidence [M])."""
 
+    def top_k(self, embeddings: torch.Tensor, k: int, *, boxes: int = 0, use_index: bool = True):
+        """The ``k`` best Gaussians per query embedding [Q, D] (exact; see ``OnlineMapper.top_k``)."""
+
+    def search_cache_bytes(self) -> int:
+        """Memory held by what :meth:`top_k` derived from the current map."""
+
     def stats(self) -> dict: ...
 
     def state_dict(self) -> dict: ...
@@ -110,7 +116,7 @@ class NoopMapper:
     """Accepts validated frames and keeps nothing (measures decode + validate + queue alone).
 
     Its map never changes (``revision`` 0, no Gaussians, no features); the map reads (``gaussians``,
-    ``query``, ``classify``) refuse with FAILED_PRECONDITION: there is no map to read.
+    ``query``, ``classify``, ``top_k``) refuse with FAILED_PRECONDITION: there is no map to read.
     """
 
     revision = 0
@@ -138,6 +144,12 @@ class NoopMapper:
 
     def classify(self, class_embeddings: torch.Tensor, return_probs: bool = False):
         raise self._no_map()
+
+    def top_k(self, embeddings: torch.Tensor, k: int, *, boxes: int = 0, use_index: bool = True):
+        raise self._no_map()
+
+    def search_cache_bytes(self) -> int:
+        return 0
 
     def stats(self) -> dict:
         return {"frames_received": self.frames, "num_gaussians": 0, "codebook_size": 0}
