@@ -89,3 +89,54 @@ def test_keyframe_selector_threshold_and_warmup():
         decisions.append(k)
     # warm-up takes the first two; then 0.13 (0.12 from 0.01), 0.26 (0.13 from 0.13)
     assert decisions == [True, True, False, False, True, False, True]
+
+
+def _translated(t):
+    T = np.eye(4)
+    T[:3, 3] = t
+    return T
+
+
+@pytest.mark.parametrize(
+    "change, field, words",
+    [
+        (dict(pose=_translated([1e308, 0, 0])), "pose", "float32"),      # finite in float64 only
+        (dict(pose=_translated([0, 2e4, 0])), "pose", "world bound"),    # beyond the default 1e4 m
+        (dict(intrinsics=Intrinsics(1e-3, 100.0, 31.5, 23.5)), "intrinsics.fx", "focal length"),
+        (dict(intrinsics=Intrinsics(100.0, 1e9, 31.5, 23.5)), "intrinsics.fy", "focal length"),
+        (dict(intrinsics=Intrinsics(100.0, 100.0, 2e6, 23.5)), "intrinsics.cx", "principal point"),
+        (dict(intrinsics=Intrinsics(100.0, 100.0, 31.5, -1e7)), "intrinsics.cy", "principal point"),
+        (dict(instance_ids=np.zeros((48, 64), np.int64), instance_features=np.full((1, 8), 1e30, np.float32)),
+         "instance_features", "norm"),
+        (dict(instance_ids=np.zeros((48, 64), np.int64), instance_features=np.ones((1, 8), np.float32),
+              embedding_space="s" * 257), "embedding_space", "256"),
+    ],
+)
+def test_numbers_that_would_break_the_map_raise_frame_error(change, field, words):
+    with pytest.raises(FrameError, match=words) as info:
+        Frame(**good(**change))
+    assert info.value.field == field
+
+
+def test_world_bound_is_configurable_and_applies_per_axis():
+    far = _translated([5e3, -9.9e3, 0])
+    assert Frame(**good(pose=far)).pose[1, 3] == -9.9e3          # inside the default bound
+    with pytest.raises(FrameError, match=r"\+-1000 m"):
+        Frame(**good(pose=far), world_bound=1e3)
+    f = Frame(**good(pose=_translated([2e4, 0, 0])), world_bound=1e5)
+    ids, feats = np.zeros((48, 64), np.int64), np.ones((1, 8), np.float32)
+    assert f.with_perception(ids, feats).world_bound == 1e5      # a copy keeps its bound
+
+
+@pytest.mark.parametrize("value", [1e-300, 0.0, float("inf"), 1e39, True])
+def test_intrinsics_must_be_positive_and_finite_in_float32(value):
+    with pytest.raises(FrameError) as info:
+        Intrinsics(value, 100.0, 1.0, 1.0)
+    assert info.value.field == "intrinsics.fx"
+
+
+@pytest.mark.parametrize("scale", [0.0, -1.0, 1e-9, 1e300, float("nan")])
+def test_depth_scale_out_of_range(scale):
+    with pytest.raises(FrameError) as info:
+        Frame.depth_from_uint16(np.ones((2, 2), np.uint16), scale)
+    assert info.value.field == "depth_scale"

@@ -17,6 +17,48 @@ from .errors import FrameError
 
 ArrayLike = "np.ndarray | torch.Tensor"
 
+F32_MAX = float(np.finfo(np.float32).max)
+DEFAULT_WORLD_BOUND_M = 1e4     # |pose translation| per axis; float32 keeps ~1 mm steps out to 10 km
+FOCAL_RANGE_PX = (0.1, 1e6)     # fx, fy of a real camera (0.1 px is a ~180 degree view at any size)
+PRINCIPAL_MAX_PX = 1e6         # |cx|, |cy|: far off-centre crops are allowed, numbers that lose all precision not
+DEPTH_SCALE_RANGE = (1e-3, 1e6)  # raw depth units per metre (1 = metres, 1000 = mm, 5000 = TUM)
+MAX_NAME_CHARS = 256            # embedding_space and other short names carried by a frame
+
+
+def check_finite32(field: str, value) -> float:
+    """``value`` as a float that is finite in float32 (what the map stores); FrameError otherwise."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise FrameError(field, f"got {value!r}, expected a finite number")
+    v = float(value)
+    if not np.isfinite(v) or abs(v) > F32_MAX:
+        raise FrameError(field, f"got {value!r}, expected a number finite in float32 (|x| <= {F32_MAX:.4g})")
+    return v
+
+
+def check_intrinsics(K: Intrinsics, field: str = "intrinsics") -> Intrinsics:
+    """Sane pinhole intrinsics: focal lengths within :data:`FOCAL_RANGE_PX`, the principal point within
+    +-:data:`PRINCIPAL_MAX_PX` (checked for caller input; the constructor only asks for float32 numbers)."""
+    lo, hi = FOCAL_RANGE_PX
+    for name in ("fx", "fy"):
+        v = getattr(K, name)
+        if not lo <= v <= hi:
+            raise FrameError(f"{field}.{name}", f"got {v!r}, expected a focal length in [{lo:g}, {hi:g}] pixels")
+    for name in ("cx", "cy"):
+        v = getattr(K, name)
+        if not abs(v) <= PRINCIPAL_MAX_PX:
+            raise FrameError(f"{field}.{name}", f"got {v!r}, expected a principal point within "
+                             f"+-{PRINCIPAL_MAX_PX:g} pixels")
+    return K
+
+
+def check_depth_scale(scale, field: str = "depth_scale") -> float:
+    """Raw depth units per metre within :data:`DEPTH_SCALE_RANGE`."""
+    v = check_finite32(field, scale)
+    lo, hi = DEPTH_SCALE_RANGE
+    if not lo <= v <= hi:
+        raise FrameError(field, f"got {scale!r}, expected raw units per metre in [{lo:g}, {hi:g}]")
+    return v
+
 
 @dataclass(frozen=True)
 class Intrinsics:
@@ -29,12 +71,10 @@ class Intrinsics:
 
     def __post_init__(self) -> None:
         for name in ("fx", "fy", "cx", "cy"):
-            value = getattr(self, name)
-            if not isinstance(value, (int, float, np.floating, np.integer)) or not np.isfinite(value):
-                raise FrameError(f"intrinsics.{name}", f"got {value!r}, expected a finite number")
-        for name in ("fx", "fy"):
-            if getattr(self, name) <= 0:
-                raise FrameError(f"intrinsics.{name}", f"got {getattr(self, name)!r}, expected > 0")
+            check_finite32(f"intrinsics.{name}", getattr(self, name))
+        for name in ("fx", "fy"):  # > 0 once stored as float32 (1e-300 is 0 there and divides by zero)
+            if np.float32(getattr(self, name)) <= 0:
+                raise FrameError(f"intrinsics.{name}", f"got {getattr(self, name)!r}, expected > 0 (in float32)")
 
     @classmethod
     def from_matrix(cls, K) -> Intrinsics:
@@ -65,8 +105,12 @@ def _as_tensor(field: str, value) -> torch.Tensor:
     raise FrameError(field, f"got {type(value).__name__}, expected a numpy array or torch tensor")
 
 
-def check_pose(pose, tolerance: float = 1e-3, field: str = "pose") -> torch.Tensor:
+def check_pose(pose, tolerance: float = 1e-3, field: str = "pose",
+               world_bound: float = DEFAULT_WORLD_BOUND_M) -> torch.Tensor:
     """Validate a 4x4 rigid camera-to-world transform; returns it as float64 [4, 4].
+
+    The translation must lie within ``world_bound`` metres of the origin on each axis: a camera at
+    1e308 m is finite in float64 but puts inf into every float32 Gaussian it adds.
 
     The checks run in numpy: a dozen tiny torch ops each release and retake the GIL, which under a
     busy thread (a server's event loop) cost up to a switch interval each (0.08 -> 110 ms measured).
@@ -79,6 +123,14 @@ def check_pose(pose, tolerance: float = 1e-3, field: str = "pose") -> torch.Tens
     m = np.array(t.numpy() if t.dtype != torch.bfloat16 else t.float().numpy(), dtype=np.float64)  # a copy
     if not np.isfinite(m).all():
         raise FrameError(field, "contains NaN or inf, expected a finite 4x4 matrix")
+    if np.abs(m).max() > F32_MAX:
+        raise FrameError(field, f"has a value of magnitude {np.abs(m).max():.4g}, expected finite in float32")
+    if not (np.isfinite(world_bound) and world_bound > 0):
+        raise FrameError("world_bound", f"got {world_bound!r}, expected a finite number of metres > 0")
+    t = m[:3, 3]
+    if np.abs(t).max() > world_bound:
+        raise FrameError(field, f"translation {t.tolist()} is outside the world bound: expected each "
+                         f"coordinate within +-{world_bound:g} m")
     bottom = m[3]
     if not np.allclose(bottom, [0.0, 0.0, 0.0, 1.0], rtol=1e-5, atol=1e-6):
         raise FrameError(field, f"last row is {bottom.tolist()}, expected [0, 0, 0, 1]")
@@ -107,6 +159,7 @@ class Frame:
         instance_features: optional [M_t, D] float32 feature per instance (need not be unit norm;
             the mapper normalises).
         embedding_space: name of the space of ``instance_features`` (e.g. "conse-effnetlite0-minilm").
+        world_bound: metres; each coordinate of the pose translation must lie within +-world_bound.
 
     Inputs may be numpy arrays or torch tensors; they are stored as CPU tensors. Construction
     validates shapes, dtypes and the pose and raises :class:`FrameError` on the first problem.
@@ -121,6 +174,7 @@ class Frame:
     instance_features: torch.Tensor | None = None
     embedding_space: str | None = None
     rotation_tolerance: float = 1e-3
+    world_bound: float = DEFAULT_WORLD_BOUND_M
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -141,7 +195,8 @@ class Frame:
         depth = depth.to(torch.float32)
         if not isinstance(self.intrinsics, Intrinsics):
             raise FrameError("intrinsics", f"got {type(self.intrinsics).__name__}, expected Intrinsics")
-        pose = check_pose(self.pose, self.rotation_tolerance)
+        check_intrinsics(self.intrinsics)
+        pose = check_pose(self.pose, self.rotation_tolerance, world_bound=self.world_bound)
         if not isinstance(self.timestamp, (int, float)) or not np.isfinite(self.timestamp):
             raise FrameError("timestamp", f"got {self.timestamp!r}, expected a finite number of seconds")
 
@@ -167,8 +222,12 @@ class Frame:
                 raise FrameError("instance_features", f"got dtype {feats.dtype}, expected a float dtype")
             feats = feats.to(torch.float32)
             if not torch.isfinite(feats).all():
-                raise FrameError("instance_features", "contains NaN or inf")
+                raise FrameError("instance_features", "contains NaN or inf (in float32)")
             norms = feats.norm(dim=1)
+            if not torch.isfinite(norms).all():   # e.g. 1e30 entries: finite, but the norm overflows
+                bad = int(torch.nonzero(~torch.isfinite(norms))[0, 0])
+                raise FrameError("instance_features", f"row {bad} has a norm beyond float32, expected "
+                                 "|features| < 1e19 per row")
             if feats.shape[0] and (norms <= 1e-12).any():
                 bad = int(torch.nonzero(norms <= 1e-12)[0, 0])
                 raise FrameError("instance_features", f"row {bad} has zero norm, cannot be normalised")
@@ -182,6 +241,9 @@ class Frame:
                 )
             if self.embedding_space is not None and not isinstance(self.embedding_space, str):
                 raise FrameError("embedding_space", f"got {self.embedding_space!r}, expected a string")
+            if self.embedding_space is not None and len(self.embedding_space) > MAX_NAME_CHARS:
+                raise FrameError("embedding_space", f"got {len(self.embedding_space)} characters, expected "
+                                 f"at most {MAX_NAME_CHARS}")
         set_(self, "rgb", rgb.contiguous())
         set_(self, "depth", depth.contiguous())
         set_(self, "pose", pose)
@@ -206,7 +268,7 @@ class Frame:
         """A copy of this frame carrying perception output (validated)."""
         return Frame(
             self.rgb, self.depth, self.intrinsics, self.pose, self.timestamp,
-            instance_ids, instance_features, embedding_space, self.rotation_tolerance,
+            instance_ids, instance_features, embedding_space, self.rotation_tolerance, self.world_bound,
         )
 
     @staticmethod
@@ -217,8 +279,7 @@ class Frame:
             depth: [H, W] uint16 (numpy) or int tensor of raw sensor units.
             scale: raw units per metre (1000 for millimetres, 5000 for TUM).
         """
-        if scale <= 0 or not np.isfinite(scale):
-            raise FrameError("depth_scale", f"got {scale!r}, expected a finite number > 0")
+        scale = check_depth_scale(scale)
         raw = np.asarray(depth) if not isinstance(depth, torch.Tensor) else depth.cpu().numpy()
         if raw.ndim != 2:
             raise FrameError("depth", f"got shape {raw.shape}, expected (H, W)")
