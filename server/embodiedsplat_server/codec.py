@@ -10,6 +10,7 @@ from numba import njit
 from PIL import Image
 
 from embodiedsplat import Frame, FrameError, Intrinsics
+from embodiedsplat.frame import DEFAULT_WORLD_BOUND_M, check_depth_scale
 
 
 class FrameTooLarge(FrameError):
@@ -35,6 +36,8 @@ def _open(field: str, data: bytes, max_pixels: int) -> Image.Image:
         img.load()
     except FrameError:
         raise
+    except Image.DecompressionBombError:  # Pillow's own guard fires on the header, before our check
+        raise FrameTooLarge(field, f"the image header claims more than the limit of {max_pixels} pixels") from None
     except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as exc:
         raise FrameError(field, f"cannot decode image ({exc})") from None
     return img
@@ -62,8 +65,8 @@ def decode_depth(msg: pb.DepthImage, max_pixels: int) -> np.ndarray:
     """[H, W] float32 metres."""
     if not msg.data:
         raise FrameError("depth.data", "empty, expected 16-bit PNG bytes or raw uint16 / float32")
-    if msg.scale < 0 or not np.isfinite(msg.scale):
-        raise FrameError("depth.scale", f"got {msg.scale!r}, expected > 0 (raw units per metre)")
+    if msg.scale != 0:   # 0 = the encoding's default
+        check_depth_scale(msg.scale, "depth.scale")
     if msg.encoding in (pb.DepthImage.RAW_U16, pb.DepthImage.RAW_F32):
         if msg.width <= 0 or msg.height <= 0:
             raise FrameError("depth.width", "raw depth needs width and height > 0")
@@ -98,7 +101,7 @@ def _metres_kernel(raw, scale, out):  # pragma: no cover - compiled
         out[i] = np.float32(0.0) if (v == 0 or v == 65535) else np.float32(np.float64(v) / scale)
 
 
-def decode_frame(msg: pb.Frame, max_pixels: int = 4096 * 4096) -> Frame:
+def decode_frame(msg: pb.Frame, max_pixels: int = 4096 * 4096, world_bound: float = DEFAULT_WORLD_BOUND_M) -> Frame:
     """Decode and validate one wire frame; raises FrameError naming the field."""
     if not msg.HasField("intrinsics"):
         raise FrameError("intrinsics", "missing")
@@ -125,4 +128,4 @@ def decode_frame(msg: pb.Frame, max_pixels: int = 4096 * 4096) -> Frame:
         ids = _raw("perception.instance_ids", p.instance_ids, "<i4", rgb.shape[:2])
         feats = _raw("perception.features", p.features, "<f4", (p.num_instances, p.dim))
         space = p.embedding_space or None
-    return Frame(rgb, depth, intr, pose, float(msg.timestamp), ids, feats, space)
+    return Frame(rgb, depth, intr, pose, float(msg.timestamp), ids, feats, space, world_bound=world_bound)

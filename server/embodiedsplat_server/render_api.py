@@ -29,12 +29,14 @@ import numpy as np
 import torch
 from fastapi import FastAPI, Header
 from fastapi.responses import Response
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from embodiedsplat.errors import FrameError
-from embodiedsplat.frame import Intrinsics, check_pose
+from embodiedsplat.frame import Intrinsics, check_intrinsics, check_pose
 
 from .sessions import ServiceError, Session
+from .settings import Settings
+from .validation import check_render_budget, check_rows, check_text, check_texts
 
 MAX_SIDE = 4096
 NPY = "application/x-npy"
@@ -59,6 +61,7 @@ def turbo(x: np.ndarray) -> np.ndarray:
 
 
 class RenderIntrinsics(BaseModel):
+    model_config = ConfigDict(allow_inf_nan=False)
     fx: float = Field(..., description="focal length x in pixels (> 0)")
     fy: float = Field(..., description="focal length y in pixels (> 0)")
     cx: float = Field(..., description="principal point x in pixels (OpenCV: pixel centres at integers)")
@@ -66,6 +69,7 @@ class RenderIntrinsics(BaseModel):
 
 
 class RenderRequest(BaseModel):
+    model_config = ConfigDict(allow_inf_nan=False)   # NaN / inf numbers are 422, like any other bad value
     pose: list[list[float]] | list[float] = Field(
         ..., description="4x4 camera-to-world, row-major (4 rows of 4, or 16 numbers), OpenCV axes "
         "(x right, y down, z forward); the rotation must be orthonormal with det +1"
@@ -76,9 +80,9 @@ class RenderRequest(BaseModel):
     mode: Mode = Field("rgb", description="rgb | depth | heatmap | labels")
     text: str | None = Field(None, description="heatmap: the query text (needs a text encoder)")
     embedding: list[float] | None = Field(None, description="heatmap: a raw [D] query vector instead of text")
-    classes: list[str] | None = Field(None, min_length=1, max_length=1024, description="labels: class names")
+    classes: list[str] | None = Field(None, min_length=1, description="labels: class names (at most --max-classes)")
     embeddings: list[list[float]] | None = Field(
-        None, min_length=1, max_length=1024, description="labels: [C, D] class vectors instead of names"
+        None, min_length=1, description="labels: [C, D] class vectors instead of names (at most --max-embedding-rows)"
     )
     score_range: tuple[float, float] | None = Field(
         None, description="heatmap: scores mapped to the ends of the colour map (default: min..max over "
@@ -94,8 +98,9 @@ def _invalid(field: str, message: str) -> ServiceError:
     return ServiceError("INVALID_ARGUMENT", 422, f"{field}: {message}", field)
 
 
-def check_request(body: RenderRequest, max_pixels: int) -> tuple[torch.Tensor, Intrinsics]:
-    """The pose as float64 [4, 4] and the intrinsics; ServiceError (422, field named) otherwise."""
+def check_request(body: RenderRequest, settings: Settings) -> tuple[torch.Tensor, Intrinsics]:
+    """The pose as float64 [4, 4] and the intrinsics; ServiceError (422, field named; 413 over the
+    render memory budget) otherwise."""
     rows = body.pose
     flat = [v for r in rows for v in r] if rows and isinstance(rows[0], list) else list(rows)
     nested_ok = not (rows and isinstance(rows[0], list)) or (len(rows) == 4 and all(len(r) == 4 for r in rows))
@@ -103,15 +108,16 @@ def check_request(body: RenderRequest, max_pixels: int) -> tuple[torch.Tensor, I
         shape = [len(r) for r in rows] if rows and isinstance(rows[0], list) else len(rows)
         raise _invalid("pose", f"got {shape} numbers (row lengths), expected a 4x4 matrix (4 rows of 4, or 16 numbers)")
     try:
-        pose = check_pose(torch.tensor(flat, dtype=torch.float64).reshape(4, 4), field="pose")
+        pose = check_pose(torch.tensor(flat, dtype=torch.float64).reshape(4, 4), field="pose",
+                          world_bound=settings.world_bound_m)
     except FrameError as exc:
         raise _invalid("pose", str(exc).removeprefix("pose: ")) from exc
     k = body.intrinsics
-    for name in ("fx", "fy", "cx", "cy"):
-        v = getattr(k, name)
-        if not np.isfinite(v) or (name in ("fx", "fy") and v <= 0):
-            raise _invalid(f"intrinsics.{name}", f"got {v!r}, expected a finite number" +
-                           (" > 0" if name in ("fx", "fy") else ""))
+    try:   # the engine's checks: finite in float32, fx / fy > 0, sane ranges
+        K = check_intrinsics(Intrinsics(k.fx, k.fy, k.cx, k.cy))
+    except FrameError as exc:
+        raise _invalid(exc.field, str(exc).removeprefix(f"{exc.field}: ")) from exc
+    max_pixels = settings.max_render_pixels
     pixels = body.width * body.height
     if pixels > max_pixels:
         raise _invalid("width", f"width x height = {body.width} x {body.height} = {pixels} pixels, expected at "
@@ -122,6 +128,15 @@ def check_request(body: RenderRequest, max_pixels: int) -> tuple[torch.Tensor, I
     if body.mode == "labels" and (body.classes is None) == (body.embeddings is None):
         raise _invalid("classes", "mode 'labels' needs exactly one of 'classes' or 'embeddings', got "
                        + ("both" if body.classes is not None else "neither"))
+    if body.text is not None:
+        check_text("text", body.text, settings)
+    if body.classes is not None:
+        check_texts("classes", body.classes, settings, "max_classes")
+    if body.embeddings is not None:
+        check_rows("embeddings", body.embeddings, settings)
+    if body.mode in ("heatmap", "labels"):   # before any [H, W, k, C] buffer is built
+        n = 1 if body.mode == "heatmap" else len(body.classes or body.embeddings)
+        check_render_budget(body.width, body.height, n, body.topk, settings)
     if body.score_range is not None:
         lo, hi = body.score_range
         if not (np.isfinite(lo) and np.isfinite(hi) and hi > lo):
@@ -129,7 +144,7 @@ def check_request(body: RenderRequest, max_pixels: int) -> tuple[torch.Tensor, I
     bg = np.asarray(body.background)
     if not (np.isfinite(bg).all() and (bg >= 0).all() and (bg <= 1).all()):
         raise _invalid("background", f"got {list(body.background)}, expected 3 numbers in [0, 1]")
-    return pose, Intrinsics(k.fx, k.fy, k.cx, k.cy)
+    return pose, K
 
 
 def _png(array: np.ndarray) -> bytes:
@@ -211,7 +226,7 @@ def add_render_route(app: FastAPI, manager, session_of, embed, Key, metrics=None
 
         t0 = time.perf_counter()
         s: Session = session_of(sid, key)
-        pose, K = check_request(body, settings.max_render_pixels)
+        pose, K = check_request(body, settings)
         if not hasattr(s.mapper, "gaussians"):
             raise ServiceError("FAILED_PRECONDITION", 409, "this server keeps no map (--mapper noop)", "mode")
         emb = None

@@ -23,7 +23,7 @@ from fastapi import Depends, FastAPI, Header, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import FileResponse, JSONResponse, Response
-from pydantic import BaseModel, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
@@ -33,26 +33,37 @@ from .batching import QueryBatcher
 from .regions import BOX_MAX_POINTS, boxes_of_points, candidate_count
 from .render_api import add_render_route
 from .sessions import ServiceError, Session, SessionManager
+from .validation import (BodyLimit, BodyTooLarge, LimitExceeded, check_create, check_rows, check_text, check_texts,
+                         problem_bytes)
 
 log = logging.getLogger("embodiedsplat.server")
 PROBLEM = "application/problem+json"
 MSGPACK = "application/vnd.msgpack"
 
 
-def problem(status: int, title: str, detail: str = "", **extra) -> JSONResponse:
-    """An RFC 9457 problem document."""
+def problem(status: int, title: str, detail: str = "", **extra) -> Response:
+    """An RFC 9457 problem document (values JSON cannot hold, NaN or lone surrogates echoed from the
+    request, are written as escaped strings: an error answer must never fail itself)."""
     body = {"type": "about:blank", "title": title, "status": status, "detail": detail, **extra}
-    return JSONResponse(body, status_code=status, media_type=PROBLEM)
+    return Response(problem_bytes(body), status_code=status, media_type=PROBLEM)
 
 
+def malformed_json(detail: str) -> Response:
+    """The one answer to a body that is not JSON (bad syntax or not UTF-8), on every route."""
+    return problem(400, "Malformed JSON", f"body: {detail}", code="INVALID_ARGUMENT", field="body")
+
+
+# Request models refuse NaN / inf numbers (JSON has no such values; pydantic accepts them by default).
 class CreateSession(BaseModel):
-    session_id: str = Field("", description="optional id ([A-Za-z0-9_-]{1,64}); generated when empty")
-    name: str = ""
+    model_config = ConfigDict(allow_inf_nan=False)
+    session_id: str = Field("", description="optional id ([A-Za-z0-9_-]{1,64}, matched in full); generated when empty")
+    name: str = Field("", description="free text, at most 256 characters, no control characters")
 
 
 class QueryRequest(BaseModel):
+    model_config = ConfigDict(allow_inf_nan=False)
     text: str | None = None
-    texts: list[str] | None = Field(None, min_length=1, max_length=256)
+    texts: list[str] | None = Field(None, min_length=1, description="at most --max-texts (256) strings")
     embedding: list[float] | list[list[float]] | None = Field(None, description="[D] or [Q, D] raw query vector(s)")
     top_k: int = Field(10, ge=0, le=10_000)
     boxes: int = Field(3, ge=0, le=50, description="boxes of the best-matching regions per query")
@@ -68,11 +79,25 @@ class QueryRequest(BaseModel):
 def parse_body(model: type[BaseModel], raw: bytes) -> BaseModel:
     """``raw`` JSON bytes -> ``model`` in one pydantic-core pass (parse and validate, ~10x faster than
     ``json.loads`` + validation for a 512-float embedding); errors as FastAPI reports a bad body."""
+    if not raw.strip():  # as FastAPI answers its other routes: a missing body, not malformed JSON
+        raise RequestValidationError([{"type": "missing", "loc": ("body",), "msg": "Field required", "input": None}])
     try:
         return model.model_validate_json(raw)
     except ValidationError as exc:
-        raise RequestValidationError(
-            [dict(e, loc=("body", *e.get("loc", ()))) for e in exc.errors(include_url=False)]) from None
+        if not any(e["type"] == "json_invalid" for e in exc.errors()):
+            raise _as_request_error(exc) from None
+        try:  # pydantic-core refuses lone-surrogate escapes the other routes' json.loads reads: one answer
+            obj = json.loads(raw)
+        except ValueError:
+            raise _as_request_error(exc) from None
+    try:
+        return model.model_validate(obj)
+    except ValidationError as exc:
+        raise _as_request_error(exc) from None
+
+
+def _as_request_error(exc: ValidationError) -> RequestValidationError:
+    return RequestValidationError([dict(e, loc=("body", *e.get("loc", ()))) for e in exc.errors(include_url=False)])
 
 
 def json_body(model: type[BaseModel]) -> dict:
@@ -81,8 +106,10 @@ def json_body(model: type[BaseModel]) -> dict:
 
 
 class SegmentRequest(BaseModel):
-    classes: list[str] | None = Field(None, min_length=1)
-    embeddings: list[list[float]] | None = Field(None, description="[C, D] class vectors instead of names")
+    model_config = ConfigDict(allow_inf_nan=False)
+    classes: list[str] | None = Field(None, min_length=1, description="at most --max-classes (1024) names")
+    embeddings: list[list[float]] | None = Field(None, description="[C, D] class vectors instead of names "
+                                                 "(at most --max-embedding-rows rows)")
     labels: bool = Field(False, description="also return per-Gaussian labels (-1 = none) and confidence")
 
     @model_validator(mode="after")
@@ -98,21 +125,32 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
         title="EmbodiedSplat", version="0.1.0",
         description="Online open-vocabulary 3D Gaussian semantic maps: sessions, text queries, segmentation, export.",
     )
+    app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["*"],
                            allow_headers=["*"])
 
     @app.exception_handler(ServiceError)
     async def _service_error(request: Request, exc: ServiceError):
-        return problem(exc.http, exc.code.replace("_", " ").title(), exc.message, code=exc.code,
-                       **({"field": exc.field} if exc.field else {}))
+        limit = {"limit": exc.limit, "limit_value": exc.limit_value} if isinstance(exc, LimitExceeded) else {}
+        title = "Limit exceeded" if limit else exc.code.replace("_", " ").title()
+        return problem(exc.http, title, exc.message, code=exc.code,
+                       **({"field": exc.field} if exc.field else {}), **limit)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException):
+        if isinstance(exc, BodyTooLarge):
+            return Response(problem_bytes(exc.problem), status_code=413, media_type=PROBLEM)
+        if exc.status_code == 400 and isinstance(exc.__cause__, UnicodeDecodeError):  # FastAPI's body parsing
+            return malformed_json(f"not UTF-8 ({exc.__cause__.reason} at byte {exc.__cause__.start})")
         return problem(exc.status_code, "HTTP error", str(exc.detail))
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError):
+        bad_json = next((e for e in exc.errors() if e.get("type") == "json_invalid"), None)
+        if bad_json is not None:
+            ctx = bad_json.get("ctx") or {}
+            return malformed_json(str(ctx.get("error") or bad_json.get("msg") or "invalid JSON"))
         errors = []
         for e in exc.errors():
             loc = [str(x) for x in e.get("loc", ())]
@@ -144,9 +182,17 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
     def session_of(sid: str, key: str | None) -> Session:
         return manager.get(sid, key)
 
+    def map_of(sid: str, key: str | None) -> Session:
+        """The session, refused with 409 when its mapper keeps no map (``--mapper noop``) to read."""
+        s = manager.get(sid, key)
+        if not hasattr(s.mapper, "gaussians"):
+            raise ServiceError("FAILED_PRECONDITION", 409, "this server keeps no map (--mapper noop)")
+        return s
+
     # -- sessions -----------------------------------------------------------------------------
     @app.post("/v1/sessions", status_code=201, tags=["sessions"])
     def create_session(body: CreateSession, key: Key) -> dict:
+        check_create(body.session_id, body.name)   # before anything exists: a bad name must not be stored
         return manager.create(body.session_id, body.name, key).info()
 
     def session_info(s: Session) -> dict:
@@ -216,8 +262,14 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
     def run_query(sid: str, raw: bytes, key: str | None) -> JSONResponse:
         t0 = time.perf_counter()
         body = parse_body(QueryRequest, raw)
-        s = session_of(sid, key)
+        s = map_of(sid, key)
         texts = [body.text] if body.text is not None else body.texts
+        if body.text is not None:
+            check_text("text", body.text, settings)
+        elif texts is not None:
+            check_texts("texts", texts, settings, "max_texts")
+        else:
+            check_rows("embedding", body.embedding, settings)
         emb = embed(texts, body.embedding, s)
         dim = getattr(s.mapper, "feature_dim", None)
         if dim and emb.shape[-1] != dim:  # named here: the batch would report its own [Q, D]
@@ -254,7 +306,11 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
     @app.post("/v1/sessions/{sid}/segment", tags=["semantics"])
     def segment(sid: str, body: SegmentRequest, key: Key, accept: Annotated[str | None, Header()] = None):
         t0 = time.perf_counter()
-        s = session_of(sid, key)
+        s = map_of(sid, key)
+        if body.classes is not None:
+            check_texts("classes", body.classes, settings, "max_classes")
+        else:
+            check_rows("embeddings", body.embeddings, settings)
         emb = embed(body.classes, body.embeddings, s)
         with s.lock:
             labels, conf = s.mapper.classify(emb.to(s.mapper.gaussians().means.device))
@@ -286,7 +342,7 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
     def export(sid: str, key: Key, format: Annotated[str, Query(pattern="^(ply|zip)$")] = "ply"):
         from embodiedsplat.io.ply import write_ply
 
-        s = session_of(sid, key)
+        s = map_of(sid, key)
         out_dir = Path(settings.export_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         ply = out_dir / f"{sid}.ply"

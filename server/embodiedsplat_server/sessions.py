@@ -29,7 +29,7 @@ from .codec import FrameTooLarge, decode_frame
 from .settings import Settings
 
 log = logging.getLogger("embodiedsplat.server")
-_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")   # fullmatch: "$" also matches before a final newline
 _STOP = object()
 
 
@@ -125,7 +125,8 @@ class Session:
             self.counters.frames_received += 1
             self._depth += 1
             self._idle.clear()
-            fut = self.manager.decode_pool.submit(decode_frame, msg, self.manager.settings.max_image_pixels)
+            st = self.manager.settings
+            fut = self.manager.decode_pool.submit(decode_frame, msg, st.max_image_pixels, st.world_bound_m)
             self._queue.put(Work(msg.seq, fut, time.perf_counter(), done))
 
     def _run(self) -> None:
@@ -301,7 +302,7 @@ class SessionManager:
     def create(self, sid: str = "", name: str = "", api_key: str | None = None) -> Session:
         if self.draining:
             raise ServiceError("UNAVAILABLE", 503, "server is draining")
-        if sid and not _ID.match(sid):
+        if sid and not _ID.fullmatch(sid):
             raise ServiceError("INVALID_ARGUMENT", 422, f"session id {sid!r} must match [A-Za-z0-9_-]{{1,64}}",
                                "session_id")
         with self.lock:

@@ -48,6 +48,19 @@ class Settings(BaseSettings):
         "per live cache slot, plus a float32 copy of a float16 codebook); the answers are the same either way"
     )
     render_threads: int = Field(2, ge=1, description="renders running at once (more requests wait)")
+    render_memory_mb: float = Field(
+        1024.0, gt=0, allow_inf_nan=False, description="per-request memory budget of a heatmap / labels render: 4 B x width x height x "
+        "classes x (2 topk + 2) must fit (413 beyond); rgb / depth renders are bounded by max_render_pixels"
+    )
+    max_body_bytes: int = Field(16 * 2**20, ge=1024, description="largest REST request body (413 beyond, "
+                                "before it is parsed)")
+    max_text_chars: int = Field(1000, ge=1, description="longest query / class text in characters (422 beyond)")
+    max_texts: int = Field(256, ge=1, description="texts per query (422 beyond)")
+    max_classes: int = Field(1024, ge=1, description="class names per segment / labels render (422 beyond)")
+    max_embedding_rows: int = Field(1024, ge=1, description="rows of a raw embedding matrix in query / segment / "
+                                    "render (422 beyond)")
+    world_bound_m: float = Field(1e4, gt=0, allow_inf_nan=False, description="frames whose pose translation is beyond +-this many "
+                                 "metres on an axis are rejected (INVALID_ARGUMENT, field pose)")
     api_keys: list[str] = Field(default_factory=list, description="accepted API keys (empty = auth off)")
     cors_origins: list[str] = Field(default_factory=list, description="allowed CORS origins")
     restore: bool = Field(True, description="restore the sessions snapshotted in data_dir at start")

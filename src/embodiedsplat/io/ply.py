@@ -58,8 +58,9 @@ def gaussians_to_ply_table(view, semantics: bool = True, eps: float = 1e-6) -> n
             ("rot_0", "f4"), ("rot_1", "f4"), ("rot_2", "f4"), ("rot_3", "f4")]
     sem_idx = sem_w = None
     if semantics:
-        sem_idx = _np(view.sem_idx).astype(np.int32).reshape(m, -1)
-        sem_w = _np(view.sem_w).astype(np.float32).reshape(m, -1)
+        # an empty map is [0, L-1]: reshape(0, -1) cannot infer the slot count, so keep a 2-D shape as it is
+        sem_idx, sem_w = (a if a.ndim == 2 else a.reshape(m, -1) for a in (_np(view.sem_idx), _np(view.sem_w)))
+        sem_idx, sem_w = sem_idx.astype(np.int32), sem_w.astype(np.float32)
         slots = sem_idx.shape[1]
         cols += [("confidence", "f4")]
         cols += [(f"sem_idx_{i}", "i4") for i in range(slots)] + [(f"sem_w_{i}", "f4") for i in range(slots)]

@@ -1,0 +1,336 @@
+"""No input breaks a session (issue 12): each hostile input of the issue's table is refused with a
+problem document / gRPC status naming the field or limit, nothing is created or stored, and the
+session goes on answering afterwards. Row numbers refer to the issue's table."""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+
+import grpc
+import httpx
+import numpy as np
+import pytest
+from embodiedsplat_client import Client, encode_frame, pb
+from embodiedsplat_server.app import ServiceThread
+from PIL import Image
+from svc_helpers import SPACE, D, settings
+
+from embodiedsplat.io.ply import read_ply
+
+PROBLEM = "application/problem+json"
+INVALID = grpc.StatusCode.INVALID_ARGUMENT.value[0]
+EXHAUSTED = grpc.StatusCode.RESOURCE_EXHAUSTED.value[0]
+H = W = 16
+
+
+def strict_json(r: httpx.Response) -> dict:
+    """The body as JSON, refusing NaN / Infinity (what a standard JSON client would do)."""
+    def no_constants(name):
+        raise ValueError(f"non-standard JSON constant {name}")
+    return json.loads(r.content, parse_constant=no_constants)
+
+
+def problem_of(r: httpx.Response, status: int, field: str | None = None) -> dict:
+    assert r.status_code == status, r.text
+    assert r.headers["content-type"] == PROBLEM
+    p = strict_json(r)
+    assert p["status"] == status
+    if field is not None:
+        assert p["field"] == field, p
+    return p
+
+
+def frame(seq: int, pose=None, K=(20.0, 20.0, 8.0, 8.0), feature: int = 0) -> pb.Frame:
+    rng = np.random.default_rng(seq)
+    rgb = rng.integers(0, 255, (H, W, 3), dtype=np.uint8)
+    depth = np.full((H, W), 1500, np.uint16)
+    return encode_frame(seq=seq, pose=np.eye(4) if pose is None else pose, intrinsics=K, color=rgb, depth=depth,
+                        instance_ids=np.zeros((H, W), np.int32),
+                        instance_features=np.eye(D, dtype=np.float32)[feature:feature + 1], embedding_space=SPACE)
+
+
+def translated(t) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = t
+    return T
+
+
+def camera() -> dict:
+    return {"pose": np.eye(4).tolist(), "intrinsics": {"fx": 20.0, "fy": 20.0, "cx": 8.0, "cy": 8.0},
+            "width": W, "height": H}
+
+
+@pytest.fixture(scope="module")
+def mapped(server):
+    """A session holding a small map (one applied frame)."""
+    with Client(server.grpc_target, server.http_url) as c:
+        s = c.create_session("hardening-map")
+        (ack,) = s.stream([frame(0)]).acks
+        assert ack.status == pb.FrameAck.APPLIED and ack.num_gaussians > 0
+        yield s.id
+
+
+def answers(client, sid: str) -> None:
+    """The session still answers a query, a segment and a render."""
+    q = client.http.post(f"/v1/sessions/{sid}/query", json={"embedding": np.eye(D)[0].tolist(), "top_k": 3})
+    assert q.status_code == 200 and strict_json(q)["queries"][0]["top"], q.text
+    seg = client.http.post(f"/v1/sessions/{sid}/segment", json={"embeddings": np.eye(D)[:2].tolist()})
+    assert seg.status_code == 200, seg.text
+    r = client.http.post(f"/v1/sessions/{sid}/render", json=camera() | {"mode": "depth"})
+    assert r.status_code == 200 and r.headers["content-type"] == "image/png", r.text
+
+
+# -- row 1, 9, 13: frame numbers --------------------------------------------------------------------
+def test_row1_far_poses_are_rejected_and_the_session_goes_on(server, client):
+    s = client.create_session()
+    assert s.stream([frame(0)]).acks[0].status == pb.FrameAck.APPLIED
+    bad = [frame(1, pose=translated([1e308, 0, 0])),          # finite in float64, inf in float32
+           frame(2, pose=translated([0, 0, 2e4]))]            # beyond the default world bound (1e4 m)
+    acks = s.stream(bad + [frame(3, pose=translated([0.05, 0, 0]), feature=1)]).acks
+    assert [a.status for a in acks[:2]] == [pb.FrameAck.REJECTED] * 2
+    assert [(a.code, a.field) for a in acks[:2]] == [(INVALID, "pose")] * 2
+    assert "float32" in acks[0].error and "world bound" in acks[1].error
+    assert acks[2].status != pb.FrameAck.REJECTED
+    answers(client, s.id)
+    g = server.manager.get(s.id).mapper.gaussians()
+    assert np.isfinite(g.means.numpy()).all() and np.abs(g.means.numpy()).max() < 100
+    # the bound is a setting: at 10 m a camera 20 m away is refused, the unary call says so
+    st = server.manager.settings
+    old, st.world_bound_m = st.world_bound_m, 10.0
+    try:
+        with pytest.raises(grpc.RpcError) as e:
+            s.add_frame(frame(4, pose=translated([20.0, 0, 0])))
+    finally:
+        st.world_bound_m = old
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "+-10 m" in e.value.details()
+    assert s.add_frame(frame(5, pose=translated([20.0, 0, 0]), feature=2)).status != pb.FrameAck.REJECTED
+
+
+@pytest.mark.parametrize("K, field", [
+    ((1e-300, 1e-300, 8.0, 8.0), "intrinsics.fx"),            # was a ZeroDivisionError -> INTERNAL
+    ((20.0, 1e-4, 8.0, 8.0), "intrinsics.fy"),                # below the sane focal range
+    ((20.0, 20.0, 1e30, 8.0), "intrinsics.cx"),
+    ((20.0, 20.0, 8.0, float("inf")), "intrinsics.cy"),
+])
+def test_row9_bad_intrinsics_are_invalid_argument_naming_the_field(client, K, field):
+    s = client.create_session()
+    (ack,) = s.stream([frame(0, K=K)]).acks
+    assert ack.status == pb.FrameAck.REJECTED and (ack.code, ack.field) == (INVALID, field), ack
+    with pytest.raises(grpc.RpcError) as e:
+        s.add_frame(frame(1, K=K))
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and field in e.value.details()
+    assert s.add_frame(frame(2)).status == pb.FrameAck.APPLIED
+
+
+@pytest.mark.parametrize("scale", [1e-30, 1e30, float("nan"), -1.0])
+def test_depth_scale_out_of_range_is_rejected(client, scale):
+    s = client.create_session()
+    msg = frame(0)
+    msg.depth.scale = scale
+    (ack,) = s.stream([msg]).acks
+    assert ack.status == pb.FrameAck.REJECTED and (ack.code, ack.field) == (INVALID, "depth.scale"), ack
+
+
+def jpeg_claiming(width: int, height: int) -> bytes:
+    """A real 16x16 JPEG whose SOF0 header says ``width`` x ``height``."""
+    buf = io.BytesIO()
+    Image.fromarray(np.zeros((H, W, 3), np.uint8)).save(buf, format="JPEG")
+    data = bytearray(buf.getvalue())
+    sof = data.index(b"\xff\xc0")
+    data[sof + 5:sof + 9] = height.to_bytes(2, "big") + width.to_bytes(2, "big")
+    return bytes(data)
+
+
+@pytest.mark.filterwarnings("ignore::PIL.Image.DecompressionBombWarning")
+@pytest.mark.parametrize("side", [20000, 10000])   # over Pillow's bomb guard / only over ours
+def test_row13_huge_image_header_is_resource_exhausted(client, side):
+    s = client.create_session()
+    msg = frame(0)
+    msg.color.CopyFrom(pb.ColorImage(encoding=pb.ColorImage.JPEG, data=jpeg_claiming(side, side)))
+    (ack,) = s.stream([msg]).acks
+    assert ack.status == pb.FrameAck.REJECTED and ack.code == EXHAUSTED and ack.field == "color.data", ack
+    assert str(4096 * 4096) in ack.error
+    assert s.add_frame(frame(1)).status == pb.FrameAck.APPLIED
+
+
+# -- row 12: garbage protobuf -----------------------------------------------------------------------
+def test_row12_garbage_protobuf_is_invalid_argument(server, client):
+    garbage = b"\xff\xff\xff\xff\x0fnot a protobuf"
+    ch = grpc.insecure_channel(server.grpc_target)
+    raw = dict(request_serializer=lambda b: b, response_deserializer=lambda b: b)
+    for method in ("AddFrame", "CreateSession", "GetSession"):
+        with pytest.raises(grpc.RpcError) as e:
+            ch.unary_unary(f"/embodiedsplat.v1.Ingest/{method}", **raw)(garbage, timeout=30)
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT, (method, e.value)
+        assert "not a valid protobuf" in e.value.details()
+    s = client.create_session()
+    good = frame(0)
+    good.session_id = s.id
+    stream = ch.stream_stream("/embodiedsplat.v1.Ingest/StreamFrames", **raw)
+    with pytest.raises(grpc.RpcError) as e:
+        list(stream(iter([good.SerializeToString(), garbage]), timeout=60))
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert client.session(s.id).info().frames_received == 1   # the good frame went in, the session is fine
+    ch.close()
+
+
+# -- rows 2, 10: session ids and names --------------------------------------------------------------
+@pytest.mark.parametrize("raw, field", [
+    (b'{"name": "\\ud800"}', "name"),                    # a lone surrogate: not UTF-8
+    (b'{"name": "a\\u0000b"}', "name"),                  # a control character
+    (b'{"name": "' + b"n" * 257 + b'"}', "name"),
+    (b'{"session_id": "abc\\n"}', "session_id"),          # "$" of re.match accepted the newline
+    (b'{"session_id": "../x"}', "session_id"),
+])
+def test_rows2_10_bad_names_and_ids_create_nothing(server, client, raw, field):
+    before = strict_json(client.http.get("/v1/sessions"))["sessions"]
+    r = client.http.post("/v1/sessions", content=raw, headers={"content-type": "application/json"})
+    problem_of(r, 422, field)
+    after = client.http.get("/v1/sessions")
+    assert after.status_code == 200 and len(strict_json(after)["sessions"]) == len(before)
+    assert not [p.name for p in server.manager.settings.snapshot_dir.iterdir() if "abc" in p.name]
+
+
+def test_rows2_10_bad_names_and_ids_over_grpc(client):
+    for kw, field in ((dict(session_id="abc\n"), "session_id"), (dict(name="bell\x07"), "name")):
+        with pytest.raises(grpc.RpcError) as e:
+            client.create_session(**kw)
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and field in e.value.details()
+    assert client.create_session(name="ünïcode ok").info().name == "ünïcode ok"
+
+
+# -- rows 3, 4: NaN numbers and bad strings in requests ---------------------------------------------
+@pytest.mark.parametrize("route, raw, field", [
+    ("query", b'{"embedding": [1, 0, 0, 0, 0, 0, 0, 0], "top_k": NaN}', "top_k"),
+    ("query", b'{"embedding": [1, 0, 0, 0, 0, 0, 0, NaN]}', "embedding.list[float].7"),  # the [D] branch of the union
+    ("query", b'{"texts": ["mug", "\\udc00"]}', "texts[1]"),
+    ("query", b'{"text": "\\ud800"}', "text"),
+    ("segment", b'{"classes": ["\\ud800"]}', "classes[0]"),
+    ("segment", b'{"embeddings": [[Infinity, 0, 0, 0, 0, 0, 0, 0]]}', "embeddings.0.0"),
+    ("render", None, "min_alpha"),
+    ("render", None, "intrinsics.fx"),
+])
+def test_rows3_4_nan_and_surrogates_are_422(mapped, client, route, raw, field):
+    if raw is None:
+        body = json.dumps(camera(), allow_nan=True)[:-1]
+        raw = (body + (', "min_alpha": NaN}' if field == "min_alpha" else "}")).encode()
+        if field == "intrinsics.fx":
+            raw = raw.replace(b'"fx": 20.0', b'"fx": Infinity')
+    r = client.http.post(f"/v1/sessions/{mapped}/{route}", content=raw, headers={"content-type": "application/json"})
+    problem_of(r, 422, field)
+    answers(client, mapped)
+
+
+# -- row 5: export of an empty session --------------------------------------------------------------
+def test_row5_export_of_an_empty_session_is_a_valid_empty_file(client, tmp_path):
+    s = client.create_session()
+    r = client.http.get(f"/v1/sessions/{s.id}/export", params={"format": "ply"})
+    assert r.status_code == 200
+    (tmp_path / "e.ply").write_bytes(r.content)
+    table = read_ply(tmp_path / "e.ply")
+    assert table.shape == (0,) and {"x", "opacity", "sem_idx_0"} <= set(table.dtype.names)
+    r = client.http.get(f"/v1/sessions/{s.id}/export", params={"format": "zip"})
+    assert r.status_code == 200
+    with zipfile.ZipFile(io.BytesIO(r.content)) as z:
+        assert json.loads(z.read("meta.json"))["num_gaussians"] == 0
+        assert np.load(io.BytesIO(z.read("codebook.npy"))).shape[0] == 0
+
+
+# -- rows 6, 7, 8: limits ---------------------------------------------------------------------------
+def limit_of(r: httpx.Response, status: int, field: str, limit: str, value) -> dict:
+    p = problem_of(r, status, field)
+    assert p["limit"] == limit and p["limit_value"] == value, p
+    assert limit in p["detail"] and str(value) in p["detail"]
+    return p
+
+
+def test_row6_text_length_limit(mapped, client, server):
+    cap = server.manager.settings.max_text_chars
+    for route, body, field in (("query", {"text": "m" * (cap + 1)}, "text"),
+                               ("query", {"texts": ["ok", "m" * (cap + 1)]}, "texts[1]"),
+                               ("segment", {"classes": ["m" * (cap + 1)]}, "classes[0]")):
+        limit_of(client.http.post(f"/v1/sessions/{mapped}/{route}", json=body), 422, field, "max_text_chars", cap)
+
+
+def test_row6_body_size_limit_before_parsing(tmp_path):
+    cap = 64 * 1024
+    with ServiceThread(settings(tmp_path, mapper="noop", max_body_bytes=cap)) as svc:
+        http = httpx.Client(base_url=svc.http_url, timeout=60)
+        sid = http.post("/v1/sessions", json={}).json()["session_id"]
+        big = json.dumps({"text": "m" * (4 * cap)}).encode()
+        for route in ("query", "segment", "render"):   # with Content-Length: refused before a byte is read
+            r = http.post(f"/v1/sessions/{sid}/{route}", content=big, headers={"content-type": "application/json"})
+            limit_of(r, 413, "body", "max_body_bytes", cap)
+
+        def chunks():                                  # chunked, no Content-Length: refused once past the cap
+            for _ in range(8):
+                yield b" " * (cap // 4)
+        for route in ("query", "segment"):
+            r = http.post(f"/v1/sessions/{sid}/{route}", content=chunks(), headers={"content-type": "application/json"})
+            limit_of(r, 413, "body", "max_body_bytes", cap)
+        r = http.post("/v1/sessions", content=chunks(), headers={"content-type": "application/json"})
+        limit_of(r, 413, "body", "max_body_bytes", cap)
+        for route, body in (("query", {"embedding": [1.0] * D}), ("segment", {"embeddings": [[1.0] * D]})):
+            r = http.post(f"/v1/sessions/{sid}/{route}", json=body)   # a small body goes through: this noop
+            assert "no map" in problem_of(r, 409)["detail"]            # server keeps no map (was a 500)
+        assert http.get(f"/v1/sessions/{sid}/export").status_code == 409
+        http.close()
+
+
+@pytest.mark.parametrize("route, body, field, limit", [
+    ("segment", {"classes": [f"c{i}" for i in range(1025)]}, "classes", "max_classes"),
+    ("segment", {"embeddings": [[1.0] * D] * 1025}, "embeddings", "max_embedding_rows"),
+    ("query", {"texts": [f"t{i}" for i in range(257)]}, "texts", "max_texts"),
+    ("query", {"embedding": [[1.0] * D] * 1025}, "embedding", "max_embedding_rows"),
+    ("render", camera() | {"mode": "labels", "classes": [f"c{i}" for i in range(1025)]}, "classes", "max_classes"),
+    ("render", camera() | {"mode": "labels", "embeddings": [[1.0] * D] * 1025}, "embeddings", "max_embedding_rows"),
+])
+def test_row7_every_list_is_capped(mapped, client, server, route, body, field, limit):
+    value = getattr(server.manager.settings, limit)
+    limit_of(client.http.post(f"/v1/sessions/{mapped}/{route}", json=body), 422, field, limit, value)
+
+
+@pytest.mark.parametrize("side, classes", [(4096, 1024), (256, 1024), (2048, 8)])
+def test_row8_render_memory_budget(mapped, client, server, side, classes):
+    body = camera() | {"mode": "labels", "width": side, "height": side,
+                       "intrinsics": {"fx": side * 1.2, "fy": side * 1.2, "cx": side / 2, "cy": side / 2},
+                       "embeddings": np.eye(D)[np.arange(classes) % D].tolist()}
+    p = limit_of(client.http.post(f"/v1/sessions/{mapped}/render", json=body), 413,
+                 "classes" if classes > 1 else "width", "render_memory_mb", server.manager.settings.render_memory_mb)
+    assert f"{side} x {side}" in p["detail"] and str(classes) in p["detail"]
+    small = body | {"width": 64, "height": 48, "embeddings": np.eye(D)[:4].tolist(),
+                    "intrinsics": {"fx": 60.0, "fy": 60.0, "cx": 32.0, "cy": 24.0}}
+    r = client.http.post(f"/v1/sessions/{mapped}/render", json=small, headers={"accept": "application/x-npy"})
+    assert r.status_code == 200 and np.load(io.BytesIO(r.content)).shape == (48, 64)
+
+
+def test_row8_budget_is_a_setting(mapped, client, server):
+    st = server.manager.settings
+    body = camera() | {"mode": "heatmap", "embedding": [1.0] * D, "topk": 16}   # 4 * 256 * 34 B = 34.8 kB
+    old, st.render_memory_mb = st.render_memory_mb, 0.03
+    try:
+        limit_of(client.http.post(f"/v1/sessions/{mapped}/render", json=body), 413, "width", "render_memory_mb", 0.03)
+        assert client.http.post(f"/v1/sessions/{mapped}/render", json=body | {"topk": 4}).status_code == 200
+    finally:
+        st.render_memory_mb = old
+
+
+# -- row 17: malformed JSON -------------------------------------------------------------------------
+@pytest.mark.parametrize("raw", [b'{"a":', b"not json", b'{"name": "\xff"}', b"[1, 2"])
+def test_row17_malformed_json_is_400_everywhere(mapped, client, raw):
+    titles = set()
+    for path in ("/v1/sessions", f"/v1/sessions/{mapped}/query", f"/v1/sessions/{mapped}/segment",
+                 f"/v1/sessions/{mapped}/render"):
+        r = client.http.post(path, content=raw, headers={"content-type": "application/json"})
+        p = problem_of(r, 400, "body")
+        titles.add((p["title"], p["code"]))
+    assert titles == {("Malformed JSON", "INVALID_ARGUMENT")}
+
+
+def test_row17_empty_body_is_a_missing_body_everywhere(mapped, client):
+    for path in (f"/v1/sessions/{mapped}/query", f"/v1/sessions/{mapped}/segment", f"/v1/sessions/{mapped}/render"):
+        r = client.http.post(path, content=b"", headers={"content-type": "application/json"})
+        p = problem_of(r, 422)
+        assert p["code"] == "INVALID_ARGUMENT" and "required" in p["detail"].lower(), p
