@@ -255,7 +255,7 @@ def test_feed_selected_equals_feed():
 
 
 @pytest.mark.parametrize("body,field", [
-    (b"{not json", ""), (b'{"top_k": -1, "embedding": [1.0]}', "top_k"), (b"{}", ""),
+    (b"{not json", "body"), (b'{"top_k": -1, "embedding": [1.0]}', "top_k"), (b"{}", ""),
     (b'{"embedding": [1.0], "boxes": 99}', "boxes"), (b'{"embedding": [0.0, 0.0]}', "embedding"),
     (b'{"embedding": [[1.0, 2.0], [3.0]]}', "embedding"), (b'{"embedding": []}', "embedding"),
     (b'{"embedding": [1e39, 1.0]}', "embedding"), (b'{"texts": []}', "texts"),
@@ -266,6 +266,7 @@ def test_bad_query_is_a_problem_naming_the_field(server, body, field):
     with httpx.Client(base_url=server.http_url) as h:
         sid = h.post("/v1/sessions", json={}).json()["session_id"]
         r = h.post(f"/v1/sessions/{sid}/query", content=body, headers={"content-type": "application/json"})
-    assert r.status_code == 422 and r.headers["content-type"] == "application/problem+json"
+    malformed = body.startswith(b"{not")   # malformed JSON is 400 on every route (issue 12, row 17)
+    assert r.status_code == (400 if malformed else 422) and r.headers["content-type"] == "application/problem+json"
     problem = r.json()
     assert problem["code"] == "INVALID_ARGUMENT" and problem.get("field", "") == field, problem
