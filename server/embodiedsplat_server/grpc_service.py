@@ -11,6 +11,7 @@ from embodiedsplat_client._proto import ingest_pb2_grpc as pb_grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
+from .auth import ApiKeys
 from .sessions import ServiceError, SessionManager, pb_code
 from .validation import check_create
 
@@ -30,10 +31,10 @@ class ApiKeyInterceptor(grpc.aio.ServerInterceptor):
     """Refuses calls without a valid ``authorization: Bearer <key>`` (health and reflection stay open)."""
 
     def __init__(self, keys: list[str]):
-        self.keys = set(keys)
+        self.keys = ApiKeys(keys)   # digests compared in constant time
 
     async def intercept_service(self, continuation, details):
-        if details.method.startswith(_OPEN) or bearer(details.invocation_metadata) in self.keys:
+        if details.method.startswith(_OPEN) or self.keys.check(bearer(details.invocation_metadata)):
             return await continuation(details)
         handler = await continuation(details)
 

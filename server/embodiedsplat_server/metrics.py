@@ -34,19 +34,36 @@ class Metrics:
             self.stage.labels(stage).observe(float(ms))
         self.queue_wait.observe(wait_ms)
 
-    def collect(self):  # custom collector: gauges read from the session manager at scrape time
+    def collect(self):  # custom collector: aggregates read from the session manager at scrape time
         sessions = GaugeMetricFamily("embodiedsplat_sessions", "Open sessions")
-        gaussians = GaugeMetricFamily("embodiedsplat_gaussians", "Gaussians per session", labels=["session"])
-        depth = GaugeMetricFamily("embodiedsplat_queue_depth", "Queued frames per session", labels=["session"])
-        all_sessions = list(self.manager.sessions.values()) if self.manager is not None else []
-        sessions.add_metric([], len(all_sessions))
-        for s in all_sessions:
-            gaussians.add_metric([s.id], s.num_gaussians)
-            depth.add_metric([s.id], s.queue_depth)
-        yield from (sessions, gaussians, depth)
+        sessions.add_metric([], len(self.manager.sessions) if self.manager is not None else 0)
+        yield sessions
 
     def describe(self):
         return []
 
-    def render(self) -> bytes:
-        return generate_latest(self.registry)
+    def render(self, sessions=None) -> bytes:
+        """The exposition text; per-session gauges (labelled with session ids) only for ``sessions``
+        (the caller decides who may see which: with API keys, the sessions of the key presented)."""
+        text = generate_latest(self.registry)
+        if sessions:
+            per = CollectorRegistry()
+            per.register(_PerSession(list(sessions)))
+            text += generate_latest(per)
+        return text
+
+
+class _PerSession:
+    def __init__(self, sessions):
+        self.sessions = sessions
+
+    def collect(self):
+        gaussians = GaugeMetricFamily("embodiedsplat_gaussians", "Gaussians per session", labels=["session"])
+        depth = GaugeMetricFamily("embodiedsplat_queue_depth", "Queued frames per session", labels=["session"])
+        for s in self.sessions:
+            gaussians.add_metric([s.id], s.num_gaussians)
+            depth.add_metric([s.id], s.queue_depth)
+        yield from (gaussians, depth)
+
+    def describe(self):
+        return []

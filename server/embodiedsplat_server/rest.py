@@ -29,6 +29,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from embodiedsplat.errors import EmbeddingSpaceError, EmbodiedSplatError
 
+from .auth import ApiKeys
 from .batching import QueryBatcher
 from .regions import BOX_MAX_POINTS, boxes_of_points, candidate_count
 from .render_api import add_render_route
@@ -168,12 +169,19 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
         status = 409 if isinstance(exc, EmbeddingSpaceError) else 422
         return problem(status, type(exc).__name__, str(exc))
 
+    keys = ApiKeys.from_settings(settings)
+
+    def bearer_key(authorization: str | None) -> str | None:
+        """The presented key when it is accepted, else None."""
+        key = authorization[7:] if authorization and authorization.startswith("Bearer ") else None
+        return key if keys.check(key) else None
+
     async def api_key(authorization: Annotated[str | None, Header()] = None) -> str | None:
         # async: checked on the event loop, no thread-pool hop per request (it never blocks)
-        if not settings.api_keys:
+        if not keys.enabled:
             return None
-        key = authorization[7:] if authorization and authorization.startswith("Bearer ") else None
-        if key not in settings.api_keys:
+        key = bearer_key(authorization)
+        if key is None:
             raise ServiceError("UNAUTHENTICATED", 401, "missing or invalid API key (Authorization: Bearer <key>)")
         return key
 
@@ -378,9 +386,18 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
         return {"status": "ready", "sessions": len(manager.sessions)}
 
     @app.get("/metrics", tags=["operations"])
-    def metrics_endpoint() -> Response:
+    def metrics_endpoint(authorization: Annotated[str | None, Header()] = None) -> Response:
+        """Prometheus text. With API keys, per-session series only for the sessions of the key presented
+        (none without a key: aggregates only, no session ids)."""
         from prometheus_client import CONTENT_TYPE_LATEST
 
-        return Response(metrics.render() if metrics else b"", media_type=CONTENT_TYPE_LATEST)
+        if metrics is None:
+            return Response(b"", media_type=CONTENT_TYPE_LATEST)
+        if keys.enabled:
+            key = bearer_key(authorization)
+            sessions = manager.list(key) if key is not None else []
+        else:
+            sessions = manager.list(None)
+        return Response(metrics.render(sessions), media_type=CONTENT_TYPE_LATEST)
 
     return app

@@ -319,13 +319,16 @@ class SessionManager:
 
     def get(self, sid: str, api_key: str | None = None) -> Session:
         session = self.sessions.get(sid)
-        if session is None or (self.settings.api_keys and session.owner != key_owner(api_key)):
+        if session is None or not self._visible(session, api_key):
             raise not_found(sid)
         return session
 
+    def _visible(self, session: Session, api_key: str | None) -> bool:
+        # a session created with a key stays that key's, also after a restart without --api-keys
+        return session.owner == key_owner(api_key) if (self.settings.api_keys or session.owner) else True
+
     def list(self, api_key: str | None = None) -> list[Session]:
-        owner = key_owner(api_key)
-        return [s for s in list(self.sessions.values()) if not self.settings.api_keys or s.owner == owner]
+        return [s for s in list(self.sessions.values()) if self._visible(s, api_key)]
 
     def close(self, sid: str, api_key: str | None = None, snapshot: bool = False) -> Session:
         session = self.get(sid, api_key)

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -62,11 +62,21 @@ class Settings(BaseSettings):
     world_bound_m: float = Field(1e4, gt=0, allow_inf_nan=False, description="frames whose pose translation is beyond +-this many "
                                  "metres on an axis are rejected (INVALID_ARGUMENT, field pose)")
     api_keys: list[str] = Field(default_factory=list, description="accepted API keys (empty = auth off)")
+    api_keys_file: Path | None = Field(None, description="file of accepted API keys, one per line (# comments), "
+                                       "added to api_keys (e.g. a mounted secret)")
     cors_origins: list[str] = Field(default_factory=list, description="allowed CORS origins")
     restore: bool = Field(True, description="restore the sessions snapshotted in data_dir at start")
     snapshot_on_shutdown: bool = Field(True, description="snapshot every open session on SIGTERM")
     drain_timeout_s: float = Field(60.0, ge=0, description="longest wait for queues to drain on shutdown")
     log_level: str = Field("info", description="logging level")
+
+    @model_validator(mode="after")
+    def _load_key_file(self):
+        if self.api_keys_file is not None:
+            from .auth import read_key_file
+
+            self.api_keys = list(dict.fromkeys([*self.api_keys, *read_key_file(self.api_keys_file)]))
+        return self
 
     @property
     def snapshot_dir(self) -> Path:

@@ -334,3 +334,71 @@ def test_row17_empty_body_is_a_missing_body_everywhere(mapped, client):
         r = client.http.post(path, content=b"", headers={"content-type": "application/json"})
         p = problem_of(r, 422)
         assert p["code"] == "INVALID_ARGUMENT" and "required" in p["detail"].lower(), p
+
+
+# -- rows 14, 16, 18: API keys ----------------------------------------------------------------------
+def bearer(key: str) -> dict:
+    return {"Authorization": f"Bearer {key}"}
+
+
+def test_row18_keys_from_a_file_and_compared_in_constant_time(tmp_path, monkeypatch):
+    import hmac
+
+    from embodiedsplat_server.auth import ApiKeys
+
+    key_file = tmp_path / "keys.txt"
+    key_file.write_text("# mounted secret\nk-file-1\n\n  k-file-2  \n")
+    st = settings(tmp_path, mapper="noop", api_keys=["k-flag"], api_keys_file=key_file)
+    assert st.api_keys == ["k-flag", "k-file-1", "k-file-2"]
+    calls = []
+    real = hmac.compare_digest
+    monkeypatch.setattr(hmac, "compare_digest", lambda a, b: calls.append(1) or real(a, b))
+    keys = ApiKeys(st.api_keys)
+    for presented, ok in (("k-flag", True), ("k-file-2", True), ("k-file", False), ("", False)):
+        calls.clear()
+        assert keys.check(presented) is ok
+        assert len(calls) == 3          # every digest compared, wherever (and whether) the key matched
+    with ServiceThread(st) as svc:
+        with httpx.Client(base_url=svc.http_url) as h:
+            assert h.get("/v1/sessions", headers=bearer("k-file-2")).status_code == 200
+            assert h.get("/v1/sessions", headers=bearer("k-file-")).status_code == 401
+        with Client(svc.grpc_target, svc.http_url, api_key="k-file-1") as c:
+            assert c.create_session().info().state == "open"
+        with Client(svc.grpc_target, svc.http_url, api_key="k-file-3") as c, pytest.raises(grpc.RpcError) as e:
+            c.create_session()
+        assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED
+    empty = tmp_path / "empty.txt"
+    empty.write_text("# nothing\n")
+    with pytest.raises(ValueError, match="no API keys"):
+        settings(tmp_path, api_keys_file=empty)
+
+
+def test_row14_metrics_show_session_ids_only_to_their_key(tmp_path):
+    with ServiceThread(settings(tmp_path, mapper="noop", api_keys=["k1", "k2"])) as svc, \
+            httpx.Client(base_url=svc.http_url) as h:
+        sid = h.post("/v1/sessions", json={"session_id": "tenant-one-secret"}, headers=bearer("k1")).json()["session_id"]
+        anonymous = h.get("/metrics")
+        assert anonymous.status_code == 200 and "embodiedsplat_sessions 1.0" in anonymous.text
+        assert sid not in anonymous.text and "embodiedsplat_gaussians{" not in anonymous.text
+        assert sid not in h.get("/metrics", headers=bearer("k2")).text
+        assert sid not in h.get("/metrics", headers=bearer("wrong")).text
+        own = h.get("/metrics", headers=bearer("k1")).text
+        assert f'embodiedsplat_gaussians{{session="{sid}"}}' in own
+
+
+def test_row16_a_session_created_with_a_key_stays_owned_after_a_restart_without_keys(tmp_path):
+    with ServiceThread(settings(tmp_path, api_keys=["k1"])) as svc, httpx.Client(base_url=svc.http_url) as h:
+        owned = h.post("/v1/sessions", json={"session_id": "owned"}, headers=bearer("k1"))
+        assert owned.status_code == 201
+    with ServiceThread(settings(tmp_path)) as svc, httpx.Client(base_url=svc.http_url) as h:   # auth off now
+        assert "owned" in svc.manager.sessions                   # restored, but not served to anyone
+        assert h.get("/v1/sessions").json()["sessions"] == []
+        assert h.get("/v1/sessions/owned").status_code == 404
+        assert h.post("/v1/sessions/owned/query", json={"embedding": [1.0] * D}).status_code == 404
+        assert "owned" not in h.get("/metrics").text
+        with Client(svc.grpc_target, svc.http_url) as c, pytest.raises(grpc.RpcError) as e:
+            c.session("owned").info()
+        assert e.value.code() == grpc.StatusCode.NOT_FOUND
+        assert h.post("/v1/sessions", json={"session_id": "open-one"}).status_code == 201   # keyless ones work
+    with ServiceThread(settings(tmp_path, api_keys=["k1"])) as svc, httpx.Client(base_url=svc.http_url) as h:
+        assert [s["session_id"] for s in h.get("/v1/sessions", headers=bearer("k1")).json()["sessions"]] == ["owned"]
