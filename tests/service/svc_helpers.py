@@ -33,3 +33,15 @@ def settings(tmp_path, **kw) -> Settings:
     base = dict(grpc_host="127.0.0.1", grpc_port=0, http_host="127.0.0.1", http_port=0, data_dir=tmp_path,
                 perception="supplied", log_level="warning", drain_timeout_s=60)
     return Settings(**(base | kw))
+
+
+def small_frame(seq: int, pose=None, K=(20.0, 20.0, 8.0, 8.0), feature: int = 0, size: int = 16) -> pb.Frame:
+    """A size x size wire frame 1.5 m from a flat wall, one supplied instance with feature e_feature."""
+    from embodiedsplat_client import encode_frame
+
+    rng = np.random.default_rng(seq)
+    rgb = rng.integers(0, 255, (size, size, 3), dtype=np.uint8)
+    depth = np.full((size, size), 1500, np.uint16)
+    return encode_frame(seq=seq, pose=np.eye(4) if pose is None else pose, intrinsics=K, color=rgb, depth=depth,
+                        instance_ids=np.zeros((size, size), np.int32),
+                        instance_features=np.eye(D, dtype=np.float32)[feature:feature + 1], embedding_space=SPACE)

@@ -12,10 +12,10 @@ import grpc
 import httpx
 import numpy as np
 import pytest
-from embodiedsplat_client import Client, encode_frame, pb
+from embodiedsplat_client import Client, pb
 from embodiedsplat_server.app import ServiceThread
 from PIL import Image
-from svc_helpers import SPACE, D, settings
+from svc_helpers import D, settings, small_frame
 
 from embodiedsplat.io.ply import read_ply
 
@@ -43,12 +43,7 @@ def problem_of(r: httpx.Response, status: int, field: str | None = None) -> dict
 
 
 def frame(seq: int, pose=None, K=(20.0, 20.0, 8.0, 8.0), feature: int = 0) -> pb.Frame:
-    rng = np.random.default_rng(seq)
-    rgb = rng.integers(0, 255, (H, W, 3), dtype=np.uint8)
-    depth = np.full((H, W), 1500, np.uint16)
-    return encode_frame(seq=seq, pose=np.eye(4) if pose is None else pose, intrinsics=K, color=rgb, depth=depth,
-                        instance_ids=np.zeros((H, W), np.int32),
-                        instance_features=np.eye(D, dtype=np.float32)[feature:feature + 1], embedding_space=SPACE)
+    return small_frame(seq, pose, K, feature, size=H)
 
 
 def translated(t) -> np.ndarray:

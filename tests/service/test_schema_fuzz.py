@@ -1,0 +1,78 @@
+"""Schemathesis against the live server's /openapi.json: bounded, seeded, and no answer is a 5xx.
+
+Half of the generated cases are pointed at a real session with a small map, so that the bodies
+reach the handlers (query, segment, render, export) instead of stopping at 404.
+"""
+
+from __future__ import annotations
+
+import zlib
+
+import numpy as np
+import pytest
+
+schemathesis = pytest.importorskip("schemathesis")
+
+from embodiedsplat_client import Client  # noqa: E402
+from embodiedsplat_server.app import ServiceThread  # noqa: E402
+from hypothesis import HealthCheck, Phase, given, seed  # noqa: E402
+from hypothesis.errors import Unsatisfiable  # noqa: E402
+from hypothesis import settings as hsettings  # noqa: E402
+from schemathesis.checks import not_a_server_error  # noqa: E402
+from svc_helpers import settings, small_frame  # noqa: E402
+
+SID = "fuzz-map"
+
+
+@pytest.fixture(scope="module")
+def fuzz_server(tmp_path_factory):
+    # renders bounded so that a generated 4096 x 4096 request is refused, not rasterised for seconds
+    st = settings(tmp_path_factory.mktemp("fuzz"), max_render_pixels=64 * 64, render_memory_mb=16)
+    with ServiceThread(st) as svc, Client(svc.grpc_target, svc.http_url) as c:
+        s = c.create_session(SID)
+        assert s.stream([small_frame(0), small_frame(1, feature=1)]).acks[0].num_gaussians > 0
+        yield svc
+
+
+EXAMPLES = 25   # per operation and generation mode: ~550 requests, bounded and seeded
+
+
+@pytest.mark.parametrize("mode", ["positive", "negative"])
+def test_no_server_errors(fuzz_server, mode):
+    from schemathesis import GenerationMode
+
+    schema = schemathesis.openapi.from_url(f"{fuzz_server.http_url}/openapi.json")
+    operations = [r.ok() for r in schema.get_all_operations()]
+    assert len(operations) >= 10
+    answers: dict[int, int] = {}
+    for op in operations:
+        @given(case=op.as_strategy(generation_mode=GenerationMode(mode)))
+        @seed(20261215)
+        @hsettings(max_examples=EXAMPLES, deadline=None, derandomize=True, database=None,
+                   suppress_health_check=list(HealthCheck), phases=[Phase.explicit, Phase.generate])
+        def run(case):
+            if "sid" in (case.path_parameters or {}) and case.method != "DELETE" and _coin(case):
+                case.path_parameters["sid"] = SID   # reach the handlers, not only the 404 of a random id
+            response = case.call(timeout=60)
+            answers[response.status_code] = answers.get(response.status_code, 0) + 1
+            case.validate_response(response, checks=[not_a_server_error])
+            assert response.status_code < 500, (case.method, case.path, response.status_code, response.text[:500])
+        try:
+            run()
+        except Unsatisfiable:   # nothing to break in e.g. GET /healthz: no negative case exists
+            assert mode == "negative", op.label
+    assert sum(answers.values()) >= len(operations) and not [c for c in answers if c >= 500], answers
+    print(f"{mode}: {sum(answers.values())} requests, statuses {dict(sorted(answers.items()))}")
+
+
+def _coin(case) -> bool:
+    """A stable half of the cases (by their body), without drawing from hypothesis."""
+    return zlib.crc32(repr(case.body).encode("utf-8", "backslashreplace")) % 2 == 0
+
+
+def test_the_fuzzed_session_still_answers(fuzz_server):
+    import httpx
+
+    with httpx.Client(base_url=fuzz_server.http_url, timeout=60) as h:
+        r = h.post(f"/v1/sessions/{SID}/query", json={"embedding": np.eye(8)[0].tolist()})
+        assert r.status_code == 200 and r.json()["queries"][0]["top"], r.text
