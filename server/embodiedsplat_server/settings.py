@@ -50,7 +50,7 @@ class Settings(BaseSettings):
     render_threads: int = Field(2, ge=1, description="renders running at once (more requests wait)")
     render_memory_mb: float = Field(
         1024.0, gt=0, allow_inf_nan=False, description="per-request memory budget of a heatmap / labels render: 4 B x width x height x "
-        "classes x (2 topk + 2) must fit (413 beyond); rgb / depth renders are bounded by max_render_pixels"
+        "(2 classes + 4 topk) must fit (413 beyond); rgb / depth renders are bounded by max_render_pixels"
     )
     max_body_bytes: int = Field(16 * 2**20, ge=1024, description="largest REST request body (413 beyond, "
                                 "before it is parsed)")

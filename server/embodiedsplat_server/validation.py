@@ -98,9 +98,10 @@ def check_create(sid: str, name: str) -> None:
 
 
 def render_bytes(width: int, height: int, classes: int, topk: int) -> int:
-    """Peak bytes of a semantic render: the [H, W, k, C] gathered values and their weighted product
-    (float32 each) and the [H, W, C] result with its encoded copy."""
-    return 4 * width * height * max(classes, 1) * (2 * topk + 2)
+    """Peak bytes of a semantic render: the [H, W, C] float32 result and one gathered [H, W, C] rank
+    (the renderer accumulates the top-k ranks one at a time), plus the [H, W, k] ids (int64) and the raw
+    and renormalised weights (float32). 256 x 256, C = 1024, k = 5: 517 MiB; measured 522 MiB."""
+    return 4 * width * height * (2 * max(classes, 1) + 4 * topk)
 
 
 def check_render_budget(width: int, height: int, classes: int, topk: int, settings: Settings) -> None:
@@ -110,7 +111,7 @@ def check_render_budget(width: int, height: int, classes: int, topk: int, settin
         raise LimitExceeded(
             "classes" if classes > 1 else "width",
             f"{width} x {height} pixels x {max(classes, 1)} classes x top-{topk} needs about {need / 2**20:.0f} MiB "
-            f"(4 B x W x H x C x (2 k + 2)); render fewer pixels, classes or a smaller topk",
+            f"(4 B x W x H x (2 C + 4 k)); render fewer pixels, classes or a smaller topk",
             "render_memory_mb", settings.render_memory_mb, http=413)
 
 

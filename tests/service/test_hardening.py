@@ -287,7 +287,7 @@ def test_row7_every_list_is_capped(mapped, client, server, route, body, field, l
     limit_of(client.http.post(f"/v1/sessions/{mapped}/{route}", json=body), 422, field, limit, value)
 
 
-@pytest.mark.parametrize("side, classes", [(4096, 1024), (256, 1024), (2048, 8)])
+@pytest.mark.parametrize("side, classes", [(4096, 1024), (1024, 256), (4096, 64)])   # 137, 2.2, 9.9 GB
 def test_row8_render_memory_budget(mapped, client, server, side, classes):
     body = camera() | {"mode": "labels", "width": side, "height": side,
                        "intrinsics": {"fx": side * 1.2, "fy": side * 1.2, "cx": side / 2, "cy": side / 2},
@@ -303,7 +303,7 @@ def test_row8_render_memory_budget(mapped, client, server, side, classes):
 
 def test_row8_budget_is_a_setting(mapped, client, server):
     st = server.manager.settings
-    body = camera() | {"mode": "heatmap", "embedding": [1.0] * D, "topk": 16}   # 4 * 256 * 34 B = 34.8 kB
+    body = camera() | {"mode": "heatmap", "embedding": [1.0] * D, "topk": 16}   # 4 B * 256 * (2 + 64) = 66 kB
     old, st.render_memory_mb = st.render_memory_mb, 0.03
     try:
         limit_of(client.http.post(f"/v1/sessions/{mapped}/render", json=body), 413, "width", "render_memory_mb", 0.03)

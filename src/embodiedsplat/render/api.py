@@ -207,8 +207,12 @@ def render(
     wn = w / w.sum(-1, keepdim=True).clamp_min(1e-12)  # renormalised top-k weights
     vals = gaussian_values.to(dev, torch.float32)
     vals = vals[:, None] if vals.ndim == 1 else vals  # [M, C]
-    picked = vals[ids.clamp_min(0)] * (ids >= 0)[..., None]  # [H, W, k, C]
-    values = (wn[..., None] * picked).sum(-2)  # [H, W, C]
+    # one top-k rank at a time: [H, W, C] temporaries, never the [H, W, k, C] gather (k times the memory:
+    # 1024 classes at 256 x 256 with k = 5 were 1.3 GB each for the gather and the weighted product)
+    values = torch.zeros((*ids.shape[:2], vals.shape[1]), dtype=torch.float32, device=dev)  # [H, W, C]
+    for j in range(ids.shape[-1]):
+        idj = ids[..., j]                                                   # [H, W]
+        values.addcmul_(vals[idj.clamp_min(0)], (wn[..., j] * (idj >= 0))[..., None])
     return RenderOutput(out_rgb, depth, alpha, values, ids, w)
 
 
