@@ -33,7 +33,7 @@ from .auth import ApiKeys
 from .batching import QueryBatcher
 from .regions import BOX_MAX_POINTS, boxes_of_points, candidate_count
 from .render_api import add_render_route
-from .sessions import ServiceError, Session, SessionManager
+from .sessions import ServiceError, Session, SessionManager, namespaced
 from .validation import (BodyLimit, BodyTooLarge, LimitExceeded, check_create, check_rows, check_text, check_texts,
                          problem_bytes)
 
@@ -353,8 +353,9 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
         s = map_of(sid, key)
         out_dir = Path(settings.export_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
-        ply = out_dir / f"{sid}.ply"
-        tmp = out_dir / f".{sid}.{secrets.token_hex(4)}.ply"
+        stem = namespaced(s.owner, sid)   # two keys may hold the same id
+        ply = out_dir / f"{stem}.ply"
+        tmp = out_dir / f".{stem}.{secrets.token_hex(4)}.ply"
         with s.lock:
             g = s.mapper.gaussians()
             write_ply(tmp, g)
@@ -365,7 +366,7 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
         if format == "ply":
             return FileResponse(ply, media_type="application/octet-stream", filename=f"{sid}.ply",
                                 headers={"X-Codebook-Size": str(meta["codebook_size"])})
-        zpath = out_dir / f"{sid}.zip"
+        zpath = out_dir / f"{stem}.zip"
         buf = io.BytesIO()
         np.save(buf, codebook)
         with zipfile.ZipFile(zpath, "w", zipfile.ZIP_STORED) as z:

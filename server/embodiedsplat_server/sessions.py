@@ -63,6 +63,12 @@ def key_owner(api_key: str | None) -> str:
     return hashlib.sha256(api_key.encode()).hexdigest()[:16] if api_key else ""
 
 
+def namespaced(owner: str, sid: str) -> str:
+    """Where a session lives: ids are per key, so one key's ids tell nothing about another's (the same id
+    may exist under two keys). Also the stem of its snapshot file ("." is never in an id)."""
+    return f"{owner}.{sid}" if owner else sid
+
+
 @dataclass
 class Work:
     seq: int
@@ -264,7 +270,7 @@ class Session:
                 "session_id": self.id, "name": self.name, "owner": self.owner, "created": self.created,
                 "counters": dict(c.__dict__), "saved": time.time(),
             }
-        return save_snapshot(Path(directory) / f"{self.id}.snap", state, meta)
+        return save_snapshot(Path(directory) / f"{namespaced(self.owner, self.id)}.snap", state, meta)
 
 
 def _jsonable(value):
@@ -310,15 +316,16 @@ class SessionManager:
                 raise ServiceError("RESOURCE_EXHAUSTED", 429,
                                    f"too many sessions ({self.settings.max_sessions} open)")
             sid = sid or secrets.token_hex(6)
-            if sid in self.sessions:
+            owner = key_owner(api_key)
+            if namespaced(owner, sid) in self.sessions:   # only this key's own ids
                 raise ServiceError("ALREADY_EXISTS", 409, f"session {sid!r} already exists", "session_id")
-            session = Session(sid, name, key_owner(api_key), self.mapper_factory(), self)
-            self.sessions[sid] = session
+            session = Session(sid, name, owner, self.mapper_factory(), self)
+            self.sessions[namespaced(owner, sid)] = session
         log.info("session %s created", sid)
         return session
 
     def get(self, sid: str, api_key: str | None = None) -> Session:
-        session = self.sessions.get(sid)
+        session = self.sessions.get(namespaced(key_owner(api_key), sid))
         if session is None or not self._visible(session, api_key):
             raise not_found(sid)
         return session
@@ -337,10 +344,10 @@ class SessionManager:
         if snapshot:
             session.snapshot(self.settings.snapshot_dir)
         else:
-            (self.settings.snapshot_dir / f"{sid}.snap").unlink(missing_ok=True)
+            (self.settings.snapshot_dir / f"{namespaced(session.owner, sid)}.snap").unlink(missing_ok=True)
         session.stop()
         with self.lock:
-            self.sessions.pop(sid, None)
+            self.sessions.pop(namespaced(session.owner, sid), None)
         log.info("session %s closed", sid)
         return session
 
@@ -359,7 +366,7 @@ class SessionManager:
                     session.created = meta.get("created", session.created)
                     for k, v in meta.get("counters", {}).items():
                         setattr(session.counters, k, v)
-                    self.sessions[sid] = session
+                    self.sessions[namespaced(session.owner, sid)] = session
                 restored.append(sid)
                 log.info("session %s restored from %s", sid, path)
             except Exception:  # noqa: BLE001

@@ -386,7 +386,7 @@ def test_row16_a_session_created_with_a_key_stays_owned_after_a_restart_without_
         owned = h.post("/v1/sessions", json={"session_id": "owned"}, headers=bearer("k1"))
         assert owned.status_code == 201
     with ServiceThread(settings(tmp_path)) as svc, httpx.Client(base_url=svc.http_url) as h:   # auth off now
-        assert "owned" in svc.manager.sessions                   # restored, but not served to anyone
+        assert [s.id for s in svc.manager.sessions.values()] == ["owned"]   # restored, but served to nobody
         assert h.get("/v1/sessions").json()["sessions"] == []
         assert h.get("/v1/sessions/owned").status_code == 404
         assert h.post("/v1/sessions/owned/query", json={"embedding": [1.0] * D}).status_code == 404
@@ -397,3 +397,30 @@ def test_row16_a_session_created_with_a_key_stays_owned_after_a_restart_without_
         assert h.post("/v1/sessions", json={"session_id": "open-one"}).status_code == 201   # keyless ones work
     with ServiceThread(settings(tmp_path, api_keys=["k1"])) as svc, httpx.Client(base_url=svc.http_url) as h:
         assert [s["session_id"] for s in h.get("/v1/sessions", headers=bearer("k1")).json()["sessions"]] == ["owned"]
+
+
+def test_row15_ids_are_namespaced_per_key(tmp_path):
+    """k2 creating k1's id gets the answer of a free id (its own session); nothing of k1's is touched."""
+    with ServiceThread(settings(tmp_path, api_keys=["k1", "k2"])) as svc, httpx.Client(base_url=svc.http_url) as h:
+        a = h.post("/v1/sessions", json={"session_id": "same-id", "name": "one"}, headers=bearer("k1"))
+        b = h.post("/v1/sessions", json={"session_id": "same-id", "name": "two"}, headers=bearer("k2"))
+        assert a.status_code == b.status_code == 201
+        again = h.post("/v1/sessions", json={"session_id": "same-id"}, headers=bearer("k1"))
+        assert problem_of(again, 409)["code"] == "ALREADY_EXISTS"     # a key's own ids still clash
+        with Client(svc.grpc_target, svc.http_url, api_key="k2") as c:
+            assert c.session("same-id").stream([small_frame(0)]).acks[0].status == pb.FrameAck.APPLIED
+        one = h.get("/v1/sessions/same-id", headers=bearer("k1")).json()
+        two = h.get("/v1/sessions/same-id", headers=bearer("k2")).json()
+        assert (one["name"], one["frames_processed"]) == ("one", 0) and (two["name"], two["frames_processed"]) == ("two", 1)
+        e1 = h.get("/v1/sessions/same-id/export", headers=bearer("k1"))
+        e2 = h.get("/v1/sessions/same-id/export", headers=bearer("k2"))
+        assert e1.status_code == e2.status_code == 200 and len(e2.content) > len(e1.content)
+        for key in ("k1", "k2"):
+            assert h.post("/v1/sessions/same-id/snapshot", headers=bearer(key)).status_code == 200
+        assert len(list(svc.manager.settings.snapshot_dir.glob("*same-id.snap"))) == 2
+    with ServiceThread(settings(tmp_path, api_keys=["k1", "k2"])) as svc, httpx.Client(base_url=svc.http_url) as h:
+        assert h.get("/v1/sessions/same-id", headers=bearer("k2")).json()["frames_processed"] == 1
+        assert h.delete("/v1/sessions/same-id", headers=bearer("k2")).status_code == 204
+        assert h.get("/v1/sessions/same-id", headers=bearer("k2")).status_code == 404
+        assert h.get("/v1/sessions/same-id", headers=bearer("k1")).json()["name"] == "one"   # k1's is untouched
+        assert len(list(svc.manager.settings.snapshot_dir.glob("*same-id.snap"))) == 1
