@@ -20,6 +20,9 @@ from grpc_reflection.v1alpha import reflection
 from .codec import decode_frame
 from .errors import ServiceError
 from .sessions import FrameResult, FrameStatus, Session, SessionManager
+from .auth import ApiKeys
+from .grpc_guard import DecodeErrorInterceptor
+from .validation import check_create
 
 log = logging.getLogger("embodiedsplat.server")
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Ingest"].full_name
@@ -37,10 +40,10 @@ class ApiKeyInterceptor(grpc.aio.ServerInterceptor):
     """Refuses calls without a valid ``authorization: Bearer <key>`` (health and reflection stay open)."""
 
     def __init__(self, keys: list[str]):
-        self.keys = set(keys)
+        self.keys = ApiKeys(keys)   # digests compared in constant time
 
     async def intercept_service(self, continuation, details):
-        if details.method.startswith(_OPEN) or bearer(details.invocation_metadata) in self.keys:
+        if details.method.startswith(_OPEN) or self.keys.check(bearer(details.invocation_metadata)):
             return await continuation(details)
         handler = await continuation(details)
 
@@ -100,6 +103,7 @@ class IngestServicer(pb_grpc.IngestServicer):
 
     async def CreateSession(self, request, context):
         try:
+            check_create(request.session_id, request.name)
             s = self.manager.create(request.session_id, request.name, self._key(context))
         except ServiceError as exc:
             await _abort(context, exc)
@@ -132,7 +136,8 @@ class IngestServicer(pb_grpc.IngestServicer):
         try:
             self._check_open(session, msg)
             # decoded in the session's decode pool, not on the event loop
-            session.accept(msg.seq, functools.partial(decode_frame, msg, self.manager.settings.max_image_pixels),
+            session.accept(msg.seq, functools.partial(decode_frame, msg, self.manager.settings.max_image_pixels,
+                                                       self.manager.settings.world_bound_m),
                            done)
         except BaseException:
             session.slots.release()
@@ -215,7 +220,7 @@ def build_server(manager: SessionManager, host: str, port: int) -> tuple[grpc.ai
     from embodiedsplat_client.wire import server_options
 
     settings = manager.settings
-    interceptors = [ApiKeyInterceptor(settings.api_keys)] if settings.api_keys else []
+    interceptors = [DecodeErrorInterceptor(SERVICE_NAME)] + ([ApiKeyInterceptor(settings.api_keys)] if settings.api_keys else [])
     server = grpc.aio.server(interceptors=interceptors, options=server_options(settings.max_message_bytes))
     pb_grpc.add_IngestServicer_to_server(IngestServicer(manager), server)
     health_servicer = health.aio.HealthServicer() if hasattr(health, "aio") else health.HealthServicer()

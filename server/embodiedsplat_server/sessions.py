@@ -36,7 +36,7 @@ from .mappers import Mapper, MapperFactory
 from .settings import Settings
 
 log = logging.getLogger("embodiedsplat.server")
-_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")   # fullmatch: "$" also matches before a final newline
 _STOP = object()
 
 
@@ -93,6 +93,12 @@ class FrameResult:
 
 FrameSource = Frame | Callable[[], Frame]
 """A frame, or a decoder that makes one (run in the decode pool; raises FrameError for a bad frame)."""
+
+
+def namespaced(owner: str, sid: str) -> str:
+    """Where a session lives: ids are per key, so one key's ids tell nothing about another's (the same id
+    may exist under two keys). Also the stem of its snapshot file ("." is never in an id)."""
+    return f"{owner}.{sid}" if owner else sid
 
 
 @dataclass
@@ -285,7 +291,7 @@ class Session:
                 "session_id": self.id, "name": self.name, "owner": self.owner, "created": self.created,
                 "counters": dict(c.__dict__), "saved": time.time(),
             }
-        return save_snapshot(Path(directory) / f"{self.id}.snap", state, meta)
+        return save_snapshot(Path(directory) / f"{namespaced(self.owner, self.id)}.snap", state, meta)
 
 
 def _jsonable(value):
@@ -317,7 +323,7 @@ class SessionManager:
     def create(self, sid: str = "", name: str = "", api_key: str | None = None) -> Session:
         if self.draining:
             raise ServiceError("UNAVAILABLE", 503, "server is draining")
-        if sid and not _ID.match(sid):
+        if sid and not _ID.fullmatch(sid):
             raise ServiceError("INVALID_ARGUMENT", 422, f"session id {sid!r} must match [A-Za-z0-9_-]{{1,64}}",
                                "session_id")
         with self.lock:
@@ -325,22 +331,26 @@ class SessionManager:
                 raise ServiceError("RESOURCE_EXHAUSTED", 429,
                                    f"too many sessions ({self.settings.max_sessions} open)")
             sid = sid or secrets.token_hex(6)
-            if sid in self.sessions:
+            owner = key_owner(api_key)
+            if namespaced(owner, sid) in self.sessions:   # only this key's own ids
                 raise ServiceError("ALREADY_EXISTS", 409, f"session {sid!r} already exists", "session_id")
-            session = Session(sid, name, key_owner(api_key), self.mapper_factory(), self)
-            self.sessions[sid] = session
+            session = Session(sid, name, owner, self.mapper_factory(), self)
+            self.sessions[namespaced(owner, sid)] = session
         log.info("session %s created", sid)
         return session
 
     def get(self, sid: str, api_key: str | None = None) -> Session:
-        session = self.sessions.get(sid)
-        if session is None or (self.settings.api_keys and session.owner != key_owner(api_key)):
+        session = self.sessions.get(namespaced(key_owner(api_key), sid))
+        if session is None or not self._visible(session, api_key):
             raise not_found(sid)
         return session
 
+    def _visible(self, session: Session, api_key: str | None) -> bool:
+        # a session created with a key stays that key's, also after a restart without --api-keys
+        return session.owner == key_owner(api_key) if (self.settings.api_keys or session.owner) else True
+
     def list(self, api_key: str | None = None) -> list[Session]:
-        owner = key_owner(api_key)
-        return [s for s in list(self.sessions.values()) if not self.settings.api_keys or s.owner == owner]
+        return [s for s in list(self.sessions.values()) if self._visible(s, api_key)]
 
     def close(self, sid: str, api_key: str | None = None, snapshot: bool = False) -> Session:
         session = self.get(sid, api_key)
@@ -349,10 +359,10 @@ class SessionManager:
         if snapshot:
             session.snapshot(self.settings.snapshot_dir)
         else:
-            (self.settings.snapshot_dir / f"{sid}.snap").unlink(missing_ok=True)
+            (self.settings.snapshot_dir / f"{namespaced(session.owner, sid)}.snap").unlink(missing_ok=True)
         session.stop()
         with self.lock:
-            self.sessions.pop(sid, None)
+            self.sessions.pop(namespaced(session.owner, sid), None)
         log.info("session %s closed", sid)
         return session
 
@@ -371,7 +381,7 @@ class SessionManager:
                     session.created = meta.get("created", session.created)
                     for k, v in meta.get("counters", {}).items():
                         setattr(session.counters, k, v)
-                    self.sessions[sid] = session
+                    self.sessions[namespaced(session.owner, sid)] = session
                 restored.append(sid)
                 log.info("session %s restored from %s", sid, path)
             except Exception:  # noqa: BLE001

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -49,12 +49,35 @@ class Settings(BaseSettings):
         "per live cache slot, plus a float32 copy of a float16 codebook); the answers are the same either way"
     )
     render_threads: int = Field(2, ge=1, description="renders running at once (more requests wait)")
+    render_memory_mb: float = Field(
+        1024.0, gt=0, allow_inf_nan=False, description="per-request memory budget of a heatmap / labels render: 4 B x width x height x "
+        "(2 classes + 4 topk) must fit (413 beyond); rgb / depth renders are bounded by max_render_pixels"
+    )
+    max_body_bytes: int = Field(16 * 2**20, ge=1024, description="largest REST request body (413 beyond, "
+                                "before it is parsed)")
+    max_text_chars: int = Field(1000, ge=1, description="longest query / class text in characters (422 beyond)")
+    max_texts: int = Field(256, ge=1, description="texts per query (422 beyond)")
+    max_classes: int = Field(1024, ge=1, description="class names per segment / labels render (422 beyond)")
+    max_embedding_rows: int = Field(1024, ge=1, description="rows of a raw embedding matrix in query / segment / "
+                                    "render (422 beyond)")
+    world_bound_m: float = Field(1e4, gt=0, allow_inf_nan=False, description="frames whose pose translation is beyond +-this many "
+                                 "metres on an axis are rejected (INVALID_ARGUMENT, field pose)")
     api_keys: list[str] = Field(default_factory=list, description="accepted API keys (empty = auth off)")
+    api_keys_file: Path | None = Field(None, description="file of accepted API keys, one per line (# comments), "
+                                       "added to api_keys (e.g. a mounted secret)")
     cors_origins: list[str] = Field(default_factory=list, description="allowed CORS origins")
     restore: bool = Field(True, description="restore the sessions snapshotted in data_dir at start")
     snapshot_on_shutdown: bool = Field(True, description="snapshot every open session on SIGTERM")
     drain_timeout_s: float = Field(60.0, ge=0, description="longest wait for queues to drain on shutdown")
     log_level: str = Field("info", description="logging level")
+
+    @model_validator(mode="after")
+    def _load_key_file(self):
+        if self.api_keys_file is not None:
+            from .auth import read_key_file
+
+            self.api_keys = list(dict.fromkeys([*self.api_keys, *read_key_file(self.api_keys_file)]))
+        return self
 
     @property
     def snapshot_dir(self) -> Path:
