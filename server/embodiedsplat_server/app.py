@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 import signal
 import socket
 import sys
@@ -15,6 +16,7 @@ import threading
 import uvicorn
 
 from .grpc_service import SERVICE_NAME, build_server
+from .kernel_cache import use_kernel_cache
 from .mappers import EngineMapperFactory, NoopMapperFactory, load_perception
 from .metrics import Metrics
 from .rest import create_app
@@ -33,6 +35,7 @@ class Service:
         self.mapper_factory = mapper_factory
         self.grpc_port = self.http_port = 0
         self._ready = False
+        self.warmup_report = None   # a WarmupReport once the warm-up ran
 
     async def start(self) -> None:
         s = self.settings
@@ -42,7 +45,7 @@ class Service:
             else:
                 if self.perception is None:
                     self.perception = await asyncio.to_thread(load_perception, s.perception, s.device,
-                                                             s.data_dir / "cache")
+                                                             s.cache_path, s.perception_model_path)
                 self.mapper_factory = EngineMapperFactory(s.device, self.perception)
         self.metrics = Metrics()
         self.manager = SessionManager(s, self.mapper_factory, self.perception, self.metrics)
@@ -70,6 +73,8 @@ class Service:
             if self._http_task.done():
                 self._http_task.result()
             await asyncio.sleep(0.01)
+        if s.warm_up:  # /healthz answers meanwhile; /readyz and gRPC health say ready only once warm
+            await self._warm_up()
         from grpc_health.v1 import health_pb2
 
         for name in ("", SERVICE_NAME):
@@ -81,6 +86,16 @@ class Service:
 
         if (warning := unauthenticated_exposure(s)) is not None:
             log.warning("%s", warning)
+
+    async def _warm_up(self) -> None:
+        from .warmup import warm_up
+
+        s = self.settings
+        log.info("warming up (kernel cache %s)", os.environ.get("NUMBA_CACHE_DIR") or "numba's default")
+        report = await asyncio.to_thread(warm_up, s, self.mapper_factory, self.perception)
+        log.info("warm-up done in %.2f s (%s; %d kernel signature(s) compiled or loaded)", report.total_s,
+                 ", ".join(f"{k} {v:.2f} s" for k, v in report.seconds.items()), sum(report.kernels.values()))
+        self.warmup_report = report
 
     async def stop(self, snapshot: bool | None = None) -> None:
         """Graceful stop: refuse new frames, drain the queues, snapshot, then close both servers."""
@@ -153,12 +168,20 @@ class ServiceThread:
 
 def main(argv: list[str] | None = None) -> int:
     settings = parse_args(argv)
+    # the process's kernel cache, before anything compiles (an explicit --cache-dir wins over NUMBA_CACHE_DIR)
+    use_kernel_cache(settings.cache_path / "numba", override="cache_dir" in settings.model_fields_set)
     if settings.torch_threads:
         import torch
 
         torch.set_num_threads(settings.torch_threads)  # the process owns this setting, not the engine
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    asyncio.run(serve(settings))
+    from embodiedsplat.errors import ConfigError
+
+    try:
+        asyncio.run(serve(settings))
+    except ConfigError as exc:  # a setting the service cannot start with (e.g. --perception-model-path)
+        print(f"embodiedsplat-server: error: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -67,19 +67,47 @@ class MapperFactory(Protocol):
     def from_state(self, state: dict) -> Mapper: ...
 
 
-def load_perception(name: str, device: str, cache_dir=None):
+MODEL_BACKENDS = ("clip", "siglip")
+"""Backends that load their weights from ``--perception-model-path`` (a ``save_pretrained`` directory)."""
+
+
+def load_perception(name: str, device: str, cache_dir=None, model_path=None):
     """The perception bundle named by ``--perception`` (None for 'supplied' / 'none').
 
     ConSE backends cache their 1000 class-name embeddings in ``cache_dir`` (when given), which
-    saves encoding them again at every start.
+    saves encoding them again at every start. CLIP / SigLIP load the model saved in ``model_path``
+    (``--perception-model-path``); a missing or unreadable directory is a ConfigError naming it,
+    raised here, at start.
     """
+    from embodiedsplat.errors import ConfigError
+
     if name in ("", "none", "supplied"):
+        if model_path is not None:
+            raise ConfigError("perception_model_path", f"given ({str(model_path)!r}) but --perception {name or 'none'} "
+                              f"loads no model; it is for {' / '.join(MODEL_BACKENDS)}")
         return None
     from embodiedsplat.perception import create_perception
 
-    log.info("loading perception backend %s on %s", name, device)
-    options = {"cache_dir": str(cache_dir)} if cache_dir is not None and name.startswith("conse") else {}
-    return create_perception(name, device=device, **options)
+    options: dict = {}
+    if name in MODEL_BACKENDS:
+        if model_path is None:
+            raise ConfigError("perception_model_path", f"--perception {name} needs --perception-model-path "
+                              "(EMBODIEDSPLAT_PERCEPTION_MODEL_PATH): a local directory holding the model saved "
+                              "with save_pretrained (config.json, weights, tokenizer files)")
+        options["model_path"] = str(model_path)
+    elif model_path is not None:
+        raise ConfigError("perception_model_path", f"given ({str(model_path)!r}) but --perception {name} takes no "
+                          f"model directory; it is for {' / '.join(MODEL_BACKENDS)}")
+    if cache_dir is not None and name.startswith("conse"):
+        options["cache_dir"] = str(cache_dir)
+    log.info("loading perception backend %s on %s%s", name, device,
+             f" from {model_path}" if model_path is not None else "")
+    try:
+        return create_perception(name, device=device, **options)
+    except ConfigError as exc:
+        if exc.field != "model_path":
+            raise
+        raise ConfigError("perception_model_path", str(exc).removeprefix("model_path: ")) from exc
 
 
 class EngineMapperFactory:

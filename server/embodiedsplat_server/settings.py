@@ -56,6 +56,20 @@ class Settings(BaseSettings):
     drain_timeout_s: float = Field(60.0, ge=0, description="longest wait for queues to drain on shutdown")
     log_level: str = Field("info", description="logging level")
 
+    # -- start-up: kernel cache, warm-up, perception weights ------------------------------------
+    cache_dir: Path | None = Field(
+        None, description="compiled numba kernels (numba/) and the perception's text-embedding cache "
+        "(default: <data_dir>/cache; NUMBA_CACHE_DIR, when set, still names the kernel cache unless this is given)"
+    )
+    warm_up: bool = Field(
+        True, description="before /readyz reports ready, run every request path once on a small synthetic map "
+        "(compiles or loads the kernels, so the first real request is as fast as the tenth)"
+    )
+    perception_model_path: Path | None = Field(
+        None, description="clip / siglip: a local directory holding the model saved with save_pretrained "
+        "(required for those backends; nothing is fetched from a hub)"
+    )
+
     @property
     def snapshot_dir(self) -> Path:
         return Path(self.data_dir) / "sessions"
@@ -67,6 +81,11 @@ class Settings(BaseSettings):
     @property
     def max_message_bytes(self) -> int:
         return int(self.max_message_mb * 1024 * 1024)
+
+    @property
+    def cache_path(self) -> Path:
+        """Where compiled kernels and the perception's caches live: ``cache_dir`` or ``<data_dir>/cache``."""
+        return Path(self.cache_dir) if self.cache_dir is not None else Path(self.data_dir) / "cache"
 
 
 def parse_args(argv: list[str] | None = None) -> Settings:
