@@ -8,8 +8,9 @@ ingest goes on while a view renders. Encodings (see docs/service.md, "Render"):
 - ``rgb``: 8-bit RGB PNG.
 - ``depth``: 16-bit grey PNG, millimetres (0 = no depth: accumulated opacity < ``min_alpha``).
 - ``heatmap``: 8-bit RGB PNG, the Turbo colour map of the rendered score (supp. B.2: per pixel the
-  top-k Gaussians by rendering weight, weights renormalised) over ``score_range`` (default: min..max
-  of the covered pixels; the range used is in ``X-Score-Min`` / ``X-Score-Max``); uncovered = black.
+  top-k Gaussians by rendering weight, weights renormalised) over ``score_range`` (default: the 2nd..98th
+  percentile of the covered pixels' scores, see :func:`heatmap_range`; the range used is in
+  ``X-Score-Min`` / ``X-Score-Max``, where it came from in ``X-Score-Range``); uncovered = black.
 - ``labels``: 8-bit (<= 254 classes) or 16-bit grey PNG of class indices: 0 = none / background,
   class i of the request -> i + 1.
 
@@ -81,8 +82,8 @@ class RenderRequest(BaseModel):
         None, min_length=1, max_length=1024, description="labels: [C, D] class vectors instead of names"
     )
     score_range: tuple[float, float] | None = Field(
-        None, description="heatmap: scores mapped to the ends of the colour map (default: min..max over "
-        "the covered pixels)"
+        None, description="heatmap: scores mapped to the ends of the colour map (default: the 2nd..98th "
+        "percentile of the covered pixels' scores; headers X-Score-Min / X-Score-Max / X-Score-Range)"
     )
     background: tuple[float, float, float] = Field((0.0, 0.0, 0.0), description="rgb: background colour in [0, 1]")
     min_alpha: float = Field(0.5, ge=0.0, le=1.0, description="pixels with less accumulated opacity are "
@@ -132,6 +133,29 @@ def check_request(body: RenderRequest, max_pixels: int) -> tuple[torch.Tensor, I
     return pose, Intrinsics(k.fx, k.fy, k.cx, k.cy)
 
 
+HEATMAP_PERCENTILES = (2.0, 98.0)
+"""Default heatmap range: these percentiles of the covered pixels' scores. Min..max let a few outlier
+pixels set the ends of the colour map, so the bulk of a view (99% of the pixels of a 7-Scenes view
+within a fifth of the range) came out one flat colour."""
+
+
+def heatmap_range(scores: np.ndarray, requested: tuple[float, float] | None = None
+                  ) -> tuple[tuple[float, float], str]:
+    """((lo, hi), source) mapped to the ends of the heatmap colour map, for the covered pixels'
+    ``scores`` [N] float32: the request's ``score_range`` when given ("request"), else the
+    :data:`HEATMAP_PERCENTILES` of the scores ("percentiles-2-98"), widened to min..max when those
+    coincide (a near-constant view, "min-max"); (0, 1) when no pixel is covered ("none")."""
+    if requested is not None:
+        return (float(requested[0]), float(requested[1])), "request"
+    if scores.size == 0:
+        return (0.0, 1.0), "none"
+    lo, hi = (float(v) for v in np.percentile(scores, HEATMAP_PERCENTILES))
+    if hi > lo:
+        p0, p1 = HEATMAP_PERCENTILES
+        return (lo, hi), f"percentiles-{p0:g}-{p1:g}"
+    return (float(scores.min()), float(scores.max())), "min-max"
+
+
 def _png(array: np.ndarray) -> bytes:
     from PIL import Image
 
@@ -157,15 +181,11 @@ def encode(body: RenderRequest, out, n_classes: int = 0) -> tuple[np.ndarray, np
     covered &= (out.topk_ids[..., 0] >= 0).cpu().numpy()
     if body.mode == "heatmap":
         raw = np.where(covered, values[..., 0], np.nan).astype(np.float32)  # [H, W], NaN = uncovered
-        if body.score_range is not None:
-            lo, hi = body.score_range
-        elif covered.any():
-            lo, hi = float(np.nanmin(raw)), float(np.nanmax(raw))
-        else:
-            lo, hi = 0.0, 1.0
+        (lo, hi), source = heatmap_range(raw[covered], body.score_range)
         x = (np.nan_to_num(raw, nan=lo) - lo) / max(hi - lo, 1e-12)
         img = np.where(covered[..., None], turbo(x), 0).astype(np.uint8)
-        headers |= {"X-Score-Min": f"{lo:.6g}", "X-Score-Max": f"{hi:.6g}", "X-Colormap": "turbo"}
+        headers |= {"X-Score-Min": f"{lo:.6g}", "X-Score-Max": f"{hi:.6g}", "X-Score-Range": source,
+                    "X-Colormap": "turbo"}
         return raw, img, headers
     # labels: class i -> i + 1, 0 = none (uncovered, or no Gaussian with semantics among the top-k)
     dtype = np.uint8 if n_classes <= 254 else np.uint16

@@ -102,13 +102,16 @@ def test_heatmap_follows_the_supplied_semantics(kitchen, client):
     assert raw.shape == (H, W) and raw.dtype == np.float32
     covered = np.isfinite(raw)
     assert covered.mean() > 0.6 and (np.abs(raw[covered]) <= 1 + 1e-5).all()
-    assert np.nanmin(raw) == pytest.approx(lo, abs=1e-5) and np.nanmax(raw) == pytest.approx(hi, abs=1e-5)
+    # the default range: the 2nd..98th percentile of the covered pixels (outliers do not set the ends)
+    p2, p98 = np.percentile(raw[covered], [2, 98])
+    assert (lo, hi) == (pytest.approx(p2, abs=1e-5), pytest.approx(p98, abs=1e-5))
+    assert png.headers["x-score-range"] == "percentiles-2-98"
     (tl, *others) = [np.nanmean(q) for q in quadrants(raw)]
     assert tl > 0.8 and max(others) < 0.3, (tl, others)   # e_0 lives in the top-left instance
     assert (png.image[~covered] == 0).all()
     # a fixed score range; msgpack carries the same array
     fixed = s.render(**camera(frame), mode="heatmap", embedding=np.eye(D)[0], score_range=(0.0, 1.0))
-    assert fixed.score_range == (0.0, 1.0)
+    assert fixed.score_range == (0.0, 1.0) and fixed.headers["x-score-range"] == "request"
     r = client.http.post(f"/v1/sessions/{sid}/render", json=body(frame, mode="heatmap", embedding=[1.0] + [0.0] * 7),
                          headers={"Accept": "application/vnd.msgpack"})
     m = msgpack.unpackb(r.content)
