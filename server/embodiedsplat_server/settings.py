@@ -25,7 +25,8 @@ class Settings(BaseSettings):
     device: str = Field("cpu", description="torch device of the maps (one process per GPU)")
     perception: str = Field(
         "conse-dense", description="perception backend for frames without supplied perception "
-        "(conse-dense, conse-crops, clip, supplied; 'supplied' = none, frames must carry perception)"
+        "(conse-dense, conse-crops, clip, siglip, supplied; 'supplied' = none, frames must carry perception; "
+        "clip / siglip need --perception-model-path)"
     )
     mapper: Literal["engine", "noop"] = Field("engine", description="'noop' skips mapping (ingest benchmarks)")
     max_sessions: int = Field(16, ge=1, description="open sessions at most (RESOURCE_EXHAUSTED beyond)")
