@@ -56,7 +56,7 @@ class TimedServer(ServerProcess):
 def first_minute(svc, frames) -> dict:
     """A new user's first requests on a freshly ready server (client-side wall times, ms)."""
     out: dict = {}
-    with Client(svc.grpc_target, svc.http_url) as c:
+    with Client(svc.grpc_target, svc.http_url, timeout=900) as c:   # a cold first query can take minutes
         s = c.create_session()
         first = s.stream(frames[:1])
         out["first_frame_ms"] = round(first.acks[0].processing_ms, 1)

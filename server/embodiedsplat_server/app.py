@@ -141,7 +141,7 @@ class ServiceThread:
 
     def __enter__(self) -> ServiceThread:
         self._thread.start()
-        asyncio.run_coroutine_threadsafe(self.service.start(), self.loop).result(120)
+        asyncio.run_coroutine_threadsafe(self.service.start(), self.loop).result(900)  # a cold warm-up compiles
         return self
 
     @property
