@@ -182,9 +182,12 @@ def warm_up(settings: Settings, mapper_factory, perception=None) -> WarmupReport
     before = compiled_signatures()
     with tempfile.TemporaryDirectory(prefix="embodiedsplat-warmup-") as scratch:
         # the service's limits and map settings; its own directory, one session, no keys, no restore
-        s = settings.model_copy(update={"data_dir": Path(scratch), "max_sessions": 1, "restore": False,
-                                        "snapshot_on_shutdown": False, "api_keys": [], "session_memory_mb": 0.0,
-                                        "cors_origins": []})
+        # (and room for its own frames and views, whatever the service's caps are)
+        s = settings.model_copy(update={
+            "data_dir": Path(scratch), "max_sessions": 1, "restore": False, "snapshot_on_shutdown": False,
+            "api_keys": [], "session_memory_mb": 0.0, "cors_origins": [],
+            "max_image_pixels": max(settings.max_image_pixels, WIDTH * HEIGHT),
+            "max_render_pixels": max(settings.max_render_pixels, WIDTH * HEIGHT // 16)})
         manager = SessionManager(s, mapper_factory, perception, metrics=None)
         try:
             t = time.perf_counter()
