@@ -6,7 +6,8 @@ Each row is one ``python -m embodiedsplat_server`` process on free loopback port
 
 - ``ready_s``: from starting the process to the first ``/readyz`` 200 (polled every 50 ms).
 - then, as a new user's first minute: one 7-Scenes frame (``first_frame_ms``: the ack's server
-  processing time) and ``--frames`` - 1 more (quadrant supplied perception, as bench/service.py),
+  processing time; a session's first frame is a keyframe) and ``--frames`` - 1 more
+  (``later_keyframe_ms_median``: their keyframes; quadrant supplied perception, as bench/service.py),
   ten queries (one embedding, top_k 10, 3 boxes: ``query_1_ms`` / ``query_10_ms`` client-side
   latency) and ten 640x480 renders at a keyframe pose, RGB then heatmap (``render_1_ms`` ...).
 
@@ -58,10 +59,11 @@ def first_minute(svc, frames) -> dict:
     out: dict = {}
     with Client(svc.grpc_target, svc.http_url, timeout=900) as c:   # a cold first query can take minutes
         s = c.create_session()
-        first = s.stream(frames[:1])
+        first = s.stream(frames[:1])                 # a session's first frame is always a keyframe
         out["first_frame_ms"] = round(first.acks[0].processing_ms, 1)
         rest = s.stream(frames[1:])
-        out["frame_ms_median"] = round(float(np.median([a.processing_ms for a in rest.acks])), 1)
+        later = [a.processing_ms for a in rest.acks if a.keyframe]
+        out["later_keyframe_ms_median"] = round(float(np.median(later)), 1) if later else float("nan")
         e = np.eye(DIM, dtype=np.float32)
         lat = []
         for i in range(10):
@@ -98,6 +100,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     frames = _with_perception(_frames(args.frames), dim=DIM)
     rows = []
+    load = machine_info().get("loadavg_1min")
     with tempfile.TemporaryDirectory() as root:
         root = Path(root)
         for name, cache, warm_up in (("cold cache, warm-up", "a", True), ("warm cache, warm-up", "a", True),
@@ -107,7 +110,8 @@ def main(argv=None) -> int:
     keys = [k for k in rows[0] if k not in ("config", "warm_up")]
     print_table([[r["config"]] + [r[k] for k in keys] for r in rows], ["config"] + keys)
     if args.json:
-        write_json(args.json, {"machine": machine_info(), "frames": frame_source(), "rows": rows})
+        write_json(args.json, {"machine": machine_info(), "loadavg_1min_at_start": load, "frames": frame_source(),
+                               "rows": rows})
     return 0
 
 
