@@ -73,8 +73,8 @@ def wall_pose(i: int) -> np.ndarray:
 
 
 def synthetic_frames(with_perception: bool, seed: int = 0):
-    """Encoded wire frames (``pb.Frame``) of a textured wall at 1.5-2.5 m: raw RGB8 colour, 16-bit PNG
-    depth in mm (the decoder's PNG and millimetre paths), and, ``with_perception``, supplied
+    """Encoded wire frames (``pb.Frame``) of a textured wall at 1.6-2.4 m: JPEG or raw RGB8 colour, 16-bit
+    PNG depth in mm (the decoder's PNG and millimetre paths), and, ``with_perception``, supplied
     instances (image quadrants) with random unit features."""
     from PIL import Image
 
@@ -90,6 +90,10 @@ def synthetic_frames(with_perception: bool, seed: int = 0):
         buf = io.BytesIO()
         Image.fromarray(depth_mm).save(buf, format="PNG")
         color = (rng.random((HEIGHT, WIDTH, 3)) * 80 + np.stack([u, v, u + v], -1) % 176).astype(np.uint8)
+        if i % 2 == 0:  # JPEG as most clients send (the 7-Scenes reader too), raw RGB8 for the others
+            jpeg = io.BytesIO()
+            Image.fromarray(color).save(jpeg, format="JPEG", quality=90)
+            color = jpeg.getvalue()
         extra = {}
         if with_perception:
             ids = (u >= WIDTH // 2).astype(np.int32) + 2 * (v >= HEIGHT // 2).astype(np.int32)  # [H, W] 4 quadrants
