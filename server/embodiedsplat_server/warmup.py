@@ -200,7 +200,7 @@ def warm_up(settings: Settings, mapper_factory, perception=None) -> WarmupReport
             report.seconds["ingest"] = time.perf_counter() - t
             session = manager.get(SESSION_ID)
             report.num_gaussians = session.num_gaussians
-            dim = session.mapper.feature_dim
+            dim = getattr(session.mapper, "feature_dim", None)   # (a custom mapper may not say)
             if dim:  # a map without semantics (a mapper that keeps none) has nothing to query
                 quiet = [logging.getLogger(n) for n in ("httpx", "httpx2")]  # no request log lines for these
                 levels = [q.level for q in quiet]
