@@ -38,10 +38,15 @@ from embodiedsplat_server.settings import Settings
 from embodiedsplat.datasets import default_data_root
 
 
+KERNEL_CACHE = Path(tempfile.gettempdir()) / "embodiedsplat-bench-cache"
+"""One kernel cache for every benchmark server process (each has its own temporary data dir, whose
+default cache would be empty: every start would compile the kernels again in its warm-up)."""
+
+
 def _settings(tmp, **kw) -> Settings:
     return Settings(**{"grpc_host": "127.0.0.1", "grpc_port": 0, "http_host": "127.0.0.1", "http_port": 0,
                        "data_dir": tmp, "perception": "supplied", "log_level": "warning", "restore": False,
-                       "snapshot_on_shutdown": False, "queue_size": 32} | kw)
+                       "snapshot_on_shutdown": False, "queue_size": 32, "cache_dir": KERNEL_CACHE} | kw)
 
 
 class ServerProcess:
