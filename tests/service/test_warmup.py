@@ -23,9 +23,10 @@ from svc_helpers import settings
 
 # Run in a fresh interpreter (the test process has compiled kernels for other tests already): start a
 # service (warm-up on), count the compiled signatures at ready, send the requests a new user sends
-# first (7-Scenes frames over gRPC, queries, a segmentation, renders, exports), count again.
+# first (7-Scenes frames over gRPC, queries, a segmentation, renders), count again.
 PROBE = r"""
 import json, sys
+import numpy as np
 from embodiedsplat_client import Client, iter_dataset
 from embodiedsplat_server.app import ServiceThread
 from embodiedsplat_server.kernel_cache import compiled_signatures
