@@ -25,7 +25,8 @@ class Settings(BaseSettings):
     device: str = Field("cpu", description="torch device of the maps (one process per GPU)")
     perception: str = Field(
         "conse-dense", description="perception backend for frames without supplied perception "
-        "(conse-dense, conse-crops, clip, supplied; 'supplied' = none, frames must carry perception)"
+        "(conse-dense, conse-crops, clip, siglip, supplied; 'supplied' = none, frames must carry perception; "
+        "clip / siglip need --perception-model-path)"
     )
     mapper: Literal["engine", "noop"] = Field("engine", description="'noop' skips mapping (ingest benchmarks)")
     max_sessions: int = Field(16, ge=1, description="open sessions at most (RESOURCE_EXHAUSTED beyond)")
@@ -71,6 +72,20 @@ class Settings(BaseSettings):
     drain_timeout_s: float = Field(60.0, ge=0, description="longest wait for queues to drain on shutdown")
     log_level: str = Field("info", description="logging level")
 
+    # -- start-up: kernel cache, warm-up, perception weights ------------------------------------
+    cache_dir: Path | None = Field(
+        None, description="compiled numba kernels (numba/) and the perception's text-embedding cache "
+        "(default: <data_dir>/cache; NUMBA_CACHE_DIR, when set, still names the kernel cache unless this is given)"
+    )
+    warm_up: bool = Field(
+        True, description="before /readyz reports ready, run every request path once on a small synthetic map "
+        "(compiles or loads the kernels, so the first real request is as fast as the tenth)"
+    )
+    perception_model_path: Path | None = Field(
+        None, description="clip / siglip: a local directory holding the model saved with save_pretrained "
+        "(required for those backends; nothing is fetched from a hub)"
+    )
+
     @model_validator(mode="after")
     def _load_key_file(self):
         if self.api_keys_file is not None:
@@ -90,6 +105,11 @@ class Settings(BaseSettings):
     @property
     def max_message_bytes(self) -> int:
         return int(self.max_message_mb * 1024 * 1024)
+
+    @property
+    def cache_path(self) -> Path:
+        """Where compiled kernels and the perception's caches live: ``cache_dir`` or ``<data_dir>/cache``."""
+        return Path(self.cache_dir) if self.cache_dir is not None else Path(self.data_dir) / "cache"
 
 
 def parse_args(argv: list[str] | None = None) -> Settings:

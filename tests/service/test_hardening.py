@@ -225,7 +225,14 @@ def test_row5_export_of_an_empty_session_is_a_valid_empty_file(client, tmp_path)
     assert r.status_code == 200
     (tmp_path / "e.ply").write_bytes(r.content)
     table = read_ply(tmp_path / "e.ply")
+    assert table.shape == (0,) and {"x", "opacity", "rot_0"} <= set(table.dtype.names)
+    r = client.http.get(f"/v1/sessions/{s.id}/export", params={"format": "ply", "semantics": "true"})
+    assert r.status_code == 200
+    (tmp_path / "s.ply").write_bytes(r.content)
+    table = read_ply(tmp_path / "s.ply")
     assert table.shape == (0,) and {"x", "opacity", "sem_idx_0"} <= set(table.dtype.names)
+    r = client.http.get(f"/v1/sessions/{s.id}/export", params={"format": "splat"})
+    assert r.status_code == 200 and r.content == b""
     r = client.http.get(f"/v1/sessions/{s.id}/export", params={"format": "zip"})
     assert r.status_code == 200
     with zipfile.ZipFile(io.BytesIO(r.content)) as z:
