@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import signal
 import socket
@@ -14,6 +15,7 @@ import threading
 
 import uvicorn
 
+from .codec import decode_record
 from .grpc_service import SERVICE_NAME, build_server
 from .mappers import EngineMapperFactory, NoopMapperFactory, load_perception
 from .metrics import Metrics
@@ -45,13 +47,16 @@ class Service:
                                                              s.data_dir / "cache")
                 self.mapper_factory = EngineMapperFactory(s.device, self.perception)
         self.metrics = Metrics()
-        self.manager = SessionManager(s, self.mapper_factory, self.perception, self.metrics)
+        # the frame log stores frames as received; recovery decodes them with the gRPC layer's decoder
+        self.manager = SessionManager(s, self.mapper_factory, self.perception, self.metrics,
+                                      decode_record=functools.partial(decode_record, max_pixels=s.max_image_pixels))
         self.metrics.manager = self.manager
         s.snapshot_dir.mkdir(parents=True, exist_ok=True)
         if s.restore:
             restored = await asyncio.to_thread(self.manager.restore_all)
             if restored:
                 log.info("restored %d session(s): %s", len(restored), ", ".join(restored))
+        self.manager.start_snapshotter()
         self.grpc, self.grpc_port, self.health = build_server(self.manager, s.grpc_host, s.grpc_port)
         await self.grpc.start()
         # IPPROTO_TCP explicitly: asyncio sets TCP_NODELAY on accepted connections only for sockets whose

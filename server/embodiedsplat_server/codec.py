@@ -124,3 +124,14 @@ def decode_frame(msg: pb.Frame, max_pixels: int = 4096 * 4096) -> Frame:
         feats = _raw("perception.features", p.features, "<f4", (p.num_instances, p.dim))
         space = p.embedding_space or None
     return Frame(rgb, depth, intr, pose, float(msg.timestamp), ids, feats, space)
+
+
+def decode_record(data: bytes, max_pixels: int = 4096 * 4096) -> Frame:
+    """A frame log record (a Frame message's bytes as received) -> validated engine frame (recovery)."""
+    from google.protobuf.message import DecodeError
+
+    try:
+        msg = pb.Frame.FromString(data)
+    except DecodeError as exc:
+        raise FrameError("frame", f"not a Frame message ({exc})") from None
+    return decode_frame(msg, max_pixels)

@@ -10,12 +10,15 @@ from __future__ import annotations
 import asyncio
 import functools
 import logging
+from dataclasses import dataclass
 
 import grpc
 from embodiedsplat_proto import ingest_pb2 as pb
 from embodiedsplat_proto import ingest_pb2_grpc as pb_grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
+
+from google.protobuf.message import DecodeError
 
 from .codec import decode_frame
 from .errors import ServiceError
@@ -73,8 +76,46 @@ def frame_ack(r: FrameResult) -> pb.FrameAck:
         seq=r.seq, status=_ACK_STATUS[r.status], code=pb_code(r.code) if r.code else 0, field=r.field,
         error=r.error, keyframe=r.keyframe, queue_depth=r.queue_depth, num_gaussians=r.num_gaussians,
         codebook_size=r.codebook_size, frames_processed=r.frames_processed, processing_ms=r.processing_ms,
-        queue_wait_ms=r.queue_wait_ms,
+        queue_wait_ms=r.queue_wait_ms, durable=r.durable,
     )
+
+
+@dataclass(frozen=True)
+class Received:
+    """A frame message as it came off the wire: its bytes (what the session's frame log stores) and
+    their parse (``msg`` None when the bytes are not a Frame message)."""
+
+    raw: bytes
+    msg: pb.Frame | None
+    error: str = ""
+
+    @classmethod
+    def parse(cls, raw: bytes) -> Received:   # the request deserializer of AddFrame / StreamFrames
+        try:
+            return cls(raw, pb.Frame.FromString(raw))
+        except DecodeError as exc:
+            return cls(raw, None, f"not a Frame message ({exc})")
+
+    def frame(self) -> pb.Frame:
+        if self.msg is None:
+            raise ServiceError("INVALID_ARGUMENT", 422, self.error)
+        return self.msg
+
+
+def add_ingest_servicer(servicer: IngestServicer, server) -> None:
+    """``ingest_pb2_grpc.add_IngestServicer_to_server``, except that frames arrive as :class:`Received`
+    (their bytes kept) instead of parsed messages."""
+    unary, f = grpc.unary_unary_rpc_method_handler, pb.SessionInfo.SerializeToString
+    handlers = {
+        "CreateSession": unary(servicer.CreateSession, pb.CreateSessionRequest.FromString, f),
+        "GetSession": unary(servicer.GetSession, pb.GetSessionRequest.FromString, f),
+        "CloseSession": unary(servicer.CloseSession, pb.CloseSessionRequest.FromString, f),
+        "StreamFrames": grpc.stream_stream_rpc_method_handler(servicer.StreamFrames, Received.parse,
+                                                              pb.FrameAck.SerializeToString),
+        "AddFrame": unary(servicer.AddFrame, Received.parse, pb.FrameAck.SerializeToString),
+    }
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(SERVICE_NAME, handlers),))
+    server.add_registered_method_handlers(SERVICE_NAME, handlers)
 
 
 def session_info(s: Session) -> pb.SessionInfo:
@@ -118,8 +159,8 @@ class IngestServicer(pb_grpc.IngestServicer):
             await _abort(context, exc)
         return session_info(s)
 
-    async def _admit(self, session, msg, loop) -> asyncio.Future:
-        """Queue ``msg`` on ``session`` (a slot is held); the future resolves to its :class:`FrameResult`."""
+    async def _admit(self, session, received: Received, loop) -> asyncio.Future:
+        """Queue a frame on ``session`` (a slot is held); the future resolves to its :class:`FrameResult`."""
         fut = loop.create_future()
 
         def resolve(result):
@@ -130,10 +171,11 @@ class IngestServicer(pb_grpc.IngestServicer):
             loop.call_soon_threadsafe(resolve, result)
 
         try:
+            msg = received.frame()
             self._check_open(session, msg)
-            # decoded in the session's decode pool, not on the event loop
+            # decoded in the session's decode pool, not on the event loop; the bytes go to the frame log
             session.accept(msg.seq, functools.partial(decode_frame, msg, self.manager.settings.max_image_pixels),
-                           done)
+                           done, record=received.raw)
         except BaseException:
             session.slots.release()
             raise
@@ -150,14 +192,15 @@ class IngestServicer(pb_grpc.IngestServicer):
     async def AddFrame(self, request, context):
         loop = asyncio.get_running_loop()
         try:
-            session = self.manager.get(request.session_id, self._key(context))
+            session = self.manager.get(request.frame().session_id, self._key(context))
             await session.slots.acquire()
             result = await (await self._admit(session, request, loop))
         except ServiceError as exc:
             await _abort(context, exc)
         if result.status is FrameStatus.REJECTED:
             code = {"INVALID_ARGUMENT": grpc.StatusCode.INVALID_ARGUMENT,
-                    "RESOURCE_EXHAUSTED": grpc.StatusCode.RESOURCE_EXHAUSTED}.get(result.code, grpc.StatusCode.INTERNAL)
+                    "RESOURCE_EXHAUSTED": grpc.StatusCode.RESOURCE_EXHAUSTED,
+                    "UNAVAILABLE": grpc.StatusCode.UNAVAILABLE}.get(result.code, grpc.StatusCode.INTERNAL)
             await context.abort(code, result.error)
         return frame_ack(result)
 
@@ -178,7 +221,7 @@ class IngestServicer(pb_grpc.IngestServicer):
                     except StopAsyncIteration:
                         break
                     if session is None:
-                        session = self.manager.get(msg.session_id, key)
+                        session = self.manager.get(msg.frame().session_id, key)
                         await session.slots.acquire()
                         held = True
                     held = False                          # _admit owns the slot from here on
@@ -217,7 +260,7 @@ def build_server(manager: SessionManager, host: str, port: int) -> tuple[grpc.ai
     settings = manager.settings
     interceptors = [ApiKeyInterceptor(settings.api_keys)] if settings.api_keys else []
     server = grpc.aio.server(interceptors=interceptors, options=server_options(settings.max_message_bytes))
-    pb_grpc.add_IngestServicer_to_server(IngestServicer(manager), server)
+    add_ingest_servicer(IngestServicer(manager), server)
     health_servicer = health.aio.HealthServicer() if hasattr(health, "aio") else health.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     reflection.enable_server_reflection(

@@ -169,9 +169,9 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
     @app.post("/v1/sessions/{sid}/snapshot", tags=["sessions"])
     def snapshot(sid: str, key: Key) -> dict:
         s = session_of(sid, key)
-        path = s.snapshot(settings.snapshot_dir)
+        path = s.snapshot()   # returns once the snapshot is durable; never waits for the queue
         return {"session_id": sid, "path": str(path), "bytes": path.stat().st_size,
-                "frames_processed": s.counters.frames_processed}
+                "frames_processed": s.counters.frames_processed, "applied_seq": s.snapshot_seq}
 
     # -- semantics ----------------------------------------------------------------------------
     batchers: weakref.WeakKeyDictionary[Session, QueryBatcher] = weakref.WeakKeyDictionary()

@@ -16,27 +16,37 @@ import asyncio
 import collections
 import concurrent.futures as cf
 import enum
+import functools
 import hashlib
+import json
 import logging
+import os
 import queue
 import re
 import secrets
+import shutil
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import torch
+
 from embodiedsplat.errors import EmbeddingSpaceError, FrameError
 from embodiedsplat.frame import Frame
-from embodiedsplat.io.snapshot import load_snapshot, read_snapshot_meta, save_snapshot
+from embodiedsplat.io.snapshot import save_snapshot
 
 from .errors import FrameTooLarge, ServiceError
+from .framelog import FrameLog, LogWriteError
 from .mappers import Mapper, MapperFactory
 from .settings import Settings
 
 log = logging.getLogger("embodiedsplat.server")
-_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")   # always fullmatch: "$" would accept a trailing newline
+SNAPSHOT_NAME = re.compile(r"snap-(\d{20})\.snap")   # snap-<applied seq + 1>.snap
+SESSION_FILE = "session.json"
+LOG_DIR = "log"
 _STOP = object()
 
 
@@ -86,6 +96,7 @@ class FrameResult:
     frames_processed: int = 0
     processing_ms: float = 0.0
     queue_wait_ms: float = 0.0
+    durable: bool = False       # the frame's log record is on disk under --fsync always / batch
 
     def reject(self, code: str, field: str, error: str) -> None:
         self.status, self.code, self.field, self.error = FrameStatus.REJECTED, code, field, error
@@ -101,6 +112,7 @@ class Work:
     decoded: cf.Future                      # -> embodiedsplat.Frame (or raises FrameError)
     enqueued: float
     done: Callable[[FrameResult], None]     # thread-safe
+    record: bytes | None = None             # the frame's bytes as received: what the frame log stores
 
 
 @dataclass
@@ -109,27 +121,57 @@ class Counters:
     frames_processed: int = 0
     frames_rejected: int = 0
     keyframes: int = 0
-    last_seq: int = -1
+    last_seq: int = -1          # the last frame applied (or refused for good) and durable: the resume point
     last_error: str = ""
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Counters:
+        """Counters read from disk, validated (StateError-free: ValueError on a bad field)."""
+        c = cls()
+        for name in ("frames_received", "frames_processed", "frames_rejected", "keyframes", "last_seq"):
+            v = d.get(name, getattr(c, name))
+            if type(v) is not int or v < -1 or v > 2**62:
+                raise ValueError(f"counter {name} is {v!r}, expected an integer")
+            setattr(c, name, v)
+        c.last_error = str(d.get("last_error", ""))[:1000]
+        return c
 
 
 class Session:
-    def __init__(self, sid: str, name: str, owner: str, mapper: Mapper, manager: SessionManager):
+    """One map, its queue and worker, and (when it has a directory) its frame log and snapshots.
+
+    Three sequence numbers: ``accepted_seq`` (the last frame admitted to the queue; a new frame must be
+    after it), ``applied_seq`` (the last frame the worker finished: what a snapshot holds) and
+    ``counters.last_seq`` (applied *and* durable: what a client resumes after).
+    """
+
+    def __init__(self, sid: str, name: str, owner: str, mapper: Mapper, manager: SessionManager,
+                 directory: Path | None = None, log: FrameLog | None = None, last_seq: int = -1):
         self.id, self.name, self.owner = sid, name, owner
         self.mapper = mapper
         self.manager = manager
+        self.directory = directory
+        self.log = log
         self.lock = threading.RLock()          # held by the writer per frame and by readers
         self.seq_lock = threading.Lock()
-        self.counters = Counters()
+        self.counters = Counters(last_seq=last_seq)
+        self.accepted_seq = self.applied_seq = last_seq
         self.state = "open"
         self.created = time.time()
         self.memory_bytes = 0
+        self.recovery: dict = {}
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._depth = 0
+        self._unanswered = 0                            # accepted, not answered yet (queued or awaiting fsync)
+        self._log_failed: LogWriteError | None = None   # refuse the queued frames after a failed append
         self._processed_times: collections.deque[float] = collections.deque(maxlen=64)
         self.slots = asyncio.Semaphore(manager.settings.queue_size)   # bound to the service loop
         self._idle = threading.Event()
         self._idle.set()
+        self._snapshot_lock = threading.Lock()          # one snapshot of this session at a time
+        self.snapshot_seq = last_seq                    # applied_seq of the last durable snapshot
+        self.snapshot_keyframes = 0                     # counters.keyframes at that snapshot
+        self.snapshot_time = time.monotonic()
         self._refresh_counts()
         self.worker = threading.Thread(target=self._run, name=f"session-{sid}", daemon=True)
         self.worker.start()
@@ -139,9 +181,16 @@ class Session:
     def queue_depth(self) -> int:
         return self._depth
 
-    def accept(self, seq: int, frame: FrameSource, done: Callable[[FrameResult], None]) -> None:
+    @property
+    def durable(self) -> bool:
+        """True when acknowledged frames are fsynced (a log under --fsync always / batch)."""
+        return self.log is not None and self.log.durable
+
+    def accept(self, seq: int, frame: FrameSource, done: Callable[[FrameResult], None],
+               record: bytes | None = None) -> None:
         """Check the sequence number, count the frame, start decoding it (a decoder runs in the decode
-        pool) and queue it; the worker calls ``done(result)`` once the frame is applied or refused.
+        pool) and queue it; ``done(result)`` is called once the frame is applied or refused and, when
+        ``record`` (its bytes as received) is given and the session has a log, once the record is durable.
 
         The caller holds a slot (``await session.slots.acquire()``); ``done`` releases it.
         """
@@ -149,22 +198,23 @@ class Session:
             raise ServiceError("FAILED_PRECONDITION", 409, f"session {self.id!r} is {self.state}")
         seq = int(seq)
         with self.seq_lock:
-            if seq <= self.counters.last_seq:
+            if seq <= self.accepted_seq:
                 raise ServiceError(
                     "FAILED_PRECONDITION", 409,
-                    f"seq {seq} is not after the last accepted seq {self.counters.last_seq} "
+                    f"seq {seq} is not after the last accepted seq {self.accepted_seq} "
                     "(repeated or out of order)", "seq",
                 )
-            self.counters.last_seq = seq
+            self.accepted_seq = seq
             self.counters.frames_received += 1
             self._depth += 1
+            self._unanswered += 1
             self._idle.clear()
             if isinstance(frame, Frame):
                 fut: cf.Future = cf.Future()
                 fut.set_result(frame)
             else:
                 fut = self.manager.decode_pool.submit(frame)
-            self._queue.put(Work(seq, fut, time.perf_counter(), done))
+            self._queue.put(Work(seq, fut, time.perf_counter(), done, record))
 
     def _run(self) -> None:
         metrics = self.manager.metrics
@@ -175,12 +225,20 @@ class Session:
             start = time.perf_counter()
             wait_ms = (start - item.enqueued) * 1e3
             result = FrameResult(item.seq, queue_wait_ms=wait_ms)
+            logged = False
             try:
+                if self._log_failed is not None:
+                    raise self._log_failed
                 self.check_memory()
                 frame = item.decoded.result()
                 t_dec = time.perf_counter()
                 with self.lock:
+                    if self.log is not None and item.record is not None:
+                        self.log.append(item.seq, item.record)    # write-ahead: before the map changes
+                        logged = True
+                    self.applied_seq = item.seq
                     report = self.mapper.add_frame(frame)
+                    self.counters.keyframes += bool(report.keyframe)
                     self._refresh_counts()
                 result.keyframe = bool(report.keyframe)
                 result.status = FrameStatus.APPLIED if result.keyframe else FrameStatus.SKIPPED
@@ -188,7 +246,13 @@ class Session:
                 timings.setdefault("decode_wait", (t_dec - start) * 1e3)
                 if metrics is not None:
                     metrics.observe_frame(timings, wait_ms)
-                self.counters.keyframes += result.keyframe
+            except LogWriteError as exc:   # disk full / I/O error: not applied, the client may send it again
+                item.decoded.cancel()
+                if self._log_failed is None:
+                    log.error("session %s: %s", self.id, exc)
+                    self._log_failed = exc
+                result.reject(exc.status, "", f"frame log: {exc.strerror}; the frame was not applied, send it "
+                                               "again (from seq " f"{self.applied_seq + 1} on) once the disk has room")
             except MemoryCapReached as exc:   # queued before the cap was reached: acked, not applied
                 item.decoded.cancel()
                 result.reject("RESOURCE_EXHAUSTED", exc.field, exc.message)
@@ -200,6 +264,7 @@ class Session:
             except Exception as exc:  # noqa: BLE001 - a bug must not kill the worker
                 log.exception("session %s: frame %d failed", self.id, item.seq)
                 result.reject("INTERNAL", "", f"internal error: {type(exc).__name__}: {exc}")
+            retry = self._log_failed is not None and not logged
             if result.status is FrameStatus.REJECTED:
                 self.counters.frames_rejected += 1
                 self.counters.last_error = f"seq {item.seq}: {result.error}"
@@ -209,18 +274,41 @@ class Session:
             with self.seq_lock:
                 self._depth -= 1
                 result.queue_depth = self._depth
-                if self._depth == 0:
-                    self._idle.set()
+                if self._depth == 0 and self._log_failed is not None:
+                    # every frame queued after the failed append was refused: the client resends from
+                    # applied_seq + 1, the log and the map agree
+                    self.accepted_seq = self.applied_seq
+                    self._log_failed = None
             result.processing_ms = (now - start) * 1e3
             result.num_gaussians = self.num_gaussians
             result.codebook_size = self.codebook_size
             result.frames_processed = self.counters.frames_processed
             if metrics is not None:
                 metrics.frames.labels(result.status.name).inc()
-            try:
-                item.done(result)
-            except Exception:  # noqa: BLE001
-                log.exception("session %s: ack callback failed", self.id)
+            # answers leave in order, each after the records before it are durable (a refused frame too:
+            # it must not move last_seq past a frame still waiting for its fsync)
+            finish = functools.partial(self._durable, item, result, logged, not retry)
+            if self.log is not None:
+                self.log.when_durable(finish)
+            else:
+                finish(None)
+
+    def _durable(self, item: Work, result: FrameResult, logged: bool, advance: bool, error: OSError | None) -> None:
+        """The records up to this frame's are on disk (or the fsync failed): advance the resume point, answer."""
+        if logged and error is not None:
+            result.reject("UNAVAILABLE", "", f"frame log fsync failed ({error}); the frame was applied but may "
+                                            "not survive a crash")
+        result.durable = logged and error is None and self.log.durable
+        if advance and item.seq > self.counters.last_seq:
+            self.counters.last_seq = item.seq
+        with self.seq_lock:
+            self._unanswered -= 1
+            if self._unanswered == 0:
+                self._idle.set()
+        try:
+            item.done(result)
+        except Exception:  # noqa: BLE001
+            log.exception("session %s: ack callback failed", self.id)
 
     def _refresh_counts(self) -> None:
         s = self.mapper.stats()
@@ -248,11 +336,14 @@ class Session:
             raise MemoryCapReached(self)
 
     def wait_idle(self, timeout: float | None = None) -> bool:
+        """Wait until every accepted frame is applied (or refused) and answered; False on timeout."""
         return self._idle.wait(timeout)
 
     def stop(self) -> None:
         self._queue.put(_STOP)
         self.worker.join(timeout=30)
+        if self.log is not None:
+            self.log.close()
 
     # -- reader side -----------------------------------------------------------------------------
     def fps(self) -> float:
@@ -272,20 +363,80 @@ class Session:
             "memory_bytes": self.memory_bytes, "memory_cap_bytes": self.memory_cap_bytes,
             "memory_capped": self.memory_capped, "embedding_space": self.embedding_space,
             "frames_per_s": round(self.fps(), 3), "queue_depth": self._depth, "last_error": c.last_error,
-            "created": self.created, "map": _jsonable(stats),
+            "created": self.created, "durable": self.durable, "snapshot_seq": self.snapshot_seq,
+            "recovery": self.recovery, "map": _jsonable(stats),
         }
 
     # -- persistence -----------------------------------------------------------------------------
-    def snapshot(self, directory: Path) -> Path:
-        self.wait_idle(self.manager.settings.drain_timeout_s)
-        with self.lock:
-            state = self.mapper.state_dict()
-            c = self.counters
-            meta = {
-                "session_id": self.id, "name": self.name, "owner": self.owner, "created": self.created,
-                "counters": dict(c.__dict__), "saved": time.time(),
-            }
-        return save_snapshot(Path(directory) / f"{self.id}.snap", state, meta)
+    def snapshot(self) -> Path:
+        """Write a snapshot of the map as it is now and return its path once it is durable.
+
+        The map is copied under the session lock (the worker pauses between two frames for the copy
+        only) and serialised outside it; it holds exactly the frames up to ``applied_seq``. The log is
+        rotated at the copy, so the snapshot covers whole segments. Never waits for the queue.
+        """
+        if self.directory is None:
+            raise ServiceError("FAILED_PRECONDITION", 409, f"session {self.id!r} has no data directory")
+        with self._snapshot_lock:
+            with self.lock:
+                state = _copy_state(self.mapper.state_dict())
+                seq = self.applied_seq
+                counters = dict(self.counters.__dict__, last_seq=seq)
+                keyframes = self.counters.keyframes
+                segment = self.log.rotate() if self.log is not None else 0
+            meta = {"session_id": self.id, "name": self.name, "owner": self.owner, "created": self.created,
+                    "applied_seq": seq, "log_segment": segment, "counters": counters, "saved": time.time()}
+            path = save_snapshot(self.directory / f"snap-{seq + 1:020d}.snap", state, meta)
+            self.snapshot_seq, self.snapshot_keyframes = seq, keyframes
+            self.snapshot_time = time.monotonic()
+            self._prune_after_snapshot()
+        return path
+
+    def _prune_after_snapshot(self) -> None:
+        """Keep the two newest snapshots; delete the log segments both cover (the older one, with the log
+        after it, is the fallback when the newest is found corrupt at start)."""
+        snaps = list_snapshots(self.directory)
+        for old in snaps[2:]:
+            old.unlink(missing_ok=True)
+        if len(snaps) >= 2 and self.log is not None:
+            try:
+                from embodiedsplat.io.snapshot import read_snapshot_meta
+
+                segment = int(read_snapshot_meta(snaps[1]).get("meta", {}).get("log_segment", 0))
+            except Exception:  # noqa: BLE001 - an unreadable fallback: keep the log
+                log.warning("session %s: cannot read %s, the log is kept", self.id, snaps[1].name)
+                return
+            deleted = self.log.delete_segments_below(segment)
+            if deleted:
+                log.debug("session %s: deleted %d log segment(s) below %d", self.id, deleted, segment)
+
+    def snapshot_due(self, every_s: float, every_keyframes: int) -> bool:
+        if self.directory is None or self.applied_seq == self.snapshot_seq:
+            return False
+        if every_keyframes and self.counters.keyframes - self.snapshot_keyframes >= every_keyframes:
+            return True
+        return bool(every_s) and time.monotonic() - self.snapshot_time >= every_s
+
+
+def list_snapshots(directory: Path) -> list[Path]:
+    """The snapshots of a session folder, newest (highest applied seq) first."""
+    if directory is None or not directory.is_dir():
+        return []
+    snaps = [p for p in directory.iterdir() if SNAPSHOT_NAME.fullmatch(p.name) and p.is_file()]
+    return sorted(snaps, key=lambda p: p.name, reverse=True)
+
+
+def _copy_state(value):
+    """A deep copy of a state dict (tensors cloned): the map goes on changing while it is serialised."""
+    if isinstance(value, torch.Tensor):
+        return value.detach().clone()
+    if isinstance(value, dict):
+        return {k: _copy_state(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_copy_state(v) for v in value]
+    if isinstance(value, tuple):
+        return tuple(_copy_state(v) for v in value)
+    return value
 
 
 def _jsonable(value):
@@ -302,24 +453,50 @@ def _jsonable(value):
 
 
 class SessionManager:
-    """All sessions of the process. Create it inside the service's running event loop."""
+    """All sessions of the process. Create it inside the service's running event loop.
 
-    def __init__(self, settings: Settings, mapper_factory: MapperFactory, perception=None, metrics=None):
+    ``decode_record`` turns a frame log record (a frame's bytes as received) back into an engine frame;
+    it is the gRPC layer's decoder, given by the process (``app.py``). Without it nothing is logged and
+    sessions are not recovered from their logs (snapshots only).
+    """
+
+    def __init__(self, settings: Settings, mapper_factory: MapperFactory, perception=None, metrics=None,
+                 decode_record: Callable[[bytes], Frame] | None = None):
         self.settings = settings
         self.mapper_factory = mapper_factory        # () -> Mapper;  .from_state(state) -> Mapper
         self.perception = perception
         self.metrics = metrics
+        self.decode_record = decode_record
         self.sessions: dict[str, Session] = {}
         self.lock = threading.Lock()
         self.draining = False
         self.decode_pool = cf.ThreadPoolExecutor(settings.decode_threads, thread_name_prefix="decode")
+        self._stop = threading.Event()
+        self._snapshotter: threading.Thread | None = None
 
+    # -- files ---------------------------------------------------------------------------------------
+    def session_dir(self, sid: str) -> Path:
+        if not _ID.fullmatch(sid):      # a path component from a client or from disk: never "..", "/", ...
+            raise ServiceError("INVALID_ARGUMENT", 422, f"session id {sid!r} must match [A-Za-z0-9_-]{{1,64}}",
+                               "session_id")
+        return Path(self.settings.snapshot_dir) / sid
+
+    def _open_log(self, directory: Path, last_seq: int) -> FrameLog | None:
+        if self.decode_record is None:
+            return None
+        s = self.settings
+        return FrameLog(directory / LOG_DIR, s.fsync, s.fsync_batch_ms, int(s.log_segment_mb * 2**20), last_seq)
+
+    @property
+    def max_record_bytes(self) -> int:
+        return self.settings.max_message_bytes + 1024
+
+    # -- lifecycle -----------------------------------------------------------------------------------
     def create(self, sid: str = "", name: str = "", api_key: str | None = None) -> Session:
         if self.draining:
             raise ServiceError("UNAVAILABLE", 503, "server is draining")
-        if sid and not _ID.match(sid):
-            raise ServiceError("INVALID_ARGUMENT", 422, f"session id {sid!r} must match [A-Za-z0-9_-]{{1,64}}",
-                               "session_id")
+        if sid:
+            self.session_dir(sid)   # validates the id
         with self.lock:
             if len(self.sessions) >= self.settings.max_sessions:
                 raise ServiceError("RESOURCE_EXHAUSTED", 429,
@@ -327,7 +504,20 @@ class SessionManager:
             sid = sid or secrets.token_hex(6)
             if sid in self.sessions:
                 raise ServiceError("ALREADY_EXISTS", 409, f"session {sid!r} already exists", "session_id")
-            session = Session(sid, name, key_owner(api_key), self.mapper_factory(), self)
+            directory = self.session_dir(sid)
+            if directory.exists():   # a closed session's snapshot (Close with snapshot): not a new session
+                raise ServiceError("ALREADY_EXISTS", 409, f"session {sid!r} has data on this server "
+                                   "(restart to restore it, or pick another id)", "session_id")
+            owner = key_owner(api_key)
+            try:
+                directory.mkdir(parents=True)
+                _write_json(directory / SESSION_FILE, {"session_id": sid, "name": name, "owner": owner,
+                                                       "created": time.time()})
+                log_ = self._open_log(directory, -1)
+            except OSError as exc:
+                shutil.rmtree(directory, ignore_errors=True)
+                raise ServiceError("UNAVAILABLE", 503, f"cannot create the session's files: {exc}") from None
+            session = Session(sid, name, owner, self.mapper_factory(), self, directory, log_)
             self.sessions[sid] = session
         log.info("session %s created", sid)
         return session
@@ -343,41 +533,150 @@ class SessionManager:
         return [s for s in list(self.sessions.values()) if not self.settings.api_keys or s.owner == owner]
 
     def close(self, sid: str, api_key: str | None = None, snapshot: bool = False) -> Session:
+        """Close a session: with ``snapshot`` its files stay (restored at the next start), else they go."""
         session = self.get(sid, api_key)
         session.state = "closed"
-        session.wait_idle(self.settings.drain_timeout_s)
+        if not session.wait_idle(self.settings.drain_timeout_s):
+            log.warning("session %s: queue not drained in %.0f s; the snapshot holds frames up to seq %d",
+                        sid, self.settings.drain_timeout_s, session.applied_seq)
         if snapshot:
-            session.snapshot(self.settings.snapshot_dir)
-        else:
-            (self.settings.snapshot_dir / f"{sid}.snap").unlink(missing_ok=True)
+            session.snapshot()
         session.stop()
         with self.lock:
             self.sessions.pop(sid, None)
+        if not snapshot and session.directory is not None:
+            shutil.rmtree(session.directory, ignore_errors=True)
         log.info("session %s closed", sid)
         return session
 
+    # -- background snapshots ------------------------------------------------------------------------
+    def start_snapshotter(self, poll_s: float = 0.25) -> None:
+        """Snapshot every session every ``--snapshot-every-s`` or ``--snapshot-every-keyframes`` keyframes."""
+        s = self.settings
+        if not (s.snapshot_every_s or s.snapshot_every_keyframes) or self._snapshotter is not None:
+            return
+
+        def loop():
+            while not self._stop.wait(poll_s):
+                for session in list(self.sessions.values()):
+                    if session.state == "open" and session.snapshot_due(s.snapshot_every_s,
+                                                                       s.snapshot_every_keyframes):
+                        try:
+                            session.snapshot()
+                        except Exception:  # noqa: BLE001 - e.g. disk full: the log still has the frames
+                            log.exception("background snapshot of session %s failed", session.id)
+
+        self._snapshotter = threading.Thread(target=loop, name="snapshotter", daemon=True)
+        self._snapshotter.start()
+
+    # -- recovery ------------------------------------------------------------------------------------
     def restore_all(self) -> list[str]:
-        """Load every ``<data_dir>/sessions/*.snap``; corrupt files are logged and skipped."""
-        restored = []
-        for path in sorted(Path(self.settings.snapshot_dir).glob("*.snap")):
+        """Recover every session folder of ``<data_dir>/sessions``: its newest valid snapshot, then the
+        frames of its log after it. Stale ``.tmp`` files are removed; what is found damaged is cut, logged
+        and reported in the session's ``recovery``. At most ``--max-sessions`` are restored."""
+        root = Path(self.settings.snapshot_dir)
+        restored: list[str] = []
+        if not root.is_dir():
+            return restored
+        for path in sorted(root.iterdir()):
+            if path.name.endswith(".tmp") and path.is_file():
+                path.unlink(missing_ok=True)
+                continue
+            if not path.is_dir() or path.is_symlink():
+                continue
+            if not _ID.fullmatch(path.name):
+                log.warning("skipping %s: not a session id", path)
+                continue
+            if len(self.sessions) >= self.settings.max_sessions:
+                log.error("not restoring session %s: --max-sessions %d reached (its files stay)", path.name,
+                          self.settings.max_sessions)
+                continue
             try:
-                head = read_snapshot_meta(path)
-                meta = head.get("meta", {})
-                sid = meta["session_id"]
-                state, meta = load_snapshot(path, map_location="cpu")
-                mapper = self.mapper_factory.from_state(state)
-                with self.lock:
-                    session = Session(sid, meta.get("name", ""), meta.get("owner", ""), mapper, self)
-                    session.created = meta.get("created", session.created)
-                    for k, v in meta.get("counters", {}).items():
-                        setattr(session.counters, k, v)
-                    self.sessions[sid] = session
-                restored.append(sid)
-                log.info("session %s restored from %s", sid, path)
-            except Exception:  # noqa: BLE001
-                log.exception("cannot restore %s", path)
+                session = self._recover(path)
+            except Exception as exc:  # noqa: BLE001
+                log.error("cannot restore session %s: %s", path.name, exc)
+                continue
+            with self.lock:
+                self.sessions[session.id] = session
+            restored.append(session.id)
         return restored
 
+    def _recover(self, directory: Path) -> Session:
+        sid = directory.name
+        for tmp in directory.glob(".*.tmp"):
+            tmp.unlink(missing_ok=True)
+            log.info("session %s: removed the stale temp file %s", sid, tmp.name)
+        info = _read_session_file(directory / SESSION_FILE, sid)
+        report: dict = {"snapshot": None, "skipped_snapshots": [], "replayed": 0, "replay_rejected": 0,
+                        "dropped": [], "dropped_bytes": 0}
+        mapper, counters, base = None, Counters(), -1
+        for path in list_snapshots(directory):
+            try:
+                mapper, meta = self._load_snapshot(path, sid)
+            except Exception as exc:  # noqa: BLE001 - a corrupt snapshot: fall back to the one before
+                log.error("session %s: snapshot %s unusable (%s), falling back", sid, path.name, exc)
+                report["skipped_snapshots"].append(f"{path.name}: {exc}")
+                continue
+            counters, base = Counters.from_dict(meta["counters"]), meta["applied_seq"]
+            info = {**info, **{k: meta[k] for k in ("name", "owner", "created") if k in meta}}
+            report["snapshot"] = path.name
+            break
+        if mapper is None:
+            mapper = self.mapper_factory()
+        counters.last_seq = base
+        last = base
+        if self.decode_record is not None:
+            from .framelog import read_log
+
+            replay = read_log(directory / LOG_DIR, base, self.max_record_bytes, repair=True)
+            report["dropped"], report["dropped_bytes"] = replay.dropped, replay.dropped_bytes
+            for seq, payload in replay.records:
+                counters.frames_received += 1
+                counters.frames_processed += 1
+                try:
+                    outcome = mapper.add_frame(self.decode_record(payload))
+                    counters.keyframes += bool(outcome.keyframe)
+                except (FrameError, EmbeddingSpaceError) as exc:   # refused live too: refused again
+                    counters.frames_rejected += 1
+                    report["replay_rejected"] += 1
+                    counters.last_error = f"seq {seq}: {exc}"
+                counters.last_seq = seq
+            report["replayed"] = len(replay.records)
+            last = max(base, replay.last_seq)
+            for msg in replay.dropped:
+                log.error("session %s: log damage: %s", sid, msg)
+        counters.last_seq = max(counters.last_seq, last)
+        log_ = self._open_log(directory, last)
+        session = Session(sid, info["name"], info["owner"], mapper, self, directory, log_, last_seq=counters.last_seq)
+        session.counters = counters
+        session.created = info["created"]
+        session.snapshot_seq = base if report["snapshot"] else -1
+        session.snapshot_keyframes = counters.keyframes if report["replayed"] == 0 else 0
+        session.recovery = report
+        log.info("session %s restored: snapshot %s, %d logged frame(s) replayed, last seq %d%s", sid,
+                 report["snapshot"], report["replayed"], counters.last_seq,
+                 f", DROPPED {len(report['dropped'])} damaged part(s)" if report["dropped"] else "")
+        return session
+
+    def _load_snapshot(self, path: Path, sid: str) -> tuple[Mapper, dict]:
+        from embodiedsplat.io.snapshot import load_snapshot
+
+        state, meta = load_snapshot(path, map_location="cpu")
+        if not isinstance(meta, dict) or meta.get("session_id") != sid:
+            raise ValueError(f"its header names session {meta.get('session_id') if isinstance(meta, dict) else meta!r}, "
+                             f"not {sid!r}")
+        seq = meta.get("applied_seq")
+        if type(seq) is not int or f"snap-{seq + 1:020d}.snap" != path.name:
+            raise ValueError(f"applied_seq {seq!r} does not match the file name")
+        if not isinstance(meta.get("counters"), dict):
+            raise ValueError("no counters")
+        Counters.from_dict(meta["counters"])
+        for key, kind in (("name", str), ("owner", str), ("created", (int, float))):
+            if key in meta and not isinstance(meta[key], kind):
+                raise ValueError(f"{key} is {meta[key]!r}")
+        return self.mapper_factory.from_state(state), meta
+
+    # -- shutdown ------------------------------------------------------------------------------------
     def drain(self, timeout: float) -> bool:
         """Stop accepting, wait for all queues to empty; True when everything drained in time."""
         self.draining = True
@@ -391,12 +690,44 @@ class SessionManager:
         paths = []
         for s in list(self.sessions.values()):
             try:
-                paths.append(s.snapshot(self.settings.snapshot_dir))
+                paths.append(s.snapshot())
             except Exception:  # noqa: BLE001
                 log.exception("snapshot of session %s failed", s.id)
         return paths
 
     def shutdown(self) -> None:
+        self._stop.set()
+        if self._snapshotter is not None:
+            self._snapshotter.join(60)
         for s in list(self.sessions.values()):
             s.stop()
         self.decode_pool.shutdown(wait=False, cancel_futures=True)
+
+
+def _write_json(path: Path, value: dict) -> None:
+    """Atomically write a small JSON file (temp file, fsync, rename)."""
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+    with open(tmp, "w") as f:
+        json.dump(value, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _read_session_file(path: Path, sid: str) -> dict:
+    """The session's name / owner / created, validated (defaults when the file is missing)."""
+    out = {"name": "", "owner": "", "created": time.time()}
+    try:
+        raw = json.loads(path.read_text()) if path.stat().st_size < 65536 else None
+    except (OSError, ValueError):
+        raw = None
+    if not isinstance(raw, dict) or raw.get("session_id") != sid:
+        log.warning("session %s: %s missing or invalid, name and owner unknown", sid, path.name)
+        return out
+    if isinstance(raw.get("name"), str) and len(raw["name"]) <= 256:
+        out["name"] = raw["name"]
+    if isinstance(raw.get("owner"), str) and re.fullmatch(r"[0-9a-f]{0,16}", raw["owner"]):
+        out["owner"] = raw["owner"]
+    if isinstance(raw.get("created"), (int, float)):
+        out["created"] = float(raw["created"])
+    return out

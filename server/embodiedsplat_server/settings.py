@@ -55,6 +55,21 @@ class Settings(BaseSettings):
     drain_timeout_s: float = Field(60.0, ge=0, description="longest wait for queues to drain on shutdown")
     log_level: str = Field("info", description="logging level")
 
+    # -- durability: frame log, background snapshots, recovery (docs/service.md "Durability") --------------
+    fsync: Literal["always", "batch", "off"] = Field(
+        "batch", description="when an acknowledged frame's log record is on disk: 'always' fsyncs every frame, "
+        "'batch' (group commit) one fsync for the frames of the last --fsync-batch-ms, 'off' never (a process "
+        "crash loses nothing, a power cut or kernel crash may lose the last ~30 s; acks say durable=false)"
+    )
+    fsync_batch_ms: float = Field(2.0, ge=0, le=1000, description="group-commit window of --fsync batch")
+    log_segment_mb: float = Field(64.0, gt=0, description="a frame log segment is closed at this size")
+    snapshot_every_s: float = Field(
+        300.0, ge=0, description="background snapshot of a changed session at least this often (0 = never)"
+    )
+    snapshot_every_keyframes: int = Field(
+        200, ge=0, description="background snapshot after this many new keyframes (0 = never)"
+    )
+
     @property
     def snapshot_dir(self) -> Path:
         return Path(self.data_dir) / "sessions"

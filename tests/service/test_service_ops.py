@@ -104,7 +104,8 @@ def test_sigterm_drains_and_snapshots(tmp_path, redkitchen_dir):
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert (tmp_path / "sessions" / "drained.snap").exists()
+    # the SIGTERM snapshot holds all 6 frames (seqs 0..5)
+    assert (tmp_path / "sessions" / "drained" / f"snap-{6:020d}.snap").exists()
     with ServiceThread(settings(tmp_path)) as svc, Client(svc.grpc_target, svc.http_url) as c:
         got = c.session("drained").stats()
         assert got["num_gaussians"] == expected["num_gaussians"] and got["frames_processed"] == 6

@@ -150,7 +150,7 @@ class Frame(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., seq: _Optional[int] = ..., timestamp: _Optional[float] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., pose: _Optional[_Iterable[float]] = ..., color: _Optional[_Union[ColorImage, _Mapping]] = ..., depth: _Optional[_Union[DepthImage, _Mapping]] = ..., perception: _Optional[_Union[SuppliedPerception, _Mapping]] = ...) -> None: ...
 
 class FrameAck(_message.Message):
-    __slots__ = ("seq", "status", "code", "field", "error", "keyframe", "queue_depth", "num_gaussians", "codebook_size", "frames_processed", "processing_ms", "queue_wait_ms")
+    __slots__ = ("seq", "status", "code", "field", "error", "keyframe", "queue_depth", "num_gaussians", "codebook_size", "frames_processed", "processing_ms", "queue_wait_ms", "durable")
     class Status(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
         __slots__ = ()
         STATUS_UNSPECIFIED: _ClassVar[FrameAck.Status]
@@ -173,6 +173,7 @@ class FrameAck(_message.Message):
     FRAMES_PROCESSED_FIELD_NUMBER: _ClassVar[int]
     PROCESSING_MS_FIELD_NUMBER: _ClassVar[int]
     QUEUE_WAIT_MS_FIELD_NUMBER: _ClassVar[int]
+    DURABLE_FIELD_NUMBER: _ClassVar[int]
     seq: int
     status: FrameAck.Status
     code: int
@@ -185,4 +186,5 @@ class FrameAck(_message.Message):
     frames_processed: int
     processing_ms: float
     queue_wait_ms: float
-    def __init__(self, seq: _Optional[int] = ..., status: _Optional[_Union[FrameAck.Status, str]] = ..., code: _Optional[int] = ..., field: _Optional[str] = ..., error: _Optional[str] = ..., keyframe: _Optional[bool] = ..., queue_depth: _Optional[int] = ..., num_gaussians: _Optional[int] = ..., codebook_size: _Optional[int] = ..., frames_processed: _Optional[int] = ..., processing_ms: _Optional[float] = ..., queue_wait_ms: _Optional[float] = ...) -> None: ...
+    durable: bool
+    def __init__(self, seq: _Optional[int] = ..., status: _Optional[_Union[FrameAck.Status, str]] = ..., code: _Optional[int] = ..., field: _Optional[str] = ..., error: _Optional[str] = ..., keyframe: _Optional[bool] = ..., queue_depth: _Optional[int] = ..., num_gaussians: _Optional[int] = ..., codebook_size: _Optional[int] = ..., frames_processed: _Optional[int] = ..., processing_ms: _Optional[float] = ..., queue_wait_ms: _Optional[float] = ..., durable: _Optional[bool] = ...) -> None: ...

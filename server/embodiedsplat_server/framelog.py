@@ -1,0 +1,389 @@
+"""The write-ahead frame log of one session: segmented files of length-prefixed, CRC32C-checked records.
+
+Each record is one accepted frame's bytes exactly as the wire delivered them (images stay compressed),
+appended in arrival order::
+
+    segment  = header record*
+    header   = b"ESFLOG1\\n" | prev_seq int64 | crc32c(magic + prev_seq) uint32      (20 bytes)
+    record   = length uint32 | crc32c(length + seq + payload) uint32 | seq int64 | payload[length]
+
+``prev_seq`` is the seq of the record written just before the segment was opened (-1: none), so a
+missing segment shows as a broken chain. Segments are named ``<index:08d>.seg``; a new one is opened at
+start, when one is full and when a snapshot asks (:meth:`FrameLog.rotate`), so a snapshot covers whole
+segments and can delete them.
+
+Durability (``fsync``): ``always`` fsyncs every record before it counts as durable; ``batch`` (group
+commit) has one thread fsync all the records of the last ``batch_ms`` at once; ``off`` never fsyncs
+(a record is "durable" once the kernel has it: a process crash keeps it, a power cut may not).
+
+Nothing here parses the payload: the log stores bytes.
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+import os
+import re
+import struct
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import google_crc32c
+
+log = logging.getLogger("embodiedsplat.server")
+
+SEG_MAGIC = b"ESFLOG1\n"
+_SEG_HEAD = struct.Struct("<qI")          # prev_seq, crc
+SEG_HEADER_BYTES = len(SEG_MAGIC) + _SEG_HEAD.size
+_REC_HEAD = struct.Struct("<IIq")         # length, crc, seq
+REC_HEADER_BYTES = _REC_HEAD.size
+_SEGMENT = re.compile(r"(\d{8})\.seg")
+FSYNC_MODES = ("always", "batch", "off")
+
+Durable = Callable[[OSError | None], None]   # called once the records written before it are durable
+
+
+class LogWriteError(OSError):
+    """An append failed (disk full, I/O error, read-only directory); the segment was cut back to its last
+    whole record, so the log stays valid. ``status`` is the gRPC code name to answer with."""
+
+    def __init__(self, exc: OSError, what: str):
+        super().__init__(exc.errno, f"{what}: {exc.strerror or exc}")
+        full = exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+        self.status = "RESOURCE_EXHAUSTED" if full else "UNAVAILABLE"
+
+
+def _crc(length: int, seq: int, payload: bytes | memoryview) -> int:
+    return google_crc32c.extend(google_crc32c.value(struct.pack("<Iq", length, seq)), payload)
+
+
+def encode_record(seq: int, payload: bytes) -> bytes:
+    n = len(payload)
+    return _REC_HEAD.pack(n, _crc(n, seq, payload), seq) + payload
+
+
+def segment_header(prev_seq: int) -> bytes:
+    head = SEG_MAGIC + struct.pack("<q", prev_seq)
+    return head + struct.pack("<I", google_crc32c.value(head))
+
+
+def segment_index(path: Path) -> int | None:
+    m = _SEGMENT.fullmatch(path.name)
+    return int(m.group(1)) if m else None
+
+
+def list_segments(directory: Path) -> list[tuple[int, Path]]:
+    """(index, path) of the segments of ``directory``, oldest first (other files are ignored)."""
+    if not directory.is_dir():
+        return []
+    out = [(i, p) for p in directory.iterdir() if (i := segment_index(p)) is not None and p.is_file()]
+    return sorted(out)
+
+
+@dataclass
+class SegmentScan:
+    """What :func:`scan_segment` found in one file."""
+
+    path: Path
+    prev_seq: int | None = None               # None: the header itself is bad
+    records: list[tuple[int, bytes]] = field(default_factory=list)   # (seq, payload), in order
+    valid_bytes: int = 0                      # file offset after the last whole, valid record
+    size: int = 0
+    damage: str = ""                          # why the scan stopped before the end ("" = clean)
+
+
+def scan_segment(path: Path, max_record_bytes: int) -> SegmentScan:
+    """Read every valid record of a segment, stopping at the first torn / corrupt / out-of-order one
+    (seqs increase strictly, starting after the header's ``prev_seq``)."""
+    data = path.read_bytes()
+    scan = SegmentScan(path, size=len(data))
+    if len(data) < SEG_HEADER_BYTES or data[:len(SEG_MAGIC)] != SEG_MAGIC:
+        scan.damage = "bad or torn segment header"
+        return scan
+    prev_seq, crc = _SEG_HEAD.unpack_from(data, len(SEG_MAGIC))
+    if google_crc32c.value(data[:len(SEG_MAGIC) + 8]) != crc:
+        scan.damage = "segment header checksum mismatch"
+        return scan
+    scan.prev_seq = prev_seq
+    last = prev_seq
+    pos = SEG_HEADER_BYTES
+    view = memoryview(data)
+    while pos < len(data):
+        if len(data) - pos < REC_HEADER_BYTES:
+            scan.damage = f"torn record header at byte {pos}"
+            break
+        n, crc, seq = _REC_HEAD.unpack_from(data, pos)
+        if n > max_record_bytes:
+            scan.damage = f"record at byte {pos} claims {n} bytes (more than {max_record_bytes})"
+            break
+        end = pos + REC_HEADER_BYTES + n
+        if end > len(data):
+            scan.damage = f"torn record at byte {pos} ({len(data) - pos} of {REC_HEADER_BYTES + n} bytes)"
+            break
+        payload = view[pos + REC_HEADER_BYTES:end]
+        if _crc(n, seq, payload) != crc:
+            scan.damage = f"checksum mismatch in the record at byte {pos} (seq field {seq})"
+            break
+        if seq <= last:
+            scan.damage = f"record at byte {pos} has seq {seq}, not after {last}"
+            break
+        scan.records.append((seq, bytes(payload)))
+        last = seq
+        pos = end
+    scan.valid_bytes = pos
+    return scan
+
+
+class FrameLog:
+    """Appender of one session's log (one writer: the session's worker, or a snapshot under the session lock).
+
+    Args:
+        directory: the session's log folder (created).
+        fsync: ``always`` | ``batch`` | ``off`` (see the module doc).
+        batch_ms: group-commit window of ``batch``.
+        segment_bytes: a segment is closed once it holds this many bytes.
+        last_seq: seq of the last record already in the log (the new segment's ``prev_seq``).
+    """
+
+    def __init__(self, directory: Path, fsync: str = "batch", batch_ms: float = 2.0,
+                 segment_bytes: int = 64 << 20, last_seq: int = -1):
+        if fsync not in FSYNC_MODES:
+            raise ValueError(f"fsync must be one of {FSYNC_MODES}, got {fsync!r}")
+        self.directory = Path(directory)
+        self.mode = fsync
+        self.batch_s = max(0.0, batch_ms) / 1e3
+        self.segment_bytes = int(segment_bytes)
+        self.last_seq = int(last_seq)
+        self.fsyncs = 0
+        segs = list_segments(self.directory)
+        self._next_index = segs[-1][0] + 1 if segs else 0
+        self._fd: int | None = None
+        self._index = -1
+        self._size = 0
+        self._cond = threading.Condition()
+        self._dirty: dict[int, bool] = {}        # fd -> close it after its fsync (a rotated segment)
+        self._waiters: list[Durable] = []
+        self._closing = False
+        self._thread = None
+        if self.mode == "batch":
+            self._thread = threading.Thread(target=self._commit_loop, name="framelog-commit", daemon=True)
+            self._thread.start()
+
+    @property
+    def durable(self) -> bool:
+        """False under ``--fsync off``: acknowledged frames survive a process crash, not a power cut."""
+        return self.mode != "off"
+
+    @property
+    def current_index(self) -> int:
+        """Index of the segment the next record goes to (opened lazily)."""
+        return self._index if self._fd is not None else self._next_index
+
+    # -- writing -------------------------------------------------------------------------------
+    def _open_segment(self) -> None:
+        self.directory.mkdir(parents=True, exist_ok=True)
+        index = self._next_index
+        path = self.directory / f"{index:08d}.seg"
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        try:
+            head = segment_header(self.last_seq)
+            if os.write(fd, head) != len(head):
+                raise OSError(errno.EIO, "short write of a segment header")
+            if self.mode != "off":          # the header and the new directory entry are durable
+                os.fsync(fd)
+                _fsync_dir(self.directory)
+        except BaseException:
+            os.close(fd)
+            path.unlink(missing_ok=True)
+            raise
+        self._fd, self._index, self._size = fd, index, len(head)
+        self._next_index = index + 1
+
+    def append(self, seq: int, payload: bytes) -> None:
+        """Write one record (raises :class:`LogWriteError`, leaving the log valid). Durable once a
+        :meth:`when_durable` callback registered after it has been called."""
+        seq = int(seq)
+        if seq <= self.last_seq:
+            raise ValueError(f"seq {seq} is not after the log's last seq {self.last_seq}")
+        record = encode_record(seq, payload)
+        try:
+            if self._fd is None or (self._size > SEG_HEADER_BYTES and self._size + len(record) > self.segment_bytes):
+                self.rotate()
+                self._open_segment()
+        except OSError as exc:
+            raise LogWriteError(exc, "cannot open a log segment") from exc
+        start = self._size
+        try:
+            done = 0
+            while done < len(record):
+                done += os.write(self._fd, record[done:])
+            if self.mode == "always":
+                os.fsync(self._fd)
+                self.fsyncs += 1
+        except OSError as exc:
+            try:
+                os.ftruncate(self._fd, start)   # drop the partial record: the segment ends on a whole one
+            except OSError:
+                log.exception("cannot cut log segment %d back to %d bytes", self._index, start)
+            raise LogWriteError(exc, f"cannot append frame {seq} to the log") from exc
+        self._size = start + len(record)
+        self.last_seq = seq
+        if self.mode == "batch":
+            with self._cond:
+                self._dirty.setdefault(self._fd, False)
+
+    def when_durable(self, callback: Durable) -> None:
+        """Call ``callback(error)`` once every record appended so far is durable (in registration order)."""
+        if self.mode != "batch":
+            callback(None)
+            return
+        with self._cond:
+            if self._closing and self._thread is None:
+                callback(None)
+                return
+            self._waiters.append(callback)
+            self._cond.notify()
+
+    def rotate(self) -> int:
+        """Close the current segment; the next record opens a new one. Returns that next segment's index:
+        every record written so far is in a segment below it."""
+        if self._fd is not None:
+            fd, self._fd = self._fd, None
+            if self.mode == "batch":
+                with self._cond:
+                    self._dirty[fd] = True        # the committer fsyncs, then closes it
+                    self._cond.notify()
+            else:
+                os.close(fd)                       # 'always': already fsynced; 'off': never
+        return self._next_index
+
+    def delete_segments_below(self, index: int) -> int:
+        """Delete the segments whose index is below ``index`` (covered by a durable snapshot); returns how many."""
+        n = 0
+        for i, path in list_segments(self.directory):
+            if i < index and i != self._index:
+                path.unlink(missing_ok=True)
+                n += 1
+        return n
+
+    def close(self) -> None:
+        """Make everything durable (batch), stop the committer, close the segment."""
+        self.rotate()
+        with self._cond:
+            self._closing = True
+            self._cond.notify()
+        if self._thread is not None:
+            self._thread.join(30)
+            self._thread = None
+
+    # -- group commit --------------------------------------------------------------------------
+    def _commit_loop(self) -> None:
+        while True:
+            with self._cond:
+                while not self._waiters and not self._dirty and not self._closing:
+                    self._cond.wait()
+                if self._closing and not self._waiters and not self._dirty:
+                    return
+            if self.batch_s and not self._closing:
+                time.sleep(self.batch_s)           # the frames of the next few ms share this fsync
+            with self._cond:
+                waiters, self._waiters = self._waiters, []
+                dirty, self._dirty = self._dirty, {}
+            error = None
+            for fd, close_after in dirty.items():
+                try:
+                    os.fsync(fd)
+                    self.fsyncs += 1
+                except OSError as exc:
+                    log.error("log fsync failed: %s", exc)
+                    error = exc
+                if close_after:
+                    os.close(fd)
+            for cb in waiters:
+                try:
+                    cb(error)
+                except Exception:  # noqa: BLE001
+                    log.exception("durability callback failed")
+
+
+def _fsync_dir(directory: Path) -> None:
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+@dataclass
+class Replay:
+    """What :func:`read_log` kept and dropped."""
+
+    records: list[tuple[int, bytes]] = field(default_factory=list)   # (seq, payload) after ``after_seq``
+    last_seq: int = -1               # the last seq the log holds (records at or below after_seq included)
+    dropped: list[str] = field(default_factory=list)                  # what was cut, in words
+    dropped_bytes: int = 0
+    ok: bool = True                  # False: the log does not reach back to after_seq (gap)
+
+
+def read_log(directory: Path, after_seq: int, max_record_bytes: int, repair: bool = True) -> Replay:
+    """Every valid record after ``after_seq``, in order, checking the segment chain.
+
+    Stops at the first damage (torn / corrupt record, bad header, missing segment): with ``repair``
+    the damaged segment is cut back to its last valid record and the segments after it are deleted,
+    so new records continue a clean log. What was cut is listed in ``Replay.dropped``.
+    """
+    out = Replay(last_seq=after_seq)
+    prev_last: int | None = None          # last seq of the previous segment read
+    segs = list_segments(directory)
+    for k, (index, path) in enumerate(segs):
+        scan = scan_segment(path, max_record_bytes)
+        broken = ""
+        if scan.prev_seq is None:
+            broken = f"segment {path.name}: {scan.damage}"
+        elif prev_last is None and scan.prev_seq > after_seq:
+            broken = (f"segment {path.name} starts after seq {scan.prev_seq}, the snapshot ends at {after_seq}: "
+                      "the segments between are missing")
+            out.ok = False
+        elif prev_last is not None and scan.prev_seq != prev_last:
+            broken = f"segment {path.name} follows seq {scan.prev_seq}, the segment before ends at {prev_last} " \
+                     "(a segment is missing)"
+        if broken:
+            _drop(out, segs[k:], broken, repair)
+            return out
+        for seq, payload in scan.records:
+            if seq > after_seq:
+                out.records.append((seq, payload))
+        if scan.records:
+            out.last_seq = max(out.last_seq, scan.records[-1][0])
+        prev_last = scan.records[-1][0] if scan.records else scan.prev_seq
+        if scan.damage:
+            lost = scan.size - scan.valid_bytes
+            msg = f"segment {path.name}: {scan.damage}; cut {lost} byte(s)"
+            out.dropped.append(msg)
+            out.dropped_bytes += lost
+            if repair:
+                with open(path, "r+b") as f:
+                    f.truncate(scan.valid_bytes)
+                    f.flush()
+                    os.fsync(f.fileno())
+            _drop(out, segs[k + 1:], f"after the damage in {path.name}", repair)
+            return out
+    return out
+
+
+def _drop(out: Replay, segs: list[tuple[int, Path]], why: str, repair: bool) -> None:
+    for _, path in segs:
+        size = path.stat().st_size
+        out.dropped.append(f"{why}: dropped segment {path.name} ({size} bytes)")
+        out.dropped_bytes += size
+        if repair:
+            path.unlink(missing_ok=True)

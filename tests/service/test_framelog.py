@@ -1,0 +1,125 @@
+"""The frame log alone: records round-trip in every fsync mode; torn tails, bit flips and missing segments
+are found at recovery, cut, and reported, keeping every valid record before the damage."""
+
+from __future__ import annotations
+
+import os
+import threading
+
+import numpy as np
+import pytest
+from embodiedsplat_server.framelog import (
+    REC_HEADER_BYTES, SEG_HEADER_BYTES, FrameLog, LogWriteError, list_segments, read_log, scan_segment,
+)
+
+MAX = 1 << 20
+
+
+def _payloads(n, seed=0):
+    rng = np.random.default_rng(seed)
+    return [rng.bytes(int(rng.integers(0, 3000))) for _ in range(n)]
+
+
+def _write(directory, payloads, mode="batch", seqs=None, segment_bytes=64 << 20):
+    fl = FrameLog(directory, fsync=mode, batch_ms=1.0, segment_bytes=segment_bytes)
+    done = []
+    seqs = seqs or list(range(len(payloads)))
+    for seq, p in zip(seqs, payloads, strict=True):
+        fl.append(seq, p)
+        fl.when_durable(lambda err, seq=seq: done.append((seq, err)))
+    fl.close()
+    return done
+
+
+@pytest.mark.parametrize("mode", ["always", "batch", "off"])
+def test_records_round_trip_in_order(tmp_path, mode):
+    payloads = _payloads(50)
+    seqs = sorted(np.random.default_rng(1).choice(10_000, 50, replace=False).tolist())   # gaps are fine
+    done = _write(tmp_path, payloads, mode, seqs, segment_bytes=20_000)
+    assert done == [(s, None) for s in seqs]            # every callback, in order, no error
+    assert len(list_segments(tmp_path)) > 2             # rotated at the size limit
+    replay = read_log(tmp_path, -1, MAX)
+    assert replay.dropped == [] and replay.ok
+    assert replay.records == list(zip(seqs, payloads, strict=True))
+    after = read_log(tmp_path, seqs[20], MAX)           # replay after a snapshot at seqs[20]
+    assert [s for s, _ in after.records] == seqs[21:]
+
+
+def test_group_commit_shares_fsyncs(tmp_path):
+    fl = FrameLog(tmp_path, fsync="batch", batch_ms=20.0)
+    got = threading.Event()
+    for seq in range(200):
+        fl.append(seq, b"x" * 100)
+    fl.when_durable(lambda err: got.set())
+    assert got.wait(10)
+    fl.close()
+    assert 1 <= fl.fsyncs < 10
+
+
+def test_torn_tail_is_cut_and_reported(tmp_path):
+    payloads = _payloads(20)
+    _write(tmp_path, payloads)
+    (_, seg), = list_segments(tmp_path)
+    size = seg.stat().st_size
+    os.truncate(seg, size - 7)                          # the last record is torn
+    replay = read_log(tmp_path, -1, MAX)
+    assert [p for _, p in replay.records] == payloads[:19]
+    assert replay.last_seq == 18 and len(replay.dropped) == 1 and "torn" in replay.dropped[0]
+    assert seg.stat().st_size == size - REC_HEADER_BYTES - len(payloads[19])   # cut back to a whole record
+    again = read_log(tmp_path, -1, MAX)                 # repaired: clean now
+    assert again.dropped == [] and len(again.records) == 19
+    fl = FrameLog(tmp_path, fsync="always", last_seq=again.last_seq)   # and it goes on
+    fl.append(19, b"new")
+    fl.close()
+    assert read_log(tmp_path, -1, MAX).records[-1] == (19, b"new")
+
+
+def test_bit_flip_keeps_the_records_before_it(tmp_path):
+    payloads = _payloads(30)
+    _write(tmp_path, payloads, segment_bytes=15_000)
+    segs = list_segments(tmp_path)
+    assert len(segs) >= 3
+    in_seg0 = len(scan_segment(segs[0][1], MAX).records)
+    seg = segs[1][1]
+    data = bytearray(seg.read_bytes())
+    n0 = int.from_bytes(data[SEG_HEADER_BYTES:SEG_HEADER_BYTES + 4], "little")
+    data[SEG_HEADER_BYTES + REC_HEADER_BYTES + n0 + REC_HEADER_BYTES + 1] ^= 0x10   # 2nd record of segment 1
+    seg.write_bytes(bytes(data))
+    replay = read_log(tmp_path, -1, MAX)
+    assert [p for _, p in replay.records] == payloads[:in_seg0 + 1]   # all before the damage, nothing after
+    assert "checksum" in replay.dropped[0]
+    assert any("dropped segment" in d for d in replay.dropped)         # later segments would leave a gap
+    assert [i for i, _ in list_segments(tmp_path)] == [segs[0][0], segs[1][0]]
+
+
+def test_missing_segment_is_a_broken_chain(tmp_path):
+    payloads = _payloads(30)
+    _write(tmp_path, payloads, segment_bytes=15_000)
+    segs = list_segments(tmp_path)
+    in_seg0 = len(scan_segment(segs[0][1], MAX).records)
+    segs[1][1].unlink()
+    replay = read_log(tmp_path, -1, MAX)
+    assert [p for _, p in replay.records] == payloads[:in_seg0]
+    assert any("missing" in d for d in replay.dropped)
+    # segments a snapshot covers may be gone: a replay after it needs none of them
+    _write(tmp_path / "b", payloads, segment_bytes=15_000)
+    segs = list_segments(tmp_path / "b")
+    covered = len(scan_segment(segs[0][1], MAX).records) + len(scan_segment(segs[1][1], MAX).records)
+    for _, p in segs[:2]:
+        p.unlink()
+    after = read_log(tmp_path / "b", covered - 1, MAX)
+    assert after.dropped == [] and [p for _, p in after.records] == payloads[covered:]
+    gap = read_log(tmp_path / "b", covered - 2, MAX, repair=False)       # one record short: a gap
+    assert not gap.ok and gap.records == []
+
+
+def test_append_failure_leaves_a_valid_log(tmp_path):
+    fl = FrameLog(tmp_path, fsync="always")
+    fl.append(0, b"a" * 100)
+    os.close(fl._fd)                                     # the next write fails (EBADF: an I/O error)
+    fd = os.open(os.devnull, os.O_RDONLY)
+    fl._fd = fd
+    with pytest.raises(LogWriteError) as e:
+        fl.append(1, b"b" * 100)
+    assert e.value.status == "UNAVAILABLE"
+    assert fl.last_seq == 0
