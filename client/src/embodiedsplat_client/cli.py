@@ -24,6 +24,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--session", default=None, help="existing session id (default: create one)")
     s.add_argument("--limit", type=int, default=None)
     s.add_argument("--start", type=int, default=0)
+    s.add_argument("--resume", action="store_true",
+                   help="with --session: send only the frames after the server's last applied, durable seq")
     s.add_argument("--no-progress", action="store_true")
     q = sub.add_parser("query", help="best-matching Gaussians and boxes for a text")
     q.add_argument("session_id")
@@ -61,13 +63,17 @@ def main(argv: list[str] | None = None) -> int:
     client = Client(args.grpc, args.http, api_key=args.api_key)
     try:
         if args.command == "stream":
+            if args.resume and not args.session:
+                print("error: --resume needs --session ID", file=sys.stderr)
+                return 2
             session = client.session(args.session) if args.session else client.create_session()
             print(session.id, flush=True)
-            last = session.info().last_seq if args.session else -1  # resume after what the server has
             total = dataset_length(args.dataset_dir) - args.start
             total = min(total, args.limit) if args.limit is not None else total
-            frames = (f for f in iter_dataset(args.dataset_dir, limit=args.limit, start=args.start) if f.seq > last)
-            result = session.stream(frames, progress=not args.no_progress, total=total)
+            frames = iter_dataset(args.dataset_dir, limit=args.limit, start=args.start)
+            # an existing session resumes after what the server has applied and made durable
+            result = session.stream(frames, progress=not args.no_progress, total=total,
+                                    resume=args.resume or bool(args.session))
             for ack in result.rejected:
                 print(f"frame {ack.seq} rejected: {ack.field}: {ack.error}", file=sys.stderr)
             print(json.dumps(session.stats(), indent=2))

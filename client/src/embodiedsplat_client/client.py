@@ -165,25 +165,47 @@ class Session:
         frame.session_id = self.id
         return self.client.stub.AddFrame(frame, metadata=self.metadata)
 
+    def resume_point(self, timeout: float = 60.0) -> int:
+        """The server's ``last_seq`` once the session's queue is empty: every frame up to it is applied and
+        durable, every frame after it has to be sent (again). Frames still queued are waited for, so none
+        is sent twice."""
+        deadline = time.monotonic() + timeout
+        while True:
+            info = self.info()
+            if info.queue_depth == 0 or time.monotonic() > deadline:
+                return info.last_seq
+            time.sleep(0.02)
+
     def stream(
         self,
         frames: Iterable[pb.Frame],
         *,
         progress: bool = False,
         total: int | None = None,
+        resume: bool = False,
         max_retries: int = 5,
         backoff_s: float = 0.5,
+        max_backoff_s: float = 5.0,
+        reconnect_timeout_s: float = 120.0,
         max_in_flight: int = 64,
     ) -> StreamResult:
         """Stream frames (``seq`` strictly increasing) and consume their acks.
 
-        On UNAVAILABLE the stream is re-opened with exponential backoff and resumes after the
-        last sequence number the server accepted (frames it already has are not sent again).
+        ``resume``: skip the frames the server already has (``seq <= last_seq``, see :meth:`resume_point`),
+        e.g. after a crash of this process or of the server.
+
+        On UNAVAILABLE (the server restarting, a network cut) the stream is re-opened with exponential
+        backoff (``backoff_s`` doubling up to ``max_backoff_s``, for ``reconnect_timeout_s`` at most) and
+        resumes after the last sequence number the server has applied and made durable: no acknowledged
+        frame is lost and none is applied twice. ``max_retries`` bounds the reconnects of one call.
         Rejected frames come back as acks with status REJECTED (see ``StreamResult.rejected``).
         """
         from tqdm import tqdm
 
         source = iter(frames)
+        if resume:
+            last = self.resume_point()
+            source = (f for f in source if f.seq > last)
         lock = threading.Lock()
         pending: collections.deque[pb.Frame] = collections.deque()  # sent, not acknowledged
         result = StreamResult()
@@ -228,7 +250,7 @@ class Session:
                     if exc.code() != grpc.StatusCode.UNAVAILABLE or result.retries >= max_retries:
                         raise
                     result.retries += 1
-                    last = self._wait_last_seq(backoff_s, max_retries)
+                    last = self._wait_last_seq(backoff_s, max_backoff_s, reconnect_timeout_s)
                     with lock:
                         keep = [f for f in list(pending) + list(resend) if f.seq > last]
                         pending.clear()
@@ -237,15 +259,18 @@ class Session:
         finally:
             bar.close()
 
-    def _wait_last_seq(self, backoff_s: float, max_retries: int) -> int:
-        for attempt in range(max_retries + 1):
-            time.sleep(backoff_s * 2**attempt)
+    def _wait_last_seq(self, backoff_s: float, max_backoff_s: float, timeout_s: float) -> int:
+        """The resume point once the server answers again (exponential backoff until ``timeout_s``)."""
+        deadline = time.monotonic() + timeout_s
+        attempt = 0
+        while True:
+            time.sleep(min(backoff_s * 2**attempt, max_backoff_s))
+            attempt += 1
             try:
-                return self.info().last_seq
+                return self.resume_point()
             except grpc.RpcError as exc:
-                if exc.code() != grpc.StatusCode.UNAVAILABLE or attempt == max_retries:
+                if exc.code() != grpc.StatusCode.UNAVAILABLE or time.monotonic() > deadline:
                     raise
-        raise AssertionError("unreachable")
 
     # -- REST ------------------------------------------------------------------------------------
     def query(

@@ -1,0 +1,119 @@
+"""Crash recovery in process: the data dir as a crash leaves it (copied while the server runs, after the
+acks) is restored by a new server to the map the first one had, bit for bit (CPU), from the newest
+valid snapshot plus the frame log after it."""
+
+from __future__ import annotations
+
+import shutil
+
+import pytest
+from durability_helpers import frames_of, make_scene, state_diff
+from embodiedsplat.io.snapshot import MAGIC
+from embodiedsplat_client import Client
+from embodiedsplat_server.app import ServiceThread
+from svc_helpers import settings
+
+
+@pytest.fixture(scope="module")
+def frames(tmp_path_factory):
+    return frames_of(make_scene(tmp_path_factory.mktemp("scene") / "scene", 40))
+
+
+def _crash_copy(src, dst):
+    """What a kill -9 right now leaves on disk (every acknowledged record is written)."""
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _restored(data_dir, sid, **kw):
+    with ServiceThread(settings(data_dir, snapshot_on_shutdown=False, **kw)) as svc:
+        s = svc.manager.get(sid)
+        return s.mapper.state_dict(), s.info()
+
+
+def test_replay_of_the_log_alone_rebuilds_the_map_exactly(tmp_path, frames):
+    with ServiceThread(settings(tmp_path / "a", snapshot_every_s=0, snapshot_every_keyframes=0)) as svc, \
+            Client(svc.grpc_target, svc.http_url) as c:
+        s = c.create_session("replay")
+        acks = s.stream(frames).acks
+        assert all(a.durable for a in acks) and s.info().last_seq == 39
+        live = svc.manager.get("replay").mapper.state_dict()
+        _crash_copy(tmp_path / "a", tmp_path / "b")
+    state, info = _restored(tmp_path / "b", "replay")
+    assert state_diff(live, state) == []
+    assert info["last_seq"] == 39 and info["recovery"]["replayed"] == 40 and info["recovery"]["snapshot"] is None
+    assert info["keyframes"] == sum(a.keyframe for a in acks)
+
+
+def test_snapshot_plus_log_and_fallback_to_the_previous_snapshot(tmp_path, frames):
+    with ServiceThread(settings(tmp_path / "a", snapshot_every_s=0, snapshot_every_keyframes=0)) as svc, \
+            Client(svc.grpc_target, svc.http_url) as c:
+        s = c.create_session("snaps")
+        s.stream(frames[:15])
+        assert s.snapshot()["applied_seq"] == 14
+        s.stream(frames[15:25])
+        assert s.snapshot()["applied_seq"] == 24
+        s.stream(frames[25:])
+        live = svc.manager.get("snaps").mapper.state_dict()
+        _crash_copy(tmp_path / "a", tmp_path / "b")
+        _crash_copy(tmp_path / "a", tmp_path / "c")
+    state, info = _restored(tmp_path / "b", "snaps")
+    assert state_diff(live, state) == []
+    assert info["recovery"]["snapshot"] == f"snap-{25:020d}.snap" and info["recovery"]["replayed"] == 15
+    # a bit flip in the newest snapshot: the previous one and a longer replay give the same map
+    newest = tmp_path / "c" / "sessions" / "snaps" / f"snap-{25:020d}.snap"
+    data = bytearray(newest.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    newest.write_bytes(bytes(data))
+    state, info = _restored(tmp_path / "c", "snaps")
+    assert state_diff(live, state) == []
+    assert info["recovery"]["snapshot"] == f"snap-{15:020d}.snap" and info["recovery"]["replayed"] == 25
+    assert len(info["recovery"]["skipped_snapshots"]) == 1 and info["last_seq"] == 39
+
+
+def test_background_snapshots_delete_covered_segments(tmp_path, frames):
+    st = settings(tmp_path / "a", snapshot_every_s=0.5, snapshot_every_keyframes=3, log_segment_mb=0.05)
+    with ServiceThread(st) as svc, Client(svc.grpc_target, svc.http_url) as c:
+        s = c.create_session("bg")
+        for i in range(0, 40, 5):
+            s.stream(frames[i:i + 5])
+            svc.manager.get("bg").wait_idle(10)
+        import time
+
+        deadline = time.monotonic() + 20
+        while svc.manager.get("bg").snapshot_seq < 39 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        session = svc.manager.get("bg")
+        assert session.snapshot_seq == 39        # background snapshots happened, the last covers everything
+        live = session.mapper.state_dict()
+        logs = sorted((tmp_path / "a" / "sessions" / "bg" / "log").iterdir())
+        assert logs and logs[0].name != "00000000.seg"      # covered segments were deleted
+        assert len(list((tmp_path / "a" / "sessions" / "bg").glob("snap-*.snap"))) <= 2
+        _crash_copy(tmp_path / "a", tmp_path / "b")
+    state, info = _restored(tmp_path / "b", "bg")
+    assert state_diff(live, state) == [] and info["last_seq"] == 39
+
+
+def test_restore_validates_what_it_reads(tmp_path, frames):
+    root = tmp_path / "sessions"
+    with ServiceThread(settings(tmp_path, snapshot_every_s=0, snapshot_every_keyframes=0)) as svc, \
+            Client(svc.grpc_target, svc.http_url) as c:
+        for sid in ("ok-1", "ok-2", "ok-3"):
+            c.create_session(sid).stream(frames[:3])
+        c.session("ok-1").snapshot()
+    # a crafted snapshot whose header names another session, in a folder of its own
+    evil = root / "evil"
+    evil.mkdir()
+    shutil.copy(next((root / "ok-1").glob("snap-*.snap")), evil / f"snap-{3:020d}.snap")
+    (root / "..bad").mkdir()                                # not a session id: skipped
+    (root / ".x.snap.1234.tmp").write_bytes(MAGIC + b"partial")   # a stale temp file: removed
+    (root / "ok-1" / ".snap-x.tmp").write_bytes(b"partial")
+    with ServiceThread(settings(tmp_path, max_sessions=3, snapshot_on_shutdown=False)) as svc:
+        ids = sorted(svc.manager.sessions)
+        assert len(ids) == 3 and "..bad" not in ids                # --max-sessions respected
+        assert "evil" not in ids or svc.manager.get("evil").recovery["snapshot"] is None
+        assert not (root / ".x.snap.1234.tmp").exists() and not (root / "ok-1" / ".snap-x.tmp").exists()
+    with ServiceThread(settings(tmp_path, max_sessions=8, snapshot_on_shutdown=False)) as svc:
+        evil_s = svc.manager.get("evil")
+        assert evil_s.recovery["snapshot"] is None and evil_s.recovery["skipped_snapshots"]   # id mismatch
+        assert svc.manager.get("ok-1").info()["last_seq"] == 2
