@@ -646,6 +646,7 @@ class SessionManager:
             for msg in replay.dropped:
                 log.error("session %s: log damage: %s", sid, msg)
         counters.last_seq = max(counters.last_seq, last)
+        report["last_seq"] = counters.last_seq
         log_ = self._open_log(directory, last)
         session = Session(sid, info["name"], info["owner"], mapper, self, directory, log_, last_seq=counters.last_seq)
         session.counters = counters
