@@ -386,7 +386,12 @@ class Session:
                 segment = self.log.rotate() if self.log is not None else 0
             meta = {"session_id": self.id, "name": self.name, "owner": self.owner, "created": self.created,
                     "applied_seq": seq, "log_segment": segment, "counters": counters, "saved": time.time()}
-            path = save_snapshot(self.directory / f"snap-{seq + 1:020d}.snap", state, meta)
+            try:
+                path = save_snapshot(self.directory / f"snap-{seq + 1:020d}.snap", state, meta)
+            except OSError as exc:   # disk full / I/O error: the old snapshots and the log stay valid
+                err = LogWriteError(exc, "cannot write the snapshot")
+                raise ServiceError(err.status, 507 if err.status == "RESOURCE_EXHAUSTED" else 503,
+                                   f"{err.strerror}; the previous snapshot and the frame log are intact") from None
             self.snapshot_seq, self.snapshot_keyframes = seq, keyframes
             self.snapshot_time = time.monotonic()
             self._prune_after_snapshot()

@@ -8,6 +8,7 @@ recovered up to the damage, the damage is reported, and a resuming client fills 
 from __future__ import annotations
 
 import os
+import resource
 import signal
 import socket
 import subprocess
@@ -46,11 +47,16 @@ class Server:
     def url(self) -> str:
         return f"http://127.0.0.1:{self.http_port}"
 
-    def start(self, wait: bool = True) -> Server:
+    def start(self, wait: bool = True, max_file_bytes: int | None = None) -> Server:
         cmd = [sys.executable, "-m", "embodiedsplat_server", "--grpc-host", "127.0.0.1", "--grpc-port",
                str(self.grpc_port), "--http-host", "127.0.0.1", "--http-port", str(self.http_port), "--data-dir",
                str(self.data_dir), "--perception", "supplied", "--no-snapshot-on-shutdown", *self.flags]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=ENV, text=True)
+        limit = None
+        if max_file_bytes is not None:     # a disk that is "full" for files above this size (EFBIG)
+            def limit():
+                resource.setrlimit(resource.RLIMIT_FSIZE, (max_file_bytes, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=ENV, text=True,
+                                     preexec_fn=limit)
         if wait:
             self.wait_ready()
         return self
@@ -127,11 +133,13 @@ def reference(scene, tmp_path_factory):
         server.stop()
 
 
-def _finish(server: Server, cli: subprocess.Popen, reference: dict, acked_before_kill: int) -> dict:
+def _finish(server: Server, cli: subprocess.Popen, reference: dict, acked_before_kill: int,
+            refused: bool = False) -> dict:
     assert cli.wait(180) == 0, cli.stderr.read()
     info = server.info()
-    assert info["recovery"]["last_seq"] >= acked_before_kill       # 0 acknowledged frames lost
-    assert info["last_seq"] == N - 1 and info["frames_rejected"] == 0
+    if not refused:   # restarted: every frame acknowledged before the kill was recovered
+        assert info["recovery"]["last_seq"] >= acked_before_kill
+    assert info["last_seq"] == N - 1 and (refused or info["frames_rejected"] == 0)
     assert state_diff(reference, server.map_state()) == []       # 0 lost, 0 applied twice: the same map
     return info
 
@@ -238,5 +246,33 @@ def test_bit_flip_in_the_newest_snapshot_falls_back(tmp_path, scene, reference):
         assert rec["skipped_snapshots"] and rec["snapshot"] == snaps[0].name
         assert rec["replayed"] == 12 and rec["last_seq"] == 19           # the longer replay from seq 8 on
         _finish(server, server.client(scene), reference, 19)
+    finally:
+        server.stop()
+
+
+def test_disk_full_refuses_frames_and_ingest_resumes_when_space_is_back(tmp_path, scene, reference):
+    from embodiedsplat_server.framelog import read_log
+
+    limit = 300_000
+    server = Server(tmp_path, "--snapshot-every-s", "0", "--snapshot-every-keyframes", "0")
+    server.start(max_file_bytes=limit)
+    try:
+        server.create_session()
+        cli = server.client(scene)
+        _, err = cli.communicate(timeout=120)
+        assert cli.returncode == 0
+        info = server.info()
+        assert 0 < info["last_seq"] < N - 1 and info["frames_rejected"] == N - 1 - info["last_seq"]
+        assert info["state"] == "open" and "File too large" in info["last_error"]
+        assert "rejected" in err
+        log_dir = tmp_path / "sessions" / SID / "log"
+        assert all(p.stat().st_size <= limit for _, p in list_segments(log_dir))
+        replay = read_log(log_dir, -1, 1 << 30, repair=False)       # the log stayed valid: whole records only
+        assert replay.dropped == [] and replay.last_seq == info["last_seq"]
+        r = httpx.post(f"{server.url}/v1/sessions/{SID}/snapshot", timeout=60)
+        assert r.status_code in (200, 507), r.text                    # never a 5xx bug
+        hard = resource.prlimit(server.proc.pid, resource.RLIMIT_FSIZE)[1]
+        resource.prlimit(server.proc.pid, resource.RLIMIT_FSIZE, (hard, hard))
+        _finish(server, server.client(scene), reference, info["last_seq"], refused=True)   # space is back
     finally:
         server.stop()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import collections
 import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -188,9 +188,11 @@ class Session:
         max_backoff_s: float = 5.0,
         reconnect_timeout_s: float = 120.0,
         max_in_flight: int = 64,
+        on_ack: Callable[[pb.FrameAck], None] | None = None,
     ) -> StreamResult:
         """Stream frames (``seq`` strictly increasing) and consume their acks.
 
+        ``on_ack(ack)`` is called for every ack as it arrives (progress, checkpoints of the sender).
         ``resume``: skip the frames the server already has (``seq <= last_seq``, see :meth:`resume_point`),
         e.g. after a crash of this process or of the server.
 
@@ -243,6 +245,8 @@ class Session:
                                 window.release()
                         result.acks.append(ack)
                         bar.update(1)
+                        if on_ack is not None:
+                            on_ack(ack)
                     stop.set()
                     return result
                 except grpc.RpcError as exc:

@@ -1,0 +1,213 @@
+"""Durability benchmark: what the frame log and snapshots cost, how fast recovery is, and kill -9 trials.
+
+    python bench/durability.py --json bench-durability.json [--frames 400] [--trials 3]
+
+- ``ingest_fps_fsync_{off,batch,always}``: 320x240 raw RGB-D frames through gRPC -> frame log -> no-op
+  mapper, one session, one run per mode (target: batch >= 90 % of off). ``fsyncs_per_s_*``,
+  ``disk_bytes_per_frame``.
+- ``recovery_s_per_1k_frames``: start-up of a server whose session has ``--frames`` logged frames and no
+  snapshot (log scan + CRC + decode + no-op apply), per 1,000 frames. ``recovery_s_per_gb_snapshot``:
+  loading a snapshot of an engine map, per GB.
+- ``snapshot_pause_p99_ms``: p99 of the time POST /snapshot holds the session lock (the pause ingest
+  sees; the copy of the engine map's state), over ``--snapshots`` snapshots of a map of ~``--gaussians``.
+- ``kill9_trials`` / ``kill9_frames_lost``: a server subprocess killed with SIGKILL mid-stream and
+  restarted, the client resuming; frames acknowledged before the kill and missing after recovery.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+from _common import add_json_argument, machine_info
+from embodiedsplat_client import Client, encode_frame
+from embodiedsplat_server.app import ServiceThread
+from embodiedsplat_server.settings import Settings
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _settings(tmp, **kw) -> Settings:
+    return Settings(**{"grpc_host": "127.0.0.1", "grpc_port": 0, "http_host": "127.0.0.1", "http_port": 0,
+                       "data_dir": tmp, "perception": "supplied", "log_level": "warning",
+                       "snapshot_on_shutdown": False, "queue_size": 32, "snapshot_every_s": 0,
+                       "snapshot_every_keyframes": 0} | kw)
+
+
+def _frames(n: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    rgb = rng.integers(0, 255, (240, 320, 3), dtype=np.uint8)
+    depth = rng.integers(500, 4000, (240, 320), dtype=np.uint16)
+    return [encode_frame(seq=i, pose=np.eye(4), intrinsics=(288, 288, 160, 120), color=rgb, depth=depth)
+            for i in range(n)]
+
+
+def ingest(mode: str, frames, tmp: Path) -> dict:
+    with ServiceThread(_settings(tmp, fsync=mode, mapper="noop")) as svc, \
+            Client(svc.grpc_target, svc.http_url) as c:
+        s = c.create_session("bench")
+        s.stream(frames[:20])                        # warm up (connections, first segment)
+        rest = [f for f in frames[20:]]
+        t0 = time.perf_counter()
+        acks = s.stream(rest).acks
+        dt = time.perf_counter() - t0
+        session = svc.manager.get("bench")
+        fsyncs = session.log.fsyncs
+        disk = sum(p.stat().st_size for p in (tmp / "sessions" / "bench" / "log").iterdir())
+    assert len(acks) == len(rest) and all(a.durable == (mode != "off") for a in acks)
+    return {"fps": len(rest) / dt, "fsyncs_per_s": fsyncs / dt, "disk_bytes_per_frame": disk / len(frames)}
+
+
+def recovery(frames, tmp: Path) -> float:
+    with ServiceThread(_settings(tmp, mapper="noop")) as svc, Client(svc.grpc_target, svc.http_url) as c:
+        c.create_session("rec").stream(frames)
+    t0 = time.perf_counter()
+    with ServiceThread(_settings(tmp, mapper="noop")) as svc:
+        dt = time.perf_counter() - t0
+        assert svc.manager.get("rec").recovery["replayed"] == len(frames)
+    t1 = time.perf_counter()                                    # the same start with nothing to recover
+    with ServiceThread(_settings(tmp / "empty", mapper="noop")):
+        base = time.perf_counter() - t1
+    return max(0.0, dt - base) / len(frames) * 1000
+
+
+def snapshot_pause(tmp: Path, snapshots: int, gaussians: int) -> dict:
+    """Engine map of ~gaussians Gaussians; time each snapshot's hold of the session lock."""
+    from embodiedsplat.io.snapshot import load_snapshot
+
+    rng = np.random.default_rng(1)
+    H, W = 240, 320
+    frames = []
+    for i in range(max(1, gaussians // 20000)):
+        pose = np.eye(4)
+        pose[0, 3] = 5.0 * i                                  # far apart: every frame is a keyframe
+        frames.append(encode_frame(seq=i, pose=pose, intrinsics=(288, 288, 160, 120),
+                                   color=rng.integers(0, 255, (H, W, 3), dtype=np.uint8),
+                                   depth=rng.integers(800, 3000, (H, W), dtype=np.uint16),
+                                   instance_ids=np.zeros((H, W), np.int32),
+                                   instance_features=np.eye(8, dtype=np.float32)[:1], embedding_space="b"))
+    holds = []
+    with ServiceThread(_settings(tmp)) as svc, Client(svc.grpc_target, svc.http_url) as c:
+        s = c.create_session("snap")
+        s.stream(frames)
+        session = svc.manager.get("snap")
+        lock = session.lock
+
+        class Timed:
+            def __enter__(self):
+                lock.acquire()
+                self.t = time.perf_counter()
+
+            def __exit__(self, *exc):
+                holds.append((time.perf_counter() - self.t) * 1e3)
+                lock.release()
+
+        session.lock = Timed()
+        for _ in range(snapshots):
+            holds_before = len(holds)
+            path = Path(s.snapshot()["path"])
+            del holds[holds_before:-1]                     # keep the snapshot's own hold (the last)
+        session.lock = lock
+        size = path.stat().st_size
+        n = session.num_gaussians
+    t0 = time.perf_counter()
+    load_snapshot(path)
+    load_s = time.perf_counter() - t0
+    return {"p99_ms": float(np.percentile(holds, 99)), "median_ms": statistics.median(holds), "gaussians": n,
+            "snapshot_bytes": size, "recovery_s_per_gb_snapshot": load_s / (size / 1e9)}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def kill9(frames, tmp: Path, trials: int) -> dict:
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(str(ROOT / p) for p in ("src", "server", "client/src")))
+    lost_total = 0
+    for t in range(trials):
+        data = tmp / f"trial{t}"
+        gp, hp = _free_port(), _free_port()
+        cmd = [sys.executable, "-m", "embodiedsplat_server", "--grpc-host", "127.0.0.1", "--grpc-port", str(gp),
+               "--http-host", "127.0.0.1", "--http-port", str(hp), "--data-dir", str(data), "--mapper", "noop",
+               "--perception", "supplied", "--log-level", "warning", "--no-snapshot-on-shutdown"]
+
+        def start():
+            p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env, text=True)
+            while "grpc port" not in p.stdout.readline():
+                assert p.poll() is None, "server exited"
+            return p
+
+        proc = start()
+        acked: list[int] = []
+        with Client(f"127.0.0.1:{gp}", f"http://127.0.0.1:{hp}") as c:
+            s = c.create_session("k")
+            kill_at = len(frames) // 4 + t * len(frames) // (2 * trials)
+            state = {"proc": proc}
+
+            def on_ack(ack):
+                acked.append(ack.seq)
+                if len(acked) == kill_at:
+                    state["killed_after"] = max(acked)
+                    state["proc"].send_signal(signal.SIGKILL)
+                    state["proc"].wait()
+                    threading.Thread(target=lambda: state.update(proc=start()), daemon=True).start()
+
+            s.stream(frames, on_ack=on_ack)
+            info = httpx.get(f"http://127.0.0.1:{hp}/v1/sessions/k", timeout=30).json()
+        recovered_last = info["recovery"]["last_seq"]
+        lost_total += sum(1 for seq in acked if seq <= state["killed_after"] and seq > recovered_last)
+        assert info["last_seq"] == frames[-1].seq and info["frames_processed"] >= len(frames) - kill_at
+        state["proc"].send_signal(signal.SIGTERM)
+        state["proc"].wait(60)
+    return {"kill9_trials": trials, "kill9_frames_lost": lost_total}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=400)
+    ap.add_argument("--trials", type=int, default=3)
+    ap.add_argument("--snapshots", type=int, default=10)
+    ap.add_argument("--gaussians", type=int, default=300_000)
+    add_json_argument(ap)
+    args = ap.parse_args()
+    frames = _frames(args.frames)
+    out: dict = {"machine": machine_info(), "frames": args.frames}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        for mode in ("off", "batch", "always"):
+            r = ingest(mode, frames, tmp / f"ingest-{mode}")
+            out[f"ingest_fps_fsync_{mode}"] = r["fps"]
+            out[f"fsyncs_per_s_{mode}"] = r["fsyncs_per_s"]
+            out["disk_bytes_per_frame"] = r["disk_bytes_per_frame"]
+        out["batch_vs_off"] = out["ingest_fps_fsync_batch"] / out["ingest_fps_fsync_off"]
+        out["recovery_s_per_1k_frames"] = recovery(frames, tmp / "recovery")
+        snap = snapshot_pause(tmp / "snapshot", args.snapshots, args.gaussians)
+        out["snapshot_pause_p99_ms"] = snap["p99_ms"]
+        out["snapshot_pause_median_ms"] = snap["median_ms"]
+        out["snapshot_gaussians"], out["snapshot_bytes"] = snap["gaussians"], snap["snapshot_bytes"]
+        out["recovery_s_per_gb_snapshot"] = snap["recovery_s_per_gb_snapshot"]
+        out.update(kill9(frames, tmp / "kill9", args.trials))
+    width = max(len(k) for k in out)
+    for k, v in out.items():
+        if k != "machine":
+            print(f"{k:<{width}}  {v:.3f}" if isinstance(v, float) else f"{k:<{width}}  {v}")
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()
