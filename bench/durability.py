@@ -2,9 +2,9 @@
 
     python bench/durability.py --json bench-durability.json [--frames 400] [--trials 3]
 
-- ``ingest_fps_fsync_{off,batch,always}``: 320x240 raw RGB-D frames through gRPC -> frame log -> no-op
-  mapper, one session, one run per mode (target: batch >= 90 % of off). ``fsyncs_per_s_*``,
-  ``disk_bytes_per_frame``.
+- ``ingest_fps_fsync_{off,batch,always}``: 7-Scenes frames as stored (or raw 320x240 frames when the
+  sample is absent: ``ingest_frames`` says which) through gRPC -> frame log -> no-op mapper, one session,
+  one run per mode (target: batch >= 90 % of off). ``fsyncs_per_s_*``, ``disk_bytes_per_frame``.
 - ``recovery_s_per_1k_frames``: start-up of a server whose session has ``--frames`` logged frames and no
   snapshot (log scan + CRC + decode + no-op apply), per 1,000 frames. ``recovery_s_per_gb_snapshot``:
   loading a snapshot of an engine map, per GB.
@@ -46,12 +46,28 @@ def _settings(tmp, **kw) -> Settings:
                        "snapshot_every_keyframes": 0} | kw)
 
 
-def _frames(n: int, seed: int = 0):
+def _frames(n: int, seed: int = 0) -> tuple[list, str]:
+    """7-Scenes frames as stored (JPEG + 16-bit PNG, what a client sends), cycled to ``n`` with new seqs;
+    raw 320x240 frames (384 KB each) when the sample is absent."""
+    from embodiedsplat.datasets import default_data_root
+
+    kitchen = Path(default_data_root()) / "7scenes-redkitchen"
+    if (kitchen / "frame-000000.color.jpg").exists():
+        from embodiedsplat_client import iter_dataset
+
+        base = list(iter_dataset(kitchen, limit=min(n, 100)))
+        out = []
+        for i in range(n):
+            f = type(base[0])()
+            f.CopyFrom(base[i % len(base)])
+            f.seq = i
+            out.append(f)
+        return out, "7scenes-redkitchen (JPEG + PNG16 as stored)"
     rng = np.random.default_rng(seed)
     rgb = rng.integers(0, 255, (240, 320, 3), dtype=np.uint8)
     depth = rng.integers(500, 4000, (240, 320), dtype=np.uint16)
     return [encode_frame(seq=i, pose=np.eye(4), intrinsics=(288, 288, 160, 120), color=rgb, depth=depth)
-            for i in range(n)]
+            for i in range(n)], "synthetic raw 320x240"
 
 
 def ingest(mode: str, frames, tmp: Path) -> dict:
@@ -184,8 +200,9 @@ def main() -> None:
     ap.add_argument("--gaussians", type=int, default=300_000)
     add_json_argument(ap)
     args = ap.parse_args()
-    frames = _frames(args.frames)
-    out: dict = {"machine": machine_info(), "frames": args.frames}
+    frames, kind = _frames(args.frames)
+    out: dict = {"machine": machine_info(), "frames": args.frames, "ingest_frames": kind,
+                 "frame_bytes": statistics.mean(f.ByteSize() for f in frames)}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         for mode in ("off", "batch", "always"):

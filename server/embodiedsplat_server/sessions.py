@@ -172,6 +172,7 @@ class Session:
         self.snapshot_seq = last_seq                    # applied_seq of the last durable snapshot
         self.snapshot_keyframes = 0                     # counters.keyframes at that snapshot
         self.snapshot_time = time.monotonic()
+        self.last_used = time.monotonic()                # the last request that named this session
         self._refresh_counts()
         self.worker = threading.Thread(target=self._run, name=f"session-{sid}", daemon=True)
         self.worker.start()
@@ -194,8 +195,11 @@ class Session:
 
         The caller holds a slot (``await session.slots.acquire()``); ``done`` releases it.
         """
+        if self.state == "evicted":   # unloaded while idle: the client reconnects, the next call reloads it
+            raise ServiceError("UNAVAILABLE", 503, f"session {self.id!r} was unloaded while idle; retry")
         if self.state != "open":
             raise ServiceError("FAILED_PRECONDITION", 409, f"session {self.id!r} is {self.state}")
+        self.last_used = time.monotonic()
         seq = int(seq)
         with self.seq_lock:
             if seq <= self.accepted_seq:
@@ -478,6 +482,8 @@ class SessionManager:
         self.decode_pool = cf.ThreadPoolExecutor(settings.decode_threads, thread_name_prefix="decode")
         self._stop = threading.Event()
         self._snapshotter: threading.Thread | None = None
+        self.evicted: set[str] = set()       # sessions unloaded while idle (--idle-evict-s): on disk only
+        self._reload_lock = threading.Lock()
 
     # -- files ---------------------------------------------------------------------------------------
     def session_dir(self, sid: str) -> Path:
@@ -529,13 +535,64 @@ class SessionManager:
 
     def get(self, sid: str, api_key: str | None = None) -> Session:
         session = self.sessions.get(sid)
+        if session is None and sid in self.evicted:
+            session = self._reload(sid)
         if session is None or (self.settings.api_keys and session.owner != key_owner(api_key)):
             raise not_found(sid)
+        session.last_used = time.monotonic()
         return session
 
     def list(self, api_key: str | None = None) -> list[Session]:
         owner = key_owner(api_key)
+        for sid in sorted(self.evicted):   # listing reloads the caller's unloaded sessions
+            try:
+                self.get(sid, api_key)
+            except ServiceError:
+                pass
         return [s for s in list(self.sessions.values()) if not self.settings.api_keys or s.owner == owner]
+
+    # -- idle eviction -------------------------------------------------------------------------------
+    def evict(self, session: Session) -> bool:
+        """Snapshot an idle session and free its memory; its next request reloads it. False when busy."""
+        if session.state != "open" or not session.wait_idle(0):
+            return False
+        with self._reload_lock:             # a get() of this id waits here until it is unloaded
+            with self.lock:
+                if self.sessions.get(session.id) is not session:
+                    return False
+                session.state = "evicted"   # frames from here on: UNAVAILABLE, the client retries
+                self.sessions.pop(session.id)
+                self.evicted.add(session.id)
+            try:
+                session.wait_idle(self.settings.drain_timeout_s)
+                if session.applied_seq != session.snapshot_seq or not list_snapshots(session.directory):
+                    session.snapshot()
+                session.stop()
+            except Exception:   # noqa: BLE001 - cannot snapshot (disk full): keep it in memory
+                log.exception("cannot unload session %s; it stays loaded", session.id)
+                with self.lock:
+                    session.state = "open"
+                    self.evicted.discard(session.id)
+                    self.sessions[session.id] = session
+                return False
+        log.info("session %s unloaded after %.0f s idle", session.id, self.settings.idle_evict_s)
+        return True
+
+    def _reload(self, sid: str) -> Session | None:
+        with self._reload_lock:
+            if sid in self.sessions:
+                return self.sessions[sid]
+            if sid not in self.evicted:
+                return None
+            if len(self.sessions) >= self.settings.max_sessions:
+                raise ServiceError("RESOURCE_EXHAUSTED", 429, f"too many sessions loaded "
+                                   f"({self.settings.max_sessions}); session {sid!r} is unloaded, retry later")
+            session = self._recover(self.session_dir(sid))
+            with self.lock:
+                self.sessions[sid] = session
+                self.evicted.discard(sid)
+        log.info("session %s reloaded", sid)
+        return session
 
     def close(self, sid: str, api_key: str | None = None, snapshot: bool = False) -> Session:
         """Close a session: with ``snapshot`` its files stay (restored at the next start), else they go."""
@@ -556,14 +613,18 @@ class SessionManager:
 
     # -- background snapshots ------------------------------------------------------------------------
     def start_snapshotter(self, poll_s: float = 0.25) -> None:
-        """Snapshot every session every ``--snapshot-every-s`` or ``--snapshot-every-keyframes`` keyframes."""
+        """Snapshot every session every ``--snapshot-every-s`` or ``--snapshot-every-keyframes`` keyframes;
+        unload the sessions idle for ``--idle-evict-s``."""
         s = self.settings
-        if not (s.snapshot_every_s or s.snapshot_every_keyframes) or self._snapshotter is not None:
+        if not (s.snapshot_every_s or s.snapshot_every_keyframes or s.idle_evict_s) or self._snapshotter is not None:
             return
 
         def loop():
             while not self._stop.wait(poll_s):
                 for session in list(self.sessions.values()):
+                    if s.idle_evict_s and time.monotonic() - session.last_used >= s.idle_evict_s:
+                        self.evict(session)
+                        continue
                     if session.state == "open" and session.snapshot_due(s.snapshot_every_s,
                                                                        s.snapshot_every_keyframes):
                         try:

@@ -69,6 +69,10 @@ class Settings(BaseSettings):
     snapshot_every_keyframes: int = Field(
         200, ge=0, description="background snapshot after this many new keyframes (0 = never)"
     )
+    idle_evict_s: float = Field(
+        0.0, ge=0, description="snapshot and unload a session nobody used for this long; its next request "
+        "reloads it (0 = never)"
+    )
 
     @property
     def snapshot_dir(self) -> Path:

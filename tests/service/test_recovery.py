@@ -117,3 +117,26 @@ def test_restore_validates_what_it_reads(tmp_path, frames):
         evil_s = svc.manager.get("evil")
         assert evil_s.recovery["snapshot"] is None and evil_s.recovery["skipped_snapshots"]   # id mismatch
         assert svc.manager.get("ok-1").info()["last_seq"] == 2
+
+
+def test_idle_sessions_are_unloaded_and_reloaded_transparently(tmp_path, frames):
+    import time
+
+    st = settings(tmp_path, idle_evict_s=0.5, snapshot_every_s=0, snapshot_every_keyframes=0)
+    with ServiceThread(st) as svc, Client(svc.grpc_target, svc.http_url) as c:
+        s = c.create_session("idle")
+        s.stream(frames[:20])
+        before = svc.manager.get("idle").mapper.state_dict()
+        deadline = time.monotonic() + 20
+        while "idle" in svc.manager.sessions and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert "idle" not in svc.manager.sessions and "idle" in svc.manager.evicted   # memory freed
+        assert s.info().last_seq == 19                                                # reloaded by the call
+        assert state_diff(before, svc.manager.sessions["idle"].mapper.state_dict()) == []
+        s.stream(frames, resume=True)                                                 # and it goes on
+        assert s.info().last_seq == 39
+        live = svc.manager.get("idle").mapper.state_dict()
+    with ServiceThread(settings(tmp_path / "ref", snapshot_every_s=0, snapshot_every_keyframes=0)) as svc, \
+            Client(svc.grpc_target, svc.http_url) as c:
+        c.create_session("idle").stream(frames)
+        assert state_diff(svc.manager.get("idle").mapper.state_dict(), live) == []
