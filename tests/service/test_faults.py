@@ -276,3 +276,18 @@ def test_disk_full_refuses_frames_and_ingest_resumes_when_space_is_back(tmp_path
         _finish(server, server.client(scene), reference, info["last_seq"], refused=True)   # space is back
     finally:
         server.stop()
+
+
+def test_sigterm_during_ingest_with_a_short_drain_loses_nothing(tmp_path, scene, reference):
+    server = Server(tmp_path, "--drain-timeout-s", "0.05", "--snapshot-on-shutdown").start()
+    try:
+        server.create_session()
+        cli = server.client(scene)
+        _wait(lambda: _last_seq(server) >= 10)
+        acked = _last_seq(server)
+        server.proc.send_signal(signal.SIGTERM)          # frames still queued when the drain gives up
+        assert server.proc.wait(120) == 0
+        server.start()
+        _finish(server, cli, reference, acked)
+    finally:
+        server.stop()
