@@ -147,10 +147,12 @@ class FrameLog:
         batch_ms: group-commit window of ``batch``.
         segment_bytes: a segment is closed once it holds this many bytes.
         last_seq: seq of the last record already in the log (the new segment's ``prev_seq``).
+        first_index: the lowest index a new segment may take (indexes never go back, even when every
+            segment was deleted: snapshots name the segment index their coverage ends at).
     """
 
     def __init__(self, directory: Path, fsync: str = "batch", batch_ms: float = 2.0,
-                 segment_bytes: int = 64 << 20, last_seq: int = -1):
+                 segment_bytes: int = 64 << 20, last_seq: int = -1, first_index: int = 0):
         if fsync not in FSYNC_MODES:
             raise ValueError(f"fsync must be one of {FSYNC_MODES}, got {fsync!r}")
         self.directory = Path(directory)
@@ -160,7 +162,7 @@ class FrameLog:
         self.last_seq = int(last_seq)
         self.fsyncs = 0
         segs = list_segments(self.directory)
-        self._next_index = segs[-1][0] + 1 if segs else 0
+        self._next_index = max(segs[-1][0] + 1 if segs else 0, int(first_index))
         self._fd: int | None = None
         self._index = -1
         self._size = 0
@@ -252,7 +254,7 @@ class FrameLog:
         """Close the current segment; the next record opens a new one. Returns that next segment's index:
         every record written so far is in a segment below it."""
         if self._fd is not None:
-            fd, self._fd = self._fd, None
+            fd, self._fd, self._index = self._fd, None, -1
             if self.mode == "batch":
                 with self._cond:
                     self._dirty[fd] = True        # the committer fsyncs, then closes it

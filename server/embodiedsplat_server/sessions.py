@@ -496,7 +496,8 @@ class SessionManager:
         if self.decode_record is None:
             return None
         s = self.settings
-        return FrameLog(directory / LOG_DIR, s.fsync, s.fsync_batch_ms, int(s.log_segment_mb * 2**20), last_seq)
+        return FrameLog(directory / LOG_DIR, s.fsync, s.fsync_batch_ms, int(s.log_segment_mb * 2**20), last_seq,
+                        first_index=_segment_floor(directory))
 
     @property
     def max_record_bytes(self) -> int:
@@ -769,6 +770,22 @@ class SessionManager:
         for s in list(self.sessions.values()):
             s.stop()
         self.decode_pool.shutdown(wait=False, cancel_futures=True)
+
+
+def _segment_floor(directory: Path) -> int:
+    """The highest log segment index a snapshot of the folder names: new segments start there or above, so
+    a later pruning (which deletes below an older snapshot's index) never hits frames written after it."""
+    from embodiedsplat.io.snapshot import read_snapshot_meta
+
+    floor = 0
+    for path in list_snapshots(directory):
+        try:
+            value = read_snapshot_meta(path).get("meta", {}).get("log_segment", 0)
+        except Exception:  # noqa: BLE001 - an unreadable header names nothing
+            continue
+        if type(value) is int and 0 <= value < 10**8:
+            floor = max(floor, value)
+    return floor
 
 
 def _write_json(path: Path, value: dict) -> None:

@@ -140,3 +140,27 @@ def test_idle_sessions_are_unloaded_and_reloaded_transparently(tmp_path, frames)
             Client(svc.grpc_target, svc.http_url) as c:
         c.create_session("idle").stream(frames)
         assert state_diff(svc.manager.get("idle").mapper.state_dict(), live) == []
+
+
+def test_segment_indexes_never_go_back_after_every_segment_was_deleted(tmp_path, frames):
+    st = dict(snapshot_every_s=0, snapshot_every_keyframes=0, snapshot_on_shutdown=False)
+    log_dir = tmp_path / "a" / "sessions" / "seg" / "log"
+    with ServiceThread(settings(tmp_path / "a", **st)) as svc, Client(svc.grpc_target, svc.http_url) as c:
+        s = c.create_session("seg")
+        s.stream(frames[:10])
+        s.snapshot()
+        s.stream(frames[10:20])
+        s.snapshot()
+    for seg in log_dir.glob("*.seg"):    # every frame is in both snapshots' coverage or the newest's: the
+        seg.unlink()                     # log may be empty (as after a repair that dropped a damaged tail)
+    with ServiceThread(settings(tmp_path / "a", **st)) as svc, Client(svc.grpc_target, svc.http_url) as c:
+        s = c.session("seg")
+        s.stream(frames, resume=True)    # new segments after a restart...
+        s.snapshot()                     # ...are not pruned by the older snapshot's coverage
+        live = svc.manager.get("seg").mapper.state_dict()
+        _crash_copy(tmp_path / "a", tmp_path / "b")
+    newest = tmp_path / "b" / "sessions" / "seg" / f"snap-{40:020d}.snap"
+    newest.write_bytes(newest.read_bytes()[:-10])          # truncated newest snapshot
+    state, info = _restored(tmp_path / "b", "seg")
+    assert info["recovery"]["snapshot"] == f"snap-{20:020d}.snap" and info["recovery"]["replayed"] == 20
+    assert state_diff(live, state) == []

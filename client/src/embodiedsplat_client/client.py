@@ -135,6 +135,20 @@ class Client:
         return self._request(method, path, **kw).json()
 
 
+_LOST = ("stream removed", "rst_stream", "socket closed", "connection reset", "broken pipe")
+
+
+def _connection_lost(exc: grpc.RpcError) -> bool:
+    """The call ended because the server went away (restart, crash, network), not because of its answer:
+    UNAVAILABLE, or the UNKNOWN / INTERNAL / CANCELLED gRPC reports when a connection dies mid-stream."""
+    code = exc.code()
+    if code == grpc.StatusCode.UNAVAILABLE:
+        return True
+    details = (exc.details() or "").lower()
+    return code in (grpc.StatusCode.UNKNOWN, grpc.StatusCode.INTERNAL, grpc.StatusCode.CANCELLED) and \
+        any(m in details for m in _LOST)
+
+
 class Session:
     """One server-side session (scene map)."""
 
@@ -251,7 +265,7 @@ class Session:
                     return result
                 except grpc.RpcError as exc:
                     stop.set()
-                    if exc.code() != grpc.StatusCode.UNAVAILABLE or result.retries >= max_retries:
+                    if not _connection_lost(exc) or result.retries >= max_retries:
                         raise
                     result.retries += 1
                     last = self._wait_last_seq(backoff_s, max_backoff_s, reconnect_timeout_s)
@@ -273,7 +287,7 @@ class Session:
             try:
                 return self.resume_point()
             except grpc.RpcError as exc:
-                if exc.code() != grpc.StatusCode.UNAVAILABLE or time.monotonic() > deadline:
+                if not _connection_lost(exc) or time.monotonic() > deadline:
                     raise
 
     # -- REST ------------------------------------------------------------------------------------
