@@ -80,7 +80,9 @@ def list_segments(directory: Path) -> list[tuple[int, Path]]:
     """(index, path) of the segments of ``directory``, oldest first (other files are ignored)."""
     if not directory.is_dir():
         return []
-    out = [(i, p) for p in directory.iterdir() if (i := segment_index(p)) is not None and p.is_file()]
+    # symlinks are not segments: a crafted link must not make recovery truncate a file outside the folder
+    out = [(i, p) for p in directory.iterdir()
+           if (i := segment_index(p)) is not None and not p.is_symlink() and p.is_file()]
     return sorted(out)
 
 

@@ -431,7 +431,7 @@ def list_snapshots(directory: Path) -> list[Path]:
     """The snapshots of a session folder, newest (highest applied seq) first."""
     if directory is None or not directory.is_dir():
         return []
-    snaps = [p for p in directory.iterdir() if SNAPSHOT_NAME.fullmatch(p.name) and p.is_file()]
+    snaps = [p for p in directory.iterdir() if SNAPSHOT_NAME.fullmatch(p.name) and not p.is_symlink() and p.is_file()]
     return sorted(snaps, key=lambda p: p.name, reverse=True)
 
 
@@ -673,6 +673,8 @@ class SessionManager:
         for tmp in directory.glob(".*.tmp"):
             tmp.unlink(missing_ok=True)
             log.info("session %s: removed the stale temp file %s", sid, tmp.name)
+        if (directory / LOG_DIR).is_symlink():   # the log is written to: never outside the data dir
+            raise ValueError(f"{directory / LOG_DIR} is a symlink")
         info = _read_session_file(directory / SESSION_FILE, sid)
         report: dict = {"snapshot": None, "skipped_snapshots": [], "replayed": 0, "replay_rejected": 0,
                         "dropped": [], "dropped_bytes": 0}
@@ -703,10 +705,12 @@ class SessionManager:
                 try:
                     outcome = mapper.add_frame(self.decode_record(payload))
                     counters.keyframes += bool(outcome.keyframe)
-                except (FrameError, EmbeddingSpaceError) as exc:   # refused live too: refused again
+                except Exception as exc:  # noqa: BLE001 - it failed live too (after its record was written)
                     counters.frames_rejected += 1
                     report["replay_rejected"] += 1
                     counters.last_error = f"seq {seq}: {exc}"
+                    if not isinstance(exc, (FrameError, EmbeddingSpaceError)):
+                        log.error("session %s: replay of frame %d failed: %s: %s", sid, seq, type(exc).__name__, exc)
                 counters.last_seq = seq
             report["replayed"] = len(replay.records)
             last = max(base, replay.last_seq)

@@ -123,3 +123,14 @@ def test_append_failure_leaves_a_valid_log(tmp_path):
         fl.append(1, b"b" * 100)
     assert e.value.status == "UNAVAILABLE"
     assert fl.last_seq == 0
+
+
+def test_symlinked_segments_are_not_read_or_repaired(tmp_path):
+    outside = tmp_path / "outside.bin"
+    outside.write_bytes(b"precious" * 100)
+    (tmp_path / "log").mkdir()
+    _write(tmp_path / "log", _payloads(3))
+    (tmp_path / "log" / "00000007.seg").symlink_to(outside)
+    replay = read_log(tmp_path / "log", -1, MAX)
+    assert len(replay.records) == 3 and replay.dropped == []
+    assert outside.read_bytes() == b"precious" * 100
