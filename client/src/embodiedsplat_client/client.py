@@ -121,8 +121,20 @@ class Client:
         self.close()
 
     # -- REST helpers ----------------------------------------------------------------------------
-    def _request(self, method: str, path: str, **kw) -> httpx.Response:
-        r = self.http.request(method, path, **kw)
+    def _request(self, method: str, path: str, *, retry_s: float = 60.0, **kw) -> httpx.Response:
+        """One REST call; a GET whose connection fails (server restarting) is retried with backoff for
+        ``retry_s`` (other methods are not: they may have taken effect)."""
+        deadline = time.monotonic() + retry_s
+        delay = 0.25
+        while True:
+            try:
+                r = self.http.request(method, path, **kw)
+                break
+            except (httpx.ConnectError, httpx.ReadError, httpx.RemoteProtocolError):
+                if method != "GET" or time.monotonic() + delay > deadline:
+                    raise
+                time.sleep(delay)
+                delay = min(delay * 2, 5.0)
         if r.status_code >= 400:
             try:
                 problem = r.json()
