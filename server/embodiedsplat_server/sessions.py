@@ -180,7 +180,9 @@ class Session:
     # -- writer side -----------------------------------------------------------------------------
     @property
     def queue_depth(self) -> int:
-        return self._depth
+        """Frames accepted and not answered yet: queued, being applied, or waiting for their fsync. 0 means
+        ``counters.last_seq`` is final for now (what a resuming client waits for)."""
+        return self._unanswered
 
     @property
     def durable(self) -> bool:
@@ -366,7 +368,7 @@ class Session:
             "semantic_memory_bytes": self.semantic_bytes,
             "memory_bytes": self.memory_bytes, "memory_cap_bytes": self.memory_cap_bytes,
             "memory_capped": self.memory_capped, "embedding_space": self.embedding_space,
-            "frames_per_s": round(self.fps(), 3), "queue_depth": self._depth, "last_error": c.last_error,
+            "frames_per_s": round(self.fps(), 3), "queue_depth": self.queue_depth, "last_error": c.last_error,
             "created": self.created, "durable": self.durable, "snapshot_seq": self.snapshot_seq,
             "recovery": self.recovery, "map": _jsonable(stats),
         }
