@@ -20,6 +20,7 @@ from .metrics import Metrics
 from .rest import create_app
 from .sessions import SessionManager
 from .settings import Settings, parse_args
+from .viewer_api import add_viewer
 
 log = logging.getLogger("embodiedsplat.server")
 
@@ -62,6 +63,7 @@ class Service:
         sock.bind((s.http_host, s.http_port))
         self.http_port = sock.getsockname()[1]
         app = create_app(self.manager, self.metrics, ready=lambda: self._ready)
+        add_viewer(app, self.manager)  # GET /viewer (the page), .../splat and .../scores
         config = uvicorn.Config(app, log_level=s.log_level.lower(), lifespan="off", access_log=False)
         self.uvicorn = uvicorn.Server(config)
         self.uvicorn.install_signal_handlers = lambda: None  # we own SIGTERM

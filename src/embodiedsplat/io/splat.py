@@ -32,6 +32,19 @@ def _to_u8(x: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(x), 0, 255).astype(np.uint8)
 
 
+def splat_order(opacities: np.ndarray, scales: np.ndarray) -> np.ndarray:
+    """[M] int64 permutation of the records: importance sigma_x * sigma_y * sigma_z * alpha descending, ties
+    in the map's order (``records[i]`` is Gaussian ``order[i]``; per-Gaussian values sent beside a ``.splat``
+    use it too).
+
+    Args:
+        opacities: [M] alpha (clipped to [0, 1] here); scales: [M, 3] linear sigma.
+    """
+    alpha = np.clip(np.asarray(opacities, dtype=np.float64), 0.0, 1.0)
+    importance = np.prod(np.asarray(scales, dtype=np.float64), axis=1) * alpha
+    return np.argsort(-importance, kind="stable")
+
+
 def gaussians_to_splat_records(view) -> np.ndarray:
     """A structured [M] array of ``SPLAT_DTYPE`` records for a ``GaussianView``, most important first.
 
@@ -42,8 +55,7 @@ def gaussians_to_splat_records(view) -> np.ndarray:
     a = view_arrays(view)
     m = a["means"].shape[0]
     alpha = np.clip(a["opacities"].astype(np.float64), 0.0, 1.0)
-    importance = np.prod(a["scales"].astype(np.float64), axis=1) * alpha
-    order = np.argsort(-importance, kind="stable")
+    order = splat_order(a["opacities"], a["scales"])
     q = a["quats"].astype(np.float64)
     norm = np.linalg.norm(q, axis=1, keepdims=True)
     q = np.where(norm > 0, q / np.where(norm > 0, norm, 1.0), np.array([1.0, 0.0, 0.0, 0.0]))  # 0 -> identity
@@ -78,4 +90,4 @@ def read_splat(path: str | os.PathLike) -> np.ndarray:
     return np.frombuffer(data, dtype=SPLAT_DTYPE)
 
 
-__all__ = ["SPLAT_DTYPE", "gaussians_to_splat_records", "read_splat", "write_splat", "write_splat_records"]
+__all__ = ["SPLAT_DTYPE", "gaussians_to_splat_records", "read_splat", "splat_order", "write_splat", "write_splat_records"]
