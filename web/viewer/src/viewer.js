@@ -149,14 +149,13 @@ async function loadMap(sid) {
     const t1 = performance.now();
     if (sid !== state.sid) return;
     const count = Math.floor(bytes.length / RECORD);
-    const first = !state.loaded;
     let mesh = null, packed = null, b = state.loaded && state.loaded.bounds;
     if (count > 0) {
       packed = new PackedSplats({ fileBytes: bytes, fileType: SplatFileType.SPLAT });
       await packed.initialized;
       mesh = new SplatMesh({ packedSplats: packed });
       await mesh.initialized;
-      if (first || !b) b = bounds(new Float32Array(bytes.buffer, 0, count * 8), count);
+      if (!b) b = bounds(new Float32Array(bytes.buffer, 0, count * 8), count);
     }
     const t2 = performance.now();
     if (sid !== state.sid) { if (mesh) mesh.dispose(); return; }
@@ -164,7 +163,7 @@ async function loadMap(sid) {
     if (mesh) scene.add(mesh);
     if (old && old.mesh) { scene.remove(old.mesh); old.mesh.dispose(); }
     state.loaded = { sid, revision, count, mesh, packed, bytes, bounds: b };
-    if (first) fitView();
+    if (b && !state.fitted) { fitView(); state.fitted = true; } // the first non-empty map of the session
     state.loads += 1;
     state.timings = { fetch_ms: t1 - t0, build_ms: t2 - t1, total_ms: t2 - t0, count, bytes: bytes.length };
     $("view-hint").hidden = count > 0;
@@ -345,6 +344,7 @@ function renderSessions() {
     body.append(tr);
   }
   $("sessions-empty").hidden = state.sessions.length > 0;
+  $("sessions-empty").textContent = state.authError ? "sessions hidden until the server accepts the key" : "no session yet";
 }
 
 function select(sid) {
@@ -352,6 +352,7 @@ function select(sid) {
   state.sid = sid;
   if (state.loaded && state.loaded.mesh) { scene.remove(state.loaded.mesh); state.loaded.mesh.dispose(); }
   state.loaded = null;
+  state.fitted = false;
   clearQuery();
   renderSessions();
   history.replaceState(null, "", `#${encodeURIComponent(sid)}`);
@@ -376,7 +377,12 @@ async function poll() {
       }
     }
   } catch (e) {
-    if (!(e instanceof ApiError && e.status === 401)) $("status").textContent = `sessions: ${e.message || e}`;
+    if (e instanceof ApiError && e.status === 401) {
+      state.sessions = [];
+      renderSessions();
+    } else {
+      $("status").textContent = `sessions: ${e.message || e}`;
+    }
   } finally {
     setTimeout(poll, POLL_MS);
   }

@@ -1,0 +1,134 @@
+"""The viewer's routes on loopback: ``GET .../splat`` and ``POST .../scores`` (per-Gaussian uint8 scores in
+the order of the ``.splat`` records), the static page at ``/viewer``, and the bundle being current."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+import torch
+from embodiedsplat_client import Client, iter_dataset
+from embodiedsplat_server.app import ServiceThread
+from embodiedsplat_server.viewer_api import STATIC_DIR, quantise_scores
+from svc_helpers import D, settings, with_perception
+
+from embodiedsplat.io.splat import SPLAT_DTYPE
+
+N = 12
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def kitchen(server, redkitchen_dir):
+    with Client(server.grpc_target, server.http_url) as c:
+        s = c.create_session(name="viewer-api")
+        result = s.stream(with_perception(iter_dataset(redkitchen_dir, limit=N)), total=N)
+    assert not result.rejected
+    return s.id
+
+
+def test_splat_route_is_the_splat_export_with_a_revision(kitchen, server):
+    base = f"{server.http_url}/v1/sessions/{kitchen}"
+    a, b = httpx.get(f"{base}/splat"), httpx.get(f"{base}/splat")
+    assert a.status_code == 200 and a.headers["content-type"] == "application/octet-stream"
+    export = httpx.get(f"{base}/export", params={"format": "splat"})
+    assert a.content == b.content == export.content
+    m = server.manager.get(kitchen).num_gaussians
+    assert len(a.content) == 32 * m > 0 and a.headers["x-num-gaussians"] == str(m)
+    # the same map: the same revision (frames processed, CRC of the bytes)
+    assert a.headers["x-map-revision"] == b.headers["x-map-revision"]
+    assert a.headers["x-map-revision"].startswith(f"{N}-")
+
+
+def test_scores_follow_the_splat_records_order(kitchen, server):
+    base = f"{server.http_url}/v1/sessions/{kitchen}"
+    rng = np.random.default_rng(7)
+    q = rng.normal(size=D)  # a random direction: many distinct scores, not the quadrant basis
+    r = httpx.post(f"{base}/scores", json={"embedding": q.tolist()})
+    assert r.status_code == 200, r.text
+    splat = httpx.get(f"{base}/splat")
+    assert r.headers["x-map-revision"] == splat.headers["x-map-revision"]
+    records = np.frombuffer(splat.content, SPLAT_DTYPE)
+    got = np.frombuffer(r.content, np.uint8)
+    assert got.shape == records.shape
+    lo, hi = float(r.headers["x-score-min"]), float(r.headers["x-score-max"])
+    # reference: float64 cosine of each Gaussian, joined to the records by position (not by index)
+    mapper = server.manager.get(kitchen).mapper
+    unit = torch.tensor(q / np.linalg.norm(q), dtype=torch.float32)
+    ref = mapper.query(unit).double().numpy()
+    means = mapper.gaussians().means.detach().numpy().astype("<f4")
+    by_pos: dict[bytes, list[float]] = {}
+    for p, s in zip(means, ref, strict=True):
+        by_pos.setdefault(p.tobytes(), []).append(s)
+    assert lo == pytest.approx(ref.min(), abs=1e-5) and hi == pytest.approx(ref.max(), abs=1e-5) and hi > lo
+    checked = 0
+    for rec, g in zip(records, got, strict=True):
+        hits = by_pos[rec["position"].astype("<f4").tobytes()]
+        if len(hits) != 1:  # two Gaussians at one position: either may be this record
+            continue
+        expect = 255 * (hits[0] - lo) / (hi - lo)
+        assert abs(int(g) - expect) <= 0.51 + 1e-6 * 255, (g, expect)
+        checked += 1
+    assert checked >= 0.99 * len(records)
+    # the four quadrant features (svc_helpers) score four different values under a random direction: a record
+    # paired with another Gaussian's score would fail above
+    assert len(np.unique(got)) >= 4
+
+
+def test_scores_bad_requests(kitchen, server):
+    base = f"{server.http_url}/v1/sessions/{kitchen}"
+    for body, status, field in [
+        ({}, 422, ""), ({"text": "chair", "embedding": [1.0] * D}, 422, ""),
+        ({"embedding": [0.0] * D}, 422, "embedding"),
+        ({"embedding": [1.0] * (D + 1)}, 409, None),
+        ({"text": "chair"}, 409, "text"),  # supplied perception: no text encoder
+        ({"text": "x" * 1001}, 422, "text"),
+    ]:
+        r = httpx.post(f"{base}/scores", json=body)
+        assert r.status_code == status, (body, r.text)
+        assert r.headers["content-type"] == "application/problem+json"
+        if field:
+            assert r.json()["field"] == field, r.json()
+    assert httpx.post(f"{server.http_url}/v1/sessions/nope/scores", json={"embedding": [1.0] * D}).status_code == 404
+    assert httpx.get(f"{server.http_url}/v1/sessions/nope/splat").status_code == 404
+
+
+def test_quantise_scores():
+    rng = np.random.default_rng(0)
+    s = rng.normal(size=1000)
+    q, lo, hi = quantise_scores(s)
+    assert q.dtype == np.uint8 and (lo, hi) == (s.min(), s.max()) and q.min() == 0 and q.max() == 255
+    np.testing.assert_allclose(lo + q / 255 * (hi - lo), s, atol=0.5 / 255 * (hi - lo) + 1e-12)
+    q, lo, hi = quantise_scores(np.full(5, 0.3))
+    assert q.tolist() == [0] * 5 and lo == hi == 0.3
+    assert quantise_scores(np.zeros(0))[0].shape == (0,)
+
+
+def test_page_is_public_data_is_not(tmp_path):
+    with ServiceThread(settings(tmp_path, api_keys=["k"], mapper="noop")) as svc:
+        base = svc.http_url
+        r = httpx.get(f"{base}/viewer", follow_redirects=True)
+        assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
+        assert '<script type="module" src="viewer.js">' in r.text
+        js = httpx.get(f"{base}/viewer/viewer.js")
+        assert js.status_code == 200 and "javascript" in js.headers["content-type"] and len(js.content) > 100_000
+        with Client(svc.grpc_target, base, api_key="k") as c:
+            sid = c.create_session().id
+        assert httpx.get(f"{base}/v1/sessions/{sid}/splat").status_code == 401
+        auth = {"Authorization": "Bearer k"}
+        r = httpx.get(f"{base}/v1/sessions/{sid}/splat", headers=auth)
+        assert r.status_code == 409 and "noop" in r.json()["detail"]
+
+
+def test_shipped_bundle_is_current():
+    """Like ``client/gen_proto.py --check``: the bundle's recorded source hash is that of web/viewer/."""
+    spec = importlib.util.spec_from_file_location("check_bundle", REPO / "web" / "viewer" / "check_bundle.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.STATIC == STATIC_DIR
+    assert mod.check_hash() == []
+    html = (STATIC_DIR / "index.html").read_text()
+    assert "http://" not in html and "https://" not in html  # nothing from a CDN: the page works offline
