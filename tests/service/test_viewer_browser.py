@@ -6,6 +6,7 @@ Screenshots go to a temporary folder; its path is printed (``pytest -s`` shows i
 
 from __future__ import annotations
 
+import base64
 import io
 import os
 import shutil
@@ -26,7 +27,7 @@ if not Path(CHROMIUM).is_file():
 sync_api = pytest.importorskip("playwright.sync_api", reason="the playwright package is not installed")
 
 ARGS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist", "--no-sandbox"]
-VIEWPORT = {"width": 1100, "height": 700}
+VIEWPORT = {"width": 960, "height": 600}
 TIMEOUT_MS = 60_000  # first query: numba compiles the region boxes
 SHOTS = Path(tempfile.mkdtemp(prefix="embodiedsplat-viewer-shots-"))
 
@@ -55,23 +56,24 @@ class Page:
     def wait(self, expr: str, timeout: int = TIMEOUT_MS) -> None:
         self.page.wait_for_function(f"(() => {{ const s = window.viewerState; return {expr}; }})()", timeout=timeout)
 
-    def canvas(self, name: str) -> np.ndarray:
-        """The map canvas as [H, W, 3] uint8, saved as a PNG (path printed) with the full page beside it."""
-        png = self.page.locator("#canvas").screenshot()
-        self.page.screenshot(path=SHOTS / f"{name}-page.png")
-        (SHOTS / f"{name}-canvas.png").write_bytes(png)
-        print(f"viewer screenshot: {SHOTS / f'{name}-page.png'}")
+    def canvas(self, name: str | None = None) -> np.ndarray:
+        """The map canvas as [H, W, 3] uint8 (its own pixels, read in the page); with ``name`` also saved,
+        with a screenshot of the whole page beside it (path printed)."""
+        url = self.page.evaluate("document.getElementById('canvas').toDataURL('image/png')")
+        png = base64.b64decode(url.split(",", 1)[1])
+        if name is not None:
+            (SHOTS / f"{name}-canvas.png").write_bytes(png)
+            self.page.screenshot(path=SHOTS / f"{name}-page.png")
+            print(f"viewer screenshot: {SHOTS / f'{name}-page.png'}")
         return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
 
-
     def canvas_until(self, name: str, ok, timeout_s: float = 30.0) -> np.ndarray:
-        """The canvas once ``ok(image)`` holds (Spark sorts and draws a new map over a few frames)."""
+        """The canvas once ``ok(image)`` holds (Spark sorts and draws a new map over a few frames), saved."""
         deadline = time.monotonic() + timeout_s
-        while True:
-            img = self.canvas(name)
-            if ok(img) or time.monotonic() > deadline:
-                return img
-            self.page.wait_for_timeout(250)
+        while not ok(img := self.canvas()) and time.monotonic() < deadline:
+            self.page.wait_for_timeout(200)
+        self.canvas(name)
+        return img
 
 
 BACKGROUND = np.array([0x15, 0x17, 0x1A], np.float64)  # the page's clear colour
@@ -110,20 +112,20 @@ def test_page_lists_draws_and_follows_a_live_session(server, browser, redkitchen
         row.wait_for(timeout=TIMEOUT_MS)
         assert row.locator("td").first.inner_text() == "viewer-live"
         row.click()
-        frames = iter_dataset(redkitchen_dir, limit=40)  # keyframes: 0 and 38
-        first = stream(c, sid, (next(frames) for _ in range(3)), 3)
+        # 7-Scenes keyframes of the stream 0, 1, ...: seq 0 and 38; frames 0-2 then 36-39 make the same two
+        first = stream(c, sid, iter_dataset(redkitchen_dir, limit=3), 3)
         page.wait(f"s.loaded && s.loaded.count === {first}")
         loads = page.state("s.loads")
         page.page.evaluate("window.__sameDocument = true")
         assert_drawn(page.canvas_until("live-3-frames", is_drawn))
-        m = stream(c, sid, frames, 37)
+        m = stream(c, sid, iter_dataset(redkitchen_dir, start=36, limit=4), 4)
         assert m != first
-        # the page follows the stream without a reload: the map of all 40 frames replaces the first
+        # the page follows the stream without a reload: the map of 7 frames replaces the first
         page.wait(f"s.loaded && s.loaded.count === {m}")
         assert page.page.evaluate("window.__sameDocument === true") and page.state("s.loads") > loads
-        assert_drawn(page.canvas_until("live-40-frames", is_drawn))
+        assert_drawn(page.canvas_until("live-7-frames", is_drawn))
         cells = row.locator("td").all_inner_texts()
-        assert cells[1] == "40" and cells[2] == f"{m:,}", cells
+        assert cells[1] == "7" and cells[2] == f"{m:,}", cells
 
         # a query (a raw vector: this server has no text encoder) recolours the splats and lists regions
         plain = page.canvas("before-query")
@@ -158,7 +160,7 @@ def test_api_keys_and_a_clear_message_on_a_wrong_key(browser, tmp_path, redkitch
             "document.getElementById('auth-msg').textContent.includes('refused')", timeout=TIMEOUT_MS)
         assert "401" in msg.inner_text()
         assert page.page.locator(f"tr[data-sid='{sid}']").count() == 0
-        page.canvas("wrong-key")
+        page.canvas("wrong-key")  # saved for a person to look at
         page.page.fill("#api-key", "viewer-key")
         page.page.click("#save-key")
         page.page.locator(f"tr[data-sid='{sid}']").wait_for(timeout=TIMEOUT_MS)

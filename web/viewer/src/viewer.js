@@ -24,6 +24,7 @@ const state = {
   timings: {}, // of the last map load (ms), read by tests and bench/viewer_load.py
   loads: 0,
   errors: [],
+  frames: 0, // rendered frames (tests wait on it)
 };
 window.viewerState = state;
 
@@ -102,10 +103,21 @@ function resize() {
   }
 }
 
+// Render on demand: for a while after anything changed (Spark sorts the splats in a worker and draws the
+// sorted order a few frames later), then idle, so a page left open costs no GPU (or CPU under SwiftShader).
+const SETTLE_MS = 1500;
+let renderUntil = 0;
+function invalidate() {
+  renderUntil = performance.now() + SETTLE_MS;
+}
+controls.addEventListener("change", invalidate);
+window.addEventListener("resize", invalidate);
 renderer.setAnimationLoop(() => {
   resize();
-  controls.update();
+  controls.update(); // damping: emits "change" while the view still moves
+  if (performance.now() > renderUntil) return;
   renderer.render(scene, camera);
+  state.frames += 1;
 });
 
 // ---------------------------------------------------------------- map
@@ -163,6 +175,7 @@ async function loadMap(sid) {
     if (mesh) scene.add(mesh);
     if (old && old.mesh) { scene.remove(old.mesh); old.mesh.dispose(); }
     state.loaded = { sid, revision, count, mesh, packed, bytes, bounds: b };
+    invalidate();
     if (b && !state.fitted) { fitView(); state.fitted = true; } // the first non-empty map of the session
     state.loads += 1;
     state.timings = { fetch_ms: t1 - t0, build_ms: t2 - t1, total_ms: t2 - t0, count, bytes: bytes.length };
@@ -228,6 +241,7 @@ function applyColours() {
     state.coloured = null;
   }
   l.mesh.updateGenerator();
+  invalidate();
 }
 
 async function refreshScores() {
@@ -266,6 +280,7 @@ function drawBoxes(answer) {
     li.append(sw, `score ${b.score.toFixed(3)} · ${b.count} Gaussians · centre ${b.center.map((v) => v.toFixed(2)).join(", ")}`);
     list.append(li);
   });
+  invalidate();
 }
 
 function label(text, colour, at) {
@@ -352,6 +367,7 @@ function select(sid) {
   state.sid = sid;
   if (state.loaded && state.loaded.mesh) { scene.remove(state.loaded.mesh); state.loaded.mesh.dispose(); }
   state.loaded = null;
+  invalidate();
   state.fitted = false;
   clearQuery();
   renderSessions();
