@@ -2,7 +2,7 @@
 
 - ``GET /v1/sessions/{id}/splat``: the map as ``.splat`` records (32 bytes each, see
   :mod:`embodiedsplat.io.splat`, most important first), sent from memory. ``X-Map-Revision`` names
-  the exact map it was built from (frames processed + a CRC-32 of the records).
+  the exact map it was built from (the mapper's revision + a CRC-32 of the records).
 - ``POST /v1/sessions/{id}/scores`` (``{"text": ...}`` or ``{"embedding": [D]}``): one uint8 per
   Gaussian, in the order of the ``.splat`` records of the same map, ``round(255 * (s - lo) / (hi - lo))``
   with ``lo`` / ``hi`` = min / max of the scores in ``X-Score-Min`` / ``X-Score-Max``, and the
@@ -49,8 +49,10 @@ class ScoresRequest(BaseModel):
 
 
 def map_revision(session: Session, records: np.ndarray) -> str:
-    """``<frames processed>-<crc32 of the records>``: equal revisions mean byte-equal ``.splat`` maps."""
-    return f"{session.counters.frames_processed}-{zlib.crc32(memoryview(records).cast('B')):08x}"
+    """``<map revision>-<crc32 of the records>`` (read under the session lock): equal revisions mean byte-equal
+    ``.splat`` maps (the CRC also tells apart two maps of one revision number, e.g. a session made anew)."""
+    rev = getattr(session.mapper, "revision", session.counters.frames_processed)
+    return f"{int(rev)}-{zlib.crc32(memoryview(records).cast('B')):08x}"
 
 
 def quantise_scores(scores: np.ndarray) -> tuple[np.ndarray, float, float]:

@@ -4,6 +4,7 @@ the order of the ``.splat`` records), the static page at ``/viewer``, and the bu
 from __future__ import annotations
 
 import importlib.util
+import re
 from pathlib import Path
 
 import httpx
@@ -40,7 +41,8 @@ def test_splat_route_is_the_splat_export_with_a_revision(kitchen, server):
     assert len(a.content) == 32 * m > 0 and a.headers["x-num-gaussians"] == str(m)
     # the same map: the same revision (frames processed, CRC of the bytes)
     assert a.headers["x-map-revision"] == b.headers["x-map-revision"]
-    assert a.headers["x-map-revision"].startswith(f"{N}-")
+    rev = server.manager.get(kitchen).mapper.revision
+    assert re.fullmatch(rf"{rev}-[0-9a-f]{{8}}", a.headers["x-map-revision"]), a.headers["x-map-revision"]
 
 
 def test_scores_follow_the_splat_records_order(kitchen, server):
