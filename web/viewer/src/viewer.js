@@ -83,7 +83,8 @@ const renderer = new THREE.WebGLRenderer({ canvas, antialias: false, preserveDra
 renderer.setPixelRatio(Math.min(window.devicePixelRatio || 1, 2));
 renderer.setClearColor(0x15171a, 1);
 const scene = new THREE.Scene();
-const spark = new SparkRenderer({ renderer });
+// onDirty: Spark asks for a frame when a sort (or a regenerated splat pipeline) finished in its worker
+const spark = new SparkRenderer({ renderer, onDirty: () => invalidate() });
 scene.add(spark);
 const camera = new THREE.PerspectiveCamera(60, 1, 0.01, 1000);
 camera.up.set(0, -1, 0); // maps are in OpenCV world axes (camera y down): keep the first frames upright
@@ -103,8 +104,9 @@ function resize() {
   }
 }
 
-// Render on demand: for a while after anything changed (Spark sorts the splats in a worker and draws the
-// sorted order a few frames later), then idle, so a page left open costs no GPU (or CPU under SwiftShader).
+// Render on demand: for a while after anything changed and while Spark has a sort in flight or asks for a
+// frame (it sorts in a worker and draws the sorted order frames later), then idle, so a page left open
+// costs no GPU (or CPU under SwiftShader).
 const SETTLE_MS = 1500;
 let renderUntil = 0;
 function invalidate() {
@@ -115,7 +117,7 @@ window.addEventListener("resize", invalidate);
 renderer.setAnimationLoop(() => {
   resize();
   controls.update(); // damping: emits "change" while the view still moves
-  if (performance.now() > renderUntil) return;
+  if (performance.now() > renderUntil && !spark.dirty && !spark.sorting && !spark.sortDirty) return;
   renderer.render(scene, camera);
   state.frames += 1;
 });
