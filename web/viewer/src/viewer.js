@@ -7,7 +7,7 @@
 
 import * as THREE from "three";
 import { OrbitControls } from "three/addons/controls/OrbitControls.js";
-import { PackedSplats, RgbaArray, SparkRenderer, SplatFileType, SplatMesh } from "@sparkjsdev/spark";
+import { PackedSplats, SparkRenderer, SplatFileType, SplatMesh } from "@sparkjsdev/spark";
 
 const KEY_STORE = "embodiedsplat.apiKey";
 const POLL_MS = 1000;
@@ -174,9 +174,9 @@ async function loadMap(sid) {
     const t2 = performance.now();
     if (sid !== state.sid) { if (mesh) mesh.dispose(); return; }
     const old = state.loaded;
-    if (mesh) scene.add(mesh);
-    if (old && old.mesh) { scene.remove(old.mesh); old.mesh.dispose(); }
-    state.loaded = { sid, revision, count, mesh, packed, bytes, bounds: b };
+    state.loaded = { sid, revision, count, mesh, packed, bytes, bounds: b, shown: null };
+    if (mesh) showMesh(state.loaded, mesh);
+    dropMap(old);
     invalidate();
     if (b && !state.fitted) { fitView(); state.fitted = true; } // the first non-empty map of the session
     state.loads += 1;
@@ -221,29 +221,50 @@ function turbo(x) {
 const TURBO = Array.from({ length: 256 }, (_, i) => turbo(0.05 + 0.85 * (i / 255)));
 
 function applyColours() {
-  // a per-splat RGBA override on the GPU (Spark's splatRgba): the map's own colours stay in its splats
+  // Recolour = a new mesh over a copy of the packed splats with their colour word replaced (word 0 of a
+  // packed splat: r | g << 8 | b << 16 | a << 24, encoded over the splats' rgbMin..rgbMax); Spark always
+  // draws a new mesh, and the map's own splats stay in l.packed for "Clear".
   const l = state.loaded;
   if (!l || !l.mesh) return;
   const s = state.query && state.query.scores;
+  let mesh;
   if (s && s.revision === l.revision && s.q.length === l.count) {
-    const rgba = new Uint8Array(l.count * 4);
+    const enc = l.packed.splatEncoding || {};
+    const lo = enc.rgbMin ?? 0, hi = enc.rgbMax ?? 1;
+    const code = TURBO.map((c) => c.map((v) => Math.round(Math.min(255, Math.max(0, 255 * ((v / 255 - lo) / (hi - lo)))))));
+    const arr = new Uint32Array(l.packed.packedArray);
     for (let i = 0; i < l.count; i++) {
-      const c = TURBO[s.q[i]];
-      rgba[i * 4] = c[0];
-      rgba[i * 4 + 1] = c[1];
-      rgba[i * 4 + 2] = c[2];
-      rgba[i * 4 + 3] = l.bytes[i * RECORD + 27]; // the splat's own opacity
+      const [r, g, b] = code[s.q[i]];
+      arr[i * 4] = ((arr[i * 4] & 0xff000000) | (b << 16) | (g << 8) | r) >>> 0; // keeps the splat's alpha
     }
-    if (l.mesh.splatRgba) l.mesh.splatRgba.dispose();
-    l.mesh.splatRgba = new RgbaArray({ array: rgba, count: l.count });
+    const packed = new PackedSplats({ packedArray: arr, numSplats: l.count, splatEncoding: l.packed.splatEncoding });
+    mesh = new SplatMesh({ packedSplats: packed });
     state.coloured = l.revision;
-  } else if (l.mesh.splatRgba) {
-    l.mesh.splatRgba.dispose();
-    l.mesh.splatRgba = null;
+  } else {
+    if (l.shown === l.mesh) return;
+    mesh = l.mesh;
     state.coloured = null;
   }
-  l.mesh.updateGenerator();
+  showMesh(l, mesh);
+}
+
+function showMesh(l, mesh) {
+  // l.mesh: the map's own colours; l.shown: the mesh in the scene (l.mesh or a recoloured copy)
+  if (l.shown === mesh) return;
+  scene.add(mesh);
+  if (l.shown) {
+    scene.remove(l.shown);
+    if (l.shown !== l.mesh) { l.shown.packedSplats.dispose(); l.shown.dispose(); }
+  }
+  l.shown = mesh;
   invalidate();
+}
+
+function dropMap(l) {
+  if (!l) return;
+  if (l.shown) scene.remove(l.shown);
+  if (l.shown && l.shown !== l.mesh) { l.shown.packedSplats.dispose(); l.shown.dispose(); }
+  if (l.mesh) l.mesh.dispose();
 }
 
 async function refreshScores() {
@@ -367,7 +388,7 @@ function renderSessions() {
 function select(sid) {
   if (state.sid === sid) return;
   state.sid = sid;
-  if (state.loaded && state.loaded.mesh) { scene.remove(state.loaded.mesh); state.loaded.mesh.dispose(); }
+  dropMap(state.loaded);
   state.loaded = null;
   invalidate();
   state.fitted = false;
@@ -413,7 +434,7 @@ $("save-key").addEventListener("click", () => {
   if (v) sessionStorage.setItem(KEY_STORE, v);
   else sessionStorage.removeItem(KEY_STORE);
   showAuth(null);
-  if (state.sid) { state.loaded && state.loaded.mesh && scene.remove(state.loaded.mesh); state.loaded = null; loadMap(state.sid); }
+  if (state.sid) { dropMap(state.loaded); state.loaded = null; loadMap(state.sid); }
 });
 $("api-key").addEventListener("keydown", (e) => { if (e.key === "Enter") $("save-key").click(); });
 $("query-form").addEventListener("submit", (e) => { e.preventDefault(); runQuery($("query-text").value); });
