@@ -105,10 +105,12 @@ function resize() {
 }
 
 // Render on demand: for a while after anything changed and while Spark has a sort in flight or asks for a
-// frame (it sorts in a worker and draws the sorted order frames later), then idle, so a page left open
-// costs no GPU (or CPU under SwiftShader).
+// frame (it sorts in a worker and draws the sorted order frames later), then 2 frames/s, so a page left
+// open costs little GPU (or CPU under SwiftShader).
 const SETTLE_MS = 1500;
+const IDLE_MS = 500;
 let renderUntil = 0;
+let lastRender = 0;
 function invalidate() {
   renderUntil = performance.now() + SETTLE_MS;
 }
@@ -117,7 +119,10 @@ window.addEventListener("resize", invalidate);
 renderer.setAnimationLoop(() => {
   resize();
   controls.update(); // damping: emits "change" while the view still moves
-  if (performance.now() > renderUntil && !spark.dirty && !spark.sorting && !spark.sortDirty) return;
+  const now = performance.now();
+  // idle: a frame every IDLE_MS all the same, so Spark's own pipeline (generate, sort, swap) always settles
+  if (now > renderUntil && !spark.dirty && !spark.sorting && !spark.sortDirty && now - lastRender < IDLE_MS) return;
+  lastRender = now;
   renderer.render(scene, camera);
   state.frames += 1;
 });
@@ -220,32 +225,32 @@ function turbo(x) {
 // 0.05..0.9 of Turbo: both ends of the full map are near black, which hides low and top scores alike
 const TURBO = Array.from({ length: 256 }, (_, i) => turbo(0.05 + 0.85 * (i / 255)));
 
-function applyColours() {
-  // Recolour = a new mesh over a copy of the packed splats with their colour word replaced (word 0 of a
-  // packed splat: r | g << 8 | b << 16 | a << 24, encoded over the splats' rgbMin..rgbMax); Spark always
-  // draws a new mesh, and the map's own splats stay in l.packed for "Clear".
+async function applyColours() {
+  // Recolour = a new mesh built like a map load, from a copy of the map's .splat records with their
+  // r, g, b bytes replaced (alpha kept); the map's own mesh stays in l.mesh for "Clear".
   const l = state.loaded;
   if (!l || !l.mesh) return;
   const s = state.query && state.query.scores;
-  let mesh;
   if (s && s.revision === l.revision && s.q.length === l.count) {
-    const enc = l.packed.splatEncoding || {};
-    const lo = enc.rgbMin ?? 0, hi = enc.rgbMax ?? 1;
-    const code = TURBO.map((c) => c.map((v) => Math.round(Math.min(255, Math.max(0, 255 * ((v / 255 - lo) / (hi - lo)))))));
-    const arr = new Uint32Array(l.packed.packedArray);
+    const bytes = l.bytes.slice();
     for (let i = 0; i < l.count; i++) {
-      const [r, g, b] = code[s.q[i]];
-      arr[i * 4] = ((arr[i * 4] & 0xff000000) | (b << 16) | (g << 8) | r) >>> 0; // keeps the splat's alpha
+      const c = TURBO[s.q[i]];
+      const o = i * RECORD + 24;
+      bytes[o] = c[0];
+      bytes[o + 1] = c[1];
+      bytes[o + 2] = c[2];
     }
-    const packed = new PackedSplats({ packedArray: arr, numSplats: l.count, splatEncoding: l.packed.splatEncoding });
-    mesh = new SplatMesh({ packedSplats: packed });
+    const packed = new PackedSplats({ fileBytes: bytes, fileType: SplatFileType.SPLAT });
+    await packed.initialized;
+    const mesh = new SplatMesh({ packedSplats: packed });
+    await mesh.initialized;
+    if (state.loaded !== l || state.query === null || state.query.scores !== s) { mesh.dispose(); return; } // superseded
+    showMesh(l, mesh);
     state.coloured = l.revision;
   } else {
-    if (l.shown === l.mesh) return;
-    mesh = l.mesh;
+    showMesh(l, l.mesh);
     state.coloured = null;
   }
-  showMesh(l, mesh);
 }
 
 function showMesh(l, mesh) {
@@ -281,7 +286,7 @@ async function refreshScores() {
     return;
   }
   state.stale = false;
-  applyColours();
+  await applyColours();
 }
 
 function drawBoxes(answer) {
