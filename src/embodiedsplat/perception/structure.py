@@ -1,0 +1,359 @@
+"""A geometric prior for room structure: floor, walls, ceiling and support surfaces from depth + gravity.
+
+Not learned recognition: a documented rule set on the geometry of each segment, used because the
+embedded image model (ImageNet-1k) has no class for the surfaces that cover most of an indoor
+image. Per keyframe, for each segment of the segmenter:
+
+1. back-project the depth (working resolution, longer side ``max_side``) to world points with the
+   frame's pose; normals from central differences, oriented towards the camera;
+2. "up" is minus the gravity direction (given in world coordinates, e.g. from an IMU; else
+   estimated, see :class:`GravityEstimate`); a segment's orientation is the normal of its best-fit
+   plane, its planarity the fraction of its points within the depth noise of that plane;
+3. the floor height is the lowest height, at least ``min_floor_drop`` below the camera, where
+   up-facing pixels pile up (a histogram accumulated over all keyframes so far);
+4. rules (heights above the floor; standard furniture heights, not fitted to any scene):
+
+   ============  =======================================================================
+   floor         up-facing, within ``floor_tol`` of the floor height
+   table         up-facing, 0.35-0.82 m, at least ``min_support_extent`` across
+   counter       up-facing, 0.82-1.05 m (kitchen worktops are 0.86-0.95 m), same extent
+                 (membership is soft between the two: a top at 0.82 m is half table, half counter)
+   shelf         up-facing, 1.05-2.2 m
+   ceiling       down-facing, higher than ``ceiling_min`` above the floor
+   wall          vertical, spanning at least ``wall_min_span`` in height, or reaching above
+                 ``wall_min_top`` with ``wall_min_width`` of width
+   cupboard      (``cabinet_fronts=True``) vertical, standing on the floor (bottom within 0.25 m),
+                 top at 0.5-1.05 m (base units under a worktop); lower confidence
+   ============  =======================================================================
+
+5. a labelled segment's text-space feature is the (soft-membership weighted) text embedding of its
+   class names, from the perception's own text encoder; its confidence grows with planarity and
+   size and is halved while no floor has been seen.
+
+A segment none of the rules claim keeps the image model's feature. Order-dependent by design (an
+online agent knows only the frames so far): keyframes before the floor is first seen are labelled
+without the rules that need it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..errors import ConfigError
+from ..frame import Frame
+
+__all__ = ["STRUCTURE_CLASSES", "StructurePrior", "StructureLabels", "GravityEstimate", "check_gravity"]
+
+STRUCTURE_CLASSES = ("floor", "wall", "ceiling", "table", "counter", "shelf", "cupboard")
+"""The class names the prior can give (embedded with the perception's text encoder)."""
+
+
+def check_gravity(gravity, field: str = "gravity") -> np.ndarray | None:
+    """None, or a finite non-zero 3-vector -> unit float64 [3] (direction of gravity, world coordinates)."""
+    if gravity is None:
+        return None
+    try:
+        g = np.asarray(gravity, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise ConfigError(field, f"got {gravity!r}, expected 3 finite numbers (world coordinates)") from None
+    if g.shape != (3,) or not np.isfinite(g).all() or np.linalg.norm(g) < 1e-9:
+        raise ConfigError(field, f"got {gravity!r}, expected 3 finite numbers, not all zero (world coordinates)")
+    return g / np.linalg.norm(g)
+
+
+@dataclass
+class StructureLabels:
+    """What the prior said about one keyframe's segments.
+
+    Attributes:
+        label: [M] int64 index into :data:`STRUCTURE_CLASSES` of the strongest class, -1 = not structure.
+        confidence: [M] float32 in [0, 1] (0 where ``label`` is -1).
+        weights: [M, C] float32 soft class memberships (rows sum to 1 or are 0).
+        floor_height: the floor height (m, along "up") used, or None when none is known yet.
+        up: [3] float64 the "up" direction used (world coordinates).
+    """
+
+    label: torch.Tensor
+    confidence: torch.Tensor
+    weights: torch.Tensor
+    floor_height: float | None
+    up: np.ndarray
+
+
+class GravityEstimate:
+    """Gravity from the data when no IMU gives it: the mean of the horizontal-surface normals.
+
+    Each keyframe proposes "up" as the camera's up axis (a camera held or mounted roughly upright),
+    then twice re-selects the normals within ``window_deg`` of the current estimate (floors, table
+    tops and ceilings, sign-aligned) and takes their mean. The estimate is the support-weighted mean
+    of the per-keyframe proposals so far, so it settles as the map grows.
+    """
+
+    def __init__(self, window_deg: float = 35.0):
+        self.cos_window = math.cos(math.radians(window_deg))
+        self._sum = np.zeros(3)
+
+    def update(self, normals_world: np.ndarray, cam_to_world: np.ndarray) -> np.ndarray:
+        """normals_world [N, 3] unit; returns the current unit "up" estimate (world)."""
+        up = -cam_to_world[:3, 1]  # camera y points down (OpenCV axes)
+        if np.linalg.norm(self._sum) > 0:
+            up = self._sum / np.linalg.norm(self._sum)
+        support = 0
+        for _ in range(2):
+            c = normals_world @ up
+            sel = np.abs(c) > self.cos_window
+            support = int(sel.sum())
+            if support < 20:
+                break
+            v = (normals_world[sel] * np.sign(c[sel])[:, None]).sum(0)
+            up = v / max(np.linalg.norm(v), 1e-12)
+        if support >= 20:
+            self._sum += up * support
+        return self._sum / np.linalg.norm(self._sum) if np.linalg.norm(self._sum) > 0 else up
+
+
+class FloorHeight:
+    """The floor height along "up", from a histogram of up-facing pixel heights over all keyframes."""
+
+    def __init__(self, bin_m: float = 0.02, min_fraction: float = 0.02, min_pixels: int = 150):
+        self.bin = bin_m
+        self.min_fraction = min_fraction
+        self.min_pixels = min_pixels
+        self.counts: dict[int, int] = {}
+
+    def update(self, heights: np.ndarray, camera_height: float, min_drop: float) -> float | None:
+        """heights [N] of up-facing pixels; returns the floor height or None (no floor seen yet)."""
+        keys, n = np.unique(np.floor(heights / self.bin).astype(np.int64), return_counts=True)
+        for k, c in zip(keys.tolist(), n.tolist(), strict=True):
+            self.counts[k] = self.counts.get(k, 0) + c
+        if not self.counts:
+            return None
+        ks = np.array(sorted(self.counts))
+        cs = np.array([self.counts[k] for k in ks], dtype=np.float64)
+        # mass of each 3-bin neighbourhood (a floor is thin but noisy); lowest one that is well supported
+        mass = cs.copy()
+        idx = {k: i for i, k in enumerate(ks.tolist())}
+        for off in (-1, 1):
+            mass += np.array([self.counts.get(k + off, 0) for k in ks.tolist()], dtype=np.float64)
+        centre = (ks + 0.5) * self.bin
+        ok = (mass >= max(self.min_pixels, self.min_fraction * cs.sum())) & (centre <= camera_height - min_drop)
+        if not ok.any():
+            return None
+        k = ks[np.nonzero(ok)[0][0]]
+        # refine within the neighbourhood: the count-weighted mean height
+        near = [j for j in (k - 1, k, k + 1, k + 2) if j in idx]
+        w = np.array([self.counts[j] for j in near], dtype=np.float64)
+        return float(((np.array(near) + 0.5) * self.bin * w).sum() / w.sum())
+
+
+@dataclass
+class StructurePrior:
+    """Floor / wall / ceiling / support-surface labels for segments, from depth, pose and gravity.
+
+    Args:
+        class_embeddings: [C, D] float32 unit text embeddings of :data:`STRUCTURE_CLASSES` (the
+            perception's text encoder), or None to get labels only (``features`` then raises).
+        gravity: direction of gravity in world coordinates (3 numbers; an IMU's), or None to estimate it.
+        max_side: longer side of the working resolution.
+        planar_tol: a segment is planar when the RMS distance of its points to their best-fit plane is
+            below ``max(planar_tol, 2 sigma(z))`` (sigma(z) = 0.0012 + 0.0019 z^2 m, a Kinect-class
+            depth noise model) for at least ``min_planar`` of its points (plane refitted on the inliers).
+        level_deg: a surface is horizontal / vertical within this angle.
+        floor_tol, min_floor_drop: floor band half-width (m); the floor lies at least this far below the camera.
+        min_support_extent: a support top is at least this wide along its shorter side (m).
+        ceiling_min, wall_min_span, wall_min_top, wall_min_width: see the module docstring (m).
+        cabinet_fronts: also label base-unit fronts "cupboard" (a weaker rule, lower confidence).
+        min_pixels: segments with fewer working-resolution pixels with depth are not labelled.
+    """
+
+    class_embeddings: torch.Tensor | None = None
+    gravity: object = None
+    max_side: int = 128
+    planar_tol: float = 0.015
+    min_planar: float = 0.75
+    level_deg: float = 15.0
+    floor_tol: float = 0.12
+    min_floor_drop: float = 0.3
+    min_support_extent: float = 0.2
+    ceiling_min: float = 1.8
+    wall_min_span: float = 1.0
+    wall_min_top: float = 1.5
+    wall_min_width: float = 1.0
+    cabinet_fronts: bool = True
+    min_pixels: int = 30
+    _gravity_est: GravityEstimate = field(default_factory=GravityEstimate, repr=False)
+    _floor: FloorHeight = field(default_factory=FloorHeight, repr=False)
+
+    def __post_init__(self) -> None:
+        self.gravity = check_gravity(self.gravity, "structure.gravity")
+        if self.max_side < 16:
+            raise ConfigError("structure.max_side", f"got {self.max_side}, expected >= 16")
+        if self.class_embeddings is not None:
+            e = self.class_embeddings
+            if not isinstance(e, torch.Tensor) or e.ndim != 2 or e.shape[0] != len(STRUCTURE_CLASSES):
+                raise ConfigError(
+                    "structure.class_embeddings",
+                    f"expected a [{len(STRUCTURE_CLASSES)}, D] tensor (one row per STRUCTURE_CLASSES entry)",
+                )
+            self.class_embeddings = F.normalize(e.float(), dim=-1)
+
+    def set_gravity(self, gravity) -> None:
+        """Use this gravity direction (world coordinates) from now on; None: estimate from the data."""
+        self.gravity = check_gravity(gravity, "gravity")
+
+    # --- geometry ---------------------------------------------------------------------------
+
+    def _points_normals(self, frame: Frame):
+        """World points [h, w, 3], world normals [h, w, 3], valid [h, w] at working resolution (float64)."""
+        H, W = frame.height, frame.width
+        s = max(1, math.ceil(max(H, W) / self.max_side))
+        z = frame.depth.numpy()[::s, ::s].astype(np.float64)
+        valid = np.isfinite(z) & (z > 0.1) & (z < 10.0)
+        z = np.where(valid, z, 0.0)
+        K = frame.intrinsics.scaled(1.0 / s)
+        h, w = z.shape
+        u = (np.arange(w) - K.cx) / K.fx
+        v = (np.arange(h) - K.cy) / K.fy
+        P = np.stack([z * u[None, :], z * v[:, None], z], axis=-1)
+        dx = np.zeros_like(P)
+        dy = np.zeros_like(P)
+        dx[:, 1:-1] = P[:, 2:] - P[:, :-2]
+        dy[1:-1] = P[2:] - P[:-2]
+        ok = valid.copy()
+        ok[:, 1:-1] &= valid[:, 2:] & valid[:, :-2]
+        ok[1:-1] &= valid[2:] & valid[:-2]
+        ok[0] = ok[-1] = False
+        ok[:, 0] = ok[:, -1] = False
+        # a step in depth is not a surface: inverse depth is affine in the pixel coordinates on a
+        # plane (whatever the viewing angle), so its second difference is ~0 there and large at a step
+        iz = np.where(valid, 1.0 / np.maximum(z, 1e-6), 0.0)
+        d2 = np.zeros_like(z)
+        d2[:, 1:-1] = np.abs(iz[:, 2:] - 2 * iz[:, 1:-1] + iz[:, :-2])
+        d2[1:-1] = np.maximum(d2[1:-1], np.abs(iz[2:] - 2 * iz[1:-1] + iz[:-2]))
+        ok &= d2 < 0.05 * iz
+        n = np.cross(dx, dy)
+        norm = np.linalg.norm(n, axis=-1, keepdims=True)
+        ok &= norm[..., 0] > 1e-12
+        n = n / np.maximum(norm, 1e-12)
+        n = np.where((n * P).sum(-1, keepdims=True) > 0, -n, n)  # face the camera
+        T = frame.pose.numpy()
+        R, t = T[:3, :3], T[:3, 3]
+        return P @ R.T + t, n @ R.T, ok, s
+
+    # --- rules ------------------------------------------------------------------------------
+
+    def label(self, frame: Frame, instance_ids: torch.Tensor) -> StructureLabels:
+        """Structure labels of the segments ``instance_ids`` [H, W] int64 (0..M-1, -1 none) of ``frame``."""
+        M = int(instance_ids.max()) + 1 if instance_ids.numel() else 0
+        C = len(STRUCTURE_CLASSES)
+        Pw, nw, ok, s = self._points_normals(frame)
+        ids = instance_ids.numpy()[::s, ::s]
+        ok &= ids >= 0
+        T = frame.pose.numpy()
+        if self.gravity is not None:
+            up = -self.gravity
+        else:
+            up = self._gravity_est.update(nw[ok], T)
+        hgt = Pw @ up  # [h, w]
+        cam_h = float(T[:3, 3] @ up)
+        cos_level = math.cos(math.radians(self.level_deg))
+        up_facing = ok & ((nw @ up) > cos_level)
+        floor = self._floor.update(hgt[up_facing], cam_h, self.min_floor_drop)
+
+        weights = np.zeros((M, C))
+        conf = np.zeros(M)
+        cls = {c: i for i, c in enumerate(STRUCTURE_CLASSES)}
+        sin_level = math.sin(math.radians(self.level_deg))
+        seg = ids[ok]
+        order = np.argsort(seg, kind="stable")
+        seg_sorted = seg[order]
+        starts = np.searchsorted(seg_sorted, np.arange(M + 1))
+        pts, nrm, hs = Pw[ok][order], nw[ok][order], hgt[ok][order]
+        cam = T[:3, 3]
+        zc = np.linalg.norm(Pw - cam, axis=-1)[ok][order]  # range ~ depth, for the noise model
+        for m in range(M):
+            a, b = starts[m], starts[m + 1]
+            if b - a < self.min_pixels:
+                continue
+            p = pts[a:b]
+            # planar: most points within the sensor's depth noise of one plane (Kinect-like
+            # sigma(z) = a + b z^2); the plane is refitted once on its inliers (robust to a rim or a mug)
+            z_med = float(np.median(zc[a:b]))
+            tol = max(self.planar_tol, 2.0 * (0.0012 + 0.0019 * z_med**2))
+            inl = np.ones(len(p), bool)
+            for _ in range(2):
+                mu = p[inl].mean(0)
+                ev, evec = np.linalg.eigh(np.cov((p[inl] - mu).T))
+                inl_new = np.abs((p - mu) @ evec[:, 0]) < tol
+                if inl_new.sum() < max(self.min_pixels, 0.5 * len(p)):
+                    break
+                inl = inl_new
+            planar = float(inl.mean())
+            if planar < self.min_planar:
+                continue
+            ev = np.maximum(ev, 0.0)
+            n_mean = evec[:, 0] * (1.0 if evec[:, 0] @ (cam - mu) > 0 else -1.0)  # plane normal, towards the camera
+            # the pixels' own normals must agree (a thin strip, e.g. a row of fronts seen edge-on, fits
+            # planes of any orientation about its long axis)
+            if float(((nrm[a:b] @ n_mean) > 0.7).mean()) < 0.5:
+                continue
+            c_up = float(n_mean @ up)
+            h5, h50, h95 = np.percentile(hs[a:b], [5, 50, 95])
+            w_m = np.zeros(C)
+            base = 0.0
+            if c_up > cos_level or c_up < -cos_level:  # horizontal: in-plane extents
+                minor = math.sqrt(12 * ev[1])  # width of a uniform spread with that variance
+                major = math.sqrt(12 * ev[2])
+                if floor is not None and c_up > 0:
+                    hh = h50 - floor
+                    if abs(hh) <= self.floor_tol:
+                        w_m[cls["floor"]], base = 1.0, 1.0
+                    elif 0.35 <= hh <= 1.05 and minor >= self.min_support_extent and major >= 1.5 * self.min_support_extent:
+                        t = np.clip((hh - 0.76) / 0.12, 0.0, 1.0)  # 0.76 m: all table; 0.88 m and above: all counter
+                        w_m[cls["table"]], w_m[cls["counter"]], base = 1.0 - t, t, 0.9
+                    elif 1.05 < hh <= 2.2 and minor >= 0.1:
+                        w_m[cls["shelf"]], base = 1.0, 0.6
+                elif floor is not None and c_up < 0 and h50 - floor >= self.ceiling_min:
+                    w_m[cls["ceiling"]], base = 1.0, 0.9
+            elif abs(c_up) < sin_level:  # vertical
+                side = np.cross(up, n_mean)
+                side /= max(np.linalg.norm(side), 1e-12)
+                x = p @ side
+                width = float(np.percentile(x, 95) - np.percentile(x, 5))
+                span = float(h95 - h5)
+                top = None if floor is None else h95 - floor
+                if span >= self.wall_min_span or (
+                    top is not None and top >= self.wall_min_top and width >= self.wall_min_width and span >= 0.4
+                ):
+                    w_m[cls["wall"]], base = 1.0, 0.9 if span >= self.wall_min_span else 0.7
+                elif self.cabinet_fronts and top is not None and 0.5 <= top <= 1.05 and width >= 0.6 and span >= 0.3:
+                    w_m[cls["cupboard"]], base = 1.0, 0.5
+            if base == 0.0:
+                continue
+            # confidence: inlier fraction x size (saturates at 400 working-resolution pixels)
+            size = min(1.0, (b - a) / 400.0)
+            c = base * planar * (0.5 + 0.5 * size)
+            if floor is None:
+                c *= 0.5
+            weights[m] = w_m / w_m.sum()
+            conf[m] = c
+        label = np.where(conf > 0, weights.argmax(1), -1)
+        return StructureLabels(
+            torch.from_numpy(label.astype(np.int64)),
+            torch.from_numpy(conf.astype(np.float32)),
+            torch.from_numpy(weights.astype(np.float32)),
+            floor,
+            up,
+        )
+
+    def features(self, labels: StructureLabels) -> torch.Tensor:
+        """[M, D] float32: the membership-weighted class text embeddings (unit; 0 rows where unlabelled)."""
+        if self.class_embeddings is None:
+            raise ConfigError("structure.class_embeddings", "not given: this prior gives labels only")
+        f = labels.weights @ self.class_embeddings
+        return F.normalize(f, dim=-1, eps=1e-12)

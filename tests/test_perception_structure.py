@@ -1,0 +1,148 @@
+"""The geometric structure prior: floor / wall / table top on a ray-cast box room, with gravity given
+or estimated, in a tilted world frame; and its inputs."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from embodiedsplat.errors import ConfigError
+from embodiedsplat.frame import Frame, Intrinsics
+from embodiedsplat.perception.segmentation import compact_labels
+from embodiedsplat.perception.structure import STRUCTURE_CLASSES, StructurePrior, check_gravity
+
+ROOM = 2.0  # half-size (m) of the square room; walls at x, y = +-ROOM
+CEILING = 2.6
+TABLE = (-0.6, 0.6, 0.3, 1.1, 0.75)  # x0, x1, y0, y1, top height (m)
+
+
+def _look(eye, target) -> np.ndarray:
+    """Camera-to-world [4, 4] (OpenCV axes) at ``eye`` looking at ``target``, world z up."""
+    f = np.asarray(target, float) - eye
+    f /= np.linalg.norm(f)
+    r = np.cross(f, [0.0, 0.0, 1.0])
+    r /= np.linalg.norm(r)
+    d = np.cross(f, r)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([r, d, f], 1)
+    T[:3, 3] = eye
+    return T
+
+
+def box_room(T: np.ndarray, W: int = 192, H: int = 144, fpx: float = 150.0):
+    """Ray-cast depth [H, W], ground-truth class per pixel ("floor", "wall", "ceiling", "table") and
+    plane id per pixel (one id per wall / floor / ceiling / table top: the segments)."""
+    K = Intrinsics(fpx, fpx, (W - 1) / 2, (H - 1) / 2)
+    u, v = np.meshgrid((np.arange(W) - K.cx) / fpx, (np.arange(H) - K.cy) / fpx)
+    dirs_c = np.stack([u, v, np.ones_like(u)], -1)  # camera rays with z = 1
+    d = dirs_c @ T[:3, :3].T
+    o = T[:3, 3]
+    best = np.full((H, W), np.inf)
+    cls = np.full((H, W), "", dtype=object)
+    plane = np.full((H, W), -1, dtype=np.int64)
+    count = [0]
+
+    def hit(axis, value, name, inside=None):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (value - o[axis]) / d[..., axis]
+        p = o + t[..., None] * d
+        ok = (t > 1e-6) & (t < best)
+        if inside is not None:
+            ok &= inside(p)
+        best[ok] = t[ok]
+        cls[ok] = name
+        plane[ok] = count[0]
+        count[0] += 1
+
+    hit(2, 0.0, "floor")
+    hit(2, CEILING, "ceiling")
+    for axis in (0, 1):
+        for s in (-ROOM, ROOM):
+            hit(axis, s, "wall")
+    x0, x1, y0, y1, top = TABLE
+    # the table top only, seen from above (the camera is higher)
+    hit(2, top, "table", lambda p: (p[..., 0] > x0) & (p[..., 0] < x1) & (p[..., 1] > y0) & (p[..., 1] < y1))
+    depth = best.astype(np.float32)  # z-depth equals t because the camera rays have unit z
+    return depth, cls, plane, K
+
+
+def _rotation(seed: int) -> np.ndarray:
+    q = np.random.default_rng(seed).normal(size=4)
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def _label_image(prior, frame, planes):
+    # the segments are the ray-cast planes: this tests the prior, not the segmenter (which merges a
+    # noiseless floor-wall corner far from the camera, where its crease angles have grown)
+    ids = torch.from_numpy(compact_labels(planes))
+    lab = prior.label(frame, ids)
+    a = ids.numpy()
+    per_pixel = np.where(a >= 0, lab.label.numpy()[np.maximum(a, 0)], -1)
+    return per_pixel, lab
+
+
+@pytest.mark.parametrize("gravity_given", [True, False])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_box_room_floor_wall_and_table_top(gravity_given, seed):
+    R = _rotation(seed)  # the whole world is rotated: "up" is not any coordinate axis
+    world = np.eye(4)
+    world[:3, :3] = R
+    prior = StructurePrior(gravity=(R @ [0.0, 0.0, -1.0]).tolist() if gravity_given else None)
+    rng = np.random.default_rng(seed)
+    views = [((-1.2, -1.6, 1.45), (0.2, 0.9, 0.5)), ((1.3, -1.5, 1.35), (-0.3, 0.8, 0.6)),
+             ((0.0, -1.7, 1.5), (0.0, 0.6, 0.7))]
+    for eye, target in views:
+        T_room = _look(np.array(eye), target)
+        depth, gt, planes, K = box_room(T_room)  # ray-cast in the room's frame, posed in the rotated world
+        T = world @ T_room
+        depth = depth + rng.normal(0.0, 0.002, depth.shape).astype(np.float32)  # sensor-like noise
+        rgb = np.full(depth.shape + (3,), 128, np.uint8)
+        per_pixel, lab = _label_image(prior, Frame(rgb, depth, K, T), planes)
+        for name in ("floor", "wall", "table"):
+            m = gt == name
+            assert m.sum() > 200, name
+            acc = float((per_pixel[m] == STRUCTURE_CLASSES.index(name)).mean())
+            assert acc > 0.85, (name, acc, eye)
+        # nothing is given a class it does not have: at most a sliver at the borders is mislabelled
+        wrong = (per_pixel >= 0) & (np.array(STRUCTURE_CLASSES, dtype=object)[np.maximum(per_pixel, 0)] != gt)
+        assert wrong.mean() < 0.03
+    # the floor height is found (in the rotated frame, along "up")
+    assert lab.floor_height == pytest.approx(0.0, abs=0.03)
+    assert float(np.dot(lab.up, R @ [0.0, 0.0, 1.0])) > math.cos(math.radians(3))
+
+
+def test_features_are_class_text_rows_and_unlabelled_rows_are_zero():
+    emb = torch.nn.functional.normalize(torch.randn(len(STRUCTURE_CLASSES), 8, dtype=torch.float64), dim=1)
+    prior = StructurePrior(class_embeddings=emb.float(), gravity=(0, 0, -1))
+    T = _look(np.array([-1.2, -1.6, 1.45]), (0.2, 0.9, 0.5))
+    depth, gt, planes, K = box_room(T)
+    # a clutter patch (a bumpy, non-planar segment of its own) the prior must leave alone
+    rng = np.random.default_rng(3)
+    depth[60:90, 20:60] = rng.uniform(1.5, 2.5, (30, 40)).astype(np.float32)
+    planes[60:90, 20:60] = planes.max() + 1
+    frame = Frame(np.full(depth.shape + (3,), 128, np.uint8), depth, K, T)
+    per_pixel, lab = _label_image(prior, frame, planes)
+    feats = prior.features(lab)
+    labelled = lab.label >= 0
+    assert labelled.any() and (~labelled).any()
+    # a hard label's feature is its class embedding; unlabelled rows are zero
+    hard = labelled & (lab.weights.max(1).values > 0.999)
+    assert torch.allclose(feats[hard].double(), emb[lab.label[hard]], atol=1e-5)
+    assert torch.all(feats[~labelled] == 0)
+    assert torch.all((lab.confidence[labelled] > 0) & (lab.confidence[labelled] <= 1))
+
+
+def test_gravity_is_validated():
+    assert np.allclose(check_gravity([0, 0, -9.81]), [0, 0, -1])
+    assert check_gravity(None) is None
+    for bad in ([0, 0, 0], [1, 2], [float("nan"), 0, 1], "down"):
+        with pytest.raises(ConfigError, match="gravity"):
+            StructurePrior(gravity=bad)
