@@ -86,6 +86,10 @@ class MapConfig:
     keep_keyframe_depth: bool = True
     """Keep each keyframe's (strided) depth and pose so floater removal can run after the stream."""
 
+    gravity: tuple[float, float, float] | None = None
+    """Direction of gravity in world coordinates (e.g. from the agent's IMU), handed to the perception's
+    structure prior (``Perception.set_gravity``); None: the prior estimates it from the depth."""
+
     extra: dict = field(default_factory=dict)
     """Free-form settings for callers (ignored by the engine, kept in state dicts)."""
 
@@ -108,6 +112,12 @@ class MapConfig:
             raise ConfigError("depth_noise", f"got {self.depth_noise!r}, expected two numbers >= 0 (a, b)")
         if any(not (isinstance(v, (int, float)) and v >= 0) for v in self.depth_noise):
             raise ConfigError("depth_noise", f"got {self.depth_noise!r}, expected two numbers >= 0 (a, b)")
+        if self.gravity is not None:
+            g = tuple(self.gravity) if isinstance(self.gravity, (list, tuple)) else ()
+            if len(g) != 3 or not all(isinstance(v, (int, float)) and v == v and abs(v) < float("inf") for v in g) \
+                    or not any(g):
+                raise ConfigError("gravity", f"got {self.gravity!r}, expected 3 finite numbers, not all zero")
+            object.__setattr__(self, "gravity", tuple(float(v) for v in g))
         if not (isinstance(self.stride, int) and self.stride >= 1):
             raise ConfigError("stride", f"got {self.stride!r}, expected an integer >= 1")
         if not (isinstance(self.cache_length, int) and self.cache_length >= 2):

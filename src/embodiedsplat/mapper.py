@@ -90,6 +90,8 @@ class OnlineMapper:
     def __init__(self, config: MapConfig | None = None, perception=None, backend: str = "auto"):
         self.config = config or MapConfig()
         self.perception = perception
+        if perception is not None and self.config.gravity is not None and hasattr(perception, "set_gravity"):
+            perception.set_gravity(self.config.gravity)
         self.device = torch.device(self.config.device)
         resolve_backend(backend, self.device)  # ConfigError: an unknown name, or "numba" for a CUDA map
         self.backend = backend
@@ -347,7 +349,8 @@ class OnlineMapper:
         try:
             if state.get("version") != STATE_VERSION:
                 raise StateError(f"state version {state.get('version')!r}, expected {STATE_VERSION}")
-            theirs = {k: v for k, v in state["config"].items() if k not in RETIRED_SETTINGS}
+            # settings added since the state was saved take their defaults (the behaviour it was made with)
+            theirs = MapConfig().to_dict() | {k: v for k, v in state["config"].items() if k not in RETIRED_SETTINGS}
             theirs["device"] = self.config.device
             ours = self.config.to_dict()
             if theirs != ours:

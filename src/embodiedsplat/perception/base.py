@@ -130,6 +130,13 @@ class Perception:
         }
         return frame.with_perception(ids, feats, self.space)
 
+    def set_gravity(self, gravity) -> None:
+        """Direction of gravity in world coordinates (3 numbers, e.g. an IMU's; None: estimate it) for
+        the parts that use it (the structure prior of the ``conse`` backend); a no-op for the others."""
+        for part in (self.segmenter, self.extractor):
+            if hasattr(part, "set_gravity"):
+                part.set_gravity(gravity)
+
     def encode_text(self, texts: list[str]) -> torch.Tensor:
         """[Q, D] float32 unit vectors (CPU) in :attr:`space`."""
         if self.text_encoder is None:

@@ -6,16 +6,26 @@ top-T ImageNet classes, ``f(x) = normalize(sum_t p(y_t | x) s(y_t))``. Text quer
 with the same text encoder, so image features and queries share one space. Weak next to CLIP
 (ImageNet has no "wall" or "floor") but real, offline and fast on a CPU.
 
-Two modes:
+Three modes:
 - ``dense``: one forward pass at (about) the frame resolution; the classifier head is applied to
   every cell of the final feature map (stride 32), each cell is embedded, and each instance
   pools the cell embeddings weighted by how much of the cell its mask covers.
 - ``crops``: each instance's box crop (with context margin) at 224 px, batched.
+- ``segments``: the crops of the segments the structure prior does not claim, small
+  (``segment_crop_size=96``) and capped (``max_crops``), so a cup is classified from its own pixels
+  rather than from a 32-px cell that sees most of the image.
+
+Three optional corrections (see docs/perception.md): ``structure`` (the geometric prior of
+:mod:`.structure` labels floor / walls / ceiling / support surfaces and gives them their class
+names' text features), ``indoor_words`` (each ImageNet class's text is mixed with its common
+indoor word, :mod:`.indoor_words`), ``centre`` (features and queries are centred on the mean class
+embedding, the prior every ConSE feature is pulled towards).
 """
 
 from __future__ import annotations
 
 import hashlib
+import time
 from pathlib import Path
 
 import torch
@@ -25,10 +35,13 @@ import torch.nn.functional as F
 from ..errors import ConfigError
 from ..frame import Frame
 from .base import num_instances
+from .indoor_words import indoor_words as indoor_word_map
 from .pooling import cell_coverage, crop_boxes, instance_boxes, pool_cells, resize_to_multiple
+from .structure import STRUCTURE_CLASSES, StructurePrior
 from .text import MiniLMTextEncoder
 
-__all__ = ["EfficientNetLite0", "ConSEExtractor", "imagenet_class_names", "SPACE"]
+__all__ = ["EfficientNetLite0", "ConSEExtractor", "CentredTextEncoder", "centre_features", "imagenet_class_names",
+           "SPACE"]
 
 SPACE = "conse-effnetlite0-minilm"
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -129,12 +142,42 @@ class EfficientNetLite0(nn.Module):
         return self.net._fc(f)
 
 
+def centre_features(x: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
+    """Features [N, D] without their component along the prior direction ``mean`` [D], unit again.
+
+    ``normalize(x - (x.u) u)`` with ``u = mean / |mean|``: a projection rather than a subtraction, so
+    the shared direction is removed whatever a row's norm (subtracting ``mean`` from unit rows leaves
+    part of it behind)."""
+    u = F.normalize(mean.to(x.device, x.dtype), dim=-1, eps=1e-12)
+    return F.normalize(x - (x @ u)[..., None] * u, dim=-1, eps=1e-12)
+
+
+class CentredTextEncoder:
+    """Queries in the centred space: :func:`centre_features` of the inner encoder's embeddings, with the
+    prior ``mean`` [D] that is removed from the image features too (:attr:`ConSEExtractor.centre_vector`)."""
+
+    def __init__(self, inner: MiniLMTextEncoder, mean: torch.Tensor):
+        self.inner = inner
+        self.mean = mean.float().cpu()  # [D]
+        self.dim = inner.dim
+        self.path = inner.path
+        self.prompt_template = inner.prompt_template
+
+    def encode(self, texts: list[str]) -> torch.Tensor:
+        """[Q, D] float32 unit rows (CPU)."""
+        e = self.inner.encode(texts)
+        return centre_features(e, self.mean) if e.shape[0] else e
+
+    def encode_raw(self, texts: list[str]) -> torch.Tensor:
+        return self.inner.encode_raw(texts)
+
+
 class ConSEExtractor:
     """ConSE instance features from EfficientNet-Lite0 + a sentence encoder.
 
     Args:
         text_encoder: the :class:`MiniLMTextEncoder` that also embeds queries.
-        mode: ``"dense"`` or ``"crops"``.
+        mode: ``"dense"``, ``"crops"`` or ``"segments"``.
         device: torch device of the image model.
         top_t: T, number of top classes combined (Norouzi et al. use 10).
         temperature: softmax temperature applied to the logits.
@@ -143,6 +186,16 @@ class ConSEExtractor:
         crop_size, crop_margin, crop_batch: crops-mode input size, context margin, batch size.
         cache_dir: optional folder to cache the class-name embeddings on disk.
         weights_path: optional EfficientNet-Lite0 state dict (default: packaged weights).
+        structure: apply the geometric structure prior (:class:`.structure.StructurePrior`).
+        gravity: direction of gravity in world coordinates for the prior (None: estimated).
+        structure_options: further :class:`.structure.StructurePrior` fields.
+        structure_skip: segments the prior labels with at least this confidence are not classified
+            (their feature is the class text feature); below it the two are blended by confidence.
+        indoor_words: mix each class's text embedding with its common indoor word's (equal weights).
+        centre: remove the direction of the mean class embedding from features (and, via
+            :class:`CentredTextEncoder`, from queries), :func:`centre_features`.
+        segment_crop_size, max_crops: ``segments`` mode crop side and cap (the largest segments are
+            classified; the rest take the whole image's feature).
     """
 
     def __init__(
@@ -159,9 +212,23 @@ class ConSEExtractor:
         crop_batch: int = 32,
         cache_dir=None,
         weights_path=None,
+        structure: bool = False,
+        gravity=None,
+        structure_options: dict | None = None,
+        structure_skip: float = 0.6,
+        indoor_words: bool = False,
+        centre: bool = False,
+        segment_crop_size: int = 96,
+        max_crops: int = 32,
     ):
-        if mode not in ("dense", "crops"):
-            raise ConfigError("mode", f"got {mode!r}, expected 'dense' or 'crops'")
+        if mode not in ("dense", "crops", "segments"):
+            raise ConfigError("mode", f"got {mode!r}, expected 'dense', 'crops' or 'segments'")
+        if segment_crop_size < 32 or max_crops < 1:
+            raise ConfigError(
+                "segment_crop_size", f"got segment_crop_size={segment_crop_size}, max_crops={max_crops}; expected >= 32, >= 1"
+            )
+        if not 0 < structure_skip <= 1:
+            raise ConfigError("structure_skip", f"got {structure_skip!r}, expected in (0, 1]")
         if not 1 <= int(top_t) <= 1000:
             raise ConfigError("top_t", f"got {top_t!r}, expected 1..1000")
         if temperature <= 0:
@@ -185,9 +252,29 @@ class ConSEExtractor:
         if "{}" not in template:
             raise ConfigError("class_template", f"got {template!r}, expected a template containing '{{}}'")
         self.class_names = imagenet_class_names()
-        emb = self._class_embeddings(text_encoder, [template.format(n) for n in self.class_names], cache_dir)
+        self.indoor = indoor_word_map(self.class_names) if indoor_words else {}
+        words = sorted(set(self.indoor.values()))
+        texts = [template.format(n) for n in self.class_names]
+        texts += [template.format(w) for w in words] + [template.format(c) for c in STRUCTURE_CLASSES]
+        emb_all = self._class_embeddings(text_encoder, texts, cache_dir)
+        emb = emb_all[:1000].clone()
+        word_emb = dict(zip(words, emb_all[1000 : 1000 + len(words)], strict=True))
+        for i, w in self.indoor.items():  # the fine name and the common word, equal weights
+            emb[i] = F.normalize(emb[i] + word_emb[w], dim=-1)
         self.class_emb = emb.to(self.device)  # [1000, D] float32 unit
         self.dim = int(emb.shape[1])
+        self.segment_crop_size = int(segment_crop_size)
+        self.max_crops = int(max_crops)
+        self.structure_skip = float(structure_skip)
+        self.structure: StructurePrior | None = None
+        if structure:
+            try:
+                self.structure = StructurePrior(emb_all[1000 + len(words) :], gravity, **(structure_options or {}))
+            except TypeError as e:
+                raise ConfigError("structure_options", str(e)) from e
+        self.centre_vector = emb.mean(0) if centre else None  # [D] (not unit)
+        self.last_structure = None
+        self.last_timings: dict[str, float] = {}
 
     @staticmethod
     def _class_embeddings(text_encoder: MiniLMTextEncoder, texts: list[str], cache_dir) -> torch.Tensor:
@@ -225,19 +312,61 @@ class ConSEExtractor:
         """[1, 3, H, W] float RGB in [0, 1] on the model's device."""
         return frame.rgb.to(self.device).permute(2, 0, 1)[None].float().div_(255.0)
 
+    def set_gravity(self, gravity) -> None:
+        """Gravity (world coordinates) for the structure prior from now on (None: estimate it)."""
+        if self.structure is not None:
+            self.structure.set_gravity(gravity)
+
     @torch.inference_mode()
     def extract(self, frame: Frame, instance_ids: torch.Tensor) -> torch.Tensor:
         """[H, W] int64 ids -> [M, D] float32 unit features (CPU)."""
         M = num_instances(instance_ids)
         if M == 0:
             return torch.zeros(0, self.dim)
+        t0 = time.perf_counter()
+        conf = None
+        if self.structure is not None:
+            labels = self.structure.label(frame, instance_ids.cpu())
+            self.last_structure = labels
+            conf = labels.confidence.to(self.device)
+            struct_f = self.structure.features(labels).to(self.device)
+        t1 = time.perf_counter()
         ids = instance_ids.to(self.device)
         img = self._image(frame)
         if self.mode == "dense":
             feats = self._dense(img, ids, M)
-        else:
+        elif self.mode == "crops":
             feats = self._crops(img, ids, M)
+        else:
+            skip = conf >= self.structure_skip if conf is not None else torch.zeros(M, dtype=torch.bool)
+            feats = self._segments(img, ids, M, skip)
+        if conf is not None:
+            blend = conf[:, None] * struct_f + (1 - conf[:, None]) * feats
+            feats = torch.where((conf > 0)[:, None], F.normalize(blend, dim=-1, eps=1e-12), feats)
+        if self.centre_vector is not None:
+            feats = centre_features(feats, self.centre_vector)
+        t2 = time.perf_counter()
+        self.last_timings = {"structure": (t1 - t0) * 1e3, "image": (t2 - t1) * 1e3}
         return feats.float().cpu()
+
+    def _segments(self, img, ids, M, skip) -> torch.Tensor:
+        """Crops of the largest ``max_crops`` segments not in ``skip``; the others: the whole image."""
+        area = torch.bincount(ids[ids >= 0], minlength=M)
+        area = torch.where(skip.to(area.device), torch.zeros_like(area), area)
+        order = torch.argsort(area, descending=True, stable=True)
+        todo = order[: self.max_crops][area[order[: self.max_crops]] > 0]
+        H, W = img.shape[-2:]
+        boxes = torch.cat([instance_boxes(ids, M)[todo], torch.tensor([[0.0, 0.0, W, H]], device=ids.device)])
+        crops = crop_boxes(img[0], boxes, self.segment_crop_size, self.crop_margin, square=True)
+        # the whole image is the last crop (the feature of segments beyond the cap)
+        out = []
+        for s in range(0, len(crops), self.crop_batch):
+            f = self.model.features(crops[s : s + self.crop_batch]).mean(dim=(2, 3))
+            out.append(self.embed_logits(self.model.classify(f)))
+        emb = torch.cat(out, 0)
+        feats = emb[-1:].expand(M, -1).clone()
+        feats[todo] = emb[:-1]
+        return feats
 
     def dense_cells(self, img: torch.Tensor) -> torch.Tensor:
         """[1, 3, H, W] -> per-cell ConSE embeddings [gh, gw, D]."""

@@ -108,7 +108,7 @@ def _check_options(backend: str, cls, options: dict, skip: tuple[str, ...]) -> N
 # --- built-in backends --------------------------------------------------------------------------
 
 
-def _conse(mode: str):
+def _conse(mode: str, **defaults):
     def factory(
         device: str = "cpu",
         segmenter="geometric",
@@ -118,17 +118,22 @@ def _conse(mode: str):
         space: str | None = None,
         **extractor_options,
     ) -> Perception:
-        from .conse import SPACE, ConSEExtractor
+        from .conse import SPACE, CentredTextEncoder, ConSEExtractor
         from .text import MiniLMTextEncoder
 
         _check_options(f"conse-{mode}", ConSEExtractor, extractor_options, skip=("text_encoder", "mode", "device"))
+        options = {**defaults, **extractor_options}
         seg = make_segmenter(segmenter, segmenter_options)
-        weights = extractor_options.get("weights_path")
+        weights = options.get("weights_path")
         if weights is not None and not Path(weights).is_file():  # fail before loading the text model
             raise ConfigError("weights_path", f"{str(weights)!r} is not a file (expected an EfficientNet-Lite0 .pth)")
         text = MiniLMTextEncoder(text_model_path, device=device, prompt_template=prompt_template)
-        ext = ConSEExtractor(text, mode=mode, device=device, **extractor_options)
+        ext = ConSEExtractor(text, mode=mode, device=device, **options)
         default_space = SPACE if text_model_path is None else f"conse-effnetlite0-{text.path.name}"
+        # the corrections change the space (a map and its queries must agree on them)
+        default_space += "".join(s for s, on in (("-indoor", ext.indoor), ("-centred", ext.centre_vector is not None)) if on)
+        if ext.centre_vector is not None:
+            text = CentredTextEncoder(text, ext.centre_vector)
         return Perception(seg, ext, text, space=space or default_space)
 
     factory.__name__ = f"conse_{mode}"
@@ -165,6 +170,7 @@ def _supplied(device: str = "cpu", dim: int | None = None, space: str = "supplie
     return SuppliedPerception(dim, space=space, require_all_used=require_all_used)
 
 
+register_backend("conse", _conse("segments", structure=True, indoor_words=True, centre=True))
 register_backend("conse-dense", _conse("dense"))
 register_backend("conse-crops", _conse("crops"))
 register_backend("clip", _clip("clip"))
