@@ -3,7 +3,9 @@
 Real 7-Scenes frames at 640x480 and resized to 512x384 (the issue's target resolution).
 Creation (model loading, class-name embeddings) is excluded and reported separately.
 Usage: ``python bench/perception.py [--frames N] [--repeats R] [--threads T] [--json PATH]``.
-Target: default segmenter + dense features <= 150 ms per 512x384 frame on a 2-core CPU.
+Targets per 512x384 frame on this CPU: ``conse-dense`` segmenter + dense features <= 150 ms; the
+``conse`` backend (segmenter + segment-crop features + structure prior) <= 100 ms (``conse_process_ms``,
+with ``conse-dense`` in the same run as the reference).
 """
 
 from __future__ import annotations
@@ -61,6 +63,10 @@ def main() -> None:
         t0 = time.perf_counter()
         crops = create_perception("conse-crops", device=args.device, cache_dir=cache)
         create_crops_s = time.perf_counter() - t0
+        default = create_perception("conse", device=args.device, cache_dir=cache)
+    gpath = args.data / "gravity-direction.txt"
+    if gpath.is_file():
+        default.set_gravity(np.loadtxt(gpath))
 
     geo, geo_colour, colour = GeometricSegmenter(), GeometricSegmenter(color_refine=True), ColorSegmenter()
     results: dict = {"machine": machine_info(), "frames": [int(i) for i in idx], "repeats": args.repeats,
@@ -86,24 +92,35 @@ def main() -> None:
         r["features_crops_ms"], _ = over_frames(lambda f, i: crops.extractor.extract(f, i))
         r["process_dense_ms"], _ = over_frames(lambda f, i: dense.process(f))
         r["process_dense_min_ms"] = best[0]
+        r["conse_process_ms"], r["conse_process_cpu_ms"] = over_frames(lambda f, i: default.process(f))
+        r["conse_process_min_ms"] = best[0]
+        r["conse_structure_ms"], _ = over_frames(lambda f, i: default.extractor.structure.label(f, i))
         r["text_20_prompts_ms"] = time_ms(lambda: dense.encode_text(PROMPTS), args.repeats)["median_ms"]
         r["segments_median"] = float(np.median([int(i.max()) + 1 for i in ids]))
         r["segment_plus_dense_ms"] = r["segment_ms"] + r["features_dense_ms"]
         results[f"{W}x{H}"] = r
         rows.append([f"{W}x{H}", r["segment_ms"], r["features_dense_ms"], r["features_crops_ms"],
-                     r["segment_plus_dense_ms"], r["process_dense_ms"], r["text_20_prompts_ms"],
+                     r["segment_plus_dense_ms"], r["process_dense_ms"], r["conse_process_ms"],
+                     r["conse_structure_ms"], r["text_20_prompts_ms"],
                      r["segment_color_refine_ms"], r["segment_color_only_ms"], r["segments_median"]])
     # the issue's headline keys: the 512x384 figures
     for k in ("segment_ms", "features_dense_ms", "features_crops_ms", "text_20_prompts_ms", "segment_plus_dense_ms"):
         results[k] = results["512x384"][k]
     results["process_dense_min_ms"] = results["512x384"]["process_dense_min_ms"]
+    for k in ("conse_process_ms", "conse_process_cpu_ms", "conse_process_min_ms", "conse_structure_ms"):
+        results[k] = results["512x384"][k]
+    results["conse_target_ms"] = 100.0
+    results["conse_meets_target"] = results["conse_process_ms"] <= 100.0
     results["target_ms"] = 150.0
     results["meets_target"] = results["segment_plus_dense_ms"] <= 150.0
     results["meets_target_best_run"] = results["process_dense_min_ms"] <= 150.0
-    print_table(rows, ["res", "segment", "dense", "crops", "seg+dense", "process", "text20", "seg+colour",
+    print_table(rows, ["res", "segment", "dense", "crops", "seg+dense", "process", "conse", "structure", "text20",
+                       "seg+colour",
                        "colour-only", "segments"])
     print(f"512x384 segment + dense features: median {results['segment_plus_dense_ms']:.1f} ms, "
           f"best run of process() {results['process_dense_min_ms']:.1f} ms (target 150 ms)")
+    print(f"512x384 conse (segment + segment crops + structure prior): median {results['conse_process_ms']:.1f} ms, "
+          f"best run {results['conse_process_min_ms']:.1f} ms (target 100 ms)")
     print(f"machine: {results['machine']}  (median ms; a loaded machine inflates wall time)")
     write_json(args.json, results)
 

@@ -149,3 +149,37 @@ def test_conse_backend_labels_floor_and_table_on_a_kitchen_frame(conse_default, 
     assert int(best[floor_id]) == 0 and int(best[table_id]) == 1
     labels = p.extractor.last_structure
     assert labels.floor_height is not None and labels.confidence[floor_id] > 0.5
+
+
+# --- gravity as a map setting ---------------------------------------------------------------------
+
+
+def test_map_config_gravity_reaches_the_perception_and_is_validated():
+    from embodiedsplat import MapConfig, OnlineMapper
+
+    cfg = MapConfig(gravity=[0, 0.9, 0.43])  # a JSON list becomes a tuple of floats
+    assert cfg.gravity == (0.0, 0.9, 0.43) and MapConfig.from_dict(cfg.to_dict()) == cfg
+    for bad in ([0, 0, 0], [1, 2], [float("inf"), 0, 1], "down", [1, "x", 2]):
+        with pytest.raises(ConfigError, match="gravity"):
+            MapConfig(gravity=bad)
+
+    class Recorder:
+        space, dim = "test", 4
+        seen = None
+
+        def set_gravity(self, g):
+            Recorder.seen = g
+
+        def process(self, frame):  # pragma: no cover - not reached here
+            return frame
+
+    OnlineMapper(MapConfig(gravity=(0.0, 0.0, -1.0)), Recorder())
+    assert Recorder.seen == (0.0, 0.0, -1.0)
+    Recorder.seen = None
+    OnlineMapper(MapConfig(), Recorder())  # no gravity given: the perception keeps estimating
+    assert Recorder.seen is None
+    # a state saved before the setting existed loads (its map was made without gravity)
+    m = OnlineMapper(MapConfig())
+    state = m.state_dict()
+    del state["config"]["gravity"]
+    OnlineMapper.from_state_dict(state)
