@@ -184,7 +184,7 @@ def main() -> None:
     if args.sheet is not None:
         sheet = contact_sheet(tiles, *args.tile)
         args.sheet.parent.mkdir(parents=True, exist_ok=True)
-        sheet.quantize(colors=192, method=Image.Quantize.MEDIANCUT).save(args.sheet, optimize=True)
+        sheet.quantize(colors=128, method=Image.Quantize.MEDIANCUT).save(args.sheet, optimize=True)
         print(f"wrote {args.sheet} ({args.sheet.stat().st_size / 1024:.0f} KB)")
     write_json(args.json, results)
 
