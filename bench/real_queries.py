@@ -76,7 +76,7 @@ def run_variant(name: str, args, ds, gravity) -> tuple[dict, list]:
     for i in idx:
         rep = mapper.add_frame(resized(ds[i], 512, 384))
         if rep.keyframe:
-            perc_ms.append(perception.last_timings["total"])
+            perc_ms.append(mapper.perception.last_timings["total"])
     map_s = time.perf_counter() - t0
     q = perception.encode_text(QUERIES)
     scores = mapper.query(q)  # [M, Q]

@@ -163,21 +163,39 @@ def test_map_config_gravity_reaches_the_perception_and_is_validated():
         with pytest.raises(ConfigError, match="gravity"):
             MapConfig(gravity=bad)
 
-    class Recorder:
-        space, dim = "test", 4
-        seen = None
+    from embodiedsplat.perception import Perception
+
+    class Halves:
+        def segment(self, frame):
+            return torch.zeros(frame.height, frame.width, dtype=torch.int64)
+
+    class PerMapExtractor:  # keeps per-map state, as the conse structure prior does
+        dim = 4
+
+        def __init__(self):
+            self.gravity = None
+
+        def for_map(self):
+            return PerMapExtractor()
 
         def set_gravity(self, g):
-            Recorder.seen = g
+            self.gravity = g
 
-        def process(self, frame):  # pragma: no cover - not reached here
-            return frame
+        def extract(self, frame, ids):  # pragma: no cover - not reached here
+            return torch.ones(1, 4)
 
-    OnlineMapper(MapConfig(gravity=(0.0, 0.0, -1.0)), Recorder())
-    assert Recorder.seen == (0.0, 0.0, -1.0)
-    Recorder.seen = None
-    OnlineMapper(MapConfig(), Recorder())  # no gravity given: the perception keeps estimating
-    assert Recorder.seen is None
+    shared = Perception(Halves(), PerMapExtractor(), None, space="test", dim=4)
+    m1 = OnlineMapper(MapConfig(gravity=(0.0, 0.0, -1.0)), shared)
+    m2 = OnlineMapper(MapConfig(), shared)
+    # each map has its own per-map state; the gravity of one map reaches only that map
+    assert m1.perception.extractor.gravity == (0.0, 0.0, -1.0)
+    assert m2.perception.extractor.gravity is None and shared.extractor.gravity is None
+    assert m1.perception.extractor is not m2.perception.extractor
+    assert m1.perception.segmenter is shared.segmenter and m1.perception.space == "test"
+    # a bundle without per-map state is used as it is
+    plain = Perception(Halves(), type("E", (), {"dim": 4, "extract": lambda self, f, i: torch.ones(1, 4)})(),
+                       None, space="test", dim=4)
+    assert OnlineMapper(MapConfig(gravity=(0.0, 0.0, -1.0)), plain).perception is plain
     # a state saved before the setting existed loads (its map was made without gravity)
     m = OnlineMapper(MapConfig())
     state = m.state_dict()

@@ -146,3 +146,14 @@ def test_gravity_is_validated():
     for bad in ([0, 0, 0], [1, 2], [float("nan"), 0, 1], "down"):
         with pytest.raises(ConfigError, match="gravity"):
             StructurePrior(gravity=bad)
+
+
+def test_fresh_prior_keeps_the_rules_and_forgets_the_estimates():
+    prior = StructurePrior(gravity=(0, 0, -1), floor_tol=0.1)
+    T_room = _look(np.array([-1.2, -1.6, 1.45]), (0.2, 0.9, 0.5))
+    depth, gt, planes, K = box_room(T_room)
+    _, lab = _label_image(prior, Frame(np.full(depth.shape + (3,), 128, np.uint8), depth, K, T_room), planes)
+    assert lab.floor_height is not None and prior._floor.counts
+    other = prior.fresh()
+    assert not other._floor.counts and other.floor_tol == 0.1 and np.allclose(other.gravity, [0, 0, -1])
+    assert prior._floor.counts  # the original keeps its own

@@ -88,7 +88,7 @@ class MapConfig:
 
     gravity: tuple[float, float, float] | None = None
     """Direction of gravity in world coordinates (e.g. from the agent's IMU), handed to the perception's
-    structure prior (``Perception.set_gravity``); None: the prior estimates it from the depth."""
+    structure prior (``Perception.for_map``); None: the prior estimates it from the depth."""
 
     extra: dict = field(default_factory=dict)
     """Free-form settings for callers (ignored by the engine, kept in state dicts)."""

@@ -89,9 +89,10 @@ class OnlineMapper:
 
     def __init__(self, config: MapConfig | None = None, perception=None, backend: str = "auto"):
         self.config = config or MapConfig()
+        # a perception with per-map state (the conse structure prior) gives this map its own copy
+        if perception is not None and hasattr(perception, "for_map"):
+            perception = perception.for_map(self.config.gravity)
         self.perception = perception
-        if perception is not None and self.config.gravity is not None and hasattr(perception, "set_gravity"):
-            perception.set_gravity(self.config.gravity)
         self.device = torch.device(self.config.device)
         resolve_backend(backend, self.device)  # ConfigError: an unknown name, or "numba" for a CUDA map
         self.backend = backend

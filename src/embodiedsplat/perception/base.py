@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import time
 from typing import Protocol, runtime_checkable
 
@@ -136,6 +137,23 @@ class Perception:
         for part in (self.segmenter, self.extractor):
             if hasattr(part, "set_gravity"):
                 part.set_gravity(gravity)
+
+    def for_map(self, gravity=None) -> Perception:
+        """The bundle one map uses: ``self`` when no part keeps per-map state, else a shallow copy that
+        shares the models and owns fresh per-map state (the structure prior's floor-height and gravity
+        estimates, which must not mix the world frames of two maps, e.g. two sessions of one server).
+        ``gravity`` (world coordinates) is set on that copy only."""
+        parts = {name: getattr(self, name) for name in ("segmenter", "extractor")}
+        if not any(hasattr(p, "for_map") for p in parts.values()):
+            return self
+        bundle = copy.copy(self)
+        for name, part in parts.items():
+            if hasattr(part, "for_map"):
+                setattr(bundle, name, part.for_map())
+        bundle.last_timings = {}
+        if gravity is not None:
+            bundle.set_gravity(gravity)
+        return bundle
 
     def encode_text(self, texts: list[str]) -> torch.Tensor:
         """[Q, D] float32 unit vectors (CPU) in :attr:`space`."""

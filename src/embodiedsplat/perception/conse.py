@@ -24,6 +24,7 @@ embedding, the prior every ConSE feature is pulled towards).
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import time
 from pathlib import Path
@@ -311,6 +312,14 @@ class ConSEExtractor:
     def _image(self, frame: Frame) -> torch.Tensor:
         """[1, 3, H, W] float RGB in [0, 1] on the model's device."""
         return frame.rgb.to(self.device).permute(2, 0, 1)[None].float().div_(255.0)
+
+    def for_map(self) -> ConSEExtractor:
+        """A copy sharing the models and embeddings, with a fresh structure prior (per-map state)."""
+        other = copy.copy(self)
+        other.structure = None if self.structure is None else self.structure.fresh()
+        other.last_structure = None
+        other.last_timings = {}
+        return other
 
     def set_gravity(self, gravity) -> None:
         """Gravity (world coordinates) for the structure prior from now on (None: estimate it)."""

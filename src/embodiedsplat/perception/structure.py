@@ -32,11 +32,13 @@ image. Per keyframe, for each segment of the segmenter:
 
 A segment none of the rules claim keeps the image model's feature. Order-dependent by design (an
 online agent knows only the frames so far): keyframes before the floor is first seen are labelled
-without the rules that need it.
+without the rules that need it. The floor-height and gravity estimates are per map: the mapper
+takes its own copy of the perception (``Perception.for_map``), so two maps never share them.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -201,6 +203,10 @@ class StructurePrior:
                     f"expected a [{len(STRUCTURE_CLASSES)}, D] tensor (one row per STRUCTURE_CLASSES entry)",
                 )
             self.class_embeddings = F.normalize(e.float(), dim=-1)
+
+    def fresh(self) -> StructurePrior:
+        """The same rules and gravity setting with no floor-height or gravity estimate yet (a new map)."""
+        return dataclasses.replace(self, _gravity_est=GravityEstimate(), _floor=FloorHeight())
 
     def set_gravity(self, gravity) -> None:
         """Use this gravity direction (world coordinates) from now on; None: estimate from the data."""
