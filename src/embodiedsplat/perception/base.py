@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import time
 from typing import Protocol, runtime_checkable
 
@@ -129,6 +130,30 @@ class Perception:
             "total": (t2 - t0) * 1e3,
         }
         return frame.with_perception(ids, feats, self.space)
+
+    def set_gravity(self, gravity) -> None:
+        """Direction of gravity in world coordinates (3 numbers, e.g. an IMU's; None: estimate it) for
+        the parts that use it (the structure prior of the ``conse`` backend); a no-op for the others."""
+        for part in (self.segmenter, self.extractor):
+            if hasattr(part, "set_gravity"):
+                part.set_gravity(gravity)
+
+    def for_map(self, gravity=None) -> Perception:
+        """The bundle one map uses: ``self`` when no part keeps per-map state, else a shallow copy that
+        shares the models and owns fresh per-map state (the structure prior's floor-height and gravity
+        estimates, which must not mix the world frames of two maps, e.g. two sessions of one server).
+        ``gravity`` (world coordinates) is set on that copy only."""
+        parts = {name: getattr(self, name) for name in ("segmenter", "extractor")}
+        if not any(hasattr(p, "for_map") for p in parts.values()):
+            return self
+        bundle = copy.copy(self)
+        for name, part in parts.items():
+            if hasattr(part, "for_map"):
+                setattr(bundle, name, part.for_map())
+        bundle.last_timings = {}
+        if gravity is not None:
+            bundle.set_gravity(gravity)
+        return bundle
 
     def encode_text(self, texts: list[str]) -> torch.Tensor:
         """[Q, D] float32 unit vectors (CPU) in :attr:`space`."""
