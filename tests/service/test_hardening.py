@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import io
 import json
+import re
 import zipfile
 
 import grpc
@@ -159,7 +160,7 @@ def test_row12_garbage_protobuf_is_invalid_argument(server, client):
         with pytest.raises(grpc.RpcError) as e:
             ch.unary_unary(f"/embodiedsplat.v1.Ingest/{method}", **raw)(garbage, timeout=30)
         assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT, (method, e.value)
-        assert "not a valid protobuf" in e.value.details()
+        assert re.search(r"not a (valid protobuf|Frame message)", e.value.details()), e.value.details()
     s = client.create_session()
     good = frame(0)
     good.session_id = s.id
@@ -424,10 +425,11 @@ def test_row15_ids_are_namespaced_per_key(tmp_path):
         assert e1.status_code == e2.status_code == 200 and len(e2.content) > len(e1.content)
         for key in ("k1", "k2"):
             assert h.post("/v1/sessions/same-id/snapshot", headers=bearer(key)).status_code == 200
-        assert len(list(svc.manager.settings.snapshot_dir.glob("*same-id.snap"))) == 2
+        folders = sorted(svc.manager.settings.snapshot_dir.glob("*same-id"))   # <key digest>.same-id, one per key
+        assert len(folders) == 2 and all(list(f.glob("snap-*.snap")) for f in folders), folders
     with ServiceThread(settings(tmp_path, api_keys=["k1", "k2"])) as svc, httpx.Client(base_url=svc.http_url) as h:
         assert h.get("/v1/sessions/same-id", headers=bearer("k2")).json()["frames_processed"] == 1
         assert h.delete("/v1/sessions/same-id", headers=bearer("k2")).status_code == 204
         assert h.get("/v1/sessions/same-id", headers=bearer("k2")).status_code == 404
         assert h.get("/v1/sessions/same-id", headers=bearer("k1")).json()["name"] == "one"   # k1's is untouched
-        assert len(list(svc.manager.settings.snapshot_dir.glob("*same-id.snap"))) == 1
+        assert len(list(svc.manager.settings.snapshot_dir.glob("*same-id"))) == 1
