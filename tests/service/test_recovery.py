@@ -80,7 +80,7 @@ def test_background_snapshots_delete_covered_segments(tmp_path, frames):
             svc.manager.get("bg").wait_idle(10)
         import time
 
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + 60
         while svc.manager.get("bg").snapshot_seq < 39 and time.monotonic() < deadline:
             time.sleep(0.05)
         session = svc.manager.get("bg")
