@@ -15,14 +15,35 @@ from .classes import DEFAULT_TEMPLATE, prompts
 from .metrics import SegmentationScores, confusion_matrix, segmentation_scores
 
 
+COVERAGE_WARNING = 0.9
+"""Below this fraction of GT points observed by some frame, the result carries a warning."""
+
+
 @dataclass
 class EvalResult:
+    """Scores on all evaluated GT points and, when an observed mask was given, on the observed ones.
+
+    Attributes:
+        scores: all evaluated GT points (unobserved ones count as wrong where no Gaussian reaches).
+        observed_scores: the GT points some frame observes (None without ``observed``).
+        coverage_observed: fraction of evaluated GT points that some frame observes (None without).
+        warnings: human-readable warnings (e.g. low observed coverage); never printed here.
+    """
+
     scores: SegmentationScores
     timings_ms: dict = field(default_factory=dict)
     num_points: int = 0
+    observed_scores: SegmentationScores | None = None
+    coverage_observed: float | None = None
+    warnings: list = field(default_factory=list)
 
     def to_dict(self) -> dict:
-        return {**self.scores.to_dict(), "timings_ms": self.timings_ms, "num_points": self.num_points}
+        out = {**self.scores.to_dict(), "timings_ms": self.timings_ms, "num_points": self.num_points,
+               "warnings": list(self.warnings)}
+        if self.observed_scores is not None:
+            out.update(miou_observed=self.observed_scores.miou, macc_observed=self.observed_scores.macc,
+                       coverage_observed=self.coverage_observed)
+        return out
 
 
 def gt_indices(labels: np.ndarray, class_ids: list[int]) -> np.ndarray:
@@ -35,6 +56,7 @@ def gt_indices(labels: np.ndarray, class_ids: list[int]) -> np.ndarray:
 def evaluate_map(
     mapper, gt: LabelledPointCloud, class_ids: list[int], class_names: list[str], encode_text,
     template: str = DEFAULT_TEMPLATE, cutoff: float = 3.0, class_embeddings: torch.Tensor | None = None,
+    observed: np.ndarray | None = None,
 ) -> EvalResult:
     """mIoU / mACC of ``mapper``'s Gaussians on the labelled points ``gt``.
 
@@ -46,6 +68,9 @@ def evaluate_map(
         template: prompt template of the class names.
         cutoff: Mahalanobis support in standard deviations.
         class_embeddings: optional precomputed [C, D] prompt embeddings (skips ``encode_text``).
+        observed: optional [N] bool over ``gt``'s points: observed by some frame
+            (:class:`~embodiedsplat.evaluation.observed.ObservedPoints`); adds the scores on those
+            points and their coverage, and a warning when it is below :data:`COVERAGE_WARNING`.
     """
     if len(class_ids) != len(class_names) or not class_ids:
         raise FrameError("classes", f"got {len(class_ids)} ids and {len(class_names)} names, expected equal > 0")
@@ -65,8 +90,21 @@ def evaluate_map(
     t3 = time.perf_counter()
     cm = confusion_matrix(pred, target[sel], len(class_ids))
     scores = segmentation_scores(cm, class_names)
-    return EvalResult(
+    result = EvalResult(
         scores,
         {"encode_text": 1e3 * (t1 - t0), "classify": 1e3 * (t2 - t1), "annotate": 1e3 * (t3 - t2)},
         int(sel.sum()),
     )
+    if observed is not None:
+        obs = np.asarray(observed, bool).reshape(-1)
+        if obs.shape[0] != len(gt.labels):
+            raise FrameError("observed", f"got {obs.shape[0]} flags for {len(gt.labels)} GT points")
+        seen = obs[sel]
+        result.coverage_observed = float(seen.mean()) if seen.size else 0.0
+        result.observed_scores = segmentation_scores(
+            confusion_matrix(pred[seen], target[sel][seen], len(class_ids)), class_names)
+        if result.coverage_observed < COVERAGE_WARNING:
+            result.warnings.append(
+                f"only {100 * result.coverage_observed:.1f}% of the evaluated GT points are observed by some frame "
+                f"(< {100 * COVERAGE_WARNING:.0f}%): mIoU on all points mixes in unexplored GT; see miou_observed")
+    return result
