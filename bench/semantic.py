@@ -1,13 +1,21 @@
-"""Synthetic 3D semantic segmentation benchmark: cache length L = 2, 4, 6, 11 vs the dense baseline.
+"""Synthetic 3D semantic segmentation benchmark: what recognition errors do to the map.
 
-    python bench/semantic.py [--scenes 3] [--frames 40] [--json out.json]
+    python bench/semantic.py [--scenes 3] [--frames 40] [--seed 0] [--json out.json] [--no-real]
 
-Generates labelled synthetic scenes (into a temporary folder), runs the simulated perception with
-its default faults once per scene, streams the same perceived frames through one mapper per
-configuration, annotates the GT points (Mahalanobis-weighted logits, supp. A.1) and reports mIoU /
-mACC (19 NYU40 classes, those present), semantic memory and query time, averaged over scenes.
-Sparse runs store the weight cache in float16 (``semantic_weight_dtype``); the float32 size is
-reported too. The dense baseline keeps a D-dim confidence-weighted feature per Gaussian (eq. 3).
+Generates labelled synthetic scenes (into a temporary folder; evaluation seeds ``--seed`` ..
+``--seed + scenes - 1``, default 0-2; the realistic perception's defaults were calibrated on seeds
+100-104, disjoint), perceives every frame once per perception, streams the same perceived frames
+through one mapper per configuration, annotates the GT points (Mahalanobis-weighted logits,
+supp. A.1) and reports, averaged over scenes:
+
+- beside each 3D figure the perception's own 2D pixel accuracy and mIoU on the label images;
+- mIoU on all GT points and on the GT points some frame observes (``coverage_observed``);
+- semantic memory and query time.
+
+Perceptions: ``realistic`` (the default simulated perception: persistent per-object confusions,
+mixed features, partial / merged masks), ``realistic-strong`` (``Faults.strong()``), ``oracle`` (the
+previous benchmark: class-name features, per-view faults) and ``conse-dense`` (the embedded default
+real perception on the synthetic frames). Sparse runs store the weight cache in float16.
 """
 
 from __future__ import annotations
@@ -27,15 +35,25 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from embodiedsplat import MapConfig, OnlineMapper  # noqa: E402
 from embodiedsplat.datasets import ScanNetDataset, read_labelled_ply  # noqa: E402
-from embodiedsplat.evaluation import class_subset, evaluate_map, prompts  # noqa: E402
+from embodiedsplat.evaluation import (  # noqa: E402
+    ObservedPoints, PixelScorer, class_subset, evaluate_map, prompts,
+)
 from embodiedsplat.synthetic import SceneSpec, generate_scene  # noqa: E402
 from embodiedsplat.synthetic.perception import Faults, SimulatedPerception  # noqa: E402
 
 CONFIGS = {"L2": dict(cache_length=2), "L4": dict(cache_length=4), "L6": dict(cache_length=6),
-           "L11": dict(cache_length=11),
+           "L8": dict(cache_length=8),
            # the same sparse field classified like the dense baseline (softmax of the fused score)
            "L6_feature": dict(cache_length=6, classify_rule="feature-softmax"),
            "dense": dict(semantic_mode="dense")}
+
+# perception -> (how to build it, the configurations it runs)
+PERCEPTIONS = {
+    "realistic": (dict(mode="realistic", faults=Faults()), ["L2", "L4", "L6", "L8", "L6_feature", "dense"]),
+    "realistic-strong": (dict(mode="realistic", faults=Faults.strong()), ["L6", "L6_feature", "dense"]),
+    "oracle": (dict(mode="oracle", faults=Faults()), ["L6", "L6_feature", "dense"]),
+    "conse-dense": (None, ["L6", "dense"]),
+}
 
 
 def query_ms(mapper: OnlineMapper, text: torch.Tensor, reps: int = 5) -> float:
@@ -46,87 +64,123 @@ def query_ms(mapper: OnlineMapper, text: torch.Tensor, reps: int = 5) -> float:
     return 1e3 * (time.perf_counter() - t0) / reps
 
 
-def run_scene(root: Path, gt_path: Path, device: str, encoder_holder: dict, log) -> dict:
-    perception = SimulatedPerception(root, Faults(), seed=0, text_encoder=encoder_holder.get("enc"), device=device)
-    encoder_holder["enc"] = perception.text_encoder
-    t0 = time.perf_counter()
-    frames = [perception.process(f) for f in ScanNetDataset(root)]
-    perceive_s = time.perf_counter() - t0
-    gt = read_labelled_ply(gt_path)
+def make_perception(name: str, root: Path, device: str, holder: dict):
+    spec, _ = PERCEPTIONS[name]
+    if spec is None:  # the embedded default real perception
+        if "real" not in holder:
+            from embodiedsplat.perception import create_perception
+
+            holder["real"] = create_perception(name, device=device)
+        return holder["real"]
+    p = SimulatedPerception(root, spec["faults"], seed=0, text_encoder=holder.get("enc"), device=device,
+                            mode=spec["mode"])
+    holder["enc"] = p.text_encoder
+    return p
+
+
+def run_perception(name: str, root: Path, gt, observed: np.ndarray, device: str, holder: dict, log) -> dict:
+    perception = make_perception(name, root, device, holder)
+    ds = ScanNetDataset(root)
     ids, names = class_subset(19)
     emb = perception.encode_text(prompts(names))
-    out = {"perception_s": perceive_s, "frames": len(frames)}
-    for key, cfg in CONFIGS.items():
+    scorer = PixelScorer(ids, names, emb)
+    t0 = time.perf_counter()
+    frames = []
+    for i, f in enumerate(ds):
+        out = perception.process(f)
+        if out.has_perception and out.embedding_space is None:
+            out = out.with_perception(out.instance_ids, out.instance_features, perception.space)
+        scorer.add_frame(out, ds.labels(i)[0])
+        frames.append(out)
+    p2d = scorer.scores()
+    res: dict = {"perception_s": time.perf_counter() - t0, "frames": len(frames),
+                 "perception_pixel_acc": scorer.pixel_accuracy, "perception_miou": p2d.miou,
+                 "perception_mask_coverage": p2d.coverage}
+    log(f"  {name}: 2D pixel acc {100 * scorer.pixel_accuracy:.2f}  2D mIoU {100 * p2d.miou:.2f}  "
+        f"({res['perception_s']:.1f} s)")
+    for key in PERCEPTIONS[name][1]:
+        cfg = CONFIGS[key]
         weights = "float32" if key == "dense" else "float16"
         mapper = OnlineMapper(MapConfig(device=device, semantic_weight_dtype=weights, **cfg))
         t0 = time.perf_counter()
         for f in frames:
             mapper.add_frame(f)
         map_s = time.perf_counter() - t0
-        res = evaluate_map(mapper, gt, ids, names, None, class_embeddings=emb)
+        r = evaluate_map(mapper, gt, ids, names, None, class_embeddings=emb, observed=observed)
         st = mapper.stats()
         mem = st["memory"]
         M, K, D = st["num_gaussians"], st["codebook_size"], st["feature_dim"]
         L = cfg.get("cache_length", 6)
         fp32 = M * D * 4 if key == "dense" else M * (L - 1) * 8 + K * D * 4
-        out[key] = {
-            "miou": res.scores.miou, "macc": res.scores.macc, "coverage": res.scores.coverage,
-            "per_class": {k: v["iou"] for k, v in res.scores.per_class.items()},
+        res[key] = {
+            "miou": r.scores.miou, "macc": r.scores.macc, "coverage": r.scores.coverage,
+            "miou_observed": r.observed_scores.miou, "coverage_observed": r.coverage_observed,
+            "per_class": {k: v["iou"] for k, v in r.scores.per_class.items()},
             "num_gaussians": M, "codebook_size": K, "semantic_bytes": mem["semantic_bytes"],
-            "semantic_bytes_fp32": fp32, "dense_equivalent_bytes": mem["dense_equivalent_bytes"],
-            "query_ms": query_ms(mapper, emb.to(device)), "map_fps": len(frames) / map_s,
-            "annotate_ms": res.timings_ms["annotate"],
+            "semantic_bytes_fp32": fp32, "query_ms": query_ms(mapper, emb.to(device)), "map_fps": len(frames) / map_s,
         }
-        log(f"  {key:>5}: mIoU {100 * res.scores.miou:6.2f}  mACC {100 * res.scores.macc:6.2f}  M {M}  K {K}  "
-            f"sem {mem['semantic_bytes'] / 2**20:7.2f} MiB  query {out[key]['query_ms']:.2f} ms  "
-            f"{out[key]['map_fps']:.1f} fps")
-    return out
+        log(f"    {key:>10}: mIoU {100 * r.scores.miou:6.2f}  observed {100 * r.observed_scores.miou:6.2f}  "
+            f"mACC {100 * r.scores.macc:6.2f}  M {M}  K {K}  sem {mem['semantic_bytes'] / 2**20:7.2f} MiB  "
+            f"query {res[key]['query_ms']:.2f} ms")
+    return res
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenes", type=int, default=3)
     ap.add_argument("--frames", type=int, default=40)
-    ap.add_argument("--seed", type=int, default=0, help="first scene seed")
+    ap.add_argument("--seed", type=int, default=0, help="first scene seed (evaluation seeds; tuning used 100-104)")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--perceptions", default=",".join(PERCEPTIONS), help="comma-separated subset of "
+                    + ", ".join(PERCEPTIONS))
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
+    chosen = [p.strip() for p in args.perceptions.split(",") if p.strip()]
+    for p in chosen:
+        if p not in PERCEPTIONS:
+            ap.error(f"--perceptions: unknown {p!r} (known: {', '.join(PERCEPTIONS)})")
 
     def log(msg):
         print(msg, flush=True)
 
-    per_scene, holder = [], {}
+    per_scene, holder, warnings = [], {}, []
     with tempfile.TemporaryDirectory() as tmp:
         for s in range(args.seed, args.seed + args.scenes):
             t0 = time.perf_counter()
             g = generate_scene(Path(tmp) / f"scene{s}", SceneSpec(seed=s, n_frames=args.frames))
+            gt = read_labelled_ply(g.gt_path)
+            obs = ObservedPoints(gt.points)
+            for f in ScanNetDataset(g.root):
+                obs.add(f)
             log(f"scene {s}: generated {args.frames} frames, {g.num_points} GT points in "
-                f"{time.perf_counter() - t0:.1f} s")
-            per_scene.append(run_scene(g.root, g.gt_path, args.device, holder, log))
-    summary: dict = {"scenes": args.scenes, "frames_per_scene": args.frames, "device": args.device,
-                     "subset": 19, "faults": "default", "per_scene": per_scene}
-    for key in CONFIGS:
-        rows = [r[key] for r in per_scene]
-        name = key if key == "dense" else key
-        summary[f"miou_{name}"] = float(np.mean([r["miou"] for r in rows]))
-        summary[f"macc_{name}"] = float(np.mean([r["macc"] for r in rows]))
-        summary[f"semantic_mib_{name}"] = float(np.mean([r["semantic_bytes"] for r in rows]) / 2**20)
-        summary[f"semantic_mib_fp32_{name}"] = float(np.mean([r["semantic_bytes_fp32"] for r in rows]) / 2**20)
-        summary[f"query_ms_{name}"] = float(np.mean([r["query_ms"] for r in rows]))
-    dense = np.mean([r["dense"]["semantic_bytes"] for r in per_scene])
-    for key in CONFIGS:
-        if key != "dense":
-            summary[f"compression_{key}"] = float(dense / np.mean([r[key]["semantic_bytes"] for r in per_scene]))
-            summary[f"compression_fp32_{key}"] = float(
-                dense / np.mean([r[key]["semantic_bytes_fp32"] for r in per_scene]))
-    summary["miou_gap_L6_dense"] = summary["miou_L6"] - summary["miou_dense"]
-    summary["miou_gap_L6_feature_dense"] = summary["miou_L6_feature"] - summary["miou_dense"]
-    log("\nconfig    mIoU    mACC   sem MiB (fp32)   x less   query ms")
-    for key in CONFIGS:
-        comp = summary.get(f"compression_{key}", 1.0)
-        log(f"{key:>6} {100 * summary[f'miou_{key}']:7.2f} {100 * summary[f'macc_{key}']:7.2f} "
-            f"{summary[f'semantic_mib_{key}']:8.2f} ({summary[f'semantic_mib_fp32_{key}']:6.2f}) {comp:8.1f} "
-            f"{summary[f'query_ms_{key}']:9.2f}")
+                f"{time.perf_counter() - t0:.1f} s; observed by some frame {100 * obs.mask.mean():.1f}%")
+            row = {"seed": s}
+            for p in chosen:
+                row[p] = run_perception(p, g.root, gt, obs.mask, args.device, holder, log)
+            per_scene.append(row)
+    summary: dict = {"scenes": args.scenes, "seeds": [r["seed"] for r in per_scene], "tuning_seeds": [100, 101, 102, 103, 104],
+                     "frames_per_scene": args.frames, "device": args.device, "subset": 19, "per_scene": per_scene}
+    log("\nperception         config   2D acc  2D mIoU   mIoU  mIoU obs  cov obs   mACC  sem MiB  query ms")
+    for p in chosen:
+        rows = [r[p] for r in per_scene]
+        agg = {k: float(np.mean([r[k] for r in rows])) for k in ("perception_pixel_acc", "perception_miou")}
+        for key in PERCEPTIONS[p][1]:
+            agg[key] = {k: float(np.mean([r[key][k] for r in rows]))
+                        for k in ("miou", "macc", "miou_observed", "coverage_observed", "semantic_bytes", "query_ms")}
+            a = agg[key]
+            log(f"{p:<18} {key:>10} {100 * agg['perception_pixel_acc']:7.2f} {100 * agg['perception_miou']:7.2f} "
+                f"{100 * a['miou']:7.2f} {100 * a['miou_observed']:8.2f} {a['coverage_observed']:8.3f} "
+                f"{100 * a['macc']:6.2f} {a['semantic_bytes'] / 2**20:8.2f} {a['query_ms']:9.2f}")
+            if a["coverage_observed"] < 0.9:
+                warnings.append(f"{p}/{key}: observed coverage {a['coverage_observed']:.3f} < 0.9")
+        if "L6" in agg and "dense" in agg:
+            agg["miou_gap_L6_dense"] = agg["L6"]["miou"] - agg["dense"]["miou"]
+            if "L6_feature" in agg:
+                agg["miou_gap_L6_feature_dense"] = agg["L6_feature"]["miou"] - agg["dense"]["miou"]
+        summary[p] = agg
+    summary["warnings"] = warnings
+    for w in warnings:
+        log(f"warning: {w}")
     if args.json:
         Path(args.json).write_text(json.dumps(summary, indent=1))
     return 0

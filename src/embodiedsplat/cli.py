@@ -18,8 +18,9 @@ from .errors import EmbodiedSplatError
 
 
 def build_perception(name: str | None, scene_dir: str | Path, device: str = "cpu", faults: dict | None = None,
-                     seed: int = 0):
-    """``"simulated"`` (label images of ``scene_dir``), any registered backend name, or None."""
+                     seed: int = 0, sim_mode: str = "realistic"):
+    """``"simulated"`` (label images of ``scene_dir``; ``sim_mode`` "realistic" or "oracle"), any
+    registered backend name, or None."""
     if name is None or name == "none":
         return None
     from .perception import create_perception
@@ -27,17 +28,21 @@ def build_perception(name: str | None, scene_dir: str | Path, device: str = "cpu
     if name == "simulated":
         from . import synthetic  # noqa: F401  (registers "simulated")
 
-        return create_perception(name, device=device, scene_dir=str(scene_dir), faults=faults or {}, seed=seed)
+        return create_perception(name, device=device, scene_dir=str(scene_dir), faults=faults or {}, seed=seed,
+                                 mode=sim_mode)
     return create_perception(name, device=device)
 
 
-def stream(mapper, frames, max_frames: int | None = None) -> dict:
-    """Feed frames to ``mapper``; returns frame count, wall seconds and frames per second."""
+def stream(mapper, frames, max_frames: int | None = None, observer=None) -> dict:
+    """Feed frames to ``mapper`` (and to ``observer.add`` when given); returns frame count, wall
+    seconds and frames per second."""
     n, t0 = 0, time.perf_counter()
     for frame in frames:
         if max_frames is not None and n >= max_frames:
             break
         mapper.add_frame(frame)
+        if observer is not None:
+            observer.add(frame)
         n += 1
     dt = time.perf_counter() - t0
     return {"frames": n, "seconds": dt, "fps": n / dt if dt > 0 else 0.0}
@@ -45,35 +50,57 @@ def stream(mapper, frames, max_frames: int | None = None) -> dict:
 
 def run_eval(args) -> dict:
     from .datasets import open_dataset, read_class_list, read_labelled_ply
-    from .evaluation import class_subset, evaluate_map
+    from .evaluation import ObservedPoints, PixelScorer, ScoredPerception, class_subset, evaluate_map, prompts
     from .mapper import OnlineMapper
 
     faults = json.loads(args.faults) if args.faults else None
-    perception = build_perception(args.perception, args.scene, args.device, faults, args.seed)
+    perception = build_perception(args.perception, args.scene, args.device, faults, args.seed, args.sim_mode)
     if perception is None:
         raise EmbodiedSplatError("eval needs --perception (e.g. 'simulated' or a backend name) for semantics")
     dataset = open_dataset(args.scene, **({"step": args.step} if args.step > 1 else {}))
-    config = MapConfig(device=args.device, cache_length=args.cache_length, semantic_mode=args.semantic_mode)
-    mapper = OnlineMapper(config, perception=perception)
-    run = stream(mapper, dataset, args.max_frames)
     gt = read_labelled_ply(args.gt)
     names = read_class_list(args.classes)
     ids, class_names = class_subset(args.subset, names)
-    res = evaluate_map(mapper, gt, ids, class_names, perception.encode_text, args.template, args.cutoff)
+    emb = perception.encode_text(prompts(class_names, args.template))
+    # the 2D perception's own scores, on the keyframes it processes (needs the scene's label images)
+    scorer = None
+    if getattr(dataset, "has_labels", False):
+        scorer = PixelScorer(ids, class_names, emb)
+        perception = ScoredPerception(perception, dataset, scorer)
+    observer = ObservedPoints(gt.points)
+    config = MapConfig(device=args.device, cache_length=args.cache_length, semantic_mode=args.semantic_mode)
+    mapper = OnlineMapper(config, perception=perception)
+    run = stream(mapper, dataset, args.max_frames, observer)
+    res = evaluate_map(mapper, gt, ids, class_names, None, args.template, args.cutoff, class_embeddings=emb,
+                       observed=observer.mask)
     stats = mapper.stats()
+    p2d = scorer.scores() if scorer is not None else None
     out = {
         "scene": str(args.scene), "perception": args.perception, "subset": args.subset,
+        "sim_mode": args.sim_mode if args.perception == "simulated" else None,
         "miou": res.scores.miou, "macc": res.scores.macc, "coverage": res.scores.coverage,
+        "miou_observed": res.observed_scores.miou, "macc_observed": res.observed_scores.macc,
+        "coverage_observed": res.coverage_observed,
+        "perception_pixel_acc": scorer.pixel_accuracy if scorer is not None else None,
+        "perception_miou": p2d.miou if p2d is not None else None,
+        "perception_frames": scorer.frames if scorer is not None else 0,
         "per_class": res.scores.per_class, "num_points": res.num_points,
         "num_gaussians": stats["num_gaussians"], "codebook_size": stats["codebook_size"],
         "semantic_bytes": stats["memory"]["semantic_bytes"], "memory": stats["memory"],
-        "frames": run["frames"], "fps": run["fps"], "timings_ms": res.timings_ms,
+        "frames": run["frames"], "fps": run["fps"], "timings_ms": res.timings_ms, "warnings": res.warnings,
         "config": {"cache_length": args.cache_length, "semantic_mode": args.semantic_mode},
     }
     print(res.scores.table())
-    print(f"mIoU {100 * res.scores.miou:.2f}  mACC {100 * res.scores.macc:.2f}  coverage {res.scores.coverage:.3f}")
+    print(f"mIoU {100 * res.scores.miou:.2f}  mACC {100 * res.scores.macc:.2f}  coverage {res.scores.coverage:.3f}"
+          f"  |  observed GT: mIoU {100 * res.observed_scores.miou:.2f}  coverage_observed "
+          f"{res.coverage_observed:.3f}")
+    if scorer is not None:
+        print(f"2D perception ({scorer.frames} keyframes): pixel accuracy {100 * scorer.pixel_accuracy:.2f}  "
+              f"mIoU {100 * p2d.miou:.2f}")
     print(f"Gaussians {out['num_gaussians']}  codebook {out['codebook_size']}  semantic memory "
           f"{out['semantic_bytes'] / 2**20:.2f} MiB  frames {run['frames']}  {run['fps']:.2f} fps")
+    for w in res.warnings:
+        print(f"warning: {w}", file=sys.stderr)
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))
     return out
@@ -96,6 +123,8 @@ def main(argv: list[str] | None = None) -> int:
     ev.add_argument("--gt", required=True, help="labelled PLY (x y z label)")
     ev.add_argument("--classes", required=True, help="class list (id<TAB>name per line)")
     ev.add_argument("--perception", default="simulated", help="'simulated' or a perception backend name")
+    ev.add_argument("--sim-mode", default="realistic", choices=["realistic", "oracle"],
+                    help="simulated perception: realistic (default) or the label oracle")
     ev.add_argument("--faults", default=None, help='simulated faults as JSON, e.g. \'{"confusion": 0.2}\'')
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--subset", default="19", help="19, 15, 10 (NYU40 subsets of the paper) or all")

@@ -89,13 +89,13 @@ class Faults:
     """Norm of the isotropic Gaussian noise added to a unit feature (before renormalising)."""
     min_area: int = 30
     """Masks smaller than this many pixels (after erosion) are dropped."""
-    persistent: float = 0.25
+    persistent: float = 0.3
     """Fraction of objects that are hard: their confusable dominates their features in most views."""
     confusable_mix: float = 0.6
     """Upper bound of the confusable's weight (relative to the true class's 1) of the other objects."""
     view_jitter: float = 0.2
     """Standard deviation of an object's confusable weight from view to view."""
-    context_mix: float = 0.35
+    context_mix: float = 0.45
     """Weight of the classes of the surrounding masks (by contact length) in a mask's feature."""
     partial: float = 0.15
     """Probability that a mask covers only part of its object (the rest gets no mask)."""
@@ -126,9 +126,9 @@ class Faults:
 
     @classmethod
     def strong(cls) -> Faults:
-        """The benchmark's "strong faults": twice the default fault rates, a third of the objects hard."""
+        """The benchmark's "strong faults": about twice the default fault rates, 40% of the objects hard."""
         return cls(over_segmentation=0.3, under_segmentation=0.2, erosion_px=3, confusion=0.2, part_masks=0.5,
-                   miss=0.1, feature_noise=0.6, persistent=0.33, partial=0.3, context_mix=0.5)
+                   miss=0.1, feature_noise=0.6, persistent=0.4, partial=0.3, context_mix=0.6)
 
     @classmethod
     def from_dict(cls, values: dict) -> Faults:
