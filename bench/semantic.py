@@ -43,20 +43,21 @@ from embodiedsplat.synthetic.perception import Faults, SimulatedPerception  # no
 
 CONFIGS = {"L2": dict(cache_length=2), "L4": dict(cache_length=4), "L6": dict(cache_length=6),
            "L8": dict(cache_length=8),
-           # the same sparse field classified like the dense baseline (softmax of the fused score)
-           "L6_feature": dict(cache_length=6, classify_rule="feature-softmax"),
+           # the same sparse fields classified like the dense baseline (softmax of the fused score)
+           **{f"L{n}_feature": dict(cache_length=n, classify_rule="feature-softmax") for n in (2, 4, 6, 8)},
            "dense": dict(semantic_mode="dense")}
 
 # perception -> (how to build it, the configurations it runs)
 PERCEPTIONS = {
-    "realistic": (dict(mode="realistic", faults=Faults()), ["L2", "L4", "L6", "L8", "L6_feature", "dense"]),
+    "realistic": (dict(mode="realistic", faults=Faults()),
+                  ["L2", "L6", "L2_feature", "L4_feature", "L6_feature", "L8_feature", "dense"]),
     "realistic-strong": (dict(mode="realistic", faults=Faults.strong()), ["L6", "L6_feature", "dense"]),
     "oracle": (dict(mode="oracle", faults=Faults()), ["L6", "L6_feature", "dense"]),
-    "conse-dense": (None, ["L6", "dense"]),
+    "conse-dense": (None, ["L6", "L6_feature", "dense"]),
 }
 
 
-def query_ms(mapper: OnlineMapper, text: torch.Tensor, reps: int = 5) -> float:
+def query_ms(mapper: OnlineMapper, text: torch.Tensor, reps: int = 3) -> float:
     mapper.query(text)
     t0 = time.perf_counter()
     for _ in range(reps):
@@ -125,6 +126,31 @@ def run_perception(name: str, root: Path, gt, observed: np.ndarray, device: str,
     return res
 
 
+def run_scene(job) -> dict:
+    """Generate one scene (seed) into a temporary folder and run every chosen perception on it."""
+    s, frames, chosen, device, threads = job
+    if threads:
+        torch.set_num_threads(threads)
+
+    def log(msg):
+        print(f"[seed {s}] {msg}", flush=True)
+
+    holder: dict = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        g = generate_scene(Path(tmp) / f"scene{s}", SceneSpec(seed=s, n_frames=frames))
+        gt = read_labelled_ply(g.gt_path)
+        obs = ObservedPoints(gt.points)
+        for f in ScanNetDataset(g.root):
+            obs.add(f)
+        log(f"generated {frames} frames, {g.num_points} GT points in {time.perf_counter() - t0:.1f} s; "
+            f"observed by some frame {100 * obs.mask.mean():.1f}%")
+        row = {"seed": s, "observed_fraction": float(obs.mask.mean())}
+        for p in chosen:
+            row[p] = run_perception(p, g.root, gt, obs.mask, device, holder, log)
+    return row
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenes", type=int, default=3)
@@ -133,6 +159,7 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--perceptions", default=",".join(PERCEPTIONS), help="comma-separated subset of "
                     + ", ".join(PERCEPTIONS))
+    ap.add_argument("--workers", type=int, default=1, help="scenes run in parallel processes")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     chosen = [p.strip() for p in args.perceptions.split(",") if p.strip()]
@@ -143,21 +170,16 @@ def main(argv=None) -> int:
     def log(msg):
         print(msg, flush=True)
 
-    per_scene, holder, warnings = [], {}, []
-    with tempfile.TemporaryDirectory() as tmp:
-        for s in range(args.seed, args.seed + args.scenes):
-            t0 = time.perf_counter()
-            g = generate_scene(Path(tmp) / f"scene{s}", SceneSpec(seed=s, n_frames=args.frames))
-            gt = read_labelled_ply(g.gt_path)
-            obs = ObservedPoints(gt.points)
-            for f in ScanNetDataset(g.root):
-                obs.add(f)
-            log(f"scene {s}: generated {args.frames} frames, {g.num_points} GT points in "
-                f"{time.perf_counter() - t0:.1f} s; observed by some frame {100 * obs.mask.mean():.1f}%")
-            row = {"seed": s}
-            for p in chosen:
-                row[p] = run_perception(p, g.root, gt, obs.mask, args.device, holder, log)
-            per_scene.append(row)
+    seeds = list(range(args.seed, args.seed + args.scenes))
+    jobs = [(s, args.frames, chosen, args.device, 1 if args.workers > 1 else 0) for s in seeds]
+    if args.workers > 1:  # one scene per process (torch single-threaded in each)
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(min(args.workers, len(jobs))) as pool:
+            per_scene = pool.map(run_scene, jobs)
+    else:
+        per_scene = [run_scene(j) for j in jobs]
+    warnings = []
     summary: dict = {"scenes": args.scenes, "seeds": [r["seed"] for r in per_scene], "tuning_seeds": [100, 101, 102, 103, 104],
                      "frames_per_scene": args.frames, "device": args.device, "subset": 19, "per_scene": per_scene}
     log("\nperception         config   2D acc  2D mIoU   mIoU  mIoU obs  cov obs   mACC  sem MiB  query ms")
