@@ -86,7 +86,8 @@ class Faults:
     """Weight of the part name's embedding in a part mask's feature (0 = pure class)."""
     miss: float = 0.05
     feature_noise: float = 0.35
-    """Norm of the isotropic Gaussian noise added to a unit feature (before renormalising)."""
+    """Norm of the Gaussian noise added to a unit feature (before renormalising); in the realistic
+    mode it lies along a random mix of class directions, plus an isotropic part of the same scale."""
     min_area: int = 30
     """Masks smaller than this many pixels (after erosion) are dropped."""
     persistent: float = 0.3
@@ -448,9 +449,16 @@ class SimulatedPerception(Perception):
         return feats
 
     def _noisy(self, feats: torch.Tensor, m: int, rng) -> torch.Tensor:
+        """Add noise of norm ``feature_noise``. Oracle: isotropic. Realistic: a random mix of class
+        directions (a classifier's score noise; isotropic noise in D = 384 barely moves cosines
+        between class prompts, so it would act on no classify rule), plus the isotropic part."""
         feats = F.normalize(feats, dim=1)
         if self.faults.feature_noise > 0:
             noise = torch.from_numpy(rng.normal(size=(m, self.dim))).float() / np.sqrt(self.dim)
+            if self.mode == "realistic":
+                E = self._class_embeddings()
+                g = torch.from_numpy(rng.normal(size=(m, E.shape[0]))).float()
+                noise = F.normalize(g @ E, dim=1) + noise
             feats = F.normalize(feats + self.faults.feature_noise * noise, dim=1)
         return feats.contiguous()
 
