@@ -679,6 +679,9 @@ class SessionManager:
         restored: list[str] = []
         if not root.is_dir():
             return restored
+        for path in sorted(root.glob("*.snap")):   # the flat files of the version before the frame log
+            if path.is_file() and not path.is_symlink():
+                self._migrate_flat_snapshot(path)
         for path in sorted(root.iterdir()):
             if path.name.endswith(".tmp") and path.is_file():
                 path.unlink(missing_ok=True)
@@ -703,6 +706,37 @@ class SessionManager:
                 self.sessions[session.key] = session
             restored.append(session.id)
         return restored
+
+    def _migrate_flat_snapshot(self, path: Path) -> None:
+        """``sessions/[<owner>.]<id>.snap`` (one file per session, before the frame log) -> the session
+        folder ``sessions/[<owner>.]<id>/`` with ``session.json`` and ``snap-<last seq + 1>.snap``. The old
+        file is removed only once the new one is durable; a file that cannot be read is left as it is."""
+        from embodiedsplat.io.snapshot import load_snapshot, save_snapshot
+
+        try:
+            owner, sid = split_key(path.stem)
+            state, meta = load_snapshot(path, map_location="cpu")
+            if not isinstance(meta, dict) or meta.get("session_id") != sid or meta.get("owner", "") != owner:
+                raise ValueError("its header does not name this file's session and owner")
+            counters = Counters.from_dict(meta.get("counters") or {})
+            directory = self.session_dir(sid, owner)
+            if directory.exists():
+                raise ValueError(f"{directory.name}/ exists already")
+            name = meta.get("name", "") if isinstance(meta.get("name", ""), str) else ""
+            created = meta.get("created") if isinstance(meta.get("created"), (int, float)) else time.time()
+            seq = counters.last_seq
+            directory.mkdir(parents=True)
+            _write_json(directory / SESSION_FILE, {"session_id": sid, "name": name[:256], "owner": owner,
+                                                   "created": created})
+            save_snapshot(directory / f"snap-{seq + 1:020d}.snap", state,
+                          {"session_id": sid, "name": name[:256], "owner": owner, "created": created,
+                           "applied_seq": seq, "log_segment": 0, "counters": dict(counters.__dict__),
+                           "saved": time.time(), "migrated_from": path.name})
+        except Exception as exc:  # noqa: BLE001 - never lose the old file over a failed migration
+            log.error("cannot migrate the snapshot %s to a session folder: %s (left as it is)", path.name, exc)
+            return
+        path.unlink()
+        log.info("session %s: migrated %s to %s/", sid, path.name, directory.name)
 
     def _recover(self, directory: Path) -> Session:
         owner, sid = split_key(directory.name)

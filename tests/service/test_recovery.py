@@ -164,3 +164,31 @@ def test_segment_indexes_never_go_back_after_every_segment_was_deleted(tmp_path,
     state, info = _restored(tmp_path / "b", "seg")
     assert info["recovery"]["snapshot"] == f"snap-{20:020d}.snap" and info["recovery"]["replayed"] == 20
     assert state_diff(live, state) == []
+
+
+def test_flat_snapshots_of_the_previous_version_are_migrated(tmp_path, frames):
+    """``sessions/<id>.snap`` (and ``<key digest>.<id>.snap``), as the version before the frame log wrote
+    them, become session folders at start: the map, the name, the owner and the resume point survive."""
+    from embodiedsplat.io.snapshot import save_snapshot
+    from embodiedsplat_server.sessions import key_owner
+
+    with ServiceThread(settings(tmp_path / "a", snapshot_every_s=0, snapshot_every_keyframes=0)) as svc, \
+            Client(svc.grpc_target, svc.http_url) as c:
+        c.create_session("old").stream(frames[:12])
+        live = svc.manager.get("old").mapper.state_dict()
+    root = tmp_path / "b" / "sessions"
+    root.mkdir(parents=True)
+    counters = {"frames_received": 12, "frames_processed": 12, "frames_rejected": 0, "keyframes": 3,
+                "last_seq": 11, "last_error": ""}
+    owner = key_owner("k1")
+    for stem, sid, own in (("old", "old", ""), (f"{owner}.kept", "kept", owner)):
+        save_snapshot(root / f"{stem}.snap", live, {"session_id": sid, "name": f"n-{sid}", "owner": own,
+                                                    "created": 1.0, "counters": counters, "saved": 2.0})
+    (root / "broken.snap").write_bytes(b"not a snapshot")       # left as it is, never deleted
+    state, info = _restored(tmp_path / "b", "old")
+    assert state_diff(live, state) == [] and info["last_seq"] == 11 and info["name"] == "n-old"
+    assert not (root / "old.snap").exists() and list((root / "old").glob("snap-*.snap"))
+    assert (root / "broken.snap").read_bytes() == b"not a snapshot"
+    with ServiceThread(settings(tmp_path / "b", api_keys=["k1"], snapshot_on_shutdown=False)) as svc:
+        kept = svc.manager.get("kept", "k1")
+        assert kept.owner == owner and kept.name == "n-kept" and state_diff(live, kept.mapper.state_dict()) == []
