@@ -4,7 +4,7 @@ services:
     build: { context: .., dockerfile: Dockerfile }
     image: embodiedsplat-server:0.1.0
     # all interfaces inside the container (the server's default is loopback); set API keys before exposing it
-    command: ["--device", "cpu", "--perception", "conse-dense", "--grpc-host", "0.0.0.0", "--http-host", "0.0.0.0"]
+    command: ["--device", "cpu", "--perception", "conse", "--grpc-host", "0.0.0.0", "--http-host", "0.0.0.0"]
     environment:
       EMBODIEDSPLAT_MAX_SESSIONS: "8"
       EMBODIEDSPLAT_QUEUE_SIZE: "8"

@@ -18,7 +18,7 @@ spec:
         - name: server
           image: embodiedsplat-server:0.1.0-cuda   # the Dockerfile built with a CUDA TORCH_INDEX (see its header)
           # all interfaces of the pod (the server's default is loopback, which probes and the gateway cannot reach)
-          args: ["--device", "cuda", "--perception", "conse-dense", "--data-dir", "/data",
+          args: ["--device", "cuda", "--perception", "conse", "--data-dir", "/data",
                  "--grpc-host", "0.0.0.0", "--http-host", "0.0.0.0"]
           env:
             - { name: EMBODIEDSPLAT_DRAIN_TIMEOUT_S, value: "60" }

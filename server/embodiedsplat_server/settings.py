@@ -24,8 +24,9 @@ class Settings(BaseSettings):
     data_dir: Path = Field(Path("./embodiedsplat-data"), description="snapshots and exports live here")
     device: str = Field("cpu", description="torch device of the maps (one process per GPU)")
     perception: str = Field(
-        "conse-dense", description="perception backend for frames without supplied perception "
-        "(conse-dense, conse-crops, clip, siglip, supplied; 'supplied' = none, frames must carry perception; "
+        "conse", description="perception backend for frames without supplied perception "
+        "(conse: ConSE on segment crops + the geometric structure prior, docs/perception.md; conse-dense, "
+        "conse-crops, clip, siglip, supplied; 'supplied' = none, frames must carry perception; "
         "clip / siglip need --perception-model-path)"
     )
     mapper: Literal["engine", "noop"] = Field("engine", description="'noop' skips mapping (ingest benchmarks)")
