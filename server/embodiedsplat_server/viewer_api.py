@@ -126,7 +126,8 @@ def query_vector(body: ScoresRequest, s: Session, manager) -> torch.Tensor:
     """The unit [D] query vector of a scores request (the checks of ``POST /query``)."""
     if body.embedding is not None:
         v = np.asarray(body.embedding, dtype=np.float64)  # [D]
-        norm = float(np.sqrt(v @ v)) if np.isfinite(v).all() else float("nan")
+        with np.errstate(over="ignore"):   # |v| beyond float64 is refused below like any non-finite norm
+            norm = float(np.sqrt(v @ v)) if np.isfinite(v).all() else float("nan")
         if not np.isfinite(norm) or norm <= 1e-12 or not np.isfinite(v.astype(np.float32)).all():
             raise ServiceError("INVALID_ARGUMENT", 422, "embedding must be finite and non-zero", "embedding")
         emb = torch.from_numpy((v / norm).astype(np.float32))
