@@ -35,6 +35,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from embodiedsplat.errors import FrameError
 from embodiedsplat.frame import Intrinsics, check_intrinsics, check_pose
 
+from .openapi_doc import BINARY, answers
 from .sessions import ServiceError, Session
 from .settings import Settings
 from .validation import check_render_budget, check_rows, check_text, check_texts
@@ -236,9 +237,9 @@ def add_render_route(app: FastAPI, manager, session_of, embed, Key, metrics=None
 
     @app.post(
         "/v1/sessions/{sid}/render", tags=["render"], response_class=Response,
-        responses={200: {"content": {PNG: {}, NPY: {}, MSGPACK: {}},
-                         "description": "PNG (rgb 8-bit, depth 16-bit mm, heatmap Turbo 8-bit, labels "
-                         "class index + 1), or the raw array with Accept: application/x-npy / msgpack"}},
+        responses=answers(None, 400, 401, 404, 409, 413, 422, 429, 503, content={PNG: BINARY, NPY: BINARY, MSGPACK: BINARY},
+                          description="PNG (rgb 8-bit, depth 16-bit mm, heatmap Turbo 8-bit, labels class index + 1), "
+                          "or the raw array with Accept: application/x-npy / application/vnd.msgpack"),
     )
     def render_view_endpoint(sid: str, body: RenderRequest, key: Key,
                              accept: Annotated[str | None, Header()] = None) -> Response:

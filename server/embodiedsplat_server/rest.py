@@ -29,6 +29,8 @@ from embodiedsplat.search import BOX_MAX_POINTS, boxes_of_points, candidate_coun
 
 from .auth import ApiKeys
 from .batching import QueryBatcher
+from .openapi_doc import (BINARY, PROMETHEUS, Health, QueryAnswer, Ready, SegmentAnswer, SessionInfo, SessionList,
+                          SnapshotInfo, answers, install)
 from .render_api import add_render_route
 from .sessions import ServiceError, Session, SessionManager
 from .validation import (BodyLimit, BodyTooLarge, LimitExceeded, check_create, check_rows, check_text, check_texts,
@@ -121,8 +123,12 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
     settings = manager.settings
     app = FastAPI(
         title="EmbodiedSplat", version="0.1.0",
-        description="Online open-vocabulary 3D Gaussian semantic maps: sessions, text queries, segmentation, export.",
+        description="Online open-vocabulary 3D Gaussian semantic maps: sessions, text queries, segmentation, export. "
+        "Every error is an RFC 9457 `application/problem+json` document (schema `Problem`). With API keys "
+        "configured, the session routes need `Authorization: Bearer <key>`; without, they are open.",
+        docs_url=None, redoc_url=None,   # /docs from local files (openapi_doc.install), no CDN
     )
+    install(app)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["*"],
@@ -195,7 +201,8 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
         return s
 
     # -- sessions -----------------------------------------------------------------------------
-    @app.post("/v1/sessions", status_code=201, tags=["sessions"])
+    @app.post("/v1/sessions", status_code=201, tags=["sessions"], response_model=None,
+              responses=answers(SessionInfo, 400, 401, 409, 413, 422, 429, 503, status=201, description="Created"))
     def create_session(body: CreateSession, key: Key) -> dict:
         check_create(body.session_id, body.name)   # before anything exists: a bad name must not be stored
         return manager.create(body.session_id, body.name, key).info()
@@ -204,20 +211,23 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
         b = batchers.get(s)
         return s.info() | {"query_cache_bytes": b.cache_bytes() if b is not None else 0}
 
-    @app.get("/v1/sessions", tags=["sessions"])
+    @app.get("/v1/sessions", tags=["sessions"], response_model=None, responses=answers(SessionList, 401, 422))
     def list_sessions(key: Key) -> dict:
         return {"sessions": [session_info(s) for s in manager.list(key)]}
 
-    @app.get("/v1/sessions/{sid}", tags=["sessions"])
+    @app.get("/v1/sessions/{sid}", tags=["sessions"], response_model=None,
+             responses=answers(SessionInfo, 401, 404, 422, 429, 503))
     def get_session(sid: str, key: Key) -> dict:
         return session_info(session_of(sid, key))
 
-    @app.delete("/v1/sessions/{sid}", status_code=204, tags=["sessions"])
+    @app.delete("/v1/sessions/{sid}", status_code=204, tags=["sessions"], response_class=Response,
+                responses=answers(None, 401, 404, 422, 503, status=204, description="Deleted"))
     def delete_session(sid: str, key: Key) -> Response:
         manager.close(sid, key, snapshot=False)
         return Response(status_code=204)
 
-    @app.post("/v1/sessions/{sid}/snapshot", tags=["sessions"])
+    @app.post("/v1/sessions/{sid}/snapshot", tags=["sessions"], response_model=None,
+              responses=answers(SnapshotInfo, 401, 404, 409, 422, 429, 503, 507))
     def snapshot(sid: str, key: Key) -> dict:
         s = session_of(sid, key)
         path = s.snapshot()   # returns once the snapshot is durable; never waits for the queue
@@ -257,7 +267,8 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
                                f"is in {p.space!r}: send embeddings", "text")
         return p.encode_text(texts).float().cpu()
 
-    @app.post("/v1/sessions/{sid}/query", tags=["semantics"], openapi_extra=json_body(QueryRequest))
+    @app.post("/v1/sessions/{sid}/query", tags=["semantics"], openapi_extra=json_body(QueryRequest),
+              response_model=None, responses=answers(QueryAnswer, 400, 401, 404, 409, 413, 422, 429, 503))
     async def query(sid: str, request: Request, key: Key) -> JSONResponse:
         """The best-matching Gaussians and region boxes of a text / texts / raw embedding(s)."""
         # the raw body, parsed off the event loop in one pass (the loop serves every connection)
@@ -308,7 +319,9 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
         return JSONResponse({"session_id": sid, "num_gaussians": m, "queries": out, "query_ms": ms,
                              "timings_ms": timings})
 
-    @app.post("/v1/sessions/{sid}/segment", tags=["semantics"])
+    @app.post("/v1/sessions/{sid}/segment", tags=["semantics"], responses=answers(
+        SegmentAnswer, 400, 401, 404, 409, 413, 422, 429, 503, content={MSGPACK: BINARY},
+        description="JSON, or msgpack (labels / confidence as <i4 / <f4 bytes) with Accept: application/vnd.msgpack"))
     def segment(sid: str, body: SegmentRequest, key: Key, accept: Annotated[str | None, Header()] = None):
         t0 = time.perf_counter()
         s = map_of(sid, key)
@@ -343,7 +356,9 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
     add_render_route(app, manager, session_of, embed, Key, metrics)
 
     # -- export -------------------------------------------------------------------------------
-    @app.get("/v1/sessions/{sid}/export", tags=["export"], response_class=FileResponse)
+    @app.get("/v1/sessions/{sid}/export", tags=["export"], response_class=FileResponse, responses=answers(
+        None, 401, 404, 409, 422, 429, 503, 507, content={"application/octet-stream": BINARY, "application/zip": BINARY},
+        description="ply / splat: application/octet-stream; zip: application/zip (Range requests supported)"))
     def export(
         sid: str, key: Key, format: Annotated[str, Query(pattern="^(ply|splat|zip)$")] = "ply",
         semantics: Annotated[bool, Query(description="PLY: add confidence, sem_idx_*, sem_w_* (zip: always)")] = False,
@@ -360,17 +375,18 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
                             background=BackgroundTask(out.path.unlink, missing_ok=True))
 
     # -- operations ---------------------------------------------------------------------------
-    @app.get("/healthz", tags=["operations"])
+    @app.get("/healthz", tags=["operations"], response_model=None, responses=answers(Health))
     def healthz() -> dict:
         return {"status": "ok"}
 
-    @app.get("/readyz", tags=["operations"])
+    @app.get("/readyz", tags=["operations"], responses=answers(Ready, 503))
     def readyz():
         if manager.draining or not ready():
             return problem(503, "Not ready", "draining" if manager.draining else "starting")
         return {"status": "ready", "sessions": len(manager.sessions)}
 
-    @app.get("/metrics", tags=["operations"])
+    @app.get("/metrics", tags=["operations"], response_class=Response,
+             responses={200: {"description": "Prometheus text", "content": {PROMETHEUS: {"schema": {"type": "string"}}}}})
     def metrics_endpoint(authorization: Annotated[str | None, Header()] = None) -> Response:
         """Prometheus text. With API keys, per-session series only for the sessions of the key presented
         (none without a key: aggregates only, no session ids)."""

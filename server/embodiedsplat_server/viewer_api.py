@@ -30,6 +30,7 @@ from embodiedsplat.errors import EmbeddingSpaceError
 from embodiedsplat.io.ply import view_arrays
 from embodiedsplat.io.splat import gaussians_to_splat_records, splat_order
 
+from .openapi_doc import BINARY, answers
 from .sessions import ServiceError, Session
 
 STATIC_DIR = Path(__file__).with_name("viewer_static")
@@ -87,7 +88,8 @@ def add_viewer(app: FastAPI, manager) -> None:
         return s
 
     @app.get("/v1/sessions/{sid}/splat", tags=["viewer"], response_class=Response,
-             responses={200: {"content": {OCTETS: {}}, "description": ".splat records, 32 bytes per Gaussian"}})
+             responses=answers(None, 401, 404, 409, 422, 429, 503, content={OCTETS: BINARY},
+                               description=".splat records, 32 bytes per Gaussian"))
     def splat(sid: str, key: Key) -> Response:
         s = map_session(sid, key)
         with s.lock:  # records are copies: the map may change once the lock is released
@@ -98,7 +100,8 @@ def add_viewer(app: FastAPI, manager) -> None:
                                  "Cache-Control": "no-store"})
 
     @app.post("/v1/sessions/{sid}/scores", tags=["viewer"], response_class=Response,
-              responses={200: {"content": {OCTETS: {}}, "description": "uint8 per Gaussian, .splat order"}})
+              responses=answers(None, 400, 401, 404, 409, 413, 422, 429, 503, content={OCTETS: BINARY},
+                                description="uint8 per Gaussian, .splat order"))
     def scores(sid: str, body: ScoresRequest, key: Key) -> Response:
         s = map_session(sid, key)
         emb = query_vector(body, s, manager)
