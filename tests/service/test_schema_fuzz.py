@@ -1,4 +1,5 @@
-"""Schemathesis against the live server's /openapi.json: bounded, seeded, and no answer is a 5xx.
+"""Schemathesis against the live server's /openapi.json: bounded, seeded, no answer is a 5xx, and every
+answer is one the document lists (status, media type, body schema).
 
 Half of the generated cases are pointed at a real session with a small map, so that the bodies
 reach the handlers (query, segment, render, export) instead of stopping at 404.
@@ -19,6 +20,8 @@ from hypothesis import HealthCheck, Phase, given, seed  # noqa: E402
 from hypothesis.errors import Unsatisfiable  # noqa: E402
 from hypothesis import settings as hsettings  # noqa: E402
 from schemathesis.checks import not_a_server_error  # noqa: E402
+from schemathesis.specs.openapi.checks import (content_type_conformance, response_schema_conformance,  # noqa: E402
+                                               status_code_conformance)
 from svc_helpers import settings, small_frame  # noqa: E402
 
 SID = "fuzz-map"
@@ -34,6 +37,7 @@ def fuzz_server(tmp_path_factory):
         yield svc
 
 
+CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_schema_conformance]
 EXAMPLES = 25   # per operation and generation mode: ~550 requests, bounded and seeded
 
 
@@ -55,7 +59,8 @@ def test_no_server_errors(fuzz_server, mode):
                 case.path_parameters["sid"] = SID   # reach the handlers, not only the 404 of a random id
             response = case.call(timeout=60)
             answers[response.status_code] = answers.get(response.status_code, 0) + 1
-            case.validate_response(response, checks=[not_a_server_error])
+            # the answer is one the document lists: its status, media type and (JSON) schema
+            case.validate_response(response, checks=CHECKS)
             assert response.status_code < 500, (case.method, case.path, response.status_code, response.text[:500])
         try:
             run()
@@ -66,8 +71,10 @@ def test_no_server_errors(fuzz_server, mode):
 
 
 def _coin(case) -> bool:
-    """A stable half of the cases (by their body), without drawing from hypothesis."""
-    return zlib.crc32(repr(case.body).encode("utf-8", "backslashreplace")) % 2 == 0
+    """A stable half of the cases (by their body, path and query: a route without a body keeps a random
+    id in half of its cases too), without drawing from hypothesis."""
+    key = repr((case.body, case.path_parameters, case.query))
+    return zlib.crc32(key.encode("utf-8", "backslashreplace")) % 2 == 0
 
 
 def test_the_fuzzed_session_still_answers(fuzz_server):
