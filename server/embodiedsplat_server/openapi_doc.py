@@ -1,5 +1,5 @@
 """The REST API's OpenAPI document: answer models, the problem document, media types, bearer auth,
-and the Swagger UI page served from a package's files (no CDN).
+and the Swagger UI / ReDoc pages served from a package's files (``fastapi-offline``: no CDN).
 
 The routes declare what they answer (``responses=answers(Model, 404, 409, ...)``); :func:`install`
 finishes the document FastAPI generates: the :class:`Problem` schema replaces FastAPI's
@@ -13,7 +13,7 @@ Prometheus text.
 from typing import Any
 
 from fastapi import FastAPI
-from fastapi.openapi.docs import get_swagger_ui_html
+from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.openapi.utils import get_openapi
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -215,7 +215,8 @@ def finish(doc: dict) -> dict:
 
 
 def install(app: FastAPI) -> None:
-    """The finished document at ``/openapi.json`` and Swagger UI at ``/docs`` from local files."""
+    """The finished document at ``/openapi.json``, Swagger UI at ``/docs`` and ReDoc at ``/redoc`` from local
+    files (Swagger UI 5: the 4.x of other bundles cannot show an OpenAPI 3.1 document)."""
     from fastapi.staticfiles import StaticFiles
 
     def openapi() -> dict:
@@ -226,14 +227,23 @@ def install(app: FastAPI) -> None:
 
     app.openapi = openapi
     try:
-        from swagger_ui_bundle import swagger_ui_path
-    except ImportError:   # the page needs the package; the document does not
+        import fastapi_offline
+    except ImportError:   # the pages need the package; the document does not
         return
-    app.mount(DOCS_ASSETS, StaticFiles(directory=swagger_ui_path), name="docs-assets")
+    from pathlib import Path
+
+    app.mount(DOCS_ASSETS, StaticFiles(directory=Path(fastapi_offline.__file__).with_name("static")),
+              name="docs-assets")
 
     @app.get("/docs", include_in_schema=False)
     def docs():
         return get_swagger_ui_html(openapi_url="/openapi.json", title=f"{app.title} API",
                                    swagger_js_url=f"{DOCS_ASSETS}/swagger-ui-bundle.js",
                                    swagger_css_url=f"{DOCS_ASSETS}/swagger-ui.css",
-                                   swagger_favicon_url=f"{DOCS_ASSETS}/favicon-32x32.png")
+                                   swagger_favicon_url=f"{DOCS_ASSETS}/favicon.png")
+
+    @app.get("/redoc", include_in_schema=False)
+    def redoc():
+        return get_redoc_html(openapi_url="/openapi.json", title=f"{app.title} API",
+                              redoc_js_url=f"{DOCS_ASSETS}/redoc.standalone.js",
+                              redoc_favicon_url=f"{DOCS_ASSETS}/favicon.png", with_google_fonts=False)

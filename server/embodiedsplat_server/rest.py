@@ -126,7 +126,7 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
         description="Online open-vocabulary 3D Gaussian semantic maps: sessions, text queries, segmentation, export. "
         "Every error is an RFC 9457 `application/problem+json` document (schema `Problem`). With API keys "
         "configured, the session routes need `Authorization: Bearer <key>`; without, they are open.",
-        docs_url=None, redoc_url=None,   # /docs from local files (openapi_doc.install), no CDN
+        docs_url=None, redoc_url=None,   # /docs and /redoc from local files (openapi_doc.install), no CDN
     )
     install(app)
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)

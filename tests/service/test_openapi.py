@@ -91,16 +91,21 @@ def test_the_document_names_its_problems_auth_and_media_types(server):
     assert {"application/octet-stream", "application/zip"} <= set(export)
 
 
-def test_docs_page_is_served_without_a_cdn(server):
+@pytest.mark.parametrize("page", ["/docs", "/redoc"])
+def test_docs_pages_are_served_without_a_cdn(server, page):
     _, h, _ = server
-    page = h.get("/docs")
-    assert page.status_code == 200 and "swagger" in page.text.lower()
-    urls = re.findall(r"""(?:src|href)=["']([^"']+)["']""", page.text) + re.findall(r"url: ?'([^']+)'", page.text)
+    html = h.get(page)
+    assert html.status_code == 200 and ("swagger" if page == "/docs" else "redoc") in html.text.lower()
+    urls = re.findall(r"""(?:src|href|spec-url)=["']([^"']+)["']""", html.text) + re.findall(
+        r"url: ?'([^']+)'", html.text)
     assert urls and not [u for u in urls if u.startswith(("http:", "https:", "//"))], urls
+    assert "/openapi.json" in urls
     for u in urls:
         r = h.get(u)
         assert r.status_code == 200 and r.content, (u, r.status_code)
-    assert h.get("/redoc").status_code == 404   # FastAPI's ReDoc page loads from a CDN: not offered
+    if page == "/docs":   # Swagger UI 4 cannot show an OpenAPI 3.1 document; 5 can
+        js = h.get(next(u for u in urls if u.endswith("swagger-ui-bundle.js"))).text
+        assert h.get("/openapi.json").json()["openapi"].startswith("3.1") and '"5.' in js
 
 
 def test_sessions_routes_answer_as_documented(server):
