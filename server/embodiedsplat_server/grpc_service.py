@@ -24,6 +24,7 @@ from .codec import decode_frame
 from .errors import ServiceError
 from .sessions import FrameResult, FrameStatus, Session, SessionManager
 from .auth import ApiKeys
+from .quotas import KeyRateLimiter, RateLimited
 from .grpc_guard import DecodeErrorInterceptor
 from .validation import check_create
 
@@ -42,19 +43,31 @@ def bearer(metadata) -> str | None:
 class ApiKeyInterceptor(grpc.aio.ServerInterceptor):
     """Refuses calls without a valid ``authorization: Bearer <key>`` (health and reflection stay open)."""
 
-    def __init__(self, keys: list[str]):
+    def __init__(self, keys: list[str], rate_limiter: KeyRateLimiter | None = None):
         self.keys = ApiKeys(keys)   # digests compared in constant time
+        self.rate_limiter = rate_limiter or KeyRateLimiter(0, 1)
 
     async def intercept_service(self, continuation, details):
-        if details.method.startswith(_OPEN) or self.keys.check(bearer(details.invocation_metadata)):
+        if details.method.startswith(_OPEN):
             return await continuation(details)
+        key = bearer(details.invocation_metadata)
+        status, message, trailers = grpc.StatusCode.UNAUTHENTICATED, "missing or invalid API key", ()
+        if self.keys.check(key):
+            try:
+                self.rate_limiter.admit(key)   # one token per call (a stream is one call)
+                return await continuation(details)
+            except RateLimited as exc:
+                status, message, trailers = grpc.StatusCode.RESOURCE_EXHAUSTED, exc.message, \
+                    (("retry-after", exc.retry_after),)
         handler = await continuation(details)
 
         async def deny_unary(request, context):
-            await context.abort(grpc.StatusCode.UNAUTHENTICATED, "missing or invalid API key")
+            context.set_trailing_metadata(trailers)
+            await context.abort(status, message)
 
         async def deny_stream(request_iterator, context):
-            await context.abort(grpc.StatusCode.UNAUTHENTICATED, "missing or invalid API key")
+            context.set_trailing_metadata(trailers)
+            await context.abort(status, message)
 
         if handler is None:
             return None
@@ -263,7 +276,7 @@ def build_server(manager: SessionManager, host: str, port: int) -> tuple[grpc.ai
     from embodiedsplat_client.wire import server_options
 
     settings = manager.settings
-    interceptors = [DecodeErrorInterceptor(SERVICE_NAME)] + ([ApiKeyInterceptor(settings.api_keys)] if settings.api_keys else [])
+    interceptors = [DecodeErrorInterceptor(SERVICE_NAME)] + ([ApiKeyInterceptor(settings.api_keys, manager.rate_limiter)] if settings.api_keys else [])
     server = grpc.aio.server(interceptors=interceptors, options=server_options(settings.max_message_bytes))
     add_ingest_servicer(IngestServicer(manager), server)
     health_servicer = health.aio.HealthServicer() if hasattr(health, "aio") else health.HealthServicer()

@@ -28,6 +28,7 @@ from embodiedsplat.errors import EmbeddingSpaceError, EmbodiedSplatError
 from embodiedsplat.search import BOX_MAX_POINTS, boxes_of_points, candidate_count
 
 from .auth import ApiKeys
+from .quotas import RateLimited
 from .batching import QueryBatcher
 from .render_api import add_render_route
 from .sessions import ServiceError, Session, SessionManager
@@ -132,8 +133,11 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
     async def _service_error(request: Request, exc: ServiceError):
         limit = {"limit": exc.limit, "limit_value": exc.limit_value} if isinstance(exc, LimitExceeded) else {}
         title = "Limit exceeded" if limit else exc.code.replace("_", " ").title()
-        return problem(exc.http, title, exc.message, code=exc.code,
+        resp = problem(exc.http, title, exc.message, code=exc.code,
                        **({"field": exc.field} if exc.field else {}), **limit)
+        if isinstance(exc, RateLimited):
+            resp.headers["Retry-After"] = exc.retry_after
+        return resp
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException):
@@ -180,6 +184,7 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
         key = bearer_key(authorization)
         if key is None:
             raise ServiceError("UNAUTHENTICATED", 401, "missing or invalid API key (Authorization: Bearer <key>)")
+        manager.rate_limiter.admit(key)   # RateLimited -> 429 + Retry-After
         return key
 
     Key = Annotated[str | None, Depends(api_key)]

@@ -40,6 +40,7 @@ from embodiedsplat.io.snapshot import save_snapshot
 from .errors import FrameTooLarge, ServiceError
 from .framelog import FrameLog, LogWriteError
 from .mappers import Mapper, MapperFactory
+from .quotas import KeyRateLimiter, QuotaExceeded
 from .settings import Settings
 
 log = logging.getLogger("embodiedsplat.server")
@@ -496,6 +497,7 @@ class SessionManager:
     def __init__(self, settings: Settings, mapper_factory: MapperFactory, perception=None, metrics=None,
                  decode_record: Callable[[bytes], Frame] | None = None):
         self.settings = settings
+        self.rate_limiter = KeyRateLimiter(settings.key_requests_per_s, settings.key_burst)   # REST and gRPC
         self.mapper_factory = mapper_factory        # () -> Mapper;  .from_state(state) -> Mapper
         self.perception = perception
         self.metrics = metrics
@@ -542,6 +544,10 @@ class SessionManager:
                                    f"too many sessions ({self.settings.max_sessions} open)")
             sid = sid or secrets.token_hex(6)
             owner = key_owner(api_key)
+            per_key = self.settings.max_sessions_per_key
+            if owner and sum(s.owner == owner for s in self.sessions.values()) >= per_key:
+                raise QuotaExceeded("session_id", f"this API key has {per_key} sessions open",
+                                    "max_sessions_per_key", per_key)
             if namespaced(owner, sid) in self.sessions:   # only this key's own ids
                 raise ServiceError("ALREADY_EXISTS", 409, f"session {sid!r} already exists", "session_id")
             directory = self.session_dir(sid, owner)

@@ -66,6 +66,11 @@ class Settings(BaseSettings):
     api_keys: list[str] = Field(default_factory=list, description="accepted API keys (empty = auth off)")
     api_keys_file: Path | None = Field(None, description="file of accepted API keys, one per line (# comments), "
                                        "added to api_keys (e.g. a mounted secret)")
+    max_sessions_per_key: int = Field(8, ge=1, description="open sessions per API key at most (429 / "
+                                      "RESOURCE_EXHAUSTED beyond; with api_keys only, max_sessions still caps all)")
+    key_requests_per_s: float = Field(100.0, ge=0, allow_inf_nan=False, description="sustained REST requests + gRPC "
+                                      "calls per second per API key (token bucket; 429 with Retry-After beyond; 0 = off)")
+    key_burst: int = Field(200, ge=1, description="requests an idle API key may make at once (the bucket's size)")
     cors_origins: list[str] = Field(default_factory=list, description="allowed CORS origins")
     restore: bool = Field(True, description="restore the sessions snapshotted in data_dir at start")
     snapshot_on_shutdown: bool = Field(True, description="snapshot every open session on SIGTERM")

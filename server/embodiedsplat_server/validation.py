@@ -15,7 +15,7 @@ import unicodedata
 
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from .sessions import ServiceError
+from .errors import ServiceError
 from .settings import Settings
 
 SESSION_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")   # always with fullmatch: "$" of re.match accepts "abc\n"
