@@ -15,7 +15,8 @@ A server subprocess (``python -m embodiedsplat_server``, real mapper, supplied p
 - Cycle phase (``--cycles``): create a session, stream ``--cycle-frames`` frames, 10 queries, DELETE;
   the server's VmRSS (/proc/<pid>/status) after every cycle. ``rss_growth_mb_cycles``: last minus first
   (the first cycle is the warm one: allocator pools and caches filled), ``rss_mb_cycles`` the series.
-The client shares the machine's cores with the server: on a 2-core box the latencies include that.
+Exit status 1 when any request failed or ``rss_growth_mb_cycles`` is over ``--max-rss-growth-mb``
+(default 50 MiB, the stated bound; ``ok`` in the JSON). The client shares the machine's cores with the server: on a 2-core box the latencies include that.
 """
 
 from __future__ import annotations
@@ -164,6 +165,8 @@ def main(argv=None) -> int:
     p.add_argument("--cycles", type=int, default=10, help="create / stream / query / delete cycles")
     p.add_argument("--cycle-frames", type=int, default=10, help="frames streamed per cycle")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--max-rss-growth-mb", type=float, default=50.0,
+                   help="the bound: exit status 1 when rss_growth_mb_cycles is over it or any request failed")
     args = p.parse_args(argv)
 
     base = _with_perception(_frames(200))
@@ -178,7 +181,8 @@ def main(argv=None) -> int:
         rss = cycle_phase(svc, c, base, args.cycles, args.cycle_frames, tally)
     out |= {"rss_mb_cycles": rss, "rss_growth_mb_cycles": round(rss[-1] - rss[0], 1) if rss else 0.0,
             "errors": tally.errors, "server_errors": tally.server_errors, "error_samples": tally.samples,
-            "machine": machine_info()}
+            "max_rss_growth_mb": args.max_rss_growth_mb, "machine": machine_info()}
+    out["ok"] = out["errors"] == 0 and out["rss_growth_mb_cycles"] <= args.max_rss_growth_mb
     print(f"frames: {out['frames']}")
     print_table([(k, out[k]) for k in ("errors", "server_errors", "queries", "queries_per_s", "query_p50_ms",
                                         "query_p99_ms", "frames_streamed", "frames_per_s", "rss_mb_start",
@@ -188,7 +192,10 @@ def main(argv=None) -> int:
         print("error samples:", *tally.samples, sep="\n  ")
     if args.json:
         args.json.write_text(json.dumps(out, indent=2))
-    return 0
+    if not out["ok"]:
+        print(f"FAILED: {out['errors']} errors, RSS growth {out['rss_growth_mb_cycles']} MiB "
+              f"(bound {args.max_rss_growth_mb} MiB)")
+    return 0 if out["ok"] else 1
 
 
 if __name__ == "__main__":
