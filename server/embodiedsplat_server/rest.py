@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Annotated
 
 import msgpack
-import numpy as np
 import torch
 from fastapi import Depends, FastAPI, Header, Query, Request
 from fastapi.exceptions import RequestValidationError
@@ -28,14 +27,34 @@ from embodiedsplat.errors import EmbeddingSpaceError, EmbodiedSplatError
 from embodiedsplat.search import BOX_MAX_POINTS, boxes_of_points, candidate_count
 
 from .auth import ApiKeys
-from .quotas import RateLimited
 from .batching import QueryBatcher
-from .openapi_doc import (BINARY, PROMETHEUS, Health, QueryAnswer, Ready, SegmentAnswer, SessionInfo, SessionList,
-                          SnapshotInfo, answers, install)
+from .embeddings import query_embeddings
+from .openapi_doc import (
+    BINARY,
+    PROMETHEUS,
+    Health,
+    QueryAnswer,
+    Ready,
+    SegmentAnswer,
+    SessionInfo,
+    SessionList,
+    SnapshotInfo,
+    answers,
+    install,
+)
+from .quotas import RateLimited
 from .render_api import add_render_route
 from .sessions import ServiceError, Session, SessionManager
-from .validation import (BodyLimit, BodyTooLarge, LimitExceeded, check_create, check_rows, check_text, check_texts,
-                         problem_bytes)
+from .validation import (
+    BodyLimit,
+    BodyTooLarge,
+    LimitExceeded,
+    check_create,
+    check_rows,
+    check_text,
+    check_texts,
+    problem_bytes,
+)
 
 log = logging.getLogger("embodiedsplat.server")
 PROBLEM = "application/problem+json"
@@ -251,26 +270,7 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
             return b
 
     def embed(texts: list[str] | None, vectors, s: Session) -> torch.Tensor:
-        if vectors is not None:  # numpy: a few small ops, ~10x less CPU than the same in torch
-            lengths = {len(r) for r in vectors} if vectors and isinstance(vectors[0], list) else set()
-            if len(lengths) > 1:
-                raise ServiceError("INVALID_ARGUMENT", 422, f"embedding rows have different lengths "
-                                   f"({sorted(lengths)}), expected [Q, D]", "embedding")
-            with np.errstate(over="ignore"):                      # beyond float32: inf, refused below
-                v = np.asarray(vectors, dtype=np.float32)         # [D] or [Q, D]
-            norm = np.sqrt(np.einsum("...d,...d->...", v, v, dtype=np.float64))[..., None]
-            if not np.isfinite(norm).all() or (norm <= 1e-12).any():
-                raise ServiceError("INVALID_ARGUMENT", 422, "embedding must be finite and non-zero", "embedding")
-            return torch.from_numpy((v / norm).astype(np.float32))
-        p = manager.perception
-        if p is None:
-            raise ServiceError("FAILED_PRECONDITION", 409,
-                               "this server has no text encoder (--perception supplied): send embeddings", "text")
-        if s.embedding_space and getattr(p, "space", None) and p.space != s.embedding_space:
-            raise ServiceError("FAILED_PRECONDITION", 409,
-                               f"the session's map is in space {s.embedding_space!r}; the server's text encoder "
-                               f"is in {p.space!r}: send embeddings", "text")
-        return p.encode_text(texts).float().cpu()
+        return query_embeddings(texts, vectors, s, manager.perception)
 
     @app.post("/v1/sessions/{sid}/query", tags=["semantics"], openapi_extra=json_body(QueryRequest),
               response_model=None, responses=answers(QueryAnswer, 400, 401, 404, 409, 413, 422, 429, 503))

@@ -30,6 +30,7 @@ from embodiedsplat.errors import EmbeddingSpaceError
 from embodiedsplat.io.ply import view_arrays
 from embodiedsplat.io.splat import gaussians_to_splat_records, splat_order
 
+from .embeddings import query_embeddings
 from .openapi_doc import BINARY, answers
 from .sessions import ServiceError, Session
 
@@ -126,27 +127,14 @@ def add_viewer(app: FastAPI, manager) -> None:
 
 
 def query_vector(body: ScoresRequest, s: Session, manager) -> torch.Tensor:
-    """The unit [D] query vector of a scores request (the checks of ``POST /query``)."""
-    if body.embedding is not None:
-        v = np.asarray(body.embedding, dtype=np.float64)  # [D]
-        with np.errstate(over="ignore"):   # |v| beyond float64 is refused below like any non-finite norm
-            norm = float(np.sqrt(v @ v)) if np.isfinite(v).all() else float("nan")
-        if not np.isfinite(norm) or norm <= 1e-12 or not np.isfinite(v.astype(np.float32)).all():
-            raise ServiceError("INVALID_ARGUMENT", 422, "embedding must be finite and non-zero", "embedding")
-        emb = torch.from_numpy((v / norm).astype(np.float32))
-        dim = getattr(s.mapper, "feature_dim", None)
-        if dim and emb.shape[-1] != dim:
-            raise EmbeddingSpaceError(f"query embedding: got {emb.shape[-1]} numbers, expected {dim} "
-                                      "(the map's feature dimension)")
-        return emb
-    p = manager.perception
-    if p is None:
-        raise ServiceError("FAILED_PRECONDITION", 409,
-                           "this server has no text encoder (--perception supplied): send embeddings", "text")
-    if s.embedding_space and getattr(p, "space", None) and p.space != s.embedding_space:
-        raise ServiceError("FAILED_PRECONDITION", 409, f"the session's map is in space {s.embedding_space!r}; "
-                           f"the server's text encoder is in {p.space!r}: send embeddings", "text")
-    return p.encode_text([body.text]).float().cpu().reshape(-1)
+    """The unit [D] query vector of a scores request (the rules of ``POST /query``)."""
+    texts = None if body.embedding is not None else [body.text]
+    emb = query_embeddings(texts, body.embedding, s, manager.perception).reshape(-1)
+    dim = s.mapper.feature_dim
+    if body.embedding is not None and dim and emb.shape[-1] != dim:
+        raise EmbeddingSpaceError(f"query embedding: got {emb.shape[-1]} numbers, expected {dim} "
+                                  "(the map's feature dimension)")
+    return emb
 
 
 __all__ = ["STATIC_DIR", "ScoresRequest", "add_viewer", "map_revision", "quantise_scores", "query_vector"]
