@@ -660,18 +660,23 @@ class SessionManager:
         if not (s.snapshot_every_s or s.snapshot_every_keyframes or s.idle_evict_s) or self._snapshotter is not None:
             return
 
+        def visit(session: Session) -> None:
+            if s.idle_evict_s and time.monotonic() - session.last_used >= s.idle_evict_s:
+                self.evict(session)
+            elif session.state == "open" and session.snapshot_due(s.snapshot_every_s, s.snapshot_every_keyframes):
+                try:
+                    session.snapshot()
+                except Exception:  # noqa: BLE001 - e.g. disk full: the log still has the frames
+                    log.exception("background snapshot of session %s failed", session.id)
+
         def loop():
+            # one call per session: no loop variable keeps a deleted session (and its map) alive while waiting
             while not self._stop.wait(poll_s):
-                for session in list(self.sessions.values()):
-                    if s.idle_evict_s and time.monotonic() - session.last_used >= s.idle_evict_s:
-                        self.evict(session)
-                        continue
-                    if session.state == "open" and session.snapshot_due(s.snapshot_every_s,
-                                                                       s.snapshot_every_keyframes):
-                        try:
-                            session.snapshot()
-                        except Exception:  # noqa: BLE001 - e.g. disk full: the log still has the frames
-                            log.exception("background snapshot of session %s failed", session.id)
+                for key in list(self.sessions):
+                    session = self.sessions.get(key)
+                    if session is not None:
+                        visit(session)
+                    del session
 
         self._snapshotter = threading.Thread(target=loop, name="snapshotter", daemon=True)
         self._snapshotter.start()
