@@ -545,7 +545,7 @@ class SessionManager:
             sid = sid or secrets.token_hex(6)
             owner = key_owner(api_key)
             per_key = self.settings.max_sessions_per_key
-            if owner and sum(s.owner == owner for s in self.sessions.values()) >= per_key:
+            if owner and self._sessions_of(owner) >= per_key:
                 raise QuotaExceeded("session_id", f"this API key has {per_key} sessions open",
                                     "max_sessions_per_key", per_key)
             if namespaced(owner, sid) in self.sessions:   # only this key's own ids
@@ -566,6 +566,12 @@ class SessionManager:
             self.sessions[session.key] = session
         log.info("session %s created", sid)
         return session
+
+    def _sessions_of(self, owner: str) -> int:
+        """How many sessions key ``owner`` holds: loaded ones (those restored from disk at start
+        included) and those unloaded while idle, which come back on their next request."""
+        loaded = sum(s.owner == owner for s in self.sessions.values())
+        return loaded + sum(split_key(k)[0] == owner for k in self.evicted if k not in self.sessions)
 
     def get(self, sid: str, api_key: str | None = None) -> Session:
         key = namespaced(key_owner(api_key), sid)

@@ -99,3 +99,49 @@ def test_requests_per_key_rate_limit_rest_and_grpc(tmp_path):
         assert httpx.get(f"{url}/v1/sessions", headers=auth("k2")).status_code == 200
         assert httpx.get(f"{url}/v1/sessions", headers=auth("nope")).status_code == 401
         assert httpx.get(f"{url}/healthz").status_code == 200
+
+
+def _ids(url: str, key: str) -> list[str]:
+    listed = httpx.get(f"{url}/v1/sessions", headers=auth(key)).json()
+    return sorted(s["session_id"] for s in (listed["sessions"] if isinstance(listed, dict) else listed))
+
+
+def test_sessions_restored_at_start_count_against_the_per_key_quota(tmp_path):
+    st = settings(tmp_path, api_keys=["k1", "k2"], mapper="noop", max_sessions_per_key=2, max_sessions=8)
+    with ServiceThread(st) as svc:
+        for sid in ("a", "b"):
+            assert httpx.post(f"{svc.http_url}/v1/sessions", json={"session_id": sid},
+                              headers=auth("k1")).status_code == 201
+    with ServiceThread(st) as svc:                        # a restart: both come back from disk
+        url = svc.http_url
+        assert _ids(url, "k1") == ["a", "b"]
+        r = httpx.post(f"{url}/v1/sessions", json={"session_id": "c"}, headers=auth("k1"))
+        assert r.status_code == 429 and r.json()["limit"] == "max_sessions_per_key", r.text
+        with Client(svc.grpc_target, url, api_key="k1") as c1, pytest.raises(grpc.RpcError) as e:
+            c1.create_session("c")
+        assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        assert httpx.post(f"{url}/v1/sessions", json={}, headers=auth("k2")).status_code == 201   # k2 unaffected
+        # a session unloaded while idle still counts: it comes back on its next request
+        assert svc.manager.evict(svc.manager.get("a", "k1"))
+        assert len(svc.manager.evicted) == 1
+        assert httpx.post(f"{url}/v1/sessions", json={"session_id": "c"}, headers=auth("k1")).status_code == 429
+        assert httpx.delete(f"{url}/v1/sessions/b", headers=auth("k1")).status_code == 204
+        assert httpx.post(f"{url}/v1/sessions", json={"session_id": "c"}, headers=auth("k1")).status_code == 201
+        assert _ids(url, "k1") == ["a", "c"]              # listing reloads the unloaded one
+
+
+def test_a_lowered_quota_keeps_every_restored_session_but_refuses_new_ones(tmp_path):
+    st = settings(tmp_path, api_keys=["k1"], mapper="noop", max_sessions_per_key=3, max_sessions=8)
+    with ServiceThread(st) as svc:
+        for sid in ("a", "b", "c"):
+            assert httpx.post(f"{svc.http_url}/v1/sessions", json={"session_id": sid},
+                              headers=auth("k1")).status_code == 201
+    with ServiceThread(st.model_copy(update={"max_sessions_per_key": 1})) as svc:
+        url = svc.http_url
+        assert _ids(url, "k1") == ["a", "b", "c"]         # no data is dropped over a setting
+        assert httpx.post(f"{url}/v1/sessions", json={}, headers=auth("k1")).status_code == 429
+        for sid in ("a", "b"):
+            assert httpx.delete(f"{url}/v1/sessions/{sid}", headers=auth("k1")).status_code == 204
+        assert httpx.post(f"{url}/v1/sessions", json={}, headers=auth("k1")).status_code == 429   # 1 of 1 left
+        assert httpx.delete(f"{url}/v1/sessions/c", headers=auth("k1")).status_code == 204
+        assert httpx.post(f"{url}/v1/sessions", json={}, headers=auth("k1")).status_code == 201
