@@ -36,6 +36,8 @@ def _open(field: str, data: bytes, max_pixels: int) -> Image.Image:
         raise
     except Image.DecompressionBombError:  # Pillow's own guard fires on the header, before our check
         raise FrameTooLarge(field, f"the image header claims more than the limit of {max_pixels} pixels") from None
+    except Image.UnidentifiedImageError:   # its message is a repr of our BytesIO: say what the bytes are not
+        raise FrameError(field, f"{len(data)} bytes starting {data[:8].hex(' ')} are not a JPEG or PNG image") from None
     except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as exc:
         raise FrameError(field, f"cannot decode image ({exc})") from None
     return img
@@ -45,9 +47,9 @@ def decode_color(msg: pb.ColorImage, max_pixels: int) -> np.ndarray:
     """[H, W, 3] uint8."""
     if not msg.data:
         raise FrameError("color.data", "empty, expected JPEG / PNG bytes or raw RGB")
-    if msg.encoding == pb.ColorImage.RAW_RGB8:
+    if msg.encoding == pb.ColorImage.ENCODING_RAW_RGB8:
         if msg.width <= 0 or msg.height <= 0:
-            raise FrameError("color.width", "RAW_RGB8 needs width and height > 0")
+            raise FrameError("color.width", "ENCODING_RAW_RGB8 needs width and height > 0")
         _check_size("color", msg.width, msg.height, max_pixels)
         return _raw("color.data", msg.data, "u1", (msg.height, msg.width, 3))
     img = _open("color.data", msg.data, max_pixels)
@@ -65,11 +67,11 @@ def decode_depth(msg: pb.DepthImage, max_pixels: int) -> np.ndarray:
         raise FrameError("depth.data", "empty, expected 16-bit PNG bytes or raw uint16 / float32")
     if msg.scale != 0:   # 0 = the encoding's default
         check_depth_scale(msg.scale, "depth.scale")
-    if msg.encoding in (pb.DepthImage.RAW_U16, pb.DepthImage.RAW_F32):
+    if msg.encoding in (pb.DepthImage.ENCODING_RAW_U16, pb.DepthImage.ENCODING_RAW_F32):
         if msg.width <= 0 or msg.height <= 0:
             raise FrameError("depth.width", "raw depth needs width and height > 0")
         _check_size("depth", msg.width, msg.height, max_pixels)
-        if msg.encoding == pb.DepthImage.RAW_F32:
+        if msg.encoding == pb.DepthImage.ENCODING_RAW_F32:
             d = _raw("depth.data", msg.data, "<f4", (msg.height, msg.width))
             out = d / np.float32(msg.scale or 1.0)
             return np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32)
@@ -126,7 +128,9 @@ def decode_frame(msg: pb.Frame, max_pixels: int = 4096 * 4096, world_bound: floa
         ids = _raw("perception.instance_ids", p.instance_ids, "<i4", rgb.shape[:2])
         feats = _raw("perception.features", p.features, "<f4", (p.num_instances, p.dim))
         space = p.embedding_space or None
-    return Frame(rgb, depth, intr, pose, float(msg.timestamp), ids, feats, space, world_bound=world_bound)
+    if not np.isfinite(msg.timestamp_s):   # the engine would name its own field, "timestamp"
+        raise FrameError("timestamp_s", f"got {msg.timestamp_s!r}, expected a finite number of seconds")
+    return Frame(rgb, depth, intr, pose, msg.timestamp_s, ids, feats, space, world_bound=world_bound)
 
 
 def decode_record(data: bytes, max_pixels: int = 4096 * 4096, world_bound: float = DEFAULT_WORLD_BOUND_M) -> Frame:

@@ -1,4 +1,4 @@
-"""gRPC front end: the Ingest service, API-key interceptor, health and reflection.
+"""gRPC front end: the Ingest service, API-key interceptor, health and reflection (v1 and v1alpha).
 
 The protobuf side of the server (with ``codec``, the frame decoder): wire frames go to the session
 domain as a sequence number and a decoder, its plain :class:`~.sessions.FrameResult` and session
@@ -16,7 +16,6 @@ import grpc
 from embodiedsplat_proto import ingest_pb2 as pb
 from embodiedsplat_proto import ingest_pb2_grpc as pb_grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
-from grpc_reflection.v1alpha import reflection
 
 from google.protobuf.message import DecodeError
 
@@ -26,6 +25,8 @@ from .sessions import FrameResult, FrameStatus, Session, SessionManager
 from .auth import ApiKeys
 from .quotas import KeyRateLimiter, RateLimited
 from .grpc_guard import DecodeErrorInterceptor
+from .grpc_errors import abort
+from .grpc_reflection import enable_reflection
 from .validation import check_create
 
 log = logging.getLogger("embodiedsplat.server")
@@ -83,8 +84,8 @@ def pb_code(name: str) -> int:
     return getattr(grpc.StatusCode, name).value[0]
 
 
-_ACK_STATUS = {FrameStatus.APPLIED: pb.FrameAck.APPLIED, FrameStatus.SKIPPED: pb.FrameAck.SKIPPED,
-               FrameStatus.REJECTED: pb.FrameAck.REJECTED}
+_ACK_STATUS = {FrameStatus.APPLIED: pb.FrameAck.STATUS_APPLIED, FrameStatus.SKIPPED: pb.FrameAck.STATUS_SKIPPED,
+               FrameStatus.REJECTED: pb.FrameAck.STATUS_REJECTED}
 
 
 def frame_ack(r: FrameResult) -> pb.FrameAck:
@@ -134,18 +135,25 @@ def add_ingest_servicer(servicer: IngestServicer, server) -> None:
     server.add_registered_method_handlers(SERVICE_NAME, handlers)
 
 
+_SESSION_STATE = {"open": pb.SESSION_STATE_OPEN, "closed": pb.SESSION_STATE_CLOSED,
+                  "evicted": pb.SESSION_STATE_EVICTED}
+
+
 def session_info(s: Session) -> pb.SessionInfo:
     c = s.counters
     return pb.SessionInfo(
-        session_id=s.id, name=s.name, state=s.state, frames_received=c.frames_received,
-        frames_processed=c.frames_processed, keyframes=c.keyframes, num_gaussians=s.num_gaussians,
-        codebook_size=s.codebook_size, last_seq=c.last_seq, queue_depth=s.queue_depth,
-        last_error=c.last_error, embedding_space=s.embedding_space,
+        session_id=s.id, name=s.name, state=s.state, session_state=_SESSION_STATE.get(s.state, pb.SESSION_STATE_UNSPECIFIED),
+        frames_received=c.frames_received, frames_processed=c.frames_processed, frames_rejected=c.frames_rejected,
+        keyframes=c.keyframes, num_gaussians=s.num_gaussians, codebook_size=s.codebook_size, last_seq=c.last_seq,
+        queue_depth=s.queue_depth, last_error=c.last_error, embedding_space=s.embedding_space,
+        memory_bytes=s.memory_bytes, semantic_memory_bytes=s.semantic_bytes, memory_cap_bytes=s.memory_cap_bytes,
+        memory_capped=s.memory_capped, created_unix_s=s.created,
     )
 
 
 async def _abort(context, exc: ServiceError):
-    await context.abort(getattr(grpc.StatusCode, exc.code), exc.message)
+    await abort(context, getattr(grpc.StatusCode, exc.code), exc.message, exc.field,
+                getattr(exc, "limit", ""), getattr(exc, "limit_value", None))
 
 
 class IngestServicer(pb_grpc.IngestServicer):
@@ -219,7 +227,7 @@ class IngestServicer(pb_grpc.IngestServicer):
             code = {"INVALID_ARGUMENT": grpc.StatusCode.INVALID_ARGUMENT,
                     "RESOURCE_EXHAUSTED": grpc.StatusCode.RESOURCE_EXHAUSTED,
                     "UNAVAILABLE": grpc.StatusCode.UNAVAILABLE}.get(result.code, grpc.StatusCode.INTERNAL)
-            await context.abort(code, result.error)
+            await abort(context, code, result.error, result.field)
         return frame_ack(result)
 
     async def StreamFrames(self, request_iterator, context):
@@ -281,9 +289,7 @@ def build_server(manager: SessionManager, host: str, port: int) -> tuple[grpc.ai
     add_ingest_servicer(IngestServicer(manager), server)
     health_servicer = health.aio.HealthServicer() if hasattr(health, "aio") else health.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
-    reflection.enable_server_reflection(
-        (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME), server
-    )
+    enable_reflection((SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name), server)
     bound = server.add_insecure_port(f"{host}:{port}")
     if bound == 0:
         raise OSError(f"cannot bind gRPC to {host}:{port}")

@@ -74,7 +74,7 @@ def key_owner(api_key: str | None) -> str:
 
 
 class FrameStatus(enum.Enum):
-    """What became of one frame (the names are the wire's ``FrameAck.Status`` names)."""
+    """What became of one frame (the wire's ``FrameAck.Status`` names are these with a ``STATUS_`` prefix)."""
 
     APPLIED = 1     # a keyframe: fused into the map
     SKIPPED = 2     # not a keyframe: the map did not change

@@ -90,7 +90,7 @@ mutations = st.one_of(
     st.text(max_size=70).map(lambda s: ("session_id", lambda f: setattr(f, "session_id", s))),
     st.one_of(st.sampled_from([0, -1, 1, 2**63 - 1, -2**63]), st.integers(-2**63, 2**63 - 1)).map(
         lambda s: ("seq", lambda f: setattr(f, "seq", s))),
-    odd_floats.map(lambda v: ("timestamp", lambda f: setattr(f, "timestamp", v))),
+    odd_floats.map(lambda v: ("timestamp_s", lambda f: setattr(f, "timestamp_s", v))),
     st.sampled_from(["color", "depth", "perception", "intrinsics"]).map(
         lambda n: ("cleared", lambda f: f.ClearField(n))),
 )
@@ -127,9 +127,9 @@ def valid(sid: str, seq: int) -> pb.Frame:
 
 
 def check_ack(ack: pb.FrameAck, note: str) -> None:
-    assert ack.status in (pb.FrameAck.APPLIED, pb.FrameAck.SKIPPED, pb.FrameAck.REJECTED), (note, ack)
+    assert ack.status in (pb.FrameAck.STATUS_APPLIED, pb.FrameAck.STATUS_SKIPPED, pb.FrameAck.STATUS_REJECTED), (note, ack)
     SEEN[pb.FrameAck.Status.Name(ack.status)] += 1
-    if ack.status == pb.FrameAck.REJECTED:
+    if ack.status == pb.FrameAck.STATUS_REJECTED:
         assert ack.code in ACK_CODES and ack.error, (note, ack)
     else:
         assert ack.code == 0, (note, ack)
@@ -157,7 +157,7 @@ def add_raw(channel, payload: bytes, note: str) -> None:
         assert e.code() in CALL_CODES, (note, e.code(), e.details())
     else:
         check_ack(ack, note)
-        assert ack.status != pb.FrameAck.REJECTED, (note, ack)   # a rejection fails the unary call
+        assert ack.status != pb.FrameAck.STATUS_REJECTED, (note, ack)   # a rejection fails the unary call
 
 
 def answers(client, sid: str, note: str, server=None) -> None:
@@ -177,7 +177,7 @@ def fresh(client, channel) -> str:
     """A session holding one applied frame (seq 0)."""
     sid = client.create_session().id
     (ack,) = stream_raw(channel, [valid(sid, 0).SerializeToString()], "seed frame")
-    assert ack.status == pb.FrameAck.APPLIED
+    assert ack.status == pb.FrameAck.STATUS_APPLIED
     return sid
 
 
@@ -198,7 +198,7 @@ def test_mutated_frames_get_documented_acks_and_the_session_goes_on(server, clie
         last = client.http.get(f"/v1/sessions/{sid}").json()["last_seq"]
         if last < 2**63 - 1:
             (ack,) = stream_raw(channel, [valid(sid, last + 1).SerializeToString()], f"after {note}")
-            assert ack.status != pb.FrameAck.REJECTED, (note, ack)
+            assert ack.status != pb.FrameAck.STATUS_REJECTED, (note, ack)
     finally:
         assert client.http.delete(f"/v1/sessions/{sid}").status_code == 204
 
@@ -234,5 +234,5 @@ def test_the_fuzz_reached_rejections_applied_frames_and_ended_streams():
     """Run after the fuzz tests above (file order): the cases reached every kind of outcome."""
     if not SEEN:
         pytest.skip("run with the fuzz tests of this module")
-    assert SEEN["REJECTED"] > 10 and SEEN["APPLIED"] + SEEN["SKIPPED"] > 10, SEEN
+    assert SEEN["STATUS_REJECTED"] > 10 and SEEN["STATUS_APPLIED"] + SEEN["STATUS_SKIPPED"] > 10, SEEN
     assert SEEN["stream INVALID_ARGUMENT"] > 0 and SEEN["stream FAILED_PRECONDITION"] > 0, SEEN

@@ -64,7 +64,7 @@ def mapped(server):
     with Client(server.grpc_target, server.http_url) as c:
         s = c.create_session("hardening-map")
         (ack,) = s.stream([frame(0)]).acks
-        assert ack.status == pb.FrameAck.APPLIED and ack.num_gaussians > 0
+        assert ack.status == pb.FrameAck.STATUS_APPLIED and ack.num_gaussians > 0
         yield s.id
 
 
@@ -81,14 +81,14 @@ def answers(client, sid: str) -> None:
 # -- row 1, 9, 13: frame numbers --------------------------------------------------------------------
 def test_row1_far_poses_are_rejected_and_the_session_goes_on(server, client):
     s = client.create_session()
-    assert s.stream([frame(0)]).acks[0].status == pb.FrameAck.APPLIED
+    assert s.stream([frame(0)]).acks[0].status == pb.FrameAck.STATUS_APPLIED
     bad = [frame(1, pose=translated([1e308, 0, 0])),          # finite in float64, inf in float32
            frame(2, pose=translated([0, 0, 2e4]))]            # beyond the default world bound (1e4 m)
     acks = s.stream(bad + [frame(3, pose=translated([0.05, 0, 0]), feature=1)]).acks
-    assert [a.status for a in acks[:2]] == [pb.FrameAck.REJECTED] * 2
+    assert [a.status for a in acks[:2]] == [pb.FrameAck.STATUS_REJECTED] * 2
     assert [(a.code, a.field) for a in acks[:2]] == [(INVALID, "pose")] * 2
     assert "float32" in acks[0].error and "world bound" in acks[1].error
-    assert acks[2].status != pb.FrameAck.REJECTED
+    assert acks[2].status != pb.FrameAck.STATUS_REJECTED
     answers(client, s.id)
     g = server.manager.get(s.id).mapper.gaussians()
     assert np.isfinite(g.means.numpy()).all() and np.abs(g.means.numpy()).max() < 100
@@ -101,7 +101,7 @@ def test_row1_far_poses_are_rejected_and_the_session_goes_on(server, client):
     finally:
         st.world_bound_m = old
     assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "+-10 m" in e.value.details()
-    assert s.add_frame(frame(5, pose=translated([20.0, 0, 0]), feature=2)).status != pb.FrameAck.REJECTED
+    assert s.add_frame(frame(5, pose=translated([20.0, 0, 0]), feature=2)).status != pb.FrameAck.STATUS_REJECTED
 
 
 @pytest.mark.parametrize("K, field", [
@@ -113,11 +113,11 @@ def test_row1_far_poses_are_rejected_and_the_session_goes_on(server, client):
 def test_row9_bad_intrinsics_are_invalid_argument_naming_the_field(client, K, field):
     s = client.create_session()
     (ack,) = s.stream([frame(0, K=K)]).acks
-    assert ack.status == pb.FrameAck.REJECTED and (ack.code, ack.field) == (INVALID, field), ack
+    assert ack.status == pb.FrameAck.STATUS_REJECTED and (ack.code, ack.field) == (INVALID, field), ack
     with pytest.raises(grpc.RpcError) as e:
         s.add_frame(frame(1, K=K))
     assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and field in e.value.details()
-    assert s.add_frame(frame(2)).status == pb.FrameAck.APPLIED
+    assert s.add_frame(frame(2)).status == pb.FrameAck.STATUS_APPLIED
 
 
 @pytest.mark.parametrize("scale", [1e-30, 1e30, float("nan"), -1.0])
@@ -126,7 +126,7 @@ def test_depth_scale_out_of_range_is_rejected(client, scale):
     msg = frame(0)
     msg.depth.scale = scale
     (ack,) = s.stream([msg]).acks
-    assert ack.status == pb.FrameAck.REJECTED and (ack.code, ack.field) == (INVALID, "depth.scale"), ack
+    assert ack.status == pb.FrameAck.STATUS_REJECTED and (ack.code, ack.field) == (INVALID, "depth.scale"), ack
 
 
 def jpeg_claiming(width: int, height: int) -> bytes:
@@ -144,11 +144,11 @@ def jpeg_claiming(width: int, height: int) -> bytes:
 def test_row13_huge_image_header_is_resource_exhausted(client, side):
     s = client.create_session()
     msg = frame(0)
-    msg.color.CopyFrom(pb.ColorImage(encoding=pb.ColorImage.JPEG, data=jpeg_claiming(side, side)))
+    msg.color.CopyFrom(pb.ColorImage(encoding=pb.ColorImage.ENCODING_JPEG, data=jpeg_claiming(side, side)))
     (ack,) = s.stream([msg]).acks
-    assert ack.status == pb.FrameAck.REJECTED and ack.code == EXHAUSTED and ack.field == "color.data", ack
+    assert ack.status == pb.FrameAck.STATUS_REJECTED and ack.code == EXHAUSTED and ack.field == "color.data", ack
     assert str(4096 * 4096) in ack.error
-    assert s.add_frame(frame(1)).status == pb.FrameAck.APPLIED
+    assert s.add_frame(frame(1)).status == pb.FrameAck.STATUS_APPLIED
 
 
 # -- row 12: garbage protobuf -----------------------------------------------------------------------
@@ -416,7 +416,7 @@ def test_row15_ids_are_namespaced_per_key(tmp_path):
         again = h.post("/v1/sessions", json={"session_id": "same-id"}, headers=bearer("k1"))
         assert problem_of(again, 409)["code"] == "ALREADY_EXISTS"     # a key's own ids still clash
         with Client(svc.grpc_target, svc.http_url, api_key="k2") as c:
-            assert c.session("same-id").stream([small_frame(0)]).acks[0].status == pb.FrameAck.APPLIED
+            assert c.session("same-id").stream([small_frame(0)]).acks[0].status == pb.FrameAck.STATUS_APPLIED
         one = h.get("/v1/sessions/same-id", headers=bearer("k1")).json()
         two = h.get("/v1/sessions/same-id", headers=bearer("k2")).json()
         assert (one["name"], one["frames_processed"]) == ("one", 0) and (two["name"], two["frames_processed"]) == ("two", 1)

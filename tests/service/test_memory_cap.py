@@ -65,7 +65,7 @@ def test_acks_of_queued_frames_carry_resource_exhausted(capped, redkitchen_dir):
             stub_acks.append(s.add_frame(f))
         except grpc.RpcError as exc:
             stub_acks.append(exc)
-    assert stub_acks[0].status == pb.FrameAck.APPLIED
+    assert stub_acks[0].status == pb.FrameAck.STATUS_APPLIED
     for later in stub_acks[1:]:
         assert isinstance(later, grpc.RpcError) and later.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
     # streamed: the worker-side check answers frames queued behind the one that crossed the cap
@@ -79,7 +79,7 @@ def test_acks_of_queued_frames_carry_resource_exhausted(capped, redkitchen_dir):
     assert all(a.code == "RESOURCE_EXHAUSTED" and a.field == "session_memory_mb" for a in done)
     # and on the wire
     ack = frame_ack(done[0])
-    assert ack.status == pb.FrameAck.REJECTED and ack.code == grpc.StatusCode.RESOURCE_EXHAUSTED.value[0]
+    assert ack.status == pb.FrameAck.STATUS_REJECTED and ack.code == grpc.StatusCode.RESOURCE_EXHAUSTED.value[0]
     assert session.counters.frames_processed == 1 + 2   # the unary frames refused at admission never counted
 
 

@@ -137,7 +137,7 @@ def _small_frame(seq, bad=None):
 
         buf = BytesIO()
         Image.fromarray(rgb).save(buf, format="JPEG")
-        msg.color.CopyFrom(pb.ColorImage(encoding=pb.ColorImage.JPEG, data=buf.getvalue()[:200]))
+        msg.color.CopyFrom(pb.ColorImage(encoding=pb.ColorImage.ENCODING_JPEG, data=buf.getvalue()[:200]))
     return msg
 
 
@@ -165,10 +165,10 @@ def test_bad_frames_are_rejected_and_session_goes_on(client, redkitchen_dir):
     result = s.stream(frames)
     status = [a.status for a in result.acks]
     assert [a.seq for a in result.acks] == [0, 1, 2, 3, 4]
-    assert status[1:4] == [pb.FrameAck.REJECTED] * 3
+    assert status[1:4] == [pb.FrameAck.STATUS_REJECTED] * 3
     assert all(a.code == grpc.StatusCode.INVALID_ARGUMENT.value[0] for a in result.rejected)
     assert [a.field for a in result.rejected] == ["color.data", "depth", "pose"]
-    assert status[0] == pb.FrameAck.APPLIED and status[4] in (pb.FrameAck.APPLIED, pb.FrameAck.SKIPPED)
+    assert status[0] == pb.FrameAck.STATUS_APPLIED and status[4] in (pb.FrameAck.STATUS_APPLIED, pb.FrameAck.STATUS_SKIPPED)
     info = s.stats()
     assert info["frames_processed"] == 5 and info["frames_rejected"] == 3 and "pose" in info["last_error"]
     # unary: a bad frame fails the call with INVALID_ARGUMENT, the next one is accepted
@@ -179,7 +179,7 @@ def test_bad_frames_are_rejected_and_session_goes_on(client, redkitchen_dir):
     with pytest.raises(grpc.RpcError) as e:
         s.add_frame(_small_frame(10))
     assert e.value.code() == grpc.StatusCode.FAILED_PRECONDITION
-    assert s.add_frame(_small_frame(11)).status != pb.FrameAck.REJECTED
+    assert s.add_frame(_small_frame(11)).status != pb.FrameAck.STATUS_REJECTED
 
 
 def test_unknown_session_is_not_found(client):

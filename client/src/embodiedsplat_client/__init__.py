@@ -10,11 +10,12 @@
 from embodiedsplat_proto import ingest_pb2 as pb
 
 from .client import Client, Rendered, ServiceError, Session, StreamResult
+from .rpc_errors import field_violations
 from .datasets import dataset_length, iter_dataset, open_dataset
 from .wire import MAX_MESSAGE_BYTES, channel_options, encode_frame, server_options
 
 __all__ = [
     "MAX_MESSAGE_BYTES", "Client", "Rendered", "ServiceError", "Session", "StreamResult", "channel_options",
-    "dataset_length", "encode_frame", "iter_dataset", "open_dataset", "pb", "server_options",
+    "dataset_length", "encode_frame", "field_violations", "iter_dataset", "open_dataset", "pb", "server_options",
 ]
 __version__ = "0.1.0"

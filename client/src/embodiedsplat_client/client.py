@@ -37,7 +37,7 @@ class StreamResult:
 
     @property
     def rejected(self) -> list:
-        return [a for a in self.acks if a.status == pb.FrameAck.REJECTED]
+        return [a for a in self.acks if a.status == pb.FrameAck.STATUS_REJECTED]
 
     @property
     def keyframes(self) -> int:
@@ -226,7 +226,7 @@ class Session:
         backoff (``backoff_s`` doubling up to ``max_backoff_s``, for ``reconnect_timeout_s`` at most) and
         resumes after the last sequence number the server has applied and made durable: no acknowledged
         frame is lost and none is applied twice. ``max_retries`` bounds the reconnects of one call.
-        Rejected frames come back as acks with status REJECTED (see ``StreamResult.rejected``).
+        Rejected frames come back as acks with status STATUS_REJECTED (see ``StreamResult.rejected``).
         """
         from tqdm import tqdm
 

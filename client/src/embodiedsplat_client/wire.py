@@ -62,33 +62,35 @@ def encode_frame(
         color: JPEG / PNG bytes, or an [H, W, 3] uint8 array (sent raw).
         depth: 16-bit PNG bytes, or an [H, W] uint16 (raw units, ``depth_scale`` per metre, default
             1000) or float32 (metres) array.
+        seq: the frame's sequence number (strictly increasing within a session).
+        timestamp: capture time in seconds (``Frame.timestamp_s``; informational).
         instance_ids: optional [H, W] int instance id per pixel (-1 = none), with
         instance_features: [N, D] float32 features (supplied perception) in ``embedding_space``.
     """
     K = np.asarray(intrinsics, dtype=np.float64)
     fx, fy, cx, cy = (K[0, 0], K[1, 1], K[0, 2], K[1, 2]) if K.ndim == 2 else K.tolist()
     msg = pb.Frame(
-        session_id=session_id, seq=int(seq), timestamp=float(timestamp),
+        session_id=session_id, seq=int(seq), timestamp_s=float(timestamp),
         intrinsics=pb.Intrinsics(fx=fx, fy=fy, cx=cx, cy=cy),
         pose=np.asarray(pose, dtype=np.float64).reshape(-1).tolist(),
     )
     if isinstance(color, (bytes, bytearray, memoryview)):
         data = bytes(color)
-        enc = pb.ColorImage.PNG if data[:8] == b"\x89PNG\r\n\x1a\n" else pb.ColorImage.JPEG
+        enc = pb.ColorImage.ENCODING_PNG if data[:8] == b"\x89PNG\r\n\x1a\n" else pb.ColorImage.ENCODING_JPEG
         msg.color.CopyFrom(pb.ColorImage(encoding=enc, data=data))
     else:
         arr = np.ascontiguousarray(color, dtype=np.uint8)
         msg.color.CopyFrom(pb.ColorImage(
-            encoding=pb.ColorImage.RAW_RGB8, data=arr.tobytes(), height=arr.shape[0], width=arr.shape[1]
+            encoding=pb.ColorImage.ENCODING_RAW_RGB8, data=arr.tobytes(), height=arr.shape[0], width=arr.shape[1]
         ))
     if isinstance(depth, (bytes, bytearray, memoryview)):
-        msg.depth.CopyFrom(pb.DepthImage(encoding=pb.DepthImage.PNG16, data=bytes(depth), scale=depth_scale))
+        msg.depth.CopyFrom(pb.DepthImage(encoding=pb.DepthImage.ENCODING_PNG16, data=bytes(depth), scale=depth_scale))
     else:
         arr = np.asarray(depth)
         if arr.dtype == np.uint16:
-            enc, data = pb.DepthImage.RAW_U16, np.ascontiguousarray(arr, dtype="<u2").tobytes()
+            enc, data = pb.DepthImage.ENCODING_RAW_U16, np.ascontiguousarray(arr, dtype="<u2").tobytes()
         else:
-            enc, data = pb.DepthImage.RAW_F32, np.ascontiguousarray(arr, dtype="<f4").tobytes()
+            enc, data = pb.DepthImage.ENCODING_RAW_F32, np.ascontiguousarray(arr, dtype="<f4").tobytes()
             depth_scale = depth_scale or 1.0
         msg.depth.CopyFrom(pb.DepthImage(
             encoding=enc, data=data, height=arr.shape[0], width=arr.shape[1], scale=depth_scale

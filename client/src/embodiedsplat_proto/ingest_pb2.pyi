@@ -7,6 +7,17 @@ from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 
 DESCRIPTOR: _descriptor.FileDescriptor
 
+class SessionState(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    SESSION_STATE_UNSPECIFIED: _ClassVar[SessionState]
+    SESSION_STATE_OPEN: _ClassVar[SessionState]
+    SESSION_STATE_CLOSED: _ClassVar[SessionState]
+    SESSION_STATE_EVICTED: _ClassVar[SessionState]
+SESSION_STATE_UNSPECIFIED: SessionState
+SESSION_STATE_OPEN: SessionState
+SESSION_STATE_CLOSED: SessionState
+SESSION_STATE_EVICTED: SessionState
+
 class CreateSessionRequest(_message.Message):
     __slots__ = ("session_id", "name")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
@@ -30,7 +41,7 @@ class CloseSessionRequest(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., snapshot: _Optional[bool] = ...) -> None: ...
 
 class SessionInfo(_message.Message):
-    __slots__ = ("session_id", "name", "state", "frames_received", "frames_processed", "keyframes", "num_gaussians", "codebook_size", "last_seq", "queue_depth", "last_error", "embedding_space")
+    __slots__ = ("session_id", "name", "state", "frames_received", "frames_processed", "keyframes", "num_gaussians", "codebook_size", "last_seq", "queue_depth", "last_error", "embedding_space", "session_state", "frames_rejected", "memory_bytes", "semantic_memory_bytes", "memory_cap_bytes", "memory_capped", "created_unix_s")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     NAME_FIELD_NUMBER: _ClassVar[int]
     STATE_FIELD_NUMBER: _ClassVar[int]
@@ -43,6 +54,13 @@ class SessionInfo(_message.Message):
     QUEUE_DEPTH_FIELD_NUMBER: _ClassVar[int]
     LAST_ERROR_FIELD_NUMBER: _ClassVar[int]
     EMBEDDING_SPACE_FIELD_NUMBER: _ClassVar[int]
+    SESSION_STATE_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_REJECTED_FIELD_NUMBER: _ClassVar[int]
+    MEMORY_BYTES_FIELD_NUMBER: _ClassVar[int]
+    SEMANTIC_MEMORY_BYTES_FIELD_NUMBER: _ClassVar[int]
+    MEMORY_CAP_BYTES_FIELD_NUMBER: _ClassVar[int]
+    MEMORY_CAPPED_FIELD_NUMBER: _ClassVar[int]
+    CREATED_UNIX_S_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     name: str
     state: str
@@ -55,20 +73,27 @@ class SessionInfo(_message.Message):
     queue_depth: int
     last_error: str
     embedding_space: str
-    def __init__(self, session_id: _Optional[str] = ..., name: _Optional[str] = ..., state: _Optional[str] = ..., frames_received: _Optional[int] = ..., frames_processed: _Optional[int] = ..., keyframes: _Optional[int] = ..., num_gaussians: _Optional[int] = ..., codebook_size: _Optional[int] = ..., last_seq: _Optional[int] = ..., queue_depth: _Optional[int] = ..., last_error: _Optional[str] = ..., embedding_space: _Optional[str] = ...) -> None: ...
+    session_state: SessionState
+    frames_rejected: int
+    memory_bytes: int
+    semantic_memory_bytes: int
+    memory_cap_bytes: int
+    memory_capped: bool
+    created_unix_s: float
+    def __init__(self, session_id: _Optional[str] = ..., name: _Optional[str] = ..., state: _Optional[str] = ..., frames_received: _Optional[int] = ..., frames_processed: _Optional[int] = ..., keyframes: _Optional[int] = ..., num_gaussians: _Optional[int] = ..., codebook_size: _Optional[int] = ..., last_seq: _Optional[int] = ..., queue_depth: _Optional[int] = ..., last_error: _Optional[str] = ..., embedding_space: _Optional[str] = ..., session_state: _Optional[_Union[SessionState, str]] = ..., frames_rejected: _Optional[int] = ..., memory_bytes: _Optional[int] = ..., semantic_memory_bytes: _Optional[int] = ..., memory_cap_bytes: _Optional[int] = ..., memory_capped: _Optional[bool] = ..., created_unix_s: _Optional[float] = ...) -> None: ...
 
 class ColorImage(_message.Message):
     __slots__ = ("encoding", "data", "width", "height")
     class Encoding(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
         __slots__ = ()
         ENCODING_UNSPECIFIED: _ClassVar[ColorImage.Encoding]
-        JPEG: _ClassVar[ColorImage.Encoding]
-        PNG: _ClassVar[ColorImage.Encoding]
-        RAW_RGB8: _ClassVar[ColorImage.Encoding]
+        ENCODING_JPEG: _ClassVar[ColorImage.Encoding]
+        ENCODING_PNG: _ClassVar[ColorImage.Encoding]
+        ENCODING_RAW_RGB8: _ClassVar[ColorImage.Encoding]
     ENCODING_UNSPECIFIED: ColorImage.Encoding
-    JPEG: ColorImage.Encoding
-    PNG: ColorImage.Encoding
-    RAW_RGB8: ColorImage.Encoding
+    ENCODING_JPEG: ColorImage.Encoding
+    ENCODING_PNG: ColorImage.Encoding
+    ENCODING_RAW_RGB8: ColorImage.Encoding
     ENCODING_FIELD_NUMBER: _ClassVar[int]
     DATA_FIELD_NUMBER: _ClassVar[int]
     WIDTH_FIELD_NUMBER: _ClassVar[int]
@@ -84,13 +109,13 @@ class DepthImage(_message.Message):
     class Encoding(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
         __slots__ = ()
         ENCODING_UNSPECIFIED: _ClassVar[DepthImage.Encoding]
-        PNG16: _ClassVar[DepthImage.Encoding]
-        RAW_U16: _ClassVar[DepthImage.Encoding]
-        RAW_F32: _ClassVar[DepthImage.Encoding]
+        ENCODING_PNG16: _ClassVar[DepthImage.Encoding]
+        ENCODING_RAW_U16: _ClassVar[DepthImage.Encoding]
+        ENCODING_RAW_F32: _ClassVar[DepthImage.Encoding]
     ENCODING_UNSPECIFIED: DepthImage.Encoding
-    PNG16: DepthImage.Encoding
-    RAW_U16: DepthImage.Encoding
-    RAW_F32: DepthImage.Encoding
+    ENCODING_PNG16: DepthImage.Encoding
+    ENCODING_RAW_U16: DepthImage.Encoding
+    ENCODING_RAW_F32: DepthImage.Encoding
     ENCODING_FIELD_NUMBER: _ClassVar[int]
     DATA_FIELD_NUMBER: _ClassVar[int]
     WIDTH_FIELD_NUMBER: _ClassVar[int]
@@ -130,10 +155,10 @@ class SuppliedPerception(_message.Message):
     def __init__(self, instance_ids: _Optional[bytes] = ..., features: _Optional[bytes] = ..., num_instances: _Optional[int] = ..., dim: _Optional[int] = ..., embedding_space: _Optional[str] = ...) -> None: ...
 
 class Frame(_message.Message):
-    __slots__ = ("session_id", "seq", "timestamp", "intrinsics", "pose", "color", "depth", "perception")
+    __slots__ = ("session_id", "seq", "timestamp_s", "intrinsics", "pose", "color", "depth", "perception")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     SEQ_FIELD_NUMBER: _ClassVar[int]
-    TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
+    TIMESTAMP_S_FIELD_NUMBER: _ClassVar[int]
     INTRINSICS_FIELD_NUMBER: _ClassVar[int]
     POSE_FIELD_NUMBER: _ClassVar[int]
     COLOR_FIELD_NUMBER: _ClassVar[int]
@@ -141,26 +166,26 @@ class Frame(_message.Message):
     PERCEPTION_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     seq: int
-    timestamp: float
+    timestamp_s: float
     intrinsics: Intrinsics
     pose: _containers.RepeatedScalarFieldContainer[float]
     color: ColorImage
     depth: DepthImage
     perception: SuppliedPerception
-    def __init__(self, session_id: _Optional[str] = ..., seq: _Optional[int] = ..., timestamp: _Optional[float] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., pose: _Optional[_Iterable[float]] = ..., color: _Optional[_Union[ColorImage, _Mapping]] = ..., depth: _Optional[_Union[DepthImage, _Mapping]] = ..., perception: _Optional[_Union[SuppliedPerception, _Mapping]] = ...) -> None: ...
+    def __init__(self, session_id: _Optional[str] = ..., seq: _Optional[int] = ..., timestamp_s: _Optional[float] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., pose: _Optional[_Iterable[float]] = ..., color: _Optional[_Union[ColorImage, _Mapping]] = ..., depth: _Optional[_Union[DepthImage, _Mapping]] = ..., perception: _Optional[_Union[SuppliedPerception, _Mapping]] = ...) -> None: ...
 
 class FrameAck(_message.Message):
     __slots__ = ("seq", "status", "code", "field", "error", "keyframe", "queue_depth", "num_gaussians", "codebook_size", "frames_processed", "processing_ms", "queue_wait_ms", "durable")
     class Status(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
         __slots__ = ()
         STATUS_UNSPECIFIED: _ClassVar[FrameAck.Status]
-        APPLIED: _ClassVar[FrameAck.Status]
-        SKIPPED: _ClassVar[FrameAck.Status]
-        REJECTED: _ClassVar[FrameAck.Status]
+        STATUS_APPLIED: _ClassVar[FrameAck.Status]
+        STATUS_SKIPPED: _ClassVar[FrameAck.Status]
+        STATUS_REJECTED: _ClassVar[FrameAck.Status]
     STATUS_UNSPECIFIED: FrameAck.Status
-    APPLIED: FrameAck.Status
-    SKIPPED: FrameAck.Status
-    REJECTED: FrameAck.Status
+    STATUS_APPLIED: FrameAck.Status
+    STATUS_SKIPPED: FrameAck.Status
+    STATUS_REJECTED: FrameAck.Status
     SEQ_FIELD_NUMBER: _ClassVar[int]
     STATUS_FIELD_NUMBER: _ClassVar[int]
     CODE_FIELD_NUMBER: _ClassVar[int]

@@ -28,6 +28,11 @@ if _version_not_supported:
 class IngestStub:
     """Frame ingest and session lifecycle. Text queries, exports and snapshots are served by the
     REST API over the same sessions.
+
+    Errors: a failed call's status carries google.rpc.Status details (grpc-status-details-bin) when the
+    server knows more than the code: google.rpc.BadRequest with one field violation (the field's path,
+    e.g. "intrinsics.fx", and a description naming the value seen and what is expected) for
+    INVALID_ARGUMENT, google.rpc.QuotaFailure (the setting's name and value) for RESOURCE_EXHAUSTED.
     """
 
     def __init__(self, channel):
@@ -66,6 +71,11 @@ class IngestStub:
 class IngestServicer:
     """Frame ingest and session lifecycle. Text queries, exports and snapshots are served by the
     REST API over the same sessions.
+
+    Errors: a failed call's status carries google.rpc.Status details (grpc-status-details-bin) when the
+    server knows more than the code: google.rpc.BadRequest with one field violation (the field's path,
+    e.g. "intrinsics.fx", and a description naming the value seen and what is expected) for
+    INVALID_ARGUMENT, google.rpc.QuotaFailure (the setting's name and value) for RESOURCE_EXHAUSTED.
     """
 
     def CreateSession(self, request, context):
@@ -141,6 +151,11 @@ def add_IngestServicer_to_server(servicer, server):
 class Ingest:
     """Frame ingest and session lifecycle. Text queries, exports and snapshots are served by the
     REST API over the same sessions.
+
+    Errors: a failed call's status carries google.rpc.Status details (grpc-status-details-bin) when the
+    server knows more than the code: google.rpc.BadRequest with one field violation (the field's path,
+    e.g. "intrinsics.fx", and a description naming the value seen and what is expected) for
+    INVALID_ARGUMENT, google.rpc.QuotaFailure (the setting's name and value) for RESOURCE_EXHAUSTED.
     """
 
     @staticmethod
