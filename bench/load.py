@@ -85,15 +85,17 @@ def stream_into(session, frames, tally: Tally) -> int:
         tally.error(f"stream: {e.code().name} {e.details()}", server=e.code() in SERVER_GRPC)
         return 0
     for a in result.rejected:
-        tally.error(f"ack REJECTED seq {a.seq}: {a.error}", server=a.code in (13, 2))
+        tally.error(f"ack STATUS_REJECTED seq {a.seq}: {a.error}", server=a.code in (13, 2))
     return len(result.acks)
 
 
-async def query_clients(url: str, path: str, clients: int, deadline: float, tally: Tally, seed: int = 0):
-    """``clients`` closed-loop query clients until ``deadline``; the latencies (ms) of the successful ones."""
+async def query_clients(url: str, path: str, clients: int, deadline: float, tally: Tally, seed: int = 0,
+                        dim: int = DIM):
+    """``clients`` closed-loop query clients until ``deadline``; the latencies (ms) of the successful ones.
+    Random ``dim``-dimensional embeddings (the map's feature size)."""
     rng = np.random.default_rng(seed)
     bodies = [json.dumps({"embedding": e.tolist(), "top_k": 10}).encode()
-              for e in rng.standard_normal((64, DIM)).astype(np.float32)]
+              for e in rng.standard_normal((64, dim)).astype(np.float32)]
     headers = {"content-type": "application/json"}
     lat: list[float] = []
 

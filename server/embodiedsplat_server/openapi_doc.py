@@ -207,11 +207,30 @@ def finish(doc: dict) -> dict:
                 if body.get("schema", {}).get("$ref", "").endswith("/HTTPValidationError"):
                     del resp["content"][media]
                     resp["content"][PROBLEM] = {"schema": {"$ref": "#/components/schemas/Problem"}}
+    _link_session_routes(doc)
     metrics = doc.get("paths", {}).get("/metrics", {}).get("get")
     if metrics is not None:
         metrics["responses"]["200"]["content"] = {PROMETHEUS: {"schema": {"type": "string"}}}
         metrics["security"] = [{"bearerAuth": []}, {}]
     return doc
+
+
+def _link_session_routes(doc: dict) -> None:
+    """OpenAPI links from the session a create (and a get) answers to every route of ``{sid}``: how a
+    generator chains create -> query / render / export / snapshot / delete (schemathesis' stateful phase)."""
+    paths = doc.get("paths", {})
+    targets = {}
+    for path, item in paths.items():
+        if "{sid}" not in path:
+            continue
+        for method, op in item.items():
+            if method in ("get", "post", "delete") and op.get("operationId"):
+                targets[op["operationId"]] = {"operationId": op["operationId"],
+                                              "parameters": {"path.sid": "$response.body#/session_id"}}
+    for path, method, status in (("/v1/sessions", "post", "201"), ("/v1/sessions/{sid}", "get", "200")):
+        response = paths.get(path, {}).get(method, {}).get("responses", {}).get(status)
+        if response is not None:
+            response["links"] = {name: link for name, link in sorted(targets.items())}
 
 
 def install(app: FastAPI) -> None:

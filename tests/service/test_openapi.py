@@ -205,3 +205,16 @@ def test_viewer_and_operations_routes_answer_as_documented(server):
     r = h.get("/metrics", headers=KEY)
     check(doc, r, 200)
     assert b"# HELP" in r.content
+
+
+def test_a_created_session_links_to_every_route_of_its_id(server):
+    """OpenAPI links (what schemathesis' stateful phase and client generators follow): the session id a
+    create / get answers is the ``sid`` of every session route."""
+    _, _, doc = server
+    session_ops = {op["operationId"] for path, item in doc["paths"].items() if "{sid}" in path
+                   for method, op in item.items() if method in ("get", "post", "delete")}
+    assert len(session_ops) >= 8
+    for method, path, status in (("post", "/v1/sessions", "201"), ("get", "/v1/sessions/{sid}", "200")):
+        links = operation(doc, method, path)["responses"][status]["links"]
+        assert {link["operationId"] for link in links.values()} == session_ops
+        assert all(link["parameters"] == {"path.sid": "$response.body#/session_id"} for link in links.values())

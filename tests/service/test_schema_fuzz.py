@@ -30,7 +30,7 @@ SID = "fuzz-map"
 @pytest.fixture(scope="module")
 def fuzz_server(tmp_path_factory):
     # renders bounded so that a generated 4096 x 4096 request is refused, not rasterised for seconds
-    st = settings(tmp_path_factory.mktemp("fuzz"), max_render_pixels=64 * 64, render_memory_mb=16)
+    st = settings(tmp_path_factory.mktemp("fuzz"), max_render_pixels=64 * 64, render_memory_mb=16, max_sessions=128)
     with ServiceThread(st) as svc, Client(svc.grpc_target, svc.http_url) as c:
         s = c.create_session(SID)
         assert s.stream([small_frame(0), small_frame(1, feature=1)]).acks[0].num_gaussians > 0
@@ -83,3 +83,48 @@ def test_the_fuzzed_session_still_answers(fuzz_server):
     with httpx.Client(base_url=fuzz_server.http_url, timeout=60) as h:
         r = h.post(f"/v1/sessions/{SID}/query", json={"embedding": np.eye(8)[0].tolist()})
         assert r.status_code == 200 and r.json()["queries"][0]["top"], r.text
+
+
+STATEFUL_SCENARIOS = 30   # scenarios of at most STATEFUL_STEPS linked calls each: ~150 requests, seeded
+STATEFUL_STEPS = 6
+
+
+def test_stateful_create_stream_query_export_delete(fuzz_server):
+    """Schemathesis' stateful phase over the document's OpenAPI links: a scenario creates a session (or
+    reads one), then follows the links to the session's routes with the id the answer carried, and can
+    delete it and go on calling it. Every created session gets two frames over gRPC right after its
+    201, as a client would stream them, so the map routes work on a real map. No answer is a 5xx, every
+    answer is one the document lists."""
+    schema = schemathesis.openapi.from_url(f"{fuzz_server.http_url}/openapi.json")
+    calls: dict[tuple[str, str, int], int] = {}
+    created: list[str] = []
+    client = Client(fuzz_server.grpc_target, fuzz_server.http_url)
+
+    class Scenarios(schema.as_state_machine()):
+        def after_call(self, response, case):
+            calls[(case.method, case.operation.path, response.status_code)] = \
+                calls.get((case.method, case.operation.path, response.status_code), 0) + 1
+            if (case.method, case.operation.path, response.status_code) == ("POST", "/v1/sessions", 201):
+                sid = response.json()["session_id"]
+                created.append(sid)
+                acks = client.session(sid).stream([small_frame(0), small_frame(1, feature=1)]).acks
+                assert acks[0].num_gaussians > 0, acks
+
+        def validate_response(self, response, case, additional_checks=None, **kwargs):
+            case.validate_response(response, checks=CHECKS)
+            assert response.status_code < 500, (case.method, case.path, response.status_code, response.text[:500])
+
+    try:
+        Scenarios.run(settings=hsettings(
+            max_examples=STATEFUL_SCENARIOS, stateful_step_count=STATEFUL_STEPS, deadline=None, derandomize=True,
+            database=None, suppress_health_check=list(HealthCheck), phases=[Phase.generate]))
+    finally:
+        client.close()
+    total = sum(calls.values())
+    print(f"stateful: {total} requests, {len(created)} sessions created, "
+          f"{sorted((f'{m} {p} {s}', n) for (m, p, s), n in calls.items())}")
+    assert not [k for k in calls if k[2] >= 500], calls
+    # the links were followed: routes of a created session answered from its map, and deletes happened
+    linked_ok = {(m, p) for (m, p, s), n in calls.items() if "{sid}" in p and s in (200, 204)}
+    assert len(created) >= 3 and len(linked_ok) >= 4, (created, calls)
+    assert ("DELETE", "/v1/sessions/{sid}") in linked_ok, calls
