@@ -25,7 +25,7 @@ from .sessions import FrameResult, FrameStatus, Session, SessionManager
 from .auth import ApiKeys
 from .quotas import KeyRateLimiter, RateLimited
 from .grpc_guard import DecodeErrorInterceptor
-from .grpc_errors import abort
+from .grpc_errors import abort, rich_status
 from .grpc_reflection import enable_reflection
 from .validation import check_create
 
@@ -58,8 +58,9 @@ class ApiKeyInterceptor(grpc.aio.ServerInterceptor):
                 self.rate_limiter.admit(key)   # one token per call (a stream is one call)
                 return await continuation(details)
             except RateLimited as exc:
-                status, message, trailers = grpc.StatusCode.RESOURCE_EXHAUSTED, exc.message, \
-                    (("retry-after", exc.retry_after),)
+                status, message = grpc.StatusCode.RESOURCE_EXHAUSTED, exc.message
+                trailers = (("retry-after", exc.retry_after),
+                            *rich_status(status, message, limit=exc.limit, limit_value=exc.limit_value).trailing_metadata)
         handler = await continuation(details)
 
         async def deny_unary(request, context):

@@ -12,10 +12,10 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from google.protobuf.descriptor import FieldDescriptor
 from embodiedsplat_client import Client, encode_frame, pb
 from embodiedsplat_server.app import ServiceThread
 from embodiedsplat_server.framelog import read_log
+from google.protobuf.descriptor import FieldDescriptor
 from svc_helpers import settings
 
 DATA = Path(__file__).resolve().parents[1] / "data"

@@ -6,6 +6,8 @@ from __future__ import annotations
 import grpc
 import httpx
 import pytest
+from google.rpc import error_details_pb2
+from grpc_status import rpc_status
 from embodiedsplat_client import Client, pb
 from embodiedsplat_server.app import ServiceThread
 from embodiedsplat_server.quotas import KeyRateLimiter, RateLimited
@@ -95,6 +97,9 @@ def test_requests_per_key_rate_limit_rest_and_grpc(tmp_path):
             c1.stub.GetSession(pb.GetSessionRequest(session_id="x"), metadata=(("authorization", "Bearer k1"),))
         assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
         assert int(dict(e.value.trailing_metadata())["retry-after"]) >= 1
+        quota = error_details_pb2.QuotaFailure()   # the google.rpc detail names the setting
+        assert rpc_status.from_call(e.value).details[0].Unpack(quota)
+        assert quota.violations[0].subject == "key_requests_per_s"
         # k2 has its own bucket; a wrong key is still 401, not 429; open endpoints stay open
         assert httpx.get(f"{url}/v1/sessions", headers=auth("k2")).status_code == 200
         assert httpx.get(f"{url}/v1/sessions", headers=auth("nope")).status_code == 401

@@ -10,8 +10,8 @@
 from embodiedsplat_proto import ingest_pb2 as pb
 
 from .client import Client, Rendered, ServiceError, Session, StreamResult
-from .rpc_errors import field_violations
 from .datasets import dataset_length, iter_dataset, open_dataset
+from .rpc_errors import field_violations
 from .wire import MAX_MESSAGE_BYTES, channel_options, encode_frame, server_options
 
 __all__ = [
