@@ -21,8 +21,11 @@ from embodiedsplat_client import Client
 from embodiedsplat_server.app import ServiceThread
 from svc_helpers import D, settings, small_frame
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
+_BENCH = str(Path(__file__).resolve().parents[2] / "bench")
+sys.path.insert(0, _BENCH)
 import load  # noqa: E402  (bench/load.py: Tally, looped, stream_into, query_clients, rss_mb)
+
+sys.path.remove(_BENCH)   # bench's module names (service, render, ...) stay out of the other tests' way
 
 LOAD_S = 20.0          # the concurrent phase
 CLIENTS = 8            # query clients beside the one streaming client
