@@ -75,7 +75,10 @@ class MapConfig:
     weighted sum of those distributions. "feature-softmax": softmax(temperature * eq. 8 score), i.e. the
     class posterior of the fused feature, the rule the dense baseline uses."""
     semantic_weight_dtype: str = "float32"
-    """Storage dtype of the weight cache: "float32" or "float16" (halves the field's weight bytes)."""
+    """Storage of the weight cache: "float32", "float16" (halves the field's weight bytes) or "uint8":
+    the quantised field of :mod:`embodiedsplat.quantized` (int16 ids while the codebook holds <= 32,767
+    entries, uint8 weights that sum to 255 per Gaussian, a float16 fusion scale; with a float16 codebook
+    ~68 MB at paper scale)."""
     codebook_dtype: str = "float32"
     """Storage dtype of the codebook: "float32" or "float16"."""
 
@@ -134,9 +137,11 @@ class MapConfig:
             )
         if self.semantic_mode not in ("sparse", "dense"):
             raise ConfigError("semantic_mode", f"got {self.semantic_mode!r}, expected 'sparse' or 'dense'")
-        for name in ("semantic_weight_dtype", "codebook_dtype"):
-            if getattr(self, name) not in ("float32", "float16"):
-                raise ConfigError(name, f"got {getattr(self, name)!r}, expected 'float32' or 'float16'")
+        if self.semantic_weight_dtype not in ("float32", "float16", "uint8"):
+            raise ConfigError("semantic_weight_dtype",
+                              f"got {self.semantic_weight_dtype!r}, expected 'float32', 'float16' or 'uint8'")
+        if self.codebook_dtype not in ("float32", "float16"):
+            raise ConfigError("codebook_dtype", f"got {self.codebook_dtype!r}, expected 'float32' or 'float16'")
         try:
             torch.device(self.device)
         except (RuntimeError, TypeError) as exc:

@@ -22,9 +22,10 @@ from typing import Protocol, runtime_checkable
 
 import torch
 
-from . import _fields_numba, semantics
+from . import _fields_numba, _quantized_numba, quantized, semantics
 from .backends import resolve_backend
 from .config import MapConfig
+from .errors import SparseFieldError
 from .fusion import weighted_mean
 from .gaussians import GaussianStore
 
@@ -42,8 +43,9 @@ class SemanticField(Protocol):
         """Fuse local evidence into map rows ``gi`` [P] int64 (each at most once): ``entry`` [P] int64
         (-1 = none: row unchanged), ``wl`` / ``wg`` [P] float32 local / global confidences before fusion."""
 
-    def query(self, text: torch.Tensor) -> torch.Tensor:
-        """Cosine similarity [M, Q] (or [M] for a [D] query) with text embeddings [Q, D] (or [D])."""
+    def query(self, text: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+        """Cosine similarity [M, Q] (or [M] for a [D] query) with text embeddings [Q, D] (or [D]);
+        written into ``out`` (float32, that shape) when given."""
 
     def classify(self, classes: torch.Tensor, temperature: float, return_probs: bool = False):
         """probs [M, C], or (labels [M] int64, -1 = no semantics; confidence [M]) over C class prompts."""
@@ -63,7 +65,9 @@ class SparseField:
     """Codebook ids + weights per Gaussian (Algorithm 1), queried through the codebook (eq. 4, 7-8).
 
     Caches: ``sem_idx`` [M, L-1] int32, ``sem_w`` [M, L-1] float32/float16, sorted by weight
-    descending; a slot is live iff its weight is > 0.
+    descending; a slot is live iff its weight is > 0. With ``semantic_weight_dtype="uint8"`` the
+    quantised layout of :mod:`embodiedsplat.quantized`: int16 ids (int32 past 32,767 entries), uint8
+    weights summing to 255 per live row, and a float16 scale ``sem_scale`` [M] that fusion needs.
 
     Args:
         config: the map's settings (``cache_length``, ``semantic_weight_dtype``, ``classify_rule``).
@@ -78,10 +82,22 @@ class SparseField:
         self.config, self.codebook, self.backend = config, codebook, backend
         self.device = torch.device(device)
         S = config.cache_length - 1
-        self.caches = GaussianStore(
-            {"sem_idx": ((S,), torch.int32), "sem_w": ((S,), semantics._DTYPES[config.semantic_weight_dtype])},
-            self.device,
-        )
+        self.quantized = config.semantic_weight_dtype == "uint8"
+        if self.quantized:
+            spec = {"sem_idx": ((S,), quantized.id_dtype(len(codebook))), "sem_w": ((S,), torch.uint8),
+                    "sem_scale": ((), torch.float16)}
+        else:
+            spec = {"sem_idx": ((S,), torch.int32), "sem_w": ((S,), semantics._DTYPES[config.semantic_weight_dtype])}
+        self.caches = GaussianStore(spec, self.device)
+
+    def _widen_ids(self) -> None:
+        """Quantised caches: int16 ids become int32 once the codebook outgrows them (before ids past
+        32,766 are written)."""
+        want = quantized.id_dtype(len(self.codebook))
+        if self.quantized and self.caches.fields["sem_idx"][1] != want:
+            shape = self.caches.fields["sem_idx"][0]
+            self.caches.fields["sem_idx"] = (shape, want)
+            self.caches.data["sem_idx"] = self.caches.data["sem_idx"].to(want)
 
     def __len__(self) -> int:
         return len(self.caches)
@@ -91,22 +107,42 @@ class SparseField:
         return self.caches["sem_idx"]
 
     @property
-    def sem_w(self) -> torch.Tensor:  # [M, L-1] float
+    def sem_w(self) -> torch.Tensor:  # [M, L-1] float (uint8 when quantised)
         return self.caches["sem_w"]
+
+    @property
+    def sem_scale(self) -> torch.Tensor | None:  # [M] float16 (quantised caches only)
+        return self.caches["sem_scale"] if self.quantized else None
 
     def append(self, entry: torch.Tensor, confidence: torch.Tensor) -> None:
         n, S = int(entry.shape[0]), self.caches.fields["sem_idx"][0][0]
         if n == 0:
             return
-        sem_idx = torch.zeros((n, S), dtype=torch.int32, device=self.device)
+        self._widen_ids()
+        sem_idx = torch.zeros((n, S), dtype=self.sem_idx.dtype, device=self.device)
         sem_w = torch.zeros((n, S), dtype=self.sem_w.dtype, device=self.device)
         has = entry >= 0
-        sem_idx[:, 0] = torch.where(has, entry, 0).to(torch.int32)
+        sem_idx[:, 0] = torch.where(has, entry, 0).to(sem_idx.dtype)
+        if self.quantized:  # one live slot: all 255 of the row; U = omega * omega (raw weight x confidence)
+            sem_w[:, 0] = torch.where(has, quantized.QUANT, 0).to(torch.uint8)
+            scale = torch.where(has, confidence.float() * confidence.float(), 0.0).to(torch.float16)
+            self.caches.append(sem_idx=sem_idx, sem_w=sem_w, sem_scale=scale)
+            return
         sem_w[:, 0] = torch.where(has, confidence, 0.0).to(sem_w.dtype)  # Omega_l(i, 0) = omega(i)
         self.caches.append(sem_idx=sem_idx, sem_w=sem_w)
 
     def fuse_pairs(self, gi: torch.Tensor, entry: torch.Tensor, wl: torch.Tensor, wg: torch.Tensor) -> None:
         if gi.numel() == 0:
+            return
+        if self.quantized:
+            self._widen_ids()
+            fits = wl.dtype == wg.dtype == torch.float32
+            if resolve_backend(self.backend, self.device, fits) == "numba":
+                _quantized_numba.update_quantized_numba(self.sem_idx, self.sem_w, self.sem_scale, gi.contiguous(),
+                                                        entry.contiguous(), wl.contiguous(), wg.contiguous())
+            else:
+                quantized.fuse_torch(self.sem_idx, self.sem_w, self.sem_scale, gi, entry, wl.float(), wg.float(),
+                                     semantics.update_sparse_caches)
             return
         idx, w = self.sem_idx, self.sem_w
         fits = w.dtype == torch.float32 and wl.dtype == wg.dtype == torch.float32
@@ -121,8 +157,8 @@ class SparseField:
         idx[gi] = new_idx[:, :S]
         w[gi] = new_w[:, :S].to(w.dtype)
 
-    def query(self, text: torch.Tensor) -> torch.Tensor:
-        return semantics.codebook_similarity(self.sem_idx, self.sem_w, self.codebook.features, text)
+    def query(self, text: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+        return semantics.codebook_similarity(self.sem_idx, self.sem_w, self.codebook.features, text, out=out)
 
     def classify(self, classes: torch.Tensor, temperature: float, return_probs: bool = False):
         return semantics.classify(
@@ -140,7 +176,13 @@ class SparseField:
         return self.caches.state_dict()
 
     def load_state_dict(self, state: dict, num_gaussians: int) -> None:
-        self.caches.load_state_dict({k: state[k] for k in ("sem_idx", "sem_w")})
+        names = ("sem_idx", "sem_w", "sem_scale") if self.quantized else ("sem_idx", "sem_w")
+        if self.quantized:  # the saved id width (int16, or int32 after the codebook outgrew it)
+            ids = state["sem_idx"]
+            if ids.dtype not in (torch.int16, torch.int32):
+                raise ValueError(f"sem_idx: got {ids.dtype}, expected int16 or int32 ids in a quantised state")
+            self.caches.fields["sem_idx"] = (self.caches.fields["sem_idx"][0], ids.dtype)
+        self.caches.load_state_dict({k: state[k] for k in names})
         if len(self.caches) != num_gaussians:
             raise ValueError(f"semantic caches have {len(self.caches)} rows, the geometry {num_gaussians}")
 
@@ -202,8 +244,14 @@ class DenseField:
         out = (f @ t.T) / f.norm(dim=1, keepdim=True).clamp_min(1e-12)
         return out[:, 0] if single else out
 
-    def query(self, text: torch.Tensor) -> torch.Tensor:
-        return self._scores(text)
+    def query(self, text: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+        res = self._scores(text)
+        if out is None:
+            return res
+        if not isinstance(out, torch.Tensor) or out.shape != res.shape or out.dtype != torch.float32:
+            got = (tuple(out.shape), out.dtype) if isinstance(out, torch.Tensor) else type(out).__name__
+            raise SparseFieldError("out", f"got {got}, expected {tuple(res.shape)} float32")
+        return out.copy_(res)
 
     def classify(self, classes: torch.Tensor, temperature: float, return_probs: bool = False):
         cos = self._scores(classes)

@@ -75,8 +75,9 @@ def sparse_weighted_sum(
     """Renormalised sparse weighted sum of table rows, per Gaussian (eq. 4 / eq. 8).
 
     Args:
-        idx: [M, S] int32 (or int64) codebook ids; ids of dead slots are ignored (any value).
-        w: [M, S] float32 or float16 raw weights; slot j of row i is live iff ``w[i, j] > 0``.
+        idx: [M, S] int32 (or int64, int16) codebook ids; ids of dead slots are ignored (any value).
+        w: [M, S] float32 or float16 raw weights, or uint8 quantised ones (:mod:`embodiedsplat.quantized`);
+            slot j of row i is live iff ``w[i, j] > 0``.
         table: [K, Q] float per-codebook-entry values (used as float32).
         out: optional [M, Q] (or [R, Q]) float32 tensor on the same device to write into (returned).
         row_ids: optional [R] int64 rows of ``idx`` to evaluate (any order), without copying them;
@@ -256,10 +257,11 @@ def _check_inputs(idx, w, table) -> tuple[torch.Tensor, torch.Tensor, torch.Tens
             raise SparseFieldError(name, f"got {type(t).__name__}, expected a torch.Tensor")
         if t.dim() != 2:
             raise SparseFieldError(name, f"got shape {tuple(t.shape)}, expected 2-D")
-    if idx.dtype not in (torch.int32, torch.int64):
-        raise SparseFieldError("idx", f"got dtype {idx.dtype}, expected torch.int32 or torch.int64")
-    if not w.dtype.is_floating_point:
-        raise SparseFieldError("w", f"got dtype {w.dtype}, expected torch.float32 or torch.float16")
+    if idx.dtype not in (torch.int16, torch.int32, torch.int64):
+        raise SparseFieldError("idx", f"got dtype {idx.dtype}, expected torch.int16, torch.int32 or torch.int64")
+    if not (w.dtype.is_floating_point or w.dtype == torch.uint8):
+        raise SparseFieldError("w", f"got dtype {w.dtype}, expected torch.float32, torch.float16 or torch.uint8 "
+                                    "(quantised weights)")
     if not table.dtype.is_floating_point:
         raise SparseFieldError("table", f"got dtype {table.dtype}, expected a floating dtype")
     if tuple(w.shape) != tuple(idx.shape):
@@ -268,7 +270,7 @@ def _check_inputs(idx, w, table) -> tuple[torch.Tensor, torch.Tensor, torch.Tens
         raise SparseFieldError(
             "table", f"devices differ: idx {idx.device}, w {w.device}, table {table.device}; expected one device"
         )
-    if w.dtype not in (torch.float32, torch.float16):
+    if w.dtype not in (torch.float32, torch.float16, torch.uint8):
         w = w.float()
     table = table.detach().to(torch.float32).contiguous()  # [K, Q], small
     return idx.detach(), w.detach(), table
@@ -442,8 +444,8 @@ def _weight(x):  # pragma: no cover - replaced by the numba overload below
 
 @overload(_weight, inline="always")
 def _weight_impl(x):
-    """Weight as float32: a cast for float arrays, a binary16 decode for raw uint16 bits."""
-    if isinstance(x, types.Float):
+    """Weight as float32: a cast for float and uint8 (quantised) arrays, a binary16 decode for raw uint16 bits."""
+    if isinstance(x, types.Float) or (isinstance(x, types.Integer) and x.bitwidth == 8 and not x.signed):
         return lambda x: np.float32(x)
     if isinstance(x, types.Integer) and x.bitwidth == 16 and not x.signed:
         if _NATIVE_HALF:
@@ -641,3 +643,66 @@ def _nb_select(idx, w, table, q, thr, ids, start, stop, rows_out, cols_out, vals
     for c in range(q):
         n_pos[c] += pos[c]
     return stopped, n, nbad[0]
+
+
+# --------------------------------------------------------------------------------------------
+# float16 codebook x float32 queries (eq. 7 without a [K, D] float32 copy)
+# --------------------------------------------------------------------------------------------
+
+_HALF_BLOCK = 32
+"""Codebook rows per work item of :func:`_nb_half_matmul_t` (decoded once into a float32 scratch)."""
+
+
+@njit(parallel=True, fastmath=True, cache=True, nogil=True)
+def _nb_half_matmul_t(cb_bits, t, out):  # pragma: no cover - compiled
+    """cb_bits [K, D] uint16 (binary16 bits), t [QP, D] f32 (QP a multiple of 4, zero padded)
+    -> out [K, QP] f32 = C @ t^T in float32 sums.
+
+    Every column goes through the same 4-column loop (hence the padding), so a column's values do
+    not depend on the batch it came in."""
+    k, d = cb_bits.shape
+    qp = t.shape[0]
+    for b in prange((k + _HALF_BLOCK - 1) // _HALF_BLOCK):
+        r0 = b * _HALF_BLOCK
+        r1 = min(k, r0 + _HALF_BLOCK)
+        rows = np.empty((r1 - r0, d), dtype=np.float32)
+        for r in range(r0, r1):
+            for c in range(d):
+                rows[r - r0, c] = _weight(cb_bits[r, c])
+        for j in range(0, qp, 4):
+            for r in range(r0, r1):
+                a0 = np.float32(0.0)
+                a1 = np.float32(0.0)
+                a2 = np.float32(0.0)
+                a3 = np.float32(0.0)
+                for c in range(d):
+                    x = rows[r - r0, c]
+                    a0 += x * t[j, c]
+                    a1 += x * t[j + 1, c]
+                    a2 += x * t[j + 2, c]
+                    a3 += x * t[j + 3, c]
+                out[r, j] = a0
+                out[r, j + 1] = a1
+                out[r, j + 2] = a2
+                out[r, j + 3] = a3
+
+
+def half_matmul_t(codebook: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
+    """``codebook`` [K, D] float16 CPU @ ``text`` [Q, D] float32 CPU ^T -> [K, Q] float32.
+
+    What ``codebook.float() @ text.T`` gives (float32 sums; the order of the D-long sums differs),
+    without the per-call [K, D] float32 copy of the codebook (26.7 MB at K = 8.7K, D = 768)."""
+    if codebook.dtype != torch.float16 or codebook.ndim != 2 or codebook.device.type != "cpu":
+        raise SparseFieldError("codebook", f"got {codebook.dtype} {tuple(codebook.shape)} on {codebook.device}, "
+                                           "expected a [K, D] float16 CPU tensor")
+    if text.ndim != 2 or text.shape[1] != codebook.shape[1] or text.device.type != "cpu":
+        raise SparseFieldError("text", f"got {tuple(text.shape)} on {text.device}, expected [Q, {codebook.shape[1]}] on CPU")
+    k, q = int(codebook.shape[0]), int(text.shape[0])
+    qp = -(-q // 4) * 4
+    if k == 0 or q == 0 or codebook.shape[1] == 0:
+        return torch.zeros((k, q), dtype=torch.float32)
+    padded = np.zeros((qp, codebook.shape[1]), dtype=np.float32)  # [QP, D]: every column in a 4-group
+    padded[:q] = text.float().numpy()
+    out = np.empty((k, qp), dtype=np.float32)
+    _nb_half_matmul_t(np.ascontiguousarray(codebook.numpy()).view(np.uint16), padded, out)
+    return torch.from_numpy(out[:, :q] if qp == q else np.ascontiguousarray(out[:, :q]))

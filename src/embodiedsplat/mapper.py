@@ -253,14 +253,19 @@ class OnlineMapper:
         if self.codebook.dim is None:
             raise EmbeddingSpaceError(f"{what}: the map has no semantic features yet (no frame carried perception)")
 
-    def query(self, text_embeddings: torch.Tensor) -> torch.Tensor:
+    def query(self, text_embeddings: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
         """Per-Gaussian cosine similarity with unit text embeddings [Q, D] (or [D]) -> [M, Q] (or [M]).
 
         Sparse mode: the codebook-based similarity (eq. 7-8); dense mode: the cosine with each
-        Gaussian's fused feature (eq. 3). Gaussians without semantics score 0.
+        Gaussian's fused feature (eq. 3). Gaussians without semantics score 0. ``out``: an optional
+        float32 tensor of the result's shape on the map's device, written and returned (a caller
+        that queries often reuses it instead of a fresh [M, Q] allocation; SparseFieldError if
+        its shape or dtype is wrong).
         """
         self._require_semantics("query")
-        return self.fields[-1].query(text_embeddings)
+        if out is None:  # a field written before ``out`` existed takes the text only
+            return self.fields[-1].query(text_embeddings)
+        return self.fields[-1].query(text_embeddings, out=out)
 
     def classify(self, class_embeddings: torch.Tensor, return_probs: bool = False, temperature: float | None = None):
         """Class probabilities over C class prompts [C, D] (see :func:`semantics.classify`).

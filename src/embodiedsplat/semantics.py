@@ -119,19 +119,31 @@ def entry_similarity(codebook: torch.Tensor, text: torch.Tensor) -> torch.Tensor
     """Eq. 7: cos(t, C_k) of every codebook entry ``codebook`` [K, D] (unit rows) with the normalised
     ``text`` [Q, D] -> [K, Q] float32 (the table eq. 8 sums; ``text`` [D] is one column)."""
     t, _ = _as_queries(text, codebook.shape[1], codebook.device)
+    if codebook.dtype == torch.float16 and codebook.device.type == "cpu":
+        return kernels.half_matmul_t(codebook, t)  # no [K, D] float32 copy per call
     return codebook.float() @ t.T
 
 
 def codebook_similarity(
-    sem_idx: torch.Tensor, sem_w: torch.Tensor, codebook: torch.Tensor, text: torch.Tensor
+    sem_idx: torch.Tensor, sem_w: torch.Tensor, codebook: torch.Tensor, text: torch.Tensor,
+    out: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Eq. 7-8: cos(t, C_k) for all K entries (O(KD)), then a sparse weighted sum (O(M(L-1))).
 
     text [Q, D] or [D] -> [M, Q] (or [M]) float32. Never materialises [M, L, Q] nor [M, D].
+    ``out``: an optional float32 buffer of the result's shape ([M, Q], or [M] for a [D] text) on the
+    map's device, written and returned (a caller that queries often skips a fresh [M, Q] allocation).
     """
+    single = torch.as_tensor(text).ndim == 1
     entry = entry_similarity(codebook, text)  # [K, Q]
-    out = kernels.sparse_weighted_sum(sem_idx, sem_w, entry)
-    return out[:, 0] if torch.as_tensor(text).ndim == 1 else out
+    if out is not None:
+        if not isinstance(out, torch.Tensor) or out.ndim != (1 if single else 2):
+            got = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
+            raise kernels.SparseFieldError("out", f"got {got}, expected [M] for a [D] text or [M, Q] for [Q, D]")
+        kernels.sparse_weighted_sum(sem_idx, sem_w, entry, out=out[:, None] if single else out)
+        return out
+    res = kernels.sparse_weighted_sum(sem_idx, sem_w, entry)
+    return res[:, 0] if single else res
 
 
 def dense_similarity(sem_idx: torch.Tensor, sem_w: torch.Tensor, codebook: torch.Tensor, text: torch.Tensor) -> torch.Tensor:

@@ -45,7 +45,7 @@ class EntryIndex:
             if not isinstance(t, torch.Tensor) or t.ndim != 2 or t.device.type != "cpu":
                 got = (tuple(t.shape), str(t.device)) if isinstance(t, torch.Tensor) else type(t).__name__
                 raise SearchError(name, f"got {got}, expected a [M, S] CPU torch.Tensor")
-        if sem_w.shape != sem_idx.shape or sem_idx.dtype not in (torch.int32, torch.int64):
+        if sem_w.shape != sem_idx.shape or sem_idx.dtype not in (torch.int16, torch.int32, torch.int64):
             raise SearchError("sem_w", f"sem_idx {tuple(sem_idx.shape)} {sem_idx.dtype} and sem_w {tuple(sem_w.shape)}: "
                               f"expected [M, S] integer ids and [M, S] weights alike")
         live = (sem_w > 0).numpy()

@@ -12,8 +12,8 @@ the engine's own (``OnlineMapper.query``, the same bits); only how the best rows
   a different answer.
 * elsewhere (dense mode, GPU, a map without codebook): ``query(emb)`` then :func:`.select.select_top`.
 
-:class:`SearchCache` holds what is derived from one map revision (the float32 codebook, the entry
-index) and the policy of when an index is worth building.
+:class:`SearchCache` holds what is derived from one map revision (the codebook as eq. 7 reads it:
+float32, or the map's own float16 tensor, no copy; the entry index) and the policy of when an index is worth building.
 """
 
 from __future__ import annotations
@@ -72,8 +72,8 @@ class TopK(NamedTuple):
 class SearchCache:
     """Derived search data of one map, valid for one map revision, and the index policy.
 
-    Keyed by ``(revision, M, K)``: a new key drops everything derived before. The float32 codebook
-    copy is made at the first search of a revision, the entry index at its second (a map that
+    Keyed by ``(revision, M, K)``: a new key drops everything derived before. A float32 codebook
+    copy (only for codebooks neither float32 nor float16) is made at the first search of a revision, the entry index at its second (a map that
     changes between every search, as during fast ingest, never pays for an index). An index that
     pruned nothing in ``INDEX_EVIDENCE`` searches is dropped and not rebuilt for ``INDEX_PAUSE``
     revisions. Not thread-safe: one caller at a time (the one that holds the map still).
@@ -82,7 +82,8 @@ class SearchCache:
     def __init__(self) -> None:
         self.key: tuple | None = None
         self.index: EntryIndex | None = None
-        self.codebook: torch.Tensor | None = None   # [K, D] float32 (the map's own tensor when float32)
+        self.codebook: torch.Tensor | None = None   # [K, D] float32 or float16 (the map's own tensor unless
+                                                    # it was another dtype or not contiguous)
         self._copied = False
         self._uses = self._prunes = 0               # searches the current index served / pruned
         self._pause = 0                             # map revisions left without an index
@@ -106,7 +107,8 @@ class SearchCache:
         if self.key != key:
             self._wanted = self._pause == 0
             self._pause = max(0, self._pause - 1)
-            codebook = g.codebook.float().contiguous()
+            # float16 on CPU stays as it is: eq. 7 reads it without a copy (kernels.half_matmul_t)
+            codebook = g.codebook.contiguous() if g.codebook.dtype == torch.float16 else g.codebook.float().contiguous()
             self.key, self.index, self.codebook = key, None, codebook
             self._copied = codebook.data_ptr() != g.codebook.data_ptr()
         elif self._wanted and use_index:  # the same map as the last search: worth an index now

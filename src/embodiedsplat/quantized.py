@@ -1,0 +1,109 @@
+"""Quantised sparse coefficient field (``MapConfig(semantic_weight_dtype="uint8")``).
+
+A Gaussian's L-1 slots are stored as
+
+* ``sem_idx`` [M, S] int16 codebook ids while the codebook holds at most :data:`INT16_IDS` entries
+  (int32 once it grows past that: :func:`id_dtype`);
+* ``sem_w`` [M, S] uint8 weights of the live slots **normalised to sum to exactly** :data:`QUANT`
+  (255) per row, sorted descending like Algorithm 1's caches (0 = dead slot). Queries divide by
+  the row sum as for raw weights, so eq. 4 / eq. 8 read them unchanged; the weights that reach a
+  score are ``q_j / 255`` exactly;
+* ``sem_scale`` [M] float16, U = (sum of the row's raw Algorithm 1 weights) x (the Gaussian's
+  confidence omega_g). Algorithm 1 compares raw weights with the new entry's, so fusion needs the
+  row's scale; in the U form it stays O(1): Algorithm 1 leaves ``w_j * omega_g`` of every carried
+  slot unchanged and inserts the new entry at ``omega_l ** 2`` (line 3-4 with eq. 2b's
+  omega_g' = omega_g + omega_l), while a fusion without instance evidence scales it by
+  omega_g' / omega_g.
+
+Rounding (:func:`quantize_weights`): largest remainder (ties: lower slot first), so a slot's
+quantised weight is within 1/255 of its exact share and the row stays non-increasing; a slot whose
+share rounds to 0 dies (weight 0, id 0, as Algorithm 1 prunes), which moves the score by < 1/255 of
+the spread of its row's similarities. :func:`quantize_weights` is the torch
+reference (any device, the CUDA path); ``_quantized_numba`` computes the same bits on CPU.
+
+Score error: with exact shares p_j and quantised shares q_j / 255 (both sum to 1) and per-entry
+similarities e_j, the error of a row is sum_j (q_j / 255 - p_j) e_j, so
+|error| <= (sum_j |q_j / 255 - p_j|) / 2 * (max_j e_j - min_j e_j) over its live slots, with
+every |q_j - 255 p_j| < 1. On maps of a few objects per
+Gaussian the spread of e_j is small and the error is ~1e-4 (``bench/memory.py`` measures it;
+``tests/test_quantized.py`` checks the bound on random rows against float64).
+"""
+
+from __future__ import annotations
+
+import torch
+
+QUANT = 255
+"""A live row's uint8 weights sum to exactly this."""
+
+INT16_IDS = 32767
+"""Codebooks of up to this many entries keep int16 ids (ids 0..32766); larger ones use int32."""
+
+
+def id_dtype(num_entries: int) -> torch.dtype:
+    """The id dtype of a quantised field whose codebook holds ``num_entries`` entries."""
+    return torch.int16 if int(num_entries) <= INT16_IDS else torch.int32
+
+
+def _column_sum(x: torch.Tensor) -> torch.Tensor:
+    """[P, S] -> [P, 1], summed left to right (the order of the numba kernel, so the bits agree)."""
+    total = x[:, :1].clone()
+    for j in range(1, x.shape[1]):
+        total += x[:, j : j + 1]
+    return total
+
+
+def quantize_weights(w: torch.Tensor) -> torch.Tensor:
+    """[P, S] float32 raw weights (>= 0, each row sorted descending; 0 = dead) -> [P, S] uint8.
+
+    Largest remainder: ``floor(255 w_j / sum w)`` plus one for the slots with the largest fractional
+    parts (ties: lower slot first) until the row sums to exactly QUANT. Each slot is within 1/255 of
+    its share, the row stays non-increasing; a slot whose share rounds to 0 is dead (weight 0).
+    Rows without a live slot are 0.
+    """
+    w = w.float()
+    s = w.shape[1]
+    live = w > 0
+    total = _column_sum(w)
+    share = torch.where(live, (w * QUANT) / torch.where(total > 0, total, 1.0), 0.0)  # [P, S] in [0, 255]
+    low = share.floor()
+    rem = QUANT - _column_sum(low)                                                  # [P, 1] in [0, S)
+    frac = torch.where(live, share - low, -1.0)                                     # dead slots last
+    order = torch.argsort(frac, dim=1, descending=True, stable=True)                # ties: lower slot first
+    rank = torch.empty_like(order)
+    rank.scatter_(1, order, torch.arange(s, device=w.device).expand_as(order).contiguous())
+    q = low + (live & (rank < rem)).float()
+    return torch.where(total > 0, q, 0.0).to(torch.uint8)
+
+
+def dequantize(q: torch.Tensor, scale: torch.Tensor, confidence: torch.Tensor) -> torch.Tensor:
+    """Raw Algorithm 1 weights [P, S] float32 of quantised rows: ``q / 255 * U / omega_g``.
+
+    ``q`` [P, S] uint8, ``scale`` [P] float16/32 U, ``confidence`` [P] float32 omega_g (> 0)."""
+    step = (scale.float() / confidence.float()) / QUANT
+    return q.float() * step[:, None]
+
+
+def fuse_torch(idx: torch.Tensor, q: torch.Tensor, scale: torch.Tensor, gi: torch.Tensor, entry: torch.Tensor,
+               wl: torch.Tensor, wg: torch.Tensor, update) -> None:
+    """Algorithm 1 on quantised rows ``gi`` [P] (torch reference, in place).
+
+    ``idx`` [M, S] int16/int32, ``q`` [M, S] uint8, ``scale`` [M] float16 (the field's tensors),
+    ``entry`` [P] int64 (-1 = no instance), ``wl`` / ``wg`` [P] float32 confidences before eq. 2b;
+    ``update`` is :func:`embodiedsplat.semantics.update_sparse_caches`.
+    """
+    P, S = gi.numel(), idx.shape[1]
+    u = scale[gi].float()
+    den = wl + wg
+    w = dequantize(q[gi], u, wg)                                                    # [P, S] raw weights
+    zeros = torch.zeros((P, 1), device=idx.device)
+    g_idx = torch.cat([idx[gi].to(torch.int64), zeros.long()], 1)
+    new_idx, new_w = update(g_idx, torch.cat([w, zeros], 1), wg, entry, wl, wl)
+    new_w = new_w[:, :S]
+    has = entry >= 0
+    u_new = torch.where(has, _column_sum(new_w)[:, 0] * den, u * (den / wg))
+    q_new = torch.where(has[:, None], quantize_weights(new_w), q[gi])
+    new_idx = torch.where(q_new > 0, new_idx[:, :S], 0)                            # rounded to 0: dead, id 0
+    idx[gi] = torch.where(has[:, None], new_idx, g_idx[:, :S]).to(idx.dtype)
+    q[gi] = q_new
+    scale[gi] = u_new.to(scale.dtype)
