@@ -1,0 +1,186 @@
+"""The quantised sparse field (semantic_weight_dtype="uint8"): rounding, fusion, queries, state."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from embodiedsplat import MapConfig, OnlineMapper, kernels, quantized, semantics
+from embodiedsplat._quantized_numba import quantize_weights_numba, update_quantized_numba
+from embodiedsplat.errors import SparseFieldError
+from embodiedsplat.fields import SparseField
+
+
+def _random_caches(m: int, s: int, gen: torch.Generator) -> torch.Tensor:
+    """[m, s] float32 raw weights sorted descending, some dead slots, a wide dynamic range."""
+    w = torch.rand((m, s), generator=gen, dtype=torch.float64) ** 6 + 1e-7
+    dead = torch.rand((m, s), generator=gen) < 0.25
+    w = torch.where(dead, 0.0, w)
+    w[: m // 50] = 0.0                                            # rows without semantics
+    return w.sort(1, descending=True).values.float()
+
+
+def test_quantised_rows_sum_to_255_and_stay_within_one_step_of_their_share():
+    gen = torch.Generator().manual_seed(0)
+    w = _random_caches(20_000, 5, gen)
+    q = quantized.quantize_weights(w)
+    live_rows = (w > 0).any(1)
+    sums = q.int().sum(1)
+    assert bool((sums[live_rows] == 255).all()) and bool((sums[~live_rows] == 0).all())
+    share = 255 * w.double() / w.double().sum(1, keepdim=True).clamp_min(1e-300)   # float64 reference
+    assert float((q.double() - share).abs().max()) < 1.0
+    assert bool((q[:, :-1] >= q[:, 1:]).all())                     # still sorted descending
+    assert bool((q[w == 0] == 0).all())                            # dead stays dead
+    assert torch.equal(quantize_weights_numba(w), q)               # numba kernel: the same bits
+
+
+def test_score_error_is_within_the_row_bound_and_2e_3_on_random_unit_features():
+    gen = torch.Generator().manual_seed(1)
+    m, s, k, d = 50_000, 5, 2_000, 768
+    w = _random_caches(m, s, gen)
+    idx = torch.randint(0, k, (m, s), generator=gen, dtype=torch.int32)
+    codebook = torch.nn.functional.normalize(torch.randn((k, d), generator=gen, dtype=torch.float64), dim=1)
+    text = torch.nn.functional.normalize(torch.randn((4, d), generator=gen, dtype=torch.float64), dim=1)
+    e = codebook @ text.T                                          # [K, 4] float64
+    share = w.double() / w.double().sum(1, keepdim=True).clamp_min(1e-300)
+    exact = torch.einsum("ms,msq->mq", share, e[idx.long()])       # float64 reference scores
+    q = quantized.quantize_weights(w)
+    got = kernels.sparse_weighted_sum(idx.to(torch.int16), q, e.float())
+    err = (got.double() - exact).abs()
+    live = w > 0
+    spread = torch.where(live[:, :, None], e[idx.long()], float("nan"))
+    rng = (spread.nan_to_num(-2).amax(1) - spread.nan_to_num(2).amin(1)).clamp_min(0)   # [M, 4]
+    bound = (q.double() / 255 - share).abs().sum(1, keepdim=True) / 2 * rng + 1e-6
+    assert bool((err <= bound).all())
+    assert float(err.max()) <= 2e-3
+
+
+def test_quantised_fusion_numba_and_torch_agree_bit_for_bit_and_follow_algorithm_1():
+    gen = torch.Generator().manual_seed(2)
+    m, s, k, p = 4_000, 5, 300, 3_000
+    w = _random_caches(m, s, gen)
+    conf = 0.05 + torch.rand(m, generator=gen)                     # omega_g
+    q0 = quantized.quantize_weights(w)
+    idx0 = torch.where(q0 > 0, torch.randint(0, k, (m, s), generator=gen), 0).to(torch.int16)
+    scale0 = (w.sum(1) * conf).half()                              # U = T * omega_g
+    gi = torch.randperm(m, generator=gen)[:p]
+    entry = torch.where(torch.rand(p, generator=gen) < 0.2, -1, torch.randint(0, k, (p,), generator=gen))
+    wl = 0.05 + 0.95 * torch.rand(p, generator=gen)
+    wg = conf[gi].clone()
+    a = [t.clone() for t in (idx0, q0, scale0)]
+    b = [t.clone() for t in (idx0, q0, scale0)]
+    update_quantized_numba(*a, gi, entry, wl, wg)
+    quantized.fuse_torch(*b, gi, entry, wl, wg, semantics.update_sparse_caches)
+    for x, y in zip(a, b, strict=True):
+        assert torch.equal(x, y)
+    # against float Algorithm 1 on the dequantised caches: the same ids where the weights are not
+    # near-tied, weights within one step of the float shares
+    raw = quantized.dequantize(q0[gi], scale0[gi], wg)
+    zeros = torch.zeros((p, 1))
+    ref_idx, ref_w = semantics.update_sparse_caches(torch.cat([idx0[gi].long(), zeros.long()], 1),
+                                                    torch.cat([raw, zeros], 1), wg, entry, wl, wl)
+    ref_share = ref_w[:, :s].double() / ref_w[:, :s].double().sum(1, keepdim=True).clamp_min(1e-300)
+    has = entry >= 0
+    got_q = a[1][gi]
+    assert float((got_q[has].double() - 255 * ref_share[has]).abs().max()) < 1.0
+    alive = got_q > 0
+    assert bool((a[0][gi][has & alive.any(1)][alive[has & alive.any(1)]].long()
+                 == ref_idx[:, :s][has & alive.any(1)][alive[has & alive.any(1)]]).float().mean() > 0.999)
+    assert torch.equal(a[1][gi][~has], q0[gi][~has])              # no instance: weights unchanged, U grows
+    grown = (scale0[gi].float() * ((wl + wg) / wg)).half()        # U * omega_g' / omega_g
+    assert torch.equal(a[2][gi][~has], grown[~has])
+
+
+@pytest.fixture(scope="module")
+def scene_frames(tmp_path_factory):
+    from embodiedsplat.datasets import ScanNetDataset
+    from embodiedsplat.synthetic import SceneSpec, generate_scene
+    from embodiedsplat.synthetic.perception import Faults, SimulatedPerception
+
+    g = generate_scene(tmp_path_factory.mktemp("scene") / "s", SceneSpec(seed=3, n_frames=10))
+    perception = SimulatedPerception(g.root, Faults(), seed=0, device="cpu")
+    return [perception.process(f) for f in ScanNetDataset(g.root)], perception
+
+
+def test_a_quantised_map_scores_and_labels_like_the_float32_map(scene_frames):
+    frames, perception = scene_frames
+    maps = {}
+    for dtype in ("float32", "uint8"):
+        maps[dtype] = OnlineMapper(MapConfig(semantic_weight_dtype=dtype, keyframe_distance=0.01))
+        for f in frames:
+            maps[dtype].add_frame(f)
+    ref, qm = maps["float32"], maps["uint8"]
+    assert len(ref) == len(qm) and qm.sparse.sem_idx.dtype == torch.int16 and qm.sparse.sem_w.dtype == torch.uint8
+    assert torch.equal(ref.gaussians().means, qm.gaussians().means)   # semantics never move geometry
+    texts = perception.encode_text(["a chair", "a table", "a wall", "the floor", "a lamp", "a bed"])
+    assert float((ref.query(texts) - qm.query(texts)).abs().max()) <= 2e-3
+    classes = torch.nn.functional.normalize(torch.randn((20, texts.shape[1]), generator=torch.Generator().manual_seed(0)), dim=1)
+    classes[:6] = texts
+    la, _ = ref.classify(classes)
+    lb, _ = qm.classify(classes)
+    assert float((la == lb).float().mean()) >= 0.999
+    sums = qm.sparse.sem_w.int().sum(1)
+    assert bool(((sums == 255) | (sums == 0)).all())
+    mem = qm.stats()["memory"]
+    assert mem["sparse_field_bytes"] == len(qm) * 5 * (2 + 1) and mem["sparse_scale_bytes"] == len(qm) * 2
+
+
+def test_a_quantised_state_round_trips_and_top_k_matches_query(scene_frames):
+    frames, perception = scene_frames
+    mapper = OnlineMapper(MapConfig(semantic_weight_dtype="uint8", codebook_dtype="float16", keyframe_distance=0.01))
+    for f in frames[:5]:
+        mapper.add_frame(f)
+    back = OnlineMapper.from_state_dict(mapper.state_dict())
+    for name in ("sem_idx", "sem_w", "sem_scale"):
+        assert torch.equal(getattr(back.sparse, name), getattr(mapper.sparse, name))
+    for f in frames[5:]:                                               # both go on fusing alike
+        mapper.add_frame(f)
+        back.add_frame(f)
+    assert torch.equal(back.sparse.sem_w, mapper.sparse.sem_w) and torch.equal(back.sparse.sem_scale, mapper.sparse.sem_scale)
+    texts = perception.encode_text(["a chair", "a table"])
+    scores = mapper.query(texts)
+    hit = mapper.top_k(texts, k=50)
+    for c in range(2):  # ranking: score descending, then id ascending
+        order = sorted(range(len(mapper)), key=lambda i: (-float(scores[i, c]), i))[:50]
+        assert hit.rows[c].tolist() == order
+
+
+def test_ids_widen_to_int32_when_the_codebook_outgrows_int16():
+    cfg = MapConfig(semantic_weight_dtype="uint8")
+    book = semantics.Codebook("cpu")
+    field = SparseField(cfg, book, "cpu")
+    book.append(torch.randn(quantized.INT16_IDS, 4))
+    field.append(torch.tensor([0, quantized.INT16_IDS - 1, -1]), torch.tensor([0.5, 0.7, 0.9]))
+    assert field.sem_idx.dtype == torch.int16
+    book.append(torch.randn(2, 4))                                    # ids 32767, 32768 now exist
+    field.fuse_pairs(torch.tensor([0]), torch.tensor([quantized.INT16_IDS + 1]), torch.tensor([0.8]), torch.tensor([0.5]))
+    assert field.sem_idx.dtype == torch.int32
+    assert field.sem_idx[0].tolist()[:2] in ([quantized.INT16_IDS + 1, 0], [0, quantized.INT16_IDS + 1])
+    assert field.sem_idx[1, 0] == quantized.INT16_IDS - 1 and field.sem_w[2].sum() == 0
+
+
+def test_query_out_writes_into_the_callers_buffer_and_checks_it(scene_frames):
+    frames, perception = scene_frames
+    mapper = OnlineMapper(MapConfig(keyframe_distance=0.01))
+    for f in frames[:3]:
+        mapper.add_frame(f)
+    texts = perception.encode_text(["a chair", "a table", "a lamp"])
+    buf = torch.full((len(mapper), 3), float("nan"))
+    assert mapper.query(texts, out=buf) is buf and torch.equal(buf, mapper.query(texts))
+    one = torch.empty(len(mapper))
+    assert torch.equal(mapper.query(texts[1], out=one), mapper.query(texts[1]))
+    with pytest.raises(SparseFieldError):
+        mapper.query(texts, out=torch.empty((len(mapper), 2)))
+    with pytest.raises(SparseFieldError):
+        mapper.query(texts, out=torch.empty((len(mapper), 3), dtype=torch.float64))
+
+
+def test_half_codebook_similarity_matches_float64_and_does_not_depend_on_the_batch():
+    gen = torch.Generator().manual_seed(4)
+    cb = torch.nn.functional.normalize(torch.randn((1_000, 384), generator=gen), dim=1).half()
+    t = torch.nn.functional.normalize(torch.randn((7, 384), generator=gen), dim=1)
+    got = kernels.half_matmul_t(cb, t)
+    ref = cb.double() @ t.double().T
+    assert float((got.double() - ref).abs().max()) < 1e-5
+    for c in range(7):
+        assert torch.equal(kernels.half_matmul_t(cb, t[c : c + 1])[:, 0], got[:, c])
