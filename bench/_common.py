@@ -119,3 +119,82 @@ def synthetic_field(m: int, k: int, d: int, cache_length: int, seed: int = 0):
     w = torch.where(live, w * 3.0, 0.0)  # raw accumulated confidences, not renormalised
     idx = torch.where(live, torch.randint(0, k, (m, s), generator=gen, dtype=torch.int32), 0).to(torch.int32)
     return codebook, idx.contiguous(), w.contiguous()
+
+
+def fused_field(m: int, k: int, d: int, cache_length: int, rounds: int = 8, seed: int = 0, quantized: bool = False):
+    """A map's semantics as Algorithm 1 builds them: objects seen from several keyframes, fused.
+
+    ``k`` codebook entries are the instance features of ``k // 29`` objects seen in ~29 keyframes
+    each (unit rows at cosine ~0.8 to their object's feature). Each of the ``m`` Gaussians belongs
+    to one object; it is appended with one observation and then fused in ``rounds`` rounds, each
+    seeing 60% of the Gaussians: 75% with an instance of their object, 5% of another object (mask
+    boundaries), 20% without instance; local confidences uniform in [0.05, 1]. Fusion is the
+    engine's own Algorithm 1 kernel (float32, or the quantised one with ``quantized``).
+
+    Returns ``(codebook [K, D] float32, idx [M, S] int32 (int16 when quantized), w [M, S] float32
+    (uint8), confidence [M] float32 (omega_g after eq. 2b), scale [M] float16 or None, objects,
+    object_features [n_obj, D])``.
+    """
+    from embodiedsplat import _fields_numba, _quantized_numba
+
+    s = cache_length - 1
+    gen = torch.Generator().manual_seed(seed)
+    n_obj = max(1, k // 29)
+    obj_feat = torch.nn.functional.normalize(torch.randn((n_obj, d), generator=gen), dim=1)
+    owner = torch.arange(k) % n_obj                                      # entry -> object
+    noise = torch.nn.functional.normalize(torch.randn((k, d), generator=gen), dim=1)
+    codebook = torch.nn.functional.normalize(obj_feat[owner] + 0.75 * noise, dim=1)
+    per_obj = torch.bincount(owner, minlength=n_obj)                     # entries per object
+
+    def entry_of(objs: torch.Tensor) -> torch.Tensor:                   # a random keyframe's entry of each object
+        pick = (torch.rand(objs.shape[0], generator=gen) * per_obj[objs]).long()
+        return objs + n_obj * pick
+
+    obj = torch.randint(0, n_obj, (m,), generator=gen)
+    conf = 0.05 + 0.95 * torch.rand(m, generator=gen)
+    first = torch.where(torch.rand(m, generator=gen) < 0.9, entry_of(obj), -1)
+    idx = torch.zeros((m, s), dtype=torch.int16 if quantized else torch.int32)
+    idx[:, 0] = first.clamp_min(0).to(idx.dtype)
+    if quantized:
+        w = torch.zeros((m, s), dtype=torch.uint8)
+        w[:, 0] = torch.where(first >= 0, 255, 0).to(torch.uint8)
+        scale = torch.where(first >= 0, conf * conf, 0.0).half()
+    else:
+        w = torch.zeros((m, s), dtype=torch.float32)
+        w[:, 0] = torch.where(first >= 0, conf, 0.0)
+        scale = None
+    for _ in range(rounds):
+        gi = torch.nonzero(torch.rand(m, generator=gen) < 0.6).squeeze(1)
+        p = gi.shape[0]
+        u = torch.rand(p, generator=gen)
+        other = torch.randint(0, n_obj, (p,), generator=gen)
+        entry = torch.where(u < 0.75, entry_of(obj[gi]), torch.where(u < 0.8, entry_of(other), -1)).contiguous()
+        wl = (0.05 + 0.95 * torch.rand(p, generator=gen)).contiguous()
+        wg = conf[gi].contiguous()
+        if quantized:
+            _quantized_numba.update_quantized_numba(idx, w, scale, gi, entry, wl, wg)
+        else:
+            _fields_numba.update_caches_numba(idx, w, gi, entry, wl, wg)
+        conf[gi] = wl + wg                                                   # eq. 2b
+    return codebook, idx, w, conf, scale, obj, obj_feat
+
+
+def mapper_with_field(codebook, idx, w, conf, scale=None, weight_dtype: str = "float32",
+                      codebook_dtype: str = "float32", seed: int = 0):
+    """An ``OnlineMapper`` holding these semantics (and random geometry), as the engine would after
+    ingest: the benchmarks time its public calls."""
+    from embodiedsplat import MapConfig, OnlineMapper
+
+    m, s = idx.shape
+    mapper = OnlineMapper(MapConfig(cache_length=s + 1, semantic_weight_dtype=weight_dtype, codebook_dtype=codebook_dtype))
+    mapper.codebook.append(codebook)
+    gen = torch.Generator().manual_seed(seed)
+    quats = torch.nn.functional.normalize(torch.randn((m, 4), generator=gen), dim=1)
+    mapper.store.append(means=torch.rand((m, 3), generator=gen) * 8, colors=torch.rand((m, 3), generator=gen),
+                        scales=torch.full((m, 3), 0.01), quats=quats, opacities=torch.full((m,), 0.9), confidence=conf)
+    caches = {"sem_idx": idx.to(mapper.sparse.sem_idx.dtype), "sem_w": w}
+    if scale is not None:
+        caches["sem_scale"] = scale
+    mapper.sparse.caches.append(**caches)
+    mapper.revision += 1
+    return mapper
