@@ -1,10 +1,21 @@
 """Semantic memory of the sparse coefficient field + codebook at paper scale, and what compact storage costs.
 
-Configurations (indices are int32 throughout; the map stores L-1 live slots per Gaussian):
+Configurations (the map stores L-1 slots per Gaussian):
 
-* ``float32``:         float32 weights, float32 codebook (the paper's storage);
-* ``float16-weights``: float16 weights, float32 codebook;
-* ``compact``:         float16 weights, float16 codebook (recommended when memory matters).
+* ``float32``:         int32 ids, float32 weights, float32 codebook (the paper's storage);
+* ``float16-weights``: int32 ids, float16 weights, float32 codebook;
+* ``compact``:         int32 ids, float16 weights, float16 codebook;
+* ``quantized``:       ``MapConfig(semantic_weight_dtype="uint8", codebook_dtype="float16")``: int16
+  ids, uint8 weights summing to 255 per Gaussian, a float16 fusion scale per Gaussian
+  (:mod:`embodiedsplat.quantized`), float16 codebook (recommended when memory matters).
+
+The caches are those Algorithm 1 builds (``_common.fused_field``; ``--map uniform``: random ones).
+``quantized`` is measured twice: the float32 map's caches quantised (``max_abs_score_error``,
+``label_agreement``), and a map fused with quantised caches from its first frame on, the same
+observations (``*_ingested``: rounding at every fusion). ``resident_mb``: what an ``OnlineMapper``
+holding the recommended map really keeps after ingest in 76,800-row frames and two ``top_k``
+searches: store capacity (x1.5 growth slack) of the caches and the codebook, and the search cache
+(entry index; no float32 codebook copy for a float16 codebook).
 
 For each it reports the accounting of ``embodiedsplat.memory`` next to the bytes of real tensors
 of that shape and dtype, in MB = 1e6 bytes (and MiB = 2^20 bytes; the paper's "148 MB" is MiB),
@@ -25,16 +36,20 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import add_json_argument, machine_info, print_table, synthetic_field, write_json  # noqa: E402
+from _common import (  # noqa: E402
+    add_json_argument, fused_field, machine_info, mapper_with_field, print_table, synthetic_field, write_json,
+)
 
-from embodiedsplat import kernels, memory  # noqa: E402
+from embodiedsplat import MapConfig, OnlineMapper, kernels, memory, quantized  # noqa: E402
 
 CONFIGS = {
     "float32": (torch.float32, torch.float32),
     "float16-weights": (torch.float16, torch.float32),
     "compact": (torch.float16, torch.float16),
+    "quantized": (torch.uint8, torch.float16),
 }
-RECOMMENDED = "compact"
+RECOMMENDED = "quantized"
+FRAME_ROWS = 76_800  # Gaussians appended per keyframe (320 x 240) when resident memory is measured
 
 
 def scores(idx, w, codebook, texts) -> torch.Tensor:
@@ -57,53 +72,112 @@ def main(argv=None) -> dict:
     ap.add_argument("--texts", type=int, default=8, help="random text queries for the score comparison")
     ap.add_argument("--classes", type=int, default=20)
     ap.add_argument("--top", type=int, default=1000, help="top-k whose overlap is reported")
+    ap.add_argument("--map", choices=("fused", "uniform"), default="fused", help="the caches (see the module doc)")
     ap.add_argument("--seed", type=int, default=0)
     add_json_argument(ap)
     args = ap.parse_args(argv)
 
-    codebook, idx, w = synthetic_field(args.M, args.K, args.D, args.L, seed=args.seed)
+    ap_map = args.map
     gen = torch.Generator().manual_seed(args.seed + 1)
-    texts = torch.randn((args.texts, args.D), generator=gen)
-    texts /= texts.norm(dim=1, keepdim=True)
-    classes = torch.randn((args.classes, args.D), generator=gen)
-    classes /= classes.norm(dim=1, keepdim=True)
+    if ap_map == "fused":
+        codebook, idx, w, conf, _, _, obj_feat = fused_field(args.M, args.K, args.D, args.L, seed=args.seed)
+        _, idx8_in, w8_in, conf8_in, scale8_in, _, _ = fused_field(args.M, args.K, args.D, args.L, seed=args.seed,
+                                                                  quantized=True)
+        pick = torch.randint(0, obj_feat.shape[0], (args.texts + args.classes,), generator=gen)
+        near = obj_feat[pick] + 0.8 * torch.nn.functional.normalize(
+            torch.randn((len(pick), args.D), generator=gen), dim=1)
+        near = near / near.norm(dim=1, keepdim=True)          # prompts near objects of the map
+        texts, classes = near[: args.texts], near[args.texts:]
+    else:
+        codebook, idx, w = synthetic_field(args.M, args.K, args.D, args.L, seed=args.seed)
+        conf = torch.ones(args.M)
+        idx8_in = w8_in = None
+        texts = torch.randn((args.texts, args.D), generator=gen)
+        texts /= texts.norm(dim=1, keepdim=True)
+        classes = torch.randn((args.classes, args.D), generator=gen)
+        classes /= classes.norm(dim=1, keepdim=True)
 
     ref_scores = scores(idx, w, codebook, texts)  # [M, T]
     ref_top = [set(torch.topk(ref_scores[:, t], args.top).indices.tolist()) for t in range(args.texts)]
     ref_labels, ref_conf = labels(idx, w, codebook, classes)
 
-    configs = {}
-    for name, (w_dtype, c_dtype) in CONFIGS.items():
-        w_c, book_c = w.to(w_dtype), codebook.to(c_dtype)
-        acct = memory.memory_report(args.M, args.L, idx.dtype, w_dtype, args.K, args.D, c_dtype)
-        real = memory.tensor_bytes(idx, w_c, book_c)
-        got = scores(idx, w_c, book_c, texts)
+    def measure(idx_c, w_c, book_c) -> dict:
+        got = scores(idx_c, w_c, book_c, texts)
         overlap = [len(ref_top[t] & set(torch.topk(got[:, t], args.top).indices.tolist())) / args.top
                    for t in range(args.texts)]
-        lab, conf = labels(idx, w_c, book_c, classes)
+        lab, conf_c = labels(idx_c, w_c, book_c, classes)
+        return {"max_abs_score_diff": float((got - ref_scores).abs().max()), "top_overlap_min": min(overlap),
+                "top_overlap_mean": sum(overlap) / len(overlap),
+                "label_agreement": float((lab == ref_labels).float().mean()),
+                "max_abs_confidence_diff": float((conf_c - ref_conf).abs().max())}
+
+    configs = {}
+    for name, (w_dtype, c_dtype) in CONFIGS.items():
+        q = w_dtype == torch.uint8
+        idx_c = idx.to(torch.int16) if q else idx
+        w_c = quantized.quantize_weights(w) if q else w.to(w_dtype)
+        book_c = codebook.to(c_dtype)
+        scale_bytes = 2 * args.M if q else 0           # float16 U per Gaussian
+        acct = memory.memory_report(args.M, args.L, idx_c.dtype, w_c.dtype, args.K, args.D, c_dtype,
+                                    scale_bytes=scale_bytes)
+        real = memory.tensor_bytes(idx_c, w_c, book_c) + scale_bytes
         configs[name] = {
-            "weight_dtype": str(w_dtype).removeprefix("torch."),
+            "weight_dtype": str(w_c.dtype).removeprefix("torch."),
             "codebook_dtype": str(c_dtype).removeprefix("torch."),
-            "index_dtype": "int32",
+            "index_dtype": str(idx_c.dtype).removeprefix("torch."),
             "sparse_field_mb": acct["sparse_field_bytes"] / 1e6,
+            "fusion_scale_mb": scale_bytes / 1e6,
             "codebook_mb": acct["codebook_bytes"] / 1e6,
             "semantic_mb": acct["semantic_bytes"] / 1e6,
             "semantic_mib": acct["semantic_bytes"] / 2**20,
             "semantic_bytes_of_real_tensors": real,
             "accounting_matches_tensors": real == acct["semantic_bytes"],
             "compression_ratio": acct["compression_ratio"],
-            "max_abs_score_diff": float((got - ref_scores).abs().max()),
-            "top_overlap_min": min(overlap),
-            "top_overlap_mean": sum(overlap) / len(overlap),
-            "label_agreement": float((lab == ref_labels).float().mean()),
-            "max_abs_confidence_diff": float((conf - ref_conf).abs().max()),
+            **measure(idx_c, w_c, book_c),
         }
-        del got, w_c, book_c
+        if q and idx8_in is not None:                  # fused with quantised caches from the start
+            ing = measure(idx8_in, w8_in, book_c)
+            configs[name].update({f"{k}_ingested": v for k, v in ing.items()})
+        del w_c, book_c
+
+    # resident: an OnlineMapper holding the recommended map, grown frame by frame, after two searches
+    rec_cfg = dict(weight_dtype="uint8", codebook_dtype="float16")
+    mapper = OnlineMapper(MapConfig(cache_length=args.L, semantic_weight_dtype="uint8", codebook_dtype="float16"))
+    resident_src = mapper_with_field(codebook, idx.to(torch.int16), quantized.quantize_weights(w), conf,
+                                     (w.sum(1) * conf).half(), **rec_cfg)
+    mapper.codebook.append(codebook[:1])
+    for start in range(1, args.K, 1000):               # the codebook grows by keyframes too
+        mapper.codebook.append(codebook[start:start + 1000])
+    src_g, src_c = resident_src.store, resident_src.sparse.caches
+    for start in range(0, args.M, FRAME_ROWS):
+        stop = min(args.M, start + FRAME_ROWS)
+        mapper.store.append(**{n: src_g[n][start:stop] for n in src_g.fields})
+        mapper.sparse.caches.append(**{n: src_c[n][start:stop] for n in src_c.fields})
+    del resident_src
+    mapper.revision += 1
+    for _ in range(2):
+        mapper.top_k(texts[0], k=100)
+    caches = mapper.sparse.caches
+    held = {
+        "caches_mb": sum(t.numel() * t.element_size() for t in caches.data.values()) / 1e6,
+        "caches_live_mb": caches.nbytes() / 1e6,
+        "codebook_mb": mapper.codebook._data.numel() * mapper.codebook._data.element_size() / 1e6,
+        "search_cache_mb": mapper.search_cache_bytes() / 1e6,
+    }
+    resident_mb = held["caches_mb"] + held["codebook_mb"] + held["search_cache_mb"]
+    del mapper
 
     rec = configs[RECOMMENDED]
     results = {
         "M": args.M, "K": args.K, "D": args.D, "L": args.L,
+        "map": ap_map,
         "semantic_mb": rec["semantic_mb"],
+        "semantic_mb_without_fusion_scale": rec["semantic_mb"] - rec["fusion_scale_mb"],
+        "resident_mb": resident_mb,
+        "resident": held,
+        "max_abs_score_error": rec["max_abs_score_diff"],
+        "max_abs_score_error_ingested": rec.get("max_abs_score_diff_ingested"),
+        "label_agreement_ingested": rec.get("label_agreement_ingested"),
         "compression_ratio": rec["compression_ratio"],
         "recommended": RECOMMENDED,
         "mb": "1e6 bytes",
@@ -129,7 +203,13 @@ def main(argv=None) -> dict:
     )
     ok = all(c["accounting_matches_tensors"] for c in configs.values())
     print(f"accounting == bytes of real tensors: {ok}; recommended: {RECOMMENDED} "
-          f"({rec['semantic_mb']:.1f} MB, {rec['compression_ratio']:.1f}x; paper: 148 MiB, 63x)")
+          f"({rec['semantic_mb']:.1f} MB, {results['semantic_mb_without_fusion_scale']:.1f} MB without the fusion "
+          f"scale, {rec['compression_ratio']:.1f}x; paper: 148 MiB, 63x)")
+    if rec.get("max_abs_score_diff_ingested") is not None:
+        print(f"quantised from the first frame on: max |dscore| {rec['max_abs_score_diff_ingested']:.3g}, "
+              f"labels agree {rec['label_agreement_ingested']:.4%}")
+    print("resident (recommended map in an OnlineMapper after ingest and two top_k): "
+          + ", ".join(f"{k} {v:.1f}" for k, v in held.items()) + f" -> {resident_mb:.1f} MB")
     write_json(args.json, results)
     return results
 
