@@ -180,21 +180,23 @@ def fused_field(m: int, k: int, d: int, cache_length: int, rounds: int = 8, seed
 
 
 def mapper_with_field(codebook, idx, w, conf, scale=None, weight_dtype: str = "float32",
-                      codebook_dtype: str = "float32", seed: int = 0):
+                      codebook_dtype: str = "float32", seed: int = 0, device: str = "cpu"):
     """An ``OnlineMapper`` holding these semantics (and random geometry), as the engine would after
     ingest: the benchmarks time its public calls."""
     from embodiedsplat import MapConfig, OnlineMapper
 
     m, s = idx.shape
-    mapper = OnlineMapper(MapConfig(cache_length=s + 1, semantic_weight_dtype=weight_dtype, codebook_dtype=codebook_dtype))
-    mapper.codebook.append(codebook)
+    mapper = OnlineMapper(MapConfig(cache_length=s + 1, semantic_weight_dtype=weight_dtype, codebook_dtype=codebook_dtype,
+                                    device=device))
+    mapper.codebook.append(codebook.to(device))
     gen = torch.Generator().manual_seed(seed)
     quats = torch.nn.functional.normalize(torch.randn((m, 4), generator=gen), dim=1)
-    mapper.store.append(means=torch.rand((m, 3), generator=gen) * 8, colors=torch.rand((m, 3), generator=gen),
-                        scales=torch.full((m, 3), 0.01), quats=quats, opacities=torch.full((m,), 0.9), confidence=conf)
-    caches = {"sem_idx": idx.to(mapper.sparse.sem_idx.dtype), "sem_w": w}
+    geo = {"means": torch.rand((m, 3), generator=gen) * 8, "colors": torch.rand((m, 3), generator=gen),
+           "scales": torch.full((m, 3), 0.01), "quats": quats, "opacities": torch.full((m,), 0.9), "confidence": conf}
+    mapper.store.append(**{k: v.to(device) for k, v in geo.items()})
+    caches = {"sem_idx": idx.to(mapper.sparse.sem_idx.dtype).to(device), "sem_w": w.to(device)}
     if scale is not None:
-        caches["sem_scale"] = scale
+        caches["sem_scale"] = scale.to(device)
     mapper.sparse.caches.append(**caches)
     mapper.revision += 1
     return mapper
