@@ -1,6 +1,7 @@
 """Rendering: CPU frames per second at 512x384, and novel-view quality of a fused 7-Scenes map.
 
-Speed (``fps_100k``, ``fps_1m``): whole-scene maps of pixel splats (one isotropic Gaussian per
+Speed (``fps_100k``, ``fps_1m``, ``ms_1m``; ``heatmap_ms_1m``: the same 1M scene with per-pixel top-5
+values of a per-Gaussian score, as a query heatmap renders): whole-scene maps of pixel splats (one isotropic Gaussian per
 2nd depth pixel of frames spread over the trajectory, randomly cut to exactly N Gaussians),
 rendered from held-out poses; only ``render`` is timed (input checks included). ``fps_1m_in_view``
 takes the 1M Gaussians from the frames nearest the view instead (almost all of them visible).
@@ -98,6 +99,12 @@ def speed(ds, K, held: list[int], backend: str, repeats: int, res: dict) -> list
         ms = float(np.median([x["median_ms"] for x in t]))
         res[f"fps_{name}"], res[f"ms_{name}"] = 1e3 / ms, ms
         rows.append((f"{name} whole scene", num, ms, 1e3 / ms))
+        if name == "1m":  # the heatmap of a query: per-pixel top-5 values of a per-Gaussian score
+            t = [time_ms(lambda g=g, v=v: render(*g, v.pose, K, W, H, gaussian_values=g[4][:, 0].contiguous(),
+                                                 backend=backend), repeats) for v in views]
+            hm = float(np.median([x["median_ms"] for x in t]))
+            res["heatmap_ms_1m"] = hm
+            rows.append(("1m whole scene + top-5 values (heatmap)", num, hm, 1e3 / hm))
     v = views[1]
     near = np.argsort([float((ds[i].pose[:3, 3] - v.pose[:3, 3]).norm()) for i in range(0, n, 10)])[:16]
     dense = subsample(pixel_splats([ds[int(i) * 10] for i in near]), 1_000_000)
