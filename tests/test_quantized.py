@@ -184,3 +184,17 @@ def test_half_codebook_similarity_matches_float64_and_does_not_depend_on_the_bat
     assert float((got.double() - ref).abs().max()) < 1e-5
     for c in range(7):
         assert torch.equal(kernels.half_matmul_t(cb, t[c : c + 1])[:, 0], got[:, c])
+
+
+def test_a_finished_float_map_quantises_once_for_serving(scene_frames):
+    frames, perception = scene_frames
+    mapper = OnlineMapper(MapConfig(keyframe_distance=0.01))
+    for f in frames:
+        mapper.add_frame(f)
+    served = OnlineMapper.from_state_dict(quantized.quantize_state(mapper.state_dict()))
+    assert served.config.semantic_weight_dtype == "uint8" and served.sparse.sem_w.dtype == torch.uint8
+    assert torch.equal(served.gaussians().means, mapper.gaussians().means)
+    texts = perception.encode_text(["a chair", "a table", "a wall", "the floor"])
+    assert float((served.query(texts) - mapper.query(texts)).abs().max()) <= 2e-3
+    again = quantized.quantize_state(served.state_dict())
+    assert torch.equal(again["store"]["sem_w"], served.sparse.sem_w)

@@ -107,3 +107,27 @@ def fuse_torch(idx: torch.Tensor, q: torch.Tensor, scale: torch.Tensor, gi: torc
     idx[gi] = torch.where(has[:, None], new_idx, g_idx[:, :S]).to(idx.dtype)
     q[gi] = q_new
     scale[gi] = u_new.to(scale.dtype)
+
+
+def quantize_state(state: dict) -> dict:
+    """A copy of an ``OnlineMapper.state_dict()`` with float32 / float16 caches as a quantised map's.
+
+    What a finished map can be served from: ``OnlineMapper.from_state_dict(quantize_state(s))`` holds
+    the same Gaussians with the caches of :mod:`this module` (the error of one rounding, no drift of
+    rounding at every fusion; see docs/performance.md). A state that is already quantised is returned
+    as a shallow copy.
+    """
+    config = dict(state["config"])
+    if config.get("semantic_weight_dtype") == "uint8":
+        return dict(state)
+    store = dict(state["store"])
+    w = store["sem_w"].float()
+    order = torch.argsort(w, dim=1, descending=True, stable=True)       # already sorted inside a map
+    w, idx = torch.gather(w, 1, order), torch.gather(store["sem_idx"], 1, order)
+    q = quantize_weights(w)
+    num_entries = int(state["codebook"]["features"].shape[0])
+    store["sem_idx"] = torch.where(q > 0, idx, 0).to(id_dtype(num_entries))
+    store["sem_w"] = q
+    store["sem_scale"] = (_column_sum(w)[:, 0] * store["confidence"].float()).to(torch.float16)
+    config["semantic_weight_dtype"] = "uint8"
+    return dict(state, config=config, store=store)
