@@ -246,9 +246,9 @@ def main(argv=None) -> dict:
         ("dense O(MD): cosine with stored D-dim features", t_omd),
         ("dense: recover eq. 4 + cosine, fused numba", t_dense),
         (f"OnlineMapper.classify, {args.classes} classes", t_cls_api),
-        (f"  compact map", t_cls_c),
-        (f"  kernel only (table + fused argmax)", t_cls),
-        (f"  kernel only, float16 weights", t_cls16),
+        ("  compact map", t_cls_c),
+        ("  kernel only (table + fused argmax)", t_cls),
+        ("  kernel only, float16 weights", t_cls16),
     ]
     print_table([(name, t["median_ms"], t["min_ms"], t["cpu_median_ms"]) for name, t in rows],
                 ("path", "median ms", "min ms", "cpu ms"))

@@ -113,7 +113,7 @@ def quantize_state(state: dict) -> dict:
     """A copy of an ``OnlineMapper.state_dict()`` with float32 / float16 caches as a quantised map's.
 
     What a finished map can be served from: ``OnlineMapper.from_state_dict(quantize_state(s))`` holds
-    the same Gaussians with the caches of :mod:`this module` (the error of one rounding, no drift of
+    the same Gaussians with quantised caches (the error of one rounding, no drift of
     rounding at every fusion; see docs/performance.md). A state that is already quantised is returned
     as a shallow copy.
     """
