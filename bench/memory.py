@@ -119,7 +119,7 @@ def main(argv=None) -> dict:
         book_c = codebook.to(c_dtype)
         scale_bytes = 2 * args.M if q else 0           # float16 U per Gaussian
         acct = memory.memory_report(args.M, args.L, idx_c.dtype, w_c.dtype, args.K, args.D, c_dtype,
-                                    scale_bytes=scale_bytes)
+                                    scale_bytes=scale_bytes if q else None)
         real = memory.tensor_bytes(idx_c, w_c, book_c) + scale_bytes
         configs[name] = {
             "weight_dtype": str(w_c.dtype).removeprefix("torch."),

@@ -359,7 +359,7 @@ class OnlineMapper:
             M, self.config.cache_length, sparse.sem_idx.dtype, sparse.sem_w.dtype, K, self.codebook.dim or 0,
             self.codebook.dtype, geometry_bytes=self.store.nbytes(),
             feature_field_bytes=sum(f.nbytes() for f in self.fields[1:]),
-            scale_bytes=0 if sparse.sem_scale is None else sparse.sem_scale.numel() * sparse.sem_scale.element_size(),
+            scale_bytes=None if sparse.sem_scale is None else sparse.sem_scale.numel() * sparse.sem_scale.element_size(),
         )
         return {
             "frames_received": self.frames_received,

@@ -119,7 +119,7 @@ def memory_report(
     codebook_dtype: str | torch.dtype = "float32",
     geometry_bytes: int = 0,
     feature_field_bytes: int | None = None,
-    scale_bytes: int = 0,
+    scale_bytes: int | None = None,
 ) -> dict:
     """The memory block of ``OnlineMapper.stats()``.
 
@@ -129,19 +129,18 @@ def memory_report(
     an empty map). With ``feature_field_bytes`` (bytes of per-Gaussian feature fields kept beside the
     sparse field, e.g. the dense baseline's ``M x D`` features) the dict also has
     ``dense_feature_bytes`` = that, and ``semantic_bytes`` includes it. ``scale_bytes``: the
-    quantised field's per-Gaussian fusion scale (``embodiedsplat.quantized``), reported as
-    ``sparse_scale_bytes`` and included in ``semantic_bytes``.
+    quantised field's per-Gaussian fusion scale (``embodiedsplat.quantized``): when given, the dict
+    also has ``sparse_scale_bytes`` = that, and ``semantic_bytes`` includes it.
     """
     field = semantic_field_bytes(num_gaussians, cache_length, index_dtype, weight_dtype)
     book = codebook_bytes(num_entries, dim, codebook_dtype)
     dense = dense_feature_bytes(num_gaussians, dim)
     extra = 0 if feature_field_bytes is None else _count("feature_field_bytes", feature_field_bytes)
-    scale = _count("scale_bytes", scale_bytes)
+    scale = 0 if scale_bytes is None else _count("scale_bytes", scale_bytes)
     semantic = field + book + extra + scale
     report = {
         "geometry_bytes": _count("geometry_bytes", geometry_bytes),
         "sparse_field_bytes": field,
-        "sparse_scale_bytes": scale,
         "codebook_bytes": book,
         "semantic_bytes": semantic,
         "dense_equivalent_bytes": dense,
@@ -149,4 +148,6 @@ def memory_report(
     }
     if feature_field_bytes is not None:
         report["dense_feature_bytes"] = extra
+    if scale_bytes is not None:
+        report["sparse_scale_bytes"] = scale
     return report
