@@ -61,8 +61,8 @@ class GaussianView:
     opacities: torch.Tensor  # [M] float32
     colors: torch.Tensor  # [M, 3] float32 RGB [0, 1]
     confidence: torch.Tensor  # [M] float32
-    sem_idx: torch.Tensor  # [M, L-1] int32
-    sem_w: torch.Tensor  # [M, L-1] float
+    sem_idx: torch.Tensor  # [M, L-1] int32 (int16 / int32 in a quantised map)
+    sem_w: torch.Tensor  # [M, L-1] float (uint8 summing to 255 per Gaussian in a quantised map)
     codebook: torch.Tensor  # [K, D]
     features: torch.Tensor | None = None  # [M, D] float32 (dense mode only)
 
@@ -253,14 +253,19 @@ class OnlineMapper:
         if self.codebook.dim is None:
             raise EmbeddingSpaceError(f"{what}: the map has no semantic features yet (no frame carried perception)")
 
-    def query(self, text_embeddings: torch.Tensor) -> torch.Tensor:
+    def query(self, text_embeddings: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
         """Per-Gaussian cosine similarity with unit text embeddings [Q, D] (or [D]) -> [M, Q] (or [M]).
 
         Sparse mode: the codebook-based similarity (eq. 7-8); dense mode: the cosine with each
-        Gaussian's fused feature (eq. 3). Gaussians without semantics score 0.
+        Gaussian's fused feature (eq. 3). Gaussians without semantics score 0. ``out``: an optional
+        float32 tensor of the result's shape on the map's device, written and returned (a caller
+        that queries often reuses it instead of a fresh [M, Q] allocation; SparseFieldError if
+        its shape or dtype is wrong).
         """
         self._require_semantics("query")
-        return self.fields[-1].query(text_embeddings)
+        if out is None:  # a field written before ``out`` existed takes the text only
+            return self.fields[-1].query(text_embeddings)
+        return self.fields[-1].query(text_embeddings, out=out)
 
     def classify(self, class_embeddings: torch.Tensor, return_probs: bool = False, temperature: float | None = None):
         """Class probabilities over C class prompts [C, D] (see :func:`semantics.classify`).
@@ -354,6 +359,7 @@ class OnlineMapper:
             M, self.config.cache_length, sparse.sem_idx.dtype, sparse.sem_w.dtype, K, self.codebook.dim or 0,
             self.codebook.dtype, geometry_bytes=self.store.nbytes(),
             feature_field_bytes=sum(f.nbytes() for f in self.fields[1:]),
+            scale_bytes=None if sparse.sem_scale is None else sparse.sem_scale.numel() * sparse.sem_scale.element_size(),
         )
         return {
             "frames_received": self.frames_received,
