@@ -46,13 +46,14 @@ def _settings(tmp, **kw) -> Settings:
                        "snapshot_every_keyframes": 0} | kw)
 
 
-def _frames(n: int, seed: int = 0) -> tuple[list, str]:
-    """7-Scenes frames as stored (JPEG + 16-bit PNG, what a client sends), cycled to ``n`` with new seqs;
-    raw 320x240 frames (384 KB each) when the sample is absent."""
+def _frames(n: int, seed: int = 0, kind: str = "raw") -> tuple[list, str]:
+    """``raw``: 320x240 frames with raw (uncompressed) images, 384 KB each, nearly free to decode: what the
+    frame log itself costs. ``dataset``: 7-Scenes frames as stored (JPEG + 16-bit PNG, what a client sends),
+    cycled to ``n`` with new seqs (raw frames when the sample is absent)."""
     from embodiedsplat.datasets import default_data_root
 
     kitchen = Path(default_data_root()) / "7scenes-redkitchen"
-    if (kitchen / "frame-000000.color.jpg").exists():
+    if kind == "dataset" and (kitchen / "frame-000000.color.jpg").exists():
         from embodiedsplat_client import iter_dataset
 
         base = list(iter_dataset(kitchen, limit=min(n, 100)))
@@ -198,9 +199,11 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=3)
     ap.add_argument("--snapshots", type=int, default=10)
     ap.add_argument("--gaussians", type=int, default=300_000)
+    ap.add_argument("--ingest-frames", choices=("raw", "dataset"), default="raw",
+                    help="raw: uncompressed 320x240 images (the log's own cost); dataset: 7-Scenes JPEG + PNG")
     add_json_argument(ap)
     args = ap.parse_args()
-    frames, kind = _frames(args.frames)
+    frames, kind = _frames(args.frames, kind=args.ingest_frames)
     out: dict = {"machine": machine_info(), "frames": args.frames, "ingest_frames": kind,
                  "frame_bytes": statistics.mean(f.ByteSize() for f in frames)}
     with tempfile.TemporaryDirectory() as tmp:

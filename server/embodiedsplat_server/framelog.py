@@ -7,13 +7,19 @@ appended in arrival order::
     header   = b"ESFLOG1\\n" | prev_seq int64 | crc32c(magic + prev_seq) uint32      (20 bytes)
     record   = length uint32 | crc32c(length + seq + payload) uint32 | seq int64 | payload[length]
 
+Bit 31 of ``length`` marks a *note* (a JSON payload, not a frame): the counts of frames the worker refused
+without logging them (:func:`encode_note`), so recovery restores ``frames_received`` / ``frames_rejected``
+exactly. A frame record's seq is after the record before it, a note's at or after it (a note written
+with the next frame has that frame's seq and comes just before it).
+
 ``prev_seq`` is the seq of the record written just before the segment was opened (-1: none), so a
 missing segment shows as a broken chain. Segments are named ``<index:08d>.seg``; a new one is opened at
 start, when one is full and when a snapshot asks (:meth:`FrameLog.rotate`), so a snapshot covers whole
 segments and can delete them.
 
 Durability (``fsync``): ``always`` fsyncs every record before it counts as durable; ``batch`` (group
-commit) has one thread fsync all the records of the last ``batch_ms`` at once; ``off`` never fsyncs
+commit) has one thread fsync, at once, all the records written since its previous fsync began (the worker
+never waits for an fsync; acks do); ``off`` never fsyncs
 (a record is "durable" once the kernel has it: a process crash keeps it, a power cut may not).
 
 Nothing here parses the payload: the log stores bytes.
@@ -22,6 +28,7 @@ Nothing here parses the payload: the log stores bytes.
 from __future__ import annotations
 
 import errno
+import json
 import logging
 import os
 import re
@@ -34,6 +41,8 @@ from pathlib import Path
 
 import google_crc32c
 
+from . import faults
+
 log = logging.getLogger("embodiedsplat.server")
 
 SEG_MAGIC = b"ESFLOG1\n"
@@ -43,6 +52,8 @@ _REC_HEAD = struct.Struct("<IIq")         # length, crc, seq
 REC_HEADER_BYTES = _REC_HEAD.size
 _SEGMENT = re.compile(r"(\d{8})\.seg")
 FSYNC_MODES = ("always", "batch", "off")
+NOTE_BIT = 1 << 31
+MAX_NOTE_BYTES = 4096
 
 Durable = Callable[[OSError | None], None]   # called once the records written before it are durable
 
@@ -61,9 +72,23 @@ def _crc(length: int, seq: int, payload: bytes | memoryview) -> int:
     return google_crc32c.extend(google_crc32c.value(struct.pack("<Iq", length, seq)), payload)
 
 
-def encode_record(seq: int, payload: bytes) -> bytes:
-    n = len(payload)
+def encode_record(seq: int, payload: bytes, note: bool = False) -> bytes:
+    n = len(payload) | (NOTE_BIT if note else 0)
     return _REC_HEAD.pack(n, _crc(n, seq, payload), seq) + payload
+
+
+def encode_note(counts: dict) -> bytes:
+    """A note's payload: ``{"rejected": n, "last_error": str}`` (n frames received and refused, unlogged)."""
+    return json.dumps(counts, separators=(",", ":")).encode()[:MAX_NOTE_BYTES]
+
+
+def decode_note(payload: bytes) -> dict:
+    """A note's counts, validated (ValueError when it is not one)."""
+    value = json.loads(payload)
+    n = value.get("rejected") if isinstance(value, dict) else None
+    if type(n) is not int or not 0 <= n <= 2**40:
+        raise ValueError(f"not a note: {payload[:80]!r}")
+    return {"rejected": n, "last_error": str(value.get("last_error", ""))[:1000]}
 
 
 def segment_header(prev_seq: int) -> bytes:
@@ -93,6 +118,8 @@ class SegmentScan:
     path: Path
     prev_seq: int | None = None               # None: the header itself is bad
     records: list[tuple[int, bytes]] = field(default_factory=list)   # (seq, payload), in order
+    notes: list[tuple[int, dict]] = field(default_factory=list)      # (seq, counts) of the note records
+    last_seq: int | None = None               # seq of the last valid record (frame or note), else prev_seq
     valid_bytes: int = 0                      # file offset after the last whole, valid record
     size: int = 0
     damage: str = ""                          # why the scan stopped before the end ("" = clean)
@@ -100,7 +127,7 @@ class SegmentScan:
 
 def scan_segment(path: Path, max_record_bytes: int) -> SegmentScan:
     """Read every valid record of a segment, stopping at the first torn / corrupt / out-of-order one
-    (seqs increase strictly, starting after the header's ``prev_seq``)."""
+    (frame seqs increase strictly, starting after the header's ``prev_seq``; a note's may repeat the last)."""
     data = path.read_bytes()
     scan = SegmentScan(path, size=len(data))
     if len(data) < SEG_HEADER_BYTES or data[:len(SEG_MAGIC)] != SEG_MAGIC:
@@ -111,7 +138,7 @@ def scan_segment(path: Path, max_record_bytes: int) -> SegmentScan:
         scan.damage = "segment header checksum mismatch"
         return scan
     scan.prev_seq = prev_seq
-    last = prev_seq
+    last, after_note = prev_seq, False
     pos = SEG_HEADER_BYTES
     view = memoryview(data)
     while pos < len(data):
@@ -119,24 +146,33 @@ def scan_segment(path: Path, max_record_bytes: int) -> SegmentScan:
             scan.damage = f"torn record header at byte {pos}"
             break
         n, crc, seq = _REC_HEAD.unpack_from(data, pos)
-        if n > max_record_bytes:
+        is_note = bool(n & NOTE_BIT)
+        length = n & ~NOTE_BIT
+        if length > (MAX_NOTE_BYTES if is_note else max_record_bytes):
             scan.damage = f"record at byte {pos} claims {n} bytes (more than {max_record_bytes})"
             break
-        end = pos + REC_HEADER_BYTES + n
+        end = pos + REC_HEADER_BYTES + length
         if end > len(data):
-            scan.damage = f"torn record at byte {pos} ({len(data) - pos} of {REC_HEADER_BYTES + n} bytes)"
+            scan.damage = f"torn record at byte {pos} ({len(data) - pos} of {REC_HEADER_BYTES + length} bytes)"
             break
         payload = view[pos + REC_HEADER_BYTES:end]
         if _crc(n, seq, payload) != crc:
             scan.damage = f"checksum mismatch in the record at byte {pos} (seq field {seq})"
             break
-        if seq <= last:
+        if seq < last or (seq == last and not is_note and not after_note):
             scan.damage = f"record at byte {pos} has seq {seq}, not after {last}"
             break
-        scan.records.append((seq, bytes(payload)))
-        last = seq
+        if is_note:
+            try:
+                scan.notes.append((seq, decode_note(bytes(payload))))
+            except ValueError as exc:
+                scan.damage = f"bad note at byte {pos}: {exc}"
+                break
+        else:
+            scan.records.append((seq, bytes(payload)))
+        last, after_note = seq, is_note
         pos = end
-    scan.valid_bytes = pos
+    scan.valid_bytes, scan.last_seq = pos, last
     return scan
 
 
@@ -146,7 +182,9 @@ class FrameLog:
     Args:
         directory: the session's log folder (created).
         fsync: ``always`` | ``batch`` | ``off`` (see the module doc).
-        batch_ms: group-commit window of ``batch``.
+        batch_ms: group-commit window of ``batch``: after an idle spell the committer waits this long for
+            more records before its fsync (while an fsync runs, the records written meanwhile form the next
+            batch, with no wait).
         segment_bytes: a segment is closed once it holds this many bytes.
         last_seq: seq of the last record already in the log (the new segment's ``prev_seq``).
         first_index: the lowest index a new segment may take (indexes never go back, even when every
@@ -192,9 +230,11 @@ class FrameLog:
         self.directory.mkdir(parents=True, exist_ok=True)
         index = self._next_index
         path = self.directory / f"{index:08d}.seg"
+        faults.hit("log-write")
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
         try:
             head = segment_header(self.last_seq)
+            faults.hit("segment-open", lambda: os.write(fd, head[:len(head) // 2]))
             if os.write(fd, head) != len(head):
                 raise OSError(errno.EIO, "short write of a segment header")
             if self.mode != "off":          # the header and the new directory entry are durable
@@ -207,13 +247,28 @@ class FrameLog:
         self._fd, self._index, self._size = fd, index, len(head)
         self._next_index = index + 1
 
-    def append(self, seq: int, payload: bytes) -> None:
-        """Write one record (raises :class:`LogWriteError`, leaving the log valid). Durable once a
+    def append(self, seq: int, payload: bytes, note: dict | None = None) -> None:
+        """Write one frame record, after a ``note`` (:func:`encode_note`) at the same seq when given, as one
+        write: both or neither (raises :class:`LogWriteError`, leaving the log valid). Durable once a
         :meth:`when_durable` callback registered after it has been called."""
         seq = int(seq)
         if seq <= self.last_seq:
             raise ValueError(f"seq {seq} is not after the log's last seq {self.last_seq}")
         record = encode_record(seq, payload)
+        if note is not None:
+            record = encode_record(seq, encode_note(note), note=True) + record
+        self._write(seq, record, f"frame {seq}")
+        faults.hit("append")
+
+    def append_note(self, seq: int, counts: dict) -> None:
+        """Write a note (:func:`encode_note`) at ``seq`` (at or after the log's last seq); raises
+        :class:`LogWriteError` like :meth:`append`."""
+        seq = int(seq)
+        if seq < self.last_seq:
+            raise ValueError(f"note seq {seq} is before the log's last seq {self.last_seq}")
+        self._write(seq, encode_record(seq, encode_note(counts), note=True), f"a note at seq {seq}")
+
+    def _write(self, seq: int, record: bytes, what: str) -> None:
         try:
             if self._fd is None or (self._size > SEG_HEADER_BYTES and self._size + len(record) > self.segment_bytes):
                 self.rotate()
@@ -222,10 +277,13 @@ class FrameLog:
             raise LogWriteError(exc, "cannot open a log segment") from exc
         start = self._size
         try:
+            faults.hit("log-write")
+            faults.hit("append-torn", lambda: os.write(self._fd, record[:len(record) // 2]))
             done = 0
             while done < len(record):
                 done += os.write(self._fd, record[done:])
             if self.mode == "always":
+                faults.hit("fsync")
                 os.fsync(self._fd)
                 self.fsyncs += 1
         except OSError as exc:
@@ -233,7 +291,7 @@ class FrameLog:
                 os.ftruncate(self._fd, start)   # drop the partial record: the segment ends on a whole one
             except OSError:
                 log.exception("cannot cut log segment %d back to %d bytes", self._index, start)
-            raise LogWriteError(exc, f"cannot append frame {seq} to the log") from exc
+            raise LogWriteError(exc, f"cannot append {what} to the log") from exc
         self._size = start + len(record)
         self.last_seq = seq
         if self.mode == "batch":
@@ -266,12 +324,14 @@ class FrameLog:
         return self._next_index
 
     def delete_segments_below(self, index: int) -> int:
-        """Delete the segments whose index is below ``index`` (covered by a durable snapshot); returns how many."""
+        """Delete the segments whose index is below ``index`` (covered by a durable snapshot), oldest first
+        (a crash in between leaves a log that still starts before the snapshot); returns how many."""
         n = 0
         for i, path in list_segments(self.directory):
             if i < index and i != self._index:
                 path.unlink(missing_ok=True)
                 n += 1
+                faults.hit("prune")
         return n
 
     def close(self) -> None:
@@ -286,20 +346,27 @@ class FrameLog:
 
     # -- group commit --------------------------------------------------------------------------
     def _commit_loop(self) -> None:
+        """One fsync per batch. The worker never waits for it: it goes on writing records while an fsync
+        runs, and those records (and the callbacks registered after them) make the next batch, fsynced as
+        soon as this one is done. The ``batch_s`` wait applies only to the first record after an idle spell."""
+        idle = True
         while True:
             with self._cond:
                 while not self._waiters and not self._dirty and not self._closing:
+                    idle = True
                     self._cond.wait()
                 if self._closing and not self._waiters and not self._dirty:
                     return
-            if self.batch_s and not self._closing:
+            if idle and self.batch_s and not self._closing:
                 time.sleep(self.batch_s)           # the frames of the next few ms share this fsync
+            idle = False
             with self._cond:
                 waiters, self._waiters = self._waiters, []
                 dirty, self._dirty = self._dirty, {}
             error = None
             for fd, close_after in dirty.items():
                 try:
+                    faults.hit("fsync")
                     os.fsync(fd)
                     self.fsyncs += 1
                 except OSError as exc:
@@ -332,6 +399,7 @@ class Replay:
     """What :func:`read_log` kept and dropped."""
 
     records: list[tuple[int, bytes]] = field(default_factory=list)   # (seq, payload) after ``after_seq``
+    notes: list[tuple[int, dict]] = field(default_factory=list)      # (seq, counts) after ``after_seq``
     last_seq: int = -1               # the last seq the log holds (records at or below after_seq included)
     dropped: list[str] = field(default_factory=list)                  # what was cut, in words
     dropped_bytes: int = 0
@@ -363,12 +431,10 @@ def read_log(directory: Path, after_seq: int, max_record_bytes: int, repair: boo
         if broken:
             _drop(out, segs[k:], broken, repair)
             return out
-        for seq, payload in scan.records:
-            if seq > after_seq:
-                out.records.append((seq, payload))
-        if scan.records:
-            out.last_seq = max(out.last_seq, scan.records[-1][0])
-        prev_last = scan.records[-1][0] if scan.records else scan.prev_seq
+        out.records += [(seq, payload) for seq, payload in scan.records if seq > after_seq]
+        out.notes += [(seq, counts) for seq, counts in scan.notes if seq > after_seq]
+        out.last_seq = max(out.last_seq, scan.last_seq)
+        prev_last = scan.last_seq
         if scan.damage:
             lost = scan.size - scan.valid_bytes
             msg = f"segment {path.name}: {scan.damage}; cut {lost} byte(s)"

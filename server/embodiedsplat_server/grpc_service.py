@@ -182,10 +182,12 @@ class IngestServicer(pb_grpc.IngestServicer):
 
         def resolve(result):
             fut.done() or fut.set_result(result)
-            session.slots.release()
 
-        def done(result):  # worker thread
+        def done(result):  # worker / group-commit thread
             loop.call_soon_threadsafe(resolve, result)
+
+        def released():   # worker thread: the slot frees once the frame is applied, before its fsync
+            loop.call_soon_threadsafe(session.slots.release)
 
         try:
             msg = received.frame()
@@ -193,7 +195,7 @@ class IngestServicer(pb_grpc.IngestServicer):
             # decoded in the session's decode pool, not on the event loop; the bytes go to the frame log
             session.accept(msg.seq, functools.partial(decode_frame, msg, self.manager.settings.max_image_pixels,
                                                        self.manager.settings.world_bound_m),
-                           done, record=received.raw)
+                           done, record=received.raw, released=released)
         except BaseException:
             session.slots.release()
             raise

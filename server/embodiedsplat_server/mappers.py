@@ -62,7 +62,9 @@ class Mapper(Protocol):
 
     def stats(self) -> dict: ...
 
-    def state_dict(self) -> dict: ...
+    def state_dict(self) -> dict:
+        """The map's state; its tensors are copies (the session serialises it while the map goes on
+        changing, so it is copied once, here, under the session lock)."""
 
 
 class MapperFactory(Protocol):

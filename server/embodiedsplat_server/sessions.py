@@ -31,12 +31,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import torch
-
 from embodiedsplat.errors import EmbeddingSpaceError, FrameError
 from embodiedsplat.frame import Frame
 from embodiedsplat.io.snapshot import save_snapshot
 
+from . import faults
 from .errors import FrameTooLarge, ServiceError
 from .framelog import FrameLog, LogWriteError
 from .mappers import Mapper, MapperFactory
@@ -131,6 +130,7 @@ class Work:
     enqueued: float
     done: Callable[[FrameResult], None]     # thread-safe
     record: bytes | None = None             # the frame's bytes as received: what the frame log stores
+    released: Callable[[], None] | None = None   # the worker is done with it (its ack may still wait)
 
 
 @dataclass
@@ -182,6 +182,8 @@ class Session:
         self._depth = 0
         self._unanswered = 0                            # accepted, not answered yet (queued or awaiting fsync)
         self._log_failed: LogWriteError | None = None   # refuse the queued frames after a failed append
+        # frames refused and not in the log (its write failed): a note with the next record counts them
+        self._unlogged = {"rejected": 0, "last_error": ""}
         self._processed_times: collections.deque[float] = collections.deque(maxlen=64)
         self.slots = asyncio.Semaphore(manager.settings.queue_size)   # bound to the service loop
         self._idle = threading.Event()
@@ -213,12 +215,16 @@ class Session:
         return self.log is not None and self.log.durable
 
     def accept(self, seq: int, frame: FrameSource, done: Callable[[FrameResult], None],
-               record: bytes | None = None) -> None:
+               record: bytes | None = None, released: Callable[[], None] | None = None) -> None:
         """Check the sequence number, count the frame, start decoding it (a decoder runs in the decode
         pool) and queue it; ``done(result)`` is called once the frame is applied or refused and, when
         ``record`` (its bytes as received) is given and the session has a log, once the record is durable.
+        ``released()`` is called (before ``done``) as soon as the worker is done with the frame: the
+        caller's queue slot, released there, does not wait for the fsync (the stream keeps flowing while
+        the acks of the last frames wait for their group commit).
 
-        The caller holds a slot (``await session.slots.acquire()``); ``done`` releases it.
+        The caller holds a slot (``await session.slots.acquire()``); ``released`` (or else ``done``)
+        releases it.
         """
         if self.state == "evicted":   # unloaded while idle: the client reconnects, the next call reloads it
             raise ServiceError("UNAVAILABLE", 503, f"session {self.id!r} was unloaded while idle; retry")
@@ -243,7 +249,7 @@ class Session:
                 fut.set_result(frame)
             else:
                 fut = self.manager.decode_pool.submit(frame)
-            self._queue.put(Work(seq, fut, time.perf_counter(), done, record))
+            self._queue.put(Work(seq, fut, time.perf_counter(), done, record, released))
 
     def _run(self) -> None:
         metrics = self.manager.metrics
@@ -254,7 +260,7 @@ class Session:
             start = time.perf_counter()
             wait_ms = (start - item.enqueued) * 1e3
             result = FrameResult(item.seq, queue_wait_ms=wait_ms)
-            logged = False
+            logged = counted = False
             try:
                 if self._log_failed is not None:
                     raise self._log_failed
@@ -263,12 +269,23 @@ class Session:
                 t_dec = time.perf_counter()
                 with self.lock:
                     if self.log is not None and item.record is not None:
-                        self.log.append(item.seq, item.record)    # write-ahead: before the map changes
+                        note = dict(self._unlogged) if self._unlogged["rejected"] else None
+                        self.log.append(item.seq, item.record, note)    # write-ahead: before the map changes
                         logged = True
+                        if note:
+                            self._unlogged = {"rejected": 0, "last_error": ""}
+                    # applied_seq and the counters move together: a snapshot copies them with the map
                     self.applied_seq = item.seq
-                    report = self.mapper.add_frame(frame)
+                    self.counters.frames_processed += 1
+                    counted = True
+                    try:
+                        report = self.mapper.add_frame(frame)
+                    except BaseException:
+                        self.counters.frames_rejected += 1   # replaying its record refuses it again
+                        raise
                     self.counters.keyframes += bool(report.keyframe)
                     self._refresh_counts()
+                    faults.hit("applied")
                 result.keyframe = bool(report.keyframe)
                 result.status = FrameStatus.APPLIED if result.keyframe else FrameStatus.SKIPPED
                 timings = dict(report.timings_ms)
@@ -294,11 +311,14 @@ class Session:
                 log.exception("session %s: frame %d failed", self.id, item.seq)
                 result.reject("INTERNAL", "", f"internal error: {type(exc).__name__}: {exc}")
             retry = self._log_failed is not None and not logged
-            if result.status is FrameStatus.REJECTED:
-                self.counters.frames_rejected += 1
-                self.counters.last_error = f"seq {item.seq}: {result.error}"
+            with self.lock:   # the counters a snapshot copies move with the map
+                if result.status is FrameStatus.REJECTED:
+                    self.counters.frames_rejected += not counted
+                    self.counters.last_error = f"seq {item.seq}: {result.error}"[:1000]
+                    if not logged and item.record is not None:
+                        self._count_unlogged(item.seq, retry)
+                self.counters.frames_processed += not counted
             now = time.perf_counter()
-            self.counters.frames_processed += 1
             self._processed_times.append(now)
             with self.seq_lock:
                 self._depth -= 1
@@ -308,6 +328,11 @@ class Session:
                     # applied_seq + 1, the log and the map agree
                     self.accepted_seq = self.applied_seq
                     self._log_failed = None
+            if item.released is not None:
+                try:
+                    item.released()
+                except Exception:  # noqa: BLE001
+                    log.exception("session %s: release callback failed", self.id)
             result.processing_ms = (now - start) * 1e3
             result.num_gaussians = self.num_gaussians
             result.codebook_size = self.codebook_size
@@ -322,6 +347,22 @@ class Session:
             else:
                 finish(None)
 
+    def _count_unlogged(self, seq: int, retry: bool) -> None:
+        """A frame refused without its record in the log (caller holds the lock). Refused for good (bad
+        frame, memory cap): a note at its seq says so, and the frame counts as handled (``applied_seq``;
+        a resuming client goes on after it). Refused because the log cannot be written (``retry``): the
+        count waits for the next record that can be written."""
+        self._unlogged = {"rejected": self._unlogged["rejected"] + 1, "last_error": self.counters.last_error}
+        if retry or self.log is None or seq < self.log.last_seq:
+            return
+        try:
+            self.log.append_note(seq, self._unlogged)
+        except LogWriteError as exc:   # the disk failed meanwhile: counted with the next record
+            log.warning("session %s: %s", self.id, exc)
+            return
+        self._unlogged = {"rejected": 0, "last_error": ""}
+        self.applied_seq = max(self.applied_seq, seq)
+
     def _durable(self, item: Work, result: FrameResult, logged: bool, advance: bool, error: OSError | None) -> None:
         """The records up to this frame's are on disk (or the fsync failed): advance the resume point, answer."""
         if logged and error is not None:
@@ -330,6 +371,7 @@ class Session:
         result.durable = logged and error is None and self.log.durable
         if advance and item.seq > self.counters.last_seq:
             self.counters.last_seq = item.seq
+        faults.hit("acked")
         with self.seq_lock:
             self._unanswered -= 1
             if self._unanswered == 0:
@@ -400,23 +442,26 @@ class Session:
     def snapshot(self) -> Path:
         """Write a snapshot of the map as it is now and return its path once it is durable.
 
-        The map is copied under the session lock (the worker pauses between two frames for the copy
-        only) and serialised outside it; it holds exactly the frames up to ``applied_seq``. The log is
-        rotated at the copy, so the snapshot covers whole segments. Never waits for the queue.
+        The map is copied once under the session lock (``mapper.state_dict()``, whose tensors are copies:
+        the worker pauses between two frames for that copy only) and serialised outside it; it holds
+        exactly the frames up to ``applied_seq``, and the counters of those frames. The log is rotated at
+        the copy, so the snapshot covers whole segments. Never waits for the queue.
         """
         if self.directory is None:
             raise ServiceError("FAILED_PRECONDITION", 409, f"session {self.id!r} has no data directory")
         with self._snapshot_lock:
             with self.lock:
-                state = _copy_state(self.mapper.state_dict())
+                state = self.mapper.state_dict()
                 seq = self.applied_seq
-                counters = dict(self.counters.__dict__, last_seq=seq)
+                counters = self._counters_of_handled_frames(seq)
                 keyframes = self.counters.keyframes
                 segment = self.log.rotate() if self.log is not None else 0
             meta = {"session_id": self.id, "name": self.name, "owner": self.owner, "created": self.created,
                     "applied_seq": seq, "log_segment": segment, "counters": counters, "saved": time.time()}
             try:
-                path = save_snapshot(self.directory / f"snap-{seq + 1:020d}.snap", state, meta)
+                path = save_snapshot(self.directory / f"snap-{seq + 1:020d}.snap", state, meta,
+                                     before_rename=lambda _tmp: faults.hit("snapshot-write"))
+                faults.hit("snapshot-durable")
             except OSError as exc:   # disk full / I/O error: the old snapshots and the log stay valid
                 err = LogWriteError(exc, "cannot write the snapshot")
                 raise ServiceError(err.status, 507 if err.status == "RESOURCE_EXHAUSTED" else 503,
@@ -426,12 +471,22 @@ class Session:
             self._prune_after_snapshot()
         return path
 
+    def _counters_of_handled_frames(self, seq: int) -> dict:
+        """The counters of the frames the worker finished, up to ``seq`` (caller holds the lock): not the
+        queued ones (counted again when replayed or sent again), nor the refused ones that no log record
+        counts yet (their note, written later, counts them)."""
+        c, unlogged = self.counters, self._unlogged["rejected"]
+        return dict(c.__dict__, frames_received=c.frames_processed - unlogged,
+                    frames_processed=c.frames_processed - unlogged, frames_rejected=c.frames_rejected - unlogged,
+                    last_seq=seq)
+
     def _prune_after_snapshot(self) -> None:
         """Keep the two newest snapshots; delete the log segments both cover (the older one, with the log
         after it, is the fallback when the newest is found corrupt at start)."""
         snaps = list_snapshots(self.directory)
         for old in snaps[2:]:
             old.unlink(missing_ok=True)
+            faults.hit("prune")
         if len(snaps) >= 2 and self.log is not None:
             try:
                 from embodiedsplat.io.snapshot import read_snapshot_meta
@@ -458,19 +513,6 @@ def list_snapshots(directory: Path) -> list[Path]:
         return []
     snaps = [p for p in directory.iterdir() if SNAPSHOT_NAME.fullmatch(p.name) and not p.is_symlink() and p.is_file()]
     return sorted(snaps, key=lambda p: p.name, reverse=True)
-
-
-def _copy_state(value):
-    """A deep copy of a state dict (tensors cloned): the map goes on changing while it is serialised."""
-    if isinstance(value, torch.Tensor):
-        return value.detach().clone()
-    if isinstance(value, dict):
-        return {k: _copy_state(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_copy_state(v) for v in value]
-    if isinstance(value, tuple):
-        return tuple(_copy_state(v) for v in value)
-    return value
 
 
 def _jsonable(value):
@@ -780,6 +822,12 @@ class SessionManager:
 
             replay = read_log(directory / LOG_DIR, base, self.max_record_bytes, repair=True)
             report["dropped"], report["dropped_bytes"] = replay.dropped, replay.dropped_bytes
+            for seq, note in replay.notes:   # frames refused without a record: counted, nothing to apply
+                n = note["rejected"]
+                counters.frames_received += n
+                counters.frames_processed += n
+                counters.frames_rejected += n
+                counters.last_error = note["last_error"] or counters.last_error
             for seq, payload in replay.records:
                 counters.frames_received += 1
                 counters.frames_processed += 1
@@ -793,6 +841,7 @@ class SessionManager:
                     if not isinstance(exc, (FrameError, EmbeddingSpaceError)):
                         log.error("session %s: replay of frame %d failed: %s: %s", sid, seq, type(exc).__name__, exc)
                 counters.last_seq = seq
+                faults.hit("replay")
             report["replayed"] = len(replay.records)
             last = max(base, replay.last_seq)
             for msg in replay.dropped:

@@ -39,7 +39,7 @@ class KeyframeSelector:
             self.last_pose = pose.detach().to(torch.float64).cpu().clone()
 
     def state_dict(self) -> dict:
-        return {"last_pose": self.last_pose, "seen": self.seen}
+        return {"last_pose": None if self.last_pose is None else self.last_pose.clone(), "seen": self.seen}
 
     def load_state_dict(self, state: dict) -> None:
         self.last_pose = state["last_pose"]

@@ -373,7 +373,8 @@ class OnlineMapper:
         }
 
     def state_dict(self) -> dict:
-        """Everything needed to restore the map exactly (CPU tensors + plain Python values).
+        """Everything needed to restore the map exactly (CPU tensors + plain Python values). Every tensor
+        is a copy: the result stays valid while the map goes on changing (nothing else needs cloning).
 
         Layout (STATE_VERSION 1): ``store`` holds the geometry and the sparse caches (``sem_idx``,
         ``sem_w``), each other field its own key (``dense``: the dense features or None).

@@ -1,9 +1,13 @@
 """The fault suite: a server subprocess, the real client CLI (``embodiedsplat-client stream --resume``) and a
-synthetic scene. The server is killed with SIGKILL at several points (between frames, mid-stream, while
-snapshots are written, during restore) and restarted on the same ports; the client reconnects and resumes.
-In every trial: every frame acknowledged before the kill survives, none is applied twice, and the final
-map equals an uninterrupted run's, bit for bit. Damaged logs and snapshots (torn tail, bit flips) are
-recovered up to the damage, the damage is reported, and a resuming client fills in the rest."""
+synthetic scene. The server is killed with SIGKILL at 15 points (between frames, mid-stream, while
+snapshots are written, during restore, raced against timing; and at exact points through the
+``EMBODIEDSPLAT_FAULT`` hook: mid-record, before an fsync, after a record and before its ack, while a
+segment is opened, while a snapshot is renamed or the log pruned, during replay) and restarted on the
+same ports; the client reconnects and resumes. In every trial: every frame acknowledged before the kill
+survives, none is applied twice (``frames_received`` counts each frame once), and the final map equals
+an uninterrupted run's, bit for bit. Damaged logs and snapshots (torn tail, bit flips) are recovered up
+to the damage, the damage is reported, and a resuming client fills in the rest. A read-only or failing
+disk (injected EROFS / EIO) refuses frames with UNAVAILABLE and ingest resumes once it is back."""
 
 from __future__ import annotations
 
@@ -50,7 +54,7 @@ class Server:
     def url(self) -> str:
         return f"http://127.0.0.1:{self.http_port}"
 
-    def start(self, wait: bool = True, max_file_bytes: int | None = None) -> Server:
+    def start(self, wait: bool = True, max_file_bytes: int | None = None, fault: str = "") -> Server:
         cmd = [sys.executable, "-m", "embodiedsplat_server", "--grpc-host", "127.0.0.1", "--grpc-port",
                str(self.grpc_port), "--http-host", "127.0.0.1", "--http-port", str(self.http_port), "--data-dir",
                str(self.data_dir), "--perception", "supplied", "--no-snapshot-on-shutdown", "--no-warm-up", *self.flags]
@@ -58,7 +62,8 @@ class Server:
         if max_file_bytes is not None:     # a disk that is "full" for files above this size (EFBIG)
             def limit():
                 resource.setrlimit(resource.RLIMIT_FSIZE, (max_file_bytes, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=ENV, text=True,
+        env = dict(ENV, EMBODIEDSPLAT_FAULT=fault) if fault else ENV    # read by the server process only
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env, text=True,
                                      preexec_fn=limit)
         if wait:
             self.wait_ready()
@@ -71,6 +76,17 @@ class Server:
             assert time.time() < deadline, "server did not start"
             line = self.proc.stdout.readline()
             assert line or self.proc.poll() is None, "server exited early"
+
+    def wait_dead(self, acked: list[int], timeout: float = 90.0) -> int:
+        """Wait for the server to die (it kills itself at its fault point), polling ``last_seq`` meanwhile;
+        returns the highest seen (a frame the server had acknowledged, or was about to)."""
+        deadline = time.time() + timeout
+        while self.proc.poll() is None:
+            assert time.time() < deadline, "the fault point was never reached"
+            acked.append(_last_seq(self))
+            time.sleep(0.005)
+        assert self.proc.returncode == -signal.SIGKILL
+        return max(acked, default=-1)
 
     def kill9(self) -> None:
         self.proc.send_signal(signal.SIGKILL)
@@ -143,6 +159,8 @@ def _finish(server: Server, cli: subprocess.Popen, reference: dict, acked_before
     if not refused:   # restarted: every frame acknowledged before the kill was recovered
         assert info["recovery"]["last_seq"] >= acked_before_kill
     assert info["last_seq"] == N - 1 and (refused or info["frames_rejected"] == 0)
+    # each frame counted once (recovered counters are exact); a refused frame was received twice
+    assert info["frames_received"] == info["frames_processed"] == N + info["frames_rejected"]
     assert state_diff(reference, server.map_state()) == []       # 0 lost, 0 applied twice: the same map
     return info
 
@@ -177,6 +195,103 @@ def test_kill9_and_resume_loses_nothing(tmp_path, scene, reference, point):
                 server.kill9()
             server.start()
         _finish(server, cli, reference, acked)
+    finally:
+        server.stop()
+
+
+# Exact crash points (EMBODIEDSPLAT_FAULT, server/embodiedsplat_server/faults.py): (rule, server flags, the
+# recovered last_seq when the crash point fixes it exactly, a word the recovery report must hold). Counts
+# start at 1: the n-th append is frame n - 1.
+SNAPSHOTS = ("--snapshot-every-keyframes", "0", "--snapshot-every-s", "0.3")    # several during a stream
+EXACT = {
+    "mid-record": ("append-torn:13", (), 11, "torn"),                     # frame 12 half written
+    "record-written-not-applied": ("append:21", (), 20, ""),             # frame 20 logged, never acked
+    "applied-not-fsynced": ("applied:9", (), 8, ""),
+    "durable-not-acked": ("acked:31", (), None, ""),
+    "before-group-fsync": ("fsync:6", (), None, ""),
+    "segment-header-torn": ("segment-open:4", ("--log-segment-mb", "0.05"), None, "segment header"),
+    "snapshot-not-renamed": ("snapshot-write:2", SNAPSHOTS, None, ""),
+    "snapshot-not-pruned": ("snapshot-durable:2", SNAPSHOTS, None, ""),
+    "mid-log-pruning": ("prune:2", SNAPSHOTS + ("--log-segment-mb", "0.05"), None, ""),
+    "mid-replay": ("acked:26", (), None, ""),                             # then killed again at replay:7
+}
+
+
+@pytest.mark.parametrize("point", list(EXACT))
+def test_kill9_at_an_exact_point_loses_nothing(tmp_path, scene, reference, point):
+    rule, flags, exact, word = EXACT[point]
+    server = Server(tmp_path, *flags).start(fault=rule)
+    try:
+        server.create_session()
+        cli = server.client(scene)
+        acked = server.wait_dead([])
+        if point == "mid-replay":      # recovery dies after 7 replayed frames: the log must be as it was
+            server.start(wait=False, fault="replay:7")
+            server.wait_dead([])
+        server.start()
+        info = _finish(server, cli, reference, acked)
+        rec = info["recovery"]
+        if exact is not None:
+            assert rec["last_seq"] == exact
+        assert (word in " ".join(rec["dropped"])) if word else rec["dropped"] == [], rec
+        if rule.startswith(("snapshot", "prune")):
+            assert rec["snapshot"] is not None      # a snapshot was durable before the crash
+            assert not list((tmp_path / "sessions" / SID).glob(".*.tmp"))   # the stale temp file is gone
+    finally:
+        server.stop()
+
+
+def test_read_only_and_failing_disk_refuse_frames_and_ingest_resumes(tmp_path, scene, reference):
+    """EROFS and EIO on every log write while a flag file exists (injected: root ignores permissions)."""
+    import grpc
+    from embodiedsplat_client import Client, iter_dataset, pb
+
+    ro, eio = tmp_path / "read-only", tmp_path / "io-error"
+    data = tmp_path / "data"
+    server = Server(data, "--snapshot-every-s", "0", "--snapshot-every-keyframes", "0")
+    server.start(fault=f"log-write:EROFS@{ro},log-write:EIO@{eio},snapshot-write:EROFS@{ro}")
+    frames = list(iter_dataset(scene))
+    try:
+        server.create_session()
+        with Client(f"127.0.0.1:{server.grpc_port}", server.url) as c:
+            s = c.session(SID)
+            assert not s.stream(frames[:10]).rejected
+            before = server.map_state()                                     # snapshot at seq 9
+            for flag, seqs, words in ((ro, range(10, 15), "Read-only file system"),
+                                      (eio, range(15, 20), "Input/output error")):
+                flag.touch()
+                acks = s.stream(frames[seqs.start:seqs.stop]).acks
+                assert [a.seq for a in acks] == list(seqs) and all(a.status == pb.FrameAck.REJECTED for a in acks)
+                assert {a.code for a in acks} == {grpc.StatusCode.UNAVAILABLE.value[0]}, acks[0]
+                assert words in acks[0].error and "not applied" in acks[0].error
+                info = server.info()
+                assert info["state"] == "open" and info["last_seq"] == seqs.start - 1
+                if flag is ro:      # a snapshot cannot be written either: 503, the previous one stays
+                    r = httpx.post(f"{server.url}/v1/sessions/{SID}/snapshot", timeout=60)
+                    assert r.status_code == 503 and "Read-only" in r.text, r.text
+                    assert state_diff(before, load_snapshot(
+                        data / "sessions" / SID / f"snap-{10:020d}.snap")[0]) == []
+                flag.unlink()                                            # writable again: the same frames
+                assert not s.stream(frames[seqs.start:seqs.stop]).rejected
+        log_dir = data / "sessions" / SID / "log"
+        from embodiedsplat_server.framelog import read_log
+
+        assert read_log(log_dir, -1, 1 << 30, repair=False).dropped == []          # whole records only
+        _finish(server, server.client(scene), reference, 19, refused=True)
+        info = server.info()
+        assert info["frames_rejected"] == 10
+        server.kill9()
+        # the newest snapshot (taken by _finish) lost: the one at seq 9 and the log after it, whose notes
+        # count the 10 refused frames, give the same counters
+        newest = data / "sessions" / SID / f"snap-{N:020d}.snap"
+        raw = bytearray(newest.read_bytes())
+        raw[-100] ^= 0x10
+        newest.write_bytes(bytes(raw))
+        server.start()
+        again = server.info()
+        assert again["recovery"]["snapshot"] == f"snap-{10:020d}.snap" and again["recovery"]["replayed"] == 30
+        assert {k: again[k] for k in ("frames_received", "frames_rejected", "frames_processed", "last_seq")} == \
+            {k: info[k] for k in ("frames_received", "frames_rejected", "frames_processed", "last_seq")}
     finally:
         server.stop()
 

@@ -17,6 +17,7 @@ import io
 import json
 import os
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -26,8 +27,13 @@ from ..errors import StateError
 MAGIC = b"EMBODIEDSPLAT-SNAPSHOT 1\n"
 
 
-def save_snapshot(path: str | os.PathLike, state: dict, meta: dict | None = None) -> Path:
-    """Atomically write ``state`` (a state dict of tensors / plain values) with JSON-able ``meta``."""
+def save_snapshot(path: str | os.PathLike, state: dict, meta: dict | None = None,
+                  before_rename: Callable[[Path], object] | None = None) -> Path:
+    """Atomically write ``state`` (a state dict of tensors / plain values) with JSON-able ``meta``.
+
+    ``before_rename(temp_path)`` is called once the temporary file is written and fsynced, just before
+    it replaces ``path`` (a test hook: a crash there leaves the old snapshot and a stale temp file).
+    """
     path = Path(path)
     buf = io.BytesIO()
     torch.save(state, buf)
@@ -42,6 +48,8 @@ def save_snapshot(path: str | os.PathLike, state: dict, meta: dict | None = None
             f.write(payload)
             f.flush()
             os.fsync(f.fileno())
+        if before_rename is not None:
+            before_rename(Path(tmp))
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
