@@ -1,10 +1,13 @@
 """Durability benchmark: what the frame log and snapshots cost, how fast recovery is, and kill -9 trials.
 
-    python bench/durability.py --json bench-durability.json [--frames 400] [--trials 3]
+    python bench/durability.py --json bench-durability.json [--frames 400] [--trials 3] [--ingest-frames raw]
 
-- ``ingest_fps_fsync_{off,batch,always}``: 7-Scenes frames as stored (or raw 320x240 frames when the
-  sample is absent: ``ingest_frames`` says which) through gRPC -> frame log -> no-op mapper, one session,
-  one run per mode (target: batch >= 90 % of off). ``fsyncs_per_s_*``, ``disk_bytes_per_frame``.
+- ``ingest_fps_fsync_{off,batch,always}``: frames through gRPC -> frame log -> no-op mapper, one session,
+  ``--repeats`` runs per mode interleaved (off, batch, always, off, ...), the median of each
+  (target: batch >= 90 % of off; ``batch_vs_off``). ``--ingest-frames raw`` (default): 320x240 frames
+  with uncompressed images (384 KB, nearly free to decode: the log's own cost shows); ``dataset``:
+  7-Scenes frames as stored (JPEG + PNG16: decode-bound). ``ingest_frames`` says which ran.
+  ``fsyncs_per_s_*``, ``disk_bytes_per_frame``.
 - ``recovery_s_per_1k_frames``: start-up of a server whose session has ``--frames`` logged frames and no
   snapshot (log scan + CRC + decode + no-op apply), per 1,000 frames. ``recovery_s_per_gb_snapshot``:
   loading a snapshot of an engine map, per GB.
@@ -197,6 +200,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=400)
     ap.add_argument("--trials", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=3, help="ingest runs per fsync mode (the median is reported)")
     ap.add_argument("--snapshots", type=int, default=10)
     ap.add_argument("--gaussians", type=int, default=300_000)
     ap.add_argument("--ingest-frames", choices=("raw", "dataset"), default="raw",
@@ -208,11 +212,15 @@ def main() -> None:
                  "frame_bytes": statistics.mean(f.ByteSize() for f in frames)}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        for mode in ("off", "batch", "always"):
-            r = ingest(mode, frames, tmp / f"ingest-{mode}")
-            out[f"ingest_fps_fsync_{mode}"] = r["fps"]
-            out[f"fsyncs_per_s_{mode}"] = r["fsyncs_per_s"]
-            out["disk_bytes_per_frame"] = r["disk_bytes_per_frame"]
+        runs: dict[str, list[dict]] = {"off": [], "batch": [], "always": []}
+        for rep in range(args.repeats):              # interleaved: load drifts hit every mode alike
+            for mode in runs:
+                runs[mode].append(ingest(mode, frames, tmp / f"ingest-{mode}-{rep}"))
+        for mode, rs in runs.items():
+            out[f"ingest_fps_fsync_{mode}"] = statistics.median(r["fps"] for r in rs)
+            out[f"ingest_fps_fsync_{mode}_runs"] = [round(r["fps"], 1) for r in rs]
+            out[f"fsyncs_per_s_{mode}"] = statistics.median(r["fsyncs_per_s"] for r in rs)
+            out["disk_bytes_per_frame"] = rs[-1]["disk_bytes_per_frame"]
         out["batch_vs_off"] = out["ingest_fps_fsync_batch"] / out["ingest_fps_fsync_off"]
         out["recovery_s_per_1k_frames"] = recovery(frames, tmp / "recovery")
         snap = snapshot_pause(tmp / "snapshot", args.snapshots, args.gaussians)

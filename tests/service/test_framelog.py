@@ -9,7 +9,7 @@ import threading
 import numpy as np
 import pytest
 from embodiedsplat_server.framelog import (
-    REC_HEADER_BYTES, SEG_HEADER_BYTES, FrameLog, LogWriteError, list_segments, read_log, scan_segment,
+    REC_HEADER_BYTES, SEG_HEADER_BYTES, FrameLog, LogWriteError, encode_record, list_segments, read_log, scan_segment,
 )
 
 MAX = 1 << 20
@@ -134,3 +134,37 @@ def test_symlinked_segments_are_not_read_or_repaired(tmp_path):
     replay = read_log(tmp_path / "log", -1, MAX)
     assert len(replay.records) == 3 and replay.dropped == []
     assert outside.read_bytes() == b"precious" * 100
+
+
+def test_notes_round_trip_across_segments_and_a_torn_note_is_cut(tmp_path):
+    """Notes (counts of frames refused without a record) at a refused frame's own seq, and just before the
+    next frame record at that frame's seq; they chain segments like frames; a torn note is damage."""
+    fl = FrameLog(tmp_path, fsync="always", segment_bytes=600)
+    fl.append(0, b"a" * 200)
+    fl.append_note(1, {"rejected": 1, "last_error": "seq 1: bad pose"})      # refused for good at seq 1
+    fl.append(2, b"b" * 200, note={"rejected": 3, "last_error": "disk"})    # 3 refused, then frame 2
+    with pytest.raises(ValueError):
+        fl.append(2, b"again")                                              # a frame never repeats a seq
+    fl.append_note(2, {"rejected": 1, "last_error": ""})                    # ...a note may
+    fl.append(5, b"c" * 200)
+    fl.close()
+    assert len(list_segments(tmp_path)) >= 2
+    replay = read_log(tmp_path, -1, MAX)
+    assert replay.dropped == [] and replay.last_seq == 5
+    assert [s for s, _ in replay.records] == [0, 2, 5]
+    assert replay.notes == [(1, {"rejected": 1, "last_error": "seq 1: bad pose"}),
+                            (2, {"rejected": 3, "last_error": "disk"}), (2, {"rejected": 1, "last_error": ""})]
+    assert [n for _, n in read_log(tmp_path, 1, MAX).notes] == [{"rejected": 3, "last_error": "disk"},
+                                                                 {"rejected": 1, "last_error": ""}]
+    # a torn note, then (once cut) a crafted note whose payload is not one: recovery stops before each
+    fl = FrameLog(tmp_path, fsync="off", last_seq=5)
+    fl.append_note(6, {"rejected": 2, "last_error": ""})
+    fl.close()
+    seg = list_segments(tmp_path)[-1][1]
+    os.truncate(seg, seg.stat().st_size - 3)
+    replay = read_log(tmp_path, -1, MAX)
+    assert replay.last_seq == 5 and "torn" in replay.dropped[0] and len(replay.notes) == 3
+    with open(seg, "ab") as f:
+        f.write(encode_record(7, b'{"rejected": -4}', note=True))
+    replay = read_log(tmp_path, -1, MAX)
+    assert replay.last_seq == 5 and "bad note" in replay.dropped[0] and len(replay.notes) == 3

@@ -192,3 +192,56 @@ def test_flat_snapshots_of_the_previous_version_are_migrated(tmp_path, frames):
     with ServiceThread(settings(tmp_path / "b", api_keys=["k1"], snapshot_on_shutdown=False)) as svc:
         kept = svc.manager.get("kept", "k1")
         assert kept.owner == owner and kept.name == "n-kept" and state_diff(live, kept.mapper.state_dict()) == []
+
+
+def test_counters_are_exact_after_a_crash_with_frames_refused_before_the_log(tmp_path, frames, monkeypatch):
+    """``frames_received`` / ``frames_processed`` / ``frames_rejected`` / ``keyframes`` / ``last_seq`` after
+    recovery equal the live ones, with frames refused before reaching the log: invalid frames (a note at
+    their seq) and frames refused while the log could not be written (injected EROFS; counted by the note
+    written with the next record, also across a snapshot taken meanwhile). From a snapshot plus the log,
+    and from the log alone."""
+    from embodiedsplat_client import pb
+    from embodiedsplat_server import faults
+
+    flag = tmp_path / "read-only"
+    monkeypatch.setattr(faults, "PLAN", faults.FaultPlan(f"log-write:EROFS@{flag}"))
+
+    def bad(seq):
+        f = pb.Frame()
+        f.CopyFrom(frames[seq])
+        f.pose[3] = float("nan")
+        return f
+
+    keys = ("frames_received", "frames_processed", "frames_rejected", "keyframes", "last_seq")
+    with ServiceThread(settings(tmp_path / "a", snapshot_every_s=0, snapshot_every_keyframes=0)) as svc, \
+            Client(svc.grpc_target, svc.http_url) as c:
+        s = c.create_session("count")
+        assert not s.stream(frames[:5]).rejected
+        assert [a.seq for a in s.stream([bad(5)] + frames[6:10]).rejected] == [5]
+        for lo, hi in ((10, 13), (26, 28)):
+            if lo == 26:
+                assert not s.stream(frames[13:20]).rejected
+                assert [a.seq for a in s.stream([bad(20)] + frames[21:26]).rejected] == [20]
+            flag.touch()
+            refused = s.stream(frames[lo:hi]).rejected
+            assert [a.seq for a in refused] == list(range(lo, hi)) and "Read-only" in refused[0].error
+            flag.unlink()
+            if lo == 26:
+                assert s.snapshot()["applied_seq"] == 25        # taken while 2 refusals are in no record
+            assert not s.stream(frames[lo:hi]).rejected
+        assert not s.stream(frames[28:]).rejected
+        session = svc.manager.get("count")
+        live = {k: getattr(session.counters, k) for k in keys}
+        assert live == {"frames_received": 45, "frames_processed": 45, "frames_rejected": 7,
+                        "keyframes": live["keyframes"], "last_seq": 39}
+        live_map = session.mapper.state_dict()
+        _crash_copy(tmp_path / "a", tmp_path / "b")
+        _crash_copy(tmp_path / "a", tmp_path / "c")
+    state, info = _restored(tmp_path / "b", "count")
+    assert info["recovery"]["snapshot"] == f"snap-{26:020d}.snap" and info["recovery"]["replayed"] == 14
+    assert {k: info[k] for k in keys} == live and state_diff(live_map, state) == []
+    for snap in (tmp_path / "c" / "sessions" / "count").glob("snap-*.snap"):
+        snap.unlink()
+    state, info = _restored(tmp_path / "c", "count")
+    assert info["recovery"]["snapshot"] is None and info["recovery"]["replayed"] == 38
+    assert {k: info[k] for k in keys} == live and state_diff(live_map, state) == []
