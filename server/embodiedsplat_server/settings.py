@@ -103,10 +103,11 @@ class Settings(BaseSettings):
     # -- durability: frame log, background snapshots, recovery (docs/service.md "Durability") --------------
     fsync: Literal["always", "batch", "off"] = Field(
         "batch", description="when an acknowledged frame's log record is on disk: 'always' fsyncs every frame, "
-        "'batch' (group commit) one fsync for the frames of the last --fsync-batch-ms, 'off' never (a process "
+        "'batch' (group commit) one fsync for the frames written while the previous fsync ran, 'off' never (a process "
         "crash loses nothing, a power cut or kernel crash may lose the last ~30 s; acks say durable=false)"
     )
-    fsync_batch_ms: float = Field(2.0, ge=0, le=1000, description="group-commit window of --fsync batch")
+    fsync_batch_ms: float = Field(2.0, ge=0, le=1000, description="--fsync batch: after an idle spell, wait this "
+                                  "long for more frames before the first fsync")
     log_segment_mb: float = Field(64.0, gt=0, description="a frame log segment is closed at this size")
     snapshot_every_s: float = Field(
         300.0, ge=0, description="background snapshot of a changed session at least this often (0 = never)"
