@@ -8,6 +8,9 @@
   with uncompressed images (384 KB, nearly free to decode: the log's own cost shows); ``dataset``:
   7-Scenes frames as stored (JPEG + PNG16: decode-bound). ``ingest_frames`` says which ran.
   ``fsyncs_per_s_*``, ``disk_bytes_per_frame``.
+- ``disk_fsync_mb_per_s_{before,after}``: what the disk writes durably, probed around the ingest runs;
+  ``batch_mb_per_s``: what ``batch`` wrote. When the second nears the first, durable ingest is
+  disk-bound (no fsync policy can beat the disk; ``off`` never waits for it).
 - ``recovery_s_per_1k_frames``: start-up of a server whose session has ``--frames`` logged frames and no
   snapshot (log scan + CRC + decode + no-op apply), per 1,000 frames. ``recovery_s_per_gb_snapshot``:
   loading a snapshot of an engine map, per GB.
@@ -49,7 +52,7 @@ def _settings(tmp, **kw) -> Settings:
                        "snapshot_every_keyframes": 0} | kw)
 
 
-def _frames(n: int, seed: int = 0, kind: str = "raw") -> tuple[list, str]:
+def _frames(n: int, seed: int = 0, kind: str = "raw", size: tuple[int, int] = (320, 240)) -> tuple[list, str]:
     """``raw``: 320x240 frames with raw (uncompressed) images, 384 KB each, nearly free to decode: what the
     frame log itself costs. ``dataset``: 7-Scenes frames as stored (JPEG + 16-bit PNG, what a client sends),
     cycled to ``n`` with new seqs (raw frames when the sample is absent)."""
@@ -68,20 +71,38 @@ def _frames(n: int, seed: int = 0, kind: str = "raw") -> tuple[list, str]:
             out.append(f)
         return out, "7scenes-redkitchen (JPEG + PNG16 as stored)"
     rng = np.random.default_rng(seed)
-    rgb = rng.integers(0, 255, (240, 320, 3), dtype=np.uint8)
-    depth = rng.integers(500, 4000, (240, 320), dtype=np.uint16)
-    return [encode_frame(seq=i, pose=np.eye(4), intrinsics=(288, 288, 160, 120), color=rgb, depth=depth)
-            for i in range(n)], "synthetic raw 320x240"
+    W, H = size
+    rgb = rng.integers(0, 255, (H, W, 3), dtype=np.uint8)
+    depth = rng.integers(500, 4000, (H, W), dtype=np.uint16)
+    return [encode_frame(seq=i, pose=np.eye(4), intrinsics=(0.9 * W, 0.9 * W, W / 2, H / 2), color=rgb, depth=depth)
+            for i in range(n)], f"synthetic raw {W}x{H}"
 
 
-def ingest(mode: str, frames, tmp: Path) -> dict:
+def disk_fsync_mb_per_s(tmp: Path, mb: int = 64) -> float:
+    """What the data dir's disk writes durably (1 MiB writes, one fsync): the ceiling of durable ingest
+    (frames/s <= this / frame MB under --fsync batch / always; --fsync off never waits for the disk)."""
+    tmp.mkdir(parents=True, exist_ok=True)
+    path, chunk = tmp / "probe", os.urandom(1 << 20)
+    t0 = time.perf_counter()
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
+    try:
+        for _ in range(mb):
+            os.write(fd, chunk)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+        path.unlink()
+    return mb * 1.048576 / (time.perf_counter() - t0)
+
+
+def ingest(mode: str, frames, tmp: Path, window: int = 64) -> dict:
     with ServiceThread(_settings(tmp, fsync=mode, mapper="noop")) as svc, \
             Client(svc.grpc_target, svc.http_url) as c:
         s = c.create_session("bench")
         s.stream(frames[:20])                        # warm up (connections, first segment)
         rest = [f for f in frames[20:]]
         t0 = time.perf_counter()
-        acks = s.stream(rest).acks
+        acks = s.stream(rest, max_in_flight=window).acks
         dt = time.perf_counter() - t0
         session = svc.manager.get("bench")
         fsyncs = session.log.fsyncs
@@ -203,32 +224,42 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3, help="ingest runs per fsync mode (the median is reported)")
     ap.add_argument("--snapshots", type=int, default=10)
     ap.add_argument("--gaussians", type=int, default=300_000)
+    ap.add_argument("--window", type=int, default=64,
+                    help="the client's in-flight window (frames sent, not acknowledged yet; the library's default "
+                    "is 64): durable modes need frames/s x fsync latency of them in flight to keep the pace of off")
+    ap.add_argument("--ingest-only", action="store_true", help="only the ingest and disk figures")
+    ap.add_argument("--frame-size", type=int, nargs=2, default=(320, 240), metavar=("W", "H"),
+                    help="size of the raw ingest frames")
     ap.add_argument("--ingest-frames", choices=("raw", "dataset"), default="raw",
                     help="raw: uncompressed 320x240 images (the log's own cost); dataset: 7-Scenes JPEG + PNG")
     add_json_argument(ap)
     args = ap.parse_args()
-    frames, kind = _frames(args.frames, kind=args.ingest_frames)
-    out: dict = {"machine": machine_info(), "frames": args.frames, "ingest_frames": kind,
+    frames, kind = _frames(args.frames, kind=args.ingest_frames, size=tuple(args.frame_size))
+    out: dict = {"machine": machine_info(), "frames": args.frames, "ingest_frames": kind, "window": args.window,
                  "frame_bytes": statistics.mean(f.ByteSize() for f in frames)}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
+        out["disk_fsync_mb_per_s_before"] = disk_fsync_mb_per_s(tmp / "probe")
         runs: dict[str, list[dict]] = {"off": [], "batch": [], "always": []}
         for rep in range(args.repeats):              # interleaved: load drifts hit every mode alike
             for mode in runs:
-                runs[mode].append(ingest(mode, frames, tmp / f"ingest-{mode}-{rep}"))
+                runs[mode].append(ingest(mode, frames, tmp / f"ingest-{mode}-{rep}", args.window))
         for mode, rs in runs.items():
             out[f"ingest_fps_fsync_{mode}"] = statistics.median(r["fps"] for r in rs)
             out[f"ingest_fps_fsync_{mode}_runs"] = [round(r["fps"], 1) for r in rs]
             out[f"fsyncs_per_s_{mode}"] = statistics.median(r["fsyncs_per_s"] for r in rs)
             out["disk_bytes_per_frame"] = rs[-1]["disk_bytes_per_frame"]
+        out["disk_fsync_mb_per_s_after"] = disk_fsync_mb_per_s(tmp / "probe")
         out["batch_vs_off"] = out["ingest_fps_fsync_batch"] / out["ingest_fps_fsync_off"]
-        out["recovery_s_per_1k_frames"] = recovery(frames, tmp / "recovery")
-        snap = snapshot_pause(tmp / "snapshot", args.snapshots, args.gaussians)
-        out["snapshot_pause_p99_ms"] = snap["p99_ms"]
-        out["snapshot_pause_median_ms"] = snap["median_ms"]
-        out["snapshot_gaussians"], out["snapshot_bytes"] = snap["gaussians"], snap["snapshot_bytes"]
-        out["recovery_s_per_gb_snapshot"] = snap["recovery_s_per_gb_snapshot"]
-        out.update(kill9(frames, tmp / "kill9", args.trials))
+        out["batch_mb_per_s"] = out["ingest_fps_fsync_batch"] * out["frame_bytes"] / 1e6
+        if not args.ingest_only:
+            out["recovery_s_per_1k_frames"] = recovery(frames, tmp / "recovery")
+            snap = snapshot_pause(tmp / "snapshot", args.snapshots, args.gaussians)
+            out["snapshot_pause_p99_ms"] = snap["p99_ms"]
+            out["snapshot_pause_median_ms"] = snap["median_ms"]
+            out["snapshot_gaussians"], out["snapshot_bytes"] = snap["gaussians"], snap["snapshot_bytes"]
+            out["recovery_s_per_gb_snapshot"] = snap["recovery_s_per_gb_snapshot"]
+            out.update(kill9(frames, tmp / "kill9", args.trials))
     width = max(len(k) for k in out)
     for k, v in out.items():
         if k != "machine":

@@ -284,7 +284,7 @@ class FrameLog:
                 done += os.write(self._fd, record[done:])
             if self.mode == "always":
                 faults.hit("fsync")
-                os.fsync(self._fd)
+                os.fdatasync(self._fd)      # the records and the file size; not the timestamps
                 self.fsyncs += 1
         except OSError as exc:
             try:
@@ -367,7 +367,7 @@ class FrameLog:
             for fd, close_after in dirty.items():
                 try:
                     faults.hit("fsync")
-                    os.fsync(fd)
+                    os.fdatasync(fd)        # the records and the file size; not the timestamps
                     self.fsyncs += 1
                 except OSError as exc:
                     log.error("log fsync failed: %s", exc)
