@@ -822,7 +822,7 @@ class SessionManager:
 
             replay = read_log(directory / LOG_DIR, base, self.max_record_bytes, repair=True)
             report["dropped"], report["dropped_bytes"] = replay.dropped, replay.dropped_bytes
-            for seq, note in replay.notes:   # frames refused without a record: counted, nothing to apply
+            for _seq, note in replay.notes:   # frames refused without a record: counted, nothing to apply
                 n = note["rejected"]
                 counters.frames_received += n
                 counters.frames_processed += n
