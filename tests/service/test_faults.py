@@ -261,7 +261,7 @@ def test_read_only_and_failing_disk_refuse_frames_and_ingest_resumes(tmp_path, s
                                       (eio, range(15, 20), "Input/output error")):
                 flag.touch()
                 acks = s.stream(frames[seqs.start:seqs.stop]).acks
-                assert [a.seq for a in acks] == list(seqs) and all(a.status == pb.FrameAck.REJECTED for a in acks)
+                assert [a.seq for a in acks] == list(seqs) and all(a.status == pb.FrameAck.STATUS_REJECTED for a in acks)
                 assert {a.code for a in acks} == {grpc.StatusCode.UNAVAILABLE.value[0]}, acks[0]
                 assert words in acks[0].error and "not applied" in acks[0].error
                 info = server.info()
