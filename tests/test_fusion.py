@@ -318,3 +318,68 @@ def test_pair_with_map_on_an_empty_map_pairs_nothing():
     local = local_gaussians(f, MapConfig(), "cpu")
     li, gi = pair_with_map(torch.zeros((0, 3)), f.pose, f.intrinsics, local, MapConfig())
     assert li.numel() == gi.numel() == 0
+
+
+def test_zbuffer_backends_agree_behind_the_camera_and_on_rounding_boundaries():
+    # z = 0 and z < 0 (the numba projection divides by them before it drops them), and centres that
+    # project half-way between two cells (all but 4.5 exactly in float32; both backends round half to even)
+    g = torch.Generator().manual_seed(7)
+    stride, grid = 2, (30, 40)
+    Kb = Intrinsics(100.0, 100.0, 40.0, 30.0)
+    z = torch.tensor([0.0, -1.0, -1e-7, 1e-7, 2.0, 2.0, 2.0, 2.0])
+    x = torch.tensor([0.0, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    # u = 100 x / z + 40; col = (u - 1) / 2: x = (2 c + 1 + 1 - 40) z / 100 puts col at c + 0.5
+    for c in (3.5, 4.5, 10.5, -0.5, 39.5):
+        x = torch.cat([x, torch.tensor([(2 * c + 1 - 40) * 2.0 / 100.0])])
+        z = torch.cat([z, torch.tensor([2.0])])
+    rand = torch.rand((3000, 3), generator=g) * torch.tensor([4.0, 3.0, 6.0]) - torch.tensor([2.0, 1.5, 3.0])
+    means = torch.cat([torch.stack([x, torch.zeros_like(x), z], 1), rand], 0).contiguous()
+    pose = torch.eye(4, dtype=torch.float64)
+    za, oa = zbuffer(means, pose, Kb, grid, stride, backend="numba")
+    zb, ob = zbuffer(means, pose, Kb, grid, stride, backend="torch")
+    assert torch.equal(oa, ob) and torch.equal(za, zb)
+    assert not torch.isin(torch.arange(4), oa).any()  # z <= 1e-6: never on the grid
+
+
+def test_pairing_backends_give_the_same_pairs_and_numba_groups_them_by_global_block():
+    from embodiedsplat import _fusion_numba
+    from embodiedsplat.fusion import broader_fusion_pairs
+
+    g = torch.Generator().manual_seed(11)
+    cfg, cells, M, N = MapConfig(), 4000, 9000, 6000
+    owner = torch.where(torch.rand(cells, generator=g) < 0.2, -1, torch.randint(0, M, (cells,), generator=g))
+    zmin = torch.where(owner >= 0, 0.5 + 3 * torch.rand(cells, generator=g), torch.full((cells,), float("inf")))
+    cell = torch.randint(0, cells, (N,), generator=g)
+    depth = (zmin[cell].nan_to_num(posinf=2.0) + 0.3 * torch.randn(N, generator=g)).clamp_min(0.1)
+    li_t, gi_t = broader_fusion_pairs(depth, cell, zmin, owner, cfg)
+    li_n, gi_n = _fusion_numba.broader_pairs_numba(depth, cell, zmin, owner, cfg, M)
+    assert 0.2 * N < li_t.numel() < N  # some pair, some do not
+    # the same pairs (a pair is a (local, global) tuple) ...
+    key = lambda li, gi: sorted(zip(li.tolist(), gi.tolist(), strict=True))  # noqa: E731
+    assert key(li_n, gi_n) == key(li_t, gi_t)
+    # ... grouped by blocks of 1024 global ids, local ids ascending inside a block
+    block = gi_n >> 10
+    assert bool((block[1:] >= block[:-1]).all())
+    same = block[1:] == block[:-1]
+    assert bool((li_n[1:][same] > li_n[:-1][same]).all())
+
+
+@pytest.mark.parametrize("case", ["random", "one-valid-last", "none-valid"])
+def test_any_valid_depth_backends_agree(case):
+    from embodiedsplat.gaussians import any_valid_depth
+
+    g = torch.Generator().manual_seed(3)
+    cfg = MapConfig()
+    d = torch.rand((48, 64), generator=g) * 12.0
+    d[torch.rand((48, 64), generator=g) < 0.2] = float("nan")
+    d[torch.rand((48, 64), generator=g) < 0.1] = float("inf")
+    if case != "random":
+        d = torch.full((48, 64), float("nan"))
+        d[::2] = cfg.depth_max  # the bounds are exclusive
+        d[1::4] = cfg.depth_min
+        d[3::4] = -float("inf")
+        if case == "one-valid-last":
+            d[-1, -1] = 0.5 * (cfg.depth_min + cfg.depth_max)
+    want = case != "none-valid"
+    assert any_valid_depth(d, cfg, "numba") is want
+    assert any_valid_depth(d, cfg, "torch") is want

@@ -7,7 +7,7 @@ import numba
 import torch
 
 
-@numba.njit(cache=True, nogil=True)  # serial, like the geometry fusion it runs beside (~0.5 ms for 60K pairs)
+@numba.njit(cache=True, nogil=True, error_model="numpy")  # numpy: no zero check per division; serial, like the geometry fusion it runs beside (~0.5 ms for 60K pairs)
 def _update_caches(gi, entry, wl, wg, g_sidx, g_sw):  # pragma: no cover - jitted
     S = g_sidx.shape[1]
     for p in range(gi.shape[0]):

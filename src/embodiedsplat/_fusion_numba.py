@@ -3,6 +3,7 @@
 * :func:`zbuffer_numba`: ``fusion.project_to_grid`` + ``fusion.nearest_per_cell`` in one pass.
   Tie rule, as in the reference: among Gaussians at the same minimum depth of a cell the largest
   id owns it.
+* :func:`broader_pairs_numba`: ``fusion.broader_fusion_pairs``, the pairs grouped by global id.
 * :func:`fuse_pairs_numba`: eq. 2a / 2b for the geometry of the pairs, in place.
 
 Serial on purpose: ~1 ms for 60K pairs; a second spinning thread pool next to torch's costs more
@@ -18,30 +19,54 @@ import numpy as np
 import torch
 
 
-@numba.njit(cache=True, nogil=True)
-def _zbuffer(means, R, t, fx, fy, cx, cy, stride, h, w, zmin, owner):  # pragma: no cover - jitted
-    off = stride // 2
-    for g in range(means.shape[0]):
-        dx = means[g, 0] - t[0]
-        dy = means[g, 1] - t[1]
-        dz = means[g, 2] - t[2]
+_BLOCK = 2048
+"""Gaussians per block of the z-buffer: the block's cells and depths stay in L1 between its two passes."""
+
+
+@numba.njit(cache=True, nogil=True, boundscheck=False, error_model="numpy")
+def _project_block(flat, n, R, t, fx, fy, cx, cy, off, sd, h, w, cells, zs):  # pragma: no cover - jitted
+    # ``flat``: the block's [n * 3] centres (a view starting at the block: an offset index stops LLVM
+    # from vectorising). Branch-free so that LLVM vectorises it (error_model="numpy": x / 0 is inf, no Python check);
+    # the arithmetic is that of the one-pass loop it replaced, op for op, so the cells are the same.
+    r00, r10, r20, r01, r11, r21, r02, r12, r22 = R[0, 0], R[1, 0], R[2, 0], R[0, 1], R[1, 1], R[2, 1], R[0, 2], R[1, 2], R[2, 2]
+    t0, t1, t2 = t[0], t[1], t[2]
+    fw, fh = np.float32(w), np.float32(h)
+    for j in range(n):
+        g3 = j * 3
+        dx = flat[g3] - t0
+        dy = flat[g3 + 1] - t1
+        dz = flat[g3 + 2] - t2
         # camera = R^T (x - t)
-        x = R[0, 0] * dx + R[1, 0] * dy + R[2, 0] * dz
-        y = R[0, 1] * dx + R[1, 1] * dy + R[2, 1] * dz
-        z = R[0, 2] * dx + R[1, 2] * dy + R[2, 2] * dz
-        if z <= 1e-6:
-            continue
+        x = r00 * dx + r10 * dy + r20 * dz
+        y = r01 * dx + r11 * dy + r21 * dz
+        z = r02 * dx + r12 * dy + r22 * dz
         u = fx * x / z + cx
         v = fy * y / z + cy
-        col = np.float32(np.round(np.float32((u - off) / stride)))
-        row = np.float32(np.round(np.float32((v - off) / stride)))
-        if col < 0 or col >= w or row < 0 or row >= h:
-            continue
-        c = int(row) * w + int(col)
-        # the tie rule of fusion.nearest_per_cell: equal depth -> the largest id
-        if z < zmin[c] or (z == zmin[c] and g > owner[c]):
-            zmin[c] = z
-            owner[c] = g
+        col = np.rint(np.float32((u - off) / sd))  # np.rint = np.round with 0 decimals (half to even)
+        row = np.rint(np.float32((v - off) / sd))
+        ok = (z > 1e-6) & (col >= 0) & (col < fw) & (row >= 0) & (row < fh)
+        cells[j] = np.int32(row) * np.int32(w) + np.int32(col) if ok else np.int32(-1)  # -1: not on the grid
+        zs[j] = z
+
+
+@numba.njit(cache=True, nogil=True)
+def _zbuffer(means, R, t, fx, fy, cx, cy, stride, h, w, zmin, owner):  # pragma: no cover - jitted
+    # per block: the vectorised projection, then the scalar scatter into the z-buffer
+    M = means.shape[0]
+    flat = means.reshape(-1)
+    off, sd = np.float64(stride // 2), np.float64(stride)
+    cells = np.empty(_BLOCK, dtype=np.int32)
+    zs = np.empty(_BLOCK, dtype=np.float32)
+    for b0 in range(0, M, _BLOCK):
+        n = min(_BLOCK, M - b0)
+        _project_block(flat[3 * b0 : 3 * (b0 + n)], n, R, t, fx, fy, cx, cy, off, sd, h, w, cells, zs)
+        for j in range(n):
+            c = cells[j]
+            # the tie rule of fusion.nearest_per_cell (equal depth -> the largest id): ids rise
+            # through the loop, so a later Gaussian at the same depth takes the cell
+            if c >= 0 and zs[j] <= zmin[c]:
+                zmin[c] = zs[j]
+                owner[c] = b0 + j
 
 
 def zbuffer_numba(means: torch.Tensor, cam_to_world: torch.Tensor, intrinsics, grid, stride: int):
@@ -58,7 +83,61 @@ def zbuffer_numba(means: torch.Tensor, cam_to_world: torch.Tensor, intrinsics, g
     return torch.from_numpy(zmin), torch.from_numpy(owner)
 
 
+_BUCKET_BITS = 10
+"""The pairs come out grouped by blocks of 2^10 global ids (see :func:`broader_pairs_numba`)."""
+
+
 @numba.njit(cache=True, nogil=True)
+def _broader_pairs(depth, cell, zmin, owner, ratio, delta_min, occ_ratio, occ_max, num_buckets,
+                   li, gi):  # pragma: no cover - jitted
+    # fusion.broader_fusion_pairs, in float32 as the torch reference computes it
+    n = 0
+    for i in range(depth.shape[0]):
+        c = cell[i]
+        m = owner[c]
+        if m < 0:
+            continue
+        d = depth[i]
+        diff = d - zmin[c]
+        delta = max(ratio * d, delta_min)
+        upper = max(occ_ratio * d, occ_max)
+        if diff > -delta and diff < upper:
+            li[n] = i
+            gi[n] = m
+            n += 1
+    # one counting-sort pass on global id >> _BUCKET_BITS (stable: local ids ascend within a block),
+    # so that the fusion that follows walks the map's rows block by block instead of at random
+    counts = np.zeros(num_buckets + 1, dtype=np.int64)
+    for p in range(n):
+        counts[(gi[p] >> _BUCKET_BITS) + 1] += 1
+    for b in range(num_buckets):
+        counts[b + 1] += counts[b]
+    out_li = np.empty(n, dtype=np.int64)
+    out_gi = np.empty(n, dtype=np.int64)
+    for p in range(n):
+        b = gi[p] >> _BUCKET_BITS
+        q = counts[b]
+        counts[b] = q + 1
+        out_li[q] = li[p]
+        out_gi[q] = gi[p]
+    return out_li, out_gi
+
+
+def broader_pairs_numba(local_depth, local_cell, zmin, owner, config, num_gaussians: int):
+    """``fusion.broader_fusion_pairs`` on CPU tensors: the same pairs, grouped by blocks of 1024 global
+    ids (local ids ascending within a block) instead of ordered by local id."""
+    N = local_depth.shape[0]
+    f32 = np.float32
+    li, gi = _broader_pairs(
+        local_depth.contiguous().numpy(), local_cell.contiguous().numpy(), zmin.numpy(), owner.numpy(),
+        f32(config.fuse_delta_ratio), f32(config.fuse_delta_min), f32(config.fuse_occluded_ratio),
+        f32(config.fuse_occluded_max), (num_gaussians >> _BUCKET_BITS) + 1,
+        np.empty(N, np.int64), np.empty(N, np.int64),
+    )
+    return torch.from_numpy(li), torch.from_numpy(gi)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")  # numpy: no zero check per division (wl + wg > 0)
 def _fuse_pairs(li, gi, l_means, l_colors, l_scales, l_opac, l_quats, l_conf,
                 g_means, g_colors, g_scales, g_opac, g_quats, g_conf):  # pragma: no cover - jitted
     for p in range(li.shape[0]):

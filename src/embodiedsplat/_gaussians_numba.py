@@ -17,7 +17,7 @@ import torch
 from .geometry import quaternion_from_matrix
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")  # numpy: no zero check per division (none is by 0)
 def _local(depth, rgb, ids, has_ids, stride, fx, fy, cx, cy, R, t, qp, dmin, dmax, focal, thickness,
            noise_a, noise_b, opacity, conf_depth, min_conf, out_means, out_colors, out_scales, out_quats, out_opac, out_conf,
            out_depth, out_cell, out_inst):  # pragma: no cover - jitted
@@ -106,6 +106,20 @@ def _local(depth, rgb, ids, has_ids, stride, fx, fy, cx, cy, R, t, qp, dmin, dma
             out_cell[i] = r * w + c
             out_inst[i] = ids[off + r * stride, off + c * stride] if has_ids else -1
     return n_out, h, w
+
+
+@numba.njit(cache=True, nogil=True)
+def _any_valid_depth(flat, dmin, dmax):  # pragma: no cover - jitted
+    for k in range(flat.shape[0]):
+        d = flat[k]
+        if np.isfinite(d) and d > dmin and d < dmax:
+            return True  # almost always within the first row: the check costs microseconds
+    return False
+
+
+def any_valid_depth_numba(depth: torch.Tensor, dmin: float, dmax: float) -> bool:
+    """``gaussians.any_valid_depth`` on CPU float32 ``depth``: stops at the first valid pixel."""
+    return bool(_any_valid_depth(depth.contiguous().reshape(-1).numpy(), np.float32(dmin), np.float32(dmax)))
 
 
 def local_gaussians_numba(frame, config):

@@ -136,11 +136,18 @@ def pair_with_map(
     backend: str = "auto",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Pairs (local_ids [P] int64, global_ids [P] int64) of broader fusion: :func:`zbuffer` of the map
-    in the frame's grid, then :func:`broader_fusion_pairs`. Every global id occurs at most once."""
+    in the frame's grid, then :func:`broader_fusion_pairs`. Every global id occurs at most once.
+
+    The order of the pairs is not part of the result (each pair fuses on its own): the torch backend
+    orders them by local id, the numba backend groups them by blocks of 1024 global ids, so that the
+    fusion walks the map's rows (tens of MB, far beyond the cache) block by block."""
     empty = torch.zeros(0, dtype=torch.int64, device=means.device)
     if means.shape[0] == 0 or len(local) == 0:
         return empty, empty
     zmin, owner = zbuffer(means, cam_to_world, intrinsics, local.grid, config.stride, backend)
+    fits = local.depth.dtype == torch.float32 and local.depth.device.type == "cpu"
+    if resolve_backend(backend, means.device, fits and means.dtype == torch.float32) == "numba":
+        return _fusion_numba.broader_pairs_numba(local.depth, local.cell, zmin, owner, config, means.shape[0])
     return broader_fusion_pairs(local.depth, local.cell, zmin.to(means.device), owner.to(means.device), config)
 
 

@@ -45,7 +45,8 @@ class GaussianStore:
         if capacity <= self.capacity:
             return
         for name, old in self.data.items():
-            new = torch.zeros((capacity, *old.shape[1:]), dtype=old.dtype, device=self.device)
+            # rows past ``len`` are never read, so they need no zero fill (half the cost of a growth)
+            new = torch.empty((capacity, *old.shape[1:]), dtype=old.dtype, device=self.device)
             new[: self.size] = old[: self.size]
             self.data[name] = new
 
@@ -145,6 +146,15 @@ def _surface_normals(points: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     n = torch.where(ok[..., None], n / norm.clamp_min(1e-12), view)
     flip = (n * p).sum(-1, keepdim=True) > 0
     return torch.where(flip, -n, n)
+
+
+def any_valid_depth(depth: torch.Tensor, config: MapConfig, backend: str = "auto") -> bool:
+    """Whether any pixel of ``depth`` [H, W] float is valid (finite, in ``(depth_min, depth_max)``): the
+    rule of :func:`local_gaussians`. ``backend`` "auto" takes the numba scan (it stops at the first valid
+    pixel) for CPU float32 depth, torch otherwise."""
+    if resolve_backend(backend, depth.device, depth.dtype == torch.float32) == "numba":
+        return _gaussians_numba.any_valid_depth_numba(depth, config.depth_min, config.depth_max)
+    return bool((torch.isfinite(depth) & (depth > config.depth_min) & (depth < config.depth_max)).any())
 
 
 def local_gaussians(frame: Frame, config: MapConfig, device: torch.device | str = "cpu", backend: str = "auto") -> LocalGaussians:

@@ -29,9 +29,12 @@ class KeyframeSelector:
         """Distance to the last keyframe (inf before the first)."""
         return float("inf") if self.last_pose is None else pose_distance(self.last_pose, pose)
 
-    def is_keyframe(self, pose: torch.Tensor) -> bool:
-        """Decision only; call :meth:`commit` once the frame has been applied."""
-        return self.seen < self.warmup or self.distance(pose) > self.threshold
+    def is_keyframe(self, pose: torch.Tensor, distance: float | None = None) -> bool:
+        """Decision only; call :meth:`commit` once the frame has been applied. ``distance``: this pose's
+        :meth:`distance`, when the caller has it already."""
+        if self.seen < self.warmup:
+            return True
+        return (self.distance(pose) if distance is None else distance) > self.threshold
 
     def commit(self, pose: torch.Tensor, keyframe: bool) -> None:
         self.seen += 1

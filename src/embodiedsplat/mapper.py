@@ -20,7 +20,7 @@ from .errors import EmbeddingSpaceError, FrameError, StateError
 from .fields import SparseField, make_fields
 from .frame import Frame, Intrinsics
 from .fusion import fuse_pairs, pair_with_map
-from .gaussians import GaussianStore, local_gaussians
+from .gaussians import GaussianStore, any_valid_depth, local_gaussians
 from .keyframes import KeyframeSelector
 
 STATE_VERSION = 1
@@ -133,8 +133,7 @@ class OnlineMapper:
         if not isinstance(frame, Frame):
             raise FrameError("frame", f"got {type(frame).__name__}, expected embodiedsplat.Frame")
         d = frame.depth
-        valid = torch.isfinite(d) & (d > self.config.depth_min) & (d < self.config.depth_max)
-        if not bool(valid.any()):
+        if not any_valid_depth(d, self.config, self.backend):
             raise FrameError(
                 "depth",
                 f"no valid depth: all {d.numel()} values outside ({self.config.depth_min:g}, "
@@ -164,7 +163,7 @@ class OnlineMapper:
 
         self._check_frame(frame)
         dist = self.keyframes.distance(frame.pose)
-        is_key = self.keyframes.is_keyframe(frame.pose)
+        is_key = self.keyframes.is_keyframe(frame.pose, dist)
         t = lap("validate", t0)
         report = FrameReport(self.frames_received, is_key, dist)
         if not is_key:
@@ -234,9 +233,11 @@ class OnlineMapper:
         n = int(new.numel())
         if n == 0:
             return 0
-        self.store.append(**{name: getattr(local, name)[new] for name in _GEOMETRY})
+        # index_select: half the cost of advanced indexing on CPU
+        self.store.append(**{name: getattr(local, name).index_select(0, new) for name in _GEOMETRY})
+        entry_new, conf_new = entry.index_select(0, new), local.confidence.index_select(0, new)
         for f in self.fields:
-            f.append(entry[new], local.confidence[new])
+            f.append(entry_new, conf_new)
         return n
 
     # ------------------------------------------------------------------ queries
