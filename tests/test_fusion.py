@@ -341,15 +341,15 @@ def test_zbuffer_backends_agree_behind_the_camera_and_on_rounding_boundaries():
     assert not torch.isin(torch.arange(4), oa).any()  # z <= 1e-6: never on the grid
 
 
-def test_pairing_backends_give_the_same_pairs_and_numba_groups_them_by_global_block():
+def test_pairing_backends_give_the_same_pairs_and_numba_sorts_them_by_global_id():
     from embodiedsplat import _fusion_numba
     from embodiedsplat.fusion import broader_fusion_pairs
 
     g = torch.Generator().manual_seed(11)
-    cfg, cells, M, N = MapConfig(), 4000, 9000, 6000
-    owner = torch.where(torch.rand(cells, generator=g) < 0.2, -1, torch.randint(0, M, (cells,), generator=g))
+    cfg, cells, M, N = MapConfig(), 8000, 3_000_000, 6000  # M > 2^20: both radix digits count
+    owner = torch.where(torch.rand(cells, generator=g) < 0.2, -1, torch.randperm(M, generator=g)[:cells])  # unique, as a z-buffer's
     zmin = torch.where(owner >= 0, 0.5 + 3 * torch.rand(cells, generator=g), torch.full((cells,), float("inf")))
-    cell = torch.randint(0, cells, (N,), generator=g)
+    cell = torch.randperm(cells, generator=g)[:N]  # one local per cell, as from a frame
     depth = (zmin[cell].nan_to_num(posinf=2.0) + 0.3 * torch.randn(N, generator=g)).clamp_min(0.1)
     li_t, gi_t = broader_fusion_pairs(depth, cell, zmin, owner, cfg)
     li_n, gi_n = _fusion_numba.broader_pairs_numba(depth, cell, zmin, owner, cfg, M)
@@ -357,11 +357,8 @@ def test_pairing_backends_give_the_same_pairs_and_numba_groups_them_by_global_bl
     # the same pairs (a pair is a (local, global) tuple) ...
     key = lambda li, gi: sorted(zip(li.tolist(), gi.tolist(), strict=True))  # noqa: E731
     assert key(li_n, gi_n) == key(li_t, gi_t)
-    # ... grouped by blocks of 1024 global ids, local ids ascending inside a block
-    block = gi_n >> 10
-    assert bool((block[1:] >= block[:-1]).all())
-    same = block[1:] == block[:-1]
-    assert bool((li_n[1:][same] > li_n[:-1][same]).all())
+    # ... sorted by global id (each global id pairs at most once)
+    assert bool((gi_n[1:] > gi_n[:-1]).all())
 
 
 @pytest.mark.parametrize("case", ["random", "one-valid-last", "none-valid"])

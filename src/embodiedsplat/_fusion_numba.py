@@ -3,7 +3,7 @@
 * :func:`zbuffer_numba`: ``fusion.project_to_grid`` + ``fusion.nearest_per_cell`` in one pass.
   Tie rule, as in the reference: among Gaussians at the same minimum depth of a cell the largest
   id owns it.
-* :func:`broader_pairs_numba`: ``fusion.broader_fusion_pairs``, the pairs grouped by global id.
+* :func:`broader_pairs_numba`: ``fusion.broader_fusion_pairs``, the pairs sorted by global id.
 * :func:`fuse_pairs_numba`: eq. 2a / 2b for the geometry of the pairs, in place.
 
 Serial on purpose: ~1 ms for 60K pairs; a second spinning thread pool next to torch's costs more
@@ -84,7 +84,7 @@ def zbuffer_numba(means: torch.Tensor, cam_to_world: torch.Tensor, intrinsics, g
 
 
 _BUCKET_BITS = 10
-"""The pairs come out grouped by blocks of 2^10 global ids (see :func:`broader_pairs_numba`)."""
+"""Bits per digit of the radix sort of the pairs by global id (see :func:`broader_pairs_numba`)."""
 
 
 @numba.njit(cache=True, nogil=True)
@@ -105,27 +105,41 @@ def _broader_pairs(depth, cell, zmin, owner, ratio, delta_min, occ_ratio, occ_ma
             li[n] = i
             gi[n] = m
             n += 1
-    # one counting-sort pass on global id >> _BUCKET_BITS (stable: local ids ascend within a block),
-    # so that the fusion that follows walks the map's rows block by block instead of at random
+    # an LSD radix sort by global id (two counting-sort passes: the low _BUCKET_BITS bits, then the
+    # rest), so that the fusion that follows walks the map's rows in ascending order, not at random
+    low = (1 << _BUCKET_BITS) - 1
+    tmp_li = np.empty(n, dtype=np.int64)
+    tmp_gi = np.empty(n, dtype=np.int64)
+    counts = np.zeros(low + 2, dtype=np.int64)
+    for p in range(n):
+        counts[(gi[p] & low) + 1] += 1
+    for b in range(low + 1):
+        counts[b + 1] += counts[b]
+    for p in range(n):
+        b = gi[p] & low
+        q = counts[b]
+        counts[b] = q + 1
+        tmp_li[q] = li[p]
+        tmp_gi[q] = gi[p]
     counts = np.zeros(num_buckets + 1, dtype=np.int64)
     for p in range(n):
-        counts[(gi[p] >> _BUCKET_BITS) + 1] += 1
+        counts[(tmp_gi[p] >> _BUCKET_BITS) + 1] += 1
     for b in range(num_buckets):
         counts[b + 1] += counts[b]
     out_li = np.empty(n, dtype=np.int64)
     out_gi = np.empty(n, dtype=np.int64)
     for p in range(n):
-        b = gi[p] >> _BUCKET_BITS
+        b = tmp_gi[p] >> _BUCKET_BITS
         q = counts[b]
         counts[b] = q + 1
-        out_li[q] = li[p]
-        out_gi[q] = gi[p]
+        out_li[q] = tmp_li[p]
+        out_gi[q] = tmp_gi[p]
     return out_li, out_gi
 
 
 def broader_pairs_numba(local_depth, local_cell, zmin, owner, config, num_gaussians: int):
-    """``fusion.broader_fusion_pairs`` on CPU tensors: the same pairs, grouped by blocks of 1024 global
-    ids (local ids ascending within a block) instead of ordered by local id."""
+    """``fusion.broader_fusion_pairs`` on CPU tensors: the same pairs, sorted by global id instead of
+    ordered by local id."""
     N = local_depth.shape[0]
     f32 = np.float32
     li, gi = _broader_pairs(

@@ -139,8 +139,8 @@ def pair_with_map(
     in the frame's grid, then :func:`broader_fusion_pairs`. Every global id occurs at most once.
 
     The order of the pairs is not part of the result (each pair fuses on its own): the torch backend
-    orders them by local id, the numba backend groups them by blocks of 1024 global ids, so that the
-    fusion walks the map's rows (tens of MB, far beyond the cache) block by block."""
+    orders them by local id, the numba backend by global id, so that the fusion walks the map's rows
+    (tens of MB, far beyond the cache) in ascending order instead of at random."""
     empty = torch.zeros(0, dtype=torch.int64, device=means.device)
     if means.shape[0] == 0 or len(local) == 0:
         return empty, empty
