@@ -43,8 +43,8 @@ class Service:
     async def start(self) -> None:
         s = self.settings
         if self.mapper_factory is None:
-            if s.mapper == "noop":
-                self.mapper_factory = NoopMapperFactory()
+            if s.mapper in ("noop", "noop-decode-all"):
+                self.mapper_factory = NoopMapperFactory(decode_all=s.mapper == "noop-decode-all")
             else:
                 if self.perception is None:
                     self.perception = await asyncio.to_thread(load_perception, s.perception, s.device,

@@ -5,12 +5,13 @@ from __future__ import annotations
 import io
 
 import numpy as np
+import torch
 from embodiedsplat_proto import ingest_pb2 as pb
 from numba import njit
 from PIL import Image
 
 from embodiedsplat import Frame, FrameError, Intrinsics
-from embodiedsplat.frame import DEFAULT_WORLD_BOUND_M, check_depth_scale
+from embodiedsplat.frame import DEFAULT_WORLD_BOUND_M, check_depth_scale, check_intrinsics, check_pose
 
 from .errors import FrameTooLarge
 
@@ -127,6 +128,23 @@ def decode_frame(msg: pb.Frame, max_pixels: int = 4096 * 4096, world_bound: floa
         feats = _raw("perception.features", p.features, "<f4", (p.num_instances, p.dim))
         space = p.embedding_space or None
     return Frame(rgb, depth, intr, pose, float(msg.timestamp), ids, feats, space, world_bound=world_bound)
+
+
+def frame_pose(msg: pb.Frame, world_bound: float = DEFAULT_WORLD_BOUND_M) -> torch.Tensor | None:
+    """The validated pose of a wire frame ([4, 4] float64, as :func:`decode_frame` makes it), from the
+    message header alone (no image is decoded), for the keyframe test before decoding.
+
+    None when the frame is malformed in a way the header shows (a field missing, a bad pose or
+    intrinsics): :func:`decode_frame` then runs and names the problem, as for any frame.
+    """
+    if not (msg.HasField("intrinsics") and msg.HasField("color") and msg.HasField("depth")) or len(msg.pose) != 16:
+        return None
+    k = msg.intrinsics
+    try:
+        check_intrinsics(Intrinsics(k.fx, k.fy, k.cx, k.cy))
+        return check_pose(np.asarray(msg.pose, dtype=np.float64).reshape(4, 4), world_bound=world_bound)
+    except FrameError:
+        return None
 
 
 def decode_record(data: bytes, max_pixels: int = 4096 * 4096, world_bound: float = DEFAULT_WORLD_BOUND_M) -> Frame:

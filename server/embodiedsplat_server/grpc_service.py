@@ -20,7 +20,7 @@ from grpc_reflection.v1alpha import reflection
 
 from google.protobuf.message import DecodeError
 
-from .codec import decode_frame
+from .codec import decode_frame, frame_pose
 from .errors import ServiceError
 from .sessions import FrameResult, FrameStatus, Session, SessionManager
 from .auth import ApiKeys
@@ -190,10 +190,12 @@ class IngestServicer(pb_grpc.IngestServicer):
         try:
             msg = received.frame()
             self._check_open(session, msg)
-            # decoded in the session's decode pool, not on the event loop; the bytes go to the frame log
-            session.accept(msg.seq, functools.partial(decode_frame, msg, self.manager.settings.max_image_pixels,
-                                                       self.manager.settings.world_bound_m),
-                           done, record=received.raw)
+            # decoded in the session's decode pool, not on the event loop, and only if the keyframe test
+            # on the pose (read from the header) does not skip the frame; the bytes go to the frame log
+            settings = self.manager.settings
+            session.accept(msg.seq, functools.partial(decode_frame, msg, settings.max_image_pixels,
+                                                       settings.world_bound_m),
+                           done, record=received.raw, pose=frame_pose(msg, settings.world_bound_m))
         except BaseException:
             session.slots.release()
             raise

@@ -65,6 +65,22 @@ class Mapper(Protocol):
     def state_dict(self) -> dict: ...
 
 
+@runtime_checkable
+class SkipsByPose(Protocol):
+    """A :class:`Mapper` whose keyframe test needs only the pose: the session decodes a frame's images
+    only when the frame will be a keyframe (the engine's OnlineMapper; NoopMapper unless it decodes all)."""
+
+    def keyframe_due(self, pose: torch.Tensor) -> bool:
+        """Whether a frame at this validated [4, 4] float64 pose would be a keyframe now."""
+
+    def skip_frame(self, pose: torch.Tensor) -> FrameOutcome:
+        """Count a frame the keyframe test skips, from its pose alone (no images)."""
+
+    def keyframe_predictor(self):
+        """A copy of the keyframe test's state (``is_keyframe(pose)``, ``commit(pose, keyframe)``), which
+        the session runs ahead over its queue to decode future keyframes in advance."""
+
+
 class MapperFactory(Protocol):
     """Makes the map of a new session, or of one restored from a snapshot."""
 
@@ -140,8 +156,9 @@ class _Report:
     timings_ms: dict = field(default_factory=dict)
 
 
-class NoopMapper:
-    """Accepts validated frames and keeps nothing (measures decode + validate + queue alone).
+class NoopDecodeAllMapper:
+    """Accepts validated frames and keeps nothing, without a keyframe test: every frame is decoded and
+    validated (``--mapper noop-decode-all``: decode + validate + queue alone).
 
     Its map never changes (``revision`` 0, no Gaussians, no features); the map reads (``gaussians``,
     ``query``, ``classify``, ``top_k``) refuse with FAILED_PRECONDITION: there is no map to read.
@@ -186,13 +203,54 @@ class NoopMapper:
         return {"noop_frames": torch.tensor(self.frames)}
 
 
+class NoopMapper(NoopDecodeAllMapper):
+    """:class:`NoopDecodeAllMapper` with the engine's keyframe test (default MapConfig), a
+    :class:`SkipsByPose`: the session decodes only keyframes (``--mapper noop``: the ingest path without
+    the map stages)."""
+
+    def __init__(self):
+        from embodiedsplat import MapConfig
+
+        super().__init__()
+        self._config = MapConfig()
+        self.keyframes = self._new_selector()
+
+    def _new_selector(self):
+        from embodiedsplat.keyframes import KeyframeSelector
+
+        return KeyframeSelector(self._config.keyframe_distance, self._config.warmup_frames)
+
+    def add_frame(self, frame: Frame) -> _Report:
+        self.frames += 1
+        self.keyframes.commit(frame.pose, self.keyframes.is_keyframe(frame.pose))
+        return _Report()   # keyframe False: the map did not change
+
+    def keyframe_due(self, pose: torch.Tensor) -> bool:
+        return self.keyframes.is_keyframe(pose)
+
+    def skip_frame(self, pose: torch.Tensor) -> _Report:
+        if self.keyframe_due(pose):
+            raise ServiceError("INTERNAL", 500, "skip_frame on a keyframe")
+        self.frames += 1
+        self.keyframes.commit(pose, False)
+        return _Report()
+
+    def keyframe_predictor(self):
+        sel = self._new_selector()
+        sel.load_state_dict(dict(self.keyframes.state_dict()))
+        return sel
+
+
 class NoopMapperFactory:
     perception = None
 
+    def __init__(self, decode_all: bool = False):
+        self.cls = NoopDecodeAllMapper if decode_all else NoopMapper
+
     def __call__(self) -> NoopMapper:
-        return NoopMapper()
+        return self.cls()
 
     def from_state(self, state: dict) -> NoopMapper:
-        m = NoopMapper()
+        m = self.cls()
         m.frames = int(state["noop_frames"])
         return m

@@ -39,7 +39,7 @@ from embodiedsplat.io.snapshot import save_snapshot
 
 from .errors import FrameTooLarge, ServiceError
 from .framelog import FrameLog, LogWriteError
-from .mappers import Mapper, MapperFactory
+from .mappers import Mapper, MapperFactory, SkipsByPose
 from .quotas import KeyRateLimiter, QuotaExceeded
 from .settings import Settings
 
@@ -127,10 +127,17 @@ def split_key(key: str) -> tuple[str, str]:
 @dataclass
 class Work:
     seq: int
-    decoded: cf.Future                      # -> embodiedsplat.Frame (or raises FrameError)
+    decoded: cf.Future | None               # -> embodiedsplat.Frame (or raises FrameError); None: not started
     enqueued: float
     done: Callable[[FrameResult], None]     # thread-safe
     record: bytes | None = None             # the frame's bytes as received: what the frame log stores
+    pose: torch.Tensor | None = None        # [4, 4] float64 validated pose from the header (None: unknown)
+    decoder: Callable[[], Frame] | None = None   # makes the frame when ``decoded`` is None
+    predicted: bool | None = None           # the keyframe guess at accept time (None: none made)
+
+    def frame(self) -> Frame:
+        """The decoded frame: the decode pool's result, or decoded here (a guessed skip that is a keyframe)."""
+        return self.decoded.result() if self.decoded is not None else self.decoder()
 
 
 @dataclass
@@ -167,6 +174,9 @@ class Session:
                  directory: Path | None = None, log: FrameLog | None = None, last_seq: int = -1):
         self.id, self.name, self.owner = sid, name, owner
         self.mapper = mapper
+        # a run-ahead copy of the keyframe test, stepped in accept order (under seq_lock): which queued
+        # frames to decode in advance (None: the map needs every frame decoded)
+        self._predictor = mapper.keyframe_predictor() if isinstance(mapper, SkipsByPose) else None
         self.manager = manager
         self.directory = directory
         self.log = log
@@ -213,10 +223,15 @@ class Session:
         return self.log is not None and self.log.durable
 
     def accept(self, seq: int, frame: FrameSource, done: Callable[[FrameResult], None],
-               record: bytes | None = None) -> None:
+               record: bytes | None = None, pose: torch.Tensor | None = None) -> None:
         """Check the sequence number, count the frame, start decoding it (a decoder runs in the decode
         pool) and queue it; ``done(result)`` is called once the frame is applied or refused and, when
         ``record`` (its bytes as received) is given and the session has a log, once the record is durable.
+
+        ``pose``: the frame's validated pose, read from its header (``codec.frame_pose``). With it, and a
+        map whose keyframe test needs only the pose (``mappers.SkipsByPose``), a frame that the keyframe
+        test skips is never decoded: the decoder starts now only when a run-ahead copy of the keyframe
+        test (:attr:`_predictor`) guesses a keyframe, and the worker decides on the map's own test.
 
         The caller holds a slot (``await session.slots.acquire()``); ``done`` releases it.
         """
@@ -238,12 +253,20 @@ class Session:
             self._depth += 1
             self._unanswered += 1
             self._idle.clear()
+            predicted = None
+            if pose is not None and self._predictor is not None:
+                predicted = self._predictor.is_keyframe(pose)
+                self._predictor.commit(pose, predicted)
+            fut: cf.Future | None
             if isinstance(frame, Frame):
-                fut: cf.Future = cf.Future()
+                fut = cf.Future()
                 fut.set_result(frame)
+            elif predicted is False:
+                fut = None            # decoded by the worker only if the guess was wrong
             else:
                 fut = self.manager.decode_pool.submit(frame)
-            self._queue.put(Work(seq, fut, time.perf_counter(), done, record))
+            self._queue.put(Work(seq, fut, time.perf_counter(), done, record, pose,
+                                 None if isinstance(frame, Frame) else frame, predicted))
 
     def _run(self) -> None:
         metrics = self.manager.metrics
@@ -255,20 +278,31 @@ class Session:
             wait_ms = (start - item.enqueued) * 1e3
             result = FrameResult(item.seq, queue_wait_ms=wait_ms)
             logged = False
+            outcome: bool | None = None   # the keyframe test passed / skipped it; None when refused
             try:
                 if self._log_failed is not None:
                     raise self._log_failed
                 self.check_memory()
-                frame = item.decoded.result()
+                # the keyframe test on the pose alone (the worker is the map's only writer, so it holds
+                # until the frame is applied): a frame it skips is never decoded
+                skip = item.pose is not None and self._predictor is not None and not self.mapper.keyframe_due(item.pose)
+                if skip:
+                    if item.decoded is not None:
+                        item.decoded.cancel()   # guessed a keyframe: the decode pool's work is wasted
+                    frame = None
+                else:
+                    frame = item.frame()
                 t_dec = time.perf_counter()
                 with self.lock:
                     if self.log is not None and item.record is not None:
                         self.log.append(item.seq, item.record)    # write-ahead: before the map changes
                         logged = True
                     self.applied_seq = item.seq
-                    report = self.mapper.add_frame(frame)
+                    report = self.mapper.skip_frame(item.pose) if skip else self.mapper.add_frame(frame)
                     self.counters.keyframes += bool(report.keyframe)
-                    self._refresh_counts()
+                    if not skip:
+                        self._refresh_counts()   # a skipped frame changes no count
+                outcome = not skip   # what the keyframe test decided (the guess is checked against it)
                 result.keyframe = bool(report.keyframe)
                 result.status = FrameStatus.APPLIED if result.keyframe else FrameStatus.SKIPPED
                 timings = dict(report.timings_ms)
@@ -276,14 +310,14 @@ class Session:
                 if metrics is not None:
                     metrics.observe_frame(timings, wait_ms)
             except LogWriteError as exc:   # disk full / I/O error: not applied, the client may send it again
-                item.decoded.cancel()
+                item.decoded is None or item.decoded.cancel()
                 if self._log_failed is None:
                     log.error("session %s: %s", self.id, exc)
                     self._log_failed = exc
                 result.reject(exc.status, "", f"frame log: {exc.strerror}; the frame was not applied, send it "
                                                "again (from seq " f"{self.applied_seq + 1} on) once the disk has room")
             except MemoryCapReached as exc:   # queued before the cap was reached: acked, not applied
-                item.decoded.cancel()
+                item.decoded is None or item.decoded.cancel()
                 result.reject("RESOURCE_EXHAUSTED", exc.field, exc.message)
             except FrameError as exc:
                 result.reject("RESOURCE_EXHAUSTED" if isinstance(exc, FrameTooLarge) else "INVALID_ARGUMENT",
@@ -293,6 +327,12 @@ class Session:
             except Exception as exc:  # noqa: BLE001 - a bug must not kill the worker
                 log.exception("session %s: frame %d failed", self.id, item.seq)
                 result.reject("INTERNAL", "", f"internal error: {type(exc).__name__}: {exc}")
+            if self._predictor is not None and outcome is not item.predicted:
+                # the run-ahead guess went wrong (a refused keyframe, a frame without a pose): start it
+                # again from the map's keyframe test; frames queued since may be guessed wrong once more,
+                # which costs a decode in this thread or a wasted one, never a different map
+                with self.seq_lock:
+                    self._predictor = self.mapper.keyframe_predictor()
             retry = self._log_failed is not None and not logged
             if result.status is FrameStatus.REJECTED:
                 self.counters.frames_rejected += 1

@@ -29,7 +29,9 @@ class Settings(BaseSettings):
         "conse-crops, clip, siglip, supplied; 'supplied' = none, frames must carry perception; "
         "clip / siglip need --perception-model-path)"
     )
-    mapper: Literal["engine", "noop"] = Field("engine", description="'noop' skips mapping (ingest benchmarks)")
+    mapper: Literal["engine", "noop", "noop-decode-all"] = Field(
+        "engine", description="'noop' skips mapping but runs the keyframe test, so only keyframes are decoded; "
+        "'noop-decode-all' decodes every frame (ingest benchmarks)")
     max_sessions: int = Field(16, ge=1, description="open sessions at most (RESOURCE_EXHAUSTED beyond)")
     queue_size: int = Field(8, ge=1, description="frames queued per session before the sender is stalled")
     max_message_mb: float = Field(64.0, gt=0, description="largest gRPC message (a frame) in MiB")

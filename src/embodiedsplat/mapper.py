@@ -18,7 +18,7 @@ from .backends import resolve_backend
 from .config import RETIRED_SETTINGS, MapConfig
 from .errors import EmbeddingSpaceError, FrameError, StateError
 from .fields import SparseField, make_fields
-from .frame import Frame, Intrinsics
+from .frame import Frame, Intrinsics, check_pose
 from .fusion import fuse_pairs, pair_with_map
 from .gaussians import GaussianStore, any_valid_depth, local_gaussians
 from .keyframes import KeyframeSelector
@@ -214,6 +214,43 @@ class OnlineMapper:
         report.num_fused = int(li.numel())
         report.num_appended = appended
         return self._finish(report, timings, t0)
+
+    # -- the keyframe test on a pose alone (a service decodes only the frames that need it) --
+    def keyframe_due(self, pose: torch.Tensor) -> bool:
+        """Whether a frame at ``pose`` (a [4, 4] camera-to-world pose, validated as by
+        :func:`embodiedsplat.frame.check_pose`) would be a keyframe now: the test :meth:`add_frame` runs
+        first. A frame for which it is False leaves the map as it is; :meth:`skip_frame` counts it
+        without its images."""
+        return self.keyframes.is_keyframe(pose)
+
+    def skip_frame(self, pose: torch.Tensor) -> FrameReport:
+        """Count a frame that the keyframe test skips from its pose alone: what :meth:`add_frame` does
+        with such a frame, without the images (the map, the keyframe test's state and the counters end
+        up the same; only the depth check of the images does not run).
+
+        Raises:
+            FrameError: ``pose`` is not a valid rigid pose (:func:`embodiedsplat.frame.check_pose`).
+            StateError: ``pose`` is due as a keyframe (:meth:`keyframe_due`): it needs :meth:`add_frame`.
+        """
+        t0 = time.perf_counter()
+        pose = check_pose(pose)
+        dist = self.keyframes.distance(pose)
+        if self.keyframes.is_keyframe(pose, dist):
+            raise StateError(f"a frame at this pose is a keyframe (distance {dist:.4g} to the last one): "
+                             "add it with add_frame")
+        report = FrameReport(self.frames_received, False, dist)
+        self.keyframes.commit(pose, False)
+        self.frames_received += 1
+        self.num_skipped += 1
+        return self._finish(report, {"validate": (time.perf_counter() - t0) * 1e3}, t0)
+
+    def keyframe_predictor(self) -> KeyframeSelector:
+        """A copy of the keyframe test's state: a service runs it ahead over the frames it has queued, to
+        decode in advance only those that will be keyframes (a guess: :meth:`keyframe_due` decides)."""
+        sel = KeyframeSelector(self.config.keyframe_distance, self.config.warmup_frames)
+        sel.load_state_dict({k: (v.clone() if isinstance(v, torch.Tensor) else v)
+                             for k, v in self.keyframes.state_dict().items()})
+        return sel
 
     def _finish(self, report: FrameReport, timings: dict, t0: float) -> FrameReport:
         timings["total"] = (time.perf_counter() - t0) * 1e3

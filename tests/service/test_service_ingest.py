@@ -141,6 +141,14 @@ def _small_frame(seq, bad=None):
     return msg
 
 
+def _moved(msg: pb.Frame, dx: float) -> None:
+    """Shift a wire frame's camera by ``dx`` metres along x (far enough: the keyframe test takes it)."""
+    pose = list(msg.pose)
+    pose[3] += dx
+    del msg.pose[:]
+    msg.pose.extend(pose)
+
+
 def test_bad_frames_are_rejected_and_session_goes_on(client, redkitchen_dir):
     s = client.create_session()
     real = list(with_perception(iter_dataset(redkitchen_dir, limit=2)))
@@ -149,6 +157,7 @@ def test_bad_frames_are_rejected_and_session_goes_on(client, redkitchen_dir):
         bad = pb.Frame()
         bad.CopyFrom(real[1])
         bad.seq = i
+        _moved(bad, 1.0)   # a keyframe: decoded (a frame the keyframe test skips is never decoded)
         if kind == "truncated_jpeg":
             bad.color.data = bad.color.data[: len(bad.color.data) // 3]
         elif kind == "depth_size":
