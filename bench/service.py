@@ -150,7 +150,7 @@ def frame_source() -> str:
 def _frames(n: int) -> list[pb.Frame]:
     root = default_data_root() / "7scenes-redkitchen"
     if (root / "frame-000000.color.jpg").exists():
-        base = list(iter_dataset(root, limit=min(n, 200)))
+        base = list(iter_dataset(root, limit=min(n, 1000)))
     else:  # synthetic raw frames of the same size
         rng = np.random.default_rng(0)
         base = [encode_frame(pose=np.eye(4), intrinsics=(585, 585, 320, 240),
@@ -284,8 +284,8 @@ def _p99(sorted_values: list[float]) -> float:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--json", type=Path, default=None)
-    p.add_argument("--frames", type=int, default=300, help="frames for the no-op ingest run")
-    p.add_argument("--mapped-frames", type=int, default=60, help="frames for the real-mapper ingest run")
+    p.add_argument("--frames", type=int, default=600, help="frames for the no-op ingest runs")
+    p.add_argument("--mapped-frames", type=int, default=300, help="frames for the real-mapper ingest run")
     p.add_argument("--gaussians", type=int, default=1_000_000)
     p.add_argument("--clients", type=int, default=16)
     p.add_argument("--requests", type=int, default=10, help="queries per client")
@@ -302,11 +302,16 @@ def main(argv=None) -> int:
     if not args.skip_ingest:
         out["ingest_frames"] = frame_source()
         print(f"ingest frames: {out['ingest_frames']}", flush=True)
-        out["ingest_fps_noop"] = ingest_fps(_frames(args.frames), args.in_process, mapper="noop")
-        print(f"ingest_fps_noop {out['ingest_fps_noop']:.1f}", flush=True)
-        out["ingest_fps"] = ingest_fps(_with_perception(_frames(args.mapped_frames)), args.in_process,
-                                       device=args.device)
-        print(f"ingest_fps {out['ingest_fps']:.1f}", flush=True)
+        frames = _frames(args.frames)
+        # before / after interleaved in one run: every frame decoded (the old path), then keyframes only
+        out["ingest_fps_noop_decode_all"] = ingest_fps(frames, args.in_process, mapper="noop-decode-all")
+        print(f"ingest_fps_noop_decode_all {out['ingest_fps_noop_decode_all']:.1f}", flush=True)
+        out["ingest_fps_noop"] = ingest_fps(frames, args.in_process, mapper="noop")
+        print(f"ingest_fps_noop {out['ingest_fps_noop']:.1f} (the keyframe test on the pose, only keyframes decoded)",
+              flush=True)
+        out["ingest_fps_mapped"] = out["ingest_fps"] = ingest_fps(
+            _with_perception(_frames(args.mapped_frames)), args.in_process, device=args.device)
+        print(f"ingest_fps_mapped {out['ingest_fps_mapped']:.1f}", flush=True)
     if args.skip_query:
         if args.json:
             args.json.write_text(json.dumps(out, indent=2))

@@ -9,11 +9,12 @@ import torch
 from .errors import ServiceError
 
 
-def query_embeddings(texts: list[str] | None, vectors, session, perception) -> torch.Tensor:
+def query_embeddings(texts: list[str] | None, vectors, session, perception, text_cache=None) -> torch.Tensor:
     """Unit float32 embeddings [Q, D] (or [D] for one raw vector) of ``vectors`` or else ``texts``.
 
     ``vectors``: a [D] or [Q, D] list of numbers (rows of one length, finite and non-zero in float32).
-    ``texts`` need ``perception`` (a text encoder) in the space of ``session``'s map.
+    ``texts`` need ``perception`` (a text encoder) in the space of ``session``'s map; ``text_cache`` (a
+    :class:`~.text_cache.TextEmbeddingCache` of that encoder), when given, answers them.
     """
     if vectors is not None:  # numpy: a few small ops, ~10x less CPU than the same in torch
         lengths = {len(r) for r in vectors} if vectors and isinstance(vectors[0], list) else set()
@@ -34,4 +35,6 @@ def query_embeddings(texts: list[str] | None, vectors, session, perception) -> t
         raise ServiceError("FAILED_PRECONDITION", 409,
                            f"the session's map is in space {session.embedding_space!r}; the server's text encoder "
                            f"is in {space!r}: send embeddings", "text")
+    if text_cache is not None:
+        return text_cache.encode(texts)
     return perception.encode_text(texts).float().cpu()

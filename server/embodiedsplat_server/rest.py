@@ -270,7 +270,7 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
             return b
 
     def embed(texts: list[str] | None, vectors, s: Session) -> torch.Tensor:
-        return query_embeddings(texts, vectors, s, manager.perception)
+        return query_embeddings(texts, vectors, s, manager.perception, manager.text_cache)
 
     @app.post("/v1/sessions/{sid}/query", tags=["semantics"], openapi_extra=json_body(QueryRequest),
               response_model=None, responses=answers(QueryAnswer, 400, 401, 404, 409, 413, 422, 429, 503))

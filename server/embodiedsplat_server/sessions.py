@@ -42,6 +42,7 @@ from .framelog import FrameLog, LogWriteError
 from .mappers import Mapper, MapperFactory, SkipsByPose
 from .quotas import KeyRateLimiter, QuotaExceeded
 from .settings import Settings
+from .text_cache import TextEmbeddingCache
 
 log = logging.getLogger("embodiedsplat.server")
 _ID = re.compile(r"[A-Za-z0-9_-]{1,64}")   # always fullmatch: "$" would accept a trailing newline
@@ -540,6 +541,9 @@ class SessionManager:
         self.rate_limiter = KeyRateLimiter(settings.key_requests_per_s, settings.key_burst)   # REST and gRPC
         self.mapper_factory = mapper_factory        # () -> Mapper;  .from_state(state) -> Mapper
         self.perception = perception
+        # query prompts: a bounded LRU of the encoder's embeddings, misses of concurrent requests batched
+        self.text_cache = (TextEmbeddingCache(perception, settings.text_cache_size)
+                           if perception is not None and hasattr(perception, "encode_text") else None)
         self.metrics = metrics
         self.decode_record = decode_record
         self.sessions: dict[str, Session] = {}

@@ -61,6 +61,8 @@ class Settings(BaseSettings):
                                 "before it is parsed)")
     max_text_chars: int = Field(1000, ge=1, description="longest query / class text in characters (422 beyond)")
     max_texts: int = Field(256, ge=1, description="texts per query (422 beyond)")
+    text_cache_size: int = Field(4096, ge=0, le=1_000_000,
+                                 description="query texts whose embeddings are kept (LRU; 0 = none)")
     max_classes: int = Field(1024, ge=1, description="class names per segment / labels render (422 beyond)")
     max_embedding_rows: int = Field(1024, ge=1, description="rows of a raw embedding matrix in query / segment / "
                                     "render (422 beyond)")

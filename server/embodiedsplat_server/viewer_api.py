@@ -129,7 +129,7 @@ def add_viewer(app: FastAPI, manager) -> None:
 def query_vector(body: ScoresRequest, s: Session, manager) -> torch.Tensor:
     """The unit [D] query vector of a scores request (the rules of ``POST /query``)."""
     texts = None if body.embedding is not None else [body.text]
-    emb = query_embeddings(texts, body.embedding, s, manager.perception).reshape(-1)
+    emb = query_embeddings(texts, body.embedding, s, manager.perception, manager.text_cache).reshape(-1)
     dim = s.mapper.feature_dim
     if body.embedding is not None and dim and emb.shape[-1] != dim:
         raise EmbeddingSpaceError(f"query embedding: got {emb.shape[-1]} numbers, expected {dim} "

@@ -1,0 +1,132 @@
+"""The server's text-embedding cache: bounded LRU per encoder, concurrent misses encoded in one batch,
+answers independent of the batch, errors reach only the request whose text caused them."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+import torch
+from embodiedsplat_server.text_cache import TextEmbeddingCache
+
+
+class FakeEncoder:
+    """A deterministic text encoder (a text's vector depends on that text alone), slow, counting calls."""
+
+    dim = 16
+
+    def __init__(self, bad: str | None = None, hold=None):
+        self.bad, self.hold = bad, hold    # hold(): the first call waits for it (requests queue meanwhile)
+        self.calls: list[list[str]] = []
+        self.lock = threading.Lock()
+
+    def encode_text(self, texts):
+        with self.lock:
+            self.calls.append(list(texts))
+            first = len(self.calls) == 1
+        if first and self.hold is not None:
+            self.hold()
+        if self.bad in texts:
+            raise ValueError(f"cannot encode {self.bad!r}")
+        out = []
+        for t in texts:
+            g = torch.Generator().manual_seed(sum(ord(c) * 31**i for i, c in enumerate(t)) % (2**31))
+            v = torch.randn(self.dim, generator=g, dtype=torch.float64)
+            out.append(v / v.norm())
+        return torch.stack(out).float()
+
+
+def _until(cond, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        assert time.monotonic() < deadline, "timed out waiting"
+        time.sleep(0.001)
+
+
+def test_hits_skip_the_encoder_and_answers_equal_a_direct_call():
+    enc = FakeEncoder()
+    cache = TextEmbeddingCache(enc, capacity=8)
+    texts = ["chair", "a red mug", "chair", "table"]
+    got = cache.encode(texts)
+    assert torch.equal(got, torch.stack([enc.encode_text([t])[0] for t in texts]))
+    n = len(enc.calls)
+    again = cache.encode(["table", "chair"])
+    assert len(enc.calls) == n and torch.equal(again, got[[3, 0]])   # all hits: no encoder call
+    assert cache.hits >= 2 and cache.stats()["texts"] == 3
+
+
+def test_the_lru_is_bounded_and_drops_the_least_recently_used():
+    enc = FakeEncoder()
+    cache = TextEmbeddingCache(enc, capacity=3)
+    for t in ["a", "b", "c"]:
+        cache.encode([t])
+    cache.encode(["a"])              # a is now the most recently used
+    cache.encode(["d"])              # evicts b
+    assert len(cache) == 3
+    calls = len(enc.calls)
+    cache.encode(["a", "c", "d"])
+    assert len(enc.calls) == calls   # still cached
+    cache.encode(["b"])
+    assert len(enc.calls) == calls + 1 and len(cache) == 3
+    for i in range(100):
+        cache.encode([f"prompt {i}"])
+    assert len(cache) == 3
+    none = TextEmbeddingCache(enc, capacity=0)   # batching only
+    none.encode(["a"]), none.encode(["a"])
+    assert len(none) == 0 and none.encoder_calls == 2
+
+
+def test_concurrent_misses_share_an_encoder_call():
+    cache = None
+    enc = FakeEncoder(hold=lambda: _until(lambda: len(cache._queue) == 15))   # the 15 other requests queued
+    cache = TextEmbeddingCache(enc, capacity=100)
+    out: dict[int, torch.Tensor] = {}
+
+    def ask(k):
+        out[k] = cache.encode([f"word {k}", "shared"])
+
+    first = threading.Thread(target=ask, args=(0,))
+    first.start()
+    _until(lambda: len(enc.calls) == 1)   # the first call is running: the next 15 requests queue behind it
+    rest = [threading.Thread(target=ask, args=(k,)) for k in range(1, 16)]
+    for t in rest:
+        t.start()
+    for t in [first, *rest]:
+        t.join(10)
+    # 17 distinct texts in 2 encoder calls (the first request's, then every text that queued meanwhile)
+    assert len(enc.calls) == 2 and sum(len(c) for c in enc.calls) == 17
+    for k in range(16):
+        ref = enc.encode_text([f"word {k}", "shared"])
+        assert torch.equal(out[k], ref)
+
+
+def test_an_encoder_error_reaches_only_the_request_whose_text_caused_it():
+    cache = None
+    enc = FakeEncoder(bad="bad text", hold=lambda: _until(lambda: len(cache._queue) == 2))
+    cache = TextEmbeddingCache(enc, capacity=100)
+    res: dict[str, object] = {}
+
+    def ask(name, texts):
+        try:
+            res[name] = cache.encode(texts)
+        except ValueError as exc:
+            res[name] = exc
+
+    a = threading.Thread(target=ask, args=("lead", ["warm"]))
+    a.start()
+    _until(lambda: len(enc.calls) == 1)
+    b = threading.Thread(target=ask, args=("bad", ["bad text"]))
+    c = threading.Thread(target=ask, args=("good", ["good text"]))
+    b.start(), c.start()
+    for t in (a, b, c):
+        t.join(10)
+    assert isinstance(res["bad"], ValueError) and "bad text" in str(res["bad"])
+    assert torch.equal(res["good"], enc.encode_text(["good text"]))
+    assert "bad text" not in cache._lru and "good text" in cache._lru
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError):
+        TextEmbeddingCache(FakeEncoder(), capacity=-1)
+    assert TextEmbeddingCache(FakeEncoder()).encode([]).shape == (0, 16)
