@@ -136,7 +136,7 @@ class ServerProcess:
 
 def _server(tmp, in_process: bool, **kw):
     settings = _settings(tmp, **kw)
-    return ServiceThread(settings) if in_process else ServerProcess(settings)
+    return ServiceThread(settings) if in_process else ServerProcess(settings, start_timeout_s=600.0)
 
 
 def frame_source() -> str:
@@ -215,66 +215,252 @@ def query_latency(gaussians: int, clients: int, requests: int, dim: int, device:
         s = c.create_session()
         s.stream(big_map_frames(gaussians, dim, rng), max_in_flight=4)
         m = s.stats()["num_gaussians"]
-        lat: list[float] = []
-        server: dict[str, list[float]] = {}
-        lock = threading.Lock()
         queries = rng.standard_normal((clients * requests, dim)).astype(np.float32)
 
         # bodies encoded before the clock starts, as a load generator does: the client threads share
         # the machine's cores with the server
         bodies = [json.dumps({"embedding": e.tolist(), "top_k": 10, "boxes": 3}).encode() for e in queries]
-        headers = {"content-type": "application/json"}
-
-        path = f"/v1/sessions/{s.id}/query"
-        host, port = svc.http_url.rsplit("/", 1)[1].split(":")
-
-        def worker(k):
-            # a light load generator: one keep-alive http.client connection per thread (headers and
-            # the bytes body go out in one send), so the client side costs little of the shared CPU
-            h = http.client.HTTPConnection(host, int(port), timeout=120)
-            h.connect()
-            h.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            try:
-                for j in range(requests):
-                    t = time.perf_counter()
-                    h.request("POST", path, body=bodies[k * requests + j], headers=headers)
-                    r = h.getresponse()
-                    data = r.read()
-                    ms = (time.perf_counter() - t) * 1e3
-                    if r.status != 200:
-                        raise RuntimeError(f"query failed: HTTP {r.status}: {data[:300]!r}")
-                    answer = json.loads(data)
-                    with lock:
-                        lat.append(ms)
-                        for stage, v in ({"total": answer["query_ms"]} | answer.get("timings_ms", {})).items():
-                            server.setdefault(stage, []).append(v)
-            finally:
-                h.close()
-
         for e in queries[:2]:   # warm-up: the server builds its entry index at the 2nd batch on a map
             s.query(embedding=e.tolist())
-        threads = [threading.Thread(target=worker, args=(k,)) for k in range(clients)]
-        server_cpu = getattr(svc, "cpu_seconds", lambda: float("nan"))
-        wall, cpu_client, cpu_server = time.perf_counter(), time.process_time(), server_cpu()
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
-        wall = time.perf_counter() - wall
-        cpu_client, cpu_server = time.process_time() - cpu_client, server_cpu() - cpu_server
-        lat.sort()
-        scored = server.pop("rows_scored", [m])
-        out = {"query_gaussians": m, "query_clients": clients, "query_requests": len(lat), "query_index": query_index,
-               "query_rows_scored_fraction": round(statistics.median(scored) / max(m, 1), 4),
-               "query_load_generator": "http.client keep-alive, one connection per client thread",
-               "query_p50_ms": statistics.median(lat), "query_p99_ms": _p99(lat)}
-        n = max(1, len(lat))
-        out |= {"query_throughput_per_s": round(n / wall, 1),
-                "query_cpu_ms_per_request": {"server": round(cpu_server * 1e3 / n, 2),
-                                             "client": round(cpu_client * 1e3 / n, 2)}}
+        out = {"query_gaussians": m, "query_clients": clients, "query_index": query_index,
+               "query_load_generator": "http.client keep-alive, one connection per client thread"}
+        res = run_queries(svc, s.id, bodies, clients, requests)
+        out |= {"query_requests": res["requests"], "query_p50_ms": res["p50_ms"], "query_p99_ms": res["p99_ms"],
+                "query_throughput_per_s": res["throughput_per_s"], "query_cpu_ms_per_request": res["cpu_ms_per_request"],
+                "query_rows_scored_fraction": round(res["rows_scored_median"] / max(m, 1), 4)}
         # server-side view of the same requests: total handler time and its stages (median per request)
-        out["query_server_p50_ms"] = {k: round(statistics.median(v), 2) for k, v in server.items()}
+        out["query_server_p50_ms"] = res["server_p50_ms"]
         return out
+
+
+def run_queries(svc, sid: str, bodies: list[bytes], clients: int, requests: int, route: str = "query") -> dict:
+    """``clients`` threads, each POSTing ``requests`` of ``bodies`` to /v1/sessions/{sid}/{route} in a closed
+    loop. Client-side latency (p50 / p99), throughput, CPU per request (server and this process) and the
+    server's stage times (median per request)."""
+    lat: list[float] = []
+    server: dict[str, list[float]] = {}
+    lock = threading.Lock()
+    headers = {"content-type": "application/json"}
+    path = f"/v1/sessions/{sid}/{route}"
+    host, port = svc.http_url.rsplit("/", 1)[1].split(":")
+
+    def worker(k):
+        # a light load generator: one keep-alive http.client connection per thread (headers and
+        # the bytes body go out in one send), so the client side costs little of the shared CPU
+        h = http.client.HTTPConnection(host, int(port), timeout=120)
+        h.connect()
+        h.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        try:
+            for j in range(requests):
+                t = time.perf_counter()
+                h.request("POST", path, body=bodies[(k * requests + j) % len(bodies)], headers=headers)
+                r = h.getresponse()
+                data = r.read()
+                ms = (time.perf_counter() - t) * 1e3
+                if r.status != 200:
+                    raise RuntimeError(f"query failed: HTTP {r.status}: {data[:300]!r}")
+                answer = json.loads(data)
+                with lock:
+                    lat.append(ms)
+                    for stage, v in ({"total": answer["query_ms"]} | answer.get("timings_ms", {})).items():
+                        server.setdefault(stage, []).append(v)
+        finally:
+            h.close()
+
+    threads = [threading.Thread(target=worker, args=(k,)) for k in range(clients)]
+    server_cpu = getattr(svc, "cpu_seconds", lambda: float("nan"))
+    wall, cpu_client, cpu_server = time.perf_counter(), time.process_time(), server_cpu()
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    wall = time.perf_counter() - wall
+    cpu_client, cpu_server = time.process_time() - cpu_client, server_cpu() - cpu_server
+    lat.sort()
+    n = max(1, len(lat))
+    scored = server.pop("rows_scored", [float("nan")])
+    return {"requests": len(lat), "p50_ms": statistics.median(lat), "p99_ms": _p99(lat),
+            "throughput_per_s": round(n / wall, 1), "wall_s": round(wall, 2),
+            "cpu_ms_per_request": {"server": round(cpu_server * 1e3 / n, 2), "client": round(cpu_client * 1e3 / n, 2)},
+            "rows_scored_median": statistics.median(scored),
+            "server_p50_ms": {k: round(statistics.median(v), 2) for k, v in server.items()}}
+
+
+def _kitchen_root() -> Path | None:
+    root = default_data_root() / "7scenes-redkitchen"
+    return root if (root / "frame-000000.color.jpg").exists() else None
+
+
+def kitchen_replay(passes: range, dim: int, rng, offset_m: float = 20.0, start_seq: int = 0,
+                   features: list | None = None, perception: bool = True, limit: int | None = None):
+    """The 7-Scenes stream as stored, replayed once per pass in ``passes``, pass p moved by p x ``offset_m``
+    along x: copies of the kitchen side by side, each fused as a real scan is (multi-slot caches), none
+    fused with another. Synthetic supplied perception (``perception``) on the frames the keyframe test
+    will take (the others are never decoded): 80x80-px blocks as instances (48 per frame) with random
+    unit ``dim``-d features, as bench/fusion.py; the features sent go to ``features`` (query targets)."""
+    import torch
+
+    from embodiedsplat import MapConfig
+    from embodiedsplat.keyframes import KeyframeSelector
+
+    root = _kitchen_root()
+    if root is None:
+        raise SystemExit("the realistic map needs the 7-Scenes sample (set EMBODIEDSPLAT_DATA)")
+    cfg = MapConfig()
+    sel = KeyframeSelector(cfg.keyframe_distance, cfg.warmup_frames)   # the server's test, run ahead
+    yy, xx = np.mgrid[0:480, 0:640]
+    ids = ((yy // 80) * 8 + xx // 80).astype(np.int32)
+    seq = start_seq
+    for p in passes:
+        for msg in iter_dataset(root, limit=limit):
+            pose = np.asarray(msg.pose, dtype=np.float64).reshape(4, 4)
+            pose[0, 3] += p * offset_m
+            del msg.pose[:]
+            msg.pose.extend(pose.reshape(-1).tolist())
+            key = sel.is_keyframe(torch.from_numpy(pose))
+            sel.commit(torch.from_numpy(pose), key)
+            if key and perception:
+                feats = rng.standard_normal((48, dim)).astype(np.float32)
+                feats /= np.linalg.norm(feats, axis=1, keepdims=True)
+                if features is not None:
+                    features.extend(feats[:4])
+                msg.perception.CopyFrom(pb.SuppliedPerception(instance_ids=ids.tobytes(), features=feats.tobytes(),
+                                                              num_instances=48, dim=dim, embedding_space="bench"))
+            msg.seq = seq
+            seq += 1
+            yield msg
+
+
+class PacedStream(threading.Thread):
+    """A second client streaming ``frames`` into session ``sid`` at ``fps`` (a camera in real time) until
+    the frames run out or :meth:`stop`. ``lag``: frames sent and not answered yet, sampled every 0.5 s."""
+
+    def __init__(self, svc, sid: str, frames, fps: float):
+        super().__init__(daemon=True)
+        self.svc, self.sid, self.frames, self.fps = svc, sid, frames, fps
+        self.sent = self.acked = self.rejected = 0
+        self.lag: list[int] = []
+        self.error: BaseException | None = None
+        self._stop = threading.Event()
+
+    def _paced(self):
+        t0 = time.perf_counter()
+        for i, f in enumerate(self.frames):
+            if self._stop.is_set():
+                return
+            delay = t0 + i / self.fps - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            self.sent += 1
+            yield f
+
+    def _on_ack(self, ack) -> None:
+        self.acked += 1
+        self.rejected += ack.status == pb.FrameAck.REJECTED
+
+    def run(self) -> None:
+        sampler = threading.Thread(target=self._sample, daemon=True)
+        sampler.start()
+        try:
+            with Client(self.svc.grpc_target, self.svc.http_url) as c:
+                c.session(self.sid).stream(self._paced(), max_in_flight=64, on_ack=self._on_ack)
+        except BaseException as exc:  # noqa: BLE001 - reported by the benchmark
+            self.error = exc
+
+    def _sample(self) -> None:
+        while not self._stop.wait(0.5):
+            self.lag.append(self.sent - self.acked)
+
+    def stop(self) -> dict:
+        self._stop.set()
+        self.join(120)
+        return {"stream_fps": self.fps, "stream_frames_sent": self.sent, "stream_frames_acked": self.acked,
+                "stream_rejected": self.rejected, "stream_lag_frames": self.lag[-1] if self.lag else 0,
+                "stream_lag_frames_max": max(self.lag, default=0), "stream_lag_samples": self.lag[-20:],
+                "stream_error": repr(self.error) if self.error else None}
+
+
+def realistic_query_latency(clients: int, requests: int, dim: int, device: str, passes: int, query_index: bool,
+                            stream_fps: float, in_process: bool = False) -> dict:
+    """p50 / p99 of /query on the replayed-kitchen map (``passes`` copies, >= 1M Gaussians at 2) while a
+    second client streams another copy of the kitchen into the same session at ``stream_fps``."""
+    rng = np.random.default_rng(1)
+    with tempfile.TemporaryDirectory() as tmp, \
+            _server(tmp, in_process, device=device, query_index=query_index) as svc, \
+            Client(svc.grpc_target, svc.http_url) as c:
+        s = c.create_session()
+        features: list = []
+        t = time.perf_counter()
+        built = s.stream(kitchen_replay(range(passes), dim, rng, features=features), max_in_flight=16)
+        build_s = time.perf_counter() - t
+        assert not built.rejected, built.rejected[:1]
+        st = s.stats()
+        m, k = st["num_gaussians"], st["codebook_size"]
+        live = st.get("map", {}).get("memory", {})
+        # queries near the map's own instance features (real matches), each a fresh vector
+        targets = np.asarray(features)
+        pick = targets[rng.integers(0, len(targets), clients * requests)]
+        q = pick + 0.5 * rng.standard_normal(pick.shape).astype(np.float32) / np.sqrt(dim)
+        bodies = [json.dumps({"embedding": e.tolist(), "top_k": 10, "boxes": 3}).encode() for e in q]
+        for e in q[:2]:   # warm-up: the entry index is built at the 2nd batch on an unchanged map
+            s.query(embedding=e.tolist())
+        stream = PacedStream(svc, s.id, kitchen_replay(range(passes, passes + 1), dim, rng,
+                                                       start_seq=len(built.acks)), stream_fps)
+        stream.start()
+        time.sleep(1.0)   # the stream is running before the clock starts
+        res = run_queries(svc, s.id, bodies, clients, requests)
+        st_end = s.stats()
+        out = stream.stop()
+        return {"map": f"7-Scenes replayed x{passes}, {passes} kitchens 20 m apart (fused multi-slot caches)",
+                "gaussians_start": m, "gaussians_end": st_end["num_gaussians"], "codebook_size": k,
+                "build_s": round(build_s, 1), "build_frames": len(built.acks), "query_index": query_index,
+                "semantic_mb": round(live.get("semantic_bytes", 0) / 1e6, 1) if live else None,
+                "rows_scored_fraction": round(res["rows_scored_median"] / max(m, 1), 4)} | res | out
+
+
+VOCABULARY = [
+    "chair", "table", "sofa", "bed", "lamp", "door", "window", "shelf", "cabinet", "desk", "sink", "toilet",
+    "bathtub", "refrigerator", "oven", "microwave", "stove", "kettle", "mug", "cup", "bottle", "plate", "bowl",
+    "knife", "fork", "spoon", "pan", "pot", "toaster", "coffee machine", "dishwasher", "towel", "curtain",
+    "pillow", "blanket", "television", "monitor", "keyboard", "computer mouse", "laptop", "phone", "book",
+    "clock", "plant", "vase", "picture frame", "mirror", "trash can", "box", "bag",
+]
+"""The 50-prompt vocabulary of the text-query load row (indoor objects, as a web tool would ask)."""
+
+
+def text_query_load(clients: int, requests: int, device: str, stream_fps: float, warm_frames: int,
+                    perception: str = "conse", in_process: bool = False) -> dict:
+    """REST text queries (a prompt of :data:`VOCABULARY` each) from ``clients`` while one client streams
+    the 7-Scenes sample at ``stream_fps`` with the server's default perception (run on its keyframes)."""
+    root = _kitchen_root()
+    if root is None:
+        raise SystemExit("the text-query row needs the 7-Scenes sample (set EMBODIEDSPLAT_DATA)")
+    with tempfile.TemporaryDirectory() as tmp, _server(tmp, in_process, device=device, perception=perception) as svc, \
+            Client(svc.grpc_target, svc.http_url) as c:
+        s = c.create_session()
+        warm = list(iter_dataset(root, limit=warm_frames))
+        for i, f in enumerate(warm):
+            f.seq = i
+        s.stream(warm, max_in_flight=8)   # a map to query (perception on its keyframes)
+        m0 = s.stats()["num_gaussians"]
+        s.query(text=VOCABULARY[0])
+        rest = iter_dataset(root, start=warm_frames)
+
+        def numbered():
+            for i, f in enumerate(rest, start=warm_frames):
+                f.seq = i
+                yield f
+
+        stream = PacedStream(svc, s.id, numbered(), stream_fps)
+        stream.start()
+        time.sleep(1.0)
+        bodies = [json.dumps({"text": VOCABULARY[i % len(VOCABULARY)], "top_k": 10, "boxes": 3}).encode()
+                  for i in range(clients * requests)]
+        res = run_queries(svc, s.id, bodies, clients, requests)
+        m1 = s.stats()["num_gaussians"]
+        out = stream.stop()
+        return {"perception": perception, "vocabulary": len(VOCABULARY), "gaussians_start": m0,
+                "gaussians_end": m1, "warm_frames": warm_frames} | res | out
 
 
 def _p99(sorted_values: list[float]) -> float:
@@ -293,12 +479,22 @@ def main(argv=None) -> int:
     p.add_argument("--device", default="cpu")
     p.add_argument("--in-process", action="store_true",
                    help="run the server in this process (old behaviour; its GIL is shared with the client threads)")
-    p.add_argument("--skip-ingest", action="store_true", help="only the query-latency phase")
-    p.add_argument("--skip-query", action="store_true", help="only the ingest phases")
+    p.add_argument("--skip-ingest", action="store_true", help="no ingest phases")
+    p.add_argument("--skip-query", action="store_true", help="no query phase on the far-apart map (the old map)")
+    p.add_argument("--skip-realistic", action="store_true", help="no query phase on the realistic map")
+    p.add_argument("--skip-text", action="store_true", help="no text-query load row")
+    p.add_argument("--passes", type=int, default=2, help="7-Scenes replays in the realistic map (2: ~1.4M Gaussians)")
+    p.add_argument("--realistic-requests", type=int, default=40, help="queries per client on the realistic map")
+    p.add_argument("--stream-fps", type=float, default=30.0, help="rate of the concurrent stream (frames/s)")
+    p.add_argument("--text-requests", type=int, default=40, help="text queries per client")
+    p.add_argument("--text-warm-frames", type=int, default=150, help="frames streamed before the text queries")
+    p.add_argument("--text-perception", default="conse", help="server perception of the text row (default: the default)")
     p.add_argument("--no-query-index", action="store_true",
                    help="server with --no-query-index: every Gaussian scored (the answers are the same)")
     args = p.parse_args(argv)
     out = {"device": args.device, "server": "in-process" if args.in_process else "subprocess"}
+    if hasattr(os, "getloadavg"):
+        out["loadavg_1min_start"] = round(os.getloadavg()[0], 2)
     if not args.skip_ingest:
         out["ingest_frames"] = frame_source()
         print(f"ingest frames: {out['ingest_frames']}", flush=True)
@@ -312,16 +508,41 @@ def main(argv=None) -> int:
         out["ingest_fps_mapped"] = out["ingest_fps"] = ingest_fps(
             _with_perception(_frames(args.mapped_frames)), args.in_process, device=args.device)
         print(f"ingest_fps_mapped {out['ingest_fps_mapped']:.1f}", flush=True)
-    if args.skip_query:
-        if args.json:
-            args.json.write_text(json.dumps(out, indent=2))
-        return 0
-    out |= query_latency(args.gaussians, args.clients, args.requests, args.dim, args.device, args.in_process,
-                         query_index=not args.no_query_index)
-    print(f"query on {out['query_gaussians']} Gaussians: p50 {out['query_p50_ms']:.1f} ms, "
-          f"p99 {out['query_p99_ms']:.1f} ms, {out['query_throughput_per_s']} queries/s, rows scored "
-          f"{out['query_rows_scored_fraction']:.1%} (index {'on' if out['query_index'] else 'off'}), CPU ms per query "
-          f"{out['query_cpu_ms_per_request']}; server stages (p50 ms) {out['query_server_p50_ms']}", flush=True)
+    if not args.skip_query:
+        out |= query_latency(args.gaussians, args.clients, args.requests, args.dim, args.device, args.in_process,
+                             query_index=not args.no_query_index)
+        print(f"[far-apart map] query on {out['query_gaussians']} Gaussians: p50 {out['query_p50_ms']:.1f} ms, "
+              f"p99 {out['query_p99_ms']:.1f} ms, {out['query_throughput_per_s']} queries/s, rows scored "
+              f"{out['query_rows_scored_fraction']:.1%} (index {'on' if out['query_index'] else 'off'}), CPU ms per "
+              f"query {out['query_cpu_ms_per_request']}; server stages (p50 ms) {out['query_server_p50_ms']}",
+              flush=True)
+    if not args.skip_realistic:
+        out["realistic"] = {}
+        for index in (True, False):   # index on / off interleaved in one run
+            r = realistic_query_latency(args.clients, args.realistic_requests, args.dim, args.device, args.passes,
+                                        index, args.stream_fps, args.in_process)
+            out["realistic"]["index" if index else "no_index"] = r
+            print(f"[realistic map, index {'on' if index else 'off'}] {r['gaussians_start']} -> {r['gaussians_end']} "
+                  f"Gaussians, K={r['codebook_size']}, rows scored {r['rows_scored_fraction']:.1%}: p50 "
+                  f"{r['p50_ms']:.1f} ms, p99 {r['p99_ms']:.1f} ms, {r['throughput_per_s']} queries/s, CPU ms/query "
+                  f"{r['cpu_ms_per_request']}, stream lag {r['stream_lag_frames']} (max {r['stream_lag_frames_max']})",
+                  flush=True)
+        out["query_p99_ms_realistic"] = out["realistic"]["index"]["p99_ms"]
+        out["query_p99_ms_realistic_no_index"] = out["realistic"]["no_index"]["p99_ms"]
+        out["query_p50_ms_realistic"] = out["realistic"]["index"]["p50_ms"]
+        out["query_p50_ms_realistic_no_index"] = out["realistic"]["no_index"]["p50_ms"]
+    if not args.skip_text:
+        r = text_query_load(args.clients, args.text_requests, args.device, args.stream_fps, args.text_warm_frames,
+                            args.text_perception, args.in_process)
+        out["text_queries"] = r
+        out["text_query_p99_ms"], out["text_query_p50_ms"] = r["p99_ms"], r["p50_ms"]
+        out["stream_lag_frames"] = r["stream_lag_frames"]
+        print(f"[text queries, {r['perception']} perception, stream at {args.stream_fps:g} fps] p50 {r['p50_ms']:.1f} ms, "
+              f"p99 {r['p99_ms']:.1f} ms, {r['throughput_per_s']} queries/s, stream lag {r['stream_lag_frames']} frames "
+              f"(max {r['stream_lag_frames_max']}, {r['stream_frames_acked']}/{r['stream_frames_sent']} acked), "
+              f"server stages (p50 ms) {r['server_p50_ms']}", flush=True)
+    if hasattr(os, "getloadavg"):
+        out["loadavg_1min_end"] = round(os.getloadavg()[0], 2)
     if args.json:
         args.json.write_text(json.dumps(out, indent=2))
     return 0

@@ -270,6 +270,7 @@ class Session:
                                  None if isinstance(frame, Frame) else frame, predicted))
 
     def _run(self) -> None:
+        lower_thread_priority(self.manager.settings.ingest_nice)   # queries first (REST threads keep nice 0)
         metrics = self.manager.metrics
         while True:
             item = self._queue.get()
@@ -493,6 +494,18 @@ class Session:
         return bool(every_s) and time.monotonic() - self.snapshot_time >= every_s
 
 
+def lower_thread_priority(nice: int) -> None:
+    """Add ``nice`` to the OS niceness of the calling thread (Linux schedules threads one by one; raising
+    one's own niceness needs no privilege). Where the OS has no per-thread priority: nothing."""
+    if nice <= 0 or not hasattr(os, "setpriority"):
+        return
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
+    except OSError:  # pragma: no cover - a platform without per-thread priorities
+        log.debug("cannot lower the priority of thread %s", threading.current_thread().name)
+
+
 def list_snapshots(directory: Path) -> list[Path]:
     """The snapshots of a session folder, newest (highest applied seq) first."""
     if directory is None or not directory.is_dir():
@@ -549,7 +562,8 @@ class SessionManager:
         self.sessions: dict[str, Session] = {}
         self.lock = threading.Lock()
         self.draining = False
-        self.decode_pool = cf.ThreadPoolExecutor(settings.decode_threads, thread_name_prefix="decode")
+        self.decode_pool = cf.ThreadPoolExecutor(settings.decode_threads, thread_name_prefix="decode",
+                                                 initializer=lower_thread_priority, initargs=(settings.ingest_nice,))
         self._stop = threading.Event()
         self._snapshotter: threading.Thread | None = None
         self.evicted: set[str] = set()       # sessions unloaded while idle (--idle-evict-s): on disk only

@@ -38,6 +38,11 @@ class Settings(BaseSettings):
     max_image_pixels: int = Field(4096 * 4096, ge=4, description="largest decoded image (pixels)")
     session_memory_mb: float = Field(0.0, ge=0, description="map size cap per session in MiB (0 = none)")
     decode_threads: int = Field(4, ge=1, description="threads decoding JPEG / PNG frames")
+    ingest_nice: int = Field(
+        5, ge=0, le=19,
+        description="OS niceness added to the ingest threads (session workers with their perception, the decode "
+        "pool): on a busy machine queries are served first, and ingest still takes every idle cycle (0 = equal)",
+    )
     torch_threads: int = Field(
         1, ge=0,
         description="torch intra-op threads of the process (0 = torch's default). Per-frame tensors are small and "

@@ -130,3 +130,30 @@ def test_bad_arguments():
     with pytest.raises(ValueError):
         TextEmbeddingCache(FakeEncoder(), capacity=-1)
     assert TextEmbeddingCache(FakeEncoder()).encode([]).shape == (0, 16)
+
+
+def test_ingest_threads_run_below_the_query_threads(tmp_path):
+    import os
+    import sys
+
+    from embodiedsplat_server.mappers import NoopMapper
+    from embodiedsplat_server.sessions import SessionManager
+    from svc_helpers import settings
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("per-thread niceness is a Linux feature")
+    manager = SessionManager(settings(tmp_path, ingest_nice=4), NoopMapper)
+    try:
+        s = manager.create("nice")
+        base = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+        if base + 4 > 19:
+            pytest.skip("this process already runs at the lowest priority")
+        _until(lambda: s.worker.native_id is not None)
+        worker = s.worker.native_id
+        _until(lambda: os.getpriority(os.PRIO_PROCESS, worker) != base)
+        assert os.getpriority(os.PRIO_PROCESS, worker) == min(19, base + 4)
+        seen = manager.decode_pool.submit(lambda: os.getpriority(os.PRIO_PROCESS, threading.get_native_id())).result()
+        assert seen == min(19, base + 4)
+        assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == base   # this thread untouched
+    finally:
+        manager.shutdown()
