@@ -8,6 +8,8 @@ import torch
 
 def _f64(pose) -> np.ndarray:
     if isinstance(pose, torch.Tensor):
+        if pose.dtype == torch.float64 and pose.device.type == "cpu" and not pose.requires_grad:
+            return pose.numpy()   # a validated pose (check_pose): a view, no conversion
         return pose.detach().cpu().double().numpy()
     return np.asarray(pose, dtype=np.float64)
 
@@ -34,10 +36,16 @@ class KeyframeSelector:
         self.warmup = int(warmup)
         self.last_pose: torch.Tensor | None = None
         self.seen = 0
+        self._last_np: np.ndarray | None = None   # float64 numpy copy of last_pose, for distance()
+        self._last_src: torch.Tensor | None = None
 
     def distance(self, pose: torch.Tensor) -> float:
         """Distance to the last keyframe (inf before the first)."""
-        return float("inf") if self.last_pose is None else pose_distance(self.last_pose, pose)
+        if self.last_pose is None:
+            return float("inf")
+        if self._last_np is None or self._last_src is not self.last_pose:   # last_pose may be reassigned
+            self._last_np, self._last_src = _f64(self.last_pose), self.last_pose
+        return pose_distance(self._last_np, pose)
 
     def is_keyframe(self, pose: torch.Tensor, distance: float | None = None) -> bool:
         """Decision only; call :meth:`commit` once the frame has been applied. ``distance``: this pose's
