@@ -341,12 +341,12 @@ class PacedStream(threading.Thread):
         self.sent = self.acked = self.rejected = 0
         self.lag: list[int] = []
         self.error: BaseException | None = None
-        self._stop = threading.Event()
+        self._halt = threading.Event()
 
     def _paced(self):
         t0 = time.perf_counter()
         for i, f in enumerate(self.frames):
-            if self._stop.is_set():
+            if self._halt.is_set():
                 return
             delay = t0 + i / self.fps - time.perf_counter()
             if delay > 0:
@@ -368,11 +368,11 @@ class PacedStream(threading.Thread):
             self.error = exc
 
     def _sample(self) -> None:
-        while not self._stop.wait(0.5):
+        while not self._halt.wait(0.5):
             self.lag.append(self.sent - self.acked)
 
     def stop(self) -> dict:
-        self._stop.set()
+        self._halt.set()
         self.join(120)
         return {"stream_fps": self.fps, "stream_frames_sent": self.sent, "stream_frames_acked": self.acked,
                 "stream_rejected": self.rejected, "stream_lag_frames": self.lag[-1] if self.lag else 0,
