@@ -1,16 +1,27 @@
-"""Service benchmark: gRPC ingest throughput and REST query latency.
+"""Service benchmark: gRPC ingest throughput and REST query latency (plain and text, under a concurrent stream).
 
-    python bench/service.py --json bench-service.json [--frames 300] [--mapped-frames 60] [--clients 16]
+    python bench/service.py --json bench-service.json [--frames 600] [--mapped-frames 300] [--clients 16]
+        [--skip-ingest] [--skip-query] [--skip-realistic] [--skip-text] [--passes 2] [--stream-fps 30]
 
-- ``ingest_fps_noop``: 640x480 RGB-D frames (7-Scenes JPEG + 16-bit PNG as stored, or synthetic raw
-  frames when the data is absent: ``ingest_frames`` says which; raw frames skip decoding and are
-  ~1.5x faster) through gRPC -> decode -> validate -> session queue -> no-op mapper.
-- ``ingest_fps``: the same with the real OnlineMapper (supplied perception, CPU unless --device).
+- ``ingest_fps_noop_decode_all``: 640x480 RGB-D frames (7-Scenes JPEG + 16-bit PNG as stored, or
+  synthetic raw frames when the data is absent: ``ingest_frames`` says which; raw frames skip decoding)
+  through gRPC -> decode -> validate -> session queue -> a no-op mapper (``--mapper noop-decode-all``).
+- ``ingest_fps_noop``: the same frames right after, with the keyframe test on the header's pose: only
+  keyframes are decoded (``--mapper noop``).
+- ``ingest_fps_mapped`` (also ``ingest_fps``): the real OnlineMapper (supplied perception, CPU unless --device).
 - ``query_p50_ms`` / ``query_p99_ms``: POST /v1/sessions/{id}/query (one embedding, top_k=10, 3 region
-  boxes) from ``--clients`` concurrent HTTP clients on a session of ~``--gaussians`` Gaussians, built
-  through the public API by streaming synthetic far-apart keyframes. ``query_rows_scored_fraction``:
+  boxes) from ``--clients`` concurrent HTTP clients on the *far-apart* map: ~``--gaussians`` Gaussians from
+  synthetic keyframes 50 m apart (nothing fuses; kept as a named variant). ``query_rows_scored_fraction``:
   the Gaussians a batch scored (the server's entry index skips the rest; ``--no-query-index``: all).
-Targets: ingest_fps_noop >= 200, query_p99_ms <= 100 (on the service machine, not a loaded dev box).
+- ``query_p99_ms_realistic`` / ``query_p99_ms_realistic_no_index`` (``realistic``): the same queries,
+  near the map's own features, on the 7-Scenes stream replayed ``--passes`` times (copies of the kitchen
+  20 m apart, fused multi-slot caches; 1.39M Gaussians at 2) while a second client streams another copy
+  into the session at ``--stream-fps``; index on, then off.
+- ``text_query_p99_ms`` / ``stream_lag_frames`` (``text_queries``): text queries from a 50-prompt
+  vocabulary while one client streams the 7-Scenes sample at ``--stream-fps`` with the server's default
+  perception; ``stream_lag_frames``: frames sent and not yet answered when the queries end.
+Targets (docs/performance.md, issue 15): ingest_fps_noop >= 400, ingest_fps_mapped >= 300,
+query_p99_ms_realistic <= 50, text_query_p99_ms <= 100 with a stream that keeps up.
 """
 
 from __future__ import annotations
