@@ -29,13 +29,20 @@ class Settings(BaseSettings):
         "conse-crops, clip, siglip, supplied; 'supplied' = none, frames must carry perception; "
         "clip / siglip need --perception-model-path)"
     )
-    mapper: Literal["engine", "noop"] = Field("engine", description="'noop' skips mapping (ingest benchmarks)")
+    mapper: Literal["engine", "noop", "noop-decode-all"] = Field(
+        "engine", description="'noop' skips mapping but runs the keyframe test, so only keyframes are decoded; "
+        "'noop-decode-all' decodes every frame (ingest benchmarks)")
     max_sessions: int = Field(16, ge=1, description="open sessions at most (RESOURCE_EXHAUSTED beyond)")
     queue_size: int = Field(8, ge=1, description="frames queued per session before the sender is stalled")
     max_message_mb: float = Field(64.0, gt=0, description="largest gRPC message (a frame) in MiB")
     max_image_pixels: int = Field(4096 * 4096, ge=4, description="largest decoded image (pixels)")
     session_memory_mb: float = Field(0.0, ge=0, description="map size cap per session in MiB (0 = none)")
     decode_threads: int = Field(4, ge=1, description="threads decoding JPEG / PNG frames")
+    ingest_nice: int = Field(
+        5, ge=0, le=19,
+        description="OS niceness added to the ingest threads (session workers with their perception, the decode "
+        "pool): on a busy machine queries are served first, and ingest still takes every idle cycle (0 = equal)",
+    )
     torch_threads: int = Field(
         1, ge=0,
         description="torch intra-op threads of the process (0 = torch's default). Per-frame tensors are small and "
@@ -59,6 +66,8 @@ class Settings(BaseSettings):
                                 "before it is parsed)")
     max_text_chars: int = Field(1000, ge=1, description="longest query / class text in characters (422 beyond)")
     max_texts: int = Field(256, ge=1, description="texts per query (422 beyond)")
+    text_cache_size: int = Field(4096, ge=0, le=1_000_000,
+                                 description="query texts whose embeddings are kept (LRU; 0 = none)")
     max_classes: int = Field(1024, ge=1, description="class names per segment / labels render (422 beyond)")
     max_embedding_rows: int = Field(1024, ge=1, description="rows of a raw embedding matrix in query / segment / "
                                     "render (422 beyond)")
