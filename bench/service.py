@@ -367,7 +367,7 @@ class PacedStream(threading.Thread):
 
     def _on_ack(self, ack) -> None:
         self.acked += 1
-        self.rejected += ack.status == pb.FrameAck.REJECTED
+        self.rejected += ack.status == pb.FrameAck.STATUS_REJECTED
 
     def run(self) -> None:
         sampler = threading.Thread(target=self._sample, daemon=True)

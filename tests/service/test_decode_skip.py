@@ -113,7 +113,7 @@ def test_a_corrupt_frame_that_the_keyframe_test_skips_is_skipped_undecoded(tmp_p
     with ServiceThread(settings(tmp_path)) as svc, Client(svc.grpc_target, svc.http_url) as c:
         s = c.create_session()
         acks = s.stream(msgs).acks
-        assert [a.status for a in acks] == [pb.FrameAck.APPLIED, pb.FrameAck.SKIPPED, pb.FrameAck.SKIPPED]
+        assert [a.status for a in acks] == [pb.FrameAck.STATUS_APPLIED, pb.FrameAck.STATUS_SKIPPED, pb.FrameAck.STATUS_SKIPPED]
         assert dec.seqs == [0]
         stats = s.stats()
         assert stats["frames_processed"] == 3 and stats["frames_rejected"] == 0 and stats["keyframes"] == 1
@@ -129,7 +129,7 @@ def test_a_frame_without_a_valid_header_pose_is_decoded_and_refused_as_before(tm
     torch.testing.assert_close(frame_pose(msgs[0]), decode_frame(msgs[0]).pose, rtol=0, atol=0)
     with ServiceThread(settings(tmp_path)) as svc, Client(svc.grpc_target, svc.http_url) as c:
         acks = c.create_session().stream(msgs).acks
-        assert acks[1].status == pb.FrameAck.REJECTED and acks[1].field == "pose"
+        assert acks[1].status == pb.FrameAck.STATUS_REJECTED and acks[1].field == "pose"
 
 
 def test_skip_frame_is_add_frame_of_a_skipped_frame_without_images(redkitchen_dir):
