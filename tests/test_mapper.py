@@ -283,7 +283,8 @@ def test_states_written_by_the_cpu_kernels_version_load(mode):
         if mode == "dense":
             assert torch.equal(g.features, state["dense"]["features"])
         saved = m.state_dict()
-        assert "cpu_kernels" not in saved["config"] and set(saved) == set(state)
+        # the stereo references of the depth sources (issue 17) are the one key added since
+        assert "cpu_kernels" not in saved["config"] and set(saved) == set(state) | {"depth_sources"}
         ids, feats = two_instances(D=4)
         r = m.add_frame(Frame(np.full((H, W, 3), 90, np.uint8), np.full((H, W), 1.52, np.float32), K,
                               np.eye(4), instance_ids=ids[:H, :W], instance_features=feats, embedding_space="t"))

@@ -33,6 +33,23 @@ class MapConfig:
     rotation_tolerance: float = 1e-3
     """Max abs entry of R^T R - I accepted for a pose rotation."""
 
+    # --- depth source (supp. A "Local gaussian triplets"; embodiedsplat.depth) ---
+    depth_source: str = "auto"
+    """Where a keyframe's depth comes from: "sensor" (the frame's depth), "mvs" (plane-sweep stereo against
+    recent keyframes, for colour-only frames), "completion" (sensor depth, holes filled by mvs), "supplied"
+    (depth computed by the sender, with ``Frame.depth_confidence``) or a registered name; "auto": sensor
+    for frames with depth, mvs for frames without."""
+    mvs_width: int = 160
+    """Working width (pixels) of the stereo matcher; the depth is estimated there and upsampled."""
+    mvs_planes: int = 64
+    """Depth hypotheses of the plane sweep (uniform in inverse depth)."""
+    mvs_references: int = 3
+    """Reference keyframes per stereo frame."""
+    mvs_confidence_min: float = 0.3
+    """Stereo pixels below this confidence get no depth (no Gaussian); above, the confidence scales omega."""
+    mvs_depth_range: tuple[float, float] = (0.3, 8.0)
+    """(near, far) metres the plane sweep covers while the map has too few Gaussians in view to tell."""
+
     # --- keyframes (supp. A.1 "Keyframe Selection", eq. 9) ---
     keyframe_distance: float = 0.1
     """A frame becomes a keyframe when dist(T_rel) to the last keyframe exceeds this."""
@@ -118,6 +135,19 @@ class MapConfig:
                     or not any(g):
                 raise ConfigError("gravity", f"got {self.gravity!r}, expected 3 finite numbers, not all zero")
             object.__setattr__(self, "gravity", tuple(float(v) for v in g))
+        if not (isinstance(self.depth_source, str) and 0 < len(self.depth_source) <= 64):
+            raise ConfigError("depth_source", f"got {self.depth_source!r}, expected a depth source name")
+        for name, lo, hi in (("mvs_width", 16, 4096), ("mvs_planes", 8, 512), ("mvs_references", 1, 8)):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and not isinstance(v, bool) and lo <= v <= hi):
+                raise ConfigError(name, f"got {v!r}, expected an integer in [{lo}, {hi}]")
+        if not (isinstance(self.mvs_confidence_min, (int, float)) and 0 <= self.mvs_confidence_min < 1):
+            raise ConfigError("mvs_confidence_min", f"got {self.mvs_confidence_min!r}, expected in [0, 1)")
+        r = self.mvs_depth_range
+        if not (isinstance(r, (list, tuple)) and len(r) == 2 and all(isinstance(v, (int, float)) for v in r)
+                and 0 < r[0] < r[1] < float("inf")):
+            raise ConfigError("mvs_depth_range", f"got {r!r}, expected (near, far) metres with 0 < near < far")
+        object.__setattr__(self, "mvs_depth_range", (float(r[0]), float(r[1])))
         if not (isinstance(self.stride, int) and self.stride >= 1):
             raise ConfigError("stride", f"got {self.stride!r}, expected an integer >= 1")
         if not (isinstance(self.cache_length, int) and self.cache_length >= 2):

@@ -150,7 +150,8 @@ class Frame:
 
     Attributes:
         rgb: [H, W, 3] uint8 colour.
-        depth: [H, W] float32 metres; holes are any value outside the map's valid range (e.g. 0).
+        depth: [H, W] float32 metres, or None (a colour-only frame: the map's depth source estimates it,
+            ``MapConfig.depth_source``); holes are any value outside the map's valid range (e.g. 0).
         intrinsics: pinhole intrinsics of ``rgb`` and ``depth`` (registered, same resolution).
         pose: [4, 4] float64 camera-to-world, OpenCV axes (x right, y down, z forward).
         timestamp: seconds (informational).
@@ -160,6 +161,8 @@ class Frame:
             the mapper normalises).
         embedding_space: name of the space of ``instance_features`` (e.g. "conse-effnetlite0-minilm").
         world_bound: metres; each coordinate of the pose translation must lie within +-world_bound.
+        depth_confidence: optional [H, W] float confidence in [0, 1] of each depth pixel (depth source
+            "supplied"; 0 = no depth); needs ``depth``.
 
     Inputs may be numpy arrays or torch tensors; they are stored as CPU tensors. Construction
     validates shapes, dtypes and the pose and raises :class:`FrameError` on the first problem.
@@ -175,6 +178,7 @@ class Frame:
     embedding_space: str | None = None
     rotation_tolerance: float = 1e-3
     world_bound: float = DEFAULT_WORLD_BOUND_M
+    depth_confidence: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -186,13 +190,25 @@ class Frame:
         H, W = rgb.shape[:2]
         if H < 2 or W < 2:
             raise FrameError("rgb", f"got size {W}x{H}, expected at least 2x2 pixels")
-        depth = _as_tensor("depth", self.depth)
-        if tuple(depth.shape) != (H, W):
-            raise FrameError("depth", f"got shape {tuple(depth.shape)}, expected ({H}, {W}) to match rgb")
-        if depth.dtype not in (torch.float32, torch.float64, torch.float16):
-            hint = " (use Frame.from_uint16_depth for sensor millimetres)" if not depth.is_floating_point() else ""
-            raise FrameError("depth", f"got dtype {depth.dtype}, expected float32 metres{hint}")
-        depth = depth.to(torch.float32)
+        depth = None if self.depth is None else _as_tensor("depth", self.depth)
+        if depth is not None:
+            if tuple(depth.shape) != (H, W):
+                raise FrameError("depth", f"got shape {tuple(depth.shape)}, expected ({H}, {W}) to match rgb")
+            if depth.dtype not in (torch.float32, torch.float64, torch.float16):
+                hint = " (use Frame.from_uint16_depth for sensor millimetres)" if not depth.is_floating_point() else ""
+                raise FrameError("depth", f"got dtype {depth.dtype}, expected float32 metres{hint}")
+            depth = depth.to(torch.float32).contiguous()
+        conf = self.depth_confidence
+        if conf is not None:
+            if depth is None:
+                raise FrameError("depth_confidence", "given without depth: a confidence needs the depth it rates")
+            conf = _as_tensor("depth_confidence", conf)
+            if tuple(conf.shape) != (H, W) or not conf.is_floating_point():
+                raise FrameError("depth_confidence", f"got {tuple(conf.shape)} {conf.dtype}, expected ({H}, {W}) float")
+            conf = conf.to(torch.float32)
+            if not bool(((conf >= 0) & (conf <= 1)).all()):   # NaN fails both
+                raise FrameError("depth_confidence", "expected values in [0, 1] (no NaN)")
+            conf = conf.contiguous()
         if not isinstance(self.intrinsics, Intrinsics):
             raise FrameError("intrinsics", f"got {type(self.intrinsics).__name__}, expected Intrinsics")
         check_intrinsics(self.intrinsics)
@@ -245,7 +261,8 @@ class Frame:
                 raise FrameError("embedding_space", f"got {len(self.embedding_space)} characters, expected "
                                  f"at most {MAX_NAME_CHARS}")
         set_(self, "rgb", rgb.contiguous())
-        set_(self, "depth", depth.contiguous())
+        set_(self, "depth", depth)
+        set_(self, "depth_confidence", conf)
         set_(self, "pose", pose)
         set_(self, "instance_ids", None if ids is None else ids.contiguous())
         set_(self, "instance_features", None if feats is None else feats.contiguous())
@@ -259,6 +276,17 @@ class Frame:
         return int(self.rgb.shape[1])
 
     @property
+    def has_depth(self) -> bool:
+        return self.depth is not None
+
+    def with_depth(self, depth, depth_confidence=None) -> Frame:
+        """A copy of this frame with another depth (e.g. the one the map's depth source estimated)."""
+        return Frame(
+            self.rgb, depth, self.intrinsics, self.pose, self.timestamp, self.instance_ids,
+            self.instance_features, self.embedding_space, self.rotation_tolerance, self.world_bound, depth_confidence,
+        )
+
+    @property
     def has_perception(self) -> bool:
         return self.instance_ids is not None
 
@@ -269,6 +297,7 @@ class Frame:
         return Frame(
             self.rgb, self.depth, self.intrinsics, self.pose, self.timestamp,
             instance_ids, instance_features, embedding_space, self.rotation_tolerance, self.world_bound,
+            self.depth_confidence,
         )
 
     @staticmethod

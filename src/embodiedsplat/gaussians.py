@@ -14,6 +14,7 @@ import torch
 from . import _gaussians_numba
 from .backends import resolve_backend
 from .config import MapConfig
+from .errors import FrameError
 from .frame import Frame
 from .geometry import quaternion_from_matrix, quaternion_multiply, quaternion_z_to
 
@@ -147,18 +148,32 @@ def _surface_normals(points: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     return torch.where(flip, -n, n)
 
 
-def local_gaussians(frame: Frame, config: MapConfig, device: torch.device | str = "cpu", backend: str = "auto") -> LocalGaussians:
+def local_gaussians(frame: Frame, config: MapConfig, device: torch.device | str = "cpu", backend: str = "auto",
+                    depth_confidence: torch.Tensor | None = None) -> LocalGaussians:
     """Pixel-aligned local Gaussians of a frame (Sec. 3, sensor-depth variant), on ``device``.
 
     ``backend``: "auto" (numba when ``device`` is the CPU), "numba" (CPU only) or "torch" (the
     reference, any device). Both give the same cells in the same order; the values agree to float32
-    rounding. See :func:`local_gaussians_torch` for the rules.
+    rounding. See :func:`local_gaussians_torch` for the rules. ``depth_confidence`` ([H, W] float32 in
+    [0, 1], from the map's depth source; None = 1 everywhere) multiplies omega per pixel before the
+    ``min_confidence`` clamp; pixels of confidence 0 give no Gaussian.
     """
     device = torch.device(device)
+    if frame.depth is None:
+        raise FrameError("depth", "missing: local Gaussians need the frame's (estimated) depth")
+    if depth_confidence is not None:  # a pixel nobody trusts is a hole
+        frame = frame.with_depth(frame.depth.masked_fill(depth_confidence.cpu() <= 0, 0.0))
     which = resolve_backend(backend, device, frame.depth.dtype == torch.float32)
     if which == "numba":
-        return LocalGaussians(**_gaussians_numba.local_gaussians_numba(frame, config))
-    return local_gaussians_torch(frame, config, device)
+        local = LocalGaussians(**_gaussians_numba.local_gaussians_numba(frame, config))
+    else:
+        local = local_gaussians_torch(frame, config, device)
+    if depth_confidence is not None and len(local):
+        rows, cols = strided_grid(frame.height, frame.width, config.stride)
+        grid = depth_confidence.to(local.confidence.device)[rows.to(local.confidence.device)][:, cols.to(local.confidence.device)]
+        w = grid.reshape(-1).index_select(0, local.cell.to(grid.device))
+        local.confidence = (local.confidence * w).clamp(config.min_confidence, 1.0).contiguous()
+    return local
 
 
 def local_gaussians_torch(frame: Frame, config: MapConfig, device: torch.device) -> LocalGaussians:

@@ -16,6 +16,7 @@ import torch
 from . import floaters, memory, semantics
 from .backends import resolve_backend
 from .config import RETIRED_SETTINGS, MapConfig
+from .depth import AUTO, DepthSource, create_depth_source
 from .errors import EmbeddingSpaceError, FrameError, StateError
 from .fields import SparseField, make_fields
 from .frame import Frame, Intrinsics
@@ -41,6 +42,14 @@ class FrameReport:
     num_instances: int = 0
     num_gaussians: int = 0
     codebook_size: int = 0
+    depth_source: str = ""
+    """The depth source that gave this keyframe its depth ("" for skipped frames)."""
+    reference_only: bool = False
+    """A stereo keyframe with no usable reference yet: kept as a reference, no Gaussians added."""
+    depth_coverage: float = 0.0
+    """Fraction of the keyframe's pixels with (confident) depth."""
+    note: str = ""
+    """Why a keyframe added nothing (e.g. "reference only: ..."), "" otherwise."""
     timings_ms: dict[str, float] = field(default_factory=dict)
 
     @property
@@ -107,6 +116,10 @@ class OnlineMapper:
         self.num_keyframes = 0
         self.num_skipped = 0
         self.totals_ms: dict[str, float] = {}
+        self.depth_sources: dict[str, DepthSource] = {}
+        """The map's depth sources by name (``config.depth_source``; "auto": sensor and mvs)."""
+        for name in (("sensor", "mvs") if self.config.depth_source == AUTO else (self.config.depth_source,)):
+            self.depth_sources[name] = create_depth_source(name, self.config)  # ConfigError: unknown name
         self.revision = 0
         """Bumped whenever the map (Gaussians, caches, codebook) may have changed: a key for caches of
         derived data (e.g. the service's inverted entry index). Not saved in the state."""
@@ -128,10 +141,47 @@ class OnlineMapper:
     def __len__(self) -> int:
         return len(self.store)
 
+    def depth_source_for(self, frame: Frame) -> DepthSource:
+        """The source that gives ``frame`` its depth: the configured one, or under "auto" the sensor for
+        frames with depth and stereo for frames without."""
+        if self.config.depth_source == AUTO:
+            return self.depth_sources["sensor" if frame.has_depth else "mvs"]
+        return self.depth_sources[self.config.depth_source]
+
+    def _depth_range(self, frame: Frame) -> tuple[float, float]:
+        """(near, far) metres of the map's Gaussians in view of ``frame`` (2nd / 98th percentile, with a
+        margin), or ``config.mvs_depth_range`` while fewer than 100 of them are in view."""
+        means = self.store["means"]
+        cfg = self.config
+        if len(means) >= 100:
+            sample = means[:: max(1, len(means) // 8192)]
+            T = torch.linalg.inv(frame.pose.double()).to(sample.device, torch.float32)
+            p = sample @ T[:3, :3].T + T[:3, 3]
+            z = p[:, 2]
+            K = frame.intrinsics
+            zs = z.clamp_min(1e-6)
+            u, v = p[:, 0] / zs * K.fx + K.cx, p[:, 1] / zs * K.fy + K.cy
+            seen = (z > cfg.depth_min) & (u > -0.5) & (u < frame.width - 0.5) & (v > -0.5) & (v < frame.height - 0.5)
+            if int(seen.sum()) >= 100:
+                q = torch.quantile(z[seen].float().cpu(), torch.tensor([0.02, 0.98]))
+                near = max(float(q[0]) * 0.7, cfg.depth_min, 0.05)
+                far = min(float(q[1]) * 1.4, cfg.depth_max)
+                if far > near * 1.5:
+                    return near, far
+        return cfg.mvs_depth_range
+
     def _check_frame(self, frame: Frame) -> None:
         """Map-dependent checks; raise FrameError before any state changes."""
         if not isinstance(frame, Frame):
             raise FrameError("frame", f"got {type(frame).__name__}, expected embodiedsplat.Frame")
+        source = self.depth_source_for(frame)
+        if frame.depth is None and source.needs_depth:
+            source.require_depth(frame)  # FrameError naming the source
+        if frame.depth is not None and source.name in ("sensor", "supplied"):
+            self._check_depth(frame)
+        self._check_perception(frame)
+
+    def _check_depth(self, frame: Frame) -> None:
         d = frame.depth
         valid = torch.isfinite(d) & (d > self.config.depth_min) & (d < self.config.depth_max)
         if not bool(valid.any()):
@@ -140,6 +190,8 @@ class OnlineMapper:
                 f"no valid depth: all {d.numel()} values outside ({self.config.depth_min:g}, "
                 f"{self.config.depth_max:g}) m (max seen {float(torch.nan_to_num(d, nan=0.0).max()):.4g})",
             )
+
+    def _check_perception(self, frame: Frame) -> None:
         if frame.has_perception:
             D = frame.instance_features.shape[1]
             if self.codebook.dim is not None and D != self.codebook.dim:
@@ -173,13 +225,32 @@ class OnlineMapper:
             self.num_skipped += 1
             return self._finish(report, timings, t0)
 
+        source = self.depth_source_for(frame)
+        est = source.estimate(frame, self._depth_range(frame) if source.uses_references else None)
+        t = lap("depth", t)
+        report.depth_source = source.name
+        observed = frame  # what the stereo references keep (the colour and pose as received)
+        if est.reference_only:  # nothing to match against yet: the frame only becomes a reference
+            self._observe(observed, est)
+            self.keyframes.commit(frame.pose, True)
+            self.frames_received += 1
+            self.num_keyframes += 1
+            report.reference_only, report.note = True, est.note
+            return self._finish(report, timings, t0)
+        frame = frame.with_depth(est.depth, est.confidence)
+        d = frame.depth
+        covered = torch.isfinite(d) & (d > self.config.depth_min) & (d < self.config.depth_max)
+        report.depth_coverage = float(covered.float().mean())
+        if report.depth_coverage == 0.0:
+            report.note = est.note or f"no confident depth from {source.name!r}: no Gaussians added"
+
         if not frame.has_perception and self.perception is not None:
             frame = self.perception.process(frame)
             if frame.has_perception and frame.embedding_space is None:
                 frame = frame.with_perception(frame.instance_ids, frame.instance_features, self.perception.space)
-            self._check_frame(frame)
+            self._check_perception(frame)
             t = lap("perception", t)
-        local = local_gaussians(frame, self.config, self.device, self.backend)
+        local = local_gaussians(frame, self.config, self.device, self.backend, depth_confidence=est.confidence)
         t = lap("local", t)
 
         # --- all checks passed: from here on the map changes ---
@@ -208,6 +279,7 @@ class OnlineMapper:
 
         if self.config.keep_keyframe_depth:
             self.views.append(floaters.keyframe_depth(frame, local, self.config.stride))
+        self._observe(observed, est)
         self.keyframes.commit(frame.pose, True)
         self.frames_received += 1
         self.num_keyframes += 1
@@ -215,6 +287,13 @@ class OnlineMapper:
         report.num_fused = int(li.numel())
         report.num_appended = appended
         return self._finish(report, timings, t0)
+
+    def _observe(self, frame: Frame, est) -> None:
+        """Every stereo source keeps the applied keyframe as a reference (under "auto", sensor keyframes
+        too: a stream may lose its depth part-way)."""
+        for src in self.depth_sources.values():
+            if src.uses_references:
+                src.observe(frame, est)
 
     def _finish(self, report: FrameReport, timings: dict, t0: float) -> FrameReport:
         timings["total"] = (time.perf_counter() - t0) * 1e3
@@ -388,6 +467,7 @@ class OnlineMapper:
                 {"depth": v.depth.cpu().clone(), "pose": v.pose.clone(), "intrinsics": asdict(v.intrinsics)}
                 for v in self.views
             ],
+            "depth_sources": {name: src.state_dict() for name, src in self.depth_sources.items()},
             "counters": {
                 "frames_received": self.frames_received,
                 "keyframes": self.num_keyframes,
@@ -427,6 +507,8 @@ class OnlineMapper:
                 floaters.KeyframeDepth(v["depth"].to(self.device), v["pose"].clone(), Intrinsics(**v["intrinsics"]))
                 for v in state["views"]
             ]
+            for name, src in self.depth_sources.items():  # absent in states saved before depth sources
+                src.load_state_dict(state.get("depth_sources", {}).get(name, {}))
             c = state["counters"]
             self.frames_received, self.num_keyframes, self.num_skipped = c["frames_received"], c["keyframes"], c["skipped"]
             self.totals_ms = dict(c["totals_ms"])
