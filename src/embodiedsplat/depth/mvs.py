@@ -15,7 +15,7 @@ classical, training-free counterpart of the same idea:
    a parabola through its neighbours;
 4. a confidence per pixel in [0, 1], the product of: match quality (ZNCC of the winner), uniqueness
    (gap to the best plane outside the winner's neighbourhood), texture (ZNCC is undefined on flat
-   patches), parallax (how many pixels a +-5 % depth change moves the pixel in the best reference:
+   patches), parallax (a +-5 % depth change must move the pixel >= 0.5 px in some reference:
    pure rotation and tiny baselines give ~0 here) and multi-view consistency (every reference's own
    winner within two planes of the joint one).
 
@@ -155,8 +155,8 @@ class PlaneSweepStereo(DepthSource):
             overlap = float(inside.double().mean())
             if overlap < 0.5:
                 continue
-            parallax = min(ratio / 0.08, 1.0) * min(1.0, 0.3 / ratio)
-            scored.append((overlap * parallax, view))
+            parallax = min(ratio / 0.08, 1.0) * min(1.0, 0.3 / max(ratio, 1e-9))
+            scored.append((overlap * max(parallax, 1e-9), view))
         scored.sort(key=lambda s: -s[0])
         return [v for _, v in scored[: self.references]]
 
@@ -237,9 +237,9 @@ class PlaneSweepStereo(DepthSource):
         own = torch.where(valid, cost, torch.ones_like(cost)).argmin(1)                # [R, h, w]
         agree = (((own - idx[None]).abs() <= 3) & n_ok).sum(0)                       # references that agree
         n_valid = n_ok.sum(0)
-        # two or more agreeing references: trusted (more so the larger their share); one reference alone: half
+        # two or more agreeing references: trusted (more so the larger their share); one reference alone: 0.7
         consistency = torch.where(agree >= 2, 0.6 + 0.4 * agree / n_valid.clamp_min(1),
-                                  torch.where((agree == 1) & (n_valid == 1), 0.5, 0.1)).to(best.dtype)
+                                  torch.where((agree == 1) & (n_valid == 1), 0.7, 0.1)).to(best.dtype)
         consistency = torch.where(n_valid > 0, consistency, torch.zeros_like(consistency))
         shift = torch.zeros_like(best).reshape(-1)
         for a, b in projections:  # pixels moved in each reference by a +-5 % depth change at the estimate
@@ -248,7 +248,7 @@ class PlaneSweepStereo(DepthSource):
             z1, z2 = p1[2].clamp_min(1e-6), p2[2].clamp_min(1e-6)
             s = torch.sqrt((p1[0] / z1 - p2[0] / z2) ** 2 + (p1[1] / z1 - p2[1] / z2) ** 2)
             shift = torch.maximum(shift, s)
-        parallax = (shift.reshape(h, w) / 1.5).clamp(0, 1)
+        parallax = (shift.reshape(h, w) / 0.5).clamp(0, 1)  # a 10 % depth step moves >= 0.5 px: measurable
         conf = match * unique * texture * interior * consistency * parallax
         self._terms = dict(match=match, unique=unique, texture=texture, interior=interior, consistency=consistency, parallax=parallax)  # DEBUG
         conf = torch.where(torch.isfinite(conf) & torch.isfinite(depth), conf, torch.zeros_like(conf))

@@ -1,0 +1,137 @@
+"""Depth sources (issue 17): stereo depth from colour only, completion, supplied confidence, frames without depth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from embodiedsplat import Frame, FrameError, MapConfig, OnlineMapper
+from embodiedsplat.depth import CompletedDepth, PlaneSweepStereo, available_depth_sources, sensor_holes
+from embodiedsplat.errors import ConfigError
+from embodiedsplat.gaussians import local_gaussians
+
+from depth_scenes import K, TwoPlanes, pose_at
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return TwoPlanes(seed=3)
+
+
+def frame(scene, T, with_depth=False):
+    rgb, depth = scene.render(T)
+    return Frame(rgb, depth if with_depth else None, K, T), depth
+
+
+def test_stereo_depth_of_a_known_scene_is_within_a_few_percent(scene):
+    stereo = PlaneSweepStereo(width=160, planes=64, references=2, confidence_min=0.3)
+    for x in (0.0, 0.1):                       # two references to the left
+        stereo.observe(frame(scene, pose_at(x, 2.0))[0])
+    cur, truth = frame(scene, pose_at(0.2, 1.0))
+    est = stereo.estimate(cur, (0.5, 6.0))
+    assert not est.reference_only and est.stats["references"] == 2
+    m = est.depth > 0
+    assert float(m.float().mean()) > 0.6      # most pixels get depth
+    rel = ((est.depth[m] - torch.from_numpy(truth)[m]).abs() / torch.from_numpy(truth)[m]).double()
+    assert float(rel.mean()) < 0.05 and float(rel.median()) < 0.02
+    assert float((rel < 0.25).double().mean()) > 0.97
+    assert bool(((est.confidence[m] >= 0.3) & (est.confidence[m] <= 1)).all())
+
+
+def test_pure_rotation_gives_low_confidence_and_no_gaussians(scene):
+    # forced to match against a reference from the same centre: no parallax, so no confidence
+    stereo = PlaneSweepStereo(width=160, planes=64, references=1, confidence_min=0.0, min_baseline_ratio=0.0)
+    stereo.observe(frame(scene, pose_at(0.0, 0.0))[0])
+    est = stereo.estimate(frame(scene, pose_at(0.0, 8.0))[0], (0.5, 6.0))
+    assert float(est.confidence.mean()) < 0.02 and float((est.confidence >= 0.3).float().mean()) < 0.01
+    # through the mapper: every frame of an in-place rotation adds nothing
+    mapper = OnlineMapper(MapConfig(depth_source="mvs", keyframe_distance=0.05))
+    reports = [mapper.add_frame(frame(scene, pose_at(0.0, yaw))[0]) for yaw in (0, 6, 12, 18, 24)]
+    assert sum(r.keyframe for r in reports) >= 4
+    assert len(mapper) == 0 and all(r.num_appended == 0 for r in reports)
+
+
+def test_first_frame_is_reference_only_then_colour_only_frames_map(scene):
+    mapper = OnlineMapper(MapConfig())          # "auto": frames without depth use mvs
+    first = mapper.add_frame(frame(scene, pose_at(0.0))[0])
+    assert first.keyframe and first.reference_only and first.num_appended == 0 and len(mapper) == 0
+    assert first.note.startswith("reference only") and first.depth_source == "mvs"
+    assert first.to_dict()["reference_only"] is True
+    r = mapper.add_frame(frame(scene, pose_at(0.12))[0])
+    assert r.keyframe and not r.reference_only and r.num_appended > 1000 and r.depth_source == "mvs"
+    # the Gaussians sit on the true surfaces, wall z = 3 or floor y = 1 (one reference, the default range:
+    # 64 planes over 0.3-8 m are 0.46 m apart at 3 m, refined to a fraction of that)
+    g = mapper.gaussians().means.double()
+    off = torch.minimum((g[:, 2] - 3.0).abs(), (g[:, 1] - 1.0).abs())
+    assert float(off.median()) < 0.1 and float((off < 0.25).double().mean()) > 0.9
+    # a later frame sweeps the range the map has (not the default)
+    near, far = mapper._depth_range(frame(scene, pose_at(0.24))[0])
+    assert 0.5 < near < 2.5 and 3.0 < far < 9.0
+    # the stereo references are part of the state: a restored map goes on without a new reference frame
+    restored = OnlineMapper.from_state_dict(mapper.state_dict())
+    assert not restored.add_frame(frame(scene, pose_at(0.36))[0]).reference_only
+
+
+def test_sensor_frames_keep_their_behaviour_and_missing_depth_is_refused(scene):
+    T = pose_at(0.0)
+    f, _ = frame(scene, T, with_depth=True)
+    a, b = OnlineMapper(MapConfig()), OnlineMapper(MapConfig(depth_source="sensor"))
+    ra, rb = a.add_frame(f), b.add_frame(f)
+    assert ra.depth_source == rb.depth_source == "sensor" and not ra.reference_only
+    assert torch.equal(a.gaussians().means, b.gaussians().means) and ra.num_appended > 1000
+    with pytest.raises(FrameError) as e:
+        b.add_frame(frame(scene, pose_at(0.2))[0])
+    assert e.value.field == "depth" and "sensor" in str(e.value)
+    assert b.frames_received == 1
+    with pytest.raises(ConfigError):
+        MapConfig(depth_source="mvs", mvs_width=3)
+    with pytest.raises(ConfigError):
+        OnlineMapper(MapConfig(depth_source="lidar"))
+    assert {"sensor", "mvs", "completion", "supplied"} <= set(available_depth_sources())
+
+
+def test_supplied_confidence_scales_omega_and_zero_is_a_hole(scene):
+    f, depth = frame(scene, pose_at(0.0), with_depth=True)
+    cfg = MapConfig(min_confidence=0.01)
+    conf = torch.full(depth.shape, 0.5)
+    conf[:, :40] = 0.0
+    full = local_gaussians(f, cfg, backend="torch")
+    base = local_gaussians(f.with_depth(f.depth.masked_fill(conf == 0, 0.0)), cfg, backend="torch")  # same holes
+    assert len(base) < len(full)
+    for backend in ("torch", "numba"):
+        half = local_gaussians(f, cfg, backend=backend, depth_confidence=conf)
+        assert torch.equal(half.cell, base.cell)                              # the left strip is gone
+        assert torch.allclose(half.confidence, (base.confidence * 0.5).clamp_min(0.01), atol=1e-6)
+    m = OnlineMapper(MapConfig(depth_source="supplied", min_confidence=0.01))
+    m.add_frame(Frame(f.rgb, f.depth, K, f.pose, depth_confidence=conf))
+    assert len(m) == len(half)
+    with pytest.raises(FrameError) as e:
+        Frame(f.rgb, None, K, f.pose, depth_confidence=conf)
+    assert e.value.field == "depth_confidence"
+    with pytest.raises(FrameError):
+        Frame(f.rgb, f.depth, K, f.pose, depth_confidence=conf + 1.0)
+
+
+def test_completion_fills_holes_only(scene):
+    stereo = PlaneSweepStereo(width=160, planes=64, references=2)
+    for x in (0.0, 0.1):
+        stereo.observe(frame(scene, pose_at(x, 2.0))[0])
+    rgb, truth = scene.render(pose_at(0.2, 1.0))
+    rng = np.random.default_rng(0)
+    sensor = truth.copy() * (1 + 0.003 * rng.standard_normal(truth.shape)).astype(np.float32)
+    sensor[30:70, 40:90] = 0.0                 # a dropout region
+    sensor[rng.random(truth.shape) < 0.05] = 0.0
+    comp = CompletedDepth(stereo)
+    f = Frame(rgb, sensor, K, pose_at(0.2, 1.0))
+    holes = sensor_holes(f.depth, 1e-3, 10.0)
+    est = comp.estimate(f)
+    kept = ~holes
+    assert torch.equal(est.depth[kept], f.depth[kept])                      # sensor pixels untouched
+    assert torch.equal(est.confidence[kept], torch.ones(int(kept.sum())))
+    filled = holes & (est.depth > 0)
+    assert est.stats["filled"] == int(filled.sum()) > 0.6 * int(holes.sum())
+    t = torch.from_numpy(truth)
+    rel = (est.depth[filled] - t[filled]).abs() / t[filled]
+    assert float(rel.mean()) < 0.05
+    assert bool((est.confidence[filled] > 0).all() and (est.confidence[filled] <= 1).all())
