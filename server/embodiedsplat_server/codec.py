@@ -107,11 +107,10 @@ def decode_frame(msg: pb.Frame, max_pixels: int = 4096 * 4096, world_bound: floa
         raise FrameError("pose", f"got {len(msg.pose)} values, expected 16 (4x4 row-major)")
     if not msg.HasField("color"):
         raise FrameError("color", "missing")
-    if not msg.HasField("depth"):
-        raise FrameError("depth", "missing")
     rgb = decode_color(msg.color, max_pixels)
-    depth = decode_depth(msg.depth, max_pixels)
-    if depth.shape != rgb.shape[:2]:
+    # no depth: a colour-only frame, given depth by the session's depth source (mvs)
+    depth = decode_depth(msg.depth, max_pixels) if msg.HasField("depth") else None
+    if depth is not None and depth.shape != rgb.shape[:2]:
         raise FrameError(
             "depth", f"size {depth.shape[1]}x{depth.shape[0]} does not match colour {rgb.shape[1]}x{rgb.shape[0]}"
         )

@@ -92,7 +92,7 @@ def frame_ack(r: FrameResult) -> pb.FrameAck:
         seq=r.seq, status=_ACK_STATUS[r.status], code=pb_code(r.code) if r.code else 0, field=r.field,
         error=r.error, keyframe=r.keyframe, queue_depth=r.queue_depth, num_gaussians=r.num_gaussians,
         codebook_size=r.codebook_size, frames_processed=r.frames_processed, processing_ms=r.processing_ms,
-        queue_wait_ms=r.queue_wait_ms, durable=r.durable,
+        queue_wait_ms=r.queue_wait_ms, durable=r.durable, reference_only=r.reference_only, note=r.note,
     )
 
 
@@ -140,7 +140,7 @@ def session_info(s: Session) -> pb.SessionInfo:
         session_id=s.id, name=s.name, state=s.state, frames_received=c.frames_received,
         frames_processed=c.frames_processed, keyframes=c.keyframes, num_gaussians=s.num_gaussians,
         codebook_size=s.codebook_size, last_seq=c.last_seq, queue_depth=s.queue_depth,
-        last_error=c.last_error, embedding_space=s.embedding_space,
+        last_error=c.last_error, embedding_space=s.embedding_space, depth_source=s.depth_source,
     )
 
 
@@ -157,8 +157,8 @@ class IngestServicer(pb_grpc.IngestServicer):
 
     async def CreateSession(self, request, context):
         try:
-            check_create(request.session_id, request.name)
-            s = self.manager.create(request.session_id, request.name, self._key(context))
+            check_create(request.session_id, request.name, request.depth_source)
+            s = self.manager.create(request.session_id, request.name, self._key(context), request.depth_source)
         except ServiceError as exc:
             await _abort(context, exc)
         return session_info(s)

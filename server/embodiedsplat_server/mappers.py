@@ -68,7 +68,7 @@ class Mapper(Protocol):
 class MapperFactory(Protocol):
     """Makes the map of a new session, or of one restored from a snapshot."""
 
-    def __call__(self) -> Mapper: ...
+    def __call__(self, depth_source: str = "") -> Mapper: ...
 
     def from_state(self, state: dict) -> Mapper: ...
 
@@ -123,10 +123,12 @@ class EngineMapperFactory:
         self.config = MapConfig.from_dict({**(config or {}), "device": device})
         self.perception = perception
 
-    def __call__(self) -> Mapper:
+    def __call__(self, depth_source: str = "") -> Mapper:
+        """A new map; ``depth_source`` ("" = the configured one) is the session's CreateSession option."""
         from embodiedsplat import OnlineMapper
 
-        return OnlineMapper(self.config, perception=self.perception)
+        config = self.config.replace(depth_source=depth_source) if depth_source else self.config
+        return OnlineMapper(config, perception=self.perception)
 
     def from_state(self, state: dict) -> Mapper:
         from embodiedsplat import OnlineMapper
@@ -189,7 +191,7 @@ class NoopMapper:
 class NoopMapperFactory:
     perception = None
 
-    def __call__(self) -> NoopMapper:
+    def __call__(self, depth_source: str = "") -> NoopMapper:
         return NoopMapper()
 
     def from_state(self, state: dict) -> NoopMapper:

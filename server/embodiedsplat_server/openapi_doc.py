@@ -78,6 +78,8 @@ class SessionInfo(Open):
     memory_cap_bytes: int | None
     memory_capped: bool
     embedding_space: str | None
+    depth_source: str = Field("", description="the map's depth source (sensor, mvs, completion, supplied, auto); "
+                              "empty for a mapper without one (--mapper noop)")
     frames_per_s: float
     queue_depth: int
     last_error: str | None

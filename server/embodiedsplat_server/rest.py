@@ -78,6 +78,9 @@ class CreateSession(BaseModel):
     model_config = ConfigDict(allow_inf_nan=False)
     session_id: str = Field("", description="optional id ([A-Za-z0-9_-]{1,64}, matched in full); generated when empty")
     name: str = Field("", description="free text, at most 256 characters, no control characters")
+    depth_source: str = Field("", description="where keyframes get their depth: sensor | mvs | completion | "
+                              "supplied | auto; empty: the server's default (auto: sensor for frames with depth, "
+                              "mvs for colour-only frames)")
 
 
 class QueryRequest(BaseModel):
@@ -228,8 +231,8 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
     @app.post("/v1/sessions", status_code=201, tags=["sessions"], response_model=None,
               responses=answers(SessionInfo, 400, 401, 409, 413, 422, 429, 503, status=201, description="Created"))
     def create_session(body: CreateSession, key: Key) -> dict:
-        check_create(body.session_id, body.name)   # before anything exists: a bad name must not be stored
-        return manager.create(body.session_id, body.name, key).info()
+        check_create(body.session_id, body.name, body.depth_source)   # before anything exists
+        return manager.create(body.session_id, body.name, key, body.depth_source).info()
 
     def session_info(s: Session) -> dict:
         b = batchers.get(s)

@@ -98,6 +98,8 @@ class FrameResult:
     processing_ms: float = 0.0
     queue_wait_ms: float = 0.0
     durable: bool = False       # the frame's log record is on disk under --fsync always / batch
+    reference_only: bool = False  # a stereo keyframe kept as a reference only (no Gaussians yet)
+    note: str = ""              # why a keyframe added nothing
 
     def reject(self, code: str, field: str, error: str) -> None:
         self.status, self.code, self.field, self.error = FrameStatus.REJECTED, code, field, error
@@ -167,6 +169,8 @@ class Session:
                  directory: Path | None = None, log: FrameLog | None = None, last_seq: int = -1):
         self.id, self.name, self.owner = sid, name, owner
         self.mapper = mapper
+        config = getattr(mapper, "config", None)   # the engine's MapConfig; --mapper noop has none
+        self.depth_source = str(getattr(config, "depth_source", ""))
         self.manager = manager
         self.directory = directory
         self.log = log
@@ -270,6 +274,8 @@ class Session:
                     self.counters.keyframes += bool(report.keyframe)
                     self._refresh_counts()
                 result.keyframe = bool(report.keyframe)
+                result.reference_only = bool(getattr(report, "reference_only", False))
+                result.note = str(getattr(report, "note", ""))[:512]
                 result.status = FrameStatus.APPLIED if result.keyframe else FrameStatus.SKIPPED
                 timings = dict(report.timings_ms)
                 timings.setdefault("decode_wait", (t_dec - start) * 1e3)
@@ -391,6 +397,7 @@ class Session:
             "semantic_memory_bytes": self.semantic_bytes,
             "memory_bytes": self.memory_bytes, "memory_cap_bytes": self.memory_cap_bytes,
             "memory_capped": self.memory_capped, "embedding_space": self.embedding_space,
+            "depth_source": self.depth_source,
             "frames_per_s": round(self.fps(), 3), "queue_depth": self.queue_depth, "last_error": c.last_error,
             "created": self.created, "durable": self.durable, "snapshot_seq": self.snapshot_seq,
             "recovery": self.recovery, "map": _jsonable(stats),
@@ -533,7 +540,7 @@ class SessionManager:
         return self.settings.max_message_bytes + 1024
 
     # -- lifecycle -----------------------------------------------------------------------------------
-    def create(self, sid: str = "", name: str = "", api_key: str | None = None) -> Session:
+    def create(self, sid: str = "", name: str = "", api_key: str | None = None, depth_source: str = "") -> Session:
         if self.draining:
             raise ServiceError("UNAVAILABLE", 503, "server is draining")
         if sid:
@@ -557,12 +564,12 @@ class SessionManager:
             try:
                 directory.mkdir(parents=True)
                 _write_json(directory / SESSION_FILE, {"session_id": sid, "name": name, "owner": owner,
-                                                       "created": time.time()})
+                                                       "created": time.time(), "depth_source": depth_source})
                 log_ = self._open_log(directory, -1)
             except OSError as exc:
                 shutil.rmtree(directory, ignore_errors=True)
                 raise ServiceError("UNAVAILABLE", 503, f"cannot create the session's files: {exc}") from None
-            session = Session(sid, name, owner, self.mapper_factory(), self, directory, log_)
+            session = Session(sid, name, owner, self.mapper_factory(depth_source), self, directory, log_)
             self.sessions[session.key] = session
         log.info("session %s created", sid)
         return session
@@ -771,8 +778,8 @@ class SessionManager:
             info = {**info, **{k: meta[k] for k in ("name", "created") if k in meta}}
             report["snapshot"] = path.name
             break
-        if mapper is None:
-            mapper = self.mapper_factory()
+        if mapper is None:   # the session's own depth source (CreateSession option), as when it was created
+            mapper = self.mapper_factory(info["depth_source"])
         counters.last_seq = base
         last = base
         if self.decode_record is not None:
@@ -888,7 +895,7 @@ def _write_json(path: Path, value: dict) -> None:
 
 def _read_session_file(path: Path, sid: str) -> dict:
     """The session's name / owner / created, validated (defaults when the file is missing)."""
-    out = {"name": "", "owner": "", "created": time.time()}
+    out = {"name": "", "owner": "", "created": time.time(), "depth_source": ""}
     try:
         raw = json.loads(path.read_text()) if path.stat().st_size < 65536 else None
     except (OSError, ValueError):
@@ -902,4 +909,6 @@ def _read_session_file(path: Path, sid: str) -> dict:
         out["owner"] = raw["owner"]
     if isinstance(raw.get("created"), (int, float)):
         out["created"] = float(raw["created"])
+    if isinstance(raw.get("depth_source"), str) and len(raw["depth_source"]) <= 64:
+        out["depth_source"] = raw["depth_source"]
     return out

@@ -91,10 +91,24 @@ def check_name(name: str) -> str:
     return name
 
 
-def check_create(sid: str, name: str) -> None:
+def check_create(sid: str, name: str, depth_source: str = "") -> None:
     """Arguments of CreateSession (REST and gRPC), checked before anything is created."""
     check_session_id(sid)
     check_name(name)
+    check_depth_source(depth_source)
+
+
+def check_depth_source(name: str) -> str:
+    """"" (the server's default) or a depth source the engine knows (``embodiedsplat.depth``)."""
+    if name == "":
+        return name
+    from embodiedsplat.depth import AUTO, available_depth_sources
+
+    known = [AUTO, *available_depth_sources()]
+    if not isinstance(name, str) or name not in known:
+        shown = name[:64] if isinstance(name, str) else name
+        raise invalid("depth_source", f"got {shown!r}, expected one of {', '.join(known)} (or empty)")
+    return name
 
 
 def render_bytes(width: int, height: int, classes: int, topk: int) -> int:

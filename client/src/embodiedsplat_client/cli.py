@@ -31,6 +31,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--start", type=int, default=0)
     s.add_argument("--resume", action="store_true",
                    help="with --session: send only the frames after the server's last applied, durable seq")
+    s.add_argument("--no-depth", action="store_true",
+                   help="send colour and poses only; a new session then estimates depth by multi-view stereo "
+                   "(depth source mvs)")
+    s.add_argument("--depth-source", default=None, choices=["auto", "sensor", "mvs", "completion", "supplied"],
+                   help="depth source of a new session (default: the server's; mvs with --no-depth)")
+    s.add_argument("--intrinsics", type=float, nargs=4, metavar=("FX", "FY", "CX", "CY"), default=None,
+                   help="send these intrinsics instead of the dataset's (e.g. the colour camera's for "
+                   "--no-depth: 7-Scenes colour is ~525 px, its depth 585 px)")
     s.add_argument("--no-progress", action="store_true")
     s.add_argument("--json", action="store_true", help="print the session stats as one JSON line on stdout after the id")
     q = sub.add_parser("query", help="best-matching Gaussians and boxes for a text")
@@ -67,6 +75,17 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _adapt(frames, no_depth: bool, intrinsics):
+    """The dataset's frames without their depth and / or with other intrinsics."""
+    for msg in frames:
+        if no_depth:
+            msg.ClearField("depth")
+        if intrinsics:
+            fx, fy, cx, cy = intrinsics
+            msg.intrinsics.fx, msg.intrinsics.fy, msg.intrinsics.cx, msg.intrinsics.cy = fx, fy, cx, cy
+        yield msg
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     client = Client(args.grpc, args.http, api_key=args.api_key)
@@ -75,11 +94,14 @@ def main(argv: list[str] | None = None) -> int:
             if args.resume and not args.session:
                 print("error: --resume needs --session ID", file=sys.stderr)
                 return 2
-            session = client.session(args.session) if args.session else client.create_session()
+            depth_source = args.depth_source or ("mvs" if args.no_depth else "")
+            session = client.session(args.session) if args.session else client.create_session(depth_source=depth_source)
             print(session.id, flush=True)
             total = dataset_length(args.dataset_dir) - args.start
             total = min(total, args.limit) if args.limit is not None else total
             frames = iter_dataset(args.dataset_dir, limit=args.limit, start=args.start)
+            if args.no_depth or args.intrinsics:
+                frames = _adapt(frames, args.no_depth, args.intrinsics)
             # an existing session resumes after what the server has applied and made durable
             result = session.stream(frames, progress=not args.no_progress, total=total,
                                     resume=args.resume or bool(args.session))

@@ -97,9 +97,12 @@ class Client:
         self.metadata = (("authorization", f"Bearer {api_key}"),) if api_key else ()
 
     # -- lifecycle -------------------------------------------------------------------------------
-    def create_session(self, session_id: str = "", name: str = "") -> Session:
+    def create_session(self, session_id: str = "", name: str = "", depth_source: str = "") -> Session:
+        """A new session. ``depth_source``: "sensor", "mvs" (colour-only frames), "completion", "supplied",
+        "auto", or "" for the server's default."""
         info = self.stub.CreateSession(
-            pb.CreateSessionRequest(session_id=session_id, name=name), metadata=self.metadata
+            pb.CreateSessionRequest(session_id=session_id, name=name, depth_source=depth_source),
+            metadata=self.metadata,
         )
         return Session(self, info.session_id)
 

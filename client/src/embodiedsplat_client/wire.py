@@ -45,7 +45,7 @@ def encode_frame(
     pose,
     intrinsics,
     color: bytes | np.ndarray,
-    depth: bytes | np.ndarray,
+    depth: bytes | np.ndarray | None = None,
     seq: int = 0,
     session_id: str = "",
     timestamp: float = 0.0,
@@ -61,7 +61,8 @@ def encode_frame(
         intrinsics: (fx, fy, cx, cy) or a 3x3 K.
         color: JPEG / PNG bytes, or an [H, W, 3] uint8 array (sent raw).
         depth: 16-bit PNG bytes, or an [H, W] uint16 (raw units, ``depth_scale`` per metre, default
-            1000) or float32 (metres) array.
+            1000) or float32 (metres) array; None: a colour-only frame (a session whose depth source
+            estimates depth, e.g. "mvs").
         instance_ids: optional [H, W] int instance id per pixel (-1 = none), with
         instance_features: [N, D] float32 features (supplied perception) in ``embedding_space``.
     """
@@ -81,7 +82,9 @@ def encode_frame(
         msg.color.CopyFrom(pb.ColorImage(
             encoding=pb.ColorImage.RAW_RGB8, data=arr.tobytes(), height=arr.shape[0], width=arr.shape[1]
         ))
-    if isinstance(depth, (bytes, bytearray, memoryview)):
+    if depth is None:
+        pass
+    elif isinstance(depth, (bytes, bytearray, memoryview)):
         msg.depth.CopyFrom(pb.DepthImage(encoding=pb.DepthImage.PNG16, data=bytes(depth), scale=depth_scale))
     else:
         arr = np.asarray(depth)

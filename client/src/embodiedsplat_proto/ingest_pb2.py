@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1d\x65mbodiedsplat/v1/ingest.proto\x12\x10\x65mbodiedsplat.v1\"8\n\x14\x43reateSessionRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x0c\n\x04name\x18\x02 \x01(\t\"\'\n\x11GetSessionRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\";\n\x13\x43loseSessionRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x10\n\x08snapshot\x18\x02 \x01(\x08\"\x86\x02\n\x0bSessionInfo\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x0c\n\x04name\x18\x02 \x01(\t\x12\r\n\x05state\x18\x03 \x01(\t\x12\x17\n\x0f\x66rames_received\x18\x04 \x01(\x03\x12\x18\n\x10\x66rames_processed\x18\x05 \x01(\x03\x12\x11\n\tkeyframes\x18\x06 \x01(\x03\x12\x15\n\rnum_gaussians\x18\x07 \x01(\x03\x12\x15\n\rcodebook_size\x18\x08 \x01(\x03\x12\x10\n\x08last_seq\x18\t \x01(\x03\x12\x13\n\x0bqueue_depth\x18\n \x01(\x05\x12\x12\n\nlast_error\x18\x0b \x01(\t\x12\x17\n\x0f\x65mbedding_space\x18\x0c \x01(\t\"\xb9\x01\n\nColorImage\x12\x37\n\x08\x65ncoding\x18\x01 \x01(\x0e\x32%.embodiedsplat.v1.ColorImage.Encoding\x12\x0c\n\x04\x64\x61ta\x18\x02 \x01(\x0c\x12\r\n\x05width\x18\x03 \x01(\x05\x12\x0e\n\x06height\x18\x04 \x01(\x05\"E\n\x08\x45ncoding\x12\x18\n\x14\x45NCODING_UNSPECIFIED\x10\x00\x12\x08\n\x04JPEG\x10\x01\x12\x07\n\x03PNG\x10\x02\x12\x0c\n\x08RAW_RGB8\x10\x03\"\xcc\x01\n\nDepthImage\x12\x37\n\x08\x65ncoding\x18\x01 \x01(\x0e\x32%.embodiedsplat.v1.DepthImage.Encoding\x12\x0c\n\x04\x64\x61ta\x18\x02 \x01(\x0c\x12\r\n\x05width\x18\x03 \x01(\x05\x12\x0e\n\x06height\x18\x04 \x01(\x05\x12\r\n\x05scale\x18\x05 \x01(\x01\"I\n\x08\x45ncoding\x12\x18\n\x14\x45NCODING_UNSPECIFIED\x10\x00\x12\t\n\x05PNG16\x10\x01\x12\x0b\n\x07RAW_U16\x10\x02\x12\x0b\n\x07RAW_F32\x10\x03\"<\n\nIntrinsics\x12\n\n\x02\x66x\x18\x01 \x01(\x01\x12\n\n\x02\x66y\x18\x02 \x01(\x01\x12\n\n\x02\x63x\x18\x03 \x01(\x01\x12\n\n\x02\x63y\x18\x04 \x01(\x01\"y\n\x12SuppliedPerception\x12\x14\n\x0cinstance_ids\x18\x01 \x01(\x0c\x12\x10\n\x08\x66\x65\x61tures\x18\x02 \x01(\x0c\x12\x15\n\rnum_instances\x18\x03 \x01(\x05\x12\x0b\n\x03\x64im\x18\x04 \x01(\x05\x12\x17\n\x0f\x65mbedding_space\x18\x05 \x01(\t\"\x8f\x02\n\x05\x46rame\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x0b\n\x03seq\x18\x02 \x01(\x03\x12\x11\n\ttimestamp\x18\x03 \x01(\x01\x12\x30\n\nintrinsics\x18\x04 \x01(\x0b\x32\x1c.embodiedsplat.v1.Intrinsics\x12\x0c\n\x04pose\x18\x05 \x03(\x01\x12+\n\x05\x63olor\x18\x06 \x01(\x0b\x32\x1c.embodiedsplat.v1.ColorImage\x12+\n\x05\x64\x65pth\x18\x07 \x01(\x0b\x32\x1c.embodiedsplat.v1.DepthImage\x12\x38\n\nperception\x18\x08 \x01(\x0b\x32$.embodiedsplat.v1.SuppliedPerception\"\xee\x02\n\x08\x46rameAck\x12\x0b\n\x03seq\x18\x01 \x01(\x03\x12\x31\n\x06status\x18\x02 \x01(\x0e\x32!.embodiedsplat.v1.FrameAck.Status\x12\x0c\n\x04\x63ode\x18\x03 \x01(\x05\x12\r\n\x05\x66ield\x18\x04 \x01(\t\x12\r\n\x05\x65rror\x18\x05 \x01(\t\x12\x10\n\x08keyframe\x18\x06 \x01(\x08\x12\x13\n\x0bqueue_depth\x18\x07 \x01(\x05\x12\x15\n\rnum_gaussians\x18\x08 \x01(\x03\x12\x15\n\rcodebook_size\x18\t \x01(\x03\x12\x18\n\x10\x66rames_processed\x18\n \x01(\x03\x12\x15\n\rprocessing_ms\x18\x0b \x01(\x01\x12\x15\n\rqueue_wait_ms\x18\x0c \x01(\x01\x12\x0f\n\x07\x64urable\x18\r \x01(\x08\"H\n\x06Status\x12\x16\n\x12STATUS_UNSPECIFIED\x10\x00\x12\x0b\n\x07\x41PPLIED\x10\x01\x12\x0b\n\x07SKIPPED\x10\x02\x12\x0c\n\x08REJECTED\x10\x03\x32\x92\x03\n\x06Ingest\x12V\n\rCreateSession\x12&.embodiedsplat.v1.CreateSessionRequest\x1a\x1d.embodiedsplat.v1.SessionInfo\x12P\n\nGetSession\x12#.embodiedsplat.v1.GetSessionRequest\x1a\x1d.embodiedsplat.v1.SessionInfo\x12T\n\x0c\x43loseSession\x12%.embodiedsplat.v1.CloseSessionRequest\x1a\x1d.embodiedsplat.v1.SessionInfo\x12G\n\x0cStreamFrames\x12\x17.embodiedsplat.v1.Frame\x1a\x1a.embodiedsplat.v1.FrameAck(\x01\x30\x01\x12?\n\x08\x41\x64\x64\x46rame\x12\x17.embodiedsplat.v1.Frame\x1a\x1a.embodiedsplat.v1.FrameAckb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1d\x65mbodiedsplat/v1/ingest.proto\x12\x10\x65mbodiedsplat.v1\"N\n\x14\x43reateSessionRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x0c\n\x04name\x18\x02 \x01(\t\x12\x14\n\x0c\x64\x65pth_source\x18\x03 \x01(\t\"\'\n\x11GetSessionRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\";\n\x13\x43loseSessionRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x10\n\x08snapshot\x18\x02 \x01(\x08\"\x9c\x02\n\x0bSessionInfo\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x0c\n\x04name\x18\x02 \x01(\t\x12\r\n\x05state\x18\x03 \x01(\t\x12\x17\n\x0f\x66rames_received\x18\x04 \x01(\x03\x12\x18\n\x10\x66rames_processed\x18\x05 \x01(\x03\x12\x11\n\tkeyframes\x18\x06 \x01(\x03\x12\x15\n\rnum_gaussians\x18\x07 \x01(\x03\x12\x15\n\rcodebook_size\x18\x08 \x01(\x03\x12\x10\n\x08last_seq\x18\t \x01(\x03\x12\x13\n\x0bqueue_depth\x18\n \x01(\x05\x12\x12\n\nlast_error\x18\x0b \x01(\t\x12\x17\n\x0f\x65mbedding_space\x18\x0c \x01(\t\x12\x14\n\x0c\x64\x65pth_source\x18\r \x01(\t\"\xb9\x01\n\nColorImage\x12\x37\n\x08\x65ncoding\x18\x01 \x01(\x0e\x32%.embodiedsplat.v1.ColorImage.Encoding\x12\x0c\n\x04\x64\x61ta\x18\x02 \x01(\x0c\x12\r\n\x05width\x18\x03 \x01(\x05\x12\x0e\n\x06height\x18\x04 \x01(\x05\"E\n\x08\x45ncoding\x12\x18\n\x14\x45NCODING_UNSPECIFIED\x10\x00\x12\x08\n\x04JPEG\x10\x01\x12\x07\n\x03PNG\x10\x02\x12\x0c\n\x08RAW_RGB8\x10\x03\"\xcc\x01\n\nDepthImage\x12\x37\n\x08\x65ncoding\x18\x01 \x01(\x0e\x32%.embodiedsplat.v1.DepthImage.Encoding\x12\x0c\n\x04\x64\x61ta\x18\x02 \x01(\x0c\x12\r\n\x05width\x18\x03 \x01(\x05\x12\x0e\n\x06height\x18\x04 \x01(\x05\x12\r\n\x05scale\x18\x05 \x01(\x01\"I\n\x08\x45ncoding\x12\x18\n\x14\x45NCODING_UNSPECIFIED\x10\x00\x12\t\n\x05PNG16\x10\x01\x12\x0b\n\x07RAW_U16\x10\x02\x12\x0b\n\x07RAW_F32\x10\x03\"<\n\nIntrinsics\x12\n\n\x02\x66x\x18\x01 \x01(\x01\x12\n\n\x02\x66y\x18\x02 \x01(\x01\x12\n\n\x02\x63x\x18\x03 \x01(\x01\x12\n\n\x02\x63y\x18\x04 \x01(\x01\"y\n\x12SuppliedPerception\x12\x14\n\x0cinstance_ids\x18\x01 \x01(\x0c\x12\x10\n\x08\x66\x65\x61tures\x18\x02 \x01(\x0c\x12\x15\n\rnum_instances\x18\x03 \x01(\x05\x12\x0b\n\x03\x64im\x18\x04 \x01(\x05\x12\x17\n\x0f\x65mbedding_space\x18\x05 \x01(\t\"\x8f\x02\n\x05\x46rame\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x0b\n\x03seq\x18\x02 \x01(\x03\x12\x11\n\ttimestamp\x18\x03 \x01(\x01\x12\x30\n\nintrinsics\x18\x04 \x01(\x0b\x32\x1c.embodiedsplat.v1.Intrinsics\x12\x0c\n\x04pose\x18\x05 \x03(\x01\x12+\n\x05\x63olor\x18\x06 \x01(\x0b\x32\x1c.embodiedsplat.v1.ColorImage\x12+\n\x05\x64\x65pth\x18\x07 \x01(\x0b\x32\x1c.embodiedsplat.v1.DepthImage\x12\x38\n\nperception\x18\x08 \x01(\x0b\x32$.embodiedsplat.v1.SuppliedPerception\"\x94\x03\n\x08\x46rameAck\x12\x0b\n\x03seq\x18\x01 \x01(\x03\x12\x31\n\x06status\x18\x02 \x01(\x0e\x32!.embodiedsplat.v1.FrameAck.Status\x12\x0c\n\x04\x63ode\x18\x03 \x01(\x05\x12\r\n\x05\x66ield\x18\x04 \x01(\t\x12\r\n\x05\x65rror\x18\x05 \x01(\t\x12\x10\n\x08keyframe\x18\x06 \x01(\x08\x12\x13\n\x0bqueue_depth\x18\x07 \x01(\x05\x12\x15\n\rnum_gaussians\x18\x08 \x01(\x03\x12\x15\n\rcodebook_size\x18\t \x01(\x03\x12\x18\n\x10\x66rames_processed\x18\n \x01(\x03\x12\x15\n\rprocessing_ms\x18\x0b \x01(\x01\x12\x15\n\rqueue_wait_ms\x18\x0c \x01(\x01\x12\x0f\n\x07\x64urable\x18\r \x01(\x08\x12\x16\n\x0ereference_only\x18\x0e \x01(\x08\x12\x0c\n\x04note\x18\x0f \x01(\t\"H\n\x06Status\x12\x16\n\x12STATUS_UNSPECIFIED\x10\x00\x12\x0b\n\x07\x41PPLIED\x10\x01\x12\x0b\n\x07SKIPPED\x10\x02\x12\x0c\n\x08REJECTED\x10\x03\x32\x92\x03\n\x06Ingest\x12V\n\rCreateSession\x12&.embodiedsplat.v1.CreateSessionRequest\x1a\x1d.embodiedsplat.v1.SessionInfo\x12P\n\nGetSession\x12#.embodiedsplat.v1.GetSessionRequest\x1a\x1d.embodiedsplat.v1.SessionInfo\x12T\n\x0c\x43loseSession\x12%.embodiedsplat.v1.CloseSessionRequest\x1a\x1d.embodiedsplat.v1.SessionInfo\x12G\n\x0cStreamFrames\x12\x17.embodiedsplat.v1.Frame\x1a\x1a.embodiedsplat.v1.FrameAck(\x01\x30\x01\x12?\n\x08\x41\x64\x64\x46rame\x12\x17.embodiedsplat.v1.Frame\x1a\x1a.embodiedsplat.v1.FrameAckb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -32,31 +32,31 @@ _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'embodiedsplat.v1.ingest_pb2
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
   _globals['_CREATESESSIONREQUEST']._serialized_start=51
-  _globals['_CREATESESSIONREQUEST']._serialized_end=107
-  _globals['_GETSESSIONREQUEST']._serialized_start=109
-  _globals['_GETSESSIONREQUEST']._serialized_end=148
-  _globals['_CLOSESESSIONREQUEST']._serialized_start=150
-  _globals['_CLOSESESSIONREQUEST']._serialized_end=209
-  _globals['_SESSIONINFO']._serialized_start=212
-  _globals['_SESSIONINFO']._serialized_end=474
-  _globals['_COLORIMAGE']._serialized_start=477
-  _globals['_COLORIMAGE']._serialized_end=662
-  _globals['_COLORIMAGE_ENCODING']._serialized_start=593
-  _globals['_COLORIMAGE_ENCODING']._serialized_end=662
-  _globals['_DEPTHIMAGE']._serialized_start=665
-  _globals['_DEPTHIMAGE']._serialized_end=869
-  _globals['_DEPTHIMAGE_ENCODING']._serialized_start=796
-  _globals['_DEPTHIMAGE_ENCODING']._serialized_end=869
-  _globals['_INTRINSICS']._serialized_start=871
-  _globals['_INTRINSICS']._serialized_end=931
-  _globals['_SUPPLIEDPERCEPTION']._serialized_start=933
-  _globals['_SUPPLIEDPERCEPTION']._serialized_end=1054
-  _globals['_FRAME']._serialized_start=1057
-  _globals['_FRAME']._serialized_end=1328
-  _globals['_FRAMEACK']._serialized_start=1331
-  _globals['_FRAMEACK']._serialized_end=1697
-  _globals['_FRAMEACK_STATUS']._serialized_start=1625
-  _globals['_FRAMEACK_STATUS']._serialized_end=1697
-  _globals['_INGEST']._serialized_start=1700
-  _globals['_INGEST']._serialized_end=2102
+  _globals['_CREATESESSIONREQUEST']._serialized_end=129
+  _globals['_GETSESSIONREQUEST']._serialized_start=131
+  _globals['_GETSESSIONREQUEST']._serialized_end=170
+  _globals['_CLOSESESSIONREQUEST']._serialized_start=172
+  _globals['_CLOSESESSIONREQUEST']._serialized_end=231
+  _globals['_SESSIONINFO']._serialized_start=234
+  _globals['_SESSIONINFO']._serialized_end=518
+  _globals['_COLORIMAGE']._serialized_start=521
+  _globals['_COLORIMAGE']._serialized_end=706
+  _globals['_COLORIMAGE_ENCODING']._serialized_start=637
+  _globals['_COLORIMAGE_ENCODING']._serialized_end=706
+  _globals['_DEPTHIMAGE']._serialized_start=709
+  _globals['_DEPTHIMAGE']._serialized_end=913
+  _globals['_DEPTHIMAGE_ENCODING']._serialized_start=840
+  _globals['_DEPTHIMAGE_ENCODING']._serialized_end=913
+  _globals['_INTRINSICS']._serialized_start=915
+  _globals['_INTRINSICS']._serialized_end=975
+  _globals['_SUPPLIEDPERCEPTION']._serialized_start=977
+  _globals['_SUPPLIEDPERCEPTION']._serialized_end=1098
+  _globals['_FRAME']._serialized_start=1101
+  _globals['_FRAME']._serialized_end=1372
+  _globals['_FRAMEACK']._serialized_start=1375
+  _globals['_FRAMEACK']._serialized_end=1779
+  _globals['_FRAMEACK_STATUS']._serialized_start=1707
+  _globals['_FRAMEACK_STATUS']._serialized_end=1779
+  _globals['_INGEST']._serialized_start=1782
+  _globals['_INGEST']._serialized_end=2184
 # @@protoc_insertion_point(module_scope)

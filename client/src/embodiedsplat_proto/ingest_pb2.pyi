@@ -8,12 +8,14 @@ from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 DESCRIPTOR: _descriptor.FileDescriptor
 
 class CreateSessionRequest(_message.Message):
-    __slots__ = ("session_id", "name")
+    __slots__ = ("session_id", "name", "depth_source")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     NAME_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_SOURCE_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     name: str
-    def __init__(self, session_id: _Optional[str] = ..., name: _Optional[str] = ...) -> None: ...
+    depth_source: str
+    def __init__(self, session_id: _Optional[str] = ..., name: _Optional[str] = ..., depth_source: _Optional[str] = ...) -> None: ...
 
 class GetSessionRequest(_message.Message):
     __slots__ = ("session_id",)
@@ -30,7 +32,7 @@ class CloseSessionRequest(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., snapshot: _Optional[bool] = ...) -> None: ...
 
 class SessionInfo(_message.Message):
-    __slots__ = ("session_id", "name", "state", "frames_received", "frames_processed", "keyframes", "num_gaussians", "codebook_size", "last_seq", "queue_depth", "last_error", "embedding_space")
+    __slots__ = ("session_id", "name", "state", "frames_received", "frames_processed", "keyframes", "num_gaussians", "codebook_size", "last_seq", "queue_depth", "last_error", "embedding_space", "depth_source")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     NAME_FIELD_NUMBER: _ClassVar[int]
     STATE_FIELD_NUMBER: _ClassVar[int]
@@ -43,6 +45,7 @@ class SessionInfo(_message.Message):
     QUEUE_DEPTH_FIELD_NUMBER: _ClassVar[int]
     LAST_ERROR_FIELD_NUMBER: _ClassVar[int]
     EMBEDDING_SPACE_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_SOURCE_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     name: str
     state: str
@@ -55,7 +58,8 @@ class SessionInfo(_message.Message):
     queue_depth: int
     last_error: str
     embedding_space: str
-    def __init__(self, session_id: _Optional[str] = ..., name: _Optional[str] = ..., state: _Optional[str] = ..., frames_received: _Optional[int] = ..., frames_processed: _Optional[int] = ..., keyframes: _Optional[int] = ..., num_gaussians: _Optional[int] = ..., codebook_size: _Optional[int] = ..., last_seq: _Optional[int] = ..., queue_depth: _Optional[int] = ..., last_error: _Optional[str] = ..., embedding_space: _Optional[str] = ...) -> None: ...
+    depth_source: str
+    def __init__(self, session_id: _Optional[str] = ..., name: _Optional[str] = ..., state: _Optional[str] = ..., frames_received: _Optional[int] = ..., frames_processed: _Optional[int] = ..., keyframes: _Optional[int] = ..., num_gaussians: _Optional[int] = ..., codebook_size: _Optional[int] = ..., last_seq: _Optional[int] = ..., queue_depth: _Optional[int] = ..., last_error: _Optional[str] = ..., embedding_space: _Optional[str] = ..., depth_source: _Optional[str] = ...) -> None: ...
 
 class ColorImage(_message.Message):
     __slots__ = ("encoding", "data", "width", "height")
@@ -150,7 +154,7 @@ class Frame(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., seq: _Optional[int] = ..., timestamp: _Optional[float] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., pose: _Optional[_Iterable[float]] = ..., color: _Optional[_Union[ColorImage, _Mapping]] = ..., depth: _Optional[_Union[DepthImage, _Mapping]] = ..., perception: _Optional[_Union[SuppliedPerception, _Mapping]] = ...) -> None: ...
 
 class FrameAck(_message.Message):
-    __slots__ = ("seq", "status", "code", "field", "error", "keyframe", "queue_depth", "num_gaussians", "codebook_size", "frames_processed", "processing_ms", "queue_wait_ms", "durable")
+    __slots__ = ("seq", "status", "code", "field", "error", "keyframe", "queue_depth", "num_gaussians", "codebook_size", "frames_processed", "processing_ms", "queue_wait_ms", "durable", "reference_only", "note")
     class Status(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
         __slots__ = ()
         STATUS_UNSPECIFIED: _ClassVar[FrameAck.Status]
@@ -174,6 +178,8 @@ class FrameAck(_message.Message):
     PROCESSING_MS_FIELD_NUMBER: _ClassVar[int]
     QUEUE_WAIT_MS_FIELD_NUMBER: _ClassVar[int]
     DURABLE_FIELD_NUMBER: _ClassVar[int]
+    REFERENCE_ONLY_FIELD_NUMBER: _ClassVar[int]
+    NOTE_FIELD_NUMBER: _ClassVar[int]
     seq: int
     status: FrameAck.Status
     code: int
@@ -187,4 +193,6 @@ class FrameAck(_message.Message):
     processing_ms: float
     queue_wait_ms: float
     durable: bool
-    def __init__(self, seq: _Optional[int] = ..., status: _Optional[_Union[FrameAck.Status, str]] = ..., code: _Optional[int] = ..., field: _Optional[str] = ..., error: _Optional[str] = ..., keyframe: _Optional[bool] = ..., queue_depth: _Optional[int] = ..., num_gaussians: _Optional[int] = ..., codebook_size: _Optional[int] = ..., frames_processed: _Optional[int] = ..., processing_ms: _Optional[float] = ..., queue_wait_ms: _Optional[float] = ..., durable: _Optional[bool] = ...) -> None: ...
+    reference_only: bool
+    note: str
+    def __init__(self, seq: _Optional[int] = ..., status: _Optional[_Union[FrameAck.Status, str]] = ..., code: _Optional[int] = ..., field: _Optional[str] = ..., error: _Optional[str] = ..., keyframe: _Optional[bool] = ..., queue_depth: _Optional[int] = ..., num_gaussians: _Optional[int] = ..., codebook_size: _Optional[int] = ..., frames_processed: _Optional[int] = ..., processing_ms: _Optional[float] = ..., queue_wait_ms: _Optional[float] = ..., durable: _Optional[bool] = ..., reference_only: _Optional[bool] = ..., note: _Optional[str] = ...) -> None: ...
