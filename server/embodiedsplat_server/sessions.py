@@ -569,10 +569,14 @@ class SessionManager:
             except OSError as exc:
                 shutil.rmtree(directory, ignore_errors=True)
                 raise ServiceError("UNAVAILABLE", 503, f"cannot create the session's files: {exc}") from None
-            session = Session(sid, name, owner, self.mapper_factory(depth_source), self, directory, log_)
+            session = Session(sid, name, owner, self._new_mapper(depth_source), self, directory, log_)
             self.sessions[session.key] = session
         log.info("session %s created", sid)
         return session
+
+    def _new_mapper(self, depth_source: str = "") -> Mapper:
+        """A new map; a session's ``depth_source`` option goes to factories that take it ("" = the default)."""
+        return self.mapper_factory(depth_source) if depth_source else self.mapper_factory()
 
     def get(self, sid: str, api_key: str | None = None) -> Session:
         key = namespaced(key_owner(api_key), sid)
@@ -779,7 +783,7 @@ class SessionManager:
             report["snapshot"] = path.name
             break
         if mapper is None:   # the session's own depth source (CreateSession option), as when it was created
-            mapper = self.mapper_factory(info["depth_source"])
+            mapper = self._new_mapper(info["depth_source"])
         counters.last_seq = base
         last = base
         if self.decode_record is not None:
