@@ -159,6 +159,8 @@ def sgbm_depth(cur: Frame, ref_rgb: np.ndarray, ref_pose: torch.Tensor, width: i
     base = abs(P2[0, 3] / P2[0, 0])
     v, u = np.nonzero(disp > 0.5)
     z = f * base / disp[v, u]
+    keep = (z > 0.1) & (z < 10.0)  # the map's valid depth range
+    v, u, z = v[keep], u[keep], z[keep]
     X = np.stack([(u - cx) / f * z, (v - cy) / P1[1, 1] * z, z])  # rectified current camera
     Xc = R1.T @ X                                                  # current camera
     ok = Xc[2] > 1e-3
@@ -221,9 +223,9 @@ def run_stream(root: Path, frames: list[int], kc: Intrinsics, shift, sgbm: bool,
     out = {"mvs": pooled(mvs_rows) | {"ms_per_keyframe": float(np.median(ms)), "keyframes": len(mvs_rows)},
            "rows": mvs_rows, "reference_only_frames": [r.frame_index for r in reports if r.reference_only]}
     if sgbm_rows:
-        out["sgbm"] = pooled(sgbm_rows) | {"ms_per_keyframe": float(np.median(sgbm_ms)), "keyframes": len(sgbm_rows)}
-    out["maps"] = compare_maps(rgb_only, rgbd, root, held_out, kc, shift)
-    out["maps"]["gaussians_rgb_only"], out["maps"]["gaussians_rgbd"] = len(rgb_only), len(rgbd)
+        out["sgbm"] = {"ms_per_keyframe": float(np.median(sgbm_ms)), "keyframes": len(sgbm_rows)}
+        out["sgbm_rows"] = sgbm_rows
+    out["mappers"], out["held_out"] = (rgb_only, rgbd), held_out
     return out
 
 
@@ -368,7 +370,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-sgbm", action="store_true", help="skip the OpenCV StereoSGBM candidate")
     ap.add_argument("--no-synthetic", action="store_true")
     ap.add_argument("--no-completion", action="store_true")
-    ap.add_argument("--synthetic-frames", type=int, default=40)
+    ap.add_argument("--synthetic-frames", type=int, default=100)
     add_json_argument(ap)
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -387,20 +389,30 @@ def main(argv=None) -> int:
     fx = float(max(focal, key=focal.get))
     kc = Intrinsics(fx, fx, 320.0, 240.0)
     log(f"  mean ZNCC at the sensor depth per colour focal: {focal} -> colour fx = {fx:g}")
-    log("2./3. stereo depth and maps (registered GT without shift)")
+    log("2./3. stereo depth and maps")
     t0 = time.perf_counter()
     stream = run_stream(root, frames, kc, (0, 0), not args.no_sgbm, log)
-    shift = measure_shift(stream.pop("rows"))
+    rows = stream.pop("rows")
+    shift = measure_shift(rows)
+    dxy = (shift["dx"], shift["dy"])
     log(f"  residual colour/depth offset after registration: dx {shift['dx']} dy {shift['dy']} px "
-        f"(AbsRel {shift['absrel_at_zero']:.3f} -> {shift['absrel_at_best']:.3f})")
-    mvs = stream["mvs"]
+        f"(AbsRel {shift['absrel_at_zero']:.3f} -> {shift['absrel_at_best']:.3f}); the GT below is shifted by it")
+    unshifted = stream["mvs"]
+    mvs = pooled([(p, np.roll(g, (dxy[1], dxy[0]), (0, 1))) for p, g in rows])
+    mvs |= {"ms_per_keyframe": unshifted["ms_per_keyframe"], "keyframes": unshifted["keyframes"]}
+    stream["mvs"] = mvs
+    if "sgbm_rows" in stream:
+        stream["sgbm"] |= pooled([(p, np.roll(g, (dxy[1], dxy[0]), (0, 1))) for p, g in stream.pop("sgbm_rows")])
+    rgb_only, rgbd = stream.pop("mappers")
+    stream["maps"] = compare_maps(rgb_only, rgbd, root, stream.pop("held_out"), kc, dxy)
+    stream["maps"]["gaussians_rgb_only"], stream["maps"]["gaussians_rgbd"] = len(rgb_only), len(rgbd)
     res = {"machine": machine_info(), "load_average_start": load0, "threads": args.threads, "frames": args.frames,
            "colour_focal_zncc": focal, "colour_fx": fx, "residual_shift_px": shift,
            "working_resolution": [MapConfig().mvs_width, round(480 * MapConfig().mvs_width / 640)],
            "confidence_threshold": MapConfig().mvs_confidence_min,
            "absrel": mvs["absrel"], "rmse": mvs["rmse"], "delta_1_25": mvs["delta_1_25"], "coverage": mvs["coverage"],
            "ms_per_keyframe": mvs["ms_per_keyframe"], "chamfer_cm": stream["maps"]["chamfer_cm"],
-           "mvs": mvs, "maps": stream["maps"], "reference_only_frames": stream["reference_only_frames"]}
+           "mvs": mvs, "mvs_unshifted_gt": unshifted, "maps": stream["maps"], "reference_only_frames": stream["reference_only_frames"]}
     if "sgbm" in stream:
         res["sgbm"] = stream["sgbm"]
     res["stream_s"] = time.perf_counter() - t0
@@ -419,7 +431,7 @@ def main(argv=None) -> int:
         f"(coverage {mp['render_coverage_rgb_only']:.2f}), RGB-D {mp['render_delta_1_1_rgbd']:.3f}")
     if not args.no_completion:
         log("4. completion")
-        res["completion"] = run_completion(root, frames, kc, (0, 0), log)
+        res["completion"] = run_completion(root, frames, kc, dxy, log)
     if not args.no_synthetic:
         log("5. synthetic labelled benchmark, depth withheld")
         res["synthetic"] = run_synthetic(0, args.synthetic_frames, log)

@@ -9,10 +9,11 @@ classical, training-free counterpart of the same idea:
    little overlap is no reference;
 2. a plane sweep in inverse depth over the scene's depth range (from the map when it has one): each
    reference is warped onto the current view for every plane (one ``grid_sample``) and compared by
-   zero-mean normalised cross-correlation (ZNCC) over a square window (box-filter aggregation; ZNCC
-   is invariant to the exposure changes of a moving camera);
-3. the costs of the references are averaged; the winning plane is refined to sub-plane accuracy by
-   a parabola through its neighbours;
+   zero-mean normalised cross-correlation (ZNCC) over a square window (ZNCC is invariant to the
+   exposure changes of a moving camera);
+3. the costs of the references are averaged and aggregated over a second window (a box filter of
+   each plane's cost); the winning plane is refined to sub-plane accuracy by a parabola through its
+   neighbours;
 4. a confidence per pixel in [0, 1], the product of: match quality (ZNCC of the winner), uniqueness
    (gap to the best plane outside the winner's neighbourhood), texture (ZNCC is undefined on flat
    patches), parallax (a +-5 % depth change must move the pixel >= 0.5 px in some reference:
@@ -109,6 +110,8 @@ class PlaneSweepStereo(DepthSource):
         confidence_min: pixels below this confidence get no depth (the mapper's threshold).
         depth_range: (near, far) metres swept when the map gives none.
         min_baseline_ratio: a reference needs baseline >= this x the expected depth.
+        aggregate: box window (planes-wise) over which the joint cost is averaged before the winner is
+            taken (0 / 1 = off); 5 widened the coverage on 7-Scenes at the same error (bench/depth.py).
         device: torch device of the computation.
     """
 
@@ -118,11 +121,12 @@ class PlaneSweepStereo(DepthSource):
 
     def __init__(self, width: int = 160, planes: int = 64, references: int = 2, window: int = 7,
                  history: int = 8, confidence_min: float = 0.3, depth_range: tuple[float, float] = (0.3, 8.0),
-                 min_baseline_ratio: float = 0.01, device="cpu"):
+                 min_baseline_ratio: float = 0.01, aggregate: int = 5, device="cpu"):
         self.width, self.planes, self.references, self.window = int(width), int(planes), int(references), int(window)
         self.confidence_min = float(confidence_min)
         self.depth_range = (float(depth_range[0]), float(depth_range[1]))
         self.min_baseline_ratio = float(min_baseline_ratio)
+        self.aggregate = int(aggregate)
         self.device = torch.device(device)
         self.views: deque[StereoView] = deque(maxlen=int(history))
 
@@ -215,6 +219,8 @@ class PlaneSweepStereo(DepthSource):
         valid = torch.stack(valids)           # [R, D, h, w]
         count = valid.sum(0)                  # [D, h, w]
         joint = torch.where(count > 0, (cost * valid).sum(0) / count.clamp_min(1), torch.ones_like(count, dtype=cost.dtype))
+        if self.aggregate > 1:  # cost aggregation: a wider support where the texture is weak
+            joint = _box(joint[:, None], self.aggregate)[:, 0]
 
         best, idx = joint.min(0)              # [h, w]
         lo, hi = (idx - 1).clamp_min(0), (idx + 1).clamp_max(D - 1)
@@ -250,7 +256,6 @@ class PlaneSweepStereo(DepthSource):
             shift = torch.maximum(shift, s)
         parallax = (shift.reshape(h, w) / 0.5).clamp(0, 1)  # a 10 % depth step moves >= 0.5 px: measurable
         conf = match * unique * texture * interior * consistency * parallax
-        self._terms = dict(match=match, unique=unique, texture=texture, interior=interior, consistency=consistency, parallax=parallax)  # DEBUG
         conf = torch.where(torch.isfinite(conf) & torch.isfinite(depth), conf, torch.zeros_like(conf))
         depth = torch.where(conf > 0, depth, torch.zeros_like(depth))
         return depth, conf
