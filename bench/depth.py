@@ -16,7 +16,8 @@ Needs ``EMBODIEDSPLAT_DATA`` (the 7-Scenes sample ``7scenes-redkitchen``). Torch
    every keyframe's estimated depth, at the mapper's confidence threshold ``mvs_confidence_min``, with the
    depth range the map gives: ``absrel``, ``rmse`` (m), ``delta_1_25``, ``coverage`` (fraction of GT pixels
    with depth), ``ms_per_keyframe`` (the mapper's "depth" stage). The OpenCV candidate (StereoSGBM on
-   ``cv2.stereoRectify``-rectified pairs with the same best reference) is measured beside it.
+   ``cv2.stereoRectify``-rectified pairs; the kept view with a 3-15 cm, most sideways baseline and the
+   least rotation) is measured beside it.
 3. **Maps.** The RGB-only map vs the RGB-D map (``depth_source="sensor"``) on the same frames: accuracy
    (RGB-only Gaussians to the nearest RGB-D one), completeness (the reverse), ``chamfer_cm`` (their mean),
    and the rendered depth of each map at held-out (non-key) views vs the registered sensor depth
@@ -174,6 +175,27 @@ def sgbm_depth(cur: Frame, ref_rgb: np.ndarray, ref_pose: torch.Tensor, width: i
     return np.array(Image.fromarray(out).resize((W, H), Image.NEAREST))
 
 
+def views_of(src):
+    return list(src.views)
+
+
+def sgbm_reference(views, pose: torch.Tensor):
+    """The view with a 3-15 cm baseline that is most sideways (not along the optical axis) per degree of
+    relative rotation, or None (larger baselines with this hand-held motion rectify badly)."""
+    best, score = None, 0.0
+    for v in views:
+        rel = torch.linalg.inv(v.pose.double()) @ pose.double()
+        t = rel[:3, 3]
+        angle = float(torch.arccos(((torch.trace(rel[:3, :3]) - 1) / 2).clamp(-1, 1))) * 180 / np.pi
+        side = float(t[:2].norm())
+        if not 0.03 <= float(t.norm()) <= 0.15:
+            continue
+        sc = side / float(t.norm()) / (1.0 + angle / 5.0)
+        if sc > score:
+            best, score = v, sc
+    return best
+
+
 # ------------------------------------------------------------------ 2 + 3. stereo depth and maps
 def run_stream(root: Path, frames: list[int], kc: Intrinsics, shift, sgbm: bool, log) -> dict:
     cfg = MapConfig(depth_source="mvs")
@@ -183,8 +205,13 @@ def run_stream(root: Path, frames: list[int], kc: Intrinsics, shift, sgbm: bool,
     captured: list = []
     original = src.estimate
 
+    cpu_ms: list[float] = []
+
     def spy(frame, depth_range=None):  # what the mapper's source returns, unchanged
+        c0 = time.thread_time()   # CPU time of this thread: the work, without the waiting of a loaded machine
         est = original(frame, depth_range)
+        if not est.reference_only:
+            cpu_ms.append((time.thread_time() - c0) * 1e3)
         captured.append((frame, est, depth_range, [(v.pose.clone(), v) for v in src.views]))
         return est
 
@@ -209,10 +236,8 @@ def run_stream(root: Path, frames: list[int], kc: Intrinsics, shift, sgbm: bool,
         gt = register_depth(d, K_DEPTH, kc, shift)
         mvs_rows.append((est.depth.numpy(), gt))
         ms.append(r.timings_ms["depth"])
-        if sgbm:
-            refs = src.select_references(f_rgb.pose, working_gray(f_rgb.rgb, kc, src.width, "cpu")[1],
-                                         *working_gray(f_rgb.rgb, kc, src.width, "cpu")[0].shape, 1.8)
-            best = next((v for v in refs if id(v) in ref_rgb), None)
+        if sgbm:  # the kept view best suited to row rectification: a sideways baseline, little rotation
+            best = sgbm_reference([v for v in views_of(src) if id(v) in ref_rgb and v is not src.views[-1]], f_rgb.pose)
             if best is not None:
                 t0 = time.perf_counter()
                 sd = sgbm_depth(f_rgb, ref_rgb[id(best)], best.pose, 320)
@@ -220,7 +245,8 @@ def run_stream(root: Path, frames: list[int], kc: Intrinsics, shift, sgbm: bool,
                 sgbm_rows.append((sd if sd is not None else np.zeros_like(gt), gt))
     log(f"  {len(reports)} keyframes, {sum(r.reference_only for r in reports)} reference-only; "
         f"RGB-only map {len(rgb_only)} Gaussians, RGB-D map {len(rgbd)}")
-    out = {"mvs": pooled(mvs_rows) | {"ms_per_keyframe": float(np.median(ms)), "keyframes": len(mvs_rows)},
+    out = {"mvs": pooled(mvs_rows) | {"ms_per_keyframe": float(np.median(ms)), "keyframes": len(mvs_rows),
+                                      "cpu_ms_per_keyframe": float(np.median(cpu_ms))},
            "rows": mvs_rows, "reference_only_frames": [r.frame_index for r in reports if r.reference_only]}
     if sgbm_rows:
         out["sgbm"] = {"ms_per_keyframe": float(np.median(sgbm_ms)), "keyframes": len(sgbm_rows)}
@@ -399,7 +425,7 @@ def main(argv=None) -> int:
         f"(AbsRel {shift['absrel_at_zero']:.3f} -> {shift['absrel_at_best']:.3f}); the GT below is shifted by it")
     unshifted = stream["mvs"]
     mvs = pooled([(p, np.roll(g, (dxy[1], dxy[0]), (0, 1))) for p, g in rows])
-    mvs |= {"ms_per_keyframe": unshifted["ms_per_keyframe"], "keyframes": unshifted["keyframes"]}
+    mvs |= {k: unshifted[k] for k in ("ms_per_keyframe", "cpu_ms_per_keyframe", "keyframes")}
     stream["mvs"] = mvs
     if "sgbm_rows" in stream:
         stream["sgbm"] |= pooled([(p, np.roll(g, (dxy[1], dxy[0]), (0, 1))) for p, g in stream.pop("sgbm_rows")])
@@ -418,6 +444,7 @@ def main(argv=None) -> int:
     res["stream_s"] = time.perf_counter() - t0
     rows = [("mvs (torch plane sweep)", mvs["absrel"], mvs["rmse"], mvs["delta_1_25"], mvs["coverage"],
              mvs["ms_per_keyframe"])]
+    log(f"  mvs CPU time per keyframe (this thread): {mvs['cpu_ms_per_keyframe']:.0f} ms; wall {mvs['ms_per_keyframe']:.0f} ms")
     if "sgbm" in stream:
         s = stream["sgbm"]
         rows.append(("sgbm (OpenCV, 320 px, best ref)", s["absrel"], s["rmse"], s["delta_1_25"], s["coverage"],
