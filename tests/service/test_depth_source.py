@@ -80,3 +80,20 @@ def test_cli_stream_no_depth_sends_colour_and_poses_only(server, redkitchen_dir,
     stats = json.loads(out[1])
     assert stats["session_id"] == out[0] and stats["depth_source"] == "mvs"
     assert stats["frames_rejected"] == 0 and stats["keyframes"] >= 2 and stats["num_gaussians"] > 0
+
+
+@pytest.mark.parametrize("snapshot", [False, True])
+def test_restart_restores_a_colour_only_session_with_its_depth_source(tmp_path, scene, snapshot):
+    from embodiedsplat_client import Client
+    from embodiedsplat_server.app import ServiceThread
+    from svc_helpers import settings
+
+    cfg = settings(tmp_path, snapshot_on_shutdown=snapshot)   # False: the log replays (session.json's option)
+    with ServiceThread(cfg) as svc, Client(svc.grpc_target, svc.http_url) as c:
+        s = c.create_session("rgb1", depth_source="mvs")
+        acks = s.stream([wire(scene, i, 0.12 * i) for i in range(2)]).acks
+        before = acks[-1].num_gaussians
+    assert before > 1000
+    with ServiceThread(cfg) as svc, Client(svc.grpc_target, svc.http_url) as c:
+        info = c.session("rgb1").stats()
+        assert info["depth_source"] == "mvs" and info["num_gaussians"] == before
