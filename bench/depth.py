@@ -44,7 +44,7 @@ from PIL import Image
 
 from _common import add_json_argument, machine_info, print_table, write_json
 from embodiedsplat import Frame, Intrinsics, MapConfig, OnlineMapper
-from embodiedsplat.depth import CompletedDepth, PlaneSweepStereo
+from embodiedsplat.depth import CompletedDepth
 from embodiedsplat.depth.mvs import _box, _rays, _relative, working_gray
 from embodiedsplat.depth.registry import stereo_from_config
 from embodiedsplat.keyframes import KeyframeSelector
