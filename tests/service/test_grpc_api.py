@@ -98,6 +98,7 @@ def test_undecodable_image_bytes_are_described_without_a_python_repr(client):
     assert field == "color.data" and "0x" not in description and "BytesIO" not in description, description
     assert "01 02 6e 6f" in description and "not a JPEG or PNG image" in description
     f.seq = 2
+    f.pose[3] = 1.0    # 1 m from frame 1: a keyframe, so it is decoded (a frame the keyframe test skips is not)
     ack = s.stream([small_frame(1), f]).acks[1]            # the stream's ack says the same, without repr
     assert ack.status == pb.FrameAck.STATUS_REJECTED and "BytesIO" not in ack.error and ack.field == "color.data"
 
