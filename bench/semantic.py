@@ -41,9 +41,9 @@ from embodiedsplat.evaluation import (  # noqa: E402
 from embodiedsplat.synthetic import SceneSpec, generate_scene  # noqa: E402
 from embodiedsplat.synthetic.perception import Faults, SimulatedPerception  # noqa: E402
 
-CONFIGS = {"L2": dict(cache_length=2), "L4": dict(cache_length=4), "L6": dict(cache_length=6),
-           "L8": dict(cache_length=8),
-           # the same sparse fields classified like the dense baseline (softmax of the fused score)
+# the rule is explicit in every sparse row: "L<n>" = the official code's per-entry softmax, "L<n>_feature" =
+# softmax of the fused score (MapConfig's default, the rule the dense baseline uses)
+CONFIGS = {**{f"L{n}": dict(cache_length=n, classify_rule="entry-softmax") for n in (2, 4, 6, 8)},
            **{f"L{n}_feature": dict(cache_length=n, classify_rule="feature-softmax") for n in (2, 4, 6, 8)},
            "dense": dict(semantic_mode="dense")}
 

@@ -70,10 +70,18 @@ class MapConfig:
     feature per Gaussian (eq. 3, no codebook), the memory-heavy baseline."""
     classify_temperature: float = 100.0
     """Temperature of the class softmax (official code: 100)."""
-    classify_rule: str = "entry-softmax"
-    """"entry-softmax" (the official code): softmax(temperature * cos) per codebook entry, then the sparse
-    weighted sum of those distributions. "feature-softmax": softmax(temperature * eq. 8 score), i.e. the
-    class posterior of the fused feature, the rule the dense baseline uses."""
+    classify_rule: str = "feature-softmax"
+    """"feature-softmax" (default): softmax(temperature * eq. 8 score), i.e. the class posterior of the fused
+    feature, the rule the dense baseline uses. "entry-softmax" (the official code's rule): softmax(temperature
+    * cos) per codebook entry, then the sparse weighted sum of those distributions. On the realistic synthetic
+    benchmark (docs/evaluation.md) the feature rule puts sparse L = 6 within 0.5 mIoU of dense, the entry rule
+    6 points below it (a confidently wrong entry votes as much as a right one)."""
+    smoothing: str = "none"
+    """Default of ``smooth`` in :meth:`~embodiedsplat.OnlineMapper.classify` / ``query``: "none", or
+    "superpoints" (each Gaussian's probabilities / scores become the mean over its superpoint, a smooth,
+    similarly coloured piece of surface: :mod:`embodiedsplat.regions`)."""
+    region_voxel: float = 0.05
+    """Voxel side (metres) of the superpoint graph (:func:`embodiedsplat.regions.superpoints`)."""
     semantic_weight_dtype: str = "float32"
     """Storage dtype of the weight cache: "float32" or "float16" (halves the field's weight bytes)."""
     codebook_dtype: str = "float32"
@@ -101,7 +109,7 @@ class MapConfig:
 
         for name in (
             "depth_max", "keyframe_distance", "confidence_depth", "fuse_delta_min",
-            "fuse_occluded_max", "classify_temperature", "rotation_tolerance",
+            "fuse_occluded_max", "classify_temperature", "rotation_tolerance", "region_voxel",
         ):
             positive(name)
         if not 0 <= self.depth_min < self.depth_max:
@@ -132,6 +140,8 @@ class MapConfig:
             raise ConfigError(
                 "classify_rule", f"got {self.classify_rule!r}, expected 'entry-softmax' or 'feature-softmax'"
             )
+        if self.smoothing not in ("none", "superpoints"):
+            raise ConfigError("smoothing", f"got {self.smoothing!r}, expected 'none' or 'superpoints'")
         if self.semantic_mode not in ("sparse", "dense"):
             raise ConfigError("semantic_mode", f"got {self.semantic_mode!r}, expected 'sparse' or 'dense'")
         for name in ("semantic_weight_dtype", "codebook_dtype"):

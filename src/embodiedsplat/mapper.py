@@ -253,23 +253,63 @@ class OnlineMapper:
         if self.codebook.dim is None:
             raise EmbeddingSpaceError(f"{what}: the map has no semantic features yet (no frame carried perception)")
 
-    def query(self, text_embeddings: torch.Tensor) -> torch.Tensor:
+    def query(self, text_embeddings: torch.Tensor, smooth: bool | None = None) -> torch.Tensor:
         """Per-Gaussian cosine similarity with unit text embeddings [Q, D] (or [D]) -> [M, Q] (or [M]).
 
         Sparse mode: the codebook-based similarity (eq. 7-8); dense mode: the cosine with each
-        Gaussian's fused feature (eq. 3). Gaussians without semantics score 0.
+        Gaussian's fused feature (eq. 3). Gaussians without semantics score 0. ``smooth`` (None:
+        ``config.smoothing == "superpoints"``): scores averaged over superpoints (:meth:`regions`).
         """
         self._require_semantics("query")
-        return self.fields[-1].query(text_embeddings)
+        scores = self.fields[-1].query(text_embeddings)
+        return self._smoothed(scores) if self._smooth(smooth) else scores
 
-    def classify(self, class_embeddings: torch.Tensor, return_probs: bool = False, temperature: float | None = None):
+    def classify(self, class_embeddings: torch.Tensor, return_probs: bool = False, temperature: float | None = None,
+                 smooth: bool | None = None):
         """Class probabilities over C class prompts [C, D] (see :func:`semantics.classify`).
 
         Returns probs [M, C] if ``return_probs`` else (labels [M] int64 (-1 = no semantics), confidence [M]).
+        ``smooth`` (None: ``config.smoothing == "superpoints"``): the probabilities of each Gaussian are
+        the confidence-weighted mean over its superpoint (:meth:`regions`), so a surface is not speckled;
+        Gaussians without semantics stay -1.
         """
         self._require_semantics("classify")
         temp = self.config.classify_temperature if temperature is None else float(temperature)
-        return self.fields[-1].classify(class_embeddings, temp, return_probs)
+        if not self._smooth(smooth):
+            return self.fields[-1].classify(class_embeddings, temp, return_probs)
+        probs = self._smoothed(self.fields[-1].classify(class_embeddings, temp, True))
+        if return_probs:
+            return probs
+        conf, labels = probs.max(1)
+        live = probs.sum(1) > 0
+        return torch.where(live, labels, -1), conf
+
+    def regions(self) -> torch.Tensor:
+        """Superpoint id [M] int64 per Gaussian (:func:`embodiedsplat.regions.superpoints` over the
+        centres, thinnest-axis normals and colours, voxel ``config.region_voxel``); cached per revision."""
+        from .regions import gaussian_normals, superpoints
+
+        cached = getattr(self, "_regions", None)
+        if cached is not None and cached[0] == self.revision:
+            return cached[1]
+        st = self.store
+        ids = superpoints(st["means"], gaussian_normals(st["scales"], st["quats"]), st["colors"],
+                          voxel=self.config.region_voxel)
+        self._regions = (self.revision, ids)
+        return ids
+
+    def _smooth(self, smooth: bool | None) -> bool:
+        return self.config.smoothing == "superpoints" if smooth is None else bool(smooth)
+
+    def _smoothed(self, values: torch.Tensor) -> torch.Tensor:
+        """[M, C] (or [M]) rows -> their confidence-weighted superpoint means; rows of Gaussians without
+        semantics neither vote nor change."""
+        from .regions import smooth_over_regions
+
+        live = (self.sparse.sem_w > 0).any(1)
+        w = self.store["confidence"] * live
+        out = smooth_over_regions(values, self.regions(), w)
+        return torch.where(live if out.ndim == 1 else live[:, None], out, values.float())
 
     # -- search (self-contained: reads only gaussians(), query(), revision, config.semantic_mode) --
     def top_k(self, embeddings: torch.Tensor, k: int, *, boxes: int = 0, use_index: bool = True):
