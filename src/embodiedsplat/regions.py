@@ -8,8 +8,9 @@ each a smooth, similarly coloured piece of surface:
    and the dominant surface normal (principal eigenvector of the mean of ``n n^T``, so the arbitrary
    sign of a Gaussian's normal does not matter) with its coherence (that eigenvalue, 1/3 .. 1).
 2. A Gaussian belongs to its voxel's node only if its own normal agrees with the voxel's normal
-   (``|n_i . n_v| >= cos(normal_deg)``) and its colour is within ``color_max`` of the voxel's; a
-   voxel whose normals disagree (an edge or a corner: coherence < ``coherence_min``) forms no node.
+   (``|n_i . n_v| >= cos(normal_deg)``), its colour is within ``color_max`` of the voxel's and it lies
+   within ``offset_max * voxel`` of the voxel's tangent plane; a voxel whose normals disagree (an
+   edge or a corner: coherence < ``coherence_min``) forms no node.
    Gaussians left out stay regions of their own, so they are never smoothed with anything.
 3. Two face-, edge- or corner-adjacent nodes are joined when their normals agree, their colours are
    within ``color_max`` and each centroid lies within ``offset_max * voxel`` of the other's tangent
@@ -77,8 +78,8 @@ def superpoints(
     *,
     voxel: float = 0.05,
     normal_deg: float = 25.0,
-    color_max: float = 0.2,
-    offset_max: float = 0.5,
+    color_max: float = 0.1,
+    offset_max: float = 0.25,
     coherence_min: float = 0.85,
 ) -> torch.Tensor:
     """Region id [M] int64 per Gaussian (ids 0 .. R-1, dense; see the module docstring).
@@ -126,13 +127,23 @@ def superpoints(
     # members: Gaussians that agree with their voxel; a voxel without a coherent normal has none
     member = ((n * vnorm[vox]).sum(1).abs() >= cos_min) & ((c - vcol[vox]).norm(dim=1) <= color_max) \
         & (coherence[vox] >= coherence_min)
-    # node statistics over members only
-    mcount = torch.zeros(V, dtype=torch.float64, device=dev).index_add_(0, vox, member.double())
-    has = mcount > 0
-    safe = mcount.clamp_min(1)[:, None]
-    w = member.double()[:, None]
-    cen = torch.zeros(V, 3, dtype=torch.float64, device=dev).index_add_(0, vox, p * w) / safe
-    col = torch.zeros(V, 3, dtype=torch.float64, device=dev).index_add_(0, vox, c * w) / safe
+
+    def node_means(member):  # centroid, colour over members; has a member
+        mcount = torch.zeros(V, dtype=torch.float64, device=dev).index_add_(0, vox, member.double())
+        safe = mcount.clamp_min(1)[:, None]
+        w = member.double()[:, None]
+        cen = torch.zeros(V, 3, dtype=torch.float64, device=dev).index_add_(0, vox, p * w) / safe
+        col = torch.zeros(V, 3, dtype=torch.float64, device=dev).index_add_(0, vox, c * w) / safe
+        return cen, col, mcount > 0
+
+    # a step inside one voxel (a drawer front proud of its cabinet): members must also lie on the
+    # node's tangent plane, so the minority surface leaves the node (and its own voxels cut by offset)
+    # (a few rounds: each moves the centroid towards the majority surface)
+    on_normal = member
+    for _ in range(3):
+        cen, _, _ = node_means(member)
+        member = on_normal & (((p - cen[vox]) * vnorm[vox]).sum(1).abs() <= offset_max * voxel)
+    cen, col, has = node_means(member)
 
     # edges between adjacent nodes
     vc = torch.stack([ukey // (dims[1] * dims[2]), (ukey // dims[2]) % dims[1], ukey % dims[2]], 1)  # [V, 3]
