@@ -43,8 +43,13 @@ VARIANTS = {
     "segments": ("conse", {"structure": False, "indoor_words": False, "centre": False}),
     "default": ("conse", {}),
     "default-no-cupboard-rule": ("conse", {"structure_options": {"cabinet_fronts": False}}),
+    "default-no-worktop-rule": ("conse", {"structure_options": {"worktops": False}}),
     "default-estimated-gravity": ("conse", {}),
+    # the default perception, queries and classify averaged over superpoints (MapConfig.smoothing)
+    "default-superpoints": ("conse", {}),
 }
+MAP_OPTIONS = {"default-superpoints": {"smoothing": "superpoints"}}
+"""MapConfig settings of a variant beside gravity and keyframe distance."""
 
 
 def resized(frame: Frame, W: int, H: int) -> Frame:
@@ -69,7 +74,8 @@ def run_variant(name: str, args, ds, gravity) -> tuple[dict, list]:
     perception = create_perception(backend, cache_dir=str(args.cache), **options)
     create_s = time.perf_counter() - t0
     g = None if name.endswith("estimated-gravity") else gravity
-    mapper = OnlineMapper(MapConfig(gravity=g, keyframe_distance=args.keyframe_distance), perception)
+    mapper = OnlineMapper(MapConfig(gravity=g, keyframe_distance=args.keyframe_distance, **MAP_OPTIONS.get(name, {})),
+                          perception)
     idx = list(range(0, len(ds), args.step))
     perc_ms = []
     t0 = time.perf_counter()
@@ -118,7 +124,8 @@ def run_variant(name: str, args, ds, gravity) -> tuple[dict, list]:
             row.append(np.asarray(tile))
         tiles.append(row)
     result = {
-        "backend": backend, "options": {k: v for k, v in options.items()}, "space": perception.space,
+        "backend": backend, "options": {k: v for k, v in options.items()}, "map_options": MAP_OPTIONS.get(name, {}),
+        "space": perception.space,
         "gravity": "given" if g is not None else "estimated", "frames_mapped": len(idx),
         "keyframes": mapper.num_keyframes, "gaussians": len(mapper), "codebook": len(mapper.codebook),
         "create_s": create_s, "map_s": map_s,

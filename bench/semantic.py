@@ -45,13 +45,17 @@ from embodiedsplat.synthetic.perception import Faults, SimulatedPerception  # no
 # softmax of the fused score (MapConfig's default, the rule the dense baseline uses)
 CONFIGS = {**{f"L{n}": dict(cache_length=n, classify_rule="entry-softmax") for n in (2, 4, 6, 8)},
            **{f"L{n}_feature": dict(cache_length=n, classify_rule="feature-softmax") for n in (2, 4, 6, 8)},
+           # the default rule with labels averaged over superpoints (MapConfig.smoothing)
+           "L6_superpoints": dict(cache_length=6, classify_rule="feature-softmax", smoothing="superpoints"),
            "dense": dict(semantic_mode="dense")}
 
 # perception -> (how to build it, the configurations it runs)
 PERCEPTIONS = {
     "realistic": (dict(mode="realistic", faults=Faults()),
-                  ["L2", "L6", "L2_feature", "L4_feature", "L6_feature", "L8_feature", "dense"]),
-    "realistic-strong": (dict(mode="realistic", faults=Faults.strong()), ["L6", "L6_feature", "dense"]),
+                  ["L2", "L6", "L2_feature", "L4_feature", "L6_feature", "L8_feature", "L6_superpoints",
+                   "dense"]),
+    "realistic-strong": (dict(mode="realistic", faults=Faults.strong()),
+                         ["L6", "L6_feature", "L6_superpoints", "dense"]),
     "oracle": (dict(mode="oracle", faults=Faults()), ["L6", "L6_feature", "dense"]),
     "conse-dense": (None, ["L6", "L6_feature", "dense"]),
 }
@@ -79,7 +83,12 @@ def make_perception(name: str, root: Path, device: str, holder: dict):
     return p
 
 
-def run_perception(name: str, root: Path, gt, observed: np.ndarray, device: str, holder: dict, log) -> dict:
+def configs_of(name: str, only) -> list[str]:
+    return [k for k in PERCEPTIONS[name][1] if only is None or k in only]
+
+
+def run_perception(name: str, root: Path, gt, observed: np.ndarray, device: str, holder: dict, log,
+                   only=None) -> dict:
     perception = make_perception(name, root, device, holder)
     ds = ScanNetDataset(root)
     ids, names = class_subset(19)
@@ -99,7 +108,7 @@ def run_perception(name: str, root: Path, gt, observed: np.ndarray, device: str,
                  "perception_mask_coverage": p2d.coverage}
     log(f"  {name}: 2D pixel acc {100 * scorer.pixel_accuracy:.2f}  2D mIoU {100 * p2d.miou:.2f}  "
         f"({res['perception_s']:.1f} s)")
-    for key in PERCEPTIONS[name][1]:
+    for key in configs_of(name, only):
         cfg = CONFIGS[key]
         weights = "float32" if key == "dense" else "float16"
         mapper = OnlineMapper(MapConfig(device=device, semantic_weight_dtype=weights, **cfg))
@@ -128,7 +137,7 @@ def run_perception(name: str, root: Path, gt, observed: np.ndarray, device: str,
 
 def run_scene(job) -> dict:
     """Generate one scene (seed) into a temporary folder and run every chosen perception on it."""
-    s, frames, chosen, device, threads = job
+    s, frames, chosen, device, threads, only = job
     if threads:
         torch.set_num_threads(threads)
 
@@ -147,7 +156,7 @@ def run_scene(job) -> dict:
             f"observed by some frame {100 * obs.mask.mean():.1f}%")
         row = {"seed": s, "observed_fraction": float(obs.mask.mean())}
         for p in chosen:
-            row[p] = run_perception(p, g.root, gt, obs.mask, device, holder, log)
+            row[p] = run_perception(p, g.root, gt, obs.mask, device, holder, log, only)
     return row
 
 
@@ -159,6 +168,8 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--perceptions", default=",".join(PERCEPTIONS), help="comma-separated subset of "
                     + ", ".join(PERCEPTIONS))
+    ap.add_argument("--configs", default=None, help="comma-separated subset of the configurations (default: all "
+                    "of each perception): " + ", ".join(CONFIGS))
     ap.add_argument("--workers", type=int, default=1, help="scenes run in parallel processes")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -166,12 +177,15 @@ def main(argv=None) -> int:
     for p in chosen:
         if p not in PERCEPTIONS:
             ap.error(f"--perceptions: unknown {p!r} (known: {', '.join(PERCEPTIONS)})")
+    only = None if args.configs is None else {c.strip() for c in args.configs.split(",") if c.strip()}
+    if only is not None and only - set(CONFIGS):
+        ap.error(f"--configs: unknown {sorted(only - set(CONFIGS))} (known: {', '.join(CONFIGS)})")
 
     def log(msg):
         print(msg, flush=True)
 
     seeds = list(range(args.seed, args.seed + args.scenes))
-    jobs = [(s, args.frames, chosen, args.device, 1 if args.workers > 1 else 0) for s in seeds]
+    jobs = [(s, args.frames, chosen, args.device, 1 if args.workers > 1 else 0, only) for s in seeds]
     if args.workers > 1:  # one scene per process (torch single-threaded in each)
         import multiprocessing as mp
 
@@ -186,7 +200,7 @@ def main(argv=None) -> int:
     for p in chosen:
         rows = [r[p] for r in per_scene]
         agg = {k: float(np.mean([r[k] for r in rows])) for k in ("perception_pixel_acc", "perception_miou")}
-        for key in PERCEPTIONS[p][1]:
+        for key in configs_of(p, only):
             agg[key] = {k: float(np.mean([r[key][k] for r in rows]))
                         for k in ("miou", "macc", "miou_observed", "coverage_observed", "semantic_bytes", "query_ms")}
             a = agg[key]
@@ -197,7 +211,7 @@ def main(argv=None) -> int:
                 warnings.append(f"{p}/{key}: observed coverage {a['coverage_observed']:.3f} < 0.9")
         if "L6" in agg and "dense" in agg:
             agg["miou_gap_L6_dense"] = agg["L6"]["miou"] - agg["dense"]["miou"]
-            if "L6_feature" in agg:
+            if "L6_feature" in agg:  # the default rule
                 agg["miou_gap_L6_feature_dense"] = agg["L6_feature"]["miou"] - agg["dense"]["miou"]
         summary[p] = agg
     summary["warnings"] = warnings

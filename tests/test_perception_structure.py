@@ -157,3 +157,53 @@ def test_fresh_prior_keeps_the_rules_and_forgets_the_estimates():
     other = prior.fresh()
     assert not other._floor.counts and other.floor_tol == 0.1 and np.allclose(other.gravity, [0, 0, -1])
     assert prior._floor.counts  # the original keeps its own
+
+
+def _kitchen_run(T: np.ndarray, W: int = 192, H: int = 144, fpx: float = 150.0):
+    """Ray-cast floor, back wall (y = 2), a run of base units (front y = 1.4, 0-0.86 m high, x in
+    [-1, 1]) and their worktop (z = 0.9, y in [1.4, 2]) of which only a 20 cm strip at the front edge
+    returns depth (a dark worktop): depth [H, W] (0 = hole), class and plane id per pixel."""
+    K = Intrinsics(fpx, fpx, (W - 1) / 2, (H - 1) / 2)
+    u, v = np.meshgrid((np.arange(W) - K.cx) / fpx, (np.arange(H) - K.cy) / fpx)
+    d = np.stack([u, v, np.ones_like(u)], -1) @ T[:3, :3].T
+    o = T[:3, 3]
+    best = np.full((H, W), np.inf)
+    cls = np.full((H, W), "", dtype=object)
+    plane = np.full((H, W), -1, dtype=np.int64)
+    for i, (axis, value, name, inside) in enumerate([
+        (2, 0.0, "floor", None),
+        (1, 2.0, "wall", None),
+        (1, 1.4, "cupboard", lambda p: (np.abs(p[..., 0]) < 1.0) & (p[..., 2] < 0.86)),
+        (2, 0.9, "counter", lambda p: (np.abs(p[..., 0]) < 1.0) & (p[..., 1] > 1.4) & (p[..., 1] < 2.0)),
+    ]):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (value - o[axis]) / d[..., axis]
+        p = o + t[..., None] * d
+        ok = (t > 1e-6) & (t < best)
+        if inside is not None:
+            ok &= inside(p)
+        best[ok], cls[ok], plane[ok] = t[ok], name, i
+        if name == "counter":
+            hole = ok & (p[..., 1] > 1.6)
+    depth = np.where(hole, 0.0, best).astype(np.float32)
+    plane[hole] = -1
+    return depth, cls, plane, K
+
+
+@pytest.mark.parametrize("worktops", [True, False])
+def test_a_narrow_worktop_strip_on_base_units_is_a_counter(worktops):
+    prior = StructurePrior(gravity=(0.0, 0.0, -1.0), worktops=worktops)
+    rng = np.random.default_rng(0)
+    for eye, target in (((0.0, 0.2, 1.6), (0.0, 1.6, 0.6)), ((0.4, 0.3, 1.65), (-0.2, 1.6, 0.7))):
+        depth, gt, planes, K = _kitchen_run(_look(np.array(eye), target))
+        depth = np.where(depth > 0, depth + rng.normal(0.0, 0.002, depth.shape), 0.0).astype(np.float32)
+        rgb = np.full(depth.shape + (3,), 128, np.uint8)
+        per_pixel, lab = _label_image(prior, Frame(rgb, depth, K, _look(np.array(eye), target)), planes)
+        strip = (gt == "counter") & (planes >= 0)
+        assert strip.sum() > 100
+        counter = float((per_pixel[strip] == STRUCTURE_CLASSES.index("counter")).mean())
+        # the strip (20 cm deep, less where its normals are cut at the hole) is too narrow for a support top: only the worktop rule names it
+        assert counter > 0.9 if worktops else counter == 0.0, counter
+        fronts = gt == "cupboard"
+        assert float((per_pixel[fronts] == STRUCTURE_CLASSES.index("cupboard")).mean()) > 0.9
+        assert float((per_pixel[gt == "floor"] == STRUCTURE_CLASSES.index("floor")).mean()) > 0.85

@@ -24,6 +24,11 @@ image. Per keyframe, for each segment of the segmenter:
                  ``wall_min_top`` with ``wall_min_width`` of width
    cupboard      (``cabinet_fronts=True``) vertical, standing on the floor (bottom within 0.25 m),
                  top at 0.5-1.05 m (base units under a worktop); lower confidence
+   counter       (``worktops=True``, with ``cabinet_fronts``) also an up-facing strip too narrow
+                 for a support top (``worktop_min_extent`` across) when it lies 0-``worktop_rise`` m
+                 above the top of base-unit fronts seen so far (their 95th height percentile, a few
+                 cm below the edge, plus the worktop's thickness): a worktop sits on its base
+                 units, and a dark worktop returns depth only in strips
    ============  =======================================================================
 
 5. a labelled segment's text-space feature is the (soft-membership weighted) text embedding of its
@@ -170,6 +175,7 @@ class StructurePrior:
         min_support_extent: a support top is at least this wide along its shorter side (m).
         ceiling_min, wall_min_span, wall_min_top, wall_min_width: see the module docstring (m).
         cabinet_fronts: also label base-unit fronts "cupboard" (a weaker rule, lower confidence).
+        worktops, worktop_min_extent, worktop_rise: the narrow-worktop rule (module docstring).
         min_pixels: segments with fewer working-resolution pixels with depth are not labelled.
     """
 
@@ -187,9 +193,14 @@ class StructurePrior:
     wall_min_top: float = 1.5
     wall_min_width: float = 1.0
     cabinet_fronts: bool = True
+    worktops: bool = True
+    worktop_min_extent: float = 0.05
+    worktop_rise: float = 0.12
     min_pixels: int = 30
     _gravity_est: GravityEstimate = field(default_factory=GravityEstimate, repr=False)
     _floor: FloorHeight = field(default_factory=FloorHeight, repr=False)
+    _base_tops: list = field(default_factory=list, repr=False)
+    """Top-edge heights above the floor (m) of the base-unit fronts seen so far (the worktop rule)."""
 
     def __post_init__(self) -> None:
         self.gravity = check_gravity(self.gravity, "structure.gravity")
@@ -206,7 +217,7 @@ class StructurePrior:
 
     def fresh(self) -> StructurePrior:
         """The same rules and gravity setting with no floor-height or gravity estimate yet (a new map)."""
-        return dataclasses.replace(self, _gravity_est=GravityEstimate(), _floor=FloorHeight())
+        return dataclasses.replace(self, _gravity_est=GravityEstimate(), _floor=FloorHeight(), _base_tops=[])
 
     def set_gravity(self, gravity) -> None:
         """Use this gravity direction (world coordinates) from now on; None: estimate from the data."""
@@ -281,6 +292,7 @@ class StructurePrior:
         starts = np.searchsorted(seg_sorted, np.arange(M + 1))
         pts, nrm, hs = Pw[ok][order], nw[ok][order], hgt[ok][order]
         cam = T[:3, 3]
+        strips = []  # (segment, height above floor, planarity, size) of narrow up-facing tops
         zc = np.linalg.norm(Pw - cam, axis=-1)[ok][order]  # range ~ depth, for the noise model
         for m in range(M):
             a, b = starts[m], starts[m + 1]
@@ -324,6 +336,8 @@ class StructurePrior:
                         w_m[cls["table"]], w_m[cls["counter"]], base = 1.0 - t, t, 0.9
                     elif 1.05 < hh <= 2.2 and minor >= 0.1:
                         w_m[cls["shelf"]], base = 1.0, 0.6
+                    elif 0.5 <= hh <= 1.05 and minor >= self.worktop_min_extent and major >= 0.3:
+                        strips.append((m, hh, planar, b - a))
                 elif floor is not None and c_up < 0 and h50 - floor >= self.ceiling_min:
                     w_m[cls["ceiling"]], base = 1.0, 0.9
             elif abs(c_up) < sin_level:  # vertical
@@ -339,6 +353,8 @@ class StructurePrior:
                     w_m[cls["wall"]], base = 1.0, 0.9 if span >= self.wall_min_span else 0.7
                 elif self.cabinet_fronts and top is not None and 0.5 <= top <= 1.05 and width >= 0.6 and span >= 0.3:
                     w_m[cls["cupboard"]], base = 1.0, 0.5
+                    if h5 - floor <= 0.25:  # stands on the floor: a base unit, its top edge carries a worktop
+                        self._base_tops.append(float(top))
             if base == 0.0:
                 continue
             # confidence: inlier fraction x size (saturates at 400 working-resolution pixels)
@@ -348,6 +364,14 @@ class StructurePrior:
                 c *= 0.5
             weights[m] = w_m / w_m.sum()
             conf[m] = c
+        if self.worktops and self.cabinet_fronts and self._base_tops:
+            tops = np.asarray(self._base_tops[-256:])  # the recent fronts (a capped record)
+            del self._base_tops[:-256]
+            for m, hh, planar, n in strips:
+                if np.any((hh - tops >= -0.02) & (hh - tops <= self.worktop_rise)):
+                    weights[m] = 0.0
+                    weights[m, cls["counter"]] = 1.0
+                    conf[m] = 0.6 * planar * (0.5 + 0.5 * min(1.0, n / 400.0))
         label = np.where(conf > 0, weights.argmax(1), -1)
         return StructureLabels(
             torch.from_numpy(label.astype(np.int64)),
