@@ -186,8 +186,9 @@ def smooth_over_regions(values: torch.Tensor, regions: torch.Tensor, weights: to
         return values.float()
     w = torch.ones(M, dtype=torch.float64, device=v.device) if weights is None else weights.double().clamp_min(0)
     R = int(regions.max()) + 1
-    tot = torch.zeros(R, dtype=torch.float64, device=v.device).index_add_(0, regions, w)
-    acc = torch.zeros(R, v.shape[1], dtype=torch.float64, device=v.device).index_add_(0, regions, v.double() * w[:, None])
-    ok = tot[regions] > 0
-    out = torch.where(ok[:, None], acc[regions] / tot[regions].clamp_min(1e-300)[:, None], v.double()).float()
+    tot = torch.zeros(R, dtype=torch.float64, device=v.device).index_add_(0, regions, w)[regions]  # [M]
+    acc = torch.zeros(R, v.shape[1], dtype=torch.float64, device=v.device).index_add_(
+        0, regions, v.double() * w[:, None])[regions]  # [M, C]
+    ok = tot > 0
+    out = torch.where(ok[:, None], acc / tot.clamp_min(1e-300)[:, None], v.double()).float()
     return out[:, 0] if single else out
