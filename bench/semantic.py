@@ -1,6 +1,7 @@
 """Synthetic 3D semantic segmentation benchmark: what recognition errors do to the map.
 
-    python bench/semantic.py [--scenes 3] [--frames 40] [--seed 0] [--json out.json] [--no-real]
+    python bench/semantic.py [--scenes 3] [--frames 40] [--seed 0] [--perceptions realistic,...]
+        [--configs L6,L6_feature,...] [--workers 3] [--json out.json]
 
 Generates labelled synthetic scenes (into a temporary folder; evaluation seeds ``--seed`` ..
 ``--seed + scenes - 1``, default 0-2; the realistic perception's defaults were calibrated on seeds
