@@ -308,3 +308,27 @@ def test_revision_changes_exactly_when_the_map_may_change():
     state = m.state_dict()
     m.load_state_dict(state)
     assert m.revision > r1
+
+
+def test_classify_rule_defaults_to_feature_softmax_and_entry_softmax_stays_selectable():
+    """The default changed (issue 14): the mapper classifies with the softmax of the fused eq. 8 score;
+    the official code's per-entry softmax is one setting away. Three views with random features, so
+    every Gaussian mixes several entries and the two rules give different probabilities."""
+    from embodiedsplat import semantics
+
+    assert MapConfig().classify_rule == "feature-softmax"
+    g = torch.Generator().manual_seed(3)
+    classes = torch.randn(5, 8, generator=g)
+    out = {}
+    for rule in ("feature-softmax", "entry-softmax"):
+        m = OnlineMapper(MapConfig(warmup_frames=10, classify_rule=rule))
+        for seed in range(3):
+            ids, feats = two_instances(seed=seed)
+            m.add_frame(plane_frame(2.0, ids=ids, feats=feats))
+        v = m.gaussians()
+        probs = m.classify(classes, return_probs=True, temperature=5.0)
+        ref = semantics.classify(v.sem_idx, v.sem_w, v.codebook, classes, 5.0, return_probs=True, rule=rule)
+        assert torch.allclose(probs, ref, atol=1e-6)
+        out[rule] = probs
+    live = (v.sem_w > 0).any(1)
+    assert (out["feature-softmax"] - out["entry-softmax"])[live].abs().max() > 1e-3
