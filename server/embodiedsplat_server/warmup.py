@@ -175,6 +175,23 @@ def _requests(client, text: bool, dim: int) -> dict[str, float]:
     return seconds
 
 
+def _entry_rule_labels(mapper, dim: int) -> None:
+    """Labels under the official classify rule (``MapConfig.classify_rule="entry-softmax"``, a session
+    option): its fused label argmax is a kernel the default rule's /segment never reaches."""
+    gaussians = getattr(mapper, "gaussians", None)
+    if gaussians is None:
+        return
+    import torch
+
+    from embodiedsplat import semantics
+
+    v = gaussians()
+    if v.codebook.shape[0] == 0:
+        return
+    classes = torch.randn(3, dim, generator=torch.Generator().manual_seed(2))
+    semantics.classify(v.sem_idx, v.sem_w, v.codebook, classes.to(v.codebook.device), rule="entry-softmax")
+
+
 def warm_up(settings: Settings, mapper_factory, perception=None) -> WarmupReport:
     """Run every request path once on a throwaway map (see the module doc); raises RuntimeError naming
     the step that failed. ``mapper_factory`` and ``perception`` are the service's own."""
@@ -209,6 +226,7 @@ def warm_up(settings: Settings, mapper_factory, perception=None) -> WarmupReport
                 try:
                     with TestClient(create_app(manager), raise_server_exceptions=True) as client:
                         report.seconds |= _requests(client, text=perception is not None, dim=int(dim))
+                    _entry_rule_labels(session.mapper, int(dim))
                 finally:
                     for q, level in zip(quiet, levels, strict=True):
                         q.setLevel(level)
