@@ -2,7 +2,9 @@
 
 ``embodiedsplat eval SCENE_DIR --gt LABELS.ply --classes CLASSES.txt [--perception NAME] [--json PATH]``
 streams a scene through the mapper and prints mIoU, mACC, per-class IoU, map size, semantic memory
-and frames per second. ``embodiedsplat synth OUT_DIR --seed N`` writes a labelled synthetic scene.
+and frames per second (``--variant full --features 2d|3d|ensemble``: the full variant).
+``embodiedsplat synth OUT_DIR --seed N`` writes a labelled synthetic scene. ``embodiedsplat train
+--out DIR`` trains the full variant's networks (docs/full-variant.md).
 """
 
 from __future__ import annotations
@@ -68,11 +70,15 @@ def run_eval(args) -> dict:
         scorer = PixelScorer(ids, class_names, emb)
         perception = ScoredPerception(perception, dataset, scorer)
     observer = ObservedPoints(gt.points)
-    config = MapConfig(device=args.device, cache_length=args.cache_length, semantic_mode=args.semantic_mode)
+    config = MapConfig(device=args.device, cache_length=args.cache_length, semantic_mode=args.semantic_mode,
+                       variant=args.variant, full_checkpoint=args.checkpoint,
+                       **({"ensemble_tau": args.tau} if args.tau is not None else {}))
+    if args.features != "2d" and args.variant != "full":
+        raise EmbodiedSplatError(f"--features {args.features} needs --variant full")
     mapper = OnlineMapper(config, perception=perception)
     run = stream(mapper, dataset, args.max_frames, observer)
     res = evaluate_map(mapper, gt, ids, class_names, None, args.template, args.cutoff, class_embeddings=emb,
-                       observed=observer.mask)
+                       observed=observer.mask, features=args.features)
     stats = mapper.stats()
     p2d = scorer.scores() if scorer is not None else None
     out = {
@@ -88,7 +94,10 @@ def run_eval(args) -> dict:
         "num_gaussians": stats["num_gaussians"], "codebook_size": stats["codebook_size"],
         "semantic_bytes": stats["memory"]["semantic_bytes"], "memory": stats["memory"],
         "frames": run["frames"], "fps": run["fps"], "timings_ms": res.timings_ms, "warnings": res.warnings,
-        "config": {"cache_length": args.cache_length, "semantic_mode": args.semantic_mode},
+        "config": {"cache_length": args.cache_length, "semantic_mode": args.semantic_mode, "variant": args.variant,
+                   "features": args.features, "ensemble_tau": config.ensemble_tau},
+        "variant": args.variant, "features": args.features,
+        "mean_ms_features_3d": stats["mean_ms"].get("keyframe.features_3d"),
     }
     print(res.scores.table())
     print(f"mIoU {100 * res.scores.miou:.2f}  mACC {100 * res.scores.macc:.2f}  coverage {res.scores.coverage:.3f}"
@@ -115,6 +124,78 @@ def run_synth(args) -> None:
     print(f"wrote {g.root}: {args.frames} frames, {g.num_points} GT points ({g.gt_path.name}, {g.classes_path.name})")
 
 
+def _progress_bar(stage: str, step: int, total: int, loss: float) -> None:
+    width = 30
+    done = int(width * step / total)
+    end = "\n" if step == total else ""
+    print(f"\r{stage} [{'#' * done}{'.' * (width - done)}] {step}/{total} loss {loss:.4f}", end=end,
+          file=sys.stderr, flush=True)
+
+
+def run_train(args) -> dict:
+    import shlex
+    import tempfile
+
+    import torch
+
+    from .full import data as full_data
+    from .full.model import DEFAULT_CHECKPOINT, load_checkpoint, save_checkpoint
+    from .full.train import TrainConfig, record_stream, record_windows, train, write_curve
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    seeds = [int(s) for s in args.synthetic_seeds.split(",") if s.strip()]
+    # training maps use a coarser pixel grid than the default (stride 2): the networks work per
+    # voxel (8 cm), so the voxels barely change and a CPU trains ~4x faster
+    rec_cfg = MapConfig(stride=args.stride)
+    streams, windows, sources, spaces = [], [], [], []
+    enc = None
+    with tempfile.TemporaryDirectory() as tmp:
+        for seed in seeds:
+            frames, enc = full_data.synthetic_frames(seed, args.synthetic_frames, Path(tmp), enc)
+            streams.append(record_stream(frames, rec_cfg, f"synthetic seed {seed}"))
+            windows += record_windows(frames, args.window, rec_cfg, f"synthetic seed {seed}")
+            sources.append({"kind": "synthetic", "seed": seed, "frames": len(frames), "perception": "simulated realistic"})
+            spaces.append(streams[-1].space)
+            print(f"data: synthetic seed {seed}: {len(streams[-1].keyframes)} keyframes, "
+                  f"{time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    if args.real_frames > 0:
+        frames = full_data.real_frames(args.real_frames, args.real_step, args.real_data)
+        streams.append(record_stream(frames, rec_cfg, "7scenes-redkitchen"))
+        windows += record_windows(frames, args.window, rec_cfg, "7scenes-redkitchen")
+        sources.append({"kind": "7scenes-redkitchen", "frames": len(frames), "step": args.real_step,
+                        "perception": "conse"})
+        spaces.append(streams[-1].space)
+        print(f"data: 7-Scenes: {len(streams[-1].keyframes)} keyframes, {time.perf_counter() - t0:.0f} s",
+              file=sys.stderr)
+    data_s = time.perf_counter() - t0
+    tc = TrainConfig(seed=args.seed, stage1_steps=args.stage1_steps, stage2_steps=args.stage2_steps,
+                     window=args.window, threads=args.threads)
+    t1 = time.perf_counter()
+    model, curve = train(streams, tc, windows, progress=None if args.quiet else _progress_bar)
+    train_s = time.perf_counter() - t1
+    spaces = sorted({s for s in spaces if s is not None})
+    meta = {
+        "command": "embodiedsplat train " + " ".join(shlex.quote(a) for a in (args.argv or [])),
+        "data": sources, "train_config": tc.__dict__, "record_stride": args.stride,
+        "stage1_samples": sum(len(s.keyframes) for s in streams), "stage2_windows": len(windows),
+        "wall_s": {"data": data_s, "train": train_s}, "torch_threads": torch.get_num_threads(),
+        "final_loss": {k: (v[-1] if v else None) for k, v in curve.items()},
+    }
+    ck = out / DEFAULT_CHECKPOINT
+    save_checkpoint(model, ck, spaces, meta)
+    _, info = load_checkpoint(ck)  # what was written loads
+    meta["sha256"] = info["sha256"]
+    (out / "training.json").write_text(json.dumps(meta, indent=1))
+    write_curve(curve, out, {"final_loss": meta["final_loss"]})
+    print(f"wrote {ck} ({ck.stat().st_size / 1024:.0f} KiB), loss curve {out / 'loss_curve.png'}; data {data_s:.0f} s, "
+          f"training {train_s:.0f} s")
+    return meta
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="embodiedsplat", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -136,6 +217,10 @@ def main(argv: list[str] | None = None) -> int:
     ev.add_argument("--max-frames", type=int, default=None)
     ev.add_argument("--device", default="cpu")
     ev.add_argument("--json", default=None, help="write the results here")
+    ev.add_argument("--variant", default="fast", choices=["fast", "full"], help="fast (2D only) or full (+ 3D features)")
+    ev.add_argument("--features", default="2d", choices=["2d", "3d", "ensemble"], help="what classifies (full: 3d, ensemble)")
+    ev.add_argument("--tau", type=float, default=None, help="tau of the 2D-3D ensemble (default: MapConfig's)")
+    ev.add_argument("--checkpoint", default=None, help="full variant weights (default: the shipped ones)")
     sy = sub.add_parser("synth", help="write a labelled synthetic scene (ScanNet export layout)")
     sy.add_argument("out")
     sy.add_argument("--seed", type=int, default=0)
@@ -143,10 +228,27 @@ def main(argv: list[str] | None = None) -> int:
     sy.add_argument("--width", type=int, default=320)
     sy.add_argument("--height", type=int, default=240)
     sy.add_argument("--room-type", default=None)
+    tr = sub.add_parser("train", help="train the full variant's 3D networks (self-supervised, on streams)")
+    tr.add_argument("--out", required=True, help="folder for the checkpoint, training.json and the loss curve")
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--synthetic-seeds", default="200,201,202", help="training scene seeds (eval uses 0-2)")
+    tr.add_argument("--synthetic-frames", type=int, default=30)
+    tr.add_argument("--real-frames", type=int, default=30, help="7-Scenes frames (0 = none)")
+    tr.add_argument("--real-step", type=int, default=10)
+    tr.add_argument("--real-data", default=None, help="data root (default: $EMBODIEDSPLAT_DATA)")
+    tr.add_argument("--stage1-steps", type=int, default=200)
+    tr.add_argument("--stage2-steps", type=int, default=40)
+    tr.add_argument("--window", type=int, default=8, help="keyframes per stage-2 stream")
+    tr.add_argument("--stride", type=int, default=4, help="pixel stride of the training maps")
+    tr.add_argument("--threads", type=int, default=1, help="torch threads (1: best on a shared machine)")
+    tr.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
+    args.argv = list(argv) if argv is not None else sys.argv[1:]
     try:
         if args.command == "eval":
             run_eval(args)
+        elif args.command == "train":
+            run_train(args)
         else:
             run_synth(args)
     except EmbodiedSplatError as exc:

@@ -79,6 +79,15 @@ class MapConfig:
     codebook_dtype: str = "float32"
     """Storage dtype of the codebook: "float32" or "float16"."""
 
+    # --- full variant (Sec. 4.2 "Geometry-aware 3D Semantic Features", "2D-3D Ensemble") ---
+    variant: str = "fast"
+    """"fast": EmbodiedSplat-fast (2D features only). "full": adds the 3D feature field (sparse U-Net +
+    memory adapter, GRU fusion, decoder D_sem), queried with ``features="3d"`` or ``"ensemble"``."""
+    full_checkpoint: str | None = None
+    """Weights of the full variant's networks: None = the shipped ones (docs/full-variant.md), or a path."""
+    ensemble_tau: float = 0.6
+    """tau of the 2D-3D ensemble, P = max(P2D, P3D)^tau * min(P2D, P3D)^(1 - tau), in [0.5, 1]."""
+
     # --- post refinement (supp. A.2, FreeSplat++ weighted floater removal) ---
     floater_margin_ratio: float = 0.05
     floater_margin_min: float = 0.05
@@ -134,6 +143,12 @@ class MapConfig:
             )
         if self.semantic_mode not in ("sparse", "dense"):
             raise ConfigError("semantic_mode", f"got {self.semantic_mode!r}, expected 'sparse' or 'dense'")
+        if self.variant not in ("fast", "full"):
+            raise ConfigError("variant", f"got {self.variant!r}, expected 'fast' or 'full'")
+        if self.full_checkpoint is not None and not (isinstance(self.full_checkpoint, str) and self.full_checkpoint):
+            raise ConfigError("full_checkpoint", f"got {self.full_checkpoint!r}, expected None or a file path")
+        if not (isinstance(self.ensemble_tau, (int, float)) and 0.5 <= self.ensemble_tau <= 1):
+            raise ConfigError("ensemble_tau", f"got {self.ensemble_tau!r}, expected a number in [0.5, 1]")
         for name in ("semantic_weight_dtype", "codebook_dtype"):
             if getattr(self, name) not in ("float32", "float16"):
                 raise ConfigError(name, f"got {getattr(self, name)!r}, expected 'float32' or 'float16'")

@@ -49,3 +49,7 @@ class EmbeddingSpaceError(EmbodiedSplatError, ValueError):
 
 class StateError(EmbodiedSplatError, ValueError):
     """A state dict cannot be loaded (wrong version, missing keys, inconsistent shapes)."""
+
+
+class CheckpointError(FieldError):
+    """A network checkpoint (the full variant's weights) is missing, unreadable or does not fit."""

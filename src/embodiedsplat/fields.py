@@ -239,9 +239,15 @@ class DenseField:
 
 FIELDS_BY_MODE: dict[str, tuple[type, ...]] = {"sparse": (SparseField,), "dense": (SparseField, DenseField)}
 """The fields of each ``MapConfig.semantic_mode``, in order: the sparse field first, the last one
-answers :meth:`~embodiedsplat.OnlineMapper.query` and ``classify``."""
+answers :meth:`~embodiedsplat.OnlineMapper.query` and ``classify`` (``features="2d"``). A full-variant
+map (``MapConfig.variant``) appends the 3D feature field (:class:`~embodiedsplat.full.field.Feature3DField`)."""
 
 
 def make_fields(config: MapConfig, codebook: semantics.Codebook, device, backend: str = "auto") -> list:
     """The semantic fields of a map with ``config`` (see :data:`FIELDS_BY_MODE`)."""
-    return [cls(config, codebook, device, backend) for cls in FIELDS_BY_MODE[config.semantic_mode]]
+    fields = [cls(config, codebook, device, backend) for cls in FIELDS_BY_MODE[config.semantic_mode]]
+    if config.variant == "full":  # the 3D feature field comes last; the 2D field answers features="2d"
+        from .full.field import Feature3DField
+
+        fields.append(Feature3DField(config, codebook, device, backend))
+    return fields

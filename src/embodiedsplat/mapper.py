@@ -16,12 +16,15 @@ import torch
 from . import floaters, memory, semantics
 from .backends import resolve_backend
 from .config import RETIRED_SETTINGS, MapConfig
-from .errors import EmbeddingSpaceError, FrameError, StateError
+from .errors import ConfigError, EmbeddingSpaceError, FrameError, StateError
 from .fields import SparseField, make_fields
 from .frame import Frame, Intrinsics
 from .fusion import fuse_pairs, pair_with_map
 from .gaussians import GaussianStore, local_gaussians
 from .keyframes import KeyframeSelector
+
+FEATURES = ("2d", "3d", "ensemble")
+"""What :meth:`OnlineMapper.query` / ``classify`` score with (``features=``)."""
 
 STATE_VERSION = 1
 """Layout of :meth:`OnlineMapper.state_dict`. Version 1 states saved before the backend became a
@@ -65,6 +68,7 @@ class GaussianView:
     sem_w: torch.Tensor  # [M, L-1] float
     codebook: torch.Tensor  # [K, D]
     features: torch.Tensor | None = None  # [M, D] float32 (dense mode only)
+    features_3d: torch.Tensor | None = None  # [M, D^s] float16 stored 3D features (full variant only)
 
     def __len__(self) -> int:
         return int(self.means.shape[0])
@@ -116,6 +120,23 @@ class OnlineMapper:
         """The sparse coefficient field (every map has it)."""
         return self.fields[0]
 
+    @property
+    def field_2d(self):
+        """The field that answers ``features="2d"`` (sparse, or dense in dense mode)."""
+        return self.fields[-2] if self.config.variant == "full" else self.fields[-1]
+
+    @property
+    def field_3d(self):
+        """The 3D feature field (full variant) or None."""
+        return self.fields[-1] if self.config.variant == "full" else None
+
+    def _features(self, features: str, what: str) -> str:
+        if features not in FEATURES:
+            raise ConfigError("features", f"got {features!r}, expected one of {', '.join(FEATURES)}")
+        if features != "2d" and self.field_3d is None:
+            raise ConfigError("features", f"{what} with features={features!r} needs MapConfig(variant='full')")
+        return features
+
     # ------------------------------------------------------------------ ingest
     @property
     def embedding_space(self) -> str | None:
@@ -151,6 +172,9 @@ class OnlineMapper:
                 raise FrameError(
                     "embedding_space", f"got {space!r}, the map's codebook is in {self.codebook.space!r}"
                 )
+            for f in self.fields:
+                if hasattr(f, "check_frame"):  # e.g. the full variant's checkpoint must fit the features
+                    f.check_frame(frame)
 
     def add_frame(self, frame: Frame) -> FrameReport:
         """Integrate one frame. Raises :class:`FrameError` (map unchanged) on bad input."""
@@ -194,6 +218,13 @@ class OnlineMapper:
 
         li, gi = pair_with_map(self.store["means"], frame.pose, frame.intrinsics, local, self.config, self.backend)
         t = lap("pairing", t)
+        prepared = False
+        for f in self.fields:
+            if hasattr(f, "prepare"):  # the full variant's networks, on the previous map (memory) and the keyframe
+                f.prepare(local, entry, li, gi, self.store["means"], frame.pose)
+                prepared = True
+        if prepared:
+            t = lap("features_3d", t)
         if li.numel():
             # the fields fuse with the confidences before eq. 2b changes them (Algorithm 1)
             # (index_select: the [P] gathers at half the cost of advanced indexing on CPU)
@@ -253,23 +284,59 @@ class OnlineMapper:
         if self.codebook.dim is None:
             raise EmbeddingSpaceError(f"{what}: the map has no semantic features yet (no frame carried perception)")
 
-    def query(self, text_embeddings: torch.Tensor) -> torch.Tensor:
+    def query(self, text_embeddings: torch.Tensor, features: str = "2d") -> torch.Tensor:
         """Per-Gaussian cosine similarity with unit text embeddings [Q, D] (or [D]) -> [M, Q] (or [M]).
 
-        Sparse mode: the codebook-based similarity (eq. 7-8); dense mode: the cosine with each
-        Gaussian's fused feature (eq. 3). Gaussians without semantics score 0.
+        ``features="2d"``: sparse mode: the codebook-based similarity (eq. 7-8); dense mode: the cosine
+        with each Gaussian's fused feature (eq. 3); Gaussians without semantics score 0. Full variant
+        only: ``"3d"``: the cosine with D_sem(g_hat); ``"ensemble"``: tau * max + (1 - tau) * min of the
+        two cosines (``config.ensemble_tau``; the 3D cosine where a Gaussian has no 2D semantics).
         """
         self._require_semantics("query")
-        return self.fields[-1].query(text_embeddings)
+        features = self._features(features, "query")
+        if features == "2d":
+            return self.field_2d.query(text_embeddings)
+        s3 = self.field_3d.query(text_embeddings)
+        if features == "3d":
+            return s3
+        s2 = self.field_2d.query(text_embeddings)
+        tau = self.config.ensemble_tau
+        ens = tau * torch.maximum(s2, s3) + (1 - tau) * torch.minimum(s2, s3)
+        none = self._no_2d()
+        return torch.where(none if ens.ndim == 1 else none[:, None], s3, ens)
 
-    def classify(self, class_embeddings: torch.Tensor, return_probs: bool = False, temperature: float | None = None):
+    def _no_2d(self) -> torch.Tensor:
+        """[M] bool: Gaussians without 2D semantics (no live sparse slot / zero dense feature)."""
+        f = self.field_2d
+        if isinstance(f, SparseField):
+            return ~(f.sem_w > 0).any(1)
+        return f.features.abs().sum(1) == 0
+
+    def classify(self, class_embeddings: torch.Tensor, return_probs: bool = False, temperature: float | None = None,
+                 features: str = "2d"):
         """Class probabilities over C class prompts [C, D] (see :func:`semantics.classify`).
+
+        ``features``: "2d" (P^2D), or on the full variant "3d" (P^3D = softmax(temperature * cos(t,
+        D_sem(g_hat)))) or "ensemble" (P = max(P2D, P3D)^tau * min(P2D, P3D)^(1 - tau), Sec. 4.2;
+        Gaussians without 2D semantics take P^3D).
 
         Returns probs [M, C] if ``return_probs`` else (labels [M] int64 (-1 = no semantics), confidence [M]).
         """
         self._require_semantics("classify")
+        features = self._features(features, "classify")
         temp = self.config.classify_temperature if temperature is None else float(temperature)
-        return self.fields[-1].classify(class_embeddings, temp, return_probs)
+        if features == "2d":
+            return self.field_2d.classify(class_embeddings, temp, return_probs)
+        p3 = self.field_3d.classify(class_embeddings, temp, True)
+        if features == "ensemble":
+            p2 = self.field_2d.classify(class_embeddings, temp, True)
+            tau = self.config.ensemble_tau
+            ens = torch.maximum(p2, p3).pow(tau) * torch.minimum(p2, p3).pow(1 - tau)
+            p3 = torch.where(self._no_2d()[:, None], p3, ens)
+        if return_probs:
+            return p3
+        conf, labels = p3.max(1)
+        return labels, conf
 
     # -- search (self-contained: reads only gaussians(), query(), revision, config.semantic_mode) --
     def top_k(self, embeddings: torch.Tensor, k: int, *, boxes: int = 0, use_index: bool = True):
@@ -353,8 +420,12 @@ class OnlineMapper:
         mem = memory.memory_report(
             M, self.config.cache_length, sparse.sem_idx.dtype, sparse.sem_w.dtype, K, self.codebook.dim or 0,
             self.codebook.dtype, geometry_bytes=self.store.nbytes(),
-            feature_field_bytes=sum(f.nbytes() for f in self.fields[1:]),
+            feature_field_bytes=sum(f.nbytes() for f in self.fields[1:] if f is not self.field_3d),
         )
+        if self.field_3d is not None:  # the full variant's [M, 64] float16 3D features
+            mem["field_3d_bytes"] = self.field_3d.nbytes()
+            mem["semantic_bytes"] += mem["field_3d_bytes"]
+            mem["compression_ratio"] = mem["dense_equivalent_bytes"] / mem["semantic_bytes"] if mem["dense_equivalent_bytes"] else 0.0
         return {
             "frames_received": self.frames_received,
             "keyframes": self.num_keyframes,
@@ -364,6 +435,7 @@ class OnlineMapper:
             "feature_dim": self.codebook.dim,
             "embedding_space": self.codebook.space,
             "semantic_mode": self.config.semantic_mode,
+            "variant": self.config.variant,
             "memory": mem,
             # mean milliseconds per stage: "keyframe.<stage>" over keyframes, "skipped.<stage>" over skipped frames
             "mean_ms": {

@@ -38,6 +38,21 @@ def coord_keys(coords: torch.Tensor) -> torch.Tensor:
     return (c[:, 0] << (2 * _BITS)) | (c[:, 1] << _BITS) | c[:, 2]
 
 
+def keys_to_coords(keys: torch.Tensor) -> torch.Tensor:
+    """Inverse of :func:`coord_keys`: [N] int64 keys -> [N, 3] int64 coordinates."""
+    mask = (1 << _BITS) - 1
+    return torch.stack([(keys >> (2 * _BITS)) & mask, (keys >> _BITS) & mask, keys & mask], 1) - _OFFSET
+
+
+def unique_coords(coords: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """[N, 3] int64 -> (unique coordinates [V, 3] in lexicographic order, inverse [N] int64).
+
+    The same as ``torch.unique(coords, dim=0, return_inverse=True)``, through the 1-D keys (much
+    faster on CPU than the row-wise unique)."""
+    keys, inverse = torch.unique(coord_keys(coords), return_inverse=True)
+    return keys_to_coords(keys), inverse
+
+
 class CoordIndex:
     """Lookup of voxel coordinates -> row numbers of one coordinate set.
 
@@ -142,7 +157,7 @@ class DownConv3d(nn.Module):
         self.bias = nn.Parameter(torch.zeros(cout)) if bias else None
 
     def forward(self, x: SparseVoxels) -> SparseVoxels:
-        parents = torch.unique(parent_coords(x.coords, x.stride), dim=0)  # sorted: deterministic order
+        parents = unique_coords(parent_coords(x.coords, x.stride))[0]  # sorted: deterministic order
         off = KERNEL_2.to(x.coords.device) * x.stride
         rows = x.index.lookup((parents[:, None, :] + off[None]).reshape(-1, 3)).reshape(-1, 8)
         out = _gather(x.feats, rows) @ self.weight.reshape(-1, self.weight.shape[2])
@@ -186,8 +201,7 @@ def voxelize(points: torch.Tensor, voxel_size: float) -> tuple[torch.Tensor, tor
     c = torch.floor(points / voxel_size).to(torch.int64)
     if c.numel() and int(c.abs().max()) > COORD_LIMIT // 8:
         raise ValueError(f"voxelize: coordinates beyond {COORD_LIMIT // 8} voxels of {voxel_size} m")
-    coords, inverse = torch.unique(c, dim=0, return_inverse=True)
-    return coords, inverse
+    return unique_coords(c)
 
 
 def scatter_mean(values: torch.Tensor, index: torch.Tensor, n: int) -> torch.Tensor:
