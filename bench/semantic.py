@@ -12,6 +12,12 @@ supp. A.1) and reports, averaged over scenes:
 - mIoU on all GT points and on the GT points some frame observes (``coverage_observed``);
 - semantic memory and query time.
 
+The full variant (``full``: 2D field + 3D feature field with the shipped weights) is classified with
+2D, 3D and ensemble features; the top-level JSON keys ``miou_full_2d``, ``miou_full_3d``,
+``miou_full_ensemble``, ``macc_full_*`` and ``keyframes_per_s_full`` are those of the realistic
+perception (the same keys per perception under its own entry). The shipped weights were trained on
+seeds 200-202 and 7-Scenes frames, disjoint from the evaluation seeds.
+
 Perceptions: ``realistic`` (the default simulated perception: persistent per-object confusions,
 mixed features, partial / merged masks), ``realistic-strong`` (``Faults.strong()``), ``oracle`` (the
 previous benchmark: class-name features, per-view faults) and ``conse-dense`` (the embedded default
@@ -45,14 +51,17 @@ CONFIGS = {"L2": dict(cache_length=2), "L4": dict(cache_length=4), "L6": dict(ca
            "L8": dict(cache_length=8),
            # the same sparse fields classified like the dense baseline (softmax of the fused score)
            **{f"L{n}_feature": dict(cache_length=n, classify_rule="feature-softmax") for n in (2, 4, 6, 8)},
-           "dense": dict(semantic_mode="dense")}
+           "dense": dict(semantic_mode="dense"),
+           # the full variant (L = 6): 2D field + 3D feature field, classified three ways
+           "full": dict(variant="full")}
+FULL_FEATURES = ("2d", "3d", "ensemble")
 
 # perception -> (how to build it, the configurations it runs)
 PERCEPTIONS = {
     "realistic": (dict(mode="realistic", faults=Faults()),
-                  ["L2", "L6", "L2_feature", "L4_feature", "L6_feature", "L8_feature", "dense"]),
+                  ["L2", "L6", "L2_feature", "L4_feature", "L6_feature", "L8_feature", "dense", "full"]),
     "realistic-strong": (dict(mode="realistic", faults=Faults.strong()), ["L6", "L6_feature", "dense"]),
-    "oracle": (dict(mode="oracle", faults=Faults()), ["L6", "L6_feature", "dense"]),
+    "oracle": (dict(mode="oracle", faults=Faults()), ["L6", "L6_feature", "dense", "full"]),
     "conse-dense": (None, ["L6", "L6_feature", "dense"]),
 }
 
@@ -79,7 +88,8 @@ def make_perception(name: str, root: Path, device: str, holder: dict):
     return p
 
 
-def run_perception(name: str, root: Path, gt, observed: np.ndarray, device: str, holder: dict, log) -> dict:
+def run_perception(name: str, root: Path, gt, observed: np.ndarray, device: str, holder: dict, log,
+                   keys: list[str] | None = None) -> dict:
     perception = make_perception(name, root, device, holder)
     ds = ScanNetDataset(root)
     ids, names = class_subset(19)
@@ -99,7 +109,7 @@ def run_perception(name: str, root: Path, gt, observed: np.ndarray, device: str,
                  "perception_mask_coverage": p2d.coverage}
     log(f"  {name}: 2D pixel acc {100 * scorer.pixel_accuracy:.2f}  2D mIoU {100 * p2d.miou:.2f}  "
         f"({res['perception_s']:.1f} s)")
-    for key in PERCEPTIONS[name][1]:
+    for key in PERCEPTIONS[name][1] if keys is None else keys:
         cfg = CONFIGS[key]
         weights = "float32" if key == "dense" else "float16"
         mapper = OnlineMapper(MapConfig(device=device, semantic_weight_dtype=weights, **cfg))
@@ -109,6 +119,9 @@ def run_perception(name: str, root: Path, gt, observed: np.ndarray, device: str,
         map_s = time.perf_counter() - t0
         r = evaluate_map(mapper, gt, ids, names, None, class_embeddings=emb, observed=observed)
         st = mapper.stats()
+        if key == "full":
+            res[key] = run_full(mapper, gt, ids, names, emb, observed, map_s, st, log)
+            continue
         mem = st["memory"]
         M, K, D = st["num_gaussians"], st["codebook_size"], st["feature_dim"]
         L = cfg.get("cache_length", 6)
@@ -126,9 +139,35 @@ def run_perception(name: str, root: Path, gt, observed: np.ndarray, device: str,
     return res
 
 
+def run_full(mapper, gt, ids, names, emb, observed, map_s, st, log) -> dict:
+    """The full variant's map classified with 2D, 3D and ensemble features; keyframes/s of its ingest."""
+    out = {"num_gaussians": st["num_gaussians"], "keyframes": st["keyframes"],
+           "keyframes_per_s": st["keyframes"] / map_s, "field_3d_bytes": st["memory"]["field_3d_bytes"],
+           "semantic_bytes": st["memory"]["semantic_bytes"],
+           "features_3d_ms_per_keyframe": st["mean_ms"].get("keyframe.features_3d", 0.0),
+           "keyframe_ms": st["mean_ms"].get("keyframe.total", 0.0)}
+    for feat in FULL_FEATURES:
+        r = evaluate_map(mapper, gt, ids, names, None, class_embeddings=emb, observed=observed, features=feat)
+        out[feat] = {"miou": r.scores.miou, "macc": r.scores.macc, "miou_observed": r.observed_scores.miou,
+                     "coverage_observed": r.coverage_observed, "query_ms": query_ms_features(mapper, emb, feat)}
+    log(f"    {'full':>10}: mIoU 2d {100 * out['2d']['miou']:6.2f}  3d {100 * out['3d']['miou']:6.2f}  "
+        f"ensemble {100 * out['ensemble']['miou']:6.2f}  |  mACC 2d {100 * out['2d']['macc']:6.2f}  "
+        f"3d {100 * out['3d']['macc']:6.2f}  ensemble {100 * out['ensemble']['macc']:6.2f}  "
+        f"{out['keyframes_per_s']:.2f} keyframes/s ({out['features_3d_ms_per_keyframe']:.0f} ms 3D per keyframe)")
+    return out
+
+
+def query_ms_features(mapper, text, features: str, reps: int = 2) -> float:
+    mapper.query(text, features=features)
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        mapper.query(text, features=features)
+    return 1e3 * (time.perf_counter() - t0) / reps
+
+
 def run_scene(job) -> dict:
     """Generate one scene (seed) into a temporary folder and run every chosen perception on it."""
-    s, frames, chosen, device, threads = job
+    s, frames, chosen, device, threads, keys = job
     if threads:
         torch.set_num_threads(threads)
 
@@ -147,7 +186,7 @@ def run_scene(job) -> dict:
             f"observed by some frame {100 * obs.mask.mean():.1f}%")
         row = {"seed": s, "observed_fraction": float(obs.mask.mean())}
         for p in chosen:
-            row[p] = run_perception(p, g.root, gt, obs.mask, device, holder, log)
+            row[p] = run_perception(p, g.root, gt, obs.mask, device, holder, log, keys[p])
     return row
 
 
@@ -160,8 +199,19 @@ def main(argv=None) -> int:
     ap.add_argument("--perceptions", default=",".join(PERCEPTIONS), help="comma-separated subset of "
                     + ", ".join(PERCEPTIONS))
     ap.add_argument("--workers", type=int, default=1, help="scenes run in parallel processes")
+    ap.add_argument("--configs", default=None, help="comma-separated subset of the configurations (default: all "
+                    "of each perception), e.g. L6,full")
+    ap.add_argument("--threads", type=int, default=0, help="torch threads per process (0: torch's default; 1 is "
+                    "fastest on a shared machine)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
+    if args.configs:
+        keep = {c.strip() for c in args.configs.split(",") if c.strip()}
+        unknown = keep - set(CONFIGS)
+        if unknown:
+            ap.error(f"--configs: unknown {sorted(unknown)} (known: {', '.join(CONFIGS)})")
+        for name, (spec, keys) in list(PERCEPTIONS.items()):
+            PERCEPTIONS[name] = (spec, [k for k in keys if k in keep])
     chosen = [p.strip() for p in args.perceptions.split(",") if p.strip()]
     for p in chosen:
         if p not in PERCEPTIONS:
@@ -171,7 +221,8 @@ def main(argv=None) -> int:
         print(msg, flush=True)
 
     seeds = list(range(args.seed, args.seed + args.scenes))
-    jobs = [(s, args.frames, chosen, args.device, 1 if args.workers > 1 else 0) for s in seeds]
+    keys = {p: PERCEPTIONS[p][1] for p in chosen}
+    jobs = [(s, args.frames, chosen, args.device, args.threads or (1 if args.workers > 1 else 0), keys) for s in seeds]
     if args.workers > 1:  # one scene per process (torch single-threaded in each)
         import multiprocessing as mp
 
@@ -187,6 +238,18 @@ def main(argv=None) -> int:
         rows = [r[p] for r in per_scene]
         agg = {k: float(np.mean([r[k] for r in rows])) for k in ("perception_pixel_acc", "perception_miou")}
         for key in PERCEPTIONS[p][1]:
+            if key == "full":
+                agg[key] = {feat: {k: float(np.mean([r[key][feat][k] for r in rows]))
+                                   for k in ("miou", "macc", "miou_observed", "query_ms")} for feat in FULL_FEATURES}
+                for k in ("keyframes_per_s", "features_3d_ms_per_keyframe", "keyframe_ms", "field_3d_bytes"):
+                    agg[key][k] = float(np.mean([r[key][k] for r in rows]))
+                a = agg[key]
+                for feat in FULL_FEATURES:
+                    log(f"{p:<18} {'full/' + feat:>10} {100 * agg['perception_pixel_acc']:7.2f} "
+                        f"{100 * agg['perception_miou']:7.2f} {100 * a[feat]['miou']:7.2f} "
+                        f"{100 * a[feat]['miou_observed']:8.2f} {'':>8} {100 * a[feat]['macc']:6.2f} {'':>8} "
+                        f"{a[feat]['query_ms']:9.2f}")
+                continue
             agg[key] = {k: float(np.mean([r[key][k] for r in rows]))
                         for k in ("miou", "macc", "miou_observed", "coverage_observed", "semantic_bytes", "query_ms")}
             a = agg[key]
@@ -200,6 +263,13 @@ def main(argv=None) -> int:
             if "L6_feature" in agg:
                 agg["miou_gap_L6_feature_dense"] = agg["L6_feature"]["miou"] - agg["dense"]["miou"]
         summary[p] = agg
+        if "full" in agg:  # the figures the full-variant issue asks for, per perception
+            keys = {f"miou_full_{f}": agg["full"][f]["miou"] for f in FULL_FEATURES}
+            keys |= {f"macc_full_{f}": agg["full"][f]["macc"] for f in FULL_FEATURES}
+            keys["keyframes_per_s_full"] = agg["full"]["keyframes_per_s"]
+            agg.update(keys)
+            if p == "realistic":
+                summary.update(keys)
     summary["warnings"] = warnings
     for w in warnings:
         log(f"warning: {w}")

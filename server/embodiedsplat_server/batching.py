@@ -31,6 +31,7 @@ class QueryJob:
 
     emb: torch.Tensor
     k: int
+    features: str = "2d"                # "2d" | "3d" | "ensemble" (full-variant maps); batched only with its kind
     rows: np.ndarray | None = None      # [q, k'] int64 Gaussian indices, ranked (k' = min(k, M))
     vals: np.ndarray | None = None      # [q, k'] float32 scores
     xyz: np.ndarray | None = None       # [q, k', 3] float32 centres
@@ -65,9 +66,9 @@ class QueryBatcher:
             raise LookupError("the batcher's session is gone")
         return s
 
-    def run(self, emb: torch.Tensor, k: int) -> QueryJob:
+    def run(self, emb: torch.Tensor, k: int, features: str = "2d") -> QueryJob:
         """Score ``emb`` [q, D] with whatever else is pending; returns the filled job (check ``.error``)."""
-        job = QueryJob(emb, int(k))
+        job = QueryJob(emb, int(k), features)
         with self._mutex:
             self._queue.append(job)
             lead = not self._busy
@@ -80,7 +81,8 @@ class QueryBatcher:
         try:  # this thread leads; its job is at the head of the queue
             with self._mutex:
                 columns = 0
-                while self._queue and (not batch or columns + len(self._queue[0].emb) <= self.max_columns):
+                while self._queue and (not batch or (columns + len(self._queue[0].emb) <= self.max_columns
+                                                     and self._queue[0].features == batch[0].features)):
                     batch.append(self._queue.popleft())
                     columns += len(batch[-1].emb)
             self._score(batch)
@@ -126,7 +128,8 @@ class QueryBatcher:
         session = self.session
         with session.lock:  # only what needs a consistent map
             t1 = time.perf_counter()
-            res = session.mapper.top_k(emb, k, use_index=self.use_index)  # ranked [Q, k'] rows and centres
+            feats = {} if batch[0].features == "2d" else {"features": batch[0].features}
+            res = session.mapper.top_k(emb, k, use_index=self.use_index, **feats)  # ranked [Q, k'] rows and centres
         t2 = time.perf_counter()
         rows, vals, n_pos, xyz = (t.cpu().numpy() for t in (res.rows, res.scores, res.n_pos, res.xyz))
         t3 = time.perf_counter()

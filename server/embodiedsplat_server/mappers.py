@@ -123,10 +123,12 @@ class EngineMapperFactory:
         self.config = MapConfig.from_dict({**(config or {}), "device": device})
         self.perception = perception
 
-    def __call__(self) -> Mapper:
+    def __call__(self, variant: str | None = None) -> Mapper:
+        """A new map (``variant``: "fast" / "full" overrides the server's config for this session)."""
         from embodiedsplat import OnlineMapper
 
-        return OnlineMapper(self.config, perception=self.perception)
+        config = self.config if variant is None else self.config.replace(variant=variant)
+        return OnlineMapper(config, perception=self.perception)
 
     def from_state(self, state: dict) -> Mapper:
         from embodiedsplat import OnlineMapper
@@ -189,7 +191,7 @@ class NoopMapper:
 class NoopMapperFactory:
     perception = None
 
-    def __call__(self) -> NoopMapper:
+    def __call__(self, variant: str | None = None) -> NoopMapper:
         return NoopMapper()
 
     def from_state(self, state: dict) -> NoopMapper:

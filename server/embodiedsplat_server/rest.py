@@ -11,7 +11,7 @@ import threading
 import time
 import weakref
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import msgpack
 import torch
@@ -78,6 +78,8 @@ class CreateSession(BaseModel):
     model_config = ConfigDict(allow_inf_nan=False)
     session_id: str = Field("", description="optional id ([A-Za-z0-9_-]{1,64}, matched in full); generated when empty")
     name: str = Field("", description="free text, at most 256 characters, no control characters")
+    variant: Literal["fast", "full"] = Field("fast", description="EmbodiedSplat-fast (2D features) or the full "
+                                             "variant (adds 3D features: query / segment with features=3d|ensemble)")
 
 
 class QueryRequest(BaseModel):
@@ -87,6 +89,8 @@ class QueryRequest(BaseModel):
     embedding: list[float] | list[list[float]] | None = Field(None, description="[D] or [Q, D] raw query vector(s)")
     top_k: int = Field(10, ge=0, le=10_000)
     boxes: int = Field(3, ge=0, le=50, description="boxes of the best-matching regions per query")
+    features: Literal["2d", "3d", "ensemble"] = Field("2d", description="scores from the 2D field, the 3D features "
+                                                       "or their ensemble (3d / ensemble: full-variant sessions)")
 
     @model_validator(mode="after")
     def one_source(self):
@@ -131,6 +135,8 @@ class SegmentRequest(BaseModel):
     embeddings: list[list[float]] | None = Field(None, description="[C, D] class vectors instead of names "
                                                  "(at most --max-embedding-rows rows)")
     labels: bool = Field(False, description="also return per-Gaussian labels (-1 = none) and confidence")
+    features: Literal["2d", "3d", "ensemble"] = Field("2d", description="classify with the 2D field, the 3D features "
+                                                       "or their ensemble (3d / ensemble: full-variant sessions)")
 
     @model_validator(mode="after")
     def one_source(self):
@@ -229,7 +235,7 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
               responses=answers(SessionInfo, 400, 401, 409, 413, 422, 429, 503, status=201, description="Created"))
     def create_session(body: CreateSession, key: Key) -> dict:
         check_create(body.session_id, body.name)   # before anything exists: a bad name must not be stored
-        return manager.create(body.session_id, body.name, key).info()
+        return manager.create(body.session_id, body.name, key, variant=body.variant).info()
 
     def session_info(s: Session) -> dict:
         b = batchers.get(s)
@@ -269,6 +275,11 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
                 b = batchers[s] = QueryBatcher(s, use_index=settings.query_index)
             return b
 
+    def check_features(s: Session, features: str) -> None:
+        if features != "2d" and getattr(getattr(s.mapper, "config", None), "variant", "fast") != "full":
+            raise ServiceError("FAILED_PRECONDITION", 409, f"features={features!r} needs a session created with "
+                               "variant 'full'", "features")
+
     def embed(texts: list[str] | None, vectors, s: Session) -> torch.Tensor:
         return query_embeddings(texts, vectors, s, manager.perception)
 
@@ -299,7 +310,8 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
         single = emb.ndim == 1
         emb = emb[None] if single else emb
         # one scoring pass with the session's other pending queries; the rows each needs come back ranked
-        job = batcher_of(s).run(emb, max(body.top_k, BOX_MAX_POINTS if body.boxes > 0 else 0, 1))
+        check_features(s, body.features)
+        job = batcher_of(s).run(emb, max(body.top_k, BOX_MAX_POINTS if body.boxes > 0 else 0, 1), body.features)
         if job.error is not None:
             raise job.error
         t1 = time.perf_counter()
@@ -335,8 +347,10 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
         else:
             check_rows("embeddings", body.embeddings, settings)
         emb = embed(body.classes, body.embeddings, s)
+        check_features(s, body.features)
+        feats = {} if body.features == "2d" else {"features": body.features}
         with s.lock:
-            labels, conf = s.mapper.classify(emb.to(s.mapper.gaussians().means.device))
+            labels, conf = s.mapper.classify(emb.to(s.mapper.gaussians().means.device), **feats)
         labels = labels.cpu().to(torch.int64)
         C = emb.shape[0]
         counts = torch.bincount(labels[labels >= 0], minlength=C).tolist()

@@ -533,7 +533,8 @@ class SessionManager:
         return self.settings.max_message_bytes + 1024
 
     # -- lifecycle -----------------------------------------------------------------------------------
-    def create(self, sid: str = "", name: str = "", api_key: str | None = None) -> Session:
+    def create(self, sid: str = "", name: str = "", api_key: str | None = None, variant: str = "fast") -> Session:
+        """A new session; ``variant`` "full" gives it a full-variant map (the factory must take ``variant=``)."""
         if self.draining:
             raise ServiceError("UNAVAILABLE", 503, "server is draining")
         if sid:
@@ -562,7 +563,14 @@ class SessionManager:
             except OSError as exc:
                 shutil.rmtree(directory, ignore_errors=True)
                 raise ServiceError("UNAVAILABLE", 503, f"cannot create the session's files: {exc}") from None
-            session = Session(sid, name, owner, self.mapper_factory(), self, directory, log_)
+            try:
+                mapper = self.mapper_factory() if variant == "fast" else self.mapper_factory(variant=variant)
+            except Exception:
+                shutil.rmtree(directory, ignore_errors=True)
+                if log_ is not None:
+                    log_.close()
+                raise
+            session = Session(sid, name, owner, mapper, self, directory, log_)
             self.sessions[session.key] = session
         log.info("session %s created", sid)
         return session

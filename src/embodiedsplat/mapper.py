@@ -339,7 +339,7 @@ class OnlineMapper:
         return labels, conf
 
     # -- search (self-contained: reads only gaussians(), query(), revision, config.semantic_mode) --
-    def top_k(self, embeddings: torch.Tensor, k: int, *, boxes: int = 0, use_index: bool = True):
+    def top_k(self, embeddings: torch.Tensor, k: int, *, boxes: int = 0, use_index: bool = True, features: str = "2d"):
         """The ``k`` best-scoring Gaussians per query embedding, exact, with optional region boxes.
 
         The same answer as ranking every Gaussian's :meth:`query` score (score descending, then
@@ -357,6 +357,8 @@ class OnlineMapper:
             boxes: boxes of the best-matching regions per query (0 = none; see
                 :func:`embodiedsplat.search.boxes_of_points`).
             use_index: allow the entry index (the answer is the same without it).
+            features: "2d", or on the full variant "3d" / "ensemble": the scores of :meth:`query`
+                with those features, ranked by the same rule (no entry index: every row is scored).
 
         Returns:
             :class:`embodiedsplat.search.TopK` with ``rows`` [Q, k'] int64 Gaussian ids (k' =
@@ -389,6 +391,9 @@ class OnlineMapper:
         cache = getattr(self, "_search_cache", None)  # created here so that __init__ need not know
         if cache is None:
             cache = self._search_cache = SearchCache()
+        if self._features(features, "top_k") != "2d":
+            return search(self.gaussians(), embeddings, k, query=lambda e: self.query(e, features=features),
+                          boxes=boxes, use_index=False, dense=True)
         # a map without semantics has no codebook: search falls back to query(), which says so
         return search(self.gaussians(), embeddings, k, revision=self.revision, cache=cache, query=self.query,
                       boxes=boxes, use_index=use_index, dense=self.config.semantic_mode == "dense")
