@@ -55,6 +55,7 @@ CONFIGS = {"L2": dict(cache_length=2), "L4": dict(cache_length=4), "L6": dict(ca
            # the full variant (L = 6): 2D field + 3D feature field, classified three ways
            "full": dict(variant="full")}
 FULL_FEATURES = ("2d", "3d", "ensemble")
+TAUS = (0.5, 0.6, 0.7, 0.8, 0.9)
 
 # perception -> (how to build it, the configurations it runs)
 PERCEPTIONS = {
@@ -150,6 +151,11 @@ def run_full(mapper, gt, ids, names, emb, observed, map_s, st, log) -> dict:
         r = evaluate_map(mapper, gt, ids, names, None, class_embeddings=emb, observed=observed, features=feat)
         out[feat] = {"miou": r.scores.miou, "macc": r.scores.macc, "miou_observed": r.observed_scores.miou,
                      "coverage_observed": r.coverage_observed, "query_ms": query_ms_features(mapper, emb, feat)}
+    out["ensemble_by_tau"] = {}
+    for tau in TAUS:  # the ensemble's exponent, swept on the same map (the default is MapConfig's)
+        r = evaluate_map(mapper, gt, ids, names, None, class_embeddings=emb, observed=observed, features="ensemble",
+                         tau=tau)
+        out["ensemble_by_tau"][f"{tau:g}"] = {"miou": r.scores.miou, "macc": r.scores.macc}
     log(f"    {'full':>10}: mIoU 2d {100 * out['2d']['miou']:6.2f}  3d {100 * out['3d']['miou']:6.2f}  "
         f"ensemble {100 * out['ensemble']['miou']:6.2f}  |  mACC 2d {100 * out['2d']['macc']:6.2f}  "
         f"3d {100 * out['3d']['macc']:6.2f}  ensemble {100 * out['ensemble']['macc']:6.2f}  "
@@ -243,6 +249,10 @@ def main(argv=None) -> int:
                                    for k in ("miou", "macc", "miou_observed", "query_ms")} for feat in FULL_FEATURES}
                 for k in ("keyframes_per_s", "features_3d_ms_per_keyframe", "keyframe_ms", "field_3d_bytes"):
                     agg[key][k] = float(np.mean([r[key][k] for r in rows]))
+                agg[key]["ensemble_by_tau"] = {t: {k: float(np.mean([r[key]["ensemble_by_tau"][t][k] for r in rows]))
+                                                   for k in ("miou", "macc")} for t in rows[0][key]["ensemble_by_tau"]}
+                log(f"{p:<18} full ensemble mIoU by tau: " + "  ".join(
+                    f"{t}: {100 * v['miou']:.2f}" for t, v in agg[key]["ensemble_by_tau"].items()))
                 a = agg[key]
                 for feat in FULL_FEATURES:
                     log(f"{p:<18} {'full/' + feat:>10} {100 * agg['perception_pixel_acc']:7.2f} "

@@ -179,7 +179,7 @@ def run_train(args) -> dict:
     train_s = time.perf_counter() - t1
     spaces = sorted({s for s in spaces if s is not None})
     meta = {
-        "command": "embodiedsplat train " + " ".join(shlex.quote(a) for a in (args.argv or [])),
+        "command": "embodiedsplat " + " ".join(shlex.quote(a) for a in (args.argv or [])),
         "data": sources, "train_config": tc.__dict__, "record_stride": args.stride,
         "stage1_samples": sum(len(s.keyframes) for s in streams), "stage2_windows": len(windows),
         "wall_s": {"data": data_s, "train": train_s}, "torch_threads": torch.get_num_threads(),

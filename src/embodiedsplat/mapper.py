@@ -284,7 +284,7 @@ class OnlineMapper:
         if self.codebook.dim is None:
             raise EmbeddingSpaceError(f"{what}: the map has no semantic features yet (no frame carried perception)")
 
-    def query(self, text_embeddings: torch.Tensor, features: str = "2d") -> torch.Tensor:
+    def query(self, text_embeddings: torch.Tensor, features: str = "2d", tau: float | None = None) -> torch.Tensor:
         """Per-Gaussian cosine similarity with unit text embeddings [Q, D] (or [D]) -> [M, Q] (or [M]).
 
         ``features="2d"``: sparse mode: the codebook-based similarity (eq. 7-8); dense mode: the cosine
@@ -300,10 +300,17 @@ class OnlineMapper:
         if features == "3d":
             return s3
         s2 = self.field_2d.query(text_embeddings)
-        tau = self.config.ensemble_tau
+        tau = self._tau(tau)
         ens = tau * torch.maximum(s2, s3) + (1 - tau) * torch.minimum(s2, s3)
         none = self._no_2d()
         return torch.where(none if ens.ndim == 1 else none[:, None], s3, ens)
+
+    def _tau(self, tau: float | None) -> float:
+        if tau is None:
+            return self.config.ensemble_tau
+        if not (isinstance(tau, (int, float)) and 0.5 <= tau <= 1):
+            raise ConfigError("tau", f"got {tau!r}, expected a number in [0.5, 1]")
+        return float(tau)
 
     def _no_2d(self) -> torch.Tensor:
         """[M] bool: Gaussians without 2D semantics (no live sparse slot / zero dense feature)."""
@@ -313,12 +320,13 @@ class OnlineMapper:
         return f.features.abs().sum(1) == 0
 
     def classify(self, class_embeddings: torch.Tensor, return_probs: bool = False, temperature: float | None = None,
-                 features: str = "2d"):
+                 features: str = "2d", tau: float | None = None):
         """Class probabilities over C class prompts [C, D] (see :func:`semantics.classify`).
 
         ``features``: "2d" (P^2D), or on the full variant "3d" (P^3D = softmax(temperature * cos(t,
         D_sem(g_hat)))) or "ensemble" (P = max(P2D, P3D)^tau * min(P2D, P3D)^(1 - tau), Sec. 4.2;
-        Gaussians without 2D semantics take P^3D).
+        Gaussians without 2D semantics take P^3D). ``tau``: the ensemble's exponent (default
+        ``config.ensemble_tau``).
 
         Returns probs [M, C] if ``return_probs`` else (labels [M] int64 (-1 = no semantics), confidence [M]).
         """
@@ -330,7 +338,7 @@ class OnlineMapper:
         p3 = self.field_3d.classify(class_embeddings, temp, True)
         if features == "ensemble":
             p2 = self.field_2d.classify(class_embeddings, temp, True)
-            tau = self.config.ensemble_tau
+            tau = self._tau(tau)
             ens = torch.maximum(p2, p3).pow(tau) * torch.minimum(p2, p3).pow(1 - tau)
             p3 = torch.where(self._no_2d()[:, None], p3, ens)
         if return_probs:

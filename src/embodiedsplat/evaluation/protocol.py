@@ -56,7 +56,7 @@ def gt_indices(labels: np.ndarray, class_ids: list[int]) -> np.ndarray:
 def evaluate_map(
     mapper, gt: LabelledPointCloud, class_ids: list[int], class_names: list[str], encode_text,
     template: str = DEFAULT_TEMPLATE, cutoff: float = 3.0, class_embeddings: torch.Tensor | None = None,
-    observed: np.ndarray | None = None, features: str = "2d",
+    observed: np.ndarray | None = None, features: str = "2d", tau: float | None = None,
 ) -> EvalResult:
     """mIoU / mACC of ``mapper``'s Gaussians on the labelled points ``gt``.
 
@@ -72,6 +72,7 @@ def evaluate_map(
             (:class:`~embodiedsplat.evaluation.observed.ObservedPoints`); adds the scores on those
             points and their coverage, and a warning when it is below :data:`COVERAGE_WARNING`.
         features: what classifies the Gaussians: "2d", or on a full-variant map "3d" / "ensemble".
+        tau: the ensemble's exponent (None: the map's ``ensemble_tau``).
     """
     if len(class_ids) != len(class_names) or not class_ids:
         raise FrameError("classes", f"got {len(class_ids)} ids and {len(class_names)} names, expected equal > 0")
@@ -79,7 +80,7 @@ def evaluate_map(
     emb = class_embeddings if class_embeddings is not None else encode_text(prompts(class_names, template))
     t1 = time.perf_counter()
     g = mapper.gaussians()
-    kw = {} if features == "2d" else {"features": features}  # plain mappers (tests' fakes) take no features=
+    kw = {} if features == "2d" else {"features": features, "tau": tau}  # plain mappers (fakes) take no features=
     probs = mapper.classify(emb.to(g.means.device), return_probs=True, **kw)  # [M, C]
     if probs.is_cuda:
         torch.cuda.synchronize()
