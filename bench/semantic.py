@@ -55,7 +55,8 @@ CONFIGS = {"L2": dict(cache_length=2), "L4": dict(cache_length=4), "L6": dict(ca
            # the full variant (L = 6): 2D field + 3D feature field, classified three ways
            "full": dict(variant="full")}
 FULL_FEATURES = ("2d", "3d", "ensemble")
-TAUS = (0.5, 0.6, 0.7, 0.8, 0.9)
+TAUS: tuple[float, ...] = ()
+"""Extra ensemble exponents swept on the same full-variant map (``--taus``; none by default)."""
 
 # perception -> (how to build it, the configurations it runs)
 PERCEPTIONS = {
@@ -90,7 +91,7 @@ def make_perception(name: str, root: Path, device: str, holder: dict):
 
 
 def run_perception(name: str, root: Path, gt, observed: np.ndarray, device: str, holder: dict, log,
-                   keys: list[str] | None = None) -> dict:
+                   keys: list[str] | None = None, taus=()) -> dict:
     perception = make_perception(name, root, device, holder)
     ds = ScanNetDataset(root)
     ids, names = class_subset(19)
@@ -121,7 +122,7 @@ def run_perception(name: str, root: Path, gt, observed: np.ndarray, device: str,
         r = evaluate_map(mapper, gt, ids, names, None, class_embeddings=emb, observed=observed)
         st = mapper.stats()
         if key == "full":
-            res[key] = run_full(mapper, gt, ids, names, emb, observed, map_s, st, log)
+            res[key] = run_full(mapper, gt, ids, names, emb, observed, map_s, st, log, taus)
             continue
         mem = st["memory"]
         M, K, D = st["num_gaussians"], st["codebook_size"], st["feature_dim"]
@@ -140,7 +141,7 @@ def run_perception(name: str, root: Path, gt, observed: np.ndarray, device: str,
     return res
 
 
-def run_full(mapper, gt, ids, names, emb, observed, map_s, st, log) -> dict:
+def run_full(mapper, gt, ids, names, emb, observed, map_s, st, log, taus=()) -> dict:
     """The full variant's map classified with 2D, 3D and ensemble features; keyframes/s of its ingest."""
     out = {"num_gaussians": st["num_gaussians"], "keyframes": st["keyframes"],
            "keyframes_per_s": st["keyframes"] / map_s, "field_3d_bytes": st["memory"]["field_3d_bytes"],
@@ -152,7 +153,7 @@ def run_full(mapper, gt, ids, names, emb, observed, map_s, st, log) -> dict:
         out[feat] = {"miou": r.scores.miou, "macc": r.scores.macc, "miou_observed": r.observed_scores.miou,
                      "coverage_observed": r.coverage_observed, "query_ms": query_ms_features(mapper, emb, feat)}
     out["ensemble_by_tau"] = {}
-    for tau in TAUS:  # the ensemble's exponent, swept on the same map (the default is MapConfig's)
+    for tau in taus:  # the ensemble's exponent, swept on the same map (the default is MapConfig's)
         r = evaluate_map(mapper, gt, ids, names, None, class_embeddings=emb, observed=observed, features="ensemble",
                          tau=tau)
         out["ensemble_by_tau"][f"{tau:g}"] = {"miou": r.scores.miou, "macc": r.scores.macc}
@@ -163,7 +164,7 @@ def run_full(mapper, gt, ids, names, emb, observed, map_s, st, log) -> dict:
     return out
 
 
-def query_ms_features(mapper, text, features: str, reps: int = 2) -> float:
+def query_ms_features(mapper, text, features: str, reps: int = 1) -> float:
     mapper.query(text, features=features)
     t0 = time.perf_counter()
     for _ in range(reps):
@@ -173,7 +174,7 @@ def query_ms_features(mapper, text, features: str, reps: int = 2) -> float:
 
 def run_scene(job) -> dict:
     """Generate one scene (seed) into a temporary folder and run every chosen perception on it."""
-    s, frames, chosen, device, threads, keys = job
+    s, frames, chosen, device, threads, keys, taus = job
     if threads:
         torch.set_num_threads(threads)
 
@@ -192,7 +193,7 @@ def run_scene(job) -> dict:
             f"observed by some frame {100 * obs.mask.mean():.1f}%")
         row = {"seed": s, "observed_fraction": float(obs.mask.mean())}
         for p in chosen:
-            row[p] = run_perception(p, g.root, gt, obs.mask, device, holder, log, keys[p])
+            row[p] = run_perception(p, g.root, gt, obs.mask, device, holder, log, keys[p], taus)
     return row
 
 
@@ -209,6 +210,7 @@ def main(argv=None) -> int:
                     "of each perception), e.g. L6,full")
     ap.add_argument("--threads", type=int, default=0, help="torch threads per process (0: torch's default; 1 is "
                     "fastest on a shared machine)")
+    ap.add_argument("--taus", default=None, help="comma-separated extra ensemble exponents to sweep on the full map")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     if args.configs:
@@ -228,7 +230,9 @@ def main(argv=None) -> int:
 
     seeds = list(range(args.seed, args.seed + args.scenes))
     keys = {p: PERCEPTIONS[p][1] for p in chosen}
-    jobs = [(s, args.frames, chosen, args.device, args.threads or (1 if args.workers > 1 else 0), keys) for s in seeds]
+    taus = tuple(float(t) for t in args.taus.split(",") if t.strip()) if args.taus else TAUS
+    jobs = [(s, args.frames, chosen, args.device, args.threads or (1 if args.workers > 1 else 0), keys, taus)
+            for s in seeds]
     if args.workers > 1:  # one scene per process (torch single-threaded in each)
         import multiprocessing as mp
 
@@ -251,7 +255,8 @@ def main(argv=None) -> int:
                     agg[key][k] = float(np.mean([r[key][k] for r in rows]))
                 agg[key]["ensemble_by_tau"] = {t: {k: float(np.mean([r[key]["ensemble_by_tau"][t][k] for r in rows]))
                                                    for k in ("miou", "macc")} for t in rows[0][key]["ensemble_by_tau"]}
-                log(f"{p:<18} full ensemble mIoU by tau: " + "  ".join(
+                if agg[key]["ensemble_by_tau"]:
+                    log(f"{p:<18} full ensemble mIoU by tau: " + "  ".join(
                     f"{t}: {100 * v['miou']:.2f}" for t, v in agg[key]["ensemble_by_tau"].items()))
                 a = agg[key]
                 for feat in FULL_FEATURES:

@@ -97,6 +97,9 @@ class Geometry3DModel(nn.Module):
         self.gru = nn.GRUCell(spec.out_dim, spec.out_dim)
         self.decoder = nn.Sequential(nn.Linear(spec.out_dim, spec.decoder_hidden), nn.ReLU(),
                                      nn.Linear(spec.decoder_hidden, spec.text_dim))
+        # the mean unit 2D feature of the training data: D_sem predicts the offset from it (the text
+        # space is anisotropic: in MiniLM the mean alone has cosine ~0.77 with a typical target)
+        self.register_buffer("target_mean", torch.zeros(spec.text_dim))
 
     def local_features(self, means: torch.Tensor, raw: torch.Tensor, entry: torch.Tensor, codebook: torch.Tensor,
                        memory: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
@@ -140,8 +143,15 @@ class Geometry3DModel(nn.Module):
         return self.gru(local.float(), global_.float())
 
     def decode(self, feats: torch.Tensor) -> torch.Tensor:
-        """D_sem: [M, out_dim] -> [M, text_dim] float32 (not normalised)."""
-        return self.decoder(feats.float())
+        """D_sem: [M, out_dim] -> [M, text_dim] float32: ``mu + rho * unit(MLP(feats))``.
+
+        ``mu`` = ``target_mean``, ``rho = sqrt(1 - |mu|^2)``: a unit target t has ``|t - mu|`` ~ rho,
+        so the MLP only chooses the direction of the offset from the mean (what the centred training
+        loss fits) and the result has a target's geometry (norm ~1, cosine ~|mu| with the mean).
+        """
+        mu = self.target_mean
+        rho = (1.0 - (mu * mu).sum()).clamp_min(0.0).sqrt()
+        return mu + rho * torch.nn.functional.normalize(self.decoder(feats.float()), dim=1)
 
 
 def save_checkpoint(model: Geometry3DModel, path: str | Path, spaces: list[str], meta: dict | None = None) -> None:

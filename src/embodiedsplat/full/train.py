@@ -123,11 +123,28 @@ def replay(model: Geometry3DModel, stream: RecordedStream, keyframes: list[Keyfr
 
 
 def cosine_loss(model: Geometry3DModel, G: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
-    """Mean of 1 - cos(s_g, D_sem(g_hat_g)) over rows with a target."""
+    """Mean of 1 - cos(s_g - mu, D_sem(g_hat_g) - mu) over rows with a target, mu = ``model.target_mean``.
+
+    The paper's loss is 1 - cos(s_g, D_sem(g_hat_g)); centring both sides on the training mean
+    (a fixed vector) keeps its minimiser (D_sem(g_hat) = s) but removes the shared component that
+    dominates an anisotropic text space: uncentred, predicting the mean already scores ~0.23 here and
+    short CPU training stopped there (3D mIoU 14 on the benchmark); centred, the mean scores 1.
+    """
     has = targets.abs().sum(1) > 0
     if not bool(has.any()):
         return G.sum() * 0.0
-    return (1.0 - F.cosine_similarity(model.decode(G[has]), targets[has], dim=1)).mean()
+    mu = model.target_mean
+    t = F.normalize(targets[has], dim=1) - mu
+    return (1.0 - F.cosine_similarity(model.decode(G[has]) - mu, t, dim=1)).mean()
+
+
+def target_mean(streams: list[RecordedStream]) -> torch.Tensor:
+    """Mean of the unit fused 2D targets of ``streams`` (every Gaussian with a target counts once)."""
+    rows = [F.normalize(s.targets[s.targets.abs().sum(1) > 0], dim=1) for s in streams]
+    rows = [r for r in rows if r.shape[0]]
+    if not rows:
+        return torch.zeros(streams[0].targets.shape[1] if streams else 0)
+    return torch.cat(rows).mean(0)
 
 
 @dataclass
@@ -169,6 +186,8 @@ def train(streams: list[RecordedStream], config: TrainConfig, windows: list[Reco
     torch.manual_seed(config.seed)
     gen = torch.Generator().manual_seed(config.seed)
     model = Geometry3DModel(ModelSpec.from_dict(config.spec))
+    if streams:
+        model.target_mean.copy_(target_mean(streams))
     model.train()
     curve: dict = {"stage1": [], "stage2": []}
     singles = [(s, k) for s in streams for k in s.keyframes]
