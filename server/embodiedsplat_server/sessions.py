@@ -641,7 +641,10 @@ class SessionManager:
         return self.settings.max_message_bytes + 1024
 
     # -- lifecycle -----------------------------------------------------------------------------------
-    def create(self, sid: str = "", name: str = "", api_key: str | None = None, depth_source: str = "") -> Session:
+    def create(self, sid: str = "", name: str = "", api_key: str | None = None, depth_source: str = "",
+               variant: str = "fast") -> Session:
+        """A new session; ``depth_source`` ("" = the server's default) and ``variant`` ("full" gives it a
+        full-variant map; the factory must take ``variant=``) are kept in its session file."""
         if self.draining:
             raise ServiceError("UNAVAILABLE", 503, "server is draining")
         if sid:
@@ -665,12 +668,20 @@ class SessionManager:
             try:
                 directory.mkdir(parents=True)
                 _write_json(directory / SESSION_FILE, {"session_id": sid, "name": name, "owner": owner,
-                                                       "created": time.time(), "depth_source": depth_source})
+                                                       "created": time.time(), "depth_source": depth_source,
+                                                       "variant": variant})
                 log_ = self._open_log(directory, -1)
             except OSError as exc:
                 shutil.rmtree(directory, ignore_errors=True)
                 raise ServiceError("UNAVAILABLE", 503, f"cannot create the session's files: {exc}") from None
-            session = Session(sid, name, owner, self._new_mapper(depth_source), self, directory, log_)
+            try:
+                mapper = self._new_mapper(depth_source, variant)
+            except Exception:
+                shutil.rmtree(directory, ignore_errors=True)
+                if log_ is not None:
+                    log_.close()
+                raise
+            session = Session(sid, name, owner, mapper, self, directory, log_)
             self.sessions[session.key] = session
         log.info("session %s created", sid)
         return session
@@ -680,9 +691,11 @@ class SessionManager:
         included) and those unloaded while idle, which come back on their next request."""
         loaded = sum(s.owner == owner for s in self.sessions.values())
         return loaded + sum(split_key(k)[0] == owner for k in self.evicted if k not in self.sessions)
-    def _new_mapper(self, depth_source: str = "") -> Mapper:
-        """A new map; a session's ``depth_source`` option goes to factories that take it ("" = the default)."""
-        return self.mapper_factory(depth_source) if depth_source else self.mapper_factory()
+    def _new_mapper(self, depth_source: str = "", variant: str = "fast") -> Mapper:
+        """A new map; a session's ``depth_source`` ("" = the default) and ``variant`` ("fast" = the
+        default) options go to factories that take them."""
+        kwargs = {} if variant == "fast" else {"variant": variant}
+        return self.mapper_factory(depth_source, **kwargs) if depth_source else self.mapper_factory(**kwargs)
 
     def get(self, sid: str, api_key: str | None = None) -> Session:
         key = namespaced(key_owner(api_key), sid)
@@ -889,7 +902,7 @@ class SessionManager:
             report["snapshot"] = path.name
             break
         if mapper is None:   # the session's own depth source (CreateSession option), as when it was created
-            mapper = self._new_mapper(info["depth_source"])
+            mapper = self._new_mapper(info["depth_source"], info["variant"])
         counters.last_seq = base
         last = base
         if self.decode_record is not None:
@@ -1012,7 +1025,7 @@ def _write_json(path: Path, value: dict) -> None:
 
 def _read_session_file(path: Path, sid: str) -> dict:
     """The session's name / owner / created, validated (defaults when the file is missing)."""
-    out = {"name": "", "owner": "", "created": time.time(), "depth_source": ""}
+    out = {"name": "", "owner": "", "created": time.time(), "depth_source": "", "variant": "fast"}
     try:
         raw = json.loads(path.read_text()) if path.stat().st_size < 65536 else None
     except (OSError, ValueError):
@@ -1028,4 +1041,6 @@ def _read_session_file(path: Path, sid: str) -> dict:
         out["created"] = float(raw["created"])
     if isinstance(raw.get("depth_source"), str) and len(raw["depth_source"]) <= 64:
         out["depth_source"] = raw["depth_source"]
+    if raw.get("variant") in ("fast", "full"):
+        out["variant"] = raw["variant"]
     return out

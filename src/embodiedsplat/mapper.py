@@ -17,12 +17,15 @@ from . import floaters, memory, semantics
 from .backends import resolve_backend
 from .config import RETIRED_SETTINGS, MapConfig
 from .depth import AUTO, DepthSource, create_depth_source
-from .errors import EmbeddingSpaceError, FrameError, StateError
+from .errors import ConfigError, EmbeddingSpaceError, FrameError, SparseFieldError, StateError
 from .fields import SparseField, make_fields
 from .frame import Frame, Intrinsics, check_pose
 from .fusion import fuse_pairs, pair_with_map
 from .gaussians import GaussianStore, any_valid_depth, local_gaussians
 from .keyframes import KeyframeSelector
+
+FEATURES = ("2d", "3d", "ensemble")
+"""What :meth:`OnlineMapper.query` / ``classify`` score with (``features=``)."""
 
 STATE_VERSION = 1
 """Layout of :meth:`OnlineMapper.state_dict`. Version 1 states saved before the backend became a
@@ -74,6 +77,7 @@ class GaussianView:
     sem_w: torch.Tensor  # [M, L-1] float (uint8 summing to 255 per Gaussian in a quantised map)
     codebook: torch.Tensor  # [K, D]
     features: torch.Tensor | None = None  # [M, D] float32 (dense mode only)
+    features_3d: torch.Tensor | None = None  # [M, D^s] float16 stored 3D features (full variant only)
 
     def __len__(self) -> int:
         return int(self.means.shape[0])
@@ -128,6 +132,23 @@ class OnlineMapper:
     def sparse(self) -> SparseField:
         """The sparse coefficient field (every map has it)."""
         return self.fields[0]
+
+    @property
+    def field_2d(self):
+        """The field that answers ``features="2d"`` (sparse, or dense in dense mode)."""
+        return self.fields[-2] if self.config.variant == "full" else self.fields[-1]
+
+    @property
+    def field_3d(self):
+        """The 3D feature field (full variant) or None."""
+        return self.fields[-1] if self.config.variant == "full" else None
+
+    def _features(self, features: str, what: str) -> str:
+        if features not in FEATURES:
+            raise ConfigError("features", f"got {features!r}, expected one of {', '.join(FEATURES)}")
+        if features != "2d" and self.field_3d is None:
+            raise ConfigError("features", f"{what} with features={features!r} needs MapConfig(variant='full')")
+        return features
 
     # ------------------------------------------------------------------ ingest
     @property
@@ -202,6 +223,9 @@ class OnlineMapper:
                 raise FrameError(
                     "embedding_space", f"got {space!r}, the map's codebook is in {self.codebook.space!r}"
                 )
+            for f in self.fields:
+                if hasattr(f, "check_frame"):  # e.g. the full variant's checkpoint must fit the features
+                    f.check_frame(frame)
 
     def add_frame(self, frame: Frame) -> FrameReport:
         """Integrate one frame. Raises :class:`FrameError` (map unchanged) on bad input."""
@@ -264,6 +288,13 @@ class OnlineMapper:
 
         li, gi = pair_with_map(self.store["means"], frame.pose, frame.intrinsics, local, self.config, self.backend)
         t = lap("pairing", t)
+        prepared = False
+        for f in self.fields:
+            if hasattr(f, "prepare"):  # the full variant's networks, on the previous map (memory) and the keyframe
+                f.prepare(local, entry, li, gi, self.store["means"], frame.pose)
+                prepared = True
+        if prepared:
+            t = lap("features_3d", t)
         if li.numel():
             # the fields fuse with the confidences before eq. 2b changes them (Algorithm 1)
             # (index_select: the [P] gathers at half the cost of advanced indexing on CPU)
@@ -370,29 +401,69 @@ class OnlineMapper:
             raise EmbeddingSpaceError(f"{what}: the map has no semantic features yet (no frame carried perception)")
 
     def query(self, text_embeddings: torch.Tensor, out: torch.Tensor | None = None,
-              smooth: bool | None = None) -> torch.Tensor:
+              smooth: bool | None = None, features: str = "2d", tau: float | None = None) -> torch.Tensor:
         """Per-Gaussian cosine similarity with unit text embeddings [Q, D] (or [D]) -> [M, Q] (or [M]).
 
-        Sparse mode: the codebook-based similarity (eq. 7-8); dense mode: the cosine with each
-        Gaussian's fused feature (eq. 3). Gaussians without semantics score 0. ``out``: an optional
-        float32 tensor of the result's shape on the map's device, written and returned (a caller
-        that queries often reuses it instead of a fresh [M, Q] allocation; SparseFieldError if
-        its shape or dtype is wrong). ``smooth`` (None: ``config.smoothing == "superpoints"``): scores
-        averaged over superpoints (:meth:`regions`).
+        ``features="2d"``: sparse mode: the codebook-based similarity (eq. 7-8); dense mode: the cosine
+        with each Gaussian's fused feature (eq. 3); Gaussians without semantics score 0. Full variant
+        only: ``"3d"``: the cosine with D_sem(g_hat); ``"ensemble"``: tau * max + (1 - tau) * min of the
+        two cosines (``config.ensemble_tau``; the 3D cosine where a Gaussian has no 2D semantics).
+        ``out``: an optional float32 tensor of the result's shape on the map's device, written and
+        returned (a caller that queries often reuses it instead of a fresh [M, Q] allocation;
+        SparseFieldError if its shape or dtype is wrong). ``smooth`` (None: ``config.smoothing ==
+        "superpoints"``): scores averaged over superpoints (:meth:`regions`).
         """
         self._require_semantics("query")
-        if out is None:  # a field written before ``out`` existed takes the text only
-            scores = self.fields[-1].query(text_embeddings)
+        features = self._features(features, "query")
+        if features == "2d":
+            if out is None:  # a field written before ``out`` existed takes the text only
+                scores = self.field_2d.query(text_embeddings)
+            else:
+                scores = self.field_2d.query(text_embeddings, out=out)
         else:
-            scores = self.fields[-1].query(text_embeddings, out=out)
+            scores = self._query_3d(text_embeddings, features, tau)
+            if out is not None:
+                if not isinstance(out, torch.Tensor) or out.shape != scores.shape or out.dtype != torch.float32:
+                    got = (tuple(out.shape), out.dtype) if isinstance(out, torch.Tensor) else type(out).__name__
+                    raise SparseFieldError("out", f"got {got}, expected {tuple(scores.shape)} float32")
+                scores = out.copy_(scores)
         if not self._smooth(smooth):
             return scores
         smoothed = self._smoothed(scores)
         return smoothed if out is None else out.copy_(smoothed)
 
+    def _query_3d(self, text_embeddings: torch.Tensor, features: str, tau: float | None) -> torch.Tensor:
+        s3 = self.field_3d.query(text_embeddings)
+        if features == "3d":
+            return s3
+        s2 = self.field_2d.query(text_embeddings)
+        tau = self._tau(tau)
+        ens = tau * torch.maximum(s2, s3) + (1 - tau) * torch.minimum(s2, s3)
+        none = self._no_2d()
+        return torch.where(none if ens.ndim == 1 else none[:, None], s3, ens)
+
+    def _tau(self, tau: float | None) -> float:
+        if tau is None:
+            return self.config.ensemble_tau
+        if not (isinstance(tau, (int, float)) and 0.5 <= tau <= 1):
+            raise ConfigError("tau", f"got {tau!r}, expected a number in [0.5, 1]")
+        return float(tau)
+
+    def _no_2d(self) -> torch.Tensor:
+        """[M] bool: Gaussians without 2D semantics (no live sparse slot / zero dense feature)."""
+        f = self.field_2d
+        if isinstance(f, SparseField):
+            return ~(f.sem_w > 0).any(1)
+        return f.features.abs().sum(1) == 0
+
     def classify(self, class_embeddings: torch.Tensor, return_probs: bool = False, temperature: float | None = None,
-                 smooth: bool | None = None):
+                 smooth: bool | None = None, features: str = "2d", tau: float | None = None):
         """Class probabilities over C class prompts [C, D] (see :func:`semantics.classify`).
+
+        ``features``: "2d" (P^2D), or on the full variant "3d" (P^3D = softmax(temperature * cos(t,
+        D_sem(g_hat)))) or "ensemble" (P = max(P2D, P3D)^tau * min(P2D, P3D)^(1 - tau), Sec. 4.2;
+        Gaussians without 2D semantics take P^3D). ``tau``: the ensemble's exponent (default
+        ``config.ensemble_tau``).
 
         Returns probs [M, C] if ``return_probs`` else (labels [M] int64 (-1 = no semantics), confidence [M]).
         ``smooth`` (None: ``config.smoothing == "superpoints"``): the probabilities of each Gaussian are
@@ -400,15 +471,32 @@ class OnlineMapper:
         Gaussians without semantics stay -1.
         """
         self._require_semantics("classify")
+        features = self._features(features, "classify")
         temp = self.config.classify_temperature if temperature is None else float(temperature)
-        if not self._smooth(smooth):
-            return self.fields[-1].classify(class_embeddings, temp, return_probs)
-        probs = self._smoothed(self.fields[-1].classify(class_embeddings, temp, True))
+        smooth = self._smooth(smooth)
+        if features == "2d" and not smooth:
+            return self.field_2d.classify(class_embeddings, temp, return_probs)
+        probs = self._class_probs(class_embeddings, temp, features, tau)
+        if smooth:
+            probs = self._smoothed(probs)
         if return_probs:
             return probs
         conf, labels = probs.max(1)
         live = probs.sum(1) > 0
         return torch.where(live, labels, -1), conf
+
+    def _class_probs(self, class_embeddings: torch.Tensor, temp: float, features: str,
+                     tau: float | None) -> torch.Tensor:
+        """[M, C] class probabilities of ``features`` ("2d", "3d" or "ensemble")."""
+        if features == "2d":
+            return self.field_2d.classify(class_embeddings, temp, True)
+        p3 = self.field_3d.classify(class_embeddings, temp, True)
+        if features == "ensemble":
+            p2 = self.field_2d.classify(class_embeddings, temp, True)
+            tau = self._tau(tau)
+            ens = torch.maximum(p2, p3).pow(tau) * torch.minimum(p2, p3).pow(1 - tau)
+            p3 = torch.where(self._no_2d()[:, None], p3, ens)
+        return p3
 
     def regions(self) -> torch.Tensor:
         """Superpoint id [M] int64 per Gaussian (:func:`embodiedsplat.regions.superpoints` over the
@@ -438,7 +526,7 @@ class OnlineMapper:
         return torch.where(live if out.ndim == 1 else live[:, None], out, values.float())
 
     # -- search (self-contained: reads only gaussians(), query(), revision, config.semantic_mode) --
-    def top_k(self, embeddings: torch.Tensor, k: int, *, boxes: int = 0, use_index: bool = True):
+    def top_k(self, embeddings: torch.Tensor, k: int, *, boxes: int = 0, use_index: bool = True, features: str = "2d"):
         """The ``k`` best-scoring Gaussians per query embedding, exact, with optional region boxes.
 
         The same answer as ranking every Gaussian's :meth:`query` score (score descending, then
@@ -456,6 +544,8 @@ class OnlineMapper:
             boxes: boxes of the best-matching regions per query (0 = none; see
                 :func:`embodiedsplat.search.boxes_of_points`).
             use_index: allow the entry index (the answer is the same without it).
+            features: "2d", or on the full variant "3d" / "ensemble": the scores of :meth:`query`
+                with those features, ranked by the same rule (no entry index: every row is scored).
 
         Returns:
             :class:`embodiedsplat.search.TopK` with ``rows`` [Q, k'] int64 Gaussian ids (k' =
@@ -488,6 +578,9 @@ class OnlineMapper:
         cache = getattr(self, "_search_cache", None)  # created here so that __init__ need not know
         if cache is None:
             cache = self._search_cache = SearchCache()
+        if self._features(features, "top_k") != "2d":
+            return search(self.gaussians(), embeddings, k, query=lambda e: self.query(e, features=features),
+                          boxes=boxes, use_index=False, dense=True)
         # a map without semantics has no codebook: search falls back to query(), which says so
         return search(self.gaussians(), embeddings, k, revision=self.revision, cache=cache, query=self.query,
                       boxes=boxes, use_index=use_index, dense=self.config.semantic_mode == "dense")
@@ -519,9 +612,13 @@ class OnlineMapper:
         mem = memory.memory_report(
             M, self.config.cache_length, sparse.sem_idx.dtype, sparse.sem_w.dtype, K, self.codebook.dim or 0,
             self.codebook.dtype, geometry_bytes=self.store.nbytes(),
-            feature_field_bytes=sum(f.nbytes() for f in self.fields[1:]),
+            feature_field_bytes=sum(f.nbytes() for f in self.fields[1:] if f is not self.field_3d),
             scale_bytes=None if sparse.sem_scale is None else sparse.sem_scale.numel() * sparse.sem_scale.element_size(),
         )
+        if self.field_3d is not None:  # the full variant's [M, 64] float16 3D features
+            mem["field_3d_bytes"] = self.field_3d.nbytes()
+            mem["semantic_bytes"] += mem["field_3d_bytes"]
+            mem["compression_ratio"] = mem["dense_equivalent_bytes"] / mem["semantic_bytes"] if mem["dense_equivalent_bytes"] else 0.0
         return {
             "frames_received": self.frames_received,
             "keyframes": self.num_keyframes,
@@ -531,6 +628,7 @@ class OnlineMapper:
             "feature_dim": self.codebook.dim,
             "embedding_space": self.codebook.space,
             "semantic_mode": self.config.semantic_mode,
+            "variant": self.config.variant,
             "memory": mem,
             # mean milliseconds per stage: "keyframe.<stage>" over keyframes, "skipped.<stage>" over skipped frames
             "mean_ms": {
