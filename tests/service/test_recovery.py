@@ -20,8 +20,16 @@ def frames(tmp_path_factory):
 
 
 def _crash_copy(src, dst):
-    """What a kill -9 right now leaves on disk (every acknowledged record is written)."""
-    shutil.copytree(src, dst)
+    """What a kill -9 right now leaves on disk (every acknowledged record is written). A file the server
+    deletes while it is copied (a log segment pruned after a snapshot) is left out, as a crash at that
+    moment would leave it either whole or gone."""
+    def copy_unless_gone(a, b):
+        try:
+            return shutil.copy2(a, b)
+        except FileNotFoundError:
+            return b
+
+    shutil.copytree(src, dst, copy_function=copy_unless_gone)
     return dst
 
 
