@@ -14,7 +14,7 @@ import pytest
 
 schemathesis = pytest.importorskip("schemathesis")
 
-from embodiedsplat_client import Client  # noqa: E402
+from embodiedsplat_client import Client, pb  # noqa: E402
 from embodiedsplat_server.app import ServiceThread  # noqa: E402
 from hypothesis import HealthCheck, Phase, given, seed  # noqa: E402
 from hypothesis.errors import Unsatisfiable  # noqa: E402
@@ -108,7 +108,13 @@ def test_stateful_create_stream_query_export_delete(fuzz_server):
                 sid = response.json()["session_id"]
                 created.append(sid)
                 acks = client.session(sid).stream([small_frame(0), small_frame(1, feature=1)]).acks
-                assert acks[0].num_gaussians > 0, acks
+                if isinstance(case.body, dict) and case.body.get("variant") == "full":
+                    # the full variant's shipped 3D weights take the default 384-d space, not these 8-d
+                    # features: every frame is refused, naming the field, and the session goes on
+                    assert all(a.status == pb.FrameAck.STATUS_REJECTED and a.field == "perception.embedding_space"
+                               for a in acks), acks
+                else:
+                    assert acks[0].num_gaussians > 0, acks
 
         def validate_response(self, response, case, additional_checks=None, **kwargs):
             case.validate_response(response, checks=CHECKS)
