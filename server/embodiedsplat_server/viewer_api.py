@@ -7,6 +7,14 @@
   Gaussian, in the order of the ``.splat`` records of the same map, ``round(255 * (s - lo) / (hi - lo))``
   with ``lo`` / ``hi`` = min / max of the scores in ``X-Score-Min`` / ``X-Score-Max``, and the
   ``X-Map-Revision`` of the map scored: the page applies the scores only to the splats of that revision.
+  ``?order=store``: in the map's own order instead (that of ``.../splat/updates``).
+- ``GET /v1/sessions/{id}/splat/updates?since=REV``: what the live page reads. The same 32-byte records
+  in the map's own (store) order, so a Gaussian keeps its position between revisions; with ``since`` =
+  a revision this server sent recently, only the records that are new or changed since (``X-Update:
+  delta``: ``uint32 n``, ``n`` uint32 record indices ascending, ``n`` records; the map now holds
+  ``X-Num-Gaussians`` records, the page drops those past it), else the whole map (``X-Update: full``).
+- ``GET /v1/sessions/{id}/keyframes``: the keyframe cameras (pose, intrinsics, image size), the last
+  one being the stream's current keyframe.
 
 The page itself is a static bundle built from ``web/viewer/`` (npm + esbuild) and shipped in
 ``viewer_static/``; ``build-info.json`` there records a hash of the sources it was built from
@@ -15,13 +23,16 @@ The page itself is a static bundle built from ``web/viewer/`` (npm + esbuild) an
 
 # No ``from __future__ import annotations``: FastAPI reads these annotations at runtime.
 
+import threading
+import weakref
 import zlib
+from collections import OrderedDict
 from pathlib import Path
 from typing import Annotated
 
 import numpy as np
 import torch
-from fastapi import Depends, FastAPI, Header
+from fastapi import Depends, FastAPI, Header, Query
 from fastapi.responses import RedirectResponse, Response
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field, model_validator
@@ -37,6 +48,9 @@ from .sessions import ServiceError, Session
 STATIC_DIR = Path(__file__).with_name("viewer_static")
 OCTETS = "application/octet-stream"
 MAX_TEXT = 1000  # characters of one query text
+MAX_KEYFRAMES = 1000  # cameras listed by .../keyframes (the most recent ones)
+KEPT_REVISIONS = 2  # store-order maps kept per session to answer ``since`` (32 bytes per Gaussian each)
+DELTA_MAX_FRACTION = 0.5  # a delta bigger than this share of the full map is sent as the full map
 
 
 class ScoresRequest(BaseModel):
@@ -66,6 +80,53 @@ def quantise_scores(scores: np.ndarray) -> tuple[np.ndarray, float, float]:
     if hi <= lo:
         return np.zeros(s.shape, np.uint8), lo, hi
     return np.clip(np.rint(255.0 * (s - lo) / (hi - lo)), 0, 255).astype(np.uint8), lo, hi
+
+
+def store_order_records(view) -> np.ndarray:
+    """[M] ``SPLAT_DTYPE`` records in the map's own order (record i = Gaussian i), for deltas by index."""
+    records = gaussians_to_splat_records(view)
+    a = view_arrays(view)
+    out = np.empty_like(records)
+    out[splat_order(a["opacities"], a["scales"])] = records
+    return out
+
+
+def changed_records(old: np.ndarray, new: np.ndarray) -> np.ndarray:
+    """[K] uint32 ascending indices of ``new`` records that differ from ``old`` byte for byte, or are past
+    its end (``old`` / ``new``: [M0] / [M] ``SPLAT_DTYPE``)."""
+    n = min(len(old), len(new))
+    a = old[:n].view(np.uint64).reshape(n, 4)
+    b = new[:n].view(np.uint64).reshape(n, 4)
+    diff = np.nonzero((a != b).any(axis=1))[0]
+    return np.concatenate([diff, np.arange(n, len(new))]).astype(np.uint32)
+
+
+def delta_body(new: np.ndarray, idx: np.ndarray) -> bytes:
+    """``uint32 len(idx)``, the indices (uint32 LE), their records."""
+    return (np.array([len(idx)], "<u4").tobytes() + idx.astype("<u4").tobytes() + new[idx].tobytes())
+
+
+class RecentMaps:
+    """The last few store-order maps sent per session, by revision (sessions are weak keys: a deleted
+    session's maps go with it)."""
+
+    def __init__(self, keep: int = KEPT_REVISIONS):
+        self.keep = keep
+        self.lock = threading.Lock()
+        self.by_session: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+    def get(self, session, revision: str | None) -> np.ndarray | None:
+        with self.lock:
+            maps = self.by_session.get(session)
+            return None if maps is None or revision is None else maps.get(revision)
+
+    def put(self, session, revision: str, records: np.ndarray) -> None:
+        with self.lock:
+            maps = self.by_session.setdefault(session, OrderedDict())
+            maps[revision] = records
+            maps.move_to_end(revision)
+            while len(maps) > self.keep:
+                maps.popitem(last=False)
 
 
 def add_viewer(app: FastAPI, manager) -> None:
@@ -100,20 +161,58 @@ def add_viewer(app: FastAPI, manager) -> None:
                         headers={"X-Map-Revision": revision, "X-Num-Gaussians": str(len(records)),
                                  "Cache-Control": "no-store"})
 
+    recent = RecentMaps()
+
+    @app.get("/v1/sessions/{sid}/splat/updates", tags=["viewer"], response_class=Response,
+             responses=answers(None, 401, 404, 409, 422, 429, 503, content={OCTETS: BINARY},
+                               description="the map's records in store order, or those changed since a revision"))
+    def splat_updates(sid: str, key: Key,
+                      since: Annotated[str | None, Query(max_length=64, description="the page's revision")] = None
+                      ) -> Response:
+        s = map_session(sid, key)
+        with s.lock:
+            records = store_order_records(s.mapper.gaussians())
+            revision = map_revision(s, records)
+        old = recent.get(s, since)
+        recent.put(s, revision, records)
+        headers = {"X-Map-Revision": revision, "X-Num-Gaussians": str(len(records)), "Cache-Control": "no-store"}
+        if old is not None:
+            idx = changed_records(old, records)
+            if len(idx) * 36 <= DELTA_MAX_FRACTION * 32 * len(records):
+                return Response(delta_body(records, idx), media_type=OCTETS,
+                                headers=headers | {"X-Update": "delta", "X-Base-Revision": since})
+        return Response(records.tobytes(), media_type=OCTETS, headers=headers | {"X-Update": "full"})
+
+    @app.get("/v1/sessions/{sid}/keyframes", tags=["viewer"],
+             responses=answers(None, 401, 404, 409, 422, 429, 503))
+    def keyframes(sid: str, key: Key) -> dict:
+        s = map_session(sid, key)
+        with s.lock:
+            views = list(getattr(s.mapper, "views", []))
+            total = len(views)
+            cams = [camera_of(v) for v in views[-MAX_KEYFRAMES:]]
+        return {"session_id": sid, "num_keyframes": total, "keyframes": cams}
+
     @app.post("/v1/sessions/{sid}/scores", tags=["viewer"], response_class=Response,
               responses=answers(None, 400, 401, 404, 409, 413, 422, 429, 503, content={OCTETS: BINARY},
-                                description="uint8 per Gaussian, .splat order"))
-    def scores(sid: str, body: ScoresRequest, key: Key) -> Response:
+                                description="uint8 per Gaussian, .splat order (or store order)"))
+    def scores(sid: str, body: ScoresRequest, key: Key,
+               order: Annotated[str, Query(pattern="^(splat|store)$", description="splat (default) or store")] = "splat"
+               ) -> Response:
         s = map_session(sid, key)
         emb = query_vector(body, s, manager)
         with s.lock:
             g = s.mapper.gaussians()
-            records = gaussians_to_splat_records(g)
-            revision = map_revision(s, records)
-            a = view_arrays(g)
-            order = splat_order(a["opacities"], a["scales"])  # the records' order
             values = s.mapper.query(emb.to(g.means.device)).reshape(-1).detach().cpu().double().numpy()  # [M]
-        q, lo, hi = quantise_scores(values[order])
+            if order == "store":
+                records = store_order_records(g)
+                perm = np.arange(len(values))
+            else:
+                records = gaussians_to_splat_records(g)
+                a = view_arrays(g)
+                perm = splat_order(a["opacities"], a["scales"])  # the records' order
+            revision = map_revision(s, records)
+        q, lo, hi = quantise_scores(values[perm])
         return Response(q.tobytes(), media_type=OCTETS,
                         headers={"X-Map-Revision": revision, "X-Num-Gaussians": str(len(q)),
                                  "X-Score-Min": f"{lo:.6g}", "X-Score-Max": f"{hi:.6g}", "Cache-Control": "no-store"})
@@ -124,6 +223,16 @@ def add_viewer(app: FastAPI, manager) -> None:
 
     if (STATIC_DIR / "index.html").is_file():
         app.mount("/viewer/", StaticFiles(directory=STATIC_DIR, html=True), name="viewer")
+
+
+def camera_of(view) -> dict:
+    """A keyframe's camera as JSON: ``pose`` [4][4] camera-to-world (OpenCV axes), pinhole intrinsics and
+    image size of its (strided) depth grid: the same field of view as the frame's."""
+    h, w = view.depth.shape
+    K = view.intrinsics
+    pose = np.nan_to_num(view.pose.detach().cpu().double().numpy(), nan=0.0, posinf=0.0, neginf=0.0)
+    return {"pose": [[round(float(v), 6) for v in row] for row in pose],
+            "fx": float(K.fx), "fy": float(K.fy), "cx": float(K.cx), "cy": float(K.cy), "width": int(w), "height": int(h)}
 
 
 def query_vector(body: ScoresRequest, s: Session, manager) -> torch.Tensor:
@@ -137,4 +246,5 @@ def query_vector(body: ScoresRequest, s: Session, manager) -> torch.Tensor:
     return emb
 
 
-__all__ = ["STATIC_DIR", "ScoresRequest", "add_viewer", "map_revision", "quantise_scores", "query_vector"]
+__all__ = ["STATIC_DIR", "RecentMaps", "ScoresRequest", "add_viewer", "camera_of", "changed_records", "delta_body",
+           "map_revision", "quantise_scores", "query_vector", "store_order_records"]

@@ -134,3 +134,72 @@ def test_shipped_bundle_is_current():
     assert mod.check_hash() == []
     html = (STATIC_DIR / "index.html").read_text()
     assert "http://" not in html and "https://" not in html  # nothing from a CDN: the page works offline
+
+
+def apply_delta(records: np.ndarray, body: bytes, m: int) -> np.ndarray:
+    """A page's map after an ``X-Update: delta`` body (the format of docs/service.md), in Python."""
+    n = int(np.frombuffer(body[:4], "<u4")[0])
+    idx = np.frombuffer(body[4:4 + 4 * n], "<u4").astype(np.int64)
+    rec = np.frombuffer(body[4 + 4 * n:], SPLAT_DTYPE)
+    assert len(rec) == n and (np.diff(idx) > 0).all() and (idx < m).all()
+    out = np.zeros(m, SPLAT_DTYPE)
+    keep = min(m, len(records))
+    out[:keep] = records[:keep]
+    out[idx] = rec
+    return out
+
+
+def test_updates_send_only_what_changed_since_the_pages_revision(client, server, redkitchen_dir):
+    s = client.create_session(name="viewer-delta")
+    base = f"{server.http_url}/v1/sessions/{s.id}"
+    # one 7-Scenes frame every 38: each a keyframe; a keyframe fuses into ~40k Gaussians it overlaps and adds
+    # ~30k: a delta is smaller than the full map once the map holds a few keyframes
+    for start in range(0, 190, 38):
+        assert not s.stream(with_perception(iter_dataset(redkitchen_dir, start=start, limit=1)), total=1).rejected
+    first = httpx.get(f"{base}/splat/updates")
+    assert first.status_code == 200 and first.headers["x-update"] == "full"
+    page = np.frombuffer(first.content, SPLAT_DTYPE)
+    # store order: the same records as .splat (importance order), as a multiset
+    splat = np.frombuffer(httpx.get(f"{base}/splat").content, SPLAT_DTYPE)
+    assert sorted(page.tobytes()[i:i + 32] for i in range(0, 32 * len(page), 32)) == \
+        sorted(splat.tobytes()[i:i + 32] for i in range(0, 32 * len(splat), 32))
+    rev = first.headers["x-map-revision"]
+    same = httpx.get(f"{base}/splat/updates", params={"since": rev})
+    assert same.headers["x-update"] == "delta" and same.content == b"\0\0\0\0"  # nothing changed
+    assert not s.stream(with_perception(iter_dataset(redkitchen_dir, start=190, limit=1)), total=1).rejected
+    delta = httpx.get(f"{base}/splat/updates", params={"since": rev})
+    assert delta.headers["x-update"] == "delta" and delta.headers["x-base-revision"] == rev
+    m = int(delta.headers["x-num-gaussians"])
+    full = httpx.get(f"{base}/splat/updates")
+    assert full.headers["x-update"] == "full" and full.headers["x-map-revision"] == delta.headers["x-map-revision"]
+    assert m != len(page)
+    assert apply_delta(page, delta.content, m).tobytes() == full.content  # the page's map == the server's
+    assert 0 < len(delta.content) < 0.5 * len(full.content), (len(delta.content), len(full.content))
+    # a revision the server no longer keeps (or never sent): the full map
+    assert httpx.get(f"{base}/splat/updates", params={"since": "1-00000000"}).headers["x-update"] == "full"
+    # the scores in the same (store) order and revision
+    q = np.random.default_rng(1).normal(size=D)
+    sc = httpx.post(f"{base}/scores", params={"order": "store"}, json={"embedding": q.tolist()})
+    assert sc.status_code == 200 and sc.headers["x-map-revision"] == full.headers["x-map-revision"]
+    mapper = server.manager.get(s.id).mapper
+    ref = mapper.query(torch.tensor(q / np.linalg.norm(q), dtype=torch.float32)).double().numpy()
+    lo, hi = float(sc.headers["x-score-min"]), float(sc.headers["x-score-max"])
+    got = np.frombuffer(sc.content, np.uint8)
+    assert np.abs(got - 255 * (ref - lo) / (hi - lo)).max() <= 0.51 + 1e-3  # record i = Gaussian i
+    assert httpx.post(f"{base}/scores", params={"order": "x"}, json={"embedding": q.tolist()}).status_code == 422
+
+
+def test_keyframes_are_the_cameras_of_the_stream(client, server, redkitchen_dir):
+    s = client.create_session(name="viewer-cams")
+    frames = list(with_perception(iter_dataset(redkitchen_dir, limit=40)))
+    result = s.stream(frames, total=40)
+    keys = [f for f, a in zip(frames, result.acks, strict=True) if a.keyframe]
+    r = httpx.get(f"{server.http_url}/v1/sessions/{s.id}/keyframes")
+    assert r.status_code == 200, r.text
+    cams = r.json()["keyframes"]
+    assert r.json()["num_keyframes"] == len(cams) == len(keys) >= 2
+    for cam, f in zip(cams, keys, strict=True):
+        np.testing.assert_allclose(np.array(cam["pose"]), np.array(f.pose, dtype=np.float64).reshape(4, 4),
+                                   atol=1e-5)
+        # the strided grid keeps the frame's field of view
+        assert cam["fy"] / cam["height"] == pytest.approx(f.intrinsics.fy / 480, rel=0.02)  # 7-Scenes: 640 x 480

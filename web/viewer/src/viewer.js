@@ -1,26 +1,36 @@
 // The /viewer page of embodiedsplat-server: the session list, one session's map as Gaussian splats
 // (Spark on three.js), live while frames stream in, recoloured by a text query's per-Gaussian scores.
 //
-// Server routes used (docs/service.md): GET /v1/sessions, GET /v1/sessions/{id}/splat (.splat records,
-// X-Map-Revision), POST /v1/sessions/{id}/scores (uint8 per Gaussian in the records' order, same
-// X-Map-Revision), POST /v1/sessions/{id}/query (top Gaussians and region boxes).
+// Server routes used (docs/service.md): GET /v1/sessions, GET /v1/sessions/{id}/splat/updates?since=REV
+// (.splat records in the map's own order: the whole map, or only those new / changed since the page's
+// revision), POST /v1/sessions/{id}/scores?order=store (uint8 per Gaussian, same order and X-Map-Revision),
+// POST /v1/sessions/{id}/query (region boxes), POST /v1/sessions/{id}/segment (class list mode),
+// GET /v1/sessions/{id}/keyframes (camera frustums, "last keyframe" view).
 
 import * as THREE from "three";
 import { OrbitControls } from "three/addons/controls/OrbitControls.js";
-import { PackedSplats, SparkRenderer, SplatFileType, SplatMesh } from "@sparkjsdev/spark";
+import { PackedSplats, SparkRenderer, SplatFileType, SplatMesh, setPackedSplat, utils as sparkUtils } from "@sparkjsdev/spark";
 
 const KEY_STORE = "embodiedsplat.apiKey";
 const POLL_MS = 1000;
 const RECORD = 32; // bytes per .splat record
 const BOX_COLOURS = [0xff4d4d, 0xffc24d, 0x4dff88, 0x4dc3ff, 0xc44dff];
+// class list mode: one colour per class (Tableau-like, distinct on the dark background), grey = unlabelled
+const CLASS_COLOURS = [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
+  [140, 86, 75], [227, 119, 194], [188, 189, 34], [23, 190, 207], [255, 187, 120], [152, 223, 138],
+  [255, 152, 150], [197, 176, 213], [196, 156, 148], [247, 182, 210], [219, 219, 141], [158, 218, 229]];
+const UNLABELLED = [90, 90, 90];
+const MAX_CLASSES = 64;
 
 const $ = (id) => document.getElementById(id);
 const state = {
   sessions: [],
   sid: null,
-  loaded: null, // {sid, revision, frames, count, mesh, packed, bytes (the .splat records), bounds}
+  loaded: null, // {sid, revision, frames, count, mesh, packed, bytes (.splat records, store order), bounds}
   loading: false,
-  query: null, // {body, scores: {revision, q, lo, hi}, answer}
+  query: null, // {body, scores: {revision, q, lo, hi}, answer, threshold} or {classes, labels, revision}
+  lastUpdate: null, // {kind: "full" | "delta", bytes (of the response), changed, crc_ok}
+  keyframes: [], // cameras from .../keyframes
   timings: {}, // of the last map load (ms), read by tests and bench/viewer_load.py
   loads: 0,
   errors: [],
@@ -157,39 +167,121 @@ function fitView() {
   controls.update();
 }
 
+// CRC-32 (IEEE, as Python's zlib.crc32): the server's revision ends with the CRC of its records, so after a
+// delta the page checks that its patched records are byte for byte the server's map
+const CRC_TABLE = (() => {
+  const t = new Uint32Array(256);
+  for (let n = 0; n < 256; n++) {
+    let c = n;
+    for (let k = 0; k < 8; k++) c = c & 1 ? 0xedb88320 ^ (c >>> 1) : c >>> 1;
+    t[n] = c >>> 0;
+  }
+  return t;
+})();
+function crc32(bytes) {
+  let c = 0xffffffff;
+  for (let i = 0; i < bytes.length; i++) c = CRC_TABLE[(c ^ bytes[i]) & 0xff] ^ (c >>> 8);
+  return ((c ^ 0xffffffff) >>> 0).toString(16).padStart(8, "0");
+}
+
+// Spark's packed splats (4 uint32 per splat) of .splat records: what Spark's own .splat reader stores
+function encodeRecords(packed, bytes, indices) {
+  const f32 = new Float32Array(bytes.buffer, bytes.byteOffset, bytes.length / 4);
+  const q = (v) => (v - 128) / 128;
+  for (const i of indices) {
+    const f = i * 8, o = i * RECORD;
+    setPackedSplat(packed, i, f32[f], f32[f + 1], f32[f + 2], f32[f + 3], f32[f + 4], f32[f + 5],
+      q(bytes[o + 29]), q(bytes[o + 30]), q(bytes[o + 31]), q(bytes[o + 28]), bytes[o + 27] / 255,
+      bytes[o + 24] / 255, bytes[o + 25] / 255, bytes[o + 26] / 255);
+  }
+}
+
+function packedCapacity(count) {
+  return sparkUtils.computeMaxSplats(Math.max(1, count));
+}
+
+async function meshOf(packedArray, count) {
+  const packed = new PackedSplats({ packedArray, numSplats: count });
+  await packed.initialized;
+  const mesh = new SplatMesh({ packedSplats: packed });
+  await mesh.initialized;
+  return { packed, mesh };
+}
+
+// A delta (docs/service.md): uint32 n, n uint32 record indices ascending, n records; the map holds `count`.
+function applyDelta(old, body, count) {
+  const n = new DataView(body.buffer, body.byteOffset, 4).getUint32(0, true);
+  if (body.length !== 4 + 36 * n) throw new Error(`a delta of ${body.length} bytes for ${n} records`);
+  const idx = new Uint32Array(body.buffer.slice(body.byteOffset + 4, body.byteOffset + 4 + 4 * n));
+  const recs = body.subarray(4 + 4 * n);
+  const bytes = new Uint8Array(count * RECORD);
+  bytes.set(old.bytes.subarray(0, Math.min(old.bytes.length, bytes.length)));
+  for (let k = 0; k < n; k++) {
+    if (idx[k] >= count) throw new Error(`a delta record index ${idx[k]} past the map's ${count}`);
+    bytes.set(recs.subarray(k * RECORD, (k + 1) * RECORD), idx[k] * RECORD);
+  }
+  // the old splats as Spark holds them, grown; the changed ones re-encoded
+  const words = new Uint32Array(packedCapacity(count) * 4);
+  const prev = old.packed && old.packed.packedArray;
+  if (prev) words.set(prev.subarray(0, Math.min(prev.length, count * 4, words.length)));
+  encodeRecords(words, bytes, idx);
+  return { bytes, words, changed: n };
+}
+
 async function loadMap(sid) {
   if (state.loading) return;
   state.loading = true;
   try {
     const t0 = performance.now();
-    const r = await api(`/v1/sessions/${encodeURIComponent(sid)}/splat`, { raw: true });
+    const base = state.loaded && state.loaded.sid === sid && state.loaded.revision ? state.loaded : null;
+    const since = base ? `?since=${encodeURIComponent(base.revision)}` : "";
+    const r = await api(`/v1/sessions/${encodeURIComponent(sid)}/splat/updates${since}`, { raw: true });
     const revision = r.headers.get("X-Map-Revision");
-    const bytes = new Uint8Array(await r.arrayBuffer());
+    const kind = r.headers.get("X-Update");
+    const count = Number(r.headers.get("X-Num-Gaussians"));
+    const body = new Uint8Array(await r.arrayBuffer());
     const t1 = performance.now();
     if (sid !== state.sid) return;
-    const count = Math.floor(bytes.length / RECORD);
-    let mesh = null, packed = null, b = state.loaded && state.loaded.bounds;
-    if (count > 0) {
-      packed = new PackedSplats({ fileBytes: bytes, fileType: SplatFileType.SPLAT });
-      await packed.initialized;
-      mesh = new SplatMesh({ packedSplats: packed });
-      await mesh.initialized;
-      if (!b) b = bounds(new Float32Array(bytes.buffer, 0, count * 8), count);
+    let bytes, mesh = null, packed = null, changed = count, crcOk = null;
+    if (kind === "delta" && base && r.headers.get("X-Base-Revision") === base.revision) {
+      const d = applyDelta(base, body, count);
+      bytes = d.bytes;
+      changed = d.changed;
+      crcOk = crc32(bytes) === revision.split("-").pop();
+      if (!crcOk) { // never expected: fall back to the whole map
+        state.errors.push(`delta to ${revision} did not reproduce the map: reloading it whole`);
+        state.loaded.revision = null;
+        state.stale = true;
+        return;
+      }
+      if (count > 0) ({ packed, mesh } = await meshOf(d.words, count));
+    } else {
+      bytes = body;
+      if (count > 0) {
+        packed = new PackedSplats({ fileBytes: bytes, fileType: SplatFileType.SPLAT });
+        await packed.initialized;
+        mesh = new SplatMesh({ packedSplats: packed });
+        await mesh.initialized;
+      }
     }
+    let b = state.loaded && state.loaded.sid === sid ? state.loaded.bounds : null;
+    if (!b && count > 0) b = bounds(new Float32Array(bytes.buffer, bytes.byteOffset, count * 8), count);
     const t2 = performance.now();
     if (sid !== state.sid) { if (mesh) mesh.dispose(); return; }
     const old = state.loaded;
-    state.loaded = { sid, revision, count, mesh, packed, bytes, bounds: b, shown: null };
+    state.loaded = { sid, revision, count, mesh, packed, bytes, bounds: b, shown: null, frames: old ? old.frames : 0 };
     if (mesh) showMesh(state.loaded, mesh);
     dropMap(old);
     invalidate();
     if (b && !state.fitted) { fitView(); state.fitted = true; } // the first non-empty map of the session
     state.loads += 1;
-    state.timings = { fetch_ms: t1 - t0, build_ms: t2 - t1, total_ms: t2 - t0, count, bytes: bytes.length };
+    state.lastUpdate = { kind: bytes === body ? "full" : "delta", bytes: body.length, changed, crc_ok: crcOk };
+    state.timings = { fetch_ms: t1 - t0, build_ms: t2 - t1, total_ms: t2 - t0, count, bytes: body.length };
     $("view-hint").hidden = count > 0;
     $("view-hint").textContent = count > 0 ? "" : "the map is empty: stream frames into this session";
-    if (state.query) await refreshScores();
+    if (state.query) await refreshColours();
     setStatus();
+    loadKeyframes(sid);
   } catch (e) {
     if (!(e instanceof ApiError && e.status === 401)) {
       state.errors.push(String(e));
@@ -204,8 +296,10 @@ function setStatus() {
   const l = state.loaded;
   if (!l) return;
   const t = state.timings;
+  const u = state.lastUpdate;
   $("status").textContent = `${l.count.toLocaleString()} Gaussians · revision ${l.revision} · ` +
-    `loaded in ${t.total_ms.toFixed(0)} ms (fetch ${t.fetch_ms.toFixed(0)}, build ${t.build_ms.toFixed(0)})`;
+    `${u.kind === "delta" ? `update of ${u.changed.toLocaleString()}` : "map"} (${(u.bytes / 2 ** 20).toFixed(1)} MiB) ` +
+    `in ${t.total_ms.toFixed(0)} ms (fetch ${t.fetch_ms.toFixed(0)}, build ${t.build_ms.toFixed(0)})`;
 }
 
 // ---------------------------------------------------------------- colours
@@ -225,26 +319,54 @@ function turbo(x) {
 // 0.05..0.9 of Turbo: both ends of the full map are near black, which hides low and top scores alike
 const TURBO = Array.from({ length: 256 }, (_, i) => turbo(0.05 + 0.85 * (i / 255)));
 
+// The colour of each splat under the current query (null: the map's own colours). Scores: Turbo over
+// [threshold, hi] for the Gaussians scoring at least the threshold (over [lo, hi] when there is none), the
+// others grey (their own brightness, dimmed): with a threshold an absent class lights nothing up.
+function queryColours(l) {
+  const q = state.query;
+  if (!q || q.revision !== l.revision) return null;
+  const out = new Uint8Array(l.count * 3);
+  if (q.labels) {
+    for (let i = 0; i < l.count; i++) {
+      const c = q.labels[i] < 0 ? UNLABELLED : CLASS_COLOURS[q.labels[i] % CLASS_COLOURS.length];
+      out.set(c, 3 * i);
+    }
+    return out;
+  }
+  const s = q.scores;
+  if (!s || s.q.length !== l.count) return null;
+  const t = q.threshold;
+  // the threshold as a quantised score: q >= qt <=> score >= threshold (within the 8-bit step)
+  const span = s.hi - s.lo;
+  const qt = t === null ? 0 : span > 0 ? Math.ceil((255 * (t - s.lo)) / span - 1e-9) : (s.lo >= t ? 0 : 256);
+  for (let i = 0; i < l.count; i++) {
+    const v = s.q[i];
+    if (v >= qt && qt <= 255) {
+      const x = qt >= 255 ? 255 : Math.round((255 * (v - qt)) / (255 - qt));
+      out.set(TURBO[x], 3 * i);
+    } else {
+      const o = i * RECORD + 24;
+      const g = Math.round(0.35 * (0.3 * l.bytes[o] + 0.59 * l.bytes[o + 1] + 0.11 * l.bytes[o + 2]));
+      out[3 * i] = out[3 * i + 1] = out[3 * i + 2] = g;
+    }
+  }
+  return out;
+}
+
 async function applyColours() {
-  // Recolour = a new mesh built like a map load, from a copy of the map's .splat records with their
-  // r, g, b bytes replaced (alpha kept); the map's own mesh stays in l.mesh for "Clear".
+  // Recolour = a new mesh from a copy of the map's packed splats with their r, g, b bytes replaced (alpha,
+  // shape kept); the map's own mesh stays in l.mesh for "Clear".
   const l = state.loaded;
   if (!l || !l.mesh) return;
-  const s = state.query && state.query.scores;
-  if (s && s.revision === l.revision && s.q.length === l.count) {
-    const bytes = l.bytes.slice();
+  const q = state.query;
+  const colours = queryColours(l);
+  if (colours) {
+    const words = l.packed.packedArray.slice();
     for (let i = 0; i < l.count; i++) {
-      const c = TURBO[s.q[i]];
-      const o = i * RECORD + 24;
-      bytes[o] = c[0];
-      bytes[o + 1] = c[1];
-      bytes[o + 2] = c[2];
+      words[4 * i] = (words[4 * i] & 0xff000000) | colours[3 * i] | (colours[3 * i + 1] << 8) | (colours[3 * i + 2] << 16);
     }
-    const packed = new PackedSplats({ fileBytes: bytes, fileType: SplatFileType.SPLAT });
-    await packed.initialized;
-    const mesh = new SplatMesh({ packedSplats: packed });
-    await mesh.initialized;
-    if (state.loaded !== l || state.query === null || state.query.scores !== s) { mesh.dispose(); return; } // superseded
+    const { mesh } = await meshOf(words, l.count);
+    if (state.loaded !== l || state.query !== q) { mesh.packedSplats.dispose(); mesh.dispose(); return; } // superseded
     showMesh(l, mesh);
     state.coloured = l.revision;
   } else {
@@ -272,21 +394,49 @@ function dropMap(l) {
   if (l.mesh) l.mesh.dispose();
 }
 
-async function refreshScores() {
+async function refreshColours() {
   const q = state.query;
   const l = state.loaded;
   if (!q || !l || !l.count) return;
-  const r = await api(`/v1/sessions/${encodeURIComponent(l.sid)}/scores`, { method: "POST", json: q.body, raw: true });
-  const revision = r.headers.get("X-Map-Revision");
-  q.scores = { revision, q: new Uint8Array(await r.arrayBuffer()),
-    lo: Number(r.headers.get("X-Score-Min")), hi: Number(r.headers.get("X-Score-Max")) };
+  const path = `/v1/sessions/${encodeURIComponent(l.sid)}`;
+  let revision;
+  if (q.classes) {
+    const out = await api(`${path}/segment`, { method: "POST", json: { ...q.classBody, labels: true } });
+    if (state.query !== q) return;
+    q.labels = Int32Array.from(out.labels);
+    q.counts = out.counts;
+    // segment answers in the map's order; its Gaussian count tells whether it is the map the page has
+    revision = out.num_gaussians === l.count && q.labels.length === l.count ? l.revision : null;
+    drawLegend(q);
+  } else {
+    const r = await api(`${path}/scores?order=store`, { method: "POST", json: q.body, raw: true });
+    if (state.query !== q) return;
+    revision = r.headers.get("X-Map-Revision");
+    q.scores = { revision, q: new Uint8Array(await r.arrayBuffer()),
+      lo: Number(r.headers.get("X-Score-Min")), hi: Number(r.headers.get("X-Score-Max")) };
+  }
   if (revision !== l.revision) {
-    // the map changed between the two requests: the next poll reloads it, then scores again
+    // the map changed between the two requests: the next poll updates it, then colours again
     state.stale = true;
     return;
   }
+  q.revision = revision;
   state.stale = false;
   await applyColours();
+}
+
+function drawLegend(q) {
+  const list = $("legend");
+  list.textContent = "";
+  if (!q || !q.classes) return;
+  q.classes.forEach((name, i) => {
+    const li = document.createElement("li");
+    const sw = document.createElement("span");
+    sw.className = "swatch";
+    sw.style.background = `rgb(${CLASS_COLOURS[i % CLASS_COLOURS.length].join(",")})`;
+    li.append(sw, `${name} · ${(q.counts[name] || 0).toLocaleString()} Gaussians`);
+    list.append(li);
+  });
 }
 
 function drawBoxes(answer) {
@@ -328,6 +478,13 @@ function label(text, colour, at) {
   return s;
 }
 
+function readThreshold() {
+  const v = $("query-threshold").value.trim();
+  if (!v) return null;
+  const t = Number(v);
+  return Number.isFinite(t) ? t : null;
+}
+
 async function runQuery(text) {
   if (!state.sid) { showMsg("query-msg", "select a session first"); return; }
   let body;
@@ -347,22 +504,165 @@ async function runQuery(text) {
   }
   try {
     const answer = await api(`/v1/sessions/${encodeURIComponent(state.sid)}/query`, { method: "POST", json: { ...body, top_k: 5, boxes: 5 } });
-    state.query = { body, answer: answer.queries[0], scores: null };
+    state.query = { body, answer: answer.queries[0], scores: null, threshold: readThreshold() };
+    drawLegend(null);
     drawBoxes(state.query.answer);
-    await refreshScores();
+    await refreshColours();
     const s = state.query.scores;
-    showMsg("query-msg", `max score ${state.query.answer.max_score.toFixed(3)}; colours: Turbo over ${s.lo.toFixed(3)}..${s.hi.toFixed(3)}`, true);
+    const th = state.query.threshold;
+    showMsg("query-msg", `max score ${state.query.answer.max_score.toFixed(3)}; colours: Turbo over ` +
+      (th === null ? `${s.lo.toFixed(3)}..${s.hi.toFixed(3)}` : `${th}..${s.hi.toFixed(3)}, grey below ${th}`), true);
   } catch (e) {
     if (!(e instanceof ApiError && e.status === 401)) showMsg("query-msg", `query failed: ${e.message}`);
+  }
+}
+
+// Class list mode: classes as texts ("chair, table") or a JSON list of vectors ([[..], [..]]); each Gaussian
+// coloured by its `segment` label, with a legend.
+async function runClasses(text) {
+  if (!state.sid) { showMsg("query-msg", "select a session first"); return; }
+  const t = text.trim();
+  if (!t) return;
+  let classBody, classes;
+  if (t.startsWith("[")) {
+    try {
+      const v = JSON.parse(t);
+      if (!Array.isArray(v) || !v.length || !v.every((r) => Array.isArray(r) && r.every((x) => typeof x === "number"))) {
+        throw new Error("not a list of lists of numbers");
+      }
+      classBody = { embeddings: v.slice(0, MAX_CLASSES) };
+      classes = classBody.embeddings.map((_, i) => String(i));
+    } catch (e) {
+      showMsg("query-msg", `class vectors must be a JSON list of lists of numbers: ${e.message}`);
+      return;
+    }
+  } else {
+    classes = t.split(",").map((x) => x.trim()).filter((x) => x).slice(0, MAX_CLASSES);
+    classBody = { classes };
+  }
+  state.query = { classes, classBody, labels: null, counts: {} };
+  drawBoxes(null);
+  try {
+    await refreshColours();
+    showMsg("query-msg", `${classes.length} classes: colours by segment label (grey: unlabelled)`, true);
+  } catch (e) {
+    if (!(e instanceof ApiError && e.status === 401)) showMsg("query-msg", `segment failed: ${e.message}`);
   }
 }
 
 function clearQuery() {
   state.query = null;
   drawBoxes(null);
+  drawLegend(null);
   showMsg("query-msg", null);
   applyColours();
 }
+
+// ---------------------------------------------------------------- cameras
+// Poses are camera-to-world in OpenCV axes (x right, y down, z forward); a three.js camera looks along -z
+// with y up: its world matrix is the pose times diag(1, -1, -1).
+const CV_TO_GL = new THREE.Matrix4().makeScale(1, -1, -1);
+
+function poseMatrix(pose) {
+  // pose: [4][4] rows or 16 numbers row-major
+  const flat = Array.isArray(pose[0]) ? pose.flat() : pose;
+  if (flat.length !== 16 || !flat.every(Number.isFinite)) throw new Error("a pose is 16 finite numbers (4 x 4, row-major)");
+  return new THREE.Matrix4().fromArray(flat).transpose(); // fromArray reads column-major
+}
+
+// The view from a camera pose: the page's camera at that pose, vertical field of view `fovY` degrees (or
+// of the pinhole fy over an image of `height` rows); orbiting continues about a point ahead of it.
+function setCamera(pose, { fovY = null, fy = null, height = null, distance = null } = {}) {
+  const m = poseMatrix(pose).multiply(CV_TO_GL);
+  const pos = new THREE.Vector3(), quat = new THREE.Quaternion(), scl = new THREE.Vector3();
+  m.decompose(pos, quat, scl);
+  camera.position.copy(pos);
+  camera.quaternion.copy(quat);
+  camera.up.set(0, 1, 0).applyQuaternion(quat); // the camera's own up: orbit and lookAt keep its roll
+  controls._quat.setFromUnitVectors(camera.up, new THREE.Vector3(0, 1, 0)); // OrbitControls caches it
+  controls._quatInverse.copy(controls._quat).invert();
+  if (fovY === null && fy && height) fovY = (2 * Math.atan(height / 2 / fy) * 180) / Math.PI;
+  if (fovY !== null) camera.fov = fovY;
+  const b = state.loaded && state.loaded.bounds;
+  const r = b ? Math.hypot(b.hi[0] - b.lo[0], b.hi[1] - b.lo[1], b.hi[2] - b.lo[2]) / 2 : 1;
+  const ahead = distance || Math.max(0.5, 0.5 * r);
+  camera.near = Math.max(0.005, r / 500);
+  camera.far = Math.max(50, r * 50);
+  camera.updateProjectionMatrix();
+  controls.target.copy(new THREE.Vector3(0, 0, -ahead).applyQuaternion(quat).add(pos));
+  camera.updateMatrixWorld();
+  invalidate();
+}
+
+const frustums = new THREE.Group();
+scene.add(frustums);
+
+function frustumLines(cam, colour, size) {
+  // the image rectangle at depth `size` and the lines to the centre, in the camera's own frame
+  const { fx, fy, cx, cy, width, height } = cam;
+  const c = [[0, 0], [width, 0], [width, height], [0, height]].map(([u, v]) =>
+    new THREE.Vector3(((u - cx) / fx) * size, ((v - cy) / fy) * size, size));
+  const o = new THREE.Vector3();
+  const pts = [o, c[0], o, c[1], o, c[2], o, c[3], c[0], c[1], c[1], c[2], c[2], c[3], c[3], c[0]];
+  const g = new THREE.BufferGeometry().setFromPoints(pts);
+  const line = new THREE.LineSegments(g, new THREE.LineBasicMaterial({ color: colour, depthTest: true }));
+  line.matrixAutoUpdate = false;
+  line.matrix.copy(poseMatrix(cam.pose));
+  return line;
+}
+
+function drawFrustums() {
+  for (const c of [...frustums.children]) { frustums.remove(c); c.geometry.dispose(); c.material.dispose(); }
+  frustums.visible = $("show-cameras").checked;
+  const cams = state.keyframes;
+  const b = state.loaded && state.loaded.bounds;
+  const size = b ? Math.max(0.05, 0.03 * Math.hypot(b.hi[0] - b.lo[0], b.hi[1] - b.lo[1], b.hi[2] - b.lo[2])) : 0.1;
+  cams.forEach((cam, i) => {
+    const last = i === cams.length - 1; // the stream's current keyframe
+    frustums.add(frustumLines(cam, last ? 0xffe14d : 0x6a8cff, last ? 1.6 * size : size));
+  });
+  invalidate();
+}
+
+async function loadKeyframes(sid) {
+  try {
+    const out = await api(`/v1/sessions/${encodeURIComponent(sid)}/keyframes`);
+    if (sid !== state.sid) return;
+    state.keyframes = out.keyframes;
+    drawFrustums();
+  } catch (e) {
+    if (!(e instanceof ApiError && e.status === 401)) state.errors.push(`keyframes: ${e.message || e}`);
+  }
+}
+
+function lastKeyframeView() {
+  const cam = state.keyframes[state.keyframes.length - 1];
+  if (!cam) { $("status").textContent = "no keyframe yet"; return; }
+  setCamera(cam.pose, { fy: cam.fy, height: cam.height });
+}
+
+// Fly controls beside orbit: W / S forward / back, A / D left / right, Q / E down / up (Shift: faster);
+// the orbit target moves with the camera.
+const FLY_KEYS = { KeyW: [0, 0, -1], KeyS: [0, 0, 1], KeyA: [-1, 0, 0], KeyD: [1, 0, 0], KeyQ: [0, -1, 0], KeyE: [0, 1, 0] };
+window.addEventListener("keydown", (e) => {
+  const dir = FLY_KEYS[e.code];
+  if (!dir || e.target instanceof HTMLInputElement || e.ctrlKey || e.metaKey || e.altKey) return;
+  const b = state.loaded && state.loaded.bounds;
+  const r = b ? Math.hypot(b.hi[0] - b.lo[0], b.hi[1] - b.lo[1], b.hi[2] - b.lo[2]) : 2;
+  const step = new THREE.Vector3(...dir).multiplyScalar((e.shiftKey ? 0.05 : 0.01) * r).applyQuaternion(camera.quaternion);
+  camera.position.add(step);
+  controls.target.add(step);
+  e.preventDefault();
+  invalidate();
+});
+
+// For tests and scripts: set a known camera, read what the page draws with.
+window.viewer = {
+  setCamera,
+  lastKeyframeView,
+  camera: () => ({ fov: camera.fov, aspect: camera.aspect, width: canvas.width, height: canvas.height,
+    position: camera.position.toArray(), quaternion: camera.quaternion.toArray() }),
+};
 
 // ---------------------------------------------------------------- sessions
 function mib(bytes) {
@@ -397,6 +697,8 @@ function select(sid) {
   state.loaded = null;
   invalidate();
   state.fitted = false;
+  state.keyframes = [];
+  drawFrustums();
   clearQuery();
   renderSessions();
   history.replaceState(null, "", `#${encodeURIComponent(sid)}`);
@@ -443,6 +745,9 @@ $("save-key").addEventListener("click", () => {
 });
 $("api-key").addEventListener("keydown", (e) => { if (e.key === "Enter") $("save-key").click(); });
 $("query-form").addEventListener("submit", (e) => { e.preventDefault(); runQuery($("query-text").value); });
+$("classes-form").addEventListener("submit", (e) => { e.preventDefault(); runClasses($("classes-text").value); });
+$("last-keyframe").addEventListener("click", lastKeyframeView);
+$("show-cameras").addEventListener("change", drawFrustums);
 $("query-clear").addEventListener("click", clearQuery);
 $("reset-view").addEventListener("click", fitView);
 $("screenshot").addEventListener("click", () => {
