@@ -54,7 +54,13 @@ class Page:
         return self.page.evaluate(f"(() => {{ const s = window.viewerState; return {expr}; }})()")
 
     def wait(self, expr: str, timeout: int = TIMEOUT_MS) -> None:
-        self.page.wait_for_function(f"(() => {{ const s = window.viewerState; return {expr}; }})()", timeout=timeout)
+        try:
+            self.page.wait_for_function(f"(() => {{ const s = window.viewerState; return {expr}; }})()",
+                                        timeout=timeout)
+        except sync_api.TimeoutError:
+            said = self.page.evaluate("[...document.querySelectorAll('.msg, #status')].map((e) => e.textContent)")
+            raise AssertionError(f"the page never had {expr}: page errors {self.state('s.errors')}, "
+                                 f"console errors {self.errors}, messages {said}") from None
 
     def canvas(self, name: str | None = None) -> np.ndarray:
         """The map canvas as [H, W, 3] uint8 (its own pixels, read in the page); with ``name`` also saved,
@@ -171,3 +177,104 @@ def test_api_keys_and_a_clear_message_on_a_wrong_key(browser, tmp_path, redkitch
         # the only console errors: the browser's own lines for the refused requests
         assert all("401" in e for e in page.errors), page.errors
         page.page.close()
+
+
+# ------------------------------------------------------------------ a labelled synthetic scene
+SYN_D = 64  # class vectors in 64-D: two random unit vectors have cosine ~N(0, 1/8), far below the threshold
+MIN_SCORE = 0.6
+
+
+def class_vectors(n: int) -> np.ndarray:
+    v = np.random.default_rng(11).normal(size=(n, SYN_D))
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def labelled_frames(root: Path, vectors: np.ndarray):
+    """The synthetic scene's frames with perception supplied from its ground truth: one instance per
+    labelled object in view, with the vector of its class."""
+    from embodiedsplat_client import pb
+
+    from embodiedsplat.datasets import ScanNetDataset
+
+    ds = ScanNetDataset(root)
+    for f in iter_dataset(root):
+        sem, ins = ds.labels(int(f.seq))
+        keys = np.unique(ins[ins > 0])
+        ids = np.full(ins.shape, -1, np.int32)
+        feats = np.zeros((len(keys), SYN_D), np.float32)
+        for k, key in enumerate(keys):
+            m = ins == key
+            ids[m] = k
+            feats[k] = vectors[np.bincount(sem[m]).argmax()]
+        f.perception.CopyFrom(pb.SuppliedPerception(instance_ids=ids.tobytes(), features=feats.tobytes(),
+                                                    num_instances=len(keys), dim=SYN_D, embedding_space="syn"))
+        yield f
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / max(1, (a | b).sum()))
+
+
+def test_a_query_colours_the_pixels_of_the_queried_object(server, browser, tmp_path):
+    """From a known camera (the last keyframe's view), the pixels a query for a class in the scene colours
+    overlap that class's ground-truth mask (ray-cast from the same camera); an absent class colours none."""
+    from embodiedsplat.frame import Intrinsics
+    from embodiedsplat.synthetic import SceneSpec, generate_scene
+    from embodiedsplat.synthetic.render import render_view
+
+    from embodiedsplat.synthetic.scene import CLASSES
+
+    gs = generate_scene(tmp_path / "synth", SceneSpec(seed=5, n_frames=10, width=160, height=120, fx=144, fy=144))
+    n_classes = int(max(gs.scene.classes.max(), 1)) + 8
+    vectors = class_vectors(n_classes)
+    with Client(server.grpc_target, server.http_url) as c:
+        s = c.create_session(name="synthetic")
+        result = s.stream(labelled_frames(gs.root, vectors), total=10)
+        assert not result.rejected
+        m = result.acks[-1].num_gaussians
+        last_key = max(a.seq for a in result.acks if a.keyframe)
+    page = Page(browser, server.http_url)
+    page.page.locator(f"tr[data-sid='{s.id}']").click()
+    page.wait(f"s.loaded && s.loaded.count === {m} && s.keyframes.length > 0")
+    page.page.uncheck("#show-cameras")  # frustum lines are not splats
+    page.page.click("#last-keyframe")
+    page.canvas_until("synthetic-map", is_drawn)
+    cam = page.page.evaluate("window.viewer.camera()")
+    W, H = cam["width"], cam["height"]
+
+    # the ground truth from the page's camera: same pose, same vertical field of view, square pixels
+    f = H / 2 / np.tan(np.radians(cam["fov"]) / 2)
+    r = render_view(gs.scene, gs.poses[last_key], Intrinsics(f, f, W / 2 - 0.5, H / 2 - 0.5), W, H)
+    box = r.box.numpy()
+    cls = np.where(box >= 0, gs.scene.classes[np.clip(box, 0, None)], 0)
+    areas = np.bincount(cls.ravel(), minlength=n_classes) / cls.size
+    objects = [k for k in CLASSES if k < n_classes and CLASSES[k] not in ("wall", "floor", "ceiling")]
+    present = max(objects, key=lambda k: areas[k])  # the object with the most pixels in this view
+    assert areas[present] > 0.03, areas
+    absent = next(k for k in range(n_classes - 1, 0, -1) if k not in set(gs.scene.classes.tolist()))
+
+    def lit(img: np.ndarray) -> np.ndarray:
+        rgb = img.astype(np.int16)
+        return (rgb.max(-1) - rgb.min(-1)) > 40  # Turbo colours; the Gaussians below the threshold are grey
+
+    def query(k: int, name: str, ok) -> np.ndarray:
+        page.page.fill("#query-threshold", str(MIN_SCORE))
+        page.page.fill("#query-text", str(vectors[k].tolist()))
+        done = page.state("s.loads")
+        page.page.click("#query-form button[type=submit]")
+        page.wait(f"s.query && s.colouredFor === s.query && s.coloured === s.loaded.revision && s.loads === {done}")
+        # Spark draws a new mesh once its worker sorted it: the canvas, once it shows what is asserted (or 30 s)
+        return lit(page.canvas_until(name, lambda img: ok(lit(img))))
+
+    truth = cls == present
+    shown = query(present, "synthetic-present", lambda m: iou(m, truth) > 0.5)
+    score = iou(shown, truth)
+    print(f"viewer mask IoU for {CLASSES[present]}: {score:.3f} (lit {shown.mean():.1%}, truth {truth.mean():.1%})")
+    assert score > 0.5, score
+    # a wrong camera (or colours on the wrong splats) would not overlap: the same mask shifted by a tenth
+    assert iou(shown, np.roll(truth, W // 10, axis=1)) < score - 0.1
+    none = query(absent, "synthetic-absent", lambda m: m.mean() < 0.002)
+    assert none.mean() < 0.002, none.mean()
+    assert (none & truth).sum() < 0.01 * truth.sum()
+    assert page.errors == [], page.errors
+    page.page.close()

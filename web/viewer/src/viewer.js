@@ -373,6 +373,7 @@ async function applyColours() {
     showMesh(l, l.mesh);
     state.coloured = null;
   }
+  state.colouredFor = q; // the query (or null) whose colours the scene shows (tests wait on it)
 }
 
 function showMesh(l, mesh) {
@@ -443,7 +444,9 @@ function drawBoxes(answer) {
   for (const c of [...boxes.children]) { boxes.remove(c); c.geometry && c.geometry.dispose(); }
   const list = $("regions");
   list.textContent = "";
-  (answer ? answer.boxes : []).forEach((b, i) => {
+  // with a min score, only the regions that reach it (the others would box what the page shows grey)
+  const th = state.query && state.query.threshold !== undefined ? state.query.threshold : null;
+  (answer ? answer.boxes.filter((b) => th === null || b.score >= th) : []).forEach((b, i) => {
     const colour = BOX_COLOURS[i % BOX_COLOURS.length];
     const box = new THREE.Box3(new THREE.Vector3(...b.min), new THREE.Vector3(...b.max));
     const helper = new THREE.Box3Helper(box, colour);
@@ -510,7 +513,9 @@ async function runQuery(text) {
     await refreshColours();
     const s = state.query.scores;
     const th = state.query.threshold;
-    showMsg("query-msg", `max score ${state.query.answer.max_score.toFixed(3)}; colours: Turbo over ` +
+    const max = state.query.answer.max_score;
+    showMsg("query-msg", th !== null && max < th ? `no Gaussian scores ${th} or more (max score ${max.toFixed(3)}): all grey`
+      : `max score ${max.toFixed(3)}; colours: Turbo over ` +
       (th === null ? `${s.lo.toFixed(3)}..${s.hi.toFixed(3)}` : `${th}..${s.hi.toFixed(3)}, grey below ${th}`), true);
   } catch (e) {
     if (!(e instanceof ApiError && e.status === 401)) showMsg("query-msg", `query failed: ${e.message}`);
