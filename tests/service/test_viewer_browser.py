@@ -43,12 +43,12 @@ def browser():
 class Page:
     """A page with its console errors collected."""
 
-    def __init__(self, browser, url: str):
+    def __init__(self, browser, url: str, sid: str | None = None):
         self.page = browser.new_page(viewport=VIEWPORT)
         self.errors: list[str] = []
         self.page.on("console", lambda m: m.type == "error" and self.errors.append(m.text))
         self.page.on("pageerror", lambda e: self.errors.append(f"page error: {e}"))
-        self.page.goto(f"{url}/viewer")
+        self.page.goto(f"{url}/viewer" + (f"/#{sid}" if sid else ""))  # the page selects the session of its URL
 
     def state(self, expr: str):
         return self.page.evaluate(f"(() => {{ const s = window.viewerState; return {expr}; }})()")
@@ -233,8 +233,7 @@ def test_a_query_colours_the_pixels_of_the_queried_object(server, browser, tmp_p
         assert not result.rejected
         m = result.acks[-1].num_gaussians
         last_key = max(a.seq for a in result.acks if a.keyframe)
-    page = Page(browser, server.http_url)
-    page.page.locator(f"tr[data-sid='{s.id}']").click()
+    page = Page(browser, server.http_url, s.id)
     page.wait(f"s.loaded && s.loaded.count === {m} && s.keyframes.length > 0")
     page.page.uncheck("#show-cameras")  # frustum lines are not splats
     page.page.click("#last-keyframe")
@@ -277,4 +276,49 @@ def test_a_query_colours_the_pixels_of_the_queried_object(server, browser, tmp_p
     assert none.mean() < 0.002, none.mean()
     assert (none & truth).sum() < 0.01 * truth.sum()
     assert page.errors == [], page.errors
+    page.page.close()
+
+
+def test_live_updates_fetch_only_the_changed_gaussians(server, browser, tmp_path):
+    """While frames stream in, the page patches its map with the records new or changed since its revision
+    (a delta much smaller than the map), checks the result against the server's CRC, and draws it."""
+    from embodiedsplat.synthetic import SceneSpec, generate_scene
+
+    n = 16
+    gs = generate_scene(tmp_path / "synth", SceneSpec(seed=2, n_frames=n, width=160, height=120, fx=144, fy=144))
+    frames = list(labelled_frames(gs.root, class_vectors(64)))
+    with Client(server.grpc_target, server.http_url) as c:
+        s = c.create_session(name="synthetic-live")
+        result = s.stream(frames[:n - 2], total=n - 2)
+        assert not result.rejected
+        page = Page(browser, server.http_url, s.id)
+        page.wait(f"s.loaded && s.loaded.count === {result.acks[-1].num_gaussians}")
+        assert page.state("s.lastUpdate.kind") == "full"
+        page.page.evaluate("window.__sameDocument = true")
+        result = s.stream(frames[n - 2:], total=2)
+        assert not result.rejected and any(a.keyframe for a in result.acks)
+        m = result.acks[-1].num_gaussians
+        page.wait(f"s.loaded && s.loaded.count === {m}")
+    u = page.state("s.lastUpdate")
+    print(f"viewer live update: {u}, full map {32 * m} bytes")
+    assert u["kind"] == "delta" and u["crc_ok"] is True, u
+    assert 0 < u["changed"] < m and u["bytes"] == 4 + 36 * u["changed"]
+    assert u["bytes"] < 0.5 * 32 * m, (u, m)  # much less than the whole map
+    assert page.page.evaluate("window.__sameDocument === true")
+    assert_drawn(page.canvas_until("synthetic-live-delta", is_drawn))
+    # the splats patched in the page are those Spark reads from the whole map
+    words = "window.viewer.packedWords()"
+    patched = np.array(page.page.evaluate(words), np.uint32).view(np.uint8).reshape(-1, 16)
+    loads = page.state("s.loads")
+    page.page.evaluate("window.viewer.reloadWhole()")
+    page.wait(f"s.loads > {loads} && s.lastUpdate.kind === 'full'")
+    whole = np.array(page.page.evaluate(words), np.uint32).view(np.uint8).reshape(-1, 16)
+    assert patched.shape == whole.shape == (m, 16)
+    # byte for byte, but for the octahedral quaternion bytes (10, 11, 15): Spark's reader rounds a few by one
+    quat = [10, 11, 15]
+    other = np.setdiff1d(np.arange(16), quat)
+    np.testing.assert_array_equal(patched[:, other], whole[:, other])
+    dq = np.abs(patched[:, quat].astype(np.int16) - whole[:, quat])
+    assert dq.max() <= 1 and (dq > 0).any(axis=1).mean() < 0.01, (dq.max(), (dq > 0).any(axis=1).mean())
+    assert page.errors == [] and page.state("s.errors") == [], (page.errors, page.state("s.errors"))
     page.page.close()

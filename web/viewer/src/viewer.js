@@ -279,6 +279,7 @@ async function loadMap(sid) {
     state.timings = { fetch_ms: t1 - t0, build_ms: t2 - t1, total_ms: t2 - t0, count, bytes: body.length };
     $("view-hint").hidden = count > 0;
     $("view-hint").textContent = count > 0 ? "" : "the map is empty: stream frames into this session";
+    state.stale = false; // this map is the server's; colouring it may find the map changed again
     if (state.query) await refreshColours();
     setStatus();
     loadKeyframes(sid);
@@ -665,6 +666,9 @@ window.addEventListener("keydown", (e) => {
 window.viewer = {
   setCamera,
   lastKeyframeView,
+  // the splats as Spark holds them, 4 uint32 each (a map patched by deltas vs the same map loaded whole)
+  packedWords: () => Array.from(state.loaded.packed.packedArray.subarray(0, 4 * state.loaded.count)),
+  reloadWhole: () => { if (state.loaded) { state.loaded.revision = null; state.stale = true; } },
   camera: () => ({ fov: camera.fov, aspect: camera.aspect, width: canvas.width, height: canvas.height,
     position: camera.position.toArray(), quaternion: camera.quaternion.toArray() }),
 };
