@@ -275,6 +275,41 @@ def test_a_query_colours_the_pixels_of_the_queried_object(server, browser, tmp_p
     none = query(absent, "synthetic-absent", lambda m: m.mean() < 0.002)
     assert none.mean() < 0.002, none.mean()
     assert (none & truth).sum() < 0.01 * truth.sum()
+
+    # class list mode: every class in view (the queried one first: the page's first class colour), coloured
+    # by its segment label, with a legend
+    in_view = [k for k in np.argsort(-areas) if areas[k] > 0 and k not in (0, present)]
+    listed = [present] + in_view[:16]
+    assert sum(areas[listed]) > 0.99, "a class in view is not listed"
+    page.page.fill("#classes-text", str([vectors[k].tolist() for k in listed]))
+    page.page.click("#classes-form button[type=submit]")
+    page.wait("s.query && s.query.labels && s.colouredFor === s.query && s.coloured === s.loaded.revision")
+    # CLASS_COLOURS of viewer.js (the first ones), the page's background and its grey for "unlabelled"
+    palette = np.array([[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
+                        [140, 86, 75], [227, 119, 194], [188, 189, 34], [23, 190, 207], [255, 187, 120],
+                        [152, 223, 138], [255, 152, 150], [197, 176, 213], [196, 156, 148], [247, 182, 210],
+                        [219, 219, 141], [158, 218, 229]][:len(listed)] + [[0x15, 0x17, 0x1A], [90, 90, 90]], np.float64)
+
+    def first_class(img: np.ndarray) -> np.ndarray:
+        """Pixels whose nearest page colour (splat shading darkens them) is that of the first class."""
+        d = np.linalg.norm(img.astype(np.float64)[:, :, None] - palette, axis=-1)
+        return d.argmin(-1) == 0
+
+    shown = first_class(page.canvas_until("synthetic-classes", lambda img: iou(first_class(img), truth) > 0.5))
+    print(f"viewer class-mode mask IoU for {CLASSES[present]}: {iou(shown, truth):.3f}")
+    assert iou(shown, truth) > 0.5
+    assert page.page.locator("#legend li").count() == len(listed)
+    # click a splat in the middle of the object: the panel names its class
+    inner = truth.copy()
+    for axis in (0, 1):
+        for d in (-10, 10):
+            inner &= np.roll(truth, d, axis=axis)  # 10 pixels inside the object's mask
+    v, u = np.argwhere(inner)[len(np.argwhere(inner)) // 2]
+    at = page.page.locator("#canvas").bounding_box()
+    page.page.mouse.click(at["x"] + u + 0.5, at["y"] + v + 0.5)
+    pick = page.page.locator("#pick")
+    pick.wait_for(state="visible", timeout=TIMEOUT_MS)
+    assert "class 0 " in pick.inner_text(), pick.inner_text()  # the vectors' names: their list positions
     assert page.errors == [], page.errors
     page.page.close()
 

@@ -406,6 +406,7 @@ async function refreshColours() {
     const out = await api(`${path}/segment`, { method: "POST", json: { ...q.classBody, labels: true } });
     if (state.query !== q) return;
     q.labels = Int32Array.from(out.labels);
+    q.confidence = Float32Array.from(out.confidence);
     q.counts = out.counts;
     // segment answers in the map's order; its Gaussian count tells whether it is the map the page has
     revision = out.num_gaussians === l.count && q.labels.length === l.count ? l.revision : null;
@@ -662,10 +663,58 @@ window.addEventListener("keydown", (e) => {
   invalidate();
 });
 
+// Click a splat (a click, not a drag): the nearest splat whose centre projects within PICK_PX of the
+// pointer; the panel shows its position and, under a query, its score, in class list mode its class and
+// the classifier's confidence.
+const PICK_PX = 6;
+function pick(px, py) {
+  const l = state.loaded;
+  if (!l || !l.count) return null;
+  camera.updateMatrixWorld();
+  const m = new THREE.Matrix4().multiplyMatrices(camera.projectionMatrix, camera.matrixWorldInverse).elements;
+  const f32 = new Float32Array(l.bytes.buffer, l.bytes.byteOffset, l.count * 8);
+  const w = canvas.clientWidth, h = canvas.clientHeight;
+  let best = -1, bestDepth = Infinity;
+  for (let i = 0; i < l.count; i++) {
+    const x = f32[8 * i], y = f32[8 * i + 1], z = f32[8 * i + 2];
+    const cw = m[3] * x + m[7] * y + m[11] * z + m[15];
+    if (cw <= camera.near || cw >= bestDepth) continue;
+    const sx = ((m[0] * x + m[4] * y + m[8] * z + m[12]) / cw * 0.5 + 0.5) * w;
+    const sy = (0.5 - (m[1] * x + m[5] * y + m[9] * z + m[13]) / cw * 0.5) * h;
+    if ((sx - px) ** 2 + (sy - py) ** 2 <= PICK_PX * PICK_PX) { best = i; bestDepth = cw; }
+  }
+  return best < 0 ? null : best;
+}
+
+function describe(i) {
+  const l = state.loaded;
+  const f32 = new Float32Array(l.bytes.buffer, l.bytes.byteOffset + i * RECORD, 3);
+  const lines = [`Gaussian ${i} at ${Array.from(f32, (v) => v.toFixed(3)).join(", ")}`];
+  const q = state.query;
+  if (q && q.revision === l.revision && q.labels) {
+    const k = q.labels[i];
+    lines.push(k < 0 ? "no semantics (unlabelled)" : `class ${q.classes[k]} (confidence ${q.confidence[i].toFixed(3)})`);
+  } else if (q && q.scores && q.revision === l.revision) {
+    const s = q.scores;
+    lines.push(`score ${(s.lo + (s.q[i] / 255) * (s.hi - s.lo)).toFixed(3)} (8-bit: within ${((s.hi - s.lo) / 510).toFixed(4)})`);
+  }
+  return lines.join(" · ");
+}
+
+let down = null;
+canvas.addEventListener("pointerdown", (e) => { down = [e.offsetX, e.offsetY]; });
+canvas.addEventListener("pointerup", (e) => {
+  if (!down || Math.hypot(e.offsetX - down[0], e.offsetY - down[1]) > 4) return;
+  const i = pick(e.offsetX, e.offsetY);
+  state.picked = i;
+  showMsg("pick", i === null ? "no splat under the pointer" : describe(i), true);
+});
+
 // For tests and scripts: set a known camera, read what the page draws with.
 window.viewer = {
   setCamera,
   lastKeyframeView,
+  pick,
   // the splats as Spark holds them, 4 uint32 each (a map patched by deltas vs the same map loaded whole)
   packedWords: () => Array.from(state.loaded.packed.packedArray.subarray(0, 4 * state.loaded.count)),
   reloadWhole: () => { if (state.loaded) { state.loaded.revision = null; state.stale = true; } },
