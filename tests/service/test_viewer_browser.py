@@ -221,7 +221,6 @@ def test_a_query_colours_the_pixels_of_the_queried_object(server, browser, tmp_p
     from embodiedsplat.frame import Intrinsics
     from embodiedsplat.synthetic import SceneSpec, generate_scene
     from embodiedsplat.synthetic.render import render_view
-
     from embodiedsplat.synthetic.scene import CLASSES
 
     gs = generate_scene(tmp_path / "synth", SceneSpec(seed=5, n_frames=10, width=160, height=120, fx=144, fy=144))
