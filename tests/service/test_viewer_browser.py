@@ -43,18 +43,24 @@ def browser():
 class Page:
     """A page with its console errors collected."""
 
-    def __init__(self, browser, url: str):
+    def __init__(self, browser, url: str, sid: str | None = None):
         self.page = browser.new_page(viewport=VIEWPORT)
         self.errors: list[str] = []
         self.page.on("console", lambda m: m.type == "error" and self.errors.append(m.text))
         self.page.on("pageerror", lambda e: self.errors.append(f"page error: {e}"))
-        self.page.goto(f"{url}/viewer")
+        self.page.goto(f"{url}/viewer" + (f"/#{sid}" if sid else ""))  # the page selects the session of its URL
 
     def state(self, expr: str):
         return self.page.evaluate(f"(() => {{ const s = window.viewerState; return {expr}; }})()")
 
     def wait(self, expr: str, timeout: int = TIMEOUT_MS) -> None:
-        self.page.wait_for_function(f"(() => {{ const s = window.viewerState; return {expr}; }})()", timeout=timeout)
+        try:
+            self.page.wait_for_function(f"(() => {{ const s = window.viewerState; return {expr}; }})()",
+                                        timeout=timeout)
+        except sync_api.TimeoutError:
+            said = self.page.evaluate("[...document.querySelectorAll('.msg, #status')].map((e) => e.textContent)")
+            raise AssertionError(f"the page never had {expr}: page errors {self.state('s.errors')}, "
+                                 f"console errors {self.errors}, messages {said}") from None
 
     def canvas(self, name: str | None = None) -> np.ndarray:
         """The map canvas as [H, W, 3] uint8 (its own pixels, read in the page); with ``name`` also saved,
@@ -171,3 +177,182 @@ def test_api_keys_and_a_clear_message_on_a_wrong_key(browser, tmp_path, redkitch
         # the only console errors: the browser's own lines for the refused requests
         assert all("401" in e for e in page.errors), page.errors
         page.page.close()
+
+
+# ------------------------------------------------------------------ a labelled synthetic scene
+SYN_D = 64  # class vectors in 64-D: two random unit vectors have cosine ~N(0, 1/8), far below the threshold
+MIN_SCORE = 0.6
+
+
+def class_vectors(n: int) -> np.ndarray:
+    v = np.random.default_rng(11).normal(size=(n, SYN_D))
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def labelled_frames(root: Path, vectors: np.ndarray):
+    """The synthetic scene's frames with perception supplied from its ground truth: one instance per
+    labelled object in view, with the vector of its class."""
+    from embodiedsplat_client import pb
+
+    from embodiedsplat.datasets import ScanNetDataset
+
+    ds = ScanNetDataset(root)
+    for f in iter_dataset(root):
+        sem, ins = ds.labels(int(f.seq))
+        keys = np.unique(ins[ins > 0])
+        ids = np.full(ins.shape, -1, np.int32)
+        feats = np.zeros((len(keys), SYN_D), np.float32)
+        for k, key in enumerate(keys):
+            m = ins == key
+            ids[m] = k
+            feats[k] = vectors[np.bincount(sem[m]).argmax()]
+        f.perception.CopyFrom(pb.SuppliedPerception(instance_ids=ids.tobytes(), features=feats.tobytes(),
+                                                    num_instances=len(keys), dim=SYN_D, embedding_space="syn"))
+        yield f
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / max(1, (a | b).sum()))
+
+
+def test_a_query_colours_the_pixels_of_the_queried_object(server, browser, tmp_path):
+    """From a known camera (the last keyframe's view), the pixels a query for a class in the scene colours
+    overlap that class's ground-truth mask (ray-cast from the same camera); an absent class colours none."""
+    from embodiedsplat.frame import Intrinsics
+    from embodiedsplat.synthetic import SceneSpec, generate_scene
+    from embodiedsplat.synthetic.render import render_view
+    from embodiedsplat.synthetic.scene import CLASSES
+
+    gs = generate_scene(tmp_path / "synth", SceneSpec(seed=5, n_frames=10, width=160, height=120, fx=144, fy=144))
+    n_classes = int(max(gs.scene.classes.max(), 1)) + 8
+    vectors = class_vectors(n_classes)
+    with Client(server.grpc_target, server.http_url) as c:
+        s = c.create_session(name="synthetic")
+        result = s.stream(labelled_frames(gs.root, vectors), total=10)
+        assert not result.rejected
+        m = result.acks[-1].num_gaussians
+        last_key = max(a.seq for a in result.acks if a.keyframe)
+    page = Page(browser, server.http_url, s.id)
+    page.wait(f"s.loaded && s.loaded.count === {m} && s.keyframes.length > 0")
+    page.page.uncheck("#show-cameras")  # frustum lines are not splats
+    page.page.click("#last-keyframe")
+    page.canvas_until("synthetic-map", is_drawn)
+    cam = page.page.evaluate("window.viewer.camera()")
+    W, H = cam["width"], cam["height"]
+
+    # the ground truth from the page's camera: same pose, same vertical field of view, square pixels
+    f = H / 2 / np.tan(np.radians(cam["fov"]) / 2)
+    r = render_view(gs.scene, gs.poses[last_key], Intrinsics(f, f, W / 2 - 0.5, H / 2 - 0.5), W, H)
+    box = r.box.numpy()
+    cls = np.where(box >= 0, gs.scene.classes[np.clip(box, 0, None)], 0)
+    areas = np.bincount(cls.ravel(), minlength=n_classes) / cls.size
+    objects = [k for k in CLASSES if k < n_classes and CLASSES[k] not in ("wall", "floor", "ceiling")]
+    present = max(objects, key=lambda k: areas[k])  # the object with the most pixels in this view
+    assert areas[present] > 0.03, areas
+    absent = next(k for k in range(n_classes - 1, 0, -1) if k not in set(gs.scene.classes.tolist()))
+
+    def lit(img: np.ndarray) -> np.ndarray:
+        rgb = img.astype(np.int16)
+        return (rgb.max(-1) - rgb.min(-1)) > 40  # Turbo colours; the Gaussians below the threshold are grey
+
+    def query(k: int, name: str, ok) -> np.ndarray:
+        page.page.fill("#query-threshold", str(MIN_SCORE))
+        page.page.fill("#query-text", str(vectors[k].tolist()))
+        done = page.state("s.loads")
+        page.page.click("#query-form button[type=submit]")
+        page.wait(f"s.query && s.colouredFor === s.query && s.coloured === s.loaded.revision && s.loads === {done}")
+        # Spark draws a new mesh once its worker sorted it: the canvas, once it shows what is asserted (or 30 s)
+        return lit(page.canvas_until(name, lambda img: ok(lit(img))))
+
+    truth = cls == present
+    shown = query(present, "synthetic-present", lambda m: iou(m, truth) > 0.5)
+    score = iou(shown, truth)
+    print(f"viewer mask IoU for {CLASSES[present]}: {score:.3f} (lit {shown.mean():.1%}, truth {truth.mean():.1%})")
+    assert score > 0.5, score
+    # a wrong camera (or colours on the wrong splats) would not overlap: the same mask shifted by a tenth
+    assert iou(shown, np.roll(truth, W // 10, axis=1)) < score - 0.1
+    none = query(absent, "synthetic-absent", lambda m: m.mean() < 0.002)
+    assert none.mean() < 0.002, none.mean()
+    assert (none & truth).sum() < 0.01 * truth.sum()
+
+    # class list mode: every class in view (the queried one first: the page's first class colour), coloured
+    # by its segment label, with a legend
+    in_view = [k for k in np.argsort(-areas) if areas[k] > 0 and k not in (0, present)]
+    listed = [present] + in_view[:16]
+    assert sum(areas[listed]) > 0.99, "a class in view is not listed"
+    page.page.fill("#classes-text", str([vectors[k].tolist() for k in listed]))
+    page.page.click("#classes-form button[type=submit]")
+    page.wait("s.query && s.query.labels && s.colouredFor === s.query && s.coloured === s.loaded.revision")
+    # CLASS_COLOURS of viewer.js (the first ones), the page's background and its grey for "unlabelled"
+    palette = np.array([[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
+                        [140, 86, 75], [227, 119, 194], [188, 189, 34], [23, 190, 207], [255, 187, 120],
+                        [152, 223, 138], [255, 152, 150], [197, 176, 213], [196, 156, 148], [247, 182, 210],
+                        [219, 219, 141], [158, 218, 229]][:len(listed)] + [[0x15, 0x17, 0x1A], [90, 90, 90]], np.float64)
+
+    def first_class(img: np.ndarray) -> np.ndarray:
+        """Pixels whose nearest page colour (splat shading darkens them) is that of the first class."""
+        d = np.linalg.norm(img.astype(np.float64)[:, :, None] - palette, axis=-1)
+        return d.argmin(-1) == 0
+
+    shown = first_class(page.canvas_until("synthetic-classes", lambda img: iou(first_class(img), truth) > 0.5))
+    print(f"viewer class-mode mask IoU for {CLASSES[present]}: {iou(shown, truth):.3f}")
+    assert iou(shown, truth) > 0.5
+    assert page.page.locator("#legend li").count() == len(listed)
+    # click a splat in the middle of the object: the panel names its class
+    inner = truth.copy()
+    for axis in (0, 1):
+        for d in (-10, 10):
+            inner &= np.roll(truth, d, axis=axis)  # 10 pixels inside the object's mask
+    v, u = np.argwhere(inner)[len(np.argwhere(inner)) // 2]
+    at = page.page.locator("#canvas").bounding_box()
+    page.page.mouse.click(at["x"] + u + 0.5, at["y"] + v + 0.5)
+    pick = page.page.locator("#pick")
+    pick.wait_for(state="visible", timeout=TIMEOUT_MS)
+    assert "class 0 " in pick.inner_text(), pick.inner_text()  # the vectors' names: their list positions
+    assert page.errors == [], page.errors
+    page.page.close()
+
+
+def test_live_updates_fetch_only_the_changed_gaussians(server, browser, tmp_path):
+    """While frames stream in, the page patches its map with the records new or changed since its revision
+    (a delta much smaller than the map), checks the result against the server's CRC, and draws it."""
+    from embodiedsplat.synthetic import SceneSpec, generate_scene
+
+    n = 16
+    gs = generate_scene(tmp_path / "synth", SceneSpec(seed=2, n_frames=n, width=160, height=120, fx=144, fy=144))
+    frames = list(labelled_frames(gs.root, class_vectors(64)))
+    with Client(server.grpc_target, server.http_url) as c:
+        s = c.create_session(name="synthetic-live")
+        result = s.stream(frames[:n - 2], total=n - 2)
+        assert not result.rejected
+        page = Page(browser, server.http_url, s.id)
+        page.wait(f"s.loaded && s.loaded.count === {result.acks[-1].num_gaussians}")
+        assert page.state("s.lastUpdate.kind") == "full"
+        page.page.evaluate("window.__sameDocument = true")
+        result = s.stream(frames[n - 2:], total=2)
+        assert not result.rejected and any(a.keyframe for a in result.acks)
+        m = result.acks[-1].num_gaussians
+        page.wait(f"s.loaded && s.loaded.count === {m}")
+    u = page.state("s.lastUpdate")
+    print(f"viewer live update: {u}, full map {32 * m} bytes")
+    assert u["kind"] == "delta" and u["crc_ok"] is True, u
+    assert 0 < u["changed"] < m and u["bytes"] == 4 + 36 * u["changed"]
+    assert u["bytes"] < 0.5 * 32 * m, (u, m)  # much less than the whole map
+    assert page.page.evaluate("window.__sameDocument === true")
+    assert_drawn(page.canvas_until("synthetic-live-delta", is_drawn))
+    # the splats patched in the page are those Spark reads from the whole map
+    words = "window.viewer.packedWords()"
+    patched = np.array(page.page.evaluate(words), np.uint32).view(np.uint8).reshape(-1, 16)
+    loads = page.state("s.loads")
+    page.page.evaluate("window.viewer.reloadWhole()")
+    page.wait(f"s.loads > {loads} && s.lastUpdate.kind === 'full'")
+    whole = np.array(page.page.evaluate(words), np.uint32).view(np.uint8).reshape(-1, 16)
+    assert patched.shape == whole.shape == (m, 16)
+    # byte for byte, but for the octahedral quaternion bytes (10, 11, 15): Spark's reader rounds a few by one
+    quat = [10, 11, 15]
+    other = np.setdiff1d(np.arange(16), quat)
+    np.testing.assert_array_equal(patched[:, other], whole[:, other])
+    dq = np.abs(patched[:, quat].astype(np.int16) - whole[:, quat])
+    assert dq.max() <= 1 and (dq > 0).any(axis=1).mean() < 0.01, (dq.max(), (dq > 0).any(axis=1).mean())
+    assert page.errors == [] and page.state("s.errors") == [], (page.errors, page.state("s.errors"))
+    page.page.close()
