@@ -182,11 +182,14 @@ def test_row12_garbage_protobuf_is_invalid_argument(server, client):
 ])
 def test_rows2_10_bad_names_and_ids_create_nothing(server, client, raw, field):
     before = strict_json(client.http.get("/v1/sessions"))["sessions"]
+    files_before = {p.name for p in server.manager.settings.snapshot_dir.iterdir()}
     r = client.http.post("/v1/sessions", content=raw, headers={"content-type": "application/json"})
     problem_of(r, 422, field)
     after = client.http.get("/v1/sessions")
     assert after.status_code == 200 and len(strict_json(after)["sessions"]) == len(before)
-    assert not [p.name for p in server.manager.settings.snapshot_dir.iterdir() if "abc" in p.name]
+    # nothing written for the refused request (a generated hex id of another test may contain "abc")
+    assert {p.name for p in server.manager.settings.snapshot_dir.iterdir()} <= files_before
+    assert not [p.name for p in server.manager.settings.snapshot_dir.iterdir() if "\n" in p.name or ".." in p.name]
 
 
 def test_rows2_10_bad_names_and_ids_over_grpc(client):
