@@ -30,6 +30,15 @@ from .fusion import weighted_mean
 from .gaussians import GaussianStore
 
 
+def write_out(res: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    """Copy scores ``res`` into a caller's buffer ``out`` (float32, the same shape) and return ``out``;
+    SparseFieldError naming ``out`` otherwise."""
+    if not isinstance(out, torch.Tensor) or out.shape != res.shape or out.dtype != torch.float32:
+        got = (tuple(out.shape), out.dtype) if isinstance(out, torch.Tensor) else type(out).__name__
+        raise SparseFieldError("out", f"got {got}, expected {tuple(res.shape)} float32")
+    return out.copy_(res)
+
+
 @runtime_checkable
 class SemanticField(Protocol):
     """What the mapper needs of a semantic field (one row per map Gaussian, in map order)."""
@@ -246,12 +255,7 @@ class DenseField:
 
     def query(self, text: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
         res = self._scores(text)
-        if out is None:
-            return res
-        if not isinstance(out, torch.Tensor) or out.shape != res.shape or out.dtype != torch.float32:
-            got = (tuple(out.shape), out.dtype) if isinstance(out, torch.Tensor) else type(out).__name__
-            raise SparseFieldError("out", f"got {got}, expected {tuple(res.shape)} float32")
-        return out.copy_(res)
+        return res if out is None else write_out(res, out)
 
     def classify(self, classes: torch.Tensor, temperature: float, return_probs: bool = False):
         cos = self._scores(classes)

@@ -17,8 +17,8 @@ from . import floaters, memory, semantics
 from .backends import resolve_backend
 from .config import RETIRED_SETTINGS, MapConfig
 from .depth import AUTO, DepthSource, create_depth_source
-from .errors import ConfigError, EmbeddingSpaceError, FrameError, SparseFieldError, StateError
-from .fields import SparseField, make_fields
+from .errors import ConfigError, EmbeddingSpaceError, FrameError, StateError
+from .fields import SparseField, make_fields, write_out
 from .frame import Frame, Intrinsics, check_pose
 from .fusion import fuse_pairs, pair_with_map
 from .gaussians import GaussianStore, any_valid_depth, local_gaussians
@@ -423,10 +423,7 @@ class OnlineMapper:
         else:
             scores = self._query_3d(text_embeddings, features, tau)
             if out is not None:
-                if not isinstance(out, torch.Tensor) or out.shape != scores.shape or out.dtype != torch.float32:
-                    got = (tuple(out.shape), out.dtype) if isinstance(out, torch.Tensor) else type(out).__name__
-                    raise SparseFieldError("out", f"got {got}, expected {tuple(scores.shape)} float32")
-                scores = out.copy_(scores)
+                scores = write_out(scores, out)
         if not self._smooth(smooth):
             return scores
         smoothed = self._smoothed(scores)
