@@ -41,11 +41,11 @@ class MapConfig:
     for frames with depth, mvs for frames without."""
     mvs_width: int = 160
     """Working width (pixels) of the stereo matcher; the depth is estimated there and upsampled."""
-    mvs_planes: int = 64
+    mvs_planes: int = 24
     """Depth hypotheses of the plane sweep (uniform in inverse depth)."""
-    mvs_references: int = 3
+    mvs_references: int = 5
     """Reference keyframes per stereo frame."""
-    mvs_confidence_min: float = 0.3
+    mvs_confidence_min: float = 0.1
     """Stereo pixels below this confidence get no depth (no Gaussian); above, the confidence scales omega."""
     mvs_depth_range: tuple[float, float] = (0.3, 8.0)
     """(near, far) metres the plane sweep covers while the map has too few Gaussians in view to tell."""

@@ -17,14 +17,17 @@ classical, training-free counterpart of the same idea:
 4. a confidence per pixel in [0, 1], the product of: match quality (ZNCC of the winner), uniqueness
    (gap to the best plane outside the winner's neighbourhood), texture (ZNCC is undefined on flat
    patches), parallax (a +-5 % depth change must move the pixel >= 0.5 px in some reference:
-   pure rotation and tiny baselines give ~0 here) and multi-view consistency (every reference's own
-   winner within two planes of the joint one).
+   pure rotation and tiny baselines give ~0 here), multi-view consistency (every reference's own
+   winner within three planes of the joint one) and geometric consistency (the estimate, moved into a
+   reference, against the depth that reference's keyframe got: agreeing raises the confidence,
+   contradicting lowers it).
 
 Poses are metric, so the depth is metric. Everything is torch on the map's device (CPU tested).
 """
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -45,6 +48,7 @@ class StereoView:
     gray: torch.Tensor      # [h, w] float32 in [0, 1]
     pose: torch.Tensor      # [4, 4] float64 camera-to-world
     K: Intrinsics           # intrinsics of ``gray``
+    depth: torch.Tensor | None = None  # [h, w] float32 metres its keyframe got (0 = none), or None
 
 
 def working_gray(rgb: torch.Tensor, K: Intrinsics, width: int, device) -> tuple[torch.Tensor, Intrinsics]:
@@ -59,29 +63,43 @@ def working_gray(rgb: torch.Tensor, K: Intrinsics, width: int, device) -> tuple[
     return luma[0, 0].contiguous(), K.scaled(w / W, h / H)
 
 
-def _box1(x: torch.Tensor, k: int, dim: int) -> torch.Tensor:
-    """Mean over a window of k along ``dim`` (-1 or -2) by cumulative sums; at the borders, of the pixels inside."""
-    n, p = x.shape[dim], k // 2
-    pad = (p + 1, p) if dim == -1 else (0, 0, p + 1, p)
-    c = F.pad(x, pad).cumsum(dim)  # a leading 0, then the padded running sum
-    s = c.narrow(dim, k, n) - c.narrow(dim, 0, n)
-    i = torch.arange(n, device=x.device)
-    count = ((i + p + 1).clamp_max(n) - (i - p).clamp_min(0)).to(x.dtype)
-    return s / (count if dim == -1 else count[:, None])
+def _window_sum(x: torch.Tensor, k: int, dim: int) -> torch.Tensor:
+    """Sums of k consecutive entries along ``dim`` (-1 or -2): length n - k + 1 for n entries. A few
+    shifted adds (sums of 1, 2, 4, ... entries, combined greedily), cheaper on a CPU than a cumulative sum."""
+    n = x.shape[dim] - k + 1
+    sums, width = {1: x}, 1
+    while 2 * width <= k:
+        s = sums[width]
+        m = s.shape[dim] - width
+        sums[2 * width] = s.narrow(dim, 0, m) + s.narrow(dim, width, m)
+        width *= 2
+    out, offset = None, 0
+    for width in sorted(sums, reverse=True):
+        if k - offset >= width:
+            piece = sums[width].narrow(dim, offset, n)
+            out = piece if out is None else out + piece
+            offset += width
+    return out
+
+
+def _inverse_count(h: int, w: int, k: int, device, dtype) -> torch.Tensor:
+    """[h, w]: 1 / the number of pixels of each pixel's k x k window that lie inside the image."""
+    p = k // 2
+
+    def count(n):
+        i = torch.arange(n, device=device)
+        return ((i + p + 1).clamp_max(n) - (i - p).clamp_min(0)).to(dtype)
+
+    return 1.0 / (count(h)[:, None] * count(w)[None, :])
 
 
 def _box(x: torch.Tensor, k: int) -> torch.Tensor:
-    """Mean over a k x k window (separable box filter; borders average the pixels inside). x: [B, 1, h, w]."""
-    return _box1(_box1(x, k, -1), k, -2)
-
-
-def reference_stats(gray: torch.Tensor, k: int) -> torch.Tensor:
-    """[1, 2, h, w]: the image and 1 where its whole k x k window is inside."""
-    g = gray[None, None]
-    m = k // 2
-    inside = torch.zeros_like(g)
-    inside[..., m:g.shape[-2] - m, m:g.shape[-1] - m] = 1.0
-    return torch.cat([g, inside], 1)
+    """Mean over a k x k window (separable, shifted adds; borders average the pixels inside). x: [..., h, w]."""
+    if k <= 1:
+        return x
+    p = k // 2
+    s = _window_sum(_window_sum(F.pad(x, (p, p, p, p)), k, -1), k, -2)
+    return s * _inverse_count(x.shape[-2], x.shape[-1], k, x.device, x.dtype)
 
 
 def _rays(K: Intrinsics, h: int, w: int, device) -> torch.Tensor:
@@ -98,12 +116,43 @@ def _relative(ref_pose: torch.Tensor, cur_pose: torch.Tensor, K_ref: Intrinsics,
     return (Kr @ rel[:3, :3]).to(device, torch.float32), (Kr @ rel[:3, 3]).to(device, torch.float32)
 
 
+def _zncc_cost(c: torch.Tensor, mu_c: torch.Tensor, var_c: torch.Tensor, ref: StereoView, a: torch.Tensor,
+               b: torch.Tensor, inv_h: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Matching cost of the current view (luma ``c`` [h, w], its k x k window mean / variance) against
+    ``ref`` at S inverse-depth hypotheses per pixel ``inv_h`` ([S, N], N = h * w); ``a`` [3, N], ``b``
+    [3, 1]: the projection of the pixel's point at depth d into the reference pixels, a * d + b.
+    Returns (cost [S, h, w] = (1 - ZNCC) / 2 in [0, 1], 1 where not seen; seen [S, h, w] bool)."""
+    h, w = c.shape
+    S = inv_h.shape[0]
+    rh, rw = ref.gray.shape
+    # the projection straight to grid_sample's normalised coordinates, laid out [S, N, 3]
+    to_grid = torch.tensor([[2.0 / rw, 0.0, 1.0 / rw - 1.0], [0.0, 2.0 / rh, 1.0 / rh - 1.0], [0.0, 0.0, 1.0]],
+                           device=c.device, dtype=a.dtype)
+    an, bn = (to_grid @ a).T.contiguous(), (to_grid @ b)[:, 0]  # [N, 3], [3]
+    P = an[None] / inv_h[:, :, None] + bn  # [S, N, 3]: the pixel's point at each hypothesis
+    z = P[..., 2:3]
+    grid = P[..., :2] / z.clamp_min(1e-6)  # [S, N, 2]
+    mx, my = (k // 2) * 2.0 / rw, (k // 2) * 2.0 / rh  # seen: the whole window inside, in front
+    lo_x, hi_x, lo_y, hi_y = 1.0 / rw - 1.0 + mx, 1.0 - 1.0 / rw - mx, 1.0 / rh - 1.0 + my, 1.0 - 1.0 / rh - my
+    gx, gy = grid[..., 0], grid[..., 1]
+    ok = ((gx >= lo_x) & (gx <= hi_x) & (gy >= lo_y) & (gy <= hi_y) & (z[..., 0] > 1e-6)).reshape(S, h, w)
+    g = F.grid_sample(ref.gray[None, None], grid.reshape(1, S * h, w, 2), mode="bilinear", padding_mode="zeros",
+                      align_corners=False).reshape(S, h, w)
+    mu_r = _box(g, k)
+    var_r = (_box(g * g, k) - mu_r * mu_r).clamp_min_(0.0)
+    cov = _box(g * c, k) - mu_r * mu_c
+    zncc = (cov * torch.rsqrt(var_r * var_c + 1e-8)).clamp_(-1, 1)
+    return torch.where(ok, (1.0 - zncc) * 0.5, 1.0), ok
+
+
 class PlaneSweepStereo(DepthSource):
     """Plane-sweep multi-view stereo against recent keyframes (see the module docstring).
 
     Args:
         width: working width in pixels (the depth is estimated there and upsampled to the frame).
-        planes: depth hypotheses, uniform in inverse depth.
+        planes: depth hypotheses, uniform in inverse depth (at least; see ``max_plane_step``).
+        max_plane_step: the most inverse depth (1 / m) between planes: a wider range gets more planes
+            (up to 3 x ``planes``).
         references: reference views per frame (the best-scored ones).
         window: ZNCC window (odd, pixels at working resolution).
         history: keyframes kept as candidate references.
@@ -111,7 +160,10 @@ class PlaneSweepStereo(DepthSource):
         depth_range: (near, far) metres swept when the map gives none.
         min_baseline_ratio: a reference needs baseline >= this x the expected depth.
         aggregate: box window (planes-wise) over which the joint cost is averaged before the winner is
-            taken (0 / 1 = off); 5 widened the coverage on 7-Scenes at the same error (bench/depth.py).
+            taken (0 / 1 = off).
+        geo_tolerance: geometric consistency with the depths the references got (relative; 0 = off):
+            the confidence is times ``geo_boost`` where the estimate lands within this of some
+            reference's depth, times ``geo_penalty`` where references have depth there but none agrees.
         device: torch device of the computation.
     """
 
@@ -119,14 +171,17 @@ class PlaneSweepStereo(DepthSource):
     needs_depth = False
     uses_references = True
 
-    def __init__(self, width: int = 160, planes: int = 64, references: int = 2, window: int = 7,
-                 history: int = 8, confidence_min: float = 0.3, depth_range: tuple[float, float] = (0.3, 8.0),
-                 min_baseline_ratio: float = 0.01, aggregate: int = 5, device="cpu"):
+    def __init__(self, width: int = 160, planes: int = 24, references: int = 5, window: int = 7,
+                 history: int = 16, confidence_min: float = 0.1, depth_range: tuple[float, float] = (0.3, 8.0),
+                 min_baseline_ratio: float = 0.01, aggregate: int = 9, geo_tolerance: float = 0.1,
+                 geo_boost: float = 1.5, geo_penalty: float = 0.3, max_plane_step: float = 0.05, device="cpu"):
         self.width, self.planes, self.references, self.window = int(width), int(planes), int(references), int(window)
         self.confidence_min = float(confidence_min)
         self.depth_range = (float(depth_range[0]), float(depth_range[1]))
         self.min_baseline_ratio = float(min_baseline_ratio)
         self.aggregate = int(aggregate)
+        self.max_plane_step = float(max_plane_step)
+        self.geo_tolerance, self.geo_boost, self.geo_penalty = float(geo_tolerance), float(geo_boost), float(geo_penalty)
         self.device = torch.device(device)
         self.views: deque[StereoView] = deque(maxlen=int(history))
 
@@ -136,7 +191,11 @@ class PlaneSweepStereo(DepthSource):
         return StereoView(gray, frame.pose.double().clone(), K)
 
     def observe(self, frame, estimate=None) -> None:
-        self.views.append(self.view_of(frame))
+        view = self.view_of(frame)
+        if estimate is not None and not estimate.reference_only and estimate.depth is not None:
+            d = estimate.depth.to(self.device, torch.float32)[None, None]
+            view.depth = F.interpolate(d, size=tuple(view.gray.shape), mode="nearest")[0, 0]
+        self.views.append(view)
 
     def select_references(self, pose: torch.Tensor, K: Intrinsics, h: int, w: int, depth: float) -> list[StereoView]:
         """The best ``references`` kept views for a camera at ``pose``: baseline >= min_baseline_ratio x
@@ -164,6 +223,13 @@ class PlaneSweepStereo(DepthSource):
         scored.sort(key=lambda s: -s[0])
         return [v for _, v in scored[: self.references]]
 
+    def plane_count(self, near: float, far: float) -> int:
+        """Planes swept over (near, far): ``planes``, more where the range is wide (the default range
+        before the map has one) so that planes are at most ``max_plane_step`` apart in inverse depth,
+        at most 3 x ``planes``."""
+        need = int(math.ceil((1.0 / near - 1.0 / far) / self.max_plane_step))
+        return max(self.planes, min(need, 3 * self.planes))
+
     # ------------------------------------------------------------------ estimate
     def estimate(self, frame, depth_range=None) -> DepthEstimate:
         H, W = frame.height, frame.width
@@ -185,7 +251,7 @@ class PlaneSweepStereo(DepthSource):
               near: float, far: float) -> tuple[torch.Tensor, torch.Tensor]:
         """Plane sweep of ``gray`` ([h, w] float32) against ``refs`` -> (depth [h, w], confidence [h, w]),
         before the confidence threshold (depth 0 where no plane could be chosen)."""
-        dev, k, D = self.device, self.window, self.planes
+        dev, k, D = self.device, self.window, self.plane_count(near, far)
         h, w = gray.shape
         inv = torch.linspace(1.0 / near, 1.0 / far, D, device=dev, dtype=torch.float32)  # [D]
         step = float(inv[0] - inv[1])
@@ -193,34 +259,22 @@ class PlaneSweepStereo(DepthSource):
         c = gray[None, None]
         mu_c = _box(c, k)
         var_c = (_box(c * c, k) - mu_c * mu_c).clamp_min(0.0)  # [1, 1, h, w]
+        cost_sum = torch.zeros(D, h, w, device=dev)
+        count = torch.zeros(D, h, w, device=dev)
         costs, valids, projections = [], [], []
+        planes = inv[:, None].expand(D, h * w)
         for ref in refs:
             A, B = _relative(ref.pose, pose, ref.K, dev)
             a, b = A @ rays, B[:, None]  # [3, N], [3, 1]
-            P = a[None] / inv[:, None, None] + b[None]  # [D, 3, N]: the pixel's point at each plane
-            z = P[:, 2:3].clamp_min(1e-6)
-            rh, rw = ref.gray.shape
-            scale = torch.tensor([2.0 / rw, 2.0 / rh], device=dev)
-            grid = ((P[:, :2] / z).transpose(1, 2) + 0.5) * scale - 1.0  # [D, N, 2] normalised (x, y)
-            # one warp of two channels: the reference and a mask of the pixels whose whole window lies in
-            # it (zero padding: outside -> 0)
-            warped = F.grid_sample(reference_stats(ref.gray, k), grid.reshape(1, D * h, w, 2), mode="bilinear",
-                                   padding_mode="zeros", align_corners=False).reshape(2, D, 1, h, w)
-            g, inside = warped
-            mu_r = _box(g, k)
-            var_r = (_box(g * g, k) - mu_r * mu_r).clamp_min(0.0)
-            cov = _box(g * c, k) - mu_r * mu_c
-            zncc = (cov / torch.sqrt(var_r * var_c + 1e-8)).clamp(-1, 1)
-            ok = (inside > 0.99) & (P[:, 2] > 1e-6).reshape(D, 1, h, w)
-            costs.append(((1.0 - zncc) * 0.5)[:, 0])
-            valids.append(ok[:, 0])
+            cost, ok = _zncc_cost(c[0, 0], mu_c[0, 0], var_c[0, 0], ref, a, b, planes, k)
+            cost_sum += cost * ok
+            count += ok
+            costs.append(cost)
+            valids.append(ok)
             projections.append((a, b))
-        cost = torch.stack(costs)             # [R, D, h, w] in [0, 1]
-        valid = torch.stack(valids)           # [R, D, h, w]
-        count = valid.sum(0)                  # [D, h, w]
-        joint = torch.where(count > 0, (cost * valid).sum(0) / count.clamp_min(1), torch.ones_like(count, dtype=cost.dtype))
+        joint = torch.where(count > 0, cost_sum / count.clamp_min(1), 1.0)  # [D, h, w]
         if self.aggregate > 1:  # cost aggregation: a wider support where the texture is weak
-            joint = _box(joint[:, None], self.aggregate)[:, 0]
+            joint = _box(joint, self.aggregate)
 
         best, idx = joint.min(0)              # [h, w]
         lo, hi = (idx - 1).clamp_min(0), (idx + 1).clamp_max(D - 1)
@@ -235,14 +289,19 @@ class PlaneSweepStereo(DepthSource):
         match = ((1.0 - 2.0 * best) - 0.3).div(0.5).clamp(0, 1)                    # winner ZNCC 0.3 -> 0, 0.8 -> 1
         planes_i = torch.arange(D, device=dev)[:, None, None]
         far_from = (planes_i - idx[None]).abs() > 2
-        second = torch.where(far_from, joint, torch.ones_like(joint)).min(0).values
+        second = torch.where(far_from, joint, 1.0).min(0).values
         unique = ((second - best) / 0.08).clamp(0, 1)
         texture = (var_c[0, 0].sqrt() / 0.02).clamp(0, 1)
         interior = ((idx > 0) & (idx < D - 1)).float()                                 # not clipped at the range
-        n_ok = valid.gather(1, idx[None, None].expand(len(refs), 1, h, w))[:, 0]        # [R, h, w]
-        own = torch.where(valid, cost, torch.ones_like(cost)).argmin(1)                # [R, h, w]
-        agree = (((own - idx[None]).abs() <= 3) & n_ok).sum(0)                       # references that agree
-        n_valid = n_ok.sum(0)
+        # multi-view consistency: a reference agrees when its own best plane is within 3 of the joint one
+        # (its minimum over idx +- 3 is its global minimum)
+        agree = torch.zeros(h, w, dtype=torch.int64, device=dev)
+        n_valid = torch.zeros_like(agree)
+        for cost, ok in zip(costs, valids):
+            seen = ok.gather(0, idx[None])[0]
+            near_min = torch.stack([cost.gather(0, (idx + o).clamp(0, D - 1)[None])[0] for o in range(-3, 4)]).min(0).values
+            agree += (seen & (near_min <= cost.min(0).values)).long()
+            n_valid += seen.long()
         # two or more agreeing references: trusted (more so the larger their share); one reference alone: 0.7
         consistency = torch.where(agree >= 2, 0.6 + 0.4 * agree / n_valid.clamp_min(1),
                                   torch.where((agree == 1) & (n_valid == 1), 0.7, 0.1)).to(best.dtype)
@@ -256,20 +315,47 @@ class PlaneSweepStereo(DepthSource):
             shift = torch.maximum(shift, s)
         parallax = (shift.reshape(h, w) / 0.5).clamp(0, 1)  # a 10 % depth step moves >= 0.5 px: measurable
         conf = match * unique * texture * interior * consistency * parallax
+        if self.geo_tolerance > 0:
+            conf = (conf * self.geometric(depth, refs, projections)).clamp(0, 1)
         conf = torch.where(torch.isfinite(conf) & torch.isfinite(depth), conf, torch.zeros_like(conf))
         depth = torch.where(conf > 0, depth, torch.zeros_like(depth))
         return depth, conf
 
+    def geometric(self, depth: torch.Tensor, refs: list[StereoView], projections) -> torch.Tensor:
+        """[h, w] confidence factor from the depths the references got: ``geo_boost`` where the estimate,
+        moved into some reference, lands within ``geo_tolerance`` (relative) of that reference's depth;
+        ``geo_penalty`` where references have depth there but none agrees; 1 without any."""
+        h, w = depth.shape
+        d = depth.reshape(-1)
+        agree = torch.zeros(h * w, dtype=torch.bool, device=d.device)
+        checked = torch.zeros_like(agree)
+        for ref, (a, b) in zip(refs, projections):
+            if ref.depth is None:
+                continue
+            X = a * d + b  # [3, N]: (u z, v z, z) in the reference
+            z = X[2].clamp_min(1e-6)
+            rh, rw = ref.depth.shape
+            grid = torch.stack([(X[0] / z + 0.5) * (2.0 / rw) - 1.0, (X[1] / z + 0.5) * (2.0 / rh) - 1.0], -1)
+            dr = F.grid_sample(ref.depth[None, None], grid.reshape(1, 1, -1, 2), mode="nearest",
+                               padding_mode="zeros", align_corners=False).reshape(-1)
+            has = (dr > 0) & (X[2] > 1e-6)
+            checked |= has
+            agree |= has & ((dr - z).abs() <= self.geo_tolerance * z)
+        factor = torch.where(agree, self.geo_boost, torch.where(checked, self.geo_penalty, 1.0))
+        return factor.reshape(h, w).clamp(0, None)
+
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict:
-        return {"views": [{"gray": v.gray.cpu().clone(), "pose": v.pose.clone(),
-                           "K": [v.K.fx, v.K.fy, v.K.cx, v.K.cy]} for v in self.views]}
+        return {"views": [{"gray": v.gray.cpu().clone(), "pose": v.pose.clone(), "K": [v.K.fx, v.K.fy, v.K.cx, v.K.cy],
+                           "depth": None if v.depth is None else v.depth.cpu().clone()} for v in self.views]}
 
     def load_state_dict(self, state: dict) -> None:
         self.views.clear()
         for v in state.get("views", []):
+            depth = v.get("depth")  # absent in states saved before the geometric check
             self.views.append(StereoView(v["gray"].to(self.device, torch.float32), v["pose"].double(),
-                                         Intrinsics(*[float(x) for x in v["K"]])))
+                                         Intrinsics(*[float(x) for x in v["K"]]),
+                                         None if depth is None else depth.to(self.device, torch.float32)))
 
 
 def upsample_depth(depth: torch.Tensor, conf: torch.Tensor, H: int, W: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -285,3 +371,4 @@ def upsample_depth(depth: torch.Tensor, conf: torch.Tensor, H: int, W: int) -> t
     d = torch.where(full, 1.0 / inv.clamp_min(1e-6), torch.zeros_like(inv))
     c = torch.where(full, up(conf[None, None]), torch.zeros_like(inv))
     return d, c
+
