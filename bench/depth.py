@@ -15,7 +15,10 @@ Needs ``EMBODIEDSPLAT_DATA`` (the 7-Scenes sample ``7scenes-redkitchen``). Torch
 2. **Stereo depth.** One ``OnlineMapper(depth_source="mvs")`` on the colour frames (colour K, no depth):
    every keyframe's estimated depth, at the mapper's confidence threshold ``mvs_confidence_min``, with the
    depth range the map gives: ``absrel``, ``rmse`` (m), ``delta_1_25``, ``coverage`` (fraction of GT pixels
-   with depth), ``ms_per_keyframe`` (the mapper's "depth" stage). The OpenCV candidate (StereoSGBM on
+   with depth), ``ms_per_keyframe`` (median CPU time of the estimating thread, ``time.thread_time``: the
+   work without the waiting of a loaded machine; ``wall_ms_per_keyframe``: the mapper's "depth" stage),
+   and the CPU time of the current configuration beside the previous one (``PREVIOUS``) on the same
+   keyframes, alternately (``timing_vs_previous``: their ratio is what a loaded machine can measure). The OpenCV candidate (StereoSGBM on
    ``cv2.stereoRectify``-rectified pairs; the kept view with a 3-15 cm, most sideways baseline and the
    least rotation) is measured beside it.
 3. **Maps.** The RGB-only map vs the RGB-D map (``depth_source="sensor"``) on the same frames: accuracy
@@ -44,7 +47,7 @@ from PIL import Image
 
 from _common import add_json_argument, machine_info, print_table, write_json
 from embodiedsplat import Frame, Intrinsics, MapConfig, OnlineMapper
-from embodiedsplat.depth import CompletedDepth
+from embodiedsplat.depth import CompletedDepth, PlaneSweepStereo
 from embodiedsplat.depth.mvs import _box, _rays, _relative, working_gray
 from embodiedsplat.depth.registry import stereo_from_config
 from embodiedsplat.keyframes import KeyframeSelector
@@ -218,6 +221,7 @@ def run_stream(root: Path, frames: list[int], kc: Intrinsics, shift, sgbm: bool,
     src.estimate = spy
     mvs_rows, sgbm_rows, ms, sgbm_ms, reports, held_out = [], [], [], [], [], []
     ref_rgb: dict[int, np.ndarray] = {}
+    kf_ranges: list[tuple[int, tuple]] = []
     for i in frames:
         f_rgb, d = load(root, i, kc, with_depth=False)
         f_d = Frame(f_rgb.rgb, d, K_DEPTH, f_rgb.pose)
@@ -229,6 +233,8 @@ def run_stream(root: Path, frames: list[int], kc: Intrinsics, shift, sgbm: bool,
                 held_out.append(i)
             continue
         reports.append(r)
+        if len(captured) > n:
+            kf_ranges.append((i, captured[-1][2]))
         ref_rgb[id(src.views[-1])] = f_rgb.rgb.numpy()
         if r.reference_only or len(captured) == n:
             continue
@@ -245,7 +251,7 @@ def run_stream(root: Path, frames: list[int], kc: Intrinsics, shift, sgbm: bool,
                 sgbm_rows.append((sd if sd is not None else np.zeros_like(gt), gt))
     log(f"  {len(reports)} keyframes, {sum(r.reference_only for r in reports)} reference-only; "
         f"RGB-only map {len(rgb_only)} Gaussians, RGB-D map {len(rgbd)}")
-    out = {"mvs": pooled(mvs_rows) | {"ms_per_keyframe": float(np.median(ms)), "keyframes": len(mvs_rows),
+    out = {"keyframe_ranges": kf_ranges, "mvs": pooled(mvs_rows) | {"ms_per_keyframe": float(np.median(ms)), "keyframes": len(mvs_rows),
                                       "cpu_ms_per_keyframe": float(np.median(cpu_ms))},
            "rows": mvs_rows, "reference_only_frames": [r.frame_index for r in reports if r.reference_only]}
     if sgbm_rows:
@@ -253,6 +259,33 @@ def run_stream(root: Path, frames: list[int], kc: Intrinsics, shift, sgbm: bool,
         out["sgbm_rows"] = sgbm_rows
     out["mappers"], out["held_out"] = (rgb_only, rgbd), held_out
     return out
+
+
+PREVIOUS = dict(planes=64, references=3, history=8, aggregate=5, geo_tolerance=0.0, confidence_min=0.3,
+                max_plane_step=1e9)
+"""The configuration before issue 17's second round (64 planes, 3 of 8 references, 5 x 5 aggregation, no
+geometric check, threshold 0.3): timed beside the current one."""
+
+
+def interleaved_timing(root: Path, keyframes: list[tuple[int, tuple]], kc: Intrinsics, cfg: MapConfig) -> dict:
+    """CPU time (this thread) per keyframe of the current ``mvs`` source and of ``PREVIOUS``, estimating the
+    same keyframes (with the depth ranges the mapper gave) alternately, so both see the same machine load."""
+    current = stereo_from_config(cfg)
+    previous = PlaneSweepStereo(width=cfg.mvs_width, depth_range=cfg.mvs_depth_range, **PREVIOUS)
+    times = {"current": [], "previous": []}
+    for i, depth_range in keyframes:
+        f, _ = load(root, i, kc, with_depth=False)
+        for name, src in (("current", current), ("previous", previous)):
+            if not src.views:
+                src.observe(f)
+                continue
+            c0 = time.thread_time()
+            est = src.estimate(f, depth_range)
+            if not est.reference_only:
+                times[name].append((time.thread_time() - c0) * 1e3)
+            src.observe(f, est)
+    cur, prev = float(np.median(times["current"])), float(np.median(times["previous"]))
+    return {"cpu_ms_current": cur, "cpu_ms_previous": prev, "ratio": cur / prev, "keyframes": len(times["current"])}
 
 
 def compare_maps(rgb_only: OnlineMapper, rgbd: OnlineMapper, root: Path, held_out: list[int], kc: Intrinsics,
@@ -432,13 +465,17 @@ def main(argv=None) -> int:
     rgb_only, rgbd = stream.pop("mappers")
     stream["maps"] = compare_maps(rgb_only, rgbd, root, stream.pop("held_out"), kc, dxy)
     stream["maps"]["gaussians_rgb_only"], stream["maps"]["gaussians_rgbd"] = len(rgb_only), len(rgbd)
+    timing = interleaved_timing(root, stream.pop("keyframe_ranges"), kc, MapConfig(depth_source="mvs"))
+    log(f"  CPU ms per keyframe, interleaved on the same keyframes: current {timing['cpu_ms_current']:.0f}, previous "
+        f"configuration {timing['cpu_ms_previous']:.0f} (ratio {timing['ratio']:.2f})")
     res = {"machine": machine_info(), "load_average_start": load0, "threads": args.threads, "frames": args.frames,
            "colour_focal_zncc": focal, "colour_fx": fx, "residual_shift_px": shift,
            "working_resolution": [MapConfig().mvs_width, round(480 * MapConfig().mvs_width / 640)],
            "confidence_threshold": MapConfig().mvs_confidence_min,
            "absrel": mvs["absrel"], "rmse": mvs["rmse"], "delta_1_25": mvs["delta_1_25"], "coverage": mvs["coverage"],
-           "ms_per_keyframe": mvs["ms_per_keyframe"], "chamfer_cm": stream["maps"]["chamfer_cm"],
-           "mvs": mvs, "mvs_unshifted_gt": unshifted, "maps": stream["maps"], "reference_only_frames": stream["reference_only_frames"]}
+           "ms_per_keyframe": mvs["cpu_ms_per_keyframe"], "wall_ms_per_keyframe": mvs["ms_per_keyframe"],
+           "chamfer_cm": stream["maps"]["chamfer_cm"],
+           "timing_vs_previous": timing, "mvs": mvs, "mvs_unshifted_gt": unshifted, "maps": stream["maps"], "reference_only_frames": stream["reference_only_frames"]}
     if "sgbm" in stream:
         res["sgbm"] = stream["sgbm"]
     res["stream_s"] = time.perf_counter() - t0

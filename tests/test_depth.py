@@ -135,3 +135,60 @@ def test_completion_fills_holes_only(scene):
     rel = (est.depth[filled] - t[filled]).abs() / t[filled]
     assert float(rel.mean()) < 0.05
     assert bool((est.confidence[filled] > 0).all() and (est.confidence[filled] <= 1).all())
+
+
+def test_box_filter_is_the_mean_of_the_window_inside_the_image():
+    import torch.nn.functional as F
+
+    from embodiedsplat.depth.mvs import _box
+
+    x = torch.rand(2, 13, 17, generator=torch.Generator().manual_seed(0))
+    for k in (1, 3, 5, 7, 9):
+        want = F.avg_pool2d(x[:, None], k, 1, k // 2, count_include_pad=False)[:, 0]
+        assert torch.allclose(_box(x, k), want, atol=1e-5), k
+
+
+def test_default_stereo_recovers_a_known_scene_and_sweeps_a_wide_range_finer():
+    from embodiedsplat.depth.registry import stereo_from_config
+
+    scene = TwoPlanes(seed=5)
+    stereo = stereo_from_config(MapConfig())
+    assert stereo.plane_count(1.0, 5.0) == stereo.planes                     # a map's range: the base count
+    assert stereo.planes < stereo.plane_count(0.3, 8.0) <= 3 * stereo.planes  # the default range: finer
+    for x in (0.0, 0.08, 0.16):
+        stereo.observe(frame(scene, pose_at(x, 2.0))[0])
+    cur, truth = frame(scene, pose_at(0.26, 1.0))
+    est = stereo.estimate(cur, (1.0, 6.0))
+    m = est.depth > 0
+    t = torch.from_numpy(truth)
+    rel = ((est.depth[m] - t[m]).abs() / t[m]).double()
+    assert float(m.float().mean()) > 0.7 and est.stats["references"] == 3
+    assert float(rel.mean()) < 0.05 and float((rel < 0.25).double().mean()) > 0.97
+
+
+def test_geometric_check_against_the_references_depth(scene):
+    """A reference keyframe that got the true depth raises the confidence of an estimate that agrees with
+    it; one that got a wrong depth (x 1.3) lowers it; the references' depths survive a state round trip."""
+    from embodiedsplat.depth import DepthEstimate
+
+    cur, truth = frame(scene, pose_at(0.2, 1.0))
+    conf = {}
+    for name, factor in (("none", None), ("true", 1.0), ("wrong", 1.3)):
+        stereo = PlaneSweepStereo(width=160, planes=24, references=2, confidence_min=0.1, geo_tolerance=0.1)
+        for x in (0.0, 0.1):
+            f, d = frame(scene, pose_at(x, 2.0))
+            stereo.observe(f, None if factor is None else DepthEstimate(torch.from_numpy(d) * factor))
+        est = stereo.estimate(cur, (0.5, 6.0))
+        conf[name] = est.confidence
+        if name == "wrong":
+            restored = PlaneSweepStereo(width=160, planes=24, references=2, confidence_min=0.1, geo_tolerance=0.1)
+            restored.load_state_dict(stereo.state_dict())
+            assert all(torch.equal(a.depth, b.depth) for a, b in zip(stereo.views, restored.views))
+            assert torch.equal(restored.estimate(cur, (0.5, 6.0)).confidence, est.confidence)
+    none, true, wrong = conf["none"], conf["true"], conf["wrong"]
+    low = (none > 0) & (none < 0.6)                    # not clamped at 1 when raised x 1.5
+    assert float(low.float().mean()) > 0.1
+    assert float(((true[low] - 1.5 * none[low]).abs() < 1e-4).float().mean()) > 0.9
+    seen = none >= 1 / 0.3 * 0.1                       # still above the threshold when lowered x 0.3
+    assert float(((wrong[seen] - 0.3 * none[seen]).abs() < 1e-4).float().mean()) > 0.9
+    assert int((wrong > 0).sum()) < int((none > 0).sum())  # some drop under the threshold
