@@ -462,10 +462,13 @@ def main(argv=None) -> int:
     stream["mvs"] = mvs
     if "sgbm_rows" in stream:
         stream["sgbm"] |= pooled([(p, np.roll(g, (dxy[1], dxy[0]), (0, 1))) for p, g in stream.pop("sgbm_rows")])
+    # before the maps are rendered: a numba-parallel kernel's OpenMP runtime resets torch's thread count
+    torch.set_num_threads(args.threads)
+    timing = interleaved_timing(root, stream.pop("keyframe_ranges"), kc, MapConfig(depth_source="mvs"))
     rgb_only, rgbd = stream.pop("mappers")
     stream["maps"] = compare_maps(rgb_only, rgbd, root, stream.pop("held_out"), kc, dxy)
     stream["maps"]["gaussians_rgb_only"], stream["maps"]["gaussians_rgbd"] = len(rgb_only), len(rgbd)
-    timing = interleaved_timing(root, stream.pop("keyframe_ranges"), kc, MapConfig(depth_source="mvs"))
+    torch.set_num_threads(args.threads)
     log(f"  CPU ms per keyframe, interleaved on the same keyframes: current {timing['cpu_ms_current']:.0f}, previous "
         f"configuration {timing['cpu_ms_previous']:.0f} (ratio {timing['ratio']:.2f})")
     res = {"machine": machine_info(), "load_average_start": load0, "threads": args.threads, "frames": args.frames,
