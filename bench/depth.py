@@ -1,7 +1,7 @@
 """Depth from colour only (issue 17): the ``mvs`` depth source on real 7-Scenes, the map it builds, completion,
 and the synthetic labelled benchmark with the depth withheld.
 
-    python bench/depth.py [--frames 300] [--stride 1] [--json out.json] [--no-sgbm] [--no-synthetic]
+    python bench/depth.py [--frames 300] [--json out.json] [--no-sgbm] [--no-synthetic] [--no-completion] [--ablation]
 
 Needs ``EMBODIEDSPLAT_DATA`` (the 7-Scenes sample ``7scenes-redkitchen``). Torch runs single-threaded
 (``--threads``): the machine is shared, and the load average is reported beside every time.
@@ -267,25 +267,50 @@ PREVIOUS = dict(planes=64, references=3, history=8, aggregate=5, geo_tolerance=0
 geometric check, threshold 0.3): timed beside the current one."""
 
 
-def interleaved_timing(root: Path, keyframes: list[tuple[int, tuple]], kc: Intrinsics, cfg: MapConfig) -> dict:
-    """CPU time (this thread) per keyframe of the current ``mvs`` source and of ``PREVIOUS``, estimating the
-    same keyframes (with the depth ranges the mapper gave) alternately, so both see the same machine load."""
-    current = stereo_from_config(cfg)
-    previous = PlaneSweepStereo(width=cfg.mvs_width, depth_range=cfg.mvs_depth_range, **PREVIOUS)
-    times = {"current": [], "previous": []}
+ABLATION = {
+    "previous": PREVIOUS,
+    "32 planes": PREVIOUS | {"planes": 32},
+    "32 planes, 4 of 16 references": PREVIOUS | {"planes": 32, "history": 16, "references": 4},
+    "24+ planes, 5 of 16, 9 x 9, threshold 0.1, no geometric check": {"geo_tolerance": 0.0},
+}
+"""Steps from the previous configuration to the current one (``--ablation``); the rest are the defaults."""
+
+
+def replay(root: Path, keyframes: list[tuple[int, tuple]], kc: Intrinsics, shift, sources: dict) -> dict:
+    """Each of ``sources`` (name -> fresh stereo source) estimates the stream's keyframes in turn, with the
+    depth ranges the mapper gave and its own estimates as the references' depths, alternately (so all see
+    the same machine load): pooled metrics against the registered GT shifted by ``shift`` and the median
+    CPU time (this thread) per keyframe."""
+    rows = {name: [] for name in sources}
+    times = {name: [] for name in sources}
     for i, depth_range in keyframes:
-        f, _ = load(root, i, kc, with_depth=False)
-        for name, src in (("current", current), ("previous", previous)):
+        f, d = load(root, i, kc, with_depth=False)
+        gt = np.roll(register_depth(d, K_DEPTH, kc), (shift[1], shift[0]), (0, 1))
+        for name, src in sources.items():
             if not src.views:
                 src.observe(f)
                 continue
             c0 = time.thread_time()
             est = src.estimate(f, depth_range)
-            if not est.reference_only:
-                times[name].append((time.thread_time() - c0) * 1e3)
+            dt = (time.thread_time() - c0) * 1e3
             src.observe(f, est)
-    cur, prev = float(np.median(times["current"])), float(np.median(times["previous"]))
-    return {"cpu_ms_current": cur, "cpu_ms_previous": prev, "ratio": cur / prev, "keyframes": len(times["current"])}
+            if not est.reference_only:
+                times[name].append(dt)
+                rows[name].append((est.depth.numpy(), gt))
+    return {name: pooled(rows[name]) | {"cpu_ms": float(np.median(times[name])), "keyframes": len(times[name])}
+            for name in sources}
+
+
+def interleaved_timing(root: Path, keyframes: list[tuple[int, tuple]], kc: Intrinsics, cfg: MapConfig,
+                       shift=(0, 0)) -> dict:
+    """CPU time (this thread) per keyframe of the current ``mvs`` source and of ``PREVIOUS`` on the same
+    keyframes, alternately (see :func:`replay`), and their ratio."""
+    r = replay(root, keyframes, kc, shift, {
+        "current": stereo_from_config(cfg),
+        "previous": PlaneSweepStereo(width=cfg.mvs_width, depth_range=cfg.mvs_depth_range, **PREVIOUS)})
+    cur, prev = r["current"]["cpu_ms"], r["previous"]["cpu_ms"]
+    return {"cpu_ms_current": cur, "cpu_ms_previous": prev, "ratio": cur / prev, "keyframes": r["current"]["keyframes"],
+            "previous_metrics": r["previous"]}
 
 
 def compare_maps(rgb_only: OnlineMapper, rgbd: OnlineMapper, root: Path, held_out: list[int], kc: Intrinsics,
@@ -429,6 +454,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-sgbm", action="store_true", help="skip the OpenCV StereoSGBM candidate")
     ap.add_argument("--no-synthetic", action="store_true")
     ap.add_argument("--no-completion", action="store_true")
+    ap.add_argument("--ablation", action="store_true", help="also replay the steps from the previous stereo "
+                    "configuration to the current one (ABLATION) on the same keyframes")
     ap.add_argument("--synthetic-frames", type=int, default=100)
     add_json_argument(ap)
     args = ap.parse_args(argv)
@@ -464,7 +491,15 @@ def main(argv=None) -> int:
         stream["sgbm"] |= pooled([(p, np.roll(g, (dxy[1], dxy[0]), (0, 1))) for p, g in stream.pop("sgbm_rows")])
     # before the maps are rendered: a numba-parallel kernel's OpenMP runtime resets torch's thread count
     torch.set_num_threads(args.threads)
-    timing = interleaved_timing(root, stream.pop("keyframe_ranges"), kc, MapConfig(depth_source="mvs"))
+    keyframe_ranges = stream.pop("keyframe_ranges")
+    timing = interleaved_timing(root, keyframe_ranges, kc, MapConfig(depth_source="mvs"), dxy)
+    if args.ablation:
+        cfg = MapConfig(depth_source="mvs")
+        steps = {name: PlaneSweepStereo(width=cfg.mvs_width, depth_range=cfg.mvs_depth_range, **kw)
+                 for name, kw in ABLATION.items()} | {"current": stereo_from_config(cfg)}
+        ablation = replay(root, keyframe_ranges, kc, dxy, steps)
+        print_table([(n, f"{m['absrel']:.3f}", f"{m['delta_1_25']:.3f}", f"{m['coverage']:.3f}", f"{m['cpu_ms']:.0f}")
+                     for n, m in ablation.items()], ["configuration", "AbsRel", "d<1.25", "coverage", "CPU ms"])
     rgb_only, rgbd = stream.pop("mappers")
     stream["maps"] = compare_maps(rgb_only, rgbd, root, stream.pop("held_out"), kc, dxy)
     stream["maps"]["gaussians_rgb_only"], stream["maps"]["gaussians_rgbd"] = len(rgb_only), len(rgbd)
@@ -478,7 +513,7 @@ def main(argv=None) -> int:
            "absrel": mvs["absrel"], "rmse": mvs["rmse"], "delta_1_25": mvs["delta_1_25"], "coverage": mvs["coverage"],
            "ms_per_keyframe": mvs["cpu_ms_per_keyframe"], "wall_ms_per_keyframe": mvs["ms_per_keyframe"],
            "chamfer_cm": stream["maps"]["chamfer_cm"],
-           "timing_vs_previous": timing, "mvs": mvs, "mvs_unshifted_gt": unshifted, "maps": stream["maps"], "reference_only_frames": stream["reference_only_frames"]}
+           "timing_vs_previous": timing, "ablation": ablation if args.ablation else None, "mvs": mvs, "mvs_unshifted_gt": unshifted, "maps": stream["maps"], "reference_only_frames": stream["reference_only_frames"]}
     if "sgbm" in stream:
         res["sgbm"] = stream["sgbm"]
     res["stream_s"] = time.perf_counter() - t0
