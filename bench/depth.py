@@ -1,7 +1,7 @@
 """Depth from colour only (issue 17): the ``mvs`` depth source on real 7-Scenes, the map it builds, completion,
 and the synthetic labelled benchmark with the depth withheld.
 
-    python bench/depth.py [--frames 300] [--json out.json] [--no-sgbm] [--no-synthetic] [--no-completion] [--ablation]
+    python bench/depth.py [--frames 300] [--start 0] [--json out.json] [--no-sgbm] [--no-synthetic] [--no-completion] [--ablation]
 
 Needs ``EMBODIEDSPLAT_DATA`` (the 7-Scenes sample ``7scenes-redkitchen``). Torch runs single-threaded
 (``--threads``): the machine is shared, and the load average is reported beside every time.
@@ -449,7 +449,8 @@ def run_synthetic(seed: int, n_frames: int, log) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--frames", type=int, default=300, help="7-Scenes frames 0..N-1 streamed")
+    ap.add_argument("--frames", type=int, default=300, help="7-Scenes frames streamed: START..START+N-1")
+    ap.add_argument("--start", type=int, default=0, help="first 7-Scenes frame streamed")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--no-sgbm", action="store_true", help="skip the OpenCV StereoSGBM candidate")
     ap.add_argument("--no-synthetic", action="store_true")
@@ -469,7 +470,7 @@ def main(argv=None) -> int:
         print(msg, flush=True)
 
     load0 = os.getloadavg()[0]
-    frames = list(range(args.frames))
+    frames = list(range(args.start, args.start + args.frames))
     log("1. registration of 7-Scenes colour and depth")
     focal = photometric_focal(root, [(500, 490), (200, 190), (700, 690)])
     fx = float(max(focal, key=focal.get))
@@ -507,6 +508,7 @@ def main(argv=None) -> int:
     log(f"  CPU ms per keyframe, interleaved on the same keyframes: current {timing['cpu_ms_current']:.0f}, previous "
         f"configuration {timing['cpu_ms_previous']:.0f} (ratio {timing['ratio']:.2f})")
     res = {"machine": machine_info(), "load_average_start": load0, "threads": args.threads, "frames": args.frames,
+           "start": args.start,
            "colour_focal_zncc": focal, "colour_fx": fx, "residual_shift_px": shift,
            "working_resolution": [MapConfig().mvs_width, round(480 * MapConfig().mvs_width / 640)],
            "confidence_threshold": MapConfig().mvs_confidence_min,

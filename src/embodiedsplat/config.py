@@ -42,11 +42,13 @@ class MapConfig:
     mvs_width: int = 160
     """Working width (pixels) of the stereo matcher; the depth is estimated there and upsampled."""
     mvs_planes: int = 24
-    """Depth hypotheses of the plane sweep (uniform in inverse depth)."""
+    """Depth hypotheses of the plane sweep (uniform in inverse depth); a range wider than this many planes
+    0.05 / m apart gets more, up to 3x (the default range, before the map has one)."""
     mvs_references: int = 5
     """Reference keyframes per stereo frame."""
     mvs_confidence_min: float = 0.1
-    """Stereo pixels below this confidence get no depth (no Gaussian); above, the confidence scales omega."""
+    """Stereo pixels below this confidence get no depth (no Gaussian); above, the confidence scales omega
+    (0.1: AbsRel 0.113, delta < 1.25 0.868 over 62 % of the pixels on 7-Scenes, docs/performance.md)."""
     mvs_depth_range: tuple[float, float] = (0.3, 8.0)
     """(near, far) metres the plane sweep covers while the map has too few Gaussians in view to tell."""
 
