@@ -16,6 +16,8 @@ from embodiedsplat_server.app import ServiceThread
 from embodiedsplat_server.viewer_api import STATIC_DIR, quantise_scores
 from svc_helpers import D, settings, with_perception
 
+from embodiedsplat.io.packed_splat import gaussians_to_packed, packed_to_arrays
+from embodiedsplat.io.ply import view_arrays
 from embodiedsplat.io.splat import SPLAT_DTYPE
 
 N = 12
@@ -136,13 +138,21 @@ def test_shipped_bundle_is_current():
     assert "http://" not in html and "https://" not in html  # nothing from a CDN: the page works offline
 
 
+def packed(body: bytes) -> np.ndarray:
+    return np.frombuffer(body, "<u4").reshape(-1, 4)
+
+
+def origin_of(r: httpx.Response) -> np.ndarray:
+    return np.array([float(v) for v in r.headers["x-origin"].split(",")])
+
+
 def apply_delta(records: np.ndarray, body: bytes, m: int) -> np.ndarray:
     """A page's map after an ``X-Update: delta`` body (the format of docs/service.md), in Python."""
     n = int(np.frombuffer(body[:4], "<u4")[0])
     idx = np.frombuffer(body[4:4 + 4 * n], "<u4").astype(np.int64)
-    rec = np.frombuffer(body[4 + 4 * n:], SPLAT_DTYPE)
+    rec = packed(body[4 + 4 * n:])
     assert len(rec) == n and (np.diff(idx) > 0).all() and (idx < m).all()
-    out = np.zeros(m, SPLAT_DTYPE)
+    out = np.zeros((m, 4), "<u4")
     keep = min(m, len(records))
     out[:keep] = records[:keep]
     out[idx] = rec
@@ -158,11 +168,16 @@ def test_updates_send_only_what_changed_since_the_pages_revision(client, server,
         assert not s.stream(with_perception(iter_dataset(redkitchen_dir, start=start, limit=1)), total=1).rejected
     first = httpx.get(f"{base}/splat/updates")
     assert first.status_code == 200 and first.headers["x-update"] == "full"
-    page = np.frombuffer(first.content, SPLAT_DTYPE)
-    # store order: the same records as .splat (importance order), as a multiset
-    splat = np.frombuffer(httpx.get(f"{base}/splat").content, SPLAT_DTYPE)
-    assert sorted(page.tobytes()[i:i + 32] for i in range(0, 32 * len(page), 32)) == \
-        sorted(splat.tobytes()[i:i + 32] for i in range(0, 32 * len(splat), 32))
+    page = packed(first.content)
+    # store order, record i = Gaussian i: the packed encoding of the map, within its bounds of the floats
+    g = server.manager.get(s.id).mapper.gaussians()
+    words, origin = gaussians_to_packed(g)
+    assert (origin_of(first) == origin).all() and page.tobytes() == words.tobytes()
+    a, ref = packed_to_arrays(page, origin), view_arrays(g)
+    off = np.abs(ref["means"].astype(np.float64) - origin)
+    assert (np.abs(a["means"] - ref["means"]) <= off * 2.0 ** -11 + 2.0 ** -25).all()
+    np.testing.assert_allclose(a["colors"], np.clip(ref["colors"], 0, 1), atol=0.5 / 255 + 1e-6)
+    assert len(first.content) == 16 * len(ref["means"]) == len(httpx.get(f"{base}/splat").content) // 2
     rev = first.headers["x-map-revision"]
     same = httpx.get(f"{base}/splat/updates", params={"since": rev})
     assert same.headers["x-update"] == "delta" and same.content == b"\0\0\0\0"  # nothing changed
@@ -174,6 +189,7 @@ def test_updates_send_only_what_changed_since_the_pages_revision(client, server,
     assert full.headers["x-update"] == "full" and full.headers["x-map-revision"] == delta.headers["x-map-revision"]
     assert m != len(page)
     assert apply_delta(page, delta.content, m).tobytes() == full.content  # the page's map == the server's
+    assert delta.headers["x-origin"] == full.headers["x-origin"] == first.headers["x-origin"]
     assert 0 < len(delta.content) < 0.5 * len(full.content), (len(delta.content), len(full.content))
     # a revision the server no longer keeps (or never sent): the full map
     assert httpx.get(f"{base}/splat/updates", params={"since": "1-00000000"}).headers["x-update"] == "full"
@@ -203,3 +219,48 @@ def test_keyframes_are_the_cameras_of_the_stream(client, server, redkitchen_dir)
                                    atol=1e-5)
         # the strided grid keeps the frame's field of view
         assert cam["fy"] / cam["height"] == pytest.approx(f.intrinsics.fy / 480, rel=0.02)  # 7-Scenes: 640 x 480
+
+
+def test_classes_of_ranks_the_classes_of_a_clicked_gaussian(kitchen, server):
+    """The top classes of a few Gaussians are the rows of the mapper's class probabilities, ranked."""
+    base = f"{server.http_url}/v1/sessions/{kitchen}"
+    mapper = server.manager.get(kitchen).mapper
+    m = len(mapper)
+    rng = np.random.default_rng(3)
+    classes = rng.normal(size=(6, D))
+    unit = torch.tensor(classes / np.linalg.norm(classes, axis=1, keepdims=True), dtype=torch.float32)
+    probs = mapper.classify(unit, return_probs=True).double().numpy()
+    labels, _ = mapper.classify(unit)
+    live = np.nonzero(probs.sum(1) > 0)[0]
+    dead = np.nonzero(probs.sum(1) == 0)[0]
+    assert len(live) > 10
+    idx = [int(live[0]), int(live[len(live) // 3]), int(live[len(live) // 2]), int(live[-1])] + [int(i) for i in dead[:1]]
+    r = httpx.post(f"{base}/classes_of", json={"embeddings": classes.tolist(), "indices": idx, "top_k": 3})
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert out["num_gaussians"] == m and [g["index"] for g in out["gaussians"]] == idx
+    for g in out["gaussians"]:
+        row = probs[g["index"]]
+        if g["index"] in dead:  # no semantics: nothing to rank
+            assert not g["semantic"] and g["top"] == []
+            continue
+        assert g["semantic"] and len(g["top"]) == 3
+        got = [t["prob"] for t in g["top"]]
+        assert got == sorted(got, reverse=True)
+        np.testing.assert_allclose(got, np.sort(row)[::-1][:3], atol=1e-5)
+        assert [t["class"] for t in g["top"]] == [str(t["class_index"]) for t in g["top"]]
+        assert abs(row[g["top"][0]["class_index"]] - row.max()) < 1e-6
+        assert g["top"][0]["class_index"] == int(labels[g["index"]]) or row.max() - np.sort(row)[-2] < 1e-5
+    for body, status, field in [
+        ({"embeddings": classes.tolist(), "indices": [m]}, 422, "indices"),
+        ({"embeddings": classes.tolist(), "indices": list(range(33))}, 422, "indices"),
+        ({"embeddings": classes.tolist(), "indices": []}, 422, "indices"),
+        ({"embeddings": classes.tolist(), "indices": [-1]}, 422, "indices"),
+        ({"indices": [0]}, 422, ""),
+        ({"embeddings": [[1.0] * (D + 1)], "indices": [0]}, 409, None),
+        ({"classes": ["chair"], "indices": [0]}, 409, "text"),  # supplied perception: no text encoder
+    ]:
+        r = httpx.post(f"{base}/classes_of", json=body)
+        assert r.status_code == status, (body, r.text)
+        if field:
+            assert r.json()["field"].split(".")[0] == field, r.json()  # e.g. indices.0
