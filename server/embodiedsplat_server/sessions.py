@@ -189,6 +189,7 @@ class Session:
         self.seq_lock = threading.Lock()
         self.counters = Counters(last_seq=last_seq)
         self.accepted_seq = self.applied_seq = last_seq
+        self.current_pose: torch.Tensor | None = None  # [4, 4] camera-to-world of the last applied frame (viewer)
         self.state = "open"
         self.created = time.time()
         self.memory_bytes = 0
@@ -323,6 +324,9 @@ class Session:
                         self.counters.frames_rejected += 1   # replaying its record refuses it again
                         raise
                     self.counters.keyframes += bool(report.keyframe)
+                    pose = item.pose if item.pose is not None else getattr(frame, "pose", None)
+                    if pose is not None:
+                        self.current_pose = pose  # the stream's current camera (keyframe or not)
                     if not skip:
                         self._refresh_counts()   # a skipped frame changes no count
                     faults.hit("applied")

@@ -18,7 +18,8 @@
 - ``POST /v1/sessions/{id}/classes_of``: the top classes (probabilities) of a few Gaussians (store-order
   indices) over a class list: what a click on a splat shows.
 - ``GET /v1/sessions/{id}/keyframes``: the keyframe cameras (pose, intrinsics, image size), the last
-  one being the stream's current keyframe.
+  one being the stream's current keyframe, and ``current``: the pose of the last frame applied (a
+  keyframe or not).
 
 The page itself is a static bundle built from ``web/viewer/`` (npm + esbuild) and shipped in
 ``viewer_static/``; ``build-info.json`` there records a hash of the sources it was built from
@@ -94,7 +95,7 @@ def map_revision(session: Session, records: np.ndarray) -> str:
     """``<map revision>-<crc32 of the records>`` (read under the session lock): equal revisions mean byte-equal
     ``.splat`` maps (the CRC also tells apart two maps of one revision number, e.g. a session made anew)."""
     rev = getattr(session.mapper, "revision", session.counters.frames_processed)
-    return f"{int(rev)}-{zlib.crc32(memoryview(records).cast('B')):08x}"
+    return f"{int(rev)}-{zlib.crc32(np.ascontiguousarray(records).reshape(-1).view(np.uint8)):08x}"
 
 
 def quantise_scores(scores: np.ndarray) -> tuple[np.ndarray, float, float]:
@@ -219,7 +220,11 @@ def add_viewer(app: FastAPI, manager) -> None:
             views = list(getattr(s.mapper, "views", []))
             total = len(views)
             cams = [camera_of(v) for v in views[-MAX_KEYFRAMES:]]
-        return {"session_id": sid, "num_keyframes": total, "keyframes": cams}
+            pose = getattr(s, "current_pose", None)
+        # the stream's current camera: the last applied frame's pose (a keyframe or not), with the
+        # intrinsics of the last keyframe (a skipped frame is never decoded)
+        current = cams[-1] | {"pose": pose_rows(pose)} if cams and pose is not None else None
+        return {"session_id": sid, "num_keyframes": total, "keyframes": cams, "current": current}
 
     @app.post("/v1/sessions/{sid}/scores", tags=["viewer"], response_class=Response,
               responses=answers(None, 400, 401, 404, 409, 413, 422, 429, 503, content={OCTETS: BINARY},
@@ -292,9 +297,15 @@ def camera_of(view) -> dict:
     image size of its (strided) depth grid: the same field of view as the frame's."""
     h, w = view.depth.shape
     K = view.intrinsics
-    pose = np.nan_to_num(view.pose.detach().cpu().double().numpy(), nan=0.0, posinf=0.0, neginf=0.0)
-    return {"pose": [[round(float(v), 6) for v in row] for row in pose],
+    return {"pose": pose_rows(view.pose),
             "fx": float(K.fx), "fy": float(K.fy), "cx": float(K.cx), "cy": float(K.cy), "width": int(w), "height": int(h)}
+
+
+def pose_rows(pose) -> list[list[float]]:
+    """A [4, 4] pose (tensor or array) as JSON rows (6 decimals, non-finite values as 0)."""
+    p = pose.detach().cpu().double().numpy() if isinstance(pose, torch.Tensor) else np.asarray(pose, np.float64)
+    p = np.nan_to_num(p.reshape(4, 4), nan=0.0, posinf=0.0, neginf=0.0)
+    return [[round(float(v), 6) for v in row] for row in p]
 
 
 def query_vector(body: ScoresRequest, s: Session, manager) -> torch.Tensor:
@@ -309,4 +320,4 @@ def query_vector(body: ScoresRequest, s: Session, manager) -> torch.Tensor:
 
 
 __all__ = ["STATIC_DIR", "RecentMaps", "ScoresRequest", "add_viewer", "camera_of", "changed_records", "delta_body",
-           "ClassesOfRequest", "map_revision", "origin_header", "quantise_scores", "query_vector", "store_order_packed"]
+           "ClassesOfRequest", "map_revision", "origin_header", "pose_rows", "quantise_scores", "query_vector", "store_order_packed"]

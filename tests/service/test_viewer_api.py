@@ -219,6 +219,12 @@ def test_keyframes_are_the_cameras_of_the_stream(client, server, redkitchen_dir)
                                    atol=1e-5)
         # the strided grid keeps the frame's field of view
         assert cam["fy"] / cam["height"] == pytest.approx(f.intrinsics.fy / 480, rel=0.02)  # 7-Scenes: 640 x 480
+    # the stream's current camera: the last frame's pose (frame 39 is no keyframe), the last keyframe's lens
+    cur = r.json()["current"]
+    assert not result.acks[-1].keyframe
+    np.testing.assert_allclose(np.array(cur["pose"]), np.array(frames[-1].pose, dtype=np.float64).reshape(4, 4),
+                               atol=1e-5)
+    assert {k: v for k, v in cur.items() if k != "pose"} == {k: v for k, v in cams[-1].items() if k != "pose"}
 
 
 def test_classes_of_ranks_the_classes_of_a_clicked_gaussian(kitchen, server):

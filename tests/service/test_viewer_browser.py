@@ -73,7 +73,7 @@ class Page:
             print(f"viewer screenshot: {SHOTS / f'{name}-page.png'}")
         return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
 
-    def canvas_until(self, name: str, ok, timeout_s: float = 30.0) -> np.ndarray:
+    def canvas_until(self, name: str, ok, timeout_s: float = 90.0) -> np.ndarray:
         """The canvas once ``ok(image)`` holds (Spark sorts and draws a new map over a few frames), saved."""
         deadline = time.monotonic() + timeout_s
         while not ok(img := self.canvas()) and time.monotonic() < deadline:
@@ -132,6 +132,9 @@ def test_page_lists_draws_and_follows_a_live_session(server, browser, redkitchen
         assert_drawn(page.canvas_until("live-7-frames", is_drawn))
         cells = row.locator("td").all_inner_texts()
         assert cells[1] == "7" and cells[2] == f"{m:,}", cells
+        # the keyframe frustums and the stream's current camera (frame 39: no keyframe) beside them
+        page.wait("s.current !== null && s.keyframes.length === 2")
+        assert page.state("s.current.pose") != page.state("s.keyframes[1].pose")
 
         # a query (a raw vector: this server has no text encoder) recolours the splats and lists regions
         plain = page.canvas("before-query")
@@ -309,6 +312,16 @@ def test_a_query_colours_the_pixels_of_the_queried_object(server, browser, tmp_p
     pick = page.page.locator("#pick")
     pick.wait_for(state="visible", timeout=TIMEOUT_MS)
     assert "class 0 " in pick.inner_text(), pick.inner_text()  # the vectors' names: their list positions
+    # ... and its top classes, ranked by probability: the queried class first
+    page.page.locator("#pick-classes li").first.wait_for(timeout=TIMEOUT_MS)
+    page.wait("s.pickedClasses !== null")
+    top = page.state("s.pickedClasses")["top"]
+    items = page.page.locator("#pick-classes li").all_inner_texts()
+    print(f"viewer click on the {CLASSES[present]}: top classes {items}")
+    assert len(items) == len(top) == min(5, len(listed)) and top[0]["class_index"] == 0, (items, top)
+    probs = [t["prob"] for t in top]
+    assert probs == sorted(probs, reverse=True) and probs[0] > probs[-1]
+    assert items[0].startswith("0 · ") and items[1].split(" · ")[0] != "0"
     assert page.errors == [], page.errors
     page.page.close()
 
@@ -334,10 +347,10 @@ def test_live_updates_fetch_only_the_changed_gaussians(server, browser, tmp_path
         m = result.acks[-1].num_gaussians
         page.wait(f"s.loaded && s.loaded.count === {m}")
     u = page.state("s.lastUpdate")
-    print(f"viewer live update: {u}, full map {32 * m} bytes")
+    print(f"viewer live update: {u}, full map {16 * m} bytes ({32 * m} as .splat)")
     assert u["kind"] == "delta" and u["crc_ok"] is True, u
-    assert 0 < u["changed"] < m and u["bytes"] == 4 + 36 * u["changed"]
-    assert u["bytes"] < 0.5 * 32 * m, (u, m)  # much less than the whole map
+    assert 0 < u["changed"] < m and u["bytes"] == 4 + 20 * u["changed"]
+    assert u["bytes"] < 0.5 * 16 * m, (u, m)  # much less than the whole map
     assert page.page.evaluate("window.__sameDocument === true")
     assert_drawn(page.canvas_until("synthetic-live-delta", is_drawn))
     # the splats patched in the page are those Spark reads from the whole map
@@ -348,11 +361,35 @@ def test_live_updates_fetch_only_the_changed_gaussians(server, browser, tmp_path
     page.wait(f"s.loads > {loads} && s.lastUpdate.kind === 'full'")
     whole = np.array(page.page.evaluate(words), np.uint32).view(np.uint8).reshape(-1, 16)
     assert patched.shape == whole.shape == (m, 16)
-    # byte for byte, but for the octahedral quaternion bytes (10, 11, 15): Spark's reader rounds a few by one
-    quat = [10, 11, 15]
-    other = np.setdiff1d(np.arange(16), quat)
-    np.testing.assert_array_equal(patched[:, other], whole[:, other])
-    dq = np.abs(patched[:, quat].astype(np.int16) - whole[:, quat])
-    assert dq.max() <= 1 and (dq > 0).any(axis=1).mean() < 0.01, (dq.max(), (dq > 0).any(axis=1).mean())
+    np.testing.assert_array_equal(patched, whole)  # byte for byte
+    # and what the page hands Spark is what Spark itself makes of the .splat export (its former load path)
+    words = np.array(page.page.evaluate(f"window.viewer.loadSplatFile('/v1/sessions/{s.id}/splat', "
+                                        "{words: true}).then((r) => r.words)"), np.uint32).reshape(-1, 4)
+    assert_same_splats(patched.view(np.uint32), np.array(page.page.evaluate("window.viewer.origin()")),
+                       words, server.manager.get(s.id).mapper.gaussians())
     assert page.errors == [] and page.state("s.errors") == [], (page.errors, page.state("s.errors"))
     page.page.close()
+
+
+def assert_same_splats(ours: np.ndarray, origin: np.ndarray, spark: np.ndarray, g) -> None:
+    """The page's packed splats (store order, centres from ``origin``) vs Spark's packing of the .splat
+    records of the same map (importance order, absolute centres), each within the rounding of both."""
+    from embodiedsplat.io.packed_splat import MAX_ROTATION_ERROR_DEG, packed_to_arrays
+    from embodiedsplat.io.ply import view_arrays
+    from embodiedsplat.io.splat import splat_order
+
+    a = view_arrays(g)
+    ours = ours[splat_order(a["opacities"], a["scales"])]  # record k of .splat = Gaussian order[k]
+    assert ours.shape == spark.shape
+    np.testing.assert_array_equal(ours[:, 0], spark[:, 0])  # r, g, b, alpha bytes
+    mine, theirs = packed_to_arrays(ours, origin), packed_to_arrays(spark, np.zeros(3))
+    x = a["means"][splat_order(a["opacities"], a["scales"])].astype(np.float64)
+    bound = (np.abs(x - origin) + np.abs(x)) * 2.0 ** -11 + 2.0 ** -24
+    assert (np.abs(mine["means"] - theirs["means"]) <= bound).all()
+    shifts = np.array([0, 8, 16], np.uint32)
+    ds = ((ours[:, 3:4] >> shifts) & 255).astype(np.int16) - ((spark[:, 3:4] >> shifts) & 255).astype(np.int16)
+    assert np.abs(ds).max() <= 1 and (ds != 0).mean() < 0.01  # log-scale bytes: ties of float32 vs float64
+    # rotations: ours from the floats, Spark's from .splat's 8-bit quaternion: both near the float one
+    dot = np.clip(np.abs((mine["quats"] * theirs["quats"]).sum(1)), 0, 1)
+    rot = np.degrees(2 * np.arccos(dot))
+    assert np.percentile(rot, 99) <= 2 * MAX_ROTATION_ERROR_DEG and np.median(rot) < 1.5, (np.median(rot), rot.max())

@@ -2,18 +2,20 @@
 // (Spark on three.js), live while frames stream in, recoloured by a text query's per-Gaussian scores.
 //
 // Server routes used (docs/service.md): GET /v1/sessions, GET /v1/sessions/{id}/splat/updates?since=REV
-// (.splat records in the map's own order: the whole map, or only those new / changed since the page's
-// revision), POST /v1/sessions/{id}/scores?order=store (uint8 per Gaussian, same order and X-Map-Revision),
-// POST /v1/sessions/{id}/query (region boxes), POST /v1/sessions/{id}/segment (class list mode),
-// GET /v1/sessions/{id}/keyframes (camera frustums, "last keyframe" view).
+// (16-byte records in Spark's packed layout, centres as float16 offsets from X-Origin, in the map's own
+// order: the whole map, or only those new / changed since the page's revision; the page hands them to
+// Spark as they are), POST /v1/sessions/{id}/scores?order=store (uint8 per Gaussian, same order and
+// X-Map-Revision), POST /v1/sessions/{id}/query (region boxes), POST /v1/sessions/{id}/segment (class list
+// mode), POST /v1/sessions/{id}/classes_of (a clicked splat's top classes), GET /v1/sessions/{id}/keyframes
+// (camera frustums, "last keyframe" view).
 
 import * as THREE from "three";
 import { OrbitControls } from "three/addons/controls/OrbitControls.js";
-import { PackedSplats, SparkRenderer, SplatFileType, SplatMesh, setPackedSplat, utils as sparkUtils } from "@sparkjsdev/spark";
+import { PackedSplats, SparkRenderer, SplatFileType, SplatMesh, utils as sparkUtils } from "@sparkjsdev/spark";
 
 const KEY_STORE = "embodiedsplat.apiKey";
 const POLL_MS = 1000;
-const RECORD = 32; // bytes per .splat record
+const WORDS = 4; // uint32 per packed record (16 bytes)
 const BOX_COLOURS = [0xff4d4d, 0xffc24d, 0x4dff88, 0x4dc3ff, 0xc44dff];
 // class list mode: one colour per class (Tableau-like, distinct on the dark background), grey = unlabelled
 const CLASS_COLOURS = [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
@@ -22,15 +24,17 @@ const CLASS_COLOURS = [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 
 const UNLABELLED = [90, 90, 90];
 const MAX_CLASSES = 64;
 
+const MODULE_MS = performance.now(); // when this script began to run, since navigation began
 const $ = (id) => document.getElementById(id);
 const state = {
   sessions: [],
   sid: null,
-  loaded: null, // {sid, revision, frames, count, mesh, packed, bytes (.splat records, store order), bounds}
+  loaded: null, // {sid, revision, frames, count, mesh, packed, words (packed records, store order), origin, bounds}
   loading: false,
   query: null, // {body, scores: {revision, q, lo, hi}, answer, threshold} or {classes, labels, revision}
   lastUpdate: null, // {kind: "full" | "delta", bytes (of the response), changed, crc_ok}
   keyframes: [], // cameras from .../keyframes
+  current: null, // the stream's current camera (.../keyframes "current")
   timings: {}, // of the last map load (ms), read by tests and bench/viewer_load.py
   loads: 0,
   errors: [],
@@ -138,12 +142,37 @@ renderer.setAnimationLoop(() => {
 });
 
 // ---------------------------------------------------------------- map
-function bounds(f32, count) {
+// float16 -> float32 of every 16-bit pattern (the records' centres)
+let HALF = null;
+function halfTable() {
+  if (HALF) return HALF;
+  HALF = new Float32Array(65536);
+  for (let h = 0; h < 65536; h++) {
+    const e = (h >> 10) & 31, f = h & 1023;
+    const v = e === 0 ? f * 2 ** -24 : e === 31 ? (f ? NaN : Infinity) : (1 + f / 1024) * 2 ** (e - 15);
+    HALF[h] = h & 0x8000 ? -v : v;
+  }
+  return HALF;
+}
+
+// the world centre of record i (its float16 offset + the map's origin) into out[0..2]
+function centre(l, i, out) {
+  const H = halfTable(), w = l.words, o = l.origin;
+  out[0] = H[w[WORDS * i + 1] & 0xffff] + o[0];
+  out[1] = H[w[WORDS * i + 1] >>> 16] + o[1];
+  out[2] = H[w[WORDS * i + 2] & 0xffff] + o[2];
+  return out;
+}
+
+function bounds(l) {
   // robust bounds: 2nd..98th percentile per axis of up to 20k sampled centres
+  const count = l.count;
   const step = Math.max(1, Math.floor(count / 20000));
   const axes = [[], [], []];
+  const c = [0, 0, 0];
   for (let i = 0; i < count; i += step) {
-    for (let a = 0; a < 3; a++) axes[a].push(f32[i * 8 + a]);
+    centre(l, i, c);
+    for (let a = 0; a < 3; a++) axes[a].push(c[a]);
   }
   const lo = [], hi = [];
   for (const v of axes) {
@@ -184,48 +213,42 @@ function crc32(bytes) {
   return ((c ^ 0xffffffff) >>> 0).toString(16).padStart(8, "0");
 }
 
-// Spark's packed splats (4 uint32 per splat) of .splat records: what Spark's own .splat reader stores
-function encodeRecords(packed, bytes, indices) {
-  const f32 = new Float32Array(bytes.buffer, bytes.byteOffset, bytes.length / 4);
-  const q = (v) => (v - 128) / 128;
-  for (const i of indices) {
-    const f = i * 8, o = i * RECORD;
-    setPackedSplat(packed, i, f32[f], f32[f + 1], f32[f + 2], f32[f + 3], f32[f + 4], f32[f + 5],
-      q(bytes[o + 29]), q(bytes[o + 30]), q(bytes[o + 31]), q(bytes[o + 28]), bytes[o + 27] / 255,
-      bytes[o + 24] / 255, bytes[o + 25] / 255, bytes[o + 26] / 255);
-  }
-}
-
 function packedCapacity(count) {
   return sparkUtils.computeMaxSplats(Math.max(1, count));
 }
 
-async function meshOf(packedArray, count) {
+// A SplatMesh of `count` packed records (centres relative to `origin`: the mesh sits at the origin)
+async function meshOf(packedArray, count, origin) {
   const packed = new PackedSplats({ packedArray, numSplats: count });
   await packed.initialized;
   const mesh = new SplatMesh({ packedSplats: packed });
   await mesh.initialized;
+  mesh.position.set(origin[0], origin[1], origin[2]);
+  mesh.updateMatrixWorld(true);
   return { packed, mesh };
+}
+
+// The whole map: its records copied into an array of Spark's capacity for `count` splats
+function wholeMap(body, count) {
+  if (body.length !== WORDS * 4 * count) throw new Error(`a map of ${body.length} bytes for ${count} records`);
+  const words = new Uint32Array(packedCapacity(count) * WORDS);
+  words.set(new Uint32Array(body.buffer, body.byteOffset, WORDS * count));
+  return words;
 }
 
 // A delta (docs/service.md): uint32 n, n uint32 record indices ascending, n records; the map holds `count`.
 function applyDelta(old, body, count) {
   const n = new DataView(body.buffer, body.byteOffset, 4).getUint32(0, true);
-  if (body.length !== 4 + 36 * n) throw new Error(`a delta of ${body.length} bytes for ${n} records`);
+  if (body.length !== 4 + 20 * n) throw new Error(`a delta of ${body.length} bytes for ${n} records`);
   const idx = new Uint32Array(body.buffer.slice(body.byteOffset + 4, body.byteOffset + 4 + 4 * n));
-  const recs = body.subarray(4 + 4 * n);
-  const bytes = new Uint8Array(count * RECORD);
-  bytes.set(old.bytes.subarray(0, Math.min(old.bytes.length, bytes.length)));
+  const recs = new Uint32Array(body.buffer.slice(body.byteOffset + 4 + 4 * n));
+  const words = new Uint32Array(packedCapacity(count) * WORDS);
+  words.set(old.words.subarray(0, WORDS * Math.min(old.count, count)));
   for (let k = 0; k < n; k++) {
     if (idx[k] >= count) throw new Error(`a delta record index ${idx[k]} past the map's ${count}`);
-    bytes.set(recs.subarray(k * RECORD, (k + 1) * RECORD), idx[k] * RECORD);
+    words.set(recs.subarray(WORDS * k, WORDS * (k + 1)), WORDS * idx[k]);
   }
-  // the old splats as Spark holds them, grown; the changed ones re-encoded
-  const words = new Uint32Array(packedCapacity(count) * 4);
-  const prev = old.packed && old.packed.packedArray;
-  if (prev) words.set(prev.subarray(0, Math.min(prev.length, count * 4, words.length)));
-  encodeRecords(words, bytes, idx);
-  return { bytes, words, changed: n };
+  return { words, changed: n };
 }
 
 async function loadMap(sid) {
@@ -239,44 +262,49 @@ async function loadMap(sid) {
     const revision = r.headers.get("X-Map-Revision");
     const kind = r.headers.get("X-Update");
     const count = Number(r.headers.get("X-Num-Gaussians"));
+    const origin = (r.headers.get("X-Origin") || "0,0,0").split(",").map(Number);
+    if (origin.length !== 3 || !origin.every(Number.isFinite)) throw new Error(`X-Origin ${r.headers.get("X-Origin")}`);
     const body = new Uint8Array(await r.arrayBuffer());
     const t1 = performance.now();
     if (sid !== state.sid) return;
-    let bytes, mesh = null, packed = null, changed = count, crcOk = null;
-    if (kind === "delta" && base && r.headers.get("X-Base-Revision") === base.revision) {
+    let words, mesh = null, packed = null, changed = count, crcOk = null;
+    const delta = kind === "delta" && base && r.headers.get("X-Base-Revision") === base.revision &&
+      origin.every((v, a) => v === base.origin[a]);
+    if (delta) {
       const d = applyDelta(base, body, count);
-      bytes = d.bytes;
+      words = d.words;
       changed = d.changed;
-      crcOk = crc32(bytes) === revision.split("-").pop();
+      crcOk = crc32(new Uint8Array(words.buffer, 0, 4 * WORDS * count)) === revision.split("-").pop();
       if (!crcOk) { // never expected: fall back to the whole map
         state.errors.push(`delta to ${revision} did not reproduce the map: reloading it whole`);
         state.loaded.revision = null;
         state.stale = true;
         return;
       }
-      if (count > 0) ({ packed, mesh } = await meshOf(d.words, count));
+    } else if (kind === "delta") { // a delta the page cannot apply (never expected): ask for the whole map
+      if (state.loaded) state.loaded.revision = null;
+      state.stale = true;
+      return;
     } else {
-      bytes = body;
-      if (count > 0) {
-        packed = new PackedSplats({ fileBytes: bytes, fileType: SplatFileType.SPLAT });
-        await packed.initialized;
-        mesh = new SplatMesh({ packedSplats: packed });
-        await mesh.initialized;
-      }
+      words = wholeMap(body, count);
     }
-    let b = state.loaded && state.loaded.sid === sid ? state.loaded.bounds : null;
-    if (!b && count > 0) b = bounds(new Float32Array(bytes.buffer, bytes.byteOffset, count * 8), count);
+    if (count > 0) ({ packed, mesh } = await meshOf(words, count, origin));
+    const old = state.loaded;
+    const next = { sid, revision, count, mesh, packed, words, origin, bounds: null, shown: null, frames: old ? old.frames : 0 };
+    next.bounds = old && old.sid === sid && old.bounds ? old.bounds : count > 0 ? bounds(next) : null;
+    const b = next.bounds;
     const t2 = performance.now();
     if (sid !== state.sid) { if (mesh) mesh.dispose(); return; }
-    const old = state.loaded;
-    state.loaded = { sid, revision, count, mesh, packed, bytes, bounds: b, shown: null, frames: old ? old.frames : 0 };
+    state.loaded = next;
     if (mesh) showMesh(state.loaded, mesh);
     dropMap(old);
     invalidate();
     if (b && !state.fitted) { fitView(); state.fitted = true; } // the first non-empty map of the session
     state.loads += 1;
-    state.lastUpdate = { kind: bytes === body ? "full" : "delta", bytes: body.length, changed, crc_ok: crcOk };
-    state.timings = { fetch_ms: t1 - t0, build_ms: t2 - t1, total_ms: t2 - t0, count, bytes: body.length };
+    state.lastUpdate = { kind: delta ? "delta" : "full", bytes: body.length, changed, crc_ok: crcOk };
+    // start_ms / done_ms: since the page's navigation began (performance.now's origin)
+    state.timings = { fetch_ms: t1 - t0, build_ms: t2 - t1, total_ms: t2 - t0, count, bytes: body.length,
+      start_ms: t0, done_ms: t2, module_ms: MODULE_MS };
     $("view-hint").hidden = count > 0;
     $("view-hint").textContent = count > 0 ? "" : "the map is empty: stream frames into this session";
     state.stale = false; // this map is the server's; colouring it may find the map changed again
@@ -284,13 +312,37 @@ async function loadMap(sid) {
     setStatus();
     loadKeyframes(sid);
   } catch (e) {
-    if (!(e instanceof ApiError && e.status === 401)) {
+    if (e instanceof ApiError && e.status === 404 && sid === state.sid && !state.loaded) {
+      // the session of the URL's #fragment is not (or no longer) there: back to the list
+      state.sid = null;
+      history.replaceState(null, "", location.pathname);
+      $("status").textContent = `no session ${sid}: pick one in the list`;
+    } else if (!(e instanceof ApiError && e.status === 401)) {
       state.errors.push(String(e));
       $("status").textContent = `map: ${e.message || e}`;
     }
   } finally {
     state.loading = false;
   }
+}
+
+// Spark's own reader of a .splat file (32-byte records) at a server path: fetch, parse, mesh; timings (ms)
+// and, with `words`, the splats as Spark packed them (then centres are absolute: origin 0)
+async function loadSplatFile(path, { words = false } = {}) {
+  const t0 = performance.now();
+  const r = await api(path, { raw: true });
+  const bytes = new Uint8Array(await r.arrayBuffer());
+  const t1 = performance.now();
+  const packed = new PackedSplats({ fileBytes: bytes, fileType: SplatFileType.SPLAT });
+  await packed.initialized;
+  const mesh = new SplatMesh({ packedSplats: packed });
+  await mesh.initialized;
+  const t2 = performance.now();
+  const out = { fetch_ms: t1 - t0, build_ms: t2 - t1, total_ms: t2 - t0, count: packed.numSplats, bytes: bytes.length };
+  if (words) out.words = Array.from(packed.packedArray.subarray(0, WORDS * packed.numSplats));
+  mesh.dispose();
+  packed.dispose();
+  return out;
 }
 
 function setStatus() {
@@ -346,8 +398,8 @@ function queryColours(l) {
       const x = qt >= 255 ? 255 : Math.round((255 * (v - qt)) / (255 - qt));
       out.set(TURBO[x], 3 * i);
     } else {
-      const o = i * RECORD + 24;
-      const g = Math.round(0.35 * (0.3 * l.bytes[o] + 0.59 * l.bytes[o + 1] + 0.11 * l.bytes[o + 2]));
+      const c = l.words[WORDS * i]; // r | g << 8 | b << 16 | alpha << 24
+      const g = Math.round(0.35 * (0.3 * (c & 255) + 0.59 * ((c >>> 8) & 255) + 0.11 * ((c >>> 16) & 255)));
       out[3 * i] = out[3 * i + 1] = out[3 * i + 2] = g;
     }
   }
@@ -362,11 +414,11 @@ async function applyColours() {
   const q = state.query;
   const colours = queryColours(l);
   if (colours) {
-    const words = l.packed.packedArray.slice();
+    const words = l.words.slice();
     for (let i = 0; i < l.count; i++) {
       words[4 * i] = (words[4 * i] & 0xff000000) | colours[3 * i] | (colours[3 * i + 1] << 8) | (colours[3 * i + 2] << 16);
     }
-    const { mesh } = await meshOf(words, l.count);
+    const { mesh } = await meshOf(words, l.count, l.origin);
     if (state.loaded !== l || state.query !== q) { mesh.packedSplats.dispose(); mesh.dispose(); return; } // superseded
     showMesh(l, mesh);
     state.coloured = l.revision;
@@ -526,27 +578,34 @@ async function runQuery(text) {
 
 // Class list mode: classes as texts ("chair, table") or a JSON list of vectors ([[..], [..]]); each Gaussian
 // coloured by its `segment` label, with a legend.
+// The class list of the classes field: {classBody (of segment / classes_of), classes (names)}, null when
+// empty; throws on a malformed vector list
+function parseClasses(text) {
+  const t = text.trim();
+  if (!t) return null;
+  if (t.startsWith("[")) {
+    const v = JSON.parse(t);
+    if (!Array.isArray(v) || !v.length || !v.every((r) => Array.isArray(r) && r.every((x) => typeof x === "number"))) {
+      throw new Error("not a list of lists of numbers");
+    }
+    const classBody = { embeddings: v.slice(0, MAX_CLASSES) };
+    return { classBody, classes: classBody.embeddings.map((_, i) => String(i)) };
+  }
+  const classes = t.split(",").map((x) => x.trim()).filter((x) => x).slice(0, MAX_CLASSES);
+  return classes.length ? { classBody: { classes }, classes } : null;
+}
+
 async function runClasses(text) {
   if (!state.sid) { showMsg("query-msg", "select a session first"); return; }
-  const t = text.trim();
-  if (!t) return;
-  let classBody, classes;
-  if (t.startsWith("[")) {
-    try {
-      const v = JSON.parse(t);
-      if (!Array.isArray(v) || !v.length || !v.every((r) => Array.isArray(r) && r.every((x) => typeof x === "number"))) {
-        throw new Error("not a list of lists of numbers");
-      }
-      classBody = { embeddings: v.slice(0, MAX_CLASSES) };
-      classes = classBody.embeddings.map((_, i) => String(i));
-    } catch (e) {
-      showMsg("query-msg", `class vectors must be a JSON list of lists of numbers: ${e.message}`);
-      return;
-    }
-  } else {
-    classes = t.split(",").map((x) => x.trim()).filter((x) => x).slice(0, MAX_CLASSES);
-    classBody = { classes };
+  let parsed;
+  try {
+    parsed = parseClasses(text);
+  } catch (e) {
+    showMsg("query-msg", `class vectors must be a JSON list of lists of numbers: ${e.message}`);
+    return;
   }
+  if (!parsed) return;
+  const { classBody, classes } = parsed;
   state.query = { classes, classBody, labels: null, counts: {} };
   drawBoxes(null);
   try {
@@ -628,6 +687,8 @@ function drawFrustums() {
     const last = i === cams.length - 1; // the stream's current keyframe
     frustums.add(frustumLines(cam, last ? 0xffe14d : 0x6a8cff, last ? 1.6 * size : size));
   });
+  // the stream's current camera (the last frame applied, a keyframe or not)
+  if (state.current) frustums.add(frustumLines(state.current, 0x4dff88, 2 * size));
   invalidate();
 }
 
@@ -636,6 +697,7 @@ async function loadKeyframes(sid) {
     const out = await api(`/v1/sessions/${encodeURIComponent(sid)}/keyframes`);
     if (sid !== state.sid) return;
     state.keyframes = out.keyframes;
+    state.current = out.current;
     drawFrustums();
   } catch (e) {
     if (!(e instanceof ApiError && e.status === 401)) state.errors.push(`keyframes: ${e.message || e}`);
@@ -672,11 +734,12 @@ function pick(px, py) {
   if (!l || !l.count) return null;
   camera.updateMatrixWorld();
   const m = new THREE.Matrix4().multiplyMatrices(camera.projectionMatrix, camera.matrixWorldInverse).elements;
-  const f32 = new Float32Array(l.bytes.buffer, l.bytes.byteOffset, l.count * 8);
   const w = canvas.clientWidth, h = canvas.clientHeight;
+  const c = [0, 0, 0];
   let best = -1, bestDepth = Infinity;
   for (let i = 0; i < l.count; i++) {
-    const x = f32[8 * i], y = f32[8 * i + 1], z = f32[8 * i + 2];
+    centre(l, i, c);
+    const x = c[0], y = c[1], z = c[2];
     const cw = m[3] * x + m[7] * y + m[11] * z + m[15];
     if (cw <= camera.near || cw >= bestDepth) continue;
     const sx = ((m[0] * x + m[4] * y + m[8] * z + m[12]) / cw * 0.5 + 0.5) * w;
@@ -688,8 +751,7 @@ function pick(px, py) {
 
 function describe(i) {
   const l = state.loaded;
-  const f32 = new Float32Array(l.bytes.buffer, l.bytes.byteOffset + i * RECORD, 3);
-  const lines = [`Gaussian ${i} at ${Array.from(f32, (v) => v.toFixed(3)).join(", ")}`];
+  const lines = [`Gaussian ${i} at ${centre(l, i, [0, 0, 0]).map((v) => v.toFixed(3)).join(", ")}`];
   const q = state.query;
   if (q && q.revision === l.revision && q.labels) {
     const k = q.labels[i];
@@ -708,7 +770,44 @@ canvas.addEventListener("pointerup", (e) => {
   const i = pick(e.offsetX, e.offsetY);
   state.picked = i;
   showMsg("pick", i === null ? "no splat under the pointer" : describe(i), true);
+  topClasses(i);
 });
+
+// The clicked splat's top classes over the class list (the classes field, or the class list mode's):
+// POST .../classes_of, the probabilities segment labels by, ranked
+const TOP_CLASSES = 5;
+async function topClasses(i) {
+  const list = $("pick-classes");
+  list.textContent = "";
+  state.pickedClasses = null;
+  const l = state.loaded;
+  if (i === null || !l) return;
+  let parsed = null;
+  try {
+    parsed = state.query && state.query.classes ? state.query : parseClasses($("classes-text").value);
+  } catch { /* a malformed list: runClasses says so */ }
+  if (!parsed) {
+    list.append(Object.assign(document.createElement("li"), { textContent: "enter classes above to rank this splat's classes" }));
+    return;
+  }
+  try {
+    const out = await api(`/v1/sessions/${encodeURIComponent(l.sid)}/classes_of`, {
+      method: "POST", json: { ...parsed.classBody, indices: [i], top_k: TOP_CLASSES } });
+    if (state.picked !== i || state.loaded !== l) return; // another click since
+    const g = out.gaussians[0];
+    state.pickedClasses = g;
+    if (!g.semantic) list.append(Object.assign(document.createElement("li"), { textContent: "no semantics" }));
+    for (const t of g.top) {
+      const li = document.createElement("li");
+      li.textContent = `${parsed.classes[t.class_index]} · ${t.prob.toFixed(3)}`;
+      list.append(li);
+    }
+  } catch (e) {
+    if (!(e instanceof ApiError && e.status === 401)) {
+      list.append(Object.assign(document.createElement("li"), { textContent: `classes: ${e.message}` }));
+    }
+  }
+}
 
 // For tests and scripts: set a known camera, read what the page draws with.
 window.viewer = {
@@ -716,7 +815,11 @@ window.viewer = {
   lastKeyframeView,
   pick,
   // the splats as Spark holds them, 4 uint32 each (a map patched by deltas vs the same map loaded whole)
-  packedWords: () => Array.from(state.loaded.packed.packedArray.subarray(0, 4 * state.loaded.count)),
+  packedWords: () => Array.from(state.loaded.words.subarray(0, WORDS * state.loaded.count)),
+  origin: () => state.loaded.origin,
+  // Spark's own reading of a .splat file from a server path (GET .../splat): the page's former load path,
+  // timed (bench/viewer_load.py's "before"); with `words`, also the splats as Spark packed them
+  loadSplatFile,
   reloadWhole: () => { if (state.loaded) { state.loaded.revision = null; state.stale = true; } },
   camera: () => ({ fov: camera.fov, aspect: camera.aspect, width: canvas.width, height: canvas.height,
     position: camera.position.toArray(), quaternion: camera.quaternion.toArray() }),
@@ -756,6 +859,7 @@ function select(sid) {
   invalidate();
   state.fitted = false;
   state.keyframes = [];
+  state.current = null;
   drawFrustums();
   clearQuery();
   renderSessions();
@@ -816,4 +920,7 @@ $("screenshot").addEventListener("click", () => {
   a.click();
 });
 
+// the session of the URL's #fragment: its map's fetch starts now, beside the session list's
+const wanted = decodeURIComponent(location.hash.slice(1));
+if (wanted) select(wanted);
 poll();
