@@ -45,6 +45,7 @@ class Page:
 
     def __init__(self, browser, url: str, sid: str | None = None):
         self.page = browser.new_page(viewport=VIEWPORT)
+        self.page.set_default_timeout(TIMEOUT_MS)  # a busy CI box: navigation and screenshots too
         self.errors: list[str] = []
         self.page.on("console", lambda m: m.type == "error" and self.errors.append(m.text))
         self.page.on("pageerror", lambda e: self.errors.append(f"page error: {e}"))
@@ -132,6 +133,13 @@ def test_page_lists_draws_and_follows_a_live_session(server, browser, redkitchen
         assert_drawn(page.canvas_until("live-7-frames", is_drawn))
         cells = row.locator("td").all_inner_texts()
         assert cells[1] == "7" and cells[2] == f"{m:,}", cells
+        # the screenshot button saves the canvas as a PNG download
+        with page.page.expect_download(timeout=TIMEOUT_MS) as dl:
+            page.page.click("#screenshot")
+        assert dl.value.suggested_filename == f"embodiedsplat-{sid}.png"
+        shot = np.asarray(Image.open(dl.value.path()).convert("RGB"))
+        size = page.page.evaluate("[document.getElementById('canvas').height, document.getElementById('canvas').width]")
+        assert list(shot.shape[:2]) == size and is_drawn(shot)
         # the keyframe frustums and the stream's current camera (frame 39: no keyframe) beside them
         page.wait("s.current !== null && s.keyframes.length === 2")
         assert page.state("s.current.pose") != page.state("s.keyframes[1].pose")

@@ -91,6 +91,16 @@ function showMsg(id, text, info = false) {
   el.classList.toggle("info", info);
 }
 
+// The session of the URL's #fragment: its map's fetch starts now, before the renderer is set up (the
+// server encodes and sends the map while the page builds its WebGL context and Spark)
+const WANTED = decodeURIComponent(location.hash.slice(1));
+let prefetch = null;
+if (WANTED) {
+  prefetch = { sid: WANTED, t0: performance.now(),
+    response: api(`/v1/sessions/${encodeURIComponent(WANTED)}/splat/updates`, { raw: true }) };
+  prefetch.response.catch(() => {}); // loadMap reports its failure
+}
+
 // ---------------------------------------------------------------- scene
 const canvas = $("canvas");
 const renderer = new THREE.WebGLRenderer({ canvas, antialias: false, preserveDrawingBuffer: true });
@@ -255,10 +265,18 @@ async function loadMap(sid) {
   if (state.loading) return;
   state.loading = true;
   try {
-    const t0 = performance.now();
+    let t0 = performance.now();
     const base = state.loaded && state.loaded.sid === sid && state.loaded.revision ? state.loaded : null;
     const since = base ? `?since=${encodeURIComponent(base.revision)}` : "";
-    const r = await api(`/v1/sessions/${encodeURIComponent(sid)}/splat/updates${since}`, { raw: true });
+    let r;
+    if (!base && prefetch && prefetch.sid === sid) { // the fetch the page started at once
+      t0 = prefetch.t0;
+      const p = prefetch.response;
+      prefetch = null;
+      r = await p;
+    } else {
+      r = await api(`/v1/sessions/${encodeURIComponent(sid)}/splat/updates${since}`, { raw: true });
+    }
     const revision = r.headers.get("X-Map-Revision");
     const kind = r.headers.get("X-Update");
     const count = Number(r.headers.get("X-Num-Gaussians"));
@@ -854,6 +872,7 @@ function renderSessions() {
 function select(sid) {
   if (state.sid === sid) return;
   state.sid = sid;
+  if (prefetch && prefetch.sid !== sid) prefetch = null;
   dropMap(state.loaded);
   state.loaded = null;
   invalidate();
@@ -920,7 +939,6 @@ $("screenshot").addEventListener("click", () => {
   a.click();
 });
 
-// the session of the URL's #fragment: its map's fetch starts now, beside the session list's
-const wanted = decodeURIComponent(location.hash.slice(1));
-if (wanted) select(wanted);
+// the session of the URL's #fragment, selected at once (its map is on its way: `prefetch`)
+if (WANTED) select(WANTED);
 poll();
