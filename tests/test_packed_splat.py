@@ -22,7 +22,8 @@ def random_view(m: int, seed: int = 0, centre=(0.0, 0.0, 0.0), side: float = 8.0
     scales = np.exp(rng.uniform(-9, 2, size=(m, 3)))
     scales[:4, 0] = [0.0, 1e-20, 1e-9, 1e5]  # flat, flat (< exp(-30)), below the range, above it
     colors = rng.uniform(-0.1, 1.1, size=(m, 3))  # outside [0, 1]: clipped like .splat
-    return SimpleNamespace(means=(np.asarray(centre) + rng.uniform(-side / 2, side / 2, size=(m, 3))).astype(np.float32),
+    means = np.asarray(centre) + rng.uniform(-side / 2, side / 2, size=(m, 3))
+    return SimpleNamespace(means=means.astype(np.float32),
                            scales=scales.astype(np.float32), quats=q.astype(np.float32),
                            opacities=rng.uniform(0, 1, size=m).astype(np.float32), colors=colors.astype(np.float32))
 

@@ -193,7 +193,7 @@ def add_viewer(app: FastAPI, manager) -> None:
 
     @app.get("/v1/sessions/{sid}/splat/updates", tags=["viewer"], response_class=Response,
              responses=answers(None, 401, 404, 409, 422, 429, 503, content={OCTETS: BINARY},
-                               description="the map's packed records in store order, or those changed since a revision"))
+                               description="the map's packed records in store order, or those changed since REV"))
     def splat_updates(sid: str, key: Key,
                       since: Annotated[str | None, Query(max_length=64, description="the page's revision")] = None
                       ) -> Response:
@@ -280,7 +280,7 @@ def add_viewer(app: FastAPI, manager) -> None:
         for i, vals, cls in zip(body.indices, top.values.tolist(), top.indices.tolist(), strict=True):
             semantic = bool(rows[len(out)].sum() > 0)  # no semantics: all probabilities 0
             out.append({"index": i, "semantic": semantic,
-                        "top": [{"class": names[c], "class_index": c, "prob": round(v, 6)}
+                        "top": [{"class": names[c], "class_index": c, "prob": v}
                                 for v, c in zip(vals, cls, strict=True)] if semantic else []})
         return {"session_id": sid, "num_gaussians": m, "gaussians": out}
 
@@ -320,4 +320,5 @@ def query_vector(body: ScoresRequest, s: Session, manager) -> torch.Tensor:
 
 
 __all__ = ["STATIC_DIR", "RecentMaps", "ScoresRequest", "add_viewer", "camera_of", "changed_records", "delta_body",
-           "ClassesOfRequest", "map_revision", "origin_header", "pose_rows", "quantise_scores", "query_vector", "store_order_packed"]
+           "ClassesOfRequest", "map_revision", "origin_header", "pose_rows", "quantise_scores", "query_vector",
+           "store_order_packed"]

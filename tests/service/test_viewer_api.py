@@ -240,7 +240,7 @@ def test_classes_of_ranks_the_classes_of_a_clicked_gaussian(kitchen, server):
     live = np.nonzero(probs.sum(1) > 0)[0]
     dead = np.nonzero(probs.sum(1) == 0)[0]
     assert len(live) > 10
-    idx = [int(live[0]), int(live[len(live) // 3]), int(live[len(live) // 2]), int(live[-1])] + [int(i) for i in dead[:1]]
+    idx = [int(live[i]) for i in (0, len(live) // 3, len(live) // 2, -1)] + [int(i) for i in dead[:1]]
     r = httpx.post(f"{base}/classes_of", json={"embeddings": classes.tolist(), "indices": idx, "top_k": 3})
     assert r.status_code == 200, r.text
     out = r.json()

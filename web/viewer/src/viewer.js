@@ -817,7 +817,7 @@ async function topClasses(i) {
     if (!g.semantic) list.append(Object.assign(document.createElement("li"), { textContent: "no semantics" }));
     for (const t of g.top) {
       const li = document.createElement("li");
-      li.textContent = `${parsed.classes[t.class_index]} · ${t.prob.toFixed(3)}`;
+      li.textContent = `${parsed.classes[t.class_index]} · ${t.prob >= 1e-3 || t.prob === 0 ? t.prob.toFixed(3) : t.prob.toExponential(1)}`;
       list.append(li);
     }
   } catch (e) {
