@@ -200,6 +200,11 @@ def test_viewer_and_operations_routes_answer_as_documented(server):
     check(doc, h.post(f"/v1/sessions/{SID}/scores", json={"embedding": np.eye(D)[0].tolist()}, headers=KEY), 200)
     check(doc, h.post(f"/v1/sessions/{SID}/scores", json={"text": "chair"}, headers=KEY), 409)
     check(doc, h.post(f"/v1/sessions/{SID}/scores", json={}, headers=KEY), 422)
+    emb = {"embeddings": [np.eye(D)[0].tolist()], "indices": [0]}
+    check(doc, h.post(f"/v1/sessions/{SID}/classes_of", json=emb, headers=KEY), 200)
+    check(doc, h.post(f"/v1/sessions/{SID}/classes_of", json=emb | {"indices": []}, headers=KEY), 422)
+    check(doc, h.get(f"/v1/sessions/{SID}/splat/updates", headers=KEY), 200)
+    check(doc, h.get(f"/v1/sessions/{SID}/keyframes", headers=KEY), 200)
     check(doc, h.get("/healthz"), 200)
     check(doc, h.get("/readyz"), 200)
     r = h.get("/metrics", headers=KEY)
