@@ -31,8 +31,9 @@ from embodiedsplat.perception import create_perception
 from embodiedsplat.render import render_view
 
 QUERIES = ["floor", "wall", "table", "chair", "cupboard", "counter", "television", "sink", "mug"]
-VIEW_FRAMES = [0, 300, 800]
-"""Frames whose poses the heatmaps are rendered from (fixed; the photos are these frames)."""
+VIEW_FRAMES = [0, 300, 660, 800]
+"""Frames whose poses the heatmaps are rendered from (fixed; the photos are these frames; 660 is the
+one of them that shows the sink and the worktop run with its fronts)."""
 
 VARIANTS = {
     # name: (backend, options) -- "default" is the conse backend as shipped

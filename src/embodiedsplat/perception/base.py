@@ -121,6 +121,9 @@ class Perception:
             raise FrameError("frame", f"got {type(frame).__name__}, expected embodiedsplat.Frame")
         t0 = time.perf_counter()
         ids = self.segmenter.segment(frame)
+        split = getattr(self.extractor, "split_segments", None)  # optional: carve segments by a prior
+        if split is not None:
+            ids = split(frame, ids)
         t1 = time.perf_counter()
         feats = self.extractor.extract(frame, ids)
         t2 = time.perf_counter()

@@ -275,6 +275,7 @@ class ConSEExtractor:
                 raise ConfigError("structure_options", str(e)) from e
         self.centre_vector = emb.mean(0) if centre else None  # [D] (not unit)
         self.last_structure = None
+        self._carved = None  # (ids, {segment: (class, confidence)}) of the last split_segments
         self.last_timings: dict[str, float] = {}
 
     @staticmethod
@@ -318,6 +319,7 @@ class ConSEExtractor:
         other = copy.copy(self)
         other.structure = None if self.structure is None else self.structure.fresh()
         other.last_structure = None
+        other._carved = None
         other.last_timings = {}
         return other
 
@@ -325,6 +327,16 @@ class ConSEExtractor:
         """Gravity (world coordinates) for the structure prior from now on (None: estimate it)."""
         if self.structure is not None:
             self.structure.set_gravity(gravity)
+
+    def split_segments(self, frame: Frame, instance_ids: torch.Tensor) -> torch.Tensor:
+        """[H, W] int64 ids -> ids with worktop and sink pixels carved into segments of their own
+        (:meth:`.structure.StructurePrior.split`; unchanged without the structure prior). The next
+        :meth:`extract` on the returned ids labels those segments by the rule that carved them."""
+        if self.structure is None:
+            return instance_ids
+        ids, carved = self.structure.split(frame, instance_ids.cpu())
+        self._carved = (ids, carved) if carved else None
+        return ids
 
     @torch.inference_mode()
     def extract(self, frame: Frame, instance_ids: torch.Tensor) -> torch.Tensor:
@@ -334,8 +346,10 @@ class ConSEExtractor:
             return torch.zeros(0, self.dim)
         t0 = time.perf_counter()
         conf = None
+        carved = self._carved[1] if self._carved is not None and self._carved[0] is instance_ids else None
+        self._carved = None
         if self.structure is not None:
-            labels = self.structure.label(frame, instance_ids.cpu())
+            labels = self.structure.label(frame, instance_ids.cpu(), carved)
             self.last_structure = labels
             conf = labels.confidence.to(self.device)
             struct_f = self.structure.features(labels).to(self.device)

@@ -56,7 +56,7 @@ from ..frame import Frame
 
 __all__ = ["STRUCTURE_CLASSES", "StructurePrior", "StructureLabels", "GravityEstimate", "check_gravity"]
 
-STRUCTURE_CLASSES = ("floor", "wall", "ceiling", "table", "counter", "shelf", "cupboard")
+STRUCTURE_CLASSES = ("floor", "wall", "ceiling", "table", "counter", "shelf", "cupboard", "sink")
 """The class names the prior can give (embedded with the perception's text encoder)."""
 
 
@@ -201,6 +201,16 @@ class StructurePrior:
     _floor: FloorHeight = field(default_factory=FloorHeight, repr=False)
     _base_tops: list = field(default_factory=list, repr=False)
     """Top-edge heights above the floor (m) of the base-unit fronts seen so far (the worktop rule)."""
+    split_worktops: bool = True
+    split_band: tuple = (-0.03, 0.06)
+    worktop_depth: float = 0.7
+    sink_depth: tuple = (0.06, 0.35)
+    min_split_area: float = 0.001
+    split_max_side: int = 256
+    max_fronts: int = 64
+    _fronts: list = field(default_factory=list, repr=False)
+    """Base-unit fronts seen so far, world coordinates: (normal [3] into the room, offset, side [3],
+    lateral range (lo, hi), top height along "up") — the footprint rules of :meth:`split`."""
 
     def __post_init__(self) -> None:
         self.gravity = check_gravity(self.gravity, "structure.gravity")
@@ -217,7 +227,7 @@ class StructurePrior:
 
     def fresh(self) -> StructurePrior:
         """The same rules and gravity setting with no floor-height or gravity estimate yet (a new map)."""
-        return dataclasses.replace(self, _gravity_est=GravityEstimate(), _floor=FloorHeight(), _base_tops=[])
+        return dataclasses.replace(self, _gravity_est=GravityEstimate(), _floor=FloorHeight(), _base_tops=[], _fronts=[])
 
     def set_gravity(self, gravity) -> None:
         """Use this gravity direction (world coordinates) from now on; None: estimate from the data."""
@@ -264,8 +274,14 @@ class StructurePrior:
 
     # --- rules ------------------------------------------------------------------------------
 
-    def label(self, frame: Frame, instance_ids: torch.Tensor) -> StructureLabels:
-        """Structure labels of the segments ``instance_ids`` [H, W] int64 (0..M-1, -1 none) of ``frame``."""
+    def label(self, frame: Frame, instance_ids: torch.Tensor, carved: dict | None = None) -> StructureLabels:
+        """Structure labels of the segments ``instance_ids`` [H, W] int64 (0..M-1, -1 none) of ``frame``.
+
+        ``carved``: {segment: (class index, confidence)} of the segments :meth:`split` made for these
+        ids; they take that label and skip the per-segment rules.
+        """
+        carved = carved or {}
+        walls, fronts = [], []  # this frame's wall planes; its cupboard candidates (segment, front, top, on floor)
         M = int(instance_ids.max()) + 1 if instance_ids.numel() else 0
         C = len(STRUCTURE_CLASSES)
         Pw, nw, ok, s = self._points_normals(frame)
@@ -295,6 +311,10 @@ class StructurePrior:
         strips = []  # (segment, height above floor, planarity, size) of narrow up-facing tops
         zc = np.linalg.norm(Pw - cam, axis=-1)[ok][order]  # range ~ depth, for the noise model
         for m in range(M):
+            if m in carved:
+                k, c = carved[m]
+                weights[m, k], conf[m] = 1.0, c
+                continue
             a, b = starts[m], starts[m + 1]
             if b - a < self.min_pixels:
                 continue
@@ -351,10 +371,11 @@ class StructurePrior:
                     top is not None and top >= self.wall_min_top and width >= self.wall_min_width and span >= 0.4
                 ):
                     w_m[cls["wall"]], base = 1.0, 0.9 if span >= self.wall_min_span else 0.7
+                    walls.append(self._front(n_mean, mu, up, x, float(h95))[:2])
                 elif self.cabinet_fronts and top is not None and 0.5 <= top <= 1.05 and width >= 0.6 and span >= 0.3:
                     w_m[cls["cupboard"]], base = 1.0, 0.5
-                    if h5 - floor <= 0.25:  # stands on the floor: a base unit, its top edge carries a worktop
-                        self._base_tops.append(float(top))
+                    on_floor = h5 - floor <= 0.25  # a base unit: its top edge carries a worktop
+                    fronts.append((m, self._front(n_mean, mu, up, x, float(h95)), float(top), on_floor))
             if base == 0.0:
                 continue
             # confidence: inlier fraction x size (saturates at 400 working-resolution pixels)
@@ -364,6 +385,16 @@ class StructurePrior:
                 c *= 0.5
             weights[m] = w_m / w_m.sum()
             conf[m] = c
+        # a cupboard front stands in front of a wall; a "front" in the plane of a wall seen in the same
+        # frame is that wall's lower part (e.g. under a wall shelf that splits it): a wall
+        for m, f, top, on_floor in fronts:
+            if any(f[0] @ n2 > math.cos(math.radians(10)) and abs(f[1] - off2) < 0.1 for n2, off2 in walls):
+                weights[m] = 0.0
+                weights[m, cls["wall"]] = 1.0
+                continue
+            if on_floor:
+                self._base_tops.append(top)
+                self._add_front(f)  # after this frame's split used the earlier ones
         if self.worktops and self.cabinet_fronts and self._base_tops:
             tops = np.asarray(self._base_tops[-256:])  # the recent fronts (a capped record)
             del self._base_tops[:-256]
@@ -380,6 +411,126 @@ class StructurePrior:
             floor,
             up,
         )
+
+    @staticmethod
+    def _front(n_mean: np.ndarray, mu: np.ndarray, up: np.ndarray, x: np.ndarray, top: float) -> tuple:
+        """A base-unit front in world coordinates: (normal into the room [3], offset, side [3],
+        (lateral lo, hi), top height along "up"); ``x`` [N] the front's points along ``side``."""
+        n = n_mean - (n_mean @ up) * up
+        n /= max(np.linalg.norm(n), 1e-12)
+        side = np.cross(up, n)
+        side /= max(np.linalg.norm(side), 1e-12)
+        x = x if x.size else np.zeros(1)
+        return n, float(n @ mu), side, (float(np.percentile(x, 5)), float(np.percentile(x, 95))), top
+
+    def _add_front(self, f: tuple) -> None:
+        """Merge a front into the record: the same plane (normals within 10 degrees, offsets within
+        5 cm) and touching laterally (gap under 0.3 m) widens the known one; else it is appended (the
+        oldest dropped beyond ``max_fronts``)."""
+        n, off, side, (lo, hi), top = f
+        for i, (n2, off2, side2, (lo2, hi2), top2) in enumerate(self._fronts):
+            if n @ n2 > math.cos(math.radians(10)) and abs(off - off2) < 0.05:
+                # lateral ranges along the known front's side axis (the two axes agree to 10 degrees)
+                # the new range's ends (points off * n + x * side on its plane) along the known side axis
+                a, b = sorted(x * float(side @ side2) + off * float(n @ side2) for x in (lo, hi))
+                if a <= hi2 + 0.3 and b >= lo2 - 0.3:
+                    self._fronts[i] = (n2, off2, side2, (min(lo2, a), max(hi2, b)), 0.5 * (top + top2))
+                    return
+        self._fronts.append(f)
+        del self._fronts[: -self.max_fronts]
+
+    def _current_up(self) -> np.ndarray | None:
+        if self.gravity is not None:
+            return -self.gravity
+        v = self._gravity_est._sum
+        return v / np.linalg.norm(v) if np.linalg.norm(v) > 0 else None
+
+    def split(self, frame: Frame, instance_ids: torch.Tensor) -> tuple[torch.Tensor, dict]:
+        """Carve worktop and sink pixels out of the segments, by where they lie on base units seen so far.
+
+        A worktop sits on its base units: a point whose height is within ``split_band`` of a base-unit
+        front's top edge and which lies over that unit (0-``worktop_depth`` m behind the front's plane,
+        within its lateral extent) is worktop, whatever segment the segmenter put it in (a dark worktop
+        returns depth in speckles that the segmenter merges with the objects on it, the fronts and the
+        wall). A point ``sink_depth`` below that top, inside the unit (behind its plane) and seen
+        through the worktop's plane (the ray to the camera crosses the top's height over the unit, not
+        in front of it) can only be seen through an opening in the worktop: a sink (or hob well).
+        Uses the fronts of earlier keyframes only (the online order). Full resolution.
+
+        Returns:
+            ids [H, W] int64 (the old segments keep their numbers, minus the carved pixels; new
+            segments are numbered from M up) and {new segment: (class index, confidence)}.
+        """
+        up = self._current_up()
+        if not (self.split_worktops and self.cabinet_fronts and self._fronts) or up is None:
+            return instance_ids, {}
+        ids = instance_ids.numpy()
+        M = int(ids.max()) + 1 if ids.size else 0
+        z_full = frame.depth.numpy()
+        Hf, Wf = z_full.shape
+        st = max(1, math.ceil(max(Hf, Wf) / self.split_max_side))
+        z = z_full[::st, ::st]
+        valid = (ids[::st, ::st] >= 0) & np.isfinite(z) & (z > 0.1) & (z < 10.0)
+        K = frame.intrinsics.scaled(1.0 / st)
+        T = frame.pose.numpy()
+        R, tw = T[:3, :3], T[:3, 3]
+        Nf = np.stack([f[0] for f in self._fronts])  # [F, 3]
+        off = np.array([f[1] for f in self._fronts])
+        Sf = np.stack([f[2] for f in self._fronts])
+        lo = np.array([f[3][0] for f in self._fronts])
+        hi = np.array([f[3][1] for f in self._fronts])
+        top = np.array([f[4] for f in self._fronts])
+        # heights first (one dot per pixel: the ray's "up" component is affine in the pixel coordinates)
+        ru = R.T @ up
+        H, W = z.shape
+        a = (ru[0] * (np.arange(W) - K.cx) / K.fx).astype(np.float32)
+        b = (ru[1] * (np.arange(H) - K.cy) / K.fy + ru[2]).astype(np.float32)
+        h_img = z * (a[None, :] + b[:, None]) + np.float32(tw @ up)
+        near = valid & (h_img >= top.min() - self.sink_depth[1]) & (h_img <= top.max() + self.split_band[1])
+        if not near.any():
+            return instance_ids, {}
+        vv, uu = np.nonzero(near)
+        zz = z[vv, uu].astype(np.float64)
+        P = np.stack([zz * (uu - K.cx) / K.fx, zz * (vv - K.cy) / K.fy, zz], -1) @ R.T + tw
+        h = P @ up
+        behind = off[None] - P @ Nf.T  # [n, F] > 0: behind the front's plane (under the worktop)
+        lat = P @ Sf.T
+        dh = h[:, None] - top[None]
+        over = (lat >= lo - 0.05) & (lat <= hi + 0.05)
+        worktop = (over & (behind >= -0.05) & (behind <= self.worktop_depth)
+                   & (dh >= self.split_band[0]) & (dh <= self.split_band[1])).any(1)
+        cam = T[:3, 3]
+        hc = float(cam @ up)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (top[None] - hc) / (h[:, None] - hc)  # where the ray camera -> point crosses the top's height
+        cam_behind = off - Nf @ cam  # [F]
+        cross_behind = cam_behind[None] + t * (behind - cam_behind[None])  # "behind" of that crossing
+        inside = (lat >= lo) & (lat <= hi) & (behind >= 0.1) & (behind <= self.worktop_depth - 0.05)
+        sink = (inside & (dh <= -self.sink_depth[0]) & (dh >= -self.sink_depth[1]) & (hc > top[None])
+                & (cross_behind >= 0.05)).any(1)
+        on_front = ((lat >= lo) & (lat <= hi) & (np.abs(behind) < 0.05) & (dh < 0.05)).any(1)
+        sink &= ~on_front & ~worktop
+        min_px = max(1, int(self.min_split_area * z.size))
+        out = ids.copy()
+        carved = {}
+        cls = {c: i for i, c in enumerate(STRUCTURE_CLASSES)}
+        zf = z_full.astype(np.float32)
+        ok_full = (ids >= 0) & np.isfinite(zf)
+        for mask, name, conf in ((worktop, "counter", 0.7), (sink, "sink", 0.7)):
+            if int(mask.sum()) >= min_px:
+                # back to full resolution: the pixels of each sampled pixel's st x st block whose depth
+                # agrees with the sample's (the same surface)
+                sel = np.zeros(z.shape, bool)
+                sel[vv[mask], uu[mask]] = True
+                big = np.repeat(np.repeat(sel, st, 0), st, 1)[:Hf, :Wf]
+                zs = np.repeat(np.repeat(np.where(sel, z, 0).astype(np.float32), st, 0), st, 1)[:Hf, :Wf]
+                take = big & ok_full & (np.abs(zf - zs) < 0.02 + 0.01 * zs)
+                out[take] = M
+                carved[M] = (cls[name], conf)
+                M += 1
+        if not carved:
+            return instance_ids, {}
+        return torch.from_numpy(out), carved
 
     def features(self, labels: StructureLabels) -> torch.Tensor:
         """[M, D] float32: the membership-weighted class text embeddings (unit; 0 rows where unlabelled)."""
