@@ -207,3 +207,91 @@ def test_a_narrow_worktop_strip_on_base_units_is_a_counter(worktops):
         fronts = gt == "cupboard"
         assert float((per_pixel[fronts] == STRUCTURE_CLASSES.index("cupboard")).mean()) > 0.9
         assert float((per_pixel[gt == "floor"] == STRUCTURE_CLASSES.index("floor")).mean()) > 0.85
+
+
+def _kitchen_with_sink(T: np.ndarray, W: int = 256, H: int = 192, fpx: float = 200.0):
+    """:func:`_kitchen_run` (plus the worktop's 4 cm front edge) with a sink: an opening in the worktop (x in [-0.3, 0.2], y in [1.62, 1.92])
+    over a basin 0.18 m deep (bottom and four walls, all returning depth). Only the front 20 cm of the
+    dark worktop returns depth, as there."""
+    K = Intrinsics(fpx, fpx, (W - 1) / 2, (H - 1) / 2)
+    u, v = np.meshgrid((np.arange(W) - K.cx) / fpx, (np.arange(H) - K.cy) / fpx)
+    d = np.stack([u, v, np.ones_like(u)], -1) @ T[:3, :3].T
+    o = T[:3, 3]
+    best = np.full((H, W), np.inf)
+    cls = np.full((H, W), "", dtype=object)
+    plane = np.full((H, W), -1, dtype=np.int64)
+    x0, x1, y0, y1, bottom, top = -0.3, 0.2, 1.62, 1.92, 0.72, 0.9
+
+    def in_sink(p, pad=0.0):
+        return (p[..., 0] > x0 - pad) & (p[..., 0] < x1 + pad) & (p[..., 1] > y0 - pad) & (p[..., 1] < y1 + pad)
+
+    def basin_wall(p):
+        return in_sink(p, 1e-6) & (p[..., 2] > bottom) & (p[..., 2] < top)
+
+    surfaces = [
+        (2, 0.0, "floor", None),
+        (1, 2.0, "wall", None),
+        (1, 1.4, "cupboard", lambda p: (np.abs(p[..., 0]) < 1.0) & (p[..., 2] < 0.86)),
+        (2, top, "counter", lambda p: (np.abs(p[..., 0]) < 1.0) & (p[..., 1] > 1.4) & (p[..., 1] < 2.0) & ~in_sink(p)),
+        (1, 1.4, "counter", lambda p: (np.abs(p[..., 0]) < 1.0) & (p[..., 2] >= 0.86) & (p[..., 2] < top)),  # its edge
+        (2, bottom, "sink", lambda p: in_sink(p)),
+        (0, x0, "sink", basin_wall), (0, x1, "sink", basin_wall), (1, y0, "sink", basin_wall), (1, y1, "sink", basin_wall),
+    ]
+    hole = np.zeros((H, W), bool)
+    for i, (axis, value, name, inside) in enumerate(surfaces):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (value - o[axis]) / d[..., axis]
+        p = o + t[..., None] * d
+        ok = (t > 1e-6) & (t < best)
+        if inside is not None:
+            ok &= inside(p)
+        best[ok], cls[ok], plane[ok] = t[ok], name, i
+        hole[ok] = (name == "counter") & (p[ok][:, 1] > 1.6)
+    depth = np.where(hole, 0.0, best).astype(np.float32)
+    plane[hole] = -1
+    return depth, cls, plane, K
+
+
+def test_split_carves_the_worktop_and_the_sink_out_of_merged_segments():
+    prior = StructurePrior(gravity=(0.0, 0.0, -1.0))
+    rng = np.random.default_rng(1)
+    views = [((0.0, 0.2, 1.6), (0.0, 1.6, 0.6)), ((0.4, 0.3, 1.65), (-0.2, 1.6, 0.7)), ((-0.2, 0.5, 1.7), (0.0, 1.7, 0.7))]
+    for k, (eye, target) in enumerate(views):
+        T = _look(np.array(eye), target)
+        depth, gt, planes, K = _kitchen_with_sink(T)
+        depth = np.where(depth > 0, depth + rng.normal(0.0, 0.002, depth.shape), 0.0).astype(np.float32)
+        # the segmenter's mistakes: the worktop strip and the whole sink merged into the fronts' segment
+        merged = np.where(np.isin(gt, ["counter", "sink"]) & (planes >= 0), 2, planes)
+        ids = torch.from_numpy(compact_labels(merged))
+        frame = Frame(np.full(depth.shape + (3,), 128, np.uint8), depth, K, T)
+        new_ids, carved = prior.split(frame, ids)
+        lab = prior.label(frame, new_ids, carved)
+        a = new_ids.numpy()
+        per_pixel = np.where(a >= 0, lab.label.numpy()[np.maximum(a, 0)], -1)
+        if k == 0:  # no base unit seen before the first frame: nothing to carve by
+            assert carved == {} and new_ids is ids
+            continue
+        names = np.array(STRUCTURE_CLASSES, dtype=object)[np.maximum(per_pixel, 0)]
+        names[per_pixel < 0] = ""
+        seen_sink = (gt == "sink") & (depth > 0)
+        assert seen_sink.sum() > 50
+        assert float((names[seen_sink] == "sink").mean()) > 0.6, k  # the basin walls near the rim are worktop-high
+        strip = (gt == "counter") & (depth > 0)
+        assert float((names[strip] == "counter").mean()) > 0.8, k
+        # nothing else is called a sink, and the fronts stay cupboard
+        assert float((names[(gt != "sink") & (depth > 0)] == "sink").mean()) < 0.002
+        fronts = gt == "cupboard"
+        assert float((names[fronts] == "cupboard").mean()) > 0.9
+        assert set(carved.values()) == {(STRUCTURE_CLASSES.index("counter"), 0.7), (STRUCTURE_CLASSES.index("sink"), 0.7)}
+
+
+def test_split_is_off_without_fronts_or_when_disabled():
+    T = _look(np.array([0.0, 0.2, 1.6]), (0.0, 1.6, 0.6))
+    depth, gt, planes, K = _kitchen_with_sink(T)
+    frame = Frame(np.full(depth.shape + (3,), 128, np.uint8), depth, K, T)
+    ids = torch.from_numpy(compact_labels(planes))
+    for prior in (StructurePrior(gravity=(0, 0, -1), split_worktops=False), StructurePrior(gravity=(0, 0, -1))):
+        prior.label(frame, ids)  # sees the fronts
+        out, carved = prior.split(frame, ids)
+        assert (carved == {}) == (not prior.split_worktops)
+        assert prior.fresh()._fronts == []

@@ -202,9 +202,9 @@ class StructurePrior:
     _base_tops: list = field(default_factory=list, repr=False)
     """Top-edge heights above the floor (m) of the base-unit fronts seen so far (the worktop rule)."""
     split_worktops: bool = True
-    split_band: tuple = (-0.03, 0.06)
+    split_band: tuple = (-0.02, 0.10)
     worktop_depth: float = 0.7
-    sink_depth: tuple = (0.06, 0.35)
+    sink_depth: tuple = (0.04, 0.35)
     min_split_area: float = 0.001
     split_max_side: int = 256
     max_fronts: int = 64
