@@ -26,7 +26,7 @@ def add_json_argument(parser: argparse.ArgumentParser) -> None:
 def time_ms(fn: Callable[[], object], repeats: int, warmup: int = 1) -> dict:
     """Run ``fn`` ``warmup`` times untimed (JIT compilation, caches), then ``repeats`` times.
 
-    Returns ``{"median_ms", "min_ms", "cpu_median_ms", "runs"}``: wall-clock milliseconds and the
+    Returns ``{"median_ms", "min_ms", "cpu_median_ms", "cpu_min_ms", "runs"}``: wall-clock milliseconds and the
     process CPU time per run (all threads; on a loaded machine it tells work from waiting).
     CUDA work is synchronised before each clock read.
     """
@@ -45,6 +45,7 @@ def time_ms(fn: Callable[[], object], repeats: int, warmup: int = 1) -> dict:
         "median_ms": statistics.median(wall),
         "min_ms": min(wall),
         "cpu_median_ms": statistics.median(cpu),
+        "cpu_min_ms": min(cpu),
         "runs": len(wall),
     }
 

@@ -11,6 +11,7 @@ with ``conse-dense`` in the same run as the reference).
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -71,17 +72,19 @@ def main() -> None:
     geo, geo_colour, colour = GeometricSegmenter(), GeometricSegmenter(color_refine=True), ColorSegmenter()
     results: dict = {"machine": machine_info(), "frames": [int(i) for i in idx], "repeats": args.repeats,
                      "create_conse_dense_s": create_dense_s, "create_conse_crops_cached_s": create_crops_s}
+    results["loadavg_start"] = os.getloadavg()
     rows = []
     for W, H in ((640, 480), (512, 384)):
         fr = [resized(f, W, H) for f in frames]
         ids = [geo.segment(f) for f in fr]
 
-        best = [0.0]
+        best = [0.0, 0.0]
 
         def over_frames(fn, fr=fr, ids=ids, best=best):
             stats = [time_ms(lambda f=f, i=i: fn(f, i), args.repeats) for f, i in zip(fr, ids, strict=True)]
             wall = float(np.median([s["median_ms"] for s in stats]))
             best[0] = float(min(s["min_ms"] for s in stats))  # least-contended run (loaded machines)
+            best[1] = float(np.median([s["cpu_min_ms"] for s in stats]))  # per frame the least CPU, median over frames
             return wall, float(np.median([s["cpu_median_ms"] for s in stats]))
 
         r = {}
@@ -93,8 +96,12 @@ def main() -> None:
         r["process_dense_ms"], _ = over_frames(lambda f, i: dense.process(f))
         r["process_dense_min_ms"] = best[0]
         r["conse_process_ms"], r["conse_process_cpu_ms"] = over_frames(lambda f, i: default.process(f))
-        r["conse_process_min_ms"] = best[0]
-        r["conse_structure_ms"], _ = over_frames(lambda f, i: default.extractor.structure.label(f, i))
+        r["conse_process_min_ms"], r["conse_process_cpu_min_ms"] = best
+        r["conse_structure_ms"], r["conse_structure_cpu_ms"] = over_frames(
+            lambda f, i: default.extractor.structure.label(f, i))
+        # the worktop / sink split (needs base-unit fronts seen before: every frame has been labelled above)
+        r["conse_split_ms"], r["conse_split_cpu_ms"] = over_frames(lambda f, i: default.extractor.structure.split(f, i))
+        r["conse_fronts_known"] = len(default.extractor.structure._fronts)
         r["text_20_prompts_ms"] = time_ms(lambda: dense.encode_text(PROMPTS), args.repeats)["median_ms"]
         r["segments_median"] = float(np.median([int(i.max()) + 1 for i in ids]))
         r["segment_plus_dense_ms"] = r["segment_ms"] + r["features_dense_ms"]
@@ -103,11 +110,13 @@ def main() -> None:
                      r["segment_plus_dense_ms"], r["process_dense_ms"], r["conse_process_ms"],
                      r["conse_structure_ms"], r["text_20_prompts_ms"],
                      r["segment_color_refine_ms"], r["segment_color_only_ms"], r["segments_median"]])
+    results["loadavg_end"] = os.getloadavg()
     # the headline keys: the 512x384 figures
     for k in ("segment_ms", "features_dense_ms", "features_crops_ms", "text_20_prompts_ms", "segment_plus_dense_ms"):
         results[k] = results["512x384"][k]
     results["process_dense_min_ms"] = results["512x384"]["process_dense_min_ms"]
-    for k in ("conse_process_ms", "conse_process_cpu_ms", "conse_process_min_ms", "conse_structure_ms"):
+    for k in ("conse_process_ms", "conse_process_cpu_ms", "conse_process_min_ms", "conse_process_cpu_min_ms",
+              "conse_structure_ms", "conse_structure_cpu_ms", "conse_split_ms", "conse_split_cpu_ms"):
         results[k] = results["512x384"][k]
     results["conse_target_ms"] = 100.0
     results["conse_meets_target"] = results["conse_process_ms"] <= 100.0
@@ -121,6 +130,10 @@ def main() -> None:
           f"best run of process() {results['process_dense_min_ms']:.1f} ms (target 150 ms)")
     print(f"512x384 conse (segment + segment crops + structure prior): median {results['conse_process_ms']:.1f} ms, "
           f"best run {results['conse_process_min_ms']:.1f} ms (target 100 ms)")
+    print(f"512x384 conse process CPU time: median {results['conse_process_cpu_ms']:.1f} ms, least per frame "
+          f"{results['conse_process_cpu_min_ms']:.1f} ms (structure {results['conse_structure_cpu_ms']:.1f}, split "
+          f"{results['conse_split_cpu_ms']:.1f}); load average {results['loadavg_start'][0]:.1f} -> "
+          f"{results['loadavg_end'][0]:.1f}")
     print(f"machine: {results['machine']}  (median ms; a loaded machine inflates wall time)")
     write_json(args.json, results)
 

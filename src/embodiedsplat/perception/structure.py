@@ -56,7 +56,7 @@ from ..frame import Frame
 
 __all__ = ["STRUCTURE_CLASSES", "StructurePrior", "StructureLabels", "GravityEstimate", "check_gravity"]
 
-STRUCTURE_CLASSES = ("floor", "wall", "ceiling", "table", "counter", "shelf", "cupboard", "sink")
+STRUCTURE_CLASSES = ("floor", "wall", "ceiling", "table", "counter", "shelf", "cupboard", "sink", "chair")
 """The class names the prior can give (embedded with the perception's text encoder)."""
 
 
@@ -194,6 +194,7 @@ class StructurePrior:
     wall_min_width: float = 1.0
     cabinet_fronts: bool = True
     worktops: bool = True
+    chairs: bool = True
     worktop_min_extent: float = 0.05
     worktop_rise: float = 0.12
     min_pixels: int = 30
@@ -351,6 +352,8 @@ class StructurePrior:
                     hh = h50 - floor
                     if abs(hh) <= self.floor_tol:
                         w_m[cls["floor"]], base = 1.0, 1.0
+                    elif self.chairs and 0.38 <= hh <= 0.55 and minor >= 0.25 and major <= 0.6:  # a seat
+                        w_m[cls["chair"]], base = 1.0, 0.5
                     elif 0.35 <= hh <= 1.05 and minor >= self.min_support_extent and major >= 1.5 * self.min_support_extent:
                         t = np.clip((hh - 0.76) / 0.12, 0.0, 1.0)  # 0.76 m: all table; 0.88 m and above: all counter
                         w_m[cls["table"]], w_m[cls["counter"]], base = 1.0 - t, t, 0.9
@@ -372,6 +375,11 @@ class StructurePrior:
                 ):
                     w_m[cls["wall"]], base = 1.0, 0.9 if span >= self.wall_min_span else 0.7
                     walls.append(self._front(n_mean, mu, up, x, float(h95))[:2])
+                elif (self.chairs and top is not None and 0.7 <= top <= 1.1 and 0.3 <= h5 - floor <= 0.65
+                      and 0.25 <= width <= 0.65 and span >= 0.15):  # a chair back: above a seat, chair-wide
+                    w_m[cls["chair"]], base = 1.0, 0.5
+                    if self._on_known_front(n_mean, mu, up, x):  # a base unit's side or a cut-off front
+                        w_m[cls["chair"]], w_m[cls["cupboard"]] = 0.0, 1.0
                 elif self.cabinet_fronts and top is not None and 0.5 <= top <= 1.05 and width >= 0.6 and span >= 0.3:
                     w_m[cls["cupboard"]], base = 1.0, 0.5
                     on_floor = h5 - floor <= 0.25  # a base unit: its top edge carries a worktop
@@ -386,9 +394,16 @@ class StructurePrior:
             weights[m] = w_m / w_m.sum()
             conf[m] = c
         # a cupboard front stands in front of a wall; a "front" in the plane of a wall seen in the same
-        # frame is that wall's lower part (e.g. under a wall shelf that splits it): a wall
+        # frame (or whose plane goes on above its top edge: a wall under a wall shelf) is a wall
+        P_ok, h_ok = Pw[ok], hgt[ok]
         for m, f, top, on_floor in fronts:
-            if any(f[0] @ n2 > math.cos(math.radians(10)) and abs(f[1] - off2) < 0.1 for n2, off2 in walls):
+            n, off, side, (lo, hi), top_abs = f
+            above = (h_ok > top_abs + 0.1) & (h_ok < top_abs + 0.6)
+            lat = P_ok[above] @ side
+            near = np.abs(off - P_ok[above] @ n)[(lat >= lo) & (lat <= hi)]
+            if any(n @ n2 > math.cos(math.radians(10)) and abs(off - off2) < 0.1 for n2, off2 in walls) or (
+                near.size >= 20 and float((near < 0.05).mean()) > 0.3
+            ):
                 weights[m] = 0.0
                 weights[m, cls["wall"]] = 1.0
                 continue
@@ -438,6 +453,17 @@ class StructurePrior:
                     return
         self._fronts.append(f)
         del self._fronts[: -self.max_fronts]
+
+    def _on_known_front(self, n_mean, mu, up, x) -> bool:
+        """Whether a vertical segment lies in the plane of a base-unit front seen before (within 15
+        degrees and 10 cm) and within 0.3 m of its lateral extent."""
+        n, off, side, (lo, hi), _ = self._front(n_mean, mu, up, x, 0.0)
+        for n2, off2, side2, (lo2, hi2), _ in self._fronts:
+            if n @ n2 > math.cos(math.radians(15)) and abs(off - off2) < 0.1:
+                a, b = sorted(v * float(side @ side2) + off * float(n @ side2) for v in (lo, hi))
+                if a <= hi2 + 0.3 and b >= lo2 - 0.3:
+                    return True
+        return False
 
     def _current_up(self) -> np.ndarray | None:
         if self.gravity is not None:
