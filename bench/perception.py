@@ -2,7 +2,7 @@
 
 Real 7-Scenes frames at 640x480 and resized to 512x384 (the issue's target resolution).
 Creation (model loading, class-name embeddings) is excluded and reported separately.
-Usage: ``python bench/perception.py [--frames N] [--repeats R] [--threads T] [--json PATH]``.
+Usage: ``python bench/perception.py [--frames N] [--repeats R] [--threads T] [--resolutions 512x384] [--json PATH]``.
 Targets per 512x384 frame on this CPU: ``conse-dense`` segmenter + dense features <= 150 ms; the
 ``conse`` backend (segmenter + segment-crop features + structure prior) <= 100 ms (``conse_process_ms``,
 with ``conse-dense`` in the same run as the reference).
@@ -48,6 +48,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3, help="timed runs per frame")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--resolutions", default="640x480,512x384", help="comma-separated WxH (512x384 is required)")
     add_json_argument(ap)
     args = ap.parse_args()
     if args.threads:
@@ -74,7 +75,10 @@ def main() -> None:
                      "create_conse_dense_s": create_dense_s, "create_conse_crops_cached_s": create_crops_s}
     results["loadavg_start"] = os.getloadavg()
     rows = []
-    for W, H in ((640, 480), (512, 384)):
+    sizes = [tuple(int(v) for v in r.split("x")) for r in args.resolutions.split(",") if r.strip()]
+    if (512, 384) not in sizes:
+        ap.error("--resolutions must include 512x384 (the headline figures)")
+    for W, H in sizes:
         fr = [resized(f, W, H) for f in frames]
         ids = [geo.segment(f) for f in fr]
 

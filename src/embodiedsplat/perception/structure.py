@@ -29,7 +29,20 @@ image. Per keyframe, for each segment of the segmenter:
                  above the top of base-unit fronts seen so far (their 95th height percentile, a few
                  cm below the edge, plus the worktop's thickness): a worktop sits on its base
                  units, and a dark worktop returns depth only in strips
+   chair         (``chairs=True``) an up-facing seat at 0.38-0.55 m, 0.25-0.6 m across, or a
+                 vertical back 0.25-0.65 m wide whose bottom is 0.3-0.65 m and top 0.7-1.1 m
+                 above the floor (standard chair dimensions), not in a known front's plane
    ============  =======================================================================
+
+   A cupboard candidate in the plane of a wall of the same frame, or whose plane goes on above its
+   top edge (a wall under a wall shelf), is wall, and is not remembered as a base unit.
+
+4b. :meth:`StructurePrior.split` (before the rules, ``split_worktops=True``) carves pixels out of
+   the segmenter's segments by where they lie on the base units seen in earlier keyframes: within
+   ``split_band`` of a front's top edge and over the unit (0-``worktop_depth`` m behind its plane):
+   counter; ``sink_depth`` below that edge, inside the unit and seen through the worktop's plane
+   (the ray to the camera crosses the edge's height over the unit, not in front of it): sink, since
+   such a point can only be seen through an opening in the worktop.
 
 5. a labelled segment's text-space feature is the (soft-membership weighted) text embedding of its
    class names, from the perception's own text encoder; its confidence grows with planarity and
@@ -177,6 +190,11 @@ class StructurePrior:
         cabinet_fronts: also label base-unit fronts "cupboard" (a weaker rule, lower confidence).
         worktops, worktop_min_extent, worktop_rise: the narrow-worktop rule (module docstring).
         min_pixels: segments with fewer working-resolution pixels with depth are not labelled.
+        chairs: the chair seat / back rules.
+        split_worktops, split_band, worktop_depth, sink_depth: :meth:`split` (module docstring, 4b; m).
+        min_split_area: a carved segment covers at least this fraction of the (split grid's) pixels.
+        split_max_side: longer side of the grid :meth:`split` works on (results go back to full resolution).
+        max_fronts: cap of the base-unit fronts remembered (fronts in one plane are merged).
     """
 
     class_embeddings: torch.Tensor | None = None
