@@ -295,3 +295,48 @@ def test_split_is_off_without_fronts_or_when_disabled():
         out, carved = prior.split(frame, ids)
         assert (carved == {}) == (not prior.split_worktops)
         assert prior.fresh()._fronts == []
+
+
+def _raycast(T: np.ndarray, surfaces, W: int = 192, H: int = 144, fpx: float = 150.0):
+    """Depth [H, W], class and surface id per pixel of (axis, value, name, inside) planes."""
+    K = Intrinsics(fpx, fpx, (W - 1) / 2, (H - 1) / 2)
+    u, v = np.meshgrid((np.arange(W) - K.cx) / fpx, (np.arange(H) - K.cy) / fpx)
+    d = np.stack([u, v, np.ones_like(u)], -1) @ T[:3, :3].T
+    o = T[:3, 3]
+    best = np.full((H, W), np.inf)
+    cls = np.full((H, W), "", dtype=object)
+    plane = np.full((H, W), -1, dtype=np.int64)
+    for i, (axis, value, name, inside) in enumerate(surfaces):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (value - o[axis]) / d[..., axis]
+        p = o + t[..., None] * d
+        ok = (t > 1e-6) & (t < best)
+        if inside is not None:
+            ok &= inside(p)
+        best[ok], cls[ok], plane[ok] = t[ok], name, i
+    return best.astype(np.float32), cls, plane, K
+
+
+@pytest.mark.parametrize("chairs", [True, False])
+def test_a_chair_back_and_seat_are_a_chair_and_a_low_wide_panel_is_not(chairs):
+    def box(x0, x1, y0, y1, z0, z1):
+        return lambda p: ((p[..., 0] > x0) & (p[..., 0] < x1) & (p[..., 1] > y0) & (p[..., 1] < y1)
+                          & (p[..., 2] > z0) & (p[..., 2] < z1))
+
+    surfaces = [
+        (2, 0.0, "floor", None), (1, 2.5, "wall", None),
+        (1, 0.9, "chair", box(-0.22, 0.22, 0.0, 3.0, 0.47, 0.92)),  # the back, 0.47-0.92 m, 0.44 m wide
+        (2, 0.45, "chair", box(-0.22, 0.22, 0.48, 0.9, 0.0, 3.0)),  # the seat, 0.44 x 0.42 m at 0.45 m
+        (1, 1.8, "cupboard", box(0.6, 1.8, 0.0, 3.0, 0.0, 0.88)),  # a base-unit front, 1.2 m wide
+    ]
+    prior = StructurePrior(gravity=(0.0, 0.0, -1.0), chairs=chairs)
+    for eye in ((0.1, -0.6, 1.5), (-0.3, -0.4, 1.4)):
+        T = _look(np.array(eye), (0.3, 1.2, 0.4))
+        depth, gt, planes, K = _raycast(T, surfaces)
+        per_pixel, _ = _label_image(prior, Frame(np.full(depth.shape + (3,), 128, np.uint8), depth, K, T), planes)
+        chair = gt == "chair"
+        assert chair.sum() > 200
+        acc = float((per_pixel[chair] == STRUCTURE_CLASSES.index("chair")).mean())
+        assert acc > 0.9 if chairs else acc == 0.0, acc
+        assert float((per_pixel[gt == "cupboard"] == STRUCTURE_CLASSES.index("cupboard")).mean()) > 0.9
+        assert float((per_pixel[~chair] == STRUCTURE_CLASSES.index("chair")).mean()) == 0.0
