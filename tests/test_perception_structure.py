@@ -340,3 +340,29 @@ def test_a_chair_back_and_seat_are_a_chair_and_a_low_wide_panel_is_not(chairs):
         assert acc > 0.9 if chairs else acc == 0.0, acc
         assert float((per_pixel[gt == "cupboard"] == STRUCTURE_CLASSES.index("cupboard")).mean()) > 0.9
         assert float((per_pixel[~chair] == STRUCTURE_CLASSES.index("chair")).mean()) == 0.0
+
+
+@pytest.mark.parametrize("upper_planar", [True, False])
+def test_a_wall_split_by_a_wall_shelf_is_not_a_base_unit(upper_planar):
+    # a wall (y = 2) cut in two segments by a shelf at 0.9 m: its lower part (floor to 0.88 m, 2 m wide)
+    # looks like a base-unit front on its own; the wall above it (planar or, with posters and screens,
+    # not planar enough to be called wall) is in the same plane, so it is a wall and not remembered
+    surfaces = [
+        (2, 0.0, "floor", None),
+        (1, 2.0, "wall", lambda p: p[..., 2] < 0.88),
+        (2, 0.9, "shelf", lambda p: (p[..., 1] > 1.8) & (p[..., 1] < 2.0)),
+        (1, 2.0, "wall", lambda p: p[..., 2] >= 0.88),
+    ]
+    prior = StructurePrior(gravity=(0.0, 0.0, -1.0))
+    rng = np.random.default_rng(2)
+    T = _look(np.array([0.0, -0.8, 1.5]), (0.0, 2.0, 0.7))
+    depth, gt, planes, K = _raycast(T, surfaces)
+    if not upper_planar:  # clutter on the upper wall: its own segment is no plane, its points mostly still are
+        upper = planes == 3
+        depth = np.where(upper & (rng.random(depth.shape) < 0.3), depth - rng.uniform(0.1, 0.4, depth.shape), depth)
+        depth = depth.astype(np.float32)
+    per_pixel, lab = _label_image(prior, Frame(np.full(depth.shape + (3,), 128, np.uint8), depth, K, T), planes)
+    lower = planes == 1
+    assert lower.sum() > 500
+    assert float((per_pixel[lower] == STRUCTURE_CLASSES.index("wall")).mean()) > 0.9
+    assert prior._fronts == [] and prior._base_tops == []
