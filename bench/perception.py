@@ -2,7 +2,7 @@
 
 Real 7-Scenes frames at 640x480 and resized to 512x384 (the issue's target resolution).
 Creation (model loading, class-name embeddings) is excluded and reported separately.
-Usage: ``python bench/perception.py [--frames N] [--repeats R] [--threads T] [--json PATH]``.
+Usage: ``python bench/perception.py [--frames N] [--repeats R] [--threads T] [--resolutions 512x384] [--json PATH]``.
 Targets per 512x384 frame on this CPU: ``conse-dense`` segmenter + dense features <= 150 ms; the
 ``conse`` backend (segmenter + segment-crop features + structure prior) <= 100 ms (``conse_process_ms``,
 with ``conse-dense`` in the same run as the reference).
@@ -11,6 +11,7 @@ with ``conse-dense`` in the same run as the reference).
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -47,6 +48,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3, help="timed runs per frame")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--resolutions", default="640x480,512x384", help="comma-separated WxH (512x384 is required)")
     add_json_argument(ap)
     args = ap.parse_args()
     if args.threads:
@@ -71,17 +73,22 @@ def main() -> None:
     geo, geo_colour, colour = GeometricSegmenter(), GeometricSegmenter(color_refine=True), ColorSegmenter()
     results: dict = {"machine": machine_info(), "frames": [int(i) for i in idx], "repeats": args.repeats,
                      "create_conse_dense_s": create_dense_s, "create_conse_crops_cached_s": create_crops_s}
+    results["loadavg_start"] = os.getloadavg()
     rows = []
-    for W, H in ((640, 480), (512, 384)):
+    sizes = [tuple(int(v) for v in r.split("x")) for r in args.resolutions.split(",") if r.strip()]
+    if (512, 384) not in sizes:
+        ap.error("--resolutions must include 512x384 (the headline figures)")
+    for W, H in sizes:
         fr = [resized(f, W, H) for f in frames]
         ids = [geo.segment(f) for f in fr]
 
-        best = [0.0]
+        best = [0.0, 0.0]
 
         def over_frames(fn, fr=fr, ids=ids, best=best):
             stats = [time_ms(lambda f=f, i=i: fn(f, i), args.repeats) for f, i in zip(fr, ids, strict=True)]
             wall = float(np.median([s["median_ms"] for s in stats]))
             best[0] = float(min(s["min_ms"] for s in stats))  # least-contended run (loaded machines)
+            best[1] = float(np.median([s["cpu_min_ms"] for s in stats]))  # per frame the least CPU, median over frames
             return wall, float(np.median([s["cpu_median_ms"] for s in stats]))
 
         r = {}
@@ -93,8 +100,12 @@ def main() -> None:
         r["process_dense_ms"], _ = over_frames(lambda f, i: dense.process(f))
         r["process_dense_min_ms"] = best[0]
         r["conse_process_ms"], r["conse_process_cpu_ms"] = over_frames(lambda f, i: default.process(f))
-        r["conse_process_min_ms"] = best[0]
-        r["conse_structure_ms"], _ = over_frames(lambda f, i: default.extractor.structure.label(f, i))
+        r["conse_process_min_ms"], r["conse_process_cpu_min_ms"] = best
+        r["conse_structure_ms"], r["conse_structure_cpu_ms"] = over_frames(
+            lambda f, i: default.extractor.structure.label(f, i))
+        # the worktop / sink split (needs base-unit fronts seen before: every frame has been labelled above)
+        r["conse_split_ms"], r["conse_split_cpu_ms"] = over_frames(lambda f, i: default.extractor.structure.split(f, i))
+        r["conse_fronts_known"] = len(default.extractor.structure._fronts)
         r["text_20_prompts_ms"] = time_ms(lambda: dense.encode_text(PROMPTS), args.repeats)["median_ms"]
         r["segments_median"] = float(np.median([int(i.max()) + 1 for i in ids]))
         r["segment_plus_dense_ms"] = r["segment_ms"] + r["features_dense_ms"]
@@ -103,11 +114,13 @@ def main() -> None:
                      r["segment_plus_dense_ms"], r["process_dense_ms"], r["conse_process_ms"],
                      r["conse_structure_ms"], r["text_20_prompts_ms"],
                      r["segment_color_refine_ms"], r["segment_color_only_ms"], r["segments_median"]])
+    results["loadavg_end"] = os.getloadavg()
     # the headline keys: the 512x384 figures
     for k in ("segment_ms", "features_dense_ms", "features_crops_ms", "text_20_prompts_ms", "segment_plus_dense_ms"):
         results[k] = results["512x384"][k]
     results["process_dense_min_ms"] = results["512x384"]["process_dense_min_ms"]
-    for k in ("conse_process_ms", "conse_process_cpu_ms", "conse_process_min_ms", "conse_structure_ms"):
+    for k in ("conse_process_ms", "conse_process_cpu_ms", "conse_process_min_ms", "conse_process_cpu_min_ms",
+              "conse_structure_ms", "conse_structure_cpu_ms", "conse_split_ms", "conse_split_cpu_ms"):
         results[k] = results["512x384"][k]
     results["conse_target_ms"] = 100.0
     results["conse_meets_target"] = results["conse_process_ms"] <= 100.0
@@ -121,6 +134,10 @@ def main() -> None:
           f"best run of process() {results['process_dense_min_ms']:.1f} ms (target 150 ms)")
     print(f"512x384 conse (segment + segment crops + structure prior): median {results['conse_process_ms']:.1f} ms, "
           f"best run {results['conse_process_min_ms']:.1f} ms (target 100 ms)")
+    print(f"512x384 conse process CPU time: median {results['conse_process_cpu_ms']:.1f} ms, least per frame "
+          f"{results['conse_process_cpu_min_ms']:.1f} ms (structure {results['conse_structure_cpu_ms']:.1f}, split "
+          f"{results['conse_split_cpu_ms']:.1f}); load average {results['loadavg_start'][0]:.1f} -> "
+          f"{results['loadavg_end'][0]:.1f}")
     print(f"machine: {results['machine']}  (median ms; a loaded machine inflates wall time)")
     write_json(args.json, results)
 
