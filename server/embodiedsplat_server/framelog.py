@@ -176,6 +176,16 @@ def scan_segment(path: Path, max_record_bytes: int) -> SegmentScan:
     return scan
 
 
+@dataclass
+class _Pending:
+    """A record written and not known to be durable yet (``batch``): rewritten if its fsync fails."""
+
+    index: int                    # its segment
+    offset: int                   # where it starts in that segment
+    seq: int
+    parts: tuple[bytes, ...]      # its bytes (header, payload[, header, payload])
+
+
 class FrameLog:
     """Appender of one session's log (one writer: the session's worker, or a snapshot under the session lock).
 
@@ -189,6 +199,14 @@ class FrameLog:
         last_seq: seq of the last record already in the log (the new segment's ``prev_seq``).
         first_index: the lowest index a new segment may take (indexes never go back, even when every
             segment was deleted: snapshots name the segment index their coverage ends at).
+
+    A failed fsync (``batch``) is never taken for durability: after an fsync error the kernel may have
+    dropped the dirty pages and a later fsync of the same file can succeed without them (PostgreSQL's
+    "fsyncgate"). So every record written since the last good fsync is rewritten (:meth:`_repair`): the
+    segment holding the first of them is cut back to the record before it, later segments are deleted, and
+    the records (kept in memory until durable) go to a new segment, fsynced. Until that succeeds the log is
+    :attr:`broken`: appends raise :class:`LogWriteError` (UNAVAILABLE), callbacks get the error, and each
+    :meth:`request_repair` tries again; ``on_repaired(seq)`` is called once the log is durable up to ``seq``.
     """
 
     def __init__(self, directory: Path, fsync: str = "batch", batch_ms: float = 2.0,
@@ -200,15 +218,21 @@ class FrameLog:
         self.batch_s = max(0.0, batch_ms) / 1e3
         self.segment_bytes = int(segment_bytes)
         self.last_seq = int(last_seq)
+        self.durable_seq = int(last_seq)          # the last record known durable (``batch``)
         self.fsyncs = 0
+        self.on_repaired: Callable[[int], None] | None = None
         segs = list_segments(self.directory)
         self._next_index = max(segs[-1][0] + 1 if segs else 0, int(first_index))
         self._fd: int | None = None
         self._index = -1
         self._size = 0
+        self._io = threading.RLock()             # file operations: the writer's vs a repair's
         self._cond = threading.Condition()
         self._dirty: dict[int, bool] = {}        # fd -> close it after its fsync (a rotated segment)
+        self._pending: list[_Pending] = []       # written, not known durable (in order)
         self._waiters: list[Durable] = []
+        self._broken: LogWriteError | None = None
+        self._repair_asked = False
         self._closing = False
         self._thread = None
         if self.mode == "batch":
@@ -221,19 +245,24 @@ class FrameLog:
         return self.mode != "off"
 
     @property
+    def broken(self) -> LogWriteError | None:
+        """The fsync error that stopped the log (None: it works): nothing is appended until a repair."""
+        return self._broken
+
+    @property
     def current_index(self) -> int:
         """Index of the segment the next record goes to (opened lazily)."""
         return self._index if self._fd is not None else self._next_index
 
     # -- writing -------------------------------------------------------------------------------
-    def _open_segment(self) -> None:
+    def _open_segment(self, prev_seq: int | None = None) -> None:
         self.directory.mkdir(parents=True, exist_ok=True)
         index = self._next_index
         path = self.directory / f"{index:08d}.seg"
         faults.hit("log-write")
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
         try:
-            head = segment_header(self.last_seq)
+            head = segment_header(self.last_seq if prev_seq is None else prev_seq)
             faults.hit("segment-open", lambda: os.write(fd, head[:len(head) // 2]))
             if os.write(fd, head) != len(head):
                 raise OSError(errno.EIO, "short write of a segment header")
@@ -250,14 +279,17 @@ class FrameLog:
     def append(self, seq: int, payload: bytes, note: dict | None = None) -> None:
         """Write one frame record, after a ``note`` (:func:`encode_note`) at the same seq when given, as one
         write: both or neither (raises :class:`LogWriteError`, leaving the log valid). Durable once a
-        :meth:`when_durable` callback registered after it has been called."""
+        :meth:`when_durable` callback registered after it has been called with no error."""
         seq = int(seq)
         if seq <= self.last_seq:
             raise ValueError(f"seq {seq} is not after the log's last seq {self.last_seq}")
-        record = encode_record(seq, payload)
+        n = len(payload)
+        parts: tuple[bytes, ...] = (_REC_HEAD.pack(n, _crc(n, seq, payload), seq), payload)
         if note is not None:
-            record = encode_record(seq, encode_note(note), note=True) + record
-        self._write(seq, record, f"frame {seq}")
+            body = encode_note(note)
+            m = len(body) | NOTE_BIT
+            parts = (_REC_HEAD.pack(m, _crc(m, seq, body), seq), body) + parts
+        self._write(seq, parts, f"frame {seq}")
         faults.hit("append")
 
     def append_note(self, seq: int, counts: dict) -> None:
@@ -266,72 +298,90 @@ class FrameLog:
         seq = int(seq)
         if seq < self.last_seq:
             raise ValueError(f"note seq {seq} is before the log's last seq {self.last_seq}")
-        self._write(seq, encode_record(seq, encode_note(counts), note=True), f"a note at seq {seq}")
+        body = encode_note(counts)
+        m = len(body) | NOTE_BIT
+        self._write(seq, (_REC_HEAD.pack(m, _crc(m, seq, body), seq), body), f"a note at seq {seq}")
 
-    def _write(self, seq: int, record: bytes, what: str) -> None:
-        try:
-            if self._fd is None or (self._size > SEG_HEADER_BYTES and self._size + len(record) > self.segment_bytes):
-                self.rotate()
-                self._open_segment()
-        except OSError as exc:
-            raise LogWriteError(exc, "cannot open a log segment") from exc
-        start = self._size
-        try:
-            faults.hit("log-write")
-            faults.hit("append-torn", lambda: os.write(self._fd, record[:len(record) // 2]))
-            done = 0
-            while done < len(record):
-                done += os.write(self._fd, record[done:])
-            if self.mode == "always":
-                faults.hit("fsync")
-                os.fdatasync(self._fd)      # the records and the file size; not the timestamps
-                self.fsyncs += 1
-        except OSError as exc:
+    def _write(self, seq: int, parts: tuple[bytes, ...], what: str) -> None:
+        with self._io:
+            if self._broken is not None:
+                raise LogWriteError(self._broken, f"cannot append {what}: the log is stopped since an fsync "
+                                    f"failed (durable up to seq {self.durable_seq})")
+            length = sum(len(p) for p in parts)
             try:
-                os.ftruncate(self._fd, start)   # drop the partial record: the segment ends on a whole one
-            except OSError:
-                log.exception("cannot cut log segment %d back to %d bytes", self._index, start)
-            raise LogWriteError(exc, f"cannot append {what} to the log") from exc
-        self._size = start + len(record)
-        self.last_seq = seq
-        if self.mode == "batch":
-            with self._cond:
-                self._dirty.setdefault(self._fd, False)
+                if self._fd is None or (self._size > SEG_HEADER_BYTES and self._size + length > self.segment_bytes):
+                    self.rotate()
+                    self._open_segment()
+            except OSError as exc:
+                raise LogWriteError(exc, "cannot open a log segment") from exc
+            start = self._size
+            try:
+                faults.hit("log-write")
+                faults.hit("append-torn", lambda: os.write(self._fd, b"".join(parts)[:length // 2]))
+                _write_all(self._fd, parts, length)
+                if self.mode == "always":
+                    faults.hit("fsync")
+                    os.fdatasync(self._fd)      # the records and the file size; not the timestamps
+                    self.fsyncs += 1
+            except OSError as exc:
+                try:
+                    os.ftruncate(self._fd, start)   # drop the partial record: the segment ends on a whole one
+                except OSError:
+                    log.exception("cannot cut log segment %d back to %d bytes", self._index, start)
+                raise LogWriteError(exc, f"cannot append {what} to the log") from exc
+            self._size = start + length
+            self.last_seq = seq
+            if self.mode == "batch":
+                with self._cond:
+                    self._pending.append(_Pending(self._index, start, seq, parts))
+                    self._dirty.setdefault(self._fd, False)
+            else:
+                self.durable_seq = seq
 
     def when_durable(self, callback: Durable) -> None:
-        """Call ``callback(error)`` once every record appended so far is durable (in registration order)."""
+        """Call ``callback(error)`` once every record appended so far is durable (``error`` None), or with
+        the fsync error when they may not be (in registration order)."""
         if self.mode != "batch":
             callback(None)
             return
         with self._cond:
             if self._closing and self._thread is None:
-                callback(None)
+                callback(self._broken)
                 return
             self._waiters.append(callback)
             self._cond.notify()
 
+    def request_repair(self) -> None:
+        """A broken log: try the rewrite again (in the committer thread; ``on_repaired`` says when it worked)."""
+        with self._cond:
+            if self._broken is not None:
+                self._repair_asked = True
+                self._cond.notify()
+
     def rotate(self) -> int:
         """Close the current segment; the next record opens a new one. Returns that next segment's index:
         every record written so far is in a segment below it."""
-        if self._fd is not None:
-            fd, self._fd, self._index = self._fd, None, -1
-            if self.mode == "batch":
-                with self._cond:
-                    self._dirty[fd] = True        # the committer fsyncs, then closes it
-                    self._cond.notify()
-            else:
-                os.close(fd)                       # 'always': already fsynced; 'off': never
-        return self._next_index
+        with self._io:
+            if self._fd is not None:
+                fd, self._fd, self._index = self._fd, None, -1
+                if self.mode == "batch":
+                    with self._cond:
+                        self._dirty[fd] = True        # the committer fsyncs, then closes it
+                        self._cond.notify()
+                else:
+                    os.close(fd)                       # 'always': already fsynced; 'off': never
+            return self._next_index
 
     def delete_segments_below(self, index: int) -> int:
         """Delete the segments whose index is below ``index`` (covered by a durable snapshot), oldest first
         (a crash in between leaves a log that still starts before the snapshot); returns how many."""
         n = 0
-        for i, path in list_segments(self.directory):
-            if i < index and i != self._index:
-                path.unlink(missing_ok=True)
-                n += 1
-                faults.hit("prune")
+        with self._io:
+            for i, path in list_segments(self.directory):
+                if i < index and i != self._index:
+                    path.unlink(missing_ok=True)
+                    n += 1
+                    faults.hit("prune")
         return n
 
     def close(self) -> None:
@@ -352,33 +402,131 @@ class FrameLog:
         idle = True
         while True:
             with self._cond:
-                while not self._waiters and not self._dirty and not self._closing:
+                while not (self._waiters or self._dirty or self._closing or self._repair_asked):
                     idle = True
                     self._cond.wait()
-                if self._closing and not self._waiters and not self._dirty:
-                    return
-            if idle and self.batch_s and not self._closing:
+                if self._closing and not self._waiters and (not self._dirty or self._broken is not None):
+                    break
+            if idle and self.batch_s and not self._closing and self._broken is None:
                 time.sleep(self.batch_s)           # the frames of the next few ms share this fsync
             idle = False
             with self._cond:
                 waiters, self._waiters = self._waiters, []
                 dirty, self._dirty = self._dirty, {}
-            error = None
-            for fd, close_after in dirty.items():
-                try:
-                    faults.hit("fsync")
-                    os.fdatasync(fd)        # the records and the file size; not the timestamps
-                    self.fsyncs += 1
-                except OSError as exc:
-                    log.error("log fsync failed: %s", exc)
-                    error = exc
-                if close_after:
-                    os.close(fd)
+                pending, self._pending = self._pending, []
+                asked, self._repair_asked = self._repair_asked, False
+            error: OSError | None = self._broken
+            if error is None:
+                for fd in dirty:
+                    try:
+                        faults.hit("fsync")
+                        os.fdatasync(fd)        # the records and the file size; not the timestamps
+                        self.fsyncs += 1
+                    except OSError as exc:
+                        error = exc
+                        break
+            repaired = False
+            if error is None:
+                for fd, close_after in dirty.items():
+                    if close_after:
+                        os.close(fd)
+                if pending:
+                    self.durable_seq = pending[-1].seq
+            else:
+                with self._cond:                   # not durable: the records and files go back for the repair
+                    self._pending[:0] = pending
+                    self._dirty = {**dirty, **self._dirty}
+                if self._broken is None:
+                    log.error("frame log fsync failed in %s: %s; rewriting the records written since the last "
+                              "good fsync (seq %d on)", self.directory, error, self.durable_seq + 1)
+                    self._broken = LogWriteError(error, "the frame log's fsync failed")
+                    asked = True
+                if asked:
+                    repaired = self._repair()
+                    error = None if repaired else self._broken
             for cb in waiters:
                 try:
                     cb(error)
                 except Exception:  # noqa: BLE001
                     log.exception("durability callback failed")
+            if repaired and self.on_repaired is not None:
+                try:
+                    self.on_repaired(self.durable_seq)
+                except Exception:  # noqa: BLE001
+                    log.exception("repair callback failed")
+        for fd in self._dirty:                     # closing a broken log: its files as they are
+            _close_quietly(fd)
+        self._dirty = {}
+
+    def _repair(self) -> bool:
+        """Rewrite every record not known durable into a new segment (see the class doc); True once they
+        are durable. Runs in the committer thread; the writer waits (``_io``)."""
+        with self._io:
+            with self._cond:
+                recs = list(self._pending)
+                dirty, self._dirty = self._dirty, {}
+            for fd in set(dirty) | ({self._fd} if self._fd is not None else set()):
+                _close_quietly(fd)          # the current segment too: the next records go after the rewrite
+            self._fd, self._index = None, -1
+            new: Path | None = None
+            try:
+                if recs:
+                    first = recs[0]
+                    for i, path in list_segments(self.directory):
+                        if i > first.index:          # written after the first suspect record: only suspect ones
+                            path.unlink(missing_ok=True)
+                    old = self.directory / f"{first.index:08d}.seg"
+                    if old.exists() and not old.is_symlink():
+                        with open(old, "r+b") as f:
+                            f.truncate(first.offset)
+                            faults.hit("fsync")
+                            os.fsync(f.fileno())
+                    _fsync_dir(self.directory)
+                    self._open_segment(prev_seq=self.durable_seq)
+                    new = self.directory / f"{self._index:08d}.seg"
+                    moved = []
+                    for rec in recs:
+                        length = sum(len(p) for p in rec.parts)
+                        _write_all(self._fd, rec.parts, length)
+                        moved.append(_Pending(self._index, self._size, rec.seq, rec.parts))
+                        self._size += length
+                    faults.hit("fsync")
+                    os.fdatasync(self._fd)
+                    self.fsyncs += 1
+            except OSError as exc:
+                if self._fd is not None:
+                    _close_quietly(self._fd)
+                    self._fd, self._index = None, -1
+                if new is not None:
+                    new.unlink(missing_ok=True)
+                log.error("frame log %s: the rewrite after a failed fsync failed too (%s); frames are refused "
+                          "until it works (durable up to seq %d)", self.directory, exc, self.durable_seq)
+                self._broken = LogWriteError(exc, "the frame log's fsync failed and its rewrite too")
+                return False
+            with self._cond:
+                self._pending = []
+            if recs:
+                self.durable_seq = recs[-1].seq
+                log.warning("frame log %s: %d record(s) after the failed fsync rewritten to segment %d; "
+                            "durable up to seq %d", self.directory, len(recs), self._index, self.durable_seq)
+            self._broken = None
+            return True
+
+
+def _write_all(fd: int, parts: tuple[bytes, ...], length: int) -> None:
+    """Write ``parts`` in order (one writev; the rare short write finished with plain writes)."""
+    done = os.writev(fd, parts)
+    if done < length:
+        data = memoryview(b"".join(parts))
+        while done < length:
+            done += os.write(fd, data[done:])
+
+
+def _close_quietly(fd: int) -> None:
+    try:
+        os.close(fd)
+    except OSError:
+        pass
 
 
 def _fsync_dir(directory: Path) -> None:

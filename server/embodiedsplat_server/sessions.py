@@ -209,6 +209,8 @@ class Session:
         self.snapshot_time = time.monotonic()
         self.last_used = time.monotonic()                # the last request that named this session
         self._refresh_counts()
+        if log is not None:
+            log.on_repaired = self._log_repaired
         self.worker = threading.Thread(target=self._run, name=f"session-{sid}", daemon=True)
         self.worker.start()
 
@@ -253,6 +255,12 @@ class Session:
             raise ServiceError("FAILED_PRECONDITION", 409, f"session {self.id!r} is {self.state}")
         self.last_used = time.monotonic()
         seq = int(seq)
+        if self.log is not None and self.log.broken is not None:   # refused before counting or queueing
+            self.log.request_repair()
+            raise ServiceError(
+                "UNAVAILABLE", 503,
+                f"session {self.id!r}: {self.log.broken.strerror}; frames are refused until the log is rewritten "
+                f"(tried again at each frame); resume after the session's last_seq ({self.counters.last_seq})")
         with self.seq_lock:
             if seq <= self.accepted_seq:
                 raise ServiceError(
@@ -341,7 +349,7 @@ class Session:
                     log.error("session %s: %s", self.id, exc)
                     self._log_failed = exc
                 result.reject(exc.status, "", f"frame log: {exc.strerror}; the frame was not applied, send it "
-                                               "again (from seq " f"{self.applied_seq + 1} on) once the disk has room")
+                                               "again once the disk works (resume after the session's last_seq)")
             except MemoryCapReached as exc:   # queued before the cap was reached: acked, not applied
                 item.decoded is None or item.decoded.cancel()
                 result.reject("RESOURCE_EXHAUSTED", exc.field, exc.message)
@@ -414,11 +422,16 @@ class Session:
 
     def _durable(self, item: Work, result: FrameResult, logged: bool, advance: bool, error: OSError | None) -> None:
         """The records up to this frame's are on disk (or the fsync failed): advance the resume point, answer."""
-        if logged and error is not None:
-            result.reject("UNAVAILABLE", "", f"frame log fsync failed ({error}); the frame was applied but may "
-                                            "not survive a crash")
+        if error is not None:   # not durable: last_seq stays before it (a repair of the log moves it on)
+            msg = (f"frame log fsync failed ({error.strerror or error}): the frame is not durable, last_seq stays "
+                   f"at {self.counters.last_seq}; frames are refused until the log is rewritten, then resume after "
+                   "the session's last_seq")
+            if logged:
+                result.reject("UNAVAILABLE", "", msg)
+            with self.lock:
+                self.counters.last_error = f"seq {item.seq}: {msg}"[:1000]
         result.durable = logged and error is None and self.log.durable
-        if advance and item.seq > self.counters.last_seq:
+        if advance and error is None and item.seq > self.counters.last_seq:
             self.counters.last_seq = item.seq
         faults.hit("acked")
         with self.seq_lock:
@@ -429,6 +442,15 @@ class Session:
             item.done(result)
         except Exception:  # noqa: BLE001
             log.exception("session %s: ack callback failed", self.id)
+
+    def _log_repaired(self, durable_seq: int) -> None:
+        """The log was rewritten after a failed fsync and is durable up to ``durable_seq`` (committer thread):
+        the frames applied up to there are durable now, though their acks said UNAVAILABLE."""
+        with self.lock:
+            seq = min(durable_seq, self.applied_seq)
+            if seq > self.counters.last_seq:
+                self.counters.last_seq = seq
+        log.warning("session %s: frame log repaired, last_seq %d", self.id, self.counters.last_seq)
 
     def _refresh_counts(self) -> None:
         s = self.mapper.stats()

@@ -168,3 +168,72 @@ def test_notes_round_trip_across_segments_and_a_torn_note_is_cut(tmp_path):
         f.write(encode_record(7, b'{"rejected": -4}', note=True))
     replay = read_log(tmp_path, -1, MAX)
     assert replay.last_seq == 5 and "bad note" in replay.dropped[0] and len(replay.notes) == 3
+
+
+def _failing_fdatasync(monkeypatch, fail_calls):
+    """os.fdatasync failing with EIO on the given calls (1-based), as a disk that fails and comes back."""
+    import errno
+
+    from embodiedsplat_server import framelog
+
+    real, calls = framelog.os.fdatasync, [0]
+
+    def fdatasync(fd):
+        calls[0] += 1
+        if calls[0] in fail_calls:
+            raise OSError(errno.EIO, "Input/output error")
+        real(fd)
+
+    monkeypatch.setattr(framelog.os, "fdatasync", fdatasync)
+    return calls
+
+
+def test_a_failed_fsync_is_never_durable_and_the_records_are_rewritten(tmp_path, monkeypatch):
+    """fsyncgate: after an fsync error the records since the last good fsync are rewritten to a new segment
+    (the old one cut back), so the log holds each record once, in order, and every callback says durable."""
+    calls = _failing_fdatasync(monkeypatch, {2})          # the second batch's fsync fails, the rewrite works
+    fl = FrameLog(tmp_path, fsync="batch", batch_ms=0.0)
+    repaired, done = [], []
+    fl.on_repaired = repaired.append
+    payloads = _payloads(30, seed=3)
+    for seq, p in enumerate(payloads):
+        fl.append(seq, p)
+        ev = threading.Event()
+        fl.when_durable(lambda err, seq=seq, ev=ev: (done.append((seq, err)), ev.set()))
+        assert ev.wait(10)                                   # one batch per record: the 2nd fails
+    fl.close()
+    assert calls[0] >= 3 and done == [(s, None) for s in range(30)] and repaired == [1]
+    replay = read_log(tmp_path, -1, MAX, repair=False)
+    assert replay.dropped == [] and replay.records == list(enumerate(payloads))
+    assert len(list_segments(tmp_path)) == 2                 # cut back after record 0, the rest rewritten
+
+
+def test_a_failed_fsync_whose_rewrite_fails_stops_the_log_until_repaired(tmp_path, monkeypatch):
+    _failing_fdatasync(monkeypatch, {2, 3})                   # the fsync and the rewrite's fsync fail
+    fl = FrameLog(tmp_path, fsync="batch", batch_ms=0.0)
+    repaired = []
+    fl.on_repaired = repaired.append
+    errors = []
+    for seq in range(3):
+        fl.append(seq, b"frame %d" % seq)
+        ev = threading.Event()
+        fl.when_durable(lambda err, ev=ev: (errors.append(err), ev.set()))
+        assert ev.wait(10)
+        if fl.broken is not None:
+            break
+    assert errors[0] is None and isinstance(errors[1], OSError) and fl.broken is not None
+    assert fl.durable_seq == 0                                # seq 1 is not durable
+    with pytest.raises(LogWriteError, match="fsync") as info:
+        fl.append(2, b"refused")
+    assert info.value.status == "UNAVAILABLE"
+    fl.request_repair()                                       # the disk works again
+    deadline = threading.Event()
+    for _ in range(200):
+        if repaired:
+            break
+        deadline.wait(0.05)
+    assert repaired == [1] and fl.broken is None and fl.durable_seq == 1
+    fl.append(2, b"frame 2")
+    fl.close()
+    replay = read_log(tmp_path, -1, MAX, repair=False)
+    assert replay.dropped == [] and replay.records == [(0, b"frame 0"), (1, b"frame 1"), (2, b"frame 2")]
