@@ -296,6 +296,59 @@ def test_read_only_and_failing_disk_refuse_frames_and_ingest_resumes(tmp_path, s
         server.stop()
 
 
+def test_failed_fsync_is_not_durable_and_the_log_is_rewritten_when_the_disk_is_back(tmp_path, scene, reference):
+    """EIO on the log's fsync (--fsync batch; injected while a flag file exists). After an fsync error the
+    page cache may hold pages the disk never got (PostgreSQL's fsyncgate), so the frame must not count as
+    durable: it is answered UNAVAILABLE, last_seq stays before it, later frames are refused; once the disk
+    works the log is rewritten, the client resumes, and the map equals an uninterrupted run's (also after
+    a kill -9)."""
+    import grpc
+    from embodiedsplat_client import Client, iter_dataset
+
+    eio = tmp_path / "io-error"
+    data = tmp_path / "data"
+    server = Server(data, "--snapshot-every-s", "0", "--snapshot-every-keyframes", "0", "--fsync", "batch")
+    server.start(fault=f"fsync:EIO@{eio}")
+    frames = list(iter_dataset(scene))
+    try:
+        server.create_session()
+        with Client(f"127.0.0.1:{server.grpc_port}", server.url) as c:
+            s = c.session(SID)
+            assert not s.stream(frames[:10]).rejected
+            eio.touch()
+            with pytest.raises(grpc.RpcError) as failed:        # applied, its fsync failed: not acknowledged
+                s.add_frame(frames[10])
+            assert failed.value.code() == grpc.StatusCode.UNAVAILABLE
+            assert "fsync failed" in failed.value.details() and "not durable" in failed.value.details()
+            info = server.info()
+            assert info["last_seq"] == 9 and info["queue_depth"] == 0 and info["state"] == "open"
+            assert "fsync failed" in info["last_error"]
+            with pytest.raises(grpc.RpcError) as refused:       # the log is stopped: refused up front
+                s.add_frame(frames[11])
+            assert refused.value.code() == grpc.StatusCode.UNAVAILABLE and "refused" in refused.value.details()
+            assert server.info()["last_seq"] == 9 and server.info()["frames_received"] == 11
+        eio.unlink()                                            # the disk works again: the next frame repairs
+        info = _finish(server, server.client(scene), reference, 9, refused=True)
+        assert info["frames_rejected"] == 0 and info["frames_received"] == N   # each frame counted once
+        log_dir = data / "sessions" / SID / "log"
+        from embodiedsplat_server.framelog import read_log
+
+        replay = read_log(log_dir, -1, 1 << 30, repair=False)   # each frame once, in order, nothing torn
+        assert replay.dropped == [] and [q for q, _ in replay.records] == list(range(N))
+        info = server.info()
+        server.kill9()
+        for snap in (data / "sessions" / SID).glob("snap-*.snap"):   # recovery from the rewritten log alone
+            snap.unlink()
+        server.start()
+        again = server.info()
+        assert again["recovery"]["dropped"] == [] and again["recovery"]["replayed"] == N
+        assert {k: again[k] for k in ("frames_received", "frames_processed", "last_seq")} == \
+            {k: info[k] for k in ("frames_received", "frames_processed", "last_seq")}
+        assert state_diff(reference, server.map_state()) == []
+    finally:
+        server.stop()
+
+
 def _damaged_run(tmp_path, scene, damage, *flags):
     server = Server(tmp_path, *flags).start()
     server.create_session()
