@@ -4,7 +4,8 @@
 
 - ``ingest_fps_fsync_{off,batch,always}``: frames through gRPC -> frame log -> no-op mapper, one session,
   ``--repeats`` runs per mode interleaved (off, batch, always, off, ...), the median of each
-  (target: batch >= 90 % of off; ``batch_vs_off``). ``--ingest-frames raw`` (default): 320x240 frames
+  (target: batch >= 90 % of off; ``batch_vs_off``, the ratio of the medians, and ``batch_vs_off_paired``,
+  the median of each batch run over the off run just before it). ``--ingest-frames raw`` (default): 320x240 frames
   with uncompressed images (384 KB, nearly free to decode: the log's own cost shows); ``dataset``:
   7-Scenes frames as stored (JPEG + PNG16: decode-bound). ``ingest_frames`` says which ran.
   ``fsyncs_per_s_*``, ``disk_bytes_per_frame``.
@@ -14,8 +15,11 @@
 - ``recovery_s_per_1k_frames``: start-up of a server whose session has ``--frames`` logged frames and no
   snapshot (log scan + CRC + decode + no-op apply), per 1,000 frames. ``recovery_s_per_gb_snapshot``:
   loading a snapshot of an engine map, per GB.
-- ``snapshot_pause_p99_ms``: p99 of the time POST /snapshot holds the session lock (the pause ingest
-  sees; the copy of the engine map's state), over ``--snapshots`` snapshots of a map of ~``--gaussians``.
+- ``snapshot_pause_p99_ms``: p99 of the time a snapshot keeps frames that change the map waiting (its
+  copy of the engine map's state: the small part under the session lock, the big tensors just after),
+  over ``--snapshots`` snapshots of a map of ~``--gaussians``; ``snapshot_lock_p99_ms``: the session
+  lock's hold alone (what queries and frames the keyframe test skips wait for). ``*_before``: the same,
+  interleaved in the same run, with the whole state copied under the lock (the version before).
 - ``kill9_trials`` / ``kill9_frames_lost``: a server subprocess killed with SIGKILL mid-stream and
   restarted, the client resuming; frames acknowledged before the kill and missing after recovery.
 """
@@ -156,18 +160,30 @@ def snapshot_pause(tmp: Path, snapshots: int, gaussians: int) -> dict:
                 lock.release()
 
         session.lock = Timed()
-        for _ in range(snapshots):
+        views_ok = session._views_ok
+        # interleaved: "before" copies the whole state under the lock (state_dict() copies); "after" copies
+        # the small state under it and the big tensors outside it, map-changing frames waiting for that copy
+        pauses: dict[str, dict[str, list[float]]] = {v: {"lock": [], "writes": []} for v in ("before", "after")}
+        for i in range(2 * snapshots):
+            variant = ("before", "after")[(i + i // 2) % 2]       # before, after, after, before, ...
+            session._views_ok = views_ok and variant == "after"
             holds_before = len(holds)
             path = Path(s.snapshot()["path"])
             del holds[holds_before:-1]                     # keep the snapshot's own hold (the last)
-        session.lock = lock
+            pauses[variant]["lock"].append(holds[-1])
+            pauses[variant]["writes"].append(session.snapshot_timing["map_writes_ms"])
+        session.lock, session._views_ok = lock, views_ok
         size = path.stat().st_size
         n = session.num_gaussians
     t0 = time.perf_counter()
     load_snapshot(path)
     load_s = time.perf_counter() - t0
-    return {"p99_ms": float(np.percentile(holds, 99)), "median_ms": statistics.median(holds), "gaussians": n,
-            "snapshot_bytes": size, "recovery_s_per_gb_snapshot": load_s / (size / 1e9)}
+    out = {"gaussians": n, "snapshot_bytes": size, "recovery_s_per_gb_snapshot": load_s / (size / 1e9)}
+    for variant, p in pauses.items():
+        for what, values in p.items():
+            out[f"{what}_p99_ms_{variant}"] = float(np.percentile(values, 99))
+            out[f"{what}_median_ms_{variant}"] = statistics.median(values)
+    return out
 
 
 def _free_port() -> int:
@@ -251,12 +267,22 @@ def main() -> None:
             out["disk_bytes_per_frame"] = rs[-1]["disk_bytes_per_frame"]
         out["disk_fsync_mb_per_s_after"] = disk_fsync_mb_per_s(tmp / "probe")
         out["batch_vs_off"] = out["ingest_fps_fsync_batch"] / out["ingest_fps_fsync_off"]
+        # each batch run against the off run just before it (the same load, seconds apart), the median
+        out["batch_vs_off_paired"] = statistics.median(b["fps"] / o["fps"] for o, b in zip(runs["off"], runs["batch"]))
+        out["loadavg_1m_during_ingest"] = os.getloadavg()[0]
         out["batch_mb_per_s"] = out["ingest_fps_fsync_batch"] * out["frame_bytes"] / 1e6
         if not args.ingest_only:
             out["recovery_s_per_1k_frames"] = recovery(frames, tmp / "recovery")
             snap = snapshot_pause(tmp / "snapshot", args.snapshots, args.gaussians)
-            out["snapshot_pause_p99_ms"] = snap["p99_ms"]
-            out["snapshot_pause_median_ms"] = snap["median_ms"]
+            # the pause of a frame that changes the map (it waits for the whole copy, in or out of the lock)
+            out["snapshot_pause_p99_ms"] = snap["writes_p99_ms_after"]
+            out["snapshot_pause_median_ms"] = snap["writes_median_ms_after"]
+            out["snapshot_pause_p99_ms_before"] = snap["writes_p99_ms_before"]
+            # the session lock's hold: the pause of queries and of frames the keyframe test skips
+            out["snapshot_lock_p99_ms"] = snap["lock_p99_ms_after"]
+            out["snapshot_lock_median_ms"] = snap["lock_median_ms_after"]
+            out["snapshot_lock_p99_ms_before"] = snap["lock_p99_ms_before"]
+            out["snapshot_lock_median_ms_before"] = snap["lock_median_ms_before"]
             out["snapshot_gaussians"], out["snapshot_bytes"] = snap["gaussians"], snap["snapshot_bytes"]
             out["recovery_s_per_gb_snapshot"] = snap["recovery_s_per_gb_snapshot"]
             out.update(kill9(frames, tmp / "kill9", args.trials))

@@ -29,7 +29,7 @@ POINTS = {
     "append": "a frame's record written whole, the frame not applied yet",
     "applied": "a frame applied and its record written, its fsync and ack not done",
     "acked": "a frame applied and durable, its ack not sent yet",
-    "fsync": "the group-commit thread, just before an fsync of the log",
+    "fsync": "just before an fsync of the log records (group commit, --fsync always, a rewrite after a failed one)",
     "segment-open": "a new log segment created, half of its header written",
     "snapshot-write": "a snapshot's temp file written and fsynced, not renamed yet",
     "snapshot-durable": "a snapshot renamed and durable, the old snapshots and log segments not pruned yet",

@@ -20,7 +20,8 @@ segments and can delete them.
 Durability (``fsync``): ``always`` fsyncs every record before it counts as durable; ``batch`` (group
 commit) has one thread fsync, at once, all the records written since its previous fsync began (the worker
 never waits for an fsync; acks do); ``off`` never fsyncs
-(a record is "durable" once the kernel has it: a process crash keeps it, a power cut may not).
+(a record is "durable" once the kernel has it: a process crash keeps it, a power cut may not). A failed
+fsync never counts: see :class:`FrameLog` (the records after the last good fsync are rewritten).
 
 Nothing here parses the payload: the log stores bytes.
 """

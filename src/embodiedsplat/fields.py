@@ -65,7 +65,8 @@ class SemanticField(Protocol):
     def view(self) -> dict:
         """The field's tensors as :class:`~embodiedsplat.mapper.GaussianView` keyword arguments."""
 
-    def state_dict(self) -> dict | None: ...
+    def state_dict(self, copy: bool = True) -> dict | None:
+        """Its tensors: copies, or (``copy=False``) views of the live rows (see ``OnlineMapper.state_dict``)."""
 
     def load_state_dict(self, state: dict | None, num_gaussians: int) -> None: ...
 
@@ -181,8 +182,8 @@ class SparseField:
     def view(self) -> dict:
         return {"sem_idx": self.sem_idx, "sem_w": self.sem_w, "codebook": self.codebook.features}
 
-    def state_dict(self) -> dict:
-        return self.caches.state_dict()
+    def state_dict(self, copy: bool = True) -> dict:
+        return self.caches.state_dict(copy)
 
     def load_state_dict(self, state: dict, num_gaussians: int) -> None:
         names = ("sem_idx", "sem_w", "sem_scale") if self.quantized else ("sem_idx", "sem_w")
@@ -275,8 +276,8 @@ class DenseField:
     def view(self) -> dict:
         return {"features": self.features}
 
-    def state_dict(self) -> dict | None:
-        return None if self.store is None else self.store.state_dict()
+    def state_dict(self, copy: bool = True) -> dict | None:
+        return None if self.store is None else self.store.state_dict(copy)
 
     def load_state_dict(self, state: dict | None, num_gaussians: int) -> None:
         if state is None:

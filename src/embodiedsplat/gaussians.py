@@ -73,7 +73,11 @@ class GaussianStore:
         names = self.fields if names is None else names
         return sum(self[n].element_size() * self[n].numel() for n in names)
 
-    def state_dict(self) -> dict[str, torch.Tensor]:
+    def state_dict(self, copy: bool = True) -> dict[str, torch.Tensor]:
+        """The live rows of each field: CPU copies, or (``copy=False``) views of the store itself, valid
+        until it next changes (the caller copies them before that)."""
+        if not copy:
+            return {name: self[name].detach() for name in self.fields}
         return {name: self[name].detach().cpu().clone() for name in self.fields}
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:

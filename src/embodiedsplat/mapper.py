@@ -634,9 +634,12 @@ class OnlineMapper:
             },
         }
 
-    def state_dict(self) -> dict:
+    def state_dict(self, copy: bool = True) -> dict:
         """Everything needed to restore the map exactly (CPU tensors + plain Python values). Every tensor
         is a copy: the result stays valid while the map goes on changing (nothing else needs cloning).
+        ``copy=False``: the per-Gaussian tensors (``store`` and the feature fields: nearly all the bytes) are
+        views of the live map instead (on its device), valid until the map next changes; the caller copies
+        them before letting it change (the server does, outside its session lock); the rest is copied.
 
         Layout (STATE_VERSION 1): ``store`` holds the geometry and the sparse caches (``sem_idx``,
         ``sem_w``), each other field its own key (``dense``: the dense features or None).
@@ -644,7 +647,7 @@ class OnlineMapper:
         state = {
             "version": STATE_VERSION,
             "config": self.config.to_dict(),
-            "store": self.store.state_dict(),
+            "store": self.store.state_dict(copy),
             "codebook": self.codebook.state_dict(),
             "keyframes": self.keyframes.state_dict(),
             "views": [
@@ -662,9 +665,9 @@ class OnlineMapper:
         state.setdefault("dense", None)
         for f in self.fields:
             if f.state_key == "store":
-                state["store"].update(f.state_dict())
+                state["store"].update(f.state_dict(copy))
             else:
-                state[f.state_key] = f.state_dict()
+                state[f.state_key] = f.state_dict(copy)
         return state
 
     def load_state_dict(self, state: dict) -> None:

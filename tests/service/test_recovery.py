@@ -253,3 +253,53 @@ def test_counters_are_exact_after_a_crash_with_frames_refused_before_the_log(tmp
     state, info = _restored(tmp_path / "c", "count")
     assert info["recovery"]["snapshot"] is None and info["recovery"]["replayed"] == 38
     assert {k: info[k] for k in keys} == live and state_diff(live_map, state) == []
+
+
+def test_snapshots_taken_while_frames_stream_in_hold_exactly_their_frames(tmp_path, frames, monkeypatch):
+    """A snapshot copies the map's big tensors outside the session lock while queries and skipped frames go
+    on; a frame that changes the map waits for that copy. Each snapshot taken mid-stream must equal a
+    fresh map fed exactly the frames up to its applied_seq (a frame fused into the copy, or missing from
+    it, shows as a difference)."""
+    import threading
+    import time
+
+    from embodiedsplat.io.snapshot import load_snapshot
+    from embodiedsplat_server import sessions
+    from embodiedsplat_server.codec import decode_record
+
+    copy = sessions._copy_tensors
+
+    def slow_copy(state):      # a wide window for a frame to change the map mid-copy (if it did not wait)
+        time.sleep(0.05)
+        return copy(state)
+
+    monkeypatch.setattr(sessions, "_copy_tensors", slow_copy)
+
+    with ServiceThread(settings(tmp_path, snapshot_every_s=0, snapshot_every_keyframes=0)) as svc, \
+            Client(svc.grpc_target, svc.http_url) as c:
+        s = c.create_session("mid")
+        s.stream(frames[:2])
+        session = svc.manager.get("mid")
+        taken: dict[int, dict] = {}
+        done = threading.Event()
+
+        def snapshots():
+            while not done.is_set() and len(taken) < 12:
+                path = session.snapshot()
+                state, meta = load_snapshot(path)
+                taken[meta["applied_seq"]] = state
+                session.info()            # a reader during the stream
+
+        t = threading.Thread(target=snapshots)
+        t.start()
+        s.stream(frames[2:])
+        done.set()
+        t.join(120)
+        mapper_factory = svc.manager.mapper_factory
+    assert len(taken) >= 2
+    fresh = mapper_factory()
+    for seq, f in enumerate(frames):
+        f.session_id = "mid"
+        fresh.add_frame(decode_record(f.SerializeToString()))
+        if seq in taken:
+            assert state_diff(fresh.state_dict(), taken[seq]) == [], f"snapshot at seq {seq}"

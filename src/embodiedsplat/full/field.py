@@ -143,8 +143,8 @@ class Feature3DField:
     def view(self) -> dict:
         return {"features_3d": self.features}
 
-    def state_dict(self) -> dict:
-        return {"g3d": self.store.state_dict()["g3d"], "checkpoint_sha256": self.info["sha256"],
+    def state_dict(self, copy: bool = True) -> dict:
+        return {"g3d": self.store.state_dict(copy)["g3d"], "checkpoint_sha256": self.info["sha256"],
                 "out_dim": self.spec.out_dim}
 
     def load_state_dict(self, state: dict | None, num_gaussians: int) -> None:
