@@ -107,3 +107,23 @@ def test_dense_field_starts_once_the_codebook_knows_its_dimension():
     twin = OnlineMapper.from_state_dict(state)
     twin.add_frame(plane(2.02, True))
     torch.testing.assert_close(twin.gaussians().features, f)
+
+
+def test_state_dict_without_copies_gives_views_of_the_live_map(monkeypatch):
+    """``state_dict(copy=False)`` (what a server snapshot copies outside its lock): the same values as the
+    copying state, the per-Gaussian tensors sharing the live map's memory (so a later change shows in them:
+    the caller must copy first); a field whose state_dict has no ``copy`` flag still hands out copies."""
+    monkeypatch.setitem(fields.FIELDS_BY_MODE, "dense", (SparseField, DenseField, ObservationCount))
+    m = OnlineMapper(MapConfig(semantic_mode="dense", warmup_frames=10))
+    m.add_frame(plane(2.0, True, 0))
+    m.add_frame(plane(2.02, True, 1))
+    copied, views = m.state_dict(), m.state_dict(copy=False)
+    for key, store in (("means", m.store), ("sem_idx", m.fields[0].caches), ("sem_w", m.fields[0].caches)):
+        assert torch.equal(copied["store"][key], views["store"][key])
+        assert views["store"][key].data_ptr() == store.data[key].data_ptr() != copied["store"][key].data_ptr()
+    assert views["dense"]["features"].data_ptr() == m.fields[1].features.data_ptr()
+    assert views["observations"]["count"].data_ptr() != m.fields[2].count.data_ptr()   # no flag: a copy
+    assert torch.equal(views["observations"]["count"], copied["observations"]["count"])
+    m.add_frame(plane(2.04, True, 2))                    # the same surface: fused in place
+    assert not torch.equal(copied["store"]["means"], m.store["means"])
+    assert torch.equal(views["store"]["means"], m.store["means"][: len(copied["store"]["means"])])

@@ -66,7 +66,8 @@ class SemanticField(Protocol):
         """The field's tensors as :class:`~embodiedsplat.mapper.GaussianView` keyword arguments."""
 
     def state_dict(self, copy: bool = True) -> dict | None:
-        """Its tensors: copies, or (``copy=False``) views of the live rows (see ``OnlineMapper.state_dict``)."""
+        """Its tensors: copies, or (``copy=False``, optional: a field without it always copies) views of
+        the live rows (see ``OnlineMapper.state_dict``)."""
 
     def load_state_dict(self, state: dict | None, num_gaussians: int) -> None: ...
 

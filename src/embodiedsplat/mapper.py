@@ -8,6 +8,7 @@ The mapper orchestrates; each stage lives in its own module and chooses its own 
 
 from __future__ import annotations
 
+import inspect
 import time
 from dataclasses import asdict, dataclass, field
 
@@ -665,9 +666,9 @@ class OnlineMapper:
         state.setdefault("dense", None)
         for f in self.fields:
             if f.state_key == "store":
-                state["store"].update(f.state_dict(copy))
+                state["store"].update(_field_state(f, copy))
             else:
-                state[f.state_key] = f.state_dict(copy)
+                state[f.state_key] = _field_state(f, copy)
         return state
 
     def load_state_dict(self, state: dict) -> None:
@@ -718,3 +719,15 @@ class OnlineMapper:
         mapper = cls(config, perception, backend)
         mapper.load_state_dict(state)
         return mapper
+
+
+def _field_state(field, copy: bool):
+    """``field.state_dict()``; views (``copy=False``) only from a field whose ``state_dict`` takes ``copy``
+    (a field written before that flag existed gives its copies, which is always safe)."""
+    if copy:
+        return field.state_dict()
+    try:
+        takes = "copy" in inspect.signature(field.state_dict).parameters
+    except (TypeError, ValueError):
+        takes = False
+    return field.state_dict(copy=False) if takes else field.state_dict()
