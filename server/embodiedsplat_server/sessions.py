@@ -15,9 +15,11 @@ from __future__ import annotations
 import asyncio
 import collections
 import concurrent.futures as cf
+import contextlib
 import enum
 import functools
 import hashlib
+import inspect
 import json
 import logging
 import os
@@ -31,6 +33,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import torch
 from embodiedsplat.errors import EmbeddingSpaceError, FrameError
 from embodiedsplat.frame import Frame
 from embodiedsplat.io.snapshot import save_snapshot
@@ -205,11 +208,19 @@ class Session:
         self._idle = threading.Event()
         self._idle.set()
         self._snapshot_lock = threading.Lock()          # one snapshot of this session at a time
+        # a snapshot copies the map's big tensors outside the lock (views from state_dict(copy=False));
+        # meanwhile the map must not change: cleared under the lock, set once the copy is done
+        self._views_ok = _takes_copy_flag(mapper)
+        self._copy_done = threading.Event()
+        self._copy_done.set()
+        self.snapshot_timing: dict = {}                  # the last snapshot's pauses (ms): lock, map writes
         self.snapshot_seq = last_seq                    # applied_seq of the last durable snapshot
         self.snapshot_keyframes = 0                     # counters.keyframes at that snapshot
         self.snapshot_time = time.monotonic()
         self.last_used = time.monotonic()                # the last request that named this session
         self._refresh_counts()
+        if log is not None:
+            log.on_repaired = self._log_repaired
         self.worker = threading.Thread(target=self._run, name=f"session-{sid}", daemon=True)
         self.worker.start()
 
@@ -254,6 +265,12 @@ class Session:
             raise ServiceError("FAILED_PRECONDITION", 409, f"session {self.id!r} is {self.state}")
         self.last_used = time.monotonic()
         seq = int(seq)
+        if self.log is not None and self.log.broken is not None:   # refused before counting or queueing
+            self.log.request_repair()
+            raise ServiceError(
+                "UNAVAILABLE", 503,
+                f"session {self.id!r}: {self.log.broken.strerror}; frames are refused until the log is rewritten "
+                f"(tried again at each frame); resume after the session's last_seq ({self.counters.last_seq})")
         with self.seq_lock:
             if seq <= self.accepted_seq:
                 raise ServiceError(
@@ -307,7 +324,7 @@ class Session:
                 else:
                     frame = item.frame()
                 t_dec = time.perf_counter()
-                with self.lock:
+                with self._map_write(not skip):
                     if self.log is not None and item.record is not None:
                         note = dict(self._unlogged) if self._unlogged["rejected"] else None
                         self.log.append(item.seq, item.record, note)    # write-ahead: before the map changes
@@ -345,7 +362,7 @@ class Session:
                     log.error("session %s: %s", self.id, exc)
                     self._log_failed = exc
                 result.reject(exc.status, "", f"frame log: {exc.strerror}; the frame was not applied, send it "
-                                               "again (from seq " f"{self.applied_seq + 1} on) once the disk has room")
+                                               "again once the disk works (resume after the session's last_seq)")
             except MemoryCapReached as exc:   # queued before the cap was reached: acked, not applied
                 item.decoded is None or item.decoded.cancel()
                 result.reject("RESOURCE_EXHAUSTED", exc.field, exc.message)
@@ -400,6 +417,22 @@ class Session:
             else:
                 finish(None)
 
+    @contextlib.contextmanager
+    def _map_write(self, changes_map: bool):
+        """The session lock for the worker's next frame; when the frame may change the map's tensors
+        (``changes_map``: not a skip by pose), also only once a snapshot's copy of them is done."""
+        while True:
+            if changes_map:
+                self._copy_done.wait()
+            self.lock.acquire()
+            if not changes_map or self._copy_done.is_set():   # a copy starts only under the lock
+                break
+            self.lock.release()
+        try:
+            yield
+        finally:
+            self.lock.release()
+
     def _count_unlogged(self, seq: int, retry: bool) -> None:
         """A frame refused without its record in the log (caller holds the lock). Refused for good (bad
         frame, memory cap): a note at its seq says so, and the frame counts as handled (``applied_seq``;
@@ -418,11 +451,16 @@ class Session:
 
     def _durable(self, item: Work, result: FrameResult, logged: bool, advance: bool, error: OSError | None) -> None:
         """The records up to this frame's are on disk (or the fsync failed): advance the resume point, answer."""
-        if logged and error is not None:
-            result.reject("UNAVAILABLE", "", f"frame log fsync failed ({error}); the frame was applied but may "
-                                            "not survive a crash")
+        if error is not None:   # not durable: last_seq stays before it (a repair of the log moves it on)
+            msg = (f"frame log fsync failed ({error.strerror or error}): the frame is not durable, last_seq stays "
+                   f"at {self.counters.last_seq}; frames are refused until the log is rewritten, then resume after "
+                   "the session's last_seq")
+            if logged:
+                result.reject("UNAVAILABLE", "", msg)
+            with self.lock:
+                self.counters.last_error = f"seq {item.seq}: {msg}"[:1000]
         result.durable = logged and error is None and self.log.durable
-        if advance and item.seq > self.counters.last_seq:
+        if advance and error is None and item.seq > self.counters.last_seq:
             self.counters.last_seq = item.seq
         faults.hit("acked")
         with self.seq_lock:
@@ -433,6 +471,15 @@ class Session:
             item.done(result)
         except Exception:  # noqa: BLE001
             log.exception("session %s: ack callback failed", self.id)
+
+    def _log_repaired(self, durable_seq: int) -> None:
+        """The log was rewritten after a failed fsync and is durable up to ``durable_seq`` (committer thread):
+        the frames applied up to there are durable now, though their acks said UNAVAILABLE."""
+        with self.lock:
+            seq = min(durable_seq, self.applied_seq)
+            if seq > self.counters.last_seq:
+                self.counters.last_seq = seq
+        log.warning("session %s: frame log repaired, last_seq %d", self.id, self.counters.last_seq)
 
     def _refresh_counts(self) -> None:
         s = self.mapper.stats()
@@ -496,20 +543,32 @@ class Session:
     def snapshot(self) -> Path:
         """Write a snapshot of the map as it is now and return its path once it is durable.
 
-        The map is copied once under the session lock (``mapper.state_dict()``, whose tensors are copies:
-        the worker pauses between two frames for that copy only) and serialised outside it; it holds
+        The map's small state is copied under the session lock; its big tensors (views from
+        ``mapper.state_dict(copy=False)``, the engine's) are copied just after, outside the lock, while
+        queries and frames that the keyframe test skips go on; a frame that changes the map waits for that
+        copy (:meth:`_map_write`). Then it is serialised; it holds
         exactly the frames up to ``applied_seq``, and the counters of those frames. The log is rotated at
         the copy, so the snapshot covers whole segments. Never waits for the queue.
         """
         if self.directory is None:
             raise ServiceError("FAILED_PRECONDITION", 409, f"session {self.id!r} has no data directory")
         with self._snapshot_lock:
+            t0 = time.perf_counter()
             with self.lock:
-                state = self.mapper.state_dict()
+                state = self.mapper.state_dict(copy=False) if self._views_ok else self.mapper.state_dict()
                 seq = self.applied_seq
                 counters = self._counters_of_handled_frames(seq)
                 keyframes = self.counters.keyframes
                 segment = self.log.rotate() if self.log is not None else 0
+                if self._views_ok:
+                    self._copy_done.clear()      # last: nothing below can fail before the copy's finally
+            t1 = time.perf_counter()
+            try:
+                if self._views_ok:
+                    state = _copy_tensors(state)
+            finally:
+                self._copy_done.set()
+            self.snapshot_timing = {"lock_ms": (t1 - t0) * 1e3, "map_writes_ms": (time.perf_counter() - t0) * 1e3}
             meta = {"session_id": self.id, "name": self.name, "owner": self.owner, "created": self.created,
                     "applied_seq": seq, "log_segment": segment, "counters": counters, "saved": time.time()}
             try:
@@ -559,6 +618,25 @@ class Session:
         if every_keyframes and self.counters.keyframes - self.snapshot_keyframes >= every_keyframes:
             return True
         return bool(every_s) and time.monotonic() - self.snapshot_time >= every_s
+
+
+def _takes_copy_flag(mapper) -> bool:
+    """Whether ``mapper.state_dict`` takes ``copy=False`` (views of the live map: the engine's does)."""
+    try:
+        return "copy" in inspect.signature(mapper.state_dict).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def _copy_tensors(state):
+    """``state`` with every tensor copied to its own CPU storage."""
+    if isinstance(state, torch.Tensor):
+        return state.detach().to("cpu", copy=True)
+    if isinstance(state, dict):
+        return {k: _copy_tensors(v) for k, v in state.items()}
+    if isinstance(state, (list, tuple)):
+        return type(state)(_copy_tensors(v) for v in state)
+    return state
 
 
 def lower_thread_priority(nice: int) -> None:
