@@ -7,6 +7,12 @@ to ``max_columns`` query vectors), runs one ``top_k`` for all of them with the l
 the session lock, then wakes the others. Requests arriving meanwhile queue for the next batch,
 whose leader is the oldest of them, so every request thread runs at most one batch: its own.
 
+A sparse CPU map is searched in the session's query view (:mod:`.query_view`: a copy of the map as of
+its last keyframe), without the session lock: a batch never waits for a keyframe being fused, and the
+writer never waits for a batch. Elsewhere the batch searches the live map under the session lock. The
+entry index is allowed only once the view's map revision is ``index_after_s`` old: a map that changes
+every few hundred milliseconds (a live stream) would rebuild it at every keyframe for a few searches.
+
 Answers do not depend on the batch (the engine's ranking is a total order, and a lone query is
 scored as two identical columns), and a batch that fails is retried request by request so that an
 error reaches only the request that caused it. This module holds no scoring code: queueing, the
@@ -51,10 +57,15 @@ class QueryBatcher:
     session (as the REST layer does) must not keep that session, nor its map, alive.
     """
 
-    def __init__(self, session, max_columns: int = 32, use_index: bool = True):
+    def __init__(self, session, max_columns: int = 32, use_index: bool = True, index_after_s: float = 0.0):
+        from embodiedsplat.search import SearchCache
+
         self._session = weakref.ref(session)
         self.max_columns = max_columns
         self.use_index = bool(use_index)
+        self.index_after_s = float(index_after_s)
+        self._cache = SearchCache()   # derived data of the session's query views (one leader at a time)
+        self.gate = threading.Lock()  # held by a leader while it scores (a test holds it to queue a batch)
         self._mutex = threading.Lock()
         self._queue: deque[QueryJob] = deque()
         self._busy = False  # a leader is running (invariant: queued jobs => busy)
@@ -85,7 +96,8 @@ class QueryBatcher:
                                                      and self._queue[0].features == batch[0].features)):
                     batch.append(self._queue.popleft())
                     columns += len(batch[-1].emb)
-            self._score(batch)
+            with self.gate:
+                self._score(batch)
         finally:
             with self._mutex:
                 if self._queue:
@@ -116,20 +128,30 @@ class QueryBatcher:
                     j.done = True
 
     def cache_bytes(self) -> int:
-        """Memory of the search data the session's map holds (the engine's entry index and
-        float32 codebook copy; 0 for a session that is gone)."""
+        """Memory of the search data of the session: its query view and the entry index / codebook copy
+        derived from it or from the live map (0 for a session that is gone)."""
         s = self._session()
-        return int(s.mapper.search_cache_bytes()) if s is not None else 0
+        if s is None:
+            return 0
+        return int(s.mapper.search_cache_bytes()) + int(getattr(s, "view_bytes", 0)) + int(self._cache.nbytes)
 
     def _score_together(self, batch: list[QueryJob]) -> None:
         t0 = time.perf_counter()
         emb = torch.cat([j.emb for j in batch])                       # [Q, D]
         k = max(j.k for j in batch)
         session = self.session
-        with session.lock:  # only what needs a consistent map
+        view = session.query_view() if batch[0].features == "2d" and hasattr(session, "query_view") else None
+        if view is not None:   # the map as of its last keyframe, no lock (see the module doc)
+            from embodiedsplat.search import search
+
             t1 = time.perf_counter()
-            feats = {} if batch[0].features == "2d" else {"features": batch[0].features}
-            res = session.mapper.top_k(emb, k, use_index=self.use_index, **feats)  # ranked [Q, k'] rows and centres
+            index = self.use_index and time.monotonic() - view.created >= self.index_after_s
+            res = search(view, emb, k, revision=view.revision, cache=self._cache, use_index=index, dense=False)
+        else:
+            with session.lock:  # only what needs a consistent map
+                t1 = time.perf_counter()
+                feats = {} if batch[0].features == "2d" else {"features": batch[0].features}
+                res = session.mapper.top_k(emb, k, use_index=self.use_index, **feats)  # ranked [Q, k'] rows and centres
         t2 = time.perf_counter()
         rows, vals, n_pos, xyz = (t.cpu().numpy() for t in (res.rows, res.scores, res.n_pos, res.xyz))
         t3 = time.perf_counter()

@@ -275,7 +275,8 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
         with batchers_lock:
             b = batchers.get(s)
             if b is None:
-                b = batchers[s] = QueryBatcher(s, use_index=settings.query_index)
+                b = batchers[s] = QueryBatcher(s, use_index=settings.query_index,
+                                               index_after_s=settings.query_index_after_s)
             return b
 
     def check_features(s: Session, features: str) -> None:

@@ -39,6 +39,7 @@ from . import faults
 from .errors import FrameTooLarge, ServiceError
 from .framelog import FrameLog, LogWriteError
 from .mappers import Mapper, MapperFactory, SkipsByPose
+from .query_view import IDLE_S, MapView, make_view, viewable
 from .quotas import KeyRateLimiter, QuotaExceeded
 from .settings import Settings
 from .text_cache import TextEmbeddingCache
@@ -200,6 +201,9 @@ class Session:
         # frames refused and not in the log (its write failed): a note with the next record counts them
         self._unlogged = {"rejected": 0, "last_error": ""}
         self._processed_times: collections.deque[float] = collections.deque(maxlen=64)
+        self._view: MapView | None = None      # what queries search (query_view.py); None: not queried lately
+        self._view_used = 0.0                  # monotonic time of the last query_view()
+        self._applying = False                 # the worker holds the lock for a frame (readers: use the view)
         self.slots = asyncio.Semaphore(manager.settings.queue_size)   # bound to the service loop
         self._idle = threading.Event()
         self._idle.set()
@@ -307,6 +311,7 @@ class Session:
                     frame = item.frame()
                 t_dec = time.perf_counter()
                 with self.lock:
+                    self._applying = True
                     if self.log is not None and item.record is not None:
                         note = dict(self._unlogged) if self._unlogged["rejected"] else None
                         self.log.append(item.seq, item.record, note)    # write-ahead: before the map changes
@@ -325,6 +330,7 @@ class Session:
                     self.counters.keyframes += bool(report.keyframe)
                     if not skip:
                         self._refresh_counts()   # a skipped frame changes no count
+                        self._publish_view()
                     faults.hit("applied")
                 outcome = not skip   # what the keyframe test decided (the guess is checked against it)
                 result.keyframe = bool(report.keyframe)
@@ -353,6 +359,7 @@ class Session:
             except Exception as exc:  # noqa: BLE001 - a bug must not kill the worker
                 log.exception("session %s: frame %d failed", self.id, item.seq)
                 result.reject("INTERNAL", "", f"internal error: {type(exc).__name__}: {exc}")
+            self._applying = False
             if self._predictor is not None and outcome is not item.predicted:
                 # the run-ahead guess went wrong (a refused keyframe, a frame without a pose): start it
                 # again from the map's keyframe test; frames queued since may be guessed wrong once more,
@@ -466,6 +473,40 @@ class Session:
             self.log.close()
 
     # -- reader side -----------------------------------------------------------------------------
+    def _publish_view(self) -> None:
+        """After a frame changed the map (the worker, under the lock): copy it for the queries, if the session
+        is being queried (drop the view of a session no query has read for ``IDLE_S``)."""
+        view = self._view
+        if view is None or view.revision == self.mapper.revision:
+            return
+        if time.monotonic() - self._view_used > IDLE_S:
+            self._view = None
+            return
+        self._view = make_view(self.mapper)
+
+    def query_view(self) -> MapView | None:
+        """The map as queries read it: an immutable copy of its query arrays (:mod:`.query_view`), never
+        waiting for a keyframe being applied (the copy of the map before it is used meanwhile; every
+        acknowledged keyframe is in it). None where queries must read the live map under the lock
+        (``--no-query-snapshot``, or a map that a view does not cover)."""
+        if not self.manager.settings.query_snapshot:
+            return None
+        self._view_used = time.monotonic()
+        view = self._view
+        if view is not None and (self._applying or view.revision == self.mapper.revision):
+            return view
+        with self.lock:   # no view yet, or the map changed outside a frame: copy it now
+            view = self._view
+            if view is None or view.revision != self.mapper.revision:
+                view = self._view = make_view(self.mapper) if viewable(self.mapper) else None
+            return view
+
+    @property
+    def view_bytes(self) -> int:
+        """Memory of the query view (0 without one)."""
+        view = self._view
+        return 0 if view is None else view.nbytes
+
     def fps(self) -> float:
         t = list(self._processed_times)
         return (len(t) - 1) / (t[-1] - t[0]) if len(t) >= 2 and t[-1] > t[0] else 0.0

@@ -57,6 +57,14 @@ class Settings(BaseSettings):
         "the query's sampled threshold (an inverted entry -> Gaussians index, rebuilt when the map changed; 4 bytes "
         "per live cache slot, plus a float32 copy of a float16 codebook); the answers are the same either way"
     )
+    query_index_after_s: float = Field(
+        2.0, ge=0, allow_inf_nan=False,
+        description="the entry index (--query-index) is built only once the map has not changed for this many "
+        "seconds: under a live stream every keyframe is a new map, whose index would serve a few searches")
+    query_snapshot: bool = Field(
+        True, description="queries of a sparse CPU map search a copy of the map made after each keyframe, without "
+        "the session lock (they never wait for a keyframe's fusion or perception, nor the writer for them); costs "
+        "one copy of the centres, cache slots and codebook per keyframe while the session is queried")
     render_threads: int = Field(2, ge=1, description="renders running at once (more requests wait)")
     render_memory_mb: float = Field(
         1024.0, gt=0, allow_inf_nan=False, description="per-request memory budget of a heatmap / labels render: 4 B x width x height x "

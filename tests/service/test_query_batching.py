@@ -35,13 +35,13 @@ def unit(rng, q):
 
 
 def run_behind_lock(batcher, session, jobs_args):
-    """Submit jobs while the session lock is held, so all but the first queue into one batch."""
+    """Submit jobs while the batcher's leader is held before scoring, so all but the first queue into one batch."""
     results = [None] * len(jobs_args)
 
     def go(i, emb, k):
         results[i] = batcher.run(emb, k)
 
-    with session.lock:
+    with batcher.gate:
         threads = [threading.Thread(target=go, args=(0, *jobs_args[0]))]
         threads[0].start()
         while not (batcher._busy and not batcher._queue):   # the leader took its batch, waits for the lock

@@ -1,0 +1,104 @@
+"""Queries search the session's query view (server/embodiedsplat_server/query_view.py): the same answers as the
+live map, no wait for a writer that holds the session lock, every acknowledged keyframe visible."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+import torch
+from embodiedsplat_client import Client, iter_dataset
+from embodiedsplat_server.app import ServiceThread
+from embodiedsplat_server.batching import QueryBatcher
+from svc_helpers import D, settings, with_perception
+
+
+def unit(rng, q):
+    return torch.nn.functional.normalize(torch.from_numpy(rng.standard_normal((q, D)).astype(np.float32)), dim=-1)
+
+
+@pytest.fixture(scope="module")
+def streamed(server, redkitchen_dir):
+    with Client(server.grpc_target, server.http_url) as c:
+        s = c.create_session(name="view")
+        frames = list(with_perception(iter_dataset(redkitchen_dir, limit=60)))
+        s.stream(frames[:30], total=30)
+        yield c, s, server.manager.get(s.id), frames[30:]
+
+
+def test_view_answers_are_the_live_maps(streamed):
+    _, _, session, _ = streamed
+    rng = np.random.default_rng(0)
+    emb = unit(rng, 3)
+    job = QueryBatcher(session).run(emb, 500)
+    assert job.error is None
+    view = session.query_view()
+    assert view is not None and view.revision == session.mapper.revision and len(view) == len(session.mapper)
+    with session.lock:
+        live = session.mapper.top_k(emb, 500, use_index=False)
+    np.testing.assert_array_equal(job.rows, live.rows.numpy())
+    np.testing.assert_array_equal(job.vals, live.scores.numpy())
+    np.testing.assert_array_equal(job.xyz, live.xyz.numpy())
+    np.testing.assert_array_equal(job.n_pos, live.n_pos.numpy())
+    # the view is a copy: writing the live map's arrays does not change it
+    g = session.mapper.gaussians()
+    assert view.sem_w.data_ptr() != g.sem_w.data_ptr() and view.means.data_ptr() != g.means.data_ptr()
+
+
+def test_a_query_does_not_wait_for_a_frame_being_applied(streamed):
+    """While the writer holds the session lock for a frame, a query answers from the view of the map before it."""
+    _, _, session, _ = streamed
+    rng = np.random.default_rng(1)
+    emb = unit(rng, 1)
+    before = QueryBatcher(session).run(emb, 10)
+    answered = threading.Event()
+    out = {}
+
+    def query():
+        out["job"] = QueryBatcher(session).run(emb, 10)
+        answered.set()
+
+    with session.lock:                     # what the worker holds while it fuses a keyframe
+        session._applying = True
+        session.mapper.revision += 1       # the map changes under the lock
+        try:
+            t = threading.Thread(target=query)
+            t.start()
+            assert answered.wait(60), "the query waited for the writer"
+        finally:
+            session._applying = False
+    t.join(60)
+    job = out["job"]
+    assert job.error is None
+    np.testing.assert_array_equal(job.rows, before.rows)
+    assert session.query_view().revision == session.mapper.revision   # refreshed once the writer is done
+
+
+def test_acknowledged_keyframes_are_in_the_next_answer(streamed):
+    c, s, session, rest = streamed
+    rng = np.random.default_rng(2)
+    emb = unit(rng, 2)
+    QueryBatcher(session).run(emb, 5)      # the session is being queried: the worker keeps its view fresh
+    result = s.stream(rest, total=len(rest))
+    assert sum(a.keyframe for a in result.acks) >= 1
+    view = session._view
+    assert view is not None and view.revision == session.mapper.revision     # published by the worker
+    answer = s.query(embedding=emb.numpy().tolist(), top_k=5)
+    assert answer["num_gaussians"] == len(session.mapper)
+
+
+def test_no_snapshot_flag_reads_the_live_map(tmp_path, redkitchen_dir):
+    """``--no-query-snapshot``: no view, the same answers as a server with one."""
+    frames = list(with_perception(iter_dataset(redkitchen_dir, limit=20)))
+    emb = np.eye(D)[:2] + 0.1
+    answers = []
+    for snap in (True, False):
+        with ServiceThread(settings(tmp_path / str(snap), query_snapshot=snap)) as svc, \
+                Client(svc.grpc_target, svc.http_url) as c:
+            s = c.create_session()
+            s.stream(frames, total=len(frames))
+            a = s.query(embedding=emb.tolist(), top_k=20)
+            assert (svc.manager.get(s.id)._view is None) == (not snap)
+            answers.append([q["top"] for q in a["queries"]])
+    assert answers[0] == answers[1]
