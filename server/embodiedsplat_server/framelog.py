@@ -72,9 +72,14 @@ def _crc(length: int, seq: int, payload: bytes | memoryview) -> int:
     return google_crc32c.extend(google_crc32c.value(struct.pack("<Iq", length, seq)), payload)
 
 
-def encode_record(seq: int, payload: bytes, note: bool = False) -> bytes:
+def record_header(seq: int, payload: bytes | memoryview, note: bool = False) -> bytes:
+    """The 16-byte header of a record of ``payload`` (its CRC computed over the payload in place)."""
     n = len(payload) | (NOTE_BIT if note else 0)
-    return _REC_HEAD.pack(n, _crc(n, seq, payload), seq) + payload
+    return _REC_HEAD.pack(n, _crc(n, seq, payload), seq)
+
+
+def encode_record(seq: int, payload: bytes, note: bool = False) -> bytes:
+    return record_header(seq, payload, note) + payload
 
 
 def encode_note(counts: dict) -> bytes:
@@ -176,6 +181,21 @@ def scan_segment(path: Path, max_record_bytes: int) -> SegmentScan:
     return scan
 
 
+def _write_all(fd: int, parts: list[bytes], size: int) -> None:
+    """``os.writev`` of ``parts`` (``size`` bytes in all), continued after a short write."""
+    views = [memoryview(p) for p in parts]
+    done = os.writev(fd, views)
+    while done < size:   # short (a signal, a nearly full disk): go on from where it stopped
+        skip, rest = done, []
+        for v in views:
+            if skip >= len(v):
+                skip -= len(v)
+                continue
+            rest.append(v[skip:])
+            skip = 0
+        done += os.writev(fd, rest)
+
+
 class FrameLog:
     """Appender of one session's log (one writer: the session's worker, or a snapshot under the session lock).
 
@@ -254,10 +274,11 @@ class FrameLog:
         seq = int(seq)
         if seq <= self.last_seq:
             raise ValueError(f"seq {seq} is not after the log's last seq {self.last_seq}")
-        record = encode_record(seq, payload)
+        # header and payload go out in one writev: the payload (a frame, up to megabytes) is not copied
+        parts = [record_header(seq, payload), payload]
         if note is not None:
-            record = encode_record(seq, encode_note(note), note=True) + record
-        self._write(seq, record, f"frame {seq}")
+            parts.insert(0, encode_record(seq, encode_note(note), note=True))
+        self._write(seq, parts, f"frame {seq}")
         faults.hit("append")
 
     def append_note(self, seq: int, counts: dict) -> None:
@@ -266,11 +287,13 @@ class FrameLog:
         seq = int(seq)
         if seq < self.last_seq:
             raise ValueError(f"note seq {seq} is before the log's last seq {self.last_seq}")
-        self._write(seq, encode_record(seq, encode_note(counts), note=True), f"a note at seq {seq}")
+        self._write(seq, [encode_record(seq, encode_note(counts), note=True)], f"a note at seq {seq}")
 
-    def _write(self, seq: int, record: bytes, what: str) -> None:
+    def _write(self, seq: int, parts: list[bytes], what: str) -> None:
+        """Append ``parts`` (one record, or a note and a record) as one write: all of them or none."""
+        size = sum(len(p) for p in parts)
         try:
-            if self._fd is None or (self._size > SEG_HEADER_BYTES and self._size + len(record) > self.segment_bytes):
+            if self._fd is None or (self._size > SEG_HEADER_BYTES and self._size + size > self.segment_bytes):
                 self.rotate()
                 self._open_segment()
         except OSError as exc:
@@ -278,10 +301,8 @@ class FrameLog:
         start = self._size
         try:
             faults.hit("log-write")
-            faults.hit("append-torn", lambda: os.write(self._fd, record[:len(record) // 2]))
-            done = 0
-            while done < len(record):
-                done += os.write(self._fd, record[done:])
+            faults.hit("append-torn", lambda: os.write(self._fd, b"".join(parts)[:size // 2]))
+            _write_all(self._fd, parts, size)
             if self.mode == "always":
                 faults.hit("fsync")
                 os.fdatasync(self._fd)      # the records and the file size; not the timestamps
@@ -292,7 +313,7 @@ class FrameLog:
             except OSError:
                 log.exception("cannot cut log segment %d back to %d bytes", self._index, start)
             raise LogWriteError(exc, f"cannot append {what} to the log") from exc
-        self._size = start + len(record)
+        self._size = start + size
         self.last_seq = seq
         if self.mode == "batch":
             with self._cond:

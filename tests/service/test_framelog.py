@@ -45,6 +45,32 @@ def test_records_round_trip_in_order(tmp_path, mode):
     assert [s for s, _ in after.records] == seqs[21:]
 
 
+def test_short_writes_are_continued(tmp_path, monkeypatch):
+    """A record goes out as one writev of its header and payload (with a note before it); a writev that
+    writes less (a signal, a nearly full disk) is continued where it stopped: the records read back whole."""
+    real = os.writev
+    calls = []
+
+    def short_writev(fd, buffers):   # at most 1000 bytes per call
+        calls.append(len(buffers))
+        out, left = [], 1000
+        for b in buffers:
+            out.append(bytes(b[:left]))
+            left -= len(out[-1])
+        return real(fd, out)
+
+    monkeypatch.setattr(os, "writev", short_writev)
+    payloads = _payloads(10, seed=3) + [bytes(range(256)) * 40]
+    fl = FrameLog(tmp_path, fsync="off")
+    for seq, p in enumerate(payloads):
+        fl.append(seq, p, note={"rejected": 1, "last_error": "x"} if seq == 4 else None)
+    fl.close()
+    assert max(calls) >= 2 and len(calls) > len(payloads)       # header + payload together, and continued
+    replay = read_log(tmp_path, -1, MAX)
+    assert replay.dropped == [] and replay.records == list(enumerate(payloads))
+    assert [seq for seq, _ in replay.notes] == [4]
+
+
 def test_group_commit_shares_fsyncs(tmp_path):
     fl = FrameLog(tmp_path, fsync="batch", batch_ms=20.0)
     got = threading.Event()
