@@ -2,6 +2,7 @@
 
     python bench/service.py --json bench-service.json [--frames 600] [--mapped-frames 300] [--clients 16]
         [--skip-ingest] [--skip-query] [--skip-realistic] [--skip-text] [--passes 2] [--stream-fps 30]
+        [--server-setting NAME=VALUE ...]
 
 - ``ingest_fps_noop_decode_all``: 640x480 RGB-D frames (7-Scenes JPEG + 16-bit PNG as stored, or
   synthetic raw frames when the data is absent: ``ingest_frames`` says which; raw frames skip decoding)
@@ -145,8 +146,13 @@ class ServerProcess:
         return f"http://127.0.0.1:{self.settings.http_port}"
 
 
+SERVER_SETTINGS: dict = {}
+"""Server settings of every row (``--server-setting NAME=VALUE``), e.g. ``query_snapshot=false`` for the
+query path before the query view."""
+
+
 def _server(tmp, in_process: bool, **kw):
-    settings = _settings(tmp, **kw)
+    settings = _settings(tmp, **(kw | SERVER_SETTINGS))
     return ServiceThread(settings) if in_process else ServerProcess(settings, start_timeout_s=600.0)
 
 
@@ -187,15 +193,22 @@ def _with_perception(frames, dim=16):
     return frames
 
 
-def ingest_fps(frames, in_process: bool = False, **kw) -> float:
+def ingest_fps(frames, in_process: bool = False, cpu: dict | None = None, **kw) -> float:
+    """Frames per second through gRPC into one session; ``cpu`` (when given) gets the CPU ms per frame of the
+    server process and of this (client) process: a figure that the machine's other load moves far less."""
     with tempfile.TemporaryDirectory() as tmp, _server(tmp, in_process, **kw) as svc, \
             Client(svc.grpc_target, svc.http_url) as c:
         s = c.create_session()
         s.stream(frames[:2])                          # warm-up (first keyframe, lazy init)
         rest = frames[2:]
-        t = time.perf_counter()
+        server_cpu = getattr(svc, "cpu_seconds", lambda: float("nan"))
+        t, c0, s0 = time.perf_counter(), time.process_time(), server_cpu()
         result = s.stream(rest, max_in_flight=256)
         dt = time.perf_counter() - t
+        if cpu is not None:
+            n = max(1, len(rest))
+            cpu |= {"server": round((server_cpu() - s0) * 1e3 / n, 3),
+                    "client": round((time.process_time() - c0) * 1e3 / n, 3)}
         assert len(result.acks) == len(rest) and not result.rejected, result.rejected[:1]
         return len(rest) / dt
 
@@ -294,7 +307,8 @@ def run_queries(svc, sid: str, bodies: list[bytes], clients: int, requests: int,
             "throughput_per_s": round(n / wall, 1), "wall_s": round(wall, 2),
             "cpu_ms_per_request": {"server": round(cpu_server * 1e3 / n, 2), "client": round(cpu_client * 1e3 / n, 2)},
             "rows_scored_median": statistics.median(scored),
-            "server_p50_ms": {k: round(statistics.median(v), 2) for k, v in server.items()}}
+            "server_p50_ms": {k: round(statistics.median(v), 2) for k, v in server.items()},
+            "server_p99_ms": {k: round(_p99(sorted(v)), 2) for k, v in server.items()}}
 
 
 def _kitchen_root() -> Path | None:
@@ -502,8 +516,17 @@ def main(argv=None) -> int:
     p.add_argument("--text-perception", default="conse", help="server perception of the text row (default: the default)")
     p.add_argument("--no-query-index", action="store_true",
                    help="server with --no-query-index: every Gaussian scored (the answers are the same)")
+    p.add_argument("--server-setting", action="append", default=[], metavar="NAME=VALUE",
+                   help="a server setting for every row (repeatable), e.g. query_snapshot=false ingest_nice=0")
     args = p.parse_args(argv)
-    out = {"device": args.device, "server": "in-process" if args.in_process else "subprocess"}
+    for item in args.server_setting:
+        name, _, value = item.partition("=")
+        if name not in Settings.model_fields:
+            p.error(f"--server-setting {item!r}: no server setting {name!r}")
+        SERVER_SETTINGS[name] = value
+    Settings(**SERVER_SETTINGS)   # a bad value is refused here, not at the first server start
+    out = {"device": args.device, "server": "in-process" if args.in_process else "subprocess",
+           "server_settings": dict(SERVER_SETTINGS)}
     if hasattr(os, "getloadavg"):
         out["loadavg_1min_start"] = round(os.getloadavg()[0], 2)
     if not args.skip_ingest:
@@ -511,14 +534,17 @@ def main(argv=None) -> int:
         print(f"ingest frames: {out['ingest_frames']}", flush=True)
         frames = _frames(args.frames)
         # before / after interleaved in one run: every frame decoded (the old path), then keyframes only
-        out["ingest_fps_noop_decode_all"] = ingest_fps(frames, args.in_process, mapper="noop-decode-all")
-        print(f"ingest_fps_noop_decode_all {out['ingest_fps_noop_decode_all']:.1f}", flush=True)
-        out["ingest_fps_noop"] = ingest_fps(frames, args.in_process, mapper="noop")
-        print(f"ingest_fps_noop {out['ingest_fps_noop']:.1f} (the keyframe test on the pose, only keyframes decoded)",
-              flush=True)
+        cpu = out["ingest_cpu_ms_per_frame"] = {"noop_decode_all": {}, "noop": {}, "mapped": {}}
+        out["ingest_fps_noop_decode_all"] = ingest_fps(frames, args.in_process, cpu["noop_decode_all"],
+                                                       mapper="noop-decode-all")
+        print(f"ingest_fps_noop_decode_all {out['ingest_fps_noop_decode_all']:.1f} (CPU ms/frame "
+              f"{cpu['noop_decode_all']})", flush=True)
+        out["ingest_fps_noop"] = ingest_fps(frames, args.in_process, cpu["noop"], mapper="noop")
+        print(f"ingest_fps_noop {out['ingest_fps_noop']:.1f} (the keyframe test on the pose, only keyframes decoded; "
+              f"CPU ms/frame {cpu['noop']})", flush=True)
         out["ingest_fps_mapped"] = out["ingest_fps"] = ingest_fps(
-            _with_perception(_frames(args.mapped_frames)), args.in_process, device=args.device)
-        print(f"ingest_fps_mapped {out['ingest_fps_mapped']:.1f}", flush=True)
+            _with_perception(_frames(args.mapped_frames)), args.in_process, cpu["mapped"], device=args.device)
+        print(f"ingest_fps_mapped {out['ingest_fps_mapped']:.1f} (CPU ms/frame {cpu['mapped']})", flush=True)
     if not args.skip_query:
         out |= query_latency(args.gaussians, args.clients, args.requests, args.dim, args.device, args.in_process,
                              query_index=not args.no_query_index)
