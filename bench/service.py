@@ -466,7 +466,9 @@ def text_query_load(clients: int, requests: int, device: str, stream_fps: float,
         warm = list(iter_dataset(root, limit=warm_frames))
         for i, f in enumerate(warm):
             f.seq = i
+        t = time.perf_counter()
         s.stream(warm, max_in_flight=8)   # a map to query (perception on its keyframes)
+        warm_fps = len(warm) / (time.perf_counter() - t)   # ingest alone, no queries: what the stream needs is 30
         m0 = s.stats()["num_gaussians"]
         s.query(text=VOCABULARY[0])
         rest = iter_dataset(root, start=warm_frames)
@@ -485,7 +487,8 @@ def text_query_load(clients: int, requests: int, device: str, stream_fps: float,
         m1 = s.stats()["num_gaussians"]
         out = stream.stop()
         return {"perception": perception, "vocabulary": len(VOCABULARY), "gaussians_start": m0,
-                "gaussians_end": m1, "warm_frames": warm_frames} | res | out
+                "gaussians_end": m1, "warm_frames": warm_frames,
+                "warm_ingest_fps": round(warm_fps, 1)} | res | out
 
 
 def _p99(sorted_values: list[float]) -> float:

@@ -4,7 +4,8 @@ A query of a sparse CPU map reads four arrays: the Gaussians' centres, their cac
 the codebook. Under the session lock a query would wait for the keyframe being fused (and, with the
 server's perception, for the perception of that keyframe), and a stream of queries would in turn hold
 back the writer. Instead the session copies those arrays once per map revision into a :class:`MapView`
-(the writer, right after a keyframe, while the map is still), and queries search the copy without any
+(the writer, right after a keyframe, while the map is still; the codebook is shared, see
+:func:`make_view`), and queries search the copy without any
 lock: they see the map as of the last finished keyframe, and never wait for the next one.
 
 The view is made only for sessions that are being queried (the first query makes it; a session with no
@@ -45,7 +46,8 @@ class MapView:
 
     @property
     def nbytes(self) -> int:
-        return sum(t.numel() * t.element_size() for t in (self.means, self.sem_idx, self.sem_w, self.codebook))
+        """Bytes the view holds of its own (the codebook it shares with the map is not counted)."""
+        return sum(t.numel() * t.element_size() for t in (self.means, self.sem_idx, self.sem_w))
 
 
 def viewable(mapper) -> bool:
@@ -59,7 +61,11 @@ def viewable(mapper) -> bool:
 
 
 def make_view(mapper) -> MapView:
-    """Copy the query arrays of ``mapper`` (the caller holds the map still: the session lock)."""
+    """Copy the query arrays of ``mapper`` (the caller holds the map still: the session lock).
+
+    The codebook is not copied: ``g.codebook`` is the first K rows of the engine's codebook, whose rows are
+    written once when appended and never again (growth moves them to a new tensor, a load replaces it), so
+    the K rows this view names stay as they are (tests/service/test_query_view.py checks it).
+    """
     g = mapper.gaussians()
-    return MapView(int(mapper.revision), g.means.clone(), g.sem_idx.clone(), g.sem_w.clone(),
-                   g.codebook.clone())
+    return MapView(int(mapper.revision), g.means.clone(), g.sem_idx.clone(), g.sem_w.clone(), g.codebook)

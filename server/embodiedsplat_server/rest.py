@@ -306,7 +306,9 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
             check_texts("texts", texts, settings, "max_texts")
         else:
             check_rows("embedding", body.embedding, settings)
+        t_parse = time.perf_counter()
         emb = embed(texts, body.embedding, s)
+        t_embed = time.perf_counter()
         dim = getattr(s.mapper, "feature_dim", None)
         if dim and emb.shape[-1] != dim:  # named here: the batch would report its own [Q, D]
             raise EmbeddingSpaceError(f"query embeddings: got shape {tuple(emb.shape)}, expected [Q, {dim}] or [{dim}] "
@@ -332,7 +334,8 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
                 "boxes": boxes_of_points(xyz[:k_box], val[:k_box], body.boxes),
                 "max_score": float(val[0]) if len(val) else 0.0,
             })
-        timings = job.timings_ms | {"answer": round((time.perf_counter() - t1) * 1e3, 3)}
+        timings = {"parse": round((t_parse - t0) * 1e3, 3), "embed": round((t_embed - t_parse) * 1e3, 3),
+                   **job.timings_ms, "answer": round((time.perf_counter() - t1) * 1e3, 3)}
         ms = (time.perf_counter() - t0) * 1e3
         if metrics is not None:
             metrics.query.labels("query").observe(ms)

@@ -482,7 +482,11 @@ class Session:
         if time.monotonic() - self._view_used > IDLE_S:
             self._view = None
             return
-        self._view = make_view(self.mapper)
+        try:   # queries read the old copy meanwhile
+            self._view = make_view(self.mapper)
+        except Exception:  # noqa: BLE001 - e.g. out of memory: the frame is applied, the next query copies
+            self._view = None
+            log.exception("session %s: cannot copy the map for queries", self.id)
 
     def query_view(self) -> MapView | None:
         """The map as queries read it: an immutable copy of its query arrays (:mod:`.query_view`), never

@@ -64,7 +64,7 @@ class Settings(BaseSettings):
     query_snapshot: bool = Field(
         True, description="queries of a sparse CPU map search a copy of the map made after each keyframe, without "
         "the session lock (they never wait for a keyframe's fusion or perception, nor the writer for them); costs "
-        "one copy of the centres, cache slots and codebook per keyframe while the session is queried")
+        "one copy of the centres and cache slots per keyframe while the session is queried (the codebook is shared)")
     render_threads: int = Field(2, ge=1, description="renders running at once (more requests wait)")
     render_memory_mb: float = Field(
         1024.0, gt=0, allow_inf_nan=False, description="per-request memory budget of a heatmap / labels render: 4 B x width x height x "

@@ -80,12 +80,17 @@ def test_acknowledged_keyframes_are_in_the_next_answer(streamed):
     rng = np.random.default_rng(2)
     emb = unit(rng, 2)
     QueryBatcher(session).run(emb, 5)      # the session is being queried: the worker keeps its view fresh
+    old = session.query_view()
+    old_book = old.codebook.clone()
     result = s.stream(rest, total=len(rest))
     assert sum(a.keyframe for a in result.acks) >= 1
     view = session._view
     assert view is not None and view.revision == session.mapper.revision     # published by the worker
     answer = s.query(embedding=emb.numpy().tolist(), top_k=5)
     assert answer["num_gaussians"] == len(session.mapper)
+    # the codebook rows an older view shares with the map were not written by the keyframes since
+    assert len(view.codebook) > len(old.codebook)
+    assert torch.equal(old.codebook, old_book) and torch.equal(view.codebook[:len(old_book)], old_book)
 
 
 def test_no_snapshot_flag_reads_the_live_map(tmp_path, redkitchen_dir):
