@@ -20,7 +20,9 @@
   into the session at ``--stream-fps``; index on, then off.
 - ``text_query_p99_ms`` / ``stream_lag_frames`` (``text_queries``): text queries from a 50-prompt
   vocabulary while one client streams the 7-Scenes sample at ``--stream-fps`` with the server's default
-  perception; ``stream_lag_frames``: frames sent and not yet answered when the queries end.
+  perception; ``stream_lag_frames``: frames sent and not yet answered when the queries end;
+  ``text_query_p99_ms_cached``: the p99 of the requests whose prompt the server had cached (the others ran
+  the text encoder: ``requests_embed_encoded``). ``ingest_cpu_ms_per_frame``: CPU per frame, server / client.
 Targets (docs/performance.md, issue 15): ingest_fps_noop >= 400, ingest_fps_mapped >= 300,
 query_p99_ms_realistic <= 50, text_query_p99_ms <= 100 with a stream that keeps up.
 """
@@ -262,6 +264,7 @@ def run_queries(svc, sid: str, bodies: list[bytes], clients: int, requests: int,
     loop. Client-side latency (p50 / p99), throughput, CPU per request (server and this process) and the
     server's stage times (median per request)."""
     lat: list[float] = []
+    embed_ms: list[tuple[float, float]] = []   # (server's embed stage, latency) per request
     server: dict[str, list[float]] = {}
     lock = threading.Lock()
     headers = {"content-type": "application/json"}
@@ -286,6 +289,7 @@ def run_queries(svc, sid: str, bodies: list[bytes], clients: int, requests: int,
                 answer = json.loads(data)
                 with lock:
                     lat.append(ms)
+                    embed_ms.append((answer.get("timings_ms", {}).get("embed", 0.0), ms))
                     for stage, v in ({"total": answer["query_ms"]} | answer.get("timings_ms", {})).items():
                         server.setdefault(stage, []).append(v)
         finally:
@@ -303,7 +307,10 @@ def run_queries(svc, sid: str, bodies: list[bytes], clients: int, requests: int,
     lat.sort()
     n = max(1, len(lat))
     scored = server.pop("rows_scored", [float("nan")])
-    return {"requests": len(lat), "p50_ms": statistics.median(lat), "p99_ms": _p99(lat),
+    # requests whose text embedding was cached (the embed stage under 1 ms) vs encoded for them
+    hits = sorted(ms for e, ms in embed_ms if e < 1.0)
+    return {"p99_ms_embed_cached": _p99(hits) if hits else None, "requests_embed_encoded": len(embed_ms) - len(hits),
+            "requests": len(lat), "p50_ms": statistics.median(lat), "p99_ms": _p99(lat),
             "throughput_per_s": round(n / wall, 1), "wall_s": round(wall, 2),
             "cpu_ms_per_request": {"server": round(cpu_server * 1e3 / n, 2), "client": round(cpu_client * 1e3 / n, 2)},
             "rows_scored_median": statistics.median(scored),
@@ -577,8 +584,10 @@ def main(argv=None) -> int:
         out["text_queries"] = r
         out["text_query_p99_ms"], out["text_query_p50_ms"] = r["p99_ms"], r["p50_ms"]
         out["stream_lag_frames"] = r["stream_lag_frames"]
+        out["text_query_p99_ms_cached"] = r["p99_ms_embed_cached"]   # only requests whose prompt was cached
         print(f"[text queries, {r['perception']} perception, stream at {args.stream_fps:g} fps] p50 {r['p50_ms']:.1f} ms, "
-              f"p99 {r['p99_ms']:.1f} ms, {r['throughput_per_s']} queries/s, stream lag {r['stream_lag_frames']} frames "
+              f"p99 {r['p99_ms']:.1f} ms (cached prompts only: {r['p99_ms_embed_cached']}; {r['requests_embed_encoded']} "
+              f"requests encoded their prompt), {r['throughput_per_s']} queries/s, stream lag {r['stream_lag_frames']} frames "
               f"(max {r['stream_lag_frames_max']}, {r['stream_frames_acked']}/{r['stream_frames_sent']} acked), "
               f"server stages (p50 ms) {r['server_p50_ms']}", flush=True)
     if hasattr(os, "getloadavg"):
