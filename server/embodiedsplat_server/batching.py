@@ -9,9 +9,13 @@ whose leader is the oldest of them, so every request thread runs at most one bat
 
 A sparse CPU map is searched in the session's query view (:mod:`.query_view`: a copy of the map as of
 its last keyframe), without the session lock: a batch never waits for a keyframe being fused, and the
-writer never waits for a batch. Elsewhere the batch searches the live map under the session lock. The
-entry index is allowed only once the view's map revision is ``index_after_s`` old: a map that changes
-every few hundred milliseconds (a live stream) would rebuild it at every keyframe for a few searches.
+writer never waits for a batch. Elsewhere the batch searches the live map under the session lock.
+
+A batch of a session whose ingest queue holds more than ``yield_depth`` frames first waits up to
+``yield_ms`` for the worker to catch up: a live stream must keep up with its camera, and a closed loop of
+many query clients would otherwise take every cycle a busy machine has. The entry index is allowed only
+once the view's map revision is ``index_after_s`` old: a map that changes every few hundred
+milliseconds (a live stream) would rebuild it at every keyframe for a few searches.
 
 Answers do not depend on the batch (the engine's ranking is a total order, and a lone query is
 scored as two identical columns), and a batch that fails is retried request by request so that an
@@ -57,13 +61,15 @@ class QueryBatcher:
     session (as the REST layer does) must not keep that session, nor its map, alive.
     """
 
-    def __init__(self, session, max_columns: int = 32, use_index: bool = True, index_after_s: float = 0.0):
+    def __init__(self, session, max_columns: int = 32, use_index: bool = True, index_after_s: float = 0.0,
+                 yield_ms: float = 0.0, yield_depth: int = 8):
         from embodiedsplat.search import SearchCache
 
         self._session = weakref.ref(session)
         self.max_columns = max_columns
         self.use_index = bool(use_index)
         self.index_after_s = float(index_after_s)
+        self.yield_s, self.yield_depth = float(yield_ms) / 1e3, int(yield_depth)
         self._cache = SearchCache()   # derived data of the session's query views (one leader at a time)
         self.gate = threading.Lock()  # held by a leader while it scores (a test holds it to queue a batch)
         self._mutex = threading.Lock()
@@ -140,6 +146,9 @@ class QueryBatcher:
         emb = torch.cat([j.emb for j in batch])                       # [Q, D]
         k = max(j.k for j in batch)
         session = self.session
+        waited = 0.0
+        if self.yield_s > 0 and hasattr(session, "wait_ingest"):   # a stream that fell behind goes first
+            waited = session.wait_ingest(self.yield_depth, self.yield_s)
         view = session.query_view() if batch[0].features == "2d" and hasattr(session, "query_view") else None
         if view is not None:   # the map as of its last keyframe, no lock (see the module doc)
             from embodiedsplat.search import search
@@ -156,7 +165,7 @@ class QueryBatcher:
         rows, vals, n_pos, xyz = (t.cpu().numpy() for t in (res.rows, res.scores, res.n_pos, res.xyz))
         t3 = time.perf_counter()
         engine = res.timings_ms
-        timings = {"lock_wait": round((t1 - t0) * 1e3, 3), "index": engine["index"],
+        timings = {"ingest_yield": round(waited * 1e3, 3), "lock_wait": round((t1 - t0 - waited) * 1e3, 3), "index": engine["index"],
                    "score_select": engine["score_select"],
                    "gather": round(engine["gather"] + (t3 - t2) * 1e3, 3),
                    "rows_scored": res.rows_scored}

@@ -276,7 +276,8 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
             b = batchers.get(s)
             if b is None:
                 b = batchers[s] = QueryBatcher(s, use_index=settings.query_index,
-                                               index_after_s=settings.query_index_after_s)
+                                               index_after_s=settings.query_index_after_s,
+                                               yield_ms=settings.query_yield_ms, yield_depth=settings.query_yield_depth)
             return b
 
     def check_features(s: Session, features: str) -> None:

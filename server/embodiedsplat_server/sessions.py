@@ -204,6 +204,7 @@ class Session:
         self._view: MapView | None = None      # what queries search (query_view.py); None: not queried lately
         self._view_used = 0.0                  # monotonic time of the last query_view()
         self._applying = False                 # the worker holds the lock for a frame (readers: use the view)
+        self._progress = threading.Condition()   # notified after every frame the worker finished
         self.slots = asyncio.Semaphore(manager.settings.queue_size)   # bound to the service loop
         self._idle = threading.Event()
         self._idle.set()
@@ -384,6 +385,8 @@ class Session:
                     # applied_seq + 1, the log and the map agree
                     self.accepted_seq = self.applied_seq
                     self._log_failed = None
+            with self._progress:   # a query batch waiting for the stream to catch up (wait_ingest)
+                self._progress.notify_all()
             if item.released is not None:
                 try:
                     item.released()
@@ -473,6 +476,21 @@ class Session:
             self.log.close()
 
     # -- reader side -----------------------------------------------------------------------------
+    def wait_ingest(self, depth: int, timeout: float) -> float:
+        """Wait (at most ``timeout`` s) until at most ``depth`` frames are queued: a query batch lets a stream
+        that fell behind catch up (``--query-yield-ms``). Returns the seconds waited."""
+        if self._depth <= depth or timeout <= 0:
+            return 0.0
+        t0 = time.monotonic()
+        deadline = t0 + timeout
+        with self._progress:
+            while self._depth > depth and self.state == "open":
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._progress.wait(left)
+        return time.monotonic() - t0
+
     def _publish_view(self) -> None:
         """After a frame changed the map (the worker, under the lock): copy it for the queries, if the session
         is being queried (drop the view of a session no query has read for ``IDLE_S``)."""

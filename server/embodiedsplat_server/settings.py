@@ -65,6 +65,13 @@ class Settings(BaseSettings):
         True, description="queries of a sparse CPU map search a copy of the map made after each keyframe, without "
         "the session lock (they never wait for a keyframe's fusion or perception, nor the writer for them); costs "
         "one copy of the centres and cache slots per keyframe while the session is queried (the codebook is shared)")
+    query_yield_ms: float = Field(
+        50.0, ge=0, le=10_000, allow_inf_nan=False,
+        description="while a session's ingest queue holds more than --query-yield-depth frames, each query batch of "
+        "that session first waits up to this long for the worker to catch up (a live stream keeps up on a busy "
+        "machine, at this cost in query latency; 0 = queries never wait for ingest)")
+    query_yield_depth: int = Field(8, ge=0, description="ingest queue depth above which query batches yield "
+                                   "(--query-yield-ms)")
     render_threads: int = Field(2, ge=1, description="renders running at once (more requests wait)")
     render_memory_mb: float = Field(
         1024.0, gt=0, allow_inf_nan=False, description="per-request memory budget of a heatmap / labels render: 4 B x width x height x "

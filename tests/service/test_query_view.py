@@ -107,3 +107,31 @@ def test_no_snapshot_flag_reads_the_live_map(tmp_path, redkitchen_dir):
             assert (svc.manager.get(s.id)._view is None) == (not snap)
             answers.append([q["top"] for q in a["queries"]])
     assert answers[0] == answers[1]
+
+
+def test_a_batch_yields_to_a_stream_that_fell_behind(streamed):
+    """``--query-yield-ms``: while more than ``yield_depth`` frames are queued a batch waits for the worker,
+    and goes on as soon as the queue is short again (well before its timeout)."""
+    import time
+
+    _, _, session, _ = streamed
+    emb = unit(np.random.default_rng(3), 1)
+    batcher = QueryBatcher(session, yield_ms=60_000, yield_depth=8)
+    out = {}
+    with session.seq_lock:
+        session._depth += 20                    # as if 20 frames were queued behind the worker
+    try:
+        t = threading.Thread(target=lambda: out.update(job=batcher.run(emb, 5)))
+        t.start()
+        time.sleep(0.5)
+        assert "job" not in out                 # waiting for the stream to catch up
+    finally:
+        with session.seq_lock:
+            session._depth -= 20
+        with session._progress:
+            session._progress.notify_all()      # what the worker does after each frame
+    t.join(60)
+    job = out["job"]
+    assert job.error is None and job.rows.shape == (1, 5)
+    assert 400 <= job.timings_ms["ingest_yield"] < 60_000
+    assert QueryBatcher(session, yield_ms=60_000).run(emb, 5).timings_ms["ingest_yield"] == 0   # nothing queued
