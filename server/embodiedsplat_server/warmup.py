@@ -207,6 +207,7 @@ def warm_up(settings: Settings, mapper_factory, perception=None) -> WarmupReport
         s = settings.model_copy(update={
             "data_dir": Path(scratch), "max_sessions": 1, "restore": False, "snapshot_on_shutdown": False,
             "api_keys": [], "session_memory_mb": 0.0, "cors_origins": [],
+            "query_index_after_s": 0.0,   # the throwaway map is young: its queries must take the index path too
             "max_image_pixels": max(settings.max_image_pixels, WIDTH * HEIGHT),
             "max_render_pixels": max(settings.max_render_pixels, WIDTH * HEIGHT // 16)})
         manager = SessionManager(s, mapper_factory, perception, metrics=None)
