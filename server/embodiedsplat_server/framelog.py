@@ -193,7 +193,10 @@ def _write_all(fd: int, parts: list[bytes], size: int) -> None:
                 continue
             rest.append(v[skip:])
             skip = 0
-        done += os.writev(fd, rest)
+        n = os.writev(fd, rest)
+        if n <= 0:   # nothing written and no error: never loop on it
+            raise OSError(errno.EIO, f"writev wrote nothing of {size - done} bytes")
+        done += n
 
 
 class FrameLog:
