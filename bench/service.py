@@ -2,6 +2,7 @@
 
     python bench/service.py --json bench-service.json [--frames 600] [--mapped-frames 300] [--clients 16]
         [--skip-ingest] [--skip-query] [--skip-realistic] [--skip-text] [--passes 2] [--stream-fps 30]
+        [--server-setting NAME=VALUE ...]
 
 - ``ingest_fps_noop_decode_all``: 640x480 RGB-D frames (7-Scenes JPEG + 16-bit PNG as stored, or
   synthetic raw frames when the data is absent: ``ingest_frames`` says which; raw frames skip decoding)
@@ -19,7 +20,9 @@
   into the session at ``--stream-fps``; index on, then off.
 - ``text_query_p99_ms`` / ``stream_lag_frames`` (``text_queries``): text queries from a 50-prompt
   vocabulary while one client streams the 7-Scenes sample at ``--stream-fps`` with the server's default
-  perception; ``stream_lag_frames``: frames sent and not yet answered when the queries end.
+  perception; ``stream_lag_frames``: frames sent and not yet answered when the queries end;
+  ``text_query_p99_ms_cached``: the p99 of the requests whose prompt the server had cached (the others ran
+  the text encoder: ``requests_embed_encoded``). ``ingest_cpu_ms_per_frame``: CPU per frame, server / client.
 Targets (docs/performance.md, issue 15): ingest_fps_noop >= 400, ingest_fps_mapped >= 300,
 query_p99_ms_realistic <= 50, text_query_p99_ms <= 100 with a stream that keeps up.
 """
@@ -145,8 +148,13 @@ class ServerProcess:
         return f"http://127.0.0.1:{self.settings.http_port}"
 
 
+SERVER_SETTINGS: dict = {}
+"""Server settings of every row (``--server-setting NAME=VALUE``), e.g. ``query_snapshot=false`` for the
+query path before the query view."""
+
+
 def _server(tmp, in_process: bool, **kw):
-    settings = _settings(tmp, **kw)
+    settings = _settings(tmp, **(kw | SERVER_SETTINGS))
     return ServiceThread(settings) if in_process else ServerProcess(settings, start_timeout_s=600.0)
 
 
@@ -187,15 +195,22 @@ def _with_perception(frames, dim=16):
     return frames
 
 
-def ingest_fps(frames, in_process: bool = False, **kw) -> float:
+def ingest_fps(frames, in_process: bool = False, cpu: dict | None = None, **kw) -> float:
+    """Frames per second through gRPC into one session; ``cpu`` (when given) gets the CPU ms per frame of the
+    server process and of this (client) process: a figure that the machine's other load moves far less."""
     with tempfile.TemporaryDirectory() as tmp, _server(tmp, in_process, **kw) as svc, \
             Client(svc.grpc_target, svc.http_url) as c:
         s = c.create_session()
         s.stream(frames[:2])                          # warm-up (first keyframe, lazy init)
         rest = frames[2:]
-        t = time.perf_counter()
+        server_cpu = getattr(svc, "cpu_seconds", lambda: float("nan"))
+        t, c0, s0 = time.perf_counter(), time.process_time(), server_cpu()
         result = s.stream(rest, max_in_flight=256)
         dt = time.perf_counter() - t
+        if cpu is not None:
+            n = max(1, len(rest))
+            cpu |= {"server": round((server_cpu() - s0) * 1e3 / n, 3),
+                    "client": round((time.process_time() - c0) * 1e3 / n, 3)}
         assert len(result.acks) == len(rest) and not result.rejected, result.rejected[:1]
         return len(rest) / dt
 
@@ -249,6 +264,7 @@ def run_queries(svc, sid: str, bodies: list[bytes], clients: int, requests: int,
     loop. Client-side latency (p50 / p99), throughput, CPU per request (server and this process) and the
     server's stage times (median per request)."""
     lat: list[float] = []
+    embed_ms: list[tuple[float, float]] = []   # (server's embed stage, latency) per request
     server: dict[str, list[float]] = {}
     lock = threading.Lock()
     headers = {"content-type": "application/json"}
@@ -273,6 +289,7 @@ def run_queries(svc, sid: str, bodies: list[bytes], clients: int, requests: int,
                 answer = json.loads(data)
                 with lock:
                     lat.append(ms)
+                    embed_ms.append((answer.get("timings_ms", {}).get("embed", 0.0), ms))
                     for stage, v in ({"total": answer["query_ms"]} | answer.get("timings_ms", {})).items():
                         server.setdefault(stage, []).append(v)
         finally:
@@ -290,11 +307,15 @@ def run_queries(svc, sid: str, bodies: list[bytes], clients: int, requests: int,
     lat.sort()
     n = max(1, len(lat))
     scored = server.pop("rows_scored", [float("nan")])
-    return {"requests": len(lat), "p50_ms": statistics.median(lat), "p99_ms": _p99(lat),
+    # requests whose text embedding was cached (the embed stage under 1 ms) vs encoded for them
+    hits = sorted(ms for e, ms in embed_ms if e < 1.0)
+    return {"p99_ms_embed_cached": _p99(hits) if hits else None, "requests_embed_encoded": len(embed_ms) - len(hits),
+            "requests": len(lat), "p50_ms": statistics.median(lat), "p99_ms": _p99(lat),
             "throughput_per_s": round(n / wall, 1), "wall_s": round(wall, 2),
             "cpu_ms_per_request": {"server": round(cpu_server * 1e3 / n, 2), "client": round(cpu_client * 1e3 / n, 2)},
             "rows_scored_median": statistics.median(scored),
-            "server_p50_ms": {k: round(statistics.median(v), 2) for k, v in server.items()}}
+            "server_p50_ms": {k: round(statistics.median(v), 2) for k, v in server.items()},
+            "server_p99_ms": {k: round(_p99(sorted(v)), 2) for k, v in server.items()}}
 
 
 def _kitchen_root() -> Path | None:
@@ -452,7 +473,9 @@ def text_query_load(clients: int, requests: int, device: str, stream_fps: float,
         warm = list(iter_dataset(root, limit=warm_frames))
         for i, f in enumerate(warm):
             f.seq = i
+        t = time.perf_counter()
         s.stream(warm, max_in_flight=8)   # a map to query (perception on its keyframes)
+        warm_fps = len(warm) / (time.perf_counter() - t)   # ingest alone, no queries: what the stream needs is 30
         m0 = s.stats()["num_gaussians"]
         s.query(text=VOCABULARY[0])
         rest = iter_dataset(root, start=warm_frames)
@@ -471,7 +494,8 @@ def text_query_load(clients: int, requests: int, device: str, stream_fps: float,
         m1 = s.stats()["num_gaussians"]
         out = stream.stop()
         return {"perception": perception, "vocabulary": len(VOCABULARY), "gaussians_start": m0,
-                "gaussians_end": m1, "warm_frames": warm_frames} | res | out
+                "gaussians_end": m1, "warm_frames": warm_frames,
+                "warm_ingest_fps": round(warm_fps, 1)} | res | out
 
 
 def _p99(sorted_values: list[float]) -> float:
@@ -502,8 +526,17 @@ def main(argv=None) -> int:
     p.add_argument("--text-perception", default="conse", help="server perception of the text row (default: the default)")
     p.add_argument("--no-query-index", action="store_true",
                    help="server with --no-query-index: every Gaussian scored (the answers are the same)")
+    p.add_argument("--server-setting", action="append", default=[], metavar="NAME=VALUE",
+                   help="a server setting for every row (repeatable), e.g. query_snapshot=false ingest_nice=0")
     args = p.parse_args(argv)
-    out = {"device": args.device, "server": "in-process" if args.in_process else "subprocess"}
+    for item in args.server_setting:
+        name, _, value = item.partition("=")
+        if name not in Settings.model_fields:
+            p.error(f"--server-setting {item!r}: no server setting {name!r}")
+        SERVER_SETTINGS[name] = value
+    Settings(**SERVER_SETTINGS)   # a bad value is refused here, not at the first server start
+    out = {"device": args.device, "server": "in-process" if args.in_process else "subprocess",
+           "server_settings": dict(SERVER_SETTINGS)}
     if hasattr(os, "getloadavg"):
         out["loadavg_1min_start"] = round(os.getloadavg()[0], 2)
     if not args.skip_ingest:
@@ -511,14 +544,17 @@ def main(argv=None) -> int:
         print(f"ingest frames: {out['ingest_frames']}", flush=True)
         frames = _frames(args.frames)
         # before / after interleaved in one run: every frame decoded (the old path), then keyframes only
-        out["ingest_fps_noop_decode_all"] = ingest_fps(frames, args.in_process, mapper="noop-decode-all")
-        print(f"ingest_fps_noop_decode_all {out['ingest_fps_noop_decode_all']:.1f}", flush=True)
-        out["ingest_fps_noop"] = ingest_fps(frames, args.in_process, mapper="noop")
-        print(f"ingest_fps_noop {out['ingest_fps_noop']:.1f} (the keyframe test on the pose, only keyframes decoded)",
-              flush=True)
+        cpu = out["ingest_cpu_ms_per_frame"] = {"noop_decode_all": {}, "noop": {}, "mapped": {}}
+        out["ingest_fps_noop_decode_all"] = ingest_fps(frames, args.in_process, cpu["noop_decode_all"],
+                                                       mapper="noop-decode-all")
+        print(f"ingest_fps_noop_decode_all {out['ingest_fps_noop_decode_all']:.1f} (CPU ms/frame "
+              f"{cpu['noop_decode_all']})", flush=True)
+        out["ingest_fps_noop"] = ingest_fps(frames, args.in_process, cpu["noop"], mapper="noop")
+        print(f"ingest_fps_noop {out['ingest_fps_noop']:.1f} (the keyframe test on the pose, only keyframes decoded; "
+              f"CPU ms/frame {cpu['noop']})", flush=True)
         out["ingest_fps_mapped"] = out["ingest_fps"] = ingest_fps(
-            _with_perception(_frames(args.mapped_frames)), args.in_process, device=args.device)
-        print(f"ingest_fps_mapped {out['ingest_fps_mapped']:.1f}", flush=True)
+            _with_perception(_frames(args.mapped_frames)), args.in_process, cpu["mapped"], device=args.device)
+        print(f"ingest_fps_mapped {out['ingest_fps_mapped']:.1f} (CPU ms/frame {cpu['mapped']})", flush=True)
     if not args.skip_query:
         out |= query_latency(args.gaussians, args.clients, args.requests, args.dim, args.device, args.in_process,
                              query_index=not args.no_query_index)
@@ -548,8 +584,10 @@ def main(argv=None) -> int:
         out["text_queries"] = r
         out["text_query_p99_ms"], out["text_query_p50_ms"] = r["p99_ms"], r["p50_ms"]
         out["stream_lag_frames"] = r["stream_lag_frames"]
+        out["text_query_p99_ms_cached"] = r["p99_ms_embed_cached"]   # only requests whose prompt was cached
         print(f"[text queries, {r['perception']} perception, stream at {args.stream_fps:g} fps] p50 {r['p50_ms']:.1f} ms, "
-              f"p99 {r['p99_ms']:.1f} ms, {r['throughput_per_s']} queries/s, stream lag {r['stream_lag_frames']} frames "
+              f"p99 {r['p99_ms']:.1f} ms (cached prompts only: {r['p99_ms_embed_cached']}; {r['requests_embed_encoded']} "
+              f"requests encoded their prompt), {r['throughput_per_s']} queries/s, stream lag {r['stream_lag_frames']} frames "
               f"(max {r['stream_lag_frames_max']}, {r['stream_frames_acked']}/{r['stream_frames_sent']} acked), "
               f"server stages (p50 ms) {r['server_p50_ms']}", flush=True)
     if hasattr(os, "getloadavg"):

@@ -36,7 +36,7 @@ import re
 import struct
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -73,9 +73,14 @@ def _crc(length: int, seq: int, payload: bytes | memoryview) -> int:
     return google_crc32c.extend(google_crc32c.value(struct.pack("<Iq", length, seq)), payload)
 
 
-def encode_record(seq: int, payload: bytes, note: bool = False) -> bytes:
+def record_header(seq: int, payload: bytes | memoryview, note: bool = False) -> bytes:
+    """The 16-byte header of a record of ``payload`` (its CRC computed over the payload in place)."""
     n = len(payload) | (NOTE_BIT if note else 0)
-    return _REC_HEAD.pack(n, _crc(n, seq, payload), seq) + payload
+    return _REC_HEAD.pack(n, _crc(n, seq, payload), seq)
+
+
+def encode_record(seq: int, payload: bytes, note: bool = False) -> bytes:
+    return record_header(seq, payload, note) + payload
 
 
 def encode_note(counts: dict) -> bytes:
@@ -185,6 +190,24 @@ class _Pending:
     offset: int                   # where it starts in that segment
     seq: int
     parts: tuple[bytes, ...]      # its bytes (header, payload[, header, payload])
+
+
+def _write_all(fd: int, parts: Sequence[bytes], size: int) -> None:
+    """``os.writev`` of ``parts`` (``size`` bytes in all), continued after a short write."""
+    views = [memoryview(p) for p in parts]
+    done = os.writev(fd, views)
+    while done < size:   # short (a signal, a nearly full disk): go on from where it stopped
+        skip, rest = done, []
+        for v in views:
+            if skip >= len(v):
+                skip -= len(v)
+                continue
+            rest.append(v[skip:])
+            skip = 0
+        n = os.writev(fd, rest)
+        if n <= 0:   # nothing written and no error: never loop on it
+            raise OSError(errno.EIO, f"writev wrote nothing of {size - done} bytes")
+        done += n
 
 
 class FrameLog:
@@ -512,15 +535,6 @@ class FrameLog:
                             "durable up to seq %d", self.directory, len(recs), self._index, self.durable_seq)
             self._broken = None
             return True
-
-
-def _write_all(fd: int, parts: tuple[bytes, ...], length: int) -> None:
-    """Write ``parts`` in order (one writev; the rare short write finished with plain writes)."""
-    done = os.writev(fd, parts)
-    if done < length:
-        data = memoryview(b"".join(parts))
-        while done < length:
-            done += os.write(fd, data[done:])
 
 
 def _close_quietly(fd: int) -> None:

@@ -42,6 +42,7 @@ from . import faults
 from .errors import FrameTooLarge, ServiceError
 from .framelog import FrameLog, LogWriteError
 from .mappers import Mapper, MapperFactory, SkipsByPose
+from .query_view import IDLE_S, MapView, make_view, viewable
 from .quotas import KeyRateLimiter, QuotaExceeded
 from .settings import Settings
 from .text_cache import TextEmbeddingCache
@@ -204,6 +205,10 @@ class Session:
         # frames refused and not in the log (its write failed): a note with the next record counts them
         self._unlogged = {"rejected": 0, "last_error": ""}
         self._processed_times: collections.deque[float] = collections.deque(maxlen=64)
+        self._view: MapView | None = None      # what queries search (query_view.py); None: not queried lately
+        self._view_used = 0.0                  # monotonic time of the last query_view()
+        self._applying = False                 # the worker holds the lock for a frame (readers: use the view)
+        self._progress = threading.Condition()   # notified after every frame the worker finished
         self.slots = asyncio.Semaphore(manager.settings.queue_size)   # bound to the service loop
         self._idle = threading.Event()
         self._idle.set()
@@ -325,6 +330,7 @@ class Session:
                     frame = item.frame()
                 t_dec = time.perf_counter()
                 with self._map_write(not skip):
+                    self._applying = True
                     if self.log is not None and item.record is not None:
                         note = dict(self._unlogged) if self._unlogged["rejected"] else None
                         self.log.append(item.seq, item.record, note)    # write-ahead: before the map changes
@@ -346,6 +352,7 @@ class Session:
                         self.current_pose = pose  # the stream's current camera (keyframe or not)
                     if not skip:
                         self._refresh_counts()   # a skipped frame changes no count
+                        self._publish_view()
                     faults.hit("applied")
                 outcome = not skip   # what the keyframe test decided (the guess is checked against it)
                 result.keyframe = bool(report.keyframe)
@@ -374,6 +381,7 @@ class Session:
             except Exception as exc:  # noqa: BLE001 - a bug must not kill the worker
                 log.exception("session %s: frame %d failed", self.id, item.seq)
                 result.reject("INTERNAL", "", f"internal error: {type(exc).__name__}: {exc}")
+            self._applying = False
             if self._predictor is not None and outcome is not item.predicted:
                 # the run-ahead guess went wrong (a refused keyframe, a frame without a pose): start it
                 # again from the map's keyframe test; frames queued since may be guessed wrong once more,
@@ -398,6 +406,8 @@ class Session:
                     # applied_seq + 1, the log and the map agree
                     self.accepted_seq = self.applied_seq
                     self._log_failed = None
+            with self._progress:   # a query batch waiting for the stream to catch up (wait_ingest)
+                self._progress.notify_all()
             if item.released is not None:
                 try:
                     item.released()
@@ -517,6 +527,59 @@ class Session:
             self.log.close()
 
     # -- reader side -----------------------------------------------------------------------------
+    def wait_ingest(self, depth: int, timeout: float) -> float:
+        """Wait (at most ``timeout`` s) until at most ``depth`` frames are queued: a query batch lets a stream
+        that fell behind catch up (``--query-yield-ms``). Returns the seconds waited."""
+        if self._depth <= depth or timeout <= 0:
+            return 0.0
+        t0 = time.monotonic()
+        deadline = t0 + timeout
+        with self._progress:
+            while self._depth > depth and self.state == "open":
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._progress.wait(left)
+        return time.monotonic() - t0
+
+    def _publish_view(self) -> None:
+        """After a frame changed the map (the worker, under the lock): copy it for the queries, if the session
+        is being queried (drop the view of a session no query has read for ``IDLE_S``)."""
+        view = self._view
+        if view is None or view.revision == self.mapper.revision:
+            return
+        if time.monotonic() - self._view_used > IDLE_S:
+            self._view = None
+            return
+        try:   # queries read the old copy meanwhile
+            self._view = make_view(self.mapper)
+        except Exception:  # noqa: BLE001 - e.g. out of memory: the frame is applied, the next query copies
+            self._view = None
+            log.exception("session %s: cannot copy the map for queries", self.id)
+
+    def query_view(self) -> MapView | None:
+        """The map as queries read it: an immutable copy of its query arrays (:mod:`.query_view`), never
+        waiting for a keyframe being applied (the copy of the map before it is used meanwhile; every
+        acknowledged keyframe is in it). None where queries must read the live map under the lock
+        (``--no-query-snapshot``, or a map that a view does not cover)."""
+        if not self.manager.settings.query_snapshot:
+            return None
+        self._view_used = time.monotonic()
+        view = self._view
+        if view is not None and (self._applying or view.revision == self.mapper.revision):
+            return view
+        with self.lock:   # no view yet, or the map changed outside a frame: copy it now
+            view = self._view
+            if view is None or view.revision != self.mapper.revision:
+                view = self._view = make_view(self.mapper) if viewable(self.mapper) else None
+            return view
+
+    @property
+    def view_bytes(self) -> int:
+        """Memory of the query view (0 without one)."""
+        view = self._view
+        return 0 if view is None else view.nbytes
+
     def fps(self) -> float:
         t = list(self._processed_times)
         return (len(t) - 1) / (t[-1] - t[0]) if len(t) >= 2 and t[-1] > t[0] else 0.0
