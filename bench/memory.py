@@ -6,7 +6,7 @@ Configurations (the map stores L-1 slots per Gaussian):
 * ``float16-weights``: int32 ids, float16 weights, float32 codebook;
 * ``compact``:         int32 ids, float16 weights, float16 codebook;
 * ``quantized``:       ``MapConfig(semantic_weight_dtype="uint8", codebook_dtype="float16")``: int16
-  ids, uint8 weights summing to 255 per Gaussian, a float16 fusion scale per Gaussian
+  ids, max-scaled uint8 weights (the largest in [128, 255]), a float16 fusion scale per Gaussian
   (:mod:`embodiedsplat.quantized`), float16 codebook (recommended when memory matters).
 
 The caches are those Algorithm 1 builds (``_common.fused_field``; ``--map uniform``: random ones).

@@ -20,18 +20,37 @@ def _random_caches(m: int, s: int, gen: torch.Generator) -> torch.Tensor:
     return w.sort(1, descending=True).values.float()
 
 
-def test_quantised_rows_sum_to_255_and_stay_within_one_step_of_their_share():
+def _share_l1(q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """[P, S] quantised weights, [P, S] float64 exact shares -> [P] float64 sum_j |q_j / sum q - p_j|."""
+    qd = q.double()
+    return (qd / qd.sum(1, keepdim=True).clamp_min(1e-300) - p).abs().sum(1)
+
+
+def test_quantised_rows_are_max_scaled_and_their_shares_the_nearest_of_the_candidate_scales():
     gen = torch.Generator().manual_seed(0)
     w = _random_caches(20_000, 5, gen)
     q = quantized.quantize_weights(w)
     live_rows = (w > 0).any(1)
-    sums = q.int().sum(1)
-    assert bool((sums[live_rows] == 255).all()) and bool((sums[~live_rows] == 0).all())
-    share = 255 * w.double() / w.double().sum(1, keepdim=True).clamp_min(1e-300)   # float64 reference
-    assert float((q.double() - share).abs().max()) < 1.0
+    top = q.amax(1)
+    assert bool(((top >= 128) & (top <= 255))[live_rows].all()) and bool((q[~live_rows] == 0).all())
     assert bool((q[:, :-1] >= q[:, 1:]).all())                     # still sorted descending
     assert bool((q[w == 0] == 0).all())                            # dead stays dead
     assert torch.equal(quantize_weights_numba(w), q)               # numba kernel: the same bits
+    # float64 reference: round every slot at each candidate scale, keep the best L1 share error
+    wd = w.double()
+    p = wd / wd.sum(1, keepdim=True).clamp_min(1e-300)
+    p0 = p.amax(1, keepdim=True).clamp_min(1e-300)
+    cand = [torch.where(wd > 0, torch.floor(p * (float(c) / p0) + 0.5), 0.0) for c in quantized.CANDIDATES]
+    errs = torch.stack([_share_l1(c, p) for c in cand], 1)                       # [P, 32]
+    got = _share_l1(q, p)
+    assert float((got - errs.min(1).values)[live_rows].max()) <= 1e-6              # the best candidate
+    assert bool((got[live_rows] <= errs[live_rows, 0] + 1e-6).all())              # never worse than f = 1
+    ratio = 255 * wd / wd.amax(1, keepdim=True).clamp_min(1e-300)
+    assert float((cand[0] - ratio)[live_rows].abs().max()) <= 0.5 + 1e-9          # f = 1: half a step per slot
+    # the old fixed total of 255 (largest remainder) is worse on average than the free denominator
+    share255 = 255 * p
+    low = share255.floor()
+    assert float(got[live_rows].mean()) < float(_share_l1(low, p)[live_rows].mean())
 
 
 def test_score_error_is_within_the_row_bound_and_2e_3_on_random_unit_features():
@@ -50,7 +69,7 @@ def test_score_error_is_within_the_row_bound_and_2e_3_on_random_unit_features():
     live = w > 0
     spread = torch.where(live[:, :, None], e[idx.long()], float("nan"))
     rng = (spread.nan_to_num(-2).amax(1) - spread.nan_to_num(2).amin(1)).clamp_min(0)   # [M, 4]
-    bound = (q.double() / 255 - share).abs().sum(1, keepdim=True) / 2 * rng + 1e-6
+    bound = _share_l1(q, share)[:, None] / 2 * rng + 1e-6
     assert bool((err <= bound).all())
     assert float(err.max()) <= 2e-3
 
@@ -82,7 +101,8 @@ def test_quantised_fusion_numba_and_torch_agree_bit_for_bit_and_follow_algorithm
     ref_share = ref_w[:, :s].double() / ref_w[:, :s].double().sum(1, keepdim=True).clamp_min(1e-300)
     has = entry >= 0
     got_q = a[1][gi]
-    assert float((got_q[has].double() - 255 * ref_share[has]).abs().max()) < 1.0
+    assert float(_share_l1(got_q[has], ref_share[has]).max()) <= 0.02          # 8-bit shares of the float result
+    assert torch.equal(got_q[has], quantized.quantize_weights(ref_w[:, :s])[has])  # one rounding of the float result
     alive = got_q > 0
     assert bool((a[0][gi][has & alive.any(1)][alive[has & alive.any(1)]].long()
                  == ref_idx[:, :s][has & alive.any(1)][alive[has & alive.any(1)]]).float().mean() > 0.999)
@@ -119,8 +139,8 @@ def test_a_quantised_map_scores_and_labels_like_the_float32_map(scene_frames):
     la, _ = ref.classify(classes)
     lb, _ = qm.classify(classes)
     assert float((la == lb).float().mean()) >= 0.999
-    sums = qm.sparse.sem_w.int().sum(1)
-    assert bool(((sums == 255) | (sums == 0)).all())
+    top = qm.sparse.sem_w.amax(1)
+    assert bool(((top >= 128) | (qm.sparse.sem_w.int().sum(1) == 0)).all())  # max-scaled live rows
     mem = qm.stats()["memory"]
     assert mem["sparse_field_bytes"] == len(qm) * 5 * (2 + 1) and mem["sparse_scale_bytes"] == len(qm) * 2
 

@@ -7,11 +7,14 @@ import numba
 import numpy as np
 import torch
 
-from .quantized import QUANT
+from .quantized import CANDIDATES
+
+
+_CANDIDATES = CANDIDATES.numpy().copy()  # [32] float32
 
 
 @numba.njit(cache=True, nogil=True)
-def _quantize_row(w, q_out):  # pragma: no cover - jitted
+def _quantize_row(w, q_out, cand):  # pragma: no cover - jitted
     """w [S] float32 raw weights (sorted descending, 0 = dead) -> q_out [S] uint8 (quantized.quantize_weights)."""
     s = w.shape[0]
     total = w[0]
@@ -21,30 +24,30 @@ def _quantize_row(w, q_out):  # pragma: no cover - jitted
         for j in range(s):
             q_out[j] = 0
         return
-    frac = np.empty(s, np.float32)
-    low = np.empty(s, np.int64)
-    lowsum = np.float32(0.0)
+    p = np.empty(s, np.float32)
+    q = np.empty(s, np.float32)
+    top = np.float32(0.0)
     for j in range(s):
-        if w[j] > 0:
-            share = (w[j] * np.float32(QUANT)) / total
-            f = np.floor(share)
-            low[j] = np.int64(f)
-            frac[j] = share - f
-        else:
-            low[j] = 0
-            frac[j] = -1.0
-        lowsum += np.float32(low[j])
-    rem = np.int64(np.float32(QUANT) - lowsum)
-    for j in range(s):
-        rank = 0
-        for k in range(s):  # stable descending rank: larger fractions first, ties by slot
-            if frac[k] > frac[j] or (frac[k] == frac[j] and k < j):
-                rank += 1
-        q_out[j] = low[j] + (1 if (w[j] > 0 and rank < rem) else 0)
+        p[j] = w[j] / total if w[j] > 0 else np.float32(0.0)
+        top = max(top, p[j])
+    best_err = np.float32(np.inf)
+    for k in range(cand.shape[0]):
+        mult = cand[k] / top
+        qs = np.float32(0.0)
+        for j in range(s):
+            q[j] = np.floor(p[j] * mult + np.float32(0.5)) if w[j] > 0 else np.float32(0.0)
+            qs += q[j]
+        err = np.float32(0.0)
+        for j in range(s):
+            err += abs(q[j] / qs - p[j])
+        if err < best_err:
+            best_err = err
+            for j in range(s):
+                q_out[j] = np.uint8(q[j])
 
 
 @numba.njit(cache=True, nogil=True)  # serial, like the float kernel in _fields_numba
-def _update_quantized(gi, entry, wl, wg, u, g_sidx, g_q):  # pragma: no cover - jitted
+def _update_quantized(gi, entry, wl, wg, u, g_sidx, g_q, cand):  # pragma: no cover - jitted
     S = g_sidx.shape[1]
     w = np.empty(S, np.float32)
     ids = np.empty(S, np.int64)
@@ -57,7 +60,10 @@ def _update_quantized(gi, entry, wl, wg, u, g_sidx, g_q):  # pragma: no cover - 
         if entry[p] < 0:  # no instance: the raw weights stay, omega_g grows (eq. 2b)
             u[p] = u[p] * (den / gc)
             continue
-        step = (u[p] / gc) / np.float32(QUANT)
+        qs = np.float32(g_q[g, 0])
+        for j in range(1, S):
+            qs += np.float32(g_q[g, j])
+        step = (u[p] / gc) / qs if qs > 0 else np.float32(0.0)  # raw weight j = q_j / sum q * U / omega_g
         keep = gc / den  # line 3
         new_w = (lc / den) * lc  # line 4
         pos = 0
@@ -76,23 +82,23 @@ def _update_quantized(gi, entry, wl, wg, u, g_sidx, g_q):  # pragma: no cover - 
         for j in range(1, S):
             total += w[j]
         u[p] = total * den
-        _quantize_row(w, qrow)
+        _quantize_row(w, qrow, cand)
         for j in range(S):
             g_q[g, j] = qrow[j]
             g_sidx[g, j] = ids[j] if qrow[j] > 0 else 0  # rounded to 0: dead, id 0
 
 
 @numba.njit(cache=True, nogil=True)
-def _quantize_rows(w, q):  # pragma: no cover - jitted
+def _quantize_rows(w, q, cand):  # pragma: no cover - jitted
     for i in range(w.shape[0]):
-        _quantize_row(w[i], q[i])
+        _quantize_row(w[i], q[i], cand)
 
 
 def quantize_weights_numba(w: torch.Tensor) -> torch.Tensor:
     """quantized.quantize_weights on CPU: [P, S] float32 -> [P, S] uint8, the same bits."""
     src = np.ascontiguousarray(w.float().numpy())
     q = np.empty(src.shape, np.uint8)
-    _quantize_rows(src, q)
+    _quantize_rows(src, q, _CANDIDATES)
     return torch.from_numpy(q)
 
 
@@ -106,5 +112,5 @@ def update_quantized_numba(
     wg: torch.Tensor,  # [P] float32 global confidences before this frame's fusion
 ) -> None:
     u = sem_scale.index_select(0, gi).float().numpy().copy()  # [P] float32, updated by the kernel
-    _update_quantized(gi.numpy(), entry.numpy(), wl.numpy(), wg.numpy(), u, sem_idx.numpy(), sem_w.numpy())
+    _update_quantized(gi.numpy(), entry.numpy(), wl.numpy(), wg.numpy(), u, sem_idx.numpy(), sem_w.numpy(), _CANDIDATES)
     sem_scale[gi] = torch.from_numpy(u).to(sem_scale.dtype)

@@ -102,7 +102,7 @@ class MapConfig:
     semantic_weight_dtype: str = "float32"
     """Storage of the weight cache: "float32", "float16" (halves the field's weight bytes) or "uint8":
     the quantised field of :mod:`embodiedsplat.quantized` (int16 ids while the codebook holds <= 32,767
-    entries, uint8 weights that sum to 255 per Gaussian, a float16 fusion scale; with a float16 codebook
+    entries, max-scaled uint8 weights (the largest in [128, 255]), a float16 fusion scale; with a float16 codebook
     ~68 MB at paper scale)."""
     codebook_dtype: str = "float32"
     """Storage dtype of the codebook: "float32" or "float16"."""

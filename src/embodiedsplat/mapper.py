@@ -74,7 +74,7 @@ class GaussianView:
     colors: torch.Tensor  # [M, 3] float32 RGB [0, 1]
     confidence: torch.Tensor  # [M] float32
     sem_idx: torch.Tensor  # [M, L-1] int32 (int16 / int32 in a quantised map)
-    sem_w: torch.Tensor  # [M, L-1] float (uint8 summing to 255 per Gaussian in a quantised map)
+    sem_w: torch.Tensor  # [M, L-1] float (max-scaled uint8 in a quantised map)
     codebook: torch.Tensor  # [K, D]
     features: torch.Tensor | None = None  # [M, D] float32 (dense mode only)
     features_3d: torch.Tensor | None = None  # [M, D^s] float16 stored 3D features (full variant only)

@@ -4,29 +4,32 @@ A Gaussian's L-1 slots are stored as
 
 * ``sem_idx`` [M, S] int16 codebook ids while the codebook holds at most :data:`INT16_IDS` entries
   (int32 once it grows past that: :func:`id_dtype`);
-* ``sem_w`` [M, S] uint8 weights of the live slots **normalised to sum to exactly** :data:`QUANT`
-  (255) per row, sorted descending like Algorithm 1's caches (0 = dead slot). Queries divide by
-  the row sum as for raw weights, so eq. 4 / eq. 8 read them unchanged; the weights that reach a
-  score are ``q_j / 255`` exactly;
+* ``sem_w`` [M, S] uint8 weights of the live slots, **max-scaled**: the largest is in [128, 255],
+  the others in proportion, sorted descending like Algorithm 1's caches (0 = dead slot). Queries
+  divide by the row sum as for raw weights, so eq. 4 / eq. 8 read them unchanged; the weights that
+  reach a score are ``q_j / sum_k q_k`` exactly;
 * ``sem_scale`` [M] float16, U = (sum of the row's raw Algorithm 1 weights) x (the Gaussian's
   confidence omega_g). Algorithm 1 compares raw weights with the new entry's, so fusion needs the
-  row's scale; in the U form it stays O(1): Algorithm 1 leaves ``w_j * omega_g`` of every carried
-  slot unchanged and inserts the new entry at ``omega_l ** 2`` (line 3-4 with eq. 2b's
-  omega_g' = omega_g + omega_l), while a fusion without instance evidence scales it by
-  omega_g' / omega_g.
+  row's scale (raw weight j = q_j / sum q x U / omega_g); in the U form it stays O(1): Algorithm 1
+  leaves ``w_j * omega_g`` of every carried slot unchanged and inserts the new entry at
+  ``omega_l ** 2`` (line 3-4 with eq. 2b's omega_g' = omega_g + omega_l), while a fusion without
+  instance evidence scales it by omega_g' / omega_g.
 
-Rounding (:func:`quantize_weights`): largest remainder (ties: lower slot first), so a slot's
-quantised weight is within 1/255 of its exact share and the row stays non-increasing; a slot whose
-share rounds to 0 dies (weight 0, id 0, as Algorithm 1 prunes), which moves the score by < 1/255 of
-the spread of its row's similarities. :func:`quantize_weights` is the torch
-reference (any device, the CUDA path); ``_quantized_numba`` computes the same bits on CPU.
+Rounding (:func:`quantize_weights`): for each of :data:`CANDIDATES` (32 row scales that put the
+largest weight at 255 down to 128 in 31 equal steps) every slot rounds to nearest, and the row
+keeps the candidate whose shares ``q_j / sum q`` are nearest the exact shares p_j in L1 (the first
+on ties).
+Rounding is monotone, so a row stays non-increasing; a slot that rounds to 0 dies (weight 0, id 0,
+as Algorithm 1 prunes). Against a fixed total of 255 (largest remainder, the layout before), the
+free denominator halves the share error on fused maps (``bench/memory.py``). :func:`quantize_weights`
+is the torch reference (any device, the CUDA path); ``_quantized_numba`` computes the same bits on CPU.
 
-Score error: with exact shares p_j and quantised shares q_j / 255 (both sum to 1) and per-entry
-similarities e_j, the error of a row is sum_j (q_j / 255 - p_j) e_j, so
-|error| <= (sum_j |q_j / 255 - p_j|) / 2 * (max_j e_j - min_j e_j) over its live slots, with
-every |q_j - 255 p_j| < 1. On maps of a few objects per
-Gaussian the spread of e_j is small and the error is ~1e-4 (``bench/memory.py`` measures it;
-``tests/test_quantized.py`` checks the bound on random rows against float64).
+Score error: with exact shares p_j and quantised shares q_j / sum q (both sum to 1) and per-entry
+similarities e_j, the error of a row is sum_j (q_j / sum q - p_j) e_j, so
+|error| <= (sum_j |q_j / sum q - p_j|) / 2 * (max_j e_j - min_j e_j) over its live slots; the kept
+candidate's L1 term is at most the first candidate's (largest weight at 255), where every slot is
+within half a step (0.5 / 255 of the largest weight) of its exact ratio. ``bench/memory.py`` measures it;
+``tests/test_quantized.py`` checks the bound on random rows against float64.
 """
 
 from __future__ import annotations
@@ -34,7 +37,10 @@ from __future__ import annotations
 import torch
 
 QUANT = 255
-"""A live row's uint8 weights sum to exactly this."""
+"""The largest quantised weight of a live row is in [QUANT / 2, QUANT]."""
+
+CANDIDATES = torch.tensor([QUANT - k * (QUANT - 128) / 31 for k in range(32)], dtype=torch.float32)
+"""[32] float32 target values of a row's largest weight that :func:`quantize_weights` tries, in order."""
 
 INT16_IDS = 32767
 """Codebooks of up to this many entries keep int16 ids (ids 0..32766); larger ones use int32."""
@@ -56,31 +62,40 @@ def _column_sum(x: torch.Tensor) -> torch.Tensor:
 def quantize_weights(w: torch.Tensor) -> torch.Tensor:
     """[P, S] float32 raw weights (>= 0, each row sorted descending; 0 = dead) -> [P, S] uint8.
 
-    Largest remainder: ``floor(255 w_j / sum w)`` plus one for the slots with the largest fractional
-    parts (ties: lower slot first) until the row sums to exactly QUANT. Each slot is within 1/255 of
-    its share, the row stays non-increasing; a slot whose share rounds to 0 is dead (weight 0).
+    For each candidate c of :data:`CANDIDATES`: ``q_j = floor(p_j * (c / p_0) + 0.5)`` with exact
+    shares ``p_j = w_j / sum w`` (p_0 the largest); the row keeps the first candidate with the
+    smallest ``sum_j |q_j / sum q - p_j|`` (float32, sums left to right: the numba kernel's bits).
     Rows without a live slot are 0.
     """
     w = w.float()
-    s = w.shape[1]
     live = w > 0
-    total = _column_sum(w)
-    share = torch.where(live, (w * QUANT) / torch.where(total > 0, total, 1.0), 0.0)  # [P, S] in [0, 255]
-    low = share.floor()
-    rem = QUANT - _column_sum(low)                                                  # [P, 1] in [0, S)
-    frac = torch.where(live, share - low, -1.0)                                     # dead slots last
-    order = torch.argsort(frac, dim=1, descending=True, stable=True)                # ties: lower slot first
-    rank = torch.empty_like(order)
-    rank.scatter_(1, order, torch.arange(s, device=w.device).expand_as(order).contiguous())
-    q = low + (live & (rank < rem)).float()
-    return torch.where(total > 0, q, 0.0).to(torch.uint8)
+    total = _column_sum(w)                                                           # [P, 1]
+    ok = total > 0
+    p = torch.where(live, w / torch.where(ok, total, 1.0), 0.0)                     # [P, S] exact shares
+    p0 = torch.where(ok, p.amax(1, keepdim=True), 1.0)                                # the largest share
+    best = torch.zeros_like(w)
+    best_err = torch.full_like(total, float("inf"))
+    for c in CANDIDATES.to(w.device):
+        q = torch.where(live, torch.floor(p * (c / p0) + 0.5), 0.0)                 # <= c + 0.5 < 256
+        qs = _column_sum(q)                                                          # >= 128 in a live row
+        err = _column_sum((q / torch.where(qs > 0, qs, 1.0) - p).abs())
+        better = err < best_err
+        best = torch.where(better, q, best)
+        best_err = torch.where(better, err, best_err)
+    return torch.where(ok, best, 0.0).to(torch.uint8)
+
+
+def row_total(q: torch.Tensor) -> torch.Tensor:
+    """[P, S] uint8 -> [P] float32 sums of the quantised weights (the denominator of the shares)."""
+    return _column_sum(q.float())[:, 0]
 
 
 def dequantize(q: torch.Tensor, scale: torch.Tensor, confidence: torch.Tensor) -> torch.Tensor:
-    """Raw Algorithm 1 weights [P, S] float32 of quantised rows: ``q / 255 * U / omega_g``.
+    """Raw Algorithm 1 weights [P, S] float32 of quantised rows: ``q / sum q * U / omega_g``.
 
     ``q`` [P, S] uint8, ``scale`` [P] float16/32 U, ``confidence`` [P] float32 omega_g (> 0)."""
-    step = (scale.float() / confidence.float()) / QUANT
+    qs = row_total(q)
+    step = torch.where(qs > 0, (scale.float() / confidence.float()) / torch.where(qs > 0, qs, 1.0), 0.0)
     return q.float() * step[:, None]
 
 
