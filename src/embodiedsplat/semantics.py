@@ -157,8 +157,7 @@ def dense_similarity(sem_idx: torch.Tensor, sem_w: torch.Tensor, codebook: torch
 
 def entry_class_probabilities(codebook: torch.Tensor, classes: torch.Tensor, temperature: float) -> torch.Tensor:
     """softmax(temperature * cos(C_k, t_c)) over classes, per codebook entry: [K, C] float32."""
-    t, _ = _as_queries(classes, codebook.shape[1], codebook.device)
-    return torch.softmax(temperature * (codebook.float() @ t.T), dim=1)
+    return torch.softmax(temperature * entry_similarity(codebook, classes), dim=1)  # float16: no float32 copy
 
 
 def classify(
