@@ -395,35 +395,3 @@ def test_backend_vocabulary_is_the_engines():
         assert torch.equal(sparse_weighted_sum(idx, w, table, backend=backend), ref)
     with pytest.raises(SparseFieldError, match="backend"):
         sparse_weighted_sum(idx, w, table, backend="gsplat")
-
-
-@pytest.mark.parametrize("w_dtype", [torch.float32, torch.float16, torch.uint8])
-@pytest.mark.parametrize("id_dtype", [torch.int16, torch.int32, torch.int64])
-def test_unrolled_five_slot_query_kernel_gives_the_loop_kernels_bits(w_dtype, id_dtype):
-    """L = 6 (five slots) takes an unrolled one-column kernel: the same bits as the slot loop, the
-    same rows with row_ids, and live slots with bad ids are counted (dead ones ignored)."""
-    from embodiedsplat import kernels
-
-    rng = np.random.default_rng(11)
-    m, k = 50_000, 300
-    idx = torch.from_numpy(rng.integers(0, k, (m, 5))).to(id_dtype)
-    w = torch.from_numpy(rng.random((m, 5)).astype(np.float32))
-    w[torch.from_numpy(rng.random((m, 5)) < 0.3)] = 0
-    w = (w * 255).to(torch.uint8) if w_dtype == torch.uint8 else w.to(w_dtype)
-    col = torch.randn((k, 1), generator=torch.Generator().manual_seed(0))
-    got = sparse_weighted_sum(idx, w, col)
-    ii, ww, tt = kernels._numpy_views(idx, w, col)
-    loop = np.empty(m, np.float32)
-    assert kernels._nb_sum_q1(ii, ww, np.ascontiguousarray(tt[:, 0]), kernels._NO_IDS, loop) == 0
-    assert np.array_equal(got[:, 0].numpy(), loop)
-    np.testing.assert_allclose(got.numpy(), as_ref(idx, w, col), rtol=1e-5, atol=1e-6)
-    rows = torch.from_numpy(rng.integers(0, m, 2_000))
-    assert torch.equal(sparse_weighted_sum(idx, w, col, row_ids=rows), got[rows])
-    live = w.float() > 0
-    bad = idx.clone()
-    r_live = torch.nonzero(live[:, 3])[:2, 0]
-    r_dead = torch.nonzero(~live[:, 1])[:3, 0]
-    bad[r_live, 3] = k + 7 if id_dtype != torch.int16 else -5
-    bad[r_dead, 1] = k + 1                                         # dead slots: any id
-    with pytest.raises(SparseFieldError, match="2 live slot"):
-        sparse_weighted_sum(bad, w, col)

@@ -119,8 +119,7 @@ def sparse_weighted_sum(
     dst = target.numpy()
     if m and q:
         if q == 1:
-            q1 = _nb_sum_q1_s5 if idx.shape[1] == 5 else _nb_sum_q1  # L = 6, the paper's: unrolled
-            bad = q1(ii, ww, np.ascontiguousarray(tt[:, 0]), ids, dst[:, 0])
+            bad = _nb_sum_q1(ii, ww, np.ascontiguousarray(tt[:, 0]), ids, dst[:, 0])
         else:
             bad = _nb_sum(ii, ww, _padded_table(tt), ids, dst)
         _raise_on_bad_ids(bad, table.shape[0])
@@ -530,52 +529,6 @@ def _nb_sum_q1(idx, w, col, ids, out):
                     wsum += wj
                 else:
                     bad += 1
-        out[t] = acc / wsum if wsum > 0 else np.float32(0.0)
-    return bad
-
-@njit(inline="always")
-def _slot_weight(w, idx, i, j, k):
-    """Slot j of row i: its weight as float32 when it is live with an id in [0, K), 0 when it is
-    dead, -1 when it is live with a bad id (the caller counts those)."""
-    wj = _weight(w[i, j])
-    if wj > 0:
-        return wj if np.uint64(idx[i, j]) < np.uint64(k) else np.float32(-1.0)
-    return np.float32(0.0)
-
-
-@njit(parallel=True, fastmath=False, cache=True, nogil=True)
-def _nb_sum_q1_s5(idx, w, col, ids, out):
-    """:func:`_nb_sum_q1` for S = 5 slots (L = 6), unrolled: the five loads of a row issue together
-    and no loop runs per row (~20% less CPU than the loop). The same bits: live slots in slot order."""
-    k = col.shape[0]
-    listed = ids.shape[0] > 0
-    bad = 0
-    for t in prange(out.shape[0]):
-        i = ids[t] if listed else np.int64(t)
-        w0 = _slot_weight(w, idx, i, 0, k)
-        w1 = _slot_weight(w, idx, i, 1, k)
-        w2 = _slot_weight(w, idx, i, 2, k)
-        w3 = _slot_weight(w, idx, i, 3, k)
-        w4 = _slot_weight(w, idx, i, 4, k)
-        acc = np.float32(0.0)
-        wsum = np.float32(0.0)
-        if w0 > 0:
-            acc += w0 * col[idx[i, 0]]
-            wsum += w0
-        if w1 > 0:
-            acc += w1 * col[idx[i, 1]]
-            wsum += w1
-        if w2 > 0:
-            acc += w2 * col[idx[i, 2]]
-            wsum += w2
-        if w3 > 0:
-            acc += w3 * col[idx[i, 3]]
-            wsum += w3
-        if w4 > 0:
-            acc += w4 * col[idx[i, 4]]
-            wsum += w4
-        if w0 < 0 or w1 < 0 or w2 < 0 or w3 < 0 or w4 < 0:
-            bad += (w0 < 0) + (w1 < 0) + (w2 < 0) + (w3 < 0) + (w4 < 0)
         out[t] = acc / wsum if wsum > 0 else np.float32(0.0)
     return bad
 
