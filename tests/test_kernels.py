@@ -395,3 +395,35 @@ def test_backend_vocabulary_is_the_engines():
         assert torch.equal(sparse_weighted_sum(idx, w, table, backend=backend), ref)
     with pytest.raises(SparseFieldError, match="backend"):
         sparse_weighted_sum(idx, w, table, backend="gsplat")
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
+@pytest.mark.parametrize("q", [1, 3, 20])
+def test_entry_softmax_matches_float64_and_classify_labels_follow_it(dtype, q):
+    """The classification table softmax(T cos) [K, Q] from a float32 / float16 codebook (one fused
+    CPU pass) against float64, and classify's labels against a float64 mixture of float64 tables."""
+    from embodiedsplat import kernels, semantics
+
+    gen = torch.Generator().manual_seed(q)
+    k, d = 500, 96
+    book = torch.nn.functional.normalize(torch.randn((k, d), generator=gen), dim=1).to(dtype)
+    classes = 3.0 * torch.nn.functional.normalize(torch.randn((q, d), generator=gen), dim=1)   # not unit: normalised
+    got = semantics.entry_class_probabilities(book, classes, 100.0)
+    unit = classes.double() / classes.double().norm(dim=1, keepdim=True)
+    ref = torch.softmax(100.0 * (book.double() @ unit.T), dim=1)
+    assert got.shape == (k, q) and got.dtype == torch.float32
+    assert float((got.double() - ref).abs().max()) < 1e-5
+    assert float((got.double().sum(1) - 1).abs().max()) < 1e-5
+    # labels of a map: the argmax of the weighted mixture of table rows
+    m = 4000
+    idx = torch.randint(0, k, (m, 5), generator=gen, dtype=torch.int32)
+    w = torch.rand((m, 5), generator=gen)
+    w[torch.rand((m, 5), generator=gen) < 0.3] = 0
+    labels, _ = semantics.classify(idx, w, book, classes, 100.0)
+    mix = (w.double()[:, :, None] * ref[idx.long()]).sum(1)
+    two = mix.topk(min(2, q), 1).values
+    firm = (w.sum(1) > 0) & ((two[:, 0] - two[:, -1] > 1e-4) if q > 1 else True)
+    assert torch.equal(labels[firm], mix[firm].argmax(1))
+    assert bool((labels[w.sum(1) == 0] == -1).all())
+    with pytest.raises(SparseFieldError, match="codebook"):
+        kernels.entry_softmax(book.double(), classes, 100.0)

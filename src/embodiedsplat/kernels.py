@@ -706,3 +706,46 @@ def half_matmul_t(codebook: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
     out = np.empty((k, qp), dtype=np.float32)
     _nb_half_matmul_t(np.ascontiguousarray(codebook.numpy()).view(np.uint16), padded, out)
     return torch.from_numpy(out[:, :q] if qp == q else np.ascontiguousarray(out[:, :q]))
+
+
+@njit(parallel=True, fastmath=False, cache=True, nogil=True)
+def _nb_row_softmax(x, q, temperature, out):  # pragma: no cover - compiled
+    """x [K, QP] f32 (first q columns used) -> out [K, q] f32 = softmax(temperature * x) per row
+    (max subtracted, float32 exps, sums left to right)."""
+    for r in prange(x.shape[0]):
+        top = np.float32(-np.inf)
+        for c in range(q):
+            top = max(top, temperature * x[r, c])
+        total = np.float32(0.0)
+        for c in range(q):
+            e = np.exp(temperature * x[r, c] - top)
+            out[r, c] = e
+            total += e
+        for c in range(q):
+            out[r, c] = out[r, c] / total
+
+
+def entry_softmax(codebook: torch.Tensor, text: torch.Tensor, temperature: float) -> torch.Tensor:
+    """``softmax(temperature * codebook @ text^T)`` per row: [K, D] float16 / float32 CPU codebook,
+    [Q, D] float32 CPU unit texts -> [K, Q] float32 (the table of eq. 8 classification).
+
+    One parallel pass for the cosines (the 4-column loop of :func:`half_matmul_t`, reading a float32
+    codebook as it is) and one for the softmax. For K = 8.7K, D = 768, Q = 20 on 2 cores this took
+    ~8 ms of CPU where torch's matmul + softmax took ~40 (docs/performance.md)."""
+    if codebook.dtype not in (torch.float16, torch.float32) or codebook.ndim != 2 or codebook.device.type != "cpu":
+        raise SparseFieldError("codebook", f"got {codebook.dtype} {tuple(codebook.shape)} on {codebook.device}, "
+                                           "expected a [K, D] float16 or float32 CPU tensor")
+    if text.ndim != 2 or text.shape[1] != codebook.shape[1] or text.device.type != "cpu":
+        raise SparseFieldError("text", f"got {tuple(text.shape)} on {text.device}, expected [Q, {codebook.shape[1]}] on CPU")
+    k, q = int(codebook.shape[0]), int(text.shape[0])
+    if k == 0 or q == 0:
+        return torch.zeros((k, q), dtype=torch.float32)
+    qp = -(-q // 4) * 4
+    padded = np.zeros((qp, codebook.shape[1]), dtype=np.float32)
+    padded[:q] = text.float().numpy()
+    cb = np.ascontiguousarray(codebook.numpy())
+    logits = np.empty((k, qp), dtype=np.float32)
+    _nb_half_matmul_t(cb.view(np.uint16) if codebook.dtype == torch.float16 else cb, padded, logits)
+    out = np.empty((k, q), dtype=np.float32)
+    _nb_row_softmax(logits, q, np.float32(temperature), out)
+    return torch.from_numpy(out)

@@ -157,7 +157,10 @@ def dense_similarity(sem_idx: torch.Tensor, sem_w: torch.Tensor, codebook: torch
 
 def entry_class_probabilities(codebook: torch.Tensor, classes: torch.Tensor, temperature: float) -> torch.Tensor:
     """softmax(temperature * cos(C_k, t_c)) over classes, per codebook entry: [K, C] float32."""
-    return torch.softmax(temperature * entry_similarity(codebook, classes), dim=1)  # float16: no float32 copy
+    if codebook.device.type == "cpu" and codebook.dtype in (torch.float16, torch.float32):
+        t, _ = _as_queries(classes, codebook.shape[1], codebook.device)
+        return kernels.entry_softmax(codebook, t, float(temperature))  # fused, no float32 codebook copy
+    return torch.softmax(temperature * entry_similarity(codebook, classes), dim=1)
 
 
 def classify(
