@@ -427,3 +427,36 @@ def test_entry_softmax_matches_float64_and_classify_labels_follow_it(dtype, q):
     assert bool((labels[w.sum(1) == 0] == -1).all())
     with pytest.raises(SparseFieldError, match="codebook"):
         kernels.entry_softmax(book.double(), classes, 100.0)
+
+
+@pytest.mark.parametrize("w_dtype", [torch.float32, torch.float16, torch.uint8])
+def test_fused_feature_softmax_labels_match_the_materialised_probabilities(w_dtype):
+    """classify(rule="feature-softmax") labels on CPU come from a fused kernel: the same labels and
+    confidences as the [M, C] probabilities it no longer builds, and as a float64 reference."""
+    from embodiedsplat import semantics
+
+    gen = torch.Generator().manual_seed(3)
+    m, k, d, c = 6000, 300, 64, 20
+    book = torch.nn.functional.normalize(torch.randn((k, d), generator=gen), dim=1)
+    classes = torch.nn.functional.normalize(torch.randn((c, d), generator=gen), dim=1)
+    idx = torch.randint(0, k, (m, 5), generator=gen, dtype=torch.int32)
+    w = torch.rand((m, 5), generator=gen)
+    w[torch.rand((m, 5), generator=gen) < 0.3] = 0
+    w[:40] = 0
+    w = (w * 255).to(torch.uint8) if w_dtype == torch.uint8 else w.to(w_dtype)
+    labels, conf = semantics.classify(idx, w, book, classes, 100.0, rule="feature-softmax")
+    probs = semantics.classify(idx, w, book, classes, 100.0, return_probs=True, rule="feature-softmax")
+    live = (w.float() > 0).any(1)
+    assert bool((labels[~live] == -1).all()) and bool((conf[~live] == 0).all())
+    ref_conf, ref_lab = probs.max(1)
+    two = probs.topk(2, 1).values
+    firm = live & (two[:, 0] - two[:, 1] > 1e-5)
+    assert torch.equal(labels[firm], ref_lab[firm])
+    np.testing.assert_allclose(conf[live].numpy(), ref_conf[live].numpy(), rtol=2e-6, atol=1e-7)
+    wd = w.double()
+    s64 = (wd[:, :, None] * (book.double() @ classes.double().T)[idx.long()]).sum(1) / wd.sum(1, keepdim=True).clamp_min(1e-300)
+    p64 = torch.softmax(100.0 * s64, 1)
+    np.testing.assert_allclose(conf[live].numpy(), p64[live].max(1).values.numpy(), rtol=1e-4, atol=1e-6)
+    assert float((labels[live] == p64[live].argmax(1)).float().mean()) > 0.999
+    with pytest.raises(SparseFieldError, match="live slot"):
+        semantics.classify(torch.full_like(idx, k + 1), w, book, classes, 100.0, rule="feature-softmax")

@@ -603,6 +603,73 @@ def _nb_argmax(idx, w, table, q, labels, values):
         bad += nbad[0]
     return bad
 
+@njit(parallel=True, fastmath=False, cache=True, nogil=True)
+def _nb_softmax_max(idx, w, table, q, temperature, labels, values):
+    """idx [M, S] int, w [M, S] f32|u16|u8, table [K, QP] f32 padded, q <= QP real columns ->
+    labels [M] i64 (first argmax of the row's scores, -1 without a live slot) and values [M] f32
+    (the largest of softmax(temperature * scores), 0 without a live slot); #live slots with bad ids.
+    The scores are :func:`_nb_sum`'s bits (acc * 1 / wsum)."""
+    m, s = idx.shape
+    k, qp = table.shape
+    nblocks = (m + _BLOCK - 1) // _BLOCK
+    bad = 0
+    for b in prange(nblocks):
+        acc = np.empty(qp, dtype=np.float32)
+        nbad = np.zeros(1, dtype=np.int64)
+        for i in range(b * _BLOCK, min(m, (b + 1) * _BLOCK)):
+            wsum = _accumulate_row(idx, w, table, i, acc, nbad)
+            if wsum > 0:
+                inv = np.float32(1.0) / wsum
+                best = 0
+                top = acc[0] * inv
+                for c in range(1, q):
+                    v = acc[c] * inv
+                    if v > top:
+                        top = v
+                        best = c
+                xm = temperature * top
+                total = np.float32(0.0)
+                for c in range(q):
+                    total += np.exp(temperature * (acc[c] * inv) - xm)
+                labels[i] = best
+                values[i] = np.float32(1.0) / total
+            else:
+                labels[i] = -1
+                values[i] = 0.0
+        bad += nbad[0]
+    return bad
+
+
+def sparse_softmax_max(
+    idx: torch.Tensor, w: torch.Tensor, table: torch.Tensor, temperature: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Labels and confidences of ``softmax(temperature * sparse_weighted_sum(idx, w, table))``, fused
+    on CPU: never materialises [M, Q] (the feature-softmax rule of ``semantics.classify``).
+
+    Args: ``idx`` [M, S], ``w`` [M, S], ``table`` [K, Q] (Q >= 1) as :func:`sparse_weighted_sum`, CPU.
+
+    Returns:
+        labels: [M] int64, the first q with the largest score (the softmax is monotonic); -1 for
+            rows without a live slot.
+        values: [M] float32, the largest class probability ``1 / sum_c exp(T (s_c - s_max))``; 0 for
+            rows without a live slot.
+    """
+    idx, w, table = _check_inputs(idx, w, table)
+    if table.shape[1] == 0:
+        raise SparseFieldError("table", f"got shape {tuple(table.shape)}, expected [K, Q] with Q >= 1")
+    if table.device.type != "cpu":
+        raise SparseFieldError("table", f"on {table.device}, expected CPU tensors (the torch path is semantics.classify's)")
+    m = idx.shape[0]
+    labels = torch.empty(m, dtype=torch.int64)
+    values = torch.empty(m, dtype=torch.float32)
+    if m:
+        ii, ww, tt = _numpy_views(idx, w, table)
+        bad = _nb_softmax_max(ii, ww, _padded_table(tt), tt.shape[1], np.float32(temperature), labels.numpy(),
+                              values.numpy())
+        _raise_on_bad_ids(bad, table.shape[0])
+    return labels, values
+
+
 @njit(fastmath=False, cache=True, nogil=True)
 def _nb_select(idx, w, table, q, thr, ids, start, stop, rows_out, cols_out, vals_out, n_pos):
     """Rows start..stop of _nb_sum's output (or rows ids[start..stop] when ids [R] is not empty),

@@ -178,15 +178,18 @@ def classify(
     codebook entry against the prompts, then the sparse weighted sum of those per-entry
     distributions (a mixture of per-instance posteriors). ``rule="feature-softmax"``: the softmax of
     the eq. 8 scores, i.e. the posterior of the fused feature (what a dense per-Gaussian feature
-    gives); it materialises [M, C].
+    gives); its probabilities materialise [M, C], its labels on CPU come from a fused kernel
+    (:func:`kernels.sparse_softmax_max`) that does not.
 
     Returns ``probs [M, C]`` when ``return_probs``; else ``(labels [M] int64, confidence [M])``; the
     entry-softmax labels come from a fused argmax that never materialises [M, C]. Gaussians without
     semantics: label -1, probabilities 0.
     """
     if rule == "feature-softmax":
-        t, _ = _as_queries(classes, codebook.shape[1], codebook.device)
-        scores = kernels.sparse_weighted_sum(sem_idx, sem_w, codebook.float() @ t.T)  # [M, C]
+        entry = entry_similarity(codebook, classes)  # [K, C] float32 cosines
+        if not return_probs and entry.device.type == "cpu":  # fused: no [M, C] scores nor probabilities
+            return kernels.sparse_softmax_max(sem_idx, sem_w, entry, temperature)
+        scores = kernels.sparse_weighted_sum(sem_idx, sem_w, entry)  # [M, C]
         live = (sem_w > 0).any(1)
         probs = torch.softmax(temperature * scores, dim=1) * live[:, None]
         if return_probs:
