@@ -21,8 +21,11 @@ In one run it times:
   row into a [D] scratch (the full [M, D] float32 would be M*D*4 bytes, 9.8 GB at paper scale),
   normalise it and take the cosine with t: O(MSD), a fused numba loop (see ``dense_query``);
 * classification with C=20 prompts through ``OnlineMapper.classify`` (``classify20_ms``; compact
-  map: ``classify20_ms_compact``): the per-entry table softmax(T * cos) [K, 20] then the fused
-  argmax ``kernels.sparse_weighted_argmax`` (never materialises [M, 20]).
+  map: ``classify20_ms_compact``), the default rule (feature-softmax): the fused
+  ``kernels.sparse_softmax_max`` (never materialises [M, 20]); beside it the same rule
+  materialised ([M, 20] scores, softmax, max: ``classify20_ms_materialised``, how it ran before)
+  and the entry-softmax kernel (table softmax(T * cos) [K, 20] + ``kernels.sparse_weighted_argmax``:
+  ``classify20_ms_kernel``).
 
 The codebook score equals the dense inner product <t, s_i> exactly (eq. 8 is linear); it equals the
 cosine of the normalised s_i only where ||s_i|| = 1, so both differences are reported.
@@ -109,6 +112,14 @@ def classify(idx, w, codebook, classes, temperature: float, backend=None):
     return kernels.sparse_weighted_argmax(idx, w, table, backend=backend)
 
 
+def classify_materialised(idx, w, codebook, classes, temperature: float):
+    """The default rule (feature-softmax) as it ran before the fused kernel: [M, C] scores, softmax, max."""
+    scores = kernels.sparse_weighted_sum(idx, w, codebook @ classes.T)  # [M, C]
+    live = (w > 0).any(1)
+    conf, labels = (torch.softmax(temperature * scores, dim=1) * live[:, None]).max(1)
+    return torch.where(live, labels, -1), conf
+
+
 def dense_omd(features: torch.Tensor, text: torch.Tensor, m: int, out: torch.Tensor) -> torch.Tensor:
     """The paper's dense query: cos(t, f_i) of every Gaussian's stored unit feature, O(MD).
 
@@ -169,6 +180,7 @@ def main(argv=None) -> dict:
     t_topk = time_ms(lambda: mapper.top_k(fresh_text(), k=1000), r, warmup=2)   # the 2nd search builds the index
     t_cls_api = time_ms(lambda: mapper.classify(classes), r)
     t_cls_c = time_ms(lambda: compact.classify(classes), r)
+    t_cls_mat = time_ms(lambda: classify_materialised(idx, w, codebook, classes, args.temperature), min(r, 3))
     t_entry = time_ms(lambda: torch.mv(codebook, text), r)
     entry = torch.mv(codebook, text)[:, None]
     t_sum = time_ms(lambda: kernels.sparse_weighted_sum(idx, w, entry, out=out), r)
@@ -210,6 +222,7 @@ def main(argv=None) -> dict:
         "speedup": dense_ms / codebook_ms,
         "classify20_ms": t_cls_api["median_ms"],
         "classify20_ms_compact": t_cls_c["median_ms"],
+        "classify20_ms_materialised": t_cls_mat["median_ms"],
         "classify20_ms_kernel": t_cls["median_ms"],
         "classes": args.classes,
         "max_abs_diff": diff_inner,
@@ -224,7 +237,8 @@ def main(argv=None) -> dict:
         "mean_live_slots": float((w > 0).sum(1).float().mean()),
         "timings": {
             "api": t_api, "api_out": t_api_out, "api_compact": t_api_c, "api_topk": t_topk, "classify_api": t_cls_api,
-            "classify_compact": t_cls_c, "entry_cos": t_entry, "sparse_sum": t_sum, "sparse_sum_uint8": t_cb8,
+            "classify_compact": t_cls_c, "classify_materialised": t_cls_mat,
+            "entry_cos": t_entry, "sparse_sum": t_sum, "sparse_sum_uint8": t_cb8,
             "codebook": t_cb, "codebook_f16w": t_cb16, "classify": t_cls, "classify_f16w": t_cls16,
             "codebook_torch": t_torch, "dense_omd": t_omd, "dense": t_dense,
         },
@@ -247,6 +261,7 @@ def main(argv=None) -> dict:
         ("dense: recover eq. 4 + cosine, fused numba", t_dense),
         (f"OnlineMapper.classify, {args.classes} classes", t_cls_api),
         ("  compact map", t_cls_c),
+        ("  materialised [M, 20] scores + softmax + max (before)", t_cls_mat),
         ("  kernel only (table + fused argmax)", t_cls),
         ("  kernel only, float16 weights", t_cls16),
     ]
