@@ -454,7 +454,8 @@ def test_fused_feature_softmax_labels_match_the_materialised_probabilities(w_dty
     assert torch.equal(labels[firm], ref_lab[firm])
     np.testing.assert_allclose(conf[live].numpy(), ref_conf[live].numpy(), rtol=2e-5, atol=1e-6)  # exp: libm vs torch
     wd = w.double()
-    s64 = (wd[:, :, None] * (book.double() @ classes.double().T)[idx.long()]).sum(1) / wd.sum(1, keepdim=True).clamp_min(1e-300)
+    s64 = (wd[:, :, None] * (book.double() @ classes.double().T)[idx.long()]).sum(1)
+    s64 = s64 / wd.sum(1, keepdim=True).clamp_min(1e-300)
     p64 = torch.softmax(100.0 * s64, 1)
     np.testing.assert_allclose(conf[live].numpy(), p64[live].max(1).values.numpy(), rtol=1e-4, atol=1e-6)
     assert float((labels[live] == p64[live].argmax(1)).float().mean()) > 0.999

@@ -76,7 +76,8 @@ class SparseField:
     Caches: ``sem_idx`` [M, L-1] int32, ``sem_w`` [M, L-1] float32/float16, sorted by weight
     descending; a slot is live iff its weight is > 0. With ``semantic_weight_dtype="uint8"`` the
     quantised layout of :mod:`embodiedsplat.quantized`: int16 ids (int32 past 32,767 entries), uint8
-    weights (max-scaled: the largest in [128, 255]; queries divide by the row sum), and a float16 scale ``sem_scale`` [M] that fusion needs.
+    weights (max-scaled: the largest in [128, 255]; queries divide by the row sum), and a float16
+    scale ``sem_scale`` [M] that fusion needs.
 
     Args:
         config: the map's settings (``cache_length``, ``semantic_weight_dtype``, ``classify_rule``).

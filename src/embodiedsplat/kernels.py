@@ -658,7 +658,8 @@ def sparse_softmax_max(
     if table.shape[1] == 0:
         raise SparseFieldError("table", f"got shape {tuple(table.shape)}, expected [K, Q] with Q >= 1")
     if table.device.type != "cpu":
-        raise SparseFieldError("table", f"on {table.device}, expected CPU tensors (the torch path is semantics.classify's)")
+        raise SparseFieldError("table", f"on {table.device}, expected CPU tensors "
+                                        "(the torch path is semantics.classify's)")
     m = idx.shape[0]
     labels = torch.empty(m, dtype=torch.int64)
     values = torch.empty(m, dtype=torch.float32)
@@ -803,7 +804,8 @@ def entry_softmax(codebook: torch.Tensor, text: torch.Tensor, temperature: float
         raise SparseFieldError("codebook", f"got {codebook.dtype} {tuple(codebook.shape)} on {codebook.device}, "
                                            "expected a [K, D] float16 or float32 CPU tensor")
     if text.ndim != 2 or text.shape[1] != codebook.shape[1] or text.device.type != "cpu":
-        raise SparseFieldError("text", f"got {tuple(text.shape)} on {text.device}, expected [Q, {codebook.shape[1]}] on CPU")
+        raise SparseFieldError("text", f"got {tuple(text.shape)} on {text.device}, "
+                                       f"expected [Q, {codebook.shape[1]}] on CPU")
     k, q = int(codebook.shape[0]), int(text.shape[0])
     if k == 0 or q == 0:
         return torch.zeros((k, q), dtype=torch.float32)
