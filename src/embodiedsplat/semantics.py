@@ -157,8 +157,10 @@ def dense_similarity(sem_idx: torch.Tensor, sem_w: torch.Tensor, codebook: torch
 
 def entry_class_probabilities(codebook: torch.Tensor, classes: torch.Tensor, temperature: float) -> torch.Tensor:
     """softmax(temperature * cos(C_k, t_c)) over classes, per codebook entry: [K, C] float32."""
-    t, _ = _as_queries(classes, codebook.shape[1], codebook.device)
-    return torch.softmax(temperature * (codebook.float() @ t.T), dim=1)
+    if codebook.device.type == "cpu" and codebook.dtype in (torch.float16, torch.float32):
+        t, _ = _as_queries(classes, codebook.shape[1], codebook.device)
+        return kernels.entry_softmax(codebook, t, float(temperature))  # fused, no float32 codebook copy
+    return torch.softmax(temperature * entry_similarity(codebook, classes), dim=1)
 
 
 def classify(
@@ -176,15 +178,18 @@ def classify(
     codebook entry against the prompts, then the sparse weighted sum of those per-entry
     distributions (a mixture of per-instance posteriors). ``rule="feature-softmax"``: the softmax of
     the eq. 8 scores, i.e. the posterior of the fused feature (what a dense per-Gaussian feature
-    gives); it materialises [M, C].
+    gives); its probabilities materialise [M, C], its labels on CPU come from a fused kernel
+    (:func:`kernels.sparse_softmax_max`) that does not.
 
     Returns ``probs [M, C]`` when ``return_probs``; else ``(labels [M] int64, confidence [M])``; the
     entry-softmax labels come from a fused argmax that never materialises [M, C]. Gaussians without
     semantics: label -1, probabilities 0.
     """
     if rule == "feature-softmax":
-        t, _ = _as_queries(classes, codebook.shape[1], codebook.device)
-        scores = kernels.sparse_weighted_sum(sem_idx, sem_w, codebook.float() @ t.T)  # [M, C]
+        entry = entry_similarity(codebook, classes)  # [K, C] float32 cosines
+        if not return_probs and entry.device.type == "cpu":  # fused: no [M, C] scores nor probabilities
+            return kernels.sparse_softmax_max(sem_idx, sem_w, entry, temperature)
+        scores = kernels.sparse_weighted_sum(sem_idx, sem_w, entry)  # [M, C]
         live = (sem_w > 0).any(1)
         probs = torch.softmax(temperature * scores, dim=1) * live[:, None]
         if return_probs:
