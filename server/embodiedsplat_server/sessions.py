@@ -46,6 +46,7 @@ from .query_view import IDLE_S, MapView, make_view, viewable
 from .quotas import KeyRateLimiter, QuotaExceeded
 from .settings import Settings
 from .text_cache import TextEmbeddingCache
+from .threads import TorchThreads
 
 log = logging.getLogger("embodiedsplat.server")
 _ID = re.compile(r"[A-Za-z0-9_-]{1,64}")   # always fullmatch: "$" would accept a trailing newline
@@ -306,10 +307,12 @@ class Session:
     def _run(self) -> None:
         lower_thread_priority(self.manager.settings.ingest_nice)   # queries first (REST threads keep nice 0)
         metrics = self.manager.metrics
+        torch_threads = TorchThreads()   # the process's count, before a numba kernel in this thread moves it
         while True:
             item = self._queue.get()
             if item is _STOP:
                 return
+            torch_threads.restore()
             start = time.perf_counter()
             wait_ms = (start - item.enqueued) * 1e3
             result = FrameResult(item.seq, queue_wait_ms=wait_ms)
