@@ -269,9 +269,16 @@ def test_snapshots_taken_while_frames_stream_in_hold_exactly_their_frames(tmp_pa
 
     copy = sessions._copy_tensors
 
+    nested = threading.local()
+
     def slow_copy(state):      # a wide window for a frame to change the map mid-copy (if it did not wait)
-        time.sleep(0.05)
-        return copy(state)
+        if getattr(nested, "depth", 0) == 0:   # _copy_tensors recurses through this name: sleep once per copy
+            time.sleep(0.05)
+        nested.depth = getattr(nested, "depth", 0) + 1
+        try:
+            return copy(state)
+        finally:
+            nested.depth -= 1
 
     monkeypatch.setattr(sessions, "_copy_tensors", slow_copy)
 
