@@ -179,7 +179,9 @@ def query_ms_features(mapper, text, features: str, reps: int = 1) -> float:
 
 def run_scene(job) -> dict:
     """Generate one scene (seed) into a temporary folder and run every chosen perception on it."""
-    s, frames, chosen, device, threads, keys, taus = job
+    s, frames, chosen, device, threads, keys, taus, full_checkpoint = job
+    if full_checkpoint:  # (set here: a spawned worker re-imports this module)
+        CONFIGS["full"] = dict(variant="full", full_checkpoint=full_checkpoint)
     if threads:
         torch.set_num_threads(threads)
 
@@ -216,8 +218,10 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=0, help="torch threads per process (0: torch's default; 1 is "
                     "fastest on a shared machine)")
     ap.add_argument("--taus", default=None, help="comma-separated extra ensemble exponents to sweep on the full map")
+    ap.add_argument("--full-checkpoint", default=None, help="full-variant weights (default: the shipped ones)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
+
     if args.configs:
         keep = {c.strip() for c in args.configs.split(",") if c.strip()}
         unknown = keep - set(CONFIGS)
@@ -236,8 +240,8 @@ def main(argv=None) -> int:
     seeds = list(range(args.seed, args.seed + args.scenes))
     keys = {p: PERCEPTIONS[p][1] for p in chosen}
     taus = tuple(float(t) for t in args.taus.split(",") if t.strip()) if args.taus else TAUS
-    jobs = [(s, args.frames, chosen, args.device, args.threads or (1 if args.workers > 1 else 0), keys, taus)
-            for s in seeds]
+    jobs = [(s, args.frames, chosen, args.device, args.threads or (1 if args.workers > 1 else 0), keys, taus,
+             args.full_checkpoint) for s in seeds]
     if args.workers > 1:  # one scene per process (torch single-threaded in each)
         import multiprocessing as mp
 

@@ -105,6 +105,54 @@ def test_gru_output_differs_from_both_inputs(checkpoint):
     torch.testing.assert_close(out, model.gru(a, b))
 
 
+def test_3d_query_equals_the_decoded_cosine(tmp_path):
+    # the query's algebra on the decoder's hidden layer gives the cosine with D_sem(g_hat)
+    torch.manual_seed(5)
+    model = Geometry3DModel(SPEC)
+    model.target_mean.copy_(torch.nn.functional.normalize(torch.randn(D), dim=0) * 0.7)
+    save_checkpoint(model, tmp_path / "mu.pt", [SPACE])
+    m = OnlineMapper(full_config(str(tmp_path / "mu.pt")))
+    for i, T in enumerate([pose(), pose(tx=0.3)]):
+        m.add_frame(frame(i, T))
+    text = torch.nn.functional.normalize(torch.randn(5, D), dim=1)
+    expect = m.field_3d.decoded() @ text.T
+    assert expect.std() > 0.05  # not a degenerate map
+    torch.testing.assert_close(m.field_3d.query(text), expect, atol=1e-5, rtol=0)
+    torch.testing.assert_close(m.field_3d.query(text[0]), expect[:, 0], atol=1e-5, rtol=0)
+
+
+def test_untrained_fusion_is_the_running_mean():
+    # the fusion cell starts as (local + global) / 2, so a briefly trained map keeps its features
+    model = Geometry3DModel(SPEC)
+    a, b = torch.randn(7, SPEC.out_dim), torch.randn(7, SPEC.out_dim)
+    torch.testing.assert_close(model.fuse(a, b), (a + b) / 2)
+    torch.nn.init.normal_(model.gru.gates.weight)
+    assert not torch.allclose(model.fuse(a, b), (a + b) / 2)
+
+
+def test_linear_init_reproduces_the_local_2d_feature():
+    # full-rank case (k = D): D_sem(g_hat) - mu points exactly along s - mu for every instance
+    torch.manual_seed(4)
+    model = Geometry3DModel(SPEC)
+    book = torch.nn.functional.normalize(torch.randn(20, D), dim=1)
+    model.target_mean.copy_(book.mean(0))
+    assert model.init_linear_path(book) == D
+    f = frame(2, pose())
+    local = local_gaussians(f, MapConfig(stride=1))
+    raw = gaussian_inputs(local.colors, local.quats, local.confidence, local.depth, f.pose)
+    entry = torch.where(local.instance >= 0, local.instance + 5, -1)  # rows 5..7 of the book
+    out = model.decode(model.local_features(local.means, raw, entry, book, None))
+    has = entry >= 0
+    mu = model.target_mean
+    cos = torch.nn.functional.cosine_similarity(out[has] - mu, book[entry[has]] - mu, dim=1)
+    torch.testing.assert_close(cos, torch.ones_like(cos), atol=1e-4, rtol=0)
+    # before the initialisation the random networks do not
+    fresh = Geometry3DModel(SPEC)
+    fresh.target_mean.copy_(mu)
+    out0 = fresh.decode(fresh.local_features(local.means, raw, entry, book, None))
+    assert torch.nn.functional.cosine_similarity(out0[has] - mu, book[entry[has]] - mu, dim=1).mean() < 0.9
+
+
 def test_adapter_is_zero_initialised():
     torch.manual_seed(3)
     model = Geometry3DModel(SPEC)

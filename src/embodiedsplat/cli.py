@@ -173,7 +173,8 @@ def run_train(args) -> dict:
               file=sys.stderr)
     data_s = time.perf_counter() - t0
     tc = TrainConfig(seed=args.seed, stage1_steps=args.stage1_steps, stage2_steps=args.stage2_steps,
-                     window=args.window, threads=args.threads)
+                     window=args.window, threads=args.threads, batch=args.batch, rows=args.rows, drop=args.drop,
+                     patch_drop=args.patch_drop)
     t1 = time.perf_counter()
     model, curve = train(streams, tc, windows, progress=None if args.quiet else _progress_bar)
     train_s = time.perf_counter() - t1
@@ -231,13 +232,17 @@ def main(argv: list[str] | None = None) -> int:
     tr = sub.add_parser("train", help="train the full variant's 3D networks (self-supervised, on streams)")
     tr.add_argument("--out", required=True, help="folder for the checkpoint, training.json and the loss curve")
     tr.add_argument("--seed", type=int, default=0)
-    tr.add_argument("--synthetic-seeds", default="200,201,202", help="training scene seeds (eval uses 0-2)")
+    tr.add_argument("--synthetic-seeds", default="200,201,202,203,204", help="training scene seeds (eval uses 0-2)")
     tr.add_argument("--synthetic-frames", type=int, default=30)
     tr.add_argument("--real-frames", type=int, default=30, help="7-Scenes frames (0 = none)")
     tr.add_argument("--real-step", type=int, default=10)
     tr.add_argument("--real-data", default=None, help="data root (default: $EMBODIEDSPLAT_DATA)")
-    tr.add_argument("--stage1-steps", type=int, default=200)
+    tr.add_argument("--stage1-steps", type=int, default=150)
     tr.add_argument("--stage2-steps", type=int, default=40)
+    tr.add_argument("--batch", type=int, default=4, help="keyframes per stage-1 step")
+    tr.add_argument("--rows", type=int, default=1024, help="Gaussians per keyframe in the loss (sampled)")
+    tr.add_argument("--drop", type=float, default=0.1, help="stage-1 masking: P(an instance loses its 2D feature)")
+    tr.add_argument("--patch-drop", type=float, default=0.3, help="stage-1 masking: P(a 32 cm cell loses its 2D features)")
     tr.add_argument("--window", type=int, default=8, help="keyframes per stage-2 stream")
     tr.add_argument("--stride", type=int, default=4, help="pixel stride of the training maps")
     tr.add_argument("--threads", type=int, default=1, help="torch threads (1: best on a shared machine)")

@@ -118,11 +118,32 @@ class Feature3DField:
 
     @torch.no_grad()
     def query(self, text: torch.Tensor) -> torch.Tensor:
+        """cos(t, D_sem(g_hat)) per stored row and query: [M, Q] (or [M] for one query) float32.
+
+        Equal to ``decoded() @ t.T`` but without the [M, text_dim] decoding: the decoder is
+        ``y = W2 a + b2`` on its hidden layer ``a`` [M, H] and D_sem = mu + rho * y / |y|, so
+        ``t . D_sem = t . mu + rho (a . W2^T t + t . b2) / |y|`` and
+        ``|D_sem|^2 = |mu|^2 + rho^2 + 2 rho (a . W2^T mu + mu . b2) / |y|``, with
+        ``|y|^2 = a^T (W2^T W2) a + 2 a . W2^T b2 + |b2|^2``: every product is [M, H] by [H, .].
+        """
         t, single = semantics._as_queries(text, self.spec.text_dim, self.device)
+        model = self.model
+        lin1, lin2 = model.decoder[0], model.decoder[2]
+        W2, b2, mu = lin2.weight.float(), lin2.bias.float(), model.target_mean.float()
+        rho = (1.0 - (mu * mu).sum()).clamp_min(0.0).sqrt()
+        gram, w2b = W2.T @ W2, W2.T @ b2  # [H, H], [H]
+        rhs = torch.cat([W2.T @ t.T, (W2.T @ mu)[:, None]], 1)  # [H, Q + 1]
+        tb = torch.cat([t @ b2, (mu @ b2)[None]])  # [Q + 1]
+        tmu = t @ mu  # [Q]
         M = len(self.store)
         out = torch.empty((M, t.shape[0]), device=self.device)
         for a in range(0, M, _CHUNK):
-            out[a:a + _CHUNK] = self.decoded(slice(a, a + _CHUNK)) @ t.T
+            h = torch.relu(lin1(self.features[a:a + _CHUNK].float()))  # [m, H]
+            ny = ((h @ gram) * h).sum(1) + 2 * (h @ w2b) + (b2 * b2).sum()
+            inv_ny = ny.clamp_min(1e-24).rsqrt()[:, None]  # 1 / |y|
+            dots = (h @ rhs + tb) * inv_ny  # [m, Q + 1]: t . y / |y| and mu . y / |y|
+            norm_d = ((mu * mu).sum() + rho * rho + 2 * rho * dots[:, -1:]).clamp_min(1e-24).sqrt()
+            out[a:a + _CHUNK] = (tmu + rho * dots[:, :-1]) / norm_d
         return out[:, 0] if single else out
 
     @torch.no_grad()

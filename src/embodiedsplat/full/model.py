@@ -34,7 +34,8 @@ from .sparse_conv import SparseVoxels, scatter_mean, voxelize
 from .unet import SparseUNet
 
 CHECKPOINT_FORMAT = "embodiedsplat-full3d"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
+"""2: the linear skip from s to g_hat (``Geometry3DModel.skip``) and :class:`FusionGRU`."""
 DEFAULT_CHECKPOINT = "full3d-minilm.pt"
 """The shipped weights (package data, ``embodiedsplat/full/weights/``)."""
 
@@ -83,6 +84,32 @@ def gaussian_inputs(colors: torch.Tensor, quats: torch.Tensor, confidence: torch
     return torch.cat([colors - 0.5, n_cam, confidence[:, None], depth[:, None] / 4.0], 1)
 
 
+class FusionGRU(nn.Module):
+    """A GRU cell with a linear candidate for fusing 3D features (eq. 2c style): [P, D] x [P, D] -> [P, D].
+
+    ``z = sigmoid(W_z [x, h])``, ``r = sigmoid(W_r [x, h])``, ``n = W_n x + r * (U_n h)``,
+    ``h' = (1 - z) * n + z * h``. Unlike ``nn.GRUCell`` the candidate has no tanh (the features are
+    not bounded) and it starts as the running mean ``h' = (x + h) / 2`` (``W_n = I``, ``U_n = 0``,
+    ``z = 1/2``), so a map fused by an untrained (or briefly trained) cell keeps its features instead
+    of scrambling them; training learns the gates.
+    """
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.gates = nn.Linear(2 * dim, 2 * dim)
+        self.cand_x, self.cand_h = nn.Linear(dim, dim), nn.Linear(dim, dim, bias=False)
+        for lin in (self.gates, self.cand_h):
+            nn.init.zeros_(lin.weight)
+        nn.init.zeros_(self.gates.bias)
+        nn.init.eye_(self.cand_x.weight)
+        nn.init.zeros_(self.cand_x.bias)
+
+    def forward(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        z, r = torch.sigmoid(self.gates(torch.cat([x, h], 1))).chunk(2, dim=1)
+        n = self.cand_x(x) + r * self.cand_h(h)
+        return (1 - z) * n + z * h
+
+
 class Geometry3DModel(nn.Module):
     """f-encoder, proj, sparse U-Net + memory adapter, head, fusion GRU and decoder D_sem."""
 
@@ -94,7 +121,10 @@ class Geometry3DModel(nn.Module):
         self.proj = nn.Linear(spec.text_dim, L)
         self.unet = SparseUNet(L, spec.channels, spec.out_dim, spec.out_dim)
         self.head = nn.Sequential(nn.Linear(spec.out_dim + L, spec.out_dim), nn.ReLU(), nn.Linear(spec.out_dim, spec.out_dim))
-        self.gru = nn.GRUCell(spec.out_dim, spec.out_dim)
+        # a linear skip from the 2D feature s to g_hat: the network starts from (and learns) a near
+        # copy of the local 2D feature and the U-Net / head add the geometric context to it
+        self.skip = nn.Linear(spec.text_dim, spec.out_dim)
+        self.gru = FusionGRU(spec.out_dim)
         self.decoder = nn.Sequential(nn.Linear(spec.out_dim, spec.decoder_hidden), nn.ReLU(),
                                      nn.Linear(spec.decoder_hidden, spec.text_dim))
         # the mean unit 2D feature of the training data: D_sem predicts the offset from it (the text
@@ -102,28 +132,33 @@ class Geometry3DModel(nn.Module):
         self.register_buffer("target_mean", torch.zeros(spec.text_dim))
 
     def local_features(self, means: torch.Tensor, raw: torch.Tensor, entry: torch.Tensor, codebook: torch.Tensor,
-                       memory: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+                       memory: tuple[torch.Tensor, torch.Tensor] | None = None,
+                       rows: torch.Tensor | None = None) -> torch.Tensor:
         """3D features g_hat_l of one keyframe's local Gaussians.
 
         Args:
             means: [N, 3] float32 world centres; raw: [N, INPUT_DIM] (:func:`gaussian_inputs`);
             entry: [N] int64 codebook ids of the Gaussians' instances (-1 = none: s = 0);
-            codebook: [K, text_dim] float32: s = codebook[entry]. proj is linear, so proj(s) is
-                gathered from proj(codebook) (K rows instead of N);
+            codebook: [K, text_dim] float32: s = codebook[entry]. proj and skip are linear, so
+                proj(s) and skip(s) are gathered from their values on the codebook (K rows, not N);
             memory: (centres [G, 3], stored 3D features [G, out_dim]) of the previous map, or None
-                (no adapter: stage 1 of training).
+                (no adapter: stage 1 of training);
+            rows: optional [R] int64: only these Gaussians' features (training: a sample of rows;
+                the U-Net still sees every voxel).
 
-        Returns: [N, out_dim] float32.
+        Returns: [N, out_dim] (or [R, out_dim]) float32.
         """
         if means.shape[0] == 0:
             return means.new_zeros((0, self.spec.out_dim))
-        bias = self.proj.bias[None]
+        L = self.spec.latent_dim
+        w = torch.cat([self.proj.weight, self.skip.weight], 0)  # [L + out_dim, text_dim]
+        b = torch.cat([self.proj.bias, self.skip.bias], 0)[None]
         if codebook.shape[0]:
-            pc = torch.cat([codebook.to(bias.dtype) @ self.proj.weight.T + bias, bias], 0)  # [K + 1, L]; row K: s = 0
+            pc = torch.cat([codebook.to(b.dtype) @ w.T + b, b], 0)  # [K + 1, L + out_dim]; row K: s = 0
             ps = pc[torch.where(entry < 0, codebook.shape[0], entry)]
         else:
-            ps = bias.expand(means.shape[0], -1)
-        g = self.f_encoder(raw) + ps
+            ps = b.expand(means.shape[0], -1)
+        g = self.f_encoder(raw) + ps[:, :L]
         coords, inv = voxelize(means, self.spec.voxel_size)
         vox = SparseVoxels(coords, scatter_mean(g, inv, coords.shape[0]))
         mem = None
@@ -136,7 +171,40 @@ class Geometry3DModel(nn.Module):
             mm = mem_means[near]
             mem = (torch.floor(mm / self.spec.voxel_size).to(torch.int64), mem_feats[near].to(g.dtype))
         v = self.unet(vox, mem)
-        return self.head(torch.cat([v[inv], g], 1))
+        if rows is not None:
+            inv, g, ps = inv[rows], g[rows], ps[rows]
+        return self.head(torch.cat([v[inv], g], 1)) + ps[:, L:]
+
+    @torch.no_grad()
+    def init_linear_path(self, feats: torch.Tensor) -> int:
+        """Data-dependent initialisation from unlabelled 2D features ``feats`` [K, text_dim] (unit rows):
+        the skip, the decoder and the head start as a linear auto-encoder of ``feats - target_mean``
+        on its top principal directions, so that at step 0 ``D_sem(g_hat)`` is already the local 2D
+        feature projected on them (the networks then learn the geometric context on top).
+
+        ``skip(s) = V (s - mu)``; the decoder's first ``2k`` hidden units are ``relu(+h), relu(-h)`` and
+        its output ``V^T (relu(h) - relu(-h)) = V^T h``; the head's last layer starts at zero.
+        Returns k, the number of principal directions (min of out_dim, decoder_hidden // 2, rank).
+        """
+        mu = self.target_mean
+        x = feats.float() - mu
+        k = min(self.spec.out_dim, self.spec.decoder_hidden // 2, x.shape[0], x.shape[1])
+        if k == 0:
+            return 0
+        V = torch.linalg.svd(x, full_matrices=False).Vh[:k]  # [k, text_dim]
+        self.skip.weight.zero_()
+        self.skip.weight[:k] = V
+        self.skip.bias.copy_(-(self.skip.weight @ mu))
+        lin1, lin2 = self.decoder[0], self.decoder[2]
+        eye = torch.eye(self.spec.out_dim)[:k]
+        lin1.weight[:k], lin1.weight[k:2 * k] = eye, -eye
+        lin1.bias[:2 * k] = 0.0
+        lin2.weight.zero_()
+        lin2.weight[:, :k], lin2.weight[:, k:2 * k] = V.T, -V.T
+        lin2.bias.zero_()
+        nn.init.zeros_(self.head[2].weight)
+        nn.init.zeros_(self.head[2].bias)
+        return k
 
     def fuse(self, local: torch.Tensor, global_: torch.Tensor) -> torch.Tensor:
         """GRU(g_hat_l, g_hat_g) for fused pairs: [P, out_dim] x [P, out_dim] -> [P, out_dim] float32."""

@@ -122,6 +122,29 @@ def replay(model: Geometry3DModel, stream: RecordedStream, keyframes: list[Keyfr
     return G
 
 
+def _sample_rows(n: int, k: int, gen: torch.Generator) -> torch.Tensor | None:
+    """``k`` distinct rows of ``n`` (None: all of them)."""
+    return None if n <= k else torch.randperm(n, generator=gen)[:k]
+
+
+def _drop_instances(entry: torch.Tensor, p: float, gen: torch.Generator) -> torch.Tensor:
+    """``entry`` [N] with each instance (codebook id) set to -1 with probability ``p``."""
+    if p <= 0 or entry.numel() == 0 or int(entry.max()) < 0:
+        return entry
+    ids = torch.unique(entry[entry >= 0])
+    gone = ids[torch.rand(ids.shape[0], generator=gen) < p]
+    return torch.where(torch.isin(entry, gone), -1, entry)
+
+
+def _drop_patches(means: torch.Tensor, entry: torch.Tensor, cell: float, p: float, gen: torch.Generator) -> torch.Tensor:
+    """``entry`` [N] set to -1 for the Gaussians of each ``cell``-metre cell with probability ``p``."""
+    if p <= 0 or entry.numel() == 0:
+        return entry
+    _, inv = torch.unique(torch.floor(means / cell).to(torch.int64), dim=0, return_inverse=True)
+    gone = torch.rand(int(inv.max()) + 1, generator=gen) < p
+    return torch.where(gone[inv], -1, entry)
+
+
 def cosine_loss(model: Geometry3DModel, G: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
     """Mean of 1 - cos(s_g - mu, D_sem(g_hat_g) - mu) over rows with a target, mu = ``model.target_mean``.
 
@@ -158,14 +181,37 @@ class TrainConfig:
     """Keyframes per stage-2 stream (the paper: 8-10)."""
     lr: float = 2e-3
     stage2_lr: float = 5e-4
+    batch: int = 4
+    """Keyframes per stage-1 step (their losses are averaged)."""
+    rows: int = 1024
+    """Gaussians per keyframe (stage 1) or per window (stage 2) in the loss, sampled at random (the
+    U-Net still sees every voxel; the [rows, D] decoder and loss dominate the cost otherwise)."""
+    drop: float = 0.1
+    """Stage-1 masking: each instance of a keyframe loses its 2D feature (s = 0 in the input, the
+    target kept) with this probability, so the networks learn to fill in from neighbours and geometry."""
+    patch_drop: float = 0.3
+    """Stage-1 masking of space: each ``patch`` cell (metres) of a keyframe loses its Gaussians' 2D
+    features with this probability (the holes partial masks leave; filled from the rest of the object)."""
+    patch: float = 0.32
     threads: int = 0
     """torch threads (0 = leave as is)."""
+    linear_init: bool = True
+    """Start the skip / decoder as a linear auto-encoder of the training codebooks
+    (:meth:`Geometry3DModel.init_linear_path`): D_sem(g_hat) is the local 2D feature from step 0."""
     spec: dict = field(default_factory=lambda: ModelSpec().to_dict())
 
     def __post_init__(self) -> None:
         for name in ("stage1_steps", "stage2_steps"):
             if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 0):
                 raise ConfigError(name, f"got {getattr(self, name)!r}, expected an integer >= 0")
+        for name in ("batch", "rows"):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
+                raise ConfigError(name, f"got {getattr(self, name)!r}, expected an integer >= 1")
+        for name in ("drop", "patch_drop"):
+            if not (isinstance(getattr(self, name), (int, float)) and 0 <= getattr(self, name) < 1):
+                raise ConfigError(name, f"got {getattr(self, name)!r}, expected a number in [0, 1)")
+        if not (isinstance(self.patch, (int, float)) and self.patch > 0):
+            raise ConfigError("patch", f"got {self.patch!r}, expected a number > 0 (metres)")
         if not (isinstance(self.window, int) and self.window >= 2):
             raise ConfigError("window", f"got {self.window!r}, expected an integer >= 2")
 
@@ -188,6 +234,9 @@ def train(streams: list[RecordedStream], config: TrainConfig, windows: list[Reco
     model = Geometry3DModel(ModelSpec.from_dict(config.spec))
     if streams:
         model.target_mean.copy_(target_mean(streams))
+        books = [s.codebook for s in streams if s.codebook.shape[0]]
+        if config.linear_init and books:
+            model.init_linear_path(torch.cat(books))
     model.train()
     curve: dict = {"stage1": [], "stage2": []}
     singles = [(s, k) for s in streams for k in s.keyframes]
@@ -214,9 +263,15 @@ def train(streams: list[RecordedStream], config: TrainConfig, windows: list[Reco
     base_params = [p for p in model.parameters() if id(p) not in adapter_ids]
 
     def single(step):
-        s, k = singles[int(torch.randint(len(singles), (1,), generator=gen))]
-        gl = model.local_features(k.means, k.raw, k.entry, s.codebook, None)
-        return cosine_loss(model, gl, _local_2d(k.entry, s.codebook))
+        losses = []
+        for _ in range(config.batch):
+            s, k = singles[int(torch.randint(len(singles), (1,), generator=gen))]
+            rows = _sample_rows(k.means.shape[0], config.rows, gen)
+            entry_in = _drop_patches(k.means, _drop_instances(k.entry, config.drop, gen), config.patch, config.patch_drop, gen)
+            gl = model.local_features(k.means, k.raw, entry_in, s.codebook, None, rows=rows)
+            target = _local_2d(k.entry if rows is None else k.entry[rows], s.codebook)
+            losses.append(cosine_loss(model, gl, target))
+        return torch.stack(losses).mean()
 
     if singles:
         run_stage("stage1", config.stage1_steps, config.lr, base_params, single)
@@ -225,7 +280,10 @@ def train(streams: list[RecordedStream], config: TrainConfig, windows: list[Reco
     def windowed(step):
         w = windows[int(torch.randint(len(windows), (1,), generator=gen))]
         G = replay(model, w, w.keyframes, use_adapter=True)
-        return cosine_loss(model, G, w.targets)
+        rows = _sample_rows(G.shape[0], config.rows * config.batch, gen)
+        if rows is None:
+            return cosine_loss(model, G, w.targets)
+        return cosine_loss(model, G[rows], w.targets[rows])
 
     if windows:
         run_stage("stage2", config.stage2_steps, config.stage2_lr, list(model.parameters()), windowed)
