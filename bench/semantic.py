@@ -17,7 +17,7 @@ The full variant (``full``: 2D field + 3D feature field with the shipped weights
 2D, 3D and ensemble features; the top-level JSON keys ``miou_full_2d``, ``miou_full_3d``,
 ``miou_full_ensemble``, ``macc_full_*`` and ``keyframes_per_s_full`` are those of the realistic
 perception (the same keys per perception under its own entry). The shipped weights were trained on
-seeds 200-202 and 7-Scenes frames, disjoint from the evaluation seeds.
+seeds 200-204 and 7-Scenes frames, disjoint from the evaluation seeds (``--full-checkpoint``: other weights).
 
 Perceptions: ``realistic`` (the default simulated perception: persistent per-object confusions,
 mixed features, partial / merged masks), ``realistic-strong`` (``Faults.strong()``), ``oracle`` (the

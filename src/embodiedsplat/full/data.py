@@ -1,7 +1,7 @@
 """Training data of the full variant: perceived frames of synthetic scenes and of real 7-Scenes frames.
 
-* synthetic: scenes generated with training seeds (default 200-203; the benchmarks evaluate on 0-2
-  and the realistic perception was calibrated on 100-104), perceived by the realistic simulated
+* synthetic: scenes generated with training seeds (default 200-204; the benchmarks evaluate on 0-2,
+  model selection used 300 and the realistic perception was calibrated on 100-104), perceived by the realistic simulated
   perception (its features live in the MiniLM text space, ``simulated-minilm``);
 * real: consecutive 7-Scenes frames (``EMBODIEDSPLAT_DATA``), perceived by the embedded default
   perception ``conse`` (ConSE features in the same MiniLM space, ``conse-effnetlite0-minilm``).

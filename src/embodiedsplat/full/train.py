@@ -175,8 +175,8 @@ class TrainConfig:
     """Settings of :func:`train` (all recorded beside the weights)."""
 
     seed: int = 0
-    stage1_steps: int = 120
-    stage2_steps: int = 30
+    stage1_steps: int = 150
+    stage2_steps: int = 40
     window: int = 8
     """Keyframes per stage-2 stream (the paper: 8-10)."""
     lr: float = 2e-3
