@@ -170,7 +170,7 @@ def test_cli_reports_2d_perception_observed_scores_and_warns_on_low_coverage(tmp
 @pytest.mark.slow
 def test_cli_eval_of_the_full_variant_with_each_feature_kind(tmp_path):
     """``eval --variant full --features 2d|3d|ensemble`` with the shipped weights: the JSON has miou / macc,
-    the 2D answer is the fast variant's and the 3D features classify far above chance."""
+    the 2D answer is the fast variant's and the 3D features classify far above chance (and the prior)."""
     from embodiedsplat.cli import main
     from embodiedsplat.synthetic import SceneSpec, generate_scene
 
@@ -185,6 +185,7 @@ def test_cli_eval_of_the_full_variant_with_each_feature_kind(tmp_path):
     assert res["full", "2d"]["miou"] == res["fast", "2d"]["miou"]
     for key, r in res.items():
         assert 0 <= r["miou"] <= 1 and 0 <= r["macc"] <= 1, key
-    assert res["full", "3d"]["miou"] > 0.1 and res["full", "3d"]["mean_ms_features_3d"] > 0
+    # the shipped weights give 0.40 here (2D 0.575); the first, undertrained ones stayed near 0.13
+    assert res["full", "3d"]["miou"] > 0.3 and res["full", "3d"]["mean_ms_features_3d"] > 0
     assert res["full", "ensemble"]["memory"]["field_3d_bytes"] == res["full", "ensemble"]["num_gaussians"] * 128
     assert main(base + ["--features", "3d"]) == 2  # 3d features on the fast variant: a clear error
