@@ -15,11 +15,12 @@
 - ``recovery_s_per_1k_frames``: start-up of a server whose session has ``--frames`` logged frames and no
   snapshot (log scan + CRC + decode + no-op apply), per 1,000 frames. ``recovery_s_per_gb_snapshot``:
   loading a snapshot of an engine map, per GB.
-- ``snapshot_pause_p99_ms``: p99 of the time a snapshot keeps frames that change the map waiting (its
-  copy of the engine map's state: the small part under the session lock, the big tensors just after),
-  over ``--snapshots`` snapshots of a map of ~``--gaussians``; ``snapshot_lock_p99_ms``: the session
-  lock's hold alone (what queries and frames the keyframe test skips wait for). ``*_before``: the same,
-  interleaved in the same run, with the whole state copied under the lock (the version before).
+- ``snapshot_pause_p99_ms``: p99 of what a snapshot adds to a frame that changes the map (keyframes fused
+  into a map of ~``--gaussians`` while ``--snapshots`` snapshots are taken back to back): the frame's wait
+  for the session lock plus its copy-on-write saves of the rows it overwrites, over the frames that overlap
+  a snapshot's lock hold or copy (``snapshot_pause_frames`` of them); ``snapshot_lock_p99_ms``: the
+  session lock's hold (what queries wait for). ``*_before``: the same, interleaved in the same run, with the
+  whole state copied under the lock (no deferred copies).
 - ``kill9_trials`` / ``kill9_frames_lost``: a server subprocess killed with SIGKILL mid-stream and
   restarted, the client resuming; frames acknowledged before the kill and missing after recovery.
 """
@@ -129,60 +130,102 @@ def recovery(frames, tmp: Path) -> float:
 
 
 def snapshot_pause(tmp: Path, snapshots: int, gaussians: int) -> dict:
-    """Engine map of ~gaussians Gaussians; time each snapshot's hold of the session lock."""
+    """Engine map of ~gaussians Gaussians; keyframes that revisit it (each fuses ~20k rows in place) stream
+    in while snapshots are taken back to back. Per frame that overlaps a snapshot's lock hold or copy: the
+    time it waited for the session lock plus the time it spent saving rows for the copy (copy-on-write),
+    i.e. what the snapshot added to it. Variants interleaved: "before" copies the whole state under the
+    lock (``state_dict()``), "after" the small state under it and the rest outside (deferred copies)."""
+    from embodiedsplat.gaussians import GaussianStore
     from embodiedsplat.io.snapshot import load_snapshot
 
     rng = np.random.default_rng(1)
     H, W = 240, 320
-    frames = []
-    for i in range(max(1, gaussians // 20000)):
+    builds = max(1, gaussians // 20000)
+
+    def wall(i: int, x: float):
         pose = np.eye(4)
-        pose[0, 3] = 5.0 * i                                  # far apart: every frame is a keyframe
-        frames.append(encode_frame(seq=i, pose=pose, intrinsics=(288, 288, 160, 120),
-                                   color=rng.integers(0, 255, (H, W, 3), dtype=np.uint8),
-                                   depth=rng.integers(800, 3000, (H, W), dtype=np.uint16),
-                                   instance_ids=np.zeros((H, W), np.int32),
-                                   instance_features=np.eye(8, dtype=np.float32)[:1], embedding_space="b"))
-    holds = []
+        pose[0, 3] = x                                    # 5 m apart: every frame is a keyframe
+        return encode_frame(seq=i, pose=pose, intrinsics=(288, 288, 160, 120),
+                            color=rng.integers(0, 255, (H, W, 3), dtype=np.uint8),
+                            depth=rng.integers(1990, 2010, (H, W), dtype=np.uint16),   # a wall 2 m away
+                            instance_ids=np.zeros((H, W), np.int32),
+                            instance_features=np.eye(8, dtype=np.float32)[:1], embedding_space="b")
+
+    frames = [wall(i, 5.0 * i) for i in range(builds)]
+    revisits = [wall(builds + j, 5.0 * (j % builds)) for j in range(12 * snapshots)]   # fused in place
+    added: list[list[float]] = []                         # per frame: start, end, added, lock wait, saves (ms)
+    windows: list[tuple[float, float, str]] = []          # per snapshot: (start, copy done, variant)
+    holds: dict[str, list[float]] = {"before": [], "after": []}
+    local = threading.local()
+    will_write = GaussianStore.will_write
+
+    def timed_will_write(self, rows, names=None):         # what a frame spends saving rows for a copy
+        t = time.perf_counter()
+        try:
+            return will_write(self, rows, names)
+        finally:
+            local.cow = getattr(local, "cow", 0.0) + time.perf_counter() - t
+
     with ServiceThread(_settings(tmp)) as svc, Client(svc.grpc_target, svc.http_url) as c:
         s = c.create_session("snap")
         s.stream(frames)
         session = svc.manager.get("snap")
-        lock = session.lock
+        lock, worker = session.lock, session.worker
 
         class Timed:
             def __enter__(self):
+                t = time.perf_counter()
                 lock.acquire()
-                self.t = time.perf_counter()
+                local.t_wait, local.t_in, local.cow = t, time.perf_counter(), 0.0
 
             def __exit__(self, *exc):
-                holds.append((time.perf_counter() - self.t) * 1e3)
+                end = time.perf_counter()
+                if threading.current_thread() is worker:
+                    wait, cow = (local.t_in - local.t_wait) * 1e3, local.cow * 1e3
+                    if session._applying or not added:     # the frame's hold (the map changes under it)
+                        added.append([local.t_wait, end, wait + cow, wait, cow])
+                    else:                                  # its counters, just after: its wait counts too
+                        added[-1][1:4] = [end, added[-1][2] + wait, added[-1][3] + wait]
+                else:
+                    local.hold = (end - local.t_in) * 1e3
                 lock.release()
 
         session.lock = Timed()
-        views_ok = session._views_ok
-        # interleaved: "before" copies the whole state under the lock (state_dict() copies); "after" copies
-        # the small state under it and the big tensors outside it, map-changing frames waiting for that copy
-        pauses: dict[str, dict[str, list[float]]] = {v: {"lock": [], "writes": []} for v in ("before", "after")}
-        for i in range(2 * snapshots):
-            variant = ("before", "after")[(i + i // 2) % 2]       # before, after, after, before, ...
-            session._views_ok = views_ok and variant == "after"
-            holds_before = len(holds)
-            path = Path(s.snapshot()["path"])
-            del holds[holds_before:-1]                     # keep the snapshot's own hold (the last)
-            pauses[variant]["lock"].append(holds[-1])
-            pauses[variant]["writes"].append(session.snapshot_timing["map_writes_ms"])
-        session.lock, session._views_ok = lock, views_ok
+        GaussianStore.will_write = timed_will_write
+        deferred_ok = session._deferred_ok
+        streamer = threading.Thread(target=lambda: s.stream(revisits, max_in_flight=4))
+        try:
+            streamer.start()
+            time.sleep(1.0)
+            for i in range(2 * snapshots):
+                variant = ("before", "after")[(i + i // 2) % 2]       # before, after, after, before, ...
+                session._deferred_ok = deferred_ok and variant == "after"
+                t0 = time.perf_counter()
+                path = session.snapshot()
+                windows.append((t0, t0 + session.snapshot_timing["copy_ms"] / 1e3, variant))
+                holds[variant].append(local.hold)
+                if not streamer.is_alive():
+                    break
+            streamer.join()
+        finally:
+            GaussianStore.will_write = will_write
+            session.lock, session._deferred_ok = lock, deferred_ok
         size = path.stat().st_size
         n = session.num_gaussians
     t0 = time.perf_counter()
     load_snapshot(path)
     load_s = time.perf_counter() - t0
     out = {"gaussians": n, "snapshot_bytes": size, "recovery_s_per_gb_snapshot": load_s / (size / 1e9)}
-    for variant, p in pauses.items():
-        for what, values in p.items():
-            out[f"{what}_p99_ms_{variant}"] = float(np.percentile(values, 99))
-            out[f"{what}_median_ms_{variant}"] = statistics.median(values)
+    for variant in ("before", "after"):
+        rows = [r for r in added if any(v == variant and r[0] < e and r[1] > s0 for s0, e, v in windows)]
+        hit = [r[2] for r in rows]
+        out[f"pause_frames_{variant}"] = len(hit)
+        for k, what in ((3, "wait"), (4, "cow")):
+            out[f"pause_{what}_p99_ms_{variant}"] = float(np.percentile([r[k] for r in rows], 99)) if rows else float("nan")
+        out[f"pause_p99_ms_{variant}"] = float(np.percentile(hit, 99)) if hit else float("nan")
+        out[f"pause_median_ms_{variant}"] = statistics.median(hit) if hit else float("nan")
+        out[f"lock_p99_ms_{variant}"] = float(np.percentile(holds[variant], 99)) if holds[variant] else float("nan")
+        out[f"lock_median_ms_{variant}"] = statistics.median(holds[variant]) if holds[variant] else float("nan")
     return out
 
 
@@ -233,6 +276,25 @@ def kill9(frames, tmp: Path, trials: int) -> dict:
     return {"kill9_trials": trials, "kill9_frames_lost": lost_total}
 
 
+def ingest_runs(out: dict, frames, tmp: Path, args) -> None:
+    out["disk_fsync_mb_per_s_before"] = disk_fsync_mb_per_s(tmp / "probe")
+    runs: dict[str, list[dict]] = {"off": [], "batch": [], "always": []}
+    for rep in range(args.repeats):              # interleaved: load drifts hit every mode alike
+        for mode in runs:
+            runs[mode].append(ingest(mode, frames, tmp / f"ingest-{mode}-{rep}", args.window))
+    for mode, rs in runs.items():
+        out[f"ingest_fps_fsync_{mode}"] = statistics.median(r["fps"] for r in rs)
+        out[f"ingest_fps_fsync_{mode}_runs"] = [round(r["fps"], 1) for r in rs]
+        out[f"fsyncs_per_s_{mode}"] = statistics.median(r["fsyncs_per_s"] for r in rs)
+        out["disk_bytes_per_frame"] = rs[-1]["disk_bytes_per_frame"]
+    out["disk_fsync_mb_per_s_after"] = disk_fsync_mb_per_s(tmp / "probe")
+    out["batch_vs_off"] = out["ingest_fps_fsync_batch"] / out["ingest_fps_fsync_off"]
+    # each batch run against the off run just before it (the same load, seconds apart), the median
+    out["batch_vs_off_paired"] = statistics.median(b["fps"] / o["fps"] for o, b in zip(runs["off"], runs["batch"]))
+    out["loadavg_1m_during_ingest"] = os.getloadavg()[0]
+    out["batch_mb_per_s"] = out["ingest_fps_fsync_batch"] * out["frame_bytes"] / 1e6
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=400)
@@ -244,6 +306,7 @@ def main() -> None:
                     help="the client's in-flight window (frames sent, not acknowledged yet; the library's default "
                     "is 64): durable modes need frames/s x fsync latency of them in flight to keep the pace of off")
     ap.add_argument("--ingest-only", action="store_true", help="only the ingest and disk figures")
+    ap.add_argument("--snapshot-only", action="store_true", help="only the snapshot pause figures")
     ap.add_argument("--frame-size", type=int, nargs=2, default=(320, 240), metavar=("W", "H"),
                     help="size of the raw ingest frames")
     ap.add_argument("--ingest-frames", choices=("raw", "dataset"), default="raw",
@@ -255,37 +318,31 @@ def main() -> None:
                  "frame_bytes": statistics.mean(f.ByteSize() for f in frames)}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        out["disk_fsync_mb_per_s_before"] = disk_fsync_mb_per_s(tmp / "probe")
-        runs: dict[str, list[dict]] = {"off": [], "batch": [], "always": []}
-        for rep in range(args.repeats):              # interleaved: load drifts hit every mode alike
-            for mode in runs:
-                runs[mode].append(ingest(mode, frames, tmp / f"ingest-{mode}-{rep}", args.window))
-        for mode, rs in runs.items():
-            out[f"ingest_fps_fsync_{mode}"] = statistics.median(r["fps"] for r in rs)
-            out[f"ingest_fps_fsync_{mode}_runs"] = [round(r["fps"], 1) for r in rs]
-            out[f"fsyncs_per_s_{mode}"] = statistics.median(r["fsyncs_per_s"] for r in rs)
-            out["disk_bytes_per_frame"] = rs[-1]["disk_bytes_per_frame"]
-        out["disk_fsync_mb_per_s_after"] = disk_fsync_mb_per_s(tmp / "probe")
-        out["batch_vs_off"] = out["ingest_fps_fsync_batch"] / out["ingest_fps_fsync_off"]
-        # each batch run against the off run just before it (the same load, seconds apart), the median
-        out["batch_vs_off_paired"] = statistics.median(b["fps"] / o["fps"] for o, b in zip(runs["off"], runs["batch"]))
-        out["loadavg_1m_during_ingest"] = os.getloadavg()[0]
-        out["batch_mb_per_s"] = out["ingest_fps_fsync_batch"] * out["frame_bytes"] / 1e6
+        if not args.snapshot_only:
+            ingest_runs(out, frames, tmp, args)
         if not args.ingest_only:
-            out["recovery_s_per_1k_frames"] = recovery(frames, tmp / "recovery")
+            if not args.snapshot_only:
+                out["recovery_s_per_1k_frames"] = recovery(frames, tmp / "recovery")
             snap = snapshot_pause(tmp / "snapshot", args.snapshots, args.gaussians)
-            # the pause of a frame that changes the map (it waits for the whole copy, in or out of the lock)
-            out["snapshot_pause_p99_ms"] = snap["writes_p99_ms_after"]
-            out["snapshot_pause_median_ms"] = snap["writes_median_ms_after"]
-            out["snapshot_pause_p99_ms_before"] = snap["writes_p99_ms_before"]
-            # the session lock's hold: the pause of queries and of frames the keyframe test skips
+            # what a snapshot adds to a frame that changes the map (lock wait + its copy-on-write saves)
+            out["snapshot_pause_p99_ms"] = snap["pause_p99_ms_after"]
+            out["snapshot_pause_median_ms"] = snap["pause_median_ms_after"]
+            out["snapshot_pause_frames"] = snap["pause_frames_after"]
+            out["snapshot_pause_lock_wait_p99_ms"] = snap["pause_wait_p99_ms_after"]
+            out["snapshot_pause_cow_p99_ms"] = snap["pause_cow_p99_ms_after"]
+            out["snapshot_pause_p99_ms_before"] = snap["pause_p99_ms_before"]
+            out["snapshot_pause_median_ms_before"] = snap["pause_median_ms_before"]
+            out["snapshot_pause_frames_before"] = snap["pause_frames_before"]
+            # the session lock's hold: what queries wait for
             out["snapshot_lock_p99_ms"] = snap["lock_p99_ms_after"]
             out["snapshot_lock_median_ms"] = snap["lock_median_ms_after"]
             out["snapshot_lock_p99_ms_before"] = snap["lock_p99_ms_before"]
             out["snapshot_lock_median_ms_before"] = snap["lock_median_ms_before"]
             out["snapshot_gaussians"], out["snapshot_bytes"] = snap["gaussians"], snap["snapshot_bytes"]
             out["recovery_s_per_gb_snapshot"] = snap["recovery_s_per_gb_snapshot"]
-            out.update(kill9(frames, tmp / "kill9", args.trials))
+            out["loadavg_1m_after_snapshots"] = os.getloadavg()[0]
+            if not args.snapshot_only:
+                out.update(kill9(frames, tmp / "kill9", args.trials))
     width = max(len(k) for k in out)
     for k, v in out.items():
         if k != "machine":

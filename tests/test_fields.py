@@ -109,21 +109,25 @@ def test_dense_field_starts_once_the_codebook_knows_its_dimension():
     torch.testing.assert_close(twin.gaussians().features, f)
 
 
-def test_state_dict_without_copies_gives_views_of_the_live_map(monkeypatch):
-    """``state_dict(copy=False)`` (what a server snapshot copies outside its lock): the same values as the
-    copying state, the per-Gaussian tensors sharing the live map's memory (so a later change shows in them:
-    the caller must copy first); a field whose state_dict has no ``copy`` flag still hands out copies."""
+def test_state_dict_without_copies_defers_the_per_gaussian_copies(monkeypatch):
+    """``state_dict(copy=False)`` (what a server snapshot copies outside its lock): the per-Gaussian tensors
+    are deferred copies that give the map as it was at the call, though frames fused into those rows in
+    place since; a field whose state_dict has no ``copy`` flag still hands out copies."""
+    from embodiedsplat.gaussians import DeferredRows, copy_deferred
+
     monkeypatch.setitem(fields.FIELDS_BY_MODE, "dense", (SparseField, DenseField, ObservationCount))
     m = OnlineMapper(MapConfig(semantic_mode="dense", warmup_frames=10))
     m.add_frame(plane(2.0, True, 0))
     m.add_frame(plane(2.02, True, 1))
-    copied, views = m.state_dict(), m.state_dict(copy=False)
-    for key, store in (("means", m.store), ("sem_idx", m.fields[0].caches), ("sem_w", m.fields[0].caches)):
-        assert torch.equal(copied["store"][key], views["store"][key])
-        assert views["store"][key].data_ptr() == store.data[key].data_ptr() != copied["store"][key].data_ptr()
-    assert views["dense"]["features"].data_ptr() == m.fields[1].features.data_ptr()
-    assert views["observations"]["count"].data_ptr() != m.fields[2].count.data_ptr()   # no flag: a copy
-    assert torch.equal(views["observations"]["count"], copied["observations"]["count"])
+    copied, deferred = m.state_dict(), m.state_dict(copy=False)
+    for key in ("means", "confidence", "sem_idx", "sem_w"):
+        assert isinstance(deferred["store"][key], DeferredRows)
+    assert isinstance(deferred["dense"]["features"], DeferredRows)
+    assert isinstance(deferred["observations"]["count"], torch.Tensor)   # no flag: a copy, now
     m.add_frame(plane(2.04, True, 2))                    # the same surface: fused in place
-    assert not torch.equal(copied["store"]["means"], m.store["means"])
-    assert torch.equal(views["store"]["means"], m.store["means"][: len(copied["store"]["means"])])
+    assert not torch.equal(copied["store"]["means"], m.store["means"][: len(copied["store"]["means"])])
+    later = copy_deferred(deferred)
+    for key in ("means", "confidence", "sem_idx", "sem_w"):
+        assert torch.equal(later["store"][key], copied["store"][key]), key
+    assert torch.equal(later["dense"]["features"], copied["dense"]["features"])
+    assert torch.equal(later["observations"]["count"], copied["observations"]["count"])

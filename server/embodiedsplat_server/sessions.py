@@ -15,7 +15,6 @@ from __future__ import annotations
 import asyncio
 import collections
 import concurrent.futures as cf
-import contextlib
 import enum
 import functools
 import hashlib
@@ -36,6 +35,7 @@ from pathlib import Path
 import torch
 from embodiedsplat.errors import EmbeddingSpaceError, FrameError
 from embodiedsplat.frame import Frame
+from embodiedsplat.gaussians import DeferredRows, release_deferred
 from embodiedsplat.io.snapshot import save_snapshot
 
 from . import faults
@@ -214,12 +214,10 @@ class Session:
         self._idle = threading.Event()
         self._idle.set()
         self._snapshot_lock = threading.Lock()          # one snapshot of this session at a time
-        # a snapshot copies the map's big tensors outside the lock (views from state_dict(copy=False));
-        # meanwhile the map must not change: cleared under the lock, set once the copy is done
-        self._views_ok = _takes_copy_flag(mapper)
-        self._copy_done = threading.Event()
-        self._copy_done.set()
-        self.snapshot_timing: dict = {}                  # the last snapshot's pauses (ms): lock, map writes
+        # a snapshot copies the map's big tensors outside the lock while frames go on changing the map:
+        # state_dict(copy=False) (the engine's) defers their copy, copy-on-write; other mappers copy all
+        self._deferred_ok = _takes_copy_flag(mapper)
+        self.snapshot_timing: dict = {}                  # the last snapshot's times (ms): lock hold, copy done
         self.snapshot_seq = last_seq                    # applied_seq of the last durable snapshot
         self.snapshot_keyframes = 0                     # counters.keyframes at that snapshot
         self.snapshot_time = time.monotonic()
@@ -332,7 +330,7 @@ class Session:
                 else:
                     frame = item.frame()
                 t_dec = time.perf_counter()
-                with self._map_write(not skip):
+                with self.lock:
                     self._applying = True
                     if self.log is not None and item.record is not None:
                         note = dict(self._unlogged) if self._unlogged["rejected"] else None
@@ -429,22 +427,6 @@ class Session:
                 self.log.when_durable(finish)
             else:
                 finish(None)
-
-    @contextlib.contextmanager
-    def _map_write(self, changes_map: bool):
-        """The session lock for the worker's next frame; when the frame may change the map's tensors
-        (``changes_map``: not a skip by pose), also only once a snapshot's copy of them is done."""
-        while True:
-            if changes_map:
-                self._copy_done.wait()
-            self.lock.acquire()
-            if not changes_map or self._copy_done.is_set():   # a copy starts only under the lock
-                break
-            self.lock.release()
-        try:
-            yield
-        finally:
-            self.lock.release()
 
     def _count_unlogged(self, seq: int, retry: bool) -> None:
         """A frame refused without its record in the log (caller holds the lock). Refused for good (bad
@@ -609,32 +591,34 @@ class Session:
     def snapshot(self) -> Path:
         """Write a snapshot of the map as it is now and return its path once it is durable.
 
-        The map's small state is copied under the session lock; its big tensors (views from
-        ``mapper.state_dict(copy=False)``, the engine's) are copied just after, outside the lock, while
-        queries and frames that the keyframe test skips go on; a frame that changes the map waits for that
-        copy (:meth:`_map_write`). Then it is serialised; it holds
-        exactly the frames up to ``applied_seq``, and the counters of those frames. The log is rotated at
-        the copy, so the snapshot covers whole segments. Never waits for the queue.
+        The map's small state is copied under the session lock; its big tensors
+        (``mapper.state_dict(copy=False)``, the engine's: deferred copies, copy-on-write) are copied just
+        after, outside the lock, while queries and frames go on, those that change the map too (each saves
+        the old values of the rows it overwrites first). Then it is serialised; it holds exactly the frames
+        up to ``applied_seq``, and the counters of those frames. The log is rotated at the copy, so the
+        snapshot covers whole segments. Never waits for the queue.
         """
         if self.directory is None:
             raise ServiceError("FAILED_PRECONDITION", 409, f"session {self.id!r} has no data directory")
         with self._snapshot_lock:
             t0 = time.perf_counter()
             with self.lock:
-                state = self.mapper.state_dict(copy=False) if self._views_ok else self.mapper.state_dict()
-                seq = self.applied_seq
-                counters = self._counters_of_handled_frames(seq)
-                keyframes = self.counters.keyframes
-                segment = self.log.rotate() if self.log is not None else 0
-                if self._views_ok:
-                    self._copy_done.clear()      # last: nothing below can fail before the copy's finally
+                state = self.mapper.state_dict(copy=False) if self._deferred_ok else self.mapper.state_dict()
+                try:
+                    seq = self.applied_seq
+                    counters = self._counters_of_handled_frames(seq)
+                    keyframes = self.counters.keyframes
+                    segment = self.log.rotate() if self.log is not None else 0
+                except BaseException:
+                    release_deferred(state)   # else the map goes on saving rows for a copy nobody makes
+                    raise
             t1 = time.perf_counter()
             try:
-                if self._views_ok:
-                    state = _copy_tensors(state)
-            finally:
-                self._copy_done.set()
-            self.snapshot_timing = {"lock_ms": (t1 - t0) * 1e3, "map_writes_ms": (time.perf_counter() - t0) * 1e3}
+                state = _copy_tensors(state)
+            except BaseException:
+                release_deferred(state)
+                raise
+            self.snapshot_timing = {"lock_ms": (t1 - t0) * 1e3, "copy_ms": (time.perf_counter() - t0) * 1e3}
             meta = {"session_id": self.id, "name": self.name, "owner": self.owner, "created": self.created,
                     "applied_seq": seq, "log_segment": segment, "counters": counters, "saved": time.time()}
             try:
@@ -695,7 +679,9 @@ def _takes_copy_flag(mapper) -> bool:
 
 
 def _copy_tensors(state):
-    """``state`` with every tensor copied to its own CPU storage."""
+    """``state`` with every tensor copied to its own CPU storage, and every deferred copy made."""
+    if isinstance(state, DeferredRows):
+        return state.copy()
     if isinstance(state, torch.Tensor):
         return state.detach().to("cpu", copy=True)
     if isinstance(state, dict):

@@ -148,6 +148,8 @@ class SparseField:
             return
         if self.quantized:
             self._widen_ids()
+        self.caches.will_write(gi)   # the rows are updated in place below
+        if self.quantized:
             fits = wl.dtype == wg.dtype == torch.float32
             if resolve_backend(self.backend, self.device, fits) == "numba":
                 _quantized_numba.update_quantized_numba(self.sem_idx, self.sem_w, self.sem_scale, gi.contiguous(),
@@ -247,6 +249,7 @@ class DenseField:
             return
         has = entry >= 0
         g = gi[has]
+        self.store.will_write(g)
         feats = self.store["features"]
         feats[g] = weighted_mean(self._entry_features(entry[has]), feats[g], wl[has], wg[has])
 

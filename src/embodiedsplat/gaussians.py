@@ -7,6 +7,7 @@ numba kernel (``_gaussians_numba``) computes the same on CPU.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import torch
@@ -14,7 +15,7 @@ import torch
 from . import _gaussians_numba
 from .backends import resolve_backend
 from .config import MapConfig
-from .errors import FrameError
+from .errors import FrameError, StateError
 from .frame import Frame
 from .geometry import quaternion_from_matrix, quaternion_multiply, quaternion_z_to
 
@@ -34,6 +35,7 @@ class GaussianStore:
             name: torch.zeros((capacity, *shape), dtype=dtype, device=self.device)
             for name, (shape, dtype) in self.fields.items()
         }
+        self._snapshots: list[_StoreSnapshot] = []   # open deferred copies (state_dict(copy=False))
 
     def __len__(self) -> int:
         return self.size
@@ -73,11 +75,24 @@ class GaussianStore:
         names = self.fields if names is None else names
         return sum(self[n].element_size() * self[n].numel() for n in names)
 
-    def state_dict(self, copy: bool = True) -> dict[str, torch.Tensor]:
-        """The live rows of each field: CPU copies, or (``copy=False``) views of the store itself, valid
-        until it next changes (the caller copies them before that)."""
+    def will_write(self, rows: torch.Tensor | None, names=None) -> None:
+        """Say that live rows are about to be written in place: ``rows`` [k] int64 (None: all rows) of the
+        fields ``names`` (None: all). Every in-place write of live rows must be preceded by this call (appends
+        and buffer replacements need none); it costs nothing unless a deferred copy is open, which then
+        saves the rows' current values first (copy-on-write, see :meth:`state_dict`)."""
+        if not self._snapshots:
+            return
+        self._snapshots = [s for s in self._snapshots if s.save(self.data, rows, names)]
+
+    def state_dict(self, copy: bool = True) -> dict:
+        """The live rows of each field: CPU copies; or (``copy=False``) :class:`DeferredRows`, each of which
+        copies its field's rows later (:meth:`DeferredRows.copy`, from any thread, while the store's writer
+        goes on) exactly as they are now: until then the writer's :meth:`will_write` keeps the original of
+        each row it overwrites (copy-on-write). Call it where the store's writer cannot run at the same time."""
         if not copy:
-            return {name: self[name].detach() for name in self.fields}
+            snap = _StoreSnapshot(self)
+            self._snapshots.append(snap)
+            return {name: DeferredRows(snap, name) for name in self.fields}
         return {name: self[name].detach().cpu().clone() for name in self.fields}
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
@@ -92,6 +107,116 @@ class GaussianStore:
                 raise ValueError(f"{name}: got {tuple(t.shape)} {t.dtype}, expected [N, *{shape}] {dtype}")
             self.data[name] = t.to(self.device).clone()
         self.size = n
+
+
+class _StoreSnapshot:
+    """Rows ``[0, size)`` of a :class:`GaussianStore` as they were when :meth:`GaussianStore.state_dict`
+    (``copy=False``) was called. It holds views of the store's buffers at that moment; the store's writer
+    saves, before it overwrites a row of a field still to be copied, the row's value (once per row: the
+    first value is the one of the snapshot). A buffer the store has replaced since (growth, a wider id
+    type, a load) is no longer written, so its view needs nothing saved. Shared by the writer and the
+    copying thread: ``_lock`` orders a save against the end of a field's copy."""
+
+    def __init__(self, store: GaussianStore):
+        self.size = store.size
+        self.views = {name: store.data[name][: self.size] for name in store.fields}
+        self.saved: dict[str, list[tuple[torch.Tensor, torch.Tensor]]] = {name: [] for name in store.fields}
+        self.covered: dict[str, torch.Tensor] = {}     # name -> [size] bool: rows saved already
+        self.pending = set(store.fields)               # fields not copied (nor given up) yet
+        self._lock = threading.Lock()
+
+    def save(self, data: dict[str, torch.Tensor], rows: torch.Tensor | None, names) -> bool:
+        """The writer's side: save the current values of ``rows`` of ``names`` (None: all) before they are
+        overwritten. Returns whether the snapshot still waits for a copy."""
+        with self._lock:
+            for name in self.pending if names is None else self.pending.intersection(names):
+                buf, view = data[name], self.views[name]
+                if buf.untyped_storage().data_ptr() != view.untyped_storage().data_ptr() or self.size == 0:
+                    continue   # a replaced buffer: the view's rows are never written again
+                covered = self.covered.get(name)
+                if covered is None:
+                    covered = self.covered[name] = torch.zeros(self.size, dtype=torch.bool, device=buf.device)
+                r = torch.arange(self.size, device=buf.device) if rows is None else rows[rows < self.size]
+                r = r[~covered[r]].unique()   # a row given twice is saved once (its first value)
+                if r.numel():
+                    covered[r] = True
+                    self.saved[name].append((r, buf.index_select(0, r)))
+            return bool(self.pending)
+
+    def copy(self, name: str) -> torch.Tensor:
+        """[size, *shape] CPU copy of ``name`` as it was at the snapshot (any thread; once per field)."""
+        with self._lock:
+            if name not in self.pending:
+                raise StateError(f"the deferred rows of {name!r} were copied or released already")
+        out = self.views[name].detach().to("cpu", copy=True)   # rows the writer overwrites meanwhile were saved
+        with self._lock:
+            self.pending.discard(name)                          # from here on the writer saves nothing of it
+            saved, self.saved[name] = self.saved[name], []
+            self.covered.pop(name, None)
+            self.views.pop(name)
+        for rows, values in saved:
+            out[rows.cpu()] = values.cpu().to(out.dtype)
+        return out
+
+    def release(self, name: str) -> None:
+        with self._lock:
+            self.pending.discard(name)
+            self.saved[name] = []
+            self.covered.pop(name, None)
+            self.views.pop(name, None)
+
+
+class DeferredRows:
+    """A field of a :class:`GaussianStore` in a ``state_dict(copy=False)``: its rows as they were at that
+    call, copied later. :meth:`copy` gives them (once); :meth:`release` gives them up (the store's writer
+    then stops saving rows for it). See :func:`copy_deferred`."""
+
+    def __init__(self, snapshot: _StoreSnapshot, name: str):
+        self._snapshot, self.name = snapshot, name
+        view = snapshot.views[name]
+        self.shape, self.dtype = tuple(view.shape), view.dtype
+
+    def copy(self) -> torch.Tensor:
+        """``[N, *shape]`` CPU tensor: the rows as they were at the ``state_dict(copy=False)`` call."""
+        return self._snapshot.copy(self.name)
+
+    def release(self) -> None:
+        self._snapshot.release(self.name)
+
+    def __repr__(self) -> str:
+        return f"DeferredRows({self.name!r}, shape={self.shape}, dtype={self.dtype})"
+
+
+def copy_deferred(state):
+    """``state`` (nested dicts / lists / tuples) with every :class:`DeferredRows` replaced by its copy;
+    if a copy fails, the rest are released (no open copy is left behind) and the error is raised."""
+    try:
+        return _resolve(state)
+    except BaseException:
+        release_deferred(state)
+        raise
+
+
+def release_deferred(state) -> None:
+    """Give up every :class:`DeferredRows` still in ``state`` (those copied already are left alone)."""
+    if isinstance(state, DeferredRows):
+        state._snapshot.release(state.name)
+    elif isinstance(state, dict):
+        for v in state.values():
+            release_deferred(v)
+    elif isinstance(state, (list, tuple)):
+        for v in state:
+            release_deferred(v)
+
+
+def _resolve(state):
+    if isinstance(state, DeferredRows):
+        return state.copy()
+    if isinstance(state, dict):
+        return {k: _resolve(v) for k, v in state.items()}
+    if isinstance(state, (list, tuple)):
+        return type(state)(_resolve(v) for v in state)
+    return state
 
 
 @dataclass

@@ -303,6 +303,7 @@ class OnlineMapper:
             pair_entry = entry.index_select(0, li)
             for f in self.fields:
                 f.fuse_pairs(gi, pair_entry, wl, wg)
+            self.store.will_write(gi)   # a deferred copy (state_dict(copy=False)) keeps the rows' old values
             fuse_pairs(self.store, local, li, gi, self.backend)
         t = lap("fusion", t)
         appended = self._append(local, li, entry)
@@ -600,6 +601,7 @@ class OnlineMapper:
         if len(self.store) == 0 or not self.views:
             return 0
         self.revision += 1
+        self.store.will_write(None, ("opacities",))   # every row's opacity may change in place
         return floaters.remove_floaters(self.store["means"], self.store["opacities"], self.views, self.config)
 
     # ------------------------------------------------------------------ stats & state
@@ -638,9 +640,14 @@ class OnlineMapper:
     def state_dict(self, copy: bool = True) -> dict:
         """Everything needed to restore the map exactly (CPU tensors + plain Python values). Every tensor
         is a copy: the result stays valid while the map goes on changing (nothing else needs cloning).
-        ``copy=False``: the per-Gaussian tensors (``store`` and the feature fields: nearly all the bytes) are
-        views of the live map instead (on its device), valid until the map next changes; the caller copies
-        them before letting it change (the server does, outside its session lock); the rest is copied.
+
+        ``copy=False`` (a snapshot that does not stop ingest): the per-Gaussian tensors (``store`` and the
+        feature fields: nearly all the bytes) are :class:`~embodiedsplat.gaussians.DeferredRows` instead,
+        copied later by :func:`~embodiedsplat.gaussians.copy_deferred` (from another thread too, while
+        :meth:`add_frame` goes on) exactly as they are at this call: until then every in-place update of a
+        row saves its old value first (copy-on-write; appended rows need nothing). The rest is copied now
+        (small). Call it where :meth:`add_frame` cannot run at the same time; copy or release
+        (:func:`~embodiedsplat.gaussians.release_deferred`) the result, else the map keeps saving rows.
 
         Layout (STATE_VERSION 1): ``store`` holds the geometry and the sparse caches (``sem_idx``,
         ``sem_w``), each other field its own key (``dense``: the dense features or None).

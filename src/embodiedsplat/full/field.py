@@ -97,6 +97,7 @@ class Feature3DField:
         if self._local is None or self._li.numel() != gi.numel():
             raise RuntimeError("Feature3DField.fuse_pairs without a matching prepare() of the keyframe")
         with torch.no_grad():
+            self.store.will_write(gi)
             g = self.store["g3d"]
             g[gi] = self.model.fuse(self._local.index_select(0, self._li), g.index_select(0, gi)).to(g.dtype)
 
