@@ -35,6 +35,7 @@ POINTS = {
     "snapshot-durable": "a snapshot renamed and durable, the old snapshots and log segments not pruned yet",
     "prune": "one file (old snapshot or log segment) of a pruning deleted, the others not yet",
     "replay": "recovery at start: one more logged frame replayed",
+    "recovery-fsync": "recovery at start: the fsync of a log segment before it is read",
 }
 
 

@@ -569,16 +569,52 @@ class Replay:
     ok: bool = True                  # False: the log does not reach back to after_seq (gap)
 
 
+class UnprovenLog(OSError):
+    """Recovery could not make a segment durable (its fsync failed): its records may exist only in the page
+    cache, so they are not replayed, and nothing of the log is changed (a later start tries again)."""
+
+
+def settle_segment(path: Path) -> None:
+    """Make what the page cache holds of a segment durable, then drop its cached pages, so that the next
+    read comes from the disk. After a failed fsync the kernel may have marked pages clean that the disk
+    never got (PostgreSQL's "fsyncgate"); a process that restarts would read them from the cache and replay
+    records never proven on disk. Read back from the disk instead, such records fail their checksum and are
+    cut like a torn tail. Raises :class:`UnprovenLog` when the fsync fails (the disk still fails)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        try:
+            faults.hit("recovery-fsync")
+            os.fsync(fd)
+        except OSError as exc:
+            raise UnprovenLog(exc.errno, f"segment {path.name}: fsync failed at recovery ({exc.strerror or exc}): "
+                              "its records cannot be proven on disk; the log is left as it is until the disk "
+                              "works") from exc
+        if hasattr(os, "posix_fadvise"):   # Linux and most POSIX systems; elsewhere the cache is read
+            try:
+                os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+            except OSError:
+                pass
+    finally:
+        os.close(fd)
+
+
 def read_log(directory: Path, after_seq: int, max_record_bytes: int, repair: bool = True) -> Replay:
     """Every valid record after ``after_seq``, in order, checking the segment chain.
 
     Stops at the first damage (torn / corrupt record, bad header, missing segment): with ``repair``
     the damaged segment is cut back to its last valid record and the segments after it are deleted,
     so new records continue a clean log. What was cut is listed in ``Replay.dropped``.
+
+    With ``repair`` (a server's recovery) every segment is first made durable and read back from the disk
+    (:func:`settle_segment`): a record counts only once it is proven on disk. If a segment cannot be
+    fsynced, :class:`UnprovenLog` is raised before any file is changed.
     """
     out = Replay(last_seq=after_seq)
     prev_last: int | None = None          # last seq of the previous segment read
     segs = list_segments(directory)
+    if repair:
+        for _, path in segs:
+            settle_segment(path)
     for k, (index, path) in enumerate(segs):
         scan = scan_segment(path, max_record_bytes)
         broken = ""

@@ -40,7 +40,7 @@ from embodiedsplat.io.snapshot import save_snapshot
 
 from . import faults
 from .errors import FrameTooLarge, ServiceError
-from .framelog import FrameLog, LogWriteError
+from .framelog import FrameLog, LogWriteError, UnprovenLog
 from .mappers import Mapper, MapperFactory, SkipsByPose
 from .query_view import IDLE_S, MapView, make_view, viewable
 from .quotas import KeyRateLimiter, QuotaExceeded
@@ -892,7 +892,10 @@ class SessionManager:
             if len(self.sessions) >= self.settings.max_sessions:
                 raise ServiceError("RESOURCE_EXHAUSTED", 429, f"too many sessions loaded "
                                    f"({self.settings.max_sessions}); session {split_key(key)[1]!r} is unloaded, retry later")
-            session = self._recover(self.session_dir(*reversed(split_key(key))))
+            try:
+                session = self._recover(self.session_dir(*reversed(split_key(key))))
+            except UnprovenLog as exc:   # the disk fails: its files stay as they are, a later request retries
+                raise ServiceError("UNAVAILABLE", 503, f"session {split_key(key)[1]!r} cannot be reloaded: {exc}") from None
             with self.lock:
                 self.sessions[key] = session
                 self.evicted.discard(key)

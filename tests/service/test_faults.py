@@ -349,6 +349,48 @@ def test_failed_fsync_is_not_durable_and_the_log_is_rewritten_when_the_disk_is_b
         server.stop()
 
 
+def test_a_log_that_stays_broken_is_not_trusted_at_a_restart_until_it_is_proven_on_disk(tmp_path, scene, reference):
+    """The fsync fails (EIO) and so does the rewrite of the log; the server is killed and restarted while
+    the disk still fails. The page cache may hold records the disk never got, so recovery fsyncs each
+    segment before it trusts it: that fails, and the session is not restored (nothing of it served, its
+    files left as they are; a request for it answers 404 / a reload UNAVAILABLE). Once the disk works, the
+    next start restores it with every acknowledged frame and the client resumes: the map equals an
+    uninterrupted run's."""
+    import grpc
+    from embodiedsplat_client import Client, iter_dataset
+
+    eio = tmp_path / "io-error"
+    data = tmp_path / "data"
+    server = Server(data, "--snapshot-every-s", "0", "--snapshot-every-keyframes", "0", "--fsync", "batch")
+    fault = f"fsync:EIO@{eio},recovery-fsync:EIO@{eio}"
+    server.start(fault=fault)
+    frames = list(iter_dataset(scene))
+    log_dir = data / "sessions" / SID / "log"
+    try:
+        server.create_session()
+        with Client(f"127.0.0.1:{server.grpc_port}", server.url) as c:
+            s = c.session(SID)
+            assert not s.stream(frames[:10]).rejected
+            eio.touch()
+            with pytest.raises(grpc.RpcError) as failed:        # its fsync failed, the rewrite's too
+                s.add_frame(frames[10])
+            assert failed.value.code() == grpc.StatusCode.UNAVAILABLE and "not durable" in failed.value.details()
+            assert server.info()["last_seq"] == 9
+        server.kill9()
+        files = {p.name: p.read_bytes() for p in log_dir.iterdir()}
+        server.start(fault=fault)                                # the disk still fails
+        assert httpx.get(f"{server.url}/v1/sessions/{SID}", timeout=30).status_code == 404
+        assert {p.name: p.read_bytes() for p in log_dir.iterdir()} == files     # nothing cut, nothing deleted
+        server.kill9()
+        eio.unlink()                                             # the disk works again
+        server.start()
+        info = server.info()
+        assert info["recovery"]["last_seq"] >= 9 and info["recovery"]["dropped"] == []
+        _finish(server, server.client(scene), reference, 9)
+    finally:
+        server.stop()
+
+
 def _damaged_run(tmp_path, scene, damage, *flags):
     server = Server(tmp_path, *flags).start()
     server.create_session()

@@ -263,3 +263,56 @@ def test_a_failed_fsync_whose_rewrite_fails_stops_the_log_until_repaired(tmp_pat
     fl.close()
     replay = read_log(tmp_path, -1, MAX, repair=False)
     assert replay.dropped == [] and replay.records == [(0, b"frame 0"), (1, b"frame 1"), (2, b"frame 2")]
+
+
+def test_recovery_reads_each_segment_back_from_the_disk_after_making_it_durable(tmp_path, monkeypatch):
+    """After a failed fsync the page cache may hold records the disk never got. Recovery fsyncs every segment
+    and drops its cached pages before it reads it: what it replays is what the disk holds. Here the "disk"
+    lost the last record (it becomes visible once the cache is dropped): it is cut and reported; a read
+    of the cache alone (no repair) would have replayed it."""
+    import embodiedsplat_server.framelog as framelog
+
+    payloads = _payloads(6)
+    _write(tmp_path, payloads, "batch")
+    (_, seg), = list_segments(tmp_path)
+    size = seg.stat().st_size
+    last = REC_HEADER_BYTES + len(payloads[-1])
+    assert len(read_log(tmp_path, -1, MAX, repair=False).records) == 6   # the cache's view
+    synced, evicted = [], []
+    real_fsync = os.fsync
+
+    def fsync(fd):
+        synced.append(os.readlink(f"/proc/self/fd/{fd}") if os.path.exists("/proc/self/fd") else fd)
+        real_fsync(fd)
+
+    def fadvise(fd, offset, length, advice):
+        assert advice == os.POSIX_FADV_DONTNEED and (offset, length) == (0, 0)
+        evicted.append(fd)
+        with open(seg, "r+b") as f:                    # the disk's copy of the last record: zeros
+            f.seek(size - last)
+            f.write(bytes(last))
+
+    monkeypatch.setattr(framelog.os, "fsync", fsync)
+    monkeypatch.setattr(framelog.os, "posix_fadvise", fadvise, raising=False)
+    replay = read_log(tmp_path, -1, MAX, repair=True)
+    assert len(synced) >= 1 and len(evicted) == 1
+    assert [s for s, _ in replay.records] == list(range(5))
+    assert len(replay.dropped) == 1 and "checksum mismatch" in replay.dropped[0]
+    assert seg.stat().st_size == size - last               # cut back to the last record proven on disk
+
+
+def test_a_segment_that_cannot_be_fsynced_at_recovery_is_not_replayed_nor_changed(tmp_path, monkeypatch):
+    import embodiedsplat_server.framelog as framelog
+
+    _write(tmp_path, _payloads(4), "batch")
+    (_, seg), = list_segments(tmp_path)
+    before = seg.read_bytes() + b"torn"                 # a torn tail that a repair would cut
+    seg.write_bytes(before)
+
+    def fsync(fd):
+        raise OSError(5, "Input/output error")
+
+    monkeypatch.setattr(framelog.os, "fsync", fsync)
+    with pytest.raises(framelog.UnprovenLog, match="fsync failed at recovery.*cannot be proven on disk"):
+        read_log(tmp_path, -1, MAX, repair=True)
+    assert seg.read_bytes() == before                   # nothing cut, nothing deleted: a later start retries
