@@ -12,6 +12,10 @@
 - ``disk_fsync_mb_per_s_{before,after}``: what the disk writes durably, probed around the ingest runs;
   ``batch_mb_per_s``: what ``batch`` wrote. When the second nears the first, durable ingest is
   disk-bound (no fsync policy can beat the disk; ``off`` never waits for it).
+- ``log_batch_vs_off_paired``: the frame log alone (no server, no client): a writer paced at ``--log-rate``
+  frames/s with ``--window`` records not durable yet, ``batch`` against ``off`` (paired runs, the median):
+  whether group commit keeps the pace of a worker that fast on this disk. ``log_ack_ms_median_batch``:
+  write to durable.
 - ``recovery_s_per_1k_frames``: start-up of a server whose session has ``--frames`` logged frames and no
   snapshot (log scan + CRC + decode + no-op apply), per 1,000 frames. ``recovery_s_per_gb_snapshot``:
   loading a snapshot of an engine map, per GB.
@@ -114,6 +118,47 @@ def ingest(mode: str, frames, tmp: Path, window: int = 64) -> dict:
         disk = sum(p.stat().st_size for p in (tmp / "sessions" / "bench" / "log").iterdir())
     assert len(acks) == len(rest) and all(a.durable == (mode != "off") for a in acks)
     return {"fps": len(rest) / dt, "fsyncs_per_s": fsyncs / dt, "disk_bytes_per_frame": disk / len(frames)}
+
+
+def log_paced(mode: str, tmp: Path, rate: float, window: int, n: int, size: int) -> dict:
+    """The frame log alone, no server: a writer paced at ``rate`` records/s of ``size`` bytes (a worker that
+    fast), at most ``window`` records not durable yet (a client's window). What group commit costs a worker
+    of that pace: ``off`` keeps the pace unless the writes block."""
+    from embodiedsplat_server.framelog import FrameLog
+
+    payload = os.urandom(size)
+    fl = FrameLog(tmp, fsync=mode)
+    slots = threading.Semaphore(window)
+    lat: list[float] = []
+    t0 = time.perf_counter()
+    for i in range(n):
+        slots.acquire()
+        wait = t0 + i / rate - time.perf_counter()
+        if wait > 0:
+            time.sleep(wait)
+        fl.append(i, payload)
+        ts = time.perf_counter()
+        fl.when_durable(lambda _err, ts=ts: (lat.append(time.perf_counter() - ts), slots.release()))
+    for _ in range(window):
+        slots.acquire()
+    dt = time.perf_counter() - t0
+    fsyncs = fl.fsyncs
+    fl.close()
+    return {"fps": n / dt, "fsyncs": fsyncs, "ack_ms": statistics.median(lat) * 1e3}
+
+
+def log_runs(out: dict, tmp: Path, args) -> None:
+    size = int(out["frame_bytes"])
+    runs: dict[str, list[dict]] = {"off": [], "batch": []}
+    for rep in range(args.repeats):
+        for mode in runs:
+            runs[mode].append(log_paced(mode, tmp / f"log-{mode}-{rep}", args.log_rate, args.window, 3 * args.frames, size))
+    out["log_rate"] = args.log_rate
+    for mode, rs in runs.items():
+        out[f"log_fps_{mode}_runs"] = [round(r["fps"], 1) for r in rs]
+    out["log_fsyncs_per_run_batch"] = [r["fsyncs"] for r in runs["batch"]]
+    out["log_ack_ms_median_batch"] = statistics.median(r["ack_ms"] for r in runs["batch"])
+    out["log_batch_vs_off_paired"] = statistics.median(b["fps"] / o["fps"] for o, b in zip(runs["off"], runs["batch"]))
 
 
 def recovery(frames, tmp: Path) -> float:
@@ -307,6 +352,8 @@ def main() -> None:
                     "is 64): durable modes need frames/s x fsync latency of them in flight to keep the pace of off")
     ap.add_argument("--ingest-only", action="store_true", help="only the ingest and disk figures")
     ap.add_argument("--snapshot-only", action="store_true", help="only the snapshot pause figures")
+    ap.add_argument("--log-rate", type=float, default=500.0,
+                    help="records/s of the paced writer of the log-alone figures (log_*; 0: skip them)")
     ap.add_argument("--frame-size", type=int, nargs=2, default=(320, 240), metavar=("W", "H"),
                     help="size of the raw ingest frames")
     ap.add_argument("--ingest-frames", choices=("raw", "dataset"), default="raw",
@@ -320,6 +367,8 @@ def main() -> None:
         tmp = Path(tmp)
         if not args.snapshot_only:
             ingest_runs(out, frames, tmp, args)
+            if args.log_rate > 0:
+                log_runs(out, tmp, args)
         if not args.ingest_only:
             if not args.snapshot_only:
                 out["recovery_s_per_1k_frames"] = recovery(frames, tmp / "recovery")
