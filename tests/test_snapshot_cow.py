@@ -105,18 +105,20 @@ def test_the_writer_saves_each_row_once_and_nothing_after_the_copy_or_a_release(
     store.append(x=torch.arange(20, dtype=torch.float32).reshape(10, 2), y=torch.arange(10, dtype=torch.int32))
     deferred = store.state_dict(copy=False)
     snap = deferred["x"]._snapshot
-    rows = torch.tensor([1, 3, 3, 12])                 # a row past the snapshot's 10 needs nothing
+    rows = torch.tensor([1, 3, 12])                    # a row past the snapshot's 10 needs nothing
     store.append(x=torch.zeros((5, 2)), y=torch.zeros(5, dtype=torch.int32))
     store.will_write(rows)
     store["x"][rows] = -1.0
-    store.will_write(torch.tensor([1, 4]), names=("x",))   # row 1 was saved already: its first value stays
+    store["y"][rows] = -1
+    store.will_write(torch.tensor([1, 4]))             # row 1 was saved already: its first value stays
     store["x"][torch.tensor([1, 4])] = -2.0
-    assert sum(r.numel() for r, _ in snap.saved["x"]) == 3 and sum(r.numel() for r, _ in snap.saved["y"]) == 2
+    assert [sum(r.numel() for r, _ in snap.saved[k]) for k in ("x", "y")] == [3, 3]
     store.reserve(store.capacity + 1)                   # a new buffer: the old one is never written again
     store.will_write(torch.tensor([5]))
     store["x"][5] = -3.0
-    assert sum(r.numel() for r, _ in snap.saved["x"]) == 3
+    assert [sum(r.numel() for r, _ in snap.saved[k]) for k in ("x", "y")] == [3, 3]
     assert torch.equal(deferred["x"].copy(), torch.arange(20, dtype=torch.float32).reshape(10, 2))
+    assert snap.saved["x"] == [] and snap.pending == {"y"}
     release_deferred(deferred)                          # y: given up
     store.will_write(None)
     assert store._snapshots == [] and snap.saved["y"] == []

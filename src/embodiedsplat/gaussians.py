@@ -75,14 +75,15 @@ class GaussianStore:
         names = self.fields if names is None else names
         return sum(self[n].element_size() * self[n].numel() for n in names)
 
-    def will_write(self, rows: torch.Tensor | None, names=None) -> None:
-        """Say that live rows are about to be written in place: ``rows`` [k] int64 (None: all rows) of the
-        fields ``names`` (None: all). Every in-place write of live rows must be preceded by this call (appends
-        and buffer replacements need none); it costs nothing unless a deferred copy is open, which then
-        saves the rows' current values first (copy-on-write, see :meth:`state_dict`)."""
+    def will_write(self, rows: torch.Tensor | None) -> None:
+        """Say that live rows are about to be written in place: ``rows`` [k] int64 (None: all rows; a row
+        given twice is saved twice, harmlessly). Every in-place write of live rows must be preceded by this
+        call (appends and buffer replacements need none); it costs nothing unless a deferred copy is open,
+        which then saves the rows' current values first, every field of them (copy-on-write, see
+        :meth:`state_dict`)."""
         if not self._snapshots:
             return
-        self._snapshots = [s for s in self._snapshots if s.save(self.data, rows, names)]
+        self._snapshots = [s for s in self._snapshots if s.save(self.data, rows)]
 
     def state_dict(self, copy: bool = True) -> dict:
         """The live rows of each field: CPU copies; or (``copy=False``) :class:`DeferredRows`, each of which
@@ -121,26 +122,26 @@ class _StoreSnapshot:
         self.size = store.size
         self.views = {name: store.data[name][: self.size] for name in store.fields}
         self.saved: dict[str, list[tuple[torch.Tensor, torch.Tensor]]] = {name: [] for name in store.fields}
-        self.covered: dict[str, torch.Tensor] = {}     # name -> [size] bool: rows saved already
+        self.covered: torch.Tensor | None = None       # [size] bool: rows saved already (every pending field)
         self.pending = set(store.fields)               # fields not copied (nor given up) yet
         self._lock = threading.Lock()
 
-    def save(self, data: dict[str, torch.Tensor], rows: torch.Tensor | None, names) -> bool:
-        """The writer's side: save the current values of ``rows`` of ``names`` (None: all) before they are
-        overwritten. Returns whether the snapshot still waits for a copy."""
+    def save(self, data: dict[str, torch.Tensor], rows: torch.Tensor | None) -> bool:
+        """The writer's side: save the current values of ``rows`` (None: all) of every field still to be
+        copied, before they are overwritten. Returns whether the snapshot still waits for a copy."""
         with self._lock:
-            for name in self.pending if names is None else self.pending.intersection(names):
-                buf, view = data[name], self.views[name]
-                if buf.untyped_storage().data_ptr() != view.untyped_storage().data_ptr() or self.size == 0:
-                    continue   # a replaced buffer: the view's rows are never written again
-                covered = self.covered.get(name)
-                if covered is None:
-                    covered = self.covered[name] = torch.zeros(self.size, dtype=torch.bool, device=buf.device)
-                r = torch.arange(self.size, device=buf.device) if rows is None else rows[rows < self.size]
-                r = r[~covered[r]].unique()   # a row given twice is saved once (its first value)
+            names = [n for n in self.pending   # a replaced buffer: the view's rows are never written again
+                     if data[n].untyped_storage().data_ptr() == self.views[n].untyped_storage().data_ptr()]
+            if names and self.size:
+                device = data[names[0]].device
+                if self.covered is None:
+                    self.covered = torch.zeros(self.size, dtype=torch.bool, device=device)
+                r = torch.arange(self.size, device=device) if rows is None else rows[rows < self.size]
+                r = r[~self.covered[r]]
                 if r.numel():
-                    covered[r] = True
-                    self.saved[name].append((r, buf.index_select(0, r)))
+                    self.covered[r] = True
+                    for name in names:
+                        self.saved[name].append((r, data[name].index_select(0, r)))
             return bool(self.pending)
 
     def copy(self, name: str) -> torch.Tensor:
@@ -152,7 +153,6 @@ class _StoreSnapshot:
         with self._lock:
             self.pending.discard(name)                          # from here on the writer saves nothing of it
             saved, self.saved[name] = self.saved[name], []
-            self.covered.pop(name, None)
             self.views.pop(name)
         for rows, values in saved:
             out[rows.cpu()] = values.cpu().to(out.dtype)
@@ -162,7 +162,6 @@ class _StoreSnapshot:
         with self._lock:
             self.pending.discard(name)
             self.saved[name] = []
-            self.covered.pop(name, None)
             self.views.pop(name, None)
 
 

@@ -601,7 +601,7 @@ class OnlineMapper:
         if len(self.store) == 0 or not self.views:
             return 0
         self.revision += 1
-        self.store.will_write(None, ("opacities",))   # every row's opacity may change in place
+        self.store.will_write(None)   # every row's opacity may change in place (a deferred copy saves all)
         return floaters.remove_floaters(self.store["means"], self.store["opacities"], self.views, self.config)
 
     # ------------------------------------------------------------------ stats & state

@@ -256,10 +256,10 @@ def test_counters_are_exact_after_a_crash_with_frames_refused_before_the_log(tmp
 
 
 def test_snapshots_taken_while_frames_stream_in_hold_exactly_their_frames(tmp_path, frames, monkeypatch):
-    """A snapshot copies the map's big tensors outside the session lock while queries and skipped frames go
-    on; a frame that changes the map waits for that copy. Each snapshot taken mid-stream must equal a
-    fresh map fed exactly the frames up to its applied_seq (a frame fused into the copy, or missing from
-    it, shows as a difference)."""
+    """A snapshot copies the map's big tensors outside the session lock while frames go on changing the map
+    (copy-on-write: a frame saves the old values of the rows it fuses into). The copy is slowed so that
+    frames are fused during it. Each snapshot taken mid-stream must equal a fresh map fed exactly the
+    frames up to its applied_seq (a frame fused into the copy, or missing from it, shows as a difference)."""
     import threading
     import time
 
@@ -271,7 +271,7 @@ def test_snapshots_taken_while_frames_stream_in_hold_exactly_their_frames(tmp_pa
 
     nested = threading.local()
 
-    def slow_copy(state):      # a wide window for a frame to change the map mid-copy (if it did not wait)
+    def slow_copy(state):      # a wide window for frames to change the map mid-copy
         if getattr(nested, "depth", 0) == 0:   # _copy_tensors recurses through this name: sleep once per copy
             time.sleep(0.05)
         nested.depth = getattr(nested, "depth", 0) + 1
