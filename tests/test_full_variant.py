@@ -179,16 +179,22 @@ def test_ensemble_combines_2d_and_3d_probabilities(checkpoint):
     none = ~(m.sparse.sem_w > 0).any(1)
     assert bool(none.any()) and bool((~none).any())
     expect = torch.maximum(p2, p3) ** 0.7 * torch.minimum(p2, p3) ** 0.3
-    torch.testing.assert_close(pe[~none], expect[~none])
-    torch.testing.assert_close(pe[none], p3[none])  # no 2D semantics: the 3D probabilities
+    torch.testing.assert_close(pe, expect)  # the eq. on every Gaussian, not renormalised
+    # no 2D semantics: P2D = 0, so the Gaussian abstains (as in "2d") for tau < 1 and takes P3D at tau = 1
+    assert bool((p2[none] == 0).all()) and bool((pe[none] == 0).all()) and bool((p3[none] > 0).all())
+    assert bool((m.classify(classes, features="ensemble")[0][none] == -1).all())
+    torch.testing.assert_close(m.classify(classes, return_probs=True, features="ensemble", tau=1.0),
+                               torch.maximum(p2, p3))
     torch.testing.assert_close(p3.sum(1), torch.ones(len(m)))
     labels, conf = m.classify(classes, features="ensemble")
-    assert torch.equal(labels, pe.argmax(1))
+    assert torch.equal(labels, torch.where(none, -1, pe.argmax(1)))
     # queries: 3D cosine in [-1, 1]; ensemble between the two cosines
     q2, q3, qe = (m.query(classes, features=k) for k in ("2d", "3d", "ensemble"))
     assert q3.abs().max() <= 1 + 1e-5
     lo, hi = torch.minimum(q2, q3), torch.maximum(q2, q3)
-    assert bool(((qe >= lo - 1e-6) & (qe <= hi + 1e-6))[~none].all())
+    assert bool(((qe >= lo - 1e-6) & (qe <= hi + 1e-6)).all())
+    torch.testing.assert_close(qe, 0.7 * hi + 0.3 * lo)
+    assert bool((q2[none] == 0).all())
 
 
 def test_full_variant_keeps_the_2d_answers_of_the_fast_variant(checkpoint):

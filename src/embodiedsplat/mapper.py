@@ -408,7 +408,8 @@ class OnlineMapper:
         ``features="2d"``: sparse mode: the codebook-based similarity (eq. 7-8); dense mode: the cosine
         with each Gaussian's fused feature (eq. 3); Gaussians without semantics score 0. Full variant
         only: ``"3d"``: the cosine with D_sem(g_hat); ``"ensemble"``: tau * max + (1 - tau) * min of the
-        two cosines (``config.ensemble_tau``; the 3D cosine where a Gaussian has no 2D semantics).
+        two cosines (``config.ensemble_tau``; the 2D score of a Gaussian without 2D semantics is 0, as in
+        ``"2d"``).
         ``out``: an optional float32 tensor of the result's shape on the map's device, written and
         returned (a caller that queries often reuses it instead of a fresh [M, Q] allocation;
         SparseFieldError if its shape or dtype is wrong). ``smooth`` (None: ``config.smoothing ==
@@ -436,9 +437,7 @@ class OnlineMapper:
             return s3
         s2 = self.field_2d.query(text_embeddings)
         tau = self._tau(tau)
-        ens = tau * torch.maximum(s2, s3) + (1 - tau) * torch.minimum(s2, s3)
-        none = self._no_2d()
-        return torch.where(none if ens.ndim == 1 else none[:, None], s3, ens)
+        return tau * torch.maximum(s2, s3) + (1 - tau) * torch.minimum(s2, s3)
 
     def _tau(self, tau: float | None) -> float:
         if tau is None:
@@ -447,21 +446,14 @@ class OnlineMapper:
             raise ConfigError("tau", f"got {tau!r}, expected a number in [0.5, 1]")
         return float(tau)
 
-    def _no_2d(self) -> torch.Tensor:
-        """[M] bool: Gaussians without 2D semantics (no live sparse slot / zero dense feature)."""
-        f = self.field_2d
-        if isinstance(f, SparseField):
-            return ~(f.sem_w > 0).any(1)
-        return f.features.abs().sum(1) == 0
-
     def classify(self, class_embeddings: torch.Tensor, return_probs: bool = False, temperature: float | None = None,
                  smooth: bool | None = None, features: str = "2d", tau: float | None = None):
         """Class probabilities over C class prompts [C, D] (see :func:`semantics.classify`).
 
         ``features``: "2d" (P^2D), or on the full variant "3d" (P^3D = softmax(temperature * cos(t,
-        D_sem(g_hat)))) or "ensemble" (P = max(P2D, P3D)^tau * min(P2D, P3D)^(1 - tau), Sec. 4.2;
-        Gaussians without 2D semantics take P^3D). ``tau``: the ensemble's exponent (default
-        ``config.ensemble_tau``).
+        D_sem(g_hat)))) or "ensemble" (P = max(P2D, P3D)^tau * min(P2D, P3D)^(1 - tau), Sec. 4.2, on
+        every Gaussian: one without 2D semantics has P2D = 0, as in "2d", so for tau < 1 it abstains
+        there too). ``tau``: the ensemble's exponent (default ``config.ensemble_tau``).
 
         Returns probs [M, C] if ``return_probs`` else (labels [M] int64 (-1 = no semantics), confidence [M]).
         ``smooth`` (None: ``config.smoothing == "superpoints"``): the probabilities of each Gaussian are
@@ -492,8 +484,9 @@ class OnlineMapper:
         if features == "ensemble":
             p2 = self.field_2d.classify(class_embeddings, temp, True)
             tau = self._tau(tau)
-            ens = torch.maximum(p2, p3).pow(tau) * torch.minimum(p2, p3).pow(1 - tau)
-            p3 = torch.where(self._no_2d()[:, None], p3, ens)
+            # the paper's eq. as it stands: where P2D = 0 (no 2D semantics) min = 0, so P = 0 for tau < 1
+            # (the Gaussian abstains, as in "2d"; answering with P3D there cost 3-4 mIoU on tuning seeds)
+            return torch.maximum(p2, p3).pow(tau) * torch.minimum(p2, p3).pow(1 - tau)
         return p3
 
     def regions(self) -> torch.Tensor:
