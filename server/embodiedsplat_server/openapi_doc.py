@@ -74,9 +74,11 @@ class SessionInfo(Open):
     num_gaussians: int
     codebook_size: int
     semantic_memory_bytes: int
-    memory_bytes: int
+    memory_bytes: int = Field(..., description="the map's bytes (geometry + semantics, the engine's accounting)")
+    query_view_bytes: int = Field(0, description="the query view's copy of the map (0 while not queried)")
     memory_cap_bytes: int | None
-    memory_capped: bool
+    memory_capped: bool = Field(..., description="memory_bytes + query_view_bytes is over memory_cap_bytes: "
+                                "frames are refused")
     embedding_space: str | None
     depth_source: str = Field("", description="the map's depth source (sensor, mvs, completion, supplied, auto); "
                               "empty for a mapper without one (--mapper noop)")

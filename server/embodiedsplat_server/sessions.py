@@ -63,8 +63,9 @@ class MemoryCapReached(ServiceError):
         cap_mb = session.manager.settings.session_memory_mb
         super().__init__(
             "RESOURCE_EXHAUSTED", 507,
-            f"session {session.id!r} reached its memory cap: the map holds {session.memory_bytes} bytes "
-            f"({session.memory_bytes / 2**20:.2f} MiB), the cap is {cap_mb:g} MiB (--session-memory-mb); "
+            f"session {session.id!r} reached its memory cap: the map holds {session.memory_bytes} bytes and its "
+            f"query view {session.view_bytes} ({session.held_bytes / 2**20:.2f} MiB), the cap is {cap_mb:g} MiB "
+            "(--session-memory-mb); "
             "frames are refused, queries, render, export and snapshot still work", "session_memory_mb",
         )
 
@@ -509,10 +510,16 @@ class Session:
         return int(self.manager.settings.session_memory_mb * 1024 * 1024)
 
     @property
+    def held_bytes(self) -> int:
+        """What the cap compares: the map (``stats()["memory"]`` geometry + semantic bytes, after each frame)
+        and the query view's own copy of it (:attr:`view_bytes`, while the session is queried)."""
+        return self.memory_bytes + self.view_bytes
+
+    @property
     def memory_capped(self) -> bool:
-        """True once the map (``stats()["memory"]`` geometry + semantic bytes) is over the cap."""
+        """True once :attr:`held_bytes` (the map and its query view) is over the cap."""
         cap = self.memory_cap_bytes
-        return bool(cap) and self.memory_bytes > cap
+        return bool(cap) and self.held_bytes > cap
 
     def check_memory(self) -> None:
         """Raise :class:`MemoryCapReached` when the map is over the cap (measured after each frame)."""
@@ -597,7 +604,8 @@ class Session:
             "frames_rejected": c.frames_rejected, "keyframes": c.keyframes, "last_seq": c.last_seq,
             "num_gaussians": self.num_gaussians, "codebook_size": self.codebook_size,
             "semantic_memory_bytes": self.semantic_bytes,
-            "memory_bytes": self.memory_bytes, "memory_cap_bytes": self.memory_cap_bytes,
+            "memory_bytes": self.memory_bytes, "query_view_bytes": self.view_bytes,
+            "memory_cap_bytes": self.memory_cap_bytes,
             "memory_capped": self.memory_capped, "embedding_space": self.embedding_space,
             "depth_source": self.depth_source,
             "frames_per_s": round(self.fps(), 3), "queue_depth": self.queue_depth, "last_error": c.last_error,

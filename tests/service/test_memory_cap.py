@@ -88,3 +88,40 @@ def test_no_cap_by_default(server, client, redkitchen_dir):
     s.stream(with_perception(iter_dataset(redkitchen_dir, limit=3)))
     info = s.stats()
     assert info["memory_cap_bytes"] == 0 and info["memory_capped"] is False and info["frames_rejected"] == 0
+
+
+def test_the_cap_counts_the_query_view(tmp_path):
+    """--session-memory-mb caps what the session holds: the map and, while it is queried, the query view's
+    copy of it. Two sessions with the same map under a cap between the map and the map + view: the queried
+    one refuses its next frame, the other one takes it."""
+    from svc_helpers import small_frame
+
+    far = np.eye(4)
+    far[0, 3] = 5.0   # a second keyframe
+    frames = [small_frame(0), small_frame(1, pose=far)]
+    with ServiceThread(settings(tmp_path / "probe", snapshot_on_shutdown=False)) as svc, \
+            Client(svc.grpc_target, svc.http_url) as c:
+        s = c.create_session()
+        s.stream(frames[:1])
+        s.query(embedding=np.eye(D)[0].tolist(), top_k=3)
+        info = s.stats()
+        map_bytes, view_bytes = info["memory_bytes"], info["query_view_bytes"]
+        assert map_bytes > 0 and view_bytes > 0 and info["memory_capped"] is False
+    cap_mb = (map_bytes + view_bytes / 2) / 2**20   # over the map alone, under the map and its view
+    st = settings(tmp_path / "capped", session_memory_mb=cap_mb, snapshot_on_shutdown=False)
+    with ServiceThread(st) as svc, Client(svc.grpc_target, svc.http_url) as c:
+        queried, idle = c.create_session(), c.create_session()
+        for s in (queried, idle):
+            s.stream(frames[:1])
+        queried.query(embedding=np.eye(D)[0].tolist(), top_k=3)
+        q_info, i_info = queried.stats(), idle.stats()
+        assert q_info["memory_bytes"] == i_info["memory_bytes"] == map_bytes
+        assert q_info["query_view_bytes"] == view_bytes and i_info["query_view_bytes"] == 0
+        assert q_info["memory_capped"] is True and i_info["memory_capped"] is False
+        with pytest.raises(grpc.RpcError) as e:
+            queried.add_frame(frames[1])
+        assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        assert "query view" in e.value.details() and "--session-memory-mb" in e.value.details()
+        assert idle.add_frame(frames[1]).status == pb.FrameAck.STATUS_APPLIED
+        # the queried session still answers queries
+        assert queried.query(embedding=np.eye(D)[0].tolist(), top_k=3)["queries"][0]["top"]
