@@ -8,8 +8,10 @@ state come back as ``FrameAck`` / ``SessionInfo``.
 from __future__ import annotations
 
 import asyncio
+import collections
 import functools
 import logging
+import threading
 from dataclasses import dataclass
 
 import grpc
@@ -98,6 +100,44 @@ def frame_ack(r: FrameResult) -> pb.FrameAck:
     )
 
 
+class LoopPost:
+    """Callbacks from other threads (session workers, the frame log's committer) onto the event loop,
+    batched: every callback posted before the loop runs them costs one wake-up of the loop (one write to
+    its self-pipe). ``loop.call_soon_threadsafe`` per callback was two wake-ups per frame (its queue slot,
+    then its ack), each a socket write that releases the GIL and waits for the busy loop to give it back
+    (a quarter of a session worker's time per skipped 7-Scenes frame)."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop):
+        self.loop = loop
+        self._items: collections.deque = collections.deque()
+        self._lock = threading.Lock()
+        self._scheduled = False
+
+    def post(self, fn, *args) -> None:
+        with self._lock:
+            self._items.append((fn, args))
+            if self._scheduled:
+                return
+            self._scheduled = True
+        try:
+            self.loop.call_soon_threadsafe(self._drain)
+        except RuntimeError:   # the loop is closed (shutdown): nobody waits for the callbacks
+            with self._lock:
+                self._items.clear()
+                self._scheduled = False
+
+    def _drain(self) -> None:
+        with self._lock:
+            items = list(self._items)
+            self._items.clear()
+            self._scheduled = False
+        for fn, args in items:
+            try:
+                fn(*args)
+            except Exception:  # noqa: BLE001 - one bad callback must not drop the others
+                log.exception("callback %r failed", fn)
+
+
 @dataclass(frozen=True)
 class Received:
     """A frame message as it came off the wire: its bytes (what the session's frame log stores) and
@@ -160,6 +200,13 @@ async def _abort(context, exc: ServiceError):
 class IngestServicer(pb_grpc.IngestServicer):
     def __init__(self, manager: SessionManager):
         self.manager = manager
+        self._post: LoopPost | None = None
+
+    def _poster(self, loop) -> LoopPost:
+        post = self._post
+        if post is None or post.loop is not loop:
+            post = self._post = LoopPost(loop)
+        return post
 
     def _key(self, context) -> str | None:
         return bearer(context.invocation_metadata())
@@ -188,15 +235,16 @@ class IngestServicer(pb_grpc.IngestServicer):
     async def _admit(self, session, received: Received, loop) -> asyncio.Future:
         """Queue a frame on ``session`` (a slot is held); the future resolves to its :class:`FrameResult`."""
         fut = loop.create_future()
+        post = self._poster(loop).post
 
         def resolve(result):
             fut.done() or fut.set_result(result)
 
         def done(result):  # worker / group-commit thread
-            loop.call_soon_threadsafe(resolve, result)
+            post(resolve, result)
 
         def released():   # worker thread: the slot frees once the frame is applied, before its fsync
-            loop.call_soon_threadsafe(session.slots.release)
+            post(session.slots.release)
 
         try:
             msg = received.frame()

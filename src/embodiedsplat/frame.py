@@ -8,6 +8,7 @@ touches any state.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -121,24 +122,31 @@ def check_pose(pose, tolerance: float = 1e-3, field: str = "pose",
     if not (t.dtype.is_floating_point):
         raise FrameError(field, f"got dtype {t.dtype}, expected a floating dtype")
     m = np.array(t.numpy() if t.dtype != torch.bfloat16 else t.float().numpy(), dtype=np.float64)  # a copy
-    if not np.isfinite(m).all():
+    # the checks on 16 Python floats: each numpy call on a 4x4 costs more than the arithmetic (this runs
+    # for every streamed frame, on a server's event loop and its session worker: 0.13 -> ~0.02 ms)
+    v = m.ravel().tolist()
+    if not all(map(math.isfinite, v)):
         raise FrameError(field, "contains NaN or inf, expected a finite 4x4 matrix")
-    if np.abs(m).max() > F32_MAX:
-        raise FrameError(field, f"has a value of magnitude {np.abs(m).max():.4g}, expected finite in float32")
-    if not (np.isfinite(world_bound) and world_bound > 0):
+    biggest = max(map(abs, v))
+    if biggest > F32_MAX:
+        raise FrameError(field, f"has a value of magnitude {biggest:.4g}, expected finite in float32")
+    if not (math.isfinite(world_bound) and world_bound > 0):
         raise FrameError("world_bound", f"got {world_bound!r}, expected a finite number of metres > 0")
-    t = m[:3, 3]
-    if np.abs(t).max() > world_bound:
-        raise FrameError(field, f"translation {t.tolist()} is outside the world bound: expected each "
+    trans = [v[3], v[7], v[11]]
+    if max(map(abs, trans)) > world_bound:
+        raise FrameError(field, f"translation {trans} is outside the world bound: expected each "
                          f"coordinate within +-{world_bound:g} m")
-    bottom = m[3]
-    if not np.allclose(bottom, [0.0, 0.0, 0.0, 1.0], rtol=1e-5, atol=1e-6):
-        raise FrameError(field, f"last row is {bottom.tolist()}, expected [0, 0, 0, 1]")
-    R = m[:3, :3]
-    err = float(np.abs(R.T @ R - np.eye(3)).max())
+    bottom = v[12:16]
+    # np.allclose(bottom, [0, 0, 0, 1], rtol=1e-5, atol=1e-6): |a - b| <= atol + rtol * |b|
+    if not all(abs(a - b) <= 1e-6 + 1e-5 * abs(b) for a, b in zip(bottom, (0.0, 0.0, 0.0, 1.0))):
+        raise FrameError(field, f"last row is {bottom}, expected [0, 0, 0, 1]")
+    r = (v[0:3], v[4:7], v[8:11])   # rows of R
+    err = max(abs(r[0][i] * r[0][j] + r[1][i] * r[1][j] + r[2][i] * r[2][j] - (i == j))
+              for i in range(3) for j in range(3))   # max |R^T R - I|
     if err > tolerance:
         raise FrameError(field, f"rotation is not orthonormal (max |R^T R - I| = {err:.3g} > {tolerance:g})")
-    det = float(np.linalg.det(R))
+    det = (r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1]) - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
+           + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0]))
     if det < 0:
         raise FrameError(field, f"rotation has determinant {det:.3g}, expected +1 (a reflection was given)")
     return torch.from_numpy(m)

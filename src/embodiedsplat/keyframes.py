@@ -38,6 +38,7 @@ class KeyframeSelector:
         self.seen = 0
         self._last_np: np.ndarray | None = None   # float64 numpy copy of last_pose, for distance()
         self._last_src: torch.Tensor | None = None
+        self._memo: tuple | None = None   # (last keyframe, pose bytes, distance): the test, then the skip, of one frame
 
     def distance(self, pose: torch.Tensor) -> float:
         """Distance to the last keyframe (inf before the first)."""
@@ -45,7 +46,14 @@ class KeyframeSelector:
             return float("inf")
         if self._last_np is None or self._last_src is not self.last_pose:   # last_pose may be reassigned
             self._last_np, self._last_src = _f64(self.last_pose), self.last_pose
-        return pose_distance(self._last_np, pose)
+        b = _f64(pose)
+        key = b.tobytes() if b.dtype == np.float64 and b.shape == (4, 4) else None
+        memo = self._memo
+        if key is not None and memo is not None and memo[0] is self._last_src and memo[1] == key:
+            return memo[2]   # the same pose against the same keyframe (a service's test, then its skip_frame)
+        d = pose_distance(self._last_np, b)
+        self._memo = (self._last_src, key, d)
+        return d
 
     def is_keyframe(self, pose: torch.Tensor, distance: float | None = None) -> bool:
         """Decision only; call :meth:`commit` once the frame has been applied. ``distance``: this pose's
