@@ -13,6 +13,7 @@ import signal
 import socket
 import sys
 import threading
+import time
 
 import uvicorn
 
@@ -56,6 +57,12 @@ class Service:
                                       decode_record=functools.partial(decode_record, max_pixels=s.max_image_pixels,
                                                                     world_bound=s.world_bound_m))
         self.metrics.manager = self.manager
+        if s.text_vocabulary and self.manager.text_cache is None:
+            from embodiedsplat.errors import ConfigError
+
+            self.manager.shutdown()
+            raise ConfigError("text_vocabulary", "--text-vocabulary needs a text encoder (a perception backend other "
+                              "than 'supplied')")
         s.snapshot_dir.mkdir(parents=True, exist_ok=True)
         if s.restore:
             restored = await asyncio.to_thread(self.manager.restore_all)
@@ -83,6 +90,8 @@ class Service:
             await asyncio.sleep(0.01)
         if s.warm_up:  # /healthz answers meanwhile; /readyz and gRPC health say ready only once warm
             await self._warm_up()
+        if s.text_vocabulary:
+            await self._encode_vocabulary()
         from grpc_health.v1 import health_pb2
 
         for name in ("", SERVICE_NAME):
@@ -104,6 +113,12 @@ class Service:
         log.info("warm-up done in %.2f s (%s; %d kernel signature(s) compiled or loaded)", report.total_s,
                  ", ".join(f"{k} {v:.2f} s" for k, v in report.seconds.items()), sum(report.kernels.values()))
         self.warmup_report = report
+
+    async def _encode_vocabulary(self) -> None:
+        """--text-vocabulary: encode the prompts now (before ready), pinned in the text cache."""
+        t = time.perf_counter()
+        n = await asyncio.to_thread(self.manager.text_cache.pin, self.settings.text_vocabulary)
+        log.info("text vocabulary: %d prompt(s) encoded in %.2f s", n, time.perf_counter() - t)
 
     async def stop(self, snapshot: bool | None = None) -> None:
         """Graceful stop: refuse new frames, drain the queues, snapshot, then close both servers."""

@@ -5,6 +5,7 @@ inside :func:`create_app` at runtime.
 """
 
 
+import concurrent.futures as cf
 import json
 import logging
 import threading
@@ -59,6 +60,7 @@ from .validation import (
 log = logging.getLogger("embodiedsplat.server")
 PROBLEM = "application/problem+json"
 MSGPACK = "application/vnd.msgpack"
+MAX_PENDING_VOCABULARIES = 4   # session vocabularies queued for the encoder at most (429 beyond)
 
 
 def problem(status: int, title: str, detail: str = "", **extra) -> Response:
@@ -83,6 +85,8 @@ class CreateSession(BaseModel):
                               "mvs for colour-only frames)")
     variant: Literal["fast", "full"] = Field("fast", description="EmbodiedSplat-fast (2D features) or the full "
                                              "variant (adds 3D features: query / segment with features=3d|ensemble)")
+    vocabulary: list[str] | None = Field(None, description="query prompts to encode now, in the background (at most "
+                                         "--max-texts): their first text queries skip the text encoder")
 
 
 class QueryRequest(BaseModel):
@@ -238,7 +242,31 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
               responses=answers(SessionInfo, 400, 401, 409, 413, 422, 429, 503, status=201, description="Created"))
     def create_session(body: CreateSession, key: Key) -> dict:
         check_create(body.session_id, body.name, body.depth_source)   # before anything exists
-        return manager.create(body.session_id, body.name, key, body.depth_source, variant=body.variant).info()
+        if body.vocabulary:
+            check_texts("vocabulary", body.vocabulary, settings, "max_texts")
+            if manager.text_cache is None:
+                raise ServiceError("FAILED_PRECONDITION", 409, "this server has no text encoder (--perception "
+                                   "supplied): a vocabulary cannot be encoded", "vocabulary")
+        with vocab_lock:   # one encoder thread; a few vocabularies wait, more are refused
+            if body.vocabulary and vocab_pending[0] >= MAX_PENDING_VOCABULARIES:
+                raise ServiceError("RESOURCE_EXHAUSTED", 429, f"{vocab_pending[0]} session vocabularies are being "
+                                   "encoded; create the session again later, or without a vocabulary", "vocabulary")
+            s = manager.create(body.session_id, body.name, key, body.depth_source, variant=body.variant)
+            if body.vocabulary:   # queries that arrive meanwhile wait for this encoding of their text, not another
+                vocab_pending[0] += 1
+                vocab_pool.submit(prefetch, list(dict.fromkeys(body.vocabulary)))
+        return s.info()
+
+    vocab_lock = threading.Lock()
+    vocab_pending = [0]
+    vocab_pool = cf.ThreadPoolExecutor(1, thread_name_prefix="vocabulary")
+
+    def prefetch(texts: list[str]) -> None:
+        try:
+            manager.text_cache.prefetch(texts)
+        finally:
+            with vocab_lock:
+                vocab_pending[0] -= 1
 
     def session_info(s: Session) -> dict:
         b = batchers.get(s)

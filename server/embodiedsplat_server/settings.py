@@ -83,6 +83,14 @@ class Settings(BaseSettings):
     max_texts: int = Field(256, ge=1, description="texts per query (422 beyond)")
     text_cache_size: int = Field(4096, ge=0, le=1_000_000,
                                  description="query texts whose embeddings are kept (LRU; 0 = none)")
+    text_vocabulary: list[str] = Field(
+        default_factory=list, description="query prompts encoded at start (before /readyz says ready) and kept "
+        "outside the text cache's LRU: their first queries skip the text encoder (comma-separated; prompts with "
+        "commas: --text-vocabulary-file)")
+    text_vocabulary_file: Path | None = Field(None, description="file of query prompts to encode at start, one per "
+                                              "line (blank lines and # comments skipped), added to text_vocabulary")
+    max_vocabulary: int = Field(4096, ge=0, le=100_000, description="prompts in text_vocabulary (with the file) at "
+                                "most; a session's vocabulary at creation is capped by max_texts")
     max_classes: int = Field(1024, ge=1, description="class names per segment / labels render (422 beyond)")
     max_embedding_rows: int = Field(1024, ge=1, description="rows of a raw embedding matrix in query / segment / "
                                     "render (422 beyond)")
@@ -115,6 +123,26 @@ class Settings(BaseSettings):
         None, description="clip / siglip: a local directory holding the model saved with save_pretrained "
         "(required for those backends; nothing is fetched from a hub)"
     )
+
+    @model_validator(mode="after")
+    def _load_vocabulary(self):
+        texts = [t.strip() for t in self.text_vocabulary]
+        if self.text_vocabulary_file is not None:
+            try:
+                lines = Path(self.text_vocabulary_file).read_text(encoding="utf-8").splitlines()
+            except (OSError, UnicodeDecodeError) as exc:
+                raise ValueError(f"text_vocabulary_file {str(self.text_vocabulary_file)!r}: cannot read it ({exc})") from None
+            texts += [t.strip() for t in lines if t.strip() and not t.lstrip().startswith("#")]
+        texts = list(dict.fromkeys(t for t in texts if t))
+        if len(texts) > self.max_vocabulary:
+            raise ValueError(f"text_vocabulary: got {len(texts)} prompts, expected at most max_vocabulary = "
+                             f"{self.max_vocabulary}")
+        for i, t in enumerate(texts):
+            if len(t) > self.max_text_chars or "\x00" in t or any(0xD800 <= ord(c) <= 0xDFFF for c in t):
+                raise ValueError(f"text_vocabulary[{i}]: got {t[:40]!r} ({len(t)} characters), expected at most "
+                                 f"max_text_chars = {self.max_text_chars} characters of valid text, no NUL")
+        self.text_vocabulary = texts
+        return self
 
     @model_validator(mode="after")
     def _load_key_file(self):

@@ -6,15 +6,22 @@ transformer forward pass (milliseconds of CPU), looking it up costs microseconds
 while an encoder call runs wait for the next one, which encodes all of them as one batch (a forward
 pass on 16 texts costs far less than 16 passes on one). Answers do not depend on the batch: a text's
 embedding is computed from that text alone (checked in tests/service/test_text_cache.py).
+
+A vocabulary known in advance (``--text-vocabulary``, or a session's ``vocabulary`` at creation) is
+encoded before its first query: :meth:`TextEmbeddingCache.pin` keeps the server's vocabulary outside the
+LRU (never evicted), :meth:`TextEmbeddingCache.prefetch` puts a session's into it.
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import torch
+
+from .threads import TorchThreads
 
 
 @dataclass
@@ -36,6 +43,9 @@ class TextEmbeddingCache:
         max_batch: texts per encoder call at most.
 
     Thread-safe. Counters: ``hits``, ``misses``, ``encoder_calls``, ``encoded`` (texts through the encoder).
+    The encoder runs with the torch thread count of the thread that made the cache (the process's
+    ``--torch-threads``): a request thread that ran numba's parallel query kernels has its OpenMP count
+    moved to all cores (:mod:`.threads`), which the encoder would otherwise follow.
     """
 
     def __init__(self, perception, capacity: int = 4096, max_batch: int = 64):
@@ -46,6 +56,8 @@ class TextEmbeddingCache:
         self.max_batch = int(max_batch)
         self._mutex = threading.Lock()
         self._lru: OrderedDict[str, torch.Tensor] = OrderedDict()   # text -> [D] float32
+        self._pinned: dict[str, torch.Tensor] = {}   # text -> [D] float32: the vocabulary (pin), never evicted
+        self._threads = TorchThreads()
         self._pending: dict[str, _Slot] = {}     # texts queued or being encoded
         self._queue: list[str] = []              # texts waiting for the next encoder call
         self._busy = False                       # a request thread is running encoder calls
@@ -60,9 +72,12 @@ class TextEmbeddingCache:
         waits: list[tuple[int, _Slot]] = []
         with self._mutex:
             for i, text in enumerate(texts):
-                hit = self._lru.get(text)
+                hit = self._pinned.get(text)
+                if hit is None:
+                    hit = self._lru.get(text)
+                    if hit is not None:
+                        self._lru.move_to_end(text)
                 if hit is not None:
-                    self._lru.move_to_end(text)
                     out[i] = hit
                     self.hits += 1
                     continue
@@ -85,6 +100,28 @@ class TextEmbeddingCache:
         if not out:
             return torch.zeros(0, int(getattr(self.perception, "dim", 0) or 0))
         return torch.stack(out)
+
+    def pin(self, texts: list[str]) -> int:
+        """Encode ``texts`` (validated by the caller) now, in batches of ``max_batch``, and keep them outside
+        the LRU for the cache's lifetime (a server's vocabulary: its first queries find them encoded).
+        Returns the number of texts pinned. Raises the encoder's error of the first text that fails."""
+        texts = list(dict.fromkeys(texts))
+        for i in range(0, len(texts), self.max_batch):
+            batch = texts[i: i + self.max_batch]
+            emb = self.encode(batch)
+            with self._mutex:
+                for text, row in zip(batch, emb, strict=True):
+                    self._pinned[text] = row.clone()
+                    self._lru.pop(text, None)
+        return len(texts)
+
+    def prefetch(self, texts: list[str]) -> None:
+        """Encode the texts not cached yet into the LRU (a session's vocabulary); errors only logged."""
+        try:
+            for i in range(0, len(texts), self.max_batch):
+                self.encode(texts[i: i + self.max_batch])
+        except Exception:  # noqa: BLE001 - a query of the failing text gets the error
+            logging.getLogger("embodiedsplat.server").exception("pre-encoding a vocabulary failed")
 
     def _lead(self) -> None:
         """Encode queued texts, a batch per call, until none is left (texts queued meanwhile included)."""
@@ -131,11 +168,13 @@ class TextEmbeddingCache:
         with self._mutex:
             self.encoder_calls += 1
             self.encoded += len(texts)
+        self._threads.restore()   # this request thread's count may have been moved by a numba kernel
         emb = self.perception.encode_text(texts).float().cpu()
         if emb.ndim != 2 or emb.shape[0] != len(texts):
             raise RuntimeError(f"text encoder returned {tuple(emb.shape)} for {len(texts)} texts")
         return emb
 
     def stats(self) -> dict:
-        return {"texts": len(self._lru), "capacity": self.capacity, "hits": self.hits, "misses": self.misses,
+        return {"texts": len(self._lru), "pinned": len(self._pinned), "capacity": self.capacity, "hits": self.hits,
+                "misses": self.misses,
                 "encoder_calls": self.encoder_calls, "encoded": self.encoded}

@@ -157,3 +157,113 @@ def test_ingest_threads_run_below_the_query_threads(tmp_path):
         assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == base   # this thread untouched
     finally:
         manager.shutdown()
+
+
+def test_a_pinned_vocabulary_survives_the_lru_and_is_encoded_in_batches():
+    enc = FakeEncoder()
+    cache = TextEmbeddingCache(enc, capacity=2, max_batch=2)
+    vocab = ["chair", "table", "lamp", "sofa", "mug"]
+    assert cache.pin(vocab + ["chair"]) == 5          # duplicates once
+    assert [len(c) for c in enc.calls] == [2, 2, 1]   # batches of max_batch
+    cache.encode([f"other {i}" for i in range(6)])    # fills and churns the LRU of 2
+    n = len(enc.calls)
+    got = cache.encode(list(reversed(vocab)))
+    assert len(enc.calls) == n                        # every vocabulary prompt a hit
+    assert torch.equal(got, torch.stack([enc.encode_text([t])[0] for t in reversed(vocab)]))
+    assert cache.stats()["pinned"] == 5 and cache.stats()["texts"] == 2
+
+
+def test_the_encoder_runs_with_the_thread_count_of_the_cache_maker():
+    """A request thread whose torch count a numba kernel moved (threads.py) encodes with the process's count."""
+    seen = []
+
+    class Counting(FakeEncoder):
+        def encode_text(self, texts):
+            seen.append(torch.get_num_threads())
+            return super().encode_text(texts)
+
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        cache = TextEmbeddingCache(Counting(), capacity=8)
+
+        def request():
+            torch.set_num_threads(2)   # what numba's OpenMP layer does to a thread that ran a parallel kernel
+            cache.encode(["chair"])
+
+        t = threading.Thread(target=request)
+        t.start()
+        t.join(30)
+        assert seen == [1]
+    finally:
+        torch.set_num_threads(before)
+
+
+class _Perception(FakeEncoder):
+    """Enough of a perception backend for a server that is never sent a frame."""
+
+    space = "fake-text"
+    dim = 16
+
+
+@pytest.fixture()
+def vocab_server(tmp_path):
+    from embodiedsplat_server.app import ServiceThread
+    from svc_helpers import settings
+
+    vocab_file = tmp_path / "vocab.txt"
+    vocab_file.write_text("# indoor objects\nchair\n\ncoffee mug, white\nchair\n")
+    st = settings(tmp_path, warm_up=False, text_vocabulary=["lamp", "sofa"], text_vocabulary_file=vocab_file,
+                  max_texts=4)
+    enc = _Perception()
+    with ServiceThread(st, perception=enc) as svc:
+        yield svc, enc
+
+
+def test_the_server_vocabulary_is_encoded_before_ready_and_a_session_vocabulary_at_creation(vocab_server):
+    import httpx
+
+    svc, enc = vocab_server
+    cache = svc.manager.text_cache
+    assert svc.service.settings.text_vocabulary == ["lamp", "sofa", "chair", "coffee mug, white"]
+    assert cache.stats()["pinned"] == 4 and sorted(t for c in enc.calls for t in c) == \
+        ["chair", "coffee mug, white", "lamp", "sofa"]
+    r = httpx.post(svc.http_url + "/v1/sessions", json={"vocabulary": ["bed", "lamp", "bed"]})
+    assert r.status_code == 201, r.text
+    _until(lambda: cache.stats()["texts"] == 1)        # "bed" (lamp is pinned), in the background
+    assert [t for c in enc.calls for t in c].count("bed") == 1
+    # validated and capped like query texts; nothing is created then
+    n = len(svc.manager.list())
+    for bad, field in ((["a"] * 5, "vocabulary"), (["x" * 1001], "vocabulary[0]"), (["a\x00b"], "vocabulary[0]")):
+        r = httpx.post(svc.http_url + "/v1/sessions", json={"vocabulary": bad})
+        assert r.status_code == 422 and field in r.text, r.text
+    assert len(svc.manager.list()) == n
+
+
+def test_a_server_vocabulary_is_validated_at_start(tmp_path):
+    from pydantic import ValidationError
+
+    from embodiedsplat_server.settings import Settings
+
+    with pytest.raises(ValidationError, match="max_vocabulary"):
+        Settings(text_vocabulary=[f"t{i}" for i in range(5)], max_vocabulary=4)
+    with pytest.raises(ValidationError, match="max_text_chars"):
+        Settings(text_vocabulary=["x" * 20], max_text_chars=10)
+    with pytest.raises(ValidationError, match="cannot read"):
+        Settings(text_vocabulary_file=tmp_path / "missing.txt")
+    assert Settings(text_vocabulary=[" ", "a", "a"]).text_vocabulary == ["a"]
+
+
+def test_a_vocabulary_needs_a_text_encoder(tmp_path):
+    import httpx
+
+    from embodiedsplat.errors import ConfigError
+    from embodiedsplat_server.app import ServiceThread
+    from svc_helpers import settings
+
+    with ServiceThread(settings(tmp_path / "a", warm_up=False)) as svc:   # --perception supplied
+        r = httpx.post(svc.http_url + "/v1/sessions", json={"vocabulary": ["chair"]})
+        assert r.status_code == 409 and "vocabulary" in r.text
+    with pytest.raises(ConfigError, match="text-vocabulary"):
+        with ServiceThread(settings(tmp_path / "b", warm_up=False, text_vocabulary=["chair"])):
+            pass
