@@ -2,6 +2,7 @@
 
     python bench/service.py --json bench-service.json [--frames 600] [--mapped-frames 300] [--clients 16]
         [--skip-ingest] [--skip-query] [--skip-realistic] [--skip-text] [--passes 2] [--stream-fps 30]
+        [--text-vocabulary on|off|both]
         [--server-setting NAME=VALUE ...]
 
 - ``ingest_fps_noop_decode_all``: 640x480 RGB-D frames (7-Scenes JPEG + 16-bit PNG as stored, or
@@ -22,7 +23,8 @@
   vocabulary while one client streams the 7-Scenes sample at ``--stream-fps`` with the server's default
   perception; ``stream_lag_frames``: frames sent and not yet answered when the queries end;
   ``text_query_p99_ms_cached``: the p99 of the requests whose prompt the server had cached (the others ran
-  the text encoder: ``requests_embed_encoded``). ``ingest_cpu_ms_per_frame``: CPU per frame, server / client.
+  the text encoder: ``requests_embed_encoded``). The server starts with the 50 prompts as ``--text-vocabulary``
+  (encoded before ready); ``--text-vocabulary both`` runs the row without it first (keys ``*_no_vocabulary``). ``ingest_cpu_ms_per_frame``: CPU per frame, server / client.
 Targets (docs/performance.md, issue 15): ingest_fps_noop >= 400, ingest_fps_mapped >= 300,
 query_p99_ms_realistic <= 50, text_query_p99_ms <= 100 with a stream that keeps up.
 """
@@ -461,13 +463,16 @@ VOCABULARY = [
 
 
 def text_query_load(clients: int, requests: int, device: str, stream_fps: float, warm_frames: int,
-                    perception: str = "conse", in_process: bool = False) -> dict:
+                    perception: str = "conse", in_process: bool = False, vocabulary: bool = True) -> dict:
     """REST text queries (a prompt of :data:`VOCABULARY` each) from ``clients`` while one client streams
-    the 7-Scenes sample at ``stream_fps`` with the server's default perception (run on its keyframes)."""
+    the 7-Scenes sample at ``stream_fps`` with the server's default perception (run on its keyframes).
+    ``vocabulary``: the server is started with ``--text-vocabulary`` (the 50 prompts encoded before ready)."""
     root = _kitchen_root()
     if root is None:
         raise SystemExit("the text-query row needs the 7-Scenes sample (set EMBODIEDSPLAT_DATA)")
-    with tempfile.TemporaryDirectory() as tmp, _server(tmp, in_process, device=device, perception=perception) as svc, \
+    extra = {"text_vocabulary": list(VOCABULARY)} if vocabulary else {}
+    with tempfile.TemporaryDirectory() as tmp, \
+            _server(tmp, in_process, device=device, perception=perception, **extra) as svc, \
             Client(svc.grpc_target, svc.http_url) as c:
         s = c.create_session()
         warm = list(iter_dataset(root, limit=warm_frames))
@@ -493,7 +498,8 @@ def text_query_load(clients: int, requests: int, device: str, stream_fps: float,
         res = run_queries(svc, s.id, bodies, clients, requests)
         m1 = s.stats()["num_gaussians"]
         out = stream.stop()
-        return {"perception": perception, "vocabulary": len(VOCABULARY), "gaussians_start": m0,
+        return {"perception": perception, "vocabulary": len(VOCABULARY), "vocabulary_at_start": vocabulary,
+                "gaussians_start": m0,
                 "gaussians_end": m1, "warm_frames": warm_frames,
                 "warm_ingest_fps": round(warm_fps, 1)} | res | out
 
@@ -524,6 +530,8 @@ def main(argv=None) -> int:
     p.add_argument("--text-requests", type=int, default=40, help="text queries per client")
     p.add_argument("--text-warm-frames", type=int, default=150, help="frames streamed before the text queries")
     p.add_argument("--text-perception", default="conse", help="server perception of the text row (default: the default)")
+    p.add_argument("--text-vocabulary", choices=("on", "off", "both"), default="on",
+                   help="text row: server started with --text-vocabulary (the 50 prompts), without, or both (off, then on)")
     p.add_argument("--no-query-index", action="store_true",
                    help="server with --no-query-index: every Gaussian scored (the answers are the same)")
     p.add_argument("--server-setting", action="append", default=[], metavar="NAME=VALUE",
@@ -579,17 +587,21 @@ def main(argv=None) -> int:
         out["query_p50_ms_realistic"] = out["realistic"]["index"]["p50_ms"]
         out["query_p50_ms_realistic_no_index"] = out["realistic"]["no_index"]["p50_ms"]
     if not args.skip_text:
-        r = text_query_load(args.clients, args.text_requests, args.device, args.stream_fps, args.text_warm_frames,
-                            args.text_perception, args.in_process)
-        out["text_queries"] = r
-        out["text_query_p99_ms"], out["text_query_p50_ms"] = r["p99_ms"], r["p50_ms"]
-        out["stream_lag_frames"] = r["stream_lag_frames"]
-        out["text_query_p99_ms_cached"] = r["p99_ms_embed_cached"]   # only requests whose prompt was cached
-        print(f"[text queries, {r['perception']} perception, stream at {args.stream_fps:g} fps] p50 {r['p50_ms']:.1f} ms, "
-              f"p99 {r['p99_ms']:.1f} ms (cached prompts only: {r['p99_ms_embed_cached']}; {r['requests_embed_encoded']} "
-              f"requests encoded their prompt), {r['throughput_per_s']} queries/s, stream lag {r['stream_lag_frames']} frames "
-              f"(max {r['stream_lag_frames_max']}, {r['stream_frames_acked']}/{r['stream_frames_sent']} acked), "
-              f"server stages (p50 ms) {r['server_p50_ms']}", flush=True)
+        modes = {"on": [True], "off": [False], "both": [False, True]}[args.text_vocabulary]
+        for vocab in modes:
+            r = text_query_load(args.clients, args.text_requests, args.device, args.stream_fps, args.text_warm_frames,
+                                args.text_perception, args.in_process, vocabulary=vocab)
+            tail = "" if vocab or len(modes) == 1 else "_no_vocabulary"
+            out["text_queries" + tail] = r
+            out["text_query_p99_ms" + tail], out["text_query_p50_ms" + tail] = r["p99_ms"], r["p50_ms"]
+            out["stream_lag_frames" + tail] = r["stream_lag_frames"]
+            out["text_query_p99_ms_cached" + tail] = r["p99_ms_embed_cached"]   # only requests whose prompt was cached
+            print(f"[text queries, {r['perception']} perception, vocabulary at start {'on' if vocab else 'off'}, stream at "
+                  f"{args.stream_fps:g} fps] p50 {r['p50_ms']:.1f} ms, "
+                  f"p99 {r['p99_ms']:.1f} ms (cached prompts only: {r['p99_ms_embed_cached']}; {r['requests_embed_encoded']} "
+                  f"requests encoded their prompt), {r['throughput_per_s']} queries/s, stream lag {r['stream_lag_frames']} "
+                  f"frames (max {r['stream_lag_frames_max']}, {r['stream_frames_acked']}/{r['stream_frames_sent']} acked), "
+                  f"server stages (p50 ms) {r['server_p50_ms']}", flush=True)
     if hasattr(os, "getloadavg"):
         out["loadavg_1min_end"] = round(os.getloadavg()[0], 2)
     if args.json:

@@ -193,6 +193,8 @@ def main(argv: list[str] | None = None) -> int:
     settings = parse_args(argv)
     # the process's kernel cache, before anything compiles (an explicit --cache-dir wins over NUMBA_CACHE_DIR)
     use_kernel_cache(settings.cache_path / "numba", override="cache_dir" in settings.model_fields_set)
+    if settings.gil_switch_ms:
+        sys.setswitchinterval(settings.gil_switch_ms / 1e3)   # the process owns it, as the torch threads
     if settings.torch_threads:
         import torch
 

@@ -48,6 +48,11 @@ class Settings(BaseSettings):
         description="torch intra-op threads of the process (0 = torch's default). Per-frame tensors are small and "
         "each session has its own worker thread, so 1 avoids OpenMP oversubscription; raise it for one busy session",
     )
+    gil_switch_ms: float = Field(
+        0.0, ge=0, le=100, allow_inf_nan=False,
+        description="the process's GIL switch interval in ms (sys.setswitchinterval; 0 = Python's 5 ms). A thread "
+        "that released the GIL for a syscall (a socket write, a log write) waits up to this long for a busy "
+        "thread to give it back")
     max_render_pixels: int = Field(
         4096 * 4096, ge=1, description="largest rendered image (width x height) of POST .../render; "
         "each side is at most 4096 whatever this says"
