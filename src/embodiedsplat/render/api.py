@@ -193,9 +193,11 @@ def render(
         )
         return RenderOutput(rgb + (1.0 - alpha)[..., None] * bg, depth, alpha)
 
+    values = None
     if which == "numba":
         proj = project_cpu(means, quats, scales, opacities, colors, viewmat, intrinsics, width, height, near, far)
-        rgb, dsum, alpha, ids, w = rasterize_cpu(proj, opacities, colors, width, height, topk=k)
+        vals = None if not want_topk else (gaussian_values[:, None] if gaussian_values.ndim == 1 else gaussian_values)
+        rgb, dsum, alpha, ids, w, values = rasterize_cpu(proj, opacities, colors, width, height, topk=k, values=vals)
     else:
         cdt = torch.float64 if means.dtype == torch.float64 else torch.float32
         proj = project(means.to(cdt), quats, scales, opacities, viewmat, intrinsics, width, height, near, far)
@@ -206,6 +208,8 @@ def render(
     if not want_topk:
         return RenderOutput(out_rgb, depth, alpha)
     ids, w = ids.to(dev).long(), w.to(dev)
+    if values is not None:  # the numba rasterizer combined the top-k values itself
+        return RenderOutput(out_rgb, depth, alpha, values, ids, w)
     wn = w / w.sum(-1, keepdim=True).clamp_min(1e-12)  # renormalised top-k weights
     vals = gaussian_values.to(dev, torch.float32)
     vals = vals[:, None] if vals.ndim == 1 else vals  # [M, C]

@@ -1,15 +1,18 @@
-"""CPU rasterizer: numba kernels for projection, tile binning and front-to-back compositing.
+"""CPU rasterizer: numba kernels for projection, depth sort, tile binning and front-to-back compositing.
 
 1. ``_project``: the EWA projection of :func:`~embodiedsplat.render.projection.project`, the same
    formulas in float64, parallel over Gaussians (torch's batched 2x3 matmuls are slow on CPU).
-2. ``_bin``: a counting sort of the (Gaussian, tile) intersections by tile, in Gaussian index order
-   (two linear passes, no global sort).
-3. ``_composite``: in parallel over tiles (handed out one at a time, their costs are uneven): a
-   stable argsort of the tile's list by depth (ties keep index order), then Gaussian by Gaussian
-   front to back, only over the pixels of its footprint box inside the tile, with 3DGS's rules
-   (alpha clamp 0.99, skip alpha < 1/255, a pixel stops before T would drop below 1e-4), keeping the
-   top-k rendering weights ``T_i alpha_i`` per pixel when asked. A tile ends when all its pixels have
-   stopped. Each pixel sees exactly the sequence a per-pixel walk over the sorted list would.
+2. ``_sort_bin``: one stable LSD radix sort of the visible Gaussians by the bits of their float32
+   depth (ties keep index order), a copy of their records in that order, and a stable counting sort
+   of the (Gaussian, tile) intersections by tile: every tile's list comes out depth-sorted, with no
+   per-tile sort, and lists positions into the sorted records (ascending addresses).
+3. ``_composite``: in parallel over tiles (handed out one at a time, their costs are uneven):
+   Gaussian by Gaussian front to back, only over the pixels of its footprint box inside the tile
+   that are still compositing (a 16-bit live mask per tile row skips finished row segments), with
+   3DGS's rules (alpha clamp 0.99, skip alpha < 1/255, a pixel stops before T would drop below
+   1e-4), keeping the top-k rendering weights ``T_i alpha_i`` per pixel when asked and combining
+   the per-Gaussian values of those top-k. A tile ends when all its pixels have stopped. Each
+   pixel sees exactly the sequence a per-pixel walk over the sorted list would.
 """
 
 from __future__ import annotations
@@ -230,39 +233,105 @@ def project_cpu(
     return Projected(xy=r[:, 0:2], conic=r[:, 2:5], depth=r[:, 7], r2=r[:, 6], bbox=torch.from_numpy(bbox), packed=r)
 
 
+TILE_SHIFT = 4
+TILE = 1 << TILE_SHIFT
+"""Tile side in pixels (16; a compile-time constant of the kernels: shifts, not divisions)."""
+
+
 @njit(cache=True, nogil=True)
-def _bin(bbox, tile, tiles_x, n_tiles):  # pragma: no cover - compiled
-    """bbox [M, 4] int32 pixel boxes -> (tile_start [n_tiles + 1] int64, gids [N] int32 grouped by tile)."""
+def _sort_bin(rec, bbox, tiles_x, n_tiles):  # pragma: no cover - compiled
+    """Depth-sorted records and tile lists.
+
+    Returns ``(srec [V, REC] float32, order [V] int32, tile_start [n_tiles + 1] int64, pos [N] int32)``:
+    the V visible Gaussians (non-empty ``bbox`` [M, 4] int32) sorted by camera z, ``srec[j] =
+    rec[order[j]]``, and for each tile the positions ``j`` of its Gaussians in ascending order.
+
+    The sort is a stable LSD radix sort of the float32 bit patterns of z (z > near > 0, so the bits
+    order as the floats do; ties keep index order); the tile lists are a stable counting sort of the
+    sorted records by tile. Each tile's list is then exactly the stable depth sort of its Gaussians
+    in index order, with no per-tile sort; compositing reads ``srec`` in ascending address order.
+    """
     m = bbox.shape[0]
-    start = np.zeros(n_tiles + 1, np.int64)
+    nv = 0
     for i in range(m):
-        if bbox[i, 0] > bbox[i, 2]:
-            continue
-        for ty in range(bbox[i, 1] // tile, bbox[i, 3] // tile + 1):
-            for tx in range(bbox[i, 0] // tile, bbox[i, 2] // tile + 1):
+        if bbox[i, 0] <= bbox[i, 2]:
+            nv += 1
+    idx = np.empty(nv, np.int32)
+    key = np.empty(nv, np.uint32)
+    zf = np.empty(1, np.float32)
+    zb = zf.view(np.uint32)
+    kmin = np.uint32(0xFFFFFFFF)
+    kmax = np.uint32(0)
+    j = 0
+    for i in range(m):
+        if bbox[i, 0] <= bbox[i, 2]:
+            idx[j] = i
+            zf[0] = rec[i, 7]
+            k = zb[0]
+            key[j] = k
+            kmin = min(kmin, k)
+            kmax = max(kmax, k)
+            j += 1
+    span = np.uint32(0)
+    if nv > 0:
+        span = np.uint32(kmax - kmin)
+        for j in range(nv):
+            key[j] -= kmin
+    idx2 = np.empty(nv, np.int32)
+    key2 = np.empty(nv, np.uint32)
+    shift = 0
+    count = np.empty(2048, np.int64)
+    while shift < 32 and (span >> np.uint32(shift)) > 0:
+        count[:] = 0
+        for j in range(nv):
+            count[(key[j] >> np.uint32(shift)) & np.uint32(2047)] += 1
+        acc = 0
+        for b in range(2048):
+            c = count[b]
+            count[b] = acc
+            acc += c
+        for j in range(nv):
+            b = (key[j] >> np.uint32(shift)) & np.uint32(2047)
+            p = count[b]
+            count[b] = p + 1
+            key2[p] = key[j]
+            idx2[p] = idx[j]
+        key, key2 = key2, key
+        idx, idx2 = idx2, idx
+        shift += 11
+    srec = np.empty((nv, REC), np.float32)
+    for j in range(nv):  # a bare copy loop: many cache misses in flight at once
+        srec[j] = rec[idx[j]]
+    tb = np.empty((nv, 4), np.int32)  # tile box (tx0, ty0, tx1, ty1) of srec[j]
+    start = np.zeros(n_tiles + 1, np.int64)
+    for j in range(nv):  # counting sort by tile, in depth order
+        for k in range(4):
+            tb[j, k] = np.int32(srec[j, 11 + k]) >> TILE_SHIFT
+        for ty in range(tb[j, 1], tb[j, 3] + 1):
+            for tx in range(tb[j, 0], tb[j, 2] + 1):
                 start[ty * tiles_x + tx + 1] += 1
     for t in range(n_tiles):
         start[t + 1] += start[t]
     fill = start[:-1].copy()
-    gids = np.empty(start[n_tiles], np.int32)
-    for i in range(m):
-        if bbox[i, 0] > bbox[i, 2]:
-            continue
-        for ty in range(bbox[i, 1] // tile, bbox[i, 3] // tile + 1):
-            for tx in range(bbox[i, 0] // tile, bbox[i, 2] // tile + 1):
+    pos = np.empty(start[n_tiles], np.int32)
+    for j in range(nv):
+        for ty in range(tb[j, 1], tb[j, 3] + 1):
+            for tx in range(tb[j, 0], tb[j, 2] + 1):
                 t = ty * tiles_x + tx
-                gids[fill[t]] = i
+                pos[fill[t]] = j
                 fill[t] += 1
-    return start, gids
+    return srec, idx, start, pos
 
 
 @njit(parallel=True, cache=True, nogil=True)
 def _composite(
-    start, gids, tiles_x, tile, width, height, rec, topk, out_rgb, out_depth, out_alpha, out_ids, out_w,
+    start, gids, order, tiles_x, width, height, rec, topk, vals, out_rgb, out_depth, out_alpha, out_ids, out_w, out_vals,
 ):  # pragma: no cover - compiled
     n_tiles = start.shape[0] - 1
+    tile = TILE
     P = tile * tile
     kk = max(topk, 1)
+    nc = vals.shape[1]
     for t in prange(n_tiles):
         s = start[t]
         n = start[t + 1] - s
@@ -273,32 +342,35 @@ def _composite(
         x1 = min(x0 + tile, width) - 1
         y1 = min(y0 + tile, height) - 1
         npix = (x1 - x0 + 1) * (y1 - y0 + 1)
-        zt = np.empty(n, np.float32)
-        for j in range(n):
-            zt[j] = rec[gids[s + j], 7]
-        order = np.argsort(zt, kind="mergesort")
         T = np.ones(P, np.float32)
         acc = np.zeros((P, 4), np.float32)
-        done = np.zeros(P, np.bool_)
+        live = np.zeros(tile, np.uint32)  # per tile row: bit (px - x0) set while that pixel composites
+        for r in range(y1 - y0 + 1):
+            live[r] = np.uint32((1 << (x1 - x0 + 1)) - 1)
         kw = np.zeros((P, kk), np.float32)
         kid = np.full((P, kk), -1, np.int32)
         nk = np.zeros(P, np.int32)
         ndone = 0
         for j in range(n):
-            g = gids[s + order[j]]
+            g = gids[s + j]
             r = rec[g]
             mx, my, ca, cb, cc, o, rr, zg, c0, c1, c2 = r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], r[10]
-            gx0 = max(int(r[11]), x0)
+            gx0 = max(int(r[11]), x0) - x0
             gy0 = max(int(r[12]), y0)
-            gx1 = min(int(r[13]), x1)
+            gx1 = min(int(r[13]), x1) - x0
             gy1 = min(int(r[14]), y1)
+            cols = np.uint32(((1 << (gx1 + 1)) - 1) ^ ((1 << gx0) - 1))
             for py in range(gy0, gy1 + 1):
+                row = live[py - y0] & cols
+                if row == 0:
+                    continue  # every pixel of this row segment has stopped
                 dy = np.float32(py) - my
-                for px in range(gx0, gx1 + 1):
-                    p = (py - y0) * tile + (px - x0)
-                    if done[p]:
+                for lx in range(gx0, gx1 + 1):
+                    bit = np.uint32(1) << np.uint32(lx)
+                    if (row & bit) == 0:
                         continue
-                    dx = np.float32(px) - mx
+                    p = (py - y0) * tile + lx
+                    dx = np.float32(lx + x0) - mx
                     q = ca * dx * dx + np.float32(2.0) * cb * dx * dy + cc * dy * dy
                     if q > rr:
                         continue
@@ -307,7 +379,7 @@ def _composite(
                         continue
                     t_next = T[p] * (np.float32(1.0) - alpha)
                     if t_next < np.float32(T_MIN):
-                        done[p] = True
+                        live[py - y0] &= ~bit
                         ndone += 1
                         continue
                     w = alpha * T[p]
@@ -337,9 +409,17 @@ def _composite(
                 out_rgb[py, px, 2] = acc[p, 2]
                 out_depth[py, px] = acc[p, 3]
                 out_alpha[py, px] = np.float32(1.0) - T[p]
+                ws = np.float32(0.0)
                 for k in range(nk[p]):
-                    out_ids[py, px, k] = kid[p, k]
+                    out_ids[py, px, k] = order[kid[p, k]]
                     out_w[py, px, k] = kw[p, k]
+                    ws += kw[p, k]
+                if nc > 0 and nk[p] > 0:
+                    ws = max(ws, np.float32(1e-12))
+                    for k in range(nk[p]):
+                        wn = kw[p, k] / ws
+                        for c in range(nc):
+                            out_vals[py, px, c] += vals[order[kid[p, k]], c] * wn
 
 
 def rasterize_cpu(
@@ -349,15 +429,17 @@ def rasterize_cpu(
     width: int,
     height: int,
     topk: int = 0,
-    tile: int = 16,
+    values: torch.Tensor | None = None,  # [M, C] float32 per-Gaussian values (needs topk > 0)
 ):
-    """Composite projected Gaussians on the CPU.
+    """Composite projected Gaussians on the CPU (16x16 tiles, :data:`TILE`).
 
-    Returns ``(rgb [H, W, 3], depth_sum [H, W], alpha [H, W], ids [H, W, k] int32, w [H, W, k])``
-    as float32 CPU tensors, without background; ``depth_sum`` is sum_i w_i z_i (not normalised),
-    ids are -1 past the available contributors, ``k = topk`` (0-width when ``topk == 0``).
+    Returns ``(rgb [H, W, 3], depth_sum [H, W], alpha [H, W], ids [H, W, k] int32, w [H, W, k],
+    vals [H, W, C])`` as float32 CPU tensors, without background; ``depth_sum`` is sum_i w_i z_i
+    (not normalised), ids are -1 past the available contributors, ``k = topk`` (0-width when
+    ``topk == 0``); ``vals`` is the top-k weights renormalised to sum 1 times ``values`` of those
+    Gaussians (supp. B.2), 0 where none contributes, and None without ``values``.
     """
-    tiles_x, tiles_y = num_tiles(width, height, tile)
+    tiles_x, tiles_y = num_tiles(width, height, TILE)
     rec = proj.packed
     if rec is None:  # a torch projection: pack it
         b = proj.bbox.cpu().float()
@@ -367,13 +449,18 @@ def rasterize_cpu(
         )
     rec = np.ascontiguousarray(rec.to(torch.float32).numpy())
     bbox = np.ascontiguousarray(proj.bbox.cpu().numpy())
-    start, gids = _bin(bbox, tile, tiles_x, tiles_x * tiles_y)
+    srec, order, start, pos = _sort_bin(rec, bbox, tiles_x, tiles_x * tiles_y)
     rgb = np.zeros((height, width, 3), np.float32)
     dsum = np.zeros((height, width), np.float32)
     alpha = np.zeros((height, width), np.float32)
     ids = np.full((height, width, topk), -1, np.int32)
     w = np.zeros((height, width, topk), np.float32)
+    if values is None:
+        vals = np.zeros((0, 0), np.float32)
+    else:
+        vals = np.ascontiguousarray(values.detach().cpu().to(torch.float32).numpy())
+    out_vals = np.zeros((height, width, vals.shape[1]), np.float32)
     with numba.parallel_chunksize(1):  # tiles are very uneven: hand them out one by one
-        _run(_composite, start, gids, tiles_x, tile, width, height, rec, int(topk), rgb, dsum, alpha, ids, w)
+        _run(_composite, start, pos, order, tiles_x, width, height, srec, int(topk), vals, rgb, dsum, alpha, ids, w, out_vals)
     t = torch.from_numpy
-    return t(rgb), t(dsum), t(alpha), t(ids), t(w)
+    return t(rgb), t(dsum), t(alpha), t(ids), t(w), (None if values is None else t(out_vals))
