@@ -192,3 +192,97 @@ def test_geometric_check_against_the_references_depth(scene):
     seen = none >= 1 / 0.3 * 0.1                       # still above the threshold when lowered x 0.3
     assert float(((wrong[seen] - 0.3 * none[seen]).abs() < 1e-4).float().mean()) > 0.9
     assert int((wrong > 0).sum()) < int((none > 0).sum())  # some drop under the threshold
+
+
+# ---------------------------------------------------------------- numba kernels of the plane sweep vs the torch reference
+def test_numba_box_filter_matches_the_shifted_add_box_in_float64():
+    from embodiedsplat.depth._mvs_numba import box_numba
+    from embodiedsplat.depth.mvs import _box
+
+    gen = torch.Generator().manual_seed(1)
+    for shape in ((3, 13, 17), (1, 120, 160), (2, 5, 4)):  # windows wider than the image included
+        x = torch.rand(*shape, generator=gen) * 2 - 0.5
+        for k in (1, 3, 7, 9):
+            want = _box(x.double(), k)
+            got = box_numba(x, k)
+            assert got.dtype == torch.float32 and got.shape == x.shape
+            assert float((got.double() - want).abs().max()) < 1e-6, (shape, k)
+    x = torch.rand(1, 1, 9, 11, generator=gen)            # leading dims kept
+    assert torch.allclose(box_numba(x, 5).double(), _box(x.double(), 5), atol=1e-6)
+
+
+def _pair(scene, planes=32):
+    from embodiedsplat.depth.mvs import StereoView, _box, _rays, _relative, working_gray
+
+    cur, _ = frame(scene, pose_at(0.2, 1.0))
+    refv, _ = frame(scene, pose_at(0.0, 3.0))
+    g, Kw = working_gray(cur.rgb, cur.intrinsics, 160, "cpu")
+    rg, Kr = working_gray(refv.rgb, refv.intrinsics, 160, "cpu")
+    ref = StereoView(rg, refv.pose.double(), Kr)
+    h, w = g.shape
+    A, B = _relative(ref.pose, cur.pose, Kr, "cpu")
+    a, b = A @ _rays(Kw, h, w, "cpu"), B[:, None]
+    inv = torch.linspace(1 / 0.5, 1 / 6.0, planes)
+    mu = _box(g[None, None], 7)[0, 0]
+    var = (_box((g * g)[None, None], 7)[0, 0] - mu * mu).clamp_min(0)
+    return g, mu, var, ref, a, b, inv
+
+
+def test_numba_cost_volume_matches_the_torch_reference(scene):
+    from embodiedsplat.depth._mvs_numba import zncc_cost_numba
+    from embodiedsplat.depth.mvs import StereoView, _zncc_cost
+
+    g, mu, var, ref, a, b, inv = _pair(scene)
+    S, (h, w) = inv.shape[0], g.shape
+    cost_sum, count = torch.full((S, h, w), 0.25), torch.ones(S, h, w)
+    cost, ok = zncc_cost_numba(g, mu, var, ref.gray, a, b, 1.0 / inv, 7, cost_sum, count)
+    ref64 = StereoView(ref.gray.double(), ref.pose, ref.K)
+    want, want_ok = _zncc_cost(g.double(), mu.double(), var.double(), ref64, a.double(), b.double(),
+                               inv.double()[:, None].expand(S, h * w), 7)
+    assert 0.3 < float(ok.float().mean()) < 1.0               # some of the planes leave the reference
+    assert float((ok != want_ok).float().mean()) < 1e-4       # window-at-the-edge ties only
+    same = ok == want_ok
+    d = (cost.double() - want)[same].abs()
+    assert float(d.max()) < 0.02 and float(d.mean()) < 1e-5   # float32 rounding (flat windows amplify it)
+    assert bool((cost[~ok] == 1).all())
+    # the kernel adds the seen costs to the running sums
+    assert torch.allclose(cost_sum, 0.25 + torch.where(ok, cost, 0.0)) and torch.equal(count, 1.0 + ok.float())
+
+
+def test_numba_winner_agreement_and_joint_match_the_torch_reference():
+    from embodiedsplat.depth._mvs_numba import agreement_numba, joint_numba, winner_numba
+    from embodiedsplat.depth.mvs import _agreement, _winner
+
+    gen = torch.Generator().manual_seed(2)
+    for S in (3, 24):
+        joint = torch.rand(S, 11, 13, generator=gen)   # continuous: no ties
+        for got, want in zip(winner_numba(joint), _winner(joint)):
+            assert torch.equal(got, want)
+        cost = torch.rand(S, 11, 13, generator=gen)
+        ok = torch.rand(S, 11, 13, generator=gen) > 0.3
+        idx = torch.randint(0, S, (11, 13), generator=gen)
+        for got, want in zip(agreement_numba(cost, ok, idx), _agreement(cost, ok, idx)):
+            assert torch.equal(got, want)
+        count = torch.randint(0, 3, (S, 11, 13), generator=gen).float()
+        sums = torch.rand(S, 11, 13, generator=gen) * count
+        assert torch.allclose(joint_numba(sums, count), torch.where(count > 0, sums / count.clamp_min(1), 1.0))
+
+
+def test_stereo_backends_agree_and_bad_backends_are_refused(scene):
+    est = {}
+    for backend in ("torch", "numba"):
+        stereo = PlaneSweepStereo(width=160, planes=24, references=2, backend=backend)
+        for x in (0.0, 0.1):
+            stereo.observe(frame(scene, pose_at(x, 2.0))[0])
+        est[backend] = stereo.estimate(frame(scene, pose_at(0.2, 1.0))[0], (0.5, 6.0))
+    t, n = est["torch"], est["numba"]
+    both = (t.depth > 0) & (n.depth > 0)
+    assert float(both.float().mean()) > 0.6
+    assert float(((t.depth > 0) != (n.depth > 0)).float().mean()) < 0.01   # threshold near-ties only
+    rel = ((t.depth - n.depth).abs() / t.depth.clamp_min(1e-6))[both]
+    assert float((rel < 1e-3).float().mean()) > 0.99
+    assert PlaneSweepStereo().backend == "numba"        # "auto" on the CPU
+    with pytest.raises(ConfigError):
+        PlaneSweepStereo(backend="cuda-please")
+    with pytest.raises(ConfigError):
+        PlaneSweepStereo(device="meta", backend="numba")

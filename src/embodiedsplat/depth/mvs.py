@@ -34,7 +34,9 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from ..backends import resolve_backend
 from ..frame import Intrinsics
+from ._mvs_numba import agreement_numba, box_numba, joint_numba, winner_numba, zncc_cost_numba
 from .base import DepthEstimate, DepthSource
 
 REFERENCE_ONLY_NOTE = ("reference only: no earlier keyframe with enough baseline and overlap to match against; "
@@ -145,6 +147,29 @@ def _zncc_cost(c: torch.Tensor, mu_c: torch.Tensor, var_c: torch.Tensor, ref: St
     return torch.where(ok, (1.0 - zncc) * 0.5, 1.0), ok
 
 
+def _winner(joint: torch.Tensor):
+    """The winning plane of each pixel of ``joint`` [S, h, w]: (its cost, its index (int64), the costs at
+    index - 1 and + 1 (clamped to the planes), the least cost more than two planes away (1 where none)),
+    [h, w] each."""
+    S = joint.shape[0]
+    best, idx = joint.min(0)
+    c_lo = joint.gather(0, (idx - 1).clamp_min(0)[None])[0]
+    c_hi = joint.gather(0, (idx + 1).clamp_max(S - 1)[None])[0]
+    far_from = (torch.arange(S, device=joint.device)[:, None, None] - idx[None]).abs() > 2
+    second = torch.where(far_from, joint, 1.0).min(0).values
+    return best, idx, c_lo, c_hi, second
+
+
+def _agreement(cost: torch.Tensor, ok: torch.Tensor, idx: torch.Tensor):
+    """One reference's vote ([S, h, w] cost and seen; the joint winner ``idx`` [h, w]): (agree, seen)
+    [h, w] bool; it agrees where it sees the winner and its own best plane is within 3 of it (its
+    minimum over idx +- 3 is its global minimum)."""
+    S = cost.shape[0]
+    seen = ok.gather(0, idx[None])[0]
+    near_min = torch.stack([cost.gather(0, (idx + o).clamp(0, S - 1)[None])[0] for o in range(-3, 4)]).min(0).values
+    return seen & (near_min <= cost.min(0).values), seen
+
+
 class PlaneSweepStereo(DepthSource):
     """Plane-sweep multi-view stereo against recent keyframes (see the module docstring).
 
@@ -165,6 +190,8 @@ class PlaneSweepStereo(DepthSource):
             the confidence is times ``geo_boost`` where the estimate lands within this of some
             reference's depth, times ``geo_penalty`` where references have depth there but none agrees.
         device: torch device of the computation.
+        backend: ``"auto"`` (numba kernels for the cost volume and the box filters on CPU, torch
+            elsewhere), ``"numba"`` (CPU only) or ``"torch"`` (the reference); they agree to float32 rounding.
     """
 
     name = "mvs"
@@ -174,7 +201,8 @@ class PlaneSweepStereo(DepthSource):
     def __init__(self, width: int = 160, planes: int = 24, references: int = 5, window: int = 7,
                  history: int = 16, confidence_min: float = 0.1, depth_range: tuple[float, float] = (0.3, 8.0),
                  min_baseline_ratio: float = 0.01, aggregate: int = 9, geo_tolerance: float = 0.1,
-                 geo_boost: float = 1.5, geo_penalty: float = 0.3, max_plane_step: float = 0.05, device="cpu"):
+                 geo_boost: float = 1.5, geo_penalty: float = 0.3, max_plane_step: float = 0.05, device="cpu",
+                 backend: str = "auto"):
         self.width, self.planes, self.references, self.window = int(width), int(planes), int(references), int(window)
         self.confidence_min = float(confidence_min)
         self.depth_range = (float(depth_range[0]), float(depth_range[1]))
@@ -183,6 +211,7 @@ class PlaneSweepStereo(DepthSource):
         self.max_plane_step = float(max_plane_step)
         self.geo_tolerance, self.geo_boost, self.geo_penalty = float(geo_tolerance), float(geo_boost), float(geo_penalty)
         self.device = torch.device(device)
+        self.backend = resolve_backend(backend, self.device)  # ConfigError: unknown, or "numba" off the CPU
         self.views: deque[StereoView] = deque(maxlen=int(history))
 
     # ------------------------------------------------------------------ references
@@ -256,9 +285,11 @@ class PlaneSweepStereo(DepthSource):
         inv = torch.linspace(1.0 / near, 1.0 / far, D, device=dev, dtype=torch.float32)  # [D]
         step = float(inv[0] - inv[1])
         rays = _rays(K, h, w, dev)  # [3, N]
+        numba = self.backend == "numba"
+        box = box_numba if numba else _box
         c = gray[None, None]
-        mu_c = _box(c, k)
-        var_c = (_box(c * c, k) - mu_c * mu_c).clamp_min(0.0)  # [1, 1, h, w]
+        mu_c = box(c, k)
+        var_c = (box(c * c, k) - mu_c * mu_c).clamp_min(0.0)  # [1, 1, h, w]
         cost_sum = torch.zeros(D, h, w, device=dev)
         count = torch.zeros(D, h, w, device=dev)
         costs, valids, projections = [], [], []
@@ -266,19 +297,24 @@ class PlaneSweepStereo(DepthSource):
         for ref in refs:
             A, B = _relative(ref.pose, pose, ref.K, dev)
             a, b = A @ rays, B[:, None]  # [3, N], [3, 1]
-            cost, ok = _zncc_cost(c[0, 0], mu_c[0, 0], var_c[0, 0], ref, a, b, planes, k)
-            cost_sum += cost * ok
-            count += ok
+            if numba:  # adds to cost_sum / count itself
+                cost, ok = zncc_cost_numba(c[0, 0], mu_c[0, 0], var_c[0, 0], ref.gray, a, b, 1.0 / inv, k,
+                                           cost_sum, count)
+            else:
+                cost, ok = _zncc_cost(c[0, 0], mu_c[0, 0], var_c[0, 0], ref, a, b, planes, k)
+                cost_sum += cost * ok
+                count += ok
             costs.append(cost)
             valids.append(ok)
             projections.append((a, b))
-        joint = torch.where(count > 0, cost_sum / count.clamp_min(1), 1.0)  # [D, h, w]
+        if numba:
+            joint = joint_numba(cost_sum, count)
+        else:
+            joint = torch.where(count > 0, cost_sum / count.clamp_min(1), 1.0)  # [D, h, w]
         if self.aggregate > 1:  # cost aggregation: a wider support where the texture is weak
-            joint = _box(joint, self.aggregate)
+            joint = box(joint, self.aggregate)
 
-        best, idx = joint.min(0)              # [h, w]
-        lo, hi = (idx - 1).clamp_min(0), (idx + 1).clamp_max(D - 1)
-        c_lo, c_hi = joint.gather(0, lo[None])[0], joint.gather(0, hi[None])[0]
+        best, idx, c_lo, c_hi, second = (winner_numba if numba else _winner)(joint)  # [h, w] each
         curv = c_lo - 2 * best + c_hi
         offset = torch.where(curv > 1e-6, 0.5 * (c_lo - c_hi) / curv.clamp_min(1e-6), torch.zeros_like(best))
         offset = offset.clamp(-0.5, 0.5)
@@ -287,9 +323,6 @@ class PlaneSweepStereo(DepthSource):
 
         # confidence terms, each in [0, 1]
         match = ((1.0 - 2.0 * best) - 0.3).div(0.5).clamp(0, 1)                    # winner ZNCC 0.3 -> 0, 0.8 -> 1
-        planes_i = torch.arange(D, device=dev)[:, None, None]
-        far_from = (planes_i - idx[None]).abs() > 2
-        second = torch.where(far_from, joint, 1.0).min(0).values
         unique = ((second - best) / 0.08).clamp(0, 1)
         texture = (var_c[0, 0].sqrt() / 0.02).clamp(0, 1)
         interior = ((idx > 0) & (idx < D - 1)).float()                                 # not clipped at the range
@@ -298,9 +331,8 @@ class PlaneSweepStereo(DepthSource):
         agree = torch.zeros(h, w, dtype=torch.int64, device=dev)
         n_valid = torch.zeros_like(agree)
         for cost, ok in zip(costs, valids):
-            seen = ok.gather(0, idx[None])[0]
-            near_min = torch.stack([cost.gather(0, (idx + o).clamp(0, D - 1)[None])[0] for o in range(-3, 4)]).min(0).values
-            agree += (seen & (near_min <= cost.min(0).values)).long()
+            agrees, seen = (agreement_numba if numba else _agreement)(cost, ok, idx)
+            agree += agrees.long()
             n_valid += seen.long()
         # two or more agreeing references: trusted (more so the larger their share); one reference alone: 0.7
         consistency = torch.where(agree >= 2, 0.6 + 0.4 * agree / n_valid.clamp_min(1),

@@ -1,0 +1,258 @@
+"""numba kernels of the plane sweep (``mvs._zncc_cost`` and ``mvs._box`` are the torch references and the
+CUDA path).
+
+``zncc_cost``: for one reference and every plane in one serial pass per plane: the warp of the
+reference onto the current view (the projection ``a * d + b`` and a bilinear sample, as
+``grid_sample(align_corners=False, padding_mode="zeros")``), the k x k window sums of the warped
+luma, its square and its product with the current luma (running sums, float64), and the cost
+(1 - ZNCC) / 2. The torch reference makes ~70 passes over [S, h, w] tensors for this; here every
+intermediate stays in a few rows of cache.
+
+``box_mean``: the k x k mean of each plane of an [S, h, w] array over the pixels inside the image
+(running sums, float64).
+
+Serial on purpose (like ``_gaussians_numba``): a second spinning thread pool next to torch's costs more
+than it gains on a loaded machine, and an OpenMP pool would change torch's thread count.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+import torch
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _box_plane(x, k, out):  # pragma: no cover - jitted
+    """out[h, w] = mean of x[h, w] over each pixel's k x k window inside the image."""
+    h, w = x.shape
+    p = k // 2
+    rows = np.zeros((h, w), dtype=np.float64)
+    for r in range(h):
+        s = 0.0
+        for j in range(min(p, w)):
+            s += x[r, j]
+        for j in range(w):
+            if j + p < w:
+                s += x[r, j + p]
+            if j - p - 1 >= 0:
+                s -= x[r, j - p - 1]
+            rows[r, j] = s
+    col = np.zeros(w, dtype=np.float64)
+    for r in range(min(p, h)):
+        for j in range(w):
+            col[j] += rows[r, j]
+    for r in range(h):
+        if r + p < h:
+            for j in range(w):
+                col[j] += rows[r + p, j]
+        if r - p - 1 >= 0:
+            for j in range(w):
+                col[j] -= rows[r - p - 1, j]
+        nr = min(r + p, h - 1) - max(r - p, 0) + 1
+        for j in range(w):
+            nc = min(j + p, w - 1) - max(j - p, 0) + 1
+            out[r, j] = col[j] / (nr * nc)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _box_planes(x, k, out):  # pragma: no cover - jitted
+    for s in range(x.shape[0]):
+        _box_plane(x[s], k, out[s])
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _warp_plane(ref, a, b, d, p, g, ok):  # pragma: no cover - jitted
+    """g[h, w]: ``ref`` (zero-padded by 1 before, 2 after) sampled bilinearly at each pixel's point on the
+    plane at depth ``d``; ok: the point is in front and its k x k window (k = 2p + 1) inside the reference."""
+    h, w = g.shape
+    rh, rw = ref.shape[0] - 3, ref.shape[1] - 3
+    lo_x, hi_x, lo_y, hi_y = np.float32(p), np.float32(rw - 1 - p), np.float32(p), np.float32(rh - 1 - p)
+    eps = np.float32(1e-6)
+    for r in range(h):
+        for j in range(w):
+            i = r * w + j
+            X = a[0, i] * d + b[0]
+            Y = a[1, i] * d + b[1]
+            Z = a[2, i] * d + b[2]
+            iz = np.float32(1.0) / max(Z, eps)
+            u = X * iz
+            v = Y * iz
+            ok[r, j] = (u >= lo_x) & (u <= hi_x) & (v >= lo_y) & (v <= hi_y) & (Z > eps)
+            # outside [-1, rw] x [-1, rh] every tap is padding: clamp there (NaN too) and sample branch-free
+            u = min(max(u, np.float32(-1.0)), np.float32(rw)) if u == u else np.float32(-1.0)
+            v = min(max(v, np.float32(-1.0)), np.float32(rh)) if v == v else np.float32(-1.0)
+            fu0 = np.floor(u)
+            fv0 = np.floor(v)
+            fu = u - fu0
+            fv = v - fv0
+            u0 = int(fu0) + 1
+            v0 = int(fv0) + 1
+            top = (1 - fu) * ref[v0, u0] + fu * ref[v0, u0 + 1]
+            bot = (1 - fu) * ref[v0 + 1, u0] + fu * ref[v0 + 1, u0 + 1]
+            g[r, j] = (1 - fv) * top + fv * bot
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _zncc_planes(c, mu_c, var_c, ref, a, b, depths, k, cost, ok, cost_sum, count):  # pragma: no cover - jitted
+    h, w = c.shape
+    p = k // 2
+    S = depths.shape[0]
+    g = np.zeros((h, w), dtype=np.float32)
+    col = np.zeros((3, w + 2 * p), dtype=np.float64)  # window sums down the columns (zero-padded columns)
+    row = np.zeros((3, w), dtype=np.float64)
+    inv_n = np.empty((h, w), dtype=np.float64)        # 1 / pixels of the window inside the image
+    for r in range(h):
+        nr = min(r + p, h - 1) - max(r - p, 0) + 1
+        for j in range(w):
+            inv_n[r, j] = 1.0 / (nr * (min(j + p, w - 1) - max(j - p, 0) + 1))
+    for s in range(S):
+        _warp_plane(ref, a, b, depths[s], p, g, ok[s])
+        col[:] = 0.0
+        for r in range(min(p, h)):
+            for j in range(w):
+                x = np.float64(g[r, j])
+                col[0, j + p] += x
+                col[1, j + p] += x * x
+                col[2, j + p] += x * c[r, j]
+        for r in range(h):
+            # rows r - p .. r + p down each column: add the row entering, drop the one leaving
+            if r + p < h:
+                rr = r + p
+                for j in range(w):
+                    x = np.float64(g[rr, j])
+                    col[0, j + p] += x
+                    col[1, j + p] += x * x
+                    col[2, j + p] += x * c[rr, j]
+            if r - p - 1 >= 0:
+                rr = r - p - 1
+                for j in range(w):
+                    x = np.float64(g[rr, j])
+                    col[0, j + p] -= x
+                    col[1, j + p] -= x * x
+                    col[2, j + p] -= x * c[rr, j]
+            # and the k columns around each pixel (the padding columns stay 0)
+            row[:] = 0.0
+            for t in range(k):
+                for j in range(w):
+                    row[0, j] += col[0, j + t]
+                    row[1, j] += col[1, j + t]
+                    row[2, j] += col[2, j + t]
+            for j in range(w):
+                n = inv_n[r, j]
+                mu_r = np.float32(row[0, j] * n)
+                var_r = max(np.float32(row[1, j] * n) - mu_r * mu_r, np.float32(0.0))
+                cov = np.float32(row[2, j] * n) - mu_r * mu_c[r, j]
+                z = cov / np.sqrt(var_r * var_c[r, j] + np.float32(1e-8))
+                z = min(max(z, np.float32(-1.0)), np.float32(1.0))
+                e = (np.float32(1.0) - z) * np.float32(0.5)
+                if ok[s, r, j]:
+                    cost[s, r, j] = e
+                    cost_sum[s, r, j] += e
+                    count[s, r, j] += np.float32(1.0)
+                else:
+                    cost[s, r, j] = np.float32(1.0)
+
+
+def zncc_cost_numba(c: torch.Tensor, mu_c: torch.Tensor, var_c: torch.Tensor, ref_gray: torch.Tensor,
+                    a: torch.Tensor, b: torch.Tensor, depths: torch.Tensor, k: int, cost_sum: torch.Tensor,
+                    count: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """What ``mvs._zncc_cost`` computes, for fronto-parallel planes: ``c``, ``mu_c``, ``var_c`` [h, w]
+    float32 (current luma, its window mean / variance), ``ref_gray`` [rh, rw] float32, ``a`` [3, N]
+    and ``b`` [3] float32 (a pixel's point at depth d in the reference: a * d + b), ``depths`` [S]
+    float32 (one per plane) -> (cost [S, h, w] float32, seen [S, h, w] bool). CPU tensors. The cost
+    where seen is added to ``cost_sum`` and 1 to ``count`` ([S, h, w] float32, contiguous, in place)."""
+    h, w = c.shape
+    S = int(depths.shape[0])
+    cost = torch.empty(S, h, w, dtype=torch.float32)
+    ok = torch.empty(S, h, w, dtype=torch.bool)
+    arr = lambda t: t.detach().contiguous().to(torch.float32).numpy()  # noqa: E731
+    padded = torch.nn.functional.pad(ref_gray.to(torch.float32)[None], (1, 2, 1, 2))[0]  # zeros around: taps outside
+    _zncc_planes(arr(c), arr(mu_c), arr(var_c), arr(padded), arr(a), arr(b.reshape(-1)), arr(depths), int(k),
+                 cost.numpy(), ok.numpy(), cost_sum.numpy(), count.numpy())
+    return cost, ok
+
+
+def box_numba(x: torch.Tensor, k: int) -> torch.Tensor:
+    """What ``mvs._box`` computes for a CPU float32 ``x`` [..., h, w]."""
+    shape = x.shape
+    flat = x.detach().contiguous().to(torch.float32).reshape(-1, shape[-2], shape[-1])
+    out = torch.empty_like(flat)
+    _box_planes(flat.numpy(), int(k), out.numpy())
+    return out.reshape(shape)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _joint(cost_sum, count, out):  # pragma: no cover - jitted
+    S, N = cost_sum.shape
+    for s in range(S):
+        for i in range(N):
+            n = count[s, i]
+            out[s, i] = cost_sum[s, i] / n if n > 0 else np.float32(1.0)
+
+
+def joint_numba(cost_sum: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
+    """[S, h, w]: ``cost_sum / count`` where ``count`` > 0, else 1 (float32, contiguous CPU tensors)."""
+    out = torch.empty_like(cost_sum)
+    _joint(cost_sum.reshape(cost_sum.shape[0], -1).numpy(), count.reshape(count.shape[0], -1).numpy(),
+           out.reshape(out.shape[0], -1).numpy())
+    return out
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _winner(joint, best, idx, c_lo, c_hi, second):  # pragma: no cover - jitted
+    S, N = joint.shape
+    for i in range(N):
+        best[i] = joint[0, i]
+        idx[i] = 0
+    for s in range(1, S):
+        for i in range(N):
+            if joint[s, i] < best[i]:
+                best[i] = joint[s, i]
+                idx[i] = s
+    for i in range(N):
+        second[i] = np.float32(1.0)
+        c_lo[i] = joint[max(idx[i] - 1, 0), i]
+        c_hi[i] = joint[min(idx[i] + 1, S - 1), i]
+    for s in range(S):
+        for i in range(N):
+            if abs(s - idx[i]) > 2 and joint[s, i] < second[i]:
+                second[i] = joint[s, i]
+
+
+def winner_numba(joint: torch.Tensor):
+    """What ``mvs._winner`` computes (``joint`` [S, h, w] float32 CPU): (best, idx int64, cost at idx - 1,
+    at idx + 1 (clamped to the planes), the least cost more than two planes away (1 where none)), [h, w] each."""
+    S, h, w = joint.shape
+    best, c_lo, c_hi, second = (torch.empty(h, w, dtype=torch.float32) for _ in range(4))
+    idx = torch.empty(h, w, dtype=torch.int64)
+    _winner(joint.contiguous().reshape(S, -1).numpy(), best.view(-1).numpy(), idx.view(-1).numpy(),
+            c_lo.view(-1).numpy(), c_hi.view(-1).numpy(), second.view(-1).numpy())
+    return best, idx, c_lo, c_hi, second
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _agreement(cost, ok, idx, agree, seen):  # pragma: no cover - jitted
+    S, N = cost.shape
+    low = np.full(N, np.inf, dtype=np.float32)
+    near = np.full(N, np.inf, dtype=np.float32)
+    for s in range(S):
+        for i in range(N):
+            x = cost[s, i]
+            if x < low[i]:
+                low[i] = x
+            if abs(s - idx[i]) <= 3 and x < near[i]:
+                near[i] = x
+    for i in range(N):
+        seen[i] = ok[idx[i], i]
+        agree[i] = seen[i] and near[i] <= low[i]
+
+
+def agreement_numba(cost: torch.Tensor, ok: torch.Tensor, idx: torch.Tensor):
+    """What ``mvs._agreement`` computes (CPU tensors): (agree, seen) [h, w] bool."""
+    S, h, w = cost.shape
+    agree = torch.empty(h, w, dtype=torch.bool)
+    seen = torch.empty(h, w, dtype=torch.bool)
+    _agreement(cost.contiguous().reshape(S, -1).numpy(), ok.contiguous().reshape(S, -1).numpy(),
+               idx.contiguous().reshape(-1).numpy(), agree.view(-1).numpy(), seen.view(-1).numpy())
+    return agree, seen
