@@ -222,12 +222,14 @@ def run_stream(root: Path, frames: list[int], kc: Intrinsics, shift, sgbm: bool,
     mvs_rows, sgbm_rows, ms, sgbm_ms, reports, held_out = [], [], [], [], [], []
     ref_rgb: dict[int, np.ndarray] = {}
     kf_ranges: list[tuple[int, tuple]] = []
+    threads = torch.get_num_threads()
     for i in frames:
         f_rgb, d = load(root, i, kc, with_depth=False)
         f_d = Frame(f_rgb.rgb, d, K_DEPTH, f_rgb.pose)
         n = len(captured)
         r = rgb_only.add_frame(f_rgb)
         rgbd.add_frame(f_d)
+        torch.set_num_threads(threads)  # as the server does (threads.py): numba's OpenMP pool can move it
         if not r.keyframe:
             if i % 25 == 12:
                 held_out.append(i)
@@ -303,14 +305,17 @@ def replay(root: Path, keyframes: list[tuple[int, tuple]], kc: Intrinsics, shift
 
 def interleaved_timing(root: Path, keyframes: list[tuple[int, tuple]], kc: Intrinsics, cfg: MapConfig,
                        shift=(0, 0)) -> dict:
-    """CPU time (this thread) per keyframe of the current ``mvs`` source and of ``PREVIOUS`` on the same
-    keyframes, alternately (see :func:`replay`), and their ratio."""
+    """CPU time (this thread) per keyframe of the current ``mvs`` source (numba kernels on this CPU), of
+    the same configuration on the torch backend (the reference, the CUDA path; the CPU path before session 6)
+    and of ``PREVIOUS`` on the same keyframes, alternately (see :func:`replay`), with their ratios and metrics."""
     r = replay(root, keyframes, kc, shift, {
         "current": stereo_from_config(cfg),
+        "current_torch": stereo_from_config(cfg, backend="torch"),
         "previous": PlaneSweepStereo(width=cfg.mvs_width, depth_range=cfg.mvs_depth_range, **PREVIOUS)})
-    cur, prev = r["current"]["cpu_ms"], r["previous"]["cpu_ms"]
-    return {"cpu_ms_current": cur, "cpu_ms_previous": prev, "ratio": cur / prev, "keyframes": r["current"]["keyframes"],
-            "previous_metrics": r["previous"]}
+    cur, tor, prev = r["current"]["cpu_ms"], r["current_torch"]["cpu_ms"], r["previous"]["cpu_ms"]
+    return {"cpu_ms_current": cur, "cpu_ms_torch_backend": tor, "cpu_ms_previous": prev, "ratio": cur / prev,
+            "ratio_vs_torch_backend": cur / tor, "keyframes": r["current"]["keyframes"],
+            "current_metrics": r["current"], "torch_backend_metrics": r["current_torch"], "previous_metrics": r["previous"]}
 
 
 def compare_maps(rgb_only: OnlineMapper, rgbd: OnlineMapper, root: Path, held_out: list[int], kc: Intrinsics,
@@ -505,8 +510,14 @@ def main(argv=None) -> int:
     stream["maps"] = compare_maps(rgb_only, rgbd, root, stream.pop("held_out"), kc, dxy)
     stream["maps"]["gaussians_rgb_only"], stream["maps"]["gaussians_rgbd"] = len(rgb_only), len(rgbd)
     torch.set_num_threads(args.threads)
-    log(f"  CPU ms per keyframe, interleaved on the same keyframes: current {timing['cpu_ms_current']:.0f}, previous "
-        f"configuration {timing['cpu_ms_previous']:.0f} (ratio {timing['ratio']:.2f})")
+    log(f"  CPU ms per keyframe, interleaved on the same keyframes: current {timing['cpu_ms_current']:.0f}, same "
+        f"configuration on the torch backend {timing['cpu_ms_torch_backend']:.0f} (ratio "
+        f"{timing['ratio_vs_torch_backend']:.2f}), previous configuration {timing['cpu_ms_previous']:.0f} "
+        f"(ratio {timing['ratio']:.2f})")
+    for name, key in (("current", "current_metrics"), ("torch backend", "torch_backend_metrics"),
+                      ("previous", "previous_metrics")):
+        m = timing[key]
+        log(f"    {name}: AbsRel {m['absrel']:.3f}  d<1.25 {m['delta_1_25']:.3f}  coverage {m['coverage']:.3f}")
     res = {"machine": machine_info(), "load_average_start": load0, "threads": args.threads, "frames": args.frames,
            "start": args.start,
            "colour_focal_zncc": focal, "colour_fx": fx, "residual_shift_px": shift,

@@ -24,10 +24,11 @@ _FACTORIES: dict[str, Callable] = {}
 _LOCK = threading.Lock()
 
 
-def stereo_from_config(config) -> PlaneSweepStereo:
+def stereo_from_config(config, backend: str = "auto") -> PlaneSweepStereo:
+    """The map's ``mvs`` source; ``backend``: "auto" (numba kernels on CPU), "numba" or "torch"."""
     return PlaneSweepStereo(width=config.mvs_width, planes=config.mvs_planes, references=config.mvs_references,
                             confidence_min=config.mvs_confidence_min, depth_range=config.mvs_depth_range,
-                            device=config.device)
+                            device=config.device, backend=backend)
 
 
 def register_depth_source(name: str, factory: Callable, *, replace: bool = False) -> None:
