@@ -61,7 +61,7 @@ def _box_planes(x, k, out):  # pragma: no cover - jitted
         _box_plane(x[s], k, out[s])
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy")
+@numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract", "arcp", "nsz", "reassoc"})
 def _warp_plane(ref, a, b, d, p, g, ok):  # pragma: no cover - jitted
     """g[h, w]: ``ref`` (zero-padded by 1 before, 2 after) sampled bilinearly at each pixel's point on the
     plane at depth ``d``; ok: the point is in front and its k x k window (k = 2p + 1) inside the reference."""
@@ -93,14 +93,18 @@ def _warp_plane(ref, a, b, d, p, g, ok):  # pragma: no cover - jitted
             g[r, j] = (1 - fv) * top + fv * bot
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy")
+_FAST = {"contract", "arcp", "nsz", "reassoc"}  # no nnan / ninf: NaN checks stay
+"""fastmath flags of the cost kernel: fused multiply-adds, reciprocals, reordered sums (vectorised loops)."""
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAST)
 def _zncc_planes(c, mu_c, var_c, ref, a, b, depths, k, cost, ok, cost_sum, count):  # pragma: no cover - jitted
     h, w = c.shape
     p = k // 2
     S = depths.shape[0]
     g = np.zeros((h, w), dtype=np.float32)
     col = np.zeros((3, w + 2 * p), dtype=np.float64)  # window sums down the columns (zero-padded columns)
-    row = np.zeros((3, w), dtype=np.float64)
+    pre = np.zeros((3, w + 2 * p + 1), dtype=np.float64)  # running sums along a row of col (pre[:, 0] = 0)
     inv_n = np.empty((h, w), dtype=np.float64)        # 1 / pixels of the window inside the image
     for r in range(h):
         nr = min(r + p, h - 1) - max(r - p, 0) + 1
@@ -131,27 +135,29 @@ def _zncc_planes(c, mu_c, var_c, ref, a, b, depths, k, cost, ok, cost_sum, count
                     col[0, j + p] -= x
                     col[1, j + p] -= x * x
                     col[2, j + p] -= x * c[rr, j]
-            # and the k columns around each pixel (the padding columns stay 0)
-            row[:] = 0.0
-            for t in range(k):
-                for j in range(w):
-                    row[0, j] += col[0, j + t]
-                    row[1, j] += col[1, j + t]
-                    row[2, j] += col[2, j + t]
+            # and the k columns around each pixel: differences of running sums along the (zero-padded) row
+            a0 = 0.0
+            a1 = 0.0
+            a2 = 0.0
+            for j in range(w + 2 * p):
+                a0 += col[0, j]
+                a1 += col[1, j]
+                a2 += col[2, j]
+                pre[0, j + 1] = a0
+                pre[1, j + 1] = a1
+                pre[2, j + 1] = a2
             for j in range(w):
                 n = inv_n[r, j]
-                mu_r = np.float32(row[0, j] * n)
-                var_r = max(np.float32(row[1, j] * n) - mu_r * mu_r, np.float32(0.0))
-                cov = np.float32(row[2, j] * n) - mu_r * mu_c[r, j]
+                mu_r = np.float32((pre[0, j + k] - pre[0, j]) * n)
+                var_r = max(np.float32((pre[1, j + k] - pre[1, j]) * n) - mu_r * mu_r, np.float32(0.0))
+                cov = np.float32((pre[2, j + k] - pre[2, j]) * n) - mu_r * mu_c[r, j]
                 z = cov / np.sqrt(var_r * var_c[r, j] + np.float32(1e-8))
                 z = min(max(z, np.float32(-1.0)), np.float32(1.0))
                 e = (np.float32(1.0) - z) * np.float32(0.5)
-                if ok[s, r, j]:
-                    cost[s, r, j] = e
-                    cost_sum[s, r, j] += e
-                    count[s, r, j] += np.float32(1.0)
-                else:
-                    cost[s, r, j] = np.float32(1.0)
+                seen = ok[s, r, j]
+                cost[s, r, j] = e if seen else np.float32(1.0)
+                cost_sum[s, r, j] += e if seen else np.float32(0.0)
+                count[s, r, j] += np.float32(1.0) if seen else np.float32(0.0)
 
 
 def zncc_cost_numba(c: torch.Tensor, mu_c: torch.Tensor, var_c: torch.Tensor, ref_gray: torch.Tensor,
