@@ -286,3 +286,17 @@ def test_stereo_backends_agree_and_bad_backends_are_refused(scene):
         PlaneSweepStereo(backend="cuda-please")
     with pytest.raises(ConfigError):
         PlaneSweepStereo(device="meta", backend="numba")
+
+
+def test_numba_working_gray_is_the_area_resized_luma():
+    from embodiedsplat import Intrinsics
+    from embodiedsplat.depth.mvs import working_gray
+
+    gen = torch.Generator().manual_seed(4)
+    K0 = Intrinsics(525.0, 525.0, 320.0, 240.0)
+    for H, W, width in ((480, 640, 160), (37, 53, 16), (480, 640, 150), (20, 30, 64)):  # integer, uneven, none
+        rgb = torch.randint(0, 256, (H, W, 3), dtype=torch.uint8, generator=gen)
+        want, Kw = working_gray(rgb, K0, width, "cpu")
+        got, Kg = working_gray(rgb, K0, width, "cpu", "numba")
+        assert got.shape == want.shape and Kg == Kw
+        assert float((got - want).abs().max()) < 1e-6, (H, W, width)

@@ -262,3 +262,32 @@ def agreement_numba(cost: torch.Tensor, ok: torch.Tensor, idx: torch.Tensor):
     _agreement(cost.contiguous().reshape(S, -1).numpy(), ok.contiguous().reshape(S, -1).numpy(),
                idx.contiguous().reshape(-1).numpy(), agree.view(-1).numpy(), seen.view(-1).numpy())
     return agree, seen
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _luma_area(rgb, out):  # pragma: no cover - jitted
+    H, W = rgb.shape[0], rgb.shape[1]
+    h, w = out.shape
+    cr, cg, cb = np.float32(0.299 / 255.0), np.float32(0.587 / 255.0), np.float32(0.114 / 255.0)
+    acc = np.zeros(w, dtype=np.float64)
+    for i in range(h):
+        y0, y1 = (i * H) // h, -((-(i + 1) * H) // h)   # adaptive average pooling's rows: floor, ceil
+        acc[:] = 0.0
+        for y in range(y0, y1):
+            for j in range(w):
+                x0, x1 = (j * W) // w, -((-(j + 1) * W) // w)
+                t = 0.0
+                for x in range(x0, x1):
+                    t += cr * np.float32(rgb[y, x, 0]) + cg * np.float32(rgb[y, x, 1]) + cb * np.float32(rgb[y, x, 2])
+                acc[j] += t
+        for j in range(w):
+            x0, x1 = (j * W) // w, -((-(j + 1) * W) // w)
+            out[i, j] = acc[j] / ((y1 - y0) * (x1 - x0))
+
+
+def luma_area_numba(rgb: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """Luma (0.299 R + 0.587 G + 0.114 B) / 255 of ``rgb`` ([H, W, 3] uint8 CPU) area-averaged to [h, w]
+    float32, as ``F.interpolate(mode="area")`` (adaptive average pooling) of the float luma."""
+    out = torch.empty(h, w, dtype=torch.float32)
+    _luma_area(rgb.contiguous().numpy(), out.numpy())
+    return out

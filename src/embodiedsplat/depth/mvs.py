@@ -36,7 +36,7 @@ import torch.nn.functional as F
 
 from ..backends import resolve_backend
 from ..frame import Intrinsics
-from ._mvs_numba import agreement_numba, box_numba, joint_numba, winner_numba, zncc_cost_numba
+from ._mvs_numba import agreement_numba, box_numba, joint_numba, luma_area_numba, winner_numba, zncc_cost_numba
 from .base import DepthEstimate, DepthSource
 
 REFERENCE_ONLY_NOTE = ("reference only: no earlier keyframe with enough baseline and overlap to match against; "
@@ -53,11 +53,15 @@ class StereoView:
     depth: torch.Tensor | None = None  # [h, w] float32 metres its keyframe got (0 = none), or None
 
 
-def working_gray(rgb: torch.Tensor, K: Intrinsics, width: int, device) -> tuple[torch.Tensor, Intrinsics]:
-    """Luma of ``rgb`` ([H, W, 3] uint8) area-resized to ``width`` columns -> ([h, w] float32, intrinsics)."""
+def working_gray(rgb: torch.Tensor, K: Intrinsics, width: int, device, backend: str = "torch"
+                 ) -> tuple[torch.Tensor, Intrinsics]:
+    """Luma of ``rgb`` ([H, W, 3] uint8) area-resized to ``width`` columns -> ([h, w] float32, intrinsics).
+    ``backend`` "numba": one pass over the uint8 image (CPU ``rgb`` and ``device``)."""
     H, W = int(rgb.shape[0]), int(rgb.shape[1])
     w = max(8, min(int(width), W))
     h = max(8, min(H, round(H * w / W)))
+    if backend == "numba" and rgb.device.type == "cpu" and rgb.dtype == torch.uint8:
+        return luma_area_numba(rgb, h, w).to(device), K.scaled(w / W, h / H)
     x = rgb.to(device).permute(2, 0, 1)[None].float() / 255.0
     luma = (0.299 * x[:, 0] + 0.587 * x[:, 1] + 0.114 * x[:, 2])[:, None]  # [1, 1, H, W]
     if (h, w) != (H, W):
@@ -216,7 +220,7 @@ class PlaneSweepStereo(DepthSource):
 
     # ------------------------------------------------------------------ references
     def view_of(self, frame) -> StereoView:
-        gray, K = working_gray(frame.rgb, frame.intrinsics, self.width, self.device)
+        gray, K = working_gray(frame.rgb, frame.intrinsics, self.width, self.device, self.backend)
         return StereoView(gray, frame.pose.double().clone(), K)
 
     def observe(self, frame, estimate=None) -> None:
@@ -263,7 +267,7 @@ class PlaneSweepStereo(DepthSource):
     def estimate(self, frame, depth_range=None) -> DepthEstimate:
         H, W = frame.height, frame.width
         near, far = depth_range if depth_range is not None else self.depth_range
-        gray, K = working_gray(frame.rgb, frame.intrinsics, self.width, self.device)
+        gray, K = working_gray(frame.rgb, frame.intrinsics, self.width, self.device, self.backend)
         h, w = gray.shape
         refs = self.select_references(frame.pose, K, h, w, (near * far) ** 0.5)
         if not refs:
