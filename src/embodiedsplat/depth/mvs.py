@@ -31,6 +31,7 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -234,21 +235,28 @@ class PlaneSweepStereo(DepthSource):
         """The best ``references`` kept views for a camera at ``pose``: baseline >= min_baseline_ratio x
         ``depth`` and >= half of a 5 x 5 grid of the view's pixels (at ``depth``) inside the reference;
         scored by overlap x parallax (baseline / depth, saturating at 8 %, penalised beyond 30 %)."""
-        grid_v, grid_u = torch.meshgrid(torch.linspace(0, h - 1, 5), torch.linspace(0, w - 1, 5), indexing="ij")
-        pts = torch.stack([(grid_u - K.cx) / K.fx, (grid_v - K.cy) / K.fy, torch.ones_like(grid_u)]).reshape(3, -1)
-        pts = pts.double() * depth
+        # numpy: 16 views of 4 x 4 algebra, where torch's per-op overhead is most of the time
+        gu, gv = np.meshgrid(np.linspace(0, w - 1, 5, dtype=np.float32), np.linspace(0, h - 1, 5, dtype=np.float32))
+        pts = np.stack([(gu - np.float32(K.cx)) / np.float32(K.fx), (gv - np.float32(K.cy)) / np.float32(K.fy),
+                        np.ones_like(gu)]).reshape(3, -1).astype(np.float64) * depth
+        cur = pose.double().cpu().numpy()
         scored = []
         for view in self.views:
-            baseline = float((view.pose[:3, 3] - pose[:3, 3].double()).norm())
+            vp = view.pose.cpu().numpy()
+            baseline = float(np.linalg.norm(vp[:3, 3] - cur[:3, 3]))
             ratio = baseline / depth
             if ratio < self.min_baseline_ratio:
                 continue
-            A, B = _relative(view.pose, pose, view.K, "cpu")
-            p = A.double() @ pts + B.double()[:, None]
+            rel = np.linalg.inv(vp) @ cur  # current camera -> reference camera; K_r R, K_r t in float32 as _relative
+            Kr = view.K.matrix().numpy()
+            A = (Kr @ rel[:3, :3]).astype(np.float32).astype(np.float64)
+            B = (Kr @ rel[:3, 3]).astype(np.float32).astype(np.float64)
+            p = A @ pts + B[:, None]
             z = p[2]
             vh, vw = view.gray.shape
-            inside = (z > 1e-6) & (p[0] / z > -0.5) & (p[0] / z < vw - 0.5) & (p[1] / z > -0.5) & (p[1] / z < vh - 0.5)
-            overlap = float(inside.double().mean())
+            with np.errstate(divide="ignore", invalid="ignore"):
+                inside = (z > 1e-6) & (p[0] / z > -0.5) & (p[0] / z < vw - 0.5) & (p[1] / z > -0.5) & (p[1] / z < vh - 0.5)
+            overlap = float(inside.mean())
             if overlap < 0.5:
                 continue
             parallax = min(ratio / 0.08, 1.0) * min(1.0, 0.3 / max(ratio, 1e-9))
