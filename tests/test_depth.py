@@ -300,3 +300,18 @@ def test_numba_working_gray_is_the_area_resized_luma():
         got, Kg = working_gray(rgb, K0, width, "cpu", "numba")
         assert got.shape == want.shape and Kg == Kw
         assert float((got - want).abs().max()) < 1e-6, (H, W, width)
+
+
+def test_numba_upsampling_matches_the_torch_reference():
+    from embodiedsplat.depth.mvs import upsample_depth
+
+    gen = torch.Generator().manual_seed(5)
+    for (h, w), (H, W) in (((120, 160), (480, 640)), ((7, 9), (30, 41)), ((12, 16), (12, 33))):
+        depth = 0.5 + 4 * torch.rand(h, w, generator=gen)
+        depth[torch.rand(h, w, generator=gen) < 0.3] = 0      # holes: no depth next to them
+        conf = torch.rand(h, w, generator=gen) * (depth > 0)
+        want_d, want_c = upsample_depth(depth, conf, H, W)
+        got_d, got_c = upsample_depth(depth, conf, H, W, "numba")
+        assert torch.equal(got_d > 0, want_d > 0), (h, w, H, W)
+        assert 0.1 < float((got_d > 0).float().mean()) < 0.9
+        assert torch.allclose(got_d, want_d, rtol=1e-5, atol=1e-6) and torch.allclose(got_c, want_c, atol=1e-6)

@@ -291,3 +291,52 @@ def luma_area_numba(rgb: torch.Tensor, h: int, w: int) -> torch.Tensor:
     out = torch.empty(h, w, dtype=torch.float32)
     _luma_area(rgb.contiguous().numpy(), out.numpy())
     return out
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _taps(n_out, n_in):  # pragma: no cover - jitted
+    """Bilinear taps of ``F.interpolate(align_corners=False)`` along one axis: (i0, i1, w1) per output."""
+    scale = np.float32(n_in / n_out)
+    i0 = np.empty(n_out, dtype=np.int64)
+    i1 = np.empty(n_out, dtype=np.int64)
+    w1 = np.empty(n_out, dtype=np.float32)
+    for o in range(n_out):
+        src = max(scale * (np.float32(o) + np.float32(0.5)) - np.float32(0.5), np.float32(0.0))
+        a = min(int(src), n_in - 1)
+        i0[o] = a
+        i1[o] = a + 1 if a < n_in - 1 else a
+        w1[o] = src - np.float32(a)
+    return i0, i1, w1
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _upsample(depth, conf, out_d, out_c):  # pragma: no cover - jitted
+    h, w = depth.shape
+    H, W = out_d.shape
+    y0, y1, wy = _taps(H, h)
+    x0, x1, wx = _taps(W, w)
+    one = np.float32(1.0)
+    for r in range(H):
+        a, b, fy = y0[r], y1[r], wy[r]
+        for c in range(W):
+            p, q, fx = x0[c], x1[c], wx[c]
+            w00, w01, w10, w11 = (one - fy) * (one - fx), (one - fy) * fx, fy * (one - fx), fy * fx
+            d00, d01, d10, d11 = depth[a, p], depth[a, q], depth[b, p], depth[b, q]
+            cover = (w00 * (d00 > 0) + w01 * (d01 > 0)) + (w10 * (d10 > 0) + w11 * (d11 > 0))
+            if cover > np.float32(0.999):
+                inv = (w00 * (one / d00 if d00 > 0 else np.float32(0.0)) + w01 * (one / d01 if d01 > 0 else np.float32(0.0))
+                       + w10 * (one / d10 if d10 > 0 else np.float32(0.0)) + w11 * (one / d11 if d11 > 0 else np.float32(0.0)))
+                out_d[r, c] = one / max(inv, np.float32(1e-6))
+                out_c[r, c] = (w00 * conf[a, p] + w01 * conf[a, q]) + (w10 * conf[b, p] + w11 * conf[b, q])
+            else:
+                out_d[r, c] = np.float32(0.0)
+                out_c[r, c] = np.float32(0.0)
+
+
+def upsample_numba(depth: torch.Tensor, conf: torch.Tensor, H: int, W: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """What ``mvs.upsample_depth`` computes (CPU float32 [h, w] -> [H, W] each), in one pass."""
+    out_d = torch.empty(H, W, dtype=torch.float32)
+    out_c = torch.empty(H, W, dtype=torch.float32)
+    _upsample(depth.contiguous().to(torch.float32).numpy(), conf.contiguous().to(torch.float32).numpy(),
+              out_d.numpy(), out_c.numpy())
+    return out_d, out_c

@@ -37,7 +37,8 @@ import torch.nn.functional as F
 
 from ..backends import resolve_backend
 from ..frame import Intrinsics
-from ._mvs_numba import agreement_numba, box_numba, joint_numba, luma_area_numba, winner_numba, zncc_cost_numba
+from ._mvs_numba import (agreement_numba, box_numba, joint_numba, luma_area_numba, upsample_numba, winner_numba,
+                         zncc_cost_numba)
 from .base import DepthEstimate, DepthSource
 
 REFERENCE_ONLY_NOTE = ("reference only: no earlier keyframe with enough baseline and overlap to match against; "
@@ -282,7 +283,7 @@ class PlaneSweepStereo(DepthSource):
             zeros = torch.zeros(H, W, dtype=torch.float32)
             return DepthEstimate(zeros, zeros.clone(), True, REFERENCE_ONLY_NOTE, {"references": 0, "coverage": 0.0})
         depth, conf = self.sweep(gray, frame.pose, K, refs, near, far)   # [h, w] each
-        depth, conf = upsample_depth(depth, conf, H, W)
+        depth, conf = upsample_depth(depth, conf, H, W, self.backend)
         keep = conf >= self.confidence_min
         depth = torch.where(keep, depth, torch.zeros_like(depth)).cpu()
         conf = torch.where(keep, conf, torch.zeros_like(conf)).cpu()
@@ -402,11 +403,15 @@ class PlaneSweepStereo(DepthSource):
                                          None if depth is None else depth.to(self.device, torch.float32)))
 
 
-def upsample_depth(depth: torch.Tensor, conf: torch.Tensor, H: int, W: int) -> tuple[torch.Tensor, torch.Tensor]:
+def upsample_depth(depth: torch.Tensor, conf: torch.Tensor, H: int, W: int,
+                   backend: str = "torch") -> tuple[torch.Tensor, torch.Tensor]:
     """Working-resolution depth / confidence ([h, w]) to the frame's [H, W]: bilinear where all four
-    source pixels have depth, none elsewhere (no flying pixels across depth edges)."""
+    source pixels have depth, none elsewhere (no flying pixels across depth edges). ``backend``
+    "numba": one pass (CPU tensors)."""
     if tuple(depth.shape) == (H, W):
         return depth, conf
+    if backend == "numba" and depth.device.type == "cpu":
+        return upsample_numba(depth, conf, H, W)
     valid = (depth > 0).float()[None, None]
     up = lambda x: F.interpolate(x, size=(H, W), mode="bilinear", align_corners=False)[0, 0]  # noqa: E731
     inv = up((torch.where(depth > 0, 1.0 / depth.clamp_min(1e-6), torch.zeros_like(depth)))[None, None])
