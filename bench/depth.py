@@ -530,8 +530,8 @@ def main(argv=None) -> int:
     if "sgbm" in stream:
         res["sgbm"] = stream["sgbm"]
     res["stream_s"] = time.perf_counter() - t0
-    rows = [(f"mvs (plane sweep, {PlaneSweepStereo().backend})", mvs["absrel"], mvs["rmse"], mvs["delta_1_25"], mvs["coverage"],
-             mvs["ms_per_keyframe"])]
+    rows = [(f"mvs (plane sweep, {PlaneSweepStereo().backend})", mvs["absrel"], mvs["rmse"], mvs["delta_1_25"],
+             mvs["coverage"], mvs["ms_per_keyframe"])]
     log(f"  mvs CPU time per keyframe (this thread): {mvs['cpu_ms_per_keyframe']:.0f} ms; wall {mvs['ms_per_keyframe']:.0f} ms")
     if "sgbm" in stream:
         s = stream["sgbm"]

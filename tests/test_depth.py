@@ -194,7 +194,7 @@ def test_geometric_check_against_the_references_depth(scene):
     assert int((wrong > 0).sum()) < int((none > 0).sum())  # some drop under the threshold
 
 
-# ---------------------------------------------------------------- numba kernels of the plane sweep vs the torch reference
+# ------------------------------------------------ numba kernels of the plane sweep vs the torch reference
 def test_numba_box_filter_matches_the_shifted_add_box_in_float64():
     from embodiedsplat.depth._mvs_numba import box_numba
     from embodiedsplat.depth.mvs import _box

@@ -324,8 +324,9 @@ def _upsample(depth, conf, out_d, out_c):  # pragma: no cover - jitted
             d00, d01, d10, d11 = depth[a, p], depth[a, q], depth[b, p], depth[b, q]
             cover = (w00 * (d00 > 0) + w01 * (d01 > 0)) + (w10 * (d10 > 0) + w11 * (d11 > 0))
             if cover > np.float32(0.999):
-                inv = (w00 * (one / d00 if d00 > 0 else np.float32(0.0)) + w01 * (one / d01 if d01 > 0 else np.float32(0.0))
-                       + w10 * (one / d10 if d10 > 0 else np.float32(0.0)) + w11 * (one / d11 if d11 > 0 else np.float32(0.0)))
+                zero = np.float32(0.0)  # (cover > 0.999: every tap with weight has depth)
+                inv = ((w00 * (one / d00 if d00 > 0 else zero) + w01 * (one / d01 if d01 > 0 else zero))
+                       + (w10 * (one / d10 if d10 > 0 else zero) + w11 * (one / d11 if d11 > 0 else zero)))
                 out_d[r, c] = one / max(inv, np.float32(1e-6))
                 out_c[r, c] = (w00 * conf[a, p] + w01 * conf[a, q]) + (w10 * conf[b, p] + w11 * conf[b, q])
             else:

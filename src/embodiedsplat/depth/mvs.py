@@ -256,7 +256,8 @@ class PlaneSweepStereo(DepthSource):
             z = p[2]
             vh, vw = view.gray.shape
             with np.errstate(divide="ignore", invalid="ignore"):
-                inside = (z > 1e-6) & (p[0] / z > -0.5) & (p[0] / z < vw - 0.5) & (p[1] / z > -0.5) & (p[1] / z < vh - 0.5)
+                u, v = p[0] / z, p[1] / z
+                inside = (z > 1e-6) & (u > -0.5) & (u < vw - 0.5) & (v > -0.5) & (v < vh - 0.5)
             overlap = float(inside.mean())
             if overlap < 0.5:
                 continue
