@@ -31,10 +31,14 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..backends import resolve_backend
 from ..frame import Intrinsics
+from ._mvs_numba import (agreement_numba, box_numba, joint_numba, luma_area_numba, upsample_numba, winner_numba,
+                         zncc_cost_numba)
 from .base import DepthEstimate, DepthSource
 
 REFERENCE_ONLY_NOTE = ("reference only: no earlier keyframe with enough baseline and overlap to match against; "
@@ -51,11 +55,15 @@ class StereoView:
     depth: torch.Tensor | None = None  # [h, w] float32 metres its keyframe got (0 = none), or None
 
 
-def working_gray(rgb: torch.Tensor, K: Intrinsics, width: int, device) -> tuple[torch.Tensor, Intrinsics]:
-    """Luma of ``rgb`` ([H, W, 3] uint8) area-resized to ``width`` columns -> ([h, w] float32, intrinsics)."""
+def working_gray(rgb: torch.Tensor, K: Intrinsics, width: int, device, backend: str = "torch"
+                 ) -> tuple[torch.Tensor, Intrinsics]:
+    """Luma of ``rgb`` ([H, W, 3] uint8) area-resized to ``width`` columns -> ([h, w] float32, intrinsics).
+    ``backend`` "numba": one pass over the uint8 image (CPU ``rgb`` and ``device``)."""
     H, W = int(rgb.shape[0]), int(rgb.shape[1])
     w = max(8, min(int(width), W))
     h = max(8, min(H, round(H * w / W)))
+    if backend == "numba" and rgb.device.type == "cpu" and rgb.dtype == torch.uint8:
+        return luma_area_numba(rgb, h, w).to(device), K.scaled(w / W, h / H)
     x = rgb.to(device).permute(2, 0, 1)[None].float() / 255.0
     luma = (0.299 * x[:, 0] + 0.587 * x[:, 1] + 0.114 * x[:, 2])[:, None]  # [1, 1, H, W]
     if (h, w) != (H, W):
@@ -145,6 +153,29 @@ def _zncc_cost(c: torch.Tensor, mu_c: torch.Tensor, var_c: torch.Tensor, ref: St
     return torch.where(ok, (1.0 - zncc) * 0.5, 1.0), ok
 
 
+def _winner(joint: torch.Tensor):
+    """The winning plane of each pixel of ``joint`` [S, h, w]: (its cost, its index (int64), the costs at
+    index - 1 and + 1 (clamped to the planes), the least cost more than two planes away (1 where none)),
+    [h, w] each."""
+    S = joint.shape[0]
+    best, idx = joint.min(0)
+    c_lo = joint.gather(0, (idx - 1).clamp_min(0)[None])[0]
+    c_hi = joint.gather(0, (idx + 1).clamp_max(S - 1)[None])[0]
+    far_from = (torch.arange(S, device=joint.device)[:, None, None] - idx[None]).abs() > 2
+    second = torch.where(far_from, joint, 1.0).min(0).values
+    return best, idx, c_lo, c_hi, second
+
+
+def _agreement(cost: torch.Tensor, ok: torch.Tensor, idx: torch.Tensor):
+    """One reference's vote ([S, h, w] cost and seen; the joint winner ``idx`` [h, w]): (agree, seen)
+    [h, w] bool; it agrees where it sees the winner and its own best plane is within 3 of it (its
+    minimum over idx +- 3 is its global minimum)."""
+    S = cost.shape[0]
+    seen = ok.gather(0, idx[None])[0]
+    near_min = torch.stack([cost.gather(0, (idx + o).clamp(0, S - 1)[None])[0] for o in range(-3, 4)]).min(0).values
+    return seen & (near_min <= cost.min(0).values), seen
+
+
 class PlaneSweepStereo(DepthSource):
     """Plane-sweep multi-view stereo against recent keyframes (see the module docstring).
 
@@ -165,6 +196,8 @@ class PlaneSweepStereo(DepthSource):
             the confidence is times ``geo_boost`` where the estimate lands within this of some
             reference's depth, times ``geo_penalty`` where references have depth there but none agrees.
         device: torch device of the computation.
+        backend: ``"auto"`` (numba kernels for the cost volume and the box filters on CPU, torch
+            elsewhere), ``"numba"`` (CPU only) or ``"torch"`` (the reference); they agree to float32 rounding.
     """
 
     name = "mvs"
@@ -174,7 +207,8 @@ class PlaneSweepStereo(DepthSource):
     def __init__(self, width: int = 160, planes: int = 24, references: int = 5, window: int = 7,
                  history: int = 16, confidence_min: float = 0.1, depth_range: tuple[float, float] = (0.3, 8.0),
                  min_baseline_ratio: float = 0.01, aggregate: int = 9, geo_tolerance: float = 0.1,
-                 geo_boost: float = 1.5, geo_penalty: float = 0.3, max_plane_step: float = 0.05, device="cpu"):
+                 geo_boost: float = 1.5, geo_penalty: float = 0.3, max_plane_step: float = 0.05, device="cpu",
+                 backend: str = "auto"):
         self.width, self.planes, self.references, self.window = int(width), int(planes), int(references), int(window)
         self.confidence_min = float(confidence_min)
         self.depth_range = (float(depth_range[0]), float(depth_range[1]))
@@ -183,11 +217,12 @@ class PlaneSweepStereo(DepthSource):
         self.max_plane_step = float(max_plane_step)
         self.geo_tolerance, self.geo_boost, self.geo_penalty = float(geo_tolerance), float(geo_boost), float(geo_penalty)
         self.device = torch.device(device)
+        self.backend = resolve_backend(backend, self.device)  # ConfigError: unknown, or "numba" off the CPU
         self.views: deque[StereoView] = deque(maxlen=int(history))
 
     # ------------------------------------------------------------------ references
     def view_of(self, frame) -> StereoView:
-        gray, K = working_gray(frame.rgb, frame.intrinsics, self.width, self.device)
+        gray, K = working_gray(frame.rgb, frame.intrinsics, self.width, self.device, self.backend)
         return StereoView(gray, frame.pose.double().clone(), K)
 
     def observe(self, frame, estimate=None) -> None:
@@ -201,21 +236,29 @@ class PlaneSweepStereo(DepthSource):
         """The best ``references`` kept views for a camera at ``pose``: baseline >= min_baseline_ratio x
         ``depth`` and >= half of a 5 x 5 grid of the view's pixels (at ``depth``) inside the reference;
         scored by overlap x parallax (baseline / depth, saturating at 8 %, penalised beyond 30 %)."""
-        grid_v, grid_u = torch.meshgrid(torch.linspace(0, h - 1, 5), torch.linspace(0, w - 1, 5), indexing="ij")
-        pts = torch.stack([(grid_u - K.cx) / K.fx, (grid_v - K.cy) / K.fy, torch.ones_like(grid_u)]).reshape(3, -1)
-        pts = pts.double() * depth
+        # numpy: 16 views of 4 x 4 algebra, where torch's per-op overhead is most of the time
+        gu, gv = np.meshgrid(np.linspace(0, w - 1, 5, dtype=np.float32), np.linspace(0, h - 1, 5, dtype=np.float32))
+        pts = np.stack([(gu - np.float32(K.cx)) / np.float32(K.fx), (gv - np.float32(K.cy)) / np.float32(K.fy),
+                        np.ones_like(gu)]).reshape(3, -1).astype(np.float64) * depth
+        cur = pose.double().cpu().numpy()
         scored = []
         for view in self.views:
-            baseline = float((view.pose[:3, 3] - pose[:3, 3].double()).norm())
+            vp = view.pose.cpu().numpy()
+            baseline = float(np.linalg.norm(vp[:3, 3] - cur[:3, 3]))
             ratio = baseline / depth
             if ratio < self.min_baseline_ratio:
                 continue
-            A, B = _relative(view.pose, pose, view.K, "cpu")
-            p = A.double() @ pts + B.double()[:, None]
+            rel = np.linalg.inv(vp) @ cur  # current camera -> reference camera; K_r R, K_r t in float32 as _relative
+            Kr = view.K.matrix().numpy()
+            A = (Kr @ rel[:3, :3]).astype(np.float32).astype(np.float64)
+            B = (Kr @ rel[:3, 3]).astype(np.float32).astype(np.float64)
+            p = A @ pts + B[:, None]
             z = p[2]
             vh, vw = view.gray.shape
-            inside = (z > 1e-6) & (p[0] / z > -0.5) & (p[0] / z < vw - 0.5) & (p[1] / z > -0.5) & (p[1] / z < vh - 0.5)
-            overlap = float(inside.double().mean())
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u, v = p[0] / z, p[1] / z
+                inside = (z > 1e-6) & (u > -0.5) & (u < vw - 0.5) & (v > -0.5) & (v < vh - 0.5)
+            overlap = float(inside.mean())
             if overlap < 0.5:
                 continue
             parallax = min(ratio / 0.08, 1.0) * min(1.0, 0.3 / max(ratio, 1e-9))
@@ -234,14 +277,14 @@ class PlaneSweepStereo(DepthSource):
     def estimate(self, frame, depth_range=None) -> DepthEstimate:
         H, W = frame.height, frame.width
         near, far = depth_range if depth_range is not None else self.depth_range
-        gray, K = working_gray(frame.rgb, frame.intrinsics, self.width, self.device)
+        gray, K = working_gray(frame.rgb, frame.intrinsics, self.width, self.device, self.backend)
         h, w = gray.shape
         refs = self.select_references(frame.pose, K, h, w, (near * far) ** 0.5)
         if not refs:
             zeros = torch.zeros(H, W, dtype=torch.float32)
             return DepthEstimate(zeros, zeros.clone(), True, REFERENCE_ONLY_NOTE, {"references": 0, "coverage": 0.0})
         depth, conf = self.sweep(gray, frame.pose, K, refs, near, far)   # [h, w] each
-        depth, conf = upsample_depth(depth, conf, H, W)
+        depth, conf = upsample_depth(depth, conf, H, W, self.backend)
         keep = conf >= self.confidence_min
         depth = torch.where(keep, depth, torch.zeros_like(depth)).cpu()
         conf = torch.where(keep, conf, torch.zeros_like(conf)).cpu()
@@ -256,9 +299,11 @@ class PlaneSweepStereo(DepthSource):
         inv = torch.linspace(1.0 / near, 1.0 / far, D, device=dev, dtype=torch.float32)  # [D]
         step = float(inv[0] - inv[1])
         rays = _rays(K, h, w, dev)  # [3, N]
+        numba = self.backend == "numba"
+        box = box_numba if numba else _box
         c = gray[None, None]
-        mu_c = _box(c, k)
-        var_c = (_box(c * c, k) - mu_c * mu_c).clamp_min(0.0)  # [1, 1, h, w]
+        mu_c = box(c, k)
+        var_c = (box(c * c, k) - mu_c * mu_c).clamp_min(0.0)  # [1, 1, h, w]
         cost_sum = torch.zeros(D, h, w, device=dev)
         count = torch.zeros(D, h, w, device=dev)
         costs, valids, projections = [], [], []
@@ -266,19 +311,24 @@ class PlaneSweepStereo(DepthSource):
         for ref in refs:
             A, B = _relative(ref.pose, pose, ref.K, dev)
             a, b = A @ rays, B[:, None]  # [3, N], [3, 1]
-            cost, ok = _zncc_cost(c[0, 0], mu_c[0, 0], var_c[0, 0], ref, a, b, planes, k)
-            cost_sum += cost * ok
-            count += ok
+            if numba:  # adds to cost_sum / count itself
+                cost, ok = zncc_cost_numba(c[0, 0], mu_c[0, 0], var_c[0, 0], ref.gray, a, b, 1.0 / inv, k,
+                                           cost_sum, count)
+            else:
+                cost, ok = _zncc_cost(c[0, 0], mu_c[0, 0], var_c[0, 0], ref, a, b, planes, k)
+                cost_sum += cost * ok
+                count += ok
             costs.append(cost)
             valids.append(ok)
             projections.append((a, b))
-        joint = torch.where(count > 0, cost_sum / count.clamp_min(1), 1.0)  # [D, h, w]
+        if numba:
+            joint = joint_numba(cost_sum, count)
+        else:
+            joint = torch.where(count > 0, cost_sum / count.clamp_min(1), 1.0)  # [D, h, w]
         if self.aggregate > 1:  # cost aggregation: a wider support where the texture is weak
-            joint = _box(joint, self.aggregate)
+            joint = box(joint, self.aggregate)
 
-        best, idx = joint.min(0)              # [h, w]
-        lo, hi = (idx - 1).clamp_min(0), (idx + 1).clamp_max(D - 1)
-        c_lo, c_hi = joint.gather(0, lo[None])[0], joint.gather(0, hi[None])[0]
+        best, idx, c_lo, c_hi, second = (winner_numba if numba else _winner)(joint)  # [h, w] each
         curv = c_lo - 2 * best + c_hi
         offset = torch.where(curv > 1e-6, 0.5 * (c_lo - c_hi) / curv.clamp_min(1e-6), torch.zeros_like(best))
         offset = offset.clamp(-0.5, 0.5)
@@ -287,9 +337,6 @@ class PlaneSweepStereo(DepthSource):
 
         # confidence terms, each in [0, 1]
         match = ((1.0 - 2.0 * best) - 0.3).div(0.5).clamp(0, 1)                    # winner ZNCC 0.3 -> 0, 0.8 -> 1
-        planes_i = torch.arange(D, device=dev)[:, None, None]
-        far_from = (planes_i - idx[None]).abs() > 2
-        second = torch.where(far_from, joint, 1.0).min(0).values
         unique = ((second - best) / 0.08).clamp(0, 1)
         texture = (var_c[0, 0].sqrt() / 0.02).clamp(0, 1)
         interior = ((idx > 0) & (idx < D - 1)).float()                                 # not clipped at the range
@@ -298,9 +345,8 @@ class PlaneSweepStereo(DepthSource):
         agree = torch.zeros(h, w, dtype=torch.int64, device=dev)
         n_valid = torch.zeros_like(agree)
         for cost, ok in zip(costs, valids):
-            seen = ok.gather(0, idx[None])[0]
-            near_min = torch.stack([cost.gather(0, (idx + o).clamp(0, D - 1)[None])[0] for o in range(-3, 4)]).min(0).values
-            agree += (seen & (near_min <= cost.min(0).values)).long()
+            agrees, seen = (agreement_numba if numba else _agreement)(cost, ok, idx)
+            agree += agrees.long()
             n_valid += seen.long()
         # two or more agreeing references: trusted (more so the larger their share); one reference alone: 0.7
         consistency = torch.where(agree >= 2, 0.6 + 0.4 * agree / n_valid.clamp_min(1),
@@ -358,11 +404,15 @@ class PlaneSweepStereo(DepthSource):
                                          None if depth is None else depth.to(self.device, torch.float32)))
 
 
-def upsample_depth(depth: torch.Tensor, conf: torch.Tensor, H: int, W: int) -> tuple[torch.Tensor, torch.Tensor]:
+def upsample_depth(depth: torch.Tensor, conf: torch.Tensor, H: int, W: int,
+                   backend: str = "torch") -> tuple[torch.Tensor, torch.Tensor]:
     """Working-resolution depth / confidence ([h, w]) to the frame's [H, W]: bilinear where all four
-    source pixels have depth, none elsewhere (no flying pixels across depth edges)."""
+    source pixels have depth, none elsewhere (no flying pixels across depth edges). ``backend``
+    "numba": one pass (CPU tensors)."""
     if tuple(depth.shape) == (H, W):
         return depth, conf
+    if backend == "numba" and depth.device.type == "cpu":
+        return upsample_numba(depth, conf, H, W)
     valid = (depth > 0).float()[None, None]
     up = lambda x: F.interpolate(x, size=(H, W), mode="bilinear", align_corners=False)[0, 0]  # noqa: E731
     inv = up((torch.where(depth > 0, 1.0 / depth.clamp_min(1e-6), torch.zeros_like(depth)))[None, None])
