@@ -60,12 +60,12 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as cache:
         t0 = time.perf_counter()
-        dense = create_perception("conse-dense", device=args.device, cache_dir=cache)
+        dense = create_perception("conse-dense", device=args.device, cache_dir=cache, threads=args.threads)
         create_dense_s = time.perf_counter() - t0
         t0 = time.perf_counter()
-        crops = create_perception("conse-crops", device=args.device, cache_dir=cache)
+        crops = create_perception("conse-crops", device=args.device, cache_dir=cache, threads=args.threads)
         create_crops_s = time.perf_counter() - t0
-        default = create_perception("conse", device=args.device, cache_dir=cache)
+        default = create_perception("conse", device=args.device, cache_dir=cache, threads=args.threads)
     gpath = args.data / "gravity-direction.txt"
     if gpath.is_file():
         default.set_gravity(np.loadtxt(gpath))
@@ -73,6 +73,9 @@ def main() -> None:
     geo, geo_colour, colour = GeometricSegmenter(), GeometricSegmenter(color_refine=True), ColorSegmenter()
     results: dict = {"machine": machine_info(), "frames": [int(i) for i in idx], "repeats": args.repeats,
                      "create_conse_dense_s": create_dense_s, "create_conse_crops_cached_s": create_crops_s}
+    if args.threads:  # machine_info's numba.get_num_threads() starts numba's OpenMP pool, which sets this
+        torch.set_num_threads(args.threads)  # thread's OpenMP count (shared with torch) to all cores
+    results["torch_threads_timed"] = torch.get_num_threads()
     results["loadavg_start"] = os.getloadavg()
     rows = []
     sizes = [tuple(int(v) for v in r.split("x")) for r in args.resolutions.split(",") if r.strip()]
@@ -115,6 +118,7 @@ def main() -> None:
                      r["conse_structure_ms"], r["text_20_prompts_ms"],
                      r["segment_color_refine_ms"], r["segment_color_only_ms"], r["segments_median"]])
     results["loadavg_end"] = os.getloadavg()
+    results["torch_threads_end"] = torch.get_num_threads()
     # the headline keys: the 512x384 figures
     for k in ("segment_ms", "features_dense_ms", "features_crops_ms", "text_20_prompts_ms", "segment_plus_dense_ms"):
         results[k] = results["512x384"][k]

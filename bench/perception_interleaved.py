@@ -42,8 +42,8 @@ def main() -> None:
     ds = SevenScenesDataset(args.data)
     gpath = args.data / "gravity-direction.txt"
     gravity = np.loadtxt(gpath).tolist() if gpath.is_file() else None
-    conse = create_perception("conse", cache_dir=str(args.cache), gravity=gravity)
-    dense = create_perception("conse-dense", cache_dir=str(args.cache))
+    conse = create_perception("conse", cache_dir=str(args.cache), gravity=gravity, threads=1)
+    dense = create_perception("conse-dense", cache_dir=str(args.cache), threads=1)
     frames = [resized(ds[i], 512, 384) for i in (0, 333, 666, 999)]
     for f in frames:  # warm-up; the structure prior also learns the floor and the base-unit fronts
         conse.process(f)

@@ -72,7 +72,7 @@ def colormap(t: np.ndarray) -> np.ndarray:
 def run_variant(name: str, args, ds, gravity) -> tuple[dict, list]:
     backend, options = VARIANTS[name]
     t0 = time.perf_counter()
-    perception = create_perception(backend, cache_dir=str(args.cache), **options)
+    perception = create_perception(backend, cache_dir=str(args.cache), threads=args.threads, **options)
     create_s = time.perf_counter() - t0
     g = None if name.endswith("estimated-gravity") else gravity
     mapper = OnlineMapper(MapConfig(gravity=g, keyframe_distance=args.keyframe_distance, **MAP_OPTIONS.get(name, {})),

@@ -84,6 +84,11 @@ class Perception:
     Attributes:
         last_timings: milliseconds per stage of the last :meth:`process` call
             (``"segment"``, ``"features"``, ``"total"``).
+        threads: torch intra-op thread count :meth:`process` runs with (None: leave torch's as it is).
+            numba's parallel kernels (the map's semantic kernels) set their calling thread's OpenMP
+            count to all cores, and the CPU build of torch shares that count, so a mapping loop that
+            set ``torch.set_num_threads(1)`` would run perception on every core from its first fusion
+            on; with ``threads`` set, :meth:`process` sets the count back when it was moved.
     """
 
     def __init__(
@@ -109,6 +114,7 @@ class Perception:
         self.space = space
         self.dim = dim
         self.last_timings: dict[str, float] = {}
+        self.threads: int | None = None
 
     def process(self, frame: Frame) -> Frame:
         """Segment ``frame`` and describe each instance.
@@ -119,6 +125,8 @@ class Perception:
         """
         if not isinstance(frame, Frame):
             raise FrameError("frame", f"got {type(frame).__name__}, expected embodiedsplat.Frame")
+        if self.threads is not None and torch.get_num_threads() != self.threads:
+            torch.set_num_threads(self.threads)
         t0 = time.perf_counter()
         ids = self.segmenter.segment(frame)
         split = getattr(self.extractor, "split_segments", None)  # optional: carve segments by a prior

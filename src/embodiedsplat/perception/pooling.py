@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -47,7 +48,24 @@ def pool_cells(coverage: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
 
 
 def instance_boxes(instance_ids: torch.Tensor, num: int) -> torch.Tensor:
-    """Tight pixel boxes [M, 4] float32 (x0, y0, x1, y1), x1/y1 exclusive."""
+    """Tight pixel boxes [M, 4] float32 (x0, y0, x1, y1), x1/y1 exclusive (an id no pixel has:
+    (H + W, H + W, 0, 0)). On the CPU by ``scipy.ndimage.find_objects`` (one pass in C), else by
+    scatter-reduce."""
+    H, W = instance_ids.shape
+    if instance_ids.device.type == "cpu" and num > 0:
+        from scipy import ndimage
+
+        lab = (instance_ids.numpy().astype(np.int32, copy=False) + 1).clip(0, num)  # 0 = none
+        out = np.tile(np.array([H + W, H + W, 0, 0], np.float32), (num, 1))
+        for i, sl in enumerate(ndimage.find_objects(lab, max_label=num)):
+            if sl is not None:
+                out[i] = (sl[1].start, sl[0].start, sl[1].stop, sl[0].stop)
+        return torch.from_numpy(out)
+    return _boxes_scatter(instance_ids, num)
+
+
+def _boxes_scatter(instance_ids: torch.Tensor, num: int) -> torch.Tensor:
+    """:func:`instance_boxes` by scatter-reduce (any device)."""
     H, W = instance_ids.shape
     ids = instance_ids.reshape(-1)
     keep = ids >= 0

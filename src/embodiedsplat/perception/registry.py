@@ -46,14 +46,17 @@ def available_backends() -> list[str]:
         return sorted(_FACTORIES)
 
 
-def create_perception(name: str, device: str = "cpu", **options) -> Perception:
-    """Build the named backend.
+def create_perception(name: str, device: str = "cpu", threads: int | None = None, **options) -> Perception:
+    """Build the named backend. ``threads``: the torch thread count its ``process`` keeps
+    (:attr:`Perception.threads`; None: torch's count is left alone).
 
     Raises:
         ConfigError: unknown name (the message lists the available ones), an option the backend
             does not take, or a backend's own configuration error (e.g. a missing model path,
             named in the message).
     """
+    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+        raise ConfigError("threads", f"got {threads!r}, expected a positive int or None")
     with _LOCK:
         factory = _FACTORIES.get(name)
     if factory is None:
@@ -71,6 +74,7 @@ def create_perception(name: str, device: str = "cpu", **options) -> Perception:
         raise ConfigError(
             "perception.backend", f"factory of {name!r} returned {type(perception).__name__}, expected Perception"
         )
+    perception.threads = threads
     return perception
 
 
