@@ -366,3 +366,55 @@ def test_a_wall_split_by_a_wall_shelf_is_not_a_base_unit(upper_planar):
     assert lower.sum() > 500
     assert float((per_pixel[lower] == STRUCTURE_CLASSES.index("wall")).mean()) > 0.9
     assert prior._fronts == [] and prior._base_tops == []
+
+
+def _plane_fit_reference(prior, p, zc):
+    """The per-segment loop the batched fit replaced (one segment's points p [n, 3], ranges zc [n])."""
+    z_med = float(np.median(zc))
+    tol = max(prior.planar_tol, 2.0 * (0.0012 + 0.0019 * z_med**2))
+    inl = np.ones(len(p), bool)
+    for _ in range(2):
+        mu = p[inl].mean(0)
+        ev, evec = np.linalg.eigh(np.cov((p[inl] - mu).T))
+        inl_new = np.abs((p - mu) @ evec[:, 0]) < tol
+        if inl_new.sum() < max(prior.min_pixels, 0.5 * len(p)):
+            break
+        inl = inl_new
+    return mu, ev, evec[:, 0], float(inl.mean())
+
+
+def test_batched_plane_fits_match_the_per_segment_fit():
+    """Planes with outliers (some refits kept, some not), a curved patch, a tiny and an empty segment."""
+    rng = np.random.default_rng(7)
+    prior = StructurePrior(torch.zeros(len(STRUCTURE_CLASSES), 4))
+    segs = []
+    for m in range(9):
+        n = [400, 60, 900, 35, 0, 250, 1200, 80, 500][m]
+        uv = rng.uniform(-0.5, 0.5, (n, 2))
+        normal = rng.normal(size=3)
+        normal /= np.linalg.norm(normal)
+        e1 = np.cross(normal, [0.3, 0.5, 0.8])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(normal, e1)
+        off = rng.normal(0, [0.002, 0.004, 0.05][m % 3], n)  # thin / noisy / thick (a refit may be refused)
+        if m == 5:
+            off = 0.6 * (uv**2).sum(1)  # curved
+        p = uv[:, :1] * e1 + uv[:, 1:] * e2 + off[:, None] * normal + rng.normal(0, 1, 3) + [0, 0, 2.5]
+        out = rng.random(n) < 0.2  # mugs on a table
+        p[out] += normal * rng.uniform(0.03, 0.2, out.sum())[:, None]
+        segs.append(p)
+    pts = np.concatenate(segs)
+    seg = np.repeat(np.arange(len(segs)), [len(p) for p in segs])
+    starts = np.searchsorted(seg, np.arange(len(segs) + 1))
+    zc = np.linalg.norm(pts, axis=1)
+    mu, ev, evec, planar = prior._plane_fits(pts, seg, starts, zc, len(segs))
+    checked = 0
+    for m, p in enumerate(segs):
+        if len(p) < prior.min_pixels:
+            continue
+        mu_r, ev_r, n_r, planar_r = _plane_fit_reference(prior, p, zc[starts[m]:starts[m + 1]])
+        assert planar[m] == pytest.approx(planar_r, abs=1e-12), m
+        assert np.allclose(mu[m], mu_r, atol=1e-9) and np.allclose(ev[m], ev_r, rtol=1e-6, atol=1e-12), m
+        assert abs(abs(evec[m][:, 0] @ n_r) - 1) < 1e-9, m
+        checked += 1
+    assert checked == 8 and len({round(v, 3) for v in planar[[0, 2, 5, 6]]}) > 2  # not all the same

@@ -291,6 +291,54 @@ class StructurePrior:
         R, t = T[:3, :3], T[:3, 3]
         return P @ R.T + t, n @ R.T, ok, s
 
+    def _plane_fits(self, pts: np.ndarray, seg: np.ndarray, starts: np.ndarray, zc: np.ndarray, M: int):
+        """Robust plane fits of all segments at once: points ``pts`` [N, 3] sorted by segment ``seg``
+        [N] (segment m is ``starts[m]:starts[m + 1]``), ranges ``zc`` [N].
+
+        Planar: most points within the sensor's depth noise of one plane (Kinect-like
+        sigma(z) = 0.0012 + 0.0019 z^2 at the segment's median range, tolerance
+        ``max(planar_tol, 2 sigma)``); the plane is refitted once on its inliers (robust to a rim or a
+        mug), and a refit is kept only while at least ``max(min_pixels, half the points)`` are inliers.
+        Returns mean [M, 3], covariance eigenvalues [M, 3] (ascending), eigenvectors [M, 3, 3]
+        (columns) of the kept fit and the inlier fraction [M] (per-segment sums by ``bincount``)."""
+        n = np.diff(starts).astype(np.float64)  # [M]
+        N = len(seg)
+        if N == 0:
+            return np.zeros((M, 3)), np.zeros((M, 3)), np.tile(np.eye(3), (M, 1, 1)), np.zeros(M)
+        zs = zc[np.lexsort((zc, seg))]  # ranges sorted within each segment
+        k = np.maximum(n.astype(np.int64), 1)
+        lo = np.minimum(starts[:-1] + (k - 1) // 2, N - 1)
+        hi = np.minimum(starts[:-1] + k // 2, N - 1)
+        z_med = 0.5 * (zs[lo] + zs[hi])  # the median (mean of the two middle ones for an even count)
+        tol = np.maximum(self.planar_tol, 2.0 * (0.0012 + 0.0019 * z_med**2))[seg]
+        need = np.maximum(self.min_pixels, 0.5 * n)
+
+        def fit(w):
+            cnt = np.bincount(seg, weights=w, minlength=M)
+            mu = np.stack([np.bincount(seg, weights=w * pts[:, i], minlength=M) for i in range(3)], 1)
+            mu /= np.maximum(cnt, 1.0)[:, None]
+            d = pts - mu[seg]
+            cov = np.empty((M, 3, 3))
+            for i in range(3):
+                for j in range(i, 3):
+                    cov[:, i, j] = cov[:, j, i] = np.bincount(seg, weights=w * d[:, i] * d[:, j], minlength=M)
+            cov /= np.maximum(cnt - 1.0, 1.0)[:, None, None]  # np.cov's n - 1
+            cov[cnt < 3] = np.eye(3)
+            ev, evec = np.linalg.eigh(cov)
+            inl = np.abs(((pts - mu[seg]) * evec[seg, :, 0]).sum(1)) < tol
+            return mu, ev, evec, inl
+
+        mu0, ev0, evec0, inl1 = fit(np.ones(N))
+        c1 = np.bincount(seg, weights=inl1, minlength=M)
+        mu1, ev1, evec1, inl2 = fit(inl1.astype(np.float64))
+        c2 = np.bincount(seg, weights=inl2, minlength=M)
+        go1, go2 = c1 >= need, c2 >= need  # the first / second refit kept
+        mu = np.where(go1[:, None], mu1, mu0)
+        ev = np.where(go1[:, None], ev1, ev0)
+        evec = np.where(go1[:, None, None], evec1, evec0)
+        kept = np.where(go1, np.where(go2, c2, c1), n)
+        return mu, ev, evec, kept / np.maximum(n, 1.0)
+
     # --- rules ------------------------------------------------------------------------------
 
     def label(self, frame: Frame, instance_ids: torch.Tensor, carved: dict | None = None) -> StructureLabels:
@@ -329,6 +377,7 @@ class StructurePrior:
         cam = T[:3, 3]
         strips = []  # (segment, height above floor, planarity, size) of narrow up-facing tops
         zc = np.linalg.norm(Pw - cam, axis=-1)[ok][order]  # range ~ depth, for the noise model
+        fit_mu, fit_ev, fit_evec, fit_planar = self._plane_fits(pts, seg_sorted, starts, zc, M)
         for m in range(M):
             if m in carved:
                 k, c = carved[m]
@@ -338,19 +387,7 @@ class StructurePrior:
             if b - a < self.min_pixels:
                 continue
             p = pts[a:b]
-            # planar: most points within the sensor's depth noise of one plane (Kinect-like
-            # sigma(z) = a + b z^2); the plane is refitted once on its inliers (robust to a rim or a mug)
-            z_med = float(np.median(zc[a:b]))
-            tol = max(self.planar_tol, 2.0 * (0.0012 + 0.0019 * z_med**2))
-            inl = np.ones(len(p), bool)
-            for _ in range(2):
-                mu = p[inl].mean(0)
-                ev, evec = np.linalg.eigh(np.cov((p[inl] - mu).T))
-                inl_new = np.abs((p - mu) @ evec[:, 0]) < tol
-                if inl_new.sum() < max(self.min_pixels, 0.5 * len(p)):
-                    break
-                inl = inl_new
-            planar = float(inl.mean())
+            mu, ev, evec, planar = fit_mu[m], fit_ev[m], fit_evec[m], float(fit_planar[m])
             if planar < self.min_planar:
                 continue
             ev = np.maximum(ev, 0.0)
