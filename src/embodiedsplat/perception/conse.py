@@ -12,7 +12,7 @@ Three modes:
   pools the cell embeddings weighted by how much of the cell its mask covers.
 - ``crops``: each instance's box crop (with context margin) at 224 px, batched.
 - ``segments``: the crops of the segments the structure prior does not claim, small
-  (``segment_crop_size=80``) and capped (``max_crops``), so a cup is classified from its own pixels
+  (``segment_crop_size=96``) and capped (``max_crops``), so a cup is classified from its own pixels
   rather than from a 32-px cell that sees most of the image.
 
 Three optional corrections (see docs/perception.md): ``structure`` (the geometric prior of
@@ -97,8 +97,8 @@ class EfficientNetLite0(nn.Module):
 
     Built with dynamic "same" padding, so any input size works; BatchNorms are folded into the
     convolutions, stride-1 "same" padding is the convolution's own (symmetric) padding and the ReLU6
-    activations work in place (inference only; the test compares with the wheel's network). ``features(x [B, 3, h, w])`` -> [B, 1280, ceil(h/32), ceil(w/32)];
-    ``classify(f [..., 1280])`` -> logits [..., 1000].
+    activations work in place (inference only; the test compares with the wheel's network).
+    ``features(x [B, 3, h, w])`` -> [B, 1280, ceil(h/32), ceil(w/32)]; ``classify(f [..., 1280])`` -> logits [..., 1000].
 
     Args:
         weights_path: the ``.pth`` state dict; default: the packaged file.
@@ -247,7 +247,7 @@ class ConSEExtractor:
         structure_skip: float = 0.6,
         indoor_words: bool = False,
         centre: bool = False,
-        segment_crop_size: int = 80,
+        segment_crop_size: int = 96,
         max_crops: int = 32,
     ):
         if mode not in ("dense", "crops", "segments"):
