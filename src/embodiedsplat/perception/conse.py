@@ -98,7 +98,8 @@ class EfficientNetLite0(nn.Module):
     Built with dynamic "same" padding, so any input size works; BatchNorms are folded into the
     convolutions, stride-1 "same" padding is the convolution's own (symmetric) padding and the ReLU6
     activations work in place (inference only; the test compares with the wheel's network).
-    ``features(x [B, 3, h, w])`` -> [B, 1280, ceil(h/32), ceil(w/32)]; ``classify(f [..., 1280])`` -> logits [..., 1000].
+    ``features(x [B, 3, h, w])`` -> [B, 1280, ceil(h/32), ceil(w/32)];
+    ``classify(f [..., 1280])`` -> logits [..., 1000].
 
     Args:
         weights_path: the ``.pth`` state dict; default: the packaged file.
