@@ -64,7 +64,12 @@ def machine_info() -> dict:
         import numba
 
         info["numba"] = numba.__version__
+        # numba.get_num_threads() starts numba's OpenMP pool, which sets this thread's OpenMP
+        # count (shared with torch's libgomp) to every core: put torch's count back, or every
+        # bench that set --threads before calling this would time with all cores.
+        torch_threads = torch.get_num_threads()
         info["numba_threads"] = numba.get_num_threads()
+        torch.set_num_threads(torch_threads)
     except ImportError:
         info["numba"] = None
     if hasattr(os, "getloadavg"):
