@@ -14,8 +14,9 @@ writer never waits for a batch. Elsewhere the batch searches the live map under 
 A batch of a session whose ingest queue holds more than ``yield_depth`` frames first waits up to
 ``yield_ms`` for the worker to catch up: a live stream must keep up with its camera, and a closed loop of
 many query clients would otherwise take every cycle a busy machine has. The entry index is allowed only
-once the view's map revision is ``index_after_s`` old: a map that changes every few hundred
-milliseconds (a live stream) would rebuild it at every keyframe for a few searches.
+once the view's map revision is ``index_after_s`` old, and not while more than ``yield_depth`` frames are
+queued: a map that changes every few hundred milliseconds (a live stream), or is about to (a stream
+that fell behind), would rebuild it at every keyframe for a few searches.
 
 Answers do not depend on the batch (the engine's ranking is a total order, and a lone query is
 scored as two identical columns), and a batch that fails is retried request by request so that an
@@ -154,7 +155,11 @@ class QueryBatcher:
             from embodiedsplat.search import search
 
             t1 = time.perf_counter()
-            index = self.use_index and time.monotonic() - view.created >= self.index_after_s
+            # the entry index only for a map that stays: one that is still (index_after_s) and has no frames
+            # queued behind a stream that fell behind (their keyframes would make it a new map: the p99 of
+            # the realistic benchmark row was the batch that built an index of 1.4M Gaussians, ~0.7 s)
+            index = (self.use_index and time.monotonic() - view.created >= self.index_after_s
+                     and getattr(session, "frames_queued", 0) <= self.yield_depth)
             res = search(view, emb, k, revision=view.revision, cache=self._cache, use_index=index, dense=False)
         else:
             with session.lock:  # only what needs a consistent map

@@ -247,14 +247,21 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
             if manager.text_cache is None:
                 raise ServiceError("FAILED_PRECONDITION", 409, "this server has no text encoder (--perception "
                                    "supplied): a vocabulary cannot be encoded", "vocabulary")
-        with vocab_lock:   # one encoder thread; a few vocabularies wait, more are refused
-            if body.vocabulary and vocab_pending[0] >= MAX_PENDING_VOCABULARIES:
-                raise ServiceError("RESOURCE_EXHAUSTED", 429, f"{vocab_pending[0]} session vocabularies are being "
-                                   "encoded; create the session again later, or without a vocabulary", "vocabulary")
-            s = manager.create(body.session_id, body.name, key, body.depth_source, variant=body.variant)
-            if body.vocabulary:   # queries that arrive meanwhile wait for this encoding of their text, not another
+        if body.vocabulary:
+            with vocab_lock:   # one encoder thread; a few vocabularies wait, more are refused
+                if vocab_pending[0] >= MAX_PENDING_VOCABULARIES:
+                    raise ServiceError("RESOURCE_EXHAUSTED", 429, f"{vocab_pending[0]} session vocabularies are being "
+                                       "encoded; create the session again later, or without a vocabulary", "vocabulary")
                 vocab_pending[0] += 1
-                vocab_pool.submit(prefetch, list(dict.fromkeys(body.vocabulary)))
+        try:
+            s = manager.create(body.session_id, body.name, key, body.depth_source, variant=body.variant)
+        except BaseException:
+            if body.vocabulary:
+                with vocab_lock:
+                    vocab_pending[0] -= 1
+            raise
+        if body.vocabulary:   # queries that arrive meanwhile wait for this encoding of their text, not another
+            vocab_pool.submit(prefetch, list(dict.fromkeys(body.vocabulary)))
         return s.info()
 
     vocab_lock = threading.Lock()

@@ -244,6 +244,11 @@ class Session:
         return self._unanswered
 
     @property
+    def frames_queued(self) -> int:
+        """Frames accepted and not applied yet (the worker's backlog; ``queue_depth`` adds those awaiting fsync)."""
+        return self._depth
+
+    @property
     def durable(self) -> bool:
         """True when acknowledged frames are fsynced (a log under --fsync always / batch)."""
         return self.log is not None and self.log.durable
