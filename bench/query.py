@@ -31,7 +31,8 @@ The codebook score equals the dense inner product <t, s_i> exactly (eq. 8 is lin
 cosine of the normalised s_i only where ||s_i|| = 1, so both differences are reported.
 
 Ratios (``speedup_omd`` = dense_omd_ms / api_ms, ``speedup`` = dense_ms / codebook_ms) come from
-one run. Usage: ``python bench/query.py [--json PATH] [--M 3200000 --K 8700 --D 768 --L 6]
+one run; ``*_cpu_ms`` and ``speedup_omd_cpu`` are the same by process CPU time (all threads), which
+a loaded machine distorts less than wall time. Usage: ``python bench/query.py [--json PATH] [--M 3200000 --K 8700 --D 768 --L 6]
 [--map fused|uniform] [--repeats 7]``
 """
 
@@ -217,6 +218,10 @@ def main(argv=None) -> dict:
         "dense_omd_ms": t_omd["median_ms"],
         "speedup_omd": t_omd["median_ms"] / api_ms,
         "speedup_omd_kernel": t_omd["median_ms"] / codebook_ms,
+        "api_cpu_ms": t_api["cpu_median_ms"],
+        "dense_omd_cpu_ms": t_omd["cpu_median_ms"],
+        "speedup_omd_cpu": t_omd["cpu_median_ms"] / t_api["cpu_median_ms"],
+        "classify20_cpu_ms": t_cls_api["cpu_median_ms"],
         "codebook_ms": codebook_ms,
         "dense_ms": dense_ms,
         "speedup": dense_ms / codebook_ms,
@@ -267,7 +272,8 @@ def main(argv=None) -> dict:
     ]
     print_table([(name, t["median_ms"], t["min_ms"], t["cpu_median_ms"]) for name, t in rows],
                 ("path", "median ms", "min ms", "cpu ms"))
-    print(f"speedup dense O(MD) / public query: {results['speedup_omd']:.1f}x   "
+    print(f"speedup dense O(MD) / public query: {results['speedup_omd']:.1f}x wall, "
+          f"{results['speedup_omd_cpu']:.1f}x CPU   "
           f"recover-then-cosine / kernel: {results['speedup']:.1f}x")
     print(f"max |codebook - dense <t, s>|: {diff_inner:.3g}   max |codebook - dense cos|: {diff_cos:.3g} "
           f"(eq. 8 approximates the cosine; equal where ||s|| = 1)")

@@ -13,9 +13,12 @@ bound by memory bandwidth; the two functions below never build ``[M, S, Q]`` and
 
 Two back ends share one contract:
 
-* ``"numba"`` (CPU): a parallel loop over rows (``prange``), float32 accumulation in registers,
-  the renormalisation on the fly, float16 weights read as raw ``uint16`` bits and converted
-  in-register (numba has no CPU float16), zero-copy views of contiguous torch CPU tensors.
+* ``"numba"`` (CPU): a loop over rows, float32 accumulation in registers, the renormalisation on
+  the fly, float16 weights read as raw ``uint16`` bits and converted in-register (numba has no CPU
+  float16), zero-copy views of contiguous torch CPU tensors. The one-column sum (a query) and the
+  fused feature-softmax (classify) are serial ``nogil`` loops over a row range, run on
+  ``numba.get_num_threads()`` plain threads (:func:`_run_rows`) and compiled per slot count S (the
+  slot loop unrolled); the other multi-column kernels are ``prange`` loops.
 * ``"torch"`` (the reference; any device, the CUDA path): chunks of rows, one gather + ``addcmul``
   per slot, so the largest temporary is ``[chunk, Q]``.
 
@@ -29,12 +32,16 @@ callers that need the best rows of each column and not the [M, Q] block.
 
 from __future__ import annotations
 
+import threading
+
+import numba
 import numpy as np
 import torch
 
 from .errors import SparseFieldError
 
 from numba import njit, prange, types
+from numba.core import cgutils
 from numba.extending import intrinsic, overload
 
 from .backends import BACKENDS
@@ -119,9 +126,9 @@ def sparse_weighted_sum(
     dst = target.numpy()
     if m and q:
         if q == 1:
-            bad = _nb_sum_q1(ii, ww, np.ascontiguousarray(tt[:, 0]), ids, dst[:, 0])
+            bad = _sum_q1(ii, ww, np.ascontiguousarray(tt[:, 0]), ids, dst[:, 0], tt.shape[0])
         else:
-            bad = _nb_sum(ii, ww, _padded_table(tt), ids, dst)
+            bad = _nb_sum(_slot_tag(ii.shape[1]), ii, ww, _padded_table(tt), ids, dst)
         _raise_on_bad_ids(bad, table.shape[0])
     if out is not None and target is not out:
         out.copy_(target)
@@ -155,7 +162,7 @@ def sparse_weighted_argmax(
     values = torch.empty(m, dtype=torch.float32)
     if m:
         ii, ww, tt = _numpy_views(idx, w, table)
-        bad = _nb_argmax(ii, ww, _padded_table(tt), tt.shape[1], labels.numpy(), values.numpy())
+        bad = _nb_argmax(_slot_tag(ii.shape[1]), ii, ww, _padded_table(tt), tt.shape[1], labels.numpy(), values.numpy())
         _raise_on_bad_ids(bad, table.shape[0])
     return labels, values
 
@@ -237,7 +244,7 @@ def sparse_weighted_sum_select(
     while at < stop:  # a full buffer returns the row it stopped before; go on (with a bigger one)
         r_out, c_out, v_out = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap, np.float32)
         end = min(stop, at + _SELECT_MAX_ROWS)  # the kernel counts positives in int32 lanes
-        at, n, b = _nb_select(ii, ww, tp, q, th, ids, at, end, r_out, c_out, v_out, n_pos.numpy())
+        at, n, b = _nb_select(_slot_tag(ii.shape[1]), ii, ww, tp, q, th, ids, at, end, r_out, c_out, v_out, n_pos.numpy())
         bad += b
         parts.append((r_out[:n], c_out[:n], v_out[:n]))
         cap = cap * 4 if at < end else cap
@@ -439,6 +446,23 @@ def _half_bits_arith(x):
         v = -v
     return v
 
+_U8_FLOAT = np.arange(256, dtype=np.float32)
+"""[256] float32 uint8 weight -> float32, read by :func:`_weight_from` (passed as an argument: as a
+global constant, or by an int -> float convert, the one-column kernel took ~40% more CPU)."""
+
+
+def _weight_from(x, lut):  # pragma: no cover - replaced by the numba overload below
+    raise NotImplementedError
+
+
+@overload(_weight_from, inline="always")
+def _weight_from_impl(x, lut):
+    """:func:`_weight`, but a uint8 weight is read from ``lut`` [256] float32 (:data:`_U8_FLOAT`)."""
+    if isinstance(x, types.Integer) and x.bitwidth == 8 and not x.signed:
+        return lambda x, lut: lut[x]
+    return lambda x, lut: _weight(x)
+
+
 def _weight(x):  # pragma: no cover - replaced by the numba overload below
     raise NotImplementedError
 
@@ -508,41 +532,114 @@ def _scale_test_lanes(typingctx, acc, off, th, pos, inv):
 
     return sig, codegen
 
-@njit(parallel=True, fastmath=False, cache=True, nogil=True)
-def _nb_sum_q1(idx, w, col, ids, out):
-    """idx [M, S] int, w [M, S] f32|u16, col [K] f32 -> out [M] f32 (or out [R] for rows ids [R] when
-    ids is not empty); returns #live slots with bad ids."""
-    s = idx.shape[1]
-    k = col.shape[0]
+@njit(fastmath=False, cache=True, nogil=True)
+def _nb_sum_q1(tag, idx, w, col, lut, ids, r0, r1, out):  # pragma: no cover - compiled
+    """Rows r0..r1 of out [M] (or out [R] for row ids [R] when ids is not empty) = the renormalised
+    sum of col [K] f32 (K >= 1) over the live slots of idx [M, S] int, w [M, S] f32|u16|u8
+    (lut: :data:`_U8_FLOAT`).
+
+    ``tag`` is ``(0,) * S``: its length is a compile-time constant, so the slot loop is unrolled
+    (a run-time S loop cost ~2.5x here). Branch-free: a dead slot adds +0.0 (the same bits as adding
+    only the live ones), the id is clamped into [0, K) for the read; returns the largest live id
+    (as uint64: a negative id is huge), so that a caller can tell whether any live id was bad."""
+    km1 = np.uint64(col.shape[0] - 1)
     listed = ids.shape[0] > 0
-    bad = 0
-    for t in prange(out.shape[0]):
-        i = ids[t] if listed else np.int64(t)  # (int64 both ways: the parfor index may be unsigned)
+    top = np.uint64(0)
+    for t in range(r0, r1):
+        i = ids[t] if listed else np.int64(t)
         acc = np.float32(0.0)
         wsum = np.float32(0.0)
-        for j in range(s):
-            wj = _weight(w[i, j])
-            if wj > 0:
-                e = idx[i, j]
-                if np.uint64(e) < np.uint64(k):  # also rejects e < 0
-                    acc += wj * col[e]
-                    wsum += wj
-                else:
-                    bad += 1
+        for j in range(len(tag)):
+            wj = _weight_from(w[i, j], lut)
+            live = wj > 0
+            e = np.uint64(idx[i, j])
+            top = max(top, e if live else np.uint64(0))
+            x = wj * col[min(e, km1)]
+            acc += x if live else np.float32(0.0)
+            wsum += wj if live else np.float32(0.0)
         out[t] = acc / wsum if wsum > 0 else np.float32(0.0)
+    return top
+
+
+@njit(cache=True, nogil=True)
+def _nb_count_bad(idx, w, k, ids):  # pragma: no cover - compiled
+    """#live slots (w > 0) of idx [M, S] (rows ids [R] when not empty) with ids outside [0, k)."""
+    n = ids.shape[0] if ids.shape[0] > 0 else idx.shape[0]
+    bad = 0
+    for t in range(n):
+        i = ids[t] if ids.shape[0] > 0 else t
+        for j in range(idx.shape[1]):
+            if _weight(w[i, j]) > 0 and np.uint64(idx[i, j]) >= np.uint64(k):
+                bad += 1
     return bad
 
+
+_MIN_ROWS_PER_THREAD = 1 << 15
+"""Rows below which :func:`_run_rows` does not start another thread (~100 us to start one)."""
+
+
+def _run_rows(kernel, n: int, head: tuple, tail: tuple) -> list:
+    """``kernel(*head, r0, r1, *tail)`` over rows [0, n) split in contiguous pieces, one per thread.
+
+    The kernels are serial ``nogil`` loops: the pieces run on ``numba.get_num_threads()`` threads
+    (this one and short-lived others; the count a caller sets with ``numba.set_num_threads``, so the
+    search's one-thread calls stay on one thread). Plain threads rather than numba's ``prange``:
+    the parfor body compiled to ~2x the CPU time of the same loop serial (docs/performance.md), and
+    numba's OpenMP pool resets the caller's torch thread count.
+    Returns the kernels' return values, in row order."""
+    parts = max(1, min(numba.get_num_threads(), n // _MIN_ROWS_PER_THREAD))
+    if parts == 1:
+        return [kernel(*head, 0, n, *tail)]
+    bounds = [n * p // parts for p in range(parts + 1)]
+    res: list = [None] * parts
+    errors: list = []
+
+    def work(p: int) -> None:
+        try:
+            res[p] = kernel(*head, bounds[p], bounds[p + 1], *tail)
+        except BaseException as exc:  # noqa: BLE001 - re-raised in the caller
+            errors.append(exc)
+
+    threads = [threading.Thread(target=work, args=(p,), daemon=True) for p in range(1, parts)]
+    for th in threads:
+        th.start()
+    work(0)
+    for th in threads:
+        th.join()
+    if errors:
+        raise errors[0]
+    return res
+
+
+def _slot_tag(s: int) -> tuple:
+    """``(0,) * S``: the compile-time slot count of the unrolled kernels (one signature per S)."""
+    return (0,) * int(s)
+
+
+def _sum_q1(ii, ww, col, ids, dst, k: int) -> int:
+    """[M] (or [R]) sums of one column into ``dst``; the #live slots with bad ids (0 when none)."""
+    s = ii.shape[1]
+    if s == 0:
+        dst[:] = 0.0
+        return 0
+    c = col if k > 0 else np.zeros(1, np.float32)
+    tops = _run_rows(_nb_sum_q1, dst.shape[0], (_slot_tag(s), ii, ww, c, _U8_FLOAT, ids), (dst,))
+    if k > 0 and max(int(t) for t in tops) < k:
+        return 0
+    return int(_nb_count_bad(ii, ww, k, ids))
+
+
 @njit(inline="always")
-def _accumulate_row(idx, w, table, i, acc, nbad):
+def _accumulate_row(tag, idx, w, table, i, acc, nbad):
     """acc [QP] = sum_j w[i, j] * table[idx[i, j]] over the live slots of row i (float32, 8 lanes at a
     time); returns the sum of live weights and counts live slots with an id outside [0, K) in nbad[0].
+    ``tag`` is ``(0,) * S`` (:func:`_slot_tag`: S known at compile time, the slot loop unrolled).
     (A scalar return: a tuple return trips numba's parfor pass inside prange.)"""
-    s = idx.shape[1]
     k, qp = table.shape
     for c in range(qp):
         acc[c] = 0.0
     wsum = np.float32(0.0)
-    for j in range(s):
+    for j in range(len(tag)):
         wj = _weight(w[i, j])
         if wj > 0:
             e = idx[i, j]
@@ -555,7 +652,7 @@ def _accumulate_row(idx, w, table, i, acc, nbad):
     return wsum
 
 @njit(parallel=True, fastmath=False, cache=True, nogil=True)
-def _nb_sum(idx, w, table, ids, out):
+def _nb_sum(tag, idx, w, table, ids, out):
     """idx [M, S] int, w [M, S] f32|u16, table [K, QP] f32 padded -> out [M, Q] f32 (Q <= QP), or
     out [R, Q] for rows ids [R] when ids is not empty; #bad."""
     m = out.shape[0]
@@ -568,7 +665,7 @@ def _nb_sum(idx, w, table, ids, out):
         acc = np.empty(qp, dtype=np.float32)  # [QP] scratch row, one per work item
         nbad = np.zeros(1, dtype=np.int64)
         for t in range(b * _BLOCK, min(m, (b + 1) * _BLOCK)):
-            wsum = _accumulate_row(idx, w, table, ids[t] if listed else np.int64(t), acc, nbad)
+            wsum = _accumulate_row(tag, idx, w, table, ids[t] if listed else np.int64(t), acc, nbad)
             inv = np.float32(1.0) / wsum if wsum > 0 else np.float32(0.0)
             for c in range(q):
                 out[t, c] = acc[c] * inv
@@ -576,7 +673,7 @@ def _nb_sum(idx, w, table, ids, out):
     return bad
 
 @njit(parallel=True, fastmath=False, cache=True, nogil=True)
-def _nb_argmax(idx, w, table, q, labels, values):
+def _nb_argmax(tag, idx, w, table, q, labels, values):
     """idx [M, S] int, w [M, S] f32|u16, table [K, QP] f32 padded, q <= QP real columns
     -> labels [M] i64, values [M] f32; returns #live slots with bad ids."""
     m, s = idx.shape
@@ -587,7 +684,7 @@ def _nb_argmax(idx, w, table, q, labels, values):
         acc = np.empty(qp, dtype=np.float32)
         nbad = np.zeros(1, dtype=np.int64)
         for i in range(b * _BLOCK, min(m, (b + 1) * _BLOCK)):
-            wsum = _accumulate_row(idx, w, table, i, acc, nbad)
+            wsum = _accumulate_row(tag, idx, w, table, i, acc, nbad)
             if wsum > 0:
                 best = 0
                 top = acc[0]
@@ -603,41 +700,154 @@ def _nb_argmax(idx, w, table, q, labels, values):
         bad += nbad[0]
     return bad
 
-@njit(parallel=True, fastmath=False, cache=True, nogil=True)
-def _nb_softmax_max(idx, w, table, q, temperature, labels, values):
-    """idx [M, S] int, w [M, S] f32|u16|u8, table [K, QP] f32 padded, q <= QP real columns ->
-    labels [M] i64 (first argmax of the row's scores, -1 without a live slot) and values [M] f32
-    (the largest of softmax(temperature * scores), 0 without a live slot); #live slots with bad ids.
-    The scores are :func:`_nb_sum`'s bits (acc * 1 / wsum)."""
-    m, s = idx.shape
+def _lane_helpers(context, builder):
+    f8 = _ir.VectorType(_ir.FloatType(), _LANES)
+    i8x = _ir.VectorType(_ir.IntType(32), _LANES)
+    i32 = _ir.IntType(32)
+
+    def splat(v, ty=f8):
+        x = builder.insert_element(_ir.Constant(ty, _ir.Undefined), v, _ir.Constant(i32, 0))
+        return builder.shuffle_vector(x, x, _ir.Constant(_ir.VectorType(i32, _LANES), [0] * _LANES))
+
+    def const(v, ty=f8):
+        return _ir.Constant(ty, [float(np.float32(v)) if ty is f8 else int(v)] * _LANES)
+
+    def lanes_ptr(arr, arr_ty, off):
+        a = context.make_array(arr_ty)(context, builder, arr)
+        return builder.bitcast(builder.gep(a.data, [off]), f8.as_pointer())
+
+    def real_lanes(off, n_real):  # <8 x i1>: lane off + l < n_real
+        lane = builder.add(splat(builder.trunc(off, i32), i8x), _ir.Constant(i8x, list(range(_LANES))))
+        return builder.icmp_signed("<", lane, splat(builder.trunc(n_real, i32), i8x))
+
+    return f8, i8x, i32, splat, const, lanes_ptr, real_lanes
+
+
+@intrinsic
+def _scaled_max_lanes(typingctx, acc, off, inv, q, top):
+    """max(top, max over lanes c = off .. off + 7 with c < q of acc[c] * inv) as <8 x float> ops
+    (the products are those of the scalar ``acc[c] * inv``; ordered compares)."""
+    sig = types.float32(acc, off, inv, q, top)
+
+    def codegen(context, builder, signature, args):
+        acc_v, o, scale, n_real, best = args
+        f8, i8x, i32, splat, const, lanes_ptr, real_lanes = _lane_helpers(context, builder)
+        v = builder.fmul(builder.load(lanes_ptr(acc_v, signature.args[0], o), align=4), splat(scale))
+        v = builder.select(real_lanes(o, n_real), v, splat(best))
+        for width in (4, 2, 1):  # tree: lanes l and l + width
+            sh = builder.shuffle_vector(v, v, _ir.Constant(_ir.VectorType(i32, _LANES),
+                                                           [(l + width) % _LANES for l in range(_LANES)]))
+            v = builder.select(builder.fcmp_ordered(">", sh, v), sh, v)
+        m = builder.extract_element(v, _ir.Constant(i32, 0))
+        return builder.select(builder.fcmp_ordered(">", m, best), m, best)
+
+    return sig, codegen
+
+
+@intrinsic
+def _first_equal_lane(typingctx, acc, off, inv, q, top):
+    """The first lane l (0..7) with off + l < q and acc[off + l] * inv == top, or 8 if none."""
+    sig = types.int64(acc, off, inv, q, top)
+
+    def codegen(context, builder, signature, args):
+        acc_v, o, scale, n_real, best = args
+        f8, i8x, i32, splat, const, lanes_ptr, real_lanes = _lane_helpers(context, builder)
+        v = builder.fmul(builder.load(lanes_ptr(acc_v, signature.args[0], o), align=4), splat(scale))
+        hit = builder.and_(builder.fcmp_ordered("==", v, splat(best)), real_lanes(o, n_real))
+        bits = builder.zext(builder.bitcast(hit, _ir.IntType(_LANES)), i32)
+        bits = builder.or_(bits, _ir.Constant(i32, 1 << _LANES))
+        cttz = cgutils.get_or_insert_function(builder.module, _ir.FunctionType(i32, [i32, _ir.IntType(1)]),
+                                              "llvm.cttz.i32")
+        return builder.sext(builder.call(cttz, [bits, _ir.Constant(_ir.IntType(1), 0)]), _ir.IntType(64))
+
+    return sig, codegen
+
+
+@intrinsic
+def _exp_lanes_add(typingctx, acc, off, inv, temperature, xm, q, sums):
+    """sums[0:8] += exp(temperature * (acc[c] * inv) - xm) for the lanes c = off .. off + 7 (0 where
+    c >= q), as one <8 x float> computation: x clamped at -87 (exp(-87) ~ 1.6e-38: a term that small
+    never changes a sum >= 1), 2^n scaling by the exponent bits, a degree-6 polynomial on
+    |r| <= ln(2) / 2 (relative error ~3e-7; exp(0) = 1 exactly). acc and sums float32 C-contiguous,
+    the caller guarantees the bounds."""
+    sig = types.void(acc, off, inv, temperature, xm, q, sums)
+
+    def codegen(context, builder, signature, args):
+        acc_v, o, scale, temp, top, n_real, sums_v = args
+        f8, i8x, i32, splat, const, lanes_ptr, real_lanes = _lane_helpers(context, builder)
+        v = builder.fmul(builder.load(lanes_ptr(acc_v, signature.args[0], o), align=4), splat(scale))
+        x = builder.fsub(builder.fmul(splat(temp), v), splat(top))
+        lo = const(-87.0)
+        x = builder.select(builder.fcmp_ordered("<", x, lo), lo, x)
+        floor = cgutils.get_or_insert_function(builder.module, _ir.FunctionType(f8, [f8]), f"llvm.floor.v{_LANES}f32")
+        n = builder.call(floor, [builder.fadd(builder.fmul(x, const(1.4426950408889634)), const(0.5))])
+        r = builder.fsub(builder.fsub(x, builder.fmul(n, const(0.693359375))), builder.fmul(n, const(-2.12194440e-4)))
+        p = const(1.0 / 720.0)
+        for c in (1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0):
+            p = builder.fadd(builder.fmul(p, r), const(c))
+        e = builder.add(builder.fptosi(n, i8x), const(127, i8x))
+        val = builder.fmul(p, builder.bitcast(builder.shl(e, const(23, i8x)), f8))
+        val = builder.select(real_lanes(o, n_real), val, const(0.0))
+        s_ptr = lanes_ptr(sums_v, signature.args[6], _ir.Constant(_ir.IntType(64), 0))
+        builder.store(builder.fadd(builder.load(s_ptr, align=4), val), s_ptr, align=4)
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@intrinsic
+def _sum_lanes(typingctx, sums):
+    """The sum of sums[0:8] (float32), pairwise: (l0 + l4) + (l2 + l6) + ... as a 3-level tree."""
+    sig = types.float32(sums)
+
+    def codegen(context, builder, signature, args):
+        f8, i8x, i32, splat, const, lanes_ptr, real_lanes = _lane_helpers(context, builder)
+        v = builder.load(lanes_ptr(args[0], signature.args[0], _ir.Constant(_ir.IntType(64), 0)), align=4)
+        for width in (4, 2, 1):
+            sh = builder.shuffle_vector(v, v, _ir.Constant(_ir.VectorType(i32, _LANES),
+                                                           [(l + width) % _LANES for l in range(_LANES)]))
+            v = builder.fadd(v, sh)
+        return builder.extract_element(v, _ir.Constant(i32, 0))
+
+    return sig, codegen
+
+
+@njit(fastmath=False, cache=True, nogil=True)
+def _nb_softmax_max(tag, idx, w, table, q, temperature, r0, r1, labels, values):  # pragma: no cover - compiled
+    """Rows r0..r1: idx [M, S] int, w [M, S] f32|u16|u8, table [K, QP] f32 padded, q <= QP real
+    columns -> labels [M] i64 (first argmax of the row's scores, -1 without a live slot) and values
+    [M] f32 (the largest of softmax(temperature * scores), 0 without a live slot); #live slots with
+    bad ids. The scores are :func:`_nb_sum`'s bits (acc * 1 / wsum); the exps are
+    :func:`_exp_lanes_add`'s (8 at a time, ~3e-7 relative);
+    the max and its first column by 8-lane compares (the same label as a scalar first argmax)."""
     k, qp = table.shape
-    nblocks = (m + _BLOCK - 1) // _BLOCK
-    bad = 0
-    for b in prange(nblocks):
-        acc = np.empty(qp, dtype=np.float32)
-        nbad = np.zeros(1, dtype=np.int64)
-        for i in range(b * _BLOCK, min(m, (b + 1) * _BLOCK)):
-            wsum = _accumulate_row(idx, w, table, i, acc, nbad)
-            if wsum > 0:
-                inv = np.float32(1.0) / wsum
-                best = 0
-                top = acc[0] * inv
-                for c in range(1, q):
-                    v = acc[c] * inv
-                    if v > top:
-                        top = v
-                        best = c
-                xm = temperature * top
-                total = np.float32(0.0)
-                for c in range(q):
-                    total += np.exp(temperature * (acc[c] * inv) - xm)
-                labels[i] = best
-                values[i] = np.float32(1.0) / total
-            else:
-                labels[i] = -1
-                values[i] = 0.0
-        bad += nbad[0]
-    return bad
+    acc = np.empty(qp, dtype=np.float32)
+    nbad = np.zeros(1, dtype=np.int64)
+    sums = np.empty(_LANES, dtype=np.float32)
+    for i in range(r0, r1):
+        wsum = _accumulate_row(tag, idx, w, table, i, acc, nbad)
+        if wsum > 0:
+            inv = np.float32(1.0) / wsum
+            top = acc[0] * inv
+            for c0 in range(0, qp, _LANES):
+                top = _scaled_max_lanes(acc, c0, inv, q, top)
+            best = 0
+            for c0 in range(0, qp, _LANES):  # the first column scoring top: the scalar loop's argmax
+                lane = _first_equal_lane(acc, c0, inv, q, top)
+                if lane < _LANES:
+                    best = c0 + lane
+                    break
+            xm = temperature * top
+            for c in range(_LANES):
+                sums[c] = 0.0
+            for c0 in range(0, qp, _LANES):
+                _exp_lanes_add(acc, c0, inv, temperature, xm, q, sums)
+            labels[i] = best
+            values[i] = np.float32(1.0) / _sum_lanes(sums)
+        else:
+            labels[i] = -1
+            values[i] = 0.0
+    return nbad[0]
 
 
 def sparse_softmax_max(
@@ -665,14 +875,14 @@ def sparse_softmax_max(
     values = torch.empty(m, dtype=torch.float32)
     if m:
         ii, ww, tt = _numpy_views(idx, w, table)
-        bad = _nb_softmax_max(ii, ww, _padded_table(tt), tt.shape[1], np.float32(temperature), labels.numpy(),
-                              values.numpy())
+        head = (_slot_tag(ii.shape[1]), ii, ww, _padded_table(tt), tt.shape[1], np.float32(temperature))
+        bad = sum(_run_rows(_nb_softmax_max, m, head, (labels.numpy(), values.numpy())))
         _raise_on_bad_ids(bad, table.shape[0])
     return labels, values
 
 
 @njit(fastmath=False, cache=True, nogil=True)
-def _nb_select(idx, w, table, q, thr, ids, start, stop, rows_out, cols_out, vals_out, n_pos):
+def _nb_select(tag, idx, w, table, q, thr, ids, start, stop, rows_out, cols_out, vals_out, n_pos):
     """Rows start..stop of _nb_sum's output (or rows ids[start..stop] when ids [R] is not empty),
     entries >= thr [Q] into *_out [cap] (row-major), the positives into n_pos [Q] (accumulated).
     Stops before a row that might not fit. The same bits as _nb_sum (and as _nb_sum_q1 for Q = 1).
@@ -693,7 +903,7 @@ def _nb_select(idx, w, table, q, thr, ids, start, stop, rows_out, cols_out, vals
             stopped = t
             break
         i = ids[t] if listed else t
-        wsum = _accumulate_row(idx, w, table, i, acc, nbad)
+        wsum = _accumulate_row(tag, idx, w, table, i, acc, nbad)
         inv = np.float32(1.0) / wsum if wsum > 0 else np.float32(0.0)
         if q == 1:  # _nb_sum_q1 divides (sparse_weighted_sum's one-column kernel); x * 1 = x
             acc[0] = acc[0] / wsum if wsum > 0 else np.float32(0.0)

@@ -1,0 +1,132 @@
+"""The row-range CPU kernels (one-column sum, fused feature-softmax) against float64 references:
+every slot count S (compiled per S), lane edges of Q, the thread split, and bad ids."""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+import pytest
+import torch
+from numba import njit
+
+from embodiedsplat import kernels
+from embodiedsplat.kernels import SparseFieldError, sparse_softmax_max, sparse_weighted_sum
+
+
+def _field(seed, m, s, k, q, dtype=torch.float32):
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, k, size=(m, s))
+    w = rng.random((m, s)).astype(np.float32) + 1e-3
+    kill = rng.random((m, s)) < 0.3
+    w[kill] = np.where(rng.random(int(kill.sum())) < 0.5, 0.0, -1.0)       # dead: 0 or negative
+    garbage = kill & (rng.random((m, s)) < 0.5)
+    idx[garbage] = np.where(rng.random(int(garbage.sum())) < 0.5, -1, k + 7)  # ignored in dead slots
+    w[:5] = 0.0
+    w_t = torch.from_numpy(w)
+    if dtype == torch.uint8:
+        w_t = torch.where(w_t > 0, (w_t * 200 + 1).round(), 0).to(torch.uint8)
+    else:
+        w_t = w_t.to(dtype)
+    table = torch.from_numpy(rng.uniform(-0.4, 0.6, size=(k, q)).astype(np.float32))
+    return torch.from_numpy(idx.astype(np.int32)), w_t, table
+
+
+def _scores64(idx, w, table):
+    """[M, Q] float64 renormalised sums over live slots (0 for rows without one), and [M] live."""
+    wd = w.double()
+    live = wd > 0
+    wl = torch.where(live, wd, 0.0)
+    ids = torch.where(live, idx.long(), 0)
+    acc = (wl[:, :, None] * table.double()[ids]).sum(1)
+    tot = wl.sum(1)
+    return torch.where(tot[:, None] > 0, acc / tot.clamp_min(1e-300)[:, None], 0.0), tot > 0
+
+
+@pytest.mark.parametrize("s", [1, 2, 5, 7])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.uint8])
+def test_one_column_sum_matches_float64_for_every_slot_count(s, dtype, monkeypatch):
+    idx, w, table = _field(s, 9000, s, 61, 1, dtype)
+    ref, _ = _scores64(idx, w, table)
+    got = sparse_weighted_sum(idx, w, table)
+    assert got.shape == (9000, 1) and got.dtype == torch.float32
+    assert float((got.double() - ref).abs().max()) < 1e-6
+    monkeypatch.setattr(kernels, "_MIN_ROWS_PER_THREAD", 100)           # split over threads: the same bits
+    prev = numba.get_num_threads()
+    try:
+        numba.set_num_threads(min(2, numba.config.NUMBA_NUM_THREADS))
+        assert torch.equal(sparse_weighted_sum(idx, w, table), got)
+        rows = torch.randint(0, 9000, (3000,), generator=torch.Generator().manual_seed(s))
+        assert torch.equal(sparse_weighted_sum(idx, w, table, row_ids=rows), got[rows])
+    finally:
+        numba.set_num_threads(prev)
+
+
+def test_one_column_bad_ids_are_counted_exactly_and_empty_codebooks():
+    idx, w, table = _field(3, 2000, 5, 40, 1)
+    live = w > 0
+    bad_idx = idx.clone()
+    pos = live.nonzero()[:7]
+    bad_idx[pos[:4, 0], pos[:4, 1]] = 40                               # == K
+    bad_idx[pos[4:, 0], pos[4:, 1]] = -3                               # negative
+    with pytest.raises(SparseFieldError, match=r"7 live slot\(s\)"):
+        sparse_weighted_sum(bad_idx, w, table)
+    empty = torch.zeros((0, 1))
+    with pytest.raises(SparseFieldError, match="live slot"):
+        sparse_weighted_sum(idx, w, empty)
+    assert torch.equal(sparse_weighted_sum(idx, torch.zeros_like(w), empty), torch.zeros((2000, 1)))
+
+
+@njit
+def _exp_sums(x, q, out):
+    acc = np.zeros(kernels._LANES, np.float32)
+    sums = np.zeros(kernels._LANES, np.float32)
+    for i in range(x.shape[0]):
+        for c in range(kernels._LANES):
+            acc[c] = x[i, c]
+            sums[c] = 0.0
+        kernels._exp_lanes_add(acc, 0, np.float32(1.0), np.float32(1.0), np.float32(0.0), q, sums)
+        out[i] = kernels._sum_lanes(sums)
+
+
+def test_vector_exp_against_float64():
+    rng = np.random.default_rng(0)
+    x = (-rng.random((50_000, 8)) * 95).astype(np.float32)
+    x[:500] = 0.0
+    out = np.empty(50_000, np.float32)
+    for q in (1, 5, 8):
+        _exp_sums(x, q, out)
+        ref = np.exp(x[:, :q].astype(np.float64))
+        ref[x[:, :q] < -87] = 0.0                                       # below exp(-87): 1.6e-38 at most
+        ref = ref.sum(1)
+        ok = ref > 1e-30
+        assert np.max(np.abs(out[ok] - ref[ok]) / ref[ok]) < 1e-6
+        assert np.all(np.abs(out[~ok] - ref[~ok]) < 1e-36)
+    assert out[0] == 8.0                                                  # exp(0) = 1 exactly
+
+
+@pytest.mark.parametrize("q", [1, 7, 8, 9, 20, 33])
+@pytest.mark.parametrize("s", [2, 5])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.uint8])
+def test_softmax_max_matches_float64(q, s, dtype, monkeypatch):
+    idx, w, table = _field(10 * q + s, 6000, s, 53, q, dtype)
+    table[7, : min(q, 3)] = 0.25                                          # exact ties: the first column wins
+    ref, live = _scores64(idx, w, table)
+    p64 = torch.softmax(100.0 * ref, 1)
+    labels, conf = sparse_softmax_max(idx, w, table, 100.0)
+    assert bool((labels[~live] == -1).all()) and bool((conf[~live] == 0).all())
+    srt = ref.sort(1, descending=True).values
+    firm = live & ((srt[:, 0] - srt[:, 1] > 1e-5) if q > 1 else True)
+    assert torch.equal(labels[firm], ref[firm].argmax(1))
+    np.testing.assert_allclose(conf[live].numpy(), p64[live].max(1).values.numpy(), rtol=2e-5, atol=1e-7)
+    # ties in float32: the first of the columns that score the row's maximum (as a scalar argmax)
+    s32 = sparse_weighted_sum(idx, w, table)
+    first = (s32 == s32.max(1, keepdim=True).values).float().argmax(1)
+    assert torch.equal(labels[live], first[live])
+    monkeypatch.setattr(kernels, "_MIN_ROWS_PER_THREAD", 100)
+    prev = numba.get_num_threads()
+    try:
+        numba.set_num_threads(min(2, numba.config.NUMBA_NUM_THREADS))
+        l2, c2 = sparse_softmax_max(idx, w, table, 100.0)
+    finally:
+        numba.set_num_threads(prev)
+    assert torch.equal(l2, labels) and torch.equal(c2, conf)
