@@ -315,3 +315,16 @@ def test_numba_upsampling_matches_the_torch_reference():
         assert torch.equal(got_d > 0, want_d > 0), (h, w, H, W)
         assert 0.1 < float((got_d > 0).float().mean()) < 0.9
         assert torch.allclose(got_d, want_d, rtol=1e-5, atol=1e-6) and torch.allclose(got_c, want_c, atol=1e-6)
+
+
+def test_warm_up_compiles_every_stereo_kernel():
+    from numba.core.dispatcher import Dispatcher
+
+    import embodiedsplat.depth._mvs_numba as kernels
+    from embodiedsplat.depth.mvs import warm_up_kernels
+
+    warm_up_kernels()
+    helpers = {"_box_plane", "_warp_plane", "_taps"}  # called only from the kernels (compiled into them)
+    found = {name: d for name, d in vars(kernels).items() if isinstance(d, Dispatcher) and name not in helpers}
+    assert len(found) >= 7
+    assert {name for name, d in found.items() if not d.signatures} == set()

@@ -6,9 +6,10 @@ took 13.5 s, a first render 8.8 s, then 17-27 ms and 0.3-0.9 s) or loads it from
 :func:`warm_up` pays them at start: a throwaway :class:`~.sessions.SessionManager` with the service's
 mapper factory and perception (its own scratch directory, no metrics, no API keys, never on a
 socket) takes a few synthetic RGB-D frames through the gRPC frame decoder and the session worker,
-then the REST app answers queries (one and several texts or vectors, enough of them for the entry
-index), a segmentation and renders in every mode, plus the exports. The service's own sessions,
-metrics and session limit are untouched.
+the stereo of colour-only streams runs once on a small synthetic pair, then the REST app answers
+queries (one and several texts or vectors, enough of them for the entry index), a segmentation and
+renders in every mode, plus the exports. The service's own sessions, metrics and session limit are
+untouched.
 
 The map has more than ``2 * SAMPLE_ROWS`` Gaussians so that the sampled-threshold and entry-index
 query paths run too, not only the small-map one.
@@ -26,6 +27,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from embodiedsplat.depth.mvs import warm_up_kernels
 
 from .codec import decode_frame
 from .kernel_cache import compiled_signatures
@@ -216,6 +219,9 @@ def warm_up(settings: Settings, mapper_factory, perception=None) -> WarmupReport
             frames = synthetic_frames(with_perception=perception is None)
             _ingest(manager, frames)
             report.seconds["ingest"] = time.perf_counter() - t
+            t = time.perf_counter()
+            warm_up_kernels()   # the colour-only (mvs) path's kernels: RGB-D frames above never run them
+            report.seconds["stereo"] = time.perf_counter() - t
             session = manager.get(SESSION_ID)
             report.num_gaussians = session.num_gaussians
             dim = getattr(session.mapper, "feature_dim", None)   # (a custom mapper may not say)

@@ -128,7 +128,7 @@ def test_readyz_waits_for_the_warm_up_and_it_leaves_no_trace(tmp_path):
         assert httpx.get(url + "/readyz").json()["status"] == "ready"
         report = svc.service.warmup_report
         assert report is not None and report.num_gaussians > 2 * SAMPLE_ROWS   # the sampled query paths ran
-        assert {"ingest", "query", "segment", "render", "export"} <= set(report.seconds)
+        assert {"ingest", "stereo", "query", "segment", "render", "export"} <= set(report.seconds)
         # the warm-up map lived in its own manager: no session, no metrics, nothing in the data dir
         assert httpx.get(url + "/v1/sessions").json()["sessions"] == []
         assert SESSION_ID not in svc.manager.sessions

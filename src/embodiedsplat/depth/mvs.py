@@ -422,3 +422,24 @@ def upsample_depth(depth: torch.Tensor, conf: torch.Tensor, H: int, W: int,
     c = torch.where(full, up(conf[None, None]), torch.zeros_like(inv))
     return d, c
 
+
+
+def warm_up_kernels() -> None:
+    """Run the stereo once on a small synthetic colour pair (CPU, "auto" backend) so that its numba
+    kernels are compiled, or loaded from numba's cache, before a colour-only stream needs them (a
+    first compile takes seconds: 20 s on a loaded 2-core box). Changes no state outside the call."""
+    from ..frame import Frame
+
+    gen = torch.Generator().manual_seed(0)
+    H, W = 48, 64
+    rgb = (torch.rand(H // 4, W // 4, 3, generator=gen) * 255).to(torch.uint8)
+    rgb = rgb.repeat_interleave(4, 0).repeat_interleave(4, 1).contiguous()  # texture at 4 px
+    K = Intrinsics(60.0, 60.0, W / 2 - 0.5, H / 2 - 0.5)
+    poses = []
+    for x in (0.0, 0.1):
+        pose = torch.eye(4, dtype=torch.float64)
+        pose[0, 3] = x
+        poses.append(pose)
+    stereo = PlaneSweepStereo(width=W // 2, planes=8, references=1)  # upsampled to the frame: every kernel
+    stereo.observe(Frame(rgb, None, K, poses[0]))
+    stereo.estimate(Frame(rgb, None, K, poses[1]), (1.0, 3.0))
