@@ -264,16 +264,20 @@ def run_stream(root: Path, frames: list[int], kc: Intrinsics, shift, sgbm: bool,
 
 
 PREVIOUS = dict(planes=64, references=3, history=8, aggregate=5, geo_tolerance=0.0, confidence_min=0.3,
-                max_plane_step=1e9)
+                max_plane_step=1e9, select="score", lone_reference=0.7)
 """The configuration before issue 17's second round (64 planes, 3 of 8 references, 5 x 5 aggregation, no
 geometric check, threshold 0.3): timed beside the current one."""
 
+
+SCORE_16 = {"select": "score", "history": 16, "lone_reference": 0.7}
+"""Session 6's first selection: the best 5 of the last 16 keyframes by overlap x parallax, a lone reference 0.7."""
 
 ABLATION = {
     "previous": PREVIOUS,
     "32 planes": PREVIOUS | {"planes": 32},
     "32 planes, 4 of 16 references": PREVIOUS | {"planes": 32, "history": 16, "references": 4},
-    "24+ planes, 5 of 16, 9 x 9, threshold 0.1, no geometric check": {"geo_tolerance": 0.0},
+    "24+ planes, 5 of 16, 9 x 9, threshold 0.1, no geometric check": SCORE_16 | {"geo_tolerance": 0.0},
+    "+ geometric check": SCORE_16,
 }
 """Steps from the previous configuration to the current one (``--ablation``); the rest are the defaults."""
 

@@ -186,7 +186,13 @@ class PlaneSweepStereo(DepthSource):
             (up to 3 x ``planes``).
         references: reference views per frame (the best-scored ones).
         window: ZNCC window (odd, pixels at working resolution).
-        history: keyframes kept as candidate references.
+        history: keyframes kept as candidate references (a fast turn passes many keyframes that see
+            little of the current view; older ones may see the side it turns to).
+        min_overlap: a reference needs this fraction of the view (a grid at the expected depth) inside it.
+        select: ``"coverage"`` (greedy: the references that give the most grid points two well-placed
+            views) or ``"score"`` (the best by overlap x parallax; the rule before session 6's last round).
+        lone_reference: the multi-view consistency factor of a pixel only one reference sees (no
+            cross-check); an agreeing pair gets >= 0.6.
         confidence_min: pixels below this confidence get no depth (the mapper's threshold).
         depth_range: (near, far) metres swept when the map gives none.
         min_baseline_ratio: a reference needs baseline >= this x the expected depth.
@@ -205,14 +211,19 @@ class PlaneSweepStereo(DepthSource):
     uses_references = True
 
     def __init__(self, width: int = 160, planes: int = 24, references: int = 5, window: int = 7,
-                 history: int = 16, confidence_min: float = 0.1, depth_range: tuple[float, float] = (0.3, 8.0),
+                 history: int = 32, confidence_min: float = 0.1, depth_range: tuple[float, float] = (0.3, 8.0),
                  min_baseline_ratio: float = 0.01, aggregate: int = 9, geo_tolerance: float = 0.1,
                  geo_boost: float = 1.5, geo_penalty: float = 0.3, max_plane_step: float = 0.05, device="cpu",
-                 backend: str = "auto"):
+                 backend: str = "auto", min_overlap: float = 0.5, select: str = "coverage", lone_reference: float = 0.5):
         self.width, self.planes, self.references, self.window = int(width), int(planes), int(references), int(window)
         self.confidence_min = float(confidence_min)
         self.depth_range = (float(depth_range[0]), float(depth_range[1]))
         self.min_baseline_ratio = float(min_baseline_ratio)
+        self.min_overlap = float(min_overlap)
+        self.lone_reference = float(lone_reference)
+        if select not in ("coverage", "score"):
+            raise ValueError(f"select: got {select!r}, expected 'coverage' or 'score'")
+        self.select = select
         self.aggregate = int(aggregate)
         self.max_plane_step = float(max_plane_step)
         self.geo_tolerance, self.geo_boost, self.geo_penalty = float(geo_tolerance), float(geo_boost), float(geo_penalty)
@@ -233,15 +244,23 @@ class PlaneSweepStereo(DepthSource):
         self.views.append(view)
 
     def select_references(self, pose: torch.Tensor, K: Intrinsics, h: int, w: int, depth: float) -> list[StereoView]:
-        """The best ``references`` kept views for a camera at ``pose``: baseline >= min_baseline_ratio x
-        ``depth`` and >= half of a 5 x 5 grid of the view's pixels (at ``depth``) inside the reference;
-        scored by overlap x parallax (baseline / depth, saturating at 8 %, penalised beyond 30 %)."""
-        # numpy: 16 views of 4 x 4 algebra, where torch's per-op overhead is most of the time
-        gu, gv = np.meshgrid(np.linspace(0, w - 1, 5, dtype=np.float32), np.linspace(0, h - 1, 5, dtype=np.float32))
+        """Up to ``references`` kept views for a camera at ``pose``, chosen for what they see of it.
+
+        A 7 x 7 grid of the view's pixels is put at ``depth``; a kept view is a candidate when its
+        baseline is >= ``min_baseline_ratio`` x ``depth`` and >= ``min_overlap`` of the grid lands
+        inside it. Its weight is its parallax: baseline / depth, full at 8 %, penalised beyond 30 %.
+        ``select`` "coverage": greedy, each step takes the candidate that adds the most weight to grid
+        points seen by fewer than two chosen views (two: the multi-view check needs a pair), so that
+        when the camera turns, the views that see the side it turns to are chosen beside the ones that
+        see the most of it; once every point has two, the rest by overlap x weight. "score": the best
+        by overlap x weight only."""
+        # numpy: tens of views of 4 x 4 algebra, where torch's per-op overhead is most of the time
+        g = 7
+        gu, gv = np.meshgrid(np.linspace(0, w - 1, g, dtype=np.float32), np.linspace(0, h - 1, g, dtype=np.float32))
         pts = np.stack([(gu - np.float32(K.cx)) / np.float32(K.fx), (gv - np.float32(K.cy)) / np.float32(K.fy),
                         np.ones_like(gu)]).reshape(3, -1).astype(np.float64) * depth
         cur = pose.double().cpu().numpy()
-        scored = []
+        views, masks, weights = [], [], []
         for view in self.views:
             vp = view.pose.cpu().numpy()
             baseline = float(np.linalg.norm(vp[:3, 3] - cur[:3, 3]))
@@ -258,13 +277,33 @@ class PlaneSweepStereo(DepthSource):
             with np.errstate(divide="ignore", invalid="ignore"):
                 u, v = p[0] / z, p[1] / z
                 inside = (z > 1e-6) & (u > -0.5) & (u < vw - 0.5) & (v > -0.5) & (v < vh - 0.5)
-            overlap = float(inside.mean())
-            if overlap < 0.5:
+            if inside.mean() < self.min_overlap:
                 continue
-            parallax = min(ratio / 0.08, 1.0) * min(1.0, 0.3 / max(ratio, 1e-9))
-            scored.append((overlap * max(parallax, 1e-9), view))
-        scored.sort(key=lambda s: -s[0])
-        return [v for _, v in scored[: self.references]]
+            views.append(view)
+            masks.append(inside)
+            weights.append(max(min(ratio / 0.08, 1.0) * min(1.0, 0.3 / max(ratio, 1e-9)), 1e-9))
+        if not views:
+            return []
+        seen = np.stack(masks).astype(np.float64)  # [V, g * g]
+        wt = np.asarray(weights)
+        if self.select == "score":
+            order = np.argsort(-(seen.mean(1) * wt), kind="stable")[: self.references]
+            return [views[i] for i in order]
+        chosen: list[int] = []
+        best = np.zeros((2, seen.shape[1]))  # the second-largest and largest weight seeing each grid point
+        for _ in range(min(self.references, len(views))):
+            # what each candidate adds: its weight over the second-best one's, point by point
+            gain = (seen * np.maximum(wt[:, None] - best[0][None], 0.0)).sum(1)
+            gain[chosen] = -1.0
+            i = int(np.argmax(gain))
+            if gain[i] <= 0:  # nothing more to cover: the rest by overlap x weight (more views, less noise)
+                gain = seen.mean(1) * wt
+                gain[chosen] = -1.0
+                i = int(np.argmax(gain))
+            chosen.append(i)
+            col = seen[i] * wt[i]
+            best = np.sort(np.vstack([best, col[None]]), axis=0)[-2:]
+        return [views[i] for i in chosen]
 
     def plane_count(self, near: float, far: float) -> int:
         """Planes swept over (near, far): ``planes``, more where the range is wide (the default range
@@ -348,9 +387,10 @@ class PlaneSweepStereo(DepthSource):
             agrees, seen = (agreement_numba if numba else _agreement)(cost, ok, idx)
             agree += agrees.long()
             n_valid += seen.long()
-        # two or more agreeing references: trusted (more so the larger their share); one reference alone: 0.7
+        # two or more agreeing references: trusted (more so the larger their share); a pixel only one
+        # reference sees has no check: ``lone_reference``, under any agreeing pair's 0.6
         consistency = torch.where(agree >= 2, 0.6 + 0.4 * agree / n_valid.clamp_min(1),
-                                  torch.where((agree == 1) & (n_valid == 1), 0.7, 0.1)).to(best.dtype)
+                                  torch.where((agree == 1) & (n_valid == 1), self.lone_reference, 0.1)).to(best.dtype)
         consistency = torch.where(n_valid > 0, consistency, torch.zeros_like(consistency))
         shift = torch.zeros_like(best).reshape(-1)
         for a, b in projections:  # pixels moved in each reference by a +-5 % depth change at the estimate
