@@ -328,3 +328,42 @@ def test_warm_up_compiles_every_stereo_kernel():
     found = {name: d for name, d in vars(kernels).items() if isinstance(d, Dispatcher) and name not in helpers}
     assert len(found) >= 7
     assert {name for name, d in found.items() if not d.signatures} == set()
+
+
+def test_reference_selection_covers_the_side_a_fast_turn_looks_to():
+    """A camera turning right fast: most kept keyframes look 14 deg left of the current view (with the
+    better baselines); two older ones look 14 deg right. The chosen references must see every pixel
+    that some kept view sees, twice where two do; the best-scored views alone leave the right side
+    unmatched (the rule before: no depth there)."""
+    from embodiedsplat.depth.mvs import StereoView
+
+    gray = torch.zeros(120, 160)
+    kept = [StereoView(gray, torch.from_numpy(pose_at(-0.1 - 0.02 * i, -14.0)), K) for i in range(6)]
+    kept += [StereoView(gray, torch.from_numpy(pose_at(x, 14.0)), K) for x in (0.05, 0.07)]
+    pose, depth = torch.from_numpy(pose_at(0.0, 0.0)), 2.0
+    u, v = np.meshgrid(np.linspace(0, 159, 17), np.linspace(0, 119, 13))
+    X = np.stack([(u - K.cx) / K.fx * depth, (v - K.cy) / K.fy * depth, np.full_like(u, depth), np.ones_like(u)])
+    X = X.reshape(4, -1)
+
+    def sees(view):  # [P] bool: the grid point at ``depth`` projects inside ``view``
+        p = np.linalg.inv(view.pose.numpy()) @ X
+        uu, vv = p[0] / p[2] * K.fx + K.cx, p[1] / p[2] * K.fy + K.cy
+        return (p[2] > 0) & (uu > -0.5) & (uu < 159.5) & (vv > -0.5) & (vv < 119.5)
+
+    candidates = sum(sees(view).astype(int) for view in kept)
+    right_only = ~sum(sees(view) for view in kept[:6]).astype(bool) & sees(kept[6]) & sees(kept[7])
+    assert right_only.mean() > 0.15 and (candidates > 0).mean() > 0.9
+    chosen = {}
+    for rule in ("coverage", "score"):
+        stereo = PlaneSweepStereo(references=4, select=rule)
+        stereo.views.extend(kept)
+        chosen[rule] = stereo.select_references(pose, K, 120, 160, depth)
+        assert len(chosen[rule]) == 4
+    count = sum(sees(view).astype(int) for view in chosen["coverage"])
+    assert (count[right_only] == 2).all()                     # both views of the right side are used
+    assert (count >= np.minimum(candidates, 2)).mean() > 0.95  # and two views nearly everywhere else
+    assert sum(sees(view).astype(int) for view in chosen["score"])[right_only].max() == 0
+    # a fast turn passes many keyframes: the default keeps 32 as candidates
+    assert PlaneSweepStereo().views.maxlen == 32
+    with pytest.raises(ValueError):
+        PlaneSweepStereo(select="newest")
