@@ -365,5 +365,6 @@ def test_reference_selection_covers_the_side_a_fast_turn_looks_to():
     assert sum(sees(view).astype(int) for view in chosen["score"])[right_only].max() == 0
     # a fast turn passes many keyframes: the default keeps 32 as candidates
     assert PlaneSweepStereo().views.maxlen == 32
-    with pytest.raises(ValueError):
+    with pytest.raises(ConfigError) as e:
         PlaneSweepStereo(select="newest")
+    assert e.value.field == "select"

@@ -4,9 +4,10 @@ FreeSplat++ predicts the depth of a frame by plane-sweep stereo against nearby v
 network (supp. A "Local gaussian triplets"); its weights are not available offline, so this is the
 classical, training-free counterpart of the same idea:
 
-1. reference views: the recent keyframes, scored by baseline (relative to the expected depth) and
-   by overlap (how much of the current view they see at that depth); too small a baseline or too
-   little overlap is no reference;
+1. reference views: among the recent keyframes (too small a baseline relative to the expected depth,
+   or too little overlap with the current view at that depth, is no reference), those that together
+   see most of the current view twice, weighted by parallax (a fast turn needs older views that see
+   the side it turns to);
 2. a plane sweep in inverse depth over the scene's depth range (from the map when it has one): each
    reference is warped onto the current view for every plane (one ``grid_sample``) and compared by
    zero-mean normalised cross-correlation (ZNCC) over a square window (ZNCC is invariant to the
@@ -36,6 +37,7 @@ import torch
 import torch.nn.functional as F
 
 from ..backends import resolve_backend
+from ..errors import ConfigError
 from ..frame import Intrinsics
 from ._mvs_numba import (agreement_numba, box_numba, joint_numba, luma_area_numba, upsample_numba, winner_numba,
                          zncc_cost_numba)
@@ -214,7 +216,8 @@ class PlaneSweepStereo(DepthSource):
                  history: int = 32, confidence_min: float = 0.1, depth_range: tuple[float, float] = (0.3, 8.0),
                  min_baseline_ratio: float = 0.01, aggregate: int = 9, geo_tolerance: float = 0.1,
                  geo_boost: float = 1.5, geo_penalty: float = 0.3, max_plane_step: float = 0.05, device="cpu",
-                 backend: str = "auto", min_overlap: float = 0.5, select: str = "coverage", lone_reference: float = 0.5):
+                 backend: str = "auto", min_overlap: float = 0.5, select: str = "coverage",
+                 lone_reference: float = 0.5):
         self.width, self.planes, self.references, self.window = int(width), int(planes), int(references), int(window)
         self.confidence_min = float(confidence_min)
         self.depth_range = (float(depth_range[0]), float(depth_range[1]))
@@ -222,7 +225,7 @@ class PlaneSweepStereo(DepthSource):
         self.min_overlap = float(min_overlap)
         self.lone_reference = float(lone_reference)
         if select not in ("coverage", "score"):
-            raise ValueError(f"select: got {select!r}, expected 'coverage' or 'score'")
+            raise ConfigError("select", f"got {select!r}, expected 'coverage' or 'score'")
         self.select = select
         self.aggregate = int(aggregate)
         self.max_plane_step = float(max_plane_step)
