@@ -427,3 +427,28 @@ def test_array_order_and_memory_layout_do_not_matter(backend):
     for name in ("rgb", "depth", "alpha", "values"):
         assert torch.allclose(getattr(a, name), getattr(b, name), atol=1e-6)
     assert torch.equal(perm[b.topk_ids.clamp_min(0)] * (b.topk_ids >= 0) - (b.topk_ids < 0).long(), a.topk_ids)
+
+
+def test_depth_ties_and_tile_crossing_splats_match_reference():
+    """The numba rasteriser sorts once by depth and bins by tile: splats that cross tile borders,
+    many exactly equal depths (ties keep array order) and saturated pixels still give each pixel
+    the float64 brute-force sequence (composite order and top-k ids included)."""
+    M = 400
+    g = torch.Generator().manual_seed(21)
+    means = torch.rand(M, 3, generator=g) * torch.tensor([3.0, 2.2, 0.0]) - torch.tensor([1.5, 1.1, 0.0])
+    means[:, 2] = 2.0 + 0.5 * torch.randint(0, 4, (M,), generator=g).float()  # 4 depths: ties everywhere
+    quats = torch.randn(M, 4, generator=g)
+    scales = torch.exp(torch.randn(M, 3, generator=g) * 0.5) * 0.25  # footprints of ~5-60 px: many cross tiles
+    opac = torch.rand(M, generator=g) * 0.9 + 0.05
+    colors = torch.rand(M, 3, generator=g)
+    vals = torch.rand(M, generator=g)
+    K = Intrinsics(40.0, 40.0, 37.3, 26.8)
+    W, H = 75, 53  # 5 x 4 tiles, partial ones at the right and bottom
+    out = render(means, quats, scales, opac, colors, EYE, K, W, H, gaussian_values=vals, backend="numba")
+    ref = reference(means, quats, scales, opac, colors, EYE, K, W, H, values=vals)
+    ok = ~ref["ambiguous"]
+    assert ok.mean() > 0.95 and (ref["alpha"] > 0.999).mean() > 0.2  # saturated pixels: early termination
+    assert rel_err(out.rgb, ref["rgb"], ok) < 1e-4
+    assert rel_err(out.alpha, ref["alpha"], ok) < 1e-4
+    assert rel_err(out.values, ref["values"], ok) < 1e-4
+    assert (out.topk_ids.numpy()[ok] == ref["ids"][ok]).mean() > 0.999

@@ -62,86 +62,94 @@ def _project(
     ly0 = -(cy / fy + 0.3 * tan_y)
     ly1 = (height - cy) / fy + 0.3 * tan_y
     big = 4.0 * max(width, height) + 16.0
+    r2_full = math.exp(0.5 * SIGMA_CUTOFF2) * (1.0 + 1e-6)  # 255 o above this: r2 = SIGMA_CUTOFF2, no log
     for i in prange(m):
-        bbox[i, 0] = 0
-        bbox[i, 1] = 0
-        bbox[i, 2] = -1
-        bbox[i, 3] = -1
-        for k in range(REC):
-            rec[i, k] = 0.0
+        vis = False
         px, py, pz = np.float64(means[i, 0]), np.float64(means[i, 1]), np.float64(means[i, 2])
         x = V[0, 0] * px + V[0, 1] * py + V[0, 2] * pz + V[0, 3]
         y = V[1, 0] * px + V[1, 1] * py + V[1, 2] * pz + V[1, 3]
         z = V[2, 0] * px + V[2, 1] * py + V[2, 2] * pz + V[2, 3]
-        if not (z > near and z < far):
-            continue
         o = np.float64(opac[i])
-        if not (255.0 * o > 1.0):
-            continue
-        r2 = min(2.0 * math.log(255.0 * o), SIGMA_CUTOFF2)
-        qw, qx, qy, qz = np.float64(quats[i, 0]), np.float64(quats[i, 1]), np.float64(quats[i, 2]), np.float64(quats[i, 3])
-        qn = max(math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz), 1e-12)
-        qw, qx, qy, qz = qw / qn, qx / qn, qy / qn, qz / qn
-        R00 = 1 - 2 * (qy * qy + qz * qz)
-        R01 = 2 * (qx * qy - qw * qz)
-        R02 = 2 * (qx * qz + qw * qy)
-        R10 = 2 * (qx * qy + qw * qz)
-        R11 = 1 - 2 * (qx * qx + qz * qz)
-        R12 = 2 * (qy * qz - qw * qx)
-        R20 = 2 * (qx * qz - qw * qy)
-        R21 = 2 * (qy * qz + qw * qx)
-        R22 = 1 - 2 * (qx * qx + qy * qy)
-        u = min(max(x / z, lx0), lx1)
-        v = min(max(y / z, ly0), ly1)
-        j00, j02 = fx / z, -fx * u / z
-        j11, j12 = fy / z, -fy * v / z
-        # JW: 2x3
-        a0 = j00 * V[0, 0] + j02 * V[2, 0]
-        a1 = j00 * V[0, 1] + j02 * V[2, 1]
-        a2 = j00 * V[0, 2] + j02 * V[2, 2]
-        b0 = j11 * V[1, 0] + j12 * V[2, 0]
-        b1 = j11 * V[1, 1] + j12 * V[2, 1]
-        b2 = j11 * V[1, 2] + j12 * V[2, 2]
-        s0, s1, s2 = np.float64(scales[i, 0]), np.float64(scales[i, 1]), np.float64(scales[i, 2])
-        # (JW R) S
-        A0 = (a0 * R00 + a1 * R10 + a2 * R20) * s0
-        A1 = (a0 * R01 + a1 * R11 + a2 * R21) * s1
-        A2 = (a0 * R02 + a1 * R12 + a2 * R22) * s2
-        B0 = (b0 * R00 + b1 * R10 + b2 * R20) * s0
-        B1 = (b0 * R01 + b1 * R11 + b2 * R21) * s1
-        B2 = (b0 * R02 + b1 * R12 + b2 * R22) * s2
-        ca = A0 * A0 + A1 * A1 + A2 * A2 + eps2d
-        cb = A0 * B0 + A1 * B1 + A2 * B2
-        cc = B0 * B0 + B1 * B1 + B2 * B2 + eps2d
-        det = ca * cc - cb * cb
-        if not (det > 0 and det < np.inf):
-            continue
-        mx = fx * x / z + cx
-        my = fy * y / z + cy
-        ex = math.sqrt(r2 * ca) * (1 + 1e-4) + 1e-3
-        ey = math.sqrt(r2 * cc) * (1 + 1e-4) + 1e-3
-        px0 = min(max(math.ceil(mx - ex), -big), big)
-        px1 = min(max(math.floor(mx + ex), -big), big)
-        py0 = min(max(math.ceil(my - ey), -big), big)
-        py1 = min(max(math.floor(my + ey), -big), big)
-        if px1 < 0 or px0 > width - 1 or py1 < 0 or py0 > height - 1 or px0 > px1 or py0 > py1:
-            continue
-        bbox[i, 0] = int(max(px0, 0))
-        bbox[i, 1] = int(max(py0, 0))
-        bbox[i, 2] = int(min(px1, width - 1))
-        bbox[i, 3] = int(min(py1, height - 1))
-        rec[i, 0] = mx
-        rec[i, 1] = my
-        rec[i, 2] = cc / det
-        rec[i, 3] = -cb / det
-        rec[i, 4] = ca / det
-        rec[i, 5] = o
-        rec[i, 6] = r2
-        rec[i, 7] = z
-        for k in range(3):
-            rec[i, 8 + k] = colors[i, k]
-        for k in range(4):
-            rec[i, 11 + k] = bbox[i, k]
+        if z > near and z < far and 255.0 * o > 1.0:
+            r2 = SIGMA_CUTOFF2 if 255.0 * o > r2_full else min(2.0 * math.log(255.0 * o), SIGMA_CUTOFF2)
+            qw, qx, qy, qz = np.float64(quats[i, 0]), np.float64(quats[i, 1]), np.float64(quats[i, 2]), np.float64(quats[i, 3])
+            qn = 1.0 / max(math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz), 1e-12)
+            qw, qx, qy, qz = qw * qn, qx * qn, qy * qn, qz * qn
+            R00 = 1 - 2 * (qy * qy + qz * qz)
+            R01 = 2 * (qx * qy - qw * qz)
+            R02 = 2 * (qx * qz + qw * qy)
+            R10 = 2 * (qx * qy + qw * qz)
+            R11 = 1 - 2 * (qx * qx + qz * qz)
+            R12 = 2 * (qy * qz - qw * qx)
+            R20 = 2 * (qx * qz - qw * qy)
+            R21 = 2 * (qy * qz + qw * qx)
+            R22 = 1 - 2 * (qx * qx + qy * qy)
+            iz = 1.0 / z
+            u = min(max(x * iz, lx0), lx1)
+            v = min(max(y * iz, ly0), ly1)
+            j00, j02 = fx * iz, -fx * u * iz
+            j11, j12 = fy * iz, -fy * v * iz
+            # JW: 2x3
+            a0 = j00 * V[0, 0] + j02 * V[2, 0]
+            a1 = j00 * V[0, 1] + j02 * V[2, 1]
+            a2 = j00 * V[0, 2] + j02 * V[2, 2]
+            b0 = j11 * V[1, 0] + j12 * V[2, 0]
+            b1 = j11 * V[1, 1] + j12 * V[2, 1]
+            b2 = j11 * V[1, 2] + j12 * V[2, 2]
+            s0, s1, s2 = np.float64(scales[i, 0]), np.float64(scales[i, 1]), np.float64(scales[i, 2])
+            # (JW R) S
+            A0 = (a0 * R00 + a1 * R10 + a2 * R20) * s0
+            A1 = (a0 * R01 + a1 * R11 + a2 * R21) * s1
+            A2 = (a0 * R02 + a1 * R12 + a2 * R22) * s2
+            B0 = (b0 * R00 + b1 * R10 + b2 * R20) * s0
+            B1 = (b0 * R01 + b1 * R11 + b2 * R21) * s1
+            B2 = (b0 * R02 + b1 * R12 + b2 * R22) * s2
+            ca = A0 * A0 + A1 * A1 + A2 * A2 + eps2d
+            cb = A0 * B0 + A1 * B1 + A2 * B2
+            cc = B0 * B0 + B1 * B1 + B2 * B2 + eps2d
+            det = ca * cc - cb * cb
+            if det > 0 and det < np.inf:
+                mx = fx * x * iz + cx
+                my = fy * y * iz + cy
+                ex = math.sqrt(r2 * ca) * (1 + 1e-4) + 1e-3
+                ey = math.sqrt(r2 * cc) * (1 + 1e-4) + 1e-3
+                px0 = min(max(math.ceil(mx - ex), -big), big)
+                px1 = min(max(math.floor(mx + ex), -big), big)
+                py0 = min(max(math.ceil(my - ey), -big), big)
+                py1 = min(max(math.floor(my + ey), -big), big)
+                if not (px1 < 0 or px0 > width - 1 or py1 < 0 or py0 > height - 1 or px0 > px1 or py0 > py1):
+                    vis = True
+                    bx0 = int(max(px0, 0))
+                    by0 = int(max(py0, 0))
+                    bx1 = int(min(px1, width - 1))
+                    by1 = int(min(py1, height - 1))
+                    bbox[i, 0] = bx0
+                    bbox[i, 1] = by0
+                    bbox[i, 2] = bx1
+                    bbox[i, 3] = by1
+                    rec[i, 0] = mx
+                    rec[i, 1] = my
+                    idet = 1.0 / det
+                    rec[i, 2] = cc * idet
+                    rec[i, 3] = -cb * idet
+                    rec[i, 4] = ca * idet
+                    rec[i, 5] = o
+                    rec[i, 6] = r2
+                    rec[i, 7] = z
+                    for k in range(3):
+                        rec[i, 8 + k] = colors[i, k]
+                    rec[i, 11] = bx0
+                    rec[i, 12] = by0
+                    rec[i, 13] = bx1
+                    rec[i, 14] = by1
+                    rec[i, 15] = 0.0
+        if not vis:  # culled: an empty box and a zero record
+            bbox[i, 0] = 0
+            bbox[i, 1] = 0
+            bbox[i, 2] = -1
+            bbox[i, 3] = -1
+            for k in range(REC):
+                rec[i, k] = 0.0
 
 
 @njit(parallel=True, cache=True, nogil=True)
@@ -300,13 +308,10 @@ def _sort_bin(rec, bbox, tiles_x, n_tiles):  # pragma: no cover - compiled
         idx, idx2 = idx2, idx
         shift += 11
     srec = np.empty((nv, REC), np.float32)
-    for j in range(nv):  # a bare copy loop: many cache misses in flight at once
-        srec[j] = rec[idx[j]]
     tb = np.empty((nv, 4), np.int32)  # tile box (tx0, ty0, tx1, ty1) of srec[j]
+    _gather(rec, bbox, idx, srec, tb)
     start = np.zeros(n_tiles + 1, np.int64)
     for j in range(nv):  # counting sort by tile, in depth order
-        for k in range(4):
-            tb[j, k] = np.int32(srec[j, 11 + k]) >> TILE_SHIFT
         for ty in range(tb[j, 1], tb[j, 3] + 1):
             for tx in range(tb[j, 0], tb[j, 2] + 1):
                 start[ty * tiles_x + tx + 1] += 1
@@ -321,6 +326,16 @@ def _sort_bin(rec, bbox, tiles_x, n_tiles):  # pragma: no cover - compiled
                 pos[fill[t]] = j
                 fill[t] += 1
     return srec, idx, start, pos
+
+
+@njit(parallel=True, cache=True, nogil=True)
+def _gather(rec, bbox, idx, srec, tb):  # pragma: no cover - compiled
+    """srec[j] = rec[idx[j]], tb[j] = its tile box (random reads: in parallel)."""
+    for j in prange(idx.shape[0]):
+        i = idx[j]
+        srec[j] = rec[i]
+        for k in range(4):  # from the record's copy of bbox: no second random read
+            tb[j, k] = np.int32(srec[j, 11 + k]) >> TILE_SHIFT
 
 
 @njit(parallel=True, cache=True, nogil=True)
