@@ -2,7 +2,8 @@
 
 Each frame gets synthetic instance ids (80x80 px blocks) and random unit features, so the codebook
 and Algorithm 1 run as they would with real perception. Only ``add_frame`` is timed (JPEG/PNG
-decoding is excluded). Usage: ``python bench/fusion.py [--frames N] [--backend auto|numba|torch] [--json PATH]``.
+decoding is excluded); ``keyframes_per_cpu_s`` divides by the process's CPU time (all threads) instead
+of wall time; the ``*_warm`` figures leave out the first two keyframes (process warm-up). Usage: ``python bench/fusion.py [--frames N] [--backend auto|numba|torch] [--json PATH]``.
 """
 
 from __future__ import annotations
@@ -17,6 +18,11 @@ import torch
 
 from embodiedsplat import MapConfig, OnlineMapper
 from embodiedsplat.datasets import SevenScenesDataset, default_data_root
+
+
+WARMUP = 2
+"""Keyframes left out of the ``*_warm`` figures: the first pays numba's cache loads and first calls,
+the second the first pairing and fusion calls."""
 
 
 def main() -> None:
@@ -38,21 +44,28 @@ def main() -> None:
     ds = SevenScenesDataset(args.data)
     mapper = OnlineMapper(MapConfig(device=args.device, stride=args.stride), backend=args.backend)
     gen = torch.Generator().manual_seed(0)
-    busy = key_busy = 0.0
+    busy = key_busy = key_cpu = 0.0
+    warm_busy = warm_cpu = 0.0  # keyframes after the first WARMUP (numba cache loads, first calls)
+    n_key = 0
     stages: dict[str, float] = {}
     n = min(args.frames, len(ds))
     for i in range(n):
         frame = ds[i]
         ids = (torch.arange(frame.height)[:, None] // 80) * 8 + torch.arange(frame.width)[None, :] // 80
         frame = frame.with_perception(ids, torch.randn(int(ids.max()) + 1, args.dim, generator=gen), "synthetic")
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         report = mapper.add_frame(frame)
         if args.device.startswith("cuda"):
             torch.cuda.synchronize()
-        dt = time.perf_counter() - t
+        dt, dc = time.perf_counter() - t, time.process_time() - c
         busy += dt
         if report.keyframe:
             key_busy += dt
+            key_cpu += dc
+            n_key += 1
+            if n_key > WARMUP:
+                warm_busy += dt
+                warm_cpu += dc
             for k, v in report.timings_ms.items():
                 stages[k] = stages.get(k, 0.0) + v
     st = mapper.stats()
@@ -63,6 +76,13 @@ def main() -> None:
         "gaussians": st["num_gaussians"],
         "codebook_size": st["codebook_size"],
         "keyframes_per_s": kf / key_busy if key_busy else None,
+        # per CPU-second of the whole process (all threads): the figure that a loaded machine distorts least
+        "keyframes_per_cpu_s": kf / key_cpu if key_cpu else None,
+        # steady state: without the first WARMUP keyframes (the first pays ~1-2 s of numba cache
+        # loading and first calls, which the all-keyframe figures above spread over only ~84 keyframes)
+        "keyframes_per_s_warm": (kf - WARMUP) / warm_busy if warm_busy else None,
+        "keyframes_per_cpu_s_warm": (kf - WARMUP) / warm_cpu if warm_cpu else None,
+        "warmup_keyframes": WARMUP,
         "frames_per_s": n / busy,
         "ms_per_keyframe": {k: v / max(kf, 1) for k, v in stages.items()},
         "semantic_mb": st["memory"]["semantic_bytes"] / 1e6,
@@ -74,7 +94,8 @@ def main() -> None:
         "machine": platform.processor() or platform.machine(),
     }
     print(f"{'metric':<28}{'value':>14}")
-    for k in ("frames", "keyframes", "gaussians", "codebook_size", "keyframes_per_s", "frames_per_s", "semantic_mb"):
+    for k in ("frames", "keyframes", "gaussians", "codebook_size", "keyframes_per_s", "keyframes_per_cpu_s",
+              "keyframes_per_s_warm", "keyframes_per_cpu_s_warm", "frames_per_s", "semantic_mb"):
         v = result[k]
         print(f"{k:<28}{v:>14.2f}" if isinstance(v, float) else f"{k:<28}{v:>14}")
     for k, v in result["ms_per_keyframe"].items():

@@ -3,7 +3,8 @@
 Speed (``fps_100k``, ``fps_1m``, ``ms_1m``; ``heatmap_ms_1m``: the same 1M scene with per-pixel top-5
 values of a per-Gaussian score, as a query heatmap renders): whole-scene maps of pixel splats (one isotropic Gaussian per
 2nd depth pixel of frames spread over the trajectory, randomly cut to exactly N Gaussians),
-rendered from held-out poses; only ``render`` is timed (input checks included). ``fps_1m_in_view``
+rendered from held-out poses; only ``render`` is timed (input checks included); ``cpu_ms_*`` /
+``heatmap_cpu_ms_1m``: the process CPU time of the same calls (all threads). ``fps_1m_in_view``
 takes the 1M Gaussians from the frames nearest the view instead (almost all of them visible).
 
 Quality: OnlineMapper fuses every ``--feed``-th frame; the evaluation frames sit halfway between fed
@@ -98,12 +99,14 @@ def speed(ds, K, held: list[int], backend: str, repeats: int, res: dict) -> list
         t = [time_ms(lambda g=g, v=v: render(*g, v.pose, K, W, H, backend=backend), repeats) for v in views]
         ms = float(np.median([x["median_ms"] for x in t]))
         res[f"fps_{name}"], res[f"ms_{name}"] = 1e3 / ms, ms
+        res[f"cpu_ms_{name}"] = float(np.median([x["cpu_median_ms"] for x in t]))  # all threads
         rows.append((f"{name} whole scene", num, ms, 1e3 / ms))
         if name == "1m":  # the heatmap of a query: per-pixel top-5 values of a per-Gaussian score
             t = [time_ms(lambda g=g, v=v: render(*g, v.pose, K, W, H, gaussian_values=g[4][:, 0].contiguous(),
                                                  backend=backend), repeats) for v in views]
             hm = float(np.median([x["median_ms"] for x in t]))
             res["heatmap_ms_1m"] = hm
+            res["heatmap_cpu_ms_1m"] = float(np.median([x["cpu_median_ms"] for x in t]))
             rows.append(("1m whole scene + top-5 values (heatmap)", num, hm, 1e3 / hm))
     v = views[1]
     near = np.argsort([float((ds[i].pose[:3, 3] - v.pose[:3, 3]).norm()) for i in range(0, n, 10)])[:16]
