@@ -3,7 +3,8 @@
 Each frame gets synthetic instance ids (80x80 px blocks) and random unit features, so the codebook
 and Algorithm 1 run as they would with real perception. Only ``add_frame`` is timed (JPEG/PNG
 decoding is excluded); ``keyframes_per_cpu_s`` divides by the process's CPU time (all threads) instead
-of wall time; the ``*_warm`` figures leave out the first two keyframes (process warm-up). Usage: ``python bench/fusion.py [--frames N] [--backend auto|numba|torch] [--json PATH]``.
+of wall time; the ``*_warm`` figures leave out the first two keyframes (process warm-up).
+Usage: ``python bench/fusion.py [--frames N] [--backend auto|numba|torch] [--json PATH]``.
 """
 
 from __future__ import annotations

@@ -72,7 +72,8 @@ def _project(
         o = np.float64(opac[i])
         if z > near and z < far and 255.0 * o > 1.0:
             r2 = SIGMA_CUTOFF2 if 255.0 * o > r2_full else min(2.0 * math.log(255.0 * o), SIGMA_CUTOFF2)
-            qw, qx, qy, qz = np.float64(quats[i, 0]), np.float64(quats[i, 1]), np.float64(quats[i, 2]), np.float64(quats[i, 3])
+            qw, qx = np.float64(quats[i, 0]), np.float64(quats[i, 1])
+            qy, qz = np.float64(quats[i, 2]), np.float64(quats[i, 3])
             qn = 1.0 / max(math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz), 1e-12)
             qw, qx, qy, qz = qw * qn, qx * qn, qy * qn, qz * qn
             R00 = 1 - 2 * (qy * qy + qz * qz)
@@ -340,7 +341,8 @@ def _gather(rec, bbox, idx, srec, tb):  # pragma: no cover - compiled
 
 @njit(parallel=True, cache=True, nogil=True)
 def _composite(
-    start, gids, order, tiles_x, width, height, rec, topk, vals, out_rgb, out_depth, out_alpha, out_ids, out_w, out_vals,
+    start, gids, order, tiles_x, width, height, rec, topk, vals,
+    out_rgb, out_depth, out_alpha, out_ids, out_w, out_vals,
 ):  # pragma: no cover - compiled
     n_tiles = start.shape[0] - 1
     tile = TILE
@@ -369,7 +371,8 @@ def _composite(
         for j in range(n):
             g = gids[s + j]
             r = rec[g]
-            mx, my, ca, cb, cc, o, rr, zg, c0, c1, c2 = r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], r[10]
+            mx, my, ca, cb, cc, o, rr, zg = r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7]
+            c0, c1, c2 = r[8], r[9], r[10]
             gx0 = max(int(r[11]), x0) - x0
             gy0 = max(int(r[12]), y0)
             gx1 = min(int(r[13]), x1) - x0
@@ -476,6 +479,7 @@ def rasterize_cpu(
         vals = np.ascontiguousarray(values.detach().cpu().to(torch.float32).numpy())
     out_vals = np.zeros((height, width, vals.shape[1]), np.float32)
     with numba.parallel_chunksize(1):  # tiles are very uneven: hand them out one by one
-        _run(_composite, start, pos, order, tiles_x, width, height, srec, int(topk), vals, rgb, dsum, alpha, ids, w, out_vals)
+        _run(_composite, start, pos, order, tiles_x, width, height, srec, int(topk), vals,
+             rgb, dsum, alpha, ids, w, out_vals)
     t = torch.from_numpy
     return t(rgb), t(dsum), t(alpha), t(ids), t(w), (None if values is None else t(out_vals))
