@@ -13,6 +13,13 @@ from .client import Client, ServiceError
 from .datasets import dataset_length, iter_dataset
 
 
+
+def _window(text: str) -> int:
+    n = int(text)
+    if not 1 <= n <= 4096:
+        raise argparse.ArgumentTypeError(f"got {n}, expected 1 to 4096")
+    return n
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="embodiedsplat-client", description=__doc__)
     p.add_argument("--grpc", default=os.environ.get("EMBODIEDSPLAT_GRPC", "localhost:50051"), help="HOST:PORT")
@@ -40,6 +47,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="send these intrinsics instead of the dataset's (e.g. the colour camera's for "
                    "--no-depth: 7-Scenes colour is ~525 px, its depth 585 px)")
     s.add_argument("--no-progress", action="store_true")
+    s.add_argument("--max-in-flight", type=_window, default=64, metavar="N",
+                   help="frames sent and not acknowledged yet (1-4096, default 64). Under --fsync batch an ack "
+                   "waits for its fsync: a fast stream needs frames/s x (queue + fsync) seconds of frames in flight")
     s.add_argument("--json", action="store_true", help="print the session stats as one JSON line on stdout after the id")
     q = sub.add_parser("query", help="best-matching Gaussians and boxes for a text")
     q.add_argument("session_id")
@@ -104,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
                 frames = _adapt(frames, args.no_depth, args.intrinsics)
             # an existing session resumes after what the server has applied and made durable
             result = session.stream(frames, progress=not args.no_progress, total=total,
-                                    resume=args.resume or bool(args.session))
+                                    resume=args.resume or bool(args.session), max_in_flight=args.max_in_flight)
             for ack in result.rejected:
                 print(f"frame {ack.seq} rejected: {ack.field}: {ack.error}", file=sys.stderr)
             stats = session.stats()
