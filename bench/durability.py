@@ -204,10 +204,10 @@ def snapshot_pause(tmp: Path, snapshots: int, gaussians: int) -> dict:
     local = threading.local()
     will_write = GaussianStore.will_write
 
-    def timed_will_write(self, rows, names=None):         # what a frame spends saving rows for a copy
+    def timed_will_write(self, rows):                     # what a frame spends saving rows for a copy
         t = time.perf_counter()
         try:
-            return will_write(self, rows, names)
+            return will_write(self, rows)
         finally:
             local.cow = getattr(local, "cow", 0.0) + time.perf_counter() - t
 
@@ -238,7 +238,8 @@ def snapshot_pause(tmp: Path, snapshots: int, gaussians: int) -> dict:
         session.lock = Timed()
         GaussianStore.will_write = timed_will_write
         deferred_ok = session._deferred_ok
-        streamer = threading.Thread(target=lambda: s.stream(revisits, max_in_flight=4))
+        streamed: list = []
+        streamer = threading.Thread(target=lambda: streamed.append(s.stream(revisits, max_in_flight=4)))
         try:
             streamer.start()
             time.sleep(1.0)
@@ -252,6 +253,7 @@ def snapshot_pause(tmp: Path, snapshots: int, gaussians: int) -> dict:
                 if not streamer.is_alive():
                     break
             streamer.join()
+            assert streamed and not streamed[0].rejected, "frames were refused during the snapshots"
         finally:
             GaussianStore.will_write = will_write
             session.lock, session._deferred_ok = lock, deferred_ok

@@ -646,8 +646,10 @@ class OnlineMapper:
         copied later by :func:`~embodiedsplat.gaussians.copy_deferred` (from another thread too, while
         :meth:`add_frame` goes on) exactly as they are at this call: until then every in-place update of a
         row saves its old value first (copy-on-write; appended rows need nothing). The rest is copied now
-        (small). Call it where :meth:`add_frame` cannot run at the same time; copy or release
-        (:func:`~embodiedsplat.gaussians.release_deferred`) the result, else the map keeps saving rows.
+        (small), except the kept views' depths, which the map never changes in place: those are shared
+        (a caller that changes them copies them first). Call it where :meth:`add_frame` cannot run at the
+        same time; copy or release (:func:`~embodiedsplat.gaussians.release_deferred`) the result, else
+        the map keeps saving rows.
 
         Layout (STATE_VERSION 1): ``store`` holds the geometry and the sparse caches (``sem_idx``,
         ``sem_w``), each other field its own key (``dense``: the dense features or None).
@@ -658,8 +660,10 @@ class OnlineMapper:
             "store": self.store.state_dict(copy),
             "codebook": self.codebook.state_dict(),
             "keyframes": self.keyframes.state_dict(),
+            # a kept view is never changed in place: copy=False hands out its depth as it is
             "views": [
-                {"depth": v.depth.cpu().clone(), "pose": v.pose.clone(), "intrinsics": asdict(v.intrinsics)}
+                {"depth": v.depth.cpu().clone() if copy else v.depth.cpu(), "pose": v.pose.clone(),
+                 "intrinsics": asdict(v.intrinsics)}
                 for v in self.views
             ],
             "depth_sources": {name: src.state_dict() for name, src in self.depth_sources.items()},
@@ -729,8 +733,8 @@ class OnlineMapper:
 
 
 def _field_state(field, copy: bool):
-    """``field.state_dict()``; views (``copy=False``) only from a field whose ``state_dict`` takes ``copy``
-    (a field written before that flag existed gives its copies, which is always safe)."""
+    """``field.state_dict()``; deferred copies (``copy=False``) only from a field whose ``state_dict`` takes
+    ``copy`` (a field written before that flag existed gives its copies, which is always safe)."""
     if copy:
         return field.state_dict()
     try:
