@@ -71,6 +71,8 @@ def test_a_deferred_copy_is_the_map_at_the_call_after_frames_fused_in_place(name
         report = m.add_frame(frame(i, i))
         assert report.keyframe and report.num_fused > 0
     m.remove_floaters()                                # every opacity, in place
+    if name != "dense":                                # the codebook grew past the rows the copy shares
+        assert len(m.codebook) > deferred["codebook"]["features"].shape[0] > 0
     assert len(m) > n and not torch.equal(m.store["means"][:n], expected["store"]["means"])
     assert not torch.equal(m.store["confidence"][:n], expected["store"]["confidence"])
     after = m.state_dict()

@@ -639,7 +639,7 @@ class OnlineMapper:
         copied later by :func:`~embodiedsplat.gaussians.copy_deferred` (from another thread too, while
         :meth:`add_frame` goes on) exactly as they are at this call: until then every in-place update of a
         row saves its old value first (copy-on-write; appended rows need nothing). The rest is copied now
-        (small), except the kept views' depths, which the map never changes in place: those are shared
+        (small), except the kept views' depths and the codebook's rows, which the map never changes in place: those are shared
         (a caller that changes them copies them first). Call it where :meth:`add_frame` cannot run at the
         same time; copy or release (:func:`~embodiedsplat.gaussians.release_deferred`) the result, else
         the map keeps saving rows.
@@ -651,7 +651,7 @@ class OnlineMapper:
             "version": STATE_VERSION,
             "config": self.config.to_dict(),
             "store": self.store.state_dict(copy),
-            "codebook": self.codebook.state_dict(),
+            "codebook": self.codebook.state_dict(copy),   # append-only rows: a view stays exact
             "keyframes": self.keyframes.state_dict(),
             # a kept view is never changed in place: copy=False hands out its depth as it is
             "views": [

@@ -262,8 +262,12 @@ class Codebook:
     def nbytes(self) -> int:
         return self.features.element_size() * self.features.numel()
 
-    def state_dict(self) -> dict:
-        return {"features": self.features.cpu().clone(), "space": self.space, "dim": self.dim}
+    def state_dict(self, copy: bool = True) -> dict:
+        """``copy=False``: ``features`` is the live rows themselves (a view, on CPU): appends write only
+        rows past ``size`` and growth moves to a new buffer, so those rows never change once written
+        and the view stays exact while the map goes on (the caller copies it when it needs its own)."""
+        feats = self.features.cpu()
+        return {"features": feats.clone() if copy else feats, "space": self.space, "dim": self.dim}
 
     def load_state_dict(self, state: dict) -> None:
         self.space, self.dim = state["space"], state["dim"]
