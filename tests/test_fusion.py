@@ -9,6 +9,8 @@ pair a local Gaussian with another global one; index-by-index comparison would s
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -380,3 +382,36 @@ def test_any_valid_depth_backends_agree(case):
     want = case != "none-valid"
     assert any_valid_depth(d, cfg, "numba") is want
     assert any_valid_depth(d, cfg, "torch") is want
+
+
+@pytest.mark.parametrize("case", ["random", "bounds"])
+def test_count_valid_depth_backends_agree_with_a_python_count(case):
+    from embodiedsplat.gaussians import count_valid_depth
+
+    g = torch.Generator().manual_seed(4)
+    cfg = MapConfig()
+    d = torch.rand((48, 64), generator=g) * 12.0
+    d[torch.rand((48, 64), generator=g) < 0.2] = float("nan")
+    d[torch.rand((48, 64), generator=g) < 0.1] = float("inf")
+    d[torch.rand((48, 64), generator=g) < 0.1] = -float("inf")
+    if case == "bounds":  # the bounds are exclusive
+        d[::3] = cfg.depth_max
+        d[1::3] = cfg.depth_min
+        d[5, 7] = 0.5 * (cfg.depth_min + cfg.depth_max)
+    lo, hi = float(np.float32(cfg.depth_min)), float(np.float32(cfg.depth_max))  # the bounds as float32 depth meets them
+    want = sum(1 for v in d.reshape(-1).tolist() if math.isfinite(v) and lo < v < hi)
+    assert 0 < want < d.numel()
+    assert count_valid_depth(d, cfg, "numba") == want
+    assert count_valid_depth(d, cfg, "torch") == want
+
+
+def test_depth_coverage_reports_the_valid_fraction_of_sensor_depth():
+    cfg = MapConfig()
+    d = torch.full((32, 40), 2.0)
+    d[:8] = 0.0                      # a hole (outside the valid range)
+    d[8:12, :10] = float("nan")      # 40 NaN pixels
+    rgb = torch.zeros((32, 40, 3), dtype=torch.uint8)
+    frame = Frame(rgb, d, Intrinsics(30.0, 30.0, 20.0, 16.0), torch.eye(4, dtype=torch.float64))
+    rep = OnlineMapper(cfg).add_frame(frame)
+    assert rep.keyframe
+    assert rep.depth_coverage == pytest.approx((32 * 40 - 8 * 40 - 40) / (32 * 40), abs=1e-12)

@@ -117,6 +117,21 @@ def _any_valid_depth(flat, dmin, dmax):  # pragma: no cover - jitted
     return False
 
 
+@numba.njit(cache=True, nogil=True)
+def _count_valid_depth(flat, dmin, dmax):  # pragma: no cover - jitted
+    n = 0
+    for k in range(flat.shape[0]):
+        d = flat[k]
+        if np.isfinite(d) and d > dmin and d < dmax:
+            n += 1
+    return n
+
+
+def count_valid_depth_numba(depth: torch.Tensor, dmin: float, dmax: float) -> int:
+    """``gaussians.count_valid_depth`` on CPU float32 ``depth``: one pass, no [H, W] temporaries."""
+    return int(_count_valid_depth(depth.contiguous().reshape(-1).numpy(), np.float32(dmin), np.float32(dmax)))
+
+
 def any_valid_depth_numba(depth: torch.Tensor, dmin: float, dmax: float) -> bool:
     """``gaussians.any_valid_depth`` on CPU float32 ``depth``: stops at the first valid pixel."""
     return bool(_any_valid_depth(depth.contiguous().reshape(-1).numpy(), np.float32(dmin), np.float32(dmax)))

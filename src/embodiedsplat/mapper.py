@@ -22,7 +22,7 @@ from .errors import ConfigError, EmbeddingSpaceError, FrameError, StateError
 from .fields import SparseField, make_fields, write_out
 from .frame import Frame, Intrinsics, check_pose
 from .fusion import fuse_pairs, pair_with_map
-from .gaussians import GaussianStore, any_valid_depth, local_gaussians
+from .gaussians import GaussianStore, any_valid_depth, count_valid_depth, local_gaussians
 from .keyframes import KeyframeSelector
 
 FEATURES = ("2d", "3d", "ensemble")
@@ -261,10 +261,10 @@ class OnlineMapper:
             self.num_keyframes += 1
             report.reference_only, report.note = True, est.note
             return self._finish(report, timings, t0)
-        frame = frame.with_depth(est.depth, est.confidence)
+        if est.depth is not frame.depth or est.confidence is not frame.depth_confidence:
+            frame = frame.with_depth(est.depth, est.confidence)  # (the sensor's depth is the frame's own)
         d = frame.depth
-        covered = torch.isfinite(d) & (d > self.config.depth_min) & (d < self.config.depth_max)
-        report.depth_coverage = float(covered.float().mean())
+        report.depth_coverage = count_valid_depth(d, self.config, self.backend) / max(d.numel(), 1)
         if report.depth_coverage == 0.0:
             report.note = est.note or f"no confident depth from {source.name!r}: no Gaussians added"
 
