@@ -415,3 +415,18 @@ def test_depth_coverage_reports_the_valid_fraction_of_sensor_depth():
     rep = OnlineMapper(cfg).add_frame(frame)
     assert rep.keyframe
     assert rep.depth_coverage == pytest.approx((32 * 40 - 8 * 40 - 40) / (32 * 40), abs=1e-12)
+
+
+def test_supplied_depth_confidence_still_masks_the_keyframe_depth():
+    # the keyframe path keeps the frame as it is only when the source returns the frame's own depth;
+    # a supplied confidence masks the depth (a new tensor), and that masked depth must be the one used
+    d = torch.full((32, 40), 2.0)
+    conf = torch.ones((32, 40))
+    conf[:16] = 0.0                  # the top half untrusted: holes
+    rgb = torch.zeros((32, 40, 3), dtype=torch.uint8)
+    frame = Frame(rgb, d, Intrinsics(30.0, 30.0, 20.0, 16.0), torch.eye(4, dtype=torch.float64), depth_confidence=conf)
+    rep = OnlineMapper(MapConfig(depth_source="supplied")).add_frame(frame)
+    assert rep.depth_coverage == pytest.approx(0.5, abs=1e-12)
+    full = OnlineMapper(MapConfig(depth_source="sensor")).add_frame(frame)  # the sensor ignores the confidence
+    assert full.depth_coverage == 1.0
+    assert 0 < rep.num_appended < full.num_appended
