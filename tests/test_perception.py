@@ -378,9 +378,32 @@ def test_efficientnet_folded_and_padded_matches_the_wheels_network(cache_dir):
     assert dynamic and all(tuple(m.stride) != (1, 1) for m in dynamic)  # only the strided ones keep F.pad
     g = torch.Generator().manual_seed(0)
     with torch.inference_mode():
-        for shape in ((2, 3, 96, 96), (1, 3, 75, 101)):
+        for shape in ((2, 3, 96, 96), (1, 3, 75, 101), (1, 3, 64, 45), (1, 3, 384, 512)):
             x = torch.rand(shape, generator=g)
             want = ref.extract_features(ours.normalize(x))
             got = ours.features(x)
             assert got.shape == want.shape
             assert (got - want).abs().max() < 1e-3 * want.abs().max()
+
+
+def test_even_stride2_convolutions_match_the_dynamic_padding():
+    """Each stride-2 layer's zero-extended kernel (no F.pad copy) equals the wheel's dynamically padded
+    convolution on even inputs, for every one of the network's strided layers (3x3 and 5x5, depthwise and
+    the stem), and odd inputs still take the wheel's module."""
+    from embodiedsplat.perception.conse import EfficientNetLite0, _EvenStride2Conv
+
+    ours = EfficientNetLite0(channels_last=False)
+    wrapped = [m for m in ours.net.modules() if isinstance(m, _EvenStride2Conv)]
+    assert len(wrapped) == 5 and {m.dynamic.kernel_size[0] for m in wrapped} == {3, 5}
+    g = torch.Generator().manual_seed(1)
+    with torch.inference_mode():
+        for m in wrapped:
+            for h, w in ((96, 96), (12, 6), (2, 8)):
+                x = torch.randn(2, m.dynamic.in_channels, h, w, generator=g)
+                want = m.dynamic(x)
+                got = m.even(x)
+                assert got.shape == want.shape == (2, m.dynamic.out_channels, h // 2, w // 2)
+                assert torch.allclose(got, want, atol=1e-5, rtol=1e-5)
+                assert torch.equal(m(x), got)
+            x = torch.randn(1, m.dynamic.in_channels, 7, 10, generator=g)
+            assert torch.equal(m(x), m.dynamic(x))
