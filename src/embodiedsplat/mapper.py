@@ -639,8 +639,8 @@ class OnlineMapper:
         copied later by :func:`~embodiedsplat.gaussians.copy_deferred` (from another thread too, while
         :meth:`add_frame` goes on) exactly as they are at this call: until then every in-place update of a
         row saves its old value first (copy-on-write; appended rows need nothing). The rest is copied now
-        (small), except the kept views' depths and the codebook's rows, which the map never changes in place: those are shared
-        (a caller that changes them copies them first). Call it where :meth:`add_frame` cannot run at the
+        (small), except the kept views' depths and the codebook's rows, which the map never changes in
+        place: those are shared (a caller that changes them copies them first). Call it where :meth:`add_frame` cannot run at the
         same time; copy or release (:func:`~embodiedsplat.gaussians.release_deferred`) the result, else
         the map keeps saving rows.
 
