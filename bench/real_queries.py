@@ -46,6 +46,9 @@ VARIANTS = {
     "default-no-cupboard-rule": ("conse", {"structure_options": {"cabinet_fronts": False}}),
     "default-no-worktop-rule": ("conse", {"structure_options": {"worktops": False}}),
     "default-estimated-gravity": ("conse", {}),
+    # depth for sensor holes on known worktops (StructurePrior.fill_depth_holes), on / off
+    "default-fill": ("conse", {"structure_options": {"fill_holes": True}}),
+    "default-no-fill": ("conse", {"structure_options": {"fill_holes": False}}),
     # the default perception, queries and classify averaged over superpoints (MapConfig.smoothing)
     "default-superpoints": ("conse", {}),
 }

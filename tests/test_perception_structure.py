@@ -418,3 +418,103 @@ def test_batched_plane_fits_match_the_per_segment_fit():
         assert abs(abs(evec[m][:, 0] @ n_r) - 1) < 1e-9, m
         checked += 1
     assert checked == 8 and len({round(v, 3) for v in planar[[0, 2, 5, 6]]}) > 2  # not all the same
+
+
+def _worktop_scene(T: np.ndarray, extra=(), W: int = 192, H: int = 144, fpx: float = 150.0):
+    """Floor, back wall (y = 2), base units (front y = 1.4, 0-0.86 m, x in [-1, 1]) under a dark worktop
+    (z = 0.9, y 1.4-2, its 4 cm edge on the front plane) that returns depth only on its front 20 cm,
+    plus ``extra`` surfaces; ``holes(p)`` punch holes: depth [H, W] (0 = hole), the ray-cast depth
+    without holes, class and plane id per pixel, K."""
+    box = lambda x0, x1, y0, y1, z0, z1: lambda p: (  # noqa: E731
+        (p[..., 0] > x0) & (p[..., 0] < x1) & (p[..., 1] > y0) & (p[..., 1] < y1) & (p[..., 2] > z0) & (p[..., 2] < z1))
+    surfaces = [
+        (2, 0.0, "floor", None), (1, 2.0, "wall", None),
+        (1, 1.4, "cupboard", box(-1, 1, -9, 9, -1, 0.86)),
+        (1, 1.4, "counter", box(-1, 1, -9, 9, 0.86, 0.9)),
+        (2, 0.9, "counter", box(-1, 1, 1.4, 2.0, -9, 9)),
+        *extra,
+    ]
+    depth, cls, plane, K = _raycast(T, surfaces, W, H, fpx)
+    truth = depth.copy()
+    u, v = np.meshgrid((np.arange(W) - K.cx) / fpx, (np.arange(H) - K.cy) / fpx)
+    p = T[:3, 3] + depth[..., None] * (np.stack([u, v, np.ones_like(u)], -1) @ T[:3, :3].T)
+    dark = (cls == "counter") & (p[..., 2] > 0.89) & (p[..., 1] > 1.6)
+    return np.where(dark, 0.0, depth).astype(np.float32), truth, cls, plane, K, p
+
+
+_EYE_LEARN, _EYE_FILL = ((0.0, 0.2, 1.6), (0.0, 1.6, 0.6)), ((0.3, 0.3, 1.65), (-0.1, 1.6, 0.7))
+
+
+def _prior_that_knows_the_units(**options) -> StructurePrior:
+    prior = StructurePrior(gravity=(0.0, 0.0, -1.0), fill_holes=True, **options)
+    T = _look(np.array(_EYE_LEARN[0]), _EYE_LEARN[1])
+    depth, _, _, planes, K, _ = _worktop_scene(T)
+    _label_image(prior, Frame(np.full(depth.shape + (3,), 128, np.uint8), depth, K, T), planes)
+    assert prior._fronts, "the first view must teach the prior its base units"
+    return prior
+
+
+def test_fill_puts_a_dark_worktop_on_its_plane_with_a_lower_confidence():
+    prior = _prior_that_knows_the_units(fill_max_area=0.5)
+    T = _look(np.array(_EYE_FILL[0]), _EYE_FILL[1])
+    depth, truth, cls, planes, K, p = _worktop_scene(T)
+    frame = Frame(np.full(depth.shape + (3,), 128, np.uint8), depth, K, T)
+    assert StructurePrior(gravity=(0.0, 0.0, -1.0)).fill_depth_holes(frame) is None  # off by default
+    out = prior.fill_depth_holes(frame)
+    assert out is not None
+    filled_depth, conf, comps = (x.numpy() for x in out)
+    hole = depth == 0
+    filled = comps >= 0
+    assert hole.sum() > 500 and not (filled & ~hole).any()
+    # the dark worktop over the units' extent seen in the first view (5th-95th percentile: |x| < 0.86)
+    assert filled[hole & (np.abs(p[..., 0]) < 0.8)].mean() > 0.99
+    assert not filled[hole & (np.abs(p[..., 0]) > 0.92)].any()  # (the footprint test at the edge and 10 cm above it)
+    # the depth of the ray's intersection with the worktop's surface (z = 0.9), not the fronts' top (0.86)
+    np.testing.assert_allclose(filled_depth[filled], truth[filled], rtol=1e-4, atol=1e-4)
+    assert np.array_equal(filled_depth[~hole], depth[~hole])  # sensed pixels untouched
+    assert np.all(conf[filled] == prior.fill_confidence) and np.all(conf[~filled] == 1.0)
+    assert prior.fill_confidence < 1.0
+
+
+def test_fill_leaves_holes_off_the_worktop_or_inside_an_occluder_empty():
+    # a hole in the wall above the worktop (its rays never meet the worktop over the units), and a
+    # dark patch on a board held in front of the units whose rays would reach the worktop behind it
+    board = (1, 1.2, "board", lambda p: (np.abs(p[..., 0] + 0.1) < 0.3) & (p[..., 2] > 0.95) & (p[..., 2] < 1.4))
+    T = _look(np.array(_EYE_FILL[0]), _EYE_FILL[1])
+    depth, truth, cls, planes, K, p = _worktop_scene(T, extra=[board])
+    wall_hole = (cls == "wall") & (np.abs(p[..., 0]) < 0.3) & (np.abs(p[..., 2] - 1.3) < 0.08)
+    board_hole = (cls == "board") & (np.abs(p[..., 0] + 0.1) < 0.15) & (np.abs(p[..., 2] - 1.15) < 0.08)
+    assert wall_hole.sum() > 30 and board_hole.sum() > 30
+    depth[wall_hole | board_hole] = 0.0
+    frame = Frame(np.full(depth.shape + (3,), 128, np.uint8), depth, K, T)
+    comps = _prior_that_knows_the_units(fill_max_area=0.5).fill_depth_holes(frame)[2].numpy()
+    dark = (depth == 0) & ~wall_hole & ~board_hole
+    # the worktop itself is still filled (bar a piece mostly bordered by the board)
+    assert (comps[dark & (np.abs(p[..., 0]) < 0.8)] >= 0).mean() > 0.95
+    assert not (comps[wall_hole] >= 0).any()
+    assert not (comps[board_hole] >= 0).any()
+    # the board's hole does lie on rays to the worktop: only its occluding border keeps it empty
+    loose = _prior_that_knows_the_units(fill_max_area=0.5, fill_max_occluded=1.0, fill_min_support=0.0)
+    assert (loose.fill_depth_holes(frame)[2].numpy()[board_hole] >= 0).mean() > 0.9
+    assert not (loose.fill_depth_holes(frame)[2].numpy()[wall_hole] >= 0).any()
+
+
+def test_fill_caps_the_hole_size_and_the_number_of_holes():
+    T = _look(np.array(_EYE_FILL[0]), _EYE_FILL[1])
+    depth, truth, cls, planes, K, p = _worktop_scene(T)
+    # the dark worktop in two pieces: a sensed bar across it (x in [-0.05, 0.05]) splits the hole
+    bar = (cls == "counter") & (np.abs(p[..., 0]) < 0.05)
+    depth[bar] = truth[bar]
+    frame = Frame(np.full(depth.shape + (3,), 128, np.uint8), depth, K, T)
+    hole = depth == 0
+    biggest = 0.7 * hole.sum() / hole.size  # (the larger piece is well under 70% of the hole)
+    comps = _prior_that_knows_the_units(fill_max_area=0.5).fill_depth_holes(frame)[2].numpy()
+    assert comps.max() == 1  # two holes
+    areas = np.bincount(comps[comps >= 0])
+    assert _prior_that_knows_the_units(fill_max_area=areas.min() / hole.size / 2).fill_depth_holes(frame) is None
+    one = _prior_that_knows_the_units(fill_max_area=0.5, fill_max_segments=1).fill_depth_holes(frame)[2].numpy()
+    assert one.max() == 0 and (one >= 0).sum() == areas.max() < biggest * hole.size
+    with pytest.raises(ConfigError, match="fill_max_area"):
+        StructurePrior(fill_max_area=1.5)
+    with pytest.raises(ConfigError, match="fill_confidence"):
+        StructurePrior(fill_confidence=0.0)

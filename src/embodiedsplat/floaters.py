@@ -14,6 +14,7 @@ import torch
 from .config import MapConfig
 from .frame import Frame, Intrinsics
 from .fusion import project_to_grid
+from .gaussians import strided_grid
 
 
 @dataclass
@@ -25,11 +26,18 @@ class KeyframeDepth:
     intrinsics: Intrinsics  # of the strided grid
 
 
-def keyframe_depth(frame: Frame, local, stride: int) -> KeyframeDepth:
-    """The strided depth grid of a keyframe from its local Gaussians (cells without one hold 0)."""
+def keyframe_depth(frame: Frame, local, stride: int, sensed: torch.Tensor | None = None,
+                   depth_min: float = 0.0) -> KeyframeDepth:
+    """The strided depth grid of a keyframe from its local Gaussians (cells without one hold 0).
+    ``sensed`` ([H, W] float32, or None): the depth before a fill of its holes; cells without a sensed
+    value above ``depth_min`` there hold 0 too (filled depth is no evidence for floater removal)."""
     h, w = local.grid
     grid = torch.zeros(h * w, dtype=torch.float16, device=local.depth.device)
     grid[local.cell] = local.depth.to(torch.float16)
+    if sensed is not None:
+        rows, cols = strided_grid(frame.height, frame.width, stride)
+        s = sensed[rows][:, cols].reshape(-1).to(grid.device)
+        grid[~(torch.isfinite(s) & (s > depth_min))] = 0
     K, off = frame.intrinsics, stride // 2
     return KeyframeDepth(
         grid.reshape(h, w), frame.pose.clone(),

@@ -51,7 +51,10 @@ class FrameReport:
     reference_only: bool = False
     """A stereo keyframe with no usable reference yet: kept as a reference, no Gaussians added."""
     depth_coverage: float = 0.0
-    """Fraction of the keyframe's pixels with (confident) depth."""
+    """Fraction of the keyframe's pixels with (confident) depth from the depth source (filled holes not counted)."""
+    depth_filled: float = 0.0
+    """Fraction of the keyframe's pixels whose depth the perception filled (the ``conse`` worktop hole
+    fill, off by default), with a lower confidence; 0 when nothing was filled."""
     note: str = ""
     """Why a keyframe added nothing (e.g. "reference only: ..."), "" otherwise."""
     timings_ms: dict[str, float] = field(default_factory=dict)
@@ -228,6 +231,15 @@ class OnlineMapper:
                 if hasattr(f, "check_frame"):  # e.g. the full variant's checkpoint must fit the features
                     f.check_frame(frame)
 
+    def _check_filled_depth(self, frame: Frame, sensed: torch.Tensor) -> None:
+        """A perception that fills depth holes may add depth, never change a sensed pixel; and it must say
+        how much it trusts the filled pixels (``depth_confidence``)."""
+        if frame.depth.shape != sensed.shape or frame.depth_confidence is None:
+            raise FrameError("depth", "the perception changed the depth without a depth confidence of the same shape")
+        had = torch.isfinite(sensed) & (sensed > 0)
+        if not torch.equal(frame.depth[had], sensed[had]):
+            raise FrameError("depth", "the perception changed sensed depth values (a fill may only add depth to holes)")
+
     def add_frame(self, frame: Frame) -> FrameReport:
         """Integrate one frame. Raises :class:`FrameError` (map unchanged) on bad input."""
         t0 = time.perf_counter()
@@ -268,13 +280,20 @@ class OnlineMapper:
         if report.depth_coverage == 0.0:
             report.note = est.note or f"no confident depth from {source.name!r}: no Gaussians added"
 
+        depth_confidence, filled = est.confidence, False
         if not frame.has_perception and self.perception is not None:
             frame = self.perception.process(frame)
             if frame.has_perception and frame.embedding_space is None:
                 frame = frame.with_perception(frame.instance_ids, frame.instance_features, self.perception.space)
             self._check_perception(frame)
+            filled = not _same_data(frame.depth, d)  # the perception filled depth holes (its confidence < 1 there)
+            if filled:
+                self._check_filled_depth(frame, d)
+                depth_confidence = frame.depth_confidence
+                report.depth_filled = (count_valid_depth(frame.depth, self.config, self.backend)
+                                       - count_valid_depth(d, self.config, self.backend)) / max(d.numel(), 1)
             t = lap("perception", t)
-        local = local_gaussians(frame, self.config, self.device, self.backend, depth_confidence=est.confidence)
+        local = local_gaussians(frame, self.config, self.device, self.backend, depth_confidence=depth_confidence)
         t = lap("local", t)
 
         # --- all checks passed: from here on the map changes ---
@@ -310,7 +329,9 @@ class OnlineMapper:
         t = lap("append", t)
 
         if self.config.keep_keyframe_depth:
-            self.views.append(floaters.keyframe_depth(frame, local, self.config.stride))
+            # floater removal tests against sensed depth only: a filled hole is not evidence of free space
+            sensed = d if filled else None
+            self.views.append(floaters.keyframe_depth(frame, local, self.config.stride, sensed, self.config.depth_min))
         self._observe(observed, est)
         self.keyframes.commit(frame.pose, True)
         self.frames_received += 1
@@ -723,6 +744,12 @@ class OnlineMapper:
         mapper = cls(config, perception, backend)
         mapper.load_state_dict(state)
         return mapper
+
+
+def _same_data(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """Whether two tensors view the same data (a Frame re-wraps its tensors, so ``is`` cannot tell)."""
+    return a is b or (a.data_ptr() == b.data_ptr() and a.shape == b.shape and a.stride() == b.stride()
+                      and a.dtype == b.dtype)
 
 
 def _field_state(field, copy: bool):

@@ -121,7 +121,9 @@ class Perception:
 
         Returns:
             ``frame.with_perception(instance_ids [H, W] int64, features [M_t, D] float32 unit, space)``.
-            Perception already on the frame is replaced.
+            Perception already on the frame is replaced. An extractor with ``fill_depth`` (the
+            ``conse`` worktop hole fill, off by default) may also give depth to some holes: the
+            returned frame then has that depth and a ``depth_confidence`` below 1 on those pixels.
         """
         if not isinstance(frame, Frame):
             raise FrameError("frame", f"got {type(frame).__name__}, expected embodiedsplat.Frame")
@@ -129,11 +131,15 @@ class Perception:
             torch.set_num_threads(self.threads)
         t0 = time.perf_counter()
         ids = self.segmenter.segment(frame)
+        sensed = frame  # the segmenter, the split and the features see the sensed depth only
+        fill = getattr(self.extractor, "fill_depth", None)  # optional: depth for holes, by a prior
+        if fill is not None:
+            frame, ids = fill(frame, ids)
         split = getattr(self.extractor, "split_segments", None)  # optional: carve segments by a prior
         if split is not None:
-            ids = split(frame, ids)
+            ids = split(sensed, ids)
         t1 = time.perf_counter()
-        feats = self.extractor.extract(frame, ids)
+        feats = self.extractor.extract(sensed, ids)
         t2 = time.perf_counter()
         self.last_timings = {
             "segment": (t1 - t0) * 1e3,

@@ -347,6 +347,7 @@ class ConSEExtractor:
         self.centre_vector = emb.mean(0) if centre else None  # [D] (not unit)
         self.last_structure = None
         self._carved = None  # (ids, {segment: (class, confidence)}) of the last split_segments
+        self._filled = None  # (ids, {segment: (class, confidence)}) of the last fill_depth
         self.last_timings: dict[str, float] = {}
 
     @staticmethod
@@ -391,6 +392,7 @@ class ConSEExtractor:
         other.structure = None if self.structure is None else self.structure.fresh()
         other.last_structure = None
         other._carved = None
+        other._filled = None
         other.last_timings = {}
         return other
 
@@ -407,7 +409,29 @@ class ConSEExtractor:
             return instance_ids
         ids, carved = self.structure.split(frame, instance_ids.cpu())
         self._carved = (ids, carved) if carved else None
+        if self._filled is not None and self._filled[0] is instance_ids:  # the filled holes keep their numbers
+            self._filled = (ids, self._filled[1])
         return ids
+
+    def fill_depth(self, frame: Frame, instance_ids: torch.Tensor) -> tuple[Frame, torch.Tensor]:
+        """Depth for the holes on known worktops (:meth:`.structure.StructurePrior.fill_depth_holes`,
+        ``structure_options={"fill_holes": True}``): the frame with that depth and its lower confidence
+        (``Frame.depth_confidence``), and ``instance_ids`` [H, W] int64 with each filled hole a new
+        segment (numbered from M up), which the next :meth:`extract` labels "counter" with confidence
+        ``fill_label_confidence`` (blended with its crop's feature when below ``structure_skip``). Unchanged (the same objects) when nothing is filled."""
+        self._filled = None
+        out = None if self.structure is None else self.structure.fill_depth_holes(frame)
+        if out is None:
+            return frame, instance_ids
+        depth, conf, comps = out
+        M = num_instances(instance_ids)
+        ids = instance_ids.clone()
+        take = comps >= 0
+        ids[take] = M + comps[take]
+        k = int(comps.max()) + 1
+        label = (STRUCTURE_CLASSES.index("counter"), float(self.structure.fill_label_confidence))
+        self._filled = (ids, {M + j: label for j in range(k)})
+        return frame.with_depth(depth, conf), ids
 
     @torch.inference_mode()
     def extract(self, frame: Frame, instance_ids: torch.Tensor) -> torch.Tensor:
@@ -418,7 +442,9 @@ class ConSEExtractor:
         t0 = time.perf_counter()
         conf = None
         carved = self._carved[1] if self._carved is not None and self._carved[0] is instance_ids else None
-        self._carved = None
+        if self._filled is not None and self._filled[0] is instance_ids:
+            carved = {**self._filled[1], **(carved or {})}
+        self._carved = self._filled = None
         if self.structure is not None:
             labels = self.structure.label(frame, instance_ids.cpu(), carved)
             self.last_structure = labels

@@ -44,6 +44,25 @@ image. Per keyframe, for each segment of the segmenter:
    (the ray to the camera crosses the edge's height over the unit, not in front of it): sink, since
    such a point can only be seen through an opening in the worktop.
 
+4c. :meth:`StructurePrior.fill_depth_holes` (``fill_holes=True``, off by default) gives depth to
+   sensor holes on a worktop seen in earlier keyframes: a pixel without depth whose ray meets the
+   worktop's plane (the height of a base-unit front's top edge) over that unit's footprint (within its
+   lateral extent, 0-``worktop_depth`` m behind its plane) takes the depth of the ray's intersection
+   with the worktop's surface (the horizontal plane at the median height of the hole's sensed border
+   pixels on the worktop, i.e. the worktop's own strips and edges in this frame). Only
+   whole holes are filled (4-connected pixels of such rays, between ``fill_min_area`` and
+   ``fill_max_area`` of the image, at most ``fill_max_segments``, the largest): a hole is filled when its
+   border pixels with depth are mostly not occluders (at most ``fill_max_occluded`` of them in front of
+   the unit and nearer than the worktop's height along their ray: a hole next to a chair back is the
+   chair's as likely as the worktop's) and at least ``fill_min_support`` of them lie on the worktop's
+   plane or at its edge (within ``split_band`` of the top height over the footprint). A dark or
+   specular worktop, and an opening in it (a sink, a hob), returns no depth, so no Gaussians: this
+   puts them on the plane with confidence ``fill_confidence`` (a sensed pixel has 1). Filled pixels are
+   never used as evidence by the rules above; each filled hole becomes a segment of its own, labelled
+   "counter" with confidence ``fill_label_confidence`` (0.6: at the default ``structure_skip`` its crop
+   is not classified; the depth was put on the worktop's plane, so the label says worktop too; lower
+   values blend in the crop's feature, which on the kitchen reads a steel sink as "television").
+
 5. a labelled segment's text-space feature is the (soft-membership weighted) text embedding of its
    class names, from the perception's own text encoder; its confidence grows with planarity and
    size and is halved while no floor has been seen.
@@ -195,6 +214,8 @@ class StructurePrior:
         min_split_area: a carved segment covers at least this fraction of the (split grid's) pixels.
         split_max_side: longer side of the grid :meth:`split` works on (results go back to full resolution).
         max_fronts: cap of the base-unit fronts remembered (fronts in one plane are merged).
+        fill_holes, fill_min_area, fill_max_area, fill_max_occluded, fill_min_support, fill_confidence,
+            fill_label_confidence, fill_max_segments: :meth:`fill_depth_holes` (module docstring, 4c).
     """
 
     class_embeddings: torch.Tensor | None = None
@@ -227,6 +248,14 @@ class StructurePrior:
     min_split_area: float = 0.001
     split_max_side: int = 256
     max_fronts: int = 64
+    fill_holes: bool = False
+    fill_min_area: float = 0.001
+    fill_max_area: float = 0.05
+    fill_max_occluded: float = 0.25
+    fill_min_support: float = 0.25
+    fill_confidence: float = 0.3
+    fill_label_confidence: float = 0.6
+    fill_max_segments: int = 16
     _fronts: list = field(default_factory=list, repr=False)
     """Base-unit fronts seen so far, world coordinates: (normal [3] into the room, offset, side [3],
     lateral range (lo, hi), top height along "up") — the footprint rules of :meth:`split`."""
@@ -235,6 +264,19 @@ class StructurePrior:
         self.gravity = check_gravity(self.gravity, "structure.gravity")
         if self.max_side < 16:
             raise ConfigError("structure.max_side", f"got {self.max_side}, expected >= 16")
+        for name in ("fill_min_area", "fill_max_area", "fill_max_occluded", "fill_min_support"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0 <= v <= 1):
+                raise ConfigError(f"structure.{name}", f"got {v!r}, expected a fraction in [0, 1]")
+        if self.fill_min_area > self.fill_max_area:
+            raise ConfigError("structure.fill_min_area", f"got {self.fill_min_area!r}, expected <= fill_max_area "
+                              f"({self.fill_max_area!r})")
+        for name in ("fill_confidence", "fill_label_confidence"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0 < v <= 1):
+                raise ConfigError(f"structure.{name}", f"got {v!r}, expected a number in (0, 1]")
+        if not (isinstance(self.fill_max_segments, int) and 1 <= self.fill_max_segments <= 64):
+            raise ConfigError("structure.fill_max_segments", f"got {self.fill_max_segments!r}, expected 1..64")
         if self.class_embeddings is not None:
             e = self.class_embeddings
             if not isinstance(e, torch.Tensor) or e.ndim != 2 or e.shape[0] != len(STRUCTURE_CLASSES):
@@ -612,6 +654,131 @@ class StructurePrior:
         if not carved:
             return instance_ids, {}
         return torch.from_numpy(out), carved
+
+    def fill_depth_holes(self, frame: Frame):
+        """Depth for the holes of ``frame`` that lie on a known worktop (module docstring, 4c).
+
+        Uses the base-unit fronts of earlier keyframes (the online order, as :meth:`split`). A pixel
+        is a hole when its depth is 0 or not finite (no return) or its ``depth_confidence`` is 0; any
+        other reading is kept as it is.
+
+        Returns:
+            None when nothing is filled (the option is off, no front is known yet, no hole qualifies),
+            else (depth [H, W] float32: the frame's depth with the filled pixels set to the camera
+            depth of their ray's intersection with the worktop plane (the horizontal plane at the median
+            height of the hole's sensed border pixels on the worktop), confidence [H, W] float32: the
+            frame's confidence (1 where None) on its own pixels, ``fill_confidence`` on filled ones,
+            components [H, W] int64: the filled hole of each pixel, 0..K-1, -1 elsewhere).
+        """
+        from scipy import ndimage
+
+        up = self._current_up()
+        if not (self.fill_holes and self.cabinet_fronts and self._fronts) or up is None:
+            return None
+        z = frame.depth.numpy().astype(np.float32)
+        conf0 = frame.depth_confidence
+        sensed = np.isfinite(z) & (z > 0)  # any reading counts, even one the map may not use
+        valid = sensed & (z > 0.1) & (z < 10.0)  # the border pixels judged below
+        if conf0 is not None:
+            sensed &= conf0.numpy() > 0
+            valid &= sensed
+        hole = ~sensed
+        if not hole.any():
+            return None
+        H, W = z.shape
+        K = frame.intrinsics
+        T = frame.pose.numpy()
+        R, cam = T[:3, :3], T[:3, 3]
+        Nf = np.stack([f[0] for f in self._fronts])  # [F, 3] normals into the room
+        off = np.array([f[1] for f in self._fronts])
+        Sf = np.stack([f[2] for f in self._fronts])
+        lo = np.array([f[3][0] for f in self._fronts])
+        hi = np.array([f[3][1] for f in self._fronts])
+        top = np.array([f[4] for f in self._fronts])
+        hc = float(cam @ up)
+
+        def rays(vv, uu):  # world direction per unit of camera depth, [n, 3]
+            return np.stack([(uu - K.cx) / K.fx, (vv - K.cy) / K.fy, np.ones(len(uu))], -1) @ R.T
+
+        def plane_hits(r):
+            """Camera depth where each ray [n, 3] meets a worktop over its unit (inf: none). The worktop
+            lies up to ``split_band[1]`` above its fronts' top edge: a ray counts when it is over the
+            footprint at either height (the depth is the edge's; the hole's own plane replaces it)."""
+            ru = r @ up
+            best = np.full(len(r), np.inf)
+            for lift in (self.split_band[1], 0.0):
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    t = (top[None] + lift - hc) / ru[:, None]  # [n, F]
+                P = cam[None, None] + t[..., None] * r[:, None]  # [n, F, 3]
+                behind = off[None] - np.einsum("nfk,fk->nf", P, Nf)
+                lat = np.einsum("nfk,fk->nf", P, Sf)
+                ok = ((t > 0.1) & (t < 10.0) & (hc > top[None] + lift + 0.1) & (lat >= lo) & (lat <= hi)
+                      & (behind >= 0) & (behind <= self.worktop_depth))
+                t = np.where(ok, t, np.inf).min(1)
+                best = np.where(np.isfinite(t), t, best)
+            return best
+
+        vv, uu = np.nonzero(hole)
+        t_hole = plane_hits(rays(vv, uu))
+        cand = np.zeros((H, W), bool)
+        depth_hit = np.zeros((H, W), np.float32)
+        hit = np.isfinite(t_hole)
+        cand[vv[hit], uu[hit]] = True
+        depth_hit[vv[hit], uu[hit]] = t_hole[hit]
+        lab, n = ndimage.label(cand)
+        if n == 0:
+            return None
+        area = np.bincount(lab.ravel(), minlength=n + 1)[1:]
+        # the border: pixels with depth next to a hole (3 x 3), each given to its (largest-numbered) hole
+        ring_lab = ndimage.grey_dilation(lab, size=(3, 3))
+        ring = valid & (ring_lab > 0)
+        rv, ru_ = np.nonzero(ring)
+        rl = ring_lab[rv, ru_] - 1
+        r = rays(rv, ru_)
+        zr = z[rv, ru_].astype(np.float64)
+        P = cam[None] + zr[:, None] * r  # [n, 3] the border's points
+        h = P @ up
+        behind = off[None] - P @ Nf.T  # [n, F]
+        lat = P @ Sf.T
+        dh = h[:, None] - top[None]
+        over = (lat >= lo - 0.05) & (lat <= hi + 0.05)
+        on_plane = (over & (behind >= -0.05) & (behind <= self.worktop_depth)
+                    & (dh >= self.split_band[0]) & (dh <= self.split_band[1])).any(1)
+        ru_up = r @ up
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_cross = (top[None] - hc) / ru_up[:, None]  # camera depth where the ray reaches the top's height
+        in_room = behind < -0.05
+        occluder = (in_room & (zr[:, None] < t_cross - 0.05) & over).all(1) if len(top) else np.zeros(len(zr), bool)
+        n_ring = np.bincount(rl, minlength=n)
+        n_occ = np.bincount(rl, weights=occluder, minlength=n)
+        n_sup = np.bincount(rl, weights=on_plane, minlength=n)
+        px = H * W
+        keep = ((area >= max(1, self.fill_min_area * px)) & (area <= self.fill_max_area * px) & (n_ring > 0)
+                & (n_occ <= self.fill_max_occluded * np.maximum(n_ring, 1))
+                & (n_sup >= self.fill_min_support * np.maximum(n_ring, 1)))
+        idx = np.nonzero(keep)[0]
+        if idx.size == 0:
+            return None
+        idx = idx[np.argsort(-area[idx], kind="stable")][: self.fill_max_segments]
+        comp_of = np.full(n + 1, -1, np.int64)
+        comp_of[idx + 1] = np.arange(len(idx))
+        comps = comp_of[lab]
+        filled = comps >= 0
+        depth = z.copy()
+        for k, c in enumerate(idx):  # each hole on the plane of its own sensed border (the worktop's surface)
+            mk = comps == k
+            hv, hu = np.nonzero(mk)
+            sup = (rl == c) & on_plane
+            if sup.any():
+                r_k = rays(hv, hu)
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    t_k = (float(np.median(h[sup])) - hc) / (r_k @ up)
+                depth[hv, hu] = np.where(np.isfinite(t_k) & (t_k > 0.1), t_k, depth_hit[hv, hu])
+            else:  # (fill_min_support 0) the front's top edge
+                depth[hv, hu] = depth_hit[hv, hu]
+        conf = np.ones((H, W), np.float32) if conf0 is None else conf0.numpy().astype(np.float32).copy()
+        conf[filled] = self.fill_confidence
+        return torch.from_numpy(depth), torch.from_numpy(conf), torch.from_numpy(comps)
 
     def features(self, labels: StructureLabels) -> torch.Tensor:
         """[M, D] float32: the membership-weighted class text embeddings (unit; 0 rows where unlabelled)."""
