@@ -49,6 +49,9 @@ VARIANTS = {
     # depth for sensor holes on known worktops (StructurePrior.fill_depth_holes), on / off
     "default-fill": ("conse", {"structure_options": {"fill_holes": True}}),
     "default-no-fill": ("conse", {"structure_options": {"fill_holes": False}}),
+    "default-fill-walls": ("conse", {"structure_options": {"fill_holes": True, "fill_walls": True}}),
+    # planar segments split by colour (GeometricSegmenter.color_refine): a screen on a wall is its own segment
+    "default-color-refine": ("conse", {"segmenter_options": {"color_refine": True}}),
     # the default perception, queries and classify averaged over superpoints (MapConfig.smoothing)
     "default-superpoints": ("conse", {}),
 }

@@ -434,10 +434,12 @@ def _worktop_scene(T: np.ndarray, extra=(), W: int = 192, H: int = 144, fpx: flo
         (2, 0.9, "counter", box(-1, 1, 1.4, 2.0, -9, 9)),
         *extra,
     ]
-    depth, cls, plane, K = _raycast(T, surfaces, W, H, fpx)
-    truth = depth.copy()
+    with np.errstate(invalid="ignore"):  # rays parallel to a plane (inf * 0)
+        depth, cls, plane, K = _raycast(T, surfaces, W, H, fpx)
+        truth = depth.copy()
     u, v = np.meshgrid((np.arange(W) - K.cx) / fpx, (np.arange(H) - K.cy) / fpx)
-    p = T[:3, 3] + depth[..., None] * (np.stack([u, v, np.ones_like(u)], -1) @ T[:3, :3].T)
+    with np.errstate(invalid="ignore"):
+        p = T[:3, 3] + depth[..., None] * (np.stack([u, v, np.ones_like(u)], -1) @ T[:3, :3].T)
     dark = (cls == "counter") & (p[..., 2] > 0.89) & (p[..., 1] > 1.6)
     return np.where(dark, 0.0, depth).astype(np.float32), truth, cls, plane, K, p
 
@@ -462,7 +464,8 @@ def test_fill_puts_a_dark_worktop_on_its_plane_with_a_lower_confidence():
     assert StructurePrior(gravity=(0.0, 0.0, -1.0)).fill_depth_holes(frame) is None  # off by default
     out = prior.fill_depth_holes(frame)
     assert out is not None
-    filled_depth, conf, comps = (x.numpy() for x in out)
+    filled_depth, conf, comps = (x.numpy() for x in out[:3])
+    assert set(out[3]) == {"worktop"}
     hole = depth == 0
     filled = comps >= 0
     assert hole.sum() > 500 and not (filled & ~hole).any()
@@ -518,3 +521,31 @@ def test_fill_caps_the_hole_size_and_the_number_of_holes():
         StructurePrior(fill_max_area=1.5)
     with pytest.raises(ConfigError, match="fill_confidence"):
         StructurePrior(fill_confidence=0.0)
+
+
+@pytest.mark.parametrize("fill_walls", [True, False])
+def test_fill_walls_puts_a_screen_in_its_wall_and_leaves_a_hole_in_an_object_in_front_empty(fill_walls):
+    # a screen on the back wall (y = 2, 1.2-1.5 m high) returns no depth; so does a patch of a box
+    # standing 0.8 m in front of the wall (an occluder, not something mounted on the wall)
+    box = (1, 1.2, "box", lambda p: (p[..., 0] > 0.45) & (p[..., 0] < 0.85) & (p[..., 2] > 0.9) & (p[..., 2] < 1.7))
+    prior = StructurePrior(gravity=(0.0, 0.0, -1.0), fill_holes=True, fill_walls=fill_walls, fill_max_area=0.5)
+    eye, target = np.array([0.0, 0.0, 1.6]), (0.0, 2.0, 1.1)
+    T = _look(eye, target)
+    depth, truth, cls, planes, K, p = _worktop_scene(T, extra=[box], H=192)
+    frame = Frame(np.full(depth.shape + (3,), 128, np.uint8), depth, K, T)
+    _label_image(prior, frame, planes)  # learns the wall (and the base units)
+    assert bool(prior._walls) == fill_walls
+    screen = (cls == "wall") & (np.abs(p[..., 0] + 0.2) < 0.3) & (p[..., 2] > 1.2) & (p[..., 2] < 1.5)
+    patch = (cls == "box") & (np.abs(p[..., 0] - 0.65) < 0.1) & (np.abs(p[..., 2] - 1.3) < 0.15)
+    assert screen.sum() > 200 and patch.sum() > 30
+    holed = depth.copy()
+    holed[screen | patch] = 0.0
+    out = prior.fill_depth_holes(Frame(np.full(depth.shape + (3,), 128, np.uint8), holed, K, T))
+    if not fill_walls:
+        assert out is None or (not (out[2].numpy()[screen] >= 0).any() and set(out[3]) <= {"worktop"})
+        return
+    comps = out[2].numpy()
+    kinds = np.array(out[3], dtype=object)
+    assert (comps[screen] >= 0).all() and set(kinds[comps[screen]]) == {"wall"}
+    np.testing.assert_allclose(out[0].numpy()[screen], truth[screen], rtol=1e-4, atol=1e-4)
+    assert not (comps[patch] >= 0).any()

@@ -417,20 +417,21 @@ class ConSEExtractor:
         """Depth for the holes on known worktops (:meth:`.structure.StructurePrior.fill_depth_holes`,
         ``structure_options={"fill_holes": True}``): the frame with that depth and its lower confidence
         (``Frame.depth_confidence``), and ``instance_ids`` [H, W] int64 with each filled hole a new
-        segment (numbered from M up), which the next :meth:`extract` labels "counter" with confidence
-        ``fill_label_confidence`` (blended with its crop's feature when below ``structure_skip``). Unchanged (the same objects) when nothing is filled."""
+        segment (numbered from M up): the next :meth:`extract` labels a worktop's "counter" with confidence
+        ``fill_label_confidence`` (blended with its crop's feature when below ``structure_skip``) and
+        classifies a wall's (``fill_walls``) by its crop alone. Unchanged (the same objects) when nothing is filled."""
         self._filled = None
         out = None if self.structure is None else self.structure.fill_depth_holes(frame)
         if out is None:
             return frame, instance_ids
-        depth, conf, comps = out
+        depth, conf, comps, kinds = out
         M = num_instances(instance_ids)
         ids = instance_ids.clone()
         take = comps >= 0
         ids[take] = M + comps[take]
-        k = int(comps.max()) + 1
         label = (STRUCTURE_CLASSES.index("counter"), float(self.structure.fill_label_confidence))
-        self._filled = (ids, {M + j: label for j in range(k)})
+        # a hole on a worktop is worktop; one in a wall (a screen, a window) only the image model can name
+        self._filled = (ids, {M + j: label for j, kind in enumerate(kinds) if kind == "worktop"})
         return frame.with_depth(depth, conf), ids
 
     @torch.inference_mode()

@@ -62,6 +62,11 @@ image. Per keyframe, for each segment of the segmenter:
    "counter" with confidence ``fill_label_confidence`` (0.6: at the default ``structure_skip`` its crop
    is not classified; the depth was put on the worktop's plane, so the label says worktop too; lower
    values blend in the crop's feature, which on the kitchen reads a steel sink as "television").
+   With ``fill_walls=True`` (off by default) also holes whose rays meet a wall remembered from earlier
+   keyframes within its extent, bordered mostly by that wall (within ``split_band[1]`` of its plane) and
+   at most ``fill_max_occluded`` by points farther out than ``wall_mount_depth`` (what is mounted on a
+   wall stands less far out): filled on the wall's plane, classified by their crop alone (a screen, a
+   window: whatever hangs there).
 
 5. a labelled segment's text-space feature is the (soft-membership weighted) text embedding of its
    class names, from the perception's own text encoder; its confidence grows with planarity and
@@ -216,6 +221,7 @@ class StructurePrior:
         max_fronts: cap of the base-unit fronts remembered (fronts in one plane are merged).
         fill_holes, fill_min_area, fill_max_area, fill_max_occluded, fill_min_support, fill_confidence,
             fill_label_confidence, fill_max_segments: :meth:`fill_depth_holes` (module docstring, 4c).
+        fill_walls, wall_mount_depth, max_walls: also fill holes enclosed by a wall seen before (4c).
     """
 
     class_embeddings: torch.Tensor | None = None
@@ -256,6 +262,12 @@ class StructurePrior:
     fill_confidence: float = 0.3
     fill_label_confidence: float = 0.6
     fill_max_segments: int = 16
+    fill_walls: bool = False
+    wall_mount_depth: float = 0.35
+    max_walls: int = 64
+    _walls: list = field(default_factory=list, repr=False)
+    """Walls seen so far (``fill_walls``), world coordinates: (normal [3] into the room, offset, side [3],
+    lateral range (lo, hi), height range (lo, hi) along "up")."""
     _fronts: list = field(default_factory=list, repr=False)
     """Base-unit fronts seen so far, world coordinates: (normal [3] into the room, offset, side [3],
     lateral range (lo, hi), top height along "up") — the footprint rules of :meth:`split`."""
@@ -288,7 +300,8 @@ class StructurePrior:
 
     def fresh(self) -> StructurePrior:
         """The same rules and gravity setting with no floor-height or gravity estimate yet (a new map)."""
-        return dataclasses.replace(self, _gravity_est=GravityEstimate(), _floor=FloorHeight(), _base_tops=[], _fronts=[])
+        return dataclasses.replace(self, _gravity_est=GravityEstimate(), _floor=FloorHeight(), _base_tops=[],
+                                   _fronts=[], _walls=[])
 
     def set_gravity(self, gravity) -> None:
         """Use this gravity direction (world coordinates) from now on; None: estimate from the data."""
@@ -472,6 +485,8 @@ class StructurePrior:
                 ):
                     w_m[cls["wall"]], base = 1.0, 0.9 if span >= self.wall_min_span else 0.7
                     walls.append(self._front(n_mean, mu, up, x, float(h95))[:2])
+                    if self.fill_walls:
+                        self._add_wall(self._front(n_mean, mu, up, x, float(h95))[:4], (float(h5), float(h95)))
                 elif (self.chairs and top is not None and 0.7 <= top <= 1.1 and 0.3 <= h5 - floor <= 0.65
                       and 0.25 <= width <= 0.65 and span >= 0.15):  # a chair back: above a seat, chair-wide
                     w_m[cls["chair"]], base = 1.0, 0.5
@@ -550,6 +565,19 @@ class StructurePrior:
                     return
         self._fronts.append(f)
         del self._fronts[: -self.max_fronts]
+
+    def _add_wall(self, f: tuple, heights: tuple) -> None:
+        """Remember a wall (``fill_walls``): the same plane as a known one (normals within 10 degrees,
+        offsets within 5 cm) widens it; else it is appended (the oldest dropped beyond ``max_walls``)."""
+        n, off, side, (lo, hi) = f
+        for i, (n2, off2, side2, (lo2, hi2), (b2, t2)) in enumerate(self._walls):
+            if n @ n2 > math.cos(math.radians(10)) and abs(off - off2) < 0.05:
+                a, b = sorted(x * float(side @ side2) + off * float(n @ side2) for x in (lo, hi))
+                span = (min(b2, heights[0]), max(t2, heights[1]))
+                self._walls[i] = (n2, off2, side2, (min(lo2, a), max(hi2, b)), span)
+                return
+        self._walls.append((n, off, side, (lo, hi), heights))
+        del self._walls[: -self.max_walls]
 
     def _on_known_front(self, n_mean, mu, up, x) -> bool:
         """Whether a vertical segment lies in the plane of a base-unit front seen before (within 15
@@ -656,24 +684,28 @@ class StructurePrior:
         return torch.from_numpy(out), carved
 
     def fill_depth_holes(self, frame: Frame):
-        """Depth for the holes of ``frame`` that lie on a known worktop (module docstring, 4c).
+        """Depth for the holes of ``frame`` that lie on a known worktop, or (``fill_walls``) in a known
+        wall (module docstring, 4c).
 
-        Uses the base-unit fronts of earlier keyframes (the online order, as :meth:`split`). A pixel
-        is a hole when its depth is 0 or not finite (no return) or its ``depth_confidence`` is 0; any
-        other reading is kept as it is.
+        Uses the base-unit fronts and walls of earlier keyframes (the online order, as :meth:`split`).
+        A pixel is a hole when its depth is 0 or not finite (no return) or its ``depth_confidence`` is
+        0; any other reading is kept as it is.
 
         Returns:
-            None when nothing is filled (the option is off, no front is known yet, no hole qualifies),
-            else (depth [H, W] float32: the frame's depth with the filled pixels set to the camera
-            depth of their ray's intersection with the worktop plane (the horizontal plane at the median
-            height of the hole's sensed border pixels on the worktop), confidence [H, W] float32: the
-            frame's confidence (1 where None) on its own pixels, ``fill_confidence`` on filled ones,
-            components [H, W] int64: the filled hole of each pixel, 0..K-1, -1 elsewhere).
+            None when nothing is filled (the option is off, no front or wall is known yet, no hole
+            qualifies), else (depth [H, W] float32: the frame's depth with the filled pixels set to the
+            camera depth of their ray's intersection with the surface's plane (at the median height /
+            offset of the hole's sensed border pixels on it), confidence [H, W] float32: the frame's
+            confidence (1 where None) on its own pixels, ``fill_confidence`` on filled ones, components
+            [H, W] int64: the filled hole of each pixel, 0..K-1, -1 elsewhere, kinds: K strings,
+            "worktop" or "wall").
         """
         from scipy import ndimage
 
         up = self._current_up()
-        if not (self.fill_holes and self.cabinet_fronts and self._fronts) or up is None:
+        fronts = self._fronts if self.cabinet_fronts else []
+        walls = self._walls if self.fill_walls else []
+        if not self.fill_holes or not (fronts or walls) or up is None:
             return None
         z = frame.depth.numpy().astype(np.float32)
         conf0 = frame.depth_confidence
@@ -689,23 +721,29 @@ class StructurePrior:
         K = frame.intrinsics
         T = frame.pose.numpy()
         R, cam = T[:3, :3], T[:3, 3]
-        Nf = np.stack([f[0] for f in self._fronts])  # [F, 3] normals into the room
-        off = np.array([f[1] for f in self._fronts])
-        Sf = np.stack([f[2] for f in self._fronts])
-        lo = np.array([f[3][0] for f in self._fronts])
-        hi = np.array([f[3][1] for f in self._fronts])
-        top = np.array([f[4] for f in self._fronts])
         hc = float(cam @ up)
 
         def rays(vv, uu):  # world direction per unit of camera depth, [n, 3]
             return np.stack([(uu - K.cx) / K.fx, (vv - K.cy) / K.fy, np.ones(len(uu))], -1) @ R.T
 
-        def plane_hits(r):
+        def stack(items, i):
+            return np.array([f[i] for f in items]) if items else np.zeros((0, 3))
+
+        Nf, off, Sf = stack(fronts, 0), stack(fronts, 1).reshape(-1), stack(fronts, 2)
+        lo, hi = np.array([f[3][0] for f in fronts]), np.array([f[3][1] for f in fronts])
+        top = np.array([f[4] for f in fronts])
+        Nw, offw, Sw = stack(walls, 0), stack(walls, 1).reshape(-1), stack(walls, 2)
+        wlo, whi = np.array([w[3][0] for w in walls]), np.array([w[3][1] for w in walls])
+        wbot, wtop = np.array([w[4][0] for w in walls]), np.array([w[4][1] for w in walls])
+
+        def worktop_hits(r):
             """Camera depth where each ray [n, 3] meets a worktop over its unit (inf: none). The worktop
             lies up to ``split_band[1]`` above its fronts' top edge: a ray counts when it is over the
             footprint at either height (the depth is the edge's; the hole's own plane replaces it)."""
-            ru = r @ up
             best = np.full(len(r), np.inf)
+            if not fronts:
+                return best
+            ru = r @ up
             for lift in (self.split_band[1], 0.0):
                 with np.errstate(divide="ignore", invalid="ignore"):
                     t = (top[None] + lift - hc) / ru[:, None]  # [n, F]
@@ -718,67 +756,111 @@ class StructurePrior:
                 best = np.where(np.isfinite(t), t, best)
             return best
 
+        def wall_hits(r):
+            """Camera depth where each ray meets a known wall within its extent (inf: none), and which wall."""
+            if not walls:
+                return np.full(len(r), np.inf), np.zeros(len(r), np.int64)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = (offw[None] - (cam @ Nw.T)[None]) / (r @ Nw.T)  # [n, Wl]
+            P = cam[None, None] + t[..., None] * r[:, None]
+            lat = np.einsum("nwk,wk->nw", P, Sw)
+            h = P @ up
+            ok = ((t > 0.1) & (t < 10.0) & ((cam @ Nw.T) > offw)[None] & (lat >= wlo - 0.1) & (lat <= whi + 0.1)
+                  & (h >= wbot - 0.1) & (h <= wtop + 0.5))
+            t = np.where(ok, t, np.inf)
+            return t.min(1), t.argmin(1)
+
         vv, uu = np.nonzero(hole)
-        t_hole = plane_hits(rays(vv, uu))
-        cand = np.zeros((H, W), bool)
-        depth_hit = np.zeros((H, W), np.float32)
-        hit = np.isfinite(t_hole)
-        cand[vv[hit], uu[hit]] = True
-        depth_hit[vv[hit], uu[hit]] = t_hole[hit]
-        lab, n = ndimage.label(cand)
-        if n == 0:
-            return None
-        area = np.bincount(lab.ravel(), minlength=n + 1)[1:]
-        # the border: pixels with depth next to a hole (3 x 3), each given to its (largest-numbered) hole
-        ring_lab = ndimage.grey_dilation(lab, size=(3, 3))
-        ring = valid & (ring_lab > 0)
-        rv, ru_ = np.nonzero(ring)
-        rl = ring_lab[rv, ru_] - 1
-        r = rays(rv, ru_)
-        zr = z[rv, ru_].astype(np.float64)
-        P = cam[None] + zr[:, None] * r  # [n, 3] the border's points
-        h = P @ up
-        behind = off[None] - P @ Nf.T  # [n, F]
-        lat = P @ Sf.T
-        dh = h[:, None] - top[None]
-        over = (lat >= lo - 0.05) & (lat <= hi + 0.05)
-        on_plane = (over & (behind >= -0.05) & (behind <= self.worktop_depth)
-                    & (dh >= self.split_band[0]) & (dh <= self.split_band[1])).any(1)
-        ru_up = r @ up
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t_cross = (top[None] - hc) / ru_up[:, None]  # camera depth where the ray reaches the top's height
-        in_room = behind < -0.05
-        occluder = (in_room & (zr[:, None] < t_cross - 0.05) & over).all(1) if len(top) else np.zeros(len(zr), bool)
-        n_ring = np.bincount(rl, minlength=n)
-        n_occ = np.bincount(rl, weights=occluder, minlength=n)
-        n_sup = np.bincount(rl, weights=on_plane, minlength=n)
+        r_hole = rays(vv, uu)
+        t_work = worktop_hits(r_hole)
+        t_wall, w_idx = wall_hits(r_hole)
+        work = np.isfinite(t_work)
+        wall = ~work & np.isfinite(t_wall)  # a worktop in front of a wall is the worktop
         px = H * W
-        keep = ((area >= max(1, self.fill_min_area * px)) & (area <= self.fill_max_area * px) & (n_ring > 0)
-                & (n_occ <= self.fill_max_occluded * np.maximum(n_ring, 1))
-                & (n_sup >= self.fill_min_support * np.maximum(n_ring, 1)))
-        idx = np.nonzero(keep)[0]
-        if idx.size == 0:
-            return None
-        idx = idx[np.argsort(-area[idx], kind="stable")][: self.fill_max_segments]
-        comp_of = np.full(n + 1, -1, np.int64)
-        comp_of[idx + 1] = np.arange(len(idx))
-        comps = comp_of[lab]
-        filled = comps >= 0
+        out_comps = np.full((H, W), -1, np.int64)
         depth = z.copy()
-        for k, c in enumerate(idx):  # each hole on the plane of its own sensed border (the worktop's surface)
-            mk = comps == k
-            hv, hu = np.nonzero(mk)
-            sup = (rl == c) & on_plane
-            if sup.any():
+        kinds: list[str] = []
+        for kind, sel in (("worktop", work), ("wall", wall)):
+            if not sel.any():
+                continue
+            cand = np.zeros((H, W), bool)
+            cand[vv[sel], uu[sel]] = True
+            which = np.full((H, W), -1, np.int64)
+            which[vv[sel], uu[sel]] = w_idx[sel] if kind == "wall" else 0
+            t_edge = np.full((H, W), np.nan)
+            t_edge[vv[sel], uu[sel]] = t_work[sel] if kind == "worktop" else np.nan
+            lab, n = ndimage.label(cand)
+            area = np.bincount(lab.ravel(), minlength=n + 1)[1:]
+            # the border: pixels with depth next to a hole (3 x 3), each given to its (largest-numbered) hole
+            ring_lab = ndimage.grey_dilation(lab, size=(3, 3))
+            rv, ru_ = np.nonzero(valid & (ring_lab > 0))
+            rl = ring_lab[rv, ru_] - 1
+            r = rays(rv, ru_)
+            zr = z[rv, ru_].astype(np.float64)
+            P = cam[None] + zr[:, None] * r  # [n, 3] the border's points
+            if kind == "worktop":
+                h = P @ up
+                behind = off[None] - P @ Nf.T  # [n, F]
+                lat = P @ Sf.T
+                dh = h[:, None] - top[None]
+                over = (lat >= lo - 0.05) & (lat <= hi + 0.05)
+                on_plane = (over & (behind >= -0.05) & (behind <= self.worktop_depth)
+                            & (dh >= self.split_band[0]) & (dh <= self.split_band[1])).any(1)
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    t_cross = (top[None] - hc) / (r @ up)[:, None]  # camera depth where the ray reaches the top
+                # in front of the units (in the room) and nearer than the worktop: an occluder
+                occluder = ((behind < -0.05) & (zr[:, None] < t_cross - 0.05) & over).all(1)
+                level = h  # the hole's plane: the median height of its supporting border
+            else:
+                # each hole's wall: the most common among its pixels
+                lw = lab[cand] - 1
+                counts = np.zeros((n, len(walls)), np.int64)
+                np.add.at(counts, (lw, which[cand]), 1)
+                wl = counts.argmax(1)
+                nw_r = Nw[wl[rl]]
+                level = np.einsum("nk,nk->n", P, nw_r)  # offset along the wall's normal
+                dist = level - offw[wl[rl]]  # > 0: in front of the wall
+                on_plane = np.abs(dist) <= self.split_band[1]
+                occluder = dist > self.wall_mount_depth  # farther out than things mounted on a wall
+            n_ring = np.bincount(rl, minlength=n)
+            n_occ = np.bincount(rl, weights=occluder, minlength=n)
+            n_sup = np.bincount(rl, weights=on_plane, minlength=n)
+            keep = ((area >= max(1, self.fill_min_area * px)) & (area <= self.fill_max_area * px) & (n_ring > 0)
+                    & (n_occ <= self.fill_max_occluded * np.maximum(n_ring, 1))
+                    & (n_sup >= self.fill_min_support * np.maximum(n_ring, 1)))
+            for c in np.nonzero(keep)[0]:
+                sup = (rl == c) & on_plane
+                hv, hu = np.nonzero(lab == c + 1)
                 r_k = rays(hv, hu)
                 with np.errstate(divide="ignore", invalid="ignore"):
-                    t_k = (float(np.median(h[sup])) - hc) / (r_k @ up)
-                depth[hv, hu] = np.where(np.isfinite(t_k) & (t_k > 0.1), t_k, depth_hit[hv, hu])
-            else:  # (fill_min_support 0) the front's top edge
-                depth[hv, hu] = depth_hit[hv, hu]
+                    if kind == "worktop":
+                        lvl = float(np.median(level[sup])) if sup.any() else np.nan
+                        t_k = (lvl - hc) / (r_k @ up)
+                        fallback = t_edge[hv, hu]  # (no supporting border: fill_min_support 0) the fronts' edge
+                    else:
+                        nw_c = Nw[wl[c]]
+                        o = float(np.median(level[sup])) if sup.any() else float(offw[wl[c]])
+                        t_k = (o - cam @ nw_c) / (r_k @ nw_c)
+                        fallback = np.full(len(hv), np.nan)
+                t_k = np.where(np.isfinite(t_k) & (t_k > 0.1), t_k, fallback)
+                good = np.isfinite(t_k) & (t_k > 0.1)
+                kinds.append(kind)
+                out_comps[hv[good], hu[good]] = len(kinds) - 1
+                depth[hv[good], hu[good]] = t_k[good]
+        if not kinds:
+            return None
+        # the cap: the largest holes
+        areas = np.bincount(out_comps[out_comps >= 0], minlength=len(kinds))
+        order = np.argsort(-areas, kind="stable")[: self.fill_max_segments]
+        order = order[areas[order] > 0]
+        remap = np.full(len(kinds) + 1, -1, np.int64)
+        remap[order] = np.arange(len(order))
+        comps = remap[out_comps]  # (-1 maps to the last entry, -1)
+        filled = comps >= 0
+        depth = np.where(filled, depth, z).astype(np.float32)
         conf = np.ones((H, W), np.float32) if conf0 is None else conf0.numpy().astype(np.float32).copy()
         conf[filled] = self.fill_confidence
-        return torch.from_numpy(depth), torch.from_numpy(conf), torch.from_numpy(comps)
+        return torch.from_numpy(depth), torch.from_numpy(conf), torch.from_numpy(comps), [kinds[i] for i in order]
 
     def features(self, labels: StructureLabels) -> torch.Tensor:
         """[M, D] float32: the membership-weighted class text embeddings (unit; 0 rows where unlabelled)."""
