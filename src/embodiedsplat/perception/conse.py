@@ -37,6 +37,7 @@ from ..errors import ConfigError
 from ..frame import Frame
 from .base import num_instances
 from .indoor_words import indoor_words as indoor_word_map
+from .onnx_classifier import OrtCropClassifier, onnxruntime_available
 from .pooling import cell_coverage, crop_boxes, instance_boxes, pool_cells, resize_to_multiple
 from .structure import STRUCTURE_CLASSES, StructurePrior
 from .text import MiniLMTextEncoder
@@ -268,6 +269,10 @@ class ConSEExtractor:
             :class:`CentredTextEncoder`, from queries), :func:`centre_features`.
         segment_crop_size, max_crops: ``segments`` mode crop side and cap (the largest segments are
             classified; the rest take the whole image's feature).
+        crop_backend: what runs the classifier on crops (``crops`` and ``segments`` modes): ``"onnxruntime"``
+            (:class:`.onnx_classifier.OrtCropClassifier`, the same network ~1.5x faster on a CPU; needs the
+            packages ``onnx`` and ``onnxruntime`` and a CPU device), ``"torch"``, or ``"auto"`` (default:
+            onnxruntime where it can run, else torch). Dense mode always uses torch.
     """
 
     def __init__(
@@ -292,6 +297,7 @@ class ConSEExtractor:
         centre: bool = False,
         segment_crop_size: int = 96,
         max_crops: int = 32,
+        crop_backend: str = "auto",
     ):
         if mode not in ("dense", "crops", "segments"):
             raise ConfigError("mode", f"got {mode!r}, expected 'dense', 'crops' or 'segments'")
@@ -311,8 +317,17 @@ class ConSEExtractor:
                 f"got dense_max_side={dense_max_side}, crop_size={crop_size}, crop_batch={crop_batch}; "
                 "expected >= 32, >= 32, >= 1",
             )
+        if crop_backend not in ("auto", "torch", "onnxruntime"):
+            raise ConfigError("crop_backend", f"got {crop_backend!r}, expected 'auto', 'torch' or 'onnxruntime'")
         self.mode = mode
         self.device = torch.device(device)
+        ort_ok = onnxruntime_available()
+        if crop_backend == "onnxruntime" and not (ort_ok and self.device.type == "cpu"):
+            raise ConfigError(
+                "crop_backend",
+                "'onnxruntime' needs the packages onnx and onnxruntime (pip install 'embodiedsplat[perception]') "
+                f"and device 'cpu' (got device {str(self.device)!r}, packages {'found' if ort_ok else 'missing'})",
+            )
         self.top_t = int(top_t)
         self.temperature = float(temperature)
         self.dense_max_side = int(dense_max_side)
@@ -320,6 +335,10 @@ class ConSEExtractor:
         self.crop_margin = float(crop_margin)
         self.crop_batch = int(crop_batch)
         self.model = EfficientNetLite0(weights_path).to(self.device)
+        use_ort = crop_backend == "onnxruntime" or (crop_backend == "auto" and ort_ok and self.device.type == "cpu")
+        self.crop_classifier = OrtCropClassifier(self.model) if use_ort and mode != "dense" else None
+        self.crop_backend = "onnxruntime" if self.crop_classifier is not None else "torch"
+        self._ort_required = crop_backend == "onnxruntime"
         template = text_encoder.prompt_template if class_template is None else class_template
         if "{}" not in template:
             raise ConfigError("class_template", f"got {template!r}, expected a template containing '{{}}'")
@@ -380,6 +399,17 @@ class ConSEExtractor:
         top_p, top_i = p.topk(self.top_t, dim=-1)  # [N, T]
         emb = (top_p[..., None] * self.class_emb[top_i]).sum(-2)  # [N, D]
         return F.normalize(emb, dim=-1, eps=1e-12)
+
+    def crop_logits(self, crops: torch.Tensor) -> torch.Tensor:
+        """crops [B, 3, S, S] RGB in [0, 1] -> ImageNet logits [B, 1000], on :attr:`crop_backend`."""
+        if self.crop_classifier is not None:
+            try:
+                return self.crop_classifier.logits(crops).to(self.device)
+            except ImportError as e:  # installed but does not import (a broken wheel)
+                if self._ort_required:
+                    raise ConfigError("crop_backend", f"'onnxruntime' does not import: {e}") from e
+                self.crop_classifier, self.crop_backend = None, "torch"  # 'auto': the torch network from now on
+        return self.model.classify(self.model.features(crops).mean(dim=(2, 3)))  # global average pool
 
     def _image(self, frame: Frame) -> torch.Tensor:
         """[1, 3, H, W] float RGB in [0, 1] on the model's device."""
@@ -455,8 +485,7 @@ class ConSEExtractor:
         # the whole image is the last crop (the feature of segments beyond the cap)
         out = []
         for s in range(0, len(crops), self.crop_batch):
-            f = self.model.features(crops[s : s + self.crop_batch]).mean(dim=(2, 3))
-            out.append(self.embed_logits(self.model.classify(f)))
+            out.append(self.embed_logits(self.crop_logits(crops[s : s + self.crop_batch])))
         emb = torch.cat(out, 0)
         feats = emb[-1:].expand(M, -1).clone()
         feats[todo] = emb[:-1]
@@ -483,6 +512,5 @@ class ConSEExtractor:
         out = []
         for s in range(0, M, self.crop_batch):  # loop over batches of instances, not pixels
             crops = crop_boxes(img[0], boxes[s : s + self.crop_batch], self.crop_size, self.crop_margin)
-            f = self.model.features(crops).mean(dim=(2, 3))  # global average pool, [B, 1280]
-            out.append(self.embed_logits(self.model.classify(f)))
+            out.append(self.embed_logits(self.crop_logits(crops)))
         return torch.cat(out, 0)
