@@ -38,7 +38,7 @@ from ..frame import Frame
 from .base import num_instances
 from .indoor_words import indoor_words as indoor_word_map
 from .onnx_classifier import OrtCropClassifier, onnxruntime_available
-from .pooling import cell_coverage, crop_boxes, instance_boxes, pool_cells, resize_to_multiple
+from .pooling import cell_coverage, crop_boxes, instance_boxes, pool_cells, resize_to_multiple, segment_areas
 from .structure import STRUCTURE_CLASSES, StructurePrior
 from .text import MiniLMTextEncoder
 
@@ -475,7 +475,7 @@ class ConSEExtractor:
 
     def _segments(self, img, ids, M, skip) -> torch.Tensor:
         """Crops of the largest ``max_crops`` segments not in ``skip``; the others: the whole image."""
-        area = torch.bincount(ids[ids >= 0], minlength=M)
+        area = segment_areas(ids, M)
         area = torch.where(skip.to(area.device), torch.zeros_like(area), area)
         order = torch.argsort(area, descending=True, stable=True)
         todo = order[: self.max_crops][area[order[: self.max_crops]] > 0]

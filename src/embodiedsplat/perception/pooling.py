@@ -6,7 +6,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-__all__ = ["cell_coverage", "pool_cells", "instance_boxes", "crop_boxes", "resize_to_multiple"]
+__all__ = ["cell_coverage", "pool_cells", "instance_boxes", "segment_areas", "crop_boxes", "resize_to_multiple"]
 
 
 def resize_to_multiple(H: int, W: int, max_side: int, multiple: int) -> tuple[int, int]:
@@ -62,6 +62,12 @@ def instance_boxes(instance_ids: torch.Tensor, num: int) -> torch.Tensor:
                 out[i] = (sl[1].start, sl[0].start, sl[1].stop, sl[0].stop)
         return torch.from_numpy(out)
     return _boxes_scatter(instance_ids, num)
+
+
+def segment_areas(instance_ids: torch.Tensor, num: int) -> torch.Tensor:
+    """Pixels per instance: [H, W] int64 ids (-1 = none; lower values are ignored too) -> [num] int64.
+    One bincount over ``id + 1`` (no masked copy of the valid pixels)."""
+    return torch.bincount((instance_ids.reshape(-1) + 1).clamp_(min=0), minlength=num + 1)[1 : num + 1]
 
 
 def _boxes_scatter(instance_ids: torch.Tensor, num: int) -> torch.Tensor:

@@ -163,7 +163,7 @@ class GeometricSegmenter:
         from scipy import ndimage
 
         H, W = frame.height, frame.width
-        s, rows, cols = _working_grid(H, W, self.max_side)
+        s, _, _ = _working_grid(H, W, self.max_side)
         depth_full = frame.depth.cpu().numpy()
         valid_full = (depth_full > self.depth_min) & (depth_full < self.depth_max)
         z = depth_full[::s, ::s]  # nearest subsampling: never mixes depths across an edge
@@ -177,9 +177,10 @@ class GeometricSegmenter:
         if self.color_refine:
             rgb = frame.rgb.cpu().numpy()[::s, ::s]
             labels = self._refine_color(labels, valid, rgb, n, n_ok, min_area)
-        ids = labels[rows[:, None], cols[None, :]]
-        ids = np.where(valid_full, ids, -1)
-        return torch.from_numpy(compact_labels(ids))
+        ids = np.repeat(np.repeat(labels, s, 0), s, 1)[:H, :W]  # nearest upsampling: row r -> r // s (= rows)
+        # already 0..M-1 (no compact_labels pass): each labelled working pixel (r, c) is the full-resolution
+        # pixel (r s, c s), which is valid, so every id survives the masking
+        return torch.from_numpy(np.where(valid_full, ids, -1).astype(np.int64, copy=False))
 
     # --- internals (working resolution) -------------------------------------------------------
 

@@ -1,4 +1,5 @@
-"""The ONNX Runtime crop classifier of the ConSE backends: the same network as torch's, and the fallback to torch."""
+"""Speed-ups of the default perception that keep its output: the ONNX Runtime crop classifier (the same network
+as torch's, and the fallback to torch) and the exact shortcuts in the segmenter and the crop selection."""
 
 from __future__ import annotations
 
@@ -126,3 +127,71 @@ def test_crop_backend_falls_back_when_onnxruntime_does_not_import(cache_dir, mon
     strict = create_perception("conse-crops", cache_dir=str(cache_dir), crop_size=64, crop_backend="onnxruntime")
     with pytest.raises(ConfigError, match="does not import"):
         strict.extractor.crop_logits(x)
+
+
+def _segment_reference(seg, frame):
+    """The segmenter's former last step: fancy-index upsampling and a compact_labels pass at full resolution."""
+    import numpy as np
+
+    from embodiedsplat.perception import segmentation as S
+
+    H, W = frame.height, frame.width
+    s, rows, cols = S._working_grid(H, W, seg.max_side)
+    captured = {}
+    real = S._absorb_small
+
+    def spy(*a, **k):
+        captured["labels"] = out = real(*a, **k)
+        return out
+
+    S._absorb_small = spy
+    try:
+        fast = seg.segment(frame)
+    finally:
+        S._absorb_small = real
+    d = frame.depth.numpy()
+    valid_full = (d > seg.depth_min) & (d < seg.depth_max)
+    ids = np.where(valid_full, captured["labels"][rows[:, None], cols[None, :]], -1)
+    return fast, torch.from_numpy(S.compact_labels(ids))
+
+
+@pytest.mark.parametrize("size", [(512, 384), (640, 480), (300, 200), (1000, 700)])
+def test_segmenter_upsampling_without_compaction_is_exact(redkitchen_dir, size):
+    """The labels come out 0..M-1 without the full-resolution compact_labels pass, and equal the former
+    output, at working-grid factors 1, 2 and 4 and sizes that do not divide evenly."""
+    import numpy as np
+    from PIL import Image
+
+    from embodiedsplat.datasets import SevenScenesDataset
+    from embodiedsplat.frame import Frame
+    from embodiedsplat.perception import GeometricSegmenter
+
+    ds = SevenScenesDataset(redkitchen_dir)
+    W, H = size
+    for i in (0, 660):
+        f = ds[i]
+        rgb = np.asarray(Image.fromarray(f.rgb.numpy()).resize((W, H), Image.BILINEAR))
+        depth = np.asarray(Image.fromarray(f.depth.numpy()).resize((W, H), Image.NEAREST)).astype(np.float32)
+        frame = Frame(rgb, depth, f.intrinsics.scaled(W / f.width, H / f.height), f.pose)
+        for seg in (GeometricSegmenter(), GeometricSegmenter(max_side=128)):
+            fast, ref = _segment_reference(seg, frame)
+            assert fast.dtype == torch.int64 and fast.shape == (H, W)
+            assert torch.equal(fast, ref)
+            m = int(fast.max()) + 1
+            assert m >= 5 and torch.equal(torch.unique(fast[fast >= 0]), torch.arange(m))
+
+
+def test_segment_areas_ignore_unlabelled_pixels():
+    """The crop selection's per-segment areas equal a count of each id; -1 (and lower) pixels count nowhere."""
+    from embodiedsplat.perception.pooling import segment_areas
+
+    g = torch.Generator().manual_seed(5)
+    ids = torch.randint(-1, 7, (40, 50), generator=g)
+    ids[ids == 3] = -1  # a segment with no pixels left
+    ids[0, :5] = -4
+    before = ids.clone()
+    got = segment_areas(ids, 8)
+    want = torch.stack([(ids == m).sum() for m in range(8)])
+    assert got.dtype == torch.int64 and torch.equal(got, want) and int(got[3]) == 0 and int(got[7]) == 0
+    assert torch.equal(ids, before)  # the ids are not modified
+    assert torch.equal(segment_areas(ids, 2), want[:2])
