@@ -72,7 +72,9 @@ def main() -> None:
 
     geo, geo_colour, colour = GeometricSegmenter(), GeometricSegmenter(color_refine=True), ColorSegmenter()
     results: dict = {"machine": machine_info(), "frames": [int(i) for i in idx], "repeats": args.repeats,
-                     "create_conse_dense_s": create_dense_s, "create_conse_crops_cached_s": create_crops_s}
+                     "create_conse_dense_s": create_dense_s, "create_conse_crops_cached_s": create_crops_s,
+                     # what runs the conse crop classifier: "onnxruntime" where onnx + onnxruntime are installed
+                     "conse_crop_backend": getattr(default.extractor, "crop_backend", "torch")}
     if args.threads:  # machine_info's numba.get_num_threads() starts numba's OpenMP pool, which sets this
         torch.set_num_threads(args.threads)  # thread's OpenMP count (shared with torch) to all cores
     results["torch_threads_timed"] = torch.get_num_threads()

@@ -43,6 +43,8 @@ VARIANTS = {
     "centre": ("conse-dense", {"centre": True}),
     "segments": ("conse", {"structure": False, "indoor_words": False, "centre": False}),
     "default": ("conse", {}),
+    # the default with its crop classifier on torch (the default runs it on onnxruntime where installed)
+    "default-torch": ("conse", {"crop_backend": "torch"}),
     "default-no-cupboard-rule": ("conse", {"structure_options": {"cabinet_fronts": False}}),
     "default-no-worktop-rule": ("conse", {"structure_options": {"worktops": False}}),
     "default-estimated-gravity": ("conse", {}),
@@ -79,12 +81,12 @@ def run_variant(name: str, args, ds, gravity) -> tuple[dict, list]:
                           perception)
     idx = list(range(0, len(ds), args.step))
     perc_ms = []
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for i in idx:
         rep = mapper.add_frame(resized(ds[i], 512, 384))
         if rep.keyframe:
             perc_ms.append(mapper.perception.last_timings["total"])
-    map_s = time.perf_counter() - t0
+    map_s, map_cpu_s = time.perf_counter() - t0, time.process_time() - c0
     q = perception.encode_text(QUERIES)
     scores = mapper.query(q)  # [M, Q]
     labels, _ = mapper.classify(q)
@@ -129,7 +131,10 @@ def run_variant(name: str, args, ds, gravity) -> tuple[dict, list]:
         "space": perception.space,
         "gravity": "given" if g is not None else "estimated", "frames_mapped": len(idx),
         "keyframes": mapper.num_keyframes, "gaussians": len(mapper), "codebook": len(mapper.codebook),
-        "create_s": create_s, "map_s": map_s,
+        "create_s": create_s, "map_s": map_s, "map_cpu_s": map_cpu_s,  # CPU: all threads (numba's too)
+        # end to end: perception + mapping of every frame (frames are read and resized inside the loop too)
+        "keyframes_per_s": mapper.num_keyframes / map_s if map_s > 0 else None,
+        "crop_backend": getattr(perception.extractor, "crop_backend", None),
         "perception_ms_median": float(np.median(perc_ms)) if perc_ms else None, "queries": stats,
     }
     return result, tiles
@@ -185,7 +190,8 @@ def main() -> None:
         q = res["queries"]
         rows.append([name, res["keyframes"], res["perception_ms_median"],
                      *[f"{q[x]['span_p50_p99_5']:.2f}/{100 * q[x]['classify_fraction']:.0f}%" for x in QUERIES]])
-        print(f"{name}: {res['keyframes']} keyframes, {res['gaussians']} Gaussians, map {res['map_s']:.0f} s",
+        print(f"{name}: {res['keyframes']} keyframes, {res['gaussians']} Gaussians, map {res['map_s']:.0f} s "
+              f"({res['keyframes_per_s']:.2f} keyframes/s, crops on {res['crop_backend']})",
               flush=True)
     print_table(rows, ["variant", "keyframes", "perception ms", *QUERIES])
     print("cells: score span median -> 99.5th percentile / share of the map classified as the query")

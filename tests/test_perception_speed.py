@@ -129,6 +129,22 @@ def test_crop_backend_falls_back_when_onnxruntime_does_not_import(cache_dir, mon
         strict.extractor.crop_logits(x)
 
 
+@needs_ort
+def test_crop_backend_falls_back_at_creation_when_onnxruntime_does_not_import(cache_dir, monkeypatch):
+    """The graph is built at creation (no seconds-long import at the first keyframe); a failing import there
+    leaves 'auto' on torch and makes an explicit 'onnxruntime' a ConfigError at creation."""
+    p = create_perception("conse-crops", cache_dir=str(cache_dir), crop_size=64)
+    assert sorted(p.extractor.crop_classifier._graphs) == [64]
+
+    def broken(self, size):
+        raise ImportError("onnxruntime_pybind11_state: DLL load failed")
+
+    monkeypatch.setattr(OrtCropClassifier, "prepare", broken)
+    p = create_perception("conse-crops", cache_dir=str(cache_dir), crop_size=64)
+    assert p.extractor.crop_backend == "torch" and p.extractor.crop_classifier is None
+    with pytest.raises(ConfigError, match="does not import"):
+        create_perception("conse-crops", cache_dir=str(cache_dir), crop_size=64, crop_backend="onnxruntime")
+
 def _segment_reference(seg, frame):
     """The segmenter's former last step: fancy-index upsampling and a compact_labels pass at full resolution."""
     import numpy as np

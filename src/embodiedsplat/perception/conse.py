@@ -337,6 +337,13 @@ class ConSEExtractor:
         self.model = EfficientNetLite0(weights_path).to(self.device)
         use_ort = crop_backend == "onnxruntime" or (crop_backend == "auto" and ort_ok and self.device.type == "cpu")
         self.crop_classifier = OrtCropClassifier(self.model) if use_ort and mode != "dense" else None
+        if self.crop_classifier is not None:
+            try:  # import onnx and build the graph now: at creation, not at the first keyframe
+                self.crop_classifier.prepare(int(segment_crop_size) if mode == "segments" else self.crop_size)
+            except ImportError as e:  # installed but does not import (a broken wheel)
+                if crop_backend == "onnxruntime":
+                    raise ConfigError("crop_backend", f"'onnxruntime' does not import: {e}") from e
+                self.crop_classifier = None
         self.crop_backend = "onnxruntime" if self.crop_classifier is not None else "torch"
         self._ort_required = crop_backend == "onnxruntime"
         template = text_encoder.prompt_template if class_template is None else class_template

@@ -132,14 +132,24 @@ def efficientnet_lite0_onnx(model: nn.Module, size: int) -> bytes:
 class OrtCropClassifier:
     """``logits(crops)`` of an :class:`.conse.EfficientNetLite0` on ONNX Runtime's CPU provider.
 
-    One graph per crop side and one session per (side, torch thread count at the call), made at first use
-    and kept by this object (about 0.2-0.5 s each); ``run`` is safe to call from several threads."""
+    One graph per crop side (:meth:`prepare`, or at first use) and one session per (side, torch thread count at
+    the call), kept by this object (about 0.1-0.3 s each, plus ~1-3 s to import onnx once); ``logits`` is safe
+    to call from several threads."""
 
     def __init__(self, model: nn.Module):
         self.model = model
         self._graphs: dict[int, bytes] = {}
         self._sessions: dict[tuple[int, int], object] = {}
         self._lock = threading.Lock()
+
+    def prepare(self, size: int) -> None:
+        """Import onnxruntime and build the graph for crops of side ``size`` now (the seconds of importing onnx
+        are then paid at creation, not at the first keyframe); raises ImportError where they do not import."""
+        import onnxruntime  # noqa: F401
+
+        with self._lock:
+            if int(size) not in self._graphs:
+                self._graphs[int(size)] = efficientnet_lite0_onnx(self.model, int(size))
 
     def session(self, size: int, threads: int):
         key = (int(size), max(1, int(threads)))
