@@ -3,7 +3,8 @@
 Two ``conse`` perceptions that differ only in ``crop_backend`` ("torch", "onnxruntime") process the same
 512x384 7-Scenes frames in turn (``--rounds`` rounds over frames 0, 333, 666, 999; the order alternates
 per round), so the machine's load falls on both alike. Reports per backend the median / min process CPU
-and wall ms, the first ``process`` call's wall time (cold start: graph build + session on onnxruntime),
+and wall ms, the creation time (on onnxruntime: with importing onnx and building the graph) and the first
+``process`` call's wall time (on onnxruntime: with making the session),
 and how far the features of the two are apart on ``--check-frames`` kitchen frames (per-segment cosine,
 min / median, fresh perceptions fed the frames in order). Needs ``onnx`` and ``onnxruntime``.
 
@@ -41,8 +42,11 @@ def main() -> None:
     gpath = args.data / "gravity-direction.txt"
     gravity = np.loadtxt(gpath).tolist() if gpath.is_file() else None
     names = ("torch", "onnxruntime")
-    p = {b: create_perception("conse", cache_dir=str(args.cache), gravity=gravity, threads=1, crop_backend=b)
-         for b in names}
+    p, create_s = {}, {}
+    for b in names:  # creation: models, class embeddings (disk cache), and on onnxruntime the graph
+        t = time.perf_counter()
+        p[b] = create_perception("conse", cache_dir=str(args.cache), gravity=gravity, threads=1, crop_backend=b)
+        create_s[b] = time.perf_counter() - t
     frames = [resized(ds[i], 512, 384) for i in (0, 333, 666, 999)]
     cold = {}
     for b in names:
@@ -77,11 +81,13 @@ def main() -> None:
         **info,
         "load": [round(load0, 2), round(load1, 2)],
         "torch_threads_end": torch.get_num_threads(),
+        "create_s": {b: round(create_s[b], 2) for b in names},
         "first_process_wall_ms": {b: round(cold[b], 1) for b in names},
         "process_cpu_median_ms": {b: round(statistics.median(cpu[b]), 1) for b in names},
         "process_cpu_min_ms": {b: round(min(cpu[b]), 1) for b in names},
         "process_wall_median_ms": {b: round(statistics.median(wall[b]), 1) for b in names},
-        "cpu_ratio_onnxruntime_over_torch": round(statistics.median(cpu["onnxruntime"]) / statistics.median(cpu["torch"]), 3),
+        "cpu_ratio_onnxruntime_over_torch": round(
+            statistics.median(cpu["onnxruntime"]) / statistics.median(cpu["torch"]), 3),
         "feature_cosine_min": round(min(cos), 6),
         "feature_cosine_median": round(statistics.median(cos), 6),
         "features_compared": len(cos),
@@ -89,6 +95,7 @@ def main() -> None:
     }
     for k in ("first_process_wall_ms", "process_cpu_median_ms", "process_cpu_min_ms", "process_wall_median_ms"):
         print(f"{k:24s} " + "  ".join(f"{b} {res[k][b]:8.1f}" for b in names))
+    print("create_s                 " + "  ".join(f"{b} {res['create_s'][b]:8.2f}" for b in names))
     print(f"CPU ratio onnxruntime / torch {res['cpu_ratio_onnxruntime_over_torch']:.3f}; feature cosine min "
           f"{res['feature_cosine_min']:.6f} median {res['feature_cosine_median']:.6f} over {len(cos)} segments of "
           f"{len(check)} frames (ids identical: {same_ids}); load {load0:.1f} -> {load1:.1f}")
