@@ -8,8 +8,8 @@ import torch
 import torch.nn.functional as F
 
 from embodiedsplat.errors import ConfigError
-from embodiedsplat.perception import create_perception
 from embodiedsplat.perception import conse as conse_module
+from embodiedsplat.perception import create_perception
 from embodiedsplat.perception.onnx_classifier import OrtCropClassifier, onnxruntime_available
 
 needs_ort = pytest.mark.skipif(not onnxruntime_available(), reason="needs onnx and onnxruntime ('.[perception]')")
