@@ -127,7 +127,8 @@ def synthetic_field(m: int, k: int, d: int, cache_length: int, seed: int = 0):
     return codebook, idx.contiguous(), w.contiguous()
 
 
-def fused_field(m: int, k: int, d: int, cache_length: int, rounds: int = 8, seed: int = 0, quantized: bool = False):
+def fused_field(m: int, k: int, d: int, cache_length: int, rounds: int = 8, seed: int = 0, quantized: bool = False,
+                float16: bool = False, scale_code=None):
     """A map's semantics as Algorithm 1 builds them: objects seen from several keyframes, fused.
 
     ``k`` codebook entries are the instance features of ``k // 29`` objects seen in ~29 keyframes
@@ -137,8 +138,14 @@ def fused_field(m: int, k: int, d: int, cache_length: int, rounds: int = 8, seed
     boundaries), 20% without instance; local confidences uniform in [0.05, 1]. Fusion is the
     engine's own Algorithm 1 kernel (float32, or the quantised one with ``quantized``).
 
+    ``float16``: float32 Algorithm 1 on weights stored as float16, rounded at every fusion (what a
+    ``semantic_weight_dtype="float16"`` map does). ``scale_code`` (with ``quantized``, a study of the
+    fusion scale's precision): a function [P] float32 U -> [P] float32, the value a narrower code of U
+    would store, applied to every U written (None: the engine's float16 ``sem_scale``, bit for bit).
+
     Returns ``(codebook [K, D] float32, idx [M, S] int32 (int16 when quantized), w [M, S] float32
-    (uint8), confidence [M] float32 (omega_g after eq. 2b), scale [M] float16 or None, objects,
+    (uint8), confidence [M] float32 (omega_g after eq. 2b), scale [M] float16 (float32 with
+    ``scale_code``) or None, objects,
     object_features [n_obj, D])``.
     """
     from embodiedsplat import _fields_numba, _quantized_numba
@@ -165,9 +172,13 @@ def fused_field(m: int, k: int, d: int, cache_length: int, rounds: int = 8, seed
         w = torch.zeros((m, s), dtype=torch.uint8)
         w[:, 0] = torch.where(first >= 0, 255, 0).to(torch.uint8)
         scale = torch.where(first >= 0, conf * conf, 0.0).half()
+        if scale_code is not None:
+            u_code = scale_code(torch.where(first >= 0, conf * conf, 0.0))          # [M] float32
     else:
         w = torch.zeros((m, s), dtype=torch.float32)
         w[:, 0] = torch.where(first >= 0, conf, 0.0)
+        if float16:
+            w = w.half().float()
         scale = None
     for _ in range(rounds):
         gi = torch.nonzero(torch.rand(m, generator=gen) < 0.6).squeeze(1)
@@ -177,11 +188,20 @@ def fused_field(m: int, k: int, d: int, cache_length: int, rounds: int = 8, seed
         entry = torch.where(u < 0.75, entry_of(obj[gi]), torch.where(u < 0.8, entry_of(other), -1)).contiguous()
         wl = (0.05 + 0.95 * torch.rand(p, generator=gen)).contiguous()
         wg = conf[gi].contiguous()
-        if quantized:
+        if quantized and scale_code is not None:                         # U kept as the code stores it
+            u_rows = u_code.index_select(0, gi).numpy().copy()
+            _quantized_numba._update_quantized(gi.numpy(), entry.numpy(), wl.numpy(), wg.numpy(), u_rows, idx.numpy(),
+                                               w.numpy(), _quantized_numba._CANDIDATES)
+            u_code[gi] = scale_code(torch.from_numpy(u_rows))
+        elif quantized:
             _quantized_numba.update_quantized_numba(idx, w, scale, gi, entry, wl, wg)
         else:
             _fields_numba.update_caches_numba(idx, w, gi, entry, wl, wg)
+            if float16:
+                w[gi] = w[gi].half().float()                                 # stored as float16
         conf[gi] = wl + wg                                                   # eq. 2b
+    if quantized and scale_code is not None:
+        scale = u_code
     return codebook, idx, w, conf, scale, obj, obj_feat
 
 

@@ -12,10 +12,23 @@ Configurations (the map stores L-1 slots per Gaussian):
 The caches are those Algorithm 1 builds (``_common.fused_field``; ``--map uniform``: random ones).
 ``quantized`` is measured twice: the float32 map's caches quantised (``max_abs_score_error``,
 ``label_agreement``), and a map fused with quantised caches from its first frame on, the same
-observations (``*_ingested``: rounding at every fusion). ``resident_mb``: what an ``OnlineMapper``
+observations (``*_ingested``: rounding at every fusion); ``compact`` is ingested too (float16
+weights rounded at every fusion), as the reference of what any rounding does to Algorithm 1.
+Algorithm 1 is not continuous: its lines 5-6 keep the L-1 largest weights, so a rounding that
+flips a near-tie keeps another entry, and that row's score moves by the share of the swapped slot
+(up to ~1/6) times the cosine difference of the two entries. An ingested map is therefore reported
+as: the rows whose kept entries differ from the float32 map's (``ingested_rows_other_entries``,
+as multisets: a live entry the float32 row holds fewer times, or one of its entries of share
+>= 1/256 lost), the max abs error over the other rows (``max_abs_score_error_ingested_same_entries``:
+the rounding error proper, with the drift of earlier flips that were pruned again), the rows whose
+error is over 2e-3 and the label agreement; ``max_abs_score_error_ingested`` (over all rows) is the
+size of one flipped decision. ``--scale-study``: the same for narrower codes of the fusion scale U
+(float32; 8-bit mantissa + exponent, 13 bits; an 8-bit log-domain code) to show what precision U needs.
+``resident_mb``: what an ``OnlineMapper``
 holding the recommended map really keeps after ingest in 76,800-row frames and two ``top_k``
 searches: store capacity (x1.5 growth slack) of the caches and the codebook, and the search cache
-(entry index; no float32 codebook copy for a float16 codebook).
+(entry index; no float32 codebook copy for a float16 codebook); ``resident.map_resident_mb`` is
+``OnlineMapper.resident_bytes()`` (the same plus the geometry buffers: what ``--session-memory-mb`` caps).
 
 For each it reports the accounting of ``embodiedsplat.memory`` next to the bytes of real tensors
 of that shape and dtype, in MB = 1e6 bytes (and MiB = 2^20 bytes; the paper's "148 MB" is MiB),
@@ -63,6 +76,35 @@ def labels(idx, w, codebook, classes, temperature=100.0) -> tuple[torch.Tensor, 
     return kernels.sparse_weighted_argmax(idx, w, table)
 
 
+def other_entries(idx_c, w_c, idx, w, min_share: float = 1 / 256) -> torch.Tensor:
+    """[M] bool: rows whose Algorithm 1 kept other entries than the float32 map's (``idx``, ``w``), as
+    multisets (an entry may sit in two slots), in any slot order: a live slot of the row whose id the float32
+    row holds fewer times, or a slot of the float32 row of share >= ``min_share`` whose id the row holds fewer
+    times (a smaller slot may round to 0, by design: it moves a score by < 1/256)."""
+    live_c, live = w_c > 0, w > 0
+    wf = w.float()
+    big = live & (wf >= min_share * wf.sum(1, keepdim=True))
+    a, b = idx_c.long(), idx.long()
+    cc = ((a[:, :, None] == a[:, None, :]) & live_c[:, None, :]).sum(2)          # [M, S] copies in the row
+    cf = ((a[:, :, None] == b[:, None, :]) & live[:, None, :]).sum(2)            # ... in the float32 row
+    fb = ((b[:, :, None] == b[:, None, :]) & big[:, None, :]).sum(2)             # float32 big slots: copies
+    fc = ((b[:, :, None] == a[:, None, :]) & live_c[:, None, :]).sum(2)          # ... in the row
+    return (live_c & (cc > cf)).any(1) | (big & (fb > fc)).any(1)
+
+
+def scale_codes() -> dict:
+    """Narrower codes of the fusion scale U for ``--scale-study``: name -> (bits, [P] float32 U -> stored U)."""
+    def mantissa8(u):                               # 8-bit mantissa, free exponent (13 bits with a 5-bit exponent)
+        m, e = torch.frexp(u)
+        return torch.ldexp(torch.round(m * 256) / 256, e)
+
+    def log8(u):                                    # code 0 = 0, 1..255 = 2^(-12 + (c - 1) / 16): [2.4e-4, 15]
+        c = torch.round((torch.log2(u.clamp_min(2.0 ** -12)) + 12) * 16).clamp(0, 254)
+        return torch.where(u > 0, torch.exp2(c / 16 - 12), 0.0)
+
+    return {"float32": (32, lambda u: u), "mantissa8": (13, mantissa8), "log8": (8, log8)}
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--M", type=int, default=3_200_000)
@@ -74,6 +116,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--top", type=int, default=1000, help="top-k whose overlap is reported")
     ap.add_argument("--map", choices=("fused", "uniform"), default="fused", help="the caches (see the module doc)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--scale-study", action="store_true",
+                    help="also ingest with narrower codes of the fusion scale (module doc; ~1 min each at M=3.2M)")
     add_json_argument(ap)
     args = ap.parse_args(argv)
 
@@ -83,6 +127,7 @@ def main(argv=None) -> dict:
         codebook, idx, w, conf, _, _, obj_feat = fused_field(args.M, args.K, args.D, args.L, seed=args.seed)
         _, idx8_in, w8_in, conf8_in, scale8_in, _, _ = fused_field(args.M, args.K, args.D, args.L, seed=args.seed,
                                                                   quantized=True)
+        _, idx16_in, w16_in, _, _, _, _ = fused_field(args.M, args.K, args.D, args.L, seed=args.seed, float16=True)
         pick = torch.randint(0, obj_feat.shape[0], (args.texts + args.classes,), generator=gen)
         near = obj_feat[pick] + 0.8 * torch.nn.functional.normalize(
             torch.randn((len(pick), args.D), generator=gen), dim=1)
@@ -91,7 +136,7 @@ def main(argv=None) -> dict:
     else:
         codebook, idx, w = synthetic_field(args.M, args.K, args.D, args.L, seed=args.seed)
         conf = torch.ones(args.M)
-        idx8_in = w8_in = None
+        idx8_in = w8_in = idx16_in = w16_in = None
         texts = torch.randn((args.texts, args.D), generator=gen)
         texts /= texts.norm(dim=1, keepdim=True)
         classes = torch.randn((args.classes, args.D), generator=gen)
@@ -106,10 +151,15 @@ def main(argv=None) -> dict:
         overlap = [len(ref_top[t] & set(torch.topk(got[:, t], args.top).indices.tolist())) / args.top
                    for t in range(args.texts)]
         lab, conf_c = labels(idx_c, w_c, book_c, classes)
-        return {"max_abs_score_diff": float((got - ref_scores).abs().max()), "top_overlap_min": min(overlap),
+        row_err = (got - ref_scores).abs().amax(1)                                  # [M]
+        same = ~other_entries(idx_c, w_c, idx, w)                                   # [M] the same entries kept
+        return {"max_abs_score_diff": float(row_err.max()), "top_overlap_min": min(overlap),
                 "top_overlap_mean": sum(overlap) / len(overlap),
                 "label_agreement": float((lab == ref_labels).float().mean()),
-                "max_abs_confidence_diff": float((conf_c - ref_conf).abs().max())}
+                "max_abs_confidence_diff": float((conf_c - ref_conf).abs().max()),
+                "rows_other_entries": float((~same).float().mean()),
+                "max_abs_score_diff_same_entries": float(row_err[same].max()) if bool(same.any()) else 0.0,
+                "rows_over_2e-3": float((row_err > 2e-3).float().mean())}
 
     configs = {}
     for name, (w_dtype, c_dtype) in CONFIGS.items():
@@ -138,7 +188,20 @@ def main(argv=None) -> dict:
         if q and idx8_in is not None:                  # fused with quantised caches from the start
             ing = measure(idx8_in, w8_in, book_c)
             configs[name].update({f"{k}_ingested": v for k, v in ing.items()})
+        if name == "compact" and idx16_in is not None:  # fused with float16 weights from the start
+            ing = measure(idx16_in, w16_in, book_c)
+            configs[name].update({f"{k}_ingested": v for k, v in ing.items()})
         del w_c, book_c
+
+    study = {}
+    if args.scale_study and ap_map == "fused":
+        base = configs[RECOMMENDED]["semantic_mb"] - configs[RECOMMENDED]["fusion_scale_mb"]
+        for code, (bits, fn) in scale_codes().items():
+            _, idx_s, w_s, _, _, _, _ = fused_field(args.M, args.K, args.D, args.L, seed=args.seed, quantized=True,
+                                                    scale_code=fn)
+            study[code] = {"bits": bits, "semantic_mb": base + args.M * bits / 8 / 1e6,
+                           **measure(idx_s, w_s, codebook.half())}
+            del idx_s, w_s
 
     # resident: an OnlineMapper holding the recommended map, grown frame by frame, after two searches
     rec_cfg = dict(weight_dtype="uint8", codebook_dtype="float16")
@@ -165,6 +228,9 @@ def main(argv=None) -> dict:
         "search_cache_mb": mapper.search_cache_bytes() / 1e6,
     }
     resident_mb = held["caches_mb"] + held["codebook_mb"] + held["search_cache_mb"]
+    held["geometry_mb"] = mapper.store.held_nbytes() / 1e6
+    held["map_resident_mb"] = mapper.resident_bytes() / 1e6      # the engine's own figure (geometry included)
+    held["map_resident_matches"] = abs(held["map_resident_mb"] - resident_mb - held["geometry_mb"]) < 1e-9
     del mapper
 
     rec = configs[RECOMMENDED]
@@ -177,7 +243,11 @@ def main(argv=None) -> dict:
         "resident": held,
         "max_abs_score_error": rec["max_abs_score_diff"],
         "max_abs_score_error_ingested": rec.get("max_abs_score_diff_ingested"),
+        "max_abs_score_error_ingested_same_entries": rec.get("max_abs_score_diff_same_entries_ingested"),
+        "ingested_rows_other_entries": rec.get("rows_other_entries_ingested"),
+        "ingested_rows_over_2e-3": rec.get("rows_over_2e-3_ingested"),
         "label_agreement_ingested": rec.get("label_agreement_ingested"),
+        "fusion_scale_study": study,
         "compression_ratio": rec["compression_ratio"],
         "recommended": RECOMMENDED,
         "mb": "1e6 bytes",
@@ -205,11 +275,19 @@ def main(argv=None) -> dict:
     print(f"accounting == bytes of real tensors: {ok}; recommended: {RECOMMENDED} "
           f"({rec['semantic_mb']:.1f} MB, {results['semantic_mb_without_fusion_scale']:.1f} MB without the fusion "
           f"scale, {rec['compression_ratio']:.1f}x; paper: 148 MiB, 63x)")
-    if rec.get("max_abs_score_diff_ingested") is not None:
-        print(f"quantised from the first frame on: max |dscore| {rec['max_abs_score_diff_ingested']:.3g}, "
-              f"labels agree {rec['label_agreement_ingested']:.4%}")
+    keys = ("max_abs_score_diff", "max_abs_score_diff_same_entries", "rows_other_entries", "rows_over_2e-3",
+            "label_agreement")
+    rows = [(n + sfx.replace("_", " "), *(c[k + sfx] for k in keys))
+            for n, c in configs.items() for sfx in ("", "_ingested") if keys[0] + sfx in c and n != "float32"]
+    rows += [(f"{RECOMMENDED} ingested, U {code} ({r['bits']} bits, {r['semantic_mb']:.1f} MB)", *(r[k] for k in keys))
+             for code, r in study.items()]
+    print("against the float32 map (ingested: rounded at every fusion from the first frame on):")
+    print_table([(n, f"{a:.3g}", f"{b:.3g}", f"{c:.4%}", f"{d:.4%}", f"{e:.4%}") for n, a, b, c, d, e in rows],
+                ("map", "max |dscore|", "same entries", "rows other entries", "rows > 2e-3", "label agree"))
     print("resident (recommended map in an OnlineMapper after ingest and two top_k): "
-          + ", ".join(f"{k} {v:.1f}" for k, v in held.items()) + f" -> {resident_mb:.1f} MB")
+          + ", ".join(f"{k} {v:.1f}" for k, v in held.items() if k.endswith("_mb") and k[:3] not in ("geo", "map"))
+          + f" -> {resident_mb:.1f} MB; with the geometry {held['geometry_mb']:.1f}: OnlineMapper.resident_bytes() "
+          f"{held['map_resident_mb']:.1f} MB (matches: {held['map_resident_matches']})")
     write_json(args.json, results)
     return results
 

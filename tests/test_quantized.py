@@ -218,3 +218,36 @@ def test_a_finished_float_map_quantises_once_for_serving(scene_frames):
     assert float((served.query(texts) - mapper.query(texts)).abs().max()) <= 2e-3
     again = quantized.quantize_state(served.state_dict())
     assert torch.equal(again["store"]["sem_w"], served.sparse.sem_w)
+
+
+def test_a_store_holds_its_capacity_and_says_so():
+    from embodiedsplat.gaussians import GaussianStore
+
+    store = GaussianStore({"sem_idx": ((5,), torch.int16), "sem_w": ((5,), torch.uint8)}, "cpu")
+    store.append(sem_idx=torch.zeros((10, 5), dtype=torch.int16), sem_w=torch.ones((10, 5), dtype=torch.uint8))
+    assert store.nbytes() == 10 * 5 * 3                      # live rows
+    assert store.held_nbytes() == store.capacity * 5 * 3 and store.capacity >= 1024   # growth slack held too
+
+
+def test_resident_bytes_count_every_buffer_the_map_holds(scene_frames):
+    frames, perception = scene_frames
+    m = OnlineMapper(MapConfig(semantic_weight_dtype="uint8", codebook_dtype="float16", keyframe_distance=0.01))
+    for f in frames:
+        m.add_frame(f)
+
+    def held(*ts):
+        return sum(t.numel() * t.element_size() for t in ts)
+
+    buffers = held(*m.store.data.values(), *m.sparse.caches.data.values(), m.codebook._data,
+                   *(v.depth for v in m.views))
+    mem = m.stats()["memory"]
+    live = held(*(m.store[n] for n in m.store.fields), *(m.sparse.caches[n] for n in m.sparse.caches.fields),
+                m.codebook.features)
+    assert mem["geometry_bytes"] + mem["semantic_bytes"] == live   # live rows: the engine's accounting
+    assert mem["search_cache_bytes"] == 0 and mem["resident_bytes"] == buffers > live
+    texts = perception.encode_text(["a chair", "a table"])
+    for _ in range(2):                                             # the second search on a revision builds the index
+        m.top_k(texts, k=5)
+    mem = m.stats()["memory"]
+    assert mem["search_cache_bytes"] == m.search_cache_bytes() > 0
+    assert mem["resident_bytes"] == buffers + mem["search_cache_bytes"]

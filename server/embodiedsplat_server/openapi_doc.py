@@ -75,9 +75,11 @@ class SessionInfo(Open):
     codebook_size: int
     semantic_memory_bytes: int
     memory_bytes: int = Field(..., description="the map's bytes (geometry + semantics, the engine's accounting)")
+    resident_bytes: int = Field(0, description="what the map holds: its buffers at capacity (growth slack), "
+                                "keyframe depth grids and search cache (>= memory_bytes)")
     query_view_bytes: int = Field(0, description="the query view's copy of the map (0 while not queried)")
     memory_cap_bytes: int | None
-    memory_capped: bool = Field(..., description="memory_bytes + query_view_bytes is over memory_cap_bytes: "
+    memory_capped: bool = Field(..., description="resident_bytes + query_view_bytes is over memory_cap_bytes: "
                                 "frames are refused")
     embedding_space: str | None
     depth_source: str = Field("", description="the map's depth source (sensor, mvs, completion, supplied, auto); "

@@ -63,8 +63,9 @@ class MemoryCapReached(ServiceError):
         cap_mb = session.manager.settings.session_memory_mb
         super().__init__(
             "RESOURCE_EXHAUSTED", 507,
-            f"session {session.id!r} reached its memory cap: the map holds {session.memory_bytes} bytes and its "
-            f"query view {session.view_bytes} ({session.held_bytes / 2**20:.2f} MiB), the cap is {cap_mb:g} MiB "
+            f"session {session.id!r} reached its memory cap: the map holds {session.resident_bytes} bytes "
+            f"({session.memory_bytes} of live rows) and its query view {session.view_bytes} "
+            f"({session.held_bytes / 2**20:.2f} MiB), the cap is {cap_mb:g} MiB "
             "(--session-memory-mb); "
             "frames are refused, queries, render, export and snapshot still work", "session_memory_mb",
         )
@@ -199,6 +200,7 @@ class Session:
         self.state = "open"
         self.created = time.time()
         self.memory_bytes = 0
+        self.resident_bytes = 0
         self.recovery: dict = {}
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._depth = 0
@@ -488,6 +490,8 @@ class Session:
         self.codebook_size = int(s.get("codebook_size", 0))
         mem = s.get("memory") or {}
         self.memory_bytes = int(mem.get("geometry_bytes", 0) or 0) + int(mem.get("semantic_bytes", 0) or 0)
+        # buffers at capacity, keyframe grids and the engine's search cache (a mapper without it: the live rows)
+        self.resident_bytes = max(int(mem.get("resident_bytes", 0) or 0), self.memory_bytes)
         self.semantic_bytes = int(mem.get("semantic_bytes", 0) or 0)
         self.embedding_space = str(s.get("embedding_space") or "")
 
@@ -498,9 +502,10 @@ class Session:
 
     @property
     def held_bytes(self) -> int:
-        """What the cap compares: the map (``stats()["memory"]`` geometry + semantic bytes, after each frame)
-        and the query view's own copy of it (:attr:`view_bytes`, while the session is queried)."""
-        return self.memory_bytes + self.view_bytes
+        """What the cap compares: what the map holds (``stats()["memory"]["resident_bytes"]``, after each
+        frame: its buffers at capacity, keyframe grids and search cache; at least the live rows
+        :attr:`memory_bytes`) and the query view's own copy of it (:attr:`view_bytes`, while queried)."""
+        return self.resident_bytes + self.view_bytes
 
     @property
     def memory_capped(self) -> bool:
@@ -591,7 +596,8 @@ class Session:
             "frames_rejected": c.frames_rejected, "keyframes": c.keyframes, "last_seq": c.last_seq,
             "num_gaussians": self.num_gaussians, "codebook_size": self.codebook_size,
             "semantic_memory_bytes": self.semantic_bytes,
-            "memory_bytes": self.memory_bytes, "query_view_bytes": self.view_bytes,
+            "memory_bytes": self.memory_bytes, "resident_bytes": self.resident_bytes,
+            "query_view_bytes": self.view_bytes,
             "memory_cap_bytes": self.memory_cap_bytes,
             "memory_capped": self.memory_capped, "embedding_space": self.embedding_space,
             "depth_source": self.depth_source,

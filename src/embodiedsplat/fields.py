@@ -183,6 +183,10 @@ class SparseField:
         """Bytes of the caches (the codebook is the mapper's; ``memory.memory_report`` counts both)."""
         return self.caches.nbytes()
 
+    def held_nbytes(self) -> int:
+        """Bytes the caches' buffers hold (capacity, see ``GaussianStore.held_nbytes``)."""
+        return self.caches.held_nbytes()
+
     def view(self) -> dict:
         return {"sem_idx": self.sem_idx, "sem_w": self.sem_w, "codebook": self.codebook.features}
 
@@ -277,6 +281,9 @@ class DenseField:
 
     def nbytes(self) -> int:
         return 0 if self.store is None else self.store.nbytes()
+
+    def held_nbytes(self) -> int:
+        return 0 if self.store is None else self.store.held_nbytes()
 
     def view(self) -> dict:
         return {"features": self.features}

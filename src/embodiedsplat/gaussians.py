@@ -72,8 +72,13 @@ class GaussianStore:
         return self.data[name][: self.size]
 
     def nbytes(self, names=None) -> int:
+        """Bytes of the live rows of the fields ``names`` (all fields: None)."""
         names = self.fields if names is None else names
         return sum(self[n].element_size() * self[n].numel() for n in names)
+
+    def held_nbytes(self) -> int:
+        """Bytes the store's buffers hold: every field at its capacity (growth slack included)."""
+        return sum(t.element_size() * t.numel() for t in self.data.values())
 
     def will_write(self, rows: torch.Tensor | None) -> None:
         """Say that live rows are about to be written in place: ``rows`` [k] int64 (None: all rows; a row

@@ -582,6 +582,15 @@ class OnlineMapper:
         cache = getattr(self, "_search_cache", None)
         return 0 if cache is None else cache.nbytes
 
+    def resident_bytes(self) -> int:
+        """Bytes the map really holds: the buffers of the geometry and of every field at their capacity
+        (x1.5 growth slack), the codebook's buffer, the keyframe depth grids of floater removal and
+        :meth:`search_cache_bytes`. ``stats()["memory"]`` counts live rows only; this is what a memory
+        cap should compare."""
+        fields = sum(f.held_nbytes() if hasattr(f, "held_nbytes") else f.nbytes() for f in self.fields)
+        views = sum(v.depth.numel() * v.depth.element_size() for v in self.views)
+        return self.store.held_nbytes() + fields + self.codebook.held_nbytes() + views + self.search_cache_bytes()
+
     # ------------------------------------------------------------------ refinement
     def remove_floaters(self) -> int:
         """FreeSplat++-style weighted floater removal (supp. A.2 "Post Refinement"; :mod:`floaters`).
@@ -608,6 +617,8 @@ class OnlineMapper:
             feature_field_bytes=sum(f.nbytes() for f in self.fields[1:] if f is not self.field_3d),
             scale_bytes=None if sparse.sem_scale is None else sparse.sem_scale.numel() * sparse.sem_scale.element_size(),
         )
+        mem["search_cache_bytes"] = self.search_cache_bytes()
+        mem["resident_bytes"] = self.resident_bytes()
         if self.field_3d is not None:  # the full variant's [M, 64] float16 3D features
             mem["field_3d_bytes"] = self.field_3d.nbytes()
             mem["semantic_bytes"] += mem["field_3d_bytes"]

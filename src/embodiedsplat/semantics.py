@@ -262,6 +262,10 @@ class Codebook:
     def nbytes(self) -> int:
         return self.features.element_size() * self.features.numel()
 
+    def held_nbytes(self) -> int:
+        """Bytes of the buffer (its capacity: growth slack included)."""
+        return self._data.element_size() * self._data.numel()
+
     def state_dict(self, copy: bool = True) -> dict:
         """``copy=False``: ``features`` is the live rows themselves (a view, on CPU): appends write only
         rows past ``size`` and growth moves to a new buffer, so those rows never change once written

@@ -41,6 +41,8 @@ def test_frames_beyond_the_cap_are_refused(capped, redkitchen_dir):
     # the map memory is the engine's own accounting
     mem = svc.manager.get(s.id).mapper.stats()["memory"]
     assert info["memory_bytes"] == mem["geometry_bytes"] + mem["semantic_bytes"]
+    # the cap compares what the map holds (buffers at capacity, keyframe grids), not only its live rows
+    assert info["resident_bytes"] == mem["resident_bytes"] > info["memory_bytes"]
     # every accepted frame was answered; only the first one grew the map, the queued ones were refused
     assert info["frames_processed"] == info["frames_received"] <= 1 + QUEUE + 1
     assert info["frames_rejected"] == info["frames_received"] - 1
@@ -105,8 +107,8 @@ def test_the_cap_counts_the_query_view(tmp_path):
         s.stream(frames[:1])
         s.query(embedding=np.eye(D)[0].tolist(), top_k=3)
         info = s.stats()
-        map_bytes, view_bytes = info["memory_bytes"], info["query_view_bytes"]
-        assert map_bytes > 0 and view_bytes > 0 and info["memory_capped"] is False
+        map_bytes, view_bytes = info["resident_bytes"], info["query_view_bytes"]   # what the map holds
+        assert map_bytes >= info["memory_bytes"] > 0 and view_bytes > 0 and info["memory_capped"] is False
     cap_mb = (map_bytes + view_bytes / 2) / 2**20   # over the map alone, under the map and its view
     st = settings(tmp_path / "capped", session_memory_mb=cap_mb, snapshot_on_shutdown=False)
     with ServiceThread(st) as svc, Client(svc.grpc_target, svc.http_url) as c:
@@ -115,7 +117,8 @@ def test_the_cap_counts_the_query_view(tmp_path):
             s.stream(frames[:1])
         queried.query(embedding=np.eye(D)[0].tolist(), top_k=3)
         q_info, i_info = queried.stats(), idle.stats()
-        assert q_info["memory_bytes"] == i_info["memory_bytes"] == map_bytes
+        assert q_info["resident_bytes"] == i_info["resident_bytes"] == map_bytes
+        assert q_info["memory_bytes"] == i_info["memory_bytes"]
         assert q_info["query_view_bytes"] == view_bytes and i_info["query_view_bytes"] == 0
         assert q_info["memory_capped"] is True and i_info["memory_capped"] is False
         with pytest.raises(grpc.RpcError) as e:

@@ -162,6 +162,9 @@ class Feature3DField:
     def nbytes(self) -> int:
         return self.store.nbytes()
 
+    def held_nbytes(self) -> int:
+        return self.store.held_nbytes()
+
     def view(self) -> dict:
         return {"features_3d": self.features}
 
