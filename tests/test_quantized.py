@@ -244,10 +244,9 @@ def test_resident_bytes_count_every_buffer_the_map_holds(scene_frames):
     live = held(*(m.store[n] for n in m.store.fields), *(m.sparse.caches[n] for n in m.sparse.caches.fields),
                 m.codebook.features)
     assert mem["geometry_bytes"] + mem["semantic_bytes"] == live   # live rows: the engine's accounting
-    assert mem["search_cache_bytes"] == 0 and mem["resident_bytes"] == buffers > live
+    assert m.search_cache_bytes() == 0 and m.resident_bytes() == buffers > live
     texts = perception.encode_text(["a chair", "a table"])
     for _ in range(2):                                             # the second search on a revision builds the index
         m.top_k(texts, k=5)
-    mem = m.stats()["memory"]
-    assert mem["search_cache_bytes"] == m.search_cache_bytes() > 0
-    assert mem["resident_bytes"] == buffers + mem["search_cache_bytes"]
+    assert m.search_cache_bytes() > 0 and m.resident_bytes() == buffers + m.search_cache_bytes()
+    assert m.stats()["memory"] == mem                              # the stats count live rows only

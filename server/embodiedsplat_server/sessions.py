@@ -491,7 +491,8 @@ class Session:
         mem = s.get("memory") or {}
         self.memory_bytes = int(mem.get("geometry_bytes", 0) or 0) + int(mem.get("semantic_bytes", 0) or 0)
         # buffers at capacity, keyframe grids and the engine's search cache (a mapper without it: the live rows)
-        self.resident_bytes = max(int(mem.get("resident_bytes", 0) or 0), self.memory_bytes)
+        resident = getattr(self.mapper, "resident_bytes", None)
+        self.resident_bytes = max(int(resident()) if callable(resident) else 0, self.memory_bytes)
         self.semantic_bytes = int(mem.get("semantic_bytes", 0) or 0)
         self.embedding_space = str(s.get("embedding_space") or "")
 
@@ -502,8 +503,8 @@ class Session:
 
     @property
     def held_bytes(self) -> int:
-        """What the cap compares: what the map holds (``stats()["memory"]["resident_bytes"]``, after each
-        frame: its buffers at capacity, keyframe grids and search cache; at least the live rows
+        """What the cap compares: what the map holds (``mapper.resident_bytes()``, after each frame: its
+        buffers at capacity, keyframe grids and search cache; at least the live rows
         :attr:`memory_bytes`) and the query view's own copy of it (:attr:`view_bytes`, while queried)."""
         return self.resident_bytes + self.view_bytes
 

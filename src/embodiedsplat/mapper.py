@@ -585,8 +585,9 @@ class OnlineMapper:
     def resident_bytes(self) -> int:
         """Bytes the map really holds: the buffers of the geometry and of every field at their capacity
         (x1.5 growth slack), the codebook's buffer, the keyframe depth grids of floater removal and
-        :meth:`search_cache_bytes`. ``stats()["memory"]`` counts live rows only; this is what a memory
-        cap should compare."""
+        :meth:`search_cache_bytes`. ``stats()["memory"]`` counts live rows only (a map restored from its
+        state holds no growth slack, so this differs where the stats agree); this is what a memory cap
+        should compare."""
         fields = sum(f.held_nbytes() if hasattr(f, "held_nbytes") else f.nbytes() for f in self.fields)
         views = sum(v.depth.numel() * v.depth.element_size() for v in self.views)
         return self.store.held_nbytes() + fields + self.codebook.held_nbytes() + views + self.search_cache_bytes()
@@ -617,8 +618,6 @@ class OnlineMapper:
             feature_field_bytes=sum(f.nbytes() for f in self.fields[1:] if f is not self.field_3d),
             scale_bytes=None if sparse.sem_scale is None else sparse.sem_scale.numel() * sparse.sem_scale.element_size(),
         )
-        mem["search_cache_bytes"] = self.search_cache_bytes()
-        mem["resident_bytes"] = self.resident_bytes()
         if self.field_3d is not None:  # the full variant's [M, 64] float16 3D features
             mem["field_3d_bytes"] = self.field_3d.nbytes()
             mem["semantic_bytes"] += mem["field_3d_bytes"]

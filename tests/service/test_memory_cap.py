@@ -42,7 +42,7 @@ def test_frames_beyond_the_cap_are_refused(capped, redkitchen_dir):
     mem = svc.manager.get(s.id).mapper.stats()["memory"]
     assert info["memory_bytes"] == mem["geometry_bytes"] + mem["semantic_bytes"]
     # the cap compares what the map holds (buffers at capacity, keyframe grids), not only its live rows
-    assert info["resident_bytes"] == mem["resident_bytes"] > info["memory_bytes"]
+    assert info["resident_bytes"] == svc.manager.get(s.id).mapper.resident_bytes() > info["memory_bytes"]
     # every accepted frame was answered; only the first one grew the map, the queued ones were refused
     assert info["frames_processed"] == info["frames_received"] <= 1 + QUEUE + 1
     assert info["frames_rejected"] == info["frames_received"] - 1
