@@ -128,7 +128,7 @@ def synthetic_field(m: int, k: int, d: int, cache_length: int, seed: int = 0):
 
 
 def fused_field(m: int, k: int, d: int, cache_length: int, rounds: int = 8, seed: int = 0, quantized: bool = False,
-                float16: bool = False, scale_code=None):
+                float16: bool = False, scale_code=None, candidates=None):
     """A map's semantics as Algorithm 1 builds them: objects seen from several keyframes, fused.
 
     ``k`` codebook entries are the instance features of ``k // 29`` objects seen in ~29 keyframes
@@ -142,15 +142,22 @@ def fused_field(m: int, k: int, d: int, cache_length: int, rounds: int = 8, seed
     ``semantic_weight_dtype="float16"`` map does). ``scale_code`` (with ``quantized``, a study of the
     fusion scale's precision): a function [P] float32 U -> [P] float32, the value a narrower code of U
     would store, applied to every U written (None: the engine's float16 ``sem_scale``, bit for bit).
+    ``candidates`` (with ``quantized``): [C] float32 row scales the rounding tries in place of the engine's
+    32 (``quantized.CANDIDATES``), U stored as float16 unless ``scale_code`` says otherwise.
 
     Returns ``(codebook [K, D] float32, idx [M, S] int32 (int16 when quantized), w [M, S] float32
     (uint8), confidence [M] float32 (omega_g after eq. 2b), scale [M] float16 (float32 with
     ``scale_code``) or None, objects,
     object_features [n_obj, D])``.
     """
+    import numpy as np
+
     from embodiedsplat import _fields_numba, _quantized_numba
 
     s = cache_length - 1
+    if quantized and candidates is not None and scale_code is None:
+        scale_code = lambda u: u.half().float()                           # noqa: E731 - the engine's float16 U
+    cand = _quantized_numba._CANDIDATES if candidates is None else np.ascontiguousarray(candidates, np.float32)
     gen = torch.Generator().manual_seed(seed)
     n_obj = max(1, k // 29)
     obj_feat = torch.nn.functional.normalize(torch.randn((n_obj, d), generator=gen), dim=1)
@@ -191,7 +198,7 @@ def fused_field(m: int, k: int, d: int, cache_length: int, rounds: int = 8, seed
         if quantized and scale_code is not None:                         # U kept as the code stores it
             u_rows = u_code.index_select(0, gi).numpy().copy()
             _quantized_numba._update_quantized(gi.numpy(), entry.numpy(), wl.numpy(), wg.numpy(), u_rows, idx.numpy(),
-                                               w.numpy(), _quantized_numba._CANDIDATES)
+                                               w.numpy(), cand)
             u_code[gi] = scale_code(torch.from_numpy(u_rows))
         elif quantized:
             _quantized_numba.update_quantized_numba(idx, w, scale, gi, entry, wl, wg)

@@ -23,7 +23,9 @@ as multisets: a live entry the float32 row holds fewer times, or one of its entr
 the rounding error proper, with the drift of earlier flips that were pruned again), the rows whose
 error is over 2e-3 and the label agreement; ``max_abs_score_error_ingested`` (over all rows) is the
 size of one flipped decision. ``--scale-study``: the same for narrower codes of the fusion scale U
-(float32; 8-bit mantissa + exponent, 13 bits; an 8-bit log-domain code) to show what precision U needs.
+(float32; 8-bit mantissa + exponent, 13 bits; an 8-bit log-domain code) to show what precision U needs,
+and the numerics of 15-byte rows (``rows15*``: 14-bit ids, 8 row scales, float16 U; a layout the engine
+does not have, the way to <= 64 MB, see docs/performance.md).
 ``resident_mb``: what an ``OnlineMapper``
 holding the recommended map really keeps after ingest in 76,800-row frames and two ``top_k``
 searches: store capacity (x1.5 growth slack) of the caches and the codebook, and the search cache
@@ -90,6 +92,18 @@ def other_entries(idx_c, w_c, idx, w, min_share: float = 1 / 256) -> torch.Tenso
     fb = ((b[:, :, None] == b[:, None, :]) & big[:, None, :]).sum(2)             # float32 big slots: copies
     fc = ((b[:, :, None] == a[:, None, :]) & live_c[:, None, :]).sum(2)          # ... in the row
     return (live_c & (cc > cf)).any(1) | (big & (fb > fc)).any(1)
+
+
+def quantized_with(w: torch.Tensor, candidates: torch.Tensor) -> torch.Tensor:
+    """[M, S] float32 raw weights -> uint8 as ``quantized.quantize_weights`` with other row scales [C]."""
+    import numpy as np
+
+    from embodiedsplat import _quantized_numba
+
+    src = np.ascontiguousarray(w.float().numpy())
+    q = np.empty(src.shape, np.uint8)
+    _quantized_numba._quantize_rows(src, q, np.ascontiguousarray(candidates.numpy(), np.float32))
+    return torch.from_numpy(q)
 
 
 def scale_codes() -> dict:
@@ -202,6 +216,17 @@ def main(argv=None) -> dict:
             study[code] = {"bits": bits, "semantic_mb": base + args.M * bits / 8 / 1e6,
                            **measure(idx_s, w_s, codebook.half())}
             del idx_s, w_s
+        # the numerics of 15-byte rows (not a layout the engine has): 14-bit ids (lossless while K <= 16,384),
+        # q_1..q_4, a 3-bit index of 8 row scales in place of q_0, U as float16 without its sign bit (U >= 0)
+        cand8 = torch.tensor([quantized.QUANT - k * (quantized.QUANT - 128) / 7 for k in range(8)])
+        packed_mb = (args.M * 15 + args.K * args.D * 2) / 1e6
+        q8 = quantized_with(w, cand8)
+        study["rows15_rounded_once"] = {"bits": 15, "semantic_mb": packed_mb,
+                                        **measure(torch.where(q8 > 0, idx, 0).to(torch.int16), q8, codebook.half())}
+        _, idx_s, w_s, _, _, _, _ = fused_field(args.M, args.K, args.D, args.L, seed=args.seed, quantized=True,
+                                                candidates=cand8.numpy())
+        study["rows15"] = {"bits": 15, "semantic_mb": packed_mb, **measure(idx_s, w_s, codebook.half())}
+        del idx_s, w_s, q8
 
     # resident: an OnlineMapper holding the recommended map, grown frame by frame, after two searches
     rec_cfg = dict(weight_dtype="uint8", codebook_dtype="float16")
@@ -279,8 +304,9 @@ def main(argv=None) -> dict:
             "label_agreement")
     rows = [(n + sfx.replace("_", " "), *(c[k + sfx] for k in keys))
             for n, c in configs.items() for sfx in ("", "_ingested") if keys[0] + sfx in c and n != "float32"]
-    rows += [(f"{RECOMMENDED} ingested, U {code} ({r['bits']} bits, {r['semantic_mb']:.1f} MB)", *(r[k] for k in keys))
-             for code, r in study.items()]
+    names = {"rows15": "15-byte rows (8 row scales, float16 U) ingested", "rows15_rounded_once": "15-byte rows"}
+    rows += [(names.get(code, f"{RECOMMENDED} ingested, U {code} ({r['bits']} bits)") + f", {r['semantic_mb']:.1f} MB",
+              *(r[k] for k in keys)) for code, r in study.items()]
     print("against the float32 map (ingested: rounded at every fusion from the first frame on):")
     print_table([(n, f"{a:.3g}", f"{b:.3g}", f"{c:.4%}", f"{d:.4%}", f"{e:.4%}") for n, a, b, c, d, e in rows],
                 ("map", "max |dscore|", "same entries", "rows other entries", "rows > 2e-3", "label agree"))
