@@ -603,6 +603,16 @@ class OnlineMapper:
         cache = getattr(self, "_search_cache", None)
         return 0 if cache is None else cache.nbytes
 
+    def resident_bytes(self) -> int:
+        """Bytes the map really holds: the buffers of the geometry and of every field at their capacity
+        (x1.5 growth slack), the codebook's buffer, the keyframe depth grids of floater removal and
+        :meth:`search_cache_bytes`. ``stats()["memory"]`` counts live rows only (a map restored from its
+        state holds no growth slack, so this differs where the stats agree); this is what a memory cap
+        should compare."""
+        fields = sum(f.held_nbytes() if hasattr(f, "held_nbytes") else f.nbytes() for f in self.fields)
+        views = sum(v.depth.numel() * v.depth.element_size() for v in self.views)
+        return self.store.held_nbytes() + fields + self.codebook.held_nbytes() + views + self.search_cache_bytes()
+
     # ------------------------------------------------------------------ refinement
     def remove_floaters(self) -> int:
         """FreeSplat++-style weighted floater removal (supp. A.2 "Post Refinement"; :mod:`floaters`).
