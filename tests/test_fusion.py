@@ -430,3 +430,132 @@ def test_supplied_depth_confidence_still_masks_the_keyframe_depth():
     full = OnlineMapper(MapConfig(depth_source="sensor")).add_frame(frame)  # the sensor ignores the confidence
     assert full.depth_coverage == 1.0
     assert 0 < rep.num_appended < full.num_appended
+
+
+def _cull_inputs(seed: int):
+    """Centres around and behind a camera, ~1/3 of them on or next to the edges of the grid's frustum
+    (within float32 rounding of a cell's bounds), in blocks that are patches of the scene, plus rows
+    with z ~ 0, NaN and inf coordinates."""
+    from embodiedsplat._fusion_numba import CULL_BLOCK
+
+    g = torch.Generator().manual_seed(seed)
+    stride, grid = 2, (30, 40)
+    Kc = Intrinsics(100.0, 95.0, 40.0, 29.5)
+    h, w = grid
+    blocks = []
+    for b in range(60):  # each block: a small cloud somewhere in a 20 m cube around the camera
+        c = (torch.rand(3, generator=g) - 0.5) * 20.0
+        blocks.append(c + 0.3 * torch.randn((CULL_BLOCK, 3), generator=g))
+    # blocks that are tiny clouds just inside / outside an edge of the grid's frustum (u or v a fraction
+    # of a pixel from the first / last cells' outer bounds): a cull tighter than the projection skips some
+    edges = []
+    lo_u, hi_u = stride // 2 - 0.5 * stride, stride // 2 + (w - 0.5) * stride
+    lo_v, hi_v = stride // 2 - 0.5 * stride, stride // 2 + (h - 0.5) * stride
+    for k in range(16):
+        z = 0.3 + 6.0 * float(torch.rand(1, generator=g))
+        off = (0.03, 0.3, -0.03, -0.3)[k % 4]   # pixels inside (> 0) or outside (< 0) the grid
+        side = (k // 4) % 4
+        u = float(torch.rand(1, generator=g)) * w * stride
+        v = float(torch.rand(1, generator=g)) * h * stride
+        u = (lo_u + off, hi_u - off, u, u)[side]
+        v = (v, v, lo_v + off, hi_v - off)[side]
+        c = torch.tensor([(u - Kc.cx) / Kc.fx * z, (v - Kc.cy) / Kc.fy * z, z], dtype=torch.float64)
+        edges.append(c + 1e-6 * z * torch.randn((CULL_BLOCK, 3), generator=g, dtype=torch.float64))
+    cam = torch.cat(edges, 0)
+    special = torch.tensor([[0.0, 0.0, 1e-7], [0.0, 0.0, -1e-7], [1e-3, 0.0, 1e-6], [0.0, 0.0, 0.0],
+                            [float("nan"), 0.0, 1.0], [0.0, float("inf"), 1.0], [0.0, 0.0, float("inf")]])
+    cam = torch.cat([cam, special.double()], 0)
+    pose = torch.eye(4, dtype=torch.float64)
+    a = 0.3  # a rotated, shifted camera: the cull's planes are not axis-aligned
+    pose[:3, :3] = torch.tensor([[math.cos(a), 0.0, math.sin(a)], [0.0, 1.0, 0.0], [-math.sin(a), 0.0, math.cos(a)]],
+                                dtype=torch.float64)
+    pose[:3, 3] = torch.tensor([0.5, -0.2, 0.3], dtype=torch.float64)
+    edge = (cam @ pose[:3, :3].T + pose[:3, 3]).float()
+    means = torch.cat(blocks[:30] + [edge] + blocks[30:], 0).contiguous()
+    return means, pose, Kc, grid, stride
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_frustum_cull_gives_the_z_buffer_of_every_row_and_skips_blocks_out_of_view(seed):
+    from embodiedsplat import _fusion_numba
+    from embodiedsplat._fusion_numba import CULL_BLOCK
+    from embodiedsplat.fusion import BlockBounds
+
+    means, pose, Kc, grid, stride = _cull_inputs(seed)
+    bounds = BlockBounds()
+    za, oa = zbuffer(means, pose, Kc, grid, stride, backend="numba", bounds=bounds)
+    zb, ob = zbuffer(means, pose, Kc, grid, stride, backend="numba")
+    assert torch.equal(oa, ob) and torch.equal(za, zb)   # bit for bit
+    assert int((oa >= 0).sum()) > 30
+    # the edge blocks just inside own cells of the grid's first / last rows and columns
+    assert bool(torch.isin(torch.arange(30 * CULL_BLOCK, 46 * CULL_BLOCK), oa).any())
+    # and blocks out of view are skipped
+    T = pose.to(torch.float32).numpy()
+    R, t = np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3])
+    planes = _fusion_numba.frustum_planes(R, t, Kc, grid, stride)
+    nb = -(-means.shape[0] // _fusion_numba.CULL_BLOCK)
+    seen = [_fusion_numba._box_may_be_seen(bounds.boxes, b, planes, float(np.abs(t).max())) for b in range(nb)]
+    assert 5 < sum(seen) < nb - 10
+    # a seen block's box holds its rows (the cull's premise)
+    for b in range(nb):
+        rows = means[b * _fusion_numba.CULL_BLOCK : (b + 1) * _fusion_numba.CULL_BLOCK].double()
+        ok = ~rows.isnan()
+        box = torch.from_numpy(bounds.boxes[b]).double()
+        assert bool(((rows >= box[:3]) | ~ok).all() and ((rows <= box[3:]) | ~ok).all())
+
+
+def test_block_bounds_follow_writes_and_appends_of_the_map():
+    """Moved rows (will_write, then an in-place write), appended rows and a reload: the culled z-buffer
+    stays that of every row."""
+    from embodiedsplat.fusion import BlockBounds
+
+    means, pose, Kc, grid, stride = _cull_inputs(3)
+    store = GaussianStore({"means": ((3,), torch.float32)}, "cpu")
+    bounds = BlockBounds()
+    store.watch(bounds)
+    n0 = means.shape[0] // 2
+    store.append(means=means[:n0])
+    g = torch.Generator().manual_seed(4)
+
+    def check():
+        m = store["means"]
+        za, oa = zbuffer(m, pose, Kc, grid, stride, backend="numba", bounds=bounds)
+        zb, ob = zbuffer(m, pose, Kc, grid, stride, backend="numba")
+        assert torch.equal(oa, ob) and torch.equal(za, zb)
+        return int((oa >= 0).sum())
+
+    check()
+    for step in range(4):
+        # move rows far (into view, out of view) as a fusion might, after saying so
+        rows = torch.randperm(len(store), generator=g)[:2000]
+        store.will_write(rows)
+        store["means"][rows] = means[n0 + torch.randint(0, means.shape[0] - n0, (2000,), generator=g)]
+        check()
+        store.append(means=means[n0 + 500 * step : n0 + 500 * (step + 1)])
+        check()
+    state = store.state_dict()
+    state["means"] = state["means"].flip(0).contiguous()
+    store.load_state_dict(state)   # every row may differ: the bounds start over
+    assert check() > 0
+
+
+@pytest.mark.parametrize("grid", [(30, 40), (17, 23), (240, 320)])
+def test_unpaired_morton_order_backends_agree_and_keep_every_unpaired_local(grid):
+    from embodiedsplat.fusion import morton_codes, unpaired_in_morton_order
+
+    g = torch.Generator().manual_seed(grid[0])
+    h, w = grid
+    cell = torch.sort(torch.randperm(h * w, generator=g)[: (h * w * 3) // 4]).values   # valid cells, ascending
+    N = cell.numel()
+    local = LocalGaussians(*(torch.zeros(N, 3),) * 4, *(torch.zeros(N),) * 3, cell, torch.full((N,), -1), grid)
+    li = torch.randperm(N, generator=g)[: N // 3]
+    a = unpaired_in_morton_order(local, li, backend="numba")
+    b = unpaired_in_morton_order(local, li, backend="torch")
+    assert torch.equal(a, b)
+    expect = sorted(set(range(N)) - set(li.tolist()))
+    assert sorted(a.tolist()) == expect
+    codes = morton_codes(cell[a], w)
+    assert bool((codes[1:] > codes[:-1]).all())
+    # Morton order: the first 64 cells of a 16 x 16 grid are its top-left 8 x 8 quarter
+    first = torch.sort(morton_codes(torch.arange(256), 16)).indices[:64]
+    assert bool(((first // 16 < 8) & (first % 16 < 8)).all())

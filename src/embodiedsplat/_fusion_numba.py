@@ -2,7 +2,9 @@
 
 * :func:`zbuffer_numba`: ``fusion.project_to_grid`` + ``fusion.nearest_per_cell`` in one pass.
   Tie rule, as in the reference: among Gaussians at the same minimum depth of a cell the largest
-  id owns it.
+  id owns it. With the map's block boxes (``fusion.BlockBounds``) it skips the blocks of
+  ``CULL_BLOCK`` rows whose box lies outside the frame's frustum (a conservative test: the result is
+  the same, bit for bit, as without it).
 * :func:`broader_pairs_numba`: ``fusion.broader_fusion_pairs``, the pairs sorted by global id.
 * :func:`fuse_pairs_numba`: eq. 2a / 2b for the geometry of the pairs, in place.
 
@@ -69,18 +71,159 @@ def _zbuffer(means, R, t, fx, fy, cx, cy, stride, h, w, zmin, owner):  # pragma:
                 owner[c] = b0 + j
 
 
-def zbuffer_numba(means: torch.Tensor, cam_to_world: torch.Tensor, intrinsics, grid, stride: int):
-    """(zmin [h*w] float32, owner [h*w] int64) of CPU float32 ``means`` [M, 3]; see ``fusion.zbuffer``."""
+def zbuffer_numba(means: torch.Tensor, cam_to_world: torch.Tensor, intrinsics, grid, stride: int,
+                  boxes: np.ndarray | None = None):
+    """(zmin [h*w] float32, owner [h*w] int64) of CPU float32 ``means`` [M, 3]; see ``fusion.zbuffer``.
+    ``boxes``: [>= ceil(M / CULL_BLOCK), 6] float32 up-to-date block boxes (``fusion.BlockBounds``): the
+    blocks outside the frustum are skipped (the same result)."""
     h, w = grid
     zmin = np.full(h * w, np.inf, dtype=np.float32)
     owner = np.full(h * w, -1, dtype=np.int64)
     T = cam_to_world.to(torch.float32).numpy()
-    _zbuffer(
-        means.contiguous().numpy(), np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]),
-        np.float32(intrinsics.fx), np.float32(intrinsics.fy), np.float32(intrinsics.cx), np.float32(intrinsics.cy),
-        stride, h, w, zmin, owner,
-    )
+    R, t = np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3])
+    f32 = np.float32
+    K = (f32(intrinsics.fx), f32(intrinsics.fy), f32(intrinsics.cx), f32(intrinsics.cy))
+    if boxes is None:
+        _zbuffer(means.contiguous().numpy(), R, t, *K, stride, h, w, zmin, owner)
+    else:
+        planes = frustum_planes(R, t, intrinsics, grid, stride)
+        _zbuffer_culled(means.contiguous().numpy(), boxes, planes, float(np.abs(t).max()), R, t, *K, stride, h, w,
+                        zmin, owner)
     return torch.from_numpy(zmin), torch.from_numpy(owner)
+
+
+CULL_SHIFT = 8
+CULL_BLOCK = 1 << CULL_SHIFT
+"""Rows per block of the frustum cull (``fusion.BlockBounds``): a block's box is tested, then its rows
+projected as one block of the z-buffer (CULL_BLOCK <= _BLOCK)."""
+
+_CULL_SLACK_PX = 1.0
+"""Pixels by which the cull widens the grid's bounds: far more than the float32 rounding of u, v."""
+
+_CULL_EPS = 1e-5
+"""Relative widening of a block's box in the cull (x (1 + the largest |coordinate| of box and camera)):
+~40x the float32 rounding of the camera transform, so no Gaussian the projection puts on the grid lies
+in a skipped block."""
+
+
+@numba.njit(cache=True, nogil=True)
+def _grow_boxes(means, rows, limit, boxes):  # pragma: no cover - jitted
+    # widen the box of each row's block (rows < limit) to hold the row's centre (NaN coordinates are
+    # left out: a row with one is never on the grid, its z is NaN)
+    for k in range(rows.shape[0]):
+        r = rows[k]
+        if r < 0 or r >= limit:
+            continue
+        b = r >> CULL_SHIFT
+        for a in range(3):
+            x = means[r, a]
+            if x < boxes[b, a]:
+                boxes[b, a] = x
+            if x > boxes[b, 3 + a]:
+                boxes[b, 3 + a] = x
+
+
+@numba.njit(cache=True, nogil=True)
+def _refresh_boxes(means, first_block, boxes):  # pragma: no cover - jitted
+    # exact per-coordinate min / max of the rows of every block from ``first_block`` on
+    M = means.shape[0]
+    for b in range(first_block, (M + CULL_BLOCK - 1) >> CULL_SHIFT):
+        lo0 = lo1 = lo2 = np.float32(np.inf)
+        hi0 = hi1 = hi2 = np.float32(-np.inf)
+        for r in range(b << CULL_SHIFT, min((b + 1) << CULL_SHIFT, M)):
+            x, y, z = means[r, 0], means[r, 1], means[r, 2]
+            if x < lo0:
+                lo0 = x
+            if x > hi0:
+                hi0 = x
+            if y < lo1:
+                lo1 = y
+            if y > hi1:
+                hi1 = y
+            if z < lo2:
+                lo2 = z
+            if z > hi2:
+                hi2 = z
+        boxes[b, 0], boxes[b, 1], boxes[b, 2] = lo0, lo1, lo2
+        boxes[b, 3], boxes[b, 4], boxes[b, 5] = hi0, hi1, hi2
+
+
+def grow_boxes(means: torch.Tensor, rows: torch.Tensor, limit: int, boxes: np.ndarray) -> None:
+    """Widen the boxes [blocks, 6] (min xyz, max xyz) of the blocks of ``rows`` [k] int64 (those < ``limit``)
+    to hold their centres in ``means`` [M, 3] CPU float32."""
+    _grow_boxes(means.contiguous().numpy(), rows.contiguous().numpy(), limit, boxes)
+
+
+def refresh_boxes(means: torch.Tensor, first_block: int, boxes: np.ndarray) -> None:
+    """Recompute the exact boxes [blocks, 6] of the blocks >= ``first_block`` of ``means`` [M, 3]."""
+    _refresh_boxes(means.contiguous().numpy(), first_block, boxes)
+
+
+@numba.njit(cache=True, nogil=True)
+def _box_may_be_seen(boxes, b, planes, tmax):  # pragma: no cover - jitted
+    # False only if the (widened) box lies wholly outside one of the frustum's half-spaces
+    lo0, lo1, lo2 = np.float64(boxes[b, 0]), np.float64(boxes[b, 1]), np.float64(boxes[b, 2])
+    hi0, hi1, hi2 = np.float64(boxes[b, 3]), np.float64(boxes[b, 4]), np.float64(boxes[b, 5])
+    if not (lo0 <= hi0 and lo1 <= hi1 and lo2 <= hi2):
+        return False  # a coordinate that is NaN in every row: no row of the block reaches the grid
+    big = max(abs(lo0), abs(lo1), abs(lo2), abs(hi0), abs(hi1), abs(hi2))
+    if not np.isfinite(big):
+        return True  # an infinite coordinate: let the projection decide
+    eps = _CULL_EPS * (1.0 + big + tmax)
+    lo0 -= eps
+    lo1 -= eps
+    lo2 -= eps
+    hi0 += eps
+    hi1 += eps
+    hi2 += eps
+    for k in range(planes.shape[0]):
+        a, b_, c, d = planes[k, 0], planes[k, 1], planes[k, 2], planes[k, 3]
+        s = d + (a * hi0 if a > 0 else a * lo0) + (b_ * hi1 if b_ > 0 else b_ * lo1) + (c * hi2 if c > 0 else c * lo2)
+        if s < 0.0:
+            return False
+    return True
+
+
+@numba.njit(cache=True, nogil=True)
+def _zbuffer_culled(means, boxes, planes, tmax, R, t, fx, fy, cx, cy, stride, h, w, zmin, owner):  # pragma: no cover - jitted
+    # _zbuffer over the blocks whose box may be seen; the rows of a skipped block are all off the grid
+    M = means.shape[0]
+    flat = means.reshape(-1)
+    off, sd = np.float64(stride // 2), np.float64(stride)
+    cells = np.empty(CULL_BLOCK, dtype=np.int32)
+    zs = np.empty(CULL_BLOCK, dtype=np.float32)
+    for b in range((M + CULL_BLOCK - 1) >> CULL_SHIFT):
+        if not _box_may_be_seen(boxes, b, planes, tmax):
+            continue
+        b0 = b << CULL_SHIFT
+        n = min(CULL_BLOCK, M - b0)
+        _project_block(flat[3 * b0 : 3 * (b0 + n)], n, R, t, fx, fy, cx, cy, off, sd, h, w, cells, zs)
+        for j in range(n):
+            c = cells[j]
+            if c >= 0 and zs[j] <= zmin[c]:  # the tie rule of _zbuffer
+                zmin[c] = zs[j]
+                owner[c] = b0 + j
+
+
+def frustum_planes(R: np.ndarray, t: np.ndarray, intrinsics, grid, stride: int) -> np.ndarray:
+    """[5, 4] float64 world half-spaces ``a x + b y + c z + d >= 0`` that hold for every point that
+    ``_project_block`` puts on the grid (z > 0 and the grid's pixel bounds widened by _CULL_SLACK_PX),
+    for the float32 camera ``R`` [3, 3], ``t`` [3] that it projects with."""
+    h, w = grid
+    off, sd = stride // 2, float(stride)
+    fx, fy, cx, cy = (float(np.float32(v)) for v in (intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy))
+    umin, umax = off - 0.5 * sd - _CULL_SLACK_PX, off + (w - 0.5) * sd + _CULL_SLACK_PX
+    vmin, vmax = off - 0.5 * sd - _CULL_SLACK_PX, off + (h - 0.5) * sd + _CULL_SLACK_PX
+    cam = np.array([  # camera-space (x, y, z) coefficients; for z > 0, u >= umin <=> fx x + (cx - umin) z >= 0
+        [0.0, 0.0, 1.0],
+        [fx, 0.0, cx - umin],
+        [-fx, 0.0, umax - cx],
+        [0.0, fy, cy - vmin],
+        [0.0, -fy, vmax - cy],
+    ])
+    R64, t64 = R.astype(np.float64), t.astype(np.float64)
+    normals = cam @ R64.T   # camera = R^T (p - t): a . camera = (R a) . p - (R a) . t
+    return np.ascontiguousarray(np.concatenate([normals, -(normals @ t64)[:, None]], 1))
 
 
 _BUCKET_BITS = 10
@@ -189,3 +332,27 @@ def fuse_pairs_numba(glob: dict, local, li: torch.Tensor, gi: torch.Tensor) -> N
         glob["means"].numpy(), glob["colors"].numpy(), glob["scales"].numpy(), glob["opacities"].numpy(),
         glob["quats"].numpy(), glob["confidence"].numpy(),
     )
+
+
+@numba.njit(cache=True, nogil=True)
+def _unpaired_morton(cell, li, order, num_cells):  # pragma: no cover - jitted
+    # local ids without a pair, visited in ``order`` (the grid's cells in Morton order)
+    at = np.full(num_cells, -1, dtype=np.int64)
+    for i in range(cell.shape[0]):
+        at[cell[i]] = i
+    for p in range(li.shape[0]):
+        at[cell[li[p]]] = -1
+    out = np.empty(cell.shape[0] - li.shape[0], dtype=np.int64)
+    n = 0
+    for k in range(order.shape[0]):
+        i = at[order[k]]
+        if i >= 0:
+            out[n] = i
+            n += 1
+    return out[:n]
+
+
+def unpaired_morton_numba(cell: torch.Tensor, li: torch.Tensor, order: torch.Tensor) -> torch.Tensor:
+    """``fusion.unpaired_in_morton_order`` on CPU tensors (``order``: the grid's cells in Morton order)."""
+    return torch.from_numpy(_unpaired_morton(cell.contiguous().numpy(), li.contiguous().numpy(),
+                                             order.numpy(), order.shape[0]))

@@ -16,6 +16,7 @@ the owner of a cell may differ, so maps are compared order-independently (tests/
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from . import _fusion_numba
@@ -112,19 +113,64 @@ def zbuffer(
     grid: tuple[int, int],
     stride: int,
     backend: str = "auto",
+    bounds: BlockBounds | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Nearest map Gaussian per cell of the strided grid (h, w).
 
     Returns (zmin [h*w] float32 camera depth, +inf where no Gaussian lands; owner [h*w] int64 id of
     the Gaussian, -1 where none). Ties: the largest id (see the module doc). ``backend``: "auto"
-    (numba for CPU float32 means), "numba" or "torch".
+    (numba for CPU float32 means), "numba" or "torch". ``bounds``: the :class:`BlockBounds` of
+    ``means`` (numba only: blocks outside the frustum are skipped, with the same result).
     """
     which = resolve_backend(backend, means.device, means.dtype == torch.float32)
     if which == "numba":
-        return _fusion_numba.zbuffer_numba(means, cam_to_world, intrinsics, grid, stride)
+        boxes = None if bounds is None else bounds.sync(means)
+        return _fusion_numba.zbuffer_numba(means, cam_to_world, intrinsics, grid, stride, boxes)
     h, w = grid
     gidx, cell, z = project_to_grid(means, cam_to_world, intrinsics, grid, stride)
     return nearest_per_cell(gidx, cell, z.to(torch.float32), h * w)
+
+
+class BlockBounds:
+    """Axis-aligned boxes of a map's centres per block of ``CULL_BLOCK`` consecutive rows, which let the
+    numba :func:`zbuffer` skip the blocks outside a frame's frustum (the mapper appends a keyframe's new
+    Gaussians in Morton order of their cells, so a block is a small patch of the scene).
+
+    Kept conservative lazily: the map's store tells it of every in-place write (``GaussianStore.watch``,
+    from ``will_write``); :meth:`sync` widens the boxes of the rows written since to hold their new
+    centres (a box then holds the old and the new place: it may grow, never miss a row) and computes
+    the boxes of the rows appended since. A skipped block has no row on the grid, so the z-buffer is
+    the same, bit for bit.
+    """
+
+    def __init__(self):
+        self.rows = 0                                  # rows [0, rows) lie in their blocks' boxes
+        self.boxes = np.zeros((0, 6), np.float32)      # [blocks, 6] min xyz, max xyz
+        self.pending: list[torch.Tensor] = []          # rows written in place since the last sync
+
+    def rows_written(self, rows: torch.Tensor | None) -> None:
+        """``rows`` [k] int64 of the map are about to change in place (None: any row)."""
+        if rows is None:
+            self.rows, self.pending = 0, []
+        elif self.rows and rows.numel():   # (a map never synced, e.g. on CUDA, keeps nothing)
+            self.pending.append(rows.cpu())
+
+    def sync(self, means: torch.Tensor) -> np.ndarray:
+        """The boxes [>= blocks, 6] of ``means`` [M, 3] (CPU float32: the map's centres), brought up to date."""
+        M = int(means.shape[0])
+        if M < self.rows:   # fewer rows than last time: not the same map any more
+            self.rows, self.pending = 0, []
+        blocks = (M + _fusion_numba.CULL_BLOCK - 1) >> _fusion_numba.CULL_SHIFT
+        if blocks > self.boxes.shape[0]:
+            boxes = np.zeros((max(blocks, int(self.boxes.shape[0] * 1.5) + 64), 6), np.float32)
+            boxes[: self.boxes.shape[0]] = self.boxes
+            self.boxes = boxes
+        for rows in self.pending:
+            _fusion_numba.grow_boxes(means, rows, self.rows, self.boxes)
+        self.pending = []
+        _fusion_numba.refresh_boxes(means, self.rows >> _fusion_numba.CULL_SHIFT, self.boxes)
+        self.rows = M
+        return self.boxes
 
 
 def pair_with_map(
@@ -134,9 +180,12 @@ def pair_with_map(
     local,  # LocalGaussians of the frame
     config: MapConfig,
     backend: str = "auto",
+    bounds: BlockBounds | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Pairs (local_ids [P] int64, global_ids [P] int64) of broader fusion: :func:`zbuffer` of the map
     in the frame's grid, then :func:`broader_fusion_pairs`. Every global id occurs at most once.
+    ``bounds``: the map's :class:`BlockBounds` (kept by its store's writes), for the numba z-buffer's
+    frustum cull (the same pairs; the torch backend ignores it).
 
     The order of the pairs is not part of the result (each pair fuses on its own): the torch backend
     orders them by local id, the numba backend by global id, so that the fusion walks the map's rows
@@ -144,7 +193,7 @@ def pair_with_map(
     empty = torch.zeros(0, dtype=torch.int64, device=means.device)
     if means.shape[0] == 0 or len(local) == 0:
         return empty, empty
-    zmin, owner = zbuffer(means, cam_to_world, intrinsics, local.grid, config.stride, backend)
+    zmin, owner = zbuffer(means, cam_to_world, intrinsics, local.grid, config.stride, backend, bounds)
     fits = local.depth.dtype == torch.float32 and local.depth.device.type == "cpu"
     if resolve_backend(backend, means.device, fits and means.dtype == torch.float32) == "numba":
         return _fusion_numba.broader_pairs_numba(local.depth, local.cell, zmin, owner, config, means.shape[0])
@@ -188,3 +237,44 @@ def fuse_pairs(glob, local, li: torch.Tensor, gi: torch.Tensor, backend: str = "
         _fusion_numba.fuse_pairs_numba(glob, local, li.contiguous(), gi.contiguous())
     else:
         fuse_pairs_torch(glob, local, li, gi)
+
+
+def morton_codes(cell: torch.Tensor, width: int) -> torch.Tensor:
+    """[N] int64 Morton (Z-order) codes of grid cells ``cell`` [N] int64 of a grid ``width`` cells wide
+    (row and column bits interleaved, the row's above the column's; rows and columns < 2^16)."""
+    def spread(x):
+        x = x & 0xFFFF
+        x = (x | (x << 8)) & 0x00FF00FF
+        x = (x | (x << 4)) & 0x0F0F0F0F
+        x = (x | (x << 2)) & 0x33333333
+        return (x | (x << 1)) & 0x55555555
+    return (spread(cell // width) << 1) | spread(cell % width)
+
+
+_MORTON_ORDERS: dict[tuple[int, int], torch.Tensor] = {}
+"""The cells of an (h, w) grid in Morton order, per grid shape (a few shapes per process)."""
+
+
+def morton_order(grid: tuple[int, int]) -> torch.Tensor:
+    """[h*w] int64 cells of the grid (h, w) sorted by :func:`morton_codes` (CPU; cached per shape)."""
+    order = _MORTON_ORDERS.get(grid)
+    if order is None:
+        h, w = grid
+        order = torch.argsort(morton_codes(torch.arange(h * w), w))
+        if len(_MORTON_ORDERS) < 16:
+            _MORTON_ORDERS[grid] = order
+    return order
+
+
+def unpaired_in_morton_order(local, li: torch.Tensor, backend: str = "auto") -> torch.Tensor:
+    """[n] int64 ids of the local Gaussians not in ``li`` (the pairs' local ids), sorted by the Morton
+    code of their cells: the order in which the map appends them, so that a block of consecutive rows
+    (``BlockBounds``) is a compact patch of the frame, not a strip across it. The codes are unique,
+    so both backends give the same order."""
+    which = resolve_backend(backend, local.cell.device, True)
+    if which == "numba":
+        return _fusion_numba.unpaired_morton_numba(local.cell, li, morton_order(local.grid))
+    keep = torch.ones(len(local), dtype=torch.bool, device=local.cell.device)
+    keep[li] = False
+    new = torch.nonzero(keep).squeeze(1)
+    return new.index_select(0, torch.argsort(morton_codes(local.cell.index_select(0, new), local.grid[1])))

@@ -36,6 +36,7 @@ class GaussianStore:
             for name, (shape, dtype) in self.fields.items()
         }
         self._snapshots: list[_StoreSnapshot] = []   # open deferred copies (state_dict(copy=False))
+        self._watchers: list = []   # told of every in-place write (``watch``), e.g. ``fusion.BlockBounds``
 
     def __len__(self) -> int:
         return self.size
@@ -80,10 +81,18 @@ class GaussianStore:
         given twice is saved twice, harmlessly). Every in-place write of live rows must be preceded by this
         call (appends and buffer replacements need none); it costs nothing unless a deferred copy is open,
         which then saves the rows' current values first, every field of them (copy-on-write, see
-        :meth:`state_dict`)."""
+        :meth:`state_dict`). Watchers (:meth:`watch`) are told ``rows`` first."""
+        for w in self._watchers:
+            w.rows_written(rows)
         if not self._snapshots:
             return
         self._snapshots = [s for s in self._snapshots if s.save(self.data, rows)]
+
+    def watch(self, watcher) -> None:
+        """Tell ``watcher.rows_written(rows)`` of every in-place write of live rows (``rows`` [k] int64, or
+        None: any row may change), before it happens: from :meth:`will_write` and :meth:`load_state_dict`.
+        Appends and growth are not writes of live rows (a watcher compares ``len``)."""
+        self._watchers.append(watcher)
 
     def state_dict(self, copy: bool = True) -> dict:
         """The live rows of each field: CPU copies; or (``copy=False``) :class:`DeferredRows`, each of which
@@ -101,6 +110,8 @@ class GaussianStore:
         if len(sizes) != 1:
             raise ValueError(f"inconsistent row counts {sorted(sizes)}")
         n = sizes.pop()
+        for w in self._watchers:
+            w.rows_written(None)
         self.data = {}
         for name, (shape, dtype) in self.fields.items():
             t = state[name]

@@ -21,7 +21,7 @@ from .depth import AUTO, DepthSource, create_depth_source
 from .errors import ConfigError, EmbeddingSpaceError, FrameError, StateError
 from .fields import SparseField, make_fields, write_out
 from .frame import Frame, Intrinsics, check_pose
-from .fusion import fuse_pairs, pair_with_map
+from .fusion import BlockBounds, fuse_pairs, pair_with_map, unpaired_in_morton_order
 from .gaussians import GaussianStore, any_valid_depth, count_valid_depth, local_gaussians
 from .keyframes import KeyframeSelector
 
@@ -112,6 +112,8 @@ class OnlineMapper:
         self.backend = backend
         self.store = GaussianStore({name: (shape, torch.float32) for name, shape in _GEOMETRY.items()}, self.device)
         """The geometry (``means``, ``colors``, ``scales``, ``quats``, ``opacities``, ``confidence``)."""
+        self._bounds = BlockBounds()   # block boxes of the centres: the pairing's frustum cull
+        self.store.watch(self._bounds)
         self.codebook = semantics.Codebook(self.device, self.config.codebook_dtype)
         self.fields = make_fields(self.config, self.codebook, self.device, self.backend)
         """The semantic fields (``fields.FIELDS_BY_MODE``): the sparse field first, the last answers queries."""
@@ -287,7 +289,8 @@ class OnlineMapper:
             if ids.numel():
                 entry = torch.where(inst >= 0, ids[inst.clamp_min(0)], entry)
 
-        li, gi = pair_with_map(self.store["means"], frame.pose, frame.intrinsics, local, self.config, self.backend)
+        li, gi = pair_with_map(self.store["means"], frame.pose, frame.intrinsics, local, self.config, self.backend,
+                               self._bounds)
         t = lap("pairing", t)
         prepared = False
         for f in self.fields:
@@ -374,10 +377,9 @@ class OnlineMapper:
         return report
 
     def _append(self, local, li: torch.Tensor, entry: torch.Tensor) -> int:
-        """Append the local Gaussians that found no partner; returns how many."""
-        keep = torch.ones(len(local), dtype=torch.bool, device=self.device)
-        keep[li] = False
-        new = torch.nonzero(keep).squeeze(1)
+        """Append the local Gaussians that found no partner (in Morton order of their cells: the frustum
+        cull's blocks, ``fusion.BlockBounds``, stay compact); returns how many."""
+        new = unpaired_in_morton_order(local, li, self.backend)
         n = int(new.numel())
         if n == 0:
             return 0
