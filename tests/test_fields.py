@@ -7,6 +7,7 @@ import torch
 
 from embodiedsplat import Frame, Intrinsics, MapConfig, OnlineMapper, fields
 from embodiedsplat.fields import DenseField, SemanticField, SparseField
+from embodiedsplat.fusion import unpaired_in_morton_order
 from embodiedsplat.gaussians import local_gaussians
 
 K = Intrinsics(20.0, 20.0, 11.5, 7.5)
@@ -80,7 +81,10 @@ def test_a_third_field_plugs_in_without_touching_the_mapper(monkeypatch):
     live = m.gaussians().sem_w[:, 0] > 0
     assert torch.equal(obs.count, torch.where(live, 2.0, 0.0))
     # the fields got the local confidences: wsum = c1 + c2, the geometry's confidence c1 + c2 + c3 (eq. 2b)
-    c3 = local_gaussians(plane(2.04, False), m.config, "cpu").confidence
+    # (the map holds the first frame's Gaussians in the order it appends them: Morton order of their cells)
+    first = local_gaussians(plane(2.0, True, 0), m.config, "cpu")
+    rows = unpaired_in_morton_order(first, torch.zeros(0, dtype=torch.int64))
+    c3 = local_gaussians(plane(2.04, False), m.config, "cpu").confidence[rows]
     torch.testing.assert_close(obs.wsum[live], (m.gaussians().confidence - c3)[live], rtol=1e-5, atol=1e-6)
     assert torch.equal(m.query(torch.randn(3, 4))[:, 0], obs.count)  # the last field answers queries
     assert m.stats()["memory"]["dense_feature_bytes"] == obs.nbytes()

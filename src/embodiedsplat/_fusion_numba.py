@@ -26,7 +26,7 @@ _BLOCK = 2048
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False, error_model="numpy")
-def _project_block(flat, n, R, t, fx, fy, cx, cy, off, sd, h, w, cells, zs):  # pragma: no cover - jitted
+def _project_block(flat, n, R, t, fx, fy, cx, cy, off, sd, h, w, cells, zs, inv_sd):  # pragma: no cover - jitted
     # ``flat``: the block's [n * 3] centres (a view starting at the block: an offset index stops LLVM
     # from vectorising). Branch-free so that LLVM vectorises it (error_model="numpy": x / 0 is inf, no Python check);
     # the arithmetic is that of the one-pass loop it replaced, op for op, so the cells are the same.
@@ -44,8 +44,12 @@ def _project_block(flat, n, R, t, fx, fy, cx, cy, off, sd, h, w, cells, zs):  # 
         z = r02 * dx + r12 * dy + r22 * dz
         u = fx * x / z + cx
         v = fy * y / z + cy
-        col = np.rint(np.float32((u - off) / sd))  # np.rint = np.round with 0 decimals (half to even)
-        row = np.rint(np.float32((v - off) / sd))
+        if inv_sd > 0.0:  # a power-of-two stride: x * (1 / sd) == x / sd exactly, and far cheaper
+            col = np.rint(np.float32((u - off) * inv_sd))  # np.rint = np.round with 0 decimals (half to even)
+            row = np.rint(np.float32((v - off) * inv_sd))
+        else:
+            col = np.rint(np.float32((u - off) / sd))
+            row = np.rint(np.float32((v - off) / sd))
         ok = (z > 1e-6) & (col >= 0) & (col < fw) & (row >= 0) & (row < fh)
         cells[j] = np.int32(row) * np.int32(w) + np.int32(col) if ok else np.int32(-1)  # -1: not on the grid
         zs[j] = z
@@ -57,11 +61,12 @@ def _zbuffer(means, R, t, fx, fy, cx, cy, stride, h, w, zmin, owner):  # pragma:
     M = means.shape[0]
     flat = means.reshape(-1)
     off, sd = np.float64(stride // 2), np.float64(stride)
+    inv_sd = 1.0 / sd if stride & (stride - 1) == 0 else 0.0  # 1 / sd exact for a power of two
     cells = np.empty(_BLOCK, dtype=np.int32)
     zs = np.empty(_BLOCK, dtype=np.float32)
     for b0 in range(0, M, _BLOCK):
         n = min(_BLOCK, M - b0)
-        _project_block(flat[3 * b0 : 3 * (b0 + n)], n, R, t, fx, fy, cx, cy, off, sd, h, w, cells, zs)
+        _project_block(flat[3 * b0 : 3 * (b0 + n)], n, R, t, fx, fy, cx, cy, off, sd, h, w, cells, zs, inv_sd)
         for j in range(n):
             c = cells[j]
             # the tie rule of fusion.nearest_per_cell (equal depth -> the largest id): ids rise
@@ -190,6 +195,7 @@ def _zbuffer_culled(means, boxes, planes, tmax, R, t, fx, fy, cx, cy, stride, h,
     M = means.shape[0]
     flat = means.reshape(-1)
     off, sd = np.float64(stride // 2), np.float64(stride)
+    inv_sd = 1.0 / sd if stride & (stride - 1) == 0 else 0.0  # 1 / sd exact for a power of two
     cells = np.empty(CULL_BLOCK, dtype=np.int32)
     zs = np.empty(CULL_BLOCK, dtype=np.float32)
     for b in range((M + CULL_BLOCK - 1) >> CULL_SHIFT):
@@ -197,7 +203,7 @@ def _zbuffer_culled(means, boxes, planes, tmax, R, t, fx, fy, cx, cy, stride, h,
             continue
         b0 = b << CULL_SHIFT
         n = min(CULL_BLOCK, M - b0)
-        _project_block(flat[3 * b0 : 3 * (b0 + n)], n, R, t, fx, fy, cx, cy, off, sd, h, w, cells, zs)
+        _project_block(flat[3 * b0 : 3 * (b0 + n)], n, R, t, fx, fy, cx, cy, off, sd, h, w, cells, zs, inv_sd)
         for j in range(n):
             c = cells[j]
             if c >= 0 and zs[j] <= zmin[c]:  # the tie rule of _zbuffer
@@ -295,33 +301,58 @@ def broader_pairs_numba(local_depth, local_cell, zmin, owner, config, num_gaussi
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")  # numpy: no zero check per division (wl + wg > 0)
-def _fuse_pairs(li, gi, l_means, l_colors, l_scales, l_opac, l_quats, l_conf,
-                g_means, g_colors, g_scales, g_opac, g_quats, g_conf):  # pragma: no cover - jitted
-    for p in range(li.shape[0]):
+def _fuse_rows3(li, gi, wl, wg, den, local, glob):  # pragma: no cover - jitted
+    for p in range(li.shape[0]):  # eq. 2a for one [., 3] attribute
         i = li[p]
         g = gi[p]
-        wl = l_conf[i]
-        wg = g_conf[g]
-        den = wl + wg
-        for k in range(3):  # eq. 2a
-            g_means[g, k] = (wl * l_means[i, k] + wg * g_means[g, k]) / den
-            g_colors[g, k] = (wl * l_colors[i, k] + wg * g_colors[g, k]) / den
-            g_scales[g, k] = (wl * l_scales[i, k] + wg * g_scales[g, k]) / den
-        g_opac[g] = (wl * l_opac[i] + wg * g_opac[g]) / den
+        a = wl[p]
+        b = wg[p]
+        d = den[p]
+        glob[g, 0] = (a * local[i, 0] + b * glob[g, 0]) / d
+        glob[g, 1] = (a * local[i, 1] + b * glob[g, 1]) / d
+        glob[g, 2] = (a * local[i, 2] + b * glob[g, 2]) / d
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _fuse_pairs(li, gi, l_means, l_colors, l_scales, l_opac, l_quats, l_conf,
+                g_means, g_colors, g_scales, g_opac, g_quats, g_conf):  # pragma: no cover - jitted
+    # one short loop per attribute rather than one long loop over all: the rows are far apart in memory
+    # (a cache miss each), and a short loop body lets the CPU have the misses of many pairs in flight
+    # (~10 % faster on the kitchen stream); the arithmetic is that of one loop, op for op
+    P = li.shape[0]
+    wl = np.empty(P, np.float32)
+    wg = np.empty(P, np.float32)
+    den = np.empty(P, np.float32)
+    for p in range(P):
+        wl[p] = l_conf[li[p]]
+        wg[p] = g_conf[gi[p]]
+        den[p] = wl[p] + wg[p]
+    _fuse_rows3(li, gi, wl, wg, den, l_means, g_means)   # eq. 2a
+    _fuse_rows3(li, gi, wl, wg, den, l_colors, g_colors)
+    _fuse_rows3(li, gi, wl, wg, den, l_scales, g_scales)
+    for p in range(P):
+        g_opac[gi[p]] = (wl[p] * l_opac[li[p]] + wg[p] * g_opac[gi[p]]) / den[p]
+    for p in range(P):
+        i = li[p]
+        g = gi[p]
+        a = wl[p]
+        b = wg[p]
+        d = den[p]
         dot = 0.0
         for k in range(4):
             dot += l_quats[i, k] * g_quats[g, k]
         sign = -1.0 if dot < 0 else 1.0
-        q0 = (wl * sign * l_quats[i, 0] + wg * g_quats[g, 0]) / den
-        q1 = (wl * sign * l_quats[i, 1] + wg * g_quats[g, 1]) / den
-        q2 = (wl * sign * l_quats[i, 2] + wg * g_quats[g, 2]) / den
-        q3 = (wl * sign * l_quats[i, 3] + wg * g_quats[g, 3]) / den
+        q0 = (a * sign * l_quats[i, 0] + b * g_quats[g, 0]) / d
+        q1 = (a * sign * l_quats[i, 1] + b * g_quats[g, 1]) / d
+        q2 = (a * sign * l_quats[i, 2] + b * g_quats[g, 2]) / d
+        q3 = (a * sign * l_quats[i, 3] + b * g_quats[g, 3]) / d
         nrm = max(math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3), 1e-12)
         g_quats[g, 0] = q0 / nrm
         g_quats[g, 1] = q1 / nrm
         g_quats[g, 2] = q2 / nrm
         g_quats[g, 3] = q3 / nrm
-        g_conf[g] = den  # eq. 2b
+    for p in range(P):
+        g_conf[gi[p]] = den[p]  # eq. 2b
 
 
 def fuse_pairs_numba(glob: dict, local, li: torch.Tensor, gi: torch.Tensor) -> None:

@@ -25,7 +25,7 @@ def _local(depth, rgb, ids, has_ids, stride, fx, fy, cx, cy, R, t, qp, dmin, dma
     off = stride // 2
     h = (H - off + stride - 1) // stride
     w = (W - off + stride - 1) // stride
-    pts = np.zeros((h, w, 3), dtype=np.float32)
+    pts = np.empty((h, w, 3), dtype=np.float32)  # read only where ``valid``
     valid = np.zeros((h, w), dtype=np.bool_)
     for r in range(h):
         for c in range(w):
