@@ -559,3 +559,18 @@ def test_unpaired_morton_order_backends_agree_and_keep_every_unpaired_local(grid
     # Morton order: the first 64 cells of a 16 x 16 grid are its top-left 8 x 8 quarter
     first = torch.sort(morton_codes(torch.arange(256), 16)).indices[:64]
     assert bool(((first // 16 < 8) & (first % 16 < 8)).all())
+
+
+def test_store_append_rows_is_append_of_the_gathered_rows():
+    g = torch.Generator().manual_seed(5)
+    spec = {"a": ((3,), torch.float32), "b": ((), torch.float16)}
+    one, two = GaussianStore(spec, "cpu"), GaussianStore(spec, "cpu")
+    for n in (0, 5, 3000, 17):   # 3000: past the first capacity (growth while gathering)
+        src = {"a": torch.randn((4000, 3), generator=g), "b": torch.randn(4000, generator=g)}  # b: float32 -> float16
+        rows = torch.randperm(4000, generator=g)[:n]
+        one.append(**{k: v.index_select(0, rows) for k, v in src.items()})
+        two.append_rows(src, rows)
+    assert len(one) == len(two) == 3022
+    assert torch.equal(one["a"], two["a"]) and torch.equal(one["b"], two["b"])
+    with pytest.raises(KeyError):
+        two.append_rows({"a": src["a"]}, rows)

@@ -68,6 +68,25 @@ class GaussianStore:
             self.data[name][self.size : need] = value
         self.size = need
 
+    def append_rows(self, sources: dict[str, torch.Tensor], rows: torch.Tensor) -> None:
+        """Append rows ``rows`` [n] int64 of ``sources[name]`` ([N, *shape], one per field, on the store's
+        device): :meth:`append` of ``{name: src.index_select(0, rows)}``, gathered straight into the store."""
+        if set(sources) != set(self.fields):
+            raise KeyError(f"append_rows needs exactly the fields {sorted(self.fields)}, got {sorted(sources)}")
+        n = int(rows.shape[0])
+        if n == 0:
+            return
+        need = self.size + n
+        if need > self.capacity:
+            self.reserve(max(need, int(self.capacity * 1.5) + 1024))
+        for name, src in sources.items():
+            dst = self.data[name][self.size : need]
+            if src.dtype == dst.dtype:
+                torch.index_select(src, 0, rows, out=dst)
+            else:
+                dst.copy_(src.index_select(0, rows))
+        self.size = need
+
     def __getitem__(self, name: str) -> torch.Tensor:
         """The live rows ``[len, *shape]`` of a field (a view: writes go to the store)."""
         return self.data[name][: self.size]

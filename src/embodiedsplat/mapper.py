@@ -383,8 +383,7 @@ class OnlineMapper:
         n = int(new.numel())
         if n == 0:
             return 0
-        # index_select: half the cost of advanced indexing on CPU
-        self.store.append(**{name: getattr(local, name).index_select(0, new) for name in _GEOMETRY})
+        self.store.append_rows({name: getattr(local, name) for name in _GEOMETRY}, new)   # gathered in place
         entry_new, conf_new = entry.index_select(0, new), local.confidence.index_select(0, new)
         for f in self.fields:
             f.append(entry_new, conf_new)
