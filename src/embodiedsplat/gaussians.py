@@ -36,6 +36,7 @@ class GaussianStore:
             for name, (shape, dtype) in self.fields.items()
         }
         self._snapshots: list[_StoreSnapshot] = []   # open deferred copies (state_dict(copy=False))
+        self._watchers: list = []   # told of every in-place write (``watch``), e.g. ``fusion.BlockBounds``
 
     def __len__(self) -> int:
         return self.size
@@ -67,6 +68,25 @@ class GaussianStore:
             self.data[name][self.size : need] = value
         self.size = need
 
+    def append_rows(self, sources: dict[str, torch.Tensor], rows: torch.Tensor) -> None:
+        """Append rows ``rows`` [n] int64 of ``sources[name]`` ([N, *shape], one per field, on the store's
+        device): :meth:`append` of ``{name: src.index_select(0, rows)}``, gathered straight into the store."""
+        if set(sources) != set(self.fields):
+            raise KeyError(f"append_rows needs exactly the fields {sorted(self.fields)}, got {sorted(sources)}")
+        n = int(rows.shape[0])
+        if n == 0:
+            return
+        need = self.size + n
+        if need > self.capacity:
+            self.reserve(max(need, int(self.capacity * 1.5) + 1024))
+        for name, src in sources.items():
+            dst = self.data[name][self.size : need]
+            if src.dtype == dst.dtype:
+                torch.index_select(src, 0, rows, out=dst)
+            else:
+                dst.copy_(src.index_select(0, rows))
+        self.size = need
+
     def __getitem__(self, name: str) -> torch.Tensor:
         """The live rows ``[len, *shape]`` of a field (a view: writes go to the store)."""
         return self.data[name][: self.size]
@@ -85,10 +105,18 @@ class GaussianStore:
         given twice is saved twice, harmlessly). Every in-place write of live rows must be preceded by this
         call (appends and buffer replacements need none); it costs nothing unless a deferred copy is open,
         which then saves the rows' current values first, every field of them (copy-on-write, see
-        :meth:`state_dict`)."""
+        :meth:`state_dict`). Watchers (:meth:`watch`) are told ``rows`` first."""
+        for w in self._watchers:
+            w.rows_written(rows)
         if not self._snapshots:
             return
         self._snapshots = [s for s in self._snapshots if s.save(self.data, rows)]
+
+    def watch(self, watcher) -> None:
+        """Tell ``watcher.rows_written(rows)`` of every in-place write of live rows (``rows`` [k] int64, or
+        None: any row may change), before it happens: from :meth:`will_write` and :meth:`load_state_dict`.
+        Appends and growth are not writes of live rows (a watcher compares ``len``)."""
+        self._watchers.append(watcher)
 
     def state_dict(self, copy: bool = True) -> dict:
         """The live rows of each field: CPU copies; or (``copy=False``) :class:`DeferredRows`, each of which
@@ -106,6 +134,8 @@ class GaussianStore:
         if len(sizes) != 1:
             raise ValueError(f"inconsistent row counts {sorted(sizes)}")
         n = sizes.pop()
+        for w in self._watchers:
+            w.rows_written(None)
         self.data = {}
         for name, (shape, dtype) in self.fields.items():
             t = state[name]
