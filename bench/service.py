@@ -2,7 +2,7 @@
 
     python bench/service.py --json bench-service.json [--frames 600] [--mapped-frames 300] [--clients 16]
         [--skip-ingest] [--skip-query] [--skip-realistic] [--skip-text] [--passes 2] [--stream-fps 30]
-        [--text-vocabulary on|off|both]
+        [--text-vocabulary on|off|both] [--profile DIR]
         [--server-setting NAME=VALUE ...]
 
 - ``ingest_fps_noop_decode_all``: 640x480 RGB-D frames (7-Scenes JPEG + 16-bit PNG as stored, or
@@ -25,6 +25,9 @@
   ``text_query_p99_ms_cached``: the p99 of the requests whose prompt the server had cached (the others ran
   the text encoder: ``requests_embed_encoded``). The server starts with the 50 prompts as ``--text-vocabulary``
   (encoded before ready); ``--text-vocabulary both`` runs the row without it first (keys ``*_no_vocabulary``). ``ingest_cpu_ms_per_frame``: CPU per frame, server / client.
+- ``profile`` (in a ``realistic`` / ``text_queries`` row, with ``--profile DIR``): where the server's CPU went
+  during the query phase, from a py-spy recording (raw stacks kept in DIR): ``percent_by_bucket`` of the
+  non-idle samples (score kernel, query view refresh, fusion, perception, HTTP server, ...) and the top leaf functions.
 Targets (docs/performance.md, issue 15): ingest_fps_noop >= 400, ingest_fps_mapped >= 300,
 query_p99_ms_realistic <= 50, text_query_p99_ms <= 100 with a stream that keeps up.
 """
@@ -153,6 +156,72 @@ class ServerProcess:
 SERVER_SETTINGS: dict = {}
 """Server settings of every row (``--server-setting NAME=VALUE``), e.g. ``query_snapshot=false`` for the
 query path before the query view."""
+
+
+PROFILE_DIR: Path | None = None
+"""``--profile DIR``: a py-spy recording of the server during each query phase goes there (raw stacks), and its
+summary (:func:`_spy_summary`) into the row's ``profile`` key."""
+
+SPY_BUCKETS = (   # (bucket, substring of a stack frame "function (file:line)"), matched from the leaf up
+    ("score kernel", "kernels.py"), ("entry table (eq. 7)", "entry_similarity"), ("score kernel", "_nb_select"),
+    ("top-k select / rank", "search/select.py"), ("query search (other)", "search/topk.py"),
+    ("query view refresh", "query_view.py"), ("region boxes", "boxes.py"),
+    ("perception", "/perception/"), ("fusion / mapping (add_frame)", "mapper.py"),
+    ("fusion / mapping (add_frame)", "fusion"), ("fusion / mapping (add_frame)", "gaussians"),
+    ("frame decode", "codec.py"), ("frame log", "framelog.py"), ("gRPC ingest", "grpc"),
+    ("REST query handler", "rest.py"), ("REST query handler", "batching.py"), ("REST query handler", "embeddings.py"),
+    ("HTTP server (uvicorn / starlette / anyio)", "uvicorn"), ("HTTP server (uvicorn / starlette / anyio)", "starlette"),
+    ("HTTP server (uvicorn / starlette / anyio)", "anyio"), ("HTTP server (uvicorn / starlette / anyio)", "h11"),
+    ("HTTP server (uvicorn / starlette / anyio)", "fastapi"), ("session worker (other)", "sessions.py"),
+    ("event loop (asyncio)", "asyncio"),
+)
+
+
+@contextlib.contextmanager
+def _spy(svc, name: str, out: dict):
+    """py-spy (the venv's; ``pip install py-spy``) records the server process while the block runs, if
+    ``--profile`` is set and the server is a subprocess; ``out["profile"]`` gets :func:`_spy_summary`."""
+    spy_bin = Path(sys.executable).with_name("py-spy")
+    proc = getattr(svc, "proc", None)
+    if PROFILE_DIR is None or proc is None or not spy_bin.exists():
+        yield
+        return
+    PROFILE_DIR.mkdir(parents=True, exist_ok=True)
+    raw = PROFILE_DIR / f"{name}.txt"
+    spy = subprocess.Popen([str(spy_bin), "record", "-p", str(proc.pid), "-r", "100", "-f", "raw", "-o", str(raw),
+                            "--nonblocking"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    time.sleep(1.0)
+    try:
+        yield
+    finally:
+        spy.send_signal(2)
+        try:
+            spy.wait(60)
+        except subprocess.TimeoutExpired:
+            spy.kill()
+        if raw.exists():
+            out["profile"] = _spy_summary(raw.read_text())
+
+
+def _spy_summary(raw: str) -> dict:
+    """Share of the server's non-idle samples by bucket (:data:`SPY_BUCKETS`, the leaf-most match) and the top
+    leaf functions, from py-spy's raw (collapsed) stacks."""
+    buckets: dict[str, int] = {}
+    leaves: dict[str, int] = {}
+    total = 0
+    for line in raw.splitlines():
+        stack, _, count = line.rpartition(" ")
+        if not stack or not count.isdigit():
+            continue
+        n = int(count)
+        frames = stack.split(";")
+        total += n
+        leaves[frames[-1]] = leaves.get(frames[-1], 0) + n
+        bucket = next((b for f in reversed(frames) for b, mark in SPY_BUCKETS if mark in f), "other")
+        buckets[bucket] = buckets.get(bucket, 0) + n
+    pct = {k: round(100 * v / max(total, 1), 1) for k, v in sorted(buckets.items(), key=lambda kv: -kv[1])}
+    top = {k: round(100 * v / max(total, 1), 1) for k, v in sorted(leaves.items(), key=lambda kv: -kv[1])[:12]}
+    return {"samples": total, "percent_by_bucket": pct, "top_leaf_percent": top}
 
 
 def _server(tmp, in_process: bool, **kw):
@@ -442,13 +511,17 @@ def realistic_query_latency(clients: int, requests: int, dim: int, device: str, 
                                                        start_seq=len(built.acks)), stream_fps)
         stream.start()
         time.sleep(1.0)   # the stream is running before the clock starts
-        res = run_queries(svc, s.id, bodies, clients, requests)
+        prof: dict = {}
+        with _spy(svc, f"realistic_{'index' if query_index else 'no_index'}", prof):
+            res = run_queries(svc, s.id, bodies, clients, requests)
         st_end = s.stats()
-        out = stream.stop()
+        out = stream.stop() | prof
         return {"map": f"7-Scenes replayed x{passes}, {passes} kitchens 20 m apart (fused multi-slot caches)",
                 "gaussians_start": m, "gaussians_end": st_end["num_gaussians"], "codebook_size": k,
                 "build_s": round(build_s, 1), "build_frames": len(built.acks), "query_index": query_index,
                 "semantic_mb": round(live.get("semantic_bytes", 0) / 1e6, 1) if live else None,
+                "query_view_mb": round(st_end.get("query_view_bytes", 0) / 1e6, 1),
+                "query_view_refreshes": st_end.get("query_view_refreshes"),
                 "rows_scored_fraction": round(res["rows_scored_median"] / max(m, 1), 4)} | res | out
 
 
@@ -495,9 +568,11 @@ def text_query_load(clients: int, requests: int, device: str, stream_fps: float,
         time.sleep(1.0)
         bodies = [json.dumps({"text": VOCABULARY[i % len(VOCABULARY)], "top_k": 10, "boxes": 3}).encode()
                   for i in range(clients * requests)]
-        res = run_queries(svc, s.id, bodies, clients, requests)
+        prof: dict = {}
+        with _spy(svc, f"text_{'vocabulary' if vocabulary else 'no_vocabulary'}", prof):
+            res = run_queries(svc, s.id, bodies, clients, requests)
         m1 = s.stats()["num_gaussians"]
-        out = stream.stop()
+        out = stream.stop() | prof
         return {"perception": perception, "vocabulary": len(VOCABULARY), "vocabulary_at_start": vocabulary,
                 "gaussians_start": m0,
                 "gaussians_end": m1, "warm_frames": warm_frames,
@@ -536,7 +611,12 @@ def main(argv=None) -> int:
                    help="server with --no-query-index: every Gaussian scored (the answers are the same)")
     p.add_argument("--server-setting", action="append", default=[], metavar="NAME=VALUE",
                    help="a server setting for every row (repeatable), e.g. query_snapshot=false ingest_nice=0")
+    p.add_argument("--profile", type=Path, default=None, metavar="DIR",
+                   help="py-spy records the server during each query phase: raw stacks in DIR, a summary in the row's "
+                   "'profile' key (pip install py-spy)")
     args = p.parse_args(argv)
+    global PROFILE_DIR
+    PROFILE_DIR = args.profile
     for item in args.server_setting:
         name, _, value = item.partition("=")
         if name not in Settings.model_fields:

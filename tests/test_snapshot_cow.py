@@ -127,3 +127,27 @@ def test_the_writer_saves_each_row_once_and_nothing_after_the_copy_or_a_release(
     with pytest.raises(StateError):
         deferred["y"].copy()
     assert isinstance(deferred["y"], DeferredRows) and deferred["y"].shape == (10,)
+
+
+def test_track_writes_collects_the_announced_rows_until_closed():
+    """``GaussianStore.track_writes``: the rows every ``will_write`` announced since the last take, sorted and
+    unique; None after a ``will_write(None)``; nothing once closed (the store then drops it). A deferred copy
+    open at the same time still gets its rows."""
+    store = GaussianStore({"x": ((2,), torch.float32)}, "cpu")
+    store.append(x=torch.zeros((10, 2)))
+    tracker = store.track_writes()
+    deferred = store.state_dict(copy=False)
+    assert tracker.take().tolist() == []
+    store.will_write(torch.tensor([7, 2, 7]))
+    store.will_write(torch.tensor([3]))
+    store["x"][torch.tensor([2, 3, 7])] = 1.0
+    assert tracker.take().tolist() == [2, 3, 7]
+    assert tracker.take().tolist() == []               # a new period
+    store.will_write(torch.tensor([1]))
+    store.will_write(None)
+    store.will_write(torch.tensor([4]))
+    assert tracker.take() is None                      # every row may have changed
+    assert torch.equal(deferred["x"].copy(), torch.zeros((10, 2)))
+    tracker.close()
+    store.will_write(torch.tensor([5]))
+    assert tracker.take().tolist() == [] and tracker not in store._snapshots

@@ -18,6 +18,9 @@ once the view's map revision is ``index_after_s`` old, and not while more than `
 queued: a map that changes every few hundred milliseconds (a live stream), or is about to (a stream
 that fell behind), would rebuild it at every keyframe for a few searches.
 
+A vector that several requests of a batch share (bit for bit: the same prompt's cached embedding) is
+scored once, as one column, and its answer goes to each of them.
+
 Answers do not depend on the batch (the engine's ranking is a total order, and a lone query is
 scored as two identical columns), and a batch that fails is retried request by request so that an
 error reaches only the request that caused it. This module holds no scoring code: queueing, the
@@ -144,7 +147,7 @@ class QueryBatcher:
 
     def _score_together(self, batch: list[QueryJob]) -> None:
         t0 = time.perf_counter()
-        emb = torch.cat([j.emb for j in batch])                       # [Q, D]
+        emb, inverse = _unique_rows(torch.cat([j.emb for j in batch]))   # [U, D] distinct vectors, [Q] -> U
         k = max(j.k for j in batch)
         session = self.session
         waited = 0.0
@@ -168,12 +171,14 @@ class QueryBatcher:
                 res = session.mapper.top_k(emb, k, use_index=self.use_index, **feats)  # ranked [Q, k'] rows and centres
         t2 = time.perf_counter()
         rows, vals, n_pos, xyz = (t.cpu().numpy() for t in (res.rows, res.scores, res.n_pos, res.xyz))
+        if inverse is not None:   # the answers of the repeated vectors (the same text asked by several requests)
+            rows, vals, n_pos, xyz = rows[inverse], vals[inverse], n_pos[inverse], xyz[inverse]
         t3 = time.perf_counter()
         engine = res.timings_ms
         timings = {"ingest_yield": round(waited * 1e3, 3), "lock_wait": round((t1 - t0 - waited) * 1e3, 3), "index": engine["index"],
                    "score_select": engine["score_select"],
                    "gather": round(engine["gather"] + (t3 - t2) * 1e3, 3),
-                   "rows_scored": res.rows_scored}
+                   "rows_scored": res.rows_scored, "batch_columns_scored": int(emb.shape[0])}
         m = res.num_gaussians
         c = 0
         for j in batch:
@@ -185,3 +190,20 @@ class QueryBatcher:
                             "batch_queries": sum(len(b.emb) for b in batch)}
             j.done = True
             c += q
+
+
+def _unique_rows(emb: torch.Tensor) -> tuple[torch.Tensor, np.ndarray | None]:
+    """``emb`` [Q, D] float32 -> (its distinct rows [U, D] in first-seen order, [Q] int64 index of each row's copy
+    among them; None when all Q are distinct). Bit-equal rows only: a repeated prompt's cached embedding, a
+    client sending the same vector twice; the scores of a column do not depend on the other columns."""
+    seen: dict[bytes, int] = {}
+    inverse = np.empty(len(emb), np.int64)
+    keep: list[int] = []
+    for i, row in enumerate(emb.contiguous().numpy()):
+        j = seen.setdefault(row.tobytes(), len(keep))
+        if j == len(keep):
+            keep.append(i)
+        inverse[i] = j
+    if len(keep) == len(emb):
+        return emb, None
+    return emb[keep], inverse

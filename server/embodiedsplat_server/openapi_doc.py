@@ -75,7 +75,10 @@ class SessionInfo(Open):
     codebook_size: int
     semantic_memory_bytes: int
     memory_bytes: int = Field(..., description="the map's bytes (geometry + semantics, the engine's accounting)")
-    query_view_bytes: int = Field(0, description="the query view's copy of the map (0 while not queried)")
+    query_view_bytes: int = Field(0, description="the query views' copies of the map: the current one and the spare "
+                                  "refreshed in place, headroom included (0 while not queried)")
+    query_view_refreshes: dict = Field(default_factory=dict, description="query view refreshes so far: 'full' copies, "
+                                       "'incremental' ones (only the rows a keyframe changed) and their 'rows_copied'")
     memory_cap_bytes: int | None
     memory_capped: bool = Field(..., description="memory_bytes + query_view_bytes is over memory_cap_bytes: "
                                 "frames are refused")

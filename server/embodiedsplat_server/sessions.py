@@ -42,7 +42,7 @@ from . import faults
 from .errors import FrameTooLarge, ServiceError
 from .framelog import FrameLog, LogWriteError, UnprovenLog
 from .mappers import Mapper, MapperFactory, SkipsByPose
-from .query_view import IDLE_S, MapView, make_view, viewable
+from .query_view import IDLE_S, MapView, ViewKeeper, viewable
 from .quotas import KeyRateLimiter, QuotaExceeded
 from .settings import Settings
 from .text_cache import TextEmbeddingCache
@@ -207,7 +207,7 @@ class Session:
         # frames refused and not in the log (its write failed): a note with the next record counts them
         self._unlogged = {"rejected": 0, "last_error": ""}
         self._processed_times: collections.deque[float] = collections.deque(maxlen=64)
-        self._view: MapView | None = None      # what queries search (query_view.py); None: not queried lately
+        self._views = ViewKeeper()             # what queries search (query_view.py); no view: not queried lately
         self._view_used = 0.0                  # monotonic time of the last query_view()
         self._applying = False                 # the worker holds the lock for a frame (readers: use the view)
         self._progress = threading.Condition()   # notified after every frame the worker finished
@@ -348,6 +348,7 @@ class Session:
                     self.applied_seq = item.seq
                     self.counters.frames_processed += 1
                     counted = True
+                    revision = getattr(self.mapper, "revision", 0)
                     try:
                         report = self.mapper.skip_frame(item.pose) if skip else self.mapper.add_frame(frame)
                     except BaseException:
@@ -359,7 +360,7 @@ class Session:
                         self.current_pose = pose  # the stream's current camera (keyframe or not)
                     if not skip:
                         self._refresh_counts()   # a skipped frame changes no count
-                        self._publish_view()
+                        self._publish_view(revision)
                     faults.hit("applied")
                 outcome = not skip   # what the keyframe test decided (the guess is checked against it)
                 result.keyframe = bool(report.keyframe)
@@ -539,19 +540,25 @@ class Session:
                 self._progress.wait(left)
         return time.monotonic() - t0
 
-    def _publish_view(self) -> None:
-        """After a frame changed the map (the worker, under the lock): copy it for the queries, if the session
-        is being queried (drop the view of a session no query has read for ``IDLE_S``)."""
-        view = self._view
+    @property
+    def _view(self) -> MapView | None:
+        """The current query view (None: the session is not being queried)."""
+        return self._views.view
+
+    def _publish_view(self, revision_before: int) -> None:
+        """After a frame moved the map from ``revision_before`` (the worker, under the lock): refresh the view
+        for the queries, if the session is being queried (drop the view of a session no query has read for
+        ``IDLE_S``). Only the rows the frame changed are copied where the keeper can (query_view.py)."""
+        view = self._views.view
         if view is None or view.revision == self.mapper.revision:
             return
         if time.monotonic() - self._view_used > IDLE_S:
-            self._view = None
+            self._views.drop()
             return
         try:   # queries read the old copy meanwhile
-            self._view = make_view(self.mapper)
+            self._views.refresh(self.mapper, revision_before)
         except Exception:  # noqa: BLE001 - e.g. out of memory: the frame is applied, the next query copies
-            self._view = None
+            self._views.drop()
             log.exception("session %s: cannot copy the map for queries", self.id)
 
     def query_view(self) -> MapView | None:
@@ -566,16 +573,20 @@ class Session:
         if view is not None and (self._applying or view.revision == self.mapper.revision):
             return view
         with self.lock:   # no view yet, or the map changed outside a frame: copy it now
-            view = self._view
+            view = self._views.view
             if view is None or view.revision != self.mapper.revision:
-                view = self._view = make_view(self.mapper) if viewable(self.mapper) else None
+                if viewable(self.mapper):
+                    view = self._views.full(self.mapper)
+                else:
+                    self._views.drop()
+                    view = None
             return view
 
     @property
     def view_bytes(self) -> int:
-        """Memory of the query view (0 without one)."""
-        view = self._view
-        return 0 if view is None else view.nbytes
+        """Memory of the query views: the current one's buffer and the spare one kept to refresh in place,
+        headroom included (0 without a view)."""
+        return self._views.nbytes
 
     def fps(self) -> float:
         t = list(self._processed_times)
@@ -592,6 +603,7 @@ class Session:
             "num_gaussians": self.num_gaussians, "codebook_size": self.codebook_size,
             "semantic_memory_bytes": self.semantic_bytes,
             "memory_bytes": self.memory_bytes, "query_view_bytes": self.view_bytes,
+            "query_view_refreshes": dict(self._views.stats),
             "memory_cap_bytes": self.memory_cap_bytes,
             "memory_capped": self.memory_capped, "embedding_space": self.embedding_space,
             "depth_source": self.depth_source,

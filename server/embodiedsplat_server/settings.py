@@ -69,7 +69,8 @@ class Settings(BaseSettings):
     query_snapshot: bool = Field(
         True, description="queries of a sparse CPU map search a copy of the map made after each keyframe, without "
         "the session lock (they never wait for a keyframe's fusion or perception, nor the writer for them); costs "
-        "one copy of the centres and cache slots per keyframe while the session is queried (the codebook is shared)")
+        "two copies of the centres and cache slots while the session is queried, refreshed per keyframe with the "
+        "rows it changed (the codebook is shared)")
     query_yield_ms: float = Field(
         50.0, ge=0, le=10_000, allow_inf_nan=False,
         description="while a session's ingest queue holds more than --query-yield-depth frames, each query batch of "

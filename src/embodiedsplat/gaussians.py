@@ -35,7 +35,7 @@ class GaussianStore:
             name: torch.zeros((capacity, *shape), dtype=dtype, device=self.device)
             for name, (shape, dtype) in self.fields.items()
         }
-        self._snapshots: list[_StoreSnapshot] = []   # open deferred copies (state_dict(copy=False))
+        self._snapshots: list = []   # open deferred copies (state_dict(copy=False)) and RowWrites trackers
 
     def __len__(self) -> int:
         return self.size
@@ -84,6 +84,15 @@ class GaussianStore:
         if not self._snapshots:
             return
         self._snapshots = [s for s in self._snapshots if s.save(self.data, rows)]
+
+    def track_writes(self) -> RowWrites:
+        """A :class:`RowWrites` that collects, from now on, the live rows :meth:`will_write` announces (until
+        it is closed): what a reader that keeps its own copy of the rows needs to refresh it (appended rows
+        are the rows past the copy's length; a replaced buffer, e.g. by :meth:`load_state_dict`, is not
+        announced: the owner of the map says when that happens, e.g. ``OnlineMapper.revision``)."""
+        tracker = RowWrites()
+        self._snapshots.append(tracker)
+        return tracker
 
     def state_dict(self, copy: bool = True) -> dict:
         """The live rows of each field: CPU copies; or (``copy=False``) :class:`DeferredRows`, each of which
@@ -163,6 +172,44 @@ class _StoreSnapshot:
             self.pending.discard(name)
             self.saved[name] = []
             self.views.pop(name, None)
+
+
+class RowWrites:
+    """The live rows of a :class:`GaussianStore` announced by its writer (:meth:`GaussianStore.will_write`)
+    since it was opened by :meth:`GaussianStore.track_writes` or since its last :meth:`take`. Thread-safe: the store's
+    writer adds, another thread may take."""
+
+    def __init__(self) -> None:
+        self._rows: list[torch.Tensor] = []
+        self._all = False
+        self._open = True
+        self._lock = threading.Lock()
+
+    def save(self, data: dict[str, torch.Tensor], rows: torch.Tensor | None) -> bool:
+        """The store's side (``will_write``): note ``rows`` [k] int64 (None: every row); False once closed."""
+        with self._lock:
+            if not self._open:
+                return False
+            if rows is None:
+                self._all, self._rows = True, []
+            elif not self._all and rows.numel():
+                self._rows.append(rows.detach().to("cpu", torch.int64, copy=True).reshape(-1))
+            return True
+
+    def take(self) -> torch.Tensor | None:
+        """[n] int64 rows announced since the last take, ascending and unique; None: every row may have
+        been written (``will_write(None)``). Starts the next period."""
+        with self._lock:
+            rows, every = self._rows, self._all
+            self._rows, self._all = [], False
+        if every:
+            return None
+        return torch.unique(torch.cat(rows)) if rows else torch.empty(0, dtype=torch.int64)
+
+    def close(self) -> None:
+        """Stop collecting (the store drops it at its next ``will_write``)."""
+        with self._lock:
+            self._open, self._rows = False, []
 
 
 class DeferredRows:

@@ -78,6 +78,24 @@ def test_batched_equals_alone_and_engine(session):
             np.testing.assert_array_equal(job.xyz[c], s.mapper.gaussians().means[torch.from_numpy(ref)].numpy())
 
 
+def test_a_vector_shared_by_requests_is_scored_once(session):
+    """Requests of one batch that send the same vector (a popular prompt's cached embedding) share one column,
+    each with its own k, and get the answers they would get alone; the other columns are unaffected."""
+    sid, s = session
+    rng = np.random.default_rng(4)
+    a, b = unit(rng, 1), unit(rng, 2)
+    embs = [a, b, a.clone(), torch.cat([b[1:], a])]
+    ks = [7, 20, 300, 12]
+    together = run_behind_lock(QueryBatcher(s), s, list(zip(embs, ks, strict=True)))
+    t = together[1].timings_ms
+    assert t["batch_queries"] == 5 and t["batch_columns_scored"] == 3      # jobs 1-3: b[0], b[1], a of 5 vectors
+    for emb, k, job in zip(embs, ks, together, strict=True):
+        assert job.error is None and job.rows.shape == (len(emb), k)
+        alone = QueryBatcher(s).run(emb, k)
+        for name in ("rows", "vals", "xyz", "n_pos"):
+            np.testing.assert_array_equal(getattr(job, name), getattr(alone, name))
+
+
 def test_bad_request_fails_alone(session):
     _, s = session
     rng = np.random.default_rng(1)

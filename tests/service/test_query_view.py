@@ -135,3 +135,45 @@ def test_a_batch_yields_to_a_stream_that_fell_behind(streamed):
     assert job.error is None and job.rows.shape == (1, 5)
     assert 400 <= job.timings_ms["ingest_yield"] < 60_000
     assert QueryBatcher(session, yield_ms=60_000).run(emb, 5).timings_ms["ingest_yield"] == 0   # nothing queued
+
+
+def _same(view, g) -> bool:
+    return (len(view) == len(g) and torch.equal(view.means, g.means) and torch.equal(view.sem_idx, g.sem_idx)
+            and torch.equal(view.sem_w, g.sem_w))
+
+
+def test_views_refreshed_in_place_equal_a_full_copy(redkitchen_dir):
+    """The keeper copies only the rows a keyframe fused or appended into the older buffer: every view it
+    publishes equals the live map, a view still read is never written, and a change the worker did not
+    follow (here a floater removal outside a frame) makes a full copy."""
+    from embodiedsplat import MapConfig, OnlineMapper
+    from embodiedsplat_server.codec import decode_frame
+    from embodiedsplat_server.query_view import ViewKeeper
+
+    mapper = OnlineMapper(MapConfig(keep_keyframe_depth=True))
+    frames = [decode_frame(f) for f in with_perception(list(iter_dataset(redkitchen_dir, limit=300))[::5])]
+    keeper = ViewKeeper()
+    held = []                               # views a "query" still reads, with what they showed when published
+    for i, frame in enumerate(frames):
+        if keeper.view is None and len(mapper):
+            keeper.full(mapper)
+        before = mapper.revision
+        report = mapper.add_frame(frame)
+        if keeper.view is None or not report.keyframe:
+            continue
+        if i == 40:                         # the map changes outside a frame: the keeper cannot follow it
+            assert mapper.remove_floaters() >= 0
+        view = keeper.refresh(mapper, before)
+        assert view.revision == mapper.revision and _same(view, mapper.gaussians())
+        if i % 3 == 0:                      # keep this one alive a while: its buffer must not be reused
+            held.append((view, view.means.clone(), view.sem_idx.clone(), view.sem_w.clone()))
+        if len(held) > 2:
+            held.pop(0)
+        for v, means, idx, w in held:
+            assert torch.equal(v.means, means) and torch.equal(v.sem_idx, idx) and torch.equal(v.sem_w, w)
+    st = keeper.stats
+    assert st["incremental"] >= 3 and st["full"] >= 3, st     # both paths ran (held views force full copies)
+    assert 0 < st["rows_copied"] < st["incremental"] * len(mapper)
+    assert keeper.nbytes >= 2 * keeper.view.buffer.size * (12 + 2 * keeper.view.sem_idx.shape[1] * 4) // 2
+    keeper.drop()
+    assert keeper.view is None and keeper.nbytes == 0
