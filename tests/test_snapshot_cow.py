@@ -130,8 +130,8 @@ def test_the_writer_saves_each_row_once_and_nothing_after_the_copy_or_a_release(
 
 
 def test_track_writes_collects_the_announced_rows_until_closed():
-    """``GaussianStore.track_writes``: the rows every ``will_write`` announced since the last take, sorted and
-    unique; None after a ``will_write(None)``; nothing once closed (the store then drops it). A deferred copy
+    """``GaussianStore.track_writes``: the rows every ``will_write`` announced since the last take (repeats
+    kept); None after a ``will_write(None)``; nothing once closed (the store then drops it). A deferred copy
     open at the same time still gets its rows."""
     store = GaussianStore({"x": ((2,), torch.float32)}, "cpu")
     store.append(x=torch.zeros((10, 2)))
@@ -141,7 +141,7 @@ def test_track_writes_collects_the_announced_rows_until_closed():
     store.will_write(torch.tensor([7, 2, 7]))
     store.will_write(torch.tensor([3]))
     store["x"][torch.tensor([2, 3, 7])] = 1.0
-    assert tracker.take().tolist() == [2, 3, 7]
+    assert tracker.take().tolist() == [7, 2, 7, 3]
     assert tracker.take().tolist() == []               # a new period
     store.will_write(torch.tensor([1]))
     store.will_write(None)

@@ -29,6 +29,7 @@ import time
 import weakref
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 from embodiedsplat.gaussians import GaussianStore
 
@@ -110,8 +111,11 @@ class _Buffer:
         m = int(g.means.shape[0])
         if self.pending is None or m < self.size:
             return None
-        rows = torch.unique(torch.cat(self.pending)) if self.pending else torch.empty(0, dtype=torch.int64)
-        rows = rows[rows < self.size]
+        mark = np.zeros(self.size, np.bool_)     # the changed rows, once each and ascending (no sort)
+        for r in self.pending:
+            r = r.numpy()
+            mark[r[r < self.size]] = True
+        rows = torch.from_numpy(np.flatnonzero(mark).astype(np.int64, copy=False))
         if int(rows.numel()) + (m - self.size) > MAX_CHANGED_FRACTION * m:
             return None
         for mine, live in ((self.means, g.means), (self.sem_idx, g.sem_idx), (self.sem_w, g.sem_w)):

@@ -197,14 +197,14 @@ class RowWrites:
             return True
 
     def take(self) -> torch.Tensor | None:
-        """[n] int64 rows announced since the last take, ascending and unique; None: every row may have
-        been written (``will_write(None)``). Starts the next period."""
+        """[n] int64 rows announced since the last take, in the order announced (a row may repeat); None:
+        every row may have been written (``will_write(None)``). Starts the next period."""
         with self._lock:
             rows, every = self._rows, self._all
             self._rows, self._all = [], False
         if every:
             return None
-        return torch.unique(torch.cat(rows)) if rows else torch.empty(0, dtype=torch.int64)
+        return torch.cat(rows) if rows else torch.empty(0, dtype=torch.int64)
 
     def close(self) -> None:
         """Stop collecting (the store drops it at its next ``will_write``)."""
