@@ -27,7 +27,8 @@
   (encoded before ready); ``--text-vocabulary both`` runs the row without it first (keys ``*_no_vocabulary``). ``ingest_cpu_ms_per_frame``: CPU per frame, server / client.
 - ``profile`` (in a ``realistic`` / ``text_queries`` row, with ``--profile DIR``): where the server's CPU went
   during the query phase, from a py-spy recording (raw stacks kept in DIR): ``percent_by_bucket`` of the
-  non-idle samples (score kernel, query view refresh, fusion, perception, HTTP server, ...) and the top leaf functions.
+  samples (score kernel, query view refresh, fusion, perception, HTTP server, ...), ``percent_of_cpu_samples``
+  (the same without the threads py-spy saw blocked in a wait) and the top leaf functions.
 Targets (docs/performance.md, issue 15): ingest_fps_noop >= 400, ingest_fps_mapped >= 300,
 query_p99_ms_realistic <= 50, text_query_p99_ms <= 100 with a stream that keeps up.
 """
@@ -162,7 +163,9 @@ PROFILE_DIR: Path | None = None
 """``--profile DIR``: a py-spy recording of the server during each query phase goes there (raw stacks), and its
 summary (:func:`_spy_summary`) into the row's ``profile`` key."""
 
+SPY_WAIT = "waiting (condition / event / select: no CPU)"
 SPY_BUCKETS = (   # (bucket, substring of a stack frame "function (file:line)"), matched from the leaf up
+    (SPY_WAIT, "Condition.wait"), (SPY_WAIT, "Event.wait"), (SPY_WAIT, "Selector.select"), (SPY_WAIT, "Queue.get"),
     ("score kernel", "kernels.py"), ("entry table (eq. 7)", "entry_similarity"), ("score kernel", "_nb_select"),
     ("top-k select / rank", "search/select.py"), ("query search (other)", "search/topk.py"),
     ("query view refresh", "query_view.py"), ("region boxes", "boxes.py"),
@@ -221,7 +224,9 @@ def _spy_summary(raw: str) -> dict:
         buckets[bucket] = buckets.get(bucket, 0) + n
     pct = {k: round(100 * v / max(total, 1), 1) for k, v in sorted(buckets.items(), key=lambda kv: -kv[1])}
     top = {k: round(100 * v / max(total, 1), 1) for k, v in sorted(leaves.items(), key=lambda kv: -kv[1])[:12]}
-    return {"samples": total, "percent_by_bucket": pct, "top_leaf_percent": top}
+    busy = total - buckets.get(SPY_WAIT, 0)   # py-spy counts some blocked threads as active: left out here
+    cpu = {k: round(100 * v / max(busy, 1), 1) for k, v in sorted(buckets.items(), key=lambda kv: -kv[1]) if k != SPY_WAIT}
+    return {"samples": total, "percent_by_bucket": pct, "percent_of_cpu_samples": cpu, "top_leaf_percent": top}
 
 
 def _server(tmp, in_process: bool, **kw):
