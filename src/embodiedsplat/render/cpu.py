@@ -24,7 +24,10 @@ import threading
 import numba
 import numpy as np
 import torch
-from numba import njit, prange
+from llvmlite import ir
+from numba import njit, prange, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 from ..frame import Intrinsics
 from .projection import ALPHA_MAX, ALPHA_MIN, SIGMA_CUTOFF2, T_MIN, Projected, num_tiles
@@ -332,11 +335,130 @@ def _sort_bin(rec, bbox, tiles_x, n_tiles):  # pragma: no cover - compiled
 @njit(parallel=True, cache=True, nogil=True)
 def _gather(rec, bbox, idx, srec, tb):  # pragma: no cover - compiled
     """srec[j] = rec[idx[j]], tb[j] = its tile box (random reads: in parallel)."""
-    for j in prange(idx.shape[0]):
+    n = idx.shape[0]
+    for j in prange(n):
+        if j + 4 * PREFETCH < n:
+            _prefetch(rec, idx[j + 4 * PREFETCH])
         i = idx[j]
         srec[j] = rec[i]
         for k in range(4):  # from the record's copy of bbox: no second random read
             tb[j, k] = np.int32(srec[j, 11 + k]) >> TILE_SHIFT
+
+
+@intrinsic
+def _prefetch(typingctx, arr, i):
+    """Hint the cache to load ``arr[i]`` (a row of a C-contiguous 2-D array, or an element): an
+    LLVM ``prefetch``, no fault on any address."""
+    sig = types.void(arr, i)
+
+    def codegen(context, builder, signature, args):
+        a = context.make_array(signature.args[0])(context, builder, args[0])
+        i64 = ir.IntType(64)
+        idx = args[1] if args[1].type == i64 else builder.sext(args[1], i64)
+        row = builder.mul(idx, builder.extract_value(a.strides, 0))
+        ptr = builder.gep(builder.bitcast(a.data, ir.IntType(8).as_pointer()), [row])
+        i32 = ir.IntType(32)
+        fn = cgutils.get_or_insert_function(
+            builder.module, ir.FunctionType(ir.VoidType(), [ir.IntType(8).as_pointer(), i32, i32, i32]), "llvm.prefetch.p0i8"
+        )
+        builder.call(fn, [ptr, ir.Constant(i32, 0), ir.Constant(i32, 3), ir.Constant(i32, 1)])
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+PREFETCH = 8
+"""Records ahead that compositing (and the depth-order gather) ask the cache for: each tile's list
+jumps through the sorted records, so every record is otherwise a cache miss."""
+
+
+LANES = 8
+"""Pixels per SIMD step of the compositing kernel (one <8 x float>; a 16-pixel tile row is two)."""
+
+# Offsets (in floats) of the per-tile SoA buffer of _composite: T, r, g, b, z sums, then the lane weights.
+_B_T, _B_R, _B_G, _B_B, _B_Z, _B_W = 0, 256, 512, 768, 1024, 1280
+_B_SIZE = 1280 + 16
+
+
+@intrinsic
+def _row_lanes(typingctx, buf, p0, px0, mx, dy, ca, cb, cc, o, rr, c0, c1, c2, zg, row):
+    """One compositing step of one Gaussian over 8 pixels of a tile row, as <8 x float> ops.
+
+    ``buf`` [_B_SIZE] float32 holds the tile's T and r, g, b, z sums at ``_B_* + p``; the lanes are
+    pixels p0 .. p0 + 7 at x = px0 + lane (float32), row offset ``dy = y - my`` (float32); ``row``
+    (int64) has bit ``lane`` set where the pixel still composites. Per lane, the scalar rules:
+    ``q = ca dx dx + 2 cb dx dy + cc dy dy``, skip ``q > rr``, ``alpha = min(0.99, o exp(-q / 2))``
+    (:func:`_expf`'s polynomial), skip ``alpha < 1/255``, stop where ``T (1 - alpha) < 1e-4``, else
+    add ``w = alpha T`` times colour and depth and set ``T = T (1 - alpha)``. The lane weights go to
+    ``buf[_B_W + lane]``. Returns the stopped lanes' bits | the added lanes' bits << 8.
+    """
+    sig = types.int64(buf, p0, px0, mx, dy, ca, cb, cc, o, rr, c0, c1, c2, zg, row)
+
+    def codegen(context, builder, signature, args):
+        buf_v, off, px0_, mx_, dy_, ca_, cb_, cc_, o_, rr_, c0_, c1_, c2_, zg_, row_ = args
+        f32 = ir.FloatType()
+        i32 = ir.IntType(32)
+        i64 = ir.IntType(64)
+        f8 = ir.VectorType(f32, LANES)
+        i8x = ir.VectorType(i32, LANES)
+
+        def splat(v, ty=f8):
+            x = builder.insert_element(ir.Constant(ty, ir.Undefined), v, ir.Constant(i32, 0))
+            return builder.shuffle_vector(x, x, ir.Constant(ir.VectorType(i32, LANES), [0] * LANES))
+
+        def const(v, ty=f8):
+            return ir.Constant(ty, [float(np.float32(v)) if ty is f8 else int(v)] * LANES)
+
+        data = context.make_array(signature.args[0])(context, builder, buf_v).data
+
+        def ptr(base):
+            return builder.bitcast(builder.gep(data, [builder.add(off, ir.Constant(i64, base))]), f8.as_pointer())
+
+        dx = builder.fsub(builder.fadd(splat(px0_), ir.Constant(f8, [float(l) for l in range(LANES)])), splat(mx_))
+        dyv = splat(dy_)
+        q = builder.fadd(
+            builder.fadd(
+                builder.fmul(builder.fmul(splat(ca_), dx), dx),
+                builder.fmul(builder.fmul(builder.fmul(const(2.0), splat(cb_)), dx), dyv),
+            ),
+            builder.fmul(builder.fmul(splat(cc_), dyv), dyv),
+        )
+        # exp(max(-q / 2, -20)), as _expf
+        x = builder.fmul(const(-0.5), q)
+        x = builder.select(builder.fcmp_ordered("<", x, const(-20.0)), const(-20.0), x)
+        floor = cgutils.get_or_insert_function(builder.module, ir.FunctionType(f8, [f8]), f"llvm.floor.v{LANES}f32")
+        n = builder.call(floor, [builder.fadd(builder.fmul(x, const(1.44269504)), const(0.5))])
+        r = builder.fsub(builder.fsub(x, builder.fmul(n, const(0.693359375))), builder.fmul(n, const(-2.12194440e-4)))
+        p = const(1.9875691500e-4)
+        for c in (1.3981999507e-3, 8.3334519073e-3, 4.1665795894e-2, 1.6666665459e-1, 5.0000001201e-1):
+            p = builder.fadd(builder.fmul(p, r), const(c))
+        e = builder.fadd(builder.fadd(builder.fmul(p, builder.fmul(r, r)), r), const(1.0))
+        scale = builder.bitcast(builder.shl(builder.add(builder.fptosi(n, i8x), const(127, i8x)), const(23, i8x)), f8)
+        a = builder.fmul(splat(o_), builder.fmul(e, scale))
+        alpha = builder.select(builder.fcmp_ordered("<", a, const(ALPHA_MAX)), a, const(ALPHA_MAX))
+        t_ptr = ptr(_B_T)
+        tp = builder.load(t_ptr, align=4)
+        tn = builder.fmul(tp, builder.fsub(const(1.0), alpha))
+        bits = builder.and_(splat(builder.trunc(row_, i32), i8x), ir.Constant(i8x, [1 << l for l in range(LANES)]))
+        on = builder.icmp_unsigned("!=", bits, const(0, i8x))
+        on = builder.and_(on, builder.fcmp_ordered("<=", q, splat(rr_)))
+        on = builder.and_(on, builder.fcmp_ordered(">=", alpha, const(ALPHA_MIN)))
+        stop = builder.and_(on, builder.fcmp_ordered("<", tn, const(T_MIN)))
+        inc = builder.and_(on, builder.fcmp_ordered(">=", tn, const(T_MIN)))
+        w = builder.fmul(alpha, tp)
+        for base, c in ((_B_R, c0_), (_B_G, c1_), (_B_B, c2_), (_B_Z, zg_)):
+            pc = ptr(base)
+            v = builder.load(pc, align=4)
+            builder.store(builder.select(inc, builder.fadd(v, builder.fmul(w, splat(c))), v), pc, align=4)
+        builder.store(builder.select(inc, tn, tp), t_ptr, align=4)
+        wp = builder.bitcast(builder.gep(data, [ir.Constant(i64, _B_W)]), f8.as_pointer())
+        builder.store(w, wp, align=4)
+        ib = ir.IntType(LANES)
+        sb = builder.zext(builder.bitcast(stop, ib), i64)
+        nb = builder.zext(builder.bitcast(inc, ib), i64)
+        return builder.or_(sb, builder.shl(nb, ir.Constant(i64, LANES)))
+
+    return sig, codegen
 
 
 @njit(parallel=True, cache=True, nogil=True)
@@ -359,8 +481,8 @@ def _composite(
         x1 = min(x0 + tile, width) - 1
         y1 = min(y0 + tile, height) - 1
         npix = (x1 - x0 + 1) * (y1 - y0 + 1)
-        T = np.ones(P, np.float32)
-        acc = np.zeros((P, 4), np.float32)
+        buf = np.zeros(_B_SIZE, np.float32)  # T, r, g, b, z sums (SoA, _B_*), lane weights
+        buf[_B_T:_B_T + P] = 1.0
         live = np.zeros(tile, np.uint32)  # per tile row: bit (px - x0) set while that pixel composites
         for r in range(y1 - y0 + 1):
             live[r] = np.uint32((1 << (x1 - x0 + 1)) - 1)
@@ -369,6 +491,8 @@ def _composite(
         nk = np.zeros(P, np.int32)
         ndone = 0
         for j in range(n):
+            if j + PREFETCH < n:
+                _prefetch(rec, gids[s + j + PREFETCH])
             g = gids[s + j]
             r = rec[g]
             mx, my, ca, cb, cc, o, rr, zg = r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7]
@@ -378,55 +502,55 @@ def _composite(
             gx1 = min(int(r[13]), x1) - x0
             gy1 = min(int(r[14]), y1)
             cols = np.uint32(((1 << (gx1 + 1)) - 1) ^ ((1 << gx0) - 1))
+            # lanes l0 .. l0 + 7 when the box's columns fit in them, else 0 .. 7 and 8 .. 15
+            l0 = min(gx0, TILE - LANES) if gx1 - gx0 < LANES else 0
             for py in range(gy0, gy1 + 1):
                 row = live[py - y0] & cols
                 if row == 0:
                     continue  # every pixel of this row segment has stopped
                 dy = np.float32(py) - my
-                for lx in range(gx0, gx1 + 1):
-                    bit = np.uint32(1) << np.uint32(lx)
-                    if (row & bit) == 0:
+                base = (py - y0) * tile
+                for h in range(l0, gx1 + 1, LANES):
+                    rb = (row >> np.uint32(h)) & np.uint32(0xFF)
+                    if rb == 0:
                         continue
-                    p = (py - y0) * tile + lx
-                    dx = np.float32(lx + x0) - mx
-                    q = ca * dx * dx + np.float32(2.0) * cb * dx * dy + cc * dy * dy
-                    if q > rr:
-                        continue
-                    alpha = min(np.float32(ALPHA_MAX), o * np.exp(np.float32(-0.5) * q))
-                    if alpha < np.float32(ALPHA_MIN):
-                        continue
-                    t_next = T[p] * (np.float32(1.0) - alpha)
-                    if t_next < np.float32(T_MIN):
-                        live[py - y0] &= ~bit
-                        ndone += 1
-                        continue
-                    w = alpha * T[p]
-                    acc[p, 0] += w * c0
-                    acc[p, 1] += w * c1
-                    acc[p, 2] += w * c2
-                    acc[p, 3] += w * zg
-                    T[p] = t_next
-                    if topk > 0 and (nk[p] < topk or w > kw[p, topk - 1]):
-                        # insertion into the descending top-k list (ties keep the front-most)
-                        pos = nk[p] if nk[p] < topk else topk - 1
-                        while pos > 0 and kw[p, pos - 1] < w:
-                            kw[p, pos] = kw[p, pos - 1]
-                            kid[p, pos] = kid[p, pos - 1]
-                            pos -= 1
-                        kw[p, pos] = w
-                        kid[p, pos] = g
-                        if nk[p] < topk:
-                            nk[p] += 1
+                    m = _row_lanes(buf, base + h, np.float32(x0 + h), mx, dy, ca, cb, cc, o, rr, c0, c1, c2, zg,
+                                   np.int64(rb))
+                    stop = np.uint32(m & 0xFF)
+                    if stop != 0:
+                        live[py - y0] &= ~(stop << np.uint32(h))
+                        while stop != 0:
+                            stop &= stop - np.uint32(1)
+                            ndone += 1
+                    inc = m >> 8
+                    while topk > 0 and inc != 0:
+                        lane = 0
+                        while ((inc >> lane) & 1) == 0:
+                            lane += 1
+                        inc &= inc - 1
+                        p = base + h + lane
+                        w = buf[_B_W + lane]
+                        if nk[p] < topk or w > kw[p, topk - 1]:
+                            # insertion into the descending top-k list (ties keep the front-most)
+                            pos = nk[p] if nk[p] < topk else topk - 1
+                            while pos > 0 and kw[p, pos - 1] < w:
+                                kw[p, pos] = kw[p, pos - 1]
+                                kid[p, pos] = kid[p, pos - 1]
+                                pos -= 1
+                            kw[p, pos] = w
+                            kid[p, pos] = g
+                            if nk[p] < topk:
+                                nk[p] += 1
             if ndone == npix:
                 break
         for py in range(y0, y1 + 1):
             for px in range(x0, x1 + 1):
                 p = (py - y0) * tile + (px - x0)
-                out_rgb[py, px, 0] = acc[p, 0]
-                out_rgb[py, px, 1] = acc[p, 1]
-                out_rgb[py, px, 2] = acc[p, 2]
-                out_depth[py, px] = acc[p, 3]
-                out_alpha[py, px] = np.float32(1.0) - T[p]
+                out_rgb[py, px, 0] = buf[_B_R + p]
+                out_rgb[py, px, 1] = buf[_B_G + p]
+                out_rgb[py, px, 2] = buf[_B_B + p]
+                out_depth[py, px] = buf[_B_Z + p]
+                out_alpha[py, px] = np.float32(1.0) - buf[_B_T + p]
                 ws = np.float32(0.0)
                 for k in range(nk[p]):
                     out_ids[py, px, k] = order[kid[p, k]]
