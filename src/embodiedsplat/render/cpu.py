@@ -53,9 +53,31 @@ r2, z, r, g, b, bbox x0, y0, x1, y1, pad. Compositing touches Gaussians in rando
 per Gaussian costs one cache miss instead of seven."""
 
 
+NO_KEY = np.uint32(0xFFFFFFFF)
+"""Sort key of a culled Gaussian (a visible one's is the bit pattern of its float32 z > 0)."""
+
+
+@intrinsic
+def _f32_bits(typingctx, x):
+    """float32 -> its uint32 bit pattern (an LLVM bitcast)."""
+    sig = types.uint32(types.float32)
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.IntType(32))
+
+    return sig, codegen
+
+
+@njit(parallel=True, cache=True, nogil=True)
+def _keys(depth, bbox, key):  # pragma: no cover - compiled
+    """key[i] = bits of depth[i] (float32 > 0), NO_KEY where bbox[i] is empty (a torch projection)."""
+    for i in prange(depth.shape[0]):
+        key[i] = _f32_bits(depth[i]) if bbox[i, 0] <= bbox[i, 2] else np.uint32(0xFFFFFFFF)  # NO_KEY
+
+
 @njit(parallel=True, cache=True, nogil=True)
 def _project(
-    means, quats, scales, opac, colors, V, fx, fy, cx, cy, width, height, near, far, eps2d, rec, bbox,
+    means, quats, scales, opac, colors, V, fx, fy, cx, cy, width, height, near, far, eps2d, rec, bbox, key,
 ):  # pragma: no cover - compiled
     m = means.shape[0]
     tan_x = 0.5 * width / fx
@@ -147,6 +169,7 @@ def _project(
                     rec[i, 13] = bx1
                     rec[i, 14] = by1
                     rec[i, 15] = 0.0
+                    key[i] = _f32_bits(np.float32(z))
         if not vis:  # culled: an empty box and a zero record
             bbox[i, 0] = 0
             bbox[i, 1] = 0
@@ -154,6 +177,7 @@ def _project(
             bbox[i, 3] = -1
             for k in range(REC):
                 rec[i, k] = 0.0
+            key[i] = np.uint32(0xFFFFFFFF)  # NO_KEY
 
 
 @njit(parallel=True, cache=True, nogil=True)
@@ -234,15 +258,17 @@ def project_cpu(
     M = means.shape[0]
     rec = np.empty((M, REC), np.float32)
     bbox = np.empty((M, 4), np.int32)
+    key = np.empty(M, np.uint32)
     _run(
         _project,
         arr(means), arr(quats), arr(scales), arr(opacities), arr(colors),
         np.ascontiguousarray(viewmat.double().numpy()),
         float(intrinsics.fx), float(intrinsics.fy), float(intrinsics.cx), float(intrinsics.cy),
-        int(width), int(height), float(near), float(far), float(eps2d), rec, bbox,
+        int(width), int(height), float(near), float(far), float(eps2d), rec, bbox, key,
     )
     r = torch.from_numpy(rec)
-    return Projected(xy=r[:, 0:2], conic=r[:, 2:5], depth=r[:, 7], r2=r[:, 6], bbox=torch.from_numpy(bbox), packed=r)
+    return Projected(xy=r[:, 0:2], conic=r[:, 2:5], depth=r[:, 7], r2=r[:, 6], bbox=torch.from_numpy(bbox), packed=r,
+                     sort_key=key)
 
 
 TILE_SHIFT = 4
@@ -250,99 +276,149 @@ TILE = 1 << TILE_SHIFT
 """Tile side in pixels (16; a compile-time constant of the kernels: shifts, not divisions)."""
 
 
-@njit(cache=True, nogil=True)
-def _sort_bin(rec, bbox, tiles_x, n_tiles):  # pragma: no cover - compiled
-    """Depth-sorted records and tile lists.
-
-    Returns ``(srec [V, REC] float32, order [V] int32, tile_start [n_tiles + 1] int64, pos [N] int32)``:
-    the V visible Gaussians (non-empty ``bbox`` [M, 4] int32) sorted by camera z, ``srec[j] =
-    rec[order[j]]``, and for each tile the positions ``j`` of its Gaussians in ascending order.
-
-    The sort is a stable LSD radix sort of the float32 bit patterns of z (z > near > 0, so the bits
-    order as the floats do; ties keep index order); the tile lists are a stable counting sort of the
-    sorted records by tile. Each tile's list is then exactly the stable depth sort of its Gaussians
-    in index order, with no per-tile sort; compositing reads ``srec`` in ascending address order.
-    """
-    m = bbox.shape[0]
-    nv = 0
-    for i in range(m):
-        if bbox[i, 0] <= bbox[i, 2]:
-            nv += 1
+@njit(parallel=True, cache=True, nogil=True)
+def _compact(key, nch):  # pragma: no cover - compiled
+    """Visible Gaussians in index order: ``(idx [V] int32, key [V] uint32 minus the smallest, span)``
+    from ``key`` [M] uint32 (:data:`NO_KEY` = culled); ``nch`` chunks in parallel, then in order."""
+    m = key.shape[0]
+    cnt = np.zeros(nch + 1, np.int64)
+    none = np.uint32(0xFFFFFFFF)  # NO_KEY
+    lo = np.full(nch, none, np.uint32)
+    hi = np.zeros(nch, np.uint32)
+    for c in prange(nch):
+        n = 0
+        k0 = none
+        k1 = np.uint32(0)
+        for i in range(c * m // nch, (c + 1) * m // nch):
+            k = key[i]
+            if k != none:
+                n += 1
+                if k < k0:
+                    k0 = k
+                if k > k1:
+                    k1 = k
+        cnt[c + 1] = n
+        lo[c] = k0
+        hi[c] = k1
+    for c in range(nch):
+        cnt[c + 1] += cnt[c]
+    nv = cnt[nch]
+    kmin = lo.min()
+    span = np.uint32(hi.max() - kmin) if nv > 0 else np.uint32(0)
     idx = np.empty(nv, np.int32)
-    key = np.empty(nv, np.uint32)
-    zf = np.empty(1, np.float32)
-    zb = zf.view(np.uint32)
-    kmin = np.uint32(0xFFFFFFFF)
-    kmax = np.uint32(0)
-    j = 0
-    for i in range(m):
-        if bbox[i, 0] <= bbox[i, 2]:
-            idx[j] = i
-            zf[0] = rec[i, 7]
-            k = zb[0]
-            key[j] = k
-            kmin = min(kmin, k)
-            kmax = max(kmax, k)
-            j += 1
-    span = np.uint32(0)
-    if nv > 0:
-        span = np.uint32(kmax - kmin)
-        for j in range(nv):
-            key[j] -= kmin
-    idx2 = np.empty(nv, np.int32)
-    key2 = np.empty(nv, np.uint32)
-    shift = 0
-    count = np.empty(2048, np.int64)
-    while shift < 32 and (span >> np.uint32(shift)) > 0:
-        count[:] = 0
-        for j in range(nv):
-            count[(key[j] >> np.uint32(shift)) & np.uint32(2047)] += 1
-        acc = 0
-        for b in range(2048):
-            c = count[b]
-            count[b] = acc
-            acc += c
-        for j in range(nv):
-            b = (key[j] >> np.uint32(shift)) & np.uint32(2047)
-            p = count[b]
-            count[b] = p + 1
-            key2[p] = key[j]
-            idx2[p] = idx[j]
-        key, key2 = key2, key
-        idx, idx2 = idx2, idx
-        shift += 11
-    srec = np.empty((nv, REC), np.float32)
-    tb = np.empty((nv, 4), np.int32)  # tile box (tx0, ty0, tx1, ty1) of srec[j]
-    _gather(rec, bbox, idx, srec, tb)
-    start = np.zeros(n_tiles + 1, np.int64)
-    for j in range(nv):  # counting sort by tile, in depth order
-        for ty in range(tb[j, 1], tb[j, 3] + 1):
-            for tx in range(tb[j, 0], tb[j, 2] + 1):
-                start[ty * tiles_x + tx + 1] += 1
-    for t in range(n_tiles):
-        start[t + 1] += start[t]
-    fill = start[:-1].copy()
-    pos = np.empty(start[n_tiles], np.int32)
-    for j in range(nv):
-        for ty in range(tb[j, 1], tb[j, 3] + 1):
-            for tx in range(tb[j, 0], tb[j, 2] + 1):
-                t = ty * tiles_x + tx
-                pos[fill[t]] = j
-                fill[t] += 1
-    return srec, idx, start, pos
+    out = np.empty(nv, np.uint32)
+    for c in prange(nch):
+        j = cnt[c]
+        for i in range(c * m // nch, (c + 1) * m // nch):
+            k = key[i]
+            if k != none:
+                idx[j] = i
+                out[j] = k - kmin
+                j += 1
+    return idx, out, span
 
 
 @njit(parallel=True, cache=True, nogil=True)
-def _gather(rec, bbox, idx, srec, tb):  # pragma: no cover - compiled
-    """srec[j] = rec[idx[j]], tb[j] = its tile box (random reads: in parallel)."""
-    n = idx.shape[0]
-    for j in prange(n):
-        if j + 4 * PREFETCH < n:
-            _prefetch(rec, idx[j + 4 * PREFETCH])
-        i = idx[j]
-        srec[j] = rec[i]
-        for k in range(4):  # from the record's copy of bbox: no second random read
-            tb[j, k] = np.int32(srec[j, 11 + k]) >> TILE_SHIFT
+def _radix_pass(key, idx, key2, idx2, shift, hist):  # pragma: no cover - compiled
+    """One stable pass by the 11-bit digit at ``shift``: key/idx -> key2/idx2, chunk-parallel
+    (``hist`` [nch, 2048] int64 scratch: per-chunk counts, then write positions)."""
+    nch = hist.shape[0]
+    nv = key.shape[0]
+    sh = np.uint32(shift)
+    for c in prange(nch):
+        for d in range(2048):
+            hist[c, d] = 0
+        for j in range(c * nv // nch, (c + 1) * nv // nch):
+            hist[c, (key[j] >> sh) & np.uint32(2047)] += 1
+    acc = 0
+    for d in range(2048):  # digit-major, chunk-minor: equal digits keep their order
+        for c in range(nch):
+            x = hist[c, d]
+            hist[c, d] = acc
+            acc += x
+    for c in prange(nch):
+        for j in range(c * nv // nch, (c + 1) * nv // nch):
+            d = (key[j] >> sh) & np.uint32(2047)
+            p = hist[c, d]
+            hist[c, d] = p + 1
+            key2[p] = key[j]
+            idx2[p] = idx[j]
+
+
+@njit(parallel=True, cache=True, nogil=True)
+def _bin(bbox, idx, tiles_x, n_tiles, nch):  # pragma: no cover - compiled
+    """Counting sort of the (Gaussian, tile) pairs by tile, chunk-parallel and stable.
+
+    ``idx`` [V] int32 are the visible Gaussians in depth order, ``bbox`` [M, 4] int32 their pixel
+    boxes. Returns ``(start [n_tiles + 1] int64, pos [N] int32)``: tile t's Gaussians are
+    ``pos[start[t]:start[t + 1]]`` (indices into bbox), in depth order. Per-chunk counts of the
+    depth-ordered list, then write positions tile-major, chunk-minor, so each tile keeps that order.
+    """
+    nv = idx.shape[0]
+    tb = np.empty((nv, 4), np.int32)  # tile box (tx0, ty0, tx1, ty1) in depth order
+    cnt = np.zeros((nch, n_tiles), np.int64)
+    for c in prange(nch):
+        for j in range(c * nv // nch, (c + 1) * nv // nch):
+            if j + 4 * PREFETCH < nv:
+                _prefetch(bbox, idx[j + 4 * PREFETCH])
+            i = idx[j]
+            for k in range(4):
+                tb[j, k] = bbox[i, k] >> TILE_SHIFT
+            for ty in range(tb[j, 1], tb[j, 3] + 1):
+                for tx in range(tb[j, 0], tb[j, 2] + 1):
+                    cnt[c, ty * tiles_x + tx] += 1
+    start = np.zeros(n_tiles + 1, np.int64)
+    acc = 0
+    for t in range(n_tiles):
+        start[t] = acc
+        for c in range(nch):
+            x = cnt[c, t]
+            cnt[c, t] = acc
+            acc += x
+    start[n_tiles] = acc
+    pos = np.empty(acc, np.int32)
+    for c in prange(nch):
+        for j in range(c * nv // nch, (c + 1) * nv // nch):
+            i = idx[j]
+            for ty in range(tb[j, 1], tb[j, 3] + 1):
+                for tx in range(tb[j, 0], tb[j, 2] + 1):
+                    t = ty * tiles_x + tx
+                    pos[cnt[c, t]] = i
+                    cnt[c, t] += 1
+    return start, pos
+
+
+def _chunks(n_tiles: int) -> int:
+    """Chunks of the parallel binning passes: 4 per thread (uneven costs), capped so that the
+    per-chunk tile counts ([chunks, n_tiles] int64) stay under 32 MB on huge images."""
+    return max(1, min(4 * numba.get_num_threads(), (1 << 22) // max(n_tiles, 1)))
+
+
+def _sort_bin(key, bbox, tiles_x, n_tiles):
+    """Depth-sorted tile lists: ``(tile_start [n_tiles + 1] int64, pos [N] int32)``, tile t's
+    Gaussians (indices into the records) being ``pos[tile_start[t]:tile_start[t + 1]]``, front to back.
+
+    ``key`` [M] uint32: the float32 bits of z (> near > 0, so the bits order as the floats do) or
+    :data:`NO_KEY` for a culled Gaussian; ``bbox`` [M, 4] int32 pixel boxes. The visible Gaussians
+    are sorted once by a stable LSD radix sort of their keys (ties keep index order); the tile lists
+    are a stable counting sort of that order by tile. Each tile's list is then exactly the stable
+    depth sort of its Gaussians in index order, with no per-tile sort. Every pass runs in chunks
+    over numba's threads; the result does not depend on the chunking.
+    """
+    nch = _chunks(n_tiles)
+    idx, k, span = _run(_compact, key, nch)
+    nv = idx.shape[0]
+    idx2 = np.empty(nv, np.int32)
+    k2 = np.empty(nv, np.uint32)
+    hist = np.empty((nch, 2048), np.int64)
+    shift = 0
+    while shift < 32 and (int(span) >> shift) > 0:
+        _run(_radix_pass, k, idx, k2, idx2, shift, hist)
+        k, k2 = k2, k
+        idx, idx2 = idx2, idx
+        shift += 11
+    start, pos = _run(_bin, bbox, idx, tiles_x, n_tiles, nch)
+    return start, pos
 
 
 @intrinsic
@@ -463,7 +539,7 @@ def _row_lanes(typingctx, buf, p0, px0, mx, dy, ca, cb, cc, o, rr, c0, c1, c2, z
 
 @njit(parallel=True, cache=True, nogil=True)
 def _composite(
-    start, gids, order, tiles_x, width, height, rec, topk, vals,
+    start, gids, tiles_x, width, height, rec, topk, vals,
     out_rgb, out_depth, out_alpha, out_ids, out_w, out_vals,
 ):  # pragma: no cover - compiled
     n_tiles = start.shape[0] - 1
@@ -553,7 +629,7 @@ def _composite(
                 out_alpha[py, px] = np.float32(1.0) - buf[_B_T + p]
                 ws = np.float32(0.0)
                 for k in range(nk[p]):
-                    out_ids[py, px, k] = order[kid[p, k]]
+                    out_ids[py, px, k] = kid[p, k]
                     out_w[py, px, k] = kw[p, k]
                     ws += kw[p, k]
                 if nc > 0 and nk[p] > 0:
@@ -561,7 +637,7 @@ def _composite(
                     for k in range(nk[p]):
                         wn = kw[p, k] / ws
                         for c in range(nc):
-                            out_vals[py, px, c] += vals[order[kid[p, k]], c] * wn
+                            out_vals[py, px, c] += vals[kid[p, k], c] * wn
 
 
 def rasterize_cpu(
@@ -591,7 +667,11 @@ def rasterize_cpu(
         )
     rec = np.ascontiguousarray(rec.to(torch.float32).numpy())
     bbox = np.ascontiguousarray(proj.bbox.cpu().numpy())
-    srec, order, start, pos = _sort_bin(rec, bbox, tiles_x, tiles_x * tiles_y)
+    key = proj.sort_key
+    if key is None:
+        key = np.empty(rec.shape[0], np.uint32)
+        _run(_keys, np.ascontiguousarray(rec[:, 7]), bbox, key)
+    start, pos = _sort_bin(key, bbox, tiles_x, tiles_x * tiles_y)
     rgb = np.zeros((height, width, 3), np.float32)
     dsum = np.zeros((height, width), np.float32)
     alpha = np.zeros((height, width), np.float32)
@@ -603,7 +683,7 @@ def rasterize_cpu(
         vals = np.ascontiguousarray(values.detach().cpu().to(torch.float32).numpy())
     out_vals = np.zeros((height, width, vals.shape[1]), np.float32)
     with numba.parallel_chunksize(1):  # tiles are very uneven: hand them out one by one
-        _run(_composite, start, pos, order, tiles_x, width, height, srec, int(topk), vals,
+        _run(_composite, start, pos, tiles_x, width, height, rec, int(topk), vals,
              rgb, dsum, alpha, ids, w, out_vals)
     t = torch.from_numpy
     return t(rgb), t(dsum), t(alpha), t(ids), t(w), (None if values is None else t(out_vals))

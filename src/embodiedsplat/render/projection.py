@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from ..frame import Intrinsics
@@ -46,6 +47,7 @@ class Projected:
     r2: torch.Tensor  # [M] float32 squared Mahalanobis cut-off of the footprint
     bbox: torch.Tensor  # [M, 4] int32 pixel box (x0, y0, x1, y1), inclusive, clipped; empty: x0 > x1
     packed: torch.Tensor | None = None  # [M, 16] float32 CPU record (numba path, see render.cpu.REC)
+    sort_key: np.ndarray | None = None  # [M] uint32 numpy: float32 bits of depth, 0xFFFFFFFF culled (numba path)
 
     @property
     def visible(self) -> torch.Tensor:  # [M] bool
