@@ -449,11 +449,13 @@ jumps through the sorted records, so every record is otherwise a cache miss."""
 
 
 LANES = 8
+LANE_MASK = (1 << LANES) - 1
 """Pixels per SIMD step of the compositing kernel (one <8 x float>; a 16-pixel tile row is two)."""
 
-# Offsets (in floats) of the per-tile SoA buffer of _composite: T, r, g, b, z sums, then the lane weights.
-_B_T, _B_R, _B_G, _B_B, _B_Z, _B_W = 0, 256, 512, 768, 1024, 1280
-_B_SIZE = 1280 + 16
+# Offsets (in floats) of the per-tile SoA buffer of _composite: T, r, g, b, z sums, the lane weights,
+# then each pixel's k-th largest weight so far (-1 while it holds fewer than k).
+_B_T, _B_R, _B_G, _B_B, _B_Z, _B_W, _B_K = 0, 256, 512, 768, 1024, 1280, 1296
+_B_SIZE = 1296 + 256
 
 
 @intrinsic
@@ -466,7 +468,8 @@ def _row_lanes(typingctx, buf, p0, px0, mx, dy, ca, cb, cc, o, rr, c0, c1, c2, z
     ``q = ca dx dx + 2 cb dx dy + cc dy dy``, skip ``q > rr``, ``alpha = min(0.99, o exp(-q / 2))``
     (:func:`_expf`'s polynomial), skip ``alpha < 1/255``, stop where ``T (1 - alpha) < 1e-4``, else
     add ``w = alpha T`` times colour and depth and set ``T = T (1 - alpha)``. The lane weights go to
-    ``buf[_B_W + lane]``. Returns the stopped lanes' bits | the added lanes' bits << 8.
+    ``buf[_B_W + lane]``. Returns the stopped lanes' bits | (the added lanes whose weight beats the
+    pixel's k-th largest, ``buf[_B_K + p]``: the top-k candidates) << 8.
     """
     sig = types.int64(buf, p0, px0, mx, dy, ca, cb, cc, o, rr, c0, c1, c2, zg, row)
 
@@ -530,8 +533,9 @@ def _row_lanes(typingctx, buf, p0, px0, mx, dy, ca, cb, cc, o, rr, c0, c1, c2, z
         wp = builder.bitcast(builder.gep(data, [ir.Constant(i64, _B_W)]), f8.as_pointer())
         builder.store(w, wp, align=4)
         ib = ir.IntType(LANES)
+        cand = builder.and_(inc, builder.fcmp_ordered(">", w, builder.load(ptr(_B_K), align=4)))
         sb = builder.zext(builder.bitcast(stop, ib), i64)
-        nb = builder.zext(builder.bitcast(inc, ib), i64)
+        nb = builder.zext(builder.bitcast(cand, ib), i64)
         return builder.or_(sb, builder.shl(nb, ir.Constant(i64, LANES)))
 
     return sig, codegen
@@ -559,6 +563,7 @@ def _composite(
         npix = (x1 - x0 + 1) * (y1 - y0 + 1)
         buf = np.zeros(_B_SIZE, np.float32)  # T, r, g, b, z sums (SoA, _B_*), lane weights
         buf[_B_T:_B_T + P] = 1.0
+        buf[_B_K:_B_K + P] = -1.0
         live = np.zeros(tile, np.uint32)  # per tile row: bit (px - x0) set while that pixel composites
         for r in range(y1 - y0 + 1):
             live[r] = np.uint32((1 << (x1 - x0 + 1)) - 1)
@@ -587,36 +592,37 @@ def _composite(
                 dy = np.float32(py) - my
                 base = (py - y0) * tile
                 for h in range(l0, gx1 + 1, LANES):
-                    rb = (row >> np.uint32(h)) & np.uint32(0xFF)
+                    rb = (row >> np.uint32(h)) & np.uint32(LANE_MASK)
                     if rb == 0:
                         continue
                     m = _row_lanes(buf, base + h, np.float32(x0 + h), mx, dy, ca, cb, cc, o, rr, c0, c1, c2, zg,
                                    np.int64(rb))
-                    stop = np.uint32(m & 0xFF)
+                    stop = np.uint32(m & LANE_MASK)
                     if stop != 0:
                         live[py - y0] &= ~(stop << np.uint32(h))
                         while stop != 0:
                             stop &= stop - np.uint32(1)
                             ndone += 1
-                    inc = m >> 8
+                    inc = m >> LANES
                     while topk > 0 and inc != 0:
                         lane = 0
                         while ((inc >> lane) & 1) == 0:
                             lane += 1
                         inc &= inc - 1
                         p = base + h + lane
-                        w = buf[_B_W + lane]
-                        if nk[p] < topk or w > kw[p, topk - 1]:
-                            # insertion into the descending top-k list (ties keep the front-most)
-                            pos = nk[p] if nk[p] < topk else topk - 1
-                            while pos > 0 and kw[p, pos - 1] < w:
-                                kw[p, pos] = kw[p, pos - 1]
-                                kid[p, pos] = kid[p, pos - 1]
-                                pos -= 1
-                            kw[p, pos] = w
-                            kid[p, pos] = g
-                            if nk[p] < topk:
-                                nk[p] += 1
+                        w = buf[_B_W + lane]  # > the k-th largest (or fewer than k so far)
+                        # insertion into the descending top-k list (ties keep the front-most)
+                        pos = nk[p] if nk[p] < topk else topk - 1
+                        while pos > 0 and kw[p, pos - 1] < w:
+                            kw[p, pos] = kw[p, pos - 1]
+                            kid[p, pos] = kid[p, pos - 1]
+                            pos -= 1
+                        kw[p, pos] = w
+                        kid[p, pos] = g
+                        if nk[p] < topk:
+                            nk[p] += 1
+                        if nk[p] == topk:
+                            buf[_B_K + p] = kw[p, topk - 1]
             if ndone == npix:
                 break
         for py in range(y0, y1 + 1):
