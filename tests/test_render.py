@@ -452,3 +452,66 @@ def test_depth_ties_and_tile_crossing_splats_match_reference():
     assert rel_err(out.alpha, ref["alpha"], ok) < 1e-4
     assert rel_err(out.values, ref["values"], ok) < 1e-4
     assert (out.topk_ids.numpy()[ok] == ref["ids"][ok]).mean() > 0.999
+
+
+def test_simd_step_exp_accuracy_and_rules():
+    """The numba compositing step's polynomial exp stays within 3e-7 (relative) of float64 exp over
+    the whole footprint range, is exact at q = 0, and applies the footprint / alpha / stop rules
+    lane by lane (a wrong reduction constant or lane order breaks one of these)."""
+    numba = pytest.importorskip("numba")
+    from embodiedsplat.render import cpu
+
+    f32 = np.float32
+
+    @numba.njit
+    def step(buf, px0, mx, dy, o, rr, row):
+        return cpu._row_lanes(buf, 0, px0, mx, dy, f32(1.0), f32(0.0), f32(0.0), o, rr,
+                              f32(1.0), f32(1.0), f32(1.0), f32(2.0), row)
+
+    mxs = np.linspace(-6.4, 0.0, 4001).astype(np.float32)  # dx = lane - mx in [0, 13.4]: q = dx^2 up to 180
+    got, q = [], []
+    for mx in mxs:
+        buf = np.zeros(cpu._B_SIZE, np.float32)
+        buf[cpu._B_T:cpu._B_T + 256] = 1.0
+        buf[cpu._B_K:cpu._B_K + 256] = -1.0
+        step(buf, f32(0.0), mx, f32(0.0), f32(0.5), f32(1e9), 0xFF)
+        dx = np.arange(8, dtype=np.float32) - mx
+        q.append(dx * dx)
+        got.append(buf[cpu._B_W:cpu._B_W + 8] / f32(0.5))  # w = alpha * T = 0.5 exp(-q/2) (T = 1)
+    q, got = np.concatenate(q).astype(np.float64), np.concatenate(got).astype(np.float64)
+    want = np.exp(np.maximum(-0.5 * q, -20.0))
+    assert np.abs(got / want - 1).max() < 3e-7
+    assert got[q == 0].size > 0 and (got[q == 0] == 1.0).all()
+
+    # rules: lane l at dx = l, o = 0.9, rr = 9 (3 sigma): lanes 0-3 inside (q = 0, 1, 4, 9), 4-7 outside;
+    # lane 1 is masked off by the row bits; T = 1.05e-4 on lane 2 makes it stop instead of adding.
+    buf = np.zeros(cpu._B_SIZE, np.float32)
+    buf[cpu._B_T:cpu._B_T + 256] = 1.0
+    buf[cpu._B_T + 2] = 1.05e-4
+    buf[cpu._B_K:cpu._B_K + 256] = -1.0
+    m = step(buf, f32(0.0), f32(0.0), f32(0.0), f32(0.9), f32(9.0), 0xFF & ~0b10)
+    stop, added = m & 0xFF, m >> 8
+    assert stop == 0b100 and added == 0b1001
+    alpha0, alpha3 = 0.9, 0.9 * math.exp(-4.5)
+    np.testing.assert_allclose(buf[cpu._B_T:cpu._B_T + 4], [1 - alpha0, 1, 1.05e-4, 1 - alpha3], rtol=1e-6)
+    np.testing.assert_allclose(buf[cpu._B_Z:cpu._B_Z + 4], [2 * alpha0, 0, 0, 2 * alpha3], rtol=1e-6)
+
+
+def test_numba_thread_count_does_not_change_the_render():
+    """The binning passes run in chunks per thread: 1 and 2 threads give the same bits."""
+    numba = pytest.importorskip("numba")
+    means, quats, scales, opac, colors, pose = random_scene(5, 3000)
+    vals = torch.rand(3000, generator=torch.Generator().manual_seed(1))
+    K = Intrinsics(60.0, 60.0, 47.5, 35.5)
+    before = numba.get_num_threads()
+    outs = []
+    try:
+        for n in (1, min(2, numba.config.NUMBA_NUM_THREADS)):
+            numba.set_num_threads(n)
+            outs.append(render(means, quats, scales, opac, colors, pose, K, 97, 71, gaussian_values=vals,
+                               backend="numba"))
+    finally:
+        numba.set_num_threads(before)
+    a, b = outs
+    for name in ("rgb", "depth", "alpha", "values", "topk_ids", "topk_weights"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name

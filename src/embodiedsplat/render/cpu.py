@@ -1,18 +1,21 @@
 """CPU rasterizer: numba kernels for projection, depth sort, tile binning and front-to-back compositing.
 
 1. ``_project``: the EWA projection of :func:`~embodiedsplat.render.projection.project`, the same
-   formulas in float64, parallel over Gaussians (torch's batched 2x3 matmuls are slow on CPU).
-2. ``_sort_bin``: one stable LSD radix sort of the visible Gaussians by the bits of their float32
-   depth (ties keep index order), a copy of their records in that order, and a stable counting sort
-   of the (Gaussian, tile) intersections by tile: every tile's list comes out depth-sorted, with no
-   per-tile sort, and lists positions into the sorted records (ascending addresses).
+   formulas in float64, parallel over Gaussians (torch's batched 2x3 matmuls are slow on CPU); it
+   also writes each Gaussian's sort key (the bits of its float32 depth, :data:`NO_KEY` if culled).
+2. ``_sort_bin``: one stable LSD radix sort of the visible Gaussians by those keys (ties keep index
+   order) and a stable counting sort of the (Gaussian, tile) intersections by tile: every tile's
+   list of record indices comes out depth-sorted, with no per-tile sort. Each pass runs in chunks
+   over numba's threads (the result does not depend on the chunking).
 3. ``_composite``: in parallel over tiles (handed out one at a time, their costs are uneven):
-   Gaussian by Gaussian front to back, only over the pixels of its footprint box inside the tile
-   that are still compositing (a 16-bit live mask per tile row skips finished row segments), with
-   3DGS's rules (alpha clamp 0.99, skip alpha < 1/255, a pixel stops before T would drop below
-   1e-4), keeping the top-k rendering weights ``T_i alpha_i`` per pixel when asked and combining
-   the per-Gaussian values of those top-k. A tile ends when all its pixels have stopped. Each
-   pixel sees exactly the sequence a per-pixel walk over the sorted list would.
+   Gaussian by Gaussian front to back (the next records prefetched), 8 pixels of a tile row per
+   SIMD step (:func:`_row_lanes`), only over the rows of its footprint box inside the tile that are
+   still compositing (a 16-bit live mask per tile row skips finished row segments), with 3DGS's
+   rules (alpha clamp 0.99, skip alpha < 1/255, a pixel stops before T would drop below 1e-4),
+   keeping the top-k rendering weights ``T_i alpha_i`` per pixel when asked and combining the
+   per-Gaussian values of those top-k. A tile ends when all its pixels have stopped. Each pixel sees
+   exactly the sequence a per-pixel walk over the sorted list would. ``exp`` is a polynomial
+   (relative error <= 2.5e-7), so values differ from a libm ``expf`` walk by a few float32 ulp.
 """
 
 from __future__ import annotations
@@ -444,13 +447,14 @@ def _prefetch(typingctx, arr, i):
 
 
 PREFETCH = 8
-"""Records ahead that compositing (and the depth-order gather) ask the cache for: each tile's list
-jumps through the sorted records, so every record is otherwise a cache miss."""
-
+"""Records ahead that compositing asks the cache for (4x that for the binning's box reads): a tile's
+list jumps through the records, so every record is otherwise a cache miss."""
 
 LANES = 8
+"""Pixels per SIMD step of the compositing kernel (one <8 x float>): the 8 columns from
+min(box x0, 8) when the Gaussian's box fits in them, else both halves of the 16-pixel tile row
+(measured: 16-lane steps, or steps aligned to the halves, cost 1.1-1.3x more)."""
 LANE_MASK = (1 << LANES) - 1
-"""Pixels per SIMD step of the compositing kernel (one <8 x float>; a 16-pixel tile row is two)."""
 
 # Offsets (in floats) of the per-tile SoA buffer of _composite: T, r, g, b, z sums, the lane weights,
 # then each pixel's k-th largest weight so far (-1 while it holds fewer than k).
@@ -466,7 +470,7 @@ def _row_lanes(typingctx, buf, p0, px0, mx, dy, ca, cb, cc, o, rr, c0, c1, c2, z
     pixels p0 .. p0 + 7 at x = px0 + lane (float32), row offset ``dy = y - my`` (float32); ``row``
     (int64) has bit ``lane`` set where the pixel still composites. Per lane, the scalar rules:
     ``q = ca dx dx + 2 cb dx dy + cc dy dy``, skip ``q > rr``, ``alpha = min(0.99, o exp(-q / 2))``
-    (:func:`_expf`'s polynomial), skip ``alpha < 1/255``, stop where ``T (1 - alpha) < 1e-4``, else
+    (exp as below), skip ``alpha < 1/255``, stop where ``T (1 - alpha) < 1e-4``, else
     add ``w = alpha T`` times colour and depth and set ``T = T (1 - alpha)``. The lane weights go to
     ``buf[_B_W + lane]``. Returns the stopped lanes' bits | (the added lanes whose weight beats the
     pixel's k-th largest, ``buf[_B_K + p]``: the top-k candidates) << 8.
@@ -502,7 +506,9 @@ def _row_lanes(typingctx, buf, p0, px0, mx, dy, ca, cb, cc, o, rr, c0, c1, c2, z
             ),
             builder.fmul(builder.fmul(splat(cc_), dyv), dyv),
         )
-        # exp(max(-q / 2, -20)), as _expf
+        # exp(x), x = max(-q / 2, -20): Cody-Waite reduction by ln 2 (n = round(x / ln 2)), the Cephes
+        # degree-5 polynomial on |r| <= ln(2) / 2, 2^n from the exponent bits; relative error <= 2.5e-7
+        # (a few ulp), exp(0) = 1 exactly. numba has no vector exp, hence the explicit lanes.
         x = builder.fmul(const(-0.5), q)
         x = builder.select(builder.fcmp_ordered("<", x, const(-20.0)), const(-20.0), x)
         floor = cgutils.get_or_insert_function(builder.module, ir.FunctionType(f8, [f8]), f"llvm.floor.v{LANES}f32")
