@@ -437,9 +437,8 @@ def _prefetch(typingctx, arr, i):
         row = builder.mul(idx, builder.extract_value(a.strides, 0))
         ptr = builder.gep(builder.bitcast(a.data, ir.IntType(8).as_pointer()), [row])
         i32 = ir.IntType(32)
-        fn = cgutils.get_or_insert_function(
-            builder.module, ir.FunctionType(ir.VoidType(), [ir.IntType(8).as_pointer(), i32, i32, i32]), "llvm.prefetch.p0i8"
-        )
+        fty = ir.FunctionType(ir.VoidType(), [ir.IntType(8).as_pointer(), i32, i32, i32])
+        fn = cgutils.get_or_insert_function(builder.module, fty, "llvm.prefetch.p0i8")
         builder.call(fn, [ptr, ir.Constant(i32, 0), ir.Constant(i32, 3), ir.Constant(i32, 1)])
         return context.get_dummy_value()
 
