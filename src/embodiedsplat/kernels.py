@@ -532,6 +532,87 @@ def _scale_test_lanes(typingctx, acc, off, th, pos, inv):
 
     return sig, codegen
 
+_ROW_LANES = 8
+"""Rows per step of the one-column kernel's vector blocks (one row per float32 lane)."""
+
+
+@intrinsic
+def _q1_block(typingctx, tag, idx, w, col, t0, out):
+    """out[t0 : t0 + 8] = the renormalised sums of col over rows t0 .. t0 + 7 (one row per lane of an
+    <8 x float>); returns the largest id of those rows as uint64, dead slots included.
+
+    idx [M, S] int16/32/64 and w [M, S] f32|u16 (binary16 bits)|u8 C-contiguous, col [K] f32 (K >= 1),
+    out [M] f32 C-contiguous; the caller guarantees t0 + 8 <= M. The 8 rows' S slots are one
+    contiguous load, split into slot vectors by shuffles; the ids are clamped into [0, K) for the
+    col reads (8 scalar loads: on AVX2 without fast gathers that beat ``vgatherdps``). Per lane the
+    arithmetic is the scalar loop's (``(0 + w0 c0) + w1 c1 ...``, a dead slot adding +0.0, then one
+    division), so the bits are :func:`_nb_sum_q1`'s scalar rows'."""
+    ok_w = isinstance(w.dtype, types.Float) and w.dtype.bitwidth == 32 or (
+        isinstance(w.dtype, types.Integer) and not w.dtype.signed and w.dtype.bitwidth in (8, 16))
+    if not (isinstance(idx.dtype, types.Integer) and idx.dtype.signed and ok_w and out.layout == "C"
+            and idx.layout == "C" and w.layout == "C"):
+        return None
+    n_slots = tag.count
+    sig = types.uint64(tag, idx, w, col, t0, out)
+
+    def codegen(context, builder, signature, args):
+        _, idx_v, w_v, col_v, t0_v, out_v = args
+        ity, wty = signature.args[1].dtype, signature.args[2].dtype
+        i32, i64, f32 = _ir.IntType(32), _ir.IntType(64), _ir.FloatType()
+        lanes = _ROW_LANES
+        ix = _ir.IntType(64 if ity.bitwidth == 64 else 32)          # id lane type
+        f8, ivec, mask_ty = _ir.VectorType(f32, lanes), _ir.VectorType(ix, lanes), _ir.VectorType(i32, lanes)
+        col_a = context.make_array(signature.args[3])(context, builder, col_v)
+        km1 = builder.sub(builder.extract_value(col_a.shape, 0), _ir.Constant(i64, 1))
+        km1 = builder.trunc(km1, ix) if ix.width < 64 else km1
+        base = builder.mul(t0_v, _ir.Constant(i64, n_slots))
+
+        def block(arr_v, arr_ty, elt):  # the rows' n_slots * lanes elements, one load
+            a = context.make_array(arr_ty)(context, builder, arr_v)
+            ptr = builder.bitcast(builder.gep(a.data, [base]), _ir.VectorType(elt, lanes * n_slots).as_pointer())
+            return builder.load(ptr, align=1)
+
+        ids = block(idx_v, signature.args[1], _ir.IntType(ity.bitwidth))
+        wts = block(w_v, signature.args[2], f32 if isinstance(wty, types.Float) else _ir.IntType(wty.bitwidth))
+        zero = _ir.Constant(f8, [0.0] * lanes)
+        acc, wsum, top = zero, zero, _ir.Constant(ivec, [0] * lanes)
+        km1s = _ir.Constant(ivec, [0] * lanes)
+        km1s = builder.shuffle_vector(builder.insert_element(_ir.Constant(ivec, _ir.Undefined), km1, _ir.Constant(i32, 0)),
+                                      _ir.Constant(ivec, _ir.Undefined), _ir.Constant(mask_ty, [0] * lanes))
+        for j in range(n_slots):
+            pick = _ir.Constant(mask_ty, [r * n_slots + j for r in range(lanes)])
+            e = builder.shuffle_vector(ids, _ir.Constant(ids.type, _ir.Undefined), pick)
+            if ity.bitwidth < ix.width:
+                e = builder.sext(e, ivec)
+            wr = builder.shuffle_vector(wts, _ir.Constant(wts.type, _ir.Undefined), pick)
+            if isinstance(wty, types.Float):
+                wj = wr
+            elif wty.bitwidth == 16:  # binary16 bits
+                wj = builder.fpext(builder.bitcast(wr, _ir.VectorType(_ir.HalfType(), lanes)), f8)
+            else:
+                wj = builder.uitofp(wr, f8)
+            wl = builder.select(builder.fcmp_ordered(">", wj, zero), wj, zero)   # dead: +0.0
+            top = builder.select(builder.icmp_unsigned(">", e, top), e, top)
+            ec = builder.select(builder.icmp_unsigned("<", e, km1s), e, km1s)
+            c = _ir.Constant(f8, _ir.Undefined)
+            for r in range(lanes):
+                at = builder.extract_element(ec, _ir.Constant(i32, r))
+                at = builder.zext(at, i64) if ix.width < 64 else at
+                c = builder.insert_element(c, builder.load(builder.gep(col_a.data, [at])), _ir.Constant(i32, r))
+            acc = builder.fadd(acc, builder.fmul(wl, c))
+            wsum = builder.fadd(wsum, wl)
+        res = builder.select(builder.fcmp_ordered(">", wsum, zero), builder.fdiv(acc, wsum), zero)
+        out_a = context.make_array(signature.args[5])(context, builder, out_v)
+        builder.store(res, builder.bitcast(builder.gep(out_a.data, [t0_v]), f8.as_pointer()), align=4)
+        for width in (4, 2, 1):
+            sh = builder.shuffle_vector(top, top, _ir.Constant(mask_ty, [(r + width) % lanes for r in range(lanes)]))
+            top = builder.select(builder.icmp_unsigned(">", sh, top), sh, top)
+        top = builder.extract_element(top, _ir.Constant(i32, 0))
+        return builder.zext(top, i64) if ix.width < 64 else top
+
+    return sig, codegen
+
+
 @njit(fastmath=False, cache=True, nogil=True)
 def _nb_sum_q1(tag, idx, w, col, lut, ids, r0, r1, out):  # pragma: no cover - compiled
     """Rows r0..r1 of out [M] (or out [R] for row ids [R] when ids is not empty) = the renormalised
@@ -539,13 +620,21 @@ def _nb_sum_q1(tag, idx, w, col, lut, ids, r0, r1, out):  # pragma: no cover - c
     (lut: :data:`_U8_FLOAT`).
 
     ``tag`` is ``(0,) * S``: its length is a compile-time constant, so the slot loop is unrolled
-    (a run-time S loop cost ~2.5x here). Branch-free: a dead slot adds +0.0 (the same bits as adding
-    only the live ones), the id is clamped into [0, K) for the read; returns the largest live id
-    (as uint64: a negative id is huge), so that a caller can tell whether any live id was bad."""
+    (a run-time S loop cost ~2.5x here). Rows in order go 8 at a time through :func:`_q1_block`
+    (one row per SIMD lane); listed rows and the last < 8 rows through the scalar loop, with the
+    same bits. Branch-free: a dead slot adds +0.0 (the same bits as adding only the live ones), the
+    id is clamped into [0, K) for the read. Returns an upper bound of the live ids (as uint64: a
+    negative id is huge; the blocks count dead slots' ids too), so that a caller can tell whether
+    any live id may be bad (and then counts them exactly)."""
     km1 = np.uint64(col.shape[0] - 1)
     listed = ids.shape[0] > 0
     top = np.uint64(0)
-    for t in range(r0, r1):
+    t = r0
+    if not listed:
+        while t + _ROW_LANES <= r1:
+            top = max(top, _q1_block(tag, idx, w, col, np.int64(t), out))
+            t += _ROW_LANES
+    for t in range(t, r1):
         i = ids[t] if listed else np.int64(t)
         acc = np.float32(0.0)
         wsum = np.float32(0.0)
@@ -623,7 +712,10 @@ def _sum_q1(ii, ww, col, ids, dst, k: int) -> int:
         dst[:] = 0.0
         return 0
     c = col if k > 0 else np.zeros(1, np.float32)
-    tops = _run_rows(_nb_sum_q1, dst.shape[0], (_slot_tag(s), ii, ww, c, _U8_FLOAT, ids), (dst,))
+    target = dst if dst.flags.c_contiguous else np.empty(dst.shape[0], np.float32)  # the blocks store 8 at a time
+    tops = _run_rows(_nb_sum_q1, dst.shape[0], (_slot_tag(s), ii, ww, c, _U8_FLOAT, ids), (target,))
+    if target is not dst:
+        dst[:] = target
     if k > 0 and max(int(t) for t in tops) < k:
         return 0
     return int(_nb_count_bad(ii, ww, k, ids))
@@ -763,12 +855,36 @@ def _first_equal_lane(typingctx, acc, off, inv, q, top):
     return sig, codegen
 
 
+def _exp_vec(builder, x):
+    """<8 x float> exp(x) for x <= 0 (the IR of :func:`_exp_lanes_add` and :func:`_softmax_row`):
+    x clamped at -87 (exp(-87) ~ 1.6e-38: a term that small never changes a sum >= 1), n = round(x /
+    ln 2) and r = x - n ln 2 in two parts (Cody-Waite), a degree-6 Taylor polynomial on |r| <=
+    ln(2) / 2 by Horner steps (``llvm.fmuladd``: fused where the CPU has FMA), 2^n by the exponent
+    bits. Relative error ~3e-7; exp(0) = 1 exactly."""
+    f8 = _ir.VectorType(_ir.FloatType(), _LANES)
+    i8x = _ir.VectorType(_ir.IntType(32), _LANES)
+
+    def const(v, ty=f8):
+        return _ir.Constant(ty, [float(np.float32(v)) if ty is f8 else int(v)] * _LANES)
+
+    fma = cgutils.get_or_insert_function(builder.module, _ir.FunctionType(f8, [f8, f8, f8]), f"llvm.fmuladd.v{_LANES}f32")
+    floor = cgutils.get_or_insert_function(builder.module, _ir.FunctionType(f8, [f8]), f"llvm.floor.v{_LANES}f32")
+    lo = const(-87.0)
+    x = builder.select(builder.fcmp_ordered("<", x, lo), lo, x)
+    n = builder.call(floor, [builder.call(fma, [x, const(1.4426950408889634), const(0.5)])])
+    r = builder.call(fma, [n, const(-0.693359375), x])
+    r = builder.call(fma, [n, const(2.12194440e-4), r])
+    p = const(1.0 / 720.0)
+    for c in (1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0):
+        p = builder.call(fma, [p, r, const(c)])
+    e = builder.add(builder.fptosi(n, i8x), const(127, i8x))
+    return builder.fmul(p, builder.bitcast(builder.shl(e, const(23, i8x)), f8))
+
+
 @intrinsic
 def _exp_lanes_add(typingctx, acc, off, inv, temperature, xm, q, sums):
     """sums[0:8] += exp(temperature * (acc[c] * inv) - xm) for the lanes c = off .. off + 7 (0 where
-    c >= q), as one <8 x float> computation: x clamped at -87 (exp(-87) ~ 1.6e-38: a term that small
-    never changes a sum >= 1), 2^n scaling by the exponent bits, a degree-6 polynomial on
-    |r| <= ln(2) / 2 (relative error ~3e-7; exp(0) = 1 exactly). acc and sums float32 C-contiguous,
+    c >= q), as one <8 x float> computation (:func:`_exp_vec`). acc and sums float32 C-contiguous,
     the caller guarantees the bounds."""
     sig = types.void(acc, off, inv, temperature, xm, q, sums)
 
@@ -776,17 +892,7 @@ def _exp_lanes_add(typingctx, acc, off, inv, temperature, xm, q, sums):
         acc_v, o, scale, temp, top, n_real, sums_v = args
         f8, i8x, i32, splat, const, lanes_ptr, real_lanes = _lane_helpers(context, builder)
         v = builder.fmul(builder.load(lanes_ptr(acc_v, signature.args[0], o), align=4), splat(scale))
-        x = builder.fsub(builder.fmul(splat(temp), v), splat(top))
-        lo = const(-87.0)
-        x = builder.select(builder.fcmp_ordered("<", x, lo), lo, x)
-        floor = cgutils.get_or_insert_function(builder.module, _ir.FunctionType(f8, [f8]), f"llvm.floor.v{_LANES}f32")
-        n = builder.call(floor, [builder.fadd(builder.fmul(x, const(1.4426950408889634)), const(0.5))])
-        r = builder.fsub(builder.fsub(x, builder.fmul(n, const(0.693359375))), builder.fmul(n, const(-2.12194440e-4)))
-        p = const(1.0 / 720.0)
-        for c in (1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0):
-            p = builder.fadd(builder.fmul(p, r), const(c))
-        e = builder.add(builder.fptosi(n, i8x), const(127, i8x))
-        val = builder.fmul(p, builder.bitcast(builder.shl(e, const(23, i8x)), f8))
+        val = _exp_vec(builder, builder.fsub(builder.fmul(splat(temp), v), splat(top)))
         val = builder.select(real_lanes(o, n_real), val, const(0.0))
         s_ptr = lanes_ptr(sums_v, signature.args[6], _ir.Constant(_ir.IntType(64), 0))
         builder.store(builder.fadd(builder.load(s_ptr, align=4), val), s_ptr, align=4)
@@ -850,6 +956,117 @@ def _nb_softmax_max(tag, idx, w, table, q, temperature, r0, r1, labels, values):
     return nbad[0]
 
 
+_ROW_VECTORS_MAX = 8
+"""Largest number of 8-lane vectors per row (Q <= 64) that :func:`_softmax_row` keeps in registers;
+wider tables go through :func:`_nb_softmax_max`."""
+
+
+@intrinsic
+def _softmax_row(typingctx, tag, vtag, idx, w, table, i, pad, temperature, labels, values):
+    """Row i of :func:`_nb_softmax_max` with everything in registers: ``tag`` (0,) * S slots and
+    ``vtag`` (0,) * NV vectors of 8 columns (table [K, 8 NV] f32 padded, C-contiguous), both known
+    at compile time, so the slot and column loops are unrolled. pad [8 NV] f32: 0 for the real
+    columns, -inf for the padding. Writes labels[i], values[i]; returns the #live slots of the row
+    with an id outside [0, K).
+
+    The same arithmetic as :func:`_nb_softmax_max` (a dead or bad slot adds +0.0 instead of being
+    skipped, which leaves the sums' bits unchanged for a finite table): the scores acc * (1 / wsum),
+    the max by ordered compares, the first column equal to it, sum_c exp(T s_c - T max) by
+    :func:`_exp_vec` over the real columns, summed lane-wise then as a 3-level tree."""
+    n_slots, n_vec = tag.count, vtag.count
+    if not (1 <= n_vec <= _ROW_VECTORS_MAX and table.layout == "C" and idx.layout == "C" and w.layout == "C"):
+        return None
+    sig = types.int64(tag, vtag, idx, w, table, i, pad, temperature, labels, values)
+
+    def codegen(context, builder, signature, args):
+        _, _, idx_v, w_v, tab_v, i_v, pad_v, temp_v, lab_v, val_v = args
+        ty = signature.args
+        f8, i8x, i32, splat, const, lanes_ptr, real_lanes = _lane_helpers(context, builder)
+        i64, f32 = _ir.IntType(64), _ir.FloatType()
+        ity, wty = ty[2].dtype, ty[3].dtype
+        tab = context.make_array(ty[4])(context, builder, tab_v)
+        k = builder.extract_value(tab.shape, 0)
+        ip = context.make_array(ty[2])(context, builder, idx_v).data
+        wp = context.make_array(ty[3])(context, builder, w_v).data
+        base = builder.mul(i_v, _ir.Constant(i64, n_slots))
+        accs = [const(0.0)] * n_vec
+        wsum = _ir.Constant(f32, 0.0)
+        nbad = _ir.Constant(i64, 0)
+        for j in range(n_slots):
+            at = builder.add(base, _ir.Constant(i64, j))
+            e = builder.load(builder.gep(ip, [at]))
+            e = builder.sext(e, i64) if ity.bitwidth < 64 else e
+            wr = builder.load(builder.gep(wp, [at]))
+            if isinstance(wty, types.Float):
+                wj = builder.fpext(wr, f32) if wty.bitwidth < 32 else (builder.fptrunc(wr, f32) if wty.bitwidth > 32 else wr)
+            elif wty.bitwidth == 16:  # binary16 bits
+                wj = builder.fpext(builder.bitcast(wr, _ir.HalfType()), f32)
+            else:
+                wj = builder.uitofp(wr, f32)
+            live = builder.fcmp_ordered(">", wj, _ir.Constant(f32, 0.0))
+            inside = builder.icmp_unsigned("<", e, k)
+            nbad = builder.add(nbad, builder.zext(builder.and_(live, builder.not_(inside)), i64))
+            wl = builder.select(builder.and_(live, inside), wj, _ir.Constant(f32, 0.0))
+            wsum = builder.fadd(wsum, wl)
+            row = builder.mul(builder.select(inside, e, _ir.Constant(i64, 0)), _ir.Constant(i64, 8 * n_vec))
+            ws = splat(wl)
+            for v in range(n_vec):
+                t = builder.load(lanes_ptr(tab_v, ty[4], builder.add(row, _ir.Constant(i64, 8 * v))), align=4)
+                accs[v] = builder.fadd(accs[v], builder.fmul(t, ws))
+        lab_p = builder.gep(context.make_array(ty[8])(context, builder, lab_v).data, [i_v])
+        val_p = builder.gep(context.make_array(ty[9])(context, builder, val_v).data, [i_v])
+        with builder.if_else(builder.fcmp_ordered(">", wsum, _ir.Constant(f32, 0.0))) as (then, other):
+            with then:
+                inv = splat(builder.fdiv(_ir.Constant(f32, 1.0), wsum))
+                pads = [builder.load(lanes_ptr(pad_v, ty[6], _ir.Constant(i64, 8 * v)), align=4) for v in range(n_vec)]
+                scores = [builder.fadd(builder.fmul(accs[v], inv), pads[v]) for v in range(n_vec)]
+                m = scores[0]
+                for v in range(1, n_vec):
+                    m = builder.select(builder.fcmp_ordered(">", scores[v], m), scores[v], m)
+                for width in (4, 2, 1):  # tree: lanes l and l + width
+                    sh = builder.shuffle_vector(m, m, _ir.Constant(i8x, [(l + width) % _LANES for l in range(_LANES)]))
+                    m = builder.select(builder.fcmp_ordered(">", sh, m), sh, m)
+                top = builder.extract_element(m, _ir.Constant(i32, 0))
+                bits = _ir.Constant(i64, 0)
+                for v in range(n_vec):  # bit 8 v + l: column 8 v + l scores top (padding: -inf never does)
+                    hit = builder.bitcast(builder.fcmp_ordered("==", scores[v], splat(top)), _ir.IntType(_LANES))
+                    bits = builder.or_(bits, builder.shl(builder.zext(hit, i64), _ir.Constant(i64, 8 * v)))
+                cttz = cgutils.get_or_insert_function(builder.module, _ir.FunctionType(i64, [i64, _ir.IntType(1)]),
+                                                      "llvm.cttz.i64")
+                best = builder.call(cttz, [bits, _ir.Constant(_ir.IntType(1), 0)])
+                temps, xm = splat(temp_v), splat(builder.fmul(temp_v, top))
+                sums = const(0.0)
+                for v in range(n_vec):
+                    val = _exp_vec(builder, builder.fsub(builder.fmul(temps, scores[v]), xm))
+                    real = builder.fcmp_ordered("==", pads[v], const(0.0))
+                    sums = builder.fadd(sums, builder.select(real, val, const(0.0)))
+                for width in (4, 2, 1):
+                    sh = builder.shuffle_vector(sums, sums, _ir.Constant(i8x, [(l + width) % _LANES for l in range(_LANES)]))
+                    sums = builder.fadd(sums, sh)
+                builder.store(best, lab_p)
+                builder.store(builder.fdiv(_ir.Constant(f32, 1.0), builder.extract_element(sums, _ir.Constant(i32, 0))),
+                              val_p)
+            with other:
+                builder.store(_ir.Constant(i64, -1), lab_p)
+                builder.store(_ir.Constant(f32, 0.0), val_p)
+        return nbad
+
+    return sig, codegen
+
+
+@njit(fastmath=False, cache=True, nogil=True)
+def _nb_softmax_rows(tag, vtag, idx, w, table, q, temperature, r0, r1, labels, values):  # pragma: no cover - compiled
+    """:func:`_nb_softmax_max` for tables of at most 8 * :data:`_ROW_VECTORS_MAX` columns, a row per
+    :func:`_softmax_row` call (registers, no scratch arrays); #live slots with bad ids."""
+    pad = np.zeros(table.shape[1], dtype=np.float32)
+    for c in range(q, table.shape[1]):
+        pad[c] = -np.inf
+    nbad = 0
+    for i in range(r0, r1):
+        nbad += _softmax_row(tag, vtag, idx, w, table, np.int64(i), pad, temperature, labels, values)
+    return nbad
+
+
 def sparse_softmax_max(
     idx: torch.Tensor, w: torch.Tensor, table: torch.Tensor, temperature: float,
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -875,8 +1092,13 @@ def sparse_softmax_max(
     values = torch.empty(m, dtype=torch.float32)
     if m:
         ii, ww, tt = _numpy_views(idx, w, table)
-        head = (_slot_tag(ii.shape[1]), ii, ww, _padded_table(tt), tt.shape[1], np.float32(temperature))
-        bad = sum(_run_rows(_nb_softmax_max, m, head, (labels.numpy(), values.numpy())))
+        tp, n_vec = _padded_table(tt), -(-tt.shape[1] // _LANES)
+        if ii.shape[1] and n_vec <= _ROW_VECTORS_MAX:  # the row in registers
+            kernel, head = _nb_softmax_rows, (_slot_tag(ii.shape[1]), _slot_tag(n_vec), ii, ww, tp)
+        else:
+            kernel, head = _nb_softmax_max, (_slot_tag(ii.shape[1]), ii, ww, tp)
+        head = head + (tt.shape[1], np.float32(temperature))
+        bad = sum(_run_rows(kernel, m, head, (labels.numpy(), values.numpy())))
         _raise_on_bad_ids(bad, table.shape[0])
     return labels, values
 
