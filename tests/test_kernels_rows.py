@@ -61,6 +61,22 @@ def test_one_column_sum_matches_float64_for_every_slot_count(s, dtype, monkeypat
         numba.set_num_threads(prev)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.uint8])
+def test_one_column_row_blocks_match_the_scalar_rows_for_every_id_width(dtype):
+    """Rows in order go 8 per SIMD step (a tail of 3 here), listed rows one at a time: the same bits,
+    whatever the id dtype (int16 / int64 lanes differ from int32 ones in the block code)."""
+    idx, w, table = _field(11, 1003, 5, 300, 1, dtype)
+    ref, _ = _scores64(idx, w, table)
+    got = sparse_weighted_sum(idx, w, table)
+    assert float((got.double() - ref).abs().max()) < 1e-6
+    rows = torch.arange(1003)
+    assert torch.equal(sparse_weighted_sum(idx, w, table, row_ids=rows), got)          # the scalar loop
+    for ids in (idx.to(torch.int16), idx.to(torch.int64)):
+        assert torch.equal(sparse_weighted_sum(ids, w, table), got)
+    out = torch.full((1003, 1), 7.0)
+    assert sparse_weighted_sum(idx, w, table, out=out) is out and torch.equal(out, got)
+
+
 def test_one_column_bad_ids_are_counted_exactly_and_empty_codebooks():
     idx, w, table = _field(3, 2000, 5, 40, 1)
     live = w > 0
@@ -104,7 +120,7 @@ def test_vector_exp_against_float64():
     assert out[0] == 8.0                                                  # exp(0) = 1 exactly
 
 
-@pytest.mark.parametrize("q", [1, 7, 8, 9, 20, 33])
+@pytest.mark.parametrize("q", [1, 7, 8, 9, 20, 33, 70])   # 70: past the in-register row kernel (Q <= 64)
 @pytest.mark.parametrize("s", [2, 5])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.uint8])
 def test_softmax_max_matches_float64(q, s, dtype, monkeypatch):
@@ -130,3 +146,23 @@ def test_softmax_max_matches_float64(q, s, dtype, monkeypatch):
     finally:
         numba.set_num_threads(prev)
     assert torch.equal(l2, labels) and torch.equal(c2, conf)
+
+
+@pytest.mark.parametrize("q", [1, 9, 20, 64])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.uint8])
+def test_softmax_row_kernel_matches_the_wide_kernel(q, dtype):
+    """The in-register row kernel (Q <= 64, two rows per step, a dead or bad slot adding +0.0) and the
+    scratch-array kernel for wide tables do the same arithmetic: identical labels and confidences,
+    bad ids counted the same."""
+    idx, w, table = _field(q, 2001, 5, 90, q, dtype)
+    idx[(w > 0).nonzero()[:3].unbind(1)] = 90                              # 3 bad live ids
+    ii, ww, tt = kernels._numpy_views(idx, w, table)
+    tp = kernels._padded_table(tt)
+    got, ref = [], []
+    for out, call in ((got, lambda *a: kernels._nb_softmax_rows(kernels._slot_tag(5), kernels._slot_tag(tp.shape[1] // 8), *a)),
+                      (ref, lambda *a: kernels._nb_softmax_max(kernels._slot_tag(5), *a))):
+        labels, values = np.empty(2001, np.int64), np.empty(2001, np.float32)
+        bad = call(ii, ww, tp, q, np.float32(100.0), 0, 2001, labels, values)
+        out.extend([bad, labels, values])
+    assert got[0] == ref[0] == 3
+    assert np.array_equal(got[1], ref[1]) and np.array_equal(got[2], ref[2])
