@@ -18,7 +18,9 @@ Two back ends share one contract:
   float16), zero-copy views of contiguous torch CPU tensors. The one-column sum (a query) and the
   fused feature-softmax (classify) are serial ``nogil`` loops over a row range, run on
   ``numba.get_num_threads()`` plain threads (:func:`_run_rows`) and compiled per slot count S (the
-  slot loop unrolled); the other multi-column kernels are ``prange`` loops.
+  slot loop unrolled). The one-column sum takes 8 rows per SIMD step, one row per lane
+  (:func:`_q1_block`); classify keeps a row's Q <= 64 scores in registers (:func:`_softmax_row`,
+  compiled per number of 8-column vectors). The other multi-column kernels are ``prange`` loops.
 * ``"torch"`` (the reference; any device, the CUDA path): chunks of rows, one gather + ``addcmul``
   per slot, so the largest temporary is ``[chunk, Q]``.
 
@@ -544,7 +546,9 @@ def _q1_block(typingctx, tag, idx, w, col, t0, out):
     idx [M, S] int16/32/64 and w [M, S] f32|u16 (binary16 bits)|u8 C-contiguous, col [K] f32 (K >= 1),
     out [M] f32 C-contiguous; the caller guarantees t0 + 8 <= M. The 8 rows' S slots are one
     contiguous load, split into slot vectors by shuffles; the ids are clamped into [0, K) for the
-    col reads (8 scalar loads: on AVX2 without fast gathers that beat ``vgatherdps``). Per lane the
+    col reads: 8 scalar loads per slot, their ids stored to a stack slot and read back (an empty
+    ``asm`` that takes its address keeps LLVM from turning that into lane extracts, which cost ~20%
+    more on the uint8 caches; ``vgatherdps`` was slower still on AMD Zen 2). Per lane the
     arithmetic is the scalar loop's (``(0 + w0 c0) + w1 c1 ...``, a dead slot adding +0.0, then one
     division), so the bits are :func:`_nb_sum_q1`'s scalar rows'."""
     ok_w = isinstance(w.dtype, types.Float) and w.dtype.bitwidth == 32 or (
@@ -576,7 +580,8 @@ def _q1_block(typingctx, tag, idx, w, col, t0, out):
         wts = block(w_v, signature.args[2], f32 if isinstance(wty, types.Float) else _ir.IntType(wty.bitwidth))
         zero = _ir.Constant(f8, [0.0] * lanes)
         acc, wsum, top = zero, zero, _ir.Constant(ivec, [0] * lanes)
-        km1s = _ir.Constant(ivec, [0] * lanes)
+        spill = cgutils.alloca_once(builder, _ir.ArrayType(ix, lanes))   # the clamped ids, read as scalars
+        spill_v = builder.bitcast(spill, ivec.as_pointer())
         km1s = builder.shuffle_vector(builder.insert_element(_ir.Constant(ivec, _ir.Undefined), km1, _ir.Constant(i32, 0)),
                                       _ir.Constant(ivec, _ir.Undefined), _ir.Constant(mask_ty, [0] * lanes))
         for j in range(n_slots):
@@ -594,9 +599,11 @@ def _q1_block(typingctx, tag, idx, w, col, t0, out):
             wl = builder.select(builder.fcmp_ordered(">", wj, zero), wj, zero)   # dead: +0.0
             top = builder.select(builder.icmp_unsigned(">", e, top), e, top)
             ec = builder.select(builder.icmp_unsigned("<", e, km1s), e, km1s)
+            builder.store(ec, spill_v, align=4)
+            builder.asm(_ir.FunctionType(_ir.VoidType(), [spill_v.type]), "", "r,~{memory}", [spill_v], True)
             c = _ir.Constant(f8, _ir.Undefined)
             for r in range(lanes):
-                at = builder.extract_element(ec, _ir.Constant(i32, r))
+                at = builder.load(builder.gep(spill, [_ir.Constant(i32, 0), _ir.Constant(i32, r)]))
                 at = builder.zext(at, i64) if ix.width < 64 else at
                 c = builder.insert_element(c, builder.load(builder.gep(col_a.data, [at])), _ir.Constant(i32, r))
             acc = builder.fadd(acc, builder.fmul(wl, c))
@@ -956,105 +963,102 @@ def _nb_softmax_max(tag, idx, w, table, q, temperature, r0, r1, labels, values):
     return nbad[0]
 
 
-_SOFTMAX_ROWS = 2
-"""Rows per :func:`_softmax_row` call in :func:`_nb_softmax_rows` (their chains interleave)."""
-_SOFTMAX_RTAG = (0,) * _SOFTMAX_ROWS
-
 _ROW_VECTORS_MAX = 8
 """Largest number of 8-lane vectors per row (Q <= 64) that :func:`_softmax_row` keeps in registers;
 wider tables go through :func:`_nb_softmax_max`."""
 
 
 @intrinsic
-def _softmax_row(typingctx, tag, vtag, rtag, idx, w, table, i, pad, temperature, labels, values):
-    """Rows i .. i + R - 1 of :func:`_nb_softmax_max` with everything in registers: ``tag`` (0,) * S
-    slots, ``vtag`` (0,) * NV vectors of 8 columns (table [K, 8 NV] f32 padded, C-contiguous) and
-    ``rtag`` (0,) * R rows, all known at compile time, so the loops are unrolled and the R rows'
-    independent chains (the exps are long ones) interleave. Branch-free. pad [8 NV] f32: 0 for the
-    real columns, -inf for the padding. Writes labels[i + r], values[i + r]; returns the #live slots
-    of the rows with an id outside [0, K).
+def _softmax_row(typingctx, tag, vtag, idx, w, table, i, pad, temperature, labels, values):
+    """Row i of :func:`_nb_softmax_max` with everything in registers: ``tag`` (0,) * S slots and
+    ``vtag`` (0,) * NV vectors of 8 columns (table [K, 8 NV] f32 padded, C-contiguous), both known
+    at compile time, so the loops are unrolled. Branch-free but for the rare bad id (two rows per
+    call, to interleave their chains, measured no faster). pad [8 NV] f32: 0 for the real columns,
+    -inf for the padding. Writes labels[i], values[i]; returns the #live slots of the row with an
+    id outside [0, K).
 
     The same arithmetic as :func:`_nb_softmax_max` (a dead or bad slot adds +0.0 instead of being
     skipped, which leaves the sums' bits unchanged for a finite table): the scores acc * (1 / wsum),
     the max by ordered compares, the first column equal to it, sum_c exp(T s_c - T max) by
     :func:`_exp_vec` over the real columns, summed lane-wise then as a 3-level tree."""
-    n_slots, n_vec, n_rows = tag.count, vtag.count, rtag.count
-    if not (1 <= n_vec <= _ROW_VECTORS_MAX and table.layout == "C" and idx.layout == "C" and w.layout == "C"):
+    n_slots, n_vec = tag.count, vtag.count
+    if not (1 <= n_vec <= _ROW_VECTORS_MAX and table.layout == "C" and idx.layout == "C" and w.layout == "C"
+            and (not isinstance(w.dtype, types.Float) or w.dtype.bitwidth == 32)):
         return None
-    sig = types.int64(tag, vtag, rtag, idx, w, table, i, pad, temperature, labels, values)
+    sig = types.int64(tag, vtag, idx, w, table, i, pad, temperature, labels, values)
 
     def codegen(context, builder, signature, args):
-        _, _, _, idx_v, w_v, tab_v, i_v, pad_v, temp_v, lab_v, val_v = args
+        _, _, idx_v, w_v, tab_v, i_v, pad_v, temp_v, lab_v, val_v = args
         ty = signature.args
         f8, i8x, i32, splat, const, lanes_ptr, real_lanes = _lane_helpers(context, builder)
         i64, f32 = _ir.IntType(64), _ir.FloatType()
-        ity, wty = ty[3].dtype, ty[4].dtype
-        tab = context.make_array(ty[5])(context, builder, tab_v)
+        ity, wty = ty[2].dtype, ty[3].dtype
+        tab = context.make_array(ty[4])(context, builder, tab_v)
         k = builder.extract_value(tab.shape, 0)
-        ip = context.make_array(ty[3])(context, builder, idx_v).data
-        wp = context.make_array(ty[4])(context, builder, w_v).data
-        lp = context.make_array(ty[9])(context, builder, lab_v).data
-        vp = context.make_array(ty[10])(context, builder, val_v).data
+        ip = context.make_array(ty[2])(context, builder, idx_v).data
+        wp = context.make_array(ty[3])(context, builder, w_v).data
+        lp = context.make_array(ty[8])(context, builder, lab_v).data
+        vp = context.make_array(ty[9])(context, builder, val_v).data
         zero32 = _ir.Constant(f32, 0.0)
-        pads = [builder.load(lanes_ptr(pad_v, ty[7], _ir.Constant(i64, 8 * v)), align=4) for v in range(n_vec)]
+        pads = [builder.load(lanes_ptr(pad_v, ty[6], _ir.Constant(i64, 8 * v)), align=4) for v in range(n_vec)]
         reals = [builder.fcmp_ordered("==", pads[v], const(0.0)) for v in range(n_vec)]
         temps = splat(temp_v)
         nbad = _ir.Constant(i64, 0)
-        for rr in range(n_rows):
-            row_i = builder.add(i_v, _ir.Constant(i64, rr))
-            base = builder.mul(row_i, _ir.Constant(i64, n_slots))
-            accs = [const(0.0)] * n_vec
-            wsum = zero32
-            for j in range(n_slots):
-                at = builder.add(base, _ir.Constant(i64, j))
-                e = builder.load(builder.gep(ip, [at]))
-                e = builder.sext(e, i64) if ity.bitwidth < 64 else e
-                wr = builder.load(builder.gep(wp, [at]))
-                if isinstance(wty, types.Float):
-                    wj = wr if wty.bitwidth == 32 else (builder.fpext(wr, f32) if wty.bitwidth < 32 else builder.fptrunc(wr, f32))
-                elif wty.bitwidth == 16:  # binary16 bits
-                    wj = builder.fpext(builder.bitcast(wr, _ir.HalfType()), f32)
-                else:
-                    wj = builder.uitofp(wr, f32)
-                live = builder.fcmp_ordered(">", wj, zero32)
-                inside = builder.icmp_unsigned("<", e, k)
-                nbad = builder.add(nbad, builder.zext(builder.and_(live, builder.not_(inside)), i64))
-                wl = builder.select(builder.and_(live, inside), wj, zero32)
-                wsum = builder.fadd(wsum, wl)
-                row = builder.mul(builder.select(inside, e, _ir.Constant(i64, 0)), _ir.Constant(i64, 8 * n_vec))
-                ws = splat(wl)
-                for v in range(n_vec):
-                    t = builder.load(lanes_ptr(tab_v, ty[5], builder.add(row, _ir.Constant(i64, 8 * v))), align=4)
-                    accs[v] = builder.fadd(accs[v], builder.fmul(t, ws))
-            # without a live slot (wsum = 0) the lanes below are inf / NaN; the stores select -1 and 0
-            inv = splat(builder.fdiv(_ir.Constant(f32, 1.0), wsum))
-            scores = [builder.fadd(builder.fmul(accs[v], inv), pads[v]) for v in range(n_vec)]
-            m = scores[0]
-            for v in range(1, n_vec):
-                m = builder.select(builder.fcmp_ordered(">", scores[v], m), scores[v], m)
-            for width in (4, 2, 1):  # tree: lanes l and l + width
-                sh = builder.shuffle_vector(m, m, _ir.Constant(i8x, [(l + width) % _LANES for l in range(_LANES)]))
-                m = builder.select(builder.fcmp_ordered(">", sh, m), sh, m)
-            top = builder.extract_element(m, _ir.Constant(i32, 0))
-            bits = _ir.Constant(i64, 0)
-            for v in range(n_vec):  # bit 8 v + l: column 8 v + l scores top (padding: -inf never does)
-                hit = builder.bitcast(builder.fcmp_ordered("==", scores[v], splat(top)), _ir.IntType(_LANES))
-                bits = builder.or_(bits, builder.shl(builder.zext(hit, i64), _ir.Constant(i64, 8 * v)))
-            cttz = cgutils.get_or_insert_function(builder.module, _ir.FunctionType(i64, [i64, _ir.IntType(1)]),
-                                                  "llvm.cttz.i64")
-            best = builder.call(cttz, [bits, _ir.Constant(_ir.IntType(1), 0)])
-            xm = splat(builder.fmul(temp_v, top))
-            sums = const(0.0)
+        base = builder.mul(i_v, _ir.Constant(i64, n_slots))
+        accs = [const(0.0)] * n_vec
+        wsum = zero32
+        for j in range(n_slots):
+            at = builder.add(base, _ir.Constant(i64, j))
+            e = builder.load(builder.gep(ip, [at]))
+            e = builder.sext(e, i64) if ity.bitwidth < 64 else e
+            wr = builder.load(builder.gep(wp, [at]))
+            if isinstance(wty, types.Float):  # float32 (_numpy_views passes float16 as uint16 bits)
+                wj = wr
+            elif wty.bitwidth == 16:  # binary16 bits
+                wj = builder.fpext(builder.bitcast(wr, _ir.HalfType()), f32)
+            else:
+                wj = builder.uitofp(wr, f32)
+            live = builder.fcmp_ordered(">", wj, zero32)
+            inside = builder.icmp_unsigned("<", e, k)
+            nbad = builder.add(nbad, builder.zext(builder.and_(live, builder.not_(inside)), i64))
+            # two selects: the first is a max (no branch on the unpredictable live test), the
+            # second a rarely false one
+            wl = builder.select(inside, builder.select(live, wj, zero32), zero32)
+            wsum = builder.fadd(wsum, wl)
+            row = builder.mul(builder.select(inside, e, _ir.Constant(i64, 0)), _ir.Constant(i64, 8 * n_vec))
+            ws = splat(wl)
             for v in range(n_vec):
-                val = _exp_vec(builder, builder.fsub(builder.fmul(temps, scores[v]), xm))
-                sums = builder.fadd(sums, builder.select(reals[v], val, const(0.0)))
-            for width in (4, 2, 1):
-                sh = builder.shuffle_vector(sums, sums, _ir.Constant(i8x, [(l + width) % _LANES for l in range(_LANES)]))
-                sums = builder.fadd(sums, sh)
-            conf = builder.fdiv(_ir.Constant(f32, 1.0), builder.extract_element(sums, _ir.Constant(i32, 0)))
-            has = builder.fcmp_ordered(">", wsum, zero32)
-            builder.store(builder.select(has, best, _ir.Constant(i64, -1)), builder.gep(lp, [row_i]))
-            builder.store(builder.select(has, conf, zero32), builder.gep(vp, [row_i]))
+                t = builder.load(lanes_ptr(tab_v, ty[4], builder.add(row, _ir.Constant(i64, 8 * v))), align=4)
+                accs[v] = builder.fadd(accs[v], builder.fmul(t, ws))
+        # without a live slot (wsum = 0) the lanes below are inf / NaN; the stores select -1 and 0
+        inv = splat(builder.fdiv(_ir.Constant(f32, 1.0), wsum))
+        scores = [builder.fadd(builder.fmul(accs[v], inv), pads[v]) for v in range(n_vec)]
+        m = scores[0]
+        for v in range(1, n_vec):
+            m = builder.select(builder.fcmp_ordered(">", scores[v], m), scores[v], m)
+        for width in (4, 2, 1):  # tree: lanes l and l + width
+            sh = builder.shuffle_vector(m, m, _ir.Constant(i8x, [(l + width) % _LANES for l in range(_LANES)]))
+            m = builder.select(builder.fcmp_ordered(">", sh, m), sh, m)
+        top = builder.extract_element(m, _ir.Constant(i32, 0))
+        bits = _ir.Constant(i64, 0)
+        for v in range(n_vec):  # bit 8 v + l: column 8 v + l scores top (padding: -inf never does)
+            hit = builder.bitcast(builder.fcmp_ordered("==", scores[v], splat(top)), _ir.IntType(_LANES))
+            bits = builder.or_(bits, builder.shl(builder.zext(hit, i64), _ir.Constant(i64, 8 * v)))
+        cttz = cgutils.get_or_insert_function(builder.module, _ir.FunctionType(i64, [i64, _ir.IntType(1)]),
+                                              "llvm.cttz.i64")
+        best = builder.call(cttz, [bits, _ir.Constant(_ir.IntType(1), 0)])
+        xm = splat(builder.fmul(temp_v, top))
+        sums = const(0.0)
+        for v in range(n_vec):
+            val = _exp_vec(builder, builder.fsub(builder.fmul(temps, scores[v]), xm))
+            sums = builder.fadd(sums, builder.select(reals[v], val, const(0.0)))
+        for width in (4, 2, 1):
+            sh = builder.shuffle_vector(sums, sums, _ir.Constant(i8x, [(l + width) % _LANES for l in range(_LANES)]))
+            sums = builder.fadd(sums, sh)
+        conf = builder.fdiv(_ir.Constant(f32, 1.0), builder.extract_element(sums, _ir.Constant(i32, 0)))
+        has = builder.fcmp_ordered(">", wsum, zero32)
+        builder.store(builder.select(has, best, _ir.Constant(i64, -1)), builder.gep(lp, [i_v]))
+        builder.store(builder.select(has, conf, zero32), builder.gep(vp, [i_v]))
         return nbad
 
     return sig, codegen
@@ -1068,12 +1072,8 @@ def _nb_softmax_rows(tag, vtag, idx, w, table, q, temperature, r0, r1, labels, v
     for c in range(q, table.shape[1]):
         pad[c] = -np.inf
     nbad = 0
-    i = r0
-    while i + _SOFTMAX_ROWS <= r1:
-        nbad += _softmax_row(tag, vtag, _SOFTMAX_RTAG, idx, w, table, np.int64(i), pad, temperature, labels, values)
-        i += _SOFTMAX_ROWS
-    for i in range(i, r1):
-        nbad += _softmax_row(tag, vtag, (0,), idx, w, table, np.int64(i), pad, temperature, labels, values)
+    for i in range(r0, r1):
+        nbad += _softmax_row(tag, vtag, idx, w, table, np.int64(i), pad, temperature, labels, values)
     return nbad
 
 
