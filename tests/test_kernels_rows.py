@@ -159,10 +159,26 @@ def test_softmax_row_kernel_matches_the_wide_kernel(q, dtype):
     ii, ww, tt = kernels._numpy_views(idx, w, table)
     tp = kernels._padded_table(tt)
     got, ref = [], []
-    for out, call in ((got, lambda *a: kernels._nb_softmax_rows(kernels._slot_tag(5), kernels._slot_tag(tp.shape[1] // 8), *a)),
+    tags = (kernels._slot_tag(5), kernels._slot_tag(tp.shape[1] // 8))
+    for out, call in ((got, lambda *a: kernels._nb_softmax_rows(*tags, *a)),
                       (ref, lambda *a: kernels._nb_softmax_max(kernels._slot_tag(5), *a))):
         labels, values = np.empty(2001, np.int64), np.empty(2001, np.float32)
         bad = call(ii, ww, tp, q, np.float32(100.0), 0, 2001, labels, values)
         out.extend([bad, labels, values])
     assert got[0] == ref[0] == 3
     assert np.array_equal(got[1], ref[1]) and np.array_equal(got[2], ref[2])
+
+
+@pytest.mark.parametrize("q", [1, 7, 20, 64])
+def test_entry_cosines_match_float64(q):
+    """The classify table kernel (rows 4 at a time, a tail of 3 here) against a float64 matmul."""
+    gen = torch.Generator().manual_seed(q)
+    cb = torch.nn.functional.normalize(torch.randn(1003, 96, generator=gen), dim=1)
+    t = torch.nn.functional.normalize(torch.randn(q, 96, generator=gen), dim=1)
+    got = kernels.entry_cosines(cb, t)
+    assert got.shape == (1003, q) and got.dtype == torch.float32 and got.is_contiguous()
+    assert float((got.double() - cb.double() @ t.double().T).abs().max()) < 1e-6
+    with pytest.raises(SparseFieldError, match="Q <= 64"):
+        kernels.entry_cosines(cb, torch.zeros(65, 96))
+    with pytest.raises(SparseFieldError, match="float32"):
+        kernels.entry_cosines(cb.half(), t)

@@ -34,6 +34,7 @@ callers that need the best rows of each column and not the [M, Q] block.
 
 from __future__ import annotations
 
+import itertools
 import threading
 
 import numba
@@ -582,8 +583,8 @@ def _q1_block(typingctx, tag, idx, w, col, t0, out):
         acc, wsum, top = zero, zero, _ir.Constant(ivec, [0] * lanes)
         spill = cgutils.alloca_once(builder, _ir.ArrayType(ix, lanes))   # the clamped ids, read as scalars
         spill_v = builder.bitcast(spill, ivec.as_pointer())
-        km1s = builder.shuffle_vector(builder.insert_element(_ir.Constant(ivec, _ir.Undefined), km1, _ir.Constant(i32, 0)),
-                                      _ir.Constant(ivec, _ir.Undefined), _ir.Constant(mask_ty, [0] * lanes))
+        km1s = builder.insert_element(_ir.Constant(ivec, _ir.Undefined), km1, _ir.Constant(i32, 0))
+        km1s = builder.shuffle_vector(km1s, _ir.Constant(ivec, _ir.Undefined), _ir.Constant(mask_ty, [0] * lanes))
         for j in range(n_slots):
             pick = _ir.Constant(mask_ty, [r * n_slots + j for r in range(lanes)])
             e = builder.shuffle_vector(ids, _ir.Constant(ids.type, _ir.Undefined), pick)
@@ -672,34 +673,43 @@ def _nb_count_bad(idx, w, k, ids):  # pragma: no cover - compiled
 
 _MIN_ROWS_PER_THREAD = 1 << 15
 """Rows below which :func:`_run_rows` does not start another thread (~100 us to start one)."""
+_PIECES_PER_THREAD = 8
+"""Pieces per thread that :func:`_run_rows` hands out (at least _MIN_ROWS_PER_THREAD / 4 rows each)."""
 
 
 def _run_rows(kernel, n: int, head: tuple, tail: tuple) -> list:
-    """``kernel(*head, r0, r1, *tail)`` over rows [0, n) split in contiguous pieces, one per thread.
+    """``kernel(*head, r0, r1, *tail)`` over rows [0, n) split in contiguous pieces, on threads.
 
     The kernels are serial ``nogil`` loops: the pieces run on ``numba.get_num_threads()`` threads
     (this one and short-lived others; the count a caller sets with ``numba.set_num_threads``, so the
     search's one-thread calls stay on one thread). Plain threads rather than numba's ``prange``:
     the parfor body compiled to ~2x the CPU time of the same loop serial (docs/performance.md), and
-    numba's OpenMP pool resets the caller's torch thread count.
+    numba's OpenMP pool resets the caller's torch thread count. Each thread takes the next of
+    :data:`_PIECES_PER_THREAD` pieces per thread until none is left, so a thread that a busy core
+    slows down takes fewer (with one piece per thread the call waited for the slowest).
     Returns the kernels' return values, in row order."""
     parts = max(1, min(numba.get_num_threads(), n // _MIN_ROWS_PER_THREAD))
     if parts == 1:
         return [kernel(*head, 0, n, *tail)]
-    bounds = [n * p // parts for p in range(parts + 1)]
-    res: list = [None] * parts
+    pieces = max(parts, min(parts * _PIECES_PER_THREAD, n // max(1, _MIN_ROWS_PER_THREAD // 4)))
+    bounds = [n * p // pieces for p in range(pieces + 1)]
+    res: list = [None] * pieces
     errors: list = []
+    order = itertools.count()  # next() is atomic under the GIL
 
-    def work(p: int) -> None:
+    def work() -> None:
         try:
-            res[p] = kernel(*head, bounds[p], bounds[p + 1], *tail)
+            for p in order:
+                if p >= pieces or errors:
+                    return
+                res[p] = kernel(*head, bounds[p], bounds[p + 1], *tail)
         except BaseException as exc:  # noqa: BLE001 - re-raised in the caller
             errors.append(exc)
 
-    threads = [threading.Thread(target=work, args=(p,), daemon=True) for p in range(1, parts)]
+    threads = [threading.Thread(target=work, daemon=True) for _ in range(1, parts)]
     for th in threads:
         th.start()
-    work(0)
+    work()
     for th in threads:
         th.join()
     if errors:
@@ -874,7 +884,8 @@ def _exp_vec(builder, x):
     def const(v, ty=f8):
         return _ir.Constant(ty, [float(np.float32(v)) if ty is f8 else int(v)] * _LANES)
 
-    fma = cgutils.get_or_insert_function(builder.module, _ir.FunctionType(f8, [f8, f8, f8]), f"llvm.fmuladd.v{_LANES}f32")
+    fma = cgutils.get_or_insert_function(builder.module, _ir.FunctionType(f8, [f8, f8, f8]),
+                                         f"llvm.fmuladd.v{_LANES}f32")
     floor = cgutils.get_or_insert_function(builder.module, _ir.FunctionType(f8, [f8]), f"llvm.floor.v{_LANES}f32")
     lo = const(-87.0)
     x = builder.select(builder.fcmp_ordered("<", x, lo), lo, x)
@@ -1260,3 +1271,92 @@ def entry_softmax(codebook: torch.Tensor, text: torch.Tensor, temperature: float
     out = np.empty((k, q), dtype=np.float32)
     _nb_row_softmax(logits, q, np.float32(temperature), out)
     return torch.from_numpy(out)
+
+
+# --------------------------------------------------------------------------------------------
+# float32 codebook x float32 queries for classify (eq. 7 for C prompts, rows on plain threads)
+# --------------------------------------------------------------------------------------------
+
+_COS_ROWS = 4
+"""Codebook rows per :func:`_cos_block` call (their 4 x NV accumulators stay in registers)."""
+COSINE_MAX_QUERIES = 8 * _ROW_VECTORS_MAX
+"""Largest Q of :func:`entry_cosines` (64)."""
+
+
+@intrinsic
+def _cos_block(typingctx, vtag, rtag, cb, tt, r, out):
+    """out[r + i, :] = cb[r + i] @ tt for the R = len(rtag) rows i (cb [K, D] f32, tt [D, 8 NV] f32,
+    out [K, 8 NV] f32, all C-contiguous; NV = len(vtag)): float32 sums over d in order by
+    ``llvm.fmuladd`` (fused where the CPU has FMA), the R x NV <8 x float> sums in registers."""
+    n_vec, n_rows = vtag.count, rtag.count
+    if not (cb.layout == tt.layout == out.layout == "C" and cb.dtype == tt.dtype == out.dtype == types.float32):
+        return None
+    sig = types.void(vtag, rtag, cb, tt, r, out)
+
+    def codegen(context, builder, signature, args):
+        _, _, cb_v, tt_v, r_v, out_v = args
+        ty = signature.args
+        f8, i8x, i32, splat, const, lanes_ptr, real_lanes = _lane_helpers(context, builder)
+        i64 = _ir.IntType(64)
+        cba = context.make_array(ty[2])(context, builder, cb_v)
+        d = builder.extract_value(cba.shape, 1)
+        fma = cgutils.get_or_insert_function(builder.module, _ir.FunctionType(f8, [f8, f8, f8]),
+                                             f"llvm.fmuladd.v{_LANES}f32")
+        accs = [[cgutils.alloca_once(builder, f8) for _ in range(n_vec)] for _ in range(n_rows)]
+        for row in accs:
+            for a in row:
+                builder.store(const(0.0), a)
+        qp = _ir.Constant(i64, 8 * n_vec)
+        with cgutils.for_range(builder, d) as loop:
+            c = loop.index
+            tv = [builder.load(lanes_ptr(tt_v, ty[3], builder.add(builder.mul(c, qp), _ir.Constant(i64, 8 * v))),
+                               align=4) for v in range(n_vec)]
+            for i in range(n_rows):
+                at = builder.add(builder.mul(builder.add(r_v, _ir.Constant(i64, i)), d), c)
+                x = splat(builder.load(builder.gep(cba.data, [at])))
+                for v in range(n_vec):
+                    builder.store(builder.call(fma, [x, tv[v], builder.load(accs[i][v])]), accs[i][v])
+        for i in range(n_rows):
+            for v in range(n_vec):
+                at = builder.add(builder.mul(builder.add(r_v, _ir.Constant(i64, i)), qp), _ir.Constant(i64, 8 * v))
+                builder.store(builder.load(accs[i][v]), lanes_ptr(out_v, ty[5], at), align=4)
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@njit(fastmath=False, cache=True, nogil=True)
+def _nb_cos_rows(vtag, cb, tt, r0, r1, out):  # pragma: no cover - compiled
+    """Rows r0..r1 of out [K, 8 NV] = cb [K, D] @ tt [D, 8 NV] (:func:`_cos_block`, 4 rows a call)."""
+    r = r0
+    while r + _COS_ROWS <= r1:
+        _cos_block(vtag, (0, 0, 0, 0), cb, tt, np.int64(r), out)
+        r += _COS_ROWS
+    for r in range(r, r1):
+        _cos_block(vtag, (0,), cb, tt, np.int64(r), out)
+    return 0
+
+
+def entry_cosines(codebook: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
+    """``codebook`` [K, D] float32 CPU @ ``text`` [Q, D] float32 CPU ^T -> [K, Q] float32, for
+    1 <= Q <= :data:`COSINE_MAX_QUERIES` (the classify table; larger Q: use torch).
+
+    Serial loops over codebook rows on :func:`_run_rows`'s threads: float32 sums over D in order
+    (fused multiply-adds where the CPU has FMA; not torch's blocking, so the last bits differ from
+    ``codebook @ text.T``). On the 2-core AMD box, K = 8.7K, D = 768, Q = 20: MKL's two OpenMP
+    threads took ~24 ms of CPU and far more wall time under load (docs/performance.md)."""
+    k, q = int(codebook.shape[0]), int(text.shape[0])
+    if codebook.dtype != torch.float32 or codebook.ndim != 2 or codebook.device.type != "cpu":
+        raise SparseFieldError("codebook", f"got {codebook.dtype} {tuple(codebook.shape)} on {codebook.device}, "
+                                           "expected a [K, D] float32 CPU tensor")
+    if (text.ndim != 2 or text.shape[1] != codebook.shape[1] or text.device.type != "cpu"
+            or not 1 <= q <= COSINE_MAX_QUERIES):
+        raise SparseFieldError("text", f"got {tuple(text.shape)} on {text.device}, "
+                                       f"expected [Q, {codebook.shape[1]}] on CPU with 1 <= Q <= {COSINE_MAX_QUERIES}")
+    n_vec = -(-q // _LANES)
+    tt = np.zeros((codebook.shape[1], n_vec * _LANES), dtype=np.float32)  # [D, QP]
+    tt[:, :q] = text.float().numpy().T
+    out = np.empty((k, n_vec * _LANES), dtype=np.float32)
+    if k:
+        _run_rows(_nb_cos_rows, k, (_slot_tag(n_vec), np.ascontiguousarray(codebook.numpy()), tt), (out,))
+    return torch.from_numpy(out[:, :q] if n_vec * _LANES == q else np.ascontiguousarray(out[:, :q]))

@@ -163,6 +163,17 @@ def entry_class_probabilities(codebook: torch.Tensor, classes: torch.Tensor, tem
     return torch.softmax(temperature * entry_similarity(codebook, classes), dim=1)
 
 
+def _class_cosines(codebook: torch.Tensor, classes: torch.Tensor) -> torch.Tensor:
+    """:func:`entry_similarity` for class prompts: on CPU with a float32 codebook and C <= 64 the
+    threaded serial kernel (:func:`kernels.entry_cosines`; float32 sums in order, not torch's
+    blocking: the last bits differ), else the same call."""
+    if codebook.device.type == "cpu" and codebook.dtype == torch.float32 and codebook.shape[0]:
+        t, _ = _as_queries(classes, codebook.shape[1], codebook.device)
+        if t.shape[0] <= kernels.COSINE_MAX_QUERIES:
+            return kernels.entry_cosines(codebook, t)
+    return entry_similarity(codebook, classes)
+
+
 def classify(
     sem_idx: torch.Tensor,
     sem_w: torch.Tensor,
@@ -186,7 +197,7 @@ def classify(
     semantics: label -1, probabilities 0.
     """
     if rule == "feature-softmax":
-        entry = entry_similarity(codebook, classes)  # [K, C] float32 cosines
+        entry = _class_cosines(codebook, classes)  # [K, C] float32 cosines
         if not return_probs and entry.device.type == "cpu":  # fused: no [M, C] scores nor probabilities
             return kernels.sparse_softmax_max(sem_idx, sem_w, entry, temperature)
         scores = kernels.sparse_weighted_sum(sem_idx, sem_w, entry)  # [M, C]
