@@ -1279,6 +1279,8 @@ def entry_softmax(codebook: torch.Tensor, text: torch.Tensor, temperature: float
 
 _COS_ROWS = 4
 """Codebook rows per :func:`_cos_block` call (their 4 x NV accumulators stay in registers)."""
+_COS_BLOCK = 32
+"""Feature dimensions per partial sum of :func:`_cos_block`."""
 COSINE_MAX_QUERIES = 8 * _ROW_VECTORS_MAX
 """Largest Q of :func:`entry_cosines` (64)."""
 
@@ -1286,8 +1288,10 @@ COSINE_MAX_QUERIES = 8 * _ROW_VECTORS_MAX
 @intrinsic
 def _cos_block(typingctx, vtag, rtag, cb, tt, r, out):
     """out[r + i, :] = cb[r + i] @ tt for the R = len(rtag) rows i (cb [K, D] f32, tt [D, 8 NV] f32,
-    out [K, 8 NV] f32, all C-contiguous; NV = len(vtag)): float32 sums over d in order by
-    ``llvm.fmuladd`` (fused where the CPU has FMA), the R x NV <8 x float> sums in registers."""
+    out [K, 8 NV] f32, all C-contiguous; NV = len(vtag)): float32 sums by ``llvm.fmuladd`` (fused
+    where the CPU has FMA), in order within blocks of :data:`_COS_BLOCK` d, the block sums added in
+    order (a sequential sum over D = 768 had ~3x torch's rounding error); the R x NV <8 x float>
+    block sums in registers."""
     n_vec, n_rows = vtag.count, rtag.count
     if not (cb.layout == tt.layout == out.layout == "C" and cb.dtype == tt.dtype == out.dtype == types.float32):
         return None
@@ -1303,19 +1307,31 @@ def _cos_block(typingctx, vtag, rtag, cb, tt, r, out):
         fma = cgutils.get_or_insert_function(builder.module, _ir.FunctionType(f8, [f8, f8, f8]),
                                              f"llvm.fmuladd.v{_LANES}f32")
         accs = [[cgutils.alloca_once(builder, f8) for _ in range(n_vec)] for _ in range(n_rows)]
+        part = [[cgutils.alloca_once(builder, f8) for _ in range(n_vec)] for _ in range(n_rows)]
         for row in accs:
             for a in row:
                 builder.store(const(0.0), a)
         qp = _ir.Constant(i64, 8 * n_vec)
-        with cgutils.for_range(builder, d) as loop:
-            c = loop.index
-            tv = [builder.load(lanes_ptr(tt_v, ty[3], builder.add(builder.mul(c, qp), _ir.Constant(i64, 8 * v))),
-                               align=4) for v in range(n_vec)]
+        blk = _ir.Constant(i64, _COS_BLOCK)
+        n_blk = builder.udiv(builder.add(d, _ir.Constant(i64, _COS_BLOCK - 1)), blk)
+        with cgutils.for_range(builder, n_blk) as outer:
+            c0 = builder.mul(outer.index, blk)
+            c1 = builder.select(builder.icmp_unsigned("<", builder.add(c0, blk), d), builder.add(c0, blk), d)
+            for row in part:
+                for a in row:
+                    builder.store(const(0.0), a)
+            with cgutils.for_range(builder, builder.sub(c1, c0)) as loop:
+                c = builder.add(c0, loop.index)
+                tv = [builder.load(lanes_ptr(tt_v, ty[3], builder.add(builder.mul(c, qp), _ir.Constant(i64, 8 * v))),
+                                   align=4) for v in range(n_vec)]
+                for i in range(n_rows):
+                    at = builder.add(builder.mul(builder.add(r_v, _ir.Constant(i64, i)), d), c)
+                    x = splat(builder.load(builder.gep(cba.data, [at])))
+                    for v in range(n_vec):
+                        builder.store(builder.call(fma, [x, tv[v], builder.load(part[i][v])]), part[i][v])
             for i in range(n_rows):
-                at = builder.add(builder.mul(builder.add(r_v, _ir.Constant(i64, i)), d), c)
-                x = splat(builder.load(builder.gep(cba.data, [at])))
                 for v in range(n_vec):
-                    builder.store(builder.call(fma, [x, tv[v], builder.load(accs[i][v])]), accs[i][v])
+                    builder.store(builder.fadd(builder.load(accs[i][v]), builder.load(part[i][v])), accs[i][v])
         for i in range(n_rows):
             for v in range(n_vec):
                 at = builder.add(builder.mul(builder.add(r_v, _ir.Constant(i64, i)), qp), _ir.Constant(i64, 8 * v))
@@ -1341,9 +1357,9 @@ def entry_cosines(codebook: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
     """``codebook`` [K, D] float32 CPU @ ``text`` [Q, D] float32 CPU ^T -> [K, Q] float32, for
     1 <= Q <= :data:`COSINE_MAX_QUERIES` (the classify table; larger Q: use torch).
 
-    Serial loops over codebook rows on :func:`_run_rows`'s threads: float32 sums over D in order
-    (fused multiply-adds where the CPU has FMA; not torch's blocking, so the last bits differ from
-    ``codebook @ text.T``). On the 2-core AMD box, K = 8.7K, D = 768, Q = 20: MKL's two OpenMP
+    Serial loops over codebook rows on :func:`_run_rows`'s threads: float32 sums in blocks of
+    :data:`_COS_BLOCK` dimensions (fused multiply-adds where the CPU has FMA; not torch's blocking,
+    so the last bits differ from ``codebook @ text.T``). On the 2-core AMD box, K = 8.7K, D = 768, Q = 20: MKL's two OpenMP
     threads took ~24 ms of CPU and far more wall time under load (docs/performance.md)."""
     k, q = int(codebook.shape[0]), int(text.shape[0])
     if codebook.dtype != torch.float32 or codebook.ndim != 2 or codebook.device.type != "cpu":
