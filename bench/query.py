@@ -15,7 +15,9 @@ In one run it times:
   scale, so a ``--dense-rows`` block (805 MB at 262,144 rows, far beyond the caches) is streamed
   ceil(M / rows) times: the pass reads M x D x 4 bytes from memory, as a full table would;
 
-* the kernel-only codebook query (``kernel_ms`` = ``codebook_ms``): ``cos(t, C)`` for all K entries (one [K, D] x [D] matvec), then the sparse
+* the kernel-only codebook query (``kernel_ms`` = ``codebook_ms``): ``cos(t, C)`` for all K entries (one [K, D] x [D]
+  product, ``semantics.entry_similarity``: ``entry_cos_ms``; by torch.mv: ``entry_cos_ms_torch``; for the 20 classes:
+  ``entry_cos20_ms`` / ``entry_cos20_ms_torch``), then the sparse
   weighted sum ``kernels.sparse_weighted_sum`` over the S slots of each Gaussian: O(KD + MS);
 * the recover-then-cosine baseline (``dense_ms``): recover each Gaussian's feature (eq. 4, renormalised weights) row by
   row into a [D] scratch (the full [M, D] float32 would be M*D*4 bytes, 9.8 GB at paper scale),
@@ -51,12 +53,13 @@ from _common import (  # noqa: E402
     add_json_argument, fused_field, machine_info, mapper_with_field, print_table, synthetic_field, time_ms, write_json,
 )
 
-from embodiedsplat import kernels  # noqa: E402
+from embodiedsplat import kernels, semantics  # noqa: E402
 
 
 def codebook_query(idx, w, codebook, text, out=None, backend=None) -> torch.Tensor:
-    """Eq. 7-8: [K] cosines of the unit codebook rows with unit ``text`` [D], then the sparse sum -> [M]."""
-    entry = torch.mv(codebook, text)[:, None]  # [K, 1] float32
+    """Eq. 7-8: [K] cosines of the unit codebook rows with unit ``text`` [D] (the engine's
+    ``semantics.entry_similarity``), then the sparse sum -> [M]."""
+    entry = semantics.entry_similarity(codebook, text)  # [K, 1] float32
     return kernels.sparse_weighted_sum(idx, w, entry, out=out, backend=backend)[:, 0]
 
 
@@ -182,8 +185,11 @@ def main(argv=None) -> dict:
     t_cls_api = time_ms(lambda: mapper.classify(classes), r)
     t_cls_c = time_ms(lambda: compact.classify(classes), r)
     t_cls_mat = time_ms(lambda: classify_materialised(idx, w, codebook, classes, args.temperature), min(r, 3))
-    t_entry = time_ms(lambda: torch.mv(codebook, text), r)
-    entry = torch.mv(codebook, text)[:, None]
+    t_entry = time_ms(lambda: semantics.entry_similarity(codebook, text), r)
+    t_entry_torch = time_ms(lambda: torch.mv(codebook, text), r)
+    t_entry20 = time_ms(lambda: semantics.entry_similarity(codebook, classes), r)
+    t_entry20_torch = time_ms(lambda: codebook @ classes.T, r)
+    entry = semantics.entry_similarity(codebook, text)
     t_sum = time_ms(lambda: kernels.sparse_weighted_sum(idx, w, entry, out=out), r)
     t_cb = time_ms(lambda: codebook_query(idx, w, codebook, text, out=out), r)
     t_cb16 = time_ms(lambda: codebook_query(idx, w16, codebook, text, out=out), r)
@@ -233,6 +239,9 @@ def main(argv=None) -> dict:
         "max_abs_diff": diff_inner,
         "max_abs_diff_cosine": diff_cos,
         "entry_cos_ms": t_entry["median_ms"],
+        "entry_cos_ms_torch": t_entry_torch["median_ms"],
+        "entry_cos20_ms": t_entry20["median_ms"],
+        "entry_cos20_ms_torch": t_entry20_torch["median_ms"],
         "sparse_sum_ms": t_sum["median_ms"],
         "sparse_sum_ms_uint8": t_cb8["median_ms"],
         "codebook_ms_f16_weights": t_cb16["median_ms"],
@@ -243,7 +252,8 @@ def main(argv=None) -> dict:
         "timings": {
             "api": t_api, "api_out": t_api_out, "api_compact": t_api_c, "api_topk": t_topk, "classify_api": t_cls_api,
             "classify_compact": t_cls_c, "classify_materialised": t_cls_mat,
-            "entry_cos": t_entry, "sparse_sum": t_sum, "sparse_sum_uint8": t_cb8,
+            "entry_cos": t_entry, "entry_cos_torch": t_entry_torch, "entry_cos20": t_entry20,
+            "entry_cos20_torch": t_entry20_torch, "sparse_sum": t_sum, "sparse_sum_uint8": t_cb8,
             "codebook": t_cb, "codebook_f16w": t_cb16, "classify": t_cls, "classify_f16w": t_cls16,
             "codebook_torch": t_torch, "dense_omd": t_omd, "dense": t_dense,
         },
@@ -257,7 +267,8 @@ def main(argv=None) -> dict:
         ("  compact map (uint8 weights, float16 codebook)", t_api_c),
         ("OnlineMapper.top_k(k=1000), new text each call", t_topk),
         ("kernel: cos(t,C) + sparse sum into out= (kernel_ms)", t_cb),
-        ("  of which cos(t, C) [K,D]x[D]", t_entry),
+        ("  of which cos(t, C) [K,D]x[D] (kernels.entry_cosines)", t_entry),
+        ("    the same by torch.mv", t_entry_torch),
         ("  of which sparse weighted sum", t_sum),
         ("  sparse weighted sum, uint8 weights + int16 ids", t_cb8),
         ("codebook query, float16 weights", t_cb16),
@@ -267,7 +278,9 @@ def main(argv=None) -> dict:
         (f"OnlineMapper.classify, {args.classes} classes", t_cls_api),
         ("  compact map", t_cls_c),
         ("  materialised [M, 20] scores + softmax + max (before)", t_cls_mat),
-        ("  kernel only (table + fused argmax)", t_cls),
+        ("  of which the [K, 20] cosines (kernels.entry_cosines)", t_entry20),
+        ("    the same by torch (MKL)", t_entry20_torch),
+        ("  entry-softmax kernel only (table + fused argmax)", t_cls),
         ("  kernel only, float16 weights", t_cls16),
     ]
     print_table([(name, t["median_ms"], t["min_ms"], t["cpu_median_ms"]) for name, t in rows],

@@ -170,15 +170,18 @@ def test_softmax_row_kernel_matches_the_wide_kernel(q, dtype):
 
 
 @pytest.mark.parametrize("q", [1, 7, 20, 64])
-def test_entry_cosines_match_float64(q):
-    """The classify table kernel (rows 4 at a time, a tail of 3 here) against a float64 matmul."""
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
+def test_entry_cosines_match_float64_whatever_batch_a_text_comes_in(q, dtype):
+    """The eq. 7 table kernel (rows 4 at a time, a tail of 3 here; 100 dimensions: 3 full blocks of
+    32 and a part) against a float64 matmul; a column alone gives the same bits as in a batch."""
     gen = torch.Generator().manual_seed(q)
-    cb = torch.nn.functional.normalize(torch.randn(1003, 96, generator=gen), dim=1)
-    t = torch.nn.functional.normalize(torch.randn(q, 96, generator=gen), dim=1)
+    cb = torch.nn.functional.normalize(torch.randn(1003, 100, generator=gen), dim=1).to(dtype)
+    t = torch.nn.functional.normalize(torch.randn(q, 100, generator=gen), dim=1)
     got = kernels.entry_cosines(cb, t)
     assert got.shape == (1003, q) and got.dtype == torch.float32 and got.is_contiguous()
     assert float((got.double() - cb.double() @ t.double().T).abs().max()) < 1e-6
+    assert torch.equal(kernels.entry_cosines(cb, t[q - 1 :])[:, 0], got[:, q - 1])
     with pytest.raises(SparseFieldError, match="Q <= 64"):
-        kernels.entry_cosines(cb, torch.zeros(65, 96))
-    with pytest.raises(SparseFieldError, match="float32"):
-        kernels.entry_cosines(cb.half(), t)
+        kernels.entry_cosines(cb, torch.zeros(65, 100))
+    with pytest.raises(SparseFieldError, match="float32 or float16"):
+        kernels.entry_cosines(cb.double(), t)

@@ -1274,7 +1274,7 @@ def entry_softmax(codebook: torch.Tensor, text: torch.Tensor, temperature: float
 
 
 # --------------------------------------------------------------------------------------------
-# float32 codebook x float32 queries for classify (eq. 7 for C prompts, rows on plain threads)
+# codebook x float32 queries (eq. 7 for up to 64 texts, rows on plain threads)
 # --------------------------------------------------------------------------------------------
 
 _COS_ROWS = 4
@@ -1287,13 +1287,14 @@ COSINE_MAX_QUERIES = 8 * _ROW_VECTORS_MAX
 
 @intrinsic
 def _cos_block(typingctx, vtag, rtag, cb, tt, r, out):
-    """out[r + i, :] = cb[r + i] @ tt for the R = len(rtag) rows i (cb [K, D] f32, tt [D, 8 NV] f32,
-    out [K, 8 NV] f32, all C-contiguous; NV = len(vtag)): float32 sums by ``llvm.fmuladd`` (fused
+    """out[r + i, :] = cb[r + i] @ tt for the R = len(rtag) rows i (cb [K, D] f32 or u16 binary16
+    bits, tt [D, 8 NV] f32, out [K, 8 NV] f32, all C-contiguous; NV = len(vtag)): float32 sums by ``llvm.fmuladd`` (fused
     where the CPU has FMA), in order within blocks of :data:`_COS_BLOCK` d, the block sums added in
     order (a sequential sum over D = 768 had ~3x torch's rounding error); the R x NV <8 x float>
     block sums in registers."""
     n_vec, n_rows = vtag.count, rtag.count
-    if not (cb.layout == tt.layout == out.layout == "C" and cb.dtype == tt.dtype == out.dtype == types.float32):
+    if not (cb.layout == tt.layout == out.layout == "C" and tt.dtype == out.dtype == types.float32
+            and cb.dtype in (types.float32, types.uint16)):
         return None
     sig = types.void(vtag, rtag, cb, tt, r, out)
 
@@ -1326,7 +1327,10 @@ def _cos_block(typingctx, vtag, rtag, cb, tt, r, out):
                                    align=4) for v in range(n_vec)]
                 for i in range(n_rows):
                     at = builder.add(builder.mul(builder.add(r_v, _ir.Constant(i64, i)), d), c)
-                    x = splat(builder.load(builder.gep(cba.data, [at])))
+                    x = builder.load(builder.gep(cba.data, [at]))
+                    if ty[2].dtype == types.uint16:  # binary16 bits
+                        x = builder.fpext(builder.bitcast(x, _ir.HalfType()), _ir.FloatType())
+                    x = splat(x)
                     for v in range(n_vec):
                         builder.store(builder.call(fma, [x, tv[v], builder.load(part[i][v])]), part[i][v])
             for i in range(n_rows):
@@ -1354,17 +1358,19 @@ def _nb_cos_rows(vtag, cb, tt, r0, r1, out):  # pragma: no cover - compiled
 
 
 def entry_cosines(codebook: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
-    """``codebook`` [K, D] float32 CPU @ ``text`` [Q, D] float32 CPU ^T -> [K, Q] float32, for
-    1 <= Q <= :data:`COSINE_MAX_QUERIES` (the classify table; larger Q: use torch).
+    """``codebook`` [K, D] float32 or float16 CPU @ ``text`` [Q, D] float32 CPU ^T -> [K, Q] float32,
+    for 1 <= Q <= :data:`COSINE_MAX_QUERIES` (eq. 7's table; ``semantics.entry_similarity``).
 
     Serial loops over codebook rows on :func:`_run_rows`'s threads: float32 sums in blocks of
     :data:`_COS_BLOCK` dimensions (fused multiply-adds where the CPU has FMA; not torch's blocking,
-    so the last bits differ from ``codebook @ text.T``). On the 2-core AMD box, K = 8.7K, D = 768, Q = 20: MKL's two OpenMP
-    threads took ~24 ms of CPU and far more wall time under load (docs/performance.md)."""
+    so the last bits differ from ``codebook.float() @ text.T``), a float16 codebook decoded in
+    registers (no [K, D] float32 copy). Every column is computed alone in its lane, so a column's
+    values do not depend on the batch it came in. On the 2-core AMD box, K = 8.7K, D = 768,
+    Q = 20: MKL's two OpenMP threads took ~24 ms of CPU, this 7 (docs/performance.md)."""
     k, q = int(codebook.shape[0]), int(text.shape[0])
-    if codebook.dtype != torch.float32 or codebook.ndim != 2 or codebook.device.type != "cpu":
+    if codebook.dtype not in (torch.float32, torch.float16) or codebook.ndim != 2 or codebook.device.type != "cpu":
         raise SparseFieldError("codebook", f"got {codebook.dtype} {tuple(codebook.shape)} on {codebook.device}, "
-                                           "expected a [K, D] float32 CPU tensor")
+                                           "expected a [K, D] float32 or float16 CPU tensor")
     if (text.ndim != 2 or text.shape[1] != codebook.shape[1] or text.device.type != "cpu"
             or not 1 <= q <= COSINE_MAX_QUERIES):
         raise SparseFieldError("text", f"got {tuple(text.shape)} on {text.device}, "
@@ -1374,5 +1380,7 @@ def entry_cosines(codebook: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
     tt[:, :q] = text.float().numpy().T
     out = np.empty((k, n_vec * _LANES), dtype=np.float32)
     if k:
-        _run_rows(_nb_cos_rows, k, (_slot_tag(n_vec), np.ascontiguousarray(codebook.numpy()), tt), (out,))
+        cb = np.ascontiguousarray(codebook.numpy())
+        cb = cb.view(np.uint16) if codebook.dtype == torch.float16 else cb
+        _run_rows(_nb_cos_rows, k, (_slot_tag(n_vec), cb, tt), (out,))
     return torch.from_numpy(out[:, :q] if n_vec * _LANES == q else np.ascontiguousarray(out[:, :q]))

@@ -117,9 +117,16 @@ def _as_queries(text: torch.Tensor, dim: int, device) -> tuple[torch.Tensor, boo
 
 def entry_similarity(codebook: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
     """Eq. 7: cos(t, C_k) of every codebook entry ``codebook`` [K, D] (unit rows) with the normalised
-    ``text`` [Q, D] -> [K, Q] float32 (the table eq. 8 sums; ``text`` [D] is one column)."""
+    ``text`` [Q, D] -> [K, Q] float32 (the table eq. 8 sums; ``text`` [D] is one column).
+
+    On CPU, for a float32 / float16 codebook and Q <= 64: :func:`kernels.entry_cosines` (each column
+    alone in a SIMD lane: the same values whatever batch a text comes in); else torch's matmul."""
     t, _ = _as_queries(text, codebook.shape[1], codebook.device)
-    if codebook.dtype == torch.float16 and codebook.device.type == "cpu":
+    cpu = codebook.device.type == "cpu"
+    small = codebook.shape[0] > 0 and 1 <= t.shape[0] <= kernels.COSINE_MAX_QUERIES
+    if cpu and small and codebook.dtype in (torch.float16, torch.float32):
+        return kernels.entry_cosines(codebook, t)  # threaded rows; float16 decoded in registers
+    if codebook.dtype == torch.float16 and cpu:
         return kernels.half_matmul_t(codebook, t)  # no [K, D] float32 copy per call
     return codebook.float() @ t.T
 
@@ -163,17 +170,6 @@ def entry_class_probabilities(codebook: torch.Tensor, classes: torch.Tensor, tem
     return torch.softmax(temperature * entry_similarity(codebook, classes), dim=1)
 
 
-def _class_cosines(codebook: torch.Tensor, classes: torch.Tensor) -> torch.Tensor:
-    """:func:`entry_similarity` for class prompts: on CPU with a float32 codebook and C <= 64 the
-    threaded serial kernel (:func:`kernels.entry_cosines`; float32 sums in order, not torch's
-    blocking: the last bits differ), else the same call."""
-    if codebook.device.type == "cpu" and codebook.dtype == torch.float32 and codebook.shape[0]:
-        t, _ = _as_queries(classes, codebook.shape[1], codebook.device)
-        if t.shape[0] <= kernels.COSINE_MAX_QUERIES:
-            return kernels.entry_cosines(codebook, t)
-    return entry_similarity(codebook, classes)
-
-
 def classify(
     sem_idx: torch.Tensor,
     sem_w: torch.Tensor,
@@ -197,7 +193,7 @@ def classify(
     semantics: label -1, probabilities 0.
     """
     if rule == "feature-softmax":
-        entry = _class_cosines(codebook, classes)  # [K, C] float32 cosines
+        entry = entry_similarity(codebook, classes)  # [K, C] float32 cosines
         if not return_probs and entry.device.type == "cpu":  # fused: no [M, C] scores nor probabilities
             return kernels.sparse_softmax_max(sem_idx, sem_w, entry, temperature)
         scores = kernels.sparse_weighted_sum(sem_idx, sem_w, entry)  # [M, C]
