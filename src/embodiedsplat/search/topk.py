@@ -107,7 +107,7 @@ class SearchCache:
         if self.key != key:
             self._wanted = self._pause == 0
             self._pause = max(0, self._pause - 1)
-            # float16 on CPU stays as it is: eq. 7 reads it without a copy (kernels.half_matmul_t)
+            # float16 on CPU stays as it is: eq. 7 reads it without a copy (semantics.entry_similarity)
             codebook = g.codebook.contiguous() if g.codebook.dtype == torch.float16 else g.codebook.float().contiguous()
             self.key, self.index, self.codebook = key, None, codebook
             self._copied = codebook.data_ptr() != g.codebook.data_ptr()
