@@ -173,14 +173,16 @@ def test_softmax_row_kernel_matches_the_wide_kernel(q, dtype):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
 def test_entry_cosines_match_float64_whatever_batch_a_text_comes_in(q, dtype):
     """The eq. 7 table kernel (rows 4 at a time, a tail of 3 here; 100 dimensions: 3 full blocks of
-    32 and a part) against a float64 matmul; a column alone gives the same bits as in a batch."""
+    32 and a part; Q = 1: the row-dot kernel) against a float64 matmul; a column gives the same bits
+    in any batch of >= 2."""
     gen = torch.Generator().manual_seed(q)
     cb = torch.nn.functional.normalize(torch.randn(1003, 100, generator=gen), dim=1).to(dtype)
     t = torch.nn.functional.normalize(torch.randn(q, 100, generator=gen), dim=1)
     got = kernels.entry_cosines(cb, t)
     assert got.shape == (1003, q) and got.dtype == torch.float32 and got.is_contiguous()
     assert float((got.double() - cb.double() @ t.double().T).abs().max()) < 1e-6
-    assert torch.equal(kernels.entry_cosines(cb, t[q - 1 :])[:, 0], got[:, q - 1])
+    if q >= 3:                                                            # a batch of two: the same columns
+        assert torch.equal(kernels.entry_cosines(cb, t[q - 2 :]), got[:, q - 2 :])
     with pytest.raises(SparseFieldError, match="Q <= 64"):
         kernels.entry_cosines(cb, torch.zeros(65, 100))
     with pytest.raises(SparseFieldError, match="float32 or float16"):

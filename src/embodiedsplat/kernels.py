@@ -677,7 +677,7 @@ _PIECES_PER_THREAD = 8
 """Pieces per thread that :func:`_run_rows` hands out (at least _MIN_ROWS_PER_THREAD / 4 rows each)."""
 
 
-def _run_rows(kernel, n: int, head: tuple, tail: tuple) -> list:
+def _run_rows(kernel, n: int, head: tuple, tail: tuple, min_rows: int | None = None) -> list:
     """``kernel(*head, r0, r1, *tail)`` over rows [0, n) split in contiguous pieces, on threads.
 
     The kernels are serial ``nogil`` loops: the pieces run on ``numba.get_num_threads()`` threads
@@ -687,11 +687,13 @@ def _run_rows(kernel, n: int, head: tuple, tail: tuple) -> list:
     numba's OpenMP pool resets the caller's torch thread count. Each thread takes the next of
     :data:`_PIECES_PER_THREAD` pieces per thread until none is left, so a thread that a busy core
     slows down takes fewer (with one piece per thread the call waited for the slowest).
-    Returns the kernels' return values, in row order."""
-    parts = max(1, min(numba.get_num_threads(), n // _MIN_ROWS_PER_THREAD))
+    ``min_rows``: rows per thread at least (default :data:`_MIN_ROWS_PER_THREAD`; less for kernels
+    whose rows cost more). Returns the kernels' return values, in row order."""
+    min_rows = max(1, _MIN_ROWS_PER_THREAD if min_rows is None else int(min_rows))
+    parts = max(1, min(numba.get_num_threads(), n // min_rows))
     if parts == 1:
         return [kernel(*head, 0, n, *tail)]
-    pieces = max(parts, min(parts * _PIECES_PER_THREAD, n // max(1, _MIN_ROWS_PER_THREAD // 4)))
+    pieces = max(parts, min(parts * _PIECES_PER_THREAD, n // max(1, min_rows // 4)))
     bounds = [n * p // pieces for p in range(pieces + 1)]
     res: list = [None] * pieces
     errors: list = []
@@ -1279,6 +1281,8 @@ def entry_softmax(codebook: torch.Tensor, text: torch.Tensor, temperature: float
 
 _COS_ROWS = 4
 """Codebook rows per :func:`_cos_block` call (their 4 x NV accumulators stay in registers)."""
+_COS_MIN_ROWS = 2048
+"""Codebook rows per thread at least in :func:`entry_cosines` (a row costs ~0.3-1 us, not ~10 ns)."""
 _COS_BLOCK = 32
 """Feature dimensions per partial sum of :func:`_cos_block`."""
 COSINE_MAX_QUERIES = 8 * _ROW_VECTORS_MAX
@@ -1357,6 +1361,18 @@ def _nb_cos_rows(vtag, cb, tt, r0, r1, out):  # pragma: no cover - compiled
     return 0
 
 
+@njit(fastmath=True, cache=True, nogil=True)
+def _nb_dot_rows(cb, t, r0, r1, out):  # pragma: no cover - compiled
+    """Rows r0..r1 of out [K] = cb [K, D] f32 @ t [D] f32, each dot product vectorised along D
+    (fastmath: LLVM's partial sums)."""
+    for r in range(r0, r1):
+        acc = np.float32(0.0)
+        for c in range(cb.shape[1]):
+            acc += cb[r, c] * t[c]
+        out[r] = acc
+    return 0
+
+
 def entry_cosines(codebook: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
     """``codebook`` [K, D] float32 or float16 CPU @ ``text`` [Q, D] float32 CPU ^T -> [K, Q] float32,
     for 1 <= Q <= :data:`COSINE_MAX_QUERIES` (eq. 7's table; ``semantics.entry_similarity``).
@@ -1364,9 +1380,12 @@ def entry_cosines(codebook: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
     Serial loops over codebook rows on :func:`_run_rows`'s threads: float32 sums in blocks of
     :data:`_COS_BLOCK` dimensions (fused multiply-adds where the CPU has FMA; not torch's blocking,
     so the last bits differ from ``codebook.float() @ text.T``), a float16 codebook decoded in
-    registers (no [K, D] float32 copy). Every column is computed alone in its lane, so a column's
-    values do not depend on the batch it came in. On the 2-core AMD box, K = 8.7K, D = 768,
-    Q = 20: MKL's two OpenMP threads took ~24 ms of CPU, this 7 (docs/performance.md)."""
+    registers (no [K, D] float32 copy). For Q >= 2 every column is computed alone in its lane, so
+    its values do not depend on the batch it came in; a lone text (Q = 1) on a float32 codebook is
+    one dot product per row along D (:func:`_nb_dot_rows`: other partial sums, so other last bits
+    than in a batch, as with ``torch.mv``; the search scores a lone query as a batch of two). On the 2-core AMD box,
+    K = 8.7K, D = 768, Q = 20: MKL's two OpenMP threads took ~24 ms of CPU, this 7
+    (docs/performance.md)."""
     k, q = int(codebook.shape[0]), int(text.shape[0])
     if codebook.dtype not in (torch.float32, torch.float16) or codebook.ndim != 2 or codebook.device.type != "cpu":
         raise SparseFieldError("codebook", f"got {codebook.dtype} {tuple(codebook.shape)} on {codebook.device}, "
@@ -1375,12 +1394,18 @@ def entry_cosines(codebook: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
             or not 1 <= q <= COSINE_MAX_QUERIES):
         raise SparseFieldError("text", f"got {tuple(text.shape)} on {text.device}, "
                                        f"expected [Q, {codebook.shape[1]}] on CPU with 1 <= Q <= {COSINE_MAX_QUERIES}")
+    cb = np.ascontiguousarray(codebook.numpy())
+    cb = cb.view(np.uint16) if codebook.dtype == torch.float16 else cb
+    if q == 1 and codebook.dtype == torch.float32:  # a dot product per row (the lanes would be 7/8 padding;
+        # float16: the per-element decode kept LLVM from vectorising it, 2x slower than the lanes)
+        col = np.empty(k, dtype=np.float32)
+        if k:
+            _run_rows(_nb_dot_rows, k, (cb, np.ascontiguousarray(text.float().numpy()[0])), (col,), _COS_MIN_ROWS)
+        return torch.from_numpy(col)[:, None]
     n_vec = -(-q // _LANES)
     tt = np.zeros((codebook.shape[1], n_vec * _LANES), dtype=np.float32)  # [D, QP]
     tt[:, :q] = text.float().numpy().T
     out = np.empty((k, n_vec * _LANES), dtype=np.float32)
     if k:
-        cb = np.ascontiguousarray(codebook.numpy())
-        cb = cb.view(np.uint16) if codebook.dtype == torch.float16 else cb
-        _run_rows(_nb_cos_rows, k, (_slot_tag(n_vec), cb, tt), (out,))
+        _run_rows(_nb_cos_rows, k, (_slot_tag(n_vec), cb, tt), (out,), _COS_MIN_ROWS)
     return torch.from_numpy(out[:, :q] if n_vec * _LANES == q else np.ascontiguousarray(out[:, :q]))

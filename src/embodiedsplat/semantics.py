@@ -119,12 +119,14 @@ def entry_similarity(codebook: torch.Tensor, text: torch.Tensor) -> torch.Tensor
     """Eq. 7: cos(t, C_k) of every codebook entry ``codebook`` [K, D] (unit rows) with the normalised
     ``text`` [Q, D] -> [K, Q] float32 (the table eq. 8 sums; ``text`` [D] is one column).
 
-    On CPU, for a float32 / float16 codebook and Q <= 64: :func:`kernels.entry_cosines` (each column
-    alone in a SIMD lane: the same values whatever batch a text comes in); else torch's matmul."""
+    On CPU, for a float32 / float16 codebook and Q <= 64: :func:`kernels.entry_cosines` (for Q >= 2
+    each column alone in a SIMD lane: the same values whatever batch of >= 2 a text comes in), but
+    one text on a float16 codebook :func:`kernels.half_matmul_t` (~5x faster there); else torch."""
     t, _ = _as_queries(text, codebook.shape[1], codebook.device)
     cpu = codebook.device.type == "cpu"
     small = codebook.shape[0] > 0 and 1 <= t.shape[0] <= kernels.COSINE_MAX_QUERIES
-    if cpu and small and codebook.dtype in (torch.float16, torch.float32):
+    lone_half = codebook.dtype == torch.float16 and t.shape[0] == 1
+    if cpu and small and codebook.dtype in (torch.float16, torch.float32) and not lone_half:
         return kernels.entry_cosines(codebook, t)  # threaded rows; float16 decoded in registers
     if codebook.dtype == torch.float16 and cpu:
         return kernels.half_matmul_t(codebook, t)  # no [K, D] float32 copy per call
