@@ -18,7 +18,9 @@ Two back ends share one contract:
   float16), zero-copy views of contiguous torch CPU tensors. The one-column sum (a query) and the
   fused feature-softmax (classify) are serial ``nogil`` loops over a row range, run on
   ``numba.get_num_threads()`` plain threads (:func:`_run_rows`) and compiled per slot count S (the
-  slot loop unrolled); the other multi-column kernels are ``prange`` loops.
+  slot loop unrolled). The one-column sum takes 8 rows per SIMD step, one row per lane
+  (:func:`_q1_block`); classify keeps a row's Q <= 64 scores in registers (:func:`_softmax_row`,
+  compiled per number of 8-column vectors). The other multi-column kernels are ``prange`` loops.
 * ``"torch"`` (the reference; any device, the CUDA path): chunks of rows, one gather + ``addcmul``
   per slot, so the largest temporary is ``[chunk, Q]``.
 
@@ -32,6 +34,7 @@ callers that need the best rows of each column and not the [M, Q] block.
 
 from __future__ import annotations
 
+import itertools
 import threading
 
 import numba
@@ -532,6 +535,92 @@ def _scale_test_lanes(typingctx, acc, off, th, pos, inv):
 
     return sig, codegen
 
+_ROW_LANES = 8
+"""Rows per step of the one-column kernel's vector blocks (one row per float32 lane)."""
+
+
+@intrinsic
+def _q1_block(typingctx, tag, idx, w, col, t0, out):
+    """out[t0 : t0 + 8] = the renormalised sums of col over rows t0 .. t0 + 7 (one row per lane of an
+    <8 x float>); returns the largest id of those rows as uint64, dead slots included.
+
+    idx [M, S] int16/32/64 and w [M, S] f32|u16 (binary16 bits)|u8 C-contiguous, col [K] f32 (K >= 1),
+    out [M] f32 C-contiguous; the caller guarantees t0 + 8 <= M. The 8 rows' S slots are one
+    contiguous load, split into slot vectors by shuffles; the ids are clamped into [0, K) for the
+    col reads: 8 scalar loads per slot, their ids stored to a stack slot and read back (an empty
+    ``asm`` that takes its address keeps LLVM from turning that into lane extracts, which cost ~20%
+    more on the uint8 caches; ``vgatherdps`` was slower still on AMD Zen 2). Per lane the
+    arithmetic is the scalar loop's (``(0 + w0 c0) + w1 c1 ...``, a dead slot adding +0.0, then one
+    division), so the bits are :func:`_nb_sum_q1`'s scalar rows'."""
+    ok_w = isinstance(w.dtype, types.Float) and w.dtype.bitwidth == 32 or (
+        isinstance(w.dtype, types.Integer) and not w.dtype.signed and w.dtype.bitwidth in (8, 16))
+    if not (isinstance(idx.dtype, types.Integer) and idx.dtype.signed and ok_w and out.layout == "C"
+            and idx.layout == "C" and w.layout == "C"):
+        return None
+    n_slots = tag.count
+    sig = types.uint64(tag, idx, w, col, t0, out)
+
+    def codegen(context, builder, signature, args):
+        _, idx_v, w_v, col_v, t0_v, out_v = args
+        ity, wty = signature.args[1].dtype, signature.args[2].dtype
+        i32, i64, f32 = _ir.IntType(32), _ir.IntType(64), _ir.FloatType()
+        lanes = _ROW_LANES
+        ix = _ir.IntType(64 if ity.bitwidth == 64 else 32)          # id lane type
+        f8, ivec, mask_ty = _ir.VectorType(f32, lanes), _ir.VectorType(ix, lanes), _ir.VectorType(i32, lanes)
+        col_a = context.make_array(signature.args[3])(context, builder, col_v)
+        km1 = builder.sub(builder.extract_value(col_a.shape, 0), _ir.Constant(i64, 1))
+        km1 = builder.trunc(km1, ix) if ix.width < 64 else km1
+        base = builder.mul(t0_v, _ir.Constant(i64, n_slots))
+
+        def block(arr_v, arr_ty, elt):  # the rows' n_slots * lanes elements, one load
+            a = context.make_array(arr_ty)(context, builder, arr_v)
+            ptr = builder.bitcast(builder.gep(a.data, [base]), _ir.VectorType(elt, lanes * n_slots).as_pointer())
+            return builder.load(ptr, align=1)
+
+        ids = block(idx_v, signature.args[1], _ir.IntType(ity.bitwidth))
+        wts = block(w_v, signature.args[2], f32 if isinstance(wty, types.Float) else _ir.IntType(wty.bitwidth))
+        zero = _ir.Constant(f8, [0.0] * lanes)
+        acc, wsum, top = zero, zero, _ir.Constant(ivec, [0] * lanes)
+        spill = cgutils.alloca_once(builder, _ir.ArrayType(ix, lanes))   # the clamped ids, read as scalars
+        spill_v = builder.bitcast(spill, ivec.as_pointer())
+        km1s = builder.insert_element(_ir.Constant(ivec, _ir.Undefined), km1, _ir.Constant(i32, 0))
+        km1s = builder.shuffle_vector(km1s, _ir.Constant(ivec, _ir.Undefined), _ir.Constant(mask_ty, [0] * lanes))
+        for j in range(n_slots):
+            pick = _ir.Constant(mask_ty, [r * n_slots + j for r in range(lanes)])
+            e = builder.shuffle_vector(ids, _ir.Constant(ids.type, _ir.Undefined), pick)
+            if ity.bitwidth < ix.width:
+                e = builder.sext(e, ivec)
+            wr = builder.shuffle_vector(wts, _ir.Constant(wts.type, _ir.Undefined), pick)
+            if isinstance(wty, types.Float):
+                wj = wr
+            elif wty.bitwidth == 16:  # binary16 bits
+                wj = builder.fpext(builder.bitcast(wr, _ir.VectorType(_ir.HalfType(), lanes)), f8)
+            else:
+                wj = builder.uitofp(wr, f8)
+            wl = builder.select(builder.fcmp_ordered(">", wj, zero), wj, zero)   # dead: +0.0
+            top = builder.select(builder.icmp_unsigned(">", e, top), e, top)
+            ec = builder.select(builder.icmp_unsigned("<", e, km1s), e, km1s)
+            builder.store(ec, spill_v, align=4)
+            builder.asm(_ir.FunctionType(_ir.VoidType(), [spill_v.type]), "", "r,~{memory}", [spill_v], True)
+            c = _ir.Constant(f8, _ir.Undefined)
+            for r in range(lanes):
+                at = builder.load(builder.gep(spill, [_ir.Constant(i32, 0), _ir.Constant(i32, r)]))
+                at = builder.zext(at, i64) if ix.width < 64 else at
+                c = builder.insert_element(c, builder.load(builder.gep(col_a.data, [at])), _ir.Constant(i32, r))
+            acc = builder.fadd(acc, builder.fmul(wl, c))
+            wsum = builder.fadd(wsum, wl)
+        res = builder.select(builder.fcmp_ordered(">", wsum, zero), builder.fdiv(acc, wsum), zero)
+        out_a = context.make_array(signature.args[5])(context, builder, out_v)
+        builder.store(res, builder.bitcast(builder.gep(out_a.data, [t0_v]), f8.as_pointer()), align=4)
+        for width in (4, 2, 1):
+            sh = builder.shuffle_vector(top, top, _ir.Constant(mask_ty, [(r + width) % lanes for r in range(lanes)]))
+            top = builder.select(builder.icmp_unsigned(">", sh, top), sh, top)
+        top = builder.extract_element(top, _ir.Constant(i32, 0))
+        return builder.zext(top, i64) if ix.width < 64 else top
+
+    return sig, codegen
+
+
 @njit(fastmath=False, cache=True, nogil=True)
 def _nb_sum_q1(tag, idx, w, col, lut, ids, r0, r1, out):  # pragma: no cover - compiled
     """Rows r0..r1 of out [M] (or out [R] for row ids [R] when ids is not empty) = the renormalised
@@ -539,13 +628,21 @@ def _nb_sum_q1(tag, idx, w, col, lut, ids, r0, r1, out):  # pragma: no cover - c
     (lut: :data:`_U8_FLOAT`).
 
     ``tag`` is ``(0,) * S``: its length is a compile-time constant, so the slot loop is unrolled
-    (a run-time S loop cost ~2.5x here). Branch-free: a dead slot adds +0.0 (the same bits as adding
-    only the live ones), the id is clamped into [0, K) for the read; returns the largest live id
-    (as uint64: a negative id is huge), so that a caller can tell whether any live id was bad."""
+    (a run-time S loop cost ~2.5x here). Rows in order go 8 at a time through :func:`_q1_block`
+    (one row per SIMD lane); listed rows and the last < 8 rows through the scalar loop, with the
+    same bits. Branch-free: a dead slot adds +0.0 (the same bits as adding only the live ones), the
+    id is clamped into [0, K) for the read. Returns an upper bound of the live ids (as uint64: a
+    negative id is huge; the blocks count dead slots' ids too), so that a caller can tell whether
+    any live id may be bad (and then counts them exactly)."""
     km1 = np.uint64(col.shape[0] - 1)
     listed = ids.shape[0] > 0
     top = np.uint64(0)
-    for t in range(r0, r1):
+    t = r0
+    if not listed:
+        while t + _ROW_LANES <= r1:
+            top = max(top, _q1_block(tag, idx, w, col, np.int64(t), out))
+            t += _ROW_LANES
+    for t in range(t, r1):
         i = ids[t] if listed else np.int64(t)
         acc = np.float32(0.0)
         wsum = np.float32(0.0)
@@ -576,34 +673,45 @@ def _nb_count_bad(idx, w, k, ids):  # pragma: no cover - compiled
 
 _MIN_ROWS_PER_THREAD = 1 << 15
 """Rows below which :func:`_run_rows` does not start another thread (~100 us to start one)."""
+_PIECES_PER_THREAD = 8
+"""Pieces per thread that :func:`_run_rows` hands out (at least _MIN_ROWS_PER_THREAD / 4 rows each)."""
 
 
-def _run_rows(kernel, n: int, head: tuple, tail: tuple) -> list:
-    """``kernel(*head, r0, r1, *tail)`` over rows [0, n) split in contiguous pieces, one per thread.
+def _run_rows(kernel, n: int, head: tuple, tail: tuple, min_rows: int | None = None) -> list:
+    """``kernel(*head, r0, r1, *tail)`` over rows [0, n) split in contiguous pieces, on threads.
 
     The kernels are serial ``nogil`` loops: the pieces run on ``numba.get_num_threads()`` threads
     (this one and short-lived others; the count a caller sets with ``numba.set_num_threads``, so the
     search's one-thread calls stay on one thread). Plain threads rather than numba's ``prange``:
     the parfor body compiled to ~2x the CPU time of the same loop serial (docs/performance.md), and
-    numba's OpenMP pool resets the caller's torch thread count.
-    Returns the kernels' return values, in row order."""
-    parts = max(1, min(numba.get_num_threads(), n // _MIN_ROWS_PER_THREAD))
+    numba's OpenMP pool resets the caller's torch thread count. Each thread takes the next of
+    :data:`_PIECES_PER_THREAD` pieces per thread until none is left, so a thread that a busy core
+    slows down takes fewer (with one piece per thread the call waited for the slowest).
+    ``min_rows``: rows per thread at least (default :data:`_MIN_ROWS_PER_THREAD`; less for kernels
+    whose rows cost more). Returns the kernels' return values, in row order."""
+    min_rows = max(1, _MIN_ROWS_PER_THREAD if min_rows is None else int(min_rows))
+    parts = max(1, min(numba.get_num_threads(), n // min_rows))
     if parts == 1:
         return [kernel(*head, 0, n, *tail)]
-    bounds = [n * p // parts for p in range(parts + 1)]
-    res: list = [None] * parts
+    pieces = max(parts, min(parts * _PIECES_PER_THREAD, n // max(1, min_rows // 4)))
+    bounds = [n * p // pieces for p in range(pieces + 1)]
+    res: list = [None] * pieces
     errors: list = []
+    order = itertools.count()  # next() is atomic under the GIL
 
-    def work(p: int) -> None:
+    def work() -> None:
         try:
-            res[p] = kernel(*head, bounds[p], bounds[p + 1], *tail)
+            for p in order:
+                if p >= pieces or errors:
+                    return
+                res[p] = kernel(*head, bounds[p], bounds[p + 1], *tail)
         except BaseException as exc:  # noqa: BLE001 - re-raised in the caller
             errors.append(exc)
 
-    threads = [threading.Thread(target=work, args=(p,), daemon=True) for p in range(1, parts)]
+    threads = [threading.Thread(target=work, daemon=True) for _ in range(1, parts)]
     for th in threads:
         th.start()
-    work(0)
+    work()
     for th in threads:
         th.join()
     if errors:
@@ -623,7 +731,10 @@ def _sum_q1(ii, ww, col, ids, dst, k: int) -> int:
         dst[:] = 0.0
         return 0
     c = col if k > 0 else np.zeros(1, np.float32)
-    tops = _run_rows(_nb_sum_q1, dst.shape[0], (_slot_tag(s), ii, ww, c, _U8_FLOAT, ids), (dst,))
+    target = dst if dst.flags.c_contiguous else np.empty(dst.shape[0], np.float32)  # the blocks store 8 at a time
+    tops = _run_rows(_nb_sum_q1, dst.shape[0], (_slot_tag(s), ii, ww, c, _U8_FLOAT, ids), (target,))
+    if target is not dst:
+        dst[:] = target
     if k > 0 and max(int(t) for t in tops) < k:
         return 0
     return int(_nb_count_bad(ii, ww, k, ids))
@@ -763,12 +874,37 @@ def _first_equal_lane(typingctx, acc, off, inv, q, top):
     return sig, codegen
 
 
+def _exp_vec(builder, x):
+    """<8 x float> exp(x) for x <= 0 (the IR of :func:`_exp_lanes_add` and :func:`_softmax_row`):
+    x clamped at -87 (exp(-87) ~ 1.6e-38: a term that small never changes a sum >= 1), n = round(x /
+    ln 2) and r = x - n ln 2 in two parts (Cody-Waite), a degree-6 Taylor polynomial on |r| <=
+    ln(2) / 2 by Horner steps (``llvm.fmuladd``: fused where the CPU has FMA), 2^n by the exponent
+    bits. Relative error ~3e-7; exp(0) = 1 exactly."""
+    f8 = _ir.VectorType(_ir.FloatType(), _LANES)
+    i8x = _ir.VectorType(_ir.IntType(32), _LANES)
+
+    def const(v, ty=f8):
+        return _ir.Constant(ty, [float(np.float32(v)) if ty is f8 else int(v)] * _LANES)
+
+    fma = cgutils.get_or_insert_function(builder.module, _ir.FunctionType(f8, [f8, f8, f8]),
+                                         f"llvm.fmuladd.v{_LANES}f32")
+    floor = cgutils.get_or_insert_function(builder.module, _ir.FunctionType(f8, [f8]), f"llvm.floor.v{_LANES}f32")
+    lo = const(-87.0)
+    x = builder.select(builder.fcmp_ordered("<", x, lo), lo, x)
+    n = builder.call(floor, [builder.call(fma, [x, const(1.4426950408889634), const(0.5)])])
+    r = builder.call(fma, [n, const(-0.693359375), x])
+    r = builder.call(fma, [n, const(2.12194440e-4), r])
+    p = const(1.0 / 720.0)
+    for c in (1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0):
+        p = builder.call(fma, [p, r, const(c)])
+    e = builder.add(builder.fptosi(n, i8x), const(127, i8x))
+    return builder.fmul(p, builder.bitcast(builder.shl(e, const(23, i8x)), f8))
+
+
 @intrinsic
 def _exp_lanes_add(typingctx, acc, off, inv, temperature, xm, q, sums):
     """sums[0:8] += exp(temperature * (acc[c] * inv) - xm) for the lanes c = off .. off + 7 (0 where
-    c >= q), as one <8 x float> computation: x clamped at -87 (exp(-87) ~ 1.6e-38: a term that small
-    never changes a sum >= 1), 2^n scaling by the exponent bits, a degree-6 polynomial on
-    |r| <= ln(2) / 2 (relative error ~3e-7; exp(0) = 1 exactly). acc and sums float32 C-contiguous,
+    c >= q), as one <8 x float> computation (:func:`_exp_vec`). acc and sums float32 C-contiguous,
     the caller guarantees the bounds."""
     sig = types.void(acc, off, inv, temperature, xm, q, sums)
 
@@ -776,17 +912,7 @@ def _exp_lanes_add(typingctx, acc, off, inv, temperature, xm, q, sums):
         acc_v, o, scale, temp, top, n_real, sums_v = args
         f8, i8x, i32, splat, const, lanes_ptr, real_lanes = _lane_helpers(context, builder)
         v = builder.fmul(builder.load(lanes_ptr(acc_v, signature.args[0], o), align=4), splat(scale))
-        x = builder.fsub(builder.fmul(splat(temp), v), splat(top))
-        lo = const(-87.0)
-        x = builder.select(builder.fcmp_ordered("<", x, lo), lo, x)
-        floor = cgutils.get_or_insert_function(builder.module, _ir.FunctionType(f8, [f8]), f"llvm.floor.v{_LANES}f32")
-        n = builder.call(floor, [builder.fadd(builder.fmul(x, const(1.4426950408889634)), const(0.5))])
-        r = builder.fsub(builder.fsub(x, builder.fmul(n, const(0.693359375))), builder.fmul(n, const(-2.12194440e-4)))
-        p = const(1.0 / 720.0)
-        for c in (1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0):
-            p = builder.fadd(builder.fmul(p, r), const(c))
-        e = builder.add(builder.fptosi(n, i8x), const(127, i8x))
-        val = builder.fmul(p, builder.bitcast(builder.shl(e, const(23, i8x)), f8))
+        val = _exp_vec(builder, builder.fsub(builder.fmul(splat(temp), v), splat(top)))
         val = builder.select(real_lanes(o, n_real), val, const(0.0))
         s_ptr = lanes_ptr(sums_v, signature.args[6], _ir.Constant(_ir.IntType(64), 0))
         builder.store(builder.fadd(builder.load(s_ptr, align=4), val), s_ptr, align=4)
@@ -850,6 +976,120 @@ def _nb_softmax_max(tag, idx, w, table, q, temperature, r0, r1, labels, values):
     return nbad[0]
 
 
+_ROW_VECTORS_MAX = 8
+"""Largest number of 8-lane vectors per row (Q <= 64) that :func:`_softmax_row` keeps in registers;
+wider tables go through :func:`_nb_softmax_max`."""
+
+
+@intrinsic
+def _softmax_row(typingctx, tag, vtag, idx, w, table, i, pad, temperature, labels, values):
+    """Row i of :func:`_nb_softmax_max` with everything in registers: ``tag`` (0,) * S slots and
+    ``vtag`` (0,) * NV vectors of 8 columns (table [K, 8 NV] f32 padded, C-contiguous), both known
+    at compile time, so the loops are unrolled. Branch-free but for the rare bad id (two rows per
+    call, to interleave their chains, measured no faster). pad [8 NV] f32: 0 for the real columns,
+    -inf for the padding. Writes labels[i], values[i]; returns the #live slots of the row with an
+    id outside [0, K).
+
+    The same arithmetic as :func:`_nb_softmax_max` (a dead or bad slot adds +0.0 instead of being
+    skipped, which leaves the sums' bits unchanged for a finite table): the scores acc * (1 / wsum),
+    the max by ordered compares, the first column equal to it, sum_c exp(T s_c - T max) by
+    :func:`_exp_vec` over the real columns, summed lane-wise then as a 3-level tree."""
+    n_slots, n_vec = tag.count, vtag.count
+    if not (1 <= n_vec <= _ROW_VECTORS_MAX and table.layout == "C" and idx.layout == "C" and w.layout == "C"
+            and (not isinstance(w.dtype, types.Float) or w.dtype.bitwidth == 32)):
+        return None
+    sig = types.int64(tag, vtag, idx, w, table, i, pad, temperature, labels, values)
+
+    def codegen(context, builder, signature, args):
+        _, _, idx_v, w_v, tab_v, i_v, pad_v, temp_v, lab_v, val_v = args
+        ty = signature.args
+        f8, i8x, i32, splat, const, lanes_ptr, real_lanes = _lane_helpers(context, builder)
+        i64, f32 = _ir.IntType(64), _ir.FloatType()
+        ity, wty = ty[2].dtype, ty[3].dtype
+        tab = context.make_array(ty[4])(context, builder, tab_v)
+        k = builder.extract_value(tab.shape, 0)
+        ip = context.make_array(ty[2])(context, builder, idx_v).data
+        wp = context.make_array(ty[3])(context, builder, w_v).data
+        lp = context.make_array(ty[8])(context, builder, lab_v).data
+        vp = context.make_array(ty[9])(context, builder, val_v).data
+        zero32 = _ir.Constant(f32, 0.0)
+        pads = [builder.load(lanes_ptr(pad_v, ty[6], _ir.Constant(i64, 8 * v)), align=4) for v in range(n_vec)]
+        reals = [builder.fcmp_ordered("==", pads[v], const(0.0)) for v in range(n_vec)]
+        temps = splat(temp_v)
+        nbad = _ir.Constant(i64, 0)
+        base = builder.mul(i_v, _ir.Constant(i64, n_slots))
+        accs = [const(0.0)] * n_vec
+        wsum = zero32
+        for j in range(n_slots):
+            at = builder.add(base, _ir.Constant(i64, j))
+            e = builder.load(builder.gep(ip, [at]))
+            e = builder.sext(e, i64) if ity.bitwidth < 64 else e
+            wr = builder.load(builder.gep(wp, [at]))
+            if isinstance(wty, types.Float):  # float32 (_numpy_views passes float16 as uint16 bits)
+                wj = wr
+            elif wty.bitwidth == 16:  # binary16 bits
+                wj = builder.fpext(builder.bitcast(wr, _ir.HalfType()), f32)
+            else:
+                wj = builder.uitofp(wr, f32)
+            live = builder.fcmp_ordered(">", wj, zero32)
+            inside = builder.icmp_unsigned("<", e, k)
+            nbad = builder.add(nbad, builder.zext(builder.and_(live, builder.not_(inside)), i64))
+            # two selects: the first is a max (no branch on the unpredictable live test), the
+            # second a rarely false one
+            wl = builder.select(inside, builder.select(live, wj, zero32), zero32)
+            wsum = builder.fadd(wsum, wl)
+            row = builder.mul(builder.select(inside, e, _ir.Constant(i64, 0)), _ir.Constant(i64, 8 * n_vec))
+            ws = splat(wl)
+            for v in range(n_vec):
+                t = builder.load(lanes_ptr(tab_v, ty[4], builder.add(row, _ir.Constant(i64, 8 * v))), align=4)
+                accs[v] = builder.fadd(accs[v], builder.fmul(t, ws))
+        # without a live slot (wsum = 0) the lanes below are inf / NaN; the stores select -1 and 0
+        inv = splat(builder.fdiv(_ir.Constant(f32, 1.0), wsum))
+        scores = [builder.fadd(builder.fmul(accs[v], inv), pads[v]) for v in range(n_vec)]
+        m = scores[0]
+        for v in range(1, n_vec):
+            m = builder.select(builder.fcmp_ordered(">", scores[v], m), scores[v], m)
+        for width in (4, 2, 1):  # tree: lanes l and l + width
+            sh = builder.shuffle_vector(m, m, _ir.Constant(i8x, [(l + width) % _LANES for l in range(_LANES)]))
+            m = builder.select(builder.fcmp_ordered(">", sh, m), sh, m)
+        top = builder.extract_element(m, _ir.Constant(i32, 0))
+        bits = _ir.Constant(i64, 0)
+        for v in range(n_vec):  # bit 8 v + l: column 8 v + l scores top (padding: -inf never does)
+            hit = builder.bitcast(builder.fcmp_ordered("==", scores[v], splat(top)), _ir.IntType(_LANES))
+            bits = builder.or_(bits, builder.shl(builder.zext(hit, i64), _ir.Constant(i64, 8 * v)))
+        cttz = cgutils.get_or_insert_function(builder.module, _ir.FunctionType(i64, [i64, _ir.IntType(1)]),
+                                              "llvm.cttz.i64")
+        best = builder.call(cttz, [bits, _ir.Constant(_ir.IntType(1), 0)])
+        xm = splat(builder.fmul(temp_v, top))
+        sums = const(0.0)
+        for v in range(n_vec):
+            val = _exp_vec(builder, builder.fsub(builder.fmul(temps, scores[v]), xm))
+            sums = builder.fadd(sums, builder.select(reals[v], val, const(0.0)))
+        for width in (4, 2, 1):
+            sh = builder.shuffle_vector(sums, sums, _ir.Constant(i8x, [(l + width) % _LANES for l in range(_LANES)]))
+            sums = builder.fadd(sums, sh)
+        conf = builder.fdiv(_ir.Constant(f32, 1.0), builder.extract_element(sums, _ir.Constant(i32, 0)))
+        has = builder.fcmp_ordered(">", wsum, zero32)
+        builder.store(builder.select(has, best, _ir.Constant(i64, -1)), builder.gep(lp, [i_v]))
+        builder.store(builder.select(has, conf, zero32), builder.gep(vp, [i_v]))
+        return nbad
+
+    return sig, codegen
+
+
+@njit(fastmath=False, cache=True, nogil=True)
+def _nb_softmax_rows(tag, vtag, idx, w, table, q, temperature, r0, r1, labels, values):  # pragma: no cover - compiled
+    """:func:`_nb_softmax_max` for tables of at most 8 * :data:`_ROW_VECTORS_MAX` columns, a row per
+    :func:`_softmax_row` call (registers, no scratch arrays); #live slots with bad ids."""
+    pad = np.zeros(table.shape[1], dtype=np.float32)
+    for c in range(q, table.shape[1]):
+        pad[c] = -np.inf
+    nbad = 0
+    for i in range(r0, r1):
+        nbad += _softmax_row(tag, vtag, idx, w, table, np.int64(i), pad, temperature, labels, values)
+    return nbad
+
+
 def sparse_softmax_max(
     idx: torch.Tensor, w: torch.Tensor, table: torch.Tensor, temperature: float,
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -875,8 +1115,13 @@ def sparse_softmax_max(
     values = torch.empty(m, dtype=torch.float32)
     if m:
         ii, ww, tt = _numpy_views(idx, w, table)
-        head = (_slot_tag(ii.shape[1]), ii, ww, _padded_table(tt), tt.shape[1], np.float32(temperature))
-        bad = sum(_run_rows(_nb_softmax_max, m, head, (labels.numpy(), values.numpy())))
+        tp, n_vec = _padded_table(tt), -(-tt.shape[1] // _LANES)
+        if ii.shape[1] and n_vec <= _ROW_VECTORS_MAX:  # the row in registers
+            kernel, head = _nb_softmax_rows, (_slot_tag(ii.shape[1]), _slot_tag(n_vec), ii, ww, tp)
+        else:
+            kernel, head = _nb_softmax_max, (_slot_tag(ii.shape[1]), ii, ww, tp)
+        head = head + (tt.shape[1], np.float32(temperature))
+        bad = sum(_run_rows(kernel, m, head, (labels.numpy(), values.numpy())))
         _raise_on_bad_ids(bad, table.shape[0])
     return labels, values
 
@@ -1028,3 +1273,139 @@ def entry_softmax(codebook: torch.Tensor, text: torch.Tensor, temperature: float
     out = np.empty((k, q), dtype=np.float32)
     _nb_row_softmax(logits, q, np.float32(temperature), out)
     return torch.from_numpy(out)
+
+
+# --------------------------------------------------------------------------------------------
+# codebook x float32 queries (eq. 7 for up to 64 texts, rows on plain threads)
+# --------------------------------------------------------------------------------------------
+
+_COS_ROWS = 4
+"""Codebook rows per :func:`_cos_block` call (their 4 x NV accumulators stay in registers)."""
+_COS_MIN_ROWS = 2048
+"""Codebook rows per thread at least in :func:`entry_cosines` (a row costs ~0.3-1 us, not ~10 ns)."""
+_COS_BLOCK = 32
+"""Feature dimensions per partial sum of :func:`_cos_block`."""
+COSINE_MAX_QUERIES = 8 * _ROW_VECTORS_MAX
+"""Largest Q of :func:`entry_cosines` (64)."""
+
+
+@intrinsic
+def _cos_block(typingctx, vtag, rtag, cb, tt, r, out):
+    """out[r + i, :] = cb[r + i] @ tt for the R = len(rtag) rows i (cb [K, D] f32 or u16 binary16
+    bits, tt [D, 8 NV] f32, out [K, 8 NV] f32, all C-contiguous; NV = len(vtag)): float32 sums by ``llvm.fmuladd`` (fused
+    where the CPU has FMA), in order within blocks of :data:`_COS_BLOCK` d, the block sums added in
+    order (a sequential sum over D = 768 had ~3x torch's rounding error); the R x NV <8 x float>
+    block sums in registers."""
+    n_vec, n_rows = vtag.count, rtag.count
+    if not (cb.layout == tt.layout == out.layout == "C" and tt.dtype == out.dtype == types.float32
+            and cb.dtype in (types.float32, types.uint16)):
+        return None
+    sig = types.void(vtag, rtag, cb, tt, r, out)
+
+    def codegen(context, builder, signature, args):
+        _, _, cb_v, tt_v, r_v, out_v = args
+        ty = signature.args
+        f8, i8x, i32, splat, const, lanes_ptr, real_lanes = _lane_helpers(context, builder)
+        i64 = _ir.IntType(64)
+        cba = context.make_array(ty[2])(context, builder, cb_v)
+        d = builder.extract_value(cba.shape, 1)
+        fma = cgutils.get_or_insert_function(builder.module, _ir.FunctionType(f8, [f8, f8, f8]),
+                                             f"llvm.fmuladd.v{_LANES}f32")
+        accs = [[cgutils.alloca_once(builder, f8) for _ in range(n_vec)] for _ in range(n_rows)]
+        part = [[cgutils.alloca_once(builder, f8) for _ in range(n_vec)] for _ in range(n_rows)]
+        for row in accs:
+            for a in row:
+                builder.store(const(0.0), a)
+        qp = _ir.Constant(i64, 8 * n_vec)
+        blk = _ir.Constant(i64, _COS_BLOCK)
+        n_blk = builder.udiv(builder.add(d, _ir.Constant(i64, _COS_BLOCK - 1)), blk)
+        with cgutils.for_range(builder, n_blk) as outer:
+            c0 = builder.mul(outer.index, blk)
+            c1 = builder.select(builder.icmp_unsigned("<", builder.add(c0, blk), d), builder.add(c0, blk), d)
+            for row in part:
+                for a in row:
+                    builder.store(const(0.0), a)
+            with cgutils.for_range(builder, builder.sub(c1, c0)) as loop:
+                c = builder.add(c0, loop.index)
+                tv = [builder.load(lanes_ptr(tt_v, ty[3], builder.add(builder.mul(c, qp), _ir.Constant(i64, 8 * v))),
+                                   align=4) for v in range(n_vec)]
+                for i in range(n_rows):
+                    at = builder.add(builder.mul(builder.add(r_v, _ir.Constant(i64, i)), d), c)
+                    x = builder.load(builder.gep(cba.data, [at]))
+                    if ty[2].dtype == types.uint16:  # binary16 bits
+                        x = builder.fpext(builder.bitcast(x, _ir.HalfType()), _ir.FloatType())
+                    x = splat(x)
+                    for v in range(n_vec):
+                        builder.store(builder.call(fma, [x, tv[v], builder.load(part[i][v])]), part[i][v])
+            for i in range(n_rows):
+                for v in range(n_vec):
+                    builder.store(builder.fadd(builder.load(accs[i][v]), builder.load(part[i][v])), accs[i][v])
+        for i in range(n_rows):
+            for v in range(n_vec):
+                at = builder.add(builder.mul(builder.add(r_v, _ir.Constant(i64, i)), qp), _ir.Constant(i64, 8 * v))
+                builder.store(builder.load(accs[i][v]), lanes_ptr(out_v, ty[5], at), align=4)
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@njit(fastmath=False, cache=True, nogil=True)
+def _nb_cos_rows(vtag, cb, tt, r0, r1, out):  # pragma: no cover - compiled
+    """Rows r0..r1 of out [K, 8 NV] = cb [K, D] @ tt [D, 8 NV] (:func:`_cos_block`, 4 rows a call)."""
+    r = r0
+    while r + _COS_ROWS <= r1:
+        _cos_block(vtag, (0, 0, 0, 0), cb, tt, np.int64(r), out)
+        r += _COS_ROWS
+    for r in range(r, r1):
+        _cos_block(vtag, (0,), cb, tt, np.int64(r), out)
+    return 0
+
+
+@njit(fastmath=True, cache=True, nogil=True)
+def _nb_dot_rows(cb, t, r0, r1, out):  # pragma: no cover - compiled
+    """Rows r0..r1 of out [K] = cb [K, D] f32 @ t [D] f32, each dot product vectorised along D
+    (fastmath: LLVM's partial sums)."""
+    for r in range(r0, r1):
+        acc = np.float32(0.0)
+        for c in range(cb.shape[1]):
+            acc += cb[r, c] * t[c]
+        out[r] = acc
+    return 0
+
+
+def entry_cosines(codebook: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
+    """``codebook`` [K, D] float32 or float16 CPU @ ``text`` [Q, D] float32 CPU ^T -> [K, Q] float32,
+    for 1 <= Q <= :data:`COSINE_MAX_QUERIES` (eq. 7's table; ``semantics.entry_similarity``).
+
+    Serial loops over codebook rows on :func:`_run_rows`'s threads: float32 sums in blocks of
+    :data:`_COS_BLOCK` dimensions (fused multiply-adds where the CPU has FMA; not torch's blocking,
+    so the last bits differ from ``codebook.float() @ text.T``), a float16 codebook decoded in
+    registers (no [K, D] float32 copy). For Q >= 2 every column is computed alone in its lane, so
+    its values do not depend on the batch it came in; a lone text (Q = 1) on a float32 codebook is
+    one dot product per row along D (:func:`_nb_dot_rows`: other partial sums, so other last bits
+    than in a batch, as with ``torch.mv``; the search scores a lone query as a batch of two). On the 2-core AMD box,
+    K = 8.7K, D = 768, Q = 20: MKL's two OpenMP threads took ~24 ms of CPU, this 7
+    (docs/performance.md)."""
+    k, q = int(codebook.shape[0]), int(text.shape[0])
+    if codebook.dtype not in (torch.float32, torch.float16) or codebook.ndim != 2 or codebook.device.type != "cpu":
+        raise SparseFieldError("codebook", f"got {codebook.dtype} {tuple(codebook.shape)} on {codebook.device}, "
+                                           "expected a [K, D] float32 or float16 CPU tensor")
+    if (text.ndim != 2 or text.shape[1] != codebook.shape[1] or text.device.type != "cpu"
+            or not 1 <= q <= COSINE_MAX_QUERIES):
+        raise SparseFieldError("text", f"got {tuple(text.shape)} on {text.device}, "
+                                       f"expected [Q, {codebook.shape[1]}] on CPU with 1 <= Q <= {COSINE_MAX_QUERIES}")
+    cb = np.ascontiguousarray(codebook.numpy())
+    cb = cb.view(np.uint16) if codebook.dtype == torch.float16 else cb
+    if q == 1 and codebook.dtype == torch.float32:  # a dot product per row (the lanes would be 7/8 padding;
+        # float16: the per-element decode kept LLVM from vectorising it, 2x slower than the lanes)
+        col = np.empty(k, dtype=np.float32)
+        if k:
+            _run_rows(_nb_dot_rows, k, (cb, np.ascontiguousarray(text.float().numpy()[0])), (col,), _COS_MIN_ROWS)
+        return torch.from_numpy(col)[:, None]
+    n_vec = -(-q // _LANES)
+    tt = np.zeros((codebook.shape[1], n_vec * _LANES), dtype=np.float32)  # [D, QP]
+    tt[:, :q] = text.float().numpy().T
+    out = np.empty((k, n_vec * _LANES), dtype=np.float32)
+    if k:
+        _run_rows(_nb_cos_rows, k, (_slot_tag(n_vec), cb, tt), (out,), _COS_MIN_ROWS)
+    return torch.from_numpy(out[:, :q] if n_vec * _LANES == q else np.ascontiguousarray(out[:, :q]))
