@@ -180,19 +180,26 @@ def _requests(client, text: bool, dim: int) -> dict[str, float]:
 
 def _entry_rule_labels(mapper, dim: int) -> None:
     """Labels under the official classify rule (``MapConfig.classify_rule="entry-softmax"``, a session
-    option): its fused label argmax is a kernel the default rule's /segment never reaches."""
+    option): its fused label argmax is a kernel the default rule's /segment never reaches; and the default
+    rule at every class-group width up to ``kernels.COSINE_MAX_QUERIES``."""
     gaussians = getattr(mapper, "gaussians", None)
     if gaussians is None:
         return
     import torch
 
-    from embodiedsplat import semantics
+    from embodiedsplat import kernels, semantics
 
     v = gaussians()
     if v.codebook.shape[0] == 0:
         return
     classes = torch.randn(3, dim, generator=torch.Generator().manual_seed(2))
     semantics.classify(v.sem_idx, v.sem_w, v.codebook, classes.to(v.codebook.device), rule="entry-softmax")
+    # The default rule's kernel is compiled per group of 8 classes (kernels._softmax_row keeps a row's scores
+    # in registers): /segment above ran one group; a 20-class segmentation needs 3. Each width once, so
+    # no first request after ready compiles (about 1.5 s each when not in the kernel cache).
+    for q in range(16, kernels.COSINE_MAX_QUERIES + 1, 8):
+        classes = torch.randn(q, dim, generator=torch.Generator().manual_seed(q))
+        semantics.classify(v.sem_idx, v.sem_w, v.codebook, classes.to(v.codebook.device), rule="feature-softmax")
 
 
 def warm_up(settings: Settings, mapper_factory, perception=None) -> WarmupReport:
