@@ -40,10 +40,10 @@ def _same_pads(size: int, k: int, stride: int) -> tuple[int, int, int]:
 
 def _conv_params(conv: nn.Module) -> tuple[torch.Tensor, torch.Tensor | None, int, int, int | None]:
     """(weight [O, I/g, k, k], bias [O] | None, stride, groups, symmetric pad or None for "same")."""
-    from .conse import _EvenStride2Conv
-
-    if isinstance(conv, _EvenStride2Conv):
-        conv = conv.dynamic  # the wheel's k x k "same" convolution (the (k+1) kernel is its even-input copy)
+    if isinstance(getattr(conv, "dynamic", None), nn.Conv2d):
+        # conse._EvenStride2Conv (recognised by its ``dynamic`` member, not imported: conse imports this module):
+        # the wheel's k x k "same" convolution; the (k+1) kernel beside it is its even-input copy
+        conv = conv.dynamic
         same = True
     else:
         same = type(conv) is not nn.Conv2d  # the wheel's Conv2dDynamicSamePadding
