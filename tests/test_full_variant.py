@@ -12,7 +12,7 @@ from embodiedsplat.errors import CheckpointError, ConfigError, EmbeddingSpaceErr
 from embodiedsplat.fields import SparseField
 from embodiedsplat.full.model import Geometry3DModel, ModelSpec, gaussian_inputs, load_checkpoint, save_checkpoint
 from embodiedsplat.full.train import TrainConfig, fused_2d_targets, record_stream, record_windows, train
-from embodiedsplat.fusion import pair_with_map
+from embodiedsplat.fusion import pair_with_map, unpaired_in_morton_order
 from embodiedsplat.gaussians import local_gaussians
 
 SPACE = "test-space"
@@ -67,7 +67,10 @@ def test_first_keyframe_stores_the_local_features(checkpoint):
     expect = model.local_features(local.means, raw, entry, m.codebook.features.float(), None)
     got = m.field_3d.features
     assert got.dtype == torch.float16 and got.shape == (len(m), SPEC.out_dim)
-    torch.testing.assert_close(got.float(), expect.half().float())
+    # row r of the 3D field belongs to the Gaussian in row r of the map (the map appends in Morton order)
+    order = unpaired_in_morton_order(local, torch.empty(0, dtype=torch.int64))
+    torch.testing.assert_close(m.store["means"], local.means[order])
+    torch.testing.assert_close(got.float(), expect[order].half().float())
 
 
 def test_pairs_fuse_with_the_gru_and_appended_gaussians_take_the_local_value(checkpoint):
@@ -92,9 +95,10 @@ def test_pairs_fuse_with_the_gru_and_appended_gaussians_take_the_local_value(che
     untouched = torch.ones(M0, dtype=torch.bool)
     untouched[gi] = False
     torch.testing.assert_close(g[:M0][untouched], before[untouched].float())
-    keep = torch.ones(len(local), dtype=torch.bool)
-    keep[li] = False
-    torch.testing.assert_close(g[M0:], gl[keep].half().float())  # appended: the local value, in local order
+    new = unpaired_in_morton_order(local, li)   # appended: the local value, in the map's row order
+    assert new.numel() == len(local) - li.numel()
+    torch.testing.assert_close(m.store["means"][M0:], local.means[new])
+    torch.testing.assert_close(g[M0:], gl[new].half().float())
 
 
 def test_gru_output_differs_from_both_inputs(checkpoint):

@@ -8,7 +8,7 @@ fields that have them:
   the keyframe (the previous map's centres and 3D features are the adapter's memory) and keeps the
   local features for the :meth:`fuse_pairs` (rows ``gi`` <- GRU(local ``li``, global)) and
   :meth:`append` calls that follow (appended Gaussians take the local value, in the order the
-  mapper appends them: local rows not in ``li``, ascending).
+  mapper appends them: local rows not in ``li``, in ``fusion.unpaired_in_morton_order``).
 
 Queries decode the stored features with D_sem into the text space (Sec. 4.2 "Open-Vocabulary 3D
 Reasoning"); ``classify`` is the softmax of ``temperature * cos`` (P^3D of the 2D-3D ensemble).
@@ -21,6 +21,7 @@ import torch.nn.functional as F
 
 from .. import semantics
 from ..errors import EmbeddingSpaceError, StateError
+from ..fusion import unpaired_in_morton_order
 from ..gaussians import GaussianStore
 from .model import Geometry3DModel, gaussian_inputs, load_checkpoint
 
@@ -87,9 +88,8 @@ class Feature3DField:
         memory = (map_means, self.features) if len(self.store) else None
         book = self.codebook.features.float() if len(self.codebook) else torch.zeros((0, self.spec.text_dim), device=self.device)
         self._local = self.model.local_features(local.means, raw, entry, book, memory)
-        keep = torch.ones(len(local), dtype=torch.bool, device=self.device)
-        keep[li] = False
-        self._li, self._new = li, torch.nonzero(keep).squeeze(1)
+        # the rows the mapper appends, in its order (Morton order of their cells, not ascending)
+        self._li, self._new = li, unpaired_in_morton_order(local, li)
 
     def fuse_pairs(self, gi: torch.Tensor, entry: torch.Tensor, wl: torch.Tensor, wg: torch.Tensor) -> None:
         if gi.numel() == 0:

@@ -30,6 +30,7 @@ import torch.nn.functional as F
 
 from ..config import MapConfig
 from ..errors import ConfigError
+from ..fusion import unpaired_in_morton_order
 from .model import Geometry3DModel, ModelSpec, gaussian_inputs, save_checkpoint
 
 
@@ -43,6 +44,7 @@ class KeyframeRecord:
     li: torch.Tensor  # [P] int64 local rows of the pairs
     gi: torch.Tensor  # [P] int64 map rows of the pairs
     map_means: torch.Tensor  # [M_prev, 3] float32 map centres before the keyframe (the adapter's memory)
+    new: torch.Tensor  # [N - P] int64 local rows the map appends, in its order (fusion.unpaired_in_morton_order)
 
 
 @dataclass
@@ -68,7 +70,8 @@ class _Recorder:
     def prepare(self, local, entry, li, gi, map_means, pose) -> None:
         raw = gaussian_inputs(local.colors, local.quats, local.confidence, local.depth, pose)
         self.keyframes.append(KeyframeRecord(local.means.cpu().clone(), raw.cpu(), entry.cpu().clone(),
-                                             li.cpu().clone(), gi.cpu().clone(), map_means.cpu().clone()))
+                                             li.cpu().clone(), gi.cpu().clone(), map_means.cpu().clone(),
+                                             unpaired_in_morton_order(local, li).cpu()))
 
     def append(self, entry, confidence) -> None:
         pass
@@ -116,9 +119,7 @@ def replay(model: Geometry3DModel, stream: RecordedStream, keyframes: list[Keyfr
         gl = model.local_features(k.means, k.raw, k.entry, stream.codebook, memory)
         if k.li.numel():
             G = G.index_copy(0, k.gi, model.fuse(gl.index_select(0, k.li), G.index_select(0, k.gi)))
-        keep = torch.ones(gl.shape[0], dtype=torch.bool)
-        keep[k.li] = False
-        G = torch.cat([G, gl[keep]], 0)
+        G = torch.cat([G, gl.index_select(0, k.new)], 0)   # appended in the map's order
     return G
 
 
