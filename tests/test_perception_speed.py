@@ -211,3 +211,123 @@ def test_segment_areas_ignore_unlabelled_pixels():
     assert got.dtype == torch.int64 and torch.equal(got, want) and int(got[3]) == 0 and int(got[7]) == 0
     assert torch.equal(ids, before)  # the ids are not modified
     assert torch.equal(segment_areas(ids, 2), want[:2])
+
+
+def _kitchen_frames(redkitchen_dir, indices, size=(512, 384)):
+    import numpy as np
+    from PIL import Image
+
+    from embodiedsplat.datasets import SevenScenesDataset
+    from embodiedsplat.frame import Frame
+
+    ds = SevenScenesDataset(redkitchen_dir)
+    W, H = size
+    for i in indices:
+        f = ds[i]
+        rgb = np.asarray(Image.fromarray(f.rgb.numpy()).resize((W, H), Image.BILINEAR))
+        depth = np.asarray(Image.fromarray(f.depth.numpy()).resize((W, H), Image.NEAREST)).astype(np.float32)
+        yield Frame(rgb, depth, f.intrinsics.scaled(W / f.width, H / f.height), f.pose)
+
+
+def _random_depth_frame(seed, H=240, W=320):
+    """Planes at several depths and slants, a box, sensor-like noise and holes (a frame that has jumps,
+    creases of both signs and invalid pixels)."""
+    import numpy as np
+
+    from embodiedsplat.frame import Frame, Intrinsics
+
+    rng = np.random.default_rng(seed)
+    v, u = np.mgrid[0:H, 0:W].astype(np.float32)
+    z = 1.0 + 2.5 * rng.random() + (u - W / 2) * 0.004 * rng.standard_normal() + (v - H / 2) * 0.004 * rng.random()
+    z = np.where(u > W * rng.uniform(0.3, 0.7), z * rng.uniform(0.6, 0.9), z)  # a depth step
+    box = (abs(u - W * 0.4) < 30) & (abs(v - H * 0.6) < 25)
+    z = np.where(box, z - 0.3 + 0.01 * np.abs(u - W * 0.4), z)  # a wedge: convex and concave creases
+    z = (z + rng.normal(0, 0.0005, z.shape) * z**2).astype(np.float32)
+    z[rng.random(z.shape) < 0.005] = 0.0
+    z[: H // 8, : W // 6] = 0.0
+    z[-H // 8 :, -W // 6 :] = 12.0  # beyond depth_max
+    rgb = rng.integers(0, 255, (H, W, 3), dtype=np.uint8)
+    K = Intrinsics(fx=0.9 * W, fy=0.9 * W, cx=W / 2 - 0.5, cy=H / 2 + 0.25)
+    return Frame(rgb, z, K, np.eye(4))
+
+
+def test_segmenter_numba_kernels_equal_the_numpy_passes(redkitchen_dir):
+    """The numba points / normals / edge kernels give bit-identical P, n, n_ok and edges, and the same labels,
+    as the numpy passes they replace: on kitchen frames at two working grids and on random depth with several
+    normal steps."""
+    import numpy as np
+
+    from embodiedsplat.perception import GeometricSegmenter
+
+    frames = list(_kitchen_frames(redkitchen_dir, (0, 330, 660, 990)))
+    frames += [_random_depth_frame(s) for s in range(4)]
+    n_edges = []
+    for j, frame in enumerate(frames):
+        for seg in (GeometricSegmenter(), GeometricSegmenter(max_side=128, normal_step=1),
+                    GeometricSegmenter(normal_step=3, crease_ref_depth=0.0, smooth=0)):
+            H, W = frame.height, frame.width
+            s = max(1, int(np.ceil(max(H, W) / seg.max_side)))
+            d = frame.depth.numpy()
+            vf = (d > seg.depth_min) & (d < seg.depth_max)
+            valid = vf[::s, ::s]
+            z = np.where(valid, d[::s, ::s], 0.0).astype(np.float32)
+            got, want = seg._points_normals(z, valid, frame, s), seg._points_normals_numpy(z, valid, frame, s)
+            for a, b in zip(got, want):
+                assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b)
+            e_got, e_want = seg._edges(z, valid, *got), seg._edges_numpy(z, valid, *want)
+            assert e_got.dtype == bool and np.array_equal(e_got, e_want)
+            n_edges.append(e_want.mean())
+            ids = seg.segment(frame)
+            ref = GeometricSegmenter(**{k: getattr(seg, k) for k in seg.__dataclass_fields__})
+            ref._points_normals, ref._edges = ref._points_normals_numpy, ref._edges_numpy
+            assert torch.equal(ids, ref.segment(frame))
+    assert 0.02 < min(n_edges) and max(n_edges) < 0.9  # the frames have edges and surfaces
+
+
+def test_split_kernel_equals_the_numpy_tests():
+    """The split's per-pixel worktop / sink tests (numba) equal the numpy [n, F] expressions on random points
+    around several fronts, a camera at a front's height (0 / 0 ray crossings) included."""
+    import numpy as np
+
+    from embodiedsplat.perception._seg_kernels import split_masks
+    from embodiedsplat.perception.structure import split_masks_numpy
+
+    rng = np.random.default_rng(3)
+    for trial in range(6):
+        n, F = 5000, int(rng.integers(1, 6))
+        top = rng.uniform(0.8, 1.0, F)
+        lo, hi = rng.uniform(-1, 0, F), rng.uniform(0.2, 1.5, F)
+        h = rng.choice(top, n) + rng.uniform(-0.45, 0.15, n)
+        behind = rng.uniform(-0.2, 0.8, (n, F))
+        lat = rng.uniform(lo - 0.1, hi + 0.1, (n, F))
+        hc = float(rng.choice([1.6, top[0]]))
+        h[:50] = hc  # rays parallel to the top's plane
+        off_cam = rng.uniform(-2.0, 0.1, F)
+        args = (h, behind, lat, off_cam, top, lo, hi, hc, -0.02, 0.10, 0.7, 0.04, 0.35)
+        got, want = split_masks(*args), split_masks_numpy(*args)
+        for a, b in zip(got, want):
+            assert a.dtype == bool and np.array_equal(a, b)
+        assert 0 < want[0].sum() < n and (hc == top[0] or 0 < want[1].sum() < n)
+
+
+def test_split_with_the_kernel_equals_the_numpy_split(redkitchen_dir, monkeypatch):
+    """On kitchen frames (the structure prior learning its fronts online), the split with the numba kernel
+    carves the same pixels into the same segments as with the numpy tests."""
+    import numpy as np
+
+    from embodiedsplat.perception import GeometricSegmenter
+    from embodiedsplat.perception import structure as S
+
+    gravity = np.loadtxt(redkitchen_dir / "gravity-direction.txt").tolist()
+    prior, seg = S.StructurePrior(gravity=gravity), GeometricSegmenter()
+    carved_any = 0
+    for frame in _kitchen_frames(redkitchen_dir, range(0, 720, 40)):
+        ids = seg.segment(frame)
+        got = prior.split(frame, ids)
+        with monkeypatch.context() as m:
+            m.setattr(S, "split_masks", S.split_masks_numpy)
+            want = prior.split(frame, ids)
+        assert torch.equal(got[0], want[0]) and got[1] == want[1]
+        carved_any += len(got[1])
+        prior.label(frame, got[0], got[1])
+    assert carved_any >= 3  # the kitchen's worktops were carved

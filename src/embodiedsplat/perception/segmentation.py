@@ -184,12 +184,25 @@ class GeometricSegmenter:
 
     # --- internals (working resolution) -------------------------------------------------------
 
-    def _points_normals(self, z: np.ndarray, valid: np.ndarray, frame: Frame, s: int):
+    def _rays(self, z: np.ndarray, valid: np.ndarray, frame: Frame, s: int):
+        """Smoothed depth zs [h, w] float32 and the ray slopes u [w], v [h] float32 (working resolution)."""
         h, w = z.shape
         K = frame.intrinsics.scaled(1.0 / s)
         u = (np.arange(w, dtype=np.float32) - K.cx) / K.fx
         v = (np.arange(h, dtype=np.float32) - K.cy) / K.fy
-        zs = _box_mean(z, valid.astype(np.float32), self.smooth)
+        return _box_mean(z, valid.astype(np.float32), self.smooth), u, v
+
+    def _points_normals(self, z: np.ndarray, valid: np.ndarray, frame: Frame, s: int):
+        """Camera points P [h, w, 3], unit normals n [h, w, 3] facing the camera (float32) and n_ok [h, w]
+        bool, by the numba kernel (bit-identical to :meth:`_points_normals_numpy`)."""
+        from ._seg_kernels import points_normals
+
+        zs, u, v = self._rays(z, valid, frame, s)
+        return points_normals(np.ascontiguousarray(zs, np.float32), u, v, self.normal_step)
+
+    def _points_normals_numpy(self, z: np.ndarray, valid: np.ndarray, frame: Frame, s: int):
+        """The numpy reference of :meth:`_points_normals`."""
+        zs, u, v = self._rays(z, valid, frame, s)
         P = np.stack([zs * u[None, :], zs * v[:, None], zs], axis=-1)  # [h, w, 3]
         k = self.normal_step
         dx = np.zeros_like(P)
@@ -202,8 +215,25 @@ class GeometricSegmenter:
         n = np.where((n * P).sum(-1, keepdims=True) > 0, -n, n)  # face the camera
         return P, n.astype(np.float32), norm[..., 0] > 1e-12
 
+    def _crease_cos(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Concave / convex crease cosine thresholds [h, w] float32 at depth ``z`` [h, w] float32."""
+        # normal noise grows ~linearly with depth (depth noise ~ z^2 over a footprint ~ z):
+        # beyond crease_ref_depth the angle thresholds grow with z (capped below 90 degrees)
+        grow = np.maximum(1.0, z / self.crease_ref_depth) if self.crease_ref_depth > 0 else np.ones_like(z)
+        cos_cc = np.cos(np.radians(np.minimum(self.concave_deg * grow, 85.0))).astype(np.float32)
+        cos_cx = np.cos(np.radians(np.minimum(self.convex_deg * grow, 85.0))).astype(np.float32)
+        return cos_cc, cos_cx
+
     def _edges(self, z, valid, P, n, n_ok) -> np.ndarray:
-        """[h, w] bool: pixel touches a depth jump or a crease (or has no usable normal)."""
+        """[h, w] bool: pixel touches a depth jump or a crease (or has no usable normal), by the numba
+        kernel (bit-identical to :meth:`_edges_numpy`). z, P, n float32 as from :meth:`_points_normals`."""
+        from ._seg_kernels import edges
+
+        cos_cc, cos_cx = self._crease_cos(z)
+        return edges(z, valid, P, n, n_ok, cos_cc, cos_cx, np.float32(self.depth_jump), self.normal_step)
+
+    def _edges_numpy(self, z, valid, P, n, n_ok) -> np.ndarray:
+        """The numpy reference of :meth:`_edges`."""
         edge = ~n_ok
         # depth jumps between 4-neighbours
         a, b = z[:, :-1], z[:, 1:]
@@ -216,11 +246,7 @@ class GeometricSegmenter:
         edge[1:] |= jump_y
         # creases between pixels normal_step apart
         k = self.normal_step
-        # normal noise grows ~linearly with depth (depth noise ~ z^2 over a footprint ~ z):
-        # beyond crease_ref_depth the angle thresholds grow with z (capped below 90 degrees)
-        grow = np.maximum(1.0, z / self.crease_ref_depth) if self.crease_ref_depth > 0 else np.ones_like(z)
-        cos_cc = np.cos(np.radians(np.minimum(self.concave_deg * grow, 85.0))).astype(np.float32)
-        cos_cx = np.cos(np.radians(np.minimum(self.convex_deg * grow, 85.0))).astype(np.float32)
+        cos_cc, cos_cx = self._crease_cos(z)
         for sl_p, sl_q in (
             ((slice(None), slice(None, -k)), (slice(None), slice(k, None))),
             ((slice(None, -k), slice(None)), (slice(k, None), slice(None))),

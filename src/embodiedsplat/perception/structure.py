@@ -90,6 +90,7 @@ import torch.nn.functional as F
 
 from ..errors import ConfigError
 from ..frame import Frame
+from ._seg_kernels import split_masks
 
 __all__ = ["STRUCTURE_CLASSES", "StructurePrior", "StructureLabels", "GravityEstimate", "check_gravity"]
 
@@ -646,21 +647,12 @@ class StructurePrior:
         h = P @ up
         behind = off[None] - P @ Nf.T  # [n, F] > 0: behind the front's plane (under the worktop)
         lat = P @ Sf.T
-        dh = h[:, None] - top[None]
-        over = (lat >= lo - 0.05) & (lat <= hi + 0.05)
-        worktop = (over & (behind >= -0.05) & (behind <= self.worktop_depth)
-                   & (dh >= self.split_band[0]) & (dh <= self.split_band[1])).any(1)
         cam = T[:3, 3]
         hc = float(cam @ up)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = (top[None] - hc) / (h[:, None] - hc)  # where the ray camera -> point crosses the top's height
         cam_behind = off - Nf @ cam  # [F]
-        cross_behind = cam_behind[None] + t * (behind - cam_behind[None])  # "behind" of that crossing
-        inside = (lat >= lo) & (lat <= hi) & (behind >= 0.1) & (behind <= self.worktop_depth - 0.05)
-        sink = (inside & (dh <= -self.sink_depth[0]) & (dh >= -self.sink_depth[1]) & (hc > top[None])
-                & (cross_behind >= 0.05)).any(1)
-        on_front = ((lat >= lo) & (lat <= hi) & (np.abs(behind) < 0.05) & (dh < 0.05)).any(1)
-        sink &= ~on_front & ~worktop
+        worktop, sink = split_masks(h, np.ascontiguousarray(behind), np.ascontiguousarray(lat), cam_behind, top,
+                                    lo, hi, hc, self.split_band[0], self.split_band[1], self.worktop_depth,
+                                    self.sink_depth[0], self.sink_depth[1])
         min_px = max(1, int(self.min_split_area * z.size))
         out = ids.copy()
         carved = {}
@@ -868,3 +860,18 @@ class StructurePrior:
             raise ConfigError("structure.class_embeddings", "not given: this prior gives labels only")
         f = labels.weights @ self.class_embeddings
         return F.normalize(f, dim=-1, eps=1e-12)
+
+
+def split_masks_numpy(h, behind, lat, off_cam, top, lo, hi, hc, band_lo, band_hi, worktop_depth, sink_lo, sink_hi):
+    """The numpy reference of :func:`._seg_kernels.split_masks` (the per-pixel tests of
+    :meth:`StructurePrior.split`): h [n], behind / lat [n, F], off_cam / top / lo / hi [F] float64."""
+    dh = h[:, None] - top[None]
+    over = (lat >= lo - 0.05) & (lat <= hi + 0.05)
+    worktop = (over & (behind >= -0.05) & (behind <= worktop_depth) & (dh >= band_lo) & (dh <= band_hi)).any(1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (top[None] - hc) / (h[:, None] - hc)  # where the ray camera -> point crosses the top's height
+    cross_behind = off_cam[None] + t * (behind - off_cam[None])  # "behind" of that crossing
+    inside = (lat >= lo) & (lat <= hi) & (behind >= 0.1) & (behind <= worktop_depth - 0.05)
+    sink = (inside & (dh <= -sink_lo) & (dh >= -sink_hi) & (hc > top[None]) & (cross_behind >= 0.05)).any(1)
+    on_front = ((lat >= lo) & (lat <= hi) & (np.abs(behind) < 0.05) & (dh < 0.05)).any(1)
+    return worktop, sink & ~on_front & ~worktop
