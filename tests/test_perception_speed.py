@@ -331,3 +331,42 @@ def test_split_with_the_kernel_equals_the_numpy_split(redkitchen_dir, monkeypatc
         carved_any += len(got[1])
         prior.label(frame, got[0], got[1])
     assert carved_any >= 3  # the kitchen's worktops were carved
+
+
+def test_plane_fit_kernels_equal_the_numpy_fits(redkitchen_dir):
+    """The structure prior's plane fits by the numba moment / inlier kernels give bit-identical means,
+    eigenvalues, eigenvectors and inlier fractions, and identical labels, confidences and weights, as the
+    bincount fits: on kitchen frames (the prior learning online, both priors fed the same frames) and on
+    random point sets with tiny segments."""
+    import numpy as np
+
+    from embodiedsplat.perception import GeometricSegmenter
+    from embodiedsplat.perception import structure as S
+
+    gravity = np.loadtxt(redkitchen_dir / "gravity-direction.txt").tolist()
+    fast, ref = S.StructurePrior(gravity=gravity), S.StructurePrior(gravity=gravity)
+    ref._fit_kernel = False
+    seg = GeometricSegmenter()
+    labelled = set()
+    for frame in _kitchen_frames(redkitchen_dir, range(0, 720, 60)):
+        ids = seg.segment(frame)
+        a, b = fast.label(frame, ids), ref.label(frame, ids)
+        assert torch.equal(a.label, b.label) and torch.equal(a.confidence, b.confidence)
+        assert torch.equal(a.weights, b.weights) and a.floor_height == b.floor_height
+        labelled |= set(a.label[a.label >= 0].tolist())
+    assert len(labelled) >= 4  # floor, wall, table, counter / cupboard...
+    rng = np.random.default_rng(1)
+    for M in (1, 7, 40):
+        n = rng.integers(0, 400, M)
+        n[0] = 2  # a segment below 3 points: identity covariance
+        seg_ids = np.repeat(np.arange(M), n)
+        N = len(seg_ids)
+        pts = rng.normal(0, 1, (N, 3)) * [2.0, 1.0, 0.01] + rng.normal(0, 3, (M, 3))[seg_ids]
+        pts[::7] += rng.normal(0, 0.5, pts[::7].shape)  # off-plane points (a rim, a mug)
+        zc = rng.uniform(0.5, 4, N)
+        starts = np.searchsorted(seg_ids, np.arange(M + 1))
+        got = fast._plane_fits(pts, seg_ids, starts, zc, M)
+        want = ref._plane_fits(pts, seg_ids, starts, zc, M)
+        for x, y in zip(got, want):
+            assert np.array_equal(x, y)
+        assert M == 1 or (0 < float(want[3].max()) and float(want[3].min()) < 1)

@@ -151,3 +151,60 @@ def split_masks(h, behind, lat, off_cam, top, lo, hi, hc, band_lo, band_hi, work
         worktop[i] = wt
         sink[i] = sk and not fr and not wt
     return worktop, sink
+
+
+@njit(fastmath=False, cache=True, nogil=True)
+def plane_moments(seg, w, pts, M):  # pragma: no cover - compiled
+    """Weighted per-segment moments, as ``np.bincount`` sums them (in point order, float64): seg [N]
+    int64 segment of each point, w [N] weights, pts [N, 3] -> count [M], mean [M, 3] (sum / max(count, 1)),
+    covariance [M, 3, 3] (sum of w d_i d_j / max(count - 1, 1); the identity below 3 points)."""
+    N = seg.shape[0]
+    cnt = np.zeros(M)
+    mu = np.zeros((M, 3))
+    for i in range(N):
+        m = seg[i]
+        cnt[m] += w[i]
+        for c in range(3):
+            mu[m, c] += w[i] * pts[i, c]
+    for m in range(M):
+        d = max(cnt[m], 1.0)
+        for c in range(3):
+            mu[m, c] /= d
+    cov = np.zeros((M, 3, 3))
+    for n in range(N):
+        m = seg[n]
+        d0 = pts[n, 0] - mu[m, 0]
+        d1 = pts[n, 1] - mu[m, 1]
+        d2 = pts[n, 2] - mu[m, 2]
+        wn = w[n]
+        cov[m, 0, 0] += wn * d0 * d0
+        cov[m, 0, 1] += wn * d0 * d1
+        cov[m, 0, 2] += wn * d0 * d2
+        cov[m, 1, 1] += wn * d1 * d1
+        cov[m, 1, 2] += wn * d1 * d2
+        cov[m, 2, 2] += wn * d2 * d2
+    for m in range(M):
+        d = max(cnt[m] - 1.0, 1.0)
+        for i in range(3):
+            for j in range(i, 3):
+                v = cov[m, i, j] / d
+                cov[m, i, j] = v
+                cov[m, j, i] = v
+        if cnt[m] < 3:
+            for i in range(3):
+                for j in range(3):
+                    cov[m, i, j] = 1.0 if i == j else 0.0
+    return cnt, mu, cov
+
+
+@njit(fastmath=False, cache=True, nogil=True)
+def plane_inliers(seg, pts, mu, evec, tol):  # pragma: no cover - compiled
+    """[N] bool: |(p - mu[seg]) . evec[seg, :, 0]| < tol (the point is within ``tol`` [N] of its plane)."""
+    N = seg.shape[0]
+    out = np.empty(N, np.bool_)
+    for n in range(N):
+        m = seg[n]
+        s = ((pts[n, 0] - mu[m, 0]) * evec[m, 0, 0] + (pts[n, 1] - mu[m, 1]) * evec[m, 1, 0]) \
+            + (pts[n, 2] - mu[m, 2]) * evec[m, 2, 0]
+        out[n] = abs(s) < tol[n]
+    return out

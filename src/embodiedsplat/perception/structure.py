@@ -90,7 +90,7 @@ import torch.nn.functional as F
 
 from ..errors import ConfigError
 from ..frame import Frame
-from ._seg_kernels import split_masks
+from ._seg_kernels import plane_inliers, plane_moments, split_masks
 
 __all__ = ["STRUCTURE_CLASSES", "StructurePrior", "StructureLabels", "GravityEstimate", "check_gravity"]
 
@@ -269,6 +269,8 @@ class StructurePrior:
     _walls: list = field(default_factory=list, repr=False)
     """Walls seen so far (``fill_walls``), world coordinates: (normal [3] into the room, offset, side [3],
     lateral range (lo, hi), height range (lo, hi) along "up")."""
+    # plane fits by the numba moments kernels (False: the numpy reference, for tests); not a field
+    _fit_kernel = True
     _fronts: list = field(default_factory=list, repr=False)
     """Base-unit fronts seen so far, world coordinates: (normal [3] into the room, offset, side [3],
     lateral range (lo, hi), top height along "up") — the footprint rules of :meth:`split`."""
@@ -369,20 +371,15 @@ class StructurePrior:
         tol = np.maximum(self.planar_tol, 2.0 * (0.0012 + 0.0019 * z_med**2))[seg]
         need = np.maximum(self.min_pixels, 0.5 * n)
 
-        def fit(w):
-            cnt = np.bincount(seg, weights=w, minlength=M)
-            mu = np.stack([np.bincount(seg, weights=w * pts[:, i], minlength=M) for i in range(3)], 1)
-            mu /= np.maximum(cnt, 1.0)[:, None]
-            d = pts - mu[seg]
-            cov = np.empty((M, 3, 3))
-            for i in range(3):
-                for j in range(i, 3):
-                    cov[:, i, j] = cov[:, j, i] = np.bincount(seg, weights=w * d[:, i] * d[:, j], minlength=M)
-            cov /= np.maximum(cnt - 1.0, 1.0)[:, None, None]  # np.cov's n - 1
-            cov[cnt < 3] = np.eye(3)
-            ev, evec = np.linalg.eigh(cov)
-            inl = np.abs(((pts - mu[seg]) * evec[seg, :, 0]).sum(1)) < tol
-            return mu, ev, evec, inl
+        if self._fit_kernel:
+            seg_c, pts_c = np.ascontiguousarray(seg, np.int64), np.ascontiguousarray(pts, np.float64)
+
+            def fit(w):
+                cnt, mu, cov = plane_moments(seg_c, np.ascontiguousarray(w, np.float64), pts_c, M)
+                ev, evec = np.linalg.eigh(cov)
+                return mu, ev, evec, plane_inliers(seg_c, pts_c, mu, evec, tol)
+        else:
+            fit = _fit_numpy(seg, pts, tol, M)
 
         mu0, ev0, evec0, inl1 = fit(np.ones(N))
         c1 = np.bincount(seg, weights=inl1, minlength=M)
@@ -875,3 +872,25 @@ def split_masks_numpy(h, behind, lat, off_cam, top, lo, hi, hc, band_lo, band_hi
     sink = (inside & (dh <= -sink_lo) & (dh >= -sink_hi) & (hc > top[None]) & (cross_behind >= 0.05)).any(1)
     on_front = ((lat >= lo) & (lat <= hi) & (np.abs(behind) < 0.05) & (dh < 0.05)).any(1)
     return worktop, sink & ~on_front & ~worktop
+
+
+def _fit_numpy(seg, pts, tol, M):
+    """The numpy reference of the plane fit (:func:`._seg_kernels.plane_moments` + ``eigh`` +
+    :func:`._seg_kernels.plane_inliers`): ``fit(w)`` -> mean, eigenvalues, eigenvectors, inliers."""
+
+    def fit(w):
+        cnt = np.bincount(seg, weights=w, minlength=M)
+        mu = np.stack([np.bincount(seg, weights=w * pts[:, i], minlength=M) for i in range(3)], 1)
+        mu /= np.maximum(cnt, 1.0)[:, None]
+        d = pts - mu[seg]
+        cov = np.empty((M, 3, 3))
+        for i in range(3):
+            for j in range(i, 3):
+                cov[:, i, j] = cov[:, j, i] = np.bincount(seg, weights=w * d[:, i] * d[:, j], minlength=M)
+        cov /= np.maximum(cnt - 1.0, 1.0)[:, None, None]  # np.cov's n - 1
+        cov[cnt < 3] = np.eye(3)
+        ev, evec = np.linalg.eigh(cov)
+        inl = np.abs(((pts - mu[seg]) * evec[seg, :, 0]).sum(1)) < tol
+        return mu, ev, evec, inl
+
+    return fit
