@@ -334,7 +334,8 @@ def test_split_with_the_kernel_equals_the_numpy_split(redkitchen_dir, monkeypatc
 
 
 def test_plane_fit_kernels_equal_the_numpy_fits(redkitchen_dir):
-    """The structure prior's plane fits by the numba moment / inlier kernels give bit-identical means,
+    """The structure prior's points / normals kernel gives bit-identical world points, normals and masks
+    (kitchen and random depth), and its plane fits by the numba moment / inlier kernels give bit-identical means,
     eigenvalues, eigenvectors and inlier fractions, and identical labels, confidences and weights, as the
     bincount fits: on kitchen frames (the prior learning online, both priors fed the same frames) and on
     random point sets with tiny segments."""
@@ -355,6 +356,12 @@ def test_plane_fit_kernels_equal_the_numpy_fits(redkitchen_dir):
         assert torch.equal(a.weights, b.weights) and a.floor_height == b.floor_height
         labelled |= set(a.label[a.label >= 0].tolist())
     assert len(labelled) >= 4  # floor, wall, table, counter / cupboard...
+    for frame in [_random_depth_frame(s) for s in range(3)] + list(_kitchen_frames(redkitchen_dir, (990,))):
+        got, want = fast._points_normals(frame), ref._points_normals_numpy(frame)
+        assert got[3] == want[3]  # the working-grid factor
+        for x, y in zip(got[:3], want[:3]):
+            assert x.dtype == y.dtype and np.array_equal(x, y)
+        assert 0.2 < want[2].mean() < 0.95  # some pixels pass, holes and steps do not
     rng = np.random.default_rng(1)
     for M in (1, 7, 40):
         n = rng.integers(0, 400, M)

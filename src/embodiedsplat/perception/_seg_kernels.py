@@ -208,3 +208,63 @@ def plane_inliers(seg, pts, mu, evec, tol):  # pragma: no cover - compiled
             + (pts[n, 2] - mu[m, 2]) * evec[m, 2, 0]
         out[n] = abs(s) < tol[n]
     return out
+
+
+@njit(fastmath=False, cache=True, nogil=True)
+def prior_points_normals(z, valid, u, v):  # pragma: no cover - compiled
+    """The structure prior's camera-frame pass (float64, as ``StructurePrior._points_normals_numpy``):
+    z [h, w] depth (0 where not ``valid``), u [w] / v [h] ray slopes -> points P [h, w, 3], unit normals
+    n [h, w, 3] facing the camera (central differences one pixel apart), ok [h, w] bool: the pixel and its
+    four neighbours valid, not on a depth step (second difference of inverse depth < 0.05 of it), not on
+    the border, a normal of length > 1e-12."""
+    h, w = z.shape
+    P = np.empty((h, w, 3))
+    iz = np.empty((h, w))
+    for r in range(h):
+        for c in range(w):
+            zz = z[r, c]
+            P[r, c, 0] = zz * u[c]
+            P[r, c, 1] = zz * v[r]
+            P[r, c, 2] = zz
+            iz[r, c] = 1.0 / max(zz, 1e-6) if valid[r, c] else 0.0
+    n = np.empty((h, w, 3))
+    ok = np.empty((h, w), np.bool_)
+    for r in range(h):
+        ry = r >= 1 and r < h - 1
+        for c in range(w):
+            rx = c >= 1 and c < w - 1
+            if rx:
+                a0 = P[r, c + 1, 0] - P[r, c - 1, 0]
+                a1 = P[r, c + 1, 1] - P[r, c - 1, 1]
+                a2 = P[r, c + 1, 2] - P[r, c - 1, 2]
+                d2 = abs((iz[r, c + 1] - 2 * iz[r, c]) + iz[r, c - 1])
+            else:
+                a0 = a1 = a2 = 0.0
+                d2 = 0.0
+            if ry:
+                b0 = P[r + 1, c, 0] - P[r - 1, c, 0]
+                b1 = P[r + 1, c, 1] - P[r - 1, c, 1]
+                b2 = P[r + 1, c, 2] - P[r - 1, c, 2]
+                d2 = max(d2, abs((iz[r + 1, c] - 2 * iz[r, c]) + iz[r - 1, c]))
+            else:
+                b0 = b1 = b2 = 0.0
+            good = (rx and ry and valid[r, c] and valid[r, c + 1] and valid[r, c - 1] and valid[r + 1, c]
+                    and valid[r - 1, c])
+            good = good and d2 < 0.05 * iz[r, c]
+            c0 = a1 * b2 - a2 * b1
+            c1 = a2 * b0 - a0 * b2
+            c2 = a0 * b1 - a1 * b0
+            norm = np.sqrt((c0 * c0 + c1 * c1) + c2 * c2)
+            ok[r, c] = good and norm > 1e-12
+            d = max(norm, 1e-12)
+            c0 = c0 / d
+            c1 = c1 / d
+            c2 = c2 / d
+            if (c0 * P[r, c, 0] + c1 * P[r, c, 1]) + c2 * P[r, c, 2] > 0:
+                c0 = -c0
+                c1 = -c1
+                c2 = -c2
+            n[r, c, 0] = c0
+            n[r, c, 1] = c1
+            n[r, c, 2] = c2
+    return P, n, ok

@@ -90,7 +90,7 @@ import torch.nn.functional as F
 
 from ..errors import ConfigError
 from ..frame import Frame
-from ._seg_kernels import plane_inliers, plane_moments, split_masks
+from ._seg_kernels import plane_inliers, plane_moments, prior_points_normals, split_masks
 
 __all__ = ["STRUCTURE_CLASSES", "StructurePrior", "StructureLabels", "GravityEstimate", "check_gravity"]
 
@@ -269,7 +269,7 @@ class StructurePrior:
     _walls: list = field(default_factory=list, repr=False)
     """Walls seen so far (``fill_walls``), world coordinates: (normal [3] into the room, offset, side [3],
     lateral range (lo, hi), height range (lo, hi) along "up")."""
-    # plane fits by the numba moments kernels (False: the numpy reference, for tests); not a field
+    # points / normals and plane fits by the numba kernels (False: the numpy references, for tests); not a field
     _fit_kernel = True
     _fronts: list = field(default_factory=list, repr=False)
     """Base-unit fronts seen so far, world coordinates: (normal [3] into the room, offset, side [3],
@@ -313,7 +313,26 @@ class StructurePrior:
     # --- geometry ---------------------------------------------------------------------------
 
     def _points_normals(self, frame: Frame):
-        """World points [h, w, 3], world normals [h, w, 3], valid [h, w] at working resolution (float64)."""
+        """World points [h, w, 3], world normals [h, w, 3], valid [h, w] at working resolution (float64):
+        the camera-frame pass by the numba kernel (bit-identical to :meth:`_points_normals_numpy`)."""
+        if not self._fit_kernel:
+            return self._points_normals_numpy(frame)
+        H, W = frame.height, frame.width
+        s = max(1, math.ceil(max(H, W) / self.max_side))
+        z = frame.depth.numpy()[::s, ::s].astype(np.float64)
+        valid = np.isfinite(z) & (z > 0.1) & (z < 10.0)
+        z = np.where(valid, z, 0.0)
+        K = frame.intrinsics.scaled(1.0 / s)
+        h, w = z.shape
+        u = (np.arange(w) - K.cx) / K.fx
+        v = (np.arange(h) - K.cy) / K.fy
+        P, n, ok = prior_points_normals(z, valid, u, v)
+        T = frame.pose.numpy()
+        R, t = T[:3, :3], T[:3, 3]
+        return P @ R.T + t, n @ R.T, ok, s
+
+    def _points_normals_numpy(self, frame: Frame):
+        """The numpy reference of :meth:`_points_normals`."""
         H, W = frame.height, frame.width
         s = max(1, math.ceil(max(H, W) / self.max_side))
         z = frame.depth.numpy()[::s, ::s].astype(np.float64)
