@@ -1,12 +1,14 @@
-"""numba kernels of the geometric segmenter's per-pixel passes and of the structure prior's split (CPU, output-identical).
+"""numba kernels of the segmenter's and the structure prior's per-pixel passes (CPU, output-identical).
 
-Each kernel does, in one loop over the working-resolution pixels, what
-``GeometricSegmenter._points_normals_numpy`` / ``_edges_numpy`` do with a dozen full-image numpy
-temporaries: the same float32 operations in the same order (sums of three left to right, as numpy
-reduces a length-3 axis; ``np.cross``'s a1 b2 - a2 b1; no fused multiply-add: ``fastmath=False``), so
-the outputs are bit-identical (tests/test_perception_speed.py checks them on random and kitchen
-depth). The cosine thresholds stay numpy's (``np.cos`` in float32 may differ from libm by an ulp), so
-they come in as arrays.
+Each kernel does in one loop what a numpy reference does with many full-image or [n, F] temporaries:
+``GeometricSegmenter._points_normals_numpy`` / ``_edges_numpy`` (float32), ``StructurePrior.
+_points_normals_numpy``, the bincount plane fits (``structure._fit_numpy``) and the split's tests
+(``structure.split_masks_numpy``) (float64). The same operations in the same order (sums of three left
+to right, as numpy reduces a length-3 axis; ``np.cross``'s a1 b2 - a2 b1; per-segment sums in point
+order, as ``np.bincount``; no fused multiply-add: ``fastmath=False``), so the outputs are bit-identical
+(tests/test_perception_speed.py checks them on random inputs and kitchen frames). What numpy would round
+differently stays numpy's: the float32 crease cosines (``np.cos`` may differ from libm by an ulp), the
+matrix products and ``eigh``. Compiled at first use and cached (``cache=True``, as :mod:`..kernels`).
 """
 
 from __future__ import annotations
@@ -120,7 +122,8 @@ def edges(z, valid, P, n, n_ok, cos_cc, cos_cx, jump, k):  # pragma: no cover - 
 
 
 @njit(fastmath=False, cache=True, nogil=True, error_model="numpy")
-def split_masks(h, behind, lat, off_cam, top, lo, hi, hc, band_lo, band_hi, worktop_depth, sink_lo, sink_hi):  # pragma: no cover
+def split_masks(h, behind, lat, off_cam, top, lo, hi, hc, band_lo, band_hi, worktop_depth, sink_lo,
+                sink_hi):  # pragma: no cover - compiled
     """The per-pixel tests of ``StructurePrior.split`` (float64, as its numpy reference
     ``split_masks_numpy``): h [n] heights, behind / lat [n, F] (behind each front's plane, along its
     side), off_cam [F] the camera's "behind" of each front, top / lo / hi [F] the fronts' top heights and
