@@ -90,6 +90,7 @@ import torch.nn.functional as F
 
 from ..errors import ConfigError
 from ..frame import Frame
+from ._seg_kernels import plane_inliers, plane_moments, prior_points_normals, split_masks
 
 __all__ = ["STRUCTURE_CLASSES", "StructurePrior", "StructureLabels", "GravityEstimate", "check_gravity"]
 
@@ -268,6 +269,8 @@ class StructurePrior:
     _walls: list = field(default_factory=list, repr=False)
     """Walls seen so far (``fill_walls``), world coordinates: (normal [3] into the room, offset, side [3],
     lateral range (lo, hi), height range (lo, hi) along "up")."""
+    # points / normals and plane fits by the numba kernels (False: the numpy references, for tests); not a field
+    _fit_kernel = True
     _fronts: list = field(default_factory=list, repr=False)
     """Base-unit fronts seen so far, world coordinates: (normal [3] into the room, offset, side [3],
     lateral range (lo, hi), top height along "up") — the footprint rules of :meth:`split`."""
@@ -310,7 +313,26 @@ class StructurePrior:
     # --- geometry ---------------------------------------------------------------------------
 
     def _points_normals(self, frame: Frame):
-        """World points [h, w, 3], world normals [h, w, 3], valid [h, w] at working resolution (float64)."""
+        """World points [h, w, 3], world normals [h, w, 3], valid [h, w] at working resolution (float64):
+        the camera-frame pass by the numba kernel (bit-identical to :meth:`_points_normals_numpy`)."""
+        if not self._fit_kernel:
+            return self._points_normals_numpy(frame)
+        H, W = frame.height, frame.width
+        s = max(1, math.ceil(max(H, W) / self.max_side))
+        z = frame.depth.numpy()[::s, ::s].astype(np.float64)
+        valid = np.isfinite(z) & (z > 0.1) & (z < 10.0)
+        z = np.where(valid, z, 0.0)
+        K = frame.intrinsics.scaled(1.0 / s)
+        h, w = z.shape
+        u = (np.arange(w) - K.cx) / K.fx
+        v = (np.arange(h) - K.cy) / K.fy
+        P, n, ok = prior_points_normals(z, valid, u, v)
+        T = frame.pose.numpy()
+        R, t = T[:3, :3], T[:3, 3]
+        return P @ R.T + t, n @ R.T, ok, s
+
+    def _points_normals_numpy(self, frame: Frame):
+        """The numpy reference of :meth:`_points_normals`."""
         H, W = frame.height, frame.width
         s = max(1, math.ceil(max(H, W) / self.max_side))
         z = frame.depth.numpy()[::s, ::s].astype(np.float64)
@@ -368,20 +390,15 @@ class StructurePrior:
         tol = np.maximum(self.planar_tol, 2.0 * (0.0012 + 0.0019 * z_med**2))[seg]
         need = np.maximum(self.min_pixels, 0.5 * n)
 
-        def fit(w):
-            cnt = np.bincount(seg, weights=w, minlength=M)
-            mu = np.stack([np.bincount(seg, weights=w * pts[:, i], minlength=M) for i in range(3)], 1)
-            mu /= np.maximum(cnt, 1.0)[:, None]
-            d = pts - mu[seg]
-            cov = np.empty((M, 3, 3))
-            for i in range(3):
-                for j in range(i, 3):
-                    cov[:, i, j] = cov[:, j, i] = np.bincount(seg, weights=w * d[:, i] * d[:, j], minlength=M)
-            cov /= np.maximum(cnt - 1.0, 1.0)[:, None, None]  # np.cov's n - 1
-            cov[cnt < 3] = np.eye(3)
-            ev, evec = np.linalg.eigh(cov)
-            inl = np.abs(((pts - mu[seg]) * evec[seg, :, 0]).sum(1)) < tol
-            return mu, ev, evec, inl
+        if self._fit_kernel:
+            seg_c, pts_c = np.ascontiguousarray(seg, np.int64), np.ascontiguousarray(pts, np.float64)
+
+            def fit(w):
+                cnt, mu, cov = plane_moments(seg_c, np.ascontiguousarray(w, np.float64), pts_c, M)
+                ev, evec = np.linalg.eigh(cov)
+                return mu, ev, evec, plane_inliers(seg_c, pts_c, mu, evec, tol)
+        else:
+            fit = _fit_numpy(seg, pts, tol, M)
 
         mu0, ev0, evec0, inl1 = fit(np.ones(N))
         c1 = np.bincount(seg, weights=inl1, minlength=M)
@@ -646,21 +663,12 @@ class StructurePrior:
         h = P @ up
         behind = off[None] - P @ Nf.T  # [n, F] > 0: behind the front's plane (under the worktop)
         lat = P @ Sf.T
-        dh = h[:, None] - top[None]
-        over = (lat >= lo - 0.05) & (lat <= hi + 0.05)
-        worktop = (over & (behind >= -0.05) & (behind <= self.worktop_depth)
-                   & (dh >= self.split_band[0]) & (dh <= self.split_band[1])).any(1)
         cam = T[:3, 3]
         hc = float(cam @ up)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = (top[None] - hc) / (h[:, None] - hc)  # where the ray camera -> point crosses the top's height
         cam_behind = off - Nf @ cam  # [F]
-        cross_behind = cam_behind[None] + t * (behind - cam_behind[None])  # "behind" of that crossing
-        inside = (lat >= lo) & (lat <= hi) & (behind >= 0.1) & (behind <= self.worktop_depth - 0.05)
-        sink = (inside & (dh <= -self.sink_depth[0]) & (dh >= -self.sink_depth[1]) & (hc > top[None])
-                & (cross_behind >= 0.05)).any(1)
-        on_front = ((lat >= lo) & (lat <= hi) & (np.abs(behind) < 0.05) & (dh < 0.05)).any(1)
-        sink &= ~on_front & ~worktop
+        worktop, sink = split_masks(h, np.ascontiguousarray(behind), np.ascontiguousarray(lat), cam_behind, top,
+                                    lo, hi, hc, self.split_band[0], self.split_band[1], self.worktop_depth,
+                                    self.sink_depth[0], self.sink_depth[1])
         min_px = max(1, int(self.min_split_area * z.size))
         out = ids.copy()
         carved = {}
@@ -868,3 +876,40 @@ class StructurePrior:
             raise ConfigError("structure.class_embeddings", "not given: this prior gives labels only")
         f = labels.weights @ self.class_embeddings
         return F.normalize(f, dim=-1, eps=1e-12)
+
+
+def split_masks_numpy(h, behind, lat, off_cam, top, lo, hi, hc, band_lo, band_hi, worktop_depth, sink_lo, sink_hi):
+    """The numpy reference of :func:`._seg_kernels.split_masks` (the per-pixel tests of
+    :meth:`StructurePrior.split`): h [n], behind / lat [n, F], off_cam / top / lo / hi [F] float64."""
+    dh = h[:, None] - top[None]
+    over = (lat >= lo - 0.05) & (lat <= hi + 0.05)
+    worktop = (over & (behind >= -0.05) & (behind <= worktop_depth) & (dh >= band_lo) & (dh <= band_hi)).any(1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (top[None] - hc) / (h[:, None] - hc)  # where the ray camera -> point crosses the top's height
+    cross_behind = off_cam[None] + t * (behind - off_cam[None])  # "behind" of that crossing
+    inside = (lat >= lo) & (lat <= hi) & (behind >= 0.1) & (behind <= worktop_depth - 0.05)
+    sink = (inside & (dh <= -sink_lo) & (dh >= -sink_hi) & (hc > top[None]) & (cross_behind >= 0.05)).any(1)
+    on_front = ((lat >= lo) & (lat <= hi) & (np.abs(behind) < 0.05) & (dh < 0.05)).any(1)
+    return worktop, sink & ~on_front & ~worktop
+
+
+def _fit_numpy(seg, pts, tol, M):
+    """The numpy reference of the plane fit (:func:`._seg_kernels.plane_moments` + ``eigh`` +
+    :func:`._seg_kernels.plane_inliers`): ``fit(w)`` -> mean, eigenvalues, eigenvectors, inliers."""
+
+    def fit(w):
+        cnt = np.bincount(seg, weights=w, minlength=M)
+        mu = np.stack([np.bincount(seg, weights=w * pts[:, i], minlength=M) for i in range(3)], 1)
+        mu /= np.maximum(cnt, 1.0)[:, None]
+        d = pts - mu[seg]
+        cov = np.empty((M, 3, 3))
+        for i in range(3):
+            for j in range(i, 3):
+                cov[:, i, j] = cov[:, j, i] = np.bincount(seg, weights=w * d[:, i] * d[:, j], minlength=M)
+        cov /= np.maximum(cnt - 1.0, 1.0)[:, None, None]  # np.cov's n - 1
+        cov[cnt < 3] = np.eye(3)
+        ev, evec = np.linalg.eigh(cov)
+        inl = np.abs(((pts - mu[seg]) * evec[seg, :, 0]).sum(1)) < tol
+        return mu, ev, evec, inl
+
+    return fit
