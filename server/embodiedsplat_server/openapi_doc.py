@@ -81,6 +81,8 @@ class SessionInfo(Open):
                                   "refreshed in place, headroom included (0 while not queried)")
     query_view_refreshes: dict = Field(default_factory=dict, description="query view refreshes so far: 'full' copies, "
                                        "'incremental' ones (only the rows a keyframe changed) and their 'rows_copied'")
+    gravity: list[float] | None = Field(None, description="the map's gravity direction in world coordinates (the "
+                                        "session's option or the server's config; null: estimated from the map)")
     memory_cap_bytes: int | None
     memory_capped: bool = Field(..., description="resident_bytes + query_view_bytes is over memory_cap_bytes: "
                                 "frames are refused")

@@ -87,6 +87,16 @@ class CreateSession(BaseModel):
                                              "variant (adds 3D features: query / segment with features=3d|ensemble)")
     vocabulary: list[str] | None = Field(None, description="query prompts to encode now, in the background (at most "
                                          "--max-texts): their first text queries skip the text encoder")
+    gravity: list[float] | None = Field(None, min_length=3, max_length=3,
+                                        description="direction of gravity in world coordinates [gx, gy, gz] (e.g. from "
+                                        "the agent's IMU; any length, not all zero) for the structure prior: floor, "
+                                        "walls, support surfaces; none: estimated from the map")
+
+    @model_validator(mode="after")
+    def gravity_not_zero(self):
+        if self.gravity is not None and not any(abs(v) > 1e-9 for v in self.gravity):
+            raise ValueError(f"gravity: got {self.gravity}, expected a direction (3 finite numbers, not all zero)")
+        return self
 
 
 class QueryRequest(BaseModel):
@@ -254,7 +264,8 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
                                        "encoded; create the session again later, or without a vocabulary", "vocabulary")
                 vocab_pending[0] += 1
         try:
-            s = manager.create(body.session_id, body.name, key, body.depth_source, variant=body.variant)
+            s = manager.create(body.session_id, body.name, key, body.depth_source, variant=body.variant,
+                               gravity=body.gravity)
         except BaseException:
             if body.vocabulary:
                 with vocab_lock:

@@ -21,6 +21,7 @@ import hashlib
 import inspect
 import json
 import logging
+import math
 import os
 import queue
 import re
@@ -598,6 +599,12 @@ class Session:
         t = list(self._processed_times)
         return (len(t) - 1) / (t[-1] - t[0]) if len(t) >= 2 and t[-1] > t[0] else 0.0
 
+    @property
+    def gravity(self) -> list[float] | None:
+        """The map's gravity direction (MapConfig.gravity: the CreateSession option or the server's config)."""
+        g = getattr(getattr(self.mapper, "config", None), "gravity", None)
+        return None if g is None else [float(v) for v in g]
+
     def info(self) -> dict:
         c = self.counters
         with self.lock:
@@ -611,6 +618,7 @@ class Session:
             "memory_bytes": self.memory_bytes, "resident_bytes": self.resident_bytes,
             "query_view_bytes": self.view_bytes,
             "query_view_refreshes": dict(self._views.stats),
+            "gravity": self.gravity,
             "memory_cap_bytes": self.memory_cap_bytes,
             "memory_capped": self.memory_capped, "embedding_space": self.embedding_space,
             "depth_source": self.depth_source,
@@ -808,9 +816,10 @@ class SessionManager:
 
     # -- lifecycle -----------------------------------------------------------------------------------
     def create(self, sid: str = "", name: str = "", api_key: str | None = None, depth_source: str = "",
-               variant: str = "fast") -> Session:
-        """A new session; ``depth_source`` ("" = the server's default) and ``variant`` ("full" gives it a
-        full-variant map; the factory must take ``variant=``) are kept in its session file."""
+               variant: str = "fast", gravity: list[float] | None = None) -> Session:
+        """A new session; ``depth_source`` ("" = the server's default), ``variant`` ("full" gives it a
+        full-variant map; the factory must take ``variant=``) and ``gravity`` (a world direction for the
+        structure prior, None = estimated; the factory must take ``gravity=``) are kept in its session file."""
         if self.draining:
             raise ServiceError("UNAVAILABLE", 503, "server is draining")
         if sid:
@@ -835,13 +844,14 @@ class SessionManager:
                 directory.mkdir(parents=True)
                 _write_json(directory / SESSION_FILE, {"session_id": sid, "name": name, "owner": owner,
                                                        "created": time.time(), "depth_source": depth_source,
-                                                       "variant": variant})
+                                                       "variant": variant,
+                                                       "gravity": None if gravity is None else [float(v) for v in gravity]})
                 log_ = self._open_log(directory, -1)
             except OSError as exc:
                 shutil.rmtree(directory, ignore_errors=True)
                 raise ServiceError("UNAVAILABLE", 503, f"cannot create the session's files: {exc}") from None
             try:
-                mapper = self._new_mapper(depth_source, variant)
+                mapper = self._new_mapper(depth_source, variant, gravity)
             except Exception:
                 shutil.rmtree(directory, ignore_errors=True)
                 if log_ is not None:
@@ -857,10 +867,12 @@ class SessionManager:
         included) and those unloaded while idle, which come back on their next request."""
         loaded = sum(s.owner == owner for s in self.sessions.values())
         return loaded + sum(split_key(k)[0] == owner for k in self.evicted if k not in self.sessions)
-    def _new_mapper(self, depth_source: str = "", variant: str = "fast") -> Mapper:
-        """A new map; a session's ``depth_source`` ("" = the default) and ``variant`` ("fast" = the
-        default) options go to factories that take them."""
+    def _new_mapper(self, depth_source: str = "", variant: str = "fast", gravity: list[float] | None = None) -> Mapper:
+        """A new map; a session's ``depth_source`` ("" = the default), ``variant`` ("fast" = the
+        default) and ``gravity`` (None = the default) options go to factories that take them."""
         kwargs = {} if variant == "fast" else {"variant": variant}
+        if gravity is not None:
+            kwargs["gravity"] = [float(v) for v in gravity]
         return self.mapper_factory(depth_source, **kwargs) if depth_source else self.mapper_factory(**kwargs)
 
     def get(self, sid: str, api_key: str | None = None) -> Session:
@@ -1071,7 +1083,7 @@ class SessionManager:
             report["snapshot"] = path.name
             break
         if mapper is None:   # the session's own depth source (CreateSession option), as when it was created
-            mapper = self._new_mapper(info["depth_source"], info["variant"])
+            mapper = self._new_mapper(info["depth_source"], info["variant"], info["gravity"])
         counters.last_seq = base
         last = base
         if self.decode_record is not None:
@@ -1194,7 +1206,7 @@ def _write_json(path: Path, value: dict) -> None:
 
 def _read_session_file(path: Path, sid: str) -> dict:
     """The session's name / owner / created, validated (defaults when the file is missing)."""
-    out = {"name": "", "owner": "", "created": time.time(), "depth_source": "", "variant": "fast"}
+    out = {"name": "", "owner": "", "created": time.time(), "depth_source": "", "variant": "fast", "gravity": None}
     try:
         raw = json.loads(path.read_text()) if path.stat().st_size < 65536 else None
     except (OSError, ValueError):
@@ -1212,4 +1224,10 @@ def _read_session_file(path: Path, sid: str) -> dict:
         out["depth_source"] = raw["depth_source"]
     if raw.get("variant") in ("fast", "full"):
         out["variant"] = raw["variant"]
+    g = raw.get("gravity")
+    if isinstance(g, list) and len(g) == 3 and all(isinstance(v, (int, float)) and math.isfinite(v) for v in g) \
+            and any(g):
+        out["gravity"] = [float(v) for v in g]
+    elif g is not None:
+        log.warning("session %s: %s has an invalid gravity %r, not used", sid, path.name, g)
     return out
