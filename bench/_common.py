@@ -15,7 +15,14 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
+import numpy as np
 import torch
+
+
+def scene_gravity(root: Path) -> list[float] | None:
+    """The scene's gravity direction (world coordinates) from ``root/gravity-direction.txt``; None without it."""
+    path = Path(root) / "gravity-direction.txt"
+    return np.loadtxt(path).tolist() if path.is_file() else None
 
 
 def add_json_argument(parser: argparse.ArgumentParser) -> None:

@@ -16,11 +16,10 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import add_json_argument, machine_info, print_table, write_json  # noqa: E402
+from _common import add_json_argument, machine_info, print_table, scene_gravity, write_json  # noqa: E402
 from real_queries import resized  # noqa: E402
 
 from embodiedsplat import MapConfig, OnlineMapper  # noqa: E402
@@ -38,8 +37,7 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     ds = SevenScenesDataset(args.data)
-    gpath = args.data / "gravity-direction.txt"
-    gravity = np.loadtxt(gpath).tolist() if gpath.is_file() else None
+    gravity = scene_gravity(args.data)
     t0 = time.perf_counter()
     perception = create_perception("conse", cache_dir=str(args.cache), threads=args.threads)
     mapper = OnlineMapper(MapConfig(gravity=gravity, keyframe_distance=0.1), perception)

@@ -19,9 +19,8 @@ import statistics
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
-from _common import add_json_argument, machine_info, write_json
+from _common import add_json_argument, machine_info, scene_gravity, write_json
 from perception import resized
 
 from embodiedsplat.datasets import SevenScenesDataset, default_data_root
@@ -39,8 +38,7 @@ def main() -> None:
     torch.set_num_threads(1)
     info = machine_info()
     ds = SevenScenesDataset(args.data)
-    gpath = args.data / "gravity-direction.txt"
-    gravity = np.loadtxt(gpath).tolist() if gpath.is_file() else None
+    gravity = scene_gravity(args.data)
     names = ("torch", "onnxruntime")
     p, create_s = {}, {}
     for b in names:  # creation: models, class embeddings (disk cache), and on onnxruntime the graph

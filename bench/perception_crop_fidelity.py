@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _common import add_json_argument, write_json
+from _common import add_json_argument, scene_gravity, write_json
 from perception import resized
 
 from embodiedsplat.datasets import SevenScenesDataset, default_data_root
@@ -34,8 +34,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     ds = SevenScenesDataset(args.data)
-    gpath = args.data / "gravity-direction.txt"
-    gravity = np.loadtxt(gpath).tolist() if gpath.is_file() else None
+    gravity = scene_gravity(args.data)
     conse = create_perception("conse", cache_dir=str(args.cache), gravity=gravity)
     ex = conse.extractor
     cos: dict[int, list[float]] = {s: [] for s in SIZES}

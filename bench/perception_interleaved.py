@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _common import add_json_argument, machine_info, write_json
+from _common import add_json_argument, machine_info, scene_gravity, write_json
 from perception import resized
 
 from embodiedsplat.datasets import SevenScenesDataset, default_data_root
@@ -40,8 +40,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     ds = SevenScenesDataset(args.data)
-    gpath = args.data / "gravity-direction.txt"
-    gravity = np.loadtxt(gpath).tolist() if gpath.is_file() else None
+    gravity = scene_gravity(args.data)
     conse = create_perception("conse", cache_dir=str(args.cache), gravity=gravity, threads=1)
     dense = create_perception("conse-dense", cache_dir=str(args.cache), threads=1)
     frames = [resized(ds[i], 512, 384) for i in (0, 333, 666, 999)]

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from _common import scene_gravity
 from perception import resized
 
 from embodiedsplat.datasets import SevenScenesDataset, default_data_root
@@ -33,8 +34,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     ds = SevenScenesDataset(args.data)
-    gpath = args.data / "gravity-direction.txt"
-    gravity = np.loadtxt(gpath).tolist() if gpath.is_file() else None
+    gravity = scene_gravity(args.data)
     conse = create_perception("conse", cache_dir=str(args.cache), gravity=gravity)
     out = {}
     for k, i in enumerate(range(0, min(len(ds), args.step * args.count), args.step)):

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from _common import scene_gravity
 from perception import resized
 
 from embodiedsplat.datasets import SevenScenesDataset, default_data_root
@@ -39,8 +40,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     ds = SevenScenesDataset(args.data)
-    gpath = args.data / "gravity-direction.txt"
-    gravity = np.loadtxt(gpath).tolist() if gpath.is_file() else None
+    gravity = scene_gravity(args.data)
     options = {} if args.crop is None else {"segment_crop_size": args.crop}
     conse = create_perception("conse", cache_dir=str(args.cache), gravity=gravity, **options)
     frames = [resized(ds[i], 512, 384) for i in (0, 333, 666, 999)]

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _common import add_json_argument, machine_info, print_table, write_json
+from _common import add_json_argument, machine_info, print_table, scene_gravity, write_json
 from PIL import Image, ImageDraw
 
 from embodiedsplat import MapConfig, OnlineMapper
@@ -183,8 +183,7 @@ def main() -> None:
     if unknown:
         sys.exit(f"unknown variants {unknown}; choose from {list(VARIANTS)}")
     ds = SevenScenesDataset(args.data)
-    gpath = args.data / "gravity-direction.txt"
-    gravity = np.loadtxt(gpath).tolist() if gpath.is_file() else None
+    gravity = scene_gravity(args.data)
     results = {"machine": machine_info(), "queries": QUERIES, "view_frames": VIEW_FRAMES, "step": args.step,
                "variants": {}}
     tiles = {}

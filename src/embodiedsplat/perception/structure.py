@@ -317,22 +317,15 @@ class StructurePrior:
         the camera-frame pass by the numba kernel (bit-identical to :meth:`_points_normals_numpy`)."""
         if not self._fit_kernel:
             return self._points_normals_numpy(frame)
-        H, W = frame.height, frame.width
-        s = max(1, math.ceil(max(H, W) / self.max_side))
-        z = frame.depth.numpy()[::s, ::s].astype(np.float64)
-        valid = np.isfinite(z) & (z > 0.1) & (z < 10.0)
-        z = np.where(valid, z, 0.0)
-        K = frame.intrinsics.scaled(1.0 / s)
-        h, w = z.shape
-        u = (np.arange(w) - K.cx) / K.fx
-        v = (np.arange(h) - K.cy) / K.fy
+        z, valid, u, v, s = self._working_depth(frame)
         P, n, ok = prior_points_normals(z, valid, u, v)
         T = frame.pose.numpy()
         R, t = T[:3, :3], T[:3, 3]
         return P @ R.T + t, n @ R.T, ok, s
 
-    def _points_normals_numpy(self, frame: Frame):
-        """The numpy reference of :meth:`_points_normals`."""
+    def _working_depth(self, frame: Frame):
+        """Depth z [h, w] float64 at working resolution (stride s; invalid -> 0), valid [h, w], the normalised
+        pixel coordinates u [w] and v [h], and s."""
         H, W = frame.height, frame.width
         s = max(1, math.ceil(max(H, W) / self.max_side))
         z = frame.depth.numpy()[::s, ::s].astype(np.float64)
@@ -340,8 +333,11 @@ class StructurePrior:
         z = np.where(valid, z, 0.0)
         K = frame.intrinsics.scaled(1.0 / s)
         h, w = z.shape
-        u = (np.arange(w) - K.cx) / K.fx
-        v = (np.arange(h) - K.cy) / K.fy
+        return z, valid, (np.arange(w) - K.cx) / K.fx, (np.arange(h) - K.cy) / K.fy, s
+
+    def _points_normals_numpy(self, frame: Frame):
+        """The numpy reference of :meth:`_points_normals`."""
+        z, valid, u, v, s = self._working_depth(frame)
         P = np.stack([z * u[None, :], z * v[:, None], z], axis=-1)
         dx = np.zeros_like(P)
         dy = np.zeros_like(P)
