@@ -83,6 +83,7 @@ class SessionInfo(Open):
                                        "'incremental' ones (only the rows a keyframe changed) and their 'rows_copied'")
     gravity: list[float] | None = Field(None, description="the map's gravity direction in world coordinates (the "
                                         "session's option or the server's config; null: estimated from the map)")
+    variant: str = Field("fast", description="the map's variant: fast (2D features) or full (adds 3D features)")
     memory_cap_bytes: int | None
     memory_capped: bool = Field(..., description="resident_bytes + query_view_bytes is over memory_cap_bytes: "
                                 "frames are refused")

@@ -605,6 +605,12 @@ class Session:
         g = getattr(getattr(self.mapper, "config", None), "gravity", None)
         return None if g is None else [float(v) for v in g]
 
+    @property
+    def variant(self) -> str:
+        """The map's variant ("fast" or "full": the CreateSession option)."""
+        v = getattr(getattr(self.mapper, "config", None), "variant", "fast")
+        return v if isinstance(v, str) else "fast"
+
     def info(self) -> dict:
         c = self.counters
         with self.lock:
@@ -618,7 +624,7 @@ class Session:
             "memory_bytes": self.memory_bytes, "resident_bytes": self.resident_bytes,
             "query_view_bytes": self.view_bytes,
             "query_view_refreshes": dict(self._views.stats),
-            "gravity": self.gravity,
+            "gravity": self.gravity, "variant": self.variant,
             "memory_cap_bytes": self.memory_cap_bytes,
             "memory_capped": self.memory_capped, "embedding_space": self.embedding_space,
             "depth_source": self.depth_source,

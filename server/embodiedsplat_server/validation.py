@@ -98,6 +98,34 @@ def check_create(sid: str, name: str, depth_source: str = "") -> None:
     check_depth_source(depth_source)
 
 
+VARIANTS = ("fast", "full")
+
+
+def check_variant(name: str) -> str:
+    """A map variant: "fast" or "full"; "" (gRPC's unset string) is "fast"."""
+    if name == "":
+        return "fast"
+    if not isinstance(name, str) or name not in VARIANTS:
+        shown = name[:64] if isinstance(name, str) else name
+        raise invalid("variant", f"got {shown!r}, expected one of {', '.join(VARIANTS)} (or empty)")
+    return name
+
+
+def check_gravity(values) -> list[float] | None:
+    """A gravity direction: 3 finite numbers, not all (near) zero; empty or None: none (estimated from the map)."""
+    if values is None or len(values) == 0:
+        return None
+    if len(values) != 3:
+        raise invalid("gravity", f"got {min(len(values), 10_000)}{'+' if len(values) > 10_000 else ''} values, "
+                                 "expected 3 ([gx, gy, gz]) or none")
+    out = [float(v) for v in values]
+    if not all(math.isfinite(v) for v in out):
+        raise invalid("gravity", f"got {out}, expected 3 finite numbers")
+    if not any(abs(v) > 1e-9 for v in out):
+        raise invalid("gravity", f"got {out}, expected a direction (3 finite numbers, not all zero)")
+    return out
+
+
 def check_depth_source(name: str) -> str:
     """"" (the server's default) or a depth source the engine knows (``embodiedsplat.depth``)."""
     if name == "":

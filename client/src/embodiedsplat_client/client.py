@@ -5,7 +5,7 @@ from __future__ import annotations
 import collections
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -97,11 +97,15 @@ class Client:
         self.metadata = (("authorization", f"Bearer {api_key}"),) if api_key else ()
 
     # -- lifecycle -------------------------------------------------------------------------------
-    def create_session(self, session_id: str = "", name: str = "", depth_source: str = "") -> Session:
+    def create_session(self, session_id: str = "", name: str = "", depth_source: str = "", variant: str = "",
+                       gravity: Sequence[float] | None = None) -> Session:
         """A new session. ``depth_source``: "sensor", "mvs" (colour-only frames), "completion", "supplied",
-        "auto", or "" for the server's default."""
+        "auto", or "" for the server's default. ``variant``: "fast" (or "") or "full" (adds 3D features).
+        ``gravity``: the world's gravity direction [gx, gy, gz] (e.g. from an IMU) for the structure prior;
+        None: estimated from the map."""
         info = self.stub.CreateSession(
-            pb.CreateSessionRequest(session_id=session_id, name=name, depth_source=depth_source),
+            pb.CreateSessionRequest(session_id=session_id, name=name, depth_source=depth_source, variant=variant,
+                                    gravity=[] if gravity is None else [float(v) for v in gravity]),
             metadata=self.metadata,
         )
         return Session(self, info.session_id)
