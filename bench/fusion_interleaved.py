@@ -4,7 +4,7 @@ The engine of git ref ``--old-ref`` is extracted (``git archive``) into a tempor
 package ``embodiedsplat_old``; the working tree's ``embodiedsplat`` is the new code. The 7-Scenes
 keyframes of ``bench/fusion.py`` (same synthetic perception, same seed) are decoded once, then each
 round builds the whole map with the old and with the new code, alternating, timing ``add_frame`` of
-the keyframes after the first ``WARMUP`` (wall and thread CPU). Load changes between rounds cancel in
+the keyframes after the first ``WARMUP`` (wall, and CPU of the process: all its threads). Load changes between rounds cancel in
 the per-round ratio. At the end the two maps are compared as sets of Gaussians: rows sorted by all
 their values, then compared exactly (the new code may append in another order).
 Usage: ``python bench/fusion_interleaved.py --old-ref REF [--rounds 3] [--frames 1000] [--json PATH]``.
@@ -66,11 +66,11 @@ def build(pkg, kfs: list[dict], stride: int):
     for n, k in enumerate(kfs):
         K = pkg.Intrinsics(k["K"].fx, k["K"].fy, k["K"].cx, k["K"].cy)
         f = pkg.Frame(k["rgb"], k["depth"], K, k["pose"]).with_perception(k["ids"], k["feats"], "synthetic")
-        t, c = time.perf_counter(), time.thread_time()
+        t, c = time.perf_counter(), time.process_time()
         mapper.add_frame(f)
         if n >= WARMUP:
             wall += time.perf_counter() - t
-            cpu += time.thread_time() - c
+            cpu += time.process_time() - c   # all threads (the new engine builds the z-buffer on a second one)
     n = len(kfs) - WARMUP
     return mapper, n / wall, n / cpu
 

@@ -387,3 +387,18 @@ def unpaired_morton_numba(cell: torch.Tensor, li: torch.Tensor, order: torch.Ten
     """``fusion.unpaired_in_morton_order`` on CPU tensors (``order``: the grid's cells in Morton order)."""
     return torch.from_numpy(_unpaired_morton(cell.contiguous().numpy(), li.contiguous().numpy(),
                                              order.numpy(), order.shape[0]))
+
+
+@numba.njit(cache=True, nogil=True)
+def _entries(instance, ids, out):  # pragma: no cover - jitted
+    for i in range(instance.shape[0]):
+        k = instance[i]
+        out[i] = ids[k] if k >= 0 else -1
+
+
+def entries_numba(instance: torch.Tensor, ids: torch.Tensor) -> torch.Tensor:
+    """``fusion.codebook_entries`` on CPU int64 tensors (``instance`` values in [-1, len(ids)), as the
+    frame's checks guarantee)."""
+    out = torch.empty_like(instance)
+    _entries(instance.contiguous().numpy(), ids.contiguous().numpy(), out.numpy())
+    return out

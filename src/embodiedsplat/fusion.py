@@ -190,10 +190,26 @@ def pair_with_map(
     The order of the pairs is not part of the result (each pair fuses on its own): the torch backend
     orders them by local id, the numba backend by global id, so that the fusion walks the map's rows
     (tens of MB, far beyond the cache) in ascending order instead of at random."""
-    empty = torch.zeros(0, dtype=torch.int64, device=means.device)
     if means.shape[0] == 0 or len(local) == 0:
+        return pairs_from_zbuffer(means, local, None, config, backend)
+    zb = zbuffer(means, cam_to_world, intrinsics, local.grid, config.stride, backend, bounds)
+    return pairs_from_zbuffer(means, local, zb, config, backend)
+
+
+def pairs_from_zbuffer(
+    means: torch.Tensor,  # [M, 3] float32 the map's centres (those the z-buffer was built from)
+    local,  # LocalGaussians of the frame
+    zb: tuple[torch.Tensor, torch.Tensor] | None,  # (zmin, owner) of :func:`zbuffer` in the frame's grid
+    config: MapConfig,
+    backend: str = "auto",
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The second half of :func:`pair_with_map`: the pairs of broader fusion from the map's z-buffer
+    ``zb`` (None, or an empty map or frame: no pairs). Split off so that a caller may build the
+    z-buffer while the frame's local Gaussians are made (``OnlineMapper`` does, on a second thread)."""
+    empty = torch.zeros(0, dtype=torch.int64, device=means.device)
+    if zb is None or means.shape[0] == 0 or len(local) == 0:
         return empty, empty
-    zmin, owner = zbuffer(means, cam_to_world, intrinsics, local.grid, config.stride, backend, bounds)
+    zmin, owner = zb
     fits = local.depth.dtype == torch.float32 and local.depth.device.type == "cpu"
     if resolve_backend(backend, means.device, fits and means.dtype == torch.float32) == "numba":
         return _fusion_numba.broader_pairs_numba(local.depth, local.cell, zmin, owner, config, means.shape[0])
@@ -278,3 +294,12 @@ def unpaired_in_morton_order(local, li: torch.Tensor, backend: str = "auto") -> 
     keep[li] = False
     new = torch.nonzero(keep).squeeze(1)
     return new.index_select(0, torch.argsort(morton_codes(local.cell.index_select(0, new), local.grid[1])))
+
+
+def codebook_entries(instance: torch.Tensor, ids: torch.Tensor, backend: str = "auto") -> torch.Tensor:
+    """[N] int64 codebook entry of each local Gaussian: ``ids[instance]`` where ``instance`` [N] int64 is
+    >= 0, -1 where it is -1 (no instance); ``ids`` [M_t] int64, the frame's instances' entries. "auto":
+    one numba pass on the CPU (three [N] torch temporaries otherwise)."""
+    if resolve_backend(backend, instance.device, ids.device == instance.device) == "numba":
+        return _fusion_numba.entries_numba(instance, ids)
+    return torch.where(instance >= 0, ids[instance.clamp_min(0)], torch.full_like(instance, -1))

@@ -338,6 +338,13 @@ def strided_grid(height: int, width: int, stride: int) -> tuple[torch.Tensor, to
     return torch.arange(off, height, stride), torch.arange(off, width, stride)
 
 
+def grid_shape(height: int, width: int, stride: int) -> tuple[int, int]:
+    """(h, w) of the strided grid of an image ``height`` x ``width`` (:func:`strided_grid`'s lengths,
+    ``LocalGaussians.grid``)."""
+    off = stride // 2
+    return (height - off + stride - 1) // stride, (width - off + stride - 1) // stride
+
+
 def _surface_normals(points: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """Camera-space normals [h, w, 3] from a point grid [h, w, 3] by central differences.
 

@@ -9,6 +9,7 @@ The mapper orchestrates; each stage lives in its own module and chooses its own 
 from __future__ import annotations
 
 import inspect
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 
@@ -21,8 +22,8 @@ from .depth import AUTO, DepthSource, create_depth_source
 from .errors import ConfigError, EmbeddingSpaceError, FrameError, StateError
 from .fields import SparseField, make_fields, write_out
 from .frame import Frame, Intrinsics, check_pose
-from .fusion import BlockBounds, fuse_pairs, pair_with_map, unpaired_in_morton_order
-from .gaussians import GaussianStore, any_valid_depth, count_valid_depth, local_gaussians
+from .fusion import BlockBounds, codebook_entries, fuse_pairs, pairs_from_zbuffer, unpaired_in_morton_order, zbuffer
+from .gaussians import GaussianStore, any_valid_depth, count_valid_depth, grid_shape, local_gaussians
 from .keyframes import KeyframeSelector
 
 FEATURES = ("2d", "3d", "ensemble")
@@ -295,21 +296,63 @@ class OnlineMapper:
                 report.depth_filled = (count_valid_depth(frame.depth, self.config, self.backend)
                                        - count_valid_depth(d, self.config, self.backend)) / max(d.numel(), 1)
             t = lap("perception", t)
-        local = local_gaussians(frame, self.config, self.device, self.backend, depth_confidence=depth_confidence)
+        # the map's z-buffer in the frame's grid needs only the map and the pose: on the CPU (numba,
+        # which releases the GIL) it is built on a second thread while the local Gaussians are made
+        zb = self._zbuffer_beside(frame)
+        zb_beside = zb is not None
+        try:
+            local = local_gaussians(frame, self.config, self.device, self.backend, depth_confidence=depth_confidence)
+        finally:
+            zb = zb.result() if zb_beside else None   # (joined on every path: it reads the map)
         t = lap("local", t)
 
         # --- all checks passed: from here on the map changes ---
         self.revision += 1
+        # what the keyframe leaves besides the map (the floater view, the stereo references) reads only
+        # the frame: beside the fusion, on the second thread, where the z-buffer was
+        sensed = d if filled else None   # floater removal tests against sensed depth only (not filled holes)
+        extras = (_Beside if zb_beside else _now)(self._keyframe_extras, frame, local, sensed, observed, est)
+        try:
+            appended, li = self._fuse_keyframe(frame, local, zb, report, timings, t)
+        finally:
+            view = extras.result()
+        if view is not None:
+            self.views.append(view)
+        self.keyframes.commit(frame.pose, True)
+        self.frames_received += 1
+        self.num_keyframes += 1
+        report.num_local = len(local)
+        report.num_fused = int(li.numel())
+        report.num_appended = appended
+        return self._finish(report, timings, t0)
+
+    def _keyframe_extras(self, frame: Frame, local, sensed, observed: Frame, est):
+        """The keyframe's floater view (or None: ``keep_keyframe_depth`` off); the stereo sources observe it."""
+        view = None
+        if self.config.keep_keyframe_depth:
+            view = floaters.keyframe_depth(frame, local, self.config.stride, sensed, self.config.depth_min)
+        self._observe(observed, est)
+        return view
+
+    def _fuse_keyframe(self, frame: Frame, local, zb, report: FrameReport, timings: dict, t: float):
+        """Codebook, pairing, fusion and append of a checked keyframe: (Gaussians appended, the pairs' local ids)."""
+
+        def lap(name: str, start: float) -> float:
+            now = time.perf_counter()
+            timings[name] = (now - start) * 1e3
+            return now
+
         entry = torch.full((len(local),), -1, dtype=torch.int64, device=self.device)  # codebook id per local
         if frame.has_perception:
             ids = self.codebook.append(frame.instance_features, frame.embedding_space)
             report.num_instances = int(ids.shape[0])
-            inst = local.instance
             if ids.numel():
-                entry = torch.where(inst >= 0, ids[inst.clamp_min(0)], entry)
+                entry = codebook_entries(local.instance, ids, self.backend)
 
-        li, gi = pair_with_map(self.store["means"], frame.pose, frame.intrinsics, local, self.config, self.backend,
-                               self._bounds)
+        if zb is None and len(local) and len(self.store):
+            zb = zbuffer(self.store["means"], frame.pose, frame.intrinsics, local.grid, self.config.stride,
+                         self.backend, self._bounds)
+        li, gi = pairs_from_zbuffer(self.store["means"], local, zb, self.config, self.backend)
         t = lap("pairing", t)
         prepared = False
         for f in self.fields:
@@ -329,20 +372,20 @@ class OnlineMapper:
             fuse_pairs(self.store, local, li, gi, self.backend)
         t = lap("fusion", t)
         appended = self._append(local, li, entry)
-        t = lap("append", t)
+        lap("append", t)
+        return appended, li
 
-        if self.config.keep_keyframe_depth:
-            # floater removal tests against sensed depth only: a filled hole is not evidence of free space
-            sensed = d if filled else None
-            self.views.append(floaters.keyframe_depth(frame, local, self.config.stride, sensed, self.config.depth_min))
-        self._observe(observed, est)
-        self.keyframes.commit(frame.pose, True)
-        self.frames_received += 1
-        self.num_keyframes += 1
-        report.num_local = len(local)
-        report.num_fused = int(li.numel())
-        report.num_appended = appended
-        return self._finish(report, timings, t0)
+    def _zbuffer_beside(self, frame: Frame):
+        """A :class:`_Beside` building :func:`fusion.zbuffer` of the map in ``frame``'s grid, where that
+        is the numba kernel on a map of at least ``_BESIDE_MIN_ROWS`` rows; else None (built after the
+        local Gaussians, on this thread)."""
+        means = self.store["means"]
+        if len(self.store) < _BESIDE_MIN_ROWS or resolve_backend(self.backend, means.device,
+                                                                 means.dtype == torch.float32) != "numba":
+            return None
+        grid = grid_shape(frame.height, frame.width, self.config.stride)
+        return _Beside(zbuffer, means, frame.pose, frame.intrinsics, grid, self.config.stride, self.backend,
+                       self._bounds)
 
     # -- the keyframe test on a pose alone (a service decodes only the frames that need it) --
     def keyframe_due(self, pose: torch.Tensor) -> bool:
@@ -755,6 +798,43 @@ class OnlineMapper:
         mapper = cls(config, perception, backend)
         mapper.load_state_dict(state)
         return mapper
+
+
+_BESIDE_MIN_ROWS = 16384
+"""Map rows from which :meth:`OnlineMapper.add_frame` builds the z-buffer on a second thread (below,
+the ~0.1 ms of a thread start is more than the z-buffer)."""
+
+
+class _Beside:
+    """``fn(*args)`` on a second thread (for numba kernels, which release the GIL); :meth:`result` joins
+    it and returns its value or raises its exception. One thread per call: nothing outlives the call."""
+
+    def __init__(self, fn, *args):
+        self._value, self._error = None, None
+        self._thread = threading.Thread(target=self._run, args=(fn, args), daemon=True)
+        self._thread.start()
+
+    def _run(self, fn, args) -> None:
+        try:
+            self._value = fn(*args)
+        except BaseException as e:  # noqa: BLE001 - re-raised on the calling thread by result()
+            self._error = e
+
+    def result(self):
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self._value
+
+
+class _now:
+    """:class:`_Beside`'s interface, run at once on this thread."""
+
+    def __init__(self, fn, *args):
+        self._value = fn(*args)
+
+    def result(self):
+        return self._value
 
 
 def _same_data(a: torch.Tensor, b: torch.Tensor) -> bool:

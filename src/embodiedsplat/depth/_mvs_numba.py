@@ -270,19 +270,21 @@ def _luma_area(rgb, out):  # pragma: no cover - jitted
     h, w = out.shape
     cr, cg, cb = np.float32(0.299 / 255.0), np.float32(0.587 / 255.0), np.float32(0.114 / 255.0)
     acc = np.zeros(w, dtype=np.float64)
+    xs0 = np.empty(w, dtype=np.int64)   # adaptive average pooling's columns: floor, ceil (computed once:
+    xs1 = np.empty(w, dtype=np.int64)   # two integer divisions per column and input row cost ~2 ms a frame)
+    for j in range(w):
+        xs0[j], xs1[j] = (j * W) // w, -((-(j + 1) * W) // w)
     for i in range(h):
         y0, y1 = (i * H) // h, -((-(i + 1) * H) // h)   # adaptive average pooling's rows: floor, ceil
         acc[:] = 0.0
         for y in range(y0, y1):
             for j in range(w):
-                x0, x1 = (j * W) // w, -((-(j + 1) * W) // w)
                 t = 0.0
-                for x in range(x0, x1):
+                for x in range(xs0[j], xs1[j]):
                     t += cr * np.float32(rgb[y, x, 0]) + cg * np.float32(rgb[y, x, 1]) + cb * np.float32(rgb[y, x, 2])
                 acc[j] += t
         for j in range(w):
-            x0, x1 = (j * W) // w, -((-(j + 1) * W) // w)
-            out[i, j] = acc[j] / ((y1 - y0) * (x1 - x0))
+            out[i, j] = acc[j] / ((y1 - y0) * (xs1[j] - xs0[j]))
 
 
 def luma_area_numba(rgb: torch.Tensor, h: int, w: int) -> torch.Tensor:
