@@ -4,7 +4,7 @@ The engine of git ref ``--old-ref`` is extracted (``git archive``) into a tempor
 package ``embodiedsplat_old``; the working tree's ``embodiedsplat`` is the new code. The 7-Scenes
 keyframes of ``bench/fusion.py`` (same synthetic perception, same seed) are decoded once, then each
 round builds the whole map with the old and with the new code, alternating, timing ``add_frame`` of
-the keyframes after the first ``WARMUP`` (wall, and CPU of the process: all its threads). Load changes between rounds cancel in
+the keyframes after the first ``WARMUP`` (wall; CPU of the process, all its threads; and CPU of the calling thread, the critical path when a second core is free). Load changes between rounds cancel in
 the per-round ratio. At the end the two maps are compared as sets of Gaussians: rows sorted by all
 their values, then compared exactly (the new code may append in another order).
 Usage: ``python bench/fusion_interleaved.py --old-ref REF [--rounds 3] [--frames 1000] [--json PATH]``.
@@ -62,17 +62,18 @@ def keyframes(data: Path, frames: int, dim: int, stride: int) -> list[dict]:
 
 def build(pkg, kfs: list[dict], stride: int):
     mapper = pkg.OnlineMapper(pkg.MapConfig(stride=stride))
-    wall = cpu = 0.0
+    wall = cpu = main = 0.0
     for n, k in enumerate(kfs):
         K = pkg.Intrinsics(k["K"].fx, k["K"].fy, k["K"].cx, k["K"].cy)
         f = pkg.Frame(k["rgb"], k["depth"], K, k["pose"]).with_perception(k["ids"], k["feats"], "synthetic")
-        t, c = time.perf_counter(), time.process_time()
+        t, c, m = time.perf_counter(), time.process_time(), time.thread_time()
         mapper.add_frame(f)
         if n >= WARMUP:
             wall += time.perf_counter() - t
-            cpu += time.process_time() - c   # all threads (the new engine builds the z-buffer on a second one)
+            cpu += time.process_time() - c   # all threads (the new engine uses a second one)
+            main += time.thread_time() - m   # the calling thread only: the critical path on a free second core
     n = len(kfs) - WARMUP
-    return mapper, n / wall, n / cpu
+    return mapper, n / wall, n / cpu, n / main
 
 
 def rows_of(mapper) -> np.ndarray:
@@ -102,18 +103,22 @@ def main() -> None:
         kfs = keyframes(args.data, args.frames, args.dim, args.stride)
         rounds = []
         maps = {}
-        print(f"{'round':<7}{'old kf/s':>10}{'new kf/s':>10}{'ratio':>8}{'old kf/cpu-s':>14}{'new kf/cpu-s':>14}{'ratio':>8}  load")
+        print(f"{'round':<7}{'old kf/s':>10}{'new kf/s':>10}{'ratio':>8}{'old kf/cpu-s':>14}{'new kf/cpu-s':>14}{'ratio':>8}"
+              f"{'old main':>10}{'new main':>10}{'ratio':>8}  load")
         for r in range(args.rounds):
             res = {}
             for name, pkg in (("old", old), ("new", new)) if r % 2 == 0 else (("new", new), ("old", old)):
-                maps[name], wall, cpu = build(pkg, kfs, args.stride)
-                res[name] = (wall, cpu)
+                maps[name], wall, cpu, main = build(pkg, kfs, args.stride)
+                res[name] = (wall, cpu, main)
             row = dict(old_kf_s=res["old"][0], new_kf_s=res["new"][0], old_kf_cpu_s=res["old"][1],
-                       new_kf_cpu_s=res["new"][1], load=os.getloadavg()[0])
+                       new_kf_cpu_s=res["new"][1], old_kf_main_cpu_s=res["old"][2], new_kf_main_cpu_s=res["new"][2],
+                       load=os.getloadavg()[0])
             row["ratio_wall"], row["ratio_cpu"] = row["new_kf_s"] / row["old_kf_s"], row["new_kf_cpu_s"] / row["old_kf_cpu_s"]
+            row["ratio_main_cpu"] = row["new_kf_main_cpu_s"] / row["old_kf_main_cpu_s"]
             rounds.append(row)
             print(f"{r:<7}{row['old_kf_s']:>10.1f}{row['new_kf_s']:>10.1f}{row['ratio_wall']:>8.3f}"
-                  f"{row['old_kf_cpu_s']:>14.1f}{row['new_kf_cpu_s']:>14.1f}{row['ratio_cpu']:>8.3f}  {row['load']:.1f}")
+                  f"{row['old_kf_cpu_s']:>14.1f}{row['new_kf_cpu_s']:>14.1f}{row['ratio_cpu']:>8.3f}"
+                  f"{row['old_kf_main_cpu_s']:>10.1f}{row['new_kf_main_cpu_s']:>10.1f}{row['ratio_main_cpu']:>8.3f}  {row['load']:.1f}")
         a, b = rows_of(maps["old"]), rows_of(maps["new"])
         same_rows = a.shape == b.shape
         identical = bool(same_rows and np.array_equal(a, b, equal_nan=True))
@@ -121,10 +126,12 @@ def main() -> None:
     result = dict(rounds=rounds, keyframes=len(kfs), gaussians_old=int(a.shape[0]), gaussians_new=int(b.shape[0]),
                   maps_identical_as_sets=identical, max_abs_diff_sorted_rows=max_diff, old_ref=args.old_ref,
                   median_ratio_wall=float(np.median([r["ratio_wall"] for r in rounds])),
-                  median_ratio_cpu=float(np.median([r["ratio_cpu"] for r in rounds])))
+                  median_ratio_cpu=float(np.median([r["ratio_cpu"] for r in rounds])),
+                  median_ratio_main_cpu=float(np.median([r["ratio_main_cpu"] for r in rounds])))
     print(f"maps: old {a.shape[0]} / new {b.shape[0]} Gaussians, identical as sets: {identical} "
           f"(max |diff| of sorted rows {max_diff})")
-    print(f"median ratio new/old: wall {result['median_ratio_wall']:.3f}, CPU {result['median_ratio_cpu']:.3f}")
+    print(f"median ratio new/old: wall {result['median_ratio_wall']:.3f}, CPU {result['median_ratio_cpu']:.3f}, "
+          f"calling thread's CPU {result['median_ratio_main_cpu']:.3f}")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2))

@@ -146,9 +146,21 @@ class SparseField:
     def fuse_pairs(self, gi: torch.Tensor, entry: torch.Tensor, wl: torch.Tensor, wg: torch.Tensor) -> None:
         if gi.numel() == 0:
             return
+        self.announce(gi)
+        self.fuse_rows(gi, entry, wl, wg)
+
+    def announce(self, gi: torch.Tensor) -> None:
+        """The first half of :meth:`fuse_pairs`: rows ``gi`` [P] int64 are about to be fused (ids widened
+        where the codebook needs it, ``will_write`` of the caches)."""
         if self.quantized:
             self._widen_ids()
-        self.caches.will_write(gi)   # the rows are updated in place below
+        self.caches.will_write(gi)   # the rows are updated in place by fuse_rows
+
+    def fuse_rows(self, gi: torch.Tensor, entry: torch.Tensor, wl: torch.Tensor, wg: torch.Tensor) -> None:
+        """The second half of :meth:`fuse_pairs`, for rows :meth:`announce` announced: it writes only rows
+        ``gi``, so calls on disjoint parts of the announced rows may run on two threads at once."""
+        if gi.numel() == 0:
+            return
         if self.quantized:
             fits = wl.dtype == wg.dtype == torch.float32
             if resolve_backend(self.backend, self.device, fits) == "numba":

@@ -313,7 +313,7 @@ class OnlineMapper:
         sensed = d if filled else None   # floater removal tests against sensed depth only (not filled holes)
         extras = (_Beside if zb_beside else _now)(self._keyframe_extras, frame, local, sensed, observed, est)
         try:
-            appended, li = self._fuse_keyframe(frame, local, zb, report, timings, t)
+            appended, li = self._fuse_keyframe(frame, local, zb, report, timings, t, zb_beside)
         finally:
             view = extras.result()
         if view is not None:
@@ -334,8 +334,9 @@ class OnlineMapper:
         self._observe(observed, est)
         return view
 
-    def _fuse_keyframe(self, frame: Frame, local, zb, report: FrameReport, timings: dict, t: float):
-        """Codebook, pairing, fusion and append of a checked keyframe: (Gaussians appended, the pairs' local ids)."""
+    def _fuse_keyframe(self, frame: Frame, local, zb, report: FrameReport, timings: dict, t: float, split: bool):
+        """Codebook, pairing, fusion and append of a checked keyframe: (Gaussians appended, the pairs' local
+        ids). ``split``: the fusion may run on two threads (numba on the CPU)."""
 
         def lap(name: str, start: float) -> float:
             now = time.perf_counter()
@@ -361,19 +362,41 @@ class OnlineMapper:
                 prepared = True
         if prepared:
             t = lap("features_3d", t)
-        if li.numel():
-            # the fields fuse with the confidences before eq. 2b changes them (Algorithm 1)
-            # (index_select: the [P] gathers at half the cost of advanced indexing on CPU)
-            wl, wg = local.confidence.index_select(0, li), self.store["confidence"].index_select(0, gi)
-            pair_entry = entry.index_select(0, li)
+        P = int(li.numel())
+        if P >= _SPLIT_MIN_PAIRS and split and all(type(f) is SparseField for f in self.fields):
+            # two threads, each on half of the pairs: every map row is in one pair at most, so the halves
+            # write disjoint rows (the numba kernels release the GIL); the rows are announced first, here
             for f in self.fields:
-                f.fuse_pairs(gi, pair_entry, wl, wg)
-            self.store.will_write(gi)   # a deferred copy (state_dict(copy=False)) keeps the rows' old values
-            fuse_pairs(self.store, local, li, gi, self.backend)
+                f.announce(gi)
+            self.store.will_write(gi)
+            h = P // 2
+            other = _Beside(self._fuse_rows, local, entry, li[:h], gi[:h], True)
+            try:
+                self._fuse_rows(local, entry, li[h:], gi[h:], True)
+            finally:
+                other.result()
+        elif P:
+            self._fuse_rows(local, entry, li, gi, False)
         t = lap("fusion", t)
         appended = self._append(local, li, entry)
         lap("append", t)
         return appended, li
+
+    def _fuse_rows(self, local, entry: torch.Tensor, li: torch.Tensor, gi: torch.Tensor, announced: bool) -> None:
+        """Fuse the pairs (``li``, ``gi`` [P] int64) into the fields and the geometry; ``announced``: the rows
+        were announced already (``SparseField.announce``, ``GaussianStore.will_write``)."""
+        # the fields fuse with the confidences before eq. 2b changes them (Algorithm 1)
+        # (index_select: the [P] gathers at half the cost of advanced indexing on CPU)
+        wl, wg = local.confidence.index_select(0, li), self.store["confidence"].index_select(0, gi)
+        pair_entry = entry.index_select(0, li)
+        for f in self.fields:
+            if announced:
+                f.fuse_rows(gi, pair_entry, wl, wg)
+            else:
+                f.fuse_pairs(gi, pair_entry, wl, wg)
+        if not announced:
+            self.store.will_write(gi)   # a deferred copy (state_dict(copy=False)) keeps the rows' old values
+        fuse_pairs(self.store, local, li, gi, self.backend)
 
     def _zbuffer_beside(self, frame: Frame):
         """A :class:`_Beside` building :func:`fusion.zbuffer` of the map in ``frame``'s grid, where that
@@ -803,6 +826,10 @@ class OnlineMapper:
 _BESIDE_MIN_ROWS = 16384
 """Map rows from which :meth:`OnlineMapper.add_frame` builds the z-buffer on a second thread (below,
 the ~0.1 ms of a thread start is more than the z-buffer)."""
+
+
+_SPLIT_MIN_PAIRS = 8192
+"""Pairs from which the fusion of a keyframe runs on two threads (:meth:`OnlineMapper._fuse_keyframe`)."""
 
 
 class _Beside:
