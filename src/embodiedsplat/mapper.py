@@ -9,6 +9,7 @@ The mapper orchestrates; each stage lives in its own module and chooses its own 
 from __future__ import annotations
 
 import inspect
+import os
 import threading
 import time
 from dataclasses import asdict, dataclass, field
@@ -103,9 +104,15 @@ class OnlineMapper:
         backend: compute backend of every ingest stage: "auto" (numba for CPU float32 data, torch
             otherwise), "numba" (CPU maps only) or "torch" (the reference). A runtime choice: it is
             not saved in the state, and a map continues with any backend.
+        threads: 1, 2, or None (2 where the process may run on two or more CPUs): with 2, a keyframe on a
+            CPU map (numba) of >= 16,384 Gaussians runs work that does not depend on each other on a
+            second thread: the map's z-buffer beside the local Gaussians, then half of the fusion and the
+            keyframe's floater view and stereo references beside the other half. The map is the same
+            bit for bit either way; 1 keeps all of it on the calling thread. A runtime choice, not saved.
     """
 
-    def __init__(self, config: MapConfig | None = None, perception=None, backend: str = "auto"):
+    def __init__(self, config: MapConfig | None = None, perception=None, backend: str = "auto",
+                 threads: int | None = None):
         self.config = config or MapConfig()
         # a perception with per-map state (the conse structure prior) gives this map its own copy
         if perception is not None and hasattr(perception, "for_map"):
@@ -114,6 +121,11 @@ class OnlineMapper:
         self.device = torch.device(self.config.device)
         resolve_backend(backend, self.device)  # ConfigError: an unknown name, or "numba" for a CUDA map
         self.backend = backend
+        if threads is None:
+            threads = 2 if _usable_cpus() >= 2 else 1
+        if isinstance(threads, bool) or threads not in (1, 2):
+            raise ConfigError("threads", f"got {threads!r}, expected 1, 2 or None")
+        self.threads = threads
         self.store = GaussianStore({name: (shape, torch.float32) for name, shape in _GEOMETRY.items()}, self.device)
         """The geometry (``means``, ``colors``, ``scales``, ``quats``, ``opacities``, ``confidence``)."""
         self._bounds = BlockBounds()   # block boxes of the centres: the pairing's frustum cull
@@ -311,7 +323,7 @@ class OnlineMapper:
         # what the keyframe leaves besides the map (the floater view, the stereo references) reads only
         # the frame: beside the fusion, on the second thread, where the z-buffer was
         sensed = d if filled else None   # floater removal tests against sensed depth only (not filled holes)
-        extras = (_Beside if zb_beside else _now)(self._keyframe_extras, frame, local, sensed, observed, est)
+        extras = (_Beside if zb_beside else _Inline)(self._keyframe_extras, frame, local, sensed, observed, est)
         try:
             appended, li = self._fuse_keyframe(frame, local, zb, report, timings, t, zb_beside)
         finally:
@@ -403,7 +415,7 @@ class OnlineMapper:
         is the numba kernel on a map of at least ``_BESIDE_MIN_ROWS`` rows; else None (built after the
         local Gaussians, on this thread)."""
         means = self.store["means"]
-        if len(self.store) < _BESIDE_MIN_ROWS or resolve_backend(self.backend, means.device,
+        if self.threads < 2 or len(self.store) < _BESIDE_MIN_ROWS or resolve_backend(self.backend, means.device,
                                                                  means.dtype == torch.float32) != "numba":
             return None
         grid = grid_shape(frame.height, frame.width, self.config.stride)
@@ -809,18 +821,25 @@ class OnlineMapper:
 
     @classmethod
     def from_state_dict(
-        cls, state: dict, device: str | None = None, perception=None, backend: str = "auto"
+        cls, state: dict, device: str | None = None, perception=None, backend: str = "auto", threads: int | None = None
     ) -> OnlineMapper:
-        """A mapper restored from :meth:`state_dict`, optionally on another device / with another backend."""
+        """A mapper restored from :meth:`state_dict`, optionally on another device / with another backend
+        (``threads``: as in the constructor)."""
         try:
             config = MapConfig.from_dict(state["config"])
         except (KeyError, TypeError) as exc:
             raise StateError(f"cannot load state: {exc}") from exc
         if device is not None:
             config = config.replace(device=device)
-        mapper = cls(config, perception, backend)
+        mapper = cls(config, perception, backend, threads)
         mapper.load_state_dict(state)
         return mapper
+
+
+def _usable_cpus() -> int:
+    """CPUs this process may run on (its affinity where the OS tells it)."""
+    affinity = getattr(os, "sched_getaffinity", None)
+    return len(affinity(0)) if affinity is not None else (os.cpu_count() or 1)
 
 
 _BESIDE_MIN_ROWS = 16384
@@ -854,7 +873,7 @@ class _Beside:
         return self._value
 
 
-class _now:
+class _Inline:
     """:class:`_Beside`'s interface, run at once on this thread."""
 
     def __init__(self, fn, *args):

@@ -1,0 +1,129 @@
+"""The mapper's second thread (``OnlineMapper(threads=2)``): the z-buffer beside the local Gaussians,
+half of the fusion and the keyframe's floater view / stereo references beside the other half. The map
+must be the same bit for bit, row for row, as on one thread, and a deferred copy (copy-on-write) and a
+write tracker must see every row the two halves write."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from embodiedsplat import Frame, Intrinsics, MapConfig, OnlineMapper
+from embodiedsplat import mapper as mapper_module
+from embodiedsplat.errors import ConfigError
+from embodiedsplat.fusion import codebook_entries
+from embodiedsplat.gaussians import copy_deferred, grid_shape, local_gaussians
+
+K = Intrinsics(60.0, 60.0, 39.5, 29.5)
+H, W = 60, 80
+
+
+def frame(i: int, rng: np.random.Generator) -> Frame:
+    """A noisy box room seen from a camera that moves and turns: later frames revisit (fuse in place) and
+    see new surface (append); instance blocks with fresh features, some pixels without an instance."""
+    a = 0.15 * i
+    pose = np.eye(4)
+    pose[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+    pose[0, 3] = 0.1 * (i % 4)
+    depth = (2.0 + 0.3 * np.sin(np.arange(W) / 9.0)[None] + 0.02 * rng.standard_normal((H, W))).astype(np.float32)
+    depth[rng.random((H, W)) < 0.05] = 0.0          # holes
+    inst = (np.arange(H)[:, None] // 20) * 4 + np.arange(W)[None] // 20
+    inst[:, :8] = -1
+    feats = rng.standard_normal((int(inst.max()) + 1, 16)).astype(np.float32)
+    rgb = rng.integers(0, 255, (H, W, 3), dtype=np.uint8)
+    return Frame(rgb, depth, K, pose, instance_ids=inst, instance_features=torch.from_numpy(feats),
+                 embedding_space="t")
+
+
+def build(threads: int, frames: int = 10, config: MapConfig | None = None, snapshot_at: int | None = None):
+    rng = np.random.default_rng(3)
+    m = OnlineMapper(config or MapConfig(keyframe_distance=1e-6, warmup_frames=0, stride=1), threads=threads)
+    reports, snap = [], None
+    for i in range(frames):
+        if i == snapshot_at:
+            snap = (m.state_dict(), m.state_dict(copy=False), m.store.track_writes(), len(m))
+        reports.append(m.add_frame(frame(i, rng)))
+    return m, reports, snap
+
+
+@pytest.fixture
+def thread_everything(monkeypatch):
+    """The second thread from the first row and pair (the defaults start at maps of 16,384 rows)."""
+    monkeypatch.setattr(mapper_module, "_BESIDE_MIN_ROWS", 1)
+    monkeypatch.setattr(mapper_module, "_SPLIT_MIN_PAIRS", 2)
+
+
+def _same_state(a: dict, b: dict, path: str = "") -> None:
+    if isinstance(a, torch.Tensor):
+        assert torch.equal(a, b), path
+    elif isinstance(a, dict):
+        assert a.keys() == b.keys(), path
+        for k in a:
+            if k != "totals_ms":
+                _same_state(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            _same_state(x, y, f"{path}[{i}]")
+    else:
+        assert a == b, path
+
+
+@pytest.mark.parametrize("weights", ["float32", "uint8"])
+def test_two_threads_give_the_map_of_one_row_for_row(thread_everything, weights):
+    cfg = MapConfig(keyframe_distance=1e-6, warmup_frames=0, stride=1, semantic_weight_dtype=weights)
+    one, r1, _ = build(1, config=cfg)
+    two, r2, _ = build(2, config=cfg)
+    assert sum(r.num_fused for r in r2) > 1000 and sum(r.num_appended for r in r2[1:]) > 0   # both paths ran
+    assert [r.num_fused for r in r1] == [r.num_fused for r in r2]
+    _same_state(one.state_dict(), two.state_dict())
+    assert len(one.views) == len(two.views) == 10
+    for a, b in zip(one.views, two.views):
+        assert torch.equal(a.depth, b.depth) and torch.equal(a.pose, b.pose)
+    mvs_one, mvs_two = one.depth_sources["mvs"].views, two.depth_sources["mvs"].views
+    assert len(mvs_one) == len(mvs_two) == 10
+    assert all(torch.equal(a.gray, b.gray) for a, b in zip(mvs_one, mvs_two))
+
+
+def test_two_threads_keep_copy_on_write_and_write_tracking_whole(thread_everything):
+    m, _, (expected, deferred, tracker, n) = build(2, snapshot_at=5)
+    before = expected["store"]
+    changed = torch.zeros(n, dtype=torch.bool)
+    for name in ("means", "confidence", "sem_w"):
+        changed |= (m.store[name][:n] != before[name]).reshape(n, -1).any(1) if name in m.store.fields else \
+            (m.sparse.sem_w[:n] != before[name]).any(1)
+    assert int(changed.sum()) > 100                      # rows of both halves were written in place
+    rows = tracker.take()
+    assert rows is not None and bool(torch.isin(torch.nonzero(changed).squeeze(1), rows).all())
+    _same_state(copy_deferred(deferred), expected)       # the rows' values at the call, every one saved
+
+
+def test_the_default_thresholds_keep_small_maps_on_one_thread():
+    m, reports, _ = build(None, frames=3)
+    assert m.threads in (1, 2) and len(m) < mapper_module._BESIDE_MIN_ROWS
+    one, _, _ = build(1, frames=3)
+    _same_state(one.state_dict(), m.state_dict())
+
+
+@pytest.mark.parametrize("bad", [0, 3, True, 1.5])
+def test_threads_must_be_one_or_two(bad):
+    with pytest.raises(ConfigError, match="threads"):
+        OnlineMapper(MapConfig(), threads=bad)
+
+
+def test_codebook_entries_backends_agree():
+    rng = np.random.default_rng(0)
+    inst = torch.from_numpy(rng.integers(-1, 7, 5000))
+    ids = torch.arange(100, 107) * 3                      # any ids, not only a range
+    want = torch.where(inst >= 0, ids[inst.clamp_min(0)], torch.tensor(-1))
+    assert torch.equal(codebook_entries(inst, ids, "numba"), want)
+    assert torch.equal(codebook_entries(inst, ids, "torch"), want)
+
+
+@pytest.mark.parametrize("stride", [1, 2, 3, 4])
+def test_grid_shape_is_the_local_gaussians_grid(stride):
+    f = frame(0, np.random.default_rng(1))
+    for backend in ("numba", "torch"):
+        assert local_gaussians(f, MapConfig(stride=stride), backend=backend).grid == grid_shape(H, W, stride)
+    assert grid_shape(61, 81, stride) == ((61 - stride // 2 + stride - 1) // stride, (81 - stride // 2 + stride - 1) // stride)
