@@ -3,8 +3,10 @@
 Each frame gets synthetic instance ids (80x80 px blocks) and random unit features, so the codebook
 and Algorithm 1 run as they would with real perception. Only ``add_frame`` is timed (JPEG/PNG
 decoding is excluded); ``keyframes_per_cpu_s`` divides by the process's CPU time (all threads) instead
-of wall time; the ``*_warm`` figures leave out the first two keyframes (process warm-up).
-Usage: ``python bench/fusion.py [--frames N] [--backend auto|numba|torch] [--json PATH]``.
+of wall time, ``keyframes_per_main_cpu_s_warm`` by the calling thread's alone (``OnlineMapper(threads=2)``
+puts part of a keyframe on a second thread: the critical path where a second core is free); the
+``*_warm`` figures leave out the first two keyframes (process warm-up).
+Usage: ``python bench/fusion.py [--frames N] [--backend auto|numba|torch] [--mapper-threads 1|2] [--json PATH]``.
 """
 
 from __future__ import annotations
@@ -38,15 +40,19 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1,
                     help="torch intra-op threads (default 1: per-frame tensors are ~100K elements, where extra "
                          "OpenMP threads gain little and spin badly on a loaded machine)")
+    ap.add_argument("--mapper-threads", type=int, default=None, choices=(1, 2),
+                    help="OnlineMapper(threads=): 2 lets a keyframe use a second thread (default: the engine's, 2 "
+                         "where the process may run on two CPUs)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
     ds = SevenScenesDataset(args.data)
-    mapper = OnlineMapper(MapConfig(device=args.device, stride=args.stride), backend=args.backend)
+    mapper = OnlineMapper(MapConfig(device=args.device, stride=args.stride), backend=args.backend,
+                          threads=args.mapper_threads)
     gen = torch.Generator().manual_seed(0)
     busy = key_busy = key_cpu = 0.0
-    warm_busy = warm_cpu = 0.0  # keyframes after the first WARMUP (numba cache loads, first calls)
+    warm_busy = warm_cpu = warm_main = 0.0  # keyframes after the first WARMUP (numba cache loads, first calls)
     n_key = 0
     stages: dict[str, float] = {}
     n = min(args.frames, len(ds))
@@ -54,11 +60,11 @@ def main() -> None:
         frame = ds[i]
         ids = (torch.arange(frame.height)[:, None] // 80) * 8 + torch.arange(frame.width)[None, :] // 80
         frame = frame.with_perception(ids, torch.randn(int(ids.max()) + 1, args.dim, generator=gen), "synthetic")
-        t, c = time.perf_counter(), time.process_time()
+        t, c, m = time.perf_counter(), time.process_time(), time.thread_time()
         report = mapper.add_frame(frame)
         if args.device.startswith("cuda"):
             torch.cuda.synchronize()
-        dt, dc = time.perf_counter() - t, time.process_time() - c
+        dt, dc, dm = time.perf_counter() - t, time.process_time() - c, time.thread_time() - m
         busy += dt
         if report.keyframe:
             key_busy += dt
@@ -67,6 +73,7 @@ def main() -> None:
             if n_key > WARMUP:
                 warm_busy += dt
                 warm_cpu += dc
+                warm_main += dm
             for k, v in report.timings_ms.items():
                 stages[k] = stages.get(k, 0.0) + v
     st = mapper.stats()
@@ -83,6 +90,8 @@ def main() -> None:
         # loading and first calls, which the all-keyframe figures above spread over only ~84 keyframes)
         "keyframes_per_s_warm": (kf - WARMUP) / warm_busy if warm_busy else None,
         "keyframes_per_cpu_s_warm": (kf - WARMUP) / warm_cpu if warm_cpu else None,
+        # per CPU-second of the calling thread alone: the critical path where the second core is free
+        "keyframes_per_main_cpu_s_warm": (kf - WARMUP) / warm_main if warm_main else None,
         "warmup_keyframes": WARMUP,
         "frames_per_s": n / busy,
         "ms_per_keyframe": {k: v / max(kf, 1) for k, v in stages.items()},
@@ -92,11 +101,13 @@ def main() -> None:
         "device": args.device,
         "backend": args.backend,
         "torch_threads": torch.get_num_threads(),
+        "mapper_threads": mapper.threads,
         "machine": platform.processor() or platform.machine(),
     }
     print(f"{'metric':<28}{'value':>14}")
     for k in ("frames", "keyframes", "gaussians", "codebook_size", "keyframes_per_s", "keyframes_per_cpu_s",
-              "keyframes_per_s_warm", "keyframes_per_cpu_s_warm", "frames_per_s", "semantic_mb"):
+              "keyframes_per_s_warm", "keyframes_per_cpu_s_warm", "keyframes_per_main_cpu_s_warm", "frames_per_s",
+              "semantic_mb", "mapper_threads"):
         v = result[k]
         print(f"{k:<28}{v:>14.2f}" if isinstance(v, float) else f"{k:<28}{v:>14}")
     for k, v in result["ms_per_keyframe"].items():

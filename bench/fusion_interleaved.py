@@ -7,7 +7,7 @@ round builds the whole map with the old and with the new code, alternating, timi
 the keyframes after the first ``WARMUP`` (wall; CPU of the process, all its threads; and CPU of the calling thread, the critical path when a second core is free). Load changes between rounds cancel in
 the per-round ratio. At the end the two maps are compared as sets of Gaussians: rows sorted by all
 their values, then compared exactly (the new code may append in another order).
-Usage: ``python bench/fusion_interleaved.py --old-ref REF [--rounds 3] [--frames 1000] [--json PATH]``.
+Usage: ``python bench/fusion_interleaved.py --old-ref REF [--rounds 3] [--frames 1000] [--new-threads 1|2] [--json PATH]``.
 """
 
 from __future__ import annotations
@@ -60,8 +60,9 @@ def keyframes(data: Path, frames: int, dim: int, stride: int) -> list[dict]:
     return out
 
 
-def build(pkg, kfs: list[dict], stride: int):
-    mapper = pkg.OnlineMapper(pkg.MapConfig(stride=stride))
+def build(pkg, kfs: list[dict], stride: int, threads: int | None = None):
+    kw = {} if threads is None else {"threads": threads}   # (an old engine may not know the argument)
+    mapper = pkg.OnlineMapper(pkg.MapConfig(stride=stride), **kw)
     wall = cpu = main = 0.0
     for n, k in enumerate(kfs):
         K = pkg.Intrinsics(k["K"].fx, k["K"].fy, k["K"].cx, k["K"].cy)
@@ -93,6 +94,8 @@ def main() -> None:
     ap.add_argument("--dim", type=int, default=512)
     ap.add_argument("--stride", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--new-threads", type=int, choices=(1, 2), default=None,
+                    help="OnlineMapper(threads=) of the new engine (default: its own default)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -108,7 +111,7 @@ def main() -> None:
         for r in range(args.rounds):
             res = {}
             for name, pkg in (("old", old), ("new", new)) if r % 2 == 0 else (("new", new), ("old", old)):
-                maps[name], wall, cpu, main = build(pkg, kfs, args.stride)
+                maps[name], wall, cpu, main = build(pkg, kfs, args.stride, args.new_threads if name == "new" else None)
                 res[name] = (wall, cpu, main)
             row = dict(old_kf_s=res["old"][0], new_kf_s=res["new"][0], old_kf_cpu_s=res["old"][1],
                        new_kf_cpu_s=res["new"][1], old_kf_main_cpu_s=res["old"][2], new_kf_main_cpu_s=res["new"][2],
@@ -125,6 +128,7 @@ def main() -> None:
         max_diff = float(np.nanmax(np.abs(a - b))) if same_rows else None
     result = dict(rounds=rounds, keyframes=len(kfs), gaussians_old=int(a.shape[0]), gaussians_new=int(b.shape[0]),
                   maps_identical_as_sets=identical, max_abs_diff_sorted_rows=max_diff, old_ref=args.old_ref,
+                  new_threads=args.new_threads,
                   median_ratio_wall=float(np.median([r["ratio_wall"] for r in rounds])),
                   median_ratio_cpu=float(np.median([r["ratio_cpu"] for r in rounds])),
                   median_ratio_main_cpu=float(np.median([r["ratio_main_cpu"] for r in rounds])))

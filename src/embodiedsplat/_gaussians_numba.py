@@ -1,9 +1,10 @@
 """numba kernel of ``gaussians.local_gaussians`` (the torch code there is the reference and the CUDA path).
 
-One serial pass over the strided grid: unproject, normals by central differences, block colour,
+A pass over the strided grid's rows: unproject, normals by central differences, block colour,
 scale, orientation and confidence per valid cell, in the torch reference's order of cells. Arrays
-are zero-copy numpy views of CPU tensors. Serial on purpose: one frame is ~100K cells, and a second
-spinning thread pool next to torch's costs more than it gains on a loaded machine.
+are zero-copy numpy views of CPU tensors. No thread pool (a spinning one next to torch's costs more
+than it gains on a loaded machine): :class:`LocalJob` cuts the grid into pieces of rows, each written
+at its place in the output, which the caller's threads take in turn (``OnlineMapper(threads=2)``).
 """
 
 from __future__ import annotations
@@ -20,39 +21,44 @@ from .geometry import quaternion_from_matrix
 @numba.njit(cache=True, nogil=True, error_model="numpy")  # numpy: no zero check per division (none is by 0)
 def _local(depth, rgb, ids, has_ids, stride, fx, fy, cx, cy, R, t, qp, dmin, dmax, focal, thickness,
            noise_a, noise_b, opacity, conf_depth, min_conf, out_means, out_colors, out_scales, out_quats, out_opac, out_conf,
-           out_depth, out_cell, out_inst):  # pragma: no cover - jitted
+           out_depth, out_cell, out_inst, first_row, end_row, n_first):  # pragma: no cover - jitted
+    # the grid rows [first_row, end_row), their Gaussians written from output row n_first on (the valid
+    # cells of the rows before); the point grid of those rows and their neighbour rows is this call's own
     H, W = depth.shape
     off = stride // 2
     h = (H - off + stride - 1) // stride
     w = (W - off + stride - 1) // stride
-    pts = np.empty((h, w, 3), dtype=np.float32)  # read only where ``valid``
-    valid = np.zeros((h, w), dtype=np.bool_)
-    for r in range(h):
+    base = max(first_row - 1, 0)          # point-grid row of ``pts[0]``
+    top = min(end_row + 1, h)
+    pts = np.empty((top - base, w, 3), dtype=np.float32)  # read only where ``valid``
+    valid = np.zeros((top - base, w), dtype=np.bool_)
+    for r in range(base, top):
         for c in range(w):
             d = depth[off + r * stride, off + c * stride]
             if np.isfinite(d) and d > dmin and d < dmax:
-                valid[r, c] = True
-                pts[r, c, 0] = (np.float32(off + c * stride) - cx) / fx * d
-                pts[r, c, 1] = (np.float32(off + r * stride) - cy) / fy * d
-                pts[r, c, 2] = d
-    n_out = 0
-    for r in range(h):
-        r0 = max(r - 1, 0)
-        r1 = min(r + 1, h - 1)
+                valid[r - base, c] = True
+                pts[r - base, c, 0] = (np.float32(off + c * stride) - cx) / fx * d
+                pts[r - base, c, 1] = (np.float32(off + r * stride) - cy) / fy * d
+                pts[r - base, c, 2] = d
+    n_out = n_first
+    for r in range(first_row, end_row):
+        r0 = max(r - 1, 0) - base
+        r1 = min(r + 1, h - 1) - base
+        rr = r - base
         for c in range(w):
-            if not valid[r, c]:
+            if not valid[rr, c]:
                 continue
             c0 = max(c - 1, 0)
             c1 = min(c + 1, w - 1)
-            px, py, pz = pts[r, c, 0], pts[r, c, 1], pts[r, c, 2]
+            px, py, pz = pts[rr, c, 0], pts[rr, c, 1], pts[rr, c, 2]
             pn = max(math.sqrt(px * px + py * py + pz * pz), 1e-12)
             vx, vy, vz = -px / pn, -py / pn, -pz / pn  # towards the camera
-            ok = valid[r, c1] and valid[r, c0] and valid[r1, c] and valid[r0, c]
+            ok = valid[rr, c1] and valid[rr, c0] and valid[r1, c] and valid[r0, c]
             nx, ny, nz = vx, vy, vz
             if ok:
-                ax = pts[r, c1, 0] - pts[r, c0, 0]
-                ay = pts[r, c1, 1] - pts[r, c0, 1]
-                az = pts[r, c1, 2] - pts[r, c0, 2]
+                ax = pts[rr, c1, 0] - pts[rr, c0, 0]
+                ay = pts[rr, c1, 1] - pts[rr, c0, 1]
+                az = pts[rr, c1, 2] - pts[rr, c0, 2]
                 bx = pts[r1, c, 0] - pts[r0, c, 0]
                 by = pts[r1, c, 1] - pts[r0, c, 1]
                 bz = pts[r1, c, 2] - pts[r0, c, 2]
@@ -105,7 +111,7 @@ def _local(depth, rgb, ids, has_ids, stride, fx, fy, cx, cy, R, t, qp, dmin, dma
             out_depth[i] = pz
             out_cell[i] = r * w + c
             out_inst[i] = ids[off + r * stride, off + c * stride] if has_ids else -1
-    return n_out, h, w
+    return n_out
 
 
 @numba.njit(cache=True, nogil=True)
@@ -137,39 +143,80 @@ def any_valid_depth_numba(depth: torch.Tensor, dmin: float, dmax: float) -> bool
     return bool(_any_valid_depth(depth.contiguous().reshape(-1).numpy(), np.float32(dmin), np.float32(dmax)))
 
 
-def local_gaussians_numba(frame, config):
-    """``gaussians.local_gaussians`` on CPU float32 (see there for the rules): one serial pass.
-
-    Returns the ``LocalGaussians`` fields as a dict of CPU tensors (the caller builds the dataclass,
-    which keeps this module free of an import of ``gaussians``).
-    """
-
-    depth = frame.depth.numpy()
+@numba.njit(cache=True, nogil=True)
+def _valid_per_row(depth, stride, dmin, dmax, counts):  # pragma: no cover - jitted
+    # valid cells of each grid row (the rule of _local's first pass)
     H, W = depth.shape
-    s = config.stride
-    off = s // 2
-    n_max = ((H - off + s - 1) // s) * ((W - off + s - 1) // s)
-    f32 = np.float32
-    means, colors, scales = (np.empty((n_max, 3), f32) for _ in range(3))
-    quats = np.empty((n_max, 4), f32)
-    opac, conf, dl = (np.empty(n_max, f32) for _ in range(3))
-    cell, inst = np.empty(n_max, np.int64), np.empty(n_max, np.int64)
-    pose = frame.pose.to(torch.float32)
-    R = pose[:3, :3]
-    qp = quaternion_from_matrix(R[None])[0].numpy()
-    ids = frame.instance_ids.numpy() if frame.instance_ids is not None else np.zeros((1, 1), np.int64)
-    K = frame.intrinsics
-    n, h, w = _local(
-        depth, frame.rgb.numpy(), ids, frame.instance_ids is not None, s, f32(K.fx), f32(K.fy), f32(K.cx), f32(K.cy),
-        np.ascontiguousarray(R.numpy()), np.ascontiguousarray(pose[:3, 3].numpy()), qp,
-        f32(config.depth_min), f32(config.depth_max), f32(0.5 * (K.fx + K.fy)), f32(config.thickness_ratio),
-        f32(config.depth_noise[0]), f32(config.depth_noise[1]),
-        f32(config.opacity), f32(config.confidence_depth), f32(config.min_confidence),
-        means, colors, scales, quats, opac, conf, dl, cell, inst,
-    )
-    t = torch.from_numpy
-    return dict(
-        means=t(means[:n]), colors=t(colors[:n]), scales=t(scales[:n]), quats=t(quats[:n]),
-        opacities=t(opac[:n]), confidence=t(conf[:n]), depth=t(dl[:n]), cell=t(cell[:n]), instance=t(inst[:n]),
-        grid=(h, w),
-    )
+    off = stride // 2
+    w = (W - off + stride - 1) // stride
+    for r in range(counts.shape[0]):
+        n = 0
+        for c in range(w):
+            d = depth[off + r * stride, off + c * stride]
+            if np.isfinite(d) and d > dmin and d < dmax:
+                n += 1
+        counts[r] = n
+
+
+LOCAL_CHUNK_ROWS = 16
+"""Grid rows per piece of :class:`LocalJob` (two threads take pieces in turn)."""
+
+
+class LocalJob:
+    """``gaussians.local_gaussians`` on CPU float32 (see there for the rules), in pieces of
+    ``LOCAL_CHUNK_ROWS`` grid rows that one or two threads take in turn (:meth:`work`, the numba kernel
+    releases the GIL), each writing its cells' Gaussians at their place in row-major cell order: the
+    result is the same bit for bit however the pieces were shared. :meth:`result` gives the
+    ``LocalGaussians`` fields as a dict of CPU tensors (the caller builds the dataclass, which keeps this
+    module free of an import of ``gaussians``)."""
+
+    def __init__(self, frame, config):
+        depth = frame.depth.numpy()
+        H, W = depth.shape
+        s = config.stride
+        off = s // 2
+        self.h, self.w = (H - off + s - 1) // s, (W - off + s - 1) // s
+        f32 = np.float32
+        self.counts = np.empty(self.h, np.int64)
+        _valid_per_row(depth, s, f32(config.depth_min), f32(config.depth_max), self.counts)
+        self.starts = np.concatenate([[0], np.cumsum(self.counts)])   # [h + 1] first output row of each grid row
+        n = int(self.starts[-1])
+        self.out = (np.empty((n, 3), f32), np.empty((n, 3), f32), np.empty((n, 3), f32), np.empty((n, 4), f32),
+                    np.empty(n, f32), np.empty(n, f32), np.empty(n, f32), np.empty(n, np.int64), np.empty(n, np.int64))
+        pose = frame.pose.to(torch.float32)
+        R = pose[:3, :3]
+        qp = quaternion_from_matrix(R[None])[0].numpy()
+        ids = frame.instance_ids.numpy() if frame.instance_ids is not None else np.zeros((1, 1), np.int64)
+        K = frame.intrinsics
+        self.args = (
+            depth, frame.rgb.numpy(), ids, frame.instance_ids is not None, s, f32(K.fx), f32(K.fy), f32(K.cx), f32(K.cy),
+            np.ascontiguousarray(R.numpy()), np.ascontiguousarray(pose[:3, 3].numpy()), qp,
+            f32(config.depth_min), f32(config.depth_max), f32(0.5 * (K.fx + K.fy)), f32(config.thickness_ratio),
+            f32(config.depth_noise[0]), f32(config.depth_noise[1]),
+            f32(config.opacity), f32(config.confidence_depth), f32(config.min_confidence),
+        )
+        self._pieces = iter(range(0, self.h, LOCAL_CHUNK_ROWS))   # next() is atomic under the GIL
+
+    def work(self) -> None:
+        """Take pieces until none is left (from any number of threads)."""
+        for r0 in self._pieces:
+            r1 = min(r0 + LOCAL_CHUNK_ROWS, self.h)
+            if self.starts[r1] > self.starts[r0]:
+                _local(*self.args, *self.out, r0, r1, int(self.starts[r0]))
+
+    def result(self) -> dict:
+        """The fields, once every piece is done (:meth:`work` returned on every thread that ran it)."""
+        t = torch.from_numpy
+        means, colors, scales, quats, opac, conf, dl, cell, inst = self.out
+        return dict(
+            means=t(means), colors=t(colors), scales=t(scales), quats=t(quats), opacities=t(opac),
+            confidence=t(conf), depth=t(dl), cell=t(cell), instance=t(inst), grid=(self.h, self.w),
+        )
+
+
+def local_gaussians_numba(frame, config):
+    """``gaussians.local_gaussians`` on CPU float32 (see there for the rules), on this thread: the
+    ``LocalGaussians`` fields as a dict of CPU tensors."""
+    job = LocalJob(frame, config)
+    job.work()
+    return job.result()

@@ -394,22 +394,46 @@ def local_gaussians(frame: Frame, config: MapConfig, device: torch.device | str 
     [0, 1], from the map's depth source; None = 1 everywhere) multiplies omega per pixel before the
     ``min_confidence`` clamp; pixels of confidence 0 give no Gaussian.
     """
-    device = torch.device(device)
-    if frame.depth is None:
-        raise FrameError("depth", "missing: local Gaussians need the frame's (estimated) depth")
-    if depth_confidence is not None:  # a pixel nobody trusts is a hole
-        frame = frame.with_depth(frame.depth.masked_fill(depth_confidence.cpu() <= 0, 0.0))
-    which = resolve_backend(backend, device, frame.depth.dtype == torch.float32)
-    if which == "numba":
-        local = LocalGaussians(**_gaussians_numba.local_gaussians_numba(frame, config))
-    else:
-        local = local_gaussians_torch(frame, config, device)
-    if depth_confidence is not None and len(local):
-        rows, cols = strided_grid(frame.height, frame.width, config.stride)
-        grid = depth_confidence.to(local.confidence.device)[rows.to(local.confidence.device)][:, cols.to(local.confidence.device)]
-        w = grid.reshape(-1).index_select(0, local.cell.to(grid.device))
-        local.confidence = (local.confidence * w).clamp(config.min_confidence, 1.0).contiguous()
-    return local
+    job = LocalGaussiansJob(frame, config, device, backend, depth_confidence)
+    job.work()
+    return job.result()
+
+
+class LocalGaussiansJob:
+    """:func:`local_gaussians` (same arguments, same result bit for bit) as a job that a second thread
+    may help with: every thread that calls :meth:`work` takes pieces of the grid's rows until none is
+    left (numba; the torch backend does it all in :meth:`result`); :meth:`result`, once every
+    :meth:`work` has returned, gives the :class:`LocalGaussians`. Raises :class:`FrameError` at
+    construction (a frame without depth)."""
+
+    def __init__(self, frame: Frame, config: MapConfig, device: torch.device | str = "cpu", backend: str = "auto",
+                 depth_confidence: torch.Tensor | None = None):
+        self.device = torch.device(device)
+        if frame.depth is None:
+            raise FrameError("depth", "missing: local Gaussians need the frame's (estimated) depth")
+        if depth_confidence is not None:  # a pixel nobody trusts is a hole
+            frame = frame.with_depth(frame.depth.masked_fill(depth_confidence.cpu() <= 0, 0.0))
+        self.frame, self.config, self.depth_confidence = frame, config, depth_confidence
+        which = resolve_backend(backend, self.device, frame.depth.dtype == torch.float32)
+        self._job = _gaussians_numba.LocalJob(frame, config) if which == "numba" else None
+
+    def work(self) -> None:
+        """Take pieces of the work until none is left (any thread; nothing for the torch backend)."""
+        if self._job is not None:
+            self._job.work()
+
+    def result(self) -> LocalGaussians:
+        frame, config, depth_confidence = self.frame, self.config, self.depth_confidence
+        if self._job is not None:
+            local = LocalGaussians(**self._job.result())
+        else:
+            local = local_gaussians_torch(frame, config, self.device)
+        if depth_confidence is not None and len(local):
+            rows, cols = strided_grid(frame.height, frame.width, config.stride)
+            grid = depth_confidence.to(local.confidence.device)[rows.to(local.confidence.device)][:, cols.to(local.confidence.device)]
+            w = grid.reshape(-1).index_select(0, local.cell.to(grid.device))
+            local.confidence = (local.confidence * w).clamp(config.min_confidence, 1.0).contiguous()
+        return local
 
 
 def local_gaussians_torch(frame: Frame, config: MapConfig, device: torch.device) -> LocalGaussians:

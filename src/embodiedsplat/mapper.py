@@ -24,7 +24,7 @@ from .errors import ConfigError, EmbeddingSpaceError, FrameError, StateError
 from .fields import SparseField, make_fields, write_out
 from .frame import Frame, Intrinsics, check_pose
 from .fusion import BlockBounds, codebook_entries, fuse_pairs, pairs_from_zbuffer, unpaired_in_morton_order, zbuffer
-from .gaussians import GaussianStore, any_valid_depth, count_valid_depth, grid_shape, local_gaussians
+from .gaussians import GaussianStore, LocalGaussiansJob, any_valid_depth, count_valid_depth, grid_shape
 from .keyframes import KeyframeSelector
 
 FEATURES = ("2d", "3d", "ensemble")
@@ -309,13 +309,15 @@ class OnlineMapper:
                                        - count_valid_depth(d, self.config, self.backend)) / max(d.numel(), 1)
             t = lap("perception", t)
         # the map's z-buffer in the frame's grid needs only the map and the pose: on the CPU (numba,
-        # which releases the GIL) it is built on a second thread while the local Gaussians are made
-        zb = self._zbuffer_beside(frame)
+        # which releases the GIL) a second thread builds it, then helps with the local Gaussians
+        job = LocalGaussiansJob(frame, self.config, self.device, self.backend, depth_confidence)
+        zb = self._zbuffer_beside(frame, job)
         zb_beside = zb is not None
         try:
-            local = local_gaussians(frame, self.config, self.device, self.backend, depth_confidence=depth_confidence)
+            job.work()
         finally:
             zb = zb.result() if zb_beside else None   # (joined on every path: it reads the map)
+        local = job.result()
         t = lap("local", t)
 
         # --- all checks passed: from here on the map changes ---
@@ -390,7 +392,7 @@ class OnlineMapper:
         elif P:
             self._fuse_rows(local, entry, li, gi, False)
         t = lap("fusion", t)
-        appended = self._append(local, li, entry)
+        appended = self._append(local, li, entry, split)
         lap("append", t)
         return appended, li
 
@@ -410,17 +412,22 @@ class OnlineMapper:
             self.store.will_write(gi)   # a deferred copy (state_dict(copy=False)) keeps the rows' old values
         fuse_pairs(self.store, local, li, gi, self.backend)
 
-    def _zbuffer_beside(self, frame: Frame):
-        """A :class:`_Beside` building :func:`fusion.zbuffer` of the map in ``frame``'s grid, where that
-        is the numba kernel on a map of at least ``_BESIDE_MIN_ROWS`` rows; else None (built after the
-        local Gaussians, on this thread)."""
+    def _zbuffer_beside(self, frame: Frame, job: LocalGaussiansJob):
+        """A :class:`_Beside` building :func:`fusion.zbuffer` of the map in ``frame``'s grid, then working on
+        ``job``, where the z-buffer is the numba kernel on a map of at least ``_BESIDE_MIN_ROWS`` rows and
+        ``threads`` is 2; else None (the z-buffer is built after the local Gaussians, on this thread)."""
         means = self.store["means"]
         if self.threads < 2 or len(self.store) < _BESIDE_MIN_ROWS or resolve_backend(self.backend, means.device,
                                                                  means.dtype == torch.float32) != "numba":
             return None
         grid = grid_shape(frame.height, frame.width, self.config.stride)
-        return _Beside(zbuffer, means, frame.pose, frame.intrinsics, grid, self.config.stride, self.backend,
-                       self._bounds)
+
+        def beside():
+            zb = zbuffer(means, frame.pose, frame.intrinsics, grid, self.config.stride, self.backend, self._bounds)
+            job.work()
+            return zb
+
+        return _Beside(beside)
 
     # -- the keyframe test on a pose alone (a service decodes only the frames that need it) --
     def keyframe_due(self, pose: torch.Tensor) -> bool:
@@ -475,17 +482,28 @@ class OnlineMapper:
         report.codebook_size = len(self.codebook)
         return report
 
-    def _append(self, local, li: torch.Tensor, entry: torch.Tensor) -> int:
+    def _append(self, local, li: torch.Tensor, entry: torch.Tensor, split: bool = False) -> int:
         """Append the local Gaussians that found no partner (in Morton order of their cells: the frustum
-        cull's blocks, ``fusion.BlockBounds``, stay compact); returns how many."""
+        cull's blocks, ``fusion.BlockBounds``, stay compact); returns how many. ``split``: the sparse
+        caches (a store of their own) are appended on a second thread beside the geometry."""
         new = unpaired_in_morton_order(local, li, self.backend)
         n = int(new.numel())
         if n == 0:
             return 0
-        self.store.append_rows({name: getattr(local, name) for name in _GEOMETRY}, new)   # gathered in place
-        entry_new, conf_new = entry.index_select(0, new), local.confidence.index_select(0, new)
-        for f in self.fields:
-            f.append(entry_new, conf_new)
+
+        def fields():
+            entry_new, conf_new = entry.index_select(0, new), local.confidence.index_select(0, new)
+            for f in self.fields:
+                f.append(entry_new, conf_new)
+
+        other = _Beside(fields) if split and all(type(f) is SparseField for f in self.fields) else None
+        try:
+            self.store.append_rows({name: getattr(local, name) for name in _GEOMETRY}, new)   # gathered in place
+        finally:
+            if other is not None:
+                other.result()
+        if other is None:
+            fields()
         return n
 
     # ------------------------------------------------------------------ queries
