@@ -127,3 +127,16 @@ def test_grid_shape_is_the_local_gaussians_grid(stride):
     for backend in ("numba", "torch"):
         assert local_gaussians(f, MapConfig(stride=stride), backend=backend).grid == grid_shape(H, W, stride)
     assert grid_shape(61, 81, stride) == ((61 - stride // 2 + stride - 1) // stride, (81 - stride // 2 + stride - 1) // stride)
+
+
+def test_the_pose_quaternion_of_the_local_kernel_is_the_torch_one_bit_for_bit():
+    from embodiedsplat._gaussians_numba import pose_quaternion
+    from embodiedsplat.geometry import quaternion_from_matrix
+    g = torch.Generator().manual_seed(0)
+    q, _ = torch.linalg.qr(torch.randn(4000, 3, 3, dtype=torch.float64, generator=g))
+    R = (q * torch.sign(torch.linalg.det(q))[:, None, None]).float()
+    R[:8] = torch.eye(3)                                   # and the ties of the identity, half turns
+    R[8:12] = torch.diag(torch.tensor([1.0, -1.0, -1.0]))
+    want = quaternion_from_matrix(R)
+    got = torch.from_numpy(np.stack([pose_quaternion(r.numpy()) for r in R]))
+    assert torch.equal(got, want)

@@ -15,8 +15,6 @@ import numba
 import numpy as np
 import torch
 
-from .geometry import quaternion_from_matrix
-
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")  # numpy: no zero check per division (none is by 0)
 def _local(depth, rgb, ids, has_ids, stride, fx, fy, cx, cy, R, t, qp, dmin, dmax, focal, thickness,
@@ -143,6 +141,25 @@ def any_valid_depth_numba(depth: torch.Tensor, dmin: float, dmax: float) -> bool
     return bool(_any_valid_depth(depth.contiguous().reshape(-1).numpy(), np.float32(dmin), np.float32(dmax)))
 
 
+def pose_quaternion(R: np.ndarray) -> np.ndarray:
+    """``geometry.quaternion_from_matrix`` of one float32 rotation ``R`` [3, 3] -> [4] float32 (wxyz), in
+    numpy: the same float32 operations in the same order, so the same bits (tests/test_mapper_threads.py
+    checks it on random rotations), at a fiftieth of the ~40 small torch calls."""
+    m = np.asarray(R, dtype=np.float32)
+    one = np.float32(1.0)
+    m00, m11, m22 = m[0, 0], m[1, 1], m[2, 2]
+    cand = np.array([
+        [one + m00 + m11 + m22, m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]],
+        [m[2, 1] - m[1, 2], one + m00 - m11 - m22, m[0, 1] + m[1, 0], m[0, 2] + m[2, 0]],
+        [m[0, 2] - m[2, 0], m[0, 1] + m[1, 0], one - m00 + m11 - m22, m[1, 2] + m[2, 1]],
+        [m[1, 0] - m[0, 1], m[0, 2] + m[2, 0], m[1, 2] + m[2, 1], one - m00 - m11 + m22],
+    ], dtype=np.float32)
+    q = cand[int(np.argmax(np.diagonal(cand)))]   # the best-conditioned candidate (its own diagonal entry)
+    nrm = np.sqrt(((q[0] * q[0] + q[1] * q[1]) + q[2] * q[2]) + q[3] * q[3])
+    q = q / max(nrm, np.float32(1e-12))
+    return -q if q[0] < 0 else q
+
+
 @numba.njit(cache=True, nogil=True)
 def _valid_per_row(depth, stride, dmin, dmax, counts):  # pragma: no cover - jitted
     # valid cells of each grid row (the rule of _local's first pass)
@@ -185,7 +202,7 @@ class LocalJob:
                     np.empty(n, f32), np.empty(n, f32), np.empty(n, f32), np.empty(n, np.int64), np.empty(n, np.int64))
         pose = frame.pose.to(torch.float32)
         R = pose[:3, :3]
-        qp = quaternion_from_matrix(R[None])[0].numpy()
+        qp = pose_quaternion(R.numpy())
         ids = frame.instance_ids.numpy() if frame.instance_ids is not None else np.zeros((1, 1), np.int64)
         K = frame.intrinsics
         self.args = (
