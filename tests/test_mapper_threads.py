@@ -140,3 +140,42 @@ def test_the_pose_quaternion_of_the_local_kernel_is_the_torch_one_bit_for_bit():
     want = quaternion_from_matrix(R)
     got = torch.from_numpy(np.stack([pose_quaternion(r.numpy()) for r in R]))
     assert torch.equal(got, want)
+
+
+def test_the_one_pass_fusion_of_geometry_and_caches_is_the_two_steps_bit_for_bit():
+    from embodiedsplat import _fields_numba
+    from embodiedsplat.fusion import fuse_pairs, fuse_pairs_and_caches
+    from embodiedsplat.gaussians import LocalGaussians
+    rng = np.random.default_rng(5)
+    M, N, S, P = 3000, 2000, 5, 1500
+
+    def rand(n, *shape):
+        return torch.from_numpy(rng.random((n, *shape)).astype(np.float32))
+
+    def unit(n):
+        q = torch.from_numpy(rng.standard_normal((n, 4)).astype(np.float32))
+        return (q / q.norm(dim=1, keepdim=True)).contiguous()
+
+    glob = {"means": rand(M, 3), "colors": rand(M, 3), "scales": rand(M, 3), "quats": unit(M),
+            "opacities": rand(M), "confidence": rand(M) + 0.05}
+    local = LocalGaussians(rand(N, 3), rand(N, 3), rand(N, 3), unit(N), rand(N), rand(N) + 0.05, rand(N),
+                           torch.arange(N), torch.zeros(N, dtype=torch.int64), (40, 50))
+    w = torch.from_numpy(np.sort(rng.random((M, S)).astype(np.float32), 1)[:, ::-1].copy())
+    w[rng.random((M, S)) < 0.3] = 0.0                                   # free slots
+    w = torch.sort(w, 1, descending=True).values.contiguous()
+    idx = torch.from_numpy(rng.integers(0, 50, (M, S)).astype(np.int32))
+    li = torch.from_numpy(rng.permutation(N)[:P]).long()
+    gi = torch.from_numpy(np.sort(rng.permutation(M)[:P])).long()
+    entry = torch.from_numpy(rng.integers(-1, 60, N))                   # some locals without an entry
+    a = {k: v.clone() for k, v in glob.items()}
+    ia, wa = idx.clone(), w.clone()
+    _fields_numba.update_caches_numba(ia, wa, gi, entry[li], local.confidence[li], a["confidence"][gi])
+    fuse_pairs(a, local, li, gi, "numba")
+    b = {k: v.clone() for k, v in glob.items()}
+    ib, wb = idx.clone(), w.clone()
+    assert fuse_pairs_and_caches(b, local, li, gi, entry, ib, wb, "numba")
+    for k in glob:
+        assert torch.equal(a[k], b[k]), k
+    assert torch.equal(ia, ib) and torch.equal(wa, wb)
+    assert not torch.equal(wa, w) and not torch.equal(a["means"], glob["means"])
+    assert not fuse_pairs_and_caches(b, local, li, gi, entry, ib, wb.half(), "numba")   # float16 caches: not here

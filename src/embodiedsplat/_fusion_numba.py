@@ -327,6 +327,15 @@ def _fuse_pairs(li, gi, l_means, l_colors, l_scales, l_opac, l_quats, l_conf,
         wl[p] = l_conf[li[p]]
         wg[p] = g_conf[gi[p]]
         den[p] = wl[p] + wg[p]
+    _fuse_geometry(li, gi, wl, wg, den, l_means, l_colors, l_scales, l_opac, l_quats,
+                   g_means, g_colors, g_scales, g_opac, g_quats, g_conf)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _fuse_geometry(li, gi, wl, wg, den, l_means, l_colors, l_scales, l_opac, l_quats,
+                   g_means, g_colors, g_scales, g_opac, g_quats, g_conf):  # pragma: no cover - jitted
+    # eq. 2a / 2b of the pairs, given their confidences wl, wg and den = wl + wg
+    P = li.shape[0]
     _fuse_rows3(li, gi, wl, wg, den, l_means, g_means)   # eq. 2a
     _fuse_rows3(li, gi, wl, wg, den, l_colors, g_colors)
     _fuse_rows3(li, gi, wl, wg, den, l_scales, g_scales)
@@ -353,6 +362,54 @@ def _fuse_pairs(li, gi, l_means, l_colors, l_scales, l_opac, l_quats, l_conf,
         g_quats[g, 3] = q3 / nrm
     for p in range(P):
         g_conf[gi[p]] = den[p]  # eq. 2b
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _fuse_pairs_caches(li, gi, l_entry, l_means, l_colors, l_scales, l_opac, l_quats, l_conf,
+                       g_means, g_colors, g_scales, g_opac, g_quats, g_conf, g_sidx, g_sw):  # pragma: no cover - jitted
+    # Algorithm 1 on the sparse caches (``_fields_numba._update_caches``, op for op), then _fuse_pairs'
+    # loops, with the pairs' confidences and entries gathered once for both
+    P = li.shape[0]
+    S = g_sidx.shape[1]
+    wl = np.empty(P, np.float32)
+    wg = np.empty(P, np.float32)
+    den = np.empty(P, np.float32)
+    for p in range(P):
+        wl[p] = l_conf[li[p]]
+        wg[p] = g_conf[gi[p]]
+        den[p] = wl[p] + wg[p]
+    for p in range(P):
+        e = l_entry[li[p]]
+        if e < 0:  # no new evidence: the cache stays as it is
+            continue
+        g = gi[p]
+        keep = wg[p] / den[p]
+        new_w = (wl[p] / den[p]) * wl[p]
+        pos = 0
+        for j in range(S):
+            g_sw[g, j] = g_sw[g, j] * keep
+            if g_sw[g, j] >= new_w:
+                pos += 1
+        if pos < S:
+            for j in range(S - 1, pos, -1):
+                g_sw[g, j] = g_sw[g, j - 1]
+                g_sidx[g, j] = g_sidx[g, j - 1]
+            g_sw[g, pos] = new_w
+            g_sidx[g, pos] = e
+    _fuse_geometry(li, gi, wl, wg, den, l_means, l_colors, l_scales, l_opac, l_quats,
+                   g_means, g_colors, g_scales, g_opac, g_quats, g_conf)
+
+
+def fuse_pairs_caches_numba(glob: dict, local, li: torch.Tensor, gi: torch.Tensor, entry: torch.Tensor,
+                            sem_idx: torch.Tensor, sem_w: torch.Tensor) -> None:
+    """``fusion.fuse_pairs_and_caches`` (contiguous CPU tensors: float32 geometry and ``sem_w``, int32
+    ``sem_idx``, int64 ``entry`` [N] per local Gaussian)."""
+    _fuse_pairs_caches(
+        li.numpy(), gi.numpy(), entry.numpy(), local.means.numpy(), local.colors.numpy(), local.scales.numpy(),
+        local.opacities.numpy(), local.quats.numpy(), local.confidence.numpy(),
+        glob["means"].numpy(), glob["colors"].numpy(), glob["scales"].numpy(), glob["opacities"].numpy(),
+        glob["quats"].numpy(), glob["confidence"].numpy(), sem_idx.numpy(), sem_w.numpy(),
+    )
 
 
 def fuse_pairs_numba(glob: dict, local, li: torch.Tensor, gi: torch.Tensor) -> None:

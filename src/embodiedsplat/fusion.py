@@ -255,6 +255,25 @@ def fuse_pairs(glob, local, li: torch.Tensor, gi: torch.Tensor, backend: str = "
         fuse_pairs_torch(glob, local, li, gi)
 
 
+def fuse_pairs_and_caches(glob, local, li: torch.Tensor, gi: torch.Tensor, entry: torch.Tensor,
+                          sem_idx: torch.Tensor, sem_w: torch.Tensor, backend: str = "auto") -> bool:
+    """:func:`fuse_pairs` and Algorithm 1 on float32 sparse caches (``fields.SparseField``, as its
+    ``fuse_rows``) in one numba pass that gathers the pairs' confidences once for both; the same
+    arithmetic, op for op. ``entry`` [N] int64: the codebook entry of each local Gaussian (-1 = none);
+    ``sem_idx`` [M, S] int32 / ``sem_w`` [M, S] float32: the caches, written in place (the caller
+    announced the rows: ``will_write``). Returns False, with nothing done, where the numba kernel does
+    not apply (then the caller runs the two steps)."""
+    tensors = [glob[n] for n in _GEOMETRY] + [getattr(local, n) for n in _GEOMETRY] + [sem_w]
+    fits = (all(t.dtype == torch.float32 and t.is_contiguous() for t in tensors) and sem_idx.dtype == torch.int32
+            and sem_idx.is_contiguous() and entry.dtype == torch.int64)
+    if not fits or resolve_backend(backend, gi.device, fits) != "numba":
+        return False
+    if li.numel():
+        _fusion_numba.fuse_pairs_caches_numba(glob, local, li.contiguous(), gi.contiguous(), entry.contiguous(),
+                                              sem_idx, sem_w)
+    return True
+
+
 def morton_codes(cell: torch.Tensor, width: int) -> torch.Tensor:
     """[N] int64 Morton (Z-order) codes of grid cells ``cell`` [N] int64 of a grid ``width`` cells wide
     (row and column bits interleaved, the row's above the column's; rows and columns < 2^16)."""

@@ -23,7 +23,7 @@ from .depth import AUTO, DepthSource, create_depth_source
 from .errors import ConfigError, EmbeddingSpaceError, FrameError, StateError
 from .fields import SparseField, make_fields, write_out
 from .frame import Frame, Intrinsics, check_pose
-from .fusion import BlockBounds, codebook_entries, fuse_pairs, pairs_from_zbuffer, unpaired_in_morton_order, zbuffer
+from .fusion import BlockBounds, codebook_entries, fuse_pairs, fuse_pairs_and_caches, pairs_from_zbuffer, unpaired_in_morton_order, zbuffer
 from .gaussians import GaussianStore, LocalGaussiansJob, any_valid_depth, count_valid_depth, grid_shape
 from .keyframes import KeyframeSelector
 
@@ -399,6 +399,14 @@ class OnlineMapper:
     def _fuse_rows(self, local, entry: torch.Tensor, li: torch.Tensor, gi: torch.Tensor, announced: bool) -> None:
         """Fuse the pairs (``li``, ``gi`` [P] int64) into the fields and the geometry; ``announced``: the rows
         were announced already (``SparseField.announce``, ``GaussianStore.will_write``)."""
+        sparse = self.fields[0] if len(self.fields) == 1 and type(self.fields[0]) is SparseField else None
+        if sparse is not None and not sparse.quantized and self.backend != "torch":   # one numba pass for both
+            if not announced:
+                sparse.announce(gi)
+                self.store.will_write(gi)
+                announced = True
+            if fuse_pairs_and_caches(self.store, local, li, gi, entry, sparse.sem_idx, sparse.sem_w, self.backend):
+                return
         # the fields fuse with the confidences before eq. 2b changes them (Algorithm 1)
         # (index_select: the [P] gathers at half the cost of advanced indexing on CPU)
         wl, wg = local.confidence.index_select(0, li), self.store["confidence"].index_select(0, gi)
