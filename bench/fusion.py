@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import time
 from pathlib import Path
@@ -41,8 +42,8 @@ def main() -> None:
                     help="torch intra-op threads (default 1: per-frame tensors are ~100K elements, where extra "
                          "OpenMP threads gain little and spin badly on a loaded machine)")
     ap.add_argument("--mapper-threads", type=int, default=None, choices=(1, 2),
-                    help="OnlineMapper(threads=): 2 lets a keyframe use a second thread (default: the engine's, 2 "
-                         "where the process may run on two CPUs)")
+                    help="OnlineMapper(threads=): 2 lets a keyframe use a second thread, 1 does not (default: the "
+                         "engine's auto, 2 for keyframes that find the load average below the CPU count)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -53,13 +54,15 @@ def main() -> None:
     gen = torch.Generator().manual_seed(0)
     busy = key_busy = key_cpu = 0.0
     warm_busy = warm_cpu = warm_main = 0.0  # keyframes after the first WARMUP (numba cache loads, first calls)
-    n_key = 0
+    n_key = two_threads = 0
+    load_start = os.getloadavg()[0]
     stages: dict[str, float] = {}
     n = min(args.frames, len(ds))
     for i in range(n):
         frame = ds[i]
         ids = (torch.arange(frame.height)[:, None] // 80) * 8 + torch.arange(frame.width)[None, :] // 80
         frame = frame.with_perception(ids, torch.randn(int(ids.max()) + 1, args.dim, generator=gen), "synthetic")
+        two = mapper._two_threads()   # what add_frame will choose (threads=None: by the load average)
         t, c, m = time.perf_counter(), time.process_time(), time.thread_time()
         report = mapper.add_frame(frame)
         if args.device.startswith("cuda"):
@@ -70,6 +73,7 @@ def main() -> None:
             key_busy += dt
             key_cpu += dc
             n_key += 1
+            two_threads += two
             if n_key > WARMUP:
                 warm_busy += dt
                 warm_cpu += dc
@@ -101,13 +105,18 @@ def main() -> None:
         "device": args.device,
         "backend": args.backend,
         "torch_threads": torch.get_num_threads(),
-        "mapper_threads": mapper.threads,
+        "mapper_threads": "auto" if mapper.threads is None else mapper.threads,
+        # keyframes that could use the second thread (threads=None: those that found the load average
+        # below the CPU count; a map of < 16,384 Gaussians stays on one thread anyway)
+        "keyframes_two_threads": two_threads,
+        "load_average_start": load_start,
+        "load_average_end": os.getloadavg()[0],
         "machine": platform.processor() or platform.machine(),
     }
     print(f"{'metric':<28}{'value':>14}")
     for k in ("frames", "keyframes", "gaussians", "codebook_size", "keyframes_per_s", "keyframes_per_cpu_s",
               "keyframes_per_s_warm", "keyframes_per_cpu_s_warm", "keyframes_per_main_cpu_s_warm", "frames_per_s",
-              "semantic_mb", "mapper_threads"):
+              "semantic_mb", "mapper_threads", "keyframes_two_threads", "load_average_start", "load_average_end"):
         v = result[k]
         print(f"{k:<28}{v:>14.2f}" if isinstance(v, float) else f"{k:<28}{v:>14}")
     for k, v in result["ms_per_keyframe"].items():

@@ -101,9 +101,23 @@ def test_two_threads_keep_copy_on_write_and_write_tracking_whole(thread_everythi
 
 def test_the_default_thresholds_keep_small_maps_on_one_thread():
     m, reports, _ = build(None, frames=3)
-    assert m.threads in (1, 2) and len(m) < mapper_module._BESIDE_MIN_ROWS
+    assert m.threads is None and len(m) < mapper_module._BESIDE_MIN_ROWS
     one, _, _ = build(1, frames=3)
     _same_state(one.state_dict(), m.state_dict())
+
+
+def test_auto_threads_use_the_second_thread_only_while_a_core_is_idle(monkeypatch):
+    m = OnlineMapper(MapConfig(), threads=None)
+    monkeypatch.setattr(m, "_cpus", 2)
+    monkeypatch.setattr(mapper_module.os, "getloadavg", lambda: (1.2, 1.0, 1.0))
+    assert m._two_threads()
+    monkeypatch.setattr(mapper_module.os, "getloadavg", lambda: (2.5, 1.0, 1.0))
+    assert not m._two_threads()
+    assert OnlineMapper(MapConfig(), threads=2)._two_threads()   # explicit: whatever the load
+    assert not OnlineMapper(MapConfig(), threads=1)._two_threads()
+    monkeypatch.setattr(m, "_cpus", 1)
+    monkeypatch.setattr(mapper_module.os, "getloadavg", lambda: (0.0, 0.0, 0.0))
+    assert not m._two_threads()
 
 
 @pytest.mark.parametrize("bad", [0, 3, True, 1.5])

@@ -104,11 +104,13 @@ class OnlineMapper:
         backend: compute backend of every ingest stage: "auto" (numba for CPU float32 data, torch
             otherwise), "numba" (CPU maps only) or "torch" (the reference). A runtime choice: it is
             not saved in the state, and a map continues with any backend.
-        threads: 1, 2, or None (2 where the process may run on two or more CPUs): with 2, a keyframe on a
-            CPU map (numba) of >= 16,384 Gaussians runs work that does not depend on each other on a
-            second thread: the map's z-buffer beside the local Gaussians, then half of the fusion and the
-            keyframe's floater view and stereo references beside the other half. The map is the same
-            bit for bit either way; 1 keeps all of it on the calling thread. A runtime choice, not saved.
+        threads: 1, 2, or None ("auto"): with 2, a keyframe on a CPU map (numba) of >= 16,384 Gaussians
+            runs work that does not depend on each other on a second thread: the map's z-buffer beside
+            the local Gaussians, then half of the fusion and the keyframe's floater view and stereo
+            references beside the other half. 1 keeps all of it on the calling thread. None: 2 for the
+            keyframes that find a core idle (the 1-minute load average below the CPUs the process may
+            use; on a busy machine a second thread only waits for a core), else 1. The map is the same
+            bit for bit either way. A runtime choice, not saved.
     """
 
     def __init__(self, config: MapConfig | None = None, perception=None, backend: str = "auto",
@@ -121,11 +123,11 @@ class OnlineMapper:
         self.device = torch.device(self.config.device)
         resolve_backend(backend, self.device)  # ConfigError: an unknown name, or "numba" for a CUDA map
         self.backend = backend
-        if threads is None:
-            threads = 2 if _usable_cpus() >= 2 else 1
-        if isinstance(threads, bool) or threads not in (1, 2):
+        if threads is not None and (isinstance(threads, bool) or threads not in (1, 2)):
             raise ConfigError("threads", f"got {threads!r}, expected 1, 2 or None")
         self.threads = threads
+        """1, 2 or None ("auto": 2 while a core is idle); see the class doc."""
+        self._cpus = _usable_cpus()
         self.store = GaussianStore({name: (shape, torch.float32) for name, shape in _GEOMETRY.items()}, self.device)
         """The geometry (``means``, ``colors``, ``scales``, ``quats``, ``opacities``, ``confidence``)."""
         self._bounds = BlockBounds()   # block boxes of the centres: the pairing's frustum cull
@@ -420,12 +422,23 @@ class OnlineMapper:
             self.store.will_write(gi)   # a deferred copy (state_dict(copy=False)) keeps the rows' old values
         fuse_pairs(self.store, local, li, gi, self.backend)
 
+    def _two_threads(self) -> bool:
+        """Whether this keyframe may use a second thread (``threads``)."""
+        if self.threads is not None:
+            return self.threads == 2
+        if self._cpus < 2:
+            return False
+        try:
+            return os.getloadavg()[0] < self._cpus
+        except (AttributeError, OSError):   # no load average on this OS: assume the machine is not busy
+            return True
+
     def _zbuffer_beside(self, frame: Frame, job: LocalGaussiansJob):
         """A :class:`_Beside` building :func:`fusion.zbuffer` of the map in ``frame``'s grid, then working on
         ``job``, where the z-buffer is the numba kernel on a map of at least ``_BESIDE_MIN_ROWS`` rows and
         ``threads`` is 2; else None (the z-buffer is built after the local Gaussians, on this thread)."""
         means = self.store["means"]
-        if self.threads < 2 or len(self.store) < _BESIDE_MIN_ROWS or resolve_backend(self.backend, means.device,
+        if not self._two_threads() or len(self.store) < _BESIDE_MIN_ROWS or resolve_backend(self.backend, means.device,
                                                                  means.dtype == torch.float32) != "numba":
             return None
         grid = grid_shape(frame.height, frame.width, self.config.stride)
