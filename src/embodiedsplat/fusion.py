@@ -190,10 +190,26 @@ def pair_with_map(
     The order of the pairs is not part of the result (each pair fuses on its own): the torch backend
     orders them by local id, the numba backend by global id, so that the fusion walks the map's rows
     (tens of MB, far beyond the cache) in ascending order instead of at random."""
-    empty = torch.zeros(0, dtype=torch.int64, device=means.device)
     if means.shape[0] == 0 or len(local) == 0:
+        return pairs_from_zbuffer(means, local, None, config, backend)
+    zb = zbuffer(means, cam_to_world, intrinsics, local.grid, config.stride, backend, bounds)
+    return pairs_from_zbuffer(means, local, zb, config, backend)
+
+
+def pairs_from_zbuffer(
+    means: torch.Tensor,  # [M, 3] float32 the map's centres (those the z-buffer was built from)
+    local,  # LocalGaussians of the frame
+    zb: tuple[torch.Tensor, torch.Tensor] | None,  # (zmin, owner) of :func:`zbuffer` in the frame's grid
+    config: MapConfig,
+    backend: str = "auto",
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The second half of :func:`pair_with_map`: the pairs of broader fusion from the map's z-buffer
+    ``zb`` (None, or an empty map or frame: no pairs). Split off so that a caller may build the
+    z-buffer while the frame's local Gaussians are made (``OnlineMapper`` does, on a second thread)."""
+    empty = torch.zeros(0, dtype=torch.int64, device=means.device)
+    if zb is None or means.shape[0] == 0 or len(local) == 0:
         return empty, empty
-    zmin, owner = zbuffer(means, cam_to_world, intrinsics, local.grid, config.stride, backend, bounds)
+    zmin, owner = zb
     fits = local.depth.dtype == torch.float32 and local.depth.device.type == "cpu"
     if resolve_backend(backend, means.device, fits and means.dtype == torch.float32) == "numba":
         return _fusion_numba.broader_pairs_numba(local.depth, local.cell, zmin, owner, config, means.shape[0])
@@ -239,6 +255,25 @@ def fuse_pairs(glob, local, li: torch.Tensor, gi: torch.Tensor, backend: str = "
         fuse_pairs_torch(glob, local, li, gi)
 
 
+def fuse_pairs_and_caches(glob, local, li: torch.Tensor, gi: torch.Tensor, entry: torch.Tensor,
+                          sem_idx: torch.Tensor, sem_w: torch.Tensor, backend: str = "auto") -> bool:
+    """:func:`fuse_pairs` and Algorithm 1 on float32 sparse caches (``fields.SparseField``, as its
+    ``fuse_rows``) in one numba pass that gathers the pairs' confidences once for both; the same
+    arithmetic, op for op. ``entry`` [N] int64: the codebook entry of each local Gaussian (-1 = none);
+    ``sem_idx`` [M, S] int32 / ``sem_w`` [M, S] float32: the caches, written in place (the caller
+    announced the rows: ``will_write``). Returns False, with nothing done, where the numba kernel does
+    not apply (then the caller runs the two steps)."""
+    tensors = [glob[n] for n in _GEOMETRY] + [getattr(local, n) for n in _GEOMETRY] + [sem_w]
+    fits = (all(t.dtype == torch.float32 and t.is_contiguous() for t in tensors) and sem_idx.dtype == torch.int32
+            and sem_idx.is_contiguous() and entry.dtype == torch.int64)
+    if not fits or resolve_backend(backend, gi.device, fits) != "numba":
+        return False
+    if li.numel():
+        _fusion_numba.fuse_pairs_caches_numba(glob, local, li.contiguous(), gi.contiguous(), entry.contiguous(),
+                                              sem_idx, sem_w)
+    return True
+
+
 def morton_codes(cell: torch.Tensor, width: int) -> torch.Tensor:
     """[N] int64 Morton (Z-order) codes of grid cells ``cell`` [N] int64 of a grid ``width`` cells wide
     (row and column bits interleaved, the row's above the column's; rows and columns < 2^16)."""
@@ -278,3 +313,12 @@ def unpaired_in_morton_order(local, li: torch.Tensor, backend: str = "auto") -> 
     keep[li] = False
     new = torch.nonzero(keep).squeeze(1)
     return new.index_select(0, torch.argsort(morton_codes(local.cell.index_select(0, new), local.grid[1])))
+
+
+def codebook_entries(instance: torch.Tensor, ids: torch.Tensor, backend: str = "auto") -> torch.Tensor:
+    """[N] int64 codebook entry of each local Gaussian: ``ids[instance]`` where ``instance`` [N] int64 is
+    >= 0, -1 where it is -1 (no instance); ``ids`` [M_t] int64, the frame's instances' entries. "auto":
+    one numba pass on the CPU (three [N] torch temporaries otherwise)."""
+    if resolve_backend(backend, instance.device, ids.device == instance.device) == "numba":
+        return _fusion_numba.entries_numba(instance, ids)
+    return torch.where(instance >= 0, ids[instance.clamp_min(0)], torch.full_like(instance, -1))

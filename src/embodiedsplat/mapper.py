@@ -9,6 +9,8 @@ The mapper orchestrates; each stage lives in its own module and chooses its own 
 from __future__ import annotations
 
 import inspect
+import os
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 
@@ -21,8 +23,8 @@ from .depth import AUTO, DepthSource, create_depth_source
 from .errors import ConfigError, EmbeddingSpaceError, FrameError, StateError
 from .fields import SparseField, make_fields, write_out
 from .frame import Frame, Intrinsics, check_pose
-from .fusion import BlockBounds, fuse_pairs, pair_with_map, unpaired_in_morton_order
-from .gaussians import GaussianStore, any_valid_depth, count_valid_depth, local_gaussians
+from .fusion import BlockBounds, codebook_entries, fuse_pairs, fuse_pairs_and_caches, pairs_from_zbuffer, unpaired_in_morton_order, zbuffer
+from .gaussians import GaussianStore, LocalGaussiansJob, any_valid_depth, count_valid_depth, grid_shape
 from .keyframes import KeyframeSelector
 
 FEATURES = ("2d", "3d", "ensemble")
@@ -102,9 +104,17 @@ class OnlineMapper:
         backend: compute backend of every ingest stage: "auto" (numba for CPU float32 data, torch
             otherwise), "numba" (CPU maps only) or "torch" (the reference). A runtime choice: it is
             not saved in the state, and a map continues with any backend.
+        threads: 1, 2, or None ("auto"): with 2, a keyframe on a CPU map (numba) of >= 16,384 Gaussians
+            runs work that does not depend on each other on a second thread: the map's z-buffer beside
+            the local Gaussians, then half of the fusion and the keyframe's floater view and stereo
+            references beside the other half. 1 keeps all of it on the calling thread. None: 2 for the
+            keyframes that find a core idle (the 1-minute load average below the CPUs the process may
+            use; on a busy machine a second thread only waits for a core), else 1. The map is the same
+            bit for bit either way. A runtime choice, not saved.
     """
 
-    def __init__(self, config: MapConfig | None = None, perception=None, backend: str = "auto"):
+    def __init__(self, config: MapConfig | None = None, perception=None, backend: str = "auto",
+                 threads: int | None = None):
         self.config = config or MapConfig()
         # a perception with per-map state (the conse structure prior) gives this map its own copy
         if perception is not None and hasattr(perception, "for_map"):
@@ -113,6 +123,11 @@ class OnlineMapper:
         self.device = torch.device(self.config.device)
         resolve_backend(backend, self.device)  # ConfigError: an unknown name, or "numba" for a CUDA map
         self.backend = backend
+        if threads is not None and (isinstance(threads, bool) or threads not in (1, 2)):
+            raise ConfigError("threads", f"got {threads!r}, expected 1, 2 or None")
+        self.threads = threads
+        """1, 2 or None ("auto": 2 while a core is idle); see the class doc."""
+        self._cpus = _usable_cpus()
         self.store = GaussianStore({name: (shape, torch.float32) for name, shape in _GEOMETRY.items()}, self.device)
         """The geometry (``means``, ``colors``, ``scales``, ``quats``, ``opacities``, ``confidence``)."""
         self._bounds = BlockBounds()   # block boxes of the centres: the pairing's frustum cull
@@ -295,21 +310,66 @@ class OnlineMapper:
                 report.depth_filled = (count_valid_depth(frame.depth, self.config, self.backend)
                                        - count_valid_depth(d, self.config, self.backend)) / max(d.numel(), 1)
             t = lap("perception", t)
-        local = local_gaussians(frame, self.config, self.device, self.backend, depth_confidence=depth_confidence)
+        # the map's z-buffer in the frame's grid needs only the map and the pose: on the CPU (numba,
+        # which releases the GIL) a second thread builds it, then helps with the local Gaussians
+        job = LocalGaussiansJob(frame, self.config, self.device, self.backend, depth_confidence)
+        zb = self._zbuffer_beside(frame, job)
+        zb_beside = zb is not None
+        try:
+            job.work()
+        finally:
+            zb = zb.result() if zb_beside else None   # (joined on every path: it reads the map)
+        local = job.result()
         t = lap("local", t)
 
         # --- all checks passed: from here on the map changes ---
         self.revision += 1
+        # what the keyframe leaves besides the map (the floater view, the stereo references) reads only
+        # the frame: beside the fusion, on the second thread, where the z-buffer was
+        sensed = d if filled else None   # floater removal tests against sensed depth only (not filled holes)
+        extras = (_Beside if zb_beside else _Inline)(self._keyframe_extras, frame, local, sensed, observed, est)
+        try:
+            appended, li = self._fuse_keyframe(frame, local, zb, report, timings, t, zb_beside)
+        finally:
+            view = extras.result()
+        if view is not None:
+            self.views.append(view)
+        self.keyframes.commit(frame.pose, True)
+        self.frames_received += 1
+        self.num_keyframes += 1
+        report.num_local = len(local)
+        report.num_fused = int(li.numel())
+        report.num_appended = appended
+        return self._finish(report, timings, t0)
+
+    def _keyframe_extras(self, frame: Frame, local, sensed, observed: Frame, est):
+        """The keyframe's floater view (or None: ``keep_keyframe_depth`` off); the stereo sources observe it."""
+        view = None
+        if self.config.keep_keyframe_depth:
+            view = floaters.keyframe_depth(frame, local, self.config.stride, sensed, self.config.depth_min)
+        self._observe(observed, est)
+        return view
+
+    def _fuse_keyframe(self, frame: Frame, local, zb, report: FrameReport, timings: dict, t: float, split: bool):
+        """Codebook, pairing, fusion and append of a checked keyframe: (Gaussians appended, the pairs' local
+        ids). ``split``: the fusion may run on two threads (numba on the CPU)."""
+
+        def lap(name: str, start: float) -> float:
+            now = time.perf_counter()
+            timings[name] = (now - start) * 1e3
+            return now
+
         entry = torch.full((len(local),), -1, dtype=torch.int64, device=self.device)  # codebook id per local
         if frame.has_perception:
             ids = self.codebook.append(frame.instance_features, frame.embedding_space)
             report.num_instances = int(ids.shape[0])
-            inst = local.instance
             if ids.numel():
-                entry = torch.where(inst >= 0, ids[inst.clamp_min(0)], entry)
+                entry = codebook_entries(local.instance, ids, self.backend)
 
-        li, gi = pair_with_map(self.store["means"], frame.pose, frame.intrinsics, local, self.config, self.backend,
-                               self._bounds)
+        if zb is None and len(local) and len(self.store):
+            zb = zbuffer(self.store["means"], frame.pose, frame.intrinsics, local.grid, self.config.stride,
+                         self.backend, self._bounds)
+        li, gi = pairs_from_zbuffer(self.store["means"], local, zb, self.config, self.backend)
         t = lap("pairing", t)
         prepared = False
         for f in self.fields:
@@ -318,31 +378,77 @@ class OnlineMapper:
                 prepared = True
         if prepared:
             t = lap("features_3d", t)
-        if li.numel():
-            # the fields fuse with the confidences before eq. 2b changes them (Algorithm 1)
-            # (index_select: the [P] gathers at half the cost of advanced indexing on CPU)
-            wl, wg = local.confidence.index_select(0, li), self.store["confidence"].index_select(0, gi)
-            pair_entry = entry.index_select(0, li)
+        P = int(li.numel())
+        if P >= _SPLIT_MIN_PAIRS and split and all(type(f) is SparseField for f in self.fields):
+            # two threads, each on half of the pairs: every map row is in one pair at most, so the halves
+            # write disjoint rows (the numba kernels release the GIL); the rows are announced first, here
             for f in self.fields:
-                f.fuse_pairs(gi, pair_entry, wl, wg)
-            self.store.will_write(gi)   # a deferred copy (state_dict(copy=False)) keeps the rows' old values
-            fuse_pairs(self.store, local, li, gi, self.backend)
+                f.announce(gi)
+            self.store.will_write(gi)
+            h = P // 2
+            other = _Beside(self._fuse_rows, local, entry, li[:h], gi[:h], True)
+            try:
+                self._fuse_rows(local, entry, li[h:], gi[h:], True)
+            finally:
+                other.result()
+        elif P:
+            self._fuse_rows(local, entry, li, gi, False)
         t = lap("fusion", t)
-        appended = self._append(local, li, entry)
-        t = lap("append", t)
+        appended = self._append(local, li, entry, split)
+        lap("append", t)
+        return appended, li
 
-        if self.config.keep_keyframe_depth:
-            # floater removal tests against sensed depth only: a filled hole is not evidence of free space
-            sensed = d if filled else None
-            self.views.append(floaters.keyframe_depth(frame, local, self.config.stride, sensed, self.config.depth_min))
-        self._observe(observed, est)
-        self.keyframes.commit(frame.pose, True)
-        self.frames_received += 1
-        self.num_keyframes += 1
-        report.num_local = len(local)
-        report.num_fused = int(li.numel())
-        report.num_appended = appended
-        return self._finish(report, timings, t0)
+    def _fuse_rows(self, local, entry: torch.Tensor, li: torch.Tensor, gi: torch.Tensor, announced: bool) -> None:
+        """Fuse the pairs (``li``, ``gi`` [P] int64) into the fields and the geometry; ``announced``: the rows
+        were announced already (``SparseField.announce``, ``GaussianStore.will_write``)."""
+        sparse = self.fields[0] if len(self.fields) == 1 and type(self.fields[0]) is SparseField else None
+        if sparse is not None and not sparse.quantized and self.backend != "torch":   # one numba pass for both
+            if not announced:
+                sparse.announce(gi)
+                self.store.will_write(gi)
+                announced = True
+            if fuse_pairs_and_caches(self.store, local, li, gi, entry, sparse.sem_idx, sparse.sem_w, self.backend):
+                return
+        # the fields fuse with the confidences before eq. 2b changes them (Algorithm 1)
+        # (index_select: the [P] gathers at half the cost of advanced indexing on CPU)
+        wl, wg = local.confidence.index_select(0, li), self.store["confidence"].index_select(0, gi)
+        pair_entry = entry.index_select(0, li)
+        for f in self.fields:
+            if announced:
+                f.fuse_rows(gi, pair_entry, wl, wg)
+            else:
+                f.fuse_pairs(gi, pair_entry, wl, wg)
+        if not announced:
+            self.store.will_write(gi)   # a deferred copy (state_dict(copy=False)) keeps the rows' old values
+        fuse_pairs(self.store, local, li, gi, self.backend)
+
+    def _two_threads(self) -> bool:
+        """Whether this keyframe may use a second thread (``threads``)."""
+        if self.threads is not None:
+            return self.threads == 2
+        if self._cpus < 2:
+            return False
+        try:
+            return os.getloadavg()[0] < self._cpus
+        except (AttributeError, OSError):   # no load average on this OS: assume the machine is not busy
+            return True
+
+    def _zbuffer_beside(self, frame: Frame, job: LocalGaussiansJob):
+        """A :class:`_Beside` building :func:`fusion.zbuffer` of the map in ``frame``'s grid, then working on
+        ``job``, where the z-buffer is the numba kernel on a map of at least ``_BESIDE_MIN_ROWS`` rows and
+        ``threads`` is 2; else None (the z-buffer is built after the local Gaussians, on this thread)."""
+        means = self.store["means"]
+        if not self._two_threads() or len(self.store) < _BESIDE_MIN_ROWS or resolve_backend(self.backend, means.device,
+                                                                 means.dtype == torch.float32) != "numba":
+            return None
+        grid = grid_shape(frame.height, frame.width, self.config.stride)
+
+        def beside():
+            zb = zbuffer(means, frame.pose, frame.intrinsics, grid, self.config.stride, self.backend, self._bounds)
+            job.work()
+            return zb
+
+        return _Beside(beside)
 
     # -- the keyframe test on a pose alone (a service decodes only the frames that need it) --
     def keyframe_due(self, pose: torch.Tensor) -> bool:
@@ -397,17 +503,28 @@ class OnlineMapper:
         report.codebook_size = len(self.codebook)
         return report
 
-    def _append(self, local, li: torch.Tensor, entry: torch.Tensor) -> int:
+    def _append(self, local, li: torch.Tensor, entry: torch.Tensor, split: bool = False) -> int:
         """Append the local Gaussians that found no partner (in Morton order of their cells: the frustum
-        cull's blocks, ``fusion.BlockBounds``, stay compact); returns how many."""
+        cull's blocks, ``fusion.BlockBounds``, stay compact); returns how many. ``split``: the sparse
+        caches (a store of their own) are appended on a second thread beside the geometry."""
         new = unpaired_in_morton_order(local, li, self.backend)
         n = int(new.numel())
         if n == 0:
             return 0
-        self.store.append_rows({name: getattr(local, name) for name in _GEOMETRY}, new)   # gathered in place
-        entry_new, conf_new = entry.index_select(0, new), local.confidence.index_select(0, new)
-        for f in self.fields:
-            f.append(entry_new, conf_new)
+
+        def fields():
+            entry_new, conf_new = entry.index_select(0, new), local.confidence.index_select(0, new)
+            for f in self.fields:
+                f.append(entry_new, conf_new)
+
+        other = _Beside(fields) if split and all(type(f) is SparseField for f in self.fields) else None
+        try:
+            self.store.append_rows({name: getattr(local, name) for name in _GEOMETRY}, new)   # gathered in place
+        finally:
+            if other is not None:
+                other.result()
+        if other is None:
+            fields()
         return n
 
     # ------------------------------------------------------------------ queries
@@ -743,18 +860,66 @@ class OnlineMapper:
 
     @classmethod
     def from_state_dict(
-        cls, state: dict, device: str | None = None, perception=None, backend: str = "auto"
+        cls, state: dict, device: str | None = None, perception=None, backend: str = "auto", threads: int | None = None
     ) -> OnlineMapper:
-        """A mapper restored from :meth:`state_dict`, optionally on another device / with another backend."""
+        """A mapper restored from :meth:`state_dict`, optionally on another device / with another backend
+        (``threads``: as in the constructor)."""
         try:
             config = MapConfig.from_dict(state["config"])
         except (KeyError, TypeError) as exc:
             raise StateError(f"cannot load state: {exc}") from exc
         if device is not None:
             config = config.replace(device=device)
-        mapper = cls(config, perception, backend)
+        mapper = cls(config, perception, backend, threads)
         mapper.load_state_dict(state)
         return mapper
+
+
+def _usable_cpus() -> int:
+    """CPUs this process may run on (its affinity where the OS tells it)."""
+    affinity = getattr(os, "sched_getaffinity", None)
+    return len(affinity(0)) if affinity is not None else (os.cpu_count() or 1)
+
+
+_BESIDE_MIN_ROWS = 16384
+"""Map rows from which :meth:`OnlineMapper.add_frame` builds the z-buffer on a second thread (below,
+the ~0.1 ms of a thread start is more than the z-buffer)."""
+
+
+_SPLIT_MIN_PAIRS = 8192
+"""Pairs from which the fusion of a keyframe runs on two threads (:meth:`OnlineMapper._fuse_keyframe`)."""
+
+
+class _Beside:
+    """``fn(*args)`` on a second thread (for numba kernels, which release the GIL); :meth:`result` joins
+    it and returns its value or raises its exception. One thread per call: nothing outlives the call."""
+
+    def __init__(self, fn, *args):
+        self._value, self._error = None, None
+        self._thread = threading.Thread(target=self._run, args=(fn, args), daemon=True)
+        self._thread.start()
+
+    def _run(self, fn, args) -> None:
+        try:
+            self._value = fn(*args)
+        except BaseException as e:  # noqa: BLE001 - re-raised on the calling thread by result()
+            self._error = e
+
+    def result(self):
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self._value
+
+
+class _Inline:
+    """:class:`_Beside`'s interface, run at once on this thread."""
+
+    def __init__(self, fn, *args):
+        self._value = fn(*args)
+
+    def result(self):
+        return self._value
 
 
 def _same_data(a: torch.Tensor, b: torch.Tensor) -> bool:
