@@ -55,27 +55,43 @@ from _common import (  # noqa: E402
     add_json_argument, fused_field, machine_info, mapper_with_field, print_table, synthetic_field, write_json,
 )
 
-from embodiedsplat import MapConfig, OnlineMapper, kernels, memory, quantized  # noqa: E402
+from embodiedsplat import MapConfig, OnlineMapper, kernels, memory, packed_codebook, quantized, semantics  # noqa: E402
+from embodiedsplat.packed_codebook import PackedCodebook  # noqa: E402
 
 CONFIGS = {
     "float32": (torch.float32, torch.float32),
     "float16-weights": (torch.float16, torch.float32),
     "compact": (torch.float16, torch.float16),
     "quantized": (torch.uint8, torch.float16),
+    "quantized-int8": (torch.uint8, "int8"),
+    "quantized-int11": (torch.uint8, "int11"),
+    "quantized-int12": (torch.uint8, "int12"),
 }
-RECOMMENDED = "quantized"
+RECOMMENDED = "quantized-int11"
 FRAME_ROWS = 76_800  # Gaussians appended per keyframe (320 x 240) when resident memory is measured
+
+
+def entry_cosines(codebook, texts) -> torch.Tensor:
+    """[K, T] float32 cos(C_k, t): a float codebook in float32; a packed one as the engine reads it."""
+    if isinstance(codebook, PackedCodebook):
+        return semantics.entry_similarity(codebook, texts)
+    return codebook.float() @ texts.T
 
 
 def scores(idx, w, codebook, texts) -> torch.Tensor:
     """Codebook-query scores [M, T] (eq. 8): entry cosines in float32, then the sparse weighted sum."""
-    entry = codebook.float() @ texts.T  # [K, T] float32
-    return kernels.sparse_weighted_sum(idx, w, entry)
+    return kernels.sparse_weighted_sum(idx, w, entry_cosines(codebook, texts))
 
 
 def labels(idx, w, codebook, classes, temperature=100.0) -> tuple[torch.Tensor, torch.Tensor]:
-    table = torch.softmax(temperature * (codebook.float() @ classes.T), dim=1)  # [K, C]
+    table = torch.softmax(temperature * entry_cosines(codebook, classes), dim=1)  # [K, C]
     return kernels.sparse_weighted_argmax(idx, w, table)
+
+
+def packed(codebook: torch.Tensor, dtype: str) -> PackedCodebook:
+    """The codebook as ``MapConfig(codebook_dtype=dtype)`` stores it ("int8" .. "int12")."""
+    bits = packed_codebook.bits_of(dtype)
+    return PackedCodebook(*packed_codebook.encode(codebook, bits), codebook.shape[1], bits)
 
 
 def other_entries(idx_c, w_c, idx, w, min_share: float = 1 / 256) -> torch.Tensor:
@@ -180,14 +196,16 @@ def main(argv=None) -> dict:
         q = w_dtype == torch.uint8
         idx_c = idx.to(torch.int16) if q else idx
         w_c = quantized.quantize_weights(w) if q else w.to(w_dtype)
-        book_c = codebook.to(c_dtype)
+        is_packed = isinstance(c_dtype, str)
+        book_c = packed(codebook, c_dtype) if is_packed else codebook.to(c_dtype)
         scale_bytes = 2 * args.M if q else 0           # float16 U per Gaussian
         acct = memory.memory_report(args.M, args.L, idx_c.dtype, w_c.dtype, args.K, args.D, c_dtype,
                                     scale_bytes=scale_bytes if q else None)
-        real = memory.tensor_bytes(idx_c, w_c, book_c) + scale_bytes
+        real = memory.tensor_bytes(idx_c, w_c, *((book_c.codes, book_c.scale) if is_packed else (book_c,))) + scale_bytes
         configs[name] = {
             "weight_dtype": str(w_c.dtype).removeprefix("torch."),
             "codebook_dtype": str(c_dtype).removeprefix("torch."),
+            "max_abs_entry_cosine_error": float((entry_cosines(book_c, texts) - codebook @ texts.T).abs().max()),
             "index_dtype": str(idx_c.dtype).removeprefix("torch."),
             "sparse_field_mb": acct["sparse_field_bytes"] / 1e6,
             "fusion_scale_mb": scale_bytes / 1e6,
@@ -209,7 +227,7 @@ def main(argv=None) -> dict:
 
     study = {}
     if args.scale_study and ap_map == "fused":
-        base = configs[RECOMMENDED]["semantic_mb"] - configs[RECOMMENDED]["fusion_scale_mb"]
+        base = configs["quantized"]["semantic_mb"] - configs["quantized"]["fusion_scale_mb"]   # float16 codebook
         for code, (bits, fn) in scale_codes().items():
             _, idx_s, w_s, _, _, _, _ = fused_field(args.M, args.K, args.D, args.L, seed=args.seed, quantized=True,
                                                     scale_code=fn)
@@ -229,8 +247,9 @@ def main(argv=None) -> dict:
         del idx_s, w_s, q8
 
     # resident: an OnlineMapper holding the recommended map, grown frame by frame, after two searches
-    rec_cfg = dict(weight_dtype="uint8", codebook_dtype="float16")
-    mapper = OnlineMapper(MapConfig(cache_length=args.L, semantic_weight_dtype="uint8", codebook_dtype="float16"))
+    rec_book = configs[RECOMMENDED]["codebook_dtype"]
+    rec_cfg = dict(weight_dtype="uint8", codebook_dtype=rec_book)
+    mapper = OnlineMapper(MapConfig(cache_length=args.L, semantic_weight_dtype="uint8", codebook_dtype=rec_book))
     resident_src = mapper_with_field(codebook, idx.to(torch.int16), quantized.quantize_weights(w), conf,
                                      (w.sum(1) * conf).half(), **rec_cfg)
     mapper.codebook.append(codebook[:1])
@@ -249,7 +268,7 @@ def main(argv=None) -> dict:
     held = {
         "caches_mb": sum(t.numel() * t.element_size() for t in caches.data.values()) / 1e6,
         "caches_live_mb": caches.nbytes() / 1e6,
-        "codebook_mb": mapper.codebook._data.numel() * mapper.codebook._data.element_size() / 1e6,
+        "codebook_mb": mapper.codebook.held_nbytes() / 1e6,          # codes + scales at capacity
         "search_cache_mb": mapper.search_cache_bytes() / 1e6,
     }
     resident_mb = held["caches_mb"] + held["codebook_mb"] + held["search_cache_mb"]

@@ -19,6 +19,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from embodiedsplat import semantics as _semantics
 from embodiedsplat.io.ply import gaussians_to_ply_table, write_ply_table
 from embodiedsplat.io.splat import gaussians_to_splat_records, write_splat_records
 
@@ -62,7 +63,7 @@ def build_export(session, sid: str, out_dir: Path, format: str, semantics: bool 
             body = gaussians_to_splat_records(g)
         else:
             body = gaussians_to_ply_table(g, semantics=semantics or format == "zip", sh_degree=sh_degree)
-        codebook = g.codebook.detach().cpu().float().numpy()  # a copy: the map may change after the lock
+        codebook = _semantics.as_float32(g.codebook).detach().cpu().numpy()  # a copy: the map may change after the lock
         meta = {"session_id": sid, "num_gaussians": len(g), "codebook_size": int(codebook.shape[0]),
                 "embedding_space": session.embedding_space, "sh_degree": sh_degree}
     out_dir.mkdir(parents=True, exist_ok=True)

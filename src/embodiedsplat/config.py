@@ -9,6 +9,9 @@ import torch
 
 from .errors import ConfigError
 
+CODEBOOK_DTYPES = ("float32", "float16", "int8", "int9", "int10", "int11", "int12")
+"""Values of :attr:`MapConfig.codebook_dtype` ("intN": :mod:`embodiedsplat.packed_codebook`)."""
+
 RETIRED_SETTINGS = frozenset({"cpu_kernels"})
 """Settings older versions saved that no longer exist; :meth:`MapConfig.from_dict` drops them.
 ``cpu_kernels`` (numba on/off) became the runtime ``backend`` argument of ``OnlineMapper``."""
@@ -107,7 +110,11 @@ class MapConfig:
     entries, max-scaled uint8 weights (the largest in [128, 255]), a float16 fusion scale; with a float16 codebook
     ~68 MB at paper scale)."""
     codebook_dtype: str = "float32"
-    """Storage dtype of the codebook: "float32" or "float16"."""
+    """Storage of the codebook: "float32", "float16", or "int8" .. "int12": N-bit codes of each entry after a
+    fixed rotation, with a float32 scale per entry (:mod:`embodiedsplat.packed_codebook`; rounded once, at
+    append). "int11" with ``semantic_weight_dtype="uint8"`` is the memory-saving configuration: 63.6 MB at
+    paper scale, max score error 1.2e-3, 20-class labels 99.92% as float32 (docs/performance.md, session 8);
+    "int8" moves ~0.7% of labels."""
 
     # --- full variant (Sec. 4.2 "Geometry-aware 3D Semantic Features", "2D-3D Ensemble") ---
     variant: str = "fast"
@@ -191,8 +198,9 @@ class MapConfig:
         if self.semantic_weight_dtype not in ("float32", "float16", "uint8"):
             raise ConfigError("semantic_weight_dtype",
                               f"got {self.semantic_weight_dtype!r}, expected 'float32', 'float16' or 'uint8'")
-        if self.codebook_dtype not in ("float32", "float16"):
-            raise ConfigError("codebook_dtype", f"got {self.codebook_dtype!r}, expected 'float32' or 'float16'")
+        if self.codebook_dtype not in CODEBOOK_DTYPES:
+            raise ConfigError("codebook_dtype",
+                              f"got {self.codebook_dtype!r}, expected one of {', '.join(map(repr, CODEBOOK_DTYPES))}")
         if self.variant not in ("fast", "full"):
             raise ConfigError("variant", f"got {self.variant!r}, expected 'fast' or 'full'")
         if self.full_checkpoint is not None and not (isinstance(self.full_checkpoint, str) and self.full_checkpoint):

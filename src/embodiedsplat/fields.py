@@ -172,11 +172,11 @@ class SparseField:
         w[gi] = new_w[:, :S].to(w.dtype)
 
     def query(self, text: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
-        return semantics.codebook_similarity(self.sem_idx, self.sem_w, self.codebook.features, text, out=out)
+        return semantics.codebook_similarity(self.sem_idx, self.sem_w, self.codebook.stored, text, out=out)
 
     def classify(self, classes: torch.Tensor, temperature: float, return_probs: bool = False):
         return semantics.classify(
-            self.sem_idx, self.sem_w, self.codebook.features, classes, temperature, return_probs, self.config.classify_rule
+            self.sem_idx, self.sem_w, self.codebook.stored, classes, temperature, return_probs, self.config.classify_rule
         )
 
     def nbytes(self) -> int:
@@ -188,7 +188,7 @@ class SparseField:
         return self.caches.held_nbytes()
 
     def view(self) -> dict:
-        return {"sem_idx": self.sem_idx, "sem_w": self.sem_w, "codebook": self.codebook.features}
+        return {"sem_idx": self.sem_idx, "sem_w": self.sem_w, "codebook": self.codebook.stored}
 
     def state_dict(self, copy: bool = True) -> dict:
         return self.caches.state_dict(copy)
@@ -238,7 +238,7 @@ class DenseField:
         """[n] int64 codebook ids (-1 = none) -> [n, D] float32 features (0 for -1)."""
         if len(self.codebook) == 0:
             return torch.zeros((entry.shape[0], self.codebook.dim), device=self.device)
-        return self.codebook.features.float()[entry.clamp_min(0)] * (entry >= 0)[:, None]
+        return self.codebook.gather(entry.clamp_min(0)) * (entry >= 0)[:, None]
 
     def append(self, entry: torch.Tensor, confidence: torch.Tensor) -> None:
         self._ensure()

@@ -79,7 +79,7 @@ class GaussianView:
     confidence: torch.Tensor  # [M] float32
     sem_idx: torch.Tensor  # [M, L-1] int32 (int16 / int32 in a quantised map)
     sem_w: torch.Tensor  # [M, L-1] float (max-scaled uint8 in a quantised map)
-    codebook: torch.Tensor  # [K, D]
+    codebook: torch.Tensor  # [K, D] float32 / float16, or a packed_codebook.PackedCodebook (codebook_dtype "intN")
     features: torch.Tensor | None = None  # [M, D] float32 (dense mode only)
     features_3d: torch.Tensor | None = None  # [M, D^s] float16 stored 3D features (full variant only)
 
@@ -636,7 +636,7 @@ class OnlineMapper:
         sparse = self.sparse
         mem = memory.memory_report(
             M, self.config.cache_length, sparse.sem_idx.dtype, sparse.sem_w.dtype, K, self.codebook.dim or 0,
-            self.codebook.dtype, geometry_bytes=self.store.nbytes(),
+            self.codebook.dtype_name, geometry_bytes=self.store.nbytes(),
             feature_field_bytes=sum(f.nbytes() for f in self.fields[1:] if f is not self.field_3d),
             scale_bytes=None if sparse.sem_scale is None else sparse.sem_scale.numel() * sparse.sem_scale.element_size(),
         )

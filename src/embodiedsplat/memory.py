@@ -11,7 +11,8 @@ The baseline is a dense D-dim float32 feature per Gaussian, ``M * D * 4`` bytes,
 compression ratio is dense / (field + codebook). Sizes are plain byte counts; the benchmarks
 print MB = 1e6 bytes (MiB = 2^20 bytes where noted). At paper scale (M = 3.2M, K = 8.7K,
 D = 768, L = 6) float32 storage gives 154.7 MB = 147.5 MiB and 63.5x (the paper's 148 "MB" and
-63x are MiB), float16 weights + float16 codebook give 109.4 MB and 89.9x.
+63x are MiB), float16 weights + float16 codebook give 109.4 MB and 89.9x; the quantised field (int16 ids, uint8
+weights, float16 fusion scale) with an 11-bit packed codebook 63.6 MB.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from . import packed_codebook
 from .errors import ConfigError
 
 __all__ = [
@@ -70,7 +72,11 @@ def semantic_field_bytes(
 
 
 def codebook_bytes(num_entries: int, dim: int, dtype: str | torch.dtype = "float32") -> int:
-    """Bytes of the CLIP global codebook: ``K * D * element bytes``."""
+    """Bytes of the CLIP global codebook: ``K * D * element bytes``; a packed codebook ("int8" ..
+    "int12", :mod:`embodiedsplat.packed_codebook`): ``K * (ceil(D * N / 8) + 4)`` (codes + float32 scale)."""
+    bits = packed_codebook.bits_of(dtype) if isinstance(dtype, str) else None
+    if bits is not None:
+        return _count("num_entries", num_entries) * packed_codebook.entry_bytes(_count("dim", dim), bits)
     return _count("num_entries", num_entries) * _count("dim", dim) * dtype_bytes(dtype)
 
 

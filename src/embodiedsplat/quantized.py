@@ -140,7 +140,8 @@ def quantize_state(state: dict) -> dict:
     order = torch.argsort(w, dim=1, descending=True, stable=True)       # already sorted inside a map
     w, idx = torch.gather(w, 1, order), torch.gather(store["sem_idx"], 1, order)
     q = quantize_weights(w)
-    num_entries = int(state["codebook"]["features"].shape[0])
+    book = state["codebook"]
+    num_entries = int((book["codes"] if "codes" in book else book["features"]).shape[0])
     store["sem_idx"] = torch.where(q > 0, idx, 0).to(id_dtype(num_entries))
     store["sem_w"] = q
     store["sem_scale"] = (_column_sum(w)[:, 0] * store["confidence"].float()).to(torch.float16)

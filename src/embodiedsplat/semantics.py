@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import torch
 
-from . import kernels
+from . import kernels, packed_codebook
 from .errors import EmbeddingSpaceError
+from .packed_codebook import PackedCodebook
 
 _DTYPES = {"float32": torch.float32, "float16": torch.float16}
 
@@ -88,6 +89,12 @@ def normalized_weights(w: torch.Tensor) -> torch.Tensor:
     return torch.where(total > 0, wf / total.clamp_min(1e-30), torch.zeros_like(wf))
 
 
+def as_float32(codebook) -> torch.Tensor:
+    """[K, D] float32 rows of a codebook as ``GaussianView.codebook`` holds it: a float tensor, or a
+    :class:`PackedCodebook` (decoded: a new tensor)."""
+    return codebook.float()
+
+
 def recover_features(sem_idx: torch.Tensor, sem_w: torch.Tensor, codebook: torch.Tensor) -> torch.Tensor:
     """Eq. 4: per-Gaussian feature as the renormalised sparse combination of codebook rows.
 
@@ -98,6 +105,7 @@ def recover_features(sem_idx: torch.Tensor, sem_w: torch.Tensor, codebook: torch
     out = torch.zeros(sem_idx.shape[0], codebook.shape[1], dtype=torch.float32, device=codebook.device)
     if codebook.shape[0] == 0:
         return out
+    codebook = as_float32(codebook) if isinstance(codebook, PackedCodebook) else codebook
     for j in range(sem_idx.shape[1]):  # S <= L-1 slots, not a loop over Gaussians
         out += wn[:, j : j + 1] * codebook[sem_idx[:, j].long()].float()
     return out
@@ -121,8 +129,12 @@ def entry_similarity(codebook: torch.Tensor, text: torch.Tensor) -> torch.Tensor
 
     On CPU, for a float32 / float16 codebook and Q <= 64: :func:`kernels.entry_cosines` (for Q >= 2
     each column alone in a SIMD lane: the same values whatever batch of >= 2 a text comes in), but
-    one text on a float16 codebook :func:`kernels.half_matmul_t` (~5x faster there); else torch."""
+    one text on a float16 codebook :func:`kernels.half_matmul_t` (~5x faster there); else torch.
+    A :class:`~embodiedsplat.packed_codebook.PackedCodebook` (``codebook_dtype="int11"`` etc.):
+    :func:`packed_codebook.cosines` (codes read in place, any Q, any device)."""
     t, _ = _as_queries(text, codebook.shape[1], codebook.device)
+    if isinstance(codebook, PackedCodebook):
+        return packed_codebook.cosines(codebook, t)
     cpu = codebook.device.type == "cpu"
     small = codebook.shape[0] > 0 and 1 <= t.shape[0] <= kernels.COSINE_MAX_QUERIES
     lone_half = codebook.dtype == torch.float16 and t.shape[0] == 1
@@ -166,6 +178,8 @@ def dense_similarity(sem_idx: torch.Tensor, sem_w: torch.Tensor, codebook: torch
 
 def entry_class_probabilities(codebook: torch.Tensor, classes: torch.Tensor, temperature: float) -> torch.Tensor:
     """softmax(temperature * cos(C_k, t_c)) over classes, per codebook entry: [K, C] float32."""
+    if isinstance(codebook, PackedCodebook):
+        return torch.softmax(temperature * entry_similarity(codebook, classes), dim=1)
     if codebook.device.type == "cpu" and codebook.dtype in (torch.float16, torch.float32):
         t, _ = _as_queries(classes, codebook.shape[1], codebook.device)
         return kernels.entry_softmax(codebook, t, float(temperature))  # fused, no float32 codebook copy
@@ -217,24 +231,49 @@ class Codebook:
     """The CLIP global codebook C: unit-norm instance features, ids increase monotonically.
 
     Records the embedding space and dimension of its first features; later features from another
-    space or of another dimension raise :class:`EmbeddingSpaceError`.
+    space or of another dimension raise :class:`EmbeddingSpaceError`. ``dtype``: "float32",
+    "float16", or a packed width "int8" .. "int12" (:mod:`embodiedsplat.packed_codebook`: each entry
+    rotated and rounded once, when it is appended; entries never change afterwards).
     """
 
     def __init__(self, device, dtype: str = "float32"):
         self.device = torch.device(device)
-        self.dtype = _DTYPES[dtype]
+        self.dtype_name = dtype
+        self.bits = packed_codebook.bits_of(dtype)
+        self.dtype = torch.uint8 if self.bits else _DTYPES[dtype]
         self.space: str | None = None
         self.dim: int | None = None
-        self._data = torch.zeros((0, 0), dtype=self.dtype, device=self.device)
+        self._data = torch.zeros((0, 0), dtype=self.dtype, device=self.device)  # [cap, D] or [cap, B] codes
+        self._scale = torch.zeros(0, dtype=torch.float32, device=self.device)    # [cap] (packed only)
         self.size = 0
 
     def __len__(self) -> int:
         return self.size
 
     @property
+    def packed(self) -> bool:
+        return self.bits is not None
+
+    @property
     def features(self) -> torch.Tensor:
-        """[K, D] the live entries."""
+        """[K, D] the live entries (a packed codebook: decoded to float32, a new tensor)."""
+        if self.packed:
+            return self.stored.float() if self.dim is not None else torch.zeros((0, 0), device=self.device)
         return self._data[: self.size]
+
+    @property
+    def stored(self):
+        """The live entries as queries read them: the [K, D] float tensor itself, or (packed) a
+        :class:`PackedCodebook` of the live rows' codes and scales (views, no copy)."""
+        if self.packed and self.dim is not None:
+            return PackedCodebook(self._data[: self.size], self._scale[: self.size], self.dim, self.bits)
+        return self.features
+
+    def gather(self, ids: torch.Tensor) -> torch.Tensor:
+        """[n] int64 ids (>= 0) -> [n, D] float32 entries (packed: only those rows decoded)."""
+        if self.packed:
+            return self.stored.rows(ids)
+        return self._data[ids].float()
 
     def check(self, features: torch.Tensor, space: str | None, field: str = "instance_features") -> None:
         """Raise EmbeddingSpaceError unless ``features [M, D]`` may join this codebook."""
@@ -247,43 +286,82 @@ class Codebook:
                 f"{field}: embedding space {space!r} does not match the map's space {self.space!r}"
             )
 
+    def _width(self) -> int:
+        return packed_codebook.row_bytes(self.dim, self.bits) if self.packed else self.dim
+
     def append(self, features: torch.Tensor, space: str | None = None) -> torch.Tensor:
         """Normalise and append [M_t, D] features; returns their ids [M_t] int64."""
         self.check(features, space)
         m = features.shape[0]
         if self.dim is None:
             self.dim = int(features.shape[1])
-            self._data = torch.zeros((0, self.dim), dtype=self.dtype, device=self.device)
+            self._data = torch.zeros((0, self._width()), dtype=self.dtype, device=self.device)
         if self.space is None and space is not None:
             self.space = space
         feats = features.to(self.device, torch.float32)
         feats = feats / feats.norm(dim=1, keepdim=True).clamp_min(1e-12)
         need = self.size + m
         if need > self._data.shape[0]:
-            grown = torch.zeros((max(need, int(self._data.shape[0] * 1.5) + 256), self.dim), dtype=self.dtype, device=self.device)
+            cap = max(need, int(self._data.shape[0] * 1.5) + 256)
+            grown = torch.zeros((cap, self._width()), dtype=self.dtype, device=self.device)
             grown[: self.size] = self._data[: self.size]
             self._data = grown
-        self._data[self.size : need] = feats.to(self.dtype)
+            if self.packed:
+                scale = torch.zeros(cap, dtype=torch.float32, device=self.device)
+                scale[: self.size] = self._scale[: self.size]
+                self._scale = scale
+        if self.packed:
+            codes, scale = packed_codebook.encode(feats, self.bits)
+            self._data[self.size : need] = codes
+            self._scale[self.size : need] = scale
+        else:
+            self._data[self.size : need] = feats.to(self.dtype)
         ids = torch.arange(self.size, need, device=self.device)
         self.size = need
         return ids
 
     def nbytes(self) -> int:
-        return self.features.element_size() * self.features.numel()
+        """Bytes of the live entries (packed: codes and float32 scales)."""
+        live = self._data[: self.size]
+        return live.element_size() * live.numel() + (4 * self.size if self.packed else 0)
 
     def held_nbytes(self) -> int:
         """Bytes of the buffer (its capacity: growth slack included)."""
-        return self._data.element_size() * self._data.numel()
+        return self._data.element_size() * self._data.numel() + self._scale.element_size() * self._scale.numel()
 
     def state_dict(self, copy: bool = True) -> dict:
         """``copy=False``: ``features`` is the live rows themselves (a view, on CPU): appends write only
         rows past ``size`` and growth moves to a new buffer, so those rows never change once written
-        and the view stays exact while the map goes on (the caller copies it when it needs its own)."""
+        and the view stays exact while the map goes on (the caller copies it when it needs its own).
+        A packed codebook saves ``codes`` [K, B] uint8 and ``scale`` [K] float32 (and ``bits``,
+        ``rotation``) in place of ``features``: reloading gives the same bits."""
+        if self.packed:
+            codes, scale = self._data[: self.size].cpu(), self._scale[: self.size].cpu()
+            return {"codes": codes.clone() if copy else codes, "scale": scale.clone() if copy else scale,
+                    "bits": self.bits, "rotation": packed_codebook.ROTATION, "space": self.space, "dim": self.dim}
         feats = self.features.cpu()
         return {"features": feats.clone() if copy else feats, "space": self.space, "dim": self.dim}
 
     def load_state_dict(self, state: dict) -> None:
+        """Load a state of any codebook dtype: float rows are encoded into a packed codebook, a packed
+        state with another width or kind is decoded first."""
         self.space, self.dim = state["space"], state["dim"]
-        feats = state["features"]
-        self._data = feats.to(self.device, self.dtype).clone()
+        if "codes" in state:
+            if state.get("rotation", packed_codebook.ROTATION) != packed_codebook.ROTATION:
+                raise ValueError(f"codebook rotation: got {state['rotation']!r}, expected {packed_codebook.ROTATION!r}")
+            codes, scale = state["codes"], state["scale"]
+            if self.packed and int(state["bits"]) == self.bits:
+                self._data = codes.to(self.device, torch.uint8).clone()
+                self._scale = scale.to(self.device, torch.float32).clone()
+                self.size = int(codes.shape[0])
+                return
+            feats = packed_codebook.decode(codes, scale.float(), int(state["dim"]), int(state["bits"]))
+        else:
+            feats = state["features"]
         self.size = int(feats.shape[0])
+        if self.packed:
+            self._data, self._scale = packed_codebook.encode(feats.to(self.device, torch.float32), self.bits) \
+                if self.size else (torch.zeros((0, self._width() if self.dim else 0), dtype=torch.uint8,
+                                               device=self.device), torch.zeros(0, device=self.device))
+        else:
+            self._data = feats.to(self.device, self.dtype).clone()

@@ -23,6 +23,7 @@ import os
 
 import numpy as np
 
+from .. import semantics as _semantics
 from ..errors import FieldError, StateError
 from ._files import Destination, as_numpy, open_destination
 
@@ -132,7 +133,7 @@ def write_ply(dest: Destination, view, semantics: bool = False, sh_degree: int =
     """
     write_ply_table(dest, gaussians_to_ply_table(view, semantics=semantics, sh_degree=sh_degree))
     if codebook_path is not None:
-        np.save(codebook_path, as_numpy(view.codebook).astype(np.float32))
+        np.save(codebook_path, as_numpy(_semantics.as_float32(view.codebook)).astype(np.float32))
     return dest
 
 

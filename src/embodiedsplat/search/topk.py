@@ -29,6 +29,7 @@ import torch
 
 from .. import kernels, semantics
 from ..errors import SearchError
+from ..packed_codebook import PackedCodebook
 from .boxes import BOX_MAX_POINTS, boxes_of_points, candidate_count
 from .entry_index import EntryIndex
 from .select import RowSelector, check_k, positive_count, sample_rank, sample_step, select_top, thresholds
@@ -73,7 +74,7 @@ class SearchCache:
     """Derived search data of one map, valid for one map revision, and the index policy.
 
     Keyed by ``(revision, M, K)``: a new key drops everything derived before. A float32 codebook
-    copy (only for codebooks neither float32 nor float16) is made at the first search of a revision, the entry index at its second (a map that
+    copy (only for codebooks neither float32, float16 nor packed) is made at the first search of a revision, the entry index at its second (a map that
     changes between every search, as during fast ingest, never pays for an index). An index that
     pruned nothing in ``INDEX_EVIDENCE`` searches is dropped and not rebuilt for ``INDEX_PAUSE``
     revisions. Not thread-safe: one caller at a time (the one that holds the map still).
@@ -108,9 +109,12 @@ class SearchCache:
             self._wanted = self._pause == 0
             self._pause = max(0, self._pause - 1)
             # float16 on CPU stays as it is: eq. 7 reads it without a copy (semantics.entry_similarity)
-            codebook = g.codebook.contiguous() if g.codebook.dtype == torch.float16 else g.codebook.float().contiguous()
+            if isinstance(g.codebook, PackedCodebook):      # read in place by packed_codebook.cosines
+                codebook, self._copied = g.codebook, False
+            else:
+                codebook = g.codebook.contiguous() if g.codebook.dtype == torch.float16 else g.codebook.float().contiguous()
+                self._copied = codebook.data_ptr() != g.codebook.data_ptr()
             self.key, self.index, self.codebook = key, None, codebook
-            self._copied = codebook.data_ptr() != g.codebook.data_ptr()
         elif self._wanted and use_index:  # the same map as the last search: worth an index now
             self._wanted = False
             self.index = EntryIndex.build(g.sem_idx, g.sem_w, key[2])
