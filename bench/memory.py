@@ -7,7 +7,12 @@ Configurations (the map stores L-1 slots per Gaussian):
 * ``compact``:         int32 ids, float16 weights, float16 codebook;
 * ``quantized``:       ``MapConfig(semantic_weight_dtype="uint8", codebook_dtype="float16")``: int16
   ids, max-scaled uint8 weights (the largest in [128, 255]), a float16 fusion scale per Gaussian
-  (:mod:`embodiedsplat.quantized`), float16 codebook (recommended when memory matters).
+  (:mod:`embodiedsplat.quantized`), float16 codebook;
+* ``quantized-int8`` / ``-int11`` / ``-int12``: the same field, ``codebook_dtype="int8"`` / ``"int11"`` /
+  ``"int12"``: a packed codebook (:mod:`embodiedsplat.packed_codebook`: rotated entries, N-bit codes,
+  a float32 scale per entry; its entry cosines are the engine's own, ``semantics.entry_similarity``).
+  ``quantized-int11`` is the recommended configuration when memory matters (``semantic_mb``);
+  ``max_abs_entry_cosine_error`` (per config) is the codebook's own error on the query texts.
 
 The caches are those Algorithm 1 builds (``_common.fused_field``; ``--map uniform``: random ones).
 ``quantized`` is measured twice: the float32 map's caches quantised (``max_abs_score_error``,
@@ -22,7 +27,7 @@ as multisets: a live entry the float32 row holds fewer times, or one of its entr
 >= 1/256 lost), the max abs error over the other rows (``max_abs_score_error_ingested_same_entries``:
 the rounding error proper, with the drift of earlier flips that were pruned again), the rows whose
 error is over 2e-3 and the label agreement; ``max_abs_score_error_ingested`` (over all rows) is the
-size of one flipped decision. ``--scale-study``: the same for narrower codes of the fusion scale U
+size of one flipped decision. ``--scale-study``: the same (float16 codebook) for narrower codes of the fusion scale U
 (float32; 8-bit mantissa + exponent, 13 bits; an 8-bit log-domain code) to show what precision U needs,
 and the numerics of 15-byte rows (``rows15*``: 14-bit ids, 8 row scales, float16 U; a layout the engine
 does not have, the way to <= 64 MB, see docs/performance.md).
@@ -324,7 +329,7 @@ def main(argv=None) -> dict:
     rows = [(n + sfx.replace("_", " "), *(c[k + sfx] for k in keys))
             for n, c in configs.items() for sfx in ("", "_ingested") if keys[0] + sfx in c and n != "float32"]
     names = {"rows15": "15-byte rows (8 row scales, float16 U) ingested", "rows15_rounded_once": "15-byte rows"}
-    rows += [(names.get(code, f"{RECOMMENDED} ingested, U {code} ({r['bits']} bits)") + f", {r['semantic_mb']:.1f} MB",
+    rows += [(names.get(code, f"quantized ingested, U {code} ({r['bits']} bits)") + f", {r['semantic_mb']:.1f} MB",
               *(r[k] for k in keys)) for code, r in study.items()]
     print("against the float32 map (ingested: rounded at every fusion from the first frame on):")
     print_table([(n, f"{a:.3g}", f"{b:.3g}", f"{c:.4%}", f"{d:.4%}", f"{e:.4%}") for n, a, b, c, d, e in rows],

@@ -37,16 +37,27 @@ def test_rotation_is_orthogonal_and_fixed():
 
 @pytest.mark.parametrize("bits", [8, 11, 12])
 @pytest.mark.parametrize("dim", [768, 384, 10, 1])
-def test_codes_are_within_half_a_step_of_the_rotated_rows(bits, dim):
+def test_codes_are_the_nearest_levels_of_the_rotated_rows(bits, dim):
     x = _unit(300, dim, bits, outliers=dim > 3)
     codes, scale = packed_codebook.encode(x.float(), bits)
     assert codes.dtype == torch.uint8 and codes.shape == (300, math.ceil(dim * bits / 8)) and scale.dtype == torch.float32
     y = packed_codebook.rotate(x.float()).double()                     # float64 reference of the rotated rows
-    step = y.abs().amax(1) / (2 ** (bits - 1) - 1)
+    m = y.abs().amax(1)
+    assert torch.allclose(scale.double(), m, rtol=1e-6)
+    lv = packed_codebook.levels(bits).double()
+    assert lv[2 ** (bits - 1)] == 0 and lv[1] == -1 and lv[-1] == 1 and bool((lv[2:] > lv[1:-1]).all())
+    assert torch.allclose(lv[1:], -lv[1:].flip(0))                     # odd: no bias
+    c = packed_codebook._unpack(codes, dim, bits).long()               # [n, D] codes in [1, 2^N - 1]
+    assert int(c.min()) >= 1 and int(c.max()) <= 2 ** bits - 1
+    u = y / m[:, None]
+    err = (u - lv[c]).abs()
+    for nb in (c - 1, c + 1):                                          # no neighbouring level is nearer
+        ok = (nb >= 1) & (nb <= 2 ** bits - 1)
+        assert bool(((err <= (u - lv[nb.clamp(1, 2 ** bits - 1)]).abs() + 1e-6) | ~ok).all())
+    assert bool((err <= packed_codebook.max_cell(bits) / 2 + 1e-6).all())
     got = packed_codebook.decode_rotated(codes, scale, dim, bits).double()
-    assert bool(((got - y).abs() <= step[:, None] * (0.5 + 1e-4)).all())
-    assert torch.allclose(scale.double(), step, rtol=1e-6)
-    assert bool((got.abs().amax(1) >= y.abs().amax(1) * (1 - 1e-6)).all())          # the largest is exact
+    assert float((got - lv[c] * scale.double()[:, None]).abs().max()) < 1e-6
+    assert bool((got.abs().amax(1) >= m * (1 - 1e-6)).all())                        # the largest is exact
     dec = packed_codebook.decode(codes, scale, dim, bits).double()
     assert float((dec - packed_codebook.unrotate(got.float()).double()).abs().max()) < 1e-6
     again, scale2 = packed_codebook.encode(dec.float(), bits)          # decode -> encode gives the same codes
@@ -65,7 +76,8 @@ def test_cosine_error_is_within_the_bound_on_random_inputs(bits):
     got = semantics.entry_similarity(book, t.float()).double()         # [K, Q], the numba kernel
     ref = x @ t.T
     rt = packed_codebook.rotate(t.float()).double()
-    bound = scale.double()[:, None] / 2 * rt.abs().sum(1)[None, :] + 1e-5   # |e . R t| <= s / 2 * ||R t||_1
+    cell = packed_codebook.max_cell(bits)                             # |e . R t| <= m cell / 2 * ||R t||_1
+    bound = scale.double()[:, None] * cell / 2 * rt.abs().sum(1)[None, :] + 1e-5
     assert bool(((got - ref).abs() <= bound).all())
     err = float((got - ref).abs().max())
     assert err < {8: 4e-3, 11: 4e-4}[bits]
@@ -99,7 +111,7 @@ def test_codebook_accounting_matches_its_tensors_and_states_round_trip():
     assert float((book.features.double() - unit).abs().max()) < 1e-3
     assert torch.equal(book.gather(torch.tensor([5, 699])), book.features[[5, 699]])
     state = book.state_dict()
-    assert "features" not in state and state["codes"].dtype == torch.uint8 and state["bits"] == 11
+    assert "features" not in state and state["codes"].dtype == torch.uint8 and state["bits"] == 11 and state["format"] == packed_codebook.FORMAT
     back = semantics.Codebook("cpu", "int11")
     back.load_state_dict(state)
     assert torch.equal(back.stored.codes, book.stored.codes) and torch.equal(back.stored.scale, book.stored.scale)

@@ -5,21 +5,25 @@ Each entry (a unit row ``x`` [D]) is stored once, when it is appended (entries n
 * ``y = R x``: a fixed orthogonal rotation, random signs then a block Hadamard transform
   (:func:`rotate`; blocks of the largest power of two dividing D, at most 1024, so 256 for D = 768).
   Cosines are invariant under it; it spreads an outlier dimension (CLIP features have a few) over a
-  block, so one large coordinate no longer sets the step of the whole row;
-* ``codes`` [B] uint8: the N-bit codes ``round(y / s) + 2^(N-1)`` (in [1, 2^N - 1]) of the D
-  coordinates, packed little-endian (code d holds bits d N .. d N + N - 1 of the row's bytes),
-  ``B = ceil(D N / 8)`` bytes (1,056 for D = 768, N = 11);
-* ``scale`` float32: ``s = max_d |y_d| / (2^(N-1) - 1)``.
+  block, so one large coordinate no longer sets the step of the whole row, and it makes the
+  coordinates of any row close to Gaussian;
+* ``scale`` float32: ``m = max_d |y_d|``;
+* ``codes`` [B] uint8: for each coordinate the N-bit code c in [1, 2^N - 1] of the nearest of the
+  :func:`levels` ``v_c`` to ``y_d / m``, packed little-endian (code d holds bits d N .. d N + N - 1 of
+  the row's bytes), ``B = ceil(D N / 8)`` bytes (1,056 for D = 768, N = 11). The levels are those of
+  an erf compander (Panter-Dite for Gaussian coordinates whose maximum is ~3.8 sigma: level density
+  ~ p^(1/3)), denser near 0 where most coordinates are, with v = +-1 exact (the largest coordinate
+  is exact); against uniform levels they cut the rms error ~1.2x (bench/memory.py: labels agree
+  99.91% -> see docs/performance.md, session 8).
 
-Eq. 7 reads it without decoding the codebook to floats: ``cos(t, C_k) = s_k * (c_k - 2^(N-1)) . (R t)``
-(the text is rotated once per query, :func:`cosines`). Decoding (:func:`decode`) is for the readers
-that want the features themselves (exports, the full variant, state conversion).
+Eq. 7 reads it without decoding the codebook to floats: ``cos(t, C_k) = m_k * v[c_k] . (R t)`` (the
+text is rotated once per query, :func:`cosines`). Decoding (:func:`decode`) is for the readers that
+want the features themselves (exports, the full variant, state conversion).
 
-Error: every coordinate is within ``s / 2`` of ``y``, so with a unit text the cosine error of entry k
-is ``|e_k . R t| <= s_k / 2 * ||R t||_1 <= s_k sqrt(D) / 2`` and its standard deviation over random
-texts is about ``s_k / sqrt(12)``: at D = 768, N = 11 about 2e-5 for Gaussian-like rows (max over an
-8.7K codebook and 8 texts ~2e-4). ``bench/memory.py`` measures what that does to scores and 20-class
-labels (int8 moves too many labels: the reason the recommended width is 11 bits).
+Error: coordinate d is within ``m * w(c) / 2`` of ``y_d``, w(c) the width of its level's cell (at
+most :func:`max_cell` / 2 of the widest), so with a unit text the cosine error of entry k is
+``|e_k . R t| <= m_k max_cell / 2 * ||R t||_1``. ``bench/memory.py`` measures what it does to scores
+and 20-class labels (int8 moves too many labels: the reason the recommended width is 11 bits).
 """
 
 from __future__ import annotations
@@ -34,8 +38,10 @@ import torch
 
 BITS = tuple(range(8, 13))
 """Code widths a packed codebook may have ("int8" .. "int12")."""
-ROTATION = "sign-hadamard-v1"
-"""Name of :func:`rotate` (kept in state dicts; a future rotation gets another name)."""
+FORMAT = "sign-hadamard+erf-levels-v1"
+"""Name of :func:`rotate` + :func:`levels` (kept in state dicts; another coding gets another name)."""
+SIGMA = 0.26
+"""Standard deviation of a rotated row's coordinates over its largest (~1 / 3.8) that :func:`levels` assume."""
 _CHUNK = 256  # rows decoded / encoded at a time by the torch paths (bounded temporaries)
 
 
@@ -54,6 +60,28 @@ def row_bytes(dim: int, bits: int) -> int:
 def entry_bytes(dim: int, bits: int) -> int:
     """Bytes one entry holds: its codes and its float32 scale."""
     return row_bytes(dim, bits) + 4
+
+
+@functools.lru_cache(maxsize=None)
+def _levels_np(bits: int) -> np.ndarray:
+    half = 2 ** (bits - 1) - 1
+    a = 1.0 / (math.sqrt(6.0) * SIGMA)
+    v = torch.arange(-half, half + 1, dtype=torch.float64) / half
+    lv = (torch.erfinv(v * math.erf(a)) / a).numpy()
+    lv[0], lv[half], lv[-1] = -1.0, 0.0, 1.0
+    return np.concatenate([[-1.0], lv]).astype(np.float32)                 # code 0 (unused) decodes as -1
+
+
+def levels(bits: int) -> torch.Tensor:
+    """[2^N] float32 value of each code (over the row's ``m``): code ``2^(N-1) + k`` is
+    ``erfinv(k / (2^(N-1) - 1) * erf(a)) / a`` with ``a = 1 / (sqrt(6) SIGMA)``, odd in k, +-1 at the ends."""
+    return torch.from_numpy(_levels_np(bits).copy())
+
+
+def max_cell(bits: int) -> float:
+    """The widest gap between two neighbouring levels (at the ends of [-1, 1])."""
+    lv = _levels_np(bits)[1:].astype(np.float64)
+    return float(np.diff(lv).max())
 
 
 def _block(dim: int) -> int:
@@ -118,24 +146,26 @@ def encode(features: torch.Tensor, bits: int) -> tuple[torch.Tensor, torch.Tenso
     if bits not in BITS:
         raise ValueError(f"bits: got {bits!r}, expected one of {BITS}")
     n, d = features.shape
-    half = 2 ** (bits - 1)
+    lv = levels(bits)[1:].to(features.device)                                      # [2^N - 1] codes 1 ..
+    mid = (lv[1:] + lv[:-1]) / 2                                                   # cell boundaries
     codes = torch.empty((n, row_bytes(d, bits)), dtype=torch.uint8, device=features.device)
     scale = torch.empty(n, dtype=torch.float32, device=features.device)
     for a in range(0, n, _CHUNK):
         y = rotate(features[a:a + _CHUNK].float())
-        s = y.abs().amax(1) / (half - 1)                                           # [c] float32
-        q = torch.round(y / torch.where(s > 0, s, 1.0)[:, None]).clamp(1 - half, half - 1)
-        codes[a:a + _CHUNK] = _pack(q.to(torch.int32) + half, bits)
-        scale[a:a + _CHUNK] = s
+        m = y.abs().amax(1)                                                        # [c] float32
+        u = (y / torch.where(m > 0, m, 1.0)[:, None]).contiguous()                 # in [-1, 1]
+        codes[a:a + _CHUNK] = _pack(torch.bucketize(u, mid).to(torch.int32) + 1, bits)
+        scale[a:a + _CHUNK] = m
     return codes, scale
 
 
 def decode_rotated(codes: torch.Tensor, scale: torch.Tensor, dim: int, bits: int) -> torch.Tensor:
-    """[n, B] uint8, [n] float32 -> [n, D] float32 ``s (c - 2^(N-1))``: the rows in the rotated basis."""
+    """[n, B] uint8, [n] float32 -> [n, D] float32 ``m v[c]``: the rows in the rotated basis."""
     out = torch.empty((codes.shape[0], dim), dtype=torch.float32, device=codes.device)
+    lv = levels(bits).to(codes.device)
     for a in range(0, codes.shape[0], _CHUNK):
-        c = _unpack(codes[a:a + _CHUNK], dim, bits) - 2 ** (bits - 1)
-        out[a:a + _CHUNK] = c.float() * scale[a:a + _CHUNK, None].float()
+        c = _unpack(codes[a:a + _CHUNK], dim, bits)
+        out[a:a + _CHUNK] = lv[c.long()] * scale[a:a + _CHUNK, None].float()
     return out
 
 
@@ -189,15 +219,15 @@ class PackedCodebook:
 @functools.lru_cache(maxsize=None)
 def _cosine_kernel(bits: int):
     """The numba kernel of :func:`cosines` for N = ``bits`` (a constant there, so the shifts fold):
-    codes [K, B] uint8, scale [K] float32, tt [Q, D] float32 rotated texts -> out [K, Q] float32.
+    codes [K, B] uint8, scale [K] float32, lv [2^N] float32 levels, tt [Q, D] float32 rotated texts
+    -> out [K, Q] float32.
 
     Each row is decoded into a [D] float32 buffer, 8 codes (N bytes) at a time from two 64-bit words,
     then dotted with every text (float32 sums in the order of the dimensions, whatever Q)."""
     mask = np.uint64((1 << bits) - 1)
-    half = np.float32(1 << (bits - 1))
 
     @numba.njit(parallel=True, fastmath=True, cache=True, nogil=True)
-    def kernel(codes, scale, tt, out):  # pragma: no cover - compiled
+    def kernel(codes, scale, lv, tt, out):  # pragma: no cover - compiled
         k, q, d = codes.shape[0], tt.shape[0], tt.shape[1]
         nb = codes.shape[1]
         groups = d // 8
@@ -220,7 +250,7 @@ def _cosine_kernel(bits: int):
                             v = (hi >> np.uint64(o - 64)) & mask
                         else:
                             v = ((lo >> np.uint64(o)) | (hi << np.uint64(64 - o))) & mask
-                        vals[g * 8 + i] = np.float32(v) - half
+                        vals[g * 8 + i] = lv[v]
                 for j in range(groups * 8, d):                      # D % 8 codes left: from 3 bytes each
                     o = j * bits
                     b = o >> 3
@@ -229,7 +259,7 @@ def _cosine_kernel(bits: int):
                         word |= np.uint64(codes[r, b + 1]) << np.uint64(8)
                     if b + 2 < nb:
                         word |= np.uint64(codes[r, b + 2]) << np.uint64(16)
-                    vals[j] = np.float32((word >> np.uint64(o & 7)) & mask) - half
+                    vals[j] = lv[(word >> np.uint64(o & 7)) & mask]
                 for t in range(q):
                     acc = np.float32(0.0)
                     for j in range(d):
@@ -252,7 +282,7 @@ def cosines(book: PackedCodebook, text: torch.Tensor) -> torch.Tensor:
         out = np.empty((k, q), dtype=np.float32)
         _cosine_kernel(int(book.bits))(np.ascontiguousarray(book.codes.numpy()),
                                        np.ascontiguousarray(book.scale.numpy(), np.float32),
-                                       np.ascontiguousarray(tt.numpy()), out)
+                                       _levels_np(int(book.bits)), np.ascontiguousarray(tt.numpy()), out)
         return torch.from_numpy(out)
     out = torch.empty((k, q), dtype=torch.float32, device=book.device)
     for a in range(0, k, _CHUNK):

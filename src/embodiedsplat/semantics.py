@@ -334,11 +334,11 @@ class Codebook:
         rows past ``size`` and growth moves to a new buffer, so those rows never change once written
         and the view stays exact while the map goes on (the caller copies it when it needs its own).
         A packed codebook saves ``codes`` [K, B] uint8 and ``scale`` [K] float32 (and ``bits``,
-        ``rotation``) in place of ``features``: reloading gives the same bits."""
+        ``format``) in place of ``features``: reloading gives the same bits."""
         if self.packed:
             codes, scale = self._data[: self.size].cpu(), self._scale[: self.size].cpu()
             return {"codes": codes.clone() if copy else codes, "scale": scale.clone() if copy else scale,
-                    "bits": self.bits, "rotation": packed_codebook.ROTATION, "space": self.space, "dim": self.dim}
+                    "bits": self.bits, "format": packed_codebook.FORMAT, "space": self.space, "dim": self.dim}
         feats = self.features.cpu()
         return {"features": feats.clone() if copy else feats, "space": self.space, "dim": self.dim}
 
@@ -347,8 +347,8 @@ class Codebook:
         state with another width or kind is decoded first."""
         self.space, self.dim = state["space"], state["dim"]
         if "codes" in state:
-            if state.get("rotation", packed_codebook.ROTATION) != packed_codebook.ROTATION:
-                raise ValueError(f"codebook rotation: got {state['rotation']!r}, expected {packed_codebook.ROTATION!r}")
+            if state.get("format") != packed_codebook.FORMAT:
+                raise ValueError(f"codebook format: got {state.get('format')!r}, expected {packed_codebook.FORMAT!r}")
             codes, scale = state["codes"], state["scale"]
             if self.packed and int(state["bits"]) == self.bits:
                 self._data = codes.to(self.device, torch.uint8).clone()
