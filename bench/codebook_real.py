@@ -15,15 +15,22 @@ For each codebook dtype it reports the largest coordinate in units of 1/sqrt(D) 
 rotation (how far the rows are from Gaussian-like), the max abs error of entry cosines against float32
 over 40 NYU40 prompts, and on the map: the max abs score error and the label agreement (20 NYU40 prompts,
 the map's classify rule and the official entry-softmax rule) against the float32 codebook, on the same
-caches. Nothing is timed.
+caches.
 
-Usage: ``python bench/codebook_real.py [--json PATH] [--frames 300 --step 10]``
+``--timing``: only the time of eq. 7 (``semantics.entry_similarity``, K 8.7K x D 768 random unit entries)
+for 1, 8 and 20 texts on a float16 codebook and on packed ones, interleaved (one repeat of each in turn,
+``--repeats`` rounds, the median per cell; the load average beside it): what a packed codebook costs a query.
+
+Usage: ``python bench/codebook_real.py [--json PATH] [--frames 300 --step 10] [--timing]``
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import statistics
 import sys
+import time
 from pathlib import Path
 
 import torch
@@ -55,14 +62,45 @@ def outlier_ratio(book: torch.Tensor) -> tuple[float, float]:
     return float(book.abs().max()) * d, float(packed_codebook.rotate(book).abs().max()) * d
 
 
+def timing(args) -> dict:
+    gen = torch.Generator().manual_seed(0)
+    book = torch.nn.functional.normalize(torch.randn((8_700, 768), generator=gen), dim=1)
+    books = {dtype: stored(book, dtype) for dtype in DTYPES}
+    res = {"machine": machine_info(), "K": 8_700, "D": 768, "repeats": args.repeats, "ms": {},
+           "loadavg_before": os.getloadavg()}
+    for q in (1, 8, 20):
+        texts = [torch.nn.functional.normalize(torch.randn((q, 768), generator=gen), dim=1) for _ in range(4)]
+        times = {dtype: [] for dtype in DTYPES}
+        for dtype in DTYPES:                                           # compile / warm up
+            semantics.entry_similarity(books[dtype], texts[0])
+        for r in range(args.repeats):                                  # interleaved: load hits every dtype alike
+            for dtype in DTYPES:
+                t0 = time.perf_counter()
+                semantics.entry_similarity(books[dtype], texts[r % 4])
+                times[dtype].append(time.perf_counter() - t0)
+        res["ms"][q] = {d: statistics.median(v) * 1e3 for d, v in times.items()}
+    res["loadavg_after"] = os.getloadavg()
+    print(f"eq. 7 (entry cosines), K 8,700 x D 768, median of {args.repeats} interleaved repeats, ms; "
+          f"load {res['loadavg_before'][0]:.1f} -> {res['loadavg_after'][0]:.1f}")
+    print_table([(q, *(f"{res['ms'][q][d]:.2f}" for d in DTYPES),
+                  f"{res['ms'][q]['int11'] / res['ms'][q]['float16']:.2f}") for q in res["ms"]],
+                ("texts", *DTYPES, "int11 / float16"))
+    write_json(args.json, res)
+    return res
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=default_data_root() / "7scenes-redkitchen")
     ap.add_argument("--frames", type=int, default=300, help="frames of the sequence read (every --step-th mapped)")
     ap.add_argument("--step", type=int, default=10)
     ap.add_argument("--cache", type=Path, default=Path("/tmp/embodiedsplat-conse-cache"))
+    ap.add_argument("--timing", action="store_true", help="only time eq. 7 per codebook dtype (module doc)")
+    ap.add_argument("--repeats", type=int, default=15)
     add_json_argument(ap)
     args = ap.parse_args(argv)
+    if args.timing:
+        return timing(args)
 
     perception = create_perception("conse", cache_dir=str(args.cache), threads=1)
     names = sorted(set(NYU40.values()) - {"otherfurniture", "otherstructure", "otherprop"})

@@ -187,3 +187,23 @@ def test_an_old_float_state_loads_into_a_packed_map():
     if len(old.codebook):
         t = old.codebook.features[:3].float()
         assert float((m.query(t) - old.query(t)).abs().max()) <= 2e-3
+
+
+def test_the_services_query_view_of_a_packed_map_answers_as_the_map(scene_frames):
+    pytest.importorskip("embodiedsplat_server")
+    from embodiedsplat.search import SearchCache, search
+    from embodiedsplat_server.query_view import make_view
+
+    frames, perception = scene_frames
+    m = OnlineMapper(MapConfig(semantic_weight_dtype="uint8", codebook_dtype="int11", keyframe_distance=0.01))
+    for f in frames[:4]:
+        m.add_frame(f)
+    view = make_view(m)
+    assert isinstance(view.codebook, PackedCodebook) and view.codebook.codes.data_ptr() == m.codebook._data.data_ptr()
+    texts = perception.encode_text(["a chair", "a table", "a lamp"])
+    cache = SearchCache()
+    live = m.top_k(texts, 30, use_index=False)
+    for _ in range(3):                                                 # the second search builds the entry index
+        got = search(view, texts, 30, revision=view.revision, cache=cache, dense=False)
+        assert torch.equal(got.rows, live.rows) and torch.equal(got.scores, live.scores)
+    assert cache.nbytes == (0 if cache.index is None else cache.index.nbytes)   # no codebook copy
