@@ -87,6 +87,8 @@ def test_cosine_error_is_within_the_bound_on_random_inputs(bits):
         assert float((one - got[:, c]).abs().max()) < 1e-6
     y = packed_codebook.decode_rotated(codes, scale, 768, bits).double()
     assert float((y @ rt.T - got).abs().max()) < 1e-5
+    on_torch = packed_codebook.cosines(book, t.float(), backend="torch").double()
+    assert float((on_torch - got).abs().max()) < 1e-5
 
 
 def test_rotation_tames_outlier_dimensions():

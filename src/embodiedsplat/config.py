@@ -108,13 +108,13 @@ class MapConfig:
     """Storage of the weight cache: "float32", "float16" (halves the field's weight bytes) or "uint8":
     the quantised field of :mod:`embodiedsplat.quantized` (int16 ids while the codebook holds <= 32,767
     entries, max-scaled uint8 weights (the largest in [128, 255]), a float16 fusion scale; with a float16 codebook
-    ~68 MB at paper scale)."""
+    ~68 MB at paper scale, with codebook_dtype="int11" 63.6 MB)."""
     codebook_dtype: str = "float32"
     """Storage of the codebook: "float32", "float16", or "int8" .. "int12": N-bit codes of each entry after a
     fixed rotation, with a float32 scale per entry (:mod:`embodiedsplat.packed_codebook`; rounded once, at
     append). "int11" with ``semantic_weight_dtype="uint8"`` is the memory-saving configuration: 63.6 MB at
-    paper scale, max score error 1.2e-3, 20-class labels 99.92% as float32 (docs/performance.md, session 8);
-    "int8" moves ~0.7% of labels."""
+    paper scale, max score error 1.2e-3, 20-class labels 99.93% as float32 (docs/performance.md, session 8);
+    "int8" moves ~0.5% of labels. Queries read the codes in place (no float copy of the codebook)."""
 
     # --- full variant (Sec. 4.2 "Geometry-aware 3D Semantic Features", "2D-3D Ensemble") ---
     variant: str = "fast"

@@ -13,8 +13,8 @@ Each entry (a unit row ``x`` [D]) is stored once, when it is appended (entries n
   the row's bytes), ``B = ceil(D N / 8)`` bytes (1,056 for D = 768, N = 11). The levels are those of
   an erf compander (Panter-Dite for Gaussian coordinates whose maximum is ~3.8 sigma: level density
   ~ p^(1/3)), denser near 0 where most coordinates are, with v = +-1 exact (the largest coordinate
-  is exact); against uniform levels they cut the rms error ~1.2x (bench/memory.py: labels agree
-  99.91% -> see docs/performance.md, session 8).
+  is exact); against uniform levels they cut the rms error ~1.2x (bench/memory.py, int11: 20-class
+  labels agree 99.911% -> 99.927%, docs/performance.md, session 8).
 
 Eq. 7 reads it without decoding the codebook to floats: ``cos(t, C_k) = m_k * v[c_k] . (R t)`` (the
 text is rotated once per query, :func:`cosines`). Decoding (:func:`decode`) is for the readers that
@@ -35,6 +35,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 import torch
+
+from .backends import resolve_backend
 
 BITS = tuple(range(8, 13))
 """Code widths a packed codebook may have ("int8" .. "int12")."""
@@ -269,16 +271,17 @@ def _cosine_kernel(bits: int):
     return kernel
 
 
-def cosines(book: PackedCodebook, text: torch.Tensor) -> torch.Tensor:
+def cosines(book: PackedCodebook, text: torch.Tensor, backend: str = "auto") -> torch.Tensor:
     """Eq. 7 on a packed codebook: ``book`` [K, D], unit ``text`` [Q, D] float32 -> [K, Q] float32.
 
     CPU: a numba kernel that decodes each row in registers (no [K, D] float copy; each text's sums do
-    not depend on the batch it came in). Elsewhere (CUDA): torch, decoding 256 rows at a time."""
+    not depend on the batch it came in). Elsewhere (CUDA), or ``backend="torch"``: torch, decoding 256
+    rows at a time."""
     k, q = book.shape[0], int(text.shape[0])
     tt = rotate(text.to(book.device, torch.float32))                              # [Q, D]
     if k == 0 or q == 0:
         return torch.zeros((k, q), dtype=torch.float32, device=book.device)
-    if book.device.type == "cpu":
+    if resolve_backend(backend, book.device) == "numba":
         out = np.empty((k, q), dtype=np.float32)
         _cosine_kernel(int(book.bits))(np.ascontiguousarray(book.codes.numpy()),
                                        np.ascontiguousarray(book.scale.numpy(), np.float32),
