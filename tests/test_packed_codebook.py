@@ -209,3 +209,18 @@ def test_the_services_query_view_of_a_packed_map_answers_as_the_map(scene_frames
         got = search(view, texts, 30, revision=view.revision, cache=cache, dense=False)
         assert torch.equal(got.rows, live.rows) and torch.equal(got.scores, live.scores)
     assert cache.nbytes == (0 if cache.index is None else cache.index.nbytes)   # no codebook copy
+
+
+@pytest.mark.parametrize("kw", [dict(semantic_mode="dense"), dict(variant="full")])
+def test_dense_and_full_maps_read_a_packed_codebook(scene_frames, kw):
+    frames, perception = scene_frames
+    texts = perception.encode_text(["a chair", "a table"])
+    feats = ("2d", "3d", "ensemble") if kw.get("variant") == "full" else ("2d",)
+    got = {}
+    for cb in ("float32", "int11"):
+        m = OnlineMapper(MapConfig(codebook_dtype=cb, keyframe_distance=0.01, **kw))
+        for f in frames[:3]:
+            m.add_frame(f)
+        got[cb] = {ft: m.query(texts, features=ft) for ft in feats}
+    for ft in feats:                                                   # the 3D networks read decoded entries
+        assert float((got["int11"][ft] - got["float32"][ft]).abs().max()) <= 2e-3
