@@ -17,7 +17,7 @@ import time
 
 import uvicorn
 
-from .codec import decode_record
+from .codec import decode_record, record_pose
 from .grpc_service import SERVICE_NAME, build_server
 from .kernel_cache import use_kernel_cache
 from .mappers import EngineMapperFactory, NoopMapperFactory, load_perception
@@ -52,10 +52,12 @@ class Service:
                                                              s.cache_path, s.perception_model_path)
                 self.mapper_factory = EngineMapperFactory(s.device, self.perception)
         self.metrics = Metrics()
-        # the frame log stores frames as received; recovery decodes them with the gRPC layer's decoder
+        # the frame log stores frames as received (a skipped one as its header); recovery runs the keyframe
+        # test on a record's header pose and decodes the frames it keeps with the gRPC layer's decoder
         self.manager = SessionManager(s, self.mapper_factory, self.perception, self.metrics,
                                       decode_record=functools.partial(decode_record, max_pixels=s.max_image_pixels,
-                                                                    world_bound=s.world_bound_m))
+                                                                    world_bound=s.world_bound_m),
+                                      record_pose=functools.partial(record_pose, world_bound=s.world_bound_m))
         self.metrics.manager = self.manager
         if s.text_vocabulary and self.manager.text_cache is None:
             from embodiedsplat.errors import ConfigError

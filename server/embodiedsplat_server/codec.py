@@ -150,6 +150,41 @@ def frame_pose(msg: pb.Frame, world_bound: float = DEFAULT_WORLD_BOUND_M) -> tor
         return None
 
 
+_PAYLOAD_FIELDS = {"color": ("data",), "depth": ("data",), "perception": ("instance_ids", "features")}
+
+
+def header_record(msg: pb.Frame) -> bytes:
+    """The frame log record of a frame that the keyframe test skipped: its message without the image and
+    perception bytes (``color.data``, ``depth.data``, ``perception.instance_ids`` / ``features``; every
+    other field kept, so :func:`frame_pose` reads the same pose from it). Replaying it needs only that
+    pose (:func:`record_pose`); a 7-Scenes frame with supplied perception logs ~0.2 KB instead of 1.37 MB."""
+    out = pb.Frame(session_id=msg.session_id, seq=msg.seq, timestamp_s=msg.timestamp_s, pose=msg.pose)
+    if msg.HasField("intrinsics"):
+        out.intrinsics.CopyFrom(msg.intrinsics)
+    for name, left_out in _PAYLOAD_FIELDS.items():
+        if not msg.HasField(name):
+            continue
+        src, dst = getattr(msg, name), getattr(out, name)
+        dst.SetInParent()
+        for f in src.DESCRIPTOR.fields:   # scalars only (no repeated or message fields in these three)
+            if f.name not in left_out:
+                setattr(dst, f.name, getattr(src, f.name))
+    return out.SerializeToString()
+
+
+def record_pose(data: bytes, world_bound: float = DEFAULT_WORLD_BOUND_M) -> torch.Tensor | None:
+    """:func:`frame_pose` of a frame log record (None when it is not a Frame message or the header shows
+    no valid pose): recovery runs the keyframe test on it first, as the live session did, and decodes
+    only the frames that test keeps."""
+    from google.protobuf.message import DecodeError
+
+    try:
+        msg = pb.Frame.FromString(data)
+    except DecodeError:
+        return None
+    return frame_pose(msg, world_bound)
+
+
 def decode_record(data: bytes, max_pixels: int = 4096 * 4096, world_bound: float = DEFAULT_WORLD_BOUND_M) -> Frame:
     """A frame log record (a Frame message's bytes as received) -> validated engine frame (recovery)."""
     from google.protobuf.message import DecodeError

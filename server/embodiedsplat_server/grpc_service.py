@@ -21,7 +21,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
 from google.protobuf.message import DecodeError
 
-from .codec import decode_frame, frame_pose
+from .codec import decode_frame, frame_pose, header_record
 from .errors import ServiceError
 from .sessions import FrameResult, FrameStatus, Session, SessionManager
 from .auth import ApiKeys
@@ -255,7 +255,8 @@ class IngestServicer(pb_grpc.IngestServicer):
             session.accept(msg.seq, functools.partial(decode_frame, msg, settings.max_image_pixels,
                                                        settings.world_bound_m),
                            done, record=received.raw, released=released,
-                           pose=frame_pose(msg, settings.world_bound_m))
+                           pose=frame_pose(msg, settings.world_bound_m),
+                           header=functools.partial(header_record, msg))
         except BaseException:
             session.slots.release()
             raise

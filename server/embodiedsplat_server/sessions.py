@@ -145,6 +145,7 @@ class Work:
     pose: torch.Tensor | None = None        # [4, 4] float64 validated pose from the header (None: unknown)
     decoder: Callable[[], Frame] | None = None   # makes the frame when ``decoded`` is None
     predicted: bool | None = None           # the keyframe guess at accept time (None: none made)
+    header: Callable[[], bytes] | None = None   # the record to log instead when the keyframe test skips it
 
     def frame(self) -> Frame:
         """The decoded frame: the decode pool's result, or decoded here (a guessed skip that is a keyframe)."""
@@ -256,7 +257,7 @@ class Session:
 
     def accept(self, seq: int, frame: FrameSource, done: Callable[[FrameResult], None],
                record: bytes | None = None, released: Callable[[], None] | None = None,
-               pose: torch.Tensor | None = None) -> None:
+               pose: torch.Tensor | None = None, header: Callable[[], bytes] | None = None) -> None:
         """Check the sequence number, count the frame, start decoding it (a decoder runs in the decode
         pool) and queue it; ``done(result)`` is called once the frame is applied or refused and, when
         ``record`` (its bytes as received) is given and the session has a log, once the record is durable.
@@ -268,6 +269,9 @@ class Session:
         map whose keyframe test needs only the pose (``mappers.SkipsByPose``), a frame that the keyframe
         test skips is never decoded: the decoder starts now only when a run-ahead copy of the keyframe
         test (:attr:`_predictor`) guesses a keyframe, and the worker decides on the map's own test.
+        ``header()`` (with ``record``): the record to log instead of ``record`` when that test skips the
+        frame, i.e. the frame without its image and perception bytes (``codec.header_record``): replaying a
+        skipped frame needs only its pose (:meth:`SessionManager._recover` runs the same test first).
 
         The caller holds a slot (``await session.slots.acquire()``); ``released`` (or else ``done``)
         releases it.
@@ -309,7 +313,8 @@ class Session:
             else:
                 fut = self.manager.decode_pool.submit(frame)
             self._queue.put(Work(seq, fut, time.perf_counter(), done, record, released=released, pose=pose,
-                                 decoder=None if isinstance(frame, Frame) else frame, predicted=predicted))
+                                 decoder=None if isinstance(frame, Frame) else frame, predicted=predicted,
+                                 header=header))
 
     def _run(self) -> None:
         lower_thread_priority(self.manager.settings.ingest_nice)   # queries first (REST threads keep nice 0)
@@ -343,7 +348,10 @@ class Session:
                     self._applying = True
                     if self.log is not None and item.record is not None:
                         note = dict(self._unlogged) if self._unlogged["rejected"] else None
-                        self.log.append(item.seq, item.record, note)    # write-ahead: before the map changes
+                        # a skipped frame's images are never read again (recovery skips it on its pose too):
+                        # its header alone is logged, not the 1.37 MB of a 7-Scenes frame with perception
+                        record = item.header() if skip and item.header is not None else item.record
+                        self.log.append(item.seq, record, note)    # write-ahead: before the map changes
                         logged = True
                         if note:
                             self._unlogged = {"rejected": 0, "last_error": ""}
@@ -769,11 +777,15 @@ class SessionManager:
 
     ``decode_record`` turns a frame log record (a frame's bytes as received) back into an engine frame;
     it is the gRPC layer's decoder, given by the process (``app.py``). Without it nothing is logged and
-    sessions are not recovered from their logs (snapshots only).
+    sessions are not recovered from their logs (snapshots only). ``record_pose`` (``codec.record_pose``)
+    reads a record's validated pose from its header (None: none): recovery then runs the keyframe test on
+    it first, as the live session did, and a frame the test skips is counted without being decoded (its
+    record may be a header only, ``codec.header_record``).
     """
 
     def __init__(self, settings: Settings, mapper_factory: MapperFactory, perception=None, metrics=None,
-                 decode_record: Callable[[bytes], Frame] | None = None):
+                 decode_record: Callable[[bytes], Frame] | None = None,
+                 record_pose: Callable[[bytes], torch.Tensor | None] | None = None):
         self.settings = settings
         self.rate_limiter = KeyRateLimiter(settings.key_requests_per_s, settings.key_burst)   # REST and gRPC
         self.mapper_factory = mapper_factory        # () -> Mapper;  .from_state(state) -> Mapper
@@ -783,6 +795,7 @@ class SessionManager:
                            if perception is not None and hasattr(perception, "encode_text") else None)
         self.metrics = metrics
         self.decode_record = decode_record
+        self.record_pose = record_pose
         self.sessions: dict[str, Session] = {}
         self.lock = threading.Lock()
         self.draining = False
@@ -1097,11 +1110,17 @@ class SessionManager:
                 counters.frames_processed += n
                 counters.frames_rejected += n
                 counters.last_error = note["last_error"] or counters.last_error
+            by_pose = self.record_pose is not None and isinstance(mapper, SkipsByPose)
             for seq, payload in replay.records:
                 counters.frames_received += 1
                 counters.frames_processed += 1
                 try:
-                    outcome = mapper.add_frame(self.decode_record(payload))
+                    # the live session's order: the keyframe test on the header pose, then decode if kept
+                    pose = self.record_pose(payload) if by_pose else None
+                    if pose is not None and not mapper.keyframe_due(pose):
+                        outcome = mapper.skip_frame(pose)
+                    else:
+                        outcome = mapper.add_frame(self.decode_record(payload))
                     counters.keyframes += bool(outcome.keyframe)
                 except Exception as exc:  # noqa: BLE001 - it failed live too (after its record was written)
                     counters.frames_rejected += 1
