@@ -49,6 +49,7 @@ def main(argv=None) -> int:
     p.add_argument("--frames", type=int, default=300)
     p.add_argument("--raw", type=Path, default=None, help="keep py-spy's collapsed stacks here")
     p.add_argument("--server-setting", action="append", default=[], metavar="NAME=VALUE")
+    p.add_argument("--repeats", type=int, default=1, help="streams into new sessions of the same server")
     args = p.parse_args(argv)
     for item in args.server_setting:
         name, _, value = item.partition("=")
@@ -63,21 +64,29 @@ def main(argv=None) -> int:
     have_spy = Path(spy_bin).exists()
     with tempfile.TemporaryDirectory() as tmp, B._server(tmp, False, **kw) as svc, \
             Client(svc.grpc_target, svc.http_url) as c:
-        s = c.create_session()
-        s.stream(frames[:2])                                   # warm-up, as bench/service.py
         raw = args.raw or Path(tmp) / "spy.txt"
-        spy = subprocess.Popen([spy_bin, "record", "-p", str(svc.proc.pid), "-r", "100", "--threads", "-f", "raw",
-                                "-o", str(raw), "--nonblocking"], stdout=subprocess.DEVNULL,
-                               stderr=subprocess.DEVNULL) if have_spy else None
-        time.sleep(1.5 if spy else 0)
-        before = thread_cpu_ms(svc.proc.pid)
-        t, c0 = time.perf_counter(), svc.cpu_seconds()
-        result = s.stream(frames[2:], max_in_flight=256)
-        dt = time.perf_counter() - t
-        n = len(frames) - 2
-        cpu = (svc.cpu_seconds() - c0) * 1e3 / n
-        after = thread_cpu_ms(svc.proc.pid)
-        assert len(result.acks) == n and not result.rejected, result.rejected[:1]
+        spy = None
+        for rep in range(args.repeats):
+            s = c.create_session()
+            s.stream(frames[:2])                                   # warm-up, as bench/service.py
+            if rep == args.repeats - 1 and have_spy:   # the last repeat is recorded and split by thread
+                spy = subprocess.Popen([spy_bin, "record", "-p", str(svc.proc.pid), "-r", "250", "--threads", "-f",
+                                        "raw", "-o", str(raw), "--nonblocking"], stdout=subprocess.DEVNULL,
+                                       stderr=subprocess.DEVNULL)
+                time.sleep(1.5)
+            before = thread_cpu_ms(svc.proc.pid)
+            t, c0, k0 = time.perf_counter(), svc.cpu_seconds(), time.process_time()
+            result = s.stream(frames[2:], max_in_flight=256)
+            dt = time.perf_counter() - t
+            n = len(frames) - 2
+            cpu = (svc.cpu_seconds() - c0) * 1e3 / n
+            client = (time.process_time() - k0) * 1e3 / n
+            after = thread_cpu_ms(svc.proc.pid)
+            assert len(result.acks) == n and not result.rejected, result.rejected[:1]
+            keyframes = sum(a.keyframe for a in result.acks)
+            print(f"{args.mode} run {rep + 1}: {n / dt:.1f} frames/s, server CPU {cpu:.3f} ms/frame, client CPU "
+                  f"{client:.3f} ms/frame, {keyframes} keyframes of {n}, load {os.getloadavg()[0]:.2f}", flush=True)
+            s.close()
         names: dict[str, str] = {}
         if spy is not None:
             spy.send_signal(2)
