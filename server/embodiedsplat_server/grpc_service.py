@@ -105,7 +105,10 @@ class LoopPost:
     batched: every callback posted before the loop runs them costs one wake-up of the loop (one write to
     its self-pipe). ``loop.call_soon_threadsafe`` per callback was two wake-ups per frame (its queue slot,
     then its ack), each a socket write that releases the GIL and waits for the busy loop to give it back
-    (a quarter of a session worker's time per skipped 7-Scenes frame)."""
+    (a quarter of a session worker's time per skipped 7-Scenes frame).
+
+    ``post(fn, *args, wake=False)`` only queues the callback: it runs with the next one that wakes the loop
+    (the caller makes sure one follows)."""
 
     def __init__(self, loop: asyncio.AbstractEventLoop):
         self.loop = loop
@@ -113,10 +116,10 @@ class LoopPost:
         self._lock = threading.Lock()
         self._scheduled = False
 
-    def post(self, fn, *args) -> None:
+    def post(self, fn, *args, wake: bool = True) -> None:
         with self._lock:
             self._items.append((fn, args))
-            if self._scheduled:
+            if self._scheduled or not wake:
                 return
             self._scheduled = True
         try:
@@ -236,6 +239,7 @@ class IngestServicer(pb_grpc.IngestServicer):
         """Queue a frame on ``session`` (a slot is held); the future resolves to its :class:`FrameResult`."""
         fut = loop.create_future()
         post = self._poster(loop).post
+        half_queue = max(1, self.manager.settings.queue_size // 2)
 
         def resolve(result):
             fut.done() or fut.set_result(result)
@@ -244,7 +248,10 @@ class IngestServicer(pb_grpc.IngestServicer):
             post(resolve, result)
 
         def released():   # worker thread: the slot frees once the frame is applied, before its fsync
-            post(session.slots.release)
+            # while the worker still has half a queue of frames it needs no new one soon: the release rides
+            # with the next wake-up (this frame's ack, at the latest), sparing a wake-up of the loop and
+            # the GIL hand-over it costs the worker per frame
+            post(session.slots.release, wake=session.frames_queued < half_queue)
 
         try:
             msg = received.frame()

@@ -110,3 +110,31 @@ def test_recovery_decodes_only_the_frames_the_keyframe_test_keeps(tmp_path, fram
     state, info = _restore(tmp_path)
     assert decoded == keyframes
     assert state_diff(live, state) == [] and info["keyframes"] == live_info["keyframes"]
+
+
+def test_loop_post_runs_unwoken_callbacks_with_the_next_wake_up_in_order():
+    """The worker's slot releases while its queue is half full do not wake the event loop: they run with
+    the next callback that does (the frame's ack), in the order they were posted."""
+    import asyncio
+    import threading
+
+    from embodiedsplat_server.grpc_service import LoopPost
+
+    async def main():
+        loop = asyncio.get_running_loop()
+        post, ran, woke = LoopPost(loop), [], asyncio.Event()
+
+        def worker():
+            post(ran.append, "release 1", wake=False)
+            post(ran.append, "release 2", wake=False)
+
+        t = threading.Thread(target=worker)
+        t.start()
+        t.join()
+        await asyncio.sleep(0.05)
+        assert ran == []                       # queued, the loop not woken
+        threading.Thread(target=lambda: post(lambda: (ran.append("ack"), woke.set()))).start()
+        await asyncio.wait_for(woke.wait(), 10)
+        assert ran == ["release 1", "release 2", "ack"]
+
+    asyncio.run(main())
