@@ -122,7 +122,7 @@ def test_loop_post_runs_unwoken_callbacks_with_the_next_wake_up_in_order():
 
     async def main():
         loop = asyncio.get_running_loop()
-        post, ran, woke = LoopPost(loop), [], asyncio.Event()
+        post, ran, woke = LoopPost(loop).post, [], asyncio.Event()
 
         def worker():
             post(ran.append, "release 1", wake=False)
