@@ -18,6 +18,7 @@ import argparse
 import os
 import re
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -84,8 +85,13 @@ def main(argv=None) -> int:
             after = thread_cpu_ms(svc.proc.pid)
             assert len(result.acks) == n and not result.rejected, result.rejected[:1]
             keyframes = sum(a.keyframe for a in result.acks)
+            worker = {k: statistics.median([a.processing_ms for a in result.acks if a.keyframe == k] or [0.0])
+                      for k in (True, False)}
             print(f"{args.mode} run {rep + 1}: {n / dt:.1f} frames/s, server CPU {cpu:.3f} ms/frame, client CPU "
-                  f"{client:.3f} ms/frame, {keyframes} keyframes of {n}, load {os.getloadavg()[0]:.2f}", flush=True)
+                  f"{client:.3f} ms/frame, {keyframes} keyframes of {n}; worker wall per frame (median) "
+                  f"keyframe {worker[True]:.1f} ms, skipped {worker[False]:.2f} ms; queue depth (median) "
+                  f"{statistics.median(a.queue_depth for a in result.acks):.0f}; load {os.getloadavg()[0]:.2f}",
+                  flush=True)
             s.close()
         names: dict[str, str] = {}
         if spy is not None:
