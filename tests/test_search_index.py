@@ -221,3 +221,43 @@ def test_an_index_that_never_prunes_is_paused_then_tried_again():
     search(g, emb[:1], 10, revision=revision, cache=narrow)
     search(g, emb[:1], 10, revision=revision, cache=narrow)
     assert narrow.index is not None
+
+
+def test_positive_count_is_the_same_from_numpy_and_torch():
+    """The estimated positive count: numpy samples (the CPU search) and torch samples (other devices) give the
+    same integers, ties at .5 included."""
+    from embodiedsplat.search import positive_count
+
+    rng = np.random.default_rng(21)
+    for n, q, m in ((16384, 15, 1_387_340), (3, 2, 7), (1, 4, 10**9)):
+        s = rng.standard_normal((n, q)).astype(np.float32)
+        s[rng.random((n, q)) < 0.1] = 0.0                          # zero is not positive
+        a, b = positive_count(s, m), positive_count(torch.from_numpy(s), m)
+        assert a.dtype == b.dtype == torch.int64 and torch.equal(a, b)
+        assert int(a[0]) == (int((s[:, 0] > 0).sum()) * m + n // 2) // n
+
+
+def test_the_cpu_search_runs_no_parallel_region_in_the_callers_thread():
+    """A server's request thread keeps torch at one thread: the search's sample and scoring run on serial
+    kernels (a numba parallel kernel would raise the thread's OpenMP count, hence torch's, to every core),
+    and the sampled scores are those of sparse_weighted_sum, bit for bit."""
+    rng = np.random.default_rng(22)
+    m, n_codes, d = 200_000, 800, 16
+    idx, w = _field(rng, m, 4, n_codes)
+    g = types.SimpleNamespace(features=None, sem_idx=idx, sem_w=w, means=torch.zeros(m, 3),
+                              codebook=torch.nn.functional.normalize(torch.randn(n_codes, d), dim=-1))
+    emb = torch.nn.functional.normalize(torch.from_numpy(rng.standard_normal((3, d)).astype(np.float32)), dim=-1)
+    entry = semantics.entry_similarity(g.codebook, emb)
+    step = m // 16384
+    ref = kernels.sparse_weighted_sum(idx, w, entry, row_ids=torch.arange(0, m, step)).numpy()
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        got = search_topk._sample_scores(g, entry, m, step)
+        res = search(g, emb, 100)
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+    assert np.array_equal(got.view(np.int32), ref.view(np.int32))
+    full = select_top(kernels.sparse_weighted_sum(idx, w, entry), 100)
+    assert torch.equal(res.rows, full[0]) and torch.equal(res.scores, full[1]) and torch.equal(res.n_pos, full[2])

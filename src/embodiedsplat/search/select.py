@@ -35,7 +35,14 @@ def sample_step(m: int) -> int:
 def positive_count(sample: np.ndarray | torch.Tensor, m: int) -> torch.Tensor:
     """[Q] int64 estimated positive scores per column of an ``m``-row map from ``sample`` [n, Q], its
     rows 0, step, 2 step, ...: ``round(positives * m / n)`` in integers (the same on every path), on
-    the device of ``sample``."""
+    the device of ``sample``. A numpy ``sample`` is counted in numpy: a torch reduction of this size
+    goes parallel, and in a thread whose OpenMP count a numba kernel raised to every core (a server's
+    request thread) it cost ~25 ms of CPU, and ~3x that in wall time on a busy 2-core machine, against
+    ~1 ms (docs/performance.md, Session 8: realistic queries)."""
+    if isinstance(sample, np.ndarray):
+        n = max(int(sample.shape[0]), 1)
+        pos = np.count_nonzero(sample > 0, axis=0).astype(np.int64).reshape(-1)
+        return torch.from_numpy((pos * int(m) + n // 2) // n)
     t = torch.as_tensor(sample)
     n = max(int(t.shape[0]), 1)
     return ((t > 0).sum(0).to(torch.int64) * int(m) + n // 2) // n

@@ -171,7 +171,7 @@ def search(g, embeddings: torch.Tensor, k: int, *, revision: int | None = None, 
     if index is not None:
         cache.judge(scored < m)
     rows, vals, n_pos = rows[:q], vals[:q], n_pos[:q]
-    xyz = g.means[rows.reshape(-1).to(g.means.device)].reshape(*rows.shape, 3)
+    xyz = _centres(g.means, rows)
     t3 = time.perf_counter()
     out_boxes: list = [[] for _ in range(q)]
     if n_boxes:
@@ -184,6 +184,29 @@ def search(g, embeddings: torch.Tensor, k: int, *, revision: int | None = None, 
     timings = {"index": t1 - t0, "score_select": t2 - t1, "gather": t3 - t2, "boxes": t4 - t3}
     return TopK(rows[:, :kk], vals[:, :kk], xyz[:, :kk], n_pos, out_boxes, m, scored,
                 {name: round(v * 1e3, 3) for name, v in timings.items()})
+
+
+def _sample_scores(g, entry: torch.Tensor, m: int, step: int) -> np.ndarray:
+    """The scores [n, Q] float32 of rows 0, step, 2 step, ... (the threshold sample), as ``sparse_weighted_sum``
+    computes them (the same bits), by the serial fused kernel with every entry kept: no numba parallel region
+    in the caller's thread (it would raise that thread's OpenMP count, hence torch's, to every core, and leave
+    OpenMP threads spinning on a machine whose cores the stream needs)."""
+    ids = torch.arange(0, m, step)
+    q = int(entry.shape[1])
+    keep_all = torch.full((q,), -np.inf)
+    _, _, vals, _ = kernels.sparse_weighted_sum_select(g.sem_idx, g.sem_w, entry, keep_all, row_ids=ids,
+                                                       capacity=len(ids) * q)
+    if int(vals.shape[0]) == len(ids) * q:
+        return vals.numpy().reshape(len(ids), q)
+    return kernels.sparse_weighted_sum(g.sem_idx, g.sem_w, entry, row_ids=ids).numpy()  # a NaN score was left out
+
+
+def _centres(means: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """``means`` [M, 3] at ``rows`` [Q, k'] -> [Q, k', 3]. On CPU by numpy: torch's parallel index of ~10^5
+    rows (a batch of 5000-row answers) pays for OpenMP threads on a busy machine (see ``positive_count``)."""
+    if means.device.type == "cpu" and rows.device.type == "cpu":
+        return torch.from_numpy(means.numpy()[rows.numpy().reshape(-1)].reshape(*rows.shape, 3))
+    return means[rows.reshape(-1).to(means.device)].reshape(*rows.shape, 3)
 
 
 def _check_embeddings(embeddings) -> torch.Tensor:
@@ -248,7 +271,7 @@ def _score_and_select_cpu(g, emb: torch.Tensor, k: int, workers: int, fused: boo
     step = sample_step(m)
     sample = None  # the scores of rows 0, step, 2 step, ... [n, Q], evaluated in place (no strided copy)
     if step >= 2:
-        sample = kernels.sparse_weighted_sum(g.sem_idx, g.sem_w, entry, row_ids=torch.arange(0, m, step)).numpy()
+        sample = _sample_scores(g, entry, m, step)
     thr = thresholds(sample, step, k, q)
     thr_t = torch.from_numpy(thr)                                       # [Q] float32
     row_ids = None  # [R] int64: the only rows scored (None: all)
