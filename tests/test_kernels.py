@@ -305,6 +305,40 @@ def test_select_is_the_sum_thresholded(backend, q, half):
     assert torch.equal(n_pos, (full > 0).sum(0))
 
 
+@pytest.mark.parametrize("wdtype", ["float32", "float16", "uint8"])
+@pytest.mark.parametrize("idtype", [torch.int16, torch.int32, torch.int64])
+def test_select_in_registers_is_the_scratch_row_kernel(wdtype, idtype):
+    """Q = 2..32 runs each row in registers (kernels._select_row): the entries, their bits, the stop
+    before a full buffer and the positive counts of the scratch-row kernel (_nb_select), for every weight
+    and id dtype; a non-finite table value named only by dead or out-of-range slots changes nothing (the
+    dead slots are left by a select, not added as zeros), and a live out-of-range id is still reported."""
+    rng = np.random.default_rng(77)
+    for q in (2, 9, 32):
+        idx, w, table = random_field(rng, 5000, 5, 300, q, half=wdtype == "float16")
+        if wdtype == "uint8":
+            w = (w.clamp(min=0) * 200).to(torch.uint8)
+        idx = idx.clamp(-1, 306).to(idtype)
+        table[299] = float("inf")                                         # held by dead slots only
+        table[298, 0] = float("nan")
+        w[(idx == 299) | (idx == 298)] = 0
+        thr = torch.from_numpy(rng.uniform(-0.5, 0.5, q).astype(np.float32))
+        got = kernels.sparse_weighted_sum_select(idx, w, table, thr, capacity=64)   # regrown several times
+        ii, ww, tt = kernels._numpy_views(*kernels._check_inputs(idx, w, table))
+        cap = 5000 * q
+        r, c, v = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap, np.float32)
+        pos = np.zeros(q, np.int64)
+        at, n, bad = kernels._nb_select(kernels._slot_tag(5), ii, ww, kernels._padded_table(tt), q,
+                                        thr.numpy(), kernels._NO_IDS, 0, 5000, r, c, v, pos)
+        assert at == 5000 and bad == 0 and n > 0
+        assert np.array_equal(got[0].numpy(), r[:n]) and np.array_equal(got[1].numpy(), c[:n])
+        assert np.array_equal(got[2].numpy().view(np.int32), v[:n].view(np.int32))
+        assert np.array_equal(got[3].numpy(), pos)
+        live = (w.float() > 0).nonzero()[0]
+        idx[live[0], live[1]] = 300                                       # a live slot outside [0, K)
+        with pytest.raises(SparseFieldError, match="outside"):
+            kernels.sparse_weighted_sum_select(idx, w, table, thr)
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("q", [1, 3, 16])
 @pytest.mark.parametrize("half", [False, True])

@@ -243,11 +243,19 @@ def sparse_weighted_sum_select(
     tp, th = _padded_table(tt), np.ascontiguousarray(thr.numpy())
     ids = _NO_IDS if row_ids is None else np.ascontiguousarray(row_ids.numpy())
     cap = max(4 * q, 4096, int(capacity or 0))
+    tag, n_vec = _slot_tag(ii.shape[1]), tp.shape[1] // _LANES
+    vtag = (0,) * n_vec
+    # the row in registers (Q >= 2; a float16 weight needs the hardware conversion there)
+    regs = (q >= 2 and n_vec <= _SELECT_REGISTER_VECTORS_MAX and ii.shape[1] > 0
+            and (ww.dtype != np.uint16 or _NATIVE_HALF))
     parts, at, bad = [], start, 0
     while at < stop:  # a full buffer returns the row it stopped before; go on (with a bigger one)
         r_out, c_out, v_out = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap, np.float32)
         end = min(stop, at + _SELECT_MAX_ROWS)  # the kernel counts positives in int32 lanes
-        at, n, b = _nb_select(_slot_tag(ii.shape[1]), ii, ww, tp, q, th, ids, at, end, r_out, c_out, v_out, n_pos.numpy())
+        if regs:
+            at, n, b = _nb_select_regs(tag, vtag, ii, ww, tp, q, th, ids, at, end, r_out, c_out, v_out, n_pos.numpy())
+        else:
+            at, n, b = _nb_select(tag, ii, ww, tp, q, th, ids, at, end, r_out, c_out, v_out, n_pos.numpy())
         bad += b
         parts.append((r_out[:n], c_out[:n], v_out[:n]))
         cap = cap * 4 if at < end else cap
@@ -1166,6 +1174,117 @@ def _nb_select(tag, idx, w, table, q, thr, ids, start, stop, rows_out, cols_out,
     for c in range(q):
         n_pos[c] += pos[c]
     return stopped, n, nbad[0]
+
+
+_SELECT_REGISTER_VECTORS_MAX = 4
+"""Widest table (8-lane vectors, Q <= 32) whose row sums :func:`_select_row` keeps in registers; wider
+tables, and a one-column table, go through :func:`_nb_select`."""
+
+
+@intrinsic
+def _select_row(typingctx, tag, vtag, idx, w, table, i, th, pos, acc):
+    """Row i of :func:`_nb_select` (Q >= 2) with the sums in registers: ``tag`` (0,) * S slots and ``vtag``
+    (0,) * NV vectors of 8 columns (``table`` [K, 8 NV] f32 padded, C-contiguous), both known at compile
+    time, so the loops are unrolled. ``_nb_select`` adds each slot into a scratch row in memory (a
+    store-to-load round trip per slot and vector) and branches on every slot's liveness; here a slot that
+    is dead, or names an id outside [0, K), leaves the sums by a select (no branch, no arithmetic on them:
+    the same bits whatever the table holds). Then, as :func:`_scale_test_lanes`: ``acc`` [8 NV] = sums x
+    (1 / wsum, 0 without a live slot), ``pos`` [8 NV] int32 -= (acc > 0), and returns (any acc >= th,
+    #live slots with a bad id) packed as ``2 * bad + hit``."""
+    n_slots, n_vec = tag.count, vtag.count
+    if not (1 <= n_vec <= _SELECT_REGISTER_VECTORS_MAX and table.layout == "C" and idx.layout == "C"
+            and w.layout == "C" and (not isinstance(w.dtype, types.Float) or w.dtype.bitwidth == 32)):
+        return None
+    sig = types.int64(tag, vtag, idx, w, table, i, th, pos, acc)
+
+    def codegen(context, builder, signature, args):
+        _, _, idx_v, w_v, tab_v, i_v, th_v, pos_v, acc_v = args
+        ty = signature.args
+        f8, i8x, i32, splat, const, lanes_ptr, _ = _lane_helpers(context, builder)
+        i64, f32 = _ir.IntType(64), _ir.FloatType()
+        ity, wty = ty[2].dtype, ty[3].dtype
+        tab = context.make_array(ty[4])(context, builder, tab_v)
+        k = builder.extract_value(tab.shape, 0)
+        ip = context.make_array(ty[2])(context, builder, idx_v).data
+        wp = context.make_array(ty[3])(context, builder, w_v).data
+        zero32 = _ir.Constant(f32, 0.0)
+        nbad = _ir.Constant(i64, 0)
+        base = builder.mul(i_v, _ir.Constant(i64, n_slots))
+        accs = [const(0.0)] * n_vec
+        wsum = zero32
+        for j in range(n_slots):
+            at = builder.add(base, _ir.Constant(i64, j))
+            e = builder.load(builder.gep(ip, [at]))
+            e = builder.sext(e, i64) if ity.bitwidth < 64 else e
+            wr = builder.load(builder.gep(wp, [at]))
+            if isinstance(wty, types.Float):  # float32 (_numpy_views passes float16 as uint16 bits)
+                wj = wr
+            elif wty.bitwidth == 16:  # binary16 bits
+                wj = builder.fpext(builder.bitcast(wr, _ir.HalfType()), f32)
+            else:  # uint8 quantised weights: their integer value, as np.float32(x)
+                wj = builder.uitofp(wr, f32)
+            live = builder.fcmp_ordered(">", wj, zero32)
+            inside = builder.icmp_unsigned("<", e, k)
+            nbad = builder.add(nbad, builder.zext(builder.and_(live, builder.not_(inside)), i64))
+            ok = builder.and_(live, inside)
+            wsum = builder.select(ok, builder.fadd(wsum, wj), wsum)
+            row = builder.mul(builder.select(inside, e, _ir.Constant(i64, 0)), _ir.Constant(i64, 8 * n_vec))
+            ws = splat(wj)
+            oks = splat(ok, _ir.VectorType(_ir.IntType(1), _LANES))
+            for v in range(n_vec):
+                t = builder.load(lanes_ptr(tab_v, ty[4], builder.add(row, _ir.Constant(i64, 8 * v))), align=4)
+                accs[v] = builder.select(oks, builder.fadd(accs[v], builder.fmul(t, ws)), accs[v])
+        has = builder.fcmp_ordered(">", wsum, zero32)
+        inv = splat(builder.select(has, builder.fdiv(_ir.Constant(f32, 1.0), wsum), zero32))
+        hit = _ir.Constant(_ir.IntType(1), 0)
+        for v in range(n_vec):
+            off = _ir.Constant(i64, 8 * v)
+            val = builder.fmul(accs[v], inv)
+            builder.store(val, lanes_ptr(acc_v, ty[8], off), align=4)
+            p_ptr = builder.bitcast(lanes_ptr(pos_v, ty[7], off), i8x.as_pointer())
+            positive = builder.sext(builder.fcmp_ordered(">", val, const(0.0)), i8x)
+            builder.store(builder.sub(builder.load(p_ptr, align=4), positive), p_ptr, align=4)
+            keep = builder.bitcast(builder.fcmp_ordered(">=", val, builder.load(lanes_ptr(th_v, ty[6], off), align=4)),
+                                   _ir.IntType(_LANES))
+            hit = builder.or_(hit, builder.icmp_unsigned("!=", keep, _ir.Constant(_ir.IntType(_LANES), 0)))
+        return builder.add(builder.shl(nbad, _ir.Constant(i64, 1)), builder.zext(hit, i64))
+
+    return sig, codegen
+
+
+@njit(fastmath=False, cache=True, nogil=True)
+def _nb_select_regs(tag, vtag, idx, w, table, q, thr, ids, start, stop, rows_out, cols_out, vals_out,
+                    n_pos):  # pragma: no cover - compiled
+    """:func:`_nb_select` for Q >= 2 with each row in registers (:func:`_select_row`): the same entries,
+    bits and counts, the same stop rule and return value."""
+    k, qp = table.shape
+    cap = rows_out.shape[0]
+    acc = np.empty(qp, dtype=np.float32)
+    nbad = 0
+    th = np.empty(qp, dtype=np.float32)  # padded to QP lanes
+    pos = np.zeros(qp, dtype=np.int32)
+    for c in range(qp):
+        th[c] = thr[c] if c < q else np.float32(np.inf)
+    n = 0
+    stopped = stop
+    listed = ids.shape[0] > 0
+    for t in range(start, stop):
+        if cap - n < q:
+            stopped = t
+            break
+        i = ids[t] if listed else t
+        r = _select_row(tag, vtag, idx, w, table, np.int64(i), th, pos, acc)
+        nbad += r >> 1
+        if r & 1:
+            for c in range(q):
+                if acc[c] >= th[c]:
+                    rows_out[n] = i
+                    cols_out[n] = c
+                    vals_out[n] = acc[c]
+                    n += 1
+    for c in range(q):
+        n_pos[c] += pos[c]
+    return stopped, n, nbad
 
 
 # --------------------------------------------------------------------------------------------
