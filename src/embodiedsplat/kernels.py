@@ -20,7 +20,8 @@ Two back ends share one contract:
   ``numba.get_num_threads()`` plain threads (:func:`_run_rows`) and compiled per slot count S (the
   slot loop unrolled). The one-column sum takes 8 rows per SIMD step, one row per lane
   (:func:`_q1_block`); classify keeps a row's Q <= 64 scores in registers (:func:`_softmax_row`,
-  compiled per number of 8-column vectors). The other multi-column kernels are ``prange`` loops.
+  compiled per number of 8-column vectors), and so does the fused select for 2-32 columns
+  (:func:`_select_row`). The other multi-column kernels are ``prange`` loops.
 * ``"torch"`` (the reference; any device, the CUDA path): chunks of rows, one gather + ``addcmul``
   per slot, so the largest temporary is ``[chunk, Q]``.
 
