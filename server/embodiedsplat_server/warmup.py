@@ -180,8 +180,9 @@ def _requests(client, text: bool, dim: int) -> dict[str, float]:
 
 def _entry_rule_labels(mapper, dim: int) -> None:
     """Labels under the official classify rule (``MapConfig.classify_rule="entry-softmax"``, a session
-    option): its fused label argmax is a kernel the default rule's /segment never reaches; and the default
-    rule at every class-group width up to ``kernels.COSINE_MAX_QUERIES``."""
+    option): its fused label argmax is a kernel the default rule's /segment never reaches; the default
+    rule at every class-group width up to ``kernels.COSINE_MAX_QUERIES``; and the search's fused select at
+    every column-group width up to ``kernels.SELECT_REGISTER_COLUMNS_MAX``."""
     gaussians = getattr(mapper, "gaussians", None)
     if gaussians is None:
         return
@@ -200,6 +201,12 @@ def _entry_rule_labels(mapper, dim: int) -> None:
     for q in range(16, kernels.COSINE_MAX_QUERIES + 1, 8):
         classes = torch.randn(q, dim, generator=torch.Generator().manual_seed(q))
         semantics.classify(v.sem_idx, v.sem_w, v.codebook, classes.to(v.codebook.device), rule="feature-softmax")
+    # The search's fused select keeps a row in registers per group of 8 columns (kernels._select_row), up to
+    # 32: /query above ran one group; a batch of 9-32 query vectors needs 2-4 (seconds each to compile).
+    if v.sem_idx.device.type == "cpu":
+        for q in range(9, kernels.SELECT_REGISTER_COLUMNS_MAX + 1, 8):
+            table = torch.zeros(v.codebook.shape[0], q)
+            kernels.sparse_weighted_sum_select(v.sem_idx[:64], v.sem_w[:64], table, torch.full((q,), 1.0))
 
 
 def warm_up(settings: Settings, mapper_factory, perception=None) -> WarmupReport:

@@ -1180,6 +1180,9 @@ def _nb_select(tag, idx, w, table, q, thr, ids, start, stop, rows_out, cols_out,
 _SELECT_REGISTER_VECTORS_MAX = 4
 """Widest table (8-lane vectors, Q <= 32) whose row sums :func:`_select_row` keeps in registers; wider
 tables, and a one-column table, go through :func:`_nb_select`."""
+SELECT_REGISTER_COLUMNS_MAX = _SELECT_REGISTER_VECTORS_MAX * _LANES
+"""Columns up to which :func:`sparse_weighted_sum_select` keeps a row in registers (compiled per group of 8:
+a server warms each width up)."""
 
 
 @intrinsic

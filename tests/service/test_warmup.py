@@ -49,6 +49,8 @@ with ServiceThread(settings(sys.argv[1], warm_up=sys.argv[4] == "on")) as svc:
         s.query(embedding=e[0], top_k=5)
         for _ in range(4):
             s.query(embedding=e[:3], top_k=20)
+        s.query(embedding=rng.standard_normal((12, D)).astype(np.float32), top_k=20)   # 9-16 columns: the 2nd
+        s.query(embedding=rng.standard_normal((30, D)).astype(np.float32), top_k=20)   # register width; the widest
         s.query(embedding=rng.standard_normal(D).astype(np.float32), top_k=0, boxes=0)
         r = c.http.post(f"/v1/sessions/{s.id}/segment", json={"embeddings": e[:4].tolist(), "labels": True})
         assert r.status_code == 200, r.text
@@ -78,7 +80,7 @@ def test_first_requests_after_ready_compile_no_kernel(redkitchen_dir, tmp_path):
     grown = {k: (ready.get(k, 0), n) for k, n in after.items() if n != ready.get(k, 0)}
     assert grown == {}, f"kernels compiled after ready (signatures at ready -> after): {grown}"
     # the warm-up itself is what compiled them: query scoring, selection, boxes, render, fusion, decode
-    for name in ("embodiedsplat.kernels._nb_select", "embodiedsplat.kernels._nb_argmax",
+    for name in ("embodiedsplat.kernels._nb_select_regs", "embodiedsplat.kernels._nb_argmax",
                  "embodiedsplat.kernels._nb_sum_q1", "embodiedsplat.search.boxes._boxes",
                  "embodiedsplat.search.entry_index._candidates", "embodiedsplat.render.cpu._composite",
                  "embodiedsplat._fusion_numba._fuse_pairs", "embodiedsplat_server.codec._metres_kernel"):
