@@ -205,7 +205,7 @@ def _centres(means: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
     """``means`` [M, 3] at ``rows`` [Q, k'] -> [Q, k', 3]. On CPU by numpy: torch's parallel index of ~10^5
     rows (a batch of 5000-row answers) pays for OpenMP threads on a busy machine (see ``positive_count``)."""
     if means.device.type == "cpu" and rows.device.type == "cpu":
-        return torch.from_numpy(means.numpy()[rows.numpy().reshape(-1)].reshape(*rows.shape, 3))
+        return torch.from_numpy(means.detach().numpy()[rows.numpy().reshape(-1)].reshape(*rows.shape, 3))
     return means[rows.reshape(-1).to(means.device)].reshape(*rows.shape, 3)
 
 
