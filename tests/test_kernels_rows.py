@@ -93,31 +93,28 @@ def test_one_column_bad_ids_are_counted_exactly_and_empty_codebooks():
 
 
 @njit
-def _exp_sums(x, q, out):
-    acc = np.zeros(kernels._LANES, np.float32)
-    sums = np.zeros(kernels._LANES, np.float32)
+def _exp2_rows(x, out):
+    terms = np.zeros(kernels._LANES, np.float32)
     for i in range(x.shape[0]):
-        for c in range(kernels._LANES):
-            acc[c] = x[i, c]
-            sums[c] = 0.0
-        kernels._exp_lanes_add(acc, 0, np.float32(1.0), np.float32(1.0), np.float32(0.0), q, sums)
-        out[i] = kernels._sum_lanes(sums)
+        kernels._exp2_terms(x[i], 0, np.float32(1.0), np.float32(0.0), np.float32(1.0), terms)
+        out[i] = terms
 
 
-def test_vector_exp_against_float64():
+def test_vector_exp2_against_float64():
+    """The softmax's 2^y (8 lanes): relative error <= 2e-7 down to 2^-125, clamped below (never a
+    term that changes a sum >= 1), and 2^0 = 1 exactly (the max's own term)."""
     rng = np.random.default_rng(0)
-    x = (-rng.random((50_000, 8)) * 95).astype(np.float32)
+    x = (-rng.random((50_000, 8)) * 140).astype(np.float32)
     x[:500] = 0.0
-    out = np.empty(50_000, np.float32)
-    for q in (1, 5, 8):
-        _exp_sums(x, q, out)
-        ref = np.exp(x[:, :q].astype(np.float64))
-        ref[x[:, :q] < -87] = 0.0                                       # below exp(-87): 1.6e-38 at most
-        ref = ref.sum(1)
-        ok = ref > 1e-30
-        assert np.max(np.abs(out[ok] - ref[ok]) / ref[ok]) < 1e-6
-        assert np.all(np.abs(out[~ok] - ref[~ok]) < 1e-36)
-    assert out[0] == 8.0                                                  # exp(0) = 1 exactly
+    x[500:2000] = (-rng.random((1500, 8)) * 1e-3).astype(np.float32)                 # near 0: r tiny
+    x[2000:3000] = -np.round(rng.random((1000, 8)) * 30).astype(np.float32) - 0.5    # rounding ties of n
+    out = np.empty_like(x)
+    _exp2_rows(x, out)
+    ref = np.exp2(x.astype(np.float64))
+    ok = x >= -125
+    assert np.max(np.abs(out[ok] - ref[ok]) / ref[ok]) < 2e-7
+    assert np.all(out[~ok] <= 2.0**-125) and np.all(out[~ok] > 0)
+    assert np.all(out[:500] == 1.0)
 
 
 @pytest.mark.parametrize("q", [1, 7, 8, 9, 20, 33, 70])   # 70: past the in-register row kernel (Q <= 64)

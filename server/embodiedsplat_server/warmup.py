@@ -194,9 +194,9 @@ def _entry_rule_labels(mapper, dim: int) -> None:
         return
     classes = torch.randn(3, dim, generator=torch.Generator().manual_seed(2))
     semantics.classify(v.sem_idx, v.sem_w, v.codebook, classes.to(v.codebook.device), rule="entry-softmax")
-    # The default rule's kernel is compiled per group of 8 classes (kernels._softmax_row keeps a row's scores
-    # in registers): /segment above ran one group; a 20-class segmentation needs 3. Each width once, so
-    # no first request after ready compiles (about 1.5 s each when not in the kernel cache).
+    # The default rule's kernel is compiled per group of 8 classes (kernels._softmax_blocks: a row's
+    # scores in 8-column vectors): /segment above ran one group; a 20-class segmentation needs 3. Each
+    # width once, so no first request after ready compiles (about 1.5 s each when not in the kernel cache).
     for q in range(16, kernels.COSINE_MAX_QUERIES + 1, 8):
         classes = torch.randn(q, dim, generator=torch.Generator().manual_seed(q))
         semantics.classify(v.sem_idx, v.sem_w, v.codebook, classes.to(v.codebook.device), rule="feature-softmax")

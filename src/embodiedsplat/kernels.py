@@ -19,8 +19,9 @@ Two back ends share one contract:
   fused feature-softmax (classify) are serial ``nogil`` loops over a row range, run on
   ``numba.get_num_threads()`` plain threads (:func:`_run_rows`) and compiled per slot count S (the
   slot loop unrolled). The one-column sum takes 8 rows per SIMD step, one row per lane
-  (:func:`_q1_block`); classify keeps a row's Q <= 64 scores in registers (:func:`_softmax_row`,
-  compiled per number of 8-column vectors). The other multi-column kernels are ``prange`` loops.
+  (:func:`_q1_block`); classify (Q <= 64, compiled per number of 8-column vectors) scores 8 rows
+  at a time, transposes them and runs the softmax one row per lane (:func:`_softmax_blocks`). The
+  other multi-column kernels are ``prange`` loops.
 * ``"torch"`` (the reference; any device, the CUDA path): chunks of rows, one gather + ``addcmul``
   per slot, so the largest temporary is ``[chunk, Q]``.
 
@@ -874,66 +875,58 @@ def _first_equal_lane(typingctx, acc, off, inv, q, top):
     return sig, codegen
 
 
-def _exp_vec(builder, x):
-    """<8 x float> exp(x) for x <= 0 (the IR of :func:`_exp_lanes_add` and :func:`_softmax_row`):
-    x clamped at -87 (exp(-87) ~ 1.6e-38: a term that small never changes a sum >= 1), n = round(x /
-    ln 2) and r = x - n ln 2 in two parts (Cody-Waite), a degree-6 Taylor polynomial on |r| <=
-    ln(2) / 2 by Horner steps (``llvm.fmuladd``: fused where the CPU has FMA), 2^n by the exponent
-    bits. Relative error ~3e-7; exp(0) = 1 exactly."""
-    f8 = _ir.VectorType(_ir.FloatType(), _LANES)
-    i8x = _ir.VectorType(_ir.IntType(32), _LANES)
+_EXP2_POLY = (0.6931470036506653, 0.24022242426872253, 0.05550733581185341, 0.009671512991189957,
+              0.001326472731307149)
+"""c_1 .. c_5 of 2^r ~ 1 + c_1 r + ... + c_5 r^5 on |r| <= 1/2 (a minimax fit of the relative error,
+float32 coefficients; by Horner steps in float32 the relative error is <= 1.7e-7, and 2^0 = 1 exactly)."""
+_EXP2_LO = -125.0
+"""Exponents below are clamped here (2^-125 ~ 2.4e-38: a term that small never changes a sum >= 1)."""
+_EXP2_ROUND = 12582912.0
+"""1.5 * 2^23: y + this, in float32, rounds y to the nearest integer n and holds n in its low mantissa bits."""
+_LOG2E = 1.4426950408889634
+_BLOCK_ROWS = 8
+"""Rows per block of the fused feature-softmax kernel (:func:`_softmax_blocks`): one per float32 lane."""
+
+
+def _exp2_vec(builder, y):
+    """<8 x float> 2^y for y <= 0 (a NaN lane gives garbage, never a trap): y clamped at :data:`_EXP2_LO`,
+    n = round(y) and r = y - n (exact, |r| <= 1/2) by the :data:`_EXP2_ROUND` addition, 2^r by the
+    degree-5 polynomial :data:`_EXP2_POLY` (``llvm.fmuladd`` Horner steps: fused where the CPU has FMA),
+    and 2^n added to the exponent field as n << 23 (n >= -125: the result is a normal float).
+    13 vector operations; relative error <= 1.7e-7; 2^0 = 1 exactly."""
+    f8, i8x = _ir.VectorType(_ir.FloatType(), _LANES), _ir.VectorType(_ir.IntType(32), _LANES)
 
     def const(v, ty=f8):
         return _ir.Constant(ty, [float(np.float32(v)) if ty is f8 else int(v)] * _LANES)
 
     fma = cgutils.get_or_insert_function(builder.module, _ir.FunctionType(f8, [f8, f8, f8]),
                                          f"llvm.fmuladd.v{_LANES}f32")
-    floor = cgutils.get_or_insert_function(builder.module, _ir.FunctionType(f8, [f8]), f"llvm.floor.v{_LANES}f32")
-    lo = const(-87.0)
-    x = builder.select(builder.fcmp_ordered("<", x, lo), lo, x)
-    n = builder.call(floor, [builder.call(fma, [x, const(1.4426950408889634), const(0.5)])])
-    r = builder.call(fma, [n, const(-0.693359375), x])
-    r = builder.call(fma, [n, const(2.12194440e-4), r])
-    p = const(1.0 / 720.0)
-    for c in (1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0):
+    lo = const(_EXP2_LO)
+    y = builder.select(builder.fcmp_ordered("<", y, lo), lo, y)
+    t = builder.fadd(y, const(_EXP2_ROUND))
+    r = builder.fsub(y, builder.fsub(t, const(_EXP2_ROUND)))
+    p = const(_EXP2_POLY[-1])
+    for c in reversed(_EXP2_POLY[:-1]):
         p = builder.call(fma, [p, r, const(c)])
-    e = builder.add(builder.fptosi(n, i8x), const(127, i8x))
-    return builder.fmul(p, builder.bitcast(builder.shl(e, const(23, i8x)), f8))
+    p = builder.call(fma, [p, r, const(1.0)])
+    scale = builder.shl(builder.bitcast(t, i8x), const(23, i8x))  # the low 9 bits of t's bits are n
+    return builder.bitcast(builder.add(builder.bitcast(p, i8x), scale), f8)
 
 
 @intrinsic
-def _exp_lanes_add(typingctx, acc, off, inv, temperature, xm, q, sums):
-    """sums[0:8] += exp(temperature * (acc[c] * inv) - xm) for the lanes c = off .. off + 7 (0 where
-    c >= q), as one <8 x float> computation (:func:`_exp_vec`). acc and sums float32 C-contiguous,
+def _exp2_terms(typingctx, acc, off, inv, top, ct, out):
+    """out[0:8] = 2^(ct (acc[c] * inv - top)) for c = off .. off + 7 (:func:`_exp2_vec`): the terms of
+    :func:`_softmax_blocks`'s sum, bit for bit, for the wide-table kernel. acc, out float32 C-contiguous,
     the caller guarantees the bounds."""
-    sig = types.void(acc, off, inv, temperature, xm, q, sums)
+    sig = types.void(acc, off, inv, top, ct, out)
 
     def codegen(context, builder, signature, args):
-        acc_v, o, scale, temp, top, n_real, sums_v = args
+        acc_v, o, scale, best, c, out_v = args
         f8, i8x, i32, splat, const, lanes_ptr, real_lanes = _lane_helpers(context, builder)
-        v = builder.fmul(builder.load(lanes_ptr(acc_v, signature.args[0], o), align=4), splat(scale))
-        val = _exp_vec(builder, builder.fsub(builder.fmul(splat(temp), v), splat(top)))
-        val = builder.select(real_lanes(o, n_real), val, const(0.0))
-        s_ptr = lanes_ptr(sums_v, signature.args[6], _ir.Constant(_ir.IntType(64), 0))
-        builder.store(builder.fadd(builder.load(s_ptr, align=4), val), s_ptr, align=4)
+        s = builder.fmul(builder.load(lanes_ptr(acc_v, signature.args[0], o), align=4), splat(scale))
+        val = _exp2_vec(builder, builder.fmul(builder.fsub(s, splat(best)), splat(c)))
+        builder.store(val, lanes_ptr(out_v, signature.args[5], _ir.Constant(_ir.IntType(64), 0)), align=4)
         return context.get_dummy_value()
-
-    return sig, codegen
-
-
-@intrinsic
-def _sum_lanes(typingctx, sums):
-    """The sum of sums[0:8] (float32), pairwise: (l0 + l4) + (l2 + l6) + ... as a 3-level tree."""
-    sig = types.float32(sums)
-
-    def codegen(context, builder, signature, args):
-        f8, i8x, i32, splat, const, lanes_ptr, real_lanes = _lane_helpers(context, builder)
-        v = builder.load(lanes_ptr(args[0], signature.args[0], _ir.Constant(_ir.IntType(64), 0)), align=4)
-        for width in (4, 2, 1):
-            sh = builder.shuffle_vector(v, v, _ir.Constant(_ir.VectorType(i32, _LANES),
-                                                           [(l + width) % _LANES for l in range(_LANES)]))
-            v = builder.fadd(v, sh)
-        return builder.extract_element(v, _ir.Constant(i32, 0))
 
     return sig, codegen
 
@@ -943,13 +936,15 @@ def _nb_softmax_max(tag, idx, w, table, q, temperature, r0, r1, labels, values):
     """Rows r0..r1: idx [M, S] int, w [M, S] f32|u16|u8, table [K, QP] f32 padded, q <= QP real
     columns -> labels [M] i64 (first argmax of the row's scores, -1 without a live slot) and values
     [M] f32 (the largest of softmax(temperature * scores), 0 without a live slot); #live slots with
-    bad ids. The scores are :func:`_nb_sum`'s bits (acc * 1 / wsum); the exps are
-    :func:`_exp_lanes_add`'s (8 at a time, ~3e-7 relative);
-    the max and its first column by 8-lane compares (the same label as a scalar first argmax)."""
+    bad ids. For any width (the tables past 8 * :data:`_ROW_VECTORS_MAX` columns); the same bits as
+    :func:`_nb_softmax_rows`: the scores are :func:`_nb_sum`'s (acc * 1 / wsum), the max and its first
+    column by 8-lane compares, the terms 2^(ct (s_c - max)) by :func:`_exp2_terms` (ct = float32(T log2 e)),
+    summed in column order, and 1 / that sum."""
     k, qp = table.shape
     acc = np.empty(qp, dtype=np.float32)
     nbad = np.zeros(1, dtype=np.int64)
-    sums = np.empty(_LANES, dtype=np.float32)
+    terms = np.empty(qp, dtype=np.float32)
+    ct = np.float32(np.float64(temperature) * _LOG2E)
     for i in range(r0, r1):
         wsum = _accumulate_row(tag, idx, w, table, i, acc, nbad)
         if wsum > 0:
@@ -963,13 +958,13 @@ def _nb_softmax_max(tag, idx, w, table, q, temperature, r0, r1, labels, values):
                 if lane < _LANES:
                     best = c0 + lane
                     break
-            xm = temperature * top
-            for c in range(_LANES):
-                sums[c] = 0.0
             for c0 in range(0, qp, _LANES):
-                _exp_lanes_add(acc, c0, inv, temperature, xm, q, sums)
+                _exp2_terms(acc, c0, inv, top, ct, terms[c0:])
+            total = terms[0]
+            for c in range(1, q):
+                total += terms[c]
             labels[i] = best
-            values[i] = np.float32(1.0) / _sum_lanes(sums)
+            values[i] = np.float32(1.0) / total
         else:
             labels[i] = -1
             values[i] = 0.0
@@ -977,117 +972,283 @@ def _nb_softmax_max(tag, idx, w, table, q, temperature, r0, r1, labels, values):
 
 
 _ROW_VECTORS_MAX = 8
-"""Largest number of 8-lane vectors per row (Q <= 64) that :func:`_softmax_row` keeps in registers;
-wider tables go through :func:`_nb_softmax_max`."""
+"""Largest number of 8-lane vectors per row (Q <= 64) of :func:`_nb_softmax_rows`; wider tables go
+through :func:`_nb_softmax_max`."""
+
+
+def _transpose8(builder, x):
+    """8 <8 x float> rows -> their 8 columns (unpack, shuffle, 128-bit lane swaps: 24 shuffles)."""
+    i32 = _ir.IntType(32)
+
+    def shuf(a, b, mask):
+        return builder.shuffle_vector(a, b, _ir.Constant(_ir.VectorType(i32, _LANES), mask))
+
+    t = []
+    for p in range(4):
+        t += [shuf(x[2 * p], x[2 * p + 1], [0, 8, 1, 9, 4, 12, 5, 13]),
+              shuf(x[2 * p], x[2 * p + 1], [2, 10, 3, 11, 6, 14, 7, 15])]
+    lo, hi = [0, 1, 8, 9, 4, 5, 12, 13], [2, 3, 10, 11, 6, 7, 14, 15]
+    u = [shuf(t[0], t[2], lo), shuf(t[0], t[2], hi), shuf(t[1], t[3], lo), shuf(t[1], t[3], hi),
+         shuf(t[4], t[6], lo), shuf(t[4], t[6], hi), shuf(t[5], t[7], lo), shuf(t[5], t[7], hi)]
+    y = [None] * _LANES
+    for lane in range(4):
+        y[lane] = shuf(u[lane], u[lane + 4], [0, 1, 2, 3, 8, 9, 10, 11])
+        y[lane + 4] = shuf(u[lane], u[lane + 4], [4, 5, 6, 7, 12, 13, 14, 15])
+    return y
+
+
+class _SoftmaxIR:
+    """The IR of :func:`_softmax_blocks` for one call: array pointers, K, the table's row stride."""
+
+    def __init__(self, context, builder, ty, args, n_slots, n_vec):
+        self.b, self.n_slots, self.n_vec = builder, n_slots, n_vec
+        self.ity, self.wty = ty["idx"].dtype, ty["w"].dtype
+        tab = context.make_array(ty["table"])(context, builder, args["table"])
+        self.k, self.stride, self.tp = builder.extract_value(tab.shape, 0), builder.extract_value(tab.shape, 1), tab.data
+        self.ip = context.make_array(ty["idx"])(context, builder, args["idx"]).data
+        self.wp = context.make_array(ty["w"])(context, builder, args["w"]).data
+        self.lp = context.make_array(ty["labels"])(context, builder, args["labels"]).data
+        self.vp = context.make_array(ty["values"])(context, builder, args["values"]).data
+        self.q, self.ct = args["q"], args["ct"]
+        self.f8 = _ir.VectorType(_ir.FloatType(), _LANES)
+        self.i8x = _ir.VectorType(_ir.IntType(32), _LANES)
+
+    def const(self, v, ty=None):
+        ty = self.f8 if ty is None else ty
+        return _ir.Constant(ty, [float(np.float32(v)) if ty is self.f8 else int(v)] * _LANES)
+
+    def splat(self, v):
+        i32 = _ir.IntType(32)
+        x = self.b.insert_element(_ir.Constant(self.f8, _ir.Undefined), v, _ir.Constant(i32, 0))
+        return self.b.shuffle_vector(x, x, _ir.Constant(_ir.VectorType(i32, _LANES), [0] * _LANES))
+
+    def lanes(self, p, off):
+        i64 = _ir.IntType(64)
+        return self.b.bitcast(self.b.gep(p, [off if isinstance(off, _ir.Value) else _ir.Constant(i64, off)]),
+                              self.f8.as_pointer())
+
+    def _block_vector(self, p, r, ty):
+        b, n = self.b, _BLOCK_ROWS * self.n_slots
+        base = b.mul(r, _ir.Constant(_ir.IntType(64), self.n_slots))
+        return b.load(b.bitcast(b.gep(p, [base]), _ir.VectorType(ty, n).as_pointer()), align=1), n
+
+    def plain(self, r):
+        """i1: rows r .. r+7 hold only ids in [0, K) (dead slots included) and weights >= 0 (no NaN), so
+        their slots need neither a bounds test nor a max(w, 0)."""
+        b = self.b
+        bits = self.ity.bitwidth
+        ids, n = self._block_vector(self.ip, r, _ir.IntType(bits))
+        wide = _ir.IntType(max(32, bits))
+        ids = b.sext(ids, _ir.VectorType(wide, n)) if bits < wide.width else ids  # negative: huge unsigned
+        kk = b.trunc(self.k, wide) if wide.width < 64 else self.k
+        kv = b.insert_element(_ir.Constant(_ir.VectorType(wide, n), _ir.Undefined), kk, _ir.Constant(_ir.IntType(32), 0))
+        kv = b.shuffle_vector(kv, kv, _ir.Constant(_ir.VectorType(_ir.IntType(32), n), [0] * n))
+        ok = b.icmp_unsigned("<", ids, kv)
+        if not (isinstance(self.wty, types.Integer) and self.wty.bitwidth == 8):
+            if isinstance(self.wty, types.Float):
+                ws, _ = self._block_vector(self.wp, r, _ir.FloatType())
+            else:  # binary16 bits
+                ws, _ = self._block_vector(self.wp, r, _ir.IntType(16))
+                ws = b.fpext(b.bitcast(ws, _ir.VectorType(_ir.HalfType(), n)), _ir.VectorType(_ir.FloatType(), n))
+            ok = b.and_(ok, b.fcmp_ordered(">=", ws, _ir.Constant(_ir.VectorType(_ir.FloatType(), n), [0.0] * n)))
+        return b.icmp_unsigned("==", b.bitcast(ok, _ir.IntType(n)), _ir.Constant(_ir.IntType(n), (1 << n) - 1))
+
+    def score_row(self, r, i, plain, sc):
+        """Row r + i: sc[8 NV i + c] = acc_c * (1 / wsum) (NaN without a live slot; the same bits as
+        :func:`_nb_sum`'s, up to the sign of a zero: a dead or bad slot adds a zero), sc[64 NV + i] = wsum.
+        Returns the row's #live slots with an id outside [0, K) (0 when ``plain``)."""
+        b = self.b
+        i64, i32, f32 = _ir.IntType(64), _ir.IntType(32), _ir.FloatType()
+        zero32 = _ir.Constant(f32, 0.0)
+        accs = [self.const(-0.0)] * self.n_vec
+        wsum = self.const(-0.0)
+        nbad = _ir.Constant(i64, 0)
+        base = b.mul(b.add(r, _ir.Constant(i64, i)), _ir.Constant(i64, self.n_slots))
+        for j in range(self.n_slots):
+            at = b.add(base, _ir.Constant(i64, j))
+            e = b.load(b.gep(self.ip, [at]))
+            wj = b.load(b.gep(self.wp, [at]))
+            if isinstance(self.wty, types.Integer) and self.wty.bitwidth == 16:  # binary16 bits
+                wj = b.fpext(b.bitcast(wj, _ir.HalfType()), f32)
+            elif isinstance(self.wty, types.Integer):
+                wj = b.uitofp(wj, f32)
+            if plain:  # 0 <= e < K < 2^31, w >= 0
+                e = b.trunc(e, i32) if self.ity.bitwidth > 32 else (b.zext(e, i32) if self.ity.bitwidth < 32 else e)
+                row = b.zext(b.mul(e, b.trunc(self.stride, i32), flags=["nuw", "nsw"]), i64)
+            else:
+                live = b.fcmp_ordered(">", wj, zero32)
+                e = b.sext(e, i64) if self.ity.bitwidth < 64 else e
+                inside = b.icmp_unsigned("<", e, self.k)
+                nbad = b.add(nbad, b.zext(b.and_(live, b.not_(inside)), i64))
+                wj = b.select(inside, b.select(live, wj, zero32), zero32)
+                row = b.mul(b.select(inside, e, _ir.Constant(i64, 0)), self.stride)
+            ws = self.splat(wj)
+            wsum = b.fadd(wsum, ws)
+            for v in range(self.n_vec):
+                t = b.load(self.lanes(self.tp, b.add(row, _ir.Constant(i64, 8 * v))), align=4)
+                accs[v] = b.fadd(accs[v], b.fmul(t, ws))
+        inv = b.fdiv(self.const(1.0), wsum)
+        for v in range(self.n_vec):
+            b.store(b.fmul(accs[v], inv), self.lanes(sc, 8 * (self.n_vec * i + v)), align=4)
+        b.store(b.extract_element(wsum, _ir.Constant(i32, 0)), b.gep(sc, [_ir.Constant(i64, 64 * self.n_vec + i)]))
+        return nbad
+
+    def softmax_steps(self, sc, r):
+        """The softmax of :meth:`score_row`'s 8 rows, one row per lane, as a list of emitters (run in
+        order; :func:`_softmax_blocks` spreads them between the next block's rows): the 8 x 8 transposes
+        (a column past q becomes -inf: never the max), the max, the terms 2^(ct (s_c - max)) summed in
+        column order, the first column equal to the max, and the stores."""
+        b, nv = self.b, self.n_vec
+        i64 = _ir.IntType(64)
+        st = {"cols": [], "m": None}
+        sump = cgutils.alloca_once(b, self.f8)
+
+        def transpose(v):
+            def emit():
+                y = _transpose8(b, [b.load(self.lanes(sc, 8 * (nv * i + v)), align=4) for i in range(_BLOCK_ROWS)])
+                for lane in range(_LANES):
+                    c, col = 8 * v + lane, y[lane]
+                    if v == nv - 1 and lane > 0:
+                        col = b.select(b.icmp_signed("<", _ir.Constant(i64, c), self.q), col, self.const(-np.inf))
+                    st["cols"].append(col)
+                    m = st["m"]
+                    st["m"] = col if m is None else b.select(b.fcmp_ordered(">", col, m), col, m)
+            return emit
+
+        def terms(c0, c1):
+            def emit():
+                for c in range(c0, c1):
+                    def term(c=c):
+                        val = _exp2_vec(b, b.fmul(b.fsub(st["cols"][c], st["m"]), self.splat(self.ct)))
+                        b.store(val if c == 0 else b.fadd(b.load(sump), val), sump)
+                    if c <= 8 * (nv - 1):
+                        term()
+                    else:  # a column past q adds nothing (the same branch for every block)
+                        with b.if_then(b.icmp_signed("<", _ir.Constant(i64, c), self.q)):
+                            term()
+            return emit
+
+        def finish():
+            m, lab = st["m"], self.const(0, self.i8x)
+            for c in reversed(range(8 * nv)):
+                lab = b.select(b.fcmp_ordered("==", st["cols"][c], m), self.const(c, self.i8x), lab)
+            # an opaque copy: else LLVM widens the whole select chain to the store's int64 (4 more ops a column)
+            lab = b.asm(_ir.FunctionType(self.i8x, [self.i8x]), "", "=x,0", [lab], side_effect=False)
+            conf = b.fdiv(self.const(1.0), b.load(sump))
+            has = b.fcmp_ordered(">", b.load(self.lanes(sc, 64 * nv), align=4), self.const(0.0))
+            l64 = _ir.VectorType(i64, _LANES)
+            b.store(b.sext(b.select(has, lab, self.const(-1, self.i8x)), l64),
+                    b.bitcast(b.gep(self.lp, [r]), l64.as_pointer()), align=8)
+            b.store(b.select(has, conf, self.const(0.0)), b.bitcast(b.gep(self.vp, [r]), self.f8.as_pointer()), align=4)
+
+        return [transpose(v) for v in range(nv)] + [terms(c, min(c + 2, 8 * nv)) for c in range(0, 8 * nv, 2)] + [finish]
 
 
 @intrinsic
-def _softmax_row(typingctx, tag, vtag, idx, w, table, i, pad, temperature, labels, values):
-    """Row i of :func:`_nb_softmax_max` with everything in registers: ``tag`` (0,) * S slots and
-    ``vtag`` (0,) * NV vectors of 8 columns (table [K, 8 NV] f32 padded, C-contiguous), both known
-    at compile time, so the loops are unrolled. Branch-free but for the rare bad id (two rows per
-    call, to interleave their chains, measured no faster). pad [8 NV] f32: 0 for the real columns,
-    -inf for the padding. Writes labels[i], values[i]; returns the #live slots of the row with an
-    id outside [0, K).
-
-    The same arithmetic as :func:`_nb_softmax_max` (a dead or bad slot adds +0.0 instead of being
-    skipped, which leaves the sums' bits unchanged for a finite table): the scores acc * (1 / wsum),
-    the max by ordered compares, the first column equal to it, sum_c exp(T s_c - T max) by
-    :func:`_exp_vec` over the real columns, summed lane-wise then as a 3-level tree."""
+def _softmax_blocks(typingctx, tag, vtag, idx, w, table, q, ct, labels, values, rn, scn, rc, scc):
+    """One step of :func:`_nb_softmax_rows`: the scores of rows rn .. rn+7 into the scratch scn
+    (:meth:`_SoftmaxIR.score_row`; none when rn < 0), interleaved with the softmax of the 8 rows whose
+    scores scc holds into labels / values [rc : rc + 8] (:meth:`_SoftmaxIR.softmax_steps`; none when
+    rc < 0), so that the softmax's arithmetic runs while the next rows' table reads wait on memory.
+    ``tag`` (0,) * S, ``vtag`` (0,) * NV (compile time). Returns rn's rows' #live slots with ids outside
+    [0, K). A block of plain rows (:meth:`_SoftmaxIR.plain`, the common case) takes a branch-free path."""
     n_slots, n_vec = tag.count, vtag.count
-    if not (1 <= n_vec <= _ROW_VECTORS_MAX and table.layout == "C" and idx.layout == "C" and w.layout == "C"
+    if not (1 <= n_vec <= _ROW_VECTORS_MAX and table.layout == idx.layout == w.layout == "C"
             and (not isinstance(w.dtype, types.Float) or w.dtype.bitwidth == 32)):
         return None
-    sig = types.int64(tag, vtag, idx, w, table, i, pad, temperature, labels, values)
+    names = ("tag", "vtag", "idx", "w", "table", "q", "ct", "labels", "values", "rn", "scn", "rc", "scc")
+    sig = types.int64(tag, vtag, idx, w, table, q, ct, labels, values, rn, scn, rc, scc)
 
     def codegen(context, builder, signature, args):
-        _, _, idx_v, w_v, tab_v, i_v, pad_v, temp_v, lab_v, val_v = args
-        ty = signature.args
-        f8, i8x, i32, splat, const, lanes_ptr, real_lanes = _lane_helpers(context, builder)
-        i64, f32 = _ir.IntType(64), _ir.FloatType()
-        ity, wty = ty[2].dtype, ty[3].dtype
-        tab = context.make_array(ty[4])(context, builder, tab_v)
-        k = builder.extract_value(tab.shape, 0)
-        ip = context.make_array(ty[2])(context, builder, idx_v).data
-        wp = context.make_array(ty[3])(context, builder, w_v).data
-        lp = context.make_array(ty[8])(context, builder, lab_v).data
-        vp = context.make_array(ty[9])(context, builder, val_v).data
-        zero32 = _ir.Constant(f32, 0.0)
-        pads = [builder.load(lanes_ptr(pad_v, ty[6], _ir.Constant(i64, 8 * v)), align=4) for v in range(n_vec)]
-        reals = [builder.fcmp_ordered("==", pads[v], const(0.0)) for v in range(n_vec)]
-        temps = splat(temp_v)
-        nbad = _ir.Constant(i64, 0)
-        base = builder.mul(i_v, _ir.Constant(i64, n_slots))
-        accs = [const(0.0)] * n_vec
-        wsum = zero32
-        for j in range(n_slots):
-            at = builder.add(base, _ir.Constant(i64, j))
-            e = builder.load(builder.gep(ip, [at]))
-            e = builder.sext(e, i64) if ity.bitwidth < 64 else e
-            wr = builder.load(builder.gep(wp, [at]))
-            if isinstance(wty, types.Float):  # float32 (_numpy_views passes float16 as uint16 bits)
-                wj = wr
-            elif wty.bitwidth == 16:  # binary16 bits
-                wj = builder.fpext(builder.bitcast(wr, _ir.HalfType()), f32)
-            else:
-                wj = builder.uitofp(wr, f32)
-            live = builder.fcmp_ordered(">", wj, zero32)
-            inside = builder.icmp_unsigned("<", e, k)
-            nbad = builder.add(nbad, builder.zext(builder.and_(live, builder.not_(inside)), i64))
-            # two selects: the first is a max (no branch on the unpredictable live test), the
-            # second a rarely false one
-            wl = builder.select(inside, builder.select(live, wj, zero32), zero32)
-            wsum = builder.fadd(wsum, wl)
-            row = builder.mul(builder.select(inside, e, _ir.Constant(i64, 0)), _ir.Constant(i64, 8 * n_vec))
-            ws = splat(wl)
-            for v in range(n_vec):
-                t = builder.load(lanes_ptr(tab_v, ty[4], builder.add(row, _ir.Constant(i64, 8 * v))), align=4)
-                accs[v] = builder.fadd(accs[v], builder.fmul(t, ws))
-        # without a live slot (wsum = 0) the lanes below are inf / NaN; the stores select -1 and 0
-        inv = splat(builder.fdiv(_ir.Constant(f32, 1.0), wsum))
-        scores = [builder.fadd(builder.fmul(accs[v], inv), pads[v]) for v in range(n_vec)]
-        m = scores[0]
-        for v in range(1, n_vec):
-            m = builder.select(builder.fcmp_ordered(">", scores[v], m), scores[v], m)
-        for width in (4, 2, 1):  # tree: lanes l and l + width
-            sh = builder.shuffle_vector(m, m, _ir.Constant(i8x, [(l + width) % _LANES for l in range(_LANES)]))
-            m = builder.select(builder.fcmp_ordered(">", sh, m), sh, m)
-        top = builder.extract_element(m, _ir.Constant(i32, 0))
-        bits = _ir.Constant(i64, 0)
-        for v in range(n_vec):  # bit 8 v + l: column 8 v + l scores top (padding: -inf never does)
-            hit = builder.bitcast(builder.fcmp_ordered("==", scores[v], splat(top)), _ir.IntType(_LANES))
-            bits = builder.or_(bits, builder.shl(builder.zext(hit, i64), _ir.Constant(i64, 8 * v)))
-        cttz = cgutils.get_or_insert_function(builder.module, _ir.FunctionType(i64, [i64, _ir.IntType(1)]),
-                                              "llvm.cttz.i64")
-        best = builder.call(cttz, [bits, _ir.Constant(_ir.IntType(1), 0)])
-        xm = splat(builder.fmul(temp_v, top))
-        sums = const(0.0)
-        for v in range(n_vec):
-            val = _exp_vec(builder, builder.fsub(builder.fmul(temps, scores[v]), xm))
-            sums = builder.fadd(sums, builder.select(reals[v], val, const(0.0)))
-        for width in (4, 2, 1):
-            sh = builder.shuffle_vector(sums, sums, _ir.Constant(i8x, [(l + width) % _LANES for l in range(_LANES)]))
-            sums = builder.fadd(sums, sh)
-        conf = builder.fdiv(_ir.Constant(f32, 1.0), builder.extract_element(sums, _ir.Constant(i32, 0)))
-        has = builder.fcmp_ordered(">", wsum, zero32)
-        builder.store(builder.select(has, best, _ir.Constant(i64, -1)), builder.gep(lp, [i_v]))
-        builder.store(builder.select(has, conf, zero32), builder.gep(vp, [i_v]))
-        return nbad
+        a, ty = dict(zip(names, args)), dict(zip(names, signature.args))
+        cx = _SoftmaxIR(context, builder, ty, a, n_slots, n_vec)
+        i64 = _ir.IntType(64)
+        scn = context.make_array(ty["scn"])(context, builder, a["scn"]).data
+        scc = context.make_array(ty["scc"])(context, builder, a["scc"]).data
+        rn, rc, zero = a["rn"], a["rc"], _ir.Constant(i64, 0)
+        has_n, has_c = builder.icmp_signed(">=", rn, zero), builder.icmp_signed(">=", rc, zero)
+        plain_p = cgutils.alloca_once_value(builder, _ir.Constant(_ir.IntType(1), 0))
+        with builder.if_then(has_n):
+            builder.store(cx.plain(rn), plain_p)
+        plain = builder.load(plain_p)
+        bad_p = cgutils.alloca_once_value(builder, zero)
+
+        def scores(is_plain, steps):
+            per = -(-len(steps) // _BLOCK_ROWS)
+            nbad = zero
+            for i in range(_BLOCK_ROWS):
+                nbad = builder.add(nbad, cx.score_row(rn, i, is_plain, scn))
+                for step in steps[per * i: per * (i + 1)]:
+                    step()
+            builder.store(nbad, bad_p)
+
+        with builder.if_else(builder.and_(has_n, has_c)) as (pair, single):
+            with pair:
+                with builder.if_else(plain, likely=True) as (fast, slow):
+                    with fast:
+                        scores(True, cx.softmax_steps(scc, rc))
+                    with slow:
+                        scores(False, cx.softmax_steps(scc, rc))
+            with single:
+                with builder.if_then(has_n):
+                    with builder.if_else(plain, likely=True) as (fast, slow):
+                        with fast:
+                            scores(True, [])
+                        with slow:
+                            scores(False, [])
+                with builder.if_then(has_c):
+                    for step in cx.softmax_steps(scc, rc):
+                        step()
+        return builder.load(bad_p)
 
     return sig, codegen
 
 
 @njit(fastmath=False, cache=True, nogil=True)
 def _nb_softmax_rows(tag, vtag, idx, w, table, q, temperature, r0, r1, labels, values):  # pragma: no cover - compiled
-    """:func:`_nb_softmax_max` for tables of at most 8 * :data:`_ROW_VECTORS_MAX` columns, a row per
-    :func:`_softmax_row` call (registers, no scratch arrays); #live slots with bad ids."""
-    pad = np.zeros(table.shape[1], dtype=np.float32)
-    for c in range(q, table.shape[1]):
-        pad[c] = -np.inf
-    nbad = 0
-    for i in range(r0, r1):
-        nbad += _softmax_row(tag, vtag, idx, w, table, np.int64(i), pad, temperature, labels, values)
-    return nbad
+    """:func:`_nb_softmax_max` (the same bits) for 8 (NV - 1) < q <= 8 NV = 8 len(vtag) <= 64 columns:
+    rows in blocks of 8, one row per SIMD lane for the softmax (:func:`_softmax_blocks`). ``table``
+    [K, QS] f32 C-contiguous with q <= QS; when QS < 8 NV, 8 NV - QS floats must be readable past its
+    end (:func:`_row_table`). A tail of < 8 rows runs as a block of copied rows (dead padding rows),
+    so a row's result does not depend on the row range. Returns #live slots with bad ids."""
+    n_vec = len(vtag)
+    sa = np.empty(72 * n_vec, dtype=np.float32)  # [8 rows x 8 NV] scores, then [8] weight sums
+    sb = np.empty(72 * n_vec, dtype=np.float32)
+    ct = np.float32(np.float64(temperature) * _LOG2E)
+    qq, none = np.int64(q), np.int64(-1)
+    bad = 0
+    r = r0
+    if r + _BLOCK_ROWS <= r1:
+        bad += _softmax_blocks(tag, vtag, idx, w, table, qq, ct, labels, values, np.int64(r), sa, none, sb)
+        while r + 2 * _BLOCK_ROWS <= r1:
+            bad += _softmax_blocks(tag, vtag, idx, w, table, qq, ct, labels, values, np.int64(r + _BLOCK_ROWS), sb,
+                                   np.int64(r), sa)
+            sa, sb = sb, sa
+            r += _BLOCK_ROWS
+        _softmax_blocks(tag, vtag, idx, w, table, qq, ct, labels, values, none, sb, np.int64(r), sa)
+        r += _BLOCK_ROWS
+    if r < r1:
+        ti = np.zeros((_BLOCK_ROWS, idx.shape[1]), dtype=idx.dtype)
+        tw = np.zeros((_BLOCK_ROWS, idx.shape[1]), dtype=w.dtype)
+        ti[: r1 - r] = idx[r:r1]
+        tw[: r1 - r] = w[r:r1]
+        tl = np.empty(_BLOCK_ROWS, dtype=np.int64)
+        tv = np.empty(_BLOCK_ROWS, dtype=np.float32)
+        bad += _softmax_blocks(tag, vtag, ti, tw, table, qq, ct, tl, tv, np.int64(0), sa, none, sb)
+        _softmax_blocks(tag, vtag, ti, tw, table, qq, ct, tl, tv, none, sb, np.int64(0), sa)
+        labels[r:r1] = tl[: r1 - r]
+        values[r:r1] = tv[: r1 - r]
+    return bad
+
+
+def _row_table(tt: np.ndarray) -> np.ndarray:
+    """[K, Q] float32 -> a C-contiguous [K, Q] copy with 8 readable floats past its end (zeros): the
+    table of :func:`_nb_softmax_rows` without padding columns (20 classes: 80-byte rows, not 96)."""
+    k, q = tt.shape
+    buf = np.zeros(k * q + _LANES, dtype=np.float32)
+    rows = buf[: k * q].reshape(k, q)
+    rows[:] = tt
+    return rows
 
 
 def sparse_softmax_max(
@@ -1099,10 +1260,11 @@ def sparse_softmax_max(
     Args: ``idx`` [M, S], ``w`` [M, S], ``table`` [K, Q] (Q >= 1) as :func:`sparse_weighted_sum`, CPU.
 
     Returns:
-        labels: [M] int64, the first q with the largest score (the softmax is monotonic); -1 for
-            rows without a live slot.
-        values: [M] float32, the largest class probability ``1 / sum_c exp(T (s_c - s_max))``; 0 for
-            rows without a live slot.
+        labels: [M] int64, the first q with the largest score (the softmax is monotonic; the scores
+            are :func:`sparse_weighted_sum`'s bits); -1 for rows without a live slot.
+        values: [M] float32, the largest class probability ``1 / sum_c 2^(ct (s_c - s_max))``,
+            ct = float32(temperature log2 e), each term within 1.7e-7 (relative) of its exact value;
+            0 for rows without a live slot.
     """
     idx, w, table = _check_inputs(idx, w, table)
     if table.shape[1] == 0:
@@ -1115,15 +1277,17 @@ def sparse_softmax_max(
     values = torch.empty(m, dtype=torch.float32)
     if m:
         ii, ww, tt = _numpy_views(idx, w, table)
-        tp, n_vec = _padded_table(tt), -(-tt.shape[1] // _LANES)
-        if ii.shape[1] and n_vec <= _ROW_VECTORS_MAX:  # the row in registers
-            kernel, head = _nb_softmax_rows, (_slot_tag(ii.shape[1]), _slot_tag(n_vec), ii, ww, tp)
+        n_vec = -(-tt.shape[1] // _LANES)
+        if ii.shape[1] and n_vec <= _ROW_VECTORS_MAX:  # 8 rows per block, one per lane
+            kernel, head = _nb_softmax_rows, (_slot_tag(ii.shape[1]), _slot_tag(n_vec), ii, ww, _row_table(tt))
         else:
-            kernel, head = _nb_softmax_max, (_slot_tag(ii.shape[1]), ii, ww, tp)
+            kernel, head = _nb_softmax_max, (_slot_tag(ii.shape[1]), ii, ww, _padded_table(tt))
         head = head + (tt.shape[1], np.float32(temperature))
         bad = sum(_run_rows(kernel, m, head, (labels.numpy(), values.numpy())))
         _raise_on_bad_ids(bad, table.shape[0])
     return labels, values
+
+
 
 
 @njit(fastmath=False, cache=True, nogil=True)
