@@ -184,3 +184,50 @@ def test_entry_cosines_match_float64_whatever_batch_a_text_comes_in(q, dtype):
         kernels.entry_cosines(cb, torch.zeros(65, 100))
     with pytest.raises(SparseFieldError, match="float32 or float16"):
         kernels.entry_cosines(cb.double(), t)
+
+
+@pytest.mark.parametrize("q", [3, 12, 20, 29, 64])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
+def test_fused_softmax_near_ties_dead_slots_and_tails_against_float64(q, dtype, monkeypatch):
+    """The fused feature-softmax on rows built to be hard: near-ties (columns a few float32 ulps apart,
+    and exact ties), dead slots (0, negative, NaN weights, garbage ids), rows without a live slot, and
+    row counts that leave a tail of < 8 rows. Labels are exactly the first argmax of
+    sparse_weighted_sum's float32 scores (the engine's tie rule); confidences are within 1.5e-6 of the
+    float64 softmax of those scores; a thread split gives the same bits."""
+    rng = np.random.default_rng(q)
+    m, s, k = 4003, 5, 97
+    base = rng.uniform(-0.3, 0.7, size=(k, 1)).astype(np.float32)
+    table = base + rng.uniform(-0.02, 0.02, size=(k, q)).astype(np.float32)
+    near = rng.random(k) < 0.5                                            # two columns a few ulps apart
+    c1 = table.argmax(1)                                                  # each entry's top column
+    c2 = (c1 + 1 + rng.integers(0, max(1, q - 1), k)) % q
+    bump = np.nextafter(table[np.arange(k), c1], np.float32(2), dtype=np.float32)
+    table[near, c2[near]] = np.where(rng.random(int(near.sum())) < 0.5, bump[near], table[near, c1[near]])
+    idx = rng.integers(0, k, size=(m, s))
+    same = rng.random(m) < 0.3                                            # one entry in every live slot
+    idx[same] = idx[same, :1]
+    w = rng.random((m, s)).astype(np.float32) + 1e-3
+    dead = rng.random((m, s)) < 0.25
+    w[dead] = rng.choice(np.array([0.0, -1.0, np.nan], np.float32), int(dead.sum()))
+    idx[dead & (rng.random((m, s)) < 0.5)] = k + 3                        # ignored: the slot is dead
+    w[rng.random(m) < 0.02] = 0.0                                         # rows without a live slot
+    idx_t, w_t, table_t = torch.from_numpy(idx.astype(np.int32)), torch.from_numpy(w).to(dtype), torch.from_numpy(table)
+    labels, conf = sparse_softmax_max(idx_t, w_t, table_t, 100.0)
+    s32 = sparse_weighted_sum(idx_t, w_t, table_t)
+    live = (w_t.float() > 0).any(1)
+    assert bool((labels[~live] == -1).all()) and bool((conf[~live] == 0).all())
+    first = (s32 == s32.max(1, keepdim=True).values).float().argmax(1)
+    assert torch.equal(labels[live], first[live])
+    srt = s32.sort(1, descending=True).values
+    assert int((live & (srt[:, 0] - srt[:, 1] < 1e-6)).sum()) > 50           # the near-ties are there
+    p64 = torch.softmax(100.0 * s32.double(), 1).max(1).values
+    assert float((conf.double() - p64)[live].abs().max()) < 1.5e-6
+    monkeypatch.setattr(kernels, "_MIN_ROWS_PER_THREAD", 100)
+    prev = numba.get_num_threads()
+    try:
+        numba.set_num_threads(min(2, numba.config.NUMBA_NUM_THREADS))
+        for rows in (m, 1001, 7):                                         # tails of 3, 1 and 7 rows
+            l2, c2_ = sparse_softmax_max(idx_t[:rows], w_t[:rows], table_t, 100.0)
+            assert torch.equal(l2, labels[:rows]) and torch.equal(c2_, conf[:rows])
+    finally:
+        numba.set_num_threads(prev)
