@@ -187,8 +187,9 @@ def test_entry_cosines_match_float64_whatever_batch_a_text_comes_in(q, dtype):
 
 
 @pytest.mark.parametrize("q", [3, 12, 20, 29, 64])
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
-def test_fused_softmax_near_ties_dead_slots_and_tails_against_float64(q, dtype, monkeypatch):
+@pytest.mark.parametrize("dtype,id_dtype", [(torch.float32, torch.int32), (torch.float16, torch.int64),
+                                            (torch.uint8, torch.int16)])
+def test_fused_softmax_near_ties_dead_slots_and_tails_against_float64(q, dtype, id_dtype, monkeypatch):
     """The fused feature-softmax on rows built to be hard: near-ties (columns a few float32 ulps apart,
     and exact ties), dead slots (0, negative, NaN weights, garbage ids), rows without a live slot, and
     row counts that leave a tail of < 8 rows. Labels are exactly the first argmax of
@@ -211,7 +212,10 @@ def test_fused_softmax_near_ties_dead_slots_and_tails_against_float64(q, dtype, 
     w[dead] = rng.choice(np.array([0.0, -1.0, np.nan], np.float32), int(dead.sum()))
     idx[dead & (rng.random((m, s)) < 0.5)] = k + 3                        # ignored: the slot is dead
     w[rng.random(m) < 0.02] = 0.0                                         # rows without a live slot
-    idx_t, w_t, table_t = torch.from_numpy(idx.astype(np.int32)), torch.from_numpy(w).to(dtype), torch.from_numpy(table)
+    w_t = torch.from_numpy(w)
+    if dtype == torch.uint8:                                              # quantised: 0 for every dead slot
+        w_t = torch.where(w_t > 0, (w_t * 200 + 1).round(), 0).to(torch.uint8)
+    idx_t, w_t, table_t = torch.from_numpy(idx).to(id_dtype), w_t.to(dtype), torch.from_numpy(table)
     labels, conf = sparse_softmax_max(idx_t, w_t, table_t, 100.0)
     s32 = sparse_weighted_sum(idx_t, w_t, table_t)
     live = (w_t.float() > 0).any(1)
