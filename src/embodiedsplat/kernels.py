@@ -1010,6 +1010,11 @@ class _SoftmaxIR:
         self.lp = context.make_array(ty["labels"])(context, builder, args["labels"]).data
         self.vp = context.make_array(ty["values"])(context, builder, args["values"]).data
         self.q, self.ct = args["q"], args["ct"]
+        i64 = _ir.IntType(64)
+        # the last 8-column group is read at column q - 8 (NV >= 2: inside the row, its first
+        # 8 NV - q lanes repeat the previous group and are masked), else at 0 (q <= 8: the slack)
+        self.last = builder.sub(self.q, _ir.Constant(i64, 8)) if n_vec >= 2 else _ir.Constant(i64, 0)
+        self.tp_last = builder.gep(self.tp, [self.last])
         self.f8 = _ir.VectorType(_ir.FloatType(), _LANES)
         self.i8x = _ir.VectorType(_ir.IntType(32), _LANES)
 
@@ -1085,13 +1090,23 @@ class _SoftmaxIR:
             ws = self.splat(wj)
             wsum = b.fadd(wsum, ws)
             for v in range(self.n_vec):
-                t = b.load(self.lanes(self.tp, b.add(row, _ir.Constant(i64, 8 * v))), align=4)
+                t = b.load(self.lanes(self.tp, b.add(row, _ir.Constant(i64, 8 * v))) if v < self.n_vec - 1
+                           else self.lanes(self.tp_last, row), align=4)
                 accs[v] = b.fadd(accs[v], b.fmul(t, ws))
         inv = b.fdiv(self.const(1.0), wsum)
         for v in range(self.n_vec):
             b.store(b.fmul(accs[v], inv), self.lanes(sc, 8 * (self.n_vec * i + v)), align=4)
         b.store(b.extract_element(wsum, _ir.Constant(i32, 0)), b.gep(sc, [_ir.Constant(i64, 64 * self.n_vec + i)]))
         return nbad
+
+    def real(self, lane: int):
+        """i1: lane ``lane`` of the last 8-column group holds a column of its own (not one of the
+        previous group's, not one past q)."""
+        i64 = _ir.IntType(64)
+        if self.n_vec >= 2:  # column q - 8 + lane, repeated below 8 (NV - 1)
+            return self.b.icmp_signed(">=", self.b.add(self.last, _ir.Constant(i64, lane)),
+                                      _ir.Constant(i64, 8 * (self.n_vec - 1)))
+        return self.b.icmp_signed("<", _ir.Constant(i64, lane), self.q)
 
     def softmax_steps(self, sc, r):
         """The softmax of :meth:`score_row`'s 8 rows, one row per lane, as a list of emitters (run in
@@ -1107,9 +1122,9 @@ class _SoftmaxIR:
             def emit():
                 y = _transpose8(b, [b.load(self.lanes(sc, 8 * (nv * i + v)), align=4) for i in range(_BLOCK_ROWS)])
                 for lane in range(_LANES):
-                    c, col = 8 * v + lane, y[lane]
-                    if v == nv - 1 and lane > 0:
-                        col = b.select(b.icmp_signed("<", _ir.Constant(i64, c), self.q), col, self.const(-np.inf))
+                    col = y[lane]
+                    if v == nv - 1 and (nv >= 2 or lane > 0):
+                        col = b.select(self.real(lane), col, self.const(-np.inf))
                     st["cols"].append(col)
                     m = st["m"]
                     st["m"] = col if m is None else b.select(b.fcmp_ordered(">", col, m), col, m)
@@ -1121,17 +1136,21 @@ class _SoftmaxIR:
                     def term(c=c):
                         val = _exp2_vec(b, b.fmul(b.fsub(st["cols"][c], st["m"]), self.splat(self.ct)))
                         b.store(val if c == 0 else b.fadd(b.load(sump), val), sump)
-                    if c <= 8 * (nv - 1):
+                    if c < 8 * (nv - 1) or (nv == 1 and c == 0):
                         term()
-                    else:  # a column past q adds nothing (the same branch for every block)
-                        with b.if_then(b.icmp_signed("<", _ir.Constant(i64, c), self.q)):
+                    else:  # a repeated column or one past q adds nothing (the same branch in every block)
+                        with b.if_then(self.real(c - 8 * (nv - 1))):
                             term()
             return emit
 
         def finish():
             m, lab = st["m"], self.const(0, self.i8x)
-            for c in reversed(range(8 * nv)):
-                lab = b.select(b.fcmp_ordered("==", st["cols"][c], m), self.const(c, self.i8x), lab)
+            i32 = _ir.IntType(32)
+            last = b.insert_element(_ir.Constant(self.i8x, _ir.Undefined), b.trunc(self.last, i32), _ir.Constant(i32, 0))
+            last = b.shuffle_vector(last, last, _ir.Constant(_ir.VectorType(i32, _LANES), [0] * _LANES))
+            for c in reversed(range(8 * nv)):  # the last group's lane l is column last + l
+                value = self.const(c, self.i8x) if c < 8 * (nv - 1) else b.add(last, self.const(c - 8 * (nv - 1), self.i8x))
+                lab = b.select(b.fcmp_ordered("==", st["cols"][c], m), value, lab)
             # an opaque copy: else LLVM widens the whole select chain to the store's int64 (4 more ops a column)
             lab = b.asm(_ir.FunctionType(self.i8x, [self.i8x]), "", "=x,0", [lab], side_effect=False)
             conf = b.fdiv(self.const(1.0), b.load(sump))
@@ -1208,8 +1227,9 @@ def _softmax_blocks(typingctx, tag, vtag, idx, w, table, q, ct, labels, values, 
 def _nb_softmax_rows(tag, vtag, idx, w, table, q, temperature, r0, r1, labels, values):  # pragma: no cover - compiled
     """:func:`_nb_softmax_max` (the same bits) for 8 (NV - 1) < q <= 8 NV = 8 len(vtag) <= 64 columns:
     rows in blocks of 8, one row per SIMD lane for the softmax (:func:`_softmax_blocks`). ``table``
-    [K, QS] f32 C-contiguous with q <= QS; when QS < 8 NV, 8 NV - QS floats must be readable past its
-    end (:func:`_row_table`). A tail of < 8 rows runs as a block of copied rows (dead padding rows),
+    [K, QS] f32 C-contiguous with q <= QS (the last 8-column group is read at column q - 8, so a row
+    reads exactly its first q floats); when q < 8, 8 - QS floats must be readable past its end
+    (:func:`_row_table`). A tail of < 8 rows runs as a block of copied rows (dead padding rows),
     so a row's result does not depend on the row range. Returns #live slots with bad ids."""
     n_vec = len(vtag)
     sa = np.empty(72 * n_vec, dtype=np.float32)  # [8 rows x 8 NV] scores, then [8] weight sums
