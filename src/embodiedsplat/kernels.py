@@ -1165,12 +1165,13 @@ class _SoftmaxIR:
 
 @intrinsic
 def _softmax_blocks(typingctx, tag, vtag, idx, w, table, q, ct, labels, values, rn, scn, rc, scc):
-    """One step of :func:`_nb_softmax_rows`: the scores of rows rn .. rn+7 into the scratch scn
-    (:meth:`_SoftmaxIR.score_row`; none when rn < 0), interleaved with the softmax of the 8 rows whose
-    scores scc holds into labels / values [rc : rc + 8] (:meth:`_SoftmaxIR.softmax_steps`; none when
-    rc < 0), so that the softmax's arithmetic runs while the next rows' table reads wait on memory.
-    ``tag`` (0,) * S, ``vtag`` (0,) * NV (compile time). Returns rn's rows' #live slots with ids outside
-    [0, K). A block of plain rows (:meth:`_SoftmaxIR.plain`, the common case) takes a branch-free path."""
+    """One step of :func:`_nb_softmax_rows`: the scores of rows rn .. rn+7 of idx / w into the scratch
+    scn (:meth:`_SoftmaxIR.score_row`), interleaved with the softmax of the 8 rows whose scores scc
+    holds into labels / values [rc : rc + 8] (:meth:`_SoftmaxIR.softmax_steps`), so that the softmax's
+    arithmetic runs while the next rows' table reads wait on memory. ``tag`` (0,) * S, ``vtag`` (0,) *
+    NV (compile time). Returns rn's rows' #live slots with ids outside [0, K). A block of plain rows
+    (:meth:`_SoftmaxIR.plain`, the common case) takes a branch-free path. (Called from one place: each
+    call site of an intrinsic is its own copy of the code, and this one is large.)"""
     n_slots, n_vec = tag.count, vtag.count
     if not (1 <= n_vec <= _ROW_VECTORS_MAX and table.layout == idx.layout == w.layout == "C"
             and (not isinstance(w.dtype, types.Float) or w.dtype.bitwidth == 32)):
@@ -1185,11 +1186,7 @@ def _softmax_blocks(typingctx, tag, vtag, idx, w, table, q, ct, labels, values, 
         scn = context.make_array(ty["scn"])(context, builder, a["scn"]).data
         scc = context.make_array(ty["scc"])(context, builder, a["scc"]).data
         rn, rc, zero = a["rn"], a["rc"], _ir.Constant(i64, 0)
-        has_n, has_c = builder.icmp_signed(">=", rn, zero), builder.icmp_signed(">=", rc, zero)
-        plain_p = cgutils.alloca_once_value(builder, _ir.Constant(_ir.IntType(1), 0))
-        with builder.if_then(has_n):
-            builder.store(cx.plain(rn), plain_p)
-        plain = builder.load(plain_p)
+        plain = cx.plain(rn)
         bad_p = cgutils.alloca_once_value(builder, zero)
 
         def scores(is_plain, steps):
@@ -1201,23 +1198,11 @@ def _softmax_blocks(typingctx, tag, vtag, idx, w, table, q, ct, labels, values, 
                     step()
             builder.store(nbad, bad_p)
 
-        with builder.if_else(builder.and_(has_n, has_c)) as (pair, single):
-            with pair:
-                with builder.if_else(plain, likely=True) as (fast, slow):
-                    with fast:
-                        scores(True, cx.softmax_steps(scc, rc))
-                    with slow:
-                        scores(False, cx.softmax_steps(scc, rc))
-            with single:
-                with builder.if_then(has_n):
-                    with builder.if_else(plain, likely=True) as (fast, slow):
-                        with fast:
-                            scores(True, [])
-                        with slow:
-                            scores(False, [])
-                with builder.if_then(has_c):
-                    for step in cx.softmax_steps(scc, rc):
-                        step()
+        with builder.if_else(plain, likely=True) as (fast, slow):
+            with fast:
+                scores(True, cx.softmax_steps(scc, rc))
+            with slow:
+                scores(False, cx.softmax_steps(scc, rc))
         return builder.load(bad_p)
 
     return sig, codegen
@@ -1231,33 +1216,36 @@ def _nb_softmax_rows(tag, vtag, idx, w, table, q, temperature, r0, r1, labels, v
     reads exactly its first q floats); when q < 8, 8 - QS floats must be readable past its end
     (:func:`_row_table`). A tail of < 8 rows runs as a block of copied rows (dead padding rows),
     so a row's result does not depend on the row range. Returns #live slots with bad ids."""
-    n_vec = len(vtag)
-    sa = np.empty(72 * n_vec, dtype=np.float32)  # [8 rows x 8 NV] scores, then [8] weight sums
-    sb = np.empty(72 * n_vec, dtype=np.float32)
+    n_vec, n_slots = len(vtag), idx.shape[1]
+    sa = np.zeros(72 * n_vec, dtype=np.float32)  # [8 rows x 8 NV] scores, then [8] weight sums
+    sb = np.zeros(72 * n_vec, dtype=np.float32)
     ct = np.float32(np.float64(temperature) * _LOG2E)
-    qq, none = np.int64(q), np.int64(-1)
+    qq = np.int64(q)
+    full = (r1 - r0) // _BLOCK_ROWS
+    tail = (r1 - r0) - _BLOCK_ROWS * full
+    ti = np.zeros((_BLOCK_ROWS, n_slots), dtype=idx.dtype)  # the tail's rows (then dead rows), or a dummy
+    tw = np.zeros((_BLOCK_ROWS, n_slots), dtype=w.dtype)
+    ti[:tail] = idx[r1 - tail : r1]
+    tw[:tail] = w[r1 - tail : r1]
+    tl = np.empty(_BLOCK_ROWS, dtype=np.int64)
+    tv = np.empty(_BLOCK_ROWS, dtype=np.float32)
+    blocks = full + (1 if tail else 0)
     bad = 0
-    r = r0
-    if r + _BLOCK_ROWS <= r1:
-        bad += _softmax_blocks(tag, vtag, idx, w, table, qq, ct, labels, values, np.int64(r), sa, none, sb)
-        while r + 2 * _BLOCK_ROWS <= r1:
-            bad += _softmax_blocks(tag, vtag, idx, w, table, qq, ct, labels, values, np.int64(r + _BLOCK_ROWS), sb,
-                                   np.int64(r), sa)
-            sa, sb = sb, sa
-            r += _BLOCK_ROWS
-        _softmax_blocks(tag, vtag, idx, w, table, qq, ct, labels, values, none, sb, np.int64(r), sa)
-        r += _BLOCK_ROWS
-    if r < r1:
-        ti = np.zeros((_BLOCK_ROWS, idx.shape[1]), dtype=idx.dtype)
-        tw = np.zeros((_BLOCK_ROWS, idx.shape[1]), dtype=w.dtype)
-        ti[: r1 - r] = idx[r:r1]
-        tw[: r1 - r] = w[r:r1]
-        tl = np.empty(_BLOCK_ROWS, dtype=np.int64)
-        tv = np.empty(_BLOCK_ROWS, dtype=np.float32)
-        bad += _softmax_blocks(tag, vtag, ti, tw, table, qq, ct, tl, tv, np.int64(0), sa, none, sb)
-        _softmax_blocks(tag, vtag, ti, tw, table, qq, ct, tl, tv, none, sb, np.int64(0), sa)
-        labels[r:r1] = tl[: r1 - r]
-        values[r:r1] = tv[: r1 - r]
+    for s in range(blocks + 1):  # block s scored while block s - 1's softmax runs (dummies at both ends)
+        if s < full:
+            src_i, src_w, rn = idx, w, np.int64(r0 + _BLOCK_ROWS * s)
+        else:
+            src_i, src_w, rn = ti, tw, np.int64(0)
+        if 1 <= s <= full:
+            dst_l, dst_v, rc = labels, values, np.int64(r0 + _BLOCK_ROWS * (s - 1))
+        else:
+            dst_l, dst_v, rc = tl, tv, np.int64(0)
+        n_bad = _softmax_blocks(tag, vtag, src_i, src_w, table, qq, ct, dst_l, dst_v, rn, sa, rc, sb)
+        if s < blocks:
+            bad += n_bad
+        sa, sb = sb, sa
+    labels[r1 - tail : r1] = tl[:tail]
+    values[r1 - tail : r1] = tv[:tail]
     return bad
 
 
@@ -1265,7 +1253,7 @@ def _row_table(tt: np.ndarray) -> np.ndarray:
     """[K, Q] float32 -> a C-contiguous [K, Q] copy with 8 readable floats past its end (zeros): the
     table of :func:`_nb_softmax_rows` without padding columns (20 classes: 80-byte rows, not 96)."""
     k, q = tt.shape
-    buf = np.zeros(k * q + _LANES, dtype=np.float32)
+    buf = np.zeros(max(k, 1) * q + _LANES, dtype=np.float32)  # K = 0: a bad slot's clamped read of row 0 stays inside
     rows = buf[: k * q].reshape(k, q)
     rows[:] = tt
     return rows
