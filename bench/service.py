@@ -386,6 +386,7 @@ def run_queries(svc, sid: str, bodies: list[bytes], clients: int, requests: int,
     # requests whose text embedding was cached (the embed stage under 1 ms) vs encoded for them
     hits = sorted(ms for e, ms in embed_ms if e < 1.0)
     return {"p99_ms_embed_cached": _p99(hits) if hits else None, "requests_embed_encoded": len(embed_ms) - len(hits),
+            "requests_answer_cached": int(sum(server.get("answer_cached", []))),   # answered without a search
             "requests": len(lat), "p50_ms": statistics.median(lat), "p99_ms": _p99(lat),
             "throughput_per_s": round(n / wall, 1), "wall_s": round(wall, 2),
             "cpu_ms_per_request": {"server": round(cpu_server * 1e3 / n, 2), "client": round(cpu_client * 1e3 / n, 2)},

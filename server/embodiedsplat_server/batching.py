@@ -38,6 +38,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from embodiedsplat.search.topk import SCORE_WORKERS
+
 
 @dataclass
 class QueryJob:
@@ -51,6 +53,7 @@ class QueryJob:
     xyz: np.ndarray | None = None       # [q, k', 3] float32 centres
     n_pos: np.ndarray | None = None     # [q] int64 positively scoring Gaussians
     num_gaussians: int = 0
+    revision: int | None = None         # the query view's map revision searched (None: the live map, under the lock)
     timings_ms: dict = field(default_factory=dict)
     error: BaseException | None = None
     done: bool = False
@@ -66,7 +69,7 @@ class QueryBatcher:
     """
 
     def __init__(self, session, max_columns: int = 32, use_index: bool = True, index_after_s: float = 0.0,
-                 yield_ms: float = 0.0, yield_depth: int = 8):
+                 yield_ms: float = 0.0, yield_depth: int = 8, workers_ingesting: int | None = None):
         from embodiedsplat.search import SearchCache
 
         self._session = weakref.ref(session)
@@ -74,6 +77,9 @@ class QueryBatcher:
         self.use_index = bool(use_index)
         self.index_after_s = float(index_after_s)
         self.yield_s, self.yield_depth = float(yield_ms) / 1e3, int(yield_depth)
+        if workers_ingesting is not None and (isinstance(workers_ingesting, bool) or int(workers_ingesting) < 1):
+            raise ValueError(f"workers_ingesting: got {workers_ingesting!r}, expected a positive int or None")
+        self.workers_ingesting = None if workers_ingesting is None else int(workers_ingesting)
         self._cache = SearchCache()   # derived data of the session's query views (one leader at a time)
         self.gate = threading.Lock()  # held by a leader while it scores (a test holds it to queue a batch)
         self._mutex = threading.Lock()
@@ -137,6 +143,13 @@ class QueryBatcher:
                     j.error = e
                     j.done = True
 
+    def score_workers(self, session) -> int:
+        """Scoring threads of a batch on the query view: ``workers_ingesting`` while the session's worker has
+        frames to apply (the cores it does not take stay with the stream), else the engine's default."""
+        if self.workers_ingesting is not None and getattr(session, "ingesting", False):
+            return min(self.workers_ingesting, SCORE_WORKERS)
+        return SCORE_WORKERS
+
     def cache_bytes(self) -> int:
         """Memory of the search data of the session: its query view and the entry index / codebook copy
         derived from it or from the live map (0 for a session that is gone)."""
@@ -163,8 +176,12 @@ class QueryBatcher:
             # the realistic benchmark row was the batch that built an index of 1.4M Gaussians, ~0.7 s)
             index = (self.use_index and time.monotonic() - view.created >= self.index_after_s
                      and getattr(session, "frames_queued", 0) <= self.yield_depth)
-            res = search(view, emb, k, revision=view.revision, cache=self._cache, use_index=index, dense=False)
+            workers = self.score_workers(session)
+            res = search(view, emb, k, revision=view.revision, cache=self._cache, use_index=index, dense=False,
+                         workers=workers)
+            revision = view.revision
         else:
+            revision, workers = None, SCORE_WORKERS
             with session.lock:  # only what needs a consistent map
                 t1 = time.perf_counter()
                 feats = {} if batch[0].features == "2d" else {"features": batch[0].features}
@@ -178,14 +195,14 @@ class QueryBatcher:
         timings = {"ingest_yield": round(waited * 1e3, 3), "lock_wait": round((t1 - t0 - waited) * 1e3, 3), "index": engine["index"],
                    "score_select": engine["score_select"],
                    "gather": round(engine["gather"] + (t3 - t2) * 1e3, 3),
-                   "rows_scored": res.rows_scored, "batch_columns_scored": int(emb.shape[0])}
+                   "rows_scored": res.rows_scored, "batch_columns_scored": int(emb.shape[0]), "score_workers": workers}
         m = res.num_gaussians
         c = 0
         for j in batch:
             q = len(j.emb)
             kk = min(j.k, m)
             j.rows, j.vals, j.xyz, j.n_pos = rows[c:c + q, :kk], vals[c:c + q, :kk], xyz[c:c + q, :kk], n_pos[c:c + q]
-            j.num_gaussians = m
+            j.num_gaussians, j.revision = m, revision
             j.timings_ms = {"batch_wait": round((t0 - j._t_submit) * 1e3, 3), **timings,
                             "batch_queries": sum(len(b.emb) for b in batch)}
             j.done = True

@@ -27,6 +27,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from embodiedsplat.errors import EmbeddingSpaceError, EmbodiedSplatError
 from embodiedsplat.search import BOX_MAX_POINTS, boxes_of_points, candidate_count
 
+from .answer_cache import AnswerCache, request_key
 from .auth import ApiKeys
 from .batching import QueryBatcher
 from .embeddings import query_embeddings
@@ -315,6 +316,7 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
 
     # -- semantics ----------------------------------------------------------------------------
     batchers: weakref.WeakKeyDictionary[Session, QueryBatcher] = weakref.WeakKeyDictionary()
+    answer_caches: weakref.WeakKeyDictionary[Session, AnswerCache] = weakref.WeakKeyDictionary()
     batchers_lock = threading.Lock()
 
     def batcher_of(s: Session) -> QueryBatcher:
@@ -323,7 +325,9 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
             if b is None:
                 b = batchers[s] = QueryBatcher(s, use_index=settings.query_index,
                                                index_after_s=settings.query_index_after_s,
-                                               yield_ms=settings.query_yield_ms, yield_depth=settings.query_yield_depth)
+                                               yield_ms=settings.query_yield_ms, yield_depth=settings.query_yield_depth,
+                                               workers_ingesting=settings.query_workers_ingesting or None)
+                answer_caches[s] = AnswerCache(settings.query_answer_cache)
             return b
 
     def check_features(s: Session, features: str) -> None:
@@ -362,9 +366,20 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
                                       f"(the map's feature dimension)")
         single = emb.ndim == 1
         emb = emb[None] if single else emb
-        # one scoring pass with the session's other pending queries; the rows each needs come back ranked
         check_features(s, body.features)
-        job = batcher_of(s).run(emb, max(body.top_k, BOX_MAX_POINTS if body.boxes > 0 else 0, 1), body.features)
+        batcher = batcher_of(s)
+        kept = answer_caches[s]
+        # the same request on the same map revision has the same answer (answer_cache.py): no search
+        view = s.query_view() if body.features == "2d" and kept.capacity else None
+        request = request_key(emb.numpy(), texts, body.top_k, body.boxes) if view is not None else None
+        hit = kept.get(view.revision, request) if view is not None else None
+        if hit is not None:
+            m, out = hit
+            timings = {"parse": round((t_parse - t0) * 1e3, 3), "embed": round((t_embed - t_parse) * 1e3, 3),
+                       "answer_cached": 1}
+            return query_response(sid, m, out, timings, t0)
+        # one scoring pass with the session's other pending queries; the rows each needs come back ranked
+        job = batcher.run(emb, max(body.top_k, BOX_MAX_POINTS if body.boxes > 0 else 0, 1), body.features)
         if job.error is not None:
             raise job.error
         t1 = time.perf_counter()
@@ -381,8 +396,13 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
                 "boxes": boxes_of_points(xyz[:k_box], val[:k_box], body.boxes),
                 "max_score": float(val[0]) if len(val) else 0.0,
             })
+        if request is not None and job.revision is not None:
+            kept.put(job.revision, request, (m, out), emb.shape[0] * (body.top_k + 1))
         timings = {"parse": round((t_parse - t0) * 1e3, 3), "embed": round((t_embed - t_parse) * 1e3, 3),
-                   **job.timings_ms, "answer": round((time.perf_counter() - t1) * 1e3, 3)}
+                   **job.timings_ms, "answer": round((time.perf_counter() - t1) * 1e3, 3), "answer_cached": 0}
+        return query_response(sid, m, out, timings, t0)
+
+    def query_response(sid: str, m: int, out: list, timings: dict, t0: float) -> JSONResponse:
         ms = (time.perf_counter() - t0) * 1e3
         if metrics is not None:
             metrics.query.labels("query").observe(ms)

@@ -72,12 +72,22 @@ class Settings(BaseSettings):
         "two copies of the centres and cache slots while the session is queried, refreshed per keyframe with the "
         "rows it changed (the codebook is shared)")
     query_yield_ms: float = Field(
-        50.0, ge=0, le=10_000, allow_inf_nan=False,
+        0.0, ge=0, le=10_000, allow_inf_nan=False,
         description="while a session's ingest queue holds more than --query-yield-depth frames, each query batch of "
-        "that session first waits up to this long for the worker to catch up (a live stream keeps up on a busy "
-        "machine, at this cost in query latency; 0 = queries never wait for ingest)")
+        "that session first waits up to this long for the worker to catch up (0 = queries never wait for ingest: "
+        "with --query-workers-ingesting the stream keeps a core anyway; e.g. 50 with --query-workers-ingesting 0)")
     query_yield_depth: int = Field(8, ge=0, description="ingest queue depth above which query batches yield "
                                    "(--query-yield-ms)")
+    query_workers_ingesting: int = Field(
+        1, ge=0, le=64,
+        description="scoring threads of a query batch while its session's worker has frames to apply (queued or "
+        "being applied; at most the engine's 2): the other core stays with the stream's perception and fusion, so "
+        "a live stream keeps up without queries waiting for it (0 = the engine's default always)")
+    query_answer_cache: int = Field(
+        256, ge=0, le=100_000,
+        description="answers kept per session for its current map revision (queries of a sparse CPU map through the "
+        "query view): the same request (vectors or texts, top_k, boxes) asked again before the map changes is "
+        "answered without a search, with the same answer; answers of more than 1024 ranked rows are not kept (0 = off)")
     render_threads: int = Field(2, ge=1, description="renders running at once (more requests wait)")
     render_memory_mb: float = Field(
         1024.0, gt=0, allow_inf_nan=False, description="per-request memory budget of a heatmap / labels render: 4 B x width x height x "

@@ -121,6 +121,9 @@ def test_concurrent_rest_queries_match_sequential(session, server):
 
     with httpx.Client(base_url=server.http_url, timeout=60) as h:
         sequential = [strip(h.post(f"/v1/sessions/{sid}/query", json=b).json()) for b in bodies]
+    live = server.manager.get(sid)
+    with live.lock:   # a new map revision (the same map): the answers kept for the old one are not used
+        live.mapper.revision += 1
     concurrent: list = [None] * len(bodies)
     start = threading.Barrier(len(bodies))
 
@@ -139,6 +142,7 @@ def test_concurrent_rest_queries_match_sequential(session, server):
     assert [strip(a) for a in concurrent] == sequential
     assert all(a["queries"][0]["boxes"] for a in sequential)
     assert set(concurrent[0]["timings_ms"]) >= {"batch_wait", "score_select", "gather", "answer", "batch_queries"}
+    assert all(a["timings_ms"]["answer_cached"] == 0 for a in concurrent)
 
 
 def test_a_deleted_session_is_freed_after_queries(server, redkitchen_dir):
