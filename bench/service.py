@@ -23,7 +23,8 @@
   vocabulary while one client streams the 7-Scenes sample at ``--stream-fps`` with the server's default
   perception; ``stream_lag_frames``: frames sent and not yet answered when the queries end;
   ``text_query_p99_ms_cached``: the p99 of the requests whose prompt the server had cached (the others ran
-  the text encoder: ``requests_embed_encoded``). The server starts with the 50 prompts as ``--text-vocabulary``
+  the text encoder: ``requests_embed_encoded``; answered from the server's answer cache, without a search:
+  ``requests_answer_cached``). The server starts with the 50 prompts as ``--text-vocabulary``
   (encoded before ready); ``--text-vocabulary both`` runs the row without it first (keys ``*_no_vocabulary``). ``ingest_cpu_ms_per_frame``: CPU per frame, server / client.
 - ``profile`` (in a ``realistic`` / ``text_queries`` row, with ``--profile DIR``): where the server's CPU went
   during the query phase, from a py-spy recording (raw stacks kept in DIR): ``percent_by_bucket`` of the

@@ -11,8 +11,10 @@ A sparse CPU map is searched in the session's query view (:mod:`.query_view`: a 
 its last keyframe), without the session lock: a batch never waits for a keyframe being fused, and the
 writer never waits for a batch. Elsewhere the batch searches the live map under the session lock.
 
-A batch of a session whose ingest queue holds more than ``yield_depth`` frames first waits up to
-``yield_ms`` for the worker to catch up: a live stream must keep up with its camera, and a closed loop of
+While the session's worker has frames to apply, a batch scores on ``workers_ingesting`` threads (the
+server's default: 1 of the engine's 2), so that the other core stays with the stream; the answers are the
+same bits. A batch of a session whose ingest queue holds more than ``yield_depth`` frames first waits up to
+``yield_ms`` (0 by default: off) for the worker to catch up: a live stream must keep up with its camera, and a closed loop of
 many query clients would otherwise take every cycle a busy machine has. The entry index is allowed only
 once the view's map revision is ``index_after_s`` old, and not while more than ``yield_depth`` frames are
 queued: a map that changes every few hundred milliseconds (a live stream), or is about to (a stream
