@@ -11,10 +11,10 @@ A sparse CPU map is searched in the session's query view (:mod:`.query_view`: a 
 its last keyframe), without the session lock: a batch never waits for a keyframe being fused, and the
 writer never waits for a batch. Elsewhere the batch searches the live map under the session lock.
 
-While the session's worker has frames to apply, a batch scores on ``workers_ingesting`` threads (the
-server's default: 1 of the engine's 2), so that the other core stays with the stream; the answers are the
-same bits. A batch of a session whose ingest queue holds more than ``yield_depth`` frames first waits up to
-``yield_ms`` (0 by default: off) for the worker to catch up: a live stream must keep up with its camera, and a closed loop of
+A batch of a session whose ingest queue holds more than ``yield_depth`` frames (a stream that fell behind)
+yields to the stream: it scores on ``workers_ingesting`` threads (the server's default: 1 of the engine's 2),
+so that the other core stays with the worker (the answers are the same bits), and it first waits up to
+``yield_ms`` (the server's default: 0, no wait) for the worker to catch up: a live stream must keep up with its camera, and a closed loop of
 many query clients would otherwise take every cycle a busy machine has. The entry index is allowed only
 once the view's map revision is ``index_after_s`` old, and not while more than ``yield_depth`` frames are
 queued: a map that changes every few hundred milliseconds (a live stream), or is about to (a stream
@@ -146,9 +146,10 @@ class QueryBatcher:
                     j.done = True
 
     def score_workers(self, session) -> int:
-        """Scoring threads of a batch on the query view: ``workers_ingesting`` while the session's worker has
-        frames to apply (the cores it does not take stay with the stream), else the engine's default."""
-        if self.workers_ingesting is not None and getattr(session, "ingesting", False):
+        """Scoring threads of a batch on the query view: ``workers_ingesting`` while more than ``yield_depth``
+        frames are queued for the session's worker (a stream that fell behind: the cores the batch does not
+        take stay with it), else the engine's default."""
+        if self.workers_ingesting is not None and getattr(session, "frames_queued", 0) > self.yield_depth:
             return min(self.workers_ingesting, SCORE_WORKERS)
         return SCORE_WORKERS
 

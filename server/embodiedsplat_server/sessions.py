@@ -250,11 +250,6 @@ class Session:
         return self._depth
 
     @property
-    def ingesting(self) -> bool:
-        """The worker has frames to apply: queued, or one being applied."""
-        return self._depth > 0
-
-    @property
     def durable(self) -> bool:
         """True when acknowledged frames are fsynced (a log under --fsync always / batch)."""
         return self.log is not None and self.log.durable

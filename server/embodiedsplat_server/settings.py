@@ -76,13 +76,13 @@ class Settings(BaseSettings):
         description="while a session's ingest queue holds more than --query-yield-depth frames, each query batch of "
         "that session first waits up to this long for the worker to catch up (0 = queries never wait for ingest: "
         "with --query-workers-ingesting the stream keeps a core anyway; e.g. 50 with --query-workers-ingesting 0)")
-    query_yield_depth: int = Field(8, ge=0, description="ingest queue depth above which query batches yield "
-                                   "(--query-yield-ms)")
+    query_yield_depth: int = Field(8, ge=0, description="ingest queue depth above which query batches yield to the "
+                                   "stream (--query-workers-ingesting, --query-yield-ms)")
     query_workers_ingesting: int = Field(
         1, ge=0, le=64,
-        description="scoring threads of a query batch while its session's worker has frames to apply (queued or "
-        "being applied; at most the engine's 2): the other core stays with the stream's perception and fusion, so "
-        "a live stream keeps up without queries waiting for it (0 = the engine's default always)")
+        description="scoring threads of a query batch while its session's ingest queue holds more than "
+        "--query-yield-depth frames (a stream that fell behind; at most the engine's 2): the other core stays with the "
+        "stream's perception and fusion, so it catches up without queries waiting for it (0 = the engine's default always)")
     query_answer_cache: int = Field(
         256, ge=0, le=100_000,
         description="answers kept per session for its current map revision (queries of a sparse CPU map through the "

@@ -1,6 +1,6 @@
 """How queries share the machine with a live stream: the answers of the current map revision are kept
 (server/embodiedsplat_server/answer_cache.py), and a batch scores on fewer threads while the session's worker
-has frames to apply (``--query-workers-ingesting``). Neither changes an answer."""
+has more than ``--query-yield-depth`` frames queued (``--query-workers-ingesting``). Neither changes an answer."""
 
 from __future__ import annotations
 
@@ -125,21 +125,25 @@ def test_no_answer_cache_setting(tmp_path, redkitchen_dir):
 
 
 def test_a_batch_scores_on_fewer_threads_while_the_stream_has_frames(streamed):
-    """``workers_ingesting``: one scoring thread while frames are queued for the worker, the engine's
-    default otherwise; the answers are the same bits either way."""
+    """``workers_ingesting``: one scoring thread while more than ``yield_depth`` frames are queued for the
+    worker, the engine's default otherwise; the answers are the same bits either way (the engine's ranking
+    does not depend on its workers: tests/test_search_select.py)."""
     _, _, session, _ = streamed
     emb = unit(np.random.default_rng(1), 5)
-    batcher = QueryBatcher(session, workers_ingesting=1)
+    batcher = QueryBatcher(session, workers_ingesting=1, yield_depth=4)
     idle = batcher.run(emb, 300)
-    assert idle.error is None and idle.timings_ms["score_workers"] == 2 and not session.ingesting
-    with session.seq_lock:
-        session._depth += 3                 # as if 3 frames were queued behind the worker
-    try:
-        assert session.ingesting
-        busy = batcher.run(emb, 300)
-    finally:
+    assert idle.error is None and idle.timings_ms["score_workers"] == 2
+    seen = {}
+    for queued in (4, 5):                   # as if frames were queued behind the worker
         with session.seq_lock:
-            session._depth -= 3
+            session._depth += queued
+        try:
+            seen[queued] = batcher.run(emb, 300)
+        finally:
+            with session.seq_lock:
+                session._depth -= queued
+    assert seen[4].timings_ms["score_workers"] == 2 and seen[4].timings_ms["ingest_yield"] == 0
+    busy = seen[5]
     assert busy.error is None and busy.timings_ms["score_workers"] == 1
     for name in ("rows", "vals", "xyz", "n_pos"):
         np.testing.assert_array_equal(getattr(busy, name), getattr(idle, name))
