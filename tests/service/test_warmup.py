@@ -83,7 +83,7 @@ def test_first_requests_after_ready_compile_no_kernel(redkitchen_dir, tmp_path):
     for name in ("embodiedsplat.kernels._nb_select_regs", "embodiedsplat.kernels._nb_argmax",
                  "embodiedsplat.kernels._nb_sum_q1", "embodiedsplat.search.boxes._boxes",
                  "embodiedsplat.search.entry_index._candidates", "embodiedsplat.render.cpu._composite",
-                 "embodiedsplat._fusion_numba._fuse_pairs", "embodiedsplat_server.codec._metres_kernel"):
+                 "embodiedsplat._fusion_numba._fuse_pairs_caches", "embodiedsplat_server.codec._metres_kernel"):
         assert out["warmup_kernels"].get(name, 0) >= 1, (name, out["warmup_kernels"])
 
 
