@@ -11,6 +11,7 @@ disk (injected EROFS / EIO) refuses frames with UNAVAILABLE and ingest resumes o
 
 from __future__ import annotations
 
+import contextlib
 import os
 import resource
 import signal
@@ -77,13 +78,20 @@ class Server:
             line = self.proc.stdout.readline()
             assert line or self.proc.poll() is None, "server exited early"
 
-    def wait_dead(self, acked: list[int], timeout: float = 90.0) -> int:
+    def wait_dead(self, acked: list[int], timeout: float = 90.0, snapshot_every_s: float | None = None) -> int:
         """Wait for the server to die (it kills itself at its fault point), polling ``last_seq`` meanwhile;
-        returns the highest seen (a frame the server had acknowledged, or was about to)."""
+        returns the highest seen (a frame the server had acknowledged, or was about to). ``snapshot_every_s``:
+        also ask for a snapshot that often (REST), so that a snapshot / pruning fault point is reached however
+        fast the stream ends (the background snapshots only run while frames arrive)."""
         deadline = time.time() + timeout
+        next_snapshot = time.time() + (snapshot_every_s or 0)
         while self.proc.poll() is None:
             assert time.time() < deadline, "the fault point was never reached"
             acked.append(_last_seq(self))
+            if snapshot_every_s is not None and time.time() >= next_snapshot:
+                with contextlib.suppress(httpx.HTTPError):   # the server may die answering it
+                    httpx.post(f"{self.url}/v1/sessions/{SID}/snapshot", timeout=10)
+                next_snapshot = time.time() + snapshot_every_s
             time.sleep(0.005)
         assert self.proc.returncode == -signal.SIGKILL
         return max(acked, default=-1)
@@ -224,7 +232,7 @@ def test_kill9_at_an_exact_point_loses_nothing(tmp_path, scene, reference, point
     try:
         server.create_session()
         cli = server.client(scene)
-        acked = server.wait_dead([])
+        acked = server.wait_dead([], snapshot_every_s=0.3 if rule.startswith(("snapshot", "prune")) else None)
         if point == "mid-replay":      # recovery dies after 7 replayed frames: the log must be as it was
             server.start(wait=False, fault="replay:7")
             server.wait_dead([])
