@@ -7,16 +7,34 @@ Import from a script in bench/ with ``from _common import ...`` (a script's own 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import platform
 import statistics
+import subprocess
+import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
+
+
+def load_old(rev: str, folder: Path):
+    """The kernels module of git revision ``rev``, as ``embodiedsplat.kernels_old`` (old vs new kernels
+    interleaved in one process: bench/query_ab.py, bench/classify_ab.py); written to ``folder``."""
+    root = Path(__file__).resolve().parents[1]
+    src = subprocess.run(["git", "show", f"{rev}:src/embodiedsplat/kernels.py"], cwd=root, check=True,
+                         capture_output=True, text=True).stdout
+    path = folder / "kernels_old.py"
+    path.write_text(src)
+    spec = importlib.util.spec_from_file_location("embodiedsplat.kernels_old", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["embodiedsplat.kernels_old"] = mod
+    spec.loader.exec_module(mod)
+    return mod
 
 
 def scene_gravity(root: Path) -> list[float] | None:

@@ -12,9 +12,7 @@ Usage: ``python bench/query_ab.py [--old-rev 185b2e8] [--repeats 7] [--M 3200000
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -23,24 +21,10 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import add_json_argument, fused_field, machine_info, mapper_with_field, write_json  # noqa: E402
+from _common import add_json_argument, fused_field, load_old, machine_info, mapper_with_field, write_json  # noqa: E402
 
 import embodiedsplat.semantics as sem  # noqa: E402
 from embodiedsplat import kernels as new  # noqa: E402
-
-
-def load_old(rev: str, folder: Path):
-    """The kernels module of git revision ``rev``, as ``embodiedsplat.kernels_old``."""
-    root = Path(__file__).resolve().parents[1]
-    src = subprocess.run(["git", "show", f"{rev}:src/embodiedsplat/kernels.py"], cwd=root, check=True,
-                         capture_output=True, text=True).stdout
-    path = folder / "kernels_old.py"
-    path.write_text(src)
-    spec = importlib.util.spec_from_file_location("embodiedsplat.kernels_old", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["embodiedsplat.kernels_old"] = mod
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def main(argv=None) -> dict:
