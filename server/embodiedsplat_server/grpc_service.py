@@ -266,7 +266,7 @@ class IngestServicer(pb_grpc.IngestServicer):
                                                        settings.world_bound_m),
                            done, record=received.raw, released=released,
                            pose=frame_pose(msg, settings.world_bound_m),
-                           header=functools.partial(header_record, msg))
+                           header=functools.partial(header_record, msg) if settings.log_skipped_headers else None)
         except BaseException:
             session.slots.release()
             raise

@@ -177,6 +177,11 @@ class Settings(BaseSettings):
     fsync_batch_ms: float = Field(2.0, ge=0, le=1000, description="--fsync batch: after an idle spell, wait this "
                                   "long for more frames before the first fsync")
     log_segment_mb: float = Field(64.0, gt=0, description="a frame log segment is closed at this size")
+    log_skipped_headers: bool = Field(False, description="log a frame that the keyframe test skips as its header "
+                                      "only (pose, intrinsics, seq: about 0.2 KB instead of the frame's bytes, e.g. "
+                                      "1.37 MB for 7-Scenes with supplied perception); recovery then runs the "
+                                      "keyframe test on the header pose. Keep the keyframe settings unchanged "
+                                      "across restarts with it on: a header cannot be decoded")
     snapshot_every_s: float = Field(
         300.0, ge=0, description="background snapshot of a changed session at least this often (0 = never)"
     )

@@ -28,9 +28,11 @@ def frames(redkitchen_dir):
     return list(with_perception(iter_dataset(redkitchen_dir, limit=40)))
 
 
-def _stream(data_dir, frames):
-    """Stream ``frames`` into a new session; returns (acks, live state, live info, the crash-time copy)."""
-    with ServiceThread(settings(data_dir / "a", snapshot_every_s=0, snapshot_every_keyframes=0)) as svc, \
+def _stream(data_dir, frames, headers: bool = True):
+    """Stream ``frames`` into a new session (``--log-skipped-headers`` on unless ``headers`` is False); returns
+    (acks, live state, live info, the crash-time copy)."""
+    st = settings(data_dir / "a", snapshot_every_s=0, snapshot_every_keyframes=0, log_skipped_headers=headers)
+    with ServiceThread(st) as svc, \
             Client(svc.grpc_target, svc.http_url) as c:
         s = c.create_session(SID)
         acks = s.stream(frames).acks
@@ -42,7 +44,7 @@ def _stream(data_dir, frames):
 
 
 def _restore(data_dir):
-    with ServiceThread(settings(data_dir / "b", snapshot_on_shutdown=False)) as svc:
+    with ServiceThread(settings(data_dir / "b", snapshot_on_shutdown=False, log_skipped_headers=True)) as svc:
         s = svc.manager.get(SID)
         return s.mapper.state_dict(), s.info()
 
@@ -138,3 +140,15 @@ def test_loop_post_runs_unwoken_callbacks_with_the_next_wake_up_in_order():
         assert ran == ["release 1", "release 2", "ack"]
 
     asyncio.run(main())
+
+
+def test_by_default_every_frame_is_logged_as_received(tmp_path, frames):
+    acks, _, _ = _stream(tmp_path, frames[:12], headers=False)
+    replay = read_log(tmp_path / "a" / "sessions" / SID / "log", -1, 1 << 26)
+    assert [s for s, _ in replay.records] == list(range(12))
+    for seq, payload in replay.records:
+        sent = pb.Frame()
+        sent.CopyFrom(frames[seq])
+        sent.session_id = SID
+        assert pb.Frame.FromString(payload) == sent   # skipped or not: the frame as sent
+    assert any(a.status == pb.FrameAck.STATUS_SKIPPED for a in acks)

@@ -83,14 +83,16 @@ def test_background_snapshots_delete_covered_segments(tmp_path, frames):
     st = settings(tmp_path / "a", snapshot_every_s=0.5, snapshot_every_keyframes=3, log_segment_mb=0.05)
     with ServiceThread(st) as svc, Client(svc.grpc_target, svc.http_url) as c:
         s = c.create_session("bg")
+        import time
+
         for i in range(0, 40, 5):
             s.stream(frames[i:i + 5])
             svc.manager.get("bg").wait_idle(10)
-        import time
-
-        deadline = time.monotonic() + 60
-        while svc.manager.get("bg").snapshot_seq < 39 and time.monotonic() < deadline:
-            time.sleep(0.05)
+            # a background snapshot covers each chunk before the next (the snapshotter polls every 0.25 s:
+            # a fast stream would otherwise end before the two kept snapshots are past the first segment)
+            deadline = time.monotonic() + 60
+            while svc.manager.get("bg").snapshot_seq < i + 4 and time.monotonic() < deadline:
+                time.sleep(0.05)
         session = svc.manager.get("bg")
         assert session.snapshot_seq == 39        # background snapshots happened, the last covers everything
         live = session.mapper.state_dict()
