@@ -50,7 +50,8 @@ class Service:
                 if self.perception is None:
                     self.perception = await asyncio.to_thread(load_perception, s.perception, s.device,
                                                              s.cache_path, s.perception_model_path)
-                self.mapper_factory = EngineMapperFactory(s.device, self.perception)
+                self.mapper_factory = EngineMapperFactory(s.device, self.perception, config={
+                    "codebook_dtype": s.codebook_dtype, "semantic_weight_dtype": s.semantic_weight_dtype})
         self.metrics = Metrics()
         # the frame log stores frames as received (a skipped one as its header); recovery runs the keyframe
         # test on a record's header pose and decodes the frames it keeps with the gRPC layer's decoder

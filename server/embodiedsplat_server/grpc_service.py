@@ -29,7 +29,7 @@ from .quotas import KeyRateLimiter, RateLimited
 from .grpc_guard import DecodeErrorInterceptor
 from .grpc_errors import abort, rich_status
 from .grpc_reflection import enable_reflection
-from .validation import check_create, check_gravity, check_variant
+from .validation import check_create, check_gravity, check_map_config, check_variant
 
 log = logging.getLogger("embodiedsplat.server")
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Ingest"].full_name
@@ -192,7 +192,7 @@ def session_info(s: Session) -> pb.SessionInfo:
         queue_depth=s.queue_depth, last_error=c.last_error, embedding_space=s.embedding_space,
         memory_bytes=s.memory_bytes, semantic_memory_bytes=s.semantic_bytes, memory_cap_bytes=s.memory_cap_bytes,
         memory_capped=s.memory_capped, created_unix_s=s.created, depth_source=s.depth_source,
-        variant=s.variant, gravity=s.gravity or [],
+        variant=s.variant, gravity=s.gravity or [], map_config=s.map_config,
     )
 
 
@@ -219,8 +219,9 @@ class IngestServicer(pb_grpc.IngestServicer):
         try:
             check_create(request.session_id, request.name, request.depth_source)
             variant, gravity = check_variant(request.variant), check_gravity(request.gravity)
+            map_config = check_map_config(dict(request.map_config))
             s = self.manager.create(request.session_id, request.name, self._key(context), request.depth_source,
-                                    variant=variant, gravity=gravity)
+                                    variant=variant, gravity=gravity, map_config=map_config)
         except ServiceError as exc:
             await _abort(context, exc)
         return session_info(s)

@@ -141,15 +141,18 @@ class EngineMapperFactory:
         self.config = MapConfig.from_dict({**(config or {}), "device": device})
         self.perception = perception
 
-    def __call__(self, depth_source: str = "", variant: str | None = None, gravity: list[float] | None = None) -> Mapper:
+    def __call__(self, depth_source: str = "", variant: str | None = None, gravity: list[float] | None = None,
+                 map_config: dict | None = None) -> Mapper:
         """A new map; ``depth_source`` ("" = the configured one) is the session's CreateSession option,
-        ``variant`` ("fast" / "full"; None = the configured one) and ``gravity`` (a world direction; None = the
-        configured one) override the server's config for it."""
+        ``variant`` ("fast" / "full"; None = the configured one), ``gravity`` (a world direction; None = the
+        configured one) and ``map_config`` (MapConfig field -> value, validated by the caller:
+        ``validation.check_map_config``; None = the configured ones) override the server's config for it."""
         from embodiedsplat import OnlineMapper
 
         config = self.config.replace(depth_source=depth_source) if depth_source else self.config
         config = config if variant is None else config.replace(variant=variant)
         config = config if gravity is None else config.replace(gravity=tuple(gravity))
+        config = config.replace(**map_config) if map_config else config
         return OnlineMapper(config, perception=self.perception)
 
     def from_state(self, state: dict) -> Mapper:
@@ -255,7 +258,8 @@ class NoopMapperFactory:
     def __init__(self, decode_all: bool = False):
         self.cls = NoopDecodeAllMapper if decode_all else NoopMapper
 
-    def __call__(self, depth_source: str = "", variant: str | None = None, gravity: list[float] | None = None) -> NoopMapper:
+    def __call__(self, depth_source: str = "", variant: str | None = None, gravity: list[float] | None = None,
+                 map_config: dict | None = None) -> NoopMapper:
         return self.cls()
 
     def from_state(self, state: dict) -> NoopMapper:

@@ -84,6 +84,9 @@ class SessionInfo(Open):
     gravity: list[float] | None = Field(None, description="the map's gravity direction in world coordinates (the "
                                         "session's option or the server's config; null: estimated from the map)")
     variant: str = Field("fast", description="the map's variant: fast (2D features) or full (adds 3D features)")
+    map_config: dict[str, str] = Field(default_factory=dict, description="the map's semantic storage layout: "
+                                       "codebook_dtype and semantic_weight_dtype (the session's option or the "
+                                       "server's settings; empty for a mapper without a map, --mapper noop)")
     memory_cap_bytes: int | None
     memory_capped: bool = Field(..., description="resident_bytes + query_view_bytes is over memory_cap_bytes: "
                                 "frames are refused")

@@ -52,6 +52,7 @@ from .validation import (
     BodyTooLarge,
     LimitExceeded,
     check_create,
+    check_map_config,
     check_rows,
     check_text,
     check_texts,
@@ -92,6 +93,11 @@ class CreateSession(BaseModel):
                                         description="direction of gravity in world coordinates [gx, gy, gz] (e.g. from "
                                         "the agent's IMU; any length, not all zero) for the structure prior: floor, "
                                         "walls, support surfaces; none: estimated from the map")
+    map_config: dict[str, str] | None = Field(
+        None, description="the map's semantic storage layout, NAME: VALUE overrides of the server's "
+        "(--codebook-dtype, --semantic-weight-dtype): codebook_dtype float32 | float16 | int8 .. int12, "
+        "semantic_weight_dtype float32 | float16 | uint8; e.g. {\"codebook_dtype\": \"int11\", "
+        "\"semantic_weight_dtype\": \"uint8\"} (the compact layout); other fields are refused (422)")
 
     @model_validator(mode="after")
     def gravity_not_zero(self):
@@ -253,6 +259,7 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
               responses=answers(SessionInfo, 400, 401, 409, 413, 422, 429, 503, status=201, description="Created"))
     def create_session(body: CreateSession, key: Key) -> dict:
         check_create(body.session_id, body.name, body.depth_source)   # before anything exists
+        map_config = check_map_config(body.map_config)
         if body.vocabulary:
             check_texts("vocabulary", body.vocabulary, settings, "max_texts")
             if manager.text_cache is None:
@@ -266,7 +273,7 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
                 vocab_pending[0] += 1
         try:
             s = manager.create(body.session_id, body.name, key, body.depth_source, variant=body.variant,
-                               gravity=body.gravity)
+                               gravity=body.gravity, map_config=map_config)
         except BaseException:
             if body.vocabulary:
                 with vocab_lock:

@@ -48,6 +48,7 @@ from .quotas import KeyRateLimiter, QuotaExceeded
 from .settings import Settings
 from .text_cache import TextEmbeddingCache
 from .threads import TorchThreads
+from .validation import SESSION_MAP_CONFIG, check_map_config
 
 log = logging.getLogger("embodiedsplat.server")
 _ID = re.compile(r"[A-Za-z0-9_-]{1,64}")   # always fullmatch: "$" would accept a trailing newline
@@ -619,6 +620,13 @@ class Session:
         v = getattr(getattr(self.mapper, "config", None), "variant", "fast")
         return v if isinstance(v, str) else "fast"
 
+    @property
+    def map_config(self) -> dict[str, str]:
+        """The map's semantic storage layout: the value of each field a session may choose
+        (``validation.SESSION_MAP_CONFIG``: the CreateSession option or the server's setting); {} for a
+        mapper without a MapConfig (``--mapper noop``)."""
+        return map_config_of(self.mapper)
+
     def info(self) -> dict:
         c = self.counters
         with self.lock:
@@ -632,7 +640,7 @@ class Session:
             "memory_bytes": self.memory_bytes, "resident_bytes": self.resident_bytes,
             "query_view_bytes": self.view_bytes,
             "query_view_refreshes": dict(self._views.stats),
-            "gravity": self.gravity, "variant": self.variant,
+            "gravity": self.gravity, "variant": self.variant, "map_config": self.map_config,
             "memory_cap_bytes": self.memory_cap_bytes,
             "memory_capped": self.memory_capped, "embedding_space": self.embedding_space,
             "depth_source": self.depth_source,
@@ -722,6 +730,14 @@ class Session:
         if every_keyframes and self.counters.keyframes - self.snapshot_keyframes >= every_keyframes:
             return True
         return bool(every_s) and time.monotonic() - self.snapshot_time >= every_s
+
+
+def map_config_of(mapper) -> dict[str, str]:
+    """The values of the session-selectable MapConfig fields (``SESSION_MAP_CONFIG``) of ``mapper``'s config."""
+    config = getattr(mapper, "config", None)
+    if config is None:
+        return {}
+    return {name: str(getattr(config, name)) for name in SESSION_MAP_CONFIG if hasattr(config, name)}
 
 
 def _takes_copy_flag(mapper) -> bool:
@@ -835,10 +851,14 @@ class SessionManager:
 
     # -- lifecycle -----------------------------------------------------------------------------------
     def create(self, sid: str = "", name: str = "", api_key: str | None = None, depth_source: str = "",
-               variant: str = "fast", gravity: list[float] | None = None) -> Session:
+               variant: str = "fast", gravity: list[float] | None = None,
+               map_config: dict[str, str] | None = None) -> Session:
         """A new session; ``depth_source`` ("" = the server's default), ``variant`` ("full" gives it a
-        full-variant map; the factory must take ``variant=``) and ``gravity`` (a world direction for the
-        structure prior, None = estimated; the factory must take ``gravity=``) are kept in its session file."""
+        full-variant map; the factory must take ``variant=``), ``gravity`` (a world direction for the
+        structure prior, None = estimated; the factory must take ``gravity=``) and ``map_config`` (the
+        semantic storage layout, validated by ``validation.check_map_config``; None = the server's; the
+        factory must take ``map_config=``) are kept in its session file: the layout as the map has it, so
+        a restart under other settings rebuilds the same map."""
         if self.draining:
             raise ServiceError("UNAVAILABLE", 503, "server is draining")
         if sid:
@@ -859,23 +879,18 @@ class SessionManager:
             if directory.exists():   # a closed session's snapshot (Close with snapshot): not a new session
                 raise ServiceError("ALREADY_EXISTS", 409, f"session {sid!r} has data on this server "
                                    "(restart to restore it, or pick another id)", "session_id")
+            mapper = self._new_mapper(depth_source, variant, gravity, map_config)   # first: its layout is kept
             try:
                 directory.mkdir(parents=True)
                 _write_json(directory / SESSION_FILE, {"session_id": sid, "name": name, "owner": owner,
                                                        "created": time.time(), "depth_source": depth_source,
                                                        "variant": variant,
-                                                       "gravity": None if gravity is None else [float(v) for v in gravity]})
+                                                       "gravity": None if gravity is None else [float(v) for v in gravity],
+                                                       "map_config": map_config_of(mapper) or dict(map_config or {})})
                 log_ = self._open_log(directory, -1)
             except OSError as exc:
                 shutil.rmtree(directory, ignore_errors=True)
                 raise ServiceError("UNAVAILABLE", 503, f"cannot create the session's files: {exc}") from None
-            try:
-                mapper = self._new_mapper(depth_source, variant, gravity)
-            except Exception:
-                shutil.rmtree(directory, ignore_errors=True)
-                if log_ is not None:
-                    log_.close()
-                raise
             session = Session(sid, name, owner, mapper, self, directory, log_)
             self.sessions[session.key] = session
         log.info("session %s created", sid)
@@ -886,12 +901,16 @@ class SessionManager:
         included) and those unloaded while idle, which come back on their next request."""
         loaded = sum(s.owner == owner for s in self.sessions.values())
         return loaded + sum(split_key(k)[0] == owner for k in self.evicted if k not in self.sessions)
-    def _new_mapper(self, depth_source: str = "", variant: str = "fast", gravity: list[float] | None = None) -> Mapper:
+    def _new_mapper(self, depth_source: str = "", variant: str = "fast", gravity: list[float] | None = None,
+                    map_config: dict[str, str] | None = None) -> Mapper:
         """A new map; a session's ``depth_source`` ("" = the default), ``variant`` ("fast" = the
-        default) and ``gravity`` (None = the default) options go to factories that take them."""
+        default), ``gravity`` (None = the default) and ``map_config`` (None or {} = the default) options go
+        to factories that take them."""
         kwargs = {} if variant == "fast" else {"variant": variant}
         if gravity is not None:
             kwargs["gravity"] = [float(v) for v in gravity]
+        if map_config:
+            kwargs["map_config"] = dict(map_config)
         return self.mapper_factory(depth_source, **kwargs) if depth_source else self.mapper_factory(**kwargs)
 
     def get(self, sid: str, api_key: str | None = None) -> Session:
@@ -1102,7 +1121,7 @@ class SessionManager:
             report["snapshot"] = path.name
             break
         if mapper is None:   # the session's own depth source (CreateSession option), as when it was created
-            mapper = self._new_mapper(info["depth_source"], info["variant"], info["gravity"])
+            mapper = self._new_mapper(info["depth_source"], info["variant"], info["gravity"], info["map_config"])
         counters.last_seq = base
         last = base
         if self.decode_record is not None:
@@ -1231,7 +1250,8 @@ def _write_json(path: Path, value: dict) -> None:
 
 def _read_session_file(path: Path, sid: str) -> dict:
     """The session's name / owner / created, validated (defaults when the file is missing)."""
-    out = {"name": "", "owner": "", "created": time.time(), "depth_source": "", "variant": "fast", "gravity": None}
+    out = {"name": "", "owner": "", "created": time.time(), "depth_source": "", "variant": "fast", "gravity": None,
+           "map_config": {}}
     try:
         raw = json.loads(path.read_text()) if path.stat().st_size < 65536 else None
     except (OSError, ValueError):
@@ -1255,4 +1275,10 @@ def _read_session_file(path: Path, sid: str) -> dict:
         out["gravity"] = [float(v) for v in g]
     elif g is not None:
         log.warning("session %s: %s has an invalid gravity %r, not used", sid, path.name, g)
+    layout = raw.get("map_config")
+    try:   # a file of an older server has none: the server's layout, as it had then
+        out["map_config"] = check_map_config(layout) if layout is not None else {}
+    except ServiceError as exc:
+        log.warning("session %s: %s has an invalid map_config (%s), the server's layout is used", sid, path.name,
+                    exc.message)
     return out

@@ -32,6 +32,16 @@ class Settings(BaseSettings):
     mapper: Literal["engine", "noop", "noop-decode-all"] = Field(
         "engine", description="'noop' skips mapping but runs the keyframe test, so only keyframes are decoded; "
         "'noop-decode-all' decodes every frame (ingest benchmarks)")
+    codebook_dtype: Literal["float32", "float16", "int8", "int9", "int10", "int11", "int12"] = Field(
+        "float32", description="storage of a new session's codebook (MapConfig.codebook_dtype): float32, float16, or "
+        "int8 .. int12, N-bit codes of each entry after a fixed rotation read in place by queries (int11 with "
+        "--semantic-weight-dtype uint8: the compact layout, 63.6 MB of semantics at paper scale instead of 154.7 MB, "
+        "max score error 1.2e-3; docs/service.md \"Semantic storage layout\"); a session may choose its own at CreateSession "
+        "(map_config)")
+    semantic_weight_dtype: Literal["float32", "float16", "uint8"] = Field(
+        "float32", description="storage of a new session's weight cache (MapConfig.semantic_weight_dtype): float32, "
+        "float16, or uint8 (quantised weights, int16 entry ids while the codebook holds <= 32,767 entries, float16 "
+        "fusion scale); a session may choose its own at CreateSession (map_config)")
     max_sessions: int = Field(16, ge=1, description="open sessions at most (RESOURCE_EXHAUSTED beyond)")
     queue_size: int = Field(8, ge=1, description="frames queued per session before the sender is stalled")
     max_message_mb: float = Field(64.0, gt=0, description="largest gRPC message (a frame) in MiB")

@@ -15,6 +15,8 @@ import unicodedata
 
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from embodiedsplat.config import CODEBOOK_DTYPES, SEMANTIC_WEIGHT_DTYPES
+
 from .errors import ServiceError
 from .settings import Settings
 
@@ -123,6 +125,34 @@ def check_gravity(values) -> list[float] | None:
         raise invalid("gravity", f"got {out}, expected 3 finite numbers")
     if not any(abs(v) > 1e-9 for v in out):
         raise invalid("gravity", f"got {out}, expected a direction (3 finite numbers, not all zero)")
+    return out
+
+
+SESSION_MAP_CONFIG = {"codebook_dtype": CODEBOOK_DTYPES, "semantic_weight_dtype": SEMANTIC_WEIGHT_DTYPES}
+"""The MapConfig fields a session may choose at CreateSession (``map_config``), with their allowed values: the
+semantic storage layout (docs/service.md "Semantic storage layout"). Either value of either field builds a map
+that every request path serves; the rest of the config is the server's (its settings and the engine's defaults)."""
+
+
+def check_map_config(values) -> dict[str, str]:
+    """CreateSession ``map_config``: NAME -> VALUE overrides of the fields in :data:`SESSION_MAP_CONFIG`
+    (None or empty: none, the server's layout). An error names ``map_config.<NAME>``, the value and what
+    was expected."""
+    if not values:
+        return {}
+    if not isinstance(values, dict):
+        raise invalid("map_config", f"got {type(values).__name__}, expected an object of NAME: VALUE strings")
+    out = {}
+    for name in sorted(values)[:len(SESSION_MAP_CONFIG) + 1]:   # at most one past the allowed: that one is refused
+        value, allowed = values[name], SESSION_MAP_CONFIG.get(name)
+        shown = name[:64] if isinstance(name, str) else name
+        if allowed is None:
+            raise invalid(f"map_config.{shown}", f"a session cannot choose {shown!r}, expected one of "
+                          f"{', '.join(SESSION_MAP_CONFIG)}")
+        if not isinstance(value, str) or value not in allowed:
+            got = value[:64] if isinstance(value, str) else value
+            raise invalid(f"map_config.{name}", f"got {got!r}, expected one of {', '.join(allowed)}")
+        out[name] = value
     return out
 
 

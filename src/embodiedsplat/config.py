@@ -12,6 +12,9 @@ from .errors import ConfigError
 CODEBOOK_DTYPES = ("float32", "float16", "int8", "int9", "int10", "int11", "int12")
 """Values of :attr:`MapConfig.codebook_dtype` ("intN": :mod:`embodiedsplat.packed_codebook`)."""
 
+SEMANTIC_WEIGHT_DTYPES = ("float32", "float16", "uint8")
+"""Values of :attr:`MapConfig.semantic_weight_dtype` ("uint8": :mod:`embodiedsplat.quantized`)."""
+
 RETIRED_SETTINGS = frozenset({"cpu_kernels"})
 """Settings older versions saved that no longer exist; :meth:`MapConfig.from_dict` drops them.
 ``cpu_kernels`` (numba on/off) became the runtime ``backend`` argument of ``OnlineMapper``."""
@@ -195,7 +198,7 @@ class MapConfig:
             raise ConfigError("smoothing", f"got {self.smoothing!r}, expected 'none' or 'superpoints'")
         if self.semantic_mode not in ("sparse", "dense"):
             raise ConfigError("semantic_mode", f"got {self.semantic_mode!r}, expected 'sparse' or 'dense'")
-        if self.semantic_weight_dtype not in ("float32", "float16", "uint8"):
+        if self.semantic_weight_dtype not in SEMANTIC_WEIGHT_DTYPES:
             raise ConfigError("semantic_weight_dtype",
                               f"got {self.semantic_weight_dtype!r}, expected 'float32', 'float16' or 'uint8'")
         if self.codebook_dtype not in CODEBOOK_DTYPES:

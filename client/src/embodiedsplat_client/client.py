@@ -5,7 +5,7 @@ from __future__ import annotations
 import collections
 import threading
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -98,14 +98,18 @@ class Client:
 
     # -- lifecycle -------------------------------------------------------------------------------
     def create_session(self, session_id: str = "", name: str = "", depth_source: str = "", variant: str = "",
-                       gravity: Sequence[float] | None = None) -> Session:
+                       gravity: Sequence[float] | None = None, map_config: Mapping[str, str] | None = None) -> Session:
         """A new session. ``depth_source``: "sensor", "mvs" (colour-only frames), "completion", "supplied",
         "auto", or "" for the server's default. ``variant``: "fast" (or "") or "full" (adds 3D features).
         ``gravity``: the world's gravity direction [gx, gy, gz] (e.g. from an IMU) for the structure prior;
-        None: estimated from the map."""
+        None: estimated from the map. ``map_config``: the map's semantic storage layout, overrides of the
+        server's: ``{"codebook_dtype": "int11", "semantic_weight_dtype": "uint8"}`` is the compact one
+        (codebook_dtype: float32, float16, int8 .. int12; semantic_weight_dtype: float32, float16, uint8);
+        None: the server's."""
         info = self.stub.CreateSession(
             pb.CreateSessionRequest(session_id=session_id, name=name, depth_source=depth_source, variant=variant,
-                                    gravity=[] if gravity is None else [float(v) for v in gravity]),
+                                    gravity=[] if gravity is None else [float(v) for v in gravity],
+                                    map_config=dict(map_config or {})),
             metadata=self.metadata,
         )
         return Session(self, info.session_id)

@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1d\x65mbodiedsplat/v1/ingest.proto\x12\x10\x65mbodiedsplat.v1\"p\n\x14\x43reateSessionRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x0c\n\x04name\x18\x02 \x01(\t\x12\x14\n\x0c\x64\x65pth_source\x18\x03 \x01(\t\x12\x0f\n\x07variant\x18\x04 \x01(\t\x12\x0f\n\x07gravity\x18\x05 \x03(\x01\"\'\n\x11GetSessionRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\";\n\x13\x43loseSessionRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x10\n\x08snapshot\x18\x02 \x01(\x08\"\x90\x04\n\x0bSessionInfo\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x0c\n\x04name\x18\x02 \x01(\t\x12\x11\n\x05state\x18\x03 \x01(\tB\x02\x18\x01\x12\x17\n\x0f\x66rames_received\x18\x04 \x01(\x03\x12\x18\n\x10\x66rames_processed\x18\x05 \x01(\x03\x12\x11\n\tkeyframes\x18\x06 \x01(\x03\x12\x15\n\rnum_gaussians\x18\x07 \x01(\x03\x12\x15\n\rcodebook_size\x18\x08 \x01(\x03\x12\x10\n\x08last_seq\x18\t \x01(\x03\x12\x13\n\x0bqueue_depth\x18\n \x01(\x05\x12\x12\n\nlast_error\x18\x0b \x01(\t\x12\x17\n\x0f\x65mbedding_space\x18\x0c \x01(\t\x12\x35\n\rsession_state\x18\r \x01(\x0e\x32\x1e.embodiedsplat.v1.SessionState\x12\x17\n\x0f\x66rames_rejected\x18\x0e \x01(\x03\x12\x14\n\x0cmemory_bytes\x18\x0f \x01(\x03\x12\x1d\n\x15semantic_memory_bytes\x18\x10 \x01(\x03\x12\x18\n\x10memory_cap_bytes\x18\x11 \x01(\x03\x12\x15\n\rmemory_capped\x18\x12 \x01(\x08\x12\x16\n\x0e\x63reated_unix_s\x18\x13 \x01(\x01\x12\x14\n\x0c\x64\x65pth_source\x18\x14 \x01(\t\x12\x0f\n\x07variant\x18\x15 \x01(\t\x12\x0f\n\x07gravity\x18\x16 \x03(\x01\"\xd4\x01\n\nColorImage\x12\x37\n\x08\x65ncoding\x18\x01 \x01(\x0e\x32%.embodiedsplat.v1.ColorImage.Encoding\x12\x0c\n\x04\x64\x61ta\x18\x02 \x01(\x0c\x12\r\n\x05width\x18\x03 \x01(\x05\x12\x0e\n\x06height\x18\x04 \x01(\x05\"`\n\x08\x45ncoding\x12\x18\n\x14\x45NCODING_UNSPECIFIED\x10\x00\x12\x11\n\rENCODING_JPEG\x10\x01\x12\x10\n\x0c\x45NCODING_PNG\x10\x02\x12\x15\n\x11\x45NCODING_RAW_RGB8\x10\x03\"\xe7\x01\n\nDepthImage\x12\x37\n\x08\x65ncoding\x18\x01 \x01(\x0e\x32%.embodiedsplat.v1.DepthImage.Encoding\x12\x0c\n\x04\x64\x61ta\x18\x02 \x01(\x0c\x12\r\n\x05width\x18\x03 \x01(\x05\x12\x0e\n\x06height\x18\x04 \x01(\x05\x12\r\n\x05scale\x18\x05 \x01(\x01\"d\n\x08\x45ncoding\x12\x18\n\x14\x45NCODING_UNSPECIFIED\x10\x00\x12\x12\n\x0e\x45NCODING_PNG16\x10\x01\x12\x14\n\x10\x45NCODING_RAW_U16\x10\x02\x12\x14\n\x10\x45NCODING_RAW_F32\x10\x03\"<\n\nIntrinsics\x12\n\n\x02\x66x\x18\x01 \x01(\x01\x12\n\n\x02\x66y\x18\x02 \x01(\x01\x12\n\n\x02\x63x\x18\x03 \x01(\x01\x12\n\n\x02\x63y\x18\x04 \x01(\x01\"y\n\x12SuppliedPerception\x12\x14\n\x0cinstance_ids\x18\x01 \x01(\x0c\x12\x10\n\x08\x66\x65\x61tures\x18\x02 \x01(\x0c\x12\x15\n\rnum_instances\x18\x03 \x01(\x05\x12\x0b\n\x03\x64im\x18\x04 \x01(\x05\x12\x17\n\x0f\x65mbedding_space\x18\x05 \x01(\t\"\x91\x02\n\x05\x46rame\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x0b\n\x03seq\x18\x02 \x01(\x03\x12\x13\n\x0btimestamp_s\x18\x03 \x01(\x01\x12\x30\n\nintrinsics\x18\x04 \x01(\x0b\x32\x1c.embodiedsplat.v1.Intrinsics\x12\x0c\n\x04pose\x18\x05 \x03(\x01\x12+\n\x05\x63olor\x18\x06 \x01(\x0b\x32\x1c.embodiedsplat.v1.ColorImage\x12+\n\x05\x64\x65pth\x18\x07 \x01(\x0b\x32\x1c.embodiedsplat.v1.DepthImage\x12\x38\n\nperception\x18\x08 \x01(\x0b\x32$.embodiedsplat.v1.SuppliedPerception\"\xa9\x03\n\x08\x46rameAck\x12\x0b\n\x03seq\x18\x01 \x01(\x03\x12\x31\n\x06status\x18\x02 \x01(\x0e\x32!.embodiedsplat.v1.FrameAck.Status\x12\x0c\n\x04\x63ode\x18\x03 \x01(\x05\x12\r\n\x05\x66ield\x18\x04 \x01(\t\x12\r\n\x05\x65rror\x18\x05 \x01(\t\x12\x10\n\x08keyframe\x18\x06 \x01(\x08\x12\x13\n\x0bqueue_depth\x18\x07 \x01(\x05\x12\x15\n\rnum_gaussians\x18\x08 \x01(\x03\x12\x15\n\rcodebook_size\x18\t \x01(\x03\x12\x18\n\x10\x66rames_processed\x18\n \x01(\x03\x12\x15\n\rprocessing_ms\x18\x0b \x01(\x01\x12\x15\n\rqueue_wait_ms\x18\x0c \x01(\x01\x12\x0f\n\x07\x64urable\x18\r \x01(\x08\x12\x16\n\x0ereference_only\x18\x0e \x01(\x08\x12\x0c\n\x04note\x18\x0f \x01(\t\"]\n\x06Status\x12\x16\n\x12STATUS_UNSPECIFIED\x10\x00\x12\x12\n\x0eSTATUS_APPLIED\x10\x01\x12\x12\n\x0eSTATUS_SKIPPED\x10\x02\x12\x13\n\x0fSTATUS_REJECTED\x10\x03*z\n\x0cSessionState\x12\x1d\n\x19SESSION_STATE_UNSPECIFIED\x10\x00\x12\x16\n\x12SESSION_STATE_OPEN\x10\x01\x12\x18\n\x14SESSION_STATE_CLOSED\x10\x02\x12\x19\n\x15SESSION_STATE_EVICTED\x10\x03\x32\x92\x03\n\x06Ingest\x12V\n\rCreateSession\x12&.embodiedsplat.v1.CreateSessionRequest\x1a\x1d.embodiedsplat.v1.SessionInfo\x12P\n\nGetSession\x12#.embodiedsplat.v1.GetSessionRequest\x1a\x1d.embodiedsplat.v1.SessionInfo\x12T\n\x0c\x43loseSession\x12%.embodiedsplat.v1.CloseSessionRequest\x1a\x1d.embodiedsplat.v1.SessionInfo\x12G\n\x0cStreamFrames\x12\x17.embodiedsplat.v1.Frame\x1a\x1a.embodiedsplat.v1.FrameAck(\x01\x30\x01\x12?\n\x08\x41\x64\x64\x46rame\x12\x17.embodiedsplat.v1.Frame\x1a\x1a.embodiedsplat.v1.FrameAckB\\\n\x14org.embodiedsplat.v1B\x0bIngestProtoP\x01Z5embodiedsplat/gen/go/embodiedsplat/v1;embodiedsplatv1b\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1d\x65mbodiedsplat/v1/ingest.proto\x12\x10\x65mbodiedsplat.v1\"\xed\x01\n\x14\x43reateSessionRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x0c\n\x04name\x18\x02 \x01(\t\x12\x14\n\x0c\x64\x65pth_source\x18\x03 \x01(\t\x12\x0f\n\x07variant\x18\x04 \x01(\t\x12\x0f\n\x07gravity\x18\x05 \x03(\x01\x12I\n\nmap_config\x18\x06 \x03(\x0b\x32\x35.embodiedsplat.v1.CreateSessionRequest.MapConfigEntry\x1a\x30\n\x0eMapConfigEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\"\'\n\x11GetSessionRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\";\n\x13\x43loseSessionRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x10\n\x08snapshot\x18\x02 \x01(\x08\"\x84\x05\n\x0bSessionInfo\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x0c\n\x04name\x18\x02 \x01(\t\x12\x11\n\x05state\x18\x03 \x01(\tB\x02\x18\x01\x12\x17\n\x0f\x66rames_received\x18\x04 \x01(\x03\x12\x18\n\x10\x66rames_processed\x18\x05 \x01(\x03\x12\x11\n\tkeyframes\x18\x06 \x01(\x03\x12\x15\n\rnum_gaussians\x18\x07 \x01(\x03\x12\x15\n\rcodebook_size\x18\x08 \x01(\x03\x12\x10\n\x08last_seq\x18\t \x01(\x03\x12\x13\n\x0bqueue_depth\x18\n \x01(\x05\x12\x12\n\nlast_error\x18\x0b \x01(\t\x12\x17\n\x0f\x65mbedding_space\x18\x0c \x01(\t\x12\x35\n\rsession_state\x18\r \x01(\x0e\x32\x1e.embodiedsplat.v1.SessionState\x12\x17\n\x0f\x66rames_rejected\x18\x0e \x01(\x03\x12\x14\n\x0cmemory_bytes\x18\x0f \x01(\x03\x12\x1d\n\x15semantic_memory_bytes\x18\x10 \x01(\x03\x12\x18\n\x10memory_cap_bytes\x18\x11 \x01(\x03\x12\x15\n\rmemory_capped\x18\x12 \x01(\x08\x12\x16\n\x0e\x63reated_unix_s\x18\x13 \x01(\x01\x12\x14\n\x0c\x64\x65pth_source\x18\x14 \x01(\t\x12\x0f\n\x07variant\x18\x15 \x01(\t\x12\x0f\n\x07gravity\x18\x16 \x03(\x01\x12@\n\nmap_config\x18\x17 \x03(\x0b\x32,.embodiedsplat.v1.SessionInfo.MapConfigEntry\x1a\x30\n\x0eMapConfigEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\"\xd4\x01\n\nColorImage\x12\x37\n\x08\x65ncoding\x18\x01 \x01(\x0e\x32%.embodiedsplat.v1.ColorImage.Encoding\x12\x0c\n\x04\x64\x61ta\x18\x02 \x01(\x0c\x12\r\n\x05width\x18\x03 \x01(\x05\x12\x0e\n\x06height\x18\x04 \x01(\x05\"`\n\x08\x45ncoding\x12\x18\n\x14\x45NCODING_UNSPECIFIED\x10\x00\x12\x11\n\rENCODING_JPEG\x10\x01\x12\x10\n\x0c\x45NCODING_PNG\x10\x02\x12\x15\n\x11\x45NCODING_RAW_RGB8\x10\x03\"\xe7\x01\n\nDepthImage\x12\x37\n\x08\x65ncoding\x18\x01 \x01(\x0e\x32%.embodiedsplat.v1.DepthImage.Encoding\x12\x0c\n\x04\x64\x61ta\x18\x02 \x01(\x0c\x12\r\n\x05width\x18\x03 \x01(\x05\x12\x0e\n\x06height\x18\x04 \x01(\x05\x12\r\n\x05scale\x18\x05 \x01(\x01\"d\n\x08\x45ncoding\x12\x18\n\x14\x45NCODING_UNSPECIFIED\x10\x00\x12\x12\n\x0e\x45NCODING_PNG16\x10\x01\x12\x14\n\x10\x45NCODING_RAW_U16\x10\x02\x12\x14\n\x10\x45NCODING_RAW_F32\x10\x03\"<\n\nIntrinsics\x12\n\n\x02\x66x\x18\x01 \x01(\x01\x12\n\n\x02\x66y\x18\x02 \x01(\x01\x12\n\n\x02\x63x\x18\x03 \x01(\x01\x12\n\n\x02\x63y\x18\x04 \x01(\x01\"y\n\x12SuppliedPerception\x12\x14\n\x0cinstance_ids\x18\x01 \x01(\x0c\x12\x10\n\x08\x66\x65\x61tures\x18\x02 \x01(\x0c\x12\x15\n\rnum_instances\x18\x03 \x01(\x05\x12\x0b\n\x03\x64im\x18\x04 \x01(\x05\x12\x17\n\x0f\x65mbedding_space\x18\x05 \x01(\t\"\x91\x02\n\x05\x46rame\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x0b\n\x03seq\x18\x02 \x01(\x03\x12\x13\n\x0btimestamp_s\x18\x03 \x01(\x01\x12\x30\n\nintrinsics\x18\x04 \x01(\x0b\x32\x1c.embodiedsplat.v1.Intrinsics\x12\x0c\n\x04pose\x18\x05 \x03(\x01\x12+\n\x05\x63olor\x18\x06 \x01(\x0b\x32\x1c.embodiedsplat.v1.ColorImage\x12+\n\x05\x64\x65pth\x18\x07 \x01(\x0b\x32\x1c.embodiedsplat.v1.DepthImage\x12\x38\n\nperception\x18\x08 \x01(\x0b\x32$.embodiedsplat.v1.SuppliedPerception\"\xa9\x03\n\x08\x46rameAck\x12\x0b\n\x03seq\x18\x01 \x01(\x03\x12\x31\n\x06status\x18\x02 \x01(\x0e\x32!.embodiedsplat.v1.FrameAck.Status\x12\x0c\n\x04\x63ode\x18\x03 \x01(\x05\x12\r\n\x05\x66ield\x18\x04 \x01(\t\x12\r\n\x05\x65rror\x18\x05 \x01(\t\x12\x10\n\x08keyframe\x18\x06 \x01(\x08\x12\x13\n\x0bqueue_depth\x18\x07 \x01(\x05\x12\x15\n\rnum_gaussians\x18\x08 \x01(\x03\x12\x15\n\rcodebook_size\x18\t \x01(\x03\x12\x18\n\x10\x66rames_processed\x18\n \x01(\x03\x12\x15\n\rprocessing_ms\x18\x0b \x01(\x01\x12\x15\n\rqueue_wait_ms\x18\x0c \x01(\x01\x12\x0f\n\x07\x64urable\x18\r \x01(\x08\x12\x16\n\x0ereference_only\x18\x0e \x01(\x08\x12\x0c\n\x04note\x18\x0f \x01(\t\"]\n\x06Status\x12\x16\n\x12STATUS_UNSPECIFIED\x10\x00\x12\x12\n\x0eSTATUS_APPLIED\x10\x01\x12\x12\n\x0eSTATUS_SKIPPED\x10\x02\x12\x13\n\x0fSTATUS_REJECTED\x10\x03*z\n\x0cSessionState\x12\x1d\n\x19SESSION_STATE_UNSPECIFIED\x10\x00\x12\x16\n\x12SESSION_STATE_OPEN\x10\x01\x12\x18\n\x14SESSION_STATE_CLOSED\x10\x02\x12\x19\n\x15SESSION_STATE_EVICTED\x10\x03\x32\x92\x03\n\x06Ingest\x12V\n\rCreateSession\x12&.embodiedsplat.v1.CreateSessionRequest\x1a\x1d.embodiedsplat.v1.SessionInfo\x12P\n\nGetSession\x12#.embodiedsplat.v1.GetSessionRequest\x1a\x1d.embodiedsplat.v1.SessionInfo\x12T\n\x0c\x43loseSession\x12%.embodiedsplat.v1.CloseSessionRequest\x1a\x1d.embodiedsplat.v1.SessionInfo\x12G\n\x0cStreamFrames\x12\x17.embodiedsplat.v1.Frame\x1a\x1a.embodiedsplat.v1.FrameAck(\x01\x30\x01\x12?\n\x08\x41\x64\x64\x46rame\x12\x17.embodiedsplat.v1.Frame\x1a\x1a.embodiedsplat.v1.FrameAckB\\\n\x14org.embodiedsplat.v1B\x0bIngestProtoP\x01Z5embodiedsplat/gen/go/embodiedsplat/v1;embodiedsplatv1b\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -32,36 +32,44 @@ _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'embodiedsplat.v1.ingest_pb2
 if not _descriptor._USE_C_DESCRIPTORS:
   _globals['DESCRIPTOR']._loaded_options = None
   _globals['DESCRIPTOR']._serialized_options = b'\n\024org.embodiedsplat.v1B\013IngestProtoP\001Z5embodiedsplat/gen/go/embodiedsplat/v1;embodiedsplatv1'
+  _globals['_CREATESESSIONREQUEST_MAPCONFIGENTRY']._loaded_options = None
+  _globals['_CREATESESSIONREQUEST_MAPCONFIGENTRY']._serialized_options = b'8\001'
+  _globals['_SESSIONINFO_MAPCONFIGENTRY']._loaded_options = None
+  _globals['_SESSIONINFO_MAPCONFIGENTRY']._serialized_options = b'8\001'
   _globals['_SESSIONINFO'].fields_by_name['state']._loaded_options = None
   _globals['_SESSIONINFO'].fields_by_name['state']._serialized_options = b'\030\001'
-  _globals['_SESSIONSTATE']._serialized_start=2136
-  _globals['_SESSIONSTATE']._serialized_end=2258
-  _globals['_CREATESESSIONREQUEST']._serialized_start=51
-  _globals['_CREATESESSIONREQUEST']._serialized_end=163
-  _globals['_GETSESSIONREQUEST']._serialized_start=165
-  _globals['_GETSESSIONREQUEST']._serialized_end=204
-  _globals['_CLOSESESSIONREQUEST']._serialized_start=206
-  _globals['_CLOSESESSIONREQUEST']._serialized_end=265
-  _globals['_SESSIONINFO']._serialized_start=268
-  _globals['_SESSIONINFO']._serialized_end=796
-  _globals['_COLORIMAGE']._serialized_start=799
-  _globals['_COLORIMAGE']._serialized_end=1011
-  _globals['_COLORIMAGE_ENCODING']._serialized_start=915
-  _globals['_COLORIMAGE_ENCODING']._serialized_end=1011
-  _globals['_DEPTHIMAGE']._serialized_start=1014
-  _globals['_DEPTHIMAGE']._serialized_end=1245
-  _globals['_DEPTHIMAGE_ENCODING']._serialized_start=1145
-  _globals['_DEPTHIMAGE_ENCODING']._serialized_end=1245
-  _globals['_INTRINSICS']._serialized_start=1247
-  _globals['_INTRINSICS']._serialized_end=1307
-  _globals['_SUPPLIEDPERCEPTION']._serialized_start=1309
-  _globals['_SUPPLIEDPERCEPTION']._serialized_end=1430
-  _globals['_FRAME']._serialized_start=1433
-  _globals['_FRAME']._serialized_end=1706
-  _globals['_FRAMEACK']._serialized_start=1709
-  _globals['_FRAMEACK']._serialized_end=2134
-  _globals['_FRAMEACK_STATUS']._serialized_start=2041
-  _globals['_FRAMEACK_STATUS']._serialized_end=2134
-  _globals['_INGEST']._serialized_start=2261
-  _globals['_INGEST']._serialized_end=2663
+  _globals['_SESSIONSTATE']._serialized_start=2378
+  _globals['_SESSIONSTATE']._serialized_end=2500
+  _globals['_CREATESESSIONREQUEST']._serialized_start=52
+  _globals['_CREATESESSIONREQUEST']._serialized_end=289
+  _globals['_CREATESESSIONREQUEST_MAPCONFIGENTRY']._serialized_start=241
+  _globals['_CREATESESSIONREQUEST_MAPCONFIGENTRY']._serialized_end=289
+  _globals['_GETSESSIONREQUEST']._serialized_start=291
+  _globals['_GETSESSIONREQUEST']._serialized_end=330
+  _globals['_CLOSESESSIONREQUEST']._serialized_start=332
+  _globals['_CLOSESESSIONREQUEST']._serialized_end=391
+  _globals['_SESSIONINFO']._serialized_start=394
+  _globals['_SESSIONINFO']._serialized_end=1038
+  _globals['_SESSIONINFO_MAPCONFIGENTRY']._serialized_start=241
+  _globals['_SESSIONINFO_MAPCONFIGENTRY']._serialized_end=289
+  _globals['_COLORIMAGE']._serialized_start=1041
+  _globals['_COLORIMAGE']._serialized_end=1253
+  _globals['_COLORIMAGE_ENCODING']._serialized_start=1157
+  _globals['_COLORIMAGE_ENCODING']._serialized_end=1253
+  _globals['_DEPTHIMAGE']._serialized_start=1256
+  _globals['_DEPTHIMAGE']._serialized_end=1487
+  _globals['_DEPTHIMAGE_ENCODING']._serialized_start=1387
+  _globals['_DEPTHIMAGE_ENCODING']._serialized_end=1487
+  _globals['_INTRINSICS']._serialized_start=1489
+  _globals['_INTRINSICS']._serialized_end=1549
+  _globals['_SUPPLIEDPERCEPTION']._serialized_start=1551
+  _globals['_SUPPLIEDPERCEPTION']._serialized_end=1672
+  _globals['_FRAME']._serialized_start=1675
+  _globals['_FRAME']._serialized_end=1948
+  _globals['_FRAMEACK']._serialized_start=1951
+  _globals['_FRAMEACK']._serialized_end=2376
+  _globals['_FRAMEACK_STATUS']._serialized_start=2283
+  _globals['_FRAMEACK_STATUS']._serialized_end=2376
+  _globals['_INGEST']._serialized_start=2503
+  _globals['_INGEST']._serialized_end=2905
 # @@protoc_insertion_point(module_scope)

@@ -19,18 +19,27 @@ SESSION_STATE_CLOSED: SessionState
 SESSION_STATE_EVICTED: SessionState
 
 class CreateSessionRequest(_message.Message):
-    __slots__ = ("session_id", "name", "depth_source", "variant", "gravity")
+    __slots__ = ("session_id", "name", "depth_source", "variant", "gravity", "map_config")
+    class MapConfigEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: str
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[str] = ...) -> None: ...
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     NAME_FIELD_NUMBER: _ClassVar[int]
     DEPTH_SOURCE_FIELD_NUMBER: _ClassVar[int]
     VARIANT_FIELD_NUMBER: _ClassVar[int]
     GRAVITY_FIELD_NUMBER: _ClassVar[int]
+    MAP_CONFIG_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     name: str
     depth_source: str
     variant: str
     gravity: _containers.RepeatedScalarFieldContainer[float]
-    def __init__(self, session_id: _Optional[str] = ..., name: _Optional[str] = ..., depth_source: _Optional[str] = ..., variant: _Optional[str] = ..., gravity: _Optional[_Iterable[float]] = ...) -> None: ...
+    map_config: _containers.ScalarMap[str, str]
+    def __init__(self, session_id: _Optional[str] = ..., name: _Optional[str] = ..., depth_source: _Optional[str] = ..., variant: _Optional[str] = ..., gravity: _Optional[_Iterable[float]] = ..., map_config: _Optional[_Mapping[str, str]] = ...) -> None: ...
 
 class GetSessionRequest(_message.Message):
     __slots__ = ("session_id",)
@@ -47,7 +56,14 @@ class CloseSessionRequest(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., snapshot: _Optional[bool] = ...) -> None: ...
 
 class SessionInfo(_message.Message):
-    __slots__ = ("session_id", "name", "state", "frames_received", "frames_processed", "keyframes", "num_gaussians", "codebook_size", "last_seq", "queue_depth", "last_error", "embedding_space", "session_state", "frames_rejected", "memory_bytes", "semantic_memory_bytes", "memory_cap_bytes", "memory_capped", "created_unix_s", "depth_source", "variant", "gravity")
+    __slots__ = ("session_id", "name", "state", "frames_received", "frames_processed", "keyframes", "num_gaussians", "codebook_size", "last_seq", "queue_depth", "last_error", "embedding_space", "session_state", "frames_rejected", "memory_bytes", "semantic_memory_bytes", "memory_cap_bytes", "memory_capped", "created_unix_s", "depth_source", "variant", "gravity", "map_config")
+    class MapConfigEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: str
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[str] = ...) -> None: ...
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     NAME_FIELD_NUMBER: _ClassVar[int]
     STATE_FIELD_NUMBER: _ClassVar[int]
@@ -70,6 +86,7 @@ class SessionInfo(_message.Message):
     DEPTH_SOURCE_FIELD_NUMBER: _ClassVar[int]
     VARIANT_FIELD_NUMBER: _ClassVar[int]
     GRAVITY_FIELD_NUMBER: _ClassVar[int]
+    MAP_CONFIG_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     name: str
     state: str
@@ -92,7 +109,8 @@ class SessionInfo(_message.Message):
     depth_source: str
     variant: str
     gravity: _containers.RepeatedScalarFieldContainer[float]
-    def __init__(self, session_id: _Optional[str] = ..., name: _Optional[str] = ..., state: _Optional[str] = ..., frames_received: _Optional[int] = ..., frames_processed: _Optional[int] = ..., keyframes: _Optional[int] = ..., num_gaussians: _Optional[int] = ..., codebook_size: _Optional[int] = ..., last_seq: _Optional[int] = ..., queue_depth: _Optional[int] = ..., last_error: _Optional[str] = ..., embedding_space: _Optional[str] = ..., session_state: _Optional[_Union[SessionState, str]] = ..., frames_rejected: _Optional[int] = ..., memory_bytes: _Optional[int] = ..., semantic_memory_bytes: _Optional[int] = ..., memory_cap_bytes: _Optional[int] = ..., memory_capped: _Optional[bool] = ..., created_unix_s: _Optional[float] = ..., depth_source: _Optional[str] = ..., variant: _Optional[str] = ..., gravity: _Optional[_Iterable[float]] = ...) -> None: ...
+    map_config: _containers.ScalarMap[str, str]
+    def __init__(self, session_id: _Optional[str] = ..., name: _Optional[str] = ..., state: _Optional[str] = ..., frames_received: _Optional[int] = ..., frames_processed: _Optional[int] = ..., keyframes: _Optional[int] = ..., num_gaussians: _Optional[int] = ..., codebook_size: _Optional[int] = ..., last_seq: _Optional[int] = ..., queue_depth: _Optional[int] = ..., last_error: _Optional[str] = ..., embedding_space: _Optional[str] = ..., session_state: _Optional[_Union[SessionState, str]] = ..., frames_rejected: _Optional[int] = ..., memory_bytes: _Optional[int] = ..., semantic_memory_bytes: _Optional[int] = ..., memory_cap_bytes: _Optional[int] = ..., memory_capped: _Optional[bool] = ..., created_unix_s: _Optional[float] = ..., depth_source: _Optional[str] = ..., variant: _Optional[str] = ..., gravity: _Optional[_Iterable[float]] = ..., map_config: _Optional[_Mapping[str, str]] = ...) -> None: ...
 
 class ColorImage(_message.Message):
     __slots__ = ("encoding", "data", "width", "height")
