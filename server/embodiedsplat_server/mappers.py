@@ -84,7 +84,9 @@ class SkipsByPose(Protocol):
 
 
 class MapperFactory(Protocol):
-    """Makes the map of a new session, or of one restored from a snapshot."""
+    """Makes the map of a new session, or of one restored from a snapshot. The session's options are
+    keyword arguments, given only when a session sets them (``variant=``, ``gravity=``, ``map_config=``:
+    see :class:`EngineMapperFactory`), so a factory that takes none still serves default sessions."""
 
     def __call__(self, depth_source: str = "") -> Mapper: ...
 

@@ -219,3 +219,21 @@ def test_the_memory_cap_counts_the_layout(tmp_path):
             c.session("exact").add_frame(FRAMES[3])
         assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
         assert c.session("compact").add_frame(FRAMES[3]).status == pb.FrameAck.STATUS_APPLIED
+
+
+def test_cli_stream_creates_a_session_in_the_chosen_layout(tmp_path, redkitchen_dir, capsys):
+    from embodiedsplat_client.cli import main
+
+    with ServiceThread(settings(tmp_path, warm_up=False)) as svc:
+        base = ["--grpc", svc.grpc_target, "--http", svc.http_url, "stream", str(redkitchen_dir), "--limit", "3",
+                "--no-progress", "--json"]
+        assert main([*base, "--map-config", "codebook_dtype=int11", "--map-config", "semantic_weight_dtype=uint8"]) == 0
+        out = capsys.readouterr().out.splitlines()
+        stats = json.loads(out[1])
+        assert stats["session_id"] == out[0] and stats["map_config"] == COMPACT and stats["frames_processed"] == 3
+        assert svc.manager.get(out[0]).mapper.config.codebook_dtype == "int11"
+        assert main([*base, "--map-config", "codebook_dtype=int4"]) == 1   # the server's error, named
+        err = capsys.readouterr().err
+        assert "INVALID_ARGUMENT" in err and "map_config.codebook_dtype" in err and "'int4'" in err
+        with pytest.raises(SystemExit):
+            main([*base, "--map-config", "int11"])   # not NAME=VALUE: a usage error

@@ -20,6 +20,13 @@ def _window(text: str) -> int:
         raise argparse.ArgumentTypeError(f"got {n}, expected 1 to 4096")
     return n
 
+def _setting(text: str) -> tuple[str, str]:
+    name, sep, value = text.partition("=")
+    if not sep or not name.strip():
+        raise argparse.ArgumentTypeError(f"got {text!r}, expected NAME=VALUE (e.g. codebook_dtype=int11)")
+    return name.strip(), value.strip()
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="embodiedsplat-client", description=__doc__)
     p.add_argument("--grpc", default=os.environ.get("EMBODIEDSPLAT_GRPC", "localhost:50051"), help="HOST:PORT")
@@ -43,6 +50,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "(depth source mvs)")
     s.add_argument("--depth-source", default=None, choices=["auto", "sensor", "mvs", "completion", "supplied"],
                    help="depth source of a new session (default: the server's; mvs with --no-depth)")
+    s.add_argument("--map-config", type=_setting, action="append", default=[], metavar="NAME=VALUE",
+                   help="semantic storage layout of a new session, overriding the server's (repeatable): "
+                   "codebook_dtype=float32|float16|int8..int12, semantic_weight_dtype=float32|float16|uint8; "
+                   "codebook_dtype=int11 with semantic_weight_dtype=uint8 is the compact layout")
     s.add_argument("--intrinsics", type=float, nargs=4, metavar=("FX", "FY", "CX", "CY"), default=None,
                    help="send these intrinsics instead of the dataset's (e.g. the colour camera's for "
                    "--no-depth: 7-Scenes colour is ~525 px, its depth 585 px)")
@@ -105,7 +116,11 @@ def main(argv: list[str] | None = None) -> int:
                 print("error: --resume needs --session ID", file=sys.stderr)
                 return 2
             depth_source = args.depth_source or ("mvs" if args.no_depth else "")
-            session = client.session(args.session) if args.session else client.create_session(depth_source=depth_source)
+            if args.session and args.map_config:
+                print("error: --map-config is for a new session (without --session)", file=sys.stderr)
+                return 2
+            session = client.session(args.session) if args.session else client.create_session(
+                depth_source=depth_source, map_config=dict(args.map_config))
             print(session.id, flush=True)
             total = dataset_length(args.dataset_dir) - args.start
             total = min(total, args.limit) if args.limit is not None else total
