@@ -142,13 +142,14 @@ def check_map_config(values) -> dict[str, str]:
         return {}
     if not isinstance(values, dict):
         raise invalid("map_config", f"got {type(values).__name__}, expected an object of NAME: VALUE strings")
+    unknown = next((name for name in values if name not in SESSION_MAP_CONFIG), None)   # one pass, however many
+    if unknown is not None:
+        shown = unknown[:64] if isinstance(unknown, str) else unknown
+        raise invalid(f"map_config.{shown}", f"a session cannot choose {shown!r}, expected one of "
+                      f"{', '.join(SESSION_MAP_CONFIG)}")
     out = {}
-    for name in sorted(values)[:len(SESSION_MAP_CONFIG) + 1]:   # at most one past the allowed: that one is refused
-        value, allowed = values[name], SESSION_MAP_CONFIG.get(name)
-        shown = name[:64] if isinstance(name, str) else name
-        if allowed is None:
-            raise invalid(f"map_config.{shown}", f"a session cannot choose {shown!r}, expected one of "
-                          f"{', '.join(SESSION_MAP_CONFIG)}")
+    for name in sorted(values):
+        value, allowed = values[name], SESSION_MAP_CONFIG[name]
         if not isinstance(value, str) or value not in allowed:
             got = value[:64] if isinstance(value, str) else value
             raise invalid(f"map_config.{name}", f"got {got!r}, expected one of {', '.join(allowed)}")
