@@ -38,7 +38,9 @@ def stream(client: Client, sid: str, frames=FRAMES):
 
 
 def test_the_allow_list_is_the_engines():
-    """Every value the engine takes is allowed per session, nothing else (the server's settings too)."""
+    """Every value the engine takes is allowed per session, nothing else (the server's settings too), and the
+    server's default layout is the engine's default (float32: docs/performance.md, "Session 9: service map
+    config", says why)."""
     from embodiedsplat_server.settings import Settings
 
     assert SESSION_MAP_CONFIG == {"codebook_dtype": CODEBOOK_DTYPES, "semantic_weight_dtype": SEMANTIC_WEIGHT_DTYPES}
