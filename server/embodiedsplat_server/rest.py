@@ -370,9 +370,13 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
         batcher = batcher_of(s)
         kept = answer_caches[s]
         # the same request on the same map revision has the same answer (answer_cache.py): no search
+        # only the view's revision is kept: a request that held the view while it waits for its batch would keep
+        # that buffer from being refreshed in place at the next keyframes (a full copy of the map instead)
         view = s.query_view() if body.features == "2d" and kept.capacity else None
-        request = request_key(emb.numpy(), texts, body.top_k, body.boxes) if view is not None else None
-        hit = kept.get(view.revision, request) if view is not None else None
+        revision = None if view is None else view.revision
+        del view
+        request = request_key(emb.numpy(), texts, body.top_k, body.boxes) if revision is not None else None
+        hit = kept.get(revision, request) if revision is not None else None
         if hit is not None:
             m, out = hit
             timings = {"parse": round((t_parse - t0) * 1e3, 3), "embed": round((t_embed - t_parse) * 1e3, 3),

@@ -93,6 +93,27 @@ def test_acknowledged_keyframes_are_in_the_next_answer(streamed):
     assert torch.equal(old.codebook, old_book) and torch.equal(view.codebook[:len(old_book)], old_book)
 
 
+def test_a_rest_query_waiting_for_its_batch_does_not_hold_the_view(streamed, monkeypatch):
+    """A REST query keeps only the revision of the view it looked at (for its answer cache), not the view: while
+    it waits for its batch, a newer view may be published, and the older view's buffer must then be free to be
+    refreshed in place at the next keyframe (a request holding it forced a full copy of the map instead)."""
+    _, s, session, _ = streamed
+    seen = []
+    run = QueryBatcher.run
+
+    def waiting(self, emb, k, features="2d"):   # the request is waiting for its batch: the map moves on
+        with session.lock:
+            session._views.full(session.mapper)  # a new view; the one the request looked at is now the spare
+        spare = session._views._spare
+        seen.append(spare is not None and spare.free)
+        return run(self, emb, k, features)
+
+    session.query_view()
+    monkeypatch.setattr(QueryBatcher, "run", waiting)
+    out = s.query(embedding=unit(np.random.default_rng(4), 1)[0].tolist(), top_k=5)
+    assert seen == [True] and len(out["queries"][0]["top"]) == 5
+
+
 def test_no_snapshot_flag_reads_the_live_map(tmp_path, redkitchen_dir):
     """``--no-query-snapshot``: no view, the same answers as a server with one."""
     frames = list(with_perception(iter_dataset(redkitchen_dir, limit=20)))
