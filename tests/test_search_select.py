@@ -64,6 +64,28 @@ def test_select_top_prefix_property():
         assert torch.equal(small, big[:, :k])
 
 
+@pytest.mark.parametrize("values", ["normal", "ties", "signed_zeros_and_infs", "subnormals"])
+def test_ranked_candidates_are_a_full_sort(values):
+    """``select.ranked`` (the numpy key sort the selection ranks its candidates with) against a full lexsort
+    (score descending, then row ascending, -0.0 equal to 0.0) and against the compiled ``_ranked`` it replaced:
+    the same rows and the same score bits, for every k, on ties, signed zeros, infinities and subnormals."""
+    rng = np.random.default_rng(11)
+    for n in (0, 1, 7, 1000, 8200):
+        v = {"normal": lambda: rng.standard_normal(n),
+             "ties": lambda: np.round(rng.standard_normal(n), 1),
+             "signed_zeros_and_infs": lambda: rng.choice([0.0, -0.0, 1.0, -1.0, np.inf, -np.inf], n),
+             "subnormals": lambda: rng.standard_normal(n) * 1e-40}[values]().astype(np.float32)
+        cand = np.sort(rng.choice(10**7, n, replace=False)).astype(np.int64)
+        for k in sorted({0, 1, n // 2, max(n - 1, 0), n, n + 3}):
+            rows, vals = search_select.ranked(cand, v, k)
+            ref = ranked_reference(v + np.float32(0.0), k)
+            np.testing.assert_array_equal(rows, cand[ref])
+            np.testing.assert_array_equal(vals.view(np.int32), v[ref].view(np.int32))
+            old = search_select._ranked(cand, v, k)
+            np.testing.assert_array_equal(rows, old[0])
+            np.testing.assert_array_equal(vals.view(np.int32), old[1].view(np.int32))
+
+
 def dense_components(pts: np.ndarray, voxel: float) -> list[frozenset[int]]:
     """Reference: a dense voxel grid and scipy's 26-connected labelling."""
     cell = np.floor((pts - pts.min(0)) / voxel).astype(np.int64)

@@ -102,8 +102,8 @@ def boxes_of_points(pts: np.ndarray, val: np.ndarray, n_boxes: int = 3, voxel: f
     """Boxes of the 26-connected regions of candidate points ``pts`` [P, 3] with scores ``val`` [P].
 
     Returns up to ``n_boxes`` dicts (min, max, center, score = mean, count), best summed score first.
-    The work is one compiled call that releases the GIL (:func:`_boxes`), so the answers of one
-    batch are built on all cores at once.
+    The work is two compiled calls and numpy's sort of the voxel keys, all releasing the GIL
+    (:func:`_voxel_keys`, :func:`_boxes`), so the answers of one batch are built on all cores at once.
     """
     pts = np.ascontiguousarray(pts, np.float64)
     val = np.ascontiguousarray(val, np.float64).reshape(-1)
@@ -116,7 +116,9 @@ def boxes_of_points(pts: np.ndarray, val: np.ndarray, n_boxes: int = 3, voxel: f
     n_boxes, min_count = _check_count(n_boxes, "n_boxes"), max(1, _check_count(min_count, "min_count"))
     if n_boxes == 0 or len(pts) < min_count:
         return []
-    bmin, bmax, score, count = _boxes(pts, val, int(n_boxes), float(voxel), int(min_count), _OFFSETS)
+    key, d1, d2 = _voxel_keys(pts, float(voxel))
+    order = np.argsort(key)   # numpy's sort (SIMD): ~8x numba's argsort of 5,000 keys; equal keys in any order
+    bmin, bmax, score, count = _boxes(pts, val, key, order, d1, d2, int(n_boxes), int(min_count), _OFFSETS)
     center = (bmin + bmax) / 2
     return [{"min": lo, "max": hi, "center": c, "score": s, "count": n}
             for lo, hi, c, s, n in zip(bmin.round(4).tolist(), bmax.round(4).tolist(), center.round(4).tolist(),
@@ -124,9 +126,9 @@ def boxes_of_points(pts: np.ndarray, val: np.ndarray, n_boxes: int = 3, voxel: f
 
 
 @njit(cache=True, nogil=True)
-def _boxes(pts, val, n_boxes, voxel, min_count, offsets):  # pragma: no cover - compiled
-    """:func:`boxes_of_points` on ``pts`` [P, 3] float64, ``val`` [P] float64 (P >= 1) -> the best
-    ``n_boxes`` regions' (min [B, 3], max [B, 3], mean score [B], count [B])."""
+def _voxel_keys(pts, voxel):  # pragma: no cover - compiled
+    """Linear voxel keys [P] int64 of ``pts`` [P, 3] float64 (P >= 1) at ``voxel`` metres (doubled until the
+    keys fit int64), and the strides (d1, d2) of the key's last two axes."""
     p = pts.shape[0]
     lo = np.empty(3)
     hi = np.empty(3)
@@ -143,8 +145,15 @@ def _boxes(pts, val, n_boxes, voxel, min_count, offsets):  # pragma: no cover - 
             cell[i, a] = np.int64(np.floor((pts[i, a] - lo[a]) / voxel)) + 1  # >= 1: neighbours stay >= 0
     d1 = cell[:, 1].max() + 2
     d2 = cell[:, 2].max() + 2
-    key = (cell[:, 0] * d1 + cell[:, 1]) * d2 + cell[:, 2]
-    order = np.argsort(key)                                          # equal keys in any order: one voxel
+    return (cell[:, 0] * d1 + cell[:, 1]) * d2 + cell[:, 2], d1, d2
+
+
+@njit(cache=True, nogil=True)
+def _boxes(pts, val, key, order, d1, d2, n_boxes, min_count, offsets):  # pragma: no cover - compiled
+    """:func:`boxes_of_points` on ``pts`` [P, 3] float64, ``val`` [P] float64 (P >= 1), their voxel keys
+    ``key`` [P] (:func:`_voxel_keys`) and an ``order`` [P] that sorts them -> the best ``n_boxes`` regions'
+    (min [B, 3], max [B, 3], mean score [B], count [B])."""
+    p = pts.shape[0]
     vox = np.empty(p, np.int64)                                      # [P] occupied voxel of each point
     ukey = np.empty(p, np.int64)                                     # [V] occupied voxels, ascending
     v = 0

@@ -173,7 +173,7 @@ class RowSelector:
                 if c is None:
                     return
                 n = self.n_cand[c]
-                rows[c], vals[c] = _ranked(self.cand[c, :n], self.cand_val[c, :n], k)
+                rows[c], vals[c] = ranked(self.cand[c, :n], self.cand_val[c, :n], k)
 
         helpers = [threading.Thread(target=rank, daemon=True) for _ in range(min(threads, len(ok)) - 1)]
         for t in helpers:
@@ -182,7 +182,7 @@ class RowSelector:
         for t in helpers:
             t.join()
         for c in sorted(set(range(q)) - set(ok)):               # the thresholds misled: every row
-            rows[c], vals[c] = _ranked(np.arange(self.m, dtype=np.int64),
+            rows[c], vals[c] = ranked(np.arange(self.m, dtype=np.int64),
                                        np.ascontiguousarray(column(c), dtype=np.float32), k)
         return torch.from_numpy(rows), torch.from_numpy(vals), torch.from_numpy(self.n_pos.copy())
 
@@ -203,6 +203,29 @@ def select_top_reference(scores: torch.Tensor, k: int) -> tuple[torch.Tensor, to
     step = sample_step(m)
     n_pos = positive_count(scores[::step], m) if step >= 2 else (scores > 0).sum(0)  # as select_top
     return rows.T.contiguous(), vals.T.contiguous(), n_pos
+
+
+def ranked(cand: np.ndarray, v: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The best ``k`` of candidate rows ``cand`` [C] int64 (ascending) with scores ``v`` [C] float32, ranked
+    (score descending, then row ascending; ``-0.0`` ties with ``0.0``): (rows [k'], scores [k']), k' = min(k, C).
+
+    One int64 key per candidate, the order-preserving bits of its score reversed (high 32 bits) over its
+    position (low 32 bits), then numpy's partition and sort of the keys (SIMD, and they release the GIL): about
+    a third of the CPU of a compiled partition + stable sort (:func:`_ranked`) for 5,000 of ~8,000 candidates.
+    The same rows and score bits as :func:`_ranked`, which takes scores with a NaN (unordered) or more than
+    2^32 candidates."""
+    n = len(v)
+    if n >= 1 << 32 or np.isnan(v).any():
+        return _ranked(cand, v, k)
+    bits = (v + np.float32(0.0)).view(np.int32)                     # + 0.0: -0.0 ranks as 0.0
+    ordered = bits ^ ((bits >> 31) & np.int32(0x7FFFFFFF))           # signed order of the float order
+    key = ((~ordered).astype(np.int64) << 32) | np.arange(n, dtype=np.int64)   # ascending = best first
+    k = min(int(k), n)
+    if k < n:
+        key = np.partition(key, k - 1)[:k] if k > 0 else key[:0]
+    key.sort()
+    at = key & np.int64(0xFFFFFFFF)
+    return cand[at], v[at]
 
 
 @njit(cache=True, nogil=True)
