@@ -41,13 +41,14 @@ def _components(ukey, offsets):  # pragma: no cover - compiled
     ``offsets`` [13] of half the 26 neighbours (union-find) -> (count, label [V] in 0..count-1)."""
     v = len(ukey)
     parent = np.arange(v)
-    for d in offsets:
-        j = 0
-        for i in range(v):                 # keys ascend, so the neighbour's position only moves on
-            target = ukey[i] + d
-            while j < v and ukey[j] < target:
-                j += 1
-            if j < v and ukey[j] == target:
+    for d in offsets:                      # d > 0: the neighbour of voxel i is at key ukey[i] + d, if occupied
+        i = j = 0
+        while i < v and j < v:             # a merge of ukey + d with ukey (both ascend); the steps are
+            target = ukey[i] + d           # arithmetic, not branches (whether j moves on is data-dependent)
+            u = ukey[j]
+            on = u < target
+            j += on                        # the first j with ukey[j] >= target, as i ascends
+            if u == target:
                 a, b = i, j
                 while parent[a] != a:      # find with path halving
                     parent[a] = parent[parent[a]]
@@ -57,6 +58,7 @@ def _components(ukey, offsets):  # pragma: no cover - compiled
                     b = parent[b]
                 if a != b:
                     parent[max(a, b)] = min(a, b)
+            i += 1 - on
     label = np.empty(v, np.int64)
     n = 0
     for i in range(v):                     # roots first appear at their smallest member
