@@ -10,7 +10,10 @@
   through gRPC -> decode -> validate -> session queue -> a no-op mapper (``--mapper noop-decode-all``).
 - ``ingest_fps_noop``: the same frames right after, with the keyframe test on the header's pose: only
   keyframes are decoded (``--mapper noop``).
-- ``ingest_fps_mapped`` (also ``ingest_fps``): the real OnlineMapper (supplied perception, CPU unless --device).
+- ``ingest_fps_mapped`` (also ``ingest_fps``): the real OnlineMapper (supplied perception, CPU unless --device),
+  the instance ids encoded by the client as ``encode_frame`` does (``--ids-encoding``, default "auto": a PNG);
+  ``ingest_mapped_wire``: the encoding, the mean message size and the client's encode time per frame (spent
+  before the timed stream, not in ``ingest_cpu_ms_per_frame``).
 - ``query_p50_ms`` / ``query_p99_ms``: POST /v1/sessions/{id}/query (one embedding, top_k=10, 3 region
   boxes) from ``--clients`` concurrent HTTP clients on the *far-apart* map: ~``--gaussians`` Gaussians from
   synthetic keyframes 50 m apart (nothing fuses; kept as a named variant). ``query_rows_scored_fraction``:
@@ -53,6 +56,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 from embodiedsplat_client import Client, encode_frame, iter_dataset, pb
+from embodiedsplat_client.wire import IDS_ENCODINGS, encode_features, encode_instance_ids
 from embodiedsplat_server.app import ServiceThread
 from embodiedsplat_server.settings import Settings
 
@@ -261,14 +265,28 @@ def _frames(n: int) -> list[pb.Frame]:
     return out
 
 
-def _with_perception(frames, dim=16):
+def _with_perception(frames, dim=16, ids_encoding="auto", out: dict | None = None):
+    """Supplied perception (image quadrants as 4 instances) on every frame, encoded per frame as
+    ``encode_frame`` does (``wire.encode_instance_ids`` with ``ids_encoding``); ``out`` gets the client's
+    encode time per frame (ms: a cost the user's process pays, outside the timed stream) and the mean
+    message size."""
     ids = np.zeros((480, 640), np.int32)
     ids[:, 320:] = 1
     ids[240:] += 2
+    spent = 0.0
     for f in frames:
         feats = np.eye(dim, dtype=np.float32)[[(f.seq // 20 + k) % dim for k in range(4)]]
-        f.perception.CopyFrom(pb.SuppliedPerception(instance_ids=ids.tobytes(), features=feats.tobytes(),
-                                                    num_instances=4, dim=dim, embedding_space="bench"))
+        t = time.perf_counter()
+        ids_data, ids_enc = encode_instance_ids(ids, ids_encoding)
+        feats_data, feats_enc = encode_features(feats)
+        f.perception.CopyFrom(pb.SuppliedPerception(
+            instance_ids=ids_data, instance_ids_encoding=ids_enc, features=feats_data, features_encoding=feats_enc,
+            num_instances=4, dim=dim, embedding_space="bench"))
+        spent += time.perf_counter() - t
+    if out is not None and frames:
+        out |= {"ids_encoding": ids_encoding, "ids_wire_encoding": pb.SuppliedPerception.InstanceIdsEncoding.Name(ids_enc),
+                "client_encode_ms_per_frame": round(spent * 1e3 / len(frames), 3),
+                "frame_bytes": round(sum(f.ByteSize() for f in frames) / len(frames))}
     return frames
 
 
@@ -603,6 +621,8 @@ def main(argv=None) -> int:
     p.add_argument("--in-process", action="store_true",
                    help="run the server in this process (old behaviour; its GIL is shared with the client threads)")
     p.add_argument("--skip-ingest", action="store_true", help="no ingest phases")
+    p.add_argument("--ids-encoding", choices=IDS_ENCODINGS, default="auto",
+                   help="mapped ingest row: how the client encodes the supplied instance ids (default: encode_frame's)")
     p.add_argument("--skip-query", action="store_true", help="no query phase on the far-apart map (the old map)")
     p.add_argument("--skip-realistic", action="store_true", help="no query phase on the realistic map")
     p.add_argument("--skip-text", action="store_true", help="no text-query load row")
@@ -647,9 +667,13 @@ def main(argv=None) -> int:
         out["ingest_fps_noop"] = ingest_fps(frames, args.in_process, cpu["noop"], mapper="noop")
         print(f"ingest_fps_noop {out['ingest_fps_noop']:.1f} (the keyframe test on the pose, only keyframes decoded; "
               f"CPU ms/frame {cpu['noop']})", flush=True)
-        out["ingest_fps_mapped"] = out["ingest_fps"] = ingest_fps(
-            _with_perception(_frames(args.mapped_frames)), args.in_process, cpu["mapped"], device=args.device)
-        print(f"ingest_fps_mapped {out['ingest_fps_mapped']:.1f} (CPU ms/frame {cpu['mapped']})", flush=True)
+        wire = out["ingest_mapped_wire"] = {}
+        mapped = _with_perception(_frames(args.mapped_frames), ids_encoding=args.ids_encoding, out=wire)
+        out["ingest_fps_mapped"] = out["ingest_fps"] = ingest_fps(mapped, args.in_process, cpu["mapped"],
+                                                                  device=args.device)
+        print(f"ingest_fps_mapped {out['ingest_fps_mapped']:.1f} (CPU ms/frame {cpu['mapped']}; instance ids "
+              f"{wire['ids_wire_encoding']}, {wire['frame_bytes'] / 1e3:.1f} KB per frame, client encode "
+              f"{wire['client_encode_ms_per_frame']} ms per frame before the stream)", flush=True)
     if not args.skip_query:
         out |= query_latency(args.gaussians, args.clients, args.requests, args.dim, args.device, args.in_process,
                              query_index=not args.no_query_index)

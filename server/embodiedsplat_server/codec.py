@@ -102,6 +102,70 @@ def _metres_kernel(raw, scale, out):  # pragma: no cover - compiled
         out[i] = np.float32(0.0) if (v == 0 or v == 65535) else np.float32(np.float64(v) / scale)
 
 
+_SP = pb.SuppliedPerception
+_IDS_DTYPE = {_SP.INSTANCE_IDS_ENCODING_RAW_U8: "u1", _SP.INSTANCE_IDS_ENCODING_RAW_U16: "<u2"}
+_PNG_IDS = {8: np.uint8, 16: np.uint16}   # a greyscale PNG's bit depth -> its values' dtype
+_FEATURES_DTYPE = {_SP.FEATURES_ENCODING_UNSPECIFIED: "<f4", _SP.FEATURES_ENCODING_F32: "<f4",
+                   _SP.FEATURES_ENCODING_F16: "<f2"}
+
+
+def _enum_name(enum, value: int) -> str:
+    return enum.Name(value) if value in enum.values() else str(value)
+
+
+def decode_perception(p: pb.SuppliedPerception, shape: tuple[int, int], max_pixels: int
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Supplied perception -> (ids [H, W] int32 with -1 = none, features [num_instances, dim] float32), in the
+    encodings the message names (``instance_ids_encoding``, ``features_encoding``); ``shape`` is the colour's
+    (H, W). Raises FrameError naming the wire field: a wrong size, an unknown encoding, a PNG that is not an
+    8- or 16-bit greyscale image, an id that is neither "none" nor below ``num_instances``."""
+    if p.num_instances < 0 or p.dim <= 0:
+        raise FrameError("perception.dim", f"got num_instances={p.num_instances}, dim={p.dim}, expected dim > 0")
+    dtype = _FEATURES_DTYPE.get(p.features_encoding)
+    if dtype is None:
+        raise FrameError("perception.features_encoding", f"got {p.features_encoding}, expected one of "
+                         f"{', '.join(_SP.FeaturesEncoding.keys())}")
+    feats = _raw("perception.features", p.features, dtype, (p.num_instances, p.dim)).astype(np.float32, copy=False)
+    return _instance_ids(p, shape, max_pixels), feats
+
+
+def _instance_ids(p: pb.SuppliedPerception, shape: tuple[int, int], max_pixels: int) -> np.ndarray:
+    field, enc = "perception.instance_ids", p.instance_ids_encoding
+    if enc in (_SP.INSTANCE_IDS_ENCODING_UNSPECIFIED, _SP.INSTANCE_IDS_ENCODING_RAW_I32):
+        return _raw(field, p.instance_ids, "<i4", shape)   # range checked by the engine's Frame
+    if enc in _IDS_DTYPE:
+        raw = _raw(field, p.instance_ids, _IDS_DTYPE[enc], shape)
+    elif enc == _SP.INSTANCE_IDS_ENCODING_PNG:
+        raw = _png_ids(p.instance_ids, shape, max_pixels)
+    else:
+        raise FrameError("perception.instance_ids_encoding", f"got {enc}, expected one of "
+                         f"{', '.join(_SP.InstanceIdsEncoding.keys())}")
+    none = np.iinfo(raw.dtype).max
+    ids = raw.astype(np.int32)
+    ids[raw == none] = -1
+    hi = int(ids.max()) if ids.size else -1
+    if hi >= p.num_instances:
+        raise FrameError(field, f"holds id {hi} ({_enum_name(_SP.InstanceIdsEncoding, enc)}), expected {none} (none) "
+                         f"or 0..{p.num_instances - 1} for num_instances={p.num_instances}")
+    return ids
+
+
+def _png_ids(data: bytes, shape: tuple[int, int], max_pixels: int) -> np.ndarray:
+    """[H, W] uint8 / uint16 values of an 8- / 16-bit greyscale PNG of size ``shape``."""
+    field = "perception.instance_ids"
+    if len(data) < 26 or data[:8] != b"\x89PNG\r\n\x1a\n" or data[12:16] != b"IHDR":
+        raise FrameError(field, f"{len(data)} bytes starting {data[:8].hex(' ')} are not a PNG image "
+                         "(INSTANCE_IDS_ENCODING_PNG)")
+    bits, colour_type = data[24], data[25]
+    if colour_type != 0 or bits not in _PNG_IDS:
+        raise FrameError(field, f"PNG of colour type {colour_type}, {bits}-bit, expected an 8- or 16-bit greyscale "
+                         "PNG (colour type 0)")
+    img = _open(field, data, max_pixels)
+    if (img.height, img.width) != tuple(shape):
+        raise FrameError(field, f"PNG of {img.width}x{img.height}, expected the colour's {shape[1]}x{shape[0]}")
+    return np.asarray(img).astype(_PNG_IDS[bits], copy=False)   # "L" -> uint8, "I;16" (or "I") -> uint16
+
+
 def decode_frame(msg: pb.Frame, max_pixels: int = 4096 * 4096, world_bound: float = DEFAULT_WORLD_BOUND_M) -> Frame:
     """Decode and validate one wire frame; raises FrameError naming the field."""
     if not msg.HasField("intrinsics"):
@@ -122,12 +186,8 @@ def decode_frame(msg: pb.Frame, max_pixels: int = 4096 * 4096, world_bound: floa
     pose = np.asarray(msg.pose, dtype=np.float64).reshape(4, 4)
     ids = feats = space = None
     if msg.HasField("perception"):
-        p = msg.perception
-        if p.num_instances < 0 or p.dim <= 0:
-            raise FrameError("perception.dim", f"got num_instances={p.num_instances}, dim={p.dim}, expected dim > 0")
-        ids = _raw("perception.instance_ids", p.instance_ids, "<i4", rgb.shape[:2])
-        feats = _raw("perception.features", p.features, "<f4", (p.num_instances, p.dim))
-        space = p.embedding_space or None
+        ids, feats = decode_perception(msg.perception, rgb.shape[:2], max_pixels)
+        space = msg.perception.embedding_space or None
     if not np.isfinite(msg.timestamp_s):   # the engine would name its own field, "timestamp"
         raise FrameError("timestamp_s", f"got {msg.timestamp_s!r}, expected a finite number of seconds")
     return Frame(rgb, depth, intr, pose, msg.timestamp_s, ids, feats, space, world_bound=world_bound)

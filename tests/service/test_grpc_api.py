@@ -9,6 +9,7 @@ import httpx
 import numpy as np
 import pytest
 from embodiedsplat_client import Client, field_violations, pb
+from embodiedsplat_client.wire import encode_instance_ids
 from embodiedsplat_server.app import ServiceThread
 from google.protobuf import descriptor_pb2
 from google.rpc import error_details_pb2
@@ -72,8 +73,12 @@ def _details(exc: grpc.RpcError) -> list:
     (lambda f: f.pose.__setitem__(3, 1e308), "pose", "1e+308"),
     (lambda f: setattr(f.depth, "scale", 1e9), "depth.scale", "1000000000"),
     (lambda f: setattr(f, "timestamp_s", float("nan")), "timestamp_s", "nan"),
-    (lambda f: setattr(f.perception, "instance_ids", np.full((16, 16), 7, np.int32).tobytes()),
-     "perception.instance_ids", "7"),
+    (lambda f: f.perception.MergeFrom(pb.SuppliedPerception(   # the 0.1 wire: raw int32
+        instance_ids=np.full((16, 16), 7, np.int32).tobytes(),
+        instance_ids_encoding=pb.SuppliedPerception.INSTANCE_IDS_ENCODING_RAW_I32)), "perception.instance_ids",
+     "values span [7, 7]"),
+    (lambda f: setattr(f.perception, "instance_ids", encode_instance_ids(np.full((16, 16), 7))[0]),   # a PNG
+     "perception.instance_ids", "holds id 7 (instance_ids_encoding_png)"),
 ])
 def test_a_bad_frame_fails_with_a_field_violation_naming_field_and_value(client, edit, field, value):
     s = client.create_session()

@@ -48,6 +48,8 @@ def _f32(values) -> bytes:
 
 def _set_pose(f, i, v):
     p = list(f.pose)
+    if i >= len(p):   # an earlier mutation shortened the pose
+        return
     p[i] = v
     del f.pose[:]
     f.pose.extend(p)
@@ -82,8 +84,11 @@ mutations = st.one_of(
         lambda a: ("perception bytes", lambda f: setattr(f.perception, a[0], _cut(getattr(f.perception, a[0]), a[1])))),
     st.tuples(st.sampled_from(["instance_ids", "features"]), blobs).map(
         lambda a: ("perception garbage", lambda f: setattr(f.perception, *a))),
-    st.integers(-4, 4).map(lambda n: ("instance ids", lambda f: setattr(
-        f.perception, "instance_ids", np.full((16, 16), n, np.int32).tobytes()))),
+    st.integers(-4, 4).map(lambda n: ("instance ids", lambda f: f.perception.MergeFrom(pb.SuppliedPerception(
+        instance_ids=np.full((16, 16), n, np.int32).tobytes(),
+        instance_ids_encoding=pb.SuppliedPerception.INSTANCE_IDS_ENCODING_RAW_I32)))),
+    st.tuples(st.sampled_from(["instance_ids_encoding", "features_encoding"]), st.integers(0, 6)).map(
+        lambda a: ("perception encoding", lambda f: setattr(f.perception, *a))),
     st.lists(odd_floats, max_size=3 * D).map(lambda v: ("features", lambda f: setattr(
         f.perception, "features", _f32(v)))),
     st.text(max_size=20).map(lambda s: ("embedding_space", lambda f: setattr(f.perception, "embedding_space", s))),

@@ -153,18 +153,42 @@ class Intrinsics(_message.Message):
     def __init__(self, fx: _Optional[float] = ..., fy: _Optional[float] = ..., cx: _Optional[float] = ..., cy: _Optional[float] = ...) -> None: ...
 
 class SuppliedPerception(_message.Message):
-    __slots__ = ("instance_ids", "features", "num_instances", "dim", "embedding_space")
+    __slots__ = ("instance_ids", "features", "num_instances", "dim", "embedding_space", "instance_ids_encoding", "features_encoding")
+    class InstanceIdsEncoding(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+        __slots__ = ()
+        INSTANCE_IDS_ENCODING_UNSPECIFIED: _ClassVar[SuppliedPerception.InstanceIdsEncoding]
+        INSTANCE_IDS_ENCODING_RAW_I32: _ClassVar[SuppliedPerception.InstanceIdsEncoding]
+        INSTANCE_IDS_ENCODING_RAW_U8: _ClassVar[SuppliedPerception.InstanceIdsEncoding]
+        INSTANCE_IDS_ENCODING_RAW_U16: _ClassVar[SuppliedPerception.InstanceIdsEncoding]
+        INSTANCE_IDS_ENCODING_PNG: _ClassVar[SuppliedPerception.InstanceIdsEncoding]
+    INSTANCE_IDS_ENCODING_UNSPECIFIED: SuppliedPerception.InstanceIdsEncoding
+    INSTANCE_IDS_ENCODING_RAW_I32: SuppliedPerception.InstanceIdsEncoding
+    INSTANCE_IDS_ENCODING_RAW_U8: SuppliedPerception.InstanceIdsEncoding
+    INSTANCE_IDS_ENCODING_RAW_U16: SuppliedPerception.InstanceIdsEncoding
+    INSTANCE_IDS_ENCODING_PNG: SuppliedPerception.InstanceIdsEncoding
+    class FeaturesEncoding(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+        __slots__ = ()
+        FEATURES_ENCODING_UNSPECIFIED: _ClassVar[SuppliedPerception.FeaturesEncoding]
+        FEATURES_ENCODING_F32: _ClassVar[SuppliedPerception.FeaturesEncoding]
+        FEATURES_ENCODING_F16: _ClassVar[SuppliedPerception.FeaturesEncoding]
+    FEATURES_ENCODING_UNSPECIFIED: SuppliedPerception.FeaturesEncoding
+    FEATURES_ENCODING_F32: SuppliedPerception.FeaturesEncoding
+    FEATURES_ENCODING_F16: SuppliedPerception.FeaturesEncoding
     INSTANCE_IDS_FIELD_NUMBER: _ClassVar[int]
     FEATURES_FIELD_NUMBER: _ClassVar[int]
     NUM_INSTANCES_FIELD_NUMBER: _ClassVar[int]
     DIM_FIELD_NUMBER: _ClassVar[int]
     EMBEDDING_SPACE_FIELD_NUMBER: _ClassVar[int]
+    INSTANCE_IDS_ENCODING_FIELD_NUMBER: _ClassVar[int]
+    FEATURES_ENCODING_FIELD_NUMBER: _ClassVar[int]
     instance_ids: bytes
     features: bytes
     num_instances: int
     dim: int
     embedding_space: str
-    def __init__(self, instance_ids: _Optional[bytes] = ..., features: _Optional[bytes] = ..., num_instances: _Optional[int] = ..., dim: _Optional[int] = ..., embedding_space: _Optional[str] = ...) -> None: ...
+    instance_ids_encoding: SuppliedPerception.InstanceIdsEncoding
+    features_encoding: SuppliedPerception.FeaturesEncoding
+    def __init__(self, instance_ids: _Optional[bytes] = ..., features: _Optional[bytes] = ..., num_instances: _Optional[int] = ..., dim: _Optional[int] = ..., embedding_space: _Optional[str] = ..., instance_ids_encoding: _Optional[_Union[SuppliedPerception.InstanceIdsEncoding, str]] = ..., features_encoding: _Optional[_Union[SuppliedPerception.FeaturesEncoding, str]] = ...) -> None: ...
 
 class Frame(_message.Message):
     __slots__ = ("session_id", "seq", "timestamp_s", "intrinsics", "pose", "color", "depth", "perception")
