@@ -160,9 +160,10 @@ def _png_ids(data: bytes, shape: tuple[int, int], max_pixels: int) -> np.ndarray
     if colour_type != 0 or bits not in _PNG_IDS:
         raise FrameError(field, f"PNG of colour type {colour_type}, {bits}-bit, expected an 8- or 16-bit greyscale "
                          "PNG (colour type 0)")
+    w, h = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    if (h, w) != tuple(shape):   # before decoding anything
+        raise FrameError(field, f"PNG of {w}x{h}, expected the colour's {shape[1]}x{shape[0]}")
     img = _open(field, data, max_pixels)
-    if (img.height, img.width) != tuple(shape):
-        raise FrameError(field, f"PNG of {img.width}x{img.height}, expected the colour's {shape[1]}x{shape[0]}")
     return np.asarray(img).astype(_PNG_IDS[bits], copy=False)   # "L" -> uint8, "I;16" (or "I") -> uint16
 
 
