@@ -84,8 +84,8 @@ def _png_chunk(kind: bytes, data: bytes) -> bytes:
 
 def greyscale_png(values: np.ndarray, level: int = 1) -> bytes:
     """[H, W] uint8 / uint16 -> an 8- / 16-bit greyscale PNG (colour type 0, no interlace, filter 0 "None"
-    on every row, zlib ``level``): for label images ~3x faster than Pillow's encoder at its fastest
-    (which tries every row filter), at a similar size."""
+    on every row, zlib ``level``): on 640x480 label images 2-9x faster than Pillow's PNG encoder at
+    ``compress_level=1``, at 1.0-2.1x its bytes (a few KB more)."""
     h, w = values.shape
     bits = 8 if values.dtype == np.uint8 else 16
     rows = np.ascontiguousarray(values, dtype=np.uint8 if bits == 8 else ">u2").view(np.uint8).reshape(h, -1)
