@@ -28,6 +28,17 @@ ENCODED_AS = {"raw-i32": SP.INSTANCE_IDS_ENCODING_RAW_I32, "raw-u8": SP.INSTANCE
               "raw-u16": SP.INSTANCE_IDS_ENCODING_RAW_U16, "png": SP.INSTANCE_IDS_ENCODING_PNG}
 
 
+def test_the_encoding_numbers_are_the_documented_ones():
+    """Frame logs keep these numbers: they never change meaning (new encodings take new numbers)."""
+    assert {v.name: v.number for v in SP.InstanceIdsEncoding.DESCRIPTOR.values} == {
+        "INSTANCE_IDS_ENCODING_UNSPECIFIED": 0, "INSTANCE_IDS_ENCODING_RAW_I32": 1, "INSTANCE_IDS_ENCODING_RAW_U8": 2,
+        "INSTANCE_IDS_ENCODING_RAW_U16": 3, "INSTANCE_IDS_ENCODING_PNG": 4}
+    assert {v.name: v.number for v in SP.FeaturesEncoding.DESCRIPTOR.values} == {
+        "FEATURES_ENCODING_UNSPECIFIED": 0, "FEATURES_ENCODING_F32": 1, "FEATURES_ENCODING_F16": 2}
+    assert {f.name: f.number for f in SP.DESCRIPTOR.fields if f.number > 5} == {
+        "instance_ids_encoding": 6, "features_encoding": 7}
+
+
 def _frame(ids, feats, **kw) -> pb.Frame:
     rng = np.random.default_rng(0)
     return encode_frame(pose=np.eye(4), intrinsics=(30, 30, W / 2, H / 2),
