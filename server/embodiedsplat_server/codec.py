@@ -218,7 +218,8 @@ def header_record(msg: pb.Frame) -> bytes:
     """The frame log record of a frame that the keyframe test skipped: its message without the image and
     perception bytes (``color.data``, ``depth.data``, ``perception.instance_ids`` / ``features``; every
     other field kept, so :func:`frame_pose` reads the same pose from it). Replaying it needs only that
-    pose (:func:`record_pose`); a 7-Scenes frame with supplied perception logs ~0.2 KB instead of 1.37 MB."""
+    pose (:func:`record_pose`); a 7-Scenes frame with supplied perception logs ~0.2 KB instead of
+    ~128 KB (PNG ids) or 1.37 MB (raw int32 ids)."""
     out = pb.Frame(session_id=msg.session_id, seq=msg.seq, timestamp_s=msg.timestamp_s, pose=msg.pose)
     if msg.HasField("intrinsics"):
         out.intrinsics.CopyFrom(msg.intrinsics)

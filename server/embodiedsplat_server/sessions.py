@@ -350,7 +350,7 @@ class Session:
                     if self.log is not None and item.record is not None:
                         note = dict(self._unlogged) if self._unlogged["rejected"] else None
                         # a skipped frame's images are never read again (recovery skips it on its pose too):
-                        # its header alone is logged, not the 1.37 MB of a 7-Scenes frame with perception
+                        # its header alone is logged, not the frame's bytes
                         record = item.header() if skip and item.header is not None else item.record
                         self.log.append(item.seq, record, note)    # write-ahead: before the map changes
                         logged = True

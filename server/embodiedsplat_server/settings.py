@@ -189,7 +189,8 @@ class Settings(BaseSettings):
     log_segment_mb: float = Field(64.0, gt=0, description="a frame log segment is closed at this size")
     log_skipped_headers: bool = Field(False, description="log a frame that the keyframe test skips as its header "
                                       "only (pose, intrinsics, seq: about 0.2 KB instead of the frame's bytes, e.g. "
-                                      "1.37 MB for 7-Scenes with supplied perception); recovery then runs the "
+                                      "~128 KB for 7-Scenes with supplied perception as encode_frame sends it, 1.37 MB "
+                                      "with raw int32 ids); recovery then runs the "
                                       "keyframe test on the header pose. Keep the keyframe settings unchanged "
                                       "across restarts with it on: a header cannot be decoded")
     snapshot_every_s: float = Field(
