@@ -71,10 +71,10 @@ def test_ranked_candidates_are_a_full_sort(values):
     the same rows and the same score bits, for every k, on ties, signed zeros, infinities and subnormals."""
     rng = np.random.default_rng(11)
     for n in (0, 1, 7, 1000, 8200):
-        v = {"normal": lambda: rng.standard_normal(n),
-             "ties": lambda: np.round(rng.standard_normal(n), 1),
-             "signed_zeros_and_infs": lambda: rng.choice([0.0, -0.0, 1.0, -1.0, np.inf, -np.inf], n),
-             "subnormals": lambda: rng.standard_normal(n) * 1e-40}[values]().astype(np.float32)
+        v = {"normal": lambda n=n: rng.standard_normal(n),
+             "ties": lambda n=n: np.round(rng.standard_normal(n), 1),
+             "signed_zeros_and_infs": lambda n=n: rng.choice([0.0, -0.0, 1.0, -1.0, np.inf, -np.inf], n),
+             "subnormals": lambda n=n: rng.standard_normal(n) * 1e-40}[values]().astype(np.float32)
         cand = np.sort(rng.choice(10**7, n, replace=False)).astype(np.int64)
         for k in sorted({0, 1, n // 2, max(n - 1, 0), n, n + 3}):
             rows, vals = search_select.ranked(cand, v, k)

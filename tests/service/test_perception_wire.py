@@ -18,7 +18,7 @@ from embodiedsplat_server.app import ServiceThread
 from embodiedsplat_server.codec import decode_frame, decode_record
 from embodiedsplat_server.framelog import read_log
 from PIL import Image
-from svc_helpers import D, SPACE, quadrant_perception, settings, small_frame
+from svc_helpers import SPACE, D, quadrant_perception, settings, small_frame
 
 from embodiedsplat import FrameError
 
