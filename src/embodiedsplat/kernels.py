@@ -940,43 +940,53 @@ def _exp2_terms(typingctx, acc, off, inv, top, ct, out):
     return sig, codegen
 
 
+@njit(inline="always")
+def _softmax_row(tag, idx, w, table, q, ct, i, acc, terms, nbad, labels, values, o):
+    """Row i of idx / w (table [K, QP] f32 padded, q <= QP real columns, ct = float32(T log2 e)) ->
+    labels[o], values[o]: the first argmax of the row's scores (-1 without a live slot) and the largest of
+    their softmax (0 without one); live slots with bad ids counted in nbad[0]. The scores are
+    :func:`_nb_sum`'s (acc * 1 / wsum), the max and its first column by 8-lane compares, the terms
+    2^(ct (s_c - max)) by :func:`_exp2_terms`, summed in column order, and 1 / that sum: the bits of
+    :func:`_nb_softmax_rows` on a float32 table. ``acc``, ``terms``: [QP] f32 scratch."""
+    qp = table.shape[1]
+    wsum = _accumulate_row(tag, idx, w, table, i, acc, nbad)
+    if wsum > 0:
+        inv = np.float32(1.0) / wsum
+        top = acc[0] * inv
+        for c0 in range(0, qp, _LANES):
+            top = _scaled_max_lanes(acc, c0, inv, q, top)
+        best = 0
+        for c0 in range(0, qp, _LANES):  # the first column scoring top: the scalar loop's argmax
+            lane = _first_equal_lane(acc, c0, inv, q, top)
+            if lane < _LANES:
+                best = c0 + lane
+                break
+        for c0 in range(0, qp, _LANES):
+            _exp2_terms(acc, c0, inv, top, ct, terms[c0:])
+        total = terms[0]
+        for c in range(1, q):
+            total += terms[c]
+        labels[o] = best
+        values[o] = np.float32(1.0) / total
+    else:
+        labels[o] = -1
+        values[o] = 0.0
+
+
 @njit(fastmath=False, cache=True, nogil=True)
 def _nb_softmax_max(tag, idx, w, table, q, temperature, r0, r1, labels, values):  # pragma: no cover - compiled
     """Rows r0..r1: idx [M, S] int, w [M, S] f32|u16|u8, table [K, QP] f32 padded, q <= QP real
     columns -> labels [M] i64 (first argmax of the row's scores, -1 without a live slot) and values
     [M] f32 (the largest of softmax(temperature * scores), 0 without a live slot); #live slots with
     bad ids. For any width (the tables past 8 * :data:`_ROW_VECTORS_MAX` columns); the same bits as
-    :func:`_nb_softmax_rows`: the scores are :func:`_nb_sum`'s (acc * 1 / wsum), the max and its first
-    column by 8-lane compares, the terms 2^(ct (s_c - max)) by :func:`_exp2_terms` (ct = float32(T log2 e)),
-    summed in column order, and 1 / that sum."""
+    :func:`_nb_softmax_rows` on a float32 table (:func:`_softmax_row`)."""
     k, qp = table.shape
     acc = np.empty(qp, dtype=np.float32)
     nbad = np.zeros(1, dtype=np.int64)
     terms = np.empty(qp, dtype=np.float32)
     ct = np.float32(np.float64(temperature) * _LOG2E)
     for i in range(r0, r1):
-        wsum = _accumulate_row(tag, idx, w, table, i, acc, nbad)
-        if wsum > 0:
-            inv = np.float32(1.0) / wsum
-            top = acc[0] * inv
-            for c0 in range(0, qp, _LANES):
-                top = _scaled_max_lanes(acc, c0, inv, q, top)
-            best = 0
-            for c0 in range(0, qp, _LANES):  # the first column scoring top: the scalar loop's argmax
-                lane = _first_equal_lane(acc, c0, inv, q, top)
-                if lane < _LANES:
-                    best = c0 + lane
-                    break
-            for c0 in range(0, qp, _LANES):
-                _exp2_terms(acc, c0, inv, top, ct, terms[c0:])
-            total = terms[0]
-            for c in range(1, q):
-                total += terms[c]
-            labels[i] = best
-            values[i] = np.float32(1.0) / total
-        else:
-            labels[i] = -1
-            values[i] = 0.0
+        _softmax_row(tag, idx, w, table, q, ct, i, acc, terms, nbad, labels, values, i)
     return nbad[0]
 
 
@@ -1011,7 +1021,7 @@ class _SoftmaxIR:
 
     def __init__(self, context, builder, ty, args, n_slots, n_vec):
         self.b, self.n_slots, self.n_vec = builder, n_slots, n_vec
-        self.ity, self.wty = ty["idx"].dtype, ty["w"].dtype
+        self.ity, self.wty, self.tty = ty["idx"].dtype, ty["w"].dtype, ty["table"].dtype
         tab = context.make_array(ty["table"])(context, builder, args["table"])
         self.k, self.stride, self.tp = builder.extract_value(tab.shape, 0), builder.extract_value(tab.shape, 1), tab.data
         self.ip = context.make_array(ty["idx"])(context, builder, args["idx"]).data
@@ -1019,6 +1029,12 @@ class _SoftmaxIR:
         self.lp = context.make_array(ty["labels"])(context, builder, args["labels"]).data
         self.vp = context.make_array(ty["values"])(context, builder, args["values"]).data
         self.q, self.ct = args["q"], args["ct"]
+        # an int16 table (:func:`_quantized_table`): codes, converted in registers, summed by fused
+        # multiply-adds; the scores are in quanta, ``ct`` is T log2(e) times the quantum, and rows whose top
+        # two scores are within ``guard`` quanta are flagged for the exact float32 recompute
+        self.quant = isinstance(self.tty, types.Integer)
+        self.guard = args["guard"]
+        self.tie_p = cgutils.alloca_once_value(builder, _ir.Constant(_ir.IntType(64), 0))
         i64 = _ir.IntType(64)
         # the last 8-column group is read at column q - 8 (NV >= 2: inside the row, its first
         # 8 NV - q lanes repeat the previous group and are masked), else at 0 (q <= 8: the slack)
@@ -1026,6 +1042,14 @@ class _SoftmaxIR:
         self.tp_last = builder.gep(self.tp, [self.last])
         self.f8 = _ir.VectorType(_ir.FloatType(), _LANES)
         self.i8x = _ir.VectorType(_ir.IntType(32), _LANES)
+
+    def fabs(self):
+        return cgutils.get_or_insert_function(self.b.module, _ir.FunctionType(self.f8, [self.f8]),
+                                              f"llvm.fabs.v{_LANES}f32")
+
+    def fma(self):
+        return cgutils.get_or_insert_function(self.b.module, _ir.FunctionType(self.f8, [self.f8] * 3),
+                                              f"llvm.fmuladd.v{_LANES}f32")
 
     def const(self, v, ty=None):
         ty = self.f8 if ty is None else ty
@@ -1099,9 +1123,15 @@ class _SoftmaxIR:
             ws = self.splat(wj)
             wsum = b.fadd(wsum, ws)
             for v in range(self.n_vec):
-                t = b.load(self.lanes(self.tp, b.add(row, _ir.Constant(i64, 8 * v))) if v < self.n_vec - 1
-                           else self.lanes(self.tp_last, row), align=4)
-                accs[v] = b.fadd(accs[v], b.fmul(t, ws))
+                base_p, off = (self.tp, b.add(row, _ir.Constant(i64, 8 * v))) if v < self.n_vec - 1 else (self.tp_last, row)
+                if self.quant:  # 8 int16 codes -> float32 (exact), acc += t * w fused
+                    i16x = _ir.VectorType(_ir.IntType(16), _LANES)
+                    codes = b.load(b.bitcast(b.gep(base_p, [off]), i16x.as_pointer()), align=2)
+                    t = b.sitofp(b.sext(codes, self.i8x), self.f8)
+                    accs[v] = b.call(self.fma(), [t, ws, accs[v]])
+                else:
+                    t = b.load(self.lanes(base_p, off), align=4)
+                    accs[v] = b.fadd(accs[v], b.fmul(t, ws))
         inv = b.fdiv(self.const(1.0), wsum)
         for v in range(self.n_vec):
             b.store(b.fmul(accs[v], inv), self.lanes(sc, 8 * (self.n_vec * i + v)), align=4)
@@ -1157,13 +1187,24 @@ class _SoftmaxIR:
             i32 = _ir.IntType(32)
             last = b.insert_element(_ir.Constant(self.i8x, _ir.Undefined), b.trunc(self.last, i32), _ir.Constant(i32, 0))
             last = b.shuffle_vector(last, last, _ir.Constant(_ir.VectorType(i32, _LANES), [0] * _LANES))
+            if self.quant:  # columns within guard of the max: one is the label, more (or none: NaN) a near-tie
+                thr, cnt = b.fsub(m, self.splat(self.guard)), self.const(0, self.i8x)
             for c in reversed(range(8 * nv)):  # the last group's lane l is column last + l
                 value = self.const(c, self.i8x) if c < 8 * (nv - 1) else b.add(last, self.const(c - 8 * (nv - 1), self.i8x))
-                lab = b.select(b.fcmp_ordered("==", st["cols"][c], m), value, lab)
+                if self.quant:
+                    near = b.fcmp_ordered(">=", st["cols"][c], thr)
+                    cnt = b.sub(cnt, b.sext(near, self.i8x))
+                else:
+                    near = b.fcmp_ordered("==", st["cols"][c], m)
+                lab = b.select(near, value, lab)
             # an opaque copy: else LLVM widens the whole select chain to the store's int64 (4 more ops a column)
             lab = b.asm(_ir.FunctionType(self.i8x, [self.i8x]), "", "=x,0", [lab], side_effect=False)
             conf = b.fdiv(self.const(1.0), b.load(sump))
             has = b.fcmp_ordered(">", b.load(self.lanes(sc, 64 * nv), align=4), self.const(0.0))
+            if self.quant:  # also |max| past any code sum (an overflowed weight): the exact recompute
+                sane = b.fcmp_ordered("<", b.call(self.fabs(), [m]), self.const(_QUANT_SCORE_MAX))
+                tie = b.and_(has, b.or_(b.icmp_signed("!=", cnt, self.const(1, self.i8x)), b.not_(sane)))
+                b.store(b.zext(b.bitcast(tie, _ir.IntType(_LANES)), i64), self.tie_p)
             l64 = _ir.VectorType(i64, _LANES)
             b.store(b.sext(b.select(has, lab, self.const(-1, self.i8x)), l64),
                     b.bitcast(b.gep(self.lp, [r]), l64.as_pointer()), align=8)
@@ -1173,20 +1214,22 @@ class _SoftmaxIR:
 
 
 @intrinsic
-def _softmax_blocks(typingctx, tag, vtag, idx, w, table, q, ct, labels, values, rn, scn, rc, scc):
+def _softmax_blocks(typingctx, tag, vtag, idx, w, table, q, ct, guard, labels, values, rn, scn, rc, scc):
     """One step of :func:`_nb_softmax_rows`: the scores of rows rn .. rn+7 of idx / w into the scratch
     scn (:meth:`_SoftmaxIR.score_row`), interleaved with the softmax of the 8 rows whose scores scc
     holds into labels / values [rc : rc + 8] (:meth:`_SoftmaxIR.softmax_steps`), so that the softmax's
     arithmetic runs while the next rows' table reads wait on memory. ``tag`` (0,) * S, ``vtag`` (0,) *
-    NV (compile time). Returns rn's rows' #live slots with ids outside [0, K). A block of plain rows
-    (:meth:`_SoftmaxIR.plain`, the common case) takes a branch-free path. (Called from one place: each
-    call site of an intrinsic is its own copy of the code, and this one is large.)"""
+    NV (compile time). Returns ``256 * n + tie``: n = rn's rows' #live slots with ids outside [0, K); tie
+    (an int16 ``table``, else 0) = bit l set when row rc + l is a near-tie to recompute exactly. A block of
+    plain rows (:meth:`_SoftmaxIR.plain`, the common case) takes a branch-free path. (Called from one place:
+    each call site of an intrinsic is its own copy of the code, and this one is large.)"""
     n_slots, n_vec = tag.count, vtag.count
     if not (1 <= n_vec <= _ROW_VECTORS_MAX and table.layout == idx.layout == w.layout == "C"
-            and (not isinstance(w.dtype, types.Float) or w.dtype.bitwidth == 32)):
+            and (not isinstance(w.dtype, types.Float) or w.dtype.bitwidth == 32)
+            and (table.dtype == types.float32 or table.dtype == types.int16)):
         return None
-    names = ("tag", "vtag", "idx", "w", "table", "q", "ct", "labels", "values", "rn", "scn", "rc", "scc")
-    sig = types.int64(tag, vtag, idx, w, table, q, ct, labels, values, rn, scn, rc, scc)
+    names = ("tag", "vtag", "idx", "w", "table", "q", "ct", "guard", "labels", "values", "rn", "scn", "rc", "scc")
+    sig = types.int64(tag, vtag, idx, w, table, q, ct, guard, labels, values, rn, scn, rc, scc)
 
     def codegen(context, builder, signature, args):
         a, ty = dict(zip(names, args)), dict(zip(names, signature.args))
@@ -1212,23 +1255,28 @@ def _softmax_blocks(typingctx, tag, vtag, idx, w, table, q, ct, labels, values, 
                 scores(True, cx.softmax_steps(scc, rc))
             with slow:
                 scores(False, cx.softmax_steps(scc, rc))
-        return builder.load(bad_p)
+        return builder.or_(builder.shl(builder.load(bad_p), _ir.Constant(i64, 8)), builder.load(cx.tie_p))
 
     return sig, codegen
 
 
 @njit(fastmath=False, cache=True, nogil=True)
-def _nb_softmax_rows(tag, vtag, idx, w, table, q, temperature, r0, r1, labels, values):  # pragma: no cover - compiled
-    """:func:`_nb_softmax_max` (the same bits) for 8 (NV - 1) < q <= 8 NV = 8 len(vtag) <= 64 columns:
-    rows in blocks of 8, one row per SIMD lane for the softmax (:func:`_softmax_blocks`). ``table``
-    [K, QS] f32 C-contiguous with q <= QS (the last 8-column group is read at column q - 8, so a row
-    reads exactly its first q floats); when q < 8, 8 - QS floats must be readable past its end
-    (:func:`_row_table`). A tail of < 8 rows runs as a block of copied rows (dead padding rows),
-    so a row's result does not depend on the row range. Returns #live slots with bad ids."""
+def _nb_softmax_rows(tag, vtag, idx, w, table, q, ct, guard, exact, temperature, r0, r1, labels,
+                     values):  # pragma: no cover - compiled
+    """:func:`_nb_softmax_max` for 8 (NV - 1) < q <= 8 NV = 8 len(vtag) <= 64 columns: rows in blocks of
+    8, one row per SIMD lane for the softmax (:func:`_softmax_blocks`). ``table`` [K, QS] C-contiguous
+    with q <= QS (the last 8-column group is read at column q - 8, so a row reads exactly its first q
+    entries); when q < 8, 8 - QS entries must be readable past its end (:func:`_row_table`).
+
+    A float32 ``table``: ``ct`` = float32(T log2 e), the bits of :func:`_nb_softmax_max` (``guard`` and
+    ``exact`` unused). An int16 ``table`` (:func:`_quantized_table`: codes of quantum d): ``ct`` =
+    float32(T log2(e) d); a row whose top two scores are within ``guard`` quanta is recomputed by
+    :func:`_softmax_row` on ``exact`` ([K, QP] the float32 table, padded), so every label is the float32
+    kernel's. A tail of < 8 rows runs as a block of copied rows (dead padding rows), so a row's result
+    does not depend on the row range. Returns #live slots with bad ids."""
     n_vec, n_slots = len(vtag), idx.shape[1]
     sa = np.zeros(72 * n_vec, dtype=np.float32)  # [8 rows x 8 NV] scores, then [8] weight sums
     sb = np.zeros(72 * n_vec, dtype=np.float32)
-    ct = np.float32(np.float64(temperature) * _LOG2E)
     qq = np.int64(q)
     full = (r1 - r0) // _BLOCK_ROWS
     tail = (r1 - r0) - _BLOCK_ROWS * full
@@ -1238,6 +1286,10 @@ def _nb_softmax_rows(tag, vtag, idx, w, table, q, temperature, r0, r1, labels, v
     tw[:tail] = w[r1 - tail : r1]
     tl = np.empty(_BLOCK_ROWS, dtype=np.int64)
     tv = np.empty(_BLOCK_ROWS, dtype=np.float32)
+    acc = np.empty(exact.shape[1], dtype=np.float32)  # the exact recompute's scratch
+    terms = np.empty(exact.shape[1], dtype=np.float32)
+    nb = np.zeros(1, dtype=np.int64)
+    ct_exact = np.float32(np.float64(temperature) * _LOG2E)
     blocks = full + (1 if tail else 0)
     bad = 0
     for s in range(blocks + 1):  # block s scored while block s - 1's softmax runs (dummies at both ends)
@@ -1249,9 +1301,18 @@ def _nb_softmax_rows(tag, vtag, idx, w, table, q, temperature, r0, r1, labels, v
             dst_l, dst_v, rc = labels, values, np.int64(r0 + _BLOCK_ROWS * (s - 1))
         else:
             dst_l, dst_v, rc = tl, tv, np.int64(0)
-        n_bad = _softmax_blocks(tag, vtag, src_i, src_w, table, qq, ct, dst_l, dst_v, rn, sa, rc, sb)
+        ret = _softmax_blocks(tag, vtag, src_i, src_w, table, qq, ct, guard, dst_l, dst_v, rn, sa, rc, sb)
         if s < blocks:
-            bad += n_bad
+            bad += ret >> 8
+        tie = ret & 255
+        if tie:  # block s - 1's near-ties (never a dummy's: its rows are dead)
+            for lane in range(_BLOCK_ROWS):
+                if (tie >> lane) & 1:
+                    if s <= full:
+                        _softmax_row(tag, idx, w, exact, q, ct_exact, rc + lane, acc, terms, nb, labels, values,
+                                     rc + lane)
+                    else:
+                        _softmax_row(tag, ti, tw, exact, q, ct_exact, lane, acc, terms, nb, tl, tv, lane)
         sa, sb = sb, sa
     labels[r1 - tail : r1] = tl[:tail]
     values[r1 - tail : r1] = tv[:tail]
@@ -1268,20 +1329,109 @@ def _row_table(tt: np.ndarray) -> np.ndarray:
     return rows
 
 
+_QUANT_CODE_MAX = 32767
+"""Largest |code| of :func:`_quantized_table` (int16)."""
+_QUANT_SCORE_MAX = 65536.0
+"""A quantised score past this (in quanta; a real one is <= _QUANT_CODE_MAX) means an overflowed sum."""
+_QUANT_GUARD_MAX = 2.0
+"""A quantised table whose near-tie guard would exceed this many quanta (rows nearly constant across
+columns, so rounding dominates) is not used: the float32 kernel runs instead."""
+_EXACT_TABLE_BYTES = 1 << 18
+"""``quantize=None``: float32 tables up to this size (256 KiB, half the L2 of a small core) run as they
+are; larger ones (20 classes: K > 3,276 entries) are quantised to int16 (half the bytes)."""
+
+
+@njit(cache=True)
+def _nb_quantize_rows(tt, codes):  # pragma: no cover - compiled
+    """tt [K, Q] float32 -> codes [K, Q] int16 = round((t - mid_k) / d), mid_k the midpoint of row k's
+    range, d = R / (2 * 32767), R the largest row range; returns (d, R, max |t|) as float64."""
+    k, q = tt.shape
+    r = 0.0
+    tmax = 0.0
+    for i in range(k):
+        lo, hi = np.float64(tt[i, 0]), np.float64(tt[i, 0])
+        for c in range(q):
+            v = np.float64(tt[i, c])
+            lo, hi = min(lo, v), max(hi, v)
+        r = max(r, hi - lo)
+        tmax = max(tmax, abs(lo), abs(hi))
+    if not r > 0:
+        return 0.0, r, tmax
+    d = r / (2.0 * _QUANT_CODE_MAX)
+    for i in range(k):
+        lo, hi = np.float64(tt[i, 0]), np.float64(tt[i, 0])
+        for c in range(q):
+            v = np.float64(tt[i, c])
+            lo, hi = min(lo, v), max(hi, v)
+        mid = 0.5 * (lo + hi)
+        for c in range(q):
+            x = np.rint((np.float64(tt[i, c]) - mid) / d)
+            codes[i, c] = np.int16(min(max(x, -_QUANT_CODE_MAX), _QUANT_CODE_MAX))
+    return d, r, tmax
+
+
+def _quantized_table(tt: np.ndarray, n_slots: int):
+    """The int16 table of :func:`_nb_softmax_rows` for ``tt`` [K, Q] float32 (finite), or None.
+
+    Each entry k is stored as codes q_kc = round((t_kc - mid_k) / d), |q| <= 32767, one quantum d for
+    the table (the largest row range / 65534): |q_kc d - (t_kc - mid_k)| <= d / 2. The per-entry shift
+    mid_k is never added back: a Gaussian's scores are a weighted mean of its entries' rows (weights
+    summing to 1), so it moves all Q scores of a row alike, which changes neither their softmax nor
+    their argmax. Returns ``(codes [K, Q] int16 with 8 readable codes past the end, d, guard, e)``:
+    ``guard`` (quanta) bounds how far two quantised score differences can be from the float32 kernel's
+    (d / 2 per score from the codes, plus both kernels' float32 rounding over S slots and the
+    renormalisation, plus the rounding of the compare), so a row whose top two quantised scores are more
+    than ``guard`` apart has the float32 kernel's label; ``e`` (:func:`quantization_bound`). None when
+    the table is constant along every row (one column) or its guard would exceed :data:`_QUANT_GUARD_MAX`."""
+    k, q = tt.shape
+    buf = np.zeros(max(k, 1) * q + _LANES, dtype=np.int16)
+    codes = buf[: k * q].reshape(k, q)
+    d, r, tmax = _nb_quantize_rows(tt, codes)
+    if not d > 0:
+        return None
+    n = 2 * n_slots + 4                       # roundings on a score's path: products, sums, 1 / wsum, scale
+    gamma = n * 2.0**-24 / (1 - n * 2.0**-24)
+    guard = 1.0 + 2 * gamma * (_QUANT_CODE_MAX + tmax / d)
+    guard = 1.01 * guard + 2.0**-24 * (_QUANT_SCORE_MAX + guard) * 4   # the compare's threshold rounding
+    if guard > _QUANT_GUARD_MAX:
+        return None
+    return codes, d, guard, d + gamma * r
+
+
+def quantization_bound(table: torch.Tensor, n_slots: int) -> float | None:
+    """e such that the confidences :func:`sparse_softmax_max` gives on the int16 copy of ``table`` [K, Q]
+    (rows of ``n_slots`` slots) satisfy ``|ln conf - ln p| <= temperature * e + 1e-6``, p the float64
+    softmax of the float64 scores; None when it would not quantise this table. e = d + gamma R: d the
+    quantum (each quantised score is within d / 2 of the exact one up to a shift common to the row, so
+    a difference of two within d), R the largest row range, gamma the float32 rounding over the slots."""
+    tt = np.ascontiguousarray(table.detach().to(torch.float32).cpu().numpy())
+    if tt.ndim != 2 or tt.shape[1] < 2 or not np.isfinite(tt).all():
+        return None
+    got = _quantized_table(tt, int(n_slots))
+    return None if got is None else float(got[3])
+
+
 def sparse_softmax_max(
-    idx: torch.Tensor, w: torch.Tensor, table: torch.Tensor, temperature: float,
+    idx: torch.Tensor, w: torch.Tensor, table: torch.Tensor, temperature: float, quantize: bool | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Labels and confidences of ``softmax(temperature * sparse_weighted_sum(idx, w, table))``, fused
     on CPU: never materialises [M, Q] (the feature-softmax rule of ``semantics.classify``).
 
     Args: ``idx`` [M, S], ``w`` [M, S], ``table`` [K, Q] (Q >= 1) as :func:`sparse_weighted_sum`, CPU.
+    ``quantize``: score rows on an int16 copy of the table (:func:`_quantized_table`; half the bytes,
+    so a 20-class table of a paper-scale codebook stays in L2). None (default): when the float32
+    table is larger than 256 KiB (:data:`_EXACT_TABLE_BYTES`) and 2 <= Q <= 64. The labels are the
+    same either way: a row whose top two quantised scores are within the quantisation guard is
+    recomputed on the float32 table. Only the confidences differ (:func:`quantization_bound`).
 
     Returns:
         labels: [M] int64, the first q with the largest score (the softmax is monotonic; the scores
             are :func:`sparse_weighted_sum`'s bits); -1 for rows without a live slot.
         values: [M] float32, the largest class probability ``1 / sum_c 2^(ct (s_c - s_max))``,
             ct = float32(temperature log2 e), each term within 1.7e-7 (relative) of its exact value;
-            0 for rows without a live slot.
+            quantised: the scores s_c are the int16 table's, so ``|ln value - ln p| <= T e + 1e-6``
+            for the float64 softmax p (e = :func:`quantization_bound`; 20 classes on the paper-scale
+            bench: e = 1.1e-5, so within 0.11% at T = 100); 0 for rows without a live slot.
     """
     idx, w, table = _check_inputs(idx, w, table)
     if table.shape[1] == 0:
@@ -1289,22 +1439,38 @@ def sparse_softmax_max(
     if table.device.type != "cpu":
         raise SparseFieldError("table", f"on {table.device}, expected CPU tensors "
                                         "(the torch path is semantics.classify's)")
+    if quantize not in (None, True, False):
+        raise SparseFieldError("quantize", f"got {quantize!r}, expected None, True or False")
     m = idx.shape[0]
     labels = torch.empty(m, dtype=torch.int64)
     values = torch.empty(m, dtype=torch.float32)
     if m:
         ii, ww, tt = _numpy_views(idx, w, table)
-        n_vec = -(-tt.shape[1] // _LANES)
+        k, q = tt.shape
+        n_vec = -(-q // _LANES)
+        temp = np.float32(temperature)
+        ct = np.float32(np.float64(temp) * _LOG2E)
         if ii.shape[1] and n_vec <= _ROW_VECTORS_MAX:  # 8 rows per block, one per lane
-            kernel, head = _nb_softmax_rows, (_slot_tag(ii.shape[1]), _slot_tag(n_vec), ii, ww, _row_table(tt))
+            if quantize is None:
+                quantize = tt.nbytes > _EXACT_TABLE_BYTES
+            quant = _quantized_table(tt, ii.shape[1]) if quantize and q >= 2 and np.isfinite(tt).all() else None
+            tags = (_slot_tag(ii.shape[1]), _slot_tag(n_vec))
+            if quant is None:
+                head = tags + (ii, ww, _row_table(tt), q, ct, np.float32(0.0), _NO_EXACT, temp)
+            else:
+                codes, d, guard, _ = quant
+                head = tags + (ii, ww, codes, q, np.float32(np.float64(temp) * _LOG2E * d), np.float32(guard),
+                               _padded_table(tt), temp)
+            kernel = _nb_softmax_rows
         else:
-            kernel, head = _nb_softmax_max, (_slot_tag(ii.shape[1]), ii, ww, _padded_table(tt))
-        head = head + (tt.shape[1], np.float32(temperature))
+            kernel, head = _nb_softmax_max, (_slot_tag(ii.shape[1]), ii, ww, _padded_table(tt), q, temp)
         bad = sum(_run_rows(kernel, m, head, (labels.numpy(), values.numpy())))
         _raise_on_bad_ids(bad, table.shape[0])
     return labels, values
 
 
+_NO_EXACT = np.zeros((1, _LANES), dtype=np.float32)
+"""_nb_softmax_rows's ``exact`` table on a float32 table (not read)."""
 
 
 @njit(fastmath=False, cache=True, nogil=True)
