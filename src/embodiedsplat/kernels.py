@@ -888,6 +888,9 @@ _EXP2_POLY = (0.6931470036506653, 0.24022242426872253, 0.05550733581185341, 0.00
               0.001326472731307149)
 """c_1 .. c_5 of 2^r ~ 1 + c_1 r + ... + c_5 r^5 on |r| <= 1/2 (a minimax fit of the relative error,
 float32 coefficients; by Horner steps in float32 the relative error is <= 1.7e-7, and 2^0 = 1 exactly)."""
+_EXP2_POLY4 = (0.6931241750717163, 0.24024099111557007, 0.05590643361210823, 0.009582850150763988)
+"""A degree-4 fit of the same (relative error <= 2.9e-6 in float32 Horner steps): the int16-table kernel's
+terms, whose scores are already within the table's quantum (:func:`quantization_bound`)."""
 _EXP2_LO = -125.0
 """Exponents below are clamped here (2^-125 ~ 2.4e-38: a term that small never changes a sum >= 1)."""
 _EXP2_ROUND = 12582912.0
@@ -897,7 +900,7 @@ _BLOCK_ROWS = 8
 """Rows per block of the fused feature-softmax kernel (:func:`_softmax_blocks`): one per float32 lane."""
 
 
-def _exp2_vec(builder, y):
+def _exp2_vec(builder, y, poly=_EXP2_POLY):
     """<8 x float> 2^y for y <= 0 (a NaN lane gives garbage, never a trap): y clamped at :data:`_EXP2_LO`,
     n = round(y) and r = y - n (exact, |r| <= 1/2) by the :data:`_EXP2_ROUND` addition, 2^r by the
     degree-5 polynomial :data:`_EXP2_POLY` (``llvm.fmuladd`` Horner steps: fused where the CPU has FMA),
@@ -914,8 +917,8 @@ def _exp2_vec(builder, y):
     y = builder.select(builder.fcmp_ordered("<", y, lo), lo, y)
     t = builder.fadd(y, const(_EXP2_ROUND))
     r = builder.fsub(y, builder.fsub(t, const(_EXP2_ROUND)))
-    p = const(_EXP2_POLY[-1])
-    for c in reversed(_EXP2_POLY[:-1]):
+    p = const(poly[-1])
+    for c in reversed(poly[:-1]):
         p = builder.call(fma, [p, r, const(c)])
     p = builder.call(fma, [p, r, const(1.0)])
     scale = builder.shl(builder.bitcast(t, i8x), const(23, i8x))  # the low 9 bits of t's bits are n
@@ -1132,9 +1135,13 @@ class _SoftmaxIR:
                 else:
                     t = b.load(self.lanes(base_p, off), align=4)
                     accs[v] = b.fadd(accs[v], b.fmul(t, ws))
-        inv = b.fdiv(self.const(1.0), wsum)
-        for v in range(self.n_vec):
-            b.store(b.fmul(accs[v], inv), self.lanes(sc, 8 * (self.n_vec * i + v)), align=4)
+        if self.quant:  # the sums as they are: the block's 8 weight sums scale them after the transpose
+            for v in range(self.n_vec):
+                b.store(accs[v], self.lanes(sc, 8 * (self.n_vec * i + v)), align=4)
+        else:
+            inv = b.fdiv(self.const(1.0), wsum)
+            for v in range(self.n_vec):
+                b.store(b.fmul(accs[v], inv), self.lanes(sc, 8 * (self.n_vec * i + v)), align=4)
         b.store(b.extract_element(wsum, _ir.Constant(i32, 0)), b.gep(sc, [_ir.Constant(i64, 64 * self.n_vec + i)]))
         return nbad
 
@@ -1157,6 +1164,9 @@ class _SoftmaxIR:
         st = {"cols": [], "m": None}
         sump = cgutils.alloca_once(b, self.f8)
 
+        def wsums():  # the 8 rows' weight sums
+            return b.load(self.lanes(sc, 64 * nv), align=4)
+
         def transpose(v):
             def emit():
                 y = _transpose8(b, [b.load(self.lanes(sc, 8 * (nv * i + v)), align=4) for i in range(_BLOCK_ROWS)])
@@ -1173,7 +1183,13 @@ class _SoftmaxIR:
             def emit():
                 for c in range(c0, c1):
                     def term(c=c):
-                        val = _exp2_vec(b, b.fmul(b.fsub(st["cols"][c], st["m"]), self.splat(self.ct)))
+                        if self.quant:  # (ct / wsum) (acc_c - acc_max) as one fused step, the shorter polynomial
+                            if "nm" not in st:
+                                st["cti"] = b.fmul(self.splat(self.ct), b.fdiv(self.const(1.0), wsums()))
+                                st["nm"] = b.fmul(st["m"], b.fneg(st["cti"]))
+                            val = _exp2_vec(b, b.call(self.fma(), [st["cols"][c], st["cti"], st["nm"]]), _EXP2_POLY4)
+                        else:
+                            val = _exp2_vec(b, b.fmul(b.fsub(st["cols"][c], st["m"]), self.splat(self.ct)))
                         b.store(val if c == 0 else b.fadd(b.load(sump), val), sump)
                     if c < 8 * (nv - 1) or (nv == 1 and c == 0):
                         term()
@@ -1188,7 +1204,7 @@ class _SoftmaxIR:
             last = b.insert_element(_ir.Constant(self.i8x, _ir.Undefined), b.trunc(self.last, i32), _ir.Constant(i32, 0))
             last = b.shuffle_vector(last, last, _ir.Constant(_ir.VectorType(i32, _LANES), [0] * _LANES))
             if self.quant:  # columns within guard of the max: one is the label, more (or none: NaN) a near-tie
-                thr, cnt = b.fsub(m, self.splat(self.guard)), self.const(0, self.i8x)
+                thr, cnt = b.fsub(m, b.fmul(self.splat(self.guard), wsums())), self.const(0, self.i8x)
             for c in reversed(range(8 * nv)):  # the last group's lane l is column last + l
                 value = self.const(c, self.i8x) if c < 8 * (nv - 1) else b.add(last, self.const(c - 8 * (nv - 1), self.i8x))
                 if self.quant:
@@ -1202,7 +1218,8 @@ class _SoftmaxIR:
             conf = b.fdiv(self.const(1.0), b.load(sump))
             has = b.fcmp_ordered(">", b.load(self.lanes(sc, 64 * nv), align=4), self.const(0.0))
             if self.quant:  # also |max| past any code sum (an overflowed weight): the exact recompute
-                sane = b.fcmp_ordered("<", b.call(self.fabs(), [m]), self.const(_QUANT_SCORE_MAX))
+                sane = b.and_(b.fcmp_ordered("<", b.call(self.fabs(), [m]), b.fmul(self.const(_QUANT_SCORE_MAX), wsums())),
+                              b.fcmp_ordered("<", b.call(self.fabs(), [st["cti"]]), self.const(3e38)))
                 tie = b.and_(has, b.or_(b.icmp_signed("!=", cnt, self.const(1, self.i8x)), b.not_(sane)))
                 b.store(b.zext(b.bitcast(tie, _ir.IntType(_LANES)), i64), self.tie_p)
             l64 = _ir.VectorType(i64, _LANES)
@@ -1395,15 +1412,16 @@ def _quantized_table(tt: np.ndarray, n_slots: int):
     guard = 1.01 * guard + 2.0**-24 * (_QUANT_SCORE_MAX + guard) * 4   # the compare's threshold rounding
     if guard > _QUANT_GUARD_MAX:
         return None
-    return codes, d, guard, d + gamma * r
+    return codes, d, guard, d + (gamma + 2.0**-24) * r   # + the rounding of ct max in the terms' fused step
 
 
 def quantization_bound(table: torch.Tensor, n_slots: int) -> float | None:
     """e such that the confidences :func:`sparse_softmax_max` gives on the int16 copy of ``table`` [K, Q]
-    (rows of ``n_slots`` slots) satisfy ``|ln conf - ln p| <= temperature * e + 1e-6``, p the float64
+    (rows of ``n_slots`` slots) satisfy ``|ln conf - ln p| <= temperature * e + 1e-5``, p the float64
     softmax of the float64 scores; None when it would not quantise this table. e = d + gamma R: d the
     quantum (each quantised score is within d / 2 of the exact one up to a shift common to the row, so
-    a difference of two within d), R the largest row range, gamma the float32 rounding over the slots."""
+    a difference of two within d), R the largest row range, gamma the float32 rounding over the slots;
+    1e-5 covers the terms' degree-4 polynomial (:data:`_EXP2_POLY4`) and the last roundings."""
     tt = np.ascontiguousarray(table.detach().to(torch.float32).cpu().numpy())
     if tt.ndim != 2 or tt.shape[1] < 2 or not np.isfinite(tt).all():
         return None
@@ -1429,7 +1447,7 @@ def sparse_softmax_max(
             are :func:`sparse_weighted_sum`'s bits); -1 for rows without a live slot.
         values: [M] float32, the largest class probability ``1 / sum_c 2^(ct (s_c - s_max))``,
             ct = float32(temperature log2 e), each term within 1.7e-7 (relative) of its exact value;
-            quantised: the scores s_c are the int16 table's, so ``|ln value - ln p| <= T e + 1e-6``
+            quantised: the scores s_c are the int16 table's, so ``|ln value - ln p| <= T e + 1e-5``
             for the float64 softmax p (e = :func:`quantization_bound`; 20 classes on the paper-scale
             bench: e = 1.1e-5, so within 0.11% at T = 100); 0 for rows without a live slot.
     """
