@@ -157,8 +157,10 @@ def test_softmax_row_kernel_matches_the_wide_kernel(q, dtype):
     tp = kernels._padded_table(tt)
     got, ref = [], []
     tags = (kernels._slot_tag(5), kernels._slot_tag(tp.shape[1] // 8))
-    for out, call in ((got, lambda *a: kernels._nb_softmax_rows(*tags, *a)),
-                      (ref, lambda *a: kernels._nb_softmax_max(kernels._slot_tag(5), *a))):
+    ct = np.float32(np.float64(np.float32(100.0)) * kernels._LOG2E)
+    rows = (lambda ii, ww, tp, q, t, *a: kernels._nb_softmax_rows(*tags, ii, ww, tp, q, ct, np.float32(0.0),
+                                                                   kernels._NO_EXACT, t, *a))
+    for out, call in ((got, rows), (ref, lambda *a: kernels._nb_softmax_max(kernels._slot_tag(5), *a))):
         labels, values = np.empty(2001, np.int64), np.empty(2001, np.float32)
         bad = call(ii, ww, tp, q, np.float32(100.0), 0, 2001, labels, values)
         out.extend([bad, labels, values])
@@ -235,3 +237,135 @@ def test_fused_softmax_near_ties_dead_slots_and_tails_against_float64(q, dtype, 
             assert torch.equal(l2, labels[:rows]) and torch.equal(c2_, conf[:rows])
     finally:
         numba.set_num_threads(prev)
+
+
+# --------------------------------------------------------------------------------------------
+# the int16 table (sparse_softmax_max(quantize=True), the default past 256 KiB of float32 table)
+# --------------------------------------------------------------------------------------------
+
+
+def _hard_rows(seed, m, s, k, q, dtype=torch.float32, id_dtype=torch.int32, spread=0.7):
+    """Rows built to be hard for a quantised table: entries whose rows sit at very different levels
+    (the per-entry shift), columns a few float32 ulps apart or equal, one entry repeated in every slot,
+    dead slots (0, negative, NaN weights, garbage ids), rows without a live slot."""
+    rng = np.random.default_rng(seed)
+    base = rng.uniform(-spread, spread, size=(k, 1)).astype(np.float32)
+    table = base + rng.uniform(-0.15, 0.15, size=(k, q)).astype(np.float32)
+    near = rng.random(k) < 0.4
+    c1 = table.argmax(1)
+    c2 = (c1 + 1 + rng.integers(0, max(1, q - 1), k)) % q
+    bump = np.nextafter(table[np.arange(k), c1], np.float32(2), dtype=np.float32)
+    table[near, c2[near]] = np.where(rng.random(int(near.sum())) < 0.5, bump[near], table[near, c1[near]])
+    idx = rng.integers(0, k, size=(m, s))
+    same = rng.random(m) < 0.3
+    idx[same] = idx[same, :1]
+    w = rng.random((m, s)).astype(np.float32) + 1e-3
+    dead = rng.random((m, s)) < 0.25
+    w[dead] = rng.choice(np.array([0.0, -1.0, np.nan], np.float32), int(dead.sum()))
+    idx[dead & (rng.random((m, s)) < 0.5)] = k + 3
+    w[rng.random(m) < 0.02] = 0.0
+    w_t = torch.from_numpy(w)
+    if dtype == torch.uint8:
+        w_t = torch.where(w_t > 0, (w_t * 200 + 1).round(), 0).to(torch.uint8)
+    return torch.from_numpy(idx).to(id_dtype), w_t.to(dtype), torch.from_numpy(table)
+
+
+def _log_conf_error(conf, idx, w, table, temperature):
+    """max |ln conf - ln p| over live rows, p the float64 softmax max of float64 scores."""
+    ref, live = _scores64(idx, w, table)
+    p = torch.softmax(temperature * ref, 1).max(1).values
+    return float((conf.double()[live].log() - p[live].log()).abs().max())
+
+
+@pytest.mark.parametrize("q", [2, 7, 9, 20, 29, 64])
+@pytest.mark.parametrize("dtype,id_dtype", [(torch.float32, torch.int32), (torch.float16, torch.int64),
+                                            (torch.uint8, torch.int16)])
+def test_quantized_table_gives_the_float32_kernels_labels(q, dtype, id_dtype, monkeypatch):
+    """On the int16 table every label is the float32 kernel's (the first argmax of sparse_weighted_sum's
+    float32 scores), near-ties included: those rows are recomputed. Confidences are within the stated
+    bound of the float64 softmax (and really come from the int16 table: not the float32 kernel's bits);
+    a thread split gives the same bits."""
+    m, s, k = 6003, 5, 211
+    idx, w, table = _hard_rows(q, m, s, k, q, dtype, id_dtype)
+    ref_l, ref_c = sparse_softmax_max(idx, w, table, 100.0, quantize=False)
+    labels, conf = sparse_softmax_max(idx, w, table, 100.0, quantize=True)
+    assert torch.equal(labels, ref_l)
+    s32 = sparse_weighted_sum(idx, w, table)
+    live = (w.float() > 0).any(1)
+    first = (s32 == s32.max(1, keepdim=True).values).float().argmax(1)
+    assert torch.equal(labels[live], first[live]) and bool((labels[~live] == -1).all())
+    assert bool((conf[~live] == 0).all())
+    srt = s32.sort(1, descending=True).values
+    d = kernels.quantization_bound(table, s)
+    assert d is not None and 0 < d < 1e-4
+    assert int((live & (srt[:, 0] - srt[:, 1] < d)).sum()) > 50                 # near-ties inside the quantum
+    err = _log_conf_error(conf, idx, w, table, 100.0)
+    assert err <= 100.0 * d + 1e-5
+    assert not torch.equal(conf, ref_c)                                         # the int16 path ran
+    monkeypatch.setattr(kernels, "_MIN_ROWS_PER_THREAD", 100)
+    prev = numba.get_num_threads()
+    try:
+        numba.set_num_threads(min(2, numba.config.NUMBA_NUM_THREADS))
+        for rows in (m, 1001, 7):
+            l2, c2 = sparse_softmax_max(idx[:rows], w[:rows], table, 100.0, quantize=True)
+            assert torch.equal(l2, labels[:rows]) and torch.equal(c2, conf[:rows])
+    finally:
+        numba.set_num_threads(prev)
+
+
+@pytest.mark.parametrize("temperature", [1.0, 100.0, 1000.0])
+def test_quantized_table_random_rows_against_float64(temperature):
+    """Random tables (cosine-like, wide and narrow rows) and weights: labels agree with the float64
+    argmax except where the float64 top-2 margin is within float32 rounding (1e-6), and equal the float32
+    kernel's everywhere; |ln conf - ln p64| within temperature * e + 1e-5, which at T = 100 is ~1e-3."""
+    rng = np.random.default_rng(int(temperature))
+    m, s, k, q = 20000, 5, 3000, 20
+    table = np.clip(rng.normal(0.2, 0.1, size=(k, q)), -1, 1).astype(np.float32)
+    table[: k // 3] *= 0.05                                                    # narrow rows beside wide ones
+    idx = torch.from_numpy(rng.integers(0, k, size=(m, s)).astype(np.int32))
+    w = torch.from_numpy((rng.random((m, s)) * (rng.random((m, s)) > 0.2)).astype(np.float32))
+    t = torch.from_numpy(table)
+    labels, conf = sparse_softmax_max(idx, w, t, temperature, quantize=True)
+    ref_l, _ = sparse_softmax_max(idx, w, t, temperature, quantize=False)
+    assert torch.equal(labels, ref_l)
+    ref, live = _scores64(idx, w, t)
+    srt = ref.sort(1, descending=True).values
+    firm = live & (srt[:, 0] - srt[:, 1] > 1e-6)
+    assert torch.equal(labels[firm], ref[firm].argmax(1))
+    e = kernels.quantization_bound(t, s)
+    assert _log_conf_error(conf, idx, w, t, temperature) <= temperature * e + 1e-5
+
+
+def test_quantize_default_follows_the_table_size_and_degenerate_tables_stay_float32(monkeypatch):
+    """quantize=None: a float32 table up to _EXACT_TABLE_BYTES runs as it is (the float32 kernel's bits),
+    a larger one on int16 codes; one column, rows constant across columns, non-finite tables and
+    overflowing weights never use the codes (the same bits as quantize=False)."""
+    idx, w, table = _hard_rows(5, 3001, 5, 97, 20)
+    exact = sparse_softmax_max(idx, w, table, 100.0, quantize=False)
+    small = sparse_softmax_max(idx, w, table, 100.0)
+    assert torch.equal(small[0], exact[0]) and torch.equal(small[1], exact[1])
+    monkeypatch.setattr(kernels, "_EXACT_TABLE_BYTES", table.numel() * 4 - 1)
+    big = sparse_softmax_max(idx, w, table, 100.0)
+    assert torch.equal(big[0], exact[0]) and not torch.equal(big[1], exact[1])
+    one = table[:, :1].contiguous()
+    assert kernels.quantization_bound(one, 5) is None
+    flat = torch.full((97, 20), 0.3)
+    assert kernels.quantization_bound(flat, 5) is None
+    for t in (one, flat):
+        a, b = sparse_softmax_max(idx, w, t, 100.0, quantize=True), sparse_softmax_max(idx, w, t, 100.0, quantize=False)
+        assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+    huge = torch.where(w.float() > 0, w.float() * 1e36, w.float())              # sums overflow float32
+    a = sparse_softmax_max(idx, huge, table, 100.0, quantize=True)
+    b = sparse_softmax_max(idx, huge, table, 100.0, quantize=False)
+    assert torch.equal(a[0], b[0])
+    with pytest.raises(SparseFieldError, match="quantize"):
+        sparse_softmax_max(idx, w, table, 100.0, quantize="yes")
+
+
+def test_quantized_table_counts_bad_ids():
+    idx, w, table = _hard_rows(9, 2000, 5, 90, 20)
+    bad = idx.clone()
+    pos = ((w.float() > 0) & (idx < 90)).nonzero()[:5]
+    bad[pos[:, 0], pos[:, 1]] = 90
+    with pytest.raises(SparseFieldError, match=r"5 live slot\(s\)"):
+        sparse_softmax_max(bad, w, table, 100.0, quantize=True)
