@@ -8,14 +8,18 @@ alternating old and new on every repeat so that the load of a shared machine fal
 * its pieces: the [K, 20] entry cosines (``semantics.entry_similarity``, the same code in both) and the
   fused kernel alone (``kernels.sparse_softmax_max`` on that table);
 * the kernel with the outputs' allocation excluded is not separable: the call allocates [M] int64 + [M]
-  float32 (38 MB, first-touch page faults inside the kernel threads).
+  float32 (38 MB, first-touch page faults inside the kernel threads);
+* where the new kernels have it (session 9), the same fused kernel on the float32 table
+  (``quantize=False``; the default quantises a table past 256 KiB to int16, see ``kernels.sparse_softmax_max``).
 
 Checks on ``--check-rows`` rows: labels old == new, labels == the first argmax of
 ``kernels.sparse_weighted_sum``'s float32 scores (the engine's tie rule), and the confidences' largest
 distance to two float64 references: the softmax of the float32 scores computed in float64 (the
-kernel's own exp / sum error) and the softmax of scores summed in float64 from the same [K, 20] table.
+kernel's own exp / sum error) and the softmax of scores summed in float64 from the same [K, 20] table,
+with the largest |ln conf - ln p64| beside the bound the new kernels state for an int16 table
+(``T * kernels.quantization_bound + 1e-5``).
 Prints a table (wall and process CPU medians, CPU ratios); ``--json`` writes it.
-Usage: ``python bench/classify_ab.py [--old-rev 23e681d] [--repeats 7] [--M 3200000] [--json PATH]``
+Usage: ``python bench/classify_ab.py [--old-rev 7992d17] [--repeats 7] [--M 3200000] [--json PATH]``
 """
 
 from __future__ import annotations
@@ -46,15 +50,18 @@ def references(idx, w, table, temperature: float, labels, conf) -> dict:
     s64 = (wd[:, :, None] * table.double()[idx.long()]).sum(1) / wd.sum(1, keepdim=True).clamp_min(1e-300)
     p64 = torch.softmax(temperature * s64, 1).max(1).values
     c = conf.double()
+    bound = new.quantization_bound(table, idx.shape[1])
     return {"labels_equal_tie_rule": bool(torch.equal(labels[live], first[live])),
             "dead_rows_ok": bool((labels[~live] == -1).all() and (conf[~live] == 0).all()),
             "conf_max_abs_err_vs_f32_scores": float((c - p32)[live].abs().max()),
-            "conf_max_abs_err_vs_f64_scores": float((c - p64)[live].abs().max())}
+            "conf_max_abs_err_vs_f64_scores": float((c - p64)[live].abs().max()),
+            "conf_max_log_err_vs_f64_scores": float((c[live].log() - p64[live].log()).abs().max()),
+            "int16_log_bound": None if bound is None else temperature * bound + 1e-5}
 
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--old-rev", default="23e681d", help="git revision of the old kernels (session 7 main)")
+    ap.add_argument("--old-rev", default="7992d17", help="git revision of the old kernels (session 8 main)")
     ap.add_argument("--M", type=int, default=3_200_000)
     ap.add_argument("--K", type=int, default=8_700)
     ap.add_argument("--D", type=int, default=768)
@@ -103,6 +110,8 @@ def main(argv=None) -> dict:
     cases = [("classify20 api", api(old), api(new)),
              ("fused kernel", lambda: old.sparse_softmax_max(si, sw, entry, temp),
               lambda: new.sparse_softmax_max(si, sw, entry, temp)),
+             ("fused kernel, f32 table", lambda: old.sparse_softmax_max(si, sw, entry, temp),
+              lambda: new.sparse_softmax_max(si, sw, entry, temp, quantize=False)),
              ("entry cosines [K, 20]", lambda: sem.entry_similarity(cb, classes),
               lambda: sem.entry_similarity(cb, classes))]
     runs = {(c[0], k): ([], []) for c in cases for k in ("old", "new")}

@@ -157,10 +157,8 @@ def test_softmax_row_kernel_matches_the_wide_kernel(q, dtype):
     tp = kernels._padded_table(tt)
     got, ref = [], []
     tags = (kernels._slot_tag(5), kernels._slot_tag(tp.shape[1] // 8))
-    ct = np.float32(np.float64(np.float32(100.0)) * kernels._LOG2E)
-    rows = (lambda ii, ww, tp, q, t, *a: kernels._nb_softmax_rows(*tags, ii, ww, tp, q, ct, np.float32(0.0),
-                                                                   kernels._NO_EXACT, t, *a))
-    for out, call in ((got, rows), (ref, lambda *a: kernels._nb_softmax_max(kernels._slot_tag(5), *a))):
+    for out, call in ((got, lambda *a: kernels._nb_softmax_rows(*tags, *a)),
+                      (ref, lambda *a: kernels._nb_softmax_max(kernels._slot_tag(5), *a))):
         labels, values = np.empty(2001, np.int64), np.empty(2001, np.float32)
         bad = call(ii, ww, tp, q, np.float32(100.0), 0, 2001, labels, values)
         out.extend([bad, labels, values])

@@ -1278,22 +1278,17 @@ def _softmax_blocks(typingctx, tag, vtag, idx, w, table, q, ct, guard, labels, v
 
 
 @njit(fastmath=False, cache=True, nogil=True)
-def _nb_softmax_rows(tag, vtag, idx, w, table, q, ct, guard, exact, temperature, r0, r1, labels,
-                     values):  # pragma: no cover - compiled
-    """:func:`_nb_softmax_max` for 8 (NV - 1) < q <= 8 NV = 8 len(vtag) <= 64 columns: rows in blocks of
-    8, one row per SIMD lane for the softmax (:func:`_softmax_blocks`). ``table`` [K, QS] C-contiguous
-    with q <= QS (the last 8-column group is read at column q - 8, so a row reads exactly its first q
-    entries); when q < 8, 8 - QS entries must be readable past its end (:func:`_row_table`).
-
-    A float32 ``table``: ``ct`` = float32(T log2 e), the bits of :func:`_nb_softmax_max` (``guard`` and
-    ``exact`` unused). An int16 ``table`` (:func:`_quantized_table`: codes of quantum d): ``ct`` =
-    float32(T log2(e) d); a row whose top two scores are within ``guard`` quanta is recomputed by
-    :func:`_softmax_row` on ``exact`` ([K, QP] the float32 table, padded), so every label is the float32
-    kernel's. A tail of < 8 rows runs as a block of copied rows (dead padding rows), so a row's result
-    does not depend on the row range. Returns #live slots with bad ids."""
+def _nb_softmax_rows(tag, vtag, idx, w, table, q, temperature, r0, r1, labels, values):  # pragma: no cover - compiled
+    """:func:`_nb_softmax_max` (the same bits) for 8 (NV - 1) < q <= 8 NV = 8 len(vtag) <= 64 columns:
+    rows in blocks of 8, one row per SIMD lane for the softmax (:func:`_softmax_blocks`). ``table``
+    [K, QS] f32 C-contiguous with q <= QS (the last 8-column group is read at column q - 8, so a row
+    reads exactly its first q floats); when q < 8, 8 - QS floats must be readable past its end
+    (:func:`_row_table`). A tail of < 8 rows runs as a block of copied rows (dead padding rows),
+    so a row's result does not depend on the row range. Returns #live slots with bad ids."""
     n_vec, n_slots = len(vtag), idx.shape[1]
     sa = np.zeros(72 * n_vec, dtype=np.float32)  # [8 rows x 8 NV] scores, then [8] weight sums
     sb = np.zeros(72 * n_vec, dtype=np.float32)
+    ct = np.float32(np.float64(temperature) * _LOG2E)
     qq = np.int64(q)
     full = (r1 - r0) // _BLOCK_ROWS
     tail = (r1 - r0) - _BLOCK_ROWS * full
@@ -1303,10 +1298,6 @@ def _nb_softmax_rows(tag, vtag, idx, w, table, q, ct, guard, exact, temperature,
     tw[:tail] = w[r1 - tail : r1]
     tl = np.empty(_BLOCK_ROWS, dtype=np.int64)
     tv = np.empty(_BLOCK_ROWS, dtype=np.float32)
-    acc = np.empty(exact.shape[1], dtype=np.float32)  # the exact recompute's scratch
-    terms = np.empty(exact.shape[1], dtype=np.float32)
-    nb = np.zeros(1, dtype=np.int64)
-    ct_exact = np.float32(np.float64(temperature) * _LOG2E)
     blocks = full + (1 if tail else 0)
     bad = 0
     for s in range(blocks + 1):  # block s scored while block s - 1's softmax runs (dummies at both ends)
@@ -1318,18 +1309,68 @@ def _nb_softmax_rows(tag, vtag, idx, w, table, q, ct, guard, exact, temperature,
             dst_l, dst_v, rc = labels, values, np.int64(r0 + _BLOCK_ROWS * (s - 1))
         else:
             dst_l, dst_v, rc = tl, tv, np.int64(0)
-        ret = _softmax_blocks(tag, vtag, src_i, src_w, table, qq, ct, guard, dst_l, dst_v, rn, sa, rc, sb)
+        ret = _softmax_blocks(tag, vtag, src_i, src_w, table, qq, ct, np.float32(0.0), dst_l, dst_v, rn, sa, rc, sb)
+        if s < blocks:
+            bad += ret >> 8
+        sa, sb = sb, sa
+    labels[r1 - tail : r1] = tl[:tail]
+    values[r1 - tail : r1] = tv[:tail]
+    return bad
+
+
+@njit(fastmath=False, cache=True, nogil=True)
+def _recompute_rows(tag, idx, w, exact, q, temperature, r, tie, labels, values):  # pragma: no cover - compiled
+    """Rows r + l for the bits l of ``tie``: :func:`_softmax_row` on the float32 table ``exact`` [K, QP]
+    (padded), into labels / values [r + l] (bad ids are counted by the caller's pass)."""
+    acc = np.empty(exact.shape[1], dtype=np.float32)
+    terms = np.empty(exact.shape[1], dtype=np.float32)
+    nb = np.zeros(1, dtype=np.int64)
+    ct = np.float32(np.float64(temperature) * _LOG2E)
+    for lane in range(_BLOCK_ROWS):
+        if (tie >> lane) & 1:
+            _softmax_row(tag, idx, w, exact, q, ct, r + lane, acc, terms, nb, labels, values, r + lane)
+
+
+@njit(fastmath=False, cache=True, nogil=True)
+def _nb_softmax_rows_int16(tag, vtag, idx, w, codes, q, ct, guard, exact, temperature, r0, r1, labels,
+                           values):  # pragma: no cover - compiled
+    """:func:`_nb_softmax_rows` on an int16 table (:func:`_quantized_table`: ``codes`` [K, Q] of quantum
+    d, 8 readable codes past the end; ``ct`` = float32(T log2(e) d)): the scores are in quanta, and a row
+    whose top two are within ``guard`` quanta of each other (or that overflowed) is recomputed by
+    :func:`_recompute_rows` on ``exact`` ([K, QP] the float32 table, padded), so every label is the float32
+    kernel's. Returns #live slots with bad ids."""
+    n_vec, n_slots = len(vtag), idx.shape[1]
+    sa = np.zeros(72 * n_vec, dtype=np.float32)
+    sb = np.zeros(72 * n_vec, dtype=np.float32)
+    qq = np.int64(q)
+    full = (r1 - r0) // _BLOCK_ROWS
+    tail = (r1 - r0) - _BLOCK_ROWS * full
+    ti = np.zeros((_BLOCK_ROWS, n_slots), dtype=idx.dtype)
+    tw = np.zeros((_BLOCK_ROWS, n_slots), dtype=w.dtype)
+    ti[:tail] = idx[r1 - tail : r1]
+    tw[:tail] = w[r1 - tail : r1]
+    tl = np.empty(_BLOCK_ROWS, dtype=np.int64)
+    tv = np.empty(_BLOCK_ROWS, dtype=np.float32)
+    blocks = full + (1 if tail else 0)
+    bad = 0
+    for s in range(blocks + 1):
+        if s < full:
+            src_i, src_w, rn = idx, w, np.int64(r0 + _BLOCK_ROWS * s)
+        else:
+            src_i, src_w, rn = ti, tw, np.int64(0)
+        if 1 <= s <= full:
+            dst_l, dst_v, rc = labels, values, np.int64(r0 + _BLOCK_ROWS * (s - 1))
+        else:
+            dst_l, dst_v, rc = tl, tv, np.int64(0)
+        ret = _softmax_blocks(tag, vtag, src_i, src_w, codes, qq, ct, guard, dst_l, dst_v, rn, sa, rc, sb)
         if s < blocks:
             bad += ret >> 8
         tie = ret & 255
         if tie:  # block s - 1's near-ties (never a dummy's: its rows are dead)
-            for lane in range(_BLOCK_ROWS):
-                if (tie >> lane) & 1:
-                    if s <= full:
-                        _softmax_row(tag, idx, w, exact, q, ct_exact, rc + lane, acc, terms, nb, labels, values,
-                                     rc + lane)
-                    else:
-                        _softmax_row(tag, ti, tw, exact, q, ct_exact, lane, acc, terms, nb, tl, tv, lane)
+            if s <= full:
+                _recompute_rows(tag, idx, w, exact, qq, temperature, rc, tie, labels, values)
+            else:
+                _recompute_rows(tag, ti, tw, exact, qq, temperature, np.int64(0), tie, tl, tv)
         sa, sb = sb, sa
     labels[r1 - tail : r1] = tl[:tail]
     values[r1 - tail : r1] = tv[:tail]
@@ -1467,28 +1508,24 @@ def sparse_softmax_max(
         k, q = tt.shape
         n_vec = -(-q // _LANES)
         temp = np.float32(temperature)
-        ct = np.float32(np.float64(temp) * _LOG2E)
         if ii.shape[1] and n_vec <= _ROW_VECTORS_MAX:  # 8 rows per block, one per lane
             if quantize is None:
                 quantize = tt.nbytes > _EXACT_TABLE_BYTES
             quant = _quantized_table(tt, ii.shape[1]) if quantize and q >= 2 and np.isfinite(tt).all() else None
             tags = (_slot_tag(ii.shape[1]), _slot_tag(n_vec))
             if quant is None:
-                head = tags + (ii, ww, _row_table(tt), q, ct, np.float32(0.0), _NO_EXACT, temp)
+                kernel, head = _nb_softmax_rows, tags + (ii, ww, _row_table(tt), q, temp)
             else:
                 codes, d, guard, _ = quant
+                kernel = _nb_softmax_rows_int16
                 head = tags + (ii, ww, codes, q, np.float32(np.float64(temp) * _LOG2E * d), np.float32(guard),
                                _padded_table(tt), temp)
-            kernel = _nb_softmax_rows
         else:
             kernel, head = _nb_softmax_max, (_slot_tag(ii.shape[1]), ii, ww, _padded_table(tt), q, temp)
         bad = sum(_run_rows(kernel, m, head, (labels.numpy(), values.numpy())))
         _raise_on_bad_ids(bad, table.shape[0])
     return labels, values
 
-
-_NO_EXACT = np.zeros((1, _LANES), dtype=np.float32)
-"""_nb_softmax_rows's ``exact`` table on a float32 table (not read)."""
 
 
 @njit(fastmath=False, cache=True, nogil=True)
