@@ -1126,7 +1126,10 @@ class _SoftmaxIR:
             ws = self.splat(wj)
             wsum = b.fadd(wsum, ws)
             for v in range(self.n_vec):
-                base_p, off = (self.tp, b.add(row, _ir.Constant(i64, 8 * v))) if v < self.n_vec - 1 else (self.tp_last, row)
+                if v < self.n_vec - 1:
+                    base_p, off = self.tp, b.add(row, _ir.Constant(i64, 8 * v))
+                else:
+                    base_p, off = self.tp_last, row
                 if self.quant:  # 8 int16 codes -> float32 (exact), acc += t * w fused
                     i16x = _ir.VectorType(_ir.IntType(16), _LANES)
                     codes = b.load(b.bitcast(b.gep(base_p, [off]), i16x.as_pointer()), align=2)
@@ -1218,7 +1221,8 @@ class _SoftmaxIR:
             conf = b.fdiv(self.const(1.0), b.load(sump))
             has = b.fcmp_ordered(">", b.load(self.lanes(sc, 64 * nv), align=4), self.const(0.0))
             if self.quant:  # also |max| past any code sum (an overflowed weight): the exact recompute
-                sane = b.and_(b.fcmp_ordered("<", b.call(self.fabs(), [m]), b.fmul(self.const(_QUANT_SCORE_MAX), wsums())),
+                top = b.fmul(self.const(_QUANT_SCORE_MAX), wsums())
+                sane = b.and_(b.fcmp_ordered("<", b.call(self.fabs(), [m]), top),
                               b.fcmp_ordered("<", b.call(self.fabs(), [st["cti"]]), self.const(3e38)))
                 tie = b.and_(has, b.or_(b.icmp_signed("!=", cnt, self.const(1, self.i8x)), b.not_(sane)))
                 b.store(b.zext(b.bitcast(tie, _ir.IntType(_LANES)), i64), self.tie_p)
