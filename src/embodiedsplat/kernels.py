@@ -1239,7 +1239,8 @@ def _softmax_blocks(typingctx, tag, vtag, idx, w, table, q, ct, guard, labels, v
     """One step of :func:`_nb_softmax_rows`: the scores of rows rn .. rn+7 of idx / w into the scratch
     scn (:meth:`_SoftmaxIR.score_row`), interleaved with the softmax of the 8 rows whose scores scc
     holds into labels / values [rc : rc + 8] (:meth:`_SoftmaxIR.softmax_steps`), so that the softmax's
-    arithmetic runs while the next rows' table reads wait on memory. ``tag`` (0,) * S, ``vtag`` (0,) *
+    arithmetic runs while the next rows' table reads wait on memory (an int16 table, in L2: the 8 rows'
+    scores, then the softmax; interleaved, LLVM spilled more and it ran 8% slower). ``tag`` (0,) * S, ``vtag`` (0,) *
     NV (compile time). Returns ``256 * n + tie``: n = rn's rows' #live slots with ids outside [0, K); tie
     (an int16 ``table``, else 0) = bit l set when row rc + l is a near-tie to recompute exactly. A block of
     plain rows (:meth:`_SoftmaxIR.plain`, the common case) takes a branch-free path. (Called from one place:
@@ -1267,7 +1268,11 @@ def _softmax_blocks(typingctx, tag, vtag, idx, w, table, q, ct, guard, labels, v
             nbad = zero
             for i in range(_BLOCK_ROWS):
                 nbad = builder.add(nbad, cx.score_row(rn, i, is_plain, scn))
-                for step in steps[per * i: per * (i + 1)]:
+                if not cx.quant:
+                    for step in steps[per * i: per * (i + 1)]:
+                        step()
+            if cx.quant:  # not interleaved (see the doc)
+                for step in steps:
                     step()
             builder.store(nbad, bad_p)
 
