@@ -19,7 +19,7 @@ kernel's own exp / sum error) and the softmax of scores summed in float64 from t
 with the largest |ln conf - ln p64| beside the bound the new kernels state for an int16 table
 (``T * kernels.quantization_bound + 1e-5``).
 Prints a table (wall and process CPU medians, CPU ratios); ``--json`` writes it.
-Usage: ``python bench/classify_ab.py [--old-rev 7992d17] [--repeats 7] [--M 3200000] [--json PATH]``
+Usage: ``python bench/classify_ab.py [--old-rev 7992d17] [--repeats 7] [--M 3200000] [--threads N] [--json PATH]``
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numba
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -70,8 +71,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--temperature", type=float, default=100.0)
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--check-rows", type=int, default=400_000)
+    ap.add_argument("--threads", type=int, default=None,
+                    help="numba threads for the kernels (default: numba's; 1 = CPU per row without the split)")
     add_json_argument(ap)
     args = ap.parse_args(argv)
+    if args.threads is not None:
+        numba.set_num_threads(args.threads)
     tmp = tempfile.TemporaryDirectory()
     old = load_old(args.old_rev, Path(tmp.name))
 
@@ -136,6 +141,7 @@ def main(argv=None) -> dict:
         print(f"{name:24s} {ow:9.1f} {nw:9.1f} {oc:9.1f} {nc:9.1f}  {oc / nc:8.2f}x {ow / nw:9.2f}x")
     print(f"checks on {n:,} rows: {checks}")
     results = {"old_rev": args.old_rev, "M": args.M, "K": args.K, "classes": args.classes, "paths": table,
+               "threads": numba.get_num_threads(),
                "classify20_ms": table["classify20 api"]["new_ms"], "classify20_ms_old": table["classify20 api"]["old_ms"],
                "checks": checks, "machine": machine_info()}
     print(f"load avg {results['machine'].get('loadavg_1min')}")

@@ -20,7 +20,9 @@ Two back ends share one contract:
   ``numba.get_num_threads()`` plain threads (:func:`_run_rows`) and compiled per slot count S (the
   slot loop unrolled). The one-column sum takes 8 rows per SIMD step, one row per lane
   (:func:`_q1_block`); classify (Q <= 64, compiled per number of 8-column vectors) scores 8 rows
-  at a time, transposes them and runs the softmax one row per lane (:func:`_softmax_blocks`); the
+  at a time, transposes them and runs the softmax one row per lane (:func:`_softmax_blocks`; a table
+  past 256 KiB is read as int16 codes, near-ties recomputed on the float32 table, so the labels do not
+  change: :func:`sparse_softmax_max`); the
   fused select for 2-32 columns keeps a row's sums in registers (:func:`_select_row`). The other
   multi-column kernels are ``prange`` loops.
 * ``"torch"`` (the reference; any device, the CUDA path): chunks of rows, one gather + ``addcmul``
