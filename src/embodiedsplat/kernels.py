@@ -1410,31 +1410,33 @@ _EXACT_TABLE_BYTES = 1 << 18
 are; larger ones (20 classes: K > 3,276 entries) are quantised to int16 (half the bytes)."""
 
 
-@njit(cache=True)
-def _nb_quantize_rows(tt, codes):  # pragma: no cover - compiled
+@njit(cache=True, nogil=True)
+def _nb_quantize_rows(tt, codes, exact):  # pragma: no cover - compiled
     """tt [K, Q] float32 -> codes [K, Q] int16 = round((t - mid_k) / d), mid_k the midpoint of row k's
-    range, d = R / (2 * 32767), R the largest row range; returns (d, R, max |t|) as float64."""
+    range, d = R / (2 * 32767), R the largest row range, and exact [K, QP] = tt zero-padded (one pass
+    over tt for both copies); returns (d, R, max |t|) as float64 (d = 0: no codes written)."""
     k, q = tt.shape
+    mids = np.empty(k, dtype=np.float64)
     r = 0.0
     tmax = 0.0
     for i in range(k):
         lo, hi = np.float64(tt[i, 0]), np.float64(tt[i, 0])
         for c in range(q):
-            v = np.float64(tt[i, c])
-            lo, hi = min(lo, v), max(hi, v)
+            v = tt[i, c]
+            exact[i, c] = v
+            lo, hi = min(lo, np.float64(v)), max(hi, np.float64(v))
+        for c in range(q, exact.shape[1]):
+            exact[i, c] = 0.0
+        mids[i] = 0.5 * (lo + hi)
         r = max(r, hi - lo)
         tmax = max(tmax, abs(lo), abs(hi))
     if not r > 0:
         return 0.0, r, tmax
     d = r / (2.0 * _QUANT_CODE_MAX)
+    inv = 1.0 / d
     for i in range(k):
-        lo, hi = np.float64(tt[i, 0]), np.float64(tt[i, 0])
         for c in range(q):
-            v = np.float64(tt[i, c])
-            lo, hi = min(lo, v), max(hi, v)
-        mid = 0.5 * (lo + hi)
-        for c in range(q):
-            x = np.rint((np.float64(tt[i, c]) - mid) / d)
+            x = np.rint((np.float64(tt[i, c]) - mids[i]) * inv)
             codes[i, c] = np.int16(min(max(x, -_QUANT_CODE_MAX), _QUANT_CODE_MAX))
     return d, r, tmax
 
@@ -1446,7 +1448,8 @@ def _quantized_table(tt: np.ndarray, n_slots: int):
     the table (the largest row range / 65534): |q_kc d - (t_kc - mid_k)| <= d / 2. The per-entry shift
     mid_k is never added back: a Gaussian's scores are a weighted mean of its entries' rows (weights
     summing to 1), so it moves all Q scores of a row alike, which changes neither their softmax nor
-    their argmax. Returns ``(codes [K, Q] int16 with 8 readable codes past the end, d, guard, e)``:
+    their argmax. Returns ``(codes [K, Q] int16 with 8 readable codes past the end, d, guard, e, exact)``
+    (exact: ``tt`` padded to [K, QP], :func:`_padded_table`'s, for the recompute):
     ``guard`` (quanta) bounds how far two quantised score differences can be from the float32 kernel's
     (d / 2 per score from the codes, plus both kernels' float32 rounding over S slots and the
     renormalisation, plus the rounding of the compare), so a row whose top two quantised scores are more
@@ -1455,7 +1458,8 @@ def _quantized_table(tt: np.ndarray, n_slots: int):
     k, q = tt.shape
     buf = np.zeros(max(k, 1) * q + _LANES, dtype=np.int16)
     codes = buf[: k * q].reshape(k, q)
-    d, r, tmax = _nb_quantize_rows(tt, codes)
+    exact = np.empty((k, -(-q // _LANES) * _LANES), dtype=np.float32)
+    d, r, tmax = _nb_quantize_rows(tt, codes, exact)
     if not d > 0:
         return None
     n = 2 * n_slots + 4                       # roundings on a score's path: products, sums, 1 / wsum, scale
@@ -1464,7 +1468,7 @@ def _quantized_table(tt: np.ndarray, n_slots: int):
     guard = 1.01 * guard + 2.0**-24 * (_QUANT_SCORE_MAX + guard) * 4   # the compare's threshold rounding
     if guard > _QUANT_GUARD_MAX:
         return None
-    return codes, d, guard, d + (gamma + 2.0**-24) * r   # + the rounding of ct max in the terms' fused step
+    return codes, d, guard, d + (gamma + 2.0**-24) * r, exact   # e: + the rounding of ct max in the terms
 
 
 def quantization_bound(table: torch.Tensor, n_slots: int) -> float | None:
@@ -1527,10 +1531,10 @@ def sparse_softmax_max(
             if quant is None:
                 kernel, head = _nb_softmax_rows, tags + (ii, ww, _row_table(tt), q, temp)
             else:
-                codes, d, guard, _ = quant
+                codes, d, guard, _, exact = quant
                 kernel = _nb_softmax_rows_int16
                 head = tags + (ii, ww, codes, q, np.float32(np.float64(temp) * _LOG2E * d), np.float32(guard),
-                               _padded_table(tt), temp)
+                               exact, temp)
         else:
             kernel, head = _nb_softmax_max, (_slot_tag(ii.shape[1]), ii, ww, _padded_table(tt), q, temp)
         bad = sum(_run_rows(kernel, m, head, (labels.numpy(), values.numpy())))
