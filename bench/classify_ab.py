@@ -17,7 +17,7 @@ Checks on ``--check-rows`` rows: labels old == new, labels == the first argmax o
 distance to two float64 references: the softmax of the float32 scores computed in float64 (the
 kernel's own exp / sum error) and the softmax of scores summed in float64 from the same [K, 20] table,
 with the largest |ln conf - ln p64| beside the bound the new kernels state for an int16 table
-(``T * kernels.quantization_bound + 1e-5``).
+(``T * kernels.quantization_bound + 1.1e-4``).
 Prints a table (wall and process CPU medians, CPU ratios); ``--json`` writes it.
 Usage: ``python bench/classify_ab.py [--old-rev 7992d17] [--repeats 7] [--M 3200000] [--threads N] [--json PATH]``
 """
@@ -57,7 +57,7 @@ def references(idx, w, table, temperature: float, labels, conf) -> dict:
             "conf_max_abs_err_vs_f32_scores": float((c - p32)[live].abs().max()),
             "conf_max_abs_err_vs_f64_scores": float((c - p64)[live].abs().max()),
             "conf_max_log_err_vs_f64_scores": float((c[live].log() - p64[live].log()).abs().max()),
-            "int16_log_bound": None if bound is None else temperature * bound + 1e-5}
+            "int16_log_bound": None if bound is None else temperature * bound + 1.1e-4}
 
 
 def main(argv=None) -> dict:

@@ -890,9 +890,10 @@ _EXP2_POLY = (0.6931470036506653, 0.24022242426872253, 0.05550733581185341, 0.00
               0.001326472731307149)
 """c_1 .. c_5 of 2^r ~ 1 + c_1 r + ... + c_5 r^5 on |r| <= 1/2 (a minimax fit of the relative error,
 float32 coefficients; by Horner steps in float32 the relative error is <= 1.7e-7, and 2^0 = 1 exactly)."""
-_EXP2_POLY4 = (0.6931241750717163, 0.24024099111557007, 0.05590643361210823, 0.009582850150763988)
-"""A degree-4 fit of the same (relative error <= 2.9e-6 in float32 Horner steps): the int16-table kernel's
-terms, whose scores are already within the table's quantum (:func:`quantization_bound`)."""
+_EXP2_POLY3 = (0.693282961845398, 0.2422109991312027, 0.055008891969919205)
+"""A degree-3 fit of the same (relative error <= 1.02e-4 in float32 Horner steps; a degree-4 fit, 2.9e-6,
+ran ~4% slower): the int16-table kernel's terms, whose scores are already only within the table's quantum
+(:func:`quantization_bound`: T e ~ 1.3e-3 at paper scale)."""
 _EXP2_LO = -125.0
 """Exponents below are clamped here (2^-125 ~ 2.4e-38: a term that small never changes a sum >= 1)."""
 _EXP2_ROUND = 12582912.0
@@ -1192,7 +1193,7 @@ class _SoftmaxIR:
                             if "nm" not in st:
                                 st["cti"] = b.fmul(self.splat(self.ct), b.fdiv(self.const(1.0), wsums()))
                                 st["nm"] = b.fmul(st["m"], b.fneg(st["cti"]))
-                            val = _exp2_vec(b, b.call(self.fma(), [st["cols"][c], st["cti"], st["nm"]]), _EXP2_POLY4)
+                            val = _exp2_vec(b, b.call(self.fma(), [st["cols"][c], st["cti"], st["nm"]]), _EXP2_POLY3)
                         else:
                             val = _exp2_vec(b, b.fmul(b.fsub(st["cols"][c], st["m"]), self.splat(self.ct)))
                         b.store(val if c == 0 else b.fadd(b.load(sump), val), sump)
@@ -1473,11 +1474,11 @@ def _quantized_table(tt: np.ndarray, n_slots: int):
 
 def quantization_bound(table: torch.Tensor, n_slots: int) -> float | None:
     """e such that the confidences :func:`sparse_softmax_max` gives on the int16 copy of ``table`` [K, Q]
-    (rows of ``n_slots`` slots) satisfy ``|ln conf - ln p| <= temperature * e + 1e-5``, p the float64
+    (rows of ``n_slots`` slots) satisfy ``|ln conf - ln p| <= temperature * e + 1.1e-4``, p the float64
     softmax of the float64 scores; None when it would not quantise this table. e = d + gamma R: d the
     quantum (each quantised score is within d / 2 of the exact one up to a shift common to the row, so
     a difference of two within d), R the largest row range, gamma the float32 rounding over the slots;
-    1e-5 covers the terms' degree-4 polynomial (:data:`_EXP2_POLY4`) and the last roundings."""
+    1.1e-4 covers the terms' degree-3 polynomial (:data:`_EXP2_POLY3`) and the last roundings."""
     tt = np.ascontiguousarray(table.detach().to(torch.float32).cpu().numpy())
     if tt.ndim != 2 or tt.shape[1] < 2 or not np.isfinite(tt).all():
         return None
@@ -1503,9 +1504,9 @@ def sparse_softmax_max(
             are :func:`sparse_weighted_sum`'s bits); -1 for rows without a live slot.
         values: [M] float32, the largest class probability ``1 / sum_c 2^(ct (s_c - s_max))``,
             ct = float32(temperature log2 e), each term within 1.7e-7 (relative) of its exact value;
-            quantised: the scores s_c are the int16 table's, so ``|ln value - ln p| <= T e + 1e-5``
+            quantised: the scores s_c are the int16 table's, so ``|ln value - ln p| <= T e + 1.1e-4``
             for the float64 softmax p (e = :func:`quantization_bound`; 20 classes on the paper-scale
-            bench: e = 1.1e-5, so within 0.11% at T = 100); 0 for rows without a live slot.
+            bench: e = 1.27e-5, so within 0.14% at T = 100); 0 for rows without a live slot.
     """
     idx, w, table = _check_inputs(idx, w, table)
     if table.shape[1] == 0:

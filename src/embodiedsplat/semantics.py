@@ -204,8 +204,8 @@ def classify(
     gives); its probabilities materialise [M, C], its labels on CPU come from a fused kernel
     (:func:`kernels.sparse_softmax_max`) that does not. On a [K, C] table past 256 KiB (20 prompts: K >
     3,276) that kernel reads the cosines as int16 codes: the labels are unchanged, the confidences within
-    a factor exp(+-(temperature * e + 1e-5)) of the exact ones (e = :func:`kernels.quantization_bound`,
-    ~1.3e-5 for 20 prompts at paper scale: 0.13% at T = 100).
+    a factor exp(+-(temperature * e + 1.1e-4)) of the exact ones (e = :func:`kernels.quantization_bound`,
+    ~1.3e-5 for 20 prompts at paper scale: 0.14% at T = 100).
 
     Returns ``probs [M, C]`` when ``return_probs``; else ``(labels [M] int64, confidence [M])``; the
     entry-softmax labels come from a fused argmax that never materialises [M, C]. Gaussians without
