@@ -201,6 +201,12 @@ def _entry_rule_labels(mapper, dim: int) -> None:
     for q in range(16, kernels.COSINE_MAX_QUERIES + 1, 8):
         classes = torch.randn(q, dim, generator=torch.Generator().manual_seed(q))
         semantics.classify(v.sem_idx, v.sem_w, v.codebook, classes.to(v.codebook.device), rule="feature-softmax")
+    # A map whose class table outgrows 256 KiB (20 classes: K > 3,276 entries) scores on an int16 copy of
+    # it (kernels._nb_softmax_rows_int16): the throwaway map is too small to reach it, so each width once.
+    if v.sem_idx.device.type == "cpu":
+        for q in range(8, kernels.COSINE_MAX_QUERIES + 1, 8):
+            table = torch.randn(v.codebook.shape[0], q, generator=torch.Generator().manual_seed(q))
+            kernels.sparse_softmax_max(v.sem_idx[:64], v.sem_w[:64], table, 100.0, quantize=True)
     # The search's fused select keeps a row in registers per group of 8 columns (kernels._select_row), up to
     # 32: /query above ran one group; a batch of 9-32 query vectors needs 2-4 (seconds each to compile).
     if v.sem_idx.device.type == "cpu":

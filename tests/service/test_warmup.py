@@ -81,7 +81,8 @@ def test_first_requests_after_ready_compile_no_kernel(redkitchen_dir, tmp_path):
     assert grown == {}, f"kernels compiled after ready (signatures at ready -> after): {grown}"
     # the warm-up itself is what compiled them: query scoring, selection, boxes, render, fusion, decode
     for name in ("embodiedsplat.kernels._nb_select_regs", "embodiedsplat.kernels._nb_argmax",
-                 "embodiedsplat.kernels._nb_sum_q1", "embodiedsplat.search.boxes._boxes",
+                 "embodiedsplat.kernels._nb_sum_q1", "embodiedsplat.kernels._nb_softmax_rows_int16",
+                 "embodiedsplat.search.boxes._boxes",
                  "embodiedsplat.search.entry_index._candidates", "embodiedsplat.render.cpu._composite",
                  "embodiedsplat._fusion_numba._fuse_pairs_caches", "embodiedsplat_server.codec._metres_kernel"):
         assert out["warmup_kernels"].get(name, 0) >= 1, (name, out["warmup_kernels"])
