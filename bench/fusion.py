@@ -6,7 +6,8 @@ decoding is excluded); ``keyframes_per_cpu_s`` divides by the process's CPU time
 of wall time, ``keyframes_per_main_cpu_s_warm`` by the calling thread's alone (``OnlineMapper(threads=2)``
 puts part of a keyframe on a second thread: the critical path where a second core is free); the
 ``*_warm`` figures leave out the first two keyframes (process warm-up).
-Usage: ``python bench/fusion.py [--frames N] [--backend auto|numba|torch] [--mapper-threads 1|2] [--json PATH]``.
+Usage: ``python bench/fusion.py [--frames N] [--backend auto|numba|torch] [--mapper-threads 1|2]
+[--codebook-dtype int11 --semantic-weight-dtype uint8] [--json PATH]``.
 """
 
 from __future__ import annotations
@@ -44,12 +45,16 @@ def main() -> None:
     ap.add_argument("--mapper-threads", type=int, default=None, choices=(1, 2),
                     help="OnlineMapper(threads=): 2 lets a keyframe use a second thread, 1 does not (default: the "
                          "engine's auto, 2 for keyframes that find the load average below the CPU count)")
+    ap.add_argument("--codebook-dtype", default="float32", help="MapConfig.codebook_dtype (int11: the compact layout)")
+    ap.add_argument("--semantic-weight-dtype", default="float32",
+                    help="MapConfig.semantic_weight_dtype (uint8: the compact layout)")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
     ds = SevenScenesDataset(args.data)
-    mapper = OnlineMapper(MapConfig(device=args.device, stride=args.stride), backend=args.backend,
+    mapper = OnlineMapper(MapConfig(device=args.device, stride=args.stride, codebook_dtype=args.codebook_dtype,
+                                    semantic_weight_dtype=args.semantic_weight_dtype), backend=args.backend,
                           threads=args.mapper_threads)
     gen = torch.Generator().manual_seed(0)
     busy = key_busy = key_cpu = 0.0
@@ -84,6 +89,7 @@ def main() -> None:
     kf = st["keyframes"]
     result = {
         "frames": n,
+        "codebook_dtype": args.codebook_dtype, "semantic_weight_dtype": args.semantic_weight_dtype,
         "keyframes": kf,
         "gaussians": st["num_gaussians"],
         "codebook_size": st["codebook_size"],
