@@ -22,17 +22,19 @@ import numpy as np
 import torch
 
 
-def load_old(rev: str, folder: Path):
-    """The kernels module of git revision ``rev``, as ``embodiedsplat.kernels_old`` (old vs new kernels
-    interleaved in one process: bench/query_ab.py, bench/classify_ab.py); written to ``folder``."""
+def load_old(rev: str, folder: Path, module: str = "kernels"):
+    """The engine module ``module`` (e.g. "kernels", "_quantized_numba") of git revision ``rev``, as
+    ``embodiedsplat.<module>_old`` (old vs new kernels interleaved in one process: bench/query_ab.py,
+    bench/classify_ab.py, bench/quant_fusion_ab.py); written to ``folder``. Its relative imports resolve
+    to the working tree's package."""
     root = Path(__file__).resolve().parents[1]
-    src = subprocess.run(["git", "show", f"{rev}:src/embodiedsplat/kernels.py"], cwd=root, check=True,
+    src = subprocess.run(["git", "show", f"{rev}:src/embodiedsplat/{module}.py"], cwd=root, check=True,
                          capture_output=True, text=True).stdout
-    path = folder / "kernels_old.py"
+    path = folder / f"{module}_old.py"
     path.write_text(src)
-    spec = importlib.util.spec_from_file_location("embodiedsplat.kernels_old", path)
+    spec = importlib.util.spec_from_file_location(f"embodiedsplat.{module}_old", path)
     mod = importlib.util.module_from_spec(spec)
-    sys.modules["embodiedsplat.kernels_old"] = mod
+    sys.modules[f"embodiedsplat.{module}_old"] = mod
     spec.loader.exec_module(mod)
     return mod
 

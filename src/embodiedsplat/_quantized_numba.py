@@ -13,85 +13,155 @@ from .quantized import CANDIDATES
 _CANDIDATES = CANDIDATES.numpy().copy()  # [32] float32
 
 
-@numba.njit(cache=True, nogil=True)
-def _quantize_row(w, q_out, cand):  # pragma: no cover - jitted
-    """w [S] float32 raw weights (sorted descending, 0 = dead) -> q_out [S] uint8 (quantized.quantize_weights)."""
-    s = w.shape[0]
-    total = w[0]
+BLOCK = 128
+"""Rows that :func:`_quantize_block` rounds together (slot-major [S, BLOCK] work arrays, a few KB: L1)."""
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _scratch(s):  # pragma: no cover - jitted
+    """The work arrays of :func:`_quantize_block` for rows of ``s`` slots: wt, pt, qt [S, BLOCK] and
+    ok, top, qd, err, best_err, best [BLOCK] (all float32)."""
+    return (np.zeros((s, BLOCK), np.float32), np.empty((s, BLOCK), np.float32), np.empty((s, BLOCK), np.float32),
+            np.empty(BLOCK, np.float32), np.empty(BLOCK, np.float32), np.empty(BLOCK, np.float32),
+            np.empty(BLOCK, np.float32), np.empty(BLOCK, np.float32), np.empty(BLOCK, np.float32))
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _quantize_block(n, cand, wt, pt, qt, ok, top, qd, err, best_err, best):  # pragma: no cover - jitted
+    """quantized.quantize_weights of ``n`` rows held slot-major: wt [S, BLOCK] float32 raw weights (column
+    i = row i, sorted descending, 0 = dead) -> qt [S, BLOCK] float32 rounded weights (integers 0..255).
+
+    The rows run in the inner loops (vectorised, 8 per instruction), the candidates in the outer one:
+    every float32 operation is the reference's, in its order (``torch.where`` as selects, sums left to
+    right), so the bits are the same; a row keeps the first candidate with the smallest error (strict
+    ``<``, candidates in order), whose rounding is recomputed at the end."""
+    s = wt.shape[0]
+    for i in range(n):
+        qd[i] = wt[0, i]
     for j in range(1, s):
-        total += w[j]
-    if not total > 0:
-        for j in range(s):
-            q_out[j] = 0
-        return
-    p = np.empty(s, np.float32)
-    q = np.empty(s, np.float32)
-    top = np.float32(0.0)
+        for i in range(n):
+            qd[i] += wt[j, i]                                      # the row total, left to right
+    for i in range(n):
+        ok[i] = np.float32(1.0) if qd[i] > 0 else np.float32(0.0)
+        qd[i] = qd[i] if qd[i] > 0 else np.float32(1.0)
     for j in range(s):
-        p[j] = w[j] / total if w[j] > 0 else np.float32(0.0)
-        top = max(top, p[j])
-    best_err = np.float32(np.inf)
+        for i in range(n):
+            x = wt[j, i]
+            pt[j, i] = x / qd[i] if x > 0 else np.float32(0.0)     # exact shares p_j
+    for i in range(n):
+        top[i] = pt[0, i]
+    for j in range(1, s):
+        for i in range(n):
+            top[i] = pt[j, i] if pt[j, i] > top[i] else top[i]     # the largest share (amax)
+    for i in range(n):
+        top[i] = top[i] if ok[i] > 0 else np.float32(1.0)
+        best_err[i] = np.float32(np.inf)
+        best[i] = np.float32(-1.0)
     for k in range(cand.shape[0]):
-        mult = cand[k] / top
-        qs = np.float32(0.0)
-        for j in range(s):
-            q[j] = np.floor(p[j] * mult + np.float32(0.5)) if w[j] > 0 else np.float32(0.0)
-            qs += q[j]
-        err = np.float32(0.0)
-        for j in range(s):
-            err += abs(q[j] / qs - p[j])
-        if err < best_err:
-            best_err = err
+        c = cand[k]
+        for i in range(n):
+            top_i = c / top[i]                                      # the candidate's multiplier
+            err[i] = top_i                                          # (kept in err until the sum needs it)
+        for i in range(n):
+            v = np.floor(pt[0, i] * err[i] + np.float32(0.5)) if wt[0, i] > 0 else np.float32(0.0)
+            qt[0, i] = v
+            qd[i] = v
+        for j in range(1, s):
+            for i in range(n):
+                v = np.floor(pt[j, i] * err[i] + np.float32(0.5)) if wt[j, i] > 0 else np.float32(0.0)
+                qt[j, i] = v
+                qd[i] += v                                          # sum q, left to right
+        for i in range(n):
+            qd[i] = qd[i] if qd[i] > 0 else np.float32(1.0)
+            err[i] = abs(qt[0, i] / qd[i] - pt[0, i])
+        for j in range(1, s):
+            for i in range(n):
+                err[i] += abs(qt[j, i] / qd[i] - pt[j, i])         # L1 share error, left to right
+        kf = np.float32(k)
+        for i in range(n):
+            better = err[i] < best_err[i]
+            best_err[i] = err[i] if better else best_err[i]
+            best[i] = kf if better else best[i]
+    for i in range(n):
+        k = int(best[i])
+        if ok[i] > 0 and k >= 0:
+            mult = cand[k] / top[i]
             for j in range(s):
-                q_out[j] = np.uint8(q[j])
+                qt[j, i] = np.floor(pt[j, i] * mult + np.float32(0.5)) if wt[j, i] > 0 else np.float32(0.0)
+        else:
+            for j in range(s):
+                qt[j, i] = np.float32(0.0)
 
 
-@numba.njit(cache=True, nogil=True)  # serial, like the float kernel in _fields_numba
+@numba.njit(cache=True, nogil=True, error_model="numpy")  # serial, like the float kernel in _fields_numba
 def _update_quantized(gi, entry, wl, wg, u, g_sidx, g_q, cand):  # pragma: no cover - jitted
+    """Algorithm 1 on quantised rows ``gi`` [P] (quantized.fuse_torch), in place. Each row's raw weights
+    (after the insertion) wait in a block; a full block is rounded at once (:func:`_quantize_block`)."""
     S = g_sidx.shape[1]
+    ids = np.empty((BLOCK, S), np.int64)
+    rows = np.empty(BLOCK, np.int64)
+    wt, pt, qt, ok, top, qd, err, best_err, best = _scratch(S)
     w = np.empty(S, np.float32)
-    ids = np.empty(S, np.int64)
-    qrow = np.empty(S, np.uint8)
-    for p in range(gi.shape[0]):
+    n = 0
+    P = gi.shape[0]
+    for p in range(P):
         g = gi[p]
         lc = wl[p]
         gc = wg[p]
         den = lc + gc
         if entry[p] < 0:  # no instance: the raw weights stay, omega_g grows (eq. 2b)
             u[p] = u[p] * (den / gc)
-            continue
-        qs = np.float32(g_q[g, 0])
-        for j in range(1, S):
-            qs += np.float32(g_q[g, j])
-        step = (u[p] / gc) / qs if qs > 0 else np.float32(0.0)  # raw weight j = q_j / sum q * U / omega_g
-        keep = gc / den  # line 3
-        new_w = (lc / den) * lc  # line 4
-        pos = 0
-        for j in range(S):
-            w[j] = (np.float32(g_q[g, j]) * step) * keep
-            ids[j] = g_sidx[g, j]
-            if w[j] >= new_w:
-                pos += 1
-        if pos < S:  # lines 5-6: insert after every weight >= new_w, drop the tail
-            for j in range(S - 1, pos, -1):
-                w[j] = w[j - 1]
-                ids[j] = ids[j - 1]
-            w[pos] = new_w
-            ids[pos] = entry[p]
-        total = w[0]
-        for j in range(1, S):
-            total += w[j]
-        u[p] = total * den
-        _quantize_row(w, qrow, cand)
-        for j in range(S):
-            g_q[g, j] = qrow[j]
-            g_sidx[g, j] = ids[j] if qrow[j] > 0 else 0  # rounded to 0: dead, id 0
+        else:
+            qs = np.float32(g_q[g, 0])
+            for j in range(1, S):
+                qs += np.float32(g_q[g, j])
+            step = (u[p] / gc) / qs if qs > 0 else np.float32(0.0)  # raw weight j = q_j / sum q * U / omega_g
+            keep = gc / den  # line 3
+            new_w = (lc / den) * lc  # line 4
+            pos = 0
+            for j in range(S):
+                w[j] = (np.float32(g_q[g, j]) * step) * keep
+                ids[n, j] = g_sidx[g, j]
+                if w[j] >= new_w:
+                    pos += 1
+            if pos < S:  # lines 5-6: insert after every weight >= new_w, drop the tail
+                for j in range(S - 1, pos, -1):
+                    w[j] = w[j - 1]
+                    ids[n, j] = ids[n, j - 1]
+                w[pos] = new_w
+                ids[n, pos] = entry[p]
+            total = w[0]
+            for j in range(1, S):
+                total += w[j]
+            u[p] = total * den
+            for j in range(S):
+                wt[j, n] = w[j]
+            rows[n] = g
+            n += 1
+        if n == BLOCK or (p == P - 1 and n > 0):
+            _quantize_block(n, cand, wt, pt, qt, ok, top, qd, err, best_err, best)
+            for i in range(n):
+                r = rows[i]
+                for j in range(S):
+                    q = np.uint8(qt[j, i])
+                    g_q[r, j] = q
+                    g_sidx[r, j] = ids[i, j] if q > 0 else 0  # rounded to 0: dead, id 0
+            n = 0
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _quantize_rows(w, q, cand):  # pragma: no cover - jitted
-    for i in range(w.shape[0]):
-        _quantize_row(w[i], q[i], cand)
+    S = w.shape[1]
+    wt, pt, qt, ok, top, qd, err, best_err, best = _scratch(S)
+    for r0 in range(0, w.shape[0], BLOCK):
+        n = min(BLOCK, w.shape[0] - r0)
+        for i in range(n):
+            for j in range(S):
+                wt[j, i] = w[r0 + i, j]
+        _quantize_block(n, cand, wt, pt, qt, ok, top, qd, err, best_err, best)
+        for i in range(n):
+            for j in range(S):
+                q[r0 + i, j] = np.uint8(qt[j, i])
 
 
 def quantize_weights_numba(w: torch.Tensor) -> torch.Tensor:
