@@ -62,6 +62,7 @@ def main() -> None:
     n_key = two_threads = 0
     load_start = os.getloadavg()[0]
     stages: dict[str, float] = {}
+    warm_stages: dict[str, float] = {}
     n = min(args.frames, len(ds))
     for i in range(n):
         frame = ds[i]
@@ -83,6 +84,8 @@ def main() -> None:
                 warm_busy += dt
                 warm_cpu += dc
                 warm_main += dm
+                for k, v in report.timings_ms.items():
+                    warm_stages[k] = warm_stages.get(k, 0.0) + v
             for k, v in report.timings_ms.items():
                 stages[k] = stages.get(k, 0.0) + v
     st = mapper.stats()
@@ -105,6 +108,8 @@ def main() -> None:
         "warmup_keyframes": WARMUP,
         "frames_per_s": n / busy,
         "ms_per_keyframe": {k: v / max(kf, 1) for k, v in stages.items()},
+        # wall ms per stage without the first WARMUP keyframes (the first pays the numba cache loads)
+        "ms_per_keyframe_warm": {k: v / max(kf - WARMUP, 1) for k, v in warm_stages.items()},
         "semantic_mb": st["memory"]["semantic_bytes"] / 1e6,
         "geometry_mb": st["memory"]["geometry_bytes"] / 1e6,
         "stride": args.stride,
@@ -127,6 +132,8 @@ def main() -> None:
         print(f"{k:<28}{v:>14.2f}" if isinstance(v, float) else f"{k:<28}{v:>14}")
     for k, v in result["ms_per_keyframe"].items():
         print(f"{'ms/keyframe ' + k:<28}{v:>14.2f}")
+    for k, v in result["ms_per_keyframe_warm"].items():
+        print(f"{'ms/keyframe warm ' + k:<28}{v:>14.2f}")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2))
