@@ -53,6 +53,64 @@ def test_quantised_rows_are_max_scaled_and_their_shares_the_nearest_of_the_candi
     assert float(got[live_rows].mean()) < float(_share_l1(low, p)[live_rows].mean())
 
 
+def _awkward_rows(m: int, s: int, gen: torch.Generator) -> torch.Tensor:
+    """[m, s] float32 rows that the vectorised rounding must treat exactly as the reference: ties
+    (equal weights, equal candidates' errors), dead slots anywhere (also between live ones), rows of
+    every live count, zero and negative totals, one live slot, and weights from 1e-30 to 1e30."""
+    w = torch.rand((m, s), generator=gen, dtype=torch.float64)
+    kind = torch.randint(0, 8, (m,), generator=gen)
+    w = torch.where((kind == 0)[:, None], torch.randint(1, 4, (m, s), generator=gen).double(), w)   # ties
+    w = torch.where((kind == 1)[:, None], w ** 12, w)                                           # wide range
+    w = torch.where((kind == 2)[:, None], w * 1e-30, w)
+    w = torch.where((kind == 3)[:, None], w * 1e30, w)
+    live = torch.rand((m, s), generator=gen) < torch.rand((m, 1), generator=gen)                # any live count
+    w = torch.where(live, w, 0.0)
+    w[kind == 4] = 0.0                                                                          # zero total
+    w[kind == 5, 1:] = 0.0                                                                      # one live slot
+    w[kind == 6, -1] = -w[kind == 6, 0]                                                         # negative weight
+    w = w.float()
+    sort = kind != 7                                                                            # 1/8 unsorted
+    w[sort] = w[sort].sort(1, descending=True).values
+    return w
+
+
+@pytest.mark.parametrize("s", [1, 2, 5, 8, 11])
+def test_numba_rounding_is_the_torch_reference_bit_for_bit_on_awkward_rows(s):
+    gen = torch.Generator().manual_seed(10 + s)
+    w = _awkward_rows(3_000, s, gen)                    # > 8 live slots (s = 11): the generic kernel
+    q = quantized.quantize_weights(w)
+    assert torch.equal(quantize_weights_numba(w), q)
+    assert bool((q[w.float().sum(1) <= 0] == 0).all())          # zero / negative total: no live slot
+    one = ((w > 0).sum(1) == 1) & (w.sum(1) > 0)
+    assert bool((q[one].amax(1) == 255).all())                  # one live slot: all 255 of it
+
+
+def test_quantised_fusion_numba_is_the_torch_reference_on_rows_of_every_live_count():
+    gen = torch.Generator().manual_seed(12)
+    m, s, k = 6_000, 5, 400
+    w = _awkward_rows(m, s, gen)
+    w = torch.where(w > 0, w, 0.0).clamp_max(100.0)              # stored rows: no negative weights, U finite
+    w = w.sort(1, descending=True).values
+    conf = 0.05 + torch.rand(m, generator=gen)
+    q0 = quantized.quantize_weights(w)
+    idx0 = torch.where(q0 > 0, torch.randint(0, k, (m, s), generator=gen), 0).to(torch.int16)
+    scale0 = (w.sum(1) * conf).half()
+    for p in (1, 127, 128, 129, 5_000):                           # partial and full blocks of 128 rows
+        gi = torch.randperm(m, generator=gen)[:p]
+        entry = torch.where(torch.rand(p, generator=gen) < 0.1, -1, torch.randint(0, k, (p,), generator=gen))
+        wl = torch.where(torch.rand(p, generator=gen) < 0.1, conf[gi], 0.05 + 0.95 * torch.rand(p, generator=gen))
+        wg = conf[gi].clone()                                     # (wl == wg: new weight ties a carried one)
+        a = [t.clone() for t in (idx0, q0, scale0)]
+        b = [t.clone() for t in (idx0, q0, scale0)]
+        update_quantized_numba(*a, gi, entry, wl, wg)
+        quantized.fuse_torch(*b, gi, entry, wl, wg, semantics.update_sparse_caches)
+        for x, y in zip(a, b, strict=True):
+            assert torch.equal(x, y)
+        rest = torch.ones(m, dtype=torch.bool)
+        rest[gi] = False
+        assert torch.equal(a[1][rest], q0[rest]) and torch.equal(a[0][rest], idx0[rest])   # other rows untouched
+
+
 def test_score_error_is_within_the_row_bound_and_2e_3_on_random_unit_features():
     gen = torch.Generator().manual_seed(1)
     m, s, k, d = 50_000, 5, 2_000, 768
