@@ -35,6 +35,30 @@ def test_rotation_is_orthogonal_and_fixed():
     assert (packed_codebook.rotation_signs(768) == s).all()                        # deterministic
 
 
+@pytest.mark.parametrize("bits", packed_codebook.BITS)
+def test_numba_codes_are_torchs_bucketize_and_pack_byte_for_byte(bits):
+    import numpy as np
+
+    lv = packed_codebook.levels(bits)[1:]
+    mid = (lv[1:] + lv[:-1]) / 2                                  # the cell boundaries encode uses
+    up = torch.nextafter(mid, torch.tensor(2.0))
+    down = torch.nextafter(mid, torch.tensor(-2.0))
+    gen = torch.Generator().manual_seed(bits)
+    u = torch.cat([mid, up, down, torch.tensor([-1.0, 1.0, 0.0, -0.0, float("nan"), -1.5, 1.5]),
+                   torch.rand(3_000, generator=gen) * 2 - 1])  # on, just above and below every boundary
+    u = u[torch.randperm(u.numel(), generator=gen)]
+    d = 97                                                         # odd: a partial last byte
+    u = torch.nn.functional.pad(u, (0, (-u.numel()) % d), value=0.25).reshape(-1, d).contiguous()
+    ref = packed_codebook._pack(torch.bucketize(u, mid).to(torch.int32) + 1, bits)
+    out = np.full(tuple(ref.shape), 255, np.uint8)
+    packed_codebook._codes_numba(u.numpy(), mid.numpy(), packed_codebook._search_hint(bits), bits, out)
+    assert torch.equal(torch.from_numpy(out), ref)
+    x = _unit(300, 768, bits).float()
+    x[0] = 0.0
+    assert all(torch.equal(a, b) for a, b in zip(packed_codebook.encode(x, bits, backend="numba"),
+                                                 packed_codebook.encode(x, bits, backend="torch"), strict=True))
+
+
 @pytest.mark.parametrize("bits", [8, 11, 12])
 @pytest.mark.parametrize("dim", [768, 384, 10, 1])
 def test_codes_are_the_nearest_levels_of_the_rotated_rows(bits, dim):

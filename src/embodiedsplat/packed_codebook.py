@@ -143,8 +143,68 @@ def _unpack(packed: torch.Tensor, dim: int, bits: int) -> torch.Tensor:
     return (bit << torch.arange(bits, device=packed.device, dtype=torch.int32)).sum(2)
 
 
-def encode(features: torch.Tensor, bits: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """[n, D] float32 rows (unit, as the codebook stores them) -> (codes [n, B] uint8, scale [n] float32)."""
+_HINT_BINS = 8192  # uniform bins of [-1, 1] in the search hints of _codes_numba
+
+
+@functools.lru_cache(maxsize=None)
+def _search_hint(bits: int) -> np.ndarray:
+    """[_HINT_BINS] int64: for each uniform bin of [-1, 1], the index of the first cell boundary at or
+    above its left edge (where :func:`_codes_numba` starts looking; it corrects any start)."""
+    lv = _levels_np(bits)[1:]
+    mid = (lv[1:] + lv[:-1]) / np.float32(2)
+    edges = -1.0 + 2.0 * np.arange(_HINT_BINS) / _HINT_BINS
+    return np.searchsorted(mid.astype(np.float64), edges, side="left").astype(np.int64)
+
+
+@numba.njit(cache=True, nogil=True)
+def _codes_numba(u, mid, hint, bits, out):  # pragma: no cover - compiled
+    """``_pack(torch.bucketize(u, mid) + 1, bits)`` on the CPU: u [n, D] float32 in [-1, 1], mid [L]
+    float32 ascending cell boundaries, hint (:func:`_search_hint`) -> out [n, B] uint8 (integers only
+    after the comparisons, so the same bytes).
+
+    Each coordinate's index is torch's: the first boundary ``b`` with ``b >= x`` (L for NaN). It starts
+    at its bin's hint and steps down while the boundary below is >= x, then up while ``not b >= x``:
+    it ends where the boundary below is < x and its own is >= x, the one such index of sorted
+    boundaries, whatever the start (the hint only makes the steps few)."""
+    n, d = u.shape
+    nb = out.shape[1]
+    size = mid.shape[0]
+    bins = hint.shape[0]
+    for r in range(n):
+        acc = np.uint64(0)
+        have = 0
+        b = 0
+        for j in range(d):
+            x = u[r, j]
+            if x != x:
+                lo = size
+            else:
+                t = int((x + np.float32(1.0)) * np.float32(bins / 2))
+                lo = hint[min(max(t, 0), bins - 1)]
+                while lo > 0 and mid[lo - 1] >= x:
+                    lo -= 1
+                while lo < size and not (mid[lo] >= x):
+                    lo += 1
+            acc |= np.uint64(lo + 1) << np.uint64(have)               # code lo + 1 at stream bit j N
+            have += bits
+            while have >= 8:
+                out[r, b] = np.uint8(acc & np.uint64(255))
+                acc >>= np.uint64(8)
+                have -= 8
+                b += 1
+        if have > 0:
+            out[r, b] = np.uint8(acc & np.uint64(255))
+            b += 1
+        for k in range(b, nb):
+            out[r, k] = 0
+
+
+def encode(features: torch.Tensor, bits: int, backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
+    """[n, D] float32 rows (unit, as the codebook stores them) -> (codes [n, B] uint8, scale [n] float32).
+
+    The rotation and the row scales are torch's (any device); the codes of the rotated, scaled
+    coordinates come from ``torch.bucketize`` and :func:`_pack`, or on the CPU (``backend`` "auto" /
+    "numba") from :func:`_codes_numba`, the same bytes at ~1/10 of the cost."""
     if bits not in BITS:
         raise ValueError(f"bits: got {bits!r}, expected one of {BITS}")
     n, d = features.shape
@@ -152,11 +212,15 @@ def encode(features: torch.Tensor, bits: int) -> tuple[torch.Tensor, torch.Tenso
     mid = (lv[1:] + lv[:-1]) / 2                                                   # cell boundaries
     codes = torch.empty((n, row_bytes(d, bits)), dtype=torch.uint8, device=features.device)
     scale = torch.empty(n, dtype=torch.float32, device=features.device)
+    fast = resolve_backend(backend, features.device) == "numba"
     for a in range(0, n, _CHUNK):
         y = rotate(features[a:a + _CHUNK].float())
         m = y.abs().amax(1)                                                        # [c] float32
         u = (y / torch.where(m > 0, m, 1.0)[:, None]).contiguous()                 # in [-1, 1]
-        codes[a:a + _CHUNK] = _pack(torch.bucketize(u, mid).to(torch.int32) + 1, bits)
+        if fast:
+            _codes_numba(u.numpy(), mid.numpy(), _search_hint(bits), bits, codes[a:a + _CHUNK].numpy())
+        else:
+            codes[a:a + _CHUNK] = _pack(torch.bucketize(u, mid).to(torch.int32) + 1, bits)
         scale[a:a + _CHUNK] = m
     return codes, scale
 
