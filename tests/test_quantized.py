@@ -77,7 +77,7 @@ def _awkward_rows(m: int, s: int, gen: torch.Generator) -> torch.Tensor:
 @pytest.mark.parametrize("s", [1, 2, 5, 8, 11])
 def test_numba_rounding_is_the_torch_reference_bit_for_bit_on_awkward_rows(s):
     gen = torch.Generator().manual_seed(10 + s)
-    w = _awkward_rows(3_000, s, gen)                    # > 8 live slots (s = 11): the generic kernel
+    w = _awkward_rows(3_000, s, gen)                    # > 5 live slots (s = 8, 11): the generic kernel
     q = quantized.quantize_weights(w)
     assert torch.equal(quantize_weights_numba(w), q)
     assert bool((q[w.float().sum(1) <= 0] == 0).all())          # zero / negative total: no live slot

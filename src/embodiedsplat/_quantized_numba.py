@@ -17,9 +17,10 @@ _CANDIDATES = CANDIDATES.numpy().copy()  # [32] float32
 
 BLOCK = 128
 """Rows that a block kernel rounds together (slot-major [S, BLOCK] work arrays, a few KB: L1)."""
-SPECIALISED = 8
-"""Rows of up to this many live slots are rounded by a kernel compiled for their count (the slot loop
-unrolled, everything in registers); longer rows (caches of more than 9 slots) by the generic one."""
+SPECIALISED = 5
+"""Rows of up to this many live slots (all rows of the default cache_length 6) are rounded by a kernel
+compiled for their count (the slot loop unrolled, everything in registers); longer ones by the generic
+kernel (its slot loops run from memory: slower per slot). Each kernel adds ~1 s to the first, uncached compilation."""
 
 
 @functools.lru_cache(maxsize=None)
@@ -87,7 +88,7 @@ def _block_kernel(slots: int):
 
 
 _K = tuple(_block_kernel(n) for n in range(SPECIALISED + 1))   # _K[0]: the generic kernel
-_K0, _K1, _K2, _K3, _K4, _K5, _K6, _K7, _K8 = _K
+_K0, _K1, _K2, _K3, _K4, _K5 = _K
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -104,12 +105,6 @@ def _round_block(s, n, cand, wt, tot, pt, top, ok, best_err, best_mult, qt):  # 
         _K4(s, *a)
     elif s == 5:
         _K5(s, *a)
-    elif s == 6:
-        _K6(s, *a)
-    elif s == 7:
-        _K7(s, *a)
-    elif s == 8:
-        _K8(s, *a)
     else:
         _K0(s, *a)
 
