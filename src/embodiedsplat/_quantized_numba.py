@@ -23,7 +23,7 @@ compiled for their count (the slot loop unrolled, everything in registers); long
 kernel (its slot loops run from memory: slower per slot). Each kernel adds ~1 s to the first, uncached compilation."""
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _block_kernel(slots: int):
     """The kernel that rounds a block of rows whose live slots are their first ``slots`` (0: any count,
     given at run time; slower), as quantized.quantize_weights does:

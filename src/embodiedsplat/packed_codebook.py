@@ -64,7 +64,7 @@ def entry_bytes(dim: int, bits: int) -> int:
     return row_bytes(dim, bits) + 4
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _levels_np(bits: int) -> np.ndarray:
     half = 2 ** (bits - 1) - 1
     a = 1.0 / (math.sqrt(6.0) * SIGMA)
@@ -146,7 +146,7 @@ def _unpack(packed: torch.Tensor, dim: int, bits: int) -> torch.Tensor:
 _HINT_BINS = 8192  # uniform bins of [-1, 1] in the search hints of _codes_numba
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _search_hint(bits: int) -> np.ndarray:
     """[_HINT_BINS] int64: for each uniform bin of [-1, 1], the index of the first cell boundary at or
     above its left edge (where :func:`_codes_numba` starts looking; it corrects any start)."""
@@ -282,7 +282,7 @@ class PackedCodebook:
         return self.codes.numel() + 4 * self.scale.numel()
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _cosine_kernel(bits: int):
     """The numba kernel of :func:`cosines` for N = ``bits`` (a constant there, so the shifts fold):
     codes [K, B] uint8, scale [K] float32, lv [2^N] float32 levels, tt [Q, D] float32 rotated texts
