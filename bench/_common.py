@@ -45,6 +45,15 @@ def scene_gravity(root: Path) -> list[float] | None:
     return np.loadtxt(path).tolist() if path.is_file() else None
 
 
+def add_scale_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--M --K --D --L``: the map's size, paper scale by default (3.2M Gaussians, an 8.7K-entry codebook
+    of 768-d CLIP features, caches of 6 slots)."""
+    parser.add_argument("--M", type=int, default=3_200_000, help="number of Gaussians")
+    parser.add_argument("--K", type=int, default=8_700, help="codebook size")
+    parser.add_argument("--D", type=int, default=768, help="feature dimension")
+    parser.add_argument("--L", type=int, default=6, help="cache length (L-1 live slots)")
+
+
 def add_json_argument(parser: argparse.ArgumentParser) -> None:
     """The ``--json PATH`` option every benchmark takes."""
     parser.add_argument("--json", type=Path, default=None, help="also write the results as JSON to PATH")

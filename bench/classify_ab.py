@@ -35,7 +35,15 @@ import numba
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import add_json_argument, fused_field, load_old, machine_info, mapper_with_field, write_json  # noqa: E402
+from _common import (  # noqa: E402
+    add_json_argument,
+    add_scale_arguments,
+    fused_field,
+    load_old,
+    machine_info,
+    mapper_with_field,
+    write_json,
+)
 
 import embodiedsplat.semantics as sem  # noqa: E402
 from embodiedsplat import kernels as new  # noqa: E402
@@ -63,10 +71,7 @@ def references(idx, w, table, temperature: float, labels, conf) -> dict:
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--old-rev", default="7992d17", help="git revision of the old kernels (session 8 main)")
-    ap.add_argument("--M", type=int, default=3_200_000)
-    ap.add_argument("--K", type=int, default=8_700)
-    ap.add_argument("--D", type=int, default=768)
-    ap.add_argument("--L", type=int, default=6)
+    add_scale_arguments(ap)
     ap.add_argument("--classes", type=int, default=20)
     ap.add_argument("--temperature", type=float, default=100.0)
     ap.add_argument("--repeats", type=int, default=7)

@@ -26,7 +26,15 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import add_json_argument, fused_field, machine_info, mapper_with_field, print_table, write_json  # noqa: E402
+from _common import (  # noqa: E402
+    add_json_argument,
+    add_scale_arguments,
+    fused_field,
+    machine_info,
+    mapper_with_field,
+    print_table,
+    write_json,
+)
 
 LAYOUTS = {"float32": {"weight_dtype": "float32", "codebook_dtype": "float32"},
            "compact": {"weight_dtype": "uint8", "codebook_dtype": "int11"}}
@@ -34,10 +42,7 @@ LAYOUTS = {"float32": {"weight_dtype": "float32", "codebook_dtype": "float32"},
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--M", type=int, default=3_200_000)
-    ap.add_argument("--K", type=int, default=8_700)
-    ap.add_argument("--D", type=int, default=768)
-    ap.add_argument("--L", type=int, default=6)
+    add_scale_arguments(ap)
     ap.add_argument("--classes", type=int, default=20)
     ap.add_argument("--texts", type=int, default=8, help="texts of the answer comparison")
     ap.add_argument("--repeats", type=int, default=5, help="timed runs of each call per layout (median)")

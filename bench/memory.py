@@ -57,7 +57,14 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import (  # noqa: E402
-    add_json_argument, fused_field, machine_info, mapper_with_field, print_table, synthetic_field, write_json,
+    add_json_argument,
+    add_scale_arguments,
+    fused_field,
+    machine_info,
+    mapper_with_field,
+    print_table,
+    synthetic_field,
+    write_json,
 )
 
 from embodiedsplat import MapConfig, OnlineMapper, kernels, memory, packed_codebook, quantized, semantics  # noqa: E402
@@ -142,10 +149,7 @@ def scale_codes() -> dict:
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--M", type=int, default=3_200_000)
-    ap.add_argument("--K", type=int, default=8_700)
-    ap.add_argument("--D", type=int, default=768)
-    ap.add_argument("--L", type=int, default=6)
+    add_scale_arguments(ap)
     ap.add_argument("--texts", type=int, default=8, help="random text queries for the score comparison")
     ap.add_argument("--classes", type=int, default=20)
     ap.add_argument("--top", type=int, default=1000, help="top-k whose overlap is reported")

@@ -50,7 +50,15 @@ from numba import njit, prange
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import (  # noqa: E402
-    add_json_argument, fused_field, machine_info, mapper_with_field, print_table, synthetic_field, time_ms, write_json,
+    add_json_argument,
+    add_scale_arguments,
+    fused_field,
+    machine_info,
+    mapper_with_field,
+    print_table,
+    synthetic_field,
+    time_ms,
+    write_json,
 )
 
 from embodiedsplat import kernels, semantics  # noqa: E402
@@ -138,10 +146,7 @@ def dense_omd(features: torch.Tensor, text: torch.Tensor, m: int, out: torch.Ten
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--M", type=int, default=3_200_000, help="number of Gaussians")
-    ap.add_argument("--K", type=int, default=8_700, help="codebook size")
-    ap.add_argument("--D", type=int, default=768, help="feature dimension")
-    ap.add_argument("--L", type=int, default=6, help="cache length (L-1 live slots)")
+    add_scale_arguments(ap)
     ap.add_argument("--map", choices=("fused", "uniform"), default="fused", help="the caches (see the module doc)")
     ap.add_argument("--classes", type=int, default=20)
     ap.add_argument("--temperature", type=float, default=100.0)

@@ -21,7 +21,15 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import add_json_argument, fused_field, load_old, machine_info, mapper_with_field, write_json  # noqa: E402
+from _common import (  # noqa: E402
+    add_json_argument,
+    add_scale_arguments,
+    fused_field,
+    load_old,
+    machine_info,
+    mapper_with_field,
+    write_json,
+)
 
 import embodiedsplat.semantics as sem  # noqa: E402
 from embodiedsplat import kernels as new  # noqa: E402
@@ -30,10 +38,7 @@ from embodiedsplat import kernels as new  # noqa: E402
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--old-rev", default="185b2e8", help="git revision of the old kernels (session 6 main)")
-    ap.add_argument("--M", type=int, default=3_200_000)
-    ap.add_argument("--K", type=int, default=8_700)
-    ap.add_argument("--D", type=int, default=768)
-    ap.add_argument("--L", type=int, default=6)
+    add_scale_arguments(ap)
     ap.add_argument("--repeats", type=int, default=7)
     add_json_argument(ap)
     args = ap.parse_args(argv)

@@ -85,6 +85,18 @@ def test_numba_rounding_is_the_torch_reference_bit_for_bit_on_awkward_rows(s):
     assert bool((q[one].amax(1) == 255).all())                  # one live slot: all 255 of it
 
 
+def _fuse_numba_and_torch(state, gi, entry, wl, wg) -> list[torch.Tensor]:
+    """The fusion of (idx, q, scale) ``state`` by the numba kernel and by the torch reference, on copies:
+    asserts the two are bit-identical and returns the numba result."""
+    a = [t.clone() for t in state]
+    b = [t.clone() for t in state]
+    update_quantized_numba(*a, gi, entry, wl, wg)
+    quantized.fuse_torch(*b, gi, entry, wl, wg, semantics.update_sparse_caches)
+    for x, y in zip(a, b, strict=True):
+        assert torch.equal(x, y)
+    return a
+
+
 def test_quantised_fusion_numba_is_the_torch_reference_on_rows_of_every_live_count():
     gen = torch.Generator().manual_seed(12)
     m, s, k = 6_000, 5, 400
@@ -100,12 +112,7 @@ def test_quantised_fusion_numba_is_the_torch_reference_on_rows_of_every_live_cou
         entry = torch.where(torch.rand(p, generator=gen) < 0.1, -1, torch.randint(0, k, (p,), generator=gen))
         wl = torch.where(torch.rand(p, generator=gen) < 0.1, conf[gi], 0.05 + 0.95 * torch.rand(p, generator=gen))
         wg = conf[gi].clone()                                     # (wl == wg: new weight ties a carried one)
-        a = [t.clone() for t in (idx0, q0, scale0)]
-        b = [t.clone() for t in (idx0, q0, scale0)]
-        update_quantized_numba(*a, gi, entry, wl, wg)
-        quantized.fuse_torch(*b, gi, entry, wl, wg, semantics.update_sparse_caches)
-        for x, y in zip(a, b, strict=True):
-            assert torch.equal(x, y)
+        a = _fuse_numba_and_torch((idx0, q0, scale0), gi, entry, wl, wg)
         rest = torch.ones(m, dtype=torch.bool)
         rest[gi] = False
         assert torch.equal(a[1][rest], q0[rest]) and torch.equal(a[0][rest], idx0[rest])   # other rows untouched
@@ -144,12 +151,7 @@ def test_quantised_fusion_numba_and_torch_agree_bit_for_bit_and_follow_algorithm
     entry = torch.where(torch.rand(p, generator=gen) < 0.2, -1, torch.randint(0, k, (p,), generator=gen))
     wl = 0.05 + 0.95 * torch.rand(p, generator=gen)
     wg = conf[gi].clone()
-    a = [t.clone() for t in (idx0, q0, scale0)]
-    b = [t.clone() for t in (idx0, q0, scale0)]
-    update_quantized_numba(*a, gi, entry, wl, wg)
-    quantized.fuse_torch(*b, gi, entry, wl, wg, semantics.update_sparse_caches)
-    for x, y in zip(a, b, strict=True):
-        assert torch.equal(x, y)
+    a = _fuse_numba_and_torch((idx0, q0, scale0), gi, entry, wl, wg)
     # against float Algorithm 1 on the dequantised caches: the same ids where the weights are not
     # near-tied, weights within one step of the float shares
     raw = quantized.dequantize(q0[gi], scale0[gi], wg)
