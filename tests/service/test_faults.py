@@ -225,18 +225,53 @@ EXACT = {
 }
 
 
+def _stream_in_chunks_until_dead(server: Server, scene: Path, step: int = 8) -> int:
+    """Stream the scene ``step`` frames at a time with a REST snapshot after each chunk, until the server
+    kills itself at its fault point; returns the highest ``last_seq`` seen. Each snapshot is at a new
+    ``applied_seq``, so from the third on each one prunes: a pruning fault point is reached however fast the
+    stream runs (snapshots repeated at one seq overwrite one file and prune nothing; CI once streamed all 40
+    frames with too few background snapshots)."""
+    acked = -1
+    for limit in range(step, N + step, step):
+        cli = server.client(scene, "--limit", str(min(limit, N)))
+        while cli.poll() is None and server.proc.poll() is None:
+            acked = max(acked, _last_seq(server))
+            time.sleep(0.005)
+        if server.proc.poll() is None:
+            assert cli.wait(120) == 0, cli.stderr.read()
+            acked = max(acked, _last_seq(server))
+            with contextlib.suppress(httpx.HTTPError):   # the server may die answering it
+                httpx.post(f"{server.url}/v1/sessions/{SID}/snapshot", timeout=30)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                server.proc.wait(1.0)
+        if server.proc.poll() is not None:
+            if cli.poll() is None:                       # it would retry for a server that is gone
+                cli.kill()
+                cli.wait(30)
+            break
+    assert server.proc.poll() is not None, "the fault point was never reached"
+    assert server.proc.returncode == -signal.SIGKILL
+    return acked
+
+
 @pytest.mark.parametrize("point", list(EXACT))
 def test_kill9_at_an_exact_point_loses_nothing(tmp_path, scene, reference, point):
     rule, flags, exact, word = EXACT[point]
     server = Server(tmp_path, *flags).start(fault=rule)
     try:
         server.create_session()
-        cli = server.client(scene)
-        acked = server.wait_dead([], snapshot_every_s=0.3 if rule.startswith(("snapshot", "prune")) else None)
+        if rule.startswith("prune"):
+            acked = _stream_in_chunks_until_dead(server, scene)
+            server.start()
+            cli = server.client(scene)
+        else:
+            cli = server.client(scene)
+            acked = server.wait_dead([], snapshot_every_s=0.3 if rule.startswith("snapshot") else None)
         if point == "mid-replay":      # recovery dies after 7 replayed frames: the log must be as it was
             server.start(wait=False, fault="replay:7")
             server.wait_dead([])
-        server.start()
+        if not rule.startswith("prune"):
+            server.start()
         info = _finish(server, cli, reference, acked)
         rec = info["recovery"]
         if exact is not None:
