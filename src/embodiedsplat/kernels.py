@@ -49,6 +49,7 @@ from .errors import SparseFieldError
 
 from numba import njit, prange, types
 from numba.core import cgutils
+from numba.cpython.unsafe.numbers import trailing_zeros
 from numba.extending import intrinsic, overload
 
 from .backends import BACKENDS
@@ -244,14 +245,15 @@ def sparse_weighted_sum_select(
     if stop == start or q == 0:
         return empty, empty.clone(), torch.empty(0, dtype=torch.float32), n_pos
     ii, ww, tt = _numpy_views(idx, w, table)
-    tp, th = _padded_table(tt), np.ascontiguousarray(thr.numpy())
+    th = np.ascontiguousarray(thr.numpy())
     ids = _NO_IDS if row_ids is None else np.ascontiguousarray(row_ids.numpy())
     cap = max(4 * q, 4096, int(capacity or 0))
-    tag, n_vec = _slot_tag(ii.shape[1]), tp.shape[1] // _LANES
+    tag, n_vec = _slot_tag(ii.shape[1]), -(-q // _LANES)
     vtag = (0,) * n_vec
     # the row in registers (Q >= 2; a float16 weight needs the hardware conversion there)
     regs = (q >= 2 and n_vec <= _SELECT_REGISTER_VECTORS_MAX and ii.shape[1] > 0
             and (ww.dtype != np.uint16 or _NATIVE_HALF))
+    tp = _select_table(tt) if regs else _padded_table(tt)
     parts, at, bad = [], start, 0
     while at < stop:  # a full buffer returns the row it stopped before; go on (with a bigger one)
         r_out, c_out, v_out = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap, np.float32)
@@ -1617,7 +1619,7 @@ def _select_row(typingctx, tag, vtag, idx, w, table, i, th, pos, acc):
         i64, f32 = _ir.IntType(64), _ir.FloatType()
         ity, wty = ty[2].dtype, ty[3].dtype
         tab = context.make_array(ty[4])(context, builder, tab_v)
-        k = builder.extract_value(tab.shape, 0)
+        k = builder.sub(builder.extract_value(tab.shape, 0), _ir.Constant(i64, 1))   # [K + 1, 8 NV]: K ids
         ip = context.make_array(ty[2])(context, builder, idx_v).data
         wp = context.make_array(ty[3])(context, builder, w_v).data
         zero32 = _ir.Constant(f32, 0.0)
@@ -1665,23 +1667,183 @@ def _select_row(typingctx, tag, vtag, idx, w, table, i, th, pos, acc):
     return sig, codegen
 
 
+_SELECT_BLOCK = 8
+"""Rows per step of :func:`_select_block` (one row per float32 lane for the weights, their sum and 1 / sum)."""
+
+
+def _select_table(tt: np.ndarray) -> np.ndarray:
+    """[K, Q] float32 -> [K + 1, QP] float32 C-contiguous for the register kernels: zero-padded to QP
+    columns (:func:`_padded_table`) plus a zero row K. A dead slot, or one naming an id outside [0, K),
+    reads row K with weight +0.0: it adds +0.0 x +0.0 = +0.0 to every sum, which changes no sum (a sum
+    that starts at +0.0 is never -0.0), whatever the table holds elsewhere, so no select is needed."""
+    k, q = tt.shape
+    out = np.zeros((k + 1, -(-q // _LANES) * _LANES), dtype=np.float32)
+    out[:k, :q] = tt
+    return out
+
+
+@intrinsic
+def _select_block(typingctx, tag, vtag, idx, w, table, t0, th, pos, vals, keep):
+    """Rows t0 .. t0 + 7 of idx [M, S] / w [M, S] (C-contiguous; the caller guarantees t0 + 8 <= M) as
+    :func:`_select_row` does each, but 8 rows per call. ``table`` is [K + 1, 8 NV] (:func:`_select_table`,
+    zero row K), ``tag`` (0,) * S and ``vtag`` (0,) * NV as there.
+
+    One row per lane first (as :func:`_q1_block`): the 8 rows' S slots are one contiguous load, split into
+    slot vectors by shuffles; per slot ``ok = w > 0 and 0 <= id < K``; the weight kept (``ok``, else +0.0)
+    and the row read (the id, else K) go to stack slots; the weight sums (``(0 + w0) + w1 ...``, the
+    scalar order) and ``1 / wsum`` (0 without a live slot: one vdivps for 8 rows) stay in lanes. Then one
+    row at a time, 8 columns per lane, every slot added (``acc + t x w``; no select, no branch: the 8
+    rows' chains are independent), scaled by the row's ``1 / wsum``: ``vals`` [8 x 8 NV] f32 <- the
+    scaled sums, ``keep`` [8] int64 <- per row the bit mask of its columns >= ``th`` [8 NV] (ordered: NaN
+    is never kept nor positive), ``pos`` [8 NV] int32 += the 8 rows' (sum > 0), one read-modify-write
+    per block. Returns the bit mask of rows with a kept column + 256 x #live slots with a bad id."""
+    n_slots, n_vec = tag.count, vtag.count
+    ok_w = isinstance(w.dtype, types.Float) and w.dtype.bitwidth == 32 or (
+        isinstance(w.dtype, types.Integer) and not w.dtype.signed and w.dtype.bitwidth in (8, 16))
+    if not (1 <= n_vec <= _SELECT_REGISTER_VECTORS_MAX and n_slots >= 1 and ok_w and table.layout == "C"
+            and idx.layout == "C" and w.layout == "C" and isinstance(idx.dtype, types.Integer)
+            and idx.dtype.signed and vals.layout == "C" and keep.layout == "C"):
+        return None
+    sig = types.int64(tag, vtag, idx, w, table, t0, th, pos, vals, keep)
+
+    def codegen(context, builder, signature, args):
+        _, _, idx_v, w_v, tab_v, t0_v, th_v, pos_v, vals_v, keep_v = args
+        ty = signature.args
+        f8, i8x, i32, splat, const, lanes_ptr, _ = _lane_helpers(context, builder)
+        i64, f32 = _ir.IntType(64), _ir.FloatType()
+        ity, wty = ty[2].dtype, ty[3].dtype
+        rows = _SELECT_BLOCK
+        ix = _ir.IntType(64 if ity.bitwidth == 64 else 32)          # id lane type
+        ivec, mask_ty = _ir.VectorType(ix, rows), _ir.VectorType(i32, rows)
+        tab = context.make_array(ty[4])(context, builder, tab_v)
+        k = builder.sub(builder.extract_value(tab.shape, 0), _ir.Constant(i64, 1))   # the zero row
+        ks = splat(builder.trunc(k, ix) if ix.width < 64 else k, ivec)
+        base = builder.mul(t0_v, _ir.Constant(i64, n_slots))
+
+        def block(arr_v, arr_ty, elt):  # the rows' n_slots * 8 elements, one load
+            a = context.make_array(arr_ty)(context, builder, arr_v)
+            ptr = builder.bitcast(builder.gep(a.data, [base]), _ir.VectorType(elt, rows * n_slots).as_pointer())
+            return builder.load(ptr, align=1)
+
+        ids = block(idx_v, ty[2], _ir.IntType(ity.bitwidth))
+        wts = block(w_v, ty[3], f32 if isinstance(wty, types.Float) else _ir.IntType(wty.bitwidth))
+        zero = const(0.0)
+        wsum, nbad = zero, _ir.Constant(i64, 0)
+        spill_e = cgutils.alloca_once(builder, _ir.ArrayType(ix, rows * n_slots))    # [S][8] rows read
+        spill_w = cgutils.alloca_once(builder, _ir.ArrayType(f32, rows * n_slots))   # [S][8] weights kept
+        spill_inv = cgutils.alloca_once(builder, _ir.ArrayType(f32, rows))          # [8] 1 / wsum
+
+        def at(arr, n):
+            return builder.gep(arr, [_ir.Constant(i32, 0), _ir.Constant(i32, n)])
+
+        for j in range(n_slots):
+            pick = _ir.Constant(mask_ty, [r * n_slots + j for r in range(rows)])
+            e = builder.shuffle_vector(ids, _ir.Constant(ids.type, _ir.Undefined), pick)
+            if ity.bitwidth < ix.width:
+                e = builder.sext(e, ivec)
+            wr = builder.shuffle_vector(wts, _ir.Constant(wts.type, _ir.Undefined), pick)
+            if isinstance(wty, types.Float):
+                wj = wr
+            elif wty.bitwidth == 16:  # binary16 bits
+                wj = builder.fpext(builder.bitcast(wr, _ir.VectorType(_ir.HalfType(), rows)), f8)
+            else:  # uint8 quantised weights: their integer value
+                wj = builder.uitofp(wr, f8)
+            live = builder.fcmp_ordered(">", wj, zero)
+            inside = builder.icmp_unsigned("<", e, ks)
+            ok = builder.and_(live, inside)
+            bad = builder.bitcast(builder.and_(live, builder.not_(inside)), _ir.IntType(rows))
+            nbad = builder.add(nbad, builder.zext(builder.ctpop(bad), i64))
+            wl = builder.select(ok, wj, zero)
+            wsum = builder.fadd(wsum, wl)
+            builder.store(builder.select(ok, e, ks), builder.bitcast(at(spill_e, rows * j), ivec.as_pointer()), align=4)
+            builder.store(wl, builder.bitcast(at(spill_w, rows * j), f8.as_pointer()), align=4)
+        inv = builder.select(builder.fcmp_ordered(">", wsum, zero), builder.fdiv(const(1.0), wsum), zero)
+        builder.store(inv, builder.bitcast(spill_inv, f8.as_pointer()), align=4)
+        # read back as scalars (an empty asm taking the addresses keeps LLVM from lane extracts, as _q1_block)
+        ptrs = [spill_e, spill_w, spill_inv]
+        builder.asm(_ir.FunctionType(_ir.VoidType(), [p.type for p in ptrs]), "", "r,r,r,~{memory}", ptrs, True)
+        ths = [builder.load(lanes_ptr(th_v, ty[6], _ir.Constant(i64, 8 * v)), align=4) for v in range(n_vec)]
+        counts = [_ir.Constant(i8x, [0] * _LANES)] * n_vec
+        hits = _ir.Constant(i64, 0)
+        keep_a = context.make_array(ty[9])(context, builder, keep_v)
+        for r in range(rows):
+            accs = [zero] * n_vec
+            for j in range(n_slots):
+                e = builder.load(at(spill_e, rows * j + r))
+                e = builder.zext(e, i64) if ix.width < 64 else e
+                row = builder.mul(e, _ir.Constant(i64, 8 * n_vec))
+                ws = splat(builder.load(at(spill_w, rows * j + r)))
+                for v in range(n_vec):
+                    t = builder.load(lanes_ptr(tab_v, ty[4], builder.add(row, _ir.Constant(i64, 8 * v))), align=4)
+                    accs[v] = builder.fadd(accs[v], builder.fmul(t, ws))
+            scale = splat(builder.load(at(spill_inv, r)))
+            m = _ir.Constant(i64, 0)
+            for v in range(n_vec):
+                val = builder.fmul(accs[v], scale)
+                builder.store(val, lanes_ptr(vals_v, ty[8], _ir.Constant(i64, 8 * (r * n_vec + v))), align=4)
+                counts[v] = builder.sub(counts[v], builder.sext(builder.fcmp_ordered(">", val, zero), i8x))
+                kb = builder.bitcast(builder.fcmp_ordered(">=", val, ths[v]), _ir.IntType(_LANES))
+                m = builder.or_(m, builder.shl(builder.zext(kb, i64), _ir.Constant(i64, 8 * v)))
+            builder.store(m, builder.gep(keep_a.data, [_ir.Constant(i64, r)]))
+            hit = builder.zext(builder.icmp_unsigned("!=", m, _ir.Constant(i64, 0)), i64)
+            hits = builder.or_(hits, builder.shl(hit, _ir.Constant(i64, r)))
+        for v in range(n_vec):
+            p_ptr = builder.bitcast(lanes_ptr(pos_v, ty[7], _ir.Constant(i64, 8 * v)), i8x.as_pointer())
+            builder.store(builder.add(builder.load(p_ptr, align=4), counts[v]), p_ptr, align=4)
+        return builder.add(hits, builder.shl(nbad, _ir.Constant(i64, 8)))
+
+    return sig, codegen
+
+
 @njit(fastmath=False, cache=True, nogil=True)
 def _nb_select_regs(tag, vtag, idx, w, table, q, thr, ids, start, stop, rows_out, cols_out, vals_out,
                     n_pos):  # pragma: no cover - compiled
-    """:func:`_nb_select` for Q >= 2 with each row in registers (:func:`_select_row`): the same entries,
-    bits and counts, the same stop rule and return value."""
+    """:func:`_nb_select` for Q >= 2 with the rows in registers, ``table`` [K + 1, QP] from
+    :func:`_select_table`: the same entries, bits and counts, the same stop rule and return value.
+    Blocks of 8 rows go through :func:`_select_block` while the buffer has room for 8 full rows (listed
+    rows are first copied into an 8-row scratch); the rest, one row at a time through :func:`_select_row`."""
     k, qp = table.shape
     cap = rows_out.shape[0]
+    nb = _SELECT_BLOCK
     acc = np.empty(qp, dtype=np.float32)
+    vals = np.empty(nb * qp, dtype=np.float32)
+    keep = np.zeros(nb, dtype=np.int64)
+    bi = np.empty((nb, idx.shape[1]), dtype=idx.dtype)   # listed rows of a block, contiguous
+    bw = np.empty((nb, w.shape[1]), dtype=w.dtype)
     nbad = 0
     th = np.empty(qp, dtype=np.float32)  # padded to QP lanes
     pos = np.zeros(qp, dtype=np.int32)
     for c in range(qp):
         th[c] = thr[c] if c < q else np.float32(np.inf)
+    cols = (np.int64(1) << q) - 1
     n = 0
-    stopped = stop
     listed = ids.shape[0] > 0
-    for t in range(start, stop):
+    t = start
+    while t + nb <= stop and cap - n >= nb * q:   # every row of the block passes the per-row stop test
+        if listed:  # (two call sites: choosing the arrays by a conditional costs reference counting per block)
+            for r in range(nb):
+                for j in range(idx.shape[1]):
+                    bi[r, j] = idx[ids[t + r], j]
+                    bw[r, j] = w[ids[t + r], j]
+            res = _select_block(tag, vtag, bi, bw, table, np.int64(0), th, pos, vals, keep)
+        else:
+            res = _select_block(tag, vtag, idx, w, table, np.int64(t), th, pos, vals, keep)
+        nbad += res >> 8
+        if res & 255:
+            for r in range(nb):
+                m = keep[r] & cols
+                if m != 0:
+                    i = ids[t + r] if listed else t + r
+                    while m != 0:
+                        c = trailing_zeros(m)
+                        rows_out[n] = i
+                        cols_out[n] = c
+                        vals_out[n] = vals[r * qp + c]
+                        n += 1
+                        m &= m - 1
+        t += nb
+    stopped = stop
+    while t < stop:
         if cap - n < q:
             stopped = t
             break
@@ -1695,6 +1857,7 @@ def _nb_select_regs(tag, vtag, idx, w, table, q, thr, ids, start, stop, rows_out
                     cols_out[n] = c
                     vals_out[n] = acc[c]
                     n += 1
+        t += 1
     for c in range(q):
         n_pos[c] += pos[c]
     return stopped, n, nbad
