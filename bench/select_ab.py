@@ -19,12 +19,17 @@ import importlib
 import json
 import os
 import sys
+import tempfile
 import time
 import types
 from pathlib import Path
 
-import numpy as np
-import torch
+# the old tree's kernels compile under another module name: their numba cache lives apart, so that it
+# neither breaks nor is broken by that tree's own cache
+os.environ.setdefault("NUMBA_CACHE_DIR", os.path.join(tempfile.gettempdir(), "embodiedsplat-select-ab-cache"))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
 
 def load_kernels(tree: Path | None):

@@ -339,6 +339,75 @@ def test_select_in_registers_is_the_scratch_row_kernel(wdtype, idtype):
             kernels.sparse_weighted_sum_select(idx, w, table, thr)
 
 
+def _select_both(idx, w, table, thr, start, stop, cap, ids=None):
+    """The 8-row block kernel (_nb_select_regs on _select_table) and the scratch-row kernel (_nb_select)
+    called alike: per kernel (stopped, written, bad, rows, cols, value bits, n_pos)."""
+    ii, ww, tt = kernels._numpy_views(*kernels._check_inputs(idx, w, table))
+    q, tag = tt.shape[1], kernels._slot_tag(ii.shape[1])
+    ids = kernels._NO_IDS if ids is None else ids.numpy()
+    out = []
+    for blocks in (True, False):
+        r, c, v = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap, np.float32)
+        pos = np.zeros(q, np.int64)
+        if blocks:
+            tp = kernels._select_table(tt)
+            at, n, bad = kernels._nb_select_regs(tag, (0,) * (tp.shape[1] // 8), ii, ww, tp, q, thr.numpy(), ids,
+                                                 start, stop, r, c, v, pos)
+        else:
+            at, n, bad = kernels._nb_select(tag, ii, ww, kernels._padded_table(tt), q, thr.numpy(), ids,
+                                            start, stop, r, c, v, pos)
+        out.append((at, n, bad, r[:n].copy(), c[:n].copy(), v[:n].view(np.int32).copy(), pos))
+    return out
+
+
+def _assert_same_select(got, want):
+    for g, e in zip(got, want, strict=True):
+        assert np.array_equal(g, e), (got[:3], want[:3])
+
+
+@pytest.mark.parametrize("s, q", [(5, 2), (5, 11), (5, 32), (1, 9), (8, 24), (9, 2)])
+def test_select_blocks_are_the_scratch_row_kernel(s, q):
+    """The 8-row blocks (kernels._select_block) against the one-row scratch kernel (_nb_select), called
+    directly: the same entries, value bits, positive counts, bad-id count, and the same stop before a
+    full buffer, over ragged ends (blocks start at any row), dead slots (0, negative, NaN weights;
+    garbage ids), all-dead rows, live +inf weights, NaN / inf table values (named by live slots, and by
+    dead ones only), per-column thresholds -inf / NaN / values, row lists, and live ids outside [0, K)."""
+    rng = np.random.default_rng(300 + 10 * s + q)
+    m, k = 1003, 61                                                   # 125 blocks of 8 and 3 rows
+    idx, w, table = random_field(rng, m, s, k, q)
+    w[rng.random((m, s)) < 0.05] = float("nan")                       # dead
+    w[7, 0], w[500, s - 1] = float("inf"), float("inf")               # live: inf x t, inf / inf
+    idx[(w > 0) & ((idx == 3) | (idx == 0))] = 4
+    table[3], table[0] = float("inf"), float("nan")                   # named by dead slots only
+    idx[w.isnan() & (torch.arange(m)[:, None] % 3 == 0)] = 3
+    table[5, 0], table[6, q - 1] = float("nan"), float("-inf")        # named by live slots: NaN sums
+    cols = rng.permutation(q)
+    thr = torch.from_numpy(rng.uniform(-0.4, 0.4, q).astype(np.float32))
+    thr[cols[0]] = float("-inf")                                      # every non-NaN entry kept
+    thr[cols[1]] = float("nan")                                       # none kept
+    for start, stop in [(0, m), (5, m - 2), (13, 20), (3, 9), (0, 0)]:
+        got, want = _select_both(idx, w, table, thr, start, stop, m * q)
+        _assert_same_select(got, want)
+        assert got[0] == stop and got[2] == 0
+    assert len(got[3]) == 0
+    got, want = _select_both(idx, w, table, thr, 0, m, m * q)
+    assert (got[4] == cols[0]).sum() > 0.9 * m and not np.isin(cols[1], got[4])   # -inf: all but NaN; NaN: none
+    everything = torch.full((q,), float("-inf"))                       # a buffer that fills mid-block
+    for cap in (8 * q + 3, 8 * q * 7 + q - 1, 3 * q):
+        got, want = _select_both(idx, w, table, everything, 2, m, cap)
+        _assert_same_select(got, want)
+        assert 2 < got[0] < m
+    ids = torch.from_numpy(np.sort(rng.choice(m, 517, replace=False)).astype(np.int64))
+    for lo, hi, cap in [(0, 517, m * q), (3, 400, m * q), (1, 517, 5 * q)]:
+        got, want = _select_both(idx, w, table, thr, lo, hi, cap, ids)
+        _assert_same_select(got, want)
+    live = (w > 0).nonzero()
+    idx[live[10, 0], live[10, 1]], idx[live[-9, 0], live[-9, 1]] = k, -5     # live ids outside [0, K)
+    got, want = _select_both(idx, w, table, thr, 0, m, m * q)
+    _assert_same_select(got, want)
+    assert got[2] == 2
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("q", [1, 3, 16])
 @pytest.mark.parametrize("half", [False, True])

@@ -207,7 +207,7 @@ def _entry_rule_labels(mapper, dim: int) -> None:
         for q in range(8, kernels.COSINE_MAX_QUERIES + 1, 8):
             table = torch.randn(v.codebook.shape[0], q, generator=torch.Generator().manual_seed(q))
             kernels.sparse_softmax_max(v.sem_idx[:64], v.sem_w[:64], table, 100.0, quantize=True)
-    # The search's fused select keeps a row in registers per group of 8 columns (kernels._select_row), up to
+    # The search's fused select keeps its rows in registers per group of 8 columns (kernels._select_block), up to
     # 32: /query above ran one group; a batch of 9-32 query vectors needs 2-4 (seconds each to compile).
     if v.sem_idx.device.type == "cpu":
         for q in range(9, kernels.SELECT_REGISTER_COLUMNS_MAX + 1, 8):

@@ -23,7 +23,9 @@ Two back ends share one contract:
   at a time, transposes them and runs the softmax one row per lane (:func:`_softmax_blocks`; a table
   past 256 KiB is read as int16 codes, near-ties recomputed on the float32 table, so the labels do not
   change: :func:`sparse_softmax_max`); the
-  fused select for 2-32 columns keeps a row's sums in registers (:func:`_select_row`). The other
+  fused select for 2-32 columns scores 8 rows per step with the sums in registers, a dead slot reading a
+  zero table row instead of a select (:func:`_select_block`; a ragged end one row at a time,
+  :func:`_select_row`). The other
   multi-column kernels are ``prange`` loops.
 * ``"torch"`` (the reference; any device, the CUDA path): chunks of rows, one gather + ``addcmul``
   per slot, so the largest temporary is ``[chunk, Q]``.
@@ -252,7 +254,7 @@ def sparse_weighted_sum_select(
     vtag = (0,) * n_vec
     # the row in registers (Q >= 2; a float16 weight needs the hardware conversion there)
     regs = (q >= 2 and n_vec <= _SELECT_REGISTER_VECTORS_MAX and ii.shape[1] > 0
-            and (ww.dtype != np.uint16 or _NATIVE_HALF))
+            and (ww.dtype != np.uint16 or _NATIVE_HALF) and (tt.shape[0] + 1) * n_vec * _LANES < 2**31)
     tp = _select_table(tt) if regs else _padded_table(tt)
     parts, at, bad = [], start, 0
     while at < stop:  # a full buffer returns the row it stopped before; go on (with a bigger one)
@@ -1599,13 +1601,14 @@ a server warms each width up)."""
 @intrinsic
 def _select_row(typingctx, tag, vtag, idx, w, table, i, th, pos, acc):
     """Row i of :func:`_nb_select` (Q >= 2) with the sums in registers: ``tag`` (0,) * S slots and ``vtag``
-    (0,) * NV vectors of 8 columns (``table`` [K, 8 NV] f32 padded, C-contiguous), both known at compile
-    time, so the loops are unrolled. ``_nb_select`` adds each slot into a scratch row in memory (a
-    store-to-load round trip per slot and vector) and branches on every slot's liveness; here a slot that
-    is dead, or names an id outside [0, K), leaves the sums by a select (no branch, no arithmetic on them:
-    the same bits whatever the table holds). Then, as :func:`_scale_test_lanes`: ``acc`` [8 NV] = sums x
-    (1 / wsum, 0 without a live slot), ``pos`` [8 NV] int32 -= (acc > 0), and returns (any acc >= th,
-    #live slots with a bad id) packed as ``2 * bad + hit``."""
+    (0,) * NV vectors of 8 columns (``table`` [K + 1, 8 NV] f32 from :func:`_select_table`, C-contiguous;
+    its zero row K is not read here), both known at compile time, so the loops are unrolled. A slot that
+    is dead, or names an id outside [0, K), leaves the sums by a select (the same bits whatever the table
+    holds). Then, as :func:`_scale_test_lanes`: ``acc`` [8 NV] = sums x (1 / wsum, 0 without a live slot),
+    ``pos`` [8 NV] int32 -= (acc > 0), and returns (any acc >= th, #live slots with a bad id) packed as
+    ``2 * bad + hit``. The rows that :func:`_select_block` does not take (a ragged end, a nearly full
+    buffer) come here: LLVM makes the weight-sum selects branches on each slot's liveness, and rows one at
+    a time cost ~2.5x the block's."""
     n_slots, n_vec = tag.count, vtag.count
     if not (1 <= n_vec <= _SELECT_REGISTER_VECTORS_MAX and table.layout == "C" and idx.layout == "C"
             and w.layout == "C" and (not isinstance(w.dtype, types.Float) or w.dtype.bitwidth == 32)):
@@ -1685,18 +1688,19 @@ def _select_table(tt: np.ndarray) -> np.ndarray:
 @intrinsic
 def _select_block(typingctx, tag, vtag, idx, w, table, t0, th, pos, vals, keep):
     """Rows t0 .. t0 + 7 of idx [M, S] / w [M, S] (C-contiguous; the caller guarantees t0 + 8 <= M) as
-    :func:`_select_row` does each, but 8 rows per call. ``table`` is [K + 1, 8 NV] (:func:`_select_table`,
-    zero row K), ``tag`` (0,) * S and ``vtag`` (0,) * NV as there.
+    :func:`_select_row` does each, 8 rows per call. ``table`` is [K + 1, 8 NV] (:func:`_select_table`:
+    zero row K, (K + 1) 8 NV < 2^31), ``tag`` (0,) * S and ``vtag`` (0,) * NV as there.
 
-    One row per lane first (as :func:`_q1_block`): the 8 rows' S slots are one contiguous load, split into
-    slot vectors by shuffles; per slot ``ok = w > 0 and 0 <= id < K``; the weight kept (``ok``, else +0.0)
-    and the row read (the id, else K) go to stack slots; the weight sums (``(0 + w0) + w1 ...``, the
-    scalar order) and ``1 / wsum`` (0 without a live slot: one vdivps for 8 rows) stay in lanes. Then one
-    row at a time, 8 columns per lane, every slot added (``acc + t x w``; no select, no branch: the 8
-    rows' chains are independent), scaled by the row's ``1 / wsum``: ``vals`` [8 x 8 NV] f32 <- the
-    scaled sums, ``keep`` [8] int64 <- per row the bit mask of its columns >= ``th`` [8 NV] (ordered: NaN
-    is never kept nor positive), ``pos`` [8 NV] int32 += the 8 rows' (sum > 0), one read-modify-write
-    per block. Returns the bit mask of rows with a kept column + 256 x #live slots with a bad id."""
+    First the 8 S slots together, in row order (one load of the ids, one of the weights, no shuffles):
+    ``ok = w > 0 and 0 <= id < K``; the weight kept (``ok``: w, else +0.0) and the element offset of the
+    table row read (``ok``: id, else K, times 8 NV) go to stack slots. The weight sums follow one row per
+    lane (``(0 + w0) + w1 ...``, the scalar order), and ``1 / wsum`` (0 without a live slot) is one
+    vdivps for the 8 rows. Then one row at a time, 8 columns per lane, every slot is added as
+    ``acc + t x w`` (a dead or bad slot adds +0.0: no select, no branch, so the 8 rows' chains overlap)
+    and scaled by the row's ``1 / wsum``, the bits of :func:`_select_row`. Out: ``vals`` [8 x 8 NV] f32
+    the scaled sums; ``keep`` [8] int64 per row the bit mask of its columns >= ``th`` [8 NV] (ordered:
+    NaN is never kept nor positive); ``pos`` [8 NV] int32 += the 8 rows' (sum > 0), one read-modify-write
+    per block. Returns the bit mask of the rows with a kept column + 256 x #live slots with a bad id."""
     n_slots, n_vec = tag.count, vtag.count
     ok_w = isinstance(w.dtype, types.Float) and w.dtype.bitwidth == 32 or (
         isinstance(w.dtype, types.Integer) and not w.dtype.signed and w.dtype.bitwidth in (8, 16))
@@ -1728,35 +1732,38 @@ def _select_block(typingctx, tag, vtag, idx, w, table, t0, th, pos, vals, keep):
         ids = block(idx_v, ty[2], _ir.IntType(ity.bitwidth))
         wts = block(w_v, ty[3], f32 if isinstance(wty, types.Float) else _ir.IntType(wty.bitwidth))
         zero = const(0.0)
-        wsum, nbad = zero, _ir.Constant(i64, 0)
-        spill_e = cgutils.alloca_once(builder, _ir.ArrayType(ix, rows * n_slots))    # [S][8] rows read
-        spill_w = cgutils.alloca_once(builder, _ir.ArrayType(f32, rows * n_slots))   # [S][8] weights kept
+        wsum = zero
+        spill_e = cgutils.alloca_once(builder, _ir.ArrayType(ix, rows * n_slots))    # [8][S] rows read
+        spill_w = cgutils.alloca_once(builder, _ir.ArrayType(f32, rows * n_slots))   # [8][S] weights kept
         spill_inv = cgutils.alloca_once(builder, _ir.ArrayType(f32, rows))          # [8] 1 / wsum
 
         def at(arr, n):
             return builder.gep(arr, [_ir.Constant(i32, 0), _ir.Constant(i32, n)])
 
-        for j in range(n_slots):
+        # the 8 rows' slots elementwise, in row order
+        n_el = rows * n_slots
+        e = builder.sext(ids, _ir.VectorType(ix, n_el)) if ity.bitwidth < ix.width else ids
+        if isinstance(wty, types.Float):
+            wj = wts
+        elif wty.bitwidth == 16:  # binary16 bits
+            wj = builder.fpext(builder.bitcast(wts, _ir.VectorType(_ir.HalfType(), n_el)), _ir.VectorType(f32, n_el))
+        else:  # uint8 quantised weights: their integer value
+            wj = builder.uitofp(wts, _ir.VectorType(f32, n_el))
+        zeros = _ir.Constant(_ir.VectorType(f32, n_el), [0.0] * n_el)
+        kn = builder.shuffle_vector(ks, ks, _ir.Constant(_ir.VectorType(i32, n_el), [0] * n_el))
+        live = builder.fcmp_ordered(">", wj, zeros)
+        inside = builder.icmp_unsigned("<", e, kn)
+        ok = builder.and_(live, inside)
+        bad = builder.bitcast(builder.and_(live, builder.not_(inside)), _ir.IntType(n_el))
+        nbad = builder.ctpop(bad)   # i(8 S)
+        nbad = builder.zext(nbad, i64) if n_el < 64 else builder.trunc(nbad, i64) if n_el > 64 else nbad
+        wl = builder.select(ok, wj, zeros)
+        offs = builder.mul(builder.select(ok, e, kn), _ir.Constant(_ir.VectorType(ix, n_el), [8 * n_vec] * n_el))
+        builder.store(offs, builder.bitcast(spill_e, _ir.VectorType(ix, n_el).as_pointer()), align=4)   # element offsets
+        builder.store(wl, builder.bitcast(spill_w, _ir.VectorType(f32, n_el).as_pointer()), align=4)
+        for j in range(n_slots):  # the weight sums one row per lane, in slot order
             pick = _ir.Constant(mask_ty, [r * n_slots + j for r in range(rows)])
-            e = builder.shuffle_vector(ids, _ir.Constant(ids.type, _ir.Undefined), pick)
-            if ity.bitwidth < ix.width:
-                e = builder.sext(e, ivec)
-            wr = builder.shuffle_vector(wts, _ir.Constant(wts.type, _ir.Undefined), pick)
-            if isinstance(wty, types.Float):
-                wj = wr
-            elif wty.bitwidth == 16:  # binary16 bits
-                wj = builder.fpext(builder.bitcast(wr, _ir.VectorType(_ir.HalfType(), rows)), f8)
-            else:  # uint8 quantised weights: their integer value
-                wj = builder.uitofp(wr, f8)
-            live = builder.fcmp_ordered(">", wj, zero)
-            inside = builder.icmp_unsigned("<", e, ks)
-            ok = builder.and_(live, inside)
-            bad = builder.bitcast(builder.and_(live, builder.not_(inside)), _ir.IntType(rows))
-            nbad = builder.add(nbad, builder.zext(builder.ctpop(bad), i64))
-            wl = builder.select(ok, wj, zero)
-            wsum = builder.fadd(wsum, wl)
-            builder.store(builder.select(ok, e, ks), builder.bitcast(at(spill_e, rows * j), ivec.as_pointer()), align=4)
-            builder.store(wl, builder.bitcast(at(spill_w, rows * j), f8.as_pointer()), align=4)
+            wsum = builder.fadd(wsum, builder.shuffle_vector(wl, _ir.Constant(wl.type, _ir.Undefined), pick))
         inv = builder.select(builder.fcmp_ordered(">", wsum, zero), builder.fdiv(const(1.0), wsum), zero)
         builder.store(inv, builder.bitcast(spill_inv, f8.as_pointer()), align=4)
         # read back as scalars (an empty asm taking the addresses keeps LLVM from lane extracts, as _q1_block)
@@ -1769,10 +1776,9 @@ def _select_block(typingctx, tag, vtag, idx, w, table, t0, th, pos, vals, keep):
         for r in range(rows):
             accs = [zero] * n_vec
             for j in range(n_slots):
-                e = builder.load(at(spill_e, rows * j + r))
-                e = builder.zext(e, i64) if ix.width < 64 else e
-                row = builder.mul(e, _ir.Constant(i64, 8 * n_vec))
-                ws = splat(builder.load(at(spill_w, rows * j + r)))
+                row = builder.load(at(spill_e, n_slots * r + j))
+                row = builder.zext(row, i64) if ix.width < 64 else row
+                ws = splat(builder.load(at(spill_w, n_slots * r + j)))
                 for v in range(n_vec):
                     t = builder.load(lanes_ptr(tab_v, ty[4], builder.add(row, _ir.Constant(i64, 8 * v))), align=4)
                     accs[v] = builder.fadd(accs[v], builder.fmul(t, ws))
@@ -1829,18 +1835,19 @@ def _nb_select_regs(tag, vtag, idx, w, table, q, thr, ids, start, stop, rows_out
         else:
             res = _select_block(tag, vtag, idx, w, table, np.int64(t), th, pos, vals, keep)
         nbad += res >> 8
-        if res & 255:
-            for r in range(nb):
-                m = keep[r] & cols
-                if m != 0:
-                    i = ids[t + r] if listed else t + r
-                    while m != 0:
-                        c = trailing_zeros(m)
-                        rows_out[n] = i
-                        cols_out[n] = c
-                        vals_out[n] = vals[r * qp + c]
-                        n += 1
-                        m &= m - 1
+        hit = res & 255
+        while hit != 0:   # the rows with a kept column, then their columns, by their bits
+            r = trailing_zeros(hit)
+            hit &= hit - 1
+            i = ids[t + r] if listed else t + r
+            m = keep[r] & cols
+            while m != 0:
+                c = trailing_zeros(m)
+                rows_out[n] = i
+                cols_out[n] = c
+                vals_out[n] = vals[r * qp + c]
+                n += 1
+                m &= m - 1
         t += nb
     stopped = stop
     while t < stop:
