@@ -371,7 +371,8 @@ def test_select_blocks_are_the_scratch_row_kernel(s, q):
     directly: the same entries, value bits, positive counts, bad-id count, and the same stop before a
     full buffer, over ragged ends (blocks start at any row), dead slots (0, negative, NaN weights;
     garbage ids), all-dead rows, live +inf weights, NaN / inf table values (named by live slots, and by
-    dead ones only), per-column thresholds -inf / NaN / values, row lists, and live ids outside [0, K)."""
+    dead ones only), per-column thresholds -inf / NaN / values, row lists (scattered rows gathered per
+    block, 8 consecutive rows read as one), and live ids outside [0, K)."""
     rng = np.random.default_rng(300 + 10 * s + q)
     m, k = 1003, 61                                                   # 125 blocks of 8 and 3 rows
     idx, w, table = random_field(rng, m, s, k, q)
@@ -397,10 +398,12 @@ def test_select_blocks_are_the_scratch_row_kernel(s, q):
         got, want = _select_both(idx, w, table, everything, 2, m, cap)
         _assert_same_select(got, want)
         assert 2 < got[0] < m
-    ids = torch.from_numpy(np.sort(rng.choice(m, 517, replace=False)).astype(np.int64))
-    for lo, hi, cap in [(0, 517, m * q), (3, 400, m * q), (1, 517, 5 * q)]:
-        got, want = _select_both(idx, w, table, thr, lo, hi, cap, ids)
-        _assert_same_select(got, want)
+    scattered = torch.from_numpy(np.sort(rng.choice(m, 517, replace=False)).astype(np.int64))
+    runs = torch.cat([torch.arange(0, 203), torch.arange(210, 300, 2), torch.arange(301, 1003)])  # 8 in a row too
+    for ids in (scattered, runs):
+        for lo, hi, cap in [(0, len(ids), m * q), (3, 400, m * q), (1, len(ids), 5 * q)]:
+            got, want = _select_both(idx, w, table, thr, lo, hi, cap, ids)
+            _assert_same_select(got, want)
     live = (w > 0).nonzero()
     idx[live[10, 0], live[10, 1]], idx[live[-9, 0], live[-9, 1]] = k, -5     # live ids outside [0, K)
     got, want = _select_both(idx, w, table, thr, 0, m, m * q)

@@ -1686,12 +1686,14 @@ def _select_table(tt: np.ndarray) -> np.ndarray:
 
 
 @intrinsic
-def _select_block(typingctx, tag, vtag, idx, w, table, t0, th, pos, vals, keep):
-    """Rows t0 .. t0 + 7 of idx [M, S] / w [M, S] (C-contiguous; the caller guarantees t0 + 8 <= M) as
-    :func:`_select_row` does each, 8 rows per call. ``table`` is [K + 1, 8 NV] (:func:`_select_table`:
-    zero row K, (K + 1) 8 NV < 2^31), ``tag`` (0,) * S and ``vtag`` (0,) * NV as there.
+def _select_block(typingctx, tag, vtag, idx, w, table, rows, t0, th, pos, vals, keep):
+    """Rows t0 .. t0 + 7 of idx [M, S] / w [M, S] (C-contiguous; the caller guarantees t0 + 8 <= M), or
+    with ``rows`` [R] int64 (not None) the rows rows[t0 .. t0 + 7], as :func:`_select_row` does each, 8
+    rows per call. ``table`` is [K + 1, 8 NV] (:func:`_select_table`: zero row K, (K + 1) 8 NV < 2^31),
+    ``tag`` (0,) * S and ``vtag`` (0,) * NV as there.
 
-    First the 8 S slots together, in row order (one load of the ids, one of the weights, no shuffles):
+    First the 8 S slots together, in row order (one load of the ids and one of the weights; listed
+    rows: one load per row, each padded with dead slots to a multiple of 8, no shuffles across rows):
     ``ok = w > 0 and 0 <= id < K``; the weight kept (``ok``: w, else +0.0) and the element offset of the
     table row read (``ok``: id, else K, times 8 NV) go to stack slots. The weight sums follow one row per
     lane (``(0 + w0) + w1 ...``, the scalar order), and ``1 / wsum`` (0 without a live slot) is one
@@ -1706,42 +1708,61 @@ def _select_block(typingctx, tag, vtag, idx, w, table, t0, th, pos, vals, keep):
         isinstance(w.dtype, types.Integer) and not w.dtype.signed and w.dtype.bitwidth in (8, 16))
     if not (1 <= n_vec <= _SELECT_REGISTER_VECTORS_MAX and n_slots >= 1 and ok_w and table.layout == "C"
             and idx.layout == "C" and w.layout == "C" and isinstance(idx.dtype, types.Integer)
-            and idx.dtype.signed and vals.layout == "C" and keep.layout == "C"):
+            and idx.dtype.signed and vals.layout == "C" and keep.layout == "C"
+            and (rows is types.none or isinstance(rows, types.Array) and rows.dtype == types.int64)):
         return None
-    sig = types.int64(tag, vtag, idx, w, table, t0, th, pos, vals, keep)
+    gathered = rows is not types.none
+    stride = -(-n_slots // _LANES) * _LANES if gathered else n_slots   # slots per row in the block's vectors
+    sig = types.int64(tag, vtag, idx, w, table, rows, t0, th, pos, vals, keep)
 
     def codegen(context, builder, signature, args):
-        _, _, idx_v, w_v, tab_v, t0_v, th_v, pos_v, vals_v, keep_v = args
-        ty = signature.args
+        _, _, idx_v, w_v, tab_v, rows_v, t0_v, th_v, pos_v, vals_v, keep_v = args
+        ty = signature.args[:5] + signature.args[6:]   # as without ``rows``
         f8, i8x, i32, splat, const, lanes_ptr, _ = _lane_helpers(context, builder)
         i64, f32 = _ir.IntType(64), _ir.FloatType()
         ity, wty = ty[2].dtype, ty[3].dtype
-        rows = _SELECT_BLOCK
+        nrows = _SELECT_BLOCK
         ix = _ir.IntType(64 if ity.bitwidth == 64 else 32)          # id lane type
-        ivec, mask_ty = _ir.VectorType(ix, rows), _ir.VectorType(i32, rows)
+        ivec, mask_ty = _ir.VectorType(ix, nrows), _ir.VectorType(i32, nrows)
         tab = context.make_array(ty[4])(context, builder, tab_v)
         k = builder.sub(builder.extract_value(tab.shape, 0), _ir.Constant(i64, 1))   # the zero row
         ks = splat(builder.trunc(k, ix) if ix.width < 64 else k, ivec)
         base = builder.mul(t0_v, _ir.Constant(i64, n_slots))
+        if gathered:  # row r = rows[t0 + r]: its n_slots elements, zero-padded to ``stride`` (a dead slot)
+            ra = context.make_array(signature.args[5])(context, builder, rows_v)
+            starts = [builder.mul(builder.load(builder.gep(ra.data, [builder.add(t0_v, _ir.Constant(i64, r))])),
+                                  _ir.Constant(i64, n_slots)) for r in range(nrows)]
 
-        def block(arr_v, arr_ty, elt):  # the rows' n_slots * 8 elements, one load
+        def block(arr_v, arr_ty, elt):  # the rows' elements in row order: one load, or one per row
             a = context.make_array(arr_ty)(context, builder, arr_v)
-            ptr = builder.bitcast(builder.gep(a.data, [base]), _ir.VectorType(elt, rows * n_slots).as_pointer())
-            return builder.load(ptr, align=1)
+            if not gathered:
+                ptr = builder.bitcast(builder.gep(a.data, [base]), _ir.VectorType(elt, nrows * n_slots).as_pointer())
+                return builder.load(ptr, align=1)
+            zeros = _ir.Constant(_ir.VectorType(elt, n_slots), [0] * n_slots if isinstance(elt, _ir.IntType) else [0.0] * n_slots)
+            widen = _ir.Constant(_ir.VectorType(i32, stride), list(range(n_slots)) + [n_slots] * (stride - n_slots))
+            parts = []
+            for st in starts:
+                v = builder.load(builder.bitcast(builder.gep(a.data, [st]), _ir.VectorType(elt, n_slots).as_pointer()), align=1)
+                parts.append(builder.shuffle_vector(v, zeros, widen) if stride > n_slots else v)
+            while len(parts) > 1:   # concatenate pairwise
+                n = parts[0].type.count
+                cat = _ir.Constant(_ir.VectorType(i32, 2 * n), list(range(2 * n)))
+                parts = [builder.shuffle_vector(parts[i], parts[i + 1], cat) for i in range(0, len(parts), 2)]
+            return parts[0]
 
         ids = block(idx_v, ty[2], _ir.IntType(ity.bitwidth))
         wts = block(w_v, ty[3], f32 if isinstance(wty, types.Float) else _ir.IntType(wty.bitwidth))
         zero = const(0.0)
         wsum = zero
-        spill_e = cgutils.alloca_once(builder, _ir.ArrayType(ix, rows * n_slots))    # [8][S] rows read
-        spill_w = cgutils.alloca_once(builder, _ir.ArrayType(f32, rows * n_slots))   # [8][S] weights kept
-        spill_inv = cgutils.alloca_once(builder, _ir.ArrayType(f32, rows))          # [8] 1 / wsum
+        spill_e = cgutils.alloca_once(builder, _ir.ArrayType(ix, nrows * stride))    # [8][stride] rows read
+        spill_w = cgutils.alloca_once(builder, _ir.ArrayType(f32, nrows * stride))   # [8][stride] weights kept
+        spill_inv = cgutils.alloca_once(builder, _ir.ArrayType(f32, nrows))         # [8] 1 / wsum
 
         def at(arr, n):
             return builder.gep(arr, [_ir.Constant(i32, 0), _ir.Constant(i32, n)])
 
         # the 8 rows' slots elementwise, in row order
-        n_el = rows * n_slots
+        n_el = nrows * stride
         e = builder.sext(ids, _ir.VectorType(ix, n_el)) if ity.bitwidth < ix.width else ids
         if isinstance(wty, types.Float):
             wj = wts
@@ -1762,7 +1783,7 @@ def _select_block(typingctx, tag, vtag, idx, w, table, t0, th, pos, vals, keep):
         builder.store(offs, builder.bitcast(spill_e, _ir.VectorType(ix, n_el).as_pointer()), align=4)   # element offsets
         builder.store(wl, builder.bitcast(spill_w, _ir.VectorType(f32, n_el).as_pointer()), align=4)
         for j in range(n_slots):  # the weight sums one row per lane, in slot order
-            pick = _ir.Constant(mask_ty, [r * n_slots + j for r in range(rows)])
+            pick = _ir.Constant(mask_ty, [r * stride + j for r in range(nrows)])
             wsum = builder.fadd(wsum, builder.shuffle_vector(wl, _ir.Constant(wl.type, _ir.Undefined), pick))
         inv = builder.select(builder.fcmp_ordered(">", wsum, zero), builder.fdiv(const(1.0), wsum), zero)
         builder.store(inv, builder.bitcast(spill_inv, f8.as_pointer()), align=4)
@@ -1773,12 +1794,12 @@ def _select_block(typingctx, tag, vtag, idx, w, table, t0, th, pos, vals, keep):
         counts = [_ir.Constant(i8x, [0] * _LANES)] * n_vec
         hits = _ir.Constant(i64, 0)
         keep_a = context.make_array(ty[9])(context, builder, keep_v)
-        for r in range(rows):
+        for r in range(nrows):
             accs = [zero] * n_vec
             for j in range(n_slots):
-                row = builder.load(at(spill_e, n_slots * r + j))
+                row = builder.load(at(spill_e, stride * r + j))
                 row = builder.zext(row, i64) if ix.width < 64 else row
-                ws = splat(builder.load(at(spill_w, n_slots * r + j)))
+                ws = splat(builder.load(at(spill_w, stride * r + j)))
                 for v in range(n_vec):
                     t = builder.load(lanes_ptr(tab_v, ty[4], builder.add(row, _ir.Constant(i64, 8 * v))), align=4)
                     accs[v] = builder.fadd(accs[v], builder.fmul(t, ws))
@@ -1806,16 +1827,15 @@ def _nb_select_regs(tag, vtag, idx, w, table, q, thr, ids, start, stop, rows_out
                     n_pos):  # pragma: no cover - compiled
     """:func:`_nb_select` for Q >= 2 with the rows in registers, ``table`` [K + 1, QP] from
     :func:`_select_table`: the same entries, bits and counts, the same stop rule and return value.
-    Blocks of 8 rows go through :func:`_select_block` while the buffer has room for 8 full rows (listed
-    rows are first copied into an 8-row scratch); the rest, one row at a time through :func:`_select_row`."""
+    Blocks of 8 rows go through :func:`_select_block` while the buffer has room for 8 full rows (8 listed
+    rows that are not consecutive are first copied into an 8-row scratch; ``ids`` ascend, distinct, as
+    the caller checks); the rest, one row at a time through :func:`_select_row`."""
     k, qp = table.shape
     cap = rows_out.shape[0]
     nb = _SELECT_BLOCK
     acc = np.empty(qp, dtype=np.float32)
     vals = np.empty(nb * qp, dtype=np.float32)
     keep = np.zeros(nb, dtype=np.int64)
-    bi = np.empty((nb, idx.shape[1]), dtype=idx.dtype)   # listed rows of a block, contiguous
-    bw = np.empty((nb, w.shape[1]), dtype=w.dtype)
     nbad = 0
     th = np.empty(qp, dtype=np.float32)  # padded to QP lanes
     pos = np.zeros(qp, dtype=np.int32)
@@ -1826,14 +1846,13 @@ def _nb_select_regs(tag, vtag, idx, w, table, q, thr, ids, start, stop, rows_out
     listed = ids.shape[0] > 0
     t = start
     while t + nb <= stop and cap - n >= nb * q:   # every row of the block passes the per-row stop test
-        if listed:  # (two call sites: choosing the arrays by a conditional costs reference counting per block)
-            for r in range(nb):
-                for j in range(idx.shape[1]):
-                    bi[r, j] = idx[ids[t + r], j]
-                    bw[r, j] = w[ids[t + r], j]
-            res = _select_block(tag, vtag, bi, bw, table, np.int64(0), th, pos, vals, keep)
+        # (a call site per case: choosing the arrays by a conditional costs reference counting per block)
+        if not listed:
+            res = _select_block(tag, vtag, idx, w, table, None, np.int64(t), th, pos, vals, keep)
+        elif ids[t + nb - 1] - ids[t] == nb - 1:   # 8 consecutive rows (the ids ascend, distinct)
+            res = _select_block(tag, vtag, idx, w, table, None, np.int64(ids[t]), th, pos, vals, keep)
         else:
-            res = _select_block(tag, vtag, idx, w, table, np.int64(t), th, pos, vals, keep)
+            res = _select_block(tag, vtag, idx, w, table, ids, np.int64(t), th, pos, vals, keep)
         nbad += res >> 8
         hit = res & 255
         while hit != 0:   # the rows with a kept column, then their columns, by their bits
