@@ -1732,6 +1732,19 @@ def _select_block(typingctx, tag, vtag, idx, w, table, rows, t0, th, pos, vals, 
             ra = context.make_array(signature.args[5])(context, builder, rows_v)
             starts = [builder.mul(builder.load(builder.gep(ra.data, [builder.add(t0_v, _ir.Constant(i64, r))])),
                                   _ir.Constant(i64, n_slots)) for r in range(nrows)]
+            # the next block's rows, while this one computes (listed rows are often far apart: cache misses)
+            last = builder.sub(builder.extract_value(ra.shape, 0), _ir.Constant(i64, 1))
+            i8p = _ir.IntType(8).as_pointer()
+            pf = cgutils.get_or_insert_function(builder.module, _ir.FunctionType(_ir.VoidType(), [i8p, i32, i32, i32]),
+                                                "llvm.prefetch.p0")
+            ia, wa = (context.make_array(signature.args[n])(context, builder, v) for n, v in ((2, idx_v), (3, w_v)))
+            for r in range(nrows):
+                nx = builder.add(t0_v, _ir.Constant(i64, nrows + r))
+                nx = builder.select(builder.icmp_signed("<", nx, last), nx, last)
+                st = builder.mul(builder.load(builder.gep(ra.data, [nx])), _ir.Constant(i64, n_slots))
+                for arr in (ia, wa):
+                    builder.call(pf, [builder.bitcast(builder.gep(arr.data, [st]), i8p), _ir.Constant(i32, 0),
+                                      _ir.Constant(i32, 3), _ir.Constant(i32, 1)])
 
         def block(arr_v, arr_ty, elt):  # the rows' elements in row order: one load, or one per row
             a = context.make_array(arr_ty)(context, builder, arr_v)
