@@ -79,7 +79,8 @@ def main(argv=None) -> int:
             from embodiedsplat.search import select
             feats = d["features"].numpy()
             pick = feats[rng.integers(0, len(feats), q)]
-            emb = torch.from_numpy((pick + 0.5 * rng.standard_normal(pick.shape) / np.sqrt(pick.shape[1])).astype(np.float32))
+            noise = 0.5 * rng.standard_normal(pick.shape) / np.sqrt(pick.shape[1])
+            emb = torch.from_numpy((pick + noise).astype(np.float32))
             table = semantics.entry_similarity(d["codebook"], emb)
             step = select.sample_step(m)
             sample = new.sparse_weighted_sum(idx[::step], w[::step], table).numpy()

@@ -1751,11 +1751,12 @@ def _select_block(typingctx, tag, vtag, idx, w, table, rows, t0, th, pos, vals, 
             if not gathered:
                 ptr = builder.bitcast(builder.gep(a.data, [base]), _ir.VectorType(elt, nrows * n_slots).as_pointer())
                 return builder.load(ptr, align=1)
-            zeros = _ir.Constant(_ir.VectorType(elt, n_slots), [0] * n_slots if isinstance(elt, _ir.IntType) else [0.0] * n_slots)
+            zeros = _ir.Constant(_ir.VectorType(elt, n_slots), [0 if isinstance(elt, _ir.IntType) else 0.0] * n_slots)
             widen = _ir.Constant(_ir.VectorType(i32, stride), list(range(n_slots)) + [n_slots] * (stride - n_slots))
             parts = []
             for st in starts:
-                v = builder.load(builder.bitcast(builder.gep(a.data, [st]), _ir.VectorType(elt, n_slots).as_pointer()), align=1)
+                ptr = builder.bitcast(builder.gep(a.data, [st]), _ir.VectorType(elt, n_slots).as_pointer())
+                v = builder.load(ptr, align=1)
                 parts.append(builder.shuffle_vector(v, zeros, widen) if stride > n_slots else v)
             while len(parts) > 1:   # concatenate pairwise
                 n = parts[0].type.count
@@ -1793,7 +1794,7 @@ def _select_block(typingctx, tag, vtag, idx, w, table, rows, t0, th, pos, vals, 
         nbad = builder.zext(nbad, i64) if n_el < 64 else builder.trunc(nbad, i64) if n_el > 64 else nbad
         wl = builder.select(ok, wj, zeros)
         offs = builder.mul(builder.select(ok, e, kn), _ir.Constant(_ir.VectorType(ix, n_el), [8 * n_vec] * n_el))
-        builder.store(offs, builder.bitcast(spill_e, _ir.VectorType(ix, n_el).as_pointer()), align=4)   # element offsets
+        builder.store(offs, builder.bitcast(spill_e, _ir.VectorType(ix, n_el).as_pointer()), align=4)  # offsets
         builder.store(wl, builder.bitcast(spill_w, _ir.VectorType(f32, n_el).as_pointer()), align=4)
         for j in range(n_slots):  # the weight sums one row per lane, in slot order
             pick = _ir.Constant(mask_ty, [r * stride + j for r in range(nrows)])
