@@ -120,6 +120,74 @@ def test_boxes_match_dense_labelling():
     assert boxes_of_points(pts[:3], val[:3], 3) == []
 
 
+def boxes_reference(pts, val, n_boxes=3, voxel=0.05, min_count=10) -> list[dict]:
+    """Reference for :func:`boxes_of_points`, in float64 numpy + scipy: sorted unique voxel keys, the 26-neighbour
+    graph by searchsorted, scipy's connected components numbered by their smallest key, sums by np.bincount (in
+    point order), ranked by a stable sort of the negated sums."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    pts, val = np.asarray(pts, np.float64), np.asarray(val, np.float64)
+    if n_boxes == 0 or len(pts) < max(1, min_count):
+        return []
+    lo, hi = pts.min(0), pts.max(0)
+    while np.prod(np.floor((hi - lo) / voxel) + 3) > 2.0**62:
+        voxel *= 2
+    cell = np.floor((pts - lo) / voxel).astype(np.int64) + 1
+    d1, d2 = cell[:, 1].max() + 2, cell[:, 2].max() + 2
+    ukey, vox = np.unique((cell[:, 0] * d1 + cell[:, 1]) * d2 + cell[:, 2], return_inverse=True)
+    a, b = [], []
+    for o in [(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) > (0, 0, 0)]:
+        t = ukey + (o[0] * d1 + o[1]) * d2 + o[2]
+        at = np.minimum(np.searchsorted(ukey, t), len(ukey) - 1)
+        hit = ukey[at] == t
+        a.append(np.flatnonzero(hit))
+        b.append(at[hit])
+    a, b = np.concatenate(a), np.concatenate(b)
+    v = len(ukey)
+    _, comp = connected_components(coo_matrix((np.ones(len(a)), (a, b)), shape=(v, v)), directed=False)
+    first = np.full(comp.max() + 1, v)
+    np.minimum.at(first, comp, np.arange(v))               # ukey ascends: the smallest voxel index = smallest key
+    label = np.argsort(np.argsort(first))[comp][vox.reshape(-1)]   # [P] components numbered by smallest key
+    n = label.max() + 1
+    count = np.bincount(label, minlength=n)
+    total = np.bincount(label, weights=val, minlength=n)
+    cmin, cmax = np.full((n, 3), np.inf), np.full((n, 3), -np.inf)
+    np.minimum.at(cmin, label, pts)
+    np.maximum.at(cmax, label, pts)
+    keep = [c for c in np.argsort(-total, kind="stable") if count[c] >= min_count][:n_boxes]
+    return [{"min": cmin[c].round(4).tolist(), "max": cmax[c].round(4).tolist(),
+             "center": ((cmin[c] + cmax[c]) / 2).round(4).tolist(), "score": float(total[c] / count[c]),
+             "count": int(count[c])} for c in keep]
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_boxes_equal_a_float64_reference(seed):
+    """boxes_of_points (one compiled pass: hashed voxels, union-find) == the numpy / scipy reference, dict for
+    dict and bit for bit, on query-like candidates (blobs of a few thousand points, kitchens 20 m apart, float32
+    and float64), score ties (equal sums: the region with the smallest voxel key first), sums that overflow to
+    +-inf and NaN, every n_boxes and min_count."""
+    rng = np.random.default_rng(seed)
+    for trial in range(25):
+        blobs = int(rng.integers(1, 12))
+        centres = rng.uniform(0, 4, (blobs, 3)) + 20.0 * rng.integers(0, 2, (blobs, 1)) * np.array([1, 0, 0])
+        pts = np.concatenate([c + rng.normal(0, rng.uniform(0.005, 0.2), (int(rng.integers(1, 600)), 3))
+                              for c in centres])
+        pts = pts.astype(np.float32) if trial % 2 else pts
+        n = len(pts)
+        val = [lambda: rng.random(n).astype(np.float32),           # a query's scores
+               lambda: np.round(rng.random(n), 1),                 # many equal values
+               lambda: np.ones(n),                                 # equal sums among equal-size regions
+               lambda: rng.choice([1e308, -1e308, 0.5], n)][trial % 4]()   # inf, -inf and NaN sums
+        voxel = float(rng.choice([0.02, 0.05, 0.3]))
+        for n_boxes, min_count in ((3, 10), (1, 1), (50, 1), (7, int(rng.integers(2, 40)))):
+            got = boxes_of_points(pts, val, n_boxes, voxel, min_count)
+            ref = boxes_reference(pts, val, n_boxes, voxel, min_count)
+            assert repr(got) == repr(ref), (trial, n_boxes, min_count)   # repr: NaN scores compare too
+    tie = np.array([[0.5, 0.5, 0.5], [0.6, 0.5, 0.5], [3.5, 0.5, 0.5], [3.6, 0.5, 0.5]])  # two equal regions
+    assert [b["min"][0] for b in boxes_of_points(tie[::-1], np.ones(4), 2, 1.0, 1)] == [0.5, 3.5]
+
+
 @pytest.mark.parametrize("fused", [True, False])
 @pytest.mark.parametrize("k", [1, 10, 5000])
 def test_threaded_row_blocks_match_full_sort(k, fused):
