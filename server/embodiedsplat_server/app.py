@@ -30,6 +30,16 @@ from .viewer_api import add_viewer
 log = logging.getLogger("embodiedsplat.server")
 
 
+def event_loop_factory():
+    """The service's event loop: uvloop's when it is installed (the ``server`` extra; as uvicorn's
+    ``loop="auto"`` picks), else asyncio's. uvloop's loop costs the HTTP path less CPU per request."""
+    try:
+        import uvloop
+    except ImportError:
+        return asyncio.new_event_loop
+    return uvloop.new_event_loop
+
+
 class Service:
     """Start with ``await service.start()`` inside a running loop; ``await service.stop()`` drains."""
 
@@ -162,7 +172,7 @@ class ServiceThread:
 
     def __init__(self, settings: Settings, perception=None, mapper_factory=None):
         self.service = Service(settings, perception, mapper_factory)
-        self.loop = asyncio.new_event_loop()
+        self.loop = event_loop_factory()()
         self._thread = threading.Thread(target=self.loop.run_forever, name="service-loop", daemon=True)
 
     def __enter__(self) -> ServiceThread:
@@ -206,7 +216,8 @@ def main(argv: list[str] | None = None) -> int:
     from embodiedsplat.errors import ConfigError
 
     try:
-        asyncio.run(serve(settings))
+        with asyncio.Runner(loop_factory=event_loop_factory()) as runner:
+            runner.run(serve(settings))
     except ConfigError as exc:  # a setting the service cannot start with (e.g. --perception-model-path)
         print(f"embodiedsplat-server: error: {exc}", file=sys.stderr)
         return 2

@@ -5,6 +5,7 @@ inside :func:`create_app` at runtime.
 """
 
 
+import asyncio
 import concurrent.futures as cf
 import json
 import logging
@@ -21,8 +22,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import FileResponse, JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
-from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Route
 
 from embodiedsplat.errors import EmbeddingSpaceError, EmbodiedSplatError
 from embodiedsplat.search import BOX_MAX_POINTS, boxes_of_points, candidate_count
@@ -59,10 +60,17 @@ from .validation import (
     problem_bytes,
 )
 
+try:
+    import orjson
+except ImportError:  # pragma: no cover - the server extra installs it
+    orjson = None
+
 log = logging.getLogger("embodiedsplat.server")
 PROBLEM = "application/problem+json"
 MSGPACK = "application/vnd.msgpack"
 MAX_PENDING_VOCABULARIES = 4   # session vocabularies queued for the encoder at most (429 beyond)
+QUERY_THREADS = 40             # /query requests handled at once at most (each waits for its batch in a thread);
+                               # the others wait on the event loop for a free thread (anyio's default limit)
 
 
 def problem(status: int, title: str, detail: str = "", **extra) -> Response:
@@ -70,6 +78,16 @@ def problem(status: int, title: str, detail: str = "", **extra) -> Response:
     request, are written as escaped strings: an error answer must never fail itself)."""
     body = {"type": "about:blank", "title": title, "status": status, "detail": detail, **extra}
     return Response(problem_bytes(body), status_code=status, media_type=PROBLEM)
+
+
+def json_response(content: dict) -> Response:
+    """``content`` (plain JSON types) as an application/json response: by orjson when it is installed (the
+    ``server`` extra; ~15x less CPU than ``json.dumps`` for a query answer), else as ``JSONResponse`` writes
+    it. The two parse to the same values; orjson writes exponents unpadded (``1e-5``, not ``1e-05``) and a
+    NaN or infinity as null (``JSONResponse`` refuses them)."""
+    if orjson is None:
+        return JSONResponse(content)
+    return Response(orjson.dumps(content), media_type="application/json")
 
 
 def malformed_json(detail: str) -> Response:
@@ -347,13 +365,25 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
 
     @app.post("/v1/sessions/{sid}/query", tags=["semantics"], openapi_extra=json_body(QueryRequest),
               response_model=None, responses=answers(QueryAnswer, 400, 401, 404, 409, 413, 422, 429, 503))
-    async def query(sid: str, request: Request, key: Key) -> JSONResponse:
+    async def query(sid: str, request: Request, key: Key) -> Response:
         """The best-matching Gaussians and region boxes of a text / texts / raw embedding(s)."""
         # the raw body, parsed off the event loop in one pass (the loop serves every connection)
         raw = await request.body()
-        return await run_in_threadpool(run_query, sid, raw, key)
+        # a plain executor: half the CPU of starlette's run_in_threadpool (anyio's worker queue) per request
+        return await asyncio.get_running_loop().run_in_executor(query_pool, run_query, sid, raw, key)
 
-    def run_query(sid: str, raw: bytes, key: str | None) -> JSONResponse:
+    query_pool = cf.ThreadPoolExecutor(QUERY_THREADS, thread_name_prefix="rest-query")
+
+    async def serve_query(request: Request) -> Response:
+        """/query as a plain starlette route, served ahead of the documented FastAPI route above (whose OpenAPI
+        entry stays): the same handler, the same API-key check first, the same exception handlers (starlette's
+        ExceptionMiddleware), without FastAPI's per-request dependency resolution (~100 us of CPU a query)."""
+        key = await api_key(request.headers.get("authorization"))
+        return await query(request.path_params["sid"], request, key)
+
+    app.router.routes.insert(0, Route("/v1/sessions/{sid}/query", serve_query, methods=["POST"]))
+
+    def run_query(sid: str, raw: bytes, key: str | None) -> Response:
         t0 = time.perf_counter()
         body = parse_body(QueryRequest, raw)
         s = map_of(sid, key)
@@ -402,8 +432,8 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
             k_box = candidate_count(int(job.n_pos[q])) if body.boxes > 0 else 0
             out.append({
                 "text": texts[q] if texts else None,
-                "top": [{"index": int(i), "xyz": [round(float(c), 5) for c in p], "score": float(v)}
-                        for i, p, v in zip(idx[:n].tolist(), xyz[:n], val[:n].tolist(), strict=True)],
+                "top": [{"index": i, "xyz": [round(c, 5) for c in p], "score": v}   # tolist: Python numbers at once
+                        for i, p, v in zip(idx[:n].tolist(), xyz[:n].tolist(), val[:n].tolist(), strict=True)],
                 "boxes": boxes_of_points(xyz[:k_box], val[:k_box], body.boxes),
                 "max_score": float(val[0]) if len(val) else 0.0,
             })
@@ -413,13 +443,13 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
                    **job.timings_ms, "answer": round((time.perf_counter() - t1) * 1e3, 3), "answer_cached": 0}
         return query_response(sid, m, out, timings, t0)
 
-    def query_response(sid: str, m: int, out: list, timings: dict, t0: float) -> JSONResponse:
+    def query_response(sid: str, m: int, out: list, timings: dict, t0: float) -> Response:
         ms = (time.perf_counter() - t0) * 1e3
         if metrics is not None:
             metrics.query.labels("query").observe(ms)
         # a ready response: plain JSON types, no jsonable_encoder walk (GIL time shared by all requests)
-        return JSONResponse({"session_id": sid, "num_gaussians": m, "queries": out, "query_ms": ms,
-                             "timings_ms": timings})
+        return json_response({"session_id": sid, "num_gaussians": m, "queries": out, "query_ms": ms,
+                              "timings_ms": timings})
 
     @app.post("/v1/sessions/{sid}/segment", tags=["semantics"], responses=answers(
         SegmentAnswer, 400, 401, 404, 409, 413, 422, 429, 503, content={MSGPACK: BINARY},
