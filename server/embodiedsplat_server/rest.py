@@ -84,10 +84,11 @@ def json_response(content: dict) -> Response:
     """``content`` (plain JSON types) as an application/json response: by orjson when it is installed (the
     ``server`` extra; ~15x less CPU than ``json.dumps`` for a query answer), else as ``JSONResponse`` writes
     it. The two parse to the same values; orjson writes exponents unpadded (``1e-5``, not ``1e-05``) and a
-    NaN or infinity as null (``JSONResponse`` refuses them)."""
+    NaN or infinity as null (``JSONResponse`` refuses them); numpy scalars are written as numbers (``json``
+    writes a numpy float64 too, as a float subclass)."""
     if orjson is None:
         return JSONResponse(content)
-    return Response(orjson.dumps(content), media_type="application/json")
+    return Response(orjson.dumps(content, option=orjson.OPT_SERIALIZE_NUMPY), media_type="application/json")
 
 
 def malformed_json(detail: str) -> Response:

@@ -25,7 +25,7 @@ def test_answers_parse_to_what_json_response_writes():
                             "top": [{"index": i, "xyz": [round(float(c), 5) for c in rng.standard_normal(3)],
                                      "score": float(s)} for i, s in enumerate(rng.standard_normal(10) * 1e-6)],
                             "boxes": [{"min": [1e-7, 2.5, 3.0], "max": [1e16, 2.6, 3.1], "count": 12}]}],
-               "timings_ms": {"parse": 0.07, "answer_cached": 0}}
+               "timings_ms": {"parse": 0.07, "answer_cached": 0, "gather": np.float64(1.25)}}   # a float subclass
     resp = json_response(content)
     assert resp.media_type == "application/json" and resp.status_code == 200
     assert json.loads(resp.body) == json.loads(JSONResponse(content).body) == content
