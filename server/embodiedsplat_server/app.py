@@ -30,14 +30,19 @@ from .viewer_api import add_viewer
 log = logging.getLogger("embodiedsplat.server")
 
 
-def event_loop_factory():
-    """The service's event loop: uvloop's when it is installed (the ``server`` extra; as uvicorn's
-    ``loop="auto"`` picks), else asyncio's. uvloop's loop costs the HTTP path less CPU per request."""
+def _uvloop():
     try:
         import uvloop
     except ImportError:
-        return asyncio.new_event_loop
-    return uvloop.new_event_loop
+        return None
+    return uvloop
+
+
+def event_loop_factory():
+    """The service's event loop: uvloop's when it is installed (the ``server`` extra; as uvicorn's
+    ``loop="auto"`` picks), else asyncio's. uvloop's loop costs the HTTP path less CPU per request."""
+    uv = _uvloop()
+    return asyncio.new_event_loop if uv is None else uv.new_event_loop
 
 
 class Service:
@@ -216,8 +221,8 @@ def main(argv: list[str] | None = None) -> int:
     from embodiedsplat.errors import ConfigError
 
     try:
-        with asyncio.Runner(loop_factory=event_loop_factory()) as runner:
-            runner.run(serve(settings))
+        uv = _uvloop()   # the loop of event_loop_factory(); uvloop.run: asyncio.run on its loop (Python 3.10 too)
+        (asyncio.run if uv is None else uv.run)(serve(settings))
     except ConfigError as exc:  # a setting the service cannot start with (e.g. --perception-model-path)
         print(f"embodiedsplat-server: error: {exc}", file=sys.stderr)
         return 2
