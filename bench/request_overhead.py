@@ -1,6 +1,7 @@
 """CPU of the parts of a REST /query outside the scoring pass, each in isolation (one thread, best of 3).
 
     python bench/request_overhead.py [--map F] [--json F]
+    python bench/request_overhead.py --server [--rounds 3] [--json F]
 
 - ``boxes_ms``: ``boxes_of_points`` (3 boxes) on a query's box candidates: the best 5,000 points of 32
   queries on the realistic map (``--map``: bench/realistic_search.py's cached map; built there if absent,
@@ -13,6 +14,12 @@
 - ``route_us``: a POST through a FastAPI app (no network), to an endpoint shaped as /query's (a path parameter,
   the ``Request``, the API-key ``Header`` dependency) vs the same endpoint as a plain starlette ``Route``
   ahead of it (the route now), vs a bare ASGI callable (the floor).
+
+``--server`` instead: the whole request path, ``server_cpu_ms_per_query`` of a server process
+(bench/service.py's ``ServerProcess`` and ``run_queries``) on a small map (one far-apart 640x480 keyframe,
+76,800 Gaussians, so scoring is a small part), 16 closed-loop clients x 40 queries of the realistic row's
+shape (512 floats, ``top_k`` 10, 3 boxes), no stream, ``--rounds`` times on one server. To compare trees,
+alternate ``PYTHONPATH=TREE/src:TREE/server:TREE/client/src python bench/request_overhead.py --server``.
 """
 
 from __future__ import annotations
@@ -140,11 +147,42 @@ def route_costs(n: int = 3000) -> dict:
         ("bare ASGI", bare, "/"))}
 
 
+def server_rows(rounds: int) -> dict:
+    sys.path.insert(0, str(Path(__file__).parent))
+    import service as sb
+    from embodiedsplat_client import Client
+
+    rng = np.random.default_rng(0)
+    with tempfile.TemporaryDirectory() as tmp, sb._server(tmp, False, device="cpu") as svc, \
+            Client(svc.grpc_target, svc.http_url) as c:
+        s = c.create_session()
+        s.stream(sb.big_map_frames(70_000, 512, rng), max_in_flight=4)
+        q = rng.standard_normal((16 * 40, 512)).astype(np.float32)
+        bodies = [json.dumps({"embedding": e.tolist(), "top_k": 10, "boxes": 3}).encode() for e in q]
+        for e in q[:4]:
+            s.query(embedding=e.tolist())
+        sb.run_queries(svc, s.id, bodies, 16, 10)                               # warm
+        res = [sb.run_queries(svc, s.id, bodies, 16, 40) for _ in range(rounds)]
+        return {"gaussians": s.stats()["num_gaussians"], "loadavg_1min": round(os.getloadavg()[0], 2),
+                "server_cpu_ms_per_query": [r["cpu_ms_per_request"]["server"] for r in res],
+                "p50_ms": [round(r["p50_ms"], 1) for r in res], "queries_per_s": [r["throughput_per_s"] for r in res]}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--map", type=Path, default=Path(tempfile.gettempdir()) / "embodiedsplat-realistic-map.pt")
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--server", action="store_true", help="server CPU per query on a small map (see the doc)")
+    p.add_argument("--rounds", type=int, default=3)
     args = p.parse_args(argv)
+    if args.server:
+        import embodiedsplat_server
+
+        out = {"server": str(Path(embodiedsplat_server.__file__).parents[1])} | server_rows(args.rounds)
+        print(json.dumps(out))
+        if args.json:
+            args.json.write_text(json.dumps(out, indent=1))
+        return 0
     if not args.map.exists():
         sys.path.insert(0, str(Path(__file__).parent))
         from realistic_search import build_map
