@@ -20,6 +20,16 @@ once the view's map revision is ``index_after_s`` old, and not while more than `
 queued: a map that changes every few hundred milliseconds (a live stream), or is about to (a stream
 that fell behind), would rebuild it at every keyframe for a few searches.
 
+A leader may wait a little for the requests it expects (``fill_ms``, off at 0): scoring costs about as
+much for 2 columns as for 16 (a fixed cost per row), so in a closed loop of clients the batches would
+alternate big / small (a request arriving while a batch runs leads the next one with the one or two others
+that missed it, while the big batch's clients are still reading their answers). The demand is the number of
+requests of the last finished batch: until as many requests have arrived since it finished (or the queue
+holds ``max_columns`` columns), the leader waits, but never past ``fill_ms`` after that batch finished. A
+lone client (a batch of one, then its next request) never waits, nor does the first request after an idle
+spell (its window closed), nor any request while a batch runs (it queues as before). A wait that ends
+short (a client left) lowers the demand to the batch it formed.
+
 A vector that several requests of a batch share (bit for bit: the same prompt's cached embedding) is
 scored once, as one column, and its answer goes to each of them.
 
@@ -71,7 +81,8 @@ class QueryBatcher:
     """
 
     def __init__(self, session, max_columns: int = 32, use_index: bool = True, index_after_s: float = 0.0,
-                 yield_ms: float = 0.0, yield_depth: int = 8, workers_ingesting: int | None = None):
+                 yield_ms: float = 0.0, yield_depth: int = 8, workers_ingesting: int | None = None,
+                 fill_ms: float = 0.0):
         from embodiedsplat.search import SearchCache
 
         self._session = weakref.ref(session)
@@ -82,11 +93,19 @@ class QueryBatcher:
         if workers_ingesting is not None and (isinstance(workers_ingesting, bool) or int(workers_ingesting) < 1):
             raise ValueError(f"workers_ingesting: got {workers_ingesting!r}, expected a positive int or None")
         self.workers_ingesting = None if workers_ingesting is None else int(workers_ingesting)
+        if isinstance(fill_ms, bool) or not 0 <= float(fill_ms) < float("inf"):
+            raise ValueError(f"fill_ms: got {fill_ms!r}, expected a finite number >= 0")
+        self.fill_s = float(fill_ms) / 1e3
         self._cache = SearchCache()   # derived data of the session's query views (one leader at a time)
         self.gate = threading.Lock()  # held by a leader while it scores (a test holds it to queue a batch)
         self._mutex = threading.Lock()
         self._queue: deque[QueryJob] = deque()
         self._busy = False  # a leader is running (invariant: queued jobs => busy)
+        self._arrived = threading.Condition(self._mutex)   # a leader filling its batch waits on it
+        self._demand = 0           # requests of the last finished batch (expected back in a closed loop)
+        self._since = 0            # requests submitted since that batch finished
+        self._finished_at = 0.0    # perf_counter of that batch's end; its fill window closes fill_s later
+        self.filling = 0           # leaders now waiting for their batch to fill (0 or 1; tests watch it)
 
     @property
     def session(self):
@@ -100,8 +119,11 @@ class QueryBatcher:
         job = QueryJob(emb, int(k), features)
         with self._mutex:
             self._queue.append(job)
+            self._since += 1
             lead = not self._busy
             self._busy = True
+            if self.filling:
+                self._arrived.notify()
         if not lead:
             job._wake.wait()
             if job.done:
@@ -109,6 +131,7 @@ class QueryBatcher:
         batch: list[QueryJob] = []
         try:  # this thread leads; its job is at the head of the queue
             with self._mutex:
+                filled = self._fill()
                 columns = 0
                 while self._queue and (not batch or (columns + len(self._queue[0].emb) <= self.max_columns
                                                      and self._queue[0].features == batch[0].features)):
@@ -116,8 +139,11 @@ class QueryBatcher:
                     columns += len(batch[-1].emb)
             with self.gate:
                 self._score(batch)
+            for j in batch:
+                j.timings_ms["batch_fill"] = round(filled * 1e3, 3)
         finally:
             with self._mutex:
+                self._demand, self._since, self._finished_at = len(batch), 0, time.perf_counter()
                 if self._queue:
                     self._queue[0]._wake.set()  # the oldest waiting job leads the next batch
                 else:
@@ -129,6 +155,26 @@ class QueryBatcher:
                 if j is not job:
                     j._wake.set()
         return job
+
+    def _fill(self) -> float:
+        """Called by a leader with ``_mutex`` held: wait (releasing it) while fewer requests arrived since the last
+        batch finished than that batch held, the queue holds fewer than ``max_columns`` columns and the fill window
+        (``fill_s`` after that batch's end) is open. Returns the seconds waited."""
+        if self.fill_s <= 0:
+            return 0.0
+        t0 = time.perf_counter()
+        deadline, waited = self._finished_at + self.fill_s, False
+        while self._since < self._demand and sum(len(j.emb) for j in self._queue) < self.max_columns:
+            left = deadline - time.perf_counter()
+            if left <= 0:
+                break
+            waited = True
+            self.filling += 1
+            try:
+                self._arrived.wait(left)
+            finally:
+                self.filling -= 1
+        return time.perf_counter() - t0 if waited else 0.0
 
     def _score(self, batch: list[QueryJob]) -> None:
         try:

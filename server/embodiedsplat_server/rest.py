@@ -333,7 +333,8 @@ def create_app(manager: SessionManager, metrics=None, ready=lambda: True) -> Fas
                 b = batchers[s] = QueryBatcher(s, use_index=settings.query_index,
                                                index_after_s=settings.query_index_after_s,
                                                yield_ms=settings.query_yield_ms, yield_depth=settings.query_yield_depth,
-                                               workers_ingesting=settings.query_workers_ingesting or None)
+                                               workers_ingesting=settings.query_workers_ingesting or None,
+                                               fill_ms=settings.query_batch_fill_ms)
                 answer_caches[s] = AnswerCache(settings.query_answer_cache)
             return b
 
