@@ -25,7 +25,9 @@ much for 2 columns as for 16 (a fixed cost per row), so in a closed loop of clie
 alternate big / small (a request arriving while a batch runs leads the next one with the one or two others
 that missed it, while the big batch's clients are still reading their answers). The demand is the number of
 requests of the last finished batch: until as many requests have arrived since it finished (or the queue
-holds ``max_columns`` columns), the leader waits, but never past ``fill_ms`` after that batch finished. A
+holds ``max_columns`` columns), the leader waits, but never past ``fill_ms`` after that batch finished, or
+that batch's scoring time if longer (a loaded machine spreads the clients' returns as it slows the scoring,
+and a request that misses the batch waits about that long for the next one anyway). A
 lone client (a batch of one, then its next request) never waits, nor does the first request after an idle
 spell (its window closed), nor any request while a batch runs (it queues as before). A wait that ends
 short (a client left) lowers the demand to the batch it formed.
@@ -104,7 +106,8 @@ class QueryBatcher:
         self._arrived = threading.Condition(self._mutex)   # a leader filling its batch waits on it
         self._demand = 0           # requests of the last finished batch (expected back in a closed loop)
         self._since = 0            # requests submitted since that batch finished
-        self._finished_at = 0.0    # perf_counter of that batch's end; its fill window closes fill_s later
+        self._finished_at = 0.0    # perf_counter of that batch's end; its fill window closes _window_s later
+        self._window_s = 0.0       # max(fill_s, that batch's scoring time)
         self.filling = 0           # leaders now waiting for their batch to fill (0 or 1; tests watch it)
 
     @property
@@ -129,6 +132,7 @@ class QueryBatcher:
             if job.done:
                 return job
         batch: list[QueryJob] = []
+        scored_s = None   # the batch's scoring time (None: it did not finish)
         try:  # this thread leads; its job is at the head of the queue
             with self._mutex:
                 filled = self._fill()
@@ -138,12 +142,15 @@ class QueryBatcher:
                     batch.append(self._queue.popleft())
                     columns += len(batch[-1].emb)
             with self.gate:
+                t1 = time.perf_counter()
                 self._score(batch)
+                scored_s = time.perf_counter() - t1
             for j in batch:
                 j.timings_ms["batch_fill"] = round(filled * 1e3, 3)
         finally:
             with self._mutex:
                 self._demand, self._since, self._finished_at = len(batch), 0, time.perf_counter()
+                self._window_s = max(self.fill_s, scored_s) if scored_s is not None and self.fill_s > 0 else self.fill_s
                 if self._queue:
                     self._queue[0]._wake.set()  # the oldest waiting job leads the next batch
                 else:
@@ -159,11 +166,11 @@ class QueryBatcher:
     def _fill(self) -> float:
         """Called by a leader with ``_mutex`` held: wait (releasing it) while fewer requests arrived since the last
         batch finished than that batch held, the queue holds fewer than ``max_columns`` columns and the fill window
-        (``fill_s`` after that batch's end) is open. Returns the seconds waited."""
+        (``_window_s`` after that batch's end) is open. Returns the seconds waited."""
         if self.fill_s <= 0:
             return 0.0
         t0 = time.perf_counter()
-        deadline, waited = self._finished_at + self.fill_s, False
+        deadline, waited = self._finished_at + self._window_s, False
         while self._since < self._demand and sum(len(j.emb) for j in self._queue) < self.max_columns:
             left = deadline - time.perf_counter()
             if left <= 0:

@@ -116,7 +116,6 @@ def test_the_wait_ends_with_the_window_and_the_demand_follows():
     assert s.batches == [[1], [2, 3]] and out[2].timings_ms["batch_fill"] > 0
     join(start(b, 4, out=out))                 # demand 2: 4 may wait for a second request, which never comes
     assert s.batches[-1] == [4]
-    b.fill_s = BIG / 1e3                       # from now on a wait would hang the test
     join(start(b, 5, out=out))                 # demand 1 (the last batch): no wait
     assert s.batches[-1] == [5] and out[5].timings_ms["batch_fill"] == 0
 
@@ -130,9 +129,27 @@ def test_no_wait_after_an_idle_spell_nor_for_a_full_queue():
     assert s.batches[-1] == [4] and out[4].timings_ms["batch_fill"] == 0
     join(*first_batch(b, [5, 6], out))         # [5], then [6] (waits out its 20 ms window): demand 1 ...
     join(*first_batch(b, [7, 8, 9], out))      # ... [7], then [8, 9]: demand 2
-    b.fill_s = BIG / 1e3                       # from now on a wait would hang the test
     join(start(b, 10, q=4, out=out))           # 4 columns fill the queue alone (max_columns): no wait
     assert s.batches[-1] == [10] and out[10].timings_ms["batch_fill"] == 0 and out[10].rows.shape == (4, 3)
+
+
+def test_the_window_stretches_to_the_last_batch_s_scoring_time():
+    """A loaded machine slows the scoring and spreads the clients' returns alike: the window is ``fill_ms`` or the
+    last batch's scoring time, whichever is longer (here 1 ms against a batch that scored for 2 s)."""
+    class Slow(FakeSession):
+        def top_k(self, emb, k, use_index=True):
+            if not self.batches:
+                time.sleep(2.0)
+            return super().top_k(emb, k, use_index)
+
+    s, out = Slow(), {}
+    b = QueryBatcher(s, fill_ms=1)
+    rest = first_batch(b, [1, 2, 3], out)      # [1] scores for 2 s
+    until(lambda: b.filling == 1, "the leader of [2, 3] waits for request 1's client (a window of 2 s)")
+    t4 = start(b, 4, out=out)
+    join(*rest, t4)
+    assert s.batches == [[1], [2, 3, 4]] and out[2].timings_ms["batch_fill"] > 0
+    assert b._window_s < 1.0                   # [2, 3, 4] scored at once: the next window is ~1 ms again
 
 
 def test_off_is_the_old_batcher():
