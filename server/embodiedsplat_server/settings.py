@@ -95,10 +95,11 @@ class Settings(BaseSettings):
         "stream's perception and fusion, so it catches up without queries waiting for it (0 = the engine's default always)")
     query_batch_fill_ms: float = Field(
         50.0, ge=0, le=1000, allow_inf_nan=False,
-        description="a query batch's leader waits up to this long after the session's previous batch ended for as many "
-        "requests as that batch held (the clients of a closed loop coming back), so that batches stay full instead "
-        "of alternating big / small: a batch costs about the same for 2 columns as for 16. A lone client, the first "
-        "request after an idle spell and requests queued behind a running batch never wait for it (0 = off)")
+        description="a query batch's leader waits up to this long (or the previous batch's scoring time, if longer) "
+        "after the session's previous batch ended for as many requests as that batch held (the clients of a closed "
+        "loop coming back), so that batches stay full instead of alternating big / small: a batch costs about the "
+        "same for 2 columns as for 16. A lone client, the first request after an idle spell and requests queued "
+        "behind a running batch never wait for it (0 = off)")
     query_answer_cache: int = Field(
         256, ge=0, le=100_000,
         description="answers kept per session for its current map revision (queries of a sparse CPU map through the "
