@@ -102,6 +102,7 @@ class QueryBatcher:
         self.gate = threading.Lock()  # held by a leader while it scores (a test holds it to queue a batch)
         self._mutex = threading.Lock()
         self._queue: deque[QueryJob] = deque()
+        self._queued_columns = 0   # query vectors in the queue
         self._busy = False  # a leader is running (invariant: queued jobs => busy)
         self._arrived = threading.Condition(self._mutex)   # a leader filling its batch waits on it
         self._demand = 0           # requests of the last finished batch (expected back in a closed loop)
@@ -120,8 +121,10 @@ class QueryBatcher:
     def run(self, emb: torch.Tensor, k: int, features: str = "2d") -> QueryJob:
         """Score ``emb`` [q, D] with whatever else is pending; returns the filled job (check ``.error``)."""
         job = QueryJob(emb, int(k), features)
+        columns = len(emb)
         with self._mutex:
             self._queue.append(job)
+            self._queued_columns += columns
             self._since += 1
             lead = not self._busy
             self._busy = True
@@ -140,6 +143,7 @@ class QueryBatcher:
                 while self._queue and (not batch or (columns + len(self._queue[0].emb) <= self.max_columns
                                                      and self._queue[0].features == batch[0].features)):
                     batch.append(self._queue.popleft())
+                    self._queued_columns -= len(batch[-1].emb)
                     columns += len(batch[-1].emb)
             with self.gate:
                 t1 = time.perf_counter()
@@ -171,7 +175,7 @@ class QueryBatcher:
             return 0.0
         t0 = time.perf_counter()
         deadline, waited = self._finished_at + self._window_s, False
-        while self._since < self._demand and sum(len(j.emb) for j in self._queue) < self.max_columns:
+        while self._since < self._demand and self._queued_columns < self.max_columns:
             left = deadline - time.perf_counter()
             if left <= 0:
                 break
