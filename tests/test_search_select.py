@@ -175,10 +175,9 @@ def test_boxes_equal_a_float64_reference(seed):
                               for c in centres])
         pts = pts.astype(np.float32) if trial % 2 else pts
         n = len(pts)
-        val = [lambda: rng.random(n).astype(np.float32),           # a query's scores
-               lambda: np.round(rng.random(n), 1),                 # many equal values
-               lambda: np.ones(n),                                 # equal sums among equal-size regions
-               lambda: rng.choice([1e308, -1e308, 0.5], n)][trial % 4]()   # inf, -inf and NaN sums
+        kind = trial % 4   # a query's scores; many equal values; equal sums among equal-size regions;
+        val = (rng.random(n).astype(np.float32) if kind == 0 else np.round(rng.random(n), 1) if kind == 1
+               else np.ones(n) if kind == 2 else rng.choice([1e308, -1e308, 0.5], n))   # inf, -inf and NaN sums
         voxel = float(rng.choice([0.02, 0.05, 0.3]))
         for n_boxes, min_count in ((3, 10), (1, 1), (50, 1), (7, int(rng.integers(2, 40)))):
             got = boxes_of_points(pts, val, n_boxes, voxel, min_count)

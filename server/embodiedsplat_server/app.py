@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import functools
+import gc
 import logging
 import os
 import signal
@@ -161,6 +162,10 @@ class Service:
 async def serve(settings: Settings) -> None:
     service = Service(settings)
     await service.start()
+    # what start-up loaded (modules, models, the warm-up's kernels) lives as long as the process: out of the
+    # collector's sight, a full collection no longer walks it (a pause that every in-flight request waited for)
+    gc.collect()
+    gc.freeze()
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):

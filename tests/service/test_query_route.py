@@ -8,12 +8,11 @@ import json
 
 import numpy as np
 import pytest
-from fastapi.responses import JSONResponse
-from starlette.routing import Route
-
 from embodiedsplat_client import iter_dataset
 from embodiedsplat_server.app import event_loop_factory
 from embodiedsplat_server.rest import json_response
+from fastapi.responses import JSONResponse
+from starlette.routing import Route
 from svc_helpers import D, with_perception
 
 
