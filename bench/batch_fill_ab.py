@@ -47,17 +47,8 @@ class _Frames:
 
 
 class _Stream(service.PacedStream):
-    def _paced(self):
-        t0 = time.perf_counter()
-        for i, f in enumerate(self.frames):
-            if self._halt.is_set():
-                self.frames.back.append(f)   # the next phase sends it: no sequence gap
-                return
-            delay = t0 + i / self.fps - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
-            self.sent += 1
-            yield f
+    def _on_halt(self, frame) -> None:
+        self.frames.back.append(frame)   # the next phase sends it: no sequence gap
 
 
 class _TreeServer(service.ServerProcess):

@@ -475,12 +475,16 @@ class PacedStream(threading.Thread):
         t0 = time.perf_counter()
         for i, f in enumerate(self.frames):
             if self._halt.is_set():
+                self._on_halt(f)
                 return
             delay = t0 + i / self.fps - time.perf_counter()
             if delay > 0:
                 time.sleep(delay)
             self.sent += 1
             yield f
+
+    def _on_halt(self, frame) -> None:
+        """The frame the stream stopped before, never sent (a subclass may keep it for a later stream)."""
 
     def _on_ack(self, ack) -> None:
         self.acked += 1
