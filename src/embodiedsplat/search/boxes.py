@@ -101,6 +101,24 @@ def _all_finite(pts, val):  # pragma: no cover - compiled
     return True
 
 
+@njit(inline="always")
+def _slot(slot_key, key, shift, mask):  # pragma: no cover - compiled
+    """The open-addressing slot of ``key`` in ``slot_key`` (-1 = empty): where it is, or the empty one it would take."""
+    h = np.int64((np.uint64(key) * _HASH_MUL) >> shift)
+    while slot_key[h] != key and slot_key[h] != -1:
+        h = (h + 1) & mask
+    return h
+
+
+@njit(inline="always")
+def _root(parent, a):  # pragma: no cover - compiled
+    """The root of ``a`` in the union-find forest ``parent``, halving the path on the way."""
+    while parent[a] != a:
+        parent[a] = parent[parent[a]]
+        a = parent[a]
+    return a
+
+
 @njit(cache=True, nogil=True)
 def _boxes(pts, val, voxel, n_boxes, min_count):  # pragma: no cover - compiled
     """:func:`boxes_of_points` on finite ``pts`` [P, 3] and ``val`` [P] (float32 or float64, P >= 1), in float64
@@ -144,9 +162,7 @@ def _boxes(pts, val, voxel, n_boxes, min_count):  # pragma: no cover - compiled
     v = 0
     for i in range(p):
         key = (cell[i, 0] * d1 + cell[i, 1]) * d2 + cell[i, 2]
-        h = np.int64((np.uint64(key) * _HASH_MUL) >> shift)
-        while slot_key[h] != key and slot_key[h] != -1:
-            h = (h + 1) & mask
+        h = _slot(slot_key, key, shift, mask)
         if slot_key[h] == -1:
             slot_key[h] = key
             slot_id[h] = v
@@ -160,19 +176,10 @@ def _boxes(pts, val, voxel, n_boxes, min_count):  # pragma: no cover - compiled
                 for dk in range(-1, 2):
                     if di == 0 and (dj < 0 or (dj == 0 and dk < 1)):
                         continue                                     # 13 of the 26 offsets, the others' opposites
-                    target = ukey[u] + (di * d1 + dj) * d2 + dk
-                    h = np.int64((np.uint64(target) * _HASH_MUL) >> shift)
-                    while slot_key[h] != target and slot_key[h] != -1:
-                        h = (h + 1) & mask
+                    h = _slot(slot_key, ukey[u] + (di * d1 + dj) * d2 + dk, shift, mask)
                     if slot_key[h] == -1:
                         continue
-                    a, b = u, slot_id[h]
-                    while parent[a] != a:                            # find with path halving
-                        parent[a] = parent[parent[a]]
-                        a = parent[a]
-                    while parent[b] != b:
-                        parent[b] = parent[parent[b]]
-                        b = parent[b]
+                    a, b = _root(parent, u), _root(parent, slot_id[h])
                     if a != b:
                         parent[max(a, b)] = min(a, b)
     label = np.empty(v, np.int64)
